@@ -1,0 +1,82 @@
+"""Configuration records shared by the math core and the runtime.
+
+These are plain frozen dataclasses: the scenario loader (``tools.scenario``)
+builds them from TOML, the agents core consumes them. Nothing here reads a
+file, a clock or the environment.
+
+Conventions (SPEC §2): agent ids are 1-based and equal the MAVLink system id;
+state per agent is ordered per axis ``[p_x, v_x, p_y, v_y(, p_z, v_z)]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+# Defaults of the implementation (SPEC §2: stabilising gains are negative
+# with the sign convention of the consensus law u_i = K/|N_i| sum[(x_i-h_i)-(x_j-h_j)]).
+DEFAULT_K_POS = -2.0
+DEFAULT_K_VEL = -2.5
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """Per-axis vehicle model and controller gains (identical for every agent)."""
+
+    alpha: float = 0.0
+    beta: float = 0.0
+    k_pos: float = DEFAULT_K_POS
+    k_vel: float = DEFAULT_K_VEL
+    process_noise: float = 0.0
+    """Standard deviation of the acceleration noise, m/s^2 (seeded)."""
+    sensor_noise_m: float = 0.0
+    """Standard deviation of the noise on the sensed (and broadcast) position, m (seeded)."""
+
+
+@dataclass(frozen=True)
+class SwarmConfig:
+    """Swarm size, communication graph, formation and initial conditions."""
+
+    agents: int = 6
+    edges: tuple[tuple[int, int], ...] = ()
+    """Undirected edges between 1-based agent ids, each pair once with a < b."""
+    graph_name: str = "cycle"
+    offsets: tuple[tuple[float, ...], ...] = ()
+    """Formation offsets h~_i, one tuple of ``axes`` floats per agent (agent i at index i-1)."""
+    formation_name: str = "hexagon"
+    radius_m: float = 2.0
+    initial: str = "random"
+    """"random" (seeded, within ``initial_spread_m`` of the origin) or "formation"."""
+    initial_spread_m: float = 3.0
+    axes: int = 2
+
+    @property
+    def ids(self) -> tuple[int, ...]:
+        return tuple(range(1, self.agents + 1))
+
+    @property
+    def state_dim(self) -> int:
+        """n = 2 * axes: states per agent."""
+        return 2 * self.axes
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    """Monitor (bank of UIOs), threshold logic and removal settings."""
+
+    enabled: bool = True
+    remove: bool = True
+    quorum: int = 1
+    false_alarm_probability: float = 1e-9
+    """Per-test false-alarm probability of the chi-square residual test."""
+    persistence_ticks: int = 2
+    """Consecutive ticks an outcome must hold before it becomes a decision or alarm."""
+
+
+@dataclass(frozen=True)
+class SigningConfig:
+    """MAVLink 2 signing on every link."""
+
+    enabled: bool = False
+    key: bytes = field(default=b"", repr=False)
+    """32-byte secret key (SHA-256 of the passphrase, or the hex key, or derived from the seed)."""
+    link_id: int = 0
