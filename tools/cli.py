@@ -1,0 +1,101 @@
+"""The ``mavguard`` command line: one entry point, one module per subcommand.
+
+Each subcommand lives in ``tools/cmd_<name>.py`` and exposes
+``add_parser(subparsers) -> argparse.ArgumentParser`` and ``run(args) -> int``.
+A command is listed only when its module exists (``importlib.util.find_spec``;
+absent, never faked). Only the chosen subcommand's module is imported (all of
+them for ``--help``), and every ``cmd_*`` module keeps its heavy imports inside
+``run``, so ``mavguard --help`` and agent start-up stay fast.
+
+Errors: a :class:`agents.errors.ConfigError` prints one line on stderr and
+exits 2 (no traceback); Ctrl-C exits 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+from collections.abc import Sequence
+
+# (command, module) in the order ``--help`` lists them.
+COMMANDS: tuple[tuple[str, str], ...] = (
+    ("run", "tools.cmd_run"),
+    ("scenarios", "tools.cmd_scenarios"),
+    ("check", "tools.cmd_check"),
+    ("replay", "tools.cmd_replay"),
+    ("report", "tools.cmd_report"),
+    ("capture-info", "tools.cmd_capture_info"),
+    ("proxy", "tools.cmd_proxy"),
+    ("router", "tools.cmd_router"),
+    ("sweep", "tools.cmd_sweep"),
+    ("agent", "tools.cmd_agent"),
+)
+
+
+def available_commands() -> list[tuple[str, str]]:
+    """The (command, module) pairs whose module is present in this install."""
+    present = []
+    for command, module in COMMANDS:
+        try:
+            found = importlib.util.find_spec(module) is not None
+        except (ImportError, ValueError):
+            found = False
+        if found:
+            present.append((command, module))
+    return present
+
+
+def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
+    """The parser; only the module of the chosen subcommand (or all, for --help) is imported."""
+    parser = argparse.ArgumentParser(
+        prog="mavguard",
+        description="MAVLink 2 SITL bridge for formation-flying UAV swarms under cyber attack.",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    for command, module in available_commands():
+        if chosen is not None and chosen != command and chosen in dict(COMMANDS):
+            # Another subcommand was named: register a cheap placeholder only.
+            sub.add_parser(command)
+            continue
+        mod = importlib.import_module(module)
+        p = mod.add_parser(sub)
+        p.set_defaults(_module=module)
+    return parser
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("mavguard")
+    except Exception:  # noqa: BLE001 - not installed: running from a checkout
+        return "0+checkout"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``mavguard`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    from agents.errors import ConfigError
+
+    args_list = list(sys.argv[1:] if argv is None else argv)
+    try:
+        parser = build_parser(args_list)
+        args = parser.parse_args(args_list)
+        if not getattr(args, "_module", None):
+            parser.print_help(sys.stderr)
+            return 2
+        mod = importlib.import_module(args._module)
+        return int(mod.run(args) or 0)
+    except ConfigError as exc:
+        print(f"mavguard: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("mavguard: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,427 @@
+"""Scenario files: TOML per SPEC §4, loaded into frozen records.
+
+``load_scenario(name_or_path)`` accepts a built-in name (``tools/scenarios/NAME.toml``,
+shipped as package data) or a path to a TOML file. Every key is checked: an
+unknown key or a bad value raises :class:`agents.errors.ConfigError` with one
+line naming the file, the table and the key, e.g.
+``scenario.toml: [swarm] unknown key 'agnets'``.
+
+The graph and formation strings are resolved here into explicit edges and
+offsets (``SwarmConfig.edges`` / ``SwarmConfig.offsets``) so that every agent
+process builds exactly the same swarm from the same file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import re
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
+from agents.errors import ConfigError
+from attacks.spec import AttackSpec, parse_attack_table
+
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+CLOCKS = ("lockstep", "realtime")
+TRANSPORTS = ("zenoh", "udp")
+DEFAULT_LOCKSTEP_TIMEOUT_S = 2.0
+
+_TOP_KEYS = frozenset(
+    {
+        "name",
+        "description",
+        "duration_s",
+        "rate_hz",
+        "seed",
+        "clock",
+        "transport",
+        "lockstep_timeout_s",
+        "swarm",
+        "vehicle",
+        "monitor",
+        "signing",
+        "attack",
+    }
+)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One scenario, fully resolved (graph edges and formation offsets explicit)."""
+
+    name: str
+    duration_s: float
+    rate_hz: int
+    seed: int
+    clock: str
+    transport: str
+    swarm: SwarmConfig
+    vehicle: VehicleConfig
+    monitor: MonitorConfig
+    signing: SigningConfig
+    attacks: tuple[AttackSpec, ...] = ()
+    """Attacks in file order."""
+    source: Path | None = None
+    description: str = ""
+    lockstep_timeout_s: float = DEFAULT_LOCKSTEP_TIMEOUT_S
+
+    @property
+    def ticks(self) -> int:
+        """Number of control ticks in the run: ``round(duration_s * rate_hz)``."""
+        return int(round(self.duration_s * self.rate_hz))
+
+    @property
+    def period_ns(self) -> int:
+        """Tick period in integer nanoseconds: ``round(1e9 / rate_hz)``."""
+        return int(round(1e9 / self.rate_hz))
+
+
+def builtin_names() -> list[str]:
+    """Names of the built-in scenarios, sorted."""
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def resolve_path(name_or_path: str | Path) -> Path:
+    """The file behind a built-in name or a path; ConfigError if there is none."""
+    text = str(name_or_path)
+    path = Path(text)
+    if path.suffix == ".toml" or path.exists() or "/" in text:
+        if not path.is_file():
+            raise ConfigError(f"scenario file not found: {text}")
+        return path
+    candidate = SCENARIO_DIR / f"{text}.toml"
+    if not candidate.is_file():
+        known = ", ".join(builtin_names()) or "none"
+        raise ConfigError(f"unknown scenario '{text}' (built-in: {known}; or give a .toml path)")
+    return candidate
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load and validate a scenario from a built-in name or a TOML file.
+
+    Raises
+    ------
+    ConfigError
+        One line naming the file and the offending key.
+    """
+    path = resolve_path(name_or_path)
+    try:
+        with path.open("rb") as fh:
+            data = tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path.name}: not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    return scenario_from_dict(data, source=path)
+
+
+def scenario_from_dict(data: Mapping[str, Any], source: Path | None = None) -> Scenario:
+    """Build a :class:`Scenario` from parsed TOML (same checks as :func:`load_scenario`)."""
+    where = source.name if source is not None else "scenario"
+    top = _Table(where, "", data, _TOP_KEYS)
+    name = top.string("name", source.stem if source is not None else "scenario")
+    duration_s = top.number("duration_s", 10.0, minimum=0.0, strict=True)
+    rate_hz = top.integer("rate_hz", 50, minimum=1)
+    seed = top.integer("seed", 0, minimum=0)
+    clock = top.choice("clock", "lockstep", CLOCKS)
+    transport = top.choice("transport", "zenoh", TRANSPORTS)
+    timeout = top.number("lockstep_timeout_s", DEFAULT_LOCKSTEP_TIMEOUT_S, minimum=0.0, strict=True)
+    description = top.string("description", "")
+
+    swarm = _swarm(_Table(where, "swarm", top.table("swarm"), _SWARM_KEYS))
+    vehicle = _vehicle(_Table(where, "vehicle", top.table("vehicle"), _VEHICLE_KEYS))
+    monitor = _monitor(_Table(where, "monitor", top.table("monitor"), _MONITOR_KEYS))
+    signing = _signing(_Table(where, "signing", top.table("signing"), _SIGNING_KEYS), seed)
+    attacks = _attacks(where, top.array_of_tables("attack"), swarm, duration_s)
+    return Scenario(
+        name=name,
+        duration_s=duration_s,
+        rate_hz=rate_hz,
+        seed=seed,
+        clock=clock,
+        transport=transport,
+        swarm=swarm,
+        vehicle=vehicle,
+        monitor=monitor,
+        signing=signing,
+        attacks=attacks,
+        source=source,
+        description=description,
+        lockstep_timeout_s=timeout,
+    )
+
+
+def overrides(
+    scenario: Scenario, transport: str | None = None, clock: str | None = None
+) -> Scenario:
+    """The scenario with command-line overrides applied (None keeps the file's value)."""
+    changes: dict[str, Any] = {}
+    if transport is not None:
+        if transport not in TRANSPORTS:
+            raise ConfigError(f"--transport must be one of {', '.join(TRANSPORTS)}, got {transport!r}")
+        changes["transport"] = transport
+    if clock is not None:
+        if clock not in CLOCKS:
+            raise ConfigError(f"--clock must be one of {', '.join(CLOCKS)}, got {clock!r}")
+        changes["clock"] = clock
+    return dataclasses.replace(scenario, **changes) if changes else scenario
+
+
+# --------------------------------------------------------------------------- tables
+
+_SWARM_KEYS = frozenset(
+    {"agents", "graph", "edges", "formation", "offsets", "radius_m", "initial",
+     "initial_spread_m", "axes"}
+)
+_VEHICLE_KEYS = frozenset(f.name for f in dataclasses.fields(VehicleConfig))
+_MONITOR_KEYS = frozenset(f.name for f in dataclasses.fields(MonitorConfig))
+_SIGNING_KEYS = frozenset({"enabled", "key", "link_id"})
+
+
+@dataclass
+class _Table:
+    """A TOML table with typed getters that name the key in their errors."""
+
+    where: str
+    name: str
+    data: Mapping[str, Any]
+    allowed: frozenset[str]
+    _prefix: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        self._prefix = f"{self.where}: [{self.name}] " if self.name else f"{self.where}: "
+        if not isinstance(self.data, Mapping):
+            raise ConfigError(f"{self._prefix.rstrip()} must be a table")
+        for key in self.data:
+            if key not in self.allowed:
+                raise ConfigError(f"{self._prefix}unknown key {key!r}")
+
+    def error(self, key: str, what: str, value: Any) -> ConfigError:
+        return ConfigError(f"{self._prefix}{key} must be {what}, got {value!r}")
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def raw(self, key: str) -> Any:
+        return self.data[key]
+
+    def table(self, key: str) -> Mapping[str, Any]:
+        value = self.data.get(key, {})
+        if not isinstance(value, Mapping):
+            raise self.error(key, "a table", value)
+        return value
+
+    def array_of_tables(self, key: str) -> list[Mapping[str, Any]]:
+        value = self.data.get(key, [])
+        if not isinstance(value, list) or not all(isinstance(v, Mapping) for v in value):
+            raise ConfigError(f"{self._prefix}{key} must be written as [[{key}]] tables")
+        return value
+
+    def string(self, key: str, default: str) -> str:
+        value = self.data.get(key, default)
+        if not isinstance(value, str):
+            raise self.error(key, "a string", value)
+        return value
+
+    def choice(self, key: str, default: str, options: tuple[str, ...]) -> str:
+        value = self.data.get(key, default)
+        if value not in options:
+            raise self.error(key, "one of " + ", ".join(repr(o) for o in options), value)
+        return str(value)
+
+    def boolean(self, key: str, default: bool) -> bool:
+        value = self.data.get(key, default)
+        if not isinstance(value, bool):
+            raise self.error(key, "true or false", value)
+        return value
+
+    def integer(self, key: str, default: int, minimum: int | None = None,
+                maximum: int | None = None) -> int:
+        value = self.data.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.error(key, "an integer", value)
+        if (minimum is not None and value < minimum) or (maximum is not None and value > maximum):
+            lo = "" if minimum is None else f">= {minimum}"
+            hi = "" if maximum is None else f"<= {maximum}"
+            raise self.error(key, "an integer " + " and ".join(s for s in (lo, hi) if s), value)
+        return value
+
+    def number(self, key: str, default: float, minimum: float | None = None,
+               strict: bool = False) -> float:
+        value = self.data.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise self.error(key, "a number", value)
+        if minimum is not None and (value <= minimum if strict else value < minimum):
+            raise self.error(key, f"a number {'>' if strict else '>='} {minimum:g}", value)
+        return float(value)
+
+
+def _swarm(t: _Table) -> SwarmConfig:
+    agents = t.integer("agents", 6, minimum=2, maximum=250)
+    axes = t.integer("axes", 2, minimum=2, maximum=3)
+    radius = t.number("radius_m", 2.0, minimum=0.0, strict=True)
+    initial = t.choice("initial", "random", ("random", "formation"))
+    spread = t.number("initial_spread_m", 3.0, minimum=0.0)
+
+    if t.has("edges") and t.has("graph"):
+        raise ConfigError(f"{t._prefix}give either graph or edges, not both")
+    if t.has("edges"):
+        graph_name = "edges"
+        edges = _edges(t, agents)
+    else:
+        graph_name = t.string("graph", "cycle")
+        edges = _graph_edges(t, graph_name, agents)
+
+    if t.has("offsets") and t.has("formation"):
+        raise ConfigError(f"{t._prefix}give either formation or offsets, not both")
+    if t.has("offsets"):
+        formation_name = "offsets"
+        offsets = _explicit_offsets(t, agents, axes)
+    else:
+        formation_name = t.string("formation", "hexagon")
+        offsets = _named_offsets(t, formation_name, agents, axes, radius)
+
+    return SwarmConfig(
+        agents=agents,
+        edges=edges,
+        graph_name=graph_name,
+        offsets=offsets,
+        formation_name=formation_name,
+        radius_m=radius,
+        initial=initial,
+        initial_spread_m=spread,
+        axes=axes,
+    )
+
+
+def _normal_edges(pairs: list[tuple[int, int]]) -> tuple[tuple[int, int], ...]:
+    return tuple(sorted({(min(a, b), max(a, b)) for a, b in pairs}))
+
+
+def _graph_edges(t: _Table, spec: str, n: int) -> tuple[tuple[int, int], ...]:
+    if spec == "cycle":
+        return _normal_edges([(i, i % n + 1) for i in range(1, n + 1)])
+    if spec == "complete":
+        return _normal_edges([(a, b) for a in range(1, n + 1) for b in range(a + 1, n + 1)])
+    match = re.fullmatch(r"circulant:(\d+(?:,\d+)*)", spec.replace(" ", ""))
+    if match:
+        steps = [int(s) for s in match.group(1).split(",")]
+        if any(s < 1 or s > n // 2 for s in steps):
+            raise t.error("graph", f"circulant steps between 1 and {n // 2}", spec)
+        pairs = [(i, (i - 1 + s) % n + 1) for i in range(1, n + 1) for s in steps]
+        return _normal_edges(pairs)
+    raise t.error("graph", "'cycle', 'complete', 'circulant:S1,S2,...' (or give edges)", spec)
+
+
+def _edges(t: _Table, n: int) -> tuple[tuple[int, int], ...]:
+    value = t.raw("edges")
+    ok = isinstance(value, list) and value and all(
+        isinstance(e, list) and len(e) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= n for v in e)
+        and e[0] != e[1]
+        for e in value
+    )
+    if not ok:
+        raise t.error("edges", f"a list of [a, b] pairs of distinct ids in 1..{n}", value)
+    return _normal_edges([(e[0], e[1]) for e in value])
+
+
+def _named_offsets(t: _Table, name: str, n: int, axes: int,
+                   radius: float) -> tuple[tuple[float, ...], ...]:
+    builders: dict[str, Callable[[int], tuple[float, float]]] = {
+        # SPEC §2: h~_i = R [cos(pi/3 i), sin(pi/3 i)]
+        "hexagon": lambda i: (radius * math.cos(math.pi / 3 * i), radius * math.sin(math.pi / 3 * i)),
+        "circle": lambda i: (radius * math.cos(2 * math.pi * i / n),
+                             radius * math.sin(2 * math.pi * i / n)),
+        "line": lambda i: (radius * (i - (n + 1) / 2), 0.0),
+    }
+    if name not in builders:
+        raise t.error("formation", "'hexagon', 'circle', 'line' (or give offsets)", name)
+    if name == "hexagon" and n != 6:
+        raise t.error("formation", "'circle' or 'line' for a swarm that is not 6 agents "
+                      "('hexagon' needs agents = 6)", name)
+    pad = (0.0,) * (axes - 2)
+    return tuple(builders[name](i) + pad for i in range(1, n + 1))
+
+
+def _explicit_offsets(t: _Table, n: int, axes: int) -> tuple[tuple[float, ...], ...]:
+    value = t.raw("offsets")
+    ok = isinstance(value, list) and len(value) == n and all(
+        isinstance(o, list) and len(o) in (2, axes)
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in o)
+        for o in value
+    )
+    if not ok:
+        raise t.error("offsets", f"{n} lists of {axes} numbers (one per agent)", value)
+    return tuple(tuple(float(v) for v in o) + (0.0,) * (axes - len(o)) for o in value)
+
+
+def _vehicle(t: _Table) -> VehicleConfig:
+    base = VehicleConfig()
+    return VehicleConfig(
+        alpha=t.number("alpha", base.alpha),
+        beta=t.number("beta", base.beta),
+        k_pos=t.number("k_pos", base.k_pos),
+        k_vel=t.number("k_vel", base.k_vel),
+        process_noise=t.number("process_noise", base.process_noise, minimum=0.0),
+        sensor_noise_m=t.number("sensor_noise_m", base.sensor_noise_m, minimum=0.0),
+    )
+
+
+def _monitor(t: _Table) -> MonitorConfig:
+    base = MonitorConfig()
+    p = t.number("false_alarm_probability", base.false_alarm_probability, minimum=0.0, strict=True)
+    if p >= 1.0:
+        raise t.error("false_alarm_probability", "a probability in (0, 1)", p)
+    return MonitorConfig(
+        enabled=t.boolean("enabled", base.enabled),
+        remove=t.boolean("remove", base.remove),
+        quorum=t.integer("quorum", base.quorum, minimum=1),
+        false_alarm_probability=p,
+        persistence_ticks=t.integer("persistence_ticks", base.persistence_ticks, minimum=1),
+    )
+
+
+def signing_key(text: str | None, seed: int) -> bytes:
+    """32-byte signing key: 64 hex chars as bytes, else SHA-256 of the passphrase.
+
+    Without a key the default is derived from the scenario seed (documented,
+    reproducible; not a secret).
+    """
+    if text is None:
+        return hashlib.sha256(f"mavguard-default-key-seed-{seed}".encode()).digest()
+    if re.fullmatch(r"[0-9a-fA-F]{64}", text):
+        return bytes.fromhex(text)
+    return hashlib.sha256(text.encode()).digest()
+
+
+def _signing(t: _Table, seed: int) -> SigningConfig:
+    enabled = t.boolean("enabled", False)
+    key_text = t.string("key", "") if t.has("key") else None
+    if key_text == "":
+        raise t.error("key", "64 hex characters or a non-empty passphrase", key_text)
+    link_id = t.integer("link_id", 0, minimum=0, maximum=255)
+    return SigningConfig(enabled=enabled, key=signing_key(key_text, seed), link_id=link_id)
+
+
+def _attacks(where: str, tables: list[Mapping[str, Any]], swarm: SwarmConfig,
+             duration_s: float) -> tuple[AttackSpec, ...]:
+    return tuple(
+        _attack(where, index, table, swarm, duration_s)
+        for index, table in enumerate(tables, start=1)
+    )
+
+
+def _attack(where: str, index: int, table: Mapping[str, Any], swarm: SwarmConfig,
+            duration_s: float) -> AttackSpec:
+    try:
+        return parse_attack_table(table, agents=swarm.ids, duration_s=duration_s,
+                                  label=f"[[attack]] #{index}")
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
