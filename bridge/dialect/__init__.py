@@ -1,0 +1,1 @@
+"""Generated MAVLink dialect ``mavguard`` (common.xml + our messages); see mavguard.xml."""
