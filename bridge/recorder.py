@@ -1,0 +1,684 @@
+"""MCAP onboard logs, the merge into one swarm capture, and a tolerant reader.
+
+Each agent process records what it sent and what was delivered to it (its
+*onboard log*) with a :class:`Recorder`; at the end of a run the launcher
+calls :func:`merge` to produce one time-ordered ``capture.mcap`` for the
+swarm. :func:`read_capture` reads any of these files sequentially and keeps
+going up to the cut of a truncated file (crash, ``kill -9``, disk full).
+
+Topics (SPEC §4)::
+
+    /uav/{id}/tx        raw MAVLink 2 frames as sent by agent id      (mavlink2)
+    /uav/{id}/rx        raw frames as delivered to agent id           (mavlink2)
+    /uav/{id}/state     what agent id believes of itself              (json)
+    /uav/{id}/truth     emulator ground truth                         (json)
+    /uav/{id}/residual  residual statistic per suspect + threshold    (json)
+    /uav/{id}/decision  decisions, alarms, accusations, ready         (json)
+    /uav/{id}/report    monitor reports received from neighbours      (json)
+    /uav/{id}/summary   frame counters and results at agent exit      (json)
+    /swarm/graph        graph changes (one message per observer)      (json)
+    /attack/truth       which attack is active on whom                (json)
+
+Times: ``log_time_ns`` is the scenario time of the tick (``k * period_ns``;
+deterministic in lockstep), ``publish_time_ns`` the wall clock. The recorder
+never reads a clock: when ``publish_time_ns`` is omitted it equals the log time.
+
+Call order of a :class:`Recorder`: construct (opens the file, writes the
+header and the metadata records) → :meth:`Recorder.frame` /
+:meth:`Recorder.json` … → :meth:`Recorder.close` (writes summary and index;
+idempotent). Channels are registered lazily on first use.
+"""
+
+from __future__ import annotations
+
+import heapq
+import io
+import json as _json
+import struct
+import warnings
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import metadata as _importlib_metadata
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.exceptions import EndOfFile, McapError
+from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from agents.errors import MavguardError
+
+MAVLINK_ENCODING = "mavlink2"
+"""Custom message encoding of the raw-frame channels: one MAVLink 2 frame per message."""
+RAW_CHANNEL_METADATA: Mapping[str, str] = {"dialect": "mavguard", "protocol": "2.0"}
+DEFAULT_CHUNK_SIZE = 64 * 1024
+"""Small chunks: a crash loses at most one chunk of (uncompressed) messages."""
+
+RAW_FAMILIES = frozenset({"tx", "rx"})
+JSON_FAMILIES = ("state", "truth", "residual", "decision", "report", "summary", "graph", "attack")
+
+_NUM = {"type": "number"}
+_INT = {"type": "integer"}
+_STR = {"type": "string"}
+_TIME = {"tick": _INT, "t_s": _NUM}
+
+
+def _schema(title: str, props: Mapping[str, Any], required: Sequence[str]) -> dict[str, Any]:
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": f"mavguard.{title}",
+        "type": "object",
+        "properties": dict(props),
+        "required": list(required),
+    }
+
+
+_STATE_PROPS = {
+    "agent": _INT,
+    **_TIME,
+    "x": _NUM,
+    "vx": _NUM,
+    "y": _NUM,
+    "vy": _NUM,
+    "z": _NUM,
+    "vz": _NUM,
+}
+SCHEMAS: Mapping[str, dict[str, Any]] = {
+    "state": _schema("State", _STATE_PROPS, ["agent", "tick", "t_s", "x", "vx", "y", "vy"]),
+    "truth": _schema("Truth", _STATE_PROPS, ["agent", "tick", "t_s", "x", "vx", "y", "vy"]),
+    "residual": _schema(
+        "Residual",
+        {
+            "observer": _INT,
+            **_TIME,
+            "suspect": _INT,
+            "statistic": _NUM,
+            "threshold": _NUM,
+            "ratio": _NUM,
+        },
+        ["observer", "tick", "t_s", "suspect", "statistic", "threshold"],
+    ),
+    "decision": _schema(
+        "Decision",
+        {
+            "observer": _INT,
+            **_TIME,
+            "event": {"enum": ["decision", "alarm", "accusation", "ready", "missing"]},
+            "suspect": _INT,
+            "class": _STR,
+            "kind": _STR,
+            "accuser": _INT,
+        },
+        ["observer", "tick", "t_s", "event"],
+    ),
+    "report": _schema(
+        "Report",
+        {"observer": _INT, "sender": _INT, **_TIME, "outcome": _STR, "candidate": _INT},
+        ["observer", "sender", "tick", "t_s", "outcome", "candidate"],
+    ),
+    "summary": _schema(
+        "Summary",
+        {"agent": _INT, **_TIME, "frames": {"type": "object", "additionalProperties": _INT}},
+        ["agent", "tick", "t_s"],
+    ),
+    "graph": _schema(
+        "GraphChange",
+        {
+            "observer": _INT,
+            **_TIME,
+            "removed_node": _INT,
+            "edge_count": _INT,
+            "edges": {
+                "type": "array",
+                "items": {"type": "array", "items": _INT, "minItems": 2, "maxItems": 2},
+            },
+        },
+        ["observer", "tick", "t_s", "removed_node", "edges"],
+    ),
+    "attack": _schema(
+        "AttackTruth",
+        {**_TIME, "kind": _STR, "target": _INT, "active": _INT},
+        ["t_s", "kind", "target", "active"],
+    ),
+}
+"""One JSON Schema per topic family (flat numeric fields, so Foxglove can plot them)."""
+
+_STATE_FIELDS = ("x", "vx", "y", "vy", "z", "vz")
+
+
+class CaptureError(MavguardError, OSError):
+    """A capture file could not be written or is not an MCAP capture at all."""
+
+
+# --------------------------------------------------------------------------- topics
+
+
+def uav_topic(agent_id: int, family: str) -> str:
+    """Topic ``/uav/{agent_id}/{family}`` (family: tx, rx, state, truth, residual, ...)."""
+    return f"/uav/{int(agent_id)}/{family}"
+
+
+GRAPH_TOPIC = "/swarm/graph"
+ATTACK_TOPIC = "/attack/truth"
+
+
+def topic_family(topic: str) -> str:
+    """Family of a topic: ``"tx"``, ``"state"``, ..., ``"graph"``, ``"attack"``.
+
+    Raises
+    ------
+    CaptureError
+        For a topic outside SPEC §4.
+    """
+    if topic == GRAPH_TOPIC:
+        return "graph"
+    if topic == ATTACK_TOPIC:
+        return "attack"
+    parts = topic.split("/")
+    if len(parts) == 4 and parts[0] == "" and parts[1] == "uav" and parts[2].isdigit():
+        family = parts[3]
+        if family in RAW_FAMILIES or family in SCHEMAS:
+            return family
+    raise CaptureError(f"unknown capture topic {topic!r}")
+
+
+def topic_agent(topic: str) -> int | None:
+    """Agent id of a ``/uav/{id}/...`` topic, ``None`` for swarm-wide topics."""
+    parts = topic.split("/")
+    if len(parts) == 4 and parts[1] == "uav" and parts[2].isdigit():
+        return int(parts[2])
+    return None
+
+
+# --------------------------------------------------------------------------- records
+
+
+def state_json(agent_id: int, tick: int, t_ns: int, state: Sequence[float]) -> dict[str, Any]:
+    """JSON body of a state/truth message.
+
+    Parameters
+    ----------
+    state : (n,) array-like
+        Ordered per axis ``[p_x, v_x, p_y, v_y(, p_z, v_z)]``, n = 4 or 6.
+    """
+    values = [float(v) for v in state]
+    if len(values) not in (4, 6):
+        raise CaptureError(f"state must have 4 or 6 entries, got {len(values)}")
+    body: dict[str, Any] = {"agent": int(agent_id), "tick": int(tick), "t_s": t_ns / 1e9}
+    body.update(zip(_STATE_FIELDS, values, strict=False))
+    return body
+
+
+def state_from_json(body: Mapping[str, Any]) -> list[float]:
+    """Inverse of :func:`state_json`: ``[x, vx, y, vy(, z, vz)]`` (exact float round trip)."""
+    n = 6 if "z" in body and "vz" in body else 4
+    return [float(body[name]) for name in _STATE_FIELDS[:n]]
+
+
+def residual_json(observer: int, tick: int, t_ns: int, residual: Any) -> dict[str, Any]:
+    """JSON body of one residual (``residual`` has ``suspect, statistic, threshold``)."""
+    stat = float(residual.statistic)
+    thr = float(residual.threshold)
+    return {
+        "observer": int(observer),
+        "tick": int(tick),
+        "t_s": t_ns / 1e9,
+        "suspect": int(residual.suspect),
+        "statistic": stat,
+        "threshold": thr,
+        "ratio": stat / thr if thr > 0 else 0.0,
+    }
+
+
+def event_json(observer: int, tick: int, t_ns: int, event: str, **fields: Any) -> dict[str, Any]:
+    """JSON body of a ``/uav/{id}/decision`` message (decision, alarm, accusation, ready)."""
+    body: dict[str, Any] = {
+        "observer": int(observer),
+        "tick": int(tick),
+        "t_s": t_ns / 1e9,
+        "event": event,
+    }
+    body.update(fields)
+    return body
+
+
+def graph_json(
+    observer: int, tick: int, t_ns: int, removed_node: int, edges: Iterable[Sequence[int]]
+) -> dict[str, Any]:
+    """JSON body of a ``/swarm/graph`` message (the graph at ``observer`` after a change)."""
+    edge_list = [[int(a), int(b)] for a, b in edges]
+    return {
+        "observer": int(observer),
+        "tick": int(tick),
+        "t_s": t_ns / 1e9,
+        "removed_node": int(removed_node),
+        "edge_count": len(edge_list),
+        "edges": edge_list,
+    }
+
+
+# --------------------------------------------------------------------------- metadata
+
+
+def software_versions() -> dict[str, str]:
+    """Installed versions of mavguard and the libraries a capture depends on."""
+    out: dict[str, str] = {}
+    for dist in ("mavguard", "pymavlink", "eclipse-zenoh", "mcap", "numpy", "scipy"):
+        try:
+            out[dist] = _importlib_metadata.version(dist)
+        except _importlib_metadata.PackageNotFoundError:
+            out[dist] = "unknown"
+    return out
+
+
+def capture_metadata(
+    scenario_name: str, scenario_toml: str, run: Mapping[str, str] | None = None
+) -> dict[str, dict[str, str]]:
+    """Standard metadata records: ``scenario`` (name, toml), ``versions``, ``run``."""
+    return {
+        "scenario": {"name": scenario_name, "toml": scenario_toml},
+        "versions": software_versions(),
+        "run": {str(k): str(v) for k, v in (run or {}).items()},
+    }
+
+
+# --------------------------------------------------------------------------- writer
+
+
+def _compression(name: str) -> CompressionType:
+    table = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+    try:
+        return table[name]
+    except KeyError:
+        raise CaptureError(f"compression must be zstd, lz4 or none, not {name!r}") from None
+
+
+class Recorder:
+    """One MCAP file written in tick order (an agent's onboard log, or a merged capture).
+
+    Parameters
+    ----------
+    path : path of the file to create (parent directories must exist).
+    metadata : name -> {key: value}; written as MCAP metadata records at open,
+        in the data section, so they survive a truncated file.
+    compression : ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
+    chunk_size : uncompressed chunk size in bytes (default 64 KiB).
+
+    Not thread-safe; one recorder per agent loop.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        metadata: Mapping[str, Mapping[str, str]],
+        compression: str = "zstd",
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
+    ) -> None:
+        self.path = Path(path)
+        try:
+            self._stream: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        except OSError as exc:
+            raise CaptureError(f"cannot create capture {self.path}: {exc}") from exc
+        self._writer = Writer(
+            self._stream, chunk_size=chunk_size, compression=_compression(compression)
+        )
+        self._writer.start(profile="", library=f"mavguard {software_versions()['mavguard']}")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._sequence: dict[int, int] = {}
+        self._last_log_ns = -1
+        self._closed = False
+        self.messages = 0
+        for name, data in metadata.items():
+            self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+        self._stream.flush()
+
+    # -- channels
+    def _schema_id(self, family: str) -> int:
+        sid = self._schemas.get(family)
+        if sid is None:
+            sid = self._writer.register_schema(
+                name=SCHEMAS[family]["title"],
+                encoding="jsonschema",
+                data=_json.dumps(SCHEMAS[family]).encode(),
+            )
+            self._schemas[family] = sid
+        return sid
+
+    def channel(self, topic: str) -> int:
+        """Channel id of ``topic``, registering it (and its schema) on first use."""
+        cid = self._channels.get(topic)
+        if cid is None:
+            family = topic_family(topic)
+            if family in RAW_FAMILIES:
+                cid = self._writer.register_channel(
+                    topic, MAVLINK_ENCODING, 0, dict(RAW_CHANNEL_METADATA)
+                )
+            else:
+                cid = self._writer.register_channel(topic, "json", self._schema_id(family), {})
+            self._channels[topic] = cid
+            self._sequence[cid] = 0
+        return cid
+
+    def _add(self, cid: int, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
+        if self._closed:
+            raise CaptureError(f"recorder {self.path} is closed")
+        if log_time_ns != self._last_log_ns:
+            # a new tick: hand the finished chunks to the OS so a crash loses little
+            self._stream.flush()
+            self._last_log_ns = log_time_ns
+        seq = self._sequence[cid]
+        self._sequence[cid] = seq + 1
+        self._writer.add_message(
+            cid,
+            log_time=int(log_time_ns),
+            data=data,
+            publish_time=int(publish_time_ns),
+            sequence=seq,
+        )
+        self.messages += 1
+
+    # -- messages
+    def frame(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
+        """Record one raw MAVLink 2 frame on a ``/uav/{id}/tx`` or ``/uav/{id}/rx`` topic."""
+        cid = self.channel(topic)
+        if topic_family(topic) not in RAW_FAMILIES:
+            raise CaptureError(f"{topic} is a JSON topic; use json()")
+        self._add(cid, bytes(data), log_time_ns, publish_time_ns)
+
+    def json(
+        self,
+        topic: str,
+        obj: Mapping[str, Any],
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+    ) -> None:
+        """Record one JSON message (``obj`` must match the schema of the topic family)."""
+        cid = self.channel(topic)
+        if topic_family(topic) in RAW_FAMILIES:
+            raise CaptureError(f"{topic} is a raw mavlink2 topic; use frame()")
+        data = _json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+        self._add(
+            cid, data, log_time_ns, log_time_ns if publish_time_ns is None else publish_time_ns
+        )
+
+    def add_raw(
+        self,
+        topic: str,
+        encoding: str,
+        schema: Schema | None,
+        ch_metadata: Mapping[str, str],
+        data: bytes,
+        log_time_ns: int,
+        publish_time_ns: int,
+    ) -> None:
+        """Copy a message read from another capture (used by :func:`merge`)."""
+        cid = self._channels.get(topic)
+        if cid is None:
+            sid = 0
+            if schema is not None:
+                sid = self._schemas.get(schema.name, 0) or self._writer.register_schema(
+                    schema.name, schema.encoding, schema.data
+                )
+                self._schemas[schema.name] = sid
+            cid = self._writer.register_channel(topic, encoding, sid, dict(ch_metadata))
+            self._channels[topic] = cid
+            self._sequence[cid] = 0
+        self._add(cid, data, log_time_ns, publish_time_ns)
+
+    # -- lifecycle
+    @property
+    def channel_count(self) -> int:
+        """Channels registered so far."""
+        return len(self._channels)
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def flush(self) -> None:
+        """Push buffered bytes of finished chunks to the OS."""
+        if not self._closed:
+            self._stream.flush()
+
+    def close(self) -> None:
+        """Write the summary and index and close the file. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._writer.finish()
+        finally:
+            self._stream.close()
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------- reader
+
+
+@dataclass
+class CaptureContents:
+    """What :func:`read_capture` found so far (filled while iterating).
+
+    ``complete`` is True only once the footer was reached; ``error`` names the
+    reason the reading stopped early (truncation), else it is empty.
+    """
+
+    path: Path
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    complete: bool = False
+    error: str = ""
+    messages: int = 0
+
+
+@dataclass(frozen=True)
+class CapturedMessage:
+    """One message of a capture: topic, channel, times in ns and the payload."""
+
+    topic: str
+    channel: Channel
+    schema: Schema | None
+    log_time_ns: int
+    publish_time_ns: int
+    data: bytes
+
+
+def read_capture(
+    path: str | Path,
+    contents: CaptureContents | None = None,
+    *,
+    topics: Iterable[str] | None = None,
+) -> Iterator[CapturedMessage]:
+    """Messages of a capture in file order, tolerant of a truncated file.
+
+    Reads sequentially (no summary needed). Metadata, channels and schemas are
+    stored into ``contents`` as they are met. On a cut (``EndOfFile``,
+    ``struct.error``, a broken chunk) the iteration ends normally with
+    ``contents.complete = False`` and ``contents.error`` set; the caller warns.
+
+    Raises
+    ------
+    CaptureError
+        When the file cannot be opened or is not an MCAP file at all.
+    """
+    info = contents if contents is not None else CaptureContents(Path(path))
+    wanted = None if topics is None else frozenset(topics)
+    try:
+        stream = open(path, "rb")  # noqa: SIM115
+    except OSError as exc:
+        raise CaptureError(f"cannot open capture {path}: {exc}") from exc
+    with stream:
+        buffered = io.BufferedReader(stream, buffer_size=1 << 20)
+        records = StreamReader(buffered, record_size_limit=1 << 30).records
+        try:
+            for record in records:
+                if isinstance(record, Message):
+                    channel = info.channels.get(record.channel_id)
+                    if channel is None:
+                        raise McapError(f"message on unknown channel {record.channel_id}")
+                    if wanted is not None and channel.topic not in wanted:
+                        continue
+                    info.messages += 1
+                    yield CapturedMessage(
+                        channel.topic,
+                        channel,
+                        info.schemas.get(channel.schema_id),
+                        record.log_time,
+                        record.publish_time,
+                        record.data,
+                    )
+                elif isinstance(record, Channel):
+                    info.channels[record.id] = record
+                elif isinstance(record, Schema):
+                    info.schemas[record.id] = record
+                elif isinstance(record, Metadata):
+                    info.metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, DataEnd):
+                    break
+            for record in records:
+                if isinstance(record, Footer):
+                    info.complete = True
+                    break
+            if not info.complete:
+                info.error = "no footer"
+        except (EndOfFile, struct.error) as exc:
+            info.error = f"truncated after {info.messages} messages ({exc or type(exc).__name__})"
+        except (McapError, ValueError, OSError) as exc:
+            if info.messages == 0 and not info.channels and not info.metadata:
+                raise CaptureError(f"{path} is not a readable MCAP capture: {exc}") from exc
+            info.error = f"corrupt after {info.messages} messages ({type(exc).__name__}: {exc})"
+
+
+class CaptureTruncatedWarning(UserWarning):
+    """The capture has no summary/footer: it was cut short (crash, kill -9, disk full)."""
+
+
+def warn_truncated(info: CaptureContents) -> None:
+    """Issue the standard warning for an incomplete capture."""
+    warnings.warn(
+        f"capture {info.path} is incomplete ({info.error}); "
+        f"using the {info.messages} messages before the cut",
+        CaptureTruncatedWarning,
+        stacklevel=2,
+    )
+
+
+# --------------------------------------------------------------------------- merge
+
+
+@dataclass(frozen=True)
+class MergeResult:
+    """Outcome of :func:`merge`: message counts, log-time range (ns), truncated inputs."""
+
+    out: Path
+    inputs: int
+    messages: int
+    channels: int
+    start_ns: int
+    end_ns: int
+    truncated: tuple[Path, ...]
+    out_of_order: int
+
+
+def merge(
+    inputs: Sequence[str | Path],
+    out: str | Path,
+    *,
+    metadata: Mapping[str, Mapping[str, str]] | None = None,
+    compression: str = "zstd",
+    chunk_size: int = 1 << 20,
+) -> MergeResult:
+    """Merge per-agent onboard logs into ONE capture ordered by log time.
+
+    Inputs are streamed (each is expected in non-decreasing log time, as a
+    :class:`Recorder` writes it); ties keep input order. A truncated input is
+    used up to its cut with a :class:`CaptureTruncatedWarning`. A missing input
+    is warned about and skipped.
+
+    Parameters
+    ----------
+    metadata : records for the output; records of the inputs with other names
+        (except the per-agent ``agent`` record) are carried over from the first
+        input that has them.
+    """
+    infos: list[CaptureContents] = []
+    streams: list[Iterator[tuple[int, int, int, CapturedMessage]]] = []
+
+    def keyed(
+        idx: int, it: Iterator[CapturedMessage]
+    ) -> Iterator[tuple[int, int, int, CapturedMessage]]:
+        for n, msg in enumerate(it):
+            yield (msg.log_time_ns, idx, n, msg)
+
+    paths = [Path(p) for p in inputs]
+    heads: list[tuple[int, int, int, CapturedMessage] | None] = []
+    for idx, p in enumerate(paths):
+        if not p.exists():
+            warnings.warn(
+                f"merge: onboard log {p} is missing", CaptureTruncatedWarning, stacklevel=2
+            )
+            continue
+        info = CaptureContents(p)
+        it = keyed(idx, read_capture(p, info))
+        head = next(it, None)  # reads the metadata records at the start of the file
+        infos.append(info)
+        heads.append(head)
+        streams.append(it)
+
+    out_meta: dict[str, dict[str, str]] = {k: dict(v) for k, v in (metadata or {}).items()}
+    for info in infos:
+        for name, data in info.metadata.items():
+            if name != "agent" and name not in out_meta:
+                out_meta[name] = dict(data)
+
+    def chained(
+        head: tuple[int, int, int, CapturedMessage] | None,
+        rest: Iterator[tuple[int, int, int, CapturedMessage]],
+    ) -> Iterator[tuple[int, int, int, CapturedMessage]]:
+        if head is not None:
+            yield head
+            yield from rest
+
+    count = 0
+    out_of_order = 0
+    start_ns = end_ns = 0
+    last = -1
+    with Recorder(out, metadata=out_meta, compression=compression, chunk_size=chunk_size) as rec:
+        merged = heapq.merge(
+            *(chained(h, s) for h, s in zip(heads, streams, strict=True)),
+            key=lambda item: (item[0], item[1], item[2]),
+        )
+        for log_ns, _idx, _n, msg in merged:
+            if log_ns < last:
+                out_of_order += 1
+            last = max(last, log_ns)
+            if count == 0:
+                start_ns = log_ns
+            end_ns = max(end_ns, log_ns)
+            rec.add_raw(
+                msg.topic,
+                msg.channel.message_encoding,
+                msg.schema,
+                msg.channel.metadata,
+                msg.data,
+                log_ns,
+                msg.publish_time_ns,
+            )
+            count += 1
+        channels = rec.channel_count
+    truncated = tuple(info.path for info in infos if not info.complete)
+    for info in infos:
+        if not info.complete:
+            warn_truncated(info)
+    return MergeResult(
+        Path(out), len(infos), count, channels, start_ns, end_ns, truncated, out_of_order
+    )
