@@ -1,0 +1,185 @@
+"""Recorder, tolerant reader and merge on real MCAP files with real MAVLink 2 frames."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+from types import SimpleNamespace
+
+import jsonschema
+import pytest
+from mcap.reader import make_reader
+from pymavlink.dialects.v20 import common
+
+from bridge.recorder import (
+    ATTACK_TOPIC,
+    GRAPH_TOPIC,
+    MAVLINK_ENCODING,
+    SCHEMAS,
+    CaptureContents,
+    CaptureError,
+    CaptureTruncatedWarning,
+    Recorder,
+    capture_metadata,
+    event_json,
+    graph_json,
+    merge,
+    read_capture,
+    residual_json,
+    state_from_json,
+    state_json,
+    topic_agent,
+    topic_family,
+    uav_topic,
+)
+
+PERIOD_NS = 20_000_000
+
+
+def _write_onboard_log(path: Path, agent: int, ticks: int) -> None:
+    mav = common.MAVLink(None, agent, 1)
+    meta = capture_metadata("unit", "name = 'unit'\n", {"run_id": "r1"})
+    meta["agent"] = {"id": str(agent)}
+    with Recorder(path, metadata=meta) as rec:
+        for k in range(ticks):
+            t_ns = k * PERIOD_NS
+            state = [agent + 0.1 * k, 0.5, -1.0 * agent, 0.25]
+            frame = mav.local_position_ned_encode(
+                k * 20, state[0], state[2], 0.0, state[1], state[3], 0.0
+            ).pack(mav)
+            rec.frame(uav_topic(agent, "tx"), frame, t_ns, 1_700_000_000_000_000_000 + t_ns)
+            rec.json(uav_topic(agent, "state"), state_json(agent, k, t_ns, state), t_ns)
+            rec.json(uav_topic(agent, "truth"), state_json(agent, k, t_ns, state), t_ns)
+            res = SimpleNamespace(suspect=agent % 3 + 1, statistic=0.1 * k, threshold=3.0)
+            rec.json(uav_topic(agent, "residual"), residual_json(agent, k, t_ns, res), t_ns)
+            if k == ticks // 2:
+                rec.json(
+                    uav_topic(agent, "decision"),
+                    event_json(agent, k, t_ns, "decision", suspect=2, **{"class": "node"}),
+                    t_ns,
+                )
+                rec.json(GRAPH_TOPIC, graph_json(agent, k, t_ns, 2, [(1, 3), (3, 4)]), t_ns)
+                rec.json(
+                    ATTACK_TOPIC,
+                    {"t_s": t_ns / 1e9, "tick": k, "kind": "node", "target": 2, "active": 1},
+                    t_ns,
+                )
+
+
+def test_recorder_writes_a_finished_capture_with_schemas_and_metadata(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    _write_onboard_log(path, 1, 50)
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count == 50 * 4 + 3
+        topics = {c.topic: c for c in summary.channels.values()}
+        assert set(topics) == {
+            "/uav/1/tx",
+            "/uav/1/state",
+            "/uav/1/truth",
+            "/uav/1/residual",
+            "/uav/1/decision",
+            GRAPH_TOPIC,
+            ATTACK_TOPIC,
+        }
+        tx = topics["/uav/1/tx"]
+        assert tx.message_encoding == MAVLINK_ENCODING and tx.schema_id == 0
+        assert tx.metadata == {"dialect": "mavguard", "protocol": "2.0"}
+        for ch in topics.values():
+            if ch.topic != "/uav/1/tx":
+                assert ch.message_encoding == "json"
+                assert summary.schemas[ch.schema_id].encoding == "jsonschema"
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert meta["scenario"]["toml"] == "name = 'unit'\n"
+        assert meta["agent"] == {"id": "1"} and "pymavlink" in meta["versions"]
+        parser = common.MAVLink(None, 9, 1)
+        for schema, channel, message in reader.iter_messages():
+            if channel.topic.endswith("/tx"):
+                msgs = parser.parse_buffer(message.data)
+                assert msgs is not None and msgs[0].get_srcSystem() == 1
+            else:
+                assert schema is not None
+                jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+
+
+def test_state_round_trip_is_exact_for_float32_values() -> None:
+    import numpy as np
+
+    x = np.float32([0.1, -2.3, 1e-7, 3.14159]).astype(float)
+    body = json.loads(json.dumps(state_json(2, 7, 7 * PERIOD_NS, x)))
+    assert state_from_json(body) == list(x)
+    jsonschema.validate(body, SCHEMAS["state"])
+    assert state_from_json(state_json(2, 0, 0, [1, 2, 3, 4, 5, 6])) == [1, 2, 3, 4, 5, 6]
+
+
+def test_topics_are_checked_and_close_is_idempotent(tmp_path: Path) -> None:
+    assert topic_family("/uav/12/rx") == "rx" and topic_agent("/uav/12/rx") == 12
+    assert topic_family(GRAPH_TOPIC) == "graph" and topic_agent(GRAPH_TOPIC) is None
+    rec = Recorder(tmp_path / "b.mcap", metadata={})
+    with pytest.raises(CaptureError):
+        rec.json("/uav/1/bogus", {}, 0)
+    with pytest.raises(CaptureError):
+        rec.json("/uav/1/tx", {}, 0)
+    with pytest.raises(CaptureError):
+        rec.frame("/uav/1/state", b"\xfd", 0, 0)
+    rec.close()
+    rec.close()
+    assert rec.closed
+    with pytest.raises(CaptureError):
+        rec.frame("/uav/1/tx", b"\xfd", 0, 0)
+    with pytest.raises(CaptureError):
+        Recorder(tmp_path / "missing-dir" / "c.mcap", metadata={})
+
+
+def test_truncated_capture_reads_up_to_the_cut(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    _write_onboard_log(path, 1, 3000)
+    data = path.read_bytes()
+    full = CaptureContents(path)
+    all_msgs = list(read_capture(path, full))
+    assert full.complete and not full.error
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    info = CaptureContents(cut)
+    msgs = list(read_capture(cut, info))
+    assert not info.complete and info.error
+    assert 0.3 * len(all_msgs) < len(msgs) < len(all_msgs)
+    assert info.metadata["scenario"]["name"] == "unit"
+    assert [m.data for m in msgs] == [m.data for m in all_msgs[: len(msgs)]]
+    with pytest.raises(CaptureError):
+        list(read_capture(tmp_path / "nope.mcap"))
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file at all")
+    with pytest.raises(CaptureError):
+        list(read_capture(junk))
+
+
+def test_merge_orders_by_log_time_and_tolerates_a_truncated_input(tmp_path: Path) -> None:
+    paths = [tmp_path / f"uav{i}.mcap" for i in (1, 2, 3)]
+    for i, p in enumerate(paths, start=1):
+        _write_onboard_log(p, i, 400 * i)
+    data = paths[2].read_bytes()
+    paths[2].write_bytes(data[: len(data) // 2])
+    out = tmp_path / "capture.mcap"
+    with pytest.warns(CaptureTruncatedWarning):
+        result = merge(paths, out, metadata={"run": {"merged": "yes"}})
+    assert result.truncated == (paths[2],) and result.out_of_order == 0
+    assert result.inputs == 3
+    info = CaptureContents(out)
+    msgs = list(read_capture(out, info))
+    assert info.complete and len(msgs) == result.messages
+    times = [m.log_time_ns for m in msgs]
+    assert times == sorted(times)
+    assert {m.topic for m in msgs} >= {"/uav/1/tx", "/uav/2/tx", "/uav/3/tx", GRAPH_TOPIC}
+    assert info.metadata["run"] == {"merged": "yes"}
+    assert info.metadata["scenario"]["name"] == "unit" and "agent" not in info.metadata
+    # per topic, the merge keeps every message of a complete input, in order
+    one = [m.data for m in read_capture(paths[0]) if m.topic == "/uav/1/state"]
+    assert [m.data for m in msgs if m.topic == "/uav/1/state"] == one
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.warns(CaptureTruncatedWarning, match="missing"):
+            merge([paths[0], tmp_path / "absent.mcap"], tmp_path / "m2.mcap")
