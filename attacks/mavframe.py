@@ -1,0 +1,176 @@
+"""Byte-level MAVLink 2 frame surgery for attack stages.
+
+An attacker on the wire works on encoded frames: it reads the header, decodes
+the payload of the messages it cares about, writes new field values, fixes the
+CRC and either re-signs the frame (it holds the key) or leaves the old
+signature block in place (it does not: the receiver's check must fail). This
+module does exactly that, with the field layout and CRC_EXTRA taken from the
+generated pymavlink dialect, so what comes out is a real frame that pymavlink
+(and ``bridge.link``) parse.
+
+Frame layout (MAVLink 2): ``0xFD len incompat compat seq sysid compid msgid[3]
+payload[len] crc[2] (link_id ts[6] sig[6])``; the CRC covers bytes 1..end of
+payload plus CRC_EXTRA; the signature is ``sha256(key + frame[:-6])[:6]``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import common as mavlink
+
+MAGIC_V2 = 0xFD
+HEADER_LEN = 10
+CRC_LEN = 2
+SIGNATURE_LEN = 13
+IFLAG_SIGNED = 0x01
+LPN_ID = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+LPN = mavlink.MAVLink_local_position_ned_message
+LPN_STRUCT: struct.Struct = LPN.unpacker
+LPN_SIZE = LPN_STRUCT.size
+LPN_CRC_EXTRA = LPN.crc_extra
+FIELD_INDEX = {"time_boot_ms": 0, "x": 1, "y": 2, "z": 3, "vx": 4, "vy": 5, "vz": 6}
+MAX_SIGNING_TIMESTAMP = (1 << 48) - 1
+_TS = struct.Struct("<Q")
+
+
+def frame_length(data: bytes, offset: int = 0) -> int:
+    """Declared length of the MAVLink 2 frame at ``offset`` (0 when not a v2 frame)."""
+    if len(data) - offset < HEADER_LEN or data[offset] != MAGIC_V2:
+        return 0
+    length = HEADER_LEN + data[offset + 1] + CRC_LEN
+    if data[offset + 2] & IFLAG_SIGNED:
+        length += SIGNATURE_LEN
+    return length
+
+
+def split_frames(data: bytes) -> Iterator[bytes]:
+    """The MAVLink 2 frames of a datagram; anything unparsable comes out as one chunk."""
+    offset = 0
+    end = len(data)
+    while offset < end:
+        length = frame_length(data, offset)
+        if length == 0 or offset + length > end:
+            yield data[offset:]
+            return
+        yield data[offset:offset + length]
+        offset += length
+
+
+def msgid(frame: bytes) -> int:
+    """Message id of a v2 frame (-1 for anything else)."""
+    if len(frame) < HEADER_LEN or frame[0] != MAGIC_V2:
+        return -1
+    return frame[7] | (frame[8] << 8) | (frame[9] << 16)
+
+
+def is_signed(frame: bytes) -> bool:
+    return len(frame) >= HEADER_LEN and frame[0] == MAGIC_V2 and bool(frame[2] & IFLAG_SIGNED)
+
+
+def signature_block(frame: bytes) -> bytes:
+    """The 13-byte signature block of a signed frame (b"" when unsigned)."""
+    return frame[-SIGNATURE_LEN:] if is_signed(frame) else b""
+
+
+def signing_timestamp(frame: bytes) -> int | None:
+    """Signing timestamp (10 us units since 2015) of a signed frame, else None."""
+    if not is_signed(frame):
+        return None
+    return _TS.unpack(frame[-12:-6] + b"\0\0")[0]
+
+
+def lpn_fields(frame: bytes) -> list[float] | None:
+    """Decoded LOCAL_POSITION_NED ``[time_boot_ms, x, y, z, vx, vy, vz]`` or None.
+
+    Returns None for other messages, short frames and frames whose CRC is
+    wrong (an attacker does not bother with garbage).
+    """
+    if msgid(frame) != LPN_ID:
+        return None
+    plen = frame[1]
+    sig = SIGNATURE_LEN if frame[2] & IFLAG_SIGNED else 0
+    if len(frame) != HEADER_LEN + plen + CRC_LEN + sig:
+        return None
+    crc = mavlink.x25crc(frame[1:HEADER_LEN + plen])
+    crc.accumulate(bytes((LPN_CRC_EXTRA,)))
+    if crc.crc != (frame[HEADER_LEN + plen] | (frame[HEADER_LEN + plen + 1] << 8)):
+        return None
+    payload = frame[HEADER_LEN:HEADER_LEN + plen]
+    if plen < LPN_SIZE:
+        payload = payload + bytes(LPN_SIZE - plen)
+    return list(LPN_STRUCT.unpack(payload[:LPN_SIZE]))
+
+
+@dataclass(frozen=True)
+class SigningKey:
+    """What a keyed attacker holds: the 32-byte secret and the link id it signs with."""
+
+    key: bytes
+    link_id: int = 0
+
+
+def sign(unsigned: bytes, key: SigningKey, timestamp: int) -> bytes:
+    """Append a valid signature block to ``unsigned`` (whose signed flag is already set)."""
+    block = bytes((key.link_id & 0xFF,)) + _TS.pack(timestamp & MAX_SIGNING_TIMESTAMP)[:6]
+    body = unsigned + block
+    return body + hashlib.sha256(key.key + body).digest()[:6]
+
+
+def encode_lpn(header: bytes, fields: list[float] | tuple[float, ...], *, signed: bool) -> bytes:
+    """Encode LOCAL_POSITION_NED under an existing header (seq, sysid, compid kept).
+
+    Returns the frame without signature block; when ``signed`` the incompat
+    flag announces one (the caller appends it: :func:`sign` or an old block).
+    The payload is zero-trimmed as MAVLink 2 requires, the CRC is correct.
+    """
+    payload = LPN_STRUCT.pack(int(fields[0]) & 0xFFFFFFFF, *fields[1:7])
+    plen = len(payload)
+    while plen > 1 and payload[plen - 1] == 0:
+        plen -= 1
+    head = bytearray(header[:HEADER_LEN])
+    head[0] = MAGIC_V2
+    head[1] = plen
+    head[2] = (head[2] | IFLAG_SIGNED) if signed else (head[2] & ~IFLAG_SIGNED & 0xFF)
+    head[7], head[8], head[9] = LPN_ID & 0xFF, (LPN_ID >> 8) & 0xFF, 0
+    body = bytes(head) + payload[:plen]
+    crc = mavlink.x25crc(body[1:])
+    crc.accumulate(bytes((LPN_CRC_EXTRA,)))
+    return body + struct.pack("<H", crc.crc)
+
+
+def build_header(*, seq: int, sysid: int, compid: int, signed: bool) -> bytes:
+    """A v2 header for LOCAL_POSITION_NED (the length byte is set by :func:`encode_lpn`)."""
+    return bytes((MAGIC_V2, 0, IFLAG_SIGNED if signed else 0, 0, seq & 0xFF, sysid & 0xFF,
+                  compid & 0xFF, LPN_ID & 0xFF, (LPN_ID >> 8) & 0xFF, 0))
+
+
+def replace_lpn(frame: bytes, fields: list[float] | tuple[float, ...], *,
+                key: SigningKey | None, old_signature: bytes | None = None,
+                timestamp: int | None = None) -> bytes:
+    """Rewrite the LOCAL_POSITION_NED payload of ``frame`` as an attacker would.
+
+    Parameters
+    ----------
+    frame : bytes
+        The original (genuine) frame; its header (seq, sysid, compid) is kept.
+    fields : sequence of 7 numbers
+        New ``[time_boot_ms, x, y, z, vx, vy, vz]``.
+    key : SigningKey or None
+        With a key and a signed original, the frame is re-signed with
+        ``timestamp`` (default: the original's own timestamp, so the stream's
+        timestamps stay monotonic). Without a key a signed original keeps a
+        signature block (``old_signature``, default its own): now invalid.
+        Unsigned originals stay unsigned.
+    """
+    signed = is_signed(frame)
+    out = encode_lpn(frame, fields, signed=signed)
+    if not signed:
+        return out
+    if key is not None:
+        ts = signing_timestamp(frame) if timestamp is None else timestamp
+        return sign(out, key, ts or 0)
+    return out + (old_signature if old_signature is not None else signature_block(frame))

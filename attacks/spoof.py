@@ -1,0 +1,102 @@
+"""``spoof``: a third party on the mesh forges the target's LOCAL_POSITION_NED.
+
+The stage sees the stream (every frame passes through untouched) and learns
+the target's last broadcast state. Inside the window, :meth:`poll` injects
+one forged frame per control period (``rate_hz``, default the swarm's) under
+the target's sysid/compid, with its own sequence numbers:
+position = target's last seen position + ``magnitude`` m on ``axis``,
+velocity = last seen, ``time_boot_ms`` = the current scenario time.
+
+Signing:
+
+* keyed: the spoofer signs with the key on its own link id (the swarm's
+  link id + 1) and its own monotonic timestamps (starting just above the
+  target's newest); a signing receiver accepts the frames.
+* keyless: frames go unsigned (a signing receiver drops them as unsigned);
+  with ``poison_timestamp = true`` they claim a signature with the
+  far-future timestamp 2^48-1 and a garbage signature. A receiver that
+  stores the timestamp before verifying (pymavlink) then rejects the genuine
+  sender; a correct one rejects only the forgeries.
+"""
+
+from __future__ import annotations
+
+import random
+from typing import Any
+
+from agents.errors import ConfigError
+from attacks import mavframe
+from attacks.base import AttackStage, register
+from attacks.spec import AttackSpec
+
+
+@register
+class SpoofStage(AttackStage):
+    kind = "spoof"
+
+    def __init__(self, spec: AttackSpec, **kw: Any) -> None:
+        super().__init__(spec, **kw)
+        if spec.target is None:
+            raise ConfigError("attack 'spoof': key 'target' is required (whose sysid to forge)")
+        rate = spec.params.get("rate_hz") or self.rate_hz
+        self.period_ns = max(1, round(1e9 / float(rate)))
+        self.poison = bool(spec.params.get("poison_timestamp", False))
+        self.axis_indices = tuple(mavframe.FIELD_INDEX[a] for a in spec.axis_fields)
+        if self.key is not None:
+            self.key = mavframe.SigningKey(self.key.key, (self.key.link_id + 1) & 0xFF)
+        self._rng = random.Random(self.seed)
+        self._last: list[float] | None = None
+        self._compid = 1
+        self._genuine_ts = 0
+        self._own_ts = 0
+        self._seq = 0
+        self._next_ns = self._start_ns
+
+    def observe(self, frame: bytes, t_ns: int, on: bool) -> None:
+        if len(frame) < mavframe.HEADER_LEN or frame[5] != self.spec.target:
+            return
+        fields = mavframe.lpn_fields(frame)
+        if fields is None:
+            return
+        self._last = fields
+        self._compid = frame[6]
+        ts = mavframe.signing_timestamp(frame)
+        if ts is not None and ts > self._genuine_ts:
+            self._genuine_ts = ts
+
+    def attack(self, frame: bytes, t_ns: int) -> list[bytes]:
+        return [frame]
+
+    def forge(self, t_ns: int) -> bytes | None:
+        """One forged frame for ``t_ns`` (None before the target was ever seen)."""
+        if self._last is None:
+            return None
+        fields = list(self._last)
+        fields[0] = round(t_ns / 1e6)
+        for index in self.axis_indices:
+            fields[index] += self.spec.magnitude
+        signed = self.key is not None or self.poison
+        header = mavframe.build_header(seq=self._seq, sysid=self.spec.target or 0,
+                                       compid=self._compid, signed=signed)
+        self._seq = (self._seq + 1) & 0xFF
+        body = mavframe.encode_lpn(header, fields, signed=signed)
+        if self.key is not None:
+            self._own_ts = max(self._own_ts + 1, self._genuine_ts + 1)
+            return mavframe.sign(body, self.key, self._own_ts)
+        if self.poison:
+            ts = mavframe.MAX_SIGNING_TIMESTAMP.to_bytes(6, "little")
+            garbage = bytes(self._rng.getrandbits(8) for _ in range(6))
+            return body + bytes((self.signing.link_id if self.signing else 0,)) + ts + garbage
+        return body
+
+    def emit(self, t_ns: int, on: bool) -> list[bytes]:
+        if not on or t_ns < self._next_ns:
+            return []
+        self._next_ns += self.period_ns
+        if self._next_ns <= t_ns:
+            self._next_ns = t_ns + self.period_ns
+        frame = self.forge(t_ns)
+        if frame is None:
+            return []
+        self.counters["injected"] += 1
+        return [frame]
