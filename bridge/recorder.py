@@ -138,8 +138,17 @@ SCHEMAS: Mapping[str, dict[str, Any]] = {
     ),
     "attack": _schema(
         "AttackTruth",
-        {**_TIME, "kind": _STR, "target": _INT, "active": _INT},
-        ["t_s", "kind", "target", "active"],
+        {
+            **_TIME,
+            "event": {"enum": ["on", "off"]},
+            "active": _INT,
+            "kind": _STR,
+            "target": _INT,
+            "stage": _STR,
+            "params": {"type": "object"},
+            "counters": {"type": "object"},
+        },
+        ["t_s", "event", "active", "kind", "target"],
     ),
 }
 """One JSON Schema per topic family (flat numeric fields, so Foxglove can plot them)."""
@@ -256,6 +265,22 @@ def graph_json(
         "edge_count": len(edge_list),
         "edges": edge_list,
     }
+
+
+def attack_json(event: Mapping[str, Any]) -> dict[str, Any]:
+    """JSON body of an ``/attack/truth`` message from an attack stage's truth event.
+
+    Events are ``{"event": "on"|"off", "t_ns", "t_s", "kind", "target", "stage",
+    "params", "counters"}`` (``attacks.base``); ``active`` (1/0) is added for
+    plotting and a ``None`` target (every sender) becomes 0.
+    """
+    body = {k: v for k, v in event.items() if k != "t_ns"}
+    body["event"] = str(event.get("event", "on"))
+    body["active"] = 1 if body["event"] == "on" else 0
+    target = event.get("target")
+    body["target"] = 0 if target is None else int(target)
+    body.setdefault("t_s", int(event.get("t_ns", 0)) / 1e9)
+    return body
 
 
 # --------------------------------------------------------------------------- metadata

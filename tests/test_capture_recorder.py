@@ -21,6 +21,7 @@ from bridge.recorder import (
     CaptureError,
     CaptureTruncatedWarning,
     Recorder,
+    attack_json,
     capture_metadata,
     event_json,
     graph_json,
@@ -62,7 +63,17 @@ def _write_onboard_log(path: Path, agent: int, ticks: int) -> None:
                 rec.json(GRAPH_TOPIC, graph_json(agent, k, t_ns, 2, [(1, 3), (3, 4)]), t_ns)
                 rec.json(
                     ATTACK_TOPIC,
-                    {"t_s": t_ns / 1e9, "tick": k, "kind": "node", "target": 2, "active": 1},
+                    attack_json(
+                        {
+                            "event": "on",
+                            "t_ns": t_ns,
+                            "t_s": t_ns / 1e9,
+                            "kind": "node",
+                            "target": 2,
+                            "stage": "node",
+                            "params": {"magnitude": 1.0},
+                        }
+                    ),
                     t_ns,
                 )
 
