@@ -118,6 +118,14 @@ class AttackStage:
         self.counters["targeted"] += 1
         return self.attack(frame, t_ns)
 
+    def next_deadline_ns(self, t_ns: int) -> int | None:
+        """Next time after ``t_ns`` at which :meth:`poll` has work (window edges at least)."""
+        if t_ns < self._start_ns:
+            return self._start_ns
+        if self._stop_ns is not None and t_ns < self._stop_ns:
+            return self._stop_ns
+        return None
+
     def poll(self, t_ns: int) -> list[bytes]:
         """Frames the stage releases or injects by ``t_ns`` (delay, spoof)."""
         on = self._update(t_ns)

@@ -52,6 +52,9 @@ class DelayStage(AttackStage):
             out.append(heapq.heappop(held)[2])
         return out
 
-    def next_release_ns(self) -> int | None:
-        """When the next held frame is due (None when nothing is held)."""
-        return self._held[0][0] if self._held else None
+    def next_deadline_ns(self, t_ns: int) -> int | None:
+        edge = super().next_deadline_ns(t_ns)
+        if not self._held:
+            return edge
+        due = self._held[0][0]
+        return due if edge is None else min(due, edge)

@@ -89,6 +89,12 @@ class SpoofStage(AttackStage):
             return body + bytes((self.signing.link_id if self.signing else 0,)) + ts + garbage
         return body
 
+    def next_deadline_ns(self, t_ns: int) -> int | None:
+        edge = super().next_deadline_ns(t_ns)
+        if not self._on:
+            return edge
+        return self._next_ns if edge is None else min(self._next_ns, edge)
+
     def emit(self, t_ns: int, on: bool) -> list[bytes]:
         if not on or t_ns < self._next_ns:
             return []
