@@ -1,0 +1,311 @@
+"""Sans-IO MAVLink 2 link of one agent: bytes and time in, messages and bytes out.
+
+A :class:`Link` owns one pymavlink ``MAVLink`` object (our dialect) for the
+agent's ``(sysid, compid)``, its outgoing sequence number, an optional
+:class:`~bridge.signing.Signer` and :class:`~bridge.signing.Verifier`, and a
+:class:`~bridge.codec.FrameScanner`. It opens no socket and reads no clock.
+
+* :meth:`Link.encode` packs one message into one frame and advances ``seq``
+  (pymavlink's ``pack()`` does not).
+* :meth:`Link.receive` accepts any chunking or concatenation of frames
+  (datagrams, stream pieces), checks CRC, sender and signature, and NEVER
+  raises: every frame or piece of junk is counted in exactly one counter of
+  :class:`FrameCounters` (``received == accepted + rejections``).
+
+Check order on receive: framing -> CRC (``bad_crc``; unknown ids and junk are
+``malformed``) -> own sysid (``own_sysid``, ignored) -> signing when enabled
+(``unsigned``, ``bad_signature``, ``stale_timestamp``; the signature is
+verified before the stream timestamp is touched) -> decode (``malformed``).
+With signing disabled signed frames are accepted without checking them
+(``ReceivedMessage.signed`` is then False).
+
+:func:`reencode` rebuilds a modified frame for attack stages: a keyed attacker
+re-signs it, a keyless one can fix the CRC but keeps the old signature block,
+which the receiver then rejects as ``bad_signature``.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Any, NamedTuple
+
+from agents.config import SigningConfig
+from agents.errors import CodecError
+from bridge import codec
+from bridge.signing import (
+    Signer,
+    TimestampSource,
+    Verdict,
+    Verifier,
+    attach_signature,
+    compute_signature,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class FrameCounters:
+    """Snapshot of a link's receive counters.
+
+    ``received`` counts every frame and every run of junk bytes handed to
+    :meth:`Link.receive`; each lands in exactly one of the other counters.
+    """
+
+    received: int = 0
+    accepted: int = 0
+    bad_crc: int = 0
+    bad_signature: int = 0
+    stale_timestamp: int = 0
+    unsigned: int = 0
+    malformed: int = 0
+    own_sysid: int = 0
+
+    @property
+    def rejected(self) -> int:
+        """Frames refused by a check (SPEC ``frames.rejected``): CRC, signature, timestamp."""
+        return self.bad_crc + self.bad_signature + self.stale_timestamp + self.unsigned
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+
+class ReceivedMessage(NamedTuple):
+    """One accepted message: the decoded object, its exact frame bytes and sender."""
+
+    msg: Any
+    raw: bytes
+    sysid: int
+    compid: int
+    signed: bool
+    """True when the signature was verified (signing enabled and the frame passed)."""
+
+
+# slots of Link._c, in FrameCounters field order
+(_RECEIVED, _ACCEPTED, _BAD_CRC, _BAD_SIGNATURE, _STALE, _UNSIGNED, _MALFORMED, _OWN) = range(8)
+_VERDICT_COUNTER = {
+    Verdict.UNSIGNED: _UNSIGNED,
+    Verdict.BAD_SIGNATURE: _BAD_SIGNATURE,
+    Verdict.STALE_TIMESTAMP: _STALE,
+}
+_VALID = codec.FrameStatus.VALID
+_BAD = codec.FrameStatus.BAD_CRC
+
+
+class Link:
+    """The MAVLink endpoint of one agent (sans-IO).
+
+    Parameters
+    ----------
+    sysid, compid
+        The agent's MAVLink system and component id.
+    signing
+        Sign every outgoing frame and require valid signatures on every
+        incoming one when given and ``enabled``.
+    timestamp_source, now_ts
+        Signing timestamp sources (``t_ns -> timestamp``) for sending and for
+        the receiver's new-stream window; default
+        :class:`~bridge.signing.ScenarioTimestamp`.
+    """
+
+    def __init__(
+        self,
+        sysid: int,
+        compid: int = 1,
+        *,
+        signing: SigningConfig | None = None,
+        timestamp_source: TimestampSource | None = None,
+        now_ts: TimestampSource | None = None,
+    ) -> None:
+        self.sysid = sysid
+        self.compid = compid
+        self._mav = codec.new_mavlink(sysid, compid)
+        self._seq = 0
+        self._scanner = codec.FrameScanner()
+        self._c = [0] * 8
+        self.sent = 0
+        self.signer: Signer | None = None
+        self.verifier: Verifier | None = None
+        if signing is not None and signing.enabled:
+            self.signer = Signer(signing.key, signing.link_id, timestamp_source)
+            self.verifier = Verifier(signing.key, now_ts or timestamp_source)
+            s = self._mav.signing
+            s.secret_key = self.signer.key
+            s.link_id = self.signer.link_id
+            s.sign_outgoing = True
+
+    @property
+    def seq(self) -> int:
+        """Sequence number the next frame will carry."""
+        return self._seq
+
+    @property
+    def counters(self) -> FrameCounters:
+        """Frozen snapshot of the receive counters."""
+        return FrameCounters(*self._c)
+
+    # ----------------------------------------------------------------- send
+
+    def encode(self, msg: Any, t_ns: int) -> bytes:
+        """One frame for ``msg`` sent at scenario time ``t_ns`` (signed when enabled).
+
+        Raises
+        ------
+        CodecError
+            If a field does not fit its wire type.
+        """
+        mav = self._mav
+        mav.seq = self._seq
+        if self.signer is not None:
+            mav.signing.timestamp = self.signer.next_timestamp(t_ns)
+        try:
+            raw: bytes = msg.pack(mav)
+        except (struct.error, TypeError, ValueError, OverflowError, AttributeError) as exc:
+            raise CodecError(f"cannot encode {getattr(msg, 'msgname', msg)!r}: {exc}") from exc
+        self._seq = (self._seq + 1) & 0xFF
+        self.sent += 1
+        return raw
+
+    # -------------------------------------------------------------- receive
+
+    def receive(self, data: bytes, t_ns: int) -> list[ReceivedMessage]:
+        """Messages accepted from ``data`` (any chunk of the incoming byte stream).
+
+        Never raises; rejected frames and junk are counted (:attr:`counters`).
+        """
+        try:
+            items = self._scanner.feed(data)
+        except Exception:  # defensive: the scanner is not expected to raise
+            log.exception("frame scanner failed; %d bytes dropped", len(data))
+            self._scanner = codec.FrameScanner()
+            self._c[_RECEIVED] += 1
+            self._c[_MALFORMED] += 1
+            return []
+        return self._handle(items, t_ns)
+
+    def flush(self, t_ns: int) -> list[ReceivedMessage]:
+        """End of stream: an incomplete frame held back is counted as malformed."""
+        return self._handle(self._scanner.flush(), t_ns)
+
+    def _handle(self, items: list[codec.Scanned], t_ns: int) -> list[ReceivedMessage]:
+        c = self._c
+        out: list[ReceivedMessage] = []
+        verifier = self.verifier
+        own = self.sysid
+        for it in items:
+            c[_RECEIVED] += 1
+            status = it.status
+            if status is not _VALID:
+                if status is _BAD:
+                    c[_BAD_CRC] += 1
+                else:
+                    c[_MALFORMED] += 1
+                log.debug("rejected %s (%d bytes)", status.name, len(it.raw))
+                continue
+            if it.sysid == own:
+                c[_OWN] += 1
+                continue
+            raw = it.raw
+            signed = False
+            if verifier is not None:
+                verdict = verifier.verify(raw, t_ns)
+                if verdict:
+                    c[_VERDICT_COUNTER[verdict]] += 1
+                    log.debug("rejected %s from sysid %d", verdict.name, it.sysid)
+                    continue
+                signed = True
+            try:
+                msg = codec.decode_payload(
+                    raw, it.plen, it.flags, it.seq, it.sysid, it.compid, it.msgid
+                )
+            except Exception as exc:  # nonsense fields in a CRC-valid frame
+                c[_MALFORMED] += 1
+                log.debug("undecodable msgid %d: %s", it.msgid, exc)
+                continue
+            msg._signed = signed
+            c[_ACCEPTED] += 1
+            out.append(ReceivedMessage(msg, raw, it.sysid, it.compid, signed))
+        return out
+
+
+# ------------------------------------------------------------ frame rework
+
+
+def reencode(
+    frame: bytes,
+    modify: Callable[[Any], Any] | None = None,
+    *,
+    signer: Signer | None = None,
+    t_ns: int = 0,
+    keep_timestamp: bool = True,
+    fix_crc: bool = True,
+) -> bytes:
+    """Rebuild one frame after changing its message (for attack stages).
+
+    The header (seq, sysid, compid, msgid) is kept. ``modify(msg)`` changes
+    the decoded message in place or returns a replacement message (of any
+    type; the frame then carries the replacement's msgid).
+
+    Parameters
+    ----------
+    frame
+        One complete, CRC-valid frame (signed or not).
+    signer
+        A keyed attacker: the result is correctly signed. With
+        ``keep_timestamp`` (default) and a signed input the original link id
+        and timestamp are reused (the forged frame takes the genuine one's
+        place in the stream); otherwise ``signer.next_timestamp(t_ns)``.
+    keep_timestamp
+        See ``signer``.
+    fix_crc
+        False leaves the original CRC bytes in place (a careless attacker:
+        the receiver counts ``bad_crc`` when the payload changed).
+
+    Without a signer a signed input keeps its original signature block (the
+    attacker cannot sign), so the receiver counts ``bad_signature``.
+
+    Raises
+    ------
+    CodecError
+        If ``frame`` is not one valid frame or the modified message cannot be packed.
+    """
+    frame = bytes(frame)
+    msg = codec.decode_frame(frame)
+    if modify is not None:
+        replaced = modify(msg)
+        if replaced is not None:
+            msg = replaced
+    mav = codec.new_mavlink(frame[5], frame[6])
+    mav.seq = frame[4]
+    try:
+        unsigned = bytes(msg.pack(mav))
+    except (struct.error, TypeError, ValueError, OverflowError, AttributeError) as exc:
+        raise CodecError(f"cannot re-encode modified message: {exc}") from exc
+    was_signed = bool(frame[2] & codec.IFLAG_SIGNED)
+    if signer is not None:
+        if keep_timestamp and was_signed:
+            link_id = frame[-13]
+            ts = int.from_bytes(frame[-12:-6], "little")
+            out = attach_signature(unsigned, link_id, ts, bytes(6))
+            out = out[:-6] + compute_signature(signer.key, out[:-6])
+        else:
+            out = signer.sign(unsigned, t_ns)
+    elif was_signed:
+        out = attach_signature(
+            unsigned, frame[-13], int.from_bytes(frame[-12:-6], "little"), frame[-6:]
+        )
+    else:
+        out = unsigned
+    if not fix_crc:
+        plen = out[1]
+        crc_at = codec.HEADER_LEN + plen
+        old_crc_at = codec.HEADER_LEN + frame[1]
+        out = (
+            out[:crc_at]
+            + frame[old_crc_at : old_crc_at + codec.CRC_LEN]
+            + out[crc_at + codec.CRC_LEN :]
+        )
+    return out
