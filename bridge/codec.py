@@ -166,8 +166,11 @@ def statustext_messages(
     into 50-byte chunks sharing ``text_id`` (must be 1..65535) with
     ``chunk_seq`` 0, 1, ... as MAVLink specifies; the last chunk is shorter
     than 50 bytes (an empty one is added when the text is a multiple of 50).
+    NUL characters are refused (the field is a C string).
     """
-    data = text.encode("utf-8")
+    data = text.encode("utf-8", errors="replace")  # lone surrogates become "?"
+    if b"\x00" in data:
+        raise CodecError("STATUSTEXT cannot carry NUL characters")
     if len(data) <= STATUSTEXT_LEN:
         return [dialect.MAVLink_statustext_message(severity, data, 0, 0)]
     if not 1 <= text_id <= 0xFFFF:

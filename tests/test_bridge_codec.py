@@ -116,7 +116,10 @@ def test_accusation_graph_tick_roundtrip(tick, accuser, suspect, cls) -> None:
 
 
 @settings(max_examples=100, deadline=None)
-@given(text=st.text(max_size=400), severity=st.integers(0, 7))
+@given(
+    text=st.text(st.characters(exclude_characters="\x00", exclude_categories=["Cs"]), max_size=400),
+    severity=st.integers(0, 7),
+)
 def test_statustext_roundtrip_with_chunking(text: str, severity: int) -> None:
     msgs = codec.statustext_messages(text, severity, text_id=9)
     got = [_roundtrip(m) for m in msgs]
@@ -124,6 +127,11 @@ def test_statustext_roundtrip_with_chunking(text: str, severity: int) -> None:
     assert codec.statustext_from_messages(got) == text
     if len(text.encode()) <= 50:
         assert len(msgs) == 1 and msgs[0].id == 0
+
+
+def test_statustext_refuses_nul() -> None:
+    with pytest.raises(CodecError, match="NUL"):
+        codec.statustext_messages("a\x00b")
 
 
 def _sample_messages() -> list:
