@@ -18,7 +18,7 @@ import hashlib
 import math
 import re
 import tomllib
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -305,18 +305,13 @@ def _normal_edges(pairs: list[tuple[int, int]]) -> tuple[tuple[int, int], ...]:
 
 
 def _graph_edges(t: _Table, spec: str, n: int) -> tuple[tuple[int, int], ...]:
-    if spec == "cycle":
-        return _normal_edges([(i, i % n + 1) for i in range(1, n + 1)])
-    if spec == "complete":
-        return _normal_edges([(a, b) for a in range(1, n + 1) for b in range(a + 1, n + 1)])
-    match = re.fullmatch(r"circulant:(\d+(?:,\d+)*)", spec.replace(" ", ""))
-    if match:
-        steps = [int(s) for s in match.group(1).split(",")]
-        if any(s < 1 or s > n // 2 for s in steps):
-            raise t.error("graph", f"circulant steps between 1 and {n // 2}", spec)
-        pairs = [(i, (i - 1 + s) % n + 1) for i in range(1, n + 1) for s in steps]
-        return _normal_edges(pairs)
-    raise t.error("graph", "'cycle', 'complete', 'circulant:S1,S2,...' (or give edges)", spec)
+    from agents.graph import parse_graph
+
+    try:
+        return tuple(parse_graph(spec, n).edges)
+    except ConfigError as exc:
+        raise ConfigError(f"{t._prefix}graph: {exc} (one of 'cycle', 'complete', 'path', "
+                          f"'circulant:S1,S2,...', or give edges)") from None
 
 
 def _edges(t: _Table, n: int) -> tuple[tuple[int, int], ...]:
@@ -334,20 +329,15 @@ def _edges(t: _Table, n: int) -> tuple[tuple[int, int], ...]:
 
 def _named_offsets(t: _Table, name: str, n: int, axes: int,
                    radius: float) -> tuple[tuple[float, ...], ...]:
-    builders: dict[str, Callable[[int], tuple[float, float]]] = {
-        # SPEC §2: h~_i = R [cos(pi/3 i), sin(pi/3 i)]
-        "hexagon": lambda i: (radius * math.cos(math.pi / 3 * i), radius * math.sin(math.pi / 3 * i)),
-        "circle": lambda i: (radius * math.cos(2 * math.pi * i / n),
-                             radius * math.sin(2 * math.pi * i / n)),
-        "line": lambda i: (radius * (i - (n + 1) / 2), 0.0),
-    }
+    from agents import formation
+
+    builders = {"hexagon": formation.hexagon, "circle": formation.circle, "line": formation.line}
     if name not in builders:
         raise t.error("formation", "'hexagon', 'circle', 'line' (or give offsets)", name)
     if name == "hexagon" and n != 6:
         raise t.error("formation", "'circle' or 'line' for a swarm that is not 6 agents "
                       "('hexagon' needs agents = 6)", name)
-    pad = (0.0,) * (axes - 2)
-    return tuple(builders[name](i) + pad for i in range(1, n + 1))
+    return tuple(tuple(float(v) for v in row) for row in builders[name](n, radius, axes))
 
 
 def _explicit_offsets(t: _Table, n: int, axes: int) -> tuple[tuple[float, ...], ...]:

@@ -1,0 +1,66 @@
+"""The mavguard CLI: subcommand table, one-line errors with exit 2, help, scenarios."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tools import cli
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_only_present_modules_are_commands() -> None:
+    names = [c for c, _ in cli.available_commands()]
+    assert "run" in names and "scenarios" in names and "agent" in names
+    for command, module in cli.COMMANDS:
+        present = (ROOT / (module.replace(".", "/") + ".py")).exists()
+        assert (command in names) == present
+
+
+def test_scenarios_lists_the_builtins(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["scenarios"]) == 0
+    out = capsys.readouterr().out
+    for name in ("hexagon", "node-attack", "comm-bias", "comm-noise", "removal"):
+        assert name in out
+
+
+def test_misspelled_key_exits_2_naming_it(tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "scenario.toml"
+    bad.write_text('name = "x"\n[swarm]\nagnets = 6\n')
+    assert cli.main(["run", str(bad), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.strip() == "mavguard: error: scenario.toml: [swarm] unknown key 'agnets'"
+    assert not (tmp_path / "out").exists()
+
+
+def test_unknown_builtin_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["run", "hexagn"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown scenario 'hexagn'" in err and "Traceback" not in err
+
+
+def test_bad_value_exits_2_from_a_real_process(tmp_path: Path) -> None:
+    bad = tmp_path / "s.toml"
+    bad.write_text("rate_hz = 0\n")
+    proc = subprocess.run([sys.executable, "-m", "tools.cli", "run", str(bad)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == "mavguard: error: s.toml: rate_hz must be an integer >= 1, got 0"
+
+
+def test_help_lists_commands(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert "run" in out and "scenarios" in out
+
+
+def test_no_command_prints_usage(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main([]) == 2
+    assert "usage: mavguard" in capsys.readouterr().err
