@@ -30,11 +30,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tools.launcher import launch
     from tools.scenario import load_scenario, overrides
 
     scenario = overrides(load_scenario(args.scenario), transport=args.transport,
                          clock=args.clock)
+    from tools.launcher import launch
+
     result = launch(scenario, args.out, gcs=args.gcs, quiet=args.quiet,
                     record=not args.no_capture)
     return result.status
