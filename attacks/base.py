@@ -95,10 +95,9 @@ class AttackStage:
     # --- the stage protocol --------------------------------------------------
 
     def is_target(self, frame: bytes) -> bool:
-        """Frames whose sender (sysid) is the target; any v2 frame when target is None."""
-        if len(frame) < mavframe.HEADER_LEN or frame[0] != mavframe.MAGIC_V2:
-            return False
-        return self.spec.target is None or frame[5] == self.spec.target
+        """Frames whose sender (sysid) is the target; any frame when target is None."""
+        sender = mavframe.sysid(frame)
+        return sender >= 0 and (self.spec.target is None or sender == self.spec.target)
 
     def process(self, frame: bytes, t_ns: int) -> list[bytes]:
         """Frames to forward in place of ``frame`` (which may hold several MAVLink frames)."""

@@ -1,4 +1,4 @@
-"""Byte-level MAVLink 2 frame surgery for attack stages.
+"""Byte-level MAVLink frame surgery for attack stages (v2, and v1 from foreign tools).
 
 An attacker on the wire works on encoded frames: it reads the header, decodes
 the payload of the messages it cares about, writes new field values, fixes the
@@ -23,7 +23,9 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink
 
 MAGIC_V2 = 0xFD
+MAGIC_V1 = 0xFE
 HEADER_LEN = 10
+HEADER_LEN_V1 = 6
 CRC_LEN = 2
 SIGNATURE_LEN = 13
 IFLAG_SIGNED = 0x01
@@ -38,13 +40,30 @@ _TS = struct.Struct("<Q")
 
 
 def frame_length(data: bytes, offset: int = 0) -> int:
-    """Declared length of the MAVLink 2 frame at ``offset`` (0 when not a v2 frame)."""
-    if len(data) - offset < HEADER_LEN or data[offset] != MAGIC_V2:
+    """Declared length of the MAVLink 1 or 2 frame at ``offset`` (0 when not a frame)."""
+    n = len(data) - offset
+    if n < HEADER_LEN_V1:
         return 0
-    length = HEADER_LEN + data[offset + 1] + CRC_LEN
-    if data[offset + 2] & IFLAG_SIGNED:
-        length += SIGNATURE_LEN
-    return length
+    magic = data[offset]
+    if magic == MAGIC_V2:
+        if n < HEADER_LEN:
+            return 0
+        length = HEADER_LEN + data[offset + 1] + CRC_LEN
+        if data[offset + 2] & IFLAG_SIGNED:
+            length += SIGNATURE_LEN
+        return length
+    if magic == MAGIC_V1:
+        return HEADER_LEN_V1 + data[offset + 1] + CRC_LEN
+    return 0
+
+
+def sysid(frame: bytes) -> int:
+    """Sender sysid of a v1 or v2 frame (-1 for anything else)."""
+    if len(frame) >= HEADER_LEN and frame[0] == MAGIC_V2:
+        return frame[5]
+    if len(frame) >= HEADER_LEN_V1 and frame[0] == MAGIC_V1:
+        return frame[3]
+    return -1
 
 
 def split_frames(data: bytes) -> Iterator[bytes]:
@@ -61,10 +80,12 @@ def split_frames(data: bytes) -> Iterator[bytes]:
 
 
 def msgid(frame: bytes) -> int:
-    """Message id of a v2 frame (-1 for anything else)."""
-    if len(frame) < HEADER_LEN or frame[0] != MAGIC_V2:
-        return -1
-    return frame[7] | (frame[8] << 8) | (frame[9] << 16)
+    """Message id of a v1 or v2 frame (-1 for anything else)."""
+    if len(frame) >= HEADER_LEN and frame[0] == MAGIC_V2:
+        return frame[7] | (frame[8] << 8) | (frame[9] << 16)
+    if len(frame) >= HEADER_LEN_V1 and frame[0] == MAGIC_V1:
+        return frame[5]
+    return -1
 
 
 def is_signed(frame: bytes) -> bool:
@@ -92,17 +113,33 @@ def lpn_fields(frame: bytes) -> list[float] | None:
     if msgid(frame) != LPN_ID:
         return None
     plen = frame[1]
-    sig = SIGNATURE_LEN if frame[2] & IFLAG_SIGNED else 0
-    if len(frame) != HEADER_LEN + plen + CRC_LEN + sig:
+    if frame[0] == MAGIC_V2:
+        head = HEADER_LEN
+        sig = SIGNATURE_LEN if frame[2] & IFLAG_SIGNED else 0
+    else:
+        head, sig = HEADER_LEN_V1, 0
+    if len(frame) != head + plen + CRC_LEN + sig:
         return None
-    crc = mavlink.x25crc(frame[1:HEADER_LEN + plen])
+    crc = mavlink.x25crc(frame[1:head + plen])
     crc.accumulate(bytes((LPN_CRC_EXTRA,)))
-    if crc.crc != (frame[HEADER_LEN + plen] | (frame[HEADER_LEN + plen + 1] << 8)):
+    if crc.crc != (frame[head + plen] | (frame[head + plen + 1] << 8)):
         return None
-    payload = frame[HEADER_LEN:HEADER_LEN + plen]
+    payload = frame[head:head + plen]
     if plen < LPN_SIZE:
         payload = payload + bytes(LPN_SIZE - plen)
     return list(LPN_STRUCT.unpack(payload[:LPN_SIZE]))
+
+
+def encode_lpn_v1(header: bytes, fields: list[float] | tuple[float, ...]) -> bytes:
+    """LOCAL_POSITION_NED as a MAVLink 1 frame under an existing v1 header (no trimming)."""
+    payload = LPN_STRUCT.pack(int(fields[0]) & 0xFFFFFFFF, *fields[1:7])
+    head = bytearray(header[:HEADER_LEN_V1])
+    head[1] = len(payload)
+    head[5] = LPN_ID
+    body = bytes(head) + payload
+    crc = mavlink.x25crc(body[1:])
+    crc.accumulate(bytes((LPN_CRC_EXTRA,)))
+    return body + struct.pack("<H", crc.crc)
 
 
 @dataclass(frozen=True)
@@ -161,16 +198,21 @@ def replace_lpn(frame: bytes, fields: list[float] | tuple[float, ...], *,
         New ``[time_boot_ms, x, y, z, vx, vy, vz]``.
     key : SigningKey or None
         With a key and a signed original, the frame is re-signed with
-        ``timestamp`` (default: the original's own timestamp, so the stream's
-        timestamps stay monotonic). Without a key a signed original keeps a
-        signature block (``old_signature``, default its own): now invalid.
+        ``timestamp`` (default: the original's own link id and timestamp, so
+        the forged frame takes the genuine one's place in its stream).
+        Without a key a signed original keeps a signature block
+        (``old_signature``, default its own): now invalid.
         Unsigned originals stay unsigned.
     """
+    if frame[0] == MAGIC_V1:  # MAVLink 1: no signing
+        return encode_lpn_v1(frame, fields)
     signed = is_signed(frame)
     out = encode_lpn(frame, fields, signed=signed)
     if not signed:
         return out
     if key is not None:
-        ts = signing_timestamp(frame) if timestamp is None else timestamp
-        return sign(out, key, ts or 0)
+        if timestamp is None:  # take the genuine frame's place in its stream
+            link = SigningKey(key.key, frame[-SIGNATURE_LEN])
+            return sign(out, link, signing_timestamp(frame) or 0)
+        return sign(out, key, timestamp)
     return out + (old_signature if old_signature is not None else signature_block(frame))

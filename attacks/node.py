@@ -28,9 +28,8 @@ class NodeInboundStage(FieldAttack):
     kind = "node"
 
     def is_target(self, frame: bytes) -> bool:
-        if len(frame) < mavframe.HEADER_LEN or frame[0] != mavframe.MAGIC_V2:
-            return False
-        return self.spec.target is None or frame[5] != self.spec.target
+        sender = mavframe.sysid(frame)
+        return sender >= 0 and (self.spec.target is None or sender != self.spec.target)
 
     def alter(self, fields: list[float], t_ns: int) -> list[float]:
         offset = self.spec.magnitude

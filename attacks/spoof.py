@@ -53,13 +53,13 @@ class SpoofStage(AttackStage):
         self._next_ns = self._start_ns
 
     def observe(self, frame: bytes, t_ns: int, on: bool) -> None:
-        if len(frame) < mavframe.HEADER_LEN or frame[5] != self.spec.target:
+        if mavframe.sysid(frame) != self.spec.target:
             return
         fields = mavframe.lpn_fields(frame)
         if fields is None:
             return
         self._last = fields
-        self._compid = frame[6]
+        self._compid = frame[6] if frame[0] == mavframe.MAGIC_V2 else frame[4]
         ts = mavframe.signing_timestamp(frame)
         if ts is not None and ts > self._genuine_ts:
             self._genuine_ts = ts

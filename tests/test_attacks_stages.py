@@ -1,4 +1,4 @@
-"""Attack stages on real MAVLink 2 frames (pymavlink-encoded, checked by pymavlink and our Verifier).
+"""Attack stages on real MAVLink 2 frames (pymavlink-encoded; checked by pymavlink, Verifier).
 
 Exact scenario times are passed in, so the window edges are tested to the
 nanosecond; the loopback tests (test_attacks_loopback.py) run the same stages
@@ -342,3 +342,16 @@ def test_multi_frame_datagram_is_split() -> None:
     assert len(out) == 3 and decode(out[0]).x == f32(1.5) and out[1:] == [b, c]
     garbage = b"\x01\x02\x03"
     assert stage.process(garbage, 0) == [garbage]
+
+
+def test_mavlink1_frames_are_attacked_too() -> None:
+    mav = mavlink.MAVLink(None, 2, 1)
+    msg = mavlink.MAVLink_local_position_ned_message(40, 1.0, 2.0, 0.0, 0.0, 0.0, 0.0)
+    v1 = msg.pack(mav, force_mavlink1=True)
+    assert v1[0] == 0xFE
+    out = build_stage(spec(kind="bias", target=2, magnitude=0.5)).process(v1, 0)
+    assert out[0][0] == 0xFE and decode(out[0]).x == f32(1.5)
+    other = mavlink.MAVLink(None, 3, 1)
+    v1_other = msg.pack(other, force_mavlink1=True)
+    assert build_stage(spec(kind="bias", target=2, magnitude=0.5)).process(v1_other, 0) == [
+        v1_other]
