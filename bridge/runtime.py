@@ -1,0 +1,799 @@
+"""The agent runtime: clock + transport + link + stage chains + recorder + AgentCore.
+
+This is the only module of the swarm that reads a clock or touches a socket
+on behalf of an agent; everything it drives is sans-IO. It implements the
+per-tick protocol of ``docs/design.md`` for one agent, tick ``k``:
+
+1. **broadcast**: the agent's own believed state of tick ``k`` (LOCAL_POSITION_NED),
+   the monitor report of tick ``k-1`` (MAVGUARD_MONITOR), new accusations and
+   graph changes, STATUSTEXT alerts on decisions, HEARTBEAT once a second. Each
+   frame is encoded by the :class:`bridge.link.Link`, recorded on
+   ``/uav/{id}/tx``, passed through the outbound chain and sent; then the
+   chain is polled (delayed / injected frames) and the ``MAVGUARD_TICK(k)``
+   barrier marker is sent **outside** the chain (and outside the receivers'
+   inbound chains: a drop attack cannot stall the barrier).
+2. **gather**: frames are pulled from the transport into one FIFO per sender
+   (sender = the sysid in the frame). Tick ``k`` consumes, per sender, every
+   frame up to and including that sender's ``MAVGUARD_TICK(k)``; later frames
+   wait for tick ``k+1``. Consumption never depends on how the frames of
+   different senders interleaved, so lockstep runs are deterministic on any
+   transport. *Lockstep* waits until every live agent's marker ``k`` is in
+   (timeout ``lockstep_timeout_s``; a silent agent is recorded as missing,
+   dropped from the barrier until it speaks again, and the tick proceeds with
+   its last value). *Realtime* waits until the markers are in or until
+   mid-tick (``period/2``), whichever is first; a neighbour whose tick-``k``
+   state is not in by then is a deadline miss. With no misses both consume
+   exactly the same frames.
+3. **consume**: per sender in sysid order, frames go through the inbound
+   chain (markers bypass it), are recorded on ``/uav/{id}/rx`` with the tick's
+   time, checked and decoded by ``Link.receive`` (counted, never raised), and
+   fed to the :class:`InputAssembler` with the tick they were consumed in.
+4. **step**: ``AgentCore.step`` (monitor, isolation, removal, control law,
+   emulator); state, truth, residuals and decisions are recorded.
+
+The lockstep barrier spans every live agent of the swarm, not only the
+neighbours: removal counts accusations from any neighbour of the suspect,
+which may be two hops away, and a deterministic run needs those consumed at
+a fixed tick.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import resource
+import sys
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
+from bridge import codec
+from bridge.clock import Clock, LockstepClock
+
+MSGID_TICK = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK
+MSGID_STATE = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_SIGNED = 0x01
+_HEADER_LEN = 10
+
+
+# --------------------------------------------------------------------------- frame peeking
+
+
+def frame_sysid(frame: bytes) -> int:
+    """Sender sysid of a MAVLink 2 frame (0 when the bytes are no v2 header)."""
+    return frame[5] if len(frame) >= _HEADER_LEN and frame[0] == codec.STX else 0
+
+
+def frame_msgid(frame: bytes) -> int:
+    """Message id of a MAVLink 2 frame (-1 when the bytes are no v2 header)."""
+    if len(frame) < _HEADER_LEN or frame[0] != codec.STX:
+        return -1
+    return frame[7] | (frame[8] << 8) | (frame[9] << 16)
+
+
+def _payload_u32(frame: bytes) -> int:
+    """First uint32 of the payload (MAVGUARD_TICK.tick, LOCAL_POSITION_NED.time_boot_ms).
+
+    MAVLink 2 strips trailing zero bytes of the payload, so pad before reading.
+    """
+    plen = frame[1]
+    head = frame[_HEADER_LEN : _HEADER_LEN + min(plen, 4)]
+    return int.from_bytes(head.ljust(4, b"\0"), "little")
+
+
+def marker_tick(frame: bytes) -> int | None:
+    """Tick of a MAVGUARD_TICK frame, None for any other frame."""
+    return _payload_u32(frame) if frame_msgid(frame) == MSGID_TICK else None
+
+
+# --------------------------------------------------------------------------- input assembly
+
+
+@dataclass(frozen=True)
+class Collected:
+    """What :meth:`InputAssembler.collect` hands to ``AgentCore.step`` for one tick.
+
+    Attributes
+    ----------
+    tick : int
+    neighbour_states : {sysid: (n,) float64}
+        Newest state of each neighbour consumed by this tick (held if not fresh).
+    fresh : {sysid: bool}
+        True when that state is the neighbour's tick-``tick`` state.
+    neighbour_reports : {sysid: agents.events.Report}
+        Newest monitor report of each sender.
+    accusations : tuple of agents.events.Accusation
+        Accusations consumed since the previous collect, sorted (tick, accuser, suspect).
+    missing : tuple of int
+        Neighbours with no fresh state this tick.
+    """
+
+    tick: int
+    neighbour_states: Mapping[int, NDArray[np.float64]]
+    fresh: Mapping[int, bool]
+    neighbour_reports: Mapping[int, Any]
+    accusations: tuple[Any, ...]
+    missing: tuple[int, ...]
+
+
+class InputAssembler:
+    """Pure bookkeeping of what one agent received, tick by tick.
+
+    Feed it decoded messages with the tick they were consumed in (live runtime
+    and replay alike); :meth:`collect` returns the step inputs. Nothing here
+    reads a clock or depends on arrival timing beyond the ``consumed_tick``
+    given, so the same feed gives the same inputs.
+
+    Parameters
+    ----------
+    agent_id : int
+        The receiving agent (its own frames are ignored).
+    neighbours : sequence of int, optional
+        Default neighbours of :meth:`collect` (the caller passes the current
+        ones after a graph change).
+    rate_hz : float
+        Control rate (maps ``time_boot_ms`` back to ticks).
+    axes : int
+        2 or 3.
+    """
+
+    def __init__(self, agent_id: int, neighbours: Iterable[int] = (), *, rate_hz: float,
+                 axes: int) -> None:
+        self.agent_id = agent_id
+        self.neighbours = tuple(neighbours)
+        self.rate_hz = rate_hz
+        self.axes = axes
+        self._state: dict[int, tuple[int, NDArray[np.float64]]] = {}
+        self._reports: dict[int, Any] = {}
+        self._accusations: list[Any] = []
+        self.statustext: list[tuple[int, int, str]] = []
+        """(consumed tick, sender, text) of received STATUSTEXT alerts."""
+        self.graph_changes: list[tuple[int, int, int]] = []
+        """(consumed tick, sender, removed node) of received MAVGUARD_GRAPH messages."""
+
+    def feed(self, sysid: int, msg: Any, consumed_tick: int) -> None:
+        """Take one decoded message from sender ``sysid`` consumed in ``consumed_tick``."""
+        if sysid == self.agent_id or sysid == 0:
+            return
+        kind = msg.get_type()
+        if kind == "LOCAL_POSITION_NED":
+            tick = codec.tick_from_ms(msg.time_boot_ms, self.rate_hz)
+            held = self._state.get(sysid)
+            if held is None or tick >= held[0]:  # newest by stamp; a tie: the later frame
+                self._state[sysid] = (tick, codec.state_from_message(msg, self.axes))
+        elif kind == "MAVGUARD_MONITOR":
+            report = _report(sysid, codec.monitor_from_message(msg))
+            held_report = self._reports.get(sysid)
+            if held_report is None or report.tick >= held_report.tick:
+                self._reports[sysid] = report
+        elif kind == "MAVGUARD_ACCUSATION":
+            info = codec.accusation_from_message(msg)
+            from agents.events import Accusation
+
+            # the sender is the sysid of the frame (MAVLink has no other identity)
+            self._accusations.append(Accusation(accuser=sysid, suspect=info.suspect,
+                                                tick=info.tick))
+        elif kind == "MAVGUARD_GRAPH":
+            info_g = codec.graph_from_message(msg)
+            self.graph_changes.append((consumed_tick, sysid, info_g.removed))
+        elif kind == "STATUSTEXT":
+            self.statustext.append((consumed_tick, sysid, codec.statustext_from_messages([msg])))
+
+    def add(self, received: Iterable[Any], consumed_tick: int = -1) -> None:
+        """Feed ``bridge.link.ReceivedMessage`` items (``.sysid``, ``.msg``)."""
+        for rm in received:
+            self.feed(rm.sysid, rm.msg, consumed_tick)
+
+    def state_tick(self, sysid: int) -> int | None:
+        """Stamp (tick) of the newest state held for ``sysid``."""
+        held = self._state.get(sysid)
+        return None if held is None else held[0]
+
+    def collect(self, tick: int, neighbours: Iterable[int] | None = None) -> Collected:
+        """Step inputs of ``tick`` for the current ``neighbours``; drains the accusations."""
+        if neighbours is None:
+            neighbours = self.neighbours
+        states: dict[int, NDArray[np.float64]] = {}
+        fresh: dict[int, bool] = {}
+        missing: list[int] = []
+        for j in sorted(neighbours):
+            held = self._state.get(j)
+            if held is not None:
+                states[j] = held[1]
+            is_fresh = held is not None and held[0] == tick
+            fresh[j] = is_fresh
+            if not is_fresh:
+                missing.append(j)
+        accusations = tuple(sorted(self._accusations,
+                                   key=lambda a: (a.tick, a.accuser, a.suspect)))
+        self._accusations = []
+        return Collected(tick=tick, neighbour_states=states, fresh=fresh,
+                         neighbour_reports=dict(self._reports), accusations=accusations,
+                         missing=tuple(missing))
+
+    take = collect
+
+
+def _report(sender: int, info: codec.MonitorReport) -> Any:
+    from agents.events import Report, Residual
+
+    residuals = tuple(Residual(suspect=s, statistic=x, threshold=t) for s, x, t in info.residuals)
+    return Report(sender=sender, tick=info.tick, outcome=info.outcome,
+                  candidate=info.candidate, ready=info.ready, residuals=residuals)
+
+
+# --------------------------------------------------------------------------- outbound messages
+
+
+def outbound_messages(agent_id: int, tick: int, believed: NDArray[np.floating], axes: int,
+                      rate_hz: int, last: Any | None) -> list[Any]:
+    """The messages of tick ``tick`` (protocol step 1), in sending order.
+
+    Parameters
+    ----------
+    believed : (2 * axes,)
+        Own believed state of tick ``tick``.
+    last : agents.events.SupervisorOutput or None
+        Monitor output of tick ``tick - 1`` (None at tick 0 or with the monitor off).
+    """
+    msgs: list[Any] = [codec.state_message(believed, axes, tick, rate_hz)]
+    if last is not None:
+        rep = last.report
+        residuals = [(r.suspect, r.statistic, r.threshold) for r in rep.residuals]
+        msgs.append(codec.monitor_message(rep.tick, rep.outcome, rep.candidate or 0,
+                                          bool(rep.ready), residuals[: codec.MAX_SUSPECTS]))
+        if last.accusation is not None:
+            a = last.accusation
+            cls = last.decision.cls if last.decision is not None else "unknown"
+            msgs.append(codec.accusation_message(a.tick, a.accuser, a.suspect, cls))
+        if last.graph_change is not None:
+            g = last.graph_change
+            msgs.append(codec.graph_message(g.tick, g.removed_node, _removed_count(last)))
+        for text in _alerts(agent_id, last):
+            msgs.extend(codec.statustext_messages(text))
+    if tick % rate_hz == 0:
+        msgs.append(codec.heartbeat_message())
+    return msgs
+
+
+def _removed_count(out: Any) -> int:
+    count = getattr(out, "removed_count", None)
+    return int(count) if count is not None else 1
+
+
+def _alerts(agent_id: int, out: Any) -> list[str]:
+    texts = []
+    if out.decision is not None:
+        d = out.decision
+        texts.append(f"UAV-{agent_id}: attack isolated at UAV-{d.suspect} ({d.cls})")
+    if out.alarm is not None:
+        texts.append(f"UAV-{agent_id}: attack detected ({out.alarm.kind})")
+    if out.graph_change is not None:
+        texts.append(f"UAV-{agent_id}: removed UAV-{out.graph_change.removed_node}")
+    return texts
+
+
+# --------------------------------------------------------------------------- the agent loop
+
+
+class Transport(Protocol):
+    def send(self, data: bytes) -> None: ...
+    def recv(self, timeout_s: float) -> list[bytes]: ...
+    def close(self) -> None: ...
+
+
+class Stage(Protocol):
+    def process(self, frame: bytes, t_ns: int) -> list[bytes]: ...
+    def poll(self, t_ns: int) -> list[bytes]: ...
+    def drain_events(self) -> list[dict[str, Any]]: ...
+
+
+class _NoChain:
+    """The empty chain: frames pass unchanged."""
+
+    def process(self, frame: bytes, t_ns: int) -> list[bytes]:
+        return [frame]
+
+    def poll(self, t_ns: int) -> list[bytes]:
+        return []
+
+    def drain_events(self) -> list[dict[str, Any]]:
+        return []
+
+
+@dataclass(frozen=True)
+class AgentPlan:
+    """Everything one agent needs from the scenario (``tools.scenario.Scenario`` fields)."""
+
+    agent_id: int
+    swarm: SwarmConfig
+    vehicle: VehicleConfig
+    monitor: MonitorConfig
+    signing: SigningConfig
+    rate_hz: int
+    ticks: int
+    seed: int
+    lockstep_timeout_s: float = 2.0
+    scenario_name: str = ""
+
+    @property
+    def period_ns(self) -> int:
+        return int(round(1e9 / self.rate_hz))
+
+    @classmethod
+    def from_scenario(cls, scenario: Any, agent_id: int) -> AgentPlan:
+        """Plan for ``agent_id`` from a ``tools.scenario.Scenario`` (duck-typed)."""
+        return cls(agent_id=agent_id, swarm=scenario.swarm, vehicle=scenario.vehicle,
+                   monitor=scenario.monitor, signing=scenario.signing,
+                   rate_hz=scenario.rate_hz, ticks=scenario.ticks, seed=scenario.seed,
+                   lockstep_timeout_s=scenario.lockstep_timeout_s,
+                   scenario_name=scenario.name)
+
+
+@dataclass
+class AgentAttacks:
+    """The attacks that sit at one agent: stage chains and the emulator disturbance."""
+
+    outbound: Sequence[Stage] = ()
+    inbound: Sequence[Stage] = ()
+    disturbance: Callable[[int], NDArray[np.float64] | None] | None = None
+    """``t_ns -> (axes,)`` acceleration added to the emulator, or None."""
+
+
+@dataclass
+class _Counters:
+    sent: int = 0
+    own_sysid: int = 0
+    barrier_timeouts: int = 0
+    deadline_misses: int = 0
+    missing_inputs: int = 0
+    marker_resends: int = 0
+    late_ticks: int = 0
+
+
+@dataclass
+class _Latency:
+    """State-to-neighbour latency histogram (10 us bins up to 100 ms)."""
+
+    bin_ns: int = 10_000
+    counts: NDArray[np.int64] = field(default_factory=lambda: np.zeros(10_001, dtype=np.int64))
+
+    def add(self, latency_ns: int) -> None:
+        self.counts[min(max(latency_ns, 0) // self.bin_ns, self.counts.size - 1)] += 1
+
+    def quantile_ms(self, q: float) -> float | None:
+        total = int(self.counts.sum())
+        if total == 0:
+            return None
+        idx = int(np.searchsorted(np.cumsum(self.counts), q * total))
+        return (idx + 1) * self.bin_ns / 1e6
+
+
+class AgentLoop:
+    """One agent's per-tick protocol as separate phases (see the module docstring).
+
+    :func:`run_agent` drives it with blocking waits (one agent per process);
+    :func:`run_swarm_inprocess` drives many of them round-robin in one thread.
+    """
+
+    def __init__(self, plan: AgentPlan, *, transport: Transport, clock: Clock,
+                 attacks: AgentAttacks | None = None, recorder: Any | None = None) -> None:
+        from agents.core import AgentCore
+        from bridge.link import Link
+        from bridge.stages import Chain
+
+        self.plan = plan
+        self.id = plan.agent_id
+        self.transport = transport
+        self.clock = clock
+        self.recorder = recorder
+        attacks = attacks or AgentAttacks()
+        self.outbound = Chain(list(attacks.outbound)) if attacks.outbound else _NoChain()
+        self.inbound = Chain(list(attacks.inbound)) if attacks.inbound else _NoChain()
+        self.disturbance = attacks.disturbance
+        self.link = Link(plan.agent_id, signing=plan.signing)
+        self.core = AgentCore(plan.agent_id, plan.swarm, plan.vehicle, plan.monitor,
+                              plan.rate_hz, plan.seed)
+        self.assembler = InputAssembler(plan.agent_id, rate_hz=plan.rate_hz, axes=plan.swarm.axes)
+        self.others = tuple(i for i in plan.swarm.ids if i != plan.agent_id)
+        self._queues: dict[int, deque[bytes]] = {i: deque() for i in self.others}
+        self._marker: dict[int, int] = {}
+        self._silent: set[int] = set()
+        self._last_out: Any | None = None
+        self.counters = _Counters()
+        self.latency = _Latency()
+        self.decisions: list[dict[str, Any]] = []
+        self.alarms: list[dict[str, Any]] = []
+        self.accusations: list[dict[str, Any]] = []
+        self.removals: list[dict[str, Any]] = []
+        self.missing: list[dict[str, Any]] = []
+        self.truth: list[list[float]] = [self._vec(self.core.truth)]
+        self.ready_tick: int | None = None
+        self.ticks_done = 0
+        self._tx = f"/uav/{self.id}/tx"
+        self._rx = f"/uav/{self.id}/rx"
+
+    # -- helpers
+    @staticmethod
+    def _vec(a: Any) -> list[float]:
+        return [float(v) for v in np.asarray(a).tolist()]
+
+    def _now_wall(self) -> int:
+        return self.clock.wall_ns()
+
+    def _send(self, frame: bytes) -> None:
+        self.transport.send(frame)
+        self.counters.sent += 1
+
+    # -- phase 1: broadcast
+    def broadcast(self, tick: int) -> None:
+        """Encode, record, pass through the outbound chain and send tick ``tick``'s frames."""
+        t_ns = self.clock.tick_ns(tick)
+        wall = self._now_wall()
+        rec = self.recorder
+        for msg in outbound_messages(self.id, tick, self.core.believed, self.plan.swarm.axes,
+                                     self.plan.rate_hz, self._last_out):
+            frame = self.link.encode(msg, t_ns)
+            if rec is not None:
+                rec.frame(self._tx, frame, t_ns, wall)
+            for out in self.outbound.process(frame, t_ns):
+                self._send(out)
+        for out in self.outbound.poll(t_ns):
+            self._send(out)
+        self._attack_truth(self.outbound, tick, t_ns)
+        self.send_marker(tick)
+
+    def send_marker(self, tick: int) -> None:
+        """Send MAVGUARD_TICK(tick) outside the chain (also used to re-announce a tick)."""
+        t_ns = self.clock.tick_ns(tick)
+        frame = self.link.encode(codec.tick_message(tick), t_ns)
+        if self.recorder is not None:
+            self.recorder.frame(self._tx, frame, t_ns, self._now_wall())
+        self._send(frame)
+
+    def _attack_truth(self, chain: Any, tick: int, t_ns: int) -> None:
+        events = chain.drain_events()
+        if self.recorder is None:
+            return
+        for ev in events:
+            body = {"tick": tick, "t_s": t_ns / 1e9, "kind": str(ev.get("kind", "")),
+                    "target": int(ev.get("target") or 0),
+                    "active": 1 if ev.get("event") == "on" else 0,
+                    "observer": self.id, "params": _jsonable(ev.get("params", {}))}
+            self.recorder.json("/attack/truth", body, t_ns, self._now_wall())
+
+    # -- phase 2: gather
+    def pump(self, timeout_s: float) -> int:
+        """Move what the transport has (waiting up to ``timeout_s``) into the sender FIFOs."""
+        frames = self.transport.recv(timeout_s)
+        realtime = self.clock.realtime
+        for frame in frames:
+            sysid = frame_sysid(frame)
+            if sysid == self.id:
+                self.counters.own_sysid += 1
+                continue
+            queue = self._queues.get(sysid)
+            if queue is None:  # not a swarm member (junk, a stranger): consumed with everyone
+                queue = self._queues.setdefault(0, deque())
+            queue.append(frame)
+            tick = marker_tick(frame)
+            if tick is not None:
+                if tick > self._marker.get(sysid, -1):
+                    self._marker[sysid] = tick
+                self._silent.discard(sysid)
+            elif realtime and frame_msgid(frame) == MSGID_STATE and len(frame) >= 14:
+                stamp = codec.tick_from_ms(_payload_u32(frame), self.plan.rate_hz)
+                wall_start = self.clock.wall_of(self.clock.tick_ns(stamp))  # type: ignore[attr-defined]
+                self.latency.add(self._now_wall() - wall_start)
+        return len(frames)
+
+    def waiting_for(self, tick: int) -> list[int]:
+        """Live agents whose marker of ``tick`` has not arrived."""
+        return [i for i in self.others
+                if i not in self._silent and self._marker.get(i, -1) < tick]
+
+    def give_up_on(self, agents: Iterable[int], tick: int) -> None:
+        """Lockstep timeout: record ``agents`` as missing and leave them out of the barrier."""
+        t_ns = self.clock.tick_ns(tick)
+        for i in agents:
+            self._silent.add(i)
+            self.counters.barrier_timeouts += 1
+            self.missing.append({"agent": i, "tick": tick, "t_s": t_ns / 1e9})
+            if self.recorder is not None:
+                self.recorder.json(f"/uav/{self.id}/decision",
+                                   {"observer": self.id, "tick": tick, "t_s": t_ns / 1e9,
+                                    "event": "missing", "suspect": i}, t_ns)
+
+    # -- phase 3+4: consume and step
+    def _deliver(self, frame: bytes, tick: int, t_ns: int, wall: int) -> None:
+        if self.recorder is not None:
+            self.recorder.frame(self._rx, frame, t_ns, wall)
+        self.assembler.add(self.link.receive(frame, t_ns), tick)
+
+    def consume_and_step(self, tick: int) -> Any:
+        """Consume tick ``tick``'s frames, step the core; returns its TickOutputs."""
+        t_ns = self.clock.tick_ns(tick)
+        wall = self._now_wall()
+        inbound = self.inbound
+        for sysid in sorted(self._queues):
+            queue = self._queues[sysid]
+            while queue:
+                frame = queue.popleft()
+                mt = marker_tick(frame)
+                if mt is not None:
+                    self._deliver(frame, tick, t_ns, wall)
+                    if mt >= tick:
+                        break
+                    continue
+                for out in inbound.process(frame, t_ns):
+                    self._deliver(out, tick, t_ns, wall)
+        for out in inbound.poll(t_ns):
+            self._deliver(out, tick, t_ns, wall)
+        self._attack_truth(inbound, tick, t_ns)
+
+        core = self.core
+        got = self.assembler.collect(tick, core.supervisor.neighbours)
+        if got.missing:
+            self.counters.missing_inputs += len(got.missing)
+            if self.clock.realtime:
+                self.counters.deadline_misses += len(got.missing)
+        disturbance = self.disturbance(t_ns) if self.disturbance is not None else None
+        from agents.core import TickInputs
+
+        inputs = TickInputs(tick=tick, neighbour_states=got.neighbour_states, fresh=got.fresh,
+                            neighbour_reports=got.neighbour_reports,
+                            accusations=got.accusations, disturbance=disturbance)
+        believed = self.core.believed
+        out = core.step(inputs)
+        self._record_step(tick, t_ns, wall, believed, out)
+        self.truth.append(self._vec(out.truth))
+        self.ticks_done = tick + 1
+        return out
+
+    def _record_step(self, tick: int, t_ns: int, wall: int, believed: Any, out: Any) -> None:
+        sup = out.supervisor_output
+        self._last_out = sup if self.plan.monitor.enabled else None
+        t_s = t_ns / 1e9
+        rec = self.recorder
+        if rec is not None:
+            from bridge.recorder import residual_json, state_json
+
+            rec.json(f"/uav/{self.id}/state", state_json(self.id, tick, t_ns, believed), t_ns, wall)
+            rec.json(f"/uav/{self.id}/truth", state_json(self.id, tick + 1, t_ns + self.plan.period_ns,
+                                                          out.truth), t_ns, wall)
+        if sup is None:
+            return
+        if rec is not None:
+            for r in sup.residuals:
+                if not (math.isfinite(r.statistic) and math.isfinite(r.threshold)):
+                    continue  # not tested this tick (JSON has no NaN)
+                rec.json(f"/uav/{self.id}/residual", residual_json(self.id, tick, t_ns, r),
+                         t_ns, wall)
+        if sup.ready and self.ready_tick is None:
+            self.ready_tick = tick
+            self._event(tick, t_ns, "ready")
+        if sup.decision is not None:
+            d = sup.decision
+            self.decisions.append({"observer": self.id, "suspect": int(d.suspect), "tick": int(d.tick),
+                                   "t_s": d.tick / self.plan.rate_hz, "class": d.cls})
+            self._event(tick, t_ns, "decision", suspect=int(d.suspect), **{"class": d.cls})
+        if sup.alarm is not None:
+            a = sup.alarm
+            self.alarms.append({"observer": self.id, "tick": int(a.tick),
+                                "t_s": a.tick / self.plan.rate_hz, "kind": a.kind})
+            self._event(tick, t_ns, "alarm", kind=a.kind)
+        if sup.accusation is not None:
+            ac = sup.accusation
+            self.accusations.append({"accuser": int(ac.accuser), "suspect": int(ac.suspect),
+                                     "tick": int(ac.tick), "t_s": ac.tick / self.plan.rate_hz})
+            self._event(tick, t_ns, "accusation", suspect=int(ac.suspect), accuser=int(ac.accuser))
+        if sup.graph_change is not None:
+            g = sup.graph_change
+            self.removals.append({"observer": self.id, "node": int(g.removed_node),
+                                  "tick": int(g.tick), "t_s": g.tick / self.plan.rate_hz})
+            if rec is not None:
+                from bridge.recorder import graph_json
+
+                rec.json("/swarm/graph", graph_json(self.id, tick, t_ns, g.removed_node, g.edges),
+                         t_ns, wall)
+
+    def _event(self, tick: int, t_ns: int, event: str, **fields: Any) -> None:
+        if self.recorder is not None:
+            from bridge.recorder import event_json
+
+            self.recorder.json(f"/uav/{self.id}/decision",
+                               event_json(self.id, tick, t_ns, event, **fields), t_ns)
+
+    # -- results
+    def summary(self, wall_time_s: float | None = None) -> dict[str, Any]:
+        """Per-agent results (JSON-able) for the launcher's report."""
+        c = self.link.counters
+        frames = {"sent": self.counters.sent, **c.as_dict(), "rejected": c.rejected,
+                  "own_sysid_ignored": self.counters.own_sysid}
+        ticks = self.ticks_done
+        t_end_ns = ticks * self.plan.period_ns
+        if self.recorder is not None and not getattr(self.recorder, "closed", False):
+            from bridge.recorder import uav_topic
+
+            self.recorder.json(uav_topic(self.id, "summary"),
+                               {"agent": self.id, "tick": ticks, "t_s": t_end_ns / 1e9,
+                                "frames": {k: int(v) for k, v in frames.items()}}, t_end_ns)
+        sup = self.core.supervisor
+        return {
+            "agent": self.id,
+            "scenario": self.plan.scenario_name,
+            "ticks": ticks,
+            "ticks_planned": self.plan.ticks,
+            "rate_hz": self.plan.rate_hz,
+            "frames": frames,
+            "runtime": {
+                "barrier_timeouts": self.counters.barrier_timeouts,
+                "deadline_misses": self.counters.deadline_misses,
+                "missing_inputs": self.counters.missing_inputs,
+                "marker_resends": self.counters.marker_resends,
+                "late_ticks": self.counters.late_ticks,
+                "latency_p50_ms": self.latency.quantile_ms(0.50),
+                "latency_p99_ms": self.latency.quantile_ms(0.99),
+                "latency_samples": int(self.latency.counts.sum()),
+            },
+            "decisions": self.decisions,
+            "alarms": self.alarms,
+            "accusations": self.accusations,
+            "removals": self.removals,
+            "missing": self.missing,
+            "removed": sorted(int(i) for i in sup.removed),
+            "ready_tick": self.ready_tick,
+            "truth": self.truth,
+            "final_truth": self.truth[-1],
+            "final_believed": self._vec(self.core.believed),
+            "wall_time_s": wall_time_s,
+            "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        }
+
+
+def _jsonable(obj: Any) -> Any:
+    try:
+        json.dumps(obj)
+        return obj
+    except TypeError:
+        if isinstance(obj, Mapping):
+            return {str(k): _jsonable(v) for k, v in obj.items()}
+        if isinstance(obj, (list, tuple)):
+            return [_jsonable(v) for v in obj]
+        return repr(obj)
+
+
+# --------------------------------------------------------------------------- drivers
+
+
+class StopFlag(Protocol):
+    def is_set(self) -> bool: ...
+
+
+def run_agent(loop: AgentLoop, *, stop: StopFlag | None = None,
+              progress: Callable[[int], None] | None = None, progress_every: int = 0,
+              alive: Callable[[], bool] | None = None) -> int:
+    """Run ``loop`` for its plan's ticks (or until ``stop`` is set); returns ticks done.
+
+    ``stop`` is checked between ticks and while waiting, so a SIGTERM lets the
+    current tick finish. ``alive`` (checked once a second of scenario time)
+    ends the run early when it returns False (e.g. the launcher went away).
+    """
+    plan = loop.plan
+    clock = loop.clock
+    timeout_ns = int(plan.lockstep_timeout_s * 1e9)
+    resend_ns = min(timeout_ns // 4, 250_000_000)
+    slice_s = 0.05
+    for tick in range(plan.ticks):
+        if stop is not None and stop.is_set():
+            break
+        if alive is not None and tick % plan.rate_hz == 0 and tick and not alive():
+            break
+        late = clock.wait_tick(tick)
+        if late > plan.period_ns // 2:
+            loop.counters.late_ticks += 1
+        loop.broadcast(tick)
+        deadline = clock.deadline_ns(tick)
+        started = clock.wall_ns()
+        resent = False
+        while True:
+            waiting = loop.waiting_for(tick)
+            if not waiting:
+                break
+            now = clock.wall_ns()
+            if deadline is not None:  # realtime: consume what is in by mid-tick
+                if now >= deadline:
+                    break
+                loop.pump(min(slice_s, (deadline - now) / 1e9))
+                continue
+            if now - started >= timeout_ns:
+                loop.give_up_on(waiting, tick)
+                break
+            if not resent and now - started >= resend_ns:
+                loop.send_marker(tick)  # a marker lost at start-up must not cost the timeout
+                loop.counters.marker_resends += 1
+                resent = True
+            if stop is not None and stop.is_set():
+                break
+            loop.pump(min(slice_s, (timeout_ns - (now - started)) / 1e9))
+        loop.consume_and_step(tick)
+        if progress is not None and progress_every and (tick + 1) % progress_every == 0:
+            progress(tick + 1)
+    return loop.ticks_done
+
+
+def run_swarm_inprocess(scenario: Any, transport: str = "memory",
+                        attacks: Callable[[int], AgentAttacks] | None = None,
+                        out_dir: str | Path | None = None) -> dict[int, dict[str, Any]]:
+    """All agents of ``scenario`` in this process, lockstep, round-robin in one thread.
+
+    Same code path as the agent processes (:class:`AgentLoop`), over
+    :class:`bridge.transport.memory.MemoryTransport`. Returns the per-agent
+    summaries by id. ``attacks(agent_id)`` places the attack stages (the
+    tools layer knows how: ``tools.launcher.attack_placement``).
+    """
+    if transport != "memory":
+        raise ValueError("run_swarm_inprocess runs over the memory transport only")
+    from bridge.transport.memory import MemoryBus
+
+    bus = MemoryBus()
+    period_ns = int(round(1e9 / scenario.rate_hz))
+    loops: list[AgentLoop] = []
+    recorders: list[Any] = []
+    try:
+        for agent_id in scenario.swarm.ids:
+            rec = None
+            if out_dir is not None:
+                from bridge.recorder import Recorder, capture_metadata
+
+                rec = Recorder(Path(out_dir) / f"uav-{agent_id}.mcap",
+                               metadata=capture_metadata(scenario.name, _toml_text(scenario)))
+                recorders.append(rec)
+            loops.append(AgentLoop(AgentPlan.from_scenario(scenario, agent_id),
+                                   transport=bus.endpoint(agent_id),
+                                   clock=LockstepClock(period_ns),
+                                   attacks=attacks(agent_id) if attacks else None,
+                                   recorder=rec))
+        for tick in range(scenario.ticks):
+            for loop in loops:
+                loop.broadcast(tick)
+            for loop in loops:
+                loop.pump(0.0)
+                waiting = loop.waiting_for(tick)
+                if waiting:
+                    loop.give_up_on(waiting, tick)
+                loop.consume_and_step(tick)
+        return {loop.id: loop.summary() for loop in loops}
+    finally:
+        for rec in recorders:
+            rec.close()
+        for loop in loops:
+            loop.transport.close()
+
+
+def _toml_text(scenario: Any) -> str:
+    src = getattr(scenario, "source", None)
+    try:
+        return Path(src).read_text() if src else ""
+    except OSError:
+        return ""
+
+
+def write_summary(path: str | Path, summary: Mapping[str, Any]) -> None:
+    """Write a per-agent summary atomically (the launcher reads it after exit)."""
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(summary, separators=(",", ":")))
+    os.replace(tmp, path)
+
+
+def log(msg: str) -> None:
+    """One line on stderr (agents' stderr goes to their log file)."""
+    print(msg, file=sys.stderr, flush=True)

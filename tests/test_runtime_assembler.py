@@ -1,0 +1,107 @@
+"""InputAssembler: pure, deterministic step inputs from decoded messages."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agents.events import Accusation
+from bridge import codec
+from bridge.link import Link
+from bridge.runtime import InputAssembler, frame_msgid, frame_sysid, marker_tick
+
+RATE = 50
+
+
+def _frames(sender: int, tick: int, state: list[float], *, report: bool = False,
+            accuse: int = 0) -> list[bytes]:
+    link = Link(sender)
+    t_ns = tick * 20_000_000
+    msgs = [codec.state_message(np.array(state), 2, tick, RATE)]
+    if report:
+        msgs.append(codec.monitor_message(tick - 1, "isolated", 3, True, [(3, 12.5, 4.0)]))
+    if accuse:
+        msgs.append(codec.accusation_message(tick - 1, sender, accuse, "node"))
+    msgs.append(codec.tick_message(tick))
+    return [link.encode(m, t_ns) for m in msgs]
+
+
+def _feed(asm: InputAssembler, frames: list[bytes], consumed: int) -> None:
+    rx = Link(asm.agent_id)
+    for f in frames:
+        asm.add(rx.receive(f, consumed * 20_000_000), consumed)
+
+
+def test_newest_state_per_neighbour_and_freshness() -> None:
+    asm = InputAssembler(1, (2, 6), rate_hz=RATE, axes=2)
+    _feed(asm, _frames(2, 0, [1.0, 0.5, 2.0, -0.5]), 0)
+    _feed(asm, _frames(6, 0, [3.0, 0.0, 4.0, 0.0]), 0)
+    got = asm.collect(0)
+    assert got.fresh == {2: True, 6: True} and got.missing == ()
+    np.testing.assert_array_equal(got.neighbour_states[2], [1.0, 0.5, 2.0, -0.5])
+    # tick 1: only agent 2 speaks; 6 is held (same value) and not fresh
+    _feed(asm, _frames(2, 1, [1.25, 0.5, 2.0, -0.5]), 1)
+    got = asm.collect(1)
+    assert got.fresh == {2: True, 6: False} and got.missing == (6,)
+    np.testing.assert_array_equal(got.neighbour_states[6], [3.0, 0.0, 4.0, 0.0])
+    assert got.neighbour_states[2][0] == 1.25
+
+
+def test_an_older_stamp_never_replaces_a_newer_state() -> None:
+    asm = InputAssembler(1, (2,), rate_hz=RATE, axes=2)
+    _feed(asm, _frames(2, 5, [5.0, 0, 0, 0]), 5)
+    _feed(asm, _frames(2, 3, [3.0, 0, 0, 0]), 5)  # delayed frame arrives late
+    got = asm.collect(5)
+    assert got.neighbour_states[2][0] == 5.0 and got.fresh[2]
+    assert asm.state_tick(2) == 5
+
+
+def test_float32_values_come_back_exactly() -> None:
+    asm = InputAssembler(1, (2,), rate_hz=RATE, axes=2)
+    value = 0.1  # not representable in float32
+    _feed(asm, _frames(2, 0, [value, 0, 0, 0]), 0)
+    assert asm.collect(0).neighbour_states[2][0] == float(np.float32(value))
+
+
+def test_reports_and_accusations() -> None:
+    asm = InputAssembler(4, (3, 5), rate_hz=RATE, axes=2)
+    _feed(asm, _frames(5, 2, [0, 0, 0, 0], report=True, accuse=3), 2)
+    _feed(asm, _frames(3, 2, [0, 0, 0, 0], report=True), 2)
+    got = asm.collect(2)
+    rep = got.neighbour_reports[5]
+    assert (rep.sender, rep.tick, rep.outcome, rep.candidate, rep.ready) == (5, 1, "isolated", 3, True)
+    assert rep.residuals[0].suspect == 3 and rep.residuals[0].statistic == 12.5
+    assert got.accusations == (Accusation(accuser=5, suspect=3, tick=1),)
+    # accusations are handed over once
+    assert asm.collect(3).accusations == ()
+    assert 3 in asm.collect(3).neighbour_reports
+
+
+def test_accusations_sorted_whatever_the_arrival_order() -> None:
+    a = InputAssembler(1, (2, 3), rate_hz=RATE, axes=2)
+    b = InputAssembler(1, (2, 3), rate_hz=RATE, axes=2)
+    f2 = _frames(2, 4, [0, 0, 0, 0], accuse=6)
+    f3 = _frames(3, 4, [0, 0, 0, 0], accuse=6)
+    _feed(a, f2 + f3, 4)
+    _feed(b, f3 + f2, 4)
+    ga, gb = a.collect(4), b.collect(4)
+    assert ga.accusations == gb.accusations
+    assert [x.accuser for x in ga.accusations] == [2, 3]
+
+
+def test_own_frames_are_ignored() -> None:
+    asm = InputAssembler(2, (1, 3), rate_hz=RATE, axes=2)
+    for f in _frames(2, 1, [9.0, 0, 0, 0], accuse=1):
+        asm.feed(2, codec.decode_frame(f), 0)
+    got = asm.collect(1)
+    assert got.neighbour_states == {} and got.accusations == ()
+    assert got.missing == (1, 3)
+
+
+def test_frame_peeking() -> None:
+    frames = _frames(7, 300, [0, 0, 0, 0])
+    assert [frame_sysid(f) for f in frames] == [7, 7]
+    assert frame_msgid(frames[0]) == 32
+    assert marker_tick(frames[-1]) == 300 and marker_tick(frames[0]) is None
+    zero = Link(7).encode(codec.tick_message(0), 0)  # payload truncated to 1 byte
+    assert marker_tick(zero) == 0
+    assert frame_sysid(b"\x00junk") == 0 and frame_msgid(b"") == -1
