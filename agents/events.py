@@ -1,0 +1,104 @@
+"""Records exchanged between the math core, the runtime and the capture (docs/design.md).
+
+All frozen dataclasses; ticks are integer control ticks (``t_s = tick / rate_hz``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+OUTCOMES = ("warming", "none", "isolated", "outside", "ambiguous")
+DECISION_CLASSES = ("node", "comm")
+ALARM_KINDS = ("outside", "ambiguous")
+
+
+@dataclass(frozen=True)
+class Residual:
+    """Test statistic of the UIO decoupled from ``suspect`` and its threshold (NaN: not tested)."""
+
+    suspect: int
+    statistic: float
+    threshold: float
+
+
+@dataclass(frozen=True)
+class Report:
+    """What an agent puts on the wire each tick about its own previous-tick monitor.
+
+    ``outcome`` is the raw threshold-logic outcome (one of :data:`OUTCOMES`), ``candidate``
+    the raw isolation suspect or 0.
+    """
+
+    sender: int
+    tick: int
+    outcome: str
+    candidate: int
+    ready: bool = False
+    residuals: tuple[Residual, ...] = ()
+
+
+@dataclass(frozen=True)
+class Decision:
+    """An isolation: ``observer`` names ``suspect``; ``cls`` in ``{"node", "comm"}``."""
+
+    observer: int
+    suspect: int
+    tick: int
+    cls: str
+
+
+@dataclass(frozen=True)
+class Alarm:
+    """A detection without an isolated suspect; ``kind`` in ``{"outside", "ambiguous"}``."""
+
+    observer: int
+    tick: int
+    kind: str
+
+
+@dataclass(frozen=True)
+class Accusation:
+    accuser: int
+    suspect: int
+    tick: int
+
+
+@dataclass(frozen=True)
+class GraphChange:
+    """``removed_node`` left the graph from ``tick`` on; ``edges`` is the graph after it."""
+
+    tick: int
+    removed_node: int
+    edges: tuple[tuple[int, int], ...]
+
+
+@dataclass(frozen=True)
+class RemovalRefused:
+    """A quorum was reached for ``node`` but removing it would disconnect the graph."""
+
+    tick: int
+    node: int
+    reason: str
+
+
+@dataclass(frozen=True)
+class SupervisorOutput:
+    """Result of one :meth:`agents.supervisor.Supervisor.step`.
+
+    ``outcome`` is the effective outcome of the tick (after the suspect-consistency rule,
+    before persistence); ``candidate`` the raw isolation suspect or 0; ``report`` what
+    goes on the wire next tick; ``decision`` / ``alarm`` are set on the first tick of an
+    episode that passed the persistence rule; ``accusation`` once per confirmed suspect.
+    """
+
+    tick: int
+    ready: bool
+    residuals: tuple[Residual, ...]
+    outcome: str
+    candidate: int
+    report: Report
+    decision: Decision | None = None
+    alarm: Alarm | None = None
+    accusation: Accusation | None = None
+    graph_change: GraphChange | None = None
+    removal_refused: RemovalRefused | None = None

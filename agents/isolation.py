@@ -1,0 +1,88 @@
+"""Threshold logic (paper §III.B.1), suspect-consistency rule and persistence (docs/design.md).
+
+Outcomes per observer and tick (SPEC §2):
+
+* every residual below its threshold -> ``"none"``;
+* exactly one suspect k below, every other above -> ``"isolated"`` (candidate k);
+* every residual above -> ``"outside"`` (attack outside the neighbourhood or at the observer);
+* anything else -> ``"ambiguous"``.
+
+Suspect-consistency rule: an isolation of k is confirmed on a tick only if k's own report
+(its previous tick) does not name a candidate other than the observer; otherwise the tick
+counts as ``"outside"``. Persistence: an outcome must hold ``persistence_ticks``
+consecutive tested ticks before its episode yields one :class:`Decision` or :class:`Alarm`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.events import Alarm, Decision, Report
+
+
+def classify(
+    suspects: Sequence[int], stats: NDArray[np.float64], thresholds: NDArray[np.float64]
+) -> tuple[str, int] | None:
+    """Raw paper logic over the tested suspects.
+
+    Returns ``(outcome, candidate)``, or None when some suspect was not tested this tick
+    and the tested ones do not all lie below their thresholds (no information).
+    """
+    tested = np.isfinite(stats)
+    below = stats < thresholds
+    if not tested.all():
+        if (below | ~tested).all():
+            return ("none", 0)
+        return None
+    if below.all():
+        return ("none", 0)
+    if not below.any():
+        return ("outside", 0)
+    if len(suspects) >= 2 and int(below.sum()) == 1:
+        return ("isolated", int(suspects[int(np.flatnonzero(below)[0])]))
+    return ("ambiguous", 0)
+
+
+def consistent(observer: int, candidate: int, reports: Mapping[int, Report]) -> bool:
+    """Suspect-consistency rule: k's report must not name a candidate other than ``observer``."""
+    rep = reports.get(candidate)
+    if rep is None:
+        return True
+    return rep.candidate in (0, observer)
+
+
+class Isolator:
+    """Persistence and episodes of one observer's outcomes."""
+
+    def __init__(self, observer: int, persistence_ticks: int) -> None:
+        self.observer = observer
+        self.persistence = max(1, int(persistence_ticks))
+        self.reset()
+
+    def reset(self) -> None:
+        self.current: tuple[str, int] = ("warming", 0)
+        self.length = 0
+        self.start_tick = -1
+        self.recorded = False
+
+    def update(
+        self, tick: int, outcome: str, candidate: int, cls: str = "node"
+    ) -> Decision | Alarm | None:
+        """Feed the effective outcome of a tested tick; returns the episode's record once."""
+        key = (outcome, candidate if outcome == "isolated" else 0)
+        if key == self.current:
+            self.length += 1
+        else:
+            self.current, self.length, self.start_tick, self.recorded = key, 1, tick, False
+        if self.recorded or self.length < self.persistence:
+            return None
+        if outcome == "isolated":
+            self.recorded = True
+            return Decision(self.observer, candidate, tick, cls)
+        if outcome in ("outside", "ambiguous"):
+            self.recorded = True
+            return Alarm(self.observer, tick, outcome)
+        return None

@@ -1,0 +1,396 @@
+"""The monitor at one agent: a bank of Kalman-form UIOs, one per neighbour (docs/design.md).
+
+Model (exact, per axis, node order of the graph): every agent's believed state is
+``xb = x + v`` (``v``: sensor noise + float32 rounding, :mod:`agents.noise`) and is used
+for its own control and as its broadcast, so::
+
+    x[t+1] = Phi x[t] + w + G v[t] + Bd a[t]        (G = (D^-1 L) (x) Bd1 K1)
+
+UIO decoupled from the whole block of suspect k at observer i: the state is
+``x_r`` = all nodes but k; since every neighbour of k uses the *received* ``y_k``::
+
+    x_r[t+1] = Phi_rr x_r + Phi_rk y_k + w_r + G_rr v_r + Bd a_r     (exact, any y_k)
+    y_m[t]   = C x_r[t] + C v_r[t]        (m = i and its other neighbours)
+
+Process and measurement noise are correlated (``M = G_rr R_v C^T``), so the filter is
+the correlated-noise Kalman predictor::
+
+    e = y_m - C x_hat,  S = C P C^T + R_m,  K = (A P C^T + M) S^-1
+    x_hat <- A x_hat + Phi_rk y_k + w_r + K e
+    P <- (A - K C) P (A - K C)^T + Q + K R_m K^T - M K^T - K M^T      (Joseph form)
+
+The gain sequence from the start-up prior (measured nodes initialised from their first
+measurement, a large prior on the nodes i does not measure) is precomputed at design
+time until it converges; covariances are kept in units of the float32 rounding
+variance. The test statistic per suspect is ``e' S^-1 e`` summed over the axes,
+chi-square with ``dof = 2 m axes``; threshold ``chi2.ppf(1 - false_alarm_probability)``.
+
+Missing data (``fresh=False`` for a node a filter uses): that filter predicts only,
+skips its test and re-initialises (measured nodes from measurements, current estimates
+with the start-up prior elsewhere) at the next tick where its data are all fresh.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.special import chdtri
+
+from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
+from agents.errors import DesignError
+from agents.formation import swarm_offsets
+from agents.graph import Graph
+from agents.model import AxisModel, axis_model
+from agents.noise import NoiseModel, noise_model
+from agents.uio import check_existence
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+READY_STD_FACTOR = 2.0
+"""Ready when every innovation std is within this factor of its steady-state value."""
+GAIN_TOL = 1e-4
+"""Relative change per tick of the gain at which the sequence has converged..."""
+COV_TOL = 1e-6
+"""... together with this relative change per tick of the innovation covariance. The slowest
+gain components belong to weakly excited, weakly observed modes (the filter pole then equals
+the slow grounded-formation mode, |z| ~ 0.998 on the paper's hexagon) and barely move S."""
+MAX_SEQUENCE_S = 20.0
+"""Longest precomputed gain sequence, seconds of scenario time."""
+MAX_TABLE_BYTES = 64 * 2**20
+
+
+def axis_matrix(state: FloatArray, axes: int) -> FloatArray:
+    """(n,) agent state -> (2, axes): column a = [p_a, v_a]."""
+    return np.asarray(state, dtype=float).reshape(axes, 2).T
+
+
+@dataclass(frozen=True)
+class BankDesign:
+    """Everything a bank needs, computed once per graph. F suspects, N nodes, m measured nodes.
+
+    Attributes
+    ----------
+    observer : int
+    suspects : tuple[int, ...]  the observer's neighbours, one filter each.
+    measured : tuple[tuple[int, ...], ...]  per suspect: observer then its other neighbours.
+    model : AxisModel  per-axis closed loop on ``graph``.
+    dof : int  chi-square degrees of freedom of every test (2 m axes).
+    thresholds : (F,)
+    meas_rows : (F, 2m) rows of the measured nodes in the per-axis global state.
+    input_rows : (F, 2) rows of the suspect.
+    gain_table : (T, F, 2N, 2m) time-varying predictor gains (zero rows at the suspect).
+    sinv_table : (T, F, 2m, 2m) inverse innovation covariances (physical units).
+    gain_ss, sinv_ss : steady state.
+    warmup_ticks : int  ticks from the start (incl. the initialisation tick) to ready.
+    converged : bool  the sequence reached ``GAIN_TOL`` within ``MAX_SEQUENCE_S``.
+    noise : NoiseModel
+    offsets : (agents, axes)
+    """
+
+    observer: int
+    graph: Graph
+    suspects: tuple[int, ...]
+    measured: tuple[tuple[int, ...], ...]
+    model: AxisModel
+    axes: int
+    dof: int
+    thresholds: FloatArray
+    meas_rows: IntArray
+    input_rows: IntArray
+    gain_table: FloatArray
+    sinv_table: FloatArray
+    gain_ss: FloatArray
+    sinv_ss: FloatArray
+    warmup_ticks: int
+    converged: bool
+    sequence_ticks: int
+    noise: NoiseModel
+    offsets: FloatArray
+
+
+def _rows(graph: Graph, nodes: tuple[int, ...]) -> IntArray:
+    idx = [graph.index(j) for j in nodes]
+    return np.array([r for j in idx for r in (2 * j, 2 * j + 1)], dtype=np.intp)
+
+
+def existence_report(
+    observer: int, graph: Graph, vehicle: VehicleConfig, rate_hz: float, offsets: FloatArray
+) -> dict[int, str | None]:
+    """Chen–Patton existence per suspect: ``None`` when a UIO exists, else the reason."""
+    model = axis_model(graph, vehicle, rate_hz, offsets)
+    out: dict[int, str | None] = {}
+    for k in graph.neighbours(observer):
+        meas = (observer,) + tuple(j for j in graph.neighbours(observer) if j != k)
+        c = np.zeros((2 * (len(meas) + 1), 2 * graph.size))
+        rows = np.concatenate([_rows(graph, meas), _rows(graph, (k,))])
+        c[np.arange(rows.size), rows] = 1.0
+        e = np.zeros((2 * graph.size, 2))
+        e[_rows(graph, (k,)), [0, 1]] = 1.0
+        try:
+            check_existence(model.phi, c, e)
+            out[k] = None
+        except DesignError as exc:
+            out[k] = str(exc)
+    return out
+
+
+def _riccati_sequence(
+    a: FloatArray,
+    c: FloatArray,
+    q: FloatArray,
+    r: FloatArray,
+    m: FloatArray,
+    p1: FloatArray,
+    max_ticks: int,
+) -> tuple[list[FloatArray], list[FloatArray], bool]:
+    """Batched (over F) predictor Riccati from ``p1``; returns gains, S, converged."""
+    ct = np.swapaxes(c, 1, 2)
+    mt = np.swapaxes(m, 1, 2)
+    p = p1
+    gains: list[FloatArray] = []
+    covs: list[FloatArray] = []
+    converged = False
+    for _ in range(max_ticks):
+        pct = p @ ct
+        s = c @ pct + r
+        s = 0.5 * (s + np.swapaxes(s, 1, 2))
+        k = np.linalg.solve(s, np.swapaxes(a @ pct + m, 1, 2))  # S K^T = (A P C^T + M)^T
+        k = np.swapaxes(k, 1, 2)
+        kt = np.swapaxes(k, 1, 2)
+        acl = a - k @ c
+        p = acl @ p @ np.swapaxes(acl, 1, 2) + q + k @ r @ kt - m @ kt - k @ mt
+        p = 0.5 * (p + np.swapaxes(p, 1, 2))
+        if gains:
+            dk = np.abs(k - gains[-1]).max() / max(np.abs(k).max(), 1e-300)
+            ds = np.abs(s - covs[-1]).max() / np.abs(s).max()
+            if dk < GAIN_TOL and ds < COV_TOL:
+                gains.append(k)
+                covs.append(s)
+                converged = True
+                break
+        gains.append(k)
+        covs.append(s)
+    return gains, covs, converged
+
+
+def design_bank(
+    observer: int,
+    graph: Graph,
+    swarm: SwarmConfig,
+    vehicle: VehicleConfig,
+    monitor: MonitorConfig,
+    rate_hz: float,
+) -> BankDesign:
+    """Design the bank of ``observer`` on ``graph``; raises :class:`DesignError` (naming the
+    suspect and the failed condition) when a UIO does not exist."""
+    offsets = swarm_offsets(swarm)
+    axes = swarm.axes
+    model = axis_model(graph, vehicle, rate_hz, offsets)
+    noise = noise_model(swarm, vehicle)
+    suspects = graph.neighbours(observer)
+    n_nodes = graph.size
+    nf = len(suspects)
+    for k, reason in existence_report(observer, graph, vehicle, rate_hz, offsets).items():
+        if reason is not None:
+            raise DesignError(f"UIO at UAV-{observer} for suspect UAV-{k}: {reason}")
+    measured = tuple((observer,) + tuple(j for j in suspects if j != k) for k in suspects)
+    n_meas = len(suspects)  # observer + (deg - 1) others
+    dof = 2 * n_meas * axes
+    pfa = monitor.false_alarm_probability
+    threshold = float(chdtri(dof, pfa)) if nf else 0.0
+    thresholds = np.full(nf, threshold)
+    full = 2 * n_nodes
+    nr = full - 2
+    q_unit = noise.quant_var
+    rv_node = np.array([noise.pos_var, noise.vel_var]) / q_unit
+    bdbt = (model.bd1 @ model.bd1.T) * noise.accel_var / q_unit
+    meas_rows = np.zeros((nf, 2 * n_meas), dtype=np.intp)
+    input_rows = np.zeros((nf, 2), dtype=np.intp)
+    a = np.zeros((nf, nr, nr))
+    c = np.zeros((nf, 2 * n_meas, nr))
+    q = np.zeros((nf, nr, nr))
+    r = np.zeros((nf, 2 * n_meas, 2 * n_meas))
+    mx = np.zeros((nf, nr, 2 * n_meas))
+    p1 = np.zeros((nf, nr, nr))
+    reduced_rows = []
+    for f, k in enumerate(suspects):
+        krows = _rows(graph, (k,))
+        rrows = np.setdiff1d(np.arange(full), krows)
+        reduced_rows.append(rrows)
+        input_rows[f] = krows
+        mrows = _rows(graph, measured[f])
+        meas_rows[f] = mrows
+        pos_in_r = np.searchsorted(rrows, mrows)
+        a[f] = model.phi[np.ix_(rrows, rrows)]
+        g = model.coupling[np.ix_(rrows, rrows)]
+        rv = np.tile(rv_node, nr // 2)
+        cf = np.zeros((2 * n_meas, nr))
+        cf[np.arange(2 * n_meas), pos_in_r] = 1.0
+        c[f] = cf
+        q[f] = (g * rv) @ g.T + np.kron(np.eye(nr // 2), bdbt)
+        r[f] = (cf * rv) @ cf.T
+        mx[f] = (g * rv) @ cf.T
+        # start-up: measured nodes from their first measurement (error -v_m), the others
+        # with the large prior; then one prediction with the exact cross term.
+        prior = np.tile(np.array([noise.prior_pos_var, noise.prior_vel_var]) / q_unit, nr // 2)
+        p0 = np.diag(prior)
+        p0[np.ix_(pos_in_r, pos_in_r)] = r[f]
+        x_cross = -(cf.T @ cf) @ (rv[:, None] * g.T)  # E[e0 nu0^T]
+        p1[f] = a[f] @ p0 @ a[f].T + q[f] + a[f] @ x_cross + x_cross.T @ a[f].T
+    per_tick = nf * (full * 2 * n_meas + (2 * n_meas) ** 2) * 8
+    max_ticks = int(min(MAX_SEQUENCE_S * rate_hz, max(1, MAX_TABLE_BYTES // max(per_tick, 1))))
+    if nf:
+        gains, covs, converged = _riccati_sequence(a, c, q, r, mx, p1, max_ticks)
+    else:
+        gains, covs, converged = [], [], True
+    t_len = len(gains)
+    gain_table = np.zeros((t_len, nf, full, 2 * n_meas))
+    sinv_table = np.zeros((t_len, nf, 2 * n_meas, 2 * n_meas))
+    for t, (kk, ss) in enumerate(zip(gains, covs, strict=True)):
+        for f in range(nf):
+            gain_table[t, f][reduced_rows[f]] = kk[f]
+        sinv_table[t] = np.linalg.inv(ss) / q_unit
+    warm = 0
+    if t_len:
+        s_ss = covs[-1]
+        lchol = np.linalg.cholesky(s_ss)
+        factor2 = READY_STD_FACTOR**2
+        for t in range(t_len - 1, -1, -1):
+            y = np.linalg.solve(lchol, covs[t])
+            z = np.linalg.solve(lchol, np.swapaxes(y, 1, 2))
+            if np.linalg.eigvalsh(0.5 * (z + np.swapaxes(z, 1, 2))).max() > factor2:
+                warm = t + 1
+                break
+    return BankDesign(
+        observer=observer,
+        graph=graph,
+        suspects=suspects,
+        measured=measured,
+        model=model,
+        axes=axes,
+        dof=dof,
+        thresholds=thresholds,
+        meas_rows=meas_rows,
+        input_rows=input_rows,
+        gain_table=gain_table,
+        sinv_table=sinv_table,
+        gain_ss=gain_table[-1] if t_len else np.zeros((0, full, 2 * n_meas)),
+        sinv_ss=sinv_table[-1] if t_len else np.zeros((0, 2 * n_meas, 2 * n_meas)),
+        warmup_ticks=1 + warm,
+        converged=converged,
+        sequence_ticks=t_len,
+        noise=noise,
+        offsets=offsets,
+    )
+
+
+class Bank:
+    """Runtime state of a bank: per-filter estimates and position in the gain sequence.
+
+    Call :meth:`step` once per tick from the tick the bank was built on.
+    """
+
+    def __init__(self, design: BankDesign) -> None:
+        self.design = design
+        d = design
+        nf = len(d.suspects)
+        self.nf = nf
+        self._full = 2 * d.graph.size
+        self.x_hat = np.zeros((nf, self._full, d.axes))
+        self.seq_index = np.full(nf, -1, dtype=np.intp)  # -1: needs (re)initialisation
+        self.ticks = 0
+        self.last_ready = False
+        self._ar = np.arange(nf)[:, None]
+        self._y = np.zeros((self._full, d.axes))
+        self._stats = np.full(nf, np.nan)
+        self._node_row = {j: 2 * d.graph.index(j) for j in d.graph.nodes}
+        self._nodes_needed = [set(m) | {k} for m, k in zip(d.measured, d.suspects, strict=True)]
+        self._t_len = d.gain_table.shape[0]
+
+    @property
+    def ready(self) -> bool:
+        """The last processed tick was past the warm-up."""
+        return self.last_ready
+
+    def _initialise(self, f: int) -> None:
+        """Measured nodes and the input from the measurements; unmeasured nodes keep their
+        estimate, or (first time) formation offsets around the measured mean."""
+        d = self.design
+        xf = self.x_hat[f]
+        if self.ticks == 0 or not np.isfinite(xf).all():
+            meas_nodes = d.measured[f] + (d.suspects[f],)
+            dev = np.mean(
+                [self._y[self._node_row[j] : self._node_row[j] + 2] for j in meas_nodes], axis=0
+            )
+            dev[0] -= np.mean([d.offsets[j - 1] for j in meas_nodes], axis=0)
+            for j in d.graph.nodes:
+                row = self._node_row[j]
+                xf[row] = d.offsets[j - 1] + dev[0]
+                xf[row + 1] = dev[1]
+        xf[d.meas_rows[f]] = self._y[d.meas_rows[f]]
+
+    def step(
+        self,
+        own_state: FloatArray,
+        neighbour_states: Mapping[int, FloatArray],
+        fresh: Mapping[int, bool],
+    ) -> FloatArray:
+        """Process tick data; returns the statistic per suspect (F,), NaN where not tested.
+
+        Parameters
+        ----------
+        own_state : (n,) observer's believed state. neighbour_states : id -> (n,) values used
+        this tick. fresh : id -> False when the value is held / missing.
+        """
+        d = self.design
+        axes = d.axes
+        y = self._y
+        obs_row = self._node_row[d.observer]
+        y[obs_row : obs_row + 2] = axis_matrix(own_state, axes)
+        stale: set[int] = set()
+        for j in d.suspects:
+            val = neighbour_states.get(j)
+            if val is None:
+                stale.add(j)
+                continue
+            row = self._node_row[j]
+            y[row : row + 2] = axis_matrix(val, axes)
+            if not fresh.get(j, True):
+                stale.add(j)
+        stats = self._stats
+        stats.fill(np.nan)
+        idx = self.seq_index
+        skip = np.zeros(self.nf, dtype=bool)
+        for f in range(self.nf):
+            if stale and self._nodes_needed[f] & stale:
+                skip[f] = True
+                idx[f] = -1
+            elif idx[f] < 0:
+                self._initialise(f)
+                skip[f] = True
+                idx[f] = 0
+        x = self.x_hat
+        # the input of each filter: its suspect's received state
+        x[self._ar, d.input_rows] = y[d.input_rows]
+        if self.nf:
+            e = y[d.meas_rows] - x[self._ar, d.meas_rows]  # (F, 2m, axes)
+            if idx.min() >= self._t_len - 1 and not skip.any():
+                gain, sinv = d.gain_ss, d.sinv_ss
+            else:
+                use = np.minimum(np.maximum(idx, 0), self._t_len - 1)
+                gain = d.gain_table[use, np.arange(self.nf)]
+                sinv = d.sinv_table[use, np.arange(self.nf)]
+            if skip.any():
+                e[skip] = 0.0
+            stats[:] = np.einsum("fij,fja,fia->f", sinv, e, e)
+            stats[skip] = np.nan
+            self.x_hat = d.model.phi @ x + d.model.w + gain @ e
+            idx[~skip] += 1
+            np.minimum(idx, self._t_len, out=idx)
+        self.last_ready = self.ticks >= d.warmup_ticks
+        self.ticks += 1
+        return stats.copy()
