@@ -54,8 +54,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
+from agents.core import AgentCore, TickInputs
+from agents.events import Accusation, Report, Residual
 from bridge import codec
 from bridge.clock import Clock, LockstepClock
+from bridge.link import Link
+from bridge.recorder import event_json, graph_json, residual_json, state_json, uav_topic
+from bridge.stages import Chain
 
 MSGID_TICK = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK
 MSGID_STATE = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
@@ -175,8 +180,6 @@ class InputAssembler:
                 self._reports[sysid] = report
         elif kind == "MAVGUARD_ACCUSATION":
             info = codec.accusation_from_message(msg)
-            from agents.events import Accusation
-
             # the sender is the sysid of the frame (MAVLink has no other identity)
             self._accusations.append(Accusation(accuser=sysid, suspect=info.suspect,
                                                 tick=info.tick))
@@ -222,8 +225,6 @@ class InputAssembler:
 
 
 def _report(sender: int, info: codec.MonitorReport) -> Any:
-    from agents.events import Report, Residual
-
     residuals = tuple(Residual(suspect=s, statistic=x, threshold=t) for s, x, t in info.residuals)
     return Report(sender=sender, tick=info.tick, outcome=info.outcome,
                   candidate=info.candidate, ready=info.ready, residuals=residuals)
@@ -385,10 +386,6 @@ class AgentLoop:
 
     def __init__(self, plan: AgentPlan, *, transport: Transport, clock: Clock,
                  attacks: AgentAttacks | None = None, recorder: Any | None = None) -> None:
-        from agents.core import AgentCore
-        from bridge.link import Link
-        from bridge.stages import Chain
-
         self.plan = plan
         self.id = plan.agent_id
         self.transport = transport
@@ -545,8 +542,6 @@ class AgentLoop:
             if self.clock.realtime:
                 self.counters.deadline_misses += len(got.missing)
         disturbance = self.disturbance(t_ns) if self.disturbance is not None else None
-        from agents.core import TickInputs
-
         inputs = TickInputs(tick=tick, neighbour_states=got.neighbour_states, fresh=got.fresh,
                             neighbour_reports=got.neighbour_reports,
                             accusations=got.accusations, disturbance=disturbance)
@@ -563,8 +558,6 @@ class AgentLoop:
         t_s = t_ns / 1e9
         rec = self.recorder
         if rec is not None:
-            from bridge.recorder import residual_json, state_json
-
             rec.json(f"/uav/{self.id}/state", state_json(self.id, tick, t_ns, believed), t_ns, wall)
             rec.json(f"/uav/{self.id}/truth", state_json(self.id, tick + 1, t_ns + self.plan.period_ns,
                                                           out.truth), t_ns, wall)
@@ -599,15 +592,11 @@ class AgentLoop:
             self.removals.append({"observer": self.id, "node": int(g.removed_node),
                                   "tick": int(g.tick), "t_s": g.tick / self.plan.rate_hz})
             if rec is not None:
-                from bridge.recorder import graph_json
-
                 rec.json("/swarm/graph", graph_json(self.id, tick, t_ns, g.removed_node, g.edges),
                          t_ns, wall)
 
     def _event(self, tick: int, t_ns: int, event: str, **fields: Any) -> None:
         if self.recorder is not None:
-            from bridge.recorder import event_json
-
             self.recorder.json(f"/uav/{self.id}/decision",
                                event_json(self.id, tick, t_ns, event, **fields), t_ns)
 
@@ -620,8 +609,6 @@ class AgentLoop:
         ticks = self.ticks_done
         t_end_ns = ticks * self.plan.period_ns
         if self.recorder is not None and not getattr(self.recorder, "closed", False):
-            from bridge.recorder import uav_topic
-
             self.recorder.json(uav_topic(self.id, "summary"),
                                {"agent": self.id, "tick": ticks, "t_s": t_end_ns / 1e9,
                                 "frames": {k: int(v) for k, v in frames.items()}}, t_end_ns)
@@ -741,9 +728,9 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
     """
     if transport != "memory":
         raise ValueError("run_swarm_inprocess runs over the memory transport only")
-    from bridge.transport.memory import MemoryBus
+    from bridge.transport.memory import MemoryHub
 
-    bus = MemoryBus()
+    bus = MemoryHub()
     period_ns = int(round(1e9 / scenario.rate_hz))
     loops: list[AgentLoop] = []
     recorders: list[Any] = []

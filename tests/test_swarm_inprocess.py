@@ -1,0 +1,57 @@
+"""The whole swarm in one process over the memory transport, same AgentLoop as live agents."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from tools.launcher import build_report, run_inprocess
+from tools.scenario import load_scenario
+
+
+@pytest.fixture(scope="module")
+def hexagon_report() -> dict:
+    s = load_scenario("hexagon")
+    return build_report(s, run_inprocess(s), wall_time_s=None)
+
+
+def test_hexagon_forms_from_random_starts(hexagon_report: dict) -> None:
+    fe = hexagon_report["formation_error_m"]
+    assert fe["max"] > 1.0  # random starts within 3 m: far from the formation at t = 0
+    assert fe["final"] < 0.05
+    assert hexagon_report["decisions"] == [] and hexagon_report["alarms"] == []
+    assert hexagon_report["monitor_ready_s"] is not None
+    assert hexagon_report["monitor_ready_s"] <= 1.0
+
+
+def test_every_frame_is_accepted_and_counted(hexagon_report: dict) -> None:
+    fr = hexagon_report["frames"]
+    # 6 agents x 500 ticks: state + report + marker each tick (no report at tick 0) + 10 heartbeats
+    assert fr["sent"] == 6 * (500 * 3 - 1 + 10)
+    assert fr["received"] == 5 * fr["sent"]  # every other agent hears every frame
+    assert fr["detail"]["accepted"] == fr["received"]
+    assert fr["rejected"] == 0 and fr["malformed"] == 0
+
+
+def test_node_attack_isolated_by_the_neighbours() -> None:
+    s = load_scenario("node-attack")
+    rep = build_report(s, run_inprocess(s), wall_time_s=None)
+    named = {(d["observer"], d["suspect"]) for d in rep["decisions"]}
+    assert named == {(1, 2), (3, 2)}
+    first = min(d["t_s"] for d in rep["decisions"])
+    assert 0.5 <= first <= 1.5
+
+
+def test_signed_and_deterministic(tmp_path: Path) -> None:
+    s = load_scenario("hexagon")
+    s = dataclasses.replace(s, duration_s=2.0,
+                            signing=dataclasses.replace(s.signing, enabled=True))
+    a = run_inprocess(s)
+    b = run_inprocess(s, out_dir=tmp_path)
+    for i in s.swarm.ids:
+        assert a[i]["truth"] == b[i]["truth"]
+        assert a[i]["frames"] == b[i]["frames"]
+        assert a[i]["frames"]["accepted"] == a[i]["frames"]["received"] > 0
+    assert sorted(p.name for p in tmp_path.glob("uav-*.mcap")) == [f"uav-{i}.mcap" for i in range(1, 7)]

@@ -1,0 +1,152 @@
+"""``mavguard agent``: one UAV in its own process (internal; started by ``mavguard run``).
+
+Start-up handshake on stdin/stdout (line based, so the launcher starts every
+agent's first tick together and can show progress):
+
+* the agent prints ``ready`` once its transport is open and its core built;
+* the launcher answers ``go EPOCH_NS`` (wall time of tick 0, ``time.time_ns``);
+* during the run the agent prints ``tick K`` once a second of scenario time
+  and ``done K`` at the end, after its onboard log is closed and its summary
+  ``DIR/uav-N.json`` written.
+
+SIGTERM / SIGINT: the current tick finishes, the onboard MCAP log is
+finished, the summary written, exit 0 (130 when interrupted before the run).
+End of stdin (the launcher went away) ends the run at the next check.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import select
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "agent", help="(internal) run one UAV; started by `mavguard run`",
+        description="Run one UAV agent process: emulator, controller, monitor and MAVLink "
+                    "endpoint. Started by `mavguard run`; not meant to be run by hand.")
+    p.add_argument("--scenario", required=True, help="scenario TOML file (or built-in name)")
+    p.add_argument("--id", type=int, required=True, help="agent id = MAVLink sysid")
+    p.add_argument("--out", required=True, help="directory for uav-ID.mcap / .json")
+    p.add_argument("--transport", choices=("zenoh", "udp"), default=None)
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default=None)
+    p.add_argument("--run-id", default="run", help="namespace of the run on the mesh")
+    p.add_argument("--endpoints", default="",
+                   help="udp: HOST:PORT of every agent, comma separated, in id order "
+                        "(plus extra peers after them); zenoh: listen=EP;connect=EP,...")
+    p.add_argument("--no-record", action="store_true", help="do not write the onboard log")
+    p.add_argument("--no-handshake", action="store_true",
+                   help="start at once instead of waiting for `go` on stdin")
+    return p
+
+
+def _say(line: str) -> None:
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
+
+
+def _wait_go(stop: threading.Event, timeout_s: float = 120.0) -> int | None:
+    """Read ``go EPOCH`` from stdin; None on EOF, stop or timeout."""
+    end = time.monotonic() + timeout_s
+    buf = b""
+    fd = sys.stdin.fileno()
+    while not stop.is_set() and time.monotonic() < end:
+        ready, _, _ = select.select([fd], [], [], 0.1)
+        if not ready:
+            continue
+        chunk = os.read(fd, 256)
+        if not chunk:
+            return None
+        buf += chunk
+        if b"\n" in buf:
+            words = buf.split(b"\n", 1)[0].split()
+            if len(words) == 2 and words[0] == b"go":
+                return int(words[1])
+            return None
+    return None
+
+
+def _stdin_open() -> bool:
+    """False once the launcher closed our stdin (it exited or was killed)."""
+    try:
+        ready, _, _ = select.select([sys.stdin.fileno()], [], [], 0)
+        if ready:
+            return bool(os.read(sys.stdin.fileno(), 256))
+    except (OSError, ValueError):
+        return False
+    return True
+
+
+def run(args: argparse.Namespace) -> int:
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+
+    from bridge.clock import make_clock
+    from bridge.runtime import AgentLoop, AgentPlan, run_agent, write_summary
+    from tools.launcher import attack_placement, open_agent_transport
+    from tools.scenario import load_scenario, overrides
+
+    scenario = overrides(load_scenario(args.scenario), transport=args.transport, clock=args.clock)
+    agent_id = int(args.id)
+    if agent_id not in scenario.swarm.ids:
+        from agents.errors import ConfigError
+
+        raise ConfigError(f"--id must be in 1..{scenario.swarm.agents}, got {agent_id}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    plan = AgentPlan.from_scenario(scenario, agent_id)
+
+    recorder = None
+    if not args.no_record:
+        from bridge.recorder import Recorder, capture_metadata
+
+        toml_text = scenario.source.read_text() if scenario.source else ""
+        recorder = Recorder(out / f"uav-{agent_id}.mcap",
+                            metadata=capture_metadata(scenario.name, toml_text,
+                                                      {"run_id": args.run_id,
+                                                       "agent": str(agent_id),
+                                                       "transport": scenario.transport,
+                                                       "clock": scenario.clock}))
+    transport = open_agent_transport(scenario.transport, agent_id, args.run_id, args.endpoints)
+    ticks = 0
+    wall_s = 0.0
+    loop = None
+    try:
+        loop = AgentLoop(plan, transport=transport, clock=make_clock("lockstep", plan.period_ns),
+                         attacks=attack_placement(scenario)(agent_id), recorder=recorder)
+        if args.no_handshake:
+            epoch: int | None = time.time_ns()
+        else:
+            _say("ready")
+            epoch = _wait_go(stop)
+        if epoch is None:
+            return 130 if stop.is_set() else 1
+        loop.clock = make_clock(scenario.clock, plan.period_ns, epoch)
+        started = time.perf_counter()
+        ticks = run_agent(loop, stop=stop, progress=lambda k: _say(f"tick {k}"),
+                          progress_every=scenario.rate_hz,
+                          alive=None if args.no_handshake else _stdin_open)
+        wall_s = time.perf_counter() - started
+    finally:
+        summary = loop.summary(wall_time_s=wall_s) if loop is not None else None
+        if recorder is not None:
+            recorder.close()
+        transport.close()
+        if summary is not None:
+            summary["transport"] = scenario.transport
+            summary["clock"] = scenario.clock
+            write_summary(out / f"uav-{agent_id}.json", summary)
+    _say(f"done {ticks}")
+    return 0

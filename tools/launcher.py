@@ -1,0 +1,665 @@
+"""The swarm launcher behind ``mavguard run``: one OS process per UAV.
+
+:func:`launch` picks the mesh endpoints (free UDP ports by binding port 0;
+for Zenoh a router session in this process as the hub that every agent peer
+connects to), gives the run a unique ``run_id`` (parallel runs never share a
+key space or a port), starts ``python -m tools.cli agent ...`` per agent,
+starts them together (``ready`` / ``go EPOCH`` handshake), shows progress on
+a terminal, waits, merges the onboard logs into ``DIR/capture.mcap`` and
+writes ``DIR/report.json`` (SPEC §4). On Ctrl-C or a crashed agent every child
+it started is stopped by PID (SIGTERM, then SIGKILL after a grace period) and
+what exists is still merged and reported.
+
+It also holds the two pieces the agent process and the in-process runner
+share: :func:`attack_placement` (which stage sits on which chain of which
+agent) and :func:`open_agent_transport`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import selectors
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from agents.errors import ConfigError
+from bridge.runtime import AgentAttacks
+from tools.scenario import Scenario
+
+STARTUP_TIMEOUT_S = 60.0
+GRACE_S = 3.0
+GCS_SYSID = 255
+
+
+# --------------------------------------------------------------------------- attacks
+
+
+def _stage_seed(scenario_seed: int, index: int, agent_id: int) -> int:
+    return (scenario_seed * 1_000_003 + index * 7919 + agent_id) & 0x7FFFFFFF
+
+
+def attack_placement(scenario: Scenario) -> Callable[[int], AgentAttacks]:
+    """``agent_id -> AgentAttacks``: where each attack of the scenario sits.
+
+    * ``via = "outbound"`` (bias, noise, replay, delay/drop outbound) and
+      ``"mesh"`` (spoof: the injector observes the target's broadcast and
+      adds forged frames to the mesh) — the target's outbound chain;
+    * ``node`` via ``"inbound"`` — the target's inbound chain (compromised receiver);
+    * delay/drop with ``direction = "inbound"`` — the inbound chain of every
+      other agent, filtering the target's frames (one seeded stage per receiver);
+    * ``node`` via ``"emulator"`` — the target's emulator disturbance.
+    """
+    specs = scenario.attacks
+
+    def place(agent_id: int) -> AgentAttacks:
+        if not specs:
+            return AgentAttacks()
+        from attacks.base import build_stage
+        from attacks.node import disturbance_for
+
+        outbound: list[Any] = []
+        inbound: list[Any] = []
+        emulator = []
+        for index, spec in enumerate(specs):
+            def stage() -> Any:
+                return build_stage(spec, signing=scenario.signing, rate_hz=scenario.rate_hz,
+                                   seed=_stage_seed(scenario.seed, index, agent_id))
+
+            mine = spec.target == agent_id
+            if spec.kind == "node" and spec.via == "emulator":
+                if mine:
+                    emulator.append(spec)
+            elif spec.kind == "node":
+                if mine:
+                    inbound.append(stage())
+            elif spec.via == "inbound":
+                if not mine:
+                    inbound.append(stage())
+            elif mine:
+                outbound.append(stage())
+        axes = scenario.swarm.axes
+        disturbance = None
+        if emulator:
+            import numpy as np
+
+            def disturbance(t_ns: int) -> Any:
+                parts = [d for s in emulator if (d := disturbance_for(s, t_ns, axes)) is not None]
+                return np.sum(parts, axis=0) if parts else None
+
+        return AgentAttacks(outbound=outbound, inbound=inbound, disturbance=disturbance)
+
+    return place
+
+
+def run_inprocess(scenario: Scenario, out_dir: str | Path | None = None) -> dict[int, dict[str, Any]]:
+    """The whole swarm in this process over the memory transport (lockstep), with attacks."""
+    from bridge.runtime import run_swarm_inprocess
+
+    return run_swarm_inprocess(scenario, attacks=attack_placement(scenario), out_dir=out_dir)
+
+
+# --------------------------------------------------------------------------- transports
+
+
+def free_udp_ports(count: int, host: str = "127.0.0.1") -> list[int]:
+    """``count`` distinct UDP ports that were free a moment ago (bind port 0)."""
+    socks = []
+    try:
+        for _ in range(count):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind((host, 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def open_agent_transport(kind: str, agent_id: int, run_id: str, endpoints: str) -> Any:
+    """The transport of one agent process from the launcher's ``--endpoints`` string.
+
+    udp: ``HOST:PORT,HOST:PORT,...`` — entry ``agent_id - 1`` is this agent's
+    bind address, every other entry a peer. zenoh: ``listen=EP;connect=EP,EP``.
+    """
+    if kind == "udp":
+        from bridge.transport.udp import UdpTransport
+
+        addrs = [_hostport(a) for a in endpoints.split(",") if a]
+        if len(addrs) < agent_id:
+            raise ConfigError(f"--endpoints lists {len(addrs)} addresses, need one for agent {agent_id}")
+        bind = addrs[agent_id - 1]
+        peers = [a for i, a in enumerate(addrs) if i != agent_id - 1]
+        return UdpTransport(bind=bind, peers=peers)
+    if kind == "zenoh":
+        from bridge.transport.zenoh import ZenohTransport
+
+        fields = dict(part.split("=", 1) for part in endpoints.split(";") if "=" in part)
+        listen = [e for e in fields.get("listen", "").split(",") if e]
+        connect = [e for e in fields.get("connect", "").split(",") if e]
+        return ZenohTransport(run_id, agent_id, listen=listen, connect=connect)
+    raise ConfigError(f"unknown transport {kind!r} (zenoh | udp)")
+
+
+def _hostport(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit():
+        raise ConfigError(f"bad endpoint {text!r} (want HOST:PORT)")
+    return host, int(port)
+
+
+@dataclass
+class _Mesh:
+    """Endpoints of one run and what the launcher holds open for it."""
+
+    kind: str
+    agent_endpoints: dict[int, str]
+    hub: Any = None
+    gcs_endpoint: Any = None
+
+    def close(self) -> None:
+        for thing in (self.gcs_endpoint, self.hub):
+            if thing is not None:
+                with contextlib.suppress(Exception):
+                    thing.close()
+
+
+def _open_mesh(kind: str, n: int, run_id: str, gcs: bool) -> _Mesh:
+    if kind == "udp":
+        ports = free_udp_ports(n + (1 if gcs else 0))
+        table = ",".join(f"127.0.0.1:{p}" for p in ports)
+        mesh = _Mesh("udp", {i: table for i in range(1, n + 1)})
+        if gcs:
+            from bridge.transport.udp import UdpTransport
+
+            addrs = [("127.0.0.1", p) for p in ports]
+            mesh.gcs_endpoint = UdpTransport(bind=addrs[-1], peers=addrs[:-1])
+        return mesh
+    if kind == "zenoh":
+        from bridge.transport.zenoh import ZenohTransport, open_router
+
+        hub_port = free_tcp_port()
+        hub_ep = f"tcp/127.0.0.1:{hub_port}"
+        hub = open_router([hub_ep])
+        eps = {i: f"listen=tcp/127.0.0.1:{free_tcp_port()};connect={hub_ep}" for i in range(1, n + 1)}
+        mesh = _Mesh("zenoh", eps, hub=hub)
+        if gcs:
+            mesh.gcs_endpoint = ZenohTransport(run_id, GCS_SYSID, listen=[], connect=[hub_ep])
+        return mesh
+    raise ConfigError(f"unknown transport {kind!r} (zenoh | udp)")
+
+
+# --------------------------------------------------------------------------- GCS relay
+
+
+class _GcsRelay:
+    """Forward every mesh frame to a ground station over UDP and its frames back."""
+
+    def __init__(self, mesh_endpoint: Any, address: tuple[str, int]) -> None:
+        self.mesh = mesh_endpoint
+        self.address = address
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1" if address[0] in ("127.0.0.1", "localhost") else "0.0.0.0", 0))
+        self.sock.setblocking(False)
+        self.to_gcs = 0
+        self.from_gcs = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="gcs-relay", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            for frame in self.mesh.recv(0.02):
+                with contextlib.suppress(OSError):
+                    self.sock.sendto(frame, self.address)
+                    self.to_gcs += 1
+            while True:
+                try:
+                    data = self.sock.recv(65535)
+                except (BlockingIOError, OSError):
+                    break
+                self.mesh.send(data)
+                self.from_gcs += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self.sock.close()
+
+
+def parse_gcs(uri: str) -> tuple[str, int]:
+    """``udp:HOST:PORT`` -> (host, port)."""
+    if not uri.startswith("udp:"):
+        raise ConfigError(f"--gcs must be udp:HOST:PORT, got {uri!r}")
+    host, port = _hostport(uri[4:])
+    if not 0 < port < 65536:
+        raise ConfigError(f"--gcs port must be 1..65535, got {port}")
+    return host, port
+
+
+# --------------------------------------------------------------------------- the run
+
+
+@dataclass
+class _Child:
+    agent_id: int
+    proc: subprocess.Popen[bytes]
+    log: IO[bytes]
+    buf: bytes = b""
+    ready: bool = False
+    tick: int = 0
+    done: bool = False
+    returncode: int | None = None
+
+
+@dataclass
+class LaunchResult:
+    """What :func:`launch` did: exit status, report written, output directory."""
+
+    status: int
+    report: dict[str, Any]
+    out_dir: Path
+    problems: list[str] = field(default_factory=list)
+
+
+def default_out_dir(scenario: Scenario) -> Path:
+    return Path("runs") / f"{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:4]}"
+
+
+def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
+           gcs: str | None = None, quiet: bool = False, record: bool = True,
+           stream: IO[str] | None = None) -> LaunchResult:
+    """Run ``scenario`` with one process per agent; see the module docstring.
+
+    Returns
+    -------
+    LaunchResult
+        ``status`` 0 for a completed run, 130 after Ctrl-C, 1 when an agent failed.
+    """
+    stream = stream or sys.stderr
+    out = Path(out_dir) if out_dir is not None else default_out_dir(scenario)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "logs").mkdir(exist_ok=True)
+    for stale in list(out.glob("uav-*.json")) + list(out.glob("uav-*.mcap")):
+        stale.unlink()
+    scenario_file = out / "scenario.toml"
+    scenario_file.write_text(scenario.source.read_text() if scenario.source else "")
+    gcs_addr = parse_gcs(gcs) if gcs else None
+    run_id = f"{scenario.name}-{uuid.uuid4().hex[:12]}"
+    n = scenario.swarm.agents
+    show = (not quiet) and stream.isatty()
+    started = time.perf_counter()
+    children: list[_Child] = []
+    problems: list[str] = []
+    status = 0
+    mesh = _open_mesh(scenario.transport, n, run_id, gcs_addr is not None)
+    relay = _GcsRelay(mesh.gcs_endpoint, gcs_addr) if gcs_addr is not None else None
+    sel = selectors.DefaultSelector()
+    try:
+        for agent_id in scenario.swarm.ids:
+            cmd = [sys.executable, "-m", "tools.cli", "agent", "--scenario", str(scenario_file),
+                   "--id", str(agent_id), "--out", str(out), "--transport", scenario.transport,
+                   "--clock", scenario.clock, "--run-id", run_id,
+                   "--endpoints", mesh.agent_endpoints[agent_id]]
+            if not record:
+                cmd.append("--no-record")
+            log = open(out / "logs" / f"uav-{agent_id}.log", "wb")  # noqa: SIM115
+            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                    stderr=log, cwd=_project_root(), env=_child_env())
+            child = _Child(agent_id, proc, log)
+            children.append(child)
+            os.set_blocking(proc.stdout.fileno(), False)  # type: ignore[union-attr]
+            sel.register(proc.stdout, selectors.EVENT_READ, child)  # type: ignore[arg-type]
+
+        def pump(timeout: float) -> None:
+            for key, _ in sel.select(timeout):
+                child: _Child = key.data
+                try:
+                    chunk = os.read(key.fd, 65536)
+                except BlockingIOError:
+                    continue
+                if not chunk:
+                    sel.unregister(key.fileobj)
+                    continue
+                child.buf += chunk
+                *lines, child.buf = child.buf.split(b"\n")
+                for line in lines:
+                    words = line.decode(errors="replace").split()
+                    if not words:
+                        continue
+                    if words[0] == "ready":
+                        child.ready = True
+                    elif words[0] == "tick" and len(words) == 2:
+                        child.tick = int(words[1])
+                    elif words[0] == "done":
+                        child.done = True
+                        child.tick = int(words[1]) if len(words) == 2 else child.tick
+
+        def check_exits() -> list[_Child]:
+            dead = []
+            for c in children:
+                if c.returncode is None and c.proc.poll() is not None:
+                    c.returncode = c.proc.returncode
+                    if c.returncode != 0 or not c.done:
+                        dead.append(c)
+            return dead
+
+        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        while not all(c.ready for c in children):
+            pump(0.05)
+            failed = check_exits()
+            if failed:
+                raise _AgentFailed(failed)
+            if time.monotonic() > deadline:
+                raise _AgentFailed([c for c in children if not c.ready], "did not start")
+        epoch = time.time_ns() + (200_000_000 if scenario.clock == "realtime" else 0)
+        for c in children:
+            assert c.proc.stdin is not None
+            c.proc.stdin.write(f"go {epoch}\n".encode())
+            c.proc.stdin.flush()
+        total = scenario.ticks
+        last_shown = -1
+        while not all(c.returncode is not None for c in children):
+            pump(0.1)
+            failed = check_exits()
+            for c in children:  # collect exit codes of children that closed stdout
+                if c.returncode is None and c.proc.poll() is not None:
+                    c.returncode = c.proc.returncode
+            if failed:
+                raise _AgentFailed(failed)
+            if show:
+                done = min(c.tick for c in children)
+                if done != last_shown:
+                    last_shown = done
+                    pct = 100 * done // max(total, 1)
+                    stream.write(f"\r{scenario.name}: tick {done}/{total} ({pct}%)  ")
+                    stream.flush()
+        if show:
+            stream.write("\n")
+    except KeyboardInterrupt:
+        status = 130
+        problems.append("interrupted (Ctrl-C)")
+        _stop_children(children)
+    except _AgentFailed as exc:
+        status = 1
+        problems.extend(exc.describe())
+        _stop_children(children)
+    finally:
+        _stop_children(children)
+        sel.close()
+        if relay is not None:
+            relay.close()
+        mesh.close()
+        for c in children:
+            c.log.close()
+            with contextlib.suppress(OSError):
+                if c.proc.stdin is not None:
+                    c.proc.stdin.close()
+                if c.proc.stdout is not None:
+                    c.proc.stdout.close()
+    wall = time.perf_counter() - started
+    for c in children:
+        if c.returncode not in (0, None) and status == 0:
+            status = 1
+            problems.append(f"agent {c.agent_id} exited with status {c.returncode}")
+    summaries = read_summaries(out, scenario.swarm.ids)
+    missing = [i for i in scenario.swarm.ids if i not in summaries]
+    if missing:
+        problems.append(f"no summary from agent(s) {', '.join(map(str, missing))}")
+        if status == 0:
+            status = 1
+    capture = _merge(out, scenario, problems) if record else None
+    report = build_report(scenario, summaries, wall_time_s=wall, run_id=run_id,
+                          complete=status == 0, problems=problems,
+                          capture=capture, gcs=_relay_counts(relay))
+    write_report(out / "report.json", report)
+    if not quiet:
+        _print_summary(report, out, stream)
+    return LaunchResult(status, report, out, problems)
+
+
+class _AgentFailed(Exception):
+    def __init__(self, children: Sequence[_Child], what: str = "") -> None:
+        super().__init__(what)
+        self.children = list(children)
+        self.what = what
+
+    def describe(self) -> list[str]:
+        out = []
+        for c in self.children:
+            code = c.proc.poll()
+            why = self.what or (f"exited with status {code}" if code is not None else "failed")
+            out.append(f"agent {c.agent_id} {why} (log: logs/uav-{c.agent_id}.log)")
+        return out
+
+
+def _stop_children(children: Sequence[_Child]) -> None:
+    """SIGTERM every child still running (by PID), SIGKILL after the grace period."""
+    alive = [c for c in children if c.proc.poll() is None]
+    for c in alive:
+        with contextlib.suppress(ProcessLookupError):
+            c.proc.send_signal(signal.SIGTERM)
+    end = time.monotonic() + GRACE_S
+    for c in alive:
+        remaining = max(0.0, end - time.monotonic())
+        try:
+            c.proc.wait(timeout=remaining)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                c.proc.kill()
+            c.proc.wait(timeout=5.0)
+    for c in children:
+        if c.returncode is None:
+            c.returncode = c.proc.poll()
+
+
+def _project_root() -> str:
+    return str(Path(__file__).resolve().parent.parent)
+
+
+def _child_env() -> dict[str, str]:
+    env = dict(os.environ)
+    root = _project_root()
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def read_summaries(out: Path, ids: Sequence[int]) -> dict[int, dict[str, Any]]:
+    """The per-agent summaries that exist in ``out`` (``uav-N.json``)."""
+    found = {}
+    for i in ids:
+        path = out / f"uav-{i}.json"
+        with contextlib.suppress(OSError, ValueError):
+            found[i] = json.loads(path.read_text())
+    return found
+
+
+def _merge(out: Path, scenario: Scenario, problems: list[str]) -> dict[str, Any] | None:
+    logs = sorted(out.glob("uav-*.mcap"), key=lambda p: int(p.stem.split("-")[1]))
+    if not logs:
+        return None
+    try:
+        from bridge.recorder import capture_metadata, merge
+
+        result = merge(logs, out / "capture.mcap",
+                       metadata=capture_metadata(scenario.name, scenario.source.read_text()
+                                                 if scenario.source else ""))
+    except Exception as exc:  # noqa: BLE001 - a broken log must not lose the report
+        problems.append(f"capture merge failed: {exc}")
+        return None
+    info = {"path": "capture.mcap"}
+    for name in ("messages", "truncated", "inputs"):
+        value = getattr(result, name, None)
+        if value is not None:
+            info[name] = value if isinstance(value, (int, bool, str)) else str(value)
+    return info
+
+
+def _relay_counts(relay: _GcsRelay | None) -> dict[str, int] | None:
+    if relay is None:
+        return None
+    return {"to_gcs": relay.to_gcs, "from_gcs": relay.from_gcs}
+
+
+def write_report(path: Path, report: Mapping[str, Any]) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(report, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def _print_summary(report: Mapping[str, Any], out: Path, stream: IO[str]) -> None:
+    fe = report.get("formation_error_m", {})
+    fr = report.get("frames", {})
+    lines = [
+        f"{report['scenario']}: {len(report['agents'])} agents, {report['transport']}/"
+        f"{report['clock']}, {report['wall_time_s']:.2f} s wall",
+        f"  decisions {len(report['decisions'])}, alarms {len(report['alarms'])}, "
+        f"removed {[r['node'] for r in report['removed']]}, "
+        f"monitor ready at {report['monitor_ready_s']} s",
+        f"  formation error final {fe.get('final')} m, max {fe.get('max')} m",
+        f"  frames sent {fr.get('sent')}, received {fr.get('received')}, "
+        f"rejected {fr.get('rejected')}, malformed {fr.get('malformed')}",
+        f"  wrote {out / 'report.json'}" + (f" and {out / 'capture.mcap'}"
+                                            if (out / "capture.mcap").exists() else ""),
+    ]
+    for p in report.get("problems", []):
+        lines.append(f"  problem: {p}")
+    stream.write("\n".join(lines) + "\n")
+    stream.flush()
+
+
+# --------------------------------------------------------------------------- report.json
+
+_FRAME_DETAIL = ("received", "accepted", "bad_crc", "bad_signature", "stale_timestamp",
+                 "unsigned", "malformed", "own_sysid", "own_sysid_ignored")
+
+
+def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]], *,
+                 wall_time_s: float | None, run_id: str = "", complete: bool = True,
+                 problems: Sequence[str] = (), capture: Mapping[str, Any] | None = None,
+                 gcs: Mapping[str, int] | None = None) -> dict[str, Any]:
+    """``report.json`` (SPEC §4) from the per-agent summaries (missing agents tolerated)."""
+    import numpy as np
+
+    from agents.formation import formation_error
+
+    rate = scenario.rate_hz
+    decisions = sorted((dict(d) for s in summaries.values() for d in s.get("decisions", [])),
+                       key=lambda d: (d["tick"], d["observer"], d["suspect"]))
+    alarms = sorted((dict(a) for s in summaries.values() for a in s.get("alarms", [])),
+                    key=lambda a: (a["tick"], a["observer"]))
+    first_removal: dict[int, dict[str, Any]] = {}
+    for s in summaries.values():
+        for r in s.get("removals", []):
+            node = int(r["node"])
+            held = first_removal.get(node)
+            if held is None or r["tick"] < held["tick"]:
+                first_removal[node] = {"node": node, "tick": int(r["tick"]),
+                                       "t_s": r["tick"] / rate, "by": []}
+    for s in summaries.values():
+        for r in s.get("removals", []):
+            first_removal[int(r["node"])]["by"].append(int(r["observer"]))
+    removed = [dict(first_removal[n], by=sorted(set(first_removal[n]["by"])))
+               for n in sorted(first_removal)]
+
+    ready = [s.get("ready_tick") for s in summaries.values()]
+    monitor_ready_s = (max(ready) / rate if ready and all(r is not None for r in ready)
+                       else None)
+
+    # formation error per tick over the agents still in the formation
+    offsets = np.asarray(scenario.swarm.offsets, dtype=float)
+    ids = sorted(summaries)
+    errors: list[float] = []
+    if ids and len(ids) == scenario.swarm.agents:
+        horizon = min(len(summaries[i]["truth"]) for i in ids)
+        truth = np.array([summaries[i]["truth"][:horizon] for i in ids])  # (N, T+1, n)
+        for t in range(horizon):
+            active = [i for i in ids if not (i in first_removal
+                                              and first_removal[i]["tick"] < t)]
+            errors.append(formation_error(truth[:, t, 0::2], offsets, active))
+    ready_tick = (max(ready) if ready and all(r is not None for r in ready) else 0)
+    fe: dict[str, Any] = {
+        "final": errors[-1] if errors else None,
+        "max": max(errors) if errors else None,
+        "max_after_ready": (max(errors[ready_tick:]) if errors[ready_tick:] else None),
+    }
+
+    frames_total: dict[str, int] = {k: 0 for k in ("sent", *_FRAME_DETAIL, "rejected")}
+    per_agent = {}
+    for i in ids:
+        f = summaries[i].get("frames", {})
+        per_agent[str(i)] = f
+        for k, v in f.items():
+            frames_total[k] = frames_total.get(k, 0) + int(v)
+    frames = {"sent": frames_total["sent"], "received": frames_total["received"],
+              "rejected": frames_total["rejected"], "malformed": frames_total["malformed"],
+              "detail": {k: frames_total[k] for k in frames_total
+                         if k not in ("sent", "received", "rejected", "malformed")},
+              "per_agent": per_agent}
+
+    runtime_keys = ("barrier_timeouts", "deadline_misses", "missing_inputs", "late_ticks",
+                    "marker_resends")
+    runtime: dict[str, Any] = {k: sum(int(s.get("runtime", {}).get(k, 0))
+                                      for s in summaries.values()) for k in runtime_keys}
+    lat = [s["runtime"].get("latency_p99_ms") for s in summaries.values()
+           if s.get("runtime", {}).get("latency_p99_ms") is not None]
+    runtime["latency_p99_ms_max"] = max(lat) if lat else None
+    rss = [s.get("max_rss_mb") for s in summaries.values() if s.get("max_rss_mb")]
+    runtime["max_rss_mb"] = max(rss) if rss else None
+    ticks_done = [s.get("ticks", 0) for s in summaries.values()]
+    runtime["ticks"] = min(ticks_done) if ticks_done else 0
+    runtime["ticks_planned"] = scenario.ticks
+    expected = scenario.ticks * max(len(ids), 1)
+    if scenario.clock == "realtime" and expected:
+        runtime["deadline_miss_rate"] = runtime["deadline_misses"] / (
+            expected * max(1, _mean_degree(scenario)))
+
+    report: dict[str, Any] = {
+        "scenario": scenario.name,
+        "agents": list(scenario.swarm.ids),
+        "attacks": [a.as_dict() for a in scenario.attacks],
+        "decisions": decisions,
+        "alarms": alarms,
+        "removed": removed,
+        "monitor_ready_s": monitor_ready_s,
+        "formation_error_m": fe,
+        "frames": frames,
+        "wall_time_s": wall_time_s,
+        "transport": scenario.transport,
+        "clock": scenario.clock,
+        "rate_hz": rate,
+        "duration_s": scenario.duration_s,
+        "seed": scenario.seed,
+        "signing": scenario.signing.enabled,
+        "run_id": run_id,
+        "complete": complete,
+        "runtime": runtime,
+        "final_truth": {str(i): summaries[i].get("final_truth") for i in ids},
+        "problems": list(problems),
+    }
+    if capture is not None:
+        report["capture"] = dict(capture)
+    if gcs is not None:
+        report["gcs"] = dict(gcs)
+    return report
+
+
+def _mean_degree(scenario: Scenario) -> float:
+    return 2 * len(scenario.swarm.edges) / scenario.swarm.agents
