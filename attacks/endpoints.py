@@ -230,14 +230,13 @@ class ZenohSide:
 
 
 def open_zenoh_session(*, connect: Sequence[str] = (), listen: Sequence[str] = ()) -> Any:
-    """A peer session on explicit endpoints (TransportError when it cannot open)."""
-    import zenoh
+    """A peer session on explicit endpoints (``bridge.transport.zenoh`` settings).
 
-    try:
-        return zenoh.open(zenoh.Config.from_json5(zenoh_config_json(connect=connect,
-                                                                    listen=listen)))
-    except Exception as exc:  # noqa: BLE001 - zenoh raises its own ZError
-        raise TransportError(f"cannot open Zenoh session: {exc}") from exc
+    Raises ConfigError for a malformed endpoint, TransportError when it cannot open.
+    """
+    from bridge.transport.zenoh import open_session, zenoh_config
+
+    return open_session(zenoh_config("peer", listen=listen, connect=connect))
 
 
 def open_endpoint(uri: str, *, listen_side: bool, zenoh_session: Any = None) -> Endpoint:

@@ -25,7 +25,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, TextIO
 
 from agents.config import SigningConfig
@@ -33,6 +33,7 @@ from agents.errors import ConfigError
 from attacks.base import AttackStage, build_stage
 from attacks.endpoints import Endpoint, open_endpoint, open_zenoh_session
 from attacks.spec import AttackSpec, parse_attack_cli
+from bridge.stages import Chain
 
 MAX_WAIT_S = 0.05
 
@@ -53,37 +54,13 @@ class ProxyConfig:
     quiet: bool = False
 
 
-@dataclass
-class StageChain:
-    """Stages in order; what a stage emits in poll passes the stages after it."""
+class StageChain(Chain):
+    """``bridge.stages.Chain`` of attack stages that also tells its next deadline."""
 
-    stages: list[AttackStage] = field(default_factory=list)
-
-    def process(self, frame: bytes, t_ns: int) -> list[bytes]:
-        frames = [frame]
-        for stage in self.stages:
-            nxt: list[bytes] = []
-            for f in frames:
-                nxt.extend(stage.process(f, t_ns))
-            frames = nxt
-            if not frames:
-                break
-        return frames
-
-    def poll(self, t_ns: int) -> list[bytes]:
-        out: list[bytes] = []
-        for i, stage in enumerate(self.stages):
-            for f in stage.poll(t_ns):
-                frames = [f]
-                for later in self.stages[i + 1:]:
-                    frames = [g for h in frames for g in later.process(h, t_ns)]
-                out.extend(frames)
-        return out
-
-    def drain_events(self) -> list[dict[str, Any]]:
-        return [e for stage in self.stages for e in stage.drain_events()]
+    stages: tuple[AttackStage, ...]
 
     def next_deadline_ns(self, t_ns: int) -> int | None:
+        """Earliest time after ``t_ns`` at which a stage has work in ``poll``."""
         dues = [d for s in self.stages if (d := s.next_deadline_ns(t_ns)) is not None]
         return min(dues) if dues else None
 
