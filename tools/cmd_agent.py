@@ -26,6 +26,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+PEER_TIMEOUT_S = 30.0
+
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p: argparse.ArgumentParser = subparsers.add_parser(
@@ -120,6 +122,9 @@ def run(args: argparse.Namespace) -> int:
                                                        "transport": scenario.transport,
                                                        "clock": scenario.clock}))
     transport = open_agent_transport(scenario.transport, agent_id, args.run_id, args.endpoints)
+    wait_for_peers = getattr(transport, "wait_for_peers", None)
+    if wait_for_peers is not None:  # zenoh: the mesh is up before we say ready
+        wait_for_peers(scenario.swarm.ids, PEER_TIMEOUT_S)
     ticks = 0
     wall_s = 0.0
     loop = None

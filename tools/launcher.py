@@ -197,7 +197,9 @@ def _open_mesh(kind: str, n: int, run_id: str, gcs: bool) -> _Mesh:
         hub_port = free_tcp_port()
         hub_ep = f"tcp/127.0.0.1:{hub_port}"
         hub = open_router([hub_ep])
-        eps = {i: f"listen=tcp/127.0.0.1:{free_tcp_port()};connect={hub_ep}" for i in range(1, n + 1)}
+        # each agent peer listens on tcp/127.0.0.1:0 (the transport's default) and
+        # connects to the hub; gossip then meshes the peers directly
+        eps = {i: f"connect={hub_ep}" for i in range(1, n + 1)}
         mesh = _Mesh("zenoh", eps, hub=hub)
         if gcs:
             mesh.gcs_endpoint = ZenohTransport(run_id, GCS_SYSID, listen=[], connect=[hub_ep])
