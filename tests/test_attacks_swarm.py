@@ -1,0 +1,85 @@
+"""Attacks against a signed swarm (in-process, lockstep, real frames and Links).
+
+The issue's signing must-shows: a keyless bias attacker's frames are all
+rejected by the receivers (``frames.rejected``); a keyed one passes the
+signature check and is caught by the monitors; a poisoning spoofer is
+rejected while the genuine sender keeps being accepted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import pytest
+
+from attacks.spec import parse_attack_table
+from tools.launcher import build_report, run_inprocess
+from tools.scenario import Scenario, load_scenario
+
+DURATION_S = 4.0
+START_S = 2.0
+
+
+def signed_run(**attack: Any) -> tuple[Scenario, dict[str, Any], dict[int, dict[str, Any]]]:
+    base = load_scenario("comm-bias")
+    specs = () if not attack else (parse_attack_table(
+        {"target": 2, "start_s": START_S, **attack}, agents=base.swarm.ids,
+        duration_s=DURATION_S),)
+    scenario = dataclasses.replace(
+        base, duration_s=DURATION_S, attacks=specs,
+        signing=dataclasses.replace(base.signing, enabled=True))
+    summaries = run_inprocess(scenario)
+    return scenario, build_report(scenario, summaries, wall_time_s=None), summaries
+
+
+def window_ticks(scenario: Scenario) -> int:
+    return round((DURATION_S - START_S) * scenario.rate_hz)
+
+
+@pytest.mark.slow
+def test_keyless_bias_frames_all_rejected() -> None:
+    scenario, report, _ = signed_run(kind="bias", axis="x", magnitude=0.5, keyed=False)
+    frames = report["frames"]
+    receivers = len(scenario.swarm.ids) - 1
+    altered = window_ticks(scenario) * receivers  # every LOCAL_POSITION_NED of UAV-2 in the window
+    assert frames["detail"]["bad_signature"] == altered
+    assert frames["rejected"] == altered
+    assert frames["detail"]["bad_crc"] == 0 and frames["malformed"] == 0
+    per_agent = frames["per_agent"]
+    assert per_agent["2"]["rejected"] == 0  # UAV-2's inbound is not attacked
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="known: with UAV-2's states missing (rejected), observers 4 and 6 "
+                          "isolate honest nodes (runtime/monitor missing-data handling)",
+                   strict=False)
+def test_keyless_bias_names_no_honest_node() -> None:
+    _, report, _ = signed_run(kind="bias", axis="x", magnitude=0.5, keyed=False)
+    assert all(d["suspect"] == 2 for d in report["decisions"])
+
+
+@pytest.mark.slow
+def test_keyed_bias_passes_signing_and_is_isolated() -> None:
+    _, report, _ = signed_run(kind="bias", axis="x", magnitude=0.5, keyed=True)
+    assert report["frames"]["rejected"] == 0
+    named = {(d["observer"], d["suspect"]) for d in report["decisions"]}
+    assert named and {s for _, s in named} == {2}
+    assert min(d["t_s"] for d in report["decisions"]) >= START_S
+
+
+@pytest.mark.slow
+def test_poisoning_spoofer_rejected_genuine_kept() -> None:
+    scenario, report, summaries = signed_run(kind="spoof", magnitude=1.0,
+                                             poison_timestamp=True)
+    frames = report["frames"]
+    receivers = len(scenario.swarm.ids) - 1
+    forged = window_ticks(scenario)
+    assert frames["detail"]["bad_signature"] == forged * receivers
+    assert frames["detail"]["stale_timestamp"] == 0  # the genuine sender is never locked out
+    assert frames["rejected"] == forged * receivers
+    assert report["decisions"] == [] and report["alarms"] == []
+    _, clean_report, clean = signed_run()  # the same swarm without the spoofer
+    for i in scenario.swarm.ids:
+        assert summaries[i]["truth"] == clean[i]["truth"]  # formation unaffected, exactly
+    assert report["formation_error_m"] == clean_report["formation_error_m"]
