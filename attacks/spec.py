@@ -43,6 +43,8 @@ Per-kind keys and defaults
             timestamp 2^48-1 and a garbage signature), ``rate_hz`` (default:
             the control rate), ``keyed`` (default false).
 
+``axis = "all"`` alters x, y and z (a 2-D swarm ignores z).
+
 ``AttackSpec.via`` names where the attack sits for every kind, so the runtime
 places it without knowing kinds: "emulator" | "inbound" (node), "outbound"
 (bias, noise, replay), the ``direction`` (delay, drop), "mesh" (spoof).
@@ -51,7 +53,7 @@ places it without knowing kinds: "emulator" | "inbound" (node), "outbound"
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
@@ -84,6 +86,36 @@ DEFAULT_RECORD_S = 1.0
 DEFAULT_DROP_PROBABILITY = 1.0
 
 
+class Params(Mapping[str, Any]):
+    """Read-only, hashable, picklable mapping of an attack's per-kind parameters."""
+
+    __slots__ = ("_items",)
+
+    def __init__(self, items: Mapping[str, Any] | None = None) -> None:
+        self._items: dict[str, Any] = dict(items or {})
+
+    def __getitem__(self, key: str) -> Any:
+        return self._items[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._items)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __hash__(self) -> int:
+        return hash(tuple(sorted(self._items.items())))
+
+    def __repr__(self) -> str:
+        return f"Params({self._items!r})"
+
+    def __getstate__(self) -> dict[str, Any]:
+        return self._items
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self._items = dict(state)
+
+
 @dataclass(frozen=True)
 class AttackSpec:
     """One attack, validated.
@@ -105,7 +137,7 @@ class AttackSpec:
     keyed : bool
         The attacker holds the signing key.
     params : Mapping[str, Any]
-        The per-kind keys with their defaults filled in (read-only).
+        The per-kind keys with their defaults filled in (read-only :class:`Params`).
     """
 
     kind: str
@@ -116,7 +148,7 @@ class AttackSpec:
     magnitude: float
     via: str
     keyed: bool
-    params: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}), hash=False)
+    params: Mapping[str, Any] = field(default_factory=Params)
 
     @property
     def axis_fields(self) -> tuple[str, ...]:
@@ -284,7 +316,7 @@ def _validate(table: Mapping[str, Any], *, agents: Sequence[int] | None,
 
     return AttackSpec(kind=kind, target=target, start_s=start_s, stop_s=stop_s, axis=axis,
                       magnitude=magnitude, via=via, keyed=keyed,
-                      params=MappingProxyType(params))
+                      params=Params(params))
 
 
 def parse_attack_table(table: Mapping[str, Any], *, agents: Sequence[int], duration_s: float,
@@ -366,5 +398,5 @@ def parse_attack_cli(spec: str, *, target: int | None = None,
                      label=label)
 
 
-__all__ = ["AXES", "AXIS_FIELDS", "AXIS_INDEX", "KINDS", "AttackSpec", "parse_attack_cli",
-           "parse_attack_table"]
+__all__ = ["AXES", "AXIS_FIELDS", "AXIS_INDEX", "KINDS", "AttackSpec", "Params",
+           "parse_attack_cli", "parse_attack_table"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from agents.errors import ConfigError
-from attacks.spec import KINDS, AttackSpec, parse_attack_cli, parse_attack_table
+from attacks.spec import AttackSpec, parse_attack_cli, parse_attack_table
 
 AGENTS = (1, 2, 3, 4, 5, 6)
 
@@ -87,3 +87,15 @@ def test_bad_tables_name_the_key(kw: dict[str, object], needle: str) -> None:
 def test_bad_cli_specs(text: str) -> None:
     with pytest.raises(ConfigError):
         parse_attack_cli(text, target=2)
+
+
+def test_spec_is_hashable_picklable_and_read_only() -> None:
+    import copy
+    import pickle
+
+    spec = parse_attack_cli("delay:delay_s=0.1,jitter_s=0.02", target=2)
+    assert pickle.loads(pickle.dumps(spec)) == spec and copy.deepcopy(spec) == spec
+    assert hash(spec) == hash(parse_attack_cli("delay:jitter_s=0.02,delay_s=0.1", target=2))
+    with pytest.raises(TypeError):
+        spec.params["delay_s"] = 1.0  # type: ignore[index]
+    assert spec.as_dict()["delay_s"] == 0.1

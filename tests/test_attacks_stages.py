@@ -355,3 +355,37 @@ def test_mavlink1_frames_are_attacked_too() -> None:
     v1_other = msg.pack(other, force_mavlink1=True)
     assert build_stage(spec(kind="bias", target=2, magnitude=0.5)).process(v1_other, 0) == [
         v1_other]
+
+
+WINDOWED = [
+    {"kind": "bias", "magnitude": 0.5},
+    {"kind": "noise", "magnitude": 0.5},
+    {"kind": "drop", "probability": 1.0},
+    {"kind": "delay", "delay_s": 0.5},
+    {"kind": "replay", "record_s": 0.5},
+    {"kind": "spoof", "magnitude": 0.5},
+    {"kind": "node", "via": "inbound", "magnitude": 0.5},
+]
+
+
+@pytest.mark.parametrize("table", WINDOWED, ids=[t["kind"] for t in WINDOWED])
+def test_nothing_changes_outside_the_window_or_for_bystanders(table: dict[str, Any]) -> None:
+    stage = build_stage(spec(target=2, start_s=1.0, stop_s=2.0, **table), signing=SIGNING)
+    attacked, bystander = (3, 2) if table["kind"] == "node" else (2, 3)
+    senders = {attacked: Sender(attacked, signed=True), bystander: Sender(bystander, signed=True)}
+    changed_inside = 0
+    for k in range(150):  # 0 .. 2.98 s
+        t = k * PERIOD_NS
+        for sysid, sender in senders.items():
+            for frame in (sender.lpn(t, x=float(k)), sender.heartbeat(t)):
+                out = stage.process(frame, t) + stage.poll(t)
+                inside = 1_000_000_000 <= t < 2_000_000_000
+                if sysid == bystander or not inside:
+                    if table["kind"] == "delay" and sysid == attacked and \
+                            2_000_000_000 <= t < 2_500_000_000:
+                        continue  # held frames are released up to 0.5 s after the window
+                    assert out == [frame], (sysid, t)
+                elif out != [frame]:
+                    changed_inside += 1
+    assert changed_inside >= 40  # and inside it, the attack did something
+    assert [e["event"] for e in stage.drain_events()] == ["on", "off"]
