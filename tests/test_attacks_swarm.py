@@ -83,3 +83,19 @@ def test_poisoning_spoofer_rejected_genuine_kept() -> None:
     for i in scenario.swarm.ids:
         assert summaries[i]["truth"] == clean[i]["truth"]  # formation unaffected, exactly
     assert report["formation_error_m"] == clean_report["formation_error_m"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("table", [{"kind": "node", "via": "inbound", "magnitude": 1.0},
+                                   {"kind": "replay", "record_s": 1.0},
+                                   {"kind": "noise", "magnitude": 0.3}],
+                         ids=["node-inbound", "replay", "noise"])
+def test_frame_attacks_on_uav2_are_isolated(table: dict[str, Any]) -> None:
+    base = load_scenario("comm-bias")
+    spec = parse_attack_table({"target": 2, "start_s": 3.0, **table}, agents=base.swarm.ids,
+                              duration_s=6.0)
+    scenario = dataclasses.replace(base, duration_s=6.0, attacks=(spec,))
+    report = build_report(scenario, run_inprocess(scenario), wall_time_s=None)
+    named = {(d["observer"], d["suspect"]) for d in report["decisions"]}
+    assert named == {(1, 2), (3, 2)}  # UAV-2's neighbours in the cycle, nobody else named
+    assert 3.0 <= min(d["t_s"] for d in report["decisions"]) <= 3.5
