@@ -36,15 +36,15 @@ import io
 import json as _json
 import struct
 import warnings
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Generator, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import metadata as _importlib_metadata
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, NamedTuple
 
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, McapError
-from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from agents.errors import MavguardError
@@ -505,8 +505,7 @@ class CaptureContents:
     messages: int = 0
 
 
-@dataclass(frozen=True)
-class CapturedMessage:
+class CapturedMessage(NamedTuple):
     """One message of a capture: topic, channel, times in ns and the payload."""
 
     topic: str
@@ -522,7 +521,7 @@ def read_capture(
     contents: CaptureContents | None = None,
     *,
     topics: Iterable[str] | None = None,
-) -> Iterator[CapturedMessage]:
+) -> Generator[CapturedMessage, None, None]:
     """Messages of a capture in file order, tolerant of a truncated file.
 
     Reads sequentially (no summary needed). Metadata, channels and schemas are
@@ -538,49 +537,156 @@ def read_capture(
     info = contents if contents is not None else CaptureContents(Path(path))
     wanted = None if topics is None else frozenset(topics)
     try:
-        stream = open(path, "rb")  # noqa: SIM115
+        stream = open(path, "rb", buffering=1 << 20)  # noqa: SIM115
     except OSError as exc:
         raise CaptureError(f"cannot open capture {path}: {exc}") from exc
     with stream:
-        buffered = io.BufferedReader(stream, buffer_size=1 << 20)
-        records = StreamReader(buffered, record_size_limit=1 << 30).records
         try:
-            for record in records:
-                if isinstance(record, Message):
-                    channel = info.channels.get(record.channel_id)
-                    if channel is None:
-                        raise McapError(f"message on unknown channel {record.channel_id}")
-                    if wanted is not None and channel.topic not in wanted:
-                        continue
-                    info.messages += 1
-                    yield CapturedMessage(
-                        channel.topic,
-                        channel,
-                        info.schemas.get(channel.schema_id),
-                        record.log_time,
-                        record.publish_time,
-                        record.data,
-                    )
-                elif isinstance(record, Channel):
-                    info.channels[record.id] = record
-                elif isinstance(record, Schema):
-                    info.schemas[record.id] = record
-                elif isinstance(record, Metadata):
-                    info.metadata[record.name] = dict(record.metadata)
-                elif isinstance(record, DataEnd):
-                    break
-            for record in records:
-                if isinstance(record, Footer):
-                    info.complete = True
-                    break
-            if not info.complete:
-                info.error = "no footer"
+            yield from _records(stream, info, wanted)
         except (EndOfFile, struct.error) as exc:
             info.error = f"truncated after {info.messages} messages ({exc or type(exc).__name__})"
         except (McapError, ValueError, OSError) as exc:
             if info.messages == 0 and not info.channels and not info.metadata:
                 raise CaptureError(f"{path} is not a readable MCAP capture: {exc}") from exc
             info.error = f"corrupt after {info.messages} messages ({type(exc).__name__}: {exc})"
+
+
+_MAGIC = b"\x89MCAP0\r\n"
+_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
+_OP_METADATA, _OP_DATA_END = 0x0C, 0x0F
+_RECORD_HEAD = struct.Struct("<BQ")
+_MESSAGE_HEAD = struct.Struct("<HIQQ")
+_CHUNK_HEAD = struct.Struct("<QQQII")
+_RECORD_LIMIT = 1 << 30
+
+
+def _read_exact(stream: IO[bytes], n: int) -> bytes:
+    data = stream.read(n)
+    if len(data) != n:
+        raise EndOfFile(f"cut inside a record ({len(data)} of {n} bytes)")
+    return data
+
+
+def _records(
+    stream: IO[bytes], info: CaptureContents, wanted: frozenset[str] | None
+) -> Iterator[CapturedMessage]:
+    """Top-level record loop: chunks parsed fast, indexes skipped, footer checked."""
+    magic = stream.read(len(_MAGIC))
+    if magic != _MAGIC:
+        raise McapError(f"not an MCAP file (magic {magic[:8]!r})")
+    data_end = False
+    while True:
+        head = stream.read(9)
+        if len(head) < 9:
+            if not head and data_end:
+                break
+            raise EndOfFile(f"cut after {info.messages} messages")
+        opcode, length = _RECORD_HEAD.unpack(head)
+        if length > _RECORD_LIMIT:
+            raise McapError(f"record of {length} bytes (opcode {opcode:#x}): corrupt")
+        body = _read_exact(stream, length)
+        if opcode == _OP_FOOTER:
+            info.complete = True
+            return
+        if data_end:
+            continue  # summary section: the data section already told us everything
+        if opcode == _OP_CHUNK:
+            yield from _chunk_messages(body, info, wanted)
+        elif opcode == _OP_MESSAGE:
+            channel_id, _seq, log_ns, pub_ns = _MESSAGE_HEAD.unpack_from(body)
+            msg = _captured(info, channel_id, log_ns, pub_ns, body[22:], wanted)
+            if msg is not None:
+                yield msg
+        elif opcode == _OP_CHANNEL:
+            ch = Channel.read(ReadDataStream(io.BytesIO(body)))
+            info.channels[ch.id] = ch
+        elif opcode == _OP_SCHEMA:
+            sc = Schema.read(ReadDataStream(io.BytesIO(body)))
+            info.schemas[sc.id] = sc
+        elif opcode == _OP_METADATA:
+            md = Metadata.read(ReadDataStream(io.BytesIO(body)))
+            info.metadata[md.name] = dict(md.metadata)
+        elif opcode == _OP_DATA_END:
+            data_end = True
+    info.error = "no footer"
+
+
+def _captured(
+    info: CaptureContents,
+    channel_id: int,
+    log_ns: int,
+    pub_ns: int,
+    data: bytes,
+    wanted: frozenset[str] | None,
+) -> CapturedMessage | None:
+    channel = info.channels.get(channel_id)
+    if channel is None:
+        raise McapError(f"message on unknown channel {channel_id}")
+    if wanted is not None and channel.topic not in wanted:
+        return None
+    info.messages += 1
+    return CapturedMessage(
+        channel.topic, channel, info.schemas.get(channel.schema_id), log_ns, pub_ns, data
+    )
+
+
+def _chunk_messages(
+    record: bytes, info: CaptureContents, wanted: frozenset[str] | None
+) -> Iterator[CapturedMessage]:
+    """Messages of one chunk record, parsed with ``struct`` (the mcap reader's
+    per-field stream reads would dominate replay time)."""
+    _start, _end, usize, _crc, clen = _CHUNK_HEAD.unpack_from(record)
+    pos = _CHUNK_HEAD.size
+    compression = record[pos : pos + clen].decode()
+    pos += clen
+    (dlen,) = struct.unpack_from("<Q", record, pos)
+    data = record[pos + 8 : pos + 8 + dlen]
+    if compression == "zstd":
+        import zstandard
+
+        buf = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
+    elif compression == "lz4":
+        import lz4.frame
+
+        buf = lz4.frame.decompress(data)
+    elif compression == "":
+        buf = data
+    else:
+        raise McapError(f"unsupported chunk compression {compression!r}")
+    view = memoryview(buf)
+    end = len(buf)
+    off = 0
+    head = _RECORD_HEAD.unpack_from
+    mhead = _MESSAGE_HEAD.unpack_from
+    channels = info.channels
+    while off < end:
+        opcode, length = head(buf, off)
+        body = off + 9
+        off = body + length
+        if off > end:
+            raise McapError("chunk record runs past the end of its chunk")
+        if opcode == _OP_MESSAGE:
+            channel_id, _seq, log_ns, pub_ns = mhead(buf, body)
+            channel = channels.get(channel_id)
+            if channel is None:
+                raise McapError(f"message on unknown channel {channel_id}")
+            if wanted is not None and channel.topic not in wanted:
+                continue
+            info.messages += 1
+            yield CapturedMessage(
+                channel.topic,
+                channel,
+                info.schemas.get(channel.schema_id),
+                log_ns,
+                pub_ns,
+                bytes(view[body + 22 : off]),
+            )
+        elif opcode == _OP_CHANNEL:
+            ch = Channel.read(ReadDataStream(io.BytesIO(buf[body:off])))
+            channels[ch.id] = ch
+        elif opcode == _OP_SCHEMA:
+            sc = Schema.read(ReadDataStream(io.BytesIO(buf[body:off])))
+            info.schemas[sc.id] = sc
 
 
 class CaptureTruncatedWarning(UserWarning):
