@@ -37,6 +37,19 @@ LPN_CRC_EXTRA = LPN.crc_extra
 FIELD_INDEX = {"time_boot_ms": 0, "x": 1, "y": 2, "z": 3, "vx": 4, "vy": 5, "vz": 6}
 MAX_SIGNING_TIMESTAMP = (1 << 48) - 1
 _TS = struct.Struct("<Q")
+_CRC = struct.Struct("<H")
+_LPN_EXTRA = bytes((LPN_CRC_EXTRA,))
+_LPN_ID_BYTES = bytes((LPN_ID & 0xFF, (LPN_ID >> 8) & 0xFF, LPN_ID >> 16))
+_MCRF4XX = getattr(mavlink, "mcrf4xx", None)
+
+
+def crc16(data: bytes, extra: bytes) -> int:
+    """MAVLink CRC (CRC-16/MCRF4XX) of ``data`` followed by the CRC_EXTRA byte ``extra``."""
+    if _MCRF4XX is not None:
+        return int(_MCRF4XX(data + extra, 0xFFFF))
+    crc = mavlink.x25crc(data)  # pragma: no cover - fastcrc ships with pymavlink
+    crc.accumulate(extra)
+    return int(crc.crc)
 
 
 def frame_length(data: bytes, offset: int = 0) -> int:
@@ -110,24 +123,28 @@ def lpn_fields(frame: bytes) -> list[float] | None:
     Returns None for other messages, short frames and frames whose CRC is
     wrong (an attacker does not bother with garbage).
     """
-    if msgid(frame) != LPN_ID:
+    n = len(frame)
+    if n < HEADER_LEN_V1 + CRC_LEN:
         return None
+    magic = frame[0]
     plen = frame[1]
-    if frame[0] == MAGIC_V2:
+    if magic == MAGIC_V2:
+        if n < HEADER_LEN or frame[7] != LPN_ID or frame[8] or frame[9]:
+            return None
         head = HEADER_LEN
         sig = SIGNATURE_LEN if frame[2] & IFLAG_SIGNED else 0
-    else:
+    elif magic == MAGIC_V1 and frame[5] == LPN_ID:
         head, sig = HEADER_LEN_V1, 0
-    if len(frame) != head + plen + CRC_LEN + sig:
+    else:
         return None
-    crc = mavlink.x25crc(frame[1:head + plen])
-    crc.accumulate(bytes((LPN_CRC_EXTRA,)))
-    if crc.crc != (frame[head + plen] | (frame[head + plen + 1] << 8)):
+    end = head + plen
+    if n != end + CRC_LEN + sig:
         return None
-    payload = frame[head:head + plen]
-    if plen < LPN_SIZE:
-        payload = payload + bytes(LPN_SIZE - plen)
-    return list(LPN_STRUCT.unpack(payload[:LPN_SIZE]))
+    if crc16(frame[1:end], _LPN_EXTRA) != frame[end] | (frame[end + 1] << 8):
+        return None
+    if plen >= LPN_SIZE:
+        return list(LPN_STRUCT.unpack_from(frame, head))
+    return list(LPN_STRUCT.unpack(frame[head:end] + bytes(LPN_SIZE - plen)))
 
 
 def encode_lpn_v1(header: bytes, fields: list[float] | tuple[float, ...]) -> bytes:
@@ -137,9 +154,7 @@ def encode_lpn_v1(header: bytes, fields: list[float] | tuple[float, ...]) -> byt
     head[1] = len(payload)
     head[5] = LPN_ID
     body = bytes(head) + payload
-    crc = mavlink.x25crc(body[1:])
-    crc.accumulate(bytes((LPN_CRC_EXTRA,)))
-    return body + struct.pack("<H", crc.crc)
+    return body + _CRC.pack(crc16(body[1:], _LPN_EXTRA))
 
 
 @dataclass(frozen=True)
@@ -164,19 +179,11 @@ def encode_lpn(header: bytes, fields: list[float] | tuple[float, ...], *, signed
     flag announces one (the caller appends it: :func:`sign` or an old block).
     The payload is zero-trimmed as MAVLink 2 requires, the CRC is correct.
     """
-    payload = LPN_STRUCT.pack(int(fields[0]) & 0xFFFFFFFF, *fields[1:7])
-    plen = len(payload)
-    while plen > 1 and payload[plen - 1] == 0:
-        plen -= 1
-    head = bytearray(header[:HEADER_LEN])
-    head[0] = MAGIC_V2
-    head[1] = plen
-    head[2] = (head[2] | IFLAG_SIGNED) if signed else (head[2] & ~IFLAG_SIGNED & 0xFF)
-    head[7], head[8], head[9] = LPN_ID & 0xFF, (LPN_ID >> 8) & 0xFF, 0
-    body = bytes(head) + payload[:plen]
-    crc = mavlink.x25crc(body[1:])
-    crc.accumulate(bytes((LPN_CRC_EXTRA,)))
-    return body + struct.pack("<H", crc.crc)
+    payload = LPN_STRUCT.pack(int(fields[0]) & 0xFFFFFFFF, *fields[1:7]).rstrip(b"\0") or b"\0"
+    flags = header[2]
+    flags = (flags | IFLAG_SIGNED) if signed else (flags & ~IFLAG_SIGNED & 0xFF)
+    body = bytes((MAGIC_V2, len(payload), flags)) + header[3:7] + _LPN_ID_BYTES + payload
+    return body + _CRC.pack(crc16(body[1:], _LPN_EXTRA))
 
 
 def build_header(*, seq: int, sysid: int, compid: int, signed: bool) -> bytes:

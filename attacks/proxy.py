@@ -300,6 +300,9 @@ def run_proxy(config: ProxyConfig, *, out: TextIO | None = None,
             if not config.quiet:
                 print(f"proxy: {proxy.listen_uri} <-> {config.forward}, "
                       f"{len(config.attacks)} attack(s)", file=out, flush=True)
+                if config.signing is None and any(s.keyed for s in config.attacks):
+                    print("proxy: note: keyed attack without --signing-key: altered signed "
+                          "frames keep their old (now invalid) signature", file=out, flush=True)
             if on_ready is not None:
                 on_ready(proxy)
             summary = proxy.run()

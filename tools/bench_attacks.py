@@ -8,7 +8,7 @@
 2. Throughput of ``mavguard proxy`` (a real OS process) with a bias stage
    between two UDP loopback sockets of this script, with a bounded number
    of frames in flight so no socket buffer overflows. Target: >= 20,000
-   frames/s.
+   frames/s. The same between two Zenoh keys (peer sessions on loopback).
 
 Usage: ``python -m tools.bench_attacks [--frames N] [--proxy-frames N]``
 """
@@ -158,6 +158,70 @@ def bench_proxy(n: int, window: int) -> None:
         server.close()
 
 
+def bench_proxy_zenoh(n: int, window: int) -> None:
+    import threading
+
+    import zenoh
+
+    from attacks.endpoints import zenoh_config_json
+
+    root = Path(__file__).resolve().parents[1]
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "proxy", "--listen", "zenoh:mgbench/in",
+         "--forward", "zenoh:mgbench/out", "--zenoh-listen", endpoint,
+         "--attack", "bias:axis=x,magnitude=0.5", "--target", "2"],
+        cwd=root, env=dict(os.environ, PYTHONUNBUFFERED="1"), stdout=subprocess.PIPE,
+        text=True)
+    received = 0
+    cond = threading.Condition()
+
+    def on_sample(sample: Any) -> None:
+        nonlocal received
+        with cond:
+            received += 1
+            cond.notify()
+
+    try:
+        assert proc.stdout is not None
+        proc.stdout.readline()
+        session = zenoh.open(zenoh.Config.from_json5(zenoh_config_json(connect=(endpoint,))))
+        sub = session.declare_subscriber("mgbench/out", on_sample)
+        pub = session.declare_publisher("mgbench/in",
+                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        data = frames(1000, 2, signed=False)
+        deadline = time.monotonic() + 20
+        while received == 0 and time.monotonic() < deadline:  # until the route is up
+            pub.put(data[0])
+            with cond:
+                cond.wait(0.05)
+        with cond:
+            base = received
+        sent = 0
+        start = time.perf_counter()
+        while sent < n and time.perf_counter() < start + 60:
+            with cond:
+                while sent - (received - base) >= window:
+                    if not cond.wait(2):
+                        break
+            pub.put(data[sent % 1000])
+            sent += 1
+        with cond:
+            cond.wait_for(lambda: received - base >= n, timeout=5)
+            got = received - base
+        elapsed = time.perf_counter() - start
+        print(f"proxy throughput with bias (Zenoh peer, process, {window} in flight): "
+              f"{got / elapsed:,.0f} frames/s ({got}/{n} frames in {elapsed:.2f} s)")
+        sub.undeclare()
+        pub.undeclare()
+        session.close()
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=10)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=20_000, help="frames per stage timing")
@@ -166,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     bench_stages(args.frames)
     bench_proxy(args.proxy_frames, args.window)
+    bench_proxy_zenoh(args.proxy_frames // 4, args.window)
     return 0
 
 
