@@ -36,6 +36,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse
 from numpy.typing import NDArray
 from scipy.special import chdtri
 
@@ -52,15 +53,18 @@ IntArray = NDArray[np.intp]
 
 READY_STD_FACTOR = 2.0
 """Ready when every innovation std is within this factor of its steady-state value."""
-GAIN_TOL = 1e-4
-"""Relative change per tick of the gain at which the sequence has converged..."""
-COV_TOL = 1e-6
-"""... together with this relative change per tick of the innovation covariance. The slowest
-gain components belong to weakly excited, weakly observed modes (the filter pole then equals
-the slow grounded-formation mode, |z| ~ 0.998 on the paper's hexagon) and barely move S."""
+COV_TOL = 1e-4
+"""The sequence stops when the innovation covariance changes by less than this (relative) per
+tick; from then on gain and S are held. That is conservative: with the gain held, the error
+covariance keeps decreasing from P_T (the fixed-gain Lyapunov map is monotone and
+P_T+1 <= P_T), so the true innovation covariance stays below the S_T used in the test. The
+slow tail belongs to weakly excited, weakly observed modes (filter pole = the slow grounded
+formation mode, |z| ~ 0.998 on the paper's hexagon) and costs only a little sensitivity."""
 MAX_SEQUENCE_S = 20.0
 """Longest precomputed gain sequence, seconds of scenario time."""
 MAX_TABLE_BYTES = 64 * 2**20
+SPARSE_MIN_STATES = 40
+"""Reduced filters with more states use a sparse A in the design recursion."""
 
 
 def axis_matrix(state: FloatArray, axes: int) -> FloatArray:
@@ -86,7 +90,7 @@ class BankDesign:
     sinv_table : (T, F, 2m, 2m) inverse innovation covariances (physical units).
     gain_ss, sinv_ss : steady state.
     warmup_ticks : int  ticks from the start (incl. the initialisation tick) to ready.
-    converged : bool  the sequence reached ``GAIN_TOL`` within ``MAX_SEQUENCE_S``.
+    converged : bool  the sequence reached ``COV_TOL`` within ``MAX_SEQUENCE_S``.
     noise : NoiseModel
     offsets : (agents, axes)
     """
@@ -146,35 +150,53 @@ def _riccati_sequence(
     m: FloatArray,
     p1: FloatArray,
     max_ticks: int,
-) -> tuple[list[FloatArray], list[FloatArray], bool]:
-    """Batched (over F) predictor Riccati from ``p1``; returns gains, S, converged."""
+) -> tuple[FloatArray, FloatArray, FloatArray, bool]:
+    """Batched (over F) correlated-noise predictor Riccati in Joseph form from ``p1``.
+
+    Returns gains (T, F, nr, 2m), S (T, F, 2m, 2m), S^-1 (T, F, 2m, 2m), converged.
+    """
+    nf, nr, _ = a.shape
     ct = np.swapaxes(c, 1, 2)
     mt = np.swapaxes(m, 1, 2)
+    if nr > SPARSE_MIN_STATES:
+        # A P for all filters at once with a block-diagonal sparse A (A is graph-sparse)
+        a_bd = scipy.sparse.block_diag(list(a), format="csr")
+
+        def a_times(x: FloatArray) -> FloatArray:
+            return np.asarray(a_bd @ x.reshape(nf * nr, -1)).reshape(x.shape)
+    else:
+
+        def a_times(x: FloatArray) -> FloatArray:
+            return a @ x
+
     p = p1
     gains: list[FloatArray] = []
     covs: list[FloatArray] = []
+    sinvs: list[FloatArray] = []
     converged = False
+    s_prev = None
     for _ in range(max_ticks):
         pct = p @ ct
         s = c @ pct + r
         s = 0.5 * (s + np.swapaxes(s, 1, 2))
-        k = np.linalg.solve(s, np.swapaxes(a @ pct + m, 1, 2))  # S K^T = (A P C^T + M)^T
-        k = np.swapaxes(k, 1, 2)
+        sinv = np.linalg.inv(s)
+        ap = a_times(p)
+        k = (ap @ ct + m) @ sinv
         kt = np.swapaxes(k, 1, 2)
-        acl = a - k @ c
-        p = acl @ p @ np.swapaxes(acl, 1, 2) + q + k @ r @ kt - m @ kt - k @ mt
+        # Joseph product (A - K C) P (A - K C)^T, evaluated as ((A - K C) P) A^T - (.) C^T K^T
+        aclp = ap - k @ np.swapaxes(pct, 1, 2)
+        joseph = np.swapaxes(a_times(np.ascontiguousarray(np.swapaxes(aclp, 1, 2))), 1, 2)
+        joseph -= (aclp @ ct) @ kt
+        p = joseph + q + k @ (r @ kt - mt) - m @ kt
         p = 0.5 * (p + np.swapaxes(p, 1, 2))
-        if gains:
-            dk = np.abs(k - gains[-1]).max() / max(np.abs(k).max(), 1e-300)
-            ds = np.abs(s - covs[-1]).max() / np.abs(s).max()
-            if dk < GAIN_TOL and ds < COV_TOL:
-                gains.append(k)
-                covs.append(s)
-                converged = True
-                break
         gains.append(k)
         covs.append(s)
-    return gains, covs, converged
+        sinvs.append(sinv)
+        if s_prev is not None and np.abs(s - s_prev).max() < COV_TOL * np.abs(s).max():
+            converged = True
+            break
+        s_prev = s
+    return np.array(gains), np.array(covs), np.array(sinvs), converged
 
 
 def design_bank(
@@ -244,27 +266,26 @@ def design_bank(
     per_tick = nf * (full * 2 * n_meas + (2 * n_meas) ** 2) * 8
     max_ticks = int(min(MAX_SEQUENCE_S * rate_hz, max(1, MAX_TABLE_BYTES // max(per_tick, 1))))
     if nf:
-        gains, covs, converged = _riccati_sequence(a, c, q, r, mx, p1, max_ticks)
+        gains, covs, sinvs, converged = _riccati_sequence(a, c, q, r, mx, p1, max_ticks)
     else:
-        gains, covs, converged = [], [], True
-    t_len = len(gains)
+        gains = np.zeros((0, 0, nr, 2 * n_meas))
+        covs = sinvs = np.zeros((0, 0, 2 * n_meas, 2 * n_meas))
+        converged = True
+    t_len = gains.shape[0]
     gain_table = np.zeros((t_len, nf, full, 2 * n_meas))
-    sinv_table = np.zeros((t_len, nf, 2 * n_meas, 2 * n_meas))
-    for t, (kk, ss) in enumerate(zip(gains, covs, strict=True)):
-        for f in range(nf):
-            gain_table[t, f][reduced_rows[f]] = kk[f]
-        sinv_table[t] = np.linalg.inv(ss) / q_unit
+    for f in range(nf):
+        gain_table[:, f, reduced_rows[f], :] = gains[:, f]
+    sinv_table = sinvs / q_unit
     warm = 0
     if t_len:
-        s_ss = covs[-1]
-        lchol = np.linalg.cholesky(s_ss)
-        factor2 = READY_STD_FACTOR**2
-        for t in range(t_len - 1, -1, -1):
-            y = np.linalg.solve(lchol, covs[t])
-            z = np.linalg.solve(lchol, np.swapaxes(y, 1, 2))
-            if np.linalg.eigvalsh(0.5 * (z + np.swapaxes(z, 1, 2))).max() > factor2:
-                warm = t + 1
-                break
+        # ready from the first tick after which every innovation std is within
+        # READY_STD_FACTOR of its final value: max eig of S_final^-1/2 S_t S_final^-1/2
+        lchol = np.linalg.cholesky(covs[-1])
+        linv = np.linalg.inv(lchol)
+        z = linv @ covs @ np.swapaxes(linv, 1, 2)
+        worst = np.linalg.eigvalsh(0.5 * (z + np.swapaxes(z, 2, 3))).max(axis=(1, 2))
+        over = np.flatnonzero(worst > READY_STD_FACTOR**2)
+        warm = int(over[-1]) + 1 if over.size else 0
     return BankDesign(
         observer=observer,
         graph=graph,
