@@ -15,12 +15,14 @@ payload plus CRC_EXTRA; the signature is ``sha256(key + frame[:-6])[:6]``.
 
 from __future__ import annotations
 
-import hashlib
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
+
+from bridge.signing import MAX_TIMESTAMP as MAX_SIGNING_TIMESTAMP
+from bridge.signing import compute_signature
 
 MAGIC_V2 = 0xFD
 MAGIC_V1 = 0xFE
@@ -35,7 +37,6 @@ LPN_STRUCT: struct.Struct = LPN.unpacker
 LPN_SIZE = LPN_STRUCT.size
 LPN_CRC_EXTRA = LPN.crc_extra
 FIELD_INDEX = {"time_boot_ms": 0, "x": 1, "y": 2, "z": 3, "vx": 4, "vy": 5, "vz": 6}
-MAX_SIGNING_TIMESTAMP = (1 << 48) - 1
 _TS = struct.Struct("<Q")
 _CRC = struct.Struct("<H")
 _LPN_EXTRA = bytes((LPN_CRC_EXTRA,))
@@ -167,9 +168,8 @@ class SigningKey:
 
 def sign(unsigned: bytes, key: SigningKey, timestamp: int) -> bytes:
     """Append a valid signature block to ``unsigned`` (whose signed flag is already set)."""
-    block = bytes((key.link_id & 0xFF,)) + _TS.pack(timestamp & MAX_SIGNING_TIMESTAMP)[:6]
-    body = unsigned + block
-    return body + hashlib.sha256(key.key + body).digest()[:6]
+    body = unsigned + bytes((key.link_id & 0xFF,)) + _TS.pack(timestamp & MAX_SIGNING_TIMESTAMP)[:6]
+    return body + compute_signature(key.key, body)
 
 
 def encode_lpn(header: bytes, fields: list[float] | tuple[float, ...], *, signed: bool) -> bytes:
