@@ -405,6 +405,8 @@ class AgentLoop:
         self._silent: set[int] = set()
         self._last_out: Any | None = None
         self.counters = _Counters()
+        self.frames_from: dict[int, int] = {}
+        """Frames pulled from the transport per sender sysid (before any check)."""
         self.latency = _Latency()
         self.decisions: list[dict[str, Any]] = []
         self.alarms: list[dict[str, Any]] = []
@@ -476,6 +478,7 @@ class AgentLoop:
             if sysid == self.id:
                 self.counters.own_sysid += 1
                 continue
+            self.frames_from[sysid] = self.frames_from.get(sysid, 0) + 1
             queue = self._queues.get(sysid)
             if queue is None:  # not a swarm member (junk, a stranger): consumed with everyone
                 queue = self._queues.setdefault(0, deque())
@@ -620,6 +623,7 @@ class AgentLoop:
             "ticks_planned": self.plan.ticks,
             "rate_hz": self.plan.rate_hz,
             "frames": frames,
+            "frames_from": {str(k): v for k, v in sorted(self.frames_from.items())},
             "runtime": {
                 "barrier_timeouts": self.counters.barrier_timeouts,
                 "deadline_misses": self.counters.deadline_misses,

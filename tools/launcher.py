@@ -309,6 +309,7 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
     started = time.perf_counter()
     children: list[_Child] = []
     problems: list[str] = []
+    timing: dict[str, float] = {}
     status = 0
     mesh = _open_mesh(scenario.transport, n, run_id, gcs_addr is not None)
     relay = _GcsRelay(mesh.gcs_endpoint, gcs_addr) if gcs_addr is not None else None
@@ -370,6 +371,7 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
                 raise _AgentFailed(failed)
             if time.monotonic() > deadline:
                 raise _AgentFailed([c for c in children if not c.ready], "did not start")
+        timing["startup_s"] = time.perf_counter() - started
         epoch = time.time_ns() + (200_000_000 if scenario.clock == "realtime" else 0)
         for c in children:
             assert c.proc.stdin is not None
@@ -394,6 +396,7 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
                     stream.flush()
         if show:
             stream.write("\n")
+        timing["run_s"] = time.perf_counter() - started - timing["startup_s"]
     except KeyboardInterrupt:
         status = 130
         problems.append("interrupted (Ctrl-C)")
@@ -426,10 +429,13 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
         problems.append(f"no summary from agent(s) {', '.join(map(str, missing))}")
         if status == 0:
             status = 1
+    merge_started = time.perf_counter()
     capture = _merge(out, scenario, problems) if record else None
+    timing["merge_s"] = time.perf_counter() - merge_started
     report = build_report(scenario, summaries, wall_time_s=wall, run_id=run_id,
                           complete=status == 0, problems=problems,
                           capture=capture, gcs=_relay_counts(relay))
+    report["timing"] = {k: round(v, 3) for k, v in timing.items()}
     write_report(out / "report.json", report)
     if not quiet:
         _print_summary(report, out, stream)

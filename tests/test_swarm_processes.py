@@ -1,0 +1,212 @@
+"""Real agent processes over real UDP sockets and real Zenoh sessions (``mavguard run``).
+
+Each run starts one OS process per agent through the launcher, exactly as a
+user does; the assertions read ``report.json`` and the per-agent summaries.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+HEXAGON = (ROOT / "tools" / "scenarios" / "hexagon.toml").read_text()
+
+pytestmark = pytest.mark.slow
+
+
+def _scenario(tmp: Path, name: str, *, signed: bool = False, duration: float = 10.0,
+              agents: int = 6) -> Path:
+    text = HEXAGON.replace('name = "hexagon"', f'name = "{name}"')
+    text = text.replace("duration_s = 10.0", f"duration_s = {duration}")
+    if agents != 6:
+        text = text.replace("agents = 6", f"agents = {agents}")
+        text = text.replace('graph = "cycle"', 'graph = "complete"')
+        text = text.replace('formation = "hexagon"', 'formation = "line"')
+    if signed:
+        text += '\n[signing]\nenabled = true\nkey = "correct horse battery staple"\n'
+    path = tmp / f"{name}.toml"
+    path.write_text(text)
+    return path
+
+
+def _run(scenario: Path, out: Path, *extra: str, timeout: float = 90.0) -> dict:
+    proc = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "run", str(scenario), "--out", str(out), "--quiet",
+         *extra],
+        cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stderr
+    return json.loads((out / "report.json").read_text())
+
+
+def _truths(out: Path, n: int) -> list:
+    return [json.loads((out / f"uav-{i}.json").read_text())["truth"] for i in range(1, n + 1)]
+
+
+def _check_frames(report: dict, signed: bool) -> None:
+    fr = report["frames"]
+    n = len(report["agents"])
+    assert fr["sent"] > 0
+    assert fr["received"] == (n - 1) * fr["sent"]  # every frame reached every other agent
+    assert fr["detail"]["accepted"] == fr["received"]
+    assert fr["rejected"] == 0 and fr["malformed"] == 0
+    assert report["signing"] is signed
+
+
+@pytest.fixture(scope="module")
+def lockstep_runs(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    tmp = tmp_path_factory.mktemp("lockstep")
+    runs = {}
+    for key, transport, signed in (("zenoh", "zenoh", False), ("zenoh-signed", "zenoh", True),
+                                   ("udp-signed", "udp", True)):
+        out = tmp / key
+        runs[key] = (_run(_scenario(tmp, "hex", signed=signed), out, "--transport", transport),
+                     out)
+    return runs
+
+
+def test_lockstep_hexagon_forms_on_both_transports(lockstep_runs: dict) -> None:
+    for key, (report, _) in lockstep_runs.items():
+        assert report["transport"] == key.split("-")[0] and report["clock"] == "lockstep"
+        assert report["complete"] and report["problems"] == []
+        fe = report["formation_error_m"]
+        assert fe["max"] > 1.0 and fe["final"] < 0.05, key
+        assert report["decisions"] == [] and report["alarms"] == [] and report["removed"] == []
+        assert report["runtime"]["barrier_timeouts"] == 0
+        _check_frames(report, signed=key.endswith("signed"))
+        assert (lockstep_runs[key][1] / "capture.mcap").stat().st_size > 0
+
+
+def test_lockstep_is_deterministic_across_runs_transports_and_signing(lockstep_runs: dict) -> None:
+    (first, first_dir), *others = lockstep_runs.values()
+    for report, out in others:
+        for key in ("decisions", "alarms", "removed", "formation_error_m", "final_truth",
+                    "monitor_ready_s"):
+            assert report[key] == first[key], key
+        assert _truths(out, 6) == _truths(first_dir, 6)
+
+
+@pytest.mark.parametrize(("transport", "signed"), [("udp", False), ("zenoh", True)])
+def test_two_agent_processes_exchange_frames(tmp_path: Path, transport: str, signed: bool) -> None:
+    report = _run(_scenario(tmp_path, "pair", signed=signed, duration=2.0, agents=2),
+                  tmp_path / "out", "--transport", transport)
+    assert report["agents"] == [1, 2]
+    _check_frames(report, signed)
+    assert report["runtime"]["ticks"] == 100
+
+
+@pytest.mark.parametrize(("transport", "signed"), [("udp", True), ("zenoh", False)])
+def test_realtime_hexagon_forms(tmp_path: Path, transport: str, signed: bool) -> None:
+    report = _run(_scenario(tmp_path, "hex-rt", signed=signed), tmp_path / "out",
+                  "--transport", transport, "--clock", "realtime")
+    assert report["clock"] == "realtime" and report["runtime"]["ticks"] == 500
+    assert report["formation_error_m"]["final"] < 0.05
+    assert 9.5 < report["timing"]["run_s"] < 13.0  # paced by the wall clock
+    assert report["frames"]["rejected"] == 0
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+            except OSError:
+                continue
+            ppid = int(stat.rsplit(")", 1)[1].split()[1])
+            if ppid == pid:
+                kids.append(int(entry))
+    return kids
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def test_ctrl_c_stops_every_child_and_still_reports(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "run", str(_scenario(tmp_path, "hex-int")),
+         "--out", str(out), "--clock", "realtime", "--transport", "udp", "--quiet"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        kids: list[int] = []
+        while time.monotonic() < deadline:
+            kids = _children(launcher.pid)
+            logs = list(out.glob("uav-*.mcap"))
+            if len(kids) == 6 and len(logs) == 6 and all(p.stat().st_size > 4096 for p in logs):
+                break
+            time.sleep(0.1)
+        assert len(kids) == 6
+        launcher.send_signal(signal.SIGINT)
+        _, err = launcher.communicate(timeout=30)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+    assert launcher.returncode == 130, err
+    assert not [k for k in kids if _alive(k)]
+    report = json.loads((out / "report.json").read_text())
+    assert report["complete"] is False
+    assert any("interrupted" in p for p in report["problems"])
+    assert 0 < report["runtime"]["ticks"] < 500
+    assert (out / "capture.mcap").exists()
+
+
+def test_gcs_relay_forwards_both_ways(tmp_path: Path) -> None:
+    from bridge import codec
+    from bridge.link import Link
+
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", 0))
+    gcs.settimeout(0.2)
+    port = gcs.getsockname()[1]
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "run", str(_scenario(tmp_path, "hex-gcs")),
+         "--out", str(out), "--clock", "realtime", "--transport", "zenoh", "--quiet",
+         "--gcs", f"udp:127.0.0.1:{port}"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    seen: set[int] = set()
+    link = Link(255, 190)
+    try:
+        deadline = time.monotonic() + 60
+        sent = 0
+        while time.monotonic() < deadline and (len(seen) < 6 or sent < 5):
+            try:
+                data, addr = gcs.recvfrom(65535)
+            except TimeoutError:
+                continue
+            for rm in Link(254).receive(data, 0):
+                seen.add(rm.sysid)
+            if sent < 5:
+                gcs.sendto(link.encode(codec.heartbeat_message(), 0), addr)
+                sent += 1
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        gcs.close()
+    assert proc.returncode == 0, err
+    assert seen == {1, 2, 3, 4, 5, 6}
+    report = json.loads((out / "report.json").read_text())
+    assert report["gcs"]["to_gcs"] > 0 and report["gcs"]["from_gcs"] == 5
+    # every agent heard the ground station's frames
+    for i in range(1, 7):
+        s = json.loads((out / f"uav-{i}.json").read_text())
+        assert s["frames_from"]["255"] == 5
+        assert sorted(s["frames_from"]) == sorted([str(j) for j in range(1, 7) if j != i] + ["255"])
