@@ -80,7 +80,7 @@ def fax_murray(graph: Graph, vehicle: VehicleConfig, rate_hz: float) -> Stabilit
                 f"formation: eigenvalue {val:.4g} of D^-1 L gives {kind} {pole:.4g}"
             )
     if failing is not None:
-        msg = fail_text
+        msg = f"{fail_text} (margin {margin:.4g} 1/s)"
     else:
         msg = (
             f"stable: margin {margin:.4g} 1/s (at eigenvalue {worst:.4g}), "

@@ -1,0 +1,86 @@
+"""``mavguard check SCENARIO [--json]``: the design without flying.
+
+Exit status: 0 feasible, 1 infeasible (the reason is printed), 2 bad scenario file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "check",
+        help="check a scenario's design (stability, 2-connectivity, UIOs, thresholds)",
+        description=(
+            "Check the design of SCENARIO without flying: Fax-Murray stability of the "
+            "formation gains (with the margin and the failing eigenvalue of D^-1 L), "
+            "connectivity and 2-vertex-connectivity of the graph, existence of a UIO for "
+            "every (observer, suspect) pair, chi-square thresholds and monitor warm-up. "
+            "Exit 0 when feasible, 1 when infeasible, 2 for a bad scenario file."
+        ),
+    )
+    p.add_argument("scenario", metavar="SCENARIO", help="built-in name or path to a TOML file")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    return p
+
+
+def _text(name: str, s: dict[str, Any]) -> str:
+    st, g, mon = s["stability"], s["graph"], s["monitor"]
+    lines = [f"scenario {name}: {'feasible' if s['feasible'] else 'INFEASIBLE'}"]
+    lines.append(f"  stability: {st['message']}")
+    lines.append(
+        f"  graph: {len(g['nodes'])} nodes, {len(g['edges'])} edges, "
+        f"connected={'yes' if g['connected'] else 'NO'}, "
+        f"2-connected={'yes' if g['two_connected'] else 'NO'}"
+    )
+    nz = s["noise"]
+    lines.append(
+        f"  noise: float32 bound {nz['magnitude_bound']:g}, quantisation std "
+        f"{nz['quantisation_std']:.3g}, position std {nz['position_std']:.3g} m"
+    )
+    lines.append(
+        f"  monitor: false-alarm probability {mon['false_alarm_probability']:g} per test, "
+        f"persistence {mon['persistence_ticks']} ticks, quorum {mon['quorum']}, "
+        f"ready after {mon['warmup_ticks']} ticks ({mon['ready_s']:.2f} s)"
+    )
+    for obs in mon["observers"]:
+        parts = []
+        for sus in obs["suspects"]:
+            if not sus["uio"]:
+                parts.append(f"UAV-{sus['suspect']}: no UIO ({sus['reason']})")
+            elif sus["threshold"] is not None:
+                parts.append(f"UAV-{sus['suspect']}: chi2({sus['dof']}) > {sus['threshold']:.2f}")
+            else:
+                parts.append(f"UAV-{sus['suspect']}: UIO exists")
+        lines.append(f"  UAV-{obs['observer']}: " + "; ".join(parts))
+    for w in s["warnings"]:
+        lines.append(f"  warning: {w}")
+    for r in s["reasons"]:
+        lines.append(f"  infeasible: {r}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from agents.check import design_summary
+    from agents.errors import ConfigError
+    from tools.scenario import load_scenario
+
+    try:
+        sc = load_scenario(args.scenario)
+        summary = design_summary(sc.swarm, sc.vehicle, sc.monitor, sc.rate_hz)
+    except ConfigError as exc:
+        print(f"mavguard: error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps({"scenario": sc.name, **summary}, indent=2))
+    else:
+        print(_text(sc.name, summary))
+    if not summary["feasible"]:
+        if args.json:
+            print(f"mavguard check: infeasible: {summary['reasons'][0]}", file=sys.stderr)
+        return 1
+    return 0
