@@ -36,7 +36,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse
 from numpy.typing import NDArray
 from scipy.special import chdtri
 
@@ -63,8 +62,8 @@ formation mode, |z| ~ 0.998 on the paper's hexagon) and costs only a little sens
 MAX_SEQUENCE_S = 20.0
 """Longest precomputed gain sequence, seconds of scenario time."""
 MAX_TABLE_BYTES = 64 * 2**20
-SPARSE_MIN_STATES = 40
-"""Reduced filters with more states use a sparse A in the design recursion."""
+STRUCTURED_MIN_STATES = 40
+"""Reduced filters with more states apply A through its Kronecker structure in the design."""
 
 
 def axis_matrix(state: FloatArray, axes: int) -> FloatArray:
@@ -150,6 +149,7 @@ def _riccati_sequence(
     m: FloatArray,
     p1: FloatArray,
     max_ticks: int,
+    structure: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray, bool]:
     """Batched (over F) correlated-noise predictor Riccati in Joseph form from ``p1``.
 
@@ -158,12 +158,20 @@ def _riccati_sequence(
     nf, nr, _ = a.shape
     ct = np.swapaxes(c, 1, 2)
     mt = np.swapaxes(m, 1, 2)
-    if nr > SPARSE_MIN_STATES:
-        # A P for all filters at once with a block-diagonal sparse A (A is graph-sparse)
-        a_bd = scipy.sparse.block_diag(list(a), format="csr")
+    if structure is not None and nr > STRUCTURED_MIN_STATES:
+        # A = I (x) Ad1 + Ln_rr (x) (b k^T): apply it per node block, the graph part with BLAS
+        ad1, b, kvec, ln_rr = structure
+        n_nodes = nr // 2
 
         def a_times(x: FloatArray) -> FloatArray:
-            return np.asarray(a_bd @ x.reshape(nf * nr, -1)).reshape(x.shape)
+            cols = x.shape[-1]
+            xr = x.reshape(nf, n_nodes, 2, cols)
+            x0, x1 = xr[:, :, 0, :], xr[:, :, 1, :]
+            lk = ln_rr @ (kvec[0] * x0 + kvec[1] * x1)
+            out = np.empty_like(xr)
+            out[:, :, 0, :] = ad1[0, 0] * x0 + ad1[0, 1] * x1 + b[0] * lk
+            out[:, :, 1, :] = ad1[1, 0] * x0 + ad1[1, 1] * x1 + b[1] * lk
+            return out.reshape(x.shape)
     else:
 
         def a_times(x: FloatArray) -> FloatArray:
@@ -266,7 +274,12 @@ def design_bank(
     per_tick = nf * (full * 2 * n_meas + (2 * n_meas) ** 2) * 8
     max_ticks = int(min(MAX_SEQUENCE_S * rate_hz, max(1, MAX_TABLE_BYTES // max(per_tick, 1))))
     if nf:
-        gains, covs, sinvs, converged = _riccati_sequence(a, c, q, r, mx, p1, max_ticks)
+        ln = graph.normalized_laplacian()
+        ln_rr = np.array(
+            [np.delete(np.delete(ln, graph.index(k), 0), graph.index(k), 1) for k in suspects]
+        )
+        structure = (model.ad1, model.bd1[:, 0], model.k1[0], ln_rr)
+        gains, covs, sinvs, converged = _riccati_sequence(a, c, q, r, mx, p1, max_ticks, structure)
     else:
         gains = np.zeros((0, 0, nr, 2 * n_meas))
         covs = sinvs = np.zeros((0, 0, 2 * n_meas, 2 * n_meas))
