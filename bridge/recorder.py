@@ -145,10 +145,11 @@ SCHEMAS: Mapping[str, dict[str, Any]] = {
             "kind": _STR,
             "target": _INT,
             "stage": _STR,
+            "observer": _INT,
             "params": {"type": "object"},
             "counters": {"type": "object"},
         },
-        ["t_s", "event", "active", "kind", "target"],
+        ["t_s", "active", "kind", "target"],
     ),
 }
 """One JSON Schema per topic family (flat numeric fields, so Foxglove can plot them)."""

@@ -1,0 +1,228 @@
+"""`mavguard replay` on real captures: same decisions as the run, truncation, republishing."""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+from pathlib import Path
+
+import pytest
+
+from bridge.codec import new_mavlink
+from tools.cli import main
+
+
+def swarm_run(base: Path, name: str, toml_text: str | None = None) -> Path:
+    """Run a scenario in process with recorders, merge, write report.json (cached per session)."""
+    from bridge.recorder import capture_metadata, merge
+    from tools.launcher import build_report, run_inprocess, write_report
+    from tools.scenario import load_scenario
+
+    out = base / f"run-{name}"
+    if (out / "report.json").exists():
+        return out
+    out.mkdir(parents=True)
+    source = name
+    if toml_text is not None:
+        (out / "scenario.toml").write_text(toml_text)
+        source = str(out / "scenario.toml")
+    scenario = load_scenario(source)
+    summaries = run_inprocess(scenario, out)
+    merge(
+        sorted(out.glob("uav-*.mcap")),
+        out / "capture.mcap",
+        metadata=capture_metadata(scenario.name, scenario.source.read_text()),
+    )
+    write_report(out / "report.json", build_report(scenario, summaries, wall_time_s=None))
+    return out
+
+
+SIGNED_REMOVAL = """\
+name = "signed-removal"
+duration_s = 4.0
+rate_hz = 50
+seed = 3
+[swarm]
+agents = 6
+graph = "circulant:1,2"
+[monitor]
+remove = true
+[signing]
+enabled = true
+key = "replay test passphrase"
+[[attack]]
+kind = "bias"
+target = 2
+start_s = 1.5
+axis = "x"
+magnitude = 0.5
+"""
+
+
+@pytest.fixture(scope="module")
+def node_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return swarm_run(tmp_path_factory.getbasetemp(), "node-attack")
+
+
+@pytest.fixture(scope="module")
+def signed_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return swarm_run(tmp_path_factory.getbasetemp(), "signed-removal", SIGNED_REMOVAL)
+
+
+def _key(items: list[dict], *fields: str) -> list[tuple]:
+    return [tuple(d[f] for f in fields) for d in items]
+
+
+def _replay(capture: Path, out: Path, *extra: str) -> dict:
+    assert main(["replay", str(capture), "--out", str(out), "--progress", "off", *extra]) == 0
+    return json.loads((out / "report.json").read_text())
+
+
+def test_replay_of_lockstep_capture_reproduces_the_run(node_run: Path, tmp_path: Path) -> None:
+    live = json.loads((node_run / "report.json").read_text())
+    rep = _replay(node_run / "capture.mcap", tmp_path)
+    assert live["decisions"], "the node attack is isolated in the run"
+    assert _key(rep["decisions"], "observer", "suspect", "tick", "t_s", "class") == _key(
+        live["decisions"], "observer", "suspect", "tick", "t_s", "class"
+    )
+    assert {d["suspect"] for d in rep["decisions"]} == {2}
+    assert _key(rep["alarms"], "observer", "kind", "tick") == _key(
+        live["alarms"], "observer", "kind", "tick"
+    )
+    assert rep["monitor_ready_s"] == live["monitor_ready_s"]
+    assert rep["formation_error_m"] == live["formation_error_m"]
+    for k in ("received", "rejected", "malformed"):
+        assert rep["frames"][k] == live["frames"][k]
+    assert set(rep) >= {
+        "scenario",
+        "agents",
+        "attacks",
+        "decisions",
+        "alarms",
+        "removed",
+        "monitor_ready_s",
+        "formation_error_m",
+        "frames",
+    }
+    assert rep["replay"]["complete"] is True and rep["replay"]["ticks"] == 500
+
+
+def test_replay_of_signed_capture_with_removal(signed_run: Path, tmp_path: Path) -> None:
+    live = json.loads((signed_run / "report.json").read_text())
+    rep = _replay(signed_run / "capture.mcap", tmp_path)
+    assert [r["node"] for r in live["removed"]] == [2]
+    assert rep["removed"] == live["removed"]
+    assert _key(rep["decisions"], "observer", "suspect", "tick") == _key(
+        live["decisions"], "observer", "suspect", "tick"
+    )
+    assert (
+        rep["frames"]["per_agent"]["1"]["accepted"] == live["frames"]["per_agent"]["1"]["accepted"]
+    )
+    assert rep["frames"]["rejected"] == 0
+
+
+def test_replay_with_the_wrong_key_rejects_every_frame(signed_run: Path, tmp_path: Path) -> None:
+    """The replay Link really verifies signatures: a capture whose scenario names another key
+    rejects every frame and isolates nobody."""
+    from bridge.recorder import CaptureContents, Recorder, read_capture
+
+    capture = tmp_path / "rekeyed.mcap"
+    info = CaptureContents(capture)
+    msgs = list(read_capture(signed_run / "capture.mcap", info))
+    meta = dict(info.metadata)
+    meta["scenario"] = dict(
+        meta["scenario"], toml=meta["scenario"]["toml"].replace("replay test", "other")
+    )
+    with Recorder(capture, metadata=meta) as rec:
+        for m in msgs:
+            rec.add_raw(
+                m.topic,
+                m.channel.message_encoding,
+                m.schema,
+                m.channel.metadata,
+                m.data,
+                m.log_time_ns,
+                m.publish_time_ns,
+            )
+    rep = _replay(capture, tmp_path / "out")
+    assert rep["decisions"] == [] and rep["removed"] == []
+    assert rep["frames"]["rejected"] == rep["frames"]["received"] > 0
+    assert rep["frames"]["detail"]["bad_signature"] == rep["frames"]["received"]
+
+
+def test_truncated_capture_replays_to_the_cut(
+    node_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    live = json.loads((node_run / "report.json").read_text())
+    data = (node_run / "capture.mcap").read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    rep = _replay(cut, tmp_path / "out")
+    err = capsys.readouterr().err
+    assert "incomplete" in err and "warning" in err
+    ticks = rep["replay"]["ticks"]
+    assert rep["replay"]["complete"] is False and 0.4 * 500 < ticks < 500
+    before = [d for d in live["decisions"] if d["tick"] < ticks]
+    assert before and _key(rep["decisions"], "observer", "suspect", "tick") == _key(
+        before, "observer", "suspect", "tick"
+    )
+    assert _key(rep["alarms"], "observer", "tick") == _key(
+        [a for a in live["alarms"] if a["tick"] < ticks], "observer", "tick"
+    )
+    assert rep["problems"] and rep["complete"] is False
+
+
+def test_replay_of_a_non_capture_is_a_clean_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"definitely not mcap")
+    assert main(["replay", str(junk), "--out", str(tmp_path)]) == 2
+    assert "not a readable MCAP capture" in capsys.readouterr().err
+    assert main(["replay", str(tmp_path / "none.mcap"), "--out", str(tmp_path)]) == 2
+
+
+def _udp_receiver() -> tuple[socket.socket, int]:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
+    sock.bind(("127.0.0.1", 0))
+    sock.setblocking(False)
+    return sock, sock.getsockname()[1]
+
+
+def _drain(sock: socket.socket) -> list[bytes]:
+    out = []
+    while True:
+        try:
+            out.append(sock.recv(4096))
+        except BlockingIOError:
+            return out
+
+
+def test_rate_republishes_frames_over_udp_paced(signed_run: Path, tmp_path: Path) -> None:
+    sock, port = _udp_receiver()
+    with sock:
+        started = time.monotonic()
+        rep = _replay(
+            signed_run / "capture.mcap",
+            tmp_path,
+            "--rate",
+            "20",
+            "--publish",
+            f"udp:127.0.0.1:{port}",
+            "--topics",
+            "/uav/2/tx,/uav/5/tx",
+        )
+        elapsed = time.monotonic() - started
+        frames = _drain(sock)
+    assert elapsed >= 4.0 / 20 * 0.9, "paced at 20x real time: a 4 s capture takes >= 0.2 s"
+    assert len(frames) == rep["replay"]["republished"] > 0
+    parser = new_mavlink(250)
+    sysids = set()
+    for f in frames:
+        msgs = parser.parse_buffer(f)
+        assert msgs is not None and len(msgs) == 1
+        sysids.add(msgs[0].get_srcSystem())
+    assert sysids == {2, 5}
+    assert rep["removed"] == json.loads((signed_run / "report.json").read_text())["removed"]

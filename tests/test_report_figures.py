@@ -1,0 +1,106 @@
+"""`mavguard report` on the node-attack run: three real PNG figures with content + summary.md."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tools.cli import main
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def swarm_run(base: Path, name: str) -> Path:
+    """Run a built-in scenario in process with recorders, merge, write report.json (cached)."""
+    from bridge.recorder import capture_metadata, merge
+    from tools.launcher import build_report, run_inprocess, write_report
+    from tools.scenario import load_scenario
+
+    out = base / f"run-{name}"
+    if (out / "report.json").exists():
+        return out
+    out.mkdir(parents=True)
+    scenario = load_scenario(name)
+    summaries = run_inprocess(scenario, out)
+    merge(
+        sorted(out.glob("uav-*.mcap")),
+        out / "capture.mcap",
+        metadata=capture_metadata(scenario.name, scenario.source.read_text()),
+    )
+    write_report(out / "report.json", build_report(scenario, summaries, wall_time_s=None))
+    return out
+
+
+@pytest.fixture(scope="module")
+def node_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return swarm_run(tmp_path_factory.getbasetemp(), "node-attack")
+
+
+def _pixels(path: Path) -> np.ndarray:
+    from PIL import Image
+
+    assert path.read_bytes()[:8] == PNG_MAGIC
+    with Image.open(path) as img:
+        img.verify()
+    with Image.open(path) as img:
+        return np.asarray(img.convert("RGB"), dtype=np.int16)
+
+
+def _assert_plotted(path: Path) -> None:
+    px = _pixels(path)
+    assert px.shape[0] > 300 and px.shape[1] > 400
+    non_white = np.any(px < 245, axis=2)
+    assert 0.02 < non_white.mean() < 0.6, f"{path.name}: blank or uniform"
+    # coloured line pixels (not grey/black text and frame): strong channel spread
+    colourful = (px.max(axis=2) - px.min(axis=2)) > 80
+    assert colourful.sum() > 1500, f"{path.name}: no plotted curves"
+    colours = {tuple(c) for c in px[colourful][::7]}
+    assert len(colours) >= 6, f"{path.name}: fewer than six series colours"
+
+
+def test_report_writes_three_figures_with_content_and_a_summary(
+    node_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["report", str(node_run), "--out", str(tmp_path)]) == 0
+    printed = capsys.readouterr().out.split()
+    names = ("formation_xy.png", "x_error.png", "residuals_uav1.png")
+    for name in names:
+        assert str(tmp_path / name) in printed
+        _assert_plotted(tmp_path / name)
+    summary = (tmp_path / "summary.md").read_text()
+    live = json.loads((node_run / "report.json").read_text())
+    first = min(live["decisions"], key=lambda d: d["t_s"])
+    assert f"UAV-{first['observer']} | UAV-2 | {first['t_s']:.3f}" in summary
+    assert f"{first['t_s'] - 0.5:.3f}" in summary, "latency against the attack start"
+    assert "node on UAV-2, 0.5–4.0 s" in summary
+    assert f"received: {live['frames']['received']}" in summary
+
+
+def test_residual_figure_of_another_observer_and_errors(
+    node_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["report", str(node_run), "--out", str(tmp_path), "--observer", "3"]) == 0
+    _assert_plotted(tmp_path / "residuals_uav3.png")
+    assert main(["report", str(node_run), "--out", str(tmp_path), "--observer", "9"]) == 2
+    assert main(["report", str(tmp_path / "nowhere")]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+def test_x_position_error_is_relative_to_the_formation_mean() -> None:
+    from tools.report import x_position_error
+
+    t = np.arange(5) * 0.02
+    truth = {
+        1: np.column_stack([t, np.full(5, 3.0), np.zeros(5), np.zeros(5), np.zeros(5)]),
+        2: np.column_stack([t, np.full(5, 1.0), np.zeros(5), np.zeros(5), np.zeros(5)]),
+        3: np.column_stack([t, np.arange(5.0), np.zeros(5), np.zeros(5), np.zeros(5)]),
+    }
+    offsets = {1: np.array([1.0, 0.0]), 2: np.array([-1.0, 0.0]), 3: np.array([0.0, 0.0])}
+    tt, err = x_position_error(truth, offsets, {3: 0.05})
+    np.testing.assert_allclose(tt, t)
+    np.testing.assert_allclose(err[1][3:], 0.0)  # after removal of 3: both at x - h = 2
+    np.testing.assert_allclose(err[1][:3], 2.0 - (4.0 + np.arange(3.0)) / 3)
+    assert np.isnan(err[3][3:]).all() and not np.isnan(err[3][:3]).any()
