@@ -344,6 +344,9 @@ class Bank:
         self._node_row = {j: 2 * d.graph.index(j) for j in d.graph.nodes}
         self._nodes_needed = [set(m) | {k} for m, k in zip(d.measured, d.suspects, strict=True)]
         self._t_len = d.gain_table.shape[0]
+        self._steady = False
+        self._held: dict[int, FloatArray] = {}
+        self._obs_and_nbr_rows = _rows(d.graph, (d.observer,) + d.suspects)
 
     @property
     def ready(self) -> bool:
@@ -383,48 +386,72 @@ class Bank:
         d = self.design
         axes = d.axes
         y = self._y
-        obs_row = self._node_row[d.observer]
-        y[obs_row : obs_row + 2] = axis_matrix(own_state, axes)
-        stale: set[int] = set()
+        stale: list[int] = []
+        values = [own_state]
         for j in d.suspects:
             val = neighbour_states.get(j)
             if val is None:
-                stale.add(j)
-                continue
-            row = self._node_row[j]
-            y[row : row + 2] = axis_matrix(val, axes)
-            if not fresh.get(j, True):
-                stale.add(j)
-        stats = self._stats
-        stats.fill(np.nan)
+                stale.append(j)
+                val = self._held.get(j)
+                if val is None:
+                    val = own_state
+            elif not fresh.get(j, True):
+                stale.append(j)
+            values.append(val)
+        # (nodes, n) -> per-axis rows [p, v] of each node
+        y[self._obs_and_nbr_rows] = (
+            np.asarray(values, dtype=float)
+            .reshape(-1, axes, 2)
+            .transpose(0, 2, 1)
+            .reshape(-1, axes)
+        )
+        for j, val in zip(d.suspects, values[1:], strict=True):
+            self._held[j] = val
+        if not self.nf:
+            self.last_ready = self.ticks >= d.warmup_ticks
+            self.ticks += 1
+            return self._stats.copy()
+        x = self.x_hat
+        x[self._ar, d.input_rows] = y[d.input_rows]  # each filter's input: its suspect
+        if self._steady and not stale:
+            e = y[d.meas_rows] - x[self._ar, d.meas_rows]  # (F, 2m, axes)
+            stats = (np.matmul(d.sinv_ss, e) * e).sum(axis=(1, 2))
+            nxt = np.matmul(d.model.phi, x)
+            nxt += d.model.w
+            nxt += np.matmul(d.gain_ss, e)
+            self.x_hat = nxt
+        else:
+            stats = self._step_general(stale)
+        self.last_ready = self.ticks >= d.warmup_ticks
+        self.ticks += 1
+        return stats
+
+    def _step_general(self, stale: list[int]) -> FloatArray:
+        """Time-varying phase, missing data and (re)initialisation."""
+        d = self.design
+        y, x = self._y, self.x_hat
+        stats = np.full(self.nf, np.nan)
         idx = self.seq_index
         skip = np.zeros(self.nf, dtype=bool)
+        stale_set = set(stale)
         for f in range(self.nf):
-            if stale and self._nodes_needed[f] & stale:
+            if stale_set and self._nodes_needed[f] & stale_set:
                 skip[f] = True
                 idx[f] = -1
             elif idx[f] < 0:
                 self._initialise(f)
                 skip[f] = True
                 idx[f] = 0
-        x = self.x_hat
-        # the input of each filter: its suspect's received state
         x[self._ar, d.input_rows] = y[d.input_rows]
-        if self.nf:
-            e = y[d.meas_rows] - x[self._ar, d.meas_rows]  # (F, 2m, axes)
-            if idx.min() >= self._t_len - 1 and not skip.any():
-                gain, sinv = d.gain_ss, d.sinv_ss
-            else:
-                use = np.minimum(np.maximum(idx, 0), self._t_len - 1)
-                gain = d.gain_table[use, np.arange(self.nf)]
-                sinv = d.sinv_table[use, np.arange(self.nf)]
-            if skip.any():
-                e[skip] = 0.0
-            stats[:] = np.einsum("fij,fja,fia->f", sinv, e, e)
-            stats[skip] = np.nan
-            self.x_hat = d.model.phi @ x + d.model.w + gain @ e
-            idx[~skip] += 1
-            np.minimum(idx, self._t_len, out=idx)
-        self.last_ready = self.ticks >= d.warmup_ticks
-        self.ticks += 1
-        return stats.copy()
+        e = y[d.meas_rows] - x[self._ar, d.meas_rows]
+        use = np.minimum(np.maximum(idx, 0), self._t_len - 1)
+        gain = d.gain_table[use, np.arange(self.nf)]
+        sinv = d.sinv_table[use, np.arange(self.nf)]
+        e[skip] = 0.0
+        stats[:] = (np.matmul(sinv, e) * e).sum(axis=(1, 2))
+        stats[skip] = np.nan
+        self.x_hat = d.model.phi @ x + d.model.w + gain @ e
+        idx[~skip] += 1
+        np.minimum(idx, self._t_len, out=idx)
+        self._steady = bool(idx.min() >= self._t_len - 1)
+        return stats

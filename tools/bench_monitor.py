@@ -1,0 +1,102 @@
+"""Benchmark of the monitor bank: design time and per-tick step cost.
+
+Usage: ``python -m tools.bench_monitor [--sizes 6 20 50] [--ticks 2000] [--threads 1]``
+
+For each N and graph (cycle, circulant:1,2) it prints the bank design time at UAV-1
+(median of a few designs), the step cost during the time-varying phase (gain table) and in
+steady state (constant gain), and the end-to-end Supervisor step in steady state. The
+inputs are the attack-free closed loop of the swarm (float32-rounded states).
+Targets (issue 2): N=6 design < 50 ms, step < 50 us; N=50 design < 5 s, step < 1 ms.
+BLAS threads are pinned (``--threads``, default 1) before numpy is imported: the agents
+run one process each, several per core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[6, 20, 50])
+    ap.add_argument("--graphs", nargs="+", default=["cycle", "circulant:1,2"])
+    ap.add_argument("--ticks", type=int, default=2000)
+    ap.add_argument("--designs", type=int, default=3, help="designs per case (median)")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args(argv)
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(args.threads)
+
+    import numpy as np
+
+    from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
+    from agents.formation import swarm_graph
+    from agents.model import axis_model, initial_states
+    from agents.monitor import Bank, design_bank
+    from agents.supervisor import Supervisor
+
+    rate = 50.0
+    vehicle, monitor = VehicleConfig(), MonitorConfig()
+    print(f"BLAS threads {args.threads}, rate {rate:g} Hz, {args.ticks} ticks per step figure")
+    header = (
+        f"{'N':>3} {'graph':<14} {'deg':>3} {'design ms':>10} {'seq ticks':>9} "
+        f"{'warm-up':>7} {'step tv us':>10} {'step ss us':>10} {'superv us':>10}"
+    )
+    print(header)
+    for n in args.sizes:
+        for spec in args.graphs:
+            formation = "hexagon" if n == 6 else "circle"
+            swarm = SwarmConfig(agents=n, graph_name=spec, formation_name=formation)
+            graph = swarm_graph(swarm)
+            times = []
+            for _ in range(args.designs):
+                t0 = time.perf_counter()
+                design = design_bank(1, graph, swarm, vehicle, monitor, rate)
+                times.append(time.perf_counter() - t0)
+            design_ms = 1e3 * float(np.median(times))
+            # attack-free trajectory of the whole swarm, per agent (n,) float32-rounded
+            model = axis_model(graph, vehicle, rate, design.offsets)
+            x0 = initial_states(swarm, 1)  # (N, 2 axes)
+            xa = np.stack([x0[:, 2 * a : 2 * a + 2].reshape(-1) for a in range(2)], axis=1)
+            total = design.sequence_ticks + args.ticks + 1
+            traj = np.empty((total, n, 4))
+            for t in range(total):
+                traj[t] = xa.reshape(n, 2, 2).transpose(0, 2, 1).reshape(n, 4)
+                xa = model.phi @ xa + model.w
+            traj = traj.astype(np.float32).astype(np.float64)
+            nbrs = graph.neighbours(1)
+            fresh = {j: True for j in nbrs}
+            inputs = [(traj[t, 0], {j: traj[t, j - 1] for j in nbrs}) for t in range(total)]
+            bank = Bank(design)
+            t_len = design.sequence_ticks
+            t0 = time.perf_counter()
+            for t in range(t_len):
+                bank.step(inputs[t][0], inputs[t][1], fresh)
+            tv_us = 1e6 * (time.perf_counter() - t0) / max(t_len, 1)
+            t0 = time.perf_counter()
+            worst = 0.0
+            for t in range(t_len, total):
+                stats = bank.step(inputs[t][0], inputs[t][1], fresh)
+                worst = max(worst, float(np.nanmax(stats / design.thresholds)))
+            ss_us = 1e6 * (time.perf_counter() - t0) / (total - t_len)
+            sup = Supervisor(1, swarm, vehicle, monitor, rate)
+            for t in range(t_len):
+                sup.step(t, inputs[t][0], inputs[t][1], fresh, {}, [])
+            t0 = time.perf_counter()
+            for t in range(t_len, total):
+                sup.step(t, inputs[t][0], inputs[t][1], fresh, {}, [])
+            sup_us = 1e6 * (time.perf_counter() - t0) / (total - t_len)
+            print(
+                f"{n:>3} {spec:<14} {len(nbrs):>3} {design_ms:>10.1f} {t_len:>9} "
+                f"{design.warmup_ticks:>7} {tv_us:>10.1f} {ss_us:>10.1f} {sup_us:>10.1f}"
+                f"   (max statistic/threshold {worst:.2g})"
+            )
+            sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
