@@ -59,11 +59,12 @@ class UdpListen:
     def __init__(self, host: str, port: int) -> None:
         self.name = f"udp-listen:{host}:{port}"
         self.counters = {"received": 0, "sent": 0, "no_client": 0, "send_errors": 0}
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
             self.sock.bind((host, port))
         except OSError as exc:
+            self.sock.close()
             raise TransportError(f"cannot bind udp:{host}:{port}: {exc}") from exc
         self.sock.setblocking(False)
         self.client: tuple[str, int] | None = None
@@ -110,12 +111,13 @@ class UdpForward:
     def __init__(self, host: str, port: int) -> None:
         self.name = f"udp-forward:{host}:{port}"
         self.counters = {"received": 0, "sent": 0, "send_errors": 0}
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.peer = (socket.gethostbyname(host), port)
-            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
-            self.sock.bind(("0.0.0.0" if self.peer[0] != "127.0.0.1" else "127.0.0.1", 0))
+            self.sock.bind(("127.0.0.1" if self.peer[0] == "127.0.0.1" else "0.0.0.0", 0))
         except OSError as exc:
+            self.sock.close()
             raise TransportError(f"cannot open udp:{host}:{port}: {exc}") from exc
         self.sock.setblocking(False)
 

@@ -121,3 +121,22 @@ def test_bad_uri_in_process(capsys: pytest.CaptureFixture[str]) -> None:
     code = proxy_main(["--listen", "tcp:127.0.0.1:1", "--forward", "udp:127.0.0.1:9",
                        "--attack", "bias:magnitude=1"])
     assert code == 2 and "--listen" in capsys.readouterr().err
+
+
+def test_bad_zenoh_endpoint_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
+    code = proxy_main(["--listen", "zenoh:mg/in", "--forward", "zenoh:mg/out",
+                       "--zenoh-listen", "127.0.0.1:7447", "--attack", "bias:magnitude=1"])
+    err = capsys.readouterr().err
+    assert code == 2 and "endpoint" in err and len(err.strip().splitlines()) == 1
+
+
+def test_port_in_use_is_one_line_exit_1(capsys: pytest.CaptureFixture[str]) -> None:
+    from tools.cli import main as cli_main
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        port = busy.getsockname()[1]
+        code = cli_main(["proxy", "--listen", f"udp:127.0.0.1:{port}", "--forward",
+                         "udp:127.0.0.1:9", "--attack", "bias:magnitude=1", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 1 and "cannot bind" in err and len(err.strip().splitlines()) == 1
