@@ -1,0 +1,60 @@
+"""End to end with real agent processes: `mavguard run` -> capture -> replay -> report."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tools.scenario import SCENARIO_DIR
+
+pytestmark = pytest.mark.slow
+
+
+def _mavguard(*args: str, timeout: float) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "tools.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
+
+
+def test_mavguard_run_capture_replays_to_the_same_decisions(tmp_path: Path) -> None:
+    text = (SCENARIO_DIR / "node-attack.toml").read_text()
+    text = text.replace("duration_s = 10.0", "duration_s = 2.0").replace(
+        'name = "node-attack"', 'name = "node-short"'
+    ).replace("stop_s = 4.0", "stop_s = 1.5")
+    scenario = tmp_path / "node-short.toml"
+    scenario.write_text(text)
+    run_dir = tmp_path / "run"
+    done = _mavguard("run", str(scenario), "--out", str(run_dir), "--transport", "udp", timeout=90)
+    assert done.returncode == 0, done.stderr[-2000:]
+    live = json.loads((run_dir / "report.json").read_text())
+    assert live["decisions"]
+
+    info = _mavguard("capture-info", str(run_dir / "capture.mcap"), timeout=30)
+    assert info.returncode == 0 and "status    complete" in info.stdout
+    for i in range(1, 7):
+        assert f"/uav/{i}/rx" in info.stdout and f"/uav/{i}/tx" in info.stdout
+
+    replayed = _mavguard(
+        "replay", str(run_dir / "capture.mcap"), "--out", str(tmp_path / "replay"), timeout=60
+    )
+    assert replayed.returncode == 0, replayed.stderr[-2000:]
+    rep = json.loads((tmp_path / "replay" / "report.json").read_text())
+
+    def key(r: dict) -> list[tuple[int, int, int]]:
+        return [(d["observer"], d["suspect"], d["tick"]) for d in r["decisions"]]
+
+    assert key(rep) == key(live)
+    assert rep["frames"]["received"] == live["frames"]["received"]
+
+    report = _mavguard("report", str(run_dir), timeout=60)
+    assert report.returncode == 0, report.stderr[-2000:]
+    for name in ("formation_xy.png", "x_error.png", "residuals_uav1.png", "summary.md"):
+        assert (run_dir / name).stat().st_size > 1000
