@@ -64,6 +64,9 @@ from bridge.stages import Chain
 
 MSGID_TICK = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK
 MSGID_STATE = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+SWARM_WIDE_MSGIDS = frozenset({codec.dialect.MAVLINK_MSG_ID_MAVGUARD_ACCUSATION,
+                               codec.dialect.MAVLINK_MSG_ID_MAVGUARD_GRAPH})
+"""Messages every agent decodes from every sender (the rest only from its neighbours)."""
 _SIGNED = 0x01
 _HEADER_LEN = 10
 
@@ -113,7 +116,7 @@ class Collected:
     fresh : {sysid: bool}
         True when that state is the neighbour's tick-``tick`` state.
     neighbour_reports : {sysid: agents.events.Report}
-        Newest monitor report of each sender.
+        Newest monitor report of each neighbour.
     accusations : tuple of agents.events.Accusation
         Accusations consumed since the previous collect, sorted (tick, accuser, suspect).
     missing : tuple of int
@@ -217,8 +220,9 @@ class InputAssembler:
         accusations = tuple(sorted(self._accusations,
                                    key=lambda a: (a.tick, a.accuser, a.suspect)))
         self._accusations = []
+        reports = {j: self._reports[j] for j in fresh if j in self._reports}
         return Collected(tick=tick, neighbour_states=states, fresh=fresh,
-                         neighbour_reports=dict(self._reports), accusations=accusations,
+                         neighbour_reports=reports, accusations=accusations,
                          missing=tuple(missing))
 
     take = collect
@@ -351,6 +355,7 @@ class AgentAttacks:
 @dataclass
 class _Counters:
     sent: int = 0
+    unchecked: int = 0
     own_sysid: int = 0
     barrier_timeouts: int = 0
     deadline_misses: int = 0
@@ -400,6 +405,7 @@ class AgentLoop:
                               plan.rate_hz, plan.seed)
         self.assembler = InputAssembler(plan.agent_id, rate_hz=plan.rate_hz, axes=plan.swarm.axes)
         self.others = tuple(i for i in plan.swarm.ids if i != plan.agent_id)
+        self._members = frozenset(self.others)
         self._queues: dict[int, deque[bytes]] = {i: deque() for i in self.others}
         self._marker: dict[int, int] = {}
         self._silent: set[int] = set()
@@ -512,9 +518,25 @@ class AgentLoop:
                                     "event": "missing", "suspect": i}, t_ns)
 
     # -- phase 3+4: consume and step
-    def _deliver(self, frame: bytes, tick: int, t_ns: int, wall: int) -> None:
+    def _deliver(self, frame: bytes, tick: int, t_ns: int, wall: int,
+                 neighbours: frozenset[int], marker: bool = False) -> None:
+        """Record a delivered frame and check/decode it if this agent uses its content.
+
+        Barrier markers and the state/report/alert frames of swarm members that
+        are not neighbours carry nothing the step uses: they are recorded and
+        counted (``unchecked``) but not decoded. Accusations and graph changes
+        are used from every sender (removal needs them swarm-wide).
+        """
         if self.recorder is not None:
             self.recorder.frame(self._rx, frame, t_ns, wall)
+        if marker:
+            self.counters.unchecked += 1
+            return
+        sysid = frame_sysid(frame)
+        if (sysid in self._members and sysid not in neighbours
+                and frame_msgid(frame) not in SWARM_WIDE_MSGIDS):
+            self.counters.unchecked += 1
+            return
         self.assembler.add(self.link.receive(frame, t_ns), tick)
 
     def consume_and_step(self, tick: int) -> Any:
@@ -522,23 +544,25 @@ class AgentLoop:
         t_ns = self.clock.tick_ns(tick)
         wall = self._now_wall()
         inbound = self.inbound
+        core = self.core
+        neighbours = frozenset(core.supervisor.neighbours)
+        deliver = self._deliver
         for sysid in sorted(self._queues):
             queue = self._queues[sysid]
             while queue:
                 frame = queue.popleft()
                 mt = marker_tick(frame)
                 if mt is not None:
-                    self._deliver(frame, tick, t_ns, wall)
+                    deliver(frame, tick, t_ns, wall, neighbours, marker=True)
                     if mt >= tick:
                         break
                     continue
                 for out in inbound.process(frame, t_ns):
-                    self._deliver(out, tick, t_ns, wall)
+                    deliver(out, tick, t_ns, wall, neighbours)
         for out in inbound.poll(t_ns):
-            self._deliver(out, tick, t_ns, wall)
+            deliver(out, tick, t_ns, wall, neighbours)
         self._attack_truth(inbound, tick, t_ns)
 
-        core = self.core
         got = self.assembler.collect(tick, core.supervisor.neighbours)
         if got.missing:
             self.counters.missing_inputs += len(got.missing)
@@ -607,8 +631,11 @@ class AgentLoop:
     def summary(self, wall_time_s: float | None = None) -> dict[str, Any]:
         """Per-agent results (JSON-able) for the launcher's report."""
         c = self.link.counters
-        frames = {"sent": self.counters.sent, **c.as_dict(), "rejected": c.rejected,
-                  "own_sysid_ignored": self.counters.own_sysid}
+        link = c.as_dict()
+        frames = {"sent": self.counters.sent, **link,
+                  "received": link["received"] + self.counters.unchecked,
+                  "checked": link["received"], "unchecked": self.counters.unchecked,
+                  "rejected": c.rejected, "own_sysid_ignored": self.counters.own_sysid}
         ticks = self.ticks_done
         t_end_ns = ticks * self.plan.period_ns
         if self.recorder is not None and not getattr(self.recorder, "closed", False):

@@ -74,6 +74,7 @@ def test_reports_and_accusations() -> None:
     # accusations are handed over once
     assert asm.collect(3).accusations == ()
     assert 3 in asm.collect(3).neighbour_reports
+    assert asm.collect(3, neighbours=(5,)).neighbour_reports.keys() == {5}
 
 
 def test_accusations_sorted_whatever_the_arrival_order() -> None:

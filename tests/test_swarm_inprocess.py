@@ -31,7 +31,10 @@ def test_every_frame_is_accepted_and_counted(hexagon_report: dict) -> None:
     # 6 agents x 500 ticks: state + report + marker each tick (no report at tick 0) + 10 heartbeats
     assert fr["sent"] == 6 * (500 * 3 - 1 + 10)
     assert fr["received"] == 5 * fr["sent"]  # every other agent hears every frame
-    assert fr["detail"]["accepted"] == fr["received"]
+    detail = fr["detail"]
+    # markers and non-neighbours' state/report frames are recorded but not decoded
+    assert detail["accepted"] == detail["checked"] == fr["received"] - detail["unchecked"]
+    assert detail["unchecked"] == 6 * (5 * 500 + 3 * (2 * 500 - 1 + 10))
     assert fr["rejected"] == 0 and fr["malformed"] == 0
 
 
@@ -53,5 +56,5 @@ def test_signed_and_deterministic(tmp_path: Path) -> None:
     for i in s.swarm.ids:
         assert a[i]["truth"] == b[i]["truth"]
         assert a[i]["frames"] == b[i]["frames"]
-        assert a[i]["frames"]["accepted"] == a[i]["frames"]["received"] > 0
+        assert a[i]["frames"]["accepted"] == a[i]["frames"]["checked"] > 0
     assert sorted(p.name for p in tmp_path.glob("uav-*.mcap")) == [f"uav-{i}.mcap" for i in range(1, 7)]

@@ -56,7 +56,8 @@ def _check_frames(report: dict, signed: bool) -> None:
     n = len(report["agents"])
     assert fr["sent"] > 0
     assert fr["received"] == (n - 1) * fr["sent"]  # every frame reached every other agent
-    assert fr["detail"]["accepted"] == fr["received"]
+    assert fr["detail"]["accepted"] + fr["detail"]["unchecked"] == fr["received"]
+    assert fr["detail"]["accepted"] > 0
     assert fr["rejected"] == 0 and fr["malformed"] == 0
     assert report["signing"] is signed
 

@@ -33,9 +33,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from typing import TYPE_CHECKING
+
 from agents.errors import ConfigError
-from bridge.runtime import AgentAttacks
 from tools.scenario import Scenario
+
+if TYPE_CHECKING:  # the launcher itself never loads the agent core
+    from bridge.runtime import AgentAttacks
 
 STARTUP_TIMEOUT_S = 60.0
 GRACE_S = 3.0
@@ -63,6 +67,8 @@ def attack_placement(scenario: Scenario) -> Callable[[int], AgentAttacks]:
     specs = scenario.attacks
 
     def place(agent_id: int) -> AgentAttacks:
+        from bridge.runtime import AgentAttacks
+
         if not specs:
             return AgentAttacks()
         from attacks.base import build_stage
@@ -555,7 +561,7 @@ def _print_summary(report: Mapping[str, Any], out: Path, stream: IO[str]) -> Non
 
 # --------------------------------------------------------------------------- report.json
 
-_FRAME_DETAIL = ("received", "accepted", "bad_crc", "bad_signature", "stale_timestamp",
+_FRAME_DETAIL = ("received", "checked", "unchecked", "accepted", "bad_crc", "bad_signature", "stale_timestamp",
                  "unsigned", "malformed", "own_sysid", "own_sysid_ignored")
 
 
