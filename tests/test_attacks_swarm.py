@@ -37,24 +37,33 @@ def window_ticks(scenario: Scenario) -> int:
     return round((DURATION_S - START_S) * scenario.rate_hz)
 
 
+def rejecting_agents(report: dict[str, Any], per_agent_count: int, counter: str) -> set[int]:
+    """Agents that rejected UAV-2's frames: each exactly ``per_agent_count`` by ``counter``.
+
+    Which receivers check a frame is the runtime's choice (at least the
+    target's neighbours, which use its state); each of them must reject
+    every altered frame.
+    """
+    per = report["frames"]["per_agent"]
+    checking = {int(i) for i, c in per.items() if c[counter]}
+    assert {1, 3} <= checking and 2 not in checking  # UAV-2's neighbours in the cycle
+    assert all(per[str(i)][counter] == per_agent_count for i in checking), per
+    return checking
+
+
 @pytest.mark.slow
 def test_keyless_bias_frames_all_rejected() -> None:
     scenario, report, _ = signed_run(kind="bias", axis="x", magnitude=0.5, keyed=False)
     frames = report["frames"]
-    receivers = len(scenario.swarm.ids) - 1
-    altered = window_ticks(scenario) * receivers  # every LOCAL_POSITION_NED of UAV-2 in the window
-    assert frames["detail"]["bad_signature"] == altered
-    assert frames["rejected"] == altered
+    altered = window_ticks(scenario)  # every LOCAL_POSITION_NED of UAV-2 in the window
+    checking = rejecting_agents(report, altered, "bad_signature")
+    assert frames["detail"]["bad_signature"] == frames["rejected"] == altered * len(checking)
     assert frames["detail"]["bad_crc"] == 0 and frames["malformed"] == 0
-    per_agent = frames["per_agent"]
-    assert per_agent["2"]["rejected"] == 0  # UAV-2's inbound is not attacked
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="known: with UAV-2's states missing (rejected), observers 4 and 6 "
-                          "isolate honest nodes (runtime/monitor missing-data handling)",
-                   strict=False)
 def test_keyless_bias_names_no_honest_node() -> None:
+    # UAV-2's states go missing at its neighbours (rejected); no honest node may be named.
     _, report, _ = signed_run(kind="bias", axis="x", magnitude=0.5, keyed=False)
     assert all(d["suspect"] == 2 for d in report["decisions"])
 
@@ -73,11 +82,10 @@ def test_poisoning_spoofer_rejected_genuine_kept() -> None:
     scenario, report, summaries = signed_run(kind="spoof", magnitude=1.0,
                                              poison_timestamp=True)
     frames = report["frames"]
-    receivers = len(scenario.swarm.ids) - 1
     forged = window_ticks(scenario)
-    assert frames["detail"]["bad_signature"] == forged * receivers
+    checking = rejecting_agents(report, forged, "bad_signature")
+    assert frames["detail"]["bad_signature"] == frames["rejected"] == forged * len(checking)
     assert frames["detail"]["stale_timestamp"] == 0  # the genuine sender is never locked out
-    assert frames["rejected"] == forged * receivers
     assert report["decisions"] == [] and report["alarms"] == []
     _, clean_report, clean = signed_run()  # the same swarm without the spoofer
     for i in scenario.swarm.ids:
