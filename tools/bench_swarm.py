@@ -1,0 +1,163 @@
+"""Swarm benchmark: real agent processes through ``mavguard run``'s launcher; prints figures.
+
+Figures (issue 3, "Performance"):
+
+* lockstep, the 6-agent 10 s paper scenario (``hexagon``): wall time including
+  process start-up (target <= 5 s) and steady-state speed = scenario seconds
+  per wall second of the run phase (target >= 20x real time); with and
+  without the MCAP capture; zenoh and udp;
+* realtime at 50 Hz: swarms of growing size (circle formation, cycle graph);
+  per size the deadline-miss rate (target < 1 %), p50/p99 state-to-neighbour
+  latency (arrival time minus the sender's tick start; target p99 <= 5 ms)
+  and the largest per-agent resident memory (target <= 80 MB). The largest
+  size with < 1 % misses is reported (target >= 50 agents).
+
+Usage::
+
+    python tools/bench_swarm.py [--sizes 6,12,24,50] [--rt-duration 5] [--quick]
+
+Every run is a real launch (one OS process per agent); the machine's load
+(other processes) shows in the figures, so run it on a quiet machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from tools.launcher import launch  # noqa: E402
+from tools.scenario import load_scenario, overrides  # noqa: E402
+
+RT_SCENARIO = """
+name = "rt-{n}"
+duration_s = {duration}
+rate_hz = 50
+seed = 1
+clock = "realtime"
+[swarm]
+agents = {n}
+graph = "cycle"
+formation = "circle"
+radius_m = {radius}
+initial = "formation"
+[monitor]
+enabled = {monitor}
+"""
+
+
+def _lockstep(transport: str, record: bool, repeats: int, tmp: Path) -> dict[str, Any]:
+    scenario = overrides(load_scenario("hexagon"), transport=transport, clock="lockstep")
+    walls, runs, startups, merges = [], [], [], []
+    for r in range(repeats):
+        res = launch(scenario, tmp / f"ls-{transport}-{record}-{r}", quiet=True, record=record)
+        if res.status != 0:
+            raise SystemExit(f"lockstep run failed: {res.problems}")
+        rep = res.report
+        walls.append(rep["wall_time_s"])
+        runs.append(rep["timing"]["run_s"])
+        startups.append(rep["timing"]["startup_s"])
+        merges.append(rep["timing"].get("merge_s", 0.0))
+    return {
+        "transport": transport,
+        "capture": record,
+        "wall_s": statistics.median(walls),
+        "startup_s": statistics.median(startups),
+        "run_s": statistics.median(runs),
+        "merge_s": statistics.median(merges),
+        "speed_x": scenario.duration_s / statistics.median(runs),
+        "rss_mb": res.report["runtime"]["max_rss_mb"],
+    }
+
+
+def _realtime(n: int, duration: float, transport: str, record: bool, monitor: bool,
+              tmp: Path) -> dict[str, Any]:
+    path = tmp / f"rt-{n}.toml"
+    path.write_text(RT_SCENARIO.format(n=n, duration=duration, radius=max(2.0, n / 3),
+                                       monitor="true" if monitor else "false"))
+    scenario = overrides(load_scenario(path), transport=transport)
+    res = launch(scenario, tmp / f"rt-{n}-{transport}", quiet=True, record=record)
+    rep = res.report
+    rt = rep["runtime"]
+    p50 = [s for s in _agent_field(res.out_dir, n, "latency_p50_ms") if s is not None]
+    p99 = [s for s in _agent_field(res.out_dir, n, "latency_p99_ms") if s is not None]
+    return {
+        "agents": n,
+        "status": res.status,
+        "miss_rate": rt.get("deadline_miss_rate"),
+        "late_ticks": rt.get("late_ticks"),
+        "p50_ms": statistics.median(p50) if p50 else None,
+        "p99_ms": max(p99) if p99 else None,
+        "rss_mb": rt.get("max_rss_mb"),
+        "startup_s": rep["timing"].get("startup_s"),
+    }
+
+
+def _agent_field(out: Path, n: int, key: str) -> list[Any]:
+    import json
+
+    vals = []
+    for i in range(1, n + 1):
+        p = out / f"uav-{i}.json"
+        if p.exists():
+            vals.append(json.loads(p.read_text())["runtime"].get(key))
+    return vals
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sizes", default="6,12,24,36,50", help="realtime swarm sizes to try")
+    ap.add_argument("--rt-duration", type=float, default=5.0, help="realtime run length, s")
+    ap.add_argument("--rt-transport", default="zenoh", choices=("zenoh", "udp"))
+    ap.add_argument("--repeats", type=int, default=3, help="lockstep repeats (median)")
+    ap.add_argument("--quick", action="store_true", help="one lockstep repeat, sizes 6,12")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.repeats, args.sizes = 1, "6,12"
+    print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}; "
+          f"PYTHONDONTWRITEBYTECODE={os.environ.get('PYTHONDONTWRITEBYTECODE', '')!r}")
+    with tempfile.TemporaryDirectory(prefix="mavguard-bench-") as tmp_name:
+        tmp = Path(tmp_name)
+        print("\nlockstep, hexagon (6 agents, 10 s at 50 Hz), median of", args.repeats)
+        print(f"{'transport':>9} {'capture':>7} {'wall s':>7} {'start-up':>8} {'run s':>6} "
+              f"{'merge s':>7} {'speed':>7} {'RSS MB':>7}")
+        for transport in ("zenoh", "udp"):
+            for record in (True, False):
+                r = _lockstep(transport, record, args.repeats, tmp)
+                print(f"{r['transport']:>9} {str(r['capture']):>7} {r['wall_s']:7.2f} "
+                      f"{r['startup_s']:8.2f} {r['run_s']:6.2f} {r['merge_s']:7.2f} "
+                      f"{r['speed_x']:6.1f}x {r['rss_mb']:7.1f}")
+        print(f"\nrealtime, 50 Hz, {args.rt_duration:g} s, {args.rt_transport}, circle + cycle "
+              "graph, monitor on, capture on")
+        print(f"{'agents':>6} {'misses':>8} {'late':>6} {'p50 ms':>7} {'p99 ms':>7} "
+              f"{'RSS MB':>7} {'start-up':>8}")
+        best = 0
+        for n in (int(s) for s in args.sizes.split(",")):
+            r = _realtime(n, args.rt_duration, args.rt_transport, True, True, tmp)
+            miss = r["miss_rate"]
+            print(f"{n:6d} {100 * (miss or 0):7.2f}% {r['late_ticks']:6d} "
+                  f"{_fmt(r['p50_ms'])} {_fmt(r['p99_ms'])} {_fmt(r['rss_mb'])} "
+                  f"{_fmt(r['startup_s'], 8)}" + ("" if r["status"] == 0 else "  (failed)"))
+            if r["status"] == 0 and miss is not None and miss < 0.01:
+                best = n
+            elif miss is not None and miss > 0.2:
+                break
+        print(f"\nlargest realtime swarm with < 1 % deadline misses: {best or 'none'} agents")
+    return 0
+
+
+def _fmt(value: float | None, width: int = 7) -> str:
+    return f"{value:{width}.2f}" if value is not None else f"{'-':>{width}}"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
