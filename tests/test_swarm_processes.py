@@ -211,3 +211,48 @@ def test_gcs_relay_forwards_both_ways(tmp_path: Path) -> None:
         s = json.loads((out / f"uav-{i}.json").read_text())
         assert s["frames_from"]["255"] == 5
         assert sorted(s["frames_from"]) == sorted([str(j) for j in range(1, 7) if j != i] + ["255"])
+
+
+def test_a_crashed_agent_stops_the_run_with_a_report(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "run", str(_scenario(tmp_path, "hex-crash")),
+         "--out", str(out), "--clock", "realtime", "--transport", "zenoh", "--quiet"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        kids: list[int] = []
+        while time.monotonic() < deadline:
+            kids = _children(launcher.pid)
+            logs = list(out.glob("uav-*.mcap"))
+            if len(kids) == 6 and len(logs) == 6 and all(p.stat().st_size > 4096 for p in logs):
+                break
+            time.sleep(0.1)
+        assert len(kids) == 6
+        victim = kids[2]
+        os.kill(victim, signal.SIGKILL)
+        _, err = launcher.communicate(timeout=30)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+    assert launcher.returncode == 1, err
+    assert not [k for k in kids if _alive(k)]
+    report = json.loads((out / "report.json").read_text())
+    assert report["complete"] is False
+    assert any("exited with status -9" in p for p in report["problems"]), report["problems"]
+    assert len(report["frames"]["per_agent"]) == 5  # the killed agent left no summary
+
+
+def test_router_command_runs_and_stops(tmp_path: Path) -> None:
+    from tools.launcher import free_tcp_port
+
+    port = free_tcp_port()
+    proc = subprocess.run([sys.executable, "-m", "tools.cli", "router", "--listen",
+                           f"tcp/127.0.0.1:{port}", "--duration", "0.5"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 0, proc.stderr
+    assert f"tcp/127.0.0.1:{port}" in proc.stdout
+    bad = subprocess.run([sys.executable, "-m", "tools.cli", "router", "--listen", "7447"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert bad.returncode == 2 and "--listen must look like" in bad.stderr
