@@ -70,6 +70,9 @@ class MonitorConfig:
     """Per-test false-alarm probability of the chi-square residual test."""
     persistence_ticks: int = 2
     """Consecutive ticks an outcome must hold before it becomes a decision or alarm."""
+    missing_timeout_s: float = 0.2
+    """A neighbour whose state has been missing (held, not fresh) this long is isolated as a
+    communication attack (DoS, jamming, frames rejected by the signature check)."""
 
 
 @dataclass(frozen=True)

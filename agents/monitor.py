@@ -353,6 +353,15 @@ class Bank:
         """The last processed tick was past the warm-up."""
         return self.last_ready
 
+    def reinitialise(self, keep: tuple[int, ...] = ()) -> None:
+        """Re-initialise every filter except those decoupled from a suspect in ``keep`` at the
+        next :meth:`step` (a neighbour's own dynamics left the model: the filter decoupled
+        from it is unaffected, the others restart from the start-up prior)."""
+        for f, k in enumerate(self.design.suspects):
+            if k not in keep:
+                self.seq_index[f] = -1
+                self._steady = False
+
     def _initialise(self, f: int) -> None:
         """Measured nodes and the input from the measurements; unmeasured nodes keep their
         estimate, or (first time) formation offsets around the measured mean."""

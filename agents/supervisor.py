@@ -39,6 +39,23 @@ CLASS_WINDOW_TICKS = 2
 episode's start still marks it as a communication attack (the onset of a bias)."""
 
 
+def _diameter(graph: Graph) -> int:
+    best = 0
+    for src in graph.nodes:
+        dist = {src: 0}
+        frontier = [src]
+        while frontier:
+            nxt = []
+            for u in frontier:
+                for v in graph.neighbours(u):
+                    if v not in dist:
+                        dist[v] = dist[u] + 1
+                        nxt.append(v)
+            frontier = nxt
+        best = max(best, max(dist.values()))
+    return best
+
+
 class Supervisor:
     """Parameters as in docs/design.md; raises :class:`DesignError` for unstable gains."""
 
@@ -65,6 +82,10 @@ class Supervisor:
             ad1, bd1, noise_model(swarm, vehicle), swarm.axes, monitor.false_alarm_probability
         )
         self._kin_alarm: dict[int, int] = {}
+        self._missing_run: dict[int, int] = {}
+        self._missing_ticks = max(1, round(monitor.missing_timeout_s * rate_hz))
+        self._reinit_next = False
+        self._last_flag = -(10**9)
         self._accused: set[int] = set()
         self.bank: Bank | None = None
         self.ready = False
@@ -80,6 +101,8 @@ class Supervisor:
 
     def _build_bank(self) -> None:
         self.ready = False
+        # a flag wave crosses the graph in (diameter) ticks; do not pass it on twice
+        self._flag_guard = max(2, _diameter(self.graph) + 1)
         self.isolator.reset()
         if self.monitor_config.enabled and not self.is_removed and self.neighbours:
             design = design_bank(
@@ -112,6 +135,23 @@ class Supervisor:
             self._build_bank()
             return GraphChange(tick, node, self.graph.edges), refused
 
+    def _record(
+        self, tick: int, outcome: str, candidate: int, cls: str
+    ) -> tuple[Decision | None, Alarm | None, Accusation | None]:
+        """Persistence / episode bookkeeping; the accusation for a new confirmed suspect."""
+        record = self.isolator.update(tick, outcome, candidate, cls)
+        if isinstance(record, Decision):
+            k = record.suspect
+            accusation = None
+            if self.monitor_config.remove and k not in self._accused:
+                self._accused.add(k)
+                accusation = Accusation(self.agent_id, k, tick)
+                self.book.add(accusation)
+            return record, None, accusation
+        if isinstance(record, Alarm):
+            return None, record, None
+        return None, None, None
+
     def step(
         self,
         tick: int,
@@ -141,6 +181,23 @@ class Supervisor:
                 removal_refused=refused,
             )
         bank = self.bank
+        # "Disturbed" flags (a report whose candidate is its sender): that agent controlled on
+        # held data, or passes such a flag on. Its own dynamics then left the model, so every
+        # filter not decoupled from it restarts; the flag is passed on once per wave (so the
+        # agents further away restart too, on the tick the physical effect reaches them).
+        flagged = tuple(
+            k
+            for k in bank.design.suspects
+            if (rep := neighbour_reports.get(k)) is not None and rep.candidate == k
+        )
+        flag = False
+        if self._reinit_next:
+            bank.reinitialise()
+            self._reinit_next = False
+        if flagged:
+            bank.reinitialise(keep=flagged if len(flagged) == 1 else ())
+            if tick - self._last_flag > self._flag_guard:
+                flag = True
         stats = bank.step(own_state, neighbour_states, fresh)
         self.ready = bank.ready
         suspects = bank.design.suspects
@@ -156,7 +213,23 @@ class Supervisor:
         decision: Decision | None = None
         alarm: Alarm | None = None
         accusation: Accusation | None = None
-        if not self.ready:
+        stale = [k for k in suspects if k not in neighbour_states or not fresh.get(k, True)]
+        for k in suspects:
+            self._missing_run[k] = self._missing_run.get(k, 0) + 1 if k in stale else 0
+        if stale:
+            # Missing data: this agent controlled on a held value this tick, so its own next
+            # state leaves the model. Its report names itself (the neighbours' consistency
+            # rule then does not isolate it); an isolation of the missing neighbour (class
+            # "comm": DoS, jamming, rejected frames) once it has been missing_timeout_s.
+            raw = ("isolated", me)
+            self._reinit_next = True
+            outcome = self.isolator.current[0] if self.ready else "warming"
+            long = [k for k in stale if self._missing_run[k] >= self._missing_ticks]
+            if self.ready and long:
+                outcome = "isolated" if len(long) == 1 else "ambiguous"
+                cand = long[0] if len(long) == 1 else 0
+                decision, alarm, accusation = self._record(tick, outcome, cand, "comm")
+        elif not self.ready:
             raw = ("warming", 0)
             outcome = "warming"
         else:
@@ -177,16 +250,10 @@ class Supervisor:
                     window = CLASS_WINDOW_TICKS + self.isolator.persistence
                     if last is not None and last >= start - window:
                         cls = "comm"
-                record = self.isolator.update(tick, outcome, raw[1], cls)
-                if isinstance(record, Decision):
-                    decision = record
-                    k = record.suspect
-                    if self.monitor_config.remove and k not in self._accused:
-                        self._accused.add(k)
-                        accusation = Accusation(me, k, tick)
-                        self.book.add(accusation)
-                elif isinstance(record, Alarm):
-                    alarm = record
+                decision, alarm, accusation = self._record(tick, outcome, raw[1], cls)
+        if flag or raw == ("isolated", me):
+            raw = ("isolated", me)
+            self._last_flag = tick
         report = Report(me, tick, raw[0], raw[1], self.ready, residuals)
         return SupervisorOutput(
             tick=tick,

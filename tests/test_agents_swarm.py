@@ -176,6 +176,27 @@ def test_missing_inputs_raise_no_alarm() -> None:
     assert tested > 300
 
 
+def test_control_on_held_values_names_nobody() -> None:
+    """A receiver that controls on a held value leaves the model: it flags itself in its report,
+    the agents restart their filters as the wave passes, and nobody is named."""
+    for period in (7, 3):
+        run = lockstep(5 * RATE, stale=lambda t, i, j, p=period: i == 1 and j == 2 and t % p == 3)
+        assert run.decisions() == [] and run.alarms() == []
+
+
+def test_missing_neighbour_isolated_as_comm_and_removed() -> None:
+    """UAV-2's states stop arriving anywhere (frames rejected / jammed) from 2 s."""
+    start = 2 * RATE
+    run = lockstep(4 * RATE, stale=lambda t, i, j: j == ATTACKED and t >= start)
+    dec = run.decisions()
+    assert {(o, s) for o, s, _, _ in dec} == {(1, ATTACKED), (3, ATTACKED)}
+    timeout = round(MonitorConfig().missing_timeout_s * RATE)
+    for _, _, t, cls in dec:
+        assert cls == "comm" and t == start + timeout - 1 + MonitorConfig().persistence_ticks - 1
+    for core in run.cores.values():
+        assert core.supervisor.removed == frozenset({ATTACKED})
+
+
 # ------------------------------------------------------------------ paper attacks
 
 
