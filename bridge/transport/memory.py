@@ -1,0 +1,81 @@
+"""In-memory transport for unit tests: a hub and one endpoint per agent.
+
+Same semantics as the real transports (broadcast to every other endpoint,
+order per sender kept, no own frames); thread-safe, so tests may run agents
+in threads.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+
+from agents.errors import TransportError
+from bridge.transport.base import TransportBase
+
+
+class MemoryHub:
+    """Connects :class:`MemoryTransport` endpoints; ``endpoint(sysid)`` makes one."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Condition()
+        self._endpoints: dict[int, MemoryTransport] = {}
+
+    def endpoint(self, sysid: int) -> MemoryTransport:
+        with self._lock:
+            if sysid in self._endpoints:
+                raise TransportError(f"memory hub already has an endpoint {sysid}")
+            ep = MemoryTransport(self, sysid)
+            self._endpoints[sysid] = ep
+            return ep
+
+    def _broadcast(self, sender: int, data: bytes) -> None:
+        with self._lock:
+            for sysid, ep in self._endpoints.items():
+                if sysid != sender:
+                    ep._queue.append(data)
+            self._lock.notify_all()
+
+    def _remove(self, sysid: int) -> None:
+        with self._lock:
+            self._endpoints.pop(sysid, None)
+
+
+MemoryBus = MemoryHub
+"""Alias used by ``bridge.runtime.run_swarm_inprocess``."""
+
+
+class MemoryTransport(TransportBase):
+    """One endpoint of a :class:`MemoryHub`."""
+
+    def __init__(self, hub: MemoryHub, sysid: int) -> None:
+        super().__init__()
+        self.hub = hub
+        self.sysid = sysid
+        self._queue: deque[bytes] = deque()
+
+    def send(self, data: bytes) -> None:
+        if self.closed:
+            raise TransportError("send on a closed transport")
+        self.frames_sent += 1
+        self.hub._broadcast(self.sysid, bytes(data))
+
+    def recv(self, timeout_s: float) -> list[bytes]:
+        lock = self.hub._lock
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        with lock:
+            while not self._queue and not self.closed:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                lock.wait(left)
+            out = list(self._queue)
+            self._queue.clear()
+        self.frames_received += len(out)
+        return out
+
+    def close(self) -> None:
+        if not self.closed:
+            super().close()
+            self.hub._remove(self.sysid)

@@ -1,0 +1,131 @@
+"""UDP transport: one datagram socket per agent, every frame sent to every peer.
+
+Each :meth:`UdpTransport.send` is one datagram per peer (a MAVLink frame is at
+most 280 bytes). Loopback UDP keeps the order of one sender's datagrams and,
+with the enlarged receive buffer and lockstep pacing, does not lose them; a
+lost datagram would show as a missing frame, never as an error. Binding port 0
+lets the OS pick a free port (``.address`` tells which), so parallel runs
+never collide.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import select
+import socket
+from collections.abc import Sequence
+
+from agents.errors import TransportError
+from bridge.transport.base import TransportBase
+
+Address = tuple[str, int]
+RECV_BUFFER_BYTES = 4 * 1024 * 1024
+MAX_DATAGRAM = 65535
+SEND_BLOCK_LIMIT_S = 1.0
+"""How long ``send`` waits for socket buffer space before dropping a datagram."""
+
+
+class UdpTransport(TransportBase):
+    """One UDP socket bound to ``bind`` broadcasting to ``peers``.
+
+    Parameters
+    ----------
+    bind
+        Local address; port 0 picks a free port.
+    peers
+        Addresses every frame is sent to (this socket's own address is skipped).
+    """
+
+    def __init__(self, bind: Address = ("127.0.0.1", 0), peers: Sequence[Address] = ()) -> None:
+        super().__init__()
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECV_BUFFER_BYTES)
+            sock.bind(bind)
+            sock.setblocking(False)
+        except OSError as exc:
+            sock.close()
+            raise TransportError(f"cannot bind udp {bind[0]}:{bind[1]}: {exc}") from exc
+        self._sock = sock
+        host, port = sock.getsockname()[:2]
+        self._address: Address = (host, port)
+        self._peers: tuple[Address, ...] = ()
+        self.send_errors = 0
+        self.set_peers(peers)
+
+    @property
+    def address(self) -> Address:
+        """The bound ``(host, port)``."""
+        return self._address
+
+    @property
+    def peers(self) -> tuple[Address, ...]:
+        return self._peers
+
+    def set_peers(self, peers: Sequence[Address]) -> None:
+        """Replace the peer list (own address dropped, duplicates removed, order kept)."""
+        own = self._address
+        seen: dict[Address, None] = {}
+        for host, port in peers:
+            addr = (socket.gethostbyname(host), int(port))
+            if addr != own:
+                seen[addr] = None
+        self._peers = tuple(seen)
+
+    def send(self, data: bytes) -> None:
+        """Send ``data`` as one datagram to every peer.
+
+        A peer that cannot be reached is counted in ``send_errors`` (it may have
+        exited); only a closed transport raises.
+        """
+        if self.closed:
+            raise TransportError("send on a closed UDP transport")
+        sendto = self._sock.sendto
+        for peer in self._peers:
+            try:
+                sendto(data, peer)
+            except BlockingIOError:
+                self._send_when_writable(data, peer)
+            except OSError:
+                self.send_errors += 1
+        self.frames_sent += 1
+
+    def _send_when_writable(self, data: bytes, peer: Address) -> None:
+        _, writable, _ = select.select([], [self._sock], [], SEND_BLOCK_LIMIT_S)
+        try:
+            if not writable:
+                raise BlockingIOError
+            self._sock.sendto(data, peer)
+        except OSError:
+            self.send_errors += 1
+
+    def recv(self, timeout_s: float) -> list[bytes]:
+        """All queued datagrams, waiting up to ``timeout_s`` for the first one."""
+        if self.closed:
+            raise TransportError("recv on a closed UDP transport")
+        out = self._drain()
+        if not out and timeout_s > 0:
+            readable, _, _ = select.select([self._sock], [], [], timeout_s)
+            if readable:
+                out = self._drain()
+        self.frames_received += len(out)
+        return out
+
+    def _drain(self) -> list[bytes]:
+        out: list[bytes] = []
+        recv = self._sock.recv
+        errors = 0
+        while errors < 16:
+            try:
+                out.append(recv(MAX_DATAGRAM))
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. ECONNREFUSED reported for an earlier send
+                errors += 1
+        return out
+
+    def close(self) -> None:
+        if not self.closed:
+            super().close()
+            self._sock.close()

@@ -1,0 +1,231 @@
+"""Zenoh transport: one Zenoh session per agent, one key expression per sender.
+
+Key expressions (one function builds each)::
+
+    mavguard/{run_id}/uav/{sysid}/tx     every frame agent sysid sends   (keyexpr)
+    mavguard/{run_id}/uav/*/tx           what every agent subscribes to  (subscription_keyexpr)
+    mavguard/{run_id}/alive/{sysid}      liveliness token of an agent    (liveliness_keyexpr)
+
+Session configuration (:func:`zenoh_config`): ``mode`` (peer by default),
+explicit ``listen/endpoints`` and ``connect/endpoints``,
+``scouting/multicast/enabled = false`` (loopback only, nothing leaks to the
+LAN), ``scouting/gossip/enabled = true`` and ``scouting/delay = 0`` (the
+default 500 ms of scouting at open is useless with explicit endpoints and made
+a router open in 0.5 s instead of 5 ms). Publications use congestion control
+BLOCK (the default DROP loses frames under load) and are not express.
+
+Meshing N peers through one hub endpoint (measured with zenoh 1.10.2, see
+``tests/test_bridge_transport.py``): the hub is either a router
+(:func:`open_router`, a Python session with ``mode = "router"``) or any peer
+listening on a fixed endpoint ``tcp/127.0.0.1:PORT``. Every other peer
+connects to the hub AND listens itself (``tcp/127.0.0.1:0`` is enough: the OS
+picks the port and gossip advertises the real one). Gossip then tells every
+peer about the others and they connect directly: a full mesh. A peer that does
+not listen can only reach the hub (peer hub) or, through a router, nobody at
+all; so a peer with an empty ``listen`` list listens on ``tcp/127.0.0.1:0``.
+Clients (``mode = "client"``) connected to a router also work (the router
+forwards everything).
+
+A Zenoh subscriber DOES receive its own session's publications by default; the
+subscriber here is declared with ``allowed_origin = Locality.REMOTE`` so an
+agent never gets its own frames back.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import re
+import threading
+import time
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import zenoh
+
+from agents.errors import ConfigError, TransportError
+from bridge.transport.base import TransportBase
+
+KEY_ROOT = "mavguard"
+DEFAULT_PEER_LISTEN = "tcp/127.0.0.1:0"
+_RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+def _check_run_id(run_id: str) -> str:
+    if not _RUN_ID.match(run_id):
+        raise ConfigError(f"run id must be letters, digits, '_', '.', '-': got {run_id!r}")
+    return run_id
+
+
+def keyexpr(run_id: str, sysid: int) -> str:
+    """Key expression agent ``sysid`` publishes its frames on."""
+    return f"{KEY_ROOT}/{_check_run_id(run_id)}/uav/{int(sysid)}/tx"
+
+
+def subscription_keyexpr(run_id: str) -> str:
+    """Key expression every agent of run ``run_id`` subscribes to."""
+    return f"{KEY_ROOT}/{_check_run_id(run_id)}/uav/*/tx"
+
+
+def liveliness_keyexpr(run_id: str, sysid: int | str = "*") -> str:
+    """Liveliness token of agent ``sysid`` (``*``: all agents of the run)."""
+    return f"{KEY_ROOT}/{_check_run_id(run_id)}/alive/{sysid}"
+
+
+def zenoh_config(
+    mode: str = "peer", listen: Sequence[str] = (), connect: Sequence[str] = ()
+) -> zenoh.Config:
+    """Session configuration: mode, explicit endpoints, multicast scouting off, gossip on."""
+    if mode not in ("peer", "router", "client"):
+        raise ConfigError(f"zenoh mode must be peer, router or client, got {mode!r}")
+    for ep in (*listen, *connect):
+        if "/" not in ep:
+            raise ConfigError(f"zenoh endpoint must look like tcp/HOST:PORT, got {ep!r}")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "true")
+    # no time set aside for scouting at open: the endpoints are explicit (500 ms otherwise)
+    conf.insert_json5("scouting/delay", "0")
+    return conf
+
+
+def open_session(conf: zenoh.Config) -> zenoh.Session:
+    """``zenoh.open`` with errors as :class:`TransportError`."""
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:  # zenoh.ZError and friends
+        raise TransportError(f"cannot open Zenoh session: {exc}") from exc
+
+
+def open_router(listen: Sequence[str]) -> zenoh.Session:
+    """A Zenoh router (Python session in router mode) listening on ``listen``; close() it."""
+    if not listen:
+        raise ConfigError("a router needs at least one listen endpoint")
+    return open_session(zenoh_config("router", listen, ()))
+
+
+class ZenohTransport(TransportBase):
+    """One agent's Zenoh session: publishes on ``keyexpr(run_id, sysid)``, hears the rest.
+
+    Parameters
+    ----------
+    run_id
+        Separates concurrent runs on one Zenoh network.
+    sysid
+        The agent's MAVLink system id (its key expression; the sender identity
+        receivers use is still the sysid inside each frame).
+    listen, connect
+        Explicit endpoints such as ``tcp/127.0.0.1:7447``. An empty ``listen``
+        in peer mode becomes ``[tcp/127.0.0.1:0]`` (see the module docstring).
+    mode
+        ``"peer"`` (default) or ``"client"`` (needs a router in ``connect``).
+    """
+
+    def __init__(
+        self,
+        run_id: str,
+        sysid: int,
+        *,
+        listen: Sequence[str] = (),
+        connect: Sequence[str] = (),
+        mode: str = "peer",
+    ) -> None:
+        super().__init__()
+        self.run_id = _check_run_id(run_id)
+        self.sysid = int(sysid)
+        self.key = keyexpr(run_id, sysid)
+        if mode == "peer" and not listen:
+            listen = [DEFAULT_PEER_LISTEN]
+        self._queue: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        self._alive: set[int] = set()
+        self._alive_changed = threading.Condition()
+        self.session = open_session(zenoh_config(mode, listen, connect))
+        try:
+            self._subscriber = self.session.declare_subscriber(
+                subscription_keyexpr(run_id), self._on_sample, allowed_origin=zenoh.Locality.REMOTE
+            )
+            self._publisher = self.session.declare_publisher(
+                self.key, congestion_control=zenoh.CongestionControl.BLOCK, express=False
+            )
+            liveliness = self.session.liveliness()
+            self._alive_sub = liveliness.declare_subscriber(
+                liveliness_keyexpr(run_id), self._on_alive, history=True
+            )
+            self._token = liveliness.declare_token(liveliness_keyexpr(run_id, self.sysid))
+        except Exception as exc:
+            self.session.close()
+            raise TransportError(f"cannot declare Zenoh entities: {exc}") from exc
+
+    # zenoh callbacks run on zenoh's threads: keep them tiny
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self._queue.put(sample.payload.to_bytes())
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            sysid = int(str(sample.key_expr).rsplit("/", 1)[1])
+        except ValueError:
+            return
+        with self._alive_changed:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(sysid)
+            else:
+                self._alive.discard(sysid)
+            self._alive_changed.notify_all()
+
+    @property
+    def alive_peers(self) -> frozenset[int]:
+        """Sysids of the other agents of this run whose sessions are up (liveliness)."""
+        with self._alive_changed:
+            return frozenset(self._alive - {self.sysid})
+
+    def wait_for_peers(self, sysids: Iterable[int], timeout_s: float) -> frozenset[int]:
+        """Wait until every sysid in ``sysids`` is alive; returns those still missing."""
+        wanted = set(sysids) - {self.sysid}
+        deadline = time.monotonic() + timeout_s
+        with self._alive_changed:
+            while not wanted <= self._alive:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._alive_changed.wait(left)
+            return frozenset(wanted - self._alive)
+
+    def send(self, data: bytes) -> None:
+        if self.closed:
+            raise TransportError("send on a closed Zenoh transport")
+        try:
+            self._publisher.put(data)
+        except Exception as exc:
+            raise TransportError(f"Zenoh put failed: {exc}") from exc
+        self.frames_sent += 1
+
+    def recv(self, timeout_s: float) -> list[bytes]:
+        """All frames queued, waiting up to ``timeout_s`` for the first one."""
+        q = self._queue
+        out: list[bytes] = []
+        try:
+            out.append(q.get(timeout=timeout_s) if timeout_s > 0 else q.get_nowait())
+            while True:
+                out.append(q.get_nowait())
+        except queue.Empty:
+            pass
+        self.frames_received += len(out)
+        return out
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        super().close()
+        for entity in (self._token, self._alive_sub, self._publisher, self._subscriber):
+            _undeclare(entity)
+        self.session.close()
+
+
+def _undeclare(entity: Any) -> None:
+    try:
+        entity.undeclare()
+    except Exception:  # already gone with the session
+        pass
