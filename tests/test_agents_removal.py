@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+from test_agents_swarm import RATE, lockstep
+
 from agents.config import MonitorConfig, SwarmConfig
 from agents.events import Accusation
 from agents.graph import cycle, path
 from agents.removal import REMOVAL_DELAY_TICKS, RemovalBook, removal_disconnects
-from test_agents_swarm import RATE, lockstep
 
 PATH_EDGES = ((1, 2), (2, 3), (3, 4), (4, 5), (5, 6))
 
