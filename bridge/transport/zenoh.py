@@ -34,10 +34,10 @@ agent never gets its own frames back.
 from __future__ import annotations
 
 import json
-import queue
 import re
 import threading
 import time
+from collections import deque
 from collections.abc import Iterable, Sequence
 from typing import Any
 
@@ -139,7 +139,11 @@ class ZenohTransport(TransportBase):
         self.key = keyexpr(run_id, sysid)
         if mode == "peer" and not listen:
             listen = [DEFAULT_PEER_LISTEN]
-        self._queue: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        # zenoh's callback thread appends, recv() pops; the condition is only
+        # touched when recv() is actually waiting (cheap hand-off per frame)
+        self._queue: deque[bytes] = deque()
+        self._waiting = False
+        self._arrived = threading.Condition()
         self._alive: set[int] = set()
         self._alive_changed = threading.Condition()
         self.session = open_session(zenoh_config(mode, listen, connect))
@@ -161,7 +165,10 @@ class ZenohTransport(TransportBase):
 
     # zenoh callbacks run on zenoh's threads: keep them tiny
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        self._queue.put(sample.payload.to_bytes())
+        self._queue.append(sample.payload.to_bytes())
+        if self._waiting:
+            with self._arrived:
+                self._arrived.notify()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         try:
@@ -205,13 +212,14 @@ class ZenohTransport(TransportBase):
     def recv(self, timeout_s: float) -> list[bytes]:
         """All frames queued, waiting up to ``timeout_s`` for the first one."""
         q = self._queue
-        out: list[bytes] = []
-        try:
-            out.append(q.get(timeout=timeout_s) if timeout_s > 0 else q.get_nowait())
-            while True:
-                out.append(q.get_nowait())
-        except queue.Empty:
-            pass
+        if not q and timeout_s > 0:
+            with self._arrived:
+                self._waiting = True  # set before looking at q: no lost wake-up
+                if not q:
+                    self._arrived.wait(timeout_s)
+                self._waiting = False
+        popleft = q.popleft
+        out = [popleft() for _ in range(len(q))]
         self.frames_received += len(out)
         return out
 
