@@ -27,6 +27,11 @@ from agents.graph import Graph
 FloatArray = NDArray[np.float64]
 
 
+def _kron(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``np.kron`` typed as float64."""
+    return np.asarray(np.kron(a, b), dtype=np.float64)
+
+
 def axis_continuous(vehicle: VehicleConfig) -> tuple[FloatArray, FloatArray]:
     """Per-axis continuous ``A1`` (2, 2) and ``B1`` (2, 1)."""
     a1 = np.array([[0.0, 1.0], [vehicle.alpha, vehicle.beta]])
@@ -57,7 +62,7 @@ def axis_discrete(vehicle: VehicleConfig, rate_hz: float) -> tuple[FloatArray, F
 def agent_continuous(vehicle: VehicleConfig, axes: int) -> tuple[FloatArray, FloatArray]:
     """``A_i`` (n, n) and ``B_i`` (n, axes)."""
     a1, b1 = axis_continuous(vehicle)
-    return np.kron(np.eye(axes), a1), np.kron(np.eye(axes), b1)
+    return _kron(np.eye(axes), a1), _kron(np.eye(axes), b1)
 
 
 def agent_discrete(
@@ -65,7 +70,7 @@ def agent_discrete(
 ) -> tuple[FloatArray, FloatArray]:
     """ZOH ``Ad_i`` (n, n), ``Bd_i`` (n, axes)."""
     ad1, bd1 = axis_discrete(vehicle, rate_hz)
-    return np.kron(np.eye(axes), ad1), np.kron(np.eye(axes), bd1)
+    return _kron(np.eye(axes), ad1), _kron(np.eye(axes), bd1)
 
 
 @dataclass(frozen=True)
@@ -97,8 +102,8 @@ def axis_model(
     k1 = np.array([[vehicle.k_pos, vehicle.k_vel]])
     ln = graph.normalized_laplacian()
     n_nodes = graph.size
-    coupling = np.kron(ln, bd1 @ k1)
-    phi = np.kron(np.eye(n_nodes), ad1) + coupling
+    coupling = _kron(ln, bd1 @ k1)
+    phi = _kron(np.eye(n_nodes), ad1) + coupling
     axes = offsets.shape[1]
     h = np.zeros((2 * n_nodes, axes))
     rows = np.asarray(graph.nodes) - 1
@@ -118,13 +123,13 @@ def global_closed_loop(
     k = gain_matrix(vehicle, axes)
     n_nodes = graph.size
     n = 2 * axes
-    ln = np.kron(graph.normalized_laplacian(), np.eye(n))
-    big_bk = np.kron(np.eye(n_nodes), bd @ k)
-    phi = np.kron(np.eye(n_nodes), ad) + big_bk @ ln
+    ln = _kron(graph.normalized_laplacian(), np.eye(n))
+    big_bk = _kron(np.eye(n_nodes), bd @ k)
+    phi = _kron(np.eye(n_nodes), ad) + big_bk @ ln
     h = np.zeros(n * n_nodes)
     for idx, node in enumerate(graph.nodes):
         h[idx * n : (idx + 1) * n : 2] = offsets[node - 1]
-    return phi, -big_bk @ ln @ h
+    return phi, np.asarray(-big_bk @ ln @ h, dtype=np.float64)
 
 
 def initial_states(swarm: SwarmConfig, seed: int) -> FloatArray:

@@ -197,9 +197,9 @@ def _riccati_sequence(
         joseph -= (aclp @ ct) @ kt
         p = joseph + q + k @ (r @ kt - mt) - m @ kt
         p = 0.5 * (p + np.swapaxes(p, 1, 2))
-        gains.append(k)
-        covs.append(s)
-        sinvs.append(sinv)
+        gains.append(np.asarray(k, dtype=np.float64))
+        covs.append(np.asarray(s, dtype=np.float64))
+        sinvs.append(np.asarray(sinv, dtype=np.float64))
         if s_prev is not None and np.abs(s - s_prev).max() < COV_TOL * np.abs(s).max():
             converged = True
             break

@@ -188,7 +188,7 @@ class Supervisor:
         flagged = tuple(
             k
             for k in bank.design.suspects
-            if (rep := neighbour_reports.get(k)) is not None and rep.candidate == k
+            if (nrep := neighbour_reports.get(k)) is not None and nrep.candidate == k
         )
         flag = False
         if self._reinit_next:
