@@ -36,16 +36,28 @@ import io
 import json as _json
 import struct
 import warnings
+import zlib
 from collections.abc import Generator, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import metadata as _importlib_metadata
 from pathlib import Path
 from typing import IO, Any, NamedTuple
 
-from mcap.data_stream import ReadDataStream
+from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.exceptions import EndOfFile, McapError
-from mcap.records import Channel, Metadata, Schema
-from mcap.writer import CompressionType, Writer
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 
 from agents.errors import MavguardError
 
@@ -312,12 +324,237 @@ def capture_metadata(
 # --------------------------------------------------------------------------- writer
 
 
-def _compression(name: str) -> CompressionType:
-    table = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-    try:
-        return table[name]
-    except KeyError:
-        raise CaptureError(f"compression must be zstd, lz4 or none, not {name!r}") from None
+_COMPRESSIONS = ("zstd", "lz4", "none")
+_MSG_RECORD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
+_MSG_FIXED = 22
+_CHUNK_FIXED = struct.Struct("<QQQI")
+
+
+def _record_bytes(record: Any) -> bytes:
+    builder = RecordBuilder()
+    record.write(builder)
+    data: bytes = builder.end()
+    return data
+
+
+class _McapWriter:
+    """A small MCAP writer for the hot path of recording (spec-conformant output).
+
+    The ``mcap`` package's Writer builds every message through a stream of small
+    writes (~15 us per message); here a message is one ``struct.pack`` into the
+    open chunk. Chunks (with their schemas and channels), message indexes,
+    chunk/metadata indexes, statistics, summary offsets and the footer are
+    written as the MCAP spec says; the rare records are serialized with the
+    ``mcap`` package's own record classes. The output reads back with
+    ``mcap.reader`` (seeking and non-seeking, CRCs validated) — see tests.
+    """
+
+    def __init__(
+        self, stream: IO[bytes], *, compression: str, chunk_size: int, library: str
+    ) -> None:
+        if compression not in _COMPRESSIONS:
+            raise CaptureError(f"compression must be zstd, lz4 or none, not {compression!r}")
+        self._stream = stream
+        self._compression = "" if compression == "none" else compression
+        self._compress: Any = None
+        if compression == "zstd":
+            import zstandard
+
+            self._compress = zstandard.ZstdCompressor().compress
+        elif compression == "lz4":
+            import lz4.frame
+
+            self._compress = lz4.frame.compress
+        self._chunk_size = chunk_size
+        self._pos = 0
+        self._write(_MAGIC + _record_bytes(Header(profile="", library=library)))
+        self._buf = bytearray()
+        self._index: dict[int, list[int]] = {}
+        self._chunk_start = 0
+        self._chunk_end = 0
+        self._chunk_empty = True
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._counts: dict[int, int] = {}
+        self._message_count = 0
+        self._start = 0
+        self._end = 0
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+
+    def _write(self, data: bytes) -> None:
+        self._stream.write(data)
+        self._pos += len(data)
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """A metadata record in the data section (outside any chunk)."""
+        self._finish_chunk()
+        record = _record_bytes(Metadata(name=name, metadata=dict(data)))
+        self._metadata_indexes.append(
+            MetadataIndex(offset=self._pos, length=len(record), name=name)
+        )
+        self._write(record)
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        schema = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
+        self._schemas.append(schema)
+        self._buf += _record_bytes(schema)
+        return schema.id
+
+    def register_channel(
+        self, topic: str, encoding: str, schema_id: int, metadata: Mapping[str, str]
+    ) -> int:
+        channel = Channel(
+            id=len(self._channels) + 1,
+            topic=topic,
+            message_encoding=encoding,
+            schema_id=schema_id,
+            metadata=dict(metadata),
+        )
+        self._channels.append(channel)
+        self._counts[channel.id] = 0
+        self._index[channel.id] = []
+        self._buf += _record_bytes(channel)
+        return channel.id
+
+    def add_message(self, channel_id: int, log_ns: int, pub_ns: int, seq: int, data: bytes) -> None:
+        buf = self._buf
+        index = self._index[channel_id]
+        if self._chunk_empty:
+            self._chunk_start = self._chunk_end = log_ns
+            self._chunk_empty = False
+        elif log_ns < self._chunk_start:
+            self._chunk_start = log_ns
+        if log_ns > self._chunk_end:
+            self._chunk_end = log_ns
+        index.append(log_ns)
+        index.append(len(buf))
+        buf += _MSG_RECORD.pack(0x05, _MSG_FIXED + len(data), channel_id, seq, log_ns, pub_ns)
+        buf += data
+        self._counts[channel_id] += 1
+        if len(buf) >= self._chunk_size:
+            self._finish_chunk()
+
+    def _finish_chunk(self) -> None:
+        buf = self._buf
+        if not buf:
+            return
+        raw = bytes(buf)
+        packed = self._compress(raw) if self._compress is not None else raw
+        comp = self._compression.encode()
+        head = _CHUNK_FIXED.pack(self._chunk_start, self._chunk_end, len(raw), zlib.crc32(raw))
+        body_len = len(head) + 4 + len(comp) + 8 + len(packed)
+        chunk_offset = self._pos
+        self._write(
+            b"".join(
+                (
+                    _RECORD_HEAD.pack(0x06, body_len),
+                    head,
+                    struct.pack("<I", len(comp)),
+                    comp,
+                    struct.pack("<Q", len(packed)),
+                    packed,
+                )
+            )
+        )
+        chunk_length = self._pos - chunk_offset
+        index_start = self._pos
+        offsets: dict[int, int] = {}
+        parts = []
+        n_messages = 0
+        at = index_start
+        for channel_id, flat in self._index.items():
+            if not flat:
+                continue
+            n_messages += len(flat) // 2
+            entries = struct.pack(f"<{len(flat)}Q", *flat)
+            record = b"".join(
+                (
+                    _RECORD_HEAD.pack(0x07, 2 + 4 + len(entries)),
+                    struct.pack("<HI", channel_id, len(entries)),
+                    entries,
+                )
+            )
+            offsets[channel_id] = at
+            at += len(record)
+            parts.append(record)
+            flat.clear()
+        self._write(b"".join(parts))
+        if n_messages:
+            if self._message_count == 0:
+                self._start, self._end = self._chunk_start, self._chunk_end
+            else:
+                self._start = min(self._start, self._chunk_start)
+                self._end = max(self._end, self._chunk_end)
+            self._message_count += n_messages
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=self._chunk_start,
+                message_end_time=self._chunk_end,
+                chunk_start_offset=chunk_offset,
+                chunk_length=chunk_length,
+                message_index_offsets=offsets,
+                message_index_length=self._pos - index_start,
+                compression=self._compression,
+                compressed_size=len(packed),
+                uncompressed_size=len(raw),
+            )
+        )
+        self._buf = bytearray()
+        self._chunk_start = self._chunk_end = 0
+        self._chunk_empty = True
+
+    def finish(self) -> None:
+        """Last chunk, DataEnd, the summary section, the footer and the closing magic."""
+        self._finish_chunk()
+        self._write(_record_bytes(DataEnd(data_section_crc=0)))
+        summary_start = self._pos
+        groups: list[tuple[int, list[Any]]] = [
+            (Opcode.SCHEMA, list(self._schemas)),
+            (Opcode.CHANNEL, list(self._channels)),
+            (
+                Opcode.STATISTICS,
+                [
+                    Statistics(
+                        message_count=self._message_count,
+                        schema_count=len(self._schemas),
+                        channel_count=len(self._channels),
+                        attachment_count=0,
+                        metadata_count=len(self._metadata_indexes),
+                        chunk_count=len(self._chunk_indexes),
+                        message_start_time=self._start,
+                        message_end_time=self._end,
+                        channel_message_counts=dict(self._counts),
+                    )
+                ],
+            ),
+            (Opcode.CHUNK_INDEX, list(self._chunk_indexes)),
+            (Opcode.METADATA_INDEX, list(self._metadata_indexes)),
+        ]
+        summary = bytearray()
+        offsets = []
+        for opcode, records in groups:
+            if not records:
+                continue
+            start = len(summary)
+            for record in records:
+                summary += _record_bytes(record)
+            offsets.append(
+                SummaryOffset(
+                    group_opcode=opcode,
+                    group_start=summary_start + start,
+                    group_length=len(summary) - start,
+                )
+            )
+        offset_start = summary_start + len(summary)
+        for off in offsets:
+            summary += _record_bytes(off)
+        crc = zlib.crc32(bytes(summary))
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offset_start), crc)
+        footer = _record_bytes(
+            Footer(summary_start=summary_start, summary_offset_start=offset_start, summary_crc=crc)
+        )
+        self._write(bytes(summary) + footer + _MAGIC)
 
 
 class Recorder:
@@ -343,16 +580,22 @@ class Recorder:
         chunk_size: int = DEFAULT_CHUNK_SIZE,
     ) -> None:
         self.path = Path(path)
+        if compression not in _COMPRESSIONS:
+            raise CaptureError(f"compression must be zstd, lz4 or none, not {compression!r}")
         try:
             self._stream: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         except OSError as exc:
             raise CaptureError(f"cannot create capture {self.path}: {exc}") from exc
-        self._writer = Writer(
-            self._stream, chunk_size=chunk_size, compression=_compression(compression)
+        self._writer = _McapWriter(
+            self._stream,
+            compression=compression,
+            chunk_size=chunk_size,
+            library=f"mavguard {software_versions()['mavguard']}",
         )
-        self._writer.start(profile="", library=f"mavguard {software_versions()['mavguard']}")
         self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
+        self._raw: dict[str, int] = {}
+        self._json: dict[str, int] = {}
+        self._copied: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
         self._last_log_ns = -1
         self._closed = False
@@ -363,30 +606,30 @@ class Recorder:
 
     # -- channels
     def _schema_id(self, family: str) -> int:
-        sid = self._schemas.get(family)
+        name = SCHEMAS[family]["title"]
+        sid = self._schemas.get(name)
         if sid is None:
             sid = self._writer.register_schema(
-                name=SCHEMAS[family]["title"],
-                encoding="jsonschema",
-                data=_json.dumps(SCHEMAS[family]).encode(),
+                name=name, encoding="jsonschema", data=_json.dumps(SCHEMAS[family]).encode()
             )
-            self._schemas[family] = sid
+            self._schemas[name] = sid
         return sid
+
+    def _register(self, topic: str) -> int:
+        family = topic_family(topic)
+        if family in RAW_FAMILIES:
+            cid = self._writer.register_channel(topic, MAVLINK_ENCODING, 0, RAW_CHANNEL_METADATA)
+            self._raw[topic] = cid
+        else:
+            cid = self._writer.register_channel(topic, "json", self._schema_id(family), {})
+            self._json[topic] = cid
+        self._sequence[cid] = 0
+        return cid
 
     def channel(self, topic: str) -> int:
         """Channel id of ``topic``, registering it (and its schema) on first use."""
-        cid = self._channels.get(topic)
-        if cid is None:
-            family = topic_family(topic)
-            if family in RAW_FAMILIES:
-                cid = self._writer.register_channel(
-                    topic, MAVLINK_ENCODING, 0, dict(RAW_CHANNEL_METADATA)
-                )
-            else:
-                cid = self._writer.register_channel(topic, "json", self._schema_id(family), {})
-            self._channels[topic] = cid
-            self._sequence[cid] = 0
-        return cid
+        cid = self._raw.get(topic) or self._json.get(topic) or self._copied.get(topic)
+        return cid if cid is not None else self._register(topic)
 
     def _add(self, cid: int, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
         if self._closed:
@@ -397,22 +640,18 @@ class Recorder:
             self._last_log_ns = log_time_ns
         seq = self._sequence[cid]
         self._sequence[cid] = seq + 1
-        self._writer.add_message(
-            cid,
-            log_time=int(log_time_ns),
-            data=data,
-            publish_time=int(publish_time_ns),
-            sequence=seq,
-        )
+        self._writer.add_message(cid, log_time_ns, publish_time_ns, seq, data)
         self.messages += 1
 
     # -- messages
     def frame(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
         """Record one raw MAVLink 2 frame on a ``/uav/{id}/tx`` or ``/uav/{id}/rx`` topic."""
-        cid = self.channel(topic)
-        if topic_family(topic) not in RAW_FAMILIES:
-            raise CaptureError(f"{topic} is a JSON topic; use json()")
-        self._add(cid, bytes(data), log_time_ns, publish_time_ns)
+        cid = self._raw.get(topic)
+        if cid is None:
+            if topic in self._json or topic_family(topic) not in RAW_FAMILIES:
+                raise CaptureError(f"{topic} is a JSON topic; use json()")
+            cid = self._register(topic)
+        self._add(cid, bytes(data), int(log_time_ns), int(publish_time_ns))
 
     def json(
         self,
@@ -422,13 +661,14 @@ class Recorder:
         publish_time_ns: int | None = None,
     ) -> None:
         """Record one JSON message (``obj`` must match the schema of the topic family)."""
-        cid = self.channel(topic)
-        if topic_family(topic) in RAW_FAMILIES:
-            raise CaptureError(f"{topic} is a raw mavlink2 topic; use frame()")
+        cid = self._json.get(topic)
+        if cid is None:
+            if topic in self._raw or topic_family(topic) in RAW_FAMILIES:
+                raise CaptureError(f"{topic} is a raw mavlink2 topic; use frame()")
+            cid = self._register(topic)
         data = _json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
-        self._add(
-            cid, data, log_time_ns, log_time_ns if publish_time_ns is None else publish_time_ns
-        )
+        log_ns = int(log_time_ns)
+        self._add(cid, data, log_ns, log_ns if publish_time_ns is None else int(publish_time_ns))
 
     def add_raw(
         self,
@@ -441,7 +681,7 @@ class Recorder:
         publish_time_ns: int,
     ) -> None:
         """Copy a message read from another capture (used by :func:`merge`)."""
-        cid = self._channels.get(topic)
+        cid = self._copied.get(topic)
         if cid is None:
             sid = 0
             if schema is not None:
@@ -449,8 +689,8 @@ class Recorder:
                     schema.name, schema.encoding, schema.data
                 )
                 self._schemas[schema.name] = sid
-            cid = self._writer.register_channel(topic, encoding, sid, dict(ch_metadata))
-            self._channels[topic] = cid
+            cid = self._writer.register_channel(topic, encoding, sid, ch_metadata)
+            self._copied[topic] = cid
             self._sequence[cid] = 0
         self._add(cid, data, log_time_ns, publish_time_ns)
 
@@ -458,7 +698,7 @@ class Recorder:
     @property
     def channel_count(self) -> int:
         """Channels registered so far."""
-        return len(self._channels)
+        return len(self._raw) + len(self._json) + len(self._copied)
 
     @property
     def closed(self) -> bool:

@@ -34,6 +34,7 @@ from bridge.recorder import (
     topic_agent,
     topic_family,
 )
+from bridge.runtime import SWARM_WIDE_MSGIDS, frame_msgid, frame_sysid, marker_tick
 
 
 class ReplayScenario(Protocol):
@@ -149,6 +150,8 @@ class _AgentReplayer:
         self.state: list[float] | None = None
         self.state_tick = -1
         self.sent = 0
+        self.unchecked = 0
+        self.members = frozenset(i for i in scenario.swarm.ids if i != agent_id)
         self.ready_tick: int | None = None
         self.decisions: list[dict[str, Any]] = []
         self.alarms: list[dict[str, Any]] = []
@@ -160,7 +163,11 @@ class _AgentReplayer:
     def step(self, t_ns: int, tick_of_frames: int) -> None:
         """Consume what was recorded at log time ``t_ns`` and step the supervisor."""
         frames, self.frames = self.frames, []
+        neighbours = frozenset(self.supervisor.neighbours)
         for data, frame_ns in frames:
+            if not self._checks(data, neighbours):
+                self.unchecked += 1
+                continue
             self.assembler.add(self.link.receive(data, frame_ns), tick_of_frames)
         if self.state is None:
             return  # cut inside this tick, or an agent that stopped: nothing to step
@@ -217,9 +224,33 @@ class _AgentReplayer:
                 }
             )
 
+    def _checks(self, frame: bytes, neighbours: frozenset[int]) -> bool:
+        """Whether the live agent checked and decoded this delivered frame.
+
+        Mirrors ``AgentLoop._deliver``: barrier markers, and frames of swarm
+        members that are not neighbours (except swarm-wide accusations and graph
+        changes), are recorded but neither checked nor decoded.
+        """
+        if marker_tick(frame) is not None:
+            return False
+        sysid = frame_sysid(frame)
+        return not (
+            sysid in self.members
+            and sysid not in neighbours
+            and frame_msgid(frame) not in SWARM_WIDE_MSGIDS
+        )
+
     def summary(self) -> dict[str, Any]:
         c = self.link.counters
-        frames = {"sent": self.sent, **c.as_dict(), "rejected": c.rejected}
+        link = c.as_dict()
+        frames = {
+            "sent": self.sent,
+            **link,
+            "received": link["received"] + self.unchecked,
+            "checked": link["received"],
+            "unchecked": self.unchecked,
+            "rejected": c.rejected,
+        }
         return {
             "agent": self.agent_id,
             "ticks": self.ticks,

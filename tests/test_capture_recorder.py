@@ -194,3 +194,49 @@ def test_merge_orders_by_log_time_and_tolerates_a_truncated_input(tmp_path: Path
         warnings.simplefilter("error")
         with pytest.warns(CaptureTruncatedWarning, match="missing"):
             merge([paths[0], tmp_path / "absent.mcap"], tmp_path / "m2.mcap")
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_writer_output_is_valid_mcap_for_the_reference_reader(
+    tmp_path: Path, compression: str
+) -> None:
+    from mcap.reader import NonSeekingReader, SeekingReader
+
+    path = tmp_path / f"{compression}.mcap"
+    mav = common.MAVLink(None, 4, 1)
+    with Recorder(
+        path, metadata={"run": {"id": "x"}}, compression=compression, chunk_size=4096
+    ) as rec:
+        for k in range(600):
+            t_ns = k * PERIOD_NS
+            frame = mav.heartbeat_encode(2, 0, 0, 0, 4).pack(mav)
+            rec.frame(uav_topic(4, "rx"), frame, t_ns, t_ns + 7)
+            if k % 3 == 0:
+                rec.json(uav_topic(4, "state"), state_json(4, k, t_ns, [k, 1, 2, 3]), t_ns)
+    with path.open("rb") as f:
+        reader = SeekingReader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count == 800
+        assert summary.statistics.chunk_count == len(summary.chunk_indexes) > 3
+        assert summary.statistics.message_start_time == 0
+        assert summary.statistics.message_end_time == 599 * PERIOD_NS
+        assert all(
+            ci.compression == ("" if compression == "none" else compression)
+            for ci in summary.chunk_indexes
+        )
+        assert all(ci.message_index_offsets for ci in summary.chunk_indexes)
+        msgs = list(reader.iter_messages(log_time_order=True))
+        assert len(msgs) == 800
+        assert [m.log_time for _, _, m in msgs] == sorted(m.log_time for _, _, m in msgs)
+        rx = [m for _, c, m in msgs if c.topic == "/uav/4/rx"]
+        assert [m.sequence for m in rx] == list(range(600))
+        assert rx[5].publish_time == 5 * PERIOD_NS + 7
+        part = list(
+            reader.iter_messages(starting_at=100 * PERIOD_NS, ending_before=200 * PERIOD_NS)
+        )
+        assert len(part) == 100 + 33  # every rx + states at k % 3 == 0 in [100, 200)
+        assert [m.name for m in reader.iter_metadata()] == ["run"]
+    with path.open("rb") as f:
+        plain = list(NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False))
+    assert [m.data for _, _, m in plain] == [m.data for _, _, m in msgs]

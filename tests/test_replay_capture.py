@@ -116,9 +116,9 @@ def test_replay_of_signed_capture_with_removal(signed_run: Path, tmp_path: Path)
     assert _key(rep["decisions"], "observer", "suspect", "tick") == _key(
         live["decisions"], "observer", "suspect", "tick"
     )
-    assert (
-        rep["frames"]["per_agent"]["1"]["accepted"] == live["frames"]["per_agent"]["1"]["accepted"]
-    )
+    for agent in map(str, range(1, 7)):
+        for k in ("received", "checked", "unchecked", "accepted", "rejected"):
+            assert rep["frames"]["per_agent"][agent][k] == live["frames"]["per_agent"][agent][k]
     assert rep["frames"]["rejected"] == 0
 
 
@@ -147,8 +147,10 @@ def test_replay_with_the_wrong_key_rejects_every_frame(signed_run: Path, tmp_pat
             )
     rep = _replay(capture, tmp_path / "out")
     assert rep["decisions"] == [] and rep["removed"] == []
-    assert rep["frames"]["rejected"] == rep["frames"]["received"] > 0
-    assert rep["frames"]["detail"]["bad_signature"] == rep["frames"]["received"]
+    checked = rep["frames"]["detail"]["checked"]
+    assert rep["frames"]["rejected"] == checked > 0
+    assert rep["frames"]["detail"]["bad_signature"] == checked
+    assert rep["frames"]["detail"]["accepted"] == 0
 
 
 def test_truncated_capture_replays_to_the_cut(

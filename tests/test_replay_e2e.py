@@ -26,9 +26,11 @@ def _mavguard(*args: str, timeout: float) -> subprocess.CompletedProcess[str]:
 
 def test_mavguard_run_capture_replays_to_the_same_decisions(tmp_path: Path) -> None:
     text = (SCENARIO_DIR / "node-attack.toml").read_text()
-    text = text.replace("duration_s = 10.0", "duration_s = 2.0").replace(
-        'name = "node-attack"', 'name = "node-short"'
-    ).replace("stop_s = 4.0", "stop_s = 1.5")
+    text = (
+        text.replace("duration_s = 10.0", "duration_s = 2.0")
+        .replace('name = "node-attack"', 'name = "node-short"')
+        .replace("stop_s = 4.0", "stop_s = 1.5")
+    )
     scenario = tmp_path / "node-short.toml"
     scenario.write_text(text)
     run_dir = tmp_path / "run"
