@@ -390,8 +390,17 @@ class AgentLoop:
     """
 
     def __init__(self, plan: AgentPlan, *, transport: Transport, clock: Clock,
-                 attacks: AgentAttacks | None = None, recorder: Any | None = None) -> None:
+                 attacks: AgentAttacks | None = None, recorder: Any | None = None,
+                 audience: Callable[[Sequence[int] | None], None] | None = None) -> None:
         self.plan = plan
+        self.audience = audience
+        """Optional: restricts the next sends to some agents (None = everyone).
+
+        Used in realtime only (sparse fan-out): a frame that only neighbours
+        use goes to the neighbours (plus extra listeners such as a GCS relay);
+        accusations and graph changes go to everyone. Lockstep always sends
+        to everyone (its barrier spans the swarm)."""
+        self._audience_now: tuple[int, ...] | None = None
         self.id = plan.agent_id
         self.transport = transport
         self.clock = clock
@@ -422,6 +431,8 @@ class AgentLoop:
         self.truth: list[list[float]] = [self._vec(self.core.truth)]
         self.ready_tick: int | None = None
         self.ticks_done = 0
+        self.cpu_at_start: float | None = None
+        """Process CPU seconds when the first tick started (set by :func:`run_agent`)."""
         self._tx = f"/uav/{self.id}/tx"
         self._rx = f"/uav/{self.id}/rx"
 
@@ -434,6 +445,12 @@ class AgentLoop:
         return self.clock.wall_ns()
 
     def _send(self, frame: bytes) -> None:
+        if self.audience is not None and self.clock.realtime:
+            wanted = (None if frame_msgid(frame) in SWARM_WIDE_MSGIDS
+                      else tuple(self.core.supervisor.neighbours))
+            if wanted != self._audience_now:
+                self.audience(wanted)
+                self._audience_now = wanted
         self.transport.send(frame)
         self.counters.sent += 1
 
@@ -501,8 +518,10 @@ class AgentLoop:
         return len(frames)
 
     def waiting_for(self, tick: int) -> list[int]:
-        """Live agents whose marker of ``tick`` has not arrived."""
-        return [i for i in self.others
+        """Agents whose marker of ``tick`` has not arrived: every live agent in lockstep
+        (a deterministic barrier), the current neighbours in realtime."""
+        pool = self.core.supervisor.neighbours if self.clock.realtime else self.others
+        return [i for i in pool
                 if i not in self._silent and self._marker.get(i, -1) < tick]
 
     def give_up_on(self, agents: Iterable[int], tick: int) -> None:
@@ -643,6 +662,7 @@ class AgentLoop:
                                {"agent": self.id, "tick": ticks, "t_s": t_end_ns / 1e9,
                                 "frames": {k: int(v) for k, v in frames.items()}}, t_end_ns)
         sup = self.core.supervisor
+        usage = resource.getrusage(resource.RUSAGE_SELF)
         return {
             "agent": self.id,
             "scenario": self.plan.scenario_name,
@@ -672,7 +692,10 @@ class AgentLoop:
             "final_truth": self.truth[-1],
             "final_believed": self._vec(self.core.believed),
             "wall_time_s": wall_time_s,
-            "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            "max_rss_mb": usage.ru_maxrss / 1024.0,
+            "cpu_s": usage.ru_utime + usage.ru_stime,
+            "cpu_run_s": (usage.ru_utime + usage.ru_stime - self.cpu_at_start
+                          if self.cpu_at_start is not None else None),
         }
 
 
@@ -709,6 +732,8 @@ def run_agent(loop: AgentLoop, *, stop: StopFlag | None = None,
     timeout_ns = int(plan.lockstep_timeout_s * 1e9)
     resend_ns = min(timeout_ns // 4, 250_000_000)
     slice_s = 0.05
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    loop.cpu_at_start = usage.ru_utime + usage.ru_stime
     for tick in range(plan.ticks):
         if stop is not None and stop.is_set():
             break

@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
 
     from bridge.clock import make_clock
     from bridge.runtime import AgentLoop, AgentPlan, run_agent, write_summary
-    from tools.launcher import attack_placement, open_agent_transport
+    from tools.launcher import attack_placement, open_agent_transport, udp_audience
     from tools.scenario import load_scenario, overrides
 
     scenario = overrides(load_scenario(args.scenario), transport=args.transport, clock=args.clock)
@@ -130,7 +130,9 @@ def run(args: argparse.Namespace) -> int:
     loop = None
     try:
         loop = AgentLoop(plan, transport=transport, clock=make_clock("lockstep", plan.period_ns),
-                         attacks=attack_placement(scenario)(agent_id), recorder=recorder)
+                         attacks=attack_placement(scenario)(agent_id), recorder=recorder,
+                         audience=udp_audience(transport, agent_id, args.endpoints,
+                                               scenario.swarm.agents))
         if args.no_handshake:
             epoch: int | None = time.time_ns()
         else:

@@ -163,6 +163,27 @@ def open_agent_transport(kind: str, agent_id: int, run_id: str, endpoints: str) 
     raise ConfigError(f"unknown transport {kind!r} (zenoh | udp)")
 
 
+def udp_audience(transport: Any, agent_id: int, endpoints: str,
+                 agents: int) -> Callable[[Sequence[int] | None], None] | None:
+    """For a UDP agent: ``ids -> None`` that points the socket at those agents only.
+
+    Entries of ``endpoints`` beyond the swarm (a GCS relay) always stay peers.
+    None for other transports (Zenoh fans out by subscription).
+    """
+    if not hasattr(transport, "set_peers"):
+        return None
+    addrs = [_hostport(a) for a in endpoints.split(",") if a]
+    table = {i: addrs[i - 1] for i in range(1, agents + 1) if i <= len(addrs) and i != agent_id}
+    extra = addrs[agents:]
+    everyone = list(table.values()) + extra
+
+    def audience(ids: Sequence[int] | None) -> None:
+        transport.set_peers(everyone if ids is None else [table[i] for i in ids if i in table]
+                            + extra)
+
+    return audience
+
+
 def _hostport(text: str) -> tuple[str, int]:
     host, _, port = text.rpartition(":")
     if not host or not port.isdigit():
@@ -637,6 +658,9 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
     runtime["latency_p99_ms_max"] = max(lat) if lat else None
     rss = [s.get("max_rss_mb") for s in summaries.values() if s.get("max_rss_mb")]
     runtime["max_rss_mb"] = max(rss) if rss else None
+    cpu = [s["cpu_run_s"] / max(s.get("ticks", 0), 1) for s in summaries.values()
+           if s.get("cpu_run_s") is not None]
+    runtime["cpu_ms_per_agent_tick"] = 1000 * sum(cpu) / len(cpu) if cpu else None
     ticks_done = [s.get("ticks", 0) for s in summaries.values()]
     runtime["ticks"] = min(ticks_done) if ticks_done else 0
     runtime["ticks_planned"] = scenario.ticks
