@@ -34,7 +34,7 @@ from bridge.recorder import (
     topic_agent,
     topic_family,
 )
-from bridge.runtime import SWARM_WIDE_MSGIDS, frame_msgid, frame_sysid, marker_tick
+from bridge.runtime import MSGID_TICK, SWARM_WIDE_MSGIDS, frame_msgid, frame_sysid
 
 
 class ReplayScenario(Protocol):
@@ -231,13 +231,12 @@ class _AgentReplayer:
         members that are not neighbours (except swarm-wide accusations and graph
         changes), are recorded but neither checked nor decoded.
         """
-        if marker_tick(frame) is not None:
+        msgid = frame_msgid(frame)
+        if msgid == MSGID_TICK:  # marker_tick(frame) is not None
             return False
         sysid = frame_sysid(frame)
         return not (
-            sysid in self.members
-            and sysid not in neighbours
-            and frame_msgid(frame) not in SWARM_WIDE_MSGIDS
+            sysid in self.members and sysid not in neighbours and msgid not in SWARM_WIDE_MSGIDS
         )
 
     def summary(self) -> dict[str, Any]:
@@ -295,6 +294,7 @@ def replay_capture(
     period_ns = int(round(1e9 / scenario.rate_hz))
     info = CaptureContents(Path(capture))
     current_ns = -1
+    routes: dict[int, tuple[str, _AgentReplayer | None]] = {}
 
     def flush_tick(t_ns: int) -> None:
         tick = int(round(t_ns / period_ns))
@@ -310,8 +310,14 @@ def replay_capture(
             current_ns = log_ns
             if progress is not None:
                 progress(log_ns)
-        family = topic_family(msg.topic)
-        agent = agents.get(topic_agent(msg.topic) or 0)
+        route = routes.get(msg.channel.id)
+        if route is None:
+            try:
+                family = topic_family(msg.topic)
+            except CaptureError:
+                family = "other"  # a topic of a newer mavguard: not needed here
+            route = routes[msg.channel.id] = (family, agents.get(topic_agent(msg.topic) or 0))
+        family, agent = route
         if family == "rx" or family == "tx":
             if on_frame is not None:
                 on_frame(msg.topic, msg.data, log_ns)
