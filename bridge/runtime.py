@@ -59,7 +59,16 @@ from agents.events import Accusation, Report, Residual
 from bridge import codec
 from bridge.clock import Clock, LockstepClock
 from bridge.link import Link
-from bridge.recorder import event_json, graph_json, residual_json, state_json, uav_topic
+from bridge.recorder import (
+    ATTACK_TOPIC,
+    GRAPH_TOPIC,
+    attack_json,
+    event_json,
+    graph_json,
+    residual_json,
+    state_json,
+    uav_topic,
+)
 from bridge.stages import Chain
 
 MSGID_TICK = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK
@@ -350,6 +359,32 @@ class AgentAttacks:
     inbound: Sequence[Stage] = ()
     disturbance: Callable[[int], NDArray[np.float64] | None] | None = None
     """``t_ns -> (axes,)`` acceleration added to the emulator, or None."""
+    emulator_specs: Sequence[Any] = ()
+    """The attack specs behind ``disturbance`` (``active(t_ns)``, ``as_dict()``, ``kind``,
+    ``target``): their on/off transitions go to ``/attack/truth`` like a stage's events."""
+
+
+class _EmulatorTruth:
+    """On/off truth events of emulator (node) attacks, in the attack stages' event format."""
+
+    def __init__(self, specs: Sequence[Any]) -> None:
+        self.specs = list(specs)
+        self._on = [False] * len(self.specs)
+        self._events: list[dict[str, Any]] = []
+
+    def update(self, t_ns: int) -> None:
+        for index, spec in enumerate(self.specs):
+            on = bool(spec.active(t_ns))
+            if on != self._on[index]:
+                self._on[index] = on
+                self._events.append({
+                    "event": "on" if on else "off", "t_ns": int(t_ns), "t_s": t_ns / 1e9,
+                    "kind": spec.kind, "target": spec.target,
+                    "stage": f"{spec.kind}@{spec.target}:emulator", "params": spec.as_dict()})
+
+    def drain_events(self) -> list[dict[str, Any]]:
+        out, self._events = self._events, []
+        return out
 
 
 @dataclass
@@ -409,6 +444,7 @@ class AgentLoop:
         self.outbound = Chain(list(attacks.outbound)) if attacks.outbound else _NoChain()
         self.inbound = Chain(list(attacks.inbound)) if attacks.inbound else _NoChain()
         self.disturbance = attacks.disturbance
+        self._emulator_truth = _EmulatorTruth(attacks.emulator_specs)
         self.link = Link(plan.agent_id, signing=plan.signing)
         self.core = AgentCore(plan.agent_id, plan.swarm, plan.vehicle, plan.monitor,
                               plan.rate_hz, plan.seed)
@@ -485,11 +521,9 @@ class AgentLoop:
         if self.recorder is None:
             return
         for ev in events:
-            body = {"tick": tick, "t_s": t_ns / 1e9, "kind": str(ev.get("kind", "")),
-                    "target": int(ev.get("target") or 0),
-                    "active": 1 if ev.get("event") == "on" else 0,
-                    "observer": self.id, "params": _jsonable(ev.get("params", {}))}
-            self.recorder.json("/attack/truth", body, t_ns, self._now_wall())
+            body = attack_json(ev)
+            body.update(tick=tick, observer=self.id)
+            self.recorder.json(ATTACK_TOPIC, _jsonable(body), t_ns, self._now_wall())
 
     # -- phase 2: gather
     def pump(self, timeout_s: float) -> int:
@@ -588,6 +622,9 @@ class AgentLoop:
             if self.clock.realtime:
                 self.counters.deadline_misses += len(got.missing)
         disturbance = self.disturbance(t_ns) if self.disturbance is not None else None
+        if self._emulator_truth.specs:
+            self._emulator_truth.update(t_ns)
+            self._attack_truth(self._emulator_truth, tick, t_ns)
         inputs = TickInputs(tick=tick, neighbour_states=got.neighbour_states, fresh=got.fresh,
                             neighbour_reports=got.neighbour_reports,
                             accusations=got.accusations, disturbance=disturbance)
@@ -638,7 +675,7 @@ class AgentLoop:
             self.removals.append({"observer": self.id, "node": int(g.removed_node),
                                   "tick": int(g.tick), "t_s": g.tick / self.plan.rate_hz})
             if rec is not None:
-                rec.json("/swarm/graph", graph_json(self.id, tick, t_ns, g.removed_node, g.edges),
+                rec.json(GRAPH_TOPIC, graph_json(self.id, tick, t_ns, g.removed_node, g.edges),
                          t_ns, wall)
 
     def _event(self, tick: int, t_ns: int, event: str, **fields: Any) -> None:

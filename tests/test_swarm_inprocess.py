@@ -58,3 +58,24 @@ def test_signed_and_deterministic(tmp_path: Path) -> None:
         assert a[i]["frames"] == b[i]["frames"]
         assert a[i]["frames"]["accepted"] == a[i]["frames"]["checked"] > 0
     assert sorted(p.name for p in tmp_path.glob("uav-*.mcap")) == [f"uav-{i}.mcap" for i in range(1, 7)]
+
+
+def test_onboard_logs_hold_schema_valid_records(tmp_path: Path) -> None:
+    import json
+
+    import jsonschema
+
+    from bridge.recorder import SCHEMAS, read_capture, topic_family
+
+    s = load_scenario("removal")
+    s = dataclasses.replace(s, duration_s=5.0)
+    run_inprocess(s, out_dir=tmp_path)
+    families: dict[str, int] = {}
+    for i in s.swarm.ids:
+        for msg in read_capture(tmp_path / f"uav-{i}.mcap"):
+            family = topic_family(msg.topic)
+            families[family] = families.get(family, 0) + 1
+            if family not in ("tx", "rx"):
+                jsonschema.validate(json.loads(msg.data), SCHEMAS[family])
+    for family in ("tx", "rx", "state", "truth", "residual", "decision", "graph", "attack"):
+        assert families.get(family, 0) > 0, family

@@ -99,6 +99,7 @@ def _realtime(n: int, duration: float, transport: str, record: bool, monitor: bo
         "p99_ms": max(p99) if p99 else None,
         "rss_mb": rt.get("max_rss_mb"),
         "startup_s": rep["timing"].get("startup_s"),
+        "cpu_ms": rt.get("cpu_ms_per_agent_tick"),
     }
 
 
@@ -117,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", default="6,12,24,36,50", help="realtime swarm sizes to try")
     ap.add_argument("--rt-duration", type=float, default=5.0, help="realtime run length, s")
-    ap.add_argument("--rt-transport", default="zenoh", choices=("zenoh", "udp"))
+    ap.add_argument("--rt-transport", default="udp", choices=("zenoh", "udp"),
+                    help="udp fans out sparsely in realtime (neighbours only), zenoh to all")
     ap.add_argument("--repeats", type=int, default=3, help="lockstep repeats (median)")
     ap.add_argument("--quick", action="store_true", help="one lockstep repeat, sizes 6,12")
     args = ap.parse_args(argv)
@@ -139,19 +141,28 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nrealtime, 50 Hz, {args.rt_duration:g} s, {args.rt_transport}, circle + cycle "
               "graph, monitor on, capture on")
         print(f"{'agents':>6} {'misses':>8} {'late':>6} {'p50 ms':>7} {'p99 ms':>7} "
-              f"{'RSS MB':>7} {'start-up':>8}")
+              f"{'RSS MB':>7} {'start-up':>8} {'CPU ms/agent-tick':>18}")
         best = 0
+        cpu_ms = 0.0
         for n in (int(s) for s in args.sizes.split(",")):
             r = _realtime(n, args.rt_duration, args.rt_transport, True, True, tmp)
             miss = r["miss_rate"]
             print(f"{n:6d} {100 * (miss or 0):7.2f}% {r['late_ticks']:6d} "
                   f"{_fmt(r['p50_ms'])} {_fmt(r['p99_ms'])} {_fmt(r['rss_mb'])} "
-                  f"{_fmt(r['startup_s'], 8)}" + ("" if r["status"] == 0 else "  (failed)"))
+                  f"{_fmt(r['startup_s'], 8)} {_fmt(r['cpu_ms'], 18)}"
+                  + ("" if r["status"] == 0 else "  (failed)"))
+            if r["cpu_ms"]:
+                cpu_ms = r["cpu_ms"]
             if r["status"] == 0 and miss is not None and miss < 0.01:
                 best = n
             elif miss is not None and miss > 0.2:
                 break
         print(f"\nlargest realtime swarm with < 1 % deadline misses: {best or 'none'} agents")
+        if cpu_ms:
+            cores = os.cpu_count() or 1
+            print(f"CPU budget estimate (load-independent): {cpu_ms:.2f} ms per agent-tick -> "
+                  f"{cores} cores hold about {int(cores * 1000 / (50 * cpu_ms))} agents at 50 Hz "
+                  "on an idle machine")
     return 0
 
 

@@ -103,7 +103,8 @@ def attack_placement(scenario: Scenario) -> Callable[[int], AgentAttacks]:
                 parts = [d for s in emulator if (d := disturbance_for(s, t_ns, axes)) is not None]
                 return np.sum(parts, axis=0) if parts else None
 
-        return AgentAttacks(outbound=outbound, inbound=inbound, disturbance=disturbance)
+        return AgentAttacks(outbound=outbound, inbound=inbound, disturbance=disturbance,
+                            emulator_specs=tuple(emulator))
 
     return place
 
