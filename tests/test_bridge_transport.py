@@ -105,12 +105,13 @@ def test_two_udp_sockets_exchange_frames(signing) -> None:
         _exchange([a, b], [1, 2], signing)
 
 
-def test_six_udp_sockets_full_mesh() -> None:
+@pytest.mark.parametrize("signing", [None, SIGNING], ids=["unsigned", "signed"])
+def test_six_udp_sockets_full_mesh(signing) -> None:
     ts = [UdpTransport() for _ in range(6)]
     try:
         for t in ts:
             t.set_peers([u.address for u in ts])
-        _exchange(ts, [1, 2, 3, 4, 5, 6], SIGNING)
+        _exchange(ts, [1, 2, 3, 4, 5, 6], signing)
     finally:
         for t in ts:
             t.close()
@@ -170,10 +171,11 @@ def test_two_zenoh_peers_exchange_frames(signing) -> None:
         _exchange([a, b], [1, 2], signing)
 
 
+@pytest.mark.parametrize("signing", [None, SIGNING], ids=["unsigned", "signed"])
 @pytest.mark.parametrize("hub", ["router", "peer"])
-def test_six_zenoh_peers_mesh_through_one_hub_endpoint(hub: str) -> None:
+def test_six_zenoh_peers_mesh_through_one_hub_endpoint(hub: str, signing) -> None:
     """The documented recipe: everyone connects to one hub and listens on tcp/127.0.0.1:0."""
-    run = f"six-{hub}"
+    run = f"six-{hub}-{signing is not None:d}"
     hub_ep = f"tcp/127.0.0.1:{_free_tcp_port()}"
     router = open_router([hub_ep]) if hub == "router" else None
     ts: list[ZenohTransport] = []
@@ -185,7 +187,7 @@ def test_six_zenoh_peers_mesh_through_one_hub_endpoint(hub: str) -> None:
                 ts.append(ZenohTransport(run, s, connect=[hub_ep]))
         for t in ts:
             assert t.wait_for_peers(range(1, 7), DEADLINE_S) == frozenset(), t.sysid
-        _exchange(ts, [1, 2, 3, 4, 5, 6], SIGNING)
+        _exchange(ts, [1, 2, 3, 4, 5, 6], signing)
         ts[5].close()
         deadline = time.monotonic() + DEADLINE_S
         while 6 in ts[0].alive_peers and time.monotonic() < deadline:
