@@ -31,6 +31,7 @@ idempotent). Channels are registered lazily on first use.
 
 from __future__ import annotations
 
+import functools
 import heapq
 import io
 import json as _json
@@ -301,6 +302,11 @@ def attack_json(event: Mapping[str, Any]) -> dict[str, Any]:
 
 def software_versions() -> dict[str, str]:
     """Installed versions of mavguard and the libraries a capture depends on."""
+    return dict(_versions())
+
+
+@functools.cache
+def _versions() -> dict[str, str]:
     out: dict[str, str] = {}
     for dist in ("mavguard", "pymavlink", "eclipse-zenoh", "mcap", "numpy", "scipy"):
         try:
@@ -325,6 +331,7 @@ def capture_metadata(
 
 
 _COMPRESSIONS = ("zstd", "lz4", "none")
+_ENCODE = _json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
 _MSG_RECORD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
 _MSG_FIXED = 22
 _CHUNK_FIXED = struct.Struct("<QQQI")
@@ -372,7 +379,6 @@ class _McapWriter:
         self._index: dict[int, list[int]] = {}
         self._chunk_start = 0
         self._chunk_end = 0
-        self._chunk_empty = True
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
         self._counts: dict[int, int] = {}
@@ -417,21 +423,14 @@ class _McapWriter:
         self._buf += _record_bytes(channel)
         return channel.id
 
-    def add_message(self, channel_id: int, log_ns: int, pub_ns: int, seq: int, data: bytes) -> None:
+    def add_message(self, channel_id: int, log_ns: int, pub_ns: int, data: bytes) -> None:
+        """Append one message to the open chunk (sequence = per-channel count)."""
         buf = self._buf
         index = self._index[channel_id]
-        if self._chunk_empty:
-            self._chunk_start = self._chunk_end = log_ns
-            self._chunk_empty = False
-        elif log_ns < self._chunk_start:
-            self._chunk_start = log_ns
-        if log_ns > self._chunk_end:
-            self._chunk_end = log_ns
-        index.append(log_ns)
-        index.append(len(buf))
+        seq = self._counts[channel_id] + (len(index) >> 1)
+        index += (log_ns, len(buf))
         buf += _MSG_RECORD.pack(0x05, _MSG_FIXED + len(data), channel_id, seq, log_ns, pub_ns)
         buf += data
-        self._counts[channel_id] += 1
         if len(buf) >= self._chunk_size:
             self._finish_chunk()
 
@@ -439,6 +438,9 @@ class _McapWriter:
         buf = self._buf
         if not buf:
             return
+        times = [t for flat in self._index.values() for t in flat[0::2]]
+        self._chunk_start = min(times, default=0)
+        self._chunk_end = max(times, default=0)
         raw = bytes(buf)
         packed = self._compress(raw) if self._compress is not None else raw
         comp = self._compression.encode()
@@ -467,6 +469,7 @@ class _McapWriter:
             if not flat:
                 continue
             n_messages += len(flat) // 2
+            self._counts[channel_id] += len(flat) // 2
             entries = struct.pack(f"<{len(flat)}Q", *flat)
             record = b"".join(
                 (
@@ -501,8 +504,6 @@ class _McapWriter:
             )
         )
         self._buf = bytearray()
-        self._chunk_start = self._chunk_end = 0
-        self._chunk_empty = True
 
     def finish(self) -> None:
         """Last chunk, DataEnd, the summary section, the footer and the closing magic."""
@@ -596,7 +597,7 @@ class Recorder:
         self._raw: dict[str, int] = {}
         self._json: dict[str, int] = {}
         self._copied: dict[str, int] = {}
-        self._sequence: dict[int, int] = {}
+        self._append = self._writer.add_message
         self._last_log_ns = -1
         self._closed = False
         self.messages = 0
@@ -623,7 +624,6 @@ class Recorder:
         else:
             cid = self._writer.register_channel(topic, "json", self._schema_id(family), {})
             self._json[topic] = cid
-        self._sequence[cid] = 0
         return cid
 
     def channel(self, topic: str) -> int:
@@ -631,16 +631,17 @@ class Recorder:
         cid = self._raw.get(topic) or self._json.get(topic) or self._copied.get(topic)
         return cid if cid is not None else self._register(topic)
 
-    def _add(self, cid: int, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
+    def _new_tick(self, log_time_ns: int) -> None:
+        """A new log time (tick): hand finished chunks to the OS so a crash loses little."""
         if self._closed:
             raise CaptureError(f"recorder {self.path} is closed")
+        self._stream.flush()
+        self._last_log_ns = log_time_ns
+
+    def _add(self, cid: int, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
         if log_time_ns != self._last_log_ns:
-            # a new tick: hand the finished chunks to the OS so a crash loses little
-            self._stream.flush()
-            self._last_log_ns = log_time_ns
-        seq = self._sequence[cid]
-        self._sequence[cid] = seq + 1
-        self._writer.add_message(cid, log_time_ns, publish_time_ns, seq, data)
+            self._new_tick(log_time_ns)
+        self._append(cid, log_time_ns, publish_time_ns, data)
         self.messages += 1
 
     # -- messages
@@ -651,7 +652,12 @@ class Recorder:
             if topic in self._json or topic_family(topic) not in RAW_FAMILIES:
                 raise CaptureError(f"{topic} is a JSON topic; use json()")
             cid = self._register(topic)
-        self._add(cid, bytes(data), int(log_time_ns), int(publish_time_ns))
+        if log_time_ns != self._last_log_ns:
+            self._new_tick(log_time_ns)
+        self._append(
+            cid, log_time_ns, publish_time_ns, data if type(data) is bytes else bytes(data)
+        )
+        self.messages += 1
 
     def json(
         self,
@@ -666,9 +672,15 @@ class Recorder:
             if topic in self._raw or topic_family(topic) in RAW_FAMILIES:
                 raise CaptureError(f"{topic} is a raw mavlink2 topic; use frame()")
             cid = self._register(topic)
-        data = _json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
-        log_ns = int(log_time_ns)
-        self._add(cid, data, log_ns, log_ns if publish_time_ns is None else int(publish_time_ns))
+        if log_time_ns != self._last_log_ns:
+            self._new_tick(log_time_ns)
+        self._append(
+            cid,
+            log_time_ns,
+            log_time_ns if publish_time_ns is None else publish_time_ns,
+            _ENCODE(obj).encode(),
+        )
+        self.messages += 1
 
     def add_raw(
         self,
@@ -691,7 +703,6 @@ class Recorder:
                 self._schemas[schema.name] = sid
             cid = self._writer.register_channel(topic, encoding, sid, ch_metadata)
             self._copied[topic] = cid
-            self._sequence[cid] = 0
         self._add(cid, data, log_time_ns, publish_time_ns)
 
     # -- lifecycle
@@ -714,6 +725,7 @@ class Recorder:
         if self._closed:
             return
         self._closed = True
+        self._last_log_ns = -2  # the next _add checks ``closed``
         try:
             self._writer.finish()
         finally:
