@@ -17,6 +17,7 @@ End of stdin (the launcher went away) ends the run at the next check.
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import select
 import signal
@@ -133,6 +134,8 @@ def run(args: argparse.Namespace) -> int:
                          attacks=attack_placement(scenario)(agent_id), recorder=recorder,
                          audience=udp_audience(transport, agent_id, args.endpoints,
                                                scenario.swarm.agents))
+        gc.collect()
+        gc.freeze()  # the core's design matrices never become garbage: keep GC passes short
         if args.no_handshake:
             epoch: int | None = time.time_ns()
         else:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 from typing import Any
 
 
@@ -36,6 +37,10 @@ def run(args: argparse.Namespace) -> int:
                          clock=args.clock)
     from tools.launcher import launch
 
+    def on_sigterm(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt  # same clean stop as Ctrl-C: children stopped, report written
+
+    signal.signal(signal.SIGTERM, on_sigterm)
     result = launch(scenario, args.out, gcs=args.gcs, quiet=args.quiet,
                     record=not args.no_capture)
     return result.status
