@@ -69,7 +69,8 @@ from bridge.recorder import (
     state_json,
     uav_topic,
 )
-from bridge.stages import Chain
+from bridge.stages import Chain, Stage
+from bridge.transport.base import Transport
 
 MSGID_TICK = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK
 MSGID_STATE = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
@@ -247,7 +248,7 @@ def _report(sender: int, info: codec.MonitorReport) -> Any:
 
 
 def outbound_messages(agent_id: int, tick: int, believed: NDArray[np.floating], axes: int,
-                      rate_hz: int, last: Any | None) -> list[Any]:
+                      rate_hz: int, last: Any | None, removed_count: int = 0) -> list[Any]:
     """The messages of tick ``tick`` (protocol step 1), in sending order.
 
     Parameters
@@ -256,6 +257,8 @@ def outbound_messages(agent_id: int, tick: int, believed: NDArray[np.floating], 
         Own believed state of tick ``tick``.
     last : agents.events.SupervisorOutput or None
         Monitor output of tick ``tick - 1`` (None at tick 0 or with the monitor off).
+    removed_count : int
+        Nodes removed from the graph so far (MAVGUARD_GRAPH.count).
     """
     msgs: list[Any] = [codec.state_message(believed, axes, tick, rate_hz)]
     if last is not None:
@@ -269,17 +272,12 @@ def outbound_messages(agent_id: int, tick: int, believed: NDArray[np.floating], 
             msgs.append(codec.accusation_message(a.tick, a.accuser, a.suspect, cls))
         if last.graph_change is not None:
             g = last.graph_change
-            msgs.append(codec.graph_message(g.tick, g.removed_node, _removed_count(last)))
+            msgs.append(codec.graph_message(g.tick, g.removed_node, removed_count))
         for text in _alerts(agent_id, last):
             msgs.extend(codec.statustext_messages(text))
     if tick % rate_hz == 0:
         msgs.append(codec.heartbeat_message())
     return msgs
-
-
-def _removed_count(out: Any) -> int:
-    count = getattr(out, "removed_count", None)
-    return int(count) if count is not None else 1
 
 
 def _alerts(agent_id: int, out: Any) -> list[str]:
@@ -295,31 +293,6 @@ def _alerts(agent_id: int, out: Any) -> list[str]:
 
 
 # --------------------------------------------------------------------------- the agent loop
-
-
-class Transport(Protocol):
-    def send(self, data: bytes) -> None: ...
-    def recv(self, timeout_s: float) -> list[bytes]: ...
-    def close(self) -> None: ...
-
-
-class Stage(Protocol):
-    def process(self, frame: bytes, t_ns: int) -> list[bytes]: ...
-    def poll(self, t_ns: int) -> list[bytes]: ...
-    def drain_events(self) -> list[dict[str, Any]]: ...
-
-
-class _NoChain:
-    """The empty chain: frames pass unchanged."""
-
-    def process(self, frame: bytes, t_ns: int) -> list[bytes]:
-        return [frame]
-
-    def poll(self, t_ns: int) -> list[bytes]:
-        return []
-
-    def drain_events(self) -> list[dict[str, Any]]:
-        return []
 
 
 @dataclass(frozen=True)
@@ -441,8 +414,8 @@ class AgentLoop:
         self.clock = clock
         self.recorder = recorder
         attacks = attacks or AgentAttacks()
-        self.outbound = Chain(list(attacks.outbound)) if attacks.outbound else _NoChain()
-        self.inbound = Chain(list(attacks.inbound)) if attacks.inbound else _NoChain()
+        self.outbound = Chain(attacks.outbound)
+        self.inbound = Chain(attacks.inbound)
         self.disturbance = attacks.disturbance
         self._emulator_truth = _EmulatorTruth(attacks.emulator_specs)
         self.link = Link(plan.agent_id, signing=plan.signing)
@@ -497,7 +470,8 @@ class AgentLoop:
         wall = self._now_wall()
         rec = self.recorder
         for msg in outbound_messages(self.id, tick, self.core.believed, self.plan.swarm.axes,
-                                     self.plan.rate_hz, self._last_out):
+                                     self.plan.rate_hz, self._last_out,
+                                     len(self.core.supervisor.removed)):
             frame = self.link.encode(msg, t_ns)
             if rec is not None:
                 rec.frame(self._tx, frame, t_ns, wall)
