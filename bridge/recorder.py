@@ -34,6 +34,7 @@ from __future__ import annotations
 import functools
 import heapq
 import io
+import itertools
 import json as _json
 import struct
 import warnings
@@ -638,12 +639,6 @@ class Recorder:
         self._stream.flush()
         self._last_log_ns = log_time_ns
 
-    def _add(self, cid: int, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
-        if log_time_ns != self._last_log_ns:
-            self._new_tick(log_time_ns)
-        self._append(cid, log_time_ns, publish_time_ns, data)
-        self.messages += 1
-
     # -- messages
     def frame(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
         """Record one raw MAVLink 2 frame on a ``/uav/{id}/tx`` or ``/uav/{id}/rx`` topic."""
@@ -703,7 +698,10 @@ class Recorder:
                 self._schemas[schema.name] = sid
             cid = self._writer.register_channel(topic, encoding, sid, ch_metadata)
             self._copied[topic] = cid
-        self._add(cid, data, log_time_ns, publish_time_ns)
+        if log_time_ns != self._last_log_ns:
+            self._new_tick(log_time_ns)
+        self._append(cid, log_time_ns, publish_time_ns, data)
+        self.messages += 1
 
     # -- lifecycle
     @property
@@ -906,7 +904,6 @@ def _chunk_messages(
         buf = data
     else:
         raise McapError(f"unsupported chunk compression {compression!r}")
-    view = memoryview(buf)
     end = len(buf)
     off = 0
     head = _RECORD_HEAD.unpack_from
@@ -932,7 +929,7 @@ def _chunk_messages(
                 info.schemas.get(channel.schema_id),
                 log_ns,
                 pub_ns,
-                bytes(view[body + 22 : off]),
+                buf[body + 22 : off],
             )
         elif opcode == _OP_CHANNEL:
             ch = Channel.read(ReadDataStream(io.BytesIO(buf[body:off])))
@@ -995,28 +992,19 @@ def merge(
         input that has them.
     """
     infos: list[CaptureContents] = []
-    streams: list[Iterator[tuple[int, int, int, CapturedMessage]]] = []
-
-    def keyed(
-        idx: int, it: Iterator[CapturedMessage]
-    ) -> Iterator[tuple[int, int, int, CapturedMessage]]:
-        for n, msg in enumerate(it):
-            yield (msg.log_time_ns, idx, n, msg)
-
-    paths = [Path(p) for p in inputs]
-    heads: list[tuple[int, int, int, CapturedMessage] | None] = []
-    for idx, p in enumerate(paths):
+    groups: list[Iterator[_Group]] = []
+    for idx, p in enumerate(Path(x) for x in inputs):
         if not p.exists():
             warnings.warn(
                 f"merge: onboard log {p} is missing", CaptureTruncatedWarning, stacklevel=2
             )
             continue
         info = CaptureContents(p)
-        it = keyed(idx, read_capture(p, info))
+        it = _tick_groups(idx, read_capture(p, info))
         head = next(it, None)  # reads the metadata records at the start of the file
         infos.append(info)
-        heads.append(head)
-        streams.append(it)
+        if head is not None:
+            groups.append(itertools.chain((head,), it))
 
     out_meta: dict[str, dict[str, str]] = {k: dict(v) for k, v in (metadata or {}).items()}
     for info in infos:
@@ -1024,40 +1012,32 @@ def merge(
             if name != "agent" and name not in out_meta:
                 out_meta[name] = dict(data)
 
-    def chained(
-        head: tuple[int, int, int, CapturedMessage] | None,
-        rest: Iterator[tuple[int, int, int, CapturedMessage]],
-    ) -> Iterator[tuple[int, int, int, CapturedMessage]]:
-        if head is not None:
-            yield head
-            yield from rest
-
     count = 0
     out_of_order = 0
     start_ns = end_ns = 0
     last = -1
     with Recorder(out, metadata=out_meta, compression=compression, chunk_size=chunk_size) as rec:
-        merged = heapq.merge(
-            *(chained(h, s) for h, s in zip(heads, streams, strict=True)),
-            key=lambda item: (item[0], item[1], item[2]),
-        )
-        for log_ns, _idx, _n, msg in merged:
+        add = rec.add_raw
+        # groups compare as (log_ns, input index, group number): never on the messages
+        for log_ns, _idx, _n, msgs in heapq.merge(*groups):
             if log_ns < last:
-                out_of_order += 1
-            last = max(last, log_ns)
-            if count == 0:
+                out_of_order += len(msgs)
+            elif count == 0:
                 start_ns = log_ns
-            end_ns = max(end_ns, log_ns)
-            rec.add_raw(
-                msg.topic,
-                msg.channel.message_encoding,
-                msg.schema,
-                msg.channel.metadata,
-                msg.data,
-                log_ns,
-                msg.publish_time_ns,
-            )
-            count += 1
+            last = max(last, log_ns)
+            for msg in msgs:
+                ch = msg.channel
+                add(
+                    msg.topic,
+                    ch.message_encoding,
+                    msg.schema,
+                    ch.metadata,
+                    msg.data,
+                    log_ns,
+                    msg.publish_time_ns,
+                )
+            count += len(msgs)
+        end_ns = max(last, 0)
         channels = rec.channel_count
     truncated = tuple(info.path for info in infos if not info.complete)
     for info in infos:
@@ -1066,3 +1046,23 @@ def merge(
     return MergeResult(
         Path(out), len(infos), count, channels, start_ns, end_ns, truncated, out_of_order
     )
+
+
+_Group = tuple[int, int, int, list[CapturedMessage]]
+
+
+def _tick_groups(idx: int, messages: Iterator[CapturedMessage]) -> Iterator[_Group]:
+    """Runs of consecutive messages with the same log time, as ``(log_ns, idx, n, msgs)``."""
+    n = 0
+    group: list[CapturedMessage] = []
+    current = -1
+    for msg in messages:
+        if msg.log_time_ns != current:
+            if group:
+                yield (current, idx, n, group)
+                n += 1
+            group = []
+            current = msg.log_time_ns
+        group.append(msg)
+    if group:
+        yield (current, idx, n, group)
