@@ -200,12 +200,14 @@ def test_six_zenoh_peers_mesh_through_one_hub_endpoint(hub: str, signing) -> Non
             router.close()
 
 
-def test_zenoh_send_after_close_raises() -> None:
-    t = ZenohTransport("closed", 1)
-    t.close()
-    t.close()
-    with pytest.raises(TransportError):
-        t.send(b"x")
+def test_send_and_recv_after_close_raise_on_every_transport() -> None:
+    for t in (ZenohTransport("closed", 1), UdpTransport(), MemoryHub().endpoint(1)):
+        t.close()
+        t.close()
+        with pytest.raises(TransportError):
+            t.send(b"x")
+        with pytest.raises(TransportError):
+            t.recv(0.0)
 
 
 # ------------------------------------------------------------------- stages

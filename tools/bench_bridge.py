@@ -21,7 +21,6 @@ import socket
 import statistics
 import threading
 import time
-from collections.abc import Callable
 
 import numpy as np
 import zenoh
@@ -33,10 +32,6 @@ from bridge.transport.udp import UdpTransport
 from bridge.transport.zenoh import ZenohTransport, zenoh_config
 
 KEY = bytes(range(32))
-
-
-def _best_of(fn: Callable[[], float], repeats: int) -> float:
-    return min(fn() for _ in range(repeats))
 
 
 # ---------------------------------------------------------------------- codec
@@ -309,8 +304,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"codec + link, per frame (LOCAL_POSITION_NED, best of {repeats} x {n} frames)")
     print(f"{'':10s} {'raw pymavlink':>14s} {'our Link':>10s} {'ratio':>7s}")
     for signed in (False, True):
-        raw = _best_of(lambda s=signed: bench_raw_pymavlink(n, s), repeats)
-        ours = _best_of(lambda s=signed: bench_link(n, s), repeats)
+        # interleaved, best of each: a load spike from other processes hits both alike
+        raws, ourss = [], []
+        for _ in range(repeats):
+            raws.append(bench_raw_pymavlink(n, signed))
+            ourss.append(bench_link(n, signed))
+        raw, ours = min(raws), min(ourss)
         label = "signed" if signed else "unsigned"
         print(f"{label:10s} {raw * 1e6:11.2f} us {ours * 1e6:7.2f} us {ours / raw:6.2f}x")
 

@@ -5,7 +5,8 @@ other agent of the run: ``send`` broadcasts one frame, ``recv`` returns
 everything queued, waiting up to ``timeout_s`` for the first frame
 (``timeout_s = 0`` never blocks). Frames of one sender arrive in the order
 sent; a transport never delivers an agent its own frames. Transports are
-context managers and ``close`` is idempotent.
+context managers and ``close`` is idempotent; ``send`` or ``recv`` after
+``close`` raise :class:`~agents.errors.TransportError`.
 """
 
 from __future__ import annotations

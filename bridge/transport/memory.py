@@ -62,10 +62,12 @@ class MemoryTransport(TransportBase):
         self.hub._broadcast(self.sysid, bytes(data))
 
     def recv(self, timeout_s: float) -> list[bytes]:
+        if self.closed:
+            raise TransportError("recv on a closed memory transport")
         lock = self.hub._lock
         deadline = time.monotonic() + max(0.0, timeout_s)
         with lock:
-            while not self._queue and not self.closed:
+            while not self._queue:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     break

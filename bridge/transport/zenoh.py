@@ -211,6 +211,8 @@ class ZenohTransport(TransportBase):
 
     def recv(self, timeout_s: float) -> list[bytes]:
         """All frames queued, waiting up to ``timeout_s`` for the first one."""
+        if self.closed:
+            raise TransportError("recv on a closed Zenoh transport")
         q = self._queue
         if not q and timeout_s > 0:
             with self._arrived:
