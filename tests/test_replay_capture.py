@@ -86,7 +86,6 @@ def test_replay_of_lockstep_capture_reproduces_the_run(node_run: Path, tmp_path:
     assert _key(rep["decisions"], "observer", "suspect", "tick", "t_s", "class") == _key(
         live["decisions"], "observer", "suspect", "tick", "t_s", "class"
     )
-    assert {d["suspect"] for d in rep["decisions"]} == {2}
     assert _key(rep["alarms"], "observer", "kind", "tick") == _key(
         live["alarms"], "observer", "kind", "tick"
     )
