@@ -571,7 +571,9 @@ def scan(buf: bytes | bytearray, final: bool) -> tuple[list[Scanned], int]:
                 junk = i
             pos = j
             continue
-        if incomplete and not final:
+        if incomplete and not final and _valid_inside(buf, i + total - 1, n, n)[0] == -1:
+            # a candidate inside may still become a frame; unless a valid frame already
+            # follows this one (then this one is the frame), wait for more bytes
             pos = i
             break
         if junk >= 0:

@@ -183,6 +183,17 @@ def test_scanner_does_not_let_a_forged_length_hold_back_genuine_frames() -> None
     assert scanner.pending == 0
 
 
+def test_a_bad_frame_hiding_a_long_candidate_does_not_hold_back_the_next_frame() -> None:
+    tx = Link(3)
+    bad = bytearray(tx.encode(codec.monitor_message(1, "none", 0, True, [(2, 1.0, 2.0)]), 0))
+    bad[20:23] = bytes([codec.STX, 255, 0])  # an inner candidate claiming 255 bytes
+    genuine = tx.encode(codec.tick_message(2), 0)
+    scanner = codec.FrameScanner()
+    items = scanner.feed(bytes(bad) + genuine)
+    assert [it.status for it in items] == [codec.FrameStatus.BAD_CRC, codec.FrameStatus.VALID]
+    assert items[1].raw == genuine and scanner.pending == 0
+
+
 def test_decode_frame_errors() -> None:
     good = Link(3).encode(codec.tick_message(1), 0)
     with pytest.raises(CodecError, match="truncated"):
