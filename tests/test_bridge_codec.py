@@ -224,3 +224,20 @@ def test_arbitrary_chunking_of_a_frame_stream(kinds: list[int], cuts: list[int])
     assert [g.msg.get_seq() for g in got] == list(range(len(frames)))
     c = rx.counters
     assert c.received == c.accepted == len(frames) and c.malformed == 0
+
+
+def test_our_decoder_agrees_with_pymavlink_on_every_message_of_the_dialect() -> None:
+    """Random payload bytes for every message id, decoded by us and by pymavlink."""
+    rng = np.random.default_rng(42)
+    theirs = codec.MAVLink(None, 9, 1)
+    for msgid, cls in sorted(codec.dialect.mavlink_map.items()):
+        for trial in range(3):
+            size = cls.unpacker.size
+            payload = bytes(rng.integers(0, 256, size, dtype=np.uint8).tolist())
+            payload = payload[: max(1, size - trial * 3)]  # also MAVLink 2 truncated payloads
+            head = codec.pack_header(len(payload), 0, trial, 3, 1, msgid) + payload
+            frame = head + codec.frame_crc(head, cls.crc_extra).to_bytes(2, "little")
+            ours = codec.decode_frame(frame)
+            (ref,) = theirs.parse_buffer(frame)
+            assert ours.get_type() == ref.get_type() == cls.msgname
+            assert repr(ours.to_dict()) == repr(ref.to_dict()), cls.msgname
