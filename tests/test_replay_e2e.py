@@ -60,3 +60,32 @@ def test_mavguard_run_capture_replays_to_the_same_decisions(tmp_path: Path) -> N
     assert report.returncode == 0, report.stderr[-2000:]
     for name in ("formation_xy.png", "x_error.png", "residuals_uav1.png", "summary.md"):
         assert (run_dir / name).stat().st_size > 1000
+
+
+def test_realtime_capture_replays_within_one_tick(tmp_path: Path) -> None:
+    """Realtime consumption depends on arrival times; the capture records what each agent
+    consumed in which tick, so replay reproduces the run's decisions (within one tick)."""
+    text = (SCENARIO_DIR / "node-attack.toml").read_text()
+    text = (
+        text.replace("duration_s = 10.0", "duration_s = 1.5")
+        .replace('name = "node-attack"', 'name = "node-rt"')
+        .replace("stop_s = 4.0", "stop_s = 1.2")
+        .replace('clock = "lockstep"', 'clock = "realtime"')
+    )
+    scenario = tmp_path / "node-rt.toml"
+    scenario.write_text(text)
+    run_dir = tmp_path / "run"
+    done = _mavguard("run", str(scenario), "--out", str(run_dir), "--transport", "udp", timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    live = json.loads((run_dir / "report.json").read_text())
+    assert live["clock"] == "realtime"
+    replayed = _mavguard(
+        "replay", str(run_dir / "capture.mcap"), "--out", str(tmp_path / "replay"), timeout=60
+    )
+    assert replayed.returncode == 0, replayed.stderr[-2000:]
+    rep = json.loads((tmp_path / "replay" / "report.json").read_text())
+    got = sorted((d["observer"], d["suspect"], d["tick"]) for d in rep["decisions"])
+    want = sorted((d["observer"], d["suspect"], d["tick"]) for d in live["decisions"])
+    assert len(got) == len(want)
+    for (o1, s1, t1), (o2, s2, t2) in zip(got, want, strict=True):
+        assert (o1, s1) == (o2, s2) and abs(t1 - t2) <= 1
