@@ -17,6 +17,7 @@ Nothing here opens a socket or reads a clock: ``on_frame`` (republishing) and
 from __future__ import annotations
 
 import json
+import multiprocessing
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -272,6 +273,7 @@ def replay_capture(
     *,
     on_frame: Callable[[str, bytes, int], None] | None = None,
     progress: Callable[[int], None] | None = None,
+    jobs: int = 1,
 ) -> ReplayResult:
     """Replay ``capture`` through fresh monitors built from ``scenario``.
 
@@ -280,6 +282,9 @@ def replay_capture(
     on_frame : called ``(topic, data, log_time_ns)`` for every raw frame (tx and rx)
         in log-time order, before it is consumed (republishing, pacing).
     progress : called with the log time (ns) whenever it advances.
+    jobs : agents are independent in replay; with ``jobs > 1`` (and no ``on_frame``)
+        they are split over that many forked worker processes, each reading the
+        capture and replaying its share. Same result as ``jobs = 1``.
 
     Raises
     ------
@@ -287,10 +292,44 @@ def replay_capture(
         When the file is not a readable capture. A truncated capture is not an
         error: ``ReplayResult.complete`` is False and ``error`` says why.
     """
+    ids = tuple(scenario.swarm.ids)
+    jobs = max(1, min(jobs, len(ids)))
+    if jobs > 1 and on_frame is None and "fork" in multiprocessing.get_all_start_methods():
+        groups = [ids[k::jobs] for k in range(jobs)]
+        ctx = multiprocessing.get_context("fork")
+        with ctx.Pool(jobs - 1) as pool:
+            pending = pool.starmap_async(
+                _replay_group, [(Path(capture), scenario, g, None, None) for g in groups[1:]]
+            )
+            parts = [_replay_group(Path(capture), scenario, groups[0], None, progress)]
+            parts += pending.get()
+    else:
+        parts = [_replay_group(Path(capture), scenario, ids, on_frame, progress)]
+    summaries = {i: part.summaries[i] for part in parts for i in part.summaries}
+    first = parts[0]
+    return ReplayResult(
+        scenario=scenario.name,
+        rate_hz=scenario.rate_hz,
+        summaries={i: summaries[i] for i in ids},
+        ticks=max(p.ticks for p in parts),
+        complete=first.complete,
+        error=first.error,
+        messages=first.messages,
+    )
+
+
+def _replay_group(
+    capture: Path,
+    scenario: ReplayScenario,
+    ids: Sequence[int],
+    on_frame: Callable[[str, bytes, int], None] | None,
+    progress: Callable[[int], None] | None,
+) -> ReplayResult:
+    """Replay the agents ``ids`` of ``capture`` (one process)."""
     from agents.model import initial_states
 
     initial = initial_states(scenario.swarm, scenario.seed)
-    agents = {i: _AgentReplayer(i, scenario, initial[i - 1]) for i in scenario.swarm.ids}
+    agents = {i: _AgentReplayer(i, scenario, initial[i - 1]) for i in ids}
     period_ns = int(round(1e9 / scenario.rate_hz))
     info = CaptureContents(Path(capture))
     current_ns = -1

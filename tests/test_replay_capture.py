@@ -227,3 +227,14 @@ def test_rate_republishes_frames_over_udp_paced(signed_run: Path, tmp_path: Path
         sysids.add(msgs[0].get_srcSystem())
     assert sysids == {2, 5}
     assert rep["removed"] == json.loads((signed_run / "report.json").read_text())["removed"]
+
+
+def test_parallel_replay_equals_serial_replay(node_run: Path) -> None:
+    from bridge.replay import replay_capture
+    from tools.scenario import load_scenario
+
+    scenario = load_scenario("node-attack")
+    serial = replay_capture(node_run / "capture.mcap", scenario, jobs=1)
+    parallel = replay_capture(node_run / "capture.mcap", scenario, jobs=3)
+    assert parallel.summaries == serial.summaries
+    assert parallel.decisions == serial.decisions and parallel.ticks == serial.ticks == 500

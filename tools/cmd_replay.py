@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import fnmatch
+import os
 import socket
 import sys
 import time
@@ -61,6 +62,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         default="/uav/*/tx",
         metavar="GLOB,...",
         help="topics republished with --rate (default /uav/*/tx)",
+    )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=0,
+        metavar="N",
+        help="worker processes (agents are independent; default: the CPU count, max 4; "
+        "1 with --rate)",
     )
     p.add_argument(
         "--progress",
@@ -177,7 +186,8 @@ def run(args: argparse.Namespace) -> int:
     progress = _progress_printer(show, int(scenario.duration_s * 1e9))
     started = time.perf_counter()
     try:
-        result = replay_capture(capture, scenario, on_frame=publisher, progress=progress)
+        jobs = args.jobs or (1 if publisher is not None else min(os.cpu_count() or 1, 4))
+        result = replay_capture(capture, scenario, on_frame=publisher, progress=progress, jobs=jobs)
     except CaptureError as exc:
         raise ConfigError(str(exc)) from None
     finally:
