@@ -137,6 +137,8 @@ def bench_replay(scenario: Any, capture: Path, repeat: int) -> None:
         "build",
     )
     t_replay, t_read, t_build = CPU["replay"], CPU["read"], CPU["build"]
+    wall_1 = _best(lambda: replay_capture(capture, scenario, jobs=1), repeat, "wall1")
+    wall_2 = _best(lambda: replay_capture(capture, scenario, jobs=2), repeat, "wall2")
     rx = [
         (topic_agent(m.topic), m.data, m.log_time_ns) for m in msgs if topic_family(m.topic) == "rx"
     ]
@@ -157,6 +159,8 @@ def bench_replay(scenario: Any, capture: Path, repeat: int) -> None:
         "   (target >= 50x)"
     )
     rest = t_replay - t_read - t_build - t_link
+    print(f"  wall, 1 process          {wall_1:7.3f} s   = {sim_s / wall_1:6.1f}x real time")
+    print(f"  wall, 2 processes        {wall_2:7.3f} s   = {sim_s / wall_2:6.1f}x real time")
     print(
         f"  steady state (no design) {t_replay - t_build:7.3f} s   = "
         f"{sim_s / (t_replay - t_build):6.1f}x real time"
