@@ -6,9 +6,12 @@ Prints, side by side in one run on this machine:
   vs our ``Link.encode`` + ``Link.receive`` (CRC, sender and signature checks,
   counters), unsigned and signed, and the ratio (target <= 1.3x);
 * transports: throughput (msgs/s, one 60-byte frame per message) and
-  round-trip time median (echo in a second thread) for raw UDP sockets vs
+  round-trip time median for raw UDP sockets vs
   :class:`~bridge.transport.udp.UdpTransport` and raw Zenoh sessions vs
-  :class:`~bridge.transport.zenoh.ZenohTransport`.
+  :class:`~bridge.transport.zenoh.ZenohTransport`. The raw Zenoh echo answers
+  inside the callback; ours goes through ``recv``/``send`` in a thread, as an
+  agent does (two extra thread hand-offs). Our subscription is a wildcard
+  (``uav/*/tx``), which costs Zenoh itself throughput: the extra raw row shows it.
 
 Usage: ``python tools/bench_bridge.py [--quick]``. Not a test: it only prints.
 """
@@ -199,13 +202,20 @@ def _raw_zenoh_pair() -> tuple[zenoh.Session, zenoh.Session]:
     return a, b
 
 
+def _matching(status: object) -> bool:
+    return bool(getattr(status, "matching", status))
+
+
 def _wait_matching(pub: zenoh.Publisher) -> None:
     deadline = time.monotonic() + 5.0
-    while not pub.matching_status.matching and time.monotonic() < deadline:
+    # the stub says bool, zenoh 1.10.2 returns a MatchingStatus with .matching
+    while not _matching(pub.matching_status) and time.monotonic() < deadline:
         time.sleep(0.005)
 
 
-def raw_zenoh_throughput(n: int) -> float:
+def raw_zenoh_throughput(n: int, wildcard: bool = False) -> float:
+    """Raw publisher -> callback subscriber; ``wildcard`` subscribes like our transport."""
+    sub_key, pub_key = ("bench/uav/*/tx", "bench/uav/1/tx") if wildcard else ("bench/raw",) * 2
     a, b = _raw_zenoh_pair()
     done = threading.Event()
     count = [0]
@@ -216,8 +226,8 @@ def raw_zenoh_throughput(n: int) -> float:
         if count[0] == n:
             done.set()
 
-    sub = b.declare_subscriber("bench/raw", on_sample)
-    pub = a.declare_publisher("bench/raw", congestion_control=zenoh.CongestionControl.BLOCK)
+    sub = b.declare_subscriber(sub_key, on_sample)
+    pub = a.declare_publisher(pub_key, congestion_control=zenoh.CongestionControl.BLOCK)
     _wait_matching(pub)
     time.sleep(0.05)
     t0 = time.perf_counter()
@@ -315,17 +325,18 @@ def main(argv: list[str] | None = None) -> int:
 
     tn = 50_000 if args.quick else 200_000
     print(f"\ntransports: throughput ({tn} msgs of {len(FRAME)} B) and RTT median ({rtt_n} pings)")
-    print(f"{'':22s} {'msgs/s':>10s} {'RTT':>10s}")
+    print(f"{'':24s} {'msgs/s':>10s} {'RTT':>10s}")
     rows = [
         ("raw UDP socket", raw_udp_throughput, raw_udp_rtt),
         ("UdpTransport", udp_transport_throughput, udp_transport_rtt),
         ("raw Zenoh session", raw_zenoh_throughput, raw_zenoh_rtt),
+        ("raw Zenoh, uav/*/tx sub", lambda k: raw_zenoh_throughput(k, True), None),
         ("ZenohTransport", zenoh_transport_throughput, zenoh_transport_rtt),
     ]
     for name, tput, rtt in rows:
         rate = max(tput(tn) for _ in range(2))
-        r = rtt(rtt_n)
-        print(f"{name:22s} {rate:10,.0f} {r * 1e6:7.0f} us")
+        r = f"{rtt(rtt_n) * 1e6:7.0f} us" if rtt is not None else ""
+        print(f"{name:24s} {rate:10,.0f} {r}")
     return 0
 
 
