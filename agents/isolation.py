@@ -24,21 +24,31 @@ from agents.events import Alarm, Decision, Report
 
 
 def classify(
-    suspects: Sequence[int], stats: NDArray[np.float64], thresholds: NDArray[np.float64]
+    suspects: Sequence[int],
+    stats: NDArray[np.float64],
+    thresholds: NDArray[np.float64],
+    warm: NDArray[np.bool_] | None = None,
 ) -> tuple[str, int] | None:
-    """Raw paper logic over the tested suspects.
+    """Raw paper logic.
 
-    Returns ``(outcome, candidate)``, or None when some suspect was not tested this tick
-    and the tested ones do not all lie below their thresholds (no information).
+    ``stats`` is NaN for a filter not tested this tick. A statistic above its threshold is
+    evidence whatever the filter's age; one below it counts as evidence of decoupling only
+    for a ``warm`` filter (one restarted less than a warm-up ago can still ascribe a
+    disturbance to its large-prior unmeasured states). Returns ``(outcome, candidate)``, or
+    None when the evidence is incomplete (the caller holds its previous outcome).
     """
     tested = np.isfinite(stats)
-    below = stats < thresholds
-    if not tested.all():
-        if (below | ~tested).all():
-            return ("none", 0)
-        return None
-    if below.all():
+    with np.errstate(invalid="ignore"):
+        above = tested & (stats >= thresholds)
+        low = tested & (stats < thresholds)
+    below = low if warm is None else low & warm
+    if low.all():
         return ("none", 0)
+    known = above | below
+    if not known.all():
+        if above[known].all() and not below.any() and (above | ~tested).all():
+            return ("outside", 0) if above.all() else None
+        return None
     if not below.any():
         return ("outside", 0)
     if len(suspects) >= 2 and int(below.sum()) == 1:

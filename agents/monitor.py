@@ -349,6 +349,11 @@ class Bank:
         self._obs_and_nbr_rows = _rows(d.graph, (d.observer,) + d.suspects)
 
     @property
+    def warm(self) -> NDArray[np.bool_]:
+        """(F,) filters that have run at least the warm-up since their last (re)start."""
+        return self.seq_index >= self.design.warmup_ticks - 1
+
+    @property
     def ready(self) -> bool:
         """The last processed tick was past the warm-up."""
         return self.last_ready

@@ -34,12 +34,16 @@ from agents.stability import require_stable
 
 FloatArray = NDArray[np.float64]
 
+FLAG_HOLD_TICKS = 3
+"""Ticks an agent keeps its "disturbed" flag (report candidate = own id) after it controlled
+on held data (or passed a flag on)."""
 CLASS_WINDOW_TICKS = 2
 """A kinematic inconsistency this many ticks (plus the persistence window) before an
 episode's start still marks it as a communication attack (the onset of a bias)."""
 
 
 def _diameter(graph: Graph) -> int:
+    """Longest shortest path (hops) of a connected graph."""
     best = 0
     for src in graph.nodes:
         dist = {src: 0}
@@ -85,7 +89,12 @@ class Supervisor:
         self._missing_run: dict[int, int] = {}
         self._missing_ticks = max(1, round(monitor.missing_timeout_s * rate_hz))
         self._reinit_next = False
-        self._last_flag = -(10**9)
+        self._source_until = -(10**9)
+        self._last_raw: tuple[str, int] = ("none", 0)
+        self._relay = (0, -(10**9))
+        self._last_relay: dict[int, int] = {}
+        self._flag_seen: dict[int, int] = {}
+        self._flag_window = FLAG_HOLD_TICKS + max(1, monitor.persistence_ticks)
         self._accused: set[int] = set()
         self.bank: Bank | None = None
         self.ready = False
@@ -101,8 +110,8 @@ class Supervisor:
 
     def _build_bank(self) -> None:
         self.ready = False
-        # a flag wave crosses the graph in (diameter) ticks; do not pass it on twice
-        self._flag_guard = max(2, _diameter(self.graph) + 1)
+        # a wave crosses the graph and its echoes die out within about twice the diameter
+        self._relay_guard = 2 * _diameter(self.graph) + FLAG_HOLD_TICKS
         self.isolator.reset()
         if self.monitor_config.enabled and not self.is_removed and self.neighbours:
             design = design_bank(
@@ -181,23 +190,36 @@ class Supervisor:
                 removal_refused=refused,
             )
         bank = self.bank
-        # "Disturbed" flags (a report whose candidate is its sender): that agent controlled on
-        # held data, or passes such a flag on. Its own dynamics then left the model, so every
-        # filter not decoupled from it restarts; the flag is passed on once per wave (so the
-        # agents further away restart too, on the tick the physical effect reaches them).
-        flagged = tuple(
-            k
-            for k in bank.design.suspects
-            if (nrep := neighbour_reports.get(k)) is not None and nrep.candidate == k
-        )
-        flag = False
+        # Disturbance flags in the reports. Source flag ("isolated", sender): the sender
+        # controlled on held data, so its own dynamics left the model. Relay ("ambiguous",
+        # source): passed on so that agents further away restart too, on the tick the
+        # physical effect reaches them. On either, every filter not decoupled from the
+        # neighbour that delivered it restarts and isolating that neighbour is suspended for
+        # a while. Flags are held FLAG_HOLD_TICKS (one late report does not lose them); a
+        # wave of one source is relayed once per relay guard (its echoes die out).
+        waves: set[int] = set()  # sources of disturbance waves seen this tick
+        carriers: set[int] = set()  # the neighbours that delivered them
+        for k in bank.design.suspects:
+            nrep = neighbour_reports.get(k)
+            if nrep is None or nrep.candidate == 0:
+                continue
+            if nrep.outcome == "isolated" and nrep.candidate == k:
+                waves.add(k)
+                carriers.add(k)
+            elif nrep.outcome == "ambiguous" and nrep.candidate != me:
+                waves.add(nrep.candidate)
+                carriers.add(k)
         if self._reinit_next:
             bank.reinitialise()
             self._reinit_next = False
-        if flagged:
-            bank.reinitialise(keep=flagged if len(flagged) == 1 else ())
-            if tick - self._last_flag > self._flag_guard:
-                flag = True
+        if carriers:
+            for k in carriers:
+                self._flag_seen[k] = tick
+            bank.reinitialise(keep=tuple(carriers) if len(carriers) == 1 else ())
+            for src in sorted(waves):
+                if tick - self._last_relay.get(src, -(10**9)) > self._relay_guard:
+                    self._last_relay[src] = tick
+                    self._relay = (src, tick + FLAG_HOLD_TICKS - 1)
         stats = bank.step(own_state, neighbour_states, fresh)
         self.ready = bank.ready
         suspects = bank.design.suspects
@@ -223,6 +245,7 @@ class Supervisor:
             # "comm": DoS, jamming, rejected frames) once it has been missing_timeout_s.
             raw = ("isolated", me)
             self._reinit_next = True
+            self._source_until = tick + FLAG_HOLD_TICKS - 1
             outcome = self.isolator.current[0] if self.ready else "warming"
             long = [k for k in stale if self._missing_run[k] >= self._missing_ticks]
             if self.ready and long:
@@ -233,11 +256,17 @@ class Supervisor:
             raw = ("warming", 0)
             outcome = "warming"
         else:
-            got = classify(suspects, stats, thresholds)
-            raw = got if got is not None else (self.isolator.current[0], 0)
+            # a filter restarted less than the warm-up ago may be blind to a disturbance it
+            # ascribes to its (large-prior) unmeasured states: it gives no isolation evidence
+            got = classify(suspects, stats, thresholds, bank.warm)
+            raw = got if got is not None else self._last_raw  # no information: hold
             outcome = raw[0]
-            if outcome == "isolated" and not consistent(me, raw[1], neighbour_reports):
-                outcome = "outside"
+            if outcome == "isolated":
+                k = raw[1]
+                recently_flagged = tick - self._flag_seen.get(k, -(10**9)) <= self._flag_window
+                if recently_flagged or not consistent(me, k, neighbour_reports):
+                    # the disturbance comes from beyond k (or k controlled on held data)
+                    outcome = "outside"
             if got is not None:
                 cls = "node"
                 if raw[0] == "isolated":
@@ -251,9 +280,12 @@ class Supervisor:
                     if last is not None and last >= start - window:
                         cls = "comm"
                 decision, alarm, accusation = self._record(tick, outcome, raw[1], cls)
-        if flag or raw == ("isolated", me):
-            raw = ("isolated", me)
-            self._last_flag = tick
+        if raw[0] != "warming" and not (raw[1] == me):
+            self._last_raw = raw
+        if tick <= self._source_until:
+            raw = ("isolated", me)  # source flag: I controlled on held data
+        elif tick <= self._relay[1]:
+            raw = ("ambiguous", self._relay[0])  # relayed flag of that source
         report = Report(me, tick, raw[0], raw[1], self.ready, residuals)
         return SupervisorOutput(
             tick=tick,

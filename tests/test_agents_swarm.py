@@ -79,6 +79,7 @@ def lockstep(
     cores = {i: AgentCore(i, swarm, vehicle, monitor, RATE, seed) for i in swarm.ids}
     run = Run(cores)
     reports: dict[int, Report] = {}
+    older_reports: dict[int, Report] = {}
     accusations: list[Accusation] = []
     previous: dict[int, np.ndarray] = {}
     for tick in range(ticks):
@@ -93,9 +94,15 @@ def lockstep(
         for i, core in cores.items():
             nbrs = core.supervisor.neighbours
             states, fresh = {}, {}
+            got_reports = {j: reports[j] for j in nbrs if j in reports}
             for j in nbrs:
                 if stale is not None and stale(tick, i, j) and j in previous:
+                    # late frames: the held state and, with it, the sender's older report
                     states[j], fresh[j] = previous[j], False
+                    if j in older_reports:
+                        got_reports[j] = older_reports[j]
+                    else:
+                        got_reports.pop(j, None)
                 else:
                     states[j], fresh[j] = sent[j], True
             dist = None
@@ -107,7 +114,7 @@ def lockstep(
                     tick,
                     states,
                     fresh,
-                    {j: reports[j] for j in nbrs if j in reports},
+                    got_reports,
                     list(accusations),
                     dist,
                 )
@@ -117,6 +124,7 @@ def lockstep(
                 new_acc.append(out.supervisor_output.accusation)
         previous = sent
         run.sent.append(sent)
+        older_reports = reports
         reports = {i: o.supervisor_output.report for i, o in outs.items()}
         accusations = new_acc
         run.history.append(outs)
@@ -182,6 +190,15 @@ def test_control_on_held_values_names_nobody() -> None:
     for period in (7, 3):
         run = lockstep(5 * RATE, stale=lambda t, i, j, p=period: i == 1 and j == 2 and t % p == 3)
         assert run.decisions() == [] and run.alarms() == []
+
+
+@pytest.mark.parametrize(("rate", "seed"), [(0.01, 1), (0.01, 3), (0.05, 2)])
+def test_random_late_frames_name_nobody(rate: float, seed: int) -> None:
+    """Realtime-like deadline misses: each (tick, receiver, sender) late with probability
+    ``rate`` (held state, and the sender's older report). No decision, no alarm."""
+    late = np.random.default_rng(seed).random((6 * RATE, 7, 7)) < rate
+    run = lockstep(6 * RATE, seed=seed, stale=lambda t, i, j: bool(late[t, i, j]))
+    assert run.decisions() == [] and run.alarms() == []
 
 
 def test_missing_neighbour_isolated_as_comm_and_removed() -> None:
