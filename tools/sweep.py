@@ -390,9 +390,10 @@ def sweep(battery: Battery, out_dir: Path | None = None, jobs: int | None = None
     started = time.perf_counter()
 
     def progress(done: int, total: int) -> None:
-        if show and (done == total or done % 5 == 0):
-            stream.write(f"\rsweep {battery.name}: {done}/{total} runs "
-                         f"({time.perf_counter() - started:.0f} s)  ")
+        every = 5 if show else max(1, total // 10)
+        if done == total or done % every == 0:
+            stream.write(f"{'' if not show else chr(13)}sweep {battery.name}: {done}/{total} "
+                         f"runs ({time.perf_counter() - started:.0f} s){'' if show else chr(10)}")
             stream.flush()
 
     results = run_battery(battery, jobs=jobs, progress=progress)

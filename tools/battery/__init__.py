@@ -6,7 +6,8 @@ A battery (``tools/battery/quick.toml``, ``full.toml`` or any file) is a product
   ``formation`` defaults to ``"hexagon"`` for 6 agents and ``"circle"`` otherwise;
 * ``[noise] levels = [[process_noise, sensor_noise_m], ...]`` and ``default = [p, s]``
   (the level the minimum magnitudes are stated for; SPEC §4 defaults are ``[0, 0]``);
-* ``[free]`` — attack-free runs: ``duration_s``, ``seeds`` (per swarm and noise level);
+* ``[free]`` (or several ``[[free]]``) — attack-free runs: ``duration_s``, ``seeds`` (per
+  swarm and noise level), optional ``noise = "default" | "all"`` and ``swarms``;
 * ``[[attack]]`` tables — one family each: ``label``, ``sweep`` (the key whose
   ``values`` are swept, e.g. ``"magnitude"``, ``"probability"``, ``"replay_lag_s"``),
   ``values``, ``targets`` (``"all"``: every agent, ``"rotate"``: one per value and seed,
@@ -167,18 +168,25 @@ def expand(data: Mapping[str, Any], source: Path | None = None) -> Battery:
             out["attack"] = [dict(attack)]
         return out
 
-    free = data.get("free", {})
-    free_seeds = int(free.get("seeds", 0))
-    free_duration = float(free.get("duration_s", 60.0))
-    for s_idx, sw in enumerate(swarms):
-        for noise in levels:
-            for k in range(free_seeds):
-                seed = base_seed + 7919 * s_idx + 104729 * k + 13 * levels.index(noise)
-                label = f"free-{_swarm_label(sw)}-{k}"
-                runs.append(RunSpec(len(runs), "free", "free", "", 0.0, _swarm_label(sw),
-                                    (noise[0], noise[1]), noise == default, 0, seed, free_duration,
-                                    free_duration, False,
-                                    scenario(sw, noise, seed, free_duration, False, None, label)))
+    free_tables = data.get("free", [])
+    if isinstance(free_tables, Mapping):
+        free_tables = [free_tables]
+    for b_idx, free in enumerate(free_tables):
+        free_seeds = int(free.get("seeds", 0))
+        free_duration = float(free.get("duration_s", 60.0))
+        free_levels = [default] if free.get("noise", "all") == "default" else levels
+        for s_idx in free.get("swarms", list(range(len(swarms)))):
+            sw = swarms[s_idx]
+            for noise in free_levels:
+                for k in range(free_seeds):
+                    seed = (base_seed + 7919 * s_idx + 104729 * k + 13 * levels.index(noise)
+                            + 1_000_003 * b_idx)
+                    label = f"free-{_swarm_label(sw)}-{k}"
+                    runs.append(RunSpec(len(runs), "free", "free", "", 0.0, _swarm_label(sw),
+                                        (noise[0], noise[1]), noise == default, 0, seed,
+                                        free_duration, free_duration, False,
+                                        scenario(sw, noise, seed, free_duration, False, None,
+                                                 label)))
     for f_idx, fam in enumerate(data.get("attack", [])):
         label = str(fam.get("label", fam.get("kind", f"attack-{f_idx}")))
         fwhere = f"{where}: [[attack]] {label!r}"
