@@ -39,7 +39,7 @@ import json as _json
 import struct
 import warnings
 import zlib
-from collections.abc import Generator, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Generator, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import metadata as _importlib_metadata
 from pathlib import Path
@@ -215,6 +215,48 @@ def topic_agent(topic: str) -> int | None:
     return None
 
 
+_UAV_FAMILIES = ("tx", "rx", "state", "truth", "residual", "decision", "report", "summary")
+_SWARM_IDS = {GRAPH_TOPIC: 1, ATTACK_TOPIC: 2}
+_FREE_ID_BASE = 4096
+"""Channel and schema ids from here up are allocated for foreign topics / schemas."""
+
+
+def topic_channel_id(topic: str) -> int:
+    """The MCAP channel id of a capture topic, the same in every file of a run.
+
+    ``/uav/{id}/{family}`` -> ``16 * id + k`` (k = family index), ``/swarm/graph`` -> 1,
+    ``/attack/truth`` -> 2. Fixed ids let :func:`merge` copy records without renumbering.
+    """
+    fixed = _SWARM_IDS.get(topic)
+    if fixed is not None:
+        return fixed
+    family = topic_family(topic)
+    agent = topic_agent(topic)
+    if agent is None or not 0 < agent < 255:
+        raise CaptureError(f"agent id of {topic!r} must be 1..254")
+    return 16 * agent + _UAV_FAMILIES.index(family)
+
+
+def _known_channel_id(topic: str) -> int | None:
+    try:
+        return topic_channel_id(topic)
+    except CaptureError:
+        return None
+
+
+def _known_schema_id(schema: Schema) -> int | None:
+    """The fixed id of one of our schemas (same name and text), else None."""
+    for family, body in SCHEMAS.items():
+        if body["title"] == schema.name and schema.data == _json.dumps(body).encode():
+            return schema_id_of(family)
+    return None
+
+
+def schema_id_of(family: str) -> int:
+    """The MCAP schema id of a JSON topic family (fixed, like the channel ids)."""
+    return 1 + list(SCHEMAS).index(family)
+
+
 # --------------------------------------------------------------------------- records
 
 
@@ -381,6 +423,7 @@ class _McapWriter:
         self._chunk_start = 0
         self._chunk_end = 0
         self._schemas: list[Schema] = []
+        self._schema_ids: set[int] = set()
         self._channels: list[Channel] = []
         self._counts: dict[int, int] = {}
         self._message_count = 0
@@ -402,27 +445,61 @@ class _McapWriter:
         )
         self._write(record)
 
-    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
-        schema = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
+    def register_schema(
+        self, name: str, encoding: str, data: bytes, schema_id: int | None = None
+    ) -> int:
+        """Register a schema (id: given, or the next free one from 4096)."""
+        sid = schema_id if schema_id is not None else self._free_id(self._schema_ids)
+        if sid in self._schema_ids:
+            raise CaptureError(f"schema id {sid} registered twice")
+        schema = Schema(id=sid, name=name, encoding=encoding, data=data)
         self._schemas.append(schema)
+        self._schema_ids.add(sid)
         self._buf += _record_bytes(schema)
-        return schema.id
+        return sid
 
     def register_channel(
-        self, topic: str, encoding: str, schema_id: int, metadata: Mapping[str, str]
+        self,
+        topic: str,
+        encoding: str,
+        schema_id: int,
+        metadata: Mapping[str, str],
+        channel_id: int | None = None,
     ) -> int:
+        """Register a channel (id: given, or the next free one from 4096)."""
+        cid = channel_id if channel_id is not None else self._free_id(self._counts)
+        if cid in self._counts:
+            raise CaptureError(f"channel id {cid} registered twice")
         channel = Channel(
-            id=len(self._channels) + 1,
+            id=cid,
             topic=topic,
             message_encoding=encoding,
             schema_id=schema_id,
             metadata=dict(metadata),
         )
         self._channels.append(channel)
-        self._counts[channel.id] = 0
-        self._index[channel.id] = []
+        self._counts[cid] = 0
+        self._index[cid] = []
         self._buf += _record_bytes(channel)
-        return channel.id
+        return cid
+
+    @staticmethod
+    def _free_id(used: Iterable[int]) -> int:
+        return max([_FREE_ID_BASE - 1, *used]) + 1
+
+    def add_group(self, log_ns: int, blob: bytes, entries: Sequence[int]) -> None:
+        """Append complete message records (same log time) copied from another file.
+
+        ``entries`` is ``[channel_id, offset_in_blob, ...]`` for the message index.
+        """
+        buf = self._buf
+        base = len(buf)
+        index = self._index
+        for k in range(0, len(entries), 2):
+            index[entries[k]] += (log_ns, base + entries[k + 1])
+        buf += blob
+        if len(buf) >= self._chunk_size:
+            self._finish_chunk()
 
     def add_message(self, channel_id: int, log_ns: int, pub_ns: int, data: bytes) -> None:
         """Append one message to the open chunk (sequence = per-channel count)."""
@@ -612,18 +689,26 @@ class Recorder:
         sid = self._schemas.get(name)
         if sid is None:
             sid = self._writer.register_schema(
-                name=name, encoding="jsonschema", data=_json.dumps(SCHEMAS[family]).encode()
+                name=name,
+                encoding="jsonschema",
+                data=_json.dumps(SCHEMAS[family]).encode(),
+                schema_id=schema_id_of(family),
             )
             self._schemas[name] = sid
         return sid
 
     def _register(self, topic: str) -> int:
         family = topic_family(topic)
+        cid = topic_channel_id(topic)
         if family in RAW_FAMILIES:
-            cid = self._writer.register_channel(topic, MAVLINK_ENCODING, 0, RAW_CHANNEL_METADATA)
+            self._writer.register_channel(
+                topic, MAVLINK_ENCODING, 0, RAW_CHANNEL_METADATA, channel_id=cid
+            )
             self._raw[topic] = cid
         else:
-            cid = self._writer.register_channel(topic, "json", self._schema_id(family), {})
+            self._writer.register_channel(
+                topic, "json", self._schema_id(family), {}, channel_id=cid
+            )
             self._json[topic] = cid
         return cid
 
@@ -693,15 +778,40 @@ class Recorder:
             sid = 0
             if schema is not None:
                 sid = self._schemas.get(schema.name, 0) or self._writer.register_schema(
-                    schema.name, schema.encoding, schema.data
+                    schema.name, schema.encoding, schema.data, _known_schema_id(schema)
                 )
                 self._schemas[schema.name] = sid
-            cid = self._writer.register_channel(topic, encoding, sid, ch_metadata)
+            cid = self._writer.register_channel(
+                topic, encoding, sid, ch_metadata, channel_id=_known_channel_id(topic)
+            )
             self._copied[topic] = cid
         if log_time_ns != self._last_log_ns:
             self._new_tick(log_time_ns)
         self._append(cid, log_time_ns, publish_time_ns, data)
         self.messages += 1
+
+    def _add_group(self, log_ns: int, blob: bytes, entries: Sequence[int]) -> None:
+        """Copy message records verbatim (fast merge; ids are the fixed topic ids)."""
+        if log_ns != self._last_log_ns:
+            self._new_tick(log_ns)
+        self._writer.add_group(log_ns, blob, entries)
+        self.messages += len(entries) >> 1
+
+    def _define(self, record: Channel | Schema) -> None:
+        """Register a channel or schema met in a copied file, with its own id."""
+        if isinstance(record, Schema):
+            if record.name not in self._schemas:
+                self._writer.register_schema(record.name, record.encoding, record.data, record.id)
+                self._schemas[record.name] = record.id
+        elif record.topic not in self._copied:
+            self._writer.register_channel(
+                record.topic,
+                record.message_encoding,
+                record.schema_id,
+                record.metadata,
+                channel_id=record.id,
+            )
+            self._copied[record.topic] = record.id
 
     # -- lifecycle
     @property
@@ -819,9 +929,14 @@ def _read_exact(stream: IO[bytes], n: int) -> bytes:
 
 
 def _records(
-    stream: IO[bytes], info: CaptureContents, wanted: frozenset[str] | None
-) -> Iterator[CapturedMessage]:
+    stream: IO[bytes],
+    info: CaptureContents,
+    wanted: frozenset[str] | None,
+    chunk_reader: Callable[[bytes, CaptureContents, frozenset[str] | None], Iterator[Any]]
+    | None = None,
+) -> Iterator[Any]:
     """Top-level record loop: chunks parsed fast, indexes skipped, footer checked."""
+    read_chunk = chunk_reader or _chunk_messages
     magic = stream.read(len(_MAGIC))
     if magic != _MAGIC:
         raise McapError(f"not an MCAP file (magic {magic[:8]!r})")
@@ -842,8 +957,10 @@ def _records(
         if data_end:
             continue  # summary section: the data section already told us everything
         if opcode == _OP_CHUNK:
-            yield from _chunk_messages(body, info, wanted)
+            yield from read_chunk(body, info, wanted)
         elif opcode == _OP_MESSAGE:
+            if chunk_reader is not None:
+                raise _NotCopyable("a message outside any chunk")
             channel_id, _seq, log_ns, pub_ns = _MESSAGE_HEAD.unpack_from(body)
             msg = _captured(info, channel_id, log_ns, pub_ns, body[22:], wanted)
             if msg is not None:
@@ -881,11 +998,8 @@ def _captured(
     )
 
 
-def _chunk_messages(
-    record: bytes, info: CaptureContents, wanted: frozenset[str] | None
-) -> Iterator[CapturedMessage]:
-    """Messages of one chunk record, parsed with ``struct`` (the mcap reader's
-    per-field stream reads would dominate replay time)."""
+def _chunk_data(record: bytes) -> bytes:
+    """The uncompressed records of a chunk record."""
     _start, _end, usize, _crc, clen = _CHUNK_HEAD.unpack_from(record)
     pos = _CHUNK_HEAD.size
     compression = record[pos : pos + clen].decode()
@@ -904,6 +1018,15 @@ def _chunk_messages(
         buf = data
     else:
         raise McapError(f"unsupported chunk compression {compression!r}")
+    return buf
+
+
+def _chunk_messages(
+    record: bytes, info: CaptureContents, wanted: frozenset[str] | None
+) -> Iterator[CapturedMessage]:
+    """Messages of one chunk record, parsed with ``struct`` (the mcap reader's
+    per-field stream reads would dominate replay time)."""
+    buf = _chunk_data(record)
     end = len(buf)
     off = 0
     head = _RECORD_HEAD.unpack_from
@@ -937,6 +1060,133 @@ def _chunk_messages(
         elif opcode == _OP_SCHEMA:
             sc = Schema.read(ReadDataStream(io.BytesIO(buf[body:off])))
             info.schemas[sc.id] = sc
+
+
+class _NotCopyable(Exception):
+    """An input cannot be merged by copying records (foreign ids or layout)."""
+
+
+_RawGroup = tuple[int, list[Any], bytes, list[int]]
+"""(log_ns, channel/schema records to define first, message records, [cid, offset, ...])."""
+
+
+def _chunk_groups(
+    record: bytes, info: CaptureContents, wanted: frozenset[str] | None
+) -> Iterator[_RawGroup]:
+    """Runs of message records with one log time, as raw bytes, from one chunk."""
+    buf = _chunk_data(record)
+    end = len(buf)
+    head = _RECORD_HEAD.unpack_from
+    mhead = _MESSAGE_HEAD.unpack_from
+    defs: list[Any] = []
+    start = off = 0
+    current = -1
+    entries: list[int] = []
+    while off < end:
+        opcode, length = head(buf, off)
+        rec_start = off
+        body = off + 9
+        off = body + length
+        if off > end:
+            raise McapError("chunk record runs past the end of its chunk")
+        if opcode == _OP_MESSAGE:
+            channel_id, _seq, log_ns, _pub = mhead(buf, body)
+            if channel_id not in info.channels:
+                raise McapError(f"message on unknown channel {channel_id}")
+            if log_ns != current and entries:
+                yield (current, defs, buf[start:rec_start], entries)
+                defs, entries = [], []
+            if not entries:
+                start, current = rec_start, log_ns
+            entries += (channel_id, rec_start - start)
+            info.messages += 1
+            continue
+        if entries:  # a definition ends the run of messages
+            yield (current, defs, buf[start:rec_start], entries)
+            defs, entries = [], []
+        if opcode == _OP_CHANNEL:
+            ch = Channel.read(ReadDataStream(io.BytesIO(buf[body:off])))
+            if _known_channel_id(ch.topic) != ch.id:
+                raise _NotCopyable(f"channel {ch.topic} has id {ch.id}")
+            info.channels[ch.id] = ch
+            defs.append(ch)
+        elif opcode == _OP_SCHEMA:
+            sc = Schema.read(ReadDataStream(io.BytesIO(buf[body:off])))
+            if _known_schema_id(sc) != sc.id:
+                raise _NotCopyable(f"schema {sc.name} has id {sc.id}")
+            info.schemas[sc.id] = sc
+            defs.append(sc)
+    if entries or defs:
+        yield (current, defs, buf[start:end] if entries else b"", entries)
+
+
+def _raw_groups(
+    idx: int, path: Path, info: CaptureContents
+) -> Iterator[tuple[int, int, int, list[Any], bytes, list[int]]]:
+    """Numbered raw groups of one input for the heap merge (tolerant of a cut)."""
+    n = 0
+    try:
+        with open(path, "rb", buffering=1 << 20) as stream:
+            for log_ns, defs, blob, entries in _records(stream, info, None, _chunk_groups):
+                yield (log_ns, idx, n, defs, blob, entries)
+                n += 1
+    except (EndOfFile, struct.error) as exc:
+        info.error = f"truncated after {info.messages} messages ({exc or type(exc).__name__})"
+    except (McapError, ValueError, OSError) as exc:
+        if info.messages == 0 and not info.channels and not info.metadata:
+            raise CaptureError(f"{path} is not a readable MCAP capture: {exc}") from exc
+        info.error = f"corrupt after {info.messages} messages ({type(exc).__name__}: {exc})"
+
+
+def _merge_copy(
+    paths: Sequence[Path],
+    out: Path,
+    metadata: Mapping[str, Mapping[str, str]],
+    compression: str,
+    chunk_size: int,
+) -> tuple[list[CaptureContents], MergeResult]:
+    """Merge by copying message records per tick group (inputs written by Recorder)."""
+    infos: list[CaptureContents] = []
+    streams = []
+    for idx, p in enumerate(paths):
+        info = CaptureContents(p)
+        it = _raw_groups(idx, p, info)
+        head = next(it, None)  # reads the metadata records at the start of the file
+        infos.append(info)
+        if head is not None:
+            streams.append(itertools.chain((head,), it))
+    out_meta = _merged_metadata(metadata, infos)
+    count = out_of_order = 0
+    start_ns = last = -1
+    with Recorder(out, metadata=out_meta, compression=compression, chunk_size=chunk_size) as rec:
+        for log_ns, _idx, _n, defs, blob, entries in heapq.merge(*streams):
+            for d in defs:
+                rec._define(d)
+            if not entries:
+                continue
+            if log_ns < last:
+                out_of_order += len(entries) >> 1
+            elif start_ns < 0:
+                start_ns = log_ns
+            last = max(last, log_ns)
+            rec._add_group(log_ns, blob, entries)
+            count += len(entries) >> 1
+        channels = rec.channel_count
+    truncated = tuple(info.path for info in infos if not info.complete)
+    return infos, MergeResult(
+        out, len(infos), count, channels, max(start_ns, 0), max(last, 0), truncated, out_of_order
+    )
+
+
+def _merged_metadata(
+    metadata: Mapping[str, Mapping[str, str]] | None, infos: Sequence[CaptureContents]
+) -> dict[str, dict[str, str]]:
+    out_meta: dict[str, dict[str, str]] = {k: dict(v) for k, v in (metadata or {}).items()}
+    for info in infos:
+        for name, data in info.metadata.items():
+            if name != "agent" and name not in out_meta:
+                out_meta[name] = dict(data)
+    return out_meta
 
 
 class CaptureTruncatedWarning(UserWarning):
@@ -991,14 +1241,26 @@ def merge(
         (except the per-agent ``agent`` record) are carried over from the first
         input that has them.
     """
-    infos: list[CaptureContents] = []
-    groups: list[Iterator[_Group]] = []
-    for idx, p in enumerate(Path(x) for x in inputs):
-        if not p.exists():
+    paths = []
+    for p in (Path(x) for x in inputs):
+        if p.exists():
+            paths.append(p)
+        else:
             warnings.warn(
                 f"merge: onboard log {p} is missing", CaptureTruncatedWarning, stacklevel=2
             )
-            continue
+    try:
+        infos, result = _merge_copy(paths, Path(out), metadata or {}, compression, chunk_size)
+    except _NotCopyable:
+        pass  # a file not written by Recorder: merge message by message
+    else:
+        for info in infos:
+            if not info.complete:
+                warn_truncated(info)
+        return result
+    infos = []
+    groups: list[Iterator[_Group]] = []
+    for idx, p in enumerate(paths):
         info = CaptureContents(p)
         it = _tick_groups(idx, read_capture(p, info))
         head = next(it, None)  # reads the metadata records at the start of the file
@@ -1006,12 +1268,7 @@ def merge(
         if head is not None:
             groups.append(itertools.chain((head,), it))
 
-    out_meta: dict[str, dict[str, str]] = {k: dict(v) for k, v in (metadata or {}).items()}
-    for info in infos:
-        for name, data in info.metadata.items():
-            if name != "agent" and name not in out_meta:
-                out_meta[name] = dict(data)
-
+    out_meta = _merged_metadata(metadata, infos)
     count = 0
     out_of_order = 0
     start_ns = end_ns = 0

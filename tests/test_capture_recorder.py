@@ -31,6 +31,7 @@ from bridge.recorder import (
     state_from_json,
     state_json,
     topic_agent,
+    topic_channel_id,
     topic_family,
     uav_topic,
 )
@@ -240,3 +241,48 @@ def test_writer_output_is_valid_mcap_for_the_reference_reader(
     with path.open("rb") as f:
         plain = list(NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False))
     assert [m.data for _, _, m in plain] == [m.data for _, _, m in msgs]
+
+
+def test_merge_copy_path_equals_a_stable_sort_and_foreign_files_still_merge(
+    tmp_path: Path,
+) -> None:
+    from mcap.reader import SeekingReader
+    from mcap.writer import Writer
+
+    paths = [tmp_path / f"uav{i}.mcap" for i in (1, 2, 3)]
+    for i, p in enumerate(paths, start=1):
+        _write_onboard_log(p, i, 300)
+    # a foreign onboard log (mcap's own writer, its own channel ids) forces the slow path
+    foreign = tmp_path / "uav4.mcap"
+    with foreign.open("wb") as f:
+        w = Writer(f)
+        w.start()
+        w.add_metadata("scenario", {"name": "unit", "toml": ""})
+        cid = w.register_channel("/uav/4/tx", MAVLINK_ENCODING, 0, {"dialect": "mavguard"})
+        for k in range(0, 300, 3):
+            w.add_message(cid, log_time=k * PERIOD_NS, data=b"\xfd" + bytes(k % 7), publish_time=0)
+        w.finish()
+
+    def expected(inputs: list[Path]) -> list[tuple[str, int, bytes]]:
+        rows = []
+        for idx, p in enumerate(inputs):
+            rows += [
+                (m.log_time_ns, idx, n, m.topic, m.data) for n, m in enumerate(read_capture(p))
+            ]
+        return [(t, log, d) for log, _i, _n, t, d in sorted(rows)]
+
+    for inputs in (paths, [*paths, foreign]):
+        out = tmp_path / f"merged{len(inputs)}.mcap"
+        result = merge(inputs, out)
+        got = [(m.topic, m.log_time_ns, m.data) for m in read_capture(out)]
+        assert got == expected(inputs) and result.messages == len(got)
+        with out.open("rb") as f:
+            reader = SeekingReader(f, validate_crcs=True)
+            summary = reader.get_summary()
+            assert summary is not None and summary.statistics is not None
+            assert summary.statistics.message_count == len(got)
+            assert sum(1 for _ in reader.iter_messages()) == len(got)
+            topics = {c.topic for c in summary.channels.values()}
+            ids_fixed = all(c.id == topic_channel_id(c.topic) for c in summary.channels.values())
+        assert GRAPH_TOPIC in topics and ("/uav/4/tx" in topics) == (len(inputs) == 4)
+        assert ids_fixed, "fixed topic ids survive both merge paths"
