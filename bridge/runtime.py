@@ -79,6 +79,9 @@ SWARM_WIDE_MSGIDS = frozenset({codec.dialect.MAVLINK_MSG_ID_MAVGUARD_ACCUSATION,
 """Messages every agent decodes from every sender (the rest only from its neighbours)."""
 _SIGNED = 0x01
 _HEADER_LEN = 10
+_MIN_FRAME = _HEADER_LEN + 2  # header + CRC, empty payload
+MAX_BATCH_BYTES = 32 * 1024
+"""Largest transport message the runtime builds from a tick's frames."""
 
 
 # --------------------------------------------------------------------------- frame peeking
@@ -104,6 +107,32 @@ def _payload_u32(frame: bytes) -> int:
     plen = frame[1]
     head = frame[_HEADER_LEN : _HEADER_LEN + min(plen, 4)]
     return int.from_bytes(head.ljust(4, b"\0"), "little")
+
+
+def split_frames(data: bytes) -> list[bytes]:
+    """The MAVLink 2 frames of one transport message (a tick's frames travel together).
+
+    Whatever does not parse as a complete v2 frame comes out as one trailing
+    chunk (the link counts it as malformed).
+    """
+    n = len(data)
+    if n >= _MIN_FRAME and data[0] == codec.STX:
+        total = _MIN_FRAME + data[1] + (codec.SIGNATURE_LEN if data[2] & _SIGNED else 0)
+        if total == n:
+            return [data]
+    out = []
+    off = 0
+    while off < n:
+        if n - off >= _MIN_FRAME and data[off] == codec.STX:
+            total = _MIN_FRAME + data[off + 1] + (codec.SIGNATURE_LEN if data[off + 2] & _SIGNED
+                                                  else 0)
+            if off + total <= n:
+                out.append(data[off:off + total])
+                off += total
+                continue
+        out.append(data[off:])
+        break
+    return out
 
 
 def marker_tick(frame: bytes) -> int | None:
@@ -453,15 +482,49 @@ class AgentLoop:
     def _now_wall(self) -> int:
         return self.clock.wall_ns()
 
-    def _send(self, frame: bytes) -> None:
+    def _set_audience(self, wanted: tuple[int, ...] | None) -> None:
+        if self.audience is not None and wanted != self._audience_now:
+            self.audience(wanted)
+            self._audience_now = wanted
+
+    def _send_batch(self, batch: list[bytes]) -> None:
+        """Send a tick's frames concatenated into as few transport messages as possible.
+
+        One datagram / Zenoh sample per tick instead of one per frame (receivers
+        split them again); per-sender order is kept. With a sparse audience
+        (realtime UDP) swarm-wide frames go to everyone, the rest to the neighbours,
+        still in order.
+        """
+        if not batch:
+            return
         if self.audience is not None and self.clock.realtime:
-            wanted = (None if frame_msgid(frame) in SWARM_WIDE_MSGIDS
-                      else tuple(self.core.supervisor.neighbours))
-            if wanted != self._audience_now:
-                self.audience(wanted)
-                self._audience_now = wanted
-        self.transport.send(frame)
-        self.counters.sent += 1
+            # runs of consecutive frames with the same audience, in order: signing
+            # timestamps must never go backwards on a receiver's stream
+            neighbours = tuple(self.core.supervisor.neighbours)
+            run: list[bytes] = []
+            run_audience: tuple[int, ...] | None = neighbours
+            for frame in batch:
+                audience = None if frame_msgid(frame) in SWARM_WIDE_MSGIDS else neighbours
+                if run and audience != run_audience:
+                    self._set_audience(run_audience)
+                    self._send_joined(run)
+                    run = []
+                run_audience = audience
+                run.append(frame)
+            self._set_audience(run_audience)
+            self._send_joined(run)
+        else:
+            self._send_joined(batch)
+        self.counters.sent += len(batch)
+
+    def _send_joined(self, frames: list[bytes]) -> None:
+        start, size = 0, 0
+        for index, frame in enumerate(frames):
+            if size + len(frame) > MAX_BATCH_BYTES and index > start:
+                self.transport.send(b"".join(frames[start:index]))
+                start, size = index, 0
+            size += len(frame)
+        self.transport.send(b"".join(frames[start:]))
 
     # -- phase 1: broadcast
     def broadcast(self, tick: int) -> None:
@@ -469,26 +532,29 @@ class AgentLoop:
         t_ns = self.clock.tick_ns(tick)
         wall = self._now_wall()
         rec = self.recorder
+        batch: list[bytes] = []
         for msg in outbound_messages(self.id, tick, self.core.believed, self.plan.swarm.axes,
                                      self.plan.rate_hz, self._last_out,
                                      len(self.core.supervisor.removed)):
             frame = self.link.encode(msg, t_ns)
             if rec is not None:
                 rec.frame(self._tx, frame, t_ns, wall)
-            for out in self.outbound.process(frame, t_ns):
-                self._send(out)
-        for out in self.outbound.poll(t_ns):
-            self._send(out)
+            batch.extend(self.outbound.process(frame, t_ns))
+        batch.extend(self.outbound.poll(t_ns))
         self._attack_truth(self.outbound, tick, t_ns)
-        self.send_marker(tick)
+        batch.append(self._marker_frame(tick))
+        self._send_batch(batch)
 
-    def send_marker(self, tick: int) -> None:
-        """Send MAVGUARD_TICK(tick) outside the chain (also used to re-announce a tick)."""
+    def _marker_frame(self, tick: int) -> bytes:
         t_ns = self.clock.tick_ns(tick)
         frame = self.link.encode(codec.tick_message(tick), t_ns)
         if self.recorder is not None:
             self.recorder.frame(self._tx, frame, t_ns, self._now_wall())
-        self._send(frame)
+        return frame
+
+    def send_marker(self, tick: int) -> None:
+        """Send MAVGUARD_TICK(tick) alone, outside the chain (re-announcing a tick)."""
+        self._send_batch([self._marker_frame(tick)])
 
     def _attack_truth(self, chain: Any, tick: int, t_ns: int) -> None:
         events = chain.drain_events()
@@ -502,28 +568,31 @@ class AgentLoop:
     # -- phase 2: gather
     def pump(self, timeout_s: float) -> int:
         """Move what the transport has (waiting up to ``timeout_s``) into the sender FIFOs."""
-        frames = self.transport.recv(timeout_s)
+        items = self.transport.recv(timeout_s)
         realtime = self.clock.realtime
-        for frame in frames:
-            sysid = frame_sysid(frame)
-            if sysid == self.id:
-                self.counters.own_sysid += 1
-                continue
-            self.frames_from[sysid] = self.frames_from.get(sysid, 0) + 1
-            queue = self._queues.get(sysid)
-            if queue is None:  # not a swarm member (junk, a stranger): consumed with everyone
-                queue = self._queues.setdefault(0, deque())
-            queue.append(frame)
-            tick = marker_tick(frame)
-            if tick is not None:
-                if tick > self._marker.get(sysid, -1):
-                    self._marker[sysid] = tick
-                self._silent.discard(sysid)
-            elif realtime and frame_msgid(frame) == MSGID_STATE and len(frame) >= 14:
-                stamp = codec.tick_from_ms(_payload_u32(frame), self.plan.rate_hz)
-                wall_start = self.clock.wall_of(self.clock.tick_ns(stamp))  # type: ignore[attr-defined]
-                self.latency.add(self._now_wall() - wall_start)
-        return len(frames)
+        count = 0
+        for item in items:
+            for frame in split_frames(item):
+                count += 1
+                sysid = frame_sysid(frame)
+                if sysid == self.id:
+                    self.counters.own_sysid += 1
+                    continue
+                self.frames_from[sysid] = self.frames_from.get(sysid, 0) + 1
+                queue = self._queues.get(sysid)
+                if queue is None:  # not a swarm member (junk, a stranger): consumed with everyone
+                    queue = self._queues.setdefault(0, deque())
+                queue.append(frame)
+                tick = marker_tick(frame)
+                if tick is not None:
+                    if tick > self._marker.get(sysid, -1):
+                        self._marker[sysid] = tick
+                    self._silent.discard(sysid)
+                elif realtime and frame_msgid(frame) == MSGID_STATE and len(frame) >= 14:
+                    stamp = codec.tick_from_ms(_payload_u32(frame), self.plan.rate_hz)
+                    start = self.clock.wall_of(stamp * self.plan.period_ns)  # type: ignore[attr-defined]
+                    self.latency.add(self._now_wall() - start)
+        return count
 
     def waiting_for(self, tick: int) -> list[int]:
         """Agents whose marker of ``tick`` has not arrived: every live agent in lockstep

@@ -7,7 +7,7 @@ import numpy as np
 from agents.events import Accusation
 from bridge import codec
 from bridge.link import Link
-from bridge.runtime import InputAssembler, frame_msgid, frame_sysid, marker_tick
+from bridge.runtime import InputAssembler, frame_msgid, frame_sysid, marker_tick, split_frames
 
 RATE = 50
 
@@ -106,3 +106,16 @@ def test_frame_peeking() -> None:
     zero = Link(7).encode(codec.tick_message(0), 0)  # payload truncated to 1 byte
     assert marker_tick(zero) == 0
     assert frame_sysid(b"\x00junk") == 0 and frame_msgid(b"") == -1
+
+
+def test_split_frames_of_one_transport_message() -> None:
+    frames = _frames(4, 9, [1.0, 2.0, 3.0, 4.0], report=True, accuse=2)
+    signed = Link(5, signing=__import__("agents.config").config.SigningConfig(
+        enabled=True, key=b"k" * 32)).encode(codec.tick_message(9), 0)
+    assert split_frames(b"".join(frames) + signed) == [*frames, signed]
+    assert split_frames(frames[0]) == [frames[0]]
+    # a cut frame at the end comes out as one chunk, nothing is lost
+    blob = frames[0] + frames[1][:7]
+    assert split_frames(blob) == [frames[0], frames[1][:7]]
+    assert split_frames(b"junk" + frames[0]) == [b"junk" + frames[0]]
+    assert split_frames(b"") == []

@@ -96,8 +96,6 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
 
-    from bridge.clock import make_clock
-    from bridge.runtime import AgentLoop, AgentPlan, run_agent, write_summary
     from tools.launcher import attack_placement, open_agent_transport, udp_audience
     from tools.scenario import load_scenario, overrides
 
@@ -109,31 +107,33 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--id must be in 1..{scenario.swarm.agents}, got {agent_id}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    plan = AgentPlan.from_scenario(scenario, agent_id)
-
-    recorder = None
-    if not args.no_record:
-        from bridge.recorder import Recorder, capture_metadata
-
-        toml_text = scenario.source.read_text() if scenario.source else ""
-        recorder = Recorder(out / f"uav-{agent_id}.mcap",
-                            metadata=capture_metadata(scenario.name, toml_text,
-                                                      {"run_id": args.run_id,
-                                                       "agent": str(agent_id),
-                                                       "transport": scenario.transport,
-                                                       "clock": scenario.clock}))
+    # the mesh forms (Zenoh gossip) while this process imports the core and designs its monitor
     transport = open_agent_transport(scenario.transport, agent_id, args.run_id, args.endpoints)
-    wait_for_peers = getattr(transport, "wait_for_peers", None)
-    if wait_for_peers is not None:  # zenoh: the mesh is up before we say ready
-        wait_for_peers(scenario.swarm.ids, PEER_TIMEOUT_S)
+    recorder = None
+    loop = None
     ticks = 0
     wall_s = 0.0
-    loop = None
     try:
+        from bridge.clock import make_clock
+        from bridge.recorder import Recorder, capture_metadata
+        from bridge.runtime import AgentLoop, AgentPlan, run_agent
+
+        plan = AgentPlan.from_scenario(scenario, agent_id)
+        if not args.no_record:
+            toml_text = scenario.source.read_text() if scenario.source else ""
+            recorder = Recorder(out / f"uav-{agent_id}.mcap",
+                                metadata=capture_metadata(scenario.name, toml_text,
+                                                          {"run_id": args.run_id,
+                                                           "agent": str(agent_id),
+                                                           "transport": scenario.transport,
+                                                           "clock": scenario.clock}))
         loop = AgentLoop(plan, transport=transport, clock=make_clock("lockstep", plan.period_ns),
                          attacks=attack_placement(scenario)(agent_id), recorder=recorder,
                          audience=udp_audience(transport, agent_id, args.endpoints,
                                                scenario.swarm.agents))
+        wait_for_peers = getattr(transport, "wait_for_peers", None)
+        if wait_for_peers is not None:  # zenoh: the mesh is up before we say ready
+            wait_for_peers(scenario.swarm.ids, PEER_TIMEOUT_S)
         gc.collect()
         gc.freeze()  # the core's design matrices never become garbage: keep GC passes short
         if args.no_handshake:
@@ -155,6 +155,8 @@ def run(args: argparse.Namespace) -> int:
             recorder.close()
         transport.close()
         if summary is not None:
+            from bridge.runtime import write_summary
+
             summary["transport"] = scenario.transport
             summary["clock"] = scenario.clock
             write_summary(out / f"uav-{agent_id}.json", summary)
