@@ -358,34 +358,45 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
             os.set_blocking(proc.stdout.fileno(), False)  # type: ignore[union-attr]
             sel.register(proc.stdout, selectors.EVENT_READ, child)  # type: ignore[arg-type]
 
+        def read_child(child: _Child) -> bool:
+            """Take what the child printed; False at end of its output."""
+            try:
+                chunk = os.read(child.proc.stdout.fileno(), 65536)  # type: ignore[union-attr]
+            except BlockingIOError:
+                return True
+            except (OSError, ValueError):
+                chunk = b""
+            if not chunk:
+                with contextlib.suppress(KeyError, ValueError):
+                    sel.unregister(child.proc.stdout)  # type: ignore[arg-type]
+                return False
+            child.buf += chunk
+            *lines, child.buf = child.buf.split(b"\n")
+            for line in lines:
+                words = line.decode(errors="replace").split()
+                if not words:
+                    continue
+                if words[0] == "ready":
+                    child.ready = True
+                elif words[0] == "tick" and len(words) == 2:
+                    child.tick = int(words[1])
+                elif words[0] == "done":
+                    child.done = True
+                    child.tick = int(words[1]) if len(words) == 2 else child.tick
+            return True
+
         def pump(timeout: float) -> None:
             for key, _ in sel.select(timeout):
-                child: _Child = key.data
-                try:
-                    chunk = os.read(key.fd, 65536)
-                except BlockingIOError:
-                    continue
-                if not chunk:
-                    sel.unregister(key.fileobj)
-                    continue
-                child.buf += chunk
-                *lines, child.buf = child.buf.split(b"\n")
-                for line in lines:
-                    words = line.decode(errors="replace").split()
-                    if not words:
-                        continue
-                    if words[0] == "ready":
-                        child.ready = True
-                    elif words[0] == "tick" and len(words) == 2:
-                        child.tick = int(words[1])
-                    elif words[0] == "done":
-                        child.done = True
-                        child.tick = int(words[1]) if len(words) == 2 else child.tick
+                read_child(key.data)
 
         def check_exits() -> list[_Child]:
+            """Children that exited since the last call without finishing their run."""
             dead = []
             for c in children:
                 if c.returncode is None and c.proc.poll() is not None:
+                    for _ in range(1000):  # its last lines ("done") are still in the pipe
+                        if not read_child(c):
+                            break
                     c.returncode = c.proc.returncode
                     if c.returncode != 0 or not c.done:
                         dead.append(c)
@@ -410,9 +421,6 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
         while not all(c.returncode is not None for c in children):
             pump(0.1)
             failed = check_exits()
-            for c in children:  # collect exit codes of children that closed stdout
-                if c.returncode is None and c.proc.poll() is not None:
-                    c.returncode = c.proc.returncode
             if failed:
                 raise _AgentFailed(failed)
             if show:
