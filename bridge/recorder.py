@@ -68,6 +68,9 @@ MAVLINK_ENCODING = "mavlink2"
 RAW_CHANNEL_METADATA: Mapping[str, str] = {"dialect": "mavguard", "protocol": "2.0"}
 DEFAULT_CHUNK_SIZE = 64 * 1024
 """Small chunks: a crash loses at most one chunk of (uncompressed) messages."""
+DEFAULT_CHUNK_SPAN_NS = 500_000_000
+"""A chunk is also closed at the first tick 0.5 s (log time) after it was opened, so a
+crash (kill -9, power loss) loses at most about half a second of scenario time."""
 
 RAW_FAMILIES = frozenset({"tx", "rx"})
 JSON_FAMILIES = ("state", "truth", "residual", "decision", "report", "summary", "graph", "attack")
@@ -430,6 +433,7 @@ class _McapWriter:
         self._start = 0
         self._end = 0
         self._chunk_indexes: list[ChunkIndex] = []
+        self.chunks = 0
         self._metadata_indexes: list[MetadataIndex] = []
 
     def _write(self, data: bytes) -> None:
@@ -512,6 +516,10 @@ class _McapWriter:
         if len(buf) >= self._chunk_size:
             self._finish_chunk()
 
+    def finish_chunk(self) -> None:
+        """Close the open chunk now (no-op when it is empty)."""
+        self._finish_chunk()
+
     def _finish_chunk(self) -> None:
         buf = self._buf
         if not buf:
@@ -568,6 +576,7 @@ class _McapWriter:
                 self._start = min(self._start, self._chunk_start)
                 self._end = max(self._end, self._chunk_end)
             self._message_count += n_messages
+        self.chunks += 1
         self._chunk_indexes.append(
             ChunkIndex(
                 message_start_time=self._chunk_start,
@@ -646,8 +655,12 @@ class Recorder:
         in the data section, so they survive a truncated file.
     compression : ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
     chunk_size : uncompressed chunk size in bytes (default 64 KiB).
+    chunk_span_ns : a chunk is closed at the first new log time this long after it
+        was opened (default 0.5 s), whichever comes first.
 
-    Not thread-safe; one recorder per agent loop.
+    Not thread-safe; one recorder per agent loop. Every new log time flushes the
+    finished chunks to the OS, so a killed process leaves a readable file that
+    lacks at most the open chunk.
     """
 
     def __init__(
@@ -657,8 +670,12 @@ class Recorder:
         metadata: Mapping[str, Mapping[str, str]],
         compression: str = "zstd",
         chunk_size: int = DEFAULT_CHUNK_SIZE,
+        chunk_span_ns: int = DEFAULT_CHUNK_SPAN_NS,
     ) -> None:
         self.path = Path(path)
+        self.chunk_span_ns = chunk_span_ns
+        self._chunks_seen = 0
+        self._chunk_t0 = 0
         if compression not in _COMPRESSIONS:
             raise CaptureError(f"compression must be zstd, lz4 or none, not {compression!r}")
         try:
@@ -718,9 +735,17 @@ class Recorder:
         return cid if cid is not None else self._register(topic)
 
     def _new_tick(self, log_time_ns: int) -> None:
-        """A new log time (tick): hand finished chunks to the OS so a crash loses little."""
+        """A new log time (tick): close an old chunk, hand finished chunks to the OS."""
         if self._closed:
             raise CaptureError(f"recorder {self.path} is closed")
+        writer = self._writer
+        if writer.chunks != self._chunks_seen:  # a chunk was closed during the last tick
+            self._chunks_seen = writer.chunks
+            self._chunk_t0 = log_time_ns
+        elif log_time_ns - self._chunk_t0 >= self.chunk_span_ns:
+            writer.finish_chunk()
+            self._chunks_seen = writer.chunks
+            self._chunk_t0 = log_time_ns
         self._stream.flush()
         self._last_log_ns = log_time_ns
 

@@ -286,3 +286,30 @@ def test_merge_copy_path_equals_a_stable_sort_and_foreign_files_still_merge(
             ids_fixed = all(c.id == topic_channel_id(c.topic) for c in summary.channels.values())
         assert GRAPH_TOPIC in topics and ("/uav/4/tx" in topics) == (len(inputs) == 4)
         assert ids_fixed, "fixed topic ids survive both merge paths"
+
+
+def test_a_killed_recorder_leaves_a_readable_file_missing_under_half_a_second(
+    tmp_path: Path,
+) -> None:
+    """What is on disk while recording (as after kill -9) reads back up to the last
+    0.5 s: every tick flushes finished chunks, and chunks close after 0.5 s of log time."""
+    path = tmp_path / "live.mcap"
+    mav = common.MAVLink(None, 2, 1)
+    rec = Recorder(path, metadata={"scenario": {"name": "kill", "toml": ""}})
+    frame = mav.heartbeat_encode(2, 0, 0, 0, 4).pack(mav)
+    for k in range(151):  # 3 s at 50 Hz; the tick-150 message starts a new tick
+        t_ns = k * PERIOD_NS
+        for _ in range(3):
+            rec.frame(uav_topic(2, "rx"), frame, t_ns, t_ns)
+        rec.json(uav_topic(2, "state"), state_json(2, k, t_ns, [k, 0, 0, 0]), t_ns)
+    on_disk = path.read_bytes()  # the process "dies" here: no close()
+    cut = tmp_path / "killed.mcap"
+    cut.write_bytes(on_disk)
+    info = CaptureContents(cut)
+    msgs = list(read_capture(cut, info))
+    assert not info.complete and info.metadata["scenario"]["name"] == "kill"
+    last_s = max(m.log_time_ns for m in msgs) / 1e9
+    assert last_s >= 3.0 - 0.5 - 0.02, f"lost {3.0 - last_s:.2f} s"
+    rec.close()
+    done = CaptureContents(path)
+    assert len(list(read_capture(path, done))) == 151 * 4 and done.complete
