@@ -471,8 +471,10 @@ class AgentLoop:
         self.ticks_done = 0
         self.cpu_at_start: float | None = None
         """Process CPU seconds when the first tick started (set by :func:`run_agent`)."""
-        self._tx = f"/uav/{self.id}/tx"
-        self._rx = f"/uav/{self.id}/rx"
+        self._tx = uav_topic(self.id, "tx")
+        self._rx = uav_topic(self.id, "rx")
+        self._state_topic = uav_topic(self.id, "state")
+        self._truth_topic = uav_topic(self.id, "truth")
 
     # -- helpers
     @staticmethod
@@ -653,10 +655,10 @@ class AgentLoop:
                     if mt >= tick:
                         break
                     continue
-                for out in inbound.process(frame, t_ns):
-                    deliver(out, tick, t_ns, wall, neighbours)
-        for out in inbound.poll(t_ns):
-            deliver(out, tick, t_ns, wall, neighbours)
+                for part in inbound.process(frame, t_ns):
+                    deliver(part, tick, t_ns, wall, neighbours)
+        for part in inbound.poll(t_ns):
+            deliver(part, tick, t_ns, wall, neighbours)
         self._attack_truth(inbound, tick, t_ns)
 
         got = self.assembler.collect(tick, core.supervisor.neighbours)
@@ -681,12 +683,13 @@ class AgentLoop:
     def _record_step(self, tick: int, t_ns: int, wall: int, believed: Any, out: Any) -> None:
         sup = out.supervisor_output
         self._last_out = sup if self.plan.monitor.enabled else None
-        t_s = t_ns / 1e9
         rec = self.recorder
         if rec is not None:
-            rec.json(f"/uav/{self.id}/state", state_json(self.id, tick, t_ns, believed), t_ns, wall)
-            rec.json(f"/uav/{self.id}/truth", state_json(self.id, tick + 1, t_ns + self.plan.period_ns,
-                                                          out.truth), t_ns, wall)
+            # state: what the step used at tick k; truth: the emulator after it (tick k+1),
+            # logged at the tick that computed it
+            rec.json(self._state_topic, state_json(self.id, tick, t_ns, believed), t_ns, wall)
+            rec.json(self._truth_topic, state_json(self.id, tick + 1, t_ns + self.plan.period_ns,
+                                                   out.truth), t_ns, wall)
         if sup is None:
             return
         if rec is not None:
@@ -700,8 +703,9 @@ class AgentLoop:
             self._event(tick, t_ns, "ready")
         if sup.decision is not None:
             d = sup.decision
-            self.decisions.append({"observer": self.id, "suspect": int(d.suspect), "tick": int(d.tick),
-                                   "t_s": d.tick / self.plan.rate_hz, "class": d.cls})
+            self.decisions.append({"observer": self.id, "suspect": int(d.suspect),
+                                   "tick": int(d.tick), "t_s": d.tick / self.plan.rate_hz,
+                                   "class": d.cls})
             self._event(tick, t_ns, "decision", suspect=int(d.suspect), **{"class": d.cls})
         if sup.alarm is not None:
             a = sup.alarm

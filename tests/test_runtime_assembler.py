@@ -68,7 +68,8 @@ def test_reports_and_accusations() -> None:
     _feed(asm, _frames(3, 2, [0, 0, 0, 0], report=True), 2)
     got = asm.collect(2)
     rep = got.neighbour_reports[5]
-    assert (rep.sender, rep.tick, rep.outcome, rep.candidate, rep.ready) == (5, 1, "isolated", 3, True)
+    assert (rep.sender, rep.tick, rep.outcome, rep.candidate, rep.ready) == (
+        5, 1, "isolated", 3, True)
     assert rep.residuals[0].suspect == 3 and rep.residuals[0].statistic == 12.5
     assert got.accusations == (Accusation(accuser=5, suspect=3, tick=1),)
     # accusations are handed over once

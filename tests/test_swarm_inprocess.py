@@ -57,7 +57,8 @@ def test_signed_and_deterministic(tmp_path: Path) -> None:
         assert a[i]["truth"] == b[i]["truth"]
         assert a[i]["frames"] == b[i]["frames"]
         assert a[i]["frames"]["accepted"] == a[i]["frames"]["checked"] > 0
-    assert sorted(p.name for p in tmp_path.glob("uav-*.mcap")) == [f"uav-{i}.mcap" for i in range(1, 7)]
+    logs = sorted(p.name for p in tmp_path.glob("uav-*.mcap"))
+    assert logs == [f"uav-{i}.mcap" for i in range(1, 7)]
 
 
 def test_onboard_logs_hold_schema_valid_records(tmp_path: Path) -> None:

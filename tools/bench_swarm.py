@@ -23,12 +23,10 @@ Every run is a real launch (one OS process per agent); the machine's load
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 

@@ -31,9 +31,7 @@ import uuid
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
-
-from typing import TYPE_CHECKING
+from typing import IO, TYPE_CHECKING, Any
 
 from agents.errors import ConfigError
 from tools.scenario import Scenario
@@ -78,7 +76,7 @@ def attack_placement(scenario: Scenario) -> Callable[[int], AgentAttacks]:
         inbound: list[Any] = []
         emulator = []
         for index, spec in enumerate(specs):
-            def stage() -> Any:
+            def stage(spec: Any = spec, index: int = index) -> Any:
                 return build_stage(spec, signing=scenario.signing, rate_hz=scenario.rate_hz,
                                    seed=_stage_seed(scenario.seed, index, agent_id))
 
@@ -109,7 +107,8 @@ def attack_placement(scenario: Scenario) -> Callable[[int], AgentAttacks]:
     return place
 
 
-def run_inprocess(scenario: Scenario, out_dir: str | Path | None = None) -> dict[int, dict[str, Any]]:
+def run_inprocess(scenario: Scenario,
+                  out_dir: str | Path | None = None) -> dict[int, dict[str, Any]]:
     """The whole swarm in this process over the memory transport (lockstep), with attacks."""
     from bridge.runtime import run_swarm_inprocess
 
@@ -150,7 +149,8 @@ def open_agent_transport(kind: str, agent_id: int, run_id: str, endpoints: str) 
 
         addrs = [_hostport(a) for a in endpoints.split(",") if a]
         if len(addrs) < agent_id:
-            raise ConfigError(f"--endpoints lists {len(addrs)} addresses, need one for agent {agent_id}")
+            raise ConfigError(f"--endpoints lists {len(addrs)} addresses, "
+                              f"need one for agent {agent_id}")
         bind = addrs[agent_id - 1]
         peers = [a for i, a in enumerate(addrs) if i != agent_id - 1]
         return UdpTransport(bind=bind, peers=peers)
@@ -548,7 +548,7 @@ def _merge(out: Path, scenario: Scenario, problems: list[str]) -> dict[str, Any]
     except Exception as exc:  # noqa: BLE001 - a broken log must not lose the report
         problems.append(f"capture merge failed: {exc}")
         return None
-    info = {"path": "capture.mcap"}
+    info: dict[str, Any] = {"path": "capture.mcap"}
     for name in ("messages", "truncated", "inputs"):
         value = getattr(result, name, None)
         if value is not None:
@@ -591,8 +591,8 @@ def _print_summary(report: Mapping[str, Any], out: Path, stream: IO[str]) -> Non
 
 # --------------------------------------------------------------------------- report.json
 
-_FRAME_DETAIL = ("received", "checked", "unchecked", "accepted", "bad_crc", "bad_signature", "stale_timestamp",
-                 "unsigned", "malformed", "own_sysid", "own_sysid_ignored")
+_FRAME_DETAIL = ("received", "checked", "unchecked", "accepted", "bad_crc", "bad_signature",
+                 "stale_timestamp", "unsigned", "malformed", "own_sysid", "own_sysid_ignored")
 
 
 def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]], *,
@@ -623,9 +623,10 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
     removed = [dict(first_removal[n], by=sorted(set(first_removal[n]["by"])))
                for n in sorted(first_removal)]
 
-    ready = [s.get("ready_tick") for s in summaries.values()]
-    monitor_ready_s = (max(ready) / rate if ready and all(r is not None for r in ready)
-                       else None)
+    ready_ticks = [s.get("ready_tick") for s in summaries.values()]
+    all_ready = bool(ready_ticks) and all(r is not None for r in ready_ticks)
+    ready_tick = max(int(r) for r in ready_ticks if r is not None) if all_ready else 0
+    monitor_ready_s = ready_tick / rate if all_ready else None
 
     # formation error per tick over the agents still in the formation
     offsets = np.asarray(scenario.swarm.offsets, dtype=float)
@@ -638,7 +639,6 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
             active = [i for i in ids if not (i in first_removal
                                               and first_removal[i]["tick"] < t)]
             errors.append(formation_error(truth[:, t, 0::2], offsets, active))
-    ready_tick = (max(ready) if ready and all(r is not None for r in ready) else 0)
     fe: dict[str, Any] = {
         "final": errors[-1] if errors else None,
         "max": max(errors) if errors else None,
@@ -662,10 +662,10 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
                     "marker_resends")
     runtime: dict[str, Any] = {k: sum(int(s.get("runtime", {}).get(k, 0))
                                       for s in summaries.values()) for k in runtime_keys}
-    lat = [s["runtime"].get("latency_p99_ms") for s in summaries.values()
+    lat = [float(s["runtime"]["latency_p99_ms"]) for s in summaries.values()
            if s.get("runtime", {}).get("latency_p99_ms") is not None]
     runtime["latency_p99_ms_max"] = max(lat) if lat else None
-    rss = [s.get("max_rss_mb") for s in summaries.values() if s.get("max_rss_mb")]
+    rss = [float(s["max_rss_mb"]) for s in summaries.values() if s.get("max_rss_mb")]
     runtime["max_rss_mb"] = max(rss) if rss else None
     cpu = [s["cpu_run_s"] / max(s.get("ticks", 0), 1) for s in summaries.values()
            if s.get("cpu_run_s") is not None]

@@ -164,7 +164,8 @@ def overrides(
     changes: dict[str, Any] = {}
     if transport is not None:
         if transport not in TRANSPORTS:
-            raise ConfigError(f"--transport must be one of {', '.join(TRANSPORTS)}, got {transport!r}")
+            raise ConfigError(f"--transport must be one of {', '.join(TRANSPORTS)}, "
+                              f"got {transport!r}")
         changes["transport"] = transport
     if clock is not None:
         if clock not in CLOCKS:
@@ -255,7 +256,8 @@ class _Table:
     def number(self, key: str, default: float, minimum: float | None = None,
                strict: bool = False) -> float:
         value = self.data.get(key, default)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        if (isinstance(value, bool) or not isinstance(value, (int, float))
+                or not math.isfinite(value)):
             raise self.error(key, "a number", value)
         if minimum is not None and (value <= minimum if strict else value < minimum):
             raise self.error(key, f"a number {'>' if strict else '>='} {minimum:g}", value)
