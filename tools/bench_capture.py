@@ -82,6 +82,12 @@ def bench_overhead(scenario: Any, repeat: int, work: Path) -> Path:
         f"  merge                    {t_merge:7.3f}  {c_merge:7.3f}   ({result.messages} "
         f"messages, {result.messages / c_merge:,.0f} msg/s cpu, {size / 1e6:.2f} MB)"
     )
+    inside = _recorder_share(scenario, work)
+    print(
+        f"  recorder's own time in a recorded run: {inside[0]:.3f} s of {inside[1]:.3f} s "
+        f"({100 * inside[0] / inside[1]:.1f} %; timed per call, same run: robust to load)"
+    )
+    print(f"  merge / run without capture: {100 * t_merge / t_plain:.1f} % wall")
     total = (c_rec + c_merge) / c_plain - 1
     wall_total = (t_rec + t_merge) / t_plain - 1
     print(
@@ -89,6 +95,43 @@ def bench_overhead(scenario: Any, repeat: int, work: Path) -> Path:
         "   (target <= 10 %)"
     )
     return out / "capture.mcap"
+
+
+def _recorder_share(scenario: Any, work: Path) -> tuple[float, float]:
+    """(seconds inside Recorder calls, wall of the run) for one recorded in-process run."""
+    import bridge.recorder as recorder
+    from tools.launcher import run_inprocess
+
+    spent = [0]
+    clock = time.perf_counter_ns
+
+    class TimedRecorder(recorder.Recorder):
+        def frame(self, *a: Any, **k: Any) -> None:
+            t0 = clock()
+            super().frame(*a, **k)
+            spent[0] += clock() - t0
+
+        def json(self, *a: Any, **k: Any) -> None:
+            t0 = clock()
+            super().json(*a, **k)
+            spent[0] += clock() - t0
+
+        def close(self) -> None:
+            t0 = clock()
+            super().close()
+            spent[0] += clock() - t0
+
+    original = recorder.Recorder
+    out = work / "timed"
+    out.mkdir(exist_ok=True)
+    recorder.Recorder = TimedRecorder  # type: ignore[misc]
+    try:
+        t0 = time.perf_counter()
+        run_inprocess(scenario, out)
+        wall = time.perf_counter() - t0
+    finally:
+        recorder.Recorder = original  # type: ignore[misc]
+    return spent[0] / 1e9, wall
 
 
 def bench_processes(scenario: Any, work: Path) -> None:
@@ -155,23 +198,24 @@ def bench_replay(scenario: Any, capture: Path, repeat: int) -> None:
         f"{sim_s:g} s of scenario (best of {repeat}, CPU seconds)"
     )
     print(
-        f"  replay end to end        {t_replay:7.3f} s   = {sim_s / t_replay:6.1f}x real time"
+        f"  replay, cpu              {t_replay:7.3f} s   = {sim_s / t_replay:6.1f}x real time"
         "   (target >= 50x)"
     )
-    rest = t_replay - t_read - t_build - t_link
-    print(f"  wall, 1 process          {wall_1:7.3f} s   = {sim_s / wall_1:6.1f}x real time")
-    print(f"  wall, 2 processes        {wall_2:7.3f} s   = {sim_s / wall_2:6.1f}x real time")
-    print(
-        f"  steady state (no design) {t_replay - t_build:7.3f} s   = "
-        f"{sim_s / (t_replay - t_build):6.1f}x real time"
-    )
+    print(f"  replay, wall, 1 process  {wall_1:7.3f} s   = {sim_s / wall_1:6.1f}x real time")
+    print(f"  replay, wall, 2 processes{wall_2:7.3f} s   = {sim_s / wall_2:6.1f}x real time")
+    steady = t_replay - t_build
+    print(f"  cpu without the design   {steady:7.3f} s   = {sim_s / steady:6.1f}x real time")
     print(f"    read capture           {t_read:7.3f} s   ({len(msgs) / t_read:,.0f} msg/s)")
     print(f"    Supervisor design x{scenario.swarm.agents}   {t_build:7.3f} s")
     print(
-        f"    Link.receive, all rx   {t_link:7.3f} s   ({1e6 * t_link / max(len(rx), 1):.1f} "
-        "us/frame; replay checks only the frames the live agent checked)"
+        f"    ticks: checks, Link, assembler, Supervisor.step {steady - t_read:7.3f} s "
+        f"({1e6 * (steady - t_read) / (scenario.ticks * scenario.swarm.agents):.0f} "
+        "us per agent-tick)"
     )
-    print(f"    the rest (assembler, Supervisor.step, routing) ~{rest:5.3f} s")
+    print(
+        f"    (Link.receive on all {len(rx)} rx frames would be {t_link:.3f} s, "
+        f"{1e6 * t_link / max(len(rx), 1):.1f} us/frame)"
+    )
 
 
 def bench_recorder(work: Path, n: int) -> None:
