@@ -402,6 +402,10 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
                         dead.append(c)
             return dead
 
+        if show:
+            stream.write(f"{scenario.name}: starting {n} agents ({scenario.transport}, "
+                         f"{scenario.clock}) ...")
+            stream.flush()
         deadline = time.monotonic() + STARTUP_TIMEOUT_S
         while not all(c.ready for c in children):
             pump(0.05)
@@ -568,6 +572,10 @@ def write_report(path: Path, report: Mapping[str, Any]) -> None:
     os.replace(tmp, path)
 
 
+def _num(value: float | None) -> str:
+    return "-" if value is None else f"{value:.4f}"
+
+
 def _print_summary(report: Mapping[str, Any], out: Path, stream: IO[str]) -> None:
     fe = report.get("formation_error_m", {})
     fr = report.get("frames", {})
@@ -577,7 +585,7 @@ def _print_summary(report: Mapping[str, Any], out: Path, stream: IO[str]) -> Non
         f"  decisions {len(report['decisions'])}, alarms {len(report['alarms'])}, "
         f"removed {[r['node'] for r in report['removed']]}, "
         f"monitor ready at {report['monitor_ready_s']} s",
-        f"  formation error final {fe.get('final')} m, max {fe.get('max')} m",
+        f"  formation error final {_num(fe.get('final'))} m, max {_num(fe.get('max'))} m",
         f"  frames sent {fr.get('sent')}, received {fr.get('received')}, "
         f"rejected {fr.get('rejected')}, malformed {fr.get('malformed')}",
         f"  wrote {out / 'report.json'}" + (f" and {out / 'capture.mcap'}"
