@@ -7,10 +7,11 @@ Outcomes per observer and tick (SPEC §2):
 * every residual above -> ``"outside"`` (attack outside the neighbourhood or at the observer);
 * anything else -> ``"ambiguous"``.
 
-Suspect-consistency rule: an isolation of k is confirmed on a tick only if k's own report
-(its previous tick) does not name a candidate other than the observer; otherwise the tick
-counts as ``"outside"``. Persistence: an outcome must hold ``persistence_ticks``
-consecutive tested ticks before its episode yields one :class:`Decision` or :class:`Alarm`.
+Suspect-consistency rule, in its corroboration form (:func:`corroborated`): an isolation
+of k is confirmed on a tick only if k's own report (its previous tick) says that k sees
+the anomaly itself; otherwise the tick counts as ``"outside"``. Persistence: an outcome
+must hold ``persistence_ticks`` consecutive tested ticks before its episode yields one
+:class:`Decision` or :class:`Alarm`.
 """
 
 from __future__ import annotations
@@ -62,6 +63,18 @@ def consistent(observer: int, candidate: int, reports: Mapping[int, Report]) -> 
     if rep is None:
         return True
     return rep.candidate in (0, observer)
+
+
+def corroborated(candidate: int, reports: Mapping[int, Report]) -> bool:
+    """Corroboration rule (a stricter form of the consistency rule): k's own report of its
+    previous tick must say that k's monitor sees the anomaly itself (``outside`` or
+    ``ambiguous`` with no candidate). An attacked node always does: its own state (node
+    attack) or its neighbours' reactions to its broadcast (communication attack) leave the
+    model in every filter it runs, none of which is decoupled from itself. An honest node
+    that merely relays an effect from further away reports ``isolated`` (the real culprit),
+    ``none`` (the effect is below its thresholds) or a disturbance flag."""
+    rep = reports.get(candidate)
+    return rep is not None and rep.outcome in ("outside", "ambiguous") and rep.candidate == 0
 
 
 class Isolator:

@@ -24,7 +24,7 @@ from agents.events import (
 )
 from agents.formation import swarm_graph
 from agents.graph import Graph
-from agents.isolation import Isolator, classify, consistent
+from agents.isolation import Isolator, classify, corroborated
 from agents.kinematics import KinematicCheck
 from agents.model import axis_discrete
 from agents.monitor import Bank, design_bank
@@ -264,7 +264,7 @@ class Supervisor:
             if outcome == "isolated":
                 k = raw[1]
                 recently_flagged = tick - self._flag_seen.get(k, -(10**9)) <= self._flag_window
-                if recently_flagged or not consistent(me, k, neighbour_reports):
+                if recently_flagged or not corroborated(k, neighbour_reports):
                     # the disturbance comes from beyond k (or k controlled on held data)
                     outcome = "outside"
             if got is not None:
