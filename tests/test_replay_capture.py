@@ -39,25 +39,34 @@ def swarm_run(base: Path, name: str, toml_text: str | None = None) -> Path:
 
 
 SIGNED_REMOVAL = """\
-name = "signed-removal"
+name = "all-topics"
+description = "signed bias attack on UAV-2 from 1.5 s, isolated and removed"
 duration_s = 4.0
 rate_hz = 50
 seed = 3
+clock = "lockstep"
+
 [swarm]
 agents = 6
 graph = "circulant:1,2"
+formation = "hexagon"
+
 [monitor]
 remove = true
+
 [signing]
 enabled = true
-key = "replay test passphrase"
+key = "capture test passphrase"
+
 [[attack]]
 kind = "bias"
 target = 2
 start_s = 1.5
 axis = "x"
 magnitude = 0.5
+keyed = true
 """
+"""The scenario of tests/test_capture_run.py (same name and text: one cached run)."""
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +76,7 @@ def node_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def signed_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return swarm_run(tmp_path_factory.getbasetemp(), "signed-removal", SIGNED_REMOVAL)
+    return swarm_run(tmp_path_factory.getbasetemp(), "all-topics", SIGNED_REMOVAL)
 
 
 def _key(items: list[dict], *fields: str) -> list[tuple]:
@@ -131,7 +140,7 @@ def test_replay_with_the_wrong_key_rejects_every_frame(signed_run: Path, tmp_pat
     msgs = list(read_capture(signed_run / "capture.mcap", info))
     meta = dict(info.metadata)
     meta["scenario"] = dict(
-        meta["scenario"], toml=meta["scenario"]["toml"].replace("replay test", "other")
+        meta["scenario"], toml=meta["scenario"]["toml"].replace("capture test", "other")
     )
     with Recorder(capture, metadata=meta) as rec:
         for m in msgs:
