@@ -247,3 +247,46 @@ def test_parallel_replay_equals_serial_replay(node_run: Path) -> None:
     parallel = replay_capture(node_run / "capture.mcap", scenario, jobs=3)
     assert parallel.summaries == serial.summaries
     assert parallel.decisions == serial.decisions and parallel.ticks == serial.ticks == 500
+
+
+def test_rate_republishes_frames_over_zenoh(signed_run: Path, tmp_path: Path) -> None:
+    import threading
+
+    from bridge.transport.zenoh import open_session, zenoh_config
+    from tools.launcher import free_tcp_port
+
+    port = free_tcp_port()
+    got: list[tuple[str, bytes]] = []
+    lock = threading.Lock()
+
+    def on_sample(sample: object) -> None:
+        with lock:
+            got.append((str(sample.key_expr), bytes(sample.payload.to_bytes())))  # type: ignore[attr-defined]
+
+    session = open_session(zenoh_config("peer", listen=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        sub = session.declare_subscriber("mavguard/replaytest/**", on_sample)
+        rep = _replay(
+            signed_run / "capture.mcap",
+            tmp_path,
+            "--rate",
+            "40",
+            "--publish",
+            f"zenoh:mavguard/replaytest@tcp/127.0.0.1:{port}",
+            "--topics",
+            "/uav/3/tx",
+        )
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            with lock:
+                if len(got) >= rep["replay"]["republished"]:
+                    break
+            time.sleep(0.02)
+        sub.undeclare()
+    finally:
+        session.close()
+    sent = rep["replay"]["republished"]
+    assert sent > 500 and len(got) == sent
+    assert {k for k, _ in got} == {"mavguard/replaytest/uav/3/tx"}
+    parser = new_mavlink(250)
+    assert all(parser.parse_buffer(data)[0].get_srcSystem() == 3 for _, data in got[:50])

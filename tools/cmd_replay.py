@@ -8,7 +8,9 @@ through the same ``InputAssembler`` as the live agent (``bridge.replay``).
 ``--rate X`` also republishes the raw frames (``/uav/*/tx`` unless ``--topics``
 says otherwise) to ``--publish udp:HOST:PORT`` (default udp:127.0.0.1:14550,
 the usual ground-station port) or ``--publish zenoh:KEY`` (frames of agent N on
-``KEY/uav/N/tx``), paced at X times real time, so MAVLink tools can watch.
+``KEY/uav/N/tx``; ``zenoh:KEY@tcp/HOST:PORT`` connects to that peer or router,
+plain ``zenoh:KEY`` listens on a free loopback port), paced at X times real
+time, so MAVLink tools can watch.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ from pathlib import Path
 from typing import Any
 
 DEFAULT_PUBLISH = "udp:127.0.0.1:14550"
+MATCH_WAIT_S = 2.0
+"""Zenoh: how long the first publisher waits for a matching subscriber."""
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -55,7 +59,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--publish",
         default=DEFAULT_PUBLISH,
         metavar="URI",
-        help=f"udp:HOST:PORT or zenoh:KEY for --rate (default {DEFAULT_PUBLISH})",
+        help=f"udp:HOST:PORT or zenoh:KEY[@tcp/HOST:PORT] for --rate (default {DEFAULT_PUBLISH})",
     )
     p.add_argument(
         "--topics",
@@ -104,14 +108,18 @@ class _Publisher:
             self._addr = (host, int(port))
             self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         elif scheme == "zenoh":
-            if not rest:
+            key, _, endpoint = rest.partition("@")
+            if not key:
                 raise ConfigError(f"--publish zenoh needs a key prefix, got {uri!r}")
-            import zenoh
+            from bridge.transport.zenoh import open_session, zenoh_config
 
-            conf = zenoh.Config()
-            conf.insert_json5("scouting/multicast/enabled", "false")
-            self._session = zenoh.open(conf)
-            self._prefix = rest.rstrip("/")
+            conf = zenoh_config(
+                "peer",
+                listen=() if endpoint else ("tcp/127.0.0.1:0",),
+                connect=(endpoint,) if endpoint else (),
+            )
+            self._session = open_session(conf)
+            self._prefix = key.rstrip("/")
         else:
             raise ConfigError(f"--publish must be udp:HOST:PORT or zenoh:KEY, got {uri!r}")
 
@@ -132,10 +140,22 @@ class _Publisher:
         else:
             pub = self._pubs.get(topic)
             if pub is None:
-                pub = self._session.declare_publisher(f"{self._prefix}{topic}")
-                self._pubs[topic] = pub
+                pub = self._declare(topic)
             pub.put(data)
         self.sent += 1
+
+    def _declare(self, topic: str) -> Any:
+        import zenoh
+
+        pub = self._session.declare_publisher(
+            f"{self._prefix}{topic}", congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self._pubs[topic] = pub
+        if len(self._pubs) == 1:  # give a connected subscriber's interest time to arrive
+            deadline = time.monotonic() + MATCH_WAIT_S
+            while not pub.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.005)
+        return pub
 
     def close(self) -> None:
         if self._sock is not None:
