@@ -149,6 +149,19 @@ def _attack_windows(report: Mapping[str, Any], end_s: float) -> list[tuple[float
     return out
 
 
+def _mark_removals(ax: Any, report: Mapping[str, Any]) -> None:
+    for k, (node, t_s) in enumerate(sorted(removal_times(report).items())):
+        ax.axvline(t_s, color="k", lw=1.0, ls="--", label="removal" if k == 0 else None)
+        ax.annotate(
+            f"UAV-{node} removed",
+            (t_s, 1.0),
+            xycoords=("data", "axes fraction"),
+            xytext=(3, -12),
+            textcoords="offset points",
+            fontsize=8,
+        )
+
+
 def _shade(ax: Any, windows: Sequence[tuple[float, float, str]]) -> None:
     for k, (start, stop, label) in enumerate(windows):
         ax.axvspan(
@@ -164,19 +177,23 @@ def plot_formation(series: CaptureSeries, report: Mapping[str, Any], out: Path) 
     removed = removal_times(report)
     fig, ax = plt.subplots(figsize=(6.4, 6.0), dpi=110)
     for i, data in series.truth.items():
-        (line,) = ax.plot(data[:, 1], data[:, 3], lw=1.2, label=f"UAV-{i}")
+        cut = len(data)
+        if i in removed:
+            cut = min(int(np.searchsorted(data[:, 0], removed[i])) + 1, len(data))
+        (line,) = ax.plot(data[:cut, 1], data[:cut, 3], lw=1.2, label=f"UAV-{i}")
         color = line.get_color()
         ax.plot(data[0, 1], data[0, 3], "o", color=color, ms=6, mfc="none")
         if i in removed:
-            k = int(np.searchsorted(data[:, 0], removed[i]))
-            k = min(k, len(data) - 1)
+            k = cut - 1
+            ax.plot(data[k:, 1], data[k:, 3], ":", color=color, lw=1.0, alpha=0.6)
             ax.plot(data[k, 1], data[k, 3], "X", color="k", ms=12)
             ax.annotate(
-                f"UAV-{i} removed\n t={removed[i]:.2f} s",
+                f"UAV-{i} removed at {removed[i]:.2f} s",
                 (data[k, 1], data[k, 3]),
                 textcoords="offset points",
-                xytext=(8, 8),
+                xytext=(10, -14),
                 fontsize=8,
+                annotation_clip=True,
             )
         else:
             ax.plot(data[-1, 1], data[-1, 3], "s", color=color, ms=6)
@@ -192,7 +209,7 @@ def plot_formation(series: CaptureSeries, report: Mapping[str, Any], out: Path) 
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="best")
-    ax.set_title(f"{report.get('scenario', '')}: formation x–y (o start, ■ end)")
+    ax.set_title(f"{report.get('scenario', '')}: formation x–y (o start, ■ end)", pad=10)
     fig.tight_layout()
     fig.savefig(out)
     plt.close(fig)
@@ -210,6 +227,7 @@ def plot_x_error(series: CaptureSeries, report: Mapping[str, Any], out: Path) ->
     for i, e in errors.items():
         ax.plot(t, e, lw=1.2, label=f"UAV-{i}")
     _shade(ax, _attack_windows(report, float(t[-1]) if len(t) else 0.0))
+    _mark_removals(ax, report)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("x-position error (m)")
     ax.grid(True, alpha=0.3)
@@ -240,6 +258,7 @@ def plot_residuals(
         end_s = max(end_s, float(data[-1, 0]))
     ax.plot([], [], "--", color="0.3", label="threshold")
     _shade(ax, _attack_windows(report, end_s))
+    _mark_removals(ax, report)
     for d in report.get("decisions", []):
         if int(d["observer"]) == observer:
             ax.axvline(float(d["t_s"]), color="k", lw=0.8, ls="-.")
