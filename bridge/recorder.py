@@ -353,7 +353,9 @@ def software_versions() -> dict[str, str]:
 
 @functools.cache
 def _versions() -> dict[str, str]:
-    out: dict[str, str] = {}
+    import platform
+
+    out: dict[str, str] = {"python": platform.python_version()}
     for dist in ("mavguard", "pymavlink", "eclipse-zenoh", "mcap", "numpy", "scipy"):
         try:
             out[dist] = _importlib_metadata.version(dist)
