@@ -92,15 +92,18 @@ class Isolator:
         self.recorded = False
 
     def update(
-        self, tick: int, outcome: str, candidate: int, cls: str = "node"
+        self, tick: int, outcome: str, candidate: int, cls: str = "node", confirmed: bool = True
     ) -> Decision | Alarm | None:
-        """Feed the effective outcome of a tested tick; returns the episode's record once."""
+        """Feed the effective outcome of a tested tick; returns the episode's record once.
+
+        ``confirmed=False`` (an isolation still waiting for corroboration) counts towards the
+        persistence of the episode but records nothing yet."""
         key = (outcome, candidate if outcome == "isolated" else 0)
         if key == self.current:
             self.length += 1
         else:
             self.current, self.length, self.start_tick, self.recorded = key, 1, tick, False
-        if self.recorded or self.length < self.persistence:
+        if self.recorded or self.length < self.persistence or not confirmed:
             return None
         if outcome == "isolated":
             self.recorded = True

@@ -37,6 +37,10 @@ FloatArray = NDArray[np.float64]
 FLAG_HOLD_TICKS = 3
 """Ticks an agent keeps its "disturbed" flag (report candidate = own id) after it controlled
 on held data (or passed a flag on)."""
+CORROBORATION_WAIT_TICKS = 2
+"""Ticks an isolation of k may wait for k's own report to corroborate it (the report
+travels one hop per tick; for an outbound attack k sees its neighbours react one tick
+later) before it counts as an ``outside`` alarm."""
 CLASS_WINDOW_TICKS = 2
 """A kinematic inconsistency this many ticks (plus the persistence window) before an
 episode's start still marks it as a communication attack (the onset of a bias)."""
@@ -90,6 +94,7 @@ class Supervisor:
         self._missing_ticks = max(1, round(monitor.missing_timeout_s * rate_hz))
         self._reinit_next = False
         self._source_until = -(10**9)
+        self._pending = 0
         self._last_raw: tuple[str, int] = ("none", 0)
         self._relay = (0, -(10**9))
         self._last_relay: dict[int, int] = {}
@@ -145,10 +150,10 @@ class Supervisor:
             return GraphChange(tick, node, self.graph.edges), refused
 
     def _record(
-        self, tick: int, outcome: str, candidate: int, cls: str
+        self, tick: int, outcome: str, candidate: int, cls: str, confirmed: bool = True
     ) -> tuple[Decision | None, Alarm | None, Accusation | None]:
         """Persistence / episode bookkeeping; the accusation for a new confirmed suspect."""
-        record = self.isolator.update(tick, outcome, candidate, cls)
+        record = self.isolator.update(tick, outcome, candidate, cls, confirmed)
         if isinstance(record, Decision):
             k = record.suspect
             accusation = None
@@ -261,12 +266,27 @@ class Supervisor:
             got = classify(suspects, stats, thresholds, bank.warm)
             raw = got if got is not None else self._last_raw  # no information: hold
             outcome = raw[0]
+            confirmed = True
             if outcome == "isolated":
                 k = raw[1]
+                k_rep = neighbour_reports.get(k)
                 recently_flagged = tick - self._flag_seen.get(k, -(10**9)) <= self._flag_window
-                if recently_flagged or not corroborated(k, neighbour_reports):
-                    # the disturbance comes from beyond k (or k controlled on held data)
+                if recently_flagged or (k_rep is not None and k_rep.candidate != 0):
+                    # k names another culprit or controlled on held data: the disturbance
+                    # comes from beyond k
                     outcome = "outside"
+                    self._pending = 0
+                elif not corroborated(k, neighbour_reports):
+                    # k's own report does not show the anomaly (yet: it travels one hop)
+                    self._pending += 1
+                    if self._pending > CORROBORATION_WAIT_TICKS:
+                        outcome = "outside"
+                    else:
+                        confirmed = False
+                else:
+                    self._pending = 0
+            else:
+                self._pending = 0
             if got is not None:
                 cls = "node"
                 if raw[0] == "isolated":
@@ -279,7 +299,7 @@ class Supervisor:
                     window = CLASS_WINDOW_TICKS + self.isolator.persistence
                     if last is not None and last >= start - window:
                         cls = "comm"
-                decision, alarm, accusation = self._record(tick, outcome, raw[1], cls)
+                decision, alarm, accusation = self._record(tick, outcome, raw[1], cls, confirmed)
         if raw[0] != "warming" and not (raw[1] == me):
             self._last_raw = raw
         if tick <= self._source_until:
