@@ -39,9 +39,8 @@ def classify(
     None when the evidence is incomplete (the caller holds its previous outcome).
     """
     tested = np.isfinite(stats)
-    with np.errstate(invalid="ignore"):
-        above = tested & (stats >= thresholds)
-        low = tested & (stats < thresholds)
+    above = stats >= thresholds  # NaN compares False
+    low = stats < thresholds
     below = low if warm is None else low & warm
     if low.all():
         return ("none", 0)

@@ -39,6 +39,7 @@ class KinematicCheck:
         n = np.array([bd1[1, 0], -bd1[0, 0]])
         self.n = n / np.linalg.norm(n)
         self.ad1 = ad1
+        self._ad1_t = np.ascontiguousarray(ad1.T)
         self.axes = axes
         rv = np.diag([noise.pos_var, noise.vel_var])
         self.var = float(self.n @ (rv + ad1 @ rv @ ad1.T) @ self.n)
@@ -50,13 +51,13 @@ class KinematicCheck:
         if state is None or not fresh:
             self._last.pop(node, None)
             return float("nan")
-        cur = np.asarray(state, dtype=float).reshape(self.axes, 2).T  # (2, axes)
+        cur = np.asarray(state, dtype=float).reshape(self.axes, 2)  # row a = [p_a, v_a]
         prev = self._last.get(node)
         self._last[node] = cur
         if prev is None:
             return float("nan")
-        r = self.n @ (cur - self.ad1 @ prev)
-        return float(r @ r / self.var)
+        r = (cur - prev @ self._ad1_t) @ self.n
+        return float(r @ r) / self.var
 
     def forget(self, node: int) -> None:
         self._last.pop(node, None)
