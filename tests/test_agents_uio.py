@@ -116,3 +116,25 @@ def test_bank_design_thresholds_and_warmup() -> None:
     assert design.warmup_ticks <= RATE  # ready within 1 s
     # the steady-state gain of the reduced filter is stabilising
     assert not design.gain_ss[0][design.input_rows[0]].any()
+
+
+@pytest.mark.parametrize("spec", ["cycle", "circulant:1,2", "complete"])
+def test_innovation_covariance_decreases_so_holding_it_is_conservative(spec: str) -> None:
+    """After the first ticks S_t is non-increasing (S^-1 non-decreasing): the S held after the
+    precomputed sequence over-covers the true innovation covariance."""
+    from agents.graph import parse_graph
+
+    design = design_bank(
+        1,
+        parse_graph(spec, 6),
+        SwarmConfig(graph_name=spec),
+        VehicleConfig(),
+        MonitorConfig(),
+        RATE,
+    )
+    sinv = design.sinv_table
+    for t in range(2, sinv.shape[0]):
+        for f in range(sinv.shape[1]):
+            step = sinv[t, f] - sinv[t - 1, f]
+            scale = np.abs(sinv[t, f]).max()
+            assert np.linalg.eigvalsh(0.5 * (step + step.T)).min() >= -1e-9 * scale, (t, f)
