@@ -177,7 +177,8 @@ def test_gcs_relay_forwards_both_ways(tmp_path: Path) -> None:
     port = gcs.getsockname()[1]
     out = tmp_path / "out"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "run", str(_scenario(tmp_path, "hex-gcs")),
+        [sys.executable, "-m", "tools.cli", "run",
+         str(_scenario(tmp_path, "hex-gcs", duration=3.0)),
          "--out", str(out), "--clock", "realtime", "--transport", "zenoh", "--quiet",
          "--gcs", f"udp:127.0.0.1:{port}"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
