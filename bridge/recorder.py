@@ -271,7 +271,8 @@ def state_json(agent_id: int, tick: int, t_ns: int, state: Sequence[float]) -> d
     state : (n,) array-like
         Ordered per axis ``[p_x, v_x, p_y, v_y(, p_z, v_z)]``, n = 4 or 6.
     """
-    values = [float(v) for v in state]
+    tolist = getattr(state, "tolist", None)  # numpy: Python floats without per-item scalars
+    values = [float(v) for v in (tolist() if tolist is not None else state)]
     if len(values) not in (4, 6):
         raise CaptureError(f"state must have 4 or 6 entries, got {len(values)}")
     body: dict[str, Any] = {"agent": int(agent_id), "tick": int(tick), "t_s": t_ns / 1e9}

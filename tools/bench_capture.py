@@ -82,6 +82,12 @@ def bench_overhead(scenario: Any, repeat: int, work: Path) -> Path:
         f"  merge                    {t_merge:7.3f}  {c_merge:7.3f}   ({result.messages} "
         f"messages, {result.messages / c_merge:,.0f} msg/s cpu, {size / 1e6:.2f} MB)"
     )
+    alone = _rerecord(logs, work, repeat)
+    print(
+        f"  Recorder alone on this run's {result.messages} messages: {alone:.3f} s cpu "
+        f"({1e6 * alone / result.messages:.2f} us/msg, {100 * alone / c_plain:.1f} % of the "
+        "run's cpu)"
+    )
     inside = _recorder_share(scenario, work)
     print(
         f"  recorder's own time in a recorded run: {inside[0]:.3f} s of {inside[1]:.3f} s "
@@ -95,6 +101,34 @@ def bench_overhead(scenario: Any, repeat: int, work: Path) -> Path:
         "   (target <= 10 %)"
     )
     return out / "capture.mcap"
+
+
+def _rerecord(logs: list[Path], work: Path, repeat: int) -> float:
+    """Best CPU time to record the onboard logs' messages again (JSON bodies pre-parsed)."""
+    import json
+
+    from bridge.recorder import Recorder, read_capture
+
+    per_log = []
+    for p in logs:
+        rows = []
+        for m in read_capture(p):
+            raw = m.topic.endswith(("/tx", "/rx"))
+            body: Any = m.data if raw else json.loads(m.data)
+            rows.append((raw, m.topic, body, m.log_time_ns))
+        per_log.append(rows)
+
+    def record() -> None:
+        for i, rows in enumerate(per_log):
+            with Recorder(work / f"again-{i}.mcap", metadata={"scenario": {"name": "x"}}) as r:
+                for raw, topic, payload, t_ns in rows:
+                    if raw:
+                        r.frame(topic, payload, t_ns, t_ns)
+                    else:
+                        r.json(topic, payload, t_ns, t_ns)
+
+    _best(record, repeat, "rerecord")
+    return CPU["rerecord"]
 
 
 def _recorder_share(scenario: Any, work: Path) -> tuple[float, float]:
