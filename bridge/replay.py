@@ -117,7 +117,7 @@ def read_scenario_toml(capture: str | Path) -> tuple[str, str]:
         break
     reader.close()
     scenario = info.metadata.get("scenario", {})
-    if "toml" not in scenario:
+    if not scenario.get("toml", "").strip():
         raise CaptureError(f"{capture} has no scenario metadata (not a mavguard capture?)")
     return scenario.get("name", "?"), scenario["toml"]
 

@@ -290,3 +290,34 @@ def test_rate_republishes_frames_over_zenoh(signed_run: Path, tmp_path: Path) ->
     assert {k for k, _ in got} == {"mavguard/replaytest/uav/3/tx"}
     parser = new_mavlink(250)
     assert all(parser.parse_buffer(data)[0].get_srcSystem() == 3 for _, data in got[:50])
+
+
+def test_capture_without_scenario_needs_scenario_option(
+    signed_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from bridge.recorder import CaptureContents, Recorder, read_capture
+
+    capture = tmp_path / "bare.mcap"
+    info = CaptureContents(capture)
+    msgs = list(read_capture(signed_run / "capture.mcap", info))
+    meta = dict(info.metadata, scenario={"name": "all-topics", "toml": ""})
+    with Recorder(capture, metadata=meta) as rec:
+        for m in msgs:
+            rec.add_raw(
+                m.topic,
+                m.channel.message_encoding,
+                m.schema,
+                m.channel.metadata,
+                m.data,
+                m.log_time_ns,
+                m.publish_time_ns,
+            )
+    assert main(["replay", str(capture), "--out", str(tmp_path / "a")]) == 2
+    assert "--scenario" in capsys.readouterr().err
+    toml = tmp_path / "all-topics.toml"
+    toml.write_text(SIGNED_REMOVAL)
+    rep = _replay(capture, tmp_path / "b", "--scenario", str(toml))
+    live = json.loads((signed_run / "report.json").read_text())
+    assert _key(rep["decisions"], "observer", "suspect", "tick") == _key(
+        live["decisions"], "observer", "suspect", "tick"
+    )

@@ -49,6 +49,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="output directory (default: replay/ next to the capture)",
     )
     p.add_argument(
+        "--scenario",
+        default=None,
+        metavar="SCENARIO",
+        help="replay with this scenario (built-in name or .toml) instead of the one stored "
+        "in the capture, e.g. to try other monitor settings on the same frames",
+    )
+    p.add_argument(
         "--rate",
         type=float,
         default=None,
@@ -191,13 +198,19 @@ def run(args: argparse.Namespace) -> int:
 
     capture = Path(args.capture)
     out = Path(args.out) if args.out else capture.parent / "replay"
-    try:
-        name, toml_text = read_scenario_toml(capture)
-    except CaptureError as exc:
-        raise ConfigError(str(exc)) from None
-    import tomllib
+    if args.scenario is not None:
+        from tools.scenario import load_scenario
 
-    scenario = scenario_from_dict(tomllib.loads(toml_text))
+        scenario = load_scenario(args.scenario)
+        name = scenario.name
+    else:
+        try:
+            name, toml_text = read_scenario_toml(capture)
+        except CaptureError as exc:
+            raise ConfigError(f"{exc}; give one with --scenario") from None
+        import tomllib
+
+        scenario = scenario_from_dict(tomllib.loads(toml_text))
     publisher = None
     if args.rate is not None:
         patterns = [p.strip() for p in args.topics.split(",") if p.strip()]
