@@ -64,3 +64,14 @@ def test_help_lists_commands(capsys: pytest.CaptureFixture[str]) -> None:
 def test_no_command_prints_usage(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main([]) == 2
     assert "usage: mavguard" in capsys.readouterr().err
+
+
+def test_unstable_gains_are_refused_before_any_process_starts(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "unstable.toml"
+    bad.write_text("[vehicle]\nk_pos = 2.0\n")
+    assert cli.main(["run", str(bad), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("mavguard: error: unstable.toml: gains k_pos=2.0")
+    assert err.count("\n") == 1
+    assert not (tmp_path / "out").exists()

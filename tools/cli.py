@@ -78,7 +78,7 @@ def _version() -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``mavguard`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
-    from agents.errors import ConfigError
+    from agents.errors import ConfigError, MavguardError
 
     args_list = list(sys.argv[1:] if argv is None else argv)
     try:
@@ -92,6 +92,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"mavguard: error: {exc}", file=sys.stderr)
         return 2
+    except MavguardError as exc:  # transport, codec, design: one line, no traceback
+        print(f"mavguard: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("mavguard: interrupted", file=sys.stderr)
         return 130

@@ -35,7 +35,16 @@ def run(args: argparse.Namespace) -> int:
 
     scenario = overrides(load_scenario(args.scenario), transport=args.transport,
                          clock=args.clock)
+    from agents.errors import ConfigError, DesignError
+    from agents.formation import swarm_graph
+    from agents.stability import require_stable
     from tools.launcher import launch
+
+    try:  # refuse gains that do not stabilise the formation before starting any process
+        require_stable(swarm_graph(scenario.swarm), scenario.vehicle, scenario.rate_hz)
+    except DesignError as exc:
+        raise ConfigError(f"{scenario.source.name if scenario.source else scenario.name}: "
+                          f"{exc}") from None
 
     def on_sigterm(signum: int, frame: object) -> None:
         raise KeyboardInterrupt  # same clean stop as Ctrl-C: children stopped, report written
