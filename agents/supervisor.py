@@ -37,6 +37,8 @@ FloatArray = NDArray[np.float64]
 FLAG_HOLD_TICKS = 3
 """Ticks an agent keeps its "disturbed" flag (report candidate = own id) after it controlled
 on held data (or passed a flag on)."""
+RESTART_MEMORY_S = 5.0
+"""How long after a filter restart isolations need the suspect's corroborating report."""
 CORROBORATION_WAIT_TICKS = 2
 """Ticks an isolation of k may wait for k's own report to corroborate it (the report
 travels one hop per tick; for an outbound attack k sees its neighbours react one tick
@@ -95,6 +97,7 @@ class Supervisor:
         self._reinit_next = False
         self._source_until = -(10**9)
         self._pending = 0
+        self._last_disturbance = -(10**9)
         self._last_raw: tuple[str, int] = ("none", 0)
         self._relay = (0, -(10**9))
         self._last_relay: dict[int, int] = {}
@@ -148,6 +151,14 @@ class Supervisor:
             self.kinematics.forget(node)
             self._build_bank()
             return GraphChange(tick, node, self.graph.edges), refused
+
+    def _restarted_recently(self, tick: int) -> bool:
+        """Filters restarted (a disturbance wave, or held data here) within
+        RESTART_MEMORY_S: a filter restarted during an ongoing attack adapts to it, so an
+        honest neighbour may then report "none" while the effect it relays is visible here;
+        isolations then need the suspect's corroboration. Without restarts (lockstep, no
+        deadline misses) the consistency rule alone applies."""
+        return tick - self._last_disturbance <= RESTART_MEMORY_S * self.rate_hz
 
     def _record(
         self, tick: int, outcome: str, candidate: int, cls: str, confirmed: bool = True
@@ -218,6 +229,7 @@ class Supervisor:
             bank.reinitialise()
             self._reinit_next = False
         if carriers:
+            self._last_disturbance = tick
             for k in carriers:
                 self._flag_seen[k] = tick
             bank.reinitialise(keep=tuple(carriers) if len(carriers) == 1 else ())
@@ -250,6 +262,7 @@ class Supervisor:
             # "comm": DoS, jamming, rejected frames) once it has been missing_timeout_s.
             raw = ("isolated", me)
             self._reinit_next = True
+            self._last_disturbance = tick
             self._source_until = tick + FLAG_HOLD_TICKS - 1
             outcome = self.isolator.current[0] if self.ready else "warming"
             long = [k for k in stale if self._missing_run[k] >= self._missing_ticks]
@@ -276,7 +289,7 @@ class Supervisor:
                     # comes from beyond k
                     outcome = "outside"
                     self._pending = 0
-                elif not corroborated(k, neighbour_reports):
+                elif self._restarted_recently(tick) and not corroborated(k, neighbour_reports):
                     # k's own report does not show the anomaly (yet: it travels one hop)
                     self._pending += 1
                     if self._pending > CORROBORATION_WAIT_TICKS:
