@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 PEER_TIMEOUT_S = 30.0
+START = time.perf_counter()
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -108,7 +109,9 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     # the mesh forms (Zenoh gossip) while this process imports the core and designs its monitor
+    t_open = time.perf_counter()
     transport = open_agent_transport(scenario.transport, agent_id, args.run_id, args.endpoints)
+    t_core = time.perf_counter()
     recorder = None
     loop = None
     ticks = 0
@@ -131,9 +134,17 @@ def run(args: argparse.Namespace) -> int:
                          attacks=attack_placement(scenario)(agent_id), recorder=recorder,
                          audience=udp_audience(transport, agent_id, args.endpoints,
                                                scenario.swarm.agents))
+        t_peers = time.perf_counter()
         wait_for_peers = getattr(transport, "wait_for_peers", None)
         if wait_for_peers is not None:  # zenoh: the mesh is up before we say ready
-            wait_for_peers(scenario.swarm.ids, PEER_TIMEOUT_S)
+            missing = wait_for_peers(scenario.swarm.ids, PEER_TIMEOUT_S)
+            if missing:
+                print(f"agent {agent_id}: peers {sorted(missing)} not seen after "
+                      f"{PEER_TIMEOUT_S:g} s", file=sys.stderr, flush=True)
+        now = time.perf_counter()
+        print(f"agent {agent_id}: ready {now - START:.2f} s after start (imports "
+              f"{t_open - START:.2f}, transport {t_core - t_open:.2f}, core "
+              f"{t_peers - t_core:.2f}, peers {now - t_peers:.2f})", file=sys.stderr, flush=True)
         gc.collect()
         gc.freeze()  # the core's design matrices never become garbage: keep GC passes short
         if args.no_handshake:
