@@ -24,7 +24,8 @@ def main(argv: list[str] | None = None) -> int:
     battery = load_battery(args.battery)
     summary = sweep(battery, out_dir=Path(args.out), jobs=args.jobs, stream=sys.stderr)
     hours = sum(e["hours"] for e in summary["false_alarms"].values())
-    print(f"battery {battery.name}: {summary['runs']} runs, {summary['wall_time_s']:.0f} s wall, "
+    print(f"battery {battery.name}: {summary['runs']} runs, {summary['wall_time_s']:.0f} s wall "
+          f"({summary.get('cpu_time_s', 0):.0f} s CPU in the runs), "
           f"{hours:.2f} h of attack-free exposure in total")
     print(format_table(summary))
     print(f"\nwrote {args.out}/sweep.json and {args.out}/detection_probability.png")

@@ -133,10 +133,12 @@ def run_one(run: RunSpec) -> dict[str, Any]:
     from tools.scenario import scenario_from_dict
 
     started = time.perf_counter()
+    cpu = time.process_time()
     scenario = scenario_from_dict(run.scenario)
     report = build_report(scenario, run_inprocess(scenario), wall_time_s=None)
     out = score(run, report, scenario.swarm.edges)
     out["wall_s"] = time.perf_counter() - started
+    out["cpu_s"] = time.process_time() - cpu
     return out
 
 
@@ -404,6 +406,7 @@ def sweep(battery: Battery, out_dir: Path | None = None, jobs: int | None = None
     summary = summarise(results, rate)
     summary["claims"] = check_claims(summary["rows"], battery.claims)
     summary["wall_time_s"] = wall
+    summary["cpu_time_s"] = sum(r.get("cpu_s", 0.0) for r in results)
     if out_dir is not None:
         write_outputs(battery, results, summary, out_dir, wall)
     return summary
