@@ -120,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="udp fans out sparsely in realtime (neighbours only), zenoh to all")
     ap.add_argument("--repeats", type=int, default=3, help="lockstep repeats (median)")
     ap.add_argument("--quick", action="store_true", help="one lockstep repeat, sizes 6,12")
+    ap.add_argument("--lockstep-only", action="store_true", help="skip the realtime sweep")
     args = ap.parse_args(argv)
     if args.quick:
         args.repeats, args.sizes = 1, "6,12"
@@ -136,6 +137,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{r['transport']:>9} {str(r['capture']):>7} {r['wall_s']:7.2f} "
                       f"{r['startup_s']:8.2f} {r['run_s']:6.2f} {r['merge_s']:7.2f} "
                       f"{r['speed_x']:6.1f}x {r['rss_mb']:7.1f}")
+        if args.lockstep_only:
+            return 0
         print(f"\nrealtime, 50 Hz, {args.rt_duration:g} s, {args.rt_transport}, circle + cycle "
               "graph, monitor on, capture on")
         print(f"{'agents':>6} {'misses':>8} {'late':>6} {'p50 ms':>7} {'p99 ms':>7} "
