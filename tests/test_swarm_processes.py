@@ -13,6 +13,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -136,11 +137,17 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
-def test_ctrl_c_stops_every_child_and_still_reports(tmp_path: Path) -> None:
+def _interrupt_running_swarm(tmp_path: Path, name: str, transport: str,
+                             hit: Callable[[subprocess.Popen[bytes], list[int]], None]
+                             ) -> tuple[int, str, list[int], Path]:
+    """Launch a realtime hexagon, wait until its 6 agents are flying, ``hit`` it.
+
+    Returns the launcher's exit status, its stderr, the agent PIDs and the out dir.
+    """
     out = tmp_path / "out"
     launcher = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "run", str(_scenario(tmp_path, "hex-int")),
-         "--out", str(out), "--clock", "realtime", "--transport", "udp", "--quiet"],
+        [sys.executable, "-m", "tools.cli", "run", str(_scenario(tmp_path, name)),
+         "--out", str(out), "--clock", "realtime", "--transport", transport, "--quiet"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 60
@@ -152,13 +159,19 @@ def test_ctrl_c_stops_every_child_and_still_reports(tmp_path: Path) -> None:
                 break
             time.sleep(0.1)
         assert len(kids) == 6
-        launcher.send_signal(signal.SIGINT)
+        hit(launcher, kids)
         _, err = launcher.communicate(timeout=30)
     finally:
         if launcher.poll() is None:
             launcher.kill()
             launcher.wait()
-    assert launcher.returncode == 130, err
+    return launcher.returncode, err.decode(errors="replace"), kids, out
+
+
+def test_ctrl_c_stops_every_child_and_still_reports(tmp_path: Path) -> None:
+    status, err, kids, out = _interrupt_running_swarm(
+        tmp_path, "hex-int", "udp", lambda launcher, kids: launcher.send_signal(signal.SIGINT))
+    assert status == 130, err
     assert not [k for k in kids if _alive(k)]
     report = json.loads((out / "report.json").read_text())
     assert report["complete"] is False
@@ -215,29 +228,9 @@ def test_gcs_relay_forwards_both_ways(tmp_path: Path) -> None:
 
 
 def test_a_crashed_agent_stops_the_run_with_a_report(tmp_path: Path) -> None:
-    out = tmp_path / "out"
-    launcher = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "run", str(_scenario(tmp_path, "hex-crash")),
-         "--out", str(out), "--clock", "realtime", "--transport", "zenoh", "--quiet"],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 60
-        kids: list[int] = []
-        while time.monotonic() < deadline:
-            kids = _children(launcher.pid)
-            logs = list(out.glob("uav-*.mcap"))
-            if len(kids) == 6 and len(logs) == 6 and all(p.stat().st_size > 4096 for p in logs):
-                break
-            time.sleep(0.1)
-        assert len(kids) == 6
-        victim = kids[2]
-        os.kill(victim, signal.SIGKILL)
-        _, err = launcher.communicate(timeout=30)
-    finally:
-        if launcher.poll() is None:
-            launcher.kill()
-            launcher.wait()
-    assert launcher.returncode == 1, err
+    status, err, kids, out = _interrupt_running_swarm(
+        tmp_path, "hex-crash", "zenoh", lambda launcher, kids: os.kill(kids[2], signal.SIGKILL))
+    assert status == 1, err
     assert not [k for k in kids if _alive(k)]
     report = json.loads((out / "report.json").read_text())
     assert report["complete"] is False
