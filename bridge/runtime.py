@@ -43,7 +43,6 @@ import json
 import math
 import os
 import resource
-import sys
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -920,7 +919,3 @@ def write_summary(path: str | Path, summary: Mapping[str, Any]) -> None:
     tmp.write_text(json.dumps(summary, separators=(",", ":")))
     os.replace(tmp, path)
 
-
-def log(msg: str) -> None:
-    """One line on stderr (agents' stderr goes to their log file)."""
-    print(msg, file=sys.stderr, flush=True)
