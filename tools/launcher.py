@@ -39,7 +39,9 @@ from tools.scenario import Scenario
 if TYPE_CHECKING:  # the launcher itself never loads the agent core
     from bridge.runtime import AgentAttacks
 
-STARTUP_TIMEOUT_S = 60.0
+STARTUP_TIMEOUT_S = 30.0
+STARTUP_PER_AGENT_S = 2.0
+"""Start-up allowance: 30 s plus 2 s per agent (agents import and design on shared cores)."""
 GRACE_S = 3.0
 GCS_SYSID = 255
 
@@ -406,7 +408,7 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
             stream.write(f"{scenario.name}: starting {n} agents ({scenario.transport}, "
                          f"{scenario.clock}) ...")
             stream.flush()
-        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        deadline = time.monotonic() + STARTUP_TIMEOUT_S + STARTUP_PER_AGENT_S * n
         while not all(c.ready for c in children):
             pump(0.05)
             failed = check_exits()
