@@ -56,8 +56,8 @@ def _say(line: str) -> None:
     sys.stdout.flush()
 
 
-def _wait_go(stop: threading.Event, timeout_s: float = 120.0) -> int | None:
-    """Read ``go EPOCH`` from stdin; None on EOF, stop or timeout."""
+def _wait_go(stop: threading.Event, timeout_s: float = 900.0) -> int | None:
+    """Read ``go EPOCH`` from stdin; None on EOF (launcher gone), stop or timeout."""
     end = time.monotonic() + timeout_s
     buf = b""
     fd = sys.stdin.fileno()
