@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import struct
 
 import numpy as np
 from hypothesis import given, settings
@@ -47,7 +48,8 @@ def test_replace_lpn_is_a_valid_frame_with_the_new_fields(sysid: int, seq: int, 
     assert mavframe.is_signed(out) == signed
     if signed:
         verdict = Verifier(KEY).verify(out, 10**9)
-        same = list(new) == list(mavframe.lpn_fields(frame) or [])
+        # Compare the payload bytes, not the floats: 0.0 == -0.0 but their bytes differ.
+        same = struct.pack("<I6f", *new) == struct.pack("<I6f", *(mavframe.lpn_fields(frame) or []))
         assert verdict == (Verdict.OK if keyed or same else Verdict.BAD_SIGNATURE)
         assert mavframe.signing_timestamp(out) == mavframe.signing_timestamp(frame)
 
