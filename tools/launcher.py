@@ -528,6 +528,10 @@ def _child_env() -> dict[str, str]:
     root = _project_root()
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env.setdefault("PYTHONUNBUFFERED", "1")
+    # One BLAS thread per agent: N agents on a few cores must not each spin a
+    # thread pool (under load an eigenvalue call took 0.34 s instead of 3 ms).
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        env.setdefault(var, "1")
     return env
 
 
