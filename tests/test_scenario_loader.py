@@ -159,3 +159,22 @@ def test_overrides() -> None:
     assert overrides(s) is s
     with pytest.raises(ConfigError, match="--transport"):
         overrides(s, transport="carrier-pigeon")
+
+
+def test_every_monitor_key_reaches_the_config(tmp_path) -> None:
+    """A key the loader accepts must not be silently dropped."""
+    import dataclasses
+
+    from agents.config import MonitorConfig
+    from tools.scenario import load_scenario
+
+    values = {"enabled": False, "remove": False, "quorum": 2,
+              "false_alarm_probability": 1e-6, "persistence_ticks": 3,
+              "missing_timeout_s": 0.5}
+    assert set(values) == {f.name for f in dataclasses.fields(MonitorConfig)}
+    body = "\n".join(f"{k} = {str(v).lower() if isinstance(v, bool) else v}"
+                     for k, v in values.items())
+    path = tmp_path / "s.toml"
+    path.write_text(f'name = "m"\nduration_s = 1.0\n[monitor]\n{body}\n')
+    monitor = load_scenario(str(path)).monitor
+    assert dataclasses.asdict(monitor) == values

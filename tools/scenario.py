@@ -377,6 +377,8 @@ def _monitor(t: _Table) -> MonitorConfig:
         quorum=t.integer("quorum", base.quorum, minimum=1),
         false_alarm_probability=p,
         persistence_ticks=t.integer("persistence_ticks", base.persistence_ticks, minimum=1),
+        missing_timeout_s=t.number("missing_timeout_s", base.missing_timeout_s, minimum=0.0,
+                                   strict=True),
     )
 
 
