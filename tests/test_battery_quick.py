@@ -25,9 +25,11 @@ from tools.sweep import RunSpec, score, summarise
 def quick(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     out = tmp_path_factory.mktemp("sweep")
     status = main(["sweep", "--battery", "quick", "--jobs", "2", "--out", str(out)])
+    doc = json.loads((out / "sweep.json").read_text())
+    assert doc["summary"]["error_count"] == 0, doc["summary"]["errors"][:1]
     assert status == 0
     assert (out / "detection_probability.png").stat().st_size > 1000
-    return json.loads((out / "sweep.json").read_text())
+    return doc
 
 
 @pytest.mark.slow
@@ -119,3 +121,38 @@ def test_battery_expansion_and_errors(tmp_path: Path) -> None:
     bad.write_text('[[swarm]]\nagents = 4\n[[attack]]\nkind = "bias"\nvalues = [1]\nmagic = 2\n')
     assert main(["sweep", "--battery", str(bad), "--list"]) == 2  # every run is validated
     assert main(["sweep", "--battery", "nosuchbattery"]) == 2
+
+
+# Reproducers of the two ways honest agents are named in the full battery
+# (docs/detection.md, "Why honest nodes are named"); owners: agents.isolation /
+# agents.supervisor. xfail until the isolation rule handles them; strict=False so a fix
+# shows up as XPASS.
+
+_REPRODUCERS = {
+    "near-threshold-flicker": {
+        "name": "flicker", "duration_s": 3.0, "rate_hz": 50, "seed": 7949,
+        "swarm": {"agents": 6, "graph": "cycle", "formation": "hexagon"},
+        "monitor": {"remove": False},
+        "attack": [{"kind": "node", "via": "emulator", "target": 4, "start_s": 1.0,
+                    "magnitude": 1e-3}]},
+    "multi-path-wavefront": {
+        "name": "multipath", "duration_s": 3.0, "rate_hz": 50, "seed": 23937,
+        "swarm": {"agents": 10, "formation": "circle",
+                  "edges": [[1, 2], [2, 3], [3, 4], [4, 5], [5, 6], [6, 7], [7, 8], [8, 9],
+                            [9, 10], [1, 10], [1, 6], [3, 8]]},
+        "monitor": {"remove": False},
+        "attack": [{"kind": "bias", "target": 5, "start_s": 1.0, "magnitude": 1.0}]},
+}
+
+
+@pytest.mark.xfail(reason="known: honest relays named (docs/detection.md)", strict=False)
+@pytest.mark.parametrize("case", list(_REPRODUCERS))
+def test_reproducer_names_no_honest_agent(case: str) -> None:
+    from tools.launcher import build_report, run_inprocess
+    from tools.scenario import scenario_from_dict
+
+    scenario = scenario_from_dict(_REPRODUCERS[case])
+    report = build_report(scenario, run_inprocess(scenario), wall_time_s=None)
+    target = scenario.attacks[0].target
+    assert report["decisions"], "the attack must be detected"
+    assert {d["suspect"] for d in report["decisions"]} == {target}

@@ -249,6 +249,31 @@ def summarise(results: Sequence[Mapping[str, Any]], rate_hz: float = 50.0) -> di
             "errors": errors[:20], "error_count": len(errors), "runs": len(results)}
 
 
+def minimum_by_swarm(results: Sequence[Mapping[str, Any]],
+                     level: float = 0.99) -> dict[str, dict[str, Any]]:
+    """:func:`minimum_values` per swarm (``"6/cycle"``, ...) at the default noise."""
+    by_swarm: dict[str, list[Mapping[str, Any]]] = defaultdict(list)
+    for r in results:
+        if "error" not in r and r["kind"] != "free" and r["default_noise"]:
+            by_swarm[r["swarm"]].append(r)
+    return {sw: minimum_values(summarise(rs)["rows"], level) for sw, rs in sorted(by_swarm.items())}
+
+
+def format_minimum_by_swarm(table: Mapping[str, Mapping[str, Any]]) -> str:
+    """One line per family, one column per swarm: the minimum value (``-``: none)."""
+    swarms = list(table)
+    families = sorted({f for t in table.values() for f in t})
+    lines = ["minimum value isolated with >= 99 % per swarm (default noise; '-': none)",
+             f"{'family':<22} " + " ".join(f"{s:>16}" for s in swarms)]
+    for fam in families:
+        cells = []
+        for sw in swarms:
+            m = table[sw].get(fam)
+            cells.append(f"{'-' if m is None else format(m['value'], 'g'):>16}")
+        lines.append(f"{fam:<22} " + " ".join(cells))
+    return "\n".join(lines)
+
+
 def check_claims(rows: Sequence[Mapping[str, Any]], claims: Mapping[str, float]) -> dict[str, Any]:
     """Per claimed family: every row at the default noise with value >= claim isolated 100 %."""
     out: dict[str, Any] = {}
@@ -366,7 +391,11 @@ def plot_detection_probability(summary: Mapping[str, Any], path: Path) -> None:
     ax.set_ylabel("isolation probability")
     ax.set_title("mavguard sweep: isolation probability at the default noise")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    if ax.lines:
+        ax.legend(fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no attack runs at the default noise", ha="center",
+                transform=ax.transAxes)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -405,6 +434,7 @@ def sweep(battery: Battery, out_dir: Path | None = None, jobs: int | None = None
     rate = float(battery.runs[0].scenario.get("rate_hz", 50)) if battery.runs else 50.0
     summary = summarise(results, rate)
     summary["claims"] = check_claims(summary["rows"], battery.claims)
+    summary["minimum_by_swarm"] = minimum_by_swarm(results)
     summary["wall_time_s"] = wall
     summary["cpu_time_s"] = sum(r.get("cpu_s", 0.0) for r in results)
     if out_dir is not None:
