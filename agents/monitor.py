@@ -345,6 +345,11 @@ class Bank:
         self._nodes_needed = [set(m) | {k} for m, k in zip(d.measured, d.suspects, strict=True)]
         self._t_len = d.gain_table.shape[0]
         self._steady = False
+        self._uniform = -1
+        """The common sequence index of all filters in the time-varying phase, else -1."""
+        self._started = False
+        """Every filter has been initialised (no sequence index -1)."""
+        self._arf = np.arange(nf)
         self._held: dict[int, FloatArray] = {}
         self._obs_and_nbr_rows = _rows(d.graph, (d.observer,) + d.suspects)
 
@@ -366,6 +371,8 @@ class Bank:
             if k not in keep:
                 self.seq_index[f] = -1
                 self._steady = False
+                self._uniform = -1
+                self._started = False
 
     def _initialise(self, f: int) -> None:
         """Measured nodes and the input from the measurements; unmeasured nodes keep their
@@ -427,17 +434,52 @@ class Bank:
             return self._stats.copy()
         x = self.x_hat
         x[self._ar, d.input_rows] = y[d.input_rows]  # each filter's input: its suspect
-        if self._steady and not stale:
+        if stale:
+            stats = self._step_general(stale)
+        elif self._steady:
             e = y[d.meas_rows] - x[self._ar, d.meas_rows]  # (F, 2m, axes)
             stats = (np.matmul(d.sinv_ss, e) * e).sum(axis=(1, 2))
             nxt = np.matmul(d.model.phi, x)
             nxt += d.model.w
             nxt += np.matmul(d.gain_ss, e)
             self.x_hat = nxt
+        elif self._started:
+            stats = self._step_started()
         else:
             stats = self._step_general(stale)
         self.last_ready = self.ticks >= d.warmup_ticks
         self.ticks += 1
+        return stats
+
+    def _step_started(self) -> FloatArray:
+        """Time-varying phase, all data fresh, every filter started: the general step
+        without its masks (same arithmetic, same results)."""
+        d = self.design
+        y, x = self._y, self.x_hat
+        idx = self.seq_index
+        u = self._uniform
+        if u >= 0:  # every filter at the same index: plain views of the tables
+            gain = d.gain_table[u]
+            sinv = d.sinv_table[u]
+        else:
+            use = np.minimum(idx, self._t_len - 1)
+            gain = d.gain_table[use, self._arf]
+            sinv = d.sinv_table[use, self._arf]
+        e = y[d.meas_rows] - x[self._ar, d.meas_rows]
+        stats = (np.matmul(sinv, e) * e).sum(axis=(1, 2))
+        nxt = np.matmul(d.model.phi, x)
+        nxt += d.model.w
+        nxt += np.matmul(gain, e)
+        self.x_hat = nxt
+        if u >= 0:
+            u += 1
+            idx.fill(u)
+            self._uniform = u
+            self._steady = u >= self._t_len - 1
+        else:
+            idx += 1
+            np.minimum(idx, self._t_len, out=idx)
+            self._steady = bool(idx.min() >= self._t_len - 1)
         return stats
 
     def _step_general(self, stale: list[int]) -> FloatArray:
@@ -468,4 +510,7 @@ class Bank:
         idx[~skip] += 1
         np.minimum(idx, self._t_len, out=idx)
         self._steady = bool(idx.min() >= self._t_len - 1)
+        self._started = bool(idx.min() >= 0)
+        first = int(idx[0])
+        self._uniform = first if 0 <= first < self._t_len and bool((idx == first).all()) else -1
         return stats
