@@ -70,6 +70,7 @@ def _isolated_by_neighbours(report: Report, within_s: float, slack_s: float) -> 
     nothing (decision or alarm) happens before the first isolation. Returns its time."""
     start = _attack_start(report)
     named = _names(report)
+    assert named, "nobody isolated anyone"
     assert {s for _, s in named} == {TARGET}, f"honest node named: {sorted(named)}"
     for obs in TARGET_NEIGHBOURS:
         t = _first_naming(report, obs, TARGET)
