@@ -1,31 +1,15 @@
-"""MAVLink 2 codec of mavguard: the ``mavguard`` dialect, message helpers and framing.
+"""MAVLink 2 codec of mavguard: the ``mavguard`` dialect and message helpers.
 
-Everything here is pure (no socket, no clock). Three layers:
+Everything here is pure (no socket, no clock).
 
 * **Message helpers** build and read the messages an agent sends:
   ``LOCAL_POSITION_NED`` (state), ``HEARTBEAT``, ``STATUSTEXT`` and our own
   ``MAVGUARD_TICK``/``MONITOR``/``ACCUSATION``/``GRAPH`` (dialect
   ``bridge/dialect/mavguard.xml``, ids 43000-43003).
-* **Frame level**: :func:`frame_crc`, :func:`decode_frame` (one frame, CRC
-  checked, signature not checked), :func:`parse_frames` (split any byte string
-  into frames and junk, for tools).
-* **Framing scanner** :class:`FrameScanner`: incremental, accepts arbitrary
-  chunking and concatenation, resynchronises after garbage. The sans-IO
-  :class:`bridge.link.Link` is built on it.
-
-Wire layout of a MAVLink 2 frame (all little-endian)::
-
-    0   STX 0xFD
-    1   payload length (0..255, trailing zero bytes stripped)
-    2   incompat_flags (bit 0: signed)
-    3   compat_flags
-    4   seq
-    5   sysid
-    6   compid
-    7-9 msgid (24 bit)
-    10  payload
-    +0  CRC-16/MCRF4XX over bytes 1..end of payload, then crc_extra(msgid)
-    +2  signature block (13 bytes, only when signed): link_id, 48-bit timestamp, 6-byte signature
+* **Framing** (frame CRC, :func:`decode_frame`, :func:`parse_frames`, the
+  incremental :class:`FrameScanner` and the wire layout) lives in
+  :mod:`bridge.framing`; its public names are re-exported here, so
+  ``codec.decode_frame`` and ``from bridge.codec import FrameScanner`` keep working.
 
 Time conventions (docs/design.md): tick ``k`` is sent as
 ``time_boot_ms = ms_from_tick(k, rate_hz)`` and read back with
@@ -35,29 +19,90 @@ Time conventions (docs/design.md): tick ``k`` is sent as
 from __future__ import annotations
 
 import math
-import struct
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import IntEnum
-from operator import itemgetter
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from agents.errors import CodecError
 from bridge.dialect import mavguard as dialect
+from bridge.framing import (
+    CRC_LEN,
+    HEADER_LEN,
+    IFLAG_SIGNED,
+    MAX_FRAME_LEN,
+    MAX_PAYLOAD_LEN,
+    SIGNATURE_LEN,
+    STX,
+    FrameScanner,
+    FrameStatus,
+    Scanned,
+    crc_extra,
+    decode_frame,
+    decode_payload,
+    frame_crc,
+    pack_header,
+    parse_frames,
+    scan,
+)
+
+__all__ = [
+    # dialect
+    "MAVLink",
+    "MAVLinkMessage",
+    "dialect",
+    # constants
+    "ATTACK_CLASSES",
+    "CRC_LEN",
+    "HEADER_LEN",
+    "IFLAG_SIGNED",
+    "MAX_FRAME_LEN",
+    "MAX_PAYLOAD_LEN",
+    "MAX_RATE_HZ",
+    "MAX_SUSPECTS",
+    "OUTCOMES",
+    "SIGNATURE_LEN",
+    "STATUSTEXT_LEN",
+    "STX",
+    # time
+    "ms_from_tick",
+    "tick_from_ms",
+    # messages
+    "AccusationInfo",
+    "GraphInfo",
+    "MonitorReport",
+    "accusation_from_message",
+    "accusation_message",
+    "graph_from_message",
+    "graph_message",
+    "heartbeat_message",
+    "monitor_from_message",
+    "monitor_message",
+    "new_mavlink",
+    "state_from_message",
+    "state_message",
+    "statustext_from_messages",
+    "statustext_messages",
+    "tick_from_message",
+    "tick_message",
+    # framing (bridge.framing)
+    "FrameScanner",
+    "FrameStatus",
+    "Scanned",
+    "crc_extra",
+    "decode_frame",
+    "decode_payload",
+    "frame_crc",
+    "pack_header",
+    "parse_frames",
+    "scan",
+]
 
 MAVLink = dialect.MAVLink
 MAVLinkMessage = dialect.MAVLink_message
 
-STX = 0xFD
-HEADER_LEN = 10
-CRC_LEN = 2
-SIGNATURE_LEN = 13
-IFLAG_SIGNED = 0x01
-MAX_PAYLOAD_LEN = 255
-MAX_FRAME_LEN = HEADER_LEN + MAX_PAYLOAD_LEN + CRC_LEN + SIGNATURE_LEN
 MAX_SUSPECTS = 16
 """Residual entries a MAVGUARD_MONITOR message carries."""
 STATUSTEXT_LEN = 50
@@ -70,10 +115,6 @@ ATTACK_CLASSES: tuple[str, ...] = ("unknown", "node", "comm")
 """Attack classes; the index is the MAVGUARD_ATTACK_CLASS enum value."""
 
 _FLT_MAX = float(np.finfo(np.float32).max)
-_HEADER = struct.Struct("<BBBBBBBHB")
-_CRC = struct.Struct("<H")
-_crc16 = dialect.mcrf4xx  # fastcrc's CRC-16/MCRF4XX (the MAVLink X.25 CRC), or None
-_CRC_INIT = 0xFFFF
 
 
 # --------------------------------------------------------------------------- time
@@ -335,320 +376,3 @@ def _u32(value: int, name: str) -> int:
     if not 0 <= int(value) <= 0xFFFFFFFF:
         raise CodecError(f"{name} must fit uint32, got {value!r}")
     return int(value)
-
-
-# ------------------------------------------------------------------ frame level
-
-
-def crc_extra(msgid: int) -> int | None:
-    """CRC extra byte of ``msgid`` in our dialect, None for an unknown id."""
-    cls = dialect.mavlink_map.get(msgid)
-    return None if cls is None else int(cls.crc_extra)
-
-
-if _crc16 is not None:
-    _crc_fn = _crc16
-
-    def _crc_of(data: bytes | bytearray | memoryview, extra: int) -> int:
-        return int(_crc_fn(bytes([extra]), _crc_fn(bytes(data), _CRC_INIT)))
-
-else:  # pragma: no cover - fastcrc is a pymavlink dependency
-
-    def _crc_of(data: bytes | bytearray | memoryview, extra: int) -> int:
-        c = dialect.x25crc(bytes(data))
-        c.accumulate(bytes([extra]))
-        return int(c.crc)
-
-
-def frame_crc(header_and_payload: bytes | bytearray | memoryview, extra: int) -> int:
-    """MAVLink CRC of a frame: over bytes 1..end of payload, then ``extra``.
-
-    ``header_and_payload`` starts with the STX byte (which the CRC skips).
-    """
-    return _crc_of(memoryview(header_and_payload)[1:], extra)
-
-
-def _make_decoder(cls: Any) -> Callable[[bytes], Any]:
-    """Payload bytes -> message object of ``cls`` (the logic of pymavlink's MAVLink.decode)."""
-    unpacker = cls.unpacker
-    size = unpacker.size
-    orders, lengths = list(cls.orders), list(cls.lengths)
-    if sum(lengths) == len(lengths):
-        getter = itemgetter(*orders)
-        single = len(orders) == 1
-
-        def take(t: tuple[Any, ...]) -> list[Any]:
-            return [getter(t)] if single else list(getter(t))
-
-    else:
-        starts = [sum(lengths[:o]) for o in range(len(lengths))]
-        spec = [(starts[o], lengths[o]) for o in orders]
-
-        def take(t: tuple[Any, ...]) -> list[Any]:
-            out: list[Any] = []
-            for start, n in spec:
-                f = t[start]
-                out.append(f if n == 1 or isinstance(f, bytes) else list(t[start : start + n]))
-            return out
-
-    has_bytes = any("s" in c for c in unpacker.format)
-
-    def decode(payload: bytes) -> Any:
-        n = len(payload)
-        if n < size:
-            payload = payload + bytes(size - n)
-        elif n > size:
-            payload = payload[:size]
-        args = take(unpacker.unpack(payload))
-        if has_bytes:
-            args = [a.rstrip(b"\x00") if isinstance(a, bytes) else a for a in args]
-        return cls(*args)
-
-    return decode
-
-
-_DECODERS: dict[int, Callable[[bytes], Any]] = {
-    msgid: _make_decoder(cls) for msgid, cls in dialect.mavlink_map.items()
-}
-_CRC_EXTRA: dict[int, int] = {
-    msgid: int(cls.crc_extra) for msgid, cls in dialect.mavlink_map.items()
-}
-
-
-def decode_payload(
-    raw: bytes, plen: int, flags: int, seq: int, sysid: int, compid: int, msgid: int
-) -> Any:
-    """Message object from a complete, CRC-checked frame ``raw`` (header fields given).
-
-    Raises whatever the generated constructor raises on nonsense fields; callers
-    that must not raise (:class:`bridge.link.Link`) catch it.
-    """
-    payload = raw[HEADER_LEN : HEADER_LEN + plen]
-    m = _DECODERS[msgid](payload)
-    signed = bool(flags & IFLAG_SIGNED)
-    m._header = dialect.MAVLink_header(msgid, flags, raw[3], plen, seq, sysid, compid)
-    m._msgbuf = bytearray(raw)
-    m._payload = payload
-    m._crc = _CRC.unpack_from(raw, HEADER_LEN + plen)[0]
-    if signed:
-        m._link_id = raw[HEADER_LEN + plen + CRC_LEN]
-    return m
-
-
-class FrameStatus(IntEnum):
-    """What the scanner found at a position of the byte stream."""
-
-    VALID = 0
-    """Complete frame, known message id, CRC correct (signature not checked here)."""
-    BAD_CRC = 1
-    """Complete frame of a known message id whose CRC is wrong."""
-    UNKNOWN = 2
-    """Complete frame of a message id not in the dialect (CRC cannot be checked)."""
-    JUNK = 3
-    """Bytes that are not a frame: garbage, a truncated frame, bad incompat flags."""
-
-
-class Scanned(NamedTuple):
-    """One item of a scanned byte stream; header fields are 0 for JUNK."""
-
-    status: FrameStatus
-    raw: bytes
-    msgid: int = 0
-    sysid: int = 0
-    compid: int = 0
-    seq: int = 0
-    flags: int = 0
-    plen: int = 0
-
-    @property
-    def signed(self) -> bool:
-        """True when the frame carries a signature block (it is not verified here)."""
-        return bool(self.flags & IFLAG_SIGNED)
-
-
-_INCOMPLETE = -1
-_NOT_A_FRAME = -2
-
-
-def _probe(buf: bytes | bytearray, i: int, n: int) -> tuple[int, int]:
-    """Classify the candidate frame at ``buf[i]`` (an STX): (status or sentinel, total length)."""
-    if n - i < HEADER_LEN:
-        return _INCOMPLETE, 0
-    flags = buf[i + 2]
-    if flags & ~IFLAG_SIGNED:
-        return _NOT_A_FRAME, 0
-    plen = buf[i + 1]
-    total = HEADER_LEN + plen + CRC_LEN + (SIGNATURE_LEN if flags else 0)
-    if n - i < total:
-        return _INCOMPLETE, total
-    msgid = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
-    extra = _CRC_EXTRA.get(msgid)
-    if extra is None:
-        return FrameStatus.UNKNOWN, total
-    end = i + HEADER_LEN + plen
-    crc = buf[end] | (buf[end + 1] << 8)
-    if _crc_of(memoryview(buf)[i + 1 : end], extra) != crc:
-        return FrameStatus.BAD_CRC, total
-    return FrameStatus.VALID, total
-
-
-def _valid_inside(buf: bytes | bytearray, lo: int, hi: int, n: int) -> tuple[int, bool]:
-    """First j in (lo, hi) where a VALID frame starts: (j or -1, any candidate still incomplete)."""
-    j = buf.find(STX, lo + 1, hi)
-    incomplete = False
-    while j != -1:
-        status, _ = _probe(buf, j, n)
-        if status == FrameStatus.VALID:
-            return j, incomplete
-        if status == _INCOMPLETE:
-            incomplete = True
-        j = buf.find(STX, j + 1, hi)
-    return -1, incomplete
-
-
-def _make_item(status: FrameStatus, buf: bytes | bytearray, i: int, total: int) -> Scanned:
-    raw = bytes(buf[i : i + total])
-    seq, sysid, compid = raw[4], raw[5], raw[6]
-    msgid = raw[7] | (raw[8] << 8) | (raw[9] << 16)
-    return Scanned(status, raw, msgid, sysid, compid, seq, raw[2], raw[1])
-
-
-def scan(buf: bytes | bytearray, final: bool) -> tuple[list[Scanned], int]:
-    """Split ``buf`` into frames and junk.
-
-    Returns the items and the number of bytes consumed; when ``final`` is
-    False an incomplete frame at the end is left unconsumed (feed it again
-    with more bytes). Resynchronisation: a candidate that fails (bad CRC,
-    unknown id) is a frame only if no valid frame starts inside it; a
-    truncated frame followed by a valid one is junk up to that frame; an
-    incomplete candidate followed by a complete valid frame is junk too (so a
-    forged length byte cannot hold back a genuine sender).
-    """
-    items: list[Scanned] = []
-    n = len(buf)
-    pos = 0
-    junk = -1  # start of pending junk bytes, -1 for none
-    while pos < n:
-        i = buf.find(STX, pos)
-        if i == -1:
-            if junk < 0:
-                junk = pos
-            pos = n
-            break
-        if i > pos and junk < 0:
-            junk = pos
-        status, total = _probe(buf, i, n)
-        if status == FrameStatus.VALID:
-            if junk >= 0:
-                items.append(Scanned(FrameStatus.JUNK, bytes(buf[junk:i])))
-                junk = -1
-            items.append(_make_item(FrameStatus.VALID, buf, i, total))
-            pos = i + total
-            continue
-        if status == _NOT_A_FRAME:
-            if junk < 0:
-                junk = i
-            pos = i + 1
-            continue
-        if status == _INCOMPLETE:
-            j, _ = _valid_inside(buf, i, n, n)
-            if j != -1:
-                if junk < 0:
-                    junk = i
-                pos = j
-                continue
-            if final:
-                if junk < 0:
-                    junk = i
-                pos = n
-                break
-            pos = i
-            break
-        # BAD_CRC or UNKNOWN: a frame unless a valid frame starts inside it
-        j, incomplete = _valid_inside(buf, i, i + total, n)
-        if j != -1:
-            if junk < 0:
-                junk = i
-            pos = j
-            continue
-        if incomplete and not final and _valid_inside(buf, i + total - 1, n, n)[0] == -1:
-            # a candidate inside may still become a frame; unless a valid frame already
-            # follows this one (then this one is the frame), wait for more bytes
-            pos = i
-            break
-        if junk >= 0:
-            items.append(Scanned(FrameStatus.JUNK, bytes(buf[junk:i])))
-            junk = -1
-        items.append(_make_item(FrameStatus(status), buf, i, total))
-        pos = i + total
-    if junk >= 0:
-        items.append(Scanned(FrameStatus.JUNK, bytes(buf[junk:pos])))
-    return items, pos
-
-
-class FrameScanner:
-    """Incremental framing over a byte stream delivered in arbitrary chunks.
-
-    Keeps at most one incomplete frame (< 280 bytes) between calls.
-    """
-
-    __slots__ = ("_buf",)
-
-    def __init__(self) -> None:
-        self._buf = b""
-
-    @property
-    def pending(self) -> int:
-        """Bytes held back as the start of a frame not complete yet."""
-        return len(self._buf)
-
-    def feed(self, data: bytes | bytearray | memoryview) -> list[Scanned]:
-        """Scan ``data`` appended to what was held back; returns the items found."""
-        buf = self._buf + bytes(data) if self._buf else data
-        if not isinstance(buf, bytes | bytearray):
-            buf = bytes(buf)
-        items, used = scan(buf, final=False)
-        self._buf = bytes(buf[used:])
-        return items
-
-    def flush(self) -> list[Scanned]:
-        """End of stream: whatever is held back becomes JUNK (or frames)."""
-        buf, self._buf = self._buf, b""
-        return scan(buf, final=True)[0] if buf else []
-
-
-def parse_frames(data: bytes | bytearray) -> list[Scanned]:
-    """All frames and junk of a complete byte string (tools, captures, attack stages)."""
-    return scan(data, final=True)[0]
-
-
-def decode_frame(raw: bytes | bytearray) -> Any:
-    """The message of exactly one complete frame; CRC checked, signature NOT checked.
-
-    Raises
-    ------
-    CodecError
-        If ``raw`` is not exactly one valid frame of the dialect.
-    """
-    raw = bytes(raw)
-    status, total = _probe(raw, 0, len(raw)) if raw[:1] == bytes([STX]) else (_NOT_A_FRAME, 0)
-    if status != FrameStatus.VALID or total != len(raw):
-        reason = {
-            FrameStatus.BAD_CRC: "bad CRC",
-            FrameStatus.UNKNOWN: "unknown message id",
-            _INCOMPLETE: "truncated",
-        }.get(status, "not a MAVLink 2 frame")
-        if status == FrameStatus.VALID:
-            reason = f"{len(raw) - total} trailing bytes"
-        raise CodecError(f"cannot decode frame: {reason}")
-    try:
-        return decode_payload(
-            raw, raw[1], raw[2], raw[4], raw[5], raw[6], raw[7] | (raw[8] << 8) | (raw[9] << 16)
-        )
-    except Exception as exc:  # nonsense field values in a CRC-valid frame
-        raise CodecError(f"cannot decode frame: {exc}") from exc
-
-
-def pack_header(plen: int, flags: int, seq: int, sysid: int, compid: int, msgid: int) -> bytes:
-    """The 10-byte MAVLink 2 header."""
-    return _HEADER.pack(STX, plen, flags, 0, seq, sysid, compid, msgid & 0xFFFF, msgid >> 16)
