@@ -16,6 +16,7 @@ must hold ``persistence_ticks`` consecutive tested ticks before its episode yiel
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -38,21 +39,31 @@ def classify(
     disturbance to its large-prior unmeasured states). Returns ``(outcome, candidate)``, or
     None when the evidence is incomplete (the caller holds its previous outcome).
     """
-    tested = np.isfinite(stats)
-    above = stats >= thresholds  # NaN compares False
-    low = stats < thresholds
-    below = low if warm is None else low & warm
-    if low.all():
+    # plain Python on the (F,) values: exact comparisons, no numpy call overhead per tick
+    st = stats.tolist() if isinstance(stats, np.ndarray) else [float(v) for v in stats]
+    th = thresholds.tolist() if isinstance(thresholds, np.ndarray) else list(thresholds)
+    above = [s >= t for s, t in zip(st, th)]  # NaN compares False
+    low = [s < t for s, t in zip(st, th)]
+    if warm is None:
+        below = low
+    else:
+        wl = warm.tolist() if isinstance(warm, np.ndarray) else list(warm)
+        below = [bool(lo and w) for lo, w in zip(low, wl)]
+    if all(low):
         return ("none", 0)
-    known = above | below
-    if not known.all():
-        if above[known].all() and not below.any() and (above | ~tested).all():
-            return ("outside", 0) if above.all() else None
+    known = [a or b for a, b in zip(above, below)]
+    if not all(known):
+        if (
+            all(a for a, k in zip(above, known) if k)
+            and not any(below)
+            and all(a or not math.isfinite(s) for a, s in zip(above, st))
+        ):
+            return ("outside", 0) if all(above) else None
         return None
-    if not below.any():
+    if not any(below):
         return ("outside", 0)
-    if len(suspects) >= 2 and int(below.sum()) == 1:
-        return ("isolated", int(suspects[int(np.flatnonzero(below)[0])]))
+    if len(suspects) >= 2 and sum(below) == 1:
+        return ("isolated", int(suspects[below.index(True)]))
     return ("ambiguous", 0)
 
 

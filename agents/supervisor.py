@@ -6,6 +6,7 @@ lockstep and in replay.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -242,12 +243,14 @@ class Supervisor:
         suspects = bank.design.suspects
         thresholds = bank.design.thresholds
         residuals = tuple(
-            Residual(k, float(s), float(t))
-            for k, s, t in zip(suspects, stats, thresholds, strict=True)
+            Residual(k, s, t)
+            for k, s, t in zip(suspects, stats.tolist(), thresholds.tolist(), strict=True)
         )
+        kinematics = self.kinematics
+        kin_threshold = kinematics.threshold
         for k in suspects:
-            kin = self.kinematics.step(k, neighbour_states.get(k), fresh.get(k, True))
-            if np.isfinite(kin) and kin >= self.kinematics.threshold:
+            kin = kinematics.step(k, neighbour_states.get(k), fresh.get(k, True))
+            if kin >= kin_threshold and math.isfinite(kin):  # NaN compares False
                 self._kin_alarm[k] = tick
         decision: Decision | None = None
         alarm: Alarm | None = None
