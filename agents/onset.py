@@ -1,0 +1,85 @@
+"""Anomaly onsets: who saw the anomaly first (the onset form of the consistency rule).
+
+An effect travels one hop per tick: a disturbance at node a reaches a's own
+measurements and its neighbours' at the same tick (node attack) or one tick
+apart (communication attack), and an agent two hops away strictly later. So
+when observer i's bank points at its neighbour k, but k's own reports show
+that k saw an anomaly *before* i did, k is relaying an effect from further
+away and is not the culprit: i must not isolate it.
+
+An agent's *anomaly period* starts at the first tick whose outcome is not
+``"none"`` (``"warming"`` does not count) and ends once its outcomes have been
+``"none"`` for ``quiet_ticks`` consecutive ticks, so a residual that flickers
+below its threshold for a few ticks does not reset the onset. Ticks are the
+agents' common tick numbers (a report carries the tick it describes).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+ANOMALY_MEMORY_S = 1.0
+"""How long an anomaly period outlives its last non-"none" outcome (seconds)."""
+
+_QUIET = ("none", "warming")
+
+
+@dataclass
+class Onset:
+    """Onset bookkeeping of one agent's outcome sequence."""
+
+    quiet_ticks: int
+    start: int | None = None
+    """First tick of the current anomaly period, None when there is none."""
+    last_anomaly: int | None = None
+
+    def update(self, tick: int, outcome: str) -> None:
+        """Feed the outcome of ``tick`` (ticks must not go backwards)."""
+        if outcome in _QUIET:
+            if self.last_anomaly is not None and tick - self.last_anomaly >= self.quiet_ticks:
+                self.start = self.last_anomaly = None
+            return
+        if self.start is None:
+            self.start = tick
+        self.last_anomaly = tick
+
+
+@dataclass
+class OnsetTracker:
+    """The observer's own onset and those its neighbours report."""
+
+    rate_hz: float
+    own: Onset = field(init=False)
+    reported: dict[int, Onset] = field(init=False, default_factory=dict)
+    _last_tick: dict[int, int] = field(init=False, default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.own = Onset(self.quiet_ticks)
+
+    @property
+    def quiet_ticks(self) -> int:
+        return max(1, round(ANOMALY_MEMORY_S * self.rate_hz))
+
+    def observe_own(self, tick: int, outcome: str) -> None:
+        """The observer's raw outcome of ``tick`` (before any rule changed it)."""
+        self.own.update(tick, outcome)
+
+    def observe_report(self, sender: int, tick: int, outcome: str) -> None:
+        """A neighbour's report of its tick ``tick``; a repeated or older report is ignored."""
+        if tick <= self._last_tick.get(sender, -1):
+            return
+        self._last_tick[sender] = tick
+        self.reported.setdefault(sender, Onset(self.quiet_ticks)).update(tick, outcome)
+
+    def relays(self, suspect: int) -> bool:
+        """True when ``suspect`` saw its current anomaly strictly before the observer did."""
+        theirs = self.reported.get(suspect)
+        if theirs is None or theirs.start is None or self.own.start is None:
+            return False
+        return theirs.start < self.own.start
+
+    def reset(self) -> None:
+        """Forget everything (a graph change: banks are redesigned and warm up again)."""
+        self.own = Onset(self.quiet_ticks)
+        self.reported.clear()
+        self._last_tick.clear()

@@ -1,0 +1,58 @@
+"""Anomaly onsets (agents.onset): a relay saw the anomaly before the observer, a culprit did not."""
+
+from __future__ import annotations
+
+from agents.onset import Onset, OnsetTracker
+
+
+def test_period_survives_flicker_and_ends_after_quiet_ticks() -> None:
+    onset = Onset(quiet_ticks=3)
+    for tick, outcome in enumerate(["none", "isolated", "none", "none", "outside"]):
+        onset.update(tick, outcome)
+    assert onset.start == 1  # two "none" ticks did not end the period
+    for tick in (5, 6, 7):
+        onset.update(tick, "none")
+    assert onset.start is None  # three quiet ticks after the last anomaly (tick 4)
+    onset.update(8, "ambiguous")
+    assert onset.start == 8
+
+
+def test_warming_is_quiet() -> None:
+    onset = Onset(quiet_ticks=2)
+    onset.update(0, "warming")
+    assert onset.start is None
+
+
+def test_relay_is_a_neighbour_that_saw_it_first() -> None:
+    tracker = OnsetTracker(rate_hz=50)
+    # node attack on a at tick 10: a's neighbour k isolates a at 11, observer i (two hops
+    # from a) sees k move at 12; k's report of tick 11 reaches i at tick 12.
+    tracker.observe_report(3, 10, "none")
+    tracker.observe_report(3, 11, "isolated")
+    tracker.observe_own(11, "none")
+    tracker.observe_own(12, "isolated")
+    assert tracker.relays(3)
+
+
+def test_culprit_seen_at_the_same_tick_or_later_is_not_a_relay() -> None:
+    tracker = OnsetTracker(rate_hz=50)
+    tracker.observe_own(11, "isolated")  # node attack: both see it at 11
+    assert not tracker.relays(2)  # no report of the onset yet
+    tracker.observe_report(2, 11, "outside")
+    assert not tracker.relays(2)
+    tracker.observe_report(2, 12, "outside")
+    assert not tracker.relays(2)
+    later = OnsetTracker(rate_hz=50)  # comm attack: the culprit sees its neighbours react later
+    later.observe_own(10, "isolated")
+    later.observe_report(2, 11, "outside")
+    assert not later.relays(2)
+
+
+def test_repeated_or_older_reports_are_ignored_and_reset_forgets() -> None:
+    tracker = OnsetTracker(rate_hz=50)
+    tracker.observe_report(4, 20, "outside")
+    tracker.observe_report(4, 19, "outside")  # older: ignored
+    tracker.observe_own(21, "isolated")
+    assert tracker.reported[4].start == 20 and tracker.relays(4)
+    tracker.reset()
+    assert not tracker.relays(4) and tracker.own.start is None
