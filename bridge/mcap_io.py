@@ -1,0 +1,564 @@
+"""Byte-level MCAP I/O of mavguard captures: a fast writer and a tolerant reader.
+
+The ``mcap`` package's Writer costs ~15 us per message, too slow for the
+capture-overhead target, so this module has its own spec-conformant writer
+(:class:`_McapWriter`: chunking and compression, message indexes, chunk and
+metadata indexes, statistics, summary offsets, footer and summary CRC) and a
+sequential reader (:func:`read_capture`) that needs no summary and keeps going
+up to the cut of a truncated file (crash, ``kill -9``, disk full). The rare
+records (header, schema, channel, metadata, indexes, footer) are serialized
+and parsed with the ``mcap`` package's own record classes.
+
+Topics, channel/schema ids, record builders and the merge live in
+:mod:`bridge.recorder`, which re-exports the public names of this module.
+Times are integer nanoseconds (``log_ns``, ``pub_ns``).
+"""
+
+from __future__ import annotations
+
+import io
+import struct
+import warnings
+import zlib
+from collections.abc import Callable, Generator, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any, NamedTuple
+
+from mcap.data_stream import ReadDataStream, RecordBuilder
+from mcap.exceptions import EndOfFile, McapError
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+
+from agents.errors import MavguardError
+
+__all__ = [
+    "CaptureContents",
+    "CaptureError",
+    "CaptureTruncatedWarning",
+    "CapturedMessage",
+    "read_capture",
+    "warn_truncated",
+]
+
+_MAGIC = b"\x89MCAP0\r\n"
+_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
+_OP_METADATA, _OP_DATA_END = 0x0C, 0x0F
+_RECORD_HEAD = struct.Struct("<BQ")
+_MESSAGE_HEAD = struct.Struct("<HIQQ")
+_CHUNK_HEAD = struct.Struct("<QQQII")
+_RECORD_LIMIT = 1 << 30
+
+_FREE_ID_BASE = 4096
+"""Channel and schema ids from here up are allocated for foreign topics / schemas."""
+
+
+class CaptureError(MavguardError, OSError):
+    """A capture file could not be written or is not an MCAP capture at all."""
+
+
+# --------------------------------------------------------------------------- writer
+
+
+_COMPRESSIONS = ("zstd", "lz4", "none")
+_MSG_RECORD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
+_MSG_FIXED = 22
+_CHUNK_FIXED = struct.Struct("<QQQI")
+
+
+def _record_bytes(record: Any) -> bytes:
+    builder = RecordBuilder()
+    record.write(builder)
+    data: bytes = builder.end()
+    return data
+
+
+class _McapWriter:
+    """A small MCAP writer for the hot path of recording (spec-conformant output).
+
+    The ``mcap`` package's Writer builds every message through a stream of small
+    writes (~15 us per message); here a message is one ``struct.pack`` into the
+    open chunk. Chunks (with their schemas and channels), message indexes,
+    chunk/metadata indexes, statistics, summary offsets and the footer are
+    written as the MCAP spec says; the rare records are serialized with the
+    ``mcap`` package's own record classes. The output reads back with
+    ``mcap.reader`` (seeking and non-seeking, CRCs validated) — see tests.
+    """
+
+    def __init__(
+        self, stream: IO[bytes], *, compression: str, chunk_size: int, library: str
+    ) -> None:
+        if compression not in _COMPRESSIONS:
+            raise CaptureError(f"compression must be zstd, lz4 or none, not {compression!r}")
+        self._stream = stream
+        self._compression = "" if compression == "none" else compression
+        self._compress: Any = None
+        if compression == "zstd":
+            import zstandard
+
+            self._compress = zstandard.ZstdCompressor().compress
+        elif compression == "lz4":
+            import lz4.frame
+
+            self._compress = lz4.frame.compress
+        self._chunk_size = chunk_size
+        self._pos = 0
+        self._write(_MAGIC + _record_bytes(Header(profile="", library=library)))
+        self._buf = bytearray()
+        self._index: dict[int, list[int]] = {}
+        self._chunk_start = 0
+        self._chunk_end = 0
+        self._schemas: list[Schema] = []
+        self._schema_ids: set[int] = set()
+        self._channels: list[Channel] = []
+        self._counts: dict[int, int] = {}
+        self._message_count = 0
+        self._start = 0
+        self._end = 0
+        self._chunk_indexes: list[ChunkIndex] = []
+        self.chunks = 0
+        self._metadata_indexes: list[MetadataIndex] = []
+
+    def _write(self, data: bytes) -> None:
+        self._stream.write(data)
+        self._pos += len(data)
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """A metadata record in the data section (outside any chunk)."""
+        self._finish_chunk()
+        record = _record_bytes(Metadata(name=name, metadata=dict(data)))
+        self._metadata_indexes.append(
+            MetadataIndex(offset=self._pos, length=len(record), name=name)
+        )
+        self._write(record)
+
+    def register_schema(
+        self, name: str, encoding: str, data: bytes, schema_id: int | None = None
+    ) -> int:
+        """Register a schema (id: given, or the next free one from 4096)."""
+        sid = schema_id if schema_id is not None else self._free_id(self._schema_ids)
+        if sid in self._schema_ids:
+            raise CaptureError(f"schema id {sid} registered twice")
+        schema = Schema(id=sid, name=name, encoding=encoding, data=data)
+        self._schemas.append(schema)
+        self._schema_ids.add(sid)
+        self._buf += _record_bytes(schema)
+        return sid
+
+    def register_channel(
+        self,
+        topic: str,
+        encoding: str,
+        schema_id: int,
+        metadata: Mapping[str, str],
+        channel_id: int | None = None,
+    ) -> int:
+        """Register a channel (id: given, or the next free one from 4096)."""
+        cid = channel_id if channel_id is not None else self._free_id(self._counts)
+        if cid in self._counts:
+            raise CaptureError(f"channel id {cid} registered twice")
+        channel = Channel(
+            id=cid,
+            topic=topic,
+            message_encoding=encoding,
+            schema_id=schema_id,
+            metadata=dict(metadata),
+        )
+        self._channels.append(channel)
+        self._counts[cid] = 0
+        self._index[cid] = []
+        self._buf += _record_bytes(channel)
+        return cid
+
+    @staticmethod
+    def _free_id(used: Iterable[int]) -> int:
+        return max([_FREE_ID_BASE - 1, *used]) + 1
+
+    def add_group(self, log_ns: int, blob: bytes, entries: Sequence[int]) -> None:
+        """Append complete message records (same log time) copied from another file.
+
+        ``entries`` is ``[channel_id, offset_in_blob, ...]`` for the message index.
+        """
+        buf = self._buf
+        base = len(buf)
+        index = self._index
+        for k in range(0, len(entries), 2):
+            index[entries[k]] += (log_ns, base + entries[k + 1])
+        buf += blob
+        if len(buf) >= self._chunk_size:
+            self._finish_chunk()
+
+    def add_message(self, channel_id: int, log_ns: int, pub_ns: int, data: bytes) -> None:
+        """Append one message to the open chunk (sequence = per-channel count)."""
+        buf = self._buf
+        index = self._index[channel_id]
+        seq = self._counts[channel_id] + (len(index) >> 1)
+        index += (log_ns, len(buf))
+        buf += _MSG_RECORD.pack(0x05, _MSG_FIXED + len(data), channel_id, seq, log_ns, pub_ns)
+        buf += data
+        if len(buf) >= self._chunk_size:
+            self._finish_chunk()
+
+    def finish_chunk(self) -> None:
+        """Close the open chunk now (no-op when it is empty)."""
+        self._finish_chunk()
+
+    def _finish_chunk(self) -> None:
+        buf = self._buf
+        if not buf:
+            return
+        times = [t for flat in self._index.values() for t in flat[0::2]]
+        self._chunk_start = min(times, default=0)
+        self._chunk_end = max(times, default=0)
+        raw = bytes(buf)
+        packed = self._compress(raw) if self._compress is not None else raw
+        comp = self._compression.encode()
+        head = _CHUNK_FIXED.pack(self._chunk_start, self._chunk_end, len(raw), zlib.crc32(raw))
+        body_len = len(head) + 4 + len(comp) + 8 + len(packed)
+        chunk_offset = self._pos
+        self._write(
+            b"".join(
+                (
+                    _RECORD_HEAD.pack(0x06, body_len),
+                    head,
+                    struct.pack("<I", len(comp)),
+                    comp,
+                    struct.pack("<Q", len(packed)),
+                    packed,
+                )
+            )
+        )
+        chunk_length = self._pos - chunk_offset
+        index_start = self._pos
+        offsets: dict[int, int] = {}
+        parts = []
+        n_messages = 0
+        at = index_start
+        for channel_id, flat in self._index.items():
+            if not flat:
+                continue
+            n_messages += len(flat) // 2
+            self._counts[channel_id] += len(flat) // 2
+            entries = struct.pack(f"<{len(flat)}Q", *flat)
+            record = b"".join(
+                (
+                    _RECORD_HEAD.pack(0x07, 2 + 4 + len(entries)),
+                    struct.pack("<HI", channel_id, len(entries)),
+                    entries,
+                )
+            )
+            offsets[channel_id] = at
+            at += len(record)
+            parts.append(record)
+            flat.clear()
+        self._write(b"".join(parts))
+        if n_messages:
+            if self._message_count == 0:
+                self._start, self._end = self._chunk_start, self._chunk_end
+            else:
+                self._start = min(self._start, self._chunk_start)
+                self._end = max(self._end, self._chunk_end)
+            self._message_count += n_messages
+        self.chunks += 1
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=self._chunk_start,
+                message_end_time=self._chunk_end,
+                chunk_start_offset=chunk_offset,
+                chunk_length=chunk_length,
+                message_index_offsets=offsets,
+                message_index_length=self._pos - index_start,
+                compression=self._compression,
+                compressed_size=len(packed),
+                uncompressed_size=len(raw),
+            )
+        )
+        self._buf = bytearray()
+
+    def finish(self) -> None:
+        """Last chunk, DataEnd, the summary section, the footer and the closing magic."""
+        self._finish_chunk()
+        self._write(_record_bytes(DataEnd(data_section_crc=0)))
+        summary_start = self._pos
+        groups: list[tuple[int, list[Any]]] = [
+            (Opcode.SCHEMA, list(self._schemas)),
+            (Opcode.CHANNEL, list(self._channels)),
+            (
+                Opcode.STATISTICS,
+                [
+                    Statistics(
+                        message_count=self._message_count,
+                        schema_count=len(self._schemas),
+                        channel_count=len(self._channels),
+                        attachment_count=0,
+                        metadata_count=len(self._metadata_indexes),
+                        chunk_count=len(self._chunk_indexes),
+                        message_start_time=self._start,
+                        message_end_time=self._end,
+                        channel_message_counts=dict(self._counts),
+                    )
+                ],
+            ),
+            (Opcode.CHUNK_INDEX, list(self._chunk_indexes)),
+            (Opcode.METADATA_INDEX, list(self._metadata_indexes)),
+        ]
+        summary = bytearray()
+        offsets = []
+        for opcode, records in groups:
+            if not records:
+                continue
+            start = len(summary)
+            for record in records:
+                summary += _record_bytes(record)
+            offsets.append(
+                SummaryOffset(
+                    group_opcode=opcode,
+                    group_start=summary_start + start,
+                    group_length=len(summary) - start,
+                )
+            )
+        offset_start = summary_start + len(summary)
+        for off in offsets:
+            summary += _record_bytes(off)
+        crc = zlib.crc32(bytes(summary))
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offset_start), crc)
+        footer = _record_bytes(
+            Footer(summary_start=summary_start, summary_offset_start=offset_start, summary_crc=crc)
+        )
+        self._write(bytes(summary) + footer + _MAGIC)
+
+
+# --------------------------------------------------------------------------- reader
+
+
+@dataclass
+class CaptureContents:
+    """What :func:`read_capture` found so far (filled while iterating).
+
+    ``complete`` is True only once the footer was reached; ``error`` names the
+    reason the reading stopped early (truncation), else it is empty.
+    """
+
+    path: Path
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    complete: bool = False
+    error: str = ""
+    messages: int = 0
+
+
+class CapturedMessage(NamedTuple):
+    """One message of a capture: topic, channel, times in ns and the payload."""
+
+    topic: str
+    channel: Channel
+    schema: Schema | None
+    log_time_ns: int
+    publish_time_ns: int
+    data: bytes
+
+
+def read_capture(
+    path: str | Path,
+    contents: CaptureContents | None = None,
+    *,
+    topics: Iterable[str] | None = None,
+) -> Generator[CapturedMessage, None, None]:
+    """Messages of a capture in file order, tolerant of a truncated file.
+
+    Reads sequentially (no summary needed). Metadata, channels and schemas are
+    stored into ``contents`` as they are met. On a cut (``EndOfFile``,
+    ``struct.error``, a broken chunk) the iteration ends normally with
+    ``contents.complete = False`` and ``contents.error`` set; the caller warns.
+
+    Raises
+    ------
+    CaptureError
+        When the file cannot be opened or is not an MCAP file at all.
+    """
+    info = contents if contents is not None else CaptureContents(Path(path))
+    wanted = None if topics is None else frozenset(topics)
+    try:
+        stream = open(path, "rb", buffering=1 << 20)  # noqa: SIM115
+    except OSError as exc:
+        raise CaptureError(f"cannot open capture {path}: {exc}") from exc
+    with stream:
+        try:
+            yield from _records(stream, info, wanted)
+        except (EndOfFile, struct.error) as exc:
+            info.error = f"truncated after {info.messages} messages ({exc or type(exc).__name__})"
+        except (McapError, ValueError, OSError) as exc:
+            if info.messages == 0 and not info.channels and not info.metadata:
+                raise CaptureError(f"{path} is not a readable MCAP capture: {exc}") from exc
+            info.error = f"corrupt after {info.messages} messages ({type(exc).__name__}: {exc})"
+
+
+def _read_exact(stream: IO[bytes], n: int) -> bytes:
+    data = stream.read(n)
+    if len(data) != n:
+        raise EndOfFile(f"cut inside a record ({len(data)} of {n} bytes)")
+    return data
+
+
+def _records(
+    stream: IO[bytes],
+    info: CaptureContents,
+    wanted: frozenset[str] | None,
+    chunk_reader: Callable[[bytes, CaptureContents, frozenset[str] | None], Iterator[Any]]
+    | None = None,
+) -> Iterator[Any]:
+    """Top-level record loop: chunks parsed fast, indexes skipped, footer checked."""
+    read_chunk = chunk_reader or _chunk_messages
+    magic = stream.read(len(_MAGIC))
+    if magic != _MAGIC:
+        raise McapError(f"not an MCAP file (magic {magic[:8]!r})")
+    data_end = False
+    while True:
+        head = stream.read(9)
+        if len(head) < 9:
+            if not head and data_end:
+                break
+            raise EndOfFile(f"cut after {info.messages} messages")
+        opcode, length = _RECORD_HEAD.unpack(head)
+        if length > _RECORD_LIMIT:
+            raise McapError(f"record of {length} bytes (opcode {opcode:#x}): corrupt")
+        body = _read_exact(stream, length)
+        if opcode == _OP_FOOTER:
+            info.complete = True
+            return
+        if data_end:
+            continue  # summary section: the data section already told us everything
+        if opcode == _OP_CHUNK:
+            yield from read_chunk(body, info, wanted)
+        elif opcode == _OP_MESSAGE:
+            if chunk_reader is not None:
+                raise _NotCopyable("a message outside any chunk")
+            channel_id, _seq, log_ns, pub_ns = _MESSAGE_HEAD.unpack_from(body)
+            msg = _captured(info, channel_id, log_ns, pub_ns, body[22:], wanted)
+            if msg is not None:
+                yield msg
+        elif opcode == _OP_CHANNEL:
+            ch = Channel.read(ReadDataStream(io.BytesIO(body)))
+            info.channels[ch.id] = ch
+        elif opcode == _OP_SCHEMA:
+            sc = Schema.read(ReadDataStream(io.BytesIO(body)))
+            info.schemas[sc.id] = sc
+        elif opcode == _OP_METADATA:
+            md = Metadata.read(ReadDataStream(io.BytesIO(body)))
+            info.metadata[md.name] = dict(md.metadata)
+        elif opcode == _OP_DATA_END:
+            data_end = True
+    info.error = "no footer"
+
+
+def _captured(
+    info: CaptureContents,
+    channel_id: int,
+    log_ns: int,
+    pub_ns: int,
+    data: bytes,
+    wanted: frozenset[str] | None,
+) -> CapturedMessage | None:
+    channel = info.channels.get(channel_id)
+    if channel is None:
+        raise McapError(f"message on unknown channel {channel_id}")
+    if wanted is not None and channel.topic not in wanted:
+        return None
+    info.messages += 1
+    return CapturedMessage(
+        channel.topic, channel, info.schemas.get(channel.schema_id), log_ns, pub_ns, data
+    )
+
+
+def _chunk_data(record: bytes) -> bytes:
+    """The uncompressed records of a chunk record."""
+    _start, _end, usize, _crc, clen = _CHUNK_HEAD.unpack_from(record)
+    pos = _CHUNK_HEAD.size
+    compression = record[pos : pos + clen].decode()
+    pos += clen
+    (dlen,) = struct.unpack_from("<Q", record, pos)
+    data = record[pos + 8 : pos + 8 + dlen]
+    if compression == "zstd":
+        import zstandard
+
+        buf = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
+    elif compression == "lz4":
+        import lz4.frame
+
+        buf = lz4.frame.decompress(data)
+    elif compression == "":
+        buf = data
+    else:
+        raise McapError(f"unsupported chunk compression {compression!r}")
+    return buf
+
+
+def _chunk_messages(
+    record: bytes, info: CaptureContents, wanted: frozenset[str] | None
+) -> Iterator[CapturedMessage]:
+    """Messages of one chunk record, parsed with ``struct`` (the mcap reader's
+    per-field stream reads would dominate replay time)."""
+    buf = _chunk_data(record)
+    end = len(buf)
+    off = 0
+    head = _RECORD_HEAD.unpack_from
+    mhead = _MESSAGE_HEAD.unpack_from
+    channels = info.channels
+    while off < end:
+        opcode, length = head(buf, off)
+        body = off + 9
+        off = body + length
+        if off > end:
+            raise McapError("chunk record runs past the end of its chunk")
+        if opcode == _OP_MESSAGE:
+            channel_id, _seq, log_ns, pub_ns = mhead(buf, body)
+            channel = channels.get(channel_id)
+            if channel is None:
+                raise McapError(f"message on unknown channel {channel_id}")
+            if wanted is not None and channel.topic not in wanted:
+                continue
+            info.messages += 1
+            yield CapturedMessage(
+                channel.topic,
+                channel,
+                info.schemas.get(channel.schema_id),
+                log_ns,
+                pub_ns,
+                buf[body + 22 : off],
+            )
+        elif opcode == _OP_CHANNEL:
+            ch = Channel.read(ReadDataStream(io.BytesIO(buf[body:off])))
+            channels[ch.id] = ch
+        elif opcode == _OP_SCHEMA:
+            sc = Schema.read(ReadDataStream(io.BytesIO(buf[body:off])))
+            info.schemas[sc.id] = sc
+
+
+class _NotCopyable(Exception):
+    """An input cannot be merged by copying records (foreign ids or layout)."""
+
+
+class CaptureTruncatedWarning(UserWarning):
+    """The capture has no summary/footer: it was cut short (crash, kill -9, disk full)."""
+
+
+def warn_truncated(info: CaptureContents) -> None:
+    """Issue the standard warning for an incomplete capture."""
+    warnings.warn(
+        f"capture {info.path} is incomplete ({info.error}); "
+        f"using the {info.messages} messages before the cut",
+        CaptureTruncatedWarning,
+        stacklevel=2,
+    )
