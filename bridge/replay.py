@@ -35,7 +35,10 @@ from bridge.recorder import (
     topic_agent,
     topic_family,
 )
+from bridge.codec import STX as _STX
 from bridge.runtime import MSGID_TICK, SWARM_WIDE_MSGIDS, frame_msgid, frame_sysid
+
+_HEADER_LEN = 10
 
 
 class ReplayScenario(Protocol):
@@ -164,12 +167,24 @@ class _AgentReplayer:
     def step(self, t_ns: int, tick_of_frames: int) -> None:
         """Consume what was recorded at log time ``t_ns`` and step the supervisor."""
         frames, self.frames = self.frames, []
-        neighbours = frozenset(self.supervisor.neighbours)
-        for data, frame_ns in frames:
-            if not self._checks(data, neighbours):
-                self.unchecked += 1
-                continue
-            self.assembler.add(self.link.receive(data, frame_ns), tick_of_frames)
+        if frames:
+            neighbours = frozenset(self.supervisor.neighbours)
+            members = self.members
+            receive = self.link.receive
+            add = self.assembler.add
+            for data, frame_ns in frames:
+                # self._checks(data, neighbours), inlined (hot loop)
+                if len(data) >= _HEADER_LEN and data[0] == _STX:
+                    msgid = data[7] | (data[8] << 8) | (data[9] << 16)
+                    sysid = data[5]
+                    if msgid == MSGID_TICK or (
+                        sysid in members
+                        and sysid not in neighbours
+                        and msgid not in SWARM_WIDE_MSGIDS
+                    ):
+                        self.unchecked += 1
+                        continue
+                add(receive(data, frame_ns), tick_of_frames)
         if self.state is None:
             return  # cut inside this tick, or an agent that stopped: nothing to step
         tick, own = self.state_tick, np.asarray(self.state, dtype=float)

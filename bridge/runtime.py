@@ -572,24 +572,34 @@ class AgentLoop:
         items = self.transport.recv(timeout_s)
         realtime = self.clock.realtime
         count = 0
+        own = self.id
+        frames_from = self.frames_from
+        queues = self._queues
+        markers = self._marker
+        stx = codec.STX
         for item in items:
             for frame in split_frames(item):
                 count += 1
-                sysid = frame_sysid(frame)
-                if sysid == self.id:
+                # frame_sysid / frame_msgid, inlined (hot loop)
+                if len(frame) >= _HEADER_LEN and frame[0] == stx:
+                    sysid = frame[5]
+                    msgid = frame[7] | (frame[8] << 8) | (frame[9] << 16)
+                else:
+                    sysid, msgid = 0, -1
+                if sysid == own:
                     self.counters.own_sysid += 1
                     continue
-                self.frames_from[sysid] = self.frames_from.get(sysid, 0) + 1
-                queue = self._queues.get(sysid)
+                frames_from[sysid] = frames_from.get(sysid, 0) + 1
+                queue = queues.get(sysid)
                 if queue is None:  # not a swarm member (junk, a stranger): consumed with everyone
-                    queue = self._queues.setdefault(0, deque())
+                    queue = queues.setdefault(0, deque())
                 queue.append(frame)
-                tick = marker_tick(frame)
-                if tick is not None:
-                    if tick > self._marker.get(sysid, -1):
-                        self._marker[sysid] = tick
+                if msgid == MSGID_TICK:
+                    tick = _payload_u32(frame)
+                    if tick > markers.get(sysid, -1):
+                        markers[sysid] = tick
                     self._silent.discard(sysid)
-                elif realtime and frame_msgid(frame) == MSGID_STATE and len(frame) >= 14:
+                elif realtime and msgid == MSGID_STATE and len(frame) >= 14:
                     stamp = codec.tick_from_ms(_payload_u32(frame), self.plan.rate_hz)
                     start = self.clock.wall_of(stamp * self.plan.period_ns)  # type: ignore[attr-defined]
                     self.latency.add(self._now_wall() - start)
@@ -629,11 +639,12 @@ class AgentLoop:
         if marker:
             self.counters.unchecked += 1
             return
-        sysid = frame_sysid(frame)
-        if (sysid in self._members and sysid not in neighbours
-                and frame_msgid(frame) not in SWARM_WIDE_MSGIDS):
-            self.counters.unchecked += 1
-            return
+        if len(frame) >= _HEADER_LEN and frame[0] == codec.STX:  # frame_sysid, inlined
+            sysid = frame[5]
+            if (sysid in self._members and sysid not in neighbours
+                    and (frame[7] | (frame[8] << 8) | (frame[9] << 16)) not in SWARM_WIDE_MSGIDS):
+                self.counters.unchecked += 1
+                return
         self.assembler.add(self.link.receive(frame, t_ns), tick)
 
     def consume_and_step(self, tick: int) -> Any:
@@ -644,11 +655,16 @@ class AgentLoop:
         core = self.core
         neighbours = frozenset(core.supervisor.neighbours)
         deliver = self._deliver
+        stx = codec.STX
         for sysid in sorted(self._queues):
             queue = self._queues[sysid]
             while queue:
                 frame = queue.popleft()
-                mt = marker_tick(frame)
+                # marker_tick, inlined (hot loop)
+                mt = (_payload_u32(frame)
+                      if len(frame) >= _HEADER_LEN and frame[0] == stx
+                      and (frame[7] | (frame[8] << 8) | (frame[9] << 16)) == MSGID_TICK
+                      else None)
                 if mt is not None:
                     deliver(frame, tick, t_ns, wall, neighbours, marker=True)
                     if mt >= tick:
