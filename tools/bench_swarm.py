@@ -55,7 +55,7 @@ enabled = {monitor}
 
 def _lockstep(transport: str, record: bool, repeats: int, tmp: Path) -> dict[str, Any]:
     scenario = overrides(load_scenario("hexagon"), transport=transport, clock="lockstep")
-    walls, runs, startups, merges = [], [], [], []
+    walls, runs, startups, merges, cpus = [], [], [], [], []
     for r in range(repeats):
         res = launch(scenario, tmp / f"ls-{transport}-{record}-{r}", quiet=True, record=record)
         if res.status != 0:
@@ -65,6 +65,9 @@ def _lockstep(transport: str, record: bool, repeats: int, tmp: Path) -> dict[str
         runs.append(rep["timing"]["run_s"])
         startups.append(rep["timing"]["startup_s"])
         merges.append(rep["timing"].get("merge_s", 0.0))
+        cpu = rep["runtime"].get("cpu_ms_per_agent_tick")
+        if cpu is not None:
+            cpus.append(cpu)
     return {
         "transport": transport,
         "capture": record,
@@ -74,6 +77,7 @@ def _lockstep(transport: str, record: bool, repeats: int, tmp: Path) -> dict[str
         "merge_s": statistics.median(merges),
         "speed_x": scenario.duration_s / statistics.median(runs),
         "rss_mb": res.report["runtime"]["max_rss_mb"],
+        "cpu_ms": statistics.median(cpus) if cpus else None,
     }
 
 
@@ -130,13 +134,13 @@ def main(argv: list[str] | None = None) -> int:
         tmp = Path(tmp_name)
         print("\nlockstep, hexagon (6 agents, 10 s at 50 Hz), median of", args.repeats)
         print(f"{'transport':>9} {'capture':>7} {'wall s':>7} {'start-up':>8} {'run s':>6} "
-              f"{'merge s':>7} {'speed':>7} {'RSS MB':>7}")
+              f"{'merge s':>7} {'speed':>7} {'RSS MB':>7} {'CPU ms/agent-tick':>18}")
         for transport in ("zenoh", "udp"):
             for record in (True, False):
                 r = _lockstep(transport, record, args.repeats, tmp)
                 print(f"{r['transport']:>9} {str(r['capture']):>7} {r['wall_s']:7.2f} "
                       f"{r['startup_s']:8.2f} {r['run_s']:6.2f} {r['merge_s']:7.2f} "
-                      f"{r['speed_x']:6.1f}x {r['rss_mb']:7.1f}")
+                      f"{r['speed_x']:6.1f}x {r['rss_mb']:7.1f} {_fmt(r['cpu_ms'], 18)}")
         if args.lockstep_only:
             return 0
         print(f"\nrealtime, 50 Hz, {args.rt_duration:g} s, {args.rt_transport}, circle + cycle "
