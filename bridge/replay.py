@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
+from bridge.codec import STX as _STX
 from bridge.recorder import (
     CaptureContents,
     CaptureError,
@@ -35,7 +36,6 @@ from bridge.recorder import (
     topic_agent,
     topic_family,
 )
-from bridge.codec import STX as _STX
 from bridge.runtime import MSGID_TICK, SWARM_WIDE_MSGIDS, frame_msgid, frame_sysid
 
 _HEADER_LEN = 10
