@@ -30,6 +30,7 @@ from agents.kinematics import KinematicCheck
 from agents.model import axis_discrete
 from agents.monitor import Bank, design_bank
 from agents.noise import noise_model
+from agents.onset import OnsetTracker
 from agents.removal import RemovalBook, removal_disconnects
 from agents.stability import require_stable
 
@@ -122,6 +123,7 @@ class Supervisor:
         # a wave crosses the graph and its echoes die out within about twice the diameter
         self._relay_guard = 2 * _diameter(self.graph) + FLAG_HOLD_TICKS
         self.isolator.reset()
+        self.onsets = OnsetTracker(self.rate_hz)
         if self.monitor_config.enabled and not self.is_removed and self.neighbours:
             design = design_bank(
                 self.agent_id,
@@ -207,6 +209,11 @@ class Supervisor:
                 removal_refused=refused,
             )
         bank = self.bank
+        onsets = self.onsets
+        for k in bank.design.suspects:
+            nrep = neighbour_reports.get(k)
+            if nrep is not None:
+                onsets.observe_report(k, nrep.tick, nrep.outcome)
         # Disturbance flags in the reports. Source flag ("isolated", sender): the sender
         # controlled on held data, so its own dynamics left the model. Relay ("ambiguous",
         # source): passed on so that agents further away restart too, on the tick the
@@ -281,13 +288,20 @@ class Supervisor:
             # ascribes to its (large-prior) unmeasured states: it gives no isolation evidence
             got = classify(suspects, stats, thresholds, bank.warm)
             raw = got if got is not None else self._last_raw  # no information: hold
+            onsets.observe_own(tick, raw[0])
             outcome = raw[0]
             confirmed = True
             if outcome == "isolated":
                 k = raw[1]
                 k_rep = neighbour_reports.get(k)
                 recently_flagged = tick - self._flag_seen.get(k, -(10**9)) <= self._flag_window
-                if recently_flagged or (k_rep is not None and k_rep.candidate != 0):
+                # onsets.relays(k): k saw its current anomaly before this observer did, so
+                # it relays an effect from further away (agents.onset)
+                if (
+                    recently_flagged
+                    or (k_rep is not None and k_rep.candidate != 0)
+                    or onsets.relays(k)
+                ):
                     # k names another culprit or controlled on held data: the disturbance
                     # comes from beyond k
                     outcome = "outside"

@@ -125,8 +125,8 @@ def test_battery_expansion_and_errors(tmp_path: Path) -> None:
 
 # Reproducers of the two ways honest agents are named in the full battery
 # (docs/detection.md, "Why honest nodes are named"); owners: agents.isolation /
-# agents.supervisor. xfail until the isolation rule handles them; strict=False so a fix
-# shows up as XPASS.
+# agents.supervisor. Both were named honest relays before the onset rule (agents.onset):
+# an observer does not isolate a neighbour that saw the anomaly before it did.
 
 _REPRODUCERS = {
     "near-threshold-flicker": {
@@ -145,7 +145,6 @@ _REPRODUCERS = {
 }
 
 
-@pytest.mark.xfail(reason="known: honest relays named (docs/detection.md)", strict=False)
 @pytest.mark.parametrize("case", list(_REPRODUCERS))
 def test_reproducer_names_no_honest_agent(case: str) -> None:
     from tools.launcher import build_report, run_inprocess
