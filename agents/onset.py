@@ -32,15 +32,20 @@ class Onset:
     start: int | None = None
     """First tick of the current anomaly period, None when there is none."""
     last_anomaly: int | None = None
+    named: int | None = None
+    """First tick of the period at which the agent isolated another agent."""
 
-    def update(self, tick: int, outcome: str) -> None:
-        """Feed the outcome of ``tick`` (ticks must not go backwards)."""
+    def update(self, tick: int, outcome: str, names_other: bool = False) -> None:
+        """Feed the outcome of ``tick`` (ticks must not go backwards); ``names_other``: the
+        outcome isolates an agent other than the one that reports it."""
         if outcome in _QUIET:
             if self.last_anomaly is not None and tick - self.last_anomaly >= self.quiet_ticks:
-                self.start = self.last_anomaly = None
+                self.start = self.last_anomaly = self.named = None
             return
         if self.start is None:
             self.start = tick
+        if names_other and self.named is None:
+            self.named = tick
         self.last_anomaly = tick
 
 
@@ -64,19 +69,26 @@ class OnsetTracker:
         """The observer's raw outcome of ``tick`` (before any rule changed it)."""
         self.own.update(tick, outcome)
 
-    def observe_report(self, sender: int, tick: int, outcome: str) -> None:
+    def observe_report(self, sender: int, tick: int, outcome: str, candidate: int = 0) -> None:
         """A neighbour's report of its tick ``tick``; a repeated or older report is ignored."""
         if tick <= self._last_tick.get(sender, -1):
             return
         self._last_tick[sender] = tick
-        self.reported.setdefault(sender, Onset(self.quiet_ticks)).update(tick, outcome)
+        names_other = outcome == "isolated" and candidate not in (0, sender)
+        self.reported.setdefault(sender, Onset(self.quiet_ticks)).update(
+            tick, outcome, names_other
+        )
 
     def relays(self, suspect: int) -> bool:
-        """True when ``suspect`` saw its current anomaly strictly before the observer did."""
+        """True when ``suspect`` saw its current anomaly strictly before the observer did and,
+        before the observer saw anything, isolated another agent: it relays an effect whose
+        source it pointed at. (A compromised receiver also sees its altered inputs before its
+        neighbours see it move, but its residuals are all above threshold: it names nobody.)"""
         theirs = self.reported.get(suspect)
-        if theirs is None or theirs.start is None or self.own.start is None:
+        own = self.own.start
+        if theirs is None or theirs.start is None or own is None:
             return False
-        return theirs.start < self.own.start
+        return theirs.start < own and theirs.named is not None and theirs.named < own
 
     def reset(self) -> None:
         """Forget everything (a graph change: banks are redesigned and warm up again)."""

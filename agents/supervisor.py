@@ -213,7 +213,7 @@ class Supervisor:
         for k in bank.design.suspects:
             nrep = neighbour_reports.get(k)
             if nrep is not None:
-                onsets.observe_report(k, nrep.tick, nrep.outcome)
+                onsets.observe_report(k, nrep.tick, nrep.outcome, nrep.candidate)
         # Disturbance flags in the reports. Source flag ("isolated", sender): the sender
         # controlled on held data, so its own dynamics left the model. Relay ("ambiguous",
         # source): passed on so that agents further away restart too, on the tick the

@@ -28,7 +28,7 @@ def test_relay_is_a_neighbour_that_saw_it_first() -> None:
     # node attack on a at tick 10: a's neighbour k isolates a at 11, observer i (two hops
     # from a) sees k move at 12; k's report of tick 11 reaches i at tick 12.
     tracker.observe_report(3, 10, "none")
-    tracker.observe_report(3, 11, "isolated")
+    tracker.observe_report(3, 11, "isolated", candidate=2)
     tracker.observe_own(11, "none")
     tracker.observe_own(12, "isolated")
     assert tracker.relays(3)
@@ -50,9 +50,26 @@ def test_culprit_seen_at_the_same_tick_or_later_is_not_a_relay() -> None:
 
 def test_repeated_or_older_reports_are_ignored_and_reset_forgets() -> None:
     tracker = OnsetTracker(rate_hz=50)
-    tracker.observe_report(4, 20, "outside")
+    tracker.observe_report(4, 20, "isolated", candidate=5)
     tracker.observe_report(4, 19, "outside")  # older: ignored
     tracker.observe_own(21, "isolated")
     assert tracker.reported[4].start == 20 and tracker.relays(4)
     tracker.reset()
     assert not tracker.relays(4) and tracker.own.start is None
+
+
+def test_compromised_receiver_that_names_nobody_is_not_a_relay() -> None:
+    """node attack via the inbound stream: k sees its altered inputs first (all residuals
+    above: "outside"), its neighbours see k move a tick later; k must stay isolable."""
+    tracker = OnsetTracker(rate_hz=50)
+    tracker.observe_report(2, 10, "outside")
+    tracker.observe_own(11, "isolated")
+    tracker.observe_report(2, 11, "outside")
+    assert not tracker.relays(2)
+
+
+def test_held_data_flag_is_not_naming_another() -> None:
+    tracker = OnsetTracker(rate_hz=50)
+    tracker.observe_report(2, 10, "isolated", candidate=2)  # "I controlled on held data"
+    tracker.observe_own(11, "isolated")
+    assert not tracker.relays(2)
