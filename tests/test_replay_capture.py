@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import pytest
+from test_capture_run import SCENARIO as SIGNED_REMOVAL  # one scenario, one cached run
 
 from bridge.codec import new_mavlink
 from tools.cli import main
@@ -38,35 +39,7 @@ def swarm_run(base: Path, name: str, toml_text: str | None = None) -> Path:
     return out
 
 
-SIGNED_REMOVAL = """\
-name = "all-topics"
-description = "signed bias attack on UAV-2 from 1.5 s, isolated and removed"
-duration_s = 4.0
-rate_hz = 50
-seed = 3
-clock = "lockstep"
 
-[swarm]
-agents = 6
-graph = "circulant:1,2"
-formation = "hexagon"
-
-[monitor]
-remove = true
-
-[signing]
-enabled = true
-key = "capture test passphrase"
-
-[[attack]]
-kind = "bias"
-target = 2
-start_s = 1.5
-axis = "x"
-magnitude = 0.5
-keyed = true
-"""
-"""The scenario of tests/test_capture_run.py (same name and text: one cached run)."""
 
 
 @pytest.fixture(scope="module")
