@@ -14,65 +14,12 @@ from pathlib import Path
 
 import jsonschema
 import pytest
+from capture_runs import SIGNED_REMOVAL as SCENARIO
+from capture_runs import swarm_run
 from mcap.reader import make_reader
 
 from bridge.codec import new_mavlink
 from bridge.recorder import MAVLINK_ENCODING, SCHEMAS, topic_family
-
-SCENARIO = """\
-name = "all-topics"
-description = "signed bias attack on UAV-2 from 1.5 s, isolated and removed"
-duration_s = 4.0
-rate_hz = 50
-seed = 3
-clock = "lockstep"
-
-[swarm]
-agents = 6
-graph = "circulant:1,2"
-formation = "hexagon"
-
-[monitor]
-remove = true
-
-[signing]
-enabled = true
-key = "capture test passphrase"
-
-[[attack]]
-kind = "bias"
-target = 2
-start_s = 1.5
-axis = "x"
-magnitude = 0.5
-keyed = true
-"""
-
-
-def swarm_run(base: Path, name: str, toml_text: str | None = None) -> Path:
-    """Run a scenario in process with recorders, merge, write report.json (cached per session)."""
-    from bridge.recorder import capture_metadata, merge
-    from tools.launcher import build_report, run_inprocess, write_report
-    from tools.scenario import load_scenario
-
-    out = base / f"run-{name}"
-    if (out / "report.json").exists():
-        return out
-    out.mkdir(parents=True)
-    source = name
-    if toml_text is not None:
-        (out / "scenario.toml").write_text(toml_text)
-        source = str(out / "scenario.toml")
-    scenario = load_scenario(source)
-    summaries = run_inprocess(scenario, out)
-    logs = sorted(out.glob("uav-*.mcap"))
-    merge(
-        logs,
-        out / "capture.mcap",
-        metadata=capture_metadata(scenario.name, scenario.source.read_text()),
-    )
-    write_report(out / "report.json", build_report(scenario, summaries, wall_time_s=None))
-    return out
 
 
 @pytest.fixture(scope="module")

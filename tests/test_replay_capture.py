@@ -8,38 +8,10 @@ import time
 from pathlib import Path
 
 import pytest
-from test_capture_run import SCENARIO as SIGNED_REMOVAL  # one scenario, one cached run
+from capture_runs import SIGNED_REMOVAL, swarm_run
 
 from bridge.codec import new_mavlink
 from tools.cli import main
-
-
-def swarm_run(base: Path, name: str, toml_text: str | None = None) -> Path:
-    """Run a scenario in process with recorders, merge, write report.json (cached per session)."""
-    from bridge.recorder import capture_metadata, merge
-    from tools.launcher import build_report, run_inprocess, write_report
-    from tools.scenario import load_scenario
-
-    out = base / f"run-{name}"
-    if (out / "report.json").exists():
-        return out
-    out.mkdir(parents=True)
-    source = name
-    if toml_text is not None:
-        (out / "scenario.toml").write_text(toml_text)
-        source = str(out / "scenario.toml")
-    scenario = load_scenario(source)
-    summaries = run_inprocess(scenario, out)
-    merge(
-        sorted(out.glob("uav-*.mcap")),
-        out / "capture.mcap",
-        metadata=capture_metadata(scenario.name, scenario.source.read_text()),
-    )
-    write_report(out / "report.json", build_report(scenario, summaries, wall_time_s=None))
-    return out
-
-
-
 
 
 @pytest.fixture(scope="module")

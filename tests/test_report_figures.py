@@ -7,31 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from capture_runs import swarm_run
 
 from tools.cli import main
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-
-
-def swarm_run(base: Path, name: str) -> Path:
-    """Run a built-in scenario in process with recorders, merge, write report.json (cached)."""
-    from bridge.recorder import capture_metadata, merge
-    from tools.launcher import build_report, run_inprocess, write_report
-    from tools.scenario import load_scenario
-
-    out = base / f"run-{name}"
-    if (out / "report.json").exists():
-        return out
-    out.mkdir(parents=True)
-    scenario = load_scenario(name)
-    summaries = run_inprocess(scenario, out)
-    merge(
-        sorted(out.glob("uav-*.mcap")),
-        out / "capture.mcap",
-        metadata=capture_metadata(scenario.name, scenario.source.read_text()),
-    )
-    write_report(out / "report.json", build_report(scenario, summaries, wall_time_s=None))
-    return out
 
 
 @pytest.fixture(scope="module")
