@@ -59,12 +59,6 @@ def axis_discrete(vehicle: VehicleConfig, rate_hz: float) -> tuple[FloatArray, F
     return zoh(*axis_continuous(vehicle), 1.0 / rate_hz)
 
 
-def agent_continuous(vehicle: VehicleConfig, axes: int) -> tuple[FloatArray, FloatArray]:
-    """``A_i`` (n, n) and ``B_i`` (n, axes)."""
-    a1, b1 = axis_continuous(vehicle)
-    return _kron(np.eye(axes), a1), _kron(np.eye(axes), b1)
-
-
 def agent_discrete(
     vehicle: VehicleConfig, axes: int, rate_hz: float
 ) -> tuple[FloatArray, FloatArray]:

@@ -66,11 +66,6 @@ STRUCTURED_MIN_STATES = 40
 """Reduced filters with more states apply A through its Kronecker structure in the design."""
 
 
-def axis_matrix(state: FloatArray, axes: int) -> FloatArray:
-    """(n,) agent state -> (2, axes): column a = [p_a, v_a]."""
-    return np.asarray(state, dtype=float).reshape(axes, 2).T
-
-
 @dataclass(frozen=True)
 class BankDesign:
     """Everything a bank needs, computed once per graph. F suspects, N nodes, m measured nodes.
