@@ -27,7 +27,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
-from bridge.codec import STX as _STX
 from bridge.recorder import (
     CaptureContents,
     CaptureError,
@@ -36,9 +35,7 @@ from bridge.recorder import (
     topic_agent,
     topic_family,
 )
-from bridge.runtime import MSGID_TICK, SWARM_WIDE_MSGIDS, frame_msgid, frame_sysid
-
-_HEADER_LEN = 10
+from bridge.runtime import MSGID_TICK, frame_msgid, uses_frame
 
 
 class ReplayScenario(Protocol):
@@ -173,17 +170,10 @@ class _AgentReplayer:
             receive = self.link.receive
             add = self.assembler.add
             for data, frame_ns in frames:
-                # self._checks(data, neighbours), inlined (hot loop)
-                if len(data) >= _HEADER_LEN and data[0] == _STX:
-                    msgid = data[7] | (data[8] << 8) | (data[9] << 16)
-                    sysid = data[5]
-                    if msgid == MSGID_TICK or (
-                        sysid in members
-                        and sysid not in neighbours
-                        and msgid not in SWARM_WIDE_MSGIDS
-                    ):
-                        self.unchecked += 1
-                        continue
+                # barrier markers are recorded but never checked (AgentLoop._deliver)
+                if frame_msgid(data) == MSGID_TICK or not uses_frame(data, members, neighbours):
+                    self.unchecked += 1
+                    continue
                 add(receive(data, frame_ns), tick_of_frames)
         if self.state is None:
             return  # cut inside this tick, or an agent that stopped: nothing to step
@@ -239,21 +229,6 @@ class _AgentReplayer:
                     "t_s": g.tick / rate,
                 }
             )
-
-    def _checks(self, frame: bytes, neighbours: frozenset[int]) -> bool:
-        """Whether the live agent checked and decoded this delivered frame.
-
-        Mirrors ``AgentLoop._deliver``: barrier markers, and frames of swarm
-        members that are not neighbours (except swarm-wide accusations and graph
-        changes), are recorded but neither checked nor decoded.
-        """
-        msgid = frame_msgid(frame)
-        if msgid == MSGID_TICK:  # marker_tick(frame) is not None
-            return False
-        sysid = frame_sysid(frame)
-        return not (
-            sysid in self.members and sysid not in neighbours and msgid not in SWARM_WIDE_MSGIDS
-        )
 
     def summary(self) -> dict[str, Any]:
         c = self.link.counters

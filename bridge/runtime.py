@@ -134,6 +134,22 @@ def split_frames(data: bytes) -> list[bytes]:
     return out
 
 
+def uses_frame(frame: bytes, members: frozenset[int], neighbours: frozenset[int]) -> bool:
+    """Whether an agent checks and decodes this delivered (non-marker) frame.
+
+    The state/report/alert frames of swarm ``members`` that are not
+    ``neighbours`` carry nothing the step uses; accusations and graph changes
+    (:data:`SWARM_WIDE_MSGIDS`) are used from every sender. Bytes that are no
+    v2 header are used (the link counts them as malformed). The live runtime
+    and replay share this rule.
+    """
+    if len(frame) < _HEADER_LEN or frame[0] != codec.STX:
+        return True
+    sysid = frame[5]
+    return (sysid not in members or sysid in neighbours
+            or (frame[7] | (frame[8] << 8) | (frame[9] << 16)) in SWARM_WIDE_MSGIDS)
+
+
 def marker_tick(frame: bytes) -> int | None:
     """Tick of a MAVGUARD_TICK frame, None for any other frame."""
     return _payload_u32(frame) if frame_msgid(frame) == MSGID_TICK else None
@@ -636,15 +652,9 @@ class AgentLoop:
         """
         if self.recorder is not None:
             self.recorder.frame(self._rx, frame, t_ns, wall)
-        if marker:
+        if marker or not uses_frame(frame, self._members, neighbours):
             self.counters.unchecked += 1
             return
-        if len(frame) >= _HEADER_LEN and frame[0] == codec.STX:  # frame_sysid, inlined
-            sysid = frame[5]
-            if (sysid in self._members and sysid not in neighbours
-                    and (frame[7] | (frame[8] << 8) | (frame[9] << 16)) not in SWARM_WIDE_MSGIDS):
-                self.counters.unchecked += 1
-                return
         self.assembler.add(self.link.receive(frame, t_ns), tick)
 
     def consume_and_step(self, tick: int) -> Any:
