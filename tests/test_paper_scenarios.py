@@ -12,9 +12,10 @@ process per UAV, real sockets), chosen so that the suite stays within its budget
   Zenoh — one node attack and one communication attack, one per transport.
 
 Realtime runs get one tick of slack on every time bound. A realtime run that missed
-deadlines (a loaded machine) and then fails is reported as xfail with the count: held
-(stale) neighbour states make honest nodes look attacked (docs/detection.md, "Missing
-data"); with no deadline miss the checks are strict. The checks are the issue's:
+deadlines (a loaded machine) and then fails its latency or detection checks is reported
+as xfail with the count (held neighbour states suppress or delay isolation,
+docs/detection.md, "Missing data"); even then nobody but the target may be named and
+every tick must run. With no deadline miss the checks are strict. The checks are the issue's:
 
 * ``hexagon``: no decision and no alarm after warm-up; formation error < 0.05 m at the end;
 * ``node-attack``: UAV-1 and UAV-3 name UAV-2, nobody names anyone else, first isolation
@@ -169,6 +170,11 @@ def test_agent_processes(name: str, transport: str, clock: str, tmp_path: Path) 
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["transport"] == transport and report["clock"] == clock
     misses = report["runtime"]["deadline_misses"]
+    # Whatever the deadline misses, the monitors must never name an honest agent and the
+    # run must complete every tick: this part is strict in realtime too.
+    targets = {a["target"] for a in report["attacks"]}
+    assert {d["suspect"] for d in report["decisions"]} <= targets, report["decisions"]
+    assert report["runtime"]["ticks"] == report["runtime"]["ticks_planned"]
     try:
         CHECKS[name](report, _slack(scenario))
     except AssertionError as exc:
