@@ -242,6 +242,8 @@ def design_bank(
     mx = np.zeros((nf, nr, 2 * n_meas))
     p1 = np.zeros((nf, nr, nr))
     reduced_rows = []
+    rv = np.tile(rv_node, nr // 2)
+    prior = np.tile(np.array([noise.prior_pos_var, noise.prior_vel_var]) / q_unit, nr // 2)
     for f, k in enumerate(suspects):
         krows = _rows(graph, (k,))
         rrows = np.setdiff1d(np.arange(full), krows)
@@ -252,7 +254,6 @@ def design_bank(
         pos_in_r = np.searchsorted(rrows, mrows)
         a[f] = model.phi[np.ix_(rrows, rrows)]
         g = model.coupling[np.ix_(rrows, rrows)]
-        rv = np.tile(rv_node, nr // 2)
         cf = np.zeros((2 * n_meas, nr))
         cf[np.arange(2 * n_meas), pos_in_r] = 1.0
         c[f] = cf
@@ -261,7 +262,6 @@ def design_bank(
         mx[f] = (g * rv) @ cf.T
         # start-up: measured nodes from their first measurement (error -v_m), the others
         # with the large prior; then one prediction with the exact cross term.
-        prior = np.tile(np.array([noise.prior_pos_var, noise.prior_vel_var]) / q_unit, nr // 2)
         p0 = np.diag(prior)
         p0[np.ix_(pos_in_r, pos_in_r)] = r[f]
         x_cross = -(cf.T @ cf) @ (rv[:, None] * g.T)  # E[e0 nu0^T]
@@ -496,8 +496,8 @@ class Bank:
         x[self._ar, d.input_rows] = y[d.input_rows]
         e = y[d.meas_rows] - x[self._ar, d.meas_rows]
         use = np.minimum(np.maximum(idx, 0), self._t_len - 1)
-        gain = d.gain_table[use, np.arange(self.nf)]
-        sinv = d.sinv_table[use, np.arange(self.nf)]
+        gain = d.gain_table[use, self._arf]
+        sinv = d.sinv_table[use, self._arf]
         e[skip] = 0.0
         stats[:] = (np.matmul(sinv, e) * e).sum(axis=(1, 2))
         stats[skip] = np.nan
