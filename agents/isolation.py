@@ -67,14 +67,6 @@ def classify(
     return ("ambiguous", 0)
 
 
-def consistent(observer: int, candidate: int, reports: Mapping[int, Report]) -> bool:
-    """Suspect-consistency rule: k's report must not name a candidate other than ``observer``."""
-    rep = reports.get(candidate)
-    if rep is None:
-        return True
-    return rep.candidate in (0, observer)
-
-
 def corroborated(candidate: int, reports: Mapping[int, Report]) -> bool:
     """Corroboration rule (a stricter form of the consistency rule): k's own report of its
     previous tick must say that k's monitor sees the anomaly itself (``outside`` or
