@@ -38,7 +38,6 @@ class KinematicCheck:
     ) -> None:
         n = np.array([bd1[1, 0], -bd1[0, 0]])
         self.n = n / np.linalg.norm(n)
-        self.ad1 = ad1
         self._ad1_t = np.ascontiguousarray(ad1.T)
         self.axes = axes
         rv = np.diag([noise.pos_var, noise.vel_var])
