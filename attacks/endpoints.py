@@ -53,6 +53,23 @@ def parse_udp(uri: str) -> tuple[str, int]:
     return host, int(port_text)
 
 
+def _recv_batch(sock: socket.socket) -> list[tuple[bytes, Any]]:
+    """Up to 256 queued datagrams ``(data, sender address)`` of a non-blocking socket.
+
+    An ``OSError`` (ICMP port unreachable from an old client, or nobody listening
+    at a forward address yet) skips to the next datagram.
+    """
+    out: list[tuple[bytes, Any]] = []
+    while len(out) < 256:
+        try:
+            out.append(sock.recvfrom(MAX_DATAGRAM))
+        except (BlockingIOError, InterruptedError):
+            break
+        except OSError:
+            continue
+    return out
+
+
 class UdpListen:
     """Bound socket; replies go to the last client address."""
 
@@ -78,18 +95,11 @@ class UdpListen:
         return self.sock.fileno()
 
     def recv_nowait(self) -> list[bytes]:
-        out: list[bytes] = []
-        while len(out) < 256:
-            try:
-                data, addr = self.sock.recvfrom(MAX_DATAGRAM)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:  # ICMP port unreachable from an old client
-                continue
-            self.client = addr
-            out.append(data)
-        self.counters["received"] += len(out)
-        return out
+        got = _recv_batch(self.sock)
+        if got:
+            self.client = got[-1][1]
+        self.counters["received"] += len(got)
+        return [data for data, _addr in got]
 
     def send(self, data: bytes) -> None:
         if self.client is None:
@@ -125,17 +135,9 @@ class UdpForward:
         return self.sock.fileno()
 
     def recv_nowait(self) -> list[bytes]:
-        out: list[bytes] = []
-        while len(out) < 256:
-            try:
-                data, _addr = self.sock.recvfrom(MAX_DATAGRAM)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:  # ICMP port unreachable: nobody listens there (yet)
-                continue
-            out.append(data)
-        self.counters["received"] += len(out)
-        return out
+        got = _recv_batch(self.sock)
+        self.counters["received"] += len(got)
+        return [data for data, _addr in got]
 
     def send(self, data: bytes) -> None:
         try:
