@@ -279,8 +279,6 @@ class InputAssembler:
                          neighbour_reports=reports, accusations=accusations,
                          missing=tuple(missing))
 
-    take = collect
-
 
 def _report(sender: int, info: codec.MonitorReport) -> Any:
     residuals = tuple(Residual(suspect=s, statistic=x, threshold=t) for s, x, t in info.residuals)
