@@ -32,8 +32,9 @@ with the start-up prior elsewhere) at the next tick where its data are all fresh
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 from numpy.typing import NDArray
@@ -108,6 +109,13 @@ class BankDesign:
     sequence_ticks: int
     noise: NoiseModel
     offsets: FloatArray
+
+    def __post_init__(self) -> None:
+        # designs are shared (design_bank is memoised): nobody may write into them
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
 
 
 def _rows(graph: Graph, nodes: tuple[int, ...]) -> IntArray:
@@ -202,6 +210,7 @@ def _riccati_sequence(
     return np.array(gains), np.array(covs), np.array(sinvs), converged
 
 
+@functools.lru_cache(maxsize=128)
 def design_bank(
     observer: int,
     graph: Graph,

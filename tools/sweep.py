@@ -30,14 +30,14 @@ the tests that need it (``fresh = False``), so they are *observed* as missing in
 (``missing_inputs`` of the runtime), not isolated; for them the score that matters is
 ``honest_named`` (is an honest node blamed for the missing data?).
 
-Workers: ``multiprocessing`` (spawn) over the available cores; each worker caches
-monitor designs (:func:`agents.monitor.design_bank` is a pure function of frozen
-configs, the same for every seed), which is what makes a battery affordable.
+Workers: ``multiprocessing`` (spawn) over the available cores; runs are ordered by design
+so each worker reuses memoised monitor designs (:func:`agents.monitor.design_bank` is
+memoised: a pure function of frozen configs, the same for every seed), which is what
+makes a battery affordable.
 """
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 import multiprocessing as mp
@@ -50,23 +50,6 @@ from pathlib import Path
 from typing import IO, Any
 
 from tools.battery import Battery, RunSpec
-
-_DESIGN_CACHE_SIZE = 512
-
-
-def install_design_cache() -> None:
-    """Memoise the monitor design in this process (pure function of hashable configs).
-
-    ``Supervisor`` calls ``agents.supervisor.design_bank``; the cached function returns
-    the same frozen :class:`agents.monitor.BankDesign` (read-only arrays) for equal
-    arguments. Only the sweep's workers do this.
-    """
-    import agents.supervisor as supervisor
-
-    if not hasattr(supervisor.design_bank, "cache_info"):
-        supervisor.design_bank = functools.lru_cache(maxsize=_DESIGN_CACHE_SIZE)(
-            supervisor.design_bank)
-
 
 # --------------------------------------------------------------------------- one run
 
@@ -142,10 +125,6 @@ def run_one(run: RunSpec) -> dict[str, Any]:
     return out
 
 
-def _worker_init() -> None:
-    install_design_cache()
-
-
 def _run_safe(run: RunSpec) -> dict[str, Any]:
     try:
         return run_one(run)
@@ -163,7 +142,6 @@ def run_battery(battery: Battery, jobs: int | None = None,
     runs = sorted(battery.runs, key=lambda r: (r.design_key, r.index))
     results: list[dict[str, Any]] = []
     if jobs <= 1:
-        install_design_cache()
         for r in runs:
             results.append(_run_safe(r))
             if progress:
@@ -171,7 +149,7 @@ def run_battery(battery: Battery, jobs: int | None = None,
     else:
         chunk = max(1, min(16, len(runs) // (jobs * 8) or 1))
         ctx = mp.get_context("spawn")
-        with ctx.Pool(jobs, initializer=_worker_init) as pool:
+        with ctx.Pool(jobs) as pool:
             for res in pool.imap_unordered(_run_safe, runs, chunksize=chunk):
                 results.append(res)
                 if progress:
