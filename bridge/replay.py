@@ -35,7 +35,15 @@ from bridge.recorder import (
     topic_agent,
     topic_family,
 )
-from bridge.runtime import MSGID_TICK, frame_msgid, uses_frame
+from bridge.runtime import (
+    MSGID_TICK,
+    accusation_row,
+    alarm_row,
+    decision_row,
+    frame_msgid,
+    removal_row,
+    uses_frame,
+)
 
 
 class ReplayScenario(Protocol):
@@ -189,46 +197,13 @@ class _AgentReplayer:
         if out.ready and self.ready_tick is None:
             self.ready_tick = tick
         if out.decision is not None:
-            d = out.decision
-            self.decisions.append(
-                {
-                    "observer": self.agent_id,
-                    "suspect": int(d.suspect),
-                    "tick": int(d.tick),
-                    "t_s": d.tick / rate,
-                    "class": d.cls,
-                }
-            )
+            self.decisions.append(decision_row(self.agent_id, out.decision, rate))
         if out.alarm is not None:
-            a = out.alarm
-            self.alarms.append(
-                {
-                    "observer": self.agent_id,
-                    "tick": int(a.tick),
-                    "t_s": a.tick / rate,
-                    "kind": a.kind,
-                }
-            )
+            self.alarms.append(alarm_row(self.agent_id, out.alarm, rate))
         if out.accusation is not None:
-            ac = out.accusation
-            self.accusations.append(
-                {
-                    "accuser": int(ac.accuser),
-                    "suspect": int(ac.suspect),
-                    "tick": int(ac.tick),
-                    "t_s": ac.tick / rate,
-                }
-            )
+            self.accusations.append(accusation_row(out.accusation, rate))
         if out.graph_change is not None:
-            g = out.graph_change
-            self.removals.append(
-                {
-                    "observer": self.agent_id,
-                    "node": int(g.removed_node),
-                    "tick": int(g.tick),
-                    "t_s": g.tick / rate,
-                }
-            )
+            self.removals.append(removal_row(self.agent_id, out.graph_change, rate))
 
     def summary(self) -> dict[str, Any]:
         c = self.link.counters

@@ -334,6 +334,32 @@ def _alerts(agent_id: int, out: Any) -> list[str]:
     return texts
 
 
+# --------------------------------------------------------------------------- summary rows
+
+
+def decision_row(observer: int, d: Any, rate_hz: int) -> dict[str, Any]:
+    """Summary row of an ``agents.events.Decision`` (live summary and replay alike)."""
+    return {"observer": observer, "suspect": int(d.suspect), "tick": int(d.tick),
+            "t_s": d.tick / rate_hz, "class": d.cls}
+
+
+def alarm_row(observer: int, a: Any, rate_hz: int) -> dict[str, Any]:
+    """Summary row of an alarm."""
+    return {"observer": observer, "tick": int(a.tick), "t_s": a.tick / rate_hz, "kind": a.kind}
+
+
+def accusation_row(ac: Any, rate_hz: int) -> dict[str, Any]:
+    """Summary row of an ``agents.events.Accusation``."""
+    return {"accuser": int(ac.accuser), "suspect": int(ac.suspect), "tick": int(ac.tick),
+            "t_s": ac.tick / rate_hz}
+
+
+def removal_row(observer: int, g: Any, rate_hz: int) -> dict[str, Any]:
+    """Summary row of a graph change (one removed node)."""
+    return {"observer": observer, "node": int(g.removed_node), "tick": int(g.tick),
+            "t_s": g.tick / rate_hz}
+
+
 # --------------------------------------------------------------------------- the agent loop
 
 
@@ -726,24 +752,19 @@ class AgentLoop:
             self._event(tick, t_ns, "ready")
         if sup.decision is not None:
             d = sup.decision
-            self.decisions.append({"observer": self.id, "suspect": int(d.suspect),
-                                   "tick": int(d.tick), "t_s": d.tick / self.plan.rate_hz,
-                                   "class": d.cls})
+            self.decisions.append(decision_row(self.id, d, self.plan.rate_hz))
             self._event(tick, t_ns, "decision", suspect=int(d.suspect), **{"class": d.cls})
         if sup.alarm is not None:
             a = sup.alarm
-            self.alarms.append({"observer": self.id, "tick": int(a.tick),
-                                "t_s": a.tick / self.plan.rate_hz, "kind": a.kind})
+            self.alarms.append(alarm_row(self.id, a, self.plan.rate_hz))
             self._event(tick, t_ns, "alarm", kind=a.kind)
         if sup.accusation is not None:
             ac = sup.accusation
-            self.accusations.append({"accuser": int(ac.accuser), "suspect": int(ac.suspect),
-                                     "tick": int(ac.tick), "t_s": ac.tick / self.plan.rate_hz})
+            self.accusations.append(accusation_row(ac, self.plan.rate_hz))
             self._event(tick, t_ns, "accusation", suspect=int(ac.suspect), accuser=int(ac.accuser))
         if sup.graph_change is not None:
             g = sup.graph_change
-            self.removals.append({"observer": self.id, "node": int(g.removed_node),
-                                  "tick": int(g.tick), "t_s": g.tick / self.plan.rate_hz})
+            self.removals.append(removal_row(self.id, g, self.plan.rate_hz))
             if rec is not None:
                 rec.json(GRAPH_TOPIC, graph_json(self.id, tick, t_ns, g.removed_node, g.edges),
                          t_ns, wall)
