@@ -142,11 +142,14 @@ def _interrupt_running_swarm(tmp_path: Path, name: str, transport: str,
                              ) -> tuple[int, str, list[int], Path]:
     """Launch a realtime hexagon, wait until its 6 agents are flying, ``hit`` it.
 
+    The run is planned for 60 s so that the hit lands mid-flight even on a loaded machine
+    (a 10 s run could finish before a late hit and exit 0).
+
     Returns the launcher's exit status, its stderr, the agent PIDs and the out dir.
     """
     out = tmp_path / "out"
     launcher = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "run", str(_scenario(tmp_path, name)),
+        [sys.executable, "-m", "tools.cli", "run", str(_scenario(tmp_path, name, duration=60.0)),
          "--out", str(out), "--clock", "realtime", "--transport", transport, "--quiet"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
@@ -176,7 +179,7 @@ def test_ctrl_c_stops_every_child_and_still_reports(tmp_path: Path) -> None:
     report = json.loads((out / "report.json").read_text())
     assert report["complete"] is False
     assert any("interrupted" in p for p in report["problems"])
-    assert 0 < report["runtime"]["ticks"] < 500
+    assert 0 < report["runtime"]["ticks"] < report["runtime"]["ticks_planned"]
     assert (out / "capture.mcap").exists()
 
 
