@@ -10,7 +10,8 @@ nanoseconds: tick ``k`` starts at ``k * period_ns``.
 * :class:`RealtimeClock` maps scenario time to the wall clock from a shared
   epoch (``time.time_ns()`` at the launcher, so agent processes tick in
   phase). Tick ``k`` starts at ``epoch + k * period``; the consume deadline is
-  mid-tick (``period / 2``), as the per-tick protocol says.
+  three quarters into the tick (:data:`CONSUME_AT`), which leaves a quarter
+  period for the step (0.3-1 ms) before the next broadcast.
 """
 
 from __future__ import annotations
@@ -18,6 +19,13 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from typing import Protocol
+
+
+CONSUME_AT = 0.75
+"""Realtime consume deadline as a fraction of the period after the tick start.
+
+Late enough that a sender scheduled 10-14 ms late on a loaded 2-core machine still
+makes it at 50 Hz, early enough that the step ends before the next tick."""
 
 
 class Clock(Protocol):
@@ -108,7 +116,7 @@ class RealtimeClock:
             self._sleep(min((start - now) / 1e9, 0.05))
 
     def deadline_ns(self, tick: int) -> int | None:
-        return self.wall_of(self.tick_ns(tick) + self.period_ns // 2)
+        return self.wall_of(self.tick_ns(tick) + int(self.period_ns * CONSUME_AT))
 
     def wall_ns(self) -> int:
         return self._wall()

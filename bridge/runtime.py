@@ -21,8 +21,11 @@ per-tick protocol of ``docs/design.md`` for one agent, tick ``k``:
    (timeout ``lockstep_timeout_s``; a silent agent is recorded as missing,
    dropped from the barrier until it speaks again, and the tick proceeds with
    its last value). *Realtime* waits until the markers are in or until
-   mid-tick (``period/2``), whichever is first; a neighbour whose tick-``k``
-   state is not in by then is a deadline miss. With no misses both consume
+   ``clock.CONSUME_AT`` (3/4) of the period, whichever is first; a tick that
+   started late waits at least ``period/4`` after its own broadcast (never
+   past the start of the next tick), since a machine-wide stall delays every
+   sender alike.
+   A neighbour whose tick-``k`` state is not in by then is a deadline miss. With no misses both consume
    exactly the same frames.
 3. **consume**: per sender in sysid order, frames go through the inbound
    chain (markers bypass it), are recorded on ``/uav/{id}/rx`` with the tick's
@@ -56,7 +59,7 @@ from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConf
 from agents.core import AgentCore, TickInputs
 from agents.events import Accusation, Report, Residual
 from bridge import codec
-from bridge.clock import Clock, LockstepClock
+from bridge.clock import CONSUME_AT, Clock, LockstepClock
 from bridge.link import Link
 from bridge.recorder import (
     ATTACK_TOPIC,
@@ -860,6 +863,7 @@ def run_agent(loop: AgentLoop, *, stop: StopFlag | None = None,
     timeout_ns = int(plan.lockstep_timeout_s * 1e9)
     resend_ns = min(timeout_ns // 4, 250_000_000)
     slice_s = 0.05
+    grace_ns = plan.period_ns // 4
     usage = resource.getrusage(resource.RUSAGE_SELF)
     loop.cpu_at_start = usage.ru_utime + usage.ru_stime
     for tick in range(plan.ticks):
@@ -873,13 +877,19 @@ def run_agent(loop: AgentLoop, *, stop: StopFlag | None = None,
         loop.broadcast(tick)
         deadline = clock.deadline_ns(tick)
         started = clock.wall_ns()
+        if deadline is not None:
+            # a tick that started late (a stall of the whole machine delays every
+            # sender alike) still gives the neighbours a quarter period after our
+            # own broadcast, never past the start of the next tick
+            next_start = deadline + plan.period_ns - int(plan.period_ns * CONSUME_AT)
+            deadline = max(deadline, min(started + grace_ns, next_start))
         resent = False
         while True:
             waiting = loop.waiting_for(tick)
             if not waiting:
                 break
             now = clock.wall_ns()
-            if deadline is not None:  # realtime: consume what is in by mid-tick
+            if deadline is not None:  # realtime: consume what is in by the deadline
                 if now >= deadline:
                     break
                 loop.pump(min(slice_s, (deadline - now) / 1e9))

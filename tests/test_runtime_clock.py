@@ -1,4 +1,4 @@
-"""Clocks: integer-ns tick times, realtime pacing from a shared epoch, mid-tick deadline."""
+"""Clocks: integer-ns tick times, realtime pacing from a shared epoch, deadline 3/4 into the tick."""
 
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ def test_realtime_waits_for_the_tick_and_reports_lateness() -> None:
     assert all(s <= 0.05 for s in wall.sleeps)  # sleeps in short slices (stop stays responsive)
     wall.now += 33_000_000  # busy: 33 ms past tick 5
     assert clock.wait_tick(6) == 13_000_000  # 13 ms late for tick 6, no sleep
-    assert clock.deadline_ns(6) == 1_000_000_000 + 6 * 20_000_000 + 10_000_000  # mid-tick
+    assert clock.deadline_ns(6) == 1_000_000_000 + 6 * 20_000_000 + 15_000_000  # 3/4 in
 
 
 def test_make_clock() -> None:
