@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.special import chdtri
 
+from agents.chi2 import inverse_survival
 from agents.noise import NoiseModel
 
 FloatArray = NDArray[np.float64]
@@ -42,7 +42,7 @@ class KinematicCheck:
         self.axes = axes
         rv = np.diag([noise.pos_var, noise.vel_var])
         self.var = float(self.n @ (rv + ad1 @ rv @ ad1.T) @ self.n)
-        self.threshold = float(chdtri(axes, false_alarm_probability))
+        self.threshold = inverse_survival(axes, false_alarm_probability)
         self._last: dict[int, FloatArray] = {}
 
     def step(self, node: int, state: FloatArray | None, fresh: bool) -> float:

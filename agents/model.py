@@ -15,8 +15,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
-import scipy.linalg
 from numpy.typing import NDArray
 
 from agents.config import SwarmConfig, VehicleConfig
@@ -39,6 +40,27 @@ def axis_continuous(vehicle: VehicleConfig) -> tuple[FloatArray, FloatArray]:
     return a1, b1
 
 
+def expm(m: FloatArray) -> FloatArray:
+    """Matrix exponential of a small square matrix: scaling and squaring of a Taylor series.
+
+    Scaled to norm <= 1/2, 20 terms leave a truncation error below 1e-25 of the
+    scaled result, so the result matches ``scipy.linalg.expm`` to rounding (tested);
+    numpy only, which keeps scipy off an agent's start-up (docs/design.md).
+    """
+    m = np.asarray(m, dtype=np.float64)
+    norm = float(np.abs(m).sum(axis=1).max()) if m.size else 0.0
+    squarings = max(0, math.ceil(math.log2(norm)) + 1) if norm > 0.5 else 0
+    scaled = m / (2.0 ** squarings)
+    result = np.eye(m.shape[0])
+    term = np.eye(m.shape[0])
+    for j in range(1, 21):
+        term = term @ scaled / j
+        result = result + term
+    for _ in range(squarings):
+        result = result @ result
+    return result
+
+
 def zoh(a: FloatArray, b: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
     """Exact zero-order-hold discretisation via the matrix exponential of the augmented matrix.
 
@@ -48,7 +70,7 @@ def zoh(a: FloatArray, b: FloatArray, dt: float) -> tuple[FloatArray, FloatArray
     aug = np.zeros((n + m, n + m))
     aug[:n, :n] = a
     aug[:n, n:] = b
-    ex = scipy.linalg.expm(aug * dt)
+    ex = expm(aug * dt)
     return ex[:n, :n], ex[:n, n:]
 
 

@@ -38,8 +38,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.special import chdtri
 
+from agents.chi2 import inverse_survival
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.errors import DesignError
 from agents.formation import swarm_offsets
@@ -235,7 +235,7 @@ def design_bank(
     n_meas = len(suspects)  # observer + (deg - 1) others
     dof = 2 * n_meas * axes
     pfa = monitor.false_alarm_probability
-    threshold = float(chdtri(dof, pfa)) if nf else 0.0
+    threshold = inverse_survival(dof, pfa) if nf else 0.0
     thresholds = np.full(nf, threshold)
     full = 2 * n_nodes
     nr = full - 2

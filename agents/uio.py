@@ -22,7 +22,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import NDArray
 
 from agents.errors import DesignError
@@ -109,6 +108,8 @@ def steady_state_gain(
     ``x[t+1] = A x + nu``, ``y = C x + eta``, ``cov(nu) = Q``, ``cov(eta) = R``,
     ``E[nu eta^T] = M``. Solved with :func:`scipy.linalg.solve_discrete_are`.
     """
+    import scipy.linalg  # design tools only: keeps scipy off an agent's start-up
+
     n = a.shape[0]
     cross = np.zeros((n, c.shape[0])) if m is None else m
     p = scipy.linalg.solve_discrete_are(a.T, c.T, q, r, s=cross)
