@@ -107,7 +107,8 @@ class _McapWriter:
         if compression == "zstd":
             import zstandard
 
-            self._compress = zstandard.ZstdCompressor().compress
+            # level 1: ~30 % less CPU per chunk than the default 3 for ~2 % more bytes
+            self._compress = zstandard.ZstdCompressor(level=1).compress
         elif compression == "lz4":
             import lz4.frame
 
@@ -115,14 +116,17 @@ class _McapWriter:
         self._chunk_size = chunk_size
         self._pos = 0
         self._write(_MAGIC + _record_bytes(Header(profile="", library=library)))
-        self._buf = bytearray()
-        self._index: dict[int, list[int]] = {}
+        self.buf = bytearray()
+        """The open chunk's records (cleared in place when the chunk is written)."""
+        self.slots: dict[int, list[Any]] = {}
+        """Per channel id ``[channel_id, next_sequence, flat_index]``: the sequence counts
+        every message of the channel so far; ``flat_index`` is ``[log_ns, offset, ...]`` of
+        the open chunk's messages (the chunk's message index)."""
         self._chunk_start = 0
         self._chunk_end = 0
         self._schemas: list[Schema] = []
         self._schema_ids: set[int] = set()
         self._channels: list[Channel] = []
-        self._counts: dict[int, int] = {}
         self._message_count = 0
         self._start = 0
         self._end = 0
@@ -131,7 +135,13 @@ class _McapWriter:
         self._metadata_indexes: list[MetadataIndex] = []
 
     def _write(self, data: bytes) -> None:
-        self._stream.write(data)
+        """Hand ``data`` to the stream completely (an unbuffered file may write part)."""
+        view = memoryview(data)
+        while view:
+            n = self._stream.write(view)
+            if n is None:  # a non-blocking raw stream that could not take it: not a file
+                raise CaptureError("capture stream refused a write")
+            view = view[n:]
         self._pos += len(data)
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
@@ -153,7 +163,7 @@ class _McapWriter:
         schema = Schema(id=sid, name=name, encoding=encoding, data=data)
         self._schemas.append(schema)
         self._schema_ids.add(sid)
-        self._buf += _record_bytes(schema)
+        self.buf += _record_bytes(schema)
         return sid
 
     def register_channel(
@@ -165,8 +175,8 @@ class _McapWriter:
         channel_id: int | None = None,
     ) -> int:
         """Register a channel (id: given, or the next free one from 4096)."""
-        cid = channel_id if channel_id is not None else self._free_id(self._counts)
-        if cid in self._counts:
+        cid = channel_id if channel_id is not None else self._free_id(self.slots)
+        if cid in self.slots:
             raise CaptureError(f"channel id {cid} registered twice")
         channel = Channel(
             id=cid,
@@ -176,9 +186,8 @@ class _McapWriter:
             metadata=dict(metadata),
         )
         self._channels.append(channel)
-        self._counts[cid] = 0
-        self._index[cid] = []
-        self._buf += _record_bytes(channel)
+        self.slots[cid] = [cid, 0, []]
+        self.buf += _record_bytes(channel)
         return cid
 
     @staticmethod
@@ -188,23 +197,30 @@ class _McapWriter:
     def add_group(self, log_ns: int, blob: bytes, entries: Sequence[int]) -> None:
         """Append complete message records (same log time) copied from another file.
 
-        ``entries`` is ``[channel_id, offset_in_blob, ...]`` for the message index.
+        ``entries`` is ``[channel_id, offset_in_blob, ...]`` for the message index; the
+        records keep their own sequence numbers.
         """
-        buf = self._buf
+        buf = self.buf
         base = len(buf)
-        index = self._index
+        slots = self.slots
         for k in range(0, len(entries), 2):
-            index[entries[k]] += (log_ns, base + entries[k + 1])
+            slot = slots[entries[k]]
+            slot[1] += 1
+            slot[2] += (log_ns, base + entries[k + 1])
         buf += blob
         if len(buf) >= self._chunk_size:
             self._finish_chunk()
 
     def add_message(self, channel_id: int, log_ns: int, pub_ns: int, data: bytes) -> None:
-        """Append one message to the open chunk (sequence = per-channel count)."""
-        buf = self._buf
-        index = self._index[channel_id]
-        seq = self._counts[channel_id] + (len(index) >> 1)
-        index += (log_ns, len(buf))
+        """Append one message to the open chunk (sequence = per-channel count).
+
+        :class:`bridge.recorder.Recorder` inlines this (``buf``, ``slots``) on its hot path.
+        """
+        buf = self.buf
+        slot = self.slots[channel_id]
+        seq = slot[1]
+        slot[1] = seq + 1
+        slot[2] += (log_ns, len(buf))
         buf += _MSG_RECORD.pack(0x05, _MSG_FIXED + len(data), channel_id, seq, log_ns, pub_ns)
         buf += data
         if len(buf) >= self._chunk_size:
@@ -215,54 +231,48 @@ class _McapWriter:
         self._finish_chunk()
 
     def _finish_chunk(self) -> None:
-        buf = self._buf
+        buf = self.buf
         if not buf:
             return
-        times = [t for flat in self._index.values() for t in flat[0::2]]
+        slots = [slot for slot in self.slots.values() if slot[2]]
+        times = [t for slot in slots for t in slot[2][0::2]]
         self._chunk_start = min(times, default=0)
         self._chunk_end = max(times, default=0)
         raw = bytes(buf)
+        buf.clear()
         packed = self._compress(raw) if self._compress is not None else raw
         comp = self._compression.encode()
         head = _CHUNK_FIXED.pack(self._chunk_start, self._chunk_end, len(raw), zlib.crc32(raw))
         body_len = len(head) + 4 + len(comp) + 8 + len(packed)
         chunk_offset = self._pos
-        self._write(
-            b"".join(
-                (
-                    _RECORD_HEAD.pack(0x06, body_len),
-                    head,
-                    struct.pack("<I", len(comp)),
-                    comp,
-                    struct.pack("<Q", len(packed)),
-                    packed,
-                )
-            )
-        )
-        chunk_length = self._pos - chunk_offset
-        index_start = self._pos
+        parts = [
+            _RECORD_HEAD.pack(0x06, body_len),
+            head,
+            struct.pack("<I", len(comp)),
+            comp,
+            struct.pack("<Q", len(packed)),
+            packed,
+        ]
+        chunk_length = 9 + body_len
+        index_start = at = chunk_offset + chunk_length
         offsets: dict[int, int] = {}
-        parts = []
         n_messages = 0
-        at = index_start
-        for channel_id, flat in self._index.items():
-            if not flat:
-                continue
-            n_messages += len(flat) // 2
-            self._counts[channel_id] += len(flat) // 2
+        for slot in slots:
+            flat = slot[2]
+            n_messages += len(flat) >> 1
             entries = struct.pack(f"<{len(flat)}Q", *flat)
             record = b"".join(
                 (
                     _RECORD_HEAD.pack(0x07, 2 + 4 + len(entries)),
-                    struct.pack("<HI", channel_id, len(entries)),
+                    struct.pack("<HI", slot[0], len(entries)),
                     entries,
                 )
             )
-            offsets[channel_id] = at
+            offsets[slot[0]] = at
             at += len(record)
             parts.append(record)
             flat.clear()
-        self._write(b"".join(parts))
+        self._write(b"".join(parts))  # chunk and its message indexes: one write
         if n_messages:
             if self._message_count == 0:
                 self._start, self._end = self._chunk_start, self._chunk_end
@@ -284,7 +294,6 @@ class _McapWriter:
                 uncompressed_size=len(raw),
             )
         )
-        self._buf = bytearray()
 
     def finish(self) -> None:
         """Last chunk, DataEnd, the summary section, the footer and the closing magic."""
@@ -306,7 +315,7 @@ class _McapWriter:
                         chunk_count=len(self._chunk_indexes),
                         message_start_time=self._start,
                         message_end_time=self._end,
-                        channel_message_counts=dict(self._counts),
+                        channel_message_counts={c: slot[1] for c, slot in self.slots.items()},
                     )
                 ],
             ),

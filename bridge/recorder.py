@@ -28,9 +28,12 @@ deterministic in lockstep), ``publish_time_ns`` the wall clock. The recorder
 never reads a clock: when ``publish_time_ns`` is omitted it equals the log time.
 
 Call order of a :class:`Recorder`: construct (opens the file, writes the
-header and the metadata records) → :meth:`Recorder.frame` /
-:meth:`Recorder.json` … → :meth:`Recorder.close` (writes summary and index;
-idempotent). Channels are registered lazily on first use.
+header and the metadata records) → :meth:`Recorder.frame` / :meth:`Recorder.frames`
+/ :meth:`Recorder.json` / :meth:`Recorder.state` / :meth:`Recorder.residuals` … →
+:meth:`Recorder.close` (writes summary and index; idempotent). Channels are
+registered lazily on first use. ``state`` and ``residuals`` write the same bytes
+as ``json(topic, state_json(...))`` / ``json(topic, residual_json(...))`` from
+preformatted templates (the per-tick bodies are most of the recording cost).
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ import heapq
 import io
 import itertools
 import json as _json
+import math
 import struct
 import warnings
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -91,7 +95,9 @@ __all__ = [
     "attack_json",
     "event_json",
     "graph_json",
+    "residual_bytes",
     "residual_json",
+    "state_bytes",
     "state_from_json",
     "state_json",
     # metadata
@@ -328,6 +334,56 @@ def capture_metadata(
 
 
 _ENCODE = _json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+_MSG_PACK = struct.Struct("<BQHIQQ").pack  # message record head: opcode, length, channel, seq,
+# log time, publish time (= bridge.mcap_io._MSG_RECORD)
+
+# Preformatted bodies of the fixed-shape per-tick messages: byte for byte what
+# ``_ENCODE(state_json(...))`` / ``_ENCODE(residual_json(...))`` give (``%r`` of a float is
+# the repr the json module writes), at a third of the cost.
+_STATE_TEMPLATES = {
+    4: '{"agent":%d,"tick":%d,"t_s":%r,"x":%r,"vx":%r,"y":%r,"vy":%r}',
+    6: '{"agent":%d,"tick":%d,"t_s":%r,"x":%r,"vx":%r,"y":%r,"vy":%r,"z":%r,"vz":%r}',
+}
+_RESIDUAL_TEMPLATE = (
+    '{"observer":%d,"tick":%d,"t_s":%r,"suspect":%d,"statistic":%r,"threshold":%r,"ratio":%r}'
+)
+
+
+def state_bytes(agent_id: int, tick: int, t_ns: int, state: Sequence[float]) -> bytes:
+    """Encoded JSON of :func:`state_json` (the same bytes the recorder writes for it).
+
+    Raises
+    ------
+    CaptureError
+        When ``state`` has not 4 or 6 entries.
+    ValueError
+        When an entry is NaN or infinite (JSON has no such numbers).
+    """
+    tolist = getattr(state, "tolist", None)
+    values = list(map(float, tolist() if tolist is not None else state))
+    template = _STATE_TEMPLATES.get(len(values))
+    if template is not None and math.isfinite(sum(values)):
+        return (template % (agent_id, tick, t_ns / 1e9, *values)).encode()
+    # wrong length, or a non-finite (or huge) entry: the generic path raises as it should
+    return _ENCODE(state_json(agent_id, tick, t_ns, values)).encode()
+
+
+def residual_bytes(observer: int, tick: int, t_ns: int, residual: Any) -> bytes:
+    """Encoded JSON of :func:`residual_json` (the same bytes the recorder writes for it).
+
+    Raises
+    ------
+    ValueError
+        When the statistic, threshold or ratio is NaN or infinite.
+    """
+    stat = float(residual.statistic)
+    thr = float(residual.threshold)
+    ratio = stat / thr if thr > 0 else 0.0
+    if math.isfinite(stat) and math.isfinite(thr) and math.isfinite(ratio):
+        return (
+            _RESIDUAL_TEMPLATE % (observer, tick, t_ns / 1e9, residual.suspect, stat, thr, ratio)
+        ).encode()
+    return _ENCODE(residual_json(observer, tick, t_ns, residual)).encode()
 
 
 class Recorder:
@@ -338,14 +394,20 @@ class Recorder:
     path : path of the file to create (parent directories must exist).
     metadata : name -> {key: value}; written as MCAP metadata records at open,
         in the data section, so they survive a truncated file.
-    compression : ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
+    compression : ``"zstd"`` (default, level 1), ``"lz4"`` or ``"none"``.
     chunk_size : uncompressed chunk size in bytes (default 64 KiB).
     chunk_span_ns : a chunk is closed at the first new log time this long after it
         was opened (default 0.5 s), whichever comes first.
 
-    Not thread-safe; one recorder per agent loop. Every new log time flushes the
-    finished chunks to the OS, so a killed process leaves a readable file that
-    lacks at most the open chunk.
+    Not thread-safe; one recorder per agent loop. The file is unbuffered and each
+    finished chunk (with its message indexes) goes to the OS in one ``write``, so a
+    killed process (``kill -9``) leaves a readable file that lacks at most the open
+    chunk: at most 64 KiB of messages or 0.5 s of log time.
+
+    Hot path: :meth:`frame` / :meth:`frames` (raw frames), :meth:`state` and
+    :meth:`residuals` (preformatted JSON of the per-tick bodies), :meth:`json` (any
+    body) append one message record each to the open chunk in memory; nothing else
+    happens per message.
     """
 
     def __init__(
@@ -364,7 +426,8 @@ class Recorder:
         if compression not in _COMPRESSIONS:
             raise CaptureError(f"compression must be zstd, lz4 or none, not {compression!r}")
         try:
-            self._stream: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+            # unbuffered: a finished chunk reaches the OS at once (crash guarantee)
+            self._stream: IO[bytes] = open(self.path, "wb", buffering=0)  # noqa: SIM115
         except OSError as exc:
             raise CaptureError(f"cannot create capture {self.path}: {exc}") from exc
         self._writer = _McapWriter(
@@ -373,17 +436,16 @@ class Recorder:
             chunk_size=chunk_size,
             library=f"mavguard {software_versions()['mavguard']}",
         )
+        self._buf = self._writer.buf  # the open chunk (same object for the file's life)
+        self._chunk_size = chunk_size
         self._schemas: dict[str, int] = {}
-        self._raw: dict[str, int] = {}
-        self._json: dict[str, int] = {}
+        self._raw: dict[str, list[Any]] = {}  # topic -> the writer's slot of its channel
+        self._json: dict[str, list[Any]] = {}
         self._copied: dict[str, int] = {}
-        self._append = self._writer.add_message
         self._last_log_ns = -1
         self._closed = False
-        self.messages = 0
         for name, data in metadata.items():
             self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
-        self._stream.flush()
 
     # -- channels
     def _schema_id(self, family: str) -> int:
@@ -399,28 +461,41 @@ class Recorder:
             self._schemas[name] = sid
         return sid
 
-    def _register(self, topic: str) -> int:
+    def _register(self, topic: str) -> list[Any]:
         family = topic_family(topic)
         cid = topic_channel_id(topic)
         if family in RAW_FAMILIES:
             self._writer.register_channel(
                 topic, MAVLINK_ENCODING, 0, RAW_CHANNEL_METADATA, channel_id=cid
             )
-            self._raw[topic] = cid
+            slot = self._raw[topic] = self._writer.slots[cid]
         else:
             self._writer.register_channel(
                 topic, "json", self._schema_id(family), {}, channel_id=cid
             )
-            self._json[topic] = cid
-        return cid
+            slot = self._json[topic] = self._writer.slots[cid]
+        return slot
+
+    def _raw_slot(self, topic: str) -> list[Any]:
+        if topic in self._json or topic_family(topic) not in RAW_FAMILIES:
+            raise CaptureError(f"{topic} is a JSON topic; use json()")
+        return self._register(topic)
+
+    def _json_slot(self, topic: str) -> list[Any]:
+        if topic in self._raw or topic_family(topic) in RAW_FAMILIES:
+            raise CaptureError(f"{topic} is a raw mavlink2 topic; use frame()")
+        return self._register(topic)
 
     def channel(self, topic: str) -> int:
         """Channel id of ``topic``, registering it (and its schema) on first use."""
-        cid = self._raw.get(topic) or self._json.get(topic) or self._copied.get(topic)
-        return cid if cid is not None else self._register(topic)
+        slot = self._raw.get(topic) or self._json.get(topic)
+        if slot is not None:
+            return int(slot[0])
+        cid = self._copied.get(topic)
+        return cid if cid is not None else int(self._register(topic)[0])
 
     def _new_tick(self, log_time_ns: int) -> None:
-        """A new log time (tick): close an old chunk, hand finished chunks to the OS."""
+        """A new log time (tick): close the open chunk once it spans ``chunk_span_ns``."""
         if self._closed:
             raise CaptureError(f"recorder {self.path} is closed")
         writer = self._writer
@@ -431,23 +506,70 @@ class Recorder:
             writer.finish_chunk()
             self._chunks_seen = writer.chunks
             self._chunk_t0 = log_time_ns
-        self._stream.flush()
         self._last_log_ns = log_time_ns
 
-    # -- messages
+    # -- messages (hot path: the body of _McapWriter.add_message, inlined)
     def frame(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
         """Record one raw MAVLink 2 frame on a ``/uav/{id}/tx`` or ``/uav/{id}/rx`` topic."""
-        cid = self._raw.get(topic)
-        if cid is None:
-            if topic in self._json or topic_family(topic) not in RAW_FAMILIES:
-                raise CaptureError(f"{topic} is a JSON topic; use json()")
-            cid = self._register(topic)
+        slot = self._raw.get(topic)
+        if slot is None:
+            slot = self._raw_slot(topic)
         if log_time_ns != self._last_log_ns:
             self._new_tick(log_time_ns)
-        self._append(
-            cid, log_time_ns, publish_time_ns, data if type(data) is bytes else bytes(data)
+        buf = self._buf
+        seq = slot[1]
+        slot[1] = seq + 1
+        slot[2] += (log_time_ns, len(buf))
+        buf += _MSG_PACK(0x05, 22 + len(data), slot[0], seq, log_time_ns, publish_time_ns)
+        buf += data
+        if len(buf) >= self._chunk_size:
+            self._writer.finish_chunk()
+
+    def frames(
+        self, topic: str, frames: Iterable[bytes], log_time_ns: int, publish_time_ns: int
+    ) -> None:
+        """Record raw frames (in order) on one raw topic at one time: ``frame`` per item."""
+        slot = self._raw.get(topic)
+        if slot is None:
+            slot = self._raw_slot(topic)
+        if log_time_ns != self._last_log_ns:
+            self._new_tick(log_time_ns)
+        buf = self._buf
+        cid, seq, index = slot
+        limit = self._chunk_size
+        for data in frames:
+            index += (log_time_ns, len(buf))
+            buf += _MSG_PACK(0x05, 22 + len(data), cid, seq, log_time_ns, publish_time_ns)
+            buf += data
+            seq += 1
+            if len(buf) >= limit:
+                slot[1] = seq
+                self._writer.finish_chunk()
+        slot[1] = seq
+
+    def _put_json(
+        self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None
+    ) -> None:
+        slot = self._json.get(topic)
+        if slot is None:
+            slot = self._json_slot(topic)
+        if log_time_ns != self._last_log_ns:
+            self._new_tick(log_time_ns)
+        buf = self._buf
+        seq = slot[1]
+        slot[1] = seq + 1
+        slot[2] += (log_time_ns, len(buf))
+        buf += _MSG_PACK(
+            0x05,
+            22 + len(data),
+            slot[0],
+            seq,
+            log_time_ns,
+            log_time_ns if publish_time_ns is None else publish_time_ns,
         )
-        self.messages += 1
+        buf += data
+        if len(buf) >= self._chunk_size:
+            self._writer.finish_chunk()
 
     def json(
         self,
@@ -457,20 +579,52 @@ class Recorder:
         publish_time_ns: int | None = None,
     ) -> None:
         """Record one JSON message (``obj`` must match the schema of the topic family)."""
-        cid = self._json.get(topic)
-        if cid is None:
-            if topic in self._raw or topic_family(topic) in RAW_FAMILIES:
-                raise CaptureError(f"{topic} is a raw mavlink2 topic; use frame()")
-            cid = self._register(topic)
-        if log_time_ns != self._last_log_ns:
-            self._new_tick(log_time_ns)
-        self._append(
-            cid,
-            log_time_ns,
-            log_time_ns if publish_time_ns is None else publish_time_ns,
-            _ENCODE(obj).encode(),
+        self._put_json(topic, _ENCODE(obj).encode(), log_time_ns, publish_time_ns)
+
+    def state(
+        self,
+        topic: str,
+        agent_id: int,
+        tick: int,
+        t_ns: int,
+        state: Sequence[float],
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+    ) -> None:
+        """Record ``state_json(agent_id, tick, t_ns, state)`` on a state/truth topic.
+
+        Same bytes as ``json(topic, state_json(...), ...)``, preformatted (no dict,
+        no encoder). ``state`` is ``(n,)``, n = 4 or 6, ordered per axis (p, v).
+        """
+        self._put_json(
+            topic, state_bytes(agent_id, tick, t_ns, state), log_time_ns, publish_time_ns
         )
-        self.messages += 1
+
+    def residuals(
+        self,
+        topic: str,
+        observer: int,
+        tick: int,
+        t_ns: int,
+        residuals: Iterable[Any],
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+    ) -> None:
+        """Record one ``residual_json`` message per residual on a residual topic.
+
+        Residuals with a non-finite statistic or threshold (not tested this tick;
+        JSON has no NaN) are skipped. Same bytes as ``json(topic, residual_json(...))``.
+        """
+        isfinite = math.isfinite
+        put = self._put_json
+        for r in residuals:
+            if isfinite(r.statistic) and isfinite(r.threshold):
+                put(topic, residual_bytes(observer, tick, t_ns, r), log_time_ns, publish_time_ns)
+
+    @property
+    def messages(self) -> int:
+        """Messages recorded so far (all channels)."""
+        return sum(slot[1] for slot in self._writer.slots.values())
 
     def add_raw(
         self,
@@ -497,15 +651,13 @@ class Recorder:
             self._copied[topic] = cid
         if log_time_ns != self._last_log_ns:
             self._new_tick(log_time_ns)
-        self._append(cid, log_time_ns, publish_time_ns, data)
-        self.messages += 1
+        self._writer.add_message(cid, log_time_ns, publish_time_ns, data)
 
     def _add_group(self, log_ns: int, blob: bytes, entries: Sequence[int]) -> None:
         """Copy message records verbatim (fast merge; ids are the fixed topic ids)."""
         if log_ns != self._last_log_ns:
             self._new_tick(log_ns)
         self._writer.add_group(log_ns, blob, entries)
-        self.messages += len(entries) >> 1
 
     def _define(self, record: Channel | Schema) -> None:
         """Register a channel or schema met in a copied file, with its own id."""
@@ -534,7 +686,7 @@ class Recorder:
         return self._closed
 
     def flush(self) -> None:
-        """Push buffered bytes of finished chunks to the OS."""
+        """No-op kept for callers: finished chunks are handed to the OS when written."""
         if not self._closed:
             self._stream.flush()
 

@@ -27,7 +27,9 @@ from bridge.recorder import (
     graph_json,
     merge,
     read_capture,
+    residual_bytes,
     residual_json,
+    state_bytes,
     state_from_json,
     state_json,
     topic_agent,
@@ -125,6 +127,66 @@ def test_state_round_trip_is_exact_for_float32_values() -> None:
     assert state_from_json(body) == list(x)
     jsonschema.validate(body, SCHEMAS["state"])
     assert state_from_json(state_json(2, 0, 0, [1, 2, 3, 4, 5, 6])) == [1, 2, 3, 4, 5, 6]
+
+
+def test_preformatted_state_and_residual_bodies_equal_the_generic_json(tmp_path: Path) -> None:
+    """Recorder.state / residuals / frames write the very bytes of json() / frame()."""
+    import numpy as np
+
+    rng = np.random.default_rng(5)
+    encode = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+    for n in (4, 6):
+        for scale in (1e-9, 1.0, 1e7, 1e300):
+            x = rng.normal(size=n) * scale
+            states = [x, list(x), [int(v) for v in x]]
+            if scale < 1e30:
+                states.append(x.astype(np.float32))
+            for state in states:
+                want = encode(state_json(3, 12, 12 * PERIOD_NS + 7, state)).encode()
+                assert state_bytes(3, 12, 12 * PERIOD_NS + 7, state) == want
+        res = SimpleNamespace(suspect=np.int64(4), statistic=np.float64(x[0]), threshold=2.5)
+        assert (
+            residual_bytes(1, 9, 9 * PERIOD_NS, res)
+            == encode(residual_json(1, 9, 9 * PERIOD_NS, res)).encode()
+        )
+    zero = SimpleNamespace(suspect=2, statistic=0.5, threshold=0.0)  # ratio 0 when thr <= 0
+    assert json.loads(residual_bytes(1, 0, 0, zero))["ratio"] == 0.0
+    with pytest.raises(ValueError):
+        state_bytes(1, 0, 0, [0.0, float("nan"), 0.0, 0.0])
+    with pytest.raises(ValueError):
+        residual_bytes(1, 0, 0, SimpleNamespace(suspect=2, statistic=1e308, threshold=1e-308))
+    with pytest.raises(CaptureError):
+        state_bytes(1, 0, 0, [0.0, 1.0, 2.0])
+
+    mav = common.MAVLink(None, 4, 1)
+    frames = [mav.heartbeat_encode(2, 0, 0, 0, 4).pack(mav) for _ in range(5)]
+    residuals = [
+        SimpleNamespace(suspect=2, statistic=0.25, threshold=3.0),
+        SimpleNamespace(suspect=3, statistic=float("nan"), threshold=3.0),  # not tested: skipped
+        SimpleNamespace(suspect=5, statistic=1.5, threshold=float("inf")),  # skipped
+    ]
+    fast, slow = tmp_path / "fast.mcap", tmp_path / "slow.mcap"
+    # tiny chunks: frames() must also split a batch across chunks
+    with Recorder(fast, metadata={}, chunk_size=300) as rec:
+        for k in range(40):
+            t_ns = k * PERIOD_NS
+            rec.frames(uav_topic(4, "rx"), frames, t_ns, t_ns + 1)
+            rec.state(uav_topic(4, "state"), 4, k, t_ns, np.arange(4.0) / 3, t_ns, t_ns + 1)
+            rec.residuals(uav_topic(4, "residual"), 4, k, t_ns, residuals, t_ns)
+    with Recorder(slow, metadata={}, chunk_size=300) as rec:
+        for k in range(40):
+            t_ns = k * PERIOD_NS
+            for f in frames:
+                rec.frame(uav_topic(4, "rx"), f, t_ns, t_ns + 1)
+            rec.json(
+                uav_topic(4, "state"), state_json(4, k, t_ns, np.arange(4.0) / 3), t_ns, t_ns + 1
+            )
+            rec.json(uav_topic(4, "residual"), residual_json(4, k, t_ns, residuals[0]), t_ns)
+        assert rec.messages == 40 * 7
+    assert fast.read_bytes() == slow.read_bytes()
+    with fast.open("rb") as f:
+        got = [(c.topic, m.sequence, m.data) for _, c, m in make_reader(f).iter_messages()]
+    assert len(got) == 40 * 7 and [s for t, s, _ in got if t.endswith("/rx")] == list(range(200))
 
 
 def test_topics_are_checked_and_close_is_idempotent(tmp_path: Path) -> None:
