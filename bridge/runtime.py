@@ -43,7 +43,6 @@ a fixed tick.
 from __future__ import annotations
 
 import json
-import math
 import os
 import resource
 from collections import deque
@@ -67,8 +66,6 @@ from bridge.recorder import (
     attack_json,
     event_json,
     graph_json,
-    residual_json,
-    state_json,
     uav_topic,
 )
 from bridge.stages import Chain, Stage
@@ -79,6 +76,9 @@ MSGID_STATE = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 SWARM_WIDE_MSGIDS = frozenset({codec.dialect.MAVLINK_MSG_ID_MAVGUARD_ACCUSATION,
                                codec.dialect.MAVLINK_MSG_ID_MAVGUARD_GRAPH})
 """Messages every agent decodes from every sender (the rest only from its neighbours)."""
+FANOUT_ALL_MSGIDS = SWARM_WIDE_MSGIDS | {MSGID_TICK}
+"""What a sparse (UDP) fan-out sends to agents that are not neighbours: the barrier
+markers and the swarm-wide messages."""
 _SIGNED = 0x01
 _HEADER_LEN = 10
 _MIN_FRAME = _HEADER_LEN + 2  # header + CRC, empty payload
@@ -470,7 +470,7 @@ class AgentLoop:
 
     def __init__(self, plan: AgentPlan, *, transport: Transport, clock: Clock,
                  attacks: AgentAttacks | None = None, recorder: Any | None = None,
-                 audience: Callable[[Sequence[int] | None], None] | None = None) -> None:
+                 audience: Callable[[Sequence[int], bool], None] | None = None) -> None:
         self.plan = plan
         self.audience = audience
         """Optional: restricts the next sends to some agents (None = everyone).
@@ -479,7 +479,7 @@ class AgentLoop:
         use goes to the neighbours (plus extra listeners such as a GCS relay);
         accusations and graph changes go to everyone. Lockstep always sends
         to everyone (its barrier spans the swarm)."""
-        self._audience_now: tuple[int, ...] | None = None
+        self._audience_now: tuple[tuple[int, ...], bool] | None = None
         self.id = plan.agent_id
         self.transport = transport
         self.clock = clock
@@ -516,6 +516,7 @@ class AgentLoop:
         self._tx = uav_topic(self.id, "tx")
         self._rx = uav_topic(self.id, "rx")
         self._state_topic = uav_topic(self.id, "state")
+        self._residual_topic = uav_topic(self.id, "residual")
         self._truth_topic = uav_topic(self.id, "truth")
 
     # -- helpers
@@ -526,39 +527,35 @@ class AgentLoop:
     def _now_wall(self) -> int:
         return self.clock.wall_ns()
 
-    def _set_audience(self, wanted: tuple[int, ...] | None) -> None:
-        if self.audience is not None and wanted != self._audience_now:
-            self.audience(wanted)
-            self._audience_now = wanted
+    def _set_audience(self, wanted: tuple[int, ...], relay: bool) -> None:
+        key = (wanted, relay)
+        if self.audience is not None and key != self._audience_now:
+            self.audience(wanted, relay)
+            self._audience_now = key
 
     def _send_batch(self, batch: list[bytes]) -> None:
         """Send a tick's frames concatenated into as few transport messages as possible.
 
         One datagram / Zenoh sample per tick instead of one per frame (receivers
-        split them again); per-sender order is kept. With a sparse audience
-        (realtime UDP) swarm-wide frames go to everyone, the rest to the neighbours,
-        still in order.
+        split them again); per-sender order is kept. With a sparse audience (UDP)
+        the neighbours (and a ``--gcs`` relay) get the whole batch, the other
+        agents only its tick markers, accusations and graph changes
+        (:data:`FANOUT_ALL_MSGIDS`), still in order: each receiver sees a
+        subsequence of the sender's stream, so signing timestamps never go back.
         """
         if not batch:
             return
-        if self.audience is not None and self.clock.realtime:
-            # runs of consecutive frames with the same audience, in order: signing
-            # timestamps must never go backwards on a receiver's stream
-            neighbours = tuple(self.core.supervisor.neighbours)
-            run: list[bytes] = []
-            run_audience: tuple[int, ...] | None = neighbours
-            for frame in batch:
-                audience = None if frame_msgid(frame) in SWARM_WIDE_MSGIDS else neighbours
-                if run and audience != run_audience:
-                    self._set_audience(run_audience)
-                    self._send_joined(run)
-                    run = []
-                run_audience = audience
-                run.append(frame)
-            self._set_audience(run_audience)
-            self._send_joined(run)
-        else:
+        if self.audience is None:
             self._send_joined(batch)
+        else:
+            neighbours = self.core.supervisor.neighbours
+            self._set_audience(tuple(neighbours), True)
+            self._send_joined(batch)
+            rest = tuple(i for i in self.others if i not in neighbours)
+            wide = [f for f in batch if frame_msgid(f) in FANOUT_ALL_MSGIDS] if rest else []
+            if wide:
+                self._set_audience(rest, False)
+                self._send_joined(wide)
         self.counters.sent += len(batch)
 
     def _send_joined(self, frames: list[bytes]) -> None:
@@ -739,17 +736,13 @@ class AgentLoop:
         if rec is not None:
             # state: what the step used at tick k; truth: the emulator after it (tick k+1),
             # logged at the tick that computed it
-            rec.json(self._state_topic, state_json(self.id, tick, t_ns, believed), t_ns, wall)
-            rec.json(self._truth_topic, state_json(self.id, tick + 1, t_ns + self.plan.period_ns,
-                                                   out.truth), t_ns, wall)
+            rec.state(self._state_topic, self.id, tick, t_ns, believed, t_ns, wall)
+            rec.state(self._truth_topic, self.id, tick + 1, t_ns + self.plan.period_ns,
+                      out.truth, t_ns, wall)
         if sup is None:
             return
-        if rec is not None:
-            for r in sup.residuals:
-                if not (math.isfinite(r.statistic) and math.isfinite(r.threshold)):
-                    continue  # not tested this tick (JSON has no NaN)
-                rec.json(f"/uav/{self.id}/residual", residual_json(self.id, tick, t_ns, r),
-                         t_ns, wall)
+        if rec is not None:  # residuals not tested this tick (NaN) are skipped by the recorder
+            rec.residuals(self._residual_topic, self.id, tick, t_ns, sup.residuals, t_ns, wall)
         if sup.ready and self.ready_tick is None:
             self.ready_tick = tick
             self._event(tick, t_ns, "ready")
