@@ -16,6 +16,7 @@ agents' common tick numbers (a report carries the tick it describes).
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 ANOMALY_MEMORY_S = 1.0
@@ -34,18 +35,26 @@ class Onset:
     last_anomaly: int | None = None
     named: int | None = None
     """First tick of the period at which the agent isolated another agent."""
+    detected: int | None = None
+    """First tick of the period at which the agent's own residuals showed the anomaly (a
+    disturbance flag, i.e. held data, is not a detection)."""
 
-    def update(self, tick: int, outcome: str, names_other: bool = False) -> None:
+    def update(
+        self, tick: int, outcome: str, names_other: bool = False, flag: bool = False
+    ) -> None:
         """Feed the outcome of ``tick`` (ticks must not go backwards); ``names_other``: the
-        outcome isolates an agent other than the one that reports it."""
+        outcome isolates an agent other than the one that reports it; ``flag``: the outcome
+        is a disturbance flag (held data), not a detection."""
         if outcome in _QUIET:
             if self.last_anomaly is not None and tick - self.last_anomaly >= self.quiet_ticks:
-                self.start = self.last_anomaly = self.named = None
+                self.start = self.last_anomaly = self.named = self.detected = None
             return
         if self.start is None:
             self.start = tick
         if names_other and self.named is None:
             self.named = tick
+        if not flag and self.detected is None:
+            self.detected = tick
         self.last_anomaly = tick
 
 
@@ -75,8 +84,13 @@ class OnsetTracker:
             return
         self._last_tick[sender] = tick
         names_other = outcome == "isolated" and candidate not in (0, sender)
+        # flags: "isolated" naming the sender itself (it controlled on held data) and
+        # "ambiguous" with a source (a relayed flag); a raw "ambiguous" has no candidate
+        flag = (outcome == "isolated" and candidate == sender) or (
+            outcome == "ambiguous" and candidate != 0
+        )
         self.reported.setdefault(sender, Onset(self.quiet_ticks)).update(
-            tick, outcome, names_other
+            tick, outcome, names_other, flag
         )
 
     def relays(self, suspect: int) -> bool:
@@ -89,6 +103,25 @@ class OnsetTracker:
         if theirs is None or theirs.start is None or own is None:
             return False
         return theirs.start < own and theirs.named is not None and theirs.named < own
+
+    def detected_before_me(self, others: Iterable[int]) -> bool:
+        """True when one of ``others`` (neighbours of the observer two hops from the suspect)
+        detected its current anomaly strictly before the observer did.
+
+        If the suspect k were the attacked node, the observer, adjacent to k, would see k's
+        own data deviate directly (node attack: k's state; communication attack: k's
+        broadcast), while an agent two hops from k sees only the reactions of k's
+        neighbours: one tick later (an effect travels one hop per tick) and attenuated by
+        the control gain. So such an agent cannot detect the anomaly first, and if it did,
+        the anomaly reaches the observer from elsewhere and k only relays it."""
+        own = self.own.detected
+        if own is None:
+            return False
+        for j in others:
+            theirs = self.reported.get(j)
+            if theirs is not None and theirs.detected is not None and theirs.detected < own:
+                return True
+        return False
 
     def reset(self) -> None:
         """Forget everything (a graph change: banks are redesigned and warm up again)."""

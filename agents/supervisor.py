@@ -124,6 +124,14 @@ class Supervisor:
         self._relay_guard = 2 * _diameter(self.graph) + FLAG_HOLD_TICKS
         self.isolator.reset()
         self.onsets = OnsetTracker(self.rate_hz)
+        # per neighbour k: the observer's other neighbours that are not adjacent to k (two
+        # hops from k, through the observer)
+        me = self.agent_id
+        nbrs = self.graph.neighbours(me) if me in self.graph.nodes else ()
+        self._two_hop: dict[int, tuple[int, ...]] = {
+            k: tuple(j for j in nbrs if j != k and j not in self.graph.neighbours(k))
+            for k in nbrs
+        }
         if self.monitor_config.enabled and not self.is_removed and self.neighbours:
             design = design_bank(
                 self.agent_id,
@@ -296,11 +304,13 @@ class Supervisor:
                 k_rep = neighbour_reports.get(k)
                 recently_flagged = tick - self._flag_seen.get(k, -(10**9)) <= self._flag_window
                 # onsets.relays(k): k saw its current anomaly before this observer did, so
-                # it relays an effect from further away (agents.onset)
+                # it relays an effect from further away; detected_before_me: an agent two
+                # hops from k saw it before this observer, adjacent to k, did (agents.onset)
                 if (
                     recently_flagged
                     or (k_rep is not None and k_rep.candidate != 0)
                     or onsets.relays(k)
+                    or onsets.detected_before_me(self._two_hop.get(k, ()))
                 ):
                     # k names another culprit or controlled on held data: the disturbance
                     # comes from beyond k
