@@ -49,6 +49,7 @@ __all__ = [
     "CaptureTruncatedWarning",
     "CapturedMessage",
     "read_capture",
+    "read_selected",
     "warn_truncated",
 ]
 
@@ -57,6 +58,7 @@ _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 
 _OP_METADATA, _OP_DATA_END = 0x0C, 0x0F
 _RECORD_HEAD = struct.Struct("<BQ")
 _MESSAGE_HEAD = struct.Struct("<HIQQ")
+_MSG_PEEK = struct.Struct("<H4xQ")  # channel id and log time of a message record body
 _CHUNK_HEAD = struct.Struct("<QQQII")
 _RECORD_LIMIT = 1 << 30
 
@@ -366,6 +368,8 @@ class CaptureContents:
     complete: bool = False
     error: str = ""
     messages: int = 0
+    counts: dict[int, int] = field(default_factory=dict)
+    """Messages per channel id (filled by :func:`read_selected` only)."""
 
 
 class CapturedMessage(NamedTuple):
@@ -414,6 +418,108 @@ def read_capture(
             info.error = f"corrupt after {info.messages} messages ({type(exc).__name__}: {exc})"
 
 
+def read_selected(
+    path: str | Path,
+    contents: CaptureContents,
+    select: Callable[[Channel], bool],
+) -> Generator[tuple[int, int, bytes], None, None]:
+    """``(channel_id, log_ns, data)`` of the messages on selected channels, in file order.
+
+    The fast path of replay: ``select(channel)`` is asked once per channel (when its
+    record is met) and only the messages of selected channels are sliced out and
+    yielded; the others are skipped by their header. Every message (selected or not)
+    counts in ``contents.messages`` and ``contents.counts`` (per channel id). Tolerant
+    of a cut exactly like :func:`read_capture` (``contents.complete`` / ``error``).
+
+    Raises
+    ------
+    CaptureError
+        When the file cannot be opened or is not an MCAP file at all.
+    """
+    selected: set[int] = set()
+    seen: set[int] = set()  # channel ids select() was asked about
+    counts = contents.counts
+
+    def walk(
+        buf: bytes, info: CaptureContents, _wanted: frozenset[str] | None
+    ) -> Iterator[tuple[int, int, bytes]]:
+        end = len(buf)
+        off = 0
+        head = _RECORD_HEAD.unpack_from
+        mhead = _MSG_PEEK.unpack_from
+        channels = info.channels
+        take = selected
+        while off < end:
+            opcode, length = head(buf, off)
+            body = off + 9
+            off = body + length
+            if off > end:
+                raise McapError("chunk record runs past the end of its chunk")
+            if opcode == _OP_MESSAGE:
+                channel_id, log_ns = mhead(buf, body)
+                info.messages += 1
+                n = counts.get(channel_id)
+                if n is None:
+                    if channel_id not in channels:
+                        raise McapError(f"message on unknown channel {channel_id}")
+                    n = 0
+                counts[channel_id] = n + 1
+                if channel_id in take:
+                    yield channel_id, log_ns, buf[body + 22 : off]
+            elif opcode == _OP_CHANNEL:
+                ch = Channel.read(ReadDataStream(io.BytesIO(buf[body:off])))
+                channels[ch.id] = ch
+                seen.add(ch.id)
+                if select(ch):
+                    take.add(ch.id)
+            elif opcode == _OP_SCHEMA:
+                sc = Schema.read(ReadDataStream(io.BytesIO(buf[body:off])))
+                info.schemas[sc.id] = sc
+
+    def chunk(
+        record: bytes, info: CaptureContents, wanted: frozenset[str] | None
+    ) -> Iterator[tuple[int, int, bytes]]:
+        return walk(_chunk_data(record), info, wanted)
+
+    def top_channels() -> None:  # channels defined outside chunks (foreign writers)
+        for cid, ch in contents.channels.items():
+            if cid not in seen:
+                seen.add(cid)
+                if select(ch):
+                    selected.add(cid)
+
+    def loose(
+        record: bytes, info: CaptureContents, wanted: frozenset[str] | None
+    ) -> Iterator[tuple[int, int, bytes]]:
+        top_channels()
+        return walk(record, info, wanted)
+
+    def chunk_after_top(
+        record: bytes, info: CaptureContents, wanted: frozenset[str] | None
+    ) -> Iterator[tuple[int, int, bytes]]:
+        if len(seen) != len(info.channels):
+            top_channels()
+        return chunk(record, info, wanted)
+
+    try:
+        stream = open(path, "rb", buffering=1 << 20)  # noqa: SIM115
+    except OSError as exc:
+        raise CaptureError(f"cannot open capture {path}: {exc}") from exc
+    with stream:
+        try:
+            yield from _records(stream, contents, None, chunk_after_top, loose)
+        except (EndOfFile, struct.error) as exc:
+            contents.error = (
+                f"truncated after {contents.messages} messages ({exc or type(exc).__name__})"
+            )
+        except (McapError, ValueError, OSError) as exc:
+            if contents.messages == 0 and not contents.channels and not contents.metadata:
+                raise CaptureError(f"{path} is not a readable MCAP capture: {exc}") from exc
+            contents.error = (
+                f"corrupt after {contents.messages} messages ({type(exc).__name__}: {exc})"
+            )
+
+
 def _read_exact(stream: IO[bytes], n: int) -> bytes:
     data = stream.read(n)
     if len(data) != n:
@@ -427,8 +533,16 @@ def _records(
     wanted: frozenset[str] | None,
     chunk_reader: Callable[[bytes, CaptureContents, frozenset[str] | None], Iterator[Any]]
     | None = None,
+    loose: Callable[[bytes, CaptureContents, frozenset[str] | None], Iterator[Any]]
+    | None = None,
 ) -> Iterator[Any]:
-    """Top-level record loop: chunks parsed fast, indexes skipped, footer checked."""
+    """Top-level record loop: chunks parsed fast, indexes skipped, footer checked.
+
+    ``chunk_reader(chunk_record_body, ...)`` parses a chunk (default: messages as
+    :class:`CapturedMessage`); ``loose(record_bytes, ...)`` takes a message record
+    outside any chunk (default: parsed here; with a ``chunk_reader`` and no ``loose``
+    such a record raises ``_NotCopyable``).
+    """
     read_chunk = chunk_reader or _chunk_messages
     magic = stream.read(len(_MAGIC))
     if magic != _MAGIC:
@@ -452,6 +566,9 @@ def _records(
         if opcode == _OP_CHUNK:
             yield from read_chunk(body, info, wanted)
         elif opcode == _OP_MESSAGE:
+            if loose is not None:
+                yield from loose(head + body, info, wanted)
+                continue
             if chunk_reader is not None:
                 raise _NotCopyable("a message outside any chunk")
             channel_id, _seq, log_ns, pub_ns = _MESSAGE_HEAD.unpack_from(body)

@@ -27,6 +27,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
+from bridge.codec import STX
+from bridge.mcap_io import read_selected
 from bridge.recorder import (
     CaptureContents,
     CaptureError,
@@ -40,7 +42,6 @@ from bridge.runtime import (
     accusation_row,
     alarm_row,
     decision_row,
-    frame_msgid,
     removal_row,
     uses_frame,
 )
@@ -134,9 +135,13 @@ class _AgentReplayer:
     """One agent's monitor re-run: fresh Link + InputAssembler + Supervisor.
 
     Mirrors ``bridge.runtime.AgentLoop.consume_and_step``: every frame recorded
-    on ``/uav/{id}/rx`` at tick k goes through ``Link.receive(frame, t_ns)`` and
-    ``InputAssembler.add(..., k)``; then ``collect(k, supervisor.neighbours)``
-    and ``Supervisor.step`` with the recorded believed state of tick k.
+    on ``/uav/{id}/rx`` at tick k that the live agent checked (not a barrier
+    marker, and :func:`bridge.runtime.uses_frame`) goes through
+    ``Link.receive(frame, t_ns)`` and ``InputAssembler.add(..., k)`` as it is read
+    (the supervisor has stepped tick k-1, so its neighbours are those of the live
+    consume of tick k); the rest is counted ``unchecked``. Once the log time moves
+    past k: ``collect(k, supervisor.neighbours)`` and ``Supervisor.step`` with the
+    recorded believed state of tick k.
     """
 
     def __init__(
@@ -155,7 +160,9 @@ class _AgentReplayer:
         self.assembler = InputAssembler(
             agent_id, rate_hz=scenario.rate_hz, axes=scenario.swarm.axes
         )
-        self.frames: list[tuple[bytes, int]] = []
+        self.receive = self.link.receive
+        self.add = self.assembler.add
+        self.neighbours = frozenset(self.supervisor.neighbours)
         self.state: list[float] | None = None
         self.state_tick = -1
         self.sent = 0
@@ -169,20 +176,21 @@ class _AgentReplayer:
         self.truth: list[list[float]] = [[float(v) for v in initial]]
         self.ticks = 0
 
-    def step(self, t_ns: int, tick_of_frames: int) -> None:
-        """Consume what was recorded at log time ``t_ns`` and step the supervisor."""
-        frames, self.frames = self.frames, []
-        if frames:
-            neighbours = frozenset(self.supervisor.neighbours)
-            members = self.members
-            receive = self.link.receive
-            add = self.assembler.add
-            for data, frame_ns in frames:
-                # barrier markers are recorded but never checked (AgentLoop._deliver)
-                if frame_msgid(data) == MSGID_TICK or not uses_frame(data, members, neighbours):
-                    self.unchecked += 1
-                    continue
-                add(receive(data, frame_ns), tick_of_frames)
+    def deliver(self, data: bytes, frame_ns: int, tick: int) -> None:
+        """One recorded rx frame, consumed in ``tick`` (checked as the live agent did)."""
+        # barrier markers are recorded but never checked (AgentLoop._deliver);
+        # frame_msgid, inlined (hot loop)
+        if (
+            len(data) >= 10
+            and data[0] == STX
+            and (data[7] | (data[8] << 8) | (data[9] << 16)) == MSGID_TICK
+        ) or not uses_frame(data, self.members, self.neighbours):
+            self.unchecked += 1
+            return
+        self.add(self.receive(data, frame_ns), tick)
+
+    def step(self) -> None:
+        """Step the supervisor on the tick whose believed state was recorded."""
         if self.state is None:
             return  # cut inside this tick, or an agent that stopped: nothing to step
         tick, own = self.state_tick, np.asarray(self.state, dtype=float)
@@ -204,6 +212,7 @@ class _AgentReplayer:
             self.accusations.append(accusation_row(out.accusation, rate))
         if out.graph_change is not None:
             self.removals.append(removal_row(self.agent_id, out.graph_change, rate))
+            self.neighbours = frozenset(sup.neighbours)
 
     def summary(self) -> dict[str, Any]:
         c = self.link.counters
@@ -283,6 +292,10 @@ def replay_capture(
     )
 
 
+_RX, _TX, _STATE, _TRUTH = range(4)
+_KINDS = {"rx": _RX, "tx": _TX, "state": _STATE, "truth": _TRUTH}
+
+
 def _replay_group(
     capture: Path,
     scenario: ReplayScenario,
@@ -290,58 +303,70 @@ def _replay_group(
     on_frame: Callable[[str, bytes, int], None] | None,
     progress: Callable[[int], None] | None,
 ) -> ReplayResult:
-    """Replay the agents ``ids`` of ``capture`` (one process)."""
+    """Replay the agents ``ids`` of ``capture`` (one process).
+
+    Only the channels this needs are sliced out of the chunks
+    (:func:`bridge.mcap_io.read_selected`): ``/uav/{id}/rx``, ``state`` and
+    ``truth`` of these agents (and every raw channel with ``on_frame``); the
+    ``tx`` frames are only counted.
+    """
     from agents.model import initial_states
 
     initial = initial_states(scenario.swarm, scenario.seed)
     agents = {i: _AgentReplayer(i, scenario, initial[i - 1]) for i in ids}
     period_ns = int(round(1e9 / scenario.rate_hz))
     info = CaptureContents(Path(capture))
+    routes: dict[int, tuple[int, _AgentReplayer | None, str]] = {}
+    tx_channels: dict[int, _AgentReplayer] = {}
+
+    def select(channel: Any) -> bool:
+        try:
+            kind = _KINDS.get(topic_family(channel.topic), -1)
+        except CaptureError:
+            return False  # a topic of a newer mavguard: not needed here
+        agent = agents.get(topic_agent(channel.topic) or 0)
+        if kind == _TX and agent is not None:
+            tx_channels[channel.id] = agent
+        wanted = (kind in (_RX, _TX) and on_frame is not None) or (
+            agent is not None and kind in (_RX, _STATE, _TRUTH)
+        )
+        if wanted:
+            routes[channel.id] = (kind, agent, channel.topic)
+        return wanted
+
     current_ns = -1
-    routes: dict[int, tuple[str, _AgentReplayer | None]] = {}
-
-    def flush_tick(t_ns: int) -> None:
-        tick = int(round(t_ns / period_ns))
-        for agent in agents.values():
-            if agent.frames or agent.state is not None:
-                agent.step(t_ns, tick)
-
-    for msg in read_capture(capture, info):
-        log_ns = msg.log_time_ns
+    tick = -1
+    for cid, log_ns, data in read_selected(capture, info, select):
         if log_ns > current_ns:
             if current_ns >= 0:
-                flush_tick(current_ns)
+                for each in agents.values():
+                    each.step()
             current_ns = log_ns
+            tick = int(round(log_ns / period_ns))
             if progress is not None:
                 progress(log_ns)
-        route = routes.get(msg.channel.id)
-        if route is None:
-            try:
-                family = topic_family(msg.topic)
-            except CaptureError:
-                family = "other"  # a topic of a newer mavguard: not needed here
-            route = routes[msg.channel.id] = (family, agents.get(topic_agent(msg.topic) or 0))
-        family, agent = route
-        if family == "rx" or family == "tx":
+        kind, agent, topic = routes[cid]
+        if kind == _RX:
             if on_frame is not None:
-                on_frame(msg.topic, msg.data, log_ns)
-            if agent is None:
-                continue
-            if family == "rx":
-                agent.frames.append((msg.data, log_ns))
-            else:
-                agent.sent += 1
+                on_frame(topic, data, log_ns)
+            if agent is not None:
+                agent.deliver(data, log_ns, tick)
+        elif kind == _TX:
+            if on_frame is not None:
+                on_frame(topic, data, log_ns)
         elif agent is None:
             continue
-        elif family == "state":
-            body = json.loads(msg.data)
+        elif kind == _STATE:
+            body = json.loads(data)
             agent.state = state_from_json(body)
             agent.state_tick = int(body["tick"])
-        elif family == "truth":
-            agent.truth.append(state_from_json(json.loads(msg.data)))
-    if current_ns >= 0:
-        # a cut inside the last tick leaves agents without their state: they are not stepped
-        flush_tick(current_ns)
+        else:
+            agent.truth.append(state_from_json(json.loads(data)))
+    # a cut inside the last tick leaves agents without their state: they are not stepped
+    for each in agents.values():
+        each.step()
+    for tx_cid, sender in tx_channels.items():
+        sender.sent += info.counts.get(tx_cid, 0)
     summaries = {i: a.summary() for i, a in agents.items()}
     return ReplayResult(
         scenario=scenario.name,
