@@ -473,12 +473,11 @@ class AgentLoop:
                  audience: Callable[[Sequence[int], bool], None] | None = None) -> None:
         self.plan = plan
         self.audience = audience
-        """Optional: restricts the next sends to some agents (None = everyone).
-
-        Used in realtime only (sparse fan-out): a frame that only neighbours
-        use goes to the neighbours (plus extra listeners such as a GCS relay);
-        accusations and graph changes go to everyone. Lockstep always sends
-        to everyone (its barrier spans the swarm)."""
+        """Optional sparse fan-out (UDP): ``audience(ids, relay)`` points the next
+        sends at agents ``ids`` (plus extra listeners such as a GCS relay when
+        ``relay``). See :meth:`_send_batch`; both clocks (the lockstep barrier
+        only needs every agent's markers). Without it every frame goes to
+        every peer (Zenoh: fan-out by subscription)."""
         self._audience_now: tuple[tuple[int, ...], bool] | None = None
         self.id = plan.agent_id
         self.transport = transport

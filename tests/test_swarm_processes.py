@@ -56,7 +56,11 @@ def _check_frames(report: dict, signed: bool) -> None:
     fr = report["frames"]
     n = len(report["agents"])
     assert fr["sent"] > 0
-    assert fr["received"] == (n - 1) * fr["sent"]  # every frame reached every other agent
+    if report["transport"] == "zenoh" or n <= 3:  # every frame reached every other agent
+        assert fr["received"] == (n - 1) * fr["sent"]
+    else:  # sparse UDP fan-out on a cycle: neighbours get every frame, the rest the markers
+        markers = n * report["runtime"]["ticks"] + report["runtime"]["marker_resends"]
+        assert fr["received"] == 2 * fr["sent"] + (n - 3) * markers
     assert fr["detail"]["accepted"] + fr["detail"]["unchecked"] == fr["received"]
     assert fr["detail"]["accepted"] > 0
     assert fr["rejected"] == 0 and fr["malformed"] == 0

@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", default="6,12,24,36,50", help="realtime swarm sizes to try")
     ap.add_argument("--rt-duration", type=float, default=5.0, help="realtime run length, s")
     ap.add_argument("--rt-transport", default="udp", choices=("zenoh", "udp"),
-                    help="udp fans out sparsely in realtime (neighbours only), zenoh to all")
+                    help="udp fans out sparsely (neighbours get all, others markers), zenoh to all")
     ap.add_argument("--repeats", type=int, default=3, help="lockstep repeats (median)")
     ap.add_argument("--quick", action="store_true", help="one lockstep repeat, sizes 6,12")
     ap.add_argument("--lockstep-only", action="store_true", help="skip the realtime sweep")

@@ -167,10 +167,11 @@ def open_agent_transport(kind: str, agent_id: int, run_id: str, endpoints: str) 
 
 
 def udp_audience(transport: Any, agent_id: int, endpoints: str,
-                 agents: int) -> Callable[[Sequence[int] | None], None] | None:
-    """For a UDP agent: ``ids -> None`` that points the socket at those agents only.
+                 agents: int) -> Callable[[Sequence[int], bool], None] | None:
+    """For a UDP agent: ``(ids, relay) -> None`` that points the socket at agents ``ids``.
 
-    Entries of ``endpoints`` beyond the swarm (a GCS relay) always stay peers.
+    Entries of ``endpoints`` beyond the swarm (a GCS relay) are added when
+    ``relay`` is true. Peer lists are resolved once per distinct request.
     None for other transports (Zenoh fans out by subscription).
     """
     if not hasattr(transport, "set_peers"):
@@ -178,11 +179,16 @@ def udp_audience(transport: Any, agent_id: int, endpoints: str,
     addrs = [_hostport(a) for a in endpoints.split(",") if a]
     table = {i: addrs[i - 1] for i in range(1, agents + 1) if i <= len(addrs) and i != agent_id}
     extra = addrs[agents:]
-    everyone = list(table.values()) + extra
+    resolved: dict[tuple[tuple[int, ...], bool], tuple[tuple[str, int], ...]] = {}
 
-    def audience(ids: Sequence[int] | None) -> None:
-        transport.set_peers(everyone if ids is None else [table[i] for i in ids if i in table]
-                            + extra)
+    def audience(ids: Sequence[int], relay: bool) -> None:
+        key = (tuple(ids), bool(relay))
+        peers = resolved.get(key)
+        if peers is None:
+            transport.set_peers([table[i] for i in ids if i in table] + (extra if relay else []))
+            peers = resolved[key] = transport.peers
+        else:
+            transport.use_peers(peers)
 
     return audience
 

@@ -73,6 +73,10 @@ class UdpTransport(TransportBase):
                 seen[addr] = None
         self._peers = tuple(seen)
 
+    def use_peers(self, peers: tuple[Address, ...]) -> None:
+        """Switch to a peer tuple earlier returned by :attr:`peers` (no resolution)."""
+        self._peers = peers
+
     def send(self, data: bytes) -> None:
         """Send ``data`` as one datagram to every peer.
 
