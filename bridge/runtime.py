@@ -517,6 +517,8 @@ class AgentLoop:
         self._state_topic = uav_topic(self.id, "state")
         self._residual_topic = uav_topic(self.id, "residual")
         self._truth_topic = uav_topic(self.id, "truth")
+        self._delivered: list[bytes] = []
+        """Frames delivered in the current consume, in order (recorded on /uav/{id}/rx)."""
 
     # -- helpers
     @staticmethod
@@ -573,13 +575,15 @@ class AgentLoop:
         wall = self._now_wall()
         rec = self.recorder
         batch: list[bytes] = []
+        sent: list[bytes] = []
         for msg in outbound_messages(self.id, tick, self.core.believed, self.plan.swarm.axes,
                                      self.plan.rate_hz, self._last_out,
                                      len(self.core.supervisor.removed)):
             frame = self.link.encode(msg, t_ns)
-            if rec is not None:
-                rec.frame(self._tx, frame, t_ns, wall)
+            sent.append(frame)
             batch.extend(self.outbound.process(frame, t_ns))
+        if rec is not None:
+            rec.frames(self._tx, sent, t_ns, wall)
         batch.extend(self.outbound.poll(t_ns))
         self._attack_truth(self.outbound, tick, t_ns)
         batch.append(self._marker_frame(tick))
@@ -673,8 +677,7 @@ class AgentLoop:
         counted (``unchecked``) but not decoded. Accusations and graph changes
         are used from every sender (removal needs them swarm-wide).
         """
-        if self.recorder is not None:
-            self.recorder.frame(self._rx, frame, t_ns, wall)
+        self._delivered.append(frame)  # recorded in one batch at the end of the consume
         if marker or not uses_frame(frame, self._members, neighbours):
             self.counters.unchecked += 1
             return
@@ -707,6 +710,9 @@ class AgentLoop:
                     deliver(part, tick, t_ns, wall, neighbours)
         for part in inbound.poll(t_ns):
             deliver(part, tick, t_ns, wall, neighbours)
+        if self.recorder is not None and self._delivered:
+            self.recorder.frames(self._rx, self._delivered, t_ns, wall)
+        self._delivered.clear()
         self._attack_truth(inbound, tick, t_ns)
 
         got = self.assembler.collect(tick, core.supervisor.neighbours)
