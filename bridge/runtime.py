@@ -610,9 +610,10 @@ class AgentLoop:
             self.recorder.json(ATTACK_TOPIC, _jsonable(body), t_ns, self._now_wall())
 
     # -- phase 2: gather
-    def pump(self, timeout_s: float) -> int:
-        """Move what the transport has (waiting up to ``timeout_s``) into the sender FIFOs."""
-        items = self.transport.recv(timeout_s)
+    def pump(self, timeout_s: float, want: int = 1) -> int:
+        """Move what the transport has (waiting up to ``timeout_s``, or for ``want``
+        messages: see ``Transport.recv``) into the sender FIFOs."""
+        items = self.transport.recv(timeout_s, want)
         realtime = self.clock.realtime
         count = 0
         own = self.id
@@ -890,7 +891,7 @@ def run_agent(loop: AgentLoop, *, stop: StopFlag | None = None,
             if deadline is not None:  # realtime: consume what is in by the deadline
                 if now >= deadline:
                     break
-                loop.pump(min(slice_s, (deadline - now) / 1e9))
+                loop.pump(min(slice_s, (deadline - now) / 1e9), len(waiting))
                 continue
             if now - started >= timeout_ns:
                 loop.give_up_on(waiting, tick)
@@ -901,7 +902,7 @@ def run_agent(loop: AgentLoop, *, stop: StopFlag | None = None,
                 resent = True
             if stop is not None and stop.is_set():
                 break
-            loop.pump(min(slice_s, (timeout_ns - (now - started)) / 1e9))
+            loop.pump(min(slice_s, (timeout_ns - (now - started)) / 1e9), len(waiting))
         loop.consume_and_step(tick)
         if progress is not None and progress_every and (tick + 1) % progress_every == 0:
             progress(tick + 1)

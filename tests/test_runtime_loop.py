@@ -23,7 +23,7 @@ class ScriptedTransport:
     def send(self, data: bytes) -> None:
         self.sent.append(data)
 
-    def recv(self, timeout_s: float) -> list[bytes]:
+    def recv(self, timeout_s: float, want: int = 1) -> list[bytes]:
         out, self.inbox = self.inbox, []
         return out
 

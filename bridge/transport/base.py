@@ -3,7 +3,10 @@
 A transport moves whole frames (bytes objects) between one agent and every
 other agent of the run: ``send`` broadcasts one frame, ``recv`` returns
 everything queued, waiting up to ``timeout_s`` for the first frame
-(``timeout_s = 0`` never blocks). Frames of one sender arrive in the order
+(``timeout_s = 0`` never blocks). ``recv(timeout_s, want=n)`` is a hint that
+the caller waits for ``n`` messages (the lockstep barrier: one per silent
+sender): a transport may then wake its caller once instead of per message
+(Zenoh does; UDP and memory return at the first one). Frames of one sender arrive in the order
 sent; a transport never delivers an agent its own frames. Transports are
 context managers and ``close`` is idempotent; ``send`` or ``recv`` after
 ``close`` raise :class:`~agents.errors.TransportError`.
@@ -21,7 +24,7 @@ class Transport(Protocol):
 
     def send(self, data: bytes) -> None: ...
 
-    def recv(self, timeout_s: float) -> list[bytes]: ...
+    def recv(self, timeout_s: float, want: int = 1) -> list[bytes]: ...
 
     def close(self) -> None: ...
 

@@ -61,7 +61,7 @@ class MemoryTransport(TransportBase):
         self.frames_sent += 1
         self.hub._broadcast(self.sysid, bytes(data))
 
-    def recv(self, timeout_s: float) -> list[bytes]:
+    def recv(self, timeout_s: float, want: int = 1) -> list[bytes]:
         if self.closed:
             raise TransportError("recv on a closed memory transport")
         lock = self.hub._lock

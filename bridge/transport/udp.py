@@ -104,8 +104,9 @@ class UdpTransport(TransportBase):
         except OSError:
             self.send_errors += 1
 
-    def recv(self, timeout_s: float) -> list[bytes]:
-        """All queued datagrams, waiting up to ``timeout_s`` for the first one."""
+    def recv(self, timeout_s: float, want: int = 1) -> list[bytes]:
+        """All queued datagrams, waiting up to ``timeout_s`` for the first one (``want``
+        is ignored: select wakes at the first datagram)."""
         if self.closed:
             raise TransportError("recv on a closed UDP transport")
         out = self._drain()

@@ -143,6 +143,7 @@ class ZenohTransport(TransportBase):
         # touched when recv() is actually waiting (cheap hand-off per frame)
         self._queue: deque[bytes] = deque()
         self._waiting = False
+        self._want = 1
         self._arrived = threading.Condition()
         self._alive: set[int] = set()
         self._alive_changed = threading.Condition()
@@ -165,8 +166,9 @@ class ZenohTransport(TransportBase):
 
     # zenoh callbacks run on zenoh's threads: keep them tiny
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        self._queue.append(sample.payload.to_bytes())
-        if self._waiting:
+        q = self._queue
+        q.append(sample.payload.to_bytes())
+        if self._waiting and len(q) >= self._want:
             with self._arrived:
                 self._arrived.notify()
 
@@ -209,15 +211,17 @@ class ZenohTransport(TransportBase):
             raise TransportError(f"Zenoh put failed: {exc}") from exc
         self.frames_sent += 1
 
-    def recv(self, timeout_s: float) -> list[bytes]:
-        """All frames queued, waiting up to ``timeout_s`` for the first one."""
+    def recv(self, timeout_s: float, want: int = 1) -> list[bytes]:
+        """All frames queued, waiting up to ``timeout_s`` for the first one, or for
+        ``want`` of them: the callback thread then wakes this one once, not per sample."""
         if self.closed:
             raise TransportError("recv on a closed Zenoh transport")
         q = self._queue
         if not q and timeout_s > 0:
             with self._arrived:
+                self._want = max(1, want)
                 self._waiting = True  # set before looking at q: no lost wake-up
-                if not q:
+                if len(q) < self._want:
                     self._arrived.wait(timeout_s)
                 self._waiting = False
         popleft = q.popleft
