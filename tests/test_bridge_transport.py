@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import queue
 import socket
+import threading
 import time
 from collections.abc import Sequence
 
@@ -169,6 +170,27 @@ def test_two_zenoh_peers_exchange_frames(signing) -> None:
         assert a.wait_for_peers([2], DEADLINE_S) == frozenset()
         assert b.wait_for_peers([1], DEADLINE_S) == frozenset()
         _exchange([a, b], [1, 2], signing)
+
+
+def test_zenoh_recv_want_waits_for_that_many_samples() -> None:
+    ep = f"tcp/127.0.0.1:{_free_tcp_port()}"
+    with ZenohTransport("want", 1, listen=[ep]) as a, ZenohTransport("want", 2, connect=[ep]) as b:
+        assert b.wait_for_peers([1], DEADLINE_S) == frozenset()
+        a.send(b"x")  # the route may take a moment to form: wait for a first sample
+        t0 = time.monotonic()
+        while not b.recv(0.2) and time.monotonic() - t0 < DEADLINE_S:
+            a.send(b"x")
+        while b.recv(0.3):  # drain the warm-up samples still in flight
+            pass
+        sender = threading.Thread(target=lambda: [a.send(bytes([i])) or time.sleep(0.05)
+                                                  for i in range(3)])
+        t0 = time.monotonic()
+        sender.start()
+        got = b.recv(DEADLINE_S, want=3)  # one wake-up for three samples sent 50 ms apart
+        took = time.monotonic() - t0
+        sender.join()
+        assert got == [b"\x00", b"\x01", b"\x02"]
+        assert 0.08 < took < DEADLINE_S
 
 
 @pytest.mark.parametrize("signing", [None, SIGNING], ids=["unsigned", "signed"])
