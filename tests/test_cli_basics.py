@@ -75,3 +75,14 @@ def test_unstable_gains_are_refused_before_any_process_starts(
     assert err.startswith("mavguard: error: unstable.toml: gains k_pos=2.0")
     assert err.count("\n") == 1
     assert not (tmp_path / "out").exists()
+
+
+def test_output_into_a_closed_pipe_is_not_an_error() -> None:
+    # `mavguard scenarios | head -1`: the reader goes away after one line
+    with subprocess.Popen([sys.executable, "-m", "tools.cli", "scenarios"], cwd=ROOT,
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE) as proc:
+        assert proc.stdout is not None and proc.stderr is not None
+        proc.stdout.close()  # before the command writes anything
+        err = proc.stderr.read().decode()
+        assert proc.wait(timeout=60) == 0, err
+    assert "Traceback" not in err and "BrokenPipe" not in err

@@ -98,6 +98,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("mavguard: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `mavguard capture-info X | head`: the reader left, not an error
+        import os
+
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # no second BrokenPipeError at interpreter exit
+        return 0
 
 
 if __name__ == "__main__":
