@@ -16,8 +16,10 @@ Times are integer nanoseconds (``log_ns``, ``pub_ns``).
 
 from __future__ import annotations
 
+import array
 import io
 import struct
+import sys
 import warnings
 import zlib
 from collections.abc import Callable, Generator, Iterable, Iterator, Mapping, Sequence
@@ -61,6 +63,10 @@ _MESSAGE_HEAD = struct.Struct("<HIQQ")
 _MSG_PEEK = struct.Struct("<H4xQ")  # channel id and log time of a message record body
 _CHUNK_HEAD = struct.Struct("<QQQII")
 _RECORD_LIMIT = 1 << 30
+
+_BIG_ENDIAN = sys.byteorder == "big"
+if array.array("Q").itemsize != 8:  # pragma: no cover - every CPython platform we run on
+    raise ImportError("bridge.mcap_io needs 8-byte array('Q') items")
 
 _FREE_ID_BASE = 4096
 """Channel and schema ids from here up are allocated for foreign topics / schemas."""
@@ -118,8 +124,11 @@ class _McapWriter:
         self._chunk_size = chunk_size
         self._pos = 0
         self._write(_MAGIC + _record_bytes(Header(profile="", library=library)))
-        self.buf = bytearray()
-        """The open chunk's records (cleared in place when the chunk is written)."""
+        self.parts: list[bytes] = []
+        """The open chunk's records as byte pieces, in order (cleared in place when the chunk
+        is written; joined once then)."""
+        self.size = 0
+        """Bytes in ``parts`` (the offset of the next record in the open chunk)."""
         self.slots: dict[int, list[Any]] = {}
         """Per channel id ``[channel_id, next_sequence, flat_index]``: the sequence counts
         every message of the channel so far; ``flat_index`` is ``[log_ns, offset, ...]`` of
@@ -165,7 +174,7 @@ class _McapWriter:
         schema = Schema(id=sid, name=name, encoding=encoding, data=data)
         self._schemas.append(schema)
         self._schema_ids.add(sid)
-        self.buf += _record_bytes(schema)
+        self._append_record(_record_bytes(schema))
         return sid
 
     def register_channel(
@@ -189,8 +198,12 @@ class _McapWriter:
         )
         self._channels.append(channel)
         self.slots[cid] = [cid, 0, []]
-        self.buf += _record_bytes(channel)
+        self._append_record(_record_bytes(channel))
         return cid
+
+    def _append_record(self, record: bytes) -> None:
+        self.parts.append(record)
+        self.size += len(record)
 
     @staticmethod
     def _free_id(used: Iterable[int]) -> int:
@@ -202,30 +215,35 @@ class _McapWriter:
         ``entries`` is ``[channel_id, offset_in_blob, ...]`` for the message index; the
         records keep their own sequence numbers.
         """
-        buf = self.buf
-        base = len(buf)
+        base = self.size
         slots = self.slots
         for k in range(0, len(entries), 2):
             slot = slots[entries[k]]
             slot[1] += 1
             slot[2] += (log_ns, base + entries[k + 1])
-        buf += blob
-        if len(buf) >= self._chunk_size:
+        self.parts.append(blob)
+        self.size = base + len(blob)
+        if self.size >= self._chunk_size:
             self._finish_chunk()
 
     def add_message(self, channel_id: int, log_ns: int, pub_ns: int, data: bytes) -> None:
         """Append one message to the open chunk (sequence = per-channel count).
 
-        :class:`bridge.recorder.Recorder` inlines this (``buf``, ``slots``) on its hot path.
+        :class:`bridge.recorder.Recorder` inlines this (``parts``, ``size``, ``slots``) on
+        its hot path.
         """
-        buf = self.buf
         slot = self.slots[channel_id]
         seq = slot[1]
         slot[1] = seq + 1
-        slot[2] += (log_ns, len(buf))
-        buf += _MSG_RECORD.pack(0x05, _MSG_FIXED + len(data), channel_id, seq, log_ns, pub_ns)
-        buf += data
-        if len(buf) >= self._chunk_size:
+        at = self.size
+        slot[2] += (log_ns, at)
+        parts = self.parts
+        parts.append(
+            _MSG_RECORD.pack(0x05, _MSG_FIXED + len(data), channel_id, seq, log_ns, pub_ns)
+        )
+        parts.append(data)
+        self.size = at + 31 + len(data)
+        if self.size >= self._chunk_size:
             self._finish_chunk()
 
     def finish_chunk(self) -> None:
@@ -233,15 +251,14 @@ class _McapWriter:
         self._finish_chunk()
 
     def _finish_chunk(self) -> None:
-        buf = self.buf
-        if not buf:
+        if not self.parts:
             return
         slots = [slot for slot in self.slots.values() if slot[2]]
-        times = [t for slot in slots for t in slot[2][0::2]]
-        self._chunk_start = min(times, default=0)
-        self._chunk_end = max(times, default=0)
-        raw = bytes(buf)
-        buf.clear()
+        self._chunk_start = min((min(slot[2][0::2]) for slot in slots), default=0)
+        self._chunk_end = max((max(slot[2][0::2]) for slot in slots), default=0)
+        raw = b"".join(self.parts)
+        self.parts.clear()
+        self.size = 0
         packed = self._compress(raw) if self._compress is not None else raw
         comp = self._compression.encode()
         head = _CHUNK_FIXED.pack(self._chunk_start, self._chunk_end, len(raw), zlib.crc32(raw))
@@ -262,7 +279,10 @@ class _McapWriter:
         for slot in slots:
             flat = slot[2]
             n_messages += len(flat) >> 1
-            entries = struct.pack(f"<{len(flat)}Q", *flat)
+            packed_index = array.array("Q", flat)  # uint64 (checked at import), little-endian
+            if _BIG_ENDIAN:
+                packed_index.byteswap()
+            entries = packed_index.tobytes()
             record = b"".join(
                 (
                     _RECORD_HEAD.pack(0x07, 2 + 4 + len(entries)),
@@ -533,8 +553,7 @@ def _records(
     wanted: frozenset[str] | None,
     chunk_reader: Callable[[bytes, CaptureContents, frozenset[str] | None], Iterator[Any]]
     | None = None,
-    loose: Callable[[bytes, CaptureContents, frozenset[str] | None], Iterator[Any]]
-    | None = None,
+    loose: Callable[[bytes, CaptureContents, frozenset[str] | None], Iterator[Any]] | None = None,
 ) -> Iterator[Any]:
     """Top-level record loop: chunks parsed fast, indexes skipped, footer checked.
 

@@ -436,7 +436,7 @@ class Recorder:
             chunk_size=chunk_size,
             library=f"mavguard {software_versions()['mavguard']}",
         )
-        self._buf = self._writer.buf  # the open chunk (same object for the file's life)
+        self._parts = self._writer.parts  # the open chunk (same list for the file's life)
         self._chunk_size = chunk_size
         self._schemas: dict[str, int] = {}
         self._raw: dict[str, list[Any]] = {}  # topic -> the writer's slot of its channel
@@ -516,14 +516,19 @@ class Recorder:
             slot = self._raw_slot(topic)
         if log_time_ns != self._last_log_ns:
             self._new_tick(log_time_ns)
-        buf = self._buf
+        if type(data) is not bytes:
+            data = bytes(data)  # the open chunk keeps references until it is written
+        w = self._writer
         seq = slot[1]
         slot[1] = seq + 1
-        slot[2] += (log_time_ns, len(buf))
-        buf += _MSG_PACK(0x05, 22 + len(data), slot[0], seq, log_time_ns, publish_time_ns)
-        buf += data
-        if len(buf) >= self._chunk_size:
-            self._writer.finish_chunk()
+        at = w.size
+        slot[2] += (log_time_ns, at)
+        parts = self._parts
+        parts.append(_MSG_PACK(0x05, 22 + len(data), slot[0], seq, log_time_ns, publish_time_ns))
+        parts.append(data)
+        w.size = at = at + 31 + len(data)
+        if at >= self._chunk_size:
+            w.finish_chunk()
 
     def frames(
         self, topic: str, frames: Iterable[bytes], log_time_ns: int, publish_time_ns: int
@@ -534,18 +539,27 @@ class Recorder:
             slot = self._raw_slot(topic)
         if log_time_ns != self._last_log_ns:
             self._new_tick(log_time_ns)
-        buf = self._buf
+        w = self._writer
+        parts = self._parts
+        append = parts.append
         cid, seq, index = slot
+        at = w.size
         limit = self._chunk_size
         for data in frames:
-            index += (log_time_ns, len(buf))
-            buf += _MSG_PACK(0x05, 22 + len(data), cid, seq, log_time_ns, publish_time_ns)
-            buf += data
+            if type(data) is not bytes:
+                data = bytes(data)
+            index += (log_time_ns, at)
+            append(_MSG_PACK(0x05, 22 + len(data), cid, seq, log_time_ns, publish_time_ns))
+            append(data)
+            at += 31 + len(data)
             seq += 1
-            if len(buf) >= limit:
+            if at >= limit:
                 slot[1] = seq
-                self._writer.finish_chunk()
+                w.size = at
+                w.finish_chunk()
+                at = 0
         slot[1] = seq
+        w.size = at
 
     def _put_json(
         self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None
@@ -555,21 +569,26 @@ class Recorder:
             slot = self._json_slot(topic)
         if log_time_ns != self._last_log_ns:
             self._new_tick(log_time_ns)
-        buf = self._buf
+        w = self._writer
         seq = slot[1]
         slot[1] = seq + 1
-        slot[2] += (log_time_ns, len(buf))
-        buf += _MSG_PACK(
-            0x05,
-            22 + len(data),
-            slot[0],
-            seq,
-            log_time_ns,
-            log_time_ns if publish_time_ns is None else publish_time_ns,
+        at = w.size
+        slot[2] += (log_time_ns, at)
+        parts = self._parts
+        parts.append(
+            _MSG_PACK(
+                0x05,
+                22 + len(data),
+                slot[0],
+                seq,
+                log_time_ns,
+                log_time_ns if publish_time_ns is None else publish_time_ns,
+            )
         )
-        buf += data
-        if len(buf) >= self._chunk_size:
-            self._writer.finish_chunk()
+        parts.append(data)
+        w.size = at = at + 31 + len(data)
+        if at >= self._chunk_size:
+            w.finish_chunk()
 
     def json(
         self,
