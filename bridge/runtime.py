@@ -911,13 +911,21 @@ def run_agent(loop: AgentLoop, *, stop: StopFlag | None = None,
 
 def run_swarm_inprocess(scenario: Any, transport: str = "memory",
                         attacks: Callable[[int], AgentAttacks] | None = None,
-                        out_dir: str | Path | None = None) -> dict[int, dict[str, Any]]:
+                        out_dir: str | Path | None = None,
+                        late: Callable[[int, int, int], bool] | None = None,
+                        ) -> dict[int, dict[str, Any]]:
     """All agents of ``scenario`` in this process, lockstep, round-robin in one thread.
 
     Same code path as the agent processes (:class:`AgentLoop`), over
     :class:`bridge.transport.memory.MemoryTransport`. Returns the per-agent
     summaries by id. ``attacks(agent_id)`` places the attack stages (the
     tools layer knows how: ``tools.launcher.attack_placement``).
+
+    ``late(receiver, sender, tick)`` True emulates a realtime deadline miss,
+    deterministically: the sender's tick frames reach the receiver one tick
+    late (held back, then queued before the next tick's), so the receiver
+    steps on held data exactly as a realtime agent whose neighbour missed
+    the consume deadline (``tools/bench_misses.py``).
     """
     if transport != "memory":
         raise ValueError("run_swarm_inprocess runs over the memory transport only")
@@ -941,11 +949,14 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
                                    clock=LockstepClock(period_ns),
                                    attacks=attacks(agent_id) if attacks else None,
                                    recorder=rec))
+        held_back: dict[tuple[int, int], list[bytes]] = {}
         for tick in range(scenario.ticks):
             for loop in loops:
                 loop.broadcast(tick)
             for loop in loops:
                 loop.pump(0.0)
+                if late is not None:
+                    _delay_frames(loop, tick, late, held_back)
                 waiting = loop.waiting_for(tick)
                 if waiting:
                     loop.give_up_on(waiting, tick)
@@ -956,6 +967,19 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
             rec.close()
         for loop in loops:
             loop.transport.close()
+
+
+def _delay_frames(loop: AgentLoop, tick: int, late: Callable[[int, int, int], bool],
+                  held_back: dict[tuple[int, int], list[bytes]]) -> None:
+    """Last tick's late frames go back in front of this tick's; this tick's late ones wait."""
+    for sender in loop.others:
+        queue = loop._queues[sender]
+        earlier = held_back.pop((loop.id, sender), None)
+        if earlier:
+            queue.extendleft(reversed(earlier))
+        if late(loop.id, sender, tick) and queue:
+            held_back[(loop.id, sender)] = list(queue)
+            queue.clear()
 
 
 def _toml_text(scenario: Any) -> str:

@@ -80,3 +80,21 @@ def test_onboard_logs_hold_schema_valid_records(tmp_path: Path) -> None:
                 jsonschema.validate(json.loads(msg.data), SCHEMAS[family])
     for family in ("tx", "rx", "state", "truth", "residual", "decision", "graph", "attack"):
         assert families.get(family, 0) > 0, family
+
+
+def test_late_frames_emulate_realtime_misses_one_tick_late() -> None:
+    from bridge.runtime import run_swarm_inprocess
+
+    s = dataclasses.replace(load_scenario("hexagon"), duration_s=1.0)
+    base = run_swarm_inprocess(s)
+    late_at = {(1, 2, 30), (1, 2, 31), (4, 5, 40)}
+    got = run_swarm_inprocess(s, late=lambda r, snd, t: (r, snd, t) in late_at)
+    # each late (receiver, neighbour, tick) is one missing input at that receiver only
+    assert got[1]["runtime"]["missing_inputs"] == 2
+    assert got[4]["runtime"]["missing_inputs"] == 1
+    assert all(got[i]["runtime"]["missing_inputs"] == 0 for i in (2, 3, 5, 6))
+    # the frames are not lost: every agent received as many frames as without misses
+    assert [got[i]["frames"]["received"] for i in got] == [base[i]["frames"]["received"]
+                                                           for i in base]
+    # UAV-1 stepped on held data: its trajectory leaves the undisturbed one
+    assert got[1]["final_truth"] != base[1]["final_truth"]
