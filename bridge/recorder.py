@@ -349,7 +349,7 @@ _RESIDUAL_TEMPLATE = (
 )
 
 
-def state_bytes(agent_id: int, tick: int, t_ns: int, state: Sequence[float]) -> bytes:
+def state_bytes(agent_id: int, tick: int, t_ns: int, state: Iterable[float]) -> bytes:
     """Encoded JSON of :func:`state_json` (the same bytes the recorder writes for it).
 
     Raises
@@ -606,7 +606,7 @@ class Recorder:
         agent_id: int,
         tick: int,
         t_ns: int,
-        state: Sequence[float],
+        state: Iterable[float],
         log_time_ns: int,
         publish_time_ns: int | None = None,
     ) -> None:

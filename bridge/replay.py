@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -137,9 +138,10 @@ class _AgentReplayer:
     Mirrors ``bridge.runtime.AgentLoop.consume_and_step``: every frame recorded
     on ``/uav/{id}/rx`` at tick k that the live agent checked (not a barrier
     marker, and :func:`bridge.runtime.uses_frame`) goes through
-    ``Link.receive(frame, t_ns)`` and ``InputAssembler.add(..., k)`` as it is read
-    (the supervisor has stepped tick k-1, so its neighbours are those of the live
-    consume of tick k); the rest is counted ``unchecked``. Once the log time moves
+    ``Link.receive(frame, t_ns)`` and ``InputAssembler.add(..., k)`` as
+    :func:`_replay_group` reads it (the supervisor has stepped tick k-1, so its
+    neighbours are those of the live consume of tick k); the rest is counted
+    ``unchecked``. Once the log time moves
     past k: ``collect(k, supervisor.neighbours)`` and ``Supervisor.step`` with the
     recorded believed state of tick k.
     """
@@ -175,19 +177,6 @@ class _AgentReplayer:
         self.removals: list[dict[str, Any]] = []
         self.truth: list[list[float]] = [[float(v) for v in initial]]
         self.ticks = 0
-
-    def deliver(self, data: bytes, frame_ns: int, tick: int) -> None:
-        """One recorded rx frame, consumed in ``tick`` (checked as the live agent did)."""
-        # barrier markers are recorded but never checked (AgentLoop._deliver);
-        # frame_msgid, inlined (hot loop)
-        if (
-            len(data) >= 10
-            and data[0] == STX
-            and (data[7] | (data[8] << 8) | (data[9] << 16)) == MSGID_TICK
-        ) or not uses_frame(data, self.members, self.neighbours):
-            self.unchecked += 1
-            return
-        self.add(self.receive(data, frame_ns), tick)
 
     def step(self) -> None:
         """Step the supervisor on the tick whose believed state was recorded."""
@@ -292,6 +281,34 @@ def replay_capture(
     )
 
 
+_NUMBER = rb"(-?(?:0|[1-9][0-9]*)(?:\.[0-9]+)?(?:[eE][-+]?[0-9]+)?)"
+_STATE_BODY = re.compile(
+    rb'\{"agent":-?[0-9]+,"tick":(-?[0-9]+),"t_s":' + _NUMBER.replace(b"(", b"(?:", 1)
+    + rb',"x":' + _NUMBER + rb',"vx":' + _NUMBER + rb',"y":' + _NUMBER + rb',"vy":' + _NUMBER
+    + rb'(?:,"z":' + _NUMBER + rb',"vz":' + _NUMBER + rb")?\}\Z"
+)  # fmt: skip
+"""A state/truth body exactly as the recorder writes it (``Recorder.state``)."""
+
+
+def _state_of(data: bytes) -> tuple[int, list[float]]:
+    """``(tick, [x, vx, y, vy(, z, vz)])`` of a state/truth message body.
+
+    The recorder's own layout is matched by a regular expression (twice as fast as
+    ``json.loads``; ``float`` of a JSON number is what ``json`` gives); anything else
+    (another writer's layout, extra fields) goes through ``json.loads``.
+    """
+    m = _STATE_BODY.match(data)
+    if m is not None:
+        g = m.groups()
+        z = g[5]
+        values = [float(g[1]), float(g[2]), float(g[3]), float(g[4])]
+        if z is not None:
+            values += (float(z), float(g[6]))
+        return int(g[0]), values
+    body = json.loads(data)
+    return int(body["tick"]), state_from_json(body)
+
+
 _RX, _TX, _STATE, _TRUTH = range(4)
 _KINDS = {"rx": _RX, "tx": _TX, "state": _STATE, "truth": _TRUTH}
 
@@ -349,19 +366,27 @@ def _replay_group(
         if kind == _RX:
             if on_frame is not None:
                 on_frame(topic, data, log_ns)
-            if agent is not None:
-                agent.deliver(data, log_ns, tick)
+            if agent is None:
+                continue
+            # AgentLoop._deliver: barrier markers are recorded but never checked, and
+            # only the frames the step uses are (uses_frame); frame_msgid inlined
+            if (
+                len(data) >= 10
+                and data[0] == STX
+                and (data[7] | (data[8] << 8) | (data[9] << 16)) == MSGID_TICK
+            ) or not uses_frame(data, agent.members, agent.neighbours):
+                agent.unchecked += 1
+            else:
+                agent.add(agent.receive(data, log_ns), tick)
         elif kind == _TX:
             if on_frame is not None:
                 on_frame(topic, data, log_ns)
         elif agent is None:
             continue
         elif kind == _STATE:
-            body = json.loads(data)
-            agent.state = state_from_json(body)
-            agent.state_tick = int(body["tick"])
+            agent.state_tick, agent.state = _state_of(data)
         else:
-            agent.truth.append(state_from_json(json.loads(data)))
+            agent.truth.append(_state_of(data)[1])
     # a cut inside the last tick leaves agents without their state: they are not stepped
     for each in agents.values():
         each.step()

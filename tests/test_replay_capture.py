@@ -266,3 +266,28 @@ def test_capture_without_scenario_needs_scenario_option(
     assert _key(rep["decisions"], "observer", "suspect", "tick") == _key(
         live["decisions"], "observer", "suspect", "tick"
     )
+
+
+def test_state_bodies_parse_exactly_as_json_does() -> None:
+    """Replay's fast parse of the recorder's state/truth bodies equals json.loads; any
+    other layout falls back to json.loads."""
+    import numpy as np
+
+    from bridge.recorder import state_bytes, state_from_json
+    from bridge.replay import _state_of
+
+    rng = np.random.default_rng(11)
+    for n in (4, 6):
+        for scale in (1e-12, 1.0, 3e5, 1e200):
+            for k in range(20):
+                values = rng.normal(size=n) * scale
+                if k == 0:
+                    values[:] = 0.0
+                elif k == 1:
+                    values = np.round(values)  # integral floats: "2.0", "-0.0"
+                data = state_bytes(4, 7 + k, 140_000_000, values)
+                body = json.loads(data)
+                assert _state_of(data) == (body["tick"], state_from_json(body))
+                assert _state_of(data)[1] == list(values)
+    foreign = b'{"tick": 3, "agent": 1, "t_s": 0.06, "x": 1, "vx": 2.5, "y": -1e-3, "vy": 0}'
+    assert _state_of(foreign) == (3, [1.0, 2.5, -0.001, 0.0])

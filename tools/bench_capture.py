@@ -1,266 +1,402 @@
 """Benchmark of capture, merge and replay (prints figures; not a test).
 
-1. Capture overhead on a lockstep run: the in-process swarm
-   (``tools.launcher.run_inprocess``: the agents' own AgentLoop code, all agents
-   in one thread) with and without the per-agent Recorders, plus the merge
-   into ``capture.mcap``; best of ``--repeat`` runs each. The in-process run
-   serialises every agent on one core, so the ratio is the CPU share of
-   recording. ``--processes`` also times ``mavguard run`` (real agent
-   processes, Zenoh) with and without ``--no-capture``. Target: <= 10 %.
-2. Replay speed of the 6-agent, 10 s capture (``bridge.replay.replay_capture``),
-   end to end and split into its parts (reading the capture, building the
-   Supervisors, Link decode, the rest). Target: >= 50x real time.
-3. Merge speed (messages/s) and raw Recorder write / read speed.
+Targets (issue 5): capture adds <= 10 % to a lockstep run's wall time; replay of
+the 6-agent 10 s capture runs >= 50x real time. Every figure says what it
+measures; CPU seconds are printed next to wall seconds because on the shared
+2-core machine they are the steadier figure.
 
-Usage: ``python -m tools.bench_capture [--scenario node-attack] [--repeat 3] [--processes]``
+1. Capture overhead, in process (``tools.launcher.run_inprocess``: the agents'
+   own AgentLoop code, all agents round-robin in one thread): runs without
+   capture, with a do-nothing recorder (the runtime's side of recording) and
+   with the real onboard logs, interleaved, best of ``--repeat``; then the
+   merge into ``capture.mcap``, and the Recorder alone re-playing the exact
+   recorder calls of that run (its intrinsic cost, per kind of call).
+2. ``--processes``: real ``mavguard run`` launches (one process per agent,
+   lockstep ``hexagon``), UDP and Zenoh, with and without capture, median of
+   ``--proc-repeat``: the run phase (ready/go to the last tick), the agents'
+   CPU per agent-tick in the run phase, the merge, and the whole wall time.
+3. Replay of the recorded capture (``bridge.replay.replay_capture``):
+   * steady state, in this process, interpreter start-up and imports excluded:
+     *cold* = the monitor designs computed (``agents.monitor.design_bank``
+     cache cleared first, as in a fresh ``mavguard replay``), *warm* = designs
+     memoised (a second replay in the same process); 1 and 2 jobs;
+   * end to end: ``mavguard replay CAPTURE --out DIR`` as a subprocess, wall
+     time including interpreter start-up, imports, designs and report.json;
+   * where one replay's time goes (one process, warm): reading, Link.receive,
+     InputAssembler, Supervisor.step, the rest.
+4. Raw Recorder write / reader speed.
+
+Usage: ``python -m tools.bench_capture [--scenario node-attack] [--repeat 5] [--processes]``
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-CPU: dict[str, float] = {}
-"""Best CPU time (this process) of the last ``_best`` call per label."""
+
+def _timed(fn: Callable[[], Any]) -> tuple[float, float]:
+    """(wall s, CPU s of this process) of one call."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
-def _best(fn: Any, repeat: int, label: str = "") -> float:
-    """Best wall time of ``repeat`` calls; the best CPU time goes to ``CPU[label]``.
-
-    CPU time is printed too: on a loaded 2-core machine it is the steadier figure.
-    """
-    best = cpu = float("inf")
+def _interleaved(fns: dict[str, Callable[[], Any]], repeat: int) -> dict[str, tuple[float, float]]:
+    """Best (wall, CPU) of each function over ``repeat`` interleaved rounds (load hits all)."""
+    best = {k: (float("inf"), float("inf")) for k in fns}
     for _ in range(repeat):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-        cpu = min(cpu, time.process_time() - c0)
-    CPU[label] = cpu
+        for k, fn in fns.items():
+            w, c = _timed(fn)
+            best[k] = (min(best[k][0], w), min(best[k][1], c))
     return best
 
 
+# --------------------------------------------------------------------------- 1. in process
+
+
 def bench_overhead(scenario: Any, repeat: int, work: Path) -> Path:
+    import bridge.recorder as recorder
     from bridge.recorder import capture_metadata, merge
     from tools.launcher import run_inprocess
+
+    out = work / "run"
+    out.mkdir(exist_ok=True)
+
+    class NullRecorder:
+        """Takes every call and does nothing: what recording costs the runtime itself."""
+
+        closed = False
+
+        def __init__(self, *a: Any, **k: Any) -> None:
+            pass
+
+        def _nothing(self, *a: Any, **k: Any) -> None:
+            pass
+
+        frame = frames = json = state = residuals = _nothing
+
+        def close(self) -> None:
+            pass
+
+    real = recorder.Recorder
 
     def plain() -> None:
         run_inprocess(scenario, None)
 
-    out = work / "run"
+    def null() -> None:
+        recorder.Recorder = NullRecorder  # type: ignore[misc,assignment]
+        try:
+            run_inprocess(scenario, out)
+        finally:
+            recorder.Recorder = real  # type: ignore[misc]
 
     def recorded() -> None:
-        out.mkdir(exist_ok=True)
         for p in out.glob("*.mcap"):
             p.unlink()
         run_inprocess(scenario, out)
 
-    plain()  # warm-up: imports, caches
-    t_plain = _best(plain, repeat, "plain")
-    t_rec = _best(recorded, repeat, "recorded")
+    plain()  # warm-up: imports, designs
+    best = _interleaved({"plain": plain, "null": null, "recorded": recorded}, repeat)
+    recorded()
     logs = sorted(out.glob("uav-*.mcap"))
     meta = capture_metadata(scenario.name, scenario.source.read_text())
-    t_merge = _best(lambda: merge(logs, out / "capture.mcap", metadata=meta), repeat, "merge")
-    result = merge(logs, out / "capture.mcap", metadata=meta)
-    size = (out / "capture.mcap").stat().st_size
+    capture = out / "capture.mcap"
+    m = _interleaved({"merge": lambda: merge(logs, capture, metadata=meta)}, repeat)["merge"]
+    result = merge(logs, capture, metadata=meta)
+    n = scenario.ticks * scenario.swarm.agents
+    (w0, c0), (wn, cn), (wr, cr) = best["plain"], best["null"], best["recorded"]
     print(
-        f"== capture overhead, {scenario.name} ({scenario.swarm.agents} agents, "
-        f"{scenario.duration_s:g} s, lockstep in-process, best of {repeat})"
+        f"== 1. capture overhead in process: {scenario.name}, {scenario.swarm.agents} agents, "
+        f"{scenario.duration_s:g} s lockstep, all agents in one thread (best of {repeat})"
     )
-    c_plain, c_rec, c_merge = CPU["plain"], CPU["recorded"], CPU["merge"]
-    print("                            wall s    cpu s")
-    print(f"  run without capture      {t_plain:7.3f}  {c_plain:7.3f}")
+    print("                                   wall s   cpu s   cpu us/agent-tick")
+    print(f"  run, no capture                 {w0:7.3f} {c0:7.3f}   {1e6 * c0 / n:6.0f}")
     print(
-        f"  run with onboard logs    {t_rec:7.3f}  {c_rec:7.3f}   (cpu +"
-        f"{100 * (c_rec / c_plain - 1):5.1f} %, wall +{100 * (t_rec / t_plain - 1):5.1f} %)"
+        f"  run, do-nothing recorder        {wn:7.3f} {cn:7.3f}   {1e6 * cn / n:6.0f}"
+        f"   (cpu {100 * (cn / c0 - 1):+5.1f} %)"
     )
     print(
-        f"  merge                    {t_merge:7.3f}  {c_merge:7.3f}   ({result.messages} "
-        f"messages, {result.messages / c_merge:,.0f} msg/s cpu, {size / 1e6:.2f} MB)"
+        f"  run, onboard logs               {wr:7.3f} {cr:7.3f}   {1e6 * cr / n:6.0f}"
+        f"   (cpu {100 * (cr / c0 - 1):+5.1f} %, wall {100 * (wr / w0 - 1):+5.1f} %)"
     )
-    alone = _rerecord(logs, work, repeat)
+    size = capture.stat().st_size
     print(
-        f"  Recorder alone on this run's {result.messages} messages: {alone:.3f} s cpu "
-        f"({1e6 * alone / result.messages:.2f} us/msg, {100 * alone / c_plain:.1f} % of the "
-        "run's cpu)"
+        f"  merge into capture.mcap         {m[0]:7.3f} {m[1]:7.3f}            ({result.messages} "
+        f"messages, {result.messages / m[1]:,.0f} msg/s cpu, {size / 1e6:.2f} MB)"
     )
-    inside = _recorder_share(scenario, work)
     print(
-        f"  recorder's own time in a recorded run: {inside[0]:.3f} s of {inside[1]:.3f} s "
-        f"({100 * inside[0] / inside[1]:.1f} %; timed per call, same run: robust to load)"
+        f"  capture total (logs + merge)    cpu {100 * ((cr + m[1]) / c0 - 1):+5.1f} %, wall "
+        f"{100 * ((wr + m[0]) / w0 - 1):+5.1f} %   (target <= +10 %)"
     )
-    print(f"  merge / run without capture: {100 * t_merge / t_plain:.1f} % wall")
-    total = (c_rec + c_merge) / c_plain - 1
-    wall_total = (t_rec + t_merge) / t_plain - 1
-    print(
-        f"  capture overhead total   cpu {100 * total:5.1f} %, wall {100 * wall_total:5.1f} %"
-        "   (target <= 10 %)"
-    )
-    return out / "capture.mcap"
+    _recorder_alone(scenario, out, work, repeat, n, c0)
+    return capture
 
 
-def _rerecord(logs: list[Path], work: Path, repeat: int) -> float:
-    """Best CPU time to record the onboard logs' messages again (JSON bodies pre-parsed)."""
-    import json
-
-    from bridge.recorder import Recorder, read_capture
-
-    per_log = []
-    for p in logs:
-        rows = []
-        for m in read_capture(p):
-            raw = m.topic.endswith(("/tx", "/rx"))
-            body: Any = m.data if raw else json.loads(m.data)
-            rows.append((raw, m.topic, body, m.log_time_ns))
-        per_log.append(rows)
-
-    def record() -> None:
-        for i, rows in enumerate(per_log):
-            with Recorder(work / f"again-{i}.mcap", metadata={"scenario": {"name": "x"}}) as r:
-                for raw, topic, payload, t_ns in rows:
-                    if raw:
-                        r.frame(topic, payload, t_ns, t_ns)
-                    else:
-                        r.json(topic, payload, t_ns, t_ns)
-
-    _best(record, repeat, "rerecord")
-    return CPU["rerecord"]
-
-
-def _recorder_share(scenario: Any, work: Path) -> tuple[float, float]:
-    """(seconds inside Recorder calls, wall of the run) for one recorded in-process run."""
+def _recorder_alone(
+    scenario: Any, out: Path, work: Path, repeat: int, n: int, c_plain: float
+) -> None:
+    """Record the calls of one recorded run, then time a fresh Recorder re-playing them."""
     import bridge.recorder as recorder
     from tools.launcher import run_inprocess
 
-    spent = [0]
-    clock = time.perf_counter_ns
+    real = recorder.Recorder
+    logs: list[list[tuple[str, tuple[Any, ...]]]] = []
 
-    class TimedRecorder(recorder.Recorder):
-        def frame(self, *a: Any, **k: Any) -> None:
-            t0 = clock()
-            super().frame(*a, **k)
-            spent[0] += clock() - t0
+    class Tap(real):  # type: ignore[valid-type,misc]
+        def __init__(self, *a: Any, **k: Any) -> None:
+            super().__init__(*a, **k)
+            self.calls: list[tuple[str, tuple[Any, ...]]] = []
+            logs.append(self.calls)
 
-        def json(self, *a: Any, **k: Any) -> None:
-            t0 = clock()
-            super().json(*a, **k)
-            spent[0] += clock() - t0
+        def frame(self, *a: Any) -> None:
+            self.calls.append(("frame", a))
+            super().frame(*a)
 
-        def close(self) -> None:
-            t0 = clock()
-            super().close()
-            spent[0] += clock() - t0
+        def frames(self, topic: str, frames: Any, *a: Any) -> None:
+            self.calls.append(("frames", (topic, list(frames), *a)))
+            super().frames(topic, frames, *a)
 
-    original = recorder.Recorder
-    out = work / "timed"
-    out.mkdir(exist_ok=True)
-    recorder.Recorder = TimedRecorder  # type: ignore[misc]
+        def json(self, *a: Any) -> None:
+            self.calls.append(("json", a))
+            super().json(*a)
+
+        def state(self, *a: Any) -> None:
+            self.calls.append(("state", a))
+            super().state(*a)
+
+        def residuals(self, topic: str, observer: int, tick: int, t_ns: int, rs: Any,
+                      *a: Any) -> None:  # fmt: skip
+            self.calls.append(("residuals", (topic, observer, tick, t_ns, list(rs), *a)))
+            super().residuals(topic, observer, tick, t_ns, rs, *a)
+
+    recorder.Recorder = Tap  # type: ignore[misc]
     try:
-        t0 = time.perf_counter()
         run_inprocess(scenario, out)
-        wall = time.perf_counter() - t0
     finally:
-        recorder.Recorder = original  # type: ignore[misc]
-    return spent[0] / 1e9, wall
+        recorder.Recorder = real  # type: ignore[misc]
 
+    def again(kinds: frozenset[str] | None) -> Callable[[], None]:
+        def run() -> None:
+            for i, calls in enumerate(logs):
+                with real(work / f"again-{i}.mcap", metadata={}) as rec:
+                    for name, args in calls:
+                        if kinds is None or name in kinds:
+                            getattr(rec, name)(*args)
 
-def bench_processes(scenario: Any, work: Path) -> None:
-    def run(*extra: str) -> float:
-        t0 = time.perf_counter()
-        subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "tools.cli",
-                "run",
-                str(scenario.source),
-                "--out",
-                str(work / f"proc{len(extra)}"),
-                "--quiet",
-                *extra,
-            ],
-            check=True,
-            timeout=600,
+        return run
+
+    groups = {
+        "all": None,
+        "frames (tx, rx)": frozenset({"frame", "frames"}),
+        "state + truth": frozenset({"state"}),
+        "residuals": frozenset({"residuals"}),
+    }
+    best = _interleaved({k: again(v) for k, v in groups.items()}, repeat)
+    counts: dict[str, int] = {}
+    for calls in logs:
+        for name, args in calls:
+            k = len(args[1]) if name == "frames" else len(args[4]) if name == "residuals" else 1
+            counts[name] = counts.get(name, 0) + k
+    print(
+        "  Recorder alone, re-playing that run's calls into fresh files "
+        f"({', '.join(f'{v} {k}' for k, v in sorted(counts.items()))} items):"
+    )
+    for k, (_w, c) in best.items():
+        print(
+            f"    {k:18s} {c:6.3f} s cpu  {1e6 * c / n:5.1f} us/agent-tick  "
+            f"({100 * c / c_plain:4.1f} % of the run without capture)"
         )
-        return time.perf_counter() - t0
-
-    t_plain = run("--no-capture")
-    t_rec = run()
-    print(f"== mavguard run (processes), {scenario.name}")
-    print(f"  --no-capture             {t_plain:7.3f} s")
-    print(f"  with capture + merge     {t_rec:7.3f} s   (+{100 * (t_rec / t_plain - 1):5.1f} %)")
 
 
-def bench_replay(scenario: Any, capture: Path, repeat: int) -> None:
-    from agents.supervisor import Supervisor
-    from bridge.link import Link
-    from bridge.recorder import read_capture, topic_agent, topic_family
+# --------------------------------------------------------------------------- 2. processes
+
+
+def bench_processes(repeats: int, work: Path) -> None:
+    from tools.launcher import launch
+    from tools.scenario import load_scenario, overrides
+
+    base = load_scenario("hexagon")
+    print(
+        f"== 2. capture overhead in real processes: mavguard run hexagon ({base.swarm.agents} "
+        f"agents, {base.duration_s:g} s lockstep), median of {repeats}"
+    )
+    print("  transport capture  run phase s  cpu ms/agent-tick  merge s  wall s (incl. start-up)")
+    for transport in ("udp", "zenoh"):
+        scenario = overrides(base, transport=transport, clock="lockstep")
+        rows: dict[bool, dict[str, float]] = {}
+        runs: dict[bool, list[dict[str, float]]] = {False: [], True: []}
+        for r in range(repeats):
+            for record in (False, True):
+                res = launch(scenario, work / f"p-{transport}-{record}-{r}", quiet=True,
+                             record=record)  # fmt: skip
+                if res.status != 0:
+                    raise SystemExit(f"run failed: {res.problems}")
+                rep = res.report
+                runs[record].append(
+                    {
+                        "run": rep["timing"]["run_s"],
+                        "cpu": rep["runtime"].get("cpu_ms_per_agent_tick") or float("nan"),
+                        "merge": rep["timing"].get("merge_s", 0.0),
+                        "wall": rep["wall_time_s"],
+                    }
+                )
+        for record in (False, True):
+            rows[record] = {
+                k: statistics.median(x[k] for x in runs[record]) for k in runs[record][0]
+            }
+            row = rows[record]
+            extra = ""
+            if record:
+                off = rows[False]
+                extra = (
+                    f"   run {100 * (row['run'] / off['run'] - 1):+5.1f} %, cpu "
+                    f"{100 * (row['cpu'] / off['cpu'] - 1):+5.1f} %, run+merge "
+                    f"{100 * ((row['run'] + row['merge']) / off['run'] - 1):+5.1f} %"
+                )
+            print(
+                f"  {transport:>9} {record!s:>7}  {row['run']:11.3f}  {row['cpu']:17.3f}  "
+                f"{row['merge']:7.3f}  {row['wall']:7.2f}{extra}"
+            )
+
+
+# --------------------------------------------------------------------------- 3. replay
+
+
+def bench_replay(scenario: Any, capture: Path, repeat: int, work: Path) -> None:
+    import agents.monitor as monitor
     from bridge.replay import replay_capture
 
     sim_s = scenario.duration_s
-    _best(lambda: replay_capture(capture, scenario), repeat, "replay")
-    msgs: list[Any] = []
-    _best(lambda: msgs.__setitem__(slice(None), list(read_capture(capture))), repeat, "read")
-    _best(
-        lambda: [
-            Supervisor(i, scenario.swarm, scenario.vehicle, scenario.monitor, scenario.rate_hz)
-            for i in scenario.swarm.ids
-        ],
-        repeat,
-        "build",
-    )
-    t_replay, t_read, t_build = CPU["replay"], CPU["read"], CPU["build"]
-    wall_1 = _best(lambda: replay_capture(capture, scenario, jobs=1), repeat, "wall1")
-    wall_2 = _best(lambda: replay_capture(capture, scenario, jobs=2), repeat, "wall2")
-    rx = [
-        (topic_agent(m.topic), m.data, m.log_time_ns) for m in msgs if topic_family(m.topic) == "rx"
-    ]
 
-    def decode() -> None:
-        links = {i: Link(i, signing=scenario.signing) for i in scenario.swarm.ids}
-        for agent, data, t_ns in rx:
-            links[agent].receive(data, t_ns)
+    def cold(jobs: int) -> Callable[[], None]:
+        def run() -> None:
+            monitor.design_bank.cache_clear()
+            replay_capture(capture, scenario, jobs=jobs)
 
-    _best(decode, repeat, "link")
-    t_link = CPU["link"]
-    print(
-        f"== replay, {capture.name}: {len(msgs)} messages, {len(rx)} rx frames, "
-        f"{sim_s:g} s of scenario (best of {repeat}, CPU seconds)"
+        return run
+
+    def warm(jobs: int) -> Callable[[], Any]:
+        return lambda: replay_capture(capture, scenario, jobs=jobs)
+
+    replay_capture(capture, scenario)  # imports, memo
+    best = _interleaved(
+        {"cold 1": cold(1), "cold 2": cold(2), "warm 1": warm(1), "warm 2": warm(2)}, repeat
     )
     print(
-        f"  replay, cpu              {t_replay:7.3f} s   = {sim_s / t_replay:6.1f}x real time"
-        "   (target >= 50x)"
+        f"== 3. replay of {capture.name} ({sim_s:g} s of scenario, {scenario.swarm.agents} "
+        f"agents; target >= 50x real time)"
     )
-    print(f"  replay, wall, 1 process  {wall_1:7.3f} s   = {sim_s / wall_1:6.1f}x real time")
-    print(f"  replay, wall, 2 processes{wall_2:7.3f} s   = {sim_s / wall_2:6.1f}x real time")
-    steady = t_replay - t_build
-    print(f"  cpu without the design   {steady:7.3f} s   = {sim_s / steady:6.1f}x real time")
-    print(f"    read capture           {t_read:7.3f} s   ({len(msgs) / t_read:,.0f} msg/s)")
-    print(f"    Supervisor design x{scenario.swarm.agents}   {t_build:7.3f} s")
+    print(f"  steady state in this process (start-up and imports excluded), best of {repeat}:")
+    for k, (w, c) in best.items():
+        what = "designs computed" if k.startswith("cold") else "designs memoised"
+        n_jobs = k.split()[1]
+        print(
+            f"    {n_jobs} job{'s' if n_jobs != '1' else ' '} {what:17s} wall {w:6.3f} s = "
+            f"{sim_s / w:5.1f}x real time   (cpu of the main process {c:.3f} s)"
+        )
+    e2e = {}
+    for jobs in (1, 2):
+        walls = []
+        for _ in range(max(1, min(repeat, 3))):
+            t0 = time.perf_counter()
+            subprocess.run(
+                [sys.executable, "-m", "tools.cli", "replay", str(capture), "--out",
+                 str(work / "replay-e2e"), "--jobs", str(jobs), "--progress", "off"],
+                check=True, timeout=300, stdout=subprocess.DEVNULL,
+            )  # fmt: skip
+            walls.append(time.perf_counter() - t0)
+        e2e[jobs] = min(walls)
+    print("  end to end, `mavguard replay CAPTURE --out DIR` (a new interpreter: start-up,")
+    print("  imports, designs, reading, replay, report.json), best of 3:")
+    for jobs, w in e2e.items():
+        print(f"    --jobs {jobs}   wall {w:6.3f} s = {sim_s / w:5.1f}x real time")
+    _replay_parts(scenario, capture, repeat)
+
+
+def _replay_parts(scenario: Any, capture: Path, repeat: int) -> None:
+    """Where one warm single-process replay spends its time (timed per call, same run)."""
+    from agents.supervisor import Supervisor
+    from bridge.link import Link
+    from bridge.mcap_io import CaptureContents, read_selected
+    from bridge.recorder import topic_family
+    from bridge.replay import replay_capture
+    from bridge.runtime import InputAssembler
+
+    clock = time.perf_counter_ns
+    spent: dict[str, int] = {}
+    patched: list[tuple[Any, str, Any]] = []
+
+    def wrap(cls: Any, name: str, label: str) -> None:
+        f = getattr(cls, name)
+        spent[label] = 0
+
+        def timed(*a: Any, **k: Any) -> Any:
+            t0 = clock()
+            out = f(*a, **k)
+            spent[label] += clock() - t0
+            return out
+
+        patched.append((cls, name, f))
+        setattr(cls, name, timed)
+
+    def read_only() -> None:
+        info = CaptureContents(capture)
+        for _ in read_selected(
+            capture, info, lambda ch: topic_family(ch.topic) in ("rx", "state", "truth")
+        ):
+            pass
+
+    t_read = _interleaved({"read": read_only}, repeat)["read"][1]
+    total = _interleaved({"replay": lambda: replay_capture(capture, scenario)}, repeat)["replay"]
+    wrap(Link, "receive", "Link.receive")
+    wrap(InputAssembler, "add", "InputAssembler.add")
+    wrap(InputAssembler, "collect", "InputAssembler.collect")
+    wrap(Supervisor, "step", "Supervisor.step")
+    try:
+        t0 = clock()
+        replay_capture(capture, scenario)
+        timed_total = (clock() - t0) / 1e9
+    finally:
+        for cls, name, f in patched:
+            setattr(cls, name, f)
+    n = scenario.ticks * scenario.swarm.agents
     print(
-        f"    ticks: checks, Link, assembler, Supervisor.step {steady - t_read:7.3f} s "
-        f"({1e6 * (steady - t_read) / (scenario.ticks * scenario.swarm.agents):.0f} "
-        "us per agent-tick)"
+        f"  one warm 1-job replay: {total[0]:.3f} s wall; with per-call timers "
+        f"{timed_total:.3f} s, of which ({n} agent-ticks):"
     )
+    rest = timed_total - t_read
+    for label, ns in spent.items():
+        rest -= ns / 1e9
+        print(f"    {label:24s} {ns / 1e9:6.3f} s  {ns / 1e3 / n:5.1f} us/agent-tick")
     print(
-        f"    (Link.receive on all {len(rx)} rx frames would be {t_link:.3f} s, "
-        f"{1e6 * t_link / max(len(rx), 1):.1f} us/frame)"
+        f"    {'read_selected (alone)':24s} {t_read:6.3f} s  {1e6 * t_read / n:5.1f} us/agent-tick"
     )
+    print(f"    {'the rest (checks, JSON)':24s} {rest:6.3f} s  {1e6 * rest / n:5.1f} us/agent-tick")
+
+
+# --------------------------------------------------------------------------- 4. raw speed
 
 
 def bench_recorder(work: Path, n: int) -> None:
-    from bridge.codec import new_mavlink, state_message
+    import numpy as np
+
+    from bridge.codec import state_message
     from bridge.link import Link
-    from bridge.recorder import Recorder, read_capture, state_json
+    from bridge.recorder import Recorder, read_capture
 
     link = Link(1)
-    frame = link.encode(state_message(__import__("numpy").zeros(4), 2, 7, 50), 0)
-    del new_mavlink
+    frame = link.encode(state_message(np.zeros(4), 2, 7, 50), 0)
     path = work / "raw.mcap"
+    state = np.array([0.123456789, -1.5, 2.25, 0.0625])
     t0 = time.perf_counter()
     with Recorder(path, metadata={}) as rec:
         for k in range(n):
@@ -268,37 +404,40 @@ def bench_recorder(work: Path, n: int) -> None:
             if k % 2:
                 rec.frame("/uav/1/rx", frame, t_ns, t_ns)
             else:
-                rec.json("/uav/1/state", state_json(1, k, t_ns, [0.1, 0.2, 0.3, 0.4]), t_ns)
+                rec.state("/uav/1/state", 1, k, t_ns, state, t_ns)
     t_write = time.perf_counter() - t0
     t0 = time.perf_counter()
     count = sum(1 for _ in read_capture(path))
     t_read = time.perf_counter() - t0
-    print(f"== Recorder, {n} messages (half raw frames, half JSON state)")
+    print(f"== 4. Recorder, {n} messages (half raw frames, half JSON state)")
     print(
-        f"  write {n / t_write:,.0f} msg/s ({1e6 * t_write / n:.1f} us/msg), "
-        f"read {count / t_read:,.0f} msg/s"
+        f"  write {n / t_write:,.0f} msg/s ({1e6 * t_write / n:.2f} us/msg), "
+        f"read_capture {count / t_read:,.0f} msg/s"
     )
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scenario", default="node-attack")
-    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument(
         "--processes", action="store_true", help="also time `mavguard run` with and without capture"
     )
+    parser.add_argument("--proc-repeat", type=int, default=3)
     parser.add_argument("--messages", type=int, default=200_000)
     args = parser.parse_args(argv)
     from tools.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
+    print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}")
     with tempfile.TemporaryDirectory(prefix="bench-capture-") as tmp:
         work = Path(tmp)
         capture = bench_overhead(scenario, args.repeat, work)
-        bench_replay(scenario, capture, args.repeat)
-        bench_recorder(work, args.messages)
         if args.processes:
-            bench_processes(scenario, work)
+            bench_processes(args.proc_repeat, work)
+        bench_replay(scenario, capture, args.repeat, work)
+        bench_recorder(work, args.messages)
+    print(f"load average at the end {os.getloadavg()[0]:.2f}")
     return 0
 
 
