@@ -375,3 +375,59 @@ def test_a_killed_recorder_leaves_a_readable_file_missing_under_half_a_second(
     rec.close()
     done = CaptureContents(path)
     assert len(list(read_capture(path, done))) == 151 * 4 and done.complete
+
+
+_KILLED_WRITER = """
+import sys, time
+from pymavlink.dialects.v20 import common
+from bridge.recorder import Recorder, state_json, uav_topic
+mav = common.MAVLink(None, 2, 1)
+frame = mav.heartbeat_encode(2, 0, 0, 0, 4).pack(mav)
+rec = Recorder(sys.argv[1], metadata={"scenario": {"name": "kill", "toml": ""}})
+for k in range(151):  # 3 s at 50 Hz
+    t_ns = k * 20_000_000
+    rec.frames(uav_topic(2, "rx"), [frame] * 3, t_ns, t_ns)
+    rec.state(uav_topic(2, "state"), 2, k, t_ns, [k, 0.0, 0.0, 0.0], t_ns)
+print("written", flush=True)
+time.sleep(60)  # killed here, never closed
+"""
+
+
+@pytest.mark.slow
+def test_a_recorder_process_killed_with_sigkill_loses_at_most_half_a_second(
+    tmp_path: Path,
+) -> None:
+    """A real kill -9 of a recording process: the file reads back up to 0.5 s before the
+    end (finished chunks are written to the OS at once; only the open chunk is lost)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    path = tmp_path / "killed.mcap"
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _KILLED_WRITER, str(path)],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=root,
+        env={**os.environ, "PYTHONPATH": str(root)},
+    )
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "written"
+        os.kill(proc.pid, signal.SIGKILL)
+        assert proc.wait(timeout=10) == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+        if proc.stdout is not None:
+            proc.stdout.close()
+    info = CaptureContents(path)
+    msgs = list(read_capture(path, info))
+    assert not info.complete and info.metadata["scenario"]["name"] == "kill"
+    last_s = max(m.log_time_ns for m in msgs) / 1e9
+    assert last_s >= 3.0 - 0.5 - 0.02, f"lost {3.0 - last_s:.2f} s"
+    ticks = sorted({m.log_time_ns for m in msgs})
+    assert ticks == [k * PERIOD_NS for k in range(len(ticks))]  # no hole before the cut
+    assert len(msgs) == 4 * len(ticks)  # whole ticks: chunks close only between ticks
