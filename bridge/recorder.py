@@ -58,7 +58,6 @@ from mcap.records import Channel, Schema
 
 from bridge.mcap_io import (
     _COMPRESSIONS,
-    _MESSAGE_HEAD,
     _OP_CHANNEL,
     _OP_MESSAGE,
     _OP_SCHEMA,
@@ -132,6 +131,8 @@ RAW_FAMILIES = frozenset({"tx", "rx"})
 JSON_FAMILIES = ("state", "truth", "residual", "decision", "report", "summary", "graph", "attack")
 
 _STATE_FIELDS = ("x", "vx", "y", "vy", "z", "vz")
+_RECORD_PEEK = struct.Struct("<BQH4xQ")
+"""Record head plus, for a message record, its channel id and log time (one unpack)."""
 
 
 # --------------------------------------------------------------------------- topics
@@ -741,31 +742,35 @@ def _chunk_groups(
     buf = _chunk_data(record)
     end = len(buf)
     head = _RECORD_HEAD.unpack_from
-    mhead = _MESSAGE_HEAD.unpack_from
+    peek = _RECORD_PEEK.unpack_from
+    channels = info.channels
     defs: list[Any] = []
     start = off = 0
     current = -1
     entries: list[int] = []
     while off < end:
-        opcode, length = head(buf, off)
         rec_start = off
+        if end - off >= _RECORD_PEEK.size:  # opcode, length and (messages) channel, log time
+            opcode, length, channel_id, log_ns = peek(buf, off)
+        else:
+            opcode, length = head(buf, off)
         body = off + 9
         off = body + length
         if off > end:
             raise McapError("chunk record runs past the end of its chunk")
         if opcode == _OP_MESSAGE:
-            channel_id, _seq, log_ns, _pub = mhead(buf, body)
-            if channel_id not in info.channels:
+            if channel_id not in channels:
                 raise McapError(f"message on unknown channel {channel_id}")
             if log_ns != current and entries:
+                info.messages += len(entries) >> 1
                 yield (current, defs, buf[start:rec_start], entries)
                 defs, entries = [], []
             if not entries:
                 start, current = rec_start, log_ns
             entries += (channel_id, rec_start - start)
-            info.messages += 1
             continue
         if entries:  # a definition ends the run of messages
+            info.messages += len(entries) >> 1
             yield (current, defs, buf[start:rec_start], entries)
             defs, entries = [], []
         if opcode == _OP_CHANNEL:
@@ -781,6 +786,7 @@ def _chunk_groups(
             info.schemas[sc.id] = sc
             defs.append(sc)
     if entries or defs:
+        info.messages += len(entries) >> 1
         yield (current, defs, buf[start:end] if entries else b"", entries)
 
 
