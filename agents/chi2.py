@@ -10,7 +10,8 @@ For integer degrees of freedom ``k`` the survival function has a finite series
 (Abramowitz & Stegun 26.4.4 and 26.4.5)::
 
     even k:  Q(x; k) = exp(-x/2) * sum_{j=0}^{k/2-1} (x/2)^j / j!
-    odd k:   Q(x; k) = erfc(sqrt(x/2)) + exp(-x/2) * sum_{j=0}^{(k-3)/2} (x/2)^(j+1/2) / Gamma(j+3/2)
+    odd k:   Q(x; k) = erfc(sqrt(x/2))
+                       + exp(-x/2) * sum_{j=0}^{(k-3)/2} (x/2)^(j+1/2) / Gamma(j+3/2)
 
 The terms are summed in log space, so ``x`` of several thousand does not
 underflow. The inverse is a bisection on ``log Q`` (monotone in ``x``) to

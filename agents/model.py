@@ -13,9 +13,8 @@ I_N (x) Ad1 + (D^-1 L) (x) (Bd1 K1)`` of size (2N, 2N) is the same for every axi
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray

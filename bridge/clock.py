@@ -20,7 +20,6 @@ import time
 from collections.abc import Callable
 from typing import Protocol
 
-
 CONSUME_AT = 0.75
 """Realtime consume deadline as a fraction of the period after the tick start.
 

@@ -22,11 +22,11 @@ per-tick protocol of ``docs/design.md`` for one agent, tick ``k``:
    dropped from the barrier until it speaks again, and the tick proceeds with
    its last value). *Realtime* waits until the markers are in or until
    ``clock.CONSUME_AT`` (3/4) of the period, whichever is first; a tick that
-   started late waits at least ``period/4`` after its own broadcast (never
-   past the start of the next tick), since a machine-wide stall delays every
-   sender alike.
-   A neighbour whose tick-``k`` state is not in by then is a deadline miss. With no misses both consume
-   exactly the same frames.
+   started late waits at least ``period/4`` after its own broadcast (even past
+   the start of the next tick, which is late anyway), since a machine-wide
+   stall delays every sender alike. A neighbour whose tick-``k`` state is not
+   in by then is a deadline miss. With no misses both consume exactly the
+   same frames.
 3. **consume**: per sender in sysid order, frames go through the inbound
    chain (markers bypass it), are recorded on ``/uav/{id}/rx`` with the tick's
    time, checked and decoded by ``Link.receive`` (counted, never raised), and
@@ -58,7 +58,7 @@ from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConf
 from agents.core import AgentCore, TickInputs
 from agents.events import Accusation, Report, Residual
 from bridge import codec
-from bridge.clock import CONSUME_AT, Clock, LockstepClock
+from bridge.clock import Clock, LockstepClock
 from bridge.link import Link
 from bridge.recorder import (
     ATTACK_TOPIC,
@@ -879,9 +879,8 @@ def run_agent(loop: AgentLoop, *, stop: StopFlag | None = None,
         if deadline is not None:
             # a tick that started late (a stall of the whole machine delays every
             # sender alike) still gives the neighbours a quarter period after our
-            # own broadcast, never past the start of the next tick
-            next_start = deadline + plan.period_ns - int(plan.period_ns * CONSUME_AT)
-            deadline = max(deadline, min(started + grace_ns, next_start))
+            # own broadcast, even past the next tick's start (that tick is late anyway)
+            deadline = max(deadline, started + grace_ns)
         resent = False
         while True:
             waiting = loop.waiting_for(tick)

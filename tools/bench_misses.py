@@ -64,7 +64,7 @@ def run_one(name: str, rate: float, seed: int) -> dict[str, Any]:
              and d["suspect"] == target]
     honest = [d for d in decisions if d["suspect"] != target and d["t_s"] >= ready]
     first = min((d["t_s"] for d in named), default=None)
-    per_obs = {}
+    per_obs: dict[int, float] = {}
     for d in named:
         per_obs.setdefault(d["observer"], d["t_s"])
     all_t = max(per_obs.values()) if neighbours and neighbours <= set(per_obs) else None
@@ -99,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
             wall = (time.perf_counter() - t0) / len(rows)
             firsts = [r["first"] for r in rows if r["first"] is not None]
             alls = [r["all"] for r in rows if r["all"] is not None]
-            print(f"{name:>12} {rate:6.3f} {statistics.mean(r['missed_inputs'] for r in rows):10.2%} "
+            share = statistics.mean(r["missed_inputs"] for r in rows)
+            print(f"{name:>12} {rate:6.3f} {share:10.2%} "
                   f"{_f(statistics.median(firsts) if firsts else None)} "
                   f"{_f(max(firsts) if firsts else None)} "
                   f"{_f(statistics.median(alls) if alls else None, 8)} "
