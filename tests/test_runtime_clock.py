@@ -1,4 +1,4 @@
-"""Clocks: integer-ns tick times, realtime pacing from a shared epoch, deadline 3/4 into the tick."""
+"""Clocks: integer-ns tick times, realtime pacing from a shared epoch, deadline 3/4 in."""
 
 from __future__ import annotations
 
