@@ -141,44 +141,37 @@ class Proxy:
         """Forward until stopped or ``duration_s``; returns the counters."""
         assert self.listen is not None and self.forward is not None
         listen, forward = self.listen, self.forward
+        counters = self.counters
+        # per direction: (name, chain, the endpoint frames come in on, the one they go out on)
+        routes = {"up": ("up", self.up, listen, forward),
+                  "down": ("down", self.down, forward, listen)}
         sel = selectors.DefaultSelector()
         sel.register(listen.fileno(), selectors.EVENT_READ, "up")
         sel.register(forward.fileno(), selectors.EVENT_READ, "down")
         t0 = self.clock_ns()
         end_ns = None if self.config.duration_s is None else round(self.config.duration_s * 1e9)
-        up, down, counters = self.up, self.down, self.counters
         self.ready.set()
         try:
             while not self.stop_event.is_set():
                 t_ns = self.clock_ns() - t0
                 if end_ns is not None and t_ns >= end_ns:
                     break
-                for f in up.poll(t_ns):
-                    forward.send(f)
-                    counters["up_out"] += 1
-                for f in down.poll(t_ns):
-                    listen.send(f)
-                    counters["down_out"] += 1
-                self._announce("up", up)
-                self._announce("down", down)
+                for name, chain, _, dst in routes.values():
+                    for f in chain.poll(t_ns):  # frames a stage held back (delay, replay)
+                        dst.send(f)
+                        counters[f"{name}_out"] += 1
+                    self._announce(name, chain)
                 for key, _ in sel.select(self._wait_s(t_ns, end_ns)):
                     t_ns = self.clock_ns() - t0
-                    if key.data == "up":
-                        datagrams = listen.recv_nowait()
-                        counters["up_in"] += len(datagrams)
-                        for d in datagrams:
-                            for f in up.process(d, t_ns):
-                                forward.send(f)
-                                counters["up_out"] += 1
-                    else:
-                        datagrams = forward.recv_nowait()
-                        counters["down_in"] += len(datagrams)
-                        for d in datagrams:
-                            for f in down.process(d, t_ns):
-                                listen.send(f)
-                                counters["down_out"] += 1
-            self._announce("up", up)
-            self._announce("down", down)
+                    name, chain, src, dst = routes[key.data]
+                    datagrams = src.recv_nowait()
+                    counters[f"{name}_in"] += len(datagrams)
+                    for d in datagrams:
+                        for f in chain.process(d, t_ns):
+                            dst.send(f)
+                            counters[f"{name}_out"] += 1
+            self._announce("up", self.up)
+            self._announce("down", self.down)
         finally:
             sel.close()
         return self.summary()
