@@ -17,12 +17,14 @@ Nothing here opens a socket or reads a clock: ``on_frame`` (republishing) and
 from __future__ import annotations
 
 import json
-import multiprocessing
+import os
+import pickle
 import re
+import signal
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import IO, Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -257,15 +259,15 @@ def replay_capture(
     """
     ids = tuple(scenario.swarm.ids)
     jobs = max(1, min(jobs, len(ids)))
-    if jobs > 1 and on_frame is None and "fork" in multiprocessing.get_all_start_methods():
+    if jobs > 1 and on_frame is None and hasattr(os, "fork"):
         groups = [ids[k::jobs] for k in range(jobs)]
-        ctx = multiprocessing.get_context("fork")
-        with ctx.Pool(jobs - 1) as pool:
-            pending = pool.starmap_async(
-                _replay_group, [(Path(capture), scenario, g, None, None) for g in groups[1:]]
-            )
+        workers = [_Worker(Path(capture), scenario, g) for g in groups[1:]]
+        try:
             parts = [_replay_group(Path(capture), scenario, groups[0], None, progress)]
-            parts += pending.get()
+            parts += [w.result() for w in workers]
+        finally:
+            for w in workers:
+                w.close()
     else:
         parts = [_replay_group(Path(capture), scenario, ids, on_frame, progress)]
     summaries = {i: part.summaries[i] for part in parts for i in part.summaries}
@@ -279,6 +281,57 @@ def replay_capture(
         error=first.error,
         messages=first.messages,
     )
+
+
+class _Worker:
+    """One forked process replaying a group of agents; its result comes back pickled
+    through a pipe (a bare fork: a multiprocessing pool costs ~10 ms more to start)."""
+
+    def __init__(self, capture: Path, scenario: ReplayScenario, ids: Sequence[int]) -> None:
+        read_fd, write_fd = os.pipe()
+        self.pid = os.fork()
+        if self.pid == 0:  # the child: replay, send the result (or the error), never return
+            status = 1
+            try:
+                os.close(read_fd)
+                try:
+                    out: tuple[bool, Any] = (
+                        True,
+                        _replay_group(capture, scenario, ids, None, None),
+                    )
+                except Exception as exc:  # re-raised in the parent
+                    out = (False, exc)
+                with os.fdopen(write_fd, "wb") as pipe:
+                    pipe.write(pickle.dumps(out))
+                status = 0
+            finally:
+                os._exit(status)
+        os.close(write_fd)
+        self._pipe: IO[bytes] | None = os.fdopen(read_fd, "rb")
+
+    def result(self) -> ReplayResult:
+        """Wait for the worker; its ReplayResult, or its exception raised here."""
+        assert self._pipe is not None
+        data = self._pipe.read()  # until the child closes its end
+        self._pipe.close()
+        self._pipe = None
+        os.waitpid(self.pid, 0)
+        if not data:
+            raise CaptureError("a replay worker process died without a result")
+        ok, value = pickle.loads(data)
+        if not ok:
+            raise value
+        result: ReplayResult = value
+        return result
+
+    def close(self) -> None:
+        """Stop and reap a worker whose result was not taken (the parent failed)."""
+        if self._pipe is None:
+            return
+        self._pipe.close()
+        self._pipe = None
+        os.kill(self.pid, signal.SIGKILL)
+        os.waitpid(self.pid, 0)
 
 
 _NUMBER = rb"(-?(?:0|[1-9][0-9]*)(?:\.[0-9]+)?(?:[eE][-+]?[0-9]+)?)"
