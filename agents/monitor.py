@@ -124,10 +124,15 @@ def _rows(graph: Graph, nodes: tuple[int, ...]) -> IntArray:
 
 
 def existence_report(
-    observer: int, graph: Graph, vehicle: VehicleConfig, rate_hz: float, offsets: FloatArray
+    observer: int, graph: Graph, vehicle: VehicleConfig, rate_hz: float, offsets: FloatArray,
+    model: AxisModel | None = None,
 ) -> dict[int, str | None]:
-    """Chen–Patton existence per suspect: ``None`` when a UIO exists, else the reason."""
-    model = axis_model(graph, vehicle, rate_hz, offsets)
+    """Chen–Patton existence per suspect: ``None`` when a UIO exists, else the reason.
+
+    ``model`` is the per-axis model of these arguments when the caller already built it.
+    """
+    if model is None:
+        model = axis_model(graph, vehicle, rate_hz, offsets)
     out: dict[int, str | None] = {}
     for k in graph.neighbours(observer):
         meas = (observer,) + tuple(j for j in graph.neighbours(observer) if j != k)
@@ -228,7 +233,8 @@ def design_bank(
     suspects = graph.neighbours(observer)
     n_nodes = graph.size
     nf = len(suspects)
-    for k, reason in existence_report(observer, graph, vehicle, rate_hz, offsets).items():
+    for k, reason in existence_report(observer, graph, vehicle, rate_hz, offsets,
+                                      model).items():
         if reason is not None:
             raise DesignError(f"UIO at UAV-{observer} for suspect UAV-{k}: {reason}")
     measured = tuple((observer,) + tuple(j for j in suspects if j != k) for k in suspects)
