@@ -16,7 +16,7 @@ agents' common tick numbers (a report carries the tick it describes).
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 ANOMALY_MEMORY_S = 1.0
@@ -35,24 +35,33 @@ class Onset:
     last_anomaly: int | None = None
     named: int | None = None
     """First tick of the period at which the agent isolated another agent."""
+    first_named: int = 0
+    """The agent it isolated at ``named`` (0: none yet)."""
     detected: int | None = None
     """First tick of the period at which the agent's own residuals showed the anomaly (a
     disturbance flag, i.e. held data, is not a detection)."""
 
     def update(
-        self, tick: int, outcome: str, names_other: bool = False, flag: bool = False
+        self,
+        tick: int,
+        outcome: str,
+        names_other: bool = False,
+        flag: bool = False,
+        candidate: int = 0,
     ) -> None:
         """Feed the outcome of ``tick`` (ticks must not go backwards); ``names_other``: the
-        outcome isolates an agent other than the one that reports it; ``flag``: the outcome
-        is a disturbance flag (held data), not a detection."""
+        outcome isolates ``candidate``, an agent other than the one that reports it;
+        ``flag``: the outcome is a disturbance flag (held data), not a detection."""
         if outcome in _QUIET:
             if self.last_anomaly is not None and tick - self.last_anomaly >= self.quiet_ticks:
                 self.start = self.last_anomaly = self.named = self.detected = None
+                self.first_named = 0
             return
         if self.start is None:
             self.start = tick
         if names_other and self.named is None:
             self.named = tick
+            self.first_named = candidate
         if not flag and self.detected is None:
             self.detected = tick
         self.last_anomaly = tick
@@ -90,7 +99,7 @@ class OnsetTracker:
             outcome == "ambiguous" and candidate != 0
         )
         self.reported.setdefault(sender, Onset(self.quiet_ticks)).update(
-            tick, outcome, names_other, flag
+            tick, outcome, names_other, flag, candidate
         )
 
     def relays(self, suspect: int) -> bool:
@@ -119,7 +128,43 @@ class OnsetTracker:
             return False
         for j in others:
             theirs = self.reported.get(j)
-            if theirs is not None and theirs.detected is not None and theirs.detected < own:
+            if theirs is not None and theirs.detected is not None and theirs.detected <= own:
+                return True
+        return False
+
+    def saw_long_before_me(self, suspect: int) -> bool:
+        """True when ``suspect`` detected its current anomaly two or more ticks before the
+        observer did. A compromised neighbour k, under ideal detection, detects it one tick
+        before the observer (compromised receiver: its inputs are altered, its state moves
+        on the next tick), on the same tick (node attack on its dynamics) or one tick after
+        (communication attack: k sees its neighbours react). Earlier than that, k is a relay
+        or a weakly compromised receiver; the reports that tell them apart (those of the
+        observer's other neighbours, :meth:`named_away_from`) arrive a tick later."""
+        theirs = self.reported.get(suspect)
+        own = self.own.detected
+        return (
+            theirs is not None
+            and theirs.detected is not None
+            and own is not None
+            and theirs.detected <= own - 2
+        )
+
+    def named_away_from(self, suspect: int, distance: Mapping[tuple[int, int], int]) -> bool:
+        """True when a neighbour j of the observer (not ``suspect``) first isolated, in its
+        current anomaly period, an agent c that is not on a shortest path from j to the
+        suspect (``distance[(c, suspect)] >= distance[(j, suspect)]``, hop counts).
+
+        If the suspect k were the attacked node, the anomaly would enter j's neighbourhood
+        first through a neighbour of j closer to k (an effect travels one hop per tick), so
+        the first agent j isolates is k itself (j adjacent to k) or a neighbour of j one hop
+        closer to k."""
+        for j, theirs in self.reported.items():
+            c = theirs.first_named
+            if j == suspect or c == 0:
+                continue
+            dj = distance.get((j, suspect))
+            dc = distance.get((c, suspect))
+            if dj is not None and dc is not None and dc >= dj:
                 return True
         return False
 

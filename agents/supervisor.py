@@ -50,9 +50,9 @@ CLASS_WINDOW_TICKS = 2
 episode's start still marks it as a communication attack (the onset of a bias)."""
 
 
-def _diameter(graph: Graph) -> int:
-    """Longest shortest path (hops) of a connected graph."""
-    best = 0
+def _distances(graph: Graph) -> dict[tuple[int, int], int]:
+    """Hop counts ``{(a, b): shortest path length}`` between connected nodes (BFS)."""
+    out: dict[tuple[int, int], int] = {}
     for src in graph.nodes:
         dist = {src: 0}
         frontier = [src]
@@ -64,8 +64,9 @@ def _diameter(graph: Graph) -> int:
                         dist[v] = dist[u] + 1
                         nxt.append(v)
             frontier = nxt
-        best = max(best, max(dist.values()))
-    return best
+        for dst, d in dist.items():
+            out[(src, dst)] = d
+    return out
 
 
 class Supervisor:
@@ -121,7 +122,8 @@ class Supervisor:
     def _build_bank(self) -> None:
         self.ready = False
         # a wave crosses the graph and its echoes die out within about twice the diameter
-        self._relay_guard = 2 * _diameter(self.graph) + FLAG_HOLD_TICKS
+        self._distance = _distances(self.graph)
+        self._relay_guard = 2 * max(self._distance.values(), default=0) + FLAG_HOLD_TICKS
         self.isolator.reset()
         self.onsets = OnsetTracker(self.rate_hz)
         # per neighbour k: the observer's other neighbours that are not adjacent to k (two
@@ -311,6 +313,7 @@ class Supervisor:
                     or (k_rep is not None and k_rep.candidate != 0)
                     or onsets.relays(k)
                     or onsets.detected_before_me(self._two_hop.get(k, ()))
+                    or onsets.named_away_from(k, self._distance)
                 ):
                     # k names another culprit or controlled on held data: the disturbance
                     # comes from beyond k
@@ -325,6 +328,13 @@ class Supervisor:
                         confirmed = False
                 else:
                     self._pending = 0
+                    if onsets.saw_long_before_me(k):
+                        # k is a relay or a weakly compromised receiver: the reports that
+                        # tell them apart arrive one tick later, so the episode needs one
+                        # tick beyond the persistence window
+                        iso = self.isolator
+                        run = iso.length + 1 if iso.current == ("isolated", k) else 1
+                        confirmed = run > iso.persistence
             else:
                 self._pending = 0
             if got is not None:

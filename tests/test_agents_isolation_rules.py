@@ -1,11 +1,15 @@
 """Reproducers of honest agents named in the full battery (docs/detection.md, "Why honest
-nodes are named"), fixed by the two-hop onset rule (agents.onset.OnsetTracker
-.detected_before_me): observer i does not isolate its neighbour k when another neighbour
-of i, two hops from k, detected the anomaly before i did.
+nodes are named"), fixed by the onset-order rules of agents.onset.OnsetTracker: observer i
+does not isolate its neighbour k when another neighbour of i, two hops from k, detected
+the anomaly no later than i did (``detected_before_me``), or when a neighbour of i first
+isolated an agent that is not on a shortest path towards k (``named_away_from``; i waits
+one tick for those reports when k detected two or more ticks before i,
+``saw_long_before_me``).
 
-Each case is one run of ``tools/battery/full.toml`` (same scenario and seed, lockstep,
-in-process, real MAVLink frames over the memory transport) that named an honest agent
-before the rule. Without the rule every case names the listed honest agent.
+Each case is one run of ``tools/battery/full.toml`` or of a validation battery on other
+graphs (same scenario and seed, lockstep, in-process, real MAVLink frames over the
+memory transport) that named an honest agent before the rules. Without them every case
+names the listed honest agent.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from agents.onset import OnsetTracker
 
 _TEN = [[1, 2], [2, 3], [3, 4], [4, 5], [5, 6], [6, 7], [7, 8], [8, 9], [9, 10], [1, 10],
         [1, 6], [3, 8]]
+_SEVEN = [[1, 2], [2, 3], [3, 4], [4, 5], [5, 6], [6, 7], [1, 7], [1, 4]]
 
 
 def _scenario(
@@ -55,6 +60,20 @@ CASES: dict[str, tuple[dict[str, Any], tuple[int, int]]] = {
     "symmetric-outside": (
         _scenario("symmetric-outside", 241305, {"agents": 12, "graph": "circulant:1,3"},
                   {"kind": "noise", "target": 3, "magnitude": 0.01}), (8, 5)),
+    # 7-cycle with the chord 1-4: UAV-4 sees the bias on UAV-2 from both sides (via 1 and
+    # 3) and reports "outside"; UAV-5 isolated UAV-4 on the tick UAV-6 (not adjacent to 4)
+    # saw the wave through 7 -- too early for an agent two hops from a source 4 (and 6
+    # names 7, not 5: the neighbour through which a source 4 would reach it).
+    "two-hop-same-tick": (
+        _scenario("two-hop-same-tick", 138, {"agents": 7, "edges": _SEVEN},
+                  {"kind": "bias", "target": 2, "magnitude": 0.1}), (5, 4)),
+    # same graph, node attack on UAV-2: UAV-4 detects at tick 52, UAV-5 at 54 (two ticks
+    # later: a relay or a weakly compromised receiver); UAV-6's report of tick 55 names 7,
+    # not 5, the neighbour through which a source 4 would reach it.
+    "relay-long-before": (
+        _scenario("relay-long-before", 209500, {"agents": 7, "edges": _SEVEN},
+                  {"kind": "node", "via": "emulator", "target": 2, "magnitude": 0.1}),
+        (5, 4)),
 }
 
 
@@ -89,7 +108,7 @@ def test_two_hop_agent_that_detected_first_blocks_isolation() -> None:
     assert not tracker.detected_before_me(())
 
 
-def test_two_hop_agent_at_the_same_tick_or_later_does_not_block() -> None:
+def test_two_hop_agent_one_tick_later_does_not_block_at_the_same_tick_does() -> None:
     # a genuine source k: the observer sees k's data at tick 50, the two-hop agent sees the
     # reactions of k's neighbours at 51
     tracker = OnsetTracker(rate_hz=50)
@@ -97,10 +116,11 @@ def test_two_hop_agent_at_the_same_tick_or_later_does_not_block() -> None:
     tracker.observe_report(6, 50, "none")
     tracker.observe_report(6, 51, "isolated", candidate=1)
     assert not tracker.detected_before_me((6,))
+    # the same tick as the observer is too early for an agent two hops from a source
     same = OnsetTracker(rate_hz=50)
     same.observe_report(6, 50, "outside")
     same.observe_own(50, "isolated")
-    assert not same.detected_before_me((6,))
+    assert same.detected_before_me((6,))
 
 
 def test_held_data_flags_are_not_detections() -> None:
@@ -124,3 +144,35 @@ def test_observer_that_saw_nothing_is_not_blocked_and_reset_forgets() -> None:
     assert tracker.detected_before_me((6,))
     tracker.reset()
     assert not tracker.detected_before_me((6,))
+
+
+DISTANCES_7 = {  # hop counts on the 7-cycle with the chord 1-4 (only the pairs used)
+    (6, 4): 2, (7, 4): 2, (5, 4): 1, (4, 4): 0, (3, 4): 1,
+}
+
+
+def test_first_naming_away_from_the_suspect_blocks() -> None:
+    tracker = OnsetTracker(rate_hz=50)
+    tracker.observe_report(6, 55, "isolated", candidate=7)  # 7 is as far from 4 as 6 is
+    assert tracker.named_away_from(4, DISTANCES_7)
+    toward = OnsetTracker(rate_hz=50)
+    toward.observe_report(6, 55, "isolated", candidate=5)  # 5 is one hop closer to 4
+    toward.observe_report(3, 55, "isolated", candidate=4)  # adjacent to 4: names 4
+    assert not toward.named_away_from(4, DISTANCES_7)
+    toward.observe_report(6, 56, "isolated", candidate=7)  # later namings do not count
+    assert not toward.named_away_from(4, DISTANCES_7)
+    flag = OnsetTracker(rate_hz=50)
+    flag.observe_report(6, 55, "isolated", candidate=6)  # held-data flag: names nobody
+    assert not flag.named_away_from(4, DISTANCES_7)
+
+
+def test_suspect_that_detected_two_ticks_earlier_makes_the_observer_wait() -> None:
+    tracker = OnsetTracker(rate_hz=50)
+    tracker.observe_report(4, 52, "outside")
+    tracker.observe_own(53, "isolated")
+    assert not tracker.saw_long_before_me(4)  # one tick: a compromised receiver
+    late = OnsetTracker(rate_hz=50)
+    late.observe_report(4, 52, "outside")
+    late.observe_own(54, "isolated")
+    assert late.saw_long_before_me(4)
+    assert not late.saw_long_before_me(5)
