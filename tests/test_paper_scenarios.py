@@ -15,114 +15,25 @@ Realtime runs get one tick of slack on every time bound. A realtime run that mis
 deadlines (a loaded machine) and then fails its latency or detection checks is reported
 as xfail with the count (held neighbour states suppress or delay isolation,
 docs/detection.md, "Missing data"); even then nobody but the target may be named and
-every tick must run. With no deadline miss the checks are strict. The checks are the issue's:
-
-* ``hexagon``: no decision and no alarm after warm-up; formation error < 0.05 m at the end;
-* ``node-attack``: UAV-1 and UAV-3 name UAV-2, nobody names anyone else, first isolation
-  within 1.0 s of the attack start, no decision or alarm before it;
-* ``comm-bias``: UAV-1 and UAV-3 name UAV-2 within 0.1 s; ``comm-noise``: within 0.2 s;
-* ``removal``: UAV-2 isolated within 0.5 s and removed, the remaining five within 0.05 m
-  of their formation at the end, no other removal;
-* ``monitor_ready_s`` <= 1.0 everywhere.
+every tick must run. With no deadline miss the checks are strict. The checks are the issue's
+(``tools/acceptance.py``; ``tools/bench_paper.py`` runs the whole scenario x transport x
+clock matrix through them).
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import pytest
 
+from tools.acceptance import CHECKS, TARGET, Report, slack_s
 from tools.launcher import build_report, launch, run_inprocess, write_report
 from tools.scenario import Scenario, load_scenario, overrides
 
-TARGET = 2
-TARGET_NEIGHBOURS = {1, 3}  # UAV-2's neighbours on the 6-cycle
-FORMATION_TOLERANCE_M = 0.05
-READY_LIMIT_S = 1.0
-
-Report = dict[str, Any]
-
-
-def _attack_start(report: Report) -> float:
-    return float(report["attacks"][0]["start_s"])
-
-
-def _names(report: Report) -> set[tuple[int, int]]:
-    return {(d["observer"], d["suspect"]) for d in report["decisions"]}
-
-
-def _first_naming(report: Report, observer: int, suspect: int) -> float | None:
-    times = [d["t_s"] for d in report["decisions"]
-             if d["observer"] == observer and d["suspect"] == suspect]
-    return min(times) if times else None
-
-
-def _common(report: Report, slack_s: float) -> None:
-    assert report["complete"], report["problems"]
-    assert report["monitor_ready_s"] is not None
-    assert report["monitor_ready_s"] <= READY_LIMIT_S + slack_s
-
-
-def _isolated_by_neighbours(report: Report, within_s: float, slack_s: float) -> float:
-    """Both neighbours name UAV-2 within ``within_s`` of the start; nobody else is named;
-    nothing (decision or alarm) happens before the first isolation. Returns its time."""
-    start = _attack_start(report)
-    named = _names(report)
-    assert named, "nobody isolated anyone"
-    assert {s for _, s in named} == {TARGET}, f"honest node named: {sorted(named)}"
-    for obs in TARGET_NEIGHBOURS:
-        t = _first_naming(report, obs, TARGET)
-        assert t is not None, f"UAV-{obs} never names UAV-{TARGET}"
-        assert start <= t <= start + within_s + slack_s, f"UAV-{obs} at {t} s"
-    first = min(d["t_s"] for d in report["decisions"])
-    early = [e for e in report["decisions"] + report["alarms"] if e["t_s"] < first]
-    assert early == [], f"before the first isolation: {early}"
-    return first
-
-
-def check_hexagon(report: Report, slack_s: float) -> None:
-    _common(report, slack_s)
-    assert report["decisions"] == [] and report["alarms"] == []
-    assert report["formation_error_m"]["final"] < FORMATION_TOLERANCE_M
-    assert report["removed"] == []
-
-
-def check_node_attack(report: Report, slack_s: float) -> None:
-    _common(report, slack_s)
-    _isolated_by_neighbours(report, 1.0, slack_s)
-
-
-def check_comm_bias(report: Report, slack_s: float) -> None:
-    _common(report, slack_s)
-    _isolated_by_neighbours(report, 0.1, slack_s)
-
-
-def check_comm_noise(report: Report, slack_s: float) -> None:
-    _common(report, slack_s)
-    _isolated_by_neighbours(report, 0.2, slack_s)
-
-
-def check_removal(report: Report, slack_s: float) -> None:
-    _common(report, slack_s)
-    _isolated_by_neighbours(report, 0.5, slack_s)
-    assert [r["node"] for r in report["removed"]] == [TARGET]
-    assert report["formation_error_m"]["final"] < FORMATION_TOLERANCE_M
-
-
-CHECKS: dict[str, Callable[[Report, float], None]] = {
-    "hexagon": check_hexagon,
-    "node-attack": check_node_attack,
-    "comm-bias": check_comm_bias,
-    "comm-noise": check_comm_noise,
-    "removal": check_removal,
-}
-
 
 def _slack(scenario: Scenario) -> float:
-    return 1.0 / scenario.rate_hz if scenario.clock == "realtime" else 0.0
+    return slack_s(scenario.clock, scenario.rate_hz)
 
 
 def _inprocess_report(scenario: Scenario, tmp_path: Path) -> Report:
