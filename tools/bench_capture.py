@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -204,8 +205,8 @@ def _recorder_alone(
     counts: dict[str, int] = {}
     for calls in logs:
         for name, args in calls:
-            k = len(args[1]) if name == "frames" else len(args[4]) if name == "residuals" else 1
-            counts[name] = counts.get(name, 0) + k
+            items = len(args[1]) if name == "frames" else len(args[4]) if name == "residuals" else 1
+            counts[name] = counts.get(name, 0) + items
     print(
         "  Recorder alone, re-playing that run's calls into fresh files "
         f"({', '.join(f'{v} {k}' for k, v in sorted(counts.items()))} items):"
@@ -288,20 +289,29 @@ def bench_replay(scenario: Any, capture: Path, repeat: int, work: Path) -> None:
         return lambda: replay_capture(capture, scenario, jobs=jobs)
 
     replay_capture(capture, scenario)  # imports, memo
-    best = _interleaved(
-        {"cold 1": cold(1), "cold 2": cold(2), "warm 1": warm(1), "warm 2": warm(2)}, repeat
-    )
+    runs = {"cold 1": cold(1), "cold 2": cold(2), "warm 1": warm(1), "warm 2": warm(2)}
+    best = {k: (float("inf"), float("inf"), float("inf")) for k in runs}
+    for _ in range(repeat):
+        for k, fn in runs.items():
+            kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+            w, c = _timed(fn)
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            worker = (after.ru_utime + after.ru_stime) - (kids.ru_utime + kids.ru_stime)
+            b = best[k]
+            best[k] = (min(b[0], w), min(b[1], c), min(b[2], worker))
     print(
         f"== 3. replay of {capture.name} ({sim_s:g} s of scenario, {scenario.swarm.agents} "
         f"agents; target >= 50x real time)"
     )
     print(f"  steady state in this process (start-up and imports excluded), best of {repeat}:")
-    for k, (w, c) in best.items():
+    for k, (w, c, worker) in best.items():
         what = "designs computed" if k.startswith("cold") else "designs memoised"
         n_jobs = k.split()[1]
+        cpu = f"cpu {c:.3f} s" + (f" + worker {worker:.3f} s" if n_jobs != "1" else "")
         print(
             f"    {n_jobs} job{'s' if n_jobs != '1' else ' '} {what:17s} wall {w:6.3f} s = "
-            f"{sim_s / w:5.1f}x real time   (cpu of the main process {c:.3f} s)"
+            f"{sim_s / w:5.1f}x real time;  {cpu} -> {sim_s / max(c, worker):5.1f}x if each "
+            "job had a core"
         )
     e2e = {}
     for jobs in (1, 2):
