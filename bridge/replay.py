@@ -143,9 +143,9 @@ class _AgentReplayer:
     ``Link.receive(frame, t_ns)`` and ``InputAssembler.add(..., k)`` as
     :func:`_replay_group` reads it (the supervisor has stepped tick k-1, so its
     neighbours are those of the live consume of tick k); the rest is counted
-    ``unchecked``. Once the log time moves
-    past k: ``collect(k, supervisor.neighbours)`` and ``Supervisor.step`` with the
-    recorded believed state of tick k.
+    ``unchecked``. Once the log time moves past k: ``collect(k,
+    supervisor.neighbours)`` and ``Supervisor.step`` with the recorded believed
+    state of tick k.
     """
 
     def __init__(
@@ -203,7 +203,7 @@ class _AgentReplayer:
             self.accusations.append(accusation_row(out.accusation, rate))
         if out.graph_change is not None:
             self.removals.append(removal_row(self.agent_id, out.graph_change, rate))
-            self.neighbours = frozenset(sup.neighbours)
+        self.neighbours = frozenset(sup.neighbours)  # for the next tick's checks, as live
 
     def summary(self) -> dict[str, Any]:
         c = self.link.counters
