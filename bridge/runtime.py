@@ -77,8 +77,9 @@ SWARM_WIDE_MSGIDS = frozenset({codec.dialect.MAVLINK_MSG_ID_MAVGUARD_ACCUSATION,
                                codec.dialect.MAVLINK_MSG_ID_MAVGUARD_GRAPH})
 """Messages every agent decodes from every sender (the rest only from its neighbours)."""
 FANOUT_ALL_MSGIDS = SWARM_WIDE_MSGIDS | {MSGID_TICK}
-"""What a sparse (UDP) fan-out sends to agents that are not neighbours: the barrier
-markers and the swarm-wide messages."""
+"""What a sparse (UDP) lockstep fan-out sends to agents that are not neighbours: the
+barrier markers and the swarm-wide messages (realtime: the swarm-wide ones only, as a
+realtime agent waits for its neighbours' markers alone)."""
 _SIGNED = 0x01
 _HEADER_LEN = 10
 _MIN_FRAME = _HEADER_LEN + 2  # header + CRC, empty payload
@@ -540,9 +541,11 @@ class AgentLoop:
         One datagram / Zenoh sample per tick instead of one per frame (receivers
         split them again); per-sender order is kept. With a sparse audience (UDP)
         the neighbours (and a ``--gcs`` relay) get the whole batch, the other
-        agents only its tick markers, accusations and graph changes
-        (:data:`FANOUT_ALL_MSGIDS`), still in order: each receiver sees a
+        agents only its accusations and graph changes, plus the tick markers in
+        lockstep (:data:`FANOUT_ALL_MSGIDS`), still in order: each receiver sees a
         subsequence of the sender's stream, so signing timestamps never go back.
+        In realtime a tick without a swarm-wide message therefore costs
+        ``degree`` datagrams instead of ``N - 1``.
         """
         if not batch:
             return
@@ -553,7 +556,8 @@ class AgentLoop:
             self._set_audience(tuple(neighbours), True)
             self._send_joined(batch)
             rest = tuple(i for i in self.others if i not in neighbours)
-            wide = [f for f in batch if frame_msgid(f) in FANOUT_ALL_MSGIDS] if rest else []
+            to_all = SWARM_WIDE_MSGIDS if self.clock.realtime else FANOUT_ALL_MSGIDS
+            wide = [f for f in batch if frame_msgid(f) in to_all] if rest else []
             if wide:
                 self._set_audience(rest, False)
                 self._send_joined(wide)
