@@ -512,6 +512,8 @@ class AgentLoop:
         self.ready_tick: int | None = None
         self.ticks_done = 0
         self.cpu_at_start: float | None = None
+        self.niceness: int | None = None
+        """Scheduling niceness the agent ran at (set by the agent process in realtime)."""
         """Process CPU seconds when the first tick started (set by :func:`run_agent`)."""
         self._tx = uav_topic(self.id, "tx")
         self._rx = uav_topic(self.id, "rx")
@@ -814,6 +816,7 @@ class AgentLoop:
                 "latency_p50_ms": self.latency.quantile_ms(0.50),
                 "latency_p99_ms": self.latency.quantile_ms(0.99),
                 "latency_samples": int(self.latency.counts.sum()),
+                "niceness": self.niceness,
             },
             "decisions": self.decisions,
             "alarms": self.alarms,

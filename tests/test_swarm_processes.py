@@ -117,6 +117,8 @@ def test_realtime_hexagon_forms(tmp_path: Path, transport: str, signed: bool) ->
     assert report["formation_error_m"]["final"] < 0.05
     assert 9.5 < report["timing"]["run_s"] < 13.0  # paced by the wall clock
     assert report["frames"]["rejected"] == 0
+    # realtime agents ask for a better scheduling priority; never worse than ours
+    assert report["runtime"]["niceness"] <= os.getpriority(os.PRIO_PROCESS, 0)
 
 
 def _children(pid: int) -> list[int]:

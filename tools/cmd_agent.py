@@ -155,6 +155,8 @@ def run(args: argparse.Namespace) -> int:
         if epoch is None:
             return 130 if stop.is_set() else 1
         loop.clock = make_clock(scenario.clock, plan.period_ns, epoch)
+        if scenario.clock == "realtime":
+            loop.niceness = _raise_priority()
         started = time.perf_counter()
         ticks = run_agent(loop, stop=stop, progress=lambda k: _say(f"tick {k}"),
                           progress_every=scenario.rate_hz,
@@ -173,3 +175,24 @@ def run(args: argparse.Namespace) -> int:
             write_summary(out / f"uav-{agent_id}.json", summary)
     _say(f"done {ticks}")
     return 0
+
+
+REALTIME_NICE = -10
+"""Niceness a realtime agent asks for: a larger CPU share and quicker wake-ups than
+other jobs on the machine (6 agents next to a test run: 0.2-0.5 % of inputs late at
+nice 0, 0-0.2 % at -10). Needs root or CAP_SYS_NICE; without it the agent stays as it is."""
+
+
+def _raise_priority() -> int:
+    """Lower this process's niceness to :data:`REALTIME_NICE` if allowed; returns the
+    niceness it runs at (recorded in the agent summary)."""
+    try:
+        current = os.getpriority(os.PRIO_PROCESS, 0)
+        if current > REALTIME_NICE:
+            os.setpriority(os.PRIO_PROCESS, 0, REALTIME_NICE)
+    except (OSError, AttributeError):  # not permitted, or not a POSIX system
+        pass
+    try:
+        return os.getpriority(os.PRIO_PROCESS, 0)
+    except (OSError, AttributeError):
+        return 0

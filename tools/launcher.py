@@ -687,6 +687,9 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
     runtime["latency_p99_ms_max"] = max(lat) if lat else None
     rss = [float(s["max_rss_mb"]) for s in summaries.values() if s.get("max_rss_mb")]
     runtime["max_rss_mb"] = max(rss) if rss else None
+    nice = [s["runtime"]["niceness"] for s in summaries.values()
+            if s.get("runtime", {}).get("niceness") is not None]
+    runtime["niceness"] = max(nice) if nice else None  # the least favoured agent
     cpu = [s["cpu_run_s"] / max(s.get("ticks", 0), 1) for s in summaries.values()
            if s.get("cpu_run_s") is not None]
     runtime["cpu_ms_per_agent_tick"] = 1000 * sum(cpu) / len(cpu) if cpu else None
