@@ -514,6 +514,8 @@ class AgentLoop:
         self.cpu_at_start: float | None = None
         self.niceness: int | None = None
         """Scheduling niceness the agent ran at (set by the agent process in realtime)."""
+        self.cpu: int | None = None
+        """The core a lockstep agent process is pinned to (None: not pinned)."""
         """Process CPU seconds when the first tick started (set by :func:`run_agent`)."""
         self._tx = uav_topic(self.id, "tx")
         self._rx = uav_topic(self.id, "rx")
@@ -817,6 +819,7 @@ class AgentLoop:
                 "latency_p99_ms": self.latency.quantile_ms(0.99),
                 "latency_samples": int(self.latency.counts.sum()),
                 "niceness": self.niceness,
+                "cpu": self.cpu,
             },
             "decisions": self.decisions,
             "alarms": self.alarms,

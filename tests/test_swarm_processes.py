@@ -89,6 +89,12 @@ def test_lockstep_hexagon_forms_on_both_transports(lockstep_runs: dict) -> None:
         assert report["runtime"]["barrier_timeouts"] == 0
         _check_frames(report, signed=key.endswith("signed"))
         assert (lockstep_runs[key][1] / "capture.mcap").stat().st_size > 0
+        # each agent process pinned itself to one core, round robin by id
+        cores = sorted(os.sched_getaffinity(0))
+        pinned = [json.loads((lockstep_runs[key][1] / f"uav-{i}.json").read_text())
+                  ["runtime"]["cpu"] for i in range(1, 7)]
+        assert pinned == ([cores[(i - 1) % len(cores)] for i in range(1, 7)]
+                          if len(cores) > 1 else [None] * 6)
 
 
 def test_lockstep_is_deterministic_across_runs_transports_and_signing(lockstep_runs: dict) -> None:

@@ -157,6 +157,8 @@ def run(args: argparse.Namespace) -> int:
         loop.clock = make_clock(scenario.clock, plan.period_ns, epoch)
         if scenario.clock == "realtime":
             loop.niceness = _raise_priority()
+        if not os.environ.get("MAVGUARD_NO_PIN"):
+            loop.cpu = _pin_to_core(agent_id)
         started = time.perf_counter()
         ticks = run_agent(loop, stop=stop, progress=lambda k: _say(f"tick {k}"),
                           progress_every=scenario.rate_hz,
@@ -181,6 +183,27 @@ REALTIME_NICE = -10
 """Niceness a realtime agent asks for: a larger CPU share and quicker wake-ups than
 other jobs on the machine (6 agents next to a test run: 0.2-0.5 % of inputs late at
 nice 0, 0-0.2 % at -10). Needs root or CAP_SYS_NICE; without it the agent stays as it is."""
+
+
+def _pin_to_core(agent_id: int) -> int | None:
+    """Pin this agent process (every thread) to one usable core, round robin by id.
+
+    Every tick wakes all agents at once; left alone, the scheduler tends to put the
+    woken agents on the waker's core while another one idles. Measured on 2 cores
+    next to other jobs: lockstep 6 agents over UDP 35 % less run time (median of 4),
+    realtime 12 agents fewer late inputs (0-0.4 % against 0.2-0.65 %) and a lower
+    p99 latency. ``MAVGUARD_NO_PIN=1`` turns it off. Returns the core, or None when
+    pinning is not possible (one core, no affinity API)."""
+    try:
+        cores = sorted(os.sched_getaffinity(0))
+        if len(cores) < 2:
+            return None
+        core = cores[(agent_id - 1) % len(cores)]
+        for tid in (int(t) for t in os.listdir("/proc/self/task")):  # Zenoh's threads too
+            os.sched_setaffinity(tid, {core})
+        return core
+    except (OSError, AttributeError, ValueError):
+        return None
 
 
 def _raise_priority() -> int:
