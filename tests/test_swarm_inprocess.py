@@ -98,3 +98,18 @@ def test_late_frames_emulate_realtime_misses_one_tick_late() -> None:
                                                            for i in base]
     # UAV-1 stepped on held data: its trajectory leaves the undisturbed one
     assert got[1]["final_truth"] != base[1]["final_truth"]
+
+
+def test_end_of_run_summary_lists_who_isolated_whom() -> None:
+    from tools.launcher import _decision_lines
+
+    s = load_scenario("node-attack")
+    lines = _decision_lines(build_report(s, run_inprocess(s), wall_time_s=None))
+    assert lines == ["    UAV-1 isolates UAV-2 at 0.54 s (node)",
+                     "    UAV-3 isolates UAV-2 at 0.54 s (node)"]
+    many = {"decisions": [{"observer": 1, "suspect": 2, "t_s": i / 50, "class": "comm"}
+                          for i in range(9)],
+            "removed": [{"node": 2, "t_s": 0.3}]}
+    lines = _decision_lines(many)
+    assert len(lines) == 8 and lines[-2] == "    ... 3 more in report.json"
+    assert lines[-1] == "    UAV-2 removed from the formation at 0.30 s"

@@ -588,6 +588,24 @@ def _num(value: float | None) -> str:
     return "-" if value is None else f"{value:.4f}"
 
 
+SHOWN_DECISIONS = 6
+"""Decisions listed one per line in the end-of-run summary (the rest are counted)."""
+
+
+def _decision_lines(report: Mapping[str, Any]) -> list[str]:
+    """``UAV-1 isolates UAV-2 at 0.54 s (node)`` per decision, then removals, in time order."""
+    decisions = sorted(report.get("decisions", []), key=lambda d: (d["t_s"], d["observer"]))
+    lines = [f"    UAV-{d['observer']} isolates UAV-{d['suspect']} at {d['t_s']:.2f} s "
+             f"({d.get('class', '?')})" for d in decisions[:SHOWN_DECISIONS]]
+    if len(decisions) > SHOWN_DECISIONS:
+        lines.append(f"    ... {len(decisions) - SHOWN_DECISIONS} more in report.json")
+    for r in report.get("removed", []):
+        t = r.get("t_s")
+        lines.append(f"    UAV-{r['node']} removed from the formation"
+                     + (f" at {t:.2f} s" if isinstance(t, int | float) else ""))
+    return lines
+
+
 def _print_summary(report: Mapping[str, Any], out: Path, stream: IO[str]) -> None:
     fe = report.get("formation_error_m", {})
     fr = report.get("frames", {})
@@ -597,6 +615,7 @@ def _print_summary(report: Mapping[str, Any], out: Path, stream: IO[str]) -> Non
         f"  decisions {len(report['decisions'])}, alarms {len(report['alarms'])}, "
         f"removed {[r['node'] for r in report['removed']]}, "
         f"monitor ready at {report['monitor_ready_s']} s",
+        *_decision_lines(report),
         f"  formation error final {_num(fe.get('final'))} m, max {_num(fe.get('max'))} m",
         f"  frames sent {fr.get('sent')}, received {fr.get('received')}, "
         f"rejected {fr.get('rejected')}, malformed {fr.get('malformed')}",
