@@ -1,11 +1,21 @@
-"""Anomaly onsets: who saw the anomaly first (the onset form of the consistency rule).
+"""Anomaly onsets: who saw the anomaly first, and whom they named first.
 
-An effect travels one hop per tick: a disturbance at node a reaches a's own
-measurements and its neighbours' at the same tick (node attack) or one tick
-apart (communication attack), and an agent two hops away strictly later. So
-when observer i's bank points at its neighbour k, but k's own reports show
-that k saw an anomaly *before* i did, k is relaying an effect from further
-away and is not the culprit: i must not isolate it.
+An effect travels one hop per tick and is attenuated by the control gain at every
+hop: a disturbance at node a reaches a's own measurements and its neighbours' at
+the same tick (node attack) or one tick apart (communication attack, compromised
+receiver), an agent two hops away later and much weaker; and it enters every
+neighbourhood first through the neighbour closest to a. The observer's rules
+(docs/detection.md, "Suspect-consistency rules"), each a reason why its neighbour k
+cannot be the attacked node:
+
+* :meth:`OnsetTracker.relays` -- k saw its anomaly before the observer did and had
+  named another agent before the observer saw anything;
+* :meth:`OnsetTracker.detected_before_me` -- another neighbour of the observer, two
+  hops from k, detected it no later than the observer, adjacent to k, did;
+* :meth:`OnsetTracker.named_away_from` -- a neighbour first named an agent that is
+  not on a shortest path towards k;
+* :meth:`OnsetTracker.named_by_neighbours` (used by k itself for its report) -- one
+  of k's own neighbours first named another agent, so k's report names that agent.
 
 An agent's *anomaly period* starts at the first tick whose outcome is not
 ``"none"`` (``"warming"`` does not count) and ends once its outcomes have been
@@ -132,32 +142,15 @@ class OnsetTracker:
                 return True
         return False
 
-    def saw_long_before_me(self, suspect: int) -> bool:
-        """True when ``suspect`` detected its current anomaly two or more ticks before the
-        observer did. A compromised neighbour k, under ideal detection, detects it one tick
-        before the observer (compromised receiver: its inputs are altered, its state moves
-        on the next tick), on the same tick (node attack on its dynamics) or one tick after
-        (communication attack: k sees its neighbours react). Earlier than that, k is a relay
-        or a weakly compromised receiver; the reports that tell them apart (those of the
-        observer's other neighbours, :meth:`named_away_from`) arrive a tick later."""
-        theirs = self.reported.get(suspect)
-        own = self.own.detected
-        return (
-            theirs is not None
-            and theirs.detected is not None
-            and own is not None
-            and theirs.detected <= own - 2
-        )
-
     def named_away_from(self, suspect: int, distance: Mapping[tuple[int, int], int]) -> bool:
         """True when a neighbour j of the observer (not ``suspect``) first isolated, in its
         current anomaly period, an agent c that is not on a shortest path from j to the
         suspect (``distance[(c, suspect)] >= distance[(j, suspect)]``, hop counts).
 
         If the suspect k were the attacked node, the anomaly would enter j's neighbourhood
-        first through a neighbour of j closer to k (an effect travels one hop per tick), so
-        the first agent j isolates is k itself (j adjacent to k) or a neighbour of j one hop
-        closer to k."""
+        first through a neighbour of j closer to k (an effect travels one hop per tick, and
+        is attenuated at every hop), so the first agent j isolates is k itself (j adjacent
+        to k) or a neighbour of j one hop closer to k."""
         for j, theirs in self.reported.items():
             c = theirs.first_named
             if j == suspect or c == 0:
@@ -167,6 +160,22 @@ class OnsetTracker:
             if dj is not None and dc is not None and dc >= dj:
                 return True
         return False
+
+    def named_by_neighbours(self, me: int) -> int:
+        """The agent a neighbour of ``me`` first isolated in its current anomaly period, if
+        that is not ``me`` (the earliest such naming, then the lowest neighbour id); 0 if
+        none. If ``me`` were the attacked node, every neighbour would first isolate ``me``
+        (the anomaly enters its neighbourhood through ``me``), so a neighbour that first
+        named another agent shows that ``me`` only relays the anomaly."""
+        best: tuple[int, int, int] | None = None
+        for j, theirs in self.reported.items():
+            c = theirs.first_named
+            if c in (0, j, me) or theirs.named is None:
+                continue
+            key = (theirs.named, j, c)
+            if best is None or key < best:
+                best = key
+        return 0 if best is None else best[2]
 
     def reset(self) -> None:
         """Forget everything (a graph change: banks are redesigned and warm up again)."""

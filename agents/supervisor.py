@@ -305,9 +305,11 @@ class Supervisor:
                 k = raw[1]
                 k_rep = neighbour_reports.get(k)
                 recently_flagged = tick - self._flag_seen.get(k, -(10**9)) <= self._flag_window
-                # onsets.relays(k): k saw its current anomaly before this observer did, so
-                # it relays an effect from further away; detected_before_me: an agent two
-                # hops from k saw it before this observer, adjacent to k, did (agents.onset)
+                # agents.onset: relays(k): k saw its current anomaly before this observer
+                # did and named another; detected_before_me: an agent two hops from k saw
+                # it no later than this observer, adjacent to k; named_away_from: a
+                # neighbour first named an agent not on a shortest path towards k. A report
+                # candidate of k: k names another culprit (or relays one, see below)
                 if (
                     recently_flagged
                     or (k_rep is not None and k_rep.candidate != 0)
@@ -328,13 +330,6 @@ class Supervisor:
                         confirmed = False
                 else:
                     self._pending = 0
-                    if onsets.saw_long_before_me(k):
-                        # k is a relay or a weakly compromised receiver: the reports that
-                        # tell them apart arrive one tick later, so the episode needs one
-                        # tick beyond the persistence window
-                        iso = self.isolator
-                        run = iso.length + 1 if iso.current == ("isolated", k) else 1
-                        confirmed = run > iso.persistence
             else:
                 self._pending = 0
             if got is not None:
@@ -356,7 +351,13 @@ class Supervisor:
             raw = ("isolated", me)  # source flag: I controlled on held data
         elif tick <= self._relay[1]:
             raw = ("ambiguous", self._relay[0])  # relayed flag of that source
-        report = Report(me, tick, raw[0], raw[1], self.ready, residuals)
+        report_candidate = raw[1]
+        if raw == ("outside", 0):
+            # relay evidence: a neighbour first isolated another agent, so the anomaly I see
+            # everywhere does not start at me; my report names that agent, and my neighbours
+            # do not isolate me (a report with a candidate names another culprit)
+            report_candidate = onsets.named_by_neighbours(me)
+        report = Report(me, tick, raw[0], report_candidate, self.ready, residuals)
         return SupervisorOutput(
             tick=tick,
             ready=self.ready,

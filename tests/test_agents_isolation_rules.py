@@ -2,9 +2,9 @@
 nodes are named"), fixed by the onset-order rules of agents.onset.OnsetTracker: observer i
 does not isolate its neighbour k when another neighbour of i, two hops from k, detected
 the anomaly no later than i did (``detected_before_me``), or when a neighbour of i first
-isolated an agent that is not on a shortest path towards k (``named_away_from``; i waits
-one tick for those reports when k detected two or more ticks before i,
-``saw_long_before_me``).
+isolated an agent that is not on a shortest path towards k (``named_away_from``), or
+when k's report names another agent because one of k's own
+neighbours first isolated someone else (relay evidence, ``named_by_neighbours``).
 
 Each case is one run of ``tools/battery/full.toml`` or of a validation battery on other
 graphs (same scenario and seed, lockstep, in-process, real MAVLink frames over the
@@ -67,12 +67,20 @@ CASES: dict[str, tuple[dict[str, Any], tuple[int, int]]] = {
     "two-hop-same-tick": (
         _scenario("two-hop-same-tick", 138, {"agents": 7, "edges": _SEVEN},
                   {"kind": "bias", "target": 2, "magnitude": 0.1}), (5, 4)),
-    # same graph, node attack on UAV-2: UAV-4 detects at tick 52, UAV-5 at 54 (two ticks
-    # later: a relay or a weakly compromised receiver); UAV-6's report of tick 55 names 7,
-    # not 5, the neighbour through which a source 4 would reach it.
+    # same graph, node attack on UAV-2: UAV-4 detects at tick 52 ("outside"), UAV-5 at 54,
+    # UAV-6 only at 55 (naming 7, not 5). UAV-4's neighbours 1 and 3 had isolated 2, so
+    # UAV-4's report names 2 (relay evidence) and UAV-5 does not isolate it.
     "relay-long-before": (
         _scenario("relay-long-before", 209500, {"agents": 7, "edges": _SEVEN},
                   {"kind": "node", "via": "emulator", "target": 2, "magnitude": 0.1}),
+        (5, 4)),
+    # same graph, a compromised receiver UAV-2 (inbound offset 0.01 m): UAV-4 reports
+    # "outside" from tick 52, five ticks before UAV-5 detects; UAV-6 only detects later.
+    # UAV-4's neighbours 1 and 3 had isolated 2, so UAV-4's report names 2 (relay evidence)
+    # and UAV-5 does not isolate it.
+    "relay-evidence": (
+        _scenario("relay-evidence", 31750, {"agents": 7, "edges": _SEVEN},
+                  {"kind": "node", "via": "inbound", "target": 2, "magnitude": 0.01}),
         (5, 4)),
 }
 
@@ -166,13 +174,15 @@ def test_first_naming_away_from_the_suspect_blocks() -> None:
     assert not flag.named_away_from(4, DISTANCES_7)
 
 
-def test_suspect_that_detected_two_ticks_earlier_makes_the_observer_wait() -> None:
-    tracker = OnsetTracker(rate_hz=50)
-    tracker.observe_report(4, 52, "outside")
-    tracker.observe_own(53, "isolated")
-    assert not tracker.saw_long_before_me(4)  # one tick: a compromised receiver
-    late = OnsetTracker(rate_hz=50)
-    late.observe_report(4, 52, "outside")
-    late.observe_own(54, "isolated")
-    assert late.saw_long_before_me(4)
-    assert not late.saw_long_before_me(5)
+def test_relay_evidence_names_what_a_neighbour_first_named() -> None:
+    tracker = OnsetTracker(rate_hz=50)  # at UAV-4: neighbours 1, 3, 5
+    assert tracker.named_by_neighbours(4) == 0
+    tracker.observe_report(5, 51, "isolated", candidate=4)  # names me: no evidence
+    assert tracker.named_by_neighbours(4) == 0
+    tracker.observe_report(3, 52, "isolated", candidate=2)
+    tracker.observe_report(1, 51, "isolated", candidate=2)
+    assert tracker.named_by_neighbours(4) == 2  # the earliest naming
+    flag = OnsetTracker(rate_hz=50)
+    flag.observe_report(1, 51, "isolated", candidate=1)  # held-data flag: names nobody
+    assert flag.named_by_neighbours(4) == 0
+
