@@ -71,19 +71,19 @@ def check_hexagon(report: Report, slack_s: float) -> None:
     assert report["removed"] == []
 
 
-def check_node_attack(report: Report, slack_s: float) -> None:
-    _common(report, slack_s)
-    _isolated_by_neighbours(report, 1.0, slack_s)
+def isolation_check(within_s: float) -> Callable[[Report, float], None]:
+    """The check of an attack scenario: UAV-2's neighbours name it within ``within_s``."""
+
+    def check(report: Report, slack_s: float) -> None:
+        _common(report, slack_s)
+        _isolated_by_neighbours(report, within_s, slack_s)
+
+    return check
 
 
-def check_comm_bias(report: Report, slack_s: float) -> None:
-    _common(report, slack_s)
-    _isolated_by_neighbours(report, 0.1, slack_s)
-
-
-def check_comm_noise(report: Report, slack_s: float) -> None:
-    _common(report, slack_s)
-    _isolated_by_neighbours(report, 0.2, slack_s)
+check_node_attack = isolation_check(1.0)
+check_comm_bias = isolation_check(0.1)
+check_comm_noise = isolation_check(0.2)
 
 
 def check_removal(report: Report, slack_s: float) -> None:
@@ -100,8 +100,6 @@ CHECKS: dict[str, Callable[[Report, float], None]] = {
     "comm-noise": check_comm_noise,
     "removal": check_removal,
 }
-
-
 
 
 def slack_s(clock: str, rate_hz: int) -> float:
