@@ -816,6 +816,7 @@ class AgentLoop:
                 "marker_resends": self.counters.marker_resends,
                 "late_ticks": self.counters.late_ticks,
                 "latency_p50_ms": self.latency.quantile_ms(0.50),
+                "latency_p95_ms": self.latency.quantile_ms(0.95),
                 "latency_p99_ms": self.latency.quantile_ms(0.99),
                 "latency_samples": int(self.latency.counts.sum()),
                 "niceness": self.niceness,

@@ -91,13 +91,16 @@ def _realtime(n: int, duration: float, transport: str, record: bool, monitor: bo
     rep = res.report
     rt = rep["runtime"]
     p50 = [s for s in _agent_field(res.out_dir, n, "latency_p50_ms") if s is not None]
+    p95 = [s for s in _agent_field(res.out_dir, n, "latency_p95_ms") if s is not None]
     p99 = [s for s in _agent_field(res.out_dir, n, "latency_p99_ms") if s is not None]
     return {
         "agents": n,
         "status": res.status,
         "miss_rate": rt.get("deadline_miss_rate"),
+        "held_rate": rt.get("missing_inputs", 0) / max(1, 2 * n * round(duration * 50)),
         "late_ticks": rt.get("late_ticks"),
         "p50_ms": statistics.median(p50) if p50 else None,
+        "p95_ms": max(p95) if p95 else None,
         "p99_ms": max(p99) if p99 else None,
         "rss_mb": rt.get("max_rss_mb"),
         "startup_s": rep["timing"].get("startup_s"),
@@ -145,15 +148,19 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         print(f"\nrealtime, 50 Hz, {args.rt_duration:g} s, {args.rt_transport}, circle + cycle "
               "graph, monitor on, capture on")
-        print(f"{'agents':>6} {'misses':>8} {'late':>6} {'p50 ms':>7} {'p99 ms':>7} "
-              f"{'RSS MB':>7} {'start-up':>8} {'CPU ms/agent-tick':>18}")
+        print("misses: neighbour states not in by the deadline (3/4 into the tick); held: "
+              "steps on a held value; latency: arrival minus the sender's tick start "
+              "(p50 median over agents, p95/p99 worst agent)")
+        print(f"{'agents':>6} {'misses':>8} {'held':>7} {'late':>6} {'p50 ms':>7} {'p95 ms':>7} "
+              f"{'p99 ms':>7} {'RSS MB':>7} {'start-up':>8} {'CPU ms/agent-tick':>18}")
         best = 0
         cpu_ms = 0.0
         for n in (int(s) for s in args.sizes.split(",")):
             r = _realtime(n, args.rt_duration, args.rt_transport, True, True, tmp)
             miss = r["miss_rate"]
-            print(f"{n:6d} {100 * (miss or 0):7.2f}% {r['late_ticks']:6d} "
-                  f"{_fmt(r['p50_ms'])} {_fmt(r['p99_ms'])} {_fmt(r['rss_mb'])} "
+            print(f"{n:6d} {100 * (miss or 0):7.2f}% {100 * r['held_rate']:6.2f}% "
+                  f"{r['late_ticks']:6d} {_fmt(r['p50_ms'])} {_fmt(r['p95_ms'])} "
+                  f"{_fmt(r['p99_ms'])} {_fmt(r['rss_mb'])} "
                   f"{_fmt(r['startup_s'], 8)} {_fmt(r['cpu_ms'], 18)}"
                   + ("" if r["status"] == 0 else "  (failed)"))
             if r["cpu_ms"]:
@@ -165,9 +172,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nlargest realtime swarm with < 1 % deadline misses: {best or 'none'} agents")
         if cpu_ms:
             cores = os.cpu_count() or 1
-            print(f"CPU budget estimate (load-independent): {cpu_ms:.2f} ms per agent-tick -> "
+            print(f"CPU budget from the last size run: {cpu_ms:.2f} ms per agent-tick -> "
                   f"{cores} cores hold about {int(cores * 1000 / (50 * cpu_ms))} agents at 50 Hz "
-                  "on an idle machine")
+                  "(CPU per tick grows when other jobs compete for the cores)")
     return 0
 
 
