@@ -124,7 +124,7 @@ def test_battery_expansion_and_errors(tmp_path: Path) -> None:
 
 
 # Reproducers of the two ways honest agents are named in the full battery
-# (docs/detection.md, "Why honest nodes are named"); owners: agents.isolation /
+# (docs/detection.md, "Why honest nodes were named"); owners: agents.isolation /
 # agents.supervisor. Both were named honest relays before the onset rule (agents.onset):
 # an observer does not isolate a neighbour that saw the anomaly before it did.
 
