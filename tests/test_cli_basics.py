@@ -86,3 +86,18 @@ def test_output_into_a_closed_pipe_is_not_an_error() -> None:
         err = proc.stderr.read().decode()
         assert proc.wait(timeout=60) == 0, err
     assert "Traceback" not in err and "BrokenPipe" not in err
+
+
+def test_launcher_writes_the_project_bytecode_when_imports_will_not(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import importlib.util
+
+    from tools import launcher
+
+    cached = Path(importlib.util.cache_from_source(str(ROOT / "tools" / "acceptance.py")))
+    cached.unlink(missing_ok=True)
+    monkeypatch.setattr(sys, "dont_write_bytecode", False)
+    assert launcher.precompile_project() is False and not cached.exists()
+    monkeypatch.setattr(sys, "dont_write_bytecode", True)
+    assert launcher.precompile_project() is True
+    assert cached.exists()

@@ -320,6 +320,32 @@ def default_out_dir(scenario: Scenario) -> Path:
     return Path("runs") / f"{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:4]}"
 
 
+PACKAGES = ("agents", "bridge", "attacks", "tools")
+
+
+def precompile_project() -> bool:
+    """Write the bytecode of mavguard's own modules once, when imports will not.
+
+    With ``PYTHONDONTWRITEBYTECODE`` set (some environments set it globally) and an
+    editable install, every agent process would compile the project again at start-up
+    (the generated dialect alone is 17 000 lines: ~0.4 s per agent). ``compileall``
+    writes the caches regardless and is a no-op once they are fresh. Returns True when
+    it ran; a read-only tree is left as it is.
+    """
+    if not sys.dont_write_bytecode:
+        return False  # imports write their own caches
+    import compileall
+
+    root = Path(__file__).resolve().parent.parent
+    for name in PACKAGES:
+        if (root / name).is_dir():
+            try:
+                compileall.compile_dir(str(root / name), quiet=2)
+            except OSError:
+                pass
+    return True
+
+
 def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
            gcs: str | None = None, quiet: bool = False, record: bool = True,
            stream: IO[str] | None = None) -> LaunchResult:
@@ -339,6 +365,7 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
     scenario_file = out / "scenario.toml"
     scenario_file.write_text(scenario.source.read_text() if scenario.source else "")
     gcs_addr = parse_gcs(gcs) if gcs else None
+    precompile_project()
     run_id = f"{scenario.name}-{uuid.uuid4().hex[:12]}"
     n = scenario.swarm.agents
     show = (not quiet) and stream.isatty()
