@@ -38,25 +38,35 @@ class KinematicCheck:
     ) -> None:
         n = np.array([bd1[1, 0], -bd1[0, 0]])
         self.n = n / np.linalg.norm(n)
-        self._ad1_t = np.ascontiguousarray(ad1.T)
         self.axes = axes
         rv = np.diag([noise.pos_var, noise.vel_var])
         self.var = float(self.n @ (rv + ad1 @ rv @ ad1.T) @ self.n)
         self.threshold = inverse_survival(axes, false_alarm_probability)
-        self._last: dict[int, FloatArray] = {}
+        # the per-tick test in plain floats: a 2x2 model on a few axes costs less than
+        # the numpy calls around it
+        self._a = tuple(float(v) for v in ad1.ravel())
+        self._nf = (float(self.n[0]), float(self.n[1]))
+        self._last: dict[int, list[float]] = {}
 
     def step(self, node: int, state: FloatArray | None, fresh: bool) -> float:
         """Statistic for ``node`` at this tick (NaN if no consecutive fresh pair)."""
         if state is None or not fresh:
             self._last.pop(node, None)
             return float("nan")
-        cur = np.asarray(state, dtype=float).reshape(self.axes, 2)  # row a = [p_a, v_a]
+        # [p_x, v_x, p_y, v_y(, p_z, v_z)]
+        cur = state.tolist() if isinstance(state, np.ndarray) else [float(v) for v in state]
         prev = self._last.get(node)
         self._last[node] = cur
         if prev is None:
             return float("nan")
-        r = (cur - prev @ self._ad1_t) @ self.n
-        return float(r @ r) / self.var
+        a00, a01, a10, a11 = self._a
+        n0, n1 = self._nf
+        total = 0.0
+        for i in range(0, 2 * self.axes, 2):  # residual along n of x[t] - Ad1 x[t-1], per axis
+            p, v = prev[i], prev[i + 1]
+            r = n0 * (cur[i] - (a00 * p + a01 * v)) + n1 * (cur[i + 1] - (a10 * p + a11 * v))
+            total += r * r
+        return total / self.var
 
     def forget(self, node: int) -> None:
         self._last.pop(node, None)
