@@ -172,6 +172,45 @@ def test_two_zenoh_peers_exchange_frames(signing) -> None:
         _exchange([a, b], [1, 2], signing)
 
 
+def test_zenoh_neighbour_subscriptions_and_the_wide_key() -> None:
+    ep = f"tcp/127.0.0.1:{_free_tcp_port()}"
+    with ZenohTransport("nbr", 1, listen=[ep], neighbours=[2]) as a, \
+            ZenohTransport("nbr", 2, connect=[ep], neighbours=[1]) as b, \
+            ZenohTransport("nbr", 3, connect=[ep]) as c:
+        for t in (a, b, c):
+            assert t.wait_for_peers([1, 2, 3], DEADLINE_S) == frozenset()
+        got: list[bytes] = []
+        t0 = time.monotonic()
+        while b"b-tx" not in got and time.monotonic() - t0 < DEADLINE_S:
+            b.send(b"b-tx")  # the routes may take a moment to form
+            c.send(b"c-tx")
+            got += a.recv(0.2)
+        while a.recv(0.3):  # drain the warm-up samples
+            pass
+        b.use_wide(True)  # a neighbour's swarm-wide frames: a already has them on tx
+        b.send(b"b-wide")
+        c.use_wide(True)  # a transport without neighbour lists ignores use_wide
+        c.send(b"c-plain")
+        b.use_wide(False)
+        b.send(b"b-tx2")
+        got = []
+        t0 = time.monotonic()
+        while b"b-tx2" not in got and time.monotonic() - t0 < DEADLINE_S:
+            got += a.recv(0.2)
+        assert got == [b"b-tx2"]  # c's tx and b's wide copy never reach a
+        with ZenohTransport("nbr", 4, connect=[ep], neighbours=[2]) as d:
+            assert d.wait_for_peers([1, 2, 3, 4], DEADLINE_S) == frozenset()
+            got = []
+            t0 = time.monotonic()
+            while b"a-wide" not in got and time.monotonic() - t0 < DEADLINE_S:
+                a.use_wide(True)  # a is not d's neighbour: d gets a's wide key only
+                a.send(b"a-wide")
+                a.use_wide(False)
+                a.send(b"a-tx")
+                got += d.recv(0.2)
+            assert b"a-wide" in got and b"a-tx" not in got
+
+
 def test_zenoh_recv_want_waits_for_that_many_samples() -> None:
     ep = f"tcp/127.0.0.1:{_free_tcp_port()}"
     with ZenohTransport("want", 1, listen=[ep]) as a, ZenohTransport("want", 2, connect=[ep]) as b:

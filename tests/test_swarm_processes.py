@@ -235,11 +235,13 @@ def test_gcs_relay_forwards_both_ways(tmp_path: Path) -> None:
     assert seen == {1, 2, 3, 4, 5, 6}
     report = json.loads((out / "report.json").read_text())
     assert report["gcs"]["to_gcs"] > 0 and report["gcs"]["from_gcs"] == 5
-    # every agent heard the ground station's frames
+    # every agent heard the ground station's frames; in realtime over Zenoh an agent
+    # subscribes to its neighbours (6-cycle) and the ground station only
     for i in range(1, 7):
         s = json.loads((out / f"uav-{i}.json").read_text())
         assert s["frames_from"]["255"] == 5
-        assert sorted(s["frames_from"]) == sorted([str(j) for j in range(1, 7) if j != i] + ["255"])
+        neighbours = {(i % 6) + 1, ((i - 2) % 6) + 1}
+        assert sorted(s["frames_from"]) == sorted([str(j) for j in neighbours] + ["255"])
 
 
 def test_a_crashed_agent_stops_the_run_with_a_report(tmp_path: Path) -> None:

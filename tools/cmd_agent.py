@@ -97,7 +97,12 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
 
-    from tools.launcher import attack_placement, open_agent_transport, udp_audience
+    from tools.launcher import (
+        attack_placement,
+        open_agent_transport,
+        udp_audience,
+        zenoh_audience,
+    )
     from tools.scenario import load_scenario, overrides
 
     scenario = overrides(load_scenario(args.scenario), transport=args.transport, clock=args.clock)
@@ -110,7 +115,12 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     # the mesh forms (Zenoh gossip) while this process imports the core and designs its monitor
     t_open = time.perf_counter()
-    transport = open_agent_transport(scenario.transport, agent_id, args.run_id, args.endpoints)
+    # realtime: Zenoh delivers only the neighbours' frames (and everybody's swarm-wide
+    # ones); lockstep's barrier needs every agent's tick markers
+    neighbours = ([a + b - agent_id for a, b in scenario.swarm.edges if agent_id in (a, b)]
+                  if scenario.clock == "realtime" else None)
+    transport = open_agent_transport(scenario.transport, agent_id, args.run_id, args.endpoints,
+                                     neighbours=neighbours)
     t_core = time.perf_counter()
     recorder = None
     loop = None
@@ -132,8 +142,9 @@ def run(args: argparse.Namespace) -> int:
                                                            "clock": scenario.clock}))
         loop = AgentLoop(plan, transport=transport, clock=make_clock("lockstep", plan.period_ns),
                          attacks=attack_placement(scenario)(agent_id), recorder=recorder,
-                         audience=udp_audience(transport, agent_id, args.endpoints,
-                                               scenario.swarm.agents))
+                         audience=(udp_audience(transport, agent_id, args.endpoints,
+                                                scenario.swarm.agents)
+                                   or zenoh_audience(transport)))
         t_peers = time.perf_counter()
         wait_for_peers = getattr(transport, "wait_for_peers", None)
         if wait_for_peers is not None:  # zenoh: the mesh is up before we say ready

@@ -140,11 +140,14 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-def open_agent_transport(kind: str, agent_id: int, run_id: str, endpoints: str) -> Any:
+def open_agent_transport(kind: str, agent_id: int, run_id: str, endpoints: str,
+                         neighbours: Sequence[int] | None = None) -> Any:
     """The transport of one agent process from the launcher's ``--endpoints`` string.
 
     udp: ``HOST:PORT,HOST:PORT,...`` — entry ``agent_id - 1`` is this agent's
-    bind address, every other entry a peer. zenoh: ``listen=EP;connect=EP,EP``.
+    bind address, every other entry a peer. zenoh: ``listen=EP;connect=EP,EP``;
+    with ``neighbours`` (realtime) it subscribes to those agents' frames only, plus
+    everybody's swarm-wide ones.
     """
     if kind == "udp":
         from bridge.transport.udp import UdpTransport
@@ -162,8 +165,22 @@ def open_agent_transport(kind: str, agent_id: int, run_id: str, endpoints: str) 
         fields = dict(part.split("=", 1) for part in endpoints.split(";") if "=" in part)
         listen = [e for e in fields.get("listen", "").split(",") if e]
         connect = [e for e in fields.get("connect", "").split(",") if e]
-        return ZenohTransport(run_id, agent_id, listen=listen, connect=connect)
+        return ZenohTransport(run_id, agent_id, listen=listen, connect=connect,
+                              neighbours=neighbours, also=(GCS_SYSID,))
     raise ConfigError(f"unknown transport {kind!r} (zenoh | udp)")
+
+
+def zenoh_audience(transport: Any) -> Callable[[Sequence[int], bool], None] | None:
+    """For a Zenoh agent with neighbour-only subscriptions: ``(ids, relay) -> None`` that
+    puts the next sends on the ``tx`` key (neighbours, relay) or the ``wide`` key (the
+    rest: swarm-wide frames only). None otherwise."""
+    if getattr(transport, "neighbours", None) is None or not hasattr(transport, "use_wide"):
+        return None
+
+    def audience(ids: Sequence[int], relay: bool) -> None:
+        transport.use_wide(not relay)
+
+    return audience
 
 
 def udp_audience(transport: Any, agent_id: int, endpoints: str,

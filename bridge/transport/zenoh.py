@@ -4,7 +4,16 @@ Key expressions (one function builds each)::
 
     mavguard/{run_id}/uav/{sysid}/tx     every frame agent sysid sends   (keyexpr)
     mavguard/{run_id}/uav/*/tx           what every agent subscribes to  (subscription_keyexpr)
+    mavguard/{run_id}/uav/{sysid}/wide   its swarm-wide frames again     (wide_keyexpr)
     mavguard/{run_id}/alive/{sysid}      liveliness token of an agent    (liveliness_keyexpr)
+
+With ``neighbours`` given (realtime agents), an agent subscribes to its neighbours'
+``tx`` keys only (and those of the senders in ``also``, such as a ground-station
+relay), plus ``uav/*/wide`` for the accusations and graph changes of
+everybody else (samples of its neighbours on ``wide`` are dropped: they came on
+``tx``); the runtime then puts a tick's swarm-wide frames on ``wide`` too
+(:meth:`ZenohTransport.use_wide`). Each receiver still sees an in-order
+subsequence of a sender's frames.
 
 Session configuration (:func:`zenoh_config`): ``mode`` (peer by default),
 explicit ``listen/endpoints`` and ``connect/endpoints``,
@@ -65,6 +74,11 @@ def keyexpr(run_id: str, sysid: int) -> str:
 def subscription_keyexpr(run_id: str) -> str:
     """Key expression every agent of run ``run_id`` subscribes to."""
     return f"{KEY_ROOT}/{_check_run_id(run_id)}/uav/*/tx"
+
+
+def wide_keyexpr(run_id: str, sysid: int | str = "*") -> str:
+    """Key expression of agent ``sysid``'s swarm-wide frames (``*``: everybody's)."""
+    return f"{KEY_ROOT}/{_check_run_id(run_id)}/uav/{sysid}/wide"
 
 
 def liveliness_keyexpr(run_id: str, sysid: int | str = "*") -> str:
@@ -132,6 +146,8 @@ class ZenohTransport(TransportBase):
         listen: Sequence[str] = (),
         connect: Sequence[str] = (),
         mode: str = "peer",
+        neighbours: Sequence[int] | None = None,
+        also: Sequence[int] = (),
     ) -> None:
         super().__init__()
         self.run_id = _check_run_id(run_id)
@@ -147,14 +163,29 @@ class ZenohTransport(TransportBase):
         self._arrived = threading.Condition()
         self._alive: set[int] = set()
         self._alive_changed = threading.Condition()
+        self.neighbours = None if neighbours is None else frozenset(int(k) for k in neighbours)
+        self._nbrs = self.neighbours or frozenset()
         self.session = open_session(zenoh_config(mode, listen, connect))
+        remote = zenoh.Locality.REMOTE
+        block = zenoh.CongestionControl.BLOCK
+        self._subs: list[Any] = []
+        self._wide_pub: Any = None
         try:
-            self._subscriber = self.session.declare_subscriber(
-                subscription_keyexpr(run_id), self._on_sample, allowed_origin=zenoh.Locality.REMOTE
-            )
+            if self.neighbours is None:
+                self._subs.append(self.session.declare_subscriber(
+                    subscription_keyexpr(run_id), self._on_sample, allowed_origin=remote))
+            else:
+                for k in sorted(self.neighbours | {int(j) for j in also}):
+                    self._subs.append(self.session.declare_subscriber(
+                        keyexpr(run_id, k), self._on_sample, allowed_origin=remote))
+                self._subs.append(self.session.declare_subscriber(
+                    wide_keyexpr(run_id), self._on_wide, allowed_origin=remote))
+                self._wide_pub = self.session.declare_publisher(
+                    wide_keyexpr(run_id, self.sysid), congestion_control=block, express=False)
             self._publisher = self.session.declare_publisher(
-                self.key, congestion_control=zenoh.CongestionControl.BLOCK, express=False
+                self.key, congestion_control=block, express=False
             )
+            self._tx_pub = self._publisher
             liveliness = self.session.liveliness()
             self._alive_sub = liveliness.declare_subscriber(
                 liveliness_keyexpr(run_id), self._on_alive, history=True
@@ -171,6 +202,21 @@ class ZenohTransport(TransportBase):
         if self._waiting and len(q) >= self._want:
             with self._arrived:
                 self._arrived.notify()
+
+    def _on_wide(self, sample: zenoh.Sample) -> None:
+        try:
+            sender = int(str(sample.key_expr).rsplit("/", 2)[-2])
+        except ValueError:
+            return
+        if sender not in self._nbrs:  # a neighbour's swarm-wide frames came on tx
+            self._on_sample(sample)
+
+    def use_wide(self, wide: bool) -> None:
+        """Send the next frames on this agent's ``wide`` key (True) or ``tx`` key (False).
+
+        Only with ``neighbours`` (sparse subscriptions); otherwise a no-op."""
+        if self._wide_pub is not None:
+            self._publisher = self._wide_pub if wide else self._tx_pub
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         try:
@@ -233,8 +279,9 @@ class ZenohTransport(TransportBase):
         if self.closed:
             return
         super().close()
-        for entity in (self._token, self._alive_sub, self._publisher, self._subscriber):
-            _undeclare(entity)
+        for entity in (self._token, self._alive_sub, self._tx_pub, self._wide_pub, *self._subs):
+            if entity is not None:
+                _undeclare(entity)
         self.session.close()
 
 
