@@ -168,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
         loop.clock = make_clock(scenario.clock, plan.period_ns, epoch)
         if scenario.clock == "realtime":
             loop.niceness = _raise_priority()
-        if not os.environ.get("MAVGUARD_NO_PIN"):
+        elif not os.environ.get("MAVGUARD_NO_PIN"):  # lockstep
             loop.cpu = _pin_to_core(agent_id)
         started = time.perf_counter()
         ticks = run_agent(loop, stop=stop, progress=lambda k: _say(f"tick {k}"),
@@ -197,14 +197,15 @@ nice 0, 0-0.2 % at -10). Needs root or CAP_SYS_NICE; without it the agent stays 
 
 
 def _pin_to_core(agent_id: int) -> int | None:
-    """Pin this agent process (every thread) to one usable core, round robin by id.
+    """Lockstep: pin this agent process (every thread) to one usable core, round robin.
 
-    Every tick wakes all agents at once; left alone, the scheduler tends to put the
-    woken agents on the waker's core while another one idles. Measured on 2 cores
-    next to other jobs: lockstep 6 agents over UDP 35 % less run time (median of 4),
-    realtime 12 agents fewer late inputs (0-0.4 % against 0.2-0.65 %) and a lower
-    p99 latency. ``MAVGUARD_NO_PIN=1`` turns it off. Returns the core, or None when
-    pinning is not possible (one core, no affinity API)."""
+    The barrier wakes every agent at once; left alone, the scheduler tends to put the
+    woken agents on the waker's core while another one idles. Measured on 2 cores next
+    to other jobs: 6 agents over UDP 35 % less run time (median of 4). Realtime agents
+    are not pinned: on a quiet machine pinned ones had more late inputs (median 21
+    against 13 of 2400 over 6 runs each; next to other jobs it went the other way).
+    ``MAVGUARD_NO_PIN=1`` turns it off. Returns the core, or None when pinning is not
+    possible (one core, no affinity API)."""
     try:
         cores = sorted(os.sched_getaffinity(0))
         if len(cores) < 2:
