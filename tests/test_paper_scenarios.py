@@ -23,6 +23,7 @@ clock matrix through them).
 from __future__ import annotations
 
 import json
+from typing import Any
 from pathlib import Path
 
 import pytest
@@ -102,3 +103,25 @@ def test_agent_processes(name: str, transport: str, clock: str, tmp_path: Path) 
             # two hops away then see an honest node move off the model and may name it.
             pytest.xfail(f"{misses} realtime deadline misses on a loaded machine: {exc}")
         raise
+
+
+def test_acceptance_checks_fail_on_wrong_reports() -> None:
+    base: Report = {"complete": True, "problems": [], "monitor_ready_s": 0.48,
+                    "attacks": [{"start_s": 4.0}], "alarms": [], "removed": [{"node": 2}],
+                    "formation_error_m": {"final": 0.01}}
+
+    def dec(observer: int, suspect: int, t_s: float) -> dict[str, Any]:
+        return {"observer": observer, "suspect": suspect, "t_s": t_s, "class": "node"}
+
+    ok = {**base, "decisions": [dec(3, 2, 4.04)]}
+    CHECKS["removal"](ok, 0.0)  # one neighbour's isolation is enough for the removal case
+    with pytest.raises(AssertionError, match="UAV-1 never names"):
+        CHECKS["node-attack"]({**ok, "attacks": [{"start_s": 4.0}]}, 0.0)
+    for bad, why in [({**base, "decisions": []}, "nobody isolated"),
+                     ({**base, "decisions": [dec(3, 2, 4.6)]}, "first isolation"),
+                     ({**base, "decisions": [dec(3, 2, 4.04), dec(5, 4, 4.1)]}, "honest"),
+                     ({**ok, "removed": []}, None),
+                     ({**ok, "alarms": [{"observer": 4, "t_s": 4.0, "kind": "outside"}]},
+                      "before the first isolation")]:
+        with pytest.raises(AssertionError, match=why):
+            CHECKS["removal"](bad, 0.0)

@@ -9,8 +9,8 @@ realtime) widens every time bound.
 * ``node-attack``: UAV-1 and UAV-3 name UAV-2, nobody names anyone else, first isolation
   within 1.0 s of the attack start, no decision or alarm before it;
 * ``comm-bias``: UAV-1 and UAV-3 name UAV-2 within 0.1 s; ``comm-noise``: within 0.2 s;
-* ``removal``: UAV-2 isolated within 0.5 s and removed, the remaining five within 0.05 m
-  of their formation at the end, no other removal;
+* ``removal``: UAV-2 isolated (by a neighbour) within 0.5 s and removed, the remaining
+  five within 0.05 m of their formation at the end, no other removal;
 * ``monitor_ready_s`` <= 1.0 everywhere.
 """
 
@@ -47,18 +47,21 @@ def _common(report: Report, slack_s: float) -> None:
     assert report["monitor_ready_s"] <= READY_LIMIT_S + slack_s
 
 
-def _isolated_by_neighbours(report: Report, within_s: float, slack_s: float) -> float:
-    """Both neighbours name UAV-2 within ``within_s`` of the start; nobody else is named;
-    nothing (decision or alarm) happens before the first isolation. Returns its time."""
+def _isolated_by_neighbours(report: Report, within_s: float, slack_s: float,
+                            every_neighbour: bool = True) -> float:
+    """UAV-2 named within ``within_s`` of the start, by both its neighbours (or, with
+    ``every_neighbour`` False, by at least one); nobody else is named; nothing (decision
+    or alarm) happens before the first isolation. Returns its time."""
     start = _attack_start(report)
     named = _names(report)
     assert named, "nobody isolated anyone"
     assert {s for _, s in named} == {TARGET}, f"honest node named: {sorted(named)}"
-    for obs in TARGET_NEIGHBOURS:
+    first = min(d["t_s"] for d in report["decisions"])
+    assert start <= first <= start + within_s + slack_s, f"first isolation at {first} s"
+    for obs in TARGET_NEIGHBOURS if every_neighbour else ():
         t = _first_naming(report, obs, TARGET)
         assert t is not None, f"UAV-{obs} never names UAV-{TARGET}"
         assert start <= t <= start + within_s + slack_s, f"UAV-{obs} at {t} s"
-    first = min(d["t_s"] for d in report["decisions"])
     early = [e for e in report["decisions"] + report["alarms"] if e["t_s"] < first]
     assert early == [], f"before the first isolation: {early}"
     return first
@@ -87,8 +90,10 @@ check_comm_noise = isolation_check(0.2)
 
 
 def check_removal(report: Report, slack_s: float) -> None:
+    # the issue: "UAV-2 isolated within 0.5 s, removed": once one neighbour's accusation
+    # removed it (quorum 1), the other may never get to name it
     _common(report, slack_s)
-    _isolated_by_neighbours(report, 0.5, slack_s)
+    _isolated_by_neighbours(report, 0.5, slack_s, every_neighbour=False)
     assert [r["node"] for r in report["removed"]] == [TARGET]
     assert report["formation_error_m"]["final"] < FORMATION_TOLERANCE_M
 
