@@ -23,8 +23,8 @@ clock matrix through them).
 from __future__ import annotations
 
 import json
-from typing import Any
 from pathlib import Path
+from typing import Any
 
 import pytest
 
