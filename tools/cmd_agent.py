@@ -219,14 +219,19 @@ def _pin_to_core(agent_id: int) -> int | None:
 
 
 def _raise_priority() -> int:
-    """Lower this process's niceness to :data:`REALTIME_NICE` if allowed; returns the
-    niceness it runs at (recorded in the agent summary)."""
+    """Lower this process's niceness to :data:`REALTIME_NICE` if allowed, on every thread
+    (Linux keeps a niceness per thread: Zenoh's I/O threads need it as much as the main
+    one); returns the niceness the main thread runs at (recorded in the agent summary)."""
     try:
-        current = os.getpriority(os.PRIO_PROCESS, 0)
-        if current > REALTIME_NICE:
-            os.setpriority(os.PRIO_PROCESS, 0, REALTIME_NICE)
-    except (OSError, AttributeError):  # not permitted, or not a POSIX system
-        pass
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        try:
+            if os.getpriority(os.PRIO_PROCESS, tid) > REALTIME_NICE:
+                os.setpriority(os.PRIO_PROCESS, tid, REALTIME_NICE)
+        except (OSError, AttributeError):  # not permitted, gone, or not a POSIX system
+            pass
     try:
         return os.getpriority(os.PRIO_PROCESS, 0)
     except (OSError, AttributeError):
