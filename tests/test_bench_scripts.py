@@ -1,0 +1,38 @@
+"""The benchmark scripts added for realtime and acceptance still run (a small cell each).
+
+They print figures, they are not tests of speed: these only check that a script runs
+end to end on today's code and that its table says what was run.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _run(*args: str, timeout: float = 120) -> str:
+    proc = subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout
+
+
+def test_bench_misses_runs_one_cell() -> None:
+    out = _run("tools/bench_misses.py", "--seeds", "1", "--rates", "0.01",
+               "--scenarios", "node-attack")
+    row = [line.split() for line in out.splitlines() if line.strip().startswith("node-attack")]
+    assert len(row) == 1 and row[0][1] == "0.010"
+    assert row[0][2].endswith("%") and float(row[0][2].rstrip("%")) > 0  # inputs were late
+
+
+@pytest.mark.slow
+def test_bench_paper_runs_one_cell() -> None:
+    out = _run("tools/bench_paper.py", "--scenarios", "hexagon", "--transports", "udp",
+               "--clocks", "lockstep")
+    assert "hexagon       udp lockstep   pass" in out
+    assert "0 of the cells failed" in out
