@@ -423,13 +423,30 @@ def read_capture(
     """
     info = contents if contents is not None else CaptureContents(Path(path))
     wanted = None if topics is None else frozenset(topics)
+    yield from tolerant_records(path, info, wanted)
+
+
+def tolerant_records(
+    path: str | Path,
+    info: CaptureContents,
+    wanted: frozenset[str] | None,
+    chunk_reader: Callable[[bytes, CaptureContents, frozenset[str] | None], Iterator[Any]]
+    | None = None,
+    loose: Callable[[bytes, CaptureContents, frozenset[str] | None], Iterator[Any]] | None = None,
+) -> Iterator[Any]:
+    """:func:`_records` of the file at ``path``, ending normally at a cut.
+
+    A truncated or corrupt tail sets ``info.error`` (``info.complete`` is then False);
+    a file that cannot be opened, or holds nothing readable, raises :class:`CaptureError`.
+    Shared by :func:`read_capture`, :func:`read_selected` and the merge.
+    """
     try:
         stream = open(path, "rb", buffering=1 << 20)  # noqa: SIM115
     except OSError as exc:
         raise CaptureError(f"cannot open capture {path}: {exc}") from exc
     with stream:
         try:
-            yield from _records(stream, info, wanted)
+            yield from _records(stream, info, wanted, chunk_reader, loose)
         except (EndOfFile, struct.error) as exc:
             info.error = f"truncated after {info.messages} messages ({exc or type(exc).__name__})"
         except (McapError, ValueError, OSError) as exc:
@@ -521,23 +538,7 @@ def read_selected(
             top_channels()
         return chunk(record, info, wanted)
 
-    try:
-        stream = open(path, "rb", buffering=1 << 20)  # noqa: SIM115
-    except OSError as exc:
-        raise CaptureError(f"cannot open capture {path}: {exc}") from exc
-    with stream:
-        try:
-            yield from _records(stream, contents, None, chunk_after_top, loose)
-        except (EndOfFile, struct.error) as exc:
-            contents.error = (
-                f"truncated after {contents.messages} messages ({exc or type(exc).__name__})"
-            )
-        except (McapError, ValueError, OSError) as exc:
-            if contents.messages == 0 and not contents.channels and not contents.metadata:
-                raise CaptureError(f"{path} is not a readable MCAP capture: {exc}") from exc
-            contents.error = (
-                f"corrupt after {contents.messages} messages ({type(exc).__name__}: {exc})"
-            )
+    yield from tolerant_records(path, contents, None, chunk_after_top, loose)
 
 
 def _read_exact(stream: IO[bytes], n: int) -> bytes:

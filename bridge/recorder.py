@@ -53,7 +53,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from mcap.data_stream import ReadDataStream
-from mcap.exceptions import EndOfFile, McapError
+from mcap.exceptions import McapError
 from mcap.records import Channel, Schema
 
 from bridge.mcap_io import (
@@ -69,8 +69,8 @@ from bridge.mcap_io import (
     _chunk_data,
     _McapWriter,
     _NotCopyable,
-    _records,
     read_capture,
+    tolerant_records,
     warn_truncated,
 )
 from bridge.schemas import SCHEMAS
@@ -794,18 +794,9 @@ def _raw_groups(
     idx: int, path: Path, info: CaptureContents
 ) -> Iterator[tuple[int, int, int, list[Any], bytes, list[int]]]:
     """Numbered raw groups of one input for the heap merge (tolerant of a cut)."""
-    n = 0
-    try:
-        with open(path, "rb", buffering=1 << 20) as stream:
-            for log_ns, defs, blob, entries in _records(stream, info, None, _chunk_groups):
-                yield (log_ns, idx, n, defs, blob, entries)
-                n += 1
-    except (EndOfFile, struct.error) as exc:
-        info.error = f"truncated after {info.messages} messages ({exc or type(exc).__name__})"
-    except (McapError, ValueError, OSError) as exc:
-        if info.messages == 0 and not info.channels and not info.metadata:
-            raise CaptureError(f"{path} is not a readable MCAP capture: {exc}") from exc
-        info.error = f"corrupt after {info.messages} messages ({type(exc).__name__}: {exc})"
+    for n, (log_ns, defs, blob, entries) in enumerate(
+            tolerant_records(path, info, None, _chunk_groups)):
+        yield (log_ns, idx, n, defs, blob, entries)
 
 
 def _merge_copy(
