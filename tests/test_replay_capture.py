@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import socket
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -26,6 +27,18 @@ def signed_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _key(items: list[dict], *fields: str) -> list[tuple]:
     return [tuple(d[f] for f in fields) for d in items]
+
+
+def _rewrite(src: Path, dst: Path, edit: Callable[[dict], dict]) -> None:
+    """Copy every message of capture ``src`` into ``dst`` with ``edit(metadata)``."""
+    from bridge.recorder import CaptureContents, Recorder, read_capture
+
+    info = CaptureContents(dst)
+    msgs = list(read_capture(src, info))
+    with Recorder(dst, metadata=edit(dict(info.metadata))) as rec:
+        for m in msgs:
+            rec.add_raw(m.topic, m.channel.message_encoding, m.schema, m.channel.metadata,
+                        m.data, m.log_time_ns, m.publish_time_ns)
 
 
 def _replay(capture: Path, out: Path, *extra: str) -> dict:
@@ -78,26 +91,13 @@ def test_replay_of_signed_capture_with_removal(signed_run: Path, tmp_path: Path)
 def test_replay_with_the_wrong_key_rejects_every_frame(signed_run: Path, tmp_path: Path) -> None:
     """The replay Link really verifies signatures: a capture whose scenario names another key
     rejects every frame and isolates nobody."""
-    from bridge.recorder import CaptureContents, Recorder, read_capture
-
     capture = tmp_path / "rekeyed.mcap"
-    info = CaptureContents(capture)
-    msgs = list(read_capture(signed_run / "capture.mcap", info))
-    meta = dict(info.metadata)
-    meta["scenario"] = dict(
-        meta["scenario"], toml=meta["scenario"]["toml"].replace("capture test", "other")
-    )
-    with Recorder(capture, metadata=meta) as rec:
-        for m in msgs:
-            rec.add_raw(
-                m.topic,
-                m.channel.message_encoding,
-                m.schema,
-                m.channel.metadata,
-                m.data,
-                m.log_time_ns,
-                m.publish_time_ns,
-            )
+
+    def other_key(meta: dict) -> dict:
+        sc = meta["scenario"]
+        return dict(meta, scenario=dict(sc, toml=sc["toml"].replace("capture test", "other")))
+
+    _rewrite(signed_run / "capture.mcap", capture, other_key)
     rep = _replay(capture, tmp_path / "out")
     assert rep["decisions"] == [] and rep["removed"] == []
     checked = rep["frames"]["detail"]["checked"]
@@ -240,23 +240,9 @@ def test_rate_republishes_frames_over_zenoh(signed_run: Path, tmp_path: Path) ->
 def test_capture_without_scenario_needs_scenario_option(
     signed_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from bridge.recorder import CaptureContents, Recorder, read_capture
-
     capture = tmp_path / "bare.mcap"
-    info = CaptureContents(capture)
-    msgs = list(read_capture(signed_run / "capture.mcap", info))
-    meta = dict(info.metadata, scenario={"name": "all-topics", "toml": ""})
-    with Recorder(capture, metadata=meta) as rec:
-        for m in msgs:
-            rec.add_raw(
-                m.topic,
-                m.channel.message_encoding,
-                m.schema,
-                m.channel.metadata,
-                m.data,
-                m.log_time_ns,
-                m.publish_time_ns,
-            )
+    _rewrite(signed_run / "capture.mcap", capture,
+             lambda meta: dict(meta, scenario={"name": "all-topics", "toml": ""}))
     assert main(["replay", str(capture), "--out", str(tmp_path / "a")]) == 2
     assert "--scenario" in capsys.readouterr().err
     toml = tmp_path / "all-topics.toml"
