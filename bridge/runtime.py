@@ -512,11 +512,11 @@ class AgentLoop:
         self.ready_tick: int | None = None
         self.ticks_done = 0
         self.cpu_at_start: float | None = None
+        """Process CPU seconds when the first tick started (set by :func:`run_agent`)."""
         self.niceness: int | None = None
         """Scheduling niceness the agent ran at (set by the agent process in realtime)."""
         self.cpu: int | None = None
         """The core a lockstep agent process is pinned to (None: not pinned)."""
-        """Process CPU seconds when the first tick started (set by :func:`run_agent`)."""
         self._tx = uav_topic(self.id, "tx")
         self._rx = uav_topic(self.id, "rx")
         self._state_topic = uav_topic(self.id, "state")
@@ -677,8 +677,8 @@ class AgentLoop:
                                     "event": "missing", "suspect": i}, t_ns)
 
     # -- phase 3+4: consume and step
-    def _deliver(self, frame: bytes, tick: int, t_ns: int, wall: int,
-                 neighbours: frozenset[int], marker: bool = False) -> None:
+    def _deliver(self, frame: bytes, tick: int, t_ns: int, neighbours: frozenset[int],
+                 marker: bool = False) -> None:
         """Record a delivered frame and check/decode it if this agent uses its content.
 
         Barrier markers and the state/report/alert frames of swarm members that
@@ -711,14 +711,14 @@ class AgentLoop:
                       and (frame[7] | (frame[8] << 8) | (frame[9] << 16)) == MSGID_TICK
                       else None)
                 if mt is not None:
-                    deliver(frame, tick, t_ns, wall, neighbours, marker=True)
+                    deliver(frame, tick, t_ns, neighbours, marker=True)
                     if mt >= tick:
                         break
                     continue
                 for part in inbound.process(frame, t_ns):
-                    deliver(part, tick, t_ns, wall, neighbours)
+                    deliver(part, tick, t_ns, neighbours)
         for part in inbound.poll(t_ns):
-            deliver(part, tick, t_ns, wall, neighbours)
+            deliver(part, tick, t_ns, neighbours)
         if self.recorder is not None and self._delivered:
             self.recorder.frames(self._rx, self._delivered, t_ns, wall)
         self._delivered.clear()
