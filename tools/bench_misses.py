@@ -31,6 +31,7 @@ if __package__ in (None, ""):
 
 import numpy as np  # noqa: E402
 
+from agents.formation import swarm_graph  # noqa: E402
 from bridge.runtime import run_swarm_inprocess  # noqa: E402
 from tools.launcher import attack_placement  # noqa: E402
 from tools.scenario import load_scenario, overrides  # noqa: E402
@@ -54,7 +55,7 @@ def run_one(name: str, rate: float, seed: int) -> dict[str, Any]:
     attack = scenario.attacks[0] if scenario.attacks else None
     start = attack.start_s if attack is not None else None
     target = attack.target if attack is not None else None
-    neighbours = {a + b - target for a, b in scenario.swarm.edges if target in (a, b)}
+    neighbours = set(swarm_graph(scenario.swarm).neighbours(target)) if target else set()
     decisions = [d for s in summaries.values() for d in s["decisions"]]
     alarms = [a for s in summaries.values() for a in s["alarms"]]
     ready = max((s["ready_tick"] or 0) for s in summaries.values()) / scenario.rate_hz

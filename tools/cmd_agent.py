@@ -117,8 +117,12 @@ def run(args: argparse.Namespace) -> int:
     t_open = time.perf_counter()
     # realtime: Zenoh delivers only the neighbours' frames (and everybody's swarm-wide
     # ones); lockstep's barrier needs every agent's tick markers
-    neighbours = ([a + b - agent_id for a, b in scenario.swarm.edges if agent_id in (a, b)]
-                  if scenario.clock == "realtime" else None)
+    if scenario.clock == "realtime":
+        from agents.formation import swarm_graph
+
+        neighbours: tuple[int, ...] | None = swarm_graph(scenario.swarm).neighbours(agent_id)
+    else:
+        neighbours = None
     transport = open_agent_transport(scenario.transport, agent_id, args.run_id, args.endpoints,
                                      neighbours=neighbours)
     t_core = time.perf_counter()
@@ -196,6 +200,14 @@ other jobs on the machine (6 agents next to a test run: 0.2-0.5 % of inputs late
 nice 0, 0-0.2 % at -10). Needs root or CAP_SYS_NICE; without it the agent stays as it is."""
 
 
+def _thread_ids() -> list[int]:
+    """Ids of this process's threads (Linux ``/proc``); ``[0]`` (the caller) elsewhere."""
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except (OSError, ValueError):
+        return [0]
+
+
 def _pin_to_core(agent_id: int) -> int | None:
     """Lockstep: pin this agent process (every thread) to one usable core, round robin.
 
@@ -211,7 +223,7 @@ def _pin_to_core(agent_id: int) -> int | None:
         if len(cores) < 2:
             return None
         core = cores[(agent_id - 1) % len(cores)]
-        for tid in (int(t) for t in os.listdir("/proc/self/task")):  # Zenoh's threads too
+        for tid in _thread_ids():  # Zenoh's threads too
             os.sched_setaffinity(tid, {core})
         return core
     except (OSError, AttributeError, ValueError):
@@ -222,11 +234,7 @@ def _raise_priority() -> int:
     """Lower this process's niceness to :data:`REALTIME_NICE` if allowed, on every thread
     (Linux keeps a niceness per thread: Zenoh's I/O threads need it as much as the main
     one); returns the niceness the main thread runs at (recorded in the agent summary)."""
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        tids = [0]
-    for tid in tids:
+    for tid in _thread_ids():
         try:
             if os.getpriority(os.PRIO_PROCESS, tid) > REALTIME_NICE:
                 os.setpriority(os.PRIO_PROCESS, tid, REALTIME_NICE)
