@@ -51,13 +51,43 @@ class TickInputs:
     neighbour_reports: Mapping[int, Report] = field(default_factory=dict)
     accusations: Sequence[Accusation] = ()
     disturbance: FloatArray | None = None
+    monitor: MonitorInputs | None = None
+    """With a monitor lag (realtime): the supervisor steps on these (older) data instead
+    of the fields above; None there: no monitor step this tick."""
+
+
+@dataclass(frozen=True)
+class MonitorInputs:
+    """What the supervisor processes in a lagged (realtime) step: data of tick ``tick``.
+
+    own_state : (n,) own believed state of that tick.
+    neighbour_states, fresh : the neighbours' states stamped ``tick`` (fresh), or the
+        newest older value (not fresh: never arrived within the lag).
+    neighbour_reports, accusations : as in :class:`TickInputs` (newest consumed).
+    corrections : id -> (axes,) ``du`` of agents that controlled on held data in tick
+        ``tick - 1`` (``agents.held``).
+    uncorrected : agents whose ``du`` arrived after its tick had been processed.
+    held : this agent controlled on held data in tick ``tick`` and could not correct it
+        in time (it flags itself, as on missing data).
+    """
+
+    tick: int
+    own_state: FloatArray
+    neighbour_states: Mapping[int, FloatArray]
+    fresh: Mapping[int, bool]
+    neighbour_reports: Mapping[int, Report]
+    accusations: Sequence[Accusation] = ()
+    corrections: Mapping[int, FloatArray] = field(default_factory=dict)
+    uncorrected: tuple[int, ...] = ()
+    held: bool = False
 
 
 @dataclass(frozen=True)
 class TickOutputs:
-    """``u`` (axes,) applied over the tick; ``truth`` and ``believed`` (n,) of tick+1."""
+    """``u`` (axes,) applied over the tick; ``truth`` and ``believed`` (n,) of tick+1.
+    ``supervisor_output`` is None when a lagged core had no monitor data to step on."""
 
-    supervisor_output: SupervisorOutput
+    supervisor_output: SupervisorOutput | None
     u: FloatArray
     truth: FloatArray
     believed: FloatArray
@@ -72,12 +102,16 @@ class AgentCore:
         monitor: MonitorConfig,
         rate_hz: float,
         seed: int,
+        monitor_lag: int = 0,
     ) -> None:
         if agent_id not in swarm.ids:
             raise ConfigError(f"agent id {agent_id} is not in 1..{swarm.agents}")
         self.agent_id = agent_id
         self.axes = swarm.axes
         self.tick = 0
+        self.monitor_lag = monitor_lag
+        """Ticks the monitor runs behind the control (0: same tick; realtime: see
+        ``bridge.runtime.LaggedMonitor``)."""
         self.supervisor = Supervisor(agent_id, swarm, vehicle, monitor, rate_hz)
         self._gain = gain_matrix(vehicle, swarm.axes)
         offsets = swarm_offsets(swarm)
@@ -127,16 +161,37 @@ class AgentCore:
             raise ConfigError(
                 f"agent {self.agent_id}: expected tick {self.tick}, got {inputs.tick}"
             )
-        out = self.supervisor.step(
-            self.tick,
-            self.believed,
-            inputs.neighbour_states,
-            inputs.fresh,
-            inputs.neighbour_reports,
-            inputs.accusations,
-        )
+        out: SupervisorOutput | None
+        if not self.monitor_lag:
+            out = self.supervisor.step(
+                self.tick,
+                self.believed,
+                inputs.neighbour_states,
+                inputs.fresh,
+                inputs.neighbour_reports,
+                inputs.accusations,
+            )
+        elif inputs.monitor is not None:
+            out = step_monitor(self.supervisor, inputs.monitor)
+        else:
+            out = None
         u = self.control(inputs.neighbour_states)
         truth = self.emulator.step(u, inputs.disturbance)
         self.believed = self._sense(truth)
         self.tick += 1
         return TickOutputs(out, u, truth, self.believed.copy())
+
+
+def step_monitor(supervisor: Supervisor, mon: MonitorInputs) -> SupervisorOutput:
+    """One lagged supervisor step (live agents and replay)."""
+    return supervisor.step(
+        mon.tick,
+        mon.own_state,
+        mon.neighbour_states,
+        mon.fresh,
+        mon.neighbour_reports,
+        mon.accusations,
+        mon.corrections,
+        mon.uncorrected,
+        mon.held,
+    )

@@ -406,6 +406,7 @@ class Bank:
         own_state: FloatArray,
         neighbour_states: Mapping[int, FloatArray],
         fresh: Mapping[int, bool],
+        corrections: Mapping[int, FloatArray] | None = None,
     ) -> FloatArray:
         """Process tick data; returns the statistic per suspect (F,), NaN where not tested.
 
@@ -413,10 +414,17 @@ class Bank:
         ----------
         own_state : (n,) observer's believed state. neighbour_states : id -> (n,) values used
         this tick. fresh : id -> False when the value is held / missing.
+        corrections : id -> (axes,) ``du`` of agents that controlled on held data in the
+            previous tick (``MAVGUARD_HELD``): the command they applied minus the one the
+            model gives. ``Bd1 du`` is added to that node's predicted state in every filter
+            (the filter decoupled from it takes its measured state as input anyway), so the
+            prediction stays exact and nothing restarts.
         """
         d = self.design
         axes = d.axes
         y = self._y
+        if corrections:
+            self._correct(corrections)
         stale: list[int] = []
         values = [own_state]
         for j in d.suspects:
@@ -460,6 +468,13 @@ class Bank:
         self.last_ready = self.ticks >= d.warmup_ticks
         self.ticks += 1
         return stats
+
+    def _correct(self, corrections: Mapping[int, FloatArray]) -> None:
+        bd1 = self.design.model.bd1  # (2, 1)
+        for j, du in corrections.items():
+            row = self._node_row.get(j)
+            if row is not None:  # a removed node is no longer in the model
+                self.x_hat[:, row : row + 2, :] += bd1 * np.asarray(du, dtype=float)[None, :]
 
     def _step_started(self) -> FloatArray:
         """Time-varying phase, all data fresh, every filter started: the general step

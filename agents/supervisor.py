@@ -198,8 +198,21 @@ class Supervisor:
         fresh: Mapping[int, bool],
         neighbour_reports: Mapping[int, Report],
         accusations: Sequence[Accusation],
+        corrections: Mapping[int, FloatArray] | None = None,
+        uncorrected: Sequence[int] = (),
+        held: bool = False,
     ) -> SupervisorOutput:
-        """One tick. ``neighbour_reports[k]`` is k's report of its previous tick."""
+        """One tick. ``neighbour_reports[k]`` is k's report of its previous tick.
+
+        ``corrections`` (realtime, :meth:`agents.monitor.Bank.step`): agent -> ``du`` of its
+        control on held data in the previous tick. ``uncorrected``: agents whose ``du``
+        for an earlier tick came after this monitor had processed that tick; their own
+        dynamics left the model unseen, so this agent's filters restart as on a
+        disturbance flag (the filter decoupled from such an agent, if it is a neighbour,
+        keeps running). ``held``: this agent controlled on held data in this tick and no
+        correction covers it (as on missing data: it flags itself in its report). Without
+        a monitor lag (lockstep) both come from ``fresh`` alone.
+        """
         for acc in accusations:
             self.book.add(acc)
         change, refused = (None, None)
@@ -246,6 +259,11 @@ class Supervisor:
         if self._reinit_next:
             bank.reinitialise()
             self._reinit_next = False
+        late = {k for k in uncorrected if k in bank.design.graph.nodes}
+        if late:
+            self._last_disturbance = tick
+            keep = tuple(k for k in late if k in bank.design.suspects)
+            bank.reinitialise(keep=keep if len(late) == 1 else ())
         if carriers:
             self._last_disturbance = tick
             for k in carriers:
@@ -255,7 +273,7 @@ class Supervisor:
                 if tick - self._last_relay.get(src, -(10**9)) > self._relay_guard:
                     self._last_relay[src] = tick
                     self._relay = (src, tick + FLAG_HOLD_TICKS - 1)
-        stats = bank.step(own_state, neighbour_states, fresh)
+        stats = bank.step(own_state, neighbour_states, fresh, corrections)
         self.ready = bank.ready
         suspects = bank.design.suspects
         thresholds = bank.design.thresholds
@@ -275,7 +293,7 @@ class Supervisor:
         stale = [k for k in suspects if k not in neighbour_states or not fresh.get(k, True)]
         for k in suspects:
             self._missing_run[k] = self._missing_run.get(k, 0) + 1 if k in stale else 0
-        if stale:
+        if stale or held:
             # Missing data: this agent controlled on a held value this tick, so its own next
             # state leaves the model. Its report names itself (the neighbours' consistency
             # rule then does not isolate it); an isolation of the missing neighbour (class

@@ -361,6 +361,31 @@ def graph_from_message(msg: Any) -> GraphInfo:
     return GraphInfo(int(msg.tick), int(msg.removed), int(msg.count))
 
 
+@dataclass(frozen=True)
+class HeldInfo:
+    """Decoded ``MAVGUARD_HELD``: ``du`` (axes,) is the command the sender applied in tick
+    ``tick`` minus the one its neighbours' tick-``tick`` states give (m/s^2)."""
+
+    tick: int
+    du: tuple[float, ...]
+
+
+def held_message(tick: int, du: Sequence[float]) -> Any:
+    """``MAVGUARD_HELD`` for tick ``tick``; ``du`` has 2 or 3 entries (sent as float32)."""
+    vals = [_f32(v, "du") for v in du]
+    if len(vals) not in (2, 3):
+        raise CodecError(f"du must have 2 or 3 entries, got {len(vals)}")
+    az = vals[2] if len(vals) == 3 else 0.0
+    return dialect.MAVLink_mavguard_held_message(_u32(tick, "tick"), vals[0], vals[1], az)
+
+
+def held_from_message(msg: Any, axes: int) -> HeldInfo:
+    """Decode a ``MAVGUARD_HELD`` into ``axes`` components."""
+    _expect(msg, "MAVGUARD_HELD")
+    du = (float(msg.ax), float(msg.ay), float(msg.az))
+    return HeldInfo(int(msg.tick), du[:axes])
+
+
 def _expect(msg: Any, name: str) -> None:
     if msg.get_type() != name:
         raise CodecError(f"expected {name}, got {msg.get_type()}")

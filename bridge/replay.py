@@ -149,11 +149,15 @@ class _AgentReplayer:
     """
 
     def __init__(
-        self, agent_id: int, scenario: ReplayScenario, initial: NDArray[np.float64]
+        self,
+        agent_id: int,
+        scenario: ReplayScenario,
+        initial: NDArray[np.float64],
+        monitor_lag: int = 0,
     ) -> None:
         from agents.supervisor import Supervisor
         from bridge.link import Link
-        from bridge.runtime import InputAssembler
+        from bridge.runtime import InputAssembler, LaggedMonitor
 
         self.agent_id = agent_id
         self.rate_hz = scenario.rate_hz
@@ -162,7 +166,15 @@ class _AgentReplayer:
             agent_id, scenario.swarm, scenario.vehicle, scenario.monitor, scenario.rate_hz
         )
         self.assembler = InputAssembler(
-            agent_id, rate_hz=scenario.rate_hz, axes=scenario.swarm.axes
+            agent_id,
+            rate_hz=scenario.rate_hz,
+            axes=scenario.swarm.axes,
+            history=monitor_lag + 3 if monitor_lag else 0,
+        )
+        self.lagged = (
+            LaggedMonitor(agent_id, scenario.swarm, scenario.vehicle, monitor_lag)
+            if monitor_lag
+            else None
         )
         self.receive = self.link.receive
         self.add = self.assembler.add
@@ -188,10 +200,22 @@ class _AgentReplayer:
         self.state = None
         sup = self.supervisor
         got = self.assembler.collect(tick, sup.neighbours)
-        out = sup.step(
-            tick, own, got.neighbour_states, got.fresh, got.neighbour_reports, got.accusations
-        )
         self.ticks = tick + 1
+        if self.lagged is None:
+            out = sup.step(
+                tick, own, got.neighbour_states, got.fresh, got.neighbour_reports, got.accusations
+            )
+        else:  # as AgentLoop.consume_and_step with a monitor lag (realtime captures)
+            from agents.core import step_monitor
+
+            mon, _ = self.lagged.inputs(tick, got, self.assembler, sup.neighbours)
+            stepped = step_monitor(sup, mon) if mon is not None else None
+            self.lagged.controlled(tick, own, got, sup.neighbours, sup.is_removed)
+            self.neighbours = frozenset(sup.neighbours)
+            if stepped is None:
+                return
+            out = stepped
+            tick = out.tick
         rate = self.rate_hz
         if out.ready and self.ready_tick is None:
             self.ready_tick = tick
@@ -239,6 +263,7 @@ def replay_capture(
     on_frame: Callable[[str, bytes, int], None] | None = None,
     progress: Callable[[int], None] | None = None,
     jobs: int = 1,
+    monitor_lag: int | None = None,
 ) -> ReplayResult:
     """Replay ``capture`` through fresh monitors built from ``scenario``.
 
@@ -250,6 +275,9 @@ def replay_capture(
     jobs : agents are independent in replay; with ``jobs > 1`` (and no ``on_frame``)
         they are split over that many forked worker processes, each reading the
         capture and replaying its share. Same result as ``jobs = 1``.
+    monitor_lag : ticks the live monitors ran behind their control
+        (``bridge.runtime.AgentLoop.monitor_lag``); None: the capture's ``run``
+        metadata record says (``monitor_lag``; 0 when absent, as in lockstep).
 
     Raises
     ------
@@ -261,15 +289,17 @@ def replay_capture(
     jobs = max(1, min(jobs, len(ids)))
     if jobs > 1 and on_frame is None and hasattr(os, "fork"):
         groups = [ids[k::jobs] for k in range(jobs)]
-        workers = [_Worker(Path(capture), scenario, g) for g in groups[1:]]
+        workers = [_Worker(Path(capture), scenario, g, monitor_lag) for g in groups[1:]]
         try:
-            parts = [_replay_group(Path(capture), scenario, groups[0], None, progress)]
+            parts = [
+                _replay_group(Path(capture), scenario, groups[0], None, progress, monitor_lag)
+            ]
             parts += [w.result() for w in workers]
         finally:
             for w in workers:
                 w.close()
     else:
-        parts = [_replay_group(Path(capture), scenario, ids, on_frame, progress)]
+        parts = [_replay_group(Path(capture), scenario, ids, on_frame, progress, monitor_lag)]
     summaries = {i: part.summaries[i] for part in parts for i in part.summaries}
     first = parts[0]
     return ReplayResult(
@@ -283,11 +313,26 @@ def replay_capture(
     )
 
 
+def capture_monitor_lag(info: CaptureContents) -> int:
+    """The monitor lag a capture was recorded with (its ``run`` metadata; 0 if absent)."""
+    value = info.metadata.get("run", {}).get("monitor_lag", "0")
+    try:
+        return max(0, int(value))
+    except (TypeError, ValueError):
+        raise CaptureError(f"{info.path}: bad monitor_lag {value!r} in the run metadata") from None
+
+
 class _Worker:
     """One forked process replaying a group of agents; its result comes back pickled
     through a pipe (a bare fork: a multiprocessing pool costs ~10 ms more to start)."""
 
-    def __init__(self, capture: Path, scenario: ReplayScenario, ids: Sequence[int]) -> None:
+    def __init__(
+        self,
+        capture: Path,
+        scenario: ReplayScenario,
+        ids: Sequence[int],
+        monitor_lag: int | None,
+    ) -> None:
         read_fd, write_fd = os.pipe()
         self.pid = os.fork()
         if self.pid == 0:  # the child: replay, send the result (or the error), never return
@@ -297,7 +342,7 @@ class _Worker:
                 try:
                     out: tuple[bool, Any] = (
                         True,
-                        _replay_group(capture, scenario, ids, None, None),
+                        _replay_group(capture, scenario, ids, None, None, monitor_lag),
                     )
                 except Exception as exc:  # re-raised in the parent
                     out = (False, exc)
@@ -372,6 +417,7 @@ def _replay_group(
     ids: Sequence[int],
     on_frame: Callable[[str, bytes, int], None] | None,
     progress: Callable[[int], None] | None,
+    monitor_lag: int | None = None,
 ) -> ReplayResult:
     """Replay the agents ``ids`` of ``capture`` (one process).
 
@@ -383,13 +429,22 @@ def _replay_group(
     from agents.model import initial_states
 
     initial = initial_states(scenario.swarm, scenario.seed)
-    agents = {i: _AgentReplayer(i, scenario, initial[i - 1]) for i in ids}
     period_ns = int(round(1e9 / scenario.rate_hz))
     info = CaptureContents(Path(capture))
+    agents: dict[int, _AgentReplayer] = {}
+
+    def build() -> None:
+        # the metadata records come first in a capture: read by the time the first
+        # channel is, which is when the replayers are needed
+        lag = capture_monitor_lag(info) if monitor_lag is None else monitor_lag
+        agents.update({i: _AgentReplayer(i, scenario, initial[i - 1], lag) for i in ids})
+
     routes: dict[int, tuple[int, _AgentReplayer | None, str]] = {}
     tx_channels: dict[int, _AgentReplayer] = {}
 
     def select(channel: Any) -> bool:
+        if not agents:
+            build()
         try:
             kind = _KINDS.get(topic_family(channel.topic), -1)
         except CaptureError:
@@ -440,6 +495,8 @@ def _replay_group(
             agent.state_tick, agent.state = _state_of(data)
         else:
             agent.truth.append(_state_of(data)[1])
+    if not agents:
+        build()  # a capture without channels
     # a cut inside the last tick leaves agents without their state: they are not stepped
     for each in agents.values():
         each.step()

@@ -55,8 +55,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
-from agents.core import AgentCore, TickInputs
+from agents.core import AgentCore, MonitorInputs, TickInputs
 from agents.events import Accusation, Report, Residual
+from agents.held import HeldLedger
 from bridge import codec
 from bridge.clock import Clock, LockstepClock
 from bridge.link import Link
@@ -74,7 +75,8 @@ from bridge.transport.base import Transport
 MSGID_TICK = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK
 MSGID_STATE = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 SWARM_WIDE_MSGIDS = frozenset({codec.dialect.MAVLINK_MSG_ID_MAVGUARD_ACCUSATION,
-                               codec.dialect.MAVLINK_MSG_ID_MAVGUARD_GRAPH})
+                               codec.dialect.MAVLINK_MSG_ID_MAVGUARD_GRAPH,
+                               codec.dialect.MAVLINK_MSG_ID_MAVGUARD_HELD})
 """Messages every agent decodes from every sender (the rest only from its neighbours)."""
 FANOUT_ALL_MSGIDS = SWARM_WIDE_MSGIDS | {MSGID_TICK}
 """What a sparse (UDP) lockstep fan-out sends to agents that are not neighbours: the
@@ -211,12 +213,20 @@ class InputAssembler:
     """
 
     def __init__(self, agent_id: int, neighbours: Iterable[int] = (), *, rate_hz: float,
-                 axes: int) -> None:
+                 axes: int, history: int = 0) -> None:
         self.agent_id = agent_id
         self.neighbours = tuple(neighbours)
         self.rate_hz = rate_hz
         self.axes = axes
+        self.history = history
+        """Ticks of states kept per sender for :meth:`state_at` (0: newest only)."""
         self._state: dict[int, tuple[int, NDArray[np.float64]]] = {}
+        self._hist: dict[int, dict[int, NDArray[np.float64]]] = {}
+        self._du: dict[int, dict[int, NDArray[np.float64]]] = {}
+        self._du_done = -1
+        self._late_du: list[int] = []
+        self.late_corrections = 0
+        """MAVGUARD_HELD messages that arrived after their tick had been corrected."""
         self._reports: dict[int, Any] = {}
         self._accusations: list[Any] = []
         self.statustext: list[tuple[int, int, str]] = []
@@ -232,8 +242,23 @@ class InputAssembler:
         if kind == "LOCAL_POSITION_NED":
             tick = codec.tick_from_ms(msg.time_boot_ms, self.rate_hz)
             held = self._state.get(sysid)
+            state = codec.state_from_message(msg, self.axes)
             if held is None or tick >= held[0]:  # newest by stamp; a tie: the later frame
-                self._state[sysid] = (tick, codec.state_from_message(msg, self.axes))
+                self._state[sysid] = (tick, state)
+            if self.history:
+                hist = self._hist.setdefault(sysid, {})
+                hist[tick] = state
+                if len(hist) > 2 * self.history:
+                    newest = max(hist)
+                    for old in [t for t in hist if t < newest - self.history]:
+                        del hist[old]
+        elif kind == "MAVGUARD_HELD":
+            info_h = codec.held_from_message(msg, self.axes)
+            if info_h.tick <= self._du_done:
+                self.late_corrections += 1
+                self._late_du.append(sysid)
+            else:
+                self._du.setdefault(info_h.tick, {})[sysid] = np.array(info_h.du)
         elif kind == "MAVGUARD_MONITOR":
             report = _report(sysid, codec.monitor_from_message(msg))
             held_report = self._reports.get(sysid)
@@ -259,6 +284,41 @@ class InputAssembler:
         """Stamp (tick) of the newest state held for ``sysid``."""
         held = self._state.get(sysid)
         return None if held is None else held[0]
+
+    def state_at(self, sysid: int, tick: int) -> NDArray[np.float64] | None:
+        """State of ``sysid`` stamped ``tick`` (needs ``history``), or None."""
+        hist = self._hist.get(sysid)
+        return None if hist is None else hist.get(tick)
+
+    def states_at(self, tick: int, neighbours: Iterable[int]
+                  ) -> tuple[dict[int, NDArray[np.float64]], dict[int, bool]]:
+        """The neighbours' states stamped ``tick`` (fresh) or, where that one never came,
+        the newest older one (not fresh); see :class:`agents.core.MonitorInputs`."""
+        states: dict[int, NDArray[np.float64]] = {}
+        fresh: dict[int, bool] = {}
+        for j in sorted(neighbours):
+            hist = self._hist.get(j, {})
+            value = hist.get(tick)
+            fresh[j] = value is not None
+            if value is None:
+                older = [t for t in hist if t < tick]
+                if older:
+                    value = hist[max(older)]
+            if value is not None:
+                states[j] = value
+        return states, fresh
+
+    def corrections(self, tick: int) -> tuple[dict[int, NDArray[np.float64]], tuple[int, ...]]:
+        """``du`` per sender for tick ``tick`` (MAVGUARD_HELD), and the senders whose
+        ``du`` came too late since the last call; later ones for ``tick`` or before count
+        as late."""
+        got = self._du.pop(tick, {})
+        for t in [t for t in self._du if t < tick]:
+            del self._du[t]
+        self._du_done = max(self._du_done, tick)
+        late = tuple(sorted(set(self._late_du)))
+        self._late_du = []
+        return got, late
 
     def collect(self, tick: int, neighbours: Iterable[int] | None = None) -> Collected:
         """Step inputs of ``tick`` for the current ``neighbours``; drains the accusations."""
@@ -290,11 +350,103 @@ def _report(sender: int, info: codec.MonitorReport) -> Any:
                   candidate=info.candidate, ready=info.ready, residuals=residuals)
 
 
+# --------------------------------------------------------------------------- monitor lag
+
+REALTIME_MONITOR_LAG = 6
+"""Ticks a realtime agent's monitor runs behind its control (docs/design.md, "Held data").
+A neighbour's tick-m state is monitored if it comes by tick ``m + lag`` (~6.75 periods
+late). Measured on the 2-core VM, realtime state-to-neighbour latency has p99 45-70 ms
+(2-3.5 periods) and the held inputs are that tail, so a shorter lag leaves many holds
+uncorrected. Decisions keep the time of the data they are about; removal reaches the
+control ``lag`` ticks later."""
+HELD_MARGIN = 2
+"""Ticks a ``MAVGUARD_HELD`` may itself come late: an agent corrects a hold of tick t only
+if the late states are in by tick ``t + lag - margin``, so that its ``MAVGUARD_HELD``
+(sent the tick after) reaches every monitor before it processes tick t+1 (at
+``t + 1 + lag``) even ``margin`` ticks late."""
+
+
+def monitor_lag_for(clock: str) -> int:
+    """The monitor lag of a clock by name: :data:`REALTIME_MONITOR_LAG` or 0 (lockstep)."""
+    return REALTIME_MONITOR_LAG if clock == "realtime" else 0
+
+
+class LaggedMonitor:
+    """The lagged monitor inputs of one agent, shared by the runtime and replay.
+
+    At tick ``k`` the control steps on the newest data (``InputAssembler.collect``), and
+    the supervisor on the data of tick ``m = k - lag``: the neighbours' states stamped
+    ``m`` (late ones included), the reports and accusations consumed by now, and the
+    ``du`` corrections of tick ``m - 1`` (others' ``MAVGUARD_HELD`` and its own,
+    :class:`agents.held.HeldLedger`). The agent's own ticks controlled on held data are
+    resolved as soon as the late states come in; :meth:`inputs` returns them for the
+    next broadcast.
+    """
+
+    def __init__(self, agent_id: int, swarm: SwarmConfig, vehicle: VehicleConfig,
+                 lag: int, margin: int = HELD_MARGIN) -> None:
+        if lag < 1:
+            raise ValueError(f"monitor lag must be >= 1, got {lag}")
+        self.agent_id = agent_id
+        self.lag = lag
+        self.margin = max(1, min(margin, lag))
+        self._uncorrected: set[int] = set()
+        self.ledger = HeldLedger(agent_id, swarm, vehicle)
+        self._believed: dict[int, NDArray[np.float64]] = {}
+        self.missing = 0
+        """Neighbour states that never came within the lag (monitored as missing)."""
+        self.corrected = 0
+        """``du`` corrections applied (own and received)."""
+        self.uncorrected = 0
+        """Own ticks controlled on held data that could not be corrected in time."""
+
+    def inputs(self, tick: int, got: Collected, assembler: InputAssembler,
+               neighbours: Iterable[int]) -> tuple[MonitorInputs | None,
+                                                   list[tuple[int, NDArray[np.float64]]]]:
+        """Monitor inputs of data tick ``tick - lag`` (None before the first) and the own
+        ``(tick, du)`` newly resolved, to broadcast."""
+        m = tick - self.lag
+        # a hold of tick t is corrected if resolved by t + lag - margin (HELD_MARGIN)
+        expired = self.ledger.expire(m + self.margin)
+        self.uncorrected += len(expired)
+        self._uncorrected.update(expired)
+        resolved = self.ledger.resolve(assembler.state_at)
+        if m < 0:
+            return None, resolved
+        own = self._believed.pop(m, None)
+        if own is None:  # nothing recorded for that tick (a replay cut): nothing to step
+            return None, resolved
+        states, fresh = assembler.states_at(m, neighbours)
+        self.missing += sum(1 for v in fresh.values() if not v)
+        corrections, late = assembler.corrections(m - 1)
+        du = self.ledger.take(m - 1)
+        if du is not None:
+            corrections[self.agent_id] = du
+        self.corrected += len(corrections)
+        mon = MonitorInputs(tick=m, own_state=own, neighbour_states=states, fresh=fresh,
+                            neighbour_reports=got.neighbour_reports,
+                            accusations=got.accusations, corrections=corrections,
+                            uncorrected=late, held=m in self._uncorrected)
+        self._uncorrected = {t for t in self._uncorrected if t > m}
+        return mon, resolved
+
+    def controlled(self, tick: int, believed: NDArray[np.float64], got: Collected,
+                   neighbours: Iterable[int], removed: bool) -> None:
+        """Note tick ``tick``'s control (after its supervisor step: ``neighbours`` and
+        ``removed`` as the control law saw them)."""
+        for t in [t for t in self._believed if t <= tick - self.lag]:
+            del self._believed[t]
+        self._believed[tick] = np.array(believed, dtype=float)
+        if not removed:
+            self.ledger.controlled(tick, believed, got.neighbour_states, got.fresh, neighbours)
+
+
 # --------------------------------------------------------------------------- outbound messages
 
 
 def outbound_messages(agent_id: int, tick: int, believed: NDArray[np.floating], axes: int,
-                      rate_hz: int, last: Any | None, removed_count: int = 0) -> list[Any]:
+                      rate_hz: int, last: Any | None, removed_count: int = 0,
+                      held: Sequence[tuple[int, NDArray[np.floating]]] = ()) -> list[Any]:
     """The messages of tick ``tick`` (protocol step 1), in sending order.
 
     Parameters
@@ -305,8 +457,13 @@ def outbound_messages(agent_id: int, tick: int, believed: NDArray[np.floating], 
         Monitor output of tick ``tick - 1`` (None at tick 0 or with the monitor off).
     removed_count : int
         Nodes removed from the graph so far (MAVGUARD_GRAPH.count).
+    held : sequence of (tick, du (axes,))
+        Own ticks controlled on held data whose ``du`` became known since the last
+        broadcast (MAVGUARD_HELD, :class:`LaggedMonitor`).
     """
     msgs: list[Any] = [codec.state_message(believed, axes, tick, rate_hz)]
+    for held_tick, du in held:
+        msgs.append(codec.held_message(held_tick, [float(v) for v in du]))
     if last is not None:
         rep = last.report
         residuals = [(r.suspect, r.statistic, r.threshold) for r in rep.residuals]
@@ -442,6 +599,7 @@ class _Counters:
     missing_inputs: int = 0
     marker_resends: int = 0
     late_ticks: int = 0
+    held_sent: int = 0
 
 
 @dataclass
@@ -471,8 +629,14 @@ class AgentLoop:
 
     def __init__(self, plan: AgentPlan, *, transport: Transport, clock: Clock,
                  attacks: AgentAttacks | None = None, recorder: Any | None = None,
-                 audience: Callable[[Sequence[int], bool], None] | None = None) -> None:
+                 audience: Callable[[Sequence[int], bool], None] | None = None,
+                 monitor_lag: int | None = None) -> None:
         self.plan = plan
+        if monitor_lag is None:
+            monitor_lag = REALTIME_MONITOR_LAG if clock.realtime else 0
+        self.monitor_lag = monitor_lag
+        """Ticks the monitor runs behind the control: 0 in lockstep, where every tick's
+        data are in before the step; :data:`REALTIME_MONITOR_LAG` in realtime."""
         self.audience = audience
         """Optional sparse fan-out (UDP): ``audience(ids, relay)`` points the next
         sends at agents ``ids`` (plus extra listeners such as a GCS relay when
@@ -491,8 +655,13 @@ class AgentLoop:
         self._emulator_truth = _EmulatorTruth(attacks.emulator_specs)
         self.link = Link(plan.agent_id, signing=plan.signing)
         self.core = AgentCore(plan.agent_id, plan.swarm, plan.vehicle, plan.monitor,
-                              plan.rate_hz, plan.seed)
-        self.assembler = InputAssembler(plan.agent_id, rate_hz=plan.rate_hz, axes=plan.swarm.axes)
+                              plan.rate_hz, plan.seed, monitor_lag=monitor_lag)
+        self.assembler = InputAssembler(plan.agent_id, rate_hz=plan.rate_hz, axes=plan.swarm.axes,
+                                        history=monitor_lag + 3 if monitor_lag else 0)
+        self.lagged = (LaggedMonitor(plan.agent_id, plan.swarm, plan.vehicle, monitor_lag)
+                       if monitor_lag else None)
+        self._held_out: list[tuple[int, NDArray[np.float64]]] = []
+        """Own resolved ``du`` waiting for the next broadcast."""
         self.others = tuple(i for i in plan.swarm.ids if i != plan.agent_id)
         self._members = frozenset(self.others)
         self._queues: dict[int, deque[bytes]] = {i: deque() for i in self.others}
@@ -584,9 +753,11 @@ class AgentLoop:
         rec = self.recorder
         batch: list[bytes] = []
         sent: list[bytes] = []
+        held, self._held_out = self._held_out, []
+        self.counters.held_sent += len(held)
         for msg in outbound_messages(self.id, tick, self.core.believed, self.plan.swarm.axes,
                                      self.plan.rate_hz, self._last_out,
-                                     len(self.core.supervisor.removed)):
+                                     len(self.core.supervisor.removed), held):
             frame = self.link.encode(msg, t_ns)
             sent.append(frame)
             batch.extend(self.outbound.process(frame, t_ns))
@@ -733,11 +904,20 @@ class AgentLoop:
         if self._emulator_truth.specs:
             self._emulator_truth.update(t_ns)
             self._attack_truth(self._emulator_truth, tick, t_ns)
+        monitor = None
+        if self.lagged is not None:
+            monitor, resolved = self.lagged.inputs(tick, got, self.assembler,
+                                                   core.supervisor.neighbours)
+            self._held_out.extend(resolved)
         inputs = TickInputs(tick=tick, neighbour_states=got.neighbour_states, fresh=got.fresh,
                             neighbour_reports=got.neighbour_reports,
-                            accusations=got.accusations, disturbance=disturbance)
+                            accusations=got.accusations, disturbance=disturbance,
+                            monitor=monitor)
         believed = self.core.believed
         out = core.step(inputs)
+        if self.lagged is not None:
+            sup = core.supervisor
+            self.lagged.controlled(tick, believed, got, sup.neighbours, sup.is_removed)
         self._record_step(tick, t_ns, wall, believed, out)
         self.truth.append(self._vec(out.truth))
         self.ticks_done = tick + 1
@@ -755,34 +935,41 @@ class AgentLoop:
                       out.truth, t_ns, wall)
         if sup is None:
             return
+        # a lagged monitor (realtime) reports on an older tick: its records carry that
+        # tick and time, logged now
+        t_log = t_ns
+        tick, t_ns = sup.tick, self.clock.tick_ns(sup.tick)
         if rec is not None:  # residuals not tested this tick (NaN) are skipped by the recorder
-            rec.residuals(self._residual_topic, self.id, tick, t_ns, sup.residuals, t_ns, wall)
+            rec.residuals(self._residual_topic, self.id, tick, t_ns, sup.residuals, t_log, wall)
         if sup.ready and self.ready_tick is None:
             self.ready_tick = tick
-            self._event(tick, t_ns, "ready")
+            self._event(tick, t_ns, "ready", t_log)
         if sup.decision is not None:
             d = sup.decision
             self.decisions.append(decision_row(self.id, d, self.plan.rate_hz))
-            self._event(tick, t_ns, "decision", suspect=int(d.suspect), **{"class": d.cls})
+            self._event(tick, t_ns, "decision", t_log, suspect=int(d.suspect), **{"class": d.cls})
         if sup.alarm is not None:
             a = sup.alarm
             self.alarms.append(alarm_row(self.id, a, self.plan.rate_hz))
-            self._event(tick, t_ns, "alarm", kind=a.kind)
+            self._event(tick, t_ns, "alarm", t_log, kind=a.kind)
         if sup.accusation is not None:
             ac = sup.accusation
             self.accusations.append(accusation_row(ac, self.plan.rate_hz))
-            self._event(tick, t_ns, "accusation", suspect=int(ac.suspect), accuser=int(ac.accuser))
+            self._event(tick, t_ns, "accusation", t_log, suspect=int(ac.suspect),
+                        accuser=int(ac.accuser))
         if sup.graph_change is not None:
             g = sup.graph_change
             self.removals.append(removal_row(self.id, g, self.plan.rate_hz))
             if rec is not None:
                 rec.json(GRAPH_TOPIC, graph_json(self.id, tick, t_ns, g.removed_node, g.edges),
-                         t_ns, wall)
+                         t_log, wall)
 
-    def _event(self, tick: int, t_ns: int, event: str, **fields: Any) -> None:
+    def _event(self, tick: int, t_ns: int, event: str, log_ns: int | None = None,
+               **fields: Any) -> None:
         if self.recorder is not None:
             self.recorder.json(f"/uav/{self.id}/decision",
-                               event_json(self.id, tick, t_ns, event, **fields), t_ns)
+                               event_json(self.id, tick, t_ns, event, **fields),
+                               t_ns if log_ns is None else log_ns)
 
     # -- results
     def summary(self, wall_time_s: float | None = None) -> dict[str, Any]:
@@ -815,6 +1002,12 @@ class AgentLoop:
                 "missing_inputs": self.counters.missing_inputs,
                 "marker_resends": self.counters.marker_resends,
                 "late_ticks": self.counters.late_ticks,
+                "monitor_lag_ticks": self.monitor_lag,
+                "monitor_missing": self.lagged.missing if self.lagged else None,
+                "held_sent": self.counters.held_sent,
+                "held_corrections": self.lagged.corrected if self.lagged else None,
+                "held_uncorrected": self.lagged.uncorrected if self.lagged else None,
+                "late_corrections": self.assembler.late_corrections,
                 "latency_p50_ms": self.latency.quantile_ms(0.50),
                 "latency_p95_ms": self.latency.quantile_ms(0.95),
                 "latency_p99_ms": self.latency.quantile_ms(0.99),
@@ -923,6 +1116,7 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
                         attacks: Callable[[int], AgentAttacks] | None = None,
                         out_dir: str | Path | None = None,
                         late: Callable[[int, int, int], bool] | None = None,
+                        monitor_lag: int | None = None,
                         ) -> dict[int, dict[str, Any]]:
     """All agents of ``scenario`` in this process, lockstep, round-robin in one thread.
 
@@ -935,7 +1129,9 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
     deterministically: the sender's tick frames reach the receiver one tick
     late (held back, then queued before the next tick's), so the receiver
     steps on held data exactly as a realtime agent whose neighbour missed
-    the consume deadline (``tools/bench_misses.py``).
+    the consume deadline (``tools/bench_misses.py``). ``monitor_lag`` as in
+    :class:`AgentLoop` (default 0 here: lockstep; give
+    :data:`REALTIME_MONITOR_LAG` to run the realtime monitor).
     """
     if transport != "memory":
         raise ValueError("run_swarm_inprocess runs over the memory transport only")
@@ -952,13 +1148,14 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
                 from bridge.recorder import Recorder, capture_metadata
 
                 rec = Recorder(Path(out_dir) / f"uav-{agent_id}.mcap",
-                               metadata=capture_metadata(scenario.name, _toml_text(scenario)))
+                               metadata=capture_metadata(scenario.name, _toml_text(scenario),
+                                                         {"monitor_lag": str(monitor_lag or 0)}))
                 recorders.append(rec)
             loops.append(AgentLoop(AgentPlan.from_scenario(scenario, agent_id),
                                    transport=bus.endpoint(agent_id),
                                    clock=LockstepClock(period_ns),
                                    attacks=attacks(agent_id) if attacks else None,
-                                   recorder=rec))
+                                   recorder=rec, monitor_lag=monitor_lag))
         held_back: dict[tuple[int, int], list[bytes]] = {}
         for tick in range(scenario.ticks):
             for loop in loops:

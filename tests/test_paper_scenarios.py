@@ -11,11 +11,13 @@ process per UAV, real sockets), chosen so that the suite stays within its budget
 * realtime (10 s of wall clock each): ``node-attack`` over UDP and ``comm-bias`` over
   Zenoh — one node attack and one communication attack, one per transport.
 
-Realtime runs get one tick of slack on every time bound. A realtime run that missed
-deadlines (a loaded machine) and then fails its latency or detection checks is reported
-as xfail with the count (held neighbour states suppress or delay isolation,
-docs/detection.md, "Missing data"); even then nobody but the target may be named and
-every tick must run. With no deadline miss the checks are strict. The checks are the issue's
+Realtime runs get one tick of slack on every time bound. Deadline misses (held
+neighbour states) are corrected exactly by the lagged monitor (docs/design.md, "Held
+data"), so realtime checks are strict; only a run in which the monitors themselves
+missed data (states later than the monitor lag, or holds that could not be corrected
+in time: a badly stalled machine) and then fails its latency or detection checks is
+reported as xfail with the counts; even then nobody but the target may be named and
+every tick must run. The checks are the issue's
 (``tools/acceptance.py``; ``tools/bench_paper.py`` runs the whole scenario x transport x
 clock matrix through them).
 """
@@ -81,7 +83,9 @@ def test_agent_processes(name: str, transport: str, clock: str, tmp_path: Path) 
     assert result.status == 0, result.problems
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["transport"] == transport and report["clock"] == clock
-    misses = report["runtime"]["deadline_misses"]
+    rt = report["runtime"]
+    misses = rt["deadline_misses"]
+    beyond = rt["monitor_missing"] + rt["held_uncorrected"] + rt["late_corrections"]
     # Whatever the deadline misses, the monitors must never name an honest agent from its
     # residuals and the run must complete every tick: this part is strict in realtime too.
     # The one exception is the missing-data rule (class "comm" after 0.2 s without a fresh
@@ -90,19 +94,21 @@ def test_agent_processes(name: str, transport: str, clock: str, tmp_path: Path) 
     targets = {a["target"] for a in report["attacks"]}
     honest = [d for d in report["decisions"] if d["suspect"] not in targets]
     assert report["runtime"]["ticks"] == report["runtime"]["ticks_planned"]
-    if honest and clock == "realtime" and misses and all(d["class"] == "comm" for d in honest):
-        pytest.xfail(f"{misses} realtime deadline misses: a stalled agent named by the "
+    if honest and clock == "realtime" and beyond and all(d["class"] == "comm" for d in honest):
+        pytest.xfail(f"{beyond} inputs beyond the monitor lag: a stalled agent named by the "
                      f"missing-data rule: {honest}")
     assert honest == [], report["decisions"]
     try:
         CHECKS[name](report, _slack(scenario))
     except AssertionError as exc:
-        if clock == "realtime" and misses:
-            # Known (agents monitor / runtime, see docs/detection.md "Missing data"): a
-            # neighbour state that misses its realtime deadline is held; the observers
-            # two hops away then see an honest node move off the model and may name it.
-            pytest.xfail(f"{misses} realtime deadline misses on a loaded machine: {exc}")
+        if clock == "realtime" and beyond:
+            # data later than the monitor lag fall back to the flag-and-restart rules
+            # (docs/detection.md, "Missing data"), which may delay isolation
+            pytest.xfail(f"{beyond} inputs beyond the monitor lag ({misses} deadline misses, "
+                         f"all others corrected) on a loaded machine: {exc}")
         raise
+    if clock == "realtime":
+        assert rt["monitor_lag_ticks"] > 0 and rt["held_sent"] <= misses
 
 
 def test_acceptance_checks_fail_on_wrong_reports() -> None:

@@ -86,6 +86,6 @@ def test_realtime_capture_replays_within_one_tick(tmp_path: Path) -> None:
     rep = json.loads((tmp_path / "replay" / "report.json").read_text())
     got = sorted((d["observer"], d["suspect"], d["tick"]) for d in rep["decisions"])
     want = sorted((d["observer"], d["suspect"], d["tick"]) for d in live["decisions"])
-    assert len(got) == len(want)
-    for (o1, s1, t1), (o2, s2, t2) in zip(got, want, strict=True):
-        assert (o1, s1) == (o2, s2) and abs(t1 - t2) <= 1
+    # the issue allows one tick; the capture holds everything the lagged monitors and
+    # their held-data corrections used, so replay gives the very same decisions
+    assert want and got == want

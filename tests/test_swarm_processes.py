@@ -236,12 +236,16 @@ def test_gcs_relay_forwards_both_ways(tmp_path: Path) -> None:
     report = json.loads((out / "report.json").read_text())
     assert report["gcs"]["to_gcs"] > 0 and report["gcs"]["from_gcs"] == 5
     # every agent heard the ground station's frames; in realtime over Zenoh an agent
-    # subscribes to its neighbours (6-cycle) and the ground station only
-    for i in range(1, 7):
-        s = json.loads((out / f"uav-{i}.json").read_text())
+    # subscribes to its neighbours' (6-cycle) and the ground station's frames, and
+    # hears only the swarm-wide ones of the others (no attack here: MAVGUARD_HELD)
+    summaries = {i: json.loads((out / f"uav-{i}.json").read_text()) for i in range(1, 7)}
+    for i, s in summaries.items():
         assert s["frames_from"]["255"] == 5
         neighbours = {(i % 6) + 1, ((i - 2) % 6) + 1}
-        assert sorted(s["frames_from"]) == sorted([str(j) for j in neighbours] + ["255"])
+        for j in neighbours:
+            assert s["frames_from"][str(j)] >= summaries[j]["ticks"]
+        for j in set(range(1, 7)) - neighbours - {i}:
+            assert s["frames_from"].get(str(j), 0) <= summaries[j]["runtime"]["held_sent"]
 
 
 def test_a_crashed_agent_stops_the_run_with_a_report(tmp_path: Path) -> None:

@@ -32,7 +32,7 @@ if __package__ in (None, ""):
 import numpy as np  # noqa: E402
 
 from agents.formation import swarm_graph  # noqa: E402
-from bridge.runtime import run_swarm_inprocess  # noqa: E402
+from bridge.runtime import REALTIME_MONITOR_LAG, run_swarm_inprocess  # noqa: E402
 from tools.launcher import attack_placement  # noqa: E402
 from tools.scenario import load_scenario, overrides  # noqa: E402
 
@@ -43,7 +43,7 @@ def late_table(n_agents: int, ticks: int, rate: float, seed: int) -> np.ndarray:
     return rng.random((n_agents + 1, n_agents + 1, ticks)) < rate
 
 
-def run_one(name: str, rate: float, seed: int) -> dict[str, Any]:
+def run_one(name: str, rate: float, seed: int, lag: int = REALTIME_MONITOR_LAG) -> dict[str, Any]:
     scenario = overrides(load_scenario(name), clock="lockstep")
     table = late_table(scenario.swarm.agents, scenario.ticks, rate, seed)
 
@@ -51,7 +51,7 @@ def run_one(name: str, rate: float, seed: int) -> dict[str, Any]:
         return bool(table[receiver, sender, tick])
 
     summaries = run_swarm_inprocess(scenario, attacks=attack_placement(scenario),
-                                    late=late if rate > 0 else None)
+                                    late=late if rate > 0 else None, monitor_lag=lag)
     attack = scenario.attacks[0] if scenario.attacks else None
     start = attack.start_s if attack is not None else None
     target = attack.target if attack is not None else None
@@ -87,16 +87,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rates", default="0,0.005,0.01,0.02,0.05")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--scenarios", default="node-attack,comm-bias,comm-noise,hexagon")
+    ap.add_argument("--lag", type=int, default=REALTIME_MONITOR_LAG,
+                    help="monitor lag in ticks (default: the realtime one; 0: the monitor "
+                         "steps on the control's data, held values included)")
     args = ap.parse_args(argv)
     rates = [float(r) for r in args.rates.split(",")]
     print("late deliveries emulated per (receiver, sender, tick) with probability p; "
-          f"{args.seeds} seeds per cell; latencies in s after the attack start")
+          f"{args.seeds} seeds per cell; monitor lag {args.lag} ticks; latencies in s after "
+          "the attack start")
     print(f"{'scenario':>12} {'p':>6} {'inputs late':>11} {'first med':>9} {'first max':>9} "
           f"{'all med':>8} {'not all':>7} {'honest':>6} {'false':>5} {'s/run':>6}")
     for name in args.scenarios.split(","):
         for rate in rates:
             t0 = time.perf_counter()
-            rows = [run_one(name, rate, seed) for seed in range(args.seeds)]
+            rows = [run_one(name, rate, seed, args.lag) for seed in range(args.seeds)]
             wall = (time.perf_counter() - t0) / len(rows)
             firsts = [r["first"] for r in rows if r["first"] is not None]
             alls = [r["all"] for r in rows if r["all"] is not None]

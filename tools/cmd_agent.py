@@ -133,7 +133,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         from bridge.clock import make_clock
         from bridge.recorder import Recorder, capture_metadata
-        from bridge.runtime import AgentLoop, AgentPlan, run_agent
+        from bridge.runtime import AgentLoop, AgentPlan, monitor_lag_for, run_agent
 
         plan = AgentPlan.from_scenario(scenario, agent_id)
         if not args.no_record:
@@ -143,12 +143,15 @@ def run(args: argparse.Namespace) -> int:
                                                           {"run_id": args.run_id,
                                                            "agent": str(agent_id),
                                                            "transport": scenario.transport,
-                                                           "clock": scenario.clock}))
+                                                           "clock": scenario.clock,
+                                                           "monitor_lag": str(
+                                                               monitor_lag_for(scenario.clock))}))
         loop = AgentLoop(plan, transport=transport, clock=make_clock("lockstep", plan.period_ns),
                          attacks=attack_placement(scenario)(agent_id), recorder=recorder,
                          audience=(udp_audience(transport, agent_id, args.endpoints,
                                                 scenario.swarm.agents)
-                                   or zenoh_audience(transport)))
+                                   or zenoh_audience(transport)),
+                         monitor_lag=monitor_lag_for(scenario.clock))
         t_peers = time.perf_counter()
         wait_for_peers = getattr(transport, "wait_for_peers", None)
         if wait_for_peers is not None:  # zenoh: the mesh is up before we say ready

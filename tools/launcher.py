@@ -601,10 +601,13 @@ def _merge(out: Path, scenario: Scenario, problems: list[str]) -> dict[str, Any]
         return None
     try:
         from bridge.recorder import capture_metadata, merge
+        from bridge.runtime import monitor_lag_for
 
+        run = {"clock": scenario.clock, "transport": scenario.transport,
+               "monitor_lag": str(monitor_lag_for(scenario.clock))}
         result = merge(logs, out / "capture.mcap",
                        metadata=capture_metadata(scenario.name, scenario.source.read_text()
-                                                 if scenario.source else ""))
+                                                 if scenario.source else "", run))
     except Exception as exc:  # noqa: BLE001 - a broken log must not lose the report
         problems.append(f"capture merge failed: {exc}")
         return None
@@ -742,9 +745,12 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
               "per_agent": per_agent}
 
     runtime_keys = ("barrier_timeouts", "deadline_misses", "missing_inputs", "late_ticks",
-                    "marker_resends")
-    runtime: dict[str, Any] = {k: sum(int(s.get("runtime", {}).get(k, 0))
+                    "marker_resends", "held_sent", "held_uncorrected", "late_corrections",
+                    "monitor_missing")
+    runtime: dict[str, Any] = {k: sum(int(s.get("runtime", {}).get(k) or 0)
                                       for s in summaries.values()) for k in runtime_keys}
+    runtime["monitor_lag_ticks"] = max((int(s.get("runtime", {}).get("monitor_lag_ticks") or 0)
+                                        for s in summaries.values()), default=0)
     lat = [float(s["runtime"]["latency_p99_ms"]) for s in summaries.values()
            if s.get("runtime", {}).get("latency_p99_ms") is not None]
     runtime["latency_p99_ms_max"] = max(lat) if lat else None

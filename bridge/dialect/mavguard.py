@@ -6348,6 +6348,7 @@ MAVLINK_MSG_ID_MAVGUARD_TICK = 43000
 MAVLINK_MSG_ID_MAVGUARD_MONITOR = 43001
 MAVLINK_MSG_ID_MAVGUARD_ACCUSATION = 43002
 MAVLINK_MSG_ID_MAVGUARD_GRAPH = 43003
+MAVLINK_MSG_ID_MAVGUARD_HELD = 43004
 MAVLINK_MSG_ID_SYS_STATUS = 1
 MAVLINK_MSG_ID_SYSTEM_TIME = 2
 MAVLINK_MSG_ID_PING = 4
@@ -6725,6 +6726,51 @@ class MAVLink_mavguard_graph_message(MAVLink_message):
 # Define name on the class for backwards compatibility (it is now msgname).
 # Done with setattr to hide the class variable from mypy.
 setattr(MAVLink_mavguard_graph_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_mavguard_held_message(MAVLink_message):
+    """
+    The sender controlled on held (late) neighbour data in one tick:
+    the acceleration command it applied minus the one the neighbours'
+    states of that tick give. Observers add its effect to their model
+    of the sender (realtime runs), so held data need no filter
+    restart.
+    """
+
+    id = MAVLINK_MSG_ID_MAVGUARD_HELD
+    msgname = "MAVGUARD_HELD"
+    fieldnames = ["tick", "ax", "ay", "az"]
+    ordered_fieldnames = ["tick", "ax", "ay", "az"]
+    fieldtypes = ["uint32_t", "float", "float", "float"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {"ax": "m/s/s", "ay": "m/s/s", "az": "m/s/s"}
+    native_format = bytearray(b"<Ifff")
+    orders = [0, 1, 2, 3]
+    lengths = [1, 1, 1, 1]
+    array_lengths = [0, 0, 0, 0]
+    crc_extra = 255
+    unpacker = struct.Struct("<Ifff")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, tick: int, ax: float, ay: float, az: float):
+        MAVLink_message.__init__(self, MAVLink_mavguard_held_message.id, MAVLink_mavguard_held_message.msgname)
+        self._fieldnames = MAVLink_mavguard_held_message.fieldnames
+        self._instance_field = MAVLink_mavguard_held_message.instance_field
+        self._instance_offset = MAVLink_mavguard_held_message.instance_offset
+        self.tick = tick
+        self.ax = ax
+        self.ay = ay
+        self.az = az
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.tick, self.ax, self.ay, self.az), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_mavguard_held_message, "name", mavlink_msg_deprecated_name_property())
 
 
 class MAVLink_sys_status_message(MAVLink_message):
@@ -16804,6 +16850,7 @@ mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_MAVGUARD_MONITOR: MAVLink_mavguard_monitor_message,
     MAVLINK_MSG_ID_MAVGUARD_ACCUSATION: MAVLink_mavguard_accusation_message,
     MAVLINK_MSG_ID_MAVGUARD_GRAPH: MAVLink_mavguard_graph_message,
+    MAVLINK_MSG_ID_MAVGUARD_HELD: MAVLink_mavguard_held_message,
     MAVLINK_MSG_ID_SYS_STATUS: MAVLink_sys_status_message,
     MAVLINK_MSG_ID_SYSTEM_TIME: MAVLink_system_time_message,
     MAVLINK_MSG_ID_PING: MAVLink_ping_message,
@@ -17509,6 +17556,38 @@ class MAVLink(object):
 
         """
         self.send(self.mavguard_graph_encode(tick, removed, count), force_mavlink1=force_mavlink1)
+
+    def mavguard_held_encode(self, tick: int, ax: float, ay: float, az: float) -> MAVLink_mavguard_held_message:
+        """
+        The sender controlled on held (late) neighbour data in one tick: the
+        acceleration command it applied minus the one the neighbours'
+        states of that tick give. Observers add its effect to their
+        model of the sender (realtime runs), so held data need no
+        filter restart.
+
+        tick                      : Control tick in which the held data were used. (type:uint32_t)
+        ax                        : x component of the command difference. [m/s/s] (type:float)
+        ay                        : y component of the command difference. [m/s/s] (type:float)
+        az                        : z component of the command difference (0 with two axes). [m/s/s] (type:float)
+
+        """
+        return MAVLink_mavguard_held_message(tick, ax, ay, az)
+
+    def mavguard_held_send(self, tick: int, ax: float, ay: float, az: float, force_mavlink1: bool = False) -> None:
+        """
+        The sender controlled on held (late) neighbour data in one tick: the
+        acceleration command it applied minus the one the neighbours'
+        states of that tick give. Observers add its effect to their
+        model of the sender (realtime runs), so held data need no
+        filter restart.
+
+        tick                      : Control tick in which the held data were used. (type:uint32_t)
+        ax                        : x component of the command difference. [m/s/s] (type:float)
+        ay                        : y component of the command difference. [m/s/s] (type:float)
+        az                        : z component of the command difference (0 with two axes). [m/s/s] (type:float)
+
+        """
+        self.send(self.mavguard_held_encode(tick, ax, ay, az), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """

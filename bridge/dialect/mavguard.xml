@@ -74,5 +74,12 @@
       <field type="uint8_t" name="removed">Sysid of the removed node.</field>
       <field type="uint8_t" name="count">Number of nodes removed so far, this one included.</field>
     </message>
+    <message id="43004" name="MAVGUARD_HELD">
+      <description>The sender controlled on held (late) neighbour data in one tick: the acceleration command it applied minus the one the neighbours' states of that tick give. Observers add its effect to their model of the sender (realtime runs), so held data need no filter restart.</description>
+      <field type="uint32_t" name="tick">Control tick in which the held data were used.</field>
+      <field type="float" name="ax" units="m/s/s">x component of the command difference.</field>
+      <field type="float" name="ay" units="m/s/s">y component of the command difference.</field>
+      <field type="float" name="az" units="m/s/s">z component of the command difference (0 with two axes).</field>
+    </message>
   </messages>
 </mavlink>
