@@ -113,3 +113,15 @@ def test_end_of_run_summary_lists_who_isolated_whom() -> None:
     lines = _decision_lines(many)
     assert len(lines) == 8 and lines[-2] == "    ... 3 more in report.json"
     assert lines[-1] == "    UAV-2 removed from the formation at 0.30 s"
+
+
+def test_end_of_run_summary_shows_what_the_lagged_monitor_made_of_late_inputs() -> None:
+    from tools.launcher import _realtime_lines
+
+    rt = {"deadline_misses": 45, "deadline_miss_rate": 0.0075, "held_sent": 42,
+          "monitor_missing": 0, "held_uncorrected": 1, "late_corrections": 0,
+          "monitor_lag_ticks": 6, "latency_p99_ms_max": 12.5}
+    assert _realtime_lines({"clock": "realtime", "runtime": rt}) == [
+        "  realtime: 45 late inputs (0.8%), 42 held-data corrections sent, 1 beyond the "
+        "6-tick monitor lag; state latency p99 12.5 ms"]
+    assert _realtime_lines({"clock": "lockstep", "runtime": rt}) == []

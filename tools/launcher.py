@@ -653,6 +653,22 @@ def _decision_lines(report: Mapping[str, Any]) -> list[str]:
     return lines
 
 
+def _realtime_lines(report: Mapping[str, Any]) -> list[str]:
+    """Deadline misses and what the lagged monitor made of them (realtime runs)."""
+    rt = report.get("runtime", {})
+    if report.get("clock") != "realtime" or "deadline_misses" not in rt:
+        return []
+    rate = rt.get("deadline_miss_rate")
+    beyond = sum(int(rt.get(k) or 0)
+                 for k in ("monitor_missing", "held_uncorrected", "late_corrections"))
+    return [f"  realtime: {rt['deadline_misses']} late inputs"
+            + (f" ({rate:.1%})" if isinstance(rate, float) else "")
+            + f", {rt.get('held_sent', 0)} held-data corrections sent, {beyond} beyond the "
+            f"{rt.get('monitor_lag_ticks', 0)}-tick monitor lag"
+            + (f"; state latency p99 {p99:.1f} ms"
+               if isinstance(p99 := rt.get("latency_p99_ms_max"), float) else "")]
+
+
 def _print_summary(report: Mapping[str, Any], out: Path, stream: IO[str]) -> None:
     fe = report.get("formation_error_m", {})
     fr = report.get("frames", {})
@@ -666,6 +682,7 @@ def _print_summary(report: Mapping[str, Any], out: Path, stream: IO[str]) -> Non
         f"  formation error final {_num(fe.get('final'))} m, max {_num(fe.get('max'))} m",
         f"  frames sent {fr.get('sent')}, received {fr.get('received')}, "
         f"rejected {fr.get('rejected')}, malformed {fr.get('malformed')}",
+        *_realtime_lines(report),
         f"  wrote {out / 'report.json'}" + (f" and {out / 'capture.mcap'}"
                                             if (out / "capture.mcap").exists() else ""),
     ]
