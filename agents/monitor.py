@@ -362,6 +362,33 @@ class Bank:
         self._arf = np.arange(nf)
         self._held: dict[int, FloatArray] = {}
         self._obs_and_nbr_rows = _rows(d.graph, (d.observer,) + d.suspects)
+        # Fast paths (all data fresh, every filter started): the tick's values, stacked as
+        # v = [own, neighbour states in suspect order] (flat, n = 2 axes per node), go
+        # straight to the filters' inputs and measurements with precomputed flat indices
+        # (pure copies: the same numbers the general path takes through y), and the
+        # arithmetic writes into preallocated buffers (the same numpy operations on arrays
+        # of the same shape and layout, so the same results to the last bit).
+        n = 2 * d.axes
+        pos = {int(r): p * n + c for p, node in enumerate((d.observer,) + d.suspects)
+               for c, r in enumerate(_rows(d.graph, (node,)))}
+        ax2 = 2 * np.arange(d.axes)
+        ax1 = np.arange(d.axes)
+        row_of = np.vectorize(pos.__getitem__, otypes=[np.intp])
+        if nf:
+            self._v_in = row_of(d.input_rows)[:, :, None] + ax2  # (F, 2, axes) into v
+            self._v_meas = row_of(d.meas_rows)[:, :, None] + ax2  # (F, 2m, axes) into v
+        else:
+            self._v_in = np.zeros((0, 2, d.axes), dtype=np.intp)
+            self._v_meas = np.zeros((0, 2 * len(d.suspects), d.axes), dtype=np.intp)
+        block = self._full * d.axes
+        fbase = (np.arange(nf) * block)[:, None, None]
+        self._x_in = fbase + (d.input_rows * d.axes)[:, :, None] + ax1  # into x_hat.ravel()
+        self._x_meas = fbase + (d.meas_rows * d.axes)[:, :, None] + ax1
+        self._e = np.empty(self._v_meas.shape)
+        self._se = np.empty(self._v_meas.shape)
+        self._ge = np.empty((nf, self._full, d.axes))
+        self._xbufs = (np.empty_like(self.x_hat), np.empty_like(self.x_hat))
+        self._warm_from = d.warmup_ticks - 1
 
     @property
     def warm(self) -> NDArray[np.bool_]:
@@ -421,52 +448,60 @@ class Bank:
             prediction stays exact and nothing restarts.
         """
         d = self.design
-        axes = d.axes
-        y = self._y
         if corrections:
             self._correct(corrections)
         stale: list[int] = []
         values = [own_state]
+        held = self._held
         for j in d.suspects:
             val = neighbour_states.get(j)
             if val is None:
                 stale.append(j)
-                val = self._held.get(j)
+                val = held.get(j)
                 if val is None:
                     val = own_state
             elif not fresh.get(j, True):
                 stale.append(j)
             values.append(val)
-        # (nodes, n) -> per-axis rows [p, v] of each node
-        y[self._obs_and_nbr_rows] = (
-            np.asarray(values, dtype=float)
-            .reshape(-1, axes, 2)
-            .transpose(0, 2, 1)
-            .reshape(-1, axes)
-        )
-        for j, val in zip(d.suspects, values[1:], strict=True):
-            self._held[j] = val
+            held[j] = val
+        # (nodes * n,): [p_x, v_x, p_y, v_y(, ...)] of the observer, then each suspect
+        v = np.concatenate(values, dtype=np.float64)
         if not self.nf:
             self.last_ready = self.ticks >= d.warmup_ticks
             self.ticks += 1
             return self._stats.copy()
-        x = self.x_hat
-        x[self._ar, d.input_rows] = y[d.input_rows]  # each filter's input: its suspect
-        if stale:
+        if stale or not self._started:
+            # (nodes, n) -> per-axis rows [p, v] of each node
+            self._y[self._obs_and_nbr_rows] = (
+                v.reshape(-1, d.axes, 2).transpose(0, 2, 1).reshape(-1, d.axes)
+            )
+            x = self.x_hat
+            x[self._ar, d.input_rows] = self._y[d.input_rows]  # each filter's input
             stats = self._step_general(stale)
         elif self._steady:
-            e = y[d.meas_rows] - x[self._ar, d.meas_rows]  # (F, 2m, axes)
-            stats = (np.matmul(d.sinv_ss, e) * e).sum(axis=(1, 2))
-            nxt = np.matmul(d.model.phi, x)
-            nxt += d.model.w
-            nxt += np.matmul(d.gain_ss, e)
-            self.x_hat = nxt
-        elif self._started:
-            stats = self._step_started()
+            stats = self._step_fast(v, d.gain_ss, d.sinv_ss)
         else:
-            stats = self._step_general(stale)
+            stats = self._step_started(v)
         self.last_ready = self.ticks >= d.warmup_ticks
         self.ticks += 1
+        return stats
+
+    def _step_fast(self, v: FloatArray, gain: FloatArray, sinv: FloatArray) -> FloatArray:
+        """One predictor step with all data fresh: inputs and innovations straight from
+        the stacked values ``v``; the same operations as :meth:`_step_general` without its
+        masks (same results)."""
+        x = self.x_hat
+        xf = x.reshape(-1)  # a view: x_hat is contiguous
+        xf[self._x_in] = v.take(self._v_in)  # each filter's input: its suspect
+        e = np.subtract(v.take(self._v_meas), xf.take(self._x_meas), out=self._e)
+        se = np.matmul(sinv, e, out=self._se)
+        se *= e
+        stats = np.add.reduce(se, axis=(1, 2))
+        a, b = self._xbufs
+        nxt = np.matmul(self.design.model.phi, x, out=b if x is a else a)
+        nxt += self.design.model.w
+        nxt += np.matmul(gain, e, out=self._ge)
+        self.x_hat = nxt
         return stats
 
     def _correct(self, corrections: Mapping[int, FloatArray]) -> None:
@@ -476,11 +511,10 @@ class Bank:
             if row is not None:  # a removed node is no longer in the model
                 self.x_hat[:, row : row + 2, :] += bd1 * np.asarray(du, dtype=float)[None, :]
 
-    def _step_started(self) -> FloatArray:
+    def _step_started(self, v: FloatArray) -> FloatArray:
         """Time-varying phase, all data fresh, every filter started: the general step
         without its masks (same arithmetic, same results)."""
         d = self.design
-        y, x = self._y, self.x_hat
         idx = self.seq_index
         u = self._uniform
         if u >= 0:  # every filter at the same index: plain views of the tables
@@ -490,12 +524,7 @@ class Bank:
             use = np.minimum(idx, self._t_len - 1)
             gain = d.gain_table[use, self._arf]
             sinv = d.sinv_table[use, self._arf]
-        e = y[d.meas_rows] - x[self._ar, d.meas_rows]
-        stats = (np.matmul(sinv, e) * e).sum(axis=(1, 2))
-        nxt = np.matmul(d.model.phi, x)
-        nxt += d.model.w
-        nxt += np.matmul(gain, e)
-        self.x_hat = nxt
+        stats = self._step_fast(v, gain, sinv)
         if u >= 0:
             u += 1
             idx.fill(u)
