@@ -191,6 +191,11 @@ class Collected:
     missing: tuple[int, ...]
 
 
+MAX_PENDING_CORRECTION_TICKS = 64
+"""Ticks of received MAVGUARD_HELD kept ahead of the lagged monitor (a few are real; more
+are junk, and the furthest ones are dropped)."""
+
+
 class InputAssembler:
     """Pure bookkeeping of what one agent received, tick by tick.
 
@@ -252,13 +257,15 @@ class InputAssembler:
                     newest = max(hist)
                     for old in [t for t in hist if t < newest - self.history]:
                         del hist[old]
-        elif kind == "MAVGUARD_HELD":
+        elif kind == "MAVGUARD_HELD" and self.history:  # only a lagged monitor uses them
             info_h = codec.held_from_message(msg, self.axes)
             if info_h.tick <= self._du_done:
                 self.late_corrections += 1
                 self._late_du.append(sysid)
             else:
                 self._du.setdefault(info_h.tick, {})[sysid] = np.array(info_h.du)
+                if len(self._du) > MAX_PENDING_CORRECTION_TICKS:  # junk far in the future
+                    del self._du[max(self._du)]
         elif kind == "MAVGUARD_MONITOR":
             report = _report(sysid, codec.monitor_from_message(msg))
             held_report = self._reports.get(sysid)

@@ -148,3 +148,18 @@ def test_late_inputs_cost_no_detection_with_the_lagged_monitor(name: str) -> Non
         assert {o for o, k, _ in _decisions(clean) if k == 2} == {1, 3}
         unlagged = run_swarm_inprocess(sc, attacks=attacks, late=late, monitor_lag=0)
         assert _decisions(unlagged) != _decisions(clean)
+
+
+def test_held_messages_are_ignored_without_a_lag_and_bounded_with_one() -> None:
+    rx = Link(1)
+    tx = Link(4)
+    lockstep = InputAssembler(1, rate_hz=RATE, axes=2)
+    lockstep.add(rx.receive(tx.encode(codec.held_message(3, [0.5, 0.25]), 0), 0), 0)
+    assert lockstep.corrections(3) == ({}, ())
+    lagged = InputAssembler(1, rate_hz=RATE, axes=2, history=9)
+    for tick in range(1000, 1200):  # a flood of future ticks (junk)
+        lagged.add(rx.receive(tx.encode(codec.held_message(tick, [0.5, 0.25]), 0), 0), 0)
+    lagged.add(rx.receive(tx.encode(codec.held_message(7, [0.5, 0.25]), 0), 0), 0)
+    assert len(lagged._du) <= 64
+    corr, _ = lagged.corrections(7)
+    assert set(corr) == {4}
