@@ -4,7 +4,8 @@ Everything here is pure (no socket, no clock). Two layers:
 
 * **Frame level**: :func:`frame_crc`, :func:`decode_frame` (one frame, CRC
   checked, signature not checked), :func:`parse_frames` (split any byte string
-  into frames and junk, for tools).
+  into frames and junk, for tools), :func:`whole_frame` (is this chunk exactly one
+  valid frame: the receive fast path).
 * **Framing scanner** :class:`FrameScanner`: incremental, accepts arbitrary
   chunking and concatenation, resynchronises after garbage. The sans-IO
   :class:`bridge.link.Link` is built on it.
@@ -30,7 +31,7 @@ Wire layout of a MAVLink 2 frame (all little-endian)::
 from __future__ import annotations
 
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from enum import IntEnum
 from operator import itemgetter
 from typing import Any, NamedTuple
@@ -56,6 +57,7 @@ __all__ = [
     "pack_header",
     "parse_frames",
     "scan",
+    "whole_frame",
 ]
 
 STX = 0xFD
@@ -67,7 +69,6 @@ MAX_PAYLOAD_LEN = 255
 MAX_FRAME_LEN = HEADER_LEN + MAX_PAYLOAD_LEN + CRC_LEN + SIGNATURE_LEN
 
 _HEADER = struct.Struct("<BBBBBBBHB")
-_CRC = struct.Struct("<H")
 _crc16 = dialect.mcrf4xx  # fastcrc's CRC-16/MCRF4XX (the MAVLink X.25 CRC), or None
 _CRC_INIT = 0xFFFF
 
@@ -87,12 +88,19 @@ if _crc16 is not None:
     def _crc_of(data: bytes | bytearray | memoryview, extra: int) -> int:
         return int(_crc_fn(bytes([extra]), _crc_fn(bytes(data), _CRC_INIT)))
 
+    def _crc_bytes(data: bytes) -> int:
+        """CRC of ``data`` from the MAVLink initial value (fastcrc starts there)."""
+        return int(_crc_fn(data))
+
 else:  # pragma: no cover - fastcrc is a pymavlink dependency
 
     def _crc_of(data: bytes | bytearray | memoryview, extra: int) -> int:
         c = dialect.x25crc(bytes(data))
         c.accumulate(bytes([extra]))
         return int(c.crc)
+
+    def _crc_bytes(data: bytes) -> int:
+        return int(dialect.x25crc(data).crc)
 
 
 def frame_crc(header_and_payload: bytes | bytearray | memoryview, extra: int) -> int:
@@ -103,51 +111,86 @@ def frame_crc(header_and_payload: bytes | bytearray | memoryview, extra: int) ->
     return _crc_of(memoryview(header_and_payload)[1:], extra)
 
 
-def _make_decoder(cls: Any) -> Callable[[bytes], Any]:
-    """Payload bytes -> message object of ``cls`` (the logic of pymavlink's MAVLink.decode)."""
-    unpacker = cls.unpacker
-    size = unpacker.size
+_Decoder = Callable[[bytes, int, int, int, int, int], Any]
+
+
+def _make_decoder(cls: Any) -> _Decoder:
+    """``decode(raw, plen, flags, seq, sysid, compid)`` -> message object of ``cls``.
+
+    The logic of pymavlink's ``MAVLink.decode`` (payload zero-padded to the struct
+    size, fields in constructor order, char arrays stripped of trailing NULs), then
+    the header, buffer, payload, CRC and link id set as :func:`decode_payload`
+    documents. ``raw`` is one complete frame whose header says ``plen`` and ``flags``.
+    """
+    unpack = cls.unpacker.unpack
+    size = cls.unpacker.size
+    msgid = int(cls.id)
+    header = dialect.MAVLink_header
     orders, lengths = list(cls.orders), list(cls.lengths)
+    has_bytes = any("s" in c for c in cls.unpacker.format)
+    take: Callable[[tuple[Any, ...]], Sequence[Any]]
     if sum(lengths) == len(lengths):
-        getter = itemgetter(*orders)
-        single = len(orders) == 1
+        if orders == list(range(len(orders))):  # wire order = constructor order
+            take = tuple
+        else:
+            getter = itemgetter(*orders)
+            single = len(orders) == 1
 
-        def take(t: tuple[Any, ...]) -> list[Any]:
-            return [getter(t)] if single else list(getter(t))
+            def take(t: tuple[Any, ...]) -> Sequence[Any]:
+                return [getter(t)] if single else list(getter(t))
 
-    else:
+    else:  # array fields: a list of their n struct items (a char array is one bytes item)
         starts = [sum(lengths[:o]) for o in range(len(lengths))]
         spec = [(starts[o], lengths[o]) for o in orders]
+        kinds = unpack(bytes(size))  # the item types follow from the format alone
+        arrays = [n > 1 and not isinstance(kinds[start], bytes) for start, n in spec]
+        items = [slice(s, s + n) if a else s for (s, n), a in zip(spec, arrays, strict=True)]
+        pick = itemgetter(*items)
+        at = [k for k, a in enumerate(arrays) if a]
+        if len(spec) == 1:
 
-        def take(t: tuple[Any, ...]) -> list[Any]:
-            out: list[Any] = []
-            for start, n in spec:
-                f = t[start]
-                out.append(f if n == 1 or isinstance(f, bytes) else list(t[start : start + n]))
-            return out
+            def take(t: tuple[Any, ...]) -> Sequence[Any]:
+                return [list(pick(t)) if arrays[0] else pick(t)]
 
-    has_bytes = any("s" in c for c in unpacker.format)
+        else:
 
-    def decode(payload: bytes) -> Any:
-        n = len(payload)
-        if n < size:
-            payload = payload + bytes(size - n)
-        elif n > size:
-            payload = payload[:size]
-        args = take(unpacker.unpack(payload))
+            def take(t: tuple[Any, ...]) -> Sequence[Any]:
+                args = list(pick(t))
+                for k in at:
+                    args[k] = list(args[k])
+                return args
+
+    def decode(raw: bytes, plen: int, flags: int, seq: int, sysid: int, compid: int) -> Any:
+        end = HEADER_LEN + plen
+        payload = raw[HEADER_LEN:end]
+        if plen == size:
+            t = unpack(payload)
+        elif plen < size:
+            t = unpack(payload.ljust(size, b"\0"))
+        else:
+            t = unpack(payload[:size])
+        args = take(t)
         if has_bytes:
             args = [a.rstrip(b"\x00") if isinstance(a, bytes) else a for a in args]
-        return cls(*args)
+        m = cls(*args)
+        m._header = header(msgid, flags, raw[3], plen, seq, sysid, compid)
+        m._msgbuf = bytearray(raw)
+        m._payload = payload
+        m._crc = raw[end] | (raw[end + 1] << 8)
+        if flags & IFLAG_SIGNED:
+            m._link_id = raw[end + CRC_LEN]
+        return m
 
     return decode
 
 
-_DECODERS: dict[int, Callable[[bytes], Any]] = {
+_DECODERS: dict[int, _Decoder] = {
     msgid: _make_decoder(cls) for msgid, cls in dialect.mavlink_map.items()
 }
 _CRC_EXTRA: dict[int, int] = {
     msgid: int(cls.crc_extra) for msgid, cls in dialect.mavlink_map.items()
 }
+_CRC_EXTRA_BYTE: dict[int, bytes] = {msgid: bytes([x]) for msgid, x in _CRC_EXTRA.items()}
 
 
 def decode_payload(
@@ -155,19 +198,46 @@ def decode_payload(
 ) -> Any:
     """Message object from a complete, CRC-checked frame ``raw`` (header fields given).
 
-    Raises whatever the generated constructor raises on nonsense fields; callers
-    that must not raise (:class:`bridge.link.Link`) catch it.
+    The object is what pymavlink's parser gives: fields, ``_header``,
+    ``_msgbuf`` (a bytearray of ``raw``), ``_payload`` (as on the wire, zero
+    bytes stripped), ``_crc`` and, for a signed frame, ``_link_id``.
+    ``_signed`` stays False (the caller sets it once it verified the signature).
+
+    Raises whatever the generated constructor raises on nonsense fields, and
+    ``KeyError`` for an id not in the dialect; callers that must not raise
+    (:class:`bridge.link.Link`) catch it.
     """
-    payload = raw[HEADER_LEN : HEADER_LEN + plen]
-    m = _DECODERS[msgid](payload)
-    signed = bool(flags & IFLAG_SIGNED)
-    m._header = dialect.MAVLink_header(msgid, flags, raw[3], plen, seq, sysid, compid)
-    m._msgbuf = bytearray(raw)
-    m._payload = payload
-    m._crc = _CRC.unpack_from(raw, HEADER_LEN + plen)[0]
-    if signed:
-        m._link_id = raw[HEADER_LEN + plen + CRC_LEN]
-    return m
+    return _DECODERS[msgid](raw, plen, flags, seq, sysid, compid)
+
+
+def whole_frame(data: bytes) -> int:
+    """Message id when ``data`` is exactly one complete, CRC-valid frame of the dialect.
+
+    -1 otherwise (then :func:`scan` decides what it is). The fast path of
+    :meth:`bridge.link.Link.receive`: a frame alone in its chunk, which is how the
+    runtime delivers them; :func:`scan` gives this same frame as one ``VALID`` item.
+    """
+    n = len(data)
+    if n < HEADER_LEN + CRC_LEN or data[0] != STX:
+        return -1
+    plen = data[1]
+    flags = data[2]
+    if flags == 0:
+        total = HEADER_LEN + plen + CRC_LEN
+    elif flags == IFLAG_SIGNED:
+        total = HEADER_LEN + plen + CRC_LEN + SIGNATURE_LEN
+    else:
+        return -1
+    if total != n:
+        return -1
+    msgid = data[7] | (data[8] << 8) | (data[9] << 16)
+    extra = _CRC_EXTRA_BYTE.get(msgid)
+    if extra is None:
+        return -1
+    end = HEADER_LEN + plen
+    if _crc_bytes(data[1:end] + extra) != data[end] | (data[end + 1] << 8):
+        return -1
+    return msgid
 
 
 class FrameStatus(IntEnum):
@@ -217,12 +287,12 @@ def _probe(buf: bytes | bytearray, i: int, n: int) -> tuple[int, int]:
     if n - i < total:
         return _INCOMPLETE, total
     msgid = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
-    extra = _CRC_EXTRA.get(msgid)
+    extra = _CRC_EXTRA_BYTE.get(msgid)
     if extra is None:
         return FrameStatus.UNKNOWN, total
     end = i + HEADER_LEN + plen
     crc = buf[end] | (buf[end + 1] << 8)
-    if _crc_of(memoryview(buf)[i + 1 : end], extra) != crc:
+    if _crc_bytes(bytes(buf[i + 1 : end]) + extra) != crc:
         return FrameStatus.BAD_CRC, total
     return FrameStatus.VALID, total
 

@@ -35,6 +35,7 @@ from typing import Any, NamedTuple
 from agents.config import SigningConfig
 from agents.errors import CodecError
 from bridge import codec
+from bridge.framing import decode_payload, whole_frame
 from bridge.signing import (
     Signer,
     TimestampSource,
@@ -175,8 +176,17 @@ class Link:
         """Messages accepted from ``data`` (any chunk of the incoming byte stream).
 
         Never raises; rejected frames and junk are counted (:attr:`counters`).
+        A chunk that is exactly one valid frame (how the runtime and replay
+        deliver frames) skips the scanner: :func:`bridge.framing.whole_frame`
+        says so, with the scanner's verdict for it.
         """
         try:
+            if type(data) is bytes and not self._scanner.pending:
+                msgid = whole_frame(data)
+                if msgid >= 0:
+                    out: list[ReceivedMessage] = []
+                    self._accept(data, msgid, t_ns, out)
+                    return out
             items = self._scanner.feed(data)
         except Exception:  # defensive: the scanner is not expected to raise
             log.exception("frame scanner failed; %d bytes dropped", len(data))
@@ -193,42 +203,47 @@ class Link:
     def _handle(self, items: list[codec.Scanned], t_ns: int) -> list[ReceivedMessage]:
         c = self._c
         out: list[ReceivedMessage] = []
-        verifier = self.verifier
-        own = self.sysid
+        accept = self._accept
         for it in items:
-            c[_RECEIVED] += 1
             status = it.status
-            if status is not _VALID:
-                if status is _BAD:
-                    c[_BAD_CRC] += 1
-                else:
-                    c[_MALFORMED] += 1
-                log.debug("rejected %s (%d bytes)", status.name, len(it.raw))
+            if status is _VALID:
+                accept(it.raw, it.msgid, t_ns, out)
                 continue
-            if it.sysid == own:
-                c[_OWN] += 1
-                continue
-            raw = it.raw
-            signed = False
-            if verifier is not None:
-                verdict = verifier.verify(raw, t_ns)
-                if verdict:
-                    c[_VERDICT_COUNTER[verdict]] += 1
-                    log.debug("rejected %s from sysid %d", verdict.name, it.sysid)
-                    continue
-                signed = True
-            try:
-                msg = codec.decode_payload(
-                    raw, it.plen, it.flags, it.seq, it.sysid, it.compid, it.msgid
-                )
-            except Exception as exc:  # nonsense fields in a CRC-valid frame
+            c[_RECEIVED] += 1
+            if status is _BAD:
+                c[_BAD_CRC] += 1
+            else:
                 c[_MALFORMED] += 1
-                log.debug("undecodable msgid %d: %s", it.msgid, exc)
-                continue
-            msg._signed = signed
-            c[_ACCEPTED] += 1
-            out.append(ReceivedMessage(msg, raw, it.sysid, it.compid, signed))
+            log.debug("rejected %s (%d bytes)", status.name, len(it.raw))
         return out
+
+    def _accept(self, raw: bytes, msgid: int, t_ns: int, out: list[ReceivedMessage]) -> None:
+        """Own-sysid, signing and decode checks of one CRC-valid frame; counts it once."""
+        c = self._c
+        c[_RECEIVED] += 1
+        sysid = raw[5]
+        if sysid == self.sysid:
+            c[_OWN] += 1
+            return
+        signed = False
+        verifier = self.verifier
+        if verifier is not None:
+            verdict = verifier.verify(raw, t_ns)
+            if verdict:
+                c[_VERDICT_COUNTER[verdict]] += 1
+                log.debug("rejected %s from sysid %d", verdict.name, sysid)
+                return
+            signed = True
+        compid = raw[6]
+        try:
+            msg = decode_payload(raw, raw[1], raw[2], raw[4], sysid, compid, msgid)
+        except Exception as exc:  # nonsense fields in a CRC-valid frame
+            c[_MALFORMED] += 1
+            log.debug("undecodable msgid %d: %s", msgid, exc)
+            return
+        msg._signed = signed
+        c[_ACCEPTED] += 1
+        out.append(ReceivedMessage(msg, raw, sysid, compid, signed))
 
 
 # ------------------------------------------------------------ frame rework
