@@ -42,15 +42,15 @@ def classify(
     # plain Python on the (F,) values: exact comparisons, no numpy call overhead per tick
     st = stats.tolist() if isinstance(stats, np.ndarray) else [float(v) for v in stats]
     th = thresholds.tolist() if isinstance(thresholds, np.ndarray) else list(thresholds)
-    above = [s >= t for s, t in zip(st, th, strict=True)]  # NaN compares False
-    low = [s < t for s, t in zip(st, th, strict=True)]
+    low = [s < t for s, t in zip(st, th, strict=True)]  # NaN compares False
+    if all(low):
+        return ("none", 0)
+    above = [s >= t for s, t in zip(st, th, strict=True)]
     if warm is None:
         below = low
     else:
         wl = warm.tolist() if isinstance(warm, np.ndarray) else list(warm)
         below = [bool(lo and w) for lo, w in zip(low, wl, strict=True)]
-    if all(low):
-        return ("none", 0)
     known = [a or b for a, b in zip(above, below, strict=True)]
     if not all(known):
         if (

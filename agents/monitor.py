@@ -396,6 +396,15 @@ class Bank:
         return self.seq_index >= self.design.warmup_ticks - 1
 
     @property
+    def all_warm(self) -> bool:
+        """Every filter is warm (``warm.all()``, without numpy calls in the common cases)."""
+        if self._steady:  # every index at the end of the sequence, past the warm-up
+            return True
+        if self._uniform >= 0:
+            return self._uniform >= self._warm_from
+        return bool(self.seq_index.min() >= self._warm_from) if self.nf else True
+
+    @property
     def ready(self) -> bool:
         """The last processed tick was past the warm-up."""
         return self.last_ready

@@ -63,9 +63,7 @@ class Onset:
         outcome isolates ``candidate``, an agent other than the one that reports it;
         ``flag``: the outcome is a disturbance flag (held data), not a detection."""
         if outcome in _QUIET:
-            if self.last_anomaly is not None and tick - self.last_anomaly >= self.quiet_ticks:
-                self.start = self.last_anomaly = self.named = self.detected = None
-                self.first_named = 0
+            self.quiet(tick)
             return
         if self.start is None:
             self.start = tick
@@ -75,6 +73,13 @@ class Onset:
         if not flag and self.detected is None:
             self.detected = tick
         self.last_anomaly = tick
+
+    def quiet(self, tick: int) -> None:
+        """A quiet outcome (``"none"``, ``"warming"``) at ``tick``: the period ends once it
+        has been quiet for ``quiet_ticks``."""
+        if self.last_anomaly is not None and tick - self.last_anomaly >= self.quiet_ticks:
+            self.start = self.last_anomaly = self.named = self.detected = None
+            self.first_named = 0
 
 
 @dataclass
@@ -87,11 +92,12 @@ class OnsetTracker:
     _last_tick: dict[int, int] = field(init=False, default_factory=dict)
 
     def __post_init__(self) -> None:
-        self.own = Onset(self.quiet_ticks)
+        self._quiet = max(1, round(ANOMALY_MEMORY_S * self.rate_hz))
+        self.own = Onset(self._quiet)
 
     @property
     def quiet_ticks(self) -> int:
-        return max(1, round(ANOMALY_MEMORY_S * self.rate_hz))
+        return self._quiet
 
     def observe_own(self, tick: int, outcome: str) -> None:
         """The observer's raw outcome of ``tick`` (before any rule changed it)."""
@@ -99,18 +105,23 @@ class OnsetTracker:
 
     def observe_report(self, sender: int, tick: int, outcome: str, candidate: int = 0) -> None:
         """A neighbour's report of its tick ``tick``; a repeated or older report is ignored."""
-        if tick <= self._last_tick.get(sender, -1):
+        last = self._last_tick
+        if tick <= last.get(sender, -1):
             return
-        self._last_tick[sender] = tick
+        last[sender] = tick
+        onset = self.reported.get(sender)
+        if onset is None:
+            onset = self.reported[sender] = Onset(self._quiet)
+        if outcome in _QUIET:  # the common case
+            onset.quiet(tick)
+            return
         names_other = outcome == "isolated" and candidate not in (0, sender)
         # flags: "isolated" naming the sender itself (it controlled on held data) and
         # "ambiguous" with a source (a relayed flag); a raw "ambiguous" has no candidate
         flag = (outcome == "isolated" and candidate == sender) or (
             outcome == "ambiguous" and candidate != 0
         )
-        self.reported.setdefault(sender, Onset(self.quiet_ticks)).update(
-            tick, outcome, names_other, flag, candidate
-        )
+        onset.update(tick, outcome, names_other, flag, candidate)
 
     def relays(self, suspect: int) -> bool:
         """True when ``suspect`` saw its current anomaly strictly before the observer did and,
@@ -179,6 +190,6 @@ class OnsetTracker:
 
     def reset(self) -> None:
         """Forget everything (a graph change: banks are redesigned and warm up again)."""
-        self.own = Onset(self.quiet_ticks)
+        self.own = Onset(self._quiet)
         self.reported.clear()
         self._last_tick.clear()

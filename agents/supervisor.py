@@ -50,6 +50,48 @@ CLASS_WINDOW_TICKS = 2
 episode's start still marks it as a communication attack (the onset of a bias)."""
 
 
+_new = object.__new__
+_set = object.__setattr__
+
+
+def _residual(suspect: int, statistic: float, threshold: float) -> Residual:
+    """``Residual(suspect, statistic, threshold)`` without the frozen dataclass's per-field
+    ``object.__setattr__`` calls (the same object: equal, same repr; the hot path builds a
+    Residual, a Report and a SupervisorOutput per tick). ``tests/test_agents_fastpath.py``
+    keeps these field lists equal to the dataclasses'."""
+    o = _new(Residual)
+    _set(o, "__dict__", {"suspect": suspect, "statistic": statistic, "threshold": threshold})
+    return o
+
+
+def _report(
+    sender: int, tick: int, outcome: str, candidate: int, ready: bool,
+    residuals: tuple[Residual, ...],
+) -> Report:
+    """``Report(...)`` with every field, built as :func:`_residual`."""
+    o = _new(Report)
+    _set(o, "__dict__", {"sender": sender, "tick": tick, "outcome": outcome,
+                         "candidate": candidate, "ready": ready, "residuals": residuals})
+    return o
+
+
+def _output(
+    tick: int, ready: bool, residuals: tuple[Residual, ...], outcome: str, candidate: int,
+    report: Report, decision: Decision | None, alarm: Alarm | None,
+    accusation: Accusation | None, graph_change: GraphChange | None,
+    removal_refused: RemovalRefused | None,
+) -> SupervisorOutput:
+    """``SupervisorOutput(...)`` with every field, built as :func:`_residual`."""
+    o = _new(SupervisorOutput)
+    _set(o, "__dict__", {
+        "tick": tick, "ready": ready, "residuals": residuals, "outcome": outcome,
+        "candidate": candidate, "report": report, "decision": decision, "alarm": alarm,
+        "accusation": accusation, "graph_change": graph_change,
+        "removal_refused": removal_refused,
+    })  # fmt: skip
+    return o
+
+
 def _distances(graph: Graph) -> dict[tuple[int, int], int]:
     """Hop counts ``{(a, b): shortest path length}`` between connected nodes (BFS)."""
     out: dict[tuple[int, int], int] = {}
@@ -144,6 +186,9 @@ class Supervisor:
                 self.rate_hz,
             )
             self.bank = Bank(design)
+            self._suspects = design.suspects
+            self._thresholds = design.thresholds
+            self._thr_list = design.thresholds.tolist()
         else:
             self.bank = None
 
@@ -213,13 +258,15 @@ class Supervisor:
         correction covers it (as on missing data: it flags itself in its report). Without
         a monitor lag (lockstep) both come from ``fresh`` alone.
         """
-        for acc in accusations:
-            self.book.add(acc)
+        if accusations:
+            for acc in accusations:
+                self.book.add(acc)
         change, refused = (None, None)
         if self.monitor_config.remove:
             change, refused = self._apply_removals(tick)
         me = self.agent_id
-        if self.bank is None:
+        bank = self.bank
+        if bank is None:
             rep = Report(me, tick, "none" if self.is_removed else "warming", 0, False, ())
             return SupervisorOutput(
                 tick,
@@ -231,12 +278,8 @@ class Supervisor:
                 graph_change=change,
                 removal_refused=refused,
             )
-        bank = self.bank
         onsets = self.onsets
-        for k in bank.design.suspects:
-            nrep = neighbour_reports.get(k)
-            if nrep is not None:
-                onsets.observe_report(k, nrep.tick, nrep.outcome, nrep.candidate)
+        suspects = self._suspects
         # Disturbance flags in the reports. Source flag ("isolated", sender): the sender
         # controlled on held data, so its own dynamics left the model. Relay ("ambiguous",
         # source): passed on so that agents further away restart too, on the tick the
@@ -245,25 +288,31 @@ class Supervisor:
         # a while. Flags are held FLAG_HOLD_TICKS (one late report does not lose them); a
         # wave of one source is relayed once per relay guard (its echoes die out).
         waves: set[int] = set()  # sources of disturbance waves seen this tick
-        carriers: set[int] = set()  # the neighbours that delivered them
-        for k in bank.design.suspects:
+        carriers: list[int] = []  # the neighbours that delivered them (suspect order)
+        for k in suspects:
             nrep = neighbour_reports.get(k)
-            if nrep is None or nrep.candidate == 0:
+            if nrep is None:
                 continue
-            if nrep.outcome == "isolated" and nrep.candidate == k:
+            cand = nrep.candidate
+            onsets.observe_report(k, nrep.tick, nrep.outcome, cand)
+            if cand == 0:
+                continue
+            if nrep.outcome == "isolated" and cand == k:
                 waves.add(k)
-                carriers.add(k)
-            elif nrep.outcome == "ambiguous" and nrep.candidate != me:
-                waves.add(nrep.candidate)
-                carriers.add(k)
+                carriers.append(k)
+            elif nrep.outcome == "ambiguous" and cand != me:
+                waves.add(cand)
+                carriers.append(k)
         if self._reinit_next:
             bank.reinitialise()
             self._reinit_next = False
-        late = {k for k in uncorrected if k in bank.design.graph.nodes}
-        if late:
-            self._last_disturbance = tick
-            keep = tuple(k for k in late if k in bank.design.suspects)
-            bank.reinitialise(keep=keep if len(late) == 1 else ())
+        if uncorrected:
+            nodes = bank.design.graph.nodes
+            late = {k for k in uncorrected if k in nodes}
+            if late:
+                self._last_disturbance = tick
+                keep = tuple(k for k in late if k in suspects)
+                bank.reinitialise(keep=keep if len(late) == 1 else ())
         if carriers:
             self._last_disturbance = tick
             for k in carriers:
@@ -274,25 +323,29 @@ class Supervisor:
                     self._last_relay[src] = tick
                     self._relay = (src, tick + FLAG_HOLD_TICKS - 1)
         stats = bank.step(own_state, neighbour_states, fresh, corrections)
-        self.ready = bank.ready
-        suspects = bank.design.suspects
-        thresholds = bank.design.thresholds
+        self.ready = bank.last_ready
+        thresholds = self._thresholds
         residuals = tuple(
-            Residual(k, s, t)
-            for k, s, t in zip(suspects, stats.tolist(), thresholds.tolist(), strict=True)
+            [_residual(k, s, t) for k, s, t in zip(suspects, stats.tolist(), self._thr_list)]
         )
         kinematics = self.kinematics
         kin_threshold = kinematics.threshold
+        missing_run = self._missing_run
+        stale: list[int] = []
         for k in suspects:
-            kin = kinematics.step(k, neighbour_states.get(k), fresh.get(k, True))
+            state = neighbour_states.get(k)
+            is_fresh = fresh.get(k, True)
+            kin = kinematics.step(k, state, is_fresh)
             if kin >= kin_threshold and math.isfinite(kin):  # NaN compares False
                 self._kin_alarm[k] = tick
+            if (state is None and k not in neighbour_states) or not is_fresh:
+                stale.append(k)
+                missing_run[k] = missing_run.get(k, 0) + 1
+            else:
+                missing_run[k] = 0
         decision: Decision | None = None
         alarm: Alarm | None = None
         accusation: Accusation | None = None
-        stale = [k for k in suspects if k not in neighbour_states or not fresh.get(k, True)]
-        for k in suspects:
-            self._missing_run[k] = self._missing_run.get(k, 0) + 1 if k in stale else 0
         if stale or held:
             # Missing data: this agent controlled on a held value this tick, so its own next
             # state leaves the model. Its report names itself (the neighbours' consistency
@@ -314,7 +367,7 @@ class Supervisor:
         else:
             # a filter restarted less than the warm-up ago may be blind to a disturbance it
             # ascribes to its (large-prior) unmeasured states: it gives no isolation evidence
-            got = classify(suspects, stats, thresholds, bank.warm)
+            got = classify(suspects, stats, thresholds, None if bank.all_warm else bank.warm)
             raw = got if got is not None else self._last_raw  # no information: hold
             onsets.observe_own(tick, raw[0])
             outcome = raw[0]
@@ -375,17 +428,7 @@ class Supervisor:
             # everywhere does not start at me; my report names that agent, and my neighbours
             # do not isolate me (a report with a candidate names another culprit)
             report_candidate = onsets.named_by_neighbours(me)
-        report = Report(me, tick, raw[0], report_candidate, self.ready, residuals)
-        return SupervisorOutput(
-            tick=tick,
-            ready=self.ready,
-            residuals=residuals,
-            outcome=outcome,
-            candidate=raw[1],
-            report=report,
-            decision=decision,
-            alarm=alarm,
-            accusation=accusation,
-            graph_change=change,
-            removal_refused=refused,
-        )
+        ready = self.ready
+        report = _report(me, tick, raw[0], report_candidate, ready, residuals)
+        return _output(tick, ready, residuals, outcome, raw[1], report, decision, alarm,
+                       accusation, change, refused)
