@@ -42,9 +42,12 @@ def classify(
     # plain Python on the (F,) values: exact comparisons, no numpy call overhead per tick
     st = stats.tolist() if isinstance(stats, np.ndarray) else [float(v) for v in stats]
     th = thresholds.tolist() if isinstance(thresholds, np.ndarray) else list(thresholds)
-    low = [s < t for s, t in zip(st, th, strict=True)]  # NaN compares False
-    if all(low):
+    for s, t in zip(st, th, strict=True):
+        if not s < t:  # NaN compares False
+            break
+    else:
         return ("none", 0)
+    low = [s < t for s, t in zip(st, th, strict=True)]
     above = [s >= t for s, t in zip(st, th, strict=True)]
     if warm is None:
         below = low

@@ -17,6 +17,7 @@ from agents.chi2 import inverse_survival
 from agents.noise import NoiseModel
 
 FloatArray = NDArray[np.float64]
+_NAN = float("nan")
 
 
 class KinematicCheck:
@@ -47,20 +48,29 @@ class KinematicCheck:
         self._a = tuple(float(v) for v in ad1.ravel())
         self._nf = (float(self.n[0]), float(self.n[1]))
         self._last: dict[int, list[float]] = {}
+        self._two = axes == 2
 
     def step(self, node: int, state: FloatArray | None, fresh: bool) -> float:
         """Statistic for ``node`` at this tick (NaN if no consecutive fresh pair)."""
         if state is None or not fresh:
             self._last.pop(node, None)
-            return float("nan")
+            return _NAN
         # [p_x, v_x, p_y, v_y(, p_z, v_z)]
-        cur = state.tolist() if isinstance(state, np.ndarray) else [float(v) for v in state]
-        prev = self._last.get(node)
-        self._last[node] = cur
+        cur = state.tolist() if type(state) is np.ndarray else [float(v) for v in state]
+        last = self._last
+        prev = last.get(node)
+        last[node] = cur
         if prev is None:
-            return float("nan")
+            return _NAN
         a00, a01, a10, a11 = self._a
         n0, n1 = self._nf
+        if self._two:  # two axes, unrolled (the same operations as the loop below)
+            p, v = prev[0], prev[1]
+            r = n0 * (cur[0] - (a00 * p + a01 * v)) + n1 * (cur[1] - (a10 * p + a11 * v))
+            p, v = prev[2], prev[3]
+            s = n0 * (cur[2] - (a00 * p + a01 * v)) + n1 * (cur[3] - (a10 * p + a11 * v))
+            # = (0.0 + r * r) + s * s: a square is never -0.0, so 0.0 + r * r == r * r
+            return (r * r + s * s) / self.var
         total = 0.0
         for i in range(0, 2 * self.axes, 2):  # residual along n of x[t] - Ad1 x[t-1], per axis
             p, v = prev[i], prev[i + 1]

@@ -487,30 +487,44 @@ class Bank:
             x = self.x_hat
             x[self._ar, d.input_rows] = self._y[d.input_rows]  # each filter's input
             stats = self._step_general(stale)
-        elif self._steady:
-            stats = self._step_fast(v, d.gain_ss, d.sinv_ss)
         else:
-            stats = self._step_started(v)
+            # All data fresh, every filter started: the general step without its masks
+            # (the same operations on arrays of the same shape and layout: same results),
+            # inputs and innovations straight from ``v``, results in preallocated buffers.
+            u = self._uniform
+            if self._steady:
+                gain, sinv = d.gain_ss, d.sinv_ss
+            elif u >= 0:  # every filter at the same index: plain views of the tables
+                gain, sinv = d.gain_table[u], d.sinv_table[u]
+            else:
+                use = np.minimum(self.seq_index, self._t_len - 1)
+                gain = d.gain_table[use, self._arf]
+                sinv = d.sinv_table[use, self._arf]
+            x = self.x_hat
+            xf = x.reshape(-1)  # a view: x_hat is always contiguous
+            xf[self._x_in] = v.take(self._v_in)  # each filter's input: its suspect
+            e = np.subtract(v.take(self._v_meas), xf.take(self._x_meas), out=self._e)
+            se = np.matmul(sinv, e, out=self._se)
+            se *= e
+            stats = np.add.reduce(se, axis=(1, 2))
+            a, b = self._xbufs
+            nxt = np.matmul(d.model.phi, x, out=b if x is a else a)
+            nxt += d.model.w
+            nxt += np.matmul(gain, e, out=self._ge)
+            self.x_hat = nxt
+            if not self._steady:
+                idx = self.seq_index
+                if u >= 0:
+                    u += 1
+                    idx.fill(u)
+                    self._uniform = u
+                    self._steady = u >= self._t_len - 1
+                else:
+                    idx += 1
+                    np.minimum(idx, self._t_len, out=idx)
+                    self._steady = bool(idx.min() >= self._t_len - 1)
         self.last_ready = self.ticks >= d.warmup_ticks
         self.ticks += 1
-        return stats
-
-    def _step_fast(self, v: FloatArray, gain: FloatArray, sinv: FloatArray) -> FloatArray:
-        """One predictor step with all data fresh: inputs and innovations straight from
-        the stacked values ``v``; the same operations as :meth:`_step_general` without its
-        masks (same results)."""
-        x = self.x_hat
-        xf = x.reshape(-1)  # a view: x_hat is contiguous
-        xf[self._x_in] = v.take(self._v_in)  # each filter's input: its suspect
-        e = np.subtract(v.take(self._v_meas), xf.take(self._x_meas), out=self._e)
-        se = np.matmul(sinv, e, out=self._se)
-        se *= e
-        stats = np.add.reduce(se, axis=(1, 2))
-        a, b = self._xbufs
-        nxt = np.matmul(self.design.model.phi, x, out=b if x is a else a)
-        nxt += self.design.model.w
-        nxt += np.matmul(gain, e, out=self._ge)
-        self.x_hat = nxt
         return stats
 
     def _correct(self, corrections: Mapping[int, FloatArray]) -> None:
@@ -519,31 +533,6 @@ class Bank:
             row = self._node_row.get(j)
             if row is not None:  # a removed node is no longer in the model
                 self.x_hat[:, row : row + 2, :] += bd1 * np.asarray(du, dtype=float)[None, :]
-
-    def _step_started(self, v: FloatArray) -> FloatArray:
-        """Time-varying phase, all data fresh, every filter started: the general step
-        without its masks (same arithmetic, same results)."""
-        d = self.design
-        idx = self.seq_index
-        u = self._uniform
-        if u >= 0:  # every filter at the same index: plain views of the tables
-            gain = d.gain_table[u]
-            sinv = d.sinv_table[u]
-        else:
-            use = np.minimum(idx, self._t_len - 1)
-            gain = d.gain_table[use, self._arf]
-            sinv = d.sinv_table[use, self._arf]
-        stats = self._step_fast(v, gain, sinv)
-        if u >= 0:
-            u += 1
-            idx.fill(u)
-            self._uniform = u
-            self._steady = u >= self._t_len - 1
-        else:
-            idx += 1
-            np.minimum(idx, self._t_len, out=idx)
-            self._steady = bool(idx.min() >= self._t_len - 1)
-        return stats
 
     def _step_general(self, stale: list[int]) -> FloatArray:
         """Time-varying phase, missing data and (re)initialisation."""

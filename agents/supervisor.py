@@ -223,6 +223,8 @@ class Supervisor:
     ) -> tuple[Decision | None, Alarm | None, Accusation | None]:
         """Persistence / episode bookkeeping; the accusation for a new confirmed suspect."""
         record = self.isolator.update(tick, outcome, candidate, cls, confirmed)
+        if record is None:
+            return None, None, None
         if isinstance(record, Decision):
             k = record.suspect
             accusation = None
@@ -234,6 +236,62 @@ class Supervisor:
         if isinstance(record, Alarm):
             return None, record, None
         return None, None, None
+
+    def _judge(
+        self, tick: int, raw: tuple[str, int], tested: bool, neighbour_reports: Mapping[int, Report]
+    ) -> tuple[str, Decision | None, Alarm | None, Accusation | None]:
+        """The effective outcome of a ready tick with the raw outcome ``raw`` (``tested``:
+        from this tick's residuals, else held from an earlier tick), after the
+        suspect-consistency rules, and the records of the persistence rule."""
+        onsets = self.onsets
+        onsets.observe_own(tick, raw[0])
+        outcome = raw[0]
+        confirmed = True
+        if outcome == "isolated":
+            k = raw[1]
+            k_rep = neighbour_reports.get(k)
+            recently_flagged = tick - self._flag_seen.get(k, -(10**9)) <= self._flag_window
+            # agents.onset: relays(k): k saw its current anomaly before this observer
+            # did and named another; detected_before_me: an agent two hops from k saw
+            # it no later than this observer, adjacent to k; named_away_from: a
+            # neighbour first named an agent not on a shortest path towards k. A report
+            # candidate of k: k names another culprit (or relays one, see below)
+            if (
+                recently_flagged
+                or (k_rep is not None and k_rep.candidate != 0)
+                or onsets.relays(k)
+                or onsets.detected_before_me(self._two_hop.get(k, ()))
+                or onsets.named_away_from(k, self._distance)
+            ):
+                # k names another culprit or controlled on held data: the disturbance
+                # comes from beyond k
+                outcome = "outside"
+                self._pending = 0
+            elif self._restarted_recently(tick) and not corroborated(k, neighbour_reports):
+                # k's own report does not show the anomaly (yet: it travels one hop)
+                self._pending += 1
+                if self._pending > CORROBORATION_WAIT_TICKS:
+                    outcome = "outside"
+                else:
+                    confirmed = False
+            else:
+                self._pending = 0
+        else:
+            self._pending = 0
+        if not tested:
+            return outcome, None, None, None
+        cls = "node"
+        if raw[0] == "isolated":
+            start = (
+                tick
+                if self.isolator.current != (outcome, raw[1])
+                else (self.isolator.start_tick)
+            )
+            last = self._kin_alarm.get(raw[1])
+            window = CLASS_WINDOW_TICKS + self.isolator.persistence
+            if last is not None and last >= start - window:
+                cls = "comm"
+        return (outcome, *self._record(tick, outcome, raw[1], cls, confirmed))
 
     def step(
         self,
@@ -287,9 +345,25 @@ class Supervisor:
         # neighbour that delivered it restarts and isolating that neighbour is suspended for
         # a while. Flags are held FLAG_HOLD_TICKS (one late report does not lose them); a
         # wave of one source is relayed once per relay guard (its echoes die out).
+        # Per neighbour, in one pass: its report, the kinematic consistency of its
+        # broadcast (class "comm" vs "node") and missing data.
         waves: set[int] = set()  # sources of disturbance waves seen this tick
         carriers: list[int] = []  # the neighbours that delivered them (suspect order)
+        kinematics = self.kinematics
+        kin_threshold = kinematics.threshold
+        missing_run = self._missing_run
+        stale: list[int] = []
         for k in suspects:
+            state = neighbour_states.get(k)
+            is_fresh = fresh.get(k, True)
+            kin = kinematics.step(k, state, is_fresh)
+            if kin >= kin_threshold and math.isfinite(kin):  # NaN compares False
+                self._kin_alarm[k] = tick
+            if (state is None and k not in neighbour_states) or not is_fresh:
+                stale.append(k)
+                missing_run[k] = missing_run.get(k, 0) + 1
+            else:
+                missing_run[k] = 0
             nrep = neighbour_reports.get(k)
             if nrep is None:
                 continue
@@ -328,21 +402,6 @@ class Supervisor:
         residuals = tuple(
             [_residual(k, s, t) for k, s, t in zip(suspects, stats.tolist(), self._thr_list)]
         )
-        kinematics = self.kinematics
-        kin_threshold = kinematics.threshold
-        missing_run = self._missing_run
-        stale: list[int] = []
-        for k in suspects:
-            state = neighbour_states.get(k)
-            is_fresh = fresh.get(k, True)
-            kin = kinematics.step(k, state, is_fresh)
-            if kin >= kin_threshold and math.isfinite(kin):  # NaN compares False
-                self._kin_alarm[k] = tick
-            if (state is None and k not in neighbour_states) or not is_fresh:
-                stale.append(k)
-                missing_run[k] = missing_run.get(k, 0) + 1
-            else:
-                missing_run[k] = 0
         decision: Decision | None = None
         alarm: Alarm | None = None
         accusation: Accusation | None = None
@@ -369,53 +428,16 @@ class Supervisor:
             # ascribes to its (large-prior) unmeasured states: it gives no isolation evidence
             got = classify(suspects, stats, thresholds, None if bank.all_warm else bank.warm)
             raw = got if got is not None else self._last_raw  # no information: hold
-            onsets.observe_own(tick, raw[0])
             outcome = raw[0]
-            confirmed = True
-            if outcome == "isolated":
-                k = raw[1]
-                k_rep = neighbour_reports.get(k)
-                recently_flagged = tick - self._flag_seen.get(k, -(10**9)) <= self._flag_window
-                # agents.onset: relays(k): k saw its current anomaly before this observer
-                # did and named another; detected_before_me: an agent two hops from k saw
-                # it no later than this observer, adjacent to k; named_away_from: a
-                # neighbour first named an agent not on a shortest path towards k. A report
-                # candidate of k: k names another culprit (or relays one, see below)
-                if (
-                    recently_flagged
-                    or (k_rep is not None and k_rep.candidate != 0)
-                    or onsets.relays(k)
-                    or onsets.detected_before_me(self._two_hop.get(k, ()))
-                    or onsets.named_away_from(k, self._distance)
-                ):
-                    # k names another culprit or controlled on held data: the disturbance
-                    # comes from beyond k
-                    outcome = "outside"
-                    self._pending = 0
-                elif self._restarted_recently(tick) and not corroborated(k, neighbour_reports):
-                    # k's own report does not show the anomaly (yet: it travels one hop)
-                    self._pending += 1
-                    if self._pending > CORROBORATION_WAIT_TICKS:
-                        outcome = "outside"
-                    else:
-                        confirmed = False
-                else:
-                    self._pending = 0
-            else:
+            if outcome == "none":  # the common case, short: what _judge does with "none"
+                onsets.own.quiet(tick)
                 self._pending = 0
-            if got is not None:
-                cls = "node"
-                if raw[0] == "isolated":
-                    start = (
-                        tick
-                        if self.isolator.current != (outcome, raw[1])
-                        else (self.isolator.start_tick)
-                    )
-                    last = self._kin_alarm.get(raw[1])
-                    window = CLASS_WINDOW_TICKS + self.isolator.persistence
-                    if last is not None and last >= start - window:
-                        cls = "comm"
-                decision, alarm, accusation = self._record(tick, outcome, raw[1], cls, confirmed)
+                if got is not None:
+                    self.isolator.update(tick, outcome, raw[1])  # never a record for "none"
+            else:
+                outcome, decision, alarm, accusation = self._judge(
+                    tick, raw, got is not None, neighbour_reports
+                )
         if raw[0] != "warming" and not (raw[1] == me):
             self._last_raw = raw
         if tick <= self._source_until:
