@@ -397,28 +397,30 @@ class FrameScanner:
     Keeps at most one incomplete frame (< 280 bytes) between calls.
     """
 
-    __slots__ = ("_buf",)
+    __slots__ = ("held",)
 
     def __init__(self) -> None:
-        self._buf = b""
+        self.held = b""
+        """The start of a frame not complete yet, held back for the next :meth:`feed`
+        (read it, do not set it)."""
 
     @property
     def pending(self) -> int:
         """Bytes held back as the start of a frame not complete yet."""
-        return len(self._buf)
+        return len(self.held)
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[Scanned]:
         """Scan ``data`` appended to what was held back; returns the items found."""
-        buf = self._buf + bytes(data) if self._buf else data
+        buf = self.held + bytes(data) if self.held else data
         if not isinstance(buf, bytes | bytearray):
             buf = bytes(buf)
         items, used = scan(buf, final=False)
-        self._buf = bytes(buf[used:])
+        self.held = bytes(buf[used:])
         return items
 
     def flush(self) -> list[Scanned]:
         """End of stream: whatever is held back becomes JUNK (or frames)."""
-        buf, self._buf = self._buf, b""
+        buf, self.held = self.held, b""
         return scan(buf, final=True)[0] if buf else []
 
 

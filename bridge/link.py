@@ -181,14 +181,12 @@ class Link:
         says so, with the scanner's verdict for it.
         """
         try:
-            if type(data) is bytes and not self._scanner.pending:
+            if type(data) is bytes and not self._scanner.held:
                 msgid = whole_frame(data)
                 if msgid >= 0:
-                    out: list[ReceivedMessage] = []
-                    self._accept(data, msgid, t_ns, out)
-                    return out
+                    return self._accept(data, msgid, t_ns)
             items = self._scanner.feed(data)
-        except Exception:  # defensive: the scanner is not expected to raise
+        except Exception:  # defensive: neither is expected to raise
             log.exception("frame scanner failed; %d bytes dropped", len(data))
             self._scanner = codec.FrameScanner()
             self._c[_RECEIVED] += 1
@@ -203,11 +201,10 @@ class Link:
     def _handle(self, items: list[codec.Scanned], t_ns: int) -> list[ReceivedMessage]:
         c = self._c
         out: list[ReceivedMessage] = []
-        accept = self._accept
         for it in items:
             status = it.status
             if status is _VALID:
-                accept(it.raw, it.msgid, t_ns, out)
+                out += self._accept(it.raw, it.msgid, t_ns)
                 continue
             c[_RECEIVED] += 1
             if status is _BAD:
@@ -217,14 +214,18 @@ class Link:
             log.debug("rejected %s (%d bytes)", status.name, len(it.raw))
         return out
 
-    def _accept(self, raw: bytes, msgid: int, t_ns: int, out: list[ReceivedMessage]) -> None:
-        """Own-sysid, signing and decode checks of one CRC-valid frame; counts it once."""
+    def _accept(self, raw: bytes, msgid: int, t_ns: int) -> list[ReceivedMessage]:
+        """Own-sysid, signing and decode checks of one CRC-valid frame; counts it once.
+
+        Never raises (an exception of the verifier is not expected; one of the
+        decoder is a frame with nonsense fields: ``malformed``).
+        """
         c = self._c
         c[_RECEIVED] += 1
         sysid = raw[5]
         if sysid == self.sysid:
             c[_OWN] += 1
-            return
+            return []
         signed = False
         verifier = self.verifier
         if verifier is not None:
@@ -232,7 +233,7 @@ class Link:
             if verdict:
                 c[_VERDICT_COUNTER[verdict]] += 1
                 log.debug("rejected %s from sysid %d", verdict.name, sysid)
-                return
+                return []
             signed = True
         compid = raw[6]
         try:
@@ -240,10 +241,10 @@ class Link:
         except Exception as exc:  # nonsense fields in a CRC-valid frame
             c[_MALFORMED] += 1
             log.debug("undecodable msgid %d: %s", msgid, exc)
-            return
+            return []
         msg._signed = signed
         c[_ACCEPTED] += 1
-        out.append(ReceivedMessage(msg, raw, sysid, compid, signed))
+        return [ReceivedMessage(msg, raw, sysid, compid, signed)]
 
 
 # ------------------------------------------------------------ frame rework

@@ -51,6 +51,7 @@ __all__ = [
     "CaptureTruncatedWarning",
     "CapturedMessage",
     "read_capture",
+    "dispatch_selected",
     "read_selected",
     "warn_truncated",
 ]
@@ -455,6 +456,10 @@ def tolerant_records(
             info.error = f"corrupt after {info.messages} messages ({type(exc).__name__}: {exc})"
 
 
+Handler = Callable[[int, bytes], None]
+"""Called ``(log_ns, data)`` for each message of one channel (:func:`dispatch_selected`)."""
+
+
 def read_selected(
     path: str | Path,
     contents: CaptureContents,
@@ -462,83 +467,129 @@ def read_selected(
 ) -> Generator[tuple[int, int, bytes], None, None]:
     """``(channel_id, log_ns, data)`` of the messages on selected channels, in file order.
 
-    The fast path of replay: ``select(channel)`` is asked once per channel (when its
-    record is met) and only the messages of selected channels are sliced out and
-    yielded; the others are skipped by their header. Every message (selected or not)
-    counts in ``contents.messages`` and ``contents.counts`` (per channel id). Tolerant
-    of a cut exactly like :func:`read_capture` (``contents.complete`` / ``error``).
+    ``select(channel)`` is asked once per channel (when its record is met) and only
+    the messages of selected channels are sliced out and yielded; the others are
+    skipped by their header. Every message (selected or not) counts in
+    ``contents.messages`` and ``contents.counts`` (per channel id). Tolerant of a cut
+    exactly like :func:`read_capture` (``contents.complete`` / ``error``).
+    :func:`dispatch_selected` is the same walk with a handler per channel (no
+    generator step per message).
 
     Raises
     ------
     CaptureError
         When the file cannot be opened or is not an MCAP file at all.
     """
-    selected: set[int] = set()
+    pending: list[tuple[int, int, bytes]] = []
+
+    def handler(channel: Channel) -> Handler | None:
+        if not select(channel):
+            return None
+        cid = channel.id
+        append = pending.append
+        return lambda log_ns, data: append((cid, log_ns, data))
+
+    for _ in _dispatch(path, contents, handler):  # once per chunk or loose message
+        yield from pending
+        pending.clear()
+    yield from pending
+
+
+def dispatch_selected(
+    path: str | Path,
+    contents: CaptureContents,
+    select: Callable[[Channel], Handler | None],
+) -> None:
+    """Call a handler for every message on a selected channel, in file order.
+
+    The fast path of replay: ``select(channel)`` is asked once per channel (when its
+    record is met) and returns the channel's handler, or None to skip its messages
+    (by their header, nothing is sliced); ``handler(log_ns, data)`` is then called
+    for each of its messages. Counting (``contents.messages``, ``contents.counts``)
+    and tolerance of a cut are those of :func:`read_selected`.
+
+    Raises
+    ------
+    CaptureError
+        When the file cannot be opened or is not an MCAP file at all.
+    """
+    for _ in _dispatch(path, contents, select):
+        pass
+
+
+def _dispatch(
+    path: str | Path,
+    contents: CaptureContents,
+    select: Callable[[Channel], Handler | None],
+) -> Iterator[None]:
+    """The walk of :func:`dispatch_selected`; yields after each chunk (and loose record)."""
+    handlers: dict[int, Handler] = {}
     seen: set[int] = set()  # channel ids select() was asked about
     counts = contents.counts
 
-    def walk(
-        buf: bytes, info: CaptureContents, _wanted: frozenset[str] | None
-    ) -> Iterator[tuple[int, int, bytes]]:
+    def ask(ch: Channel) -> None:
+        seen.add(ch.id)
+        fn = select(ch)
+        if fn is not None:
+            handlers[ch.id] = fn
+
+    def walk(buf: bytes, info: CaptureContents) -> Iterator[None]:
         end = len(buf)
         off = 0
         head = _RECORD_HEAD.unpack_from
         mhead = _MSG_PEEK.unpack_from
         channels = info.channels
-        take = selected
-        while off < end:
-            opcode, length = head(buf, off)
-            body = off + 9
-            off = body + length
-            if off > end:
-                raise McapError("chunk record runs past the end of its chunk")
-            if opcode == _OP_MESSAGE:
-                channel_id, log_ns = mhead(buf, body)
-                info.messages += 1
-                n = counts.get(channel_id)
-                if n is None:
-                    if channel_id not in channels:
-                        raise McapError(f"message on unknown channel {channel_id}")
-                    n = 0
-                counts[channel_id] = n + 1
-                if channel_id in take:
-                    yield channel_id, log_ns, buf[body + 22 : off]
-            elif opcode == _OP_CHANNEL:
-                ch = Channel.read(ReadDataStream(io.BytesIO(buf[body:off])))
-                channels[ch.id] = ch
-                seen.add(ch.id)
-                if select(ch):
-                    take.add(ch.id)
-            elif opcode == _OP_SCHEMA:
-                sc = Schema.read(ReadDataStream(io.BytesIO(buf[body:off])))
-                info.schemas[sc.id] = sc
-
-    def chunk(
-        record: bytes, info: CaptureContents, wanted: frozenset[str] | None
-    ) -> Iterator[tuple[int, int, bytes]]:
-        return walk(_chunk_data(record), info, wanted)
+        get = handlers.get
+        n_messages = 0
+        try:
+            while off < end:
+                opcode, length = head(buf, off)
+                body = off + 9
+                off = body + length
+                if off > end:
+                    raise McapError("chunk record runs past the end of its chunk")
+                if opcode == _OP_MESSAGE:
+                    channel_id, log_ns = mhead(buf, body)
+                    n_messages += 1
+                    n = counts.get(channel_id)
+                    if n is None:
+                        if channel_id not in channels:
+                            raise McapError(f"message on unknown channel {channel_id}")
+                        n = 0
+                    counts[channel_id] = n + 1
+                    fn = get(channel_id)
+                    if fn is not None:
+                        fn(log_ns, buf[body + 22 : off])
+                elif opcode == _OP_CHANNEL:
+                    ch = Channel.read(ReadDataStream(io.BytesIO(buf[body:off])))
+                    channels[ch.id] = ch
+                    ask(ch)
+                elif opcode == _OP_SCHEMA:
+                    sc = Schema.read(ReadDataStream(io.BytesIO(buf[body:off])))
+                    info.schemas[sc.id] = sc
+        finally:
+            info.messages += n_messages
+        yield None
 
     def top_channels() -> None:  # channels defined outside chunks (foreign writers)
         for cid, ch in contents.channels.items():
             if cid not in seen:
-                seen.add(cid)
-                if select(ch):
-                    selected.add(cid)
+                ask(ch)
 
     def loose(
-        record: bytes, info: CaptureContents, wanted: frozenset[str] | None
-    ) -> Iterator[tuple[int, int, bytes]]:
+        record: bytes, info: CaptureContents, _wanted: frozenset[str] | None
+    ) -> Iterator[None]:
         top_channels()
-        return walk(record, info, wanted)
+        return walk(record, info)
 
-    def chunk_after_top(
-        record: bytes, info: CaptureContents, wanted: frozenset[str] | None
-    ) -> Iterator[tuple[int, int, bytes]]:
+    def chunk(
+        record: bytes, info: CaptureContents, _wanted: frozenset[str] | None
+    ) -> Iterator[None]:
         if len(seen) != len(info.channels):
             top_channels()
-        return chunk(record, info, wanted)
+        return walk(_chunk_data(record), info)
 
-    yield from tolerant_records(path, contents, None, chunk_after_top, loose)
+    yield from tolerant_records(path, contents, None, chunk, loose)
 
 
 def _read_exact(stream: IO[bytes], n: int) -> bytes:

@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
 from bridge.codec import STX
-from bridge.mcap_io import read_selected
+from bridge.mcap_io import Handler, dispatch_selected
 from bridge.recorder import (
     CaptureContents,
     CaptureError,
@@ -409,6 +409,8 @@ def _state_of(data: bytes) -> tuple[int, list[float]]:
 
 _RX, _TX, _STATE, _TRUTH = range(4)
 _KINDS = {"rx": _RX, "tx": _TX, "state": _STATE, "truth": _TRUTH}
+_TICK_ID = MSGID_TICK.to_bytes(3, "little")
+"""Bytes 7-9 (the message id) of a MAVGUARD_TICK frame."""
 
 
 def _replay_group(
@@ -421,10 +423,12 @@ def _replay_group(
 ) -> ReplayResult:
     """Replay the agents ``ids`` of ``capture`` (one process).
 
-    Only the channels this needs are sliced out of the chunks
-    (:func:`bridge.mcap_io.read_selected`): ``/uav/{id}/rx``, ``state`` and
-    ``truth`` of these agents (and every raw channel with ``on_frame``); the
-    ``tx`` frames are only counted.
+    Only the channels this needs are sliced out of the chunks and handed to their
+    handler (:func:`bridge.mcap_io.dispatch_selected`): ``/uav/{id}/rx``, ``state``
+    and ``truth`` of these agents (and every raw channel with ``on_frame``); the
+    ``tx`` frames are only counted. Every handler first steps all agents when the
+    log time moves past the current tick, so the order of events is that of one
+    loop over the file in log-time order.
     """
     from agents.model import initial_states
 
@@ -439,62 +443,90 @@ def _replay_group(
         lag = capture_monitor_lag(info) if monitor_lag is None else monitor_lag
         agents.update({i: _AgentReplayer(i, scenario, initial[i - 1], lag) for i in ids})
 
-    routes: dict[int, tuple[int, _AgentReplayer | None, str]] = {}
     tx_channels: dict[int, _AgentReplayer] = {}
+    current_ns = -1
+    tick = -1
 
-    def select(channel: Any) -> bool:
+    def advance(log_ns: int) -> None:
+        """The log time moved past the current tick: step every agent on it."""
+        nonlocal current_ns, tick
+        if current_ns >= 0:
+            for each in agents.values():
+                each.step()
+        current_ns = log_ns
+        tick = int(round(log_ns / period_ns))
+        if progress is not None:
+            progress(log_ns)
+
+    def raw_handler(topic: str) -> Handler:  # a raw channel wanted only for on_frame
+        def on_raw(log_ns: int, data: bytes) -> None:
+            if log_ns > current_ns:
+                advance(log_ns)
+            if on_frame is not None:
+                on_frame(topic, data, log_ns)
+
+        return on_raw
+
+    def rx_handler(agent: _AgentReplayer, topic: str) -> Handler:
+        receive, add, members = agent.receive, agent.add, agent.members
+
+        def on_rx(log_ns: int, data: bytes) -> None:
+            if log_ns > current_ns:
+                advance(log_ns)
+            if on_frame is not None:
+                on_frame(topic, data, log_ns)
+            # AgentLoop._deliver: barrier markers are recorded but never checked, and
+            # only the frames the step uses are (uses_frame); frame_msgid inlined (a
+            # slice of 3 bytes only when the frame has a full header)
+            if (data[7:10] == _TICK_ID and data[0] == STX) or not uses_frame(
+                data, members, agent.neighbours
+            ):
+                agent.unchecked += 1
+            else:
+                add(receive(data, log_ns), tick)
+
+        return on_rx
+
+    def state_handler(agent: _AgentReplayer) -> Handler:
+        def on_state(log_ns: int, data: bytes) -> None:
+            if log_ns > current_ns:
+                advance(log_ns)
+            agent.state_tick, agent.state = _state_of(data)
+
+        return on_state
+
+    def truth_handler(agent: _AgentReplayer) -> Handler:
+        truth = agent.truth
+
+        def on_truth(log_ns: int, data: bytes) -> None:
+            if log_ns > current_ns:
+                advance(log_ns)
+            truth.append(_state_of(data)[1])
+
+        return on_truth
+
+    def select(channel: Any) -> Handler | None:
         if not agents:
             build()
         try:
             kind = _KINDS.get(topic_family(channel.topic), -1)
         except CaptureError:
-            return False  # a topic of a newer mavguard: not needed here
+            return None  # a topic of a newer mavguard: not needed here
         agent = agents.get(topic_agent(channel.topic) or 0)
         if kind == _TX and agent is not None:
             tx_channels[channel.id] = agent
-        wanted = (kind in (_RX, _TX) and on_frame is not None) or (
-            agent is not None and kind in (_RX, _STATE, _TRUTH)
-        )
-        if wanted:
-            routes[channel.id] = (kind, agent, channel.topic)
-        return wanted
+        if agent is not None:
+            if kind == _RX:
+                return rx_handler(agent, channel.topic)
+            if kind == _STATE:
+                return state_handler(agent)
+            if kind == _TRUTH:
+                return truth_handler(agent)
+        if kind in (_RX, _TX) and on_frame is not None:
+            return raw_handler(channel.topic)
+        return None
 
-    current_ns = -1
-    tick = -1
-    for cid, log_ns, data in read_selected(capture, info, select):
-        if log_ns > current_ns:
-            if current_ns >= 0:
-                for each in agents.values():
-                    each.step()
-            current_ns = log_ns
-            tick = int(round(log_ns / period_ns))
-            if progress is not None:
-                progress(log_ns)
-        kind, agent, topic = routes[cid]
-        if kind == _RX:
-            if on_frame is not None:
-                on_frame(topic, data, log_ns)
-            if agent is None:
-                continue
-            # AgentLoop._deliver: barrier markers are recorded but never checked, and
-            # only the frames the step uses are (uses_frame); frame_msgid inlined
-            if (
-                len(data) >= 10
-                and data[0] == STX
-                and (data[7] | (data[8] << 8) | (data[9] << 16)) == MSGID_TICK
-            ) or not uses_frame(data, agent.members, agent.neighbours):
-                agent.unchecked += 1
-            else:
-                agent.add(agent.receive(data, log_ns), tick)
-        elif kind == _TX:
-            if on_frame is not None:
-                on_frame(topic, data, log_ns)
-        elif agent is None:
-            continue
-        elif kind == _STATE:
-            agent.state_tick, agent.state = _state_of(data)
-        else:
-            agent.truth.append(_state_of(data)[1])
+    dispatch_selected(capture, info, select)
     if not agents:
         build()  # a capture without channels
     # a cut inside the last tick leaves agents without their state: they are not stepped

@@ -26,7 +26,8 @@ measures; CPU seconds are printed next to wall seconds because on the shared
      InputAssembler, Supervisor.step, the rest.
 4. Raw Recorder write / reader speed.
 
-Usage: ``python -m tools.bench_capture [--scenario node-attack] [--repeat 5] [--processes]``
+Usage: ``python -m tools.bench_capture [--scenario node-attack] [--repeat 5] [--processes]
+[--capture CAPTURE]`` (``--capture``: section 3 on that capture, nothing recorded)
 """
 
 from __future__ import annotations
@@ -278,21 +279,29 @@ def bench_replay(scenario: Any, capture: Path, repeat: int, work: Path) -> None:
 
     sim_s = scenario.duration_s
 
-    def cold(jobs: int) -> Callable[[], None]:
-        def run() -> None:
-            monitor.design_bank.cache_clear()
-            replay_capture(capture, scenario, jobs=jobs)
+    memo = {"all": False}  # every design of the capture memoised in this process
 
-        return run
+    def clear() -> None:
+        monitor.design_bank.cache_clear()
+        memo["all"] = False
 
-    def warm(jobs: int) -> Callable[[], Any]:
+    def prime() -> None:
+        # a worker's designs die with it: after a cold 2-job replay this process holds
+        # only its own agents' designs, so warm runs first replay once in one process
+        if not memo["all"]:
+            replay_capture(capture, scenario)
+            memo["all"] = True
+
+    def replay(jobs: int) -> Callable[[], Any]:
         return lambda: replay_capture(capture, scenario, jobs=jobs)
 
-    replay_capture(capture, scenario)  # imports, memo
-    runs = {"cold 1": cold(1), "cold 2": cold(2), "warm 1": warm(1), "warm 2": warm(2)}
+    replay_capture(capture, scenario)  # imports
+    runs = {"cold 1": (clear, 1), "cold 2": (clear, 2), "warm 1": (prime, 1), "warm 2": (prime, 2)}
     best = {k: (float("inf"), float("inf"), float("inf")) for k in runs}
     for _ in range(repeat):
-        for k, fn in runs.items():
+        for k, (prepare, jobs) in runs.items():
+            prepare()
+            fn = replay(jobs)
             kids = resource.getrusage(resource.RUSAGE_CHILDREN)
             w, c = _timed(fn)
             after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -435,15 +444,33 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--proc-repeat", type=int, default=3)
     parser.add_argument("--messages", type=int, default=200_000)
+    parser.add_argument(
+        "--capture",
+        type=Path,
+        default=None,
+        help="replay this capture (scenario from its metadata) instead of recording one: "
+        "sections 1 and 2 are skipped",
+    )
     args = parser.parse_args(argv)
     from tools.scenario import load_scenario
 
-    scenario = load_scenario(args.scenario)
+    if args.capture is not None:
+        import tomllib
+
+        from bridge.replay import read_scenario_toml
+        from tools.scenario import scenario_from_dict
+
+        scenario = scenario_from_dict(tomllib.loads(read_scenario_toml(args.capture)[1]))
+    else:
+        scenario = load_scenario(args.scenario)
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}")
     with tempfile.TemporaryDirectory(prefix="bench-capture-") as tmp:
         work = Path(tmp)
-        capture = bench_overhead(scenario, args.repeat, work)
-        if args.processes:
+        if args.capture is not None:
+            capture = args.capture
+        else:
+            capture = bench_overhead(scenario, args.repeat, work)
+        if args.processes and args.capture is None:
             bench_processes(args.proc_repeat, work)
         bench_replay(scenario, capture, args.repeat, work)
         bench_recorder(work, args.messages)
