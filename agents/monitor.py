@@ -51,6 +51,10 @@ from agents.uio import check_existence
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
+_matmul = np.matmul
+_subtract = np.subtract
+_add_reduce = np.add.reduce
+
 READY_STD_FACTOR = 2.0
 """Ready when every innovation std is within this factor of its steady-state value."""
 COV_TOL = 1e-4
@@ -360,7 +364,9 @@ class Bank:
         self._started = False
         """Every filter has been initialised (no sequence index -1)."""
         self._arf = np.arange(nf)
-        self._held: dict[int, FloatArray] = {}
+        self._last_values: list[FloatArray] | None = None
+        """The ``values`` of the last step: [own, each suspect's value]."""
+        self._value_pos = {k: 1 + f for f, k in enumerate(d.suspects)}
         self._obs_and_nbr_rows = _rows(d.graph, (d.observer,) + d.suspects)
         # Fast paths (all data fresh, every filter started): the tick's values, stacked as
         # v = [own, neighbour states in suspect order] (flat, n = 2 axes per node), go
@@ -389,6 +395,9 @@ class Bank:
         self._ge = np.empty((nf, self._full, d.axes))
         self._xbufs = (np.empty_like(self.x_hat), np.empty_like(self.x_hat))
         self._warm_from = d.warmup_ticks - 1
+        self._phi = d.model.phi
+        # w for every filter: the same elementwise sum as broadcasting (F, 2N, axes) + w
+        self._w = np.ascontiguousarray(np.broadcast_to(d.model.w, self.x_hat.shape))
 
     @property
     def warm(self) -> NDArray[np.bool_]:
@@ -456,23 +465,39 @@ class Bank:
             (the filter decoupled from it takes its measured state as input anyway), so the
             prediction stays exact and nothing restarts.
         """
-        d = self.design
-        if corrections:
-            self._correct(corrections)
         stale: list[int] = []
         values = [own_state]
-        held = self._held
-        for j in d.suspects:
+        for j in self.design.suspects:
             val = neighbour_states.get(j)
             if val is None:
                 stale.append(j)
-                val = held.get(j)
-                if val is None:
-                    val = own_state
+                val = self.recall(j, own_state)
             elif not fresh.get(j, True):
                 stale.append(j)
             values.append(val)
-            held[j] = val
+        return self.step_values(values, stale, corrections)
+
+    def recall(self, node: int, default: FloatArray) -> FloatArray:
+        """The value of ``node`` the last step used (``default`` if none yet): a missing
+        neighbour's stand-in."""
+        last = self._last_values
+        pos = self._value_pos.get(node)
+        return default if last is None or pos is None else last[pos]
+
+    def step_values(
+        self,
+        values: list[FloatArray],
+        stale: list[int],
+        corrections: Mapping[int, FloatArray] | None = None,
+    ) -> FloatArray:
+        """:meth:`step` on collected values: ``values`` = [own state, then the value of each
+        suspect in ``design.suspects`` order (a missing one: :meth:`recall`)], ``stale``
+        the suspects whose value is not fresh (held or missing). The bank keeps ``values``
+        (for :meth:`recall`): the caller must not change it afterwards."""
+        d = self.design
+        if corrections:
+            self._correct(corrections)
+        self._last_values = values
         # (nodes * n,): [p_x, v_x, p_y, v_y(, ...)] of the observer, then each suspect
         v = np.concatenate(values, dtype=np.float64)
         if not self.nf:
@@ -500,17 +525,18 @@ class Bank:
                 use = np.minimum(self.seq_index, self._t_len - 1)
                 gain = d.gain_table[use, self._arf]
                 sinv = d.sinv_table[use, self._arf]
+            # (positional out= and axis: the same calls, less argument parsing)
             x = self.x_hat
             xf = x.reshape(-1)  # a view: x_hat is always contiguous
-            xf[self._x_in] = v.take(self._v_in)  # each filter's input: its suspect
-            e = np.subtract(v.take(self._v_meas), xf.take(self._x_meas), out=self._e)
-            se = np.matmul(sinv, e, out=self._se)
+            xf[self._x_in] = v[self._v_in]  # each filter's input: its suspect
+            e = _subtract(v[self._v_meas], xf[self._x_meas], self._e)
+            se = _matmul(sinv, e, self._se)
             se *= e
-            stats = np.add.reduce(se, axis=(1, 2))
+            stats = _add_reduce(se, (1, 2))
             a, b = self._xbufs
-            nxt = np.matmul(d.model.phi, x, out=b if x is a else a)
-            nxt += d.model.w
-            nxt += np.matmul(gain, e, out=self._ge)
+            nxt = _matmul(self._phi, x, b if x is a else a)
+            nxt += self._w
+            nxt += _matmul(gain, e, self._ge)
             self.x_hat = nxt
             if not self._steady:
                 idx = self.seq_index

@@ -353,12 +353,21 @@ class Supervisor:
         kin_threshold = kinematics.threshold
         missing_run = self._missing_run
         stale: list[int] = []
+        values = [own_state]  # what the bank steps on (agents.monitor.Bank.step_values)
+        not_fresh: list[int] = []
         for k in suspects:
             state = neighbour_states.get(k)
             is_fresh = fresh.get(k, True)
             kin = kinematics.step(k, state, is_fresh)
             if kin >= kin_threshold and math.isfinite(kin):  # NaN compares False
                 self._kin_alarm[k] = tick
+            if state is None:
+                not_fresh.append(k)
+                values.append(bank.recall(k, own_state))
+            else:
+                if not is_fresh:
+                    not_fresh.append(k)
+                values.append(state)
             if (state is None and k not in neighbour_states) or not is_fresh:
                 stale.append(k)
                 missing_run[k] = missing_run.get(k, 0) + 1
@@ -396,12 +405,12 @@ class Supervisor:
                 if tick - self._last_relay.get(src, -(10**9)) > self._relay_guard:
                     self._last_relay[src] = tick
                     self._relay = (src, tick + FLAG_HOLD_TICKS - 1)
-        stats = bank.step(own_state, neighbour_states, fresh, corrections)
+        stats = bank.step_values(values, not_fresh, corrections)
         self.ready = bank.last_ready
         thresholds = self._thresholds
-        residuals = tuple(
-            [_residual(k, s, t) for k, s, t in zip(suspects, stats.tolist(), self._thr_list)]
-        )
+        thr_list = self._thr_list
+        st = stats.tolist()
+        residuals = tuple(map(_residual, suspects, st, thr_list))
         decision: Decision | None = None
         alarm: Alarm | None = None
         accusation: Accusation | None = None
@@ -426,7 +435,14 @@ class Supervisor:
         else:
             # a filter restarted less than the warm-up ago may be blind to a disturbance it
             # ascribes to its (large-prior) unmeasured states: it gives no isolation evidence
-            got = classify(suspects, stats, thresholds, None if bank.all_warm else bank.warm)
+            for x, t in zip(st, thr_list):  # classify's first test, on the lists at hand
+                if not x < t:  # NaN compares False
+                    got = classify(
+                        suspects, stats, thresholds, None if bank.all_warm else bank.warm
+                    )
+                    break
+            else:
+                got = ("none", 0)
             raw = got if got is not None else self._last_raw  # no information: hold
             outcome = raw[0]
             if outcome == "none":  # the common case, short: what _judge does with "none"
