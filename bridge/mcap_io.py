@@ -61,7 +61,7 @@ _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 
 _OP_METADATA, _OP_DATA_END = 0x0C, 0x0F
 _RECORD_HEAD = struct.Struct("<BQ")
 _MESSAGE_HEAD = struct.Struct("<HIQQ")
-_MSG_PEEK = struct.Struct("<H4xQ")  # channel id and log time of a message record body
+_MSG_RECORD_PEEK = struct.Struct("<BQH4xQ")  # opcode, length, channel id, log time
 _CHUNK_HEAD = struct.Struct("<QQQII")
 _RECORD_LIMIT = 1 << 30
 
@@ -537,26 +537,31 @@ def _dispatch(
         end = len(buf)
         off = 0
         head = _RECORD_HEAD.unpack_from
-        mhead = _MSG_PEEK.unpack_from
+        peek = _MSG_RECORD_PEEK.unpack_from
+        peek_limit = end - _MSG_RECORD_PEEK.size  # a record from here on is no message
         channels = info.channels
         get = handlers.get
         n_messages = 0
         try:
             while off < end:
-                opcode, length = head(buf, off)
+                if off <= peek_limit:  # opcode, length and, for a message, channel and time
+                    opcode, length, channel_id, log_ns = peek(buf, off)
+                else:
+                    opcode, length = head(buf, off)
+                    if opcode == _OP_MESSAGE:
+                        raise McapError("message record shorter than its header")
                 body = off + 9
                 off = body + length
                 if off > end:
                     raise McapError("chunk record runs past the end of its chunk")
                 if opcode == _OP_MESSAGE:
-                    channel_id, log_ns = mhead(buf, body)
                     n_messages += 1
-                    n = counts.get(channel_id)
-                    if n is None:
+                    try:
+                        counts[channel_id] += 1
+                    except KeyError:
                         if channel_id not in channels:
-                            raise McapError(f"message on unknown channel {channel_id}")
-                        n = 0
-                    counts[channel_id] = n + 1
+                            raise McapError(f"message on unknown channel {channel_id}") from None
+                        counts[channel_id] = 1
                     fn = get(channel_id)
                     if fn is not None:
                         fn(log_ns, buf[body + 22 : off])
