@@ -39,34 +39,41 @@ def classify(
     disturbance to its large-prior unmeasured states). Returns ``(outcome, candidate)``, or
     None when the evidence is incomplete (the caller holds its previous outcome).
     """
-    # plain Python on the (F,) values: exact comparisons, no numpy call overhead per tick
+    # plain Python on the (F,) values: exact comparisons, no numpy call overhead per tick.
+    # Per filter: "below" (s < t), evidence only if warm; "above" (s >= t); neither (NaN):
+    # not tested. All below -> none; any filter that is no evidence -> None (incomplete:
+    # "outside" would need every one above); else by the number of warm filters below.
     st = stats.tolist() if isinstance(stats, np.ndarray) else [float(v) for v in stats]
     th = thresholds.tolist() if isinstance(thresholds, np.ndarray) else list(thresholds)
-    for s, t in zip(st, th, strict=True):
-        if not s < t:  # NaN compares False
-            break
-    else:
-        return ("none", 0)
-    low = [s < t for s, t in zip(st, th, strict=True)]
-    above = [s >= t for s, t in zip(st, th, strict=True)]
-    if warm is None:
-        below = low
-    else:
+    wl = None
+    if warm is not None:
         wl = warm.tolist() if isinstance(warm, np.ndarray) else list(warm)
-        below = [bool(lo and w) for lo, w in zip(low, wl, strict=True)]
-    known = [a or b for a, b in zip(above, below, strict=True)]
-    if not all(known):
-        if (
-            all(a for a, k in zip(above, known, strict=True) if k)
-            and not any(below)
-            and all(a or not math.isfinite(s) for a, s in zip(above, st, strict=True))
-        ):
-            return ("outside", 0) if all(above) else None
+        if len(wl) != len(st):
+            raise ValueError("warm and stats differ in length")
+    all_low = True
+    unknown = False
+    n_below = 0
+    first_below = -1
+    for i, (s, t) in enumerate(zip(st, th, strict=True)):
+        if s < t:
+            if wl is None or wl[i]:
+                n_below += 1
+                if first_below < 0:
+                    first_below = i
+            else:
+                unknown = True  # a cold filter below: no evidence
+        else:
+            all_low = False
+            if not s >= t:  # NaN: not tested
+                unknown = True
+    if all_low:
+        return ("none", 0)
+    if unknown:
         return None
-    if not any(below):
+    if n_below == 0:
         return ("outside", 0)
-    if len(suspects) >= 2 and sum(below) == 1:
-        return ("isolated", int(suspects[below.index(True)]))
+    if len(suspects) >= 2 and n_below == 1:
+        return ("isolated", int(suspects[first_below]))
     return ("ambiguous", 0)
 
 

@@ -555,10 +555,12 @@ class Bank:
 
     def _correct(self, corrections: Mapping[int, FloatArray]) -> None:
         bd1 = self.design.model.bd1  # (2, 1)
+        x = self.x_hat
+        node_row = self._node_row
         for j, du in corrections.items():
-            row = self._node_row.get(j)
+            row = node_row.get(j)
             if row is not None:  # a removed node is no longer in the model
-                self.x_hat[:, row : row + 2, :] += bd1 * np.asarray(du, dtype=float)[None, :]
+                x[:, row : row + 2, :] += bd1 * np.asarray(du, dtype=float)  # (2, axes)
 
     def _step_general(self, stale: list[int]) -> FloatArray:
         """Time-varying phase, missing data and (re)initialisation."""

@@ -361,18 +361,17 @@ class Supervisor:
             kin = kinematics.step(k, state, is_fresh)
             if kin >= kin_threshold and math.isfinite(kin):  # NaN compares False
                 self._kin_alarm[k] = tick
-            if state is None:
-                not_fresh.append(k)
-                values.append(bank.recall(k, own_state))
-            else:
-                if not is_fresh:
-                    not_fresh.append(k)
+            if state is not None and is_fresh:  # the common case
                 values.append(state)
-            if (state is None and k not in neighbour_states) or not is_fresh:
-                stale.append(k)
-                missing_run[k] = missing_run.get(k, 0) + 1
-            else:
                 missing_run[k] = 0
+            else:
+                not_fresh.append(k)  # the bank does not test it
+                values.append(state if state is not None else bank.recall(k, own_state))
+                if not is_fresh or k not in neighbour_states:  # missing data
+                    stale.append(k)
+                    missing_run[k] = missing_run.get(k, 0) + 1
+                else:  # an entry None marked fresh: the bank holds it, no missing data
+                    missing_run[k] = 0
             nrep = neighbour_reports.get(k)
             if nrep is None:
                 continue
