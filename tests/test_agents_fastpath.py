@@ -1,0 +1,163 @@
+"""The per-tick fast paths give the same results to the last bit as the plain forms.
+
+Supervisor.step runs once per agent-tick (live and in replay); its fast paths take
+shortcuts in the Python around the arithmetic, never in the arithmetic itself. These
+tests pin that: the bank's fresh-data path against its general path, the one-pass
+``classify`` against the list form it replaced, the unrolled kinematic test against its
+loop, and the supervisor's record constructors against the dataclasses'.
+(``python -m tools.golden_supervisor`` checks whole scenarios step by step.)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import pytest
+
+from agents import supervisor as sup_mod
+from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
+from agents.events import Residual, SupervisorOutput
+from agents.formation import swarm_graph
+from agents.isolation import classify
+from agents.kinematics import KinematicCheck
+from agents.model import axis_discrete, axis_model, initial_states
+from agents.monitor import Bank, design_bank
+from agents.noise import noise_model
+
+RATE = 50.0
+
+
+def _trajectory(swarm: SwarmConfig, ticks: int, seed: int = 1) -> np.ndarray:
+    """(ticks, N, n) attack-free closed loop, float32-rounded like broadcasts."""
+    vehicle = VehicleConfig()
+    graph = swarm_graph(swarm)
+    design = design_bank(1, graph, swarm, vehicle, MonitorConfig(), RATE)
+    model = axis_model(graph, vehicle, RATE, design.offsets)
+    x0 = initial_states(swarm, seed)  # (N, n)
+    axes = swarm.axes
+    n = swarm.agents
+    xa = np.stack([x0[:, 2 * a : 2 * a + 2].reshape(-1) for a in range(axes)], axis=1)
+    out = np.empty((ticks, n, 2 * axes))
+    for t in range(ticks):
+        out[t] = xa.reshape(n, 2, axes).transpose(0, 2, 1).reshape(n, 2 * axes)
+        xa = model.phi @ xa + model.w
+    return out.astype(np.float32).astype(np.float64)
+
+
+class _GeneralBank(Bank):
+    """A bank that always takes the general (masked) path."""
+
+    def step_values(self, values, stale, corrections=None):  # type: ignore[no-untyped-def]
+        self._started = False  # the general path recomputes it, the fast path needs it
+        return super().step_values(values, stale, corrections)
+
+
+@pytest.mark.parametrize(
+    ("agents", "graph", "axes"), [(6, "cycle", 2), (8, "circulant:1,2", 3)]
+)
+def test_bank_fast_path_equals_general_path(agents: int, graph: str, axes: int) -> None:
+    swarm = SwarmConfig(
+        agents=agents, graph_name=graph, formation_name="hexagon" if agents == 6 else "circle",
+        axes=axes,
+    )
+    design = design_bank(1, swarm_graph(swarm), swarm, VehicleConfig(), MonitorConfig(), RATE)
+    ticks = design.sequence_ticks + 250  # restarts at <= 150, then into steady state
+    traj = _trajectory(swarm, ticks)
+    fast, general = Bank(design), _GeneralBank(design)
+    nbrs = design.suspects
+    rng = np.random.default_rng(3)
+    for t in range(ticks):
+        states = {j: traj[t, j - 1] for j in nbrs}
+        fresh = {j: True for j in nbrs}
+        if t in (40, 41, 130):  # missing data: the fast bank takes its general path too
+            fresh[nbrs[0]] = False
+        if t == 150:
+            del states[nbrs[-1]]
+        corrections = {nbrs[-1]: rng.normal(size=axes) * 1e-3} if t % 37 == 5 else None
+        if t == 120:
+            fast.reinitialise(keep=(nbrs[0],))
+            general.reinitialise(keep=(nbrs[0],))
+        a = fast.step(traj[t, 0], states, fresh, corrections)
+        b = general.step(traj[t, 0], states, fresh, corrections)
+        assert a.tobytes() == b.tobytes(), t
+        assert fast.x_hat.tobytes() == general.x_hat.tobytes(), t
+        assert fast.all_warm == bool(fast.warm.all()), t
+        last = design.sequence_ticks - 1  # the index the gain table is read at
+        assert (np.minimum(fast.seq_index, last) == np.minimum(general.seq_index, last)).all()
+    assert fast._steady  # the steady-state path was exercised
+
+
+def _classify_reference(
+    suspects: Sequence[int], stats: np.ndarray, thresholds: np.ndarray,
+    warm: np.ndarray | None = None,
+) -> tuple[str, int] | None:
+    """``classify`` as it was written before the one-pass form (commit 418b529)."""
+    st = [float(v) for v in stats]
+    th = [float(v) for v in thresholds]
+    above = [s >= t for s, t in zip(st, th, strict=True)]
+    low = [s < t for s, t in zip(st, th, strict=True)]
+    below = low if warm is None else [bool(lo and w) for lo, w in zip(low, warm, strict=True)]
+    if all(low):
+        return ("none", 0)
+    known = [a or b for a, b in zip(above, below, strict=True)]
+    if not all(known):
+        if (
+            all(a for a, k in zip(above, known, strict=True) if k)
+            and not any(below)
+            and all(a or not math.isfinite(s) for a, s in zip(above, st, strict=True))
+        ):
+            return ("outside", 0) if all(above) else None
+        return None
+    if not any(below):
+        return ("outside", 0)
+    if len(suspects) >= 2 and sum(below) == 1:
+        return ("isolated", int(suspects[below.index(True)]))
+    return ("ambiguous", 0)
+
+
+def test_classify_equals_the_list_form_on_every_combination() -> None:
+    values = [0.0, 1.0, 2.0, 3.0, float("nan"), float("inf")]  # threshold 2.0: below/equal/above
+    cases = 0
+    for nf in (1, 2, 3, 4):
+        suspects = tuple(range(10, 10 + nf))
+        thresholds = np.full(nf, 2.0)
+        for stats in itertools.product(values, repeat=nf):
+            warms = [None] + [np.array(w) for w in itertools.product([False, True], repeat=nf)]
+            for warm in warms:
+                got = classify(suspects, np.array(stats), thresholds, warm)
+                assert got == _classify_reference(suspects, np.array(stats), thresholds, warm)
+                cases += 1
+    assert cases > 20000
+    with pytest.raises(ValueError):
+        classify((1, 2), np.zeros(2), np.ones(2), np.array([True]))
+
+
+def test_kinematic_check_unrolled_equals_loop() -> None:
+    swarm, vehicle = SwarmConfig(), VehicleConfig()
+    ad1, bd1 = axis_discrete(vehicle, RATE)
+    args = (ad1, bd1, noise_model(swarm, vehicle), 2, 1e-9)
+    unrolled, loop = KinematicCheck(*args), KinematicCheck(*args)
+    loop._two = False
+    rng = np.random.default_rng(5)
+    for t in range(200):
+        state = rng.normal(size=4) * 10.0 ** rng.integers(-6, 3)
+        fresh = t % 17 != 3
+        a, b = unrolled.step(2, state, fresh), loop.step(2, state, fresh)
+        assert (math.isnan(a) and math.isnan(b)) or a == b
+
+
+def test_record_constructors_equal_the_dataclasses() -> None:
+    r = sup_mod._residual(2, 0.5, 58.3)
+    assert r == Residual(2, 0.5, 58.3) and repr(r) == repr(Residual(2, 0.5, 58.3))
+    rep = sup_mod._report(1, 7, "isolated", 2, True, (r,))
+    assert rep == sup_mod.Report(1, 7, "isolated", 2, True, (r,))
+    out = sup_mod._output(7, True, (r,), "isolated", 2, rep, None, None, None, None, None)
+    assert out == SupervisorOutput(7, True, (r,), "isolated", 2, rep)
+    for obj in (r, rep, out):  # every field set, no other attribute
+        assert list(vars(obj)) == [f.name for f in dataclasses.fields(obj)]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        out.tick = 8  # type: ignore[misc]
