@@ -3,9 +3,10 @@
 Usage: ``python -m tools.bench_monitor [--sizes 6 20 50] [--ticks 2000] [--threads 1]``
 
 For each N and graph (cycle, circulant:1,2) it prints the bank design time at UAV-1
-(median of a few designs), the step cost during the time-varying phase (gain table) and in
-steady state (constant gain), and the end-to-end Supervisor step in steady state. The
-inputs are the attack-free closed loop of the swarm (float32-rounded states).
+(median of a few designs), the bank step cost during the time-varying phase (gain table)
+and in steady state (constant gain), and the end-to-end Supervisor step in both phases
+(best of ``--repeat`` passes each). The inputs are the attack-free closed loop of the
+swarm (float32-rounded states), one fresh input dict per tick as the runtime gives.
 Targets (issue 2): N=6 design < 50 ms, step < 50 us; N=50 design < 5 s, step < 1 ms.
 BLAS threads are pinned (``--threads``, default 1) before numpy is imported: the agents
 run one process each, several per core.
@@ -26,6 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ticks", type=int, default=2000)
     ap.add_argument("--designs", type=int, default=3, help="designs per case (median)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--repeat", type=int, default=3, help="passes per figure (best)")
     args = ap.parse_args(argv)
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(args.threads)
@@ -43,7 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"BLAS threads {args.threads}, rate {rate:g} Hz, {args.ticks} ticks per step figure")
     header = (
         f"{'N':>3} {'graph':<14} {'deg':>3} {'design ms':>10} {'seq ticks':>9} "
-        f"{'warm-up':>7} {'step tv us':>10} {'step ss us':>10} {'superv us':>10}"
+        f"{'warm-up':>7} {'step tv us':>10} {'step ss us':>10} {'sup tv us':>10} "
+        f"{'sup ss us':>10}"
     )
     print(header)
     for n in args.sizes:
@@ -53,6 +56,7 @@ def main(argv: list[str] | None = None) -> int:
             graph = swarm_graph(swarm)
             times = []
             for _ in range(args.designs):
+                design_bank.cache_clear()  # memoised: time the design, not the cache
                 t0 = time.perf_counter()
                 design = design_bank(1, graph, swarm, vehicle, monitor, rate)
                 times.append(time.perf_counter() - t0)
@@ -69,30 +73,53 @@ def main(argv: list[str] | None = None) -> int:
             traj = traj.astype(np.float32).astype(np.float64)
             nbrs = graph.neighbours(1)
             fresh = {j: True for j in nbrs}
-            inputs = [(traj[t, 0], {j: traj[t, j - 1] for j in nbrs}) for t in range(total)]
-            bank = Bank(design)
+            # per tick: own state, neighbour states, fresh, reports, accusations
+            inputs = [
+                (traj[t, 0], {j: traj[t, j - 1] for j in nbrs}, dict(fresh), {}, [])
+                for t in range(total)
+            ]
             t_len = design.sequence_ticks
-            t0 = time.perf_counter()
-            for t in range(t_len):
-                bank.step(inputs[t][0], inputs[t][1], fresh)
-            tv_us = 1e6 * (time.perf_counter() - t0) / max(t_len, 1)
-            t0 = time.perf_counter()
+
+            def time_bank(lo: int, hi: int) -> float:
+                """Bank.step over ticks [lo, hi) of a fresh bank, best pass, us per step."""
+                best = float("inf")
+                for _ in range(args.repeat):
+                    bank = Bank(design)
+                    for t in range(lo):
+                        bank.step(*inputs[t][:3])
+                    t0 = time.perf_counter()
+                    for t in range(lo, hi):
+                        bank.step(*inputs[t][:3])
+                    best = min(best, (time.perf_counter() - t0) / max(hi - lo, 1))
+                return 1e6 * best
+
+            def time_supervisor(lo: int, hi: int) -> float:
+                """Supervisor.step over ticks [lo, hi), as :func:`time_bank`."""
+                best = float("inf")
+                for _ in range(args.repeat):
+                    sup = Supervisor(1, swarm, vehicle, monitor, rate)
+                    for t in range(lo):
+                        sup.step(t, *inputs[t])
+                    t0 = time.perf_counter()
+                    for t in range(lo, hi):
+                        sup.step(t, *inputs[t])
+                    best = min(best, (time.perf_counter() - t0) / max(hi - lo, 1))
+                return 1e6 * best
+
+            tv_us = time_bank(0, t_len)
+            ss_us = time_bank(t_len, total)
+            bank = Bank(design)
             worst = 0.0
-            for t in range(t_len, total):
-                stats = bank.step(inputs[t][0], inputs[t][1], fresh)
-                worst = max(worst, float(np.nanmax(stats / design.thresholds)))
-            ss_us = 1e6 * (time.perf_counter() - t0) / (total - t_len)
-            sup = Supervisor(1, swarm, vehicle, monitor, rate)
-            for t in range(t_len):
-                sup.step(t, inputs[t][0], inputs[t][1], fresh, {}, [])
-            t0 = time.perf_counter()
-            for t in range(t_len, total):
-                sup.step(t, inputs[t][0], inputs[t][1], fresh, {}, [])
-            sup_us = 1e6 * (time.perf_counter() - t0) / (total - t_len)
+            for t in range(total):
+                stats = bank.step(*inputs[t][:3])
+                if t >= t_len:
+                    worst = max(worst, float(np.nanmax(stats / design.thresholds)))
+            sup_tv = time_supervisor(design.warmup_ticks, t_len)
+            sup_ss = time_supervisor(t_len, total)
             print(
                 f"{n:>3} {spec:<14} {len(nbrs):>3} {design_ms:>10.1f} {t_len:>9} "
-                f"{design.warmup_ticks:>7} {tv_us:>10.1f} {ss_us:>10.1f} {sup_us:>10.1f}"
-                f"   (max statistic/threshold {worst:.2g})"
+                f"{design.warmup_ticks:>7} {tv_us:>10.1f} {ss_us:>10.1f} {sup_tv:>10.1f} "
+                f"{sup_ss:>10.1f}   (max statistic/threshold {worst:.2g})"
             )
             sys.stdout.flush()
     return 0
