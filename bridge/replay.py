@@ -16,6 +16,7 @@ Nothing here opens a socket or reads a clock: ``on_frame`` (republishing) and
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import pickle
@@ -287,19 +288,30 @@ def replay_capture(
     """
     ids = tuple(scenario.swarm.ids)
     jobs = max(1, min(jobs, len(ids)))
-    if jobs > 1 and on_frame is None and hasattr(os, "fork"):
-        groups = [ids[k::jobs] for k in range(jobs)]
-        workers = [_Worker(Path(capture), scenario, g, monitor_lag) for g in groups[1:]]
-        try:
-            parts = [
-                _replay_group(Path(capture), scenario, groups[0], None, progress, monitor_lag)
-            ]
-            parts += [w.result() for w in workers]
-        finally:
-            for w in workers:
-                w.close()
-    else:
-        parts = [_replay_group(Path(capture), scenario, ids, on_frame, progress, monitor_lag)]
+    # The objects that exist now (modules, the caller's data: ~45k after the imports of
+    # `mavguard replay`) are kept out of the collector while replaying: a full collection
+    # traversing them cost ~16 ms per replay, and in a forked worker each one would also
+    # copy the pages it touches. Not done if the caller freezes objects itself.
+    freeze = gc.get_freeze_count() == 0
+    if freeze:
+        gc.freeze()
+    try:
+        if jobs > 1 and on_frame is None and hasattr(os, "fork"):
+            groups = [ids[k::jobs] for k in range(jobs)]
+            workers = [_Worker(Path(capture), scenario, g, monitor_lag) for g in groups[1:]]
+            try:
+                parts = [
+                    _replay_group(Path(capture), scenario, groups[0], None, progress, monitor_lag)
+                ]
+                parts += [w.result() for w in workers]
+            finally:
+                for w in workers:
+                    w.close()
+        else:
+            parts = [_replay_group(Path(capture), scenario, ids, on_frame, progress, monitor_lag)]
+    finally:
+        if freeze:
+            gc.unfreeze()
     summaries = {i: part.summaries[i] for part in parts for i in part.summaries}
     first = parts[0]
     return ReplayResult(
