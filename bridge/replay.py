@@ -297,11 +297,19 @@ def replay_capture(
         gc.freeze()
     try:
         if jobs > 1 and on_frame is None and hasattr(os, "fork"):
+            from agents.model import initial_states
+
+            # before the fork, so that the workers inherit it (and numpy.random)
+            initial = initial_states(scenario.swarm, scenario.seed)
             groups = [ids[k::jobs] for k in range(jobs)]
-            workers = [_Worker(Path(capture), scenario, g, monitor_lag) for g in groups[1:]]
+            workers = [
+                _Worker(Path(capture), scenario, g, monitor_lag, initial) for g in groups[1:]
+            ]
             try:
                 parts = [
-                    _replay_group(Path(capture), scenario, groups[0], None, progress, monitor_lag)
+                    _replay_group(
+                        Path(capture), scenario, groups[0], None, progress, monitor_lag, initial
+                    )
                 ]
                 parts += [w.result() for w in workers]
             finally:
@@ -344,6 +352,7 @@ class _Worker:
         scenario: ReplayScenario,
         ids: Sequence[int],
         monitor_lag: int | None,
+        initial: NDArray[np.float64] | None = None,
     ) -> None:
         read_fd, write_fd = os.pipe()
         self.pid = os.fork()
@@ -354,7 +363,7 @@ class _Worker:
                 try:
                     out: tuple[bool, Any] = (
                         True,
-                        _replay_group(capture, scenario, ids, None, None, monitor_lag),
+                        _replay_group(capture, scenario, ids, None, None, monitor_lag, initial),
                     )
                 except Exception as exc:  # re-raised in the parent
                     out = (False, exc)
@@ -432,8 +441,12 @@ def _replay_group(
     on_frame: Callable[[str, bytes, int], None] | None,
     progress: Callable[[int], None] | None,
     monitor_lag: int | None = None,
+    initial: NDArray[np.float64] | None = None,
 ) -> ReplayResult:
     """Replay the agents ``ids`` of ``capture`` (one process).
+
+    ``initial`` : (agents, n) initial states (``agents.model.initial_states``), computed
+    here when None.
 
     Only the channels this needs are sliced out of the chunks and handed to their
     handler (:func:`bridge.mcap_io.dispatch_selected`): ``/uav/{id}/rx``, ``state``
@@ -442,9 +455,10 @@ def _replay_group(
     log time moves past the current tick, so the order of events is that of one
     loop over the file in log-time order.
     """
-    from agents.model import initial_states
+    if initial is None:
+        from agents.model import initial_states
 
-    initial = initial_states(scenario.swarm, scenario.seed)
+        initial = initial_states(scenario.swarm, scenario.seed)
     period_ns = int(round(1e9 / scenario.rate_hz))
     info = CaptureContents(Path(capture))
     agents: dict[int, _AgentReplayer] = {}
