@@ -16,7 +16,6 @@ must hold ``persistence_ticks`` consecutive tested ticks before its episode yiel
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np

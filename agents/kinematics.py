@@ -49,6 +49,7 @@ class KinematicCheck:
         self._nf = (float(self.n[0]), float(self.n[1]))
         self._last: dict[int, list[float]] = {}
         self._two = axes == 2
+        self._coef = self._a + self._nf
 
     def step(self, node: int, state: FloatArray | None, fresh: bool) -> float:
         """Statistic for ``node`` at this tick (NaN if no consecutive fresh pair)."""
@@ -62,8 +63,7 @@ class KinematicCheck:
         last[node] = cur
         if prev is None:
             return _NAN
-        a00, a01, a10, a11 = self._a
-        n0, n1 = self._nf
+        a00, a01, a10, a11, n0, n1 = self._coef
         if self._two:  # two axes, unrolled (the same operations as the loop below)
             p, v = prev[0], prev[1]
             r = n0 * (cur[0] - (a00 * p + a01 * v)) + n1 * (cur[1] - (a10 * p + a11 * v))

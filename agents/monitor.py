@@ -375,8 +375,11 @@ class Bank:
         # arithmetic writes into preallocated buffers (the same numpy operations on arrays
         # of the same shape and layout, so the same results to the last bit).
         n = 2 * d.axes
-        pos = {int(r): p * n + c for p, node in enumerate((d.observer,) + d.suspects)
-               for c, r in enumerate(_rows(d.graph, (node,)))}
+        pos = {
+            int(r): p * n + c
+            for p, node in enumerate((d.observer,) + d.suspects)
+            for c, r in enumerate(_rows(d.graph, (node,)))
+        }
         ax2 = 2 * np.arange(d.axes)
         ax1 = np.arange(d.axes)
         row_of = np.vectorize(pos.__getitem__, otypes=[np.intp])

@@ -52,43 +52,16 @@ episode's start still marks it as a communication attack (the onset of a bias)."
 
 _new = object.__new__
 _set = object.__setattr__
+_NONE = ("none", 0)
 
 
 def _residual(suspect: int, statistic: float, threshold: float) -> Residual:
     """``Residual(suspect, statistic, threshold)`` without the frozen dataclass's per-field
-    ``object.__setattr__`` calls (the same object: equal, same repr; the hot path builds a
-    Residual, a Report and a SupervisorOutput per tick). ``tests/test_agents_fastpath.py``
-    keeps these field lists equal to the dataclasses'."""
+    ``object.__setattr__`` calls (the same object: equal, same repr). The hot path builds
+    its Report and SupervisorOutput the same way; ``tests/test_agents_fastpath.py`` keeps
+    these field lists equal to the dataclasses'."""
     o = _new(Residual)
     _set(o, "__dict__", {"suspect": suspect, "statistic": statistic, "threshold": threshold})
-    return o
-
-
-def _report(
-    sender: int, tick: int, outcome: str, candidate: int, ready: bool,
-    residuals: tuple[Residual, ...],
-) -> Report:
-    """``Report(...)`` with every field, built as :func:`_residual`."""
-    o = _new(Report)
-    _set(o, "__dict__", {"sender": sender, "tick": tick, "outcome": outcome,
-                         "candidate": candidate, "ready": ready, "residuals": residuals})
-    return o
-
-
-def _output(
-    tick: int, ready: bool, residuals: tuple[Residual, ...], outcome: str, candidate: int,
-    report: Report, decision: Decision | None, alarm: Alarm | None,
-    accusation: Accusation | None, graph_change: GraphChange | None,
-    removal_refused: RemovalRefused | None,
-) -> SupervisorOutput:
-    """``SupervisorOutput(...)`` with every field, built as :func:`_residual`."""
-    o = _new(SupervisorOutput)
-    _set(o, "__dict__", {
-        "tick": tick, "ready": ready, "residuals": residuals, "outcome": outcome,
-        "candidate": candidate, "report": report, "decision": decision, "alarm": alarm,
-        "accusation": accusation, "graph_change": graph_change,
-        "removal_refused": removal_refused,
-    })  # fmt: skip
     return o
 
 
@@ -244,53 +217,49 @@ class Supervisor:
         from this tick's residuals, else held from an earlier tick), after the
         suspect-consistency rules, and the records of the persistence rule."""
         onsets = self.onsets
-        onsets.observe_own(tick, raw[0])
         outcome = raw[0]
+        onsets.own.update(tick, outcome)  # = onsets.observe_own
+        if outcome != "isolated":
+            self._pending = 0
+            if not tested:
+                return outcome, None, None, None
+            return (outcome, *self._record(tick, outcome, raw[1], "node"))
+        # an isolation of k, unless a suspect-consistency rule says k is not the source
+        k = raw[1]
         confirmed = True
-        if outcome == "isolated":
-            k = raw[1]
-            k_rep = neighbour_reports.get(k)
-            recently_flagged = tick - self._flag_seen.get(k, -(10**9)) <= self._flag_window
-            # agents.onset: relays(k): k saw its current anomaly before this observer
-            # did and named another; detected_before_me: an agent two hops from k saw
-            # it no later than this observer, adjacent to k; named_away_from: a
-            # neighbour first named an agent not on a shortest path towards k. A report
-            # candidate of k: k names another culprit (or relays one, see below)
-            if (
-                recently_flagged
-                or (k_rep is not None and k_rep.candidate != 0)
-                or onsets.relays(k)
-                or onsets.detected_before_me(self._two_hop.get(k, ()))
-                or onsets.named_away_from(k, self._distance)
-            ):
-                # k names another culprit or controlled on held data: the disturbance
-                # comes from beyond k
+        k_rep = neighbour_reports.get(k)
+        recently_flagged = tick - self._flag_seen.get(k, -(10**9)) <= self._flag_window
+        # agents.onset: relays(k): k saw its current anomaly before this observer
+        # did and named another; detected_before_me: an agent two hops from k saw
+        # it no later than this observer, adjacent to k; named_away_from: a
+        # neighbour first named an agent not on a shortest path towards k. A report
+        # candidate of k: k names another culprit (or relays one, see below)
+        if (
+            recently_flagged
+            or (k_rep is not None and k_rep.candidate != 0)
+            or onsets.relays(k)
+            or onsets.detected_before_me(self._two_hop.get(k, ()))
+            or onsets.named_away_from(k, self._distance)
+        ):
+            # k names another culprit or controlled on held data: the disturbance
+            # comes from beyond k
+            outcome = "outside"
+            self._pending = 0
+        elif self._restarted_recently(tick) and not corroborated(k, neighbour_reports):
+            # k's own report does not show the anomaly (yet: it travels one hop)
+            self._pending += 1
+            if self._pending > CORROBORATION_WAIT_TICKS:
                 outcome = "outside"
-                self._pending = 0
-            elif self._restarted_recently(tick) and not corroborated(k, neighbour_reports):
-                # k's own report does not show the anomaly (yet: it travels one hop)
-                self._pending += 1
-                if self._pending > CORROBORATION_WAIT_TICKS:
-                    outcome = "outside"
-                else:
-                    confirmed = False
             else:
-                self._pending = 0
+                confirmed = False
         else:
             self._pending = 0
         if not tested:
             return outcome, None, None, None
-        cls = "node"
-        if raw[0] == "isolated":
-            start = (
-                tick
-                if self.isolator.current != (outcome, raw[1])
-                else (self.isolator.start_tick)
-            )
-            last = self._kin_alarm.get(raw[1])
-            window = CLASS_WINDOW_TICKS + self.isolator.persistence
-            if last is not None and last >= start - window:
-                cls = "comm"
+        start = tick if self.isolator.current != (outcome, k) else self.isolator.start_tick
+        last = self._kin_alarm.get(k)
+        window = CLASS_WINDOW_TICKS + self.isolator.persistence
+        cls = "comm" if last is not None and last >= start - window else "node"
         return (outcome, *self._record(tick, outcome, raw[1], cls, confirmed))
 
     def step(
@@ -434,7 +403,7 @@ class Supervisor:
         else:
             # a filter restarted less than the warm-up ago may be blind to a disturbance it
             # ascribes to its (large-prior) unmeasured states: it gives no isolation evidence
-            for x, t in zip(st, thr_list):  # classify's first test, on the lists at hand
+            for x, t in zip(st, thr_list, strict=True):  # classify's first test, on the lists
                 if not x < t:  # NaN compares False
                     got = classify(
                         suspects, stats, thresholds, None if bank.all_warm else bank.warm
@@ -447,8 +416,12 @@ class Supervisor:
             if outcome == "none":  # the common case, short: what _judge does with "none"
                 onsets.own.quiet(tick)
                 self._pending = 0
-                if got is not None:
-                    self.isolator.update(tick, outcome, raw[1])  # never a record for "none"
+                if got is not None:  # Isolator.update, which never records "none"
+                    iso = self.isolator
+                    if iso.current == _NONE:
+                        iso.length += 1
+                    else:
+                        iso.update(tick, outcome, raw[1])
             else:
                 outcome, decision, alarm, accusation = self._judge(
                     tick, raw, got is not None, neighbour_reports
@@ -466,6 +439,15 @@ class Supervisor:
             # do not isolate me (a report with a candidate names another culprit)
             report_candidate = onsets.named_by_neighbours(me)
         ready = self.ready
-        report = _report(me, tick, raw[0], report_candidate, ready, residuals)
-        return _output(tick, ready, residuals, outcome, raw[1], report, decision, alarm,
-                       accusation, change, refused)
+        report = _new(Report)  # built as _residual builds a Residual
+        _set(report, "__dict__", {
+            "sender": me, "tick": tick, "outcome": raw[0], "candidate": report_candidate,
+            "ready": ready, "residuals": residuals,
+        })  # fmt: skip
+        out = _new(SupervisorOutput)
+        _set(out, "__dict__", {
+            "tick": tick, "ready": ready, "residuals": residuals, "outcome": outcome,
+            "candidate": raw[1], "report": report, "decision": decision, "alarm": alarm,
+            "accusation": accusation, "graph_change": change, "removal_refused": refused,
+        })  # fmt: skip
+        return out

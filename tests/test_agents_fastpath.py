@@ -13,20 +13,22 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import pytest
 
 from agents import supervisor as sup_mod
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
-from agents.events import Residual, SupervisorOutput
+from agents.events import Residual
 from agents.formation import swarm_graph
 from agents.isolation import classify
 from agents.kinematics import KinematicCheck
 from agents.model import axis_discrete, axis_model, initial_states
 from agents.monitor import Bank, design_bank
 from agents.noise import noise_model
+from agents.supervisor import Supervisor
 
 RATE = 50.0
 
@@ -51,7 +53,12 @@ def _trajectory(swarm: SwarmConfig, ticks: int, seed: int = 1) -> np.ndarray:
 class _GeneralBank(Bank):
     """A bank that always takes the general (masked) path."""
 
-    def step_values(self, values, stale, corrections=None):  # type: ignore[no-untyped-def]
+    def step_values(
+        self,
+        values: list[np.ndarray],
+        stale: list[int],
+        corrections: Mapping[int, np.ndarray] | None = None,
+    ) -> np.ndarray:
         self._started = False  # the general path recomputes it, the fast path needs it
         return super().step_values(values, stale, corrections)
 
@@ -150,14 +157,22 @@ def test_kinematic_check_unrolled_equals_loop() -> None:
         assert (math.isnan(a) and math.isnan(b)) or a == b
 
 
-def test_record_constructors_equal_the_dataclasses() -> None:
+def test_records_equal_the_dataclasses() -> None:
+    """The supervisor builds its per-tick records without the dataclasses' __init__."""
     r = sup_mod._residual(2, 0.5, 58.3)
     assert r == Residual(2, 0.5, 58.3) and repr(r) == repr(Residual(2, 0.5, 58.3))
-    rep = sup_mod._report(1, 7, "isolated", 2, True, (r,))
-    assert rep == sup_mod.Report(1, 7, "isolated", 2, True, (r,))
-    out = sup_mod._output(7, True, (r,), "isolated", 2, rep, None, None, None, None, None)
-    assert out == SupervisorOutput(7, True, (r,), "isolated", 2, rep)
-    for obj in (r, rep, out):  # every field set, no other attribute
+    swarm = SwarmConfig()
+    traj = _trajectory(swarm, 40)
+    sup = Supervisor(1, swarm, VehicleConfig(), MonitorConfig(), RATE)
+    nbrs = sup.neighbours
+    for t in range(40):
+        out = sup.step(t, traj[t, 0], {j: traj[t, j - 1] for j in nbrs},
+                       {j: True for j in nbrs}, {}, [])
+    assert out.ready
+    records: tuple[Any, ...] = (out, out.report, *out.residuals)
+    for obj in records:  # every field set, no other attribute
         assert list(vars(obj)) == [f.name for f in dataclasses.fields(obj)]
+        fields = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
+        assert obj == type(obj)(**fields) and repr(obj) == repr(type(obj)(**fields))
     with pytest.raises(dataclasses.FrozenInstanceError):
         out.tick = 8  # type: ignore[misc]

@@ -18,6 +18,41 @@ import argparse
 import os
 import sys
 import time
+from typing import Any
+
+
+def _time_bank(design: Any, inputs: list[tuple[Any, ...]], lo: int, hi: int,
+               repeat: int) -> float:
+    """Bank.step over ticks [lo, hi) of a fresh bank, best of ``repeat``, us per step."""
+    from agents.monitor import Bank
+
+    best = float("inf")
+    for _ in range(repeat):
+        bank = Bank(design)
+        for t in range(lo):
+            bank.step(*inputs[t][:3])
+        t0 = time.perf_counter()
+        for t in range(lo, hi):
+            bank.step(*inputs[t][:3])
+        best = min(best, (time.perf_counter() - t0) / max(hi - lo, 1))
+    return 1e6 * best
+
+
+def _time_supervisor(args: tuple[Any, ...], inputs: list[tuple[Any, ...]], lo: int, hi: int,
+                     repeat: int) -> float:
+    """Supervisor(*args).step over ticks [lo, hi), as :func:`_time_bank`."""
+    from agents.supervisor import Supervisor
+
+    best = float("inf")
+    for _ in range(repeat):
+        sup = Supervisor(*args)
+        for t in range(lo):
+            sup.step(t, *inputs[t])
+        t0 = time.perf_counter()
+        for t in range(lo, hi):
+            sup.step(t, *inputs[t])
+        best = min(best, (time.perf_counter() - t0) / max(hi - lo, 1))
+    return 1e6 * best
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,7 +73,6 @@ def main(argv: list[str] | None = None) -> int:
     from agents.formation import swarm_graph
     from agents.model import axis_model, initial_states
     from agents.monitor import Bank, design_bank
-    from agents.supervisor import Supervisor
 
     rate = 50.0
     vehicle, monitor = VehicleConfig(), MonitorConfig()
@@ -74,48 +108,23 @@ def main(argv: list[str] | None = None) -> int:
             nbrs = graph.neighbours(1)
             fresh = {j: True for j in nbrs}
             # per tick: own state, neighbour states, fresh, reports, accusations
-            inputs = [
+            inputs: list[tuple[Any, ...]] = [
                 (traj[t, 0], {j: traj[t, j - 1] for j in nbrs}, dict(fresh), {}, [])
                 for t in range(total)
             ]
             t_len = design.sequence_ticks
 
-            def time_bank(lo: int, hi: int) -> float:
-                """Bank.step over ticks [lo, hi) of a fresh bank, best pass, us per step."""
-                best = float("inf")
-                for _ in range(args.repeat):
-                    bank = Bank(design)
-                    for t in range(lo):
-                        bank.step(*inputs[t][:3])
-                    t0 = time.perf_counter()
-                    for t in range(lo, hi):
-                        bank.step(*inputs[t][:3])
-                    best = min(best, (time.perf_counter() - t0) / max(hi - lo, 1))
-                return 1e6 * best
-
-            def time_supervisor(lo: int, hi: int) -> float:
-                """Supervisor.step over ticks [lo, hi), as :func:`time_bank`."""
-                best = float("inf")
-                for _ in range(args.repeat):
-                    sup = Supervisor(1, swarm, vehicle, monitor, rate)
-                    for t in range(lo):
-                        sup.step(t, *inputs[t])
-                    t0 = time.perf_counter()
-                    for t in range(lo, hi):
-                        sup.step(t, *inputs[t])
-                    best = min(best, (time.perf_counter() - t0) / max(hi - lo, 1))
-                return 1e6 * best
-
-            tv_us = time_bank(0, t_len)
-            ss_us = time_bank(t_len, total)
+            tv_us = _time_bank(design, inputs, 0, t_len, args.repeat)
+            ss_us = _time_bank(design, inputs, t_len, total, args.repeat)
             bank = Bank(design)
             worst = 0.0
             for t in range(total):
                 stats = bank.step(*inputs[t][:3])
                 if t >= t_len:
                     worst = max(worst, float(np.nanmax(stats / design.thresholds)))
-            sup_tv = time_supervisor(design.warmup_ticks, t_len)
-            sup_ss = time_supervisor(t_len, total)
+            sup = (1, swarm, vehicle, monitor, rate)
+            sup_tv = _time_supervisor(sup, inputs, design.warmup_ticks, t_len, args.repeat)
+            sup_ss = _time_supervisor(sup, inputs, t_len, total, args.repeat)
             print(
                 f"{n:>3} {spec:<14} {len(nbrs):>3} {design_ms:>10.1f} {t_len:>9} "
                 f"{design.warmup_ticks:>7} {tv_us:>10.1f} {ss_us:>10.1f} {sup_tv:>10.1f} "

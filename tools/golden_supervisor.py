@@ -93,7 +93,8 @@ def _compare(label: str, want: list[str], got: list[str]) -> bool:
         return True
     for i, (w, g) in enumerate(zip(want, got, strict=False)):
         if w != g:
-            print(f"  {label}: first difference at step {i}:\n    want {w[:600]}\n    got  {g[:600]}")
+            print(f"  {label}: first difference at step {i}:")
+            print(f"    want {w[:600]}\n    got  {g[:600]}")
             break
     else:
         print(f"  {label}: {len(want)} steps recorded, {len(got)} now")
