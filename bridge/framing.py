@@ -31,9 +31,10 @@ Wire layout of a MAVLink 2 frame (all little-endian)::
 from __future__ import annotations
 
 import struct
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from enum import IntEnum
 from operator import itemgetter
+from types import MappingProxyType
 from typing import Any, NamedTuple
 
 from agents.errors import CodecError
@@ -41,6 +42,7 @@ from bridge.dialect import mavguard as dialect
 
 __all__ = [
     "CRC_LEN",
+    "DECODERS",
     "HEADER_LEN",
     "IFLAG_SIGNED",
     "MAX_FRAME_LEN",
@@ -184,9 +186,11 @@ def _make_decoder(cls: Any) -> _Decoder:
     return decode
 
 
-_DECODERS: dict[int, _Decoder] = {
-    msgid: _make_decoder(cls) for msgid, cls in dialect.mavlink_map.items()
-}
+DECODERS: Mapping[int, _Decoder] = MappingProxyType(
+    {msgid: _make_decoder(cls) for msgid, cls in dialect.mavlink_map.items()}
+)
+"""``msgid -> decode(raw, plen, flags, seq, sysid, compid)``: :func:`decode_payload`
+without the lookup, for every message id of the dialect."""
 _CRC_EXTRA: dict[int, int] = {
     msgid: int(cls.crc_extra) for msgid, cls in dialect.mavlink_map.items()
 }
@@ -207,7 +211,7 @@ def decode_payload(
     ``KeyError`` for an id not in the dialect; callers that must not raise
     (:class:`bridge.link.Link`) catch it.
     """
-    return _DECODERS[msgid](raw, plen, flags, seq, sysid, compid)
+    return DECODERS[msgid](raw, plen, flags, seq, sysid, compid)
 
 
 def whole_frame(data: bytes) -> int:

@@ -35,7 +35,7 @@ from typing import Any, NamedTuple
 from agents.config import SigningConfig
 from agents.errors import CodecError
 from bridge import codec
-from bridge.framing import decode_payload, whole_frame
+from bridge.framing import DECODERS, whole_frame
 from bridge.signing import (
     Signer,
     TimestampSource,
@@ -93,6 +93,7 @@ _VERDICT_COUNTER = {
     Verdict.STALE_TIMESTAMP: _STALE,
 }
 _VALID = codec.FrameStatus.VALID
+_new_tuple = tuple.__new__
 _BAD = codec.FrameStatus.BAD_CRC
 
 
@@ -237,14 +238,16 @@ class Link:
             signed = True
         compid = raw[6]
         try:
-            msg = decode_payload(raw, raw[1], raw[2], raw[4], sysid, compid, msgid)
+            msg = DECODERS[msgid](raw, raw[1], raw[2], raw[4], sysid, compid)
         except Exception as exc:  # nonsense fields in a CRC-valid frame
             c[_MALFORMED] += 1
             log.debug("undecodable msgid %d: %s", msgid, exc)
             return []
-        msg._signed = signed
+        if signed:
+            msg._signed = True  # the decoder leaves it False
         c[_ACCEPTED] += 1
-        return [ReceivedMessage(msg, raw, sysid, compid, signed)]
+        # ReceivedMessage(msg, raw, sysid, compid, signed), without the generated __new__
+        return [_new_tuple(ReceivedMessage, (msg, raw, sysid, compid, signed))]
 
 
 # ------------------------------------------------------------ frame rework
