@@ -345,34 +345,41 @@ def _replay_parts(scenario: Any, capture: Path, repeat: int) -> None:
     """Where one warm single-process replay spends its time (timed per call, same run)."""
     from agents.supervisor import Supervisor
     from bridge.link import Link
-    from bridge.mcap_io import CaptureContents, read_selected
+    from bridge.mcap_io import CaptureContents, dispatch_selected
     from bridge.recorder import topic_family
     from bridge.replay import replay_capture
     from bridge.runtime import InputAssembler
 
     clock = time.perf_counter_ns
     spent: dict[str, int] = {}
+    calls: dict[str, int] = {}
     patched: list[tuple[Any, str, Any]] = []
 
     def wrap(cls: Any, name: str, label: str) -> None:
         f = getattr(cls, name)
         spent[label] = 0
+        calls[label] = 0
 
         def timed(*a: Any, **k: Any) -> Any:
             t0 = clock()
             out = f(*a, **k)
             spent[label] += clock() - t0
+            calls[label] += 1
             return out
 
         patched.append((cls, name, f))
         setattr(cls, name, timed)
 
-    def read_only() -> None:
-        info = CaptureContents(capture)
-        for _ in read_selected(
-            capture, info, lambda ch: topic_family(ch.topic) in ("rx", "state", "truth")
-        ):
+    def read_only() -> None:  # the walk replay makes, each message to a handler doing nothing
+        def nothing(log_ns: int, data: bytes) -> None:
             pass
+
+        info = CaptureContents(capture)
+        dispatch_selected(
+            capture,
+            info,
+            lambda ch: nothing if topic_family(ch.topic) in ("rx", "state", "truth") else None,
+        )
 
     t_read = _interleaved({"read": read_only}, repeat)["read"][1]
     total = _interleaved({"replay": lambda: replay_capture(capture, scenario)}, repeat)["replay"]
@@ -395,10 +402,11 @@ def _replay_parts(scenario: Any, capture: Path, repeat: int) -> None:
     rest = timed_total - t_read
     for label, ns in spent.items():
         rest -= ns / 1e9
-        print(f"    {label:24s} {ns / 1e9:6.3f} s  {ns / 1e3 / n:5.1f} us/agent-tick")
-    print(
-        f"    {'read_selected (alone)':24s} {t_read:6.3f} s  {1e6 * t_read / n:5.1f} us/agent-tick"
-    )
+        print(
+            f"    {label:24s} {ns / 1e9:6.3f} s  {ns / 1e3 / n:5.1f} us/agent-tick  "
+            f"({calls[label]} calls, {ns / 1e3 / max(calls[label], 1):4.1f} us each)"
+        )
+    print(f"    {'reading (alone)':24s} {t_read:6.3f} s  {1e6 * t_read / n:5.1f} us/agent-tick")
     print(f"    {'the rest (checks, JSON)':24s} {rest:6.3f} s  {1e6 * rest / n:5.1f} us/agent-tick")
 
 
