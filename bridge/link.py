@@ -182,17 +182,19 @@ class Link:
         says so, with the scanner's verdict for it.
         """
         try:
-            if type(data) is bytes and not self._scanner.held:
-                msgid = whole_frame(data)
-                if msgid >= 0:
-                    return self._accept(data, msgid, t_ns)
-            items = self._scanner.feed(data)
-        except Exception:  # defensive: neither is expected to raise
+            msgid = whole_frame(data) if type(data) is bytes and not self._scanner.held else -1
+            if msgid >= 0:
+                items = []
+            else:
+                items = self._scanner.feed(data)
+        except Exception:  # defensive: the scanner is not expected to raise
             log.exception("frame scanner failed; %d bytes dropped", len(data))
             self._scanner = codec.FrameScanner()
             self._c[_RECEIVED] += 1
             self._c[_MALFORMED] += 1
             return []
+        if msgid >= 0:
+            return self._accept(data, msgid, t_ns)
         return self._handle(items, t_ns)
 
     def flush(self, t_ns: int) -> list[ReceivedMessage]:
