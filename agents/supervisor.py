@@ -159,11 +159,12 @@ class Supervisor:
                 self.rate_hz,
             )
             self.bank = Bank(design)
-            self._suspects = design.suspects
+            self._suspects: tuple[int, ...] = design.suspects
             self._thresholds = design.thresholds
-            self._thr_list = design.thresholds.tolist()
+            self._thr_list: list[float] = design.thresholds.tolist()
         else:
             self.bank = None
+            self._suspects, self._thresholds, self._thr_list = (), np.zeros(0), []
 
     def _apply_removals(self, tick: int) -> tuple[GraphChange | None, RemovalRefused | None]:
         refused: RemovalRefused | None = None

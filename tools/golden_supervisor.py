@@ -23,7 +23,7 @@ import sys
 import time
 from typing import Any
 
-CASES = (
+CASES: tuple[tuple[str, float | None], ...] = (
     ("node-attack", None),
     ("comm-bias", None),
     ("comm-noise", None),
@@ -32,7 +32,39 @@ CASES = (
     ("comm-bias", 0.02),
     ("hexagon", 0.02),
     ("node-attack", 0.05),
+    ("node-attack/8-circulant-noisy", None),
+    ("comm-bias/10-chords-3d", 0.02),
 )
+"""(scenario, late-delivery rate or None for plain lockstep). ``name/variant``: a built-in
+scenario changed as :data:`VARIANTS` says (other graphs and degrees, noise, 3 axes)."""
+VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
+    "8-circulant-noisy": {
+        "swarm": {"agents": 8, "graph": "circulant:1,2", "formation": "circle"},
+        "vehicle": {"process_noise": 0.05, "sensor_noise_m": 0.01},
+    },
+    "10-chords-3d": {
+        "swarm": {"agents": 10, "formation": "circle", "axes": 3,
+                  "edges": [[i, i % 10 + 1] for i in range(1, 11)] + [[1, 6], [3, 8]]},
+    },
+}
+
+
+def scenario_of(name: str) -> Any:
+    """The scenario of a :data:`CASES` name."""
+    import tomllib
+
+    from tools.scenario import load_scenario, resolve_path, scenario_from_dict
+
+    base, _, variant = name.partition("/")
+    if not variant:
+        return load_scenario(base)
+    data = tomllib.loads(resolve_path(base).read_text())
+    for section, changes in VARIANTS[variant].items():
+        data[section] = {**data.get(section, {}), **changes}
+    if "edges" in data["swarm"]:
+        data["swarm"].pop("graph", None)
+    data["name"] = name.replace("/", "-")
+    return scenario_from_dict(data)
 
 
 def _run(name: str, late_rate: float | None, keep_inputs: bool) -> dict[str, Any]:
@@ -40,9 +72,9 @@ def _run(name: str, late_rate: float | None, keep_inputs: bool) -> dict[str, Any
     from bridge.runtime import REALTIME_MONITOR_LAG, run_swarm_inprocess
     from tools.bench_misses import late_table
     from tools.launcher import attack_placement
-    from tools.scenario import load_scenario, overrides
+    from tools.scenario import overrides
 
-    sc = overrides(load_scenario(name), clock="lockstep")
+    sc = overrides(scenario_of(name), clock="lockstep")
     steps: list[tuple[int, Any, str]] = []
     original = Supervisor.step
 
@@ -103,7 +135,6 @@ def _compare(label: str, want: list[str], got: list[str]) -> bool:
 
 def check(path: str) -> int:
     from agents.supervisor import Supervisor
-    from tools.scenario import load_scenario
 
     with open(path, "rb") as fh:
         runs = pickle.load(fh)
@@ -111,7 +142,7 @@ def check(path: str) -> int:
     total = 0
     spent = 0.0
     for run in runs:
-        sc = load_scenario(run["name"])
+        sc = scenario_of(run["name"])
         sups = {
             a: Supervisor(a, sc.swarm, sc.vehicle, sc.monitor, sc.rate_hz) for a in sc.swarm.ids
         }
