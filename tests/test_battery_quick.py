@@ -155,3 +155,25 @@ def test_reproducer_names_no_honest_agent(case: str) -> None:
     target = scenario.attacks[0].target
     assert report["decisions"], "the attack must be detected"
     assert {d["suspect"] for d in report["decisions"]} == {target}
+
+
+@pytest.mark.slow
+def test_claims_hold_with_emulated_deadline_misses(tmp_path: Path) -> None:
+    """``--late``: 2 % of deliveries a tick late, realtime monitor lag; the exact model of
+    held data keeps every claim and nobody honest is named (docs/design.md, "Held data")."""
+    out = tmp_path / "late"
+    status = main(["sweep", "--battery", "quick", "--jobs", "2", "--late", "0.02",
+                   "--out", str(out)])
+    doc = json.loads((out / "sweep.json").read_text())
+    assert status == 0 and doc["summary"]["late_inputs_probability"] == 0.02
+    for family, c in doc["summary"]["claims"].items():
+        assert c["ok"], f"{family}: {c['isolated']}/{c['runs']} isolated at >= {c['claim']}"
+    assert not any(r.get("honest_named") for r in doc["runs"])
+    assert sum(r["missing_inputs"] for r in doc["runs"]) > 100  # data were held
+    fa = doc["summary"]["false_alarms"]
+    assert all(e["free_alarms"] == 0 and e["pre_attack_alarms"] == 0 for e in fa.values())
+
+
+def test_sweep_rejects_a_bad_late_probability(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["sweep", "--battery", "quick", "--late", "1.5"]) == 2
+    assert "--late must be in [0, 1)" in capsys.readouterr().err

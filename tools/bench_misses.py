@@ -29,18 +29,10 @@ from typing import Any
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import numpy as np  # noqa: E402
-
 from agents.formation import swarm_graph  # noqa: E402
 from bridge.runtime import REALTIME_MONITOR_LAG, run_swarm_inprocess  # noqa: E402
-from tools.launcher import attack_placement  # noqa: E402
+from tools.launcher import attack_placement, late_table  # noqa: E402
 from tools.scenario import load_scenario, overrides  # noqa: E402
-
-
-def late_table(n_agents: int, ticks: int, rate: float, seed: int) -> np.ndarray:
-    """(receiver, sender, tick) -> late, ids 1-based (index 0 unused)."""
-    rng = np.random.default_rng([seed, int(rate * 1e6)])
-    return rng.random((n_agents + 1, n_agents + 1, ticks)) < rate
 
 
 def run_one(name: str, rate: float, seed: int, lag: int = REALTIME_MONITOR_LAG) -> dict[str, Any]:

@@ -22,6 +22,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="worker processes (default: the usable cores)")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="output directory (default runs/sweep-<battery>)")
+    p.add_argument("--late", type=float, default=0.0, metavar="P",
+                   help="emulate realtime deadline misses: each (receiver, sender, tick) "
+                        "delivery comes one tick late with probability P (seeded per run), "
+                        "monitors run with the realtime lag (default 0: plain lockstep)")
     p.add_argument("--list", action="store_true",
                    help="print the runs of the battery and exit without running them")
     return p
@@ -34,6 +38,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
+    if not 0.0 <= args.late < 1.0:
+        raise ConfigError(f"--late must be in [0, 1), got {args.late}")
     battery = load_battery(args.battery)
     if args.list:
         for r in battery.runs:
@@ -43,8 +49,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"{len(battery.runs)} runs")
         return 0
     out = Path(args.out) if args.out else Path("runs") / f"sweep-{battery.name}"
-    summary = sweep(battery, out_dir=out, jobs=args.jobs, stream=sys.stderr)
-    print(f"battery {battery.name}: {summary['runs']} runs in {summary['wall_time_s']:.1f} s")
+    summary = sweep(battery, out_dir=out, jobs=args.jobs, stream=sys.stderr, late=args.late)
+    print(f"battery {battery.name}: {summary['runs']} runs in {summary['wall_time_s']:.1f} s"
+          + (f", {args.late:.1%} of deliveries a tick late (realtime monitor lag)"
+             if args.late else ""))
     print(format_table(summary))
     print(f"\nwrote {out / 'sweep.json'} and {out / 'detection_probability.png'}")
     return 1 if summary["error_count"] else 0

@@ -109,12 +109,34 @@ def attack_placement(scenario: Scenario) -> Callable[[int], AgentAttacks]:
     return place
 
 
-def run_inprocess(scenario: Scenario,
-                  out_dir: str | Path | None = None) -> dict[int, dict[str, Any]]:
-    """The whole swarm in this process over the memory transport (lockstep), with attacks."""
-    from bridge.runtime import run_swarm_inprocess
+def run_inprocess(scenario: Scenario, out_dir: str | Path | None = None, *,
+                  late: float = 0.0, late_seed: int = 0) -> dict[int, dict[str, Any]]:
+    """The whole swarm in this process over the memory transport (lockstep), with attacks.
 
-    return run_swarm_inprocess(scenario, attacks=attack_placement(scenario), out_dir=out_dir)
+    ``late`` > 0 emulates realtime deadline misses deterministically: each (receiver,
+    sender, tick) delivery comes a tick late with that probability (:func:`late_table`,
+    seeded by ``late_seed``), and the monitors run with the realtime lag.
+    """
+    from bridge.runtime import REALTIME_MONITOR_LAG, run_swarm_inprocess
+
+    attacks = attack_placement(scenario)
+    if late <= 0:
+        return run_swarm_inprocess(scenario, attacks=attacks, out_dir=out_dir)
+    table = late_table(scenario.swarm.agents, scenario.ticks, late, late_seed)
+
+    def is_late(receiver: int, sender: int, tick: int) -> bool:
+        return bool(table[receiver, sender, tick])
+
+    return run_swarm_inprocess(scenario, attacks=attacks, out_dir=out_dir, late=is_late,
+                               monitor_lag=REALTIME_MONITOR_LAG)
+
+
+def late_table(n_agents: int, ticks: int, rate: float, seed: int) -> Any:
+    """(receiver, sender, tick) -> late, a numpy bool array, ids 1-based (index 0 unused)."""
+    import numpy as np
+
+    rng = np.random.default_rng([seed, int(rate * 1e6)])
+    return rng.random((n_agents + 1, n_agents + 1, ticks)) < rate
 
 
 # --------------------------------------------------------------------------- transports

@@ -38,6 +38,7 @@ makes a battery affordable.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import multiprocessing as mp
@@ -110,32 +111,37 @@ def score(run: RunSpec, report: Mapping[str, Any],
     return out
 
 
-def run_one(run: RunSpec) -> dict[str, Any]:
-    """Run and score one battery entry in this process (lockstep, in-process)."""
+def run_one(run: RunSpec, late: float = 0.0) -> dict[str, Any]:
+    """Run and score one battery entry in this process (lockstep, in-process); ``late``:
+    emulated realtime deadline misses (:func:`tools.launcher.run_inprocess`, seeded by
+    the run's seed)."""
     from tools.launcher import build_report, run_inprocess
     from tools.scenario import scenario_from_dict
 
     started = time.perf_counter()
     cpu = time.process_time()
     scenario = scenario_from_dict(run.scenario)
-    report = build_report(scenario, run_inprocess(scenario), wall_time_s=None)
+    summaries = run_inprocess(scenario, late=late, late_seed=run.seed)
+    report = build_report(scenario, summaries, wall_time_s=None)
     out = score(run, report, scenario.swarm.edges)
     out["wall_s"] = time.perf_counter() - started
     out["cpu_s"] = time.process_time() - cpu
     return out
 
 
-def _run_safe(run: RunSpec) -> dict[str, Any]:
+def _run_safe(run: RunSpec, late: float = 0.0) -> dict[str, Any]:
     try:
-        return run_one(run)
+        return run_one(run, late)
     except Exception as exc:  # noqa: BLE001 - one broken run must not lose the battery
         return {"index": run.index, "family": run.family, "kind": run.kind, "value": run.value,
                 "swarm": run.swarm_label, "error": f"{type(exc).__name__}: {exc}"}
 
 
 def run_battery(battery: Battery, jobs: int | None = None,
-                progress: Callable[[int, int], None] | None = None) -> list[dict[str, Any]]:
-    """Every run of ``battery``, ``jobs`` worker processes (default: the usable cores)."""
+                progress: Callable[[int, int], None] | None = None,
+                late: float = 0.0) -> list[dict[str, Any]]:
+    """Every run of ``battery``, ``jobs`` worker processes (default: the usable cores);
+    ``late`` as in :func:`run_one`."""
     if not jobs:
         jobs = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                 else os.cpu_count() or 1)
@@ -143,14 +149,15 @@ def run_battery(battery: Battery, jobs: int | None = None,
     results: list[dict[str, Any]] = []
     if jobs <= 1:
         for r in runs:
-            results.append(_run_safe(r))
+            results.append(_run_safe(r, late))
             if progress:
                 progress(len(results), len(runs))
     else:
         chunk = max(1, min(16, len(runs) // (jobs * 8) or 1))
         ctx = mp.get_context("spawn")
         with ctx.Pool(jobs) as pool:
-            for res in pool.imap_unordered(_run_safe, runs, chunksize=chunk):
+            for res in pool.imap_unordered(functools.partial(_run_safe, late=late), runs,
+                                           chunksize=chunk):
                 results.append(res)
                 if progress:
                     progress(len(results), len(runs))
@@ -392,8 +399,9 @@ def write_outputs(battery: Battery, results: Sequence[Mapping[str, Any]],
 
 
 def sweep(battery: Battery, out_dir: Path | None = None, jobs: int | None = None,
-          stream: IO[str] | None = None) -> dict[str, Any]:
-    """Run ``battery``, print progress and the table on ``stream``, write the outputs."""
+          stream: IO[str] | None = None, late: float = 0.0) -> dict[str, Any]:
+    """Run ``battery``, print progress and the table on ``stream``, write the outputs;
+    ``late`` > 0: every run with emulated realtime deadline misses (:func:`run_one`)."""
     stream = stream or sys.stderr
     show = stream.isatty()
     started = time.perf_counter()
@@ -405,7 +413,7 @@ def sweep(battery: Battery, out_dir: Path | None = None, jobs: int | None = None
                          f"runs ({time.perf_counter() - started:.0f} s){'' if show else chr(10)}")
             stream.flush()
 
-    results = run_battery(battery, jobs=jobs, progress=progress)
+    results = run_battery(battery, jobs=jobs, progress=progress, late=late)
     if show:
         stream.write("\n")
     wall = time.perf_counter() - started
@@ -413,6 +421,7 @@ def sweep(battery: Battery, out_dir: Path | None = None, jobs: int | None = None
     summary = summarise(results, rate)
     summary["claims"] = check_claims(summary["rows"], battery.claims)
     summary["minimum_by_swarm"] = minimum_by_swarm(results)
+    summary["late_inputs_probability"] = late
     summary["wall_time_s"] = wall
     summary["cpu_time_s"] = sum(r.get("cpu_s", 0.0) for r in results)
     if out_dir is not None:
