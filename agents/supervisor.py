@@ -290,7 +290,7 @@ class Supervisor:
             for acc in accusations:
                 self.book.add(acc)
         change, refused = (None, None)
-        if self.monitor_config.remove:
+        if self.monitor_config.remove and self.book.accusations:  # else nothing can be due
             change, refused = self._apply_removals(tick)
         me = self.agent_id
         bank = self.bank
