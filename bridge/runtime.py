@@ -32,7 +32,10 @@ per-tick protocol of ``docs/design.md`` for one agent, tick ``k``:
    time, checked and decoded by ``Link.receive`` (counted, never raised), and
    fed to the :class:`InputAssembler` with the tick they were consumed in.
 4. **step**: ``AgentCore.step`` (monitor, isolation, removal, control law,
-   emulator); state, truth, residuals and decisions are recorded.
+   emulator); state, truth, residuals and decisions are recorded. In realtime
+   the monitor runs :data:`REALTIME_MONITOR_LAG` ticks behind the control
+   (:class:`LaggedMonitor`): it sees late states at their own tick and the
+   exact effect of held data (``MAVGUARD_HELD``), docs/design.md "Held data".
 
 The lockstep barrier spans every live agent of the swarm, not only the
 neighbours: removal counts accusations from any neighbour of the suspect,
