@@ -322,6 +322,9 @@ def bench_replay(scenario: Any, capture: Path, repeat: int, work: Path) -> None:
             f"{sim_s / w:5.1f}x real time;  {cpu} -> {sim_s / max(c, worker):5.1f}x if each "
             "job had a core"
         )
+    from tools.launcher import precompile_project
+
+    precompile_project()  # no compilation in the figures (the replay does it too)
     e2e = {}
     for jobs in (1, 2):
         walls = []

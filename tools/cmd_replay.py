@@ -190,10 +190,14 @@ def _progress_printer(enabled: bool, end_ns: int) -> Callable[[int], None] | Non
 
 
 def run(args: argparse.Namespace) -> int:
+    from tools.launcher import build_report, precompile_project, write_report
+
+    # with PYTHONDONTWRITEBYTECODE, a module edited since its bytecode was written would
+    # be compiled again by every replay (the dialect alone: ~0.4 s); ~1.5 ms when fresh
+    precompile_project()
     from agents.errors import ConfigError
     from bridge.recorder import CaptureError
     from bridge.replay import read_scenario_toml, replay_capture
-    from tools.launcher import build_report, write_report
     from tools.scenario import scenario_from_dict
 
     capture = Path(args.capture)
