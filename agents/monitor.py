@@ -401,6 +401,9 @@ class Bank:
         self._phi = d.model.phi
         # w for every filter: the same elementwise sum as broadcasting (F, 2N, axes) + w
         self._w = np.ascontiguousarray(np.broadcast_to(d.model.w, self.x_hat.shape))
+        self._fast = (self._x_in, self._v_in, self._x_meas, self._v_meas, self._e, self._se,
+                      self._ge, self._phi, self._w, *self._xbufs)
+        """What the fresh-data path uses, in one attribute."""
 
     @property
     def warm(self) -> NDArray[np.bool_]:
@@ -529,17 +532,17 @@ class Bank:
                 gain = d.gain_table[use, self._arf]
                 sinv = d.sinv_table[use, self._arf]
             # (positional out= and axis: the same calls, less argument parsing)
+            x_in, v_in, x_meas, v_meas, e, se, ge, phi, w, a, b = self._fast
             x = self.x_hat
             xf = x.reshape(-1)  # a view: x_hat is always contiguous
-            xf[self._x_in] = v[self._v_in]  # each filter's input: its suspect
-            e = _subtract(v[self._v_meas], xf[self._x_meas], self._e)
-            se = _matmul(sinv, e, self._se)
+            xf[x_in] = v[v_in]  # each filter's input: its suspect
+            _subtract(v[v_meas], xf[x_meas], e)
+            _matmul(sinv, e, se)
             se *= e
             stats = _add_reduce(se, (1, 2))
-            a, b = self._xbufs
-            nxt = _matmul(self._phi, x, b if x is a else a)
-            nxt += self._w
-            nxt += _matmul(gain, e, self._ge)
+            nxt = _matmul(phi, x, b if x is a else a)
+            nxt += w
+            nxt += _matmul(gain, e, ge)
             self.x_hat = nxt
             if not self._steady:
                 idx = self.seq_index
