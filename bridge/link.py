@@ -93,8 +93,8 @@ _VERDICT_COUNTER = {
     Verdict.STALE_TIMESTAMP: _STALE,
 }
 _VALID = codec.FrameStatus.VALID
-_new_tuple = tuple.__new__
 _BAD = codec.FrameStatus.BAD_CRC
+_new_tuple = tuple.__new__
 
 
 class Link:
