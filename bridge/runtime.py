@@ -614,20 +614,31 @@ class _Counters:
 
 @dataclass
 class _Latency:
-    """State-to-neighbour latency histogram (10 us bins up to 100 ms)."""
+    """State-to-neighbour latency histogram: 10 us bins up to 20 ms, then 1 ms bins up to
+    2 s (a loaded machine sees stalls of 100 ms and more); the last bin is ">= 2 s"."""
 
-    bin_ns: int = 10_000
-    counts: NDArray[np.int64] = field(default_factory=lambda: np.zeros(10_001, dtype=np.int64))
+    fine_ns: int = 10_000
+    fine_bins: int = 2_000
+    coarse_ns: int = 1_000_000
+    counts: NDArray[np.int64] = field(default_factory=lambda: np.zeros(4_001, dtype=np.int64))
 
     def add(self, latency_ns: int) -> None:
-        self.counts[min(max(latency_ns, 0) // self.bin_ns, self.counts.size - 1)] += 1
+        lat = max(latency_ns, 0)
+        if lat < self.fine_ns * self.fine_bins:
+            idx = lat // self.fine_ns
+        else:
+            idx = self.fine_bins + (lat - self.fine_ns * self.fine_bins) // self.coarse_ns
+        self.counts[min(idx, self.counts.size - 1)] += 1
 
     def quantile_ms(self, q: float) -> float | None:
+        """Upper edge of the bin holding the q-quantile, in ms."""
         total = int(self.counts.sum())
         if total == 0:
             return None
         idx = int(np.searchsorted(np.cumsum(self.counts), q * total))
-        return (idx + 1) * self.bin_ns / 1e6
+        if idx < self.fine_bins:
+            return (idx + 1) * self.fine_ns / 1e6
+        return (self.fine_ns * self.fine_bins + (idx - self.fine_bins + 1) * self.coarse_ns) / 1e6
 
 
 class AgentLoop:

@@ -107,3 +107,14 @@ def test_a_silent_agent_is_given_up_and_recorded_missing() -> None:
     loop.pump(0.0)
     assert loop.waiting_for(1) == [2]
     assert loop.waiting_for(2) == [2, 3]
+
+
+def test_latency_histogram_resolves_long_stalls() -> None:
+    from bridge.runtime import _Latency
+
+    lat = _Latency()
+    for ns in (5_000, 15_000_000, 150_000_000):
+        lat.add(ns)
+    assert lat.quantile_ms(0.2) == 0.01  # 10 us bins below 20 ms
+    assert lat.quantile_ms(0.5) == 15.01
+    assert lat.quantile_ms(0.99) == 151.0  # 1 ms bins above: a 150 ms stall is not "100 ms"
