@@ -102,3 +102,26 @@ class SupervisorOutput:
     accusation: Accusation | None = None
     graph_change: GraphChange | None = None
     removal_refused: RemovalRefused | None = None
+
+
+_new = object.__new__
+_set = object.__setattr__
+
+
+def new_residual(suspect: int, statistic: float, threshold: float) -> Residual:
+    """``Residual(suspect, statistic, threshold)`` without the frozen dataclass's per-field
+    ``object.__setattr__`` calls: the same object (equal, same repr), for per-tick hot
+    paths. ``tests/test_agents_fastpath.py`` keeps the field lists equal."""
+    o = _new(Residual)
+    _set(o, "__dict__", {"suspect": suspect, "statistic": statistic, "threshold": threshold})
+    return o
+
+
+def new_report(sender: int, tick: int, outcome: str, candidate: int, ready: bool,
+               residuals: tuple[Residual, ...]) -> Report:
+    """``Report(...)`` built like :func:`new_residual` (no validation: the caller's
+    fields come from a checked source)."""
+    o = _new(Report)
+    _set(o, "__dict__", {"sender": sender, "tick": tick, "outcome": outcome,
+                         "candidate": candidate, "ready": ready, "residuals": residuals})
+    return o

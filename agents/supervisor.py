@@ -20,8 +20,8 @@ from agents.events import (
     GraphChange,
     RemovalRefused,
     Report,
-    Residual,
     SupervisorOutput,
+    new_residual,
 )
 from agents.formation import swarm_graph
 from agents.graph import Graph
@@ -55,14 +55,10 @@ _set = object.__setattr__
 _NONE = ("none", 0)
 
 
-def _residual(suspect: int, statistic: float, threshold: float) -> Residual:
-    """``Residual(suspect, statistic, threshold)`` without the frozen dataclass's per-field
-    ``object.__setattr__`` calls (the same object: equal, same repr). The hot path builds
-    its Report and SupervisorOutput the same way; ``tests/test_agents_fastpath.py`` keeps
-    these field lists equal to the dataclasses'."""
-    o = _new(Residual)
-    _set(o, "__dict__", {"suspect": suspect, "statistic": statistic, "threshold": threshold})
-    return o
+_residual = new_residual
+"""The hot path builds its Residuals, Reports and SupervisorOutputs without the frozen
+dataclasses' per-field ``object.__setattr__`` calls (``agents.events.new_residual``;
+``tests/test_agents_fastpath.py`` keeps the field lists equal to the dataclasses')."""
 
 
 def _distances(graph: Graph) -> dict[tuple[int, int], int]:

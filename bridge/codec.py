@@ -181,14 +181,22 @@ def state_message(state: NDArray[np.floating], axes: int, tick: int, rate_hz: fl
 
 
 def state_from_message(msg: Any, axes: int) -> NDArray[np.float64]:
-    """Agent state ``(2 * axes,)`` (float64 of the float32s) from a ``LOCAL_POSITION_NED``."""
+    """Agent state ``(2 * axes,)`` (float64 of the float32s) from a ``LOCAL_POSITION_NED``.
+
+    Raises :class:`CodecError` for a NaN or infinite field: one such state would make
+    every filter and the control law of its receivers non-finite for good.
+    """
     if msg.get_type() != "LOCAL_POSITION_NED":
         raise CodecError(f"expected LOCAL_POSITION_NED, got {msg.get_type()}")
     if axes == 2:
-        return np.array([msg.x, msg.vx, msg.y, msg.vy], dtype=np.float64)
-    if axes == 3:
-        return np.array([msg.x, msg.vx, msg.y, msg.vy, msg.z, msg.vz], dtype=np.float64)
-    raise CodecError(f"axes must be 2 or 3, got {axes!r}")
+        vals = [msg.x, msg.vx, msg.y, msg.vy]
+    elif axes == 3:
+        vals = [msg.x, msg.vx, msg.y, msg.vy, msg.z, msg.vz]
+    else:
+        raise CodecError(f"axes must be 2 or 3, got {axes!r}")
+    if not all(map(math.isfinite, vals)):
+        raise CodecError(f"LOCAL_POSITION_NED with a non-finite field: {vals}")
+    return np.array(vals, dtype=np.float64)
 
 
 def heartbeat_message(system_status: int = dialect.MAV_STATE_ACTIVE) -> Any:
@@ -383,6 +391,8 @@ def held_from_message(msg: Any, axes: int) -> HeldInfo:
     """Decode a ``MAVGUARD_HELD`` into ``axes`` components."""
     _expect(msg, "MAVGUARD_HELD")
     du = (float(msg.ax), float(msg.ay), float(msg.az))
+    if not all(map(math.isfinite, du)):
+        raise CodecError(f"MAVGUARD_HELD with a non-finite field: {du}")
     return HeldInfo(int(msg.tick), du[:axes])
 
 

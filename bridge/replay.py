@@ -240,6 +240,7 @@ class _AgentReplayer:
             "checked": link["received"],
             "unchecked": self.unchecked,
             "rejected": c.rejected,
+            "bad_content": self.assembler.bad_content,
         }
         return {
             "agent": self.agent_id,

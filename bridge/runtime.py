@@ -59,7 +59,8 @@ from numpy.typing import NDArray
 
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
 from agents.core import AgentCore, MonitorInputs, TickInputs
-from agents.events import Accusation, Report, Residual
+from agents.errors import CodecError
+from agents.events import Accusation, new_report, new_residual
 from agents.held import HeldLedger
 from bridge import codec
 from bridge.clock import Clock, LockstepClock
@@ -235,6 +236,8 @@ class InputAssembler:
         self._late_du: list[int] = []
         self.late_corrections = 0
         """MAVGUARD_HELD messages that arrived after their tick had been corrected."""
+        self.bad_content = 0
+        """Accepted frames whose fields were out of range (see :meth:`feed`)."""
         self._reports: dict[int, Any] = {}
         self._accusations: list[Any] = []
         self.statustext: list[tuple[int, int, str]] = []
@@ -243,9 +246,20 @@ class InputAssembler:
         """(consumed tick, sender, removed node) of received MAVGUARD_GRAPH messages."""
 
     def feed(self, sysid: int, msg: Any, consumed_tick: int) -> None:
-        """Take one decoded message from sender ``sysid`` consumed in ``consumed_tick``."""
+        """Take one decoded message from sender ``sysid`` consumed in ``consumed_tick``.
+
+        A message whose fields are out of range (an outcome or class that does not
+        exist, more residuals than the message holds: a CRC-valid frame from a faulty
+        or hostile sender) is counted in ``bad_content`` and ignored, never raised.
+        """
         if sysid == self.agent_id or sysid == 0:
             return
+        try:
+            self._feed(sysid, msg, consumed_tick)
+        except CodecError:
+            self.bad_content += 1
+
+    def _feed(self, sysid: int, msg: Any, consumed_tick: int) -> None:
         kind = msg.get_type()
         if kind == "LOCAL_POSITION_NED":
             tick = codec.tick_from_ms(msg.time_boot_ms, self.rate_hz)
@@ -355,9 +369,8 @@ class InputAssembler:
 
 
 def _report(sender: int, info: codec.MonitorReport) -> Any:
-    residuals = tuple(Residual(suspect=s, statistic=x, threshold=t) for s, x, t in info.residuals)
-    return Report(sender=sender, tick=info.tick, outcome=info.outcome,
-                  candidate=info.candidate, ready=info.ready, residuals=residuals)
+    residuals = tuple(new_residual(s, x, t) for s, x, t in info.residuals)
+    return new_report(sender, info.tick, info.outcome, info.candidate, info.ready, residuals)
 
 
 # --------------------------------------------------------------------------- monitor lag
@@ -1000,7 +1013,8 @@ class AgentLoop:
         frames = {"sent": self.counters.sent, **link,
                   "received": link["received"] + self.counters.unchecked,
                   "checked": link["received"], "unchecked": self.counters.unchecked,
-                  "rejected": c.rejected, "own_sysid_ignored": self.counters.own_sysid}
+                  "rejected": c.rejected, "own_sysid_ignored": self.counters.own_sysid,
+                  "bad_content": self.assembler.bad_content}
         ticks = self.ticks_done
         t_end_ns = ticks * self.plan.period_ns
         if self.recorder is not None and not getattr(self.recorder, "closed", False):

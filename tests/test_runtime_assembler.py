@@ -120,3 +120,77 @@ def test_split_frames_of_one_transport_message() -> None:
     assert split_frames(blob) == [frames[0], frames[1][:7]]
     assert split_frames(b"junk" + frames[0]) == [b"junk" + frames[0]]
     assert split_frames(b"") == []
+
+
+def test_out_of_range_fields_are_counted_not_raised() -> None:
+    """CRC-valid frames with fields that do not exist (a faulty or hostile sender) must not
+    crash the receiver: counted in ``bad_content``, ignored, the next genuine frame used."""
+    d = codec.dialect
+    bad = [
+        d.MAVLink_mavguard_monitor_message(5, 200, 0, 1, 0, [0] * 16, [0.0] * 16, [0.0] * 16),
+        d.MAVLink_mavguard_monitor_message(5, 1, 0, 1, 99, [0] * 16, [0.0] * 16, [0.0] * 16),
+        d.MAVLink_mavguard_accusation_message(5, 2, 3, 77),
+    ]
+    asm = InputAssembler(1, rate_hz=RATE, axes=2, history=4)
+    tx, rx = Link(2), Link(1)
+    for msg in bad:
+        asm.add(rx.receive(tx.encode(msg, 0), 0), 5)
+    assert asm.bad_content == 3
+    good = codec.monitor_message(6, "none", 0, True, [(1, 0.5, 30.0)])
+    asm.add(rx.receive(tx.encode(good, 0), 0), 6)
+    got = asm.collect(6, (2,))
+    assert got.neighbour_reports[2].tick == 6 and got.accusations == ()
+
+
+def test_non_finite_states_and_corrections_are_refused() -> None:
+    """One NaN state would make every filter and the control law of the receivers NaN for
+    good: refused and counted like any out-of-range field."""
+    asm = InputAssembler(1, rate_hz=RATE, axes=2, history=4)
+    tx, rx = Link(2), Link(1)
+    asm.add(rx.receive(tx.encode(codec.state_message(np.ones(4), 2, 4, RATE), 0), 0), 4)
+    for value in (float("nan"), float("inf")):
+        nan = codec.state_message(np.array([value, 0.0, 1.0, 0.0]), 2, 5, RATE)
+        asm.add(rx.receive(tx.encode(nan, 0), 0), 5)
+    asm.add(rx.receive(tx.encode(codec.held_message(4, [float("nan"), 0.0]), 0), 0), 5)
+    assert asm.bad_content == 3
+    got = asm.collect(5, (2,))
+    assert got.neighbour_states[2].tolist() == [1.0] * 4 and not got.fresh[2]
+    assert asm.corrections(4) == ({}, ())
+
+
+def test_a_nan_broadcast_leaves_the_swarm_flying() -> None:
+    """A sender whose broadcast x becomes NaN (keyed re-encoding, CRC fixed) from 2 s on:
+    its neighbours refuse those states, see it as missing and isolate it; the swarm's
+    states stay finite."""
+    import math
+
+    from bridge.link import reencode
+    from bridge.runtime import AgentAttacks, run_swarm_inprocess
+    from tools.scenario import load_scenario
+
+    class NanStage:
+        name = "nan-x"
+
+        def process(self, frame: bytes, t_ns: int) -> list[bytes]:
+            if t_ns < 2_000_000_000 or frame_msgid(frame) != codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+                return [frame]
+
+            def poison(msg):  # type: ignore[no-untyped-def]
+                msg.x = float("nan")
+
+            return [reencode(frame, poison)]
+
+        def poll(self, t_ns: int) -> list[bytes]:
+            return []
+
+        def drain_events(self) -> list:  # type: ignore[type-arg]
+            return []
+
+    sc = load_scenario("hexagon")
+    out = run_swarm_inprocess(
+        sc, attacks=lambda i: AgentAttacks(outbound=[NanStage()] if i == 2 else []))
+    for i, s in out.items():
+        assert all(math.isfinite(v) for v in s["final_truth"]), i
+    assert out[1]["frames"]["bad_content"] > 0 and out[3]["frames"]["bad_content"] > 0
+    named = {(d["observer"], d["suspect"]) for s in out.values() for d in s["decisions"]}
+    assert named and all(k == 2 for _, k in named)

@@ -717,7 +717,8 @@ def _print_summary(report: Mapping[str, Any], out: Path, stream: IO[str]) -> Non
 # --------------------------------------------------------------------------- report.json
 
 _FRAME_DETAIL = ("received", "checked", "unchecked", "accepted", "bad_crc", "bad_signature",
-                 "stale_timestamp", "unsigned", "malformed", "own_sysid", "own_sysid_ignored")
+                 "stale_timestamp", "unsigned", "malformed", "own_sysid", "own_sysid_ignored",
+                 "bad_content")
 
 
 def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]], *,
