@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -11,7 +13,7 @@ from agents.errors import CodecError
 from bridge import codec
 from bridge.link import Link
 
-F32 = st.floats(width=32, allow_nan=False)
+F32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 F32_ANY = st.floats(width=32, allow_nan=False, allow_infinity=True)
 SYSID = st.integers(1, 255)
 
@@ -46,6 +48,11 @@ def test_state_roundtrip_is_exact_in_float32(axes: int, data, tick: int) -> None
     assert msg.get_type() == "LOCAL_POSITION_NED"
     assert codec.tick_from_ms(msg.time_boot_ms, 50) == tick
     np.testing.assert_array_equal(codec.state_from_message(msg, axes), state)
+    bad = state.copy()
+    bad[data.draw(st.integers(0, 2 * axes - 1))] = data.draw(
+        st.sampled_from([math.inf, -math.inf, math.nan]))
+    with pytest.raises(CodecError, match="non-finite"):
+        codec.state_from_message(_roundtrip(codec.state_message(bad, axes, tick, 50)), axes)
     if axes == 2:
         assert msg.z == 0.0 and msg.vz == 0.0
 
