@@ -19,8 +19,7 @@ import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-from pymavlink.dialects.v20 import common as mavlink
-
+from bridge.dialect import mavguard as mavlink  # includes common.xml
 from bridge.signing import MAX_TIMESTAMP as MAX_SIGNING_TIMESTAMP
 from bridge.signing import compute_signature
 

@@ -48,7 +48,6 @@ import struct
 import warnings
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from importlib import metadata as _importlib_metadata
 from pathlib import Path
 from typing import IO, Any
 
@@ -310,6 +309,7 @@ def software_versions() -> dict[str, str]:
 @functools.cache
 def _versions() -> dict[str, str]:
     import platform
+    from importlib import metadata as _importlib_metadata  # ~25 ms: off the import path
 
     out: dict[str, str] = {"python": platform.python_version()}
     for dist in ("mavguard", "pymavlink", "eclipse-zenoh", "mcap", "numpy", "scipy"):
