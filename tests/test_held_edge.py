@@ -1,0 +1,476 @@
+"""Edge cases of the exact model of held data (docs/design.md, "Held data: an exact model
+(realtime)"): removal with the lagged monitor, signing, the fallback paths (a hold that
+cannot be corrected in time, a MAVGUARD_HELD that comes after its tick was processed),
+lockstep unchanged by foreign MAVGUARD_HELD frames, replay of lagged captures.
+
+Every run is in process (the agents' own ``AgentLoop`` over the memory transport, real
+MAVLink 2 frames); deadline misses are emulated deterministically with
+``run_swarm_inprocess(late=...)``: each hit of ``late(receiver, sender, tick)`` holds the
+sender's frames of that tick back by one more tick, so ``D`` consecutive hits from tick
+``T`` deliver the tick-``T`` frames at ``T + D``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from agents.config import SigningConfig
+from bridge import codec
+from bridge.link import Link
+from bridge.recorder import merge
+from bridge.replay import replay_capture
+from bridge.runtime import (
+    HELD_MARGIN,
+    REALTIME_MONITOR_LAG,
+    AgentAttacks,
+    run_swarm_inprocess,
+)
+from tools.acceptance import check_removal
+from tools.launcher import attack_placement, build_report, late_table, run_inprocess
+from tools.scenario import Scenario, load_scenario, signing_key
+
+LAG = REALTIME_MONITOR_LAG
+PERIOD_NS = 20_000_000  # 50 Hz, every built-in scenario
+Late = Callable[[int, int, int], bool]
+Summaries = dict[int, dict[str, Any]]
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _short(name: str, duration_s: float) -> Scenario:
+    return dataclasses.replace(load_scenario(name), duration_s=duration_s)
+
+
+def _hits(spans: Mapping[tuple[int, int], Iterable[int]]) -> Late:
+    """``late`` for exactly the given (receiver, sender) -> ticks."""
+    table = {(r, s, t) for (r, s), ticks in spans.items() for t in ticks}
+
+    def late(receiver: int, sender: int, tick: int) -> bool:
+        return (receiver, sender, tick) in table
+
+    return late
+
+
+def _random_late(scenario: Scenario, rate: float, seed: int) -> Late:
+    table = late_table(scenario.swarm.agents, scenario.ticks, rate, seed)
+
+    def late(receiver: int, sender: int, tick: int) -> bool:
+        return bool(table[receiver, sender, tick])
+
+    return late
+
+
+def _decisions(s: Mapping[int, Mapping[str, Any]]) -> list[tuple[int, int, int, str]]:
+    return sorted((d["observer"], d["suspect"], d["tick"], d["class"])
+                  for x in s.values() for d in x["decisions"])
+
+
+def _alarms(s: Mapping[int, Mapping[str, Any]]) -> list[tuple[int, int, str]]:
+    return sorted((a["observer"], a["tick"], a["kind"]) for x in s.values() for a in x["alarms"])
+
+
+def _counter(s: Summaries, key: str) -> dict[int, int]:
+    return {i: x["runtime"][key] for i, x in s.items()}
+
+
+class HeldInjector:
+    """A third party on the medium (a stage on some agent's outbound chain) that adds one
+    forged MAVGUARD_HELD under sysid ``forge_as`` to every broadcast from ``start_tick``:
+    ``HELD(tick_of(k), du)`` at tick ``k``. ``signing``: its own link's settings (None:
+    unsigned, a keyless forger)."""
+
+    def __init__(self, forge_as: int, tick_of: Callable[[int], int], du: list[float], *,
+                 start_tick: int = 0, signing: SigningConfig | None = None,
+                 raw: Callable[[int], Any] | None = None) -> None:
+        self.name = f"held-injector@{forge_as}"
+        self.link = Link(forge_as, signing=signing)
+        self.tick_of = tick_of
+        self.du = du
+        self.start_tick = start_tick
+        self.raw = raw
+        self.injected = 0
+
+    def process(self, frame: bytes, t_ns: int) -> list[bytes]:
+        return [frame]
+
+    def poll(self, t_ns: int) -> list[bytes]:
+        k = round(t_ns / PERIOD_NS)
+        if k < self.start_tick:
+            return []
+        self.injected += 1
+        msg = self.raw(k) if self.raw is not None else codec.held_message(self.tick_of(k), self.du)
+        return [self.link.encode(msg, t_ns)]
+
+    def drain_events(self) -> list[dict[str, Any]]:
+        return []
+
+
+def _with_stage(scenario: Scenario, host: int, stage: Any) -> Callable[[int], AgentAttacks]:
+    """The scenario's attacks, plus ``stage`` on agent ``host``'s outbound chain."""
+    base = attack_placement(scenario)
+
+    def place(agent_id: int) -> AgentAttacks:
+        got = base(agent_id)
+        if agent_id == host:
+            got = dataclasses.replace(got, outbound=(*got.outbound, stage))
+        return got
+
+    return place
+
+
+# --------------------------------------------------------------------------- removal
+
+
+def test_removal_with_the_lagged_monitor_and_late_inputs() -> None:
+    """removal (node attack on UAV-2, quorum 1) with 3 % late deliveries, extra late
+    deliveries around the removal (UAV-1 holds UAV-2's states, UAV-2 holds UAV-1's) and the
+    realtime monitor lag: UAV-2 removed by everyone at the same tick, nothing else removed,
+    nobody honest named, the five others in formation; the removed agent holds the position
+    it believed when its control learnt the removal (``lag`` ticks after the data)."""
+    sc = load_scenario("removal")
+    rnd = _random_late(sc, 0.03, 2)
+    extra = _hits({(1, 2): range(200, 203), (2, 1): range(199, 202), (3, 2): [204, 205]})
+
+    def late(r: int, s: int, t: int) -> bool:
+        return rnd(r, s, t) or extra(r, s, t)
+
+    s = run_swarm_inprocess(sc, attacks=attack_placement(sc), late=late, monitor_lag=LAG)
+    report = build_report(sc, s, wall_time_s=None)
+    check_removal(report, 0.0)
+    assert {(i, r["node"]) for i, x in s.items() for r in x["removals"]} == {
+        (i, 2) for i in sc.swarm.ids}
+    assert len({r["tick"] for x in s.values() for r in x["removals"]}) == 1
+    assert {d[1] for d in _decisions(s)} == {2}
+    assert sum(_counter(s, "held_sent").values()) > 50
+    assert sum(_counter(s, "held_uncorrected").values()) == 0
+    assert sum(_counter(s, "late_corrections").values()) == 0
+    # the removed agent: station keeping (u = K (x_b - [p_hold, 0])) with the attack's
+    # 1 m/s^2 still on x, from the first control tick that knows the removal
+    removal_tick = report["removed"][0]["tick"]
+    x2 = np.array(s[2]["truth"])  # truth[k] = emulator state at tick k
+    hold = x2[removal_tick + LAG]
+    k_pos = sc.vehicle.k_pos
+    final = np.array(s[2]["final_truth"])
+    assert abs(final[1]) < 1e-3 and abs(final[3]) < 1e-3  # at rest
+    assert final[0] == pytest.approx(hold[0] - 1.0 / k_pos, abs=5e-3)
+    assert final[2] == pytest.approx(hold[2], abs=5e-3)
+
+
+def _second_attack_scenario() -> Scenario:
+    """removal + a keyed bias on UAV-5 from 7 s (after UAV-2 has been removed)."""
+    sc = load_scenario("removal")
+    bias = dataclasses.replace(load_scenario("comm-bias").attacks[0], target=5, start_s=7.0)
+    assert bias.kind == "bias" and bias.keyed
+    return dataclasses.replace(sc, attacks=(*sc.attacks, bias))
+
+
+def test_lockstep_isolates_a_second_attack_after_a_removal() -> None:
+    """The reference for the xfail below: in lockstep the monitors are back to 'none' after
+    UAV-2's removal and UAV-5's neighbours name it (its removal is refused: the path
+    3-4-5-6-1 would fall apart)."""
+    sc = _second_attack_scenario()
+    s = run_swarm_inprocess(sc, attacks=attack_placement(sc))
+    named = _decisions(s)
+    assert {(o, k) for o, k, _, _ in named} == {(1, 2), (3, 2), (4, 5), (6, 5)}
+    assert all(t <= 7.1 * sc.rate_hz for o, k, t, _ in named if k == 5)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "BUG: with a monitor lag the bank switches to the post-removal graph at the data tick of "
+    "the removal, but every control law switches lag ticks later; for those ticks the "
+    "neighbours of the removed node moved on the old graph, off the new model: every "
+    "remaining monitor reports 'outside' for the rest of the run and a second attack is "
+    "never isolated"))
+def test_a_second_attack_after_a_removal_is_isolated_with_the_lag() -> None:
+    sc = _second_attack_scenario()
+    lockstep = run_swarm_inprocess(sc, attacks=attack_placement(sc))
+    lagged = run_swarm_inprocess(sc, attacks=attack_placement(sc), monitor_lag=LAG)
+    assert _decisions(lagged) == _decisions(lockstep)
+
+
+def _outcomes(sc: Scenario, monkeypatch: pytest.MonkeyPatch, lag: int
+              ) -> tuple[Summaries, dict[tuple[int, int], str]]:
+    """A run, and every supervisor step's outcome by (agent, data tick) (a spy on
+    Supervisor.step: the summaries keep only decisions and alarms)."""
+    from agents.supervisor import Supervisor
+
+    seen: dict[tuple[int, int], str] = {}
+    step = Supervisor.step
+
+    def spy(self: Supervisor, tick: int, *args: Any, **kwargs: Any) -> Any:
+        out = step(self, tick, *args, **kwargs)
+        seen[(self.agent_id, tick)] = out.outcome
+        return out
+
+    monkeypatch.setattr(Supervisor, "step", spy)
+    try:
+        s = run_swarm_inprocess(sc, attacks=attack_placement(sc), monitor_lag=lag)
+    finally:
+        monkeypatch.setattr(Supervisor, "step", step)
+    return s, seen
+
+
+def _unquiet_after_removal(s: Summaries, seen: dict[tuple[int, int], str], rate: int
+                           ) -> list[tuple[int, int, str]]:
+    removal_tick = s[1]["removals"][0]["tick"]
+    return sorted((i, t, o) for (i, t), o in seen.items()
+                  if i != 2 and t > removal_tick + rate and o != "none")
+
+
+def test_lockstep_monitors_are_quiet_after_a_removal(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Reference for the xfail below: lockstep, one second after UAV-2's removal every
+    remaining monitor says 'none'."""
+    sc = _short("removal", 6.0)
+    s, seen = _outcomes(sc, monkeypatch, 0)
+    assert len(seen) > 5 * sc.ticks
+    assert _unquiet_after_removal(s, seen, sc.rate_hz) == []
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "BUG (same cause as above): after a removal with the monitor lag, without any late "
+    "input, the remaining monitors say 'outside' (every residual far above threshold) "
+    "for the rest of the run"))
+def test_monitors_are_quiet_after_a_removal_with_the_lag(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    sc = _short("removal", 6.0)
+    s, seen = _outcomes(sc, monkeypatch, LAG)
+    assert len(seen) > 5 * (sc.ticks - LAG)
+    assert _unquiet_after_removal(s, seen, sc.rate_hz) == []
+
+
+# --------------------------------------------------------------------------- signing
+
+
+def _signed(sc: Scenario) -> Scenario:
+    return dataclasses.replace(
+        sc, signing=SigningConfig(enabled=True, key=signing_key("held-edge", 0), link_id=0))
+
+
+def test_signed_held_frames_are_accepted_and_exact() -> None:
+    """Signing on, 3 % late deliveries: every MAVGUARD_HELD is signed and accepted (no
+    frame rejected anywhere), every agent applies every correction (its own and the
+    others'), and the decisions equal lockstep's without late data."""
+    sc = _signed(_short("comm-bias", 5.0))
+    clean = run_swarm_inprocess(sc, attacks=attack_placement(sc))
+    lagged = run_swarm_inprocess(sc, attacks=attack_placement(sc),
+                                 late=_random_late(sc, 0.03, 0), monitor_lag=LAG)
+    sent = sum(_counter(lagged, "held_sent").values())
+    assert sent > 50
+    assert all(x["frames"]["rejected"] == 0 for x in lagged.values())
+    assert all(x["frames"]["unsigned"] == 0 for x in lagged.values())
+    # a HELD resolved in the last ticks is applied by nobody (the run ends first)
+    assert all(sent - 3 <= c <= sent for c in _counter(lagged, "held_corrections").values())
+    assert all(c == 0 for c in _counter(lagged, "held_uncorrected").values())
+    assert _decisions(lagged) == _decisions(clean)
+    assert {k for _, k, _, _ in _decisions(clean)} == {2}
+
+
+def _forged_future_as_5() -> HeldInjector:
+    # a large du for UAV-5 (honest), three ticks ahead: in time for every lagged monitor
+    return HeldInjector(5, lambda k: k + 3, [0.5, 0.0], start_tick=100)
+
+
+def test_a_forged_unsigned_held_is_rejected_with_signing() -> None:
+    """A keyless third party (on UAV-4's medium) forges MAVGUARD_HELD for the honest UAV-5.
+    Unsigned swarm: receivers apply it and honest agents are named (the injection works).
+    Signed swarm: every receiver but UAV-5 (own sysid) rejects each forged frame as unsigned,
+    nothing is applied, and the run is identical to the one without the forger."""
+    plain = _short("comm-bias", 5.0)
+    hit = run_swarm_inprocess(plain, attacks=_with_stage(plain, 4, _forged_future_as_5()),
+                              monitor_lag=LAG)
+    assert sum(_counter(hit, "held_corrections").values()) > 100
+    assert {k for _, k, _, _ in _decisions(hit)} - {2}, "the forgery should have had an effect"
+
+    sc = _signed(plain)
+    clean = run_swarm_inprocess(sc, attacks=attack_placement(sc), monitor_lag=LAG)
+    forger = _forged_future_as_5()
+    forged = run_swarm_inprocess(sc, attacks=_with_stage(sc, 4, forger), monitor_lag=LAG)
+    assert forger.injected == sc.ticks - 100
+    for i, x in forged.items():
+        expect = 0 if i in (4, 5) else forger.injected  # 4: the forger's host sends them
+        assert x["frames"]["unsigned"] == expect, i
+        assert x["runtime"]["held_corrections"] == 0 and x["runtime"]["late_corrections"] == 0
+    assert _decisions(forged) == _decisions(clean)
+    assert _alarms(forged) == _alarms(clean)
+    assert [x["final_truth"] for x in forged.values()] == [
+        x["final_truth"] for x in clean.values()]
+
+
+def test_a_non_finite_held_is_counted_and_ignored() -> None:
+    """A CRC-valid MAVGUARD_HELD with a NaN component (faulty or hostile sender) never
+    crashes a lagged receiver and is never applied: counted in ``bad_content``."""
+    sc = _short("hexagon", 2.0)
+
+    def nan_held(k: int) -> Any:
+        return codec.dialect.MAVLink_mavguard_held_message(k + 2, math.nan, 0.0, 0.0)
+
+    stage = HeldInjector(3, lambda k: k, [0.0, 0.0], start_tick=10, raw=nan_held)
+    clean = run_swarm_inprocess(sc, monitor_lag=LAG)
+    s = run_swarm_inprocess(sc, attacks=_with_stage(sc, 1, stage), monitor_lag=LAG)
+    for i, x in s.items():
+        assert x["frames"]["bad_content"] == (0 if i in (1, 3) else stage.injected), i
+        assert x["runtime"]["held_corrections"] == 0
+    assert [x["final_truth"] for x in s.values()] == [x["final_truth"] for x in clean.values()]
+    assert _decisions(s) == [] and _alarms(s) == []
+
+
+# --------------------------------------------------------------------------- fallback paths
+
+
+@pytest.mark.parametrize("delay", [1, 4, 5, 6, 7, 8])
+def test_a_long_hold_falls_back_with_exact_counters(delay: int) -> None:
+    """UAV-1 gets UAV-2's frames of ticks 100.. ``delay`` ticks late (``delay`` consecutive
+    hits). UAV-1 controls on held data for ``delay`` ticks; a hold of tick t is corrected
+    iff the state of t is in by ``t + lag - margin``, so the first ``delay - (lag - margin)``
+    holds are not (held_uncorrected, the flag-and-restart fallback) and the last
+    ``lag - margin`` are (one MAVGUARD_HELD each, applied by all six); states later than
+    the lag are missing data to the monitor (monitor_missing). Nobody is named, no alarm."""
+    sc = _short("hexagon", 4.0)
+    s = run_swarm_inprocess(sc, late=_hits({(1, 2): range(100, 100 + delay)}), monitor_lag=LAG)
+    corrected = min(delay, LAG - HELD_MARGIN)
+    others = {i: 0 for i in sc.swarm.ids if i != 1}
+    assert _counter(s, "missing_inputs") == {1: delay, **others}
+    assert _counter(s, "held_sent") == {1: corrected, **others}
+    assert _counter(s, "held_uncorrected") == {1: delay - corrected, **others}
+    assert _counter(s, "monitor_missing") == {1: max(0, delay - LAG), **others}
+    assert _counter(s, "held_corrections") == {i: corrected for i in sc.swarm.ids}
+    assert _counter(s, "late_corrections") == {i: 0 for i in sc.swarm.ids}
+    assert _decisions(s) == [] and _alarms(s) == []
+
+
+def test_a_held_message_after_its_tick_restarts_the_receiver_only() -> None:
+    """UAV-1 holds UAV-2's tick-100 state one tick (its MAVGUARD_HELD goes out at tick 102);
+    UAV-1's frames to UAV-4 (not a neighbour) of ticks 102-107 come 6 ticks late, so UAV-4
+    gets that HELD after processing tick 101: late_corrections at UAV-4 only, which does not
+    apply it; everybody else does. Nobody is named, no alarm."""
+    sc = _short("hexagon", 4.0)
+    late = _hits({(1, 2): [100], (4, 1): range(102, 102 + LAG)})
+    s = run_swarm_inprocess(sc, late=late, monitor_lag=LAG)
+    assert _counter(s, "held_sent") == {1: 1, 2: 0, 3: 0, 4: 0, 5: 0, 6: 0}
+    assert _counter(s, "late_corrections") == {1: 0, 2: 0, 3: 0, 4: 1, 5: 0, 6: 0}
+    assert _counter(s, "held_corrections") == {1: 1, 2: 1, 3: 1, 4: 0, 5: 1, 6: 1}
+    assert all(c == 0 for c in _counter(s, "held_uncorrected").values())
+    assert _decisions(s) == [] and _alarms(s) == []
+    # one tick less and the HELD is in time at UAV-4 too
+    s = run_swarm_inprocess(sc, late=_hits({(1, 2): [100], (4, 1): range(102, 101 + LAG)}),
+                            monitor_lag=LAG)
+    assert _counter(s, "late_corrections") == {i: 0 for i in sc.swarm.ids}
+    assert _counter(s, "held_corrections") == {i: 1 for i in sc.swarm.ids}
+
+
+def test_holds_in_the_first_ticks_are_corrected() -> None:
+    """Late deliveries from tick 0, before anything was ever received from the neighbour
+    (the control runs without it) and before the monitor's first step: every hold is
+    corrected, nothing is named."""
+    sc = _short("hexagon", 2.0)
+    late = _hits({(1, 2): range(0, 3), (3, 2): [0], (5, 4): range(2, 5)})
+    s = run_swarm_inprocess(sc, late=late, monitor_lag=LAG)
+    assert _counter(s, "missing_inputs") == {1: 3, 2: 0, 3: 1, 4: 0, 5: 3, 6: 0}
+    assert sum(_counter(s, "held_sent").values()) == 7
+    assert all(c == 7 for c in _counter(s, "held_corrections").values())
+    assert all(c == 0 for c in _counter(s, "held_uncorrected").values())
+    assert _decisions(s) == [] and _alarms(s) == []
+    assert all(x["ready_tick"] is not None for x in s.values())
+
+
+# --------------------------------------------------------------------------- lockstep
+
+
+_RUN_DEPENDENT = {"wall_time_s", "max_rss_mb", "cpu_s", "cpu_run_s"}
+
+
+def _stable(s: Summaries) -> dict[int, dict[str, Any]]:
+    return {i: {k: v for k, v in x.items() if k not in _RUN_DEPENDENT} for i, x in s.items()}
+
+
+def test_lockstep_is_deterministic_and_deaf_to_held_frames() -> None:
+    """Lag 0: two runs give identical summaries; a foreign MAVGUARD_HELD injected every
+    tick (future ticks, a large du, claiming to be UAV-5) is received and checked but
+    changes no decision, alarm, removal or state; the same injection with the lag does
+    (it is applied)."""
+    sc = _short("removal", 5.0)
+    one = run_swarm_inprocess(sc, attacks=attack_placement(sc))
+    two = run_swarm_inprocess(sc, attacks=attack_placement(sc))
+    assert _stable(one) == _stable(two)
+    forger = HeldInjector(5, lambda k: k + 1, [0.5, -0.5], start_tick=50)
+    forged = run_swarm_inprocess(sc, attacks=_with_stage(sc, 4, forger))
+    for key in ("decisions", "alarms", "accusations", "removals", "removed", "truth",
+                "final_believed", "ready_tick"):
+        assert [x[key] for x in forged.values()] == [x[key] for x in one.values()], key
+    for i in (1, 2, 3, 6):  # everybody but the forger's host and UAV-5 checks the frames
+        assert forged[i]["frames"]["checked"] == one[i]["frames"]["checked"] + forger.injected
+        assert forged[i]["runtime"]["held_corrections"] is None
+    lagged_forger = HeldInjector(5, lambda k: k + 1, [0.5, -0.5], start_tick=50)
+    lagged = run_swarm_inprocess(sc, attacks=_with_stage(sc, 4, lagged_forger),
+                                 monitor_lag=LAG)
+    assert sum(_counter(lagged, "held_corrections").values()) > 0
+
+
+# --------------------------------------------------------------------------- replay
+
+
+@pytest.fixture(scope="module")
+def lagged_capture(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Scenario, Summaries]:
+    """comm-bias (attack from 2 s), 5 s, 3 % late deliveries, the realtime monitor lag,
+    recorded in process and merged (the inputs' run record carries monitor_lag)."""
+    out = tmp_path_factory.mktemp("lagged")
+    base = load_scenario("comm-bias")
+    attack = dataclasses.replace(base.attacks[0], start_s=2.0)
+    sc = dataclasses.replace(base, duration_s=5.0, attacks=(attack,))
+    live = run_swarm_inprocess(sc, attacks=attack_placement(sc), out_dir=out,
+                               late=_random_late(sc, 0.03, 1), monitor_lag=LAG)
+    merge(sorted(out.glob("uav-*.mcap")), out / "capture.mcap")
+    return out / "capture.mcap", sc, live
+
+
+def test_replay_of_a_lagged_capture_is_exact(
+        lagged_capture: tuple[Path, Scenario, Summaries]) -> None:
+    capture, sc, live = lagged_capture
+    assert sum(_counter(live, "held_sent").values()) > 30
+    rep = replay_capture(capture, sc)
+    assert rep.complete
+    assert _decisions(rep.summaries) == _decisions(live)
+    assert {k for _, k, _, _ in _decisions(live)} == {2}
+    assert _alarms(rep.summaries) == _alarms(live)
+    for i in sc.swarm.ids:
+        assert rep.summaries[i]["ready_tick"] == live[i]["ready_tick"]
+        assert rep.summaries[i]["accusations"] == live[i]["accusations"]
+    # replayed without the lag, the same capture gives other decisions: the lag matters
+    assert _decisions(replay_capture(capture, sc, monitor_lag=0).summaries) != _decisions(live)
+
+
+def test_replay_of_a_cut_lagged_capture_stops_at_the_cut(
+        lagged_capture: tuple[Path, Scenario, Summaries], tmp_path: Path) -> None:
+    capture, sc, live = lagged_capture
+    data = capture.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rep = replay_capture(cut, sc)
+    assert not rep.complete
+    assert 0.4 * sc.ticks < rep.ticks < 0.8 * sc.ticks
+    # control ticks up to the cut, monitor data ticks up to ``lag`` fewer
+    last_data = rep.ticks - 1 - LAG
+    want = [d for d in _decisions(live) if d[2] <= last_data]
+    assert want, "the cut should keep some decisions"
+    assert _decisions(rep.summaries) == want
+    assert _alarms(rep.summaries) == [a for a in _alarms(live) if a[1] <= last_data]
+
+
+def test_inprocess_late_runs_use_the_lag_and_pass_removal() -> None:
+    """tools.launcher.run_inprocess(late=...) (mavguard sweep --late): the lag is on
+    (monitor_lag_ticks in every summary) and removal's acceptance holds at 5 %."""
+    sc = load_scenario("removal")
+    s = run_inprocess(sc, late=0.05, late_seed=3)
+    assert all(x["runtime"]["monitor_lag_ticks"] == LAG for x in s.values())
+    check_removal(build_report(sc, s, wall_time_s=None), 0.0)
