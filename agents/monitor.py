@@ -35,6 +35,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -48,12 +49,19 @@ from agents.model import AxisModel, axis_model
 from agents.noise import NoiseModel, noise_model
 from agents.uio import check_existence
 
+_inv_gufunc: Any
+try:  # the gufunc behind np.linalg.inv (the wrapper's checks cost more than a 4x4 inverse)
+    from numpy.linalg._umath_linalg import inv as _inv_gufunc
+except ImportError:  # pragma: no cover - another numpy layout: the public function
+    _inv_gufunc = None
+
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
 _matmul = np.matmul
 _subtract = np.subtract
 _add_reduce = np.add.reduce
+_max_reduce = np.maximum.reduce
 
 READY_STD_FACTOR = 2.0
 """Ready when every innovation std is within this factor of its steady-state value."""
@@ -69,6 +77,10 @@ MAX_SEQUENCE_S = 20.0
 MAX_TABLE_BYTES = 64 * 2**20
 STRUCTURED_MIN_STATES = 40
 """Reduced filters with more states apply A through its Kronecker structure in the design."""
+CHECK_EVERY = 8
+"""The design's stopping test runs on blocks of this many ticks (one numpy call each)..."""
+CHECK_BLOCK_MAX_ELEMENTS = 4096
+"""... when a tick is cheap (F nr^2 at most this); else every tick."""
 
 
 @dataclass(frozen=True)
@@ -153,6 +165,22 @@ def existence_report(
     return out
 
 
+def _raise_singular(err: str, flag: int) -> None:
+    raise np.linalg.LinAlgError("Singular matrix")
+
+
+def _inverse_into(s: FloatArray, out: FloatArray) -> None:
+    """``out[...] = np.linalg.inv(s)`` for float64 (..., n, n) ``s``: the same LAPACK gufunc
+    under the same error state (a singular matrix raises LinAlgError), without the
+    wrapper's checks and conversions."""
+    if _inv_gufunc is None:  # pragma: no cover
+        out[...] = np.linalg.inv(s)
+        return
+    with np.errstate(call=_raise_singular, invalid="call", over="ignore", divide="ignore",
+                     under="ignore"):
+        _inv_gufunc(s, signature="d->d", out=out)
+
+
 def _riccati_sequence(
     a: FloatArray,
     c: FloatArray,
@@ -166,57 +194,117 @@ def _riccati_sequence(
     """Batched (over F) correlated-noise predictor Riccati in Joseph form from ``p1``.
 
     Returns gains (T, F, nr, 2m), S (T, F, 2m, 2m), S^-1 (T, F, 2m, 2m), converged.
+
+    Per tick::
+
+        S = sym(C P C^T + R),  K = (A P C^T + M) S^-1,  L = A P - K (P C^T)^T
+        P <- sym((A L^T)^T - (L C^T) K^T + Q + K (R K^T - M^T) - M K^T),  sym(X) = (X + X^T)/2
+
+    Every product and sum is one numpy call on operands of fixed layout (C-contiguous
+    arrays, or the transposed views ``C^T``, ``K^T``, ``(P C^T)^T``, ``M^T``), written into
+    preallocated buffers and the output tables: numpy picks the same BLAS call for the same
+    shapes and strides, so the results are the same to the last bit as the plain
+    expressions. The stopping test runs on blocks of ``check_every`` ticks at once (the
+    first tick that passes ends the sequence; the few ticks computed past it are dropped).
     """
     nf, nr, _ = a.shape
-    ct = np.swapaxes(c, 1, 2)
-    mt = np.swapaxes(m, 1, 2)
+    nm = c.shape[1]
+    ct = c.swapaxes(1, 2)
+    mt = m.swapaxes(1, 2)
+    matmul, add, subtract, multiply = np.matmul, np.add, np.subtract, np.multiply
     if structure is not None and nr > STRUCTURED_MIN_STATES:
         # A = I (x) Ad1 + Ln_rr (x) (b k^T): apply it per node block, the graph part with BLAS
         ad1, b, kvec, ln_rr = structure
         n_nodes = nr // 2
+        a00, a01, a10, a11 = ad1[0, 0], ad1[0, 1], ad1[1, 0], ad1[1, 1]
+        b0, b1, k0, k1 = b[0], b[1], kvec[0], kvec[1]
+        half = np.empty((nf, n_nodes, nr))
+        lk = np.empty((nf, n_nodes, nr))
+        t1 = np.empty((nf, n_nodes, nr))
+        t2 = np.empty((nf, n_nodes, nr))
 
-        def a_times(x: FloatArray) -> FloatArray:
-            cols = x.shape[-1]
-            xr = x.reshape(nf, n_nodes, 2, cols)
+        def a_times(x: FloatArray, out: FloatArray) -> None:
+            # out = A x for C-contiguous (F, nr, nr) x and out
+            xr = x.reshape(nf, n_nodes, 2, nr)
             x0, x1 = xr[:, :, 0, :], xr[:, :, 1, :]
-            lk = ln_rr @ (kvec[0] * x0 + kvec[1] * x1)
-            out = np.empty_like(xr)
-            out[:, :, 0, :] = ad1[0, 0] * x0 + ad1[0, 1] * x1 + b[0] * lk
-            out[:, :, 1, :] = ad1[1, 0] * x0 + ad1[1, 1] * x1 + b[1] * lk
-            return out.reshape(x.shape)
+            outr = out.reshape(nf, n_nodes, 2, nr)
+            multiply(k0, x0, half)
+            add(half, multiply(k1, x1, t1), half)
+            matmul(ln_rr, half, lk)
+            multiply(a00, x0, t1)
+            add(t1, multiply(a01, x1, t2), t1)
+            add(t1, multiply(b0, lk, t2), outr[:, :, 0, :])
+            multiply(a10, x0, t1)
+            add(t1, multiply(a11, x1, t2), t1)
+            add(t1, multiply(b1, lk, t2), outr[:, :, 1, :])
     else:
 
-        def a_times(x: FloatArray) -> FloatArray:
-            return a @ x
+        def a_times(x: FloatArray, out: FloatArray) -> None:
+            matmul(a, x, out)
 
-    p = p1
-    gains: list[FloatArray] = []
-    covs: list[FloatArray] = []
-    sinvs: list[FloatArray] = []
+    gains = np.empty((max_ticks, nf, nr, nm))
+    covs = np.empty((max_ticks, nf, nm, nm))
+    sinvs = np.empty((max_ticks, nf, nm, nm))
+    pct = np.empty((nf, nr, nm))
+    pct_t = pct.swapaxes(1, 2)
+    s_raw = np.empty((nf, nm, nm))
+    s_raw_t = s_raw.swapaxes(1, 2)
+    gain_num = np.empty((nf, nr, nm))
+    lct = np.empty((nf, nr, nm))
+    rkt = np.empty((nf, nm, nr))
+    ap, kpct, aclp, aclp_t, joseph_t, prod, p_sum, p = (np.empty((nf, nr, nr)) for _ in range(8))
+    joseph, aclp_tv, p_sum_t = joseph_t.swapaxes(1, 2), aclp.swapaxes(1, 2), p_sum.swapaxes(1, 2)
+    check_every = CHECK_EVERY if nf * nr * nr <= CHECK_BLOCK_MAX_ELEMENTS else 1
+    diff = np.empty((check_every, nf, nm, nm))
+    mag = np.empty((check_every, nf, nm, nm))
+    p_cur = p1
+    t_len = max_ticks
     converged = False
-    s_prev = None
-    for _ in range(max_ticks):
-        pct = p @ ct
-        s = c @ pct + r
-        s = 0.5 * (s + np.swapaxes(s, 1, 2))
-        sinv = np.linalg.inv(s)
-        ap = a_times(p)
-        k = (ap @ ct + m) @ sinv
-        kt = np.swapaxes(k, 1, 2)
+    checked = 1  # the first tick whose stopping test is not done yet (tick 0 has none)
+    for t in range(max_ticks):
+        s, sinv, k = covs[t], sinvs[t], gains[t]
+        kt = k.swapaxes(1, 2)
+        matmul(p_cur, ct, pct)
+        matmul(c, pct, s_raw)
+        add(s_raw, r, s_raw)
+        add(s_raw, s_raw_t, s)
+        multiply(0.5, s, s)
+        _inverse_into(s, sinv)
+        a_times(p_cur, ap)
+        matmul(ap, ct, gain_num)
+        add(gain_num, m, gain_num)
+        matmul(gain_num, sinv, k)
         # Joseph product (A - K C) P (A - K C)^T, evaluated as ((A - K C) P) A^T - (.) C^T K^T
-        aclp = ap - k @ np.swapaxes(pct, 1, 2)
-        joseph = np.swapaxes(a_times(np.ascontiguousarray(np.swapaxes(aclp, 1, 2))), 1, 2)
-        joseph -= (aclp @ ct) @ kt
-        p = joseph + q + k @ (r @ kt - mt) - m @ kt
-        p = 0.5 * (p + np.swapaxes(p, 1, 2))
-        gains.append(np.asarray(k, dtype=np.float64))
-        covs.append(np.asarray(s, dtype=np.float64))
-        sinvs.append(np.asarray(sinv, dtype=np.float64))
-        if s_prev is not None and np.abs(s - s_prev).max() < COV_TOL * np.abs(s).max():
-            converged = True
-            break
-        s_prev = s
-    return np.array(gains), np.array(covs), np.array(sinvs), converged
+        matmul(k, pct_t, kpct)
+        subtract(ap, kpct, aclp)
+        np.copyto(aclp_t, aclp_tv)
+        a_times(aclp_t, joseph_t)
+        matmul(aclp, ct, lct)
+        subtract(joseph, matmul(lct, kt, prod), joseph)
+        # p = joseph + q + k @ (r @ kt - mt) - m @ kt
+        add(joseph, q, p_sum)
+        matmul(r, kt, rkt)
+        subtract(rkt, mt, rkt)
+        add(p_sum, matmul(k, rkt, prod), p_sum)
+        subtract(p_sum, matmul(m, kt, prod), p_sum)
+        add(p_sum, p_sum_t, p)
+        multiply(0.5, p, p)
+        p_cur = p
+        if t + 1 - checked >= check_every or t + 1 == max_ticks:
+            # stop at the first tick t' in [checked, t] with max|S_t' - S_t'-1| < tol max|S_t'|
+            n = t + 1 - checked
+            if n > 0:
+                step = np.absolute(subtract(covs[checked : t + 1], covs[checked - 1 : t],
+                                            diff[:n]), diff[:n])
+                size = np.absolute(covs[checked : t + 1], mag[:n])
+                hit = np.flatnonzero(_max_reduce(step, axis=(1, 2, 3))
+                                     < COV_TOL * _max_reduce(size, axis=(1, 2, 3)))
+                if hit.size:
+                    t_len = checked + int(hit[0]) + 1
+                    converged = True
+                    break
+            checked = t + 1
+    return gains[:t_len], covs[:t_len], sinvs[:t_len], converged
 
 
 @functools.lru_cache(maxsize=128)
