@@ -474,3 +474,39 @@ def test_inprocess_late_runs_use_the_lag_and_pass_removal() -> None:
     s = run_inprocess(sc, late=0.05, late_seed=3)
     assert all(x["runtime"]["monitor_lag_ticks"] == LAG for x in s.values())
     check_removal(build_report(sc, s, wall_time_s=None), 0.0)
+
+
+# --------------------------------------------------------------------------- a lying sender
+
+
+def _stale_held_from_target(sc: Scenario) -> HeldInjector:
+    """The compromised target itself (it has the key: signed on its own second link id)
+    adds MAVGUARD_HELD(tick 0, tiny du) to every broadcast from 1 s before the attack: each
+    one comes 'after its tick was processed' at every receiver."""
+    key = SigningConfig(enabled=True, key=sc.signing.key, link_id=sc.signing.link_id + 1)
+    start = int(sc.attacks[0].start_s * sc.rate_hz) - sc.rate_hz
+    return HeldInjector(2, lambda k: 0, [1e-6, 0.0], start_tick=start, signing=key)
+
+
+def test_stale_held_frames_are_signed_and_reach_every_receiver() -> None:
+    """The premise of the xfail below: the compromised target's stale HELDs pass the
+    signature check and take the late_corrections path at every other agent, every tick."""
+    sc = _signed(_short("comm-bias", 5.0))
+    stage = _stale_held_from_target(sc)
+    s = run_swarm_inprocess(sc, attacks=_with_stage(sc, 2, stage), monitor_lag=LAG)
+    assert all(x["frames"]["rejected"] == 0 for x in s.values())
+    assert _counter(s, "late_corrections") == {
+        i: 0 if i == 2 else stage.injected for i in sc.swarm.ids}
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "WEAKNESS: a MAVGUARD_HELD for a tick already processed restarts the receiver's filters "
+    "(Supervisor.step(uncorrected)): a compromised agent that sends a stale one every tick "
+    "(signed: it has the key) keeps every monitor in the swarm restarting, never warm, and "
+    "its own attack (comm-bias here) is never isolated; lockstep or without the stale "
+    "frames it is isolated by both neighbours at 4.02 s"))
+def test_a_compromised_agent_cannot_hide_behind_stale_held_frames() -> None:
+    sc = _signed(_short("comm-bias", 5.0))
+    s = run_swarm_inprocess(sc, attacks=_with_stage(sc, 2, _stale_held_from_target(sc)),
+                            monitor_lag=LAG)
+    assert {(o, k) for o, k, _, _ in _decisions(s)} == {(1, 2), (3, 2)}
