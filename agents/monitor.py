@@ -81,6 +81,8 @@ CHECK_EVERY = 8
 """The design's stopping test runs on blocks of this many ticks (one numpy call each)..."""
 CHECK_BLOCK_MAX_ELEMENTS = 4096
 """... when a tick is cheap (F nr^2 at most this); else every tick."""
+GERSHGORIN_MARGIN = 1e-9
+"""Relative margin of the warm-up's eigenvalue bound (rounding is ~1e-15)."""
 
 
 @dataclass(frozen=True)
@@ -353,7 +355,7 @@ def design_bank(
     prior = np.tile(np.array([noise.prior_pos_var, noise.prior_vel_var]) / q_unit, nr // 2)
     for f, k in enumerate(suspects):
         krows = _rows(graph, (k,))
-        rrows = np.setdiff1d(np.arange(full), krows)
+        rrows = np.delete(np.arange(full), krows)  # (np.setdiff1d would import numpy.ma)
         reduced_rows.append(rrows)
         input_rows[f] = krows
         mrows = _rows(graph, measured[f])
@@ -398,9 +400,18 @@ def design_bank(
         lchol = np.linalg.cholesky(covs[-1])
         linv = np.linalg.inv(lchol)
         z = linv @ covs @ np.swapaxes(linv, 1, 2)
-        worst = np.linalg.eigvalsh(0.5 * (z + np.swapaxes(z, 2, 3))).max(axis=(1, 2))
-        over = np.flatnonzero(worst > READY_STD_FACTOR**2)
-        warm = int(over[-1]) + 1 if over.size else 0
+        zs = 0.5 * (z + np.swapaxes(z, 2, 3))
+        limit = READY_STD_FACTOR**2
+        # Only ticks that can be over the limit need eigenvalues: none exceeds the largest
+        # absolute row sum (Gershgorin), so a tick whose bound is below the limit by a margin
+        # far above rounding is not over; the others get the exact eigenvalues (eigvalsh
+        # works matrix by matrix: the same values as on the whole table).
+        bound = np.abs(zs).sum(axis=3).max(axis=(1, 2))
+        maybe = np.flatnonzero(~(bound < limit * (1.0 - GERSHGORIN_MARGIN)))
+        if maybe.size:
+            worst = np.linalg.eigvalsh(zs[maybe]).max(axis=(1, 2))
+            over = maybe[worst > limit]
+            warm = int(over[-1]) + 1 if over.size else 0
     return BankDesign(
         observer=observer,
         graph=graph,
