@@ -112,7 +112,7 @@ class AgentCore:
         self.monitor_lag = monitor_lag
         """Ticks the monitor runs behind the control (0: same tick; realtime: see
         ``bridge.runtime.LaggedMonitor``)."""
-        self.supervisor = Supervisor(agent_id, swarm, vehicle, monitor, rate_hz)
+        self.supervisor = Supervisor(agent_id, swarm, vehicle, monitor, rate_hz, monitor_lag)
         self._gain = gain_matrix(vehicle, swarm.axes)
         offsets = swarm_offsets(swarm)
         self._h = {j: offset_state(offsets[j - 1]) for j in swarm.ids}

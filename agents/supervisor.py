@@ -41,6 +41,11 @@ FLAG_HOLD_TICKS = 3
 on held data (or passed a flag on)."""
 RESTART_MEMORY_S = 5.0
 """How long after a filter restart isolations need the suspect's corroborating report."""
+LATE_CORRECTION_GUARD_S = 1.0
+"""A MAVGUARD_HELD that came after its tick was processed restarts the filters it touches
+(``Supervisor.step(uncorrected=...)``) at most once per sender in this time: twice the
+filters' warm-up on the paper's hexagon, so stale frames sent on purpose every tick leave
+the monitors warm half of the time."""
 CORROBORATION_WAIT_TICKS = 2
 """Ticks an isolation of k may wait for k's own report to corroborate it (the report
 travels one hop per tick; for an outbound attack k sees its neighbours react one tick
@@ -90,8 +95,15 @@ class Supervisor:
         vehicle: VehicleConfig,
         monitor: MonitorConfig,
         rate_hz: float,
+        monitor_lag: int = 0,
     ) -> None:
         self.agent_id = agent_id
+        self.monitor_lag = monitor_lag
+        """Ticks this supervisor's data run behind the control (realtime): a graph change
+        decided at data tick m reaches the control laws at tick m + lag, so the bank
+        switches to the new graph's model then (:attr:`monitored`)."""
+        self._rebuild_at: int | None = None
+        self._late_restart: dict[int, int] = {}
         self.swarm = swarm
         self.vehicle = vehicle
         self.monitor_config = monitor
@@ -129,6 +141,13 @@ class Supervisor:
     @property
     def is_removed(self) -> bool:
         return self.agent_id in self.removed
+
+    @property
+    def monitored(self) -> tuple[int, ...]:
+        """The neighbours whose states the bank needs: its suspects, which are the
+        neighbours of the graph the bank models (before a graph change with a monitor
+        lag, still the old one's), or the current neighbours without a bank."""
+        return self._suspects if self.bank is not None else self.neighbours
 
     def _build_bank(self) -> None:
         self.ready = False
@@ -177,7 +196,12 @@ class Supervisor:
             self.graph = self.graph.without(node)
             self.removed = self.removed | {node}
             self.kinematics.forget(node)
-            self._build_bank()
+            if self.monitor_lag and not self.is_removed:
+                # the control laws (and the data of ticks before tick + lag) still follow
+                # the old graph: the bank models it until then
+                self._rebuild_at = tick + self.monitor_lag
+            else:
+                self._build_bank()
             return GraphChange(tick, node, self.graph.edges), refused
 
     def _restarted_recently(self, tick: int) -> bool:
@@ -288,6 +312,9 @@ class Supervisor:
         change, refused = (None, None)
         if self.monitor_config.remove and self.book.accusations:  # else nothing can be due
             change, refused = self._apply_removals(tick)
+        if self._rebuild_at is not None and tick >= self._rebuild_at:
+            self._rebuild_at = None
+            self._build_bank()
         me = self.agent_id
         bank = self.bank
         if bank is None:
@@ -356,7 +383,14 @@ class Supervisor:
             self._reinit_next = False
         if uncorrected:
             nodes = bank.design.graph.nodes
-            late = {k for k in uncorrected if k in nodes}
+            # at most one restart per sender per LATE_CORRECTION_GUARD_S: a compromised
+            # agent sending stale MAVGUARD_HELD every tick must not keep every filter of
+            # the swarm restarting (never warm, its own attack never isolated)
+            guard = LATE_CORRECTION_GUARD_S * self.rate_hz
+            late = {k for k in uncorrected if k in nodes
+                    and tick - self._late_restart.get(k, -(10**9)) > guard}
+            for k in late:
+                self._late_restart[k] = tick
             if late:
                 self._last_disturbance = tick
                 keep = tuple(k for k in late if k in suspects)

@@ -164,7 +164,12 @@ class _AgentReplayer:
         self.rate_hz = scenario.rate_hz
         self.link = Link(agent_id, signing=scenario.signing)
         self.supervisor = Supervisor(
-            agent_id, scenario.swarm, scenario.vehicle, scenario.monitor, scenario.rate_hz
+            agent_id,
+            scenario.swarm,
+            scenario.vehicle,
+            scenario.monitor,
+            scenario.rate_hz,
+            monitor_lag,
         )
         self.assembler = InputAssembler(
             agent_id,
@@ -209,10 +214,10 @@ class _AgentReplayer:
         else:  # as AgentLoop.consume_and_step with a monitor lag (realtime captures)
             from agents.core import step_monitor
 
-            mon, _ = self.lagged.inputs(tick, got, self.assembler, sup.neighbours)
+            mon, _ = self.lagged.inputs(tick, got, self.assembler, sup.monitored)
             stepped = step_monitor(sup, mon) if mon is not None else None
             self.lagged.controlled(tick, own, got, sup.neighbours, sup.is_removed)
-            self.neighbours = frozenset(sup.neighbours)
+            self.neighbours = frozenset(sup.neighbours) | frozenset(sup.monitored)
             if stepped is None:
                 return
             out = stepped
@@ -228,7 +233,8 @@ class _AgentReplayer:
             self.accusations.append(accusation_row(out.accusation, rate))
         if out.graph_change is not None:
             self.removals.append(removal_row(self.agent_id, out.graph_change, rate))
-        self.neighbours = frozenset(sup.neighbours)  # for the next tick's checks, as live
+        # for the next tick's checks, as live
+        self.neighbours = frozenset(sup.neighbours) | frozenset(sup.monitored)
 
     def summary(self) -> dict[str, Any]:
         c = self.link.counters

@@ -903,7 +903,9 @@ class AgentLoop:
         wall = self._now_wall()
         inbound = self.inbound
         core = self.core
-        neighbours = frozenset(core.supervisor.neighbours)
+        # what the step uses: the control's neighbours and, for a few ticks after a graph
+        # change with a monitor lag, the ones the bank still models
+        neighbours = frozenset(core.supervisor.neighbours) | frozenset(core.supervisor.monitored)
         deliver = self._deliver
         stx = codec.STX
         for sysid in sorted(self._queues):
@@ -941,7 +943,7 @@ class AgentLoop:
         monitor = None
         if self.lagged is not None:
             monitor, resolved = self.lagged.inputs(tick, got, self.assembler,
-                                                   core.supervisor.neighbours)
+                                                   core.supervisor.monitored)
             self._held_out.extend(resolved)
         inputs = TickInputs(tick=tick, neighbour_states=got.neighbour_states, fresh=got.fresh,
                             neighbour_reports=got.neighbour_reports,
