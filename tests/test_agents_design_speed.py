@@ -1,0 +1,199 @@
+"""The fast monitor design gives the same results to the last bit as the plain forms.
+
+``agents.monitor.design_bank`` runs on every agent's start-up. Its Riccati sequence writes
+into preallocated buffers, calls the inverse gufunc directly and tests convergence on
+blocks of ticks; its warm-up skips eigenvalues at ticks a bound rules out. These tests
+pin each shortcut against the plain numpy expressions it replaced (kept here verbatim):
+the same arrays byte for byte, the same stopping tick, the same warm-up.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from typing import Any
+
+import numpy as np
+import pytest
+
+from agents import monitor as mon
+from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
+from agents.formation import swarm_graph
+
+RATE = 50.0
+
+
+def _plain_sequence(
+    a: np.ndarray, c: np.ndarray, q: np.ndarray, r: np.ndarray, m: np.ndarray,
+    p1: np.ndarray, max_ticks: int, structure: Any = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """The Riccati sequence as first written (one expression per line, lists of ticks)."""
+    nf, nr, _ = a.shape
+    ct = np.swapaxes(c, 1, 2)
+    mt = np.swapaxes(m, 1, 2)
+    if structure is not None and nr > mon.STRUCTURED_MIN_STATES:
+        ad1, b, kvec, ln_rr = structure
+        n_nodes = nr // 2
+
+        def a_times(x: np.ndarray) -> np.ndarray:
+            cols = x.shape[-1]
+            xr = x.reshape(nf, n_nodes, 2, cols)
+            x0, x1 = xr[:, :, 0, :], xr[:, :, 1, :]
+            lk = ln_rr @ (kvec[0] * x0 + kvec[1] * x1)
+            out = np.empty_like(xr)
+            out[:, :, 0, :] = ad1[0, 0] * x0 + ad1[0, 1] * x1 + b[0] * lk
+            out[:, :, 1, :] = ad1[1, 0] * x0 + ad1[1, 1] * x1 + b[1] * lk
+            return out.reshape(x.shape)
+    else:
+
+        def a_times(x: np.ndarray) -> np.ndarray:
+            return a @ x
+
+    p = p1
+    gains, covs, sinvs = [], [], []
+    converged = False
+    s_prev = None
+    for _ in range(max_ticks):
+        pct = p @ ct
+        s = c @ pct + r
+        s = 0.5 * (s + np.swapaxes(s, 1, 2))
+        sinv = np.linalg.inv(s)
+        ap = a_times(p)
+        k = (ap @ ct + m) @ sinv
+        kt = np.swapaxes(k, 1, 2)
+        aclp = ap - k @ np.swapaxes(pct, 1, 2)
+        joseph = np.swapaxes(a_times(np.ascontiguousarray(np.swapaxes(aclp, 1, 2))), 1, 2)
+        joseph -= (aclp @ ct) @ kt
+        p = joseph + q + k @ (r @ kt - mt) - m @ kt
+        p = 0.5 * (p + np.swapaxes(p, 1, 2))
+        gains.append(k)
+        covs.append(s)
+        sinvs.append(sinv)
+        if s_prev is not None and np.abs(s - s_prev).max() < mon.COV_TOL * np.abs(s).max():
+            converged = True
+            break
+        s_prev = s
+    return np.array(gains), np.array(covs), np.array(sinvs), converged
+
+
+def _plain_warmup(covs: np.ndarray) -> int:
+    """Warm-up ticks (without the initialisation tick) with every eigenvalue computed."""
+    lchol = np.linalg.cholesky(covs[-1])
+    linv = np.linalg.inv(lchol)
+    z = linv @ covs @ np.swapaxes(linv, 1, 2)
+    worst = np.linalg.eigvalsh(0.5 * (z + np.swapaxes(z, 2, 3))).max(axis=(1, 2))
+    over = np.flatnonzero(worst > mon.READY_STD_FACTOR**2)
+    return int(over[-1]) + 1 if over.size else 0
+
+
+def _captured(monkeypatch: pytest.MonkeyPatch, swarm: SwarmConfig, vehicle: VehicleConfig,
+              observer: int = 1) -> tuple[tuple[Any, ...], tuple[Any, ...], Any]:
+    """(inputs, outputs) of the design's Riccati sequence, and the design."""
+    calls: list[tuple[tuple[Any, ...], tuple[Any, ...]]] = []
+    real = mon._riccati_sequence
+
+    def recording(*args: Any) -> Any:
+        out = real(*args)
+        calls.append((args, out))
+        return out
+
+    monkeypatch.setattr(mon, "_riccati_sequence", recording)
+    mon.design_bank.cache_clear()
+    try:
+        design = mon.design_bank(observer, swarm_graph(swarm), swarm, vehicle, MonitorConfig(),
+                                 RATE)
+    finally:
+        mon.design_bank.cache_clear()
+    assert len(calls) == 1
+    return calls[0][0], calls[0][1], design
+
+
+CASES = [
+    ("hexagon", SwarmConfig(), VehicleConfig(), 1),
+    ("hexagon-noisy-3d", SwarmConfig(axes=3), VehicleConfig(process_noise=0.05,
+                                                             sensor_noise_m=0.01), 4),
+    ("9-circulant", SwarmConfig(agents=9, graph_name="circulant:1,3", formation_name="circle"),
+     VehicleConfig(), 2),
+    ("22-cycle-structured", SwarmConfig(agents=22, graph_name="cycle", formation_name="circle"),
+     VehicleConfig(process_noise=0.05), 1),
+]
+
+
+def _same(x: np.ndarray, y: np.ndarray) -> bool:
+    return x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes()
+
+
+@pytest.mark.parametrize(("label", "swarm", "vehicle", "observer"), CASES,
+                         ids=[c[0] for c in CASES])
+def test_sequence_and_warmup_match_the_plain_forms(
+    monkeypatch: pytest.MonkeyPatch, label: str, swarm: SwarmConfig, vehicle: VehicleConfig,
+    observer: int,
+) -> None:
+    args, fast, design = _captured(monkeypatch, swarm, vehicle, observer)
+    if label.endswith("structured"):
+        assert args[0].shape[1] > mon.STRUCTURED_MIN_STATES  # the Kronecker path ran
+    plain = _plain_sequence(*args)
+    assert fast[3] == plain[3]
+    for got, want in zip(fast[:3], plain[:3], strict=True):
+        assert _same(got, want)
+    assert design.sequence_ticks == plain[0].shape[0]
+    assert design.warmup_ticks == 1 + _plain_warmup(plain[1])
+    assert _same(design.sinv_table, plain[2] / design.noise.quant_var)
+
+
+@pytest.mark.parametrize("max_ticks", [1, 2, 3, 9, 17, 40])
+def test_block_stopping_test_stops_where_the_per_tick_test_does(
+    monkeypatch: pytest.MonkeyPatch, max_ticks: int,
+) -> None:
+    """Short limits (partial blocks, the limit hit) and both block sizes."""
+    args, _, _ = _captured(monkeypatch, SwarmConfig(), VehicleConfig())
+    short = args[:6] + (max_ticks,) + args[7:]
+    plain = _plain_sequence(*short)
+    for every in (1, mon.CHECK_EVERY, 5):
+        monkeypatch.setattr(mon, "CHECK_EVERY", every)
+        fast = mon._riccati_sequence(*short)
+        assert fast[3] == plain[3]
+        assert all(_same(g, w) for g, w in zip(fast[:3], plain[:3], strict=True))
+
+
+def test_block_stopping_test_finds_the_first_converged_tick(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A looser tolerance stops early inside a block: the same tick as the per-tick test."""
+    args, _, _ = _captured(monkeypatch, SwarmConfig(), VehicleConfig())
+    for tol in (1e-2, 3e-3, 1e-3):
+        monkeypatch.setattr(mon, "COV_TOL", tol)
+        plain = _plain_sequence(*args)
+        fast = mon._riccati_sequence(*args)
+        assert plain[3] and fast[3]
+        assert fast[0].shape[0] == plain[0].shape[0]
+        assert all(_same(g, w) for g, w in zip(fast[:3], plain[:3], strict=True))
+
+
+def test_inverse_into_is_np_linalg_inv() -> None:
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(5, 3, 6, 6))
+    s = x @ np.swapaxes(x, -1, -2) + 0.1 * np.eye(6)
+    out = np.empty_like(s)
+    mon._inverse_into(s, out)
+    assert _same(out, np.linalg.inv(s))
+    singular = np.zeros((2, 4, 4))
+    with pytest.raises(np.linalg.LinAlgError, match="Singular matrix"):
+        mon._inverse_into(singular, np.empty_like(singular))
+
+
+@pytest.mark.slow
+def test_design_does_not_import_numpy_ma() -> None:
+    """np.setdiff1d pulled in numpy.ma (~9 ms on every agent's start-up)."""
+    code = (
+        "import sys\n"
+        "from agents.config import MonitorConfig, SwarmConfig, VehicleConfig\n"
+        "from agents.formation import swarm_graph\n"
+        "from agents.monitor import design_bank\n"
+        "sw = SwarmConfig()\n"
+        "design_bank(1, swarm_graph(sw), sw, VehicleConfig(), MonitorConfig(), 50.0)\n"
+        "print('numpy.ma' in sys.modules)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True)
+    assert res.stdout.strip() == "False"
