@@ -1,6 +1,7 @@
 """Benchmark of the monitor bank: design time and per-tick step cost.
 
-Usage: ``python -m tools.bench_monitor [--sizes 6 20 50] [--ticks 2000] [--threads 1]``
+Usage: ``python -m tools.bench_monitor [--sizes 6 20 50] [--ticks 2000] [--threads 1]
+[--design-only]``
 
 For each N and graph (cycle, circulant:1,2) it prints the bank design time at UAV-1
 (median of a few designs), the bank step cost during the time-varying phase (gain table)
@@ -8,6 +9,9 @@ and in steady state (constant gain), and the end-to-end Supervisor step in both 
 (best of ``--repeat`` passes each). The inputs are the attack-free closed loop of the
 swarm (float32-rounded states), one fresh input dict per tick as the runtime gives.
 Targets (issue 2): N=6 design < 50 ms, step < 50 us; N=50 design < 5 s, step < 1 ms.
+First it prints the design time per agent on the paper hexagon (every agent's start-up
+cost: all 6 designs with the memo cleared, best of ``--repeat`` passes); ``--design-only``
+stops there.
 BLAS threads are pinned (``--threads``, default 1) before numpy is imported: the agents
 run one process each, several per core.
 """
@@ -63,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--designs", type=int, default=3, help="designs per case (median)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeat", type=int, default=3, help="passes per figure (best)")
+    ap.add_argument("--design-only", action="store_true",
+                    help="only the paper hexagon's design time per agent")
     args = ap.parse_args(argv)
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(args.threads)
@@ -77,6 +83,20 @@ def main(argv: list[str] | None = None) -> int:
     rate = 50.0
     vehicle, monitor = VehicleConfig(), MonitorConfig()
     print(f"BLAS threads {args.threads}, rate {rate:g} Hz, {args.ticks} ticks per step figure")
+    hexagon = SwarmConfig()
+    hex_graph = swarm_graph(hexagon)
+    best = float("inf")
+    for _ in range(max(args.repeat, 1)):
+        t0 = time.perf_counter()
+        for agent in hexagon.ids:
+            design_bank.cache_clear()
+            design_bank(agent, hex_graph, hexagon, vehicle, monitor, rate)
+        best = min(best, time.perf_counter() - t0)
+    design_bank.cache_clear()
+    print(f"paper hexagon: {1e3 * best / hexagon.agents:.2f} ms per agent's design "
+          f"({hexagon.agents} designs {1e3 * best:.1f} ms, best of {max(args.repeat, 1)})")
+    if args.design_only:
+        return 0
     header = (
         f"{'N':>3} {'graph':<14} {'deg':>3} {'design ms':>10} {'seq ticks':>9} "
         f"{'warm-up':>7} {'step tv us':>10} {'step ss us':>10} {'sup tv us':>10} "
