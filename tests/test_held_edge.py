@@ -25,7 +25,7 @@ import pytest
 from agents.config import SigningConfig
 from bridge import codec
 from bridge.link import Link
-from bridge.recorder import merge
+from bridge.recorder import capture_metadata, merge
 from bridge.replay import replay_capture
 from bridge.runtime import (
     HELD_MARGIN,
@@ -174,8 +174,8 @@ def _second_attack_scenario() -> Scenario:
 
 
 def test_lockstep_isolates_a_second_attack_after_a_removal() -> None:
-    """The reference for the xfail below: in lockstep the monitors are back to 'none' after
-    UAV-2's removal and UAV-5's neighbours name it (its removal is refused: the path
+    """The reference for the lagged case below: in lockstep the monitors are back to 'none'
+    after UAV-2's removal and UAV-5's neighbours name it (its removal is refused: the path
     3-4-5-6-1 would fall apart)."""
     sc = _second_attack_scenario()
     s = run_swarm_inprocess(sc, attacks=attack_placement(sc))
@@ -184,39 +184,46 @@ def test_lockstep_isolates_a_second_attack_after_a_removal() -> None:
     assert all(t <= 7.1 * sc.rate_hz for o, k, t, _ in named if k == 5)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: with a monitor lag the bank switches to the post-removal graph at the data tick of "
-    "the removal, but every control law switches lag ticks later; for those ticks the "
-    "neighbours of the removed node moved on the old graph, off the new model: every "
-    "remaining monitor reports 'outside' for the rest of the run and a second attack is "
-    "never isolated"))
 def test_a_second_attack_after_a_removal_is_isolated_with_the_lag() -> None:
+    """With the lag the bank keeps the old graph's model until the control laws switch
+    (``lag`` ticks after the removal's data tick): a second attack after a removal is
+    named exactly as in lockstep. (Before 18e0f70 the bank switched at the data tick, the
+    remaining monitors said 'outside' for the rest of the run and UAV-5 was never named.)"""
     sc = _second_attack_scenario()
     lockstep = run_swarm_inprocess(sc, attacks=attack_placement(sc))
     lagged = run_swarm_inprocess(sc, attacks=attack_placement(sc), monitor_lag=LAG)
     assert _decisions(lagged) == _decisions(lockstep)
 
 
-def _outcomes(sc: Scenario, monkeypatch: pytest.MonkeyPatch, lag: int
-              ) -> tuple[Summaries, dict[tuple[int, int], str]]:
-    """A run, and every supervisor step's outcome by (agent, data tick) (a spy on
-    Supervisor.step: the summaries keep only decisions and alarms)."""
+def _steps(sc: Scenario, monkeypatch: pytest.MonkeyPatch, lag: int, late: Late | None = None
+           ) -> tuple[Summaries, dict[tuple[int, int], tuple[Any, ...]]]:
+    """A run, and every supervisor step by (agent, data tick): (outcome, report outcome,
+    report candidate, residual statistics) (a spy on Supervisor.step: the summaries keep
+    only decisions and alarms)."""
     from agents.supervisor import Supervisor
 
-    seen: dict[tuple[int, int], str] = {}
+    seen: dict[tuple[int, int], tuple[Any, ...]] = {}
     step = Supervisor.step
 
     def spy(self: Supervisor, tick: int, *args: Any, **kwargs: Any) -> Any:
         out = step(self, tick, *args, **kwargs)
-        seen[(self.agent_id, tick)] = out.outcome
+        stats = tuple(-1.0 if math.isnan(r.statistic) else r.statistic for r in out.residuals)
+        seen[(self.agent_id, tick)] = (out.outcome, out.report.outcome, out.report.candidate,
+                                       stats)
         return out
 
     monkeypatch.setattr(Supervisor, "step", spy)
     try:
-        s = run_swarm_inprocess(sc, attacks=attack_placement(sc), monitor_lag=lag)
+        s = run_swarm_inprocess(sc, attacks=attack_placement(sc), monitor_lag=lag, late=late)
     finally:
         monkeypatch.setattr(Supervisor, "step", step)
     return s, seen
+
+
+def _outcomes(sc: Scenario, monkeypatch: pytest.MonkeyPatch, lag: int
+              ) -> tuple[Summaries, dict[tuple[int, int], str]]:
+    s, seen = _steps(sc, monkeypatch, lag)
+    return s, {k: v[0] for k, v in seen.items()}
 
 
 def _unquiet_after_removal(s: Summaries, seen: dict[tuple[int, int], str], rate: int
@@ -227,24 +234,43 @@ def _unquiet_after_removal(s: Summaries, seen: dict[tuple[int, int], str], rate:
 
 
 def test_lockstep_monitors_are_quiet_after_a_removal(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Reference for the xfail below: lockstep, one second after UAV-2's removal every
-    remaining monitor says 'none'."""
+    """Reference for the lagged case below: lockstep, one second after UAV-2's removal
+    every remaining monitor says 'none'."""
     sc = _short("removal", 6.0)
     s, seen = _outcomes(sc, monkeypatch, 0)
     assert len(seen) > 5 * sc.ticks
     assert _unquiet_after_removal(s, seen, sc.rate_hz) == []
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG (same cause as above): after a removal with the monitor lag, without any late "
-    "input, the remaining monitors say 'outside' (every residual far above threshold) "
-    "for the rest of the run"))
 def test_monitors_are_quiet_after_a_removal_with_the_lag(
         monkeypatch: pytest.MonkeyPatch) -> None:
+    """A second after UAV-2's removal every remaining lagged monitor says 'none' again, as
+    in lockstep (regression test of the graph-change switch, 18e0f70)."""
     sc = _short("removal", 6.0)
     s, seen = _outcomes(sc, monkeypatch, LAG)
     assert len(seen) > 5 * (sc.ticks - LAG)
     assert _unquiet_after_removal(s, seen, sc.rate_hz) == []
+
+
+@pytest.mark.parametrize("name", ["node-attack", "comm-bias"])
+def test_the_lag_alone_changes_no_monitor_step(name: str, monkeypatch: pytest.MonkeyPatch
+                                               ) -> None:
+    """Without late data the lagged monitor steps on exactly lockstep's inputs, ``lag``
+    ticks later: every supervisor step (outcome, report, residual statistics to the last
+    bit) equals lockstep's at the same data tick; only the last ``lag`` data ticks are never
+    monitored. With 5 % late deliveries the outcomes and report outcomes are still identical
+    (the statistics differ in the float32 rounding of the broadcast du; a report's relay
+    candidate may differ: a late neighbour report is not compensated, the lagged monitor
+    uses the newest one consumed)."""
+    sc = _short(name, 5.0)
+    _, ref = _steps(sc, monkeypatch, 0)
+    _, lagged = _steps(sc, monkeypatch, LAG)
+    assert set(ref) - set(lagged) == {(i, t) for i in sc.swarm.ids
+                                      for t in range(sc.ticks - LAG, sc.ticks)}
+    assert {k: ref[k] for k in lagged} == lagged
+    _, late = _steps(sc, monkeypatch, LAG, _random_late(sc, 0.05, 4))
+    assert {k: ref[k][:2] for k in late} == {k: v[:2] for k, v in late.items()}
+    assert any(ref[k][3] != v[3] for k, v in late.items())  # the late data did happen
 
 
 # --------------------------------------------------------------------------- signing
@@ -467,6 +493,46 @@ def test_replay_of_a_cut_lagged_capture_stops_at_the_cut(
     assert _alarms(rep.summaries) == [a for a in _alarms(live) if a[1] <= last_data]
 
 
+def test_replay_of_a_lagged_removal_capture_is_exact(tmp_path: Path) -> None:
+    """removal with 3 % late deliveries and the lag, recorded and replayed: the same
+    decisions, alarms, accusations and removals (the graph change path of the lagged
+    monitor, replayed)."""
+    sc = _short("removal", 5.5)
+    live = run_swarm_inprocess(sc, attacks=attack_placement(sc), out_dir=tmp_path,
+                               late=_random_late(sc, 0.03, 5), monitor_lag=LAG)
+    merge(sorted(tmp_path.glob("uav-*.mcap")), tmp_path / "capture.mcap")
+    rep = replay_capture(tmp_path / "capture.mcap", sc)
+    assert {r["node"] for x in live.values() for r in x["removals"]} == {2}
+    assert _decisions(rep.summaries) == _decisions(live)
+    assert _alarms(rep.summaries) == _alarms(live)
+    for i in sc.swarm.ids:
+        for key in ("accusations", "removals", "removed", "ready_tick"):
+            assert rep.summaries[i][key] == live[i][key], (i, key)
+
+
+def test_parallel_replay_of_a_lagged_capture_equals_serial(
+        lagged_capture: tuple[Path, Scenario, Summaries]) -> None:
+    capture, sc, live = lagged_capture
+    serial = replay_capture(capture, sc)
+    parallel = replay_capture(capture, sc, jobs=2)
+    assert _decisions(parallel.summaries) == _decisions(serial.summaries) == _decisions(live)
+    assert _alarms(parallel.summaries) == _alarms(serial.summaries)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "PITFALL: merge(..., metadata=capture_metadata(name, toml)) (tests/capture_runs.py, "
+    "tools/bench_capture.py) passes an empty 'run' record, which replaces the inputs' run "
+    "record and its monitor_lag; replay then runs the lagged capture with lag 0 (no "
+    "warning) and its decisions differ from the run's"))
+def test_merge_with_standard_metadata_keeps_the_monitor_lag(
+        lagged_capture: tuple[Path, Scenario, Summaries], tmp_path: Path) -> None:
+    capture, sc, live = lagged_capture
+    out = tmp_path / "merged.mcap"
+    merge(sorted(capture.parent.glob("uav-*.mcap")), out,
+          metadata=capture_metadata(sc.name, ""))
+    assert _decisions(replay_capture(out, sc).summaries) == _decisions(live)
+
+
 def test_inprocess_late_runs_use_the_lag_and_pass_removal() -> None:
     """tools.launcher.run_inprocess(late=...) (mavguard sweep --late): the lag is on
     (monitor_lag_ticks in every summary) and removal's acceptance holds at 5 %."""
@@ -489,7 +555,7 @@ def _stale_held_from_target(sc: Scenario) -> HeldInjector:
 
 
 def test_stale_held_frames_are_signed_and_reach_every_receiver() -> None:
-    """The premise of the xfail below: the compromised target's stale HELDs pass the
+    """The premise of the test below: the compromised target's stale HELDs pass the
     signature check and take the late_corrections path at every other agent, every tick."""
     sc = _signed(_short("comm-bias", 5.0))
     stage = _stale_held_from_target(sc)
@@ -499,14 +565,56 @@ def test_stale_held_frames_are_signed_and_reach_every_receiver() -> None:
         i: 0 if i == 2 else stage.injected for i in sc.swarm.ids}
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "WEAKNESS: a MAVGUARD_HELD for a tick already processed restarts the receiver's filters "
-    "(Supervisor.step(uncorrected)): a compromised agent that sends a stale one every tick "
-    "(signed: it has the key) keeps every monitor in the swarm restarting, never warm, and "
-    "its own attack (comm-bias here) is never isolated; lockstep or without the stale "
-    "frames it is isolated by both neighbours at 4.02 s"))
 def test_a_compromised_agent_cannot_hide_behind_stale_held_frames() -> None:
+    """The late-correction guard (LATE_CORRECTION_GUARD_S, 18e0f70): stale HELDs every tick
+    from the attacker restart each receiver's filters at most once a second, so both
+    neighbours still name it (before the guard: nobody did)."""
     sc = _signed(_short("comm-bias", 5.0))
     s = run_swarm_inprocess(sc, attacks=_with_stage(sc, 2, _stale_held_from_target(sc)),
                             monitor_lag=LAG)
+    assert {(o, k) for o, k, _, _ in _decisions(s)} == {(1, 2), (3, 2)}
+
+
+class RotatingStaleHeld:
+    """A keyholder forging stale MAVGUARD_HELD(tick 0) under the sysids ``forge_as`` in
+    turn, one every ``every`` ticks (each sysid every ``every * len(forge_as)`` ticks), signed
+    with the swarm key on its own link id: MAVLink signing authenticates the key, not the
+    sysid."""
+
+    def __init__(self, forge_as: tuple[int, ...], key: SigningConfig, every: int) -> None:
+        self.name = "stale-held-rotating"
+        self.links = {i: Link(i, signing=key) for i in forge_as}
+        self.forge_as = forge_as
+        self.every = every
+        self.injected = 0
+
+    def process(self, frame: bytes, t_ns: int) -> list[bytes]:
+        return [frame]
+
+    def poll(self, t_ns: int) -> list[bytes]:
+        k = round(t_ns / PERIOD_NS)
+        if k % self.every:
+            return []
+        sysid = self.forge_as[(k // self.every) % len(self.forge_as)]
+        self.injected += 1
+        return [self.links[sysid].encode(codec.held_message(0, [1e-6, 0.0]), t_ns)]
+
+    def drain_events(self) -> list[dict[str, Any]]:
+        return []
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "WEAKNESS: the late-correction guard is per sender sysid, and any keyholder can sign "
+    "frames under any sysid: the compromised UAV-2 forging a stale MAVGUARD_HELD every 11 "
+    "ticks under the five other sysids in turn (each sysid every 55 ticks, just over the 1 s "
+    "guard) still restarts every receiver's filters every 11 ticks, and its comm-bias "
+    "attack is never isolated (node-attack and comm-noise likewise)"))
+def test_the_late_correction_guard_cannot_be_dodged_by_rotating_sysids() -> None:
+    sc = _signed(_short("comm-bias", 5.0))
+    key = SigningConfig(enabled=True, key=sc.signing.key, link_id=sc.signing.link_id + 1)
+    stage = RotatingStaleHeld((1, 3, 4, 5, 6), key, 11)
+    s = run_swarm_inprocess(sc, attacks=_with_stage(sc, 2, stage), monitor_lag=LAG)
+    assert all(x["frames"]["rejected"] == 0 for x in s.values())
+    late = _counter(s, "late_corrections")
+    assert min(late[i] for i in (1, 3, 4, 5, 6)) >= 0.7 * stage.injected
     assert {(o, k) for o, k, _, _ in _decisions(s)} == {(1, 2), (3, 2)}
