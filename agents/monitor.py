@@ -240,9 +240,7 @@ def _riccati_sequence(
             add(t1, multiply(a11, x1, t2), t1)
             add(t1, multiply(b1, lk, t2), outr[:, :, 1, :])
     else:
-
-        def a_times(x: FloatArray, out: FloatArray) -> None:
-            matmul(a, x, out)
+        a_times = functools.partial(matmul, a)  # a_times(x, out): out = A x
 
     gains = np.empty((max_ticks, nf, nr, nm))
     covs = np.empty((max_ticks, nf, nm, nm))
@@ -263,9 +261,9 @@ def _riccati_sequence(
     t_len = max_ticks
     converged = False
     checked = 1  # the first tick whose stopping test is not done yet (tick 0 has none)
-    for t in range(max_ticks):
-        s, sinv, k = covs[t], sinvs[t], gains[t]
-        kt = k.swapaxes(1, 2)
+    # per tick: views S_t, S_t^-1, K_t, K_t^T of the tables
+    for t, (s, sinv, k, kt) in enumerate(zip(covs, sinvs, gains, gains.swapaxes(2, 3),
+                                             strict=True)):
         matmul(p_cur, ct, pct)
         matmul(c, pct, s_raw)
         add(s_raw, r, s_raw)
