@@ -618,3 +618,98 @@ def test_the_late_correction_guard_cannot_be_dodged_by_rotating_sysids() -> None
     late = _counter(s, "late_corrections")
     assert min(late[i] for i in (1, 3, 4, 5, 6)) >= 0.7 * stage.injected
     assert {(o, k) for o, k, _, _ in _decisions(s)} == {(1, 2), (3, 2)}
+
+
+# --------------------------------------------------------------------------- two removals
+
+TWO_REMOVALS = """\
+name = "two-removals"
+duration_s = 3.0
+rate_hz = 50
+seed = 3
+clock = "lockstep"
+
+[swarm]
+agents = 6
+graph = "circulant:1,2"
+formation = "hexagon"
+
+[monitor]
+remove = true
+quorum = 1
+"""
+
+
+class ForgedAccusations:
+    """On a receiver's inbound chain: MAVGUARD_ACCUSATION(k - 1, accuser, suspect) at tick
+    ``k`` for each ``(k, suspect)`` of ``plan``, the accuser a neighbour of the suspect
+    other than the receiver (its own sysid would be ignored) in ``accusers[suspect]``: every
+    agent gets the same accusations at the same tick, so every agent removes the same
+    nodes at the same ticks, as after genuine isolations."""
+
+    def __init__(self, receiver: int, plan: list[tuple[int, int]],
+                 accusers: Mapping[int, tuple[int, ...]]) -> None:
+        self.name = "forged-accusations"
+        self.receiver = receiver
+        self.plan = plan
+        self.accusers = accusers
+        self.links: dict[int, Link] = {}
+
+    def process(self, frame: bytes, t_ns: int) -> list[bytes]:
+        return [frame]
+
+    def poll(self, t_ns: int) -> list[bytes]:
+        k = round(t_ns / PERIOD_NS)
+        out = []
+        for tick, suspect in self.plan:
+            if tick == k:
+                accuser = next(a for a in self.accusers[suspect] if a != self.receiver)
+                link = self.links.setdefault(accuser, Link(accuser))
+                out.append(link.encode(codec.accusation_message(k - 1, accuser, suspect, "node"),
+                                       t_ns))
+        return out
+
+    def drain_events(self) -> list[dict[str, Any]]:
+        return []
+
+
+def _two_removals(tmp_path: Path, gap: int, lag: int) -> Summaries:
+    path = tmp_path / "two-removals.toml"
+    path.write_text(TWO_REMOVALS)
+    sc = load_scenario(path)
+    plan = [(100, 2), (100 + gap, 4)]
+    # neighbours of 2 and (once 2 is gone) of 4 on circulant:1,2 of 6
+    accusers = {2: (1, 3, 4, 6), 4: (3, 5, 6)}
+
+    def place(agent_id: int) -> AgentAttacks:
+        return AgentAttacks(inbound=(ForgedAccusations(agent_id, plan, accusers),))
+
+    s = run_swarm_inprocess(sc, attacks=place, monitor_lag=lag)
+    assert {(i, r["node"], r["tick"]) for i, x in s.items() for r in x["removals"]} == {
+        (i, node, tick + 1) for i in sc.swarm.ids for tick, node in plan}
+    return s
+
+
+@pytest.mark.parametrize("gap", [1, 8])
+def test_two_removals_apart_or_together_leave_the_monitors_quiet(tmp_path: Path, gap: int
+                                                                 ) -> None:
+    """UAV-2 then UAV-4 removed (circulant:1,2 stays connected), ``gap`` ticks apart, no
+    attack: no alarm and no decision in lockstep nor with the lag."""
+    for lag in (0, LAG):
+        s = _two_removals(tmp_path, gap, lag)
+        assert _decisions(s) == [] and _alarms(s) == [], (lag, _alarms(s))
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "BUG: Supervisor._apply_removals with a monitor lag keeps ONE pending rebuild "
+    "(_rebuild_at): a second removal up to lag ticks after the first moves the bank's "
+    "switch to (second + lag), but the control laws dropped the first node at (first + "
+    "lag): for those ticks every remaining bank models the wrong graph and says 'outside' "
+    "(4 alarms at data tick 109 with gaps 3 and 6; none in lockstep; a 1-tick gap "
+    "happens to stay below the thresholds)"))
+@pytest.mark.parametrize("gap", [3, 6])
+def test_two_removals_within_the_lag_leave_the_monitors_quiet(tmp_path: Path, gap: int
+                                                             ) -> None:
+    assert _alarms(_two_removals(tmp_path, gap, 0)) == []
+    s = _two_removals(tmp_path, gap, LAG)
+    assert _decisions(s) == [] and _alarms(s) == []
