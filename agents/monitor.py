@@ -254,6 +254,17 @@ def _riccati_sequence(
     rkt = np.empty((nf, nm, nr))
     ap, kpct, aclp, aclp_t, joseph_t, prod, p_sum, p = (np.empty((nf, nr, nr)) for _ in range(8))
     joseph, aclp_tv, p_sum_t = joseph_t.swapaxes(1, 2), aclp.swapaxes(1, 2), p_sum.swapaxes(1, 2)
+    # C selects measured states (one 1 per row): X C^T and C X C^T are then gathers. A BLAS
+    # product whose selected entry is x gives x + (+-0 terms) = x exactly (finite values),
+    # up to the sign of a zero; every gathered result only enters a sum with R or M (no -0
+    # entries: checked) or a product, where the sign of a zero term cannot show.
+    pos = c.argmax(axis=2)  # (F, 2m) measured state per row
+    gather = bool(np.array_equal(c, np.eye(nr)[pos])) and not any(
+        bool(np.any((x == 0.0) & np.signbit(x))) for x in (r, m))
+    base = (np.arange(nf) * (nr * nr))[:, None, None]
+    cols = base + (np.arange(nr) * nr)[None, :, None] + pos[:, None, :]  # X C^T: (F, nr, 2m)
+    both = base + (pos * nr)[:, :, None] + pos[:, None, :]  # C X C^T: (F, 2m, 2m)
+    p_flat, ap_flat, aclp_flat = p1.reshape(-1), ap.reshape(-1), aclp.reshape(-1)
     check_every = CHECK_EVERY if nf * nr * nr <= CHECK_BLOCK_MAX_ELEMENTS else 1
     diff = np.empty((check_every, nf, nm, nm))
     mag = np.empty((check_every, nf, nm, nm))
@@ -264,14 +275,21 @@ def _riccati_sequence(
     # per tick: views S_t, S_t^-1, K_t, K_t^T of the tables
     for t, (s, sinv, k, kt) in enumerate(zip(covs, sinvs, gains, gains.swapaxes(2, 3),
                                              strict=True)):
-        matmul(p_cur, ct, pct)
-        matmul(c, pct, s_raw)
+        if gather:
+            p_flat.take(cols, None, pct, "wrap")  # P C^T
+            p_flat.take(both, None, s_raw, "wrap")  # C (P C^T)
+        else:
+            matmul(p_cur, ct, pct)
+            matmul(c, pct, s_raw)
         add(s_raw, r, s_raw)
         add(s_raw, s_raw_t, s)
         multiply(0.5, s, s)
         _inverse_into(s, sinv)
         a_times(p_cur, ap)
-        matmul(ap, ct, gain_num)
+        if gather:
+            ap_flat.take(cols, None, gain_num, "wrap")  # (A P) C^T
+        else:
+            matmul(ap, ct, gain_num)
         add(gain_num, m, gain_num)
         matmul(gain_num, sinv, k)
         # Joseph product (A - K C) P (A - K C)^T, evaluated as ((A - K C) P) A^T - (.) C^T K^T
@@ -279,7 +297,10 @@ def _riccati_sequence(
         subtract(ap, kpct, aclp)
         np.copyto(aclp_t, aclp_tv)
         a_times(aclp_t, joseph_t)
-        matmul(aclp, ct, lct)
+        if gather:
+            aclp_flat.take(cols, None, lct, "wrap")  # L C^T
+        else:
+            matmul(aclp, ct, lct)
         subtract(joseph, matmul(lct, kt, prod), joseph)
         # p = joseph + q + k @ (r @ kt - mt) - m @ kt
         add(joseph, q, p_sum)
@@ -289,7 +310,8 @@ def _riccati_sequence(
         subtract(p_sum, matmul(m, kt, prod), p_sum)
         add(p_sum, p_sum_t, p)
         multiply(0.5, p, p)
-        p_cur = p
+        if p_cur is not p:
+            p_cur, p_flat = p, p.reshape(-1)
         if t + 1 - checked >= check_every or t + 1 == max_ticks:
             # stop at the first tick t' in [checked, t] with max|S_t' - S_t'-1| < tol max|S_t'|
             n = t + 1 - checked

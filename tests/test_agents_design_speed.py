@@ -1,8 +1,9 @@
 """The fast monitor design gives the same results to the last bit as the plain forms.
 
 ``agents.monitor.design_bank`` runs on every agent's start-up. Its Riccati sequence writes
-into preallocated buffers, calls the inverse gufunc directly and tests convergence on
-blocks of ticks; its warm-up skips eigenvalues at ticks a bound rules out. These tests
+into preallocated buffers, gathers the selection products ``X C^T``, calls the inverse
+gufunc directly and tests convergence on blocks of ticks; its warm-up skips eigenvalues
+at ticks a bound rules out. These tests
 pin each shortcut against the plain numpy expressions it replaced (kept here verbatim):
 the same arrays byte for byte, the same stopping tick, the same warm-up.
 """
@@ -167,6 +168,22 @@ def test_block_stopping_test_finds_the_first_converged_tick(
         fast = mon._riccati_sequence(*args)
         assert plain[3] and fast[3]
         assert fast[0].shape[0] == plain[0].shape[0]
+        assert all(_same(g, w) for g, w in zip(fast[:3], plain[:3], strict=True))
+
+
+def test_products_without_gathers_when_they_would_not_be_exact(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A -0 in R (a gathered -0 + -0 keeps its sign, the product's +0 + -0 does not) or a C
+    that is not a selection: the plain products, still the same bits as the plain form."""
+    args, _, _ = _captured(monkeypatch, SwarmConfig(), VehicleConfig())
+    a, c, q, r, m, p1, _, structure = args
+    r_neg = np.where(r == 0.0, -0.0, r)
+    c_scaled = c * 1.5
+    for case in ((a, c, q, r_neg, m, p1, 60, structure), (a, c_scaled, q, r, m, p1, 60, structure)):
+        plain = _plain_sequence(*case)
+        fast = mon._riccati_sequence(*case)
+        assert fast[3] == plain[3]
         assert all(_same(g, w) for g, w in zip(fast[:3], plain[:3], strict=True))
 
 
