@@ -542,6 +542,50 @@ def test_inprocess_late_runs_use_the_lag_and_pass_removal() -> None:
     check_removal(build_report(sc, s, wall_time_s=None), 0.0)
 
 
+# --------------------------------------------------------------------------- late reports
+
+LATE_REPORT_CASES = [("node-attack", 3.0, 33), ("comm-bias", 5.0, 207), ("removal", 6.0, 208)]
+"""(scenario, duration, first control tick of a 2-tick late UAV-1 -> UAV-6 delivery): the
+control ticks right after the one that processed the first isolation's data tick."""
+
+
+@pytest.mark.parametrize(("name", "duration_s", "start"), LATE_REPORT_CASES,
+                         ids=[c[0] for c in LATE_REPORT_CASES])
+def test_a_short_late_delivery_at_the_onset_stays_within_the_lag(
+        name: str, duration_s: float, start: int) -> None:
+    """The premise of the xfail below: UAV-1's frames to UAV-6 two ticks late at the
+    attack onset are all within the lag (every hold corrected, nothing missing)."""
+    sc = _short(name, duration_s)
+    s = run_swarm_inprocess(sc, attacks=attack_placement(sc), monitor_lag=LAG,
+                            late=_hits({(6, 1): range(start, start + 2)}))
+    assert _counter(s, "missing_inputs")[6] == 2
+    assert _counter(s, "held_sent")[6] == 2
+    assert all(c == 0 for c in _counter(s, "held_uncorrected").values())
+    assert all(c == 0 for c in _counter(s, "monitor_missing").values())
+    assert all(c == 0 for c in _counter(s, "late_corrections").values())
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "BUG: the lagged monitor hands the supervisor the newest neighbour reports consumed "
+    "(LaggedMonitor.inputs: got.neighbour_reports); a neighbour's report of data tick m-1 is "
+    "broadcast exactly when the monitor steps on data tick m (zero slack), so one late "
+    "delivery gives it an older report: at the attack onset UAV-6 sees UAV-1's report of "
+    "before the attack ('none' instead of 'isolated 2'), the suspect-consistency rule does "
+    "not hold the isolation back and UAV-6 names the honest UAV-1 (removal: UAV-1 is then "
+    "removed by everyone); the late states themselves are all corrected"))
+@pytest.mark.parametrize(("name", "duration_s", "start"), LATE_REPORT_CASES,
+                         ids=[c[0] for c in LATE_REPORT_CASES])
+def test_a_late_report_at_the_onset_names_nobody_honest(
+        name: str, duration_s: float, start: int) -> None:
+    sc = _short(name, duration_s)
+    clean = run_swarm_inprocess(sc, attacks=attack_placement(sc), monitor_lag=LAG)
+    s = run_swarm_inprocess(sc, attacks=attack_placement(sc), monitor_lag=LAG,
+                            late=_hits({(6, 1): range(start, start + 2)}))
+    assert {k for _, k, _, _ in _decisions(clean)} == {2}
+    assert {k for _, k, _, _ in _decisions(s)} == {2}
+    assert {r["node"] for x in s.values() for r in x["removals"]} <= {2}
+
+
 # --------------------------------------------------------------------------- a lying sender
 
 
