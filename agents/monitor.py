@@ -202,12 +202,14 @@ def _riccati_sequence(
         S = sym(C P C^T + R),  K = (A P C^T + M) S^-1,  L = A P - K (P C^T)^T
         P <- sym((A L^T)^T - (L C^T) K^T + Q + K (R K^T - M^T) - M K^T),  sym(X) = (X + X^T)/2
 
-    Every product and sum is one numpy call on operands of fixed layout (C-contiguous
-    arrays, or the transposed views ``C^T``, ``K^T``, ``(P C^T)^T``, ``M^T``), written into
-    preallocated buffers and the output tables: numpy picks the same BLAS call for the same
-    shapes and strides, so the results are the same to the last bit as the plain
-    expressions. The stopping test runs on blocks of ``check_every`` ticks at once (the
-    first tick that passes ends the sequence; the few ticks computed past it are dropped).
+    The same numbers to the last bit as these expressions written plainly
+    (``tests/test_agents_design_speed.py`` keeps that form): every product and sum is one
+    numpy call on operands of the same layout (C-contiguous arrays, or the transposed views
+    ``C^T``, ``K^T``, ``(P C^T)^T``, ``M^T``), written into preallocated buffers and the
+    output tables, so numpy makes the same BLAS calls; products with the selection ``C``
+    are gathers and ``R K^T`` a row scaling where that is exact (see below). The stopping
+    test runs on blocks of ``check_every`` ticks at once (the first tick that passes ends
+    the sequence; the few ticks computed past it are dropped).
     """
     nf, nr, _ = a.shape
     nm = c.shape[1]
@@ -265,6 +267,11 @@ def _riccati_sequence(
     cols = base + (np.arange(nr) * nr)[None, :, None] + pos[:, None, :]  # X C^T: (F, nr, 2m)
     both = base + (pos * nr)[:, :, None] + pos[:, None, :]  # C X C^T: (F, 2m, 2m)
     p_flat, ap_flat, aclp_flat = p1.reshape(-1), ap.reshape(-1), aclp.reshape(-1)
+    # R diagonal (C selects distinct states): R K^T is a row scaling, each entry the one
+    # nonzero term of the product, rounded once; and from tick 1 on (P exactly symmetric, by
+    # construction) C P C^T + R is exactly symmetric, so sym() would return it unchanged
+    r_diag = np.einsum("fii->fi", r)[:, :, None]
+    diagonal = gather and bool(np.array_equal(r, r_diag * np.eye(nm)))
     check_every = CHECK_EVERY if nf * nr * nr <= CHECK_BLOCK_MAX_ELEMENTS else 1
     diff = np.empty((check_every, nf, nm, nm))
     mag = np.empty((check_every, nf, nm, nm))
@@ -275,15 +282,20 @@ def _riccati_sequence(
     # per tick: views S_t, S_t^-1, K_t, K_t^T of the tables
     for t, (s, sinv, k, kt) in enumerate(zip(covs, sinvs, gains, gains.swapaxes(2, 3),
                                              strict=True)):
-        if gather:
+        if diagonal and t:
             p_flat.take(cols, None, pct, "wrap")  # P C^T
-            p_flat.take(both, None, s_raw, "wrap")  # C (P C^T)
+            p_flat.take(both, None, s, "wrap")  # C (P C^T)
+            add(s, r, s)
         else:
-            matmul(p_cur, ct, pct)
-            matmul(c, pct, s_raw)
-        add(s_raw, r, s_raw)
-        add(s_raw, s_raw_t, s)
-        multiply(0.5, s, s)
+            if gather:
+                p_flat.take(cols, None, pct, "wrap")
+                p_flat.take(both, None, s_raw, "wrap")
+            else:
+                matmul(p_cur, ct, pct)
+                matmul(c, pct, s_raw)
+            add(s_raw, r, s_raw)
+            add(s_raw, s_raw_t, s)
+            multiply(0.5, s, s)
         _inverse_into(s, sinv)
         a_times(p_cur, ap)
         if gather:
@@ -304,7 +316,10 @@ def _riccati_sequence(
         subtract(joseph, matmul(lct, kt, prod), joseph)
         # p = joseph + q + k @ (r @ kt - mt) - m @ kt
         add(joseph, q, p_sum)
-        matmul(r, kt, rkt)
+        if diagonal:
+            multiply(r_diag, kt, rkt)  # R K^T
+        else:
+            matmul(r, kt, rkt)
         subtract(rkt, mt, rkt)
         add(p_sum, matmul(k, rkt, prod), p_sum)
         subtract(p_sum, matmul(m, kt, prod), p_sum)

@@ -174,13 +174,17 @@ def test_block_stopping_test_finds_the_first_converged_tick(
 def test_products_without_gathers_when_they_would_not_be_exact(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    """A -0 in R (a gathered -0 + -0 keeps its sign, the product's +0 + -0 does not) or a C
-    that is not a selection: the plain products, still the same bits as the plain form."""
+    """A -0 in R (a gathered -0 + -0 keeps its sign, the product's +0 + -0 does not), a C
+    that is not a selection, an R that is not diagonal: the plain products where a shortcut
+    would not be exact, still the same bits as the plain form."""
     args, _, _ = _captured(monkeypatch, SwarmConfig(), VehicleConfig())
     a, c, q, r, m, p1, _, structure = args
     r_neg = np.where(r == 0.0, -0.0, r)
     c_scaled = c * 1.5
-    for case in ((a, c, q, r_neg, m, p1, 60, structure), (a, c_scaled, q, r, m, p1, 60, structure)):
+    r_full = r + 0.1  # not diagonal: gathers, but R K^T and sym(S) as products
+    cases = [(a, c, q, r_neg, m, p1, 60, structure), (a, c_scaled, q, r, m, p1, 60, structure),
+             (a, c, q, r_full, m, p1, 60, structure)]
+    for case in cases:
         plain = _plain_sequence(*case)
         fast = mon._riccati_sequence(*case)
         assert fast[3] == plain[3]
