@@ -171,16 +171,16 @@ def _raise_singular(err: str, flag: int) -> None:
     raise np.linalg.LinAlgError("Singular matrix")
 
 
+@np.errstate(call=_raise_singular, invalid="call", over="ignore", divide="ignore",
+             under="ignore")
 def _inverse_into(s: FloatArray, out: FloatArray) -> None:
     """``out[...] = np.linalg.inv(s)`` for float64 (..., n, n) ``s``: the same LAPACK gufunc
     under the same error state (a singular matrix raises LinAlgError), without the
-    wrapper's checks and conversions."""
+    wrapper's checks and conversions (errstate as a decorator: cheaper than a with block)."""
     if _inv_gufunc is None:  # pragma: no cover
         out[...] = np.linalg.inv(s)
         return
-    with np.errstate(call=_raise_singular, invalid="call", over="ignore", divide="ignore",
-                     under="ignore"):
-        _inv_gufunc(s, signature="d->d", out=out)
+    _inv_gufunc(s, signature="d->d", out=out)
 
 
 def _riccati_sequence(
