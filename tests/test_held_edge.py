@@ -757,3 +757,45 @@ def test_two_removals_within_the_lag_leave_the_monitors_quiet(tmp_path: Path, ga
     assert _alarms(_two_removals(tmp_path, gap, 0)) == []
     s = _two_removals(tmp_path, gap, LAG)
     assert _decisions(s) == [] and _alarms(s) == []
+
+
+# --------------------------------------------------------------------------- delay attacks
+
+
+def _delay_and_bias(delay_s: float) -> Scenario:
+    """UAV-2's frames delayed by ``delay_s`` from 2 s (its outbound link), then a keyed
+    bias on UAV-5 from 4 s."""
+    from attacks.spec import parse_attack_cli
+
+    base = _short("comm-bias", 6.0)
+    delay = parse_attack_cli(f"delay:target=2,start_s=2.0,delay_s={delay_s}")
+    bias = dataclasses.replace(base.attacks[0], target=5, start_s=4.0)
+    return dataclasses.replace(base, attacks=(delay, bias))
+
+
+@pytest.mark.parametrize("delay_s", [0.04, 0.08])
+def test_a_delay_within_the_correction_window_is_compensated(delay_s: float) -> None:
+    """A delay of UAV-2's frames by up to ``lag - margin`` ticks is network latency to the
+    lagged monitor: every hold corrected, UAV-2 not named, and the later bias on UAV-5 is
+    named by its neighbours at 4.02 s as without the delay."""
+    sc = _delay_and_bias(delay_s)
+    s = run_swarm_inprocess(sc, attacks=attack_placement(sc), monitor_lag=LAG)
+    assert sum(_counter(s, "held_sent").values()) > 300
+    assert sum(_counter(s, "held_uncorrected").values()) == 0
+    assert {(o, k, t) for o, k, t, _ in _decisions(s)} == {(4, 5, 201), (6, 5, 201)}
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "WEAKNESS: a delay of lag - margin + 1 .. lag ticks (0.1 and 0.12 s at 50 Hz) is neither "
+    "corrected (every hold of UAV-2's neighbours expires: held_uncorrected every tick, they "
+    "flag themselves and their neighbours restart) nor missing data to the monitor (the "
+    "states come within the lag, so the 0.2 s missing-data rule never names UAV-2): nobody "
+    "is named, neither the delayed UAV-2 (lockstep: named 'comm') nor the bias on UAV-5 "
+    "(named at 4.02 s with a 0.08 s delay)"))
+@pytest.mark.parametrize("delay_s", [0.1, 0.12])
+def test_a_delay_beyond_the_correction_window_is_named(delay_s: float) -> None:
+    sc = _delay_and_bias(delay_s)
+    s = run_swarm_inprocess(sc, attacks=attack_placement(sc), monitor_lag=LAG)
+    assert sum(_counter(s, "held_uncorrected").values()) > 300
+    assert sum(_counter(s, "monitor_missing").values()) == 0
+    assert {(o, k) for o, k, _, _ in _decisions(s)} & {(1, 2), (3, 2)}, _decisions(s)
