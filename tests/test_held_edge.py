@@ -151,6 +151,9 @@ def test_removal_with_the_lagged_monitor_and_late_inputs() -> None:
     assert len({r["tick"] for x in s.values() for r in x["removals"]}) == 1
     assert {d[1] for d in _decisions(s)} == {2}
     assert sum(_counter(s, "held_sent").values()) > 50
+    assert _counter(s, "held_sent")[2] > 0  # the removed node's own HELDs
+    # every agent (the removed one too) took every HELD in time, before and after
+    assert len(set(_counter(s, "held_corrections").values())) == 1
     assert sum(_counter(s, "held_uncorrected").values()) == 0
     assert sum(_counter(s, "late_corrections").values()) == 0
     # the removed agent: station keeping (u = K (x_b - [p_hold, 0])) with the attack's
@@ -717,10 +720,15 @@ class ForgedAccusations:
         return []
 
 
-def _two_removals(tmp_path: Path, gap: int, lag: int) -> Summaries:
+def _two_removals_scenario(tmp_path: Path) -> Scenario:
     path = tmp_path / "two-removals.toml"
     path.write_text(TWO_REMOVALS)
-    sc = load_scenario(path)
+    return load_scenario(path)
+
+
+def _two_removals(tmp_path: Path, gap: int, lag: int, out_dir: Path | None = None
+                  ) -> Summaries:
+    sc = _two_removals_scenario(tmp_path)
     plan = [(100, 2), (100 + gap, 4)]
     # neighbours of 2 and (once 2 is gone) of 4 on circulant:1,2 of 6
     accusers = {2: (1, 3, 4, 6), 4: (3, 5, 6)}
@@ -728,7 +736,7 @@ def _two_removals(tmp_path: Path, gap: int, lag: int) -> Summaries:
     def place(agent_id: int) -> AgentAttacks:
         return AgentAttacks(inbound=(ForgedAccusations(agent_id, plan, accusers),))
 
-    s = run_swarm_inprocess(sc, attacks=place, monitor_lag=lag)
+    s = run_swarm_inprocess(sc, attacks=place, monitor_lag=lag, out_dir=out_dir)
     assert {(i, r["node"], r["tick"]) for i, x in s.items() for r in x["removals"]} == {
         (i, node, tick + 1) for i in sc.swarm.ids for tick, node in plan}
     return s
@@ -799,3 +807,18 @@ def test_a_delay_beyond_the_correction_window_is_named(delay_s: float) -> None:
     assert sum(_counter(s, "held_uncorrected").values()) > 300
     assert sum(_counter(s, "monitor_missing").values()) == 0
     assert {(o, k) for o, k, _, _ in _decisions(s)} & {(1, 2), (3, 2)}, _decisions(s)
+
+
+def test_replay_of_two_lagged_removals_is_exact(tmp_path: Path) -> None:
+    """The lagged graph-change path in replay (the bank's pending rebuild, the states it
+    still needs decoded): a recorded run with two removals 8 ticks apart replays to the
+    same removals, accusations, alarms and decisions."""
+    out = tmp_path / "run"
+    out.mkdir()
+    live = _two_removals(tmp_path, 8, LAG, out_dir=out)
+    merge(sorted(out.glob("uav-*.mcap")), out / "capture.mcap")
+    rep = replay_capture(out / "capture.mcap", _two_removals_scenario(tmp_path))
+    assert rep.complete
+    for i in live:
+        for key in ("removals", "removed", "accusations", "alarms", "decisions", "ready_tick"):
+            assert rep.summaries[i][key] == live[i][key], (i, key)
