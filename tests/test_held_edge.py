@@ -822,3 +822,19 @@ def test_replay_of_two_lagged_removals_is_exact(tmp_path: Path) -> None:
     for i in live:
         for key in ("removals", "removed", "accusations", "alarms", "decisions", "ready_tick"):
             assert rep.summaries[i][key] == live[i][key], (i, key)
+
+
+def test_replay_of_a_signed_lagged_capture_is_exact(tmp_path: Path) -> None:
+    """Signing on, 3 % late deliveries (late frames consumed ticks after their signing
+    timestamps): the replay's fresh links accept every recorded frame (no rejection) and
+    reproduce the run's decisions and alarms."""
+    sc = _signed(_short("comm-bias", 5.0))
+    live = run_swarm_inprocess(sc, attacks=attack_placement(sc), out_dir=tmp_path,
+                               late=_random_late(sc, 0.03, 6), monitor_lag=LAG)
+    merge(sorted(tmp_path.glob("uav-*.mcap")), tmp_path / "capture.mcap")
+    rep = replay_capture(tmp_path / "capture.mcap", sc)
+    assert all(x["frames"]["rejected"] == 0 for x in rep.summaries.values())
+    assert sum(_counter(live, "held_sent").values()) > 30
+    assert _decisions(rep.summaries) == _decisions(live)
+    assert {k for _, k, _, _ in _decisions(live)} == {2}
+    assert _alarms(rep.summaries) == _alarms(live)
