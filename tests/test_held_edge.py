@@ -838,3 +838,18 @@ def test_replay_of_a_signed_lagged_capture_is_exact(tmp_path: Path) -> None:
     assert _decisions(rep.summaries) == _decisions(live)
     assert {k for _, k, _, _ in _decisions(live)} == {2}
     assert _alarms(rep.summaries) == _alarms(live)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "FALLBACK COST: one hold that cannot be corrected in time (UAV-1 gets UAV-2's frames 5 "
+    "ticks late once, 0.1 s before the attack) falls back to flag-and-restart; the "
+    "restarted filters are not warm when the bias starts and comm-bias is named at 5.54 s "
+    "by UAV-1 only, class 'node' (4 ticks late: both neighbours at 4.02 s, 'comm'). "
+    "HELD_MARGIN = 1 only moves the case by a tick (measured: 5 late ticks then corrected, "
+    "6 cost the same): the cost is the flag-and-restart fallback's"))
+def test_one_uncorrected_hold_before_the_attack_costs_no_detection() -> None:
+    sc = load_scenario("comm-bias")
+    s = run_swarm_inprocess(sc, attacks=attack_placement(sc), monitor_lag=LAG,
+                            late=_hits({(1, 2): range(195, 196 + LAG - HELD_MARGIN)}))
+    assert _counter(s, "held_uncorrected")[1] == 1
+    assert _decisions(s) == [(1, 2, 201, "comm"), (3, 2, 201, "comm")]
