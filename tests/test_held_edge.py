@@ -844,7 +844,8 @@ def test_replay_of_a_signed_lagged_capture_is_exact(tmp_path: Path) -> None:
     "FALLBACK COST: one hold that cannot be corrected in time (UAV-1 gets UAV-2's frames 5 "
     "ticks late once, 0.1 s before the attack) falls back to flag-and-restart; the "
     "restarted filters are not warm when the bias starts and comm-bias is named at 5.54 s "
-    "by UAV-1 only, class 'node' (4 ticks late: both neighbours at 4.02 s, 'comm'). "
+    "by UAV-1 only, class 'node' (with 4 late ticks, all corrected: both neighbours at "
+    "4.02 s, class 'comm', as without late data). "
     "HELD_MARGIN = 1 only moves the case by a tick (measured: 5 late ticks then corrected, "
     "6 cost the same): the cost is the flag-and-restart fallback's"))
 def test_one_uncorrected_hold_before_the_attack_costs_no_detection() -> None:
