@@ -167,6 +167,12 @@ def existence_report(
     return out
 
 
+@functools.lru_cache(maxsize=64)
+def _chi2_threshold(dof: int, false_alarm_probability: float) -> float:
+    """:func:`agents.chi2.inverse_survival` (~0.3 ms), once per setting and process."""
+    return inverse_survival(dof, false_alarm_probability)
+
+
 def _raise_singular(err: str, flag: int) -> None:
     raise np.linalg.LinAlgError("Singular matrix")
 
@@ -370,7 +376,7 @@ def design_bank(
     n_meas = len(suspects)  # observer + (deg - 1) others
     dof = 2 * n_meas * axes
     pfa = monitor.false_alarm_probability
-    threshold = inverse_survival(dof, pfa) if nf else 0.0
+    threshold = _chi2_threshold(dof, pfa) if nf else 0.0
     thresholds = np.full(nf, threshold)
     full = 2 * n_nodes
     nr = full - 2
