@@ -67,8 +67,8 @@ class MonitorInputs:
     corrections : id -> (axes,) ``du`` of agents that controlled on held data in tick
         ``tick - 1`` (``agents.held``).
     uncorrected : agents whose ``du`` arrived after its tick had been processed.
-    held : this agent controlled on held data in tick ``tick`` and could not correct it
-        in time (it flags itself, as on missing data).
+    held : the neighbours whose states this agent's control held in tick ``tick`` and
+        that came too late to correct it (it flags itself, as on missing data).
     """
 
     tick: int
@@ -79,7 +79,7 @@ class MonitorInputs:
     accusations: Sequence[Accusation] = ()
     corrections: Mapping[int, FloatArray] = field(default_factory=dict)
     uncorrected: tuple[int, ...] = ()
-    held: bool = False
+    held: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -74,14 +74,21 @@ class HeldLedger:
                 held,
             )
 
-    def expire(self, before: int) -> list[int]:
+    def expire(
+        self, before: int, state_at: Callable[[int, int], FloatArray | None] | None = None
+    ) -> list[tuple[int, tuple[int, ...]]]:
         """Give up on the pending ticks before ``before`` (their ``du`` would reach the
-        other monitors too late); returns them, sorted. They are uncorrected: the agent
-        flags them in its report instead."""
+        other monitors too late); returns ``(tick, neighbours)`` sorted by tick, the
+        neighbours being those whose state of that tick is still not in (all held ones
+        without ``state_at``). They are uncorrected: the agent flags them instead."""
         gone = sorted(t for t in self._pending if t < before)
+        out = []
         for t in gone:
-            del self._pending[t]
-        return gone
+            held = self._pending.pop(t).held
+            late = held if state_at is None else tuple(
+                j for j in held if state_at(j, t) is None)
+            out.append((t, late or held))
+        return out
 
     def resolve(
         self, state_at: Callable[[int, int], FloatArray | None]

@@ -102,7 +102,8 @@ class Supervisor:
         """Ticks this supervisor's data run behind the control (realtime): a graph change
         decided at data tick m reaches the control laws at tick m + lag, so the bank
         switches to the new graph's model then (:attr:`monitored`)."""
-        self._rebuild_at: int | None = None
+        self._rebuilds: list[tuple[int, Graph]] = []
+        """Pending bank switches with a monitor lag: (data tick, graph to model from then)."""
         self._late_restart: dict[int, int] = {}
         self.swarm = swarm
         self.vehicle = vehicle
@@ -149,25 +150,28 @@ class Supervisor:
         lag, still the old one's), or the current neighbours without a bank."""
         return self._suspects if self.bank is not None else self.neighbours
 
-    def _build_bank(self) -> None:
+    def _build_bank(self, graph: Graph | None = None) -> None:
+        """The bank (and the graph-derived rule tables) for ``graph`` (default: the current
+        one; with a monitor lag an older graph stays modelled for a few ticks)."""
+        graph = self.graph if graph is None else graph
         self.ready = False
         # a wave crosses the graph and its echoes die out within about twice the diameter
-        self._distance = _distances(self.graph)
+        self._distance = _distances(graph)
         self._relay_guard = 2 * max(self._distance.values(), default=0) + FLAG_HOLD_TICKS
         self.isolator.reset()
         self.onsets = OnsetTracker(self.rate_hz)
         # per neighbour k: the observer's other neighbours that are not adjacent to k (two
         # hops from k, through the observer)
         me = self.agent_id
-        nbrs = self.graph.neighbours(me) if me in self.graph.nodes else ()
+        nbrs = graph.neighbours(me) if me in graph.nodes else ()
         self._two_hop: dict[int, tuple[int, ...]] = {
-            k: tuple(j for j in nbrs if j != k and j not in self.graph.neighbours(k))
+            k: tuple(j for j in nbrs if j != k and j not in graph.neighbours(k))
             for k in nbrs
         }
-        if self.monitor_config.enabled and not self.is_removed and self.neighbours:
+        if self.monitor_config.enabled and not self.is_removed and nbrs:
             design = design_bank(
                 self.agent_id,
-                self.graph,
+                graph,
                 self.swarm,
                 self.vehicle,
                 self.monitor_config,
@@ -198,9 +202,10 @@ class Supervisor:
             self.kinematics.forget(node)
             if self.monitor_lag and not self.is_removed:
                 # the control laws (and the data of ticks before tick + lag) still follow
-                # the old graph: the bank models it until then
-                self._rebuild_at = tick + self.monitor_lag
+                # the old graph: the bank models it until then, each change at its own tick
+                self._rebuilds.append((tick + self.monitor_lag, self.graph))
             else:
+                self._rebuilds.clear()
                 self._build_bank()
             return GraphChange(tick, node, self.graph.edges), refused
 
@@ -266,8 +271,12 @@ class Supervisor:
             # comes from beyond k
             outcome = "outside"
             self._pending = 0
-        elif self._restarted_recently(tick) and not corroborated(k, neighbour_reports):
-            # k's own report does not show the anomaly (yet: it travels one hop)
+        elif (
+            self._restarted_recently(tick) or k_rep is None or k_rep.tick < tick - 1
+        ) and not corroborated(k, neighbour_reports):
+            # k's own report does not show the anomaly (yet: it travels one hop); also when
+            # k's newest report is older than the previous tick (realtime: a late report
+            # may predate the anomaly k saw), not only after restarts
             self._pending += 1
             if self._pending > CORROBORATION_WAIT_TICKS:
                 outcome = "outside"
@@ -293,7 +302,7 @@ class Supervisor:
         accusations: Sequence[Accusation],
         corrections: Mapping[int, FloatArray] | None = None,
         uncorrected: Sequence[int] = (),
-        held: bool = False,
+        held: Sequence[int] = (),
     ) -> SupervisorOutput:
         """One tick. ``neighbour_reports[k]`` is k's report of its previous tick.
 
@@ -302,9 +311,12 @@ class Supervisor:
         for an earlier tick came after this monitor had processed that tick; their own
         dynamics left the model unseen, so this agent's filters restart as on a
         disturbance flag (the filter decoupled from such an agent, if it is a neighbour,
-        keeps running). ``held``: this agent controlled on held data in this tick and no
-        correction covers it (as on missing data: it flags itself in its report). Without
-        a monitor lag (lockstep) both come from ``fresh`` alone.
+        keeps running). ``held``: the neighbours whose states this agent's control held in
+        this tick and that came too late to correct it (realtime): it flags itself in its
+        report as on missing data, and they count towards the missing-data rule (a
+        neighbour persistently that late is isolated as ``comm`` after
+        ``missing_timeout_s``, as any delay is in lockstep). Without a monitor lag
+        (lockstep) both come from ``fresh`` alone.
         """
         if accusations:
             for acc in accusations:
@@ -312,9 +324,10 @@ class Supervisor:
         change, refused = (None, None)
         if self.monitor_config.remove and self.book.accusations:  # else nothing can be due
             change, refused = self._apply_removals(tick)
-        if self._rebuild_at is not None and tick >= self._rebuild_at:
-            self._rebuild_at = None
-            self._build_bank()
+        if self._rebuilds and tick >= self._rebuilds[0][0]:
+            while self._rebuilds and tick >= self._rebuilds[0][0]:
+                _, graph = self._rebuilds.pop(0)
+            self._build_bank(graph)
         me = self.agent_id
         bank = self.bank
         if bank is None:
@@ -356,7 +369,9 @@ class Supervisor:
                 self._kin_alarm[k] = tick
             if state is not None and is_fresh:  # the common case
                 values.append(state)
-                missing_run[k] = 0
+                # a state in time for the monitor but too late for the control's
+                # correction (realtime) counts towards the missing-data rule
+                missing_run[k] = missing_run.get(k, 0) + 1 if held and k in held else 0
             else:
                 not_fresh.append(k)  # the bank does not test it
                 values.append(state if state is not None else bank.recall(k, own_state))
@@ -423,7 +438,8 @@ class Supervisor:
             self._last_disturbance = tick
             self._source_until = tick + FLAG_HOLD_TICKS - 1
             outcome = self.isolator.current[0] if self.ready else "warming"
-            long = [k for k in stale if self._missing_run[k] >= self._missing_ticks]
+            long = [k for k in suspects
+                    if (k in stale or k in held) and missing_run[k] >= self._missing_ticks]
             if self.ready and long:
                 outcome = "isolated" if len(long) == 1 else "ambiguous"
                 cand = long[0] if len(long) == 1 else 0

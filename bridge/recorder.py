@@ -323,12 +323,16 @@ def _versions() -> dict[str, str]:
 def capture_metadata(
     scenario_name: str, scenario_toml: str, run: Mapping[str, str] | None = None
 ) -> dict[str, dict[str, str]]:
-    """Standard metadata records: ``scenario`` (name, toml), ``versions``, ``run``."""
-    return {
+    """Standard metadata records: ``scenario`` (name, toml), ``versions``, and ``run``
+    when given (left out otherwise, so that :func:`merge` keeps its inputs' ``run``
+    record, which says how the agents ran: clock, ``monitor_lag``, which replay needs)."""
+    out = {
         "scenario": {"name": scenario_name, "toml": scenario_toml},
         "versions": software_versions(),
-        "run": {str(k): str(v) for k, v in (run or {}).items()},
     }
+    if run is not None:
+        out["run"] = {str(k): str(v) for k, v in run.items()}
+    return out
 
 
 # --------------------------------------------------------------------------- recorder

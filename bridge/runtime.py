@@ -413,7 +413,7 @@ class LaggedMonitor:
         self.agent_id = agent_id
         self.lag = lag
         self.margin = max(1, min(margin, lag))
-        self._uncorrected: set[int] = set()
+        self._uncorrected: dict[int, tuple[int, ...]] = {}
         self.ledger = HeldLedger(agent_id, swarm, vehicle)
         self._believed: dict[int, NDArray[np.float64]] = {}
         self.missing = 0
@@ -430,7 +430,7 @@ class LaggedMonitor:
         ``(tick, du)`` newly resolved, to broadcast."""
         m = tick - self.lag
         # a hold of tick t is corrected if resolved by t + lag - margin (HELD_MARGIN)
-        expired = self.ledger.expire(m + self.margin)
+        expired = self.ledger.expire(m + self.margin, assembler.state_at)
         self.uncorrected += len(expired)
         self._uncorrected.update(expired)
         resolved = self.ledger.resolve(assembler.state_at)
@@ -449,8 +449,9 @@ class LaggedMonitor:
         mon = MonitorInputs(tick=m, own_state=own, neighbour_states=states, fresh=fresh,
                             neighbour_reports=got.neighbour_reports,
                             accusations=got.accusations, corrections=corrections,
-                            uncorrected=late, held=m in self._uncorrected)
-        self._uncorrected = {t for t in self._uncorrected if t > m}
+                            uncorrected=late, held=self._uncorrected.pop(m, ()))
+        for t in [t for t in self._uncorrected if t < m]:
+            del self._uncorrected[t]
         return mon, resolved
 
     def controlled(self, tick: int, believed: NDArray[np.float64], got: Collected,

@@ -65,7 +65,7 @@ def test_ledger_gives_the_exact_command_difference() -> None:
     assert ledger.resolve(lambda j, t: new2) == []
     # a hold whose data do not come in time is given up (the agent flags it instead)
     ledger.controlled(13, believed, {2: new2, 6: x6}, {2: False, 6: True}, (2, 6))
-    assert ledger.expire(14) == [13] and ledger.pending == ()
+    assert ledger.expire(14) == [(13, (2,))] and ledger.pending == ()
 
 
 def test_assembler_keeps_stamped_states_and_corrections() -> None:

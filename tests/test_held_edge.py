@@ -522,11 +522,6 @@ def test_parallel_replay_of_a_lagged_capture_equals_serial(
     assert _alarms(parallel.summaries) == _alarms(serial.summaries)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "PITFALL: merge(..., metadata=capture_metadata(name, toml)) (tests/capture_runs.py, "
-    "tools/bench_capture.py) passes an empty 'run' record, which replaces the inputs' run "
-    "record and its monitor_lag; replay then runs the lagged capture with lag 0 (no "
-    "warning) and its decisions differ from the run's"))
 def test_merge_with_standard_metadata_keeps_the_monitor_lag(
         lagged_capture: tuple[Path, Scenario, Summaries], tmp_path: Path) -> None:
     capture, sc, live = lagged_capture
@@ -568,14 +563,6 @@ def test_a_short_late_delivery_at_the_onset_stays_within_the_lag(
     assert all(c == 0 for c in _counter(s, "late_corrections").values())
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: the lagged monitor hands the supervisor the newest neighbour reports consumed "
-    "(LaggedMonitor.inputs: got.neighbour_reports); a neighbour's report of data tick m-1 is "
-    "broadcast exactly when the monitor steps on data tick m (zero slack), so one late "
-    "delivery gives it an older report: at the attack onset UAV-6 sees UAV-1's report of "
-    "before the attack ('none' instead of 'isolated 2'), the suspect-consistency rule does "
-    "not hold the isolation back and UAV-6 names the honest UAV-1 (removal: UAV-1 is then "
-    "removed by everyone); the late states themselves are all corrected"))
 @pytest.mark.parametrize(("name", "duration_s", "start"), LATE_REPORT_CASES,
                          ids=[c[0] for c in LATE_REPORT_CASES])
 def test_a_late_report_at_the_onset_names_nobody_honest(
@@ -752,13 +739,6 @@ def test_two_removals_apart_or_together_leave_the_monitors_quiet(tmp_path: Path,
         assert _decisions(s) == [] and _alarms(s) == [], (lag, _alarms(s))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: Supervisor._apply_removals with a monitor lag keeps ONE pending rebuild "
-    "(_rebuild_at): a second removal up to lag ticks after the first moves the bank's "
-    "switch to (second + lag), but the control laws dropped the first node at (first + "
-    "lag): for those ticks every remaining bank models the wrong graph and says 'outside' "
-    "(4 alarms at data tick 109 with gaps 3 and 6; none in lockstep; a 1-tick gap "
-    "happens to stay below the thresholds)"))
 @pytest.mark.parametrize("gap", [3, 6])
 def test_two_removals_within_the_lag_leave_the_monitors_quiet(tmp_path: Path, gap: int
                                                              ) -> None:
@@ -793,13 +773,6 @@ def test_a_delay_within_the_correction_window_is_compensated(delay_s: float) -> 
     assert {(o, k, t) for o, k, t, _ in _decisions(s)} == {(4, 5, 201), (6, 5, 201)}
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "WEAKNESS: a delay of lag - margin + 1 .. lag ticks (0.1 and 0.12 s at 50 Hz) is neither "
-    "corrected (every hold of UAV-2's neighbours expires: held_uncorrected every tick, they "
-    "flag themselves and their neighbours restart) nor missing data to the monitor (the "
-    "states come within the lag, so the 0.2 s missing-data rule never names UAV-2): nobody "
-    "is named, neither the delayed UAV-2 (lockstep: named 'comm') nor the bias on UAV-5 "
-    "(named at 4.02 s with a 0.08 s delay)"))
 @pytest.mark.parametrize("delay_s", [0.1, 0.12])
 def test_a_delay_beyond_the_correction_window_is_named(delay_s: float) -> None:
     sc = _delay_and_bias(delay_s)
