@@ -101,3 +101,15 @@ def test_launcher_writes_the_project_bytecode_when_imports_will_not(
     monkeypatch.setattr(sys, "dont_write_bytecode", True)
     assert launcher.precompile_project() is True
     assert cached.exists()
+
+
+def test_version_is_looked_up_only_when_asked(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.startswith("mavguard ")
+    # an ordinary command does not pay for importlib.metadata at start-up
+    out = subprocess.run(
+        [sys.executable, "-X", "importtime", "-m", "tools.cli", "scenarios"],
+        capture_output=True, text=True, timeout=60, check=True)
+    assert "importlib.metadata" not in out.stderr

@@ -18,6 +18,7 @@ import importlib
 import importlib.util
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 # (command, module) in the order ``--help`` lists them.
 COMMANDS: tuple[tuple[str, str], ...] = (
@@ -53,7 +54,8 @@ def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
         prog="mavguard",
         description="MAVLink 2 SITL bridge for formation-flying UAV swarms under cyber attack.",
     )
-    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument("--version", action=_VersionAction, nargs=0,
+                        help="show the program's version number and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     chosen = next((a for a in argv if not a.startswith("-")), None)
     for command, module in available_commands():
@@ -65,6 +67,16 @@ def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
         p = mod.add_parser(sub)
         p.set_defaults(_module=module)
     return parser
+
+
+class _VersionAction(argparse.Action):
+    """``--version``, looked up only when asked for (importlib.metadata costs ~20-40 ms of
+    every command's start-up, agents' included)."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: Any, option_string: str | None = None) -> None:
+        print(f"{parser.prog} {_version()}")  # on stdout, as argparse's own version action
+        parser.exit()
 
 
 def _version() -> str:
