@@ -109,9 +109,6 @@ class AgentCore:
         self.agent_id = agent_id
         self.axes = swarm.axes
         self.tick = 0
-        self.monitor_lag = monitor_lag
-        """Ticks the monitor runs behind the control (0: same tick; realtime: see
-        ``bridge.runtime.LaggedMonitor``)."""
         self.supervisor = Supervisor(agent_id, swarm, vehicle, monitor, rate_hz, monitor_lag)
         self._gain = gain_matrix(vehicle, swarm.axes)
         offsets = swarm_offsets(swarm)
@@ -128,6 +125,12 @@ class AgentCore:
         self._last_seen: dict[int, FloatArray] = {}
         self._hold: FloatArray | None = None
         self.believed = self._sense(self.emulator.state)
+
+    @property
+    def monitor_lag(self) -> int:
+        """Ticks the monitor runs behind the control (0: same tick; realtime: see
+        ``bridge.runtime.LaggedMonitor``)."""
+        return self.supervisor.monitor_lag
 
     @property
     def truth(self) -> FloatArray:

@@ -144,6 +144,15 @@ class Supervisor:
         return self.agent_id in self.removed
 
     @property
+    def heard(self) -> tuple[int, ...]:
+        """The neighbours whose frames a step uses: the control's, plus, while a bank switch
+        is pending (monitor lag), the ones the bank still models."""
+        nbrs = self.neighbours
+        if not self._rebuilds:
+            return nbrs
+        return nbrs + tuple(k for k in self.monitored if k not in nbrs)
+
+    @property
     def monitored(self) -> tuple[int, ...]:
         """The neighbours whose states the bank needs: its suspects, which are the
         neighbours of the graph the bank models (before a graph change with a monitor

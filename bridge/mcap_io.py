@@ -427,13 +427,16 @@ def read_capture(
     yield from tolerant_records(path, info, wanted)
 
 
+RecordReader = Callable[[bytes, CaptureContents, frozenset[str] | None], Iterator[Any]]
+"""Parses one chunk's (or loose records') bytes into records; see :func:`_records`."""
+
+
 def tolerant_records(
     path: str | Path,
     info: CaptureContents,
     wanted: frozenset[str] | None,
-    chunk_reader: Callable[[bytes, CaptureContents, frozenset[str] | None], Iterator[Any]]
-    | None = None,
-    loose: Callable[[bytes, CaptureContents, frozenset[str] | None], Iterator[Any]] | None = None,
+    chunk_reader: RecordReader | None = None,
+    loose: RecordReader | None = None,
 ) -> Iterator[Any]:
     """:func:`_records` of the file at ``path``, ending normally at a cut.
 
@@ -608,9 +611,8 @@ def _records(
     stream: IO[bytes],
     info: CaptureContents,
     wanted: frozenset[str] | None,
-    chunk_reader: Callable[[bytes, CaptureContents, frozenset[str] | None], Iterator[Any]]
-    | None = None,
-    loose: Callable[[bytes, CaptureContents, frozenset[str] | None], Iterator[Any]] | None = None,
+    chunk_reader: RecordReader | None = None,
+    loose: RecordReader | None = None,
 ) -> Iterator[Any]:
     """Top-level record loop: chunks parsed fast, indexes skipped, footer checked.
 

@@ -158,7 +158,7 @@ class _AgentReplayer:
     ) -> None:
         from agents.supervisor import Supervisor
         from bridge.link import Link
-        from bridge.runtime import InputAssembler, LaggedMonitor
+        from bridge.runtime import monitor_inputs
 
         self.agent_id = agent_id
         self.rate_hz = scenario.rate_hz
@@ -171,16 +171,8 @@ class _AgentReplayer:
             scenario.rate_hz,
             monitor_lag,
         )
-        self.assembler = InputAssembler(
-            agent_id,
-            rate_hz=scenario.rate_hz,
-            axes=scenario.swarm.axes,
-            history=monitor_lag + 3 if monitor_lag else 0,
-        )
-        self.lagged = (
-            LaggedMonitor(agent_id, scenario.swarm, scenario.vehicle, monitor_lag)
-            if monitor_lag
-            else None
+        self.assembler, self.lagged = monitor_inputs(
+            agent_id, scenario.swarm, scenario.vehicle, scenario.rate_hz, monitor_lag
         )
         self.receive = self.link.receive
         self.add = self.assembler.add
@@ -207,6 +199,7 @@ class _AgentReplayer:
         sup = self.supervisor
         got = self.assembler.collect(tick, sup.neighbours)
         self.ticks = tick + 1
+        out: Any
         if self.lagged is None:
             out = sup.step(
                 tick, own, got.neighbour_states, got.fresh, got.neighbour_reports, got.accusations
@@ -215,13 +208,12 @@ class _AgentReplayer:
             from agents.core import step_monitor
 
             mon, _ = self.lagged.inputs(tick, got, self.assembler, sup.monitored)
-            stepped = step_monitor(sup, mon) if mon is not None else None
+            out = step_monitor(sup, mon) if mon is not None else None
             self.lagged.controlled(tick, own, got, sup.neighbours, sup.is_removed)
-            self.neighbours = frozenset(sup.neighbours) | frozenset(sup.monitored)
-            if stepped is None:
-                return
-            out = stepped
-            tick = out.tick
+        self.neighbours = frozenset(sup.heard)  # for the next tick's checks, as live
+        if out is None:
+            return
+        tick = out.tick  # a lagged step is about an older tick
         rate = self.rate_hz
         if out.ready and self.ready_tick is None:
             self.ready_tick = tick
@@ -233,8 +225,6 @@ class _AgentReplayer:
             self.accusations.append(accusation_row(out.accusation, rate))
         if out.graph_change is not None:
             self.removals.append(removal_row(self.agent_id, out.graph_change, rate))
-        # for the next tick's checks, as live
-        self.neighbours = frozenset(sup.neighbours) | frozenset(sup.monitored)
 
     def summary(self) -> dict[str, Any]:
         c = self.link.counters

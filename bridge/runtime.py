@@ -394,6 +394,20 @@ def monitor_lag_for(clock: str) -> int:
     return REALTIME_MONITOR_LAG if clock == "realtime" else 0
 
 
+HISTORY_BEYOND_LAG = 3
+"""Ticks of stamped states an assembler keeps beyond the monitor lag (a lagged monitor
+asks for tick ``k - lag``, its ledger for the held ticks since)."""
+
+
+def monitor_inputs(agent_id: int, swarm: SwarmConfig, vehicle: VehicleConfig, rate_hz: float,
+                   lag: int) -> tuple[InputAssembler, LaggedMonitor | None]:
+    """The input side of one agent's step for a monitor lag (0: lockstep, no
+    :class:`LaggedMonitor`); the live runtime and replay build theirs here."""
+    assembler = InputAssembler(agent_id, rate_hz=rate_hz, axes=swarm.axes,
+                               history=lag + HISTORY_BEYOND_LAG if lag else 0)
+    return assembler, (LaggedMonitor(agent_id, swarm, vehicle, lag) if lag else None)
+
+
 class LaggedMonitor:
     """The lagged monitor inputs of one agent, shared by the runtime and replay.
 
@@ -691,10 +705,8 @@ class AgentLoop:
         self.link = Link(plan.agent_id, signing=plan.signing)
         self.core = AgentCore(plan.agent_id, plan.swarm, plan.vehicle, plan.monitor,
                               plan.rate_hz, plan.seed, monitor_lag=monitor_lag)
-        self.assembler = InputAssembler(plan.agent_id, rate_hz=plan.rate_hz, axes=plan.swarm.axes,
-                                        history=monitor_lag + 3 if monitor_lag else 0)
-        self.lagged = (LaggedMonitor(plan.agent_id, plan.swarm, plan.vehicle, monitor_lag)
-                       if monitor_lag else None)
+        self.assembler, self.lagged = monitor_inputs(plan.agent_id, plan.swarm, plan.vehicle,
+                                                     plan.rate_hz, monitor_lag)
         self._held_out: list[tuple[int, NDArray[np.float64]]] = []
         """Own resolved ``du`` waiting for the next broadcast."""
         self.others = tuple(i for i in plan.swarm.ids if i != plan.agent_id)
@@ -904,9 +916,7 @@ class AgentLoop:
         wall = self._now_wall()
         inbound = self.inbound
         core = self.core
-        # what the step uses: the control's neighbours and, for a few ticks after a graph
-        # change with a monitor lag, the ones the bank still models
-        neighbours = frozenset(core.supervisor.neighbours) | frozenset(core.supervisor.monitored)
+        neighbours = frozenset(core.supervisor.heard)
         deliver = self._deliver
         stx = codec.STX
         for sysid in sorted(self._queues):

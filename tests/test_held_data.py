@@ -20,8 +20,7 @@ from bridge.runtime import (
     run_swarm_inprocess,
     uses_frame,
 )
-from tools.bench_misses import late_table
-from tools.launcher import attack_placement
+from tools.launcher import attack_placement, late_table
 from tools.scenario import load_scenario, overrides
 
 RATE = 50

@@ -7,7 +7,14 @@ import numpy as np
 from agents.events import Accusation
 from bridge import codec
 from bridge.link import Link
-from bridge.runtime import InputAssembler, frame_msgid, frame_sysid, marker_tick, split_frames
+from bridge.runtime import (
+    MSGID_STATE,
+    InputAssembler,
+    frame_msgid,
+    frame_sysid,
+    marker_tick,
+    split_frames,
+)
 
 RATE = 50
 
@@ -172,7 +179,7 @@ def test_a_nan_broadcast_leaves_the_swarm_flying() -> None:
         name = "nan-x"
 
         def process(self, frame: bytes, t_ns: int) -> list[bytes]:
-            if t_ns < 2_000_000_000 or frame_msgid(frame) != codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            if t_ns < 2_000_000_000 or frame_msgid(frame) != MSGID_STATE:
                 return [frame]
 
             def poison(msg):  # type: ignore[no-untyped-def]

@@ -30,20 +30,14 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from agents.formation import swarm_graph  # noqa: E402
-from bridge.runtime import REALTIME_MONITOR_LAG, run_swarm_inprocess  # noqa: E402
-from tools.launcher import attack_placement, late_table  # noqa: E402
+from bridge.runtime import REALTIME_MONITOR_LAG  # noqa: E402
+from tools.launcher import run_inprocess  # noqa: E402
 from tools.scenario import load_scenario, overrides  # noqa: E402
 
 
 def run_one(name: str, rate: float, seed: int, lag: int = REALTIME_MONITOR_LAG) -> dict[str, Any]:
     scenario = overrides(load_scenario(name), clock="lockstep")
-    table = late_table(scenario.swarm.agents, scenario.ticks, rate, seed)
-
-    def late(receiver: int, sender: int, tick: int) -> bool:
-        return bool(table[receiver, sender, tick])
-
-    summaries = run_swarm_inprocess(scenario, attacks=attack_placement(scenario),
-                                    late=late if rate > 0 else None, monitor_lag=lag)
+    summaries = run_inprocess(scenario, late=rate, late_seed=seed, monitor_lag=lag)
     attack = scenario.attacks[0] if scenario.attacks else None
     start = attack.start_s if attack is not None else None
     target = attack.target if attack is not None else None

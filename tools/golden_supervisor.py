@@ -70,8 +70,7 @@ def scenario_of(name: str) -> Any:
 def _run(name: str, late_rate: float | None, keep_inputs: bool) -> dict[str, Any]:
     from agents.supervisor import Supervisor
     from bridge.runtime import REALTIME_MONITOR_LAG, run_swarm_inprocess
-    from tools.bench_misses import late_table
-    from tools.launcher import attack_placement
+    from tools.launcher import attack_placement, late_table
     from tools.scenario import overrides
 
     sc = overrides(scenario_of(name), clock="lockstep")

@@ -110,25 +110,28 @@ def attack_placement(scenario: Scenario) -> Callable[[int], AgentAttacks]:
 
 
 def run_inprocess(scenario: Scenario, out_dir: str | Path | None = None, *,
-                  late: float = 0.0, late_seed: int = 0) -> dict[int, dict[str, Any]]:
+                  late: float = 0.0, late_seed: int = 0,
+                  monitor_lag: int | None = None) -> dict[int, dict[str, Any]]:
     """The whole swarm in this process over the memory transport (lockstep), with attacks.
 
     ``late`` > 0 emulates realtime deadline misses deterministically: each (receiver,
     sender, tick) delivery comes a tick late with that probability (:func:`late_table`,
-    seeded by ``late_seed``), and the monitors run with the realtime lag.
+    seeded by ``late_seed``), and the monitors run with ``monitor_lag`` (default: the
+    realtime lag with late deliveries, else 0).
     """
     from bridge.runtime import REALTIME_MONITOR_LAG, run_swarm_inprocess
 
-    attacks = attack_placement(scenario)
-    if late <= 0:
-        return run_swarm_inprocess(scenario, attacks=attacks, out_dir=out_dir)
-    table = late_table(scenario.swarm.agents, scenario.ticks, late, late_seed)
+    if monitor_lag is None:
+        monitor_lag = REALTIME_MONITOR_LAG if late > 0 else 0
+    is_late = None
+    if late > 0:
+        table = late_table(scenario.swarm.agents, scenario.ticks, late, late_seed)
 
-    def is_late(receiver: int, sender: int, tick: int) -> bool:
-        return bool(table[receiver, sender, tick])
+        def is_late(receiver: int, sender: int, tick: int) -> bool:
+            return bool(table[receiver, sender, tick])
 
-    return run_swarm_inprocess(scenario, attacks=attacks, out_dir=out_dir, late=is_late,
-                               monitor_lag=REALTIME_MONITOR_LAG)
+    return run_swarm_inprocess(scenario, attacks=attack_placement(scenario), out_dir=out_dir,
+                               late=is_late, monitor_lag=monitor_lag)
 
 
 def late_table(n_agents: int, ticks: int, rate: float, seed: int) -> Any:
