@@ -85,7 +85,7 @@ def test_agent_processes(name: str, transport: str, clock: str, tmp_path: Path) 
     assert report["transport"] == transport and report["clock"] == clock
     rt = report["runtime"]
     misses = rt["deadline_misses"]
-    beyond = rt["monitor_missing"] + rt["held_uncorrected"] + rt["late_corrections"]
+    beyond = rt["beyond_lag"]
     # Whatever the deadline misses, the monitors must never name an honest agent from its
     # residuals and the run must complete every tick: this part is strict in realtime too.
     # The one exception is the missing-data rule (class "comm" after 0.2 s without a fresh

@@ -119,7 +119,7 @@ def test_end_of_run_summary_shows_what_the_lagged_monitor_made_of_late_inputs() 
     from tools.launcher import _realtime_lines
 
     rt = {"deadline_misses": 45, "deadline_miss_rate": 0.0075, "held_sent": 42,
-          "monitor_missing": 0, "held_uncorrected": 1, "late_corrections": 0,
+          "beyond_lag": 1,
           "monitor_lag_ticks": 6, "latency_p99_ms_max": 12.5}
     assert _realtime_lines({"clock": "realtime", "runtime": rt}) == [
         "  realtime: 45 late inputs (0.8%), 42 held-data corrections sent, 1 beyond the "

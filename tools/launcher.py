@@ -684,11 +684,10 @@ def _realtime_lines(report: Mapping[str, Any]) -> list[str]:
     if report.get("clock") != "realtime" or "deadline_misses" not in rt:
         return []
     rate = rt.get("deadline_miss_rate")
-    beyond = sum(int(rt.get(k) or 0)
-                 for k in ("monitor_missing", "held_uncorrected", "late_corrections"))
     return [f"  realtime: {rt['deadline_misses']} late inputs"
             + (f" ({rate:.1%})" if isinstance(rate, float) else "")
-            + f", {rt.get('held_sent', 0)} held-data corrections sent, {beyond} beyond the "
+            + f", {rt.get('held_sent', 0)} held-data corrections sent, "
+            f"{rt.get('beyond_lag', 0)} beyond the "
             f"{rt.get('monitor_lag_ticks', 0)}-tick monitor lag"
             + (f"; state latency p99 {p99:.1f} ms"
                if isinstance(p99 := rt.get("latency_p99_ms_max"), float) else "")]
@@ -792,6 +791,9 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
                     "monitor_missing")
     runtime: dict[str, Any] = {k: sum(int(s.get("runtime", {}).get(k) or 0)
                                       for s in summaries.values()) for k in runtime_keys}
+    # late inputs the lagged monitor could not correct (docs/design.md, "Held data")
+    runtime["beyond_lag"] = (runtime["monitor_missing"] + runtime["held_uncorrected"]
+                             + runtime["late_corrections"])
     runtime["monitor_lag_ticks"] = max((int(s.get("runtime", {}).get("monitor_lag_ticks") or 0)
                                         for s in summaries.values()), default=0)
     lat = [float(s["runtime"]["latency_p99_ms"]) for s in summaries.values()
