@@ -711,7 +711,8 @@ class AgentLoop:
         """Own resolved ``du`` waiting for the next broadcast."""
         self.others = tuple(i for i in plan.swarm.ids if i != plan.agent_id)
         self._members = frozenset(self.others)
-        self._queues: dict[int, deque[bytes]] = {i: deque() for i in self.others}
+        self._queues: dict[int, deque[tuple[bytes, int, int]]] = {i: deque() for i in self.others}
+        """Per sender: ``(frame, msgid, marker tick)`` waiting to be consumed (:meth:`pump`)."""
         self._marker: dict[int, int] = {}
         self._silent: set[int] = set()
         self._last_out: Any | None = None
@@ -729,6 +730,8 @@ class AgentLoop:
         self.ticks_done = 0
         self.cpu_at_start: float | None = None
         """Process CPU seconds when the first tick started (set by :func:`run_agent`)."""
+        self.switches_at_start: tuple[int, int] | None = None
+        """Process (voluntary, involuntary) context switches when the first tick started."""
         self.niceness: int | None = None
         """Scheduling niceness the agent ran at (set by the agent process in realtime)."""
         self.cpu: int | None = None
@@ -740,6 +743,8 @@ class AgentLoop:
         self._truth_topic = uav_topic(self.id, "truth")
         self._delivered: list[bytes] = []
         """Frames delivered in the current consume, in order (recorded on /uav/{id}/rx)."""
+        self._heard_key: tuple[int, ...] | None = None
+        self._heard: frozenset[int] = frozenset()
 
     # -- helpers
     @staticmethod
@@ -838,8 +843,15 @@ class AgentLoop:
     # -- phase 2: gather
     def pump(self, timeout_s: float, want: int = 1) -> int:
         """Move what the transport has (waiting up to ``timeout_s``, or for ``want``
-        messages: see ``Transport.recv``) into the sender FIFOs."""
+        messages: see ``Transport.recv``) into the sender FIFOs.
+
+        Each FIFO entry is ``(frame, msgid, marker tick)`` (msgid -1 for bytes that
+        are no v2 header, marker tick -1 for any frame but MAVGUARD_TICK), parsed
+        once here for :meth:`consume_and_step`.
+        """
         items = self.transport.recv(timeout_s, want)
+        if not items:
+            return 0
         realtime = self.clock.realtime
         count = 0
         own = self.id
@@ -848,10 +860,22 @@ class AgentLoop:
         markers = self._marker
         stx = codec.STX
         for item in items:
-            for frame in split_frames(item):
+            # split_frames, inlined (hot loop): whole v2 frames, then one trailing chunk
+            n = len(item)
+            off = 0
+            while off < n:
+                if n - off >= _MIN_FRAME and item[off] == stx:
+                    total = _MIN_FRAME + item[off + 1] + (codec.SIGNATURE_LEN
+                                                          if item[off + 2] & _SIGNED else 0)
+                    if off + total > n:
+                        total = n - off
+                else:
+                    total = n - off
+                frame = item if total == n else item[off:off + total]
+                off += total
                 count += 1
-                # frame_sysid / frame_msgid, inlined (hot loop)
-                if len(frame) >= _HEADER_LEN and frame[0] == stx:
+                # frame_sysid / frame_msgid, inlined
+                if total >= _HEADER_LEN and frame[0] == stx:
                     sysid = frame[5]
                     msgid = frame[7] | (frame[8] << 8) | (frame[9] << 16)
                 else:
@@ -863,13 +887,15 @@ class AgentLoop:
                 queue = queues.get(sysid)
                 if queue is None:  # not a swarm member (junk, a stranger): consumed with everyone
                     queue = queues.setdefault(0, deque())
-                queue.append(frame)
                 if msgid == MSGID_TICK:
                     tick = _payload_u32(frame)
+                    queue.append((frame, msgid, tick))
                     if tick > markers.get(sysid, -1):
                         markers[sysid] = tick
                     self._silent.discard(sysid)
-                elif realtime and msgid == MSGID_STATE and len(frame) >= 14:
+                    continue
+                queue.append((frame, msgid, -1))
+                if realtime and msgid == MSGID_STATE and total >= 14:
                     stamp = codec.tick_from_ms(_payload_u32(frame), self.plan.rate_hz)
                     start = self.clock.wall_of(stamp * self.plan.period_ns)  # type: ignore[attr-defined]
                     self.latency.add(self._now_wall() - start)
@@ -910,37 +936,69 @@ class AgentLoop:
             return
         self.assembler.add(self.link.receive(frame, t_ns), tick)
 
+    def _heard_set(self) -> frozenset[int]:
+        """``frozenset(supervisor.heard)``, rebuilt only when that tuple changes."""
+        heard = self.core.supervisor.heard
+        if heard is not self._heard_key:
+            self._heard_key = heard
+            self._heard = frozenset(heard)
+        return self._heard
+
     def consume_and_step(self, tick: int) -> Any:
         """Consume tick ``tick``'s frames, step the core; returns its TickOutputs."""
         t_ns = self.clock.tick_ns(tick)
         wall = self._now_wall()
         inbound = self.inbound
         core = self.core
-        neighbours = frozenset(core.supervisor.heard)
-        deliver = self._deliver
-        stx = codec.STX
-        for sysid in sorted(self._queues):
-            queue = self._queues[sysid]
-            while queue:
-                frame = queue.popleft()
-                # marker_tick, inlined (hot loop)
-                mt = (_payload_u32(frame)
-                      if len(frame) >= _HEADER_LEN and frame[0] == stx
-                      and (frame[7] | (frame[8] << 8) | (frame[9] << 16)) == MSGID_TICK
-                      else None)
-                if mt is not None:
-                    deliver(frame, tick, t_ns, neighbours, marker=True)
-                    if mt >= tick:
-                        break
+        neighbours = self._heard_set()
+        delivered = self._delivered
+        queues = self._queues
+        if inbound.stages:
+            deliver = self._deliver
+            for sysid in sorted(queues):
+                queue = queues[sysid]
+                while queue:
+                    frame, _, mt = queue.popleft()
+                    if mt >= 0:
+                        deliver(frame, tick, t_ns, neighbours, marker=True)
+                        if mt >= tick:
+                            break
+                        continue
+                    for part in inbound.process(frame, t_ns):
+                        deliver(part, tick, t_ns, neighbours)
+            for part in inbound.poll(t_ns):
+                deliver(part, tick, t_ns, neighbours)
+        else:  # no inbound stage: _deliver inlined, with the msgid parsed by pump
+            receive = self.link.receive
+            feed = self.assembler.feed
+            wide = SWARM_WIDE_MSGIDS
+            unchecked = 0
+            for sysid in sorted(queues):
+                queue = queues[sysid]
+                if not queue:
                     continue
-                for part in inbound.process(frame, t_ns):
-                    deliver(part, tick, t_ns, neighbours)
-        for part in inbound.poll(t_ns):
-            deliver(part, tick, t_ns, neighbours)
-        if self.recorder is not None and self._delivered:
-            self.recorder.frames(self._rx, self._delivered, t_ns, wall)
-        self._delivered.clear()
-        self._attack_truth(inbound, tick, t_ns)
+                # uses_frame: every frame of a non-member (sysid 0 holds them all); of a
+                # member, a neighbour's and the swarm-wide ones
+                all_used = sysid == 0 or sysid in neighbours
+                while queue:
+                    frame, msgid, mt = queue.popleft()
+                    delivered.append(frame)
+                    if mt >= 0:
+                        unchecked += 1
+                        if mt >= tick:
+                            break
+                        continue
+                    if all_used or msgid in wide:
+                        for rm in receive(frame, t_ns):
+                            feed(rm.sysid, rm.msg, tick)
+                    else:
+                        unchecked += 1
+            self.counters.unchecked += unchecked
+        if self.recorder is not None and delivered:
+            self.recorder.frames(self._rx, delivered, t_ns, wall)
+        delivered.clear()
+        if inbound.stages:
+            self._attack_truth(inbound, tick, t_ns)
 
         got = self.assembler.collect(tick, core.supervisor.neighbours)
         if got.missing:
@@ -1078,6 +1136,10 @@ class AgentLoop:
             "cpu_s": usage.ru_utime + usage.ru_stime,
             "cpu_run_s": (usage.ru_utime + usage.ru_stime - self.cpu_at_start
                           if self.cpu_at_start is not None else None),
+            # times the process slept (waiting for frames) / was preempted during the run
+            "switches_run": ([usage.ru_nvcsw - self.switches_at_start[0],
+                              usage.ru_nivcsw - self.switches_at_start[1]]
+                             if self.switches_at_start is not None else None),
         }
 
 
@@ -1117,6 +1179,7 @@ def run_agent(loop: AgentLoop, *, stop: StopFlag | None = None,
     grace_ns = plan.period_ns // 4
     usage = resource.getrusage(resource.RUSAGE_SELF)
     loop.cpu_at_start = usage.ru_utime + usage.ru_stime
+    loop.switches_at_start = (usage.ru_nvcsw, usage.ru_nivcsw)
     for tick in range(plan.ticks):
         if stop is not None and stop.is_set():
             break
