@@ -33,7 +33,7 @@ with the start-up prior elsewhere) at the next tick where its data are all fresh
 from __future__ import annotations
 
 import functools
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -201,7 +201,35 @@ def _riccati_sequence(
 ) -> tuple[FloatArray, FloatArray, FloatArray, bool]:
     """Batched (over F) correlated-noise predictor Riccati in Joseph form from ``p1``.
 
-    Returns gains (T, F, nr, 2m), S (T, F, 2m, 2m), S^-1 (T, F, 2m, 2m), converged.
+    Returns gains (T, F, nr, 2m), S (T, F, 2m, 2m), S^-1 (T, F, 2m, 2m), converged
+    (one design: :func:`_riccati_batch` with one group).
+    """
+    gains, covs, sinvs, lengths, converged = _riccati_batch(
+        a, c, q, r, m, p1, max_ticks, structure)
+    t_len = lengths[0]
+    return gains[:t_len], covs[:t_len], sinvs[:t_len], converged[0]
+
+
+def _riccati_batch(
+    a: FloatArray,
+    c: FloatArray,
+    q: FloatArray,
+    r: FloatArray,
+    m: FloatArray,
+    p1: FloatArray,
+    max_ticks: int,
+    structure: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None = None,
+    groups: int = 1,
+) -> tuple[FloatArray, FloatArray, FloatArray, list[int], list[bool]]:
+    """The Riccati sequences of ``groups`` designs at once: F = groups x F_g filters, design
+    g owning filters ``[g F_g, (g + 1) F_g)``, each design with its own stopping test.
+
+    Returns gains (T, F, nr, 2m), S (T, F, 2m, 2m), S^-1 (T, F, 2m, 2m) of the longest
+    sequence, then per design its length (ticks) and whether it converged. Ticks past a
+    design's own length are computed (another design was still running) and are not its
+    sequence. Every operation below works filter by filter (elementwise, or one BLAS / LAPACK
+    call per filter's matrices inside numpy's batched loops, exact reductions for the
+    test), so a design's numbers do not depend on the others in the batch.
 
     Per tick::
 
@@ -282,8 +310,10 @@ def _riccati_sequence(
     diff = np.empty((check_every, nf, nm, nm))
     mag = np.empty((check_every, nf, nm, nm))
     p_cur = p1
+    lengths = [max_ticks] * groups
+    converged = [False] * groups
+    running = list(range(groups))  # the designs whose stopping test has not passed yet
     t_len = max_ticks
-    converged = False
     checked = 1  # the first tick whose stopping test is not done yet (tick 0 has none)
     # per tick: views S_t, S_t^-1, K_t, K_t^T of the tables
     for t, (s, sinv, k, kt) in enumerate(zip(covs, sinvs, gains, gains.swapaxes(2, 3),
@@ -335,32 +365,85 @@ def _riccati_sequence(
             p_cur, p_flat = p, p.reshape(-1)
         if t + 1 - checked >= check_every or t + 1 == max_ticks:
             # stop at the first tick t' in [checked, t] with max|S_t' - S_t'-1| < tol max|S_t'|
+            # (per design: the maxima over its filters, exact whatever the grouping)
             n = t + 1 - checked
             if n > 0:
                 step = np.absolute(subtract(covs[checked : t + 1], covs[checked - 1 : t],
                                             diff[:n]), diff[:n])
                 size = np.absolute(covs[checked : t + 1], mag[:n])
-                hit = np.flatnonzero(_max_reduce(step, axis=(1, 2, 3))
-                                     < COV_TOL * _max_reduce(size, axis=(1, 2, 3)))
-                if hit.size:
-                    t_len = checked + int(hit[0]) + 1
-                    converged = True
+                passed = (_max_reduce(step.reshape(n, groups, -1), axis=2)
+                          < COV_TOL * _max_reduce(size.reshape(n, groups, -1), axis=2))
+                if passed.any():
+                    for g in list(running):
+                        if passed[:, g].any():
+                            lengths[g] = checked + int(passed[:, g].argmax()) + 1
+                            converged[g] = True
+                            running.remove(g)
+                if not running:
+                    t_len = max(lengths)
                     break
             checked = t + 1
-    return gains[:t_len], covs[:t_len], sinvs[:t_len], converged
+    return gains[:t_len], covs[:t_len], sinvs[:t_len], lengths, converged
 
 
-@functools.lru_cache(maxsize=128)
-def design_bank(
+DESIGN_MEMO_SIZE = 128
+"""Designs kept per process (least recently used dropped), as ``lru_cache(maxsize=128)``."""
+BATCH_MAX_STATES = STRUCTURED_MIN_STATES
+""":func:`design_banks` runs the sequences of reduced filters up to this size as one batch
+(their numpy calls cost mostly their overhead); larger ones one design at a time."""
+
+_DesignKey = tuple[int, Graph, SwarmConfig, VehicleConfig, MonitorConfig, float]
+
+
+@dataclass(frozen=True)
+class _Problem:
+    """One bank's design before its Riccati sequence (the inputs of :func:`_finish`).
+    F suspects, nr = 2N - 2 reduced states, nm = 2m measured rows."""
+
+    observer: int
+    graph: Graph
+    suspects: tuple[int, ...]
+    measured: tuple[tuple[int, ...], ...]
+    model: AxisModel
+    axes: int
+    dof: int
+    thresholds: FloatArray
+    meas_rows: IntArray
+    input_rows: IntArray
+    reduced_rows: tuple[IntArray, ...]
+    noise: NoiseModel
+    offsets: FloatArray
+    a: FloatArray  # (F, nr, nr)
+    c: FloatArray  # (F, nm, nr)
+    q: FloatArray  # (F, nr, nr)
+    r: FloatArray  # (F, nm, nm)
+    mx: FloatArray  # (F, nr, nm)
+    p1: FloatArray  # (F, nr, nr)
+    max_ticks: int
+    structure: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None
+
+    @property
+    def batch_key(self) -> tuple[Any, ...]:
+        """Designs with equal keys can share one :func:`_riccati_batch`: the same shapes, the
+        same length limit and the same shortcuts (selection products, diagonal R)."""
+        c, r, mx = self.c, self.r, self.mx
+        pos = c.argmax(axis=2)
+        gather = bool(np.array_equal(c, np.eye(c.shape[2])[pos])) and not any(
+            bool(np.any((x == 0.0) & np.signbit(x))) for x in (r, mx))
+        r_diag = np.einsum("fii->fi", r)[:, :, None]
+        diagonal = gather and bool(np.array_equal(r, r_diag * np.eye(r.shape[1])))
+        return (self.a.shape, self.c.shape, self.max_ticks, gather, diagonal)
+
+
+def _prepare(
     observer: int,
     graph: Graph,
     swarm: SwarmConfig,
     vehicle: VehicleConfig,
     monitor: MonitorConfig,
     rate_hz: float,
-) -> BankDesign:
-    """Design the bank of ``observer`` on ``graph``; raises :class:`DesignError` (naming the
-    suspect and the failed condition) when a UIO does not exist."""
+) -> _Problem:
+    """Everything of the design but the Riccati sequence; raises :class:`DesignError`."""
     offsets = swarm_offsets(swarm)
     axes = swarm.axes
     model = axis_model(graph, vehicle, rate_hz, offsets)
@@ -418,22 +501,45 @@ def design_bank(
         p1[f] = a[f] @ p0 @ a[f].T + q[f] + a[f] @ x_cross + x_cross.T @ a[f].T
     per_tick = nf * (full * 2 * n_meas + (2 * n_meas) ** 2) * 8
     max_ticks = int(min(MAX_SEQUENCE_S * rate_hz, max(1, MAX_TABLE_BYTES // max(per_tick, 1))))
+    structure = None
     if nf:
         ln = graph.normalized_laplacian()
         ln_rr = np.array(
             [np.delete(np.delete(ln, graph.index(k), 0), graph.index(k), 1) for k in suspects]
         )
         structure = (model.ad1, model.bd1[:, 0], model.k1[0], ln_rr)
-        gains, covs, sinvs, converged = _riccati_sequence(a, c, q, r, mx, p1, max_ticks, structure)
+    return _Problem(
+        observer=observer, graph=graph, suspects=suspects, measured=measured, model=model,
+        axes=axes, dof=dof, thresholds=thresholds, meas_rows=meas_rows, input_rows=input_rows,
+        reduced_rows=tuple(reduced_rows), noise=noise, offsets=offsets, a=a, c=c, q=q, r=r,
+        mx=mx, p1=p1, max_ticks=max_ticks, structure=structure,
+    )
+
+
+def _solve(pb: _Problem) -> BankDesign:
+    """The design of one problem: its Riccati sequence, then :func:`_finish`."""
+    if pb.structure is not None:
+        gains, covs, sinvs, converged = _riccati_sequence(
+            pb.a, pb.c, pb.q, pb.r, pb.mx, pb.p1, pb.max_ticks, pb.structure)
     else:
-        gains = np.zeros((0, 0, nr, 2 * n_meas))
-        covs = sinvs = np.zeros((0, 0, 2 * n_meas, 2 * n_meas))
+        nm = pb.c.shape[1]
+        gains = np.zeros((0, 0, pb.a.shape[1], nm))
+        covs = sinvs = np.zeros((0, 0, nm, nm))
         converged = True
+    return _finish(pb, gains, covs, sinvs, converged)
+
+
+def _finish(pb: _Problem, gains: FloatArray, covs: FloatArray, sinvs: FloatArray,
+            converged: bool) -> BankDesign:
+    """The design from its Riccati sequence: gain and S^-1 tables, warm-up."""
+    nf = len(pb.suspects)
+    full = 2 * pb.graph.size
+    n_meas = len(pb.suspects)
     t_len = gains.shape[0]
     gain_table = np.zeros((t_len, nf, full, 2 * n_meas))
     for f in range(nf):
-        gain_table[:, f, reduced_rows[f], :] = gains[:, f]
-    sinv_table = sinvs / q_unit
+        gain_table[:, f, pb.reduced_rows[f], :] = gains[:, f]
+    sinv_table = sinvs / pb.noise.quant_var
     warm = 0
     if t_len:
         # ready from the first tick after which every innovation std is within
@@ -454,16 +560,16 @@ def design_bank(
             over = maybe[worst > limit]
             warm = int(over[-1]) + 1 if over.size else 0
     return BankDesign(
-        observer=observer,
-        graph=graph,
-        suspects=suspects,
-        measured=measured,
-        model=model,
-        axes=axes,
-        dof=dof,
-        thresholds=thresholds,
-        meas_rows=meas_rows,
-        input_rows=input_rows,
+        observer=pb.observer,
+        graph=pb.graph,
+        suspects=pb.suspects,
+        measured=pb.measured,
+        model=pb.model,
+        axes=pb.axes,
+        dof=pb.dof,
+        thresholds=pb.thresholds,
+        meas_rows=pb.meas_rows,
+        input_rows=pb.input_rows,
         gain_table=gain_table,
         sinv_table=sinv_table,
         gain_ss=gain_table[-1] if t_len else np.zeros((0, full, 2 * n_meas)),
@@ -471,9 +577,126 @@ def design_bank(
         warmup_ticks=1 + warm,
         converged=converged,
         sequence_ticks=t_len,
-        noise=noise,
-        offsets=offsets,
+        noise=pb.noise,
+        offsets=pb.offsets,
     )
+
+
+class _DesignMemo:
+    """:func:`design_bank`, memoised per process like ``functools.lru_cache(maxsize=128)``
+    (``cache_clear()`` empties it); :func:`design_banks` fills the same memo."""
+
+    def __init__(self) -> None:
+        self._memo: dict[_DesignKey, BankDesign] = {}  # insertion order: least recent first
+
+    def get(self, key: _DesignKey) -> BankDesign | None:
+        design = self._memo.pop(key, None)
+        if design is not None:
+            self._memo[key] = design  # most recently used
+        return design
+
+    def put(self, key: _DesignKey, design: BankDesign) -> None:
+        self._memo.pop(key, None)
+        self._memo[key] = design
+        while len(self._memo) > DESIGN_MEMO_SIZE:
+            del self._memo[next(iter(self._memo))]
+
+    def cache_clear(self) -> None:
+        self._memo.clear()
+
+    def __call__(
+        self,
+        observer: int,
+        graph: Graph,
+        swarm: SwarmConfig,
+        vehicle: VehicleConfig,
+        monitor: MonitorConfig,
+        rate_hz: float,
+    ) -> BankDesign:
+        """Design the bank of ``observer`` on ``graph``; raises :class:`DesignError` (naming
+        the suspect and the failed condition) when a UIO does not exist."""
+        key = (observer, graph, swarm, vehicle, monitor, rate_hz)
+        design = self.get(key)
+        if design is None:
+            design = _solve(_prepare(observer, graph, swarm, vehicle, monitor, rate_hz))
+            self.put(key, design)
+        return design
+
+
+design_bank = _DesignMemo()
+"""``design_bank(observer, graph, swarm, vehicle, monitor, rate_hz) -> BankDesign``: the
+bank of ``observer`` on ``graph``, memoised; raises :class:`DesignError` (naming the suspect
+and the failed condition) when a UIO does not exist."""
+
+
+def design_banks(
+    observers: Iterable[int],
+    graph: Graph,
+    swarm: SwarmConfig,
+    vehicle: VehicleConfig,
+    monitor: MonitorConfig,
+    rate_hz: float,
+) -> dict[int, BankDesign]:
+    """:func:`design_bank` of several observers on one graph, memoised the same way (a later
+    ``design_bank`` call returns these designs).
+
+    The Riccati sequences of designs of the same shape (up to :data:`BATCH_MAX_STATES`
+    reduced states) run as one :func:`_riccati_batch`: the same numbers to the last bit as
+    one by one (``tests/test_agents_design_speed.py``), at a fraction of the numpy calls (the
+    paper hexagon's six designs: ~3x faster). Observers without a UIO are left out (asked
+    for one, ``design_bank`` raises); a batch that fails numerically is redone one by one.
+    """
+    out: dict[int, BankDesign] = {}
+    batches: dict[tuple[Any, ...], list[tuple[_DesignKey, _Problem]]] = {}
+    for observer in dict.fromkeys(observers):
+        key = (observer, graph, swarm, vehicle, monitor, rate_hz)
+        design = design_bank.get(key)
+        if design is not None:
+            out[observer] = design
+            continue
+        try:
+            pb = _prepare(observer, graph, swarm, vehicle, monitor, rate_hz)
+        except DesignError:
+            continue
+        if pb.structure is None or pb.a.shape[1] > BATCH_MAX_STATES:
+            out[observer] = _solve(pb)
+            design_bank.put(key, out[observer])
+        else:
+            batches.setdefault(pb.batch_key, []).append((key, pb))
+    for batch in batches.values():
+        for key, design in _solve_batch(batch):
+            design_bank.put(key, design)
+            out[key[0]] = design
+    return out
+
+
+def _solve_batch(batch: list[tuple[_DesignKey, _Problem]]) -> list[tuple[_DesignKey, BankDesign]]:
+    """The designs of problems with one :attr:`_Problem.batch_key`, their sequences batched."""
+    pbs = [pb for _, pb in batch]
+    if len(pbs) == 1:
+        return [(batch[0][0], _solve(pbs[0]))]
+    nf = len(pbs[0].suspects)
+    structures = [pb.structure for pb in pbs if pb.structure is not None]
+    # (unused up to STRUCTURED_MIN_STATES states; complete for any size all the same)
+    structure = (*structures[0][:3], np.concatenate([st[3] for st in structures]))
+    try:
+        # a numerical failure of any design (floating-point errors raised, not warned) is
+        # left to the one-by-one designs, which fail or warn exactly as design_bank does
+        with np.errstate(over="raise", invalid="raise", divide="raise"):
+            gains, covs, sinvs, lengths, converged = _riccati_batch(
+                *(np.concatenate([getattr(pb, x) for pb in pbs]) for x in
+                  ("a", "c", "q", "r", "mx", "p1")),
+                pbs[0].max_ticks, structure, groups=len(pbs))
+    except (np.linalg.LinAlgError, FloatingPointError):
+        return [(key, _solve(pb)) for key, pb in batch]
+    out = []
+    for g, (key, pb) in enumerate(batch):
+        part = slice(g * nf, (g + 1) * nf)
+        t_len = lengths[g]
+        # the layout of a single design's tables (C-contiguous), for the same operations
+        out.append((key, _finish(pb, *(np.ascontiguousarray(x[:t_len, part])
+                                       for x in (gains, covs, sinvs)), converged[g])))
+    return out
 
 
 class Bank:

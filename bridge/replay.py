@@ -330,6 +330,20 @@ def replay_capture(
     )
 
 
+def design_all(scenario: ReplayScenario, ids: Sequence[int]) -> None:
+    """The monitor designs of agents ``ids`` on the scenario's graph, computed together
+    (:func:`agents.monitor.design_banks`: the Riccati sequences batched, the same designs
+    to the last bit) into the per-process memo the agents' Supervisors then read."""
+    if not scenario.monitor.enabled:
+        return
+    from agents.formation import swarm_graph
+    from agents.monitor import design_banks
+
+    swarm = scenario.swarm
+    design_banks(ids, swarm_graph(swarm), swarm, scenario.vehicle, scenario.monitor,
+                 scenario.rate_hz)
+
+
 def capture_monitor_lag(info: CaptureContents) -> int:
     """The monitor lag a capture was recorded with (its ``run`` metadata; 0 if absent)."""
     value = info.metadata.get("run", {}).get("monitor_lag", "0")
@@ -464,6 +478,7 @@ def _replay_group(
         # the metadata records come first in a capture: read by the time the first
         # channel is, which is when the replayers are needed
         lag = capture_monitor_lag(info) if monitor_lag is None else monitor_lag
+        design_all(scenario, ids)
         agents.update({i: _AgentReplayer(i, scenario, initial[i - 1], lag) for i in ids})
 
     tx_channels: dict[int, _AgentReplayer] = {}

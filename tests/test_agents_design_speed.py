@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from dataclasses import fields
 from typing import Any
 
 import numpy as np
@@ -19,6 +20,7 @@ import pytest
 
 from agents import monitor as mon
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
+from agents.errors import DesignError
 from agents.formation import swarm_graph
 
 RATE = 50.0
@@ -218,3 +220,140 @@ def test_design_does_not_import_numpy_ma() -> None:
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, check=True)
     assert res.stdout.strip() == "False"
+
+
+def _fields_bytes(design: mon.BankDesign) -> dict[str, Any]:
+    """Every field of a design; arrays as (dtype, shape, bytes)."""
+    out: dict[str, Any] = {}
+    for f in fields(design):
+        value = getattr(design, f.name)
+        if isinstance(value, np.ndarray):
+            out[f.name] = (value.dtype.str, value.shape, value.tobytes())
+        elif f.name == "model":
+            out[f.name] = {g.name: getattr(value, g.name).tobytes() for g in fields(value)
+                           if isinstance(getattr(value, g.name), np.ndarray)}
+        else:
+            out[f.name] = repr(value)
+    return out
+
+
+BATCH_CASES = [
+    ("hexagon", SwarmConfig(), VehicleConfig(), None),
+    ("hexagon-noisy-3d", SwarmConfig(axes=3),
+     VehicleConfig(process_noise=0.05, sensor_noise_m=0.01), None),
+    # degrees 2 and 3 after the removal: two batches, sequences of different lengths
+    ("8-circulant-removed", SwarmConfig(agents=8, graph_name="circulant:1,2",
+                                        formation_name="circle"), VehicleConfig(), 3),
+    ("7-cycle-removed", SwarmConfig(agents=7, graph_name="cycle", formation_name="circle"),
+     VehicleConfig(alpha=-0.1, beta=-0.2), 2),
+]
+
+
+@pytest.mark.parametrize(("label", "swarm", "vehicle", "removed"), BATCH_CASES,
+                         ids=[c[0] for c in BATCH_CASES])
+def test_batched_designs_equal_the_single_designs(
+    label: str, swarm: SwarmConfig, vehicle: VehicleConfig, removed: int | None,
+) -> None:
+    graph = swarm_graph(swarm)
+    if removed is not None:
+        graph = graph.without(removed)
+    args = (graph, swarm, vehicle, MonitorConfig(), RATE)
+    mon.design_bank.cache_clear()
+    try:
+        single = {i: _fields_bytes(mon.design_bank(i, *args)) for i in graph.nodes}
+        lengths = {mon.design_bank(i, *args).sequence_ticks for i in graph.nodes}
+        mon.design_bank.cache_clear()
+        batched = mon.design_banks(graph.nodes, *args)
+        assert sorted(batched) == list(graph.nodes)
+        for i in graph.nodes:
+            assert mon.design_bank(i, *args) is batched[i]  # memoised: what Supervisors get
+            assert _fields_bytes(batched[i]) == single[i], i
+    finally:
+        mon.design_bank.cache_clear()
+    if removed is not None:
+        assert len(lengths) > 1  # the batch stopped each design at its own tick
+
+
+def test_batch_stops_each_design_at_its_own_tick(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two designs with different stopping ticks (a looser tolerance for one is emulated by
+    a shorter limit on its own run) come out of one batch as they do alone; a batch that
+    hits the limit reports each design unconverged."""
+    args, _, _ = _captured(monkeypatch, SwarmConfig(), VehicleConfig(), 1)
+    args4, _, _ = _captured(monkeypatch, SwarmConfig(), VehicleConfig(), 4)
+    a, c, q, r, m, p1, max_ticks, _ = args
+    a4, c4, q4, r4, m4, p14, _, _ = args4
+    for limit in (max_ticks, 50):
+        both = mon._riccati_batch(*(np.concatenate(x) for x in ((a, a4), (c, c4), (q, q4),
+                                                                 (r, r4), (m, m4), (p1, p14))),
+                                  limit, None, groups=2)
+        for g, one in enumerate((args, args4)):
+            alone = mon._riccati_sequence(*one[:6], limit, None)
+            assert both[3][g] == alone[0].shape[0]
+            assert both[4][g] == alone[3]
+            for got, want in zip(both[:3], alone[:3], strict=True):
+                assert _same(np.ascontiguousarray(got[: both[3][g], 2 * g: 2 * g + 2]), want)
+
+
+def test_batched_designs_leave_out_missing_uios_and_redo_failed_batches(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    swarm = SwarmConfig()
+    graph = swarm_graph(swarm)
+    args = (graph, swarm, VehicleConfig(), MonitorConfig(), RATE)
+
+    def fails(*a: Any, **k: Any) -> Any:
+        raise np.linalg.LinAlgError("Singular matrix")
+
+    mon.design_bank.cache_clear()
+    try:
+        want = {i: _fields_bytes(mon.design_bank(i, *args)) for i in (1, 2)}
+        mon.design_bank.cache_clear()
+        monkeypatch.setattr(mon, "_riccati_batch", fails)
+        with pytest.raises(np.linalg.LinAlgError):
+            mon.design_bank(1, *args)  # one design alone fails as it did
+        monkeypatch.undo()
+        real = mon._riccati_batch
+        calls: list[int] = []
+
+        def batch_fails(*a: Any, groups: int = 1) -> Any:
+            calls.append(groups)
+            if groups > 1:
+                raise FloatingPointError("overflow")
+            return real(*a, groups=groups)
+
+        monkeypatch.setattr(mon, "_riccati_batch", batch_fails)
+        got = mon.design_banks((1, 2), *args)
+        assert calls == [2, 1, 1]  # the batch, then each design alone
+        assert {i: _fields_bytes(d) for i, d in got.items()} == want
+        monkeypatch.undo()
+        # an observer without a UIO is left out, and design_bank then raises for it
+        real_report = mon.existence_report
+
+        def no_uio_at_2(observer: int, *a: Any, **k: Any) -> dict[int, str | None]:
+            out = real_report(observer, *a, **k)
+            return {s: "no UIO: test" for s in out} if observer == 2 else out
+
+        monkeypatch.setattr(mon, "existence_report", no_uio_at_2)
+        mon.design_bank.cache_clear()
+        got = mon.design_banks(graph.nodes, *args)
+        assert sorted(got) == [1, 3, 4, 5, 6]
+        with pytest.raises(DesignError, match="UIO at UAV-2 for suspect UAV-1: no UIO: test"):
+            mon.design_bank(2, *args)
+    finally:
+        mon.design_bank.cache_clear()
+
+
+def test_design_memo_keeps_the_most_recent_designs(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(mon, "DESIGN_MEMO_SIZE", 2)
+    swarm = SwarmConfig()
+    args = (swarm_graph(swarm), swarm, VehicleConfig(), MonitorConfig(), RATE)
+    mon.design_bank.cache_clear()
+    try:
+        d1 = mon.design_bank(1, *args)
+        d2 = mon.design_bank(2, *args)
+        assert mon.design_bank(1, *args) is d1  # 1 is now the most recent
+        mon.design_bank(3, *args)  # drops 2
+        assert mon.design_bank(1, *args) is d1
+        assert mon.design_bank(2, *args) is not d2
+    finally:
+        mon.design_bank.cache_clear()
