@@ -26,6 +26,7 @@ which the receiver then rejects as ``bad_signature``.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import struct
 from collections.abc import Callable
@@ -35,7 +36,7 @@ from typing import Any, NamedTuple
 from agents.config import SigningConfig
 from agents.errors import CodecError
 from bridge import codec
-from bridge.framing import DECODERS, whole_frame
+from bridge.framing import DECODERS, _crc_bytes, whole_frame
 from bridge.signing import (
     Signer,
     TimestampSource,
@@ -95,6 +96,11 @@ _VERDICT_COUNTER = {
 _VALID = codec.FrameStatus.VALID
 _BAD = codec.FrameStatus.BAD_CRC
 _new_tuple = tuple.__new__
+_HEADER = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+_SIGN_HEAD = struct.Struct("<BQ")
+_IFLAG_SIGNED = codec.IFLAG_SIGNED
+_BYTE = [bytes((i,)) for i in range(256)]
 
 
 class Link:
@@ -154,6 +160,13 @@ class Link:
     def encode(self, msg: Any, t_ns: int) -> bytes:
         """One frame for ``msg`` sent at scenario time ``t_ns`` (signed when enabled).
 
+        The payload is packed by the message's own generated ``pack`` (pymavlink's
+        struct and checks); the frame around it by :meth:`_frame`, which builds the
+        same bytes as pymavlink's ``MAVLink_message._pack`` in fewer steps (that one
+        trims trailing zeros in a Python loop and builds a header object and a CRC
+        object per frame). The message object is not updated with the frame
+        (``_msgbuf``, ``_header``, ``_crc`` stay as constructed).
+
         Raises
         ------
         CodecError
@@ -164,12 +177,36 @@ class Link:
         if self.signer is not None:
             mav.signing.timestamp = self.signer.next_timestamp(t_ns)
         try:
-            raw: bytes = msg.pack(mav)
+            self._msgid = msg._header.msgId
+            msg._pack = self._frame  # the instance attribute shadows MAVLink_message._pack
+            try:
+                raw: bytes = msg.pack(mav)
+            finally:
+                del msg._pack
         except (struct.error, TypeError, ValueError, OverflowError, AttributeError) as exc:
             raise CodecError(f"cannot encode {getattr(msg, 'msgname', msg)!r}: {exc}") from exc
         self._seq = (self._seq + 1) & 0xFF
         self.sent += 1
         return raw
+
+    def _frame(self, mav: Any, crc_extra: int, payload: bytes,
+               force_mavlink1: bool = False) -> bytes:
+        """``MAVLink_message._pack`` of the message being encoded (id ``self._msgid``):
+        the MAVLink 2 frame of ``payload`` for ``mav``'s seq, ids and signing state."""
+        if force_mavlink1:
+            raise ValueError("Link encodes MAVLink 2 frames only")
+        body = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2: trailing zeros stripped
+        signing = mav.signing
+        sign = signing.sign_outgoing
+        msgid = self._msgid
+        buf = _HEADER.pack(253, len(body), _IFLAG_SIGNED if sign else 0, 0, mav.seq,
+                           mav.srcSystem, mav.srcComponent, msgid & 0xFFFF, msgid >> 16) + body
+        buf += _CRC.pack(_crc_bytes(buf[1:] + _BYTE[crc_extra]))
+        if sign:
+            buf += _SIGN_HEAD.pack(signing.link_id, signing.timestamp)[:7]
+            buf += hashlib.sha256(signing.secret_key + buf).digest()[:6]
+            signing.timestamp += 1
+        return buf
 
     # -------------------------------------------------------------- receive
 

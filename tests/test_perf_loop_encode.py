@@ -1,0 +1,83 @@
+"""Link.encode's own frame builder gives pymavlink's bytes exactly (the fast path of the loop)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agents.config import SigningConfig
+from agents.errors import CodecError
+from bridge import codec
+from bridge.link import Link
+from bridge.signing import ScenarioTimestamp
+
+KEY = bytes(range(32))
+f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
+
+
+def _messages(tick: int, xs: list[float], zeros: bool) -> list:
+    state = np.array([0.0] * 4 if zeros else xs[:4])
+    residuals = [(2, xs[0], 3.5), (6, float("nan"), 3.5)] if not zeros else []
+    return [
+        codec.state_message(state, 2, tick, 50),
+        codec.state_message(np.array(xs[:6]), 3, tick, 50),
+        codec.tick_message(tick),
+        codec.tick_message(0),
+        codec.monitor_message(tick, "isolated", 2, True, residuals),
+        codec.accusation_message(tick, 1, 2, "node"),
+        codec.graph_message(tick, 2, 1),
+        codec.held_message(tick, xs[:2]),
+        codec.heartbeat_message(),
+        *codec.statustext_messages("UAV-1: attack isolated at UAV-2 (node)"),
+        *codec.statustext_messages(""),
+    ]
+
+
+def _reference(sysid: int, compid: int, signing: SigningConfig | None) -> object:
+    """pymavlink's own packer, with the signing state Link sets per frame."""
+    mav = codec.new_mavlink(sysid, compid)
+    if signing is not None:
+        mav.signing.secret_key = signing.key
+        mav.signing.link_id = signing.link_id
+        mav.signing.sign_outgoing = True
+    return mav
+
+
+@settings(max_examples=60, deadline=None)
+@given(tick=st.integers(0, 400_000), xs=st.lists(f32, min_size=6, max_size=6),
+       zeros=st.booleans(), signed=st.booleans(), sysid=st.integers(1, 255),
+       link_id=st.integers(0, 255))
+def test_encode_matches_pymavlink_pack(tick: int, xs: list[float], zeros: bool, signed: bool,
+                                       sysid: int, link_id: int) -> None:
+    signing = SigningConfig(enabled=True, key=KEY, link_id=link_id) if signed else None
+    link = Link(sysid, 3, signing=signing)
+    ref = _reference(sysid, 3, signing)
+    stamps = ScenarioTimestamp()
+    last = -1
+    for n, (mine, theirs) in enumerate(zip(_messages(tick, xs, zeros),
+                                           _messages(tick, xs, zeros), strict=True)):
+        t_ns = tick * 20_000_000
+        ref.seq = n & 0xFF
+        if signing is not None:
+            ts = max(stamps(t_ns), last + 1)
+            last = ref.signing.timestamp = ts
+        expected = theirs.pack(ref)
+        assert link.encode(mine, t_ns) == expected, theirs.get_type()
+        assert link.seq == (n + 1) & 0xFF
+        assert "_pack" not in mine.__dict__
+
+
+def test_encode_errors_are_codec_errors() -> None:
+    link = Link(1)
+    msg = codec.tick_message(1)
+    msg.tick = -1  # does not fit uint32
+    with pytest.raises(CodecError):
+        link.encode(msg, 0)
+    assert "_pack" not in msg.__dict__
+    with pytest.raises(CodecError):
+        link.encode(object(), 0)
+    assert link.seq == 0 and link.sent == 0
+    assert link.encode(codec.tick_message(1), 0) == codec.tick_message(1).pack(
+        codec.new_mavlink(1, 1))
