@@ -304,15 +304,23 @@ def monitor_message(
 def monitor_from_message(msg: Any) -> MonitorReport:
     """Decode a ``MAVGUARD_MONITOR``; raises :class:`CodecError` on out-of-range fields."""
     _expect(msg, "MAVGUARD_MONITOR")
-    if msg.outcome >= len(OUTCOMES) or msg.count > MAX_SUSPECTS:
-        raise CodecError(f"MAVGUARD_MONITOR out of range: outcome={msg.outcome} count={msg.count}")
     n = msg.count
-    residuals = tuple(
-        (int(msg.suspects[i]), float(msg.statistics[i]), float(msg.thresholds[i])) for i in range(n)
-    )
-    return MonitorReport(
-        int(msg.tick), OUTCOMES[msg.outcome], int(msg.candidate), bool(msg.ready), residuals
-    )
+    if msg.outcome >= len(OUTCOMES) or n > MAX_SUSPECTS:
+        raise CodecError(f"MAVGUARD_MONITOR out of range: outcome={msg.outcome} count={n}")
+    if n > len(msg.suspects) or n > len(msg.statistics) or n > len(msg.thresholds):
+        raise IndexError("list index out of range")  # as indexing them did
+    residuals = tuple(zip(map(int, msg.suspects[:n]), map(float, msg.statistics[:n]),
+                          map(float, msg.thresholds[:n])))
+    # MonitorReport(...) without the frozen dataclass's per-field object.__setattr__
+    report = _new(MonitorReport)
+    _set(report, "__dict__", {"tick": int(msg.tick), "outcome": OUTCOMES[msg.outcome],
+                              "candidate": int(msg.candidate), "ready": bool(msg.ready),
+                              "residuals": residuals})
+    return report
+
+
+_new = object.__new__
+_set = object.__setattr__
 
 
 @dataclass(frozen=True)

@@ -174,16 +174,56 @@ def _make_decoder(cls: Any) -> _Decoder:
         args = take(t)
         if has_bytes:
             args = [a.rstrip(b"\x00") if isinstance(a, bytes) else a for a in args]
-        m = cls(*args)
-        m._header = header(msgid, flags, raw[3], plen, seq, sysid, compid)
-        m._msgbuf = bytearray(raw)
-        m._payload = payload
-        m._crc = raw[end] | (raw[end + 1] << 8)
+        if template is None:
+            m = cls(*args)
+            m._header = header(msgid, flags, raw[3], plen, seq, sysid, compid)
+            m._msgbuf = bytearray(raw)
+            m._payload = payload
+            m._crc = raw[end] | (raw[end + 1] << 8)
+            if flags & IFLAG_SIGNED:
+                m._link_id = raw[end + CRC_LEN]
+            return m
+        # what cls(*args) and the assignments above give, without running the constructor
+        d = template.copy()
+        d.update(zip(names, args))
+        d["_header"] = header(msgid, flags, raw[3], plen, seq, sysid, compid)
+        d["_msgbuf"] = bytearray(raw)
+        d["_payload"] = payload
+        d["_crc"] = raw[end] | (raw[end + 1] << 8)
         if flags & IFLAG_SIGNED:
-            m._link_id = raw[end + CRC_LEN]
+            d["_link_id"] = raw[end + CRC_LEN]
+        m = new(cls)
+        m.__dict__ = d
         return m
 
+    names = tuple(cls.fieldnames)
+    template = _plain_template(cls, names, take(unpack(bytes(size))))
+    new = object.__new__
     return decode
+
+
+def _plain_template(cls: Any, names: tuple[str, ...], zero_args: Sequence[Any]) -> dict[str, Any] | None:
+    """The instance ``__dict__`` of ``cls`` without its fields, when its constructor only
+    stores each argument under its field name (in ``names`` order) next to fixed
+    attributes; None otherwise (char-array messages decode their text: those run the
+    constructor). Checked by building one instance from distinct sentinels."""
+    try:
+        sentinels = [object() for _ in names]
+        probe = cls(*sentinels).__dict__
+        proto = cls(*zero_args).__dict__
+    except Exception:
+        return None
+    if list(probe) != list(proto) or any(probe.get(n, None) is not v
+                                         for n, v in zip(names, sentinels, strict=True)):
+        return None
+    fixed = [k for k in proto if k not in names]
+    if any(k not in _REPLACED and probe[k] != proto[k] for k in fixed):
+        return None
+    return dict(proto)
+
+
+_REPLACED = frozenset({"_header", "_msgbuf", "_payload", "_crc"})
+"""Instance attributes every decode sets anew."""
 
 
 DECODERS: Mapping[int, _Decoder] = MappingProxyType(

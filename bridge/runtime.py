@@ -195,6 +195,9 @@ class Collected:
     missing: tuple[int, ...]
 
 
+_new = object.__new__
+_set = object.__setattr__
+
 MAX_PENDING_CORRECTION_TICKS = 64
 """Ticks of received MAVGUARD_HELD kept ahead of the lagged monitor (a few are real; more
 are junk, and the furthest ones are dropped)."""
@@ -363,9 +366,12 @@ class InputAssembler:
                                    key=lambda a: (a.tick, a.accuser, a.suspect)))
         self._accusations = []
         reports = {j: self._reports[j] for j in fresh if j in self._reports}
-        return Collected(tick=tick, neighbour_states=states, fresh=fresh,
-                         neighbour_reports=reports, accusations=accusations,
-                         missing=tuple(missing))
+        # Collected(...) without the frozen dataclass's per-field object.__setattr__
+        got = _new(Collected)
+        _set(got, "__dict__", {"tick": tick, "neighbour_states": states, "fresh": fresh,
+                               "neighbour_reports": reports, "accusations": accusations,
+                               "missing": tuple(missing)})
+        return got
 
 
 def _report(sender: int, info: codec.MonitorReport) -> Any:
