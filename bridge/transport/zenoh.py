@@ -35,14 +35,38 @@ all; so a peer with an empty ``listen`` list listens on ``tcp/127.0.0.1:0``.
 Clients (``mode = "client"``) connected to a router also work (the router
 forwards everything).
 
-A Zenoh subscriber DOES receive its own session's publications by default; the
-subscriber here is declared with ``allowed_origin = Locality.REMOTE`` so an
+A Zenoh subscriber DOES receive its own session's publications by default; an
+agent's publishers are declared with ``allowed_destination = Locality.REMOTE``
+(and the sparse subscribers with ``allowed_origin = Locality.REMOTE``) so an
 agent never gets its own frames back.
+
+Receive path (CPU per lockstep tick, ``tools/bench_zenoh.py``): with the
+wildcard subscription (lockstep) samples go into a zenoh ``FifoChannel`` that
+``recv`` drains from the calling thread (``try_recv``), blocking in the
+channel's ``recv()`` when there is nothing yet. Zenoh's threads then never
+run Python nor wait for the GIL (a Python callback costs a GIL hand-off per
+sample, twice the context switches of the whole exchange). The channel's
+``recv()`` has no timeout: a small timer thread (:class:`_Waker`) puts an
+empty sample on a session-local key matching the subscription
+(``uav/wake/tx``, never sent to other sessions) when an armed deadline passes;
+empty samples are no frames and are dropped. The timer sleeps until the
+earliest armed deadline and is only notified when a new deadline is earlier
+than the one it sleeps towards, so back-to-back ticks do not wake it.
+Sparse subscriptions (one subscriber per neighbour, realtime) keep Python
+callbacks into a deque (several channels cannot be waited on at once).
+
+Zenoh's own threads (:data:`ZENOH_RUNTIME`): in a process whose first session
+is a lockstep transport (wildcard subscription), every zenoh runtime is handed
+over to one worker thread, unless ``ZENOH_RUNTIME`` is set in the environment.
+Six lockstep agents on two cores measured 35-45 % less CPU per tick and less
+than half the context switches than with zenoh's default pools (rx 2 threads,
+tx, app, acceptor, net one each): the wake-ups between them were the cost.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
 import threading
 import time
@@ -57,6 +81,14 @@ from bridge.transport.base import TransportBase
 
 KEY_ROOT = "mavguard"
 DEFAULT_PEER_LISTEN = "tcp/127.0.0.1:0"
+ZENOH_RUNTIME = ("(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), "
+                 "acc: (handover: app), net: (handover: app))")
+"""``ZENOH_RUNTIME`` (RON, read by zenoh when it first starts its runtimes in a
+process) of lockstep agents: every runtime handed over to one worker thread."""
+FIFO_CAPACITY = 1 << 16
+"""Samples the lockstep receive channel holds (a full channel blocks zenoh's thread)."""
+WAKE_SYSID = "wake"
+"""Sender field of the session-local key the receive timer puts empty samples on."""
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 
@@ -74,6 +106,12 @@ def keyexpr(run_id: str, sysid: int) -> str:
 def subscription_keyexpr(run_id: str) -> str:
     """Key expression every agent of run ``run_id`` subscribes to."""
     return f"{KEY_ROOT}/{_check_run_id(run_id)}/uav/*/tx"
+
+
+def keyexpr_wake(run_id: str) -> str:
+    """Session-local key the receive timer wakes ``recv`` on (matches
+    :func:`subscription_keyexpr`; its publisher never reaches other sessions)."""
+    return f"{KEY_ROOT}/{_check_run_id(run_id)}/uav/{WAKE_SYSID}/tx"
 
 
 def wide_keyexpr(run_id: str, sysid: int | str = "*") -> str:
@@ -106,8 +144,23 @@ def zenoh_config(
     return conf
 
 
-def open_session(conf: zenoh.Config) -> zenoh.Session:
-    """``zenoh.open`` with errors as :class:`TransportError`."""
+def open_session(conf: zenoh.Config, runtime: str | None = None) -> zenoh.Session:
+    """``zenoh.open`` with errors as :class:`TransportError`.
+
+    ``runtime``: the ``ZENOH_RUNTIME`` value (RON) the session is opened with, unless
+    the environment sets one; zenoh reads it once, when the first session of the
+    process starts its runtimes, so it only matters for that one. The environment
+    is restored afterwards (child processes do not inherit it)."""
+    if runtime is None or "ZENOH_RUNTIME" in os.environ:
+        return _open(conf)
+    os.environ["ZENOH_RUNTIME"] = runtime
+    try:
+        return _open(conf)
+    finally:
+        del os.environ["ZENOH_RUNTIME"]
+
+
+def _open(conf: zenoh.Config) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except Exception as exc:  # zenoh.ZError and friends
@@ -155,8 +208,8 @@ class ZenohTransport(TransportBase):
         self.key = keyexpr(run_id, sysid)
         if mode == "peer" and not listen:
             listen = [DEFAULT_PEER_LISTEN]
-        # zenoh's callback thread appends, recv() pops; the condition is only
-        # touched when recv() is actually waiting (cheap hand-off per frame)
+        # sparse subscriptions: zenoh's callback thread appends, recv() pops; the
+        # condition is only touched when recv() is actually waiting
         self._queue: deque[bytes] = deque()
         self._waiting = False
         self._want = 1
@@ -165,15 +218,26 @@ class ZenohTransport(TransportBase):
         self._alive_changed = threading.Condition()
         self.neighbours = None if neighbours is None else frozenset(int(k) for k in neighbours)
         self._nbrs = self.neighbours or frozenset()
-        self.session = open_session(zenoh_config(mode, listen, connect))
+        # lockstep (wildcard subscription): zenoh's runtimes on one thread (module docstring)
+        self.session = open_session(zenoh_config(mode, listen, connect),
+                                    ZENOH_RUNTIME if self.neighbours is None else None)
         remote = zenoh.Locality.REMOTE
         block = zenoh.CongestionControl.BLOCK
         self._subs: list[Any] = []
         self._wide_pub: Any = None
+        self._fifo: Any = None
+        self._wake_pub: Any = None
+        self._waker: _Waker | None = None
         try:
             if self.neighbours is None:
-                self._subs.append(self.session.declare_subscriber(
-                    subscription_keyexpr(run_id), self._on_sample, allowed_origin=remote))
+                # one channel drained by recv(); local samples are the timer's wakes only
+                # (this session's frames are published to remote sessions alone)
+                self._fifo = self.session.declare_subscriber(
+                    subscription_keyexpr(run_id), zenoh.handlers.FifoChannel(FIFO_CAPACITY))
+                self._subs.append(self._fifo)
+                self._wake_pub = self.session.declare_publisher(
+                    keyexpr_wake(run_id), allowed_destination=zenoh.Locality.SESSION_LOCAL)
+                self._waker = _Waker(self._wake_pub)
             else:
                 for k in sorted(self.neighbours | {int(j) for j in also}):
                     self._subs.append(self.session.declare_subscriber(
@@ -181,9 +245,10 @@ class ZenohTransport(TransportBase):
                 self._subs.append(self.session.declare_subscriber(
                     wide_keyexpr(run_id), self._on_wide, allowed_origin=remote))
                 self._wide_pub = self.session.declare_publisher(
-                    wide_keyexpr(run_id, self.sysid), congestion_control=block, express=False)
+                    wide_keyexpr(run_id, self.sysid), congestion_control=block, express=False,
+                    allowed_destination=remote)
             self._publisher = self.session.declare_publisher(
-                self.key, congestion_control=block, express=False
+                self.key, congestion_control=block, express=False, allowed_destination=remote
             )
             self._tx_pub = self._publisher
             liveliness = self.session.liveliness()
@@ -192,6 +257,8 @@ class ZenohTransport(TransportBase):
             )
             self._token = liveliness.declare_token(liveliness_keyexpr(run_id, self.sysid))
         except Exception as exc:
+            if self._waker is not None:
+                self._waker.stop()
             self.session.close()
             raise TransportError(f"cannot declare Zenoh entities: {exc}") from exc
 
@@ -259,9 +326,11 @@ class ZenohTransport(TransportBase):
 
     def recv(self, timeout_s: float, want: int = 1) -> list[bytes]:
         """All frames queued, waiting up to ``timeout_s`` for the first one, or for
-        ``want`` of them: the callback thread then wakes this one once, not per sample."""
+        ``want`` of them (this thread wakes once per arrival burst, not per sample)."""
         if self.closed:
             raise TransportError("recv on a closed Zenoh transport")
+        if self._fifo is not None:
+            return self._recv_fifo(timeout_s, want)
         q = self._queue
         if not q and timeout_s > 0:
             with self._arrived:
@@ -275,14 +344,114 @@ class ZenohTransport(TransportBase):
         self.frames_received += len(out)
         return out
 
+    def _recv_fifo(self, timeout_s: float, want: int) -> list[bytes]:
+        sub = self._fifo
+        try_recv = sub.try_recv
+        out: list[bytes] = []
+        append = out.append
+        while (sample := try_recv()) is not None:
+            if payload := sample.payload.to_bytes():  # empty: a timer wake, no frame
+                append(payload)
+        if not out and timeout_s > 0:
+            waker = self._waker
+            assert waker is not None
+            deadline = time.monotonic() + timeout_s
+            waker.arm(deadline)
+            try:
+                while True:
+                    try:
+                        sample = sub.recv()
+                    except Exception:  # the subscriber went away (closed session)
+                        break
+                    if payload := sample.payload.to_bytes():
+                        append(payload)
+                    while (sample := try_recv()) is not None:
+                        if payload := sample.payload.to_bytes():
+                            append(payload)
+                    if len(out) >= want or time.monotonic() >= deadline:
+                        break
+            finally:
+                waker.disarm()
+        self.frames_received += len(out)
+        return out
+
     def close(self) -> None:
         if self.closed:
             return
         super().close()
-        for entity in (self._token, self._alive_sub, self._tx_pub, self._wide_pub, *self._subs):
+        if self._waker is not None:
+            self._waker.stop()
+        for entity in (self._token, self._alive_sub, self._tx_pub, self._wide_pub,
+                       self._wake_pub, *self._subs):
             if entity is not None:
                 _undeclare(entity)
         self.session.close()
+
+
+class _Waker:
+    """Timer thread of the FIFO receive path: puts an empty sample on ``publisher``
+    (session-local, matched by the receive subscription) once an armed deadline
+    has passed, so a ``recv()`` blocked in the channel returns.
+
+    The thread sleeps towards the earliest deadline it knows of; :meth:`arm` only
+    notifies it when the new deadline is earlier than that (or it sleeps with
+    none), so a receiver arming a later deadline every tick costs a lock, not a
+    wake-up. A wake that comes late (the receiver already returned) is an empty
+    sample the next ``recv`` drops.
+    """
+
+    def __init__(self, publisher: Any) -> None:
+        self._publisher = publisher
+        self._cond = threading.Condition(threading.Lock())
+        self._deadline: float | None = None  # armed by the receiver (monotonic s)
+        self._sleeping_until: float | None = None  # None: waiting for an arm
+        self._stopped = False
+        self._thread = threading.Thread(target=self._run, name="zenoh-recv-timer", daemon=True)
+        self._thread.start()
+
+    def arm(self, deadline: float) -> None:
+        with self._cond:
+            self._deadline = deadline
+            until = self._sleeping_until
+            if until is None or deadline < until:
+                self._cond.notify()
+
+    def disarm(self) -> None:
+        self._deadline = None  # a plain store: the thread re-reads it under the lock
+
+    def stop(self) -> None:
+        with self._cond:
+            self._stopped = True
+            self._cond.notify()
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout=1.0)
+
+    def _run(self) -> None:
+        cond = self._cond
+        cond.acquire()
+        try:
+            while not self._stopped:
+                deadline = self._deadline
+                if deadline is None:
+                    self._sleeping_until = None
+                    cond.wait()
+                    continue
+                left = deadline - time.monotonic()
+                if left > 0:
+                    self._sleeping_until = deadline
+                    cond.wait(left)
+                    continue
+                self._deadline = None
+                self._sleeping_until = None
+                cond.release()  # never hold the lock inside zenoh
+                try:
+                    self._publisher.put(b"")
+                except Exception:  # session closing
+                    return
+                finally:
+                    cond.acquire()
+        finally:
+            cond.release()
 
 
 def _undeclare(entity: Any) -> None:
