@@ -529,6 +529,19 @@ def _solve(pb: _Problem) -> BankDesign:
     return _finish(pb, gains, covs, sinvs, converged)
 
 
+def _runs(rows: IntArray) -> list[tuple[int, int, int]]:
+    """``(lo, hi, at)`` per run of consecutive values in ``rows``: ``rows[at : at + hi - lo]``
+    is ``range(lo, hi)`` (fancy indexing by ``rows`` as slice copies)."""
+    out: list[tuple[int, int, int]] = []
+    values = rows.tolist()
+    start = 0
+    for i in range(1, len(values) + 1):
+        if i == len(values) or values[i] != values[i - 1] + 1:
+            out.append((values[start], values[i - 1] + 1, start))
+            start = i
+    return out
+
+
 def _finish(pb: _Problem, gains: FloatArray, covs: FloatArray, sinvs: FloatArray,
             converged: bool) -> BankDesign:
     """The design from its Riccati sequence: gain and S^-1 tables, warm-up."""
@@ -538,7 +551,9 @@ def _finish(pb: _Problem, gains: FloatArray, covs: FloatArray, sinvs: FloatArray
     t_len = gains.shape[0]
     gain_table = np.zeros((t_len, nf, full, 2 * n_meas))
     for f in range(nf):
-        gain_table[:, f, pb.reduced_rows[f], :] = gains[:, f]
+        # the reduced rows are all but the suspect's two: copied as the runs they form
+        for lo, hi, at in _runs(pb.reduced_rows[f]):
+            gain_table[:, f, lo:hi, :] = gains[:, f, at : at + hi - lo]
     sinv_table = sinvs / pb.noise.quant_var
     warm = 0
     if t_len:

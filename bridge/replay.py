@@ -187,7 +187,9 @@ class _AgentReplayer:
         self.alarms: list[dict[str, Any]] = []
         self.accusations: list[dict[str, Any]] = []
         self.removals: list[dict[str, Any]] = []
-        self.truth: list[list[float]] = [[float(v) for v in initial]]
+        self.initial = [float(v) for v in initial]
+        self.truth_bodies: list[bytes] = []
+        """The ``/uav/{id}/truth`` bodies, parsed together by :meth:`summary`."""
         self.ticks = 0
 
     def step(self) -> None:
@@ -227,6 +229,7 @@ class _AgentReplayer:
             self.removals.append(removal_row(self.agent_id, out.graph_change, rate))
 
     def summary(self) -> dict[str, Any]:
+        truth = [self.initial, *_states_of(self.truth_bodies)]
         c = self.link.counters
         link = c.as_dict()
         frames = {
@@ -249,8 +252,8 @@ class _AgentReplayer:
             "removals": self.removals,
             "removed": sorted(int(i) for i in self.supervisor.removed),
             "ready_tick": self.ready_tick,
-            "truth": self.truth,
-            "final_truth": self.truth[-1],
+            "truth": truth,
+            "final_truth": truth[-1],
         }
 
 
@@ -439,6 +442,25 @@ def _state_of(data: bytes) -> tuple[int, list[float]]:
     return int(body["tick"]), state_from_json(body)
 
 
+_STATE_LINES = re.compile(rb"(?m)^" + _STATE_BODY.pattern.removesuffix(rb"\Z") + rb"$")
+""":data:`_STATE_BODY` on every line of bodies joined by newlines."""
+
+
+def _states_of(bodies: Sequence[bytes]) -> list[list[float]]:
+    """``[_state_of(b)[1] for b in bodies]``: bodies all in the recorder's layout are matched
+    in one pass over them joined (half the time of one match each); else one by one."""
+    joined = b"\n".join(bodies)
+    if bodies and joined.count(b"\n") == len(bodies) - 1:
+        found = _STATE_LINES.findall(joined)
+        if len(found) == len(bodies):  # every line, hence every body, matched whole
+            return [
+                [float(g[1]), float(g[2]), float(g[3]), float(g[4])]
+                + ([float(g[5]), float(g[6])] if g[5] else [])
+                for g in found
+            ]
+    return [_state_of(b)[1] for b in bodies]
+
+
 _RX, _TX, _STATE, _TRUTH = range(4)
 _KINDS = {"rx": _RX, "tx": _TX, "state": _STATE, "truth": _TRUTH}
 _TICK_ID = MSGID_TICK.to_bytes(3, "little")
@@ -507,15 +529,22 @@ def _replay_group(
 
     def rx_handler(agent: _AgentReplayer, topic: str) -> Handler:
         receive, add, members = agent.receive, agent.add, agent.members
+        publish = on_frame
 
-        def on_rx(log_ns: int, data: bytes) -> None:
-            if log_ns > current_ns:
-                advance(log_ns)
-            if on_frame is not None:
-                on_frame(topic, data, log_ns)
+        if publish is not None:
+
+            def on_rx_published(log_ns: int, data: bytes) -> None:
+                if log_ns > current_ns:
+                    advance(log_ns)
+                publish(topic, data, log_ns)
+                consume(log_ns, data)
+
+        def consume(log_ns: int, data: bytes) -> None:
             # AgentLoop._deliver: barrier markers are recorded but never checked, and
             # only the frames the step uses are (uses_frame); frame_msgid inlined (a
             # slice of 3 bytes only when the frame has a full header)
+            if log_ns > current_ns:
+                advance(log_ns)
             if (data[7:10] == _TICK_ID and data[0] == STX) or not uses_frame(
                 data, members, agent.neighbours
             ):
@@ -523,7 +552,7 @@ def _replay_group(
             else:
                 add(receive(data, log_ns), tick)
 
-        return on_rx
+        return consume if publish is None else on_rx_published
 
     def state_handler(agent: _AgentReplayer) -> Handler:
         def on_state(log_ns: int, data: bytes) -> None:
@@ -534,12 +563,12 @@ def _replay_group(
         return on_state
 
     def truth_handler(agent: _AgentReplayer) -> Handler:
-        truth = agent.truth
+        truth = agent.truth_bodies.append  # parsed at the end (agents.summary)
 
         def on_truth(log_ns: int, data: bytes) -> None:
             if log_ns > current_ns:
                 advance(log_ns)
-            truth.append(_state_of(data)[1])
+            truth(data)
 
         return on_truth
 

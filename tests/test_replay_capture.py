@@ -277,3 +277,26 @@ def test_state_bodies_parse_exactly_as_json_does() -> None:
                 assert _state_of(data)[1] == list(values)
     foreign = b'{"tick": 3, "agent": 1, "t_s": 0.06, "x": 1, "vx": 2.5, "y": -1e-3, "vy": 0}'
     assert _state_of(foreign) == (3, [1.0, 2.5, -0.001, 0.0])
+
+
+def test_truth_bodies_parsed_together_equal_one_by_one() -> None:
+    """The end-of-replay parse of all truth bodies at once equals :func:`_state_of` on each;
+    a body in another layout (or holding a newline) sends the whole list one by one."""
+    import numpy as np
+
+    from bridge.recorder import state_bytes
+    from bridge.replay import _state_of, _states_of
+
+    rng = np.random.default_rng(5)
+    for n in (4, 6):
+        bodies = [state_bytes(2, k, 20_000_000 * k, rng.normal(size=n) * 10.0 ** (k % 9 - 4))
+                  for k in range(40)]
+        bodies[3] = state_bytes(2, 3, 60_000_000, np.zeros(n))
+        want = [_state_of(b)[1] for b in bodies]
+        assert _states_of(bodies) == want
+        foreign = b'{"tick": 3, "agent": 2, "t_s": 0.06, "x": 1, "vx": 2.5, "y": -1e-3, "vy": 0}'
+        spaced = bodies[5].replace(b",", b",\n", 1)  # valid JSON across two lines
+        for odd in (foreign, spaced):
+            mixed = [*bodies[:7], odd, *bodies[7:]]
+            assert _states_of(mixed) == [_state_of(b)[1] for b in mixed]
+    assert _states_of([]) == []
