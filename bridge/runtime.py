@@ -699,6 +699,8 @@ class AgentLoop:
         only needs every agent's markers). Without it every frame goes to
         every peer (Zenoh: fan-out by subscription)."""
         self._audience_now: tuple[tuple[int, ...], bool] | None = None
+        self._rest_key: tuple[int, ...] | None = None
+        self._rest: tuple[int, ...] = ()
         self.id = plan.agent_id
         self.transport = transport
         self.clock = clock
@@ -786,15 +788,24 @@ class AgentLoop:
             neighbours = self.core.supervisor.neighbours
             self._set_audience(tuple(neighbours), True)
             self._send_joined(batch)
-            rest = tuple(i for i in self.others if i not in neighbours)
+            if neighbours is not self._rest_key:  # the others, once per neighbour tuple
+                self._rest_key = neighbours
+                self._rest = tuple(i for i in self.others if i not in neighbours)
+            rest = self._rest
             to_all = SWARM_WIDE_MSGIDS if self.clock.realtime else FANOUT_ALL_MSGIDS
-            wide = [f for f in batch if frame_msgid(f) in to_all] if rest else []
+            stx = codec.STX
+            # frame_msgid, inlined
+            wide = [f for f in batch if len(f) >= _HEADER_LEN and f[0] == stx
+                    and (f[7] | (f[8] << 8) | (f[9] << 16)) in to_all] if rest else []
             if wide:
                 self._set_audience(rest, False)
                 self._send_joined(wide)
         self.counters.sent += len(batch)
 
     def _send_joined(self, frames: list[bytes]) -> None:
+        if sum(map(len, frames)) <= MAX_BATCH_BYTES:  # the usual case: one message
+            self.transport.send(b"".join(frames))
+            return
         start, size = 0, 0
         for index, frame in enumerate(frames):
             if size + len(frame) > MAX_BATCH_BYTES and index > start:
@@ -865,6 +876,7 @@ class AgentLoop:
         queues = self._queues
         markers = self._marker
         stx = codec.STX
+        from_bytes = int.from_bytes
         for item in items:
             # split_frames, inlined (hot loop): whole v2 frames, then one trailing chunk
             n = len(item)
@@ -894,7 +906,9 @@ class AgentLoop:
                 if queue is None:  # not a swarm member (junk, a stranger): consumed with everyone
                     queue = queues.setdefault(0, deque())
                 if msgid == MSGID_TICK:
-                    tick = _payload_u32(frame)
+                    # _payload_u32, inlined (MAVLink 2 trims trailing zero payload bytes)
+                    tick = from_bytes(frame[_HEADER_LEN:_HEADER_LEN + min(frame[1], 4)],
+                                      "little")
                     queue.append((frame, msgid, tick))
                     if tick > markers.get(sysid, -1):
                         markers[sysid] = tick

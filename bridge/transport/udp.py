@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import select
 import socket
+import struct
 from collections.abc import Sequence
 
 from agents.errors import TransportError
@@ -23,6 +24,8 @@ RECV_BUFFER_BYTES = 4 * 1024 * 1024
 MAX_DATAGRAM = 65535
 SEND_BLOCK_LIMIT_S = 1.0
 """How long ``send`` waits for socket buffer space before dropping a datagram."""
+_DONTWAIT = socket.MSG_DONTWAIT
+_TIMEVAL = struct.Struct("@ll")
 
 
 class UdpTransport(TransportBase):
@@ -43,7 +46,9 @@ class UdpTransport(TransportBase):
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECV_BUFFER_BYTES)
             sock.bind(bind)
-            sock.setblocking(False)
+            # blocking: recv waits in recv itself (SO_RCVTIMEO) instead of select + recv;
+            # every other call passes MSG_DONTWAIT
+            sock.setblocking(True)
         except OSError as exc:
             sock.close()
             raise TransportError(f"cannot bind udp {bind[0]}:{bind[1]}: {exc}") from exc
@@ -51,6 +56,7 @@ class UdpTransport(TransportBase):
         host, port = sock.getsockname()[:2]
         self._address: Address = (host, port)
         self._peers: tuple[Address, ...] = ()
+        self._rcvtimeo_us = -1
         self.send_errors = 0
         self.set_peers(peers)
 
@@ -88,7 +94,7 @@ class UdpTransport(TransportBase):
         sendto = self._sock.sendto
         for peer in self._peers:
             try:
-                sendto(data, peer)
+                sendto(data, _DONTWAIT, peer)
             except BlockingIOError:
                 self._send_when_writable(data, peer)
             except OSError:
@@ -100,7 +106,7 @@ class UdpTransport(TransportBase):
         try:
             if not writable:
                 raise BlockingIOError
-            self._sock.sendto(data, peer)
+            self._sock.sendto(data, _DONTWAIT, peer)
         except OSError:
             self.send_errors += 1
 
@@ -111,11 +117,25 @@ class UdpTransport(TransportBase):
             raise TransportError("recv on a closed UDP transport")
         out = self._drain()
         if not out and timeout_s > 0:
-            readable, _, _ = select.select([self._sock], [], [], timeout_s)
-            if readable:
+            # one blocking recv bounded by SO_RCVTIMEO (a select would cost a syscall more)
+            self._set_rcvtimeo(timeout_s)
+            try:
+                out = [self._sock.recv(MAX_DATAGRAM)]
+            except (BlockingIOError, InterruptedError):  # timed out
+                pass
+            except OSError:  # e.g. ECONNREFUSED reported for an earlier send
                 out = self._drain()
+            else:
+                out += self._drain()
         self.frames_received += len(out)
         return out
+
+    def _set_rcvtimeo(self, timeout_s: float) -> None:
+        usec = max(1, int(timeout_s * 1e6))  # a zero timeval would mean "block forever"
+        if usec != self._rcvtimeo_us:
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO,
+                                  _TIMEVAL.pack(usec // 1_000_000, usec % 1_000_000))
+            self._rcvtimeo_us = usec
 
     def _drain(self) -> list[bytes]:
         out: list[bytes] = []
@@ -123,7 +143,7 @@ class UdpTransport(TransportBase):
         errors = 0
         while errors < 16:
             try:
-                out.append(recv(MAX_DATAGRAM))
+                out.append(recv(MAX_DATAGRAM, _DONTWAIT))
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:  # e.g. ECONNREFUSED reported for an earlier send
