@@ -146,7 +146,8 @@ def test_keyexprs_and_config() -> None:
 
 
 def test_plain_zenoh_subscriber_gets_own_publications_ours_does_not() -> None:
-    """Why ZenohTransport subscribes with allowed_origin=REMOTE."""
+    """Why ZenohTransport publishes with allowed_destination=REMOTE (and its sparse
+    subscribers take allowed_origin=REMOTE)."""
     ep = f"tcp/127.0.0.1:{_free_tcp_port()}"
     with zenoh.open(zenoh_config("peer", [ep], [])) as session:
         q: queue.SimpleQueue[bytes] = queue.SimpleQueue()
