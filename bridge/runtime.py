@@ -51,6 +51,7 @@ import resource
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from itertools import starmap
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -89,6 +90,7 @@ realtime agent waits for its neighbours' markers alone)."""
 _SIGNED = 0x01
 _HEADER_LEN = 10
 _MIN_FRAME = _HEADER_LEN + 2  # header + CRC, empty payload
+_SIGNATURE_LEN = codec.SIGNATURE_LEN
 MAX_BATCH_BYTES = 32 * 1024
 """Largest transport message the runtime builds from a tick's frames."""
 
@@ -375,7 +377,7 @@ class InputAssembler:
 
 
 def _report(sender: int, info: codec.MonitorReport) -> Any:
-    residuals = tuple(new_residual(s, x, t) for s, x, t in info.residuals)
+    residuals = tuple(starmap(new_residual, info.residuals))
     return new_report(sender, info.tick, info.outcome, info.candidate, info.ready, residuals)
 
 
@@ -878,26 +880,30 @@ class AgentLoop:
         stx = codec.STX
         from_bytes = int.from_bytes
         for item in items:
-            # split_frames, inlined (hot loop): whole v2 frames, then one trailing chunk
+            # split_frames, inlined (hot loop): whole v2 frames, then one trailing chunk;
+            # frame_sysid / frame_msgid of each, read from the message in place
             n = len(item)
             off = 0
             while off < n:
-                if n - off >= _MIN_FRAME and item[off] == stx:
-                    total = _MIN_FRAME + item[off + 1] + (codec.SIGNATURE_LEN
-                                                          if item[off + 2] & _SIGNED else 0)
-                    if off + total > n:
-                        total = n - off
+                rest = n - off
+                if rest >= _MIN_FRAME and item[off] == stx:
+                    end = off + _MIN_FRAME + item[off + 1] + (_SIGNATURE_LEN
+                                                              if item[off + 2] & _SIGNED else 0)
+                    if end > n:
+                        end = n
+                    sysid = item[off + 5]
+                    msgid = item[off + 7] | (item[off + 8] << 8) | (item[off + 9] << 16)
+                elif rest >= _HEADER_LEN and item[off] == stx:
+                    end = n
+                    sysid = item[off + 5]
+                    msgid = item[off + 7] | (item[off + 8] << 8) | (item[off + 9] << 16)
                 else:
-                    total = n - off
-                frame = item if total == n else item[off:off + total]
-                off += total
-                count += 1
-                # frame_sysid / frame_msgid, inlined
-                if total >= _HEADER_LEN and frame[0] == stx:
-                    sysid = frame[5]
-                    msgid = frame[7] | (frame[8] << 8) | (frame[9] << 16)
-                else:
+                    end = n
                     sysid, msgid = 0, -1
+                frame = item if rest == n and end == n else item[off:end]
+                size = end - off
+                off = end
+                count += 1
                 if sysid == own:
                     self.counters.own_sysid += 1
                     continue
@@ -915,7 +921,7 @@ class AgentLoop:
                     self._silent.discard(sysid)
                     continue
                 queue.append((frame, msgid, -1))
-                if realtime and msgid == MSGID_STATE and total >= 14:
+                if realtime and msgid == MSGID_STATE and size >= 14:
                     stamp = codec.tick_from_ms(_payload_u32(frame), self.plan.rate_hz)
                     start = self.clock.wall_of(stamp * self.plan.period_ns)  # type: ignore[attr-defined]
                     self.latency.add(self._now_wall() - start)
