@@ -699,18 +699,18 @@ def _solve_batch(batch: list[tuple[_DesignKey, _Problem]]) -> list[tuple[_Design
         # left to the one-by-one designs, which fail or warn exactly as design_bank does
         with np.errstate(over="raise", invalid="raise", divide="raise"):
             gains, covs, sinvs, lengths, converged = _riccati_batch(
-                *(np.concatenate([getattr(pb, x) for pb in pbs]) for x in
-                  ("a", "c", "q", "r", "mx", "p1")),
+                np.concatenate([pb.a for pb in pbs]), np.concatenate([pb.c for pb in pbs]),
+                np.concatenate([pb.q for pb in pbs]), np.concatenate([pb.r for pb in pbs]),
+                np.concatenate([pb.mx for pb in pbs]), np.concatenate([pb.p1 for pb in pbs]),
                 pbs[0].max_ticks, structure, groups=len(pbs))
     except (np.linalg.LinAlgError, FloatingPointError):
         return [(key, _solve(pb)) for key, pb in batch]
     out = []
     for g, (key, pb) in enumerate(batch):
-        part = slice(g * nf, (g + 1) * nf)
-        t_len = lengths[g]
-        # the layout of a single design's tables (C-contiguous), for the same operations
-        out.append((key, _finish(pb, *(np.ascontiguousarray(x[:t_len, part])
-                                       for x in (gains, covs, sinvs)), converged[g])))
+        own = (slice(lengths[g]), slice(g * nf, (g + 1) * nf))
+        # each table in the layout of a single design's (C-contiguous): the same operations
+        g_t, c_t, s_t = (np.ascontiguousarray(x[own]) for x in (gains, covs, sinvs))
+        out.append((key, _finish(pb, g_t, c_t, s_t, converged[g])))
     return out
 
 

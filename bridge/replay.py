@@ -28,7 +28,6 @@ from pathlib import Path
 from typing import IO, Any, Protocol
 
 import numpy as np
-from numpy.typing import NDArray
 
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
 from bridge.codec import STX
@@ -153,7 +152,6 @@ class _AgentReplayer:
         self,
         agent_id: int,
         scenario: ReplayScenario,
-        initial: NDArray[np.float64],
         monitor_lag: int = 0,
     ) -> None:
         from agents.supervisor import Supervisor
@@ -187,7 +185,6 @@ class _AgentReplayer:
         self.alarms: list[dict[str, Any]] = []
         self.accusations: list[dict[str, Any]] = []
         self.removals: list[dict[str, Any]] = []
-        self.initial = [float(v) for v in initial]
         self.truth_bodies: list[bytes] = []
         """The ``/uav/{id}/truth`` bodies, parsed together by :meth:`summary`."""
         self.ticks = 0
@@ -229,7 +226,7 @@ class _AgentReplayer:
             self.removals.append(removal_row(self.agent_id, out.graph_change, rate))
 
     def summary(self) -> dict[str, Any]:
-        truth = [self.initial, *_states_of(self.truth_bodies)]
+        truth = _states_of(self.truth_bodies)
         c = self.link.counters
         link = c.as_dict()
         frames = {
@@ -253,7 +250,7 @@ class _AgentReplayer:
             "removed": sorted(int(i) for i in self.supervisor.removed),
             "ready_tick": self.ready_tick,
             "truth": truth,
-            "final_truth": truth[-1],
+            "final_truth": truth[-1] if truth else None,
         }
 
 
@@ -297,19 +294,11 @@ def replay_capture(
         gc.freeze()
     try:
         if jobs > 1 and on_frame is None and hasattr(os, "fork"):
-            from agents.model import initial_states
-
-            # before the fork, so that the workers inherit it (and numpy.random)
-            initial = initial_states(scenario.swarm, scenario.seed)
             groups = [ids[k::jobs] for k in range(jobs)]
-            workers = [
-                _Worker(Path(capture), scenario, g, monitor_lag, initial) for g in groups[1:]
-            ]
+            workers = [_Worker(Path(capture), scenario, g, monitor_lag) for g in groups[1:]]
             try:
                 parts = [
-                    _replay_group(
-                        Path(capture), scenario, groups[0], None, progress, monitor_lag, initial
-                    )
+                    _replay_group(Path(capture), scenario, groups[0], None, progress, monitor_lag)
                 ]
                 parts += [w.result() for w in workers]
             finally:
@@ -320,7 +309,16 @@ def replay_capture(
     finally:
         if freeze:
             gc.unfreeze()
-    summaries = {i: part.summaries[i] for part in parts for i in part.summaries}
+    summaries = {i: dict(part.summaries[i]) for part in parts for i in part.summaries}
+    # the initial states head the truth series: computed here, after any fork (the workers
+    # need neither them nor the import of numpy.random)
+    from agents.model import initial_states
+
+    initial = initial_states(scenario.swarm, scenario.seed)
+    for i, summary in summaries.items():
+        truth = summary["truth"]
+        truth.insert(0, [float(v) for v in initial[i - 1]])
+        summary["final_truth"] = truth[-1]
     first = parts[0]
     return ReplayResult(
         scenario=scenario.name,
@@ -366,7 +364,6 @@ class _Worker:
         scenario: ReplayScenario,
         ids: Sequence[int],
         monitor_lag: int | None,
-        initial: NDArray[np.float64] | None = None,
     ) -> None:
         read_fd, write_fd = os.pipe()
         self.pid = os.fork()
@@ -377,7 +374,7 @@ class _Worker:
                 try:
                     out: tuple[bool, Any] = (
                         True,
-                        _replay_group(capture, scenario, ids, None, None, monitor_lag, initial),
+                        _replay_group(capture, scenario, ids, None, None, monitor_lag),
                     )
                 except Exception as exc:  # re-raised in the parent
                     out = (False, exc)
@@ -474,12 +471,9 @@ def _replay_group(
     on_frame: Callable[[str, bytes, int], None] | None,
     progress: Callable[[int], None] | None,
     monitor_lag: int | None = None,
-    initial: NDArray[np.float64] | None = None,
 ) -> ReplayResult:
-    """Replay the agents ``ids`` of ``capture`` (one process).
-
-    ``initial`` : (agents, n) initial states (``agents.model.initial_states``), computed
-    here when None.
+    """Replay the agents ``ids`` of ``capture`` (one process); the summaries' ``truth``
+    without the initial state (:func:`replay_capture` puts it first).
 
     Only the channels this needs are sliced out of the chunks and handed to their
     handler (:func:`bridge.mcap_io.dispatch_selected`): ``/uav/{id}/rx``, ``state``
@@ -488,10 +482,6 @@ def _replay_group(
     log time moves past the current tick, so the order of events is that of one
     loop over the file in log-time order.
     """
-    if initial is None:
-        from agents.model import initial_states
-
-        initial = initial_states(scenario.swarm, scenario.seed)
     period_ns = int(round(1e9 / scenario.rate_hz))
     info = CaptureContents(Path(capture))
     agents: dict[int, _AgentReplayer] = {}
@@ -501,7 +491,7 @@ def _replay_group(
         # channel is, which is when the replayers are needed
         lag = capture_monitor_lag(info) if monitor_lag is None else monitor_lag
         design_all(scenario, ids)
-        agents.update({i: _AgentReplayer(i, scenario, initial[i - 1], lag) for i in ids})
+        agents.update({i: _AgentReplayer(i, scenario, lag) for i in ids})
 
     tx_channels: dict[int, _AgentReplayer] = {}
     current_ns = -1
