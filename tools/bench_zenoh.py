@@ -102,6 +102,10 @@ def _pin(index: int) -> None:
         pass
 
 
+def _main_cpu() -> float:
+    return time.thread_time()
+
+
 def _cpu() -> float:
     u = resource.getrusage(resource.RUSAGE_SELF)
     return u.ru_utime + u.ru_stime
@@ -131,6 +135,7 @@ class _Raw:
         self.waiting = False
         self.want = 1
         key = f"b/{run}/*"
+        self.sub: Any
         if variant == "cb":
             self.sub = self.session.declare_subscriber(key, self._on, allowed_origin=remote)
         elif variant == "direct":
@@ -241,13 +246,16 @@ def _worker(args: argparse.Namespace) -> None:
     # seen[k] = senders of tick k heard so far
     seen: dict[int, set[int]] = {}
     misses = 0
-    cpu0 = ctx0 = wall0 = 0.0
+    cpu0 = ctx0 = wall0 = main0 = send_cpu = 0.0
     # tick 0 is resent until everyone's is in (start-up: a sample may precede a route)
     for tick in range(ticks):
         if tick == WARMUP:
-            cpu0, ctx0, wall0 = _cpu(), _ctx(), time.perf_counter()
+            cpu0, ctx0, wall0, main0 = _cpu(), _ctx(), time.perf_counter(), _main_cpu()
         msg = bytes((sysid,)) + tick.to_bytes(4, "little") + b"\0" + body
+        t_send = time.thread_time()
         ep.send(msg)
+        if tick >= WARMUP:
+            send_cpu += time.thread_time() - t_send
         got = seen.setdefault(tick, set())
         start = time.monotonic()
         last_send = start
@@ -265,10 +273,13 @@ def _worker(args: argparse.Namespace) -> None:
                     seen.setdefault(k, set()).add(item[0])
         seen.pop(tick, None)
     cpu, ctx, wall = _cpu() - cpu0, _ctx() - ctx0, time.perf_counter() - wall0
+    main_cpu = _main_cpu() - main0
     done = ticks - WARMUP
     # keep answering until the others are through their last tick (they need ours)
     time.sleep(0.5)
-    print(json.dumps({"cpu_ms": 1000 * cpu / done, "ctx": ctx / done, "wall_ms": 1000 * wall / done,
+    print(json.dumps({"cpu_ms": 1000 * cpu / done, "main_ms": 1000 * main_cpu / done,
+                      "send_ms": 1000 * send_cpu / done,
+                      "ctx": ctx / done, "wall_ms": 1000 * wall / done,
                       "misses": misses, "threads": len(os.listdir("/proc/self/task"))}),
           flush=True)
     ep.close()
@@ -306,7 +317,9 @@ def _round(variant: str, args: argparse.Namespace) -> dict[str, float]:
             out, _ = p.communicate(timeout=max(60.0, args.ticks * 0.02))
             rows.append(json.loads(out.decode().strip().splitlines()[-1]))
     except (subprocess.TimeoutExpired, IndexError, ValueError):
-        return {"cpu_ms": float("nan"), "wall_ms": float("nan"), "ctx": float("nan"),
+        return {"cpu_ms": float("nan"), "main_ms": float("nan"), "send_ms": float("nan"),
+                "wall_ms": float("nan"),
+                "ctx": float("nan"),
                 "misses": float("nan"), "threads": float("nan")}
     finally:
         for p in procs:
@@ -392,7 +405,9 @@ def main(argv: list[str] | None = None) -> int:
         for v in variants:
             res = _round(v, args)
             results[v].append(res)
-            print(f"  round {r} {v:>40}: {res['cpu_ms'] * 1000:7.1f} us CPU/agent-tick, "
+            print(f"  round {r} {v:>40}: {res['cpu_ms'] * 1000:7.1f} us CPU/agent-tick "
+                  f"({res['main_ms'] * 1000:5.1f} main thread, {res['send_ms'] * 1000:5.1f} "
+                  "in send), "
                   f"{res['wall_ms'] * 1000:7.1f} us/tick wall, {res['ctx']:5.1f} ctx sw/tick, "
                   f"{res['threads']:.0f} threads, misses {res['misses']:.0f}", flush=True)
     print("\nsummary: CPU us per agent-tick, median [min-max]")

@@ -40,27 +40,38 @@ agent's publishers are declared with ``allowed_destination = Locality.REMOTE``
 (and the sparse subscribers with ``allowed_origin = Locality.REMOTE``) so an
 agent never gets its own frames back.
 
-Receive path (CPU per lockstep tick, ``tools/bench_zenoh.py``): with the
-wildcard subscription (lockstep) samples go into a zenoh ``FifoChannel`` that
-``recv`` drains from the calling thread (``try_recv``), blocking in the
-channel's ``recv()`` when there is nothing yet. Zenoh's threads then never
-run Python nor wait for the GIL (a Python callback costs a GIL hand-off per
-sample, twice the context switches of the whole exchange). The channel's
-``recv()`` has no timeout: a small timer thread (:class:`_Waker`) puts an
-empty sample on a session-local key matching the subscription
-(``uav/wake/tx``, never sent to other sessions) when an armed deadline passes;
-empty samples are no frames and are dropped. The timer sleeps until the
-earliest armed deadline and is only notified when a new deadline is earlier
-than the one it sleeps towards, so back-to-back ticks do not wake it.
-Sparse subscriptions (one subscriber per neighbour, realtime) keep Python
-callbacks into a deque (several channels cannot be waited on at once).
+Receive path (measured with ``tools/bench_zenoh.py``): with the wildcard
+subscription (lockstep) samples go into a zenoh ``FifoChannel`` that ``recv``
+drains from the calling thread (``try_recv``), blocking in the channel's
+``recv()`` when there is nothing yet. Zenoh's threads then never run Python
+nor wait for the GIL: a Python callback runs on a thread of zenoh-python's
+own per sample (its GIL hand-offs: 19-20 context switches per process and
+lockstep tick, against 6-8). The channel's ``recv()`` has no timeout: a small
+timer thread (:class:`_Waker`) puts an empty sample on a session-local key
+matching the subscription (``uav/wake/tx``, never sent to other sessions)
+when an armed deadline passes; empty samples carry no frame and are dropped
+(so is an empty ``send``). The timer sleeps towards the earliest armed
+deadline and is only notified when a new deadline is earlier than that, so
+back-to-back ticks do not wake it. Sparse subscriptions (one subscriber per
+neighbour, realtime) keep Python callbacks into a deque (several channels
+cannot be waited on at once).
 
 Zenoh's own threads (:data:`ZENOH_RUNTIME`): in a process whose first session
-is a lockstep transport (wildcard subscription), every zenoh runtime is handed
-over to one worker thread, unless ``ZENOH_RUNTIME`` is set in the environment.
-Six lockstep agents on two cores measured 35-45 % less CPU per tick and less
-than half the context switches than with zenoh's default pools (rx 2 threads,
-tx, app, acceptor, net one each): the wake-ups between them were the cost.
+is a lockstep transport, every zenoh runtime is handed over to one worker
+thread, unless ``ZENOH_RUNTIME`` is set in the environment (zenoh's default:
+rx 2 threads, tx, app, acceptor, net one each; the wake-ups between them were
+the cost). Realtime agents keep the default (a loaded machine showed no clear
+difference in deadline misses, so nothing changed there).
+
+Measured on 2 shared cores, old -> new, interleaved: the 6-process lockstep
+exchange alone 320 [302-365] -> 169 [159-174] us CPU per agent-tick (one
+runtime thread alone: 185 [180-202]); lockstep hexagon agents (60 s) 834-963
+-> 719-794 us, of which zenoh's threads 316-379 -> 248-282 and the callback
+thread 59-69 -> 0-9. Tried and dropped: the unicast ``lowlatency`` transport
+(30-40 threads, ``put`` writes the sockets on the caller: more CPU; hangs with
+one runtime thread), tx batching off (hangs with one runtime thread), qos
+off, shared memory off, express publishers, ``Callback(indirect=False)``
+(runs on zenoh's thread but waits for the GIL): no gain beyond the noise.
 """
 
 from __future__ import annotations
