@@ -104,6 +104,7 @@ __all__ = [
     # recorder
     "DEFAULT_CHUNK_SIZE",
     "DEFAULT_CHUNK_SPAN_NS",
+    "ONBOARD_COMPRESSION",
     "Recorder",
     # merge
     "MergeResult",
@@ -122,6 +123,10 @@ MAVLINK_ENCODING = "mavlink2"
 RAW_CHANNEL_METADATA: Mapping[str, str] = {"dialect": "mavguard", "protocol": "2.0"}
 DEFAULT_CHUNK_SIZE = 64 * 1024
 """Small chunks: a crash loses at most one chunk of (uncompressed) messages."""
+ONBOARD_COMPRESSION = "none"
+"""Chunk compression of the onboard logs (the :class:`Recorder` default). Uncompressed:
+zstd level 1 was ~13 % of an agent's recording CPU (lz4 ~7 %) for a log that lives only
+until :func:`merge` decompresses it again; the merged ``capture.mcap`` is zstd."""
 DEFAULT_CHUNK_SPAN_NS = 500_000_000
 """A chunk is also closed at the first tick 0.5 s (log time) after it was opened, so a
 crash (kill -9, power loss) loses at most about half a second of scenario time."""
@@ -339,6 +344,7 @@ def capture_metadata(
 
 
 _ENCODE = _json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+_isfinite = math.isfinite
 _MSG_PACK = struct.Struct("<BQHIQQ").pack  # message record head: opcode, length, channel, seq,
 # log time, publish time (= bridge.mcap_io._MSG_RECORD)
 
@@ -352,6 +358,14 @@ _STATE_TEMPLATES = {
 _RESIDUAL_TEMPLATE = (
     '{"observer":%d,"tick":%d,"t_s":%r,"suspect":%d,"statistic":%r,"threshold":%r,"ratio":%r}'
 )
+# the recorder's own copies take ``t_s`` as a string: ``repr(t_ns / 1e9)``, formatted once
+# per log time (state, truth and residuals of a tick share it)
+_STATE_TEMPLATES_TS = {n: t.replace('"t_s":%r', '"t_s":%s') for n, t in _STATE_TEMPLATES.items()}
+_RESIDUAL_TEMPLATE_TS = _RESIDUAL_TEMPLATE.replace('"t_s":%r', '"t_s":%s').replace(
+    '"threshold":%r', '"threshold":%s'
+)
+_T_S_CACHE = 64
+"""Formatted ``t_s`` (and threshold) strings a recorder keeps (cleared when full)."""
 
 
 def state_bytes(agent_id: int, tick: int, t_ns: int, state: Iterable[float]) -> bytes:
@@ -399,7 +413,8 @@ class Recorder:
     path : path of the file to create (parent directories must exist).
     metadata : name -> {key: value}; written as MCAP metadata records at open,
         in the data section, so they survive a truncated file.
-    compression : ``"zstd"`` (default, level 1), ``"lz4"`` or ``"none"``.
+    compression : ``"none"`` (default: an onboard log, whose chunks :func:`merge` copies
+        into the compressed capture), ``"zstd"`` (level 1) or ``"lz4"``.
     chunk_size : uncompressed chunk size in bytes (default 64 KiB).
     chunk_span_ns : a chunk is closed at the first new log time this long after it
         was opened (default 0.5 s), whichever comes first.
@@ -420,7 +435,7 @@ class Recorder:
         path: str | Path,
         *,
         metadata: Mapping[str, Mapping[str, str]],
-        compression: str = "zstd",
+        compression: str = ONBOARD_COMPRESSION,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         chunk_span_ns: int = DEFAULT_CHUNK_SPAN_NS,
     ) -> None:
@@ -449,6 +464,8 @@ class Recorder:
         self._copied: dict[str, int] = {}
         self._last_log_ns = -1
         self._closed = False
+        self._t_s: dict[int, str] = {}  # t_ns -> repr(t_ns / 1e9)
+        self._reprs: dict[float, str] = {}  # threshold -> repr(threshold)
         for name, data in metadata.items():
             self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
 
@@ -544,15 +561,20 @@ class Recorder:
             slot = self._raw_slot(topic)
         if log_time_ns != self._last_log_ns:
             self._new_tick(log_time_ns)
+        self._append(slot, frames, log_time_ns, publish_time_ns)
+
+    def _append(
+        self, slot: list[Any], items: Iterable[bytes], log_time_ns: int, publish_time_ns: int
+    ) -> None:
+        """Message records of ``items`` (in order) on the channel of ``slot``, one time."""
         w = self._writer
-        parts = self._parts
-        append = parts.append
+        append = self._parts.append
         cid, seq, index = slot
         at = w.size
         limit = self._chunk_size
-        for data in frames:
+        for data in items:
             if type(data) is not bytes:
-                data = bytes(data)
+                data = bytes(data)  # the open chunk keeps references until it is written
             index += (log_time_ns, at)
             append(_MSG_PACK(0x05, 22 + len(data), cid, seq, log_time_ns, publish_time_ns))
             append(data)
@@ -565,6 +587,14 @@ class Recorder:
                 at = 0
         slot[1] = seq
         w.size = at
+
+    def _t_s_of(self, t_ns: int) -> str:
+        """``repr(t_ns / 1e9)``, remembered for the next messages of the same time."""
+        cache = self._t_s
+        if len(cache) >= _T_S_CACHE:
+            cache.clear()
+        t_s = cache[t_ns] = repr(t_ns / 1e9)
+        return t_s
 
     def _put_json(
         self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None
@@ -620,9 +650,40 @@ class Recorder:
         Same bytes as ``json(topic, state_json(...), ...)``, preformatted (no dict,
         no encoder). ``state`` is ``(n,)``, n = 4 or 6, ordered per axis (p, v).
         """
-        self._put_json(
-            topic, state_bytes(agent_id, tick, t_ns, state), log_time_ns, publish_time_ns
+        # state_bytes and _put_json, inlined (two calls per agent and tick)
+        tolist = getattr(state, "tolist", None)
+        values = list(map(float, tolist() if tolist is not None else state))
+        template = _STATE_TEMPLATES_TS.get(len(values))
+        if template is not None and _isfinite(sum(values)):
+            t_s = self._t_s.get(t_ns) or self._t_s_of(t_ns)
+            data = (template % (agent_id, tick, t_s, *values)).encode()
+        else:  # wrong length, or a non-finite (or huge) entry: raises as it should
+            data = _ENCODE(state_json(agent_id, tick, t_ns, values)).encode()
+        slot = self._json.get(topic)
+        if slot is None:
+            slot = self._json_slot(topic)
+        if log_time_ns != self._last_log_ns:
+            self._new_tick(log_time_ns)
+        w = self._writer
+        seq = slot[1]
+        slot[1] = seq + 1
+        at = w.size
+        slot[2] += (log_time_ns, at)
+        append = self._parts.append
+        append(
+            _MSG_PACK(
+                0x05,
+                22 + len(data),
+                slot[0],
+                seq,
+                log_time_ns,
+                log_time_ns if publish_time_ns is None else publish_time_ns,
+            )
         )
+        append(data)
+        w.size = at = at + 31 + len(data)
+        if at >= self._chunk_size:
+            w.finish_chunk()
 
     def residuals(
         self,
@@ -639,11 +700,44 @@ class Recorder:
         Residuals with a non-finite statistic or threshold (not tested this tick;
         JSON has no NaN) are skipped. Same bytes as ``json(topic, residual_json(...))``.
         """
-        isfinite = math.isfinite
-        put = self._put_json
+        bodies = []
+        t_s = None
+        reprs = self._reprs
         for r in residuals:
-            if isfinite(r.statistic) and isfinite(r.threshold):
-                put(topic, residual_bytes(observer, tick, t_ns, r), log_time_ns, publish_time_ns)
+            stat = r.statistic
+            thr = r.threshold
+            if not (_isfinite(stat) and _isfinite(thr)):
+                continue
+            stat = float(stat)
+            thr = float(thr)
+            ratio = stat / thr if thr > 0 else 0.0
+            if t_s is None:
+                t_s = self._t_s.get(t_ns) or self._t_s_of(t_ns)
+            if _isfinite(ratio):
+                # a suspect's threshold is the same tick after tick (> 0: -0.0 == 0.0)
+                thr_s = reprs.get(thr) if thr > 0 else repr(thr)
+                if thr_s is None:
+                    if len(reprs) >= _T_S_CACHE:
+                        reprs.clear()
+                    thr_s = reprs[thr] = repr(thr)
+                bodies.append(
+                    (
+                        _RESIDUAL_TEMPLATE_TS
+                        % (observer, tick, t_s, r.suspect, stat, thr_s, ratio)
+                    ).encode()
+                )
+            else:  # raises (JSON has no infinity)
+                bodies.append(_ENCODE(residual_json(observer, tick, t_ns, r)).encode())
+        if not bodies:
+            return
+        slot = self._json.get(topic)
+        if slot is None:
+            slot = self._json_slot(topic)
+        if log_time_ns != self._last_log_ns:
+            self._new_tick(log_time_ns)
+        self._append(
+            slot, bodies, log_time_ns, log_time_ns if publish_time_ns is None else publish_time_ns
+        )
 
     @property
     def messages(self) -> int:
