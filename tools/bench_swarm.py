@@ -55,12 +55,16 @@ enabled = {monitor}
 
 def _lockstep(transport: str, record: bool, repeats: int, tmp: Path) -> dict[str, Any]:
     scenario = overrides(load_scenario("hexagon"), transport=transport, clock="lockstep")
-    walls, runs, startups, merges, cpus = [], [], [], [], []
+    walls, runs, startups, merges, cpus, sleeps = [], [], [], [], [], []
     for r in range(repeats):
         res = launch(scenario, tmp / f"ls-{transport}-{record}-{r}", quiet=True, record=record)
         if res.status != 0:
             raise SystemExit(f"lockstep run failed: {res.problems}")
         rep = res.report
+        switches = [s for s in _agent_field(res.out_dir, scenario.swarm.agents, "switches_run",
+                                            top=True) if s]
+        if switches:  # voluntary context switches (sleeps) per agent-tick
+            sleeps.append(statistics.mean(s[0] for s in switches) / scenario.ticks)
         walls.append(rep["wall_time_s"])
         runs.append(rep["timing"]["run_s"])
         startups.append(rep["timing"]["startup_s"])
@@ -78,6 +82,8 @@ def _lockstep(transport: str, record: bool, repeats: int, tmp: Path) -> dict[str
         "speed_x": scenario.duration_s / statistics.median(runs),
         "rss_mb": res.report["runtime"]["max_rss_mb"],
         "cpu_ms": statistics.median(cpus) if cpus else None,
+        "cpu_ms_range": (min(cpus), max(cpus)) if cpus else None,
+        "sleeps": statistics.median(sleeps) if sleeps else None,
     }
 
 
@@ -108,14 +114,16 @@ def _realtime(n: int, duration: float, transport: str, record: bool, monitor: bo
     }
 
 
-def _agent_field(out: Path, n: int, key: str) -> list[Any]:
+def _agent_field(out: Path, n: int, key: str, top: bool = False) -> list[Any]:
+    """``key`` of each agent's summary (``runtime`` section, or the top level)."""
     import json
 
     vals = []
     for i in range(1, n + 1):
         p = out / f"uav-{i}.json"
         if p.exists():
-            vals.append(json.loads(p.read_text())["runtime"].get(key))
+            summary = json.loads(p.read_text())
+            vals.append((summary if top else summary["runtime"]).get(key))
     return vals
 
 
@@ -128,6 +136,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="lockstep repeats (median)")
     ap.add_argument("--quick", action="store_true", help="one lockstep repeat, sizes 6,12")
     ap.add_argument("--lockstep-only", action="store_true", help="skip the realtime sweep")
+    ap.add_argument("--transports", default="zenoh,udp", help="lockstep transports to run")
+    ap.add_argument("--capture", choices=("both", "on", "off"), default="both",
+                    help="lockstep runs with the MCAP capture, without, or both")
     args = ap.parse_args(argv)
     if args.quick:
         args.repeats, args.sizes = 1, "6,12"
@@ -137,13 +148,18 @@ def main(argv: list[str] | None = None) -> int:
         tmp = Path(tmp_name)
         print("\nlockstep, hexagon (6 agents, 10 s at 50 Hz), median of", args.repeats)
         print(f"{'transport':>9} {'capture':>7} {'wall s':>7} {'start-up':>8} {'run s':>6} "
-              f"{'merge s':>7} {'speed':>7} {'RSS MB':>7} {'CPU ms/agent-tick':>18}")
-        for transport in ("zenoh", "udp"):
-            for record in (True, False):
+              f"{'merge s':>7} {'speed':>7} {'RSS MB':>7} {'CPU ms/agent-tick':>18} "
+              f"{'(min-max)':>11} {'sleeps/agent-tick':>17}")
+        records = {"both": (True, False), "on": (True,), "off": (False,)}[args.capture]
+        for transport in args.transports.split(","):
+            for record in records:
                 r = _lockstep(transport, record, args.repeats, tmp)
+                lo_hi = r["cpu_ms_range"]
+                span = f"{lo_hi[0]:.2f}-{lo_hi[1]:.2f}" if lo_hi else "-"
                 print(f"{r['transport']:>9} {str(r['capture']):>7} {r['wall_s']:7.2f} "
                       f"{r['startup_s']:8.2f} {r['run_s']:6.2f} {r['merge_s']:7.2f} "
-                      f"{r['speed_x']:6.1f}x {r['rss_mb']:7.1f} {_fmt(r['cpu_ms'], 18)}")
+                      f"{r['speed_x']:6.1f}x {r['rss_mb']:7.1f} {_fmt(r['cpu_ms'], 18)} "
+                      f"{span:>11} {_fmt(r['sleeps'], 17)}")
         if args.lockstep_only:
             return 0
         print(f"\nrealtime, 50 Hz, {args.rt_duration:g} s, {args.rt_transport}, circle + cycle "
