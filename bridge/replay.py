@@ -341,8 +341,11 @@ def design_all(scenario: ReplayScenario, ids: Sequence[int]) -> None:
     from agents.monitor import design_banks
 
     swarm = scenario.swarm
-    design_banks(ids, swarm_graph(swarm), swarm, scenario.vehicle, scenario.monitor,
-                 scenario.rate_hz)
+    try:
+        design_banks(ids, swarm_graph(swarm), swarm, scenario.vehicle, scenario.monitor,
+                     scenario.rate_hz)
+    except Exception:  # noqa: BLE001 - a prefetch: what failed, the Supervisors redo and raise
+        return
 
 
 def capture_monitor_lag(info: CaptureContents) -> int:

@@ -7,7 +7,9 @@ import socket
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 from capture_runs import SIGNED_REMOVAL, swarm_run
 
@@ -300,3 +302,40 @@ def test_truth_bodies_parsed_together_equal_one_by_one() -> None:
             mixed = [*bodies[:7], odd, *bodies[7:]]
             assert _states_of(mixed) == [_state_of(b)[1] for b in mixed]
     assert _states_of([]) == []
+
+
+def test_replay_designs_are_prefetched_and_failures_left_to_the_supervisors(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``design_all`` fills the design memo the Supervisors read (the same objects); a failing
+    prefetch raises nothing (the Supervisor then fails as it always did)."""
+    from agents import monitor
+    from agents.formation import swarm_graph
+    from agents.supervisor import Supervisor
+    from bridge.replay import design_all
+    from tools.scenario import load_scenario
+
+    scenario = load_scenario("node-attack")
+    args = (swarm_graph(scenario.swarm), scenario.swarm, scenario.vehicle, scenario.monitor,
+            scenario.rate_hz)
+    monitor.design_bank.cache_clear()
+    try:
+        design_all(scenario, (2, 5))
+        d2, d5 = monitor.design_bank.get((2, *args)), monitor.design_bank.get((5, *args))
+        assert d2 is not None and d5 is not None
+        assert monitor.design_bank.get((1, *args)) is None
+        sup = Supervisor(2, scenario.swarm, scenario.vehicle, scenario.monitor,
+                         scenario.rate_hz)
+        assert sup.bank is not None and sup.bank.design is d2
+        monitor.design_bank.cache_clear()
+
+        def broken(*a: Any, **k: Any) -> Any:
+            raise np.linalg.LinAlgError("Singular matrix")
+
+        monkeypatch.setattr(monitor, "design_banks", broken)
+        design_all(scenario, (1, 2))  # no exception
+        monkeypatch.setattr(monitor, "_riccati_batch", broken)
+        with pytest.raises(np.linalg.LinAlgError):
+            Supervisor(1, scenario.swarm, scenario.vehicle, scenario.monitor, scenario.rate_hz)
+    finally:
+        monitor.design_bank.cache_clear()
