@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import array
 import io
+import itertools
 import struct
 import sys
 import warnings
@@ -93,6 +94,21 @@ def _record_bytes(record: Any) -> bytes:
     return data
 
 
+def _bulk_index(flat: list[int], pieces: list[Any]) -> tuple[bytes, int, int, int]:
+    """A channel's message-index entries from a flat ``[log, offset, ...]`` list and
+    numpy pieces of the same layout: (little-endian uint64 bytes in record order, first
+    and last log time, message count)."""
+    import numpy as np
+
+    if flat:
+        pieces = [np.asarray(flat, np.uint64), *pieces]
+    pairs = (np.concatenate(pieces) if len(pieces) > 1 else pieces[0]).reshape(-1, 2)
+    if len(pieces) > 1:  # both kinds in one chunk: entries in record (offset) order
+        pairs = pairs[np.argsort(pairs[:, 1], kind="stable")]
+    logs = pairs[:, 0]
+    return pairs.astype("<u8").tobytes(), int(logs.min()), int(logs.max()), len(pairs)
+
+
 class _McapWriter:
     """A small MCAP writer for the hot path of recording (spec-conformant output).
 
@@ -106,7 +122,13 @@ class _McapWriter:
     """
 
     def __init__(
-        self, stream: IO[bytes], *, compression: str, chunk_size: int, library: str
+        self,
+        stream: IO[bytes],
+        *,
+        compression: str,
+        chunk_size: int,
+        library: str,
+        background: bool = False,
     ) -> None:
         if compression not in _COMPRESSIONS:
             raise CaptureError(f"compression must be zstd, lz4 or none, not {compression!r}")
@@ -124,18 +146,29 @@ class _McapWriter:
             self._compress = lz4.frame.compress
         self._chunk_size = chunk_size
         self._pos = 0
+        self._pool: Any = None
+        """``background``: one worker thread compressing the last finished chunk (the merge:
+        the caller goes on reading its inputs meanwhile). Not for onboard logs: a chunk is
+        then written only when the next one is finished (the crash guarantee needs it now)."""
+        self._pending: Any = None
+        if background:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="mcap-compress")
         self._write(_MAGIC + _record_bytes(Header(profile="", library=library)))
         self.parts: list[bytes] = []
         """The open chunk's records as byte pieces, in order (cleared in place when the chunk
         is written; joined once then)."""
         self.size = 0
         """Bytes in ``parts`` (the offset of the next record in the open chunk)."""
+        self._groups: list[tuple[int, int, Sequence[int]]] = []
+        """Copied groups of the open chunk not yet indexed: (log_ns, offset, entries)."""
+        self._bulk: dict[int, list[Any]] = {}
+        """Per channel id, numpy ``[log, offset, ...]`` index pieces of the open chunk."""
         self.slots: dict[int, list[Any]] = {}
         """Per channel id ``[channel_id, next_sequence, flat_index]``: the sequence counts
         every message of the channel so far; ``flat_index`` is ``[log_ns, offset, ...]`` of
         the open chunk's messages (the chunk's message index)."""
-        self._chunk_start = 0
-        self._chunk_end = 0
         self._schemas: list[Schema] = []
         self._schema_ids: set[int] = set()
         self._channels: list[Channel] = []
@@ -159,6 +192,7 @@ class _McapWriter:
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         """A metadata record in the data section (outside any chunk)."""
         self._finish_chunk()
+        self._drain()
         record = _record_bytes(Metadata(name=name, metadata=dict(data)))
         self._metadata_indexes.append(
             MetadataIndex(offset=self._pos, length=len(record), name=name)
@@ -214,18 +248,45 @@ class _McapWriter:
         """Append complete message records (same log time) copied from another file.
 
         ``entries`` is ``[channel_id, offset_in_blob, ...]`` for the message index; the
-        records keep their own sequence numbers.
+        records keep their own sequence numbers. The index entries are kept per group and
+        sorted into the channels once per chunk (:meth:`settle`), not one by one.
         """
         base = self.size
-        slots = self.slots
-        for k in range(0, len(entries), 2):
-            slot = slots[entries[k]]
-            slot[1] += 1
-            slot[2] += (log_ns, base + entries[k + 1])
+        self._groups.append((log_ns, base, entries))
         self.parts.append(blob)
         self.size = base + len(blob)
         if self.size >= self._chunk_size:
             self._finish_chunk()
+
+    def settle(self) -> None:
+        """Count the copied groups' messages into their channels and index them (numpy:
+        one pass per chunk instead of a Python step per message)."""
+        groups = self._groups
+        if not groups:
+            return
+        import numpy as np
+
+        n = len(groups)
+        counts = np.fromiter((len(g[2]) >> 1 for g in groups), np.int64, n)
+        pairs = np.fromiter(
+            itertools.chain.from_iterable(g[2] for g in groups), np.uint64, 2 * int(counts.sum())
+        ).reshape(-1, 2)
+        logs = np.repeat(np.fromiter((g[0] for g in groups), np.uint64, n), counts)
+        offsets = pairs[:, 1] + np.repeat(np.fromiter((g[1] for g in groups), np.uint64, n), counts)
+        cids = pairs[:, 0]
+        order = np.argsort(cids, kind="stable")  # per channel, in record order
+        channels, firsts, sizes = np.unique(cids[order], return_index=True, return_counts=True)
+        bulk = self._bulk
+        for cid, first, size in zip(
+            channels.tolist(), firsts.tolist(), sizes.tolist(), strict=True
+        ):
+            pick = order[first : first + size]
+            self.slots[cid][1] += size
+            flat = np.empty(2 * size, np.uint64)
+            flat[0::2] = logs[pick]
+            flat[1::2] = offsets[pick]
+            bulk.setdefault(cid, []).append(flat)
+        groups.clear()
 
     def add_message(self, channel_id: int, log_ns: int, pub_ns: int, data: bytes) -> None:
         """Append one message to the open chunk (sequence = per-channel count).
@@ -233,6 +294,8 @@ class _McapWriter:
         :class:`bridge.recorder.Recorder` inlines this (``parts``, ``size``, ``slots``) on
         its hot path.
         """
+        if self._groups:
+            self.settle()
         slot = self.slots[channel_id]
         seq = slot[1]
         slot[1] = seq + 1
@@ -254,15 +317,69 @@ class _McapWriter:
     def _finish_chunk(self) -> None:
         if not self.parts:
             return
-        slots = [slot for slot in self.slots.values() if slot[2]]
-        self._chunk_start = min((min(slot[2][0::2]) for slot in slots), default=0)
-        self._chunk_end = max((max(slot[2][0::2]) for slot in slots), default=0)
+        if self._groups:
+            self.settle()
+        bulk = self._bulk
+        slots = [slot for slot in self.slots.values() if slot[2] or slot[0] in bulk]
+        start = min((min(slot[2][0::2]) for slot in slots if slot[2]), default=None)
+        end = max((max(slot[2][0::2]) for slot in slots if slot[2]), default=None)
         raw = b"".join(self.parts)
         self.parts.clear()
         self.size = 0
+        indexes: list[tuple[int, bytes]] = []
+        n_messages = 0
+        for slot in slots:
+            flat = slot[2]
+            pieces = bulk.pop(slot[0], None)
+            if pieces is not None:
+                entries, first, last, count = _bulk_index(flat, pieces)
+                start = first if start is None else min(start, first)
+                end = last if end is None else max(end, last)
+                n_messages += count
+            else:
+                n_messages += len(flat) >> 1
+                packed_index = array.array("Q", flat)  # uint64 (checked at import), LE
+                if _BIG_ENDIAN:
+                    packed_index.byteswap()
+                entries = packed_index.tobytes()
+            indexes.append((slot[0], entries))
+            flat.clear()
+        if start is None or end is None:
+            start = end = 0
+        self.chunks += 1
+        if self._pool is None:
+            self._emit(start, end, raw, indexes, n_messages, self._pack(raw))
+            return
+        # background: compress (and CRC) this chunk in the worker while the caller builds
+        # the next one; the previous chunk is written first (the file stays in order)
+        self._drain()
+        self._pending = (start, end, raw, indexes, n_messages, self._pool.submit(self._pack, raw))
+
+    def _pack(self, raw: bytes) -> tuple[bytes, int]:
+        """(compressed bytes, CRC of ``raw``); both release the GIL on large buffers."""
         packed = self._compress(raw) if self._compress is not None else raw
+        return packed, zlib.crc32(raw)
+
+    def _drain(self) -> None:
+        """Write the chunk the background worker is compressing, if any."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            start, end, raw, indexes, n_messages, future = pending
+            self._emit(start, end, raw, indexes, n_messages, future.result())
+
+    def _emit(
+        self,
+        start: int,
+        end: int,
+        raw: bytes,
+        indexes: list[tuple[int, bytes]],
+        n_messages: int,
+        packed_crc: tuple[bytes, int],
+    ) -> None:
+        """Write one chunk record and its message indexes (one write) and index it."""
+        packed, crc = packed_crc
         comp = self._compression.encode()
-        head = _CHUNK_FIXED.pack(self._chunk_start, self._chunk_end, len(raw), zlib.crc32(raw))
+        head = _CHUNK_FIXED.pack(start, end, len(raw), crc)
         body_len = len(head) + 4 + len(comp) + 8 + len(packed)
         chunk_offset = self._pos
         parts = [
@@ -276,38 +393,29 @@ class _McapWriter:
         chunk_length = 9 + body_len
         index_start = at = chunk_offset + chunk_length
         offsets: dict[int, int] = {}
-        n_messages = 0
-        for slot in slots:
-            flat = slot[2]
-            n_messages += len(flat) >> 1
-            packed_index = array.array("Q", flat)  # uint64 (checked at import), little-endian
-            if _BIG_ENDIAN:
-                packed_index.byteswap()
-            entries = packed_index.tobytes()
+        for cid, entries in indexes:
             record = b"".join(
                 (
                     _RECORD_HEAD.pack(0x07, 2 + 4 + len(entries)),
-                    struct.pack("<HI", slot[0], len(entries)),
+                    struct.pack("<HI", cid, len(entries)),
                     entries,
                 )
             )
-            offsets[slot[0]] = at
+            offsets[cid] = at
             at += len(record)
             parts.append(record)
-            flat.clear()
         self._write(b"".join(parts))  # chunk and its message indexes: one write
         if n_messages:
             if self._message_count == 0:
-                self._start, self._end = self._chunk_start, self._chunk_end
+                self._start, self._end = start, end
             else:
-                self._start = min(self._start, self._chunk_start)
-                self._end = max(self._end, self._chunk_end)
+                self._start = min(self._start, start)
+                self._end = max(self._end, end)
             self._message_count += n_messages
-        self.chunks += 1
         self._chunk_indexes.append(
             ChunkIndex(
-                message_start_time=self._chunk_start,
-                message_end_time=self._chunk_end,
+                message_start_time=start,
+                message_end_time=end,
                 chunk_start_offset=chunk_offset,
                 chunk_length=chunk_length,
                 message_index_offsets=offsets,
@@ -318,9 +426,16 @@ class _McapWriter:
             )
         )
 
+    def close_pool(self) -> None:
+        """Stop the background worker (after :meth:`finish`, or on an error)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
     def finish(self) -> None:
         """Last chunk, DataEnd, the summary section, the footer and the closing magic."""
         self._finish_chunk()
+        self._drain()
         self._write(_record_bytes(DataEnd(data_section_crc=0)))
         summary_start = self._pos
         groups: list[tuple[int, list[Any]]] = [

@@ -418,6 +418,9 @@ class Recorder:
     chunk_size : uncompressed chunk size in bytes (default 64 KiB).
     chunk_span_ns : a chunk is closed at the first new log time this long after it
         was opened (default 0.5 s), whichever comes first.
+    background_compression : compress (and CRC) each finished chunk in a worker thread
+        while the caller goes on; a chunk then reaches the file when the next one is
+        finished, so only for files that need no crash guarantee (:func:`merge`).
 
     Not thread-safe; one recorder per agent loop. The file is unbuffered and each
     finished chunk (with its message indexes) goes to the OS in one ``write``, so a
@@ -438,6 +441,7 @@ class Recorder:
         compression: str = ONBOARD_COMPRESSION,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         chunk_span_ns: int = DEFAULT_CHUNK_SPAN_NS,
+        background_compression: bool = False,
     ) -> None:
         self.path = Path(path)
         self.chunk_span_ns = chunk_span_ns
@@ -455,6 +459,7 @@ class Recorder:
             compression=compression,
             chunk_size=chunk_size,
             library=f"mavguard {software_versions()['mavguard']}",
+            background=background_compression,
         )
         self._parts = self._writer.parts  # the open chunk (same list for the file's life)
         self._chunk_size = chunk_size
@@ -742,6 +747,7 @@ class Recorder:
     @property
     def messages(self) -> int:
         """Messages recorded so far (all channels)."""
+        self._writer.settle()
         return sum(slot[1] for slot in self._writer.slots.values())
 
     def add_raw(
@@ -817,6 +823,7 @@ class Recorder:
         try:
             self._writer.finish()
         finally:
+            self._writer.close_pool()
             self._stream.close()
 
     def __enter__(self) -> Recorder:
@@ -917,7 +924,13 @@ def _merge_copy(
     out_meta = _merged_metadata(metadata, infos)
     count = out_of_order = 0
     start_ns = last = -1
-    with Recorder(out, metadata=out_meta, compression=compression, chunk_size=chunk_size) as rec:
+    with Recorder(
+        out,
+        metadata=out_meta,
+        compression=compression,
+        chunk_size=chunk_size,
+        background_compression=True,
+    ) as rec:
         for log_ns, _idx, _n, defs, blob, entries in heapq.merge(*streams):
             for d in defs:
                 rec._define(d)
@@ -1015,7 +1028,13 @@ def merge(
     out_of_order = 0
     start_ns = end_ns = 0
     last = -1
-    with Recorder(out, metadata=out_meta, compression=compression, chunk_size=chunk_size) as rec:
+    with Recorder(
+        out,
+        metadata=out_meta,
+        compression=compression,
+        chunk_size=chunk_size,
+        background_compression=True,
+    ) as rec:
         add = rec.add_raw
         # groups compare as (log_ns, input index, group number): never on the messages
         for log_ns, _idx, _n, msgs in heapq.merge(*groups):
