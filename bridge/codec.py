@@ -87,6 +87,7 @@ __all__ = [
     "statustext_messages",
     "tick_from_message",
     "tick_message",
+    "tick_message_field",
     # framing (bridge.framing)
     "FrameScanner",
     "FrameStatus",
@@ -172,7 +173,10 @@ def state_message(state: NDArray[np.floating], axes: int, tick: int, rate_hz: fl
     s = np.asarray(state, dtype=np.float64)
     if s.shape != (2 * axes,):
         raise CodecError(f"state must have shape ({2 * axes},), got {s.shape}")
-    vals = [_f32(v, "state") for v in s.tolist()]
+    vals = s.tolist()
+    # every value within float32 range (a NaN fails the test: the per-value path keeps it)
+    if not (max(vals) <= _FLT_MAX and min(vals) >= -_FLT_MAX):
+        vals = [_f32(v, "state") for v in vals]
     z, vz = (vals[4], vals[5]) if axes == 3 else (0.0, 0.0)
     ms = ms_from_tick(tick, rate_hz)
     if not 0 <= ms <= 0xFFFFFFFF:
@@ -243,6 +247,11 @@ def statustext_from_messages(msgs: Sequence[Any]) -> str:
 def tick_message(tick: int) -> Any:
     """``MAVGUARD_TICK``: the lockstep barrier marker of tick ``tick``."""
     return dialect.MAVLink_mavguard_tick_message(_u32(tick, "tick"))
+
+
+def tick_message_field(tick: int) -> int:
+    """``MAVGUARD_TICK.tick`` of tick ``tick`` (checked as :func:`tick_message` does)."""
+    return _u32(tick, "tick")
 
 
 def tick_from_message(msg: Any) -> int:

@@ -81,3 +81,58 @@ def test_encode_errors_are_codec_errors() -> None:
     assert link.seq == 0 and link.sent == 0
     assert link.encode(codec.tick_message(1), 0) == codec.tick_message(1).pack(
         codec.new_mavlink(1, 1))
+
+
+def _state_reference(state: np.ndarray, axes: int, tick: int) -> tuple:
+    """The fields codec.state_message gave before its in-range fast path: every value
+    through codec._f32 (float32 overflow saturates to +-inf, NaN and inf kept)."""
+    vals = [codec._f32(v, "state") for v in np.asarray(state, dtype=np.float64).tolist()]
+    z, vz = (vals[4], vals[5]) if axes == 3 else (0.0, 0.0)
+    return (codec.ms_from_tick(tick, 50), vals[0], vals[2], z, vals[1], vals[3], vz)
+
+
+wide = st.one_of(st.floats(allow_nan=True, allow_infinity=True),
+                 st.sampled_from([3.5e38, -3.5e38, 3.4028234663852886e38, 1e300, -1e300]))
+
+
+@settings(max_examples=300, deadline=None)
+@given(axes=st.sampled_from([2, 3]), data=st.data(), tick=st.integers(0, 10**6))
+def test_state_message_fields_match_the_per_value_reference(axes: int, data, tick: int) -> None:
+    state = np.array(data.draw(st.lists(wide, min_size=2 * axes, max_size=2 * axes)))
+    msg = codec.state_message(state, axes, tick, 50)
+    got = (msg.time_boot_ms, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+    want = _state_reference(state, axes, tick)
+    assert repr(got) == repr(want)  # repr: NaN equals NaN, -0.0 differs from 0.0
+
+
+def test_marker_frames_are_fresh_tick_messages_encoded() -> None:
+    from bridge.clock import LockstepClock
+    from bridge.runtime import AgentLoop, AgentPlan
+    from tools.scenario import scenario_from_dict
+
+    class Sink:
+        def __init__(self) -> None:
+            self.sent: list[bytes] = []
+
+        def send(self, data: bytes) -> None:
+            self.sent.append(data)
+
+        def recv(self, timeout_s: float, want: int = 1) -> list[bytes]:
+            return []
+
+        def close(self) -> None:
+            pass
+
+    scenario = scenario_from_dict({"name": "duo", "duration_s": 1.0,
+                                   "swarm": {"agents": 2, "graph": "complete",
+                                             "formation": "line"}})
+    sink = Sink()
+    loop = AgentLoop(AgentPlan.from_scenario(scenario, 1), transport=sink,
+                     clock=LockstepClock(20_000_000))
+    ref = Link(1)
+    for tick in (0, 1, 255, 256, 70_000, 3):
+        loop.link._seq = ref._seq
+        frame = loop._marker_frame(tick)
+        assert frame == ref.encode(codec.tick_message(tick), tick * 20_000_000)
+    with pytest.raises(CodecError):
+        loop._marker_frame(-1)
