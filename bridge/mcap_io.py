@@ -59,7 +59,7 @@ __all__ = [
 
 _MAGIC = b"\x89MCAP0\r\n"
 _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
-_OP_METADATA, _OP_DATA_END = 0x0C, 0x0F
+_OP_MESSAGE_INDEX, _OP_METADATA, _OP_DATA_END = 0x07, 0x0C, 0x0F
 _RECORD_HEAD = struct.Struct("<BQ")
 _MESSAGE_HEAD = struct.Struct("<HIQQ")
 _MSG_RECORD_PEEK = struct.Struct("<BQH4xQ")  # opcode, length, channel id, log time
@@ -544,6 +544,11 @@ def read_capture(
 
 RecordReader = Callable[[bytes, CaptureContents, frozenset[str] | None], Iterator[Any]]
 """Parses one chunk's (or loose records') bytes into records; see :func:`_records`."""
+IndexedReader = Callable[
+    [bytes, CaptureContents, frozenset[str] | None, "list[bytes] | None"], Iterator[Any]
+]
+"""A chunk reader also given the bodies of the message index records that follow the chunk
+(None when the file was cut before the next record); see :func:`_records`."""
 
 
 def tolerant_records(
@@ -552,6 +557,7 @@ def tolerant_records(
     wanted: frozenset[str] | None,
     chunk_reader: RecordReader | None = None,
     loose: RecordReader | None = None,
+    indexed: IndexedReader | None = None,
 ) -> Iterator[Any]:
     """:func:`_records` of the file at ``path``, ending normally at a cut.
 
@@ -565,7 +571,7 @@ def tolerant_records(
         raise CaptureError(f"cannot open capture {path}: {exc}") from exc
     with stream:
         try:
-            yield from _records(stream, info, wanted, chunk_reader, loose)
+            yield from _records(stream, info, wanted, chunk_reader, loose, indexed)
         except (EndOfFile, struct.error) as exc:
             info.error = f"truncated after {info.messages} messages ({exc or type(exc).__name__})"
         except (McapError, ValueError, OSError) as exc:
@@ -728,58 +734,91 @@ def _records(
     wanted: frozenset[str] | None,
     chunk_reader: RecordReader | None = None,
     loose: RecordReader | None = None,
+    indexed: IndexedReader | None = None,
 ) -> Iterator[Any]:
     """Top-level record loop: chunks parsed fast, indexes skipped, footer checked.
 
     ``chunk_reader(chunk_record_body, ...)`` parses a chunk (default: messages as
     :class:`CapturedMessage`); ``loose(record_bytes, ...)`` takes a message record
     outside any chunk (default: parsed here; with a ``chunk_reader`` and no ``loose``
-    such a record raises ``_NotCopyable``).
+    such a record raises ``_NotCopyable``). ``indexed(chunk_record_body, ..., indexes)``,
+    when given, parses chunks instead, with the message index records after each chunk.
     """
     read_chunk = chunk_reader or _chunk_messages
     magic = stream.read(len(_MAGIC))
     if magic != _MAGIC:
         raise McapError(f"not an MCAP file (magic {magic[:8]!r})")
     data_end = False
-    while True:
-        head = stream.read(9)
-        if len(head) < 9:
-            if not head and data_end:
-                break
-            raise EndOfFile(f"cut after {info.messages} messages")
-        opcode, length = _RECORD_HEAD.unpack(head)
-        if length > _RECORD_LIMIT:
-            raise McapError(f"record of {length} bytes (opcode {opcode:#x}): corrupt")
-        body = _read_exact(stream, length)
-        if opcode == _OP_FOOTER:
-            info.complete = True
-            return
-        if data_end:
-            continue  # summary section: the data section already told us everything
-        if opcode == _OP_CHUNK:
-            yield from read_chunk(body, info, wanted)
-        elif opcode == _OP_MESSAGE:
-            if loose is not None:
-                yield from loose(head + body, info, wanted)
-                continue
-            if chunk_reader is not None:
-                raise _NotCopyable("a message outside any chunk")
-            channel_id, _seq, log_ns, pub_ns = _MESSAGE_HEAD.unpack_from(body)
-            msg = _captured(info, channel_id, log_ns, pub_ns, body[22:], wanted)
-            if msg is not None:
-                yield msg
-        elif opcode == _OP_CHANNEL:
-            ch = Channel.read(ReadDataStream(io.BytesIO(body)))
-            info.channels[ch.id] = ch
-        elif opcode == _OP_SCHEMA:
-            sc = Schema.read(ReadDataStream(io.BytesIO(body)))
-            info.schemas[sc.id] = sc
-        elif opcode == _OP_METADATA:
-            md = Metadata.read(ReadDataStream(io.BytesIO(body)))
-            info.metadata[md.name] = dict(md.metadata)
-        elif opcode == _OP_DATA_END:
-            data_end = True
+    pending: bytes | None = None  # ``indexed``: a chunk waiting for its message indexes
+    indexes: list[bytes] = []
+    try:
+        while True:
+            head = stream.read(9)
+            if len(head) < 9:
+                if not head and data_end:
+                    break
+                raise EndOfFile(f"cut after {info.messages} messages")
+            opcode, length = _RECORD_HEAD.unpack(head)
+            if length > _RECORD_LIMIT:
+                raise McapError(f"record of {length} bytes (opcode {opcode:#x}): corrupt")
+            body = _read_exact(stream, length)
+            if pending is not None and indexed is not None:
+                if opcode == _OP_MESSAGE_INDEX:
+                    indexes.append(body)
+                    continue
+                chunk, pending = pending, None
+                yield from indexed(chunk, info, wanted, indexes)
+                indexes = []
+            if opcode == _OP_FOOTER:
+                info.complete = True
+                return
+            if data_end:
+                continue  # summary section: the data section already told us everything
+            if opcode == _OP_CHUNK:
+                if indexed is not None:
+                    pending = body
+                else:
+                    yield from read_chunk(body, info, wanted)
+            else:
+                yield from _loose_record(opcode, head, body, info, wanted, chunk_reader, loose)
+                if opcode == _OP_DATA_END:
+                    data_end = True
+    except (EndOfFile, struct.error):
+        if pending is not None and indexed is not None:  # complete, its indexes cut off
+            yield from indexed(pending, info, wanted, None)
+        raise
     info.error = "no footer"
+
+
+def _loose_record(
+    opcode: int,
+    head: bytes,
+    body: bytes,
+    info: CaptureContents,
+    wanted: frozenset[str] | None,
+    chunk_reader: RecordReader | None,
+    loose: RecordReader | None,
+) -> Iterator[Any]:
+    """A record of the data section outside any chunk (see :func:`_records`)."""
+    if opcode == _OP_MESSAGE:
+        if loose is not None:
+            yield from loose(head + body, info, wanted)
+            return
+        if chunk_reader is not None:
+            raise _NotCopyable("a message outside any chunk")
+        channel_id, _seq, log_ns, pub_ns = _MESSAGE_HEAD.unpack_from(body)
+        msg = _captured(info, channel_id, log_ns, pub_ns, body[22:], wanted)
+        if msg is not None:
+            yield msg
+    elif opcode == _OP_CHANNEL:
+        ch = Channel.read(ReadDataStream(io.BytesIO(body)))
+        info.channels[ch.id] = ch
+    elif opcode == _OP_SCHEMA:
+        sc = Schema.read(ReadDataStream(io.BytesIO(body)))
+        info.schemas[sc.id] = sc
+    elif opcode == _OP_METADATA:
+        md = Metadata.read(ReadDataStream(io.BytesIO(body)))
+        info.metadata[md.name] = dict(md.metadata)
 
 
 def _captured(

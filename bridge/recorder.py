@@ -841,10 +841,14 @@ _RawGroup = tuple[int, list[Any], bytes, list[int]]
 
 
 def _chunk_groups(
-    record: bytes, info: CaptureContents, wanted: frozenset[str] | None
+    record: bytes,
+    info: CaptureContents,
+    wanted: frozenset[str] | None,
+    data: bytes | None = None,
 ) -> Iterator[_RawGroup]:
-    """Runs of message records with one log time, as raw bytes, from one chunk."""
-    buf = _chunk_data(record)
+    """Runs of message records with one log time, as raw bytes, from one chunk (``data``:
+    the chunk's records when already decompressed)."""
+    buf = _chunk_data(record) if data is None else data
     end = len(buf)
     head = _RECORD_HEAD.unpack_from
     peek = _RECORD_PEEK.unpack_from
@@ -895,12 +899,119 @@ def _chunk_groups(
         yield (current, defs, buf[start:end] if entries else b"", entries)
 
 
+def _indexed_groups(
+    record: bytes, info: CaptureContents, wanted: frozenset[str] | None, indexes: list[bytes] | None
+) -> Iterator[_RawGroup]:
+    """:func:`_chunk_groups` from the chunk's message indexes (numpy, no Python step per
+    message); the record walk when the indexes are missing or do not fit the chunk."""
+    buf = _chunk_data(record)
+    groups = _groups_from_indexes(buf, info, indexes) if indexes else None
+    if groups is None:
+        yield from _chunk_groups(record, info, wanted, buf)
+        return
+    for group in groups:
+        info.messages += len(group[3]) >> 1
+        yield group
+
+
+def _groups_from_indexes(
+    buf: bytes, info: CaptureContents, indexes: list[bytes]
+) -> list[_RawGroup] | None:
+    """The groups of :func:`_chunk_groups`, located with the message indexes; None when the
+    indexes do not describe every message record of ``buf`` exactly."""
+    import numpy as np
+
+    end = len(buf)
+    cols = []
+    for rec in indexes:
+        if len(rec) < 6:
+            return None
+        cid, size = struct.unpack_from("<HI", rec)
+        if size % 16 or 6 + size != len(rec):
+            return None
+        pairs = np.frombuffer(rec, "<u8", size // 8, 6).reshape(-1, 2)
+        cols.append((pairs, cid))
+    if not cols:
+        return None
+    pairs = np.concatenate([c[0] for c in cols])
+    cids = np.concatenate([np.full(len(c[0]), c[1], np.int64) for c in cols])
+    order = np.argsort(pairs[:, 1], kind="stable")
+    logs = pairs[order, 0]
+    offs = pairs[order, 1].astype(np.int64)
+    cids = cids[order]
+    if offs[0] < 0 or offs[-1] > end - _RECORD_PEEK.size:
+        return None
+    u8 = np.frombuffer(buf, np.uint8)
+    if not (u8[offs] == _OP_MESSAGE).all():
+        return None
+    lens = u8[offs[:, None] + np.arange(1, 9)].copy().view("<u8").ravel().astype(np.int64)
+    ends = offs + 9 + lens
+    if (lens < 22).any() or ends[-1] > end or (ends[:-1] > offs[1:]).any():
+        return None
+    prev_end = np.concatenate(([0], ends[:-1]))
+    gap = offs != prev_end  # definition records (or junk) before this message
+    first = gap.copy()
+    first[1:] |= logs[1:] != logs[:-1]
+    first[0] = True
+    starts = np.flatnonzero(first)
+    stops = np.append(starts[1:], len(offs))
+    group_of = np.cumsum(first) - 1
+    flat = np.empty(2 * len(offs), np.int64)
+    flat[0::2] = cids
+    flat[1::2] = offs - offs[starts][group_of]
+    entries = flat.tolist()
+    offs_l, ends_l, logs_l, gap_l = offs.tolist(), ends.tolist(), logs.tolist(), gap.tolist()
+    prev_l = prev_end.tolist()
+    out: list[_RawGroup] = []
+    for a, b in zip(starts.tolist(), stops.tolist(), strict=True):
+        defs = _definitions(buf, prev_l[a], offs_l[a], info) if gap_l[a] else []
+        if defs is None:
+            return None
+        out.append((logs_l[a], defs, buf[offs_l[a] : ends_l[b - 1]], entries[2 * a : 2 * b]))
+    if ends_l[-1] != end:
+        tail = _definitions(buf, ends_l[-1], end, info)
+        if tail is None:
+            return None
+        if tail:
+            out.append((logs_l[-1], tail, b"", []))
+    if not np.isin(cids, list(info.channels)).all():
+        raise McapError("message on unknown channel")
+    return out
+
+
+def _definitions(buf: bytes, start: int, stop: int, info: CaptureContents) -> list[Any] | None:
+    """Channel and schema records between two message runs (None: a message among them)."""
+    defs: list[Any] = []
+    off = start
+    head = _RECORD_HEAD.unpack_from
+    while off < stop:
+        opcode, length = head(buf, off)
+        body = off + 9
+        off = body + length
+        if off > stop or opcode == _OP_MESSAGE:
+            return None
+        if opcode == _OP_CHANNEL:
+            ch = Channel.read(ReadDataStream(io.BytesIO(buf[body:off])))
+            if _known_channel_id(ch.topic) != ch.id:
+                raise _NotCopyable(f"channel {ch.topic} has id {ch.id}")
+            info.channels[ch.id] = ch
+            defs.append(ch)
+        elif opcode == _OP_SCHEMA:
+            sc = Schema.read(ReadDataStream(io.BytesIO(buf[body:off])))
+            if _known_schema_id(sc) != sc.id:
+                raise _NotCopyable(f"schema {sc.name} has id {sc.id}")
+            info.schemas[sc.id] = sc
+            defs.append(sc)
+    return defs
+
+
 def _raw_groups(
     idx: int, path: Path, info: CaptureContents
 ) -> Iterator[tuple[int, int, int, list[Any], bytes, list[int]]]:
     """Numbered raw groups of one input for the heap merge (tolerant of a cut)."""
     for n, (log_ns, defs, blob, entries) in enumerate(
-            tolerant_records(path, info, None, _chunk_groups)):
+        tolerant_records(path, info, None, _chunk_groups, indexed=_indexed_groups)
+    ):
         yield (log_ns, idx, n, defs, blob, entries)
 
 

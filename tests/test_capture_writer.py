@@ -62,3 +62,42 @@ def test_groups_and_messages_in_one_chunk_index_and_read_back(
     assert [m.data for _, c, m in msgs if c.id == 22] == [b"m%d" % k for k in range(0, 300, 3)]
     part = list(reader.iter_messages(starting_at=100 * PERIOD_NS, ending_before=110 * PERIOD_NS))
     assert len(part) == 10 * 3 + 3  # ticks 100..109: three each, the singles at 102, 105, 108
+
+
+def test_merge_of_a_log_cut_between_a_chunk_and_its_indexes_keeps_that_chunk(
+    tmp_path: Path,
+) -> None:
+    """The merge locates messages with the message indexes after each chunk; a log cut
+    just after a chunk (its indexes lost) is merged through the record walk instead."""
+    import struct
+    import warnings
+
+    from bridge.recorder import CaptureTruncatedWarning, Recorder, merge, read_capture, uav_topic
+
+    path = tmp_path / "uav-1.mcap"
+    with Recorder(path, metadata={"scenario": {"name": "cut", "toml": ""}}) as rec:
+        for k in range(200):
+            t_ns = k * PERIOD_NS
+            rec.frames(uav_topic(1, "tx"), [b"\xfd" + bytes([k % 200]) * 20] * 3, t_ns, t_ns)
+            rec.state(uav_topic(1, "state"), 1, k, t_ns, [k * 0.5, 0.0, 1.0, 0.25], t_ns)
+    data = path.read_bytes()
+    off, chunk_ends = 8, []
+    while off + 9 <= len(data):
+        opcode, length = struct.unpack_from("<BQ", data, off)
+        off += 9 + length
+        if opcode == 0x06:
+            chunk_ends.append(off)
+    assert len(chunk_ends) >= 3
+    cut = tmp_path / "cut" / "uav-1.mcap"
+    cut.parent.mkdir()
+    cut.write_bytes(data[: chunk_ends[2]])  # three whole chunks, no index after the third
+    kept = list(read_capture(cut))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CaptureTruncatedWarning)
+        whole = merge([path], tmp_path / "whole.mcap")
+        part = merge([cut], tmp_path / "part.mcap")
+    assert whole.messages == 200 * 4 and part.truncated == (cut,)
+    got = [(m.topic, m.log_time_ns, m.data) for m in read_capture(tmp_path / "part.mcap")]
+    assert got == [(m.topic, m.log_time_ns, m.data) for m in kept] and len(got) == part.messages
+    everything = [(m.topic, m.log_time_ns, m.data) for m in read_capture(tmp_path / "whole.mcap")]
+    assert everything[: len(got)] == got
