@@ -311,18 +311,55 @@ def software_versions() -> dict[str, str]:
     return dict(_versions())
 
 
+_VERSIONED = ("mavguard", "pymavlink", "eclipse-zenoh", "mcap", "numpy", "scipy")
+
+
 @functools.cache
 def _versions() -> dict[str, str]:
     import platform
-    from importlib import metadata as _importlib_metadata  # ~25 ms: off the import path
 
     out: dict[str, str] = {"python": platform.python_version()}
-    for dist in ("mavguard", "pymavlink", "eclipse-zenoh", "mcap", "numpy", "scipy"):
-        try:
-            out[dist] = _importlib_metadata.version(dist)
-        except _importlib_metadata.PackageNotFoundError:
-            out[dist] = "unknown"
+    found = _dist_info_versions(_VERSIONED)
+    missing = [d for d in _VERSIONED if d not in found]
+    if missing:  # not installed as a wheel-style .dist-info (egg, zip, ...): ask importlib
+        from importlib import metadata as _importlib_metadata  # ~25 ms for all six
+
+        for dist in missing:
+            try:
+                found[dist] = _importlib_metadata.version(dist)
+            except _importlib_metadata.PackageNotFoundError:
+                found[dist] = "unknown"
+    out.update((d, found[d]) for d in _VERSIONED)
     return out
+
+
+def _dist_info_versions(names: Sequence[str]) -> dict[str, str]:
+    """Versions from the ``NAME-VERSION.dist-info`` directory names on ``sys.path`` (the
+    first entry that has a distribution wins, as for importlib), ~1 ms instead of the
+    ~25 ms of ``importlib.metadata.version`` reading and parsing each METADATA file."""
+    import os
+    import re
+    import sys
+
+    def norm(name: str) -> str:
+        return re.sub(r"[-_.]+", "_", name).lower()
+
+    wanted = {norm(n): n for n in names}
+    found: dict[str, str] = {}
+    for entry in sys.path:
+        try:
+            listing = os.listdir(entry or ".")
+        except OSError:
+            continue
+        for fn in listing:
+            if fn.endswith(".dist-info"):
+                name, _, version = fn[: -len(".dist-info")].partition("-")
+                dist = wanted.get(norm(name))
+                if dist is not None and dist not in found and version:
+                    found[dist] = version
+        if len(found) == len(wanted):
+            break
+    return found
 
 
 def capture_metadata(

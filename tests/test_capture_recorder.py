@@ -431,3 +431,14 @@ def test_a_recorder_process_killed_with_sigkill_loses_at_most_half_a_second(
     ticks = sorted({m.log_time_ns for m in msgs})
     assert ticks == [k * PERIOD_NS for k in range(len(ticks))]  # no hole before the cut
     assert len(msgs) == 4 * len(ticks)  # whole ticks: chunks close only between ticks
+
+
+def test_software_versions_equal_importlib_metadata() -> None:
+    """The versions read from the .dist-info names are what importlib.metadata says."""
+    from importlib import metadata
+
+    from bridge.recorder import software_versions
+
+    versions = software_versions()
+    for dist in ("mavguard", "pymavlink", "eclipse-zenoh", "mcap", "numpy", "scipy"):
+        assert versions[dist] == metadata.version(dist)
