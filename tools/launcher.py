@@ -119,8 +119,11 @@ def run_inprocess(scenario: Scenario, out_dir: str | Path | None = None, *,
     seeded by ``late_seed``), and the monitors run with ``monitor_lag`` (default: the
     realtime lag with late deliveries, else 0).
     """
+    from bridge.replay import design_all
     from bridge.runtime import REALTIME_MONITOR_LAG, run_swarm_inprocess
 
+    # the agents' designs computed together into the memo their Supervisors read
+    design_all(scenario, range(1, scenario.swarm.agents + 1))
     if monitor_lag is None:
         monitor_lag = REALTIME_MONITOR_LAG if late > 0 else 0
     is_late = None
