@@ -46,7 +46,7 @@ import json as _json
 import math
 import struct
 import warnings
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -73,6 +73,12 @@ from bridge.mcap_io import (
     warn_truncated,
 )
 from bridge.schemas import SCHEMAS
+
+_fast_dumps: Callable[[Any], bytes] | None
+try:  # optional: a C encoder with a shortest round-trip float format (Ryu-like)
+    from orjson import dumps as _fast_dumps
+except ImportError:  # pragma: no cover - the template path below is used instead
+    _fast_dumps = None
 
 __all__ = [
     # topics and ids
@@ -689,16 +695,25 @@ class Recorder:
     ) -> None:
         """Record ``state_json(agent_id, tick, t_ns, state)`` on a state/truth topic.
 
-        Same bytes as ``json(topic, state_json(...), ...)``, preformatted (no dict,
-        no encoder). ``state`` is ``(n,)``, n = 4 or 6, ordered per axis (p, v).
+        The content of ``json(topic, state_json(...), ...)``: with ``orjson`` installed,
+        its encoding (the same bytes but for the exponent form of tiny or huge numbers,
+        ``1e-7`` for ``1e-07``; the same floats), else the very bytes, preformatted.
+        ``state`` is ``(n,)``, n = 4 or 6, ordered per axis (p, v).
         """
         # state_bytes and _put_json, inlined (two calls per agent and tick)
         tolist = getattr(state, "tolist", None)
         values = list(map(float, tolist() if tolist is not None else state))
-        template = _STATE_TEMPLATES_TS.get(len(values))
-        if template is not None and _isfinite(sum(values)):
-            t_s = self._t_s.get(t_ns) or self._t_s_of(t_ns)
-            data = (template % (agent_id, tick, t_s, *values)).encode()
+        n = len(values)
+        if (n == 4 or n == 6) and _isfinite(sum(values)):
+            if _fast_dumps is not None:  # float formatting was ~30 % of recording
+                body = {"agent": int(agent_id), "tick": int(tick), "t_s": t_ns / 1e9}
+                body["x"], body["vx"], body["y"], body["vy"] = values[:4]
+                if n == 6:
+                    body["z"], body["vz"] = values[4:]
+                data = _fast_dumps(body)
+            else:
+                t_s = self._t_s.get(t_ns) or self._t_s_of(t_ns)
+                data = (_STATE_TEMPLATES_TS[n] % (agent_id, tick, t_s, *values)).encode()
         else:  # wrong length, or a non-finite (or huge) entry: raises as it should
             data = _ENCODE(state_json(agent_id, tick, t_ns, values)).encode()
         slot = self._json.get(topic)
@@ -740,7 +755,8 @@ class Recorder:
         """Record one ``residual_json`` message per residual on a residual topic.
 
         Residuals with a non-finite statistic or threshold (not tested this tick;
-        JSON has no NaN) are skipped. Same bytes as ``json(topic, residual_json(...))``.
+        JSON has no NaN) are skipped. The content of ``json(topic, residual_json(...))``
+        (the encoding as for :meth:`state`).
         """
         bodies = []
         t_s = None
@@ -755,7 +771,21 @@ class Recorder:
             ratio = stat / thr if thr > 0 else 0.0
             if t_s is None:
                 t_s = self._t_s.get(t_ns) or self._t_s_of(t_ns)
-            if _isfinite(ratio):
+            if _isfinite(ratio) and _fast_dumps is not None:
+                bodies.append(
+                    _fast_dumps(
+                        {
+                            "observer": int(observer),
+                            "tick": int(tick),
+                            "t_s": t_ns / 1e9,
+                            "suspect": int(r.suspect),
+                            "statistic": stat,
+                            "threshold": thr,
+                            "ratio": ratio,
+                        }
+                    )
+                )
+            elif _isfinite(ratio):
                 # a suspect's threshold is the same tick after tick (> 0: -0.0 == 0.0)
                 thr_s = reprs.get(thr) if thr > 0 else repr(thr)
                 if thr_s is None:

@@ -442,3 +442,50 @@ def test_software_versions_equal_importlib_metadata() -> None:
     versions = software_versions()
     for dist in ("mavguard", "pymavlink", "eclipse-zenoh", "mcap", "numpy", "scipy"):
         assert versions[dist] == metadata.version(dist)
+
+
+@pytest.mark.parametrize("encoder", ["orjson", "template"])
+def test_recorded_state_and_residual_bodies_hold_the_generic_json_content(
+    tmp_path: Path, encoder: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Whichever encoder the recorder uses, a body decodes to exactly the floats of
+    state_json / residual_json (the template encoder also gives the very bytes)."""
+    import numpy as np
+
+    import bridge.recorder as recorder
+
+    if encoder == "orjson":
+        pytest.importorskip("orjson")
+    else:
+        monkeypatch.setattr(recorder, "_fast_dumps", None)
+    rng = np.random.default_rng(11)
+    path = tmp_path / f"{encoder}.mcap"
+    want_state, want_res = [], []
+    encode = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+    with Recorder(path, metadata={}) as rec:
+        k = 0
+        for n in (4, 6):
+            for scale in (1e-300, 1e-9, 1e-5, 1.0, 1e7, 1e17, 1e300):
+                for _ in range(5):
+                    x = rng.normal(size=n) * scale
+                    t_ns = k * PERIOD_NS + 7
+                    rec.state(uav_topic(3, "state"), np.int64(3), k, t_ns, x, t_ns)
+                    want_state.append(encode(state_json(3, k, t_ns, x)))
+                    res = SimpleNamespace(
+                        suspect=np.int64(2), statistic=abs(x[0]), threshold=scale * 2.5
+                    )
+                    rec.residuals(uav_topic(3, "residual"), 3, k, t_ns, [res], t_ns)
+                    want_res.append(encode(residual_json(3, k, t_ns, res)))
+                    k += 1
+    got = {"state": [], "residual": []}
+    for m in read_capture(path):
+        got[topic_family(m.topic)].append(m.data)
+    for family, want in (("state", want_state), ("residual", want_res)):
+        assert len(got[family]) == len(want)
+        for data, ref in zip(got[family], want, strict=True):
+            body = json.loads(data)
+            assert body == json.loads(ref)
+            assert [type(v) for v in body.values()] == [type(v) for v in json.loads(ref).values()]
+            jsonschema.validate(body, SCHEMAS[family])
+            if encoder == "template":
+                assert data == ref.encode()
