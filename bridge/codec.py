@@ -319,7 +319,7 @@ def monitor_from_message(msg: Any) -> MonitorReport:
     if n > len(msg.suspects) or n > len(msg.statistics) or n > len(msg.thresholds):
         raise IndexError("list index out of range")  # as indexing them did
     residuals = tuple(zip(map(int, msg.suspects[:n]), map(float, msg.statistics[:n]),
-                          map(float, msg.thresholds[:n])))
+                          map(float, msg.thresholds[:n]), strict=True))
     # MonitorReport(...) without the frozen dataclass's per-field object.__setattr__
     report = _new(MonitorReport)
     _set(report, "__dict__", {"tick": int(msg.tick), "outcome": OUTCOMES[msg.outcome],

@@ -185,7 +185,7 @@ def _make_decoder(cls: Any) -> _Decoder:
             return m
         # what cls(*args) and the assignments above give, without running the constructor
         d = template.copy()
-        d.update(zip(names, args))
+        d.update(zip(names, args, strict=True))
         d["_header"] = header(msgid, flags, raw[3], plen, seq, sysid, compid)
         d["_msgbuf"] = bytearray(raw)
         d["_payload"] = payload
@@ -202,7 +202,8 @@ def _make_decoder(cls: Any) -> _Decoder:
     return decode
 
 
-def _plain_template(cls: Any, names: tuple[str, ...], zero_args: Sequence[Any]) -> dict[str, Any] | None:
+def _plain_template(cls: Any, names: tuple[str, ...],
+                    zero_args: Sequence[Any]) -> dict[str, Any] | None:
     """The instance ``__dict__`` of ``cls`` without its fields, when its constructor only
     stores each argument under its field name (in ``names`` order) next to fixed
     attributes; None otherwise (char-array messages decode their text: those run the

@@ -1299,7 +1299,7 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
                                    clock=LockstepClock(period_ns),
                                    attacks=attacks(agent_id) if attacks else None,
                                    recorder=rec, monitor_lag=monitor_lag))
-        held_back: dict[tuple[int, int], list[bytes]] = {}
+        held_back: dict[tuple[int, int], list[tuple[bytes, int, int]]] = {}
         for tick in range(scenario.ticks):
             for loop in loops:
                 loop.broadcast(tick)
@@ -1320,7 +1320,7 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
 
 
 def _delay_frames(loop: AgentLoop, tick: int, late: Callable[[int, int, int], bool],
-                  held_back: dict[tuple[int, int], list[bytes]]) -> None:
+                  held_back: dict[tuple[int, int], list[tuple[bytes, int, int]]]) -> None:
     """Last tick's late frames go back in front of this tick's; this tick's late ones wait."""
     for sender in loop.others:
         queue = loop._queues[sender]
