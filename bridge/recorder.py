@@ -701,15 +701,22 @@ class Recorder:
         ``state`` is ``(n,)``, n = 4 or 6, ordered per axis (p, v).
         """
         # state_bytes and _put_json, inlined (two calls per agent and tick)
-        tolist = getattr(state, "tolist", None)
-        values = list(map(float, tolist() if tolist is not None else state))
+        try:
+            items = state.tolist()  # type: ignore[attr-defined]  # numpy: Python floats
+        except AttributeError:
+            items = state
+        values = list(map(float, items))
         n = len(values)
         if (n == 4 or n == 6) and _isfinite(sum(values)):
             if _fast_dumps is not None:  # float formatting was ~30 % of recording
-                body = {"agent": int(agent_id), "tick": int(tick), "t_s": t_ns / 1e9}
-                body["x"], body["vx"], body["y"], body["vy"] = values[:4]
-                if n == 6:
-                    body["z"], body["vz"] = values[4:]
+                if n == 4:
+                    x, vx, y, vy = values
+                    body = {"agent": int(agent_id), "tick": int(tick), "t_s": t_ns / 1e9,
+                            "x": x, "vx": vx, "y": y, "vy": vy}  # fmt: skip
+                else:
+                    x, vx, y, vy, z, vz = values
+                    body = {"agent": int(agent_id), "tick": int(tick), "t_s": t_ns / 1e9,
+                            "x": x, "vx": vx, "y": y, "vy": vy, "z": z, "vz": vz}  # fmt: skip
                 data = _fast_dumps(body)
             else:
                 t_s = self._t_s.get(t_ns) or self._t_s_of(t_ns)
