@@ -115,18 +115,20 @@ class UdpTransport(TransportBase):
         is ignored: select wakes at the first datagram)."""
         if self.closed:
             raise TransportError("recv on a closed UDP transport")
-        out = self._drain()
-        if not out and timeout_s > 0:
-            # one blocking recv bounded by SO_RCVTIMEO (a select would cost a syscall more)
+        if timeout_s > 0:
+            # one blocking recv bounded by SO_RCVTIMEO: it returns at once when a datagram
+            # is queued (no select, and no failing non-blocking recv before it)
             self._set_rcvtimeo(timeout_s)
             try:
                 out = [self._sock.recv(MAX_DATAGRAM)]
             except (BlockingIOError, InterruptedError):  # timed out
-                pass
+                out = []
             except OSError:  # e.g. ECONNREFUSED reported for an earlier send
                 out = self._drain()
             else:
                 out += self._drain()
+        else:
+            out = self._drain()
         self.frames_received += len(out)
         return out
 
