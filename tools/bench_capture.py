@@ -27,7 +27,8 @@ measures; CPU seconds are printed next to wall seconds because on the shared
 4. Raw Recorder write / reader speed.
 
 Usage: ``python -m tools.bench_capture [--scenario node-attack] [--repeat 5] [--processes]
-[--capture CAPTURE]`` (``--capture``: section 3 on that capture, nothing recorded)
+[--capture CAPTURE] [--no-replay]`` (``--capture``: section 3 on that capture, nothing
+recorded; ``--no-replay``: without section 3)
 """
 
 from __future__ import annotations
@@ -456,6 +457,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--proc-repeat", type=int, default=3)
     parser.add_argument("--messages", type=int, default=200_000)
     parser.add_argument(
+        "--no-replay", action="store_true", help="skip section 3 (replay), the longest"
+    )
+    parser.add_argument(
         "--capture",
         type=Path,
         default=None,
@@ -483,7 +487,8 @@ def main(argv: list[str] | None = None) -> int:
             capture = bench_overhead(scenario, args.repeat, work)
         if args.processes and args.capture is None:
             bench_processes(args.proc_repeat, work)
-        bench_replay(scenario, capture, args.repeat, work)
+        if not args.no_replay:
+            bench_replay(scenario, capture, args.repeat, work)
         bench_recorder(work, args.messages)
     print(f"load average at the end {os.getloadavg()[0]:.2f}")
     return 0
