@@ -422,6 +422,7 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
     mesh = _open_mesh(scenario.transport, n, run_id, gcs_addr is not None)
     relay = _GcsRelay(mesh.gcs_endpoint, gcs_addr) if gcs_addr is not None else None
     sel = selectors.DefaultSelector()
+    prepared: _MergePreparation | None = None
     try:
         for agent_id in scenario.swarm.ids:
             cmd = [sys.executable, "-m", "tools.cli", "agent", "--scenario", str(scenario_file),
@@ -496,6 +497,8 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
                 raise _AgentFailed([c for c in children if not c.ready], "did not start")
         timing["startup_s"] = time.perf_counter() - started
         epoch = time.time_ns() + (200_000_000 if scenario.clock == "realtime" else 0)
+        if record:  # the merge's imports and metadata while the agents fly, not after
+            prepared = _MergePreparation(scenario)
         for c in children:
             assert c.proc.stdin is not None
             c.proc.stdin.write(f"go {epoch}\n".encode())
@@ -550,7 +553,7 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
         if status == 0:
             status = 1
     merge_started = time.perf_counter()
-    capture = _merge(out, scenario, problems) if record else None
+    capture = _merge(out, scenario, problems, prepared) if record else None
     timing["merge_s"] = time.perf_counter() - merge_started
     report = build_report(scenario, summaries, wall_time_s=wall, run_id=run_id,
                           complete=status == 0, problems=problems,
@@ -623,19 +626,49 @@ def read_summaries(out: Path, ids: Sequence[int]) -> dict[int, dict[str, Any]]:
     return found
 
 
-def _merge(out: Path, scenario: Scenario, problems: list[str]) -> dict[str, Any] | None:
+def _merge_metadata(scenario: Scenario) -> dict[str, dict[str, str]]:
+    """The merged capture's metadata records (scenario, versions, how the agents ran)."""
+    from bridge.recorder import capture_metadata
+    from bridge.runtime import monitor_lag_for
+
+    run = {"clock": scenario.clock, "transport": scenario.transport,
+           "monitor_lag": str(monitor_lag_for(scenario.clock))}
+    return capture_metadata(scenario.name,
+                            scenario.source.read_text() if scenario.source else "", run)
+
+
+class _MergePreparation:
+    """:func:`_merge_metadata` (and the recorder's imports) on a thread started while the
+    agents run: the launcher idles then, and the merge at the end is waited for."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.metadata: dict[str, dict[str, str]] | None = None
+        self._thread = threading.Thread(target=self._run, args=(scenario,),
+                                        name="merge-preparation", daemon=True)
+        self._thread.start()
+
+    def _run(self, scenario: Scenario) -> None:
+        with contextlib.suppress(Exception):  # the merge redoes it and reports the failure
+            from bridge.recorder import merge  # noqa: F401 - imported for the merge
+            self.metadata = _merge_metadata(scenario)
+
+    def result(self, timeout_s: float = 10.0) -> dict[str, dict[str, str]] | None:
+        self._thread.join(timeout_s)
+        return self.metadata
+
+
+def _merge(out: Path, scenario: Scenario, problems: list[str],
+           prepared: _MergePreparation | None = None) -> dict[str, Any] | None:
     logs = sorted(out.glob("uav-*.mcap"), key=lambda p: int(p.stem.split("-")[1]))
     if not logs:
         return None
     try:
-        from bridge.recorder import capture_metadata, merge
-        from bridge.runtime import monitor_lag_for
+        from bridge.recorder import merge
 
-        run = {"clock": scenario.clock, "transport": scenario.transport,
-               "monitor_lag": str(monitor_lag_for(scenario.clock))}
-        result = merge(logs, out / "capture.mcap",
-                       metadata=capture_metadata(scenario.name, scenario.source.read_text()
-                                                 if scenario.source else "", run))
+        metadata = prepared.result() if prepared is not None else None
+        if metadata is None:
+            metadata = _merge_metadata(scenario)
+        result = merge(logs, out / "capture.mcap", metadata=metadata)
     except Exception as exc:  # noqa: BLE001 - a broken log must not lose the report
         problems.append(f"capture merge failed: {exc}")
         return None
