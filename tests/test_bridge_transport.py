@@ -220,7 +220,9 @@ def test_zenoh_recv_want_waits_for_that_many_samples() -> None:
         t0 = time.monotonic()
         while not b.recv(0.2) and time.monotonic() - t0 < DEADLINE_S:
             a.send(b"x")
-        while b.recv(0.3):  # drain the warm-up samples still in flight
+        # drain the warm-up samples still in flight (quiet for 1 s: on a loaded machine
+        # one came 0.3 s late and was taken for the first of the three)
+        while b.recv(1.0):
             pass
         sender = threading.Thread(target=lambda: [a.send(bytes([i])) or time.sleep(0.05)
                                                   for i in range(3)])
