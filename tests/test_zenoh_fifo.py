@@ -100,6 +100,22 @@ def test_burst_arrives_whole_in_order_and_no_wake_leaves_the_session() -> None:
         assert b.frames_received == received_before + len(frames)
 
 
+def test_a_burst_larger_than_the_old_channel_is_not_lost() -> None:
+    """100 000 frames sent before the receiver drains any: with a 65 536-sample channel
+    zenoh's thread blocked, the publisher's link was closed and a third were lost."""
+    a, b = _connected("fifo-big-burst")
+    with a, b:
+        n = 100_000
+        for i in range(n):
+            a.send(i.to_bytes(4, "little"))
+        got: list[bytes] = []
+        t0 = time.monotonic()
+        while len(got) < n and time.monotonic() - t0 < DEADLINE_S:
+            got += b.recv(0.5)
+        assert len(got) == n
+        assert got == [i.to_bytes(4, "little") for i in range(n)]
+
+
 def test_own_frames_and_environment() -> None:
     before = os.environ.get("ZENOH_RUNTIME")
     with ZenohTransport("fifo-own", 1) as t:

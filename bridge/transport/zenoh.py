@@ -96,8 +96,12 @@ ZENOH_RUNTIME = ("(app: (worker_threads: 1), rx: (handover: app), tx: (handover:
                  "acc: (handover: app), net: (handover: app))")
 """``ZENOH_RUNTIME`` (RON, read by zenoh when it first starts its runtimes in a
 process) of lockstep agents: every runtime handed over to one worker thread."""
-FIFO_CAPACITY = 1 << 16
-"""Samples the lockstep receive channel holds (a full channel blocks zenoh's thread)."""
+FIFO_CAPACITY = 1 << 22
+"""Samples the lockstep receive channel holds. Memory is taken as samples queue, not up
+front. A full channel blocks zenoh's thread, and a publisher blocked that long has its
+link closed by zenoh: frames are lost. With 65 536 a burst of 100 000 undrained frames
+lost a third of them; lockstep agents drain every tick, but a slow consumer must not lose
+frames silently, hence the margin (a 200 000-frame burst: 146 MB resident, all delivered)."""
 WAKE_SYSID = "wake"
 """Sender field of the session-local key the receive timer puts empty samples on."""
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]+$")
