@@ -205,6 +205,24 @@ def topic_channel_id(topic: str) -> int:
     return 16 * agent + _UAV_FAMILIES.index(family)
 
 
+def _take_definition(opcode: int, body: bytes, info: CaptureContents, defs: list[Any]) -> None:
+    """A channel or schema record of a chunk being copied: into ``info`` and ``defs``
+    (its id must be the one the recorder gives that topic or schema); other records
+    are ignored."""
+    if opcode == _OP_CHANNEL:
+        ch = Channel.read(ReadDataStream(io.BytesIO(body)))
+        if _known_channel_id(ch.topic) != ch.id:
+            raise _NotCopyable(f"channel {ch.topic} has id {ch.id}")
+        info.channels[ch.id] = ch
+        defs.append(ch)
+    elif opcode == _OP_SCHEMA:
+        sc = Schema.read(ReadDataStream(io.BytesIO(body)))
+        if _known_schema_id(sc) != sc.id:
+            raise _NotCopyable(f"schema {sc.name} has id {sc.id}")
+        info.schemas[sc.id] = sc
+        defs.append(sc)
+
+
 def _known_channel_id(topic: str) -> int | None:
     try:
         return topic_channel_id(topic)
@@ -956,18 +974,7 @@ def _chunk_groups(
             info.messages += len(entries) >> 1
             yield (current, defs, buf[start:rec_start], entries)
             defs, entries = [], []
-        if opcode == _OP_CHANNEL:
-            ch = Channel.read(ReadDataStream(io.BytesIO(buf[body:off])))
-            if _known_channel_id(ch.topic) != ch.id:
-                raise _NotCopyable(f"channel {ch.topic} has id {ch.id}")
-            info.channels[ch.id] = ch
-            defs.append(ch)
-        elif opcode == _OP_SCHEMA:
-            sc = Schema.read(ReadDataStream(io.BytesIO(buf[body:off])))
-            if _known_schema_id(sc) != sc.id:
-                raise _NotCopyable(f"schema {sc.name} has id {sc.id}")
-            info.schemas[sc.id] = sc
-            defs.append(sc)
+        _take_definition(opcode, buf[body:off], info, defs)
     if entries or defs:
         info.messages += len(entries) >> 1
         yield (current, defs, buf[start:end] if entries else b"", entries)
@@ -1064,18 +1071,7 @@ def _definitions(buf: bytes, start: int, stop: int, info: CaptureContents) -> li
         off = body + length
         if off > stop or opcode == _OP_MESSAGE:
             return None
-        if opcode == _OP_CHANNEL:
-            ch = Channel.read(ReadDataStream(io.BytesIO(buf[body:off])))
-            if _known_channel_id(ch.topic) != ch.id:
-                raise _NotCopyable(f"channel {ch.topic} has id {ch.id}")
-            info.channels[ch.id] = ch
-            defs.append(ch)
-        elif opcode == _OP_SCHEMA:
-            sc = Schema.read(ReadDataStream(io.BytesIO(buf[body:off])))
-            if _known_schema_id(sc) != sc.id:
-                raise _NotCopyable(f"schema {sc.name} has id {sc.id}")
-            info.schemas[sc.id] = sc
-            defs.append(sc)
+        _take_definition(opcode, buf[body:off], info, defs)
     return defs
 
 
