@@ -718,7 +718,72 @@ def _dispatch(
             top_channels()
         return walk(_chunk_data(record), info)
 
-    yield from tolerant_records(path, contents, None, chunk, loose)
+    def indexed_chunk(
+        record: bytes, info: CaptureContents, _wanted: frozenset[str] | None,
+        indexes: list[bytes] | None,
+    ) -> Iterator[None]:
+        if len(seen) != len(info.channels):
+            top_channels()
+        buf = _chunk_data(record)
+        plan = _indexed_messages(buf, indexes, info.channels) if indexes else None
+        if plan is None:  # definitions in the chunk, no or odd indexes: the record walk
+            return walk(buf, info)
+        per_channel, order = plan
+        for cid, n in per_channel.items():
+            counts[cid] = counts.get(cid, 0) + n
+        info.messages += len(order[0])
+        get = handlers.get
+        for cid, log_ns, start, stop in zip(*order, strict=True):
+            fn = get(cid)
+            if fn is not None:
+                fn(log_ns, buf[start:stop])
+        return iter((None,))
+
+    yield from tolerant_records(path, contents, None, chunk, loose, indexed_chunk)
+
+
+def _indexed_messages(
+    buf: bytes, indexes: list[bytes], channels: Mapping[int, Channel]
+) -> tuple[dict[int, int], tuple[list[int], list[int], list[int], list[int]]] | None:
+    """The messages of an uncompressed chunk located with its message index records:
+    ``({channel id: count}, (channel ids, log times, data starts, data stops))`` in file
+    order. None unless the chunk holds message records only, on known channels, laid end
+    to end exactly where the indexes say (anything else: the caller walks the records).
+    Log times are read from the records themselves, not from the indexes."""
+    import numpy as np
+
+    offsets = []
+    per_channel: dict[int, int] = {}
+    for rec in indexes:
+        if len(rec) < 6:
+            return None
+        cid, size = struct.unpack_from("<HI", rec)
+        if size % 16 or 6 + size != len(rec) or cid not in channels:
+            return None
+        pairs = np.frombuffer(rec, "<u8", size // 8, 6).reshape(-1, 2)
+        per_channel[cid] = per_channel.get(cid, 0) + len(pairs)
+        offsets.append((pairs[:, 1], cid))
+    if not offsets:
+        return None
+    offs = np.concatenate([o for o, _ in offsets]).astype(np.int64)
+    cids = np.concatenate([np.full(len(o), c, np.int64) for o, c in offsets])
+    order = np.argsort(offs, kind="stable")
+    offs, cids = offs[order], cids[order]
+    end = len(buf)
+    if offs[0] != 0 or offs[-1] > end - _MSG_RECORD_PEEK.size:
+        return None
+    u8 = np.frombuffer(buf, np.uint8)
+    if not (u8[offs] == _OP_MESSAGE).all():
+        return None
+    fields = u8[offs[:, None] + np.arange(1, 23)].copy()  # length, channel, seq, log time
+    lens = fields[:, 0:8].view("<u8").ravel().astype(np.int64)
+    stops = offs + 9 + lens
+    if (lens < 22).any() or stops[-1] != end or (stops[:-1] != offs[1:]).any():
+        return None
+    if (fields[:, 8:10].view("<u2").ravel() != cids).any():
+        return None
+    logs = fields[:, 14:22].view("<u8").ravel()
+    return per_channel, (cids.tolist(), logs.tolist(), (offs + 31).tolist(), stops.tolist())
 
 
 def _read_exact(stream: IO[bytes], n: int) -> bytes:

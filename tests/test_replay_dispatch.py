@@ -59,3 +59,42 @@ def test_dispatch_gives_what_the_sequential_reader_gives(
         for cid, log_ns, data in read_selected(path, sel_info, lambda ch: ch.topic in WANTED)
     ]
     assert sel == want and sel_info.counts == info.counts
+
+
+def _chunks_with_indexes(path: Path) -> list[tuple[bytes, list[bytes] | None]]:
+    """(uncompressed chunk, its message index bodies) for every chunk of ``path``."""
+    from bridge.mcap_io import _chunk_data, tolerant_records
+
+    found: list[tuple[bytes, list[bytes] | None]] = []
+
+    def grab(record, _info, _wanted, indexes):
+        found.append((_chunk_data(record), indexes))
+        return iter(())
+
+    for _ in tolerant_records(path, CaptureContents(path), None, indexed=grab):
+        pass
+    return found
+
+
+def test_the_message_indexes_locate_the_chunks_and_odd_ones_are_refused(capture: Path) -> None:
+    """Replay's fast path: a chunk of message records only is located through its message
+    indexes (most chunks of a capture); indexes that do not describe the chunk exactly,
+    or name an unknown channel, give None and the caller walks the records."""
+    import struct
+
+    from bridge.mcap_io import _indexed_messages
+
+    _, info = _dispatched(capture)
+    chunks = _chunks_with_indexes(capture)
+    plans = [(buf, idx, _indexed_messages(buf, idx, info.channels)) for buf, idx in chunks if idx]
+    located = [(buf, idx, p) for buf, idx, p in plans if p is not None]
+    assert len(located) >= len(chunks) // 2
+    buf, idx, (per_channel, (cids, logs, starts, stops)) = located[len(located) // 2]
+    assert sum(per_channel.values()) == len(cids) and stops[-1] == len(buf)
+    assert all(a < b for a, b in zip(stops[:-1], starts[1:], strict=True))
+    assert _indexed_messages(buf, idx[1:], info.channels) is None  # a channel left out
+    assert _indexed_messages(buf, idx, {}) is None  # unknown channels
+    cid, size = struct.unpack_from("<HI", idx[0])
+    log, off = struct.unpack_from("<QQ", idx[0], 6)
+    shifted = idx[0][:6] + struct.pack("<QQ", log, off + 1) + idx[0][22:]
+    assert _indexed_messages(buf, [shifted, *idx[1:]], info.channels) is None
