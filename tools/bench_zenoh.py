@@ -10,7 +10,7 @@ a warm-up; the figure per round is the mean over workers.
 Variants (``--variants``, comma separated, run interleaved A B A B ...):
 
 * ``transport:ROOT`` -- ``bridge.transport.zenoh.ZenohTransport`` imported from
-  the code tree ``ROOT`` (e.g. ``/work/main`` against an old ``git worktree``);
+  the code tree ``ROOT`` (e.g. ``.`` against an old ``git worktree``);
 * ``cb`` -- raw zenoh, a plain Python callable (zenoh runs it on a thread of its
   own, indirect), deque + Condition;
 * ``direct`` -- raw zenoh, ``handlers.Callback(fn, indirect=False)`` (run on the
@@ -33,9 +33,9 @@ steady-state speed (scenario seconds per second of the run phase).
 
 Usage::
 
-    python tools/bench_zenoh.py [--variants transport:/work/main,cb,direct,fifo,udp]
+    python tools/bench_zenoh.py [--variants transport:.,cb,direct,fifo,udp]
         [--rounds 3] [--ticks 1500] [--agents 6] [--size 200]
-    python tools/bench_zenoh.py --swarm /tmp/old,/work/main [--rounds 4]
+    python tools/bench_zenoh.py --swarm ../old,. [--rounds 4]
         [--scenario hexagon] [--transport zenoh]
 """
 
