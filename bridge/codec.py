@@ -314,10 +314,9 @@ def monitor_from_message(msg: Any) -> MonitorReport:
     """Decode a ``MAVGUARD_MONITOR``; raises :class:`CodecError` on out-of-range fields."""
     _expect(msg, "MAVGUARD_MONITOR")
     n = msg.count
-    if msg.outcome >= len(OUTCOMES) or n > MAX_SUSPECTS:
+    if (msg.outcome >= len(OUTCOMES) or n > MAX_SUSPECTS or n > len(msg.suspects)
+            or n > len(msg.statistics) or n > len(msg.thresholds)):
         raise CodecError(f"MAVGUARD_MONITOR out of range: outcome={msg.outcome} count={n}")
-    if n > len(msg.suspects) or n > len(msg.statistics) or n > len(msg.thresholds):
-        raise IndexError("list index out of range")  # as indexing them did
     residuals = tuple(zip(map(int, msg.suspects[:n]), map(float, msg.statistics[:n]),
                           map(float, msg.thresholds[:n]), strict=True))
     # MonitorReport(...) without the frozen dataclass's per-field object.__setattr__

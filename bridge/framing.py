@@ -176,24 +176,18 @@ def _make_decoder(cls: Any) -> _Decoder:
             args = [a.rstrip(b"\x00") if isinstance(a, bytes) else a for a in args]
         if template is None:
             m = cls(*args)
-            m._header = header(msgid, flags, raw[3], plen, seq, sysid, compid)
-            m._msgbuf = bytearray(raw)
-            m._payload = payload
-            m._crc = raw[end] | (raw[end + 1] << 8)
-            if flags & IFLAG_SIGNED:
-                m._link_id = raw[end + CRC_LEN]
-            return m
-        # what cls(*args) and the assignments above give, without running the constructor
-        d = template.copy()
-        d.update(zip(names, args, strict=True))
+            d = m.__dict__
+        else:  # what cls(*args) gives, without running the constructor
+            d = template.copy()
+            d.update(zip(names, args, strict=True))
+            m = new(cls)
+            m.__dict__ = d
         d["_header"] = header(msgid, flags, raw[3], plen, seq, sysid, compid)
         d["_msgbuf"] = bytearray(raw)
         d["_payload"] = payload
         d["_crc"] = raw[end] | (raw[end + 1] << 8)
         if flags & IFLAG_SIGNED:
             d["_link_id"] = raw[end + CRC_LEN]
-        m = new(cls)
-        m.__dict__ = d
         return m
 
     names = tuple(cls.fieldnames)

@@ -112,7 +112,7 @@ class UdpTransport(TransportBase):
 
     def recv(self, timeout_s: float, want: int = 1) -> list[bytes]:
         """All queued datagrams, waiting up to ``timeout_s`` for the first one (``want``
-        is ignored: select wakes at the first datagram)."""
+        is ignored: the wait ends at the first datagram)."""
         if self.closed:
             raise TransportError("recv on a closed UDP transport")
         if timeout_s > 0:
