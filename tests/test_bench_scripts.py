@@ -36,3 +36,14 @@ def test_bench_paper_runs_one_cell() -> None:
                "--clocks", "lockstep")
     assert "hexagon       udp lockstep   pass" in out
     assert "0 of the cells failed" in out
+
+
+def test_bench_machine_lockstep_runs_small_barriers() -> None:
+    out = _run("tools/bench_machine.py", "--lockstep", "--sizes", "3", "--work-us", "0,50",
+               "--fanout", "all,ring", "--ticks", "200", timeout=60)
+    rows = [line.split() for line in out.splitlines() if line.split()[:1] == ["3"]]
+    assert [(r[1], r[2]) for r in rows] == [("all", "0"), ("all", "50"),
+                                            ("ring", "0"), ("ring", "50")]
+    for r in rows:
+        ticks_per_s, speed = float(r[3]), float(r[4])
+        assert ticks_per_s > 0 and abs(speed - ticks_per_s / 50) < 0.1

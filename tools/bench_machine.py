@@ -29,6 +29,23 @@ Usage::
 
 Children lower their niceness to -10 when allowed, as realtime agents do. Run
 it on a quiet machine: other load shows in every figure.
+
+``--lockstep`` measures the floor under the lockstep target instead (issue 3:
+steady state >= 20x real time): ``N`` bare processes, pinned round robin to the
+cores as lockstep agents pin themselves, run a barrier as fast as they can. At
+tick *k* a process sends one datagram to each of its ``fan-out`` peers (the
+broadcast with its marker), blocks until it holds the tick-*k* datagram of
+every peer it waits for (the barrier), then burns ``W`` µs of CPU (the step,
+whose result the next tick broadcasts): the order of an agent's tick. ``all``: every other process (what mavguard's lockstep
+does today: every agent waits for every live agent's marker); ``ring``: its two
+cycle-graph neighbours only. Printed per (N, fan-out, W): ticks per second of
+the slowest process, the speed-up over real time at ``rate`` Hz, CPU per
+process-tick and the context switches per process-tick. Compare ``W`` with the
+step cost of one agent in one process (``bench_swarm``'s in-process figure,
+about 0.14 ms)::
+
+    python tools/bench_machine.py --lockstep [--sizes 6] [--work-us 0,140,250]
+                                  [--fanout all,ring] [--ticks 2000]
 """
 
 from __future__ import annotations
@@ -153,6 +170,108 @@ def run_size(n: int, work_us: float, duration_s: float, rate_hz: float) -> dict[
     }
 
 
+def _lockstep_child(idx: int, n: int, sock: socket.socket, ports: list[int], ring: bool,
+                    ticks: int, work_ns: int, conn: Any) -> None:
+    cores = sorted(os.sched_getaffinity(0))
+    if len(cores) > 1:
+        os.sched_setaffinity(0, {cores[idx % len(cores)]})
+    peers = [(idx - 1) % n, (idx + 1) % n] if ring else [j for j in range(n) if j != idx]
+    addrs = [("127.0.0.1", ports[j]) for j in peers]
+    want = len(peers)
+    sock.setblocking(True)
+    sock.settimeout(5.0)
+    early: dict[int, int] = {}
+    now = time.perf_counter_ns
+    conn.recv()  # go
+    usage0 = resource.getrusage(resource.RUSAGE_SELF)
+    t0 = now()
+    for k in range(ticks):
+        msg = idx.to_bytes(2, "little") + k.to_bytes(4, "little")
+        for a in addrs:
+            sock.sendto(msg, a)
+        have = early.pop(k, 0)
+        while have < want:
+            data = sock.recv(64)
+            tick = int.from_bytes(data[2:6], "little")
+            if tick == k:
+                have += 1
+            else:
+                early[tick] = early.get(tick, 0) + 1
+        end = now() + work_ns
+        while now() < end:
+            pass
+    wall = (now() - t0) / 1e9
+    usage1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = (usage1.ru_utime - usage0.ru_utime) + (usage1.ru_stime - usage0.ru_stime)
+    switches = (usage1.ru_nvcsw - usage0.ru_nvcsw) + (usage1.ru_nivcsw - usage0.ru_nivcsw)
+    conn.send((wall, cpu, switches))
+    conn.close()
+
+
+def run_lockstep(n: int, ring: bool, work_us: float, ticks: int) -> dict[str, Any]:
+    """One barrier of ``n`` bare processes; its figures (None values if one failed)."""
+    ctx = get_context("fork")
+    socks = []
+    for _ in range(n):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        socks.append(s)
+    ports = [s.getsockname()[1] for s in socks]
+    procs, pipes, gos = [], [], []
+    for i, s in enumerate(socks):
+        parent, child = ctx.Pipe(duplex=True)
+        p = ctx.Process(target=_lockstep_child,
+                        args=(i, n, s, ports, ring, ticks, int(work_us * 1000), child),
+                        daemon=True)
+        p.start()
+        procs.append(p)
+        pipes.append(parent)
+    time.sleep(0.2 + 0.01 * n)
+    for pipe in pipes:
+        pipe.send("go")
+    results = []
+    deadline = time.monotonic() + 30 + 0.01 * n * ticks / 100
+    for p, pipe in zip(procs, pipes, strict=True):
+        if pipe.poll(max(0.1, deadline - time.monotonic())):
+            results.append(pipe.recv())
+        p.join(timeout=max(0.1, deadline - time.monotonic()))
+        if p.is_alive():
+            p.kill()
+            p.join(timeout=2)
+    for s in socks:
+        s.close()
+    if len(results) < n:
+        return {"done": len(results)}
+    wall = max(r[0] for r in results)
+    return {
+        "done": n, "ticks_per_s": ticks / wall,
+        "cpu_ms": 1000 * statistics.fmean(r[1] for r in results) / ticks,
+        "switches": statistics.fmean(r[2] for r in results) / ticks,
+    }
+
+
+def main_lockstep(args: argparse.Namespace) -> int:
+    sizes = [int(x) for x in args.sizes.split(",")]
+    works = [float(x) for x in args.work_us.split(",")]
+    fanouts = args.fanout.split(",")
+    print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}; "
+          f"lockstep barrier, {args.ticks} ticks, speed-up at {args.rate:g} Hz")
+    print(f"{'N':>4} {'fan-out':>8} {'work us':>8} {'ticks/s':>9} {'x real':>7} "
+          f"{'CPU ms/tick':>12} {'switches/tick':>14}")
+    for n in sizes:
+        for fan in fanouts:
+            for w in works:
+                r = run_lockstep(n, fan == "ring", w, args.ticks)
+                if r["done"] < n:
+                    print(f"{n:>4} {fan:>8} {w:>8.0f}  ({n - r['done']} processes did not report)")
+                    continue
+                print(f"{n:>4} {fan:>8} {w:>8.0f} {r['ticks_per_s']:>9.0f} "
+                      f"{r['ticks_per_s'] / args.rate:>7.1f} {r['cpu_ms']:>12.3f} "
+                      f"{r['switches']:>14.2f}", flush=True)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     ap.add_argument("--sizes", default="6,12,24,50")
@@ -160,7 +279,17 @@ def main(argv: list[str] | None = None) -> int:
                     help="CPU burnt per tick per process, µs (comma list)")
     ap.add_argument("--duration", type=float, default=4.0, help="seconds per swarm")
     ap.add_argument("--rate", type=float, default=50.0, help="tick rate, Hz")
+    ap.add_argument("--lockstep", action="store_true",
+                    help="measure a lockstep barrier's speed instead (see the docstring)")
+    ap.add_argument("--fanout", default="all,ring", help="lockstep: all and/or ring")
+    ap.add_argument("--ticks", type=int, default=2000, help="lockstep: ticks per run")
     args = ap.parse_args(argv)
+    if args.lockstep:
+        if args.sizes == ap.get_default("sizes"):
+            args.sizes = "6"
+        if args.work_us == ap.get_default("work_us"):
+            args.work_us = "0,140,250"
+        return main_lockstep(args)
     sizes = [int(x) for x in args.sizes.split(",")]
     works = [float(x) for x in args.work_us.split(",")]
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}; "
