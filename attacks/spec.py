@@ -345,6 +345,31 @@ def parse_attack_table(table: Mapping[str, Any], *, agents: Sequence[int], durat
                      label=label)
 
 
+def attack_table(spec: AttackSpec) -> dict[str, Any]:
+    """The ``[[attack]]`` table that :func:`parse_attack_table` reads back as ``spec``.
+
+    Every key is explicit (defaults filled in); keys whose value is None (no
+    ``stop_s``, no ``seed``, the unused one of ``record_s`` / ``replay_lag_s``)
+    are left out, which is how a table says None.
+    """
+    keys = _KIND_KEYS[spec.kind]
+    table: dict[str, Any] = {"kind": spec.kind}
+    if spec.target is not None:
+        table["target"] = spec.target
+    table["start_s"] = spec.start_s
+    if spec.stop_s is not None:
+        table["stop_s"] = spec.stop_s
+    table["keyed"] = spec.keyed
+    if "axis" in keys:
+        table["axis"] = spec.axis
+    if "magnitude" in keys:
+        table["magnitude"] = spec.magnitude
+    if "via" in keys:
+        table["via"] = spec.via
+    table.update((k, v) for k, v in spec.params.items() if v is not None)
+    return table
+
+
 def _cli_value(text: str) -> Any:
     low = text.strip().lower()
     if low in ("true", "yes", "on"):
@@ -398,5 +423,5 @@ def parse_attack_cli(spec: str, *, target: int | None = None,
                      label=label)
 
 
-__all__ = ["AXES", "AXIS_FIELDS", "AXIS_INDEX", "KINDS", "AttackSpec", "Params",
+__all__ = ["AXES", "AXIS_FIELDS", "AXIS_INDEX", "KINDS", "AttackSpec", "Params", "attack_table",
            "parse_attack_cli", "parse_attack_table"]

@@ -137,9 +137,8 @@ def run(args: argparse.Namespace) -> int:
 
         plan = AgentPlan.from_scenario(scenario, agent_id)
         if not args.no_record:
-            toml_text = scenario.source.read_text() if scenario.source else ""
             recorder = Recorder(out / f"uav-{agent_id}.mcap",
-                                metadata=capture_metadata(scenario.name, toml_text,
+                                metadata=capture_metadata(scenario.name, scenario.toml(),
                                                           {"run_id": args.run_id,
                                                            "agent": str(agent_id),
                                                            "transport": scenario.transport,

@@ -408,7 +408,7 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
     for stale in list(out.glob("uav-*.json")) + list(out.glob("uav-*.mcap")):
         stale.unlink()
     scenario_file = out / "scenario.toml"
-    scenario_file.write_text(scenario.source.read_text() if scenario.source else "")
+    scenario_file.write_text(scenario.toml())  # the agents read exactly this scenario
     gcs_addr = parse_gcs(gcs) if gcs else None
     precompile_project()
     run_id = f"{scenario.name}-{uuid.uuid4().hex[:12]}"
@@ -633,8 +633,7 @@ def _merge_metadata(scenario: Scenario) -> dict[str, dict[str, str]]:
 
     run = {"clock": scenario.clock, "transport": scenario.transport,
            "monitor_lag": str(monitor_lag_for(scenario.clock))}
-    return capture_metadata(scenario.name,
-                            scenario.source.read_text() if scenario.source else "", run)
+    return capture_metadata(scenario.name, scenario.toml(), run)
 
 
 class _MergePreparation:

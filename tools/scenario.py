@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import math
 import re
 import tomllib
@@ -25,7 +26,7 @@ from typing import Any
 
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
 from agents.errors import ConfigError
-from attacks.spec import AttackSpec, parse_attack_table
+from attacks.spec import AttackSpec, attack_table, parse_attack_table
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 CLOCKS = ("lockstep", "realtime")
@@ -80,6 +81,24 @@ class Scenario:
     def period_ns(self) -> int:
         """Tick period in integer nanoseconds: ``round(1e9 / rate_hz)``."""
         return int(round(1e9 / self.rate_hz))
+
+    def toml(self) -> str:
+        """TOML text that reads back as this scenario: what agent processes load and
+        what a capture stores (replay rebuilds the scenario from it).
+
+        The source file's own text (its comments kept) while it still describes this
+        scenario; otherwise (built from a dict, changed with ``dataclasses.replace``,
+        or the file edited since) the scenario written out in full by
+        :func:`scenario_table`.
+        """
+        if self.source is not None:
+            try:
+                text = self.source.read_text()
+                if scenario_from_dict(tomllib.loads(text), source=self.source) == self:
+                    return text
+            except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, ConfigError):
+                pass
+        return dump_toml(scenario_table(self))
 
 
 def builtin_names() -> list[str]:
@@ -172,6 +191,104 @@ def overrides(
             raise ConfigError(f"--clock must be one of {', '.join(CLOCKS)}, got {clock!r}")
         changes["clock"] = clock
     return dataclasses.replace(scenario, **changes) if changes else scenario
+
+
+def scenario_table(scenario: Scenario) -> dict[str, Any]:
+    """The parsed-TOML form of ``scenario`` (:func:`scenario_from_dict` reads it back
+    as an equal scenario): every key explicit, the signing key as 64 hex characters,
+    the graph and formation by name when the name still gives the same edges and
+    offsets, else as explicit ``edges`` and ``offsets``."""
+    from agents import formation
+    from agents.graph import parse_graph
+
+    sw = scenario.swarm
+    swarm: dict[str, Any] = {"agents": sw.agents, "axes": sw.axes, "initial": sw.initial,
+                             "initial_spread_m": sw.initial_spread_m, "radius_m": sw.radius_m}
+    try:
+        named_graph = tuple(parse_graph(sw.graph_name, sw.agents).edges) == sw.edges
+    except ConfigError:
+        named_graph = False
+    if named_graph:
+        swarm["graph"] = sw.graph_name
+    else:
+        swarm["edges"] = [list(e) for e in sw.edges]
+    builders = {"hexagon": formation.hexagon, "circle": formation.circle, "line": formation.line}
+    build = builders.get(sw.formation_name)
+    try:
+        named_formation = build is not None and tuple(
+            tuple(float(v) for v in row) for row in build(sw.agents, sw.radius_m, sw.axes)
+        ) == sw.offsets
+    except (ConfigError, ValueError):
+        named_formation = False
+    if named_formation:
+        swarm["formation"] = sw.formation_name
+    else:
+        swarm["offsets"] = [list(o) for o in sw.offsets]
+    table: dict[str, Any] = {
+        "name": scenario.name,
+        "description": scenario.description,
+        "duration_s": scenario.duration_s,
+        "rate_hz": scenario.rate_hz,
+        "seed": scenario.seed,
+        "clock": scenario.clock,
+        "transport": scenario.transport,
+        "lockstep_timeout_s": scenario.lockstep_timeout_s,
+        "swarm": swarm,
+        "vehicle": dataclasses.asdict(scenario.vehicle),
+        "monitor": dataclasses.asdict(scenario.monitor),
+        "signing": {"enabled": scenario.signing.enabled, "key": scenario.signing.key.hex(),
+                    "link_id": scenario.signing.link_id},
+    }
+    if scenario.attacks:
+        table["attack"] = [attack_table(a) for a in scenario.attacks]
+    return table
+
+
+def dump_toml(data: Mapping[str, Any]) -> str:
+    """TOML text of ``data`` (what ``tomllib.loads`` reads back): scalars and arrays of
+    scalars, nested tables and arrays of tables; a None value leaves its key out."""
+    lines: list[str] = []
+    _dump_table(data, [], lines)
+    return "\n".join(lines).strip() + "\n"
+
+
+def _dump_table(data: Mapping[str, Any], path: list[str], lines: list[str]) -> None:
+    tables = {k: v for k, v in data.items() if isinstance(v, Mapping)}
+    arrays = {k: v for k, v in data.items()
+              if isinstance(v, list) and v and all(isinstance(x, Mapping) for x in v)}
+    for key, value in data.items():
+        if value is not None and key not in tables and key not in arrays:
+            lines.append(f"{_toml_key(key)} = {_toml_value(value)}")
+    for key, value in tables.items():
+        lines += ["", f"[{'.'.join(_toml_key(k) for k in (*path, key))}]"]
+        _dump_table(value, [*path, key], lines)
+    for key, items in arrays.items():
+        for item in items:
+            lines += ["", f"[[{'.'.join(_toml_key(k) for k in (*path, key))}]]"]
+            _dump_table(item, [*path, key], lines)
+
+
+def _toml_key(key: str) -> str:
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else _toml_string(key)
+
+
+def _toml_string(text: str) -> str:
+    # a JSON string is a TOML basic string once DEL, which TOML wants escaped, is too
+    return json.dumps(text, ensure_ascii=False).replace("\x7f", "\\u007f")
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return repr(value)  # shortest text that reads back as the same float; inf, nan
+    if isinstance(value, str):
+        return _toml_string(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"no TOML form for {type(value).__name__}: {value!r}")
 
 
 # --------------------------------------------------------------------------- tables
