@@ -12,9 +12,15 @@ Figures (issue 3, "Performance"):
   and the largest per-agent resident memory (target <= 80 MB). The largest
   size with < 1 % misses is reported (target >= 50 agents).
 
+* ``--rt-rates 10,50,200`` instead: 6 realtime agents at each tick rate,
+  CPU per agent-tick. The work per tick is the same at every rate, so what
+  grows as the rate falls is what the sleep between ticks costs (a process
+  that comes back after a long sleep finds its caches cold).
+
 Usage::
 
     python tools/bench_swarm.py [--sizes 6,12,24,50] [--rt-duration 5] [--quick]
+    python tools/bench_swarm.py --rt-rates 10,50,200 [--rt-duration 5]
 
 Every run is a real launch (one OS process per agent); the machine's load
 (other processes) shows in the figures, so run it on a quiet machine.
@@ -39,7 +45,7 @@ from tools.scenario import load_scenario, overrides  # noqa: E402
 RT_SCENARIO = """
 name = "rt-{n}"
 duration_s = {duration}
-rate_hz = 50
+rate_hz = {rate}
 seed = 1
 clock = "realtime"
 [swarm]
@@ -88,12 +94,12 @@ def _lockstep(transport: str, record: bool, repeats: int, tmp: Path) -> dict[str
 
 
 def _realtime(n: int, duration: float, transport: str, record: bool, monitor: bool,
-              tmp: Path) -> dict[str, Any]:
-    path = tmp / f"rt-{n}.toml"
+              tmp: Path, rate: int = 50) -> dict[str, Any]:
+    path = tmp / f"rt-{n}-{rate}.toml"
     path.write_text(RT_SCENARIO.format(n=n, duration=duration, radius=max(2.0, n / 3),
-                                       monitor="true" if monitor else "false"))
+                                       monitor="true" if monitor else "false", rate=rate))
     scenario = overrides(load_scenario(path), transport=transport)
-    res = launch(scenario, tmp / f"rt-{n}-{transport}", quiet=True, record=record)
+    res = launch(scenario, tmp / f"rt-{n}-{rate}-{transport}", quiet=True, record=record)
     rep = res.report
     rt = rep["runtime"]
     p50 = [s for s in _agent_field(res.out_dir, n, "latency_p50_ms") if s is not None]
@@ -103,7 +109,7 @@ def _realtime(n: int, duration: float, transport: str, record: bool, monitor: bo
         "agents": n,
         "status": res.status,
         "miss_rate": rt.get("deadline_miss_rate"),
-        "held_rate": rt.get("missing_inputs", 0) / max(1, 2 * n * round(duration * 50)),
+        "held_rate": rt.get("missing_inputs", 0) / max(1, 2 * n * round(duration * rate)),
         "late_ticks": rt.get("late_ticks"),
         "p50_ms": statistics.median(p50) if p50 else None,
         "p95_ms": max(p95) if p95 else None,
@@ -139,7 +145,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--transports", default="zenoh,udp", help="lockstep transports to run")
     ap.add_argument("--capture", choices=("both", "on", "off"), default="both",
                     help="lockstep runs with the MCAP capture, without, or both")
+    ap.add_argument("--rt-rates", default="",
+                    help="instead of the sweeps: 6 realtime agents at each of these tick rates "
+                         "(Hz, e.g. 10,50,200), twice, interleaved: CPU per agent-tick")
     args = ap.parse_args(argv)
+    if args.rt_rates:
+        return _rates([int(r) for r in args.rt_rates.split(",")], args)
     if args.quick:
         args.repeats, args.sizes = 1, "6,12"
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}; "
@@ -191,6 +202,23 @@ def main(argv: list[str] | None = None) -> int:
             print(f"CPU budget from the last size run: {cpu_ms:.2f} ms per agent-tick -> "
                   f"{cores} cores hold about {int(cores * 1000 / (50 * cpu_ms))} agents at 50 Hz "
                   "(CPU per tick grows when other jobs compete for the cores)")
+    return 0
+
+
+def _rates(rates: list[int], args: argparse.Namespace) -> int:
+    """The same work per tick at several tick rates: what the sleep between ticks costs."""
+    print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}")
+    print(f"realtime, 6 agents, {args.rt_duration:g} s, {args.rt_transport}, circle + cycle "
+          "graph, monitor on, no capture; the same step at each rate, rounds interleaved")
+    print(f"{'rate Hz':>7} {'round':>5} {'CPU ms/agent-tick':>18} {'misses':>8} {'late':>6}")
+    with tempfile.TemporaryDirectory(prefix="mavguard-bench-") as tmp_name:
+        for rnd in (1, 2):
+            for rate in rates:
+                r = _realtime(6, args.rt_duration, args.rt_transport, False, True,
+                              Path(tmp_name), rate)
+                print(f"{rate:7d} {rnd:5d} {_fmt(r['cpu_ms'], 18)} "
+                      f"{100 * (r['miss_rate'] or 0):7.2f}% {r['late_ticks']:6d}"
+                      + ("" if r["status"] == 0 else "  (failed)"), flush=True)
     return 0
 
 
