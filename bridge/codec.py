@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.errors import CodecError
+from agents.events import Report, new_report, new_residual
 from bridge.dialect import mavguard as dialect
 from bridge.framing import (
     CRC_LEN,
@@ -81,6 +82,7 @@ __all__ = [
     "monitor_from_message",
     "monitor_message",
     "new_mavlink",
+    "report_from_message",
     "state_from_message",
     "state_message",
     "statustext_from_messages",
@@ -329,6 +331,28 @@ def monitor_from_message(msg: Any) -> MonitorReport:
 
 _new = object.__new__
 _set = object.__setattr__
+
+
+def report_from_message(sender: int, msg: Any) -> Report:
+    """The :class:`agents.events.Report` of a ``MAVGUARD_MONITOR`` from ``sender``.
+
+    The same object (fields, types, residual order) as building it from
+    :func:`monitor_from_message` (``Report(sender, info.tick, info.outcome,
+    info.candidate, info.ready, tuple(Residual(*r) for r in info.residuals))``), in
+    one step for the receive path; raises :class:`CodecError` where that one does.
+    """
+    if msg.get_type() != "MAVGUARD_MONITOR":
+        raise CodecError(f"expected MAVGUARD_MONITOR, got {msg.get_type()}")
+    n = msg.count
+    outcome = msg.outcome
+    suspects, statistics, thresholds = msg.suspects, msg.statistics, msg.thresholds
+    if (outcome >= len(OUTCOMES) or n > MAX_SUSPECTS or n > len(suspects)
+            or n > len(statistics) or n > len(thresholds)):
+        raise CodecError(f"MAVGUARD_MONITOR out of range: outcome={outcome} count={n}")
+    residuals = tuple(map(new_residual, map(int, suspects[:n]), map(float, statistics[:n]),
+                          map(float, thresholds[:n])))
+    return new_report(sender, int(msg.tick), OUTCOMES[outcome], int(msg.candidate),
+                      bool(msg.ready), residuals)
 
 
 @dataclass(frozen=True)

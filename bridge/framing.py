@@ -49,8 +49,10 @@ __all__ = [
     "MAX_PAYLOAD_LEN",
     "SIGNATURE_LEN",
     "STX",
+    "VIEW_DECODERS",
     "FrameScanner",
     "FrameStatus",
+    "MessageView",
     "Scanned",
     "crc_extra",
     "decode_frame",
@@ -193,7 +195,66 @@ def _make_decoder(cls: Any) -> _Decoder:
     names = tuple(cls.fieldnames)
     template = _plain_template(cls, names, take(unpack(bytes(size))))
     new = object.__new__
+    view = _view_class(cls, names) if template is not None and not has_bytes else None
+    if view is not None:
+        new_view = tuple.__new__
+        if take is tuple:
+
+            def decode_view(raw: bytes, plen: int, flags: int, seq: int, sysid: int,
+                            compid: int) -> Any:
+                if plen == size:
+                    return new_view(view, unpack(raw[HEADER_LEN:HEADER_LEN + plen]))
+                payload = raw[HEADER_LEN:HEADER_LEN + plen]
+                return new_view(view, unpack(payload.ljust(size, b"\0") if plen < size
+                                             else payload[:size]))
+        else:
+
+            def decode_view(raw: bytes, plen: int, flags: int, seq: int, sysid: int,
+                            compid: int) -> Any:
+                payload = raw[HEADER_LEN:HEADER_LEN + plen]
+                if plen == size:
+                    t = unpack(payload)
+                elif plen < size:
+                    t = unpack(payload.ljust(size, b"\0"))
+                else:
+                    t = unpack(payload[:size])
+                return new_view(view, take(t))
+
+        _VIEW_DECODERS[msgid] = decode_view
+    else:
+        _VIEW_DECODERS[msgid] = decode
     return decode
+
+
+class MessageView(tuple):  # type: ignore[type-arg]
+    """Base of the field views of :data:`VIEW_DECODERS`: a tuple of the message's fields
+    (constructor order) read by name like the pymavlink message's attributes."""
+
+    __slots__ = ()
+    id: int = -1
+    msgname: str = ""
+    _type: str = ""
+
+    def get_type(self) -> str:
+        return self._type
+
+    def get_msgId(self) -> int:  # noqa: N802 - pymavlink's name
+        return self.id
+
+
+def _view_class(cls: Any, names: tuple[str, ...]) -> type[MessageView] | None:
+    """The :class:`MessageView` subclass of message class ``cls`` (fields ``names``); None
+    when a field name is one of the view's own attributes (the full message is built)."""
+    if any(n in _VIEW_OWN for n in names):  # (tuple's count and index may be shadowed)
+        return None
+    body: dict[str, Any] = {n: property(itemgetter(i)) for i, n in enumerate(names)}
+    body.update(__slots__=(), id=int(cls.id), msgname=cls.msgname, _type=cls.msgname,
+                _fieldnames=list(cls.fieldnames))
+    return type(f"{cls.__name__}_view", (MessageView,), body)
+
+
+_VIEW_OWN = frozenset({"id", "msgname", "_type", "_fieldnames", "get_type", "get_msgId"})
+_VIEW_DECODERS: dict[int, _Decoder] = {}
 
 
 def _plain_template(cls: Any, names: tuple[str, ...],
@@ -226,6 +287,12 @@ DECODERS: Mapping[int, _Decoder] = MappingProxyType(
 )
 """``msgid -> decode(raw, plen, flags, seq, sysid, compid)``: :func:`decode_payload`
 without the lookup, for every message id of the dialect."""
+VIEW_DECODERS: Mapping[int, _Decoder] = MappingProxyType(_VIEW_DECODERS)
+""":data:`DECODERS` for readers of fields only (``bridge.runtime.InputAssembler``): the
+messages whose constructor only stores its arguments and that have no char array come out
+as a :class:`MessageView` (a tuple of the same field values, readable by name, with
+``get_type``, ``id`` and ``msgname``; no header, buffer, CRC or signed flag); the others
+as :data:`DECODERS` builds them. ~4x cheaper to build than the full message object."""
 _CRC_EXTRA: dict[int, int] = {
     msgid: int(cls.crc_extra) for msgid, cls in dialect.mavlink_map.items()
 }

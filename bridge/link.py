@@ -29,14 +29,14 @@ from __future__ import annotations
 import hashlib
 import logging
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from typing import Any, NamedTuple
 
 from agents.config import SigningConfig
 from agents.errors import CodecError
 from bridge import codec
-from bridge.framing import DECODERS, _crc_bytes, whole_frame
+from bridge.framing import DECODERS, VIEW_DECODERS, MessageView, _crc_bytes, whole_frame
 from bridge.signing import (
     Signer,
     TimestampSource,
@@ -218,6 +218,21 @@ class Link:
         deliver frames) skips the scanner: :func:`bridge.framing.whole_frame`
         says so, with the scanner's verdict for it.
         """
+        return self._receive(data, t_ns, DECODERS)
+
+    def receive_views(self, data: bytes, t_ns: int) -> list[ReceivedMessage]:
+        """:meth:`receive` whose messages are :data:`bridge.framing.VIEW_DECODERS` views.
+
+        The same checks, counters, signing verdicts and stream timestamps as
+        :meth:`receive` (one code path, only the decoder table differs); the ``msg`` of
+        each item is a :class:`bridge.framing.MessageView` (fields only) where its class
+        allows, else the full message. For readers of fields (replay's
+        ``InputAssembler``), which get the same values either way.
+        """
+        return self._receive(data, t_ns, VIEW_DECODERS)
+
+    def _receive(self, data: bytes, t_ns: int,
+                 decoders: Mapping[int, Any]) -> list[ReceivedMessage]:
         try:
             msgid = whole_frame(data) if type(data) is bytes and not self._scanner.held else -1
             if msgid >= 0:
@@ -231,20 +246,21 @@ class Link:
             self._c[_MALFORMED] += 1
             return []
         if msgid >= 0:
-            return self._accept(data, msgid, t_ns)
-        return self._handle(items, t_ns)
+            return self._accept(data, msgid, t_ns, decoders)
+        return self._handle(items, t_ns, decoders)
 
     def flush(self, t_ns: int) -> list[ReceivedMessage]:
         """End of stream: an incomplete frame held back is counted as malformed."""
         return self._handle(self._scanner.flush(), t_ns)
 
-    def _handle(self, items: list[codec.Scanned], t_ns: int) -> list[ReceivedMessage]:
+    def _handle(self, items: list[codec.Scanned], t_ns: int,
+                decoders: Mapping[int, Any] = DECODERS) -> list[ReceivedMessage]:
         c = self._c
         out: list[ReceivedMessage] = []
         for it in items:
             status = it.status
             if status is _VALID:
-                out += self._accept(it.raw, it.msgid, t_ns)
+                out += self._accept(it.raw, it.msgid, t_ns, decoders)
                 continue
             c[_RECEIVED] += 1
             if status is _BAD:
@@ -254,7 +270,8 @@ class Link:
             log.debug("rejected %s (%d bytes)", status.name, len(it.raw))
         return out
 
-    def _accept(self, raw: bytes, msgid: int, t_ns: int) -> list[ReceivedMessage]:
+    def _accept(self, raw: bytes, msgid: int, t_ns: int,
+                decoders: Mapping[int, Any] = DECODERS) -> list[ReceivedMessage]:
         """Own-sysid, signing and decode checks of one CRC-valid frame; counts it once.
 
         Never raises (an exception of the verifier is not expected; one of the
@@ -277,13 +294,13 @@ class Link:
             signed = True
         compid = raw[6]
         try:
-            msg = DECODERS[msgid](raw, raw[1], raw[2], raw[4], sysid, compid)
+            msg = decoders[msgid](raw, raw[1], raw[2], raw[4], sysid, compid)
         except Exception as exc:  # nonsense fields in a CRC-valid frame
             c[_MALFORMED] += 1
             log.debug("undecodable msgid %d: %s", msgid, exc)
             return []
-        if signed:
-            msg._signed = True  # the decoder leaves it False
+        if signed and not isinstance(msg, MessageView):
+            msg._signed = True  # the decoder leaves it False (a view has no such flag)
         c[_ACCEPTED] += 1
         # ReceivedMessage(msg, raw, sysid, compid, signed), without the generated __new__
         return [_new_tuple(ReceivedMessage, (msg, raw, sysid, compid, signed))]

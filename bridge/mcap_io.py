@@ -725,44 +725,77 @@ def _dispatch(
         if len(seen) != len(info.channels):
             top_channels()
         buf = _chunk_data(record)
-        plan = _indexed_messages(buf, indexes, info.channels) if indexes else None
-        if plan is None:  # definitions in the chunk, no or odd indexes: the record walk
+        plan = _index_plan(buf, indexes) if indexes else None
+        if plan is None:  # no or odd indexes, other records in the chunk: the record walk
             return walk(buf, info)
-        per_channel, order = plan
-        for cid, n in per_channel.items():
+        per_channel, cids, logs, starts, stops, definitions = plan
+        channels = info.channels
+        try:  # the definitions, read without effect until the chunk is known good
+            records = [
+                (opcode, (Channel if opcode == _OP_CHANNEL else Schema).read(
+                    ReadDataStream(io.BytesIO(buf[body:end]))), off)
+                for off, opcode, body, end in definitions
+            ]
+        except Exception:  # noqa: BLE001 - a bad record: the walk fails where it is
+            return walk(buf, info)
+        defined = {}  # channel id -> offset of its first definition in this chunk
+        for opcode, rec, off in records:
+            if opcode == _OP_CHANNEL:
+                defined.setdefault(rec.id, off)
+        for cid, (_, first) in per_channel.items():
+            if cid not in channels and not (cid in defined and defined[cid] < first):
+                return walk(buf, info)  # a message before its channel: as the walk says
+        for opcode, rec, _ in records:  # in file order, as the walk meets them
+            if opcode == _OP_CHANNEL:
+                channels[rec.id] = rec
+                ask(rec)
+            else:
+                info.schemas[rec.id] = rec
+        for cid, (n, _) in per_channel.items():
             counts[cid] = counts.get(cid, 0) + n
-        info.messages += len(order[0])
-        get = handlers.get
-        for cid, log_ns, start, stop in zip(*order, strict=True):
-            fn = get(cid)
-            if fn is not None:
-                fn(log_ns, buf[start:stop])
+        info.messages += len(cids)
+        if not handlers:
+            return iter((None,))
+        import numpy as np
+
+        wanted = np.isin(cids, np.fromiter(handlers, np.int64, len(handlers)))
+        get = handlers.__getitem__
+        for cid, log_ns, start, stop in zip(cids[wanted].tolist(), logs[wanted].tolist(),
+                                            starts[wanted].tolist(), stops[wanted].tolist(),
+                                            strict=True):
+            get(cid)(log_ns, buf[start:stop])
         return iter((None,))
 
     yield from tolerant_records(path, contents, None, chunk, loose, indexed_chunk)
 
 
-def _indexed_messages(
-    buf: bytes, indexes: list[bytes], channels: Mapping[int, Channel]
-) -> tuple[dict[int, int], tuple[list[int], list[int], list[int], list[int]]] | None:
-    """The messages of an uncompressed chunk located with its message index records:
-    ``({channel id: count}, (channel ids, log times, data starts, data stops))`` in file
-    order. None unless the chunk holds message records only, on known channels, laid end
-    to end exactly where the indexes say (anything else: the caller walks the records).
-    Log times are read from the records themselves, not from the indexes."""
+def _index_plan(
+    buf: bytes, indexes: list[bytes]
+) -> tuple[dict[int, tuple[int, int]], Any, Any, Any, Any, list[tuple[int, int, int, int]]] | None:
+    """The messages of an uncompressed chunk located with its message index records.
+
+    ``({channel id: (count, offset of its first message)}, channel ids, log times,
+    data starts, data stops, definitions)``, the four numpy arrays in file order (log
+    times uint64, the others int64),
+    ``definitions`` the ``(offset, opcode, body start, end)`` of the schema and channel
+    records between the messages. None unless the message records are exactly where the
+    indexes say and every other byte of the chunk is a schema or channel record (anything
+    else: the caller walks the records). Log times are read from the records themselves,
+    not from the indexes; channel ids are not checked against the known channels here.
+    """
     import numpy as np
 
     offsets = []
-    per_channel: dict[int, int] = {}
+    per_channel: dict[int, tuple[int, int]] = {}
     for rec in indexes:
         if len(rec) < 6:
             return None
         cid, size = struct.unpack_from("<HI", rec)
-        if size % 16 or 6 + size != len(rec) or cid not in channels:
+        if size % 16 or 6 + size != len(rec):
             return None
         pairs = np.frombuffer(rec, "<u8", size // 8, 6).reshape(-1, 2)
-        per_channel[cid] = per_channel.get(cid, 0) + len(pairs)
-        offsets.append((pairs[:, 1], cid))
+        if len(pairs):
+            offsets.append((pairs[:, 1], cid))
     if not offsets:
         return None
     offs = np.concatenate([o for o, _ in offsets]).astype(np.int64)
@@ -770,7 +803,7 @@ def _indexed_messages(
     order = np.argsort(offs, kind="stable")
     offs, cids = offs[order], cids[order]
     end = len(buf)
-    if offs[0] != 0 or offs[-1] > end - _MSG_RECORD_PEEK.size:
+    if offs[0] < 0 or offs[-1] > end - _MSG_RECORD_PEEK.size:
         return None
     u8 = np.frombuffer(buf, np.uint8)
     if not (u8[offs] == _OP_MESSAGE).all():
@@ -778,12 +811,35 @@ def _indexed_messages(
     fields = u8[offs[:, None] + np.arange(1, 23)].copy()  # length, channel, seq, log time
     lens = fields[:, 0:8].view("<u8").ravel().astype(np.int64)
     stops = offs + 9 + lens
-    if (lens < 22).any() or stops[-1] != end or (stops[:-1] != offs[1:]).any():
+    if (lens < 22).any() or stops[-1] > end or (stops[:-1] > offs[1:]).any():
         return None
     if (fields[:, 8:10].view("<u2").ravel() != cids).any():
         return None
+    definitions: list[tuple[int, int, int, int]] = []
+    gaps = np.flatnonzero(stops[:-1] != offs[1:])
+    spans = [(stops[g], offs[g + 1]) for g in gaps.tolist()]
+    if offs[0] != 0:
+        spans.insert(0, (0, int(offs[0])))
+    if stops[-1] != end:
+        spans.append((int(stops[-1]), end))
+    head = _RECORD_HEAD.unpack_from
+    for lo, hi in spans:
+        lo, hi = int(lo), int(hi)
+        while lo < hi:
+            if hi - lo < _RECORD_HEAD.size:
+                return None
+            opcode, length = head(buf, lo)
+            stop = lo + _RECORD_HEAD.size + length
+            if opcode not in (_OP_CHANNEL, _OP_SCHEMA) or stop > hi:
+                return None
+            definitions.append((lo, opcode, lo + _RECORD_HEAD.size, stop))
+            lo = stop
+    first = np.unique(cids, return_index=True)
+    counts = np.bincount(np.searchsorted(first[0], cids), minlength=len(first[0]))
+    for cid, at, n in zip(first[0].tolist(), first[1].tolist(), counts.tolist(), strict=True):
+        per_channel[cid] = (n, int(offs[at]))
     logs = fields[:, 14:22].view("<u8").ravel()
-    return per_channel, (cids.tolist(), logs.tolist(), (offs + 31).tolist(), stops.tolist())
+    return per_channel, cids, logs, offs + 31, stops, definitions
 
 
 def _read_exact(stream: IO[bytes], n: int) -> bytes:

@@ -172,7 +172,7 @@ class _AgentReplayer:
         self.assembler, self.lagged = monitor_inputs(
             agent_id, scenario.swarm, scenario.vehicle, scenario.rate_hz, monitor_lag
         )
-        self.receive = self.link.receive
+        self.receive = self.link.receive_views
         self.add = self.assembler.add
         self.neighbours = frozenset(self.supervisor.neighbours)
         self.state: list[float] | None = None

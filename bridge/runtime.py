@@ -51,7 +51,6 @@ import resource
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from itertools import starmap
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -61,7 +60,7 @@ from numpy.typing import NDArray
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
 from agents.core import AgentCore, MonitorInputs, TickInputs
 from agents.errors import CodecError
-from agents.events import Accusation, new_report, new_residual
+from agents.events import Accusation
 from agents.held import HeldLedger
 from bridge import codec
 from bridge.clock import Clock, LockstepClock
@@ -249,60 +248,87 @@ class InputAssembler:
         """(consumed tick, sender, text) of received STATUSTEXT alerts."""
         self.graph_changes: list[tuple[int, int, int]] = []
         """(consumed tick, sender, removed node) of received MAVGUARD_GRAPH messages."""
+        try:
+            codec.tick_from_ms(0, rate_hz)
+            self._tick_per_ms: float | None = rate_hz
+        except CodecError:
+            self._tick_per_ms = None
+        self._takers: dict[str, Callable[[int, Any, int], None]] = {
+            "LOCAL_POSITION_NED": self._take_state,
+            "MAVGUARD_HELD": self._take_held,
+            "MAVGUARD_MONITOR": self._take_monitor,
+            "MAVGUARD_ACCUSATION": self._take_accusation,
+            "MAVGUARD_GRAPH": self._take_graph,
+            "STATUSTEXT": self._take_statustext,
+        }
+        """Message type -> what :meth:`feed` does with it (the others are not used)."""
 
     def feed(self, sysid: int, msg: Any, consumed_tick: int) -> None:
         """Take one decoded message from sender ``sysid`` consumed in ``consumed_tick``.
 
-        A message whose fields are out of range (an outcome or class that does not
-        exist, more residuals than the message holds: a CRC-valid frame from a faulty
-        or hostile sender) is counted in ``bad_content`` and ignored, never raised.
+        ``msg`` is a pymavlink message or a :class:`bridge.framing.MessageView` (only
+        its fields and ``get_type()`` are read). A message whose fields are out of range
+        (an outcome or class that does not exist, more residuals than the message holds:
+        a CRC-valid frame from a faulty or hostile sender) is counted in
+        ``bad_content`` and ignored, never raised.
         """
         if sysid == self.agent_id or sysid == 0:
             return
+        take = self._takers.get(msg.get_type())
+        if take is None:
+            return  # a message the step does not use
         try:
-            self._feed(sysid, msg, consumed_tick)
+            take(sysid, msg, consumed_tick)
         except CodecError:
             self.bad_content += 1
 
-    def _feed(self, sysid: int, msg: Any, consumed_tick: int) -> None:
-        kind = msg.get_type()
-        if kind == "LOCAL_POSITION_NED":
+    def _take_state(self, sysid: int, msg: Any, consumed_tick: int) -> None:
+        if self._tick_per_ms is None:  # a rate tick_from_ms refuses: it raises
             tick = codec.tick_from_ms(msg.time_boot_ms, self.rate_hz)
-            held = self._state.get(sysid)
-            state = codec.state_from_message(msg, self.axes)
-            if held is None or tick >= held[0]:  # newest by stamp; a tie: the later frame
-                self._state[sysid] = (tick, state)
-            if self.history:
-                hist = self._hist.setdefault(sysid, {})
-                hist[tick] = state
-                if len(hist) > 2 * self.history:
-                    newest = max(hist)
-                    for old in [t for t in hist if t < newest - self.history]:
-                        del hist[old]
-        elif kind == "MAVGUARD_HELD" and self.history:  # only a lagged monitor uses them
-            info_h = codec.held_from_message(msg, self.axes)
-            if info_h.tick <= self._du_done:
-                self.late_corrections += 1
-                self._late_du.append(sysid)
-            else:
-                self._du.setdefault(info_h.tick, {})[sysid] = np.array(info_h.du)
-                if len(self._du) > MAX_PENDING_CORRECTION_TICKS:  # junk far in the future
-                    del self._du[max(self._du)]
-        elif kind == "MAVGUARD_MONITOR":
-            report = _report(sysid, codec.monitor_from_message(msg))
-            held_report = self._reports.get(sysid)
-            if held_report is None or report.tick >= held_report.tick:
-                self._reports[sysid] = report
-        elif kind == "MAVGUARD_ACCUSATION":
-            info = codec.accusation_from_message(msg)
-            # the sender is the sysid of the frame (MAVLink has no other identity)
-            self._accusations.append(Accusation(accuser=sysid, suspect=info.suspect,
-                                                tick=info.tick))
-        elif kind == "MAVGUARD_GRAPH":
-            info_g = codec.graph_from_message(msg)
-            self.graph_changes.append((consumed_tick, sysid, info_g.removed))
-        elif kind == "STATUSTEXT":
-            self.statustext.append((consumed_tick, sysid, codec.statustext_from_messages([msg])))
+        else:  # codec.tick_from_ms: round(ms * rate_hz / 1000)
+            tick = round(msg.time_boot_ms * self._tick_per_ms / 1000)
+        state = codec.state_from_message(msg, self.axes)
+        held = self._state.get(sysid)
+        if held is None or tick >= held[0]:  # newest by stamp; a tie: the later frame
+            self._state[sysid] = (tick, state)
+        if self.history:
+            hist = self._hist.setdefault(sysid, {})
+            hist[tick] = state
+            if len(hist) > 2 * self.history:
+                newest = max(hist)
+                for old in [t for t in hist if t < newest - self.history]:
+                    del hist[old]
+
+    def _take_held(self, sysid: int, msg: Any, consumed_tick: int) -> None:
+        if not self.history:  # only a lagged monitor uses them
+            return
+        info_h = codec.held_from_message(msg, self.axes)
+        if info_h.tick <= self._du_done:
+            self.late_corrections += 1
+            self._late_du.append(sysid)
+        else:
+            self._du.setdefault(info_h.tick, {})[sysid] = np.array(info_h.du)
+            if len(self._du) > MAX_PENDING_CORRECTION_TICKS:  # junk far in the future
+                del self._du[max(self._du)]
+
+    def _take_monitor(self, sysid: int, msg: Any, consumed_tick: int) -> None:
+        report = codec.report_from_message(sysid, msg)
+        held_report = self._reports.get(sysid)
+        if held_report is None or report.tick >= held_report.tick:
+            self._reports[sysid] = report
+
+    def _take_accusation(self, sysid: int, msg: Any, consumed_tick: int) -> None:
+        info = codec.accusation_from_message(msg)
+        # the sender is the sysid of the frame (MAVLink has no other identity)
+        self._accusations.append(Accusation(accuser=sysid, suspect=info.suspect,
+                                            tick=info.tick))
+
+    def _take_graph(self, sysid: int, msg: Any, consumed_tick: int) -> None:
+        info_g = codec.graph_from_message(msg)
+        self.graph_changes.append((consumed_tick, sysid, info_g.removed))
+
+    def _take_statustext(self, sysid: int, msg: Any, consumed_tick: int) -> None:
+        self.statustext.append((consumed_tick, sysid, codec.statustext_from_messages([msg])))
 
     def add(self, received: Iterable[Any], consumed_tick: int = -1) -> None:
         """Feed ``bridge.link.ReceivedMessage`` items (``.sysid``, ``.msg``)."""
@@ -374,11 +400,6 @@ class InputAssembler:
                                "neighbour_reports": reports, "accusations": accusations,
                                "missing": tuple(missing)})
         return got
-
-
-def _report(sender: int, info: codec.MonitorReport) -> Any:
-    residuals = tuple(starmap(new_residual, info.residuals))
-    return new_report(sender, info.tick, info.outcome, info.candidate, info.ready, residuals)
 
 
 # --------------------------------------------------------------------------- monitor lag

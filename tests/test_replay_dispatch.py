@@ -77,24 +77,28 @@ def _chunks_with_indexes(path: Path) -> list[tuple[bytes, list[bytes] | None]]:
 
 
 def test_the_message_indexes_locate_the_chunks_and_odd_ones_are_refused(capture: Path) -> None:
-    """Replay's fast path: a chunk of message records only is located through its message
-    indexes (most chunks of a capture); indexes that do not describe the chunk exactly,
-    or name an unknown channel, give None and the caller walks the records."""
+    """Replay's fast path: a chunk is located through its message indexes (every chunk of
+    a capture, definitions between the messages included); indexes that do not describe
+    the chunk exactly give None and the caller walks the records."""
     import struct
 
-    from bridge.mcap_io import _indexed_messages
+    from bridge.mcap_io import _index_plan
 
-    _, info = _dispatched(capture)
     chunks = _chunks_with_indexes(capture)
-    plans = [(buf, idx, _indexed_messages(buf, idx, info.channels)) for buf, idx in chunks if idx]
-    located = [(buf, idx, p) for buf, idx, p in plans if p is not None]
-    assert len(located) >= len(chunks) // 2
-    buf, idx, (per_channel, (cids, logs, starts, stops)) = located[len(located) // 2]
-    assert sum(per_channel.values()) == len(cids) and stops[-1] == len(buf)
-    assert all(a < b for a, b in zip(stops[:-1], starts[1:], strict=True))
-    assert _indexed_messages(buf, idx[1:], info.channels) is None  # a channel left out
-    assert _indexed_messages(buf, idx, {}) is None  # unknown channels
+    plans = [(buf, idx, _index_plan(buf, idx)) for buf, idx in chunks if idx]
+    assert plans and all(p is not None for _, _, p in plans)
+    assert any(p[5] for _, _, p in plans)  # a chunk with channel definitions in it
+    for buf, _, (per_channel, cids, logs, starts, stops, definitions) in plans:
+        assert sum(n for n, _ in per_channel.values()) == len(cids)
+        # messages and definitions tile the chunk exactly
+        spans = sorted([(int(a) - 31, int(b)) for a, b in zip(starts, stops, strict=True)]
+                       + [(off, end) for off, _, _, end in definitions])
+        assert spans[0][0] == 0 and spans[-1][1] == len(buf)
+        assert all(a[1] == b[0] for a, b in zip(spans[:-1], spans[1:], strict=True))
+        assert (logs[1:] >= logs[:-1]).all()
+    buf, idx, _ = plans[len(plans) // 2]
+    assert _index_plan(buf, idx[1:]) is None  # a channel left out: its messages in the gaps
     cid, size = struct.unpack_from("<HI", idx[0])
     log, off = struct.unpack_from("<QQ", idx[0], 6)
     shifted = idx[0][:6] + struct.pack("<QQ", log, off + 1) + idx[0][22:]
-    assert _indexed_messages(buf, [shifted, *idx[1:]], info.channels) is None
+    assert _index_plan(buf, [shifted, *idx[1:]]) is None
