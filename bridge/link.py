@@ -220,16 +220,19 @@ class Link:
         """
         return self._receive(data, t_ns, DECODERS)
 
-    def receive_views(self, data: bytes, t_ns: int) -> list[ReceivedMessage]:
+    def receive_views(self, data: bytes, t_ns: int,
+                      decoders: Mapping[int, Any] = VIEW_DECODERS) -> list[ReceivedMessage]:
         """:meth:`receive` whose messages are :data:`bridge.framing.VIEW_DECODERS` views.
 
         The same checks, counters, signing verdicts and stream timestamps as
         :meth:`receive` (one code path, only the decoder table differs); the ``msg`` of
         each item is a :class:`bridge.framing.MessageView` (fields only) where its class
         allows, else the full message. For readers of fields (replay's
-        ``InputAssembler``), which get the same values either way.
+        ``InputAssembler``), which get the same values either way. ``decoders`` may be
+        a table of the same decoders memoised (replay shares one per tick between the
+        agents it replays); the message objects are then shared and must not be changed.
         """
-        return self._receive(data, t_ns, VIEW_DECODERS)
+        return self._receive(data, t_ns, decoders)
 
     def _receive(self, data: bytes, t_ns: int,
                  decoders: Mapping[int, Any]) -> list[ReceivedMessage]:

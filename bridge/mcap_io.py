@@ -619,10 +619,16 @@ def read_selected(
     yield from pending
 
 
+ChunkHandler = Callable[[bytes, Any, Any, Any, Any], None]
+"""Called ``(chunk, channel ids, log times, data starts, data stops)`` with the selected
+messages of one chunk located through its indexes (:func:`dispatch_selected`)."""
+
+
 def dispatch_selected(
     path: str | Path,
     contents: CaptureContents,
     select: Callable[[Channel], Handler | None],
+    on_chunk: ChunkHandler | None = None,
 ) -> None:
     """Call a handler for every message on a selected channel, in file order.
 
@@ -632,12 +638,20 @@ def dispatch_selected(
     for each of its messages. Counting (``contents.messages``, ``contents.counts``)
     and tolerance of a cut are those of :func:`read_selected`.
 
+    With ``on_chunk``, the selected messages of a chunk located through its message
+    indexes (every complete chunk of a mavguard capture) go to one call of
+    ``on_chunk(chunk, channel_ids, log_times, starts, stops)`` instead of the handlers:
+    numpy arrays in file order, message ``i`` being ``chunk[starts[i]:stops[i]]``
+    (channel ids, starts and stops int64, log times uint64), the channel definitions of
+    that chunk already met; the handlers still take the messages of chunks walked
+    record by record (a cut index, a foreign writer's chunk).
+
     Raises
     ------
     CaptureError
         When the file cannot be opened or is not an MCAP file at all.
     """
-    for _ in _dispatch(path, contents, select):
+    for _ in _dispatch(path, contents, select, on_chunk):
         pass
 
 
@@ -645,6 +659,7 @@ def _dispatch(
     path: str | Path,
     contents: CaptureContents,
     select: Callable[[Channel], Handler | None],
+    on_chunk: ChunkHandler | None = None,
 ) -> Iterator[None]:
     """The walk of :func:`dispatch_selected`; yields after each chunk (and loose record)."""
     handlers: dict[int, Handler] = {}
@@ -759,6 +774,9 @@ def _dispatch(
         import numpy as np
 
         wanted = np.isin(cids, np.fromiter(handlers, np.int64, len(handlers)))
+        if on_chunk is not None:
+            on_chunk(buf, cids[wanted], logs[wanted], starts[wanted], stops[wanted])
+            return iter((None,))
         get = handlers.__getitem__
         for cid, log_ns, start, stop in zip(cids[wanted].tolist(), logs[wanted].tolist(),
                                             starts[wanted].tolist(), stops[wanted].tolist(),

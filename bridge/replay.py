@@ -28,9 +28,12 @@ from pathlib import Path
 from typing import IO, Any, Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
-from bridge.codec import STX
+from bridge.codec import HEADER_LEN as _HEADER_LEN
+from bridge.codec import STX, report_from_message
+from bridge.framing import VIEW_DECODERS
 from bridge.mcap_io import Handler, dispatch_selected
 from bridge.recorder import (
     CaptureContents,
@@ -42,6 +45,7 @@ from bridge.recorder import (
 )
 from bridge.runtime import (
     MSGID_TICK,
+    SWARM_WIDE_MSGIDS,
     accusation_row,
     alarm_row,
     decision_row,
@@ -173,13 +177,16 @@ class _AgentReplayer:
             agent_id, scenario.swarm, scenario.vehicle, scenario.rate_hz, monitor_lag
         )
         self.receive = self.link.receive_views
-        self.add = self.assembler.add
+        self.feed = self.assembler.feed
         self.neighbours = frozenset(self.supervisor.neighbours)
         self.state: list[float] | None = None
         self.state_tick = -1
         self.sent = 0
         self.unchecked = 0
+        self.checked = 0
+        """rx frames that went through ``Link.receive`` (the others are ``unchecked``)"""
         self.members = frozenset(i for i in scenario.swarm.ids if i != agent_id)
+        self.member_ids = np.array(sorted(self.members), dtype=np.int64)
         self.ready_tick: int | None = None
         self.decisions: list[dict[str, Any]] = []
         self.alarms: list[dict[str, Any]] = []
@@ -467,6 +474,21 @@ _TICK_ID = MSGID_TICK.to_bytes(3, "little")
 """Bytes 7-9 (the message id) of a MAVGUARD_TICK frame."""
 
 
+def _states_with_ticks(bodies: Sequence[bytes]) -> list[tuple[int, list[float]]]:
+    """``[_state_of(b) for b in bodies]``, in one pass over the bodies joined when they all
+    have the recorder's layout (as :func:`_states_of`)."""
+    joined = b"\n".join(bodies)
+    if bodies and joined.count(b"\n") == len(bodies) - 1:
+        found = _STATE_LINES.findall(joined)
+        if len(found) == len(bodies):
+            return [
+                (int(g[0]), [float(g[1]), float(g[2]), float(g[3]), float(g[4])]
+                 + ([float(g[5]), float(g[6])] if g[5] else []))
+                for g in found
+            ]
+    return [_state_of(b) for b in bodies]
+
+
 def _replay_group(
     capture: Path,
     scenario: ReplayScenario,
@@ -478,12 +500,16 @@ def _replay_group(
     """Replay the agents ``ids`` of ``capture`` (one process); the summaries' ``truth``
     without the initial state (:func:`replay_capture` puts it first).
 
-    Only the channels this needs are sliced out of the chunks and handed to their
-    handler (:func:`bridge.mcap_io.dispatch_selected`): ``/uav/{id}/rx``, ``state``
-    and ``truth`` of these agents (and every raw channel with ``on_frame``); the
-    ``tx`` frames are only counted. Every handler first steps all agents when the
-    log time moves past the current tick, so the order of events is that of one
-    loop over the file in log-time order.
+    Only the channels this needs are sliced out of the chunks
+    (:func:`bridge.mcap_io.dispatch_selected`): ``/uav/{id}/rx``, ``state`` and ``truth``
+    of these agents (and every raw channel with ``on_frame``); the ``tx`` frames are
+    only counted. Every message that is used first steps all agents when the log time
+    moves past the current tick, so the order of events is that of one loop over the
+    file in log-time order. Without ``on_frame``, a chunk located through its indexes
+    is taken whole (:meth:`_ChunkLoop.run`): the frames an agent does not check (barrier
+    markers, :func:`bridge.runtime.uses_frame`) are told apart with numpy and never
+    reach Python, the states are parsed together; other chunks go through the
+    per-message handlers, which do the same one message at a time.
     """
     period_ns = int(round(1e9 / scenario.rate_hz))
     info = CaptureContents(Path(capture))
@@ -495,25 +521,32 @@ def _replay_group(
         lag = capture_monitor_lag(info) if monitor_lag is None else monitor_lag
         design_all(scenario, ids)
         agents.update({i: _AgentReplayer(i, scenario, lag) for i in ids})
+        for each in agents.values():
+            each.assembler.report_of = memo.report_of
 
     tx_channels: dict[int, _AgentReplayer] = {}
-    current_ns = -1
-    tick = -1
+    rx_channels: dict[int, _AgentReplayer] = {}
+    now = _Now()
+
+    memo = _TickMemo()
+    decoders = memo.decoders
 
     def advance(log_ns: int) -> None:
         """The log time moved past the current tick: step every agent on it."""
-        nonlocal current_ns, tick
-        if current_ns >= 0:
+        memo.clear()
+        if now.log_ns >= 0:
             for each in agents.values():
                 each.step()
-        current_ns = log_ns
-        tick = int(round(log_ns / period_ns))
+        now.log_ns = log_ns
+        now.tick = int(round(log_ns / period_ns))
         if progress is not None:
             progress(log_ns)
 
+    now.advance = advance
+
     def raw_handler(topic: str) -> Handler:  # a raw channel wanted only for on_frame
         def on_raw(log_ns: int, data: bytes) -> None:
-            if log_ns > current_ns:
+            if log_ns > now.log_ns:
                 advance(log_ns)
             if on_frame is not None:
                 on_frame(topic, data, log_ns)
@@ -521,13 +554,13 @@ def _replay_group(
         return on_raw
 
     def rx_handler(agent: _AgentReplayer, topic: str) -> Handler:
-        receive, add, members = agent.receive, agent.add, agent.members
+        receive, feed, members = agent.receive, agent.feed, agent.members
         publish = on_frame
 
         if publish is not None:
 
             def on_rx_published(log_ns: int, data: bytes) -> None:
-                if log_ns > current_ns:
+                if log_ns > now.log_ns:
                     advance(log_ns)
                 publish(topic, data, log_ns)
                 consume(log_ns, data)
@@ -535,21 +568,24 @@ def _replay_group(
         def consume(log_ns: int, data: bytes) -> None:
             # AgentLoop._deliver: barrier markers are recorded but never checked, and
             # only the frames the step uses are (uses_frame); frame_msgid inlined (a
-            # slice of 3 bytes only when the frame has a full header)
-            if log_ns > current_ns:
+            # slice of 3 bytes only when the frame has a full header). The frames not
+            # checked are counted at the end (the channel's count minus the checked).
+            if log_ns > now.log_ns:
                 advance(log_ns)
             if (data[7:10] == _TICK_ID and data[0] == STX) or not uses_frame(
                 data, members, agent.neighbours
             ):
-                agent.unchecked += 1
-            else:
-                add(receive(data, log_ns), tick)
+                return
+            agent.checked += 1
+            tick = now.tick
+            for rm in receive(data, log_ns, decoders):
+                feed(rm.sysid, rm.msg, tick)
 
         return consume if publish is None else on_rx_published
 
     def state_handler(agent: _AgentReplayer) -> Handler:
         def on_state(log_ns: int, data: bytes) -> None:
-            if log_ns > current_ns:
+            if log_ns > now.log_ns:
                 advance(log_ns)
             agent.state_tick, agent.state = _state_of(data)
 
@@ -559,11 +595,13 @@ def _replay_group(
         truth = agent.truth_bodies.append  # parsed at the end (agents.summary)
 
         def on_truth(log_ns: int, data: bytes) -> None:
-            if log_ns > current_ns:
+            if log_ns > now.log_ns:
                 advance(log_ns)
             truth(data)
 
         return on_truth
+
+    loop = _ChunkLoop(now, decoders)
 
     def select(channel: Any) -> Handler | None:
         if not agents:
@@ -576,17 +614,22 @@ def _replay_group(
         if kind == _TX and agent is not None:
             tx_channels[channel.id] = agent
         if agent is not None:
+            handler = None
             if kind == _RX:
-                return rx_handler(agent, channel.topic)
-            if kind == _STATE:
-                return state_handler(agent)
-            if kind == _TRUTH:
-                return truth_handler(agent)
+                rx_channels[channel.id] = agent
+                handler = rx_handler(agent, channel.topic)
+            elif kind == _STATE:
+                handler = state_handler(agent)
+            elif kind == _TRUTH:
+                handler = truth_handler(agent)
+            if handler is not None:
+                loop.add(channel.id, kind, agent, handler)
+                return handler
         if kind in (_RX, _TX) and on_frame is not None:
             return raw_handler(channel.topic)
         return None
 
-    dispatch_selected(capture, info, select)
+    dispatch_selected(capture, info, select, None if on_frame is not None else loop.run)
     if not agents:
         build()  # a capture without channels
     # a cut inside the last tick leaves agents without their state: they are not stepped
@@ -594,6 +637,10 @@ def _replay_group(
         each.step()
     for tx_cid, sender in tx_channels.items():
         sender.sent += info.counts.get(tx_cid, 0)
+    for rx_cid, receiver in rx_channels.items():
+        receiver.unchecked += info.counts.get(rx_cid, 0)
+    for each in agents.values():
+        each.unchecked -= each.checked
     summaries = {i: a.summary() for i, a in agents.items()}
     return ReplayResult(
         scenario=scenario.name,
@@ -604,3 +651,170 @@ def _replay_group(
         error=info.error,
         messages=info.messages,
     )
+
+
+class _TickMemo:
+    """Decoded frames and monitor reports shared by the agents of one replay job within a
+    tick: in a lockstep capture a sender's frame reaches several receivers byte for byte
+    the same, and its view (:data:`bridge.framing.VIEW_DECODERS`) and report are pure
+    functions of those bytes. Cleared whenever the log time moves on.
+
+    ``decoders`` is the table for ``Link.receive_views``; ``report_of`` the one for
+    ``InputAssembler.report_of``. Nothing raised is memoised (it is raised again).
+    """
+
+    def __init__(self) -> None:
+        self.frames: dict[bytes, Any] = {}
+        self.reports: dict[int, tuple[Any, int, Any]] = {}
+        self.decoders = {msgid: self._memo(fn) for msgid, fn in VIEW_DECODERS.items()}
+
+    def _memo(self, decode: Callable[..., Any]) -> Callable[..., Any]:
+        frames = self.frames
+
+        def memo(raw: bytes, plen: int, flags: int, seq: int, sysid: int, compid: int) -> Any:
+            msg = frames.get(raw)
+            if msg is None:  # (every argument is a byte of raw)
+                msg = frames[raw] = decode(raw, plen, flags, seq, sysid, compid)
+            return msg
+
+        return memo
+
+    def report_of(self, sender: int, msg: Any) -> Any:
+        hit = self.reports.get(id(msg))
+        if hit is not None and hit[0] is msg and hit[1] == sender:
+            return hit[2]
+        report = report_from_message(sender, msg)
+        self.reports[id(msg)] = (msg, sender, report)
+        return report
+
+    def clear(self) -> None:
+        self.frames.clear()
+        self.reports.clear()
+
+
+class _Now:
+    """The replay's current log time and tick, and the call that steps every agent when
+    the log time moves on (shared by the handlers and :class:`_ChunkLoop`)."""
+
+    __slots__ = ("log_ns", "tick", "advance")
+
+    def __init__(self) -> None:
+        self.log_ns = -1
+        self.tick = -1
+        self.advance: Callable[[int], None] = lambda log_ns: None
+
+
+_WIDE = np.array(sorted(SWARM_WIDE_MSGIDS), dtype=np.int64)
+
+
+class _ChunkLoop:
+    """One chunk's selected messages at once (:func:`bridge.mcap_io.dispatch_selected`'s
+    ``on_chunk``), with the effect of the per-message handlers of :func:`_replay_group`.
+
+    The header bytes of every rx frame are read with numpy; a frame is *used* by its
+    agent unless it is a barrier marker or :func:`bridge.runtime.uses_frame` says no for
+    the agent's current neighbours. Only the used frames and the states are visited in
+    Python, in file order; the truth bodies are appended at once (they are only parsed
+    at the end). When a step changes an agent's neighbours (a removal), the rest of the
+    chunk is sorted again with the new ones.
+    """
+
+    def __init__(self, now: _Now, decoders: Mapping[int, Any]) -> None:
+        self.now = now
+        self.decoders = decoders
+        self.slots: dict[int, tuple[int, _AgentReplayer]] = {}
+        """channel id -> (kind, agent)"""
+        self.handlers: dict[int, Handler] = {}
+        """channel id -> its per-message handler (for a chunk with odd log times)"""
+        self.agents: list[_AgentReplayer] = []
+        self._lut = np.full(0, -1, np.int64)
+
+    def add(self, channel_id: int, kind: int, agent: _AgentReplayer, handler: Handler) -> None:
+        self.handlers[channel_id] = handler
+        if agent not in self.agents:
+            self.agents.append(agent)
+        self.slots[channel_id] = (kind, agent)
+        self._lut = np.full(0, -1, np.int64)  # rebuilt for the next chunk
+
+    def _codes(self, cids: NDArray[np.int64]) -> NDArray[np.int64]:
+        """Per message: ``kind * n_agents + agent index`` (-1 for a channel not listed)."""
+        top = int(cids.max()) + 1 if len(cids) else 0
+        if len(self._lut) < top:
+            lut = np.full(max(top, max(self.slots, default=0) + 1), -1, np.int64)
+            n = len(self.agents)
+            for cid, (kind, agent) in self.slots.items():
+                lut[cid] = kind * n + self.agents.index(agent)
+            self._lut = lut
+        return self._lut[cids]
+
+    def run(self, buf: bytes, cids: Any, logs: Any, starts: Any, stops: Any) -> None:
+        if not len(cids):
+            return
+        now = self.now
+        agents = self.agents
+        n = len(agents)
+        codes = self._codes(cids)
+        is_state = (codes >= _STATE * n) & (codes < _TRUTH * n)
+        at = np.flatnonzero(is_state)
+        try:
+            if int(logs.max()) >= 1 << 63:
+                raise ValueError("log time beyond int64")
+            parsed = _states_with_ticks([buf[s:e] for s, e in zip(
+                starts[at].tolist(), stops[at].tolist(), strict=True)])
+        except ValueError:  # not a mavguard capture: one message at a time, as the handlers
+            for cid, log_ns, start, stop in zip(cids.tolist(), logs.tolist(), starts.tolist(),
+                                                stops.tolist(), strict=True):
+                self.handlers[cid](log_ns, buf[start:stop])
+            return
+        state_index = np.cumsum(is_state) - 1  # message -> its entry of parsed
+        logs = logs.astype(np.int64)
+        # the messages that step the agents first: a log time later than all before
+        runmax = np.maximum.accumulate(logs)
+        moves = logs > np.concatenate(([now.log_ns], runmax[:-1]))
+        u8 = np.frombuffer(buf, np.uint8)
+        full = stops - starts >= _HEADER_LEN
+        head = np.where(full, starts, 0)
+        sysid = u8[head + 5].astype(np.int64)
+        msgid = (u8[head + 7].astype(np.int64) | (u8[head + 8].astype(np.int64) << 8)
+                 | (u8[head + 9].astype(np.int64) << 16))
+        v2 = full & (u8[head] == STX)
+        marker = v2 & (msgid == MSGID_TICK)
+        always = ~v2 | np.isin(msgid, _WIDE)  # used whatever the neighbours
+        rx_of = [(codes == _RX * n + a) & ~marker for a in range(n)]
+        for a, agent in enumerate(agents):  # the truth bodies, in file order
+            at = np.flatnonzero(codes == _TRUTH * n + a)
+            if len(at):
+                agent.truth_bodies.extend(
+                    buf[s:e] for s, e in zip(starts[at].tolist(), stops[at].tolist(),
+                                             strict=True))
+        decoders = self.decoders
+        begin = 0
+        while True:
+            heard = [agent.neighbours for agent in agents]
+            used = np.zeros(len(codes), bool)  # rx frames their agent checks
+            for a, agent in enumerate(agents):
+                near = np.isin(sysid, np.fromiter(heard[a], np.int64, len(heard[a])))
+                used |= rx_of[a] & (always | ~np.isin(sysid, agent.member_ids) | near)
+            at = np.flatnonzero((used | moves | is_state)[begin:]) + begin
+            begin = -1
+            for k, log_ns, code, start, stop, si, checked in zip(
+                at.tolist(), logs[at].tolist(), codes[at].tolist(), starts[at].tolist(),
+                stops[at].tolist(), state_index[at].tolist(), used[at].tolist(), strict=True
+            ):
+                if log_ns > now.log_ns:
+                    now.advance(log_ns)
+                    if any(a.neighbours != h for a, h in zip(agents, heard, strict=True)):
+                        begin = k  # a removal: the rest is sorted with the new neighbours
+                        break
+                if checked:  # an rx frame its agent checks
+                    agent = agents[code]
+                    agent.checked += 1
+                    tick = now.tick
+                    feed = agent.feed
+                    for rm in agent.receive(buf[start:stop], log_ns, decoders):
+                        feed(rm.sysid, rm.msg, tick)
+                elif _STATE * n <= code < _TRUTH * n:
+                    agent = agents[code - _STATE * n]
+                    agent.state_tick, agent.state = parsed[si]
+            if begin < 0:
+                return

@@ -223,11 +223,19 @@ class InputAssembler:
         Control rate (maps ``time_boot_ms`` back to ticks).
     axes : int
         2 or 3.
+    history : int
+        Ticks of stamped states kept per sender (a lagged monitor); 0: newest only.
+    report_of : callable, optional
+        ``(sender, MAVGUARD_MONITOR message) -> agents.events.Report``; default
+        :func:`bridge.codec.report_from_message` (replay passes it memoised).
     """
 
     def __init__(self, agent_id: int, neighbours: Iterable[int] = (), *, rate_hz: float,
-                 axes: int, history: int = 0) -> None:
+                 axes: int, history: int = 0,
+                 report_of: Callable[[int, Any], Any] = codec.report_from_message) -> None:
         self.agent_id = agent_id
+        self.report_of = report_of
+        """How a MAVGUARD_MONITOR becomes a Report (see ``report_of``; may be replaced)."""
         self.neighbours = tuple(neighbours)
         self.rate_hz = rate_hz
         self.axes = axes
@@ -312,7 +320,7 @@ class InputAssembler:
                 del self._du[max(self._du)]
 
     def _take_monitor(self, sysid: int, msg: Any, consumed_tick: int) -> None:
-        report = codec.report_from_message(sysid, msg)
+        report = self.report_of(sysid, msg)
         held_report = self._reports.get(sysid)
         if held_report is None or report.tick >= held_report.tick:
             self._reports[sysid] = report
