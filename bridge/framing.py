@@ -34,7 +34,6 @@ import struct
 from collections.abc import Callable, Mapping, Sequence
 from enum import IntEnum
 from operator import itemgetter
-from types import MappingProxyType
 from typing import Any, NamedTuple
 
 from agents.errors import CodecError
@@ -107,6 +106,10 @@ else:  # pragma: no cover - fastcrc is a pymavlink dependency
         return int(dialect.x25crc(data).crc)
 
 
+_crc_raw: Callable[[bytes], int] = _crc16 if _crc16 is not None else _crc_bytes
+""":func:`_crc_bytes` without the wrapper (fastcrc's function itself when present)."""
+
+
 def frame_crc(header_and_payload: bytes | bytearray | memoryview, extra: int) -> int:
     """MAVLink CRC of a frame: over bytes 1..end of payload, then ``extra``.
 
@@ -118,8 +121,9 @@ def frame_crc(header_and_payload: bytes | bytearray | memoryview, extra: int) ->
 _Decoder = Callable[[bytes, int, int, int, int, int], Any]
 
 
-def _make_decoder(cls: Any) -> _Decoder:
-    """``decode(raw, plen, flags, seq, sysid, compid)`` -> message object of ``cls``.
+def _make_decoder(cls: Any) -> tuple[_Decoder, _Decoder]:
+    """``decode(raw, plen, flags, seq, sysid, compid)`` -> message object of ``cls``, and
+    the same for its :class:`MessageView` (``decode`` itself where there is none).
 
     The logic of pymavlink's ``MAVLink.decode`` (payload zero-padded to the struct
     size, fields in constructor order, char arrays stripped of trailing NULs), then
@@ -220,10 +224,8 @@ def _make_decoder(cls: Any) -> _Decoder:
                     t = unpack(payload[:size])
                 return new_view(view, take(t))
 
-        _VIEW_DECODERS[msgid] = decode_view
-    else:
-        _VIEW_DECODERS[msgid] = decode
-    return decode
+        return decode, decode_view
+    return decode, decode
 
 
 class MessageView(tuple):  # type: ignore[type-arg]
@@ -254,7 +256,6 @@ def _view_class(cls: Any, names: tuple[str, ...]) -> type[MessageView] | None:
 
 
 _VIEW_OWN = frozenset({"id", "msgname", "_type", "_fieldnames", "get_type", "get_msgId"})
-_VIEW_DECODERS: dict[int, _Decoder] = {}
 
 
 def _plain_template(cls: Any, names: tuple[str, ...],
@@ -282,12 +283,28 @@ _REPLACED = frozenset({"_header", "_msgbuf", "_payload", "_crc"})
 """Instance attributes every decode sets anew."""
 
 
-DECODERS: Mapping[int, _Decoder] = MappingProxyType(
-    {msgid: _make_decoder(cls) for msgid, cls in dialect.mavlink_map.items()}
-)
+class _Decoders(dict):  # type: ignore[type-arg]
+    """``msgid -> decoder``, each built when first asked for (all of them at import cost
+    ~12 ms of every process's start-up; an agent uses a handful). KeyError for an id not
+    in the dialect. Read-only by convention (do not assign)."""
+
+    def __init__(self, views: bool) -> None:
+        super().__init__()
+        self._views = views
+
+    def __missing__(self, msgid: int) -> _Decoder:
+        full, view = _make_decoder(dialect.mavlink_map[msgid])
+        dict.__setitem__(_FULL, msgid, full)
+        dict.__setitem__(_VIEWS, msgid, view)
+        return view if self._views else full
+
+
+_FULL = _Decoders(views=False)
+_VIEWS = _Decoders(views=True)
+DECODERS: Mapping[int, _Decoder] = _FULL
 """``msgid -> decode(raw, plen, flags, seq, sysid, compid)``: :func:`decode_payload`
-without the lookup, for every message id of the dialect."""
-VIEW_DECODERS: Mapping[int, _Decoder] = MappingProxyType(_VIEW_DECODERS)
+without the lookup, for every message id of the dialect (built on first use)."""
+VIEW_DECODERS: Mapping[int, _Decoder] = _VIEWS
 """:data:`DECODERS` for readers of fields only (``bridge.runtime.InputAssembler``): the
 messages whose constructor only stores its arguments and that have no char array come out
 as a :class:`MessageView` (a tuple of the same field values, readable by name, with
@@ -341,7 +358,7 @@ def whole_frame(data: bytes) -> int:
     if extra is None:
         return -1
     end = HEADER_LEN + plen
-    if _crc_bytes(data[1:end] + extra) != data[end] | (data[end + 1] << 8):
+    if _crc_raw(data[1:end] + extra) != data[end] | (data[end + 1] << 8):
         return -1
     return msgid
 

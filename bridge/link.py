@@ -31,6 +31,7 @@ import logging
 import struct
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
+from functools import partial
 from typing import Any, NamedTuple
 
 from agents.config import SigningConfig
@@ -233,6 +234,12 @@ class Link:
         agents it replays); the message objects are then shared and must not be changed.
         """
         return self._receive(data, t_ns, decoders)
+
+    def receive_with(self, decoders: Mapping[int, Any]
+                     ) -> Callable[[bytes, int], list[ReceivedMessage]]:
+        """``receive_views`` with the decoder table ``decoders`` bound: a callable
+        ``(data, t_ns)`` without the extra Python call per frame (replay's hot loop)."""
+        return partial(self._receive, decoders=decoders)
 
     def _receive(self, data: bytes, t_ns: int,
                  decoders: Mapping[int, Any]) -> list[ReceivedMessage]:

@@ -523,6 +523,7 @@ def _replay_group(
         agents.update({i: _AgentReplayer(i, scenario, lag) for i in ids})
         for each in agents.values():
             each.assembler.report_of = memo.report_of
+            each.receive = each.link.receive_with(decoders)
 
     tx_channels: dict[int, _AgentReplayer] = {}
     rx_channels: dict[int, _AgentReplayer] = {}
@@ -578,7 +579,7 @@ def _replay_group(
                 return
             agent.checked += 1
             tick = now.tick
-            for rm in receive(data, log_ns, decoders):
+            for rm in receive(data, log_ns):
                 feed(rm.sysid, rm.msg, tick)
 
         return consume if publish is None else on_rx_published
@@ -601,7 +602,7 @@ def _replay_group(
 
         return on_truth
 
-    loop = _ChunkLoop(now, decoders)
+    loop = _ChunkLoop(now)
 
     def select(channel: Any) -> Handler | None:
         if not agents:
@@ -666,9 +667,10 @@ class _TickMemo:
     def __init__(self) -> None:
         self.frames: dict[bytes, Any] = {}
         self.reports: dict[int, tuple[Any, int, Any]] = {}
-        self.decoders = {msgid: self._memo(fn) for msgid, fn in VIEW_DECODERS.items()}
+        self.decoders: Mapping[int, Callable[..., Any]] = _MemoDecoders(self._memo)
 
-    def _memo(self, decode: Callable[..., Any]) -> Callable[..., Any]:
+    def _memo(self, msgid: int) -> Callable[..., Any]:
+        decode = VIEW_DECODERS[msgid]  # KeyError for an id not in the dialect
         frames = self.frames
 
         def memo(raw: bytes, plen: int, flags: int, seq: int, sysid: int, compid: int) -> Any:
@@ -690,6 +692,18 @@ class _TickMemo:
     def clear(self) -> None:
         self.frames.clear()
         self.reports.clear()
+
+
+class _MemoDecoders(dict):  # type: ignore[type-arg]
+    """``msgid -> memoised view decoder``, made when first asked for."""
+
+    def __init__(self, make: Callable[[int], Callable[..., Any]]) -> None:
+        super().__init__()
+        self._make = make
+
+    def __missing__(self, msgid: int) -> Callable[..., Any]:
+        fn = self[msgid] = self._make(msgid)
+        return fn
 
 
 class _Now:
@@ -719,9 +733,8 @@ class _ChunkLoop:
     chunk is sorted again with the new ones.
     """
 
-    def __init__(self, now: _Now, decoders: Mapping[int, Any]) -> None:
+    def __init__(self, now: _Now) -> None:
         self.now = now
-        self.decoders = decoders
         self.slots: dict[int, tuple[int, _AgentReplayer]] = {}
         """channel id -> (kind, agent)"""
         self.handlers: dict[int, Handler] = {}
@@ -787,7 +800,6 @@ class _ChunkLoop:
                 agent.truth_bodies.extend(
                     buf[s:e] for s, e in zip(starts[at].tolist(), stops[at].tolist(),
                                              strict=True))
-        decoders = self.decoders
         begin = 0
         while True:
             heard = [agent.neighbours for agent in agents]
@@ -811,7 +823,7 @@ class _ChunkLoop:
                     agent.checked += 1
                     tick = now.tick
                     feed = agent.feed
-                    for rm in agent.receive(buf[start:stop], log_ns, decoders):
+                    for rm in agent.receive(buf[start:stop], log_ns):
                         feed(rm.sysid, rm.msg, tick)
                 elif _STATE * n <= code < _TRUTH * n:
                     agent = agents[code - _STATE * n]

@@ -190,6 +190,11 @@ def _progress_printer(enabled: bool, end_ns: int) -> Callable[[int], None] | Non
 
 
 def run(args: argparse.Namespace) -> int:
+    if "numpy" not in sys.modules:
+        # one BLAS thread, as the live agents run (tools.launcher sets it for them): the
+        # monitors' matrices are far below OpenBLAS's threading sizes, and starting its
+        # thread pool costs ~70 ms of CPU at the import of numpy, a quarter of a replay
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from tools.launcher import build_report, precompile_project, write_report
 
     # with PYTHONDONTWRITEBYTECODE, a module edited since its bytecode was written would
