@@ -21,6 +21,7 @@ import io
 import itertools
 import struct
 import sys
+import threading
 import warnings
 import zlib
 from collections.abc import Callable, Generator, Iterable, Iterator, Mapping, Sequence
@@ -803,21 +804,26 @@ def _index_plan(
     """
     import numpy as np
 
-    offsets = []
-    per_channel: dict[int, tuple[int, int]] = {}
+    bodies = []
+    channel_ids = []
+    sizes = []
+    head_of = _INDEX_HEAD.unpack_from
     for rec in indexes:
-        if len(rec) < 6:
+        n = len(rec)
+        if n < 6:
             return None
-        cid, size = struct.unpack_from("<HI", rec)
-        if size % 16 or 6 + size != len(rec):
+        cid, size = head_of(rec)
+        if size % 16 or 6 + size != n:
             return None
-        pairs = np.frombuffer(rec, "<u8", size // 8, 6).reshape(-1, 2)
-        if len(pairs):
-            offsets.append((pairs[:, 1], cid))
-    if not offsets:
+        if size:
+            bodies.append(rec[6:])
+            channel_ids.append(cid)
+            sizes.append(size >> 4)
+    if not bodies:
         return None
-    offs = np.concatenate([o for o, _ in offsets]).astype(np.int64)
-    cids = np.concatenate([np.full(len(o), c, np.int64) for o, c in offsets])
+    pairs = np.frombuffer(b"".join(bodies), "<u8").reshape(-1, 2)
+    offs = pairs[:, 1].astype(np.int64)
+    cids = np.repeat(np.array(channel_ids, np.int64), sizes)
     order = np.argsort(offs, kind="stable")
     offs, cids = offs[order], cids[order]
     end = len(buf)
@@ -826,7 +832,8 @@ def _index_plan(
     u8 = np.frombuffer(buf, np.uint8)
     if not (u8[offs] == _OP_MESSAGE).all():
         return None
-    fields = u8[offs[:, None] + np.arange(1, 23)].copy()  # length, channel, seq, log time
+    # length (8 bytes from +1), channel id (2 from +9), log time (8 from +15) of each record
+    fields = u8[offs[:, None] + np.array(_FIELD_COLUMNS, np.int64)]
     lens = fields[:, 0:8].view("<u8").ravel().astype(np.int64)
     stops = offs + 9 + lens
     if (lens < 22).any() or stops[-1] > end or (stops[:-1] > offs[1:]).any():
@@ -852,12 +859,18 @@ def _index_plan(
                 return None
             definitions.append((lo, opcode, lo + _RECORD_HEAD.size, stop))
             lo = stop
-    first = np.unique(cids, return_index=True)
-    counts = np.bincount(np.searchsorted(first[0], cids), minlength=len(first[0]))
-    for cid, at, n in zip(first[0].tolist(), first[1].tolist(), counts.tolist(), strict=True):
-        per_channel[cid] = (n, int(offs[at]))
-    logs = fields[:, 14:22].view("<u8").ravel()
+    per_channel: dict[int, tuple[int, int]] = {}
+    firsts = np.minimum.reduceat(pairs[:, 1], np.cumsum([0, *sizes[:-1]])).tolist()
+    for cid, n, first in zip(channel_ids, sizes, firsts, strict=True):
+        held = per_channel.get(cid)
+        per_channel[cid] = (n, first) if held is None else (held[0] + n, min(held[1], first))
+    logs = fields[:, 10:18].view("<u8").ravel()
     return per_channel, cids, logs, offs + 31, stops, definitions
+
+
+_INDEX_HEAD = struct.Struct("<HI")
+_FIELD_COLUMNS = (*range(1, 11), *range(15, 23))
+"""Bytes of a message record :func:`_index_plan` reads: length, channel id, log time."""
 
 
 def _read_exact(stream: IO[bytes], n: int) -> bytes:
@@ -979,6 +992,10 @@ def _captured(
     )
 
 
+_THREAD = threading.local()
+"""Per-thread reusable state of the reader (a zstd decompression context)."""
+
+
 def _chunk_data(record: bytes) -> bytes:
     """The uncompressed records of a chunk record."""
     _start, _end, usize, _crc, clen = _CHUNK_HEAD.unpack_from(record)
@@ -988,9 +1005,12 @@ def _chunk_data(record: bytes) -> bytes:
     (dlen,) = struct.unpack_from("<Q", record, pos)
     data = record[pos + 8 : pos + 8 + dlen]
     if compression == "zstd":
-        import zstandard
+        zstd = getattr(_THREAD, "zstd", None)
+        if zstd is None:  # one decompression context per thread (~20 us to make)
+            import zstandard
 
-        buf = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
+            zstd = _THREAD.zstd = zstandard.ZstdDecompressor()
+        buf = zstd.decompress(data, max_output_size=usize)
     elif compression == "lz4":
         import lz4.frame
 
