@@ -745,7 +745,7 @@ class Recorder:
         indexes = [
             (cid, entries[a:b]) for cid, a, b in zip(built.channels, cuts, cuts[1:], strict=False)
         ]
-        raw = b"".join([*w.parts, built.records])  # channel and schema records first
+        raw = b"".join([*w.parts, built.records]) if w.parts else built.records  # definitions first
         w.parts.clear()
         w.size = self._size = 0
         w.chunks += 1
@@ -979,16 +979,19 @@ class Recorder:
         """Copy a message read from another capture (used by :func:`merge`)."""
         cid = self._copied.get(topic)
         if cid is None:
+            w = self._writer
+            before = w.size
             sid = 0
             if schema is not None:
-                sid = self._schemas.get(schema.name, 0) or self._writer.register_schema(
+                sid = self._schemas.get(schema.name, 0) or w.register_schema(
                     schema.name, schema.encoding, schema.data, _known_schema_id(schema)
                 )
                 self._schemas[schema.name] = sid
-            cid = self._writer.register_channel(
+            cid = w.register_channel(
                 topic, encoding, sid, ch_metadata, channel_id=_known_channel_id(topic)
             )
             self._copied[topic] = cid
+            self._size += w.size - before  # the definitions, in the open chunk
         if log_time_ns != self._last_log_ns:
             self._new_tick(log_time_ns)
         if type(data) is not bytes:
