@@ -179,6 +179,7 @@ class _AgentReplayer:
         self.receive = self.link.receive_views
         self.feed = self.assembler.feed
         self.neighbours = frozenset(self.supervisor.neighbours)
+        self._heard: tuple[int, ...] | None = None
         self.state: list[float] | None = None
         self.state_tick = -1
         self.sent = 0
@@ -216,7 +217,10 @@ class _AgentReplayer:
             mon, _ = self.lagged.inputs(tick, got, self.assembler, sup.monitored)
             out = step_monitor(sup, mon) if mon is not None else None
             self.lagged.controlled(tick, own, got, sup.neighbours, sup.is_removed)
-        self.neighbours = frozenset(sup.heard)  # for the next tick's checks, as live
+        heard = sup.heard  # the next tick's checks use these, as live (AgentLoop._heard_set)
+        if heard is not self._heard:
+            self._heard = heard
+            self.neighbours = frozenset(heard)
         if out is None:
             return
         tick = out.tick  # a lagged step is about an older tick

@@ -390,18 +390,27 @@ class InputAssembler:
         states: dict[int, NDArray[np.float64]] = {}
         fresh: dict[int, bool] = {}
         missing: list[int] = []
+        reports: dict[int, Any] = {}
+        held_state, held_reports = self._state.get, self._reports.get
         for j in sorted(neighbours):
-            held = self._state.get(j)
-            if held is not None:
-                states[j] = held[1]
-            is_fresh = held is not None and held[0] == tick
-            fresh[j] = is_fresh
-            if not is_fresh:
+            held = held_state(j)
+            if held is None:
+                fresh[j] = False
                 missing.append(j)
-        accusations = tuple(sorted(self._accusations,
-                                   key=lambda a: (a.tick, a.accuser, a.suspect)))
-        self._accusations = []
-        reports = {j: self._reports[j] for j in fresh if j in self._reports}
+            else:
+                states[j] = held[1]
+                is_fresh = fresh[j] = held[0] == tick
+                if not is_fresh:
+                    missing.append(j)
+            report = held_reports(j)
+            if report is not None:
+                reports[j] = report
+        if self._accusations:
+            accusations = tuple(sorted(self._accusations,
+                                       key=lambda a: (a.tick, a.accuser, a.suspect)))
+            self._accusations = []
+        else:
+            accusations = ()
         # Collected(...) without the frozen dataclass's per-field object.__setattr__
         got = _new(Collected)
         _set(got, "__dict__", {"tick": tick, "neighbour_states": states, "fresh": fresh,
