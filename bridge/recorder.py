@@ -503,12 +503,16 @@ class _ChunkMessages(NamedTuple):
     """The least and greatest log time."""
 
 
-def _message_records(bodies: Sequence[bytes], runs: Sequence[int], base: int) -> _ChunkMessages:
+def _message_records(
+    bodies: Sequence[bytes], lengths: Sequence[int], runs: Sequence[int], base: int
+) -> _ChunkMessages:
     """MCAP message records of ``bodies`` (in order) and their message-index entries.
 
     Parameters
     ----------
     bodies : the messages' data, in record order.
+    lengths : ``len`` of each of ``bodies`` (taken when the data was recorded: the objects
+        are not touched again but by the join).
     runs : flat ``[channel_id, first_sequence, log_ns, publish_ns, count, ...]``: ``bodies``
         as runs of ``count >= 1`` messages on one channel at one time (sequence numbers
         counting up from ``first_sequence``); all uint64.
@@ -526,15 +530,15 @@ def _message_records(bodies: Sequence[bytes], runs: Sequence[int], base: int) ->
     except (OverflowError, TypeError) as exc:
         raise CaptureError(f"recorder: a time or count is not a uint64 ({exc})") from exc
     run = np.frombuffer(packed, np.uint64).reshape(-1, 5)
+    lengths_u8 = np.frombuffer(array.array("Q", lengths), np.uint64)
     n = len(bodies)
     counts = run[:, 4].astype(np.intp)
     firsts = np.cumsum(counts) - counts  # index of each run's first message
     channel = np.repeat(run[:, 0].astype(np.uint16), counts)
     log = np.repeat(run[:, 2], counts)
-    lengths = np.fromiter(map(len, bodies), np.uint64, n)
     heads = np.empty(n, _message_head_dtype())
     heads["opcode"] = _OP_MESSAGE
-    heads["length"] = lengths + 22
+    heads["length"] = lengths_u8 + 22
     heads["channel"] = channel
     # sequence = the run's first + the place in the run (uint64 arithmetic, mod 2**64)
     heads["sequence"] = np.arange(n, dtype=np.uint64) - np.repeat(
@@ -545,7 +549,7 @@ def _message_records(bodies: Sequence[bytes], runs: Sequence[int], base: int) ->
     pieces: list[bytes] = [b""] * (2 * n)
     pieces[0::2] = heads.view(f"V{heads.itemsize}").tolist()  # n bytes objects of 31 bytes
     pieces[1::2] = bodies
-    sizes = lengths + heads.itemsize
+    sizes = lengths_u8 + heads.itemsize
     offsets = np.cumsum(sizes) - sizes + np.uint64(base)
     order = np.argsort(channel, kind="stable")  # radix sort of uint16
     by_channel = channel[order]
@@ -626,6 +630,8 @@ class Recorder:
         self._chunk_size = chunk_size
         self._bodies: list[bytes] = []
         """Data of the open chunk's messages not yet built into records, in order."""
+        self._lengths: list[int] = []
+        """``len`` of each of ``_bodies``."""
         self._runs: list[int] = []
         """``[channel_id, first_sequence, log_ns, publish_ns, count, ...]`` of ``_bodies``."""
         self._size = 0
@@ -713,9 +719,10 @@ class Recorder:
             return
         w = self._writer
         try:
-            built = _message_records(self._bodies, self._runs, w.size)
+            built = _message_records(self._bodies, self._lengths, self._runs, w.size)
         finally:
             self._bodies.clear()
+            self._lengths.clear()
             self._runs.clear()
         w.parts.append(built.records)
         w.size += len(built.records)
@@ -736,9 +743,10 @@ class Recorder:
             self._size = 0
             return
         try:
-            built = _message_records(self._bodies, self._runs, w.size)
+            built = _message_records(self._bodies, self._lengths, self._runs, w.size)
         finally:
             self._bodies.clear()
+            self._lengths.clear()
             self._runs.clear()
         entries = built.index.tobytes()
         cuts = [16 * c for c in built.cuts]
@@ -758,9 +766,11 @@ class Recorder:
             raise CaptureError(f"publish time {publish_time_ns!r} ns is not a uint64")
         seq = slot[1]
         slot[1] = seq + 1
+        n = len(data)
         self._bodies.append(data)
+        self._lengths.append(n)
         self._runs += (slot[0], seq, log_time_ns, publish_time_ns, 1)
-        self._size = size = self._size + 31 + len(data)
+        self._size = size = self._size + 31 + n
         if size >= self._chunk_size:
             self._finish_chunk()
 
@@ -769,7 +779,8 @@ class Recorder:
     ) -> None:
         """Messages ``bodies`` (in order, bytes) on the channel of ``slot``, at one time."""
         k = len(bodies)
-        size = self._size + sum(map(len, bodies)) + 31 * k
+        lengths = list(map(len, bodies))
+        size = self._size + sum(lengths) + 31 * k
         if size >= self._chunk_size or not 0 <= publish_time_ns < _U64_LIMIT:
             for data in bodies:  # the chunk closes right after the message that fills it
                 self._put(slot, data, log_time_ns, publish_time_ns)
@@ -778,6 +789,7 @@ class Recorder:
             seq = slot[1]
             slot[1] = seq + k
             self._bodies += bodies
+            self._lengths += lengths
             self._runs += (slot[0], seq, log_time_ns, publish_time_ns, k)
             self._size = size
 

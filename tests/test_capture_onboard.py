@@ -50,7 +50,7 @@ def test_message_records_equal_records_packed_one_by_one() -> None:
             want_index.setdefault(cid, []).extend((log_ns, at))
             at += 31 + len(data)
         seqs[cid] = seq0 + count
-    built = _message_records(bodies, runs, base)
+    built = _message_records(bodies, [len(b) for b in bodies], runs, base)
     assert built.records == want
     assert built.channels == sorted(want_index)
     entries = built.index.tobytes()
@@ -60,7 +60,7 @@ def test_message_records_equal_records_packed_one_by_one() -> None:
     logs = [runs[i + 2] for i in range(0, len(runs), 5)]
     assert (built.start_ns, built.end_ns) == (min(logs), max(logs))
     with pytest.raises(CaptureError):
-        _message_records([b"x"], [17, 0, -1, 0, 1], 0)
+        _message_records([b"x"], [1], [17, 0, -1, 0, 1], 0)
 
 
 def _record(path: Path, *, background: bool, foreign_every: int = 0) -> None:
