@@ -67,3 +67,27 @@ def test_chunk_loop_reproduces_the_live_decisions_and_counters(signed_run: Path)
     assert removed == {r["node"] for r in live["removed"]} and removed
     received = sum(s["frames"]["received"] for s in body["summaries"].values())
     assert received == live["frames"]["received"]
+
+
+def test_a_lagged_capture_replays_alike_both_ways(tmp_path: Path) -> None:
+    """Late deliveries (the in-process emulation of realtime deadline misses): lagged
+    monitors, MAVGUARD_HELD corrections; the chunk loop and the handlers agree, and both
+    reproduce the live decisions exactly (the late table is deterministic)."""
+    from bridge.recorder import capture_metadata, merge
+    from tools.launcher import run_inprocess
+    from tools.scenario import load_scenario
+
+    source = tmp_path / "late.toml"
+    source.write_text(SIGNED_REMOVAL.replace('name = "all-topics"', 'name = "late"'))
+    scenario = load_scenario(str(source))
+    live = run_inprocess(scenario, tmp_path, late=0.05, late_seed=3)
+    capture = tmp_path / "capture.mcap"
+    merge(sorted(tmp_path.glob("uav-*.mcap")), capture,
+          metadata=capture_metadata(scenario.name, source.read_text(), {"monitor_lag": "6"}))
+    want = _per_message(capture)
+    assert _result(capture) == want and _result(capture, jobs=2) == want
+    body = json.loads(want)
+    for i, s in body["summaries"].items():
+        assert s["decisions"] == live[int(i)]["decisions"]
+        assert s["removals"] == live[int(i)]["removals"]
+    assert any(s["decisions"] for s in body["summaries"].values())
