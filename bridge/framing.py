@@ -228,7 +228,7 @@ def _make_decoder(cls: Any) -> tuple[_Decoder, _Decoder]:
     return decode, decode
 
 
-class MessageView(tuple):  # type: ignore[type-arg]
+class MessageView(tuple[Any, ...]):
     """Base of the field views of :data:`VIEW_DECODERS`: a tuple of the message's fields
     (constructor order) read by name like the pymavlink message's attributes."""
 
@@ -283,7 +283,7 @@ _REPLACED = frozenset({"_header", "_msgbuf", "_payload", "_crc"})
 """Instance attributes every decode sets anew."""
 
 
-class _Decoders(dict):  # type: ignore[type-arg]
+class _Decoders(dict[int, "_Decoder"]):
     """``msgid -> decoder``, each built when first asked for (all of them at import cost
     ~12 ms of every process's start-up; an agent uses a handful). KeyError for an id not
     in the dialect. Read-only by convention (do not assign)."""

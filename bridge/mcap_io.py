@@ -754,7 +754,7 @@ def _dispatch(
             ]
         except Exception:  # noqa: BLE001 - a bad record: the walk fails where it is
             return walk(buf, info)
-        defined = {}  # channel id -> offset of its first definition in this chunk
+        defined: dict[int, int] = {}  # channel id -> offset of its first definition here
         for opcode, rec, off in records:
             if opcode == _OP_CHANNEL:
                 defined.setdefault(rec.id, off)

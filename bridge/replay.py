@@ -10,6 +10,14 @@ time, the value the live supervisor used). A tick is stepped once the log
 time moves past it. A truncated capture replays up to its cut (the last,
 possibly partial tick is dropped when its state message is missing).
 
+Speed (the same results either way, ``tests/test_replay_chunks.py``): a chunk
+located through its message indexes is taken whole (:class:`_ChunkLoop`): the rx
+frames an agent does not check are told apart with numpy and never reach Python,
+the chunk's states are parsed together; the frames go through
+``Link.receive_views`` (field views instead of full pymavlink messages, same
+checks and counters), and a frame's view and monitor report are shared, within a
+tick, by the agents of one job that receive it (:class:`_TickMemo`).
+
 Nothing here opens a socket or reads a clock: ``on_frame`` (republishing) and
 ``progress`` are callbacks supplied by the caller (``tools/cmd_replay.py``).
 """
@@ -144,10 +152,11 @@ class _AgentReplayer:
     Mirrors ``bridge.runtime.AgentLoop.consume_and_step``: every frame recorded
     on ``/uav/{id}/rx`` at tick k that the live agent checked (not a barrier
     marker, and :func:`bridge.runtime.uses_frame`) goes through
-    ``Link.receive(frame, t_ns)`` and ``InputAssembler.add(..., k)`` as
+    ``Link.receive_views(frame, t_ns)`` and ``InputAssembler.feed(..., k)`` as
     :func:`_replay_group` reads it (the supervisor has stepped tick k-1, so its
     neighbours are those of the live consume of tick k); the rest is counted
-    ``unchecked``. Once the log time moves past k: ``collect(k,
+    ``unchecked`` (the rx channel's count minus ``checked``). Once the log time
+    moves past k: ``collect(k,
     supervisor.neighbours)`` and ``Supervisor.step`` with the recorded believed
     state of tick k.
     """
@@ -176,7 +185,7 @@ class _AgentReplayer:
         self.assembler, self.lagged = monitor_inputs(
             agent_id, scenario.swarm, scenario.vehicle, scenario.rate_hz, monitor_lag
         )
-        self.receive = self.link.receive_views
+        self.receive: Callable[[bytes, int], list[Any]] = self.link.receive_views
         self.feed = self.assembler.feed
         self.neighbours = frozenset(self.supervisor.neighbours)
         self._heard: tuple[int, ...] | None = None
@@ -311,21 +320,18 @@ def replay_capture(
                 parts = [
                     _replay_group(Path(capture), scenario, groups[0], None, progress, monitor_lag)
                 ]
+                initial = _initial_states(scenario)  # while the workers finish theirs
                 parts += [w.result() for w in workers]
             finally:
                 for w in workers:
                     w.close()
         else:
             parts = [_replay_group(Path(capture), scenario, ids, on_frame, progress, monitor_lag)]
+            initial = _initial_states(scenario)
     finally:
         if freeze:
             gc.unfreeze()
     summaries = {i: dict(part.summaries[i]) for part in parts for i in part.summaries}
-    # the initial states head the truth series: computed here, after any fork (the workers
-    # need neither them nor the import of numpy.random)
-    from agents.model import initial_states
-
-    initial = initial_states(scenario.swarm, scenario.seed)
     for i, summary in summaries.items():
         truth = summary["truth"]
         truth.insert(0, [float(v) for v in initial[i - 1]])
@@ -340,6 +346,14 @@ def replay_capture(
         error=first.error,
         messages=first.messages,
     )
+
+
+def _initial_states(scenario: ReplayScenario) -> Any:
+    """The initial states that head the truth series: computed in the parent, after any
+    fork (the workers need neither them nor the import of numpy.random)."""
+    from agents.model import initial_states
+
+    return initial_states(scenario.swarm, scenario.seed)
 
 
 def design_all(scenario: ReplayScenario, ids: Sequence[int]) -> None:
@@ -698,7 +712,7 @@ class _TickMemo:
         self.reports.clear()
 
 
-class _MemoDecoders(dict):  # type: ignore[type-arg]
+class _MemoDecoders(dict[int, Callable[..., Any]]):
     """``msgid -> memoised view decoder``, made when first asked for."""
 
     def __init__(self, make: Callable[[int], Callable[..., Any]]) -> None:
