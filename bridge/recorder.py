@@ -712,18 +712,23 @@ class Recorder:
             self._chunk_t0 = log_time_ns
         self._last_log_ns = log_time_ns
 
+    def _take_built(self) -> _ChunkMessages:
+        """The pending messages built into records (:func:`_message_records`), after the
+        writer's records of the open chunk; the pending lists are emptied."""
+        try:
+            return _message_records(self._bodies, self._lengths, self._runs, self._writer.size)
+        finally:
+            self._bodies.clear()
+            self._lengths.clear()
+            self._runs.clear()
+
     def _build(self) -> None:
         """Build the pending messages' records into the writer's open chunk (with their
         message-index entries, as the writer's index pieces); the chunk stays open."""
         if not self._bodies:
             return
         w = self._writer
-        try:
-            built = _message_records(self._bodies, self._lengths, self._runs, w.size)
-        finally:
-            self._bodies.clear()
-            self._lengths.clear()
-            self._runs.clear()
+        built = self._take_built()
         w.parts.append(built.records)
         w.size += len(built.records)
         bulk = w._bulk  # per channel, numpy [log, offset, ...] pieces of the open chunk
@@ -742,14 +747,9 @@ class Recorder:
             w.finish_chunk()
             self._size = 0
             return
-        try:
-            built = _message_records(self._bodies, self._lengths, self._runs, w.size)
-        finally:
-            self._bodies.clear()
-            self._lengths.clear()
-            self._runs.clear()
+        built = self._take_built()
         entries = built.index.tobytes()
-        cuts = [16 * c for c in built.cuts]
+        cuts = [16 * c for c in built.cuts]  # 16 bytes per index entry
         indexes = [
             (cid, entries[a:b]) for cid, a, b in zip(built.channels, cuts, cuts[1:], strict=False)
         ]
