@@ -285,8 +285,9 @@ _REPLACED = frozenset({"_header", "_msgbuf", "_payload", "_crc"})
 
 class _Decoders(dict[int, "_Decoder"]):
     """``msgid -> decoder``, each built when first asked for (all of them at import cost
-    ~12 ms of every process's start-up; an agent uses a handful). KeyError for an id not
-    in the dialect. Read-only by convention (do not assign)."""
+    ~12 ms of every process's start-up; an agent uses a handful). Index it: ``get``,
+    ``in`` and iteration see only the decoders built so far. KeyError for an id not in
+    the dialect. Read-only by convention (do not assign)."""
 
     def __init__(self, views: bool) -> None:
         super().__init__()
