@@ -868,10 +868,11 @@ class Recorder:
         """
         try:  # a float numpy array: Python floats at once (tolist), else float() of each
             values = state.tolist()  # type: ignore[attr-defined]
-            if state.dtype.kind != "f":  # type: ignore[attr-defined]
-                values = list(map(float, values))
         except AttributeError:
             values = list(map(float, state))
+        else:  # an array's items are of one type: floats, or ints, bools, rows, ...
+            if values and type(values[0]) is not float:
+                values = list(map(float, values))
         n = len(values)
         if (n == 4 or n == 6) and _isfinite(sum(values)):
             if _fast_dumps is not None:  # float formatting was ~30 % of recording
