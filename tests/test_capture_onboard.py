@@ -72,7 +72,9 @@ def _record(path: Path, *, background: bool, foreign_every: int = 0) -> None:
         for k in range(400):
             t_ns = k * PERIOD_NS
             rec.frames(uav_topic(3, "rx"), frames[: 1 + k % 4], t_ns, t_ns + 5)
-            rec.frame(uav_topic(3, "tx"), bytearray(frames[k % 4]), t_ns, t_ns + 6)
+            tx = bytearray(frames[k % 4])  # a bytes-like frame is copied when recorded
+            rec.frame(uav_topic(3, "tx"), tx, t_ns, t_ns + 6)  # type: ignore[arg-type]
+            tx[0] = 0
             rec.state(uav_topic(3, "state"), 3, k, t_ns, [0.5 * k, 1.0, -2.0, 0.25], t_ns)
             if foreign_every and k % foreign_every == 0:
                 rec.add_raw("/uav/3/report", "json", None, {}, b'{"k":%d}' % k, t_ns, t_ns)
@@ -116,6 +118,9 @@ def test_direct_and_writer_chunk_paths_hold_the_same_messages(
     assert len(rows) == sum(1 + k % 4 for k in range(400)) + 2 * 400 + 1 + extra
     tx = [r for r in rows if r[0] == "/uav/3/tx"]
     assert [r[3] for r in tx] == list(range(400)) and tx[7][2] == 7 * PERIOD_NS + 6
+    mav = common.MAVLink(None, 3, 1)
+    frames = [mav.heartbeat_encode(2, 0, 0, 0, k % 5).pack(mav) for k in range(4)]
+    assert [r[4] for r in tx] == [frames[k % 4] for k in range(400)]  # copied, not aliased
 
 
 def test_a_bad_time_raises_at_the_call_and_the_log_stays_usable(tmp_path: Path) -> None:
