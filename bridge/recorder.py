@@ -503,16 +503,12 @@ class _ChunkMessages(NamedTuple):
     """The least and greatest log time."""
 
 
-def _message_records(
-    bodies: Sequence[bytes], lengths: Sequence[int], runs: Sequence[int], base: int
-) -> _ChunkMessages:
+def _message_records(bodies: Sequence[bytes], runs: Sequence[int], base: int) -> _ChunkMessages:
     """MCAP message records of ``bodies`` (in order) and their message-index entries.
 
     Parameters
     ----------
     bodies : the messages' data, in record order.
-    lengths : ``len`` of each of ``bodies`` (taken when the data was recorded: the objects
-        are not touched again but by the join).
     runs : flat ``[channel_id, first_sequence, log_ns, publish_ns, count, ...]``: ``bodies``
         as runs of ``count >= 1`` messages on one channel at one time (sequence numbers
         counting up from ``first_sequence``); all uint64.
@@ -530,15 +526,15 @@ def _message_records(
     except (OverflowError, TypeError) as exc:
         raise CaptureError(f"recorder: a time or count is not a uint64 ({exc})") from exc
     run = np.frombuffer(packed, np.uint64).reshape(-1, 5)
-    lengths_u8 = np.frombuffer(array.array("Q", lengths), np.uint64)
     n = len(bodies)
     counts = run[:, 4].astype(np.intp)
     firsts = np.cumsum(counts) - counts  # index of each run's first message
     channel = np.repeat(run[:, 0].astype(np.uint16), counts)
     log = np.repeat(run[:, 2], counts)
+    lengths = np.fromiter(map(len, bodies), np.uint64, n)
     heads = np.empty(n, _message_head_dtype())
     heads["opcode"] = _OP_MESSAGE
-    heads["length"] = lengths_u8 + 22
+    heads["length"] = lengths + 22
     heads["channel"] = channel
     # sequence = the run's first + the place in the run (uint64 arithmetic, mod 2**64)
     heads["sequence"] = np.arange(n, dtype=np.uint64) - np.repeat(
@@ -549,7 +545,7 @@ def _message_records(
     pieces: list[bytes] = [b""] * (2 * n)
     pieces[0::2] = heads.view(f"V{heads.itemsize}").tolist()  # n bytes objects of 31 bytes
     pieces[1::2] = bodies
-    sizes = lengths_u8 + heads.itemsize
+    sizes = lengths + heads.itemsize
     offsets = np.cumsum(sizes) - sizes + np.uint64(base)
     order = np.argsort(channel, kind="stable")  # radix sort of uint16
     by_channel = channel[order]
@@ -630,8 +626,6 @@ class Recorder:
         self._chunk_size = chunk_size
         self._bodies: list[bytes] = []
         """Data of the open chunk's messages not yet built into records, in order."""
-        self._lengths: list[int] = []
-        """``len`` of each of ``_bodies``."""
         self._runs: list[int] = []
         """``[channel_id, first_sequence, log_ns, publish_ns, count, ...]`` of ``_bodies``."""
         self._size = 0
@@ -712,23 +706,17 @@ class Recorder:
             self._chunk_t0 = log_time_ns
         self._last_log_ns = log_time_ns
 
-    def _take_built(self) -> _ChunkMessages:
-        """The pending messages built into records (:func:`_message_records`), after the
-        writer's records of the open chunk; the pending lists are emptied."""
-        try:
-            return _message_records(self._bodies, self._lengths, self._runs, self._writer.size)
-        finally:
-            self._bodies.clear()
-            self._lengths.clear()
-            self._runs.clear()
-
     def _build(self) -> None:
         """Build the pending messages' records into the writer's open chunk (with their
         message-index entries, as the writer's index pieces); the chunk stays open."""
         if not self._bodies:
             return
         w = self._writer
-        built = self._take_built()
+        try:
+            built = _message_records(self._bodies, self._runs, w.size)
+        finally:
+            self._bodies.clear()
+            self._runs.clear()
         w.parts.append(built.records)
         w.size += len(built.records)
         bulk = w._bulk  # per channel, numpy [log, offset, ...] pieces of the open chunk
@@ -747,13 +735,17 @@ class Recorder:
             w.finish_chunk()
             self._size = 0
             return
-        built = self._take_built()
+        try:
+            built = _message_records(self._bodies, self._runs, w.size)
+        finally:
+            self._bodies.clear()
+            self._runs.clear()
         entries = built.index.tobytes()
-        cuts = [16 * c for c in built.cuts]  # 16 bytes per index entry
+        cuts = [16 * c for c in built.cuts]
         indexes = [
             (cid, entries[a:b]) for cid, a, b in zip(built.channels, cuts, cuts[1:], strict=False)
         ]
-        raw = b"".join([*w.parts, built.records]) if w.parts else built.records  # definitions first
+        raw = b"".join([*w.parts, built.records])  # channel and schema records first
         w.parts.clear()
         w.size = self._size = 0
         w.chunks += 1
@@ -766,11 +758,9 @@ class Recorder:
             raise CaptureError(f"publish time {publish_time_ns!r} ns is not a uint64")
         seq = slot[1]
         slot[1] = seq + 1
-        n = len(data)
         self._bodies.append(data)
-        self._lengths.append(n)
         self._runs += (slot[0], seq, log_time_ns, publish_time_ns, 1)
-        self._size = size = self._size + 31 + n
+        self._size = size = self._size + 31 + len(data)
         if size >= self._chunk_size:
             self._finish_chunk()
 
@@ -779,8 +769,7 @@ class Recorder:
     ) -> None:
         """Messages ``bodies`` (in order, bytes) on the channel of ``slot``, at one time."""
         k = len(bodies)
-        lengths = list(map(len, bodies))
-        size = self._size + sum(lengths) + 31 * k
+        size = self._size + sum(map(len, bodies)) + 31 * k
         if size >= self._chunk_size or not 0 <= publish_time_ns < _U64_LIMIT:
             for data in bodies:  # the chunk closes right after the message that fills it
                 self._put(slot, data, log_time_ns, publish_time_ns)
@@ -789,7 +778,6 @@ class Recorder:
             seq = slot[1]
             slot[1] = seq + k
             self._bodies += bodies
-            self._lengths += lengths
             self._runs += (slot[0], seq, log_time_ns, publish_time_ns, k)
             self._size = size
 
@@ -868,11 +856,10 @@ class Recorder:
         """
         try:  # a float numpy array: Python floats at once (tolist), else float() of each
             values = state.tolist()  # type: ignore[attr-defined]
+            if state.dtype.kind != "f":  # type: ignore[attr-defined]
+                values = list(map(float, values))
         except AttributeError:
             values = list(map(float, state))
-        else:  # an array's items are of one type: floats, or ints, bools, rows, ...
-            if values and type(values[0]) is not float:
-                values = list(map(float, values))
         n = len(values)
         if (n == 4 or n == 6) and _isfinite(sum(values)):
             if _fast_dumps is not None:  # float formatting was ~30 % of recording
@@ -992,19 +979,16 @@ class Recorder:
         """Copy a message read from another capture (used by :func:`merge`)."""
         cid = self._copied.get(topic)
         if cid is None:
-            w = self._writer
-            before = w.size
             sid = 0
             if schema is not None:
-                sid = self._schemas.get(schema.name, 0) or w.register_schema(
+                sid = self._schemas.get(schema.name, 0) or self._writer.register_schema(
                     schema.name, schema.encoding, schema.data, _known_schema_id(schema)
                 )
                 self._schemas[schema.name] = sid
-            cid = w.register_channel(
+            cid = self._writer.register_channel(
                 topic, encoding, sid, ch_metadata, channel_id=_known_channel_id(topic)
             )
             self._copied[topic] = cid
-            self._size += w.size - before  # the definitions, in the open chunk
         if log_time_ns != self._last_log_ns:
             self._new_tick(log_time_ns)
         if type(data) is not bytes:

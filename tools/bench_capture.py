@@ -9,16 +9,12 @@ measures; CPU seconds are printed next to wall seconds because on the shared
    own AgentLoop code, all agents round-robin in one thread): runs without
    capture, with a do-nothing recorder (the runtime's side of recording) and
    with the real onboard logs, interleaved, best of ``--repeat``; then the
-   merge into ``capture.mcap``, the wall time inside the Recorder's calls during a
-   recorded run (per method; chunk building included), and the Recorder alone
-   re-playing the exact recorder calls of that run (its intrinsic cost, per kind of
-   call, and how much of it is finishing chunks).
+   merge into ``capture.mcap``, and the Recorder alone re-playing the exact
+   recorder calls of that run (its intrinsic cost, per kind of call).
 2. ``--processes``: real ``mavguard run`` launches (one process per agent,
    lockstep ``hexagon``), UDP and Zenoh, with and without capture, median of
    ``--proc-repeat``: the run phase (ready/go to the last tick), the agents'
-   CPU per agent-tick in the run phase, the merge, and the whole wall time; then
-   the change with capture of each round's pair (off, on run back to back) and the
-   ranges.
+   CPU per agent-tick in the run phase, the merge, and the whole wall time.
 3. Replay of the recorded capture (``bridge.replay.replay_capture``):
    * steady state, in this process, interpreter start-up and imports excluded:
      *cold* = the monitor designs computed (``agents.monitor.design_bank``
@@ -144,69 +140,8 @@ def bench_overhead(scenario: Any, repeat: int, work: Path) -> Path:
         f"  capture total (logs + merge)    cpu {100 * ((cr + m[1]) / c0 - 1):+5.1f} %, wall "
         f"{100 * ((wr + m[0]) / w0 - 1):+5.1f} %   (target <= +10 %)"
     )
-    _recorder_in_run(scenario, out, repeat, n)
     _recorder_alone(scenario, out, work, repeat, n, c0)
     return capture
-
-
-def _timers(names: dict[Any, tuple[str, ...]]) -> tuple[dict[str, int], Callable[[], None]]:
-    """Wrap ``obj.name`` for each (obj, names) with a perf_counter_ns accumulator; returns
-    the totals (ns per label) and a function that restores the originals."""
-    spent: dict[str, int] = {}
-    saved: list[tuple[Any, str, Any]] = []
-    clock = time.perf_counter_ns
-    for obj, attrs in names.items():
-        for name in attrs:
-            f = getattr(obj, name, None)
-            if f is None:  # another version of the code: not timed
-                continue
-            label = name.strip("_")
-
-            def timed(*a: Any, _f: Any = f, _label: str = label, **k: Any) -> Any:
-                t0 = clock()
-                try:
-                    return _f(*a, **k)
-                finally:
-                    spent[_label] = spent.get(_label, 0) + clock() - t0
-
-            saved.append((obj, name, f))
-            setattr(obj, name, timed)
-
-    def restore() -> None:
-        for obj, name, f in saved:
-            setattr(obj, name, f)
-
-    return spent, restore
-
-
-def _recorder_in_run(scenario: Any, out: Path, repeat: int, n: int) -> None:
-    """Wall time inside the Recorder's calls during a recorded run (best of ``repeat``):
-    the recorder's own cost where it runs, caches shared with the agents' work (higher
-    than the re-play below, whose calls run back to back)."""
-    import bridge.recorder as recorder
-    from tools.launcher import run_inprocess
-
-    rec = recorder.Recorder
-    methods = ("frame", "frames", "state", "residuals", "json", "close")
-    best: dict[str, int] | None = None
-    for _ in range(repeat):
-        for p in out.glob("*.mcap"):
-            p.unlink()
-        spent, restore = _timers({rec: methods, recorder: ("_message_records",)})
-        try:
-            run_inprocess(scenario, out)
-        finally:
-            restore()
-        total = sum(v for k, v in spent.items() if k != "message_records")
-        if best is None or total < best["total"]:
-            best = {**spent, "total": total}
-    assert best is not None
-    parts = ", ".join(f"{k} {best.get(k, 0) / 1e3 / n:.1f}" for k in methods)
-    print(
-        f"  inside the Recorder during the run {best['total'] / 1e3 / n:5.1f} us/agent-tick "
-        f"wall ({parts}; of which building chunks' records "
-        f"{best.get('message_records', 0) / 1e3 / n:.1f}), best of {repeat}"
-    )
 
 
 def _recorder_alone(
@@ -269,13 +204,6 @@ def _recorder_alone(
         "residuals": frozenset({"residuals"}),
     }
     best = _interleaved({k: again(v) for k, v in groups.items()}, repeat)
-    spent, restore = _timers({real: ("_finish_chunk", "close")})
-    try:
-        t0 = time.perf_counter_ns()
-        again(None)()
-        replay_ns = time.perf_counter_ns() - t0
-    finally:
-        restore()
     counts: dict[str, int] = {}
     for calls in logs:
         for name, args in calls:
@@ -290,12 +218,6 @@ def _recorder_alone(
             f"    {k:18s} {c:6.3f} s cpu  {1e6 * c / n:5.1f} us/agent-tick  "
             f"({100 * c / c_plain:4.1f} % of the run without capture)"
         )
-    chunks = spent.get("finish_chunk", 0) + spent.get("close", 0)
-    print(
-        f"    of one timed 'all' ({replay_ns / 1e3 / n:.1f} us/agent-tick wall): finishing chunks "
-        f"(records, indexes, CRC, write) and closing {chunks / 1e3 / n:.1f} us/agent-tick; each "
-        "kind's row above includes its own chunks"
-    )
 
 
 # --------------------------------------------------------------------------- 2. processes
@@ -346,19 +268,6 @@ def bench_processes(repeats: int, work: Path) -> None:
             print(
                 f"  {transport:>9} {record!s:>7}  {row['run']:11.3f}  {row['cpu']:17.3f}  "
                 f"{row['merge']:7.3f}  {row['wall']:7.2f}{extra}"
-            )
-        # ranges: each round ran both ways back to back, so the pairs share the load
-        pairs = list(zip(runs[False], runs[True], strict=True))
-        for key, what in (("run", "run phase"), ("cpu", "cpu/agent-tick")):
-            change = sorted(100 * (on[key] / off[key] - 1) for off, on in pairs)
-            print(
-                f"  {transport:>9}   {what} with capture, per round: "
-                + " ".join(f"{c:+.1f}" for c in change)
-                + " %  (off "
-                + "-".join(f"{f(x[key] for x in runs[False]):.3f}" for f in (min, max))
-                + ", on "
-                + "-".join(f"{f(x[key] for x in runs[True]):.3f}" for f in (min, max))
-                + ")"
             )
 
 
