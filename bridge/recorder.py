@@ -38,7 +38,6 @@ preformatted templates (the per-tick bodies are most of the recording cost).
 
 from __future__ import annotations
 
-import array
 import functools
 import heapq
 import io
@@ -50,7 +49,7 @@ import warnings
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, NamedTuple
+from typing import IO, Any
 
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
@@ -407,6 +406,8 @@ def capture_metadata(
 
 _ENCODE = _json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
 _isfinite = math.isfinite
+_MSG_PACK = struct.Struct("<BQHIQQ").pack  # message record head: opcode, length, channel, seq,
+# log time, publish time (= bridge.mcap_io._MSG_RECORD)
 
 # Preformatted bodies of the fixed-shape per-tick messages: byte for byte what
 # ``_ENCODE(state_json(...))`` / ``_ENCODE(residual_json(...))`` give (``%r`` of a float is
@@ -465,105 +466,6 @@ def residual_bytes(observer: int, tick: int, t_ns: int, residual: Any) -> bytes:
     return _ENCODE(residual_json(observer, tick, t_ns, residual)).encode()
 
 
-_U64_LIMIT = 1 << 64
-_is_bytes = bytes.__instancecheck__
-
-
-@functools.cache
-def _message_head_dtype() -> Any:
-    """numpy dtype of an MCAP message record head (31 bytes, packed, little-endian)."""
-    import numpy as np
-
-    return np.dtype(
-        [
-            ("opcode", "u1"),
-            ("length", "<u8"),  # of the record body: 22 + len(data)
-            ("channel", "<u2"),
-            ("sequence", "<u4"),
-            ("log", "<u8"),
-            ("publish", "<u8"),
-        ]
-    )
-
-
-class _ChunkMessages(NamedTuple):
-    """The message records of an open chunk, built at once by :func:`_message_records`."""
-
-    records: bytes
-    """The message records, head and data each, one after the other."""
-    index: Any
-    """``(m, 2)`` little-endian uint64 ``[log_ns, offset]`` per record, grouped by channel
-    (channels in ascending id, records in record order within a channel)."""
-    channels: list[int]
-    """The channel ids of the groups of ``index``, ascending."""
-    cuts: list[int]
-    """Group ``i`` of ``index`` is rows ``cuts[i]:cuts[i + 1]``."""
-    start_ns: int
-    end_ns: int
-    """The least and greatest log time."""
-
-
-def _message_records(bodies: Sequence[bytes], runs: Sequence[int], base: int) -> _ChunkMessages:
-    """MCAP message records of ``bodies`` (in order) and their message-index entries.
-
-    Parameters
-    ----------
-    bodies : the messages' data, in record order.
-    runs : flat ``[channel_id, first_sequence, log_ns, publish_ns, count, ...]``: ``bodies``
-        as runs of ``count >= 1`` messages on one channel at one time (sequence numbers
-        counting up from ``first_sequence``); all uint64.
-    base : offset in the chunk of the first record.
-
-    Raises
-    ------
-    CaptureError
-        When a value of ``runs`` is not a uint64.
-    """
-    import numpy as np
-
-    try:
-        packed = array.array("Q", runs)  # ~15x cheaper than numpy's list conversion
-    except (OverflowError, TypeError) as exc:
-        raise CaptureError(f"recorder: a time or count is not a uint64 ({exc})") from exc
-    run = np.frombuffer(packed, np.uint64).reshape(-1, 5)
-    n = len(bodies)
-    counts = run[:, 4].astype(np.intp)
-    firsts = np.cumsum(counts) - counts  # index of each run's first message
-    channel = np.repeat(run[:, 0].astype(np.uint16), counts)
-    log = np.repeat(run[:, 2], counts)
-    lengths = np.fromiter(map(len, bodies), np.uint64, n)
-    heads = np.empty(n, _message_head_dtype())
-    heads["opcode"] = _OP_MESSAGE
-    heads["length"] = lengths + 22
-    heads["channel"] = channel
-    # sequence = the run's first + the place in the run (uint64 arithmetic, mod 2**64)
-    heads["sequence"] = np.arange(n, dtype=np.uint64) - np.repeat(
-        firsts.astype(np.uint64) - run[:, 1], counts
-    )
-    heads["log"] = log
-    heads["publish"] = np.repeat(run[:, 3], counts)
-    pieces: list[bytes] = [b""] * (2 * n)
-    pieces[0::2] = heads.view(f"V{heads.itemsize}").tolist()  # n bytes objects of 31 bytes
-    pieces[1::2] = bodies
-    sizes = lengths + heads.itemsize
-    offsets = np.cumsum(sizes) - sizes + np.uint64(base)
-    order = np.argsort(channel, kind="stable")  # radix sort of uint16
-    by_channel = channel[order]
-    index = np.empty((n, 2), "<u8")
-    index[:, 0] = log[order]
-    index[:, 1] = offsets[order]
-    cuts = [0, *(np.flatnonzero(by_channel[1:] != by_channel[:-1]) + 1).tolist(), n]
-    logs = run[:, 2]
-    return _ChunkMessages(
-        b"".join(pieces),
-        index,
-        by_channel[cuts[:-1]].tolist(),
-        cuts,
-        int(logs.min()),
-        int(logs.max()),
-    )
-
-
 class Recorder:
     """One MCAP file written in tick order (an agent's onboard log, or a merged capture).
 
@@ -587,12 +489,9 @@ class Recorder:
     chunk: at most 64 KiB of messages or 0.5 s of log time.
 
     Hot path: :meth:`frame` / :meth:`frames` (raw frames), :meth:`state` and
-    :meth:`residuals` (orjson or preformatted JSON of the per-tick bodies), :meth:`json`
-    (any body) keep each message's data and, per call, one run entry ``(channel,
-    first sequence, log time, publish time, count)``: no record is built per message.
-    When the open chunk is finished, :func:`_message_records` builds its message records
-    and message indexes at once (numpy) and the writer emits the chunk. Channel and
-    schema records registered while a chunk is open come first in it.
+    :meth:`residuals` (preformatted JSON of the per-tick bodies), :meth:`json` (any
+    body) append one message record each to the open chunk in memory; nothing else
+    happens per message.
     """
 
     def __init__(
@@ -623,15 +522,8 @@ class Recorder:
             library=f"mavguard {software_versions()['mavguard']}",
             background=background_compression,
         )
+        self._parts = self._writer.parts  # the open chunk (same list for the file's life)
         self._chunk_size = chunk_size
-        self._bodies: list[bytes] = []
-        """Data of the open chunk's messages not yet built into records, in order."""
-        self._runs: list[int] = []
-        """``[channel_id, first_sequence, log_ns, publish_ns, count, ...]`` of ``_bodies``."""
-        self._size = 0
-        """Bytes of the open chunk: the writer's records plus the records still to build."""
-        self._direct = not background_compression
-        """Finished chunks go straight to the writer's emit step (see :meth:`_finish_chunk`)."""
         self._schemas: dict[str, int] = {}
         self._raw: dict[str, list[Any]] = {}  # topic -> the writer's slot of its channel
         self._json: dict[str, list[Any]] = {}
@@ -660,15 +552,16 @@ class Recorder:
     def _register(self, topic: str) -> list[Any]:
         family = topic_family(topic)
         cid = topic_channel_id(topic)
-        w = self._writer
-        before = w.size
         if family in RAW_FAMILIES:
-            w.register_channel(topic, MAVLINK_ENCODING, 0, RAW_CHANNEL_METADATA, channel_id=cid)
-            slot = self._raw[topic] = w.slots[cid]
+            self._writer.register_channel(
+                topic, MAVLINK_ENCODING, 0, RAW_CHANNEL_METADATA, channel_id=cid
+            )
+            slot = self._raw[topic] = self._writer.slots[cid]
         else:
-            w.register_channel(topic, "json", self._schema_id(family), {}, channel_id=cid)
-            slot = self._json[topic] = w.slots[cid]
-        self._size += w.size - before  # the channel (and schema) records, in the open chunk
+            self._writer.register_channel(
+                topic, "json", self._schema_id(family), {}, channel_id=cid
+            )
+            slot = self._json[topic] = self._writer.slots[cid]
         return slot
 
     def _raw_slot(self, topic: str) -> list[Any]:
@@ -689,98 +582,21 @@ class Recorder:
         cid = self._copied.get(topic)
         return cid if cid is not None else int(self._register(topic)[0])
 
-    # -- chunks
     def _new_tick(self, log_time_ns: int) -> None:
         """A new log time (tick): close the open chunk once it spans ``chunk_span_ns``."""
         if self._closed:
             raise CaptureError(f"recorder {self.path} is closed")
-        if not 0 <= log_time_ns < _U64_LIMIT:
-            raise CaptureError(f"log time {log_time_ns!r} ns is not a uint64")
         writer = self._writer
         if writer.chunks != self._chunks_seen:  # a chunk was closed during the last tick
             self._chunks_seen = writer.chunks
             self._chunk_t0 = log_time_ns
         elif log_time_ns - self._chunk_t0 >= self.chunk_span_ns:
-            self._finish_chunk()
+            writer.finish_chunk()
             self._chunks_seen = writer.chunks
             self._chunk_t0 = log_time_ns
         self._last_log_ns = log_time_ns
 
-    def _build(self) -> None:
-        """Build the pending messages' records into the writer's open chunk (with their
-        message-index entries, as the writer's index pieces); the chunk stays open."""
-        if not self._bodies:
-            return
-        w = self._writer
-        try:
-            built = _message_records(self._bodies, self._runs, w.size)
-        finally:
-            self._bodies.clear()
-            self._runs.clear()
-        w.parts.append(built.records)
-        w.size += len(built.records)
-        bulk = w._bulk  # per channel, numpy [log, offset, ...] pieces of the open chunk
-        for cid, a, b in zip(built.channels, built.cuts, built.cuts[1:], strict=False):
-            bulk.setdefault(cid, []).append(built.index[a:b].ravel())
-
-    def _finish_chunk(self) -> None:
-        """Build the pending records and write the open chunk (with its message indexes).
-
-        An onboard log (no background compression, no copied groups) hands the chunk to
-        the writer's emit step directly, with the index bytes sliced per channel out of one
-        array; otherwise the records and index pieces go through the writer's own chunk."""
-        w = self._writer
-        if not (self._direct and self._bodies):
-            self._build()
-            w.finish_chunk()
-            self._size = 0
-            return
-        try:
-            built = _message_records(self._bodies, self._runs, w.size)
-        finally:
-            self._bodies.clear()
-            self._runs.clear()
-        entries = built.index.tobytes()
-        cuts = [16 * c for c in built.cuts]
-        indexes = [
-            (cid, entries[a:b]) for cid, a, b in zip(built.channels, cuts, cuts[1:], strict=False)
-        ]
-        raw = b"".join([*w.parts, built.records])  # channel and schema records first
-        w.parts.clear()
-        w.size = self._size = 0
-        w.chunks += 1
-        w._emit(built.start_ns, built.end_ns, raw, indexes, len(built.index), w._pack(raw))
-
-    # -- messages (hot path: a message's data and a run entry, nothing per record)
-    def _put(self, slot: list[Any], data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
-        """One message on the channel of ``slot`` (the caller has seen its log time)."""
-        if not 0 <= publish_time_ns < _U64_LIMIT:
-            raise CaptureError(f"publish time {publish_time_ns!r} ns is not a uint64")
-        seq = slot[1]
-        slot[1] = seq + 1
-        self._bodies.append(data)
-        self._runs += (slot[0], seq, log_time_ns, publish_time_ns, 1)
-        self._size = size = self._size + 31 + len(data)
-        if size >= self._chunk_size:
-            self._finish_chunk()
-
-    def _put_run(
-        self, slot: list[Any], bodies: list[bytes], log_time_ns: int, publish_time_ns: int
-    ) -> None:
-        """Messages ``bodies`` (in order, bytes) on the channel of ``slot``, at one time."""
-        k = len(bodies)
-        size = self._size + sum(map(len, bodies)) + 31 * k
-        if size >= self._chunk_size or not 0 <= publish_time_ns < _U64_LIMIT:
-            for data in bodies:  # the chunk closes right after the message that fills it
-                self._put(slot, data, log_time_ns, publish_time_ns)
-            return
-        if k:
-            seq = slot[1]
-            slot[1] = seq + k
-            self._bodies += bodies
-            self._runs += (slot[0], seq, log_time_ns, publish_time_ns, k)
-            self._size = size
-
+    # -- messages (hot path: the body of _McapWriter.add_message, inlined)
     def frame(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
         """Record one raw MAVLink 2 frame on a ``/uav/{id}/tx`` or ``/uav/{id}/rx`` topic."""
         slot = self._raw.get(topic)
@@ -789,8 +605,18 @@ class Recorder:
         if log_time_ns != self._last_log_ns:
             self._new_tick(log_time_ns)
         if type(data) is not bytes:
-            data = bytes(data)  # the open chunk keeps references until it is built
-        self._put(slot, data, log_time_ns, publish_time_ns)
+            data = bytes(data)  # the open chunk keeps references until it is written
+        w = self._writer
+        seq = slot[1]
+        slot[1] = seq + 1
+        at = w.size
+        slot[2] += (log_time_ns, at)
+        parts = self._parts
+        parts.append(_MSG_PACK(0x05, 22 + len(data), slot[0], seq, log_time_ns, publish_time_ns))
+        parts.append(data)
+        w.size = at = at + 31 + len(data)
+        if at >= self._chunk_size:
+            w.finish_chunk()
 
     def frames(
         self, topic: str, frames: Iterable[bytes], log_time_ns: int, publish_time_ns: int
@@ -801,11 +627,32 @@ class Recorder:
             slot = self._raw_slot(topic)
         if log_time_ns != self._last_log_ns:
             self._new_tick(log_time_ns)
-        if type(frames) is not list:
-            frames = list(frames)
-        if not all(map(_is_bytes, frames)):
-            frames = [bytes(f) for f in frames]  # the open chunk keeps them until it is built
-        self._put_run(slot, frames, log_time_ns, publish_time_ns)
+        self._append(slot, frames, log_time_ns, publish_time_ns)
+
+    def _append(
+        self, slot: list[Any], items: Iterable[bytes], log_time_ns: int, publish_time_ns: int
+    ) -> None:
+        """Message records of ``items`` (in order) on the channel of ``slot``, one time."""
+        w = self._writer
+        append = self._parts.append
+        cid, seq, index = slot
+        at = w.size
+        limit = self._chunk_size
+        for data in items:
+            if type(data) is not bytes:
+                data = bytes(data)  # the open chunk keeps references until it is written
+            index += (log_time_ns, at)
+            append(_MSG_PACK(0x05, 22 + len(data), cid, seq, log_time_ns, publish_time_ns))
+            append(data)
+            at += 31 + len(data)
+            seq += 1
+            if at >= limit:
+                slot[1] = seq
+                w.size = at
+                w.finish_chunk()
+                at = 0
+        slot[1] = seq
+        w.size = at
 
     def _t_s_of(self, t_ns: int) -> str:
         """``repr(t_ns / 1e9)``, remembered for the next messages of the same time."""
@@ -823,9 +670,26 @@ class Recorder:
             slot = self._json_slot(topic)
         if log_time_ns != self._last_log_ns:
             self._new_tick(log_time_ns)
-        self._put(
-            slot, data, log_time_ns, log_time_ns if publish_time_ns is None else publish_time_ns
+        w = self._writer
+        seq = slot[1]
+        slot[1] = seq + 1
+        at = w.size
+        slot[2] += (log_time_ns, at)
+        parts = self._parts
+        parts.append(
+            _MSG_PACK(
+                0x05,
+                22 + len(data),
+                slot[0],
+                seq,
+                log_time_ns,
+                log_time_ns if publish_time_ns is None else publish_time_ns,
+            )
         )
+        parts.append(data)
+        w.size = at = at + 31 + len(data)
+        if at >= self._chunk_size:
+            w.finish_chunk()
 
     def json(
         self,
@@ -854,12 +718,12 @@ class Recorder:
         ``1e-7`` for ``1e-07``; the same floats), else the very bytes, preformatted.
         ``state`` is ``(n,)``, n = 4 or 6, ordered per axis (p, v).
         """
-        try:  # a float numpy array: Python floats at once (tolist), else float() of each
-            values = state.tolist()  # type: ignore[attr-defined]
-            if state.dtype.kind != "f":  # type: ignore[attr-defined]
-                values = list(map(float, values))
+        # state_bytes and _put_json, inlined (two calls per agent and tick)
+        try:
+            items = state.tolist()  # type: ignore[attr-defined]  # numpy: Python floats
         except AttributeError:
-            values = list(map(float, state))
+            items = state
+        values = list(map(float, items))
         n = len(values)
         if (n == 4 or n == 6) and _isfinite(sum(values)):
             if _fast_dumps is not None:  # float formatting was ~30 % of recording
@@ -882,9 +746,26 @@ class Recorder:
             slot = self._json_slot(topic)
         if log_time_ns != self._last_log_ns:
             self._new_tick(log_time_ns)
-        self._put(
-            slot, data, log_time_ns, log_time_ns if publish_time_ns is None else publish_time_ns
+        w = self._writer
+        seq = slot[1]
+        slot[1] = seq + 1
+        at = w.size
+        slot[2] += (log_time_ns, at)
+        append = self._parts.append
+        append(
+            _MSG_PACK(
+                0x05,
+                22 + len(data),
+                slot[0],
+                seq,
+                log_time_ns,
+                log_time_ns if publish_time_ns is None else publish_time_ns,
+            )
         )
+        append(data)
+        w.size = at = at + 31 + len(data)
+        if at >= self._chunk_size:
+            w.finish_chunk()
 
     def residuals(
         self,
@@ -903,9 +784,8 @@ class Recorder:
         (the encoding as for :meth:`state`).
         """
         bodies = []
-        observer = int(observer)
-        tick = int(tick)
-        t_s_float = t_ns / 1e9
+        t_s = None
+        reprs = self._reprs
         for r in residuals:
             stat = r.statistic
             thr = r.threshold
@@ -914,13 +794,15 @@ class Recorder:
             stat = float(stat)
             thr = float(thr)
             ratio = stat / thr if thr > 0 else 0.0
+            if t_s is None:
+                t_s = self._t_s.get(t_ns) or self._t_s_of(t_ns)
             if _isfinite(ratio) and _fast_dumps is not None:
                 bodies.append(
                     _fast_dumps(
                         {
-                            "observer": observer,
-                            "tick": tick,
-                            "t_s": t_s_float,
+                            "observer": int(observer),
+                            "tick": int(tick),
+                            "t_s": t_ns / 1e9,
                             "suspect": int(r.suspect),
                             "statistic": stat,
                             "threshold": thr,
@@ -929,8 +811,17 @@ class Recorder:
                     )
                 )
             elif _isfinite(ratio):
+                # a suspect's threshold is the same tick after tick (> 0: -0.0 == 0.0)
+                thr_s = reprs.get(thr) if thr > 0 else repr(thr)
+                if thr_s is None:
+                    if len(reprs) >= _T_S_CACHE:
+                        reprs.clear()
+                    thr_s = reprs[thr] = repr(thr)
                 bodies.append(
-                    self._residual_template(observer, tick, t_ns, r.suspect, stat, thr, ratio)
+                    (
+                        _RESIDUAL_TEMPLATE_TS
+                        % (observer, tick, t_s, r.suspect, stat, thr_s, ratio)
+                    ).encode()
                 )
             else:  # raises (JSON has no infinity)
                 bodies.append(_ENCODE(residual_json(observer, tick, t_ns, r)).encode())
@@ -941,24 +832,9 @@ class Recorder:
             slot = self._json_slot(topic)
         if log_time_ns != self._last_log_ns:
             self._new_tick(log_time_ns)
-        self._put_run(
+        self._append(
             slot, bodies, log_time_ns, log_time_ns if publish_time_ns is None else publish_time_ns
         )
-
-    def _residual_template(
-        self, observer: int, tick: int, t_ns: int, suspect: int, stat: float, thr: float,
-        ratio: float,
-    ) -> bytes:  # fmt: skip
-        """The preformatted residual body (without orjson): ``residual_bytes``' bytes."""
-        t_s = self._t_s.get(t_ns) or self._t_s_of(t_ns)
-        reprs = self._reprs
-        # a suspect's threshold is the same tick after tick (> 0: -0.0 == 0.0)
-        thr_s = reprs.get(thr) if thr > 0 else repr(thr)
-        if thr_s is None:
-            if len(reprs) >= _T_S_CACHE:
-                reprs.clear()
-            thr_s = reprs[thr] = repr(thr)
-        return (_RESIDUAL_TEMPLATE_TS % (observer, tick, t_s, suspect, stat, thr_s, ratio)).encode()
 
     @property
     def messages(self) -> int:
@@ -991,29 +867,22 @@ class Recorder:
             self._copied[topic] = cid
         if log_time_ns != self._last_log_ns:
             self._new_tick(log_time_ns)
-        if type(data) is not bytes:
-            data = bytes(data)
-        self._put(self._writer.slots[cid], data, log_time_ns, publish_time_ns)
+        self._writer.add_message(cid, log_time_ns, publish_time_ns, data)
 
     def _add_group(self, log_ns: int, blob: bytes, entries: Sequence[int]) -> None:
         """Copy message records verbatim (fast merge; ids are the fixed topic ids)."""
-        self._build()  # the pending records come first
-        self._direct = False  # the writer indexes the groups: its own chunk path from now on
         if log_ns != self._last_log_ns:
             self._new_tick(log_ns)
         self._writer.add_group(log_ns, blob, entries)
-        self._size = self._writer.size
 
     def _define(self, record: Channel | Schema) -> None:
         """Register a channel or schema met in a copied file, with its own id."""
-        w = self._writer
-        before = w.size
         if isinstance(record, Schema):
             if record.name not in self._schemas:
-                w.register_schema(record.name, record.encoding, record.data, record.id)
+                self._writer.register_schema(record.name, record.encoding, record.data, record.id)
                 self._schemas[record.name] = record.id
         elif record.topic not in self._copied:
-            w.register_channel(
+            self._writer.register_channel(
                 record.topic,
                 record.message_encoding,
                 record.schema_id,
@@ -1021,7 +890,6 @@ class Recorder:
                 channel_id=record.id,
             )
             self._copied[record.topic] = record.id
-        self._size += w.size - before
 
     # -- lifecycle
     @property
@@ -1039,13 +907,12 @@ class Recorder:
             self._stream.flush()
 
     def close(self) -> None:
-        """Write the open chunk, the summary and the index and close the file. Idempotent."""
+        """Write the summary and index and close the file. Idempotent."""
         if self._closed:
             return
         self._closed = True
-        self._last_log_ns = -2  # the next message checks ``closed``
+        self._last_log_ns = -2  # the next _add checks ``closed``
         try:
-            self._build()
             self._writer.finish()
         finally:
             self._writer.close_pool()
