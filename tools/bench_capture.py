@@ -387,8 +387,9 @@ def _replay_parts(scenario: Any, capture: Path, repeat: int) -> None:
 
     t_read = _interleaved({"read": read_only}, repeat)["read"][1]
     total = _interleaved({"replay": lambda: replay_capture(capture, scenario)}, repeat)["replay"]
-    wrap(Link, "receive", "Link.receive")
-    wrap(InputAssembler, "add", "InputAssembler.add")
+    # replay calls Link._receive (through receive_with) and InputAssembler.feed
+    wrap(Link, "_receive", "Link._receive")
+    wrap(InputAssembler, "feed", "InputAssembler.feed")
     wrap(InputAssembler, "collect", "InputAssembler.collect")
     wrap(Supervisor, "step", "Supervisor.step")
     try:
@@ -411,7 +412,8 @@ def _replay_parts(scenario: Any, capture: Path, repeat: int) -> None:
             f"({calls[label]} calls, {ns / 1e3 / max(calls[label], 1):4.1f} us each)"
         )
     print(f"    {'reading (alone)':24s} {t_read:6.3f} s  {1e6 * t_read / n:5.1f} us/agent-tick")
-    print(f"    {'the rest (checks, JSON)':24s} {rest:6.3f} s  {1e6 * rest / n:5.1f} us/agent-tick")
+    print(f"    {'the rest (chunk loop, JSON)':24s} {rest:6.3f} s  "
+          f"{1e6 * rest / n:5.1f} us/agent-tick")
 
 
 # --------------------------------------------------------------------------- 4. raw speed
