@@ -36,11 +36,12 @@ cores as lockstep agents pin themselves, run a barrier as fast as they can. At
 tick *k* a process sends one datagram to each of its ``fan-out`` peers (the
 broadcast with its marker), blocks until it holds the tick-*k* datagram of
 every peer it waits for (the barrier), then burns ``W`` µs of CPU (the step,
-whose result the next tick broadcasts): the order of an agent's tick. ``all``: every other process (what mavguard's lockstep
-does today: every agent waits for every live agent's marker); ``ring``: its two
-cycle-graph neighbours only. Printed per (N, fan-out, W): ticks per second of
-the slowest process, the speed-up over real time at ``rate`` Hz, CPU per
-process-tick and the context switches per process-tick. Compare ``W`` with the
+whose result the next tick broadcasts): the order of an agent's tick.
+``all``: every other process (what mavguard's lockstep does today: every agent
+waits for every live agent's marker); ``ring``: its two cycle-graph neighbours
+only. Printed per (N, fan-out, W): ticks per second of the slowest process, the
+speed-up over real time at ``rate`` Hz, CPU per process-tick and the context
+switches per process-tick. Compare ``W`` with the
 step cost of one agent in one process (``bench_swarm``'s in-process figure,
 about 0.14 ms)::
 
@@ -68,6 +69,33 @@ def _pct(values: list[float], q: float) -> float:
         return float("nan")
     s = sorted(values)
     return s[min(len(s) - 1, int(q * len(s)))]
+
+
+def _loopback_sockets(n: int) -> tuple[list[socket.socket], list[int]]:
+    """``n`` UDP sockets bound to ports the system picks on 127.0.0.1, and the ports."""
+    socks = []
+    for _ in range(n):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        socks.append(s)
+    return socks, [s.getsockname()[1] for s in socks]
+
+
+def _collect(procs: list[Any], pipes: list[Any], socks: list[socket.socket],
+             deadline: float) -> list[Any]:
+    """What each child sent by ``deadline`` (monotonic s); every child joined (killed when
+    still running: only these, by their handles), the sockets closed."""
+    results = []
+    for p, pipe in zip(procs, pipes, strict=True):
+        if pipe.poll(max(0.1, deadline - time.monotonic())):
+            results.append(pipe.recv())
+        p.join(timeout=max(0.1, deadline - time.monotonic()))
+        if p.is_alive():
+            p.kill()
+            p.join(timeout=2)
+    for s in socks:
+        s.close()
+    return results
 
 
 def _child(idx: int, n: int, sock: socket.socket, ports: list[int], start_ns: int,
@@ -126,13 +154,9 @@ def _child(idx: int, n: int, sock: socket.socket, ports: list[int], start_ns: in
 def run_size(n: int, work_us: float, duration_s: float, rate_hz: float) -> dict[str, Any]:
     """One swarm of ``n`` bare processes; its figures."""
     ctx = get_context("fork")
-    socks = []
-    for _ in range(n):
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
+    socks, ports = _loopback_sockets(n)
+    for s in socks:
         s.setblocking(False)
-        socks.append(s)
-    ports = [s.getsockname()[1] for s in socks]
     period_ns = int(1e9 / rate_hz)
     ticks = int(duration_s * rate_hz)
     start_ns = time.monotonic_ns() + int(0.3e9 + 0.01e9 * n)
@@ -146,19 +170,11 @@ def run_size(n: int, work_us: float, duration_s: float, rate_hz: float) -> dict[
         pipes.append(parent)
     wake, lat, misses, cpus = [], [], 0, []
     deadline = time.monotonic() + duration_s + 10 + 0.05 * n
-    for p, pipe in zip(procs, pipes, strict=True):
-        if pipe.poll(max(0.1, deadline - time.monotonic())):
-            w, la, m, c = pipe.recv()
-            wake += w
-            lat += la
-            misses += m
-            cpus.append(c)
-        p.join(timeout=max(0.1, deadline - time.monotonic()))
-        if p.is_alive():
-            p.kill()
-            p.join(timeout=2)
-    for s in socks:
-        s.close()
+    for w, la, m, c in _collect(procs, pipes, socks, deadline):
+        wake += w
+        lat += la
+        misses += m
+        cpus.append(c)
     inputs = 2 * ticks * len(cpus)
     return {
         "n": n, "work_us": work_us, "done": len(cpus),
@@ -209,16 +225,12 @@ def _lockstep_child(idx: int, n: int, sock: socket.socket, ports: list[int], rin
 
 
 def run_lockstep(n: int, ring: bool, work_us: float, ticks: int) -> dict[str, Any]:
-    """One barrier of ``n`` bare processes; its figures (None values if one failed)."""
+    """One barrier of ``n`` bare processes; its figures (only ``done`` when one failed)."""
     ctx = get_context("fork")
-    socks = []
-    for _ in range(n):
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
+    socks, ports = _loopback_sockets(n)
+    for s in socks:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        socks.append(s)
-    ports = [s.getsockname()[1] for s in socks]
-    procs, pipes, gos = [], [], []
+    procs, pipes = [], []
     for i, s in enumerate(socks):
         parent, child = ctx.Pipe(duplex=True)
         p = ctx.Process(target=_lockstep_child,
@@ -230,17 +242,7 @@ def run_lockstep(n: int, ring: bool, work_us: float, ticks: int) -> dict[str, An
     time.sleep(0.2 + 0.01 * n)
     for pipe in pipes:
         pipe.send("go")
-    results = []
-    deadline = time.monotonic() + 30 + 0.01 * n * ticks / 100
-    for p, pipe in zip(procs, pipes, strict=True):
-        if pipe.poll(max(0.1, deadline - time.monotonic())):
-            results.append(pipe.recv())
-        p.join(timeout=max(0.1, deadline - time.monotonic()))
-        if p.is_alive():
-            p.kill()
-            p.join(timeout=2)
-    for s in socks:
-        s.close()
+    results = _collect(procs, pipes, socks, time.monotonic() + 30 + 0.01 * n * ticks / 100)
     if len(results) < n:
         return {"done": len(results)}
     wall = max(r[0] for r in results)
