@@ -312,25 +312,24 @@ def monitor_message(
     )
 
 
-def monitor_from_message(msg: Any) -> MonitorReport:
-    """Decode a ``MAVGUARD_MONITOR``; raises :class:`CodecError` on out-of-range fields."""
+def _monitor_count(msg: Any) -> int:
+    """The residual count of a ``MAVGUARD_MONITOR``, checked with its outcome; raises
+    :class:`CodecError` for another message or out-of-range fields."""
     _expect(msg, "MAVGUARD_MONITOR")
     n = msg.count
     if (msg.outcome >= len(OUTCOMES) or n > MAX_SUSPECTS or n > len(msg.suspects)
             or n > len(msg.statistics) or n > len(msg.thresholds)):
         raise CodecError(f"MAVGUARD_MONITOR out of range: outcome={msg.outcome} count={n}")
+    return n
+
+
+def monitor_from_message(msg: Any) -> MonitorReport:
+    """Decode a ``MAVGUARD_MONITOR``; raises :class:`CodecError` on out-of-range fields."""
+    n = _monitor_count(msg)
     residuals = tuple(zip(map(int, msg.suspects[:n]), map(float, msg.statistics[:n]),
                           map(float, msg.thresholds[:n]), strict=True))
-    # MonitorReport(...) without the frozen dataclass's per-field object.__setattr__
-    report = _new(MonitorReport)
-    _set(report, "__dict__", {"tick": int(msg.tick), "outcome": OUTCOMES[msg.outcome],
-                              "candidate": int(msg.candidate), "ready": bool(msg.ready),
-                              "residuals": residuals})
-    return report
-
-
-_new = object.__new__
-_set = object.__setattr__
+    return MonitorReport(int(msg.tick), OUTCOMES[msg.outcome], int(msg.candidate),
+                         bool(msg.ready), residuals)
 
 
 def report_from_message(sender: int, msg: Any) -> Report:
@@ -341,17 +340,10 @@ def report_from_message(sender: int, msg: Any) -> Report:
     info.candidate, info.ready, tuple(Residual(*r) for r in info.residuals))``), in
     one step for the receive path; raises :class:`CodecError` where that one does.
     """
-    if msg.get_type() != "MAVGUARD_MONITOR":
-        raise CodecError(f"expected MAVGUARD_MONITOR, got {msg.get_type()}")
-    n = msg.count
-    outcome = msg.outcome
-    suspects, statistics, thresholds = msg.suspects, msg.statistics, msg.thresholds
-    if (outcome >= len(OUTCOMES) or n > MAX_SUSPECTS or n > len(suspects)
-            or n > len(statistics) or n > len(thresholds)):
-        raise CodecError(f"MAVGUARD_MONITOR out of range: outcome={outcome} count={n}")
-    residuals = tuple(map(new_residual, map(int, suspects[:n]), map(float, statistics[:n]),
-                          map(float, thresholds[:n])))
-    return new_report(sender, int(msg.tick), OUTCOMES[outcome], int(msg.candidate),
+    n = _monitor_count(msg)
+    residuals = tuple(map(new_residual, map(int, msg.suspects[:n]),
+                          map(float, msg.statistics[:n]), map(float, msg.thresholds[:n])))
+    return new_report(sender, int(msg.tick), OUTCOMES[msg.outcome], int(msg.candidate),
                       bool(msg.ready), residuals)
 
 

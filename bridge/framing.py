@@ -91,9 +91,8 @@ if _crc16 is not None:
     def _crc_of(data: bytes | bytearray | memoryview, extra: int) -> int:
         return int(_crc_fn(bytes([extra]), _crc_fn(bytes(data), _CRC_INIT)))
 
-    def _crc_bytes(data: bytes) -> int:
-        """CRC of ``data`` from the MAVLink initial value (fastcrc starts there)."""
-        return int(_crc_fn(data))
+    _crc_bytes: Callable[[bytes], int] = _crc_fn
+    """CRC of ``data`` from the MAVLink initial value (fastcrc starts there; an int)."""
 
 else:  # pragma: no cover - fastcrc is a pymavlink dependency
 
@@ -104,10 +103,6 @@ else:  # pragma: no cover - fastcrc is a pymavlink dependency
 
     def _crc_bytes(data: bytes) -> int:
         return int(dialect.x25crc(data).crc)
-
-
-_crc_raw: Callable[[bytes], int] = _crc16 if _crc16 is not None else _crc_bytes
-""":func:`_crc_bytes` without the wrapper (fastcrc's function itself when present)."""
 
 
 def frame_crc(header_and_payload: bytes | bytearray | memoryview, extra: int) -> int:
@@ -359,7 +354,7 @@ def whole_frame(data: bytes) -> int:
     if extra is None:
         return -1
     end = HEADER_LEN + plen
-    if _crc_raw(data[1:end] + extra) != data[end] | (data[end + 1] << 8):
+    if _crc_bytes(data[1:end] + extra) != data[end] | (data[end + 1] << 8):
         return -1
     return msgid
 

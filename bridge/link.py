@@ -26,7 +26,6 @@ which the receiver then rejects as ``bad_signature``.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import struct
 from collections.abc import Callable, Mapping
@@ -37,7 +36,14 @@ from typing import Any, NamedTuple
 from agents.config import SigningConfig
 from agents.errors import CodecError
 from bridge import codec
-from bridge.framing import DECODERS, VIEW_DECODERS, MessageView, _crc_bytes, whole_frame
+from bridge.framing import (
+    DECODERS,
+    VIEW_DECODERS,
+    MessageView,
+    _crc_bytes,
+    pack_header,
+    whole_frame,
+)
 from bridge.signing import (
     Signer,
     TimestampSource,
@@ -97,7 +103,6 @@ _VERDICT_COUNTER = {
 _VALID = codec.FrameStatus.VALID
 _BAD = codec.FrameStatus.BAD_CRC
 _new_tuple = tuple.__new__
-_HEADER = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
 _SIGN_HEAD = struct.Struct("<BQ")
 _IFLAG_SIGNED = codec.IFLAG_SIGNED
@@ -199,13 +204,12 @@ class Link:
         body = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2: trailing zeros stripped
         signing = mav.signing
         sign = signing.sign_outgoing
-        msgid = self._msgid
-        buf = _HEADER.pack(253, len(body), _IFLAG_SIGNED if sign else 0, 0, mav.seq,
-                           mav.srcSystem, mav.srcComponent, msgid & 0xFFFF, msgid >> 16) + body
+        buf = pack_header(len(body), _IFLAG_SIGNED if sign else 0, mav.seq, mav.srcSystem,
+                          mav.srcComponent, self._msgid) + body
         buf += _CRC.pack(_crc_bytes(buf[1:] + _BYTE[crc_extra]))
         if sign:
             buf += _SIGN_HEAD.pack(signing.link_id, signing.timestamp)[:7]
-            buf += hashlib.sha256(signing.secret_key + buf).digest()[:6]
+            buf += compute_signature(signing.secret_key, buf)
             signing.timestamp += 1
         return buf
 
