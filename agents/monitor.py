@@ -86,7 +86,25 @@ GERSHGORIN_MARGIN = 1e-9
 
 
 @dataclass(frozen=True)
-class BankDesign:
+class _BankHead:
+    """What a bank's design and its unsolved problem (:class:`_Problem`) share."""
+
+    observer: int
+    graph: Graph
+    suspects: tuple[int, ...]
+    measured: tuple[tuple[int, ...], ...]
+    model: AxisModel
+    axes: int
+    dof: int
+    thresholds: FloatArray
+    meas_rows: IntArray
+    input_rows: IntArray
+    noise: NoiseModel
+    offsets: FloatArray
+
+
+@dataclass(frozen=True)
+class BankDesign(_BankHead):
     """Everything a bank needs, computed once per graph. F suspects, N nodes, m measured nodes.
 
     Attributes
@@ -99,25 +117,15 @@ class BankDesign:
     thresholds : (F,)
     meas_rows : (F, 2m) rows of the measured nodes in the per-axis global state.
     input_rows : (F, 2) rows of the suspect.
+    noise : NoiseModel
+    offsets : (agents, axes)
     gain_table : (T, F, 2N, 2m) time-varying predictor gains (zero rows at the suspect).
     sinv_table : (T, F, 2m, 2m) inverse innovation covariances (physical units).
     gain_ss, sinv_ss : steady state.
     warmup_ticks : int  ticks from the start (incl. the initialisation tick) to ready.
     converged : bool  the sequence reached ``COV_TOL`` within ``MAX_SEQUENCE_S``.
-    noise : NoiseModel
-    offsets : (agents, axes)
     """
 
-    observer: int
-    graph: Graph
-    suspects: tuple[int, ...]
-    measured: tuple[tuple[int, ...], ...]
-    model: AxisModel
-    axes: int
-    dof: int
-    thresholds: FloatArray
-    meas_rows: IntArray
-    input_rows: IntArray
     gain_table: FloatArray
     sinv_table: FloatArray
     gain_ss: FloatArray
@@ -125,8 +133,6 @@ class BankDesign:
     warmup_ticks: int
     converged: bool
     sequence_ticks: int
-    noise: NoiseModel
-    offsets: FloatArray
 
     def __post_init__(self) -> None:
         # designs are shared (design_bank is memoised): nobody may write into them
@@ -396,23 +402,11 @@ _DesignKey = tuple[int, Graph, SwarmConfig, VehicleConfig, MonitorConfig, float]
 
 
 @dataclass(frozen=True)
-class _Problem:
+class _Problem(_BankHead):
     """One bank's design before its Riccati sequence (the inputs of :func:`_finish`).
     F suspects, nr = 2N - 2 reduced states, nm = 2m measured rows."""
 
-    observer: int
-    graph: Graph
-    suspects: tuple[int, ...]
-    measured: tuple[tuple[int, ...], ...]
-    model: AxisModel
-    axes: int
-    dof: int
-    thresholds: FloatArray
-    meas_rows: IntArray
-    input_rows: IntArray
     reduced_rows: tuple[IntArray, ...]
-    noise: NoiseModel
-    offsets: FloatArray
     a: FloatArray  # (F, nr, nr)
     c: FloatArray  # (F, nm, nr)
     q: FloatArray  # (F, nr, nr)
@@ -575,16 +569,7 @@ def _finish(pb: _Problem, gains: FloatArray, covs: FloatArray, sinvs: FloatArray
             over = maybe[worst > limit]
             warm = int(over[-1]) + 1 if over.size else 0
     return BankDesign(
-        observer=pb.observer,
-        graph=pb.graph,
-        suspects=pb.suspects,
-        measured=pb.measured,
-        model=pb.model,
-        axes=pb.axes,
-        dof=pb.dof,
-        thresholds=pb.thresholds,
-        meas_rows=pb.meas_rows,
-        input_rows=pb.input_rows,
+        **{f.name: getattr(pb, f.name) for f in fields(_BankHead)},
         gain_table=gain_table,
         sinv_table=sinv_table,
         gain_ss=gain_table[-1] if t_len else np.zeros((0, full, 2 * n_meas)),
@@ -592,8 +577,6 @@ def _finish(pb: _Problem, gains: FloatArray, covs: FloatArray, sinvs: FloatArray
         warmup_ticks=1 + warm,
         converged=converged,
         sequence_ticks=t_len,
-        noise=pb.noise,
-        offsets=pb.offsets,
     )
 
 
