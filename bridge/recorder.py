@@ -596,7 +596,7 @@ class Recorder:
             self._chunk_t0 = log_time_ns
         self._last_log_ns = log_time_ns
 
-    # -- messages (hot path: the body of _McapWriter.add_message, inlined)
+    # -- messages (hot path: the body of _McapWriter.add_message, in _put and _append)
     def frame(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
         """Record one raw MAVLink 2 frame on a ``/uav/{id}/tx`` or ``/uav/{id}/rx`` topic."""
         slot = self._raw.get(topic)
@@ -606,6 +606,10 @@ class Recorder:
             self._new_tick(log_time_ns)
         if type(data) is not bytes:
             data = bytes(data)  # the open chunk keeps references until it is written
+        self._put(slot, data, log_time_ns, publish_time_ns)
+
+    def _put(self, slot: list[Any], data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
+        """One message record on the channel of ``slot`` (its log time already seen)."""
         w = self._writer
         seq = slot[1]
         slot[1] = seq + 1
@@ -670,26 +674,8 @@ class Recorder:
             slot = self._json_slot(topic)
         if log_time_ns != self._last_log_ns:
             self._new_tick(log_time_ns)
-        w = self._writer
-        seq = slot[1]
-        slot[1] = seq + 1
-        at = w.size
-        slot[2] += (log_time_ns, at)
-        parts = self._parts
-        parts.append(
-            _MSG_PACK(
-                0x05,
-                22 + len(data),
-                slot[0],
-                seq,
-                log_time_ns,
-                log_time_ns if publish_time_ns is None else publish_time_ns,
-            )
-        )
-        parts.append(data)
-        w.size = at = at + 31 + len(data)
-        if at >= self._chunk_size:
-            w.finish_chunk()
+        self._put(slot, data, log_time_ns,
+                  log_time_ns if publish_time_ns is None else publish_time_ns)
 
     def json(
         self,
@@ -718,7 +704,7 @@ class Recorder:
         ``1e-7`` for ``1e-07``; the same floats), else the very bytes, preformatted.
         ``state`` is ``(n,)``, n = 4 or 6, ordered per axis (p, v).
         """
-        # state_bytes and _put_json, inlined (two calls per agent and tick)
+        # state_bytes, inlined (two calls per agent and tick)
         try:
             items = state.tolist()  # type: ignore[attr-defined]  # numpy: Python floats
         except AttributeError:
@@ -741,31 +727,7 @@ class Recorder:
                 data = (_STATE_TEMPLATES_TS[n] % (agent_id, tick, t_s, *values)).encode()
         else:  # wrong length, or a non-finite (or huge) entry: raises as it should
             data = _ENCODE(state_json(agent_id, tick, t_ns, values)).encode()
-        slot = self._json.get(topic)
-        if slot is None:
-            slot = self._json_slot(topic)
-        if log_time_ns != self._last_log_ns:
-            self._new_tick(log_time_ns)
-        w = self._writer
-        seq = slot[1]
-        slot[1] = seq + 1
-        at = w.size
-        slot[2] += (log_time_ns, at)
-        append = self._parts.append
-        append(
-            _MSG_PACK(
-                0x05,
-                22 + len(data),
-                slot[0],
-                seq,
-                log_time_ns,
-                log_time_ns if publish_time_ns is None else publish_time_ns,
-            )
-        )
-        append(data)
-        w.size = at = at + 31 + len(data)
-        if at >= self._chunk_size:
-            w.finish_chunk()
+        self._put_json(topic, data, log_time_ns, publish_time_ns)
 
     def residuals(
         self,
