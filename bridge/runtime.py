@@ -1322,15 +1322,18 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
     period_ns = int(round(1e9 / scenario.rate_hz))
     loops: list[AgentLoop] = []
     recorders: list[Any] = []
+    log_dir = None if out_dir is None else Path(out_dir)
+    if log_dir is not None:
+        from bridge.recorder import Recorder, capture_metadata
+
+        # one scenario text and version table for every agent's log
+        metadata = capture_metadata(scenario.name, _toml_text(scenario),
+                                    {"monitor_lag": str(monitor_lag or 0)})
     try:
         for agent_id in scenario.swarm.ids:
             rec = None
-            if out_dir is not None:
-                from bridge.recorder import Recorder, capture_metadata
-
-                rec = Recorder(Path(out_dir) / f"uav-{agent_id}.mcap",
-                               metadata=capture_metadata(scenario.name, _toml_text(scenario),
-                                                         {"monitor_lag": str(monitor_lag or 0)}))
+            if log_dir is not None:
+                rec = Recorder(log_dir / f"uav-{agent_id}.mcap", metadata=metadata)
                 recorders.append(rec)
             loops.append(AgentLoop(AgentPlan.from_scenario(scenario, agent_id),
                                    transport=bus.endpoint(agent_id),
