@@ -472,18 +472,8 @@ _STATE_LINES = re.compile(rb"(?m)^" + _STATE_BODY.pattern.removesuffix(rb"\Z") +
 
 
 def _states_of(bodies: Sequence[bytes]) -> list[list[float]]:
-    """``[_state_of(b)[1] for b in bodies]``: bodies all in the recorder's layout are matched
-    in one pass over them joined (half the time of one match each); else one by one."""
-    joined = b"\n".join(bodies)
-    if bodies and joined.count(b"\n") == len(bodies) - 1:
-        found = _STATE_LINES.findall(joined)
-        if len(found) == len(bodies):  # every line, hence every body, matched whole
-            return [
-                [float(g[1]), float(g[2]), float(g[3]), float(g[4])]
-                + ([float(g[5]), float(g[6])] if g[5] else [])
-                for g in found
-            ]
-    return [_state_of(b)[1] for b in bodies]
+    """``[_state_of(b)[1] for b in bodies]`` (through :func:`_states_with_ticks`)."""
+    return [values for _, values in _states_with_ticks(bodies)]
 
 
 _RX, _TX, _STATE, _TRUTH = range(4)
@@ -493,12 +483,12 @@ _TICK_ID = MSGID_TICK.to_bytes(3, "little")
 
 
 def _states_with_ticks(bodies: Sequence[bytes]) -> list[tuple[int, list[float]]]:
-    """``[_state_of(b) for b in bodies]``, in one pass over the bodies joined when they all
-    have the recorder's layout (as :func:`_states_of`)."""
+    """``[_state_of(b) for b in bodies]``: bodies all in the recorder's layout are matched in
+    one pass over them joined (half the time of one match each); else one by one."""
     joined = b"\n".join(bodies)
     if bodies and joined.count(b"\n") == len(bodies) - 1:
         found = _STATE_LINES.findall(joined)
-        if len(found) == len(bodies):
+        if len(found) == len(bodies):  # every line, hence every body, matched whole
             return [
                 (int(g[0]), [float(g[1]), float(g[2]), float(g[3]), float(g[4])]
                  + ([float(g[5]), float(g[6])] if g[5] else []))
