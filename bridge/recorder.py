@@ -1067,13 +1067,7 @@ def _merge_copy(
     out_meta = _merged_metadata(metadata, infos)
     count = out_of_order = 0
     start_ns = last = -1
-    with Recorder(
-        out,
-        metadata=out_meta,
-        compression=compression,
-        chunk_size=chunk_size,
-        background_compression=True,
-    ) as rec:
+    with _merged_recorder(out, out_meta, compression, chunk_size) as rec:
         for log_ns, _idx, _n, defs, blob, entries in heapq.merge(*streams):
             for d in defs:
                 rec._define(d)
@@ -1091,6 +1085,13 @@ def _merge_copy(
     return infos, MergeResult(
         out, len(infos), count, channels, max(start_ns, 0), max(last, 0), truncated, out_of_order
     )
+
+
+def _merged_recorder(out: str | Path, metadata: Mapping[str, Mapping[str, str]],
+                     compression: str, chunk_size: int) -> Recorder:
+    """The merged capture's writer (compressing on a worker thread while inputs are read)."""
+    return Recorder(out, metadata=metadata, compression=compression, chunk_size=chunk_size,
+                    background_compression=True)
 
 
 def _merged_metadata(
@@ -1169,15 +1170,9 @@ def merge(
     out_meta = _merged_metadata(metadata, infos)
     count = 0
     out_of_order = 0
-    start_ns = end_ns = 0
+    start_ns = 0
     last = -1
-    with Recorder(
-        out,
-        metadata=out_meta,
-        compression=compression,
-        chunk_size=chunk_size,
-        background_compression=True,
-    ) as rec:
+    with _merged_recorder(out, out_meta, compression, chunk_size) as rec:
         add = rec.add_raw
         # groups compare as (log_ns, input index, group number): never on the messages
         for log_ns, _idx, _n, msgs in heapq.merge(*groups):
