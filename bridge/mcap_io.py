@@ -559,15 +559,19 @@ def tolerant_records(
     chunk_reader: RecordReader | None = None,
     loose: RecordReader | None = None,
     indexed: IndexedReader | None = None,
+    opener: Callable[[Path], IO[bytes]] | None = None,
 ) -> Iterator[Any]:
     """:func:`_records` of the file at ``path``, ending normally at a cut.
 
     A truncated or corrupt tail sets ``info.error`` (``info.complete`` is then False);
     a file that cannot be opened, or holds nothing readable, raises :class:`CaptureError`.
-    Shared by :func:`read_capture`, :func:`read_selected` and the merge.
+    Shared by :func:`read_capture`, :func:`read_selected` and the merge. ``opener``
+    opens the file instead of a buffered ``open`` (:class:`GrowingFile`: one another
+    process is still writing).
     """
     try:
-        stream = open(path, "rb", buffering=1 << 20)  # noqa: SIM115
+        stream = (opener(Path(path)) if opener is not None  # noqa: SIM115
+                  else open(path, "rb", buffering=1 << 20))
     except OSError as exc:
         raise CaptureError(f"cannot open capture {path}: {exc}") from exc
     with stream:
@@ -579,6 +583,50 @@ def tolerant_records(
             if info.messages == 0 and not info.channels and not info.metadata:
                 raise CaptureError(f"{path} is not a readable MCAP capture: {exc}") from exc
             info.error = f"corrupt after {info.messages} messages ({type(exc).__name__}: {exc})"
+
+
+class GrowingFile(io.RawIOBase):
+    """A file another process is still appending to, read as if it were complete.
+
+    A read that finds fewer bytes than asked for waits (``poll_s`` at a time) for the
+    writer to append more, until ``ended`` is set (the writer is gone: exited, or
+    killed); it then looks once more and returns what there is, so a file that was
+    cut reads as cut. Appended bytes below the file's size are final (a writer that
+    only appends, such as :class:`bridge.recorder.Recorder`), so nothing is read twice.
+    """
+
+    READ_SIZE = 1 << 18
+
+    def __init__(self, path: str | Path, ended: threading.Event, poll_s: float = 0.02) -> None:
+        super().__init__()
+        self._raw = open(path, "rb", buffering=0)  # noqa: SIM115
+        self._ended = ended
+        self._poll_s = poll_s
+        self._buf = bytearray()
+        self._last_look = False
+
+    def readable(self) -> bool:
+        return True
+
+    def read(self, size: int = -1) -> bytes:
+        if size < 0:
+            raise ValueError("GrowingFile reads a given number of bytes")
+        buf = self._buf
+        while len(buf) < size:
+            more = self._raw.read(max(size - len(buf), self.READ_SIZE))
+            if more:
+                buf += more
+            elif self._last_look:
+                break
+            elif self._ended.wait(self._poll_s):
+                self._last_look = True  # the writer is gone: what is there now is all
+        out = bytes(buf[:size])
+        del buf[:size]
+        return out
+
+    def close(self) -> None:
+        self._raw.close()
+        super().close()
 
 
 Handler = Callable[[int, bytes], None]

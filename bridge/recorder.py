@@ -38,6 +38,7 @@ preformatted templates (the per-tick bodies are most of the recording cost).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import heapq
 import io
@@ -1038,60 +1039,84 @@ def _definitions(buf: bytes, start: int, stop: int, info: CaptureContents) -> li
 
 
 def _raw_groups(
-    idx: int, path: Path, info: CaptureContents
+    idx: int, path: Path, info: CaptureContents,
+    opener: Callable[[Path], IO[bytes]] | None = None,
 ) -> Iterator[tuple[int, int, int, list[Any], bytes, list[int]]]:
     """Numbered raw groups of one input for the heap merge (tolerant of a cut)."""
     for n, (log_ns, defs, blob, entries) in enumerate(
-        tolerant_records(path, info, None, _chunk_groups, indexed=_indexed_groups)
+        tolerant_records(path, info, None, _chunk_groups, indexed=_indexed_groups, opener=opener)
     ):
         yield (log_ns, idx, n, defs, blob, entries)
 
 
-def _merge_copy(
-    paths: Sequence[Path],
-    out: Path,
-    metadata: Mapping[str, Mapping[str, str]],
-    compression: str,
-    chunk_size: int,
-) -> tuple[list[CaptureContents], MergeResult]:
-    """Merge by copying message records per tick group (inputs written by Recorder)."""
-    infos: list[CaptureContents] = []
-    streams = []
-    for idx, p in enumerate(paths):
-        info = CaptureContents(p)
-        it = _raw_groups(idx, p, info)
-        head = next(it, None)  # reads the metadata records at the start of the file
-        infos.append(info)
-        if head is not None:
-            streams.append(itertools.chain((head,), it))
-    out_meta = _merged_metadata(metadata, infos)
-    count = out_of_order = 0
-    start_ns = last = -1
-    with _merged_recorder(out, out_meta, compression, chunk_size) as rec:
-        for log_ns, _idx, _n, defs, blob, entries in heapq.merge(*streams):
+class _CopyMerge:
+    """The merge of inputs written by :class:`Recorder`, copying message records per tick
+    group, as steps: :meth:`copy` (all of it, or until asked to stop), then :meth:`finish`.
+
+    Opening reads each input up to its first group (the metadata records come first).
+    ``opener`` opens the inputs (:class:`bridge.mcap_io.GrowingFile`: still being
+    written); ``background``: compress the output's chunks on a worker thread.
+    """
+
+    def __init__(self, paths: Sequence[Path], out: Path, metadata: Mapping[str, Mapping[str, str]],
+                 compression: str, chunk_size: int, *,
+                 opener: Callable[[Path], IO[bytes]] | None = None,
+                 background: bool = True) -> None:
+        self.out = out
+        self.infos: list[CaptureContents] = []
+        streams = []
+        for idx, p in enumerate(paths):
+            info = CaptureContents(p)
+            it = _raw_groups(idx, p, info, opener)
+            head = next(it, None)  # reads the metadata records at the start of the file
+            self.infos.append(info)
+            if head is not None:
+                streams.append(itertools.chain((head,), it))
+        self._groups = heapq.merge(*streams)
+        self.rec = _merged_recorder(out, _merged_metadata(metadata, self.infos), compression,
+                                    chunk_size, background)
+        self.count = self.out_of_order = 0
+        self.start_ns = self.last = -1
+
+    def copy(self, stop: Callable[[], bool] | None = None) -> bool:
+        """Copy groups in log-time order until the inputs are used up (True) or ``stop()``
+        says so between two groups (False)."""
+        rec = self.rec
+        for log_ns, _idx, _n, defs, blob, entries in self._groups:
             for d in defs:
                 rec._define(d)
-            if not entries:
-                continue
-            if log_ns < last:
-                out_of_order += len(entries) >> 1
-            elif start_ns < 0:
-                start_ns = log_ns
-            last = max(last, log_ns)
-            rec._add_group(log_ns, blob, entries)
-            count += len(entries) >> 1
-        channels = rec.channel_count
-    truncated = tuple(info.path for info in infos if not info.complete)
-    return infos, MergeResult(
-        out, len(infos), count, channels, max(start_ns, 0), max(last, 0), truncated, out_of_order
-    )
+            if entries:
+                if log_ns < self.last:
+                    self.out_of_order += len(entries) >> 1
+                elif self.start_ns < 0:
+                    self.start_ns = log_ns
+                self.last = max(self.last, log_ns)
+                rec._add_group(log_ns, blob, entries)
+                self.count += len(entries) >> 1
+            if stop is not None and stop():
+                return False
+        return True
+
+    def finish(self) -> MergeResult:
+        """Close the output (summary and index) and say what was merged."""
+        self.rec.close()
+        truncated = tuple(info.path for info in self.infos if not info.complete)
+        return MergeResult(self.out, len(self.infos), self.count, self.rec.channel_count,
+                           max(self.start_ns, 0), max(self.last, 0), truncated,
+                           self.out_of_order)
+
+    def abandon(self) -> None:
+        """Close the output after a failure (what was copied stays readable)."""
+        with contextlib.suppress(Exception):
+            self.rec.close()
 
 
 def _merged_recorder(out: str | Path, metadata: Mapping[str, Mapping[str, str]],
-                     compression: str, chunk_size: int) -> Recorder:
-    """The merged capture's writer (compressing on a worker thread while inputs are read)."""
+                     compression: str, chunk_size: int, background: bool = True) -> Recorder:
+    """The merged capture's writer (by default compressing on a worker thread while the
+    inputs are read)."""
     return Recorder(out, metadata=metadata, compression=compression, chunk_size=chunk_size,
-                    background_compression=True)
+                    background_compression=background)
 
 
 def _merged_metadata(
@@ -1148,12 +1173,20 @@ def merge(
             warnings.warn(
                 f"merge: onboard log {p} is missing", CaptureTruncatedWarning, stacklevel=2
             )
+    copier = None
     try:
-        infos, result = _merge_copy(paths, Path(out), metadata or {}, compression, chunk_size)
+        copier = _CopyMerge(paths, Path(out), metadata or {}, compression, chunk_size)
+        copier.copy()
+        result = copier.finish()
     except _NotCopyable:
-        pass  # a file not written by Recorder: merge message by message
+        if copier is not None:
+            copier.abandon()  # a file not written by Recorder: merge message by message
+    except BaseException:
+        if copier is not None:
+            copier.abandon()
+        raise
     else:
-        for info in infos:
+        for info in copier.infos:
             if not info.complete:
                 warn_truncated(info)
         return result

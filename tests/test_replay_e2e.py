@@ -38,6 +38,16 @@ def test_mavguard_run_capture_replays_to_the_same_decisions(tmp_path: Path) -> N
     assert done.returncode == 0, done.stderr[-2000:]
     live = json.loads((run_dir / "report.json").read_text())
     assert live["decisions"]
+    # merged while the agents flew, into the very bytes a merge of their logs gives now
+    assert live["capture"]["merged"] == "live", live["capture"]
+    from bridge.recorder import merge
+    from tools.launcher import _merge_metadata
+    from tools.scenario import load_scenario, overrides
+
+    logs = [run_dir / f"uav-{i}.mcap" for i in range(1, 7)]
+    ran = overrides(load_scenario(str(scenario)), transport="udp")
+    merge(logs, tmp_path / "again.mcap", metadata=_merge_metadata(ran))
+    assert (run_dir / "capture.mcap").read_bytes() == (tmp_path / "again.mcap").read_bytes()
 
     info = _mavguard("capture-info", str(run_dir / "capture.mcap"), timeout=30)
     assert info.returncode == 0 and "status    complete" in info.stdout

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 from agents.errors import ConfigError
+from bridge.live_merge import LiveMerge
 from tools.scenario import Scenario
 
 if TYPE_CHECKING:  # the launcher itself never loads the agent core
@@ -422,7 +423,7 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
     mesh = _open_mesh(scenario.transport, n, run_id, gcs_addr is not None)
     relay = _GcsRelay(mesh.gcs_endpoint, gcs_addr) if gcs_addr is not None else None
     sel = selectors.DefaultSelector()
-    prepared: _MergePreparation | None = None
+    live: LiveMerge | None = None
     try:
         for agent_id in scenario.swarm.ids:
             cmd = [sys.executable, "-m", "tools.cli", "agent", "--scenario", str(scenario_file),
@@ -497,8 +498,9 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
                 raise _AgentFailed([c for c in children if not c.ready], "did not start")
         timing["startup_s"] = time.perf_counter() - started
         epoch = time.time_ns() + (200_000_000 if scenario.clock == "realtime" else 0)
-        if record:  # the merge's imports and metadata while the agents fly, not after
-            prepared = _MergePreparation(scenario)
+        if record:  # capture.mcap is merged while the agents fly, on the CPU they leave idle
+            live = LiveMerge([out / f"uav-{i}.mcap" for i in scenario.swarm.ids],
+                             out / "capture.mcap", metadata=lambda: _merge_metadata(scenario))
         for c in children:
             assert c.proc.stdin is not None
             c.proc.stdin.write(f"go {epoch}\n".encode())
@@ -530,6 +532,8 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
         _stop_children(children)
     finally:
         _stop_children(children)
+        if live is not None:
+            live.signal_ended()  # every agent is gone: what their logs hold now is all
         sel.close()
         if relay is not None:
             relay.close()
@@ -553,7 +557,7 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
         if status == 0:
             status = 1
     merge_started = time.perf_counter()
-    capture = _merge(out, scenario, problems, prepared) if record else None
+    capture = _merge(out, scenario, problems, live) if record else None
     timing["merge_s"] = time.perf_counter() - merge_started
     report = build_report(scenario, summaries, wall_time_s=wall, run_id=run_id,
                           complete=status == 0, problems=problems,
@@ -636,38 +640,22 @@ def _merge_metadata(scenario: Scenario) -> dict[str, dict[str, str]]:
     return capture_metadata(scenario.name, scenario.toml(), run)
 
 
-class _MergePreparation:
-    """:func:`_merge_metadata` (and the recorder's imports) on a thread started while the
-    agents run: the launcher idles then, and the merge at the end is waited for."""
-
-    def __init__(self, scenario: Scenario) -> None:
-        self.metadata: dict[str, dict[str, str]] | None = None
-        self._thread = threading.Thread(target=self._run, args=(scenario,),
-                                        name="merge-preparation", daemon=True)
-        self._thread.start()
-
-    def _run(self, scenario: Scenario) -> None:
-        with contextlib.suppress(Exception):  # the merge redoes it and reports the failure
-            from bridge.recorder import merge  # noqa: F401 - imported for the merge
-            self.metadata = _merge_metadata(scenario)
-
-    def result(self, timeout_s: float = 10.0) -> dict[str, dict[str, str]] | None:
-        self._thread.join(timeout_s)
-        return self.metadata
-
-
 def _merge(out: Path, scenario: Scenario, problems: list[str],
-           prepared: _MergePreparation | None = None) -> dict[str, Any] | None:
+           live: LiveMerge | None = None) -> dict[str, Any] | None:
+    """capture.mcap from the agents' onboard logs: the rest of the live merge (which then
+    merges afresh if the live copy went wrong), or the whole merge now."""
     logs = sorted(out.glob("uav-*.mcap"), key=lambda p: int(p.stem.split("-")[1]))
     if not logs:
         return None
+    how = "at the end"
     try:
-        from bridge.recorder import merge
+        if live is not None:
+            result = live.finish()
+            how = live.how
+        else:
+            from bridge.recorder import merge
 
-        metadata = prepared.result() if prepared is not None else None
-        if metadata is None:
-            metadata = _merge_metadata(scenario)
-        result = merge(logs, out / "capture.mcap", metadata=metadata)
+            result = merge(logs, out / "capture.mcap", metadata=_merge_metadata(scenario))
     except Exception as exc:  # noqa: BLE001 - a broken log must not lose the report
         problems.append(f"capture merge failed: {exc}")
         return None
@@ -676,6 +664,7 @@ def _merge(out: Path, scenario: Scenario, problems: list[str],
         value = getattr(result, name, None)
         if value is not None:
             info[name] = value if isinstance(value, (int, bool, str)) else str(value)
+    info["merged"] = how
     return info
 
 
