@@ -12,9 +12,12 @@ measures; CPU seconds are printed next to wall seconds because on the shared
    merge into ``capture.mcap``, and the Recorder alone re-playing the exact
    recorder calls of that run (its intrinsic cost, per kind of call).
 2. ``--processes``: real ``mavguard run`` launches (one process per agent,
-   lockstep ``hexagon``), UDP and Zenoh, with and without capture, median of
-   ``--proc-repeat``: the run phase (ready/go to the last tick), the agents'
-   CPU per agent-tick in the run phase, the merge, and the whole wall time.
+   lockstep ``hexagon``), UDP and Zenoh, ``--proc-repeat`` rounds of one run without
+   and one with capture (the order alternating: whichever runs second on this VM
+   tends to do worse), medians: the whole wall time of ``launch()`` (start-up, run,
+   the rest of the live merge, report), the run phase (ready/go to the last agent's
+   exit), the agents' CPU per agent-tick in the run phase, the merge's rest after the
+   run; and the wall-time overhead of capture, of the medians and per round.
 3. Replay of the recorded capture (``bridge.replay.replay_capture``):
    * steady state, in this process, interpreter start-up and imports excluded:
      *cold* = the monitor designs computed (``agents.monitor.design_bank``
@@ -230,45 +233,51 @@ def bench_processes(repeats: int, work: Path) -> None:
     base = load_scenario("hexagon")
     print(
         f"== 2. capture overhead in real processes: mavguard run hexagon ({base.swarm.agents} "
-        f"agents, {base.duration_s:g} s lockstep), median of {repeats}"
+        f"agents, {base.duration_s:g} s lockstep), {repeats} rounds (a run without and one "
+        "with capture each, the order alternating), medians"
     )
-    print("  transport capture  run phase s  cpu ms/agent-tick  merge s  wall s (incl. start-up)")
+    print("  wall = launch() from start to report.json: start-up, run, the merge's rest "
+          "(capture.mcap is merged live, on idle CPU, while the agents fly)")
+    print("  transport capture  wall s  run phase s  cpu ms/agent-tick  merge rest s")
     for transport in ("udp", "zenoh"):
         scenario = overrides(base, transport=transport, clock="lockstep")
-        rows: dict[bool, dict[str, float]] = {}
         runs: dict[bool, list[dict[str, float]]] = {False: [], True: []}
+        merged: list[str] = []
         for r in range(repeats):
-            for record in (False, True):
+            for record in ((False, True) if r % 2 == 0 else (True, False)):
+                t0 = time.perf_counter()
                 res = launch(scenario, work / f"p-{transport}-{record}-{r}", quiet=True,
                              record=record)  # fmt: skip
+                wall = time.perf_counter() - t0
                 if res.status != 0:
                     raise SystemExit(f"run failed: {res.problems}")
                 rep = res.report
+                if record:
+                    merged.append((rep.get("capture") or {}).get("merged", "?"))
                 runs[record].append(
                     {
+                        "wall": wall,
                         "run": rep["timing"]["run_s"],
                         "cpu": rep["runtime"].get("cpu_ms_per_agent_tick") or float("nan"),
                         "merge": rep["timing"].get("merge_s", 0.0),
-                        "wall": rep["wall_time_s"],
                     }
                 )
+        rows = {rec: {k: statistics.median(x[k] for x in runs[rec]) for k in runs[rec][0]}
+                for rec in (False, True)}  # fmt: skip
         for record in (False, True):
-            rows[record] = {
-                k: statistics.median(x[k] for x in runs[record]) for k in runs[record][0]
-            }
             row = rows[record]
-            extra = ""
-            if record:
-                off = rows[False]
-                extra = (
-                    f"   run {100 * (row['run'] / off['run'] - 1):+5.1f} %, cpu "
-                    f"{100 * (row['cpu'] / off['cpu'] - 1):+5.1f} %, run+merge "
-                    f"{100 * ((row['run'] + row['merge']) / off['run'] - 1):+5.1f} %"
-                )
-            print(
-                f"  {transport:>9} {record!s:>7}  {row['run']:11.3f}  {row['cpu']:17.3f}  "
-                f"{row['merge']:7.3f}  {row['wall']:7.2f}{extra}"
-            )
+            print(f"  {transport:>9} {record!s:>7}  {row['wall']:6.3f}  {row['run']:11.3f}  "
+                  f"{row['cpu']:17.3f}  {row['merge']:12.3f}")
+        off, on = rows[False], rows[True]
+        pairs = sorted(100 * (b["wall"] / a["wall"] - 1)
+                       for a, b in zip(runs[False], runs[True], strict=True))  # fmt: skip
+        live = sum(m == "live" for m in merged)
+        print(f"  {transport:>9} capture adds: wall {100 * (on['wall'] / off['wall'] - 1):+5.1f} % "
+              f"of the medians (target <= +10 %); per round median "
+              f"{statistics.median(pairs):+5.1f} %, {pairs[0]:+.0f} to {pairs[-1]:+.0f} %; "
+              f"run phase {100 * (on['run'] / off['run'] - 1):+5.1f} %, agents' cpu "
+              f"{100 * (on['cpu'] / off['cpu'] - 1):+5.1f} %; merged live in {live} of "
+              f"{len(merged)}")
 
 
 # --------------------------------------------------------------------------- 3. replay
@@ -456,7 +465,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--processes", action="store_true", help="also time `mavguard run` with and without capture"
     )
-    parser.add_argument("--proc-repeat", type=int, default=3)
+    parser.add_argument("--proc-repeat", type=int, default=8)
     parser.add_argument("--messages", type=int, default=200_000)
     parser.add_argument(
         "--no-replay", action="store_true", help="skip section 3 (replay), the longest"
