@@ -157,9 +157,9 @@ class _McapWriter:
 
             self._pool = ThreadPoolExecutor(1, thread_name_prefix="mcap-compress")
         self._write(_MAGIC + _record_bytes(Header(profile="", library=library)))
-        self.parts: list[bytes] = []
-        """The open chunk's records as byte pieces, in order (cleared in place when the chunk
-        is written; joined once then)."""
+        self.parts = bytearray()
+        """The open chunk's records, appended in place (cleared in place when the chunk is
+        written): each record's bytes are copied once, and nothing is kept alive."""
         self.size = 0
         """Bytes in ``parts`` (the offset of the next record in the open chunk)."""
         self._groups: list[tuple[int, int, Sequence[int]]] = []
@@ -238,7 +238,7 @@ class _McapWriter:
         return cid
 
     def _append_record(self, record: bytes) -> None:
-        self.parts.append(record)
+        self.parts += record
         self.size += len(record)
 
     @staticmethod
@@ -254,7 +254,7 @@ class _McapWriter:
         """
         base = self.size
         self._groups.append((log_ns, base, entries))
-        self.parts.append(blob)
+        self.parts += blob
         self.size = base + len(blob)
         if self.size >= self._chunk_size:
             self._finish_chunk()
@@ -303,10 +303,8 @@ class _McapWriter:
         at = self.size
         slot[2] += (log_ns, at)
         parts = self.parts
-        parts.append(
-            _MSG_RECORD.pack(0x05, _MSG_FIXED + len(data), channel_id, seq, log_ns, pub_ns)
-        )
-        parts.append(data)
+        parts += _MSG_RECORD.pack(0x05, _MSG_FIXED + len(data), channel_id, seq, log_ns, pub_ns)
+        parts += data
         self.size = at + 31 + len(data)
         if self.size >= self._chunk_size:
             self._finish_chunk()
@@ -324,7 +322,7 @@ class _McapWriter:
         slots = [slot for slot in self.slots.values() if slot[2] or slot[0] in bulk]
         start = min((min(slot[2][0::2]) for slot in slots if slot[2]), default=None)
         end = max((max(slot[2][0::2]) for slot in slots if slot[2]), default=None)
-        raw = b"".join(self.parts)
+        raw = bytes(self.parts)
         self.parts.clear()
         self.size = 0
         indexes: list[tuple[int, bytes]] = []

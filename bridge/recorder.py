@@ -605,8 +605,6 @@ class Recorder:
             slot = self._raw_slot(topic)
         if log_time_ns != self._last_log_ns:
             self._new_tick(log_time_ns)
-        if type(data) is not bytes:
-            data = bytes(data)  # the open chunk keeps references until it is written
         self._put(slot, data, log_time_ns, publish_time_ns)
 
     def _put(self, slot: list[Any], data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
@@ -617,8 +615,8 @@ class Recorder:
         at = w.size
         slot[2] += (log_time_ns, at)
         parts = self._parts
-        parts.append(_MSG_PACK(0x05, 22 + len(data), slot[0], seq, log_time_ns, publish_time_ns))
-        parts.append(data)
+        parts += _MSG_PACK(0x05, 22 + len(data), slot[0], seq, log_time_ns, publish_time_ns)
+        parts += data
         w.size = at = at + 31 + len(data)
         if at >= self._chunk_size:
             w.finish_chunk()
@@ -639,16 +637,14 @@ class Recorder:
     ) -> None:
         """Message records of ``items`` (in order) on the channel of ``slot``, one time."""
         w = self._writer
-        append = self._parts.append
+        parts = self._parts
         cid, seq, index = slot
         at = w.size
         limit = self._chunk_size
         for data in items:
-            if type(data) is not bytes:
-                data = bytes(data)  # the open chunk keeps references until it is written
             index += (log_time_ns, at)
-            append(_MSG_PACK(0x05, 22 + len(data), cid, seq, log_time_ns, publish_time_ns))
-            append(data)
+            parts += _MSG_PACK(0x05, 22 + len(data), cid, seq, log_time_ns, publish_time_ns)
+            parts += data
             at += 31 + len(data)
             seq += 1
             if at >= limit:
