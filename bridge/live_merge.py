@@ -161,6 +161,7 @@ class LiveMerge:
             return self._afresh(merge, f"{late[0].name} appeared after the start")
         try:
             if not self.copied_all:
+                copier.rec._writer.compress_in_background()  # its worker at our priority
                 copier.copy()
             result = copier.finish()
         except Exception as exc:  # noqa: BLE001 - the logs are all there: merge them afresh

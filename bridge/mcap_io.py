@@ -95,21 +95,6 @@ def _record_bytes(record: Any) -> bytes:
     return data
 
 
-def _bulk_index(flat: list[int], pieces: list[Any]) -> tuple[bytes, int, int, int]:
-    """A channel's message-index entries from a flat ``[log, offset, ...]`` list and
-    numpy pieces of the same layout: (little-endian uint64 bytes in record order, first
-    and last log time, message count)."""
-    import numpy as np
-
-    if flat:
-        pieces = [np.asarray(flat, np.uint64), *pieces]
-    pairs = (np.concatenate(pieces) if len(pieces) > 1 else pieces[0]).reshape(-1, 2)
-    if len(pieces) > 1:  # both kinds in one chunk: entries in record (offset) order
-        pairs = pairs[np.argsort(pairs[:, 1], kind="stable")]
-    logs = pairs[:, 0]
-    return pairs.astype("<u8").tobytes(), int(logs.min()), int(logs.max()), len(pairs)
-
-
 class _McapWriter:
     """A small MCAP writer for the hot path of recording (spec-conformant output).
 
@@ -153,9 +138,7 @@ class _McapWriter:
         then written only when the next one is finished (the crash guarantee needs it now)."""
         self._pending: Any = None
         if background:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self._pool = ThreadPoolExecutor(1, thread_name_prefix="mcap-compress")
+            self.compress_in_background()
         self._write(_MAGIC + _record_bytes(Header(profile="", library=library)))
         self.parts = bytearray()
         """The open chunk's records, appended in place (cleared in place when the chunk is
@@ -164,8 +147,9 @@ class _McapWriter:
         """Bytes in ``parts`` (the offset of the next record in the open chunk)."""
         self._groups: list[tuple[int, int, Sequence[int]]] = []
         """Copied groups of the open chunk not yet indexed: (log_ns, offset, entries)."""
-        self._bulk: dict[int, list[Any]] = {}
-        """Per channel id, numpy ``[log, offset, ...]`` index pieces of the open chunk."""
+        self._bulk: list[tuple[Any, Any, Any]] = []
+        """Index entries of the open chunk's settled groups: numpy (channel ids, log times,
+        offsets), one triple per :meth:`settle`."""
         self.slots: dict[int, list[Any]] = {}
         """Per channel id ``[channel_id, next_sequence, flat_index]``: the sequence counts
         every message of the channel so far; ``flat_index`` is ``[log_ns, offset, ...]`` of
@@ -179,6 +163,14 @@ class _McapWriter:
         self._chunk_indexes: list[ChunkIndex] = []
         self.chunks = 0
         self._metadata_indexes: list[MetadataIndex] = []
+
+    def compress_in_background(self) -> None:
+        """From now on compress (and CRC) each finished chunk on a worker thread (created
+        here, so it runs at the caller's priority) while the caller goes on."""
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="mcap-compress")
 
     def _write(self, data: bytes) -> None:
         """Hand ``data`` to the stream completely (an unbuffered file may write part)."""
@@ -275,19 +267,42 @@ class _McapWriter:
         logs = np.repeat(np.fromiter((g[0] for g in groups), np.uint64, n), counts)
         offsets = pairs[:, 1] + np.repeat(np.fromiter((g[1] for g in groups), np.uint64, n), counts)
         cids = pairs[:, 0]
-        order = np.argsort(cids, kind="stable")  # per channel, in record order
-        channels, firsts, sizes = np.unique(cids[order], return_index=True, return_counts=True)
-        bulk = self._bulk
-        for cid, first, size in zip(
-            channels.tolist(), firsts.tolist(), sizes.tolist(), strict=True
-        ):
-            pick = order[first : first + size]
-            self.slots[cid][1] += size
-            flat = np.empty(2 * size, np.uint64)
-            flat[0::2] = logs[pick]
-            flat[1::2] = offsets[pick]
-            bulk.setdefault(cid, []).append(flat)
+        channels, sizes = np.unique(cids, return_counts=True)
+        slots = self.slots
+        for cid, size in zip(channels.tolist(), sizes.tolist(), strict=True):
+            slots[cid][1] += size
+        self._bulk.append((cids, logs, offsets))
         groups.clear()
+
+    def _bulk_indexes(self) -> tuple[list[tuple[int, bytes]], int, int, int]:
+        """The open chunk's message indexes when groups were copied into it: ``([(channel
+        id, entries), ...] by channel id, first log time, last log time, messages)``, all
+        channels in one sort (entries per channel in record order)."""
+        import numpy as np
+
+        cids = [b[0] for b in self._bulk]
+        logs = [b[1] for b in self._bulk]
+        offs = [b[2] for b in self._bulk]
+        for slot in self.slots.values():  # messages added one by one into the same chunk
+            if slot[2]:
+                flat = np.asarray(slot[2], np.uint64).reshape(-1, 2)
+                cids.append(np.full(len(flat), slot[0], np.uint64))
+                logs.append(flat[:, 0])
+                offs.append(flat[:, 1])
+                slot[2].clear()
+        self._bulk.clear()
+        cid = np.concatenate(cids)
+        log = np.concatenate(logs)
+        off = np.concatenate(offs)
+        order = np.lexsort((off, cid))
+        pairs = np.empty((len(order), 2), "<u8")
+        pairs[:, 0] = log[order]
+        pairs[:, 1] = off[order]
+        entries = pairs.tobytes()
+        channels, firsts, sizes = np.unique(cid[order], return_index=True, return_counts=True)
+        spans = zip(channels.tolist(), firsts.tolist(), sizes.tolist(), strict=True)
+        indexes = [(c, entries[16 * f : 16 * (f + n)]) for c, f, n in spans]
+        return indexes, int(log.min()), int(log.max()), len(order)
 
     def add_message(self, channel_id: int, log_ns: int, pub_ns: int, data: bytes) -> None:
         """Append one message to the open chunk (sequence = per-channel count).
@@ -318,33 +333,25 @@ class _McapWriter:
             return
         if self._groups:
             self.settle()
-        bulk = self._bulk
-        slots = [slot for slot in self.slots.values() if slot[2] or slot[0] in bulk]
-        start = min((min(slot[2][0::2]) for slot in slots if slot[2]), default=None)
-        end = max((max(slot[2][0::2]) for slot in slots if slot[2]), default=None)
         raw = bytes(self.parts)
         self.parts.clear()
         self.size = 0
-        indexes: list[tuple[int, bytes]] = []
-        n_messages = 0
-        for slot in slots:
-            flat = slot[2]
-            pieces = bulk.pop(slot[0], None)
-            if pieces is not None:
-                entries, first, last, count = _bulk_index(flat, pieces)
-                start = first if start is None else min(start, first)
-                end = last if end is None else max(end, last)
-                n_messages += count
-            else:
+        if self._bulk:  # copied groups (the merge)
+            indexes, start, end, n_messages = self._bulk_indexes()
+        else:  # messages added one by one (an onboard log)
+            slots = [slot for slot in self.slots.values() if slot[2]]
+            start = min((min(slot[2][0::2]) for slot in slots), default=0)
+            end = max((max(slot[2][0::2]) for slot in slots), default=0)
+            indexes = []
+            n_messages = 0
+            for slot in slots:
+                flat = slot[2]
                 n_messages += len(flat) >> 1
                 packed_index = array.array("Q", flat)  # uint64 (checked at import), LE
                 if _BIG_ENDIAN:
                     packed_index.byteswap()
-                entries = packed_index.tobytes()
-            indexes.append((slot[0], entries))
-            flat.clear()
-        if start is None or end is None:
-            start = end = 0
+                indexes.append((slot[0], packed_index.tobytes()))
+                flat.clear()
         self.chunks += 1
         if self._pool is None:
             self._emit(start, end, raw, indexes, n_messages, self._pack(raw))
