@@ -192,7 +192,7 @@ def test_ctrl_c_stops_every_child_and_still_reports(tmp_path: Path) -> None:
     assert report["complete"] is False
     assert any("interrupted" in p for p in report["problems"])
     assert 0 < report["runtime"]["ticks"] < report["runtime"]["ticks_planned"]
-    assert (out / "capture.mcap").exists()
+    assert (out / "capture.mcap").exists() and report["capture"]["merged"] == "live"
 
 
 def test_gcs_relay_forwards_both_ways(tmp_path: Path) -> None:
@@ -257,6 +257,16 @@ def test_a_crashed_agent_stops_the_run_with_a_report(tmp_path: Path) -> None:
     assert report["complete"] is False
     assert any("exited with status -9" in p for p in report["problems"]), report["problems"]
     assert len(report["frames"]["per_agent"]) == 5  # the killed agent left no summary
+    # the capture was merged while the swarm flew and keeps the killed agent's log up
+    # to its cut (at most its open chunk is lost)
+    from bridge.recorder import CaptureContents, read_capture
+
+    killed = next(int(p.split()[1]) for p in report["problems"] if "status -9" in p)
+    assert report["capture"]["merged"] == "live", report["capture"]
+    assert f"uav-{killed}.mcap" in report["capture"]["truncated"]
+    info = CaptureContents(out / "capture.mcap")
+    topics = {m.topic for m in read_capture(out / "capture.mcap", info)}
+    assert info.complete and {f"/uav/{killed}/tx", f"/uav/{killed}/rx"} <= topics
 
 
 def test_router_command_runs_and_stops(tmp_path: Path) -> None:
