@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
+import sys
 import threading
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -44,14 +45,16 @@ def lower_thread_priority() -> str:
     """Put the calling thread at the lowest CPU priority it can get; say which.
 
     ``SCHED_IDLE`` (Linux: runs only on a core nothing else wants, and a waking task
-    always preempts it), else nice 19 (a per-thread value on Linux), else unchanged.
+    always preempts it), else nice 19 (a per-thread value on Linux only: elsewhere it
+    would slow the whole launcher), else unchanged.
     """
     with contextlib.suppress(AttributeError, OSError):
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
         return "idle"
-    with contextlib.suppress(AttributeError, OSError):
-        os.setpriority(os.PRIO_PROCESS, 0, 19)  # 0: the calling thread on Linux
-        return "nice 19"
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(AttributeError, OSError):
+            os.setpriority(os.PRIO_PROCESS, 0, 19)  # 0: the calling thread on Linux
+            return "nice 19"
     return "unchanged"
 
 

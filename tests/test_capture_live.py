@@ -243,3 +243,32 @@ def test_the_live_thread_asks_for_the_lowest_priority_and_leaves_the_caller_alon
     assert how in ("idle", "nice 19")
     assert how != "idle" or policy == os.SCHED_IDLE
     assert os.sched_getscheduler(0) == before, "the caller's policy changed"
+
+
+def test_mavguard_merge_rebuilds_the_capture_from_a_runs_onboard_logs(tmp_path: Path) -> None:
+    """What a user does when the launcher was killed: ``mavguard merge DIR``."""
+    logs = [tmp_path / f"uav-{i}.mcap" for i in (1, 2)]
+    procs = [_writer(p, i, 40, 0.0) for i, p in enumerate(logs, start=1)]
+    try:
+        for p in procs:
+            assert p.wait(timeout=30) == 0
+    finally:
+        _stop(procs)
+
+    def cli(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "tools.cli", "merge", *args], cwd=ROOT,
+                              capture_output=True, text=True, timeout=60)  # fmt: skip
+
+    done = cli(str(tmp_path))
+    assert done.returncode == 0, done.stderr
+    assert "merged 2 onboard logs: 400 messages" in done.stdout
+    again = merge(logs, tmp_path / "again.mcap")
+    assert (tmp_path / "capture.mcap").read_bytes() == (tmp_path / "again.mcap").read_bytes()
+    assert again.messages == 400
+    refused = cli(str(tmp_path))
+    assert refused.returncode == 2 and "exists (--force overwrites it)" in refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1
+    assert cli(str(tmp_path), "--force").returncode == 0
+    (tmp_path / "empty").mkdir()
+    empty = cli(str(tmp_path / "empty"))
+    assert empty.returncode == 2 and "no onboard logs" in empty.stderr

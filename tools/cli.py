@@ -28,6 +28,7 @@ COMMANDS: tuple[tuple[str, str], ...] = (
     ("replay", "tools.cmd_replay"),
     ("report", "tools.cmd_report"),
     ("capture-info", "tools.cmd_capture_info"),
+    ("merge", "tools.cmd_merge"),
     ("proxy", "tools.cmd_proxy"),
     ("router", "tools.cmd_router"),
     ("sweep", "tools.cmd_sweep"),
