@@ -140,8 +140,9 @@ def bench_overhead(scenario: Any, repeat: int, work: Path) -> Path:
         f"messages, {result.messages / m[1]:,.0f} msg/s cpu, {size / 1e6:.2f} MB)"
     )
     print(
-        f"  capture total (logs + merge)    cpu {100 * ((cr + m[1]) / c0 - 1):+5.1f} %, wall "
-        f"{100 * ((wr + m[0]) / w0 - 1):+5.1f} %   (target <= +10 %)"
+        f"  logs + merge, all serial        cpu {100 * ((cr + m[1]) / c0 - 1):+5.1f} %, wall "
+        f"{100 * ((wr + m[0]) / w0 - 1):+5.1f} %   (one thread for six agents: an upper "
+        "bound; `mavguard run` merges live, see 2.)"
     )
     _recorder_alone(scenario, out, work, repeat, n, c0)
     return capture
