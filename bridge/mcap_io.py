@@ -962,7 +962,7 @@ def _records(
             if len(head) < 9:
                 if not head and data_end:
                     break
-                raise EndOfFile(f"cut after {info.messages} messages")
+                raise EndOfFile("cut inside a record head" if head else "cut between two records")
             opcode, length = _RECORD_HEAD.unpack(head)
             if length > _RECORD_LIMIT:
                 raise McapError(f"record of {length} bytes (opcode {opcode:#x}): corrupt")
