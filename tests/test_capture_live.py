@@ -80,6 +80,18 @@ def _stop(procs: list[subprocess.Popen[str]]) -> None:
             p.stdout.close()
 
 
+def _finished_logs(tmp_path: Path, ticks: int, agents: tuple[int, ...] = (1, 2)) -> list[Path]:
+    """Onboard logs written to their end (closed) by one writer process per agent."""
+    logs = [tmp_path / f"uav-{i}.mcap" for i in agents]
+    procs = [_writer(p, i, ticks, 0.0) for i, p in zip(agents, logs, strict=True)]
+    try:
+        for p in procs:
+            assert p.wait(timeout=30) == 0
+    finally:
+        _stop(procs)
+    return logs
+
+
 def test_a_growing_file_waits_for_what_the_writer_appends_and_reads_a_cut_as_cut(
     tmp_path: Path,
 ) -> None:
@@ -155,13 +167,7 @@ def test_the_live_merge_of_logs_being_written_is_the_merge_afterwards_byte_for_b
 def test_the_live_thread_copies_finished_logs_whole_on_its_own(tmp_path: Path) -> None:
     """Logs that are complete before the live merge starts are copied to their footers by
     the live thread alone (``finish`` has nothing left to copy)."""
-    logs = [tmp_path / f"uav-{i}.mcap" for i in (1, 2)]
-    procs = [_writer(p, i, 60, 0.0) for i, p in enumerate(logs, start=1)]
-    try:
-        for p in procs:
-            assert p.wait(timeout=30) == 0
-    finally:
-        _stop(procs)
+    logs = _finished_logs(tmp_path, 60)
     live = LiveMerge(logs, tmp_path / "capture.mcap", metadata=METADATA)
     deadline = time.monotonic() + 20
     while not live.copied_all and time.monotonic() < deadline:
@@ -174,12 +180,7 @@ def test_the_live_thread_copies_finished_logs_whole_on_its_own(tmp_path: Path) -
 def test_a_log_the_live_copy_cannot_take_is_merged_at_the_end(tmp_path: Path) -> None:
     """A log not written by Recorder (mcap's own writer, its own channel ids) stops the
     live copy; finish() then merges every log afresh, as ``merge`` does."""
-    ours = tmp_path / "uav-1.mcap"
-    procs = [_writer(ours, 1, 30, 0.0)]
-    try:
-        assert procs[0].wait(timeout=30) == 0
-    finally:
-        _stop(procs)
+    (ours,) = _finished_logs(tmp_path, 30, (1,))
     foreign = tmp_path / "uav-2.mcap"
     with foreign.open("wb") as f:
         w = Writer(f)
@@ -199,12 +200,7 @@ def test_a_log_the_live_copy_cannot_take_is_merged_at_the_end(tmp_path: Path) ->
 
 
 def test_a_missing_log_is_warned_about_and_skipped(tmp_path: Path) -> None:
-    ours = tmp_path / "uav-1.mcap"
-    procs = [_writer(ours, 1, 30, 0.0)]
-    try:
-        assert procs[0].wait(timeout=30) == 0
-    finally:
-        _stop(procs)
+    (ours,) = _finished_logs(tmp_path, 30, (1,))
     live = LiveMerge([ours, tmp_path / "uav-2.mcap"], tmp_path / "capture.mcap",
                      metadata=METADATA)  # fmt: skip
     with pytest.warns(CaptureTruncatedWarning, match="uav-2.mcap is missing"):
@@ -217,11 +213,7 @@ def test_a_missing_log_is_warned_about_and_skipped(tmp_path: Path) -> None:
     deadline = time.monotonic() + 20
     while not live.copied_all and time.monotonic() < deadline:
         time.sleep(0.01)
-    procs = [_writer(late, 3, 20, 0.0)]
-    try:
-        assert procs[0].wait(timeout=30) == 0
-    finally:
-        _stop(procs)
+    assert _finished_logs(tmp_path, 20, (3,)) == [late]
     result = live.finish()
     assert live.how == "merged at the end (uav-3.mcap appeared after the start)", live.how
     assert result.inputs == 2 and result.messages == 30 * 5 + 20 * 5
@@ -247,13 +239,7 @@ def test_the_live_thread_asks_for_the_lowest_priority_and_leaves_the_caller_alon
 
 def test_mavguard_merge_rebuilds_the_capture_from_a_runs_onboard_logs(tmp_path: Path) -> None:
     """What a user does when the launcher was killed: ``mavguard merge DIR``."""
-    logs = [tmp_path / f"uav-{i}.mcap" for i in (1, 2)]
-    procs = [_writer(p, i, 40, 0.0) for i, p in enumerate(logs, start=1)]
-    try:
-        for p in procs:
-            assert p.wait(timeout=30) == 0
-    finally:
-        _stop(procs)
+    logs = _finished_logs(tmp_path, 40)
 
     def cli(*args: str) -> subprocess.CompletedProcess[str]:
         return subprocess.run([sys.executable, "-m", "tools.cli", "merge", *args], cwd=ROOT,
