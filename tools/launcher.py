@@ -644,15 +644,15 @@ def _merge(out: Path, scenario: Scenario, problems: list[str],
            live: LiveMerge | None = None) -> dict[str, Any] | None:
     """capture.mcap from the agents' onboard logs: the rest of the live merge (which then
     merges afresh if the live copy went wrong), or the whole merge now."""
-    logs = sorted(out.glob("uav-*.mcap"), key=lambda p: int(p.stem.split("-")[1]))
-    if not logs:
-        return None
     how = "at the end"
     try:
         if live is not None:
             result = live.finish()
             how = live.how
         else:
+            logs = sorted(out.glob("uav-*.mcap"), key=lambda p: int(p.stem.split("-")[1]))
+            if not logs:
+                return None
             from bridge.recorder import merge
 
             result = merge(logs, out / "capture.mcap", metadata=_merge_metadata(scenario))
