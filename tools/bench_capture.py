@@ -466,7 +466,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--processes", action="store_true", help="also time `mavguard run` with and without capture"
     )
-    parser.add_argument("--proc-repeat", type=int, default=8)
+    parser.add_argument("--proc-repeat", type=int, default=16)
     parser.add_argument("--messages", type=int, default=200_000)
     parser.add_argument(
         "--no-replay", action="store_true", help="skip section 3 (replay), the longest"
