@@ -67,6 +67,7 @@ from bridge.mcap_io import (
     CaptureError,
     CaptureTruncatedWarning,
     _chunk_data,
+    _index_plan,
     _McapWriter,
     _NotCopyable,
     read_capture,
@@ -143,6 +144,8 @@ JSON_FAMILIES = ("state", "truth", "residual", "decision", "report", "summary", 
 
 _STATE_FIELDS = ("x", "vx", "y", "vy", "z", "vz")
 _RECORD_PEEK = struct.Struct("<BQH4xQ")
+_MESSAGE_HEAD_LEN = 31
+"""Bytes of a message record before its data (opcode, length, channel, sequence, times)."""
 """Record head plus, for a message record, its channel id and log time (one unpack)."""
 
 
@@ -957,39 +960,19 @@ def _indexed_groups(
 def _groups_from_indexes(
     buf: bytes, info: CaptureContents, indexes: list[bytes]
 ) -> list[_RawGroup] | None:
-    """The groups of :func:`_chunk_groups`, located with the message indexes; None when the
-    indexes do not describe every message record of ``buf`` exactly."""
+    """The groups of :func:`_chunk_groups`, the records located by
+    :func:`bridge.mcap_io._index_plan`; None when the indexes do not describe every
+    message record of ``buf`` exactly."""
     import numpy as np
 
-    end = len(buf)
-    cols = []
-    for rec in indexes:
-        if len(rec) < 6:
-            return None
-        cid, size = struct.unpack_from("<HI", rec)
-        if size % 16 or 6 + size != len(rec):
-            return None
-        pairs = np.frombuffer(rec, "<u8", size // 8, 6).reshape(-1, 2)
-        cols.append((pairs, cid))
-    if not cols:
+    plan = _index_plan(buf, indexes)
+    if plan is None:
         return None
-    pairs = np.concatenate([c[0] for c in cols])
-    cids = np.concatenate([np.full(len(c[0]), c[1], np.int64) for c in cols])
-    order = np.argsort(pairs[:, 1], kind="stable")
-    logs = pairs[order, 0]
-    offs = pairs[order, 1].astype(np.int64)
-    cids = cids[order]
-    if offs[0] < 0 or offs[-1] > end - _RECORD_PEEK.size:
-        return None
-    u8 = np.frombuffer(buf, np.uint8)
-    if not (u8[offs] == _OP_MESSAGE).all():
-        return None
-    lens = u8[offs[:, None] + np.arange(1, 9)].copy().view("<u8").ravel().astype(np.int64)
-    ends = offs + 9 + lens
-    if (lens < 22).any() or ends[-1] > end or (ends[:-1] > offs[1:]).any():
-        return None
-    prev_end = np.concatenate(([0], ends[:-1]))
-    gap = offs != prev_end  # definition records (or junk) before this message
+    _per_channel, cids, logs, data_starts, ends, definitions = plan
+    offs = data_starts - _MESSAGE_HEAD_LEN
+    gap = np.empty(len(offs), bool)  # definition records before this message
+    gap[0] = offs[0] != 0
+    gap[1:] = ends[:-1] != offs[1:]
     first = gap.copy()
     first[1:] |= logs[1:] != logs[:-1]
     first[0] = True
@@ -1000,38 +983,25 @@ def _groups_from_indexes(
     flat[0::2] = cids
     flat[1::2] = offs - offs[starts][group_of]
     entries = flat.tolist()
-    offs_l, ends_l, logs_l, gap_l = offs.tolist(), ends.tolist(), logs.tolist(), gap.tolist()
-    prev_l = prev_end.tolist()
+    offs_l, ends_l, logs_l = offs.tolist(), ends.tolist(), logs.tolist()
+    pending = iter(definitions)  # (offset, opcode, body start, end), in file order
+    after = next(pending, None)
     out: list[_RawGroup] = []
     for a, b in zip(starts.tolist(), stops.tolist(), strict=True):
-        defs = _definitions(buf, prev_l[a], offs_l[a], info) if gap_l[a] else []
-        if defs is None:
-            return None
+        defs: list[Any] = []
+        while after is not None and after[0] < offs_l[a]:
+            _take_definition(after[1], buf[after[2] : after[3]], info, defs)
+            after = next(pending, None)
         out.append((logs_l[a], defs, buf[offs_l[a] : ends_l[b - 1]], entries[2 * a : 2 * b]))
-    if ends_l[-1] != end:
-        tail = _definitions(buf, ends_l[-1], end, info)
-        if tail is None:
-            return None
-        if tail:
-            out.append((logs_l[-1], tail, b"", []))
+    tail: list[Any] = []
+    while after is not None:
+        _take_definition(after[1], buf[after[2] : after[3]], info, tail)
+        after = next(pending, None)
+    if tail:
+        out.append((logs_l[-1], tail, b"", []))
     if not np.isin(cids, list(info.channels)).all():
         raise McapError("message on unknown channel")
     return out
-
-
-def _definitions(buf: bytes, start: int, stop: int, info: CaptureContents) -> list[Any] | None:
-    """Channel and schema records between two message runs (None: a message among them)."""
-    defs: list[Any] = []
-    off = start
-    head = _RECORD_HEAD.unpack_from
-    while off < stop:
-        opcode, length = head(buf, off)
-        body = off + 9
-        off = body + length
-        if off > stop or opcode == _OP_MESSAGE:
-            return None
-        _take_definition(opcode, buf[body:off], info, defs)
-    return defs
 
 
 def _raw_groups(
