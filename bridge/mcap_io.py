@@ -918,7 +918,7 @@ def _index_plan(
         held = per_channel.get(cid)
         per_channel[cid] = (n, first) if held is None else (held[0] + n, min(held[1], first))
     logs = fields[:, 10:18].view("<u8").ravel()
-    return per_channel, cids, logs, offs + 31, stops, definitions
+    return per_channel, cids, logs, offs + _MSG_RECORD.size, stops, definitions
 
 
 _INDEX_HEAD = struct.Struct("<HI")

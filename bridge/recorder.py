@@ -58,6 +58,7 @@ from mcap.records import Channel, Schema
 
 from bridge.mcap_io import (
     _COMPRESSIONS,
+    _MSG_RECORD,
     _OP_CHANNEL,
     _OP_MESSAGE,
     _OP_SCHEMA,
@@ -144,8 +145,6 @@ JSON_FAMILIES = ("state", "truth", "residual", "decision", "report", "summary", 
 
 _STATE_FIELDS = ("x", "vx", "y", "vy", "z", "vz")
 _RECORD_PEEK = struct.Struct("<BQH4xQ")
-_MESSAGE_HEAD_LEN = 31
-"""Bytes of a message record before its data (opcode, length, channel, sequence, times)."""
 """Record head plus, for a message record, its channel id and log time (one unpack)."""
 
 
@@ -410,8 +409,8 @@ def capture_metadata(
 
 _ENCODE = _json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
 _isfinite = math.isfinite
-_MSG_PACK = struct.Struct("<BQHIQQ").pack  # message record head: opcode, length, channel, seq,
-# log time, publish time (= bridge.mcap_io._MSG_RECORD)
+_MSG_PACK = _MSG_RECORD.pack  # message record head: opcode, length, channel, seq, log time,
+# publish time
 
 # Preformatted bodies of the fixed-shape per-tick messages: byte for byte what
 # ``_ENCODE(state_json(...))`` / ``_ENCODE(residual_json(...))`` give (``%r`` of a float is
@@ -969,7 +968,7 @@ def _groups_from_indexes(
     if plan is None:
         return None
     _per_channel, cids, logs, data_starts, ends, definitions = plan
-    offs = data_starts - _MESSAGE_HEAD_LEN
+    offs = data_starts - _MSG_RECORD.size
     gap = np.empty(len(offs), bool)  # definition records before this message
     gap[0] = offs[0] != 0
     gap[1:] = ends[:-1] != offs[1:]
