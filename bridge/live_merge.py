@@ -2,11 +2,12 @@
 
 :func:`bridge.recorder.merge` at the end of a run reads every onboard log and writes
 ``capture.mcap`` while the user waits (~0.07 s for the 6-agent, 10 s scenarios, 5 % of
-a lockstep run's wall time over UDP). A lockstep swarm leaves about a quarter of two
-cores idle while it flies (agents waiting at the barrier), so :class:`LiveMerge` does
-that merge then: a thread at the lowest CPU priority (``SCHED_IDLE``, else nice 19)
-follows the logs as the agents append finished chunks (:class:`bridge.mcap_io.GrowingFile`)
-and copies them into the capture in log-time order. Once the agents are gone,
+a lockstep run's wall time over UDP). :class:`LiveMerge` does that merge while the swarm
+flies, on the CPU the agents leave idle (over Zenoh enough for all of it; UDP agents keep
+two cores nearly busy, and 0.03-0.05 s of it is left for the end), with a thread at the
+lowest CPU priority (``SCHED_IDLE``, else nice 19) that follows the logs as the agents
+append finished chunks (:class:`bridge.mcap_io.GrowingFile`) and copies them into the
+capture in log-time order. Once the agents are gone,
 :meth:`LiveMerge.finish` stops that thread between two tick groups and copies the rest
 (the chunks the agents wrote last) in the caller's thread, at the caller's priority.
 
