@@ -27,7 +27,6 @@ import dataclasses
 import os
 import sys
 import threading
-import warnings
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any, cast
@@ -120,14 +119,14 @@ class LiveMerge:
             # imports and metadata at the caller's priority (~30 ms of CPU, once); the
             # following and copying at the lowest
             from bridge.mcap_io import GrowingFile
-            from bridge.recorder import _CopyMerge
+            from bridge.recorder import _CopyMerge, present_inputs
 
             metadata = self._metadata_records()
             self.priority = lower_thread_priority()
             ended, poll_s = self._ended, self._poll_s
-            self._missing = [p for p in self.inputs if not p.exists()]
+            paths, self._missing = present_inputs(self.inputs)
             self._copier = _CopyMerge(
-                [p for p in self.inputs if p not in self._missing], self.part, metadata,
+                paths, self.part, metadata,
                 self._compression, self._chunk_size,
                 opener=lambda p: cast(IO[bytes], GrowingFile(p, ended, poll_s)),
                 background=False,  # compression on this thread, at its priority
@@ -149,7 +148,7 @@ class LiveMerge:
         Warns (:class:`~bridge.recorder.CaptureTruncatedWarning`) about missing and
         truncated logs, as ``merge`` does. Call once every writer is gone.
         """
-        from bridge.recorder import CaptureTruncatedWarning, merge, warn_truncated
+        from bridge.recorder import merge, warn_inputs
 
         self._ended.set()
         self._stop.set()
@@ -165,19 +164,14 @@ class LiveMerge:
             return self._afresh(merge, f"{late[0].name} appeared after the start")
         try:
             if not self.copied_all:
-                copier.rec._writer.compress_in_background()  # its worker at our priority
+                copier.rec.compress_in_background()  # its worker at the caller's priority
                 copier.copy()
             result = copier.finish()
         except Exception as exc:  # noqa: BLE001 - the logs are all there: merge them afresh
             copier.abandon()
             return self._afresh(merge, f"the rest of the copy failed: {exc!r}")
         os.replace(self.part, self.out)
-        for p in self._missing:
-            warnings.warn(f"merge: onboard log {p} is missing", CaptureTruncatedWarning,
-                          stacklevel=2)
-        for info in copier.infos:
-            if not info.complete:
-                warn_truncated(info)
+        warn_inputs(self._missing, copier.infos)
         self.how = "live"
         return dataclasses.replace(result, out=self.out)
 

@@ -862,6 +862,11 @@ class Recorder:
     def closed(self) -> bool:
         return self._closed
 
+    def compress_in_background(self) -> None:
+        """From now on compress finished chunks on a worker thread created by the caller
+        (so at its priority); for files that need no crash guarantee (see ``__init__``)."""
+        self._writer.compress_in_background()
+
     def flush(self) -> None:
         """No-op kept for callers: finished chunks are handed to the OS when written."""
         if not self._closed:
@@ -1130,14 +1135,7 @@ def merge(
         (except the per-agent ``agent`` record) are carried over from the first
         input that has them.
     """
-    paths = []
-    for p in (Path(x) for x in inputs):
-        if p.exists():
-            paths.append(p)
-        else:
-            warnings.warn(
-                f"merge: onboard log {p} is missing", CaptureTruncatedWarning, stacklevel=2
-            )
+    paths, missing = present_inputs(inputs)
     copier = None
     try:
         copier = _CopyMerge(paths, Path(out), metadata or {}, compression, chunk_size)
@@ -1151,9 +1149,7 @@ def merge(
             copier.abandon()
         raise
     else:
-        for info in copier.infos:
-            if not info.complete:
-                warn_truncated(info)
+        warn_inputs(missing, copier.infos)
         return result
     infos = []
     groups: list[Iterator[_Group]] = []
@@ -1194,12 +1190,28 @@ def merge(
         end_ns = max(last, 0)
         channels = rec.channel_count
     truncated = tuple(info.path for info in infos if not info.complete)
-    for info in infos:
-        if not info.complete:
-            warn_truncated(info)
+    warn_inputs(missing, infos)
     return MergeResult(
         Path(out), len(infos), count, channels, start_ns, end_ns, truncated, out_of_order
     )
+
+
+def present_inputs(inputs: Iterable[str | Path]) -> tuple[list[Path], list[Path]]:
+    """The onboard logs of ``inputs`` that exist, and those that do not (in order)."""
+    paths = [Path(x) for x in inputs]
+    found = {p: p.exists() for p in paths}
+    return [p for p in paths if found[p]], [p for p in paths if not found[p]]
+
+
+def warn_inputs(missing: Iterable[Path], infos: Iterable[CaptureContents]) -> None:
+    """The merge's warnings (:class:`CaptureTruncatedWarning`): each missing onboard log,
+    each one read up to a cut."""
+    for p in missing:
+        warnings.warn(f"merge: onboard log {p} is missing", CaptureTruncatedWarning,
+                      stacklevel=3)
+    for info in infos:
+        if not info.complete:
+            warn_truncated(info)
 
 
 _Group = tuple[int, int, int, list[CapturedMessage]]
