@@ -118,6 +118,7 @@ __all__ = [
     # merge
     "MergeResult",
     "merge",
+    "onboard_logs",
     # reader and errors (bridge.mcap_io)
     "CaptureContents",
     "CaptureError",
@@ -1194,6 +1195,17 @@ def merge(
     return MergeResult(
         Path(out), len(infos), count, channels, start_ns, end_ns, truncated, out_of_order
     )
+
+
+def onboard_logs(run_dir: str | Path) -> list[Path]:
+    """The onboard logs ``uav-N.mcap`` of a run directory, by agent number (any other
+    ``uav-*.mcap`` last, by name)."""
+
+    def number(path: Path) -> tuple[int, str]:
+        tail = path.stem.split("-", 1)[1]
+        return (int(tail), "") if tail.isdigit() else (1 << 30, tail)
+
+    return sorted(Path(run_dir).glob("uav-*.mcap"), key=number)
 
 
 def present_inputs(inputs: Iterable[str | Path]) -> tuple[list[Path], list[Path]]:

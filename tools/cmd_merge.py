@@ -31,21 +31,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-def _agent_number(path: Path) -> int:
-    try:
-        return int(path.stem.split("-", 1)[1])
-    except (IndexError, ValueError):
-        return 1 << 30
-
-
 def run(args: argparse.Namespace) -> int:
     from agents.errors import ConfigError
-    from bridge.recorder import CaptureError, CaptureTruncatedWarning, merge
+    from bridge.recorder import CaptureError, CaptureTruncatedWarning, merge, onboard_logs
 
     run_dir = Path(args.dir)
     if not run_dir.is_dir():
         raise ConfigError(f"{run_dir} is not a directory")
-    logs = sorted(run_dir.glob("uav-*.mcap"), key=_agent_number)
+    logs = onboard_logs(run_dir)
     if not logs:
         raise ConfigError(f"no onboard logs (uav-N.mcap) in {run_dir}")
     out = Path(args.out) if args.out else run_dir / "capture.mcap"

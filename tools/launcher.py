@@ -650,10 +650,11 @@ def _merge(out: Path, scenario: Scenario, problems: list[str],
             result = live.finish()
             how = live.how
         else:
-            logs = sorted(out.glob("uav-*.mcap"), key=lambda p: int(p.stem.split("-")[1]))
+            from bridge.recorder import merge, onboard_logs
+
+            logs = onboard_logs(out)
             if not logs:
                 return None
-            from bridge.recorder import merge
 
             result = merge(logs, out / "capture.mcap", metadata=_merge_metadata(scenario))
     except Exception as exc:  # noqa: BLE001 - a broken log must not lose the report
