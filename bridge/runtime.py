@@ -257,10 +257,10 @@ class InputAssembler:
         self.graph_changes: list[tuple[int, int, int]] = []
         """(consumed tick, sender, removed node) of received MAVGUARD_GRAPH messages."""
         try:
-            codec.tick_from_ms(0, rate_hz)
-            self._tick_per_ms: float | None = rate_hz
+            codec.tick_from_ms(0, rate_hz)  # the rate check, once
+            self._rate_ok = True
         except CodecError:
-            self._tick_per_ms = None
+            self._rate_ok = False
         self._takers: dict[str, Callable[[int, Any, int], None]] = {
             "LOCAL_POSITION_NED": self._take_state,
             "MAVGUARD_HELD": self._take_held,
@@ -291,10 +291,10 @@ class InputAssembler:
             self.bad_content += 1
 
     def _take_state(self, sysid: int, msg: Any, consumed_tick: int) -> None:
-        if self._tick_per_ms is None:  # a rate tick_from_ms refuses: it raises
+        if self._rate_ok:  # codec.tick_from_ms without its per-call rate check
+            tick = round(msg.time_boot_ms * self.rate_hz / 1000)
+        else:  # a rate tick_from_ms refuses: it raises (counted in bad_content)
             tick = codec.tick_from_ms(msg.time_boot_ms, self.rate_hz)
-        else:  # codec.tick_from_ms: round(ms * rate_hz / 1000)
-            tick = round(msg.time_boot_ms * self._tick_per_ms / 1000)
         state = codec.state_from_message(msg, self.axes)
         held = self._state.get(sysid)
         if held is None or tick >= held[0]:  # newest by stamp; a tie: the later frame
