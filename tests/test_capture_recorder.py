@@ -489,3 +489,33 @@ def test_recorded_state_and_residual_bodies_hold_the_generic_json_content(
             jsonschema.validate(body, SCHEMAS[family])
             if encoder == "template":
                 assert data == ref.encode()
+
+
+def test_the_merge_locates_every_chunk_of_an_onboard_log_through_its_indexes(
+    tmp_path: Path,
+) -> None:
+    """The merge's fast path (tick groups cut from the records ``_index_plan`` locates) takes
+    every complete chunk a Recorder writes, definitions inside included, and cuts the same
+    groups as the record walk; the walk would give the same capture, only slower."""
+    from bridge.mcap_io import _chunk_data, tolerant_records
+    from bridge.recorder import _chunk_groups, _groups_from_indexes
+
+    path = tmp_path / "uav2.mcap"
+    _write_onboard_log(path, 2, 600)
+    chunks: list[tuple[bytes, list[bytes] | None]] = []
+
+    def grab(record, _info, _wanted, indexes):  # type: ignore[no-untyped-def]
+        chunks.append((_chunk_data(record), indexes))
+        return iter(())
+
+    for _ in tolerant_records(path, CaptureContents(path), None, indexed=grab):
+        pass
+    assert len(chunks) > 3 and all(idx for _, idx in chunks)
+    fast_info, walk_info = CaptureContents(path), CaptureContents(path)
+    for buf, idx in chunks:
+        fast = _groups_from_indexes(buf, fast_info, idx)
+        assert fast is not None, "a chunk fell back to the record walk"
+        walked = list(_chunk_groups(b"", walk_info, None, buf))
+        assert [(g[0], g[2], g[3]) for g in fast] == [(g[0], g[2], g[3]) for g in walked]
+        assert [[type(d).__name__ for d in g[1]] for g in fast] == \
+            [[type(d).__name__ for d in g[1]] for g in walked]
