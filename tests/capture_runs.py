@@ -55,7 +55,7 @@ def swarm_run(base: Path, name: str, toml_text: str | None = None) -> Path:
     merge(
         logs,
         out / "capture.mcap",
-        metadata=capture_metadata(scenario.name, scenario.source.read_text()),
+        metadata=capture_metadata(scenario.name, scenario.toml()),
     )
     write_report(out / "report.json", build_report(scenario, summaries, wall_time_s=None))
     return out

@@ -83,7 +83,7 @@ def test_a_lagged_capture_replays_alike_both_ways(tmp_path: Path) -> None:
     live = run_inprocess(scenario, tmp_path, late=0.05, late_seed=3)
     capture = tmp_path / "capture.mcap"
     merge(sorted(tmp_path.glob("uav-*.mcap")), capture,
-          metadata=capture_metadata(scenario.name, source.read_text(), {"monitor_lag": "6"}))
+          metadata=capture_metadata(scenario.name, scenario.toml(), {"monitor_lag": "6"}))
     want = _per_message(capture)
     assert _result(capture) == want and _result(capture, jobs=2) == want
     body = json.loads(want)

@@ -114,7 +114,7 @@ def bench_overhead(scenario: Any, repeat: int, work: Path) -> Path:
     best = _interleaved({"plain": plain, "null": null, "recorded": recorded}, repeat)
     recorded()
     logs = sorted(out.glob("uav-*.mcap"))
-    meta = capture_metadata(scenario.name, scenario.source.read_text())
+    meta = capture_metadata(scenario.name, scenario.toml())
     capture = out / "capture.mcap"
     m = _interleaved({"merge": lambda: merge(logs, capture, metadata=meta)}, repeat)["merge"]
     result = merge(logs, capture, metadata=meta)
