@@ -84,3 +84,25 @@ def test_x_position_error_is_relative_to_the_formation_mean() -> None:
     np.testing.assert_allclose(err[1][3:], 0.0)  # after removal of 3: both at x - h = 2
     np.testing.assert_allclose(err[1][:3], 2.0 - (4.0 + np.arange(3.0)) / 3)
     assert np.isnan(err[3][3:]).all() and not np.isnan(err[3][:3]).any()
+
+
+def test_summary_frames_per_agent_with_the_kinds_of_rejection_seen() -> None:
+    from tools.report import summary_markdown
+
+    clean = {"sent": 10, "received": 20, "checked": 8, "unchecked": 12, "accepted": 8,
+             "rejected": 0, "malformed": 0, "bad_crc": 0, "bad_signature": 0}  # fmt: skip
+    forged = dict(clean, checked=11, accepted=8, rejected=3, bad_signature=3)
+    frames = {"sent": 20, "received": 40, "rejected": 3, "malformed": 0,
+              "detail": {"checked": 19, "unchecked": 24, "accepted": 16, "bad_crc": 0,
+                         "bad_signature": 3},
+              "per_agent": {"10": clean, "2": forged}}  # fmt: skip
+    text = summary_markdown({"scenario": "s", "agents": [2, 10], "frames": frames})
+    section = text.split("## Frames")[1].split("## Figures")[0].strip().splitlines()
+    assert section[0] == "- sent: 20, received: 40, rejected: 3, malformed: 0"
+    assert section[1] == "- not accepted: bad_signature 3"
+    header = ("| agent | sent | received | checked | unchecked | accepted | rejected "
+              "| malformed | bad_signature |")  # fmt: skip
+    assert section[3] == header  # bad_crc is 0 everywhere: no column
+    assert section[5] == "| UAV-2 | 10 | 20 | 11 | 12 | 8 | 3 | 0 | 3 |"
+    assert section[6] == "| UAV-10 | 10 | 20 | 8 | 12 | 8 | 0 | 0 | 0 |"
+    assert "not recorded" in summary_markdown({"scenario": "s", "agents": []})

@@ -251,7 +251,7 @@ def run(args: argparse.Namespace) -> int:
         scenario, result.summaries, wall_time_s=wall, complete=result.complete, problems=problems
     )
     report["replay"] = {
-        "capture": str(capture),
+        "capture": str(Path(capture).absolute()),  # found again by `mavguard report`
         "complete": result.complete,
         "error": result.error,
         "ticks": result.ticks,

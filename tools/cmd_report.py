@@ -11,12 +11,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "report",
         help="draw the paper's figures and a summary for a run directory",
         description=(
-            "Read DIR/capture.mcap and DIR/report.json (written by `mavguard run` or "
-            "`mavguard replay`) and write DIR/formation_xy.png, DIR/x_error.png, "
-            "DIR/residuals_uavN.png and DIR/summary.md."
+            "Read DIR/report.json and DIR/capture.mcap (written by `mavguard run`; for the "
+            "directory of a `mavguard replay`, the capture it replayed) and write "
+            "DIR/formation_xy.png, DIR/x_error.png, DIR/residuals_uavN.png and DIR/summary.md: "
+            "the figures from the capture, decisions and counters from report.json."
         ),
     )
-    p.add_argument("dir", metavar="DIR", help="run directory (holds capture.mcap, report.json)")
+    p.add_argument("dir", metavar="DIR", help="a run's or a replay's directory (report.json)")
     p.add_argument(
         "--observer",
         type=int,

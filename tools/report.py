@@ -274,11 +274,50 @@ def plot_residuals(
     return out
 
 
+_FRAME_TOTALS = ("sent", "received", "rejected", "malformed")
+"""The frame counters of SPEC §4, in the order they are printed."""
+_FRAME_COLUMNS = ("sent", "received", "checked", "unchecked", "accepted", "rejected", "malformed")
+"""Per-agent columns always shown (where the report has them); any other counter, a kind
+of rejection (``bad_crc``, ``bad_signature``, ``stale_timestamp``, ...), is shown where
+some agent has it non-zero."""
+
+
+def _frames_markdown(frames: Mapping[str, Any]) -> list[str]:
+    """The swarm's frame counters on one line, the kinds of rejection seen on another,
+    then a table of the counters per agent (:data:`_FRAME_COLUMNS` and the kinds seen)."""
+    totals = [f"{k}: {frames[k]}" for k in _FRAME_TOTALS if k in frames]
+    if not totals:
+        return ["not recorded"]
+    lines = ["- " + ", ".join(totals)]
+    detail = frames.get("detail")
+    if isinstance(detail, Mapping):
+        kinds = [f"{k} {v}" for k, v in detail.items() if k not in _FRAME_COLUMNS and v]
+        if kinds:
+            lines.append("- not accepted: " + ", ".join(kinds))
+    per_agent = frames.get("per_agent")
+    if not isinstance(per_agent, Mapping) or not per_agent:
+        return lines
+    rows = sorted(per_agent.items(), key=lambda kv: (len(kv[0]), kv[0]))  # "2" before "10"
+    columns = [c for c in _FRAME_COLUMNS if any(c in counts for _, counts in rows)]
+    columns += sorted({k for _, counts in rows for k, v in counts.items()
+                       if k not in _FRAME_COLUMNS and v})  # fmt: skip
+    lines += ["", "| agent | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
+    for agent, counts in rows:
+        lines.append(f"| UAV-{agent} | " + " | ".join(str(counts.get(c, "—")) for c in columns)
+                     + " |")  # fmt: skip
+    return lines
+
+
 def summary_markdown(
     report: Mapping[str, Any], series: CaptureSeries | None = None, observer: int = 1
 ) -> str:
     """Short Markdown summary: attacks, decisions with latencies, alarms, removals, frames."""
-    lines = [f"# mavguard run: {report.get('scenario', '?')}", ""]
+    replay = report.get("replay")
+    if isinstance(replay, Mapping):
+        lines = [f"# mavguard replay: {report.get('scenario', '?')}", "",
+                 f"- replayed: {replay.get('capture', '?')}"]  # fmt: skip
+    else:
+        lines = [f"# mavguard run: {report.get('scenario', '?')}", ""]
     agents = report.get("agents", [])
     lines.append(f"- agents: {', '.join(str(a) for a in agents)}")
     if report.get("monitor_ready_s") is not None:
@@ -326,9 +365,8 @@ def summary_markdown(
     lines += ["", "## Removals", ""]
     removed = removal_times(report)
     lines += [f"- UAV-{n} at {t:.3f} s" for n, t in sorted(removed.items())] or ["none"]
-    frames = report.get("frames") or {}
     lines += ["", "## Frames", ""]
-    lines += [f"- {k}: {v}" for k, v in frames.items()] or ["not recorded"]
+    lines += _frames_markdown(report.get("frames") or {})
     lines += [
         "",
         "## Figures",
@@ -351,6 +389,29 @@ class ReportFiles:
     summary: Path
 
 
+def run_capture(run_dir: Path, report: Mapping[str, Any]) -> Path:
+    """The capture of a run directory: ``DIR/capture.mcap`` (``mavguard run``), else the
+    capture a replay read (``report.json``'s ``replay.capture``: ``mavguard replay``
+    writes no capture of its own; its figures are those of the capture, its decisions
+    and counters its own).
+
+    Raises
+    ------
+    ConfigError
+        When neither exists.
+    """
+    own = run_dir / "capture.mcap"
+    if own.is_file():
+        return own
+    replay = report.get("replay")
+    replayed = replay.get("capture") if isinstance(replay, Mapping) else None
+    if not replayed:
+        raise ConfigError(f"{own} not found (run `mavguard run SCENARIO --out {run_dir}` first)")
+    if not Path(replayed).is_file():
+        raise ConfigError(f"{own} not found, nor the capture this replay read ({replayed})")
+    return Path(replayed)
+
+
 def make_report(
     run_dir: str | Path, *, observer: int = 1, out_dir: str | Path | None = None
 ) -> ReportFiles:
@@ -366,14 +427,15 @@ def make_report(
     matplotlib.use("Agg")
     src = Path(run_dir)
     dst = Path(out_dir) if out_dir is not None else src
-    capture, report_path = src / "capture.mcap", src / "report.json"
-    for p in (capture, report_path):
-        if not p.is_file():
-            raise ConfigError(f"{p} not found (run `mavguard run SCENARIO --out {src}` first)")
+    report_path = src / "report.json"
+    if not report_path.is_file():
+        raise ConfigError(f"{report_path} not found (run `mavguard run SCENARIO --out {src}` "
+                          f"or `mavguard replay CAPTURE --out {src}` first)")
     try:
         report = json.loads(report_path.read_text())
     except json.JSONDecodeError as exc:
         raise ConfigError(f"{report_path}: not valid JSON ({exc})") from None
+    capture = run_capture(src, report)
     series = load_series(capture)
     if not series.truth:
         raise ConfigError(f"{capture} has no ground-truth messages to plot")
