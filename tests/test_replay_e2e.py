@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -14,13 +15,22 @@ from tools.scenario import SCENARIO_DIR
 pytestmark = pytest.mark.slow
 
 
-def _mavguard(*args: str, timeout: float) -> subprocess.CompletedProcess[str]:
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _mavguard(*args: str, timeout: float, cwd: Path | None = None
+              ) -> subprocess.CompletedProcess[str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH")
+                                     else "")  # fmt: skip
     return subprocess.run(
         [sys.executable, "-m", "tools.cli", *args],
         capture_output=True,
         text=True,
         timeout=timeout,
         check=False,
+        cwd=cwd,
+        env=env,
     )
 
 
@@ -34,7 +44,9 @@ def test_mavguard_run_capture_replays_to_the_same_decisions(tmp_path: Path) -> N
     scenario = tmp_path / "node-short.toml"
     scenario.write_text(text)
     run_dir = tmp_path / "run"
-    done = _mavguard("run", str(scenario), "--out", str(run_dir), "--transport", "udp", timeout=90)
+    # paths relative to a directory that is not the project's (the agents run in that one)
+    done = _mavguard("run", scenario.name, "--out", "run", "--transport", "udp", timeout=90,
+                     cwd=tmp_path)  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]
     live = json.loads((run_dir / "report.json").read_text())
     assert live["decisions"]
@@ -54,9 +66,8 @@ def test_mavguard_run_capture_replays_to_the_same_decisions(tmp_path: Path) -> N
     for i in range(1, 7):
         assert f"/uav/{i}/rx" in info.stdout and f"/uav/{i}/tx" in info.stdout
 
-    replayed = _mavguard(
-        "replay", str(run_dir / "capture.mcap"), "--out", str(tmp_path / "replay"), timeout=60
-    )
+    replayed = _mavguard("replay", "run/capture.mcap", "--out", "replay", timeout=60,
+                         cwd=tmp_path)  # fmt: skip
     assert replayed.returncode == 0, replayed.stderr[-2000:]
     rep = json.loads((tmp_path / "replay" / "report.json").read_text())
 
@@ -70,6 +81,15 @@ def test_mavguard_run_capture_replays_to_the_same_decisions(tmp_path: Path) -> N
     assert report.returncode == 0, report.stderr[-2000:]
     for name in ("formation_xy.png", "x_error.png", "residuals_uav1.png", "summary.md"):
         assert (run_dir / name).stat().st_size > 1000
+    # a replay's directory: the figures of the capture it read, its own decisions
+    report = _mavguard("report", str(tmp_path / "replay"), timeout=60)
+    assert report.returncode == 0, report.stderr[-2000:]
+    summary = (tmp_path / "replay" / "summary.md").read_text()
+    assert summary.startswith("# mavguard replay: node-short")
+    assert f"- replayed: {run_dir / 'capture.mcap'}" in summary
+    first = min(rep["decisions"], key=lambda d: d["t_s"])
+    assert f"| UAV-{first['observer']} | UAV-2 | {first['t_s']:.3f} |" in summary
+    assert (tmp_path / "replay" / "residuals_uav1.png").stat().st_size > 1000
 
 
 def test_realtime_capture_replays_within_one_tick(tmp_path: Path) -> None:
@@ -89,9 +109,8 @@ def test_realtime_capture_replays_within_one_tick(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr[-2000:]
     live = json.loads((run_dir / "report.json").read_text())
     assert live["clock"] == "realtime"
-    replayed = _mavguard(
-        "replay", str(run_dir / "capture.mcap"), "--out", str(tmp_path / "replay"), timeout=60
-    )
+    replayed = _mavguard("replay", "run/capture.mcap", "--out", "replay", timeout=60,
+                         cwd=tmp_path)  # fmt: skip
     assert replayed.returncode == 0, replayed.stderr[-2000:]
     rep = json.loads((tmp_path / "replay" / "report.json").read_text())
     got = sorted((d["observer"], d["suspect"], d["tick"]) for d in rep["decisions"])

@@ -403,7 +403,8 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
         ``status`` 0 for a completed run, 130 after Ctrl-C, 1 when an agent failed.
     """
     stream = stream or sys.stderr
-    out = Path(out_dir) if out_dir is not None else default_out_dir(scenario)
+    # absolute: the agents run in the project's directory, not in the caller's
+    out = (Path(out_dir) if out_dir is not None else default_out_dir(scenario)).absolute()
     out.mkdir(parents=True, exist_ok=True)
     (out / "logs").mkdir(exist_ok=True)
     for stale in list(out.glob("uav-*.json")) + list(out.glob("uav-*.mcap")):
