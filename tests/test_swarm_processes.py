@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -193,6 +194,33 @@ def test_ctrl_c_stops_every_child_and_still_reports(tmp_path: Path) -> None:
     assert any("interrupted" in p for p in report["problems"])
     assert 0 < report["runtime"]["ticks"] < report["runtime"]["ticks_planned"]
     assert (out / "capture.mcap").exists() and report["capture"]["merged"] == "live"
+
+
+def test_a_second_ctrl_c_while_winding_up_does_not_lose_the_capture(tmp_path: Path) -> None:
+    """The hurried second Ctrl-C lands while the launcher stops the agents and finishes the
+    capture: acknowledged, and the capture and report are still written whole."""
+    def twice(launcher: subprocess.Popen[bytes], kids: list[int]) -> None:
+        launcher.send_signal(signal.SIGINT)
+        assert launcher.stderr is not None
+        ready, _, _ = select.select([launcher.stderr], [], [], 20)
+        assert ready, "no acknowledgement of the interrupt"
+        assert launcher.stderr.readline().startswith(b"mavguard: interrupted: stopping")
+        launcher.send_signal(signal.SIGINT)  # while it winds up
+
+    status, err, kids, out = _interrupt_running_swarm(tmp_path, "hex-int2", "zenoh", twice)
+    assert status == 130, err
+    assert "still finishing the capture and report.json; interrupt once more" in err
+    assert not [k for k in kids if _alive(k)]
+    report = json.loads((out / "report.json").read_text())
+    assert any("interrupted" in p for p in report["problems"])
+    assert report["capture"]["merged"] == "live" and report["capture"]["truncated"] == []
+    assert not (out / "capture.mcap.part").exists()
+    from mcap.reader import make_reader
+
+    with (out / "capture.mcap").open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count == report["capture"]["messages"]
 
 
 def test_gcs_relay_forwards_both_ways(tmp_path: Path) -> None:

@@ -397,12 +397,31 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
            stream: IO[str] | None = None) -> LaunchResult:
     """Run ``scenario`` with one process per agent; see the module docstring.
 
+    Once the run ends (completed, failed or interrupted), a Ctrl-C or SIGTERM does not
+    stop the winding up (agents stopped, capture finished, report written): the first
+    is acknowledged on ``stream``, the next abandons it (the agents still running are
+    killed, by PID, and KeyboardInterrupt propagates).
+
     Returns
     -------
     LaunchResult
         ``status`` 0 for a completed run, 130 after Ctrl-C, 1 when an agent failed.
     """
     stream = stream or sys.stderr
+    end = _EndPhase(stream)
+    try:
+        return _launch(scenario, out_dir, gcs=gcs, quiet=quiet, record=record, stream=stream,
+                       end=end)  # fmt: skip
+    except KeyboardInterrupt:
+        if end.active:  # abandoned while winding up: leave no agent behind
+            _kill_children(end.children)
+        raise
+    finally:
+        end.close()
+
+
+def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, quiet: bool,
+            record: bool, stream: IO[str], end: _EndPhase) -> LaunchResult:
     # absolute: the agents run in the project's directory, not in the caller's
     out = (Path(out_dir) if out_dir is not None else default_out_dir(scenario)).absolute()
     out.mkdir(parents=True, exist_ok=True)
@@ -417,7 +436,7 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
     n = scenario.swarm.agents
     show = (not quiet) and stream.isatty()
     started = time.perf_counter()
-    children: list[_Child] = []
+    children: list[_Child] = end.children
     problems: list[str] = []
     timing: dict[str, float] = {}
     status = 0
@@ -526,12 +545,11 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
     except KeyboardInterrupt:
         status = 130
         problems.append("interrupted (Ctrl-C)")
-        _stop_children(children)
     except _AgentFailed as exc:
         status = 1
         problems.extend(exc.describe())
-        _stop_children(children)
     finally:
+        end.begin(out if status == 130 else None)
         _stop_children(children)
         if live is not None:
             live.signal_ended()  # every agent is gone: what their logs hold now is all
@@ -570,6 +588,54 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
     return LaunchResult(status, report, out, problems)
 
 
+class _EndPhase:
+    """The winding up of a run (:func:`launch`): SIGINT and SIGTERM deferred.
+
+    A user who pressed Ctrl-C and sees the launcher still busy (stopping the agents takes
+    up to ``GRACE_S``) tends to press it again; that used to abort the capture's last
+    copy and the report. Now the first such signal is acknowledged and the work goes on;
+    the next raises KeyboardInterrupt. Handlers are only changed in the main thread (a
+    launch from another thread keeps Python's default behaviour).
+    """
+
+    def __init__(self, stream: IO[str]) -> None:
+        self.stream = stream
+        self.children: list[_Child] = []
+        self.active = False
+        self._signals = 0
+        self._saved: dict[int, Any] = {}
+
+    def begin(self, interrupted_out: Path | None) -> None:
+        """The run is over; ``interrupted_out``: the out dir when it was interrupted."""
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._saved[sig] = signal.signal(sig, self._on_signal)
+        self.active = True
+        if interrupted_out is not None:
+            self._say(f"interrupted: stopping the agents, finishing {interrupted_out}/"
+                      "capture.mcap and report.json")
+
+    def _on_signal(self, signum: int, frame: object) -> None:
+        self._signals += 1
+        if self._signals > 1:
+            raise KeyboardInterrupt
+        self._say("still finishing the capture and report.json; interrupt once more to "
+                  "abandon them (`mavguard merge DIR` rebuilds the capture from the onboard "
+                  "logs)")
+
+    def _say(self, text: str) -> None:
+        with contextlib.suppress(OSError, ValueError):
+            self.stream.write(f"mavguard: {text}\n")
+            self.stream.flush()
+
+    def close(self) -> None:
+        """Restore the handlers that :meth:`begin` replaced."""
+        for sig, handler in self._saved.items():
+            signal.signal(sig, handler)
+        self._saved.clear()
+        self.active = False
+
+
 class _AgentFailed(Exception):
     def __init__(self, children: Sequence[_Child], what: str = "") -> None:
         super().__init__(what)
@@ -583,6 +649,14 @@ class _AgentFailed(Exception):
             why = self.what or (f"exited with status {code}" if code is not None else "failed")
             out.append(f"agent {c.agent_id} {why} (log: logs/uav-{c.agent_id}.log)")
         return out
+
+
+def _kill_children(children: Sequence[_Child]) -> None:
+    """SIGKILL every child still running (by PID), without waiting."""
+    for c in children:
+        if c.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                c.proc.kill()
 
 
 def _stop_children(children: Sequence[_Child]) -> None:
@@ -661,12 +735,10 @@ def _merge(out: Path, scenario: Scenario, problems: list[str],
     except Exception as exc:  # noqa: BLE001 - a broken log must not lose the report
         problems.append(f"capture merge failed: {exc}")
         return None
-    info: dict[str, Any] = {"path": "capture.mcap"}
-    for name in ("messages", "truncated", "inputs"):
-        value = getattr(result, name, None)
-        if value is not None:
-            info[name] = value if isinstance(value, (int, bool, str)) else str(value)
-    info["merged"] = how
+    info: dict[str, Any] = {"path": "capture.mcap", "messages": result.messages,
+                            "inputs": result.inputs,
+                            "truncated": [Path(p).name for p in result.truncated],  # logs cut
+                            "merged": how}  # fmt: skip
     return info
 
 
