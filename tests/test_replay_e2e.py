@@ -86,7 +86,7 @@ def test_mavguard_run_capture_replays_to_the_same_decisions(tmp_path: Path) -> N
     assert report.returncode == 0, report.stderr[-2000:]
     summary = (tmp_path / "replay" / "summary.md").read_text()
     assert summary.startswith("# mavguard replay: node-short")
-    assert f"- replayed: {run_dir / 'capture.mcap'}" in summary
+    assert f"- replayed: {run_dir / 'capture.mcap'} (the figures are its live" in summary
     first = min(rep["decisions"], key=lambda d: d["t_s"])
     assert f"| UAV-{first['observer']} | UAV-2 | {first['t_s']:.3f} |" in summary
     assert (tmp_path / "replay" / "residuals_uav1.png").stat().st_size > 1000

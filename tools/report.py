@@ -315,7 +315,8 @@ def summary_markdown(
     replay = report.get("replay")
     if isinstance(replay, Mapping):
         lines = [f"# mavguard replay: {report.get('scenario', '?')}", "",
-                 f"- replayed: {replay.get('capture', '?')}"]  # fmt: skip
+                 f"- replayed: {replay.get('capture', '?')} (the figures are its live "
+                 "recording: states, residuals and thresholds as the run had them)"]  # fmt: skip
     else:
         lines = [f"# mavguard run: {report.get('scenario', '?')}", ""]
     agents = report.get("agents", [])
