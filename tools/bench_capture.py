@@ -17,7 +17,11 @@ measures; CPU seconds are printed next to wall seconds because on the shared
    tends to do worse), medians: the whole wall time of ``launch()`` (start-up, run,
    the rest of the live merge, report), the run phase (ready/go to the last agent's
    exit), the agents' CPU per agent-tick in the run phase, the merge's rest after the
-   run; and the wall-time overhead of capture, of the medians and per round.
+   run; and the wall-time overhead of capture: of the medians, per round, and of the
+   means with a 95 % bootstrap interval over the paired rounds, which decides the target
+   only when the whole interval lies on one side of +10 % (single rounds on this VM
+   spread by +-30 %: use 40 rounds or more). ``--only-processes`` runs this section
+   alone, ``--transports udp`` (or ``zenoh``) one transport.
 3. Replay of the recorded capture (``bridge.replay.replay_capture``):
    * steady state, in this process, interpreter start-up and imports excluded:
      *cold* = the monitor designs computed (``agents.monitor.design_bank``
@@ -30,7 +34,8 @@ measures; CPU seconds are printed next to wall seconds because on the shared
 4. Raw Recorder write / reader speed.
 
 Usage: ``python -m tools.bench_capture [--scenario node-attack] [--repeat 5] [--processes]
-[--capture CAPTURE] [--no-replay]`` (``--capture``: section 3 on that capture, nothing
+[--only-processes] [--proc-repeat 16] [--transports udp,zenoh] [--capture CAPTURE]
+[--no-replay]`` (``--capture``: section 3 on that capture, nothing
 recorded; ``--no-replay``: without section 3)
 """
 
@@ -227,7 +232,24 @@ def _recorder_alone(
 # --------------------------------------------------------------------------- 2. processes
 
 
-def bench_processes(repeats: int, work: Path) -> None:
+def overhead_interval(off: list[float], on: list[float], *, resamples: int = 10_000,
+                      seed: int = 0) -> tuple[float, float, float]:
+    """Capture's overhead ``mean(on) / mean(off) - 1`` of paired rounds and its 95 %
+    bootstrap interval (rounds resampled as pairs, so a slow phase of the machine hits
+    both sides of a round alike): ``(estimate, low, high)``, fractions."""
+    import numpy as np
+
+    a, b = np.asarray(off, float), np.asarray(on, float)
+    pick = np.random.default_rng(seed).integers(0, len(a), size=(resamples, len(a)))
+    ratios = b[pick].mean(axis=1) / a[pick].mean(axis=1) - 1
+    low, high = np.quantile(ratios, [0.025, 0.975])
+    return float(b.mean() / a.mean() - 1), float(low), float(high)
+
+
+def bench_processes(repeats: int, work: Path, transports: tuple[str, ...] = ("udp", "zenoh")
+                    ) -> None:
+    import shutil
+
     from tools.launcher import launch
     from tools.scenario import load_scenario, overrides
 
@@ -240,7 +262,7 @@ def bench_processes(repeats: int, work: Path) -> None:
     print("  wall = launch() from start to report.json: start-up, run, the merge's rest "
           "(capture.mcap is merged live, on idle CPU, while the agents fly)")
     print("  transport capture  wall s  run phase s  cpu ms/agent-tick  merge rest s")
-    for transport in ("udp", "zenoh"):
+    for transport in transports:
         scenario = overrides(base, transport=transport, clock="lockstep")
         runs: dict[bool, list[dict[str, float]]] = {False: [], True: []}
         merged: list[str] = []
@@ -250,6 +272,7 @@ def bench_processes(repeats: int, work: Path) -> None:
                 res = launch(scenario, work / f"p-{transport}-{record}-{r}", quiet=True,
                              record=record)  # fmt: skip
                 wall = time.perf_counter() - t0
+                shutil.rmtree(res.out_dir, ignore_errors=True)  # ~10 MB a run
                 if res.status != 0:
                     raise SystemExit(f"run failed: {res.problems}")
                 rep = res.report
@@ -279,6 +302,13 @@ def bench_processes(repeats: int, work: Path) -> None:
               f"run phase {100 * (on['run'] / off['run'] - 1):+5.1f} %, agents' cpu "
               f"{100 * (on['cpu'] / off['cpu'] - 1):+5.1f} %; merged live in {live} of "
               f"{len(merged)}")
+        est, low, high = overhead_interval([x["wall"] for x in runs[False]],
+                                           [x["wall"] for x in runs[True]])  # fmt: skip
+        verdict = ("target met" if high <= 0.10 else
+                   "target missed" if low > 0.10 else "not decided by these rounds")  # fmt: skip
+        print(f"  {transport:>9} capture adds: wall {100 * est:+5.1f} % of the means, 95 % "
+              f"interval {100 * low:+.1f} to {100 * high:+.1f} % (bootstrap over the "
+              f"{len(pairs)} rounds): {verdict}")
 
 
 # --------------------------------------------------------------------------- 3. replay
@@ -467,6 +497,10 @@ def main(argv: list[str] | None = None) -> int:
         "--processes", action="store_true", help="also time `mavguard run` with and without capture"
     )
     parser.add_argument("--proc-repeat", type=int, default=16)
+    parser.add_argument(
+        "--only-processes", action="store_true", help="section 2 only (implies --processes)"
+    )
+    parser.add_argument("--transports", default="udp,zenoh", help="for section 2 (udp,zenoh)")
     parser.add_argument("--messages", type=int, default=200_000)
     parser.add_argument(
         "--no-replay", action="store_true", help="skip section 3 (replay), the longest"
@@ -491,14 +525,21 @@ def main(argv: list[str] | None = None) -> int:
     else:
         scenario = load_scenario(args.scenario)
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}")
+    transports = tuple(t for t in args.transports.split(",") if t)
+    if not set(transports) <= {"udp", "zenoh"}:
+        parser.error(f"--transports: udp and/or zenoh, not {args.transports!r}")
     with tempfile.TemporaryDirectory(prefix="bench-capture-") as tmp:
         work = Path(tmp)
+        if args.only_processes:
+            bench_processes(args.proc_repeat, work, transports)
+            print(f"load average at the end {os.getloadavg()[0]:.2f}")
+            return 0
         if args.capture is not None:
             capture = args.capture
         else:
             capture = bench_overhead(scenario, args.repeat, work)
         if args.processes and args.capture is None:
-            bench_processes(args.proc_repeat, work)
+            bench_processes(args.proc_repeat, work, transports)
         if not args.no_replay:
             bench_replay(scenario, capture, args.repeat, work)
         bench_recorder(work, args.messages)
