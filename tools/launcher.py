@@ -408,7 +408,7 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
         ``status`` 0 for a completed run, 130 after Ctrl-C, 1 when an agent failed.
     """
     stream = stream or sys.stderr
-    end = _EndPhase(stream)
+    end = _EndPhase(stream, record)
     try:
         return _launch(scenario, out_dir, gcs=gcs, quiet=quiet, record=record, stream=stream,
                        end=end)  # fmt: skip
@@ -549,7 +549,9 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
         status = 1
         problems.extend(exc.describe())
     finally:
-        end.begin(out if status == 130 else None)
+        end.begin(None if status != 130 else
+                  f"stopping the agents, finishing {out}/capture.mcap and report.json" if record
+                  else f"stopping the agents, writing {out}/report.json")  # fmt: skip
         _stop_children(children)
         if live is not None:
             live.signal_ended()  # every agent is gone: what their logs hold now is all
@@ -598,22 +600,22 @@ class _EndPhase:
     launch from another thread keeps Python's default behaviour).
     """
 
-    def __init__(self, stream: IO[str]) -> None:
+    def __init__(self, stream: IO[str], record: bool) -> None:
         self.stream = stream
+        self.record = record
         self.children: list[_Child] = []
         self.active = False
         self._signals = 0
         self._saved: dict[int, Any] = {}
 
-    def begin(self, interrupted_out: Path | None) -> None:
-        """The run is over; ``interrupted_out``: the out dir when it was interrupted."""
+    def begin(self, interrupted: str | None) -> None:
+        """The run is over; ``interrupted``: what is done now, when it was interrupted."""
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 self._saved[sig] = signal.signal(sig, self._on_signal)
         self.active = True
-        if interrupted_out is not None:
-            self._say(f"interrupted: stopping the agents, finishing {interrupted_out}/"
-                      "capture.mcap and report.json")
+        if interrupted is not None:
+            self._say(f"interrupted: {interrupted}")
 
     def _on_signal(self, signum: int, frame: object) -> None:
         self._signals += 1
@@ -621,7 +623,8 @@ class _EndPhase:
             raise KeyboardInterrupt
         self._say("still finishing the capture and report.json; interrupt once more to "
                   "abandon them (`mavguard merge DIR` rebuilds the capture from the onboard "
-                  "logs)")
+                  "logs)" if self.record else "still writing report.json; interrupt once "
+                  "more to abandon it")
 
     def _say(self, text: str) -> None:
         with contextlib.suppress(OSError, ValueError):
