@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     from agents.errors import ConfigError, DesignError
     from agents.formation import swarm_graph
     from agents.stability import require_stable
-    from tools.launcher import launch
+    from tools.launcher import Terminated, launch
 
     try:  # refuse gains that do not stabilise the formation before starting any process
         require_stable(swarm_graph(scenario.swarm), scenario.vehicle, scenario.rate_hz)
@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
                           f"{exc}") from None
 
     def on_sigterm(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt  # same clean stop as Ctrl-C: children stopped, report written
+        raise Terminated  # same clean stop as Ctrl-C: children stopped, report written
 
     signal.signal(signal.SIGTERM, on_sigterm)
     result = launch(scenario, args.out, gcs=args.gcs, quiet=args.quiet,

@@ -327,6 +327,48 @@ class _GcsRelay:
         self.sock.close()
 
 
+def resolve_gcs(uri: str) -> tuple[str, int]:
+    """:func:`parse_gcs`, and the host resolved (an unknown host is a ConfigError now,
+    not a relay that silently forwards nothing)."""
+    host, port = parse_gcs(uri)
+    try:
+        socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError) as exc:
+        raise ConfigError(f"--gcs host {host!r} cannot be resolved ({exc})") from None
+    return host, port
+
+
+STALE_OUTPUTS = ("uav-*.json", "uav-*.mcap", "summary.md", "formation_xy.png", "x_error.png",
+                 "residuals_uav*.png", "capture.mcap.part")
+"""What an earlier run (or ``mavguard report``) left in an out dir that a new run makes
+stale; ``capture.mcap`` too when the new run records none (else it is replaced)."""
+
+
+def prepare_out_dir(out: Path, scenario: Scenario, record: bool) -> Path:
+    """Create ``out`` and ``out/logs``, remove what an earlier run left there
+    (:data:`STALE_OUTPUTS`) and write the scenario the agents read; its path.
+
+    Raises
+    ------
+    ConfigError
+        When ``out`` cannot be created or written (a file of that name, no permission).
+    """
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "logs").mkdir(exist_ok=True)
+        stale = [p for pattern in STALE_OUTPUTS for p in out.glob(pattern)]
+        if not record:
+            stale += [p for p in (out / "capture.mcap",) if p.exists()]
+        for path in stale:
+            path.unlink()
+        scenario_file = out / "scenario.toml"
+        scenario_file.write_text(scenario.toml())  # the agents read exactly this scenario
+    except OSError as exc:
+        raise ConfigError(f"cannot write the output directory {out}: "
+                          f"{exc.strerror or exc}") from None
+    return scenario_file
+
+
 def parse_gcs(uri: str) -> tuple[str, int]:
     """``udp:HOST:PORT`` -> (host, port)."""
     if not uri.startswith("udp:"):
@@ -422,15 +464,10 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
 
 def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, quiet: bool,
             record: bool, stream: IO[str], end: _EndPhase) -> LaunchResult:
+    gcs_addr = resolve_gcs(gcs) if gcs else None
     # absolute: the agents run in the project's directory, not in the caller's
     out = (Path(out_dir) if out_dir is not None else default_out_dir(scenario)).absolute()
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "logs").mkdir(exist_ok=True)
-    for stale in list(out.glob("uav-*.json")) + list(out.glob("uav-*.mcap")):
-        stale.unlink()
-    scenario_file = out / "scenario.toml"
-    scenario_file.write_text(scenario.toml())  # the agents read exactly this scenario
-    gcs_addr = parse_gcs(gcs) if gcs else None
+    scenario_file = prepare_out_dir(out, scenario, record)
     precompile_project()
     run_id = f"{scenario.name}-{uuid.uuid4().hex[:12]}"
     n = scenario.swarm.agents
@@ -542,9 +579,10 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
         if show:
             stream.write("\n")
         timing["run_s"] = time.perf_counter() - started - timing["startup_s"]
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         status = 130
-        problems.append("interrupted (Ctrl-C)")
+        problems.append("terminated (SIGTERM)" if isinstance(exc, Terminated)
+                        else "interrupted (Ctrl-C)")  # fmt: skip
     except _AgentFailed as exc:
         status = 1
         problems.extend(exc.describe())
@@ -584,10 +622,17 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
                           complete=status == 0, problems=problems,
                           capture=capture, gcs=_relay_counts(relay))
     report["timing"] = {k: round(v, 3) for k, v in timing.items()}
+    for warning in run_warnings(scenario, report):
+        report["problems"].append(warning)
+        problems.append(warning)
     write_report(out / "report.json", report)
     if not quiet:
         _print_summary(report, out, stream)
     return LaunchResult(status, report, out, problems)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised by ``mavguard run``'s handler: the same clean stop as Ctrl-C."""
 
 
 class _EndPhase:
@@ -794,6 +839,19 @@ def _realtime_lines(report: Mapping[str, Any]) -> list[str]:
                if isinstance(p99 := rt.get("latency_p99_ms_max"), float) else "")]
 
 
+def run_warnings(scenario: Scenario, report: Mapping[str, Any]) -> list[str]:
+    """What makes a completed run's results doubtful, for ``problems``: a lockstep run
+    whose barrier timed out (an agent stepped without some tick's inputs, so the run is
+    not deterministic, and a missing input can look like an attack)."""
+    rt = report.get("runtime") or {}
+    timeouts = int(rt.get("barrier_timeouts") or 0)
+    if scenario.clock != "lockstep" or not timeouts:
+        return []
+    return [f"{timeouts} lockstep barrier timeouts (lockstep_timeout_s = "
+            f"{scenario.lockstep_timeout_s:g} s) and {rt.get('missing_inputs', 0)} missing "
+            "inputs: the run is not deterministic and its decisions may be false"]
+
+
 def _print_summary(report: Mapping[str, Any], out: Path, stream: IO[str]) -> None:
     fe = report.get("formation_error_m", {})
     fr = report.get("frames", {})
@@ -802,7 +860,8 @@ def _print_summary(report: Mapping[str, Any], out: Path, stream: IO[str]) -> Non
         f"{report['clock']}, {report['wall_time_s']:.2f} s wall",
         f"  decisions {len(report['decisions'])}, alarms {len(report['alarms'])}, "
         f"removed {[r['node'] for r in report['removed']]}, "
-        f"monitor ready at {report['monitor_ready_s']} s",
+        f"monitor ready at {report['monitor_ready_s']} s"
+        if report.get("monitor_ready_s") is not None else "monitor not ready (off or cut short)",
         *_decision_lines(report),
         f"  formation error final {_num(fe.get('final'))} m, max {_num(fe.get('max'))} m",
         f"  frames sent {fr.get('sent')}, received {fr.get('received')}, "
