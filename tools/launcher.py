@@ -574,7 +574,8 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
                 if done != last_shown:
                     last_shown = done
                     pct = 100 * done // max(total, 1)
-                    stream.write(f"\r{scenario.name}: tick {done}/{total} ({pct}%)  ")
+                    # \x1b[K: clear the rest of the longer "starting ..." line (a terminal)
+                    stream.write(f"\r{scenario.name}: tick {done}/{total} ({pct}%)\x1b[K")
                     stream.flush()
         if show:
             stream.write("\n")
