@@ -106,3 +106,38 @@ def test_summary_frames_per_agent_with_the_kinds_of_rejection_seen() -> None:
     assert section[5] == "| UAV-2 | 10 | 20 | 11 | 12 | 8 | 3 | 0 | 3 |"
     assert section[6] == "| UAV-10 | 10 | 20 | 8 | 12 | 8 | 0 | 0 | 0 |"
     assert "not recorded" in summary_markdown({"scenario": "s", "agents": []})
+
+
+def test_report_refuses_what_is_not_a_run_in_one_line(
+    node_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["report", str(node_run), "--out", str(tmp_path), "--observer", "-1"]) == 2
+    err = capsys.readouterr().err
+    assert "not an agent of this run (agents 1, 2, 3, 4, 5, 6)" in err
+    assert not list(tmp_path.iterdir()), "nothing drawn before the observer is checked"
+    assert main(["report", str(node_run / "capture.mcap")]) == 2
+    assert "is a file: give the directory" in capsys.readouterr().err
+    (tmp_path / "report.json").write_text("[]")
+    assert main(["report", str(tmp_path)]) == 2
+    assert "not a mavguard report" in capsys.readouterr().err
+
+
+def test_a_run_cut_short_before_the_monitors_were_ready_still_gets_its_report(
+    node_run: Path, tmp_path: Path
+) -> None:
+    from bridge.recorder import Recorder, read_capture, topic_family
+
+    with Recorder(tmp_path / "capture.mcap", metadata={}, compression="zstd") as rec:
+        for msg in read_capture(node_run / "capture.mcap"):
+            if msg.log_time_ns < 100_000_000 and topic_family(msg.topic) == "truth":
+                rec.add_raw(msg.topic, msg.channel.message_encoding, msg.schema,
+                            msg.channel.metadata, msg.data, msg.log_time_ns,
+                            msg.publish_time_ns)  # fmt: skip
+    live = json.loads((node_run / "report.json").read_text())
+    cut = dict(live, complete=False, decisions=[], alarms=[], monitor_ready_s=None,
+               problems=["agent 2 exited with status 2 (log: logs/uav-2.log)"])  # fmt: skip
+    (tmp_path / "report.json").write_text(json.dumps(cut))
+    assert main(["report", str(tmp_path)]) == 0
+    assert _pixels(tmp_path / "residuals_uav1.png").min() < 100, "the note is drawn"
+    summary = (tmp_path / "summary.md").read_text()
+    assert "- **incomplete**: agent 2 exited with status 2" in summary

@@ -246,9 +246,15 @@ def plot_residuals(
     import matplotlib.pyplot as plt
 
     banks = series.residuals.get(observer)
-    if not banks:
-        raise ConfigError(f"the capture has no residuals of observer UAV-{observer}")
     fig, ax = plt.subplots(figsize=(7.0, 4.0), dpi=110)
+    if not banks:  # a run cut short before the monitors were ready, or monitors off
+        ax.text(0.5, 0.5, f"no residuals recorded at UAV-{observer}\n(monitor off, or the run "
+                "ended before it was ready)", ha="center", va="center", transform=ax.transAxes)
+        ax.set_title(f"{report.get('scenario', '')}: residuals at UAV-{observer}")
+        ax.set_axis_off()
+        fig.savefig(out)
+        plt.close(fig)
+        return out
     end_s = 0.0
     for suspect, data in banks.items():
         (line,) = ax.plot(
@@ -331,6 +337,10 @@ def summary_markdown(
         )
     if series is not None and not series.complete:
         lines.append(f"- **capture incomplete** ({series.error}): figures stop at the cut")
+    problems = [str(p) for p in report.get("problems") or []]
+    if report.get("complete") is False or problems:
+        lines.append("- **" + ("incomplete" if report.get("complete") is False else "problems")
+                     + "**: " + ("; ".join(problems) or "see report.json"))  # fmt: skip
     attacks = report.get("attacks", [])
     lines += ["", "## Attacks", ""]
     if not attacks:
@@ -421,21 +431,30 @@ def make_report(
     Raises
     ------
     ConfigError
-        When capture.mcap or report.json is missing, or the observer has no residuals.
+        When capture.mcap or report.json is missing or unreadable, or ``observer`` is not
+        an agent of the run.
     """
     import matplotlib
 
     matplotlib.use("Agg")
     src = Path(run_dir)
     dst = Path(out_dir) if out_dir is not None else src
+    if src.is_file():
+        raise ConfigError(f"{src} is a file: give the directory of the run (or replay)")
     report_path = src / "report.json"
     if not report_path.is_file():
         raise ConfigError(f"{report_path} not found (run `mavguard run SCENARIO --out {src}` "
                           f"or `mavguard replay CAPTURE --out {src}` first)")
     try:
         report = json.loads(report_path.read_text())
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{report_path}: not valid JSON ({exc})") from None
+    if not isinstance(report, dict):
+        raise ConfigError(f"{report_path}: not a mavguard report (a JSON object expected)")
+    agents = [int(a) for a in report.get("agents", []) if isinstance(a, int)]
+    if agents and observer not in agents:
+        raise ConfigError(f"--observer {observer}: not an agent of this run (agents "
+                          f"{', '.join(map(str, agents))})")
     capture = run_capture(src, report)
     series = load_series(capture)
     if not series.truth:
