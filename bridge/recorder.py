@@ -58,6 +58,7 @@ from mcap.records import Channel, Schema
 
 from bridge.mcap_io import (
     _COMPRESSIONS,
+    _MAGIC,
     _MSG_RECORD,
     _OP_CHANNEL,
     _OP_MESSAGE,
@@ -1208,18 +1209,30 @@ def onboard_logs(run_dir: str | Path) -> list[Path]:
     return sorted(Path(run_dir).glob("uav-*.mcap"), key=number)
 
 
+def _starts_as_mcap(path: Path) -> bool:
+    """``path`` exists and begins with the MCAP magic (an agent killed before its log's
+    header was written leaves an empty file)."""
+    try:
+        with path.open("rb") as f:
+            return f.read(len(_MAGIC)) == _MAGIC
+    except OSError:
+        return False
+
+
 def present_inputs(inputs: Iterable[str | Path]) -> tuple[list[Path], list[Path]]:
-    """The onboard logs of ``inputs`` that exist, and those that do not (in order)."""
+    """The onboard logs of ``inputs`` that can be merged, and those that cannot (missing,
+    empty, or not MCAP at all), in order."""
     paths = [Path(x) for x in inputs]
-    found = {p: p.exists() for p in paths}
+    found = {p: _starts_as_mcap(p) for p in paths}
     return [p for p in paths if found[p]], [p for p in paths if not found[p]]
 
 
 def warn_inputs(missing: Iterable[Path], infos: Iterable[CaptureContents]) -> None:
-    """The merge's warnings (:class:`CaptureTruncatedWarning`): each missing onboard log,
-    each one read up to a cut."""
+    """The merge's warnings (:class:`CaptureTruncatedWarning`): each onboard log missing
+    or skipped, each one read up to a cut."""
     for p in missing:
-        warnings.warn(f"merge: onboard log {p} is missing", CaptureTruncatedWarning,
+        why = "missing" if not p.exists() else "empty or not an MCAP file: skipped"
+        warnings.warn(f"merge: onboard log {p} is {why}", CaptureTruncatedWarning,
                       stacklevel=3)
     for info in infos:
         if not info.complete:

@@ -257,3 +257,27 @@ def test_mavguard_merge_rebuilds_the_capture_from_a_runs_onboard_logs(tmp_path: 
     (tmp_path / "empty").mkdir()
     empty = cli(str(tmp_path / "empty"))
     assert empty.returncode == 2 and "no onboard logs" in empty.stderr
+
+
+def test_mavguard_merge_skips_an_empty_log_and_names_the_runs_missing_ones(
+    tmp_path: Path,
+) -> None:
+    """An agent killed before its log's header leaves an empty file; an agent whose log was
+    lost leaves none: the merge takes the others and says so (the scenario names the
+    agents)."""
+    from tools.scenario import dump_toml, load_scenario, scenario_table
+
+    _finished_logs(tmp_path, 30, (1, 2))
+    (tmp_path / "uav-3.mcap").write_bytes(b"")
+    table = scenario_table(load_scenario("hexagon"))
+    table["swarm"].update(agents=4, formation="circle")
+    (tmp_path / "scenario.toml").write_text(dump_toml(table))
+    done = subprocess.run([sys.executable, "-m", "tools.cli", "merge", str(tmp_path)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "merged 2 onboard logs: 300 messages" in done.stdout
+    assert "uav-3.mcap is empty or not an MCAP file: skipped" in done.stderr
+    assert "uav-4.mcap is missing" in done.stderr
+    with pytest.warns(CaptureTruncatedWarning, match="uav-3.mcap is empty"):
+        result = merge([tmp_path / f"uav-{i}.mcap" for i in (1, 2, 3)], tmp_path / "c.mcap")
+    assert result.inputs == 2

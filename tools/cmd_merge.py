@@ -31,6 +31,20 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
+def _agent_ids(run_dir: Path) -> tuple[int, ...]:
+    """The agents of the run in ``run_dir`` by its ``scenario.toml`` (none when it has no
+    readable one: then the logs found are all there is to go by)."""
+    from agents.errors import ConfigError
+    from tools.scenario import load_scenario
+
+    if not (run_dir / "scenario.toml").is_file():
+        return ()
+    try:
+        return tuple(load_scenario(run_dir / "scenario.toml").swarm.ids)
+    except (ConfigError, OSError):
+        return ()
+
+
 def run(args: argparse.Namespace) -> int:
     from agents.errors import ConfigError
     from bridge.recorder import CaptureError, CaptureTruncatedWarning, merge, onboard_logs
@@ -41,6 +55,9 @@ def run(args: argparse.Namespace) -> int:
     logs = onboard_logs(run_dir)
     if not logs:
         raise ConfigError(f"no onboard logs (uav-N.mcap) in {run_dir}")
+    # the run's agents (its scenario.toml): a log that is not there is warned about
+    expected = [run_dir / f"uav-{i}.mcap" for i in _agent_ids(run_dir)]
+    logs = expected + [p for p in logs if p not in expected]
     out = Path(args.out) if args.out else run_dir / "capture.mcap"
     if out.exists() and not args.force:
         raise ConfigError(f"{out} exists (--force overwrites it)")
