@@ -113,3 +113,27 @@ def test_version_is_looked_up_only_when_asked(capsys: pytest.CaptureFixture[str]
         [sys.executable, "-X", "importtime", "-m", "tools.cli", "scenarios"],
         capture_output=True, text=True, timeout=60, check=True)
     assert "importlib.metadata" not in out.stderr
+
+
+def test_a_broken_pipe_is_success_only_when_it_is_standard_outputs_reader_that_left() -> None:
+    probe = (
+        "import os, sys\n"
+        "import tools.cli as cli, tools.cmd_scenarios as cmd\n"
+        "def lost(args):\n"
+        "    raise BrokenPipeError(32, 'Broken pipe (a worker)')\n"
+        "def chatty(args):\n"
+        "    for _ in range(100000):\n"
+        "        print('x' * 80)\n"
+        "if sys.argv[1] == 'stdout':\n"
+        "    r, w = os.pipe(); os.close(r); os.dup2(w, 1)  # the reader left\n"
+        "cmd.run = chatty if sys.argv[1] == 'stdout' else lost\n"
+        "code = cli.main(['scenarios'])\n"
+        "sys.stderr.write(f'status {code}\\n')\n"
+        "os._exit(code)\n"
+    )
+    for case, status in (("stdout", 0), ("other", 1)):
+        done = subprocess.run([sys.executable, "-c", probe, case], capture_output=True,
+                              text=True, timeout=60, cwd=ROOT)  # fmt: skip
+        assert done.returncode == status, (case, done.stderr)
+        assert f"status {status}" in done.stderr
+    assert "mavguard: error: [Errno 32] Broken pipe (a worker)" in done.stderr

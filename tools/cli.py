@@ -111,12 +111,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("mavguard: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:  # `mavguard capture-info X | head`: the reader left, not an error
-        import os
+    except BrokenPipeError as exc:
+        if not _stdout_gone():  # another pipe (a worker's, a socket's): a real failure
+            print(f"mavguard: error: {exc}", file=sys.stderr)
+            return 1
+        import os  # `mavguard capture-info X | head`: the reader left, not an error
 
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())  # no second BrokenPipeError at interpreter exit
         return 0
+
+
+def _stdout_gone() -> bool:
+    """Standard output is a pipe whose reader has left (its write end polls as an error)."""
+    import os
+    import select
+    import stat
+
+    try:
+        fd = sys.stdout.fileno()
+        if not stat.S_ISFIFO(os.fstat(fd).st_mode):
+            return False
+        poller = select.poll()
+        poller.register(fd, select.POLLOUT)
+        return any(ev & select.POLLERR for _, ev in poller.poll(0))
+    except (AttributeError, ValueError, OSError):  # no real stdout (captured, closed)
+        return False
 
 
 if __name__ == "__main__":
