@@ -127,20 +127,34 @@ class ReplayResult:
         return sorted(out, key=lambda a: (a["tick"], a["observer"]))
 
 
-def read_scenario_toml(capture: str | Path) -> tuple[str, str]:
-    """``(name, toml_text)`` of the scenario stored in a capture's metadata.
+def read_metadata(capture: str | Path) -> dict[str, dict[str, str]]:
+    """The metadata records of a capture (``scenario``, ``run``, ...), by name.
+
+    They come first in a capture: only the file's head is read.
 
     Raises
     ------
     CaptureError
-        When the capture has no ``scenario`` metadata record with a ``toml`` key.
+        When the file cannot be opened or is not an MCAP file at all.
     """
     info = CaptureContents(Path(capture))
     reader = read_capture(capture, info)
     for _ in reader:  # metadata records come first: one message is enough
         break
     reader.close()
-    scenario = info.metadata.get("scenario", {})
+    return info.metadata
+
+
+def read_scenario_toml(capture: str | Path) -> tuple[str, str]:
+    """``(name, toml_text)`` of the scenario stored in a capture's metadata.
+
+    Raises
+    ------
+    CaptureError
+        When the file is not a readable capture, or has no ``scenario`` metadata
+        record with a ``toml`` key.
+    """
+    scenario = read_metadata(capture).get("scenario", {})
     if not scenario.get("toml", "").strip():
         raise CaptureError(f"{capture} has no scenario metadata (not a mavguard capture?)")
     return scenario.get("name", "?"), scenario["toml"]

@@ -10,7 +10,14 @@ says otherwise) to ``--publish udp:HOST:PORT`` (default udp:127.0.0.1:14550,
 the usual ground-station port) or ``--publish zenoh:KEY`` (frames of agent N on
 ``KEY/uav/N/tx``; ``zenoh:KEY@tcp/HOST:PORT`` connects to that peer or router,
 plain ``zenoh:KEY`` listens on a free loopback port), paced at X times real
-time, so MAVLink tools can watch.
+time, so MAVLink tools can watch. ``--publish`` and ``--topics`` need ``--rate``.
+
+User mistakes are a :class:`agents.errors.ConfigError` (one line, exit 2) before
+anything is replayed: a capture that is missing or a directory, a ``--publish``
+URI whose port is out of range or whose host does not resolve, ``--jobs`` < 1, a
+``--scenario`` whose agents, rate or axes differ from the capture's own scenario.
+A republishing that fails while replaying stops the replay with a
+:class:`agents.errors.TransportError` (exit 1), never reported as a corrupt capture.
 """
 
 from __future__ import annotations
@@ -21,11 +28,12 @@ import os
 import socket
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 DEFAULT_PUBLISH = "udp:127.0.0.1:14550"
+DEFAULT_TOPICS = "/uav/*/tx"
 MATCH_WAIT_S = 2.0
 """Zenoh: how long the first publisher waits for a matching subscriber."""
 
@@ -64,23 +72,24 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--publish",
-        default=DEFAULT_PUBLISH,
+        default=None,
         metavar="URI",
         help=f"udp:HOST:PORT or zenoh:KEY[@tcp/HOST:PORT] for --rate (default {DEFAULT_PUBLISH})",
     )
     p.add_argument(
         "--topics",
-        default="/uav/*/tx",
+        default=None,
         metavar="GLOB,...",
-        help="topics republished with --rate (default /uav/*/tx)",
+        help=f"raw frame topics republished with --rate (default {DEFAULT_TOPICS}; "
+        "JSON topics such as /uav/1/state are never republished)",
     )
     p.add_argument(
         "--jobs",
         type=int,
-        default=0,
+        default=None,
         metavar="N",
-        help="worker processes (agents are independent; default: the CPU count, max 4; "
-        "1 with --rate)",
+        help="worker processes, at least 1 (agents are independent; default: the CPU "
+        "count, max 4; 1 with --rate)",
     )
     p.add_argument(
         "--progress",
@@ -91,17 +100,53 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
+def udp_address(uri: str) -> tuple[int, Any]:
+    """``(address family, socket address)`` of a ``udp:HOST:PORT`` URI, checked and resolved.
+
+    ``HOST`` may be a name, an IPv4 address or an IPv6 address (in brackets or not).
+
+    Raises
+    ------
+    ConfigError
+        When the URI is not ``udp:HOST:PORT``, the port is not in 1..65535 or the host
+        does not resolve.
+    """
+    from agents.errors import ConfigError
+
+    host, _, port = uri.removeprefix("udp:").rpartition(":")
+    host = host.removeprefix("[").removesuffix("]")
+    if not host or not port.isdigit():
+        raise ConfigError(f"--publish udp needs HOST:PORT, got {uri!r}")
+    if not 1 <= int(port) <= 65535:
+        raise ConfigError(f"--publish {uri}: port must be 1..65535, got {int(port)}")
+    try:
+        found = socket.getaddrinfo(host, int(port), type=socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError) as exc:
+        reason = exc.strerror if isinstance(exc, socket.gaierror) else str(exc)
+        raise ConfigError(f"--publish {uri}: cannot resolve host {host!r} ({reason})") from None
+    family, _, _, _, address = found[0]
+    return int(family), address
+
+
 class _Publisher:
-    """Paced republishing of raw frames to UDP or Zenoh (the only I/O of replay)."""
+    """Paced republishing of raw frames to UDP or Zenoh (the only I/O of replay).
+
+    A send that fails is remembered in ``error`` and raised as a TransportError: the
+    capture reader stops there (it takes any OSError for the end of what it can read),
+    and :func:`run` reports the failure, not a corrupt capture.
+    """
 
     def __init__(self, uri: str, rate: float, patterns: list[str]) -> None:
         from agents.errors import ConfigError
 
-        if rate <= 0:
+        if not rate > 0:  # NaN too
             raise ConfigError(f"--rate must be > 0, got {rate}")
+        self.uri = uri
         self.rate = rate
         self.patterns = patterns
         self.sent = 0
+        self.error = ""
+        """The first send's failure (``Type: message``), empty while all is well."""
         self._t0_wall: float | None = None
         self._t0_log = 0
         self._session: Any = None
@@ -109,11 +154,8 @@ class _Publisher:
         self._sock: socket.socket | None = None
         scheme, _, rest = uri.partition(":")
         if scheme == "udp":
-            host, _, port = rest.rpartition(":")
-            if not host or not port.isdigit():
-                raise ConfigError(f"--publish udp needs HOST:PORT, got {uri!r}")
-            self._addr = (host, int(port))
-            self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            family, self._addr = udp_address(uri)
+            self._sock = socket.socket(family, socket.SOCK_DGRAM)
         elif scheme == "zenoh":
             key, _, endpoint = rest.partition("@")
             if not key:
@@ -142,13 +184,19 @@ class _Publisher:
         due = self._t0_wall + (log_time_ns - self._t0_log) / 1e9 / self.rate
         if due > now:
             time.sleep(due - now)
-        if self._sock is not None:
-            self._sock.sendto(data, self._addr)
-        else:
-            pub = self._pubs.get(topic)
-            if pub is None:
-                pub = self._declare(topic)
-            pub.put(data)
+        try:
+            if self._sock is not None:
+                self._sock.sendto(data, self._addr)
+            else:
+                pub = self._pubs.get(topic)
+                if pub is None:
+                    pub = self._declare(topic)
+                pub.put(data)
+        except Exception as exc:  # OSError, zenoh.ZError: remembered, raised to stop the replay
+            from agents.errors import TransportError
+
+            self.error = f"{type(exc).__name__}: {exc}"
+            raise TransportError(self.error) from exc
         self.sent += 1
 
     def _declare(self, topic: str) -> Any:
@@ -173,20 +221,90 @@ class _Publisher:
             self._session.close()
 
 
-def _progress_printer(enabled: bool, end_ns: int) -> Callable[[int], None] | None:
-    if not enabled or end_ns <= 0:
-        return None
-    last = [-1]
+class _Progress:
+    """The progress bar on stderr: percent of ``end_ns``, the last tick's log time."""
 
-    def show(log_time_ns: int) -> None:
-        pct = min(100, int(100 * log_time_ns / end_ns))
-        if pct != last[0]:
-            last[0] = pct
+    def __init__(self, end_ns: int) -> None:
+        self.end_ns = max(1, end_ns)
+        self.last = -1
+
+    def __call__(self, log_time_ns: int) -> None:
+        pct = min(100, int(100 * log_time_ns / self.end_ns))
+        if pct != self.last:
+            self.last = pct
             bar = "#" * (pct // 4)
             sys.stderr.write(f"\rreplay [{bar:<25}] {pct:3d}% {log_time_ns / 1e9:7.2f} s")
             sys.stderr.flush()
 
-    return show
+    def finish(self, log_time_ns: int) -> None:
+        """The replay is over: the bar at 100 % (at the last log time replayed), a newline."""
+        self.last = -1
+        self.end_ns = max(1, log_time_ns)
+        self(self.end_ns)
+        sys.stderr.write("\n")
+
+
+def _warn(text: str) -> None:
+    print(f"mavguard: warning: {text}", file=sys.stderr)
+
+
+def _check_capture_path(capture: Path) -> None:
+    from agents.errors import ConfigError
+
+    if capture.is_dir():
+        hint = capture / "capture.mcap"
+        raise ConfigError(
+            f"capture {capture} is a directory"
+            + (f" (did you mean {hint}?)" if hint.is_file() else "")
+        )
+    if not capture.exists():
+        raise ConfigError(f"capture not found: {capture}")
+
+
+def _check_matches(given: Any, recorded: Any, source: str, transport: str) -> None:
+    """ConfigError when the ``--scenario`` ``given`` cannot replay the frames of a capture
+    recorded with the scenario ``recorded``: other agents, rate or axes. Another graph
+    is allowed (a warning for a UDP capture: frames of non-neighbours were never sent).
+    """
+    from agents.errors import ConfigError
+
+    for key, mine, theirs in (
+        ("swarm.agents", given.swarm.agents, recorded.swarm.agents),
+        ("rate_hz", given.rate_hz, recorded.rate_hz),
+        ("swarm.axes", given.swarm.axes, recorded.swarm.axes),
+    ):
+        if mine != theirs:
+            raise ConfigError(
+                f"--scenario {source} does not fit the capture: {key} = {mine}, but the "
+                f"capture was recorded with {key} = {theirs}"
+            )
+    if set(given.swarm.edges) != set(recorded.swarm.edges) and transport == "udp":
+        _warn(
+            f"--scenario {source} has another graph ({given.swarm.graph_name}) than the "
+            f"capture ({recorded.swarm.graph_name}), recorded over UDP: frames of agents "
+            "that were not neighbours may be missing"
+        )
+
+
+def _check_topics(patterns: Sequence[str], ids: Sequence[int], topics: str) -> None:
+    """Warn when ``--topics`` matches no raw frame topic the capture can hold."""
+    from bridge.recorder import ATTACK_TOPIC, GRAPH_TOPIC, JSON_FAMILIES, uav_topic
+
+    def matches(topic: str) -> bool:
+        return any(fnmatch.fnmatchcase(topic, p) for p in patterns)
+
+    if any(matches(uav_topic(i, f)) for i in ids for f in ("tx", "rx")):
+        return
+    json_topics = [GRAPH_TOPIC, ATTACK_TOPIC] + [
+        uav_topic(i, f) for i in ids for f in JSON_FAMILIES if f not in ("graph", "attack")
+    ]
+    note = (
+        " (JSON topics such as /uav/1/state are never republished, only the raw frames "
+        "/uav/N/tx and /uav/N/rx)"
+        if any(matches(t) for t in json_topics)
+        else ""
+    )
+    _warn(f"no topic of the capture matches --topics {topics}: nothing is republished{note}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -200,32 +318,66 @@ def run(args: argparse.Namespace) -> int:
     # with PYTHONDONTWRITEBYTECODE, a module edited since its bytecode was written would
     # be compiled again by every replay (the dialect alone: ~0.4 s); ~1.5 ms when fresh
     precompile_project()
-    from agents.errors import ConfigError
+    import tomllib
+
+    from agents.errors import ConfigError, TransportError
     from bridge.recorder import CaptureError
-    from bridge.replay import read_scenario_toml, replay_capture
+    from bridge.replay import read_metadata, replay_capture
     from tools.scenario import scenario_from_dict
 
     capture = Path(args.capture)
     out = Path(args.out) if args.out else capture.parent / "replay"
+    if args.jobs is not None and args.jobs < 1:
+        raise ConfigError(f"--jobs must be at least 1, got {args.jobs}")
+    if args.rate is None:
+        for option, value in (("--publish", args.publish), ("--topics", args.topics)):
+            if value is not None:
+                raise ConfigError(
+                    f"{option} needs --rate X (republishing at X times real time, "
+                    "e.g. --rate 1)"
+                )
+    _check_capture_path(capture)
+    try:
+        metadata = read_metadata(capture)
+    except CaptureError as exc:
+        raise ConfigError(str(exc)) from None
+    stored = metadata.get("scenario", {})
+    toml_text = stored.get("toml", "")
+    recorded = None
+    if toml_text.strip():
+        try:
+            recorded = scenario_from_dict(tomllib.loads(toml_text))
+        except (tomllib.TOMLDecodeError, ConfigError) as exc:
+            if args.scenario is None:
+                raise ConfigError(
+                    f"the scenario stored in {capture} does not load ({exc}); "
+                    "give one with --scenario"
+                ) from None
     if args.scenario is not None:
         from tools.scenario import load_scenario
 
         scenario = load_scenario(args.scenario)
         name = scenario.name
+        if recorded is not None:
+            transport = metadata.get("run", {}).get("transport", recorded.transport)
+            _check_matches(scenario, recorded, args.scenario, transport)
+    elif recorded is None:
+        raise ConfigError(
+            f"{capture} has no scenario metadata (not a mavguard capture?); "
+            "give one with --scenario"
+        )
     else:
-        try:
-            name, toml_text = read_scenario_toml(capture)
-        except CaptureError as exc:
-            raise ConfigError(f"{exc}; give one with --scenario") from None
-        import tomllib
-
-        scenario = scenario_from_dict(tomllib.loads(toml_text))
+        scenario = recorded
+        name = stored.get("name", scenario.name)
+    planned = (recorded or scenario).ticks  # the ticks the recorded run was to fly
     publisher = None
     if args.rate is not None:
-        patterns = [p.strip() for p in args.topics.split(",") if p.strip()]
-        publisher = _Publisher(args.publish, args.rate, patterns)
+        topics = args.topics if args.topics is not None else DEFAULT_TOPICS
+        patterns = [p.strip() for p in topics.split(",") if p.strip()]
+        publisher = _Publisher(args.publish or DEFAULT_PUBLISH, args.rate, patterns)
+        _check_topics(patterns, scenario.swarm.ids, topics)
     show = args.progress == "on" or (args.progress == "auto" and sys.stderr.isatty())
-    progress = _progress_printer(show, int(scenario.duration_s * 1e9))
+    progress = _Progress((planned - 1) * scenario.period_ns) if show else None
     started = time.perf_counter()
     try:
         jobs = args.jobs or (1 if publisher is not None else min(os.cpu_count() or 1, 4))
@@ -235,26 +387,38 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if publisher is not None:
             publisher.close()
+    if publisher is not None and publisher.error:
         if progress is not None:
             sys.stderr.write("\n")
+        raise TransportError(
+            f"republishing to {publisher.uri} failed after {publisher.sent} frames "
+            f"({publisher.error}); replay stopped"
+        )
+    if progress is not None:
+        progress.finish(max(0, result.ticks - 1) * scenario.period_ns)
     wall = time.perf_counter() - started
     problems = []
     if not result.complete:
         problems.append(f"capture incomplete ({result.error}); replayed up to the cut")
-        print(
-            f"mavguard: warning: capture {capture} is incomplete ({result.error}); "
-            f"replayed {result.ticks} ticks up to the cut",
-            file=sys.stderr,
+        _warn(
+            f"capture {capture} is incomplete ({result.error}); "
+            f"replayed {result.ticks} of {planned} planned ticks up to the cut"
         )
+    elif result.ticks < planned:
+        short = (f"the capture holds {result.ticks} of {planned} planned ticks "
+                 "(the run was cut short)")
+        problems.append(short)
+        _warn(f"{capture}: {short}")
     out.mkdir(parents=True, exist_ok=True)
     report = build_report(
-        scenario, result.summaries, wall_time_s=wall, complete=result.complete, problems=problems
+        scenario, result.summaries, wall_time_s=wall, complete=not problems, problems=problems
     )
     report["replay"] = {
         "capture": str(Path(capture).absolute()),  # found again by `mavguard report`
         "complete": result.complete,
         "error": result.error,
         "ticks": result.ticks,
+        "planned_ticks": planned,
         "messages": result.messages,
         "republished": publisher.sent if publisher is not None else 0,
         "speed_x": (result.ticks / scenario.rate_hz) / wall if wall > 0 else None,
