@@ -137,3 +137,17 @@ def test_a_broken_pipe_is_success_only_when_it_is_standard_outputs_reader_that_l
         assert done.returncode == status, (case, done.stderr)
         assert f"status {status}" in done.stderr
     assert "mavguard: error: [Errno 32] Broken pipe (a worker)" in done.stderr
+
+
+@pytest.mark.parametrize(("args", "says"), [
+    (["--listen", "tcp/127.0.0.1:99999"], "the port must be 0..65535"),
+    (["--listen", "tcp/127.0.0.1"], "the port must be 0..65535"),
+    (["--listen", "tcp/127.0.0.1:0", "--duration", "0"], "--duration must be > 0 s"),
+    (["--listen", "tcp/127.0.0.1:0", "--duration", "-5"], "--duration must be > 0 s"),
+])
+def test_router_arguments_are_checked_before_a_router_opens(
+    args: list[str], says: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert cli.main(["router", *args]) == 2
+    out = capsys.readouterr()
+    assert says in out.err and "listening" not in out.out
