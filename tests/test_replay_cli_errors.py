@@ -158,9 +158,21 @@ def test_scenario_with_other_graph_warns_for_a_udp_capture(
     other = _scenario_file(tmp_path, 'graph = "cycle"', 'graph = "complete"')
     assert _replay(capture, tmp_path / "out", "--scenario", str(other)) == 0
     err = capsys.readouterr().err
-    assert "mavguard: warning: " in err and "another graph" in err and "UDP" in err
+    line = [ln for ln in err.splitlines() if ln.startswith("mavguard: warning: ")]
+    assert len(line) == 1, err
+    assert "with 9 edge(s) the capture's (cycle) lacks, e.g. 1-3" in line[0]
+    assert "recorded over UDP" in line[0]
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert report["agents"] == [1, 2, 3, 4, 5, 6]
+
+
+def test_scenario_with_a_subgraph_replays_without_warning(
+    capture: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # a path drops edge 1-6 of the cycle: every frame it needs was recorded
+    other = _scenario_file(tmp_path, 'graph = "cycle"', 'edges = [[1,2],[2,3],[3,4],[4,5],[5,6]]')
+    assert _replay(capture, tmp_path / "out", "--scenario", str(other)) == 0
+    assert capsys.readouterr().err == ""
 
 
 def test_same_scenario_given_again_replays_without_warning(

@@ -61,7 +61,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         default=None,
         metavar="SCENARIO",
         help="replay with this scenario (built-in name or .toml) instead of the one stored "
-        "in the capture, e.g. to try other monitor settings on the same frames",
+        "in the capture, e.g. to try other monitor settings on the same frames (its "
+        "agents, rate_hz and axes must be the capture's)",
     )
     p.add_argument(
         "--rate",
@@ -261,10 +262,13 @@ def _check_capture_path(capture: Path) -> None:
         raise ConfigError(f"capture not found: {capture}")
 
 
-def _check_matches(given: Any, recorded: Any, source: str, transport: str) -> None:
+def _check_matches(given: Any, recorded: Any, source: str, run: dict[str, str]) -> None:
     """ConfigError when the ``--scenario`` ``given`` cannot replay the frames of a capture
-    recorded with the scenario ``recorded``: other agents, rate or axes. Another graph
-    is allowed (a warning for a UDP capture: frames of non-neighbours were never sent).
+    recorded with the scenario ``recorded``: other agents, rate or axes.
+
+    Another graph is allowed; one with edges the recorded graph lacks gets a warning when
+    the agents heard only their neighbours (UDP, or Zenoh with the realtime clock; ``run``
+    is the capture's ``run`` metadata, the recorded scenario says when it has none).
     """
     from agents.errors import ConfigError
 
@@ -278,11 +282,17 @@ def _check_matches(given: Any, recorded: Any, source: str, transport: str) -> No
                 f"--scenario {source} does not fit the capture: {key} = {mine}, but the "
                 f"capture was recorded with {key} = {theirs}"
             )
-    if set(given.swarm.edges) != set(recorded.swarm.edges) and transport == "udp":
+    extra = sorted(set(given.swarm.edges) - set(recorded.swarm.edges))
+    transport = run.get("transport", recorded.transport)
+    clock = run.get("clock", recorded.clock)
+    if extra and (transport == "udp" or clock == "realtime"):
+        how = "over UDP" if transport == "udp" else f"over {transport} in realtime"
+        a, b = extra[0]
         _warn(
-            f"--scenario {source} has another graph ({given.swarm.graph_name}) than the "
-            f"capture ({recorded.swarm.graph_name}), recorded over UDP: frames of agents "
-            "that were not neighbours may be missing"
+            f"--scenario {source} has a graph ({given.swarm.graph_name}) with {len(extra)} "
+            f"edge(s) the capture's ({recorded.swarm.graph_name}) lacks, e.g. {a}-{b}; the "
+            f"capture was recorded {how}, where an agent hears only its neighbours: frames "
+            "between agents that were not neighbours are missing"
         )
 
 
@@ -359,8 +369,7 @@ def run(args: argparse.Namespace) -> int:
         scenario = load_scenario(args.scenario)
         name = scenario.name
         if recorded is not None:
-            transport = metadata.get("run", {}).get("transport", recorded.transport)
-            _check_matches(scenario, recorded, args.scenario, transport)
+            _check_matches(scenario, recorded, args.scenario, metadata.get("run", {}))
     elif recorded is None:
         raise ConfigError(
             f"{capture} has no scenario metadata (not a mavguard capture?); "
