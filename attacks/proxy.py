@@ -236,7 +236,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--attack", action="append", default=[], metavar="SPEC",
                         help="KIND:key=value,... e.g. bias:axis=x,magnitude=0.5 (repeatable)")
     parser.add_argument("--target", type=int, default=None, metavar="SYSID",
-                        help="attack only the frames of this sender (default: every sender)")
+                        help="the attacked UAV: only the frames this sender sends are "
+                             "attacked (for node:via=inbound it is the compromised receiver: "
+                             "the frames of every other sender are); default: every sender")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="stop after S seconds (default: until SIGINT/SIGTERM)")
     parser.add_argument("--signing-key", default=None, metavar="HEX",
