@@ -4,7 +4,10 @@
 shipped as package data) or a path to a TOML file. Every key is checked: an
 unknown key or a bad value raises :class:`agents.errors.ConfigError` with one
 line naming the file, the table and the key, e.g.
-``scenario.toml: [swarm] unknown key 'agnets'``.
+``scenario.toml: [swarm] unknown key 'agnets'``. Checks the agents would make at start-up
+are made here too (``axis = "z"`` needs ``axes = 3``; every attack's stage is built once),
+and ``name`` must be :data:`NAME_RULE` (it names the run id and ``runs/<name>-...``),
+so ``mavguard check``, ``run`` and ``sweep`` refuse such a file before any process starts.
 
 The graph and formation strings are resolved here into explicit edges and
 offsets (``SwarmConfig.edges`` / ``SwarmConfig.offsets``) so that every agent
@@ -32,6 +35,12 @@ SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 CLOCKS = ("lockstep", "realtime")
 TRANSPORTS = ("zenoh", "udp")
 DEFAULT_LOCKSTEP_TIMEOUT_S = 2.0
+NAME_MAX = 64
+"""Longest scenario ``name``."""
+NAME_RULE = (f"1 to {NAME_MAX} letters, digits, '-', '_' or '.', not starting with '-' or '.'")
+"""What a scenario ``name`` may be, in the words of the error message."""
+_NAME = re.compile(rf"[A-Za-z0-9_][A-Za-z0-9_.-]{{0,{NAME_MAX - 1}}}")
+_NAME_BAD_RUN = re.compile(r"[^A-Za-z0-9_.-]+")
 
 _TOP_KEYS = frozenset(
     {
@@ -101,6 +110,27 @@ class Scenario:
         return dump_toml(scenario_table(self))
 
 
+def is_valid_name(name: str) -> bool:
+    """True when ``name`` is a valid scenario name (:data:`NAME_RULE`).
+
+    The name becomes part of a file name (the default output directory
+    ``runs/<name>-<timestamp>``) and of the run id (``<name>-<hex>``: the agents'
+    ``--run-id`` argument and the Zenoh key expressions, whose check accepts letters,
+    digits, '_', '.' and '-'): so no path separator, no shell or key-expression
+    characters (``* # ? $``), no leading '-' (an option to the agents) or '.' (``..``).
+    """
+    return _NAME.fullmatch(name) is not None
+
+
+def safe_name(text: str) -> str:
+    """``text`` made a valid scenario name: every run of other characters becomes '_',
+    a leading '-' or '.' is dropped, the result cut to :data:`NAME_MAX` characters
+    (``"scenario"`` if nothing is left). E.g. ``"bias-6/circulant:1,2-0.5-t2"`` ->
+    ``"bias-6_circulant_1_2-0.5-t2"``."""
+    out = _NAME_BAD_RUN.sub("_", text).lstrip("-.")[:NAME_MAX]
+    return out if is_valid_name(out) else "scenario"
+
+
 def builtin_names() -> list[str]:
     """Names of the built-in scenarios, sorted."""
     return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
@@ -144,7 +174,12 @@ def scenario_from_dict(data: Mapping[str, Any], source: Path | None = None) -> S
     """Build a :class:`Scenario` from parsed TOML (same checks as :func:`load_scenario`)."""
     where = source.name if source is not None else "scenario"
     top = _Table(where, "", data, _TOP_KEYS)
-    name = top.string("name", source.stem if source is not None else "scenario")
+    if top.has("name"):
+        name = top.string("name", "")
+        if not is_valid_name(name):
+            raise top.error("name", NAME_RULE, name)
+    else:  # the file's name, made a valid name
+        name = safe_name(source.stem) if source is not None else "scenario"
     duration_s = top.number("duration_s", 10.0, minimum=0.0, strict=True)
     rate_hz = top.integer("rate_hz", 50, minimum=1)
     seed = top.integer("seed", 0, minimum=0)
@@ -157,7 +192,8 @@ def scenario_from_dict(data: Mapping[str, Any], source: Path | None = None) -> S
     vehicle = _vehicle(_Table(where, "vehicle", top.table("vehicle"), _VEHICLE_KEYS))
     monitor = _monitor(_Table(where, "monitor", top.table("monitor"), _MONITOR_KEYS))
     signing = _signing(_Table(where, "signing", top.table("signing"), _SIGNING_KEYS), seed)
-    attacks = _attacks(where, top.array_of_tables("attack"), swarm, duration_s)
+    attacks = _attacks(where, top.array_of_tables("attack"), swarm, duration_s, signing,
+                       rate_hz)
     return Scenario(
         name=name,
         duration_s=duration_s,
@@ -522,17 +558,43 @@ def _signing(t: _Table, seed: int) -> SigningConfig:
 
 
 def _attacks(where: str, tables: list[Mapping[str, Any]], swarm: SwarmConfig,
-             duration_s: float) -> tuple[AttackSpec, ...]:
+             duration_s: float, signing: SigningConfig,
+             rate_hz: int) -> tuple[AttackSpec, ...]:
     return tuple(
-        _attack(where, index, table, swarm, duration_s)
+        _attack(where, index, table, swarm, duration_s, signing, rate_hz)
         for index, table in enumerate(tables, start=1)
     )
 
 
 def _attack(where: str, index: int, table: Mapping[str, Any], swarm: SwarmConfig,
-            duration_s: float) -> AttackSpec:
+            duration_s: float, signing: SigningConfig, rate_hz: int) -> AttackSpec:
+    label = f"[[attack]] #{index}"
     try:
-        return parse_attack_table(table, agents=swarm.ids, duration_s=duration_s,
-                                  label=f"[[attack]] #{index}")
+        spec = parse_attack_table(table, agents=swarm.ids, duration_s=duration_s, label=label)
     except ConfigError as exc:
         raise ConfigError(f"{where}: {exc}") from None
+    label = f"{where}: {label} '{spec.kind}'"
+    if spec.axis == "z" and swarm.axes < 3:
+        # the node attack's emulator form refuses it in the agent; every other kind
+        # would alter a field a 2-D swarm never reads
+        raise ConfigError(f"{label}: key 'axis' = \"z\" needs a 3-D swarm "
+                          f"([swarm] axes = 3, got axes = {swarm.axes})")
+    _agent_checks(label, spec, swarm, signing, rate_hz)
+    return spec
+
+
+def _agent_checks(label: str, spec: AttackSpec, swarm: SwarmConfig, signing: SigningConfig,
+                  rate_hz: int) -> None:
+    """What the agents do with ``spec`` at start-up, done once here, so that a spec they
+    would refuse fails at load time (before any process starts), not in an agent's log:
+    the node attack's disturbance (emulator form), else the frame stage."""
+    from attacks.base import build_stage, is_frame_attack
+    from attacks.node import disturbance_for
+
+    try:
+        if is_frame_attack(spec):
+            build_stage(spec, signing=signing, rate_hz=rate_hz, seed=0)
+        else:
+            disturbance_for(spec, spec.start_ns, swarm.axes)
+    except ConfigError as exc:
+        raise ConfigError(f"{label}: {exc}") from None

@@ -156,8 +156,10 @@ def expand(data: Mapping[str, Any], source: Path | None = None) -> Battery:
         swarm.setdefault("formation", "hexagon" if swarm["agents"] == 6 else "circle")
         swarm.setdefault("radius_m", radius)
         swarm.setdefault("initial_spread_m", spread)
+        from tools.scenario import safe_name  # a label's '/', ':', ',' are not in a name
+
         out: dict[str, Any] = {
-            "name": label, "duration_s": duration, "rate_hz": rate, "seed": seed,
+            "name": safe_name(label), "duration_s": duration, "rate_hz": rate, "seed": seed,
             "clock": "lockstep", "swarm": swarm,
             "vehicle": {"process_noise": noise[0], "sensor_noise_m": noise[1]},
             "monitor": dict(monitor),
