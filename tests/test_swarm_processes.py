@@ -239,6 +239,7 @@ def test_gcs_relay_forwards_both_ways(tmp_path: Path) -> None:
          "--gcs", f"udp:127.0.0.1:{port}"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     seen: set[int] = set()
+    msgids: set[int] = set()
     link = Link(255, 190)
     try:
         deadline = time.monotonic() + 60
@@ -250,6 +251,7 @@ def test_gcs_relay_forwards_both_ways(tmp_path: Path) -> None:
                 continue
             for rm in Link(254).receive(data, 0):
                 seen.add(rm.sysid)
+                msgids.add(rm.msg.get_msgId())
             if sent < 5:
                 gcs.sendto(link.encode(codec.heartbeat_message(), 0), addr)
                 sent += 1
@@ -263,6 +265,10 @@ def test_gcs_relay_forwards_both_ways(tmp_path: Path) -> None:
     assert seen == {1, 2, 3, 4, 5, 6}
     report = json.loads((out / "report.json").read_text())
     assert report["gcs"]["to_gcs"] > 0 and report["gcs"]["from_gcs"] == 5
+    # the barrier's tick markers are the mesh's own: the ground station gets none
+    assert codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK not in msgids
+    assert report["gcs"]["markers_kept"] > 0
+    assert codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED in msgids
     # every agent heard the ground station's frames; in realtime over Zenoh an agent
     # subscribes to its neighbours' (6-cycle) and the ground station's frames, and
     # hears only the swarm-wide ones of the others (no attack here: MAVGUARD_HELD)

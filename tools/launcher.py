@@ -293,7 +293,8 @@ def _open_mesh(kind: str, n: int, run_id: str, gcs: bool) -> _Mesh:
 
 
 class _GcsRelay:
-    """Forward every mesh frame to a ground station over UDP and its frames back."""
+    """Forward every mesh frame to a ground station over UDP and its frames back; the
+    barrier's tick markers (``MAVGUARD_TICK``, the mesh's own clockwork) stay on the mesh."""
 
     def __init__(self, mesh_endpoint: Any, address: tuple[str, int]) -> None:
         self.mesh = mesh_endpoint
@@ -303,13 +304,24 @@ class _GcsRelay:
         self.sock.setblocking(False)
         self.to_gcs = 0
         self.from_gcs = 0
+        self.markers_kept = 0
+        from bridge.runtime import MSGID_TICK, split_frames  # only paid with --gcs
+
+        self._tick_id = MSGID_TICK.to_bytes(3, "little")
+        self._split = split_frames
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="gcs-relay", daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            for frame in self.mesh.recv(0.02):
+            for message in self.mesh.recv(0.02):  # a tick's frames travel together
+                frames = self._split(message)
+                kept = [f for f in frames if f[7:10] != self._tick_id or f[:1] != b"\xfd"]
+                self.markers_kept += len(frames) - len(kept)
+                if not kept:
+                    continue
+                frame = kept[0] if len(kept) == len(frames) == 1 else b"".join(kept)
                 with contextlib.suppress(OSError):
                     self.sock.sendto(frame, self.address)
                     self.to_gcs += 1
@@ -794,7 +806,8 @@ def _merge(out: Path, scenario: Scenario, problems: list[str],
 def _relay_counts(relay: _GcsRelay | None) -> dict[str, int] | None:
     if relay is None:
         return None
-    return {"to_gcs": relay.to_gcs, "from_gcs": relay.from_gcs}
+    return {"to_gcs": relay.to_gcs, "from_gcs": relay.from_gcs,
+            "markers_kept": relay.markers_kept}
 
 
 def write_report(path: Path, report: Mapping[str, Any]) -> None:
