@@ -4,11 +4,16 @@
 stabilise the formation (Fax–Murray, continuous and at the rate), the graph is connected
 and a UIO exists for every (observer, suspect) pair. A graph that is not 2-vertex-connected
 is flagged (removal may then be refused) but is not infeasible (SPEC §2: warn).
+
+Warnings also name what the design cannot do for this scenario: nodes a removal quorum
+larger than their degree can never remove, and attacks that start before the monitors
+are ready (they may not be isolated).
 """
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Sequence
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -18,7 +23,23 @@ from agents.formation import swarm_graph, swarm_offsets
 from agents.graph import is_connected, is_two_connected
 from agents.monitor import design_bank, existence_report
 from agents.noise import noise_model
-from agents.stability import fax_murray
+from agents.stability import components, fax_murray
+
+
+class AttackWindow(Protocol):
+    """What the check reads of an attack (``attacks.spec.AttackSpec`` has it)."""
+
+    @property
+    def kind(self) -> str: ...
+
+    @property
+    def target(self) -> int | None: ...
+
+    @property
+    def start_s(self) -> float: ...
+
+    @property
+    def stop_s(self) -> float | None: ...
 
 
 def _num(x: float | None) -> float | None:
@@ -27,14 +48,52 @@ def _num(x: float | None) -> float | None:
     return float(x)
 
 
+def quorum_warning(graph_nodes: Sequence[int], degrees: Sequence[int],
+                   quorum: int) -> str | None:
+    """The warning for nodes whose degree is below the removal ``quorum`` (None if none).
+
+    Removing node k needs accusations from ``quorum`` distinct neighbours of k, so a node
+    with fewer neighbours can never be removed.
+    """
+    short = [(k, d) for k, d in zip(graph_nodes, degrees, strict=True) if d < quorum]
+    if not short:
+        return None
+    why = (f"removal needs {quorum} distinct accusing "
+           f"{'neighbour' if quorum == 1 else 'neighbours'} of the suspect")
+    if len(short) == len(graph_nodes):
+        return (f"quorum {quorum} exceeds the degree of every node (at most {max(degrees)}): "
+                f"{why}, so no node can ever be removed")
+    names = ", ".join(f"UAV-{k} ({d})" for k, d in short)
+    return (f"quorum {quorum} exceeds the degree of {names}: {why}, so "
+            f"{'it' if len(short) == 1 else 'they'} can never be removed")
+
+
+def attack_warnings(attacks: Sequence[AttackWindow], ready_s: float) -> list[str]:
+    """One warning per attack that starts before the monitors are ready at ``ready_s``."""
+    out: list[str] = []
+    for n, a in enumerate(attacks, start=1):
+        if a.start_s >= ready_s:
+            continue
+        on = "every sender" if a.target is None else f"UAV-{a.target}"
+        text = (f"attack {n} ({a.kind} on {on}) starts at {a.start_s:g} s, before the "
+                f"monitors are ready ({ready_s:.2f} s): it may not be isolated")
+        if a.stop_s is not None and a.stop_s <= ready_s:
+            text += f" (it ends at {a.stop_s:g} s, before they are ready: it cannot be)"
+        out.append(text)
+    return out
+
+
 def design_summary(
-    swarm: SwarmConfig, vehicle: VehicleConfig, monitor: MonitorConfig, rate_hz: float
+    swarm: SwarmConfig, vehicle: VehicleConfig, monitor: MonitorConfig, rate_hz: float,
+    attacks: Sequence[AttackWindow] = (),
 ) -> dict[str, Any]:
     """Everything ``mavguard check`` prints.
 
-    Keys: ``feasible`` (bool), ``reasons`` (why not), ``warnings``, ``graph``,
-    ``stability``, ``noise``, ``monitor`` (per observer: suspects with ``uio`` existence,
-    ``reason``, ``threshold``, ``dof``; warm-up ticks and seconds).
+    Keys: ``feasible`` (bool), ``reasons`` (why not), ``warnings``, ``graph`` (with its
+    ``components``), ``stability``, ``noise``, ``monitor`` (per observer: suspects with
+    ``uio`` existence, ``reason``, ``threshold``, ``dof``; warm-up ticks and seconds).
+    ``attacks`` (the scenario's, in file order; numbered from 1 in the warnings) are
+    checked against the monitors' warm-up.
     """
     graph = swarm_graph(swarm)
     offsets = swarm_offsets(swarm)
@@ -42,15 +101,17 @@ def design_summary(
     warnings: list[str] = []
     connected = is_connected(graph)
     two = is_two_connected(graph)
-    if not connected:
-        reasons.append("the communication graph is not connected")
-    if not two:
+    if connected and not two:
         warnings.append(
             "the graph is not 2-vertex-connected: removing some node would disconnect it "
             "(such a removal is refused)"
         )
+    if monitor.enabled and monitor.remove and connected:
+        few = quorum_warning(graph.nodes, [graph.degree(k) for k in graph.nodes], monitor.quorum)
+        if few is not None:
+            warnings.append(few)
     stab = fax_murray(graph, vehicle, rate_hz)
-    if not stab.stable:
+    if not stab.stable:  # a graph that is not connected: the message says so
         reasons.append(stab.message)
     noise = noise_model(swarm, vehicle)
     observers: list[dict[str, Any]] = []
@@ -59,7 +120,7 @@ def design_summary(
         exist = existence_report(i, graph, vehicle, rate_hz, offsets)
         entry: dict[str, Any] = {"observer": i, "suspects": []}
         for k, why in exist.items():
-            if why is not None:
+            if why is not None and connected:  # else a consequence of the split graph
                 reasons.append(f"no UIO at UAV-{i} for suspect UAV-{k}: {why}")
         design = None
         if monitor.enabled and stab.stable and connected and all(v is None for v in exist.values()):
@@ -84,6 +145,9 @@ def design_summary(
             entry["sequence_converged"] = design.converged
             ready_ticks = max(ready_ticks, design.warmup_ticks)
         observers.append(entry)
+    ready_s = ready_ticks / rate_hz
+    if ready_ticks:
+        warnings.extend(attack_warnings(attacks, ready_s))
     return {
         "feasible": not reasons,
         "reasons": reasons,
@@ -93,6 +157,7 @@ def design_summary(
             "edges": [list(e) for e in graph.edges],
             "connected": connected,
             "two_connected": two,
+            "components": [list(p) for p in components(graph)],
         },
         "stability": {
             "stable": stab.stable,
@@ -117,7 +182,7 @@ def design_summary(
             "persistence_ticks": monitor.persistence_ticks,
             "quorum": monitor.quorum,
             "warmup_ticks": ready_ticks,
-            "ready_s": ready_ticks / rate_hz,
+            "ready_s": ready_s,
             "observers": observers,
         },
     }

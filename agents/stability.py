@@ -6,6 +6,10 @@ eigenvalues ``lambda`` of ``D^-1 L`` (real: ``D^-1 L`` is similar to the symmetr
 every eigenvalue except one consensus eigenvalue 0. Because the monitors and the
 emulator run at the control rate, the discrete blocks ``Ad1 + lambda Bd1 K1`` are also
 checked (spectral radius < 1).
+
+A graph that is not connected has the eigenvalue 0 once per component: no gains hold
+such a formation together, and the report says so (naming the components) instead of
+blaming the gains for the second eigenvalue 0.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import numpy as np
 
 from agents.config import VehicleConfig
 from agents.errors import DesignError
-from agents.graph import Graph
+from agents.graph import Graph, is_connected
 from agents.model import axis_continuous, axis_discrete
 
 
@@ -50,8 +54,52 @@ class StabilityReport:
     message: str
 
 
+def components(graph: Graph) -> tuple[tuple[int, ...], ...]:
+    """Connected components of ``graph``: sorted node ids each, ordered by smallest id."""
+    seen: set[int] = set()
+    parts: list[tuple[int, ...]] = []
+    for start in graph.nodes:
+        if start in seen:
+            continue
+        seen.add(start)
+        part, stack = [start], [start]
+        while stack:
+            for j in graph.neighbours(stack.pop()):
+                if j not in seen:
+                    seen.add(j)
+                    part.append(j)
+                    stack.append(j)
+        parts.append(tuple(sorted(part)))
+    return tuple(parts)
+
+
+def describe_components(parts: tuple[tuple[int, ...], ...], limit: int = 6) -> str:
+    """``"{1, 2}, {3, 4}, {5, 6}"``: at most ``limit`` components of at most 8 ids shown."""
+    def one(part: tuple[int, ...]) -> str:
+        ids = ", ".join(str(i) for i in part[:8])
+        return "{" + (ids if len(part) <= 8 else f"{ids}, ... ({len(part)} nodes)") + "}"
+
+    text = ", ".join(one(p) for p in parts[:limit])
+    return text if len(parts) <= limit else f"{text} and {len(parts) - limit} more"
+
+
+def not_connected_message(graph: Graph) -> str | None:
+    """Why no gains can stabilise a formation over ``graph``, or None if it is connected."""
+    if is_connected(graph):
+        return None
+    parts = components(graph)
+    return (
+        f"the communication graph is not connected: {len(parts)} components "
+        f"{describe_components(parts)} (D^-1 L has the eigenvalue 0 {len(parts)} times); "
+        f"no gains hold a formation over it"
+    )
+
+
 def fax_murray(graph: Graph, vehicle: VehicleConfig, rate_hz: float) -> StabilityReport:
-    """Run the test for identical agents with the per-axis gains of ``vehicle``."""
+    """Run the test for identical agents with the per-axis gains of ``vehicle``.
+
+    A graph that is not connected is never stable (the message names its components).
+    """
     a1, b1 = axis_continuous(vehicle)
     ad1, bd1 = axis_discrete(vehicle, rate_hz)
     k1 = np.array([[vehicle.k_pos, vehicle.k_vel]])
@@ -79,7 +127,11 @@ def fax_murray(graph: Graph, vehicle: VehicleConfig, rate_hz: float) -> Stabilit
                 f"gains k_pos={vehicle.k_pos}, k_vel={vehicle.k_vel} do not stabilise the "
                 f"formation: eigenvalue {val:.4g} of D^-1 L gives {kind} {pole:.4g}"
             )
-    if failing is not None:
+    split = not_connected_message(graph)
+    if split is not None:
+        failing = 0.0 if failing is None else failing
+        msg = split
+    elif failing is not None:
         msg = f"{fail_text} (margin {margin:.4g} 1/s)"
     else:
         msg = (

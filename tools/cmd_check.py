@@ -19,7 +19,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
             "Check the design of SCENARIO without flying: Fax-Murray stability of the "
             "formation gains (with the margin and the failing eigenvalue of D^-1 L), "
             "connectivity and 2-vertex-connectivity of the graph, existence of a UIO for "
-            "every (observer, suspect) pair, chi-square thresholds and monitor warm-up. "
+            "every (observer, suspect) pair, chi-square thresholds and monitor warm-up; "
+            "warnings for a removal quorum above a node's degree (it can never be removed) "
+            "and for attacks that start before the monitors are ready. "
             "Exit 0 when feasible, 1 when infeasible, 2 for a bad scenario file."
         ),
     )
@@ -56,7 +58,7 @@ def _text(name: str, s: dict[str, Any]) -> str:
                 parts.append(f"UAV-{sus['suspect']}: chi2({sus['dof']}) > {sus['threshold']:.2f}")
             else:
                 parts.append(f"UAV-{sus['suspect']}: UIO exists")
-        lines.append(f"  UAV-{obs['observer']}: " + "; ".join(parts))
+        lines.append(f"  UAV-{obs['observer']}: " + ("; ".join(parts) or "no neighbours"))
     for w in s["warnings"]:
         lines.append(f"  warning: {w}")
     for r in s["reasons"]:
@@ -71,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         sc = load_scenario(args.scenario)
-        summary = design_summary(sc.swarm, sc.vehicle, sc.monitor, sc.rate_hz)
+        summary = design_summary(sc.swarm, sc.vehicle, sc.monitor, sc.rate_hz,
+                                 attacks=sc.attacks)
     except ConfigError as exc:
         print(f"mavguard: error: {exc}", file=sys.stderr)
         return 2
