@@ -705,8 +705,22 @@ def dispatch_selected(
     CaptureError
         When the file cannot be opened or is not an MCAP file at all.
     """
-    for _ in _dispatch(path, contents, select, on_chunk):
-        pass
+    try:
+        for _ in _dispatch(path, contents, select, on_chunk):
+            pass
+    except _CallbackFailed as exc:  # the caller's own error, never the capture's
+        raise exc.error from None
+
+
+class _CallbackFailed(Exception):
+    """An exception raised by a caller's callback (``select``, a handler, ``on_chunk``)
+    while :func:`_dispatch` walks the file: carried past :func:`tolerant_records`, which
+    would take a ``ValueError`` or ``OSError`` (a ConfigError, a TransportError) for a
+    corrupt capture."""
+
+    def __init__(self, error: BaseException) -> None:
+        super().__init__(repr(error))
+        self.error = error
 
 
 def _dispatch(
@@ -722,7 +736,10 @@ def _dispatch(
 
     def ask(ch: Channel) -> None:
         seen.add(ch.id)
-        fn = select(ch)
+        try:
+            fn = select(ch)
+        except Exception as exc:  # noqa: BLE001 - the caller's: carried past the reader
+            raise _CallbackFailed(exc) from exc
         if fn is not None:
             handlers[ch.id] = fn
 
@@ -757,7 +774,10 @@ def _dispatch(
                         counts[channel_id] = 1
                     fn = get(channel_id)
                     if fn is not None:
-                        fn(log_ns, buf[body + 22 : off])
+                        try:
+                            fn(log_ns, buf[body + 22 : off])
+                        except Exception as exc:  # noqa: BLE001 - the handler's own
+                            raise _CallbackFailed(exc) from exc
                 elif opcode == _OP_CHANNEL:
                     ch = Channel.read(ReadDataStream(io.BytesIO(buf[body:off])))
                     channels[ch.id] = ch
@@ -828,14 +848,17 @@ def _dispatch(
         import numpy as np
 
         wanted = np.isin(cids, np.fromiter(handlers, np.int64, len(handlers)))
-        if on_chunk is not None:
-            on_chunk(buf, cids[wanted], logs[wanted], starts[wanted], stops[wanted])
-            return iter((None,))
-        get = handlers.__getitem__
-        for cid, log_ns, start, stop in zip(cids[wanted].tolist(), logs[wanted].tolist(),
-                                            starts[wanted].tolist(), stops[wanted].tolist(),
-                                            strict=True):
-            get(cid)(log_ns, buf[start:stop])
+        try:
+            if on_chunk is not None:
+                on_chunk(buf, cids[wanted], logs[wanted], starts[wanted], stops[wanted])
+                return iter((None,))
+            get = handlers.__getitem__
+            for cid, log_ns, start, stop in zip(cids[wanted].tolist(), logs[wanted].tolist(),
+                                                starts[wanted].tolist(),
+                                                stops[wanted].tolist(), strict=True):
+                get(cid)(log_ns, buf[start:stop])
+        except Exception as exc:  # noqa: BLE001 - the caller's own: carried past the reader
+            raise _CallbackFailed(exc) from exc
         return iter((None,))
 
     yield from tolerant_records(path, contents, None, chunk, loose, indexed_chunk)

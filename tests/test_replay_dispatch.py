@@ -102,3 +102,32 @@ def test_the_message_indexes_locate_the_chunks_and_odd_ones_are_refused(capture:
     log, off = struct.unpack_from("<QQ", idx[0], 6)
     shifted = idx[0][:6] + struct.pack("<QQ", log, off + 1) + idx[0][22:]
     assert _index_plan(buf, [shifted, *idx[1:]]) is None
+
+
+@pytest.mark.parametrize("where", ["select", "handler", "on_chunk"])
+@pytest.mark.parametrize("error", [OSError(28, "No space left on device"),
+                                   ValueError("a bug of the caller")])
+def test_an_error_of_the_callers_callback_is_raised_as_itself_not_a_corrupt_capture(
+    capture: Path, where: str, error: Exception
+) -> None:
+    """A publisher's socket error (OSError) or a config error (ValueError) raised by a
+    callback used to end the walk as 'corrupt after N messages' and the replay exited 0."""
+    info = CaptureContents(capture)
+    calls = Counter[str]()
+
+    def fail(what: str) -> None:
+        calls[what] += 1
+        if what == where and calls[what] == 3:
+            raise error
+
+    def select(channel):
+        fail("select")
+        return (lambda log_ns, data: fail("handler")) if channel.topic in WANTED else None
+
+    def on_chunk(*_):
+        fail("on_chunk")
+
+    with pytest.raises(type(error)) as raised:
+        dispatch_selected(capture, info, select, on_chunk if where == "on_chunk" else None)
+    assert raised.value is error
+    assert info.error == "" and calls[where] == 3
