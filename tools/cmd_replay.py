@@ -132,9 +132,9 @@ def udp_address(uri: str) -> tuple[int, Any]:
 class _Publisher:
     """Paced republishing of raw frames to UDP or Zenoh (the only I/O of replay).
 
-    A send that fails is remembered in ``error`` and raised as a TransportError: the
-    capture reader stops there (it takes any OSError for the end of what it can read),
-    and :func:`run` reports the failure, not a corrupt capture.
+    A send that fails is remembered in ``error`` and raised as a TransportError, which
+    the capture reader lets through (the caller's errors are never taken for a corrupt
+    capture): :func:`run` reports the failure and stops.
     """
 
     def __init__(self, uri: str, rate: float, patterns: list[str]) -> None:
@@ -393,16 +393,18 @@ def run(args: argparse.Namespace) -> int:
         result = replay_capture(capture, scenario, on_frame=publisher, progress=progress, jobs=jobs)
     except CaptureError as exc:
         raise ConfigError(str(exc)) from None
-    finally:
-        if publisher is not None:
-            publisher.close()
-    if publisher is not None and publisher.error:
+    except TransportError:
+        if publisher is None or not publisher.error:
+            raise
         if progress is not None:
             sys.stderr.write("\n")
         raise TransportError(
             f"republishing to {publisher.uri} failed after {publisher.sent} frames "
             f"({publisher.error}); replay stopped"
-        )
+        ) from None
+    finally:
+        if publisher is not None:
+            publisher.close()
     if progress is not None:
         progress.finish(max(0, result.ticks - 1) * scenario.period_ns)
     wall = time.perf_counter() - started
