@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -72,12 +73,19 @@ def test_onboard_logs_hold_schema_valid_records(tmp_path: Path) -> None:
     s = dataclasses.replace(s, duration_s=5.0)
     run_inprocess(s, out_dir=tmp_path)
     families: dict[str, int] = {}
+    # one checked validator per schema (jsonschema.validate checks the schema itself
+    # again on every call: 15 s of this test's 16)
+    validators: dict[str, Any] = {}
+    for family, schema in SCHEMAS.items():
+        cls = jsonschema.validators.validator_for(schema)
+        cls.check_schema(schema)
+        validators[family] = cls(schema)
     for i in s.swarm.ids:
         for msg in read_capture(tmp_path / f"uav-{i}.mcap"):
             family = topic_family(msg.topic)
             families[family] = families.get(family, 0) + 1
             if family not in ("tx", "rx"):
-                jsonschema.validate(json.loads(msg.data), SCHEMAS[family])
+                validators[family].validate(json.loads(msg.data))
     for family in ("tx", "rx", "state", "truth", "residual", "decision", "graph", "attack"):
         assert families.get(family, 0) > 0, family
 
