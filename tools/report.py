@@ -152,12 +152,15 @@ def _attack_windows(report: Mapping[str, Any], end_s: float) -> list[tuple[float
 def _mark_removals(ax: Any, report: Mapping[str, Any]) -> None:
     for k, (node, t_s) in enumerate(sorted(removal_times(report).items())):
         ax.axvline(t_s, color="k", lw=1.0, ls="--", label="removal" if k == 0 else None)
+        lo, hi = ax.get_xlim()
+        left = t_s > lo + 0.8 * (hi - lo)  # near the right edge: the label left of the line
         ax.annotate(
             f"UAV-{node} removed",
             (t_s, 1.0),
             xycoords=("data", "axes fraction"),
-            xytext=(3, -12),
+            xytext=(-3 if left else 3, -12),
             textcoords="offset points",
+            ha="right" if left else "left",
             fontsize=8,
         )
 
