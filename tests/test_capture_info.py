@@ -34,6 +34,10 @@ def test_capture_info_lists_channels_counts_and_range(
     assert lines["/uav/3/tx"][1:3] == ["mavlink2", "250"]
     assert lines["/uav/3/state"][1:3] == ["json", "250"]
     assert "metadata scenario: name=info-test" in out
+    assert main(["capture-info", str(path), "--metadata"]) == 0
+    out = capsys.readouterr().out
+    # a text value (the scenario's TOML): its lines below its key, indented
+    assert "[scenario]\n  name = info-test\n  toml =\n    name = 'info-test'\n" in out
 
 
 def test_capture_info_on_truncated_and_bad_files(

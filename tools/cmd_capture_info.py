@@ -59,7 +59,11 @@ def run(args: argparse.Namespace) -> int:
         if args.metadata:
             print(f"[{name}]")
             for key, value in data.items():
-                print(f"  {key} = {value}")
+                if "\n" in value:  # a text (the scenario's TOML): its lines indented below
+                    print(f"  {key} =")
+                    print("\n".join(f"    {line}" for line in value.rstrip("\n").split("\n")))
+                else:
+                    print(f"  {key} = {value}")
         else:
             shown = ", ".join(f"{k}={v}" for k, v in data.items() if "\n" not in v and len(v) < 60)
             hidden = [k for k, v in data.items() if "\n" in v or len(v) >= 60]
