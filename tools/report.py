@@ -149,6 +149,21 @@ def _attack_windows(report: Mapping[str, Any], end_s: float) -> list[tuple[float
     return out
 
 
+LEGEND_INSIDE_MAX = 12
+"""Legends with more entries (a large swarm's agents) go beside the plot, not over it."""
+
+
+def _legend(ax: Any, **inside: Any) -> None:
+    """The legend, inside the axes (``inside``: its options) unless it has more than
+    :data:`LEGEND_INSIDE_MAX` entries: then beside them, in columns of at most 20."""
+    n = len(ax.get_legend_handles_labels()[1])
+    if n <= LEGEND_INSIDE_MAX:
+        ax.legend(**inside)
+    else:
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), ncol=-(-n // 20),
+                  borderaxespad=0.0)  # fmt: skip
+
+
 def _mark_removals(ax: Any, report: Mapping[str, Any]) -> None:
     for k, (node, t_s) in enumerate(sorted(removal_times(report).items())):
         ax.axvline(t_s, color="k", lw=1.0, ls="--", label="removal" if k == 0 else None)
@@ -211,7 +226,7 @@ def plot_formation(series: CaptureSeries, report: Mapping[str, Any], out: Path) 
     ax.set_ylabel("y (m)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
+    _legend(ax, fontsize=8, loc="best")
     ax.set_title(f"{report.get('scenario', '')}: formation x–y (o start, ■ end)", pad=10)
     fig.tight_layout()
     fig.savefig(out)
@@ -234,7 +249,7 @@ def plot_x_error(series: CaptureSeries, report: Mapping[str, Any], out: Path) ->
     ax.set_xlabel("time (s)")
     ax.set_ylabel("x-position error (m)")
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, ncol=2)
+    _legend(ax, fontsize=8, ncol=2)
     ax.set_title(f"{report.get('scenario', '')}: x-position error")
     fig.tight_layout()
     fig.savefig(out)
