@@ -95,11 +95,11 @@ def test_publish_port_out_of_range_is_a_config_error(
 def test_publish_unresolvable_host_is_a_config_error_not_a_corrupt_capture(
     capture: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    uri = "udp:nosuch.invalid:14550"
+    uri = "udp:bad host:14550"  # refused by the resolver itself: no DNS query leaves
     assert _replay(capture, tmp_path, "--rate", "50", "--publish", uri) == 2
     err = capsys.readouterr().err
     line = _one_error(err)
-    assert "cannot resolve host 'nosuch.invalid'" in line
+    assert "cannot resolve host 'bad host'" in line
     assert "corrupt" not in err and "incomplete" not in err
     assert not (tmp_path / "report.json").exists()
 
@@ -110,9 +110,10 @@ def test_publish_unresolvable_host_is_a_config_error_not_a_corrupt_capture(
 def test_a_send_that_fails_stops_the_replay_as_a_transport_error(
     capture: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    # the broadcast address resolves, but a socket without SO_BROADCAST may not send
-    # to it: every sendto raises PermissionError, a real OSError from the kernel
-    uri = "udp:255.255.255.255:9"
+    # the loopback network's broadcast address resolves, but a socket without
+    # SO_BROADCAST may not send to it: every sendto raises PermissionError, a real
+    # OSError from the kernel (and nothing leaves loopback)
+    uri = "udp:127.255.255.255:9"
     assert _replay(capture, tmp_path, "--rate", "1000", "--publish", uri) == 1
     err = capsys.readouterr().err
     line = _one_error(err)
