@@ -55,3 +55,20 @@ def test_lockstep_barrier_timeouts_are_a_problem_of_the_run() -> None:
     (warning,) = run_warnings(lockstep, hit)
     assert warning.startswith("176 lockstep barrier timeouts") and "3191 missing" in warning
     assert run_warnings(overrides(lockstep, clock="realtime"), hit) == []
+
+
+def test_replay_report_and_sweep_refuse_an_output_directory_before_their_work(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from tools.outdir import writable_dir
+
+    taken = tmp_path / "afile"
+    taken.write_text("in the way")
+    for argv in (["replay", str(tmp_path / "any.mcap"), "--out", str(taken / "sub")],
+                 ["sweep", "--battery", "quick", "--out", str(taken)]):  # fmt: skip
+        (tmp_path / "any.mcap").write_bytes(b"")
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "cannot write the output directory" in err, err
+    assert writable_dir(tmp_path / "new" / "deep") == tmp_path / "new" / "deep"
+    assert list((tmp_path / "new" / "deep").iterdir()) == []  # its probe file is gone

@@ -347,6 +347,9 @@ def run(args: argparse.Namespace) -> int:
                     "e.g. --rate 1)"
                 )
     _check_capture_path(capture)
+    from tools.outdir import writable_dir
+
+    writable_dir(out)  # before the work, not after it
     try:
         metadata = read_metadata(capture)
     except CaptureError as exc:

@@ -49,6 +49,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"{len(battery.runs)} runs")
         return 0
     out = Path(args.out) if args.out else Path("runs") / f"sweep-{battery.name}"
+    from tools.outdir import writable_dir
+
+    writable_dir(out)  # a sweep takes minutes: refuse a directory it cannot write first
     summary = sweep(battery, out_dir=out, jobs=args.jobs, stream=sys.stderr, late=args.late)
     print(f"battery {battery.name}: {summary['runs']} runs in {summary['wall_time_s']:.1f} s"
           + (f", {args.late:.1%} of deliveries a tick late (realtime monitor lag)"

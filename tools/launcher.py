@@ -365,8 +365,10 @@ def prepare_out_dir(out: Path, scenario: Scenario, record: bool) -> Path:
     ConfigError
         When ``out`` cannot be created or written (a file of that name, no permission).
     """
+    from tools.outdir import writable_dir
+
+    writable_dir(out)
     try:
-        out.mkdir(parents=True, exist_ok=True)
         (out / "logs").mkdir(exist_ok=True)
         stale = [p for pattern in STALE_OUTPUTS for p in out.glob(pattern)]
         if not record:

@@ -477,7 +477,9 @@ def make_report(
     series = load_series(capture)
     if not series.truth:
         raise ConfigError(f"{capture} has no ground-truth messages to plot")
-    dst.mkdir(parents=True, exist_ok=True)
+    from tools.outdir import writable_dir
+
+    writable_dir(dst)
     files = ReportFiles(
         formation_xy=plot_formation(series, report, dst / "formation_xy.png"),
         x_error=plot_x_error(series, report, dst / "x_error.png"),
