@@ -167,20 +167,16 @@ def test_scenario_with_other_graph_warns_for_a_udp_capture(
     assert report["agents"] == [1, 2, 3, 4, 5, 6]
 
 
-def test_scenario_with_a_subgraph_replays_without_warning(
-    capture: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+@pytest.mark.parametrize(("old", "new"), [
     # a path drops edge 1-6 of the cycle: every frame it needs was recorded
-    other = _scenario_file(tmp_path, 'graph = "cycle"', 'edges = [[1,2],[2,3],[3,4],[4,5],[5,6]]')
-    assert _replay(capture, tmp_path / "out", "--scenario", str(other)) == 0
-    assert capsys.readouterr().err == ""
-
-
-def test_same_scenario_given_again_replays_without_warning(
-    capture: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    ('graph = "cycle"', "edges = [[1,2],[2,3],[3,4],[4,5],[5,6]]"),
+    ("seed = 5", "seed = 5"),  # the capture's own scenario, given again
+])
+def test_a_scenario_the_capture_has_every_frame_for_replays_without_warning(
+    capture: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], old: str, new: str
 ) -> None:
-    same = _scenario_file(tmp_path, "seed = 5", "seed = 5")
-    assert _replay(capture, tmp_path / "out", "--scenario", str(same)) == 0
+    other = _scenario_file(tmp_path, old, new)
+    assert _replay(capture, tmp_path / "out", "--scenario", str(other)) == 0
     assert capsys.readouterr().err == ""
 
 
