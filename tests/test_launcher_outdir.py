@@ -28,7 +28,7 @@ def test_an_unresolvable_ground_station_is_refused_before_anything_is_written(
     out = tmp_path / "never"
     # a name the resolver refuses itself (a space): no DNS query leaves the machine
     assert main(["run", "hexagon", "--out", str(out), "--gcs", "udp:bad host:14550"]) == 2
-    assert "cannot be resolved" in capsys.readouterr().err
+    assert "cannot resolve host" in capsys.readouterr().err
     assert not out.exists()
 
 

@@ -101,34 +101,6 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-def udp_address(uri: str) -> tuple[int, Any]:
-    """``(address family, socket address)`` of a ``udp:HOST:PORT`` URI, checked and resolved.
-
-    ``HOST`` may be a name, an IPv4 address or an IPv6 address (in brackets or not).
-
-    Raises
-    ------
-    ConfigError
-        When the URI is not ``udp:HOST:PORT``, the port is not in 1..65535 or the host
-        does not resolve.
-    """
-    from agents.errors import ConfigError
-
-    host, _, port = uri.removeprefix("udp:").rpartition(":")
-    host = host.removeprefix("[").removesuffix("]")
-    if not host or not port.isdigit():
-        raise ConfigError(f"--publish udp needs HOST:PORT, got {uri!r}")
-    if not 1 <= int(port) <= 65535:
-        raise ConfigError(f"--publish {uri}: port must be 1..65535, got {int(port)}")
-    try:
-        found = socket.getaddrinfo(host, int(port), type=socket.SOCK_DGRAM)
-    except (socket.gaierror, UnicodeError) as exc:
-        reason = exc.strerror if isinstance(exc, socket.gaierror) else str(exc)
-        raise ConfigError(f"--publish {uri}: cannot resolve host {host!r} ({reason})") from None
-    family, _, _, _, address = found[0]
-    return int(family), address
-
-
 class _Publisher:
     """Paced republishing of raw frames to UDP or Zenoh (the only I/O of replay).
 
@@ -155,7 +127,9 @@ class _Publisher:
         self._sock: socket.socket | None = None
         scheme, _, rest = uri.partition(":")
         if scheme == "udp":
-            family, self._addr = udp_address(uri)
+            from attacks.endpoints import resolve_udp
+
+            family, self._addr = resolve_udp(uri, "--publish")
             self._sock = socket.socket(family, socket.SOCK_DGRAM)
         elif scheme == "zenoh":
             key, _, endpoint = rest.partition("@")

@@ -339,17 +339,6 @@ class _GcsRelay:
         self.sock.close()
 
 
-def resolve_gcs(uri: str) -> tuple[str, int]:
-    """:func:`parse_gcs`, and the host resolved (an unknown host is a ConfigError now,
-    not a relay that silently forwards nothing)."""
-    host, port = parse_gcs(uri)
-    try:
-        socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
-    except (socket.gaierror, UnicodeError) as exc:
-        raise ConfigError(f"--gcs host {host!r} cannot be resolved ({exc})") from None
-    return host, port
-
-
 STALE_OUTPUTS = ("uav-*.json", "uav-*.mcap", "summary.md", "formation_xy.png", "x_error.png",
                  "residuals_uav*.png", "capture.mcap.part")
 """What an earlier run (or ``mavguard report``) left in an out dir that a new run makes
@@ -381,16 +370,6 @@ def prepare_out_dir(out: Path, scenario: Scenario, record: bool) -> Path:
         raise ConfigError(f"cannot write the output directory {out}: "
                           f"{exc.strerror or exc}") from None
     return scenario_file
-
-
-def parse_gcs(uri: str) -> tuple[str, int]:
-    """``udp:HOST:PORT`` -> (host, port)."""
-    if not uri.startswith("udp:"):
-        raise ConfigError(f"--gcs must be udp:HOST:PORT, got {uri!r}")
-    host, port = _hostport(uri[4:])
-    if not 0 < port < 65536:
-        raise ConfigError(f"--gcs port must be 1..65535, got {port}")
-    return host, port
 
 
 # --------------------------------------------------------------------------- the run
@@ -478,7 +457,11 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
 
 def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, quiet: bool,
             record: bool, stream: IO[str], end: _EndPhase) -> LaunchResult:
-    gcs_addr = resolve_gcs(gcs) if gcs else None
+    gcs_addr = None
+    if gcs:
+        from attacks.endpoints import resolve_udp
+
+        gcs_addr = resolve_udp(gcs, "--gcs", socket.AF_INET)[1]  # the relay's socket is IPv4
     # absolute: the agents run in the project's directory, not in the caller's
     out = (Path(out_dir) if out_dir is not None else default_out_dir(scenario)).absolute()
     scenario_file = prepare_out_dir(out, scenario, record)
