@@ -354,7 +354,7 @@ def prepare_out_dir(out: Path, scenario: Scenario, record: bool) -> Path:
     ConfigError
         When ``out`` cannot be created or written (a file of that name, no permission).
     """
-    from tools.outdir import writable_dir
+    from tools.outdir import unwritable, writable_dir
 
     writable_dir(out)
     try:
@@ -366,9 +366,8 @@ def prepare_out_dir(out: Path, scenario: Scenario, record: bool) -> Path:
             path.unlink()
         scenario_file = out / "scenario.toml"
         scenario_file.write_text(scenario.toml())  # the agents read exactly this scenario
-    except OSError as exc:
-        raise ConfigError(f"cannot write the output directory {out}: "
-                          f"{exc.strerror or exc}") from None
+    except OSError as exc:  # a stale file that cannot be removed, say
+        raise unwritable(out, exc) from None
     return scenario_file
 
 

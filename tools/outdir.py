@@ -26,6 +26,10 @@ def writable_dir(path: str | Path) -> Path:
         with tempfile.TemporaryFile(dir=out):
             pass
     except OSError as exc:
-        raise ConfigError(f"cannot write the output directory {out}: "
-                          f"{exc.strerror or exc}") from None
+        raise unwritable(out, exc) from None
     return out
+
+
+def unwritable(out: Path, exc: OSError) -> ConfigError:
+    """The one-line error for an output directory that could not be written."""
+    return ConfigError(f"cannot write the output directory {out}: {exc.strerror or exc}")
