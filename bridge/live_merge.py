@@ -148,7 +148,7 @@ class LiveMerge:
         Warns (:class:`~bridge.recorder.CaptureTruncatedWarning`) about missing and
         truncated logs, as ``merge`` does. Call once every writer is gone.
         """
-        from bridge.recorder import merge, warn_inputs
+        from bridge.recorder import merge, present_inputs, warn_inputs
 
         self._ended.set()
         self._stop.set()
@@ -158,8 +158,8 @@ class LiveMerge:
             return self._afresh(merge, f"the live copy did not stop within {timeout_s:g} s")
         if self._error is not None or copier is None:
             return self._afresh(merge, f"the live copy failed: {self._error!r}")
-        late = [p for p in self._missing if p.exists()]
-        if late:  # created after the live copy started: its messages must not be lost
+        late = present_inputs(self._missing)[0]  # (an empty log that stayed empty is not)
+        if late:  # written after the live copy started: its messages must not be lost
             copier.abandon()
             return self._afresh(merge, f"{late[0].name} appeared after the start")
         try:

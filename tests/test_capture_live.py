@@ -206,6 +206,14 @@ def test_a_missing_log_is_warned_about_and_skipped(tmp_path: Path) -> None:
         result = live.finish()
     assert live.how == "live" and result.inputs == 1 and result.messages == 30 * 5
 
+    # a log left empty (its agent killed before the header) is skipped, not taken for late
+    (tmp_path / "uav-4.mcap").write_bytes(b"")
+    live = LiveMerge([ours, tmp_path / "uav-4.mcap"], tmp_path / "capture1.mcap",
+                     metadata=METADATA)  # fmt: skip
+    with pytest.warns(CaptureTruncatedWarning, match="uav-4.mcap is empty"):
+        result = live.finish()
+    assert live.how == "live" and result.inputs == 1
+
     # a log that turns up after the live copy started is not left out
     late = tmp_path / "uav-3.mcap"
     live = LiveMerge([ours, late], tmp_path / "capture2.mcap", metadata=METADATA)
