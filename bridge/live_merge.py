@@ -65,7 +65,8 @@ class LiveMerge:
     ----------
     inputs : the onboard logs, in merge order (each written in non-decreasing log time by
         one :class:`~bridge.recorder.Recorder`); they must exist (the agents create them
-        before they say ready). A missing one is skipped with a warning, as by ``merge``.
+        before they say ready). A missing or empty one is skipped with a warning, as by
+        ``merge``.
     out : the capture to write. The live copy goes to ``out`` + ``.part``, renamed to
         ``out`` by :meth:`finish`.
     metadata : the capture's metadata records, or a function that returns them (called
