@@ -62,7 +62,7 @@ from agents.core import AgentCore, MonitorInputs, TickInputs
 from agents.errors import CodecError
 from agents.events import Accusation
 from agents.held import HeldLedger
-from bridge import codec
+from bridge import barrier, codec
 from bridge.clock import Clock, LockstepClock
 from bridge.link import Link
 from bridge.recorder import (
@@ -83,9 +83,10 @@ SWARM_WIDE_MSGIDS = frozenset({codec.dialect.MAVLINK_MSG_ID_MAVGUARD_ACCUSATION,
                                codec.dialect.MAVLINK_MSG_ID_MAVGUARD_HELD})
 """Messages every agent decodes from every sender (the rest only from its neighbours)."""
 FANOUT_ALL_MSGIDS = SWARM_WIDE_MSGIDS | {MSGID_TICK}
-"""What a sparse (UDP) lockstep fan-out sends to agents that are not neighbours: the
-barrier markers and the swarm-wide messages (realtime: the swarm-wide ones only, as a
-realtime agent waits for its neighbours' markers alone)."""
+"""What a sparse fan-out sends to agents that are not neighbours in a tick with swarm-wide
+messages: those messages and the tick's marker after them (so the receiver knows the
+tick's frames are complete). In a tick without any, non-neighbours get nothing from the
+agent: its host's marker (:mod:`bridge.barrier`) tells them it has passed the tick."""
 _SIGNED = 0x01
 _HEADER_LEN = 10
 _MIN_FRAME = _HEADER_LEN + 2  # header + CRC, empty payload
@@ -684,6 +685,7 @@ class _Counters:
     marker_resends: int = 0
     late_ticks: int = 0
     held_sent: int = 0
+    host_markers_rejected: int = 0
 
 
 @dataclass
@@ -713,6 +715,23 @@ class _Latency:
         if idx < self.fine_bins:
             return (idx + 1) * self.fine_ns / 1e6
         return (self.fine_ns * self.fine_bins + (idx - self.fine_bins + 1) * self.coarse_ns) / 1e6
+
+
+def _due(queue: deque[tuple[bytes, int, int]], tick: int) -> int:
+    """How many entries of a member's FIFO tick ``tick`` consumes: its complete groups
+    (frames up to and including a marker) whose marker is of ``tick`` or earlier.
+
+    Frames behind the last marker, or a group whose marker is of a later tick, belong to
+    a later tick: a sender that sent this agent nothing for ``tick`` (its host said so,
+    :meth:`AgentLoop.host_mark`) may already have sent its next tick's frames."""
+    count = 0
+    for index, entry in enumerate(queue):
+        mt = entry[2]
+        if mt >= 0:
+            if mt > tick:
+                break
+            count = index + 1
+    return count
 
 
 class AgentLoop:
@@ -763,7 +782,15 @@ class AgentLoop:
         self._queues: dict[int, deque[tuple[bytes, int, int]]] = {i: deque() for i in self.others}
         """Per sender: ``(frame, msgid, marker tick)`` waiting to be consumed (:meth:`pump`)."""
         self._marker: dict[int, int] = {}
+        """Per sender: the newest MAVGUARD_TICK it sent this agent."""
+        self._covered: tuple[set[int], set[int]] = (set(), set())
+        """Per tick parity: senders whose host said they passed the tick without sending
+        this agent anything (:meth:`host_mark`)."""
         self._silent: set[int] = set()
+        self.sent_to: tuple[int, ...] = ()
+        """The agents the last broadcast sent every frame to (its neighbours then)."""
+        self.sent_wide = False
+        """Whether the last broadcast also went to every other agent (swarm-wide frames)."""
         self._last_out: Any | None = None
         self.counters = _Counters()
         self.frames_from: dict[int, int] = {}
@@ -785,6 +812,9 @@ class AgentLoop:
         """Scheduling niceness the agent ran at (set by the agent process in realtime)."""
         self.cpu: int | None = None
         """The core a lockstep agent process is pinned to (None: not pinned)."""
+        self.hosted = 1
+        """Agents in this agent's process (its host, :mod:`bridge.host`); process-wide
+        figures of the summary (CPU, memory) are the host's."""
         self._tx = uav_topic(self.id, "tx")
         self._rx = uav_topic(self.id, "rx")
         self._state_topic = uav_topic(self.id, "state")
@@ -825,6 +855,7 @@ class AgentLoop:
             return
         if self.audience is None:
             self._send_joined(batch)
+            self.sent_to, self.sent_wide = self.others, True
         else:
             neighbours = self.core.supervisor.neighbours
             self._set_audience(tuple(neighbours), True)
@@ -833,12 +864,17 @@ class AgentLoop:
                 self._rest_key = neighbours
                 self._rest = tuple(i for i in self.others if i not in neighbours)
             rest = self._rest
-            to_all = SWARM_WIDE_MSGIDS if self.clock.realtime else FANOUT_ALL_MSGIDS
             stx = codec.STX
-            # frame_msgid, inlined
+            # frame_msgid, inlined; the marker goes with the swarm-wide frames, never alone
             wide = [f for f in batch if len(f) >= _HEADER_LEN and f[0] == stx
-                    and (f[7] | (f[8] << 8) | (f[9] << 16)) in to_all] if rest else []
+                    and (f[7] | (f[8] << 8) | (f[9] << 16)) in SWARM_WIDE_MSGIDS] if rest else []
+            self.sent_to = tuple(neighbours)
+            self.sent_wide = bool(wide)
             if wide:
+                last = batch[-1]
+                if len(last) >= _HEADER_LEN and last[0] == stx and (
+                        last[7] | (last[8] << 8) | (last[9] << 16)) == MSGID_TICK:
+                    wide.append(last)
                 self._set_audience(rest, False)
                 self._send_joined(wide)
         self.counters.sent += len(batch)
@@ -972,11 +1008,27 @@ class AgentLoop:
         return count
 
     def waiting_for(self, tick: int) -> list[int]:
-        """Agents whose marker of ``tick`` has not arrived: every live agent in lockstep
-        (a deterministic barrier), the current neighbours in realtime."""
-        pool = self.core.supervisor.neighbours if self.clock.realtime else self.others
-        return [i for i in pool
-                if i not in self._silent and self._marker.get(i, -1) < tick]
+        """Agents that have not shown they passed ``tick``: every live agent in lockstep (a
+        deterministic barrier), the current neighbours in realtime. An agent has passed it
+        when its marker of ``tick`` (or a later one) is in, or when its host said it passed
+        the tick without sending this agent anything (:meth:`host_mark`)."""
+        if self.clock.realtime:
+            pool: Iterable[int] = self.core.supervisor.neighbours
+        else:
+            covered = self._covered[tick & 1]
+            pool = [i for i in self.others if i not in covered] if covered else self.others
+        marker = self._marker
+        silent = self._silent
+        return [i for i in pool if i not in silent and marker.get(i, -1) < tick]
+
+    def host_mark(self, tick: int, senders: Iterable[int]) -> None:
+        """A host's barrier marker: ``senders`` passed ``tick`` and sent this agent nothing
+        for it (:mod:`bridge.barrier`). Ignored for ticks already consumed."""
+        if tick >= self.ticks_done:
+            covered = self._covered[tick & 1]
+            covered.update(senders)
+            if self._silent:
+                self._silent.difference_update(covered)
 
     def give_up_on(self, agents: Iterable[int], tick: int) -> None:
         """Lockstep timeout: record ``agents`` as missing and leave them out of the barrier."""
@@ -1027,12 +1079,10 @@ class AgentLoop:
             deliver = self._deliver
             for sysid in sorted(queues):
                 queue = queues[sysid]
-                while queue:
+                for _ in range(_due(queue, tick) if sysid else len(queue)):
                     frame, _, mt = queue.popleft()
                     if mt >= 0:
                         deliver(frame, tick, t_ns, neighbours, marker=True)
-                        if mt >= tick:
-                            break
                         continue
                     for part in inbound.process(frame, t_ns):
                         deliver(part, tick, t_ns, neighbours)
@@ -1050,13 +1100,11 @@ class AgentLoop:
                 # uses_frame: every frame of a non-member (sysid 0 holds them all); of a
                 # member, a neighbour's and the swarm-wide ones
                 all_used = sysid == 0 or sysid in neighbours
-                while queue:
+                for _ in range(_due(queue, tick) if sysid else len(queue)):
                     frame, msgid, mt = queue.popleft()
                     delivered.append(frame)
                     if mt >= 0:
                         unchecked += 1
-                        if mt >= tick:
-                            break
                         continue
                     if all_used or msgid in wide:
                         for rm in receive(frame, t_ns):
@@ -1067,6 +1115,7 @@ class AgentLoop:
         if self.recorder is not None and delivered:
             self.recorder.frames(self._rx, delivered, t_ns, wall)
         delivered.clear()
+        self._covered[tick & 1].clear()  # the slot of tick + 2
         if inbound.stages:
             self._attack_truth(inbound, tick, t_ns)
 
@@ -1190,6 +1239,8 @@ class AgentLoop:
                 "latency_samples": int(self.latency.counts.sum()),
                 "niceness": self.niceness,
                 "cpu": self.cpu,
+                "agents_in_process": self.hosted,
+                "host_markers_rejected": self.counters.host_markers_rejected,
             },
             "decisions": self.decisions,
             "alarms": self.alarms,
@@ -1341,9 +1392,15 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
                                    attacks=attacks(agent_id) if attacks else None,
                                    recorder=rec, monitor_lag=monitor_lag))
         held_back: dict[tuple[int, int], list[tuple[bytes, int, int]]] = {}
+        by_id = {loop.id: loop for loop in loops}
         for tick in range(scenario.ticks):
             for loop in loops:
                 loop.broadcast(tick)
+            # one host: its marker only reaches its own agents (the memory transport sends
+            # every frame to everybody, so it covers nobody; kept for the same code path)
+            own = barrier.HostMarker(0, tick, barrier.marks_of(loops))
+            for agent, senders in barrier.covered(own, by_id).items():
+                by_id[agent].host_mark(tick, senders)
             for loop in loops:
                 loop.pump(0.0)
                 if late is not None:

@@ -25,8 +25,21 @@ def _hexagon_dict() -> dict:
                           / "hexagon.toml").read_text())
 
 
-def test_the_five_paper_scenarios_are_built_in() -> None:
-    assert builtin_names() == PAPER
+LARGE = ["swarm-100", "swarm-100-bias"]
+
+
+def test_the_five_paper_scenarios_and_the_large_swarms_are_built_in() -> None:
+    assert builtin_names() == sorted(PAPER + LARGE)
+
+
+def test_the_large_built_in_swarms() -> None:
+    plain, bias = (load_scenario(name) for name in LARGE)
+    for s in (plain, bias):
+        assert s.swarm.agents == 100 and s.swarm.graph_name == "circulant:1,2"
+        assert s.swarm.formation_name == "circle" and s.monitor.quorum == 2
+    assert plain.attacks == () or list(plain.attacks) == []
+    (attack,) = bias.attacks
+    assert attack.kind == "bias" and attack.target == 50 and attack.start_s == 4.0
 
 
 @pytest.mark.parametrize("name", PAPER)

@@ -57,11 +57,12 @@ def _check_frames(report: dict, signed: bool) -> None:
     fr = report["frames"]
     n = len(report["agents"])
     assert fr["sent"] > 0
-    if report["transport"] == "zenoh" or n <= 3:  # every frame reached every other agent
+    if n <= 3:  # a complete graph: every frame reached every other agent
         assert fr["received"] == (n - 1) * fr["sent"]
-    else:  # sparse UDP fan-out on a cycle: neighbours get every frame, the rest the markers
-        markers = n * report["runtime"]["ticks"] + report["runtime"]["marker_resends"]
-        assert fr["received"] == 2 * fr["sent"] + (n - 3) * markers
+    else:  # sparse fan-out on a cycle: the two neighbours get every frame; with no
+        # swarm-wide frame (attack-free lockstep) the others get nothing, not even markers:
+        # the host markers stand for them (bridge.barrier)
+        assert fr["received"] == 2 * fr["sent"]
     assert fr["detail"]["accepted"] + fr["detail"]["unchecked"] == fr["received"]
     assert fr["detail"]["accepted"] > 0
     assert fr["rejected"] == 0 and fr["malformed"] == 0
@@ -90,12 +91,13 @@ def test_lockstep_hexagon_forms_on_both_transports(lockstep_runs: dict) -> None:
         assert report["runtime"]["barrier_timeouts"] == 0
         _check_frames(report, signed=key.endswith("signed"))
         assert (lockstep_runs[key][1] / "capture.mcap").stat().st_size > 0
-        # each agent process pinned itself to one core, round robin by id
+        # each host process pinned itself to one core, round robin by host index
         cores = sorted(os.sched_getaffinity(0))
-        pinned = [json.loads((lockstep_runs[key][1] / f"uav-{i}.json").read_text())
-                  ["runtime"]["cpu"] for i in range(1, 7)]
-        assert pinned == ([cores[(i - 1) % len(cores)] for i in range(1, 7)]
-                          if len(cores) > 1 else [None] * 6)
+        sums = [json.loads((lockstep_runs[key][1] / f"uav-{i}.json").read_text())
+                for i in range(1, 7)]
+        assert len({s["host"] for s in sums}) == report["runtime"]["processes"]
+        assert [s["runtime"]["cpu"] for s in sums] == (
+            [cores[s["host"] % len(cores)] for s in sums] if len(cores) > 1 else [None] * 6)
 
 
 def test_lockstep_is_deterministic_across_runs_transports_and_signing(lockstep_runs: dict) -> None:
@@ -151,9 +153,10 @@ def _alive(pid: int) -> bool:
 
 
 def _interrupt_running_swarm(tmp_path: Path, name: str, transport: str,
-                             hit: Callable[[subprocess.Popen[bytes], list[int]], None]
-                             ) -> tuple[int, str, list[int], Path]:
-    """Launch a realtime hexagon, wait until its 6 agents are flying, ``hit`` it.
+                             hit: Callable[[subprocess.Popen[bytes], list[int]], None],
+                             per_process: int = 1) -> tuple[int, str, list[int], Path]:
+    """Launch a realtime hexagon (``per_process`` agents per process), wait until its 6
+    agents are flying, ``hit`` it.
 
     The run is planned for 60 s so that the hit lands mid-flight even on a loaded machine
     (a 10 s run could finish before a late hit and exit 0).
@@ -163,18 +166,21 @@ def _interrupt_running_swarm(tmp_path: Path, name: str, transport: str,
     out = tmp_path / "out"
     launcher = subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "run", str(_scenario(tmp_path, name, duration=60.0)),
-         "--out", str(out), "--clock", "realtime", "--transport", transport, "--quiet"],
+         "--out", str(out), "--clock", "realtime", "--transport", transport, "--quiet",
+         "--agents-per-process", str(per_process)],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    processes = -(-6 // per_process)
     try:
         deadline = time.monotonic() + 60
         kids: list[int] = []
         while time.monotonic() < deadline:
             kids = _children(launcher.pid)
             logs = list(out.glob("uav-*.mcap"))
-            if len(kids) == 6 and len(logs) == 6 and all(p.stat().st_size > 4096 for p in logs):
+            if (len(kids) == processes and len(logs) == 6
+                    and all(p.stat().st_size > 4096 for p in logs)):
                 break
             time.sleep(0.1)
-        assert len(kids) == 6
+        assert len(kids) == processes
         hit(launcher, kids)
         _, err = launcher.communicate(timeout=30)
     finally:
@@ -185,8 +191,9 @@ def _interrupt_running_swarm(tmp_path: Path, name: str, transport: str,
 
 
 def test_ctrl_c_stops_every_child_and_still_reports(tmp_path: Path) -> None:
-    status, err, kids, out = _interrupt_running_swarm(
-        tmp_path, "hex-int", "udp", lambda launcher, kids: launcher.send_signal(signal.SIGINT))
+    status, err, kids, out = _interrupt_running_swarm(  # two host processes of 3 agents
+        tmp_path, "hex-int", "udp", lambda launcher, kids: launcher.send_signal(signal.SIGINT),
+        per_process=3)
     assert status == 130, err
     assert not [k for k in kids if _alive(k)]
     report = json.loads((out / "report.json").read_text())
@@ -315,3 +322,15 @@ def test_router_command_runs_and_stops(tmp_path: Path) -> None:
     bad = subprocess.run([sys.executable, "-m", "tools.cli", "router", "--listen", "7447"],
                          cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert bad.returncode == 2 and "--listen must look like" in bad.stderr
+
+
+def test_a_crashed_host_takes_exactly_its_own_agents(tmp_path: Path) -> None:
+    status, err, kids, out = _interrupt_running_swarm(
+        tmp_path, "hex-crash-host", "udp", lambda launcher, kids: os.kill(kids[1], signal.SIGKILL),
+        per_process=3)
+    assert status == 1, err
+    assert not [k for k in kids if _alive(k)]
+    report = json.loads((out / "report.json").read_text())
+    assert any("host of agents 4-6 exited with status -9" in p
+               for p in report["problems"]), report["problems"]
+    assert sorted(report["frames"]["per_agent"]) == ["1", "2", "3"]  # the other host's

@@ -1,4 +1,5 @@
-"""``mavguard agent``: one UAV in its own process (internal; started by ``mavguard run``).
+"""``mavguard agent``: an agent host, one or several UAVs in one process (internal; started
+by ``mavguard run``, :mod:`bridge.host`).
 
 Start-up handshake on stdin/stdout (line based, so the launcher starts every
 agent's first tick together and can show progress):
@@ -33,11 +34,16 @@ START = time.perf_counter()
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p: argparse.ArgumentParser = subparsers.add_parser(
-        "agent", help="(internal) run one UAV; started by `mavguard run`",
-        description="Run one UAV agent process: emulator, controller, monitor and MAVLink "
-                    "endpoint. Started by `mavguard run`; not meant to be run by hand.")
+        "agent", help="(internal) run one or several UAVs; started by `mavguard run`",
+        description="Run an agent host process: one or several UAV agents (emulator, "
+                    "controller, monitor and MAVLink endpoint each). Started by `mavguard "
+                    "run`; to start agents by hand, see README 'Transports'.")
     p.add_argument("--scenario", required=True, help="scenario TOML file (or built-in name)")
-    p.add_argument("--id", type=int, required=True, help="agent id = MAVLink sysid")
+    p.add_argument("--id", type=int, default=None, help="one agent id = MAVLink sysid")
+    p.add_argument("--ids", default=None,
+                   help="several agent ids, e.g. 1-3,7 (one host process runs them all)")
+    p.add_argument("--host", type=int, default=None,
+                   help="this host's index among the run's hosts (default: first id - 1)")
     p.add_argument("--out", required=True, help="directory for uav-ID.mcap / .json")
     p.add_argument("--transport", choices=("zenoh", "udp"), default=None)
     p.add_argument("--clock", choices=("lockstep", "realtime"), default=None)
@@ -45,10 +51,30 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--endpoints", default="",
                    help="udp: HOST:PORT of every agent, comma separated, in id order "
                         "(plus extra peers after them); zenoh: listen=EP;connect=EP,...")
+    p.add_argument("--host-endpoints", default="",
+                   help="udp: HOST:PORT of every host's barrier socket, in host order")
     p.add_argument("--no-record", action="store_true", help="do not write the onboard log")
     p.add_argument("--no-handshake", action="store_true",
                    help="start at once instead of waiting for `go` on stdin")
     return p
+
+
+def parse_ids(text: str) -> list[int]:
+    """``1-3,7`` -> ``[1, 2, 3, 7]`` (sorted, each once); ConfigError on anything else."""
+    from agents.errors import ConfigError
+
+    ids: set[int] = set()
+    for part in text.split(","):
+        part = part.strip()
+        lo, dash, hi = part.partition("-")
+        try:
+            first, last = (int(lo), int(hi)) if dash else (int(part), int(part))
+        except ValueError:
+            raise ConfigError(f"bad agent ids {text!r} (want e.g. 1-3,7)") from None
+        if first < 1 or last < first:
+            raise ConfigError(f"bad agent ids {text!r} (want e.g. 1-3,7)")
+        ids.update(range(first, last + 1))
+    return sorted(ids)
 
 
 def _say(line: str) -> None:
@@ -88,6 +114,52 @@ def _stdin_open() -> bool:
     return True
 
 
+def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace) -> Any:
+    """The host's I/O (:class:`bridge.host.HostIO`) with one transport per hosted agent
+    (``io.endpoints``)."""
+    from agents.errors import ConfigError
+    from agents.formation import swarm_graph
+    from tools.launcher import hostport
+
+    if scenario.transport == "udp":
+        from bridge.host import UdpHostIO
+        from bridge.transport.udp import UdpTransport
+
+        addrs = [hostport(a) for a in args.endpoints.split(",") if a]
+        if len(addrs) < max(ids):
+            raise ConfigError(f"--endpoints lists {len(addrs)} addresses, "
+                              f"need one for agent {max(ids)}")
+        hosts = [hostport(a) for a in args.host_endpoints.split(",") if a]
+        if host >= len(hosts):
+            raise ConfigError(f"--host-endpoints lists {len(hosts)} addresses, "
+                              f"need one for host {host}")
+        transports = {}
+        try:
+            for a in ids:
+                transports[a] = UdpTransport(bind=addrs[a - 1],
+                                             peers=[x for i, x in enumerate(addrs) if i != a - 1])
+            channel = UdpTransport(bind=hosts[host],
+                                   peers=[x for i, x in enumerate(hosts) if i != host])
+        except Exception:
+            for t in transports.values():
+                t.close()
+            raise
+        io = UdpHostIO(channel, transports)
+        io.endpoints = transports  # type: ignore[attr-defined]
+        return io
+    if scenario.transport == "zenoh":
+        from bridge.transport.zenoh_host import ZenohHost
+
+        fields = dict(part.split("=", 1) for part in args.endpoints.split(";") if "=" in part)
+        graph = swarm_graph(scenario.swarm)
+        return ZenohHost(args.run_id, host, {a: graph.neighbours(a) for a in ids},
+                         scenario.swarm.ids,
+                         listen=[e for e in fields.get("listen", "").split(",") if e],
+                         connect=[e for e in fields.get("connect", "").split(",") if e],
+                         lockstep=scenario.clock == "lockstep")
+    raise ConfigError(f"unknown transport {scenario.transport!r} (zenoh | udp)")
+
+
 def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
 
@@ -97,73 +169,71 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
 
-    from tools.launcher import (
-        attack_placement,
-        open_agent_transport,
-        udp_audience,
-        zenoh_audience,
-    )
+    from agents.errors import ConfigError
+    from tools.launcher import attack_placement, udp_audience, zenoh_audience
     from tools.scenario import load_scenario, overrides
 
     scenario = overrides(load_scenario(args.scenario), transport=args.transport, clock=args.clock)
-    agent_id = int(args.id)
-    if agent_id not in scenario.swarm.ids:
-        from agents.errors import ConfigError
-
-        raise ConfigError(f"--id must be in 1..{scenario.swarm.agents}, got {agent_id}")
+    if (args.id is None) == (args.ids is None):
+        raise ConfigError("give exactly one of --id N and --ids LIST")
+    ids = [int(args.id)] if args.id is not None else parse_ids(args.ids)
+    bad = [a for a in ids if a not in scenario.swarm.ids]
+    if bad:
+        raise ConfigError(f"agent ids must be in 1..{scenario.swarm.agents}, got {bad[0]}")
+    host = ids[0] - 1 if args.host is None else int(args.host)
+    if host < 0:
+        raise ConfigError(f"--host must be >= 0, got {host}")
+    name = f"agent {ids[0]}" if len(ids) == 1 else f"host {host} (agents {args.ids})"
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    # the mesh forms (Zenoh gossip) while this process imports the core and designs its monitor
+    # the mesh forms (Zenoh gossip) while this process imports the core and designs monitors
     t_open = time.perf_counter()
-    # realtime: Zenoh delivers only the neighbours' frames (and everybody's swarm-wide
-    # ones); lockstep's barrier needs every agent's tick markers
-    if scenario.clock == "realtime":
-        from agents.formation import swarm_graph
-
-        neighbours: tuple[int, ...] | None = swarm_graph(scenario.swarm).neighbours(agent_id)
-    else:
-        neighbours = None
-    transport = open_agent_transport(scenario.transport, agent_id, args.run_id, args.endpoints,
-                                     neighbours=neighbours)
+    io = _host_io(scenario, ids, host, args)
     t_core = time.perf_counter()
-    recorder = None
-    loop = None
+    recorders: dict[int, Any] = {}
+    loops: list[Any] = []
     ticks = 0
     wall_s = 0.0
     try:
         from bridge.clock import make_clock
+        from bridge.host import run_host
         from bridge.recorder import Recorder, capture_metadata
-        from bridge.runtime import AgentLoop, AgentPlan, monitor_lag_for, run_agent
+        from bridge.runtime import AgentLoop, AgentPlan, monitor_lag_for
 
-        plan = AgentPlan.from_scenario(scenario, agent_id)
-        if not args.no_record:
-            recorder = Recorder(out / f"uav-{agent_id}.mcap",
-                                metadata=capture_metadata(scenario.name, scenario.toml(),
-                                                          {"run_id": args.run_id,
-                                                           "agent": str(agent_id),
-                                                           "transport": scenario.transport,
-                                                           "clock": scenario.clock,
-                                                           "monitor_lag": str(
-                                                               monitor_lag_for(scenario.clock))}))
-        loop = AgentLoop(plan, transport=transport, clock=make_clock("lockstep", plan.period_ns),
-                         attacks=attack_placement(scenario)(agent_id), recorder=recorder,
-                         audience=(udp_audience(transport, agent_id, args.endpoints,
-                                                scenario.swarm.agents)
-                                   or zenoh_audience(transport)),
-                         monitor_lag=monitor_lag_for(scenario.clock))
+        place = attack_placement(scenario)
+        toml_text = scenario.toml()
+        for agent_id in ids:
+            plan = AgentPlan.from_scenario(scenario, agent_id)
+            transport = io.endpoints[agent_id]
+            if not args.no_record:
+                recorders[agent_id] = Recorder(
+                    out / f"uav-{agent_id}.mcap",
+                    metadata=capture_metadata(scenario.name, toml_text,
+                                              {"run_id": args.run_id, "agent": str(agent_id),
+                                               "transport": scenario.transport,
+                                               "clock": scenario.clock,
+                                               "monitor_lag": str(
+                                                   monitor_lag_for(scenario.clock))}))
+            loops.append(AgentLoop(
+                plan, transport=transport, clock=make_clock("lockstep", plan.period_ns),
+                attacks=place(agent_id), recorder=recorders.get(agent_id),
+                audience=(udp_audience(transport, agent_id, args.endpoints,
+                                       scenario.swarm.agents)
+                          or zenoh_audience(transport)),
+                monitor_lag=monitor_lag_for(scenario.clock)))
         t_peers = time.perf_counter()
-        wait_for_peers = getattr(transport, "wait_for_peers", None)
+        wait_for_peers = getattr(io, "wait_for_peers", None)
         if wait_for_peers is not None:  # zenoh: the mesh is up before we say ready
             missing = wait_for_peers(scenario.swarm.ids, PEER_TIMEOUT_S)
             if missing:
-                print(f"agent {agent_id}: peers {sorted(missing)} not seen after "
+                print(f"{name}: peers {sorted(missing)} not seen after "
                       f"{PEER_TIMEOUT_S:g} s", file=sys.stderr, flush=True)
         now = time.perf_counter()
-        print(f"agent {agent_id}: ready {now - START:.2f} s after start (imports "
+        print(f"{name}: ready {now - START:.2f} s after start (imports "
               f"{t_open - START:.2f}, transport {t_core - t_open:.2f}, core "
               f"{t_peers - t_core:.2f}, peers {now - t_peers:.2f})", file=sys.stderr, flush=True)
         gc.collect()
-        gc.freeze()  # the core's design matrices never become garbage: keep GC passes short
+        gc.freeze()  # the cores' design matrices never become garbage: keep GC passes short
         if args.no_handshake:
             epoch: int | None = time.time_ns()
         else:
@@ -171,27 +241,40 @@ def run(args: argparse.Namespace) -> int:
             epoch = _wait_go(stop)
         if epoch is None:
             return 130 if stop.is_set() else 1
-        loop.clock = make_clock(scenario.clock, plan.period_ns, epoch)
+        clock = make_clock(scenario.clock, loops[0].plan.period_ns, epoch)
+        niceness = cpu = None
         if scenario.clock == "realtime":
-            loop.niceness = _raise_priority()
+            niceness = _raise_priority()
         elif not os.environ.get("MAVGUARD_NO_PIN"):  # lockstep
-            loop.cpu = _pin_to_core(agent_id)
+            cpu = _pin_to_core(host)
+        for loop in loops:
+            loop.clock = clock
+            loop.niceness, loop.cpu = niceness, cpu
+        recipients = ({a: tuple(sorted(io.endpoints[a].neighbours)) for a in ids}
+                      if scenario.transport == "zenoh" else None)
         started = time.perf_counter()
-        ticks = run_agent(loop, stop=stop, progress=lambda k: _say(f"tick {k}"),
-                          progress_every=scenario.rate_hz,
-                          alive=None if args.no_handshake else _stdin_open)
+        ticks = run_host(loops, io, host=host,
+                         key=scenario.signing.key if scenario.signing.enabled else b"",
+                         recipients=recipients, stop=stop,
+                         progress=lambda k: _say(f"tick {k}"),
+                         progress_every=scenario.rate_hz,
+                         alive=None if args.no_handshake else _stdin_open)
         wall_s = time.perf_counter() - started
     finally:
-        summary = loop.summary(wall_time_s=wall_s) if loop is not None else None
-        if recorder is not None:
-            recorder.close()
-        transport.close()
-        if summary is not None:
+        summaries = [loop.summary(wall_time_s=wall_s) for loop in loops]
+        for rec in recorders.values():
+            rec.close()
+        for loop in loops:
+            loop.transport.close()
+        io.close()
+        if summaries:
             from bridge.runtime import write_summary
 
-            summary["transport"] = scenario.transport
-            summary["clock"] = scenario.clock
-            write_summary(out / f"uav-{agent_id}.json", summary)
+            for summary in summaries:
+                summary["transport"] = scenario.transport
+                summary["clock"] = scenario.clock
+                summary["host"] = host
+                write_summary(out / f"uav-{summary['agent']}.json", summary)
     _say(f"done {ticks}")
     return 0
 
@@ -210,8 +293,9 @@ def _thread_ids() -> list[int]:
         return [0]
 
 
-def _pin_to_core(agent_id: int) -> int | None:
-    """Lockstep: pin this agent process (every thread) to one usable core, round robin.
+def _pin_to_core(host: int) -> int | None:
+    """Lockstep: pin this host process (every thread) to one usable core, round robin
+    by host index (one agent per process: by agent id).
 
     The barrier wakes every agent at once; left alone, the scheduler tends to put the
     woken agents on the waker's core while another one idles. Measured on 2 cores next
@@ -224,7 +308,7 @@ def _pin_to_core(agent_id: int) -> int | None:
         cores = sorted(os.sched_getaffinity(0))
         if len(cores) < 2:
             return None
-        core = cores[(agent_id - 1) % len(cores)]
+        core = cores[host % len(cores)]
         for tid in _thread_ids():  # Zenoh's threads too
             os.sched_setaffinity(tid, {core})
         return core

@@ -9,10 +9,11 @@ from typing import Any
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p: argparse.ArgumentParser = subparsers.add_parser(
-        "run", help="run a scenario: one process per UAV over Zenoh or UDP",
+        "run", help="run a scenario: UAV agents in OS processes over Zenoh or UDP",
         description="Run SCENARIO (a built-in name, see `mavguard scenarios`, or a TOML file) "
-                    "with one OS process per UAV exchanging MAVLink 2 frames. Writes "
-                    "DIR/report.json and DIR/capture.mcap.")
+                    "with its UAV agents in OS processes (one or several per process) "
+                    "exchanging MAVLink 2 frames. Writes DIR/report.json and "
+                    "DIR/capture.mcap.")
     p.add_argument("scenario", metavar="SCENARIO", help="built-in name or path to a .toml file")
     p.add_argument("--out", metavar="DIR", default=None,
                    help="output directory (default runs/<scenario>-<timestamp>)")
@@ -26,8 +27,25 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         "frames back")
     p.add_argument("--no-capture", action="store_true",
                    help="do not record onboard logs / capture.mcap")
+    p.add_argument("--agents-per-process", metavar="K|auto", default="auto",
+                   type=_per_process,
+                   help="agents per host process: K, or auto (default: one process per "
+                        "core, agents spread evenly, at most 64 per process); 1 = one "
+                        "process per UAV. Results do not depend on it")
     p.add_argument("--quiet", action="store_true", help="no progress and no summary")
     return p
+
+
+def _per_process(text: str) -> int | str:
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"want a number >= 1 or auto, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"want a number >= 1 or auto, got {text!r}")
+    return value
 
 
 def run(args: argparse.Namespace) -> int:
@@ -51,5 +69,5 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_sigterm)
     result = launch(scenario, args.out, gcs=args.gcs, quiet=args.quiet,
-                    record=not args.no_capture)
+                    record=not args.no_capture, agents_per_process=args.agents_per_process)
     return result.status

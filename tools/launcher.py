@@ -181,7 +181,7 @@ def open_agent_transport(kind: str, agent_id: int, run_id: str, endpoints: str,
     if kind == "udp":
         from bridge.transport.udp import UdpTransport
 
-        addrs = [_hostport(a) for a in endpoints.split(",") if a]
+        addrs = [hostport(a) for a in endpoints.split(",") if a]
         if len(addrs) < agent_id:
             raise ConfigError(f"--endpoints lists {len(addrs)} addresses, "
                               f"need one for agent {agent_id}")
@@ -222,7 +222,7 @@ def udp_audience(transport: Any, agent_id: int, endpoints: str,
     """
     if not hasattr(transport, "set_peers"):
         return None
-    addrs = [_hostport(a) for a in endpoints.split(",") if a]
+    addrs = [hostport(a) for a in endpoints.split(",") if a]
     table = {i: addrs[i - 1] for i in range(1, agents + 1) if i <= len(addrs) and i != agent_id}
     extra = addrs[agents:]
     resolved: dict[tuple[tuple[int, ...], bool], tuple[tuple[str, int], ...]] = {}
@@ -239,7 +239,7 @@ def udp_audience(transport: Any, agent_id: int, endpoints: str,
     return audience
 
 
-def _hostport(text: str) -> tuple[str, int]:
+def hostport(text: str) -> tuple[str, int]:
     host, _, port = text.rpartition(":")
     if not host or not port.isdigit():
         raise ConfigError(f"bad endpoint {text!r} (want HOST:PORT)")
@@ -254,6 +254,8 @@ class _Mesh:
     agent_endpoints: dict[int, str]
     hub: Any = None
     gcs_endpoint: Any = None
+    host_endpoints: str = ""
+    """udp: every host's barrier socket, in host order (:mod:`bridge.barrier`)."""
 
     def close(self) -> None:
         for thing in (self.gcs_endpoint, self.hub):
@@ -262,11 +264,13 @@ class _Mesh:
                     thing.close()
 
 
-def _open_mesh(kind: str, n: int, run_id: str, gcs: bool) -> _Mesh:
+def _open_mesh(kind: str, n: int, run_id: str, gcs: bool, hosts: int = 0) -> _Mesh:
     if kind == "udp":
-        ports = free_udp_ports(n + (1 if gcs else 0))
+        ports = free_udp_ports(n + (1 if gcs else 0) + hosts)
+        host_ports, ports = ports[len(ports) - hosts:], ports[:len(ports) - hosts]
         table = ",".join(f"127.0.0.1:{p}" for p in ports)
-        mesh = _Mesh("udp", {i: table for i in range(1, n + 1)})
+        mesh = _Mesh("udp", {i: table for i in range(1, n + 1)},
+                     host_endpoints=",".join(f"127.0.0.1:{p}" for p in host_ports))
         if gcs:
             from bridge.transport.udp import UdpTransport
 
@@ -376,7 +380,7 @@ def prepare_out_dir(out: Path, scenario: Scenario, record: bool) -> Path:
 
 @dataclass
 class _Child:
-    agent_id: int
+    agent_ids: tuple[int, ...]
     proc: subprocess.Popen[bytes]
     log: IO[bytes]
     buf: bytes = b""
@@ -384,6 +388,69 @@ class _Child:
     tick: int = 0
     done: bool = False
     returncode: int | None = None
+
+    @property
+    def name(self) -> str:
+        """``agent N`` (one agent) or ``host of agents A-B``, for messages."""
+        ids = self.agent_ids
+        return f"agent {ids[0]}" if len(ids) == 1 else f"host of agents {format_ids(ids)}"
+
+    @property
+    def log_name(self) -> str:
+        return f"logs/{host_log_name(self.agent_ids)}"
+
+
+def format_ids(ids: Sequence[int]) -> str:
+    """``[1, 2, 3, 7]`` -> ``1-3,7``."""
+    parts = []
+    ids = sorted(ids)
+    start = prev = ids[0]
+    for i in [*ids[1:], None]:
+        if i is not None and i == prev + 1:
+            prev = i
+            continue
+        parts.append(f"{start}" if start == prev else f"{start}-{prev}")
+        if i is not None:
+            start = prev = i
+    return ",".join(parts)
+
+
+def host_log_name(ids: Sequence[int]) -> str:
+    """The log file of a host process: ``uav-N.log`` for one agent, ``host-A-B.log``."""
+    return f"uav-{ids[0]}.log" if len(ids) == 1 else f"host-{format_ids(ids).replace(',', '_')}.log"
+
+
+AUTO_MAX_PER_PROCESS = 64
+"""``--agents-per-process auto`` puts at most this many agents in one process."""
+
+
+def packing(n: int, per_process: int | str = "auto",
+            cores: int | None = None) -> list[tuple[int, ...]]:
+    """The agents of each host process: ids 1..n in consecutive groups.
+
+    ``per_process`` K gives groups of K (the last may be smaller). ``auto``: one process per
+    core (``os.cpu_count()``), agents spread evenly over them (groups differ by at most
+    one), and at most :data:`AUTO_MAX_PER_PROCESS` per process; with at least as many
+    cores as agents that is one process per agent. Measured on 2 cores (README,
+    Performance): fewer processes than cores leave a core idle, more make the agents
+    wait for each other's wake-ups.
+    """
+    if per_process == "auto":
+        cores = cores or os.cpu_count() or 1
+        processes = min(n, max(cores, -(-n // AUTO_MAX_PER_PROCESS)))
+        base, extra = divmod(n, processes)
+        sizes = [base + (1 if h < extra else 0) for h in range(processes)]
+    else:
+        k = int(per_process)
+        if k < 1:
+            raise ConfigError(f"--agents-per-process must be >= 1 or auto, got {k}")
+        sizes = [min(k, n - start) for start in range(0, n, k)]
+    groups = []
+    first = 1
+    for size in sizes:
+        groups.append(tuple(range(first, first + size)))
+        first += size
+    return groups
 
 
 @dataclass
@@ -428,8 +495,10 @@ def precompile_project() -> bool:
 
 def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
            gcs: str | None = None, quiet: bool = False, record: bool = True,
-           stream: IO[str] | None = None) -> LaunchResult:
-    """Run ``scenario`` with one process per agent; see the module docstring.
+           stream: IO[str] | None = None,
+           agents_per_process: int | str = "auto") -> LaunchResult:
+    """Run ``scenario`` in agent host processes (:func:`packing` of
+    ``agents_per_process``: 1 is one process per agent); see the module docstring.
 
     Once the run ends (completed, failed or interrupted), a Ctrl-C or SIGTERM does not
     stop the winding up (agents stopped, capture finished, report written): the first
@@ -445,7 +514,7 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
     end = _EndPhase(stream, record)
     try:
         return _launch(scenario, out_dir, gcs=gcs, quiet=quiet, record=record, stream=stream,
-                       end=end)  # fmt: skip
+                       end=end, agents_per_process=agents_per_process)  # fmt: skip
     except KeyboardInterrupt:
         if end.active:  # abandoned while winding up: leave no agent behind
             _kill_children(end.children)
@@ -455,7 +524,9 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
 
 
 def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, quiet: bool,
-            record: bool, stream: IO[str], end: _EndPhase) -> LaunchResult:
+            record: bool, stream: IO[str], end: _EndPhase,
+            agents_per_process: int | str = "auto") -> LaunchResult:
+    packing(scenario.swarm.agents, agents_per_process)  # a bad value fails before any file
     gcs_addr = None
     if gcs:
         from attacks.endpoints import resolve_udp
@@ -473,22 +544,25 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
     problems: list[str] = []
     timing: dict[str, float] = {}
     status = 0
-    mesh = _open_mesh(scenario.transport, n, run_id, gcs_addr is not None)
+    groups = packing(n, agents_per_process)
+    timing["processes"] = len(groups)
+    mesh = _open_mesh(scenario.transport, n, run_id, gcs_addr is not None, len(groups))
     relay = _GcsRelay(mesh.gcs_endpoint, gcs_addr) if gcs_addr is not None else None
     sel = selectors.DefaultSelector()
     live: LiveMerge | None = None
     try:
-        for agent_id in scenario.swarm.ids:
+        for host, ids in enumerate(groups):
             cmd = [sys.executable, "-m", "tools.cli", "agent", "--scenario", str(scenario_file),
-                   "--id", str(agent_id), "--out", str(out), "--transport", scenario.transport,
-                   "--clock", scenario.clock, "--run-id", run_id,
-                   "--endpoints", mesh.agent_endpoints[agent_id]]
+                   "--ids", format_ids(ids), "--host", str(host), "--out", str(out),
+                   "--transport", scenario.transport, "--clock", scenario.clock,
+                   "--run-id", run_id, "--endpoints", mesh.agent_endpoints[ids[0]],
+                   "--host-endpoints", mesh.host_endpoints]
             if not record:
                 cmd.append("--no-record")
-            log = open(out / "logs" / f"uav-{agent_id}.log", "wb")  # noqa: SIM115
+            log = open(out / "logs" / host_log_name(ids), "wb")  # noqa: SIM115
             proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                     stderr=log, cwd=_project_root(), env=_child_env())
-            child = _Child(agent_id, proc, log)
+            child = _Child(ids, proc, log)
             children.append(child)
             os.set_blocking(proc.stdout.fileno(), False)  # type: ignore[union-attr]
             sel.register(proc.stdout, selectors.EVENT_READ, child)  # type: ignore[arg-type]
@@ -538,8 +612,8 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
             return dead
 
         if show:
-            stream.write(f"{scenario.name}: starting {n} agents ({scenario.transport}, "
-                         f"{scenario.clock}) ...")
+            stream.write(f"{scenario.name}: starting {n} agents in {len(groups)} processes "
+                         f"({scenario.transport}, {scenario.clock}) ...")
             stream.flush()
         deadline = time.monotonic() + STARTUP_TIMEOUT_S + STARTUP_PER_AGENT_S * n
         while not all(c.ready for c in children):
@@ -605,7 +679,7 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
     for c in children:
         if c.returncode not in (0, None) and status == 0:
             status = 1
-            problems.append(f"agent {c.agent_id} exited with status {c.returncode}")
+            problems.append(f"{c.name} exited with status {c.returncode}")
     summaries = read_summaries(out, scenario.swarm.ids)
     missing = [i for i in scenario.swarm.ids if i not in summaries]
     if missing:
@@ -692,7 +766,7 @@ class _AgentFailed(Exception):
         for c in self.children:
             code = c.proc.poll()
             why = self.what or (f"exited with status {code}" if code is not None else "failed")
-            out.append(f"agent {c.agent_id} {why} (log: logs/uav-{c.agent_id}.log)")
+            out.append(f"{c.name} {why} (log: {c.log_name})")
         return out
 
 
@@ -959,10 +1033,20 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
     runtime["latency_p99_ms_max"] = max(lat) if lat else None
     rss = [float(s["max_rss_mb"]) for s in summaries.values() if s.get("max_rss_mb")]
     runtime["max_rss_mb"] = max(rss) if rss else None
+    hosted = {i: max(1, int(s.get("runtime", {}).get("agents_in_process") or 1))
+              for i, s in summaries.items()}
+    hosts = {(s.get("host"), hosted[i]) if s.get("host") is not None else ("agent", i)
+             for i, s in summaries.items()}
+    runtime["processes"] = len(hosts) if summaries else None
+    runtime["agents_per_process"] = max(hosted.values(), default=None)
+    per_agent_rss = [float(s["max_rss_mb"]) / hosted[i] for i, s in summaries.items()
+                     if s.get("max_rss_mb")]
+    runtime["rss_mb_per_agent"] = max(per_agent_rss) if per_agent_rss else None
     nice = [s["runtime"]["niceness"] for s in summaries.values()
             if s.get("runtime", {}).get("niceness") is not None]
     runtime["niceness"] = max(nice) if nice else None  # the least favoured agent
-    cpu = [s["cpu_run_s"] / max(s.get("ticks", 0), 1) for s in summaries.values()
+    # a host's CPU is shared by its agents (every hosted agent reports the process's)
+    cpu = [s["cpu_run_s"] / max(s.get("ticks", 0), 1) / hosted[i] for i, s in summaries.items()
            if s.get("cpu_run_s") is not None]
     runtime["cpu_ms_per_agent_tick"] = 1000 * sum(cpu) / len(cpu) if cpu else None
     ticks_done = [s.get("ticks", 0) for s in summaries.values()]

@@ -65,6 +65,10 @@ class UdpTransport(TransportBase):
         """The bound ``(host, port)``."""
         return self._address
 
+    def fileno(self) -> int:
+        """The socket's file descriptor (for a host waiting on several sockets at once)."""
+        return self._sock.fileno()
+
     @property
     def peers(self) -> tuple[Address, ...]:
         return self._peers

@@ -47,7 +47,7 @@ drains from the calling thread (``try_recv``), blocking in the channel's
 nor wait for the GIL: a Python callback runs on a thread of zenoh-python's
 own per sample (its GIL hand-offs: 19-20 context switches per process and
 lockstep tick, against 6-8). The channel's ``recv()`` has no timeout: a small
-timer thread (:class:`_Waker`) puts an empty sample on a session-local key
+timer thread (:class:`ReceiveTimer`) puts an empty sample on a session-local key
 matching the subscription (``uav/wake/tx``, never sent to other sessions)
 when an armed deadline passes; empty samples carry no frame and are dropped
 (so is an empty ``send``). The timer sleeps towards the earliest armed
@@ -107,7 +107,7 @@ WAKE_SYSID = "wake"
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 
-def _check_run_id(run_id: str) -> str:
+def check_run_id(run_id: str) -> str:
     if not _RUN_ID.match(run_id):
         raise ConfigError(f"run id must be letters, digits, '_', '.', '-': got {run_id!r}")
     return run_id
@@ -115,28 +115,28 @@ def _check_run_id(run_id: str) -> str:
 
 def keyexpr(run_id: str, sysid: int) -> str:
     """Key expression agent ``sysid`` publishes its frames on."""
-    return f"{KEY_ROOT}/{_check_run_id(run_id)}/uav/{int(sysid)}/tx"
+    return f"{KEY_ROOT}/{check_run_id(run_id)}/uav/{int(sysid)}/tx"
 
 
 def subscription_keyexpr(run_id: str) -> str:
     """Key expression every agent of run ``run_id`` subscribes to."""
-    return f"{KEY_ROOT}/{_check_run_id(run_id)}/uav/*/tx"
+    return f"{KEY_ROOT}/{check_run_id(run_id)}/uav/*/tx"
 
 
 def keyexpr_wake(run_id: str) -> str:
     """Session-local key the receive timer wakes ``recv`` on (matches
     :func:`subscription_keyexpr`; its publisher never reaches other sessions)."""
-    return f"{KEY_ROOT}/{_check_run_id(run_id)}/uav/{WAKE_SYSID}/tx"
+    return f"{KEY_ROOT}/{check_run_id(run_id)}/uav/{WAKE_SYSID}/tx"
 
 
 def wide_keyexpr(run_id: str, sysid: int | str = "*") -> str:
     """Key expression of agent ``sysid``'s swarm-wide frames (``*``: everybody's)."""
-    return f"{KEY_ROOT}/{_check_run_id(run_id)}/uav/{sysid}/wide"
+    return f"{KEY_ROOT}/{check_run_id(run_id)}/uav/{sysid}/wide"
 
 
 def liveliness_keyexpr(run_id: str, sysid: int | str = "*") -> str:
     """Liveliness token of agent ``sysid`` (``*``: all agents of the run)."""
-    return f"{KEY_ROOT}/{_check_run_id(run_id)}/alive/{sysid}"
+    return f"{KEY_ROOT}/{check_run_id(run_id)}/alive/{sysid}"
 
 
 def zenoh_config(
@@ -218,7 +218,7 @@ class ZenohTransport(TransportBase):
         also: Sequence[int] = (),
     ) -> None:
         super().__init__()
-        self.run_id = _check_run_id(run_id)
+        self.run_id = check_run_id(run_id)
         self.sysid = int(sysid)
         self.key = keyexpr(run_id, sysid)
         if mode == "peer" and not listen:
@@ -242,7 +242,7 @@ class ZenohTransport(TransportBase):
         self._wide_pub: Any = None
         self._fifo: Any = None
         self._wake_pub: Any = None
-        self._waker: _Waker | None = None
+        self._waker: ReceiveTimer | None = None
         try:
             if self.neighbours is None:
                 # one channel drained by recv(); local samples are the timer's wakes only
@@ -252,7 +252,7 @@ class ZenohTransport(TransportBase):
                 self._subs.append(self._fifo)
                 self._wake_pub = self.session.declare_publisher(
                     keyexpr_wake(run_id), allowed_destination=zenoh.Locality.SESSION_LOCAL)
-                self._waker = _Waker(self._wake_pub)
+                self._waker = ReceiveTimer(self._wake_pub)
             else:
                 for k in sorted(self.neighbours | {int(j) for j in also}):
                     self._subs.append(self.session.declare_subscriber(
@@ -399,11 +399,11 @@ class ZenohTransport(TransportBase):
         for entity in (self._token, self._alive_sub, self._tx_pub, self._wide_pub,
                        self._wake_pub, *self._subs):
             if entity is not None:
-                _undeclare(entity)
+                undeclare(entity)
         self.session.close()
 
 
-class _Waker:
+class ReceiveTimer:
     """Timer thread of the FIFO receive path: puts an empty sample on ``publisher``
     (session-local, matched by the receive subscription) once an armed deadline
     has passed, so a ``recv()`` blocked in the channel returns.
@@ -469,7 +469,7 @@ class _Waker:
             cond.release()
 
 
-def _undeclare(entity: Any) -> None:
+def undeclare(entity: Any) -> None:
     try:
         entity.undeclare()
     except Exception:  # already gone with the session

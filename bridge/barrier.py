@@ -1,0 +1,135 @@
+"""The lockstep barrier between agent hosts: one marker per host and tick.
+
+An agent host is one OS process running several agents (``mavguard run
+--agents-per-process``; one agent per process is a host of one). In lockstep every
+agent must know, for tick ``k``, that every live agent of the swarm has passed tick ``k``
+(removal counts accusations of agents two hops away, so they must be consumed at a fixed
+tick). Each agent's ``MAVGUARD_TICK(k)`` travels only with frames it actually sends:
+
+* to its neighbours (and a ground-station relay) with every frame of the tick;
+* to everybody else only in a tick with swarm-wide frames (accusations, graph changes,
+  held-data corrections), after them.
+
+For the rest, after all its agents broadcast tick ``k`` the host sends **one host marker**
+to every other host: for each of its agents, that it passed tick ``k``, whether it sent
+swarm-wide frames (then everybody got its own marker) and the agents it sent every frame
+to. A receiving agent then waits for the real marker of exactly those senders that sent it
+something, and takes the host marker as the marker of the others. The cost of the barrier
+per tick is ``hosts x (hosts - 1)`` host markers plus the neighbours' traffic, not
+``agents x (agents - 1)`` markers. Consumption stays per sender and per complete group of
+frames (``bridge.runtime._due``), so the order in which host markers and agents' frames
+arrive over different sockets never changes what a tick consumes.
+
+Wire format (little-endian; not a MAVLink frame: it belongs to no vehicle, travels on the
+hosts' own sockets or keys and is never recorded nor delivered to an agent)::
+
+    b"MGHM"  u8 version  u16 host  u32 tick  u16 count
+    count x (u8 agent  u8 flags (bit 0: swarm-wide)  u8 n  n x u8 recipient)
+    [16-byte HMAC-SHA256 of all of the above, when the swarm signs]
+
+A marker that does not parse, or whose HMAC does not verify, is counted and dropped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import struct
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+
+MAGIC = b"MGHM"
+VERSION = 1
+_HEAD = struct.Struct("<4sBHIH")
+_MAC_LEN = 16
+WIDE = 0x01
+
+
+@dataclass(frozen=True)
+class AgentMark:
+    """One agent's line in a host marker."""
+
+    agent: int
+    wide: bool
+    """It sent swarm-wide frames, hence its own marker, to every agent."""
+    recipients: tuple[int, ...]
+    """The agents it sent every frame of the tick to."""
+
+
+@dataclass(frozen=True)
+class HostMarker:
+    """Host ``host`` passed ``tick`` with the agents of ``marks``."""
+
+    host: int
+    tick: int
+    marks: tuple[AgentMark, ...]
+
+
+def encode(marker: HostMarker, key: bytes = b"") -> bytes:
+    """The marker's bytes; with ``key`` (the swarm's signing key) an HMAC follows."""
+    parts = [_HEAD.pack(MAGIC, VERSION, marker.host, marker.tick, len(marker.marks))]
+    for m in marker.marks:
+        parts.append(bytes((m.agent, WIDE if m.wide else 0, len(m.recipients),
+                            *m.recipients)))
+    body = b"".join(parts)
+    if key:
+        body += hmac.new(key, body, hashlib.sha256).digest()[:_MAC_LEN]
+    return body
+
+
+def decode(data: bytes, key: bytes = b"") -> HostMarker | None:
+    """The marker in ``data``; None when it does not parse or its HMAC does not verify."""
+    if key:
+        if len(data) < _HEAD.size + _MAC_LEN:
+            return None
+        data, mac = data[:-_MAC_LEN], data[-_MAC_LEN:]
+        if not hmac.compare_digest(mac, hmac.new(key, data, hashlib.sha256).digest()[:_MAC_LEN]):
+            return None
+    if len(data) < _HEAD.size:
+        return None
+    magic, version, host, tick, count = _HEAD.unpack_from(data)
+    if magic != MAGIC or version != VERSION:
+        return None
+    off = _HEAD.size
+    marks = []
+    for _ in range(count):
+        if off + 3 > len(data):
+            return None
+        agent, flags, n = data[off], data[off + 1], data[off + 2]
+        end = off + 3 + n
+        if end > len(data):
+            return None
+        marks.append(AgentMark(agent, bool(flags & WIDE), tuple(data[off + 3:end])))
+        off = end
+    if off != len(data):
+        return None
+    return HostMarker(host, tick, tuple(marks))
+
+
+def covered(marker: HostMarker, receivers: Iterable[int]) -> dict[int, list[int]]:
+    """Per receiving agent: the senders of ``marker`` it need not wait for (they sent it
+    nothing for the tick), to hand to ``AgentLoop.host_mark``."""
+    quiet = [m for m in marker.marks if not m.wide]
+    to: dict[int, set[int]] = {}
+    for m in quiet:
+        for r in m.recipients:
+            to.setdefault(r, set()).add(m.agent)
+    out = {}
+    for r in receivers:
+        got = to.get(r)
+        out[r] = [m.agent for m in quiet if m.agent != r and (got is None or m.agent not in got)]
+    return out
+
+
+def marks_of(loops: Sequence[object],
+             recipients: Mapping[int, tuple[int, ...]] | None = None) -> tuple[AgentMark, ...]:
+    """The lines of a host marker for ``loops`` (``AgentLoop`` objects) after their
+    broadcast; ``recipients`` overrides what an agent sent every frame to (Zenoh: the
+    agents subscribed to its frames, which do not change with removals)."""
+    out = []
+    for loop in loops:
+        agent = loop.id  # type: ignore[attr-defined]
+        sent_to = (recipients[agent] if recipients is not None and agent in recipients
+                   else loop.sent_to)  # type: ignore[attr-defined]
+        out.append(AgentMark(agent, bool(loop.sent_wide), tuple(sent_to)))  # type: ignore[attr-defined]
+    return tuple(out)

@@ -1,0 +1,196 @@
+"""An agent host: several agents (:class:`bridge.runtime.AgentLoop`) driven by one thread.
+
+``mavguard run --agents-per-process K`` starts one host process per K agents; one agent
+per process is a host of one. Every hosted agent stays a whole MAVLink endpoint: its own
+sysid, ``Link`` (sequence numbers, signing stream), attack chains, onboard log and
+transport endpoint (its own UDP socket, or its own Zenoh publishers on the host's
+session). Frames between two agents of one host go through the transport like any
+other; only the barrier's bookkeeping is shared (:mod:`bridge.barrier`).
+
+Per tick ``k`` (:func:`run_host`):
+
+1. every agent broadcasts (in id order);
+2. lockstep: the host marks its own agents' progress in the others' barriers and sends
+   its host marker to the other hosts;
+3. it waits, on every agent endpoint and the host channel at once (:class:`HostIO`), until
+   no agent waits for anything (lockstep: every live agent of the swarm; realtime: the
+   agents' neighbours, or the consume deadline);
+4. every agent consumes tick ``k`` and steps.
+
+Lockstep timeouts and marker re-sends are those of one agent per process (each agent gives
+up on the senders it still waits for after ``lockstep_timeout_s``), so results do not
+depend on the packing.
+"""
+
+from __future__ import annotations
+
+import resource
+import select
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, Protocol
+
+from bridge import barrier
+from bridge.runtime import AgentLoop, StopFlag
+
+SLICE_S = 0.05
+"""Longest single wait: stop flags and the launcher are checked at least this often."""
+
+
+class HostIO(Protocol):
+    """What a host waits on: its agents' endpoints and the host channel."""
+
+    def send_marker(self, data: bytes) -> None:
+        """Send a host marker to every other host."""
+        ...
+
+    def poll(self, timeout_s: float) -> tuple[Sequence[int], list[bytes]]:
+        """Wait up to ``timeout_s`` for anything; returns the agents whose endpoint has
+        something to read (their ``transport.recv(0)`` will return it) and the host
+        markers received."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class UdpHostIO:
+    """A host over UDP: the agents' own sockets plus one host socket for host markers.
+
+    Parameters
+    ----------
+    channel
+        The host socket (a :class:`bridge.transport.udp.UdpTransport` whose peers are the
+        other hosts' sockets).
+    agents
+        Agent id -> its :class:`~bridge.transport.udp.UdpTransport`.
+    """
+
+    def __init__(self, channel: Any, agents: Mapping[int, Any]) -> None:
+        self.channel = channel
+        self._poll = select.epoll()
+        self._by_fd: dict[int, int] = {}
+        for agent, transport in agents.items():
+            fd = transport.fileno()
+            self._by_fd[fd] = agent
+            self._poll.register(fd, select.EPOLLIN)
+        self._channel_fd = channel.fileno()
+        self._poll.register(self._channel_fd, select.EPOLLIN)
+
+    def send_marker(self, data: bytes) -> None:
+        self.channel.send(data)
+
+    def poll(self, timeout_s: float) -> tuple[Sequence[int], list[bytes]]:
+        events = self._poll.poll(max(0.0, timeout_s))
+        ready = []
+        markers: list[bytes] = []
+        for fd, _ in events:
+            if fd == self._channel_fd:
+                markers = self.channel.recv(0.0)
+            else:
+                ready.append(self._by_fd[fd])
+        return ready, markers
+
+    def close(self) -> None:
+        self._poll.close()
+        self.channel.close()
+
+
+def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
+             key: bytes = b"", recipients: Mapping[int, tuple[int, ...]] | None = None,
+             stop: StopFlag | None = None,
+             progress: Callable[[int], None] | None = None, progress_every: int = 0,
+             alive: Callable[[], bool] | None = None) -> int:
+    """Run the hosted ``loops`` for their plan's ticks (or until ``stop``); returns ticks done.
+
+    ``host`` is this host's index (in its markers), ``key`` the swarm's signing key (host
+    markers carry an HMAC when it is set), ``recipients`` what each agent's frames reach
+    when the transport decides it (Zenoh subscriptions) rather than the agent.
+    """
+    if not loops:
+        return 0
+    plan = loops[0].plan
+    clock = loops[0].clock
+    realtime = clock.realtime
+    by_id = {loop.id: loop for loop in loops}
+    ids = list(by_id)
+    timeout_ns = int(plan.lockstep_timeout_s * 1e9)
+    resend_ns = min(timeout_ns // 4, 250_000_000)
+    grace_ns = plan.period_ns // 4
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    for loop in loops:
+        loop.cpu_at_start = usage.ru_utime + usage.ru_stime
+        loop.switches_at_start = (usage.ru_nvcsw, usage.ru_nivcsw)
+        loop.hosted = len(loops)
+    rejected = 0
+    ticks_done = 0
+    for tick in range(plan.ticks):
+        if stop is not None and stop.is_set():
+            break
+        if alive is not None and tick % plan.rate_hz == 0 and tick and not alive():
+            break
+        late = clock.wait_tick(tick)
+        for loop in loops:
+            if late > plan.period_ns // 2:
+                loop.counters.late_ticks += 1
+            loop.broadcast(tick)
+        marker_bytes = b""
+        if not realtime:
+            own = barrier.HostMarker(host, tick, barrier.marks_of(loops, recipients))
+            for agent, senders in barrier.covered(own, ids).items():
+                by_id[agent].host_mark(tick, senders)
+            marker_bytes = barrier.encode(own, key)
+            io.send_marker(marker_bytes)
+        deadline = clock.deadline_ns(tick)
+        started = clock.wall_ns()
+        if deadline is not None:  # as run_agent: a late tick still gets a quarter period
+            deadline = max(deadline, started + grace_ns)
+        for loop in loops:
+            loop.pump(0.0)
+        pending = {loop.id for loop in loops if loop.waiting_for(tick)}
+        resent = False
+        while pending:
+            now = clock.wall_ns()
+            if deadline is not None:
+                if now >= deadline:
+                    break
+                wait_s = min(SLICE_S, (deadline - now) / 1e9)
+            else:
+                if now - started >= timeout_ns:
+                    for agent in sorted(pending):
+                        loop = by_id[agent]
+                        loop.give_up_on(loop.waiting_for(tick), tick)
+                    break
+                if not resent and now - started >= resend_ns:
+                    # a marker lost at start-up must not cost the timeout
+                    for agent in sorted(pending):
+                        by_id[agent].send_marker(tick)
+                        by_id[agent].counters.marker_resends += 1
+                    io.send_marker(marker_bytes)
+                    resent = True
+                if stop is not None and stop.is_set():
+                    break
+                wait_s = min(SLICE_S, (timeout_ns - (now - started)) / 1e9)
+            ready, markers = io.poll(wait_s)
+            touched = set(ready)
+            for agent in ready:
+                by_id[agent].pump(0.0)
+            for data in markers:
+                got = barrier.decode(data, key)
+                if got is None:
+                    rejected += 1
+                    continue
+                if got.host == host:
+                    continue
+                for agent, senders in barrier.covered(got, ids).items():
+                    by_id[agent].host_mark(got.tick, senders)
+                touched.update(pending)
+            for agent in touched & pending:
+                if not by_id[agent].waiting_for(tick):
+                    pending.discard(agent)
+        for loop in loops:
+            loop.consume_and_step(tick)
+        ticks_done = tick + 1
+        if progress is not None and progress_every and ticks_done % progress_every == 0:
+            progress(ticks_done)
+    for loop in loops:
+        loop.counters.host_markers_rejected = rejected
+    return ticks_done

@@ -1,0 +1,264 @@
+"""Zenoh for an agent host: one session per host process, one endpoint per hosted agent.
+
+Each hosted agent has its own publishers (``uav/{id}/tx`` for every frame it sends,
+``uav/{id}/wide`` for its swarm-wide frames again, :mod:`bridge.transport.zenoh` key
+expressions) and its own receive queue; the host holds the session and **one**
+subscriber on ``mavguard/{run_id}/**`` whose samples its thread drains from a zenoh
+``FifoChannel`` (zenoh's threads never run Python) and sorts by key:
+
+* ``uav/{j}/tx`` goes to the hosted agents that have ``j`` as a neighbour in the
+  scenario's graph (the agents' subscriptions; they do not change with removals), and to
+  every hosted agent when ``j`` is no agent of the swarm (a ground-station relay, a
+  stranger: the receivers count what they get);
+* ``uav/{j}/wide`` goes to the hosted agents that do not have ``j`` as a neighbour (the
+  others got those frames on ``tx``);
+* ``host/{h}/tick`` are host markers (:mod:`bridge.barrier`), handed to the host;
+* the session-local wake key of the receive timer carries nothing.
+
+Publications reach the host's own subscriber too (``allowed_destination`` is not
+restricted), so two agents of one host exchange their frames through Zenoh like any
+others; an agent's own frames are not queued for it. Liveliness: one token per hosted
+agent (``alive/{id}``), so :meth:`ZenohHost.wait_for_peers` works as with one agent per
+process.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+import zenoh
+
+from agents.errors import TransportError
+from bridge.transport.base import TransportBase
+from bridge.transport.zenoh import (
+    DEFAULT_PEER_LISTEN,
+    FIFO_CAPACITY,
+    KEY_ROOT,
+    ZENOH_RUNTIME,
+    ReceiveTimer,
+    check_run_id,
+    keyexpr,
+    keyexpr_wake,
+    liveliness_keyexpr,
+    open_session,
+    undeclare,
+    wide_keyexpr,
+    zenoh_config,
+)
+
+
+def host_keyexpr(run_id: str, host: int | str = "*") -> str:
+    """Key expression of host ``host``'s markers (``*``: every host's)."""
+    return f"{KEY_ROOT}/{check_run_id(run_id)}/host/{host}/tick"
+
+
+class ZenohEndpoint(TransportBase):
+    """One hosted agent's transport: its publishers and its receive queue.
+
+    ``recv`` never blocks: the host waits for the whole host (:meth:`ZenohHost.poll`) and
+    fills the queues."""
+
+    def __init__(self, host: ZenohHost, sysid: int, neighbours: frozenset[int]) -> None:
+        super().__init__()
+        self.sysid = sysid
+        self.neighbours = neighbours
+        self.queue: deque[bytes] = deque()
+        block = zenoh.CongestionControl.BLOCK
+        session = host.session
+        self._tx_pub = session.declare_publisher(keyexpr(host.run_id, sysid),
+                                                 congestion_control=block, express=False)
+        self._wide_pub = session.declare_publisher(wide_keyexpr(host.run_id, sysid),
+                                                   congestion_control=block, express=False)
+        self._publisher = self._tx_pub
+        self._token = session.liveliness().declare_token(liveliness_keyexpr(host.run_id, sysid))
+
+    def use_wide(self, wide: bool) -> None:
+        """Send the next frames on the ``wide`` key (True) or the ``tx`` key (False)."""
+        self._publisher = self._wide_pub if wide else self._tx_pub
+
+    def send(self, data: bytes) -> None:
+        if self.closed:
+            raise TransportError("send on a closed Zenoh endpoint")
+        try:
+            self._publisher.put(data)
+        except Exception as exc:
+            raise TransportError(f"Zenoh put failed: {exc}") from exc
+        self.frames_sent += 1
+
+    def recv(self, timeout_s: float, want: int = 1) -> list[bytes]:
+        if self.closed:
+            raise TransportError("recv on a closed Zenoh endpoint")
+        q = self.queue
+        popleft = q.popleft
+        out = [popleft() for _ in range(len(q))]
+        self.frames_received += len(out)
+        return out
+
+    def close(self) -> None:
+        if not self.closed:
+            super().close()
+            for entity in (self._token, self._tx_pub, self._wide_pub):
+                undeclare(entity)
+
+
+class ZenohHost:
+    """The Zenoh session of one agent host (see the module docstring).
+
+    Parameters
+    ----------
+    run_id
+        The run's key space.
+    host
+        This host's index (its marker key).
+    agents
+        Hosted agent id -> its neighbours in the scenario's graph.
+    members
+        Every agent id of the swarm.
+    listen, connect, mode
+        As :class:`bridge.transport.zenoh.ZenohTransport`.
+    lockstep
+        Zenoh's runtimes on one thread (:data:`bridge.transport.zenoh.ZENOH_RUNTIME`), as
+        a lockstep agent process.
+    """
+
+    def __init__(self, run_id: str, host: int, agents: Mapping[int, Iterable[int]],
+                 members: Sequence[int], *, listen: Sequence[str] = (),
+                 connect: Sequence[str] = (), mode: str = "peer",
+                 lockstep: bool = True) -> None:
+        self.run_id = check_run_id(run_id)
+        self.host = int(host)
+        if mode == "peer" and not listen:
+            listen = [DEFAULT_PEER_LISTEN]
+        self.session = open_session(zenoh_config(mode, listen, connect),
+                                    ZENOH_RUNTIME if lockstep else None)
+        self.endpoints: dict[int, ZenohEndpoint] = {}
+        self._alive: set[int] = set()
+        self._alive_changed = threading.Condition()
+        self._markers: list[bytes] = []
+        self._closed = False
+        self._waker: ReceiveTimer | None = None
+        try:
+            self._fifo = self.session.declare_subscriber(
+                f"{KEY_ROOT}/{self.run_id}/**", zenoh.handlers.FifoChannel(FIFO_CAPACITY))
+            self._wake_pub = self.session.declare_publisher(
+                keyexpr_wake(run_id), allowed_destination=zenoh.Locality.SESSION_LOCAL)
+            self._waker = ReceiveTimer(self._wake_pub)
+            self._marker_pub = self.session.declare_publisher(
+                host_keyexpr(run_id, self.host), congestion_control=zenoh.CongestionControl.BLOCK,
+                express=False, allowed_destination=zenoh.Locality.REMOTE)
+            self._alive_sub = self.session.liveliness().declare_subscriber(
+                liveliness_keyexpr(run_id), self._on_alive, history=True)
+            nbrs = {int(a): frozenset(int(j) for j in n) for a, n in agents.items()}
+            for a in sorted(nbrs):
+                self.endpoints[a] = ZenohEndpoint(self, a, nbrs[a])
+        except Exception as exc:
+            self.close()
+            raise TransportError(f"cannot declare Zenoh entities: {exc}") from exc
+        # routing tables: key expression -> the queues (and agent ids) a sample goes to
+        self._routes: dict[str, tuple[tuple[deque[bytes], ...], tuple[int, ...]]] = {}
+        for j in members:
+            tx = [a for a in nbrs if j in nbrs[a] and a != j]
+            wide = [a for a in nbrs if j not in nbrs[a] and a != j]
+            self._routes[keyexpr(run_id, j)] = self._route(tx)
+            self._routes[wide_keyexpr(run_id, j)] = self._route(wide)
+        self._routes[keyexpr_wake(run_id)] = ((), ())
+        self._everyone = self._route(list(nbrs))
+        self._tx_prefix = f"{KEY_ROOT}/{self.run_id}/uav/"
+        self._host_prefix = f"{KEY_ROOT}/{self.run_id}/host/"
+
+    def _route(self, agents: Sequence[int]) -> tuple[tuple[deque[bytes], ...], tuple[int, ...]]:
+        return (tuple(self.endpoints[a].queue for a in agents), tuple(agents))
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            sysid = int(str(sample.key_expr).rsplit("/", 1)[1])
+        except ValueError:
+            return
+        with self._alive_changed:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(sysid)
+            else:
+                self._alive.discard(sysid)
+            self._alive_changed.notify_all()
+
+    def wait_for_peers(self, sysids: Iterable[int], timeout_s: float) -> frozenset[int]:
+        """Wait until every agent in ``sysids`` is alive (hosted ones included); returns
+        those still missing."""
+        wanted = set(sysids)
+        deadline = time.monotonic() + timeout_s
+        with self._alive_changed:
+            while not wanted <= self._alive:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._alive_changed.wait(left)
+            return frozenset(wanted - self._alive)
+
+    def send_marker(self, data: bytes) -> None:
+        try:
+            self._marker_pub.put(data)
+        except Exception as exc:
+            raise TransportError(f"Zenoh put failed: {exc}") from exc
+
+    def _take(self, sample: Any, ready: set[int]) -> None:
+        payload = sample.payload.to_bytes()
+        if not payload:  # a timer wake
+            return
+        key = str(sample.key_expr)
+        route = self._routes.get(key)
+        if route is None:
+            if key.startswith(self._host_prefix):
+                self._markers.append(payload)
+                return
+            if not (key.startswith(self._tx_prefix) and key.endswith("/tx")):
+                return  # a key of the run this host has no use for
+            route = self._everyone  # a sender that is no agent of the swarm
+        queues, agents = route
+        for q in queues:
+            q.append(payload)
+        ready.update(agents)
+
+    def poll(self, timeout_s: float) -> tuple[Sequence[int], list[bytes]]:
+        """Sort what arrived into the endpoints' queues, waiting up to ``timeout_s`` for the
+        first sample; returns the agents that got frames and the host markers."""
+        sub = self._fifo
+        try_recv = sub.try_recv
+        ready: set[int] = set()
+        while (sample := try_recv()) is not None:
+            self._take(sample, ready)
+        if not ready and not self._markers and timeout_s > 0 and self._waker is not None:
+            deadline = time.monotonic() + timeout_s
+            self._waker.arm(deadline)
+            try:
+                while not ready and not self._markers:
+                    try:
+                        sample = sub.recv()
+                    except Exception:  # the subscriber went away (closed session)
+                        break
+                    self._take(sample, ready)
+                    while (sample := try_recv()) is not None:
+                        self._take(sample, ready)
+                    if time.monotonic() >= deadline:
+                        break
+            finally:
+                self._waker.disarm()
+        markers, self._markers = self._markers, []
+        return sorted(ready), markers
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if self._waker is not None:
+            self._waker.stop()
+        for ep in self.endpoints.values():
+            ep.close()
+        for name in ("_alive_sub", "_marker_pub", "_wake_pub", "_fifo"):
+            entity = getattr(self, name, None)
+            if entity is not None:
+                undeclare(entity)
+        self.session.close()
