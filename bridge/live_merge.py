@@ -71,6 +71,10 @@ class LiveMerge:
         ``out`` by :meth:`finish`.
     metadata : the capture's metadata records, or a function that returns them (called
         on the live thread).
+    scene : a :class:`bridge.scene.SceneConfig`: once merged, the capture also gets the
+        Foxglove scene, log and location channels (:func:`bridge.scene_capture.
+        add_scene_channels`; a failure there is kept in ``scene_error`` and leaves the
+        merged capture as it was). None (default): the capture is the merge alone.
 
     Construct once the writers have opened their logs; call :meth:`finish` once every
     writer is gone (exited or killed), from the thread that constructed it. The live
@@ -89,6 +93,7 @@ class LiveMerge:
         compression: str = "zstd",
         chunk_size: int = 1 << 20,
         poll_s: float = POLL_S,
+        scene: Any = None,
     ) -> None:
         self.inputs = [Path(p) for p in inputs]
         self.out = Path(out)
@@ -108,6 +113,11 @@ class LiveMerge:
         """What :func:`lower_thread_priority` got for the live thread."""
         self.how = ""
         """After :meth:`finish`: ``"live"``, or why the logs were merged at the end."""
+        self.scene = scene
+        self.scene_added: Any = None
+        """After :meth:`finish` with ``scene``: the :class:`bridge.scene_capture.SceneAdded`."""
+        self.scene_error = ""
+        """After :meth:`finish` with ``scene``: why the scene channels are missing, if so."""
         self._thread = threading.Thread(target=self._run, name="live-merge", daemon=True)
         self._thread.start()
 
@@ -144,11 +154,23 @@ class LiveMerge:
 
     def finish(self, timeout_s: float = STOP_TIMEOUT_S) -> Any:
         """Stop the live copy, copy the rest, close the capture; the
-        :class:`~bridge.recorder.MergeResult` (``out`` is the capture).
+        :class:`~bridge.recorder.MergeResult` (``out`` is the capture; its ``messages``
+        count the merged messages, without the scene channels).
 
         Warns (:class:`~bridge.recorder.CaptureTruncatedWarning`) about missing and
         truncated logs, as ``merge`` does. Call once every writer is gone.
         """
+        result = self._finish(timeout_s)
+        if self.scene is not None:
+            from bridge.scene_capture import add_scene_channels
+
+            try:
+                self.scene_added = add_scene_channels(result.out, self.scene)
+            except Exception as exc:  # noqa: BLE001 - the merged capture stays as it is
+                self.scene_error = f"scene channels not added: {exc!r}"
+        return result
+
+    def _finish(self, timeout_s: float) -> Any:
         from bridge.recorder import merge, present_inputs, warn_inputs
 
         self._ended.set()

@@ -1,0 +1,162 @@
+"""The Foxglove scene written into a capture: :func:`add_scene_channels`.
+
+A post-pass over a finished ``capture.mcap``: it reads every message, feeds the
+capture's own records to a :class:`bridge.scene.SceneTracker` (``/uav/{id}/truth``
+positions, or ``/uav/{id}/state`` where an agent has no truth; ``decision`` and
+``alarm`` events; ``/swarm/graph`` removals; ``/attack/truth``; STATUSTEXT frames of
+``/uav/{id}/tx``) and writes the capture again with the scene, log and location
+channels (:mod:`bridge.scene` topics, JSON with the well-known schema names)
+interleaved in log-time order. Every original message is copied unchanged, with the
+same topics, channel ids, metadata and times; replay, report and capture-info read the
+result as before (they skip topics they do not know). Opening the capture in Foxglove
+then shows the 3D swarm, the map and the alert log without a server.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from bridge.scene import FOXGLOVE_SCHEMAS, LOG_TOPIC, SCENE_TOPIC, SceneConfig, SceneTracker
+
+__all__ = ["SceneAdded", "add_scene_channels", "scene_schema_of"]
+
+MSGID_STATUSTEXT = 253
+
+
+@dataclass(frozen=True)
+class SceneAdded:
+    """What :func:`add_scene_channels` wrote: messages copied and added per topic kind."""
+
+    path: Path
+    copied: int
+    scenes: int
+    logs: int
+    locations: int
+    complete: bool
+
+
+def scene_schema_of(topic: str) -> str:
+    """The well-known schema name of a scene topic."""
+    if topic == SCENE_TOPIC:
+        return "foxglove.SceneUpdate"
+    if topic == LOG_TOPIC:
+        return "foxglove.Log"
+    return "foxglove.LocationFix"
+
+
+def _statustexts(data: bytes) -> list[tuple[int, int, str]]:
+    """``(sysid, severity, text)`` of the STATUSTEXT frames in ``data`` (raw frames)."""
+    from bridge import codec
+
+    out = []
+    for item in codec.parse_frames(data):
+        if item.status == 0 and item.msgid == MSGID_STATUSTEXT:
+            try:
+                msg = codec.decode_frame(item.raw)
+            except Exception:  # noqa: BLE001 - a broken frame is not an alert
+                continue
+            out.append((item.sysid, int(msg.severity), codec.statustext_from_messages([msg])))
+    return out
+
+
+class _CaptureFeed:
+    """A capture's records -> the tracker's messages."""
+
+    def __init__(self, config: SceneConfig) -> None:
+        self.tracker = SceneTracker(config)
+        self._truth: set[int] = set()
+
+    def feed(self, topic: str, data: bytes, t_ns: int) -> list[tuple[str, int, dict[str, Any]]]:
+        parts = topic.split("/")
+        tr = self.tracker
+        if topic == "/swarm/graph":
+            body = json.loads(data)
+            return tr.on_removed(t_ns, int(body["observer"]), int(body["removed_node"]))
+        if topic == "/attack/truth":
+            body = json.loads(data)
+            return tr.on_attack(t_ns, str(body.get("kind", "?")), int(body.get("target", 0)),
+                                bool(body.get("active", 1)))
+        if len(parts) != 4 or parts[1] != "uav" or not parts[2].isdigit():
+            return []
+        agent, family = int(parts[2]), parts[3]
+        if family == "truth" or (family == "state" and agent not in self._truth):
+            if family == "truth":
+                self._truth.add(agent)
+            body = json.loads(data)
+            tr.on_position(agent, (body["x"], body["y"], body.get("z", 0.0)))
+        elif family == "decision":
+            body = json.loads(data)
+            event = body.get("event")
+            if event == "decision":
+                return tr.on_decision(t_ns, agent, int(body["suspect"]),
+                                      str(body.get("class", "unknown")))
+            if event == "alarm":
+                return tr.on_alarm(t_ns, agent, str(body.get("kind", "")))
+        elif family == "tx" and b"\xfd" in data:
+            out: list[tuple[str, int, dict[str, Any]]] = []
+            for sysid, severity, text in _statustexts(data):
+                out += tr.on_statustext(t_ns, sysid, severity, text)
+            return out
+        return []
+
+
+def add_scene_channels(capture: str | Path, config: SceneConfig) -> SceneAdded:
+    """Write the scene, log and location channels into ``capture`` (in place: the new
+    file is written next to it and renamed over it).
+
+    A truncated capture is read up to its cut (``complete`` False) and rewritten whole:
+    what it held stays, with the scene up to the cut.
+
+    Raises
+    ------
+    CaptureError
+        When ``capture`` is not a readable capture (it is then left as it was).
+    """
+    from mcap.records import Schema
+
+    from bridge.recorder import CaptureContents, Recorder, read_capture
+
+    capture = Path(capture)
+    part = capture.with_name(capture.name + ".scene")
+    info = CaptureContents(capture)
+    messages = read_capture(capture, info)
+    first = next(messages, None)  # reads the metadata records ahead of the first message
+    feed = _CaptureFeed(config)
+    schemas = {name: Schema(id=0, name=name, encoding="jsonschema",
+                             data=json.dumps(body).encode())
+               for name, body in FOXGLOVE_SCHEMAS.items()}
+    counts = {SCENE_TOPIC: 0, LOG_TOPIC: 0, "location": 0}
+    copied = 0
+    try:
+        with Recorder(part, metadata=info.metadata, compression="zstd",
+                      chunk_size=1 << 20) as rec:
+            def write(out: list[tuple[str, int, dict[str, Any]]]) -> None:
+                for topic, t_ns, body in out:
+                    rec.add_raw(topic, "json", schemas[scene_schema_of(topic)], {},
+                                json.dumps(body, separators=(",", ":")).encode(), t_ns, t_ns)
+                    counts[topic if topic in counts else "location"] += 1
+
+            last = -1
+            for msg in itertools.chain([first] if first is not None else [], messages):
+                t_ns = msg.log_time_ns
+                if t_ns != last and last >= 0:
+                    write(feed.tracker.tick(last))
+                last = t_ns
+                ch = msg.channel
+                rec.add_raw(msg.topic, ch.message_encoding, msg.schema, ch.metadata, msg.data,
+                            t_ns, msg.publish_time_ns)
+                copied += 1
+                write(feed.feed(msg.topic, msg.data, t_ns))
+            if last >= 0:
+                write(feed.tracker.tick(last))
+    except BaseException:
+        part.unlink(missing_ok=True)
+        raise
+    os.replace(part, capture)
+    return SceneAdded(capture, copied, counts[SCENE_TOPIC], counts[LOG_TOPIC],
+                      counts["location"], info.complete)
