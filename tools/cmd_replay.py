@@ -12,6 +12,11 @@ the usual ground-station port) or ``--publish zenoh:KEY`` (frames of agent N on
 plain ``zenoh:KEY`` listens on a free loopback port), paced at X times real
 time, so MAVLink tools can watch. ``--publish`` and ``--topics`` need ``--rate``.
 
+``--foxglove [HOST:PORT]`` (default 127.0.0.1:8765) serves the replay to Foxglove
+(``tools.foxglove_live``: scene, log, locations, residuals, decisions from the
+recorded ``/uav/*/tx`` frames) paced at ``--rate`` (default 1); the frames then go to
+``--publish`` only when it is given.
+
 User mistakes are a :class:`agents.errors.ConfigError` (one line, exit 2) before
 anything is replayed: a capture that is missing or a directory, a ``--publish``
 URI whose port is out of range or whose host does not resolve, ``--jobs`` < 1, a
@@ -83,6 +88,15 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         metavar="GLOB,...",
         help=f"raw frame topics republished with --rate (default {DEFAULT_TOPICS}; "
         "JSON topics such as /uav/1/state are never republished)",
+    )
+    p.add_argument(
+        "--foxglove",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="HOST:PORT",
+        help="serve the replay to Foxglove (WebSocket, default 127.0.0.1:8765), paced at "
+        "--rate X (default 1); no viewer is waited for",
     )
     p.add_argument(
         "--jobs",
@@ -321,6 +335,11 @@ def run(args: argparse.Namespace) -> int:
                     "e.g. --rate 1)"
                 )
     _check_capture_path(capture)
+    fox_at = None
+    if args.foxglove is not None:
+        from tools.foxglove_live import parse_hostport
+
+        fox_at = parse_hostport(args.foxglove)
     from tools.outdir import writable_dir
 
     writable_dir(out)  # before the work, not after it
@@ -356,18 +375,37 @@ def run(args: argparse.Namespace) -> int:
         scenario = recorded
         name = stored.get("name", scenario.name)
     planned = (recorded or scenario).ticks  # the ticks the recorded run was to fly
+    fox = on_frame = None
+    rate = args.rate if args.rate is not None else 1.0
+    if fox_at is not None:
+        from tools.foxglove_live import FoxgloveLive
+
+        if not rate > 0:  # NaN too
+            raise ConfigError(f"--rate must be > 0, got {rate}")
+        fox = FoxgloveLive(fox_at[0], fox_at[1], scenario)  # before any other socket
+        print(f"mavguard: serving Foxglove on {fox.url} (replay at {rate:g}x)", file=sys.stderr)
     publisher = None
-    if args.rate is not None:
+    if args.rate is not None and (fox is None or args.publish or args.topics):
         topics = args.topics if args.topics is not None else DEFAULT_TOPICS
         patterns = [p.strip() for p in topics.split(",") if p.strip()]
-        publisher = _Publisher(args.publish or DEFAULT_PUBLISH, args.rate, patterns)
+        try:
+            publisher = _Publisher(args.publish or DEFAULT_PUBLISH, args.rate, patterns)
+        except BaseException:
+            if fox is not None:
+                fox.close()
+            raise
         _check_topics(patterns, scenario.swarm.ids, topics)
+    if fox is not None:
+        from tools.foxglove_live import PacedFeed
+
+        on_frame = PacedFeed(fox, rate, then=publisher)
     show = args.progress == "on" or (args.progress == "auto" and sys.stderr.isatty())
     progress = _Progress((planned - 1) * scenario.period_ns) if show else None
     started = time.perf_counter()
     try:
-        jobs = args.jobs or (1 if publisher is not None else min(os.cpu_count() or 1, 4))
-        result = replay_capture(capture, scenario, on_frame=publisher, progress=progress, jobs=jobs)
+        paced = on_frame or publisher
+        jobs = args.jobs or (1 if paced is not None else min(os.cpu_count() or 1, 4))
+        result = replay_capture(capture, scenario, on_frame=paced, progress=progress, jobs=jobs)
     except CaptureError as exc:
         raise ConfigError(str(exc)) from None
     except TransportError:
@@ -382,6 +420,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if publisher is not None:
             publisher.close()
+        if fox is not None:
+            fox.close()
     if progress is not None:
         progress.finish(max(0, result.ticks - 1) * scenario.period_ns)
     wall = time.perf_counter() - started
@@ -409,6 +449,7 @@ def run(args: argparse.Namespace) -> int:
         "planned_ticks": planned,
         "messages": result.messages,
         "republished": publisher.sent if publisher is not None else 0,
+        "foxglove_messages": fox.published if fox is not None else 0,
         "speed_x": (result.ticks / scenario.rate_hz) / wall if wall > 0 else None,
     }
     write_report(out / "report.json", report)
@@ -417,5 +458,6 @@ def run(args: argparse.Namespace) -> int:
         f"{len(result.decisions)} decisions, {len(result.alarms)} alarms, "
         f"removed {[r['node'] for r in report['removed']]} -> {out / 'report.json'}"
         + (f"; republished {publisher.sent} frames" if publisher is not None else "")
+        + (f"; {fox.published} Foxglove messages served" if fox is not None else "")
     )
     return 0

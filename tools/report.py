@@ -33,7 +33,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.errors import ConfigError
-from bridge.recorder import CaptureContents, read_capture, topic_agent, topic_family
+from bridge.recorder import (
+    CaptureContents,
+    CaptureError,
+    read_capture,
+    topic_agent,
+    topic_family,
+)
 
 RESIDUAL_FLOOR = 1e-6
 """Lower clip of residual statistics on the log axis (zero would vanish)."""
@@ -62,7 +68,10 @@ def load_series(capture: Path) -> CaptureSeries:
     res: dict[int, dict[int, list[list[float]]]] = defaultdict(lambda: defaultdict(list))
     graph: list[dict[str, Any]] = []
     for msg in read_capture(capture, info):
-        family = topic_family(msg.topic)
+        try:
+            family = topic_family(msg.topic)
+        except CaptureError:  # a channel not of SPEC §4 (the Foxglove scene): not plotted
+            continue
         if family == "truth":
             body = json.loads(msg.data)
             row = [body["t_s"], body["x"], body["vx"], body["y"], body["vy"]]

@@ -1,0 +1,155 @@
+"""The Foxglove channels in capture.mcap (read back with the mcap reader) and
+``mavguard replay --foxglove`` watched by a real WebSocket client."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tomllib
+import warnings
+from pathlib import Path
+
+import pytest
+from capture_runs import SIGNED_REMOVAL, swarm_run
+from mcap.reader import make_reader
+
+from bridge.live_merge import LiveMerge
+from bridge.recorder import onboard_logs, read_capture
+from bridge.replay import read_metadata
+from bridge.scene import LOG_TOPIC, SCENE_TOPIC, local_to_geodetic, location_topic
+from bridge.scene_capture import add_scene_channels
+from tools.foxglove_live import scene_config
+from tools.scenario import scenario_from_dict
+
+ROOT = Path(__file__).resolve().parent.parent
+WELL_KNOWN = {SCENE_TOPIC: "foxglove.SceneUpdate", LOG_TOPIC: "foxglove.Log"}
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return swarm_run(tmp_path_factory.getbasetemp(), "all-topics", SIGNED_REMOVAL)
+
+
+def _scenario(capture: Path):  # type: ignore[no-untyped-def]
+    return scenario_from_dict(tomllib.loads(read_metadata(capture)["scenario"]["toml"]))
+
+
+def _read(capture: Path) -> tuple[dict[str, str], dict[str, list[tuple[int, dict]]], int]:
+    """Schema name per topic, decoded scene messages per topic, messages in all."""
+    names: dict[str, str] = {}
+    bodies: dict[str, list[tuple[int, dict]]] = {}
+    total = 0
+    with capture.open("rb") as f:
+        reader = make_reader(f)
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            total += 1
+            names[channel.topic] = schema.name if schema is not None else ""
+            if schema is not None and schema.name.startswith("foxglove."):
+                assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
+                bodies.setdefault(channel.topic, []).append((message.log_time,
+                                                             json.loads(message.data)))
+    return names, bodies, total
+
+
+def test_capture_carries_the_well_known_channels(run_dir: Path, tmp_path: Path) -> None:
+    capture = tmp_path / "capture.mcap"
+    shutil.copy(run_dir / "capture.mcap", capture)
+    before = [(m.topic, m.log_time_ns, m.data) for m in read_capture(capture)]
+    scenario = _scenario(capture)
+    added = add_scene_channels(capture, scene_config(scenario))
+    names, bodies, total = _read(capture)
+    for topic, name in WELL_KNOWN.items():
+        assert names[topic] == name
+    for i in scenario.swarm.ids:
+        assert names[location_topic(i)] == "foxglove.LocationFix"
+    # every original message is still there, unchanged and in the same order
+    after = [(m.topic, m.log_time_ns, m.data) for m in read_capture(capture)
+             if not m.topic.startswith(("/swarm/scene", "/swarm/log")) and
+             not m.topic.endswith("/location")]
+    assert after == before and added.copied == len(before)
+    assert total == len(before) + added.scenes + added.logs + added.locations
+    # 4 s at 10 Hz, and the story of the attack in the log
+    assert 35 <= added.scenes <= 41
+    texts = [b["message"] for _, b in bodies[LOG_TOPIC]]
+    assert texts[0] == "attack bias on UAV-2 started"
+    assert any(t.startswith("UAV-1 isolated UAV-2") for t in texts)
+    assert any(t.startswith("UAV-2 removed from the formation") for t in texts)
+    # the last scene: UAV-2 grey (removed) with a red attack label; the others blue
+    last = bodies[SCENE_TOPIC][-1][1]["entities"]
+    uav = {e["id"]: e for e in last}
+    assert uav["uav-2"]["spheres"][0]["color"]["a"] < 1.0
+    assert any(t["text"] == "attack: bias" for t in uav["uav-2"]["texts"])
+    assert uav["uav-1"]["spheres"][0]["color"]["b"] == 1.0
+    assert len(uav["targets"]["spheres"]) == 5  # the removed vehicle has no target
+    # a location fix is the truth position projected from the origin
+    truth = {json.loads(m.data)["tick"]: json.loads(m.data) for m in read_capture(capture)
+             if m.topic == "/uav/3/truth"}
+    log_ns, fix = bodies[location_topic(3)][-1]
+    body = truth[log_ns // scenario.period_ns]
+    lat, lon, _ = local_to_geodetic((body["x"], body["y"], 0.0), scene_config(scenario).origin)
+    assert abs(fix["latitude"] - lat) < 1e-9 and abs(fix["longitude"] - lon) < 1e-9
+    # `mavguard report` still reads it (it skips the channels it does not plot)
+    from tools.report import load_series
+
+    assert sorted(load_series(capture).truth) == list(scenario.swarm.ids)
+
+
+def test_live_merge_adds_the_scene(run_dir: Path, tmp_path: Path) -> None:
+    logs = onboard_logs(run_dir)
+    scenario = _scenario(run_dir / "capture.mcap")
+    live = LiveMerge(logs, tmp_path / "capture.mcap", metadata={},
+                     scene=scene_config(scenario))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        result = live.finish()
+    assert live.scene_error == "" and live.scene_added.scenes > 0
+    names, _, total = _read(result.out)
+    assert names[SCENE_TOPIC] == "foxglove.SceneUpdate"
+    assert total == result.messages + live.scene_added.scenes + live.scene_added.logs + \
+        live.scene_added.locations
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.mark.slow
+def test_replay_serves_foxglove(run_dir: Path, tmp_path: Path) -> None:
+    pytest.importorskip("websockets")
+    from foxglove_client import advertised, collect, connect, subscribe
+
+    port = _free_port()
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "replay", str(run_dir / "capture.mcap"),
+         "--out", str(tmp_path / "replay"), "--foxglove", f"127.0.0.1:{port}", "--rate", "1"],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        with connect(f"ws://127.0.0.1:{port}", timeout_s=30.0) as ws:
+            channels = advertised(ws, [SCENE_TOPIC, LOG_TOPIC])
+            subs = subscribe(ws, channels, [SCENE_TOPIC, LOG_TOPIC])
+
+            def done(got: dict) -> bool:
+                return bool(got[SCENE_TOPIC]) and any(
+                    "isolated UAV-2" in b["message"] for _, b in got[LOG_TOPIC])
+
+            got = collect(ws, subs, done, 30.0)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert done(got), {t: len(v) for t, v in got.items()}
+    assert f"serving Foxglove on ws://127.0.0.1:{port}" in err
+    scene = got[SCENE_TOPIC][-1][1]
+    assert [e["id"] for e in scene["entities"]][:6] == [f"uav-{i}" for i in range(1, 7)]
+    report = json.loads((tmp_path / "replay" / "report.json").read_text())
+    assert report["replay"]["foxglove_messages"] > 0
+    assert [d["suspect"] for d in report["decisions"]] == [2, 2, 2, 2]
