@@ -109,3 +109,47 @@ def test_junk_is_counted_not_raised() -> None:
     with FoxgloveLive("127.0.0.1", 0, scenario) as live:
         live.feed_frame(b"\xfd\x09garbage" + bytes(30), 1)
         assert live.feed.ignored >= 1
+
+
+def test_follows_a_udp_mesh_endpoint() -> None:
+    from bridge.transport.udp import UdpTransport
+
+    scenario = load_scenario("removal")
+    with UdpTransport() as endpoint, FoxgloveLive("127.0.0.1", 0, scenario) as live:
+        live.follow(endpoint)
+        with UdpTransport(peers=[endpoint.address]) as agent, connect(live.url) as ws:
+            channels = advertised(ws, [SCENE_TOPIC, "/uav/2/residual"])
+            subs = subscribe(ws, channels, [SCENE_TOPIC, "/uav/2/residual"])
+            ticks = itertools.count(1)
+            monitor = codec.monitor_message(1, "none", 0, True, [(1, 0.5, 2.0), (3, 3.0, 2.0)])
+
+            def poke() -> None:
+                k = next(ticks)
+                agent.send(_frames(scenario, k) + monitor.pack(codec.new_mavlink(2)))
+
+            got = collect(ws, subs, lambda g: bool(g[SCENE_TOPIC]) and len(
+                g["/uav/2/residual"]) >= 2, 10.0, poke)
+    residuals = [b for _, b in got["/uav/2/residual"]]
+    assert {(r["suspect"], r["ratio"]) for r in residuals} >= {(1, 0.25), (3, 1.5)}
+    assert got[SCENE_TOPIC][0][1]["entities"][0]["id"] == "uav-1"
+
+
+def test_layout_opens_on_the_four_panels() -> None:
+    import json
+    from pathlib import Path
+
+    layout = json.loads((Path(__file__).parent.parent / "tools/foxglove/layout.json").read_text())
+    panels = {key.split("!")[0]: cfg for key, cfg in layout["configById"].items()}
+    assert set(panels) == {"3D", "map", "Plot", "RosOut"}
+
+    def leaves(node: object) -> list[str]:
+        if isinstance(node, str):
+            return [node]
+        assert isinstance(node, dict)
+        return leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(layout["configById"])
+    assert SCENE_TOPIC in panels["3D"]["topics"] and panels["3D"]["followTf"] == "swarm"
+    assert panels["RosOut"]["topicToRender"] == LOG_TOPIC
+    assert panels["map"]["followTopic"] == location_topic(1)
+    assert all(p["value"].split("{")[0].endswith("/residual") for p in panels["Plot"]["paths"])

@@ -109,6 +109,8 @@ class FoxgloveLive:
             raise ConfigError(f"--foxglove: cannot serve on {host}:{port} ({exc})") from None
         self.host = host
         self.port = int(self._server.port)
+        self._stop = threading.Event()
+        self._follower: threading.Thread | None = None
         self._channels: dict[str, Any] = {}
         schemas = {name: foxglove.Schema(name=name, encoding="jsonschema",
                                          data=json.dumps(body).encode())
@@ -143,8 +145,25 @@ class FoxgloveLive:
             self.published += len(out)
         return len(out)
 
+    def follow(self, mesh: Any, poll_s: float = 0.02) -> None:
+        """Feed every datagram a mesh endpoint receives (``recv(timeout_s) -> [bytes]``:
+        a :class:`bridge.transport.base.Transport`), time-stamped with the wall clock, on a
+        thread of its own until :meth:`close`. For an endpoint nothing else reads (with
+        ``--gcs`` too, let the relay call :meth:`feed_frame` instead)."""
+
+        def run() -> None:
+            while not self._stop.is_set():
+                for message in mesh.recv(poll_s):
+                    self.feed_frame(message, time.time_ns())
+
+        self._follower = threading.Thread(target=run, name="foxglove-feed", daemon=True)
+        self._follower.start()
+
     def close(self) -> None:
-        """Stop the server (clients are disconnected). Idempotent."""
+        """Stop following, stop the server (clients are disconnected). Idempotent."""
+        self._stop.set()
+        if self._follower is not None:
+            self._follower.join(timeout=1.0)
         server, self._server = self._server, None
         if server is not None:
             for channel in self._channels.values():
