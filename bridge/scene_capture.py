@@ -26,6 +26,8 @@ from bridge.scene import FOXGLOVE_SCHEMAS, LOG_TOPIC, SCENE_TOPIC, SceneConfig, 
 __all__ = ["SceneAdded", "add_scene_channels", "scene_schema_of"]
 
 MSGID_STATUSTEXT = 253
+_STATUSTEXT_ID = MSGID_STATUSTEXT.to_bytes(3, "little")
+"""The msgid bytes of a STATUSTEXT frame's header."""
 
 
 @dataclass(frozen=True)
@@ -70,38 +72,54 @@ class _CaptureFeed:
     def __init__(self, config: SceneConfig) -> None:
         self.tracker = SceneTracker(config)
         self._truth: set[int] = set()
+        self._kinds: dict[str, tuple[str, int]] = {}
+
+    def _kind(self, topic: str) -> tuple[str, int]:
+        """(family, agent) of a topic the scene reads, ("", 0) for the others."""
+        if topic == "/swarm/graph":
+            return ("graph", 0)
+        if topic == "/attack/truth":
+            return ("attack", 0)
+        parts = topic.split("/")
+        if len(parts) == 4 and parts[1] == "uav" and parts[2].isdigit():
+            if parts[3] in ("truth", "state", "decision", "tx"):
+                return (parts[3], int(parts[2]))
+        return ("", 0)
 
     def feed(self, topic: str, data: bytes, t_ns: int) -> list[tuple[str, int, dict[str, Any]]]:
-        parts = topic.split("/")
-        tr = self.tracker
-        if topic == "/swarm/graph":
-            body = json.loads(data)
-            return tr.on_removed(t_ns, int(body["observer"]), int(body["removed_node"]))
-        if topic == "/attack/truth":
-            body = json.loads(data)
-            return tr.on_attack(t_ns, str(body.get("kind", "?")), int(body.get("target", 0)),
-                                bool(body.get("active", 1)))
-        if len(parts) != 4 or parts[1] != "uav" or not parts[2].isdigit():
+        kind = self._kinds.get(topic)
+        if kind is None:
+            kind = self._kinds[topic] = self._kind(topic)
+        family, agent = kind
+        if not family:
             return []
-        agent, family = int(parts[2]), parts[3]
-        if family == "truth" or (family == "state" and agent not in self._truth):
+        tr = self.tracker
+        if family == "tx":
+            if _STATUSTEXT_ID not in data:  # (a cheap look before parsing the frames)
+                return []
+            out: list[tuple[str, int, dict[str, Any]]] = []
+            for sysid, severity, text in _statustexts(data):
+                out += tr.on_statustext(t_ns, sysid, severity, text)
+            return out
+        if family == "state" and agent in self._truth:
+            return []
+        body = json.loads(data)
+        if family == "truth" or family == "state":
             if family == "truth":
                 self._truth.add(agent)
-            body = json.loads(data)
             tr.on_position(agent, (body["x"], body["y"], body.get("z", 0.0)))
         elif family == "decision":
-            body = json.loads(data)
             event = body.get("event")
             if event == "decision":
                 return tr.on_decision(t_ns, agent, int(body["suspect"]),
                                       str(body.get("class", "unknown")))
             if event == "alarm":
                 return tr.on_alarm(t_ns, agent, str(body.get("kind", "")))
-        elif family == "tx" and b"\xfd" in data:
-            out: list[tuple[str, int, dict[str, Any]]] = []
-            for sysid, severity, text in _statustexts(data):
-                out += tr.on_statustext(t_ns, sysid, severity, text)
-            return out
+        elif family == "graph":
+            return tr.on_removed(t_ns, int(body["observer"]), int(body["removed_node"]))
+        elif family == "attack":
+            return tr.on_attack(t_ns, str(body.get("kind", "?")), int(body.get("target", 0)),
+                                bool(body.get("active", 1)))
         return []
 
 

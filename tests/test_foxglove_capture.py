@@ -78,6 +78,7 @@ def test_capture_carries_the_well_known_channels(run_dir: Path, tmp_path: Path) 
     assert texts[0] == "attack bias on UAV-2 started"
     assert any(t.startswith("UAV-1 isolated UAV-2") for t in texts)
     assert any(t.startswith("UAV-2 removed from the formation") for t in texts)
+    assert "UAV-1: attack isolated at UAV-2 (comm)" in texts  # the agent's STATUSTEXT
     # the last scene: UAV-2 grey (removed) with a red attack label; the others blue
     last = bodies[SCENE_TOPIC][-1][1]["entities"]
     uav = {e["id"]: e for e in last}
