@@ -154,3 +154,16 @@ def test_replay_serves_foxglove(run_dir: Path, tmp_path: Path) -> None:
     report = json.loads((tmp_path / "replay" / "report.json").read_text())
     assert report["replay"]["foxglove_messages"] > 0
     assert [d["suspect"] for d in report["decisions"]] == [2, 2, 2, 2]
+
+
+def test_replay_foxglove_bad_endpoint_is_exit_2(run_dir: Path, tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    from tools.cli import main
+
+    for bad in ("127.0.0.1:99999", "host:"):
+        code = main(["replay", str(run_dir / "capture.mcap"), "--out", str(tmp_path),
+                     "--foxglove", bad])
+        assert code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--foxglove must be HOST:PORT" in err[0]
+    assert not (tmp_path / "report.json").exists()
