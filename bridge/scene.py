@@ -43,8 +43,10 @@ __all__ = [
     "FrameFeed",
     "SceneConfig",
     "SceneTracker",
+    "attacks_of",
     "local_to_geodetic",
     "location_topic",
+    "ned_to_scene",
 ]
 
 SCENE_TOPIC = "/swarm/scene"

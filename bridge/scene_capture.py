@@ -39,7 +39,6 @@ class SceneAdded:
     scenes: int
     logs: int
     locations: int
-    complete: bool
 
 
 def scene_schema_of(topic: str) -> str:
@@ -127,17 +126,15 @@ def add_scene_channels(capture: str | Path, config: SceneConfig) -> SceneAdded:
     """Write the scene, log and location channels into ``capture`` (in place: the new
     file is written next to it and renamed over it).
 
-    A truncated capture is read up to its cut (``complete`` False) and rewritten whole:
-    what it held stays, with the scene up to the cut.
-
     Raises
     ------
     CaptureError
-        When ``capture`` is not a readable capture (it is then left as it was).
+        When ``capture`` is not a readable capture, or a truncated one (rewritten, it
+        would no longer say where it was cut): it is then left as it was.
     """
     from mcap.records import Schema
 
-    from bridge.recorder import CaptureContents, Recorder, read_capture
+    from bridge.recorder import CaptureContents, CaptureError, Recorder, read_capture
 
     capture = Path(capture)
     part = capture.with_name(capture.name + ".scene")
@@ -172,9 +169,11 @@ def add_scene_channels(capture: str | Path, config: SceneConfig) -> SceneAdded:
                 write(feed.feed(msg.topic, msg.data, t_ns))
             if last >= 0:
                 write(feed.tracker.tick(last))
+        if not info.complete:
+            raise CaptureError(f"{capture} is truncated ({info.error}): no scene added")
     except BaseException:
         part.unlink(missing_ok=True)
         raise
     os.replace(part, capture)
     return SceneAdded(capture, copied, counts[SCENE_TOPIC], counts[LOG_TOPIC],
-                      counts["location"], info.complete)
+                      counts["location"])

@@ -99,6 +99,18 @@ def test_capture_carries_the_well_known_channels(run_dir: Path, tmp_path: Path) 
     assert sorted(load_series(capture).truth) == list(scenario.swarm.ids)
 
 
+def test_a_truncated_capture_is_left_as_it_was(run_dir: Path, tmp_path: Path) -> None:
+    from bridge.recorder import CaptureError
+
+    capture = tmp_path / "capture.mcap"
+    data = (run_dir / "capture.mcap").read_bytes()
+    capture.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CaptureError, match="truncated"):
+        add_scene_channels(capture, scene_config(_scenario(run_dir / "capture.mcap")))
+    assert capture.read_bytes() == data[: len(data) // 2]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["capture.mcap"]
+
+
 def test_live_merge_adds_the_scene(run_dir: Path, tmp_path: Path) -> None:
     logs = onboard_logs(run_dir)
     scenario = _scenario(run_dir / "capture.mcap")
