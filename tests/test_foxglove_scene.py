@@ -1,0 +1,120 @@
+"""bridge.scene: the pure builders, and their JSON checked against the foxglove-sdk's own
+well-known message types (every field name and nesting must build and encode)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import pytest
+
+from bridge.scene import (
+    DEFAULT_ORIGIN,
+    LOG_TOPIC,
+    SCENE_PERIOD_NS,
+    SCENE_TOPIC,
+    SUSPECT_COLOUR,
+    VEHICLE_COLOUR,
+    SceneConfig,
+    SceneTracker,
+    local_to_geodetic,
+    location_topic,
+    ned_to_scene,
+)
+
+OFFSETS = ((2.0, 0.0), (1.0, 1.7), (-1.0, 1.7), (-2.0, 0.0))
+CONFIG = SceneConfig(ids=(1, 2, 3, 4), edges=((1, 2), (2, 3), (3, 4), (1, 4)), offsets=OFFSETS)
+
+
+def _tracker() -> SceneTracker:
+    tr = SceneTracker(CONFIG)
+    for i, (x, y) in zip(CONFIG.ids, OFFSETS, strict=True):
+        tr.on_position(i, (x + 10.0, y - 5.0, 0.0))  # the formation, shifted by (10, -5)
+    return tr
+
+
+def test_geodetic_projection() -> None:
+    lat0, lon0, alt0 = DEFAULT_ORIGIN
+    one_deg = 6_378_137.0 * math.pi / 180
+    lat, lon, alt = local_to_geodetic((one_deg, 0.0, -10.0), DEFAULT_ORIGIN)
+    assert lat == pytest.approx(lat0 + 1.0, abs=1e-12) and lon == lon0 and alt == alt0 + 10
+    lat, lon, _ = local_to_geodetic((0.0, 100.0, 0.0), DEFAULT_ORIGIN)
+    assert lat == lat0
+    assert lon - lon0 == pytest.approx(100 / (one_deg * math.cos(math.radians(lat0))))
+    assert ned_to_scene((1.0, 2.0, 3.0)) == (2.0, 1.0, -3.0)  # ENU
+
+
+def test_periodic_messages_and_targets() -> None:
+    tr = _tracker()
+    first = tr.tick(0)
+    assert [t for t, _, _ in first] == [SCENE_TOPIC] + [location_topic(i) for i in CONFIG.ids]
+    assert tr.tick(SCENE_PERIOD_NS - 1) == []
+    assert len(tr.tick(SCENE_PERIOD_NS)) == 5
+    targets = tr.targets()
+    for i, (x, y) in zip(CONFIG.ids, OFFSETS, strict=True):
+        assert targets[i] == pytest.approx((x + 10.0, y - 5.0, 0.0))
+
+
+def test_suspect_removed_and_attack_states() -> None:
+    tr = _tracker()
+    logs = tr.on_decision(1, 1, 2, "node") + tr.on_decision(2, 1, 2, "node")  # once
+    assert [b["message"] for _, _, b in logs] == ["UAV-1 isolated UAV-2 (node attack)"]
+    assert tr.on_attack(3, "bias", 2, True)[0][2]["message"] == "attack bias on UAV-2 started"
+    assert tr.on_attack(4, "bias", 2, True) == []
+    scene = tr.scene_update(5)
+    uav2 = next(e for e in scene["entities"] if e["id"] == "uav-2")
+    colour = uav2["spheres"][0]["color"]
+    assert (colour["r"], colour["g"], colour["b"], colour["a"]) == SUSPECT_COLOUR
+    assert [t["text"] for t in uav2["texts"]] == ["UAV-2 suspect", "attack: bias"]
+    assert len(tr.on_removed(6, 3, 2)) == 1 and tr.on_removed(7, 4, 2) == []
+    scene = tr.scene_update(8)
+    links = next(e for e in scene["entities"] if e["id"] == "links")["lines"][0]["points"]
+    assert len(links) == 4  # (3, 4) and (1, 4): the removed node's links are gone
+    assert sorted(tr.targets()) == [1, 3, 4]
+    uav1 = next(e for e in scene["entities"] if e["id"] == "uav-1")["spheres"][0]["color"]
+    assert (uav1["r"], uav1["g"], uav1["b"], uav1["a"]) == VEHICLE_COLOUR
+    assert tr.on_attack(9, "bias", 2, False)[0][2]["level"] == 2  # INFO
+
+
+# --------------------------------------------------------------------------- against the SDK
+
+
+def _sdk(name: str, body: Any) -> Any:
+    """``body`` as the foxglove-sdk message ``name``: each field by its well-known name."""
+    m = pytest.importorskip("foxglove.messages")
+    nested = {
+        "timestamp": "Timestamp", "lifetime": "Duration", "pose": "Pose",
+        "position": "Vector3", "orientation": "Quaternion", "size": "Vector3",
+        "color": "Color", "points": "Point3", "colors": "Color", "spheres": "SpherePrimitive",
+        "lines": "LinePrimitive", "texts": "TextPrimitive", "entities": "SceneEntity",
+        "metadata": "KeyValuePair", "deletions": "SceneEntityDeletion",
+    }
+    enums = {("LinePrimitive", "type"): m.LinePrimitiveLineType,
+             ("Log", "level"): m.LogLevel,
+             ("LocationFix", "position_covariance_type"): m.LocationFixPositionCovarianceType}
+    kwargs = {}
+    for key, value in body.items():
+        enum = enums.get((name, key))
+        if enum is not None:
+            kwargs[key] = next(getattr(enum, a) for a in dir(enum)
+                               if not a.startswith("_") and a not in ("name", "value")
+                               and getattr(enum, a).value == value)
+        elif key in nested and isinstance(value, list):
+            kwargs[key] = [_sdk(nested[key], v) for v in value]
+        elif key in nested and isinstance(value, dict):
+            kwargs[key] = _sdk(nested[key], value)
+        else:
+            kwargs[key] = value
+    return getattr(m, name)(**kwargs)
+
+
+def test_bodies_are_the_well_known_types() -> None:
+    tr = _tracker()
+    tr.on_decision(1, 1, 2, "node")
+    tr.on_attack(1, "bias", 2, True)
+    out = tr.tick(1) + tr.on_removed(2, 3, 2) + tr.on_statustext(3, 4, 4, "alert")
+    kinds = {SCENE_TOPIC: "SceneUpdate", LOG_TOPIC: "Log"}
+    for topic, _, body in out:
+        message = _sdk(kinds.get(topic, "LocationFix"), body)
+        assert len(message.encode()) > 0
+    assert {t for t, _, _ in out} >= {SCENE_TOPIC, LOG_TOPIC, location_topic(1)}
