@@ -20,6 +20,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="built-in battery name or a battery TOML file (default: quick)")
     p.add_argument("--jobs", type=int, default=None, metavar="N",
                    help="worker processes (default: the usable cores)")
+    p.add_argument("--cluster", default=None, metavar="tcp://HOST:PORT|local:N",
+                   help="run the runs as tasks on the Dask distributed cluster of that "
+                        "scheduler (every worker with this mavguard installed), or on a "
+                        "local cluster of N worker processes (loopback, no dashboard); "
+                        "needs the cluster extra: pip install 'mavguard[cluster]'")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="output directory (default runs/sweep-<battery>)")
     p.add_argument("--late", type=float, default=0.0, metavar="P",
@@ -32,12 +37,21 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    from contextlib import nullcontext
+
     from agents.errors import ConfigError
     from tools.battery import load_battery
-    from tools.sweep import format_table, sweep
+    from tools.sweep import dask_client, format_table, parse_cluster, require_distributed, sweep
 
     if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
+    cluster = None
+    if args.cluster is not None:
+        if args.jobs is not None:
+            raise ConfigError("--jobs and --cluster exclude each other (a cluster has its "
+                              "own workers)")
+        cluster = parse_cluster(args.cluster)
+        require_distributed()
     if not 0.0 <= args.late < 1.0:
         raise ConfigError(f"--late must be in [0, 1), got {args.late}")
     battery = load_battery(args.battery)
@@ -52,8 +66,11 @@ def run(args: argparse.Namespace) -> int:
     from tools.outdir import writable_dir
 
     writable_dir(out)  # a sweep takes minutes: refuse a directory it cannot write first
-    summary = sweep(battery, out_dir=out, jobs=args.jobs, stream=sys.stderr, late=args.late)
+    with dask_client(cluster) if cluster is not None else nullcontext() as client:
+        summary = sweep(battery, out_dir=out, jobs=args.jobs, stream=sys.stderr,
+                        late=args.late, cluster=client)
     print(f"battery {battery.name}: {summary['runs']} runs in {summary['wall_time_s']:.1f} s"
+          + (f" on {cluster.describe()}" if cluster is not None else "")
           + (f", {args.late:.1%} of deliveries a tick late (realtime monitor lag)"
              if args.late else ""))
     print(format_table(summary))
