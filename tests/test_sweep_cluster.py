@@ -19,10 +19,12 @@ from typing import Any
 import pytest
 
 from tools import sweep as sweep_mod
+from tools import sweep_cluster
 from tools.battery import load_battery
 from tools.cli import main
 from tools.launcher import free_tcp_port
-from tools.sweep import ClusterSpec, dask_client, format_table, parse_cluster, run_on_cluster
+from tools.sweep import format_table
+from tools.sweep_cluster import ClusterSpec, dask_client, parse_cluster, run_on_cluster
 
 pytest.importorskip("distributed")  # the cluster extra is part of the test extra
 
@@ -149,7 +151,7 @@ def test_bad_cluster_arguments_exit_2_in_one_line(
 def test_an_unreachable_scheduler_exits_2_in_one_line(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:
-    monkeypatch.setattr(sweep_mod, "SCHEDULER_TIMEOUT_S", 1.0)
+    monkeypatch.setattr(sweep_cluster, "SCHEDULER_TIMEOUT_S", 1.0)
     address = f"tcp://127.0.0.1:{free_tcp_port()}"  # nobody listens there
     assert main(["sweep", "--battery", "quick", "--cluster", address,
                  "--out", str(tmp_path / "out")]) == 2

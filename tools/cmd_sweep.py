@@ -41,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
 
     from agents.errors import ConfigError
     from tools.battery import load_battery
-    from tools.sweep import dask_client, format_table, parse_cluster, require_distributed, sweep
+    from tools.sweep import format_table, sweep
+    from tools.sweep_cluster import dask_client, parse_cluster, require_distributed
 
     if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
