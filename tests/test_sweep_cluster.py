@@ -71,14 +71,17 @@ def test_a_worker_lost_mid_battery_costs_only_its_runs() -> None:
             if killed:
                 return
             busy = {addr: keys for addr, keys in client.processing().items() if keys}
+            if not busy:  # between a result and the next assignment: at the next result
+                return
             addr = sorted(busy)[0]
             os.kill(pids[addr], signal.SIGKILL)
             killed.update(addr=addr, pid=pids[addr], keys=set(busy[addr]), done=done,
                           others={k for a, keys in busy.items() if a != addr for k in keys})
 
         results = run_on_cluster(client, runs, progress=kill_a_busy_worker)
+        assert killed, "no worker was busy at any result"
         story = client.story(*killed["keys"], *killed["others"])
-    assert killed and killed["done"] < len(runs)
+    assert killed["done"] < len(runs)
     with pytest.raises(ProcessLookupError):
         os.kill(killed["pid"], 0)
     assert not [r for r in results if "error" in r]
