@@ -28,7 +28,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                     "--tls-ca, tls/HOST:PORT endpoints) and Zenoh user/password "
                     "authentication (--credentials: accepted users; --user/--password: "
                     "what this router presents to the routers it links to). Stops on "
-                    "Ctrl-C or SIGTERM. See README, Routers.")
+                    "Ctrl-C or SIGTERM. See README, `mavguard router`.")
     p.add_argument("--listen", action="append", metavar="tcp/HOST:PORT", required=True,
                    help="endpoint to listen on (repeatable)")
     p.add_argument("--connect", action="append", default=[], metavar="tcp/HOST:PORT",
