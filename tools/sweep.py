@@ -30,10 +30,12 @@ the tests that need it (``fresh = False``), so they are *observed* as missing in
 (``missing_inputs`` of the runtime), not isolated; for them the score that matters is
 ``honest_named`` (is an honest node blamed for the missing data?).
 
-Workers: ``multiprocessing`` (spawn) over the available cores; runs are ordered by design
-so each worker reuses memoised monitor designs (:func:`agents.monitor.design_bank` is
-memoised: a pure function of frozen configs, the same for every seed), which is what
-makes a battery affordable.
+Workers: ``multiprocessing`` (spawn) over the available cores, or the workers of a Dask
+distributed cluster (:mod:`tools.sweep_cluster`, the ``cluster`` extra): the runs are
+tasks, the results and progress are the same. Runs are ordered by design so each worker
+reuses memoised monitor designs (:func:`agents.monitor.design_bank` is memoised: a pure
+function of frozen configs, the same for every seed), which is what makes a battery
+affordable.
 """
 
 from __future__ import annotations
@@ -129,34 +131,45 @@ def run_one(run: RunSpec, late: float = 0.0) -> dict[str, Any]:
     return out
 
 
-def _run_safe(run: RunSpec, late: float = 0.0) -> dict[str, Any]:
+def error_result(run: RunSpec, exc: BaseException) -> dict[str, Any]:
+    """The result recorded for a run that failed with ``exc`` (``error`` names it)."""
+    return {"index": run.index, "family": run.family, "kind": run.kind, "value": run.value,
+            "swarm": run.swarm_label, "error": f"{type(exc).__name__}: {exc}"}
+
+
+def run_or_error(run: RunSpec, late: float = 0.0) -> dict[str, Any]:
+    """:func:`run_one`, or :func:`error_result` if it raised (what workers run)."""
     try:
         return run_one(run, late)
     except Exception as exc:  # noqa: BLE001 - one broken run must not lose the battery
-        return {"index": run.index, "family": run.family, "kind": run.kind, "value": run.value,
-                "swarm": run.swarm_label, "error": f"{type(exc).__name__}: {exc}"}
+        return error_result(run, exc)
 
 
 def run_battery(battery: Battery, jobs: int | None = None,
                 progress: Callable[[int, int], None] | None = None,
-                late: float = 0.0) -> list[dict[str, Any]]:
-    """Every run of ``battery``, ``jobs`` worker processes (default: the usable cores);
-    ``late`` as in :func:`run_one`."""
+                late: float = 0.0, cluster: Any = None) -> list[dict[str, Any]]:
+    """Every run of ``battery``, ``jobs`` worker processes (default: the usable cores)
+    or, with ``cluster`` (a ``distributed.Client``, :func:`dask_client`), as tasks on
+    that cluster; ``late`` as in :func:`run_one`."""
+    runs = sorted(battery.runs, key=lambda r: (r.design_key, r.index))
+    if cluster is not None:
+        from tools.sweep_cluster import run_on_cluster
+
+        return run_on_cluster(cluster, runs, progress, late)
     if not jobs:
         jobs = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                 else os.cpu_count() or 1)
-    runs = sorted(battery.runs, key=lambda r: (r.design_key, r.index))
     results: list[dict[str, Any]] = []
     if jobs <= 1:
         for r in runs:
-            results.append(_run_safe(r, late))
+            results.append(run_or_error(r, late))
             if progress:
                 progress(len(results), len(runs))
     else:
         chunk = max(1, min(16, len(runs) // (jobs * 8) or 1))
         ctx = mp.get_context("spawn")
         with ctx.Pool(jobs) as pool:
-            for res in pool.imap_unordered(functools.partial(_run_safe, late=late), runs,
+            for res in pool.imap_unordered(functools.partial(run_or_error, late=late), runs,
                                            chunksize=chunk):
                 results.append(res)
                 if progress:
@@ -399,9 +412,11 @@ def write_outputs(battery: Battery, results: Sequence[Mapping[str, Any]],
 
 
 def sweep(battery: Battery, out_dir: Path | None = None, jobs: int | None = None,
-          stream: IO[str] | None = None, late: float = 0.0) -> dict[str, Any]:
+          stream: IO[str] | None = None, late: float = 0.0,
+          cluster: Any = None) -> dict[str, Any]:
     """Run ``battery``, print progress and the table on ``stream``, write the outputs;
-    ``late`` > 0: every run with emulated realtime deadline misses (:func:`run_one`)."""
+    ``late`` > 0: every run with emulated realtime deadline misses (:func:`run_one`);
+    ``cluster``: a ``distributed.Client`` to run on instead of ``jobs`` processes."""
     stream = stream or sys.stderr
     show = stream.isatty()
     started = time.perf_counter()
@@ -413,7 +428,7 @@ def sweep(battery: Battery, out_dir: Path | None = None, jobs: int | None = None
                          f"runs ({time.perf_counter() - started:.0f} s){'' if show else chr(10)}")
             stream.flush()
 
-    results = run_battery(battery, jobs=jobs, progress=progress, late=late)
+    results = run_battery(battery, jobs=jobs, progress=progress, late=late, cluster=cluster)
     if show:
         stream.write("\n")
     wall = time.perf_counter() - started
