@@ -27,6 +27,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         "frames back")
     p.add_argument("--no-capture", action="store_true",
                    help="do not record onboard logs / capture.mcap")
+    p.add_argument("--no-scene", action="store_true",
+                   help="leave the Foxglove scene, log and location channels out of "
+                        "capture.mcap (they are added once the capture is merged)")
+    p.add_argument("--foxglove", nargs="?", const="", default=None, metavar="HOST:PORT",
+                   help="serve the swarm live to Foxglove (default 127.0.0.1:8765); the run "
+                        "never waits for a viewer")
     p.add_argument("--agents-per-process", metavar="K|auto", default="auto",
                    type=_per_process,
                    help="agents per host process: K, or auto (default: one process per "
@@ -69,5 +75,6 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_sigterm)
     result = launch(scenario, args.out, gcs=args.gcs, quiet=args.quiet,
-                    record=not args.no_capture, agents_per_process=args.agents_per_process)
+                    record=not args.no_capture, agents_per_process=args.agents_per_process,
+                    foxglove=args.foxglove, scene=not args.no_scene)
     return result.status

@@ -300,12 +300,18 @@ class _GcsRelay:
     """Forward every mesh frame to a ground station over UDP and its frames back; the
     barrier's tick markers (``MAVGUARD_TICK``, the mesh's own clockwork) stay on the mesh."""
 
-    def __init__(self, mesh_endpoint: Any, address: tuple[str, int]) -> None:
+    def __init__(self, mesh_endpoint: Any, address: tuple[str, int] | None,
+                 fox: Any = None) -> None:
         self.mesh = mesh_endpoint
         self.address = address
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1" if address[0] in ("127.0.0.1", "localhost") else "0.0.0.0", 0))
-        self.sock.setblocking(False)
+        self.fox = fox
+        """A :class:`tools.foxglove_live.FoxgloveLive` fed every mesh message, or None."""
+        self.sock: socket.socket | None = None
+        if address is not None:
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self.sock.bind(("127.0.0.1" if address[0] in ("127.0.0.1", "localhost")
+                            else "0.0.0.0", 0))
+            self.sock.setblocking(False)
         self.to_gcs = 0
         self.from_gcs = 0
         self.markers_kept = 0
@@ -318,8 +324,13 @@ class _GcsRelay:
         self._thread.start()
 
     def _run(self) -> None:
+        fox = self.fox
         while not self._stop.is_set():
             for message in self.mesh.recv(0.02):  # a tick's frames travel together
+                if fox is not None:
+                    fox.feed_frame(message, time.time_ns())
+                if self.sock is None:
+                    continue
                 frames = self._split(message)
                 kept = [f for f in frames if f[7:10] != self._tick_id or f[:1] != b"\xfd"]
                 self.markers_kept += len(frames) - len(kept)
@@ -329,7 +340,7 @@ class _GcsRelay:
                 with contextlib.suppress(OSError):
                     self.sock.sendto(frame, self.address)
                     self.to_gcs += 1
-            while True:
+            while self.sock is not None:
                 try:
                     data = self.sock.recv(65535)
                 except (BlockingIOError, OSError):
@@ -340,7 +351,8 @@ class _GcsRelay:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=1.0)
-        self.sock.close()
+        if self.sock is not None:
+            self.sock.close()
 
 
 STALE_OUTPUTS = ("uav-*.json", "uav-*.mcap", "summary.md", "formation_xy.png", "x_error.png",
@@ -496,7 +508,8 @@ def precompile_project() -> bool:
 def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
            gcs: str | None = None, quiet: bool = False, record: bool = True,
            stream: IO[str] | None = None,
-           agents_per_process: int | str = "auto") -> LaunchResult:
+           agents_per_process: int | str = "auto", foxglove: str | None = None,
+           scene: bool = True) -> LaunchResult:
     """Run ``scenario`` in agent host processes (:func:`packing` of
     ``agents_per_process``: 1 is one process per agent); see the module docstring.
 
@@ -514,7 +527,8 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
     end = _EndPhase(stream, record)
     try:
         return _launch(scenario, out_dir, gcs=gcs, quiet=quiet, record=record, stream=stream,
-                       end=end, agents_per_process=agents_per_process)  # fmt: skip
+                       end=end, agents_per_process=agents_per_process,
+                       foxglove=foxglove, scene=scene)  # fmt: skip
     except KeyboardInterrupt:
         if end.active:  # abandoned while winding up: leave no agent behind
             _kill_children(end.children)
@@ -525,13 +539,22 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
 
 def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, quiet: bool,
             record: bool, stream: IO[str], end: _EndPhase,
-            agents_per_process: int | str = "auto") -> LaunchResult:
+            agents_per_process: int | str = "auto", foxglove: str | None = None,
+            scene: bool = True) -> LaunchResult:
     packing(scenario.swarm.agents, agents_per_process)  # a bad value fails before any file
     gcs_addr = None
     if gcs:
         from attacks.endpoints import resolve_udp
 
         gcs_addr = resolve_udp(gcs, "--gcs", socket.AF_INET)[1]  # the relay's socket is IPv4
+    fox = None
+    if foxglove is not None:  # the server is up (or its port refused) before any agent
+        from tools.foxglove_live import FoxgloveLive, parse_hostport
+
+        fox = FoxgloveLive(*parse_hostport(foxglove or None), scenario)
+        if not quiet:
+            stream.write(f"{scenario.name}: Foxglove at {fox.url}\n")
+            stream.flush()
     # absolute: the agents run in the project's directory, not in the caller's
     out = (Path(out_dir) if out_dir is not None else default_out_dir(scenario)).absolute()
     scenario_file = prepare_out_dir(out, scenario, record)
@@ -546,8 +569,9 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
     status = 0
     groups = packing(n, agents_per_process)
     timing["processes"] = len(groups)
-    mesh = _open_mesh(scenario.transport, n, run_id, gcs_addr is not None, len(groups))
-    relay = _GcsRelay(mesh.gcs_endpoint, gcs_addr) if gcs_addr is not None else None
+    relayed = gcs_addr is not None or fox is not None
+    mesh = _open_mesh(scenario.transport, n, run_id, relayed, len(groups))
+    relay = _GcsRelay(mesh.gcs_endpoint, gcs_addr, fox) if relayed else None
     sel = selectors.DefaultSelector()
     live: LiveMerge | None = None
     try:
@@ -627,7 +651,8 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
         epoch = time.time_ns() + (200_000_000 if scenario.clock == "realtime" else 0)
         if record:  # capture.mcap is merged while the agents fly, on the CPU they leave idle
             live = LiveMerge([out / f"uav-{i}.mcap" for i in scenario.swarm.ids],
-                             out / "capture.mcap", metadata=lambda: _merge_metadata(scenario))
+                             out / "capture.mcap", metadata=lambda: _merge_metadata(scenario),
+                             scene=_scene_config(scenario) if scene else None)
         for c in children:
             assert c.proc.stdin is not None
             c.proc.stdin.write(f"go {epoch}\n".encode())
@@ -667,6 +692,8 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
         sel.close()
         if relay is not None:
             relay.close()
+        if fox is not None:
+            fox.close()
         mesh.close()
         for c in children:
             c.log.close()
@@ -687,7 +714,7 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
         if status == 0:
             status = 1
     merge_started = time.perf_counter()
-    capture = _merge(out, scenario, problems, live) if record else None
+    capture = _merge(out, scenario, problems, live, scene) if record else None
     timing["merge_s"] = time.perf_counter() - merge_started
     report = build_report(scenario, summaries, wall_time_s=wall, run_id=run_id,
                           complete=status == 0, problems=problems,
@@ -834,15 +861,27 @@ def _merge_metadata(scenario: Scenario) -> dict[str, dict[str, str]]:
     return capture_metadata(scenario.name, scenario.toml(), run)
 
 
+def _scene_config(scenario: Scenario) -> Any:
+    from tools.foxglove_live import scene_config
+
+    return scene_config(scenario)
+
+
 def _merge(out: Path, scenario: Scenario, problems: list[str],
-           live: LiveMerge | None = None) -> dict[str, Any] | None:
+           live: LiveMerge | None = None, scene: bool = False) -> dict[str, Any] | None:
     """capture.mcap from the agents' onboard logs: the rest of the live merge (which then
-    merges afresh if the live copy went wrong), or the whole merge now."""
+    merges afresh if the live copy went wrong), or the whole merge now; with ``scene``
+    the Foxglove scene, log and location channels are added to it."""
     how = "at the end"
+    scene_info: dict[str, Any] | None = None
     try:
         if live is not None:
             result = live.finish()
             how = live.how
+            if live.scene_added is not None:
+                scene_info = {"scenes": live.scene_added.scenes, "logs": live.scene_added.logs}
+            elif live.scene_error:
+                problems.append(live.scene_error)
         else:
             from bridge.recorder import merge, onboard_logs
 
@@ -851,13 +890,21 @@ def _merge(out: Path, scenario: Scenario, problems: list[str],
                 return None
 
             result = merge(logs, out / "capture.mcap", metadata=_merge_metadata(scenario))
+            if scene:
+                from bridge.scene_capture import add_scene_channels
+
+                try:
+                    added = add_scene_channels(out / "capture.mcap", _scene_config(scenario))
+                    scene_info = {"scenes": added.scenes, "logs": added.logs}
+                except Exception as exc:  # noqa: BLE001 - the merged capture stays as it is
+                    problems.append(f"scene channels not added: {exc!r}")
     except Exception as exc:  # noqa: BLE001 - a broken log must not lose the report
         problems.append(f"capture merge failed: {exc}")
         return None
     info: dict[str, Any] = {"path": "capture.mcap", "messages": result.messages,
                             "inputs": result.inputs,
                             "truncated": [Path(p).name for p in result.truncated],  # logs cut
-                            "merged": how}  # fmt: skip
+                            "merged": how, "scene": scene_info}  # fmt: skip
     return info
 
 
