@@ -329,7 +329,7 @@ class _GcsRelay:
             for message in self.mesh.recv(0.02):  # a tick's frames travel together
                 if fox is not None:
                     fox.feed_frame(message, time.time_ns())
-                if self.sock is None:
+                if self.sock is None or self.address is None:
                     continue
                 frames = self._split(message)
                 kept = [f for f in frames if f[7:10] != self._tick_id or f[:1] != b"\xfd"]
