@@ -16,9 +16,10 @@ swarm-wide frames (then everybody got its own marker) and the agents it sent eve
 to. A receiving agent then waits for the real marker of exactly those senders that sent it
 something, and takes the host marker as the marker of the others. The cost of the barrier
 per tick is ``hosts x (hosts - 1)`` host markers plus the neighbours' traffic, not
-``agents x (agents - 1)`` markers. Consumption stays per sender and per complete group of
-frames (``bridge.runtime._due``), so the order in which host markers and agents' frames
-arrive over different sockets never changes what a tick consumes.
+``agents x (agents - 1)`` markers. A tick consumes, per sender, the frames of the
+transport messages that belong to it: a message's frames belong to the tick of the
+marker that ends it (``AgentLoop.pump``), so the order in which host markers and agents'
+frames arrive over different sockets never changes what a tick consumes.
 
 Wire format (little-endian; not a MAVLink frame: it belongs to no vehicle, travels on the
 hosts' own sockets or keys and is never recorded nor delivered to an agent)::

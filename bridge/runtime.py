@@ -717,23 +717,6 @@ class _Latency:
         return (self.fine_ns * self.fine_bins + (idx - self.fine_bins + 1) * self.coarse_ns) / 1e6
 
 
-def _due(queue: deque[tuple[bytes, int, int]], tick: int) -> int:
-    """How many entries of a member's FIFO tick ``tick`` consumes: its complete groups
-    (frames up to and including a marker) whose marker is of ``tick`` or earlier.
-
-    Frames behind the last marker, or a group whose marker is of a later tick, belong to
-    a later tick: a sender that sent this agent nothing for ``tick`` (its host said so,
-    :meth:`AgentLoop.host_mark`) may already have sent its next tick's frames."""
-    count = 0
-    for index, entry in enumerate(queue):
-        mt = entry[2]
-        if mt >= 0:
-            if mt > tick:
-                break
-            count = index + 1
-    return count
-
-
 class AgentLoop:
     """One agent's per-tick protocol as separate phases (see the module docstring).
 
@@ -779,8 +762,10 @@ class AgentLoop:
         """Own resolved ``du`` waiting for the next broadcast."""
         self.others = tuple(i for i in plan.swarm.ids if i != plan.agent_id)
         self._members = frozenset(self.others)
-        self._queues: dict[int, deque[tuple[bytes, int, int]]] = {i: deque() for i in self.others}
-        """Per sender: ``(frame, msgid, marker tick)`` waiting to be consumed (:meth:`pump`)."""
+        self._queues: dict[int, deque[tuple[bytes, int, int, int]]] = {
+            i: deque() for i in self.others}
+        """Per sender: ``(frame, msgid, marker tick, due tick)`` waiting to be consumed
+        (:meth:`pump`)."""
         self._marker: dict[int, int] = {}
         """Per sender: the newest MAVGUARD_TICK it sent this agent."""
         self._covered: tuple[set[int], set[int]] = (set(), set())
@@ -944,9 +929,13 @@ class AgentLoop:
         """Move what the transport has (waiting up to ``timeout_s``, or for ``want``
         messages: see ``Transport.recv``) into the sender FIFOs.
 
-        Each FIFO entry is ``(frame, msgid, marker tick)`` (msgid -1 for bytes that
-        are no v2 header, marker tick -1 for any frame but MAVGUARD_TICK), parsed
-        once here for :meth:`consume_and_step`.
+        Each FIFO entry is ``(frame, msgid, marker tick, due tick)`` (msgid -1 for bytes
+        that are no v2 header, marker tick -1 for any frame but MAVGUARD_TICK), parsed
+        once here for :meth:`consume_and_step`. The due tick is the one a transport
+        message's frames belong to: the tick of the marker that ends it (an agent's
+        message always ends with its marker; at most one tick ahead of this agent, so
+        a forged far-future marker cannot hold frames back), or -1 for a message
+        without one (a ground station, junk): the next consume takes it.
         """
         items = self.transport.recv(timeout_s, want)
         if not items:
@@ -959,11 +948,14 @@ class AgentLoop:
         markers = self._marker
         stx = codec.STX
         from_bytes = int.from_bytes
+        ahead = self.ticks_done + 1
+        taken: list[tuple[deque[tuple[bytes, int, int, int]], bytes, int, int]] = []
         for item in items:
             # split_frames, inlined (hot loop): whole v2 frames, then one trailing chunk;
             # frame_sysid / frame_msgid of each, read from the message in place
             n = len(item)
             off = 0
+            last_marker = -1
             while off < n:
                 rest = n - off
                 if rest >= _MIN_FRAME and item[off] == stx:
@@ -984,6 +976,7 @@ class AgentLoop:
                 size = end - off
                 off = end
                 count += 1
+                last_marker = -1
                 if sysid == own:
                     self.counters.own_sysid += 1
                     continue
@@ -995,16 +988,21 @@ class AgentLoop:
                     # _payload_u32, inlined (MAVLink 2 trims trailing zero payload bytes)
                     tick = from_bytes(frame[_HEADER_LEN:_HEADER_LEN + min(frame[1], 4)],
                                       "little")
-                    queue.append((frame, msgid, tick))
+                    taken.append((queue, frame, msgid, tick))
+                    last_marker = tick
                     if tick > markers.get(sysid, -1):
                         markers[sysid] = tick
                     self._silent.discard(sysid)
                     continue
-                queue.append((frame, msgid, -1))
+                taken.append((queue, frame, msgid, -1))
                 if realtime and msgid == MSGID_STATE and size >= 14:
                     stamp = codec.tick_from_ms(_payload_u32(frame), self.plan.rate_hz)
                     start = self.clock.wall_of(stamp * self.plan.period_ns)  # type: ignore[attr-defined]
                     self.latency.add(self._now_wall() - start)
+            due = last_marker if last_marker < ahead else ahead
+            for queue, frame, msgid, mt in taken:
+                queue.append((frame, msgid, mt, due))
+            taken.clear()
         return count
 
     def waiting_for(self, tick: int) -> list[int]:
@@ -1079,8 +1077,8 @@ class AgentLoop:
             deliver = self._deliver
             for sysid in sorted(queues):
                 queue = queues[sysid]
-                for _ in range(_due(queue, tick) if sysid else len(queue)):
-                    frame, _, mt = queue.popleft()
+                while queue and queue[0][3] <= tick:
+                    frame, _, mt, _ = queue.popleft()
                     if mt >= 0:
                         deliver(frame, tick, t_ns, neighbours, marker=True)
                         continue
@@ -1100,8 +1098,8 @@ class AgentLoop:
                 # uses_frame: every frame of a non-member (sysid 0 holds them all); of a
                 # member, a neighbour's and the swarm-wide ones
                 all_used = sysid == 0 or sysid in neighbours
-                for _ in range(_due(queue, tick) if sysid else len(queue)):
-                    frame, msgid, mt = queue.popleft()
+                while queue and queue[0][3] <= tick:
+                    frame, msgid, mt, _ = queue.popleft()
                     delivered.append(frame)
                     if mt >= 0:
                         unchecked += 1
@@ -1248,6 +1246,9 @@ class AgentLoop:
             "removals": self.removals,
             "missing": self.missing,
             "removed": sorted(int(i) for i in sup.removed),
+            # the newest state tick received from each sender (a dead neighbour's last frame)
+            "last_state_tick": {str(j): t for j in self.others
+                                if (t := self.assembler.state_tick(j)) is not None},
             "ready_tick": self.ready_tick,
             "truth": self.truth,
             "final_truth": self.truth[-1],
@@ -1386,18 +1387,20 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
             if log_dir is not None:
                 rec = Recorder(log_dir / f"uav-{agent_id}.mcap", metadata=metadata)
                 recorders.append(rec)
+            endpoint = bus.endpoint(agent_id)
             loops.append(AgentLoop(AgentPlan.from_scenario(scenario, agent_id),
-                                   transport=bus.endpoint(agent_id),
+                                   transport=endpoint,
                                    clock=LockstepClock(period_ns),
                                    attacks=attacks(agent_id) if attacks else None,
-                                   recorder=rec, monitor_lag=monitor_lag))
-        held_back: dict[tuple[int, int], list[tuple[bytes, int, int]]] = {}
+                                   recorder=rec, monitor_lag=monitor_lag,
+                                   audience=_memory_audience(endpoint)))
+        held_back: dict[tuple[int, int], list[tuple[bytes, int, int, int]]] = {}
         by_id = {loop.id: loop for loop in loops}
         for tick in range(scenario.ticks):
             for loop in loops:
                 loop.broadcast(tick)
-            # one host: its marker only reaches its own agents (the memory transport sends
-            # every frame to everybody, so it covers nobody; kept for the same code path)
+            # one host: its marker reaches only its own agents (the sparse fan-out of the
+            # agent processes: neighbours get every frame, the others swarm-wide ones)
             own = barrier.HostMarker(0, tick, barrier.marks_of(loops))
             for agent, senders in barrier.covered(own, by_id).items():
                 by_id[agent].host_mark(tick, senders)
@@ -1417,8 +1420,17 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
             loop.transport.close()
 
 
+def _memory_audience(endpoint: Any) -> Callable[[Sequence[int], bool], None]:
+    """The sparse fan-out (``AgentLoop(audience=...)``) over a memory endpoint."""
+
+    def audience(ids: Sequence[int], relay: bool) -> None:
+        endpoint.set_audience(ids)
+
+    return audience
+
+
 def _delay_frames(loop: AgentLoop, tick: int, late: Callable[[int, int, int], bool],
-                  held_back: dict[tuple[int, int], list[tuple[bytes, int, int]]]) -> None:
+                  held_back: dict[tuple[int, int], list[tuple[bytes, int, int, int]]]) -> None:
     """Last tick's late frames go back in front of this tick's; this tick's late ones wait."""
     for sender in loop.others:
         queue = loop._queues[sender]

@@ -76,23 +76,33 @@ def test_pump_queues_what_the_reference_helpers_see(messages: list[bytes], cut: 
     loop._marker.clear()
     loop.frames_from.clear()
     own_before = loop.counters.own_sysid
-    expected: dict[int, list[tuple[bytes, int, int]]] = {}
+    expected: dict[int, list[tuple[bytes, int, int, int]]] = {}
     markers: dict[int, int] = {}
     count = own = 0
     for data in messages:
-        for frame in split_frames(data):
+        entries = []
+        frames = split_frames(data)
+        # a message belongs to the tick of the marker that ends it (at most one tick ahead
+        # of the agent), a message without one to the next consume
+        last = marker_tick(frames[-1]) if frames else None
+        due = -1 if last is None else min(last, loop.ticks_done + 1)
+        for frame in frames:
             count += 1
             sysid = frame_sysid(frame)
             if sysid == loop.id:
                 own += 1
+                if frame is frames[-1]:
+                    due = -1  # the agent's own marker closes nothing it consumes
                 continue
             key = sysid if sysid in loop._members else 0
             mt = marker_tick(frame)
             msgid = -1 if len(frame) < 10 or frame[0] != codec.STX else (
                 frame[7] | frame[8] << 8 | frame[9] << 16)
-            expected.setdefault(key, []).append((frame, msgid, -1 if mt is None else mt))
+            entries.append((key, (frame, msgid, -1 if mt is None else mt)))
             if mt is not None:
                 markers[sysid] = max(mt, markers.get(sysid, -1))
+        for key, entry in entries:
+            expected.setdefault(key, []).append((*entry, due))
     transport.inbox = list(messages)
     assert loop.pump(0.0) == count
     got = {k: list(q) for k, q in loop._queues.items() if q}

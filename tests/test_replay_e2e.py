@@ -59,6 +59,10 @@ def test_mavguard_run_capture_replays_to_the_same_decisions(tmp_path: Path) -> N
     logs = [run_dir / f"uav-{i}.mcap" for i in range(1, 7)]
     ran = overrides(load_scenario(str(scenario)), transport="udp")
     merge(logs, tmp_path / "again.mcap", metadata=_merge_metadata(ran))
+    from bridge.scene_capture import add_scene_channels  # the run's capture has the scene
+    from tools.foxglove_live import scene_config
+
+    add_scene_channels(tmp_path / "again.mcap", scene_config(ran))
     assert (run_dir / "capture.mcap").read_bytes() == (tmp_path / "again.mcap").read_bytes()
 
     info = _mavguard("capture-info", str(run_dir / "capture.mcap"), timeout=30)

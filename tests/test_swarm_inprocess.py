@@ -31,11 +31,13 @@ def test_every_frame_is_accepted_and_counted(hexagon_report: dict) -> None:
     fr = hexagon_report["frames"]
     # 6 agents x 500 ticks: state + report + marker each tick (no report at tick 0) + 10 heartbeats
     assert fr["sent"] == 6 * (500 * 3 - 1 + 10)
-    assert fr["received"] == 5 * fr["sent"]  # every other agent hears every frame
+    # sparse fan-out, as the agent processes: the two neighbours hear every frame, the
+    # others nothing (no swarm-wide frame in an attack-free run; host marks stand in)
+    assert fr["received"] == 2 * fr["sent"]
     detail = fr["detail"]
-    # markers and non-neighbours' state/report frames are recorded but not decoded
+    # the neighbours' markers are recorded but not decoded
     assert detail["accepted"] == detail["checked"] == fr["received"] - detail["unchecked"]
-    assert detail["unchecked"] == 6 * (5 * 500 + 3 * (2 * 500 - 1 + 10))
+    assert detail["unchecked"] == 6 * 2 * 500
     assert fr["rejected"] == 0 and fr["malformed"] == 0
 
 

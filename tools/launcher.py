@@ -566,6 +566,7 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
     children: list[_Child] = end.children
     problems: list[str] = []
     timing: dict[str, float] = {}
+    faults: list[dict[str, Any]] = []
     status = 0
     groups = packing(n, agents_per_process)
     timing["processes"] = len(groups)
@@ -661,11 +662,12 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
         last_shown = -1
         while not all(c.returncode is not None for c in children):
             pump(0.1)
-            failed = check_exits()
-            if failed:
-                raise _AgentFailed(failed)
+            for c in check_exits():  # a host died mid-run: the others fly on
+                faults.append(_unplanned_fault(c, scenario, epoch))
+                problems.extend(_AgentFailed([c]).describe())
             if show:
-                done = min(c.tick for c in children)
+                flying = [c.tick for c in children if c.returncode is None or c.done]
+                done = min(flying) if flying else 0
                 if done != last_shown:
                     last_shown = done
                     pct = 100 * done // max(total, 1)
@@ -703,22 +705,27 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
                 if c.proc.stdout is not None:
                     c.proc.stdout.close()
     wall = time.perf_counter() - started
+    died = {a for f in faults for a in f["agents"]}
     for c in children:
         if c.returncode not in (0, None) and status == 0:
             status = 1
-            problems.append(f"{c.name} exited with status {c.returncode}")
+            if not died & set(c.agent_ids):
+                problems.append(f"{c.name} exited with status {c.returncode}")
     summaries = read_summaries(out, scenario.swarm.ids)
-    missing = [i for i in scenario.swarm.ids if i not in summaries]
+    missing = [i for i in scenario.swarm.ids if i not in summaries and i not in died]
     if missing:
         problems.append(f"no summary from agent(s) {', '.join(map(str, missing))}")
         if status == 0:
             status = 1
+    # complete: not interrupted, and every agent that did not die ran every tick
+    complete = status != 130 and not missing and all(
+        s.get("ticks") == scenario.ticks for s in summaries.values())
     merge_started = time.perf_counter()
     capture = _merge(out, scenario, problems, live, scene) if record else None
     timing["merge_s"] = time.perf_counter() - merge_started
     report = build_report(scenario, summaries, wall_time_s=wall, run_id=run_id,
-                          complete=status == 0, problems=problems,
-                          capture=capture, gcs=_relay_counts(relay))
+                          complete=complete, problems=problems,
+                          capture=capture, gcs=_relay_counts(relay), faults=faults)
     report["timing"] = {k: round(v, 3) for k, v in timing.items()}
     for warning in run_warnings(scenario, report):
         report["problems"].append(warning)
@@ -795,6 +802,20 @@ class _AgentFailed(Exception):
             why = self.what or (f"exited with status {code}" if code is not None else "failed")
             out.append(f"{c.name} {why} (log: {c.log_name})")
         return out
+
+
+def _unplanned_fault(child: _Child, scenario: Scenario, epoch_ns: int) -> dict[str, Any]:
+    """A ``report.json`` fault for a host process that exited mid-run (completed by
+    :func:`build_report` with who saw, named and removed its agents)."""
+    code = child.proc.poll()
+    fault: dict[str, Any] = {"kind": "crash" if code is not None and code < 0 else "exit",
+                             "agents": list(child.agent_ids), "planned": False,
+                             "status": code, "at_s": None}
+    if scenario.clock == "realtime":  # scenario time of the launcher's noticing it
+        fault["noticed_s"] = round(max(0, time.time_ns() - epoch_ns) / 1e9, 3)
+    else:  # lockstep: the last whole second of scenario time the host reported
+        fault["noticed_s"] = child.tick / scenario.rate_hz
+    return fault
 
 
 def _kill_children(children: Sequence[_Child]) -> None:
@@ -1005,8 +1026,10 @@ _FRAME_DETAIL = ("received", "checked", "unchecked", "accepted", "bad_crc", "bad
 def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]], *,
                  wall_time_s: float | None, run_id: str = "", complete: bool = True,
                  problems: Sequence[str] = (), capture: Mapping[str, Any] | None = None,
-                 gcs: Mapping[str, int] | None = None) -> dict[str, Any]:
-    """``report.json`` (SPEC §4) from the per-agent summaries (missing agents tolerated)."""
+                 gcs: Mapping[str, int] | None = None,
+                 faults: Sequence[Mapping[str, Any]] = ()) -> dict[str, Any]:
+    """``report.json`` (SPEC §4) from the per-agent summaries (missing agents tolerated:
+    the formation error is then over the agents that have one, ``faults`` says who died)."""
     import numpy as np
 
     from agents.formation import formation_error
@@ -1039,9 +1062,11 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
     offsets = np.asarray(scenario.swarm.offsets, dtype=float)
     ids = sorted(summaries)
     errors: list[float] = []
-    if ids and len(ids) == scenario.swarm.agents:
+    if ids:
         horizon = min(len(summaries[i]["truth"]) for i in ids)
-        truth = np.array([summaries[i]["truth"][:horizon] for i in ids])  # (N, T+1, n)
+        have = np.array([summaries[i]["truth"][:horizon] for i in ids])  # (M, T+1, n)
+        truth = np.full((scenario.swarm.agents, *have.shape[1:]), np.nan)  # (N, T+1, n)
+        truth[np.asarray(ids) - 1] = have  # agents without a summary (dead) stay NaN, unused
         for t in range(horizon):
             active = [i for i in ids if not (i in first_removal
                                               and first_removal[i]["tick"] < t)]
@@ -1127,11 +1152,33 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
         "final_truth": {str(i): summaries[i].get("final_truth") for i in ids},
         "problems": list(problems),
     }
+    report["faults"] = [_fault_row(dict(f), report, summaries, rate) for f in faults]
     if capture is not None:
         report["capture"] = dict(capture)
     if gcs is not None:
         report["gcs"] = dict(gcs)
     return report
+
+
+def _fault_row(fault: dict[str, Any], report: Mapping[str, Any],
+               summaries: Mapping[int, Mapping[str, Any]], rate: float) -> dict[str, Any]:
+    """A fault of ``report.json``: what, which agents, when planned (``at_s``) and noticed
+    by the launcher, the newest state of it any survivor got (``last_frame_s``), when a
+    survivor's lockstep barrier first gave up on it (``seen_s``), who named it and when
+    it was removed."""
+    agents = set(fault["agents"])
+    seen = [m["tick"] for s in summaries.values() for m in s.get("missing", [])
+            if m["agent"] in agents]
+    fault["seen_s"] = min(seen) / rate if seen else None
+    last = [t for s in summaries.values() for a in agents
+            if (t := s.get("last_state_tick", {}).get(str(a))) is not None]
+    fault["last_frame_s"] = max(last) / rate if last else None
+    named = [d for d in report["decisions"] if d["suspect"] in agents]
+    fault["named_by"] = sorted({d["observer"] for d in named})
+    fault["named_s"] = min(d["t_s"] for d in named) if named else None
+    removed = [r for r in report["removed"] if r["node"] in agents]
+    fault["removed_s"] = min(r["t_s"] for r in removed) if removed else None
+    return fault
 
 
 def _mean_degree(scenario: Scenario) -> float:

@@ -1,7 +1,7 @@
 """In-memory transport for unit tests: a hub and one endpoint per agent.
 
-Same semantics as the real transports (broadcast to every other endpoint,
-order per sender kept, no own frames); thread-safe, so tests may run agents
+Same semantics as the real transports (broadcast to every other endpoint, or to those
+:meth:`MemoryTransport.set_audience` names; order per sender kept, no own frames); thread-safe, so tests may run agents
 in threads.
 """
 
@@ -10,6 +10,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Iterable
 
 from agents.errors import TransportError
 from bridge.transport.base import TransportBase
@@ -30,10 +31,11 @@ class MemoryHub:
             self._endpoints[sysid] = ep
             return ep
 
-    def _broadcast(self, sender: int, data: bytes) -> None:
+    def _broadcast(self, sender: int, data: bytes,
+                   to: frozenset[int] | None = None) -> None:
         with self._lock:
             for sysid, ep in self._endpoints.items():
-                if sysid != sender:
+                if sysid != sender and (to is None or sysid in to):
                     ep._queue.append(data)
             self._lock.notify_all()
 
@@ -54,12 +56,18 @@ class MemoryTransport(TransportBase):
         self.hub = hub
         self.sysid = sysid
         self._queue: deque[bytes] = deque()
+        self._to: frozenset[int] | None = None
+
+    def set_audience(self, ids: Iterable[int] | None) -> None:
+        """Send the next messages to endpoints ``ids`` only (None: to every other one), as
+        the runtime's sparse fan-out points a UDP socket at its neighbours."""
+        self._to = None if ids is None else frozenset(ids)
 
     def send(self, data: bytes) -> None:
         if self.closed:
             raise TransportError("send on a closed transport")
         self.frames_sent += 1
-        self.hub._broadcast(self.sysid, bytes(data))
+        self.hub._broadcast(self.sysid, bytes(data), self._to)
 
     def recv(self, timeout_s: float, want: int = 1) -> list[bytes]:
         if self.closed:

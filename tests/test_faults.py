@@ -1,0 +1,111 @@
+"""Faults survived (issue 16): a UAV process that dies does not end the flight.
+
+An unplanned ``kill -9`` of one agent process in a realtime UDP hexagon: the five
+survivors run every tick, name the silent agent (missing data) and remove it, the
+formation reforms without it, the launcher exits 1 with a complete report and capture
+for the survivors, and the capture replays to the same decisions.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+KILLED = 4
+
+SCENARIO = """\
+name = "hex-kill"
+duration_s = 14.0
+rate_hz = 50
+seed = 1
+clock = "realtime"
+transport = "udp"
+
+[swarm]
+agents = 6
+graph = "cycle"
+formation = "hexagon"
+radius_m = 2.0
+initial = "random"
+initial_spread_m = 3.0
+
+[monitor]
+remove = true
+"""
+
+
+def _agent_pid(launcher: int, agent: int) -> int | None:
+    """The PID of the launcher's child that runs ``agent`` alone (``--ids N``)."""
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{entry}/stat").read_text()
+            cmd = Path(f"/proc/{entry}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) != launcher:
+            continue
+        if b"--ids" in cmd and cmd[cmd.index(b"--ids") + 1] == str(agent).encode():
+            return int(entry)
+    return None
+
+
+@pytest.mark.slow
+def test_an_unplanned_kill_leaves_the_survivors_flying(tmp_path: Path) -> None:
+    scenario = tmp_path / "hex-kill.toml"
+    scenario.write_text(SCENARIO)
+    out = tmp_path / "run"
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "run", str(scenario), "--out", str(out), "--quiet",
+         "--agents-per-process", "1"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        pid = None
+        while time.monotonic() < deadline:  # wait until the agents fly (their logs grow)
+            logs = list(out.glob("uav-*.mcap"))
+            pid = _agent_pid(launcher.pid, KILLED)
+            if pid and len(logs) == 6 and all(p.stat().st_size > 60_000 for p in logs):
+                break
+            time.sleep(0.1)
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        _, err = launcher.communicate(timeout=60)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+    assert launcher.returncode == 1, err  # an unplanned death, but the run completed
+    report = json.loads((out / "report.json").read_text())
+    assert report["complete"] is True, report["problems"]
+    assert report["runtime"]["ticks"] == report["runtime"]["ticks_planned"]
+    (fault,) = report["faults"]
+    assert fault["agents"] == [KILLED] and fault["kind"] == "crash" and not fault["planned"]
+    # its two neighbours name it from missing data; removed within 0.5 s of its last frame
+    assert fault["named_by"] == [KILLED - 1, KILLED + 1]
+    assert fault["removed_s"] is not None
+    assert fault["removed_s"] - fault["last_frame_s"] <= 0.5, fault
+    assert {d["suspect"] for d in report["decisions"]} == {KILLED}
+    assert [r["node"] for r in report["removed"]] == [KILLED]
+    assert report["formation_error_m"]["final"] <= 0.05, (fault, report["formation_error_m"])
+    assert sorted(report["frames"]["per_agent"]) == ["1", "2", "3", "5", "6"]
+    # the capture holds the survivors' whole flight and replays to the same decisions
+    assert report["capture"]["merged"] == "live"
+    replayed = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "replay", str(out / "capture.mcap"), "--out",
+         str(tmp_path / "replay")], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert replayed.returncode == 0, replayed.stderr[-2000:]
+    rep = json.loads((tmp_path / "replay" / "report.json").read_text())
+
+    def key(r: dict) -> list:
+        return sorted((d["observer"], d["suspect"], d["tick"]) for d in r["decisions"])
+
+    assert key(rep) == key(report)
