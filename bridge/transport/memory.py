@@ -1,8 +1,8 @@
 """In-memory transport for unit tests: a hub and one endpoint per agent.
 
 Same semantics as the real transports (broadcast to every other endpoint, or to those
-:meth:`MemoryTransport.set_audience` names; order per sender kept, no own frames); thread-safe, so tests may run agents
-in threads.
+:meth:`MemoryTransport.set_audience` names; order per sender kept, no own frames);
+thread-safe, so tests may run agents in threads.
 """
 
 from __future__ import annotations
