@@ -91,13 +91,15 @@ def test_lockstep_hexagon_forms_on_both_transports(lockstep_runs: dict) -> None:
         assert report["runtime"]["barrier_timeouts"] == 0
         _check_frames(report, signed=key.endswith("signed"))
         assert (lockstep_runs[key][1] / "capture.mcap").stat().st_size > 0
-        # each host process pinned itself to one core, round robin by host index
+        # each host process pinned itself to one core, round robin over the hosts
         cores = sorted(os.sched_getaffinity(0))
         sums = [json.loads((lockstep_runs[key][1] / f"uav-{i}.json").read_text())
                 for i in range(1, 7)]
-        assert len({s["host"] for s in sums}) == report["runtime"]["processes"]
+        hosts = sorted({s["host"] for s in sums})
+        assert len(hosts) == report["runtime"]["processes"]
         assert [s["runtime"]["cpu"] for s in sums] == (
-            [cores[s["host"] % len(cores)] for s in sums] if len(cores) > 1 else [None] * 6)
+            [cores[hosts.index(s["host"]) % len(cores)] for s in sums] if len(cores) > 1
+            else [None] * 6)
 
 
 def test_lockstep_is_deterministic_across_runs_transports_and_signing(lockstep_runs: dict) -> None:

@@ -43,7 +43,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--ids", default=None,
                    help="several agent ids, e.g. 1-3,7 (one host process runs them all)")
     p.add_argument("--host", type=int, default=None,
-                   help="this host's index among the run's hosts (default: first id - 1)")
+                   help="this host's index among the run's hosts, unique in the run "
+                        "(default: first id - 1)")
+    p.add_argument("--slot", type=int, default=None,
+                   help="lockstep: pin to the usable core of this index, round robin "
+                        "(default: the host index)")
     p.add_argument("--out", required=True, help="directory for uav-ID.mcap / .json")
     p.add_argument("--transport", choices=("zenoh", "udp"), default=None)
     p.add_argument("--clock", choices=("lockstep", "realtime"), default=None)
@@ -53,6 +57,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         "(plus extra peers after them); zenoh: listen=EP;connect=EP,...")
     p.add_argument("--host-endpoints", default="",
                    help="udp: HOST:PORT of every host's barrier socket, in host order")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="zenoh: the session's configuration (JSON, "
+                        "bridge.transport.zenoh_config) instead of --endpoints")
     p.add_argument("--no-record", action="store_true", help="do not write the onboard log")
     p.add_argument("--no-handshake", action="store_true",
                    help="start at once instead of waiting for `go` on stdin")
@@ -152,11 +159,19 @@ def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace)
 
         fields = dict(part.split("=", 1) for part in args.endpoints.split(";") if "=" in part)
         graph = swarm_graph(scenario.swarm)
+        config = None
+        if args.zenoh_config:
+            import json
+
+            try:
+                config = json.loads(Path(args.zenoh_config).read_text())
+            except (OSError, ValueError) as exc:
+                raise ConfigError(f"--zenoh-config {args.zenoh_config}: {exc}") from None
         return ZenohHost(args.run_id, host, {a: graph.neighbours(a) for a in ids},
                          scenario.swarm.ids,
                          listen=[e for e in fields.get("listen", "").split(",") if e],
                          connect=[e for e in fields.get("connect", "").split(",") if e],
-                         lockstep=scenario.clock == "lockstep")
+                         lockstep=scenario.clock == "lockstep", config=config)
     raise ConfigError(f"unknown transport {scenario.transport!r} (zenoh | udp)")
 
 
@@ -246,7 +261,7 @@ def run(args: argparse.Namespace) -> int:
         if scenario.clock == "realtime":
             niceness = _raise_priority()
         elif not os.environ.get("MAVGUARD_NO_PIN"):  # lockstep
-            cpu = _pin_to_core(host)
+            cpu = _pin_to_core(host if args.slot is None else args.slot)
         for loop in loops:
             loop.clock = clock
             loop.niceness, loop.cpu = niceness, cpu

@@ -25,8 +25,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
             "metadata (scenario, versions, how the agents ran) comes from the logs."
         ),
     )
-    p.add_argument("dir", metavar="DIR", help="run directory holding the uav-N.mcap logs")
-    p.add_argument("--out", metavar="CAPTURE", help="capture to write (default DIR/capture.mcap)")
+    p.add_argument("dirs", metavar="DIR", nargs="+",
+                   help="run directory holding the uav-N.mcap logs; several: the parts of one "
+                        "run written by several launchers (mavguard run --only)")
+    p.add_argument("--out", metavar="CAPTURE",
+                   help="capture to write (default DIR/capture.mcap; needed with several DIRs)")
     p.add_argument("--force", action="store_true", help="overwrite an existing capture")
     return p
 
@@ -45,20 +48,58 @@ def _agent_ids(run_dir: Path) -> tuple[int, ...]:
         return ()
 
 
+def _run_id(log: Path) -> str | None:
+    """The run id an onboard log's metadata names (None when it has none or is unreadable)."""
+    from mcap.reader import NonSeekingReader
+
+    try:
+        with log.open("rb") as f:
+            for record in NonSeekingReader(f).iter_metadata():
+                if record.name == "run":
+                    return record.metadata.get("run_id")
+    except Exception:  # noqa: BLE001 - a log cut short: the merge warns about it
+        return None
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     from agents.errors import ConfigError
     from bridge.recorder import CaptureError, CaptureTruncatedWarning, merge, onboard_logs
 
-    run_dir = Path(args.dir)
-    if not run_dir.is_dir():
-        raise ConfigError(f"{run_dir} is not a directory")
-    logs = onboard_logs(run_dir)
-    if not logs:
-        raise ConfigError(f"no onboard logs (uav-N.mcap) in {run_dir}")
-    # the run's agents (its scenario.toml): a log that is not there is warned about
-    expected = [run_dir / f"uav-{i}.mcap" for i in _agent_ids(run_dir)]
-    logs = expected + [p for p in logs if p not in expected]
-    out = Path(args.out) if args.out else run_dir / "capture.mcap"
+    dirs = [Path(d) for d in args.dirs]
+    for run_dir in dirs:
+        if not run_dir.is_dir():
+            raise ConfigError(f"{run_dir} is not a directory")
+    if len(dirs) > 1 and not args.out:
+        raise ConfigError("merging several run directories needs --out CAPTURE")
+    logs: list[Path] = []
+    expected: list[Path] = []
+    for run_dir in dirs:
+        found = onboard_logs(run_dir)
+        if not found:
+            raise ConfigError(f"no onboard logs (uav-N.mcap) in {run_dir}")
+        logs += found
+        expected += [run_dir / f"uav-{i}.mcap" for i in _agent_ids(run_dir)]
+    if len(dirs) > 1:
+        # parts of one run: one run id, each agent once; the agents no part has are named
+        runs = {p: _run_id(p) for p in logs}
+        ids = {r for r in runs.values() if r is not None}
+        if len(ids) > 1:
+            raise ConfigError(f"the directories hold parts of different runs: "
+                              f"{', '.join(sorted(ids))}")
+        names = [p.name for p in logs]
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise ConfigError(f"{', '.join(twice)} found in more than one directory")
+        have = set(names)
+        missing = sorted({p.name for p in expected} - have)
+        if missing:
+            print(f"mavguard: warning: no part holds {', '.join(missing)}", file=sys.stderr)
+        logs = sorted(logs, key=lambda p: int(p.stem.split("-")[1]))
+    else:
+        # the run's agents (its scenario.toml): a log that is not there is warned about
+        logs = expected + [p for p in logs if p not in expected]
+    out = Path(args.out) if args.out else dirs[0] / "capture.mcap"
     if out.exists() and not args.force:
         raise ConfigError(f"{out} exists (--force overwrites it)")
     with warnings.catch_warnings(record=True) as caught:

@@ -39,7 +39,49 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         "core, agents spread evenly, at most 64 per process); 1 = one "
                         "process per UAV. Results do not depend on it")
     p.add_argument("--quiet", action="store_true", help="no progress and no summary")
+    several = p.add_argument_group(
+        "one swarm, several launchers (README 'Several machines')")
+    several.add_argument("--only", metavar="IDS", default=None,
+                         help="run only these agents (e.g. 1-50 or 1,3,7-9); the others "
+                              "are run by other launchers joined through --connect")
+    several.add_argument("--connect", metavar="EP", action="append", default=[],
+                         help="Zenoh router endpoint (tcp/HOST:PORT or tls/HOST:PORT) to join "
+                              "the other launchers through; repeatable")
+    several.add_argument("--wait", metavar="S", type=float, default=60.0,
+                         help="how long to wait for the other launchers (default 60 s)")
+    several.add_argument("--run-id", default=None,
+                         help="the run's name on the mesh, the same for every launcher "
+                              "(default: the scenario's name)")
+    several.add_argument("--tls-cert", default=None, help="TLS certificate (PEM)")
+    several.add_argument("--tls-key", default=None, help="TLS private key (PEM)")
+    several.add_argument("--tls-ca", default=None, help="TLS CA certificate (PEM)")
     return p
+
+
+def _join(args: argparse.Namespace, scenario: Any) -> Any:
+    """The :class:`tools.launcher.Join` of ``--only``/``--connect``, or None."""
+    from agents.errors import ConfigError
+
+    if args.only is None:
+        if args.connect:
+            raise ConfigError("--connect goes with --only IDS (the agents this launcher runs)")
+        return None
+    if not args.connect:
+        raise ConfigError("--only needs --connect EP (a Zenoh router of the run)")
+    from bridge.transport.zenoh import check_run_id
+    from bridge.transport.zenoh_config import Tls, check_endpoint
+    from tools.cmd_agent import parse_ids
+    from tools.launcher import Join
+
+    for ep in args.connect:
+        check_endpoint(ep, "--connect")
+    if args.run_id is not None:
+        check_run_id(args.run_id)
+    if not args.wait > 0:
+        raise ConfigError(f"--wait must be > 0 s, got {args.wait:g}")
+    return Join(only=tuple(parse_ids(args.only)), connect=tuple(args.connect),
+                run_id=args.run_id or scenario.name, wait_s=args.wait,
+                tls=Tls.from_options(args.tls_cert, args.tls_key, args.tls_ca))
 
 
 def _per_process(text: str) -> int | str:
@@ -76,5 +118,6 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_sigterm)
     result = launch(scenario, args.out, gcs=args.gcs, quiet=args.quiet,
                     record=not args.no_capture, agents_per_process=args.agents_per_process,
-                    foxglove=args.foxglove, scene=not args.no_scene)
+                    foxglove=args.foxglove, scene=not args.no_scene,
+                    join=_join(args, scenario))
     return result.status

@@ -256,9 +256,13 @@ class _Mesh:
     gcs_endpoint: Any = None
     host_endpoints: str = ""
     """udp: every host's barrier socket, in host order (:mod:`bridge.barrier`)."""
+    zenoh_config: Path | None = None
+    """zenoh with --connect: the hosts' session configuration file."""
+    session: Any = None
+    """zenoh with --connect: the launcher's own session (the rendezvous)."""
 
     def close(self) -> None:
-        for thing in (self.gcs_endpoint, self.hub):
+        for thing in (self.gcs_endpoint, self.hub, self.session):
             if thing is not None:
                 with contextlib.suppress(Exception):
                     thing.close()
@@ -291,6 +295,28 @@ def _open_mesh(kind: str, n: int, run_id: str, gcs: bool, hosts: int = 0) -> _Me
             mesh.gcs_endpoint = ZenohTransport(run_id, GCS_SYSID, listen=[], connect=[hub_ep])
         return mesh
     raise ConfigError(f"unknown transport {kind!r} (zenoh | udp)")
+
+
+def _join_mesh(scenario: Scenario, join: Join, out: Path, stream: IO[str],
+               quiet: bool) -> tuple[_Mesh, Any]:
+    """The mesh of a launcher that runs part of a swarm: its hosts are Zenoh clients of
+    the routers at ``join.connect``; its own session meets the other launchers."""
+    from bridge.transport.zenoh_config import client_config, open_configured
+    from tools.rendezvous import Rendezvous, scenario_sha
+
+    conf = client_config(list(join.connect), tls=join.tls, connect_timeout_s=5.0)
+    path = out / "zenoh-client.json"  # TLS paths, never a password
+    path.write_text(json.dumps(conf, indent=1))
+    try:
+        session = open_configured(conf)
+    except Exception as exc:  # a refused TLS handshake, no router there
+        raise ConfigError(f"cannot join the mesh at {', '.join(join.connect)}: {exc}") from None
+    mesh = _Mesh("zenoh", {i: "" for i in join.only}, zenoh_config=path, session=session)
+    if not quiet:
+        stream.write(f"{scenario.name}: agents {format_ids(join.only)} of run {join.run_id}, "
+                     f"waiting up to {join.wait_s:g} s for the other launchers\n")
+        stream.flush()
+    return mesh, Rendezvous(session, join.run_id, join.only, scenario_sha(scenario.toml()))
 
 
 # --------------------------------------------------------------------------- GCS relay
@@ -432,13 +458,16 @@ def host_log_name(ids: Sequence[int]) -> str:
     return f"uav-{ids[0]}.log" if len(ids) == 1 else f"host-{format_ids(ids).replace(',', '_')}.log"
 
 
+CLOCK_BOUND_MS = 5.0
+"""With --only: a clock offset to the leading launcher known no better than this is a
+problem of the run (realtime agents of two launchers tick that far apart)."""
 AUTO_MAX_PER_PROCESS = 64
 """``--agents-per-process auto`` puts at most this many agents in one process."""
 
 
-def packing(n: int, per_process: int | str = "auto",
+def packing(n: int | Sequence[int], per_process: int | str = "auto",
             cores: int | None = None) -> list[tuple[int, ...]]:
-    """The agents of each host process: ids 1..n in consecutive groups.
+    """The agents of each host process: ids 1..n (or the ids given) in consecutive groups.
 
     ``per_process`` K gives groups of K (the last may be smaller). ``auto``: one process per
     core (``os.cpu_count()``), agents spread evenly over them (groups differ by at most
@@ -447,6 +476,8 @@ def packing(n: int, per_process: int | str = "auto",
     Performance): fewer processes than cores leave a core idle, more make the agents
     wait for each other's wake-ups.
     """
+    ids = list(range(1, n + 1)) if isinstance(n, int) else sorted(n)
+    n = len(ids)
     if per_process == "auto":
         cores = cores or os.cpu_count() or 1
         processes = min(n, max(cores, -(-n // AUTO_MAX_PER_PROCESS)))
@@ -458,11 +489,24 @@ def packing(n: int, per_process: int | str = "auto",
             raise ConfigError(f"--agents-per-process must be >= 1 or auto, got {k}")
         sizes = [min(k, n - start) for start in range(0, n, k)]
     groups = []
-    first = 1
+    first = 0
     for size in sizes:
-        groups.append(tuple(range(first, first + size)))
+        groups.append(tuple(ids[first:first + size]))
         first += size
     return groups
+
+
+@dataclass(frozen=True)
+class Join:
+    """This launcher runs part of a swarm whose other parts other launchers run
+    (``mavguard run --only IDS --connect EP``, :mod:`tools.rendezvous`)."""
+
+    only: tuple[int, ...]
+    connect: tuple[str, ...]
+    run_id: str
+    wait_s: float = 60.0
+    tls: Any = None
+    """A :class:`bridge.transport.zenoh_config.Tls`, or None."""
 
 
 @dataclass
@@ -509,7 +553,7 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
            gcs: str | None = None, quiet: bool = False, record: bool = True,
            stream: IO[str] | None = None,
            agents_per_process: int | str = "auto", foxglove: str | None = None,
-           scene: bool = True) -> LaunchResult:
+           scene: bool = True, join: Join | None = None) -> LaunchResult:
     """Run ``scenario`` in agent host processes (:func:`packing` of
     ``agents_per_process``: 1 is one process per agent); see the module docstring.
 
@@ -528,7 +572,7 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
     try:
         return _launch(scenario, out_dir, gcs=gcs, quiet=quiet, record=record, stream=stream,
                        end=end, agents_per_process=agents_per_process,
-                       foxglove=foxglove, scene=scene)  # fmt: skip
+                       foxglove=foxglove, scene=scene, join=join)  # fmt: skip
     except KeyboardInterrupt:
         if end.active:  # abandoned while winding up: leave no agent behind
             _kill_children(end.children)
@@ -540,8 +584,19 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
 def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, quiet: bool,
             record: bool, stream: IO[str], end: _EndPhase,
             agents_per_process: int | str = "auto", foxglove: str | None = None,
-            scene: bool = True) -> LaunchResult:
-    packing(scenario.swarm.agents, agents_per_process)  # a bad value fails before any file
+            scene: bool = True, join: Join | None = None) -> LaunchResult:
+    mine = tuple(scenario.swarm.ids) if join is None else join.only
+    if join is not None:
+        if scenario.transport != "zenoh":
+            raise ConfigError("--only/--connect join launchers over Zenoh routers: "
+                              "use --transport zenoh")
+        bad = [i for i in mine if i not in scenario.swarm.ids]
+        if bad or not mine:
+            raise ConfigError(f"--only must name agents of 1..{scenario.swarm.agents}"
+                              + (f", got {bad[0]}" if bad else ""))
+        if gcs or foxglove is not None:
+            raise ConfigError("--gcs and --foxglove are not available with --only")
+    packing(mine, agents_per_process)  # a bad value fails before any file
     gcs_addr = None
     if gcs:
         from attacks.endpoints import resolve_udp
@@ -559,7 +614,7 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
     out = (Path(out_dir) if out_dir is not None else default_out_dir(scenario)).absolute()
     scenario_file = prepare_out_dir(out, scenario, record)
     precompile_project()
-    run_id = f"{scenario.name}-{uuid.uuid4().hex[:12]}"
+    run_id = f"{scenario.name}-{uuid.uuid4().hex[:12]}" if join is None else join.run_id
     n = scenario.swarm.agents
     show = (not quiet) and stream.isatty()
     started = time.perf_counter()
@@ -568,20 +623,34 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
     timing: dict[str, float] = {}
     faults: list[dict[str, Any]] = []
     status = 0
-    groups = packing(n, agents_per_process)
+    groups = packing(mine, agents_per_process)
     timing["processes"] = len(groups)
     relayed = gcs_addr is not None or fox is not None
-    mesh = _open_mesh(scenario.transport, n, run_id, relayed, len(groups))
+    rdv = None
+    launcher_info: dict[str, Any] | None = None
+    if join is None:
+        mesh = _open_mesh(scenario.transport, n, run_id, relayed, len(groups))
+    else:
+        mesh, rdv = _join_mesh(scenario, join, out, stream, quiet)
+        launcher_info = {"only": list(mine), "run_id": run_id}
     relay = _GcsRelay(mesh.gcs_endpoint, gcs_addr, fox) if relayed else None
     sel = selectors.DefaultSelector()
     live: LiveMerge | None = None
     try:
+        if rdv is not None:  # every agent of the swarm has a launcher, with this scenario
+            launchers = rdv.wait_for_all(scenario.swarm.ids, join.wait_s)  # type: ignore[union-attr]
+            launcher_info["launchers"] = [format_ids(ids) for ids in sorted(launchers)]  # type: ignore[index]
+            if rdv.leader:
+                rdv.serve_clock()
         for host, ids in enumerate(groups):
             cmd = [sys.executable, "-m", "tools.cli", "agent", "--scenario", str(scenario_file),
-                   "--ids", format_ids(ids), "--host", str(host), "--out", str(out),
+                   "--ids", format_ids(ids), "--host", str(ids[0] - 1), "--slot", str(host),
+                   "--out", str(out),
                    "--transport", scenario.transport, "--clock", scenario.clock,
                    "--run-id", run_id, "--endpoints", mesh.agent_endpoints[ids[0]],
                    "--host-endpoints", mesh.host_endpoints]
+            if mesh.zenoh_config is not None:
+                cmd += ["--zenoh-config", str(mesh.zenoh_config)]
             if not record:
                 cmd.append("--no-record")
             log = open(out / "logs" / host_log_name(ids), "wb")  # noqa: SIM115
@@ -649,9 +718,23 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
             if time.monotonic() > deadline:
                 raise _AgentFailed([c for c in children if not c.ready], "did not start")
         timing["startup_s"] = time.perf_counter() - started
-        epoch = time.time_ns() + (200_000_000 if scenario.clock == "realtime" else 0)
+        if rdv is None:
+            epoch = time.time_ns() + (200_000_000 if scenario.clock == "realtime" else 0)
+        else:  # the leader's epoch, on this machine's clock
+            offset = None if rdv.leader else rdv.measure_clock()
+            epoch = rdv.start(len(launcher_info["launchers"]),  # type: ignore[index]
+                              scenario.clock == "realtime", join.wait_s)  # type: ignore[union-attr]
+            if offset is not None:
+                epoch -= round(offset.offset_ms * 1e6)
+                launcher_info.update(clock_offset_ms=round(offset.offset_ms, 3),  # type: ignore[union-attr]
+                                     clock_rtt_ms=round(offset.rtt_ms, 3))
+                if offset.rtt_ms / 2 > CLOCK_BOUND_MS:
+                    problems.append(f"clock offset to the leading launcher known only to "
+                                    f"{offset.rtt_ms / 2:.1f} ms")
+            launcher_info["leader"] = rdv.leader  # type: ignore[index]
+            timing["startup_s"] = time.perf_counter() - started
         if record:  # capture.mcap is merged while the agents fly, on the CPU they leave idle
-            live = LiveMerge([out / f"uav-{i}.mcap" for i in scenario.swarm.ids],
+            live = LiveMerge([out / f"uav-{i}.mcap" for i in mine],
                              out / "capture.mcap", metadata=lambda: _merge_metadata(scenario),
                              scene=_scene_config(scenario) if scene else None)
         for c in children:
@@ -696,6 +779,8 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
             relay.close()
         if fox is not None:
             fox.close()
+        if rdv is not None:
+            rdv.close()
         mesh.close()
         for c in children:
             c.log.close()
@@ -711,8 +796,8 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
             status = 1
             if not died & set(c.agent_ids):
                 problems.append(f"{c.name} exited with status {c.returncode}")
-    summaries = read_summaries(out, scenario.swarm.ids)
-    missing = [i for i in scenario.swarm.ids if i not in summaries and i not in died]
+    summaries = read_summaries(out, mine)
+    missing = [i for i in mine if i not in summaries and i not in died]
     if missing:
         problems.append(f"no summary from agent(s) {', '.join(map(str, missing))}")
         if status == 0:
@@ -727,6 +812,8 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
                           complete=complete, problems=problems,
                           capture=capture, gcs=_relay_counts(relay), faults=faults)
     report["timing"] = {k: round(v, 3) for k, v in timing.items()}
+    if launcher_info is not None:
+        report["launcher"] = launcher_info
     for warning in run_warnings(scenario, report):
         report["problems"].append(warning)
         problems.append(warning)

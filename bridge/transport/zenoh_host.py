@@ -120,6 +120,9 @@ class ZenohHost:
         Every agent id of the swarm.
     listen, connect, mode
         As :class:`bridge.transport.zenoh.ZenohTransport`.
+    config
+        Instead of those: a :func:`bridge.transport.zenoh_config.client_config` dict
+        (several launchers: a client of the routers, TLS).
     lockstep
         Zenoh's runtimes on one thread (:data:`bridge.transport.zenoh.ZENOH_RUNTIME`), as
         a lockstep agent process.
@@ -128,13 +131,18 @@ class ZenohHost:
     def __init__(self, run_id: str, host: int, agents: Mapping[int, Iterable[int]],
                  members: Sequence[int], *, listen: Sequence[str] = (),
                  connect: Sequence[str] = (), mode: str = "peer",
-                 lockstep: bool = True) -> None:
+                 lockstep: bool = True, config: Mapping[str, Any] | None = None) -> None:
         self.run_id = check_run_id(run_id)
         self.host = int(host)
-        if mode == "peer" and not listen:
-            listen = [DEFAULT_PEER_LISTEN]
-        self.session = open_session(zenoh_config(mode, listen, connect),
-                                    ZENOH_RUNTIME if lockstep else None)
+        if config is not None:  # a deployment's (bridge.transport.zenoh_config): TLS, client
+            from bridge.transport.zenoh_config import to_zenoh
+
+            conf = to_zenoh(config)
+        else:
+            if mode == "peer" and not listen:
+                listen = [DEFAULT_PEER_LISTEN]
+            conf = zenoh_config(mode, listen, connect)
+        self.session = open_session(conf, ZENOH_RUNTIME if lockstep else None)
         self.endpoints: dict[int, ZenohEndpoint] = {}
         self._alive: set[int] = set()
         self._alive_changed = threading.Condition()
