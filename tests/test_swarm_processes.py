@@ -156,7 +156,8 @@ def _alive(pid: int) -> bool:
 
 def _interrupt_running_swarm(tmp_path: Path, name: str, transport: str,
                              hit: Callable[[subprocess.Popen[bytes], list[int]], None],
-                             per_process: int = 1) -> tuple[int, str, list[int], Path]:
+                             per_process: int = 1, duration: float = 60.0
+                             ) -> tuple[int, str, list[int], Path]:
     """Launch a realtime hexagon (``per_process`` agents per process), wait until its 6
     agents are flying, ``hit`` it.
 
@@ -167,7 +168,7 @@ def _interrupt_running_swarm(tmp_path: Path, name: str, transport: str,
     """
     out = tmp_path / "out"
     launcher = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "run", str(_scenario(tmp_path, name, duration=60.0)),
+        [sys.executable, "-m", "tools.cli", "run", str(_scenario(tmp_path, name, duration=duration)),
          "--out", str(out), "--clock", "realtime", "--transport", transport, "--quiet",
          "--agents-per-process", str(per_process)],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -291,13 +292,15 @@ def test_gcs_relay_forwards_both_ways(tmp_path: Path) -> None:
             assert s["frames_from"].get(str(j), 0) <= summaries[j]["runtime"]["held_sent"]
 
 
-def test_a_crashed_agent_stops_the_run_with_a_report(tmp_path: Path) -> None:
+def test_a_crashed_agent_leaves_the_others_flying_with_a_report(tmp_path: Path) -> None:
     status, err, kids, out = _interrupt_running_swarm(
-        tmp_path, "hex-crash", "zenoh", lambda launcher, kids: os.kill(kids[2], signal.SIGKILL))
-    assert status == 1, err
+        tmp_path, "hex-crash", "zenoh", lambda launcher, kids: os.kill(kids[2], signal.SIGKILL),
+        duration=6.0)
+    assert status == 1, err  # an unplanned death
     assert not [k for k in kids if _alive(k)]
     report = json.loads((out / "report.json").read_text())
-    assert report["complete"] is False
+    assert report["complete"] is True  # the five others ran every tick
+    assert report["runtime"]["ticks"] == report["runtime"]["ticks_planned"]
     assert any("exited with status -9" in p for p in report["problems"]), report["problems"]
     assert len(report["frames"]["per_agent"]) == 5  # the killed agent left no summary
     # the capture was merged while the swarm flew and keeps the killed agent's log up
@@ -329,7 +332,7 @@ def test_router_command_runs_and_stops(tmp_path: Path) -> None:
 def test_a_crashed_host_takes_exactly_its_own_agents(tmp_path: Path) -> None:
     status, err, kids, out = _interrupt_running_swarm(
         tmp_path, "hex-crash-host", "udp", lambda launcher, kids: os.kill(kids[1], signal.SIGKILL),
-        per_process=3)
+        per_process=3, duration=6.0)
     assert status == 1, err
     assert not [k for k in kids if _alive(k)]
     report = json.loads((out / "report.json").read_text())

@@ -137,16 +137,17 @@ def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace)
             raise ConfigError(f"--endpoints lists {len(addrs)} addresses, "
                               f"need one for agent {max(ids)}")
         hosts = [hostport(a) for a in args.host_endpoints.split(",") if a]
-        if host >= len(hosts):
+        slot = host if args.slot is None else args.slot  # this host's place in the list
+        if slot >= len(hosts):
             raise ConfigError(f"--host-endpoints lists {len(hosts)} addresses, "
-                              f"need one for host {host}")
+                              f"need one for host {slot}")
         transports = {}
         try:
             for a in ids:
                 transports[a] = UdpTransport(bind=addrs[a - 1],
                                              peers=[x for i, x in enumerate(addrs) if i != a - 1])
-            channel = UdpTransport(bind=hosts[host],
-                                   peers=[x for i, x in enumerate(hosts) if i != host])
+            channel = UdpTransport(bind=hosts[slot],
+                                   peers=[x for i, x in enumerate(hosts) if i != slot])
         except Exception:
             for t in transports.values():
                 t.close()

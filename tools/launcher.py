@@ -987,7 +987,9 @@ def _merge(out: Path, scenario: Scenario, problems: list[str],
             result = live.finish()
             how = live.how
             if live.scene_added is not None:
-                scene_info = {"scenes": live.scene_added.scenes, "logs": live.scene_added.logs}
+                added = live.scene_added
+                scene_info = {"scenes": added.scenes, "logs": added.logs,
+                              "locations": added.locations}
             elif live.scene_error:
                 problems.append(live.scene_error)
         else:
@@ -1003,13 +1005,15 @@ def _merge(out: Path, scenario: Scenario, problems: list[str],
 
                 try:
                     added = add_scene_channels(out / "capture.mcap", _scene_config(scenario))
-                    scene_info = {"scenes": added.scenes, "logs": added.logs}
+                    scene_info = {"scenes": added.scenes, "logs": added.logs,
+                                  "locations": added.locations}
                 except Exception as exc:  # noqa: BLE001 - the merged capture stays as it is
                     problems.append(f"scene channels not added: {exc!r}")
     except Exception as exc:  # noqa: BLE001 - a broken log must not lose the report
         problems.append(f"capture merge failed: {exc}")
         return None
-    info: dict[str, Any] = {"path": "capture.mcap", "messages": result.messages,
+    total = result.messages + (sum(scene_info.values()) if scene_info else 0)
+    info: dict[str, Any] = {"path": "capture.mcap", "messages": total,  # scene included
                             "inputs": result.inputs,
                             "truncated": [Path(p).name for p in result.truncated],  # logs cut
                             "merged": how, "scene": scene_info}  # fmt: skip
