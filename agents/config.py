@@ -10,7 +10,9 @@ state per agent is ordered per axis ``[p_x, v_x, p_y, v_y(, p_z, v_z)]``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+
+from agents.errors import ConfigError
 
 # Defaults of the implementation (SPEC §2: stabilising gains are negative
 # with the sign convention of the consensus law u_i = K/|N_i| sum[(x_i-h_i)-(x_j-h_j)]).
@@ -19,8 +21,39 @@ DEFAULT_K_VEL = -2.5
 
 
 @dataclass(frozen=True)
+class EnvironmentConfig:
+    """The world the emulators fly in (scenario table ``[environment]``).
+
+    Emulator only: the monitors keep their model (no wind, no gusts), so these are
+    disturbances the monitors do not know about (see :mod:`agents.emulator`).
+    """
+
+    wind_accel: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Steady wind force per unit mass on every vehicle, ``[x, y, z]`` m/s^2 (a 2-D swarm
+    ignores z)."""
+    gust_std: float = 0.0
+    """Stationary std of the per-vehicle gusts, m/s^2 per axis (first-order Gauss-Markov,
+    seeded per vehicle)."""
+    gust_tau_s: float = 1.0
+    """Correlation time of the gusts, s (> 0)."""
+
+    def __post_init__(self) -> None:
+        if len(self.wind_accel) != 3:
+            raise ConfigError(f"wind_accel must be [x, y, z], got {self.wind_accel!r}")
+        if self.gust_std < 0 or self.gust_tau_s <= 0:
+            raise ConfigError(f"gust_std must be >= 0 and gust_tau_s > 0, got "
+                              f"{self.gust_std!r}, {self.gust_tau_s!r}")
+
+
+@dataclass(frozen=True)
 class VehicleConfig:
-    """Per-axis vehicle model and controller gains (identical for every agent)."""
+    """Per-axis vehicle model and controller gains (identical for every agent).
+
+    ``alpha``, ``beta``, the gains and the noise levels are the model the monitors design
+    for. ``max_accel``, ``true_alpha``, ``true_beta`` and ``environment`` act on the
+    emulator only (model error and unknown disturbances); the emulator receives this
+    record, which is why the environment travels in it.
+    """
 
     alpha: float = 0.0
     beta: float = 0.0
@@ -30,6 +63,25 @@ class VehicleConfig:
     """Standard deviation of the acceleration noise, m/s^2 (seeded)."""
     sensor_noise_m: float = 0.0
     """Standard deviation of the noise on the sensed (and broadcast) position, m (seeded)."""
+    max_accel: float | None = None
+    """Saturation of the commanded acceleration, m/s^2 (the norm of ``u`` over the axes is
+    limited to it, direction kept); None: no limit. Emulator only."""
+    true_alpha: float | None = None
+    """The emulator's own ``alpha`` (model error); None: ``alpha``."""
+    true_beta: float | None = None
+    """The emulator's own ``beta`` (model error); None: ``beta``."""
+    environment: EnvironmentConfig = EnvironmentConfig()
+    """Wind and gusts (emulator only)."""
+
+    @property
+    def emulated(self) -> VehicleConfig:
+        """The dynamics the emulator flies: ``alpha``/``beta`` replaced by
+        ``true_alpha``/``true_beta`` where given."""
+        return replace(
+            self,
+            alpha=self.alpha if self.true_alpha is None else self.true_alpha,
+            beta=self.beta if self.true_beta is None else self.true_beta,
+        )
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ the consensus input from its own believed state and the neighbour states it was 
 A removed agent (itself the removed node) leaves the formation and holds the position it
 believed at the removal tick: ``u = K_i (x_b - [p_hold, 0])`` with no neighbour term.
 Deterministic for a seed: sensor noise from ``default_rng([seed, agent_id, 1])``, process
-noise from ``default_rng([seed, agent_id, 2])``.
+noise from ``default_rng([seed, agent_id, 2])``, gusts from ``default_rng([seed, agent_id, 3])``.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ FloatArray = NDArray[np.float64]
 
 SENSOR_STREAM = 1
 PROCESS_STREAM = 2
+GUST_STREAM = 3
 
 
 @dataclass(frozen=True)
@@ -121,6 +122,7 @@ class AgentCore:
             rate_hz,
             initial_states(swarm, seed)[agent_id - 1],
             np.random.default_rng([seed, agent_id, PROCESS_STREAM]),
+            gust_rng=np.random.default_rng([seed, agent_id, GUST_STREAM]),
         )
         self._last_seen: dict[int, FloatArray] = {}
         self._hold: FloatArray | None = None
