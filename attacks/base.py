@@ -4,8 +4,10 @@ Every attack is a pure stage of the bridge chain (``bridge.stages.Stage``):
 ``process(frame, t_ns) -> frames``, ``poll(t_ns) -> frames`` and
 ``drain_events() -> list[dict]``. Time comes in as integer scenario
 nanoseconds; a stage reads no clock and opens no socket. The schedule is
-``[spec.start_s, spec.stop_s)``; outside it (and for other senders than the
-target) frames pass untouched, byte for byte.
+``[spec.start_s, spec.stop_s)``, and inside it the ``on_s`` phases of an
+intermittent attack (``on_s`` / ``off_s``); outside it (and for other senders
+than the target) frames pass untouched, byte for byte. An intermittent attack
+emits an "on" and an "off" event at every phase edge.
 
 Attack-truth events (drained by the runtime onto ``/attack/truth``)::
 
@@ -22,7 +24,7 @@ from typing import Any, ClassVar
 from agents.config import SigningConfig
 from agents.errors import ConfigError
 from attacks import mavframe
-from attacks.spec import AttackSpec
+from attacks.spec import AttackSpec, schedule_active, schedule_next_change
 
 
 class AttackStage:
@@ -63,13 +65,14 @@ class AttackStage:
         self._on = False
         self._start_ns = spec.start_ns
         self._stop_ns = spec.stop_ns
+        self._cycle = spec.cycle_ns
         self._events: list[dict[str, Any]] = []
         self._params = spec.as_dict()
 
     # --- schedule and events -------------------------------------------------
 
     def _update(self, t_ns: int) -> bool:
-        on = t_ns >= self._start_ns and (self._stop_ns is None or t_ns < self._stop_ns)
+        on = schedule_active(t_ns, self._start_ns, self._stop_ns, self._cycle)
         if on != self._on:
             self._on = on
             event: dict[str, Any] = {
@@ -118,12 +121,8 @@ class AttackStage:
         return self.attack(frame, t_ns)
 
     def next_deadline_ns(self, t_ns: int) -> int | None:
-        """Next time after ``t_ns`` at which :meth:`poll` has work (window edges at least)."""
-        if t_ns < self._start_ns:
-            return self._start_ns
-        if self._stop_ns is not None and t_ns < self._stop_ns:
-            return self._stop_ns
-        return None
+        """Next time after ``t_ns`` at which :meth:`poll` has work (schedule edges at least)."""
+        return schedule_next_change(t_ns, self._start_ns, self._stop_ns, self._cycle)
 
     def poll(self, t_ns: int) -> list[bytes]:
         """Frames the stage releases or injects by ``t_ns`` (delay, spoof)."""

@@ -17,6 +17,11 @@ Keys common to every kind
 ``stop_s``    window end, s, exclusive (default: to the end of the run)
 ``keyed``     the attacker holds the signing key and re-signs what it
               alters / forges (default true, spoof: false)
+``on_s``, ``off_s``
+              intermittent attack (both or neither, each > 0): active for
+              ``on_s``, then idle for ``off_s``, repeating from ``start_s``
+              inside ``[start_s, stop_s)``; the attack-truth channel says
+              "on"/"off" at every edge
 
 Per-kind keys and defaults
 --------------------------
@@ -25,7 +30,8 @@ Per-kind keys and defaults
             "inbound": an offset in m added to every received neighbour
             position), ``via`` ("emulator" | "inbound", default "emulator").
 ``bias``    ``axis`` ("x"), ``magnitude`` (required, offset in m on the
-            target's broadcast position).
+            target's broadcast position), ``rate`` (0.0, m/s: a ramp, the offset
+            at time t is ``magnitude + rate * (t - start_s)``).
 ``noise``   ``axis`` ("x"), ``magnitude`` (required, gaussian std in m, >= 0),
             ``seed`` (default: derived from the run seed).
 ``replay``  ``record_s`` (default min(1.0, start_s): the frames of the last
@@ -67,11 +73,11 @@ AXIS_FIELDS: Mapping[str, tuple[str, ...]] = MappingProxyType(
 )
 AXIS_INDEX: Mapping[str, int] = MappingProxyType({"x": 0, "y": 1, "z": 2})
 
-_COMMON_KEYS = frozenset({"kind", "target", "start_s", "stop_s", "keyed"})
+_COMMON_KEYS = frozenset({"kind", "target", "start_s", "stop_s", "keyed", "on_s", "off_s"})
 _KIND_KEYS: Mapping[str, frozenset[str]] = MappingProxyType(
     {
         "node": frozenset({"axis", "magnitude", "via"}),
-        "bias": frozenset({"axis", "magnitude"}),
+        "bias": frozenset({"axis", "magnitude", "rate"}),
         "noise": frozenset({"axis", "magnitude", "seed"}),
         "replay": frozenset({"record_s", "replay_lag_s"}),
         "delay": frozenset({"delay_s", "jitter_s", "direction", "seed"}),
@@ -138,6 +144,9 @@ class AttackSpec:
         The attacker holds the signing key.
     params : Mapping[str, Any]
         The per-kind keys with their defaults filled in (read-only :class:`Params`).
+    on_s, off_s : float or None
+        Intermittent schedule (both set or both None): on for ``on_s``, off for
+        ``off_s``, repeating from ``start_s``.
     """
 
     kind: str
@@ -149,6 +158,8 @@ class AttackSpec:
     via: str
     keyed: bool
     params: Mapping[str, Any] = field(default_factory=Params)
+    on_s: float | None = None
+    off_s: float | None = None
 
     @property
     def axis_fields(self) -> tuple[str, ...]:
@@ -163,10 +174,22 @@ class AttackSpec:
     def stop_ns(self) -> int | None:
         return None if self.stop_s is None else round(self.stop_s * 1e9)
 
+    @property
+    def cycle_ns(self) -> tuple[int, int] | None:
+        """``(on_ns, on_ns + off_ns)`` of an intermittent attack, else None."""
+        if self.on_s is None or self.off_s is None:
+            return None
+        on_ns = round(self.on_s * 1e9)
+        return on_ns, on_ns + round(self.off_s * 1e9)
+
     def active(self, t_ns: int) -> bool:
-        """True inside ``[start_s, stop_s)``."""
-        stop = self.stop_ns
-        return t_ns >= self.start_ns and (stop is None or t_ns < stop)
+        """True inside ``[start_s, stop_s)`` and, for an intermittent attack, inside an
+        ``on_s`` phase."""
+        return schedule_active(t_ns, self.start_ns, self.stop_ns, self.cycle_ns)
+
+    def next_change_ns(self, t_ns: int) -> int | None:
+        """The first time after ``t_ns`` at which :meth:`active` changes (None: never)."""
+        return schedule_next_change(t_ns, self.start_ns, self.stop_ns, self.cycle_ns)
 
     def as_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict (attack truth, report.json)."""
@@ -180,8 +203,35 @@ class AttackSpec:
             "via": self.via,
             "keyed": self.keyed,
         }
+        if self.on_s is not None:
+            out["on_s"] = self.on_s
+            out["off_s"] = self.off_s
         out.update(dict(self.params))
         return out
+
+
+def schedule_active(t_ns: int, start_ns: int, stop_ns: int | None,
+                    cycle: tuple[int, int] | None) -> bool:
+    """Whether an attack with window ``[start_ns, stop_ns)`` and intermittent ``cycle``
+    (``(on_ns, period_ns)`` or None) is active at ``t_ns``."""
+    if t_ns < start_ns or (stop_ns is not None and t_ns >= stop_ns):
+        return False
+    return cycle is None or (t_ns - start_ns) % cycle[1] < cycle[0]
+
+
+def schedule_next_change(t_ns: int, start_ns: int, stop_ns: int | None,
+                         cycle: tuple[int, int] | None) -> int | None:
+    """The first time after ``t_ns`` at which :func:`schedule_active` changes (None: never)."""
+    if t_ns < start_ns:
+        return start_ns
+    if stop_ns is not None and t_ns >= stop_ns:
+        return None
+    if cycle is None:
+        return stop_ns
+    on_ns, period_ns = cycle
+    phase = (t_ns - start_ns) % period_ns
+    edge = t_ns - phase + (on_ns if phase < on_ns else period_ns)
+    return edge if stop_ns is None else min(edge, stop_ns)
 
 
 def _fail(label: str, message: str) -> ConfigError:
@@ -257,6 +307,13 @@ def _validate(table: Mapping[str, Any], *, agents: Sequence[int] | None,
                                f"(duration_s = {duration_s:g})")
 
     keyed = _boolean(label, "keyed", table.get("keyed", kind != "spoof"))
+    on_s = off_s = None
+    if ("on_s" in table) != ("off_s" in table):
+        raise _fail(label, "keys 'on_s' and 'off_s' go together (intermittent: active "
+                           "on_s, then idle off_s, repeating)")
+    if "on_s" in table:
+        on_s = _number(label, "on_s", table["on_s"], minimum=0.0, strict_min=True)
+        off_s = _number(label, "off_s", table["off_s"], minimum=0.0, strict_min=True)
     axis = _choice(label, "axis", table.get("axis", "x"), AXES)
 
     magnitude = 0.0
@@ -273,6 +330,8 @@ def _validate(table: Mapping[str, Any], *, agents: Sequence[int] | None,
     via = "outbound"
     if kind == "node":
         via = _choice(label, "via", table.get("via", "emulator"), ("emulator", "inbound"))
+    elif kind == "bias":
+        params["rate"] = _number(label, "rate", table.get("rate", 0.0))
     elif kind == "spoof":
         via = "mesh"
         params["poison_timestamp"] = _boolean(
@@ -316,7 +375,7 @@ def _validate(table: Mapping[str, Any], *, agents: Sequence[int] | None,
 
     return AttackSpec(kind=kind, target=target, start_s=start_s, stop_s=stop_s, axis=axis,
                       magnitude=magnitude, via=via, keyed=keyed,
-                      params=Params(params))
+                      params=Params(params), on_s=on_s, off_s=off_s)
 
 
 def parse_attack_table(table: Mapping[str, Any], *, agents: Sequence[int], duration_s: float,
@@ -360,6 +419,9 @@ def attack_table(spec: AttackSpec) -> dict[str, Any]:
     if spec.stop_s is not None:
         table["stop_s"] = spec.stop_s
     table["keyed"] = spec.keyed
+    if spec.on_s is not None:
+        table["on_s"] = spec.on_s
+        table["off_s"] = spec.off_s
     if "axis" in keys:
         table["axis"] = spec.axis
     if "magnitude" in keys:
@@ -424,4 +486,4 @@ def parse_attack_cli(spec: str, *, target: int | None = None,
 
 
 __all__ = ["AXES", "AXIS_FIELDS", "AXIS_INDEX", "KINDS", "AttackSpec", "Params", "attack_table",
-           "parse_attack_cli", "parse_attack_table"]
+           "parse_attack_cli", "parse_attack_table", "schedule_active", "schedule_next_change"]

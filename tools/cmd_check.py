@@ -30,6 +30,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
+def _emulator_line(em: dict[str, Any]) -> str:
+    wind = ", ".join(f"{v:g}" for v in em["wind_accel"])
+    limit = "none" if em["max_accel"] is None else f"{em['max_accel']:g} m/s^2"
+    return (f"  emulator (the monitors keep their model): wind [{wind}] m/s^2, gusts std "
+            f"{em['gust_std']:g} m/s^2 tau {em['gust_tau_s']:g} s, max_accel {limit}, "
+            f"true alpha {em['true_alpha']:g} beta {em['true_beta']:g}")
+
+
 def _text(name: str, s: dict[str, Any]) -> str:
     st, g, mon = s["stability"], s["graph"], s["monitor"]
     lines = [f"scenario {name}: {'feasible' if s['feasible'] else 'INFEASIBLE'}"]
@@ -49,6 +57,8 @@ def _text(name: str, s: dict[str, Any]) -> str:
         f"persistence {mon['persistence_ticks']} ticks, quorum {mon['quorum']}, "
         f"ready after {mon['warmup_ticks']} ticks ({mon['ready_s']:.2f} s)"
     )
+    if not s["emulator"]["model_only"]:
+        lines.append(_emulator_line(s["emulator"]))
     for obs in mon["observers"]:
         parts = []
         for sus in obs["suspects"]:
@@ -68,6 +78,7 @@ def _text(name: str, s: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from agents.check import design_summary
+    from agents.emulator import emulator_summary
     from agents.errors import ConfigError
     from tools.scenario import load_scenario
 
@@ -75,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
         sc = load_scenario(args.scenario)
         summary = design_summary(sc.swarm, sc.vehicle, sc.monitor, sc.rate_hz,
                                  attacks=sc.attacks)
+        summary["emulator"] = emulator_summary(sc.vehicle)
     except ConfigError as exc:
         print(f"mavguard: error: {exc}", file=sys.stderr)
         return 2

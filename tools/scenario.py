@@ -27,7 +27,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
+from agents.config import (
+    EnvironmentConfig,
+    MonitorConfig,
+    SigningConfig,
+    SwarmConfig,
+    VehicleConfig,
+)
 from agents.errors import ConfigError
 from attacks.spec import AttackSpec, attack_table, parse_attack_table
 
@@ -56,6 +62,7 @@ _TOP_KEYS = frozenset(
         "vehicle",
         "monitor",
         "signing",
+        "environment",
         "attack",
     }
 )
@@ -189,7 +196,13 @@ def scenario_from_dict(data: Mapping[str, Any], source: Path | None = None) -> S
     description = top.string("description", "")
 
     swarm = _swarm(_Table(where, "swarm", top.table("swarm"), _SWARM_KEYS))
-    vehicle = _vehicle(_Table(where, "vehicle", top.table("vehicle"), _VEHICLE_KEYS))
+    environment = _environment(_Table(where, "environment", top.table("environment"),
+                                      _ENVIRONMENT_KEYS))
+    if environment.wind_accel[2] != 0.0 and swarm.axes < 3:
+        raise ConfigError(f"{where}: [environment] wind_accel z = {environment.wind_accel[2]:g} "
+                          f"needs a 3-D swarm ([swarm] axes = 3, got axes = {swarm.axes})")
+    vehicle = _vehicle(_Table(where, "vehicle", top.table("vehicle"), _VEHICLE_KEYS),
+                       environment)
     monitor = _monitor(_Table(where, "monitor", top.table("monitor"), _MONITOR_KEYS))
     signing = _signing(_Table(where, "signing", top.table("signing"), _SIGNING_KEYS), seed)
     attacks = _attacks(where, top.array_of_tables("attack"), swarm, duration_s, signing,
@@ -270,11 +283,16 @@ def scenario_table(scenario: Scenario) -> dict[str, Any]:
         "transport": scenario.transport,
         "lockstep_timeout_s": scenario.lockstep_timeout_s,
         "swarm": swarm,
-        "vehicle": dataclasses.asdict(scenario.vehicle),
+        "vehicle": {k: v for k, v in dataclasses.asdict(scenario.vehicle).items()
+                    if k != "environment"},
         "monitor": dataclasses.asdict(scenario.monitor),
         "signing": {"enabled": scenario.signing.enabled, "key": scenario.signing.key.hex(),
                     "link_id": scenario.signing.link_id},
     }
+    if scenario.vehicle.environment != EnvironmentConfig():
+        env = scenario.vehicle.environment
+        table["environment"] = {"wind_accel": list(env.wind_accel), "gust_std": env.gust_std,
+                                "gust_tau_s": env.gust_tau_s}
     if scenario.attacks:
         table["attack"] = [attack_table(a) for a in scenario.attacks]
     return table
@@ -333,7 +351,8 @@ _SWARM_KEYS = frozenset(
     {"agents", "graph", "edges", "formation", "offsets", "radius_m", "initial",
      "initial_spread_m", "axes"}
 )
-_VEHICLE_KEYS = frozenset(f.name for f in dataclasses.fields(VehicleConfig))
+_VEHICLE_KEYS = frozenset(f.name for f in dataclasses.fields(VehicleConfig)) - {"environment"}
+_ENVIRONMENT_KEYS = frozenset(f.name for f in dataclasses.fields(EnvironmentConfig))
 _MONITOR_KEYS = frozenset(f.name for f in dataclasses.fields(MonitorConfig))
 _SIGNING_KEYS = frozenset({"enabled", "key", "link_id"})
 
@@ -507,8 +526,12 @@ def _explicit_offsets(t: _Table, n: int, axes: int) -> tuple[tuple[float, ...], 
     return tuple(tuple(float(v) for v in o) + (0.0,) * (axes - len(o)) for o in value)
 
 
-def _vehicle(t: _Table) -> VehicleConfig:
+def _vehicle(t: _Table, environment: EnvironmentConfig) -> VehicleConfig:
     base = VehicleConfig()
+
+    def optional(key: str, minimum: float | None = None, strict: bool = False) -> float | None:
+        return t.number(key, 0.0, minimum=minimum, strict=strict) if t.has(key) else None
+
     return VehicleConfig(
         alpha=t.number("alpha", base.alpha),
         beta=t.number("beta", base.beta),
@@ -516,6 +539,27 @@ def _vehicle(t: _Table) -> VehicleConfig:
         k_vel=t.number("k_vel", base.k_vel),
         process_noise=t.number("process_noise", base.process_noise, minimum=0.0),
         sensor_noise_m=t.number("sensor_noise_m", base.sensor_noise_m, minimum=0.0),
+        max_accel=optional("max_accel", minimum=0.0, strict=True),
+        true_alpha=optional("true_alpha"),
+        true_beta=optional("true_beta"),
+        environment=environment,
+    )
+
+
+def _environment(t: _Table) -> EnvironmentConfig:
+    """``[environment]``: wind and gusts on the emulators (SPEC §6; the monitors keep their
+    model)."""
+    base = EnvironmentConfig()
+    wind = t.data.get("wind_accel", list(base.wind_accel))
+    ok = (isinstance(wind, list) and len(wind) in (2, 3)
+          and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                  for v in wind))
+    if not ok:
+        raise t.error("wind_accel", "a list [x, y] or [x, y, z] of numbers (m/s^2)", wind)
+    return EnvironmentConfig(
+        wind_accel=(float(wind[0]), float(wind[1]), float(wind[2]) if len(wind) == 3 else 0.0),
+        gust_std=t.number("gust_std", base.gust_std, minimum=0.0),
+        gust_tau_s=t.number("gust_tau_s", base.gust_tau_s, minimum=0.0, strict=True),
     )
 
 
