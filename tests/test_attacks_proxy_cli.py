@@ -79,6 +79,31 @@ def test_proxy_process_biases_x_and_stops_on_sigterm(server: socket.socket) -> N
 
 
 @pytest.mark.slow
+def test_proxy_process_ramps_a_bias(server: socket.socket) -> None:
+    # offset = magnitude + rate * (t - start_s), t the proxy's own clock: it only grows
+    port = server.getsockname()[1]
+    proc = start_proxy("--listen", "udp:127.0.0.1:0", "--forward", f"udp:127.0.0.1:{port}",
+                       "--attack", "bias:axis=x,magnitude=0.5,rate=100", "--duration", "20")
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    client.settimeout(5)
+    try:
+        assert proc.stdout is not None
+        listen_port = int(proc.stdout.readline().split()[1].rsplit(":", 1)[1])
+        xs = []
+        for _ in range(3):
+            client.sendto(lpn_frame(2, 1.0), ("127.0.0.1", listen_port))
+            xs.append(decode_x(server.recvfrom(65535)[0]))
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=10)
+    finally:
+        client.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    assert xs[0] >= 1.5 and xs[0] < xs[1] < xs[2]
+
+
+@pytest.mark.slow
 def test_proxy_process_stops_after_duration(server: socket.socket) -> None:
     port = server.getsockname()[1]
     proc = start_proxy("--listen", "udp:127.0.0.1:0", "--forward", f"udp:127.0.0.1:{port}",
@@ -109,7 +134,10 @@ def test_bad_specs_exit_2_with_one_line(attack: str, needle: str) -> None:
     "argv",
     [["--attack", "spoof:magnitude=1"],  # spoof needs --target
      ["--attack", "bias:magnitude=1", "--target", "300"],
-     ["--attack", "bias:magnitude=1", "--duration", "0"]],
+     ["--attack", "bias:magnitude=1", "--duration", "0"],
+     ["--attack", "bias:magnitude=1,on_s=0.2"],  # on_s without off_s
+     ["--attack", "drop:on_s=0.2,off_s=0"],
+     ["--attack", "node:magnitude=1,rate=0.1"]],  # rate is a bias key
 )
 def test_bad_options_in_process(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
     code = proxy_main(["--listen", "udp:127.0.0.1:0", "--forward", "udp:127.0.0.1:9", *argv])
