@@ -22,7 +22,12 @@ Every run is an ordinary scenario dict (validated by :func:`tools.scenario.scena
 so a battery cannot say what a scenario file cannot) with its own seed.
 Top-level keys: ``name``, ``rate_hz`` (50), ``seed`` (base seed, 1), ``initial_spread_m``
 (3.0), ``radius_m`` (2.0), ``false_alarm_probability`` / ``persistence_ticks`` (optional
-monitor settings, the same for every run: nothing is tuned per scenario).
+monitor settings, the same for every run: nothing is tuned per scenario), and the
+conditions every run flies in (SPEC §6; emulator only): ``[environment]`` (the scenario
+table: ``wind_accel``, ``gust_std``, ``gust_tau_s``) and ``[vehicle]`` (``max_accel``,
+``true_alpha``, ``true_beta``). They are battery-wide, not per family, because ``mavguard
+sweep`` pools the false alarms of a battery per noise level: a battery states one
+environment (e.g. ``tools/battery/realism.toml``: wind and gusts).
 """
 
 from __future__ import annotations
@@ -40,7 +45,10 @@ FAMILY_KEYS = frozenset({"label", "sweep", "values", "targets", "seeds", "start_
                          "signing", "noise", "swarms", "claim"})
 TOP_KEYS = frozenset({"name", "description", "rate_hz", "seed", "initial_spread_m", "radius_m",
                       "false_alarm_probability", "persistence_ticks", "swarm", "noise", "free",
-                      "attack"})
+                      "attack", "environment", "vehicle"})
+VEHICLE_KEYS = frozenset({"max_accel", "true_alpha", "true_beta"})
+"""``[vehicle]`` keys a battery may set (the noise comes from ``[noise]``, the model and the
+gains are the scenario defaults)."""
 
 
 @dataclass(frozen=True)
@@ -139,6 +147,14 @@ def expand(data: Mapping[str, Any], source: Path | None = None) -> Battery:
     for key in ("false_alarm_probability", "persistence_ticks"):
         if key in data:
             monitor[key] = data[key]
+    environment = data.get("environment", {})
+    vehicle_extra = data.get("vehicle", {})
+    if not isinstance(environment, Mapping) or not isinstance(vehicle_extra, Mapping):
+        raise ConfigError(f"{where}: environment and vehicle must be tables")
+    for key in vehicle_extra:
+        if key not in VEHICLE_KEYS:
+            raise ConfigError(f"{where}: [vehicle] unknown key {key!r} (a battery sets "
+                              f"{', '.join(sorted(VEHICLE_KEYS))})")
     swarms = list(data.get("swarm", []))
     if not swarms:
         raise ConfigError(f"{where}: at least one [[swarm]] is needed")
@@ -161,9 +177,12 @@ def expand(data: Mapping[str, Any], source: Path | None = None) -> Battery:
         out: dict[str, Any] = {
             "name": safe_name(label), "duration_s": duration, "rate_hz": rate, "seed": seed,
             "clock": "lockstep", "swarm": swarm,
-            "vehicle": {"process_noise": noise[0], "sensor_noise_m": noise[1]},
+            "vehicle": {"process_noise": noise[0], "sensor_noise_m": noise[1],
+                        **vehicle_extra},
             "monitor": dict(monitor),
         }
+        if environment:
+            out["environment"] = dict(environment)
         if signing:
             out["signing"] = {"enabled": True}
         if attack is not None:
