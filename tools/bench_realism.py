@@ -7,7 +7,8 @@ Each condition is the battery ``tools/battery/realism.toml`` (hexagon and an 8-a
 ``[environment]`` / ``[vehicle]`` replaced:
 
 * ``calm``        — the monitors' own model (reference);
-* ``wind``        — wind 0.3 m/s^2 on x, gusts std 0.1 m/s^2, tau 2 s;
+* ``wind``        — wind 0.3 m/s^2 on x, gusts std 0.1 m/s^2, tau 2 s (the battery's own);
+* ``wind-steady`` / ``gusts`` — each part of ``wind`` alone;
 * ``saturation``  — ``max_accel`` 3 m/s^2;
 * ``model-error`` — ``true_alpha`` -0.05, ``true_beta`` -0.1 (the monitors keep 0, 0).
 
@@ -35,6 +36,8 @@ CONDITIONS: dict[str, dict[str, Any]] = {
     "calm": {},
     "wind": {"environment": {"wind_accel": [0.3, 0.0, 0.0], "gust_std": 0.1,
                              "gust_tau_s": 2.0}},
+    "wind-steady": {"environment": {"wind_accel": [0.3, 0.0, 0.0]}},
+    "gusts": {"environment": {"gust_std": 0.1, "gust_tau_s": 2.0}},
     "saturation": {"vehicle": {"max_accel": 3.0}},
     "model-error": {"vehicle": {"true_alpha": -0.05, "true_beta": -0.1}},
 }
@@ -64,6 +67,8 @@ def run(spec: RunSpec) -> dict[str, Any]:
     out["free_named"] = sorted({d["suspect"] for d in report["decisions"]
                                 if ready <= d["t_s"] < end})
     out["alarm_kinds"] = sorted({a["kind"] for a in report["alarms"] if ready <= a["t_s"] < end})
+    times = [e["t_s"] for e in report["decisions"] + report["alarms"] if ready <= e["t_s"] < end]
+    out["false_alarm_span_s"] = [min(times), max(times)] if times else None
     return out
 
 
@@ -84,9 +89,12 @@ def report(name: str, results: list[dict[str, Any]]) -> list[str]:
         alarms = sum(r["false_alarms"] for r in free)
         named = sorted({s for r in free for s in r["free_named"]})
         kinds = sorted({k for r in free for k in r["alarm_kinds"]})
+        spans = [r["false_alarm_span_s"] for r in free if r["false_alarm_span_s"]]
+        span = (f"{min(s[0] for s in spans):.2f}..{max(s[1] for s in spans):.2f} s"
+                if spans else "-")
         lines.append(
             f"  {swarm:>16}: free {len(free)} runs {hours:.3f} h: {alarms} false alarms "
-            f"({sum(1 for r in free if r['false_alarms'])} runs; alarm kinds "
+            f"({sum(1 for r in free if r['false_alarms'])} runs, at {span}; alarm kinds "
             f"{','.join(kinds) or '-'}), honest named {named or 'none'}")
         families: dict[str, list[dict[str, Any]]] = defaultdict(list)
         for r in rs:
