@@ -134,3 +134,16 @@ def test_check_shows_what_the_emulator_flies(tmp_path: Path,
                                    "true_beta": -0.1, "model_only": False}
     assert main(["check", "hexagon"]) == 0
     assert "emulator" not in capsys.readouterr().out  # the model only: nothing to say
+
+
+def test_check_warns_when_the_true_dynamics_are_unstable(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "unstable.toml"
+    path.write_text(REALISTIC.replace("true_alpha = -0.05", "true_alpha = 5.0"))
+    assert main(["check", str(path)]) == 0  # the design (the model) is feasible
+    out = capsys.readouterr().out
+    assert "warning: the emulator's true_alpha/true_beta: gains" in out
+    assert "do not stabilise" in out
+    path.write_text(REALISTIC)
+    assert main(["check", str(path)]) == 0
+    assert "true_alpha/true_beta:" not in capsys.readouterr().out

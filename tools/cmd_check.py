@@ -80,6 +80,8 @@ def run(args: argparse.Namespace) -> int:
     from agents.check import design_summary
     from agents.emulator import emulator_summary
     from agents.errors import ConfigError
+    from agents.formation import swarm_graph
+    from agents.stability import fax_murray
     from tools.scenario import load_scenario
 
     try:
@@ -87,6 +89,12 @@ def run(args: argparse.Namespace) -> int:
         summary = design_summary(sc.swarm, sc.vehicle, sc.monitor, sc.rate_hz,
                                  attacks=sc.attacks)
         summary["emulator"] = emulator_summary(sc.vehicle)
+        if sc.vehicle.emulated != sc.vehicle:
+            true_loop = fax_murray(swarm_graph(sc.swarm), sc.vehicle.emulated, sc.rate_hz)
+            if not true_loop.stable:
+                summary["warnings"].append(
+                    f"the emulator's true_alpha/true_beta: {true_loop.message} (the "
+                    f"monitors' model is stable; the flight is not)")
     except ConfigError as exc:
         print(f"mavguard: error: {exc}", file=sys.stderr)
         return 2
