@@ -9,6 +9,10 @@ are made here too (``axis = "z"`` needs ``axes = 3``; every attack's stage is bu
 and ``name`` must be :data:`NAME_RULE` (it names the run id and ``runs/<name>-...``),
 so ``mavguard check``, ``run`` and ``sweep`` refuse such a file before any process starts.
 
+``[environment]`` (wind and gusts) and the emulator-only ``[vehicle]`` keys (``max_accel``,
+``true_alpha``, ``true_beta``) land in :class:`agents.config.VehicleConfig` (its
+``environment``), the record the emulator receives; the monitors keep their model.
+
 The graph and formation strings are resolved here into explicit edges and
 offsets (``SwarmConfig.edges`` / ``SwarmConfig.offsets``) so that every agent
 process builds exactly the same swarm from the same file.
