@@ -16,6 +16,9 @@ from dataclasses import dataclass, field
 # with the sign convention of the consensus law u_i = K/|N_i| sum[(x_i-h_i)-(x_j-h_j)]).
 DEFAULT_K_POS = -2.0
 DEFAULT_K_VEL = -2.5
+DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
+"""Geodetic point (lat_deg, lon_deg, alt_m AMSL) of the local frame's origin by default:
+PX4 SITL's default home (Zurich), so a ground station's map opens on familiar ground."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +51,9 @@ class SwarmConfig:
     """"random" (seeded, within ``initial_spread_m`` of the origin) or "formation"."""
     initial_spread_m: float = 3.0
     axes: int = 2
+    origin: tuple[float, float, float] = DEFAULT_ORIGIN
+    """WGS-84 point (lat_deg, lon_deg, alt_m AMSL) of the local NED origin; the ground
+    station telemetry (``bridge.telemetry``) places the swarm there."""
 
     @property
     def ids(self) -> tuple[int, ...]:

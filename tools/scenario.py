@@ -27,7 +27,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
+from agents.config import (
+    DEFAULT_ORIGIN,
+    MonitorConfig,
+    SigningConfig,
+    SwarmConfig,
+    VehicleConfig,
+)
 from agents.errors import ConfigError
 from attacks.spec import AttackSpec, attack_table, parse_attack_table
 
@@ -239,7 +245,8 @@ def scenario_table(scenario: Scenario) -> dict[str, Any]:
 
     sw = scenario.swarm
     swarm: dict[str, Any] = {"agents": sw.agents, "axes": sw.axes, "initial": sw.initial,
-                             "initial_spread_m": sw.initial_spread_m, "radius_m": sw.radius_m}
+                             "initial_spread_m": sw.initial_spread_m, "radius_m": sw.radius_m,
+                             "origin": list(sw.origin)}
     try:
         named_graph = tuple(parse_graph(sw.graph_name, sw.agents).edges) == sw.edges
     except ConfigError:
@@ -331,7 +338,7 @@ def _toml_value(value: Any) -> str:
 
 _SWARM_KEYS = frozenset(
     {"agents", "graph", "edges", "formation", "offsets", "radius_m", "initial",
-     "initial_spread_m", "axes"}
+     "initial_spread_m", "axes", "origin"}
 )
 _VEHICLE_KEYS = frozenset(f.name for f in dataclasses.fields(VehicleConfig))
 _MONITOR_KEYS = frozenset(f.name for f in dataclasses.fields(MonitorConfig))
@@ -452,7 +459,24 @@ def _swarm(t: _Table) -> SwarmConfig:
         initial=initial,
         initial_spread_m=spread,
         axes=axes,
+        origin=_origin(t),
     )
+
+
+def _origin(t: _Table) -> tuple[float, float, float]:
+    """``[swarm] origin = [lat_deg, lon_deg, alt_m]`` (default ``DEFAULT_ORIGIN``)."""
+    if not t.has("origin"):
+        return DEFAULT_ORIGIN
+    value = t.raw("origin")
+    what = "[lat_deg, lon_deg, alt_m] with -90 <= lat <= 90 and -180 <= lon <= 180"
+    if (not isinstance(value, list) or len(value) != 3
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                       and math.isfinite(v) for v in value)):
+        raise t.error("origin", what, value)
+    lat, lon, alt = (float(v) for v in value)
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        raise t.error("origin", what, value)
+    return lat, lon, alt
 
 
 def _normal_edges(pairs: list[tuple[int, int]]) -> tuple[tuple[int, int], ...]:
