@@ -1,0 +1,394 @@
+"""Ground-station telemetry of one agent, built from its believed state (sans-IO).
+
+What a ground station (QGroundControl, Mission Planner, MAVProxy) needs to put a
+vehicle on a map and show its health, from the state the agent broadcasts in
+``LOCAL_POSITION_NED`` and the scenario's geodetic origin (``[swarm] origin``):
+
+=====================  ======  =====  ==================================================
+message                rate    phase  content
+=====================  ======  =====  ==================================================
+GLOBAL_POSITION_INT    10 Hz   0      origin + local NED position (WGS-84), velocity, hdg
+ATTITUDE               10 Hz   0      tilt of a multicopter giving the tick's acceleration
+GPS_RAW_INT            5 Hz    1      the same fix (3D), ground speed, course; h_acc =
+                                      the scenario's sensor noise
+SYS_STATUS             1 Hz    2      GPS and position control present, enabled, healthy;
+                                      link errors (rejected frames) in ``errors_comm``
+HOME_POSITION          0.2 Hz  3      where the agent was at its first tick
+GPS_GLOBAL_ORIGIN      0.2 Hz  4      the scenario origin
+=====================  ======  =====  ==================================================
+
+A stream of interval ``I`` ticks (``round(rate_hz / hz)``, at least 1) is due on the ticks
+with ``tick % I == phase % I``; the phases spread the streams over ticks. The runtime's
+``HEARTBEAT`` (1 Hz) carries :func:`system_status`. ``MAV_CMD_SET_MESSAGE_INTERVAL`` sets a
+stream's interval (:meth:`Telemetry.set_interval`); ``MAV_CMD_REQUEST_MESSAGE`` asks for
+one now (:meth:`Telemetry.message_now`).
+
+Geodetic conversion (:func:`ned_to_geodetic`): the local tangent plane at the origin with
+the WGS-84 meridian and prime-vertical radii of curvature there, ``lat = lat0 + n / (M +
+h0)``, ``lon = lon0 + e / ((N + h0) cos lat0)``, ``alt = h0 - d``. Against the exact
+ellipsoid (tests/test_gcs_telemetry.py, through ECEF) it is within 0.1 mm a few metres
+out and 2 cm 270 m out (``degE7`` resolves 1.1 cm); the error grows with the square of
+the distance. ``x`` of the local state
+is north, ``y`` east, ``z`` down (MAVLink NED); a 2-D swarm flies at the origin altitude.
+
+Attitude: a point mass has none, so the one a multicopter would need is given. Yaw
+follows the velocity (held below :data:`YAW_MIN_SPEED`); roll and pitch tilt the thrust
+along the acceleration ``a`` of the tick (the change of the believed velocity over one
+period, exactly ``u`` plus disturbance for the double integrator) against gravity:
+``f = a - g e_down`` in the yaw frame, ``roll = asin(f_y / |f|)``, ``pitch = atan2(-f_x,
+-f_z)``. Rates are the Euler-angle differences between two ATTITUDE messages.
+
+Everything is deterministic: time comes in as the tick and ``t_ns``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bridge.codec import dialect
+
+WGS84_A = 6_378_137.0
+"""WGS-84 semi-major axis, m."""
+WGS84_F = 1.0 / 298.257223563
+WGS84_E2 = WGS84_F * (2.0 - WGS84_F)
+GRAVITY = 9.80665
+"""Standard gravity, m/s^2 (the tilt of :func:`attitude_from_motion`)."""
+YAW_MIN_SPEED = 0.1
+"""m/s: below this ground speed the yaw (and GPS course) is held, not taken from the
+velocity's direction."""
+UINT16_UNKNOWN = 0xFFFF
+
+MSGID_GLOBAL_POSITION_INT = dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+MSGID_ATTITUDE = dialect.MAVLINK_MSG_ID_ATTITUDE
+MSGID_GPS_RAW_INT = dialect.MAVLINK_MSG_ID_GPS_RAW_INT
+MSGID_SYS_STATUS = dialect.MAVLINK_MSG_ID_SYS_STATUS
+MSGID_HOME_POSITION = dialect.MAVLINK_MSG_ID_HOME_POSITION
+MSGID_GPS_GLOBAL_ORIGIN = dialect.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
+
+STREAMS: tuple[tuple[int, float, int], ...] = (
+    (MSGID_GLOBAL_POSITION_INT, 10.0, 0),
+    (MSGID_ATTITUDE, 10.0, 0),
+    (MSGID_GPS_RAW_INT, 5.0, 1),
+    (MSGID_SYS_STATUS, 1.0, 2),
+    (MSGID_HOME_POSITION, 0.2, 3),
+    (MSGID_GPS_GLOBAL_ORIGIN, 0.2, 4),
+)
+"""(msgid, default rate Hz, phase in ticks) of each telemetry stream, in sending order."""
+
+
+# --------------------------------------------------------------------------- geodesy
+
+
+@dataclass(frozen=True)
+class GeoPoint:
+    """A WGS-84 point: latitude and longitude in degrees, altitude in metres AMSL."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+
+
+def ned_to_geodetic(origin: GeoPoint, north: float, east: float, down: float) -> GeoPoint:
+    """The point ``(north, east, down)`` metres from ``origin`` (local tangent plane).
+
+    Radii of curvature at the origin's latitude (meridian ``M``, prime vertical ``N``);
+    at a pole (``cos lat0`` below 1e-12) the longitude stays the origin's. Longitudes
+    are wrapped to [-180, 180).
+    """
+    phi = math.radians(origin.lat_deg)
+    s2 = math.sin(phi) ** 2
+    w = math.sqrt(1.0 - WGS84_E2 * s2)
+    meridian = WGS84_A * (1.0 - WGS84_E2) / w**3
+    prime = WGS84_A / w
+    lat = origin.lat_deg + math.degrees(north / (meridian + origin.alt_m))
+    cos_phi = math.cos(phi)
+    lon = origin.lon_deg
+    if cos_phi > 1e-12:
+        lon += math.degrees(east / ((prime + origin.alt_m) * cos_phi))
+    lon = (lon + 180.0) % 360.0 - 180.0
+    return GeoPoint(max(-90.0, min(90.0, lat)), lon, origin.alt_m - down)
+
+
+def deg_e7(deg: float) -> int:
+    """Degrees as MAVLink ``degE7`` (int32)."""
+    return int(round(deg * 1e7))
+
+
+# --------------------------------------------------------------------------- attitude
+
+
+@dataclass(frozen=True)
+class Attitude:
+    """Euler angles (rad, ZYX): roll, pitch, yaw in [-pi, pi)."""
+
+    roll: float
+    pitch: float
+    yaw: float
+
+
+def attitude_from_motion(accel_ned: Sequence[float], yaw: float) -> Attitude:
+    """Tilt of a multicopter with heading ``yaw`` whose thrust gives ``accel_ned`` (m/s^2).
+
+    ``f = a - g e_down`` rotated into the yaw frame; ``roll = asin(f_y / |f|)``,
+    ``pitch = atan2(-f_x, -f_z)`` (nose down to accelerate forward, right wing down to
+    accelerate right). At rest: level.
+    """
+    an, ae, ad = (float(accel_ned[0]), float(accel_ned[1]), float(accel_ned[2]))
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    fx = cy * an + sy * ae
+    fy = -sy * an + cy * ae
+    fz = ad - GRAVITY
+    norm = math.sqrt(fx * fx + fy * fy + fz * fz)
+    if norm < 1e-9:  # free fall: no thrust direction
+        return Attitude(0.0, 0.0, _wrap(yaw))
+    roll = math.asin(max(-1.0, min(1.0, fy / norm)))
+    pitch = math.atan2(-fx, -fz)
+    return Attitude(roll, pitch, _wrap(yaw))
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+# --------------------------------------------------------------------------- status
+
+
+def system_status(*, isolating: bool, named: bool, removed: bool) -> int:
+    """``HEARTBEAT.system_status`` of an agent.
+
+    * ``MAV_STATE_EMERGENCY``: the swarm removed this agent (it holds its position alone,
+      out of the formation; its frames are ignored);
+    * ``MAV_STATE_CRITICAL``: its monitor currently isolates a neighbour, or it holds an
+      accusation naming itself (it knows the swarm suspects it);
+    * ``MAV_STATE_ACTIVE``: otherwise (flying in formation, monitor warming included).
+    """
+    if removed:
+        return int(dialect.MAV_STATE_EMERGENCY)
+    if isolating or named:
+        return int(dialect.MAV_STATE_CRITICAL)
+    return int(dialect.MAV_STATE_ACTIVE)
+
+
+def agent_system_status(supervisor: Any, last_output: Any | None) -> int:
+    """:func:`system_status` of an ``agents.supervisor.Supervisor`` and its last
+    ``SupervisorOutput`` (None: none yet): isolating when that output's outcome is
+    ``"isolated"``, named when its removal book holds an accusation against it."""
+    me = supervisor.agent_id
+    isolating = last_output is not None and last_output.outcome == "isolated"
+    named = bool(supervisor.book.accusations.get(me))
+    return system_status(isolating=isolating, named=named, removed=supervisor.is_removed)
+
+
+# --------------------------------------------------------------------------- telemetry
+
+
+@dataclass
+class _Motion:
+    """What the last tick gave: state, time, acceleration, heading."""
+
+    tick: int
+    t_ns: int
+    position: tuple[float, float, float]
+    velocity: tuple[float, float, float]
+    accel: tuple[float, float, float]
+    yaw: float
+
+
+class Telemetry:
+    """The telemetry streams of one agent (see the module docstring).
+
+    Parameters
+    ----------
+    agent_id : int
+    rate_hz : int
+        Control rate: one :meth:`messages` call per tick.
+    axes : 2 or 3
+    origin : GeoPoint
+        The scenario's ``[swarm] origin``.
+    position_accuracy_m : float
+        Reported ``GPS_RAW_INT.h_acc`` (the scenario's sensor noise; at least 1 mm).
+    """
+
+    def __init__(self, agent_id: int, rate_hz: int, axes: int, origin: GeoPoint,
+                 position_accuracy_m: float = 0.0) -> None:
+        if axes not in (2, 3):
+            raise ValueError(f"axes must be 2 or 3, got {axes!r}")
+        self.agent_id = agent_id
+        self.rate_hz = int(rate_hz)
+        self.axes = axes
+        self.origin = origin
+        self.h_acc_mm = max(1, int(round(position_accuracy_m * 1000.0)))
+        self._default = {msgid: self.ticks_of_rate(hz) for msgid, hz, _ in STREAMS}
+        self._phase = {msgid: phase for msgid, _, phase in STREAMS}
+        self.interval: dict[int, int] = dict(self._default)
+        """msgid -> interval in ticks (0: stream off)."""
+        self.home: tuple[float, float, float] | None = None
+        """Local NED position (m) of the first tick (HOME_POSITION)."""
+        self._motion: _Motion | None = None
+        self._last_att: tuple[int, Attitude] | None = None
+        self.rejected = 0
+        """Frames refused by the agent's link (SYS_STATUS.errors_comm); set by the caller."""
+        self.received = 0
+        """Frames handed to the agent's link (for SYS_STATUS.drop_rate_comm)."""
+        self._builders = {
+            MSGID_GLOBAL_POSITION_INT: self.global_position_int,
+            MSGID_ATTITUDE: self.attitude,
+            MSGID_GPS_RAW_INT: self.gps_raw_int,
+            MSGID_SYS_STATUS: self.sys_status,
+            MSGID_HOME_POSITION: self.home_position,
+            MSGID_GPS_GLOBAL_ORIGIN: self.gps_global_origin,
+        }
+
+    # -- rates
+    def ticks_of_rate(self, hz: float) -> int:
+        """Interval in ticks of a stream at ``hz`` (at least one tick)."""
+        return max(1, int(round(self.rate_hz / hz)))
+
+    def streams(self) -> tuple[int, ...]:
+        """The message ids this telemetry streams (and :meth:`message_now` builds)."""
+        return tuple(self._builders)
+
+    def set_interval(self, msgid: int, interval_us: float) -> bool:
+        """``MAV_CMD_SET_MESSAGE_INTERVAL``: ``interval_us`` > 0 sets the interval
+        (rounded to whole ticks, at least one), 0 restores the default, -1 stops the
+        stream. False (nothing changed) for a message that is not a stream or another
+        value."""
+        if msgid not in self.interval or not math.isfinite(interval_us):
+            return False
+        if interval_us == -1:
+            self.interval[msgid] = 0
+        elif interval_us == 0:
+            self.interval[msgid] = self._default[msgid]
+        elif interval_us > 0:
+            self.interval[msgid] = max(1, int(round(interval_us * self.rate_hz / 1e6)))
+        else:
+            return False
+        return True
+
+    # -- per tick
+    def observe(self, tick: int, t_ns: int, believed: NDArray[np.floating]) -> None:
+        """Take tick ``tick``'s believed state ``(2 * axes,)`` (one call per tick)."""
+        vals = [float(v) for v in believed]
+        pos = (vals[0], vals[2], vals[4] if self.axes == 3 else 0.0)
+        vel = (vals[1], vals[3], vals[5] if self.axes == 3 else 0.0)
+        last = self._motion
+        if self.home is None:
+            self.home = pos
+        if last is not None and tick > last.tick:
+            dt = (t_ns - last.t_ns) / 1e9 if t_ns > last.t_ns else (tick - last.tick) / self.rate_hz
+            lv = last.velocity
+            accel = ((vel[0] - lv[0]) / dt, (vel[1] - lv[1]) / dt, (vel[2] - lv[2]) / dt)
+        else:
+            accel = (0.0, 0.0, 0.0)
+        yaw = last.yaw if last is not None else 0.0
+        if math.hypot(vel[0], vel[1]) >= YAW_MIN_SPEED:
+            yaw = math.atan2(vel[1], vel[0])
+        self._motion = _Motion(tick, t_ns, pos, vel, accel, yaw)
+
+    def messages(self, tick: int, t_ns: int, believed: NDArray[np.floating]) -> list[Any]:
+        """Observe tick ``tick``'s state; the telemetry messages due this tick, in
+        :data:`STREAMS` order."""
+        self.observe(tick, t_ns, believed)
+        out = []
+        for msgid, interval in self.interval.items():
+            if interval and tick % interval == self._phase[msgid] % interval:
+                out.append(self._builders[msgid]())
+        return out
+
+    def message_now(self, msgid: int) -> Any | None:
+        """``MAV_CMD_REQUEST_MESSAGE``: message ``msgid`` from the newest state, or None
+        when it is no stream or no state has been observed yet."""
+        build = self._builders.get(msgid)
+        if build is None or self._motion is None:
+            return None
+        return build()
+
+    # -- builders (from the newest observed state)
+    def _now(self) -> _Motion:
+        if self._motion is None:
+            raise RuntimeError("no state observed yet")
+        return self._motion
+
+    def _point(self, pos: tuple[float, float, float]) -> GeoPoint:
+        return ned_to_geodetic(self.origin, pos[0], pos[1], pos[2])
+
+    def global_position_int(self) -> Any:
+        m = self._now()
+        p = self._point(m.position)
+        home_down = self.home[2] if self.home is not None else 0.0
+        return dialect.MAVLink_global_position_int_message(
+            _u32(m.t_ns // 1_000_000), deg_e7(p.lat_deg), deg_e7(p.lon_deg),
+            int(round(p.alt_m * 1000.0)), int(round((home_down - m.position[2]) * 1000.0)),
+            _i16(m.velocity[0] * 100.0), _i16(m.velocity[1] * 100.0),
+            _i16(m.velocity[2] * 100.0), _cdeg(m.yaw))
+
+    def attitude(self) -> Any:
+        m = self._now()
+        att = attitude_from_motion(m.accel, m.yaw)
+        rates = (0.0, 0.0, 0.0)
+        last = self._last_att
+        if last is not None and m.tick > last[0]:
+            dt = (m.tick - last[0]) / self.rate_hz
+            prev = last[1]
+            rates = ((att.roll - prev.roll) / dt, (att.pitch - prev.pitch) / dt,
+                     _wrap(att.yaw - prev.yaw) / dt)
+        self._last_att = (m.tick, att)
+        return dialect.MAVLink_attitude_message(_u32(m.t_ns // 1_000_000), att.roll,
+                                                att.pitch, att.yaw, *rates)
+
+    def gps_raw_int(self) -> Any:
+        m = self._now()
+        p = self._point(m.position)
+        speed = math.hypot(m.velocity[0], m.velocity[1])
+        cog = _cdeg(math.atan2(m.velocity[1], m.velocity[0])) if speed >= YAW_MIN_SPEED \
+            else UINT16_UNKNOWN
+        v_acc = self.h_acc_mm if self.axes == 3 else 0
+        return dialect.MAVLink_gps_raw_int_message(
+            m.t_ns // 1000, dialect.GPS_FIX_TYPE_3D_FIX, deg_e7(p.lat_deg), deg_e7(p.lon_deg),
+            int(round(p.alt_m * 1000.0)), UINT16_UNKNOWN, UINT16_UNKNOWN,
+            min(int(round(speed * 100.0)), UINT16_UNKNOWN - 1), cog, 255,
+            0, self.h_acc_mm, v_acc, 0, 0, 0)
+
+    def sys_status(self) -> Any:
+        sensors = (dialect.MAV_SYS_STATUS_SENSOR_GPS
+                   | dialect.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL)
+        if self.axes == 3:
+            sensors |= dialect.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+        drop = (min(10_000, int(round(10_000 * self.rejected / self.received)))
+                if self.received else 0)
+        return dialect.MAVLink_sys_status_message(
+            sensors, sensors, sensors, 0, UINT16_UNKNOWN, -1, -1, drop,
+            min(self.rejected, UINT16_UNKNOWN), 0, 0, 0, 0, 0, 0, 0)
+
+    def home_position(self) -> Any:
+        m = self._now()
+        home = self.home if self.home is not None else m.position
+        p = self._point(home)
+        return dialect.MAVLink_home_position_message(
+            deg_e7(p.lat_deg), deg_e7(p.lon_deg), int(round(p.alt_m * 1000.0)),
+            home[0], home[1], home[2], [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, m.t_ns // 1000)
+
+    def gps_global_origin(self) -> Any:
+        m = self._now()
+        o = self.origin
+        return dialect.MAVLink_gps_global_origin_message(
+            deg_e7(o.lat_deg), deg_e7(o.lon_deg), int(round(o.alt_m * 1000.0)), m.t_ns // 1000)
+
+
+def _cdeg(angle: float) -> int:
+    """An angle (rad) as centidegrees 0..35999 (heading)."""
+    return int(round(math.degrees(angle) * 100.0)) % 36_000
+
+
+def _i16(value: float) -> int:
+    return max(-32768, min(32767, int(round(value))))
+
+
+def _u32(value: int) -> int:
+    return int(value) & 0xFFFFFFFF
