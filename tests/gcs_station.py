@@ -48,6 +48,8 @@ class Station:
             self.mav.signing.link_id = 3
             self.mav.signing.sign_outgoing = True
             self.mav.signing.timestamp = ScenarioTimestamp()(0) + 1
+            # a station with the wrong key still reads the agent's answers
+            self.mav.signing.allow_unsigned_callback = lambda mav, msgid: True
         self.tick = 0
         self.state = np.zeros(2 * plan.swarm.axes)
         self.state[0], self.state[2] = 1.0, -2.0
