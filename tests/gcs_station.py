@@ -7,6 +7,7 @@ agent's answers, which the agent encodes with its real :class:`bridge.link.Link`
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -16,6 +17,7 @@ from bridge.gcs import GcsServices
 from bridge.link import Link
 from bridge.runtime import AgentPlan
 from bridge.signing import ScenarioTimestamp
+from bridge.telemetry import GeoPoint
 from tools.scenario import load_scenario, scenario_from_dict, scenario_table
 
 GCS_SYSID = 255
@@ -83,6 +85,45 @@ class Station:
         streams = {"GLOBAL_POSITION_INT", "ATTITUDE", "GPS_RAW_INT", "SYS_STATUS",
                    "HOME_POSITION", "GPS_GLOBAL_ORIGIN"}
         return [m for m in got if m.get_type() not in streams]
+
+
+A = 6_378_137.0
+E2 = (1 / 298.257223563) * (2 - 1 / 298.257223563)
+
+
+def _ecef(lat: float, lon: float, h: float) -> np.ndarray:
+    phi, lam = math.radians(lat), math.radians(lon)
+    n = A / math.sqrt(1 - E2 * math.sin(phi) ** 2)
+    return np.array([(n + h) * math.cos(phi) * math.cos(lam),
+                     (n + h) * math.cos(phi) * math.sin(lam),
+                     (n * (1 - E2) + h) * math.sin(phi)])
+
+
+def _geodetic(p: np.ndarray) -> tuple[float, float, float]:
+    lon = math.atan2(p[1], p[0])
+    r = math.hypot(p[0], p[1])
+    lat = math.atan2(p[2], r * (1 - E2))
+    for _ in range(20):
+        n = A / math.sqrt(1 - E2 * math.sin(lat) ** 2)
+        h = r / math.cos(lat) - n
+        lat = math.atan2(p[2], r * (1 - E2 * n / (n + h)))
+    n = A / math.sqrt(1 - E2 * math.sin(lat) ** 2)
+    return math.degrees(lat), math.degrees(lon), r / math.cos(lat) - n
+
+
+def exact_point(origin: GeoPoint, north: float, east: float, down: float
+                ) -> tuple[float, float, float]:
+    """The NED offset on the exact WGS-84 ellipsoid (through ECEF), independent of the
+    tangent-plane formula under test."""
+    phi, lam = math.radians(origin.lat_deg), math.radians(origin.lon_deg)
+    north_axis = np.array([-math.sin(phi) * math.cos(lam), -math.sin(phi) * math.sin(lam),
+                           math.cos(phi)])
+    east_axis = np.array([-math.sin(lam), math.cos(lam), 0.0])
+    down_axis = -np.array([math.cos(phi) * math.cos(lam), math.cos(phi) * math.sin(lam),
+                           math.sin(phi)])
+    p = (_ecef(origin.lat_deg, origin.lon_deg, origin.alt_m) + north * north_axis
+         + east * east_axis + down * down_axis)
+    return _geodetic(p)
 
 
 def texts(msgs: list[Any]) -> list[str]:

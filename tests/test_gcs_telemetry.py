@@ -19,45 +19,7 @@ from bridge.telemetry import (
     ned_to_geodetic,
     system_status,
 )
-from tests.gcs_station import PERIOD_NS, Station, plan_of
-
-A = 6_378_137.0
-E2 = (1 / 298.257223563) * (2 - 1 / 298.257223563)
-
-
-def _ecef(lat: float, lon: float, h: float) -> np.ndarray:
-    phi, lam = math.radians(lat), math.radians(lon)
-    n = A / math.sqrt(1 - E2 * math.sin(phi) ** 2)
-    return np.array([(n + h) * math.cos(phi) * math.cos(lam),
-                     (n + h) * math.cos(phi) * math.sin(lam),
-                     (n * (1 - E2) + h) * math.sin(phi)])
-
-
-def _geodetic(p: np.ndarray) -> tuple[float, float, float]:
-    lon = math.atan2(p[1], p[0])
-    r = math.hypot(p[0], p[1])
-    lat = math.atan2(p[2], r * (1 - E2))
-    for _ in range(20):
-        n = A / math.sqrt(1 - E2 * math.sin(lat) ** 2)
-        h = r / math.cos(lat) - n
-        lat = math.atan2(p[2], r * (1 - E2 * n / (n + h)))
-    n = A / math.sqrt(1 - E2 * math.sin(lat) ** 2)
-    return math.degrees(lat), math.degrees(lon), r / math.cos(lat) - n
-
-
-def exact_point(origin: GeoPoint, north: float, east: float, down: float
-                ) -> tuple[float, float, float]:
-    """The NED offset on the exact WGS-84 ellipsoid (through ECEF), independent of the
-    tangent-plane formula under test."""
-    phi, lam = math.radians(origin.lat_deg), math.radians(origin.lon_deg)
-    north_axis = np.array([-math.sin(phi) * math.cos(lam), -math.sin(phi) * math.sin(lam),
-                           math.cos(phi)])
-    east_axis = np.array([-math.sin(lam), math.cos(lam), 0.0])
-    down_axis = -np.array([math.cos(phi) * math.cos(lam), math.cos(phi) * math.sin(lam),
-                           math.sin(phi)])
-    p = (_ecef(origin.lat_deg, origin.lon_deg, origin.alt_m) + north * north_axis
-         + east * east_axis + down * down_axis)
-    return _geodetic(p)
+from tests.gcs_station import PERIOD_NS, A, Station, exact_point, plan_of
 
 
 @pytest.mark.parametrize("origin", [GeoPoint(47.397742, 8.545594, 488.0),
