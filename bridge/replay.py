@@ -219,6 +219,26 @@ class _AgentReplayer:
         self.truth_bodies: list[bytes] = []
         """The ``/uav/{id}/truth`` bodies, parsed together by :meth:`summary`."""
         self.ticks = 0
+        self._scenario = scenario
+        self.gcs: Any | None = None
+        """Ground-station services, made at the first non-member frame on rx: the same
+        frames at the same ticks give the same parameter writes as live."""
+
+    def to_gcs(self, frame: bytes, t_ns: int) -> None:
+        """A recorded frame of a non-member (a ground station) to the GCS services, as
+        ``AgentLoop._to_gcs``."""
+        if len(frame) < _HEADER_LEN + 2 or frame[0] != STX:
+            return
+        if self.gcs is None:
+            from types import SimpleNamespace
+
+            from bridge.gcs import GcsServices
+
+            sc = self._scenario
+            plan = SimpleNamespace(agent_id=self.agent_id, swarm=sc.swarm, vehicle=sc.vehicle,
+                                   monitor=sc.monitor, signing=sc.signing, rate_hz=sc.rate_hz)
+            self.gcs = GcsServices.for_agent(plan, "replay")
+        self.gcs.receive_frame(frame, t_ns)
 
     def step(self) -> None:
         """Step the supervisor on the tick whose believed state was recorded."""
@@ -227,6 +247,11 @@ class _AgentReplayer:
         tick, own = self.state_tick, np.asarray(self.state, dtype=float)
         self.state = None
         sup = self.supervisor
+        if self.gcs is not None:  # AgentLoop._apply_gcs_writes
+            from bridge.params import apply_write
+
+            for write in self.gcs.drain_writes():
+                apply_write(sup, write)
         got = self.assembler.collect(tick, sup.neighbours)
         self.ticks = tick + 1
         out: Any
@@ -601,6 +626,8 @@ def _replay_group(
                 return
             agent.checked += 1
             tick = now.tick
+            if len(data) >= _HEADER_LEN and data[5] not in members:  # a ground station's
+                agent.to_gcs(data, log_ns)
             for rm in receive(data, log_ns):
                 feed(rm.sysid, rm.msg, tick)
 
@@ -845,7 +872,10 @@ class _ChunkLoop:
                     agent.checked += 1
                     tick = now.tick
                     feed = agent.feed
-                    for rm in agent.receive(buf[start:stop], log_ns):
+                    frame = buf[start:stop]
+                    if stop - start >= _HEADER_LEN and frame[5] not in agent.members:
+                        agent.to_gcs(frame, log_ns)  # a ground station's frame
+                    for rm in agent.receive(frame, log_ns):
                         feed(rm.sysid, rm.msg, tick)
                 elif _STATE * n <= code < _TRUTH * n:
                     agent = agents[code - _STATE * n]

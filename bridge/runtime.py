@@ -64,7 +64,9 @@ from agents.events import Accusation
 from agents.held import HeldLedger
 from bridge import barrier, codec
 from bridge.clock import Clock, LockstepClock
+from bridge.gcs import GcsServices
 from bridge.link import Link
+from bridge.params import apply_write
 from bridge.recorder import (
     ATTACK_TOPIC,
     GRAPH_TOPIC,
@@ -74,6 +76,7 @@ from bridge.recorder import (
     uav_topic,
 )
 from bridge.stages import Chain, Stage
+from bridge.telemetry import agent_system_status
 from bridge.transport.base import Transport
 
 MSGID_TICK = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK
@@ -531,7 +534,8 @@ class LaggedMonitor:
 
 def outbound_messages(agent_id: int, tick: int, believed: NDArray[np.floating], axes: int,
                       rate_hz: int, last: Any | None, removed_count: int = 0,
-                      held: Sequence[tuple[int, NDArray[np.floating]]] = ()) -> list[Any]:
+                      held: Sequence[tuple[int, NDArray[np.floating]]] = (),
+                      system_status: int = codec.dialect.MAV_STATE_ACTIVE) -> list[Any]:
     """The messages of tick ``tick`` (protocol step 1), in sending order.
 
     Parameters
@@ -545,6 +549,8 @@ def outbound_messages(agent_id: int, tick: int, believed: NDArray[np.floating], 
     held : sequence of (tick, du (axes,))
         Own ticks controlled on held data whose ``du`` became known since the last
         broadcast (MAVGUARD_HELD, :class:`LaggedMonitor`).
+    system_status : int
+        ``HEARTBEAT.system_status`` (:func:`bridge.telemetry.system_status`).
     """
     msgs: list[Any] = [codec.state_message(believed, axes, tick, rate_hz)]
     for held_tick, du in held:
@@ -564,7 +570,7 @@ def outbound_messages(agent_id: int, tick: int, believed: NDArray[np.floating], 
         for text in _alerts(agent_id, last):
             msgs.extend(codec.statustext_messages(text))
     if tick % rate_hz == 0:
-        msgs.append(codec.heartbeat_message())
+        msgs.append(codec.heartbeat_message(system_status))
     return msgs
 
 
@@ -727,8 +733,12 @@ class AgentLoop:
     def __init__(self, plan: AgentPlan, *, transport: Transport, clock: Clock,
                  attacks: AgentAttacks | None = None, recorder: Any | None = None,
                  audience: Callable[[Sequence[int], bool], None] | None = None,
-                 monitor_lag: int | None = None) -> None:
+                 monitor_lag: int | None = None, gcs: GcsServices | None = None) -> None:
         self.plan = plan
+        self.gcs = gcs
+        """Ground-station services (``--gcs``): their telemetry and answers go out with
+        each broadcast; frames of non-members are handed to them; accepted parameter
+        writes are applied before the step and recorded (a ``param`` event)."""
         if monitor_lag is None:
             monitor_lag = REALTIME_MONITOR_LAG if clock.realtime else 0
         self.monitor_lag = monitor_lag
@@ -886,9 +896,17 @@ class AgentLoop:
         sent: list[bytes] = []
         held, self._held_out = self._held_out, []
         self.counters.held_sent += len(held)
-        for msg in outbound_messages(self.id, tick, self.core.believed, self.plan.swarm.axes,
-                                     self.plan.rate_hz, self._last_out,
-                                     len(self.core.supervisor.removed), held):
+        sup = self.core.supervisor
+        status = (agent_system_status(sup, self._last_out) if tick % self.plan.rate_hz == 0
+                  else codec.dialect.MAV_STATE_ACTIVE)  # only the heartbeat carries it
+        msgs = outbound_messages(self.id, tick, self.core.believed, self.plan.swarm.axes,
+                                 self.plan.rate_hz, self._last_out, len(sup.removed), held,
+                                 status)
+        if self.gcs is not None:
+            counts = self.link.counters
+            msgs += self.gcs.outbound(tick, t_ns, self.core.believed,
+                                      received=counts.received, rejected=counts.rejected)
+        for msg in msgs:
             frame = self.link.encode(msg, t_ns)
             sent.append(frame)
             batch.extend(self.outbound.process(frame, t_ns))
@@ -1051,10 +1069,26 @@ class AgentLoop:
         are used from every sender (removal needs them swarm-wide).
         """
         self._delivered.append(frame)  # recorded in one batch at the end of the consume
+        if self.gcs is not None and not marker and frame_sysid(frame) not in self._members:
+            self._to_gcs(frame, t_ns)
         if marker or not uses_frame(frame, self._members, neighbours):
             self.counters.unchecked += 1
             return
         self.assembler.add(self.link.receive(frame, t_ns), tick)
+
+    def _to_gcs(self, frame: bytes, t_ns: int) -> None:
+        """A non-member's frame (a ground station, via ``--gcs``) to the GCS services
+        (the link checks and counts it as well); junk without a v2 header is not."""
+        if len(frame) >= _MIN_FRAME and frame[0] == codec.STX and self.gcs is not None:
+            self.gcs.receive_frame(frame, t_ns)
+
+    def _apply_gcs_writes(self, tick: int, t_ns: int) -> None:
+        """Apply the parameter writes accepted in this consume and record each one."""
+        assert self.gcs is not None
+        for write in self.gcs.drain_writes():
+            apply_write(self.core.supervisor, write)
+            self._event(tick, t_ns, "param", name=write.name, old=write.old, new=write.new,
+                        sysid=write.sysid, compid=write.compid, signed=write.signed)
 
     def _heard_set(self) -> frozenset[int]:
         """``frozenset(supervisor.heard)``, rebuilt only when that tuple changes."""
@@ -1104,6 +1138,8 @@ class AgentLoop:
                     if mt >= 0:
                         unchecked += 1
                         continue
+                    if sysid == 0 and self.gcs is not None:
+                        self._to_gcs(frame, t_ns)
                     if all_used or msgid in wide:
                         for rm in receive(frame, t_ns):
                             feed(rm.sysid, rm.msg, tick)
@@ -1116,6 +1152,8 @@ class AgentLoop:
         self._covered[tick & 1].clear()  # the slot of tick + 2
         if inbound.stages:
             self._attack_truth(inbound, tick, t_ns)
+        if self.gcs is not None:
+            self._apply_gcs_writes(tick, t_ns)
 
         got = self.assembler.collect(tick, core.supervisor.neighbours)
         if got.missing:
@@ -1245,6 +1283,7 @@ class AgentLoop:
             "accusations": self.accusations,
             "removals": self.removals,
             "missing": self.missing,
+            "gcs": self.gcs.counters.as_dict() if self.gcs is not None else None,
             "removed": sorted(int(i) for i in sup.removed),
             # the newest state tick received from each sender (a dead neighbour's last frame)
             "last_state_tick": {str(j): t for j in self.others

@@ -54,6 +54,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--host-endpoints", default="",
                    help="udp: HOST:PORT of every host's barrier socket, in host order")
     p.add_argument("--no-record", action="store_true", help="do not write the onboard log")
+    p.add_argument("--gcs", action="store_true",
+                   help="serve a ground station (telemetry, parameters, commands; bridge.gcs)")
     p.add_argument("--no-handshake", action="store_true",
                    help="start at once instead of waiting for `go` on stdin")
     return p
@@ -75,6 +77,15 @@ def parse_ids(text: str) -> list[int]:
             raise ConfigError(f"bad agent ids {text!r} (want e.g. 1-3,7)")
         ids.update(range(first, last + 1))
     return sorted(ids)
+
+
+def _gcs_services(plan: Any, run_id: str) -> Any:
+    """The agent's ground-station services (``--gcs``), AUTOPILOT_VERSION carrying the
+    installed mavguard version."""
+    from bridge.gcs import GcsServices
+    from tools.cli import _version
+
+    return GcsServices.for_agent(plan, run_id, _version())
 
 
 def _say(line: str) -> None:
@@ -220,7 +231,8 @@ def run(args: argparse.Namespace) -> int:
                 audience=(udp_audience(transport, agent_id, args.endpoints,
                                        scenario.swarm.agents)
                           or zenoh_audience(transport)),
-                monitor_lag=monitor_lag_for(scenario.clock)))
+                monitor_lag=monitor_lag_for(scenario.clock),
+                gcs=_gcs_services(plan, args.run_id) if args.gcs else None))
         t_peers = time.perf_counter()
         wait_for_peers = getattr(io, "wait_for_peers", None)
         if wait_for_peers is not None:  # zenoh: the mesh is up before we say ready

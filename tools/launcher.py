@@ -584,6 +584,8 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
                    "--host-endpoints", mesh.host_endpoints]
             if not record:
                 cmd.append("--no-record")
+            if gcs_addr is not None:
+                cmd.append("--gcs")
             log = open(out / "logs" / host_log_name(ids), "wb")  # noqa: SIM115
             proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                     stderr=log, cwd=_project_root(), env=_child_env())

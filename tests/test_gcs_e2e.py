@@ -1,0 +1,148 @@
+"""A pymavlink ``mavutil`` ground station on a real run's ``--gcs`` (processes, Zenoh, UDP).
+
+The run is ``hexagon`` in realtime (10 s); the station, on ``udpin:127.0.0.1:PORT``, sees
+every agent on the map, downloads every agent's parameters, writes one and reads it back,
+and gets COMMAND_ACK for a supported and an unsupported command. Afterwards the write is
+in the agent's summary and in the capture.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from collections import defaultdict
+from typing import Any
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")  # mavutil picks its wire version at import
+
+from pymavlink import mavutil  # noqa: E402
+
+from bridge.telemetry import GeoPoint  # noqa: E402
+from tests.gcs_station import exact_point  # noqa: E402
+from tools.launcher import launch  # noqa: E402
+from tools.scenario import load_scenario, scenario_from_dict, scenario_table  # noqa: E402
+
+pytestmark = pytest.mark.slow
+
+IDS = range(1, 7)
+ORIGIN = (-35.363261, 149.165230, 584.0)
+
+
+class _Ground:
+    """The station's receive side: every message by type, kept for the checks."""
+
+    def __init__(self, conn: Any) -> None:
+        self.conn = conn
+        self.by_type: dict[str, list[Any]] = defaultdict(list)
+
+    def pump(self, until: Any, timeout_s: float) -> bool:
+        """Read until ``until()`` holds (True) or ``timeout_s`` passed (False)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if until():
+                return True
+            msg = self.conn.recv_match(blocking=True, timeout=0.05)
+            if msg is not None and msg.get_type() != "BAD_DATA":
+                self.by_type[msg.get_type()].append(msg)
+        return until()
+
+    def of(self, kind: str, sysid: int | None = None) -> list[Any]:
+        return [m for m in self.by_type[kind] if sysid is None or m.get_srcSystem() == sysid]
+
+
+def _params(ground: _Ground, sysid: int) -> dict[int, Any]:
+    return {m.param_index: m for m in ground.of("PARAM_VALUE", sysid)}
+
+
+def _complete(ground: _Ground, sysid: int) -> bool:
+    got = _params(ground, sysid)
+    return bool(got) and len(got) == next(iter(got.values())).param_count
+
+
+def test_a_mavutil_ground_station_on_a_realtime_run(tmp_path):
+    table = scenario_table(load_scenario("hexagon"))
+    table["swarm"]["origin"] = list(ORIGIN)
+    table["clock"] = "realtime"
+    scenario = scenario_from_dict(table)
+    conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255,
+                                      source_component=190)
+    port = conn.port.getsockname()[1]
+    result: dict[str, Any] = {}
+    runner = threading.Thread(target=lambda: result.update(
+        run=launch(scenario, tmp_path / "out", gcs=f"udp:127.0.0.1:{port}", quiet=True)))
+    runner.start()
+    ground = _Ground(conn)
+    try:
+        assert conn.mavlink20()
+        # every vehicle is there
+        assert ground.pump(lambda: {m.get_srcSystem() for m in ground.of("HEARTBEAT")}
+                           >= set(IDS), 60.0), "not every agent's HEARTBEAT came"
+        # on the map: GLOBAL_POSITION_INT at the origin + the broadcast LOCAL_POSITION_NED
+        # of the same tick
+
+        def paired() -> dict[int, tuple[Any, Any]]:
+            local = {(m.get_srcSystem(), m.time_boot_ms): m
+                     for m in ground.of("LOCAL_POSITION_NED")}
+            out = {}
+            for g in ground.of("GLOBAL_POSITION_INT"):
+                key = (g.get_srcSystem(), g.time_boot_ms)
+                if key in local:
+                    out[key[0]] = (g, local[key])
+            return out
+
+        assert ground.pump(lambda: set(paired()) >= set(IDS), 5.0)
+        for sysid, (g, lp) in paired().items():
+            lat, lon, _ = exact_point(GeoPoint(*ORIGIN), lp.x, lp.y, lp.z)
+            assert abs(g.lat / 1e7 - lat) < 1e-6 and abs(g.lon / 1e7 - lon) < 1e-6, sysid
+        statuses = {m.system_status for m in ground.of("HEARTBEAT")}
+        assert statuses == {mavutil.mavlink.MAV_STATE_ACTIVE}  # attack-free
+        # a parameter download of every agent, no index missing
+        for sysid in IDS:
+            conn.mav.param_request_list_send(sysid, 1)
+        assert ground.pump(lambda: all(_complete(ground, i) for i in IDS), 5.0), {
+            i: len(_params(ground, i)) for i in IDS}
+        # write a writable parameter and read it back
+        conn.mav.param_set_send(1, 1, b"MON_QUORUM", 2.0, mavutil.mavlink.MAV_PARAM_TYPE_INT32)
+        assert ground.pump(lambda: any(m.param_id == "MON_QUORUM" and m.param_value == 2.0
+                                       for m in ground.of("PARAM_VALUE", 1)), 3.0)
+        ground.by_type["PARAM_VALUE"].clear()
+        conn.mav.param_request_read_send(1, 1, b"MON_QUORUM", -1)
+        assert ground.pump(lambda: bool(ground.of("PARAM_VALUE", 1)), 3.0)
+        assert [(m.param_id, m.param_value) for m in ground.of("PARAM_VALUE", 1)] == [
+            ("MON_QUORUM", 2.0)]
+        # a supported and an unsupported command
+        request = mavutil.mavlink.MAV_CMD_REQUEST_MESSAGE
+        takeoff = mavutil.mavlink.MAV_CMD_NAV_TAKEOFF
+        conn.mav.command_long_send(2, 1, request, 0,
+                                   mavutil.mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                                   0, 0, 0, 0, 0, 0)
+        conn.mav.command_long_send(2, 1, takeoff, 0, 0, 0, 0, 0, 0, 0, 5.0)
+
+        def acks() -> dict[int, int]:
+            return {m.command: m.result for m in ground.of("COMMAND_ACK", 2)}
+
+        assert ground.pump(lambda: len(acks()) == 2 and bool(ground.of("AUTOPILOT_VERSION", 2)),
+                           3.0), acks()
+        assert acks() == {request: mavutil.mavlink.MAV_RESULT_ACCEPTED,
+                          takeoff: mavutil.mavlink.MAV_RESULT_UNSUPPORTED}
+        assert ground.of("AUTOPILOT_VERSION", 2)[0].uid != 0
+    finally:
+        runner.join(timeout=120)
+        conn.close()
+    assert not runner.is_alive()
+    assert result["run"].status == 0
+    out = tmp_path / "out"
+    one = json.loads((out / "uav-1.json").read_text())
+    assert one["gcs"]["writes"] == 1 and one["gcs"]["refused_values"] == 0
+    from mcap.reader import make_reader
+
+    with open(out / "capture.mcap", "rb") as f:
+        events = [json.loads(m.data) for _, ch, m in make_reader(f).iter_messages(
+            topics=["/uav/1/decision"])]
+    writes = [e for e in events if e["event"] == "param"]
+    assert [(w["name"], w["old"], w["new"], w["sysid"]) for w in writes] == [
+        ("MON_QUORUM", 1.0, 2.0, 255)]

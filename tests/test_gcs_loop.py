@@ -1,0 +1,138 @@
+"""GCS services in the agent loop, lockstep, in memory: a ground station's write takes
+effect, the run stays deterministic, and without writes the services change nothing."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+from pymavlink.dialects.v20 import common
+
+from bridge.clock import LockstepClock
+from bridge.gcs import GcsServices
+from bridge.link import Link
+from bridge.recorder import Recorder, capture_metadata, merge
+from bridge.replay import replay_capture
+from bridge.runtime import AgentLoop, AgentPlan
+from bridge.schemas import SCHEMAS
+from bridge.transport.memory import MemoryHub
+from tools.launcher import attack_placement
+from tools.scenario import load_scenario, scenario_from_dict, scenario_table
+
+GCS_SYSID = 255
+WRITE_TICK = 100  # 2 s, before the attack (4 s)
+
+
+def _scenario(duration_s: float = 5.0) -> Any:
+    table = scenario_table(load_scenario("removal"))
+    table["duration_s"] = duration_s
+    return scenario_from_dict(table)
+
+
+def _run(scenario: Any, *, services: bool, write: bytes | None = None,
+         out: Path | None = None) -> dict[str, Any]:
+    """Run ``scenario`` lockstep over a memory hub; a ground station (sysid 255) on the
+    hub sends ``write`` (a PARAM_SET frame) at tick :data:`WRITE_TICK`. Returns the
+    summaries, the frames the station got and the agents' loops; with ``out`` the
+    agents record and ``out/capture.mcap`` is their merged capture."""
+    metadata = capture_metadata(scenario.name, scenario.toml())
+    recorders = ({i: Recorder(out / f"uav-{i}.mcap", metadata=metadata)
+                  for i in scenario.swarm.ids} if out is not None else {})
+    hub = MemoryHub()
+    station = hub.endpoint(GCS_SYSID)
+    period_ns = int(round(1e9 / scenario.rate_hz))
+    place = attack_placement(scenario)
+    loops = [AgentLoop(AgentPlan.from_scenario(scenario, i), transport=hub.endpoint(i),
+                       clock=LockstepClock(period_ns), attacks=place(i),
+                       recorder=recorders.get(i),
+                       gcs=(GcsServices.for_agent(AgentPlan.from_scenario(scenario, i), "r")
+                            if services else None))
+             for i in scenario.swarm.ids]
+    heard: list[bytes] = []
+    for tick in range(scenario.ticks):
+        if write is not None and tick == WRITE_TICK:
+            station.send(write)
+        for loop in loops:
+            loop.broadcast(tick)
+        heard.extend(station.recv(0.0))
+        for loop in loops:
+            loop.pump(0.0)
+            waiting = loop.waiting_for(tick)
+            if waiting:
+                loop.give_up_on(waiting, tick)
+            loop.consume_and_step(tick)
+    summaries = {loop.id: loop.summary() for loop in loops}
+    if out is not None:
+        for rec in recorders.values():
+            rec.close()
+        merge(sorted(out.glob("uav-*.mcap")), out / "capture.mcap", metadata=metadata)
+    return {"summaries": summaries, "heard": heard, "loops": loops}
+
+
+def _no_removal_write() -> bytes:
+    gcs = common.MAVLink(None, GCS_SYSID, 190)
+    # target_system 0: every agent takes it
+    return bytes(gcs.param_set_encode(0, 0, b"MON_REMOVE", 0.0,
+                                      common.MAV_PARAM_TYPE_INT32).pack(gcs))
+
+
+def _outcome(run: dict[str, Any]) -> Any:
+    return {i: (s["decisions"], s["removals"], s["final_truth"])
+            for i, s in run["summaries"].items()}
+
+
+def test_services_without_a_station_change_no_outcome():
+    scenario = _scenario()
+    plain, served = _run(scenario, services=False), _run(scenario, services=True)
+    assert _outcome(plain) == _outcome(served)
+    assert any(s["removals"] for s in plain["summaries"].values())  # UAV-2 was removed
+    # with services the station hears the telemetry, without them none
+    kinds = {Link(254).receive(f, 0)[0].msg.get_type() for f in _split(served["heard"])}
+    assert {"GLOBAL_POSITION_INT", "ATTITUDE", "SYS_STATUS"} <= kinds
+    plain_kinds = {Link(254).receive(f, 0)[0].msg.get_type() for f in _split(plain["heard"])}
+    assert "GLOBAL_POSITION_INT" not in plain_kinds
+
+
+def test_a_write_takes_effect_and_the_run_stays_deterministic():
+    scenario = _scenario()
+    first = _run(scenario, services=True, write=_no_removal_write())
+    again = _run(scenario, services=True, write=_no_removal_write())
+    assert _outcome(first) == _outcome(again)
+    assert first["heard"] == again["heard"]  # byte for byte
+    for s in first["summaries"].values():
+        assert s["gcs"]["writes"] == 1
+        assert s["removals"] == []  # removal off on every agent before the attack
+    assert any(s["decisions"] for s in first["summaries"].values())  # still isolated
+    for loop in first["loops"]:
+        assert loop.core.supervisor.monitor_config.remove is False
+
+
+def _split(batches: list[bytes]) -> list[bytes]:
+    from bridge.runtime import split_frames
+
+    return [f for b in batches for f in split_frames(b)]
+
+
+def test_the_write_is_in_the_capture_and_replays_to_the_same_effect(tmp_path):
+    from mcap.reader import make_reader
+
+    scenario = _scenario()
+    live = _run(scenario, services=True, write=_no_removal_write(), out=tmp_path)
+    capture = tmp_path / "capture.mcap"
+    with open(capture, "rb") as f:
+        events = [json.loads(m.data) for _, ch, m in make_reader(f).iter_messages()
+                  if ch.topic.endswith("/decision")]
+    writes = [e for e in events if e["event"] == "param"]
+    assert sorted(e["observer"] for e in writes) == list(scenario.swarm.ids)
+    assert {(e["tick"], e["name"], e["old"], e["new"]) for e in writes} == {
+        (WRITE_TICK, "MON_REMOVE", 1.0, 0.0)}
+    validator = jsonschema.Draft202012Validator(SCHEMAS["decision"])
+    for e in writes:
+        validator.validate(e)
+    replayed = replay_capture(capture, scenario)
+    for i, s in live["summaries"].items():
+        again = replayed.summaries[i]
+        assert again["decisions"] == s["decisions"]
+        assert again["removals"] == s["removals"] == []  # replay removes nobody either
