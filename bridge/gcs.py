@@ -34,8 +34,17 @@ from bridge.codec import dialect
 from bridge.commands import DENIED, Command, CommandService, vehicle_uid
 from bridge.params import ParamTable, ParamWrite, agent_params, name_of
 from bridge.signing import Verdict, Verifier
-from bridge.telemetry import GeoPoint, Telemetry
+from bridge.telemetry import STREAMS, GeoPoint, Telemetry
 
+GCS_ONLY_MSGIDS = frozenset({*(msgid for msgid, _, _ in STREAMS),
+                             dialect.MAVLINK_MSG_ID_PARAM_VALUE,
+                             dialect.MAVLINK_MSG_ID_COMMAND_ACK,
+                             dialect.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                             dialect.MAVLINK_MSG_ID_MESSAGE_INTERVAL,
+                             dialect.MAVLINK_MSG_ID_MISSION_COUNT,
+                             dialect.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL})
+"""Messages an agent sends only for a ground station (telemetry and answers): the other
+agents neither check nor decode them (``bridge.runtime.uses_frame``)."""
 MAX_PENDING = 512
 """Answers queued for the next broadcast at most (a flood of requests is cut here and
 counted in ``dropped``)."""
@@ -143,15 +152,10 @@ class GcsServices:
         return system in (0, self.agent_id) and component in (0, self.compid)
 
     # -- out
-    def outbound(self, tick: int, t_ns: int, believed: NDArray[np.floating], *,
-                 received: int = 0, rejected: int = 0) -> list[Any]:
+    def outbound(self, tick: int, t_ns: int, believed: NDArray[np.floating]) -> list[Any]:
         """Tick ``tick``'s telemetry (:meth:`Telemetry.messages`) and every queued answer.
-
-        ``received`` and ``rejected``: the agent link's frame counters (SYS_STATUS).
-        """
-        tel = self.telemetry
-        tel.received, tel.rejected = received, rejected
-        out = tel.messages(tick, t_ns, believed)
+        SYS_STATUS reads the link's counters through ``telemetry.link_counts``."""
+        out = self.telemetry.messages(tick, t_ns, believed)
         if self._pending:
             out.extend(self._pending)
             self._pending = []

@@ -42,6 +42,7 @@ from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConf
 from bridge.codec import HEADER_LEN as _HEADER_LEN
 from bridge.codec import STX, report_from_message
 from bridge.framing import VIEW_DECODERS
+from bridge.gcs import GCS_ONLY_MSGIDS
 from bridge.mcap_io import Handler, dispatch_selected
 from bridge.recorder import (
     CaptureContents,
@@ -768,6 +769,7 @@ class _Now:
 
 
 _WIDE = np.array(sorted(SWARM_WIDE_MSGIDS), dtype=np.int64)
+_GCS_ONLY = np.array(sorted(GCS_ONLY_MSGIDS), dtype=np.int64)
 
 
 class _ChunkLoop:
@@ -842,6 +844,7 @@ class _ChunkLoop:
         v2 = full & (u8[head] == STX)
         marker = v2 & (msgid == MSGID_TICK)
         always = ~v2 | np.isin(msgid, _WIDE)  # used whatever the neighbours
+        for_gcs = v2 & np.isin(msgid, _GCS_ONLY)  # a member's: used by no agent
         rx_of = [(codes == _RX * n + a) & ~marker for a in range(n)]
         for a, agent in enumerate(agents):  # the truth bodies, in file order
             at = np.flatnonzero(codes == _TRUTH * n + a)
@@ -854,7 +857,7 @@ class _ChunkLoop:
             heard = [agent.neighbours for agent in agents]
             used = np.zeros(len(codes), bool)  # rx frames their agent checks
             for a, agent in enumerate(agents):
-                near = np.isin(sysid, np.fromiter(heard[a], np.int64, len(heard[a])))
+                near = np.isin(sysid, np.fromiter(heard[a], np.int64, len(heard[a]))) & ~for_gcs
                 used |= rx_of[a] & (always | ~np.isin(sysid, agent.member_ids) | near)
             at = np.flatnonzero((used | moves | is_state)[begin:]) + begin
             begin = -1

@@ -64,7 +64,7 @@ from agents.events import Accusation
 from agents.held import HeldLedger
 from bridge import barrier, codec
 from bridge.clock import Clock, LockstepClock
-from bridge.gcs import GcsServices
+from bridge.gcs import GCS_ONLY_MSGIDS, GcsServices
 from bridge.link import Link
 from bridge.params import apply_write
 from bridge.recorder import (
@@ -154,15 +154,18 @@ def uses_frame(frame: bytes, members: frozenset[int], neighbours: frozenset[int]
 
     The state/report/alert frames of swarm ``members`` that are not
     ``neighbours`` carry nothing the step uses; accusations and graph changes
-    (:data:`SWARM_WIDE_MSGIDS`) are used from every sender. Bytes that are no
-    v2 header are used (the link counts them as malformed). The live runtime
+    (:data:`SWARM_WIDE_MSGIDS`) are used from every sender; what members send only
+    for a ground station (:data:`bridge.gcs.GCS_ONLY_MSGIDS`) from none. Bytes that
+    are no v2 header are used (the link counts them as malformed). The live runtime
     and replay share this rule.
     """
     if len(frame) < _HEADER_LEN or frame[0] != codec.STX:
         return True
     sysid = frame[5]
-    return (sysid not in members or sysid in neighbours
-            or (frame[7] | (frame[8] << 8) | (frame[9] << 16)) in SWARM_WIDE_MSGIDS)
+    if sysid not in members:
+        return True
+    msgid = frame[7] | (frame[8] << 8) | (frame[9] << 16)
+    return (sysid in neighbours and msgid not in GCS_ONLY_MSGIDS) or msgid in SWARM_WIDE_MSGIDS
 
 
 def marker_tick(frame: bytes) -> int | None:
@@ -764,6 +767,8 @@ class AgentLoop:
         self.disturbance = attacks.disturbance
         self._emulator_truth = _EmulatorTruth(attacks.emulator_specs)
         self.link = Link(plan.agent_id, signing=plan.signing)
+        if gcs is not None:  # SYS_STATUS: the link's received and rejected frames
+            gcs.telemetry.link_counts = self._link_counts
         self.core = AgentCore(plan.agent_id, plan.swarm, plan.vehicle, plan.monitor,
                               plan.rate_hz, plan.seed, monitor_lag=monitor_lag)
         self.assembler, self.lagged = monitor_inputs(plan.agent_id, plan.swarm, plan.vehicle,
@@ -903,9 +908,7 @@ class AgentLoop:
                                  self.plan.rate_hz, self._last_out, len(sup.removed), held,
                                  status)
         if self.gcs is not None:
-            counts = self.link.counters
-            msgs += self.gcs.outbound(tick, t_ns, self.core.believed,
-                                      received=counts.received, rejected=counts.rejected)
+            msgs += self.gcs.outbound(tick, t_ns, self.core.believed)
         for msg in msgs:
             frame = self.link.encode(msg, t_ns)
             sent.append(frame)
@@ -1076,6 +1079,10 @@ class AgentLoop:
             return
         self.assembler.add(self.link.receive(frame, t_ns), tick)
 
+    def _link_counts(self) -> tuple[int, int]:
+        counts = self.link.counters
+        return counts.received, counts.rejected
+
     def _to_gcs(self, frame: bytes, t_ns: int) -> None:
         """A non-member's frame (a ground station, via ``--gcs``) to the GCS services
         (the link checks and counts it as well); junk without a v2 header is not."""
@@ -1124,14 +1131,16 @@ class AgentLoop:
             receive = self.link.receive
             feed = self.assembler.feed
             wide = SWARM_WIDE_MSGIDS
+            gcs_only = GCS_ONLY_MSGIDS
             unchecked = 0
             for sysid in sorted(queues):
                 queue = queues[sysid]
                 if not queue:
                     continue
                 # uses_frame: every frame of a non-member (sysid 0 holds them all); of a
-                # member, a neighbour's and the swarm-wide ones
-                all_used = sysid == 0 or sysid in neighbours
+                # member, a neighbour's (but its ground-station ones) and the swarm-wide ones
+                stranger = sysid == 0
+                all_used = stranger or sysid in neighbours
                 while queue and queue[0][3] <= tick:
                     frame, msgid, mt, _ = queue.popleft()
                     delivered.append(frame)
@@ -1140,7 +1149,7 @@ class AgentLoop:
                         continue
                     if sysid == 0 and self.gcs is not None:
                         self._to_gcs(frame, t_ns)
-                    if all_used or msgid in wide:
+                    if (all_used and (stranger or msgid not in gcs_only)) or msgid in wide:
                         for rm in receive(frame, t_ns):
                             feed(rm.sysid, rm.msg, tick)
                     else:

@@ -44,7 +44,7 @@ Everything is deterministic: time comes in as the tick and ``t_ns``.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -99,20 +99,9 @@ def ned_to_geodetic(origin: GeoPoint, north: float, east: float, down: float) ->
 
     Radii of curvature at the origin's latitude (meridian ``M``, prime vertical ``N``);
     at a pole (``cos lat0`` below 1e-12) the longitude stays the origin's. Longitudes
-    are wrapped to [-180, 180).
+    are wrapped to [-180, 180). :class:`TangentPlane` keeps the constants of one origin.
     """
-    phi = math.radians(origin.lat_deg)
-    s2 = math.sin(phi) ** 2
-    w = math.sqrt(1.0 - WGS84_E2 * s2)
-    meridian = WGS84_A * (1.0 - WGS84_E2) / w**3
-    prime = WGS84_A / w
-    lat = origin.lat_deg + math.degrees(north / (meridian + origin.alt_m))
-    cos_phi = math.cos(phi)
-    lon = origin.lon_deg
-    if cos_phi > 1e-12:
-        lon += math.degrees(east / ((prime + origin.alt_m) * cos_phi))
-    lon = (lon + 180.0) % 360.0 - 180.0
-    return GeoPoint(max(-90.0, min(90.0, lat)), lon, origin.alt_m - down)
+    return TangentPlane(origin).point(north, east, down)
 
 
 def deg_e7(deg: float) -> int:
@@ -188,9 +177,30 @@ def agent_system_status(supervisor: Any, last_output: Any | None) -> int:
 # --------------------------------------------------------------------------- telemetry
 
 
+class TangentPlane:
+    """:func:`ned_to_geodetic` about one origin with its constants computed once
+    (degrees per metre north and east): the per-message path."""
+
+    def __init__(self, origin: GeoPoint) -> None:
+        self.origin = origin
+        phi = math.radians(origin.lat_deg)
+        w = math.sqrt(1.0 - WGS84_E2 * math.sin(phi) ** 2)
+        self.deg_north = math.degrees(1.0 / (WGS84_A * (1.0 - WGS84_E2) / w**3 + origin.alt_m))
+        cos_phi = math.cos(phi)
+        self.deg_east = (math.degrees(1.0 / ((WGS84_A / w + origin.alt_m) * cos_phi))
+                         if cos_phi > 1e-12 else 0.0)
+
+    def point(self, north: float, east: float, down: float) -> GeoPoint:
+        """As ``ned_to_geodetic(origin, north, east, down)``."""
+        o = self.origin
+        lat = o.lat_deg + north * self.deg_north
+        lon = (o.lon_deg + east * self.deg_east + 180.0) % 360.0 - 180.0
+        return GeoPoint(max(-90.0, min(90.0, lat)), lon, o.alt_m - down)
+
+
 @dataclass
 class _Motion:
-    """What the last tick gave: state, time, acceleration, heading."""
+    """The newest tick's state: time, position, velocity, acceleration, heading."""
 
     tick: int
     t_ns: int
@@ -202,6 +212,11 @@ class _Motion:
 
 class Telemetry:
     """The telemetry streams of one agent (see the module docstring).
+
+    The per-tick cost is small: :meth:`observe` keeps a reference to the state (the
+    agent core makes a new array every tick; the caller must not change it in place)
+    and :meth:`messages` compares the tick with the next one a stream is due; positions,
+    accelerations and angles are computed only when a message is built.
 
     Parameters
     ----------
@@ -223,19 +238,24 @@ class Telemetry:
         self.rate_hz = int(rate_hz)
         self.axes = axes
         self.origin = origin
+        self.plane = TangentPlane(origin)
         self.h_acc_mm = max(1, int(round(position_accuracy_m * 1000.0)))
         self._default = {msgid: self.ticks_of_rate(hz) for msgid, hz, _ in STREAMS}
         self._phase = {msgid: phase for msgid, _, phase in STREAMS}
         self.interval: dict[int, int] = dict(self._default)
-        """msgid -> interval in ticks (0: stream off)."""
+        """msgid -> interval in ticks (0: stream off); change it with :meth:`set_interval`."""
+        self._next: dict[int, int] = {}
+        self._next_any = 0
         self.home: tuple[float, float, float] | None = None
         """Local NED position (m) of the first tick (HOME_POSITION)."""
+        self._cur: tuple[int, int, Any] | None = None
+        self._prev: tuple[int, int, Any] | None = None
         self._motion: _Motion | None = None
+        self._yaw = 0.0
         self._last_att: tuple[int, Attitude] | None = None
-        self.rejected = 0
-        """Frames refused by the agent's link (SYS_STATUS.errors_comm); set by the caller."""
-        self.received = 0
-        """Frames handed to the agent's link (for SYS_STATUS.drop_rate_comm)."""
+        self.link_counts: Callable[[], tuple[int, int]] | None = None
+        """``() -> (received, rejected)`` frames of the agent's link, read when a
+        SYS_STATUS is built (``errors_comm``, ``drop_rate_comm``); None: zeros."""
         self._builders = {
             MSGID_GLOBAL_POSITION_INT: self.global_position_int,
             MSGID_ATTITUDE: self.attitude,
@@ -244,6 +264,7 @@ class Telemetry:
             MSGID_HOME_POSITION: self.home_position,
             MSGID_GPS_GLOBAL_ORIGIN: self.gps_global_origin,
         }
+        self._schedule(0)
 
     # -- rates
     def ticks_of_rate(self, hz: float) -> int:
@@ -253,6 +274,12 @@ class Telemetry:
     def streams(self) -> tuple[int, ...]:
         """The message ids this telemetry streams (and :meth:`message_now` builds)."""
         return tuple(self._builders)
+
+    def _schedule(self, tick: int) -> None:
+        """Next due tick of every stream from ``tick`` on (``t % I == phase % I``)."""
+        self._next = {m: tick + (self._phase[m] - tick) % i
+                      for m, i in self.interval.items() if i}
+        self._next_any = min(self._next.values(), default=-1)
 
     def set_interval(self, msgid: int, interval_us: float) -> bool:
         """``MAV_CMD_SET_MESSAGE_INTERVAL``: ``interval_us`` > 0 sets the interval
@@ -269,54 +296,70 @@ class Telemetry:
             self.interval[msgid] = max(1, int(round(interval_us * self.rate_hz / 1e6)))
         else:
             return False
+        self._schedule(self._cur[0] + 1 if self._cur is not None else 0)
         return True
 
     # -- per tick
     def observe(self, tick: int, t_ns: int, believed: NDArray[np.floating]) -> None:
         """Take tick ``tick``'s believed state ``(2 * axes,)`` (one call per tick)."""
-        vals = [float(v) for v in believed]
-        pos = (vals[0], vals[2], vals[4] if self.axes == 3 else 0.0)
-        vel = (vals[1], vals[3], vals[5] if self.axes == 3 else 0.0)
-        last = self._motion
         if self.home is None:
-            self.home = pos
-        if last is not None and tick > last.tick:
-            dt = (t_ns - last.t_ns) / 1e9 if t_ns > last.t_ns else (tick - last.tick) / self.rate_hz
-            lv = last.velocity
-            accel = ((vel[0] - lv[0]) / dt, (vel[1] - lv[1]) / dt, (vel[2] - lv[2]) / dt)
-        else:
-            accel = (0.0, 0.0, 0.0)
-        yaw = last.yaw if last is not None else 0.0
-        if math.hypot(vel[0], vel[1]) >= YAW_MIN_SPEED:
-            yaw = math.atan2(vel[1], vel[0])
-        self._motion = _Motion(tick, t_ns, pos, vel, accel, yaw)
+            b = believed
+            self.home = (float(b[0]), float(b[2]), float(b[4]) if self.axes == 3 else 0.0)
+        self._prev, self._cur = self._cur, (tick, t_ns, believed)
+        self._motion = None
 
     def messages(self, tick: int, t_ns: int, believed: NDArray[np.floating]) -> list[Any]:
         """Observe tick ``tick``'s state; the telemetry messages due this tick, in
         :data:`STREAMS` order."""
         self.observe(tick, t_ns, believed)
+        if tick < self._next_any or self._next_any < 0:
+            return []
         out = []
-        for msgid, interval in self.interval.items():
-            if interval and tick % interval == self._phase[msgid] % interval:
+        nxt = self._next
+        for msgid, due in nxt.items():
+            if due <= tick:
                 out.append(self._builders[msgid]())
+                interval = self.interval[msgid]
+                nxt[msgid] = due + interval * ((tick - due) // interval + 1)
+        self._next_any = min(nxt.values())
         return out
 
     def message_now(self, msgid: int) -> Any | None:
         """``MAV_CMD_REQUEST_MESSAGE``: message ``msgid`` from the newest state, or None
         when it is no stream or no state has been observed yet."""
         build = self._builders.get(msgid)
-        if build is None or self._motion is None:
+        if build is None or self._cur is None:
             return None
         return build()
 
     # -- builders (from the newest observed state)
     def _now(self) -> _Motion:
-        if self._motion is None:
+        """The motion of the newest observed tick (computed once per tick, on demand).
+        Acceleration: the change of velocity since the tick before; yaw: the velocity's
+        heading, held below :data:`YAW_MIN_SPEED`."""
+        m = self._motion
+        if m is not None:
+            return m
+        if self._cur is None:
             raise RuntimeError("no state observed yet")
-        return self._motion
+        tick, t_ns, b = self._cur
+        three = self.axes == 3
+        pos = (float(b[0]), float(b[2]), float(b[4]) if three else 0.0)
+        vel = (float(b[1]), float(b[3]), float(b[5]) if three else 0.0)
+        accel = (0.0, 0.0, 0.0)
+        prev = self._prev
+        if prev is not None and tick > prev[0]:
+            dt = (t_ns - prev[1]) / 1e9 if t_ns > prev[1] else (tick - prev[0]) / self.rate_hz
+            p = prev[2]
+            accel = ((vel[0] - float(p[1])) / dt, (vel[1] - float(p[3])) / dt,
+                     (vel[2] - float(p[5])) / dt if three else 0.0)
+        if math.hypot(vel[0], vel[1]) >= YAW_MIN_SPEED:
+            self._yaw = math.atan2(vel[1], vel[0])
+        m = self._motion = _Motion(tick, t_ns, pos, vel, accel, self._yaw)
+        return m
 
     def _point(self, pos: tuple[float, float, float]) -> GeoPoint:
-        return ned_to_geodetic(self.origin, pos[0], pos[1], pos[2])
+        return self.plane.point(pos[0], pos[1], pos[2])
 
     def global_position_int(self) -> Any:
         m = self._now()
@@ -360,11 +403,11 @@ class Telemetry:
                    | dialect.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL)
         if self.axes == 3:
             sensors |= dialect.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
-        drop = (min(10_000, int(round(10_000 * self.rejected / self.received)))
-                if self.received else 0)
+        received, rejected = self.link_counts() if self.link_counts is not None else (0, 0)
+        drop = min(10_000, int(round(10_000 * rejected / received))) if received else 0
         return dialect.MAVLink_sys_status_message(
             sensors, sensors, sensors, 0, UINT16_UNKNOWN, -1, -1, drop,
-            min(self.rejected, UINT16_UNKNOWN), 0, 0, 0, 0, 0, 0, 0)
+            min(rejected, UINT16_UNKNOWN), 0, 0, 0, 0, 0, 0, 0)
 
     def home_position(self) -> Any:
         m = self._now()

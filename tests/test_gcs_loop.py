@@ -93,6 +93,9 @@ def test_services_without_a_station_change_no_outcome():
     assert {"GLOBAL_POSITION_INT", "ATTITUDE", "SYS_STATUS"} <= kinds
     plain_kinds = {Link(254).receive(f, 0)[0].msg.get_type() for f in _split(plain["heard"])}
     assert "GLOBAL_POSITION_INT" not in plain_kinds
+    # no agent decodes another's ground-station telemetry (bridge.gcs.GCS_ONLY_MSGIDS)
+    for i, s in served["summaries"].items():
+        assert s["frames"]["checked"] == plain["summaries"][i]["frames"]["checked"]
 
 
 def test_a_write_takes_effect_and_the_run_stays_deterministic():
@@ -136,3 +139,6 @@ def test_the_write_is_in_the_capture_and_replays_to_the_same_effect(tmp_path):
         again = replayed.summaries[i]
         assert again["decisions"] == s["decisions"]
         assert again["removals"] == s["removals"] == []  # replay removes nobody either
+        # the same frames checked as live: the telemetry of others is used by no agent
+        assert again["frames"]["checked"] == s["frames"]["checked"]
+        assert again["frames"]["unchecked"] == s["frames"]["unchecked"]

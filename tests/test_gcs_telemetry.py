@@ -125,7 +125,8 @@ def test_yaw_follows_the_velocity_and_is_held_when_slow():
 
 def test_sys_status_reports_the_link_errors():
     st = Station(plan_of())
-    msgs = st.services.outbound(2, 2 * PERIOD_NS, st.state, received=400, rejected=4)
+    st.services.telemetry.link_counts = lambda: (400, 4)
+    msgs = st.services.outbound(2, 2 * PERIOD_NS, st.state)
     sys_status = [m for m in msgs if m.get_type() == "SYS_STATUS"][0]
     assert sys_status.errors_comm == 4 and sys_status.drop_rate_comm == 100  # 1 %
     gps = dialect.MAV_SYS_STATUS_SENSOR_GPS
@@ -160,9 +161,15 @@ def test_message_interval_changes_the_stream():
     pos = dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
     state = np.zeros(4)
 
+    clock = iter(range(10_000))  # the ticks go on across the changes
+
     def count(ticks: int) -> int:
-        return sum(m.get_type() == "GLOBAL_POSITION_INT"
-                   for k in range(ticks) for m in tel.messages(k, k * PERIOD_NS, state))
+        got = 0
+        for _ in range(ticks):
+            k = next(clock)
+            got += sum(m.get_type() == "GLOBAL_POSITION_INT"
+                       for m in tel.messages(k, k * PERIOD_NS, state))
+        return got
 
     assert tel.set_interval(pos, 100_000)  # 10 Hz -> every 5 ticks
     assert count(50) == 10
