@@ -11,8 +11,9 @@ GLOBAL_POSITION_INT    10 Hz   0      origin + local NED position (WGS-84), velo
 ATTITUDE               10 Hz   0      tilt of a multicopter giving the tick's acceleration
 GPS_RAW_INT            5 Hz    1      the same fix (3D), ground speed, course; h_acc =
                                       the scenario's sensor noise
-SYS_STATUS             1 Hz    2      GPS and position control present, enabled, healthy;
-                                      link errors (rejected frames) in ``errors_comm``
+SYS_STATUS             1 Hz    2      GPS and position control present, enabled, healthy
+                                      (geofence: healthy only, there is none); link errors
+                                      (rejected frames) in ``errors_comm``
 HOME_POSITION          0.2 Hz  3      where the agent was at its first tick
 GPS_GLOBAL_ORIGIN      0.2 Hz  4      the scenario origin
 =====================  ======  =====  ==================================================
@@ -403,10 +404,13 @@ class Telemetry:
                    | dialect.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL)
         if self.axes == 3:
             sensors |= dialect.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+        # no geofence, so none breached: its health bit set (not present, not enabled), as
+        # ArduPilot does; MAVProxy reports "fence breach" on a clear one
+        health = sensors | dialect.MAV_SYS_STATUS_GEOFENCE
         received, rejected = self.link_counts() if self.link_counts is not None else (0, 0)
         drop = min(10_000, int(round(10_000 * rejected / received))) if received else 0
         return dialect.MAVLink_sys_status_message(
-            sensors, sensors, sensors, 0, UINT16_UNKNOWN, -1, -1, drop,
+            sensors, sensors, health, 0, UINT16_UNKNOWN, -1, -1, drop,
             min(rejected, UINT16_UNKNOWN), 0, 0, 0, 0, 0, 0, 0)
 
     def home_position(self) -> Any:

@@ -131,6 +131,9 @@ def test_sys_status_reports_the_link_errors():
     assert sys_status.errors_comm == 4 and sys_status.drop_rate_comm == 100  # 1 %
     gps = dialect.MAV_SYS_STATUS_SENSOR_GPS
     assert sys_status.onboard_control_sensors_health & gps
+    fence = dialect.MAV_SYS_STATUS_GEOFENCE  # none, so none breached
+    assert sys_status.onboard_control_sensors_health & fence
+    assert not sys_status.onboard_control_sensors_present & fence
     assert sys_status.battery_remaining == -1
 
 
