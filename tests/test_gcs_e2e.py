@@ -1,9 +1,11 @@
 """A pymavlink ``mavutil`` ground station on a real run's ``--gcs`` (processes, Zenoh, UDP).
 
-The run is ``hexagon`` in realtime (10 s); the station, on ``udpin:127.0.0.1:PORT``, sees
-every agent on the map, downloads every agent's parameters, writes one and reads it back,
-and gets COMMAND_ACK for a supported and an unsupported command. Afterwards the write is
-in the agent's summary and in the capture.
+The run is ``node-attack`` in realtime (10 s) with the attack moved to 5-8 s; the
+station, on ``udpin:127.0.0.1:PORT``, sees every agent on the map, downloads every
+agent's parameters, writes one and reads it back and gets COMMAND_ACK for a supported
+and an unsupported command while the swarm is quiet (every HEARTBEAT ACTIVE), then
+receives the alerts of the attack and the CRITICAL status of the neighbours that isolate
+UAV-2. Afterwards the write is in the agent's summary and in the capture.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ pytestmark = pytest.mark.slow
 
 IDS = range(1, 7)
 ORIGIN = (-35.363261, 149.165230, 584.0)
+ATTACK_S = 5.0
 
 
 class _Ground:
@@ -38,6 +41,8 @@ class _Ground:
     def __init__(self, conn: Any) -> None:
         self.conn = conn
         self.by_type: dict[str, list[Any]] = defaultdict(list)
+        self.log: list[Any] = []
+        """Every message in arrival order."""
 
     def pump(self, until: Any, timeout_s: float) -> bool:
         """Read until ``until()`` holds (True) or ``timeout_s`` passed (False)."""
@@ -48,7 +53,20 @@ class _Ground:
             msg = self.conn.recv_match(blocking=True, timeout=0.05)
             if msg is not None and msg.get_type() != "BAD_DATA":
                 self.by_type[msg.get_type()].append(msg)
+                self.log.append(msg)
         return until()
+
+    def stamped(self, kind: str) -> list[tuple[Any, int]]:
+        """Messages of ``kind`` with the scenario time (ms) of their tick: the sender's
+        LOCAL_POSITION_NED before it (a tick's frames travel together, in order)."""
+        newest: dict[int, int] = {}
+        out = []
+        for msg in self.log:
+            if msg.get_type() == "LOCAL_POSITION_NED":
+                newest[msg.get_srcSystem()] = msg.time_boot_ms
+            elif msg.get_type() == kind and msg.get_srcSystem() in newest:
+                out.append((msg, newest[msg.get_srcSystem()]))
+        return out
 
     def of(self, kind: str, sysid: int | None = None) -> list[Any]:
         return [m for m in self.by_type[kind] if sysid is None or m.get_srcSystem() == sysid]
@@ -64,9 +82,10 @@ def _complete(ground: _Ground, sysid: int) -> bool:
 
 
 def test_a_mavutil_ground_station_on_a_realtime_run(tmp_path):
-    table = scenario_table(load_scenario("hexagon"))
+    table = scenario_table(load_scenario("node-attack"))
     table["swarm"]["origin"] = list(ORIGIN)
     table["clock"] = "realtime"
+    table["attack"][0].update(start_s=ATTACK_S, stop_s=ATTACK_S + 3.0)
     scenario = scenario_from_dict(table)
     conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255,
                                       source_component=190)
@@ -98,8 +117,6 @@ def test_a_mavutil_ground_station_on_a_realtime_run(tmp_path):
         for sysid, (g, lp) in paired().items():
             lat, lon, _ = exact_point(GeoPoint(*ORIGIN), lp.x, lp.y, lp.z)
             assert abs(g.lat / 1e7 - lat) < 1e-6 and abs(g.lon / 1e7 - lon) < 1e-6, sysid
-        statuses = {m.system_status for m in ground.of("HEARTBEAT")}
-        assert statuses == {mavutil.mavlink.MAV_STATE_ACTIVE}  # attack-free
         # a parameter download of every agent, no index missing
         for sysid in IDS:
             conn.mav.param_request_list_send(sysid, 1)
@@ -130,6 +147,23 @@ def test_a_mavutil_ground_station_on_a_realtime_run(tmp_path):
         assert acks() == {request: mavutil.mavlink.MAV_RESULT_ACCEPTED,
                           takeoff: mavutil.mavlink.MAV_RESULT_UNSUPPORTED}
         assert ground.of("AUTOPILOT_VERSION", 2)[0].uid != 0
+        # the attack's alerts, and its neighbours (6-cycle: 1 and 3) turn CRITICAL
+
+        def critical() -> set[int]:
+            return {m.get_srcSystem() for m in ground.of("HEARTBEAT")
+                    if m.system_status == mavutil.mavlink.MAV_STATE_CRITICAL}
+
+        assert ground.pump(lambda: critical() >= {1, 3}, ATTACK_S + 4.0), critical()
+        alerts = {(m.get_srcSystem(), m.text) for m in ground.of("STATUSTEXT")}
+        for observer in (1, 3):
+            assert (observer, f"UAV-{observer}: attack isolated at UAV-2 (node)") in alerts
+        # before the attack every HEARTBEAT said ACTIVE and no alert came
+        start_ms = ATTACK_S * 1000
+        before = [m for m, t in ground.stamped("HEARTBEAT") if t < start_ms]
+        assert len(before) >= 6
+        assert all(m.system_status == mavutil.mavlink.MAV_STATE_ACTIVE for m in before)
+        assert not [m for m, t in ground.stamped("STATUSTEXT")
+                    if t < start_ms and "isolated" in m.text]
     finally:
         runner.join(timeout=120)
         conn.close()
