@@ -16,9 +16,10 @@ from dataclasses import dataclass, field
 # with the sign convention of the consensus law u_i = K/|N_i| sum[(x_i-h_i)-(x_j-h_j)]).
 DEFAULT_K_POS = -2.0
 DEFAULT_K_VEL = -2.5
-DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
+DEFAULT_ORIGIN = (-35.363261, 149.165230, 584.0)
 """Geodetic point (lat_deg, lon_deg, alt_m AMSL) of the local frame's origin by default:
-PX4 SITL's default home (Zurich), so a ground station's map opens on familiar ground."""
+ArduPilot SITL's home (CMAC, Canberra), where ground stations and SITL users expect a
+simulated vehicle; the same as ``bridge.scene.DEFAULT_ORIGIN`` (Foxglove)."""
 
 
 @dataclass(frozen=True)
