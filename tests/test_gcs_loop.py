@@ -17,6 +17,7 @@ from bridge.recorder import Recorder, capture_metadata, merge
 from bridge.replay import replay_capture
 from bridge.runtime import AgentLoop, AgentPlan
 from bridge.schemas import SCHEMAS
+from bridge.signing import ScenarioTimestamp
 from bridge.transport.memory import MemoryHub
 from tools.launcher import attack_placement
 from tools.scenario import load_scenario, scenario_from_dict, scenario_table
@@ -25,9 +26,11 @@ GCS_SYSID = 255
 WRITE_TICK = 100  # 2 s, before the attack (4 s)
 
 
-def _scenario(duration_s: float = 5.0) -> Any:
+def _scenario(duration_s: float = 5.0, signed: bool = False) -> Any:
     table = scenario_table(load_scenario("removal"))
     table["duration_s"] = duration_s
+    if signed:
+        table["signing"] = {"enabled": True, "key": "loop test key"}
     return scenario_from_dict(table)
 
 
@@ -71,8 +74,12 @@ def _run(scenario: Any, *, services: bool, write: bytes | None = None,
     return {"summaries": summaries, "heard": heard, "loops": loops}
 
 
-def _no_removal_write() -> bytes:
+def _no_removal_write(key: bytes | None = None) -> bytes:
     gcs = common.MAVLink(None, GCS_SYSID, 190)
+    if key is not None:  # a station holding the swarm key signs
+        gcs.signing.secret_key = key
+        gcs.signing.sign_outgoing = True
+        gcs.signing.timestamp = ScenarioTimestamp()(WRITE_TICK * 20_000_000)
     # target_system 0: every agent takes it
     return bytes(gcs.param_set_encode(0, 0, b"MON_REMOVE", 0.0,
                                       common.MAV_PARAM_TYPE_INT32).pack(gcs))
@@ -142,3 +149,16 @@ def test_the_write_is_in_the_capture_and_replays_to_the_same_effect(tmp_path):
         # the same frames checked as live: the telemetry of others is used by no agent
         assert again["frames"]["checked"] == s["frames"]["checked"]
         assert again["frames"]["unchecked"] == s["frames"]["unchecked"]
+
+
+def test_a_signed_swarm_obeys_only_a_signed_write():
+    scenario = _scenario(signed=True)
+    unsigned = _run(scenario, services=True, write=_no_removal_write())
+    for s in unsigned["summaries"].values():
+        assert s["gcs"]["refused_unsigned"] == 1 and s["gcs"]["writes"] == 0
+        assert s["frames"]["unsigned"] == 1  # the link refused the frame as well
+    assert any(s["removals"] for s in unsigned["summaries"].values())  # nothing changed
+    signed = _run(scenario, services=True, write=_no_removal_write(scenario.signing.key))
+    for s in signed["summaries"].values():
+        assert s["gcs"]["writes"] == 1 and s["gcs"]["refused_unsigned"] == 0
+        assert s["removals"] == []
