@@ -172,6 +172,10 @@ def test_a_mavutil_ground_station_on_a_realtime_run(tmp_path):
     out = tmp_path / "out"
     one = json.loads((out / "uav-1.json").read_text())
     assert one["gcs"]["writes"] == 1 and one["gcs"]["refused_values"] == 0
+    report = json.loads((out / "report.json").read_text())
+    served = report["gcs"]["services"]
+    assert served["writes"] == 1 and served["refused_unsigned"] == 0
+    assert served["handled"] >= 6 + 4  # a list request each, a write, a read, two commands
     from mcap.reader import make_reader
 
     with open(out / "capture.mcap", "rb") as f:

@@ -1159,6 +1159,11 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
         report["capture"] = dict(capture)
     if gcs is not None:
         report["gcs"] = dict(gcs)
+        # what the agents' ground-station services did, summed (bridge.gcs.GcsCounters)
+        served = [s["gcs"] for s in summaries.values() if s.get("gcs")]
+        if served:
+            report["gcs"]["services"] = {k: sum(int(c.get(k, 0)) for c in served)
+                                         for k in served[0]}
     return report
 
 
