@@ -24,7 +24,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         "ticks (default: the scenario's)")
     p.add_argument("--gcs", metavar="udp:HOST:PORT", default=None,
                    help="forward every agent's frames to a ground station and take its "
-                        "frames back")
+                        "frames back; the agents then also send GCS telemetry and answer "
+                        "parameters, commands and mission requests (README: Ground station)")
     p.add_argument("--no-capture", action="store_true",
                    help="do not record onboard logs / capture.mcap")
     p.add_argument("--no-scene", action="store_true",
