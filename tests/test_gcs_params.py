@@ -152,3 +152,14 @@ def test_apply_write_changes_the_supervisor():
     assert sup.monitor_config.remove is False
     with pytest.raises(ValueError):
         apply_write(sup, ParamWrite("FORM_K_POS", -2.0, -3.0, 0, 255, 190, False))
+
+
+def test_a_replayed_signed_write_is_refused():
+    plan = plan_of(signing=True)
+    st = Station(plan, key=plan.signing.key)
+    frame = bytes(st.mav.param_set_encode(1, 1, b"MON_QUORUM", 2.0,
+                                          dialect.MAV_PARAM_TYPE_INT32).pack(st.mav))
+    st.services.receive_frame(frame, st.t_ns)
+    st.services.receive_frame(frame, st.t_ns)  # the same bytes again: a stale timestamp
+    (write,) = st.services.drain_writes()
+    assert write.signed and st.services.counters.refused_unsigned == 1
