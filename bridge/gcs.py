@@ -8,12 +8,13 @@ for the next broadcast. Accepted parameter writes wait in :meth:`~GcsServices.dr
 for the runtime to apply (:func:`bridge.params.apply_write`) and record.
 
 Authority. With signing on (``signing_required``), a ``PARAM_SET`` or a command is obeyed
-only when its frame carried a valid signature of the swarm key; an unsigned (or badly
-signed) one is counted in ``refused_unsigned``, answered as refused (``PARAM_VALUE``
-with the current value and a ``STATUSTEXT``; ``COMMAND_ACK`` ``MAV_RESULT_DENIED``) and
-changes nothing. Reads (parameter list and read, mission list, FTP) are answered either
-way. Without signing, the first write or command is preceded by one ``STATUSTEXT``
-saying that commands are open.
+only when its frame carried a valid, fresh signature of the swarm key
+(:class:`bridge.signing.Verifier`: a replayed frame's timestamp is stale); any other one
+(unsigned, badly signed, replayed) is counted in ``refused_unsigned``, answered as
+refused (``PARAM_VALUE`` with the current value and a ``STATUSTEXT``; ``COMMAND_ACK``
+``MAV_RESULT_DENIED``) and changes nothing. Reads (parameter list and read, mission
+list, FTP) are answered either way. Without signing, the first write or command is
+preceded by one ``STATUSTEXT`` saying that commands are open.
 
 Addressing: a message whose ``target_system`` is neither 0 nor this agent, or whose
 ``target_component`` is neither 0 nor its component (1), is not for it (``ignored``).
