@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from bridge.codec import dialect
+from bridge.codec import dialect, ms_from_tick
 
 WGS84_A = 6_378_137.0
 """WGS-84 semi-major axis, m."""
@@ -367,7 +367,7 @@ class Telemetry:
         p = self._point(m.position)
         home_down = self.home[2] if self.home is not None else 0.0
         return dialect.MAVLink_global_position_int_message(
-            _u32(m.t_ns // 1_000_000), deg_e7(p.lat_deg), deg_e7(p.lon_deg),
+            _u32(ms_from_tick(m.tick, self.rate_hz)), deg_e7(p.lat_deg), deg_e7(p.lon_deg),
             int(round(p.alt_m * 1000.0)), int(round((home_down - m.position[2]) * 1000.0)),
             _i16(m.velocity[0] * 100.0), _i16(m.velocity[1] * 100.0),
             _i16(m.velocity[2] * 100.0), _cdeg(m.yaw))
@@ -383,7 +383,7 @@ class Telemetry:
             rates = ((att.roll - prev.roll) / dt, (att.pitch - prev.pitch) / dt,
                      _wrap(att.yaw - prev.yaw) / dt)
         self._last_att = (m.tick, att)
-        return dialect.MAVLink_attitude_message(_u32(m.t_ns // 1_000_000), att.roll,
+        return dialect.MAVLink_attitude_message(_u32(ms_from_tick(m.tick, self.rate_hz)), att.roll,
                                                 att.pitch, att.yaw, *rates)
 
     def gps_raw_int(self) -> Any:

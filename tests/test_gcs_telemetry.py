@@ -199,3 +199,14 @@ def test_telemetry_frames_are_deterministic():
 
     first = frames()
     assert first and first == frames()
+
+
+def test_time_boot_ms_is_the_state_message_s_at_any_rate():
+    from bridge.codec import ms_from_tick
+
+    tel = Telemetry(1, 30, 2, GeoPoint(0.0, 0.0, 0.0))  # a period of 33.33 ms
+    period_ns = round(1e9 / 30)
+    for tick in (1, 2, 3, 299):
+        tel.observe(tick, tick * period_ns, np.zeros(4))
+        assert tel.global_position_int().time_boot_ms == ms_from_tick(tick, 30)
+        assert tel.attitude().time_boot_ms == ms_from_tick(tick, 30)
