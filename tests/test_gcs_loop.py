@@ -10,19 +10,13 @@ from typing import Any
 import jsonschema
 from pymavlink.dialects.v20 import common
 
-from bridge.clock import LockstepClock
-from bridge.gcs import GcsServices
 from bridge.link import Link
-from bridge.recorder import Recorder, capture_metadata, merge
 from bridge.replay import replay_capture
-from bridge.runtime import AgentLoop, AgentPlan
 from bridge.schemas import SCHEMAS
 from bridge.signing import ScenarioTimestamp
-from bridge.transport.memory import MemoryHub
-from tools.launcher import attack_placement
+from tools.bench_gcs import GCS_SYSID, run_lockstep
 from tools.scenario import load_scenario, scenario_from_dict, scenario_table
 
-GCS_SYSID = 255
 WRITE_TICK = 100  # 2 s, before the attack (4 s)
 
 
@@ -36,42 +30,10 @@ def _scenario(duration_s: float = 5.0, signed: bool = False) -> Any:
 
 def _run(scenario: Any, *, services: bool, write: bytes | None = None,
          out: Path | None = None) -> dict[str, Any]:
-    """Run ``scenario`` lockstep over a memory hub; a ground station (sysid 255) on the
-    hub sends ``write`` (a PARAM_SET frame) at tick :data:`WRITE_TICK`. Returns the
-    summaries, the frames the station got and the agents' loops; with ``out`` the
-    agents record and ``out/capture.mcap`` is their merged capture."""
-    metadata = capture_metadata(scenario.name, scenario.toml())
-    recorders = ({i: Recorder(out / f"uav-{i}.mcap", metadata=metadata)
-                  for i in scenario.swarm.ids} if out is not None else {})
-    hub = MemoryHub()
-    station = hub.endpoint(GCS_SYSID)
-    period_ns = int(round(1e9 / scenario.rate_hz))
-    place = attack_placement(scenario)
-    loops = [AgentLoop(AgentPlan.from_scenario(scenario, i), transport=hub.endpoint(i),
-                       clock=LockstepClock(period_ns), attacks=place(i),
-                       recorder=recorders.get(i),
-                       gcs=(GcsServices.for_agent(AgentPlan.from_scenario(scenario, i), "r")
-                            if services else None))
-             for i in scenario.swarm.ids]
-    heard: list[bytes] = []
-    for tick in range(scenario.ticks):
-        if write is not None and tick == WRITE_TICK:
-            station.send(write)
-        for loop in loops:
-            loop.broadcast(tick)
-        heard.extend(station.recv(0.0))
-        for loop in loops:
-            loop.pump(0.0)
-            waiting = loop.waiting_for(tick)
-            if waiting:
-                loop.give_up_on(waiting, tick)
-            loop.consume_and_step(tick)
-    summaries = {loop.id: loop.summary() for loop in loops}
-    if out is not None:
-        for rec in recorders.values():
-            rec.close()
-        merge(sorted(out.glob("uav-*.mcap")), out / "capture.mcap", metadata=metadata)
-    return {"summaries": summaries, "heard": heard, "loops": loops}
+    """:func:`tools.bench_gcs.run_lockstep`, the station's ``write`` (a PARAM_SET frame)
+    sent at tick :data:`WRITE_TICK`."""
+    return run_lockstep(scenario, services=services, write=write, write_tick=WRITE_TICK,
+                        out=out)
 
 
 def _no_removal_write(key: bytes | None = None) -> bytes:
@@ -162,3 +124,16 @@ def test_a_signed_swarm_obeys_only_a_signed_write():
     for s in signed["summaries"].values():
         assert s["gcs"]["writes"] == 1 and s["gcs"]["refused_unsigned"] == 0
         assert s["removals"] == []
+
+
+def test_bench_gcs_runs_one_small_cell():
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "tools.bench_gcs", "--scenario", "hexagon",
+                           "--duration", "0.5", "--repeats", "1"],
+                          cwd=Path(__file__).resolve().parent.parent, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    rows = {line.split()[0] for line in proc.stdout.splitlines()[2:4]}
+    assert rows == {"without", "with"} and "% CPU per agent-tick" in proc.stdout
