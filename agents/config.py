@@ -18,6 +18,10 @@ from agents.errors import ConfigError
 # with the sign convention of the consensus law u_i = K/|N_i| sum[(x_i-h_i)-(x_j-h_j)]).
 DEFAULT_K_POS = -2.0
 DEFAULT_K_VEL = -2.5
+DEFAULT_ORIGIN = (-35.363261, 149.165230, 584.0)
+"""Geodetic point (lat_deg, lon_deg, alt_m AMSL) of the local frame's origin by default:
+ArduPilot SITL's home (CMAC, Canberra), where ground stations and SITL users expect a
+simulated vehicle; the same as ``bridge.scene.DEFAULT_ORIGIN`` (Foxglove)."""
 
 
 @dataclass(frozen=True)
@@ -100,6 +104,9 @@ class SwarmConfig:
     """"random" (seeded, within ``initial_spread_m`` of the origin) or "formation"."""
     initial_spread_m: float = 3.0
     axes: int = 2
+    origin: tuple[float, float, float] = DEFAULT_ORIGIN
+    """WGS-84 point (lat_deg, lon_deg, alt_m AMSL) of the local NED origin; the ground
+    station telemetry (``bridge.telemetry``) places the swarm there."""
 
     @property
     def ids(self) -> tuple[int, ...]:

@@ -42,6 +42,7 @@ from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConf
 from bridge.codec import HEADER_LEN as _HEADER_LEN
 from bridge.codec import STX, report_from_message
 from bridge.framing import VIEW_DECODERS
+from bridge.gcs import GCS_ONLY_MSGIDS
 from bridge.mcap_io import Handler, dispatch_selected
 from bridge.recorder import (
     CaptureContents,
@@ -219,6 +220,26 @@ class _AgentReplayer:
         self.truth_bodies: list[bytes] = []
         """The ``/uav/{id}/truth`` bodies, parsed together by :meth:`summary`."""
         self.ticks = 0
+        self._scenario = scenario
+        self.gcs: Any | None = None
+        """Ground-station services, made at the first non-member frame on rx: the same
+        frames at the same ticks give the same parameter writes as live."""
+
+    def to_gcs(self, frame: bytes, t_ns: int) -> None:
+        """A recorded frame of a non-member (a ground station) to the GCS services, as
+        ``AgentLoop._to_gcs``."""
+        if len(frame) < _HEADER_LEN + 2 or frame[0] != STX:
+            return
+        if self.gcs is None:
+            from types import SimpleNamespace
+
+            from bridge.gcs import GcsServices
+
+            sc = self._scenario
+            plan = SimpleNamespace(agent_id=self.agent_id, swarm=sc.swarm, vehicle=sc.vehicle,
+                                   monitor=sc.monitor, signing=sc.signing, rate_hz=sc.rate_hz)
+            self.gcs = GcsServices.for_agent(plan, "replay")
+        self.gcs.receive_frame(frame, t_ns)
 
     def step(self) -> None:
         """Step the supervisor on the tick whose believed state was recorded."""
@@ -227,6 +248,11 @@ class _AgentReplayer:
         tick, own = self.state_tick, np.asarray(self.state, dtype=float)
         self.state = None
         sup = self.supervisor
+        if self.gcs is not None:  # AgentLoop._apply_gcs_writes
+            from bridge.params import apply_write
+
+            for write in self.gcs.drain_writes():
+                apply_write(sup, write)
         got = self.assembler.collect(tick, sup.neighbours)
         self.ticks = tick + 1
         out: Any
@@ -601,6 +627,8 @@ def _replay_group(
                 return
             agent.checked += 1
             tick = now.tick
+            if len(data) >= _HEADER_LEN and data[5] not in members:  # a ground station's
+                agent.to_gcs(data, log_ns)
             for rm in receive(data, log_ns):
                 feed(rm.sysid, rm.msg, tick)
 
@@ -741,6 +769,7 @@ class _Now:
 
 
 _WIDE = np.array(sorted(SWARM_WIDE_MSGIDS), dtype=np.int64)
+_GCS_ONLY = np.array(sorted(GCS_ONLY_MSGIDS), dtype=np.int64)
 
 
 class _ChunkLoop:
@@ -815,6 +844,7 @@ class _ChunkLoop:
         v2 = full & (u8[head] == STX)
         marker = v2 & (msgid == MSGID_TICK)
         always = ~v2 | np.isin(msgid, _WIDE)  # used whatever the neighbours
+        for_gcs = v2 & np.isin(msgid, _GCS_ONLY)  # a member's: used by no agent
         rx_of = [(codes == _RX * n + a) & ~marker for a in range(n)]
         for a, agent in enumerate(agents):  # the truth bodies, in file order
             at = np.flatnonzero(codes == _TRUTH * n + a)
@@ -827,7 +857,7 @@ class _ChunkLoop:
             heard = [agent.neighbours for agent in agents]
             used = np.zeros(len(codes), bool)  # rx frames their agent checks
             for a, agent in enumerate(agents):
-                near = np.isin(sysid, np.fromiter(heard[a], np.int64, len(heard[a])))
+                near = np.isin(sysid, np.fromiter(heard[a], np.int64, len(heard[a]))) & ~for_gcs
                 used |= rx_of[a] & (always | ~np.isin(sysid, agent.member_ids) | near)
             at = np.flatnonzero((used | moves | is_state)[begin:]) + begin
             begin = -1
@@ -845,7 +875,10 @@ class _ChunkLoop:
                     agent.checked += 1
                     tick = now.tick
                     feed = agent.feed
-                    for rm in agent.receive(buf[start:stop], log_ns):
+                    frame = buf[start:stop]
+                    if stop - start >= _HEADER_LEN and frame[5] not in agent.members:
+                        agent.to_gcs(frame, log_ns)  # a ground station's frame
+                    for rm in agent.receive(frame, log_ns):
                         feed(rm.sysid, rm.msg, tick)
                 elif _STATE * n <= code < _TRUTH * n:
                     agent = agents[code - _STATE * n]

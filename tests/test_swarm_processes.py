@@ -168,7 +168,8 @@ def _interrupt_running_swarm(tmp_path: Path, name: str, transport: str,
     """
     out = tmp_path / "out"
     launcher = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "run", str(_scenario(tmp_path, name, duration=duration)),
+        [sys.executable, "-m", "tools.cli", "run",
+         str(_scenario(tmp_path, name, duration=duration)),
          "--out", str(out), "--clock", "realtime", "--transport", transport, "--quiet",
          "--agents-per-process", str(per_process)],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)

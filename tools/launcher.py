@@ -653,6 +653,8 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
                 cmd += ["--zenoh-config", str(mesh.zenoh_config)]
             if not record:
                 cmd.append("--no-record")
+            if gcs_addr is not None:
+                cmd.append("--gcs")
             log = open(out / "logs" / host_log_name(ids), "wb")  # noqa: SIM115
             proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                     stderr=log, cwd=_project_root(), env=_child_env())
@@ -1248,6 +1250,11 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
         report["capture"] = dict(capture)
     if gcs is not None:
         report["gcs"] = dict(gcs)
+        # what the agents' ground-station services did, summed (bridge.gcs.GcsCounters)
+        served = [s["gcs"] for s in summaries.values() if s.get("gcs")]
+        if served:
+            report["gcs"]["services"] = {k: sum(int(c.get(k, 0)) for c in served)
+                                         for k in served[0]}
     return report
 
 
