@@ -24,12 +24,15 @@ depend on the packing.
 
 from __future__ import annotations
 
+import os
 import resource
 import select
+import signal
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Protocol
 
 from bridge import barrier
+from bridge.faults import FaultSpec, sending_gaps
 from bridge.runtime import AgentLoop, StopFlag
 
 SLICE_S = 0.05
@@ -94,8 +97,50 @@ class UdpHostIO:
         self.channel.close()
 
 
+class _Faults:
+    """The planned faults of the hosted agents (:mod:`bridge.faults`) by tick."""
+
+    def __init__(self, faults: Sequence[FaultSpec], rate_hz: float) -> None:
+        self.starts: dict[int, list[FaultSpec]] = {}
+        for f in faults:
+            self.starts.setdefault(f.at_tick(rate_hz), []).append(f)
+        self.rate_hz = rate_hz
+        self.hung: dict[int, int] = {}  # agent -> first tick after the hang
+        self.silent: dict[int, int] = {}  # agent -> first tick after the silence
+        self.crashed: set[int] = set()
+
+    def begin(self, tick: int, by_id: Mapping[int, AgentLoop]) -> None:
+        """Faults that start or end at ``tick``: crashes, hangs (then the catch-up)."""
+        for agent, end in list(self.silent.items()):
+            if tick >= end:
+                del self.silent[agent]
+        for agent, end in list(self.hung.items()):
+            if tick >= end:  # the stopped agent runs the ticks it missed, one by one
+                del self.hung[agent]
+                loop = by_id[agent]
+                for missed in range(loop.ticks_done, tick):
+                    loop.consume_and_step(missed)
+        for f in self.starts.get(tick, ()):
+            if f.kind == "crash":
+                if len(by_id) == 1:  # a process of its own dies as a process does
+                    os.kill(os.getpid(), signal.SIGKILL)
+                self.crashed.add(f.agent)
+                by_id[f.agent].crashed_tick = tick
+            elif f.kind == "hang":
+                self.hung[f.agent] = f.end_tick(self.rate_hz)
+            else:
+                self.silent[f.agent] = f.end_tick(self.rate_hz)
+
+    def sending(self, agent: int) -> bool:
+        return agent not in self.crashed and agent not in self.hung and agent not in self.silent
+
+    def stepping(self, agent: int) -> bool:
+        return agent not in self.crashed and agent not in self.hung
+
+
 def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
              key: bytes = b"", recipients: Mapping[int, tuple[int, ...]] | None = None,
+             faults: Sequence[FaultSpec] = (),
              stop: StopFlag | None = None,
              progress: Callable[[int], None] | None = None, progress_every: int = 0,
              alive: Callable[[], bool] | None = None) -> int:
@@ -103,7 +148,8 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
 
     ``host`` is this host's index (in its markers), ``key`` the swarm's signing key (host
     markers carry an HMAC when it is set), ``recipients`` what each agent's frames reach
-    when the transport decides it (Zenoh subscriptions) rather than the agent.
+    when the transport decides it (Zenoh subscriptions) rather than the agent, ``faults``
+    the planned faults of the hosted agents (:mod:`bridge.faults`).
     """
     if not loops:
         return 0
@@ -112,6 +158,11 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     realtime = clock.realtime
     by_id = {loop.id: loop for loop in loops}
     ids = list(by_id)
+    planned = _Faults([f for f in faults if f.agent in by_id], plan.rate_hz)
+    if faults and not realtime:
+        gaps = sending_gaps(faults, plan.rate_hz, plan.ticks)
+        for loop in loops:
+            loop.gaps = {a: g for a, g in gaps.items() if a != loop.id}
     timeout_ns = int(plan.lockstep_timeout_s * 1e9)
     resend_ns = min(timeout_ns // 4, 250_000_000)
     grace_ns = plan.period_ns // 4
@@ -128,13 +179,19 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
         if alive is not None and tick % plan.rate_hz == 0 and tick and not alive():
             break
         late = clock.wait_tick(tick)
+        if planned.starts or planned.hung or planned.silent:
+            planned.begin(tick, by_id)
+        sending = [loop for loop in loops if planned.sending(loop.id)]
+        stepping = [loop for loop in loops if planned.stepping(loop.id)]
         for loop in loops:
+            loop.now_tick = tick
+        for loop in sending:
             if late > plan.period_ns // 2:
                 loop.counters.late_ticks += 1
             loop.broadcast(tick)
         marker_bytes = b""
         if not realtime:
-            own = barrier.HostMarker(host, tick, barrier.marks_of(loops, recipients))
+            own = barrier.HostMarker(host, tick, barrier.marks_of(sending, recipients))
             for agent, senders in barrier.covered(own, ids).items():
                 by_id[agent].host_mark(tick, senders)
             marker_bytes = barrier.encode(own, key)
@@ -145,7 +202,11 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
             deadline = max(deadline, started + grace_ns)
         for loop in loops:
             loop.pump(0.0)
-        pending = {loop.id for loop in loops if loop.waiting_for(tick)}
+        # lockstep: a stopped agent or one whose radio is off still keeps the swarm's tick
+        # (its host waits for the others as ever; they give up on it after the timeout)
+        waiting = [loop for loop in loops if loop.id not in planned.crashed] if not realtime \
+            else sending
+        pending = {loop.id for loop in waiting if loop.waiting_for(tick)}
         resent = False
         while pending:
             now = clock.wall_ns()
@@ -186,7 +247,9 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
             for agent in touched & pending:
                 if not by_id[agent].waiting_for(tick):
                     pending.discard(agent)
-        for loop in loops:
+        for loop in stepping:
+            if loop.id in planned.silent:
+                loop.drop_received()
             loop.consume_and_step(tick)
         ticks_done = tick + 1
         if progress is not None and progress_every and ticks_done % progress_every == 0:

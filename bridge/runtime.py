@@ -729,7 +729,7 @@ class _Latency:
 class AgentLoop:
     """One agent's per-tick protocol as separate phases (see the module docstring).
 
-    :func:`run_agent` drives it with blocking waits (one agent per process);
+    :func:`bridge.host.run_host` drives one or several in a host process;
     :func:`run_swarm_inprocess` drives many of them round-robin in one thread.
     """
 
@@ -783,9 +783,9 @@ class AgentLoop:
         (:meth:`pump`)."""
         self._marker: dict[int, int] = {}
         """Per sender: the newest MAVGUARD_TICK it sent this agent."""
-        self._covered: tuple[set[int], set[int]] = (set(), set())
-        """Per tick parity: senders whose host said they passed the tick without sending
-        this agent anything (:meth:`host_mark`)."""
+        self._covered: dict[int, set[int]] = {}
+        """Per tick not yet consumed: senders whose host said they passed the tick without
+        sending this agent anything (:meth:`host_mark`)."""
         self._silent: set[int] = set()
         self.sent_to: tuple[int, ...] = ()
         """The agents the last broadcast sent every frame to (its neighbours then)."""
@@ -805,13 +805,24 @@ class AgentLoop:
         self.ready_tick: int | None = None
         self.ticks_done = 0
         self.cpu_at_start: float | None = None
-        """Process CPU seconds when the first tick started (set by :func:`run_agent`)."""
+        """Process CPU seconds when the first tick started (set by :func:`bridge.host.run_host`)."""
         self.switches_at_start: tuple[int, int] | None = None
         """Process (voluntary, involuntary) context switches when the first tick started."""
         self.niceness: int | None = None
         """Scheduling niceness the agent ran at (set by the agent process in realtime)."""
         self.cpu: int | None = None
         """The core a lockstep agent process is pinned to (None: not pinned)."""
+        self.now_tick = 0
+        self.gaps: dict[int, list[tuple[int, int]]] = {}
+        """Lockstep: the ticks ``[start, end)`` in which a planned fault keeps an agent from
+        sending (``bridge.faults``; end is huge for a crash), so that the barrier neither
+        waits for it nor times out, and every packing gives the same run."""
+        self._gap_noted: set[tuple[int, int]] = set()
+        self.crashed_tick: int | None = None
+        """The tick a planned ``crash`` stopped the agent at (its host runs on)."""
+        """The tick its host is at (ahead of :attr:`ticks_done` while the agent hangs)."""
+        self.radio_lost = 0
+        """Frames that arrived while the agent's radio was off (a ``silence`` fault)."""
         self.hosted = 1
         """Agents in this agent's process (its host, :mod:`bridge.host`); process-wide
         figures of the summary (CPU, memory) are the host's."""
@@ -969,7 +980,7 @@ class AgentLoop:
         markers = self._marker
         stx = codec.STX
         from_bytes = int.from_bytes
-        ahead = self.ticks_done + 1
+        ahead = max(self.ticks_done, self.now_tick) + 1
         taken: list[tuple[deque[tuple[bytes, int, int, int]], bytes, int, int]] = []
         for item in items:
             # split_frames, inlined (hot loop): whole v2 frames, then one trailing chunk;
@@ -1026,6 +1037,16 @@ class AgentLoop:
             taken.clear()
         return count
 
+    def drop_received(self) -> int:
+        """A ``silence`` fault: what arrived is lost (counted in :attr:`radio_lost`)."""
+        self.pump(0.0)
+        lost = 0
+        for queue in self._queues.values():
+            lost += len(queue)
+            queue.clear()
+        self.radio_lost += lost
+        return lost
+
     def waiting_for(self, tick: int) -> list[int]:
         """Agents that have not shown they passed ``tick``: every live agent in lockstep (a
         deterministic barrier), the current neighbours in realtime. An agent has passed it
@@ -1034,17 +1055,32 @@ class AgentLoop:
         if self.clock.realtime:
             pool: Iterable[int] = self.core.supervisor.neighbours
         else:
-            covered = self._covered[tick & 1]
+            covered = self._covered.get(tick)
             pool = [i for i in self.others if i not in covered] if covered else self.others
+            if self.gaps:
+                pool = [i for i in pool if not self._in_gap(i, tick)]
         marker = self._marker
         silent = self._silent
         return [i for i in pool if i not in silent and marker.get(i, -1) < tick]
+
+    def _in_gap(self, agent: int, tick: int) -> bool:
+        """Whether a planned fault keeps ``agent`` from sending at ``tick`` (lockstep: the
+        barrier does not wait for it, and records it missing where the gap starts)."""
+        for start, end in self.gaps.get(agent, ()):
+            if start <= tick < end:
+                if tick == start and (agent, start) not in self._gap_noted:
+                    self._gap_noted.add((agent, start))
+                    self.missing.append({"agent": agent, "tick": tick,
+                                         "t_s": self.clock.tick_ns(tick) / 1e9,
+                                         "planned": True})
+                return True
+        return False
 
     def host_mark(self, tick: int, senders: Iterable[int]) -> None:
         """A host's barrier marker: ``senders`` passed ``tick`` and sent this agent nothing
         for it (:mod:`bridge.barrier`). Ignored for ticks already consumed."""
         if tick >= self.ticks_done:
-            covered = self._covered[tick & 1]
+            covered = self._covered.setdefault(tick, set())
             covered.update(senders)
             if self._silent:
                 self._silent.difference_update(covered)
@@ -1158,7 +1194,10 @@ class AgentLoop:
         if self.recorder is not None and delivered:
             self.recorder.frames(self._rx, delivered, t_ns, wall)
         delivered.clear()
-        self._covered[tick & 1].clear()  # the slot of tick + 2
+        covered = self._covered
+        if covered:
+            for t in [t for t in covered if t <= tick]:
+                del covered[t]
         if inbound.stages:
             self._attack_truth(inbound, tick, t_ns)
         if self.gcs is not None:
@@ -1246,7 +1285,8 @@ class AgentLoop:
         c = self.link.counters
         link = c.as_dict()
         frames = {"sent": self.counters.sent, **link,
-                  "received": link["received"] + self.counters.unchecked,
+                  "received": link["received"] + self.counters.unchecked + self.radio_lost,
+                  "radio_lost": self.radio_lost,
                   "checked": link["received"], "unchecked": self.counters.unchecked,
                   "rejected": c.rejected, "own_sysid_ignored": self.counters.own_sysid,
                   "bad_content": self.assembler.bad_content}
@@ -1298,6 +1338,7 @@ class AgentLoop:
             "last_state_tick": {str(j): t for j in self.others
                                 if (t := self.assembler.state_tick(j)) is not None},
             "ready_tick": self.ready_tick,
+            "crashed_tick": self.crashed_tick,
             "truth": self.truth,
             "final_truth": self.truth[-1],
             "final_believed": self._vec(self.core.believed),
@@ -1330,67 +1371,6 @@ def _jsonable(obj: Any) -> Any:
 
 class StopFlag(Protocol):
     def is_set(self) -> bool: ...
-
-
-def run_agent(loop: AgentLoop, *, stop: StopFlag | None = None,
-              progress: Callable[[int], None] | None = None, progress_every: int = 0,
-              alive: Callable[[], bool] | None = None) -> int:
-    """Run ``loop`` for its plan's ticks (or until ``stop`` is set); returns ticks done.
-
-    ``stop`` is checked between ticks and while waiting, so a SIGTERM lets the
-    current tick finish. ``alive`` (checked once a second of scenario time)
-    ends the run early when it returns False (e.g. the launcher went away).
-    """
-    plan = loop.plan
-    clock = loop.clock
-    timeout_ns = int(plan.lockstep_timeout_s * 1e9)
-    resend_ns = min(timeout_ns // 4, 250_000_000)
-    slice_s = 0.05
-    grace_ns = plan.period_ns // 4
-    usage = resource.getrusage(resource.RUSAGE_SELF)
-    loop.cpu_at_start = usage.ru_utime + usage.ru_stime
-    loop.switches_at_start = (usage.ru_nvcsw, usage.ru_nivcsw)
-    for tick in range(plan.ticks):
-        if stop is not None and stop.is_set():
-            break
-        if alive is not None and tick % plan.rate_hz == 0 and tick and not alive():
-            break
-        late = clock.wait_tick(tick)
-        if late > plan.period_ns // 2:
-            loop.counters.late_ticks += 1
-        loop.broadcast(tick)
-        deadline = clock.deadline_ns(tick)
-        started = clock.wall_ns()
-        if deadline is not None:
-            # a tick that started late (a stall of the whole machine delays every
-            # sender alike) still gives the neighbours a quarter period after our
-            # own broadcast, even past the next tick's start (that tick is late anyway)
-            deadline = max(deadline, started + grace_ns)
-        resent = False
-        while True:
-            waiting = loop.waiting_for(tick)
-            if not waiting:
-                break
-            now = clock.wall_ns()
-            if deadline is not None:  # realtime: consume what is in by the deadline
-                if now >= deadline:
-                    break
-                loop.pump(min(slice_s, (deadline - now) / 1e9), len(waiting))
-                continue
-            if now - started >= timeout_ns:
-                loop.give_up_on(waiting, tick)
-                break
-            if not resent and now - started >= resend_ns:
-                loop.send_marker(tick)  # a marker lost at start-up must not cost the timeout
-                loop.counters.marker_resends += 1
-                resent = True
-            if stop is not None and stop.is_set():
-                break
-            loop.pump(min(slice_s, (timeout_ns - (now - started)) / 1e9), len(waiting))
-        loop.consume_and_step(tick)
-        if progress is not None and progress_every and (tick + 1) % progress_every == 0:
-            progress(tick + 1)
-    return loop.ticks_done
 
 
 def run_swarm_inprocess(scenario: Any, transport: str = "memory",

@@ -109,3 +109,76 @@ def test_an_unplanned_kill_leaves_the_survivors_flying(tmp_path: Path) -> None:
         return sorted((d["observer"], d["suspect"], d["tick"]) for d in r["decisions"])
 
     assert key(rep) == key(report)
+
+
+FAULTS = """\
+name = "hex-faults"
+duration_s = 8.0
+rate_hz = 50
+seed = 1
+clock = "lockstep"
+transport = "udp"
+
+[swarm]
+agents = 6
+graph = "cycle"
+formation = "hexagon"
+radius_m = 2.0
+initial = "random"
+initial_spread_m = 3.0
+
+[[fault]]
+kind = "hang"
+agent = 2
+at_s = 2.0
+duration_s = 0.5
+
+[[fault]]
+kind = "silence"
+agent = 5
+at_s = 3.0
+duration_s = 1.0
+
+[[fault]]
+kind = "crash"
+agent = 4
+at_s = 5.0
+"""
+
+
+def _run_faults(tmp_path: Path, per_process: int) -> tuple[dict, dict[int, dict]]:
+    scenario = tmp_path / "hex-faults.toml"
+    scenario.write_text(FAULTS)
+    out = tmp_path / f"k{per_process}"
+    done = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "run", str(scenario), "--out", str(out), "--quiet",
+         "--agents-per-process", str(per_process)],
+        cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]  # every fault was planned
+    report = json.loads((out / "report.json").read_text())
+    agents = {i: json.loads((out / f"uav-{i}.json").read_text())
+              for i in report["agents"] if (out / f"uav-{i}.json").exists()}
+    return report, agents
+
+
+@pytest.mark.slow
+def test_planned_faults_are_deterministic_whatever_the_packing(tmp_path: Path) -> None:
+    """A hang, a radio silence and a crash from the scenario's [[fault]] tables, lockstep:
+    no barrier timeout (the barrier knows the plan), the same run for every packing; the
+    crash kills a process of its own (its records die with it) and stops a hosted one."""
+    alone, alone_agents = _run_faults(tmp_path, 1)
+    hosted, hosted_agents = _run_faults(tmp_path, 3)
+    for report in (alone, hosted):
+        assert report["complete"] and report["problems"] == []
+        assert report["runtime"]["barrier_timeouts"] == 0
+        kinds = {(f["kind"], tuple(f["agents"])): f for f in report["faults"]}
+        assert set(kinds) == {("hang", (2,)), ("silence", (5,)), ("crash", (4,))}
+        assert all(f["planned"] for f in report["faults"])
+        # the neighbours of the hung agent name it from missing data
+        assert kinds[("hang", (2,))]["named_by"] == [1, 3]
+    assert 4 not in alone_agents and hosted_agents[4]["crashed_tick"] == 250
+    assert hosted_agents[5]["frames"]["radio_lost"] > 0
+    survivors = [1, 2, 3, 5, 6]
+    for i in survivors:  # the crashed agent's own records aside, the same run
+        for key in ("truth", "decisions", "alarms", "removals", "missing"):
+            assert alone_agents[i][key] == hosted_agents[i][key], (i, key)

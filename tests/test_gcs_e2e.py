@@ -11,22 +11,18 @@ UAV-2. Afterwards the write is in the agent's summary and in the capture.
 from __future__ import annotations
 
 import json
-import os
 import threading
 import time
 from collections import defaultdict
 from typing import Any
 
 import pytest
+from pymavlink import mavutil
 
-os.environ.setdefault("MAVLINK20", "1")  # mavutil picks its wire version at import
-
-from pymavlink import mavutil  # noqa: E402
-
-from bridge.telemetry import GeoPoint  # noqa: E402
-from tests.gcs_station import exact_point  # noqa: E402
-from tools.launcher import launch  # noqa: E402
-from tools.scenario import load_scenario, scenario_from_dict, scenario_table  # noqa: E402
+from bridge.telemetry import GeoPoint
+from tests.gcs_station import exact_point
+from tools.launcher import launch
+from tools.scenario import load_scenario, scenario_from_dict, scenario_table
 
 pytestmark = pytest.mark.slow
 
@@ -81,14 +77,17 @@ def _complete(ground: _Ground, sysid: int) -> bool:
     return bool(got) and len(got) == next(iter(got.values())).param_count
 
 
-def test_a_mavutil_ground_station_on_a_realtime_run(tmp_path):
+def test_a_mavutil_ground_station_on_a_realtime_run(tmp_path, monkeypatch):
     table = scenario_table(load_scenario("node-attack"))
     table["swarm"]["origin"] = list(ORIGIN)
     table["clock"] = "realtime"
     table["attack"][0].update(start_s=ATTACK_S, stop_s=ATTACK_S + 3.0)
     scenario = scenario_from_dict(table)
+    # mavutil picks its wire version when it sets a dialect, from MAVLINK20 in the
+    # environment: set for this test only (a process-wide setting changes other tests)
+    monkeypatch.setenv("MAVLINK20", "1")
     conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255,
-                                      source_component=190)
+                                      source_component=190, dialect="common")
     port = conn.port.getsockname()[1]
     result: dict[str, Any] = {}
     runner = threading.Thread(target=lambda: result.update(

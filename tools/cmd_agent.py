@@ -283,7 +283,7 @@ def run(args: argparse.Namespace) -> int:
         started = time.perf_counter()
         ticks = run_host(loops, io, host=host,
                          key=scenario.signing.key if scenario.signing.enabled else b"",
-                         recipients=recipients, stop=stop,
+                         recipients=recipients, faults=scenario.faults, stop=stop,
                          progress=lambda k: _say(f"tick {k}"),
                          progress_every=scenario.rate_hz,
                          alive=None if args.no_handshake else _stdin_open)

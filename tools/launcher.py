@@ -622,6 +622,7 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
     problems: list[str] = []
     timing: dict[str, float] = {}
     faults: list[dict[str, Any]] = []
+    planned_crashes = {f.agent for f in scenario.faults if f.kind == "crash"}
     status = 0
     groups = packing(mine, agents_per_process)
     timing["processes"] = len(groups)
@@ -748,8 +749,12 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
         while not all(c.returncode is not None for c in children):
             pump(0.1)
             for c in check_exits():  # a host died mid-run: the others fly on
-                faults.append(_unplanned_fault(c, scenario, epoch))
-                problems.extend(_AgentFailed([c]).describe())
+                fault = _unplanned_fault(c, scenario, epoch)
+                if set(c.agent_ids) <= planned_crashes:
+                    fault.update(planned=True)  # a [[fault]] crash: the process killed itself
+                else:
+                    problems.extend(_AgentFailed([c]).describe())
+                faults.append(fault)
             if show:
                 flying = [c.tick for c in children if c.returncode is None or c.done]
                 done = min(flying) if flying else 0
@@ -794,10 +799,22 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
     wall = time.perf_counter() - started
     died = {a for f in faults for a in f["agents"]}
     for c in children:
-        if c.returncode not in (0, None) and status == 0:
+        if (c.returncode not in (0, None) and status == 0
+                and not set(c.agent_ids) <= planned_crashes):
             status = 1
             if not died & set(c.agent_ids):
                 problems.append(f"{c.name} exited with status {c.returncode}")
+    # the planned faults, the process deaths among them as the launcher saw them
+    seen = {a: f for f in faults if f["planned"] for a in f["agents"]}
+    for spec in scenario.faults:
+        row = {"kind": spec.kind, "agents": [spec.agent], "planned": True, "at_s": spec.at_s,
+               "duration_s": spec.duration_s if spec.kind != "crash" else None,
+               "noticed_s": None}
+        if spec.agent in seen:
+            row.update(status=seen[spec.agent].get("status"),
+                       noticed_s=seen[spec.agent].get("noticed_s"))
+        faults.append(row)
+    faults[:] = [f for f in faults if not (f["planned"] and "duration_s" not in f)]
     summaries = read_summaries(out, mine)
     missing = [i for i in mine if i not in summaries and i not in died]
     if missing:
@@ -806,7 +823,8 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
             status = 1
     # complete: not interrupted, and every agent that did not die ran every tick
     complete = status != 130 and not missing and all(
-        s.get("ticks") == scenario.ticks for s in summaries.values())
+        s.get("ticks") == scenario.ticks or s.get("crashed_tick") is not None
+        for s in summaries.values())
     merge_started = time.perf_counter()
     capture = _merge(out, scenario, problems, live, scene) if record else None
     timing["merge_s"] = time.perf_counter() - merge_started
@@ -1113,7 +1131,7 @@ def _print_summary(report: Mapping[str, Any], out: Path, stream: IO[str]) -> Non
 
 _FRAME_DETAIL = ("received", "checked", "unchecked", "accepted", "bad_crc", "bad_signature",
                  "stale_timestamp", "unsigned", "malformed", "own_sysid", "own_sysid_ignored",
-                 "bad_content")
+                 "bad_content", "radio_lost")
 
 
 def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]], *,

@@ -41,6 +41,7 @@ from agents.config import (
 )
 from agents.errors import ConfigError
 from attacks.spec import AttackSpec, attack_table, parse_attack_table
+from bridge.faults import FaultSpec, parse_faults
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 CLOCKS = ("lockstep", "realtime")
@@ -69,6 +70,7 @@ _TOP_KEYS = frozenset(
         "signing",
         "environment",
         "attack",
+        "fault",
     }
 )
 
@@ -89,6 +91,8 @@ class Scenario:
     signing: SigningConfig
     attacks: tuple[AttackSpec, ...] = ()
     """Attacks in file order."""
+    faults: tuple[FaultSpec, ...] = ()
+    """Planned faults (``[[fault]]``, :mod:`bridge.faults`) in file order."""
     source: Path | None = None
     description: str = ""
     lockstep_timeout_s: float = DEFAULT_LOCKSTEP_TIMEOUT_S
@@ -224,6 +228,8 @@ def scenario_from_dict(data: Mapping[str, Any], source: Path | None = None) -> S
         monitor=monitor,
         signing=signing,
         attacks=attacks,
+        faults=parse_faults(where, top.array_of_tables("fault"), swarm.ids, duration_s,
+                            rate_hz),
         source=source,
         description=description,
         lockstep_timeout_s=timeout,
@@ -289,8 +295,9 @@ def scenario_table(scenario: Scenario) -> dict[str, Any]:
         "transport": scenario.transport,
         "lockstep_timeout_s": scenario.lockstep_timeout_s,
         "swarm": swarm,
+        # None: an emulator key left to the model's value (TOML has no null)
         "vehicle": {k: v for k, v in dataclasses.asdict(scenario.vehicle).items()
-                    if k != "environment"},
+                    if k != "environment" and v is not None},
         "monitor": dataclasses.asdict(scenario.monitor),
         "signing": {"enabled": scenario.signing.enabled, "key": scenario.signing.key.hex(),
                     "link_id": scenario.signing.link_id},
@@ -301,6 +308,8 @@ def scenario_table(scenario: Scenario) -> dict[str, Any]:
                                 "gust_tau_s": env.gust_tau_s}
     if scenario.attacks:
         table["attack"] = [attack_table(a) for a in scenario.attacks]
+    if scenario.faults:
+        table["fault"] = [f.as_dict() for f in scenario.faults]
     return table
 
 
