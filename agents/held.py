@@ -6,7 +6,7 @@ it applies ``u_used = consensus(used states)`` where the observers' model has
 ``Bd1 du`` with ``du = u_used - u_model`` (about 800 times the float32 floor at 0.1 m/s).
 Once the late states arrive, ``du`` is known exactly: the agent broadcasts it
 (``MAVGUARD_HELD``) and every monitor adds ``Bd1 du`` to its prediction of that agent
-(:meth:`agents.monitor.Bank.step`), so held data need no filter restart
+(:meth:`agents.bank.Bank.step`), so held data need no filter restart
 (docs/design.md, "Held data").
 
 Pure and deterministic; the live runtime and replay both drive it with the same inputs.

@@ -12,6 +12,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.bank import Bank
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.events import (
     Accusation,
@@ -28,7 +29,7 @@ from agents.graph import Graph
 from agents.isolation import Isolator, classify, corroborated
 from agents.kinematics import KinematicCheck
 from agents.model import axis_discrete
-from agents.monitor import Bank, design_bank
+from agents.monitor import design_bank
 from agents.noise import noise_model
 from agents.onset import OnsetTracker
 from agents.removal import RemovalBook, removal_disconnects
@@ -315,7 +316,7 @@ class Supervisor:
     ) -> SupervisorOutput:
         """One tick. ``neighbour_reports[k]`` is k's report of its previous tick.
 
-        ``corrections`` (realtime, :meth:`agents.monitor.Bank.step`): agent -> ``du`` of its
+        ``corrections`` (realtime, :meth:`agents.bank.Bank.step`): agent -> ``du`` of its
         control on held data in the previous tick. ``uncorrected``: agents whose ``du``
         for an earlier tick came after this monitor had processed that tick; their own
         dynamics left the model unseen, so this agent's filters restart as on a
@@ -368,7 +369,7 @@ class Supervisor:
         kin_threshold = kinematics.threshold
         missing_run = self._missing_run
         stale: list[int] = []
-        values = [own_state]  # what the bank steps on (agents.monitor.Bank.step_values)
+        values = [own_state]  # what the bank steps on (agents.bank.Bank.step_values)
         not_fresh: list[int] = []
         for k in suspects:
             state = neighbour_states.get(k)

@@ -1,11 +1,11 @@
 """The fast monitor design gives the same results to the last bit as the plain forms.
 
-``agents.monitor.design_bank`` runs on every agent's start-up. Its Riccati sequence writes
-into preallocated buffers, gathers the selection products ``X C^T``, calls the inverse
-gufunc directly and tests convergence on blocks of ticks; its warm-up skips eigenvalues
-at ticks a bound rules out. These tests
-pin each shortcut against the plain numpy expressions it replaced (kept here verbatim):
-the same arrays byte for byte, the same stopping tick, the same warm-up.
+``agents.monitor.design_bank`` runs on every agent's start-up. Its Riccati sequence
+(``agents.riccati``) writes into preallocated buffers, gathers the selection products
+``X C^T``, inverts S for all filters in one call and tests convergence on blocks of ticks;
+its warm-up skips eigenvalues at ticks a bound rules out. These tests pin each shortcut
+against the plain numpy expressions it replaced (kept here verbatim): the same arrays byte
+for byte, the same stopping tick, the same warm-up.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from agents import monitor as mon
+from agents import riccati
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.errors import DesignError
 from agents.formation import swarm_graph
@@ -34,7 +35,7 @@ def _plain_sequence(
     nf, nr, _ = a.shape
     ct = np.swapaxes(c, 1, 2)
     mt = np.swapaxes(m, 1, 2)
-    if structure is not None and nr > mon.STRUCTURED_MIN_STATES:
+    if structure is not None and nr > riccati.STRUCTURED_MIN_STATES:
         ad1, b, kvec, ln_rr = structure
         n_nodes = nr // 2
 
@@ -72,7 +73,7 @@ def _plain_sequence(
         gains.append(k)
         covs.append(s)
         sinvs.append(sinv)
-        if s_prev is not None and np.abs(s - s_prev).max() < mon.COV_TOL * np.abs(s).max():
+        if s_prev is not None and np.abs(s - s_prev).max() < riccati.COV_TOL * np.abs(s).max():
             converged = True
             break
         s_prev = s
@@ -93,14 +94,14 @@ def _captured(monkeypatch: pytest.MonkeyPatch, swarm: SwarmConfig, vehicle: Vehi
               observer: int = 1) -> tuple[tuple[Any, ...], tuple[Any, ...], Any]:
     """(inputs, outputs) of the design's Riccati sequence, and the design."""
     calls: list[tuple[tuple[Any, ...], tuple[Any, ...]]] = []
-    real = mon._riccati_sequence
+    real = riccati.sequence
 
     def recording(*args: Any) -> Any:
         out = real(*args)
         calls.append((args, out))
         return out
 
-    monkeypatch.setattr(mon, "_riccati_sequence", recording)
+    monkeypatch.setattr(riccati, "sequence", recording)
     mon.design_bank.cache_clear()
     try:
         design = mon.design_bank(observer, swarm_graph(swarm), swarm, vehicle, MonitorConfig(),
@@ -134,7 +135,7 @@ def test_sequence_and_warmup_match_the_plain_forms(
 ) -> None:
     args, fast, design = _captured(monkeypatch, swarm, vehicle, observer)
     if label.endswith("structured"):
-        assert args[0].shape[1] > mon.STRUCTURED_MIN_STATES  # the Kronecker path ran
+        assert args[0].shape[1] > riccati.STRUCTURED_MIN_STATES  # the Kronecker path ran
     plain = _plain_sequence(*args)
     assert fast[3] == plain[3]
     for got, want in zip(fast[:3], plain[:3], strict=True):
@@ -152,9 +153,9 @@ def test_block_stopping_test_stops_where_the_per_tick_test_does(
     args, _, _ = _captured(monkeypatch, SwarmConfig(), VehicleConfig())
     short = args[:6] + (max_ticks,) + args[7:]
     plain = _plain_sequence(*short)
-    for every in (1, mon.CHECK_EVERY, 5):
-        monkeypatch.setattr(mon, "CHECK_EVERY", every)
-        fast = mon._riccati_sequence(*short)
+    for every in (1, riccati.CHECK_EVERY, 5):
+        monkeypatch.setattr(riccati, "CHECK_EVERY", every)
+        fast = riccati.sequence(*short)
         assert fast[3] == plain[3]
         assert all(_same(g, w) for g, w in zip(fast[:3], plain[:3], strict=True))
 
@@ -165,9 +166,9 @@ def test_block_stopping_test_finds_the_first_converged_tick(
     """A looser tolerance stops early inside a block: the same tick as the per-tick test."""
     args, _, _ = _captured(monkeypatch, SwarmConfig(), VehicleConfig())
     for tol in (1e-2, 3e-3, 1e-3):
-        monkeypatch.setattr(mon, "COV_TOL", tol)
+        monkeypatch.setattr(riccati, "COV_TOL", tol)
         plain = _plain_sequence(*args)
-        fast = mon._riccati_sequence(*args)
+        fast = riccati.sequence(*args)
         assert plain[3] and fast[3]
         assert fast[0].shape[0] == plain[0].shape[0]
         assert all(_same(g, w) for g, w in zip(fast[:3], plain[:3], strict=True))
@@ -188,21 +189,20 @@ def test_products_without_gathers_when_they_would_not_be_exact(
              (a, c, q, r_full, m, p1, 60, structure)]
     for case in cases:
         plain = _plain_sequence(*case)
-        fast = mon._riccati_sequence(*case)
+        fast = riccati.sequence(*case)
         assert fast[3] == plain[3]
         assert all(_same(g, w) for g, w in zip(fast[:3], plain[:3], strict=True))
 
 
-def test_inverse_into_is_np_linalg_inv() -> None:
-    rng = np.random.default_rng(3)
-    x = rng.normal(size=(5, 3, 6, 6))
-    s = x @ np.swapaxes(x, -1, -2) + 0.1 * np.eye(6)
-    out = np.empty_like(s)
-    mon._inverse_into(s, out)
-    assert _same(out, np.linalg.inv(s))
-    singular = np.zeros((2, 4, 4))
+def test_singular_innovation_covariance_raises(monkeypatch: pytest.MonkeyPatch) -> None:
+    """S = 0 (no prior, no measurement noise): np.linalg.inv raises, as the plain form does."""
+    args, _, _ = _captured(monkeypatch, SwarmConfig(), VehicleConfig())
+    a, c, q, r, m, p1, _, structure = args
+    zero = (a, c, q, np.zeros_like(r), np.zeros_like(m), np.zeros_like(p1), 5, structure)
     with pytest.raises(np.linalg.LinAlgError, match="Singular matrix"):
-        mon._inverse_into(singular, np.empty_like(singular))
+        _plain_sequence(*zero)
+    with pytest.raises(np.linalg.LinAlgError, match="Singular matrix"):
+        riccati.sequence(*zero)
 
 
 @pytest.mark.slow
@@ -283,11 +283,11 @@ def test_batch_stops_each_design_at_its_own_tick(monkeypatch: pytest.MonkeyPatch
     a, c, q, r, m, p1, max_ticks, _ = args
     a4, c4, q4, r4, m4, p14, _, _ = args4
     for limit in (max_ticks, 50):
-        both = mon._riccati_batch(*(np.concatenate(x) for x in ((a, a4), (c, c4), (q, q4),
+        both = riccati.batch(*(np.concatenate(x) for x in ((a, a4), (c, c4), (q, q4),
                                                                  (r, r4), (m, m4), (p1, p14))),
                                   limit, None, groups=2)
         for g, one in enumerate((args, args4)):
-            alone = mon._riccati_sequence(*one[:6], limit, None)
+            alone = riccati.sequence(*one[:6], limit, None)
             assert both[3][g] == alone[0].shape[0]
             assert both[4][g] == alone[3]
             for got, want in zip(both[:3], alone[:3], strict=True):
@@ -308,11 +308,11 @@ def test_batched_designs_leave_out_missing_uios_and_redo_failed_batches(
     try:
         want = {i: _fields_bytes(mon.design_bank(i, *args)) for i in (1, 2)}
         mon.design_bank.cache_clear()
-        monkeypatch.setattr(mon, "_riccati_batch", fails)
+        monkeypatch.setattr(riccati, "batch", fails)
         with pytest.raises(np.linalg.LinAlgError):
             mon.design_bank(1, *args)  # one design alone fails as it did
         monkeypatch.undo()
-        real = mon._riccati_batch
+        real = riccati.batch
         calls: list[int] = []
 
         def batch_fails(*a: Any, groups: int = 1) -> Any:
@@ -321,7 +321,7 @@ def test_batched_designs_leave_out_missing_uios_and_redo_failed_batches(
                 raise FloatingPointError("overflow")
             return real(*a, groups=groups)
 
-        monkeypatch.setattr(mon, "_riccati_batch", batch_fails)
+        monkeypatch.setattr(riccati, "batch", batch_fails)
         got = mon.design_banks((1, 2), *args)
         assert calls == [2, 1, 1]  # the batch, then each design alone
         assert {i: _fields_bytes(d) for i, d in got.items()} == want

@@ -20,13 +20,14 @@ import numpy as np
 import pytest
 
 from agents import supervisor as sup_mod
+from agents.bank import Bank
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.events import Residual
 from agents.formation import swarm_graph
 from agents.isolation import classify
 from agents.kinematics import KinematicCheck
 from agents.model import axis_discrete, axis_model, initial_states
-from agents.monitor import Bank, design_bank
+from agents.monitor import design_bank
 from agents.noise import noise_model
 from agents.supervisor import Supervisor
 

@@ -14,7 +14,7 @@ from agents.formation import swarm_offsets
 from agents.graph import cycle, from_edges
 from agents.model import global_closed_loop
 from agents.monitor import design_bank, existence_report
-from agents.uio import design_uio, uio_step
+from agents.uio_reference import design_uio, uio_step
 
 RATE = 50.0
 N_AGENTS, N_STATE = 6, 4

@@ -28,7 +28,7 @@ from typing import Any
 def _time_bank(design: Any, inputs: list[tuple[Any, ...]], lo: int, hi: int,
                repeat: int) -> float:
     """Bank.step over ticks [lo, hi) of a fresh bank, best of ``repeat``, us per step."""
-    from agents.monitor import Bank
+    from agents.bank import Bank
 
     best = float("inf")
     for _ in range(repeat):
@@ -75,10 +75,11 @@ def main(argv: list[str] | None = None) -> int:
 
     import numpy as np
 
+    from agents.bank import Bank
     from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
     from agents.formation import swarm_graph
     from agents.model import axis_model, initial_states
-    from agents.monitor import Bank, design_bank
+    from agents.monitor import design_bank
 
     rate = 50.0
     vehicle, monitor = VehicleConfig(), MonitorConfig()

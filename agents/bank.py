@@ -1,0 +1,289 @@
+"""The running bank at one agent: its filters' estimates, stepped once per tick.
+
+The filters, their noise model and their gain sequences are designed in
+:mod:`agents.monitor` (a :class:`agents.monitor.BankDesign`); a :class:`Bank` holds one
+agent's state of them: per filter the estimate of the reduced state and the position in
+the gain sequence, with the fresh-data fast path and the general path (missing data,
+(re)initialisation). ``tests/test_agents_fastpath.py`` pins the first to the second.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.monitor import BankDesign, node_rows
+
+FloatArray = NDArray[np.float64]
+
+_matmul = np.matmul
+_subtract = np.subtract
+_add_reduce = np.add.reduce
+
+
+class Bank:
+    """Runtime state of a bank: per-filter estimates and position in the gain sequence.
+
+    Call :meth:`step` once per tick from the tick the bank was built on.
+    """
+
+    def __init__(self, design: BankDesign) -> None:
+        self.design = design
+        d = design
+        nf = len(d.suspects)
+        self.nf = nf
+        self._full = 2 * d.graph.size
+        self.x_hat = np.zeros((nf, self._full, d.axes))
+        self.seq_index = np.full(nf, -1, dtype=np.intp)  # -1: needs (re)initialisation
+        self.ticks = 0
+        self.last_ready = False
+        self._ar = np.arange(nf)[:, None]
+        self._y = np.zeros((self._full, d.axes))
+        self._stats = np.full(nf, np.nan)
+        self._node_row = {j: 2 * d.graph.index(j) for j in d.graph.nodes}
+        self._nodes_needed = [set(m) | {k} for m, k in zip(d.measured, d.suspects, strict=True)]
+        self._t_len = d.gain_table.shape[0]
+        self._steady = False
+        self._uniform = -1
+        """The common sequence index of all filters in the time-varying phase, else -1."""
+        self._started = False
+        """Every filter has been initialised (no sequence index -1)."""
+        self._arf = np.arange(nf)
+        self._last_values: list[FloatArray] | None = None
+        """The ``values`` of the last step: [own, each suspect's value]."""
+        self._value_pos = {k: 1 + f for f, k in enumerate(d.suspects)}
+        self._obs_and_nbr_rows = node_rows(d.graph, (d.observer,) + d.suspects)
+        # Fast paths (all data fresh, every filter started): the tick's values, stacked as
+        # v = [own, neighbour states in suspect order] (flat, n = 2 axes per node), go
+        # straight to the filters' inputs and measurements with precomputed flat indices
+        # (pure copies: the same numbers the general path takes through y), and the
+        # arithmetic writes into preallocated buffers (the same numpy operations on arrays
+        # of the same shape and layout, so the same results to the last bit).
+        n = 2 * d.axes
+        pos = {
+            int(r): p * n + c
+            for p, node in enumerate((d.observer,) + d.suspects)
+            for c, r in enumerate(node_rows(d.graph, (node,)))
+        }
+        ax2 = 2 * np.arange(d.axes)
+        ax1 = np.arange(d.axes)
+        row_of = np.vectorize(pos.__getitem__, otypes=[np.intp])
+        if nf:
+            self._v_in = row_of(d.input_rows)[:, :, None] + ax2  # (F, 2, axes) into v
+            self._v_meas = row_of(d.meas_rows)[:, :, None] + ax2  # (F, 2m, axes) into v
+        else:
+            self._v_in = np.zeros((0, 2, d.axes), dtype=np.intp)
+            self._v_meas = np.zeros((0, 2 * len(d.suspects), d.axes), dtype=np.intp)
+        block = self._full * d.axes
+        fbase = (np.arange(nf) * block)[:, None, None]
+        self._x_in = fbase + (d.input_rows * d.axes)[:, :, None] + ax1  # into x_hat.ravel()
+        self._x_meas = fbase + (d.meas_rows * d.axes)[:, :, None] + ax1
+        self._e = np.empty(self._v_meas.shape)
+        self._se = np.empty(self._v_meas.shape)
+        self._ge = np.empty((nf, self._full, d.axes))
+        self._xbufs = (np.empty_like(self.x_hat), np.empty_like(self.x_hat))
+        self._warm_from = d.warmup_ticks - 1
+        self._phi = d.model.phi
+        # w for every filter: the same elementwise sum as broadcasting (F, 2N, axes) + w
+        self._w = np.ascontiguousarray(np.broadcast_to(d.model.w, self.x_hat.shape))
+        self._fast = (self._x_in, self._v_in, self._x_meas, self._v_meas, self._e, self._se,
+                      self._ge, self._phi, self._w, *self._xbufs)
+        """What the fresh-data path uses, in one attribute."""
+
+    @property
+    def warm(self) -> NDArray[np.bool_]:
+        """(F,) filters that have run at least the warm-up since their last (re)start."""
+        return self.seq_index >= self.design.warmup_ticks - 1
+
+    @property
+    def all_warm(self) -> bool:
+        """Every filter is warm (``warm.all()``, without numpy calls in the common cases)."""
+        if self._steady:  # every index at the end of the sequence, past the warm-up
+            return True
+        if self._uniform >= 0:
+            return self._uniform >= self._warm_from
+        return bool(self.seq_index.min() >= self._warm_from) if self.nf else True
+
+    @property
+    def ready(self) -> bool:
+        """The last processed tick was past the warm-up."""
+        return self.last_ready
+
+    def reinitialise(self, keep: tuple[int, ...] = ()) -> None:
+        """Re-initialise every filter except those decoupled from a suspect in ``keep`` at the
+        next :meth:`step` (a neighbour's own dynamics left the model: the filter decoupled
+        from it is unaffected, the others restart from the start-up prior)."""
+        for f, k in enumerate(self.design.suspects):
+            if k not in keep:
+                self.seq_index[f] = -1
+                self._steady = False
+                self._uniform = -1
+                self._started = False
+
+    def _initialise(self, f: int) -> None:
+        """Measured nodes and the input from the measurements; unmeasured nodes keep their
+        estimate, or (first time) formation offsets around the measured mean."""
+        d = self.design
+        xf = self.x_hat[f]
+        if self.ticks == 0 or not np.isfinite(xf).all():
+            meas_nodes = d.measured[f] + (d.suspects[f],)
+            dev = np.mean(
+                [self._y[self._node_row[j] : self._node_row[j] + 2] for j in meas_nodes], axis=0
+            )
+            dev[0] -= np.mean([d.offsets[j - 1] for j in meas_nodes], axis=0)
+            for j in d.graph.nodes:
+                row = self._node_row[j]
+                xf[row] = d.offsets[j - 1] + dev[0]
+                xf[row + 1] = dev[1]
+        xf[d.meas_rows[f]] = self._y[d.meas_rows[f]]
+
+    def step(
+        self,
+        own_state: FloatArray,
+        neighbour_states: Mapping[int, FloatArray],
+        fresh: Mapping[int, bool],
+        corrections: Mapping[int, FloatArray] | None = None,
+    ) -> FloatArray:
+        """Process tick data; returns the statistic per suspect (F,), NaN where not tested.
+
+        Parameters
+        ----------
+        own_state : (n,) observer's believed state. neighbour_states : id -> (n,) values used
+        this tick. fresh : id -> False when the value is held / missing.
+        corrections : id -> (axes,) ``du`` of agents that controlled on held data in the
+            previous tick (``MAVGUARD_HELD``): the command they applied minus the one the
+            model gives. ``Bd1 du`` is added to that node's predicted state in every filter
+            (the filter decoupled from it takes its measured state as input anyway), so the
+            prediction stays exact and nothing restarts.
+        """
+        stale: list[int] = []
+        values = [own_state]
+        for j in self.design.suspects:
+            val = neighbour_states.get(j)
+            if val is None:
+                stale.append(j)
+                val = self.recall(j, own_state)
+            elif not fresh.get(j, True):
+                stale.append(j)
+            values.append(val)
+        return self.step_values(values, stale, corrections)
+
+    def recall(self, node: int, default: FloatArray) -> FloatArray:
+        """The value of ``node`` the last step used (``default`` if none yet): a missing
+        neighbour's stand-in."""
+        last = self._last_values
+        pos = self._value_pos.get(node)
+        return default if last is None or pos is None else last[pos]
+
+    def step_values(
+        self,
+        values: list[FloatArray],
+        stale: list[int],
+        corrections: Mapping[int, FloatArray] | None = None,
+    ) -> FloatArray:
+        """:meth:`step` on collected values: ``values`` = [own state, then the value of each
+        suspect in ``design.suspects`` order (a missing one: :meth:`recall`)], ``stale``
+        the suspects whose value is not fresh (held or missing). The bank keeps ``values``
+        (for :meth:`recall`): the caller must not change it afterwards."""
+        d = self.design
+        if corrections:
+            self._correct(corrections)
+        self._last_values = values
+        # (nodes * n,): [p_x, v_x, p_y, v_y(, ...)] of the observer, then each suspect
+        v = np.concatenate(values, dtype=np.float64)
+        if not self.nf:
+            self.last_ready = self.ticks >= d.warmup_ticks
+            self.ticks += 1
+            return self._stats.copy()
+        if stale or not self._started:
+            # (nodes, n) -> per-axis rows [p, v] of each node
+            self._y[self._obs_and_nbr_rows] = (
+                v.reshape(-1, d.axes, 2).transpose(0, 2, 1).reshape(-1, d.axes)
+            )
+            x = self.x_hat
+            x[self._ar, d.input_rows] = self._y[d.input_rows]  # each filter's input
+            stats = self._step_general(stale)
+        else:
+            # All data fresh, every filter started: the general step without its masks
+            # (the same operations on arrays of the same shape and layout: same results),
+            # inputs and innovations straight from ``v``, results in preallocated buffers.
+            u = self._uniform
+            if self._steady:
+                gain, sinv = d.gain_ss, d.sinv_ss
+            elif u >= 0:  # every filter at the same index: plain views of the tables
+                gain, sinv = d.gain_table[u], d.sinv_table[u]
+            else:
+                use = np.minimum(self.seq_index, self._t_len - 1)
+                gain = d.gain_table[use, self._arf]
+                sinv = d.sinv_table[use, self._arf]
+            # (positional out= and axis: the same calls, less argument parsing)
+            x_in, v_in, x_meas, v_meas, e, se, ge, phi, w, a, b = self._fast
+            x = self.x_hat
+            xf = x.reshape(-1)  # a view: x_hat is always contiguous
+            xf[x_in] = v[v_in]  # each filter's input: its suspect
+            _subtract(v[v_meas], xf[x_meas], e)
+            _matmul(sinv, e, se)
+            se *= e
+            stats = _add_reduce(se, (1, 2))
+            nxt = _matmul(phi, x, b if x is a else a)
+            nxt += w
+            nxt += _matmul(gain, e, ge)
+            self.x_hat = nxt
+            if not self._steady:
+                idx = self.seq_index
+                if u >= 0:
+                    u += 1
+                    idx.fill(u)
+                    self._uniform = u
+                    self._steady = u >= self._t_len - 1
+                else:
+                    idx += 1
+                    np.minimum(idx, self._t_len, out=idx)
+                    self._steady = bool(idx.min() >= self._t_len - 1)
+        self.last_ready = self.ticks >= d.warmup_ticks
+        self.ticks += 1
+        return stats
+
+    def _correct(self, corrections: Mapping[int, FloatArray]) -> None:
+        bd1 = self.design.model.bd1  # (2, 1)
+        x = self.x_hat
+        node_row = self._node_row
+        for j, du in corrections.items():
+            row = node_row.get(j)
+            if row is not None:  # a removed node is no longer in the model
+                x[:, row : row + 2, :] += bd1 * np.asarray(du, dtype=float)  # (2, axes)
+
+    def _step_general(self, stale: list[int]) -> FloatArray:
+        """Time-varying phase, missing data and (re)initialisation."""
+        d = self.design
+        y, x = self._y, self.x_hat
+        stats = np.full(self.nf, np.nan)
+        idx = self.seq_index
+        skip = np.zeros(self.nf, dtype=bool)
+        stale_set = set(stale)
+        for f in range(self.nf):
+            if stale_set and self._nodes_needed[f] & stale_set:
+                skip[f] = True
+                idx[f] = -1
+            elif idx[f] < 0:
+                self._initialise(f)
+                skip[f] = True
+                idx[f] = 0
+        x[self._ar, d.input_rows] = y[d.input_rows]
+        e = y[d.meas_rows] - x[self._ar, d.meas_rows]
+        use = np.minimum(np.maximum(idx, 0), self._t_len - 1)
+        gain = d.gain_table[use, self._arf]
+        sinv = d.sinv_table[use, self._arf]
+        e[skip] = 0.0
+        stats[:] = (np.matmul(sinv, e) * e).sum(axis=(1, 2))
+        stats[skip] = np.nan
+        self.x_hat = d.model.phi @ x + d.model.w + gain @ e
+        idx[~skip] += 1
+        np.minimum(idx, self._t_len, out=idx)
+        self._steady = bool(idx.min() >= self._t_len - 1)
+        self._started = bool(idx.min() >= 0)
+        first = int(idx[0])
+        self._uniform = first if 0 <= first < self._t_len and bool((idx == first).all()) else -1
+        return stats
