@@ -14,7 +14,7 @@ from collections.abc import Mapping
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.monitor import BankDesign, node_rows
+from agents.monitor import BankDesign
 
 FloatArray = NDArray[np.float64]
 
@@ -26,25 +26,38 @@ _add_reduce = np.add.reduce
 class Bank:
     """Runtime state of a bank: per-filter estimates and position in the gain sequence.
 
-    Call :meth:`step` once per tick from the tick the bank was built on.
+    Call :meth:`step` once per tick from the tick the bank was built on. Inside, everything
+    is in the frame of the design (:attr:`agents.monitor.BankDesign.filters`: its filter
+    order, its state rows, ``x_hat`` included); what comes in and goes out (values,
+    statistics, :attr:`warm`, :attr:`seq_index`) is in the order of ``design.suspects``.
     """
 
     def __init__(self, design: BankDesign) -> None:
         self.design = design
         d = design
+        fd = d.filters
         nf = len(d.suspects)
         self.nf = nf
         self._full = 2 * d.graph.size
         self.x_hat = np.zeros((nf, self._full, d.axes))
-        self.seq_index = np.full(nf, -1, dtype=np.intp)  # -1: needs (re)initialisation
+        """(F, 2N, axes) estimates, frame order (filters and rows)."""
+        self._idx = np.full(nf, -1, dtype=np.intp)  # -1: needs (re)initialisation
+        self._order = d.order
+        self._permuted = not np.array_equal(d.order, np.arange(nf))
+        """The filters' (frame) order is not the suspects' order."""
+        back = {f: k for k, f in zip(d.suspects, d.order.tolist(), strict=True)}
+        self._filter_suspect = [back[f] for f in range(nf)]
+        """The suspect (this observer's id) of each filter."""
+        self._filter_measured = [d.measured[i] for i in np.argsort(d.order).tolist()]
         self.ticks = 0
         self.last_ready = False
         self._ar = np.arange(nf)[:, None]
         self._y = np.zeros((self._full, d.axes))
         self._stats = np.full(nf, np.nan)
-        self._node_row = {j: 2 * d.graph.index(j) for j in d.graph.nodes}
-        self._nodes_needed = [set(m) | {k} for m, k in zip(d.measured, d.suspects, strict=True)]
-        self._t_len = d.gain_table.shape[0]
+        self._node_row = {j: 2 * p for j, p in d.frame_index.items()}
+        self._nodes_needed = [set(m) | {k} for m, k in zip(self._filter_measured,
+                                                           self._filter_suspect, strict=True)]
+        self._t_len = fd.gain_table.shape[0]
         self._steady = False
         self._uniform = -1
         """The common sequence index of all filters in the time-varying phase, else -1."""
@@ -54,7 +67,7 @@ class Bank:
         self._last_values: list[FloatArray] | None = None
         """The ``values`` of the last step: [own, each suspect's value]."""
         self._value_pos = {k: 1 + f for f, k in enumerate(d.suspects)}
-        self._obs_and_nbr_rows = node_rows(d.graph, (d.observer,) + d.suspects)
+        self._obs_and_nbr_rows = d.rows((d.observer,) + d.suspects)
         # Fast paths (all data fresh, every filter started): the tick's values, stacked as
         # v = [own, neighbour states in suspect order] (flat, n = 2 axes per node), go
         # straight to the filters' inputs and measurements with precomputed flat indices
@@ -65,32 +78,38 @@ class Bank:
         pos = {
             int(r): p * n + c
             for p, node in enumerate((d.observer,) + d.suspects)
-            for c, r in enumerate(node_rows(d.graph, (node,)))
+            for c, r in enumerate(d.rows((node,)))
         }
         ax2 = 2 * np.arange(d.axes)
         ax1 = np.arange(d.axes)
         row_of = np.vectorize(pos.__getitem__, otypes=[np.intp])
         if nf:
-            self._v_in = row_of(d.input_rows)[:, :, None] + ax2  # (F, 2, axes) into v
-            self._v_meas = row_of(d.meas_rows)[:, :, None] + ax2  # (F, 2m, axes) into v
+            self._v_in = row_of(fd.input_rows)[:, :, None] + ax2  # (F, 2, axes) into v
+            self._v_meas = row_of(fd.meas_rows)[:, :, None] + ax2  # (F, 2m, axes) into v
         else:
             self._v_in = np.zeros((0, 2, d.axes), dtype=np.intp)
             self._v_meas = np.zeros((0, 2 * len(d.suspects), d.axes), dtype=np.intp)
         block = self._full * d.axes
         fbase = (np.arange(nf) * block)[:, None, None]
-        self._x_in = fbase + (d.input_rows * d.axes)[:, :, None] + ax1  # into x_hat.ravel()
-        self._x_meas = fbase + (d.meas_rows * d.axes)[:, :, None] + ax1
+        self._x_in = fbase + (fd.input_rows * d.axes)[:, :, None] + ax1  # into x_hat.ravel()
+        self._x_meas = fbase + (fd.meas_rows * d.axes)[:, :, None] + ax1
         self._e = np.empty(self._v_meas.shape)
         self._se = np.empty(self._v_meas.shape)
         self._ge = np.empty((nf, self._full, d.axes))
         self._xbufs = (np.empty_like(self.x_hat), np.empty_like(self.x_hat))
         self._warm_from = d.warmup_ticks - 1
-        self._phi = d.model.phi
+        self._phi = fd.phi
         # w for every filter: the same elementwise sum as broadcasting (F, 2N, axes) + w
-        self._w = np.ascontiguousarray(np.broadcast_to(d.model.w, self.x_hat.shape))
+        self._w = np.ascontiguousarray(np.broadcast_to(d.w, self.x_hat.shape))
         self._fast = (self._x_in, self._v_in, self._x_meas, self._v_meas, self._e, self._se,
                       self._ge, self._phi, self._w, *self._xbufs)
         """What the fresh-data path uses, in one attribute."""
+
+    @property
+    def seq_index(self) -> NDArray[np.intp]:
+        """(F,) each suspect's filter's position in the gain sequence (-1: to be
+        (re)initialised), suspect order; read it, do not write it."""
+        return self._idx[self._order] if self._permuted else self._idx
 
     @property
     def warm(self) -> NDArray[np.bool_]:
@@ -104,7 +123,7 @@ class Bank:
             return True
         if self._uniform >= 0:
             return self._uniform >= self._warm_from
-        return bool(self.seq_index.min() >= self._warm_from) if self.nf else True
+        return bool(self._idx.min() >= self._warm_from) if self.nf else True
 
     @property
     def ready(self) -> bool:
@@ -115,9 +134,9 @@ class Bank:
         """Re-initialise every filter except those decoupled from a suspect in ``keep`` at the
         next :meth:`step` (a neighbour's own dynamics left the model: the filter decoupled
         from it is unaffected, the others restart from the start-up prior)."""
-        for f, k in enumerate(self.design.suspects):
+        for f, k in enumerate(self._filter_suspect):
             if k not in keep:
-                self.seq_index[f] = -1
+                self._idx[f] = -1
                 self._steady = False
                 self._uniform = -1
                 self._started = False
@@ -128,16 +147,16 @@ class Bank:
         d = self.design
         xf = self.x_hat[f]
         if self.ticks == 0 or not np.isfinite(xf).all():
-            meas_nodes = d.measured[f] + (d.suspects[f],)
+            meas_nodes = self._filter_measured[f] + (self._filter_suspect[f],)
             dev = np.mean(
                 [self._y[self._node_row[j] : self._node_row[j] + 2] for j in meas_nodes], axis=0
             )
             dev[0] -= np.mean([d.offsets[j - 1] for j in meas_nodes], axis=0)
-            for j in d.graph.nodes:
-                row = self._node_row[j]
-                xf[row] = d.offsets[j - 1] + dev[0]
-                xf[row + 1] = dev[1]
-        xf[d.meas_rows[f]] = self._y[d.meas_rows[f]]
+            for p, j in enumerate(d.frame_nodes):
+                xf[2 * p] = d.offsets[j - 1] + dev[0]
+                xf[2 * p + 1] = dev[1]
+        rows = d.filters.meas_rows[f]
+        xf[rows] = self._y[rows]
 
     def step(
         self,
@@ -188,6 +207,7 @@ class Bank:
         the suspects whose value is not fresh (held or missing). The bank keeps ``values``
         (for :meth:`recall`): the caller must not change it afterwards."""
         d = self.design
+        fd = d.filters
         if corrections:
             self._correct(corrections)
         self._last_values = values
@@ -203,7 +223,7 @@ class Bank:
                 v.reshape(-1, d.axes, 2).transpose(0, 2, 1).reshape(-1, d.axes)
             )
             x = self.x_hat
-            x[self._ar, d.input_rows] = self._y[d.input_rows]  # each filter's input
+            x[self._ar, fd.input_rows] = self._y[fd.input_rows]  # each filter's input
             stats = self._step_general(stale)
         else:
             # All data fresh, every filter started: the general step without its masks
@@ -211,13 +231,13 @@ class Bank:
             # inputs and innovations straight from ``v``, results in preallocated buffers.
             u = self._uniform
             if self._steady:
-                gain, sinv = d.gain_ss, d.sinv_ss
+                gain, sinv = fd.gain_ss, fd.sinv_ss
             elif u >= 0:  # every filter at the same index: plain views of the tables
-                gain, sinv = d.gain_table[u], d.sinv_table[u]
+                gain, sinv = fd.gain_table[u], fd.sinv_table[u]
             else:
-                use = np.minimum(self.seq_index, self._t_len - 1)
-                gain = d.gain_table[use, self._arf]
-                sinv = d.sinv_table[use, self._arf]
+                use = np.minimum(self._idx, self._t_len - 1)
+                gain = fd.gain_table[use, self._arf]
+                sinv = fd.sinv_table[use, self._arf]
             # (positional out= and axis: the same calls, less argument parsing)
             x_in, v_in, x_meas, v_meas, e, se, ge, phi, w, a, b = self._fast
             x = self.x_hat
@@ -232,7 +252,7 @@ class Bank:
             nxt += _matmul(gain, e, ge)
             self.x_hat = nxt
             if not self._steady:
-                idx = self.seq_index
+                idx = self._idx
                 if u >= 0:
                     u += 1
                     idx.fill(u)
@@ -244,10 +264,10 @@ class Bank:
                     self._steady = bool(idx.min() >= self._t_len - 1)
         self.last_ready = self.ticks >= d.warmup_ticks
         self.ticks += 1
-        return stats
+        return stats[self._order] if self._permuted else stats
 
     def _correct(self, corrections: Mapping[int, FloatArray]) -> None:
-        bd1 = self.design.model.bd1  # (2, 1)
+        bd1 = self.design.filters.bd1  # (2, 1)
         x = self.x_hat
         node_row = self._node_row
         for j, du in corrections.items():
@@ -258,9 +278,10 @@ class Bank:
     def _step_general(self, stale: list[int]) -> FloatArray:
         """Time-varying phase, missing data and (re)initialisation."""
         d = self.design
+        fd = d.filters
         y, x = self._y, self.x_hat
         stats = np.full(self.nf, np.nan)
-        idx = self.seq_index
+        idx = self._idx
         skip = np.zeros(self.nf, dtype=bool)
         stale_set = set(stale)
         for f in range(self.nf):
@@ -271,15 +292,15 @@ class Bank:
                 self._initialise(f)
                 skip[f] = True
                 idx[f] = 0
-        x[self._ar, d.input_rows] = y[d.input_rows]
-        e = y[d.meas_rows] - x[self._ar, d.meas_rows]
+        x[self._ar, fd.input_rows] = y[fd.input_rows]
+        e = y[fd.meas_rows] - x[self._ar, fd.meas_rows]
         use = np.minimum(np.maximum(idx, 0), self._t_len - 1)
-        gain = d.gain_table[use, self._arf]
-        sinv = d.sinv_table[use, self._arf]
+        gain = fd.gain_table[use, self._arf]
+        sinv = fd.sinv_table[use, self._arf]
         e[skip] = 0.0
         stats[:] = (np.matmul(sinv, e) * e).sum(axis=(1, 2))
         stats[skip] = np.nan
-        self.x_hat = d.model.phi @ x + d.model.w + gain @ e
+        self.x_hat = fd.phi @ x + d.w + gain @ e
         idx[~skip] += 1
         np.minimum(idx, self._t_len, out=idx)
         self._steady = bool(idx.min() >= self._t_len - 1)

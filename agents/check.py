@@ -19,9 +19,10 @@ import numpy as np
 
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.errors import DesignError
+from agents.filters import existence_report
 from agents.formation import swarm_graph, swarm_offsets
 from agents.graph import is_connected, is_two_connected
-from agents.monitor import design_bank, existence_report
+from agents.monitor import design_bank
 from agents.noise import noise_model
 from agents.stability import components, fax_murray
 

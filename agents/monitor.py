@@ -1,376 +1,221 @@
-"""The design of the monitor at one agent: a bank of Kalman-form UIOs, one per neighbour.
+"""The monitor's design at one agent: its bank, and the filters banks share.
 
-(docs/design.md; the running bank is :mod:`agents.bank`, its Riccati sequences
-:mod:`agents.riccati`.)
-
-Model (exact, per axis, node order of the graph): every agent's believed state is
-``xb = x + v`` (``v``: sensor noise + float32 rounding, :mod:`agents.noise`) and is used
-for its own control and as its broadcast, so::
-
-    x[t+1] = Phi x[t] + w + G v[t] + Bd a[t]        (G = (D^-1 L) (x) Bd1 K1)
-
-UIO decoupled from the whole block of suspect k at observer i: the state is
-``x_r`` = all nodes but k; since every neighbour of k uses the *received* ``y_k``::
-
-    x_r[t+1] = Phi_rr x_r + Phi_rk y_k + w_r + G_rr v_r + Bd a_r     (exact, any y_k)
-    y_m[t]   = C x_r[t] + C v_r[t]        (m = i and its other neighbours)
-
-Process and measurement noise are correlated (``M = G_rr R_v C^T``), so the filter is
-the correlated-noise Kalman predictor::
-
-    e = y_m - C x_hat,  S = C P C^T + R_m,  K = (A P C^T + M) S^-1
-    x_hat <- A x_hat + Phi_rk y_k + w_r + K e
-    P <- (A - K C) P (A - K C)^T + Q + K R_m K^T - M K^T - K M^T      (Joseph form)
-
-The gain sequence from the start-up prior (measured nodes initialised from their first
-measurement, a large prior on the nodes i does not measure) is precomputed at design
-time until it converges; covariances are kept in units of the float32 rounding
-variance. The test statistic per suspect is ``e' S^-1 e`` summed over the axes,
-chi-square with ``dof = 2 m axes``; threshold ``chi2.ppf(1 - false_alarm_probability)``.
-
-Missing data (``fresh=False`` for a node a filter uses): that filter predicts only,
-skips its test and re-initialises (measured nodes from measurements, current estimates
-with the start-up prior elsewhere) at the next tick where its data are all fresh.
+A bank (:class:`BankDesign`) is one Kalman-form UIO per neighbour of the observer
+(:mod:`agents.filters`: the model and the filters' design; :mod:`agents.bank` runs them).
+The filters estimate the whole swarm's state but the suspect's, so their design costs
+O(N^3) per tick of the gain sequence (~2 s for one observer at N = 100): the design of
+observer i is made in the observer's frame (:func:`observer_frame`) and shared, by
+reference, with every observer whose frame problem is the same, i.e. whose neighbourhood
+a rotation of the graph maps onto i's. The sharing is exact: both banks run the same
+filter problem with their nodes relabelled; only the known input ``w`` (the formation
+offsets) and the initial estimates are each observer's own. docs/design.md, "Designs
+shared between identical neighbourhoods".
 """
 
 from __future__ import annotations
 
-import functools
-from collections.abc import Iterable
-from dataclasses import dataclass, fields
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from agents import riccati
-from agents.chi2 import inverse_survival
+from agents import filters as filt
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.errors import DesignError
+from agents.filters import FilterDesign, FilterKey, FilterProblem
 from agents.formation import swarm_offsets
 from agents.graph import Graph
-from agents.model import AxisModel, axis_model
+from agents.model import axis_model
 from agents.noise import NoiseModel, noise_model
-from agents.uio import check_existence
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
-READY_STD_FACTOR = 2.0
-"""Ready when every innovation std is within this factor of its steady-state value."""
-MAX_SEQUENCE_S = 20.0
-"""Longest precomputed gain sequence, seconds of scenario time."""
-MAX_TABLE_BYTES = 64 * 2**20
-GERSHGORIN_MARGIN = 1e-9
-"""Relative margin of the warm-up's eigenvalue bound (rounding is ~1e-15)."""
 
+@dataclass(frozen=True, eq=False)
+class BankDesign:
+    """One observer's bank: its shared :class:`FilterDesign` and what is its own.
 
-@dataclass(frozen=True)
-class _BankHead:
-    """What a bank's design and its unsolved problem (:class:`_Problem`) share."""
+    Attributes
+    ----------
+    observer : int
+    graph : Graph  the graph (this observer's ids).
+    suspects : tuple[int, ...]  the observer's neighbours, sorted: the order of its
+        statistics, residuals and ``thresholds``.
+    measured : tuple[tuple[int, ...], ...]  per suspect: observer then its other neighbours
+        (in the order of the filter's measurement rows).
+    thresholds : (F,)
+    filters : FilterDesign  designed in this observer's frame, shared.
+    order : (F,) the filter (frame order) of each suspect.
+    frame_nodes : tuple[int, ...]  the node (this observer's id) at each frame index: the
+        filters' state rows ``2 p, 2 p + 1`` belong to ``frame_nodes[p]``.
+    w : (2N, axes) known input per axis, frame rows (the offsets enter here only).
+    offsets : (agents, axes)
+    """
 
     observer: int
     graph: Graph
     suspects: tuple[int, ...]
     measured: tuple[tuple[int, ...], ...]
-    model: AxisModel
-    axes: int
-    dof: int
     thresholds: FloatArray
-    meas_rows: IntArray
-    input_rows: IntArray
-    noise: NoiseModel
+    filters: FilterDesign
+    order: IntArray
+    frame_nodes: tuple[int, ...]
+    w: FloatArray
     offsets: FloatArray
 
-
-@dataclass(frozen=True)
-class BankDesign(_BankHead):
-    """Everything a bank needs, computed once per graph. F suspects, N nodes, m measured nodes.
-
-    Attributes
-    ----------
-    observer : int
-    suspects : tuple[int, ...]  the observer's neighbours, one filter each.
-    measured : tuple[tuple[int, ...], ...]  per suspect: observer then its other neighbours.
-    model : AxisModel  per-axis closed loop on ``graph``.
-    dof : int  chi-square degrees of freedom of every test (2 m axes).
-    thresholds : (F,)
-    meas_rows : (F, 2m) rows of the measured nodes in the per-axis global state.
-    input_rows : (F, 2) rows of the suspect.
-    noise : NoiseModel
-    offsets : (agents, axes)
-    gain_table : (T, F, 2N, 2m) time-varying predictor gains (zero rows at the suspect).
-    sinv_table : (T, F, 2m, 2m) inverse innovation covariances (physical units).
-    gain_ss, sinv_ss : steady state.
-    warmup_ticks : int  ticks from the start (incl. the initialisation tick) to ready.
-    converged : bool  the sequence reached ``COV_TOL`` within ``MAX_SEQUENCE_S``.
-    """
-
-    gain_table: FloatArray
-    sinv_table: FloatArray
-    gain_ss: FloatArray
-    sinv_ss: FloatArray
-    warmup_ticks: int
-    converged: bool
-    sequence_ticks: int
-
     def __post_init__(self) -> None:
-        # designs are shared (design_bank is memoised): nobody may write into them
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, np.ndarray):
-                value.setflags(write=False)
+        for value in (self.thresholds, self.order, self.w, self.offsets):
+            value.setflags(write=False)
 
+    @cached_property
+    def frame_index(self) -> dict[int, int]:
+        """Node (this observer's id) -> its frame index."""
+        return {j: p for p, j in enumerate(self.frame_nodes)}
 
-def node_rows(graph: Graph, nodes: tuple[int, ...]) -> IntArray:
-    """Rows ``[2 j, 2 j + 1]`` (p, v) of each node, in ``nodes`` order, in the per-axis state
-    of ``graph`` (node order ``graph.nodes``)."""
-    idx = [graph.index(j) for j in nodes]
-    return np.array([r for j in idx for r in (2 * j, 2 * j + 1)], dtype=np.intp)
+    def rows(self, nodes: Sequence[int]) -> IntArray:
+        """The filters' state rows (p, v) of ``nodes`` (this observer's ids), in order."""
+        idx = self.frame_index
+        return np.array([2 * idx[j] + c for j in nodes for c in (0, 1)], dtype=np.intp)
 
+    @property
+    def axes(self) -> int:
+        return self.filters.axes
 
-def existence_report(
-    observer: int, graph: Graph, vehicle: VehicleConfig, rate_hz: float, offsets: FloatArray,
-    model: AxisModel | None = None,
-) -> dict[int, str | None]:
-    """Chen–Patton existence per suspect: ``None`` when a UIO exists, else the reason.
+    @property
+    def dof(self) -> int:
+        return self.filters.dof
 
-    ``model`` is the per-axis model of these arguments when the caller already built it.
-    """
-    if model is None:
-        model = axis_model(graph, vehicle, rate_hz, offsets)
-    out: dict[int, str | None] = {}
-    for k in graph.neighbours(observer):
-        meas = (observer,) + tuple(j for j in graph.neighbours(observer) if j != k)
-        c = np.zeros((2 * (len(meas) + 1), 2 * graph.size))
-        rows = np.concatenate([node_rows(graph, meas), node_rows(graph, (k,))])
-        c[np.arange(rows.size), rows] = 1.0
-        e = np.zeros((2 * graph.size, 2))
-        e[node_rows(graph, (k,)), [0, 1]] = 1.0
-        try:
-            check_existence(model.phi, c, e)
-            out[k] = None
-        except DesignError as exc:
-            out[k] = str(exc)
-    return out
+    @property
+    def noise(self) -> NoiseModel:
+        return self.filters.noise
 
+    @property
+    def warmup_ticks(self) -> int:
+        return self.filters.warmup_ticks
 
-@functools.lru_cache(maxsize=64)
-def _chi2_threshold(dof: int, false_alarm_probability: float) -> float:
-    """:func:`agents.chi2.inverse_survival` (~0.3 ms), once per setting and process."""
-    return inverse_survival(dof, false_alarm_probability)
+    @property
+    def sequence_ticks(self) -> int:
+        return self.filters.sequence_ticks
+
+    @property
+    def converged(self) -> bool:
+        return self.filters.converged
 
 
 DESIGN_MEMO_SIZE = 128
 """Designs kept per process (least recently used dropped), as ``lru_cache(maxsize=128)``."""
-BATCH_MAX_STATES = riccati.STRUCTURED_MIN_STATES
-""":func:`design_banks` runs the sequences of reduced filters up to this size as one batch
-(their numpy calls cost mostly their overhead); larger ones one design at a time."""
-
 _DesignKey = tuple[int, Graph, SwarmConfig, VehicleConfig, MonitorConfig, float]
 
 
-@dataclass(frozen=True)
-class _Problem(_BankHead):
-    """One bank's design before its Riccati sequence (the inputs of :func:`_finish`).
-    F suspects, nr = 2N - 2 reduced states, nm = 2m measured rows."""
+def observer_frame(observer: int, graph: Graph) -> dict[int, int]:
+    """The frame ``observer``'s bank is designed in: node id -> frame id.
 
-    reduced_rows: tuple[IntArray, ...]
-    a: FloatArray  # (F, nr, nr)
-    c: FloatArray  # (F, nm, nr)
-    q: FloatArray  # (F, nr, nr)
-    r: FloatArray  # (F, nm, nm)
-    mx: FloatArray  # (F, nr, nm)
-    p1: FloatArray  # (F, nr, nr)
-    max_ticks: int
-    structure: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None
-
-    @property
-    def batch_key(self) -> tuple[Any, ...]:
-        """Designs with equal keys can share one :func:`agents.riccati.batch`: the
-        same shapes, the same length limit and the same shortcuts (selection products,
-        diagonal R)."""
-        c, r, mx = self.c, self.r, self.mx
-        pos = c.argmax(axis=2)
-        gather = bool(np.array_equal(c, np.eye(c.shape[2])[pos])) and not any(
-            bool(np.any((x == 0.0) & np.signbit(x))) for x in (r, mx))
-        r_diag = np.einsum("fii->fi", r)[:, :, None]
-        diagonal = gather and bool(np.array_equal(r, r_diag * np.eye(r.shape[1])))
-        return (self.a.shape, self.c.shape, self.max_ticks, gather, diagonal)
+    The rotation ``v -> ((v - observer) mod N) + 1`` (the observer becomes node 1) when it
+    maps ``graph`` (nodes 1..N) onto itself, as on a cycle or circulant graph; else the
+    identity. Every observer of a rotation-symmetric graph then has the same frame problem
+    (the same graph, observer 1), designed once and shared; the formation offsets enter
+    only the known input ``w``, which stays each observer's own. The rule looks at the
+    observer and the graph only, so a design never depends on which other agents share
+    the process.
+    """
+    nodes = graph.nodes
+    n = len(nodes)
+    identity = {j: j for j in nodes}
+    if observer not in identity or nodes != tuple(range(1, n + 1)):
+        return identity
+    rotated = {j: (j - observer) % n + 1 for j in nodes}
+    edges = {(min(rotated[a], rotated[b]), max(rotated[a], rotated[b])) for a, b in graph.edges}
+    return rotated if edges == set(graph.edges) else identity
 
 
-def _prepare(
-    observer: int,
-    graph: Graph,
-    swarm: SwarmConfig,
-    vehicle: VehicleConfig,
-    monitor: MonitorConfig,
-    rate_hz: float,
-) -> _Problem:
-    """Everything of the design but the Riccati sequence; raises :class:`DesignError`."""
+def _frame_graph(graph: Graph, frame: Mapping[int, int]) -> Graph:
+    """``graph`` relabelled by ``frame`` (``graph`` itself when ``frame`` is an automorphism)."""
+    edges = tuple(sorted((min(frame[a], frame[b]), max(frame[a], frame[b]))
+                         for a, b in graph.edges))
+    nodes = tuple(sorted(frame.values()))
+    if nodes == graph.nodes and edges == graph.edges:
+        return graph
+    return Graph(nodes=nodes, edges=edges)
+
+
+def _filter_key(observer: int, graph: Graph, swarm: SwarmConfig, vehicle: VehicleConfig,
+                monitor: MonitorConfig, rate_hz: float) -> tuple[FilterKey, dict[int, int]]:
+    """The frame problem of ``observer``'s bank, and its frame (id -> frame id)."""
+    frame = observer_frame(observer, graph)
+    key = (frame[observer], _frame_graph(graph, frame), swarm.axes,
+           noise_model(swarm, vehicle), vehicle, monitor, rate_hz)
+    return key, frame
+
+
+def _bank_design(observer: int, graph: Graph, swarm: SwarmConfig, vehicle: VehicleConfig,
+                 rate_hz: float, frame: Mapping[int, int], filters: FilterDesign) -> BankDesign:
+    """``observer``'s own part of its bank around the shared ``filters``."""
     offsets = swarm_offsets(swarm)
-    axes = swarm.axes
-    model = axis_model(graph, vehicle, rate_hz, offsets)
-    noise = noise_model(swarm, vehicle)
+    frame_graph = filters.graph
+    back = {p: j for j, p in frame.items()}  # frame id -> id
+    frame_nodes = tuple(back[p] for p in frame_graph.nodes)
+    w = axis_model(graph, vehicle, rate_hz, offsets).w  # rows in graph order
+    src = np.array([2 * graph.index(j) + c for j in frame_nodes for c in (0, 1)],
+                   dtype=np.intp)
     suspects = graph.neighbours(observer)
-    n_nodes = graph.size
-    nf = len(suspects)
-    for k, reason in existence_report(observer, graph, vehicle, rate_hz, offsets,
-                                      model).items():
-        if reason is not None:
-            raise DesignError(f"UIO at UAV-{observer} for suspect UAV-{k}: {reason}")
-    measured = tuple((observer,) + tuple(j for j in suspects if j != k) for k in suspects)
-    n_meas = len(suspects)  # observer + (deg - 1) others
-    dof = 2 * n_meas * axes
-    pfa = monitor.false_alarm_probability
-    threshold = _chi2_threshold(dof, pfa) if nf else 0.0
-    thresholds = np.full(nf, threshold)
-    full = 2 * n_nodes
-    nr = full - 2
-    q_unit = noise.quant_var
-    rv_node = np.array([noise.pos_var, noise.vel_var]) / q_unit
-    bdbt = (model.bd1 @ model.bd1.T) * noise.accel_var / q_unit
-    meas_rows = np.zeros((nf, 2 * n_meas), dtype=np.intp)
-    input_rows = np.zeros((nf, 2), dtype=np.intp)
-    a = np.zeros((nf, nr, nr))
-    c = np.zeros((nf, 2 * n_meas, nr))
-    q = np.zeros((nf, nr, nr))
-    r = np.zeros((nf, 2 * n_meas, 2 * n_meas))
-    mx = np.zeros((nf, nr, 2 * n_meas))
-    p1 = np.zeros((nf, nr, nr))
-    reduced_rows = []
-    rv = np.tile(rv_node, nr // 2)
-    prior = np.tile(np.array([noise.prior_pos_var, noise.prior_vel_var]) / q_unit, nr // 2)
-    for f, k in enumerate(suspects):
-        krows = node_rows(graph, (k,))
-        rrows = np.delete(np.arange(full), krows)  # (np.setdiff1d would import numpy.ma)
-        reduced_rows.append(rrows)
-        input_rows[f] = krows
-        mrows = node_rows(graph, measured[f])
-        meas_rows[f] = mrows
-        pos_in_r = np.searchsorted(rrows, mrows)
-        a[f] = model.phi[np.ix_(rrows, rrows)]
-        g = model.coupling[np.ix_(rrows, rrows)]
-        cf = np.zeros((2 * n_meas, nr))
-        cf[np.arange(2 * n_meas), pos_in_r] = 1.0
-        c[f] = cf
-        q[f] = (g * rv) @ g.T + np.kron(np.eye(nr // 2), bdbt)
-        r[f] = (cf * rv) @ cf.T
-        mx[f] = (g * rv) @ cf.T
-        # start-up: measured nodes from their first measurement (error -v_m), the others
-        # with the large prior; then one prediction with the exact cross term.
-        p0 = np.diag(prior)
-        p0[np.ix_(pos_in_r, pos_in_r)] = r[f]
-        x_cross = -(cf.T @ cf) @ (rv[:, None] * g.T)  # E[e0 nu0^T]
-        p1[f] = a[f] @ p0 @ a[f].T + q[f] + a[f] @ x_cross + x_cross.T @ a[f].T
-    per_tick = nf * (full * 2 * n_meas + (2 * n_meas) ** 2) * 8
-    max_ticks = int(min(MAX_SEQUENCE_S * rate_hz, max(1, MAX_TABLE_BYTES // max(per_tick, 1))))
-    structure = None
-    if nf:
-        ln = graph.normalized_laplacian()
-        ln_rr = np.array(
-            [np.delete(np.delete(ln, graph.index(k), 0), graph.index(k), 1) for k in suspects]
-        )
-        structure = (model.ad1, model.bd1[:, 0], model.k1[0], ln_rr)
-    return _Problem(
-        observer=observer, graph=graph, suspects=suspects, measured=measured, model=model,
-        axes=axes, dof=dof, thresholds=thresholds, meas_rows=meas_rows, input_rows=input_rows,
-        reduced_rows=tuple(reduced_rows), noise=noise, offsets=offsets, a=a, c=c, q=q, r=r,
-        mx=mx, p1=p1, max_ticks=max_ticks, structure=structure,
-    )
-
-
-def _solve(pb: _Problem) -> BankDesign:
-    """The design of one problem: its Riccati sequence, then :func:`_finish`."""
-    if pb.structure is not None:
-        gains, covs, sinvs, converged = riccati.sequence(
-            pb.a, pb.c, pb.q, pb.r, pb.mx, pb.p1, pb.max_ticks, pb.structure)
-    else:
-        nm = pb.c.shape[1]
-        gains = np.zeros((0, 0, pb.a.shape[1], nm))
-        covs = sinvs = np.zeros((0, 0, nm, nm))
-        converged = True
-    return _finish(pb, gains, covs, sinvs, converged)
-
-
-def _runs(rows: IntArray) -> list[tuple[int, int, int]]:
-    """``(lo, hi, at)`` per run of consecutive values in ``rows``: ``rows[at : at + hi - lo]``
-    is ``range(lo, hi)`` (fancy indexing by ``rows`` as slice copies)."""
-    out: list[tuple[int, int, int]] = []
-    values = rows.tolist()
-    start = 0
-    for i in range(1, len(values) + 1):
-        if i == len(values) or values[i] != values[i - 1] + 1:
-            out.append((values[start], values[i - 1] + 1, start))
-            start = i
-    return out
-
-
-def _finish(pb: _Problem, gains: FloatArray, covs: FloatArray, sinvs: FloatArray,
-            converged: bool) -> BankDesign:
-    """The design from its Riccati sequence: gain and S^-1 tables, warm-up."""
-    nf = len(pb.suspects)
-    full = 2 * pb.graph.size
-    n_meas = len(pb.suspects)
-    t_len = gains.shape[0]
-    gain_table = np.zeros((t_len, nf, full, 2 * n_meas))
-    for f in range(nf):
-        # the reduced rows are all but the suspect's two: copied as the runs they form
-        for lo, hi, at in _runs(pb.reduced_rows[f]):
-            gain_table[:, f, lo:hi, :] = gains[:, f, at : at + hi - lo]
-    sinv_table = sinvs / pb.noise.quant_var
-    warm = 0
-    if t_len:
-        # ready from the first tick after which every innovation std is within
-        # READY_STD_FACTOR of its final value: max eig of S_final^-1/2 S_t S_final^-1/2
-        lchol = np.linalg.cholesky(covs[-1])
-        linv = np.linalg.inv(lchol)
-        z = linv @ covs @ np.swapaxes(linv, 1, 2)
-        zs = 0.5 * (z + np.swapaxes(z, 2, 3))
-        limit = READY_STD_FACTOR**2
-        # Only ticks that can be over the limit need eigenvalues: none exceeds the largest
-        # absolute row sum (Gershgorin), so a tick whose bound is below the limit by a margin
-        # far above rounding is not over; the others get the exact eigenvalues (eigvalsh
-        # works matrix by matrix: the same values as on the whole table).
-        bound = np.abs(zs).sum(axis=3).max(axis=(1, 2))
-        maybe = np.flatnonzero(~(bound < limit * (1.0 - GERSHGORIN_MARGIN)))
-        if maybe.size:
-            worst = np.linalg.eigvalsh(zs[maybe]).max(axis=(1, 2))
-            over = maybe[worst > limit]
-            warm = int(over[-1]) + 1 if over.size else 0
+    frame_suspects = {back[p]: f for f, p in enumerate(filters.suspects)}
+    order = np.array([frame_suspects[k] for k in suspects], dtype=np.intp)
+    measured = tuple(tuple(back[p] for p in filters.measured[f]) for f in order.tolist())
     return BankDesign(
-        **{f.name: getattr(pb, f.name) for f in fields(_BankHead)},
-        gain_table=gain_table,
-        sinv_table=sinv_table,
-        gain_ss=gain_table[-1] if t_len else np.zeros((0, full, 2 * n_meas)),
-        sinv_ss=sinv_table[-1] if t_len else np.zeros((0, 2 * n_meas, 2 * n_meas)),
-        warmup_ticks=1 + warm,
-        converged=converged,
-        sequence_ticks=t_len,
+        observer=observer, graph=graph, suspects=suspects, measured=measured,
+        thresholds=filters.thresholds[order], filters=filters, order=order,
+        frame_nodes=frame_nodes, w=w[src], offsets=offsets,
     )
 
 
 class _DesignMemo:
     """:func:`design_bank`, memoised per process like ``functools.lru_cache(maxsize=128)``
-    (``cache_clear()`` empties it); :func:`design_banks` fills the same memo."""
+    (``cache_clear()`` empties it): the banks by observer, and the filters they share by
+    frame problem (:func:`observer_frame`); :func:`design_banks` fills the same memo."""
 
     def __init__(self) -> None:
-        self._memo: dict[_DesignKey, BankDesign] = {}  # insertion order: least recent first
+        # insertion order: least recent first
+        self._banks: dict[_DesignKey, BankDesign] = {}
+        self._filters: dict[FilterKey, FilterDesign] = {}
+
+    @staticmethod
+    def _touch(memo: dict[Any, Any], key: Any, value: Any = None) -> Any:
+        """Get (``value`` None) or put ``key``, making it the most recently used."""
+        if value is None:
+            value = memo.pop(key, None)
+            if value is None:
+                return None
+        else:
+            memo.pop(key, None)
+        memo[key] = value
+        while len(memo) > DESIGN_MEMO_SIZE:
+            del memo[next(iter(memo))]
+        return value
 
     def get(self, key: _DesignKey) -> BankDesign | None:
-        design = self._memo.pop(key, None)
-        if design is not None:
-            self._memo[key] = design  # most recently used
+        return self._touch(self._banks, key)
+
+    def filters(self, key: FilterKey) -> FilterDesign | None:
+        return self._touch(self._filters, key)
+
+    def put_filters(self, key: FilterKey, filters: FilterDesign) -> None:
+        self._touch(self._filters, key, filters)
+
+    def bank(self, key: _DesignKey, frame: Mapping[int, int],
+             filters: FilterDesign) -> BankDesign:
+        """The bank of ``key``'s observer around ``filters``, memoised."""
+        observer, graph, swarm, vehicle, _, rate_hz = key
+        design = _bank_design(observer, graph, swarm, vehicle, rate_hz, frame, filters)
+        self._touch(self._banks, key, design)
         return design
 
-    def put(self, key: _DesignKey, design: BankDesign) -> None:
-        self._memo.pop(key, None)
-        self._memo[key] = design
-        while len(self._memo) > DESIGN_MEMO_SIZE:
-            del self._memo[next(iter(self._memo))]
-
     def cache_clear(self) -> None:
-        self._memo.clear()
+        self._banks.clear()
+        self._filters.clear()
 
     def __call__(
         self,
@@ -385,10 +230,14 @@ class _DesignMemo:
         the suspect and the failed condition) when a UIO does not exist."""
         key = (observer, graph, swarm, vehicle, monitor, rate_hz)
         design = self.get(key)
-        if design is None:
-            design = _solve(_prepare(observer, graph, swarm, vehicle, monitor, rate_hz))
-            self.put(key, design)
-        return design
+        if design is not None:
+            return design
+        fkey, frame = _filter_key(*key)
+        filters = self.filters(fkey)
+        if filters is None:
+            filters = filt.solve(filt.prepare(fkey, {p: j for j, p in frame.items()}))
+            self.put_filters(fkey, filters)
+        return self.bank(key, frame, filters)
 
 
 design_bank = _DesignMemo()
@@ -408,60 +257,45 @@ def design_banks(
     """:func:`design_bank` of several observers on one graph, memoised the same way (a later
     ``design_bank`` call returns these designs).
 
-    The Riccati sequences of designs of the same shape (up to :data:`BATCH_MAX_STATES`
-    reduced states) run as one :func:`agents.riccati.batch`: the same numbers to the
-    last bit as one by one (``tests/test_agents_design_speed.py``), at a fraction of the numpy
-    calls (the paper hexagon's six designs: ~3x faster). Observers without a UIO are left out (asked
-    for one, ``design_bank`` raises); a batch that fails numerically is redone one by one.
+    Observers with the same frame problem share one design. The Riccati sequences of
+    designs of the same shape (up to :data:`agents.filters.BATCH_MAX_STATES` reduced
+    states) run as one :func:`agents.riccati.batch`: the same numbers to the last bit as one by one
+    (``tests/test_agents_design_speed.py``), at a fraction of the numpy calls. Observers
+    without a UIO are left out (asked for one, ``design_bank`` raises); a batch that fails
+    numerically is redone one by one.
     """
     out: dict[int, BankDesign] = {}
-    batches: dict[tuple[Any, ...], list[tuple[_DesignKey, _Problem]]] = {}
+    waiting: dict[FilterKey, list[tuple[_DesignKey, dict[int, int]]]] = {}
+    batches: dict[tuple[Any, ...], list[tuple[FilterKey, FilterProblem]]] = {}
     for observer in dict.fromkeys(observers):
         key = (observer, graph, swarm, vehicle, monitor, rate_hz)
         design = design_bank.get(key)
         if design is not None:
             out[observer] = design
             continue
+        fkey, frame = _filter_key(*key)
+        filters = design_bank.filters(fkey)
+        if filters is not None:
+            out[observer] = design_bank.bank(key, frame, filters)
+            continue
+        if fkey in waiting:
+            waiting[fkey].append((key, frame))
+            continue
         try:
-            pb = _prepare(observer, graph, swarm, vehicle, monitor, rate_hz)
+            pb = filt.prepare(fkey, {p: j for j, p in frame.items()})
         except DesignError:
             continue
-        if pb.structure is None or pb.a.shape[1] > BATCH_MAX_STATES:
-            out[observer] = _solve(pb)
-            design_bank.put(key, out[observer])
+        waiting[fkey] = [(key, frame)]
+        if pb.structure is None or pb.a.shape[1] > filt.BATCH_MAX_STATES:
+            design_bank.put_filters(fkey, filt.solve(pb))
         else:
-            batches.setdefault(pb.batch_key, []).append((key, pb))
+            batches.setdefault(pb.batch_key, []).append((fkey, pb))
     for batch in batches.values():
-        for key, design in _solve_batch(batch):
-            design_bank.put(key, design)
-            out[key[0]] = design
-    return out
-
-
-def _solve_batch(batch: list[tuple[_DesignKey, _Problem]]) -> list[tuple[_DesignKey, BankDesign]]:
-    """The designs of problems with one :attr:`_Problem.batch_key`, their sequences batched."""
-    pbs = [pb for _, pb in batch]
-    if len(pbs) == 1:
-        return [(batch[0][0], _solve(pbs[0]))]
-    nf = len(pbs[0].suspects)
-    structures = [pb.structure for pb in pbs if pb.structure is not None]
-    # (unused up to riccati.STRUCTURED_MIN_STATES states; complete for any size all the same)
-    structure = (*structures[0][:3], np.concatenate([st[3] for st in structures]))
-    try:
-        # a numerical failure of any design (floating-point errors raised, not warned) is
-        # left to the one-by-one designs, which fail or warn exactly as design_bank does
-        with np.errstate(over="raise", invalid="raise", divide="raise"):
-            gains, covs, sinvs, lengths, converged = riccati.batch(
-                np.concatenate([pb.a for pb in pbs]), np.concatenate([pb.c for pb in pbs]),
-                np.concatenate([pb.q for pb in pbs]), np.concatenate([pb.r for pb in pbs]),
-                np.concatenate([pb.mx for pb in pbs]), np.concatenate([pb.p1 for pb in pbs]),
-                pbs[0].max_ticks, structure, groups=len(pbs))
-    except (np.linalg.LinAlgError, FloatingPointError):
-        return [(key, _solve(pb)) for key, pb in batch]
-    out = []
-    for g, (key, pb) in enumerate(batch):
-        own = (slice(lengths[g]), slice(g * nf, (g + 1) * nf))
-        # each table in the layout of a single design's (C-contiguous): the same operations
-        g_t, c_t, s_t = (np.ascontiguousarray(x[own]) for x in (gains, covs, sinvs))
-        out.append((key, _finish(pb, g_t, c_t, s_t, converged[g])))
+        for fkey, filters in filt.solve_batch(batch):
+            design_bank.put_filters(fkey, filters)
+    for fkey, keys in waiting.items():
+        filters = design_bank.filters(fkey)
+        assert filters is not None  # put above
+        for key, frame in keys:
+            out[key[0]] = design_bank.bank(key, frame, filters)
     return out

@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 import pytest
 
+from agents import filters, riccati
 from agents import monitor as mon
-from agents import riccati
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.errors import DesignError
 from agents.formation import swarm_graph
@@ -86,7 +86,7 @@ def _plain_warmup(covs: np.ndarray) -> int:
     linv = np.linalg.inv(lchol)
     z = linv @ covs @ np.swapaxes(linv, 1, 2)
     worst = np.linalg.eigvalsh(0.5 * (z + np.swapaxes(z, 2, 3))).max(axis=(1, 2))
-    over = np.flatnonzero(worst > mon.READY_STD_FACTOR**2)
+    over = np.flatnonzero(worst > filters.READY_STD_FACTOR**2)
     return int(over[-1]) + 1 if over.size else 0
 
 
@@ -142,7 +142,7 @@ def test_sequence_and_warmup_match_the_plain_forms(
         assert _same(got, want)
     assert design.sequence_ticks == plain[0].shape[0]
     assert design.warmup_ticks == 1 + _plain_warmup(plain[1])
-    assert _same(design.sinv_table, plain[2] / design.noise.quant_var)
+    assert _same(design.filters.sinv_table, plain[2] / design.noise.quant_var)
 
 
 @pytest.mark.parametrize("max_ticks", [1, 2, 3, 9, 17, 40])
@@ -222,23 +222,27 @@ def test_design_does_not_import_numpy_ma() -> None:
     assert res.stdout.strip() == "False"
 
 
-def _fields_bytes(design: mon.BankDesign) -> dict[str, Any]:
-    """Every field of a design; arrays as (dtype, shape, bytes)."""
+def _fields_bytes(design: mon.BankDesign | filters.FilterDesign) -> dict[str, Any]:
+    """Every field of a design (its filters' too); arrays as (dtype, shape, bytes)."""
     out: dict[str, Any] = {}
     for f in fields(design):
         value = getattr(design, f.name)
         if isinstance(value, np.ndarray):
             out[f.name] = (value.dtype.str, value.shape, value.tobytes())
-        elif f.name == "model":
-            out[f.name] = {g.name: getattr(value, g.name).tobytes() for g in fields(value)
-                           if isinstance(getattr(value, g.name), np.ndarray)}
+        elif isinstance(value, filters.FilterDesign):
+            out[f.name] = _fields_bytes(value)
         else:
             out[f.name] = repr(value)
     return out
 
 
+ASYMMETRIC = SwarmConfig(edges=tuple((i, i % 6 + 1) for i in range(1, 7)) + ((1, 3),))
+"""The hexagon with one chord: no rotation maps it onto itself, every bank its own design."""
+
+
 BATCH_CASES = [
     ("hexagon", SwarmConfig(), VehicleConfig(), None),
+    ("hexagon-chord", ASYMMETRIC, VehicleConfig(), None),
     ("hexagon-noisy-3d", SwarmConfig(axes=3),
      VehicleConfig(process_noise=0.05, sensor_noise_m=0.01), None),
     # degrees 2 and 3 after the removal: two batches, sequences of different lengths
@@ -297,7 +301,7 @@ def test_batch_stops_each_design_at_its_own_tick(monkeypatch: pytest.MonkeyPatch
 def test_batched_designs_leave_out_missing_uios_and_redo_failed_batches(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    swarm = SwarmConfig()
+    swarm = ASYMMETRIC
     graph = swarm_graph(swarm)
     args = (graph, swarm, VehicleConfig(), MonitorConfig(), RATE)
 
@@ -306,11 +310,11 @@ def test_batched_designs_leave_out_missing_uios_and_redo_failed_batches(
 
     mon.design_bank.cache_clear()
     try:
-        want = {i: _fields_bytes(mon.design_bank(i, *args)) for i in (1, 2)}
+        want = {i: _fields_bytes(mon.design_bank(i, *args)) for i in (4, 5)}  # degree 2 both
         mon.design_bank.cache_clear()
         monkeypatch.setattr(riccati, "batch", fails)
         with pytest.raises(np.linalg.LinAlgError):
-            mon.design_bank(1, *args)  # one design alone fails as it did
+            mon.design_bank(4, *args)  # one design alone fails as it did
         monkeypatch.undo()
         real = riccati.batch
         calls: list[int] = []
@@ -322,18 +326,18 @@ def test_batched_designs_leave_out_missing_uios_and_redo_failed_batches(
             return real(*a, groups=groups)
 
         monkeypatch.setattr(riccati, "batch", batch_fails)
-        got = mon.design_banks((1, 2), *args)
+        got = mon.design_banks((4, 5), *args)
         assert calls == [2, 1, 1]  # the batch, then each design alone
         assert {i: _fields_bytes(d) for i, d in got.items()} == want
         monkeypatch.undo()
         # an observer without a UIO is left out, and design_bank then raises for it
-        real_report = mon.existence_report
+        real_report = filters.existence_report
 
         def no_uio_at_2(observer: int, *a: Any, **k: Any) -> dict[int, str | None]:
             out = real_report(observer, *a, **k)
             return {s: "no UIO: test" for s in out} if observer == 2 else out
 
-        monkeypatch.setattr(mon, "existence_report", no_uio_at_2)
+        monkeypatch.setattr(filters, "existence_report", no_uio_at_2)
         mon.design_bank.cache_clear()
         got = mon.design_banks(graph.nodes, *args)
         assert sorted(got) == [1, 3, 4, 5, 6]

@@ -65,14 +65,22 @@ class _GeneralBank(Bank):
 
 
 @pytest.mark.parametrize(
-    ("agents", "graph", "axes"), [(6, "cycle", 2), (8, "circulant:1,2", 3)]
+    ("agents", "graph", "axes", "observer"),
+    [(6, "cycle", 2, 1), (8, "circulant:1,2", 3, 1), (8, "circulant:1,2", 2, 6)],
 )
-def test_bank_fast_path_equals_general_path(agents: int, graph: str, axes: int) -> None:
+def test_bank_fast_path_equals_general_path(
+    agents: int, graph: str, axes: int, observer: int,
+) -> None:
+    """(Observer 6 of the circulant: a shared design in a rotated frame, whose filter order
+    is not the suspects' order.)"""
     swarm = SwarmConfig(
         agents=agents, graph_name=graph, formation_name="hexagon" if agents == 6 else "circle",
         axes=axes,
     )
-    design = design_bank(1, swarm_graph(swarm), swarm, VehicleConfig(), MonitorConfig(), RATE)
+    design = design_bank(observer, swarm_graph(swarm), swarm, VehicleConfig(),
+                         MonitorConfig(), RATE)
+    if observer != 1:
+        assert design.order.tolist() != sorted(design.order.tolist())
     ticks = design.sequence_ticks + 250  # restarts at <= 150, then into steady state
     traj = _trajectory(swarm, ticks)
     fast, general = Bank(design), _GeneralBank(design)
@@ -89,8 +97,8 @@ def test_bank_fast_path_equals_general_path(agents: int, graph: str, axes: int) 
         if t == 120:
             fast.reinitialise(keep=(nbrs[0],))
             general.reinitialise(keep=(nbrs[0],))
-        a = fast.step(traj[t, 0], states, fresh, corrections)
-        b = general.step(traj[t, 0], states, fresh, corrections)
+        a = fast.step(traj[t, observer - 1], states, fresh, corrections)
+        b = general.step(traj[t, observer - 1], states, fresh, corrections)
         assert a.tobytes() == b.tobytes(), t
         assert fast.x_hat.tobytes() == general.x_hat.tobytes(), t
         assert fast.all_warm == bool(fast.warm.all()), t

@@ -10,10 +10,11 @@ from hypothesis.extra.numpy import arrays
 
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.errors import DesignError
+from agents.filters import existence_report
 from agents.formation import swarm_offsets
 from agents.graph import cycle, from_edges
 from agents.model import global_closed_loop
-from agents.monitor import design_bank, existence_report
+from agents.monitor import design_bank
 from agents.uio_reference import design_uio, uio_step
 
 RATE = 50.0
@@ -115,7 +116,7 @@ def test_bank_design_thresholds_and_warmup() -> None:
     assert design.thresholds[0] == pytest.approx(chi2.ppf(1 - 1e-9, 8))
     assert design.warmup_ticks <= RATE  # ready within 1 s
     # the steady-state gain of the reduced filter is stabilising
-    assert not design.gain_ss[0][design.input_rows[0]].any()
+    assert not design.filters.gain_ss[0][design.filters.input_rows[0]].any()
 
 
 @pytest.mark.parametrize("spec", ["cycle", "circulant:1,2", "complete"])
@@ -132,7 +133,7 @@ def test_innovation_covariance_decreases_so_holding_it_is_conservative(spec: str
         MonitorConfig(),
         RATE,
     )
-    sinv = design.sinv_table
+    sinv = design.filters.sinv_table
     for t in range(2, sinv.shape[0]):
         for f in range(sinv.shape[1]):
             step = sinv[t, f] - sinv[t - 1, f]

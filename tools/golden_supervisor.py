@@ -11,14 +11,21 @@ against that record:
   function under test, independent of the runtime around it) and compare outputs;
 * ``live FILE``: run the scenarios again end to end and compare outputs.
 
-Usage: ``python -m tools.golden_supervisor record|check|live FILE [--quick]``
+``--decisions`` (check, live): compare everything but the residual statistics' values (the
+outcomes, candidates, readiness, decisions, alarms, accusations, graph changes of every
+step, and in ``live`` the events), and print the largest relative change of a statistic:
+for a change that moves the last bits of the arithmetic on purpose.
+
+Usage: ``python -m tools.golden_supervisor record|check|live FILE [--quick] [--decisions]``
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import math
 import pickle
+import re
 import sys
 import time
 from typing import Any
@@ -119,7 +126,29 @@ def record(path: str, quick: bool) -> int:
     return 0
 
 
-def _compare(label: str, want: list[str], got: list[str]) -> bool:
+_STATISTIC = re.compile(r"statistic=([^,)]+)")
+
+
+class _Masked:
+    """Step reprs with the statistics' values masked; the largest relative change seen."""
+
+    def __init__(self) -> None:
+        self.worst = 0.0
+
+    def __call__(self, want: list[str], got: list[str]) -> tuple[list[str], list[str]]:
+        for w, g in zip(want, got, strict=False):
+            for a, b in zip(_STATISTIC.findall(w), _STATISTIC.findall(g), strict=False):
+                x, y = float(a), float(b)
+                if math.isfinite(x) and math.isfinite(y) and x != y:
+                    self.worst = max(self.worst, abs(x - y) / max(abs(x), abs(y)))
+        return ([_STATISTIC.sub("statistic=*", w) for w in want],
+                [_STATISTIC.sub("statistic=*", g) for g in got])
+
+
+def _compare(label: str, want: list[str], got: list[str],
+             masked: _Masked | None = None) -> bool:
+    if masked is not None:
+        want, got = masked(want, got)
     if want == got:
         return True
     for i, (w, g) in enumerate(zip(want, got, strict=False)):
@@ -132,9 +161,10 @@ def _compare(label: str, want: list[str], got: list[str]) -> bool:
     return False
 
 
-def check(path: str) -> int:
+def check(path: str, decisions: bool = False) -> int:
     from agents.supervisor import Supervisor
 
+    masked = _Masked() if decisions else None
     with open(path, "rb") as fh:
         runs = pickle.load(fh)
     ok = True
@@ -154,27 +184,32 @@ def check(path: str) -> int:
             got.append(repr(res))
             want.append(out)
         total += len(got)
-        same = _compare(f"{run['name']} late={run['late']}", want, got)
+        same = _compare(f"{run['name']} late={run['late']}", want, got, masked)
         ok &= same
         print(f"{'same' if same else 'DIFFERENT'}: {run['name']} late={run['late']} "
               f"({len(got)} steps)")
     print(f"{'OK' if ok else 'FAILED'}: {total} steps, {1e6 * spent / max(total, 1):.1f} us "
           "per step (fed from the record)")
+    if masked is not None:
+        print(f"decisions compared, statistics masked: largest relative change {masked.worst:.3g}")
     return 0 if ok else 1
 
 
-def live(path: str) -> int:
+def live(path: str, decisions: bool = False) -> int:
     with open(path, "rb") as fh:
         runs = pickle.load(fh)
+    masked = _Masked() if decisions else None
     ok = True
     for run in runs:
         now = _run(run["name"], run["late"], keep_inputs=False)
         same = _compare(f"{run['name']} late={run['late']}", [s[2] for s in run["steps"]],
-                        [s[2] for s in now["steps"]])
+                        [s[2] for s in now["steps"]], masked)
         same &= now["events"] == run["events"]
         ok &= same
         print(f"{'same' if same else 'DIFFERENT'}: {run['name']} late={run['late']}")
     print("OK" if ok else "FAILED")
+    if masked is not None:
+        print(f"decisions compared, statistics masked: largest relative change {masked.worst:.3g}")
     return 0 if ok else 1
 
 
@@ -183,12 +218,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("mode", choices=("record", "check", "live"))
     ap.add_argument("file")
     ap.add_argument("--quick", action="store_true", help="record 3 cases only")
+    ap.add_argument("--decisions", action="store_true",
+                    help="compare all but the statistics' values (check, live)")
     args = ap.parse_args(argv)
     if args.mode == "record":
         return record(args.file, args.quick)
     if args.mode == "check":
-        return check(args.file)
-    return live(args.file)
+        return check(args.file, args.decisions)
+    return live(args.file, args.decisions)
 
 
 if __name__ == "__main__":

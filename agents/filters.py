@@ -1,0 +1,378 @@
+"""The filters of one bank, designed in one frame: a Kalman-form UIO per suspect.
+
+(docs/design.md. :mod:`agents.monitor` picks the frame and shares the result between
+observers; :mod:`agents.riccati` runs the sequences; :mod:`agents.bank` runs the filters.)
+
+Model (exact, per axis, node order of the graph): every agent's believed state is
+``xb = x + v`` (``v``: sensor noise + float32 rounding, :mod:`agents.noise`) and is used
+for its own control and as its broadcast, so::
+
+    x[t+1] = Phi x[t] + w + G v[t] + Bd a[t]        (G = (D^-1 L) (x) Bd1 K1)
+
+UIO decoupled from the whole block of suspect k at observer i: the state is
+``x_r`` = all nodes but k; since every neighbour of k uses the *received* ``y_k``::
+
+    x_r[t+1] = Phi_rr x_r + Phi_rk y_k + w_r + G_rr v_r + Bd a_r     (exact, any y_k)
+    y_m[t]   = C x_r[t] + C v_r[t]        (m = i and its other neighbours)
+
+Process and measurement noise are correlated (``M = G_rr R_v C^T``), so the filter is
+the correlated-noise Kalman predictor::
+
+    e = y_m - C x_hat,  S = C P C^T + R_m,  K = (A P C^T + M) S^-1
+    x_hat <- A x_hat + Phi_rk y_k + w_r + K e
+    P <- (A - K C) P (A - K C)^T + Q + K R_m K^T - M K^T - K M^T      (Joseph form)
+
+The gain sequence from the start-up prior (measured nodes initialised from their first
+measurement, a large prior on the nodes i does not measure) is precomputed at design
+time until it converges; covariances are kept in units of the float32 rounding
+variance. The test statistic per suspect is ``e' S^-1 e`` summed over the axes,
+chi-square with ``dof = 2 m axes``; threshold ``chi2.ppf(1 - false_alarm_probability)``.
+
+Missing data (``fresh=False`` for a node a filter uses): that filter predicts only,
+skips its test and re-initialises (measured nodes from measurements, current estimates
+with the start-up prior elsewhere) at the next tick where its data are all fresh.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents import riccati
+from agents.chi2 import inverse_survival
+from agents.config import MonitorConfig, VehicleConfig
+from agents.errors import DesignError
+from agents.graph import Graph
+from agents.model import AxisModel, axis_model
+from agents.noise import NoiseModel
+from agents.uio import check_existence
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+READY_STD_FACTOR = 2.0
+"""Ready when every innovation std is within this factor of its steady-state value."""
+MAX_SEQUENCE_S = 20.0
+"""Longest precomputed gain sequence, seconds of scenario time."""
+MAX_TABLE_BYTES = 64 * 2**20
+GERSHGORIN_MARGIN = 1e-9
+"""Relative margin of the warm-up's eigenvalue bound (rounding is ~1e-15)."""
+
+
+@dataclass(frozen=True)
+class _FilterHead:
+    """What a bank's filters and their unsolved problem (:class:`FilterProblem`) share. Node ids and
+    rows are those of the frame the filters were designed in (:func:`observer_frame`)."""
+
+    observer: int
+    graph: Graph
+    suspects: tuple[int, ...]
+    measured: tuple[tuple[int, ...], ...]
+    axes: int
+    dof: int
+    thresholds: FloatArray
+    meas_rows: IntArray
+    input_rows: IntArray
+    noise: NoiseModel
+    phi: FloatArray
+    bd1: FloatArray
+
+
+@dataclass(frozen=True, eq=False)
+class FilterDesign(_FilterHead):
+    """The filters of a bank, designed in the observer's frame: what every observer whose
+    neighbourhood the same graph automorphism maps onto this one shares (by reference).
+    F suspects, N nodes, m measured nodes; ids, rows and filter order are the frame's.
+
+    Attributes
+    ----------
+    observer : int  the observer in the frame (1 in a rotated frame).
+    graph : Graph  the graph in the frame.
+    suspects : tuple[int, ...]  the observer's neighbours, one filter each (frame order).
+    measured : tuple[tuple[int, ...], ...]  per filter: observer then its other neighbours.
+    dof : int  chi-square degrees of freedom of every test (2 m axes).
+    thresholds : (F,)
+    meas_rows : (F, 2m) rows of the measured nodes in the per-axis global state.
+    input_rows : (F, 2) rows of the suspect.
+    noise : NoiseModel
+    phi : (2N, 2N) per-axis closed loop ``I (x) Ad1 + (D^-1 L) (x) Bd1 K1``; bd1 : (2, 1).
+    gain_table : (T, F, 2N, 2m) time-varying predictor gains (zero rows at the suspect).
+    sinv_table : (T, F, 2m, 2m) inverse innovation covariances (physical units).
+    gain_ss, sinv_ss : steady state.
+    warmup_ticks : int  ticks from the start (incl. the initialisation tick) to ready.
+    converged : bool  the sequence reached ``COV_TOL`` within ``MAX_SEQUENCE_S``.
+    """
+
+    gain_table: FloatArray
+    sinv_table: FloatArray
+    gain_ss: FloatArray
+    sinv_ss: FloatArray
+    warmup_ticks: int
+    converged: bool
+    sequence_ticks: int
+
+    def __post_init__(self) -> None:
+        # shared by every bank of the same frame problem: nobody may write into it
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
+
+
+def node_rows(graph: Graph, nodes: tuple[int, ...]) -> IntArray:
+    """Rows ``[2 j, 2 j + 1]`` (p, v) of each node, in ``nodes`` order, in the per-axis state
+    of ``graph`` (node order ``graph.nodes``)."""
+    idx = [graph.index(j) for j in nodes]
+    return np.array([r for j in idx for r in (2 * j, 2 * j + 1)], dtype=np.intp)
+
+
+def existence_report(
+    observer: int, graph: Graph, vehicle: VehicleConfig, rate_hz: float, offsets: FloatArray,
+    model: AxisModel | None = None,
+) -> dict[int, str | None]:
+    """Chen–Patton existence per suspect: ``None`` when a UIO exists, else the reason.
+
+    ``model`` is the per-axis model of these arguments when the caller already built it.
+    """
+    if model is None:
+        model = axis_model(graph, vehicle, rate_hz, offsets)
+    out: dict[int, str | None] = {}
+    for k in graph.neighbours(observer):
+        meas = (observer,) + tuple(j for j in graph.neighbours(observer) if j != k)
+        c = np.zeros((2 * (len(meas) + 1), 2 * graph.size))
+        rows = np.concatenate([node_rows(graph, meas), node_rows(graph, (k,))])
+        c[np.arange(rows.size), rows] = 1.0
+        e = np.zeros((2 * graph.size, 2))
+        e[node_rows(graph, (k,)), [0, 1]] = 1.0
+        try:
+            check_existence(model.phi, c, e)
+            out[k] = None
+        except DesignError as exc:
+            out[k] = str(exc)
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _chi2_threshold(dof: int, false_alarm_probability: float) -> float:
+    """:func:`agents.chi2.inverse_survival` (~0.3 ms), once per setting and process."""
+    return inverse_survival(dof, false_alarm_probability)
+
+
+BATCH_MAX_STATES = riccati.STRUCTURED_MIN_STATES
+""":func:`agents.monitor.design_banks` runs the sequences of reduced filters up to this size
+as one batch (their numpy calls cost mostly their overhead); larger ones one at a time."""
+
+FilterKey = tuple[int, Graph, int, NoiseModel, VehicleConfig, MonitorConfig, float]
+"""(observer, graph, axes, noise, vehicle, monitor, rate_hz) in the frame: a frame problem."""
+
+
+@dataclass(frozen=True)
+class FilterProblem(_FilterHead):
+    """One bank's design before its Riccati sequence (the inputs of :func:`_finish`).
+    F suspects, nr = 2N - 2 reduced states, nm = 2m measured rows."""
+
+    reduced_rows: tuple[IntArray, ...]
+    a: FloatArray  # (F, nr, nr)
+    c: FloatArray  # (F, nm, nr)
+    q: FloatArray  # (F, nr, nr)
+    r: FloatArray  # (F, nm, nm)
+    mx: FloatArray  # (F, nr, nm)
+    p1: FloatArray  # (F, nr, nr)
+    max_ticks: int
+    structure: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None
+
+    @property
+    def batch_key(self) -> tuple[Any, ...]:
+        """Designs with equal keys can share one :func:`agents.riccati.batch`: the
+        same shapes, the same length limit and the same shortcuts (selection products,
+        diagonal R)."""
+        c, r, mx = self.c, self.r, self.mx
+        pos = c.argmax(axis=2)
+        gather = bool(np.array_equal(c, np.eye(c.shape[2])[pos])) and not any(
+            bool(np.any((x == 0.0) & np.signbit(x))) for x in (r, mx))
+        r_diag = np.einsum("fii->fi", r)[:, :, None]
+        diagonal = gather and bool(np.array_equal(r, r_diag * np.eye(r.shape[1])))
+        return (self.a.shape, self.c.shape, self.max_ticks, gather, diagonal)
+
+
+def prepare(key: FilterKey, names: Mapping[int, int]) -> FilterProblem:
+    """Everything of the frame problem's design but the Riccati sequence; raises
+    :class:`DesignError` naming the observer and suspect by ``names`` (frame id -> id)."""
+    observer, graph, axes, noise, vehicle, monitor, rate_hz = key
+    offsets = np.zeros((max(graph.nodes), axes))  # they enter only w, which is the bank's
+    model = axis_model(graph, vehicle, rate_hz, offsets)
+    suspects = graph.neighbours(observer)
+    n_nodes = graph.size
+    nf = len(suspects)
+    for k, reason in existence_report(observer, graph, vehicle, rate_hz, offsets,
+                                      model).items():
+        if reason is not None:
+            raise DesignError(
+                f"UIO at UAV-{names[observer]} for suspect UAV-{names[k]}: {reason}")
+    measured = tuple((observer,) + tuple(j for j in suspects if j != k) for k in suspects)
+    n_meas = len(suspects)  # observer + (deg - 1) others
+    dof = 2 * n_meas * axes
+    pfa = monitor.false_alarm_probability
+    threshold = _chi2_threshold(dof, pfa) if nf else 0.0
+    thresholds = np.full(nf, threshold)
+    full = 2 * n_nodes
+    nr = full - 2
+    q_unit = noise.quant_var
+    rv_node = np.array([noise.pos_var, noise.vel_var]) / q_unit
+    bdbt = (model.bd1 @ model.bd1.T) * noise.accel_var / q_unit
+    meas_rows = np.zeros((nf, 2 * n_meas), dtype=np.intp)
+    input_rows = np.zeros((nf, 2), dtype=np.intp)
+    a = np.zeros((nf, nr, nr))
+    c = np.zeros((nf, 2 * n_meas, nr))
+    q = np.zeros((nf, nr, nr))
+    r = np.zeros((nf, 2 * n_meas, 2 * n_meas))
+    mx = np.zeros((nf, nr, 2 * n_meas))
+    p1 = np.zeros((nf, nr, nr))
+    reduced_rows = []
+    rv = np.tile(rv_node, nr // 2)
+    prior = np.tile(np.array([noise.prior_pos_var, noise.prior_vel_var]) / q_unit, nr // 2)
+    for f, k in enumerate(suspects):
+        krows = node_rows(graph, (k,))
+        rrows = np.delete(np.arange(full), krows)  # (np.setdiff1d would import numpy.ma)
+        reduced_rows.append(rrows)
+        input_rows[f] = krows
+        mrows = node_rows(graph, measured[f])
+        meas_rows[f] = mrows
+        pos_in_r = np.searchsorted(rrows, mrows)
+        a[f] = model.phi[np.ix_(rrows, rrows)]
+        g = model.coupling[np.ix_(rrows, rrows)]
+        cf = np.zeros((2 * n_meas, nr))
+        cf[np.arange(2 * n_meas), pos_in_r] = 1.0
+        c[f] = cf
+        q[f] = (g * rv) @ g.T + np.kron(np.eye(nr // 2), bdbt)
+        r[f] = (cf * rv) @ cf.T
+        mx[f] = (g * rv) @ cf.T
+        # start-up: measured nodes from their first measurement (error -v_m), the others
+        # with the large prior; then one prediction with the exact cross term.
+        p0 = np.diag(prior)
+        p0[np.ix_(pos_in_r, pos_in_r)] = r[f]
+        x_cross = -(cf.T @ cf) @ (rv[:, None] * g.T)  # E[e0 nu0^T]
+        p1[f] = a[f] @ p0 @ a[f].T + q[f] + a[f] @ x_cross + x_cross.T @ a[f].T
+    per_tick = nf * (full * 2 * n_meas + (2 * n_meas) ** 2) * 8
+    max_ticks = int(min(MAX_SEQUENCE_S * rate_hz, max(1, MAX_TABLE_BYTES // max(per_tick, 1))))
+    structure = None
+    if nf:
+        ln = graph.normalized_laplacian()
+        ln_rr = np.array(
+            [np.delete(np.delete(ln, graph.index(k), 0), graph.index(k), 1) for k in suspects]
+        )
+        structure = (model.ad1, model.bd1[:, 0], model.k1[0], ln_rr)
+    return FilterProblem(
+        observer=observer, graph=graph, suspects=suspects, measured=measured, axes=axes,
+        dof=dof, thresholds=thresholds, meas_rows=meas_rows, input_rows=input_rows,
+        noise=noise, phi=model.phi, bd1=model.bd1, reduced_rows=tuple(reduced_rows), a=a,
+        c=c, q=q, r=r, mx=mx, p1=p1, max_ticks=max_ticks, structure=structure,
+    )
+
+
+def solve(pb: FilterProblem) -> FilterDesign:
+    """The design of one problem: its Riccati sequence, then :func:`_finish`."""
+    if pb.structure is not None:
+        gains, covs, sinvs, converged = riccati.sequence(
+            pb.a, pb.c, pb.q, pb.r, pb.mx, pb.p1, pb.max_ticks, pb.structure)
+    else:
+        nm = pb.c.shape[1]
+        gains = np.zeros((0, 0, pb.a.shape[1], nm))
+        covs = sinvs = np.zeros((0, 0, nm, nm))
+        converged = True
+    return _finish(pb, gains, covs, sinvs, converged)
+
+
+def _runs(rows: IntArray) -> list[tuple[int, int, int]]:
+    """``(lo, hi, at)`` per run of consecutive values in ``rows``: ``rows[at : at + hi - lo]``
+    is ``range(lo, hi)`` (fancy indexing by ``rows`` as slice copies)."""
+    out: list[tuple[int, int, int]] = []
+    values = rows.tolist()
+    start = 0
+    for i in range(1, len(values) + 1):
+        if i == len(values) or values[i] != values[i - 1] + 1:
+            out.append((values[start], values[i - 1] + 1, start))
+            start = i
+    return out
+
+
+def _finish(pb: FilterProblem, gains: FloatArray, covs: FloatArray, sinvs: FloatArray,
+            converged: bool) -> FilterDesign:
+    """The filters from their Riccati sequence: gain and S^-1 tables, warm-up."""
+    nf = len(pb.suspects)
+    full = 2 * pb.graph.size
+    n_meas = len(pb.suspects)
+    t_len = gains.shape[0]
+    gain_table = np.zeros((t_len, nf, full, 2 * n_meas))
+    for f in range(nf):
+        # the reduced rows are all but the suspect's two: copied as the runs they form
+        for lo, hi, at in _runs(pb.reduced_rows[f]):
+            gain_table[:, f, lo:hi, :] = gains[:, f, at : at + hi - lo]
+    sinv_table = sinvs / pb.noise.quant_var
+    warm = 0
+    if t_len:
+        # ready from the first tick after which every innovation std is within
+        # READY_STD_FACTOR of its final value: max eig of S_final^-1/2 S_t S_final^-1/2
+        lchol = np.linalg.cholesky(covs[-1])
+        linv = np.linalg.inv(lchol)
+        z = linv @ covs @ np.swapaxes(linv, 1, 2)
+        zs = 0.5 * (z + np.swapaxes(z, 2, 3))
+        limit = READY_STD_FACTOR**2
+        # Only ticks that can be over the limit need eigenvalues: none exceeds the largest
+        # absolute row sum (Gershgorin), so a tick whose bound is below the limit by a margin
+        # far above rounding is not over; the others get the exact eigenvalues (eigvalsh
+        # works matrix by matrix: the same values as on the whole table).
+        bound = np.abs(zs).sum(axis=3).max(axis=(1, 2))
+        maybe = np.flatnonzero(~(bound < limit * (1.0 - GERSHGORIN_MARGIN)))
+        if maybe.size:
+            worst = np.linalg.eigvalsh(zs[maybe]).max(axis=(1, 2))
+            over = maybe[worst > limit]
+            warm = int(over[-1]) + 1 if over.size else 0
+    return FilterDesign(
+        **{f.name: getattr(pb, f.name) for f in fields(_FilterHead)},
+        gain_table=gain_table,
+        sinv_table=sinv_table,
+        gain_ss=gain_table[-1] if t_len else np.zeros((0, full, 2 * n_meas)),
+        sinv_ss=sinv_table[-1] if t_len else np.zeros((0, 2 * n_meas, 2 * n_meas)),
+        warmup_ticks=1 + warm,
+        converged=converged,
+        sequence_ticks=t_len,
+    )
+
+
+
+
+def solve_batch(
+    batch: list[tuple[FilterKey, FilterProblem]],
+) -> list[tuple[FilterKey, FilterDesign]]:
+    """The designs of problems with one :attr:`FilterProblem.batch_key`, their sequences batched."""
+    pbs = [pb for _, pb in batch]
+    if len(pbs) == 1:
+        return [(batch[0][0], solve(pbs[0]))]
+    nf = len(pbs[0].suspects)
+    structures = [pb.structure for pb in pbs if pb.structure is not None]
+    # (unused up to riccati.STRUCTURED_MIN_STATES states; complete for any size all the same)
+    structure = (*structures[0][:3], np.concatenate([st[3] for st in structures]))
+    try:
+        # a numerical failure of any design (floating-point errors raised, not warned) is
+        # left to the one-by-one designs, which fail or warn exactly as design_bank does
+        with np.errstate(over="raise", invalid="raise", divide="raise"):
+            gains, covs, sinvs, lengths, converged = riccati.batch(
+                np.concatenate([pb.a for pb in pbs]), np.concatenate([pb.c for pb in pbs]),
+                np.concatenate([pb.q for pb in pbs]), np.concatenate([pb.r for pb in pbs]),
+                np.concatenate([pb.mx for pb in pbs]), np.concatenate([pb.p1 for pb in pbs]),
+                pbs[0].max_ticks, structure, groups=len(pbs))
+    except (np.linalg.LinAlgError, FloatingPointError):
+        return [(key, solve(pb)) for key, pb in batch]
+    out = []
+    for g, (key, pb) in enumerate(batch):
+        own = (slice(lengths[g]), slice(g * nf, (g + 1) * nf))
+        # each table in the layout of a single design's (C-contiguous): the same operations
+        g_t, c_t, s_t = (np.ascontiguousarray(x[own]) for x in (gains, covs, sinvs))
+        out.append((key, _finish(pb, g_t, c_t, s_t, converged[g])))
+    return out
