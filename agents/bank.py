@@ -39,8 +39,9 @@ class Bank:
         nf = len(d.suspects)
         self.nf = nf
         self._full = 2 * d.graph.size
-        self.x_hat = np.zeros((nf, self._full, d.axes))
-        """(F, 2N, axes) estimates, frame order (filters and rows)."""
+        self._x = np.zeros((self._full, nf, d.axes))
+        """(2N, F, axes) estimates, frame order (rows and filters), stacked so that one matrix
+        product ``Phi X`` (2N, 2N) x (2N, F axes) predicts every filter at once."""
         self._idx = np.full(nf, -1, dtype=np.intp)  # -1: needs (re)initialisation
         self._order = d.order
         self._permuted = not np.array_equal(d.order, np.arange(nf))
@@ -89,21 +90,26 @@ class Bank:
         else:
             self._v_in = np.zeros((0, 2, d.axes), dtype=np.intp)
             self._v_meas = np.zeros((0, 2 * len(d.suspects), d.axes), dtype=np.intp)
-        block = self._full * d.axes
-        fbase = (np.arange(nf) * block)[:, None, None]
-        self._x_in = fbase + (fd.input_rows * d.axes)[:, :, None] + ax1  # into x_hat.ravel()
-        self._x_meas = fbase + (fd.meas_rows * d.axes)[:, :, None] + ax1
+        fcol = np.arange(nf)[:, None, None]  # into _x.ravel(): (row F + filter) axes + axis
+        self._x_in = (fd.input_rows[:, :, None] * nf + fcol) * d.axes + ax1
+        self._x_meas = (fd.meas_rows[:, :, None] * nf + fcol) * d.axes + ax1
         self._e = np.empty(self._v_meas.shape)
         self._se = np.empty(self._v_meas.shape)
         self._ge = np.empty((nf, self._full, d.axes))
-        self._xbufs = (np.empty_like(self.x_hat), np.empty_like(self.x_hat))
+        self._ge_t = self._ge.transpose(1, 0, 2)  # (2N, F, axes) view
+        self._xbufs = (np.empty_like(self._x), np.empty_like(self._x))
         self._warm_from = d.warmup_ticks - 1
         self._phi = fd.phi
-        # w for every filter: the same elementwise sum as broadcasting (F, 2N, axes) + w
-        self._w = np.ascontiguousarray(np.broadcast_to(d.w, self.x_hat.shape))
+        # w for every filter: the same elementwise sum as broadcasting (2N, F, axes) + w
+        self._w = np.ascontiguousarray(np.broadcast_to(d.w[:, None, :], self._x.shape))
         self._fast = (self._x_in, self._v_in, self._x_meas, self._v_meas, self._e, self._se,
-                      self._ge, self._phi, self._w, *self._xbufs)
+                      self._ge, self._ge_t, self._phi, self._w, *self._xbufs)
         """What the fresh-data path uses, in one attribute."""
+
+    @property
+    def x_hat(self) -> FloatArray:
+        """(F, 2N, axes) the filters' estimates, frame order (filters and rows): a view."""
+        return self._x.transpose(1, 0, 2)
 
     @property
     def seq_index(self) -> NDArray[np.intp]:
@@ -239,18 +245,21 @@ class Bank:
                 gain = fd.gain_table[use, self._arf]
                 sinv = fd.sinv_table[use, self._arf]
             # (positional out= and axis: the same calls, less argument parsing)
-            x_in, v_in, x_meas, v_meas, e, se, ge, phi, w, a, b = self._fast
-            x = self.x_hat
-            xf = x.reshape(-1)  # a view: x_hat is always contiguous
+            x_in, v_in, x_meas, v_meas, e, se, ge, ge_t, phi, w, a, b = self._fast
+            x = self._x
+            xf = x.reshape(-1)  # a view: _x is always contiguous
             xf[x_in] = v[v_in]  # each filter's input: its suspect
             _subtract(v[v_meas], xf[x_meas], e)
             _matmul(sinv, e, se)
             se *= e
             stats = _add_reduce(se, (1, 2))
-            nxt = _matmul(phi, x, b if x is a else a)
+            nxt = b if x is a else a
+            # Phi X for every filter in one product: (2N, 2N) x (2N, F axes)
+            _matmul(phi, x.reshape(x.shape[0], -1), nxt.reshape(x.shape[0], -1))
             nxt += w
-            nxt += _matmul(gain, e, ge)
-            self.x_hat = nxt
+            _matmul(gain, e, ge)
+            nxt += ge_t
+            self._x = nxt
             if not self._steady:
                 idx = self._idx
                 if u >= 0:
@@ -268,7 +277,7 @@ class Bank:
 
     def _correct(self, corrections: Mapping[int, FloatArray]) -> None:
         bd1 = self.design.filters.bd1  # (2, 1)
-        x = self.x_hat
+        x = self.x_hat  # a view
         node_row = self._node_row
         for j, du in corrections.items():
             row = node_row.get(j)
@@ -279,7 +288,7 @@ class Bank:
         """Time-varying phase, missing data and (re)initialisation."""
         d = self.design
         fd = d.filters
-        y, x = self._y, self.x_hat
+        y, x = self._y, self.x_hat  # x: a view of _x
         stats = np.full(self.nf, np.nan)
         idx = self._idx
         skip = np.zeros(self.nf, dtype=bool)
@@ -300,7 +309,11 @@ class Bank:
         e[skip] = 0.0
         stats[:] = (np.matmul(sinv, e) * e).sum(axis=(1, 2))
         stats[skip] = np.nan
-        self.x_hat = fd.phi @ x + d.w + gain @ e
+        full = self._full
+        nxt = (fd.phi @ self._x.reshape(full, -1)).reshape(self._x.shape)
+        nxt += d.w[:, None, :]
+        nxt += (gain @ e).transpose(1, 0, 2)
+        self._x = nxt
         idx[~skip] += 1
         np.minimum(idx, self._t_len, out=idx)
         self._steady = bool(idx.min() >= self._t_len - 1)

@@ -185,3 +185,22 @@ def test_records_equal_the_dataclasses() -> None:
         assert obj == type(obj)(**fields) and repr(obj) == repr(type(obj)(**fields))
     with pytest.raises(dataclasses.FrozenInstanceError):
         out.tick = 8  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("agents", [6, 24, 100])
+def test_one_stacked_prediction_equals_one_product_per_filter(agents: int) -> None:
+    """The bank predicts every filter with one product ``Phi X``, X = (2N, F axes): the same
+    bits as ``Phi x_f`` filter by filter (the bank's layout before; the golden record of
+    the paper scenarios holds it too). A BLAS that summed the two shapes differently
+    would show here first."""
+    swarm = SwarmConfig(agents=agents, graph_name="circulant:1,2" if agents > 6 else "cycle",
+                        formation_name="circle")
+    graph = swarm_graph(swarm)
+    phi = axis_model(graph, VehicleConfig(), RATE, np.zeros((agents, 2))).phi
+    rng = np.random.default_rng(agents)
+    nf, axes = graph.degree(1), 3
+    x = rng.normal(scale=20.0, size=(nf, 2 * agents, axes))
+    per_filter = np.matmul(phi, x)
+    stacked = np.ascontiguousarray(x.transpose(1, 0, 2))
+    got = (phi @ stacked.reshape(2 * agents, -1)).reshape(stacked.shape).transpose(1, 0, 2)
+    assert np.ascontiguousarray(got).tobytes() == per_filter.tobytes()
