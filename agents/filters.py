@@ -60,6 +60,18 @@ READY_STD_FACTOR = 2.0
 MAX_SEQUENCE_S = 20.0
 """Longest precomputed gain sequence, seconds of scenario time."""
 MAX_TABLE_BYTES = 64 * 2**20
+"""Largest gain table of a design at start-up (bounds its sequence: N = 100, F = 4: 1,260
+ticks, so the 1,000 of ``MAX_SEQUENCE_S`` at 50 Hz, 51 MB)."""
+REDESIGN_TABLE_BYTES = 8 * 2**20
+"""Largest gain table of a design after a removal. A removal breaks the graph's symmetry, so
+every remaining observer designs its own bank at the same tick (no sharing): at N = 100 a
+full 1,000-tick sequence costs ~2-3 s per observer and 51 MB each (99 observers in one
+process: minutes of CPU, 5 GB). 8 MB keeps ~160 ticks there (3 s of sequence, ~0.4 s per
+design); the gain is then held from that tick, which is conservative (the innovation
+covariance keeps decreasing, ``agents.riccati.COV_TOL``) and costs sensitivity only on the
+slow formation mode (N = 100: its innovation variance held 1.45x above the 20 s value,
+other directions within 1 %). Small swarms never reach the bound (the paper's hexagon
+after a removal: 357 ticks of 900 B)."""
 GERSHGORIN_MARGIN = 1e-9
 """Relative margin of the warm-up's eigenvalue bound (rounding is ~1e-15)."""
 
@@ -167,8 +179,9 @@ BATCH_MAX_STATES = riccati.STRUCTURED_MIN_STATES
 """:func:`agents.monitor.design_banks` runs the sequences of reduced filters up to this size
 as one batch (their numpy calls cost mostly their overhead); larger ones one at a time."""
 
-FilterKey = tuple[int, Graph, int, NoiseModel, VehicleConfig, MonitorConfig, float]
-"""(observer, graph, axes, noise, vehicle, monitor, rate_hz) in the frame: a frame problem."""
+FilterKey = tuple[int, Graph, int, NoiseModel, VehicleConfig, MonitorConfig, float, int]
+"""(observer, graph, axes, noise, vehicle, monitor, rate_hz, table_bytes) in the frame: a
+frame problem."""
 
 
 @dataclass(frozen=True)
@@ -203,7 +216,7 @@ class FilterProblem(_FilterHead):
 def prepare(key: FilterKey, names: Mapping[int, int]) -> FilterProblem:
     """Everything of the frame problem's design but the Riccati sequence; raises
     :class:`DesignError` naming the observer and suspect by ``names`` (frame id -> id)."""
-    observer, graph, axes, noise, vehicle, monitor, rate_hz = key
+    observer, graph, axes, noise, vehicle, monitor, rate_hz, table_bytes = key
     offsets = np.zeros((max(graph.nodes), axes))  # they enter only w, which is the bank's
     model = axis_model(graph, vehicle, rate_hz, offsets)
     suspects = graph.neighbours(observer)
@@ -259,7 +272,7 @@ def prepare(key: FilterKey, names: Mapping[int, int]) -> FilterProblem:
         x_cross = -(cf.T @ cf) @ (rv[:, None] * g.T)  # E[e0 nu0^T]
         p1[f] = a[f] @ p0 @ a[f].T + q[f] + a[f] @ x_cross + x_cross.T @ a[f].T
     per_tick = nf * (full * 2 * n_meas + (2 * n_meas) ** 2) * 8
-    max_ticks = int(min(MAX_SEQUENCE_S * rate_hz, max(1, MAX_TABLE_BYTES // max(per_tick, 1))))
+    max_ticks = int(min(MAX_SEQUENCE_S * rate_hz, max(1, table_bytes // max(per_tick, 1))))
     structure = None
     if nf:
         ln = graph.normalized_laplacian()

@@ -108,7 +108,7 @@ class BankDesign:
 
 DESIGN_MEMO_SIZE = 128
 """Designs kept per process (least recently used dropped), as ``lru_cache(maxsize=128)``."""
-_DesignKey = tuple[int, Graph, SwarmConfig, VehicleConfig, MonitorConfig, float]
+_DesignKey = tuple[int, Graph, SwarmConfig, VehicleConfig, MonitorConfig, float, int]
 
 
 def observer_frame(observer: int, graph: Graph) -> dict[int, int]:
@@ -143,11 +143,12 @@ def _frame_graph(graph: Graph, frame: Mapping[int, int]) -> Graph:
 
 
 def _filter_key(observer: int, graph: Graph, swarm: SwarmConfig, vehicle: VehicleConfig,
-                monitor: MonitorConfig, rate_hz: float) -> tuple[FilterKey, dict[int, int]]:
+                monitor: MonitorConfig, rate_hz: float,
+                table_bytes: int) -> tuple[FilterKey, dict[int, int]]:
     """The frame problem of ``observer``'s bank, and its frame (id -> frame id)."""
     frame = observer_frame(observer, graph)
     key = (frame[observer], _frame_graph(graph, frame), swarm.axes,
-           noise_model(swarm, vehicle), vehicle, monitor, rate_hz)
+           noise_model(swarm, vehicle), vehicle, monitor, rate_hz, table_bytes)
     return key, frame
 
 
@@ -208,7 +209,7 @@ class _DesignMemo:
     def bank(self, key: _DesignKey, frame: Mapping[int, int],
              filters: FilterDesign) -> BankDesign:
         """The bank of ``key``'s observer around ``filters``, memoised."""
-        observer, graph, swarm, vehicle, _, rate_hz = key
+        observer, graph, swarm, vehicle, _, rate_hz, _ = key
         design = _bank_design(observer, graph, swarm, vehicle, rate_hz, frame, filters)
         self._touch(self._banks, key, design)
         return design
@@ -225,10 +226,14 @@ class _DesignMemo:
         vehicle: VehicleConfig,
         monitor: MonitorConfig,
         rate_hz: float,
+        *,
+        table_bytes: int = filt.MAX_TABLE_BYTES,
     ) -> BankDesign:
         """Design the bank of ``observer`` on ``graph``; raises :class:`DesignError` (naming
-        the suspect and the failed condition) when a UIO does not exist."""
-        key = (observer, graph, swarm, vehicle, monitor, rate_hz)
+        the suspect and the failed condition) when a UIO does not exist. ``table_bytes``
+        bounds the gain table, so the sequence's length, so the design's cost
+        (:data:`agents.filters.REDESIGN_TABLE_BYTES` after a removal)."""
+        key = (observer, graph, swarm, vehicle, monitor, rate_hz, table_bytes)
         design = self.get(key)
         if design is not None:
             return design
@@ -241,9 +246,10 @@ class _DesignMemo:
 
 
 design_bank = _DesignMemo()
-"""``design_bank(observer, graph, swarm, vehicle, monitor, rate_hz) -> BankDesign``: the
-bank of ``observer`` on ``graph``, memoised; raises :class:`DesignError` (naming the suspect
-and the failed condition) when a UIO does not exist."""
+"""``design_bank(observer, graph, swarm, vehicle, monitor, rate_hz, *, table_bytes)
+-> BankDesign``: the bank of ``observer`` on ``graph``, memoised; raises
+:class:`DesignError` (naming the suspect and the failed condition) when a UIO does not
+exist."""
 
 
 def design_banks(
@@ -253,14 +259,16 @@ def design_banks(
     vehicle: VehicleConfig,
     monitor: MonitorConfig,
     rate_hz: float,
+    *,
+    table_bytes: int = filt.MAX_TABLE_BYTES,
 ) -> dict[int, BankDesign]:
     """:func:`design_bank` of several observers on one graph, memoised the same way (a later
     ``design_bank`` call returns these designs).
 
     Observers with the same frame problem share one design. The Riccati sequences of
     designs of the same shape (up to :data:`agents.filters.BATCH_MAX_STATES` reduced
-    states) run as one :func:`agents.riccati.batch`: the same numbers to the last bit as one by one
-    (``tests/test_agents_design_speed.py``), at a fraction of the numpy calls. Observers
+    states) run as one :func:`agents.riccati.batch`: the same numbers to the last bit as one
+    by one (``tests/test_agents_design_speed.py``), at a fraction of the numpy calls. Observers
     without a UIO are left out (asked for one, ``design_bank`` raises); a batch that fails
     numerically is redone one by one.
     """
@@ -268,7 +276,7 @@ def design_banks(
     waiting: dict[FilterKey, list[tuple[_DesignKey, dict[int, int]]]] = {}
     batches: dict[tuple[Any, ...], list[tuple[FilterKey, FilterProblem]]] = {}
     for observer in dict.fromkeys(observers):
-        key = (observer, graph, swarm, vehicle, monitor, rate_hz)
+        key = (observer, graph, swarm, vehicle, monitor, rate_hz, table_bytes)
         design = design_bank.get(key)
         if design is not None:
             out[observer] = design

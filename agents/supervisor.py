@@ -24,6 +24,7 @@ from agents.events import (
     SupervisorOutput,
     new_residual,
 )
+from agents.filters import MAX_TABLE_BYTES, REDESIGN_TABLE_BYTES
 from agents.formation import swarm_graph
 from agents.graph import Graph
 from agents.isolation import Isolator, classify, corroborated
@@ -186,6 +187,8 @@ class Supervisor:
                 self.vehicle,
                 self.monitor_config,
                 self.rate_hz,
+                # after a removal every observer designs its own bank: a bounded one
+                table_bytes=REDESIGN_TABLE_BYTES if self.removed else MAX_TABLE_BYTES,
             )
             self.bank = Bank(design)
             self._suspects: tuple[int, ...] = design.suspects

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import numpy as np
+import pytest
 from test_agents_swarm import RATE, lockstep
 
-from agents.config import MonitorConfig, SwarmConfig
+from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.events import Accusation
 from agents.graph import cycle, path
 from agents.removal import REMOVAL_DELAY_TICKS, RemovalBook, removal_disconnects
@@ -78,3 +80,42 @@ def test_quorum_two_needs_both_neighbours() -> None:
     assert accusers == {1, 3}
     for core in run.cores.values():
         assert core.supervisor.removed == frozenset({2})
+
+
+def test_the_banks_after_a_removal_are_designed_with_the_bounded_table(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A removal breaks the symmetry (every observer its own design), so the redesign keeps
+    its gain table within REDESIGN_TABLE_BYTES (shrunk here so that the hexagon's reaches
+    it): a shorter sequence, held from there. The start-up designs are not bounded by it."""
+    from agents import supervisor as sup_mod
+    from agents.filters import MAX_TABLE_BYTES
+    from agents.monitor import design_bank
+    from agents.supervisor import Supervisor
+
+    swarm = SwarmConfig()
+    vehicle, monitor = VehicleConfig(), MonitorConfig(quorum=1)
+    monkeypatch.setattr(sup_mod, "REDESIGN_TABLE_BYTES", 40 * 900)  # ~40 ticks here
+    design_bank.cache_clear()
+    try:
+        sup = Supervisor(1, swarm, vehicle, monitor, RATE)
+        assert sup.bank is not None
+        start = sup.bank.design
+        assert start.sequence_ticks > 40
+        x = np.zeros(4)
+        for tick in range(REMOVAL_DELAY_TICKS + 2):
+            acc = [Accusation(2, 3, 0)] if tick == 0 else []
+            sup.step(tick, x, {2: x, 6: x}, {2: True, 6: True}, {}, acc)
+        assert sup.removed == {3}
+        after = sup.bank.design
+        assert after.graph == cycle(6).without(3)
+        assert after.filters.gain_table.nbytes <= 40 * 900 < start.filters.gain_table.nbytes
+        assert not after.converged
+        own = design_bank(1, after.graph, swarm, vehicle, monitor, RATE,
+                          table_bytes=MAX_TABLE_BYTES)
+        assert own.sequence_ticks > after.sequence_ticks  # what the bound cut
+        # the bounded sequence is the unbounded one's start, to the bit
+        assert (after.filters.gain_table.tobytes()
+                == own.filters.gain_table[: after.sequence_ticks].tobytes())
+    finally:
+        design_bank.cache_clear()
