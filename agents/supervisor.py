@@ -6,6 +6,7 @@ lockstep and in replay.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 
@@ -62,14 +63,20 @@ _set = object.__setattr__
 _NONE = ("none", 0)
 
 
+_require_stable = functools.lru_cache(maxsize=16)(require_stable)
+""":func:`agents.stability.require_stable` once per graph and process (the agents of a host
+share the answer; an unstable one raises every time)."""
+
 _residual = new_residual
 """The hot path builds its Residuals, Reports and SupervisorOutputs without the frozen
 dataclasses' per-field ``object.__setattr__`` calls (``agents.events.new_residual``;
 ``tests/test_agents_fastpath.py`` keeps the field lists equal to the dataclasses')."""
 
 
+@functools.lru_cache(maxsize=16)
 def _distances(graph: Graph) -> dict[tuple[int, int], int]:
-    """Hop counts ``{(a, b): shortest path length}`` between connected nodes (BFS)."""
+    """Hop counts ``{(a, b): shortest path length}`` between connected nodes (BFS), once per
+    graph and process (O(N^2); the agents of a host share it: read it, do not write it)."""
     out: dict[tuple[int, int], int] = {}
     for src in graph.nodes:
         dist = {src: 0}
@@ -112,7 +119,7 @@ class Supervisor:
         self.monitor_config = monitor
         self.rate_hz = rate_hz
         self.graph: Graph = swarm_graph(swarm)
-        require_stable(self.graph, vehicle, rate_hz)
+        _require_stable(self.graph, vehicle, rate_hz)
         self.removed: frozenset[int] = frozenset()
         self.book = RemovalBook(quorum=monitor.quorum)
         self.isolator = Isolator(agent_id, monitor.persistence_ticks)
