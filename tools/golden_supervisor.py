@@ -41,6 +41,7 @@ CASES: tuple[tuple[str, float | None], ...] = (
     ("node-attack", 0.05),
     ("node-attack/8-circulant-noisy", None),
     ("comm-bias/10-chords-3d", 0.02),
+    ("node-attack/24-circulant", None),
 )
 """(scenario, late-delivery rate or None for plain lockstep). ``name/variant``: a built-in
 scenario changed as :data:`VARIANTS` says (other graphs and degrees, noise, 3 axes)."""
@@ -48,6 +49,10 @@ VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
     "8-circulant-noisy": {
         "swarm": {"agents": 8, "graph": "circulant:1,2", "formation": "circle"},
         "vehicle": {"process_noise": 0.05, "sensor_noise_m": 0.01},
+    },
+    "24-circulant": {  # shared designs, the structured Riccati path, 4 filters per bank
+        "swarm": {"agents": 24, "graph": "circulant:1,2", "formation": "circle",
+                  "radius_m": 8.0},
     },
     "10-chords-3d": {
         "swarm": {"agents": 10, "formation": "circle", "axes": 3,
