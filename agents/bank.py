@@ -102,8 +102,11 @@ class Bank:
         self._phi = fd.phi
         # w for every filter: the same elementwise sum as broadcasting (2N, F, axes) + w
         self._w = np.ascontiguousarray(np.broadcast_to(d.w[:, None, :], self._x.shape))
+        a, b = self._xbufs
+        flat = (self._full, nf * d.axes)
         self._fast = (self._x_in, self._v_in, self._x_meas, self._v_meas, self._e, self._se,
-                      self._ge, self._ge_t, self._phi, self._w, *self._xbufs)
+                      self._ge, self._ge_t, self._phi, self._w, a, b, a.reshape(flat),
+                      b.reshape(flat), self._order if self._permuted else None)
         """What the fresh-data path uses, in one attribute."""
 
     @property
@@ -231,6 +234,7 @@ class Bank:
             x = self.x_hat
             x[self._ar, fd.input_rows] = self._y[fd.input_rows]  # each filter's input
             stats = self._step_general(stale)
+            order = self._fast[-1]
         else:
             # All data fresh, every filter started: the general step without its masks
             # (the same operations on arrays of the same shape and layout: same results),
@@ -245,7 +249,7 @@ class Bank:
                 gain = fd.gain_table[use, self._arf]
                 sinv = fd.sinv_table[use, self._arf]
             # (positional out= and axis: the same calls, less argument parsing)
-            x_in, v_in, x_meas, v_meas, e, se, ge, ge_t, phi, w, a, b = self._fast
+            x_in, v_in, x_meas, v_meas, e, se, ge, ge_t, phi, w, a, b, a2, b2, order = self._fast
             x = self._x
             xf = x.reshape(-1)  # a view: _x is always contiguous
             xf[x_in] = v[v_in]  # each filter's input: its suspect
@@ -253,9 +257,14 @@ class Bank:
             _matmul(sinv, e, se)
             se *= e
             stats = _add_reduce(se, (1, 2))
-            nxt = b if x is a else a
+            if x is a:
+                nxt, x2, nxt2 = b, a2, b2
+            elif x is b:
+                nxt, x2, nxt2 = a, b2, a2
+            else:  # after a general step
+                nxt, x2, nxt2 = a, x.reshape(a2.shape), a2
             # Phi X for every filter in one product: (2N, 2N) x (2N, F axes)
-            _matmul(phi, x.reshape(x.shape[0], -1), nxt.reshape(x.shape[0], -1))
+            _matmul(phi, x2, nxt2)
             nxt += w
             _matmul(gain, e, ge)
             nxt += ge_t
@@ -273,7 +282,7 @@ class Bank:
                     self._steady = bool(idx.min() >= self._t_len - 1)
         self.last_ready = self.ticks >= d.warmup_ticks
         self.ticks += 1
-        return stats[self._order] if self._permuted else stats
+        return stats if order is None else stats[order]
 
     def _correct(self, corrections: Mapping[int, FloatArray]) -> None:
         bd1 = self.design.filters.bd1  # (2, 1)
