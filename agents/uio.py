@@ -5,7 +5,7 @@ System ``x[t+1] = Phi x[t] + w + E d[t]``, ``y = C x``. A UIO decoupled from ``d
 ``rank(C E) = rank(E)`` and ``(C, T Phi)`` is detectable, with ``H = E (C E)^+`` and
 ``T = I - H C``. The monitor's UIOs are the Kalman-form reduced filters designed in
 :mod:`agents.monitor` and run by :mod:`agents.bank` (the whole block of a suspect decoupled
-by leaving it out of the state); :func:`agents.monitor.existence_report` applies these
+by leaving it out of the state); :func:`agents.filters.existence_report` applies these
 conditions to each of them. The textbook observer ``z[t+1] = F z + T w + K y`` (gains
 ``H, T, F, K``) is :mod:`agents.uio_reference`, a reference the tests compare the monitor
 with; no agent runs it.

@@ -309,7 +309,8 @@ def test_replay_designs_are_prefetched_and_failures_left_to_the_supervisors(
 ) -> None:
     """``design_all`` fills the design memo the Supervisors read (the same objects); a failing
     prefetch raises nothing (the Supervisor then fails as it always did)."""
-    from agents import monitor
+    from agents import monitor, riccati
+    from agents.filters import MAX_TABLE_BYTES
     from agents.formation import swarm_graph
     from agents.supervisor import Supervisor
     from bridge.replay import design_all
@@ -317,7 +318,7 @@ def test_replay_designs_are_prefetched_and_failures_left_to_the_supervisors(
 
     scenario = load_scenario("node-attack")
     args = (swarm_graph(scenario.swarm), scenario.swarm, scenario.vehicle, scenario.monitor,
-            scenario.rate_hz)
+            scenario.rate_hz, MAX_TABLE_BYTES)
     monitor.design_bank.cache_clear()
     try:
         design_all(scenario, (2, 5))
@@ -334,7 +335,7 @@ def test_replay_designs_are_prefetched_and_failures_left_to_the_supervisors(
 
         monkeypatch.setattr(monitor, "design_banks", broken)
         design_all(scenario, (1, 2))  # no exception
-        monkeypatch.setattr(monitor, "_riccati_batch", broken)
+        monkeypatch.setattr(riccati, "batch", broken)
         with pytest.raises(np.linalg.LinAlgError):
             Supervisor(1, scenario.swarm, scenario.vehicle, scenario.monitor, scenario.rate_hz)
     finally:
