@@ -14,6 +14,7 @@ shared between identical neighbourhoods".
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -111,25 +112,51 @@ DESIGN_MEMO_SIZE = 128
 _DesignKey = tuple[int, Graph, SwarmConfig, VehicleConfig, MonitorConfig, float, int]
 
 
-def observer_frame(observer: int, graph: Graph) -> dict[int, int]:
+def observer_frame(observer: int, graph: Graph, agents: int = 0) -> dict[int, int]:
     """The frame ``observer``'s bank is designed in: node id -> frame id.
 
-    The rotation ``v -> ((v - observer) mod N) + 1`` (the observer becomes node 1) when it
-    maps ``graph`` (nodes 1..N) onto itself, as on a cycle or circulant graph; else the
-    identity. Every observer of a rotation-symmetric graph then has the same frame problem
-    (the same graph, observer 1), designed once and shared; the formation offsets enter
-    only the known input ``w``, which stays each observer's own. The rule looks at the
-    observer and the graph only, so a design never depends on which other agents share
-    the process.
+    Candidates are the two symmetries of the ring 1..N (N = ``agents``, default the largest
+    id) that make the observer node 1: the rotation ``v -> ((v - observer) mod N) + 1`` and
+    the reflection ``v -> ((observer - v) mod N) + 1``. When some symmetry of the ring other
+    than the identity maps ``graph`` onto itself (a cycle or circulant: every rotation; a
+    circulant after a removal: the reflection about the removed node), the frame is the
+    candidate that relabels the graph to the smaller ``(nodes, edges)`` (the rotation on a
+    tie, as on a whole circulant); else the identity. Two observers that a symmetry of the
+    graph maps onto each other then get the same frame problem (their two candidates
+    relabel the graph to the same two graphs), designed once and shared; the formation
+    offsets enter only the known input ``w``, which stays each observer's own. The rule
+    looks at the observer and the graph only, so a design never depends on which other
+    agents share the process.
     """
     nodes = graph.nodes
-    n = len(nodes)
     identity = {j: j for j in nodes}
-    if observer not in identity or nodes != tuple(range(1, n + 1)):
+    n = agents or max(nodes, default=0)
+    if observer not in identity or nodes[-1] > n or not _ring_symmetric(graph, n):
         return identity
     rotated = {j: (j - observer) % n + 1 for j in nodes}
-    edges = {(min(rotated[a], rotated[b]), max(rotated[a], rotated[b])) for a, b in graph.edges}
-    return rotated if edges == set(graph.edges) else identity
+    reflected = {j: (observer - j) % n + 1 for j in nodes}
+    by_rotation, by_reflection = _frame_graph(graph, rotated), _frame_graph(graph, reflected)
+    smaller = ((by_reflection.nodes, by_reflection.edges)
+               < (by_rotation.nodes, by_rotation.edges))
+    return reflected if smaller else rotated
+
+
+@functools.lru_cache(maxsize=16)
+def _ring_symmetric(graph: Graph, n: int) -> bool:
+    """Some rotation or reflection of the ring 1..n other than the identity maps ``graph``
+    onto itself (O(n E), once per graph and process)."""
+    nodes, edges = set(graph.nodes), set(graph.edges)
+    for shift in range(n):
+        for sign in (1, -1):
+            if shift == 0 and sign == 1:
+                continue  # the identity
+            image = {j: (sign * (j - 1) + shift) % n + 1 for j in graph.nodes}
+            if set(image.values()) == nodes and all(
+                (min(image[a], image[b]), max(image[a], image[b])) in edges
+                for a, b in graph.edges
+            ):
+                return True
+    return False
 
 
 def _frame_graph(graph: Graph, frame: Mapping[int, int]) -> Graph:
@@ -146,8 +173,9 @@ def _filter_key(observer: int, graph: Graph, swarm: SwarmConfig, vehicle: Vehicl
                 monitor: MonitorConfig, rate_hz: float,
                 table_bytes: int) -> tuple[FilterKey, dict[int, int]]:
     """The frame problem of ``observer``'s bank, and its frame (id -> frame id)."""
-    frame = observer_frame(observer, graph)
-    key = (frame[observer], _frame_graph(graph, frame), swarm.axes,
+    frame = observer_frame(observer, graph, swarm.agents)
+    # (an observer outside the graph keeps its id: a bank without filters)
+    key = (frame.get(observer, observer), _frame_graph(graph, frame), swarm.axes,
            noise_model(swarm, vehicle), vehicle, monitor, rate_hz, table_bytes)
     return key, frame
 

@@ -236,8 +236,9 @@ def _fields_bytes(design: mon.BankDesign | filters.FilterDesign) -> dict[str, An
     return out
 
 
-ASYMMETRIC = SwarmConfig(edges=tuple((i, i % 6 + 1) for i in range(1, 7)) + ((1, 3),))
-"""The hexagon with one chord: no rotation maps it onto itself, every bank its own design."""
+ASYMMETRIC = SwarmConfig(edges=tuple((i, i % 6 + 1) for i in range(1, 7)) + ((1, 3), (1, 4)))
+"""The hexagon with two chords at node 1: no rotation or reflection maps it onto itself, so
+every bank has its own design (identity frames)."""
 
 
 BATCH_CASES = [
@@ -310,11 +311,11 @@ def test_batched_designs_leave_out_missing_uios_and_redo_failed_batches(
 
     mon.design_bank.cache_clear()
     try:
-        want = {i: _fields_bytes(mon.design_bank(i, *args)) for i in (4, 5)}  # degree 2 both
+        want = {i: _fields_bytes(mon.design_bank(i, *args)) for i in (5, 6)}  # degree 2 both
         mon.design_bank.cache_clear()
         monkeypatch.setattr(riccati, "batch", fails)
         with pytest.raises(np.linalg.LinAlgError):
-            mon.design_bank(4, *args)  # one design alone fails as it did
+            mon.design_bank(5, *args)  # one design alone fails as it did
         monkeypatch.undo()
         real = riccati.batch
         calls: list[int] = []
@@ -326,7 +327,7 @@ def test_batched_designs_leave_out_missing_uios_and_redo_failed_batches(
             return real(*a, groups=groups)
 
         monkeypatch.setattr(riccati, "batch", batch_fails)
-        got = mon.design_banks((4, 5), *args)
+        got = mon.design_banks((5, 6), *args)
         assert calls == [2, 1, 1]  # the batch, then each design alone
         assert {i: _fields_bytes(d) for i, d in got.items()} == want
         monkeypatch.undo()

@@ -1,8 +1,9 @@
 """Designs shared between identical neighbourhoods (agents.monitor.observer_frame).
 
-The bank of observer i is designed in its frame (the rotation that makes i node 1, when
-that rotation maps the graph onto itself) and shared by reference with every observer of
-the same frame problem. These tests pin: which frames the rule picks; that the frame
+The bank of observer i is designed in its frame (the rotation or reflection of the ring that
+makes i node 1, when the ring's symmetries map the graph onto itself) and shared by
+reference with every observer of the same frame problem. These tests pin: which frames the
+rule picks; that the frame
 problem is the observer's own problem with its nodes relabelled (model, selection and
 noise matrices entry for entry; the covariances built by products to rounding: their sums
 run in another node order); that the banks share one design by reference; and that a bank
@@ -36,18 +37,33 @@ def _fresh_memo() -> Any:
     mon.design_bank.cache_clear()
 
 
-def test_rotations_that_map_the_graph_onto_itself_are_the_frames() -> None:
+def test_the_frames_follow_the_graphs_symmetries() -> None:
     g = circulant(10, [1, 3])
     assert mon.observer_frame(4, g) == {j: (j - 4) % 10 + 1 for j in g.nodes}
     assert mon.observer_frame(1, g) == {j: j for j in g.nodes}
     chord = from_edges(6, [(i, i % 6 + 1) for i in range(1, 7)] + [(1, 3)])
-    assert mon.observer_frame(2, chord) == {j: j for j in chord.nodes}  # no automorphism
-    # (1, 4) on a 6-cycle: the rotation by 3 maps it onto itself, the others do not
+    # only the reflection about node 2 maps it onto itself: 1 and 3 share
+    assert (mon._frame_graph(chord, mon.observer_frame(1, chord))
+            == mon._frame_graph(chord, mon.observer_frame(3, chord)))
+    # (1, 4) on a 6-cycle: the rotation by 3 and two reflections map it onto itself, so
+    # 1 and 4 share one frame problem, 2, 3, 5 and 6 another
     diameter = from_edges(6, [(i, i % 6 + 1) for i in range(1, 7)] + [(1, 4)])
-    assert mon.observer_frame(4, diameter)[4] == 1
-    assert mon.observer_frame(2, diameter) == {j: j for j in diameter.nodes}
-    removed = cycle(6).without(3)  # nodes no longer 1..N
-    assert mon.observer_frame(5, removed) == {j: j for j in removed.nodes}
+    problems = {i: mon._frame_graph(diameter, mon.observer_frame(i, diameter))
+                for i in diameter.nodes}
+    assert problems[1] == problems[4] != problems[2]
+    assert problems[2] == problems[3] == problems[5] == problems[6]
+    # after a removal: the reflection about the removed node maps the graph onto itself,
+    # so mirrored observers share a frame problem (and the one opposite has its own)
+    removed = cycle(6).without(3)
+    frames = {i: mon._frame_graph(removed, mon.observer_frame(i, removed, 6))
+              for i in removed.nodes}
+    assert all(mon.observer_frame(i, removed, 6)[i] == 1 for i in removed.nodes)
+    assert frames[2] == frames[4] and frames[1] == frames[5]
+    assert len({(f.nodes, f.edges) for f in frames.values()}) == 3
+    assert mon.observer_frame(5, removed, 6) in (
+        {j: (5 - j) % 6 + 1 for j in removed.nodes}, {j: (j - 5) % 6 + 1 for j in removed.nodes})
+    lopsided = from_edges(7, [(i, i % 7 + 1) for i in range(1, 8)] + [(1, 3), (1, 4)])
+    assert mon.observer_frame(5, lopsided) == {j: j for j in lopsided.nodes}  # no symmetry
 
 
 def _problem(observer: int, graph: Any, swarm: SwarmConfig, frame: dict[int, int],
@@ -55,27 +71,31 @@ def _problem(observer: int, graph: Any, swarm: SwarmConfig, frame: dict[int, int
     vehicle, monitor = VehicleConfig(), MonitorConfig()
     relabelled = mon._frame_graph(graph, frame)
     key = (frame[observer], relabelled, swarm.axes, noise_model(swarm, vehicle), vehicle,
-           monitor, RATE)
+           monitor, RATE, filt.MAX_TABLE_BYTES)
     return filt.prepare(key, {p: j for j, p in frame.items()})
 
 
-@pytest.mark.parametrize(("graph_name", "agents", "observer"),
-                         [("cycle", 6, 4), ("circulant:1,2", 9, 7), ("circulant:1,3", 10, 2)])
+@pytest.mark.parametrize(("graph_name", "agents", "observer", "removed"),
+                         [("cycle", 6, 4, None), ("circulant:1,2", 9, 7, None),
+                          ("circulant:1,3", 10, 2, None), ("circulant:1,2", 9, 4, 6)])
 def test_the_frame_problem_is_the_own_problem_relabelled_exactly(
-    graph_name: str, agents: int, observer: int,
+    graph_name: str, agents: int, observer: int, removed: int | None,
 ) -> None:
     swarm = SwarmConfig(agents=agents, graph_name=graph_name, formation_name="circle")
     graph = swarm_graph(swarm)
-    frame = mon.observer_frame(observer, graph)
+    if removed is not None:
+        graph = graph.without(removed)
+    frame = mon.observer_frame(observer, graph, agents)
     assert frame[observer] == 1
     own = _problem(observer, graph, swarm, {j: j for j in graph.nodes})
     shared = _problem(observer, graph, swarm, frame)
-    assert shared.observer == 1 and shared.graph == graph
+    assert shared.observer == 1
+    assert (shared.graph == graph) == (removed is None)
     # frame filter of each own filter, and each frame state row's own row
     back = {p: j for j, p in frame.items()}
     to_frame = [shared.suspects.index(frame[k]) for k in own.suspects]
     row_of = np.array([2 * graph.index(back[p]) + c for p in shared.graph.nodes for c in (0, 1)])
-    assert np.array_equal(shared.phi, own.phi[np.ix_(row_of, row_of)])  # an automorphism
+    assert np.array_equal(shared.phi, own.phi[np.ix_(row_of, row_of)])  # relabelled
     for f, g in enumerate(to_frame):
         # reduced rows: frame rows -> own rows -> positions among the own reduced rows
         red = np.searchsorted(own.reduced_rows[f], row_of[shared.reduced_rows[g]])
@@ -112,10 +132,12 @@ def test_banks_share_one_design_by_reference() -> None:
         d = banks[i]
         w = axis_model(graph, VehicleConfig(), RATE, d.offsets).w
         assert np.array_equal(d.w[d.rows(graph.nodes)], w)
-    # a removal breaks the symmetry: every bank its own filters
+    # a removal leaves the reflection about the removed node: mirrored banks share
     smaller = graph.without(3)
     after = mon.design_banks(smaller.nodes, smaller, *args[1:])
-    assert len({id(d.filters) for d in after.values()}) == smaller.size
+    assert len({id(d.filters) for d in after.values()}) == 6
+    assert after[2].filters is after[4].filters and after[8].filters is after[10].filters
+    assert after[2].filters is not after[1].filters
 
 
 def _trajectory(swarm: SwarmConfig, ticks: int) -> np.ndarray:
@@ -150,7 +172,7 @@ def test_a_bank_on_the_shared_design_gives_what_its_own_design_gives(
     shared = mon.design_bank(3, *args)
     assert shared.frame_nodes[0] == 3 and shared.order.tolist() != list(range(4))
     mon.design_bank.cache_clear()
-    monkeypatch.setattr(mon, "observer_frame", lambda i, g: {j: j for j in g.nodes})
+    monkeypatch.setattr(mon, "observer_frame", lambda i, g, n=0: {j: j for j in g.nodes})
     own = mon.design_bank(3, *args)
     monkeypatch.undo()
     assert own.frame_nodes == graph.nodes and own.filters is not shared.filters
