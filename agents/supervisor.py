@@ -6,12 +6,14 @@ lockstep and in replay.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.bank import Bank
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.events import (
     Accusation,
@@ -23,12 +25,13 @@ from agents.events import (
     SupervisorOutput,
     new_residual,
 )
+from agents.filters import MAX_TABLE_BYTES, REDESIGN_TABLE_BYTES
 from agents.formation import swarm_graph
 from agents.graph import Graph
 from agents.isolation import Isolator, classify, corroborated
 from agents.kinematics import KinematicCheck
 from agents.model import axis_discrete
-from agents.monitor import Bank, design_bank
+from agents.monitor import design_bank
 from agents.noise import noise_model
 from agents.onset import OnsetTracker
 from agents.removal import RemovalBook, removal_disconnects
@@ -60,14 +63,20 @@ _set = object.__setattr__
 _NONE = ("none", 0)
 
 
+_require_stable = functools.lru_cache(maxsize=16)(require_stable)
+""":func:`agents.stability.require_stable` once per graph and process (the agents of a host
+share the answer; an unstable one raises every time)."""
+
 _residual = new_residual
 """The hot path builds its Residuals, Reports and SupervisorOutputs without the frozen
 dataclasses' per-field ``object.__setattr__`` calls (``agents.events.new_residual``;
 ``tests/test_agents_fastpath.py`` keeps the field lists equal to the dataclasses')."""
 
 
+@functools.lru_cache(maxsize=16)
 def _distances(graph: Graph) -> dict[tuple[int, int], int]:
-    """Hop counts ``{(a, b): shortest path length}`` between connected nodes (BFS)."""
+    """Hop counts ``{(a, b): shortest path length}`` between connected nodes (BFS), once per
+    graph and process (O(N^2); the agents of a host share it: read it, do not write it)."""
     out: dict[tuple[int, int], int] = {}
     for src in graph.nodes:
         dist = {src: 0}
@@ -110,7 +119,7 @@ class Supervisor:
         self.monitor_config = monitor
         self.rate_hz = rate_hz
         self.graph: Graph = swarm_graph(swarm)
-        require_stable(self.graph, vehicle, rate_hz)
+        _require_stable(self.graph, vehicle, rate_hz)
         self.removed: frozenset[int] = frozenset()
         self.book = RemovalBook(quorum=monitor.quorum)
         self.isolator = Isolator(agent_id, monitor.persistence_ticks)
@@ -185,6 +194,8 @@ class Supervisor:
                 self.vehicle,
                 self.monitor_config,
                 self.rate_hz,
+                # after a removal every observer designs its own bank: a bounded one
+                table_bytes=REDESIGN_TABLE_BYTES if self.removed else MAX_TABLE_BYTES,
             )
             self.bank = Bank(design)
             self._suspects: tuple[int, ...] = design.suspects
@@ -315,7 +326,7 @@ class Supervisor:
     ) -> SupervisorOutput:
         """One tick. ``neighbour_reports[k]`` is k's report of its previous tick.
 
-        ``corrections`` (realtime, :meth:`agents.monitor.Bank.step`): agent -> ``du`` of its
+        ``corrections`` (realtime, :meth:`agents.bank.Bank.step`): agent -> ``du`` of its
         control on held data in the previous tick. ``uncorrected``: agents whose ``du``
         for an earlier tick came after this monitor had processed that tick; their own
         dynamics left the model unseen, so this agent's filters restart as on a
@@ -368,7 +379,7 @@ class Supervisor:
         kin_threshold = kinematics.threshold
         missing_run = self._missing_run
         stale: list[int] = []
-        values = [own_state]  # what the bank steps on (agents.monitor.Bank.step_values)
+        values = [own_state]  # what the bank steps on (agents.bank.Bank.step_values)
         not_fresh: list[int] = []
         for k in suspects:
             state = neighbour_states.get(k)

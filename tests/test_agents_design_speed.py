@@ -1,11 +1,11 @@
 """The fast monitor design gives the same results to the last bit as the plain forms.
 
-``agents.monitor.design_bank`` runs on every agent's start-up. Its Riccati sequence writes
-into preallocated buffers, gathers the selection products ``X C^T``, calls the inverse
-gufunc directly and tests convergence on blocks of ticks; its warm-up skips eigenvalues
-at ticks a bound rules out. These tests
-pin each shortcut against the plain numpy expressions it replaced (kept here verbatim):
-the same arrays byte for byte, the same stopping tick, the same warm-up.
+``agents.monitor.design_bank`` runs on every agent's start-up. Its Riccati sequence
+(``agents.riccati``) writes into preallocated buffers, gathers the selection products
+``X C^T``, inverts S for all filters in one call and tests convergence on blocks of ticks;
+its warm-up skips eigenvalues at ticks a bound rules out. These tests pin each shortcut
+against the plain numpy expressions it replaced (kept here verbatim): the same arrays byte
+for byte, the same stopping tick, the same warm-up.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from agents import filters, riccati
 from agents import monitor as mon
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.errors import DesignError
@@ -34,7 +35,7 @@ def _plain_sequence(
     nf, nr, _ = a.shape
     ct = np.swapaxes(c, 1, 2)
     mt = np.swapaxes(m, 1, 2)
-    if structure is not None and nr > mon.STRUCTURED_MIN_STATES:
+    if structure is not None and nr > riccati.STRUCTURED_MIN_STATES:
         ad1, b, kvec, ln_rr = structure
         n_nodes = nr // 2
 
@@ -72,7 +73,7 @@ def _plain_sequence(
         gains.append(k)
         covs.append(s)
         sinvs.append(sinv)
-        if s_prev is not None and np.abs(s - s_prev).max() < mon.COV_TOL * np.abs(s).max():
+        if s_prev is not None and np.abs(s - s_prev).max() < riccati.COV_TOL * np.abs(s).max():
             converged = True
             break
         s_prev = s
@@ -85,7 +86,7 @@ def _plain_warmup(covs: np.ndarray) -> int:
     linv = np.linalg.inv(lchol)
     z = linv @ covs @ np.swapaxes(linv, 1, 2)
     worst = np.linalg.eigvalsh(0.5 * (z + np.swapaxes(z, 2, 3))).max(axis=(1, 2))
-    over = np.flatnonzero(worst > mon.READY_STD_FACTOR**2)
+    over = np.flatnonzero(worst > filters.READY_STD_FACTOR**2)
     return int(over[-1]) + 1 if over.size else 0
 
 
@@ -93,14 +94,14 @@ def _captured(monkeypatch: pytest.MonkeyPatch, swarm: SwarmConfig, vehicle: Vehi
               observer: int = 1) -> tuple[tuple[Any, ...], tuple[Any, ...], Any]:
     """(inputs, outputs) of the design's Riccati sequence, and the design."""
     calls: list[tuple[tuple[Any, ...], tuple[Any, ...]]] = []
-    real = mon._riccati_sequence
+    real = riccati.sequence
 
     def recording(*args: Any) -> Any:
         out = real(*args)
         calls.append((args, out))
         return out
 
-    monkeypatch.setattr(mon, "_riccati_sequence", recording)
+    monkeypatch.setattr(riccati, "sequence", recording)
     mon.design_bank.cache_clear()
     try:
         design = mon.design_bank(observer, swarm_graph(swarm), swarm, vehicle, MonitorConfig(),
@@ -134,14 +135,14 @@ def test_sequence_and_warmup_match_the_plain_forms(
 ) -> None:
     args, fast, design = _captured(monkeypatch, swarm, vehicle, observer)
     if label.endswith("structured"):
-        assert args[0].shape[1] > mon.STRUCTURED_MIN_STATES  # the Kronecker path ran
+        assert args[0].shape[1] > riccati.STRUCTURED_MIN_STATES  # the Kronecker path ran
     plain = _plain_sequence(*args)
     assert fast[3] == plain[3]
     for got, want in zip(fast[:3], plain[:3], strict=True):
         assert _same(got, want)
     assert design.sequence_ticks == plain[0].shape[0]
     assert design.warmup_ticks == 1 + _plain_warmup(plain[1])
-    assert _same(design.sinv_table, plain[2] / design.noise.quant_var)
+    assert _same(design.filters.sinv_table, plain[2] / design.noise.quant_var)
 
 
 @pytest.mark.parametrize("max_ticks", [1, 2, 3, 9, 17, 40])
@@ -152,9 +153,9 @@ def test_block_stopping_test_stops_where_the_per_tick_test_does(
     args, _, _ = _captured(monkeypatch, SwarmConfig(), VehicleConfig())
     short = args[:6] + (max_ticks,) + args[7:]
     plain = _plain_sequence(*short)
-    for every in (1, mon.CHECK_EVERY, 5):
-        monkeypatch.setattr(mon, "CHECK_EVERY", every)
-        fast = mon._riccati_sequence(*short)
+    for every in (1, riccati.CHECK_EVERY, 5):
+        monkeypatch.setattr(riccati, "CHECK_EVERY", every)
+        fast = riccati.sequence(*short)
         assert fast[3] == plain[3]
         assert all(_same(g, w) for g, w in zip(fast[:3], plain[:3], strict=True))
 
@@ -165,9 +166,9 @@ def test_block_stopping_test_finds_the_first_converged_tick(
     """A looser tolerance stops early inside a block: the same tick as the per-tick test."""
     args, _, _ = _captured(monkeypatch, SwarmConfig(), VehicleConfig())
     for tol in (1e-2, 3e-3, 1e-3):
-        monkeypatch.setattr(mon, "COV_TOL", tol)
+        monkeypatch.setattr(riccati, "COV_TOL", tol)
         plain = _plain_sequence(*args)
-        fast = mon._riccati_sequence(*args)
+        fast = riccati.sequence(*args)
         assert plain[3] and fast[3]
         assert fast[0].shape[0] == plain[0].shape[0]
         assert all(_same(g, w) for g, w in zip(fast[:3], plain[:3], strict=True))
@@ -188,21 +189,20 @@ def test_products_without_gathers_when_they_would_not_be_exact(
              (a, c, q, r_full, m, p1, 60, structure)]
     for case in cases:
         plain = _plain_sequence(*case)
-        fast = mon._riccati_sequence(*case)
+        fast = riccati.sequence(*case)
         assert fast[3] == plain[3]
         assert all(_same(g, w) for g, w in zip(fast[:3], plain[:3], strict=True))
 
 
-def test_inverse_into_is_np_linalg_inv() -> None:
-    rng = np.random.default_rng(3)
-    x = rng.normal(size=(5, 3, 6, 6))
-    s = x @ np.swapaxes(x, -1, -2) + 0.1 * np.eye(6)
-    out = np.empty_like(s)
-    mon._inverse_into(s, out)
-    assert _same(out, np.linalg.inv(s))
-    singular = np.zeros((2, 4, 4))
+def test_singular_innovation_covariance_raises(monkeypatch: pytest.MonkeyPatch) -> None:
+    """S = 0 (no prior, no measurement noise): np.linalg.inv raises, as the plain form does."""
+    args, _, _ = _captured(monkeypatch, SwarmConfig(), VehicleConfig())
+    a, c, q, r, m, p1, _, structure = args
+    zero = (a, c, q, np.zeros_like(r), np.zeros_like(m), np.zeros_like(p1), 5, structure)
     with pytest.raises(np.linalg.LinAlgError, match="Singular matrix"):
-        mon._inverse_into(singular, np.empty_like(singular))
+        _plain_sequence(*zero)
+    with pytest.raises(np.linalg.LinAlgError, match="Singular matrix"):
+        riccati.sequence(*zero)
 
 
 @pytest.mark.slow
@@ -222,23 +222,28 @@ def test_design_does_not_import_numpy_ma() -> None:
     assert res.stdout.strip() == "False"
 
 
-def _fields_bytes(design: mon.BankDesign) -> dict[str, Any]:
-    """Every field of a design; arrays as (dtype, shape, bytes)."""
+def _fields_bytes(design: mon.BankDesign | filters.FilterDesign) -> dict[str, Any]:
+    """Every field of a design (its filters' too); arrays as (dtype, shape, bytes)."""
     out: dict[str, Any] = {}
     for f in fields(design):
         value = getattr(design, f.name)
         if isinstance(value, np.ndarray):
             out[f.name] = (value.dtype.str, value.shape, value.tobytes())
-        elif f.name == "model":
-            out[f.name] = {g.name: getattr(value, g.name).tobytes() for g in fields(value)
-                           if isinstance(getattr(value, g.name), np.ndarray)}
+        elif isinstance(value, filters.FilterDesign):
+            out[f.name] = _fields_bytes(value)
         else:
             out[f.name] = repr(value)
     return out
 
 
+ASYMMETRIC = SwarmConfig(edges=tuple((i, i % 6 + 1) for i in range(1, 7)) + ((1, 3), (1, 4)))
+"""The hexagon with two chords at node 1: no rotation or reflection maps it onto itself, so
+every bank has its own design (identity frames)."""
+
+
 BATCH_CASES = [
     ("hexagon", SwarmConfig(), VehicleConfig(), None),
+    ("hexagon-chord", ASYMMETRIC, VehicleConfig(), None),
     ("hexagon-noisy-3d", SwarmConfig(axes=3),
      VehicleConfig(process_noise=0.05, sensor_noise_m=0.01), None),
     # degrees 2 and 3 after the removal: two batches, sequences of different lengths
@@ -283,11 +288,11 @@ def test_batch_stops_each_design_at_its_own_tick(monkeypatch: pytest.MonkeyPatch
     a, c, q, r, m, p1, max_ticks, _ = args
     a4, c4, q4, r4, m4, p14, _, _ = args4
     for limit in (max_ticks, 50):
-        both = mon._riccati_batch(*(np.concatenate(x) for x in ((a, a4), (c, c4), (q, q4),
+        both = riccati.batch(*(np.concatenate(x) for x in ((a, a4), (c, c4), (q, q4),
                                                                  (r, r4), (m, m4), (p1, p14))),
                                   limit, None, groups=2)
         for g, one in enumerate((args, args4)):
-            alone = mon._riccati_sequence(*one[:6], limit, None)
+            alone = riccati.sequence(*one[:6], limit, None)
             assert both[3][g] == alone[0].shape[0]
             assert both[4][g] == alone[3]
             for got, want in zip(both[:3], alone[:3], strict=True):
@@ -297,7 +302,7 @@ def test_batch_stops_each_design_at_its_own_tick(monkeypatch: pytest.MonkeyPatch
 def test_batched_designs_leave_out_missing_uios_and_redo_failed_batches(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    swarm = SwarmConfig()
+    swarm = ASYMMETRIC
     graph = swarm_graph(swarm)
     args = (graph, swarm, VehicleConfig(), MonitorConfig(), RATE)
 
@@ -306,13 +311,13 @@ def test_batched_designs_leave_out_missing_uios_and_redo_failed_batches(
 
     mon.design_bank.cache_clear()
     try:
-        want = {i: _fields_bytes(mon.design_bank(i, *args)) for i in (1, 2)}
+        want = {i: _fields_bytes(mon.design_bank(i, *args)) for i in (5, 6)}  # degree 2 both
         mon.design_bank.cache_clear()
-        monkeypatch.setattr(mon, "_riccati_batch", fails)
+        monkeypatch.setattr(riccati, "batch", fails)
         with pytest.raises(np.linalg.LinAlgError):
-            mon.design_bank(1, *args)  # one design alone fails as it did
+            mon.design_bank(5, *args)  # one design alone fails as it did
         monkeypatch.undo()
-        real = mon._riccati_batch
+        real = riccati.batch
         calls: list[int] = []
 
         def batch_fails(*a: Any, groups: int = 1) -> Any:
@@ -321,19 +326,19 @@ def test_batched_designs_leave_out_missing_uios_and_redo_failed_batches(
                 raise FloatingPointError("overflow")
             return real(*a, groups=groups)
 
-        monkeypatch.setattr(mon, "_riccati_batch", batch_fails)
-        got = mon.design_banks((1, 2), *args)
+        monkeypatch.setattr(riccati, "batch", batch_fails)
+        got = mon.design_banks((5, 6), *args)
         assert calls == [2, 1, 1]  # the batch, then each design alone
         assert {i: _fields_bytes(d) for i, d in got.items()} == want
         monkeypatch.undo()
         # an observer without a UIO is left out, and design_bank then raises for it
-        real_report = mon.existence_report
+        real_report = filters.existence_report
 
         def no_uio_at_2(observer: int, *a: Any, **k: Any) -> dict[int, str | None]:
             out = real_report(observer, *a, **k)
             return {s: "no UIO: test" for s in out} if observer == 2 else out
 
-        monkeypatch.setattr(mon, "existence_report", no_uio_at_2)
+        monkeypatch.setattr(filters, "existence_report", no_uio_at_2)
         mon.design_bank.cache_clear()
         got = mon.design_banks(graph.nodes, *args)
         assert sorted(got) == [1, 3, 4, 5, 6]

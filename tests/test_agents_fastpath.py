@@ -20,13 +20,14 @@ import numpy as np
 import pytest
 
 from agents import supervisor as sup_mod
+from agents.bank import Bank
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.events import Residual
 from agents.formation import swarm_graph
 from agents.isolation import classify
 from agents.kinematics import KinematicCheck
 from agents.model import axis_discrete, axis_model, initial_states
-from agents.monitor import Bank, design_bank
+from agents.monitor import design_bank
 from agents.noise import noise_model
 from agents.supervisor import Supervisor
 
@@ -64,14 +65,22 @@ class _GeneralBank(Bank):
 
 
 @pytest.mark.parametrize(
-    ("agents", "graph", "axes"), [(6, "cycle", 2), (8, "circulant:1,2", 3)]
+    ("agents", "graph", "axes", "observer"),
+    [(6, "cycle", 2, 1), (8, "circulant:1,2", 3, 1), (8, "circulant:1,2", 2, 6)],
 )
-def test_bank_fast_path_equals_general_path(agents: int, graph: str, axes: int) -> None:
+def test_bank_fast_path_equals_general_path(
+    agents: int, graph: str, axes: int, observer: int,
+) -> None:
+    """(Observer 6 of the circulant: a shared design in a rotated frame, whose filter order
+    is not the suspects' order.)"""
     swarm = SwarmConfig(
         agents=agents, graph_name=graph, formation_name="hexagon" if agents == 6 else "circle",
         axes=axes,
     )
-    design = design_bank(1, swarm_graph(swarm), swarm, VehicleConfig(), MonitorConfig(), RATE)
+    design = design_bank(observer, swarm_graph(swarm), swarm, VehicleConfig(),
+                         MonitorConfig(), RATE)
+    if observer != 1:
+        assert design.order.tolist() != sorted(design.order.tolist())
     ticks = design.sequence_ticks + 250  # restarts at <= 150, then into steady state
     traj = _trajectory(swarm, ticks)
     fast, general = Bank(design), _GeneralBank(design)
@@ -88,8 +97,8 @@ def test_bank_fast_path_equals_general_path(agents: int, graph: str, axes: int) 
         if t == 120:
             fast.reinitialise(keep=(nbrs[0],))
             general.reinitialise(keep=(nbrs[0],))
-        a = fast.step(traj[t, 0], states, fresh, corrections)
-        b = general.step(traj[t, 0], states, fresh, corrections)
+        a = fast.step(traj[t, observer - 1], states, fresh, corrections)
+        b = general.step(traj[t, observer - 1], states, fresh, corrections)
         assert a.tobytes() == b.tobytes(), t
         assert fast.x_hat.tobytes() == general.x_hat.tobytes(), t
         assert fast.all_warm == bool(fast.warm.all()), t
@@ -176,3 +185,22 @@ def test_records_equal_the_dataclasses() -> None:
         assert obj == type(obj)(**fields) and repr(obj) == repr(type(obj)(**fields))
     with pytest.raises(dataclasses.FrozenInstanceError):
         out.tick = 8  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("agents", [6, 24, 100])
+def test_one_stacked_prediction_equals_one_product_per_filter(agents: int) -> None:
+    """The bank predicts every filter with one product ``Phi X``, X = (2N, F axes): the same
+    bits as ``Phi x_f`` filter by filter (the bank's layout before; the golden record of
+    the paper scenarios holds it too). A BLAS that summed the two shapes differently
+    would show here first."""
+    swarm = SwarmConfig(agents=agents, graph_name="circulant:1,2" if agents > 6 else "cycle",
+                        formation_name="circle")
+    graph = swarm_graph(swarm)
+    phi = axis_model(graph, VehicleConfig(), RATE, np.zeros((agents, 2))).phi
+    rng = np.random.default_rng(agents)
+    nf, axes = graph.degree(1), 3
+    x = rng.normal(scale=20.0, size=(nf, 2 * agents, axes))
+    per_filter = np.matmul(phi, x)
+    stacked = np.ascontiguousarray(x.transpose(1, 0, 2))
+    got = (phi @ stacked.reshape(2 * agents, -1)).reshape(stacked.shape).transpose(1, 0, 2)
+    assert np.ascontiguousarray(got).tobytes() == per_filter.tobytes()

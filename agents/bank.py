@@ -1,0 +1,332 @@
+"""The running bank at one agent: its filters' estimates, stepped once per tick.
+
+The filters, their noise model and their gain sequences are designed in
+:mod:`agents.monitor` (a :class:`agents.monitor.BankDesign`); a :class:`Bank` holds one
+agent's state of them: per filter the estimate of the reduced state and the position in
+the gain sequence, with the fresh-data fast path and the general path (missing data,
+(re)initialisation). ``tests/test_agents_fastpath.py`` pins the first to the second.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.monitor import BankDesign
+
+FloatArray = NDArray[np.float64]
+
+_matmul = np.matmul
+_subtract = np.subtract
+_add_reduce = np.add.reduce
+
+
+class Bank:
+    """Runtime state of a bank: per-filter estimates and position in the gain sequence.
+
+    Call :meth:`step` once per tick from the tick the bank was built on. Inside, everything
+    is in the frame of the design (:attr:`agents.monitor.BankDesign.filters`: its filter
+    order, its state rows, ``x_hat`` included); what comes in and goes out (values,
+    statistics, :attr:`warm`, :attr:`seq_index`) is in the order of ``design.suspects``.
+    """
+
+    def __init__(self, design: BankDesign) -> None:
+        self.design = design
+        d = design
+        fd = d.filters
+        nf = len(d.suspects)
+        self.nf = nf
+        self._full = 2 * d.graph.size
+        self._x = np.zeros((self._full, nf, d.axes))
+        """(2N, F, axes) estimates, frame order (rows and filters), stacked so that one matrix
+        product ``Phi X`` (2N, 2N) x (2N, F axes) predicts every filter at once."""
+        self._idx = np.full(nf, -1, dtype=np.intp)  # -1: needs (re)initialisation
+        self._order = d.order
+        self._permuted = not np.array_equal(d.order, np.arange(nf))
+        """The filters' (frame) order is not the suspects' order."""
+        back = {f: k for k, f in zip(d.suspects, d.order.tolist(), strict=True)}
+        self._filter_suspect = [back[f] for f in range(nf)]
+        """The suspect (this observer's id) of each filter."""
+        self._filter_measured = [d.measured[i] for i in np.argsort(d.order).tolist()]
+        self.ticks = 0
+        self.last_ready = False
+        self._ar = np.arange(nf)[:, None]
+        self._y = np.zeros((self._full, d.axes))
+        self._stats = np.full(nf, np.nan)
+        self._node_row = {j: 2 * p for j, p in d.frame_index.items()}
+        self._nodes_needed = [set(m) | {k} for m, k in zip(self._filter_measured,
+                                                           self._filter_suspect, strict=True)]
+        self._t_len = fd.gain_table.shape[0]
+        self._steady = False
+        self._uniform = -1
+        """The common sequence index of all filters in the time-varying phase, else -1."""
+        self._started = False
+        """Every filter has been initialised (no sequence index -1)."""
+        self._arf = np.arange(nf)
+        self._last_values: list[FloatArray] | None = None
+        """The ``values`` of the last step: [own, each suspect's value]."""
+        self._value_pos = {k: 1 + f for f, k in enumerate(d.suspects)}
+        self._obs_and_nbr_rows = d.rows((d.observer,) + d.suspects)
+        # Fast paths (all data fresh, every filter started): the tick's values, stacked as
+        # v = [own, neighbour states in suspect order] (flat, n = 2 axes per node), go
+        # straight to the filters' inputs and measurements with precomputed flat indices
+        # (pure copies: the same numbers the general path takes through y), and the
+        # arithmetic writes into preallocated buffers (the same numpy operations on arrays
+        # of the same shape and layout, so the same results to the last bit).
+        n = 2 * d.axes
+        pos = {
+            int(r): p * n + c
+            for p, node in enumerate((d.observer,) + d.suspects)
+            for c, r in enumerate(d.rows((node,)))
+        }
+        ax2 = 2 * np.arange(d.axes)
+        ax1 = np.arange(d.axes)
+        row_of = np.vectorize(pos.__getitem__, otypes=[np.intp])
+        if nf:
+            self._v_in = row_of(fd.input_rows)[:, :, None] + ax2  # (F, 2, axes) into v
+            self._v_meas = row_of(fd.meas_rows)[:, :, None] + ax2  # (F, 2m, axes) into v
+        else:
+            self._v_in = np.zeros((0, 2, d.axes), dtype=np.intp)
+            self._v_meas = np.zeros((0, 2 * len(d.suspects), d.axes), dtype=np.intp)
+        fcol = np.arange(nf)[:, None, None]  # into _x.ravel(): (row F + filter) axes + axis
+        self._x_in = (fd.input_rows[:, :, None] * nf + fcol) * d.axes + ax1
+        self._x_meas = (fd.meas_rows[:, :, None] * nf + fcol) * d.axes + ax1
+        self._e = np.empty(self._v_meas.shape)
+        self._se = np.empty(self._v_meas.shape)
+        self._ge = np.empty((nf, self._full, d.axes))
+        self._ge_t = self._ge.transpose(1, 0, 2)  # (2N, F, axes) view
+        self._xbufs = (np.empty_like(self._x), np.empty_like(self._x))
+        self._warm_from = d.warmup_ticks - 1
+        self._phi = fd.phi
+        # w for every filter: the same elementwise sum as broadcasting (2N, F, axes) + w
+        self._w = np.ascontiguousarray(np.broadcast_to(d.w[:, None, :], self._x.shape))
+        a, b = self._xbufs
+        flat = (self._full, nf * d.axes)
+        self._fast = (self._x_in, self._v_in, self._x_meas, self._v_meas, self._e, self._se,
+                      self._ge, self._ge_t, self._phi, self._w, a, b, a.reshape(flat),
+                      b.reshape(flat), self._order if self._permuted else None)
+        """What the fresh-data path uses, in one attribute."""
+
+    @property
+    def x_hat(self) -> FloatArray:
+        """(F, 2N, axes) the filters' estimates, frame order (filters and rows): a view."""
+        return self._x.transpose(1, 0, 2)
+
+    @property
+    def seq_index(self) -> NDArray[np.intp]:
+        """(F,) each suspect's filter's position in the gain sequence (-1: to be
+        (re)initialised), suspect order; read it, do not write it."""
+        return self._idx[self._order] if self._permuted else self._idx
+
+    @property
+    def warm(self) -> NDArray[np.bool_]:
+        """(F,) filters that have run at least the warm-up since their last (re)start."""
+        return self.seq_index >= self.design.warmup_ticks - 1
+
+    @property
+    def all_warm(self) -> bool:
+        """Every filter is warm (``warm.all()``, without numpy calls in the common cases)."""
+        if self._steady:  # every index at the end of the sequence, past the warm-up
+            return True
+        if self._uniform >= 0:
+            return self._uniform >= self._warm_from
+        return bool(self._idx.min() >= self._warm_from) if self.nf else True
+
+    @property
+    def ready(self) -> bool:
+        """The last processed tick was past the warm-up."""
+        return self.last_ready
+
+    def reinitialise(self, keep: tuple[int, ...] = ()) -> None:
+        """Re-initialise every filter except those decoupled from a suspect in ``keep`` at the
+        next :meth:`step` (a neighbour's own dynamics left the model: the filter decoupled
+        from it is unaffected, the others restart from the start-up prior)."""
+        for f, k in enumerate(self._filter_suspect):
+            if k not in keep:
+                self._idx[f] = -1
+                self._steady = False
+                self._uniform = -1
+                self._started = False
+
+    def _initialise(self, f: int) -> None:
+        """Measured nodes and the input from the measurements; unmeasured nodes keep their
+        estimate, or (first time) formation offsets around the measured mean."""
+        d = self.design
+        xf = self.x_hat[f]
+        if self.ticks == 0 or not np.isfinite(xf).all():
+            meas_nodes = self._filter_measured[f] + (self._filter_suspect[f],)
+            dev = np.mean(
+                [self._y[self._node_row[j] : self._node_row[j] + 2] for j in meas_nodes], axis=0
+            )
+            dev[0] -= np.mean([d.offsets[j - 1] for j in meas_nodes], axis=0)
+            for p, j in enumerate(d.frame_nodes):
+                xf[2 * p] = d.offsets[j - 1] + dev[0]
+                xf[2 * p + 1] = dev[1]
+        rows = d.filters.meas_rows[f]
+        xf[rows] = self._y[rows]
+
+    def step(
+        self,
+        own_state: FloatArray,
+        neighbour_states: Mapping[int, FloatArray],
+        fresh: Mapping[int, bool],
+        corrections: Mapping[int, FloatArray] | None = None,
+    ) -> FloatArray:
+        """Process tick data; returns the statistic per suspect (F,), NaN where not tested.
+
+        Parameters
+        ----------
+        own_state : (n,) observer's believed state. neighbour_states : id -> (n,) values used
+        this tick. fresh : id -> False when the value is held / missing.
+        corrections : id -> (axes,) ``du`` of agents that controlled on held data in the
+            previous tick (``MAVGUARD_HELD``): the command they applied minus the one the
+            model gives. ``Bd1 du`` is added to that node's predicted state in every filter
+            (the filter decoupled from it takes its measured state as input anyway), so the
+            prediction stays exact and nothing restarts.
+        """
+        stale: list[int] = []
+        values = [own_state]
+        for j in self.design.suspects:
+            val = neighbour_states.get(j)
+            if val is None:
+                stale.append(j)
+                val = self.recall(j, own_state)
+            elif not fresh.get(j, True):
+                stale.append(j)
+            values.append(val)
+        return self.step_values(values, stale, corrections)
+
+    def recall(self, node: int, default: FloatArray) -> FloatArray:
+        """The value of ``node`` the last step used (``default`` if none yet): a missing
+        neighbour's stand-in."""
+        last = self._last_values
+        pos = self._value_pos.get(node)
+        return default if last is None or pos is None else last[pos]
+
+    def step_values(
+        self,
+        values: list[FloatArray],
+        stale: list[int],
+        corrections: Mapping[int, FloatArray] | None = None,
+    ) -> FloatArray:
+        """:meth:`step` on collected values: ``values`` = [own state, then the value of each
+        suspect in ``design.suspects`` order (a missing one: :meth:`recall`)], ``stale``
+        the suspects whose value is not fresh (held or missing). The bank keeps ``values``
+        (for :meth:`recall`): the caller must not change it afterwards."""
+        d = self.design
+        fd = d.filters
+        if corrections:
+            self._correct(corrections)
+        self._last_values = values
+        # (nodes * n,): [p_x, v_x, p_y, v_y(, ...)] of the observer, then each suspect
+        v = np.concatenate(values, dtype=np.float64)
+        if not self.nf:
+            self.last_ready = self.ticks >= d.warmup_ticks
+            self.ticks += 1
+            return self._stats.copy()
+        if stale or not self._started:
+            # (nodes, n) -> per-axis rows [p, v] of each node
+            self._y[self._obs_and_nbr_rows] = (
+                v.reshape(-1, d.axes, 2).transpose(0, 2, 1).reshape(-1, d.axes)
+            )
+            x = self.x_hat
+            x[self._ar, fd.input_rows] = self._y[fd.input_rows]  # each filter's input
+            stats = self._step_general(stale)
+            order = self._fast[-1]
+        else:
+            # All data fresh, every filter started: the general step without its masks
+            # (the same operations on arrays of the same shape and layout: same results),
+            # inputs and innovations straight from ``v``, results in preallocated buffers.
+            u = self._uniform
+            if self._steady:
+                gain, sinv = fd.gain_ss, fd.sinv_ss
+            elif u >= 0:  # every filter at the same index: plain views of the tables
+                gain, sinv = fd.gain_table[u], fd.sinv_table[u]
+            else:
+                use = np.minimum(self._idx, self._t_len - 1)
+                gain = fd.gain_table[use, self._arf]
+                sinv = fd.sinv_table[use, self._arf]
+            # (positional out= and axis: the same calls, less argument parsing)
+            x_in, v_in, x_meas, v_meas, e, se, ge, ge_t, phi, w, a, b, a2, b2, order = self._fast
+            x = self._x
+            xf = x.reshape(-1)  # a view: _x is always contiguous
+            xf[x_in] = v[v_in]  # each filter's input: its suspect
+            _subtract(v[v_meas], xf[x_meas], e)
+            _matmul(sinv, e, se)
+            se *= e
+            stats = _add_reduce(se, (1, 2))
+            if x is a:
+                nxt, x2, nxt2 = b, a2, b2
+            elif x is b:
+                nxt, x2, nxt2 = a, b2, a2
+            else:  # after a general step
+                nxt, x2, nxt2 = a, x.reshape(a2.shape), a2
+            # Phi X for every filter in one product: (2N, 2N) x (2N, F axes)
+            _matmul(phi, x2, nxt2)
+            nxt += w
+            _matmul(gain, e, ge)
+            nxt += ge_t
+            self._x = nxt
+            if not self._steady:
+                idx = self._idx
+                if u >= 0:
+                    u += 1
+                    idx.fill(u)
+                    self._uniform = u
+                    self._steady = u >= self._t_len - 1
+                else:
+                    idx += 1
+                    np.minimum(idx, self._t_len, out=idx)
+                    self._steady = bool(idx.min() >= self._t_len - 1)
+        self.last_ready = self.ticks >= d.warmup_ticks
+        self.ticks += 1
+        return stats if order is None else stats[order]
+
+    def _correct(self, corrections: Mapping[int, FloatArray]) -> None:
+        bd1 = self.design.filters.bd1  # (2, 1)
+        x = self.x_hat  # a view
+        node_row = self._node_row
+        for j, du in corrections.items():
+            row = node_row.get(j)
+            if row is not None:  # a removed node is no longer in the model
+                x[:, row : row + 2, :] += bd1 * np.asarray(du, dtype=float)  # (2, axes)
+
+    def _step_general(self, stale: list[int]) -> FloatArray:
+        """Time-varying phase, missing data and (re)initialisation."""
+        d = self.design
+        fd = d.filters
+        y, x = self._y, self.x_hat  # x: a view of _x
+        stats = np.full(self.nf, np.nan)
+        idx = self._idx
+        skip = np.zeros(self.nf, dtype=bool)
+        stale_set = set(stale)
+        for f in range(self.nf):
+            if stale_set and self._nodes_needed[f] & stale_set:
+                skip[f] = True
+                idx[f] = -1
+            elif idx[f] < 0:
+                self._initialise(f)
+                skip[f] = True
+                idx[f] = 0
+        x[self._ar, fd.input_rows] = y[fd.input_rows]
+        e = y[fd.meas_rows] - x[self._ar, fd.meas_rows]
+        use = np.minimum(np.maximum(idx, 0), self._t_len - 1)
+        gain = fd.gain_table[use, self._arf]
+        sinv = fd.sinv_table[use, self._arf]
+        e[skip] = 0.0
+        stats[:] = (np.matmul(sinv, e) * e).sum(axis=(1, 2))
+        stats[skip] = np.nan
+        full = self._full
+        nxt = (fd.phi @ self._x.reshape(full, -1)).reshape(self._x.shape)
+        nxt += d.w[:, None, :]
+        nxt += (gain @ e).transpose(1, 0, 2)
+        self._x = nxt
+        idx[~skip] += 1
+        np.minimum(idx, self._t_len, out=idx)
+        self._steady = bool(idx.min() >= self._t_len - 1)
+        self._started = bool(idx.min() >= 0)
+        first = int(idx[0])
+        self._uniform = first if 0 <= first < self._t_len and bool((idx == first).all()) else -1
+        return stats
