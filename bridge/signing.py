@@ -11,6 +11,17 @@ AND its timestamp is newer than the stream's last one; the first frame of a
 new stream is accepted when its timestamp is at most one minute behind the
 receiver's own timestamp.
 
+Bounded state. A :class:`Verifier` keeps at most ``max_streams`` (default
+:data:`MAX_STREAMS`) stream timestamps. Only a frame with the right signature
+adds a stream, so an identity flood without the key costs nothing; a keyed one
+fills the table, and then the idle streams go first: a stream is evicted only
+when its last accepted timestamp is more than the new-stream window behind the
+receiver's now (every frame it ever had accepted would now be refused as a new
+stream's first frame, so eviction never opens a replay, and a stream heard
+within the window, a live one, is never evicted). When every stream in a full
+table is live, a new stream is refused (``STALE_TIMESTAMP``, counted in
+:attr:`Verifier.refused_full`) until one goes idle.
+
 Difference to pymavlink (on purpose): :meth:`Verifier.verify` checks the
 signature FIRST and only then looks at and advances the stream timestamp.
 pymavlink's ``MAVLink.check_signature`` stores the timestamp before it
@@ -44,6 +55,9 @@ EPOCH_2015_UNIX_NS = 1_420_070_400 * 1_000_000_000
 """2015-01-01T00:00:00Z in Unix nanoseconds."""
 NEW_STREAM_WINDOW = 60 * 1_000_000_000 // TIMESTAMP_UNIT_NS
 """One minute in timestamp units: how far behind a new stream may start."""
+MAX_STREAMS = 4096
+"""Stream timestamps a :class:`Verifier` keeps at most (about 0.5 MB): 16 links for
+each of 256 keyed senders."""
 DEFAULT_BASE_TIMESTAMP = (1_767_225_600 * 1_000_000_000 - EPOCH_2015_UNIX_NS) // TIMESTAMP_UNIT_NS
 """Signing timestamp at scenario time 0 by default: 2026-01-01T00:00:00Z (fixed, deterministic)."""
 
@@ -189,17 +203,31 @@ class Verifier:
         window.
     window
         How far (timestamp units) a new stream may start behind ``now_ts``.
+    max_streams
+        Streams kept at most (module docstring, "Bounded state").
     """
 
-    __slots__ = ("key", "_now", "_window", "_streams")
+    __slots__ = ("key", "_now", "_window", "_streams", "_max_streams", "_idle_from",
+                 "refused_full", "evicted")
 
     def __init__(
-        self, key: bytes, now_ts: TimestampSource | None = None, *, window: int = NEW_STREAM_WINDOW
+        self, key: bytes, now_ts: TimestampSource | None = None, *, window: int = NEW_STREAM_WINDOW,
+        max_streams: int = MAX_STREAMS,
     ) -> None:
         self.key = check_key(key)
+        if max_streams < 1:
+            raise ConfigError(f"max_streams must be >= 1, got {max_streams}")
         self._now: TimestampSource = now_ts or ScenarioTimestamp()
         self._window = window
         self._streams: dict[tuple[int, int, int], int] = {}
+        self._max_streams = max_streams
+        self._idle_from = -1
+        """No stream can be evicted before the receiver's timestamp passes this (a lower
+        bound: the oldest last timestamp plus the window at the last full sweep)."""
+        self.refused_full = 0
+        """New streams refused because the table was full of live streams."""
+        self.evicted = 0
+        """Idle streams evicted to make room."""
 
     @property
     def stream_timestamps(self) -> Mapping[tuple[int, int, int], int]:
@@ -220,9 +248,27 @@ class Verifier:
         stream = (raw[5], raw[6], raw[-13])
         last = self._streams.get(stream)
         if last is None:
-            if ts + self._window < self._now(t_ns):
+            now = self._now(t_ns)
+            if ts + self._window < now:
+                return Verdict.STALE_TIMESTAMP
+            if len(self._streams) >= self._max_streams and not self._evict_idle(now):
+                self.refused_full += 1
                 return Verdict.STALE_TIMESTAMP
         elif ts <= last:
             return Verdict.STALE_TIMESTAMP
         self._streams[stream] = ts
         return Verdict.OK
+
+    def _evict_idle(self, now: int) -> bool:
+        """Drop every stream whose last timestamp is more than the window behind ``now``;
+        True when room was made."""
+        if now <= self._idle_from:
+            return False
+        window = self._window
+        idle = [s for s, last in self._streams.items() if last + window < now]
+        for stream in idle:
+            del self._streams[stream]
+        self.evicted += len(idle)
+        if not idle:
+            self._idle_from = min(self._streams.values()) + window
+        return bool(idle)
