@@ -33,6 +33,7 @@ COMMANDS: tuple[tuple[str, str], ...] = (
     ("router", "tools.cmd_router"),
     ("sweep", "tools.cmd_sweep"),
     ("agent", "tools.cmd_agent"),
+    ("audit", "tools.cmd_audit"),
 )
 
 
