@@ -104,3 +104,39 @@ def test_a_live_signed_agent_behind_the_gcs_relay_is_immune_to_every_case(
     gcs = json.loads((tmp_path / "out" / "uav-1.json").read_text())["gcs"]
     # the hostile requests reached the agent and were refused there, not lost on the way
     assert gcs["refused_unsigned"] >= 5 and gcs["writes"] == 0
+
+
+@pytest.mark.parametrize("flaw, case", [
+    ({"per_peer": True}, "cross-link replay"),
+    ({"accept_unsigned": True}, "unsigned request"),
+])
+def test_flaws_the_naive_endpoint_lacks_are_found_when_added(
+        flaw: dict[str, bool], case: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from tools.reference_endpoint import ReferenceEndpoint
+
+    for flawed in (False, True):
+        endpoint = ReferenceEndpoint(("127.0.0.1", 0), bytes(range(32)),
+                                     **(flaw if flawed else {}))
+        stop = threading.Event()
+        server = threading.Thread(target=endpoint.serve, args=(stop.is_set,))
+        server.start()
+        try:
+            status, report = _audit(capsys, "--target", f"udp:127.0.0.1:{endpoint.address[1]}",
+                                    "--signing-key", KEY_HEX, "--timeout", "0.3",
+                                    "--case", case)
+        finally:
+            stop.set()
+            server.join(timeout=5)
+            endpoint.close()
+        assert _results(report) == {case: "vulnerable" if flawed else "immune"}, report
+        assert status == (1 if flawed else 0)
+
+
+def test_a_silent_target_is_inconclusive_not_immune(capsys: pytest.CaptureFixture[str]) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as mute:  # bound, never answers
+        mute.bind(("127.0.0.1", 0))
+        status, report = _audit(capsys, "--target", f"udp:127.0.0.1:{mute.getsockname()[1]}",
+                                "--signing-key", KEY_HEX, "--timeout", "0.2")
+    assert status == 1 and not report["immune"]
+    assert set(_results(report).values()) == {"inconclusive"}
+    assert "genuine requests not all obeyed" in report["cases"][0]["evidence"]

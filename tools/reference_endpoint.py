@@ -10,6 +10,12 @@ stores a new stream's timestamp before it verifies the signature, and never adva
 known stream's), which is what it is for: ``mavguard audit`` must find them. Never use it
 as a real endpoint.
 
+Two options add flaws of other implementations, so that the cases that pymavlink passes
+can be shown to find them: ``--per-peer`` keeps one ``MAVLink`` object per UDP source,
+hence one replay table per link (the C library's per-channel state: cross-link replay,
+mavlink/mavlink #1619); ``--accept-unsigned`` obeys unsigned frames
+(``allow_unsigned_callback``), as a relay that forwards or re-signs them does.
+
 It prints ``listening on udp:HOST:PORT`` (the bound port when 0 was asked) and serves
 until SIGTERM, Ctrl-C or ``--duration``.
 """
@@ -36,18 +42,39 @@ PARAMS = (("REF_ALPHA", 1.0), ("REF_BETA", 2.0), ("REF_GAMMA", 3.0), ("REF_DELTA
 class ReferenceEndpoint:
     """The naive endpoint on one bound UDP socket (module docstring)."""
 
-    def __init__(self, address: tuple[str, int], key: bytes | None, sysid: int = 1) -> None:
+    def __init__(self, address: tuple[str, int], key: bytes | None, sysid: int = 1, *,
+                 per_peer: bool = False, accept_unsigned: bool = False) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(address)
         self.sock.settimeout(0.1)
-        self.mav = codec.new_mavlink(sysid, 1)
-        self.mav.robust_parsing = True
-        if key is not None:  # as mavutil's setup_signing: the clock's timestamp to start
-            self.mav.signing.secret_key = key
-            self.mav.signing.sign_outgoing = True
-            self.mav.signing.link_id = 0
-            self.mav.signing.timestamp = timestamp_from_unix_ns(time.time_ns())
+        self.sysid = sysid
+        self.key = key
+        self.per_peer = per_peer
+        self.accept_unsigned = accept_unsigned
+        self.mav = self._new_mav()
+        self._peers: dict[Any, Any] = {}
         self.answered = 0
+
+    def _new_mav(self) -> Any:
+        mav = codec.new_mavlink(self.sysid, 1)
+        mav.robust_parsing = True
+        if self.key is not None:  # as mavutil's setup_signing: the clock's timestamp to start
+            mav.signing.secret_key = self.key
+            mav.signing.sign_outgoing = True
+            mav.signing.link_id = 0
+            mav.signing.timestamp = timestamp_from_unix_ns(time.time_ns())
+            if self.accept_unsigned:
+                mav.signing.allow_unsigned_callback = lambda _mav, _msgid: True
+        return mav
+
+    def mav_for(self, source: Any) -> Any:
+        """The ``MAVLink`` object that parses ``source``'s datagrams."""
+        if not self.per_peer:
+            return self.mav
+        mav = self._peers.get(source)
+        if mav is None:
+            mav = self._peers[source] = self._new_mav()
+        return mav
 
     @property
     def address(self) -> tuple[str, int]:
@@ -64,19 +91,20 @@ class ReferenceEndpoint:
                 continue
             except OSError:
                 continue
+            mav = self.mav_for(source)
             try:
-                msgs = self.mav.parse_buffer(data) or []
+                msgs = mav.parse_buffer(data) or []
             except Exception:  # noqa: BLE001 - pymavlink raising on junk must not stop it
                 continue
             for msg in msgs:
                 for answer in self.answers(msg):
-                    self.sock.sendto(bytes(answer.pack(self.mav)), source)
+                    self.sock.sendto(bytes(answer.pack(mav)), source)
                     self.answered += 1
 
     def answers(self, msg: Any) -> list[Any]:
         """What the endpoint sends back for ``msg`` (nothing unless it is for it)."""
         kind = msg.get_type()
-        if getattr(msg, "target_system", None) not in (0, self.mav.srcSystem):
+        if getattr(msg, "target_system", None) not in (0, self.sysid):
             return []
         if kind == "PARAM_REQUEST_READ":
             index = int(msg.param_index)
@@ -106,6 +134,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="64 hex digits or a passphrase (SHA-256); none: no signing")
     parser.add_argument("--sysid", type=int, default=1)
     parser.add_argument("--duration", type=float, default=None, metavar="S")
+    parser.add_argument("--per-peer", action="store_true",
+                        help="one pymavlink parser (replay table) per UDP source")
+    parser.add_argument("--accept-unsigned", action="store_true",
+                        help="obey unsigned frames (allow_unsigned_callback)")
     args = parser.parse_args(argv)
     from attacks.endpoints import parse_udp
     from attacks.proxy import signing_from_hex
@@ -118,7 +150,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not 1 <= args.sysid <= 254:
             raise ConfigError(f"--sysid must be 1..254, got {args.sysid}")
         endpoint = ReferenceEndpoint((host, port), signing.key if signing else None,
-                                     args.sysid)
+                                     args.sysid, per_peer=args.per_peer,
+                                     accept_unsigned=args.accept_unsigned)
     except (ConfigError, OSError) as exc:
         print(f"reference_endpoint: error: {exc}", file=sys.stderr)
         return 2

@@ -18,7 +18,6 @@ Two probes tell "obeyed" from "not obeyed":
 
 from __future__ import annotations
 
-import os
 import select
 import socket
 import time
@@ -157,6 +156,7 @@ class Target:
                 self.close()
                 raise ConfigError(f"--target {uri}: cannot listen there ({exc})") from None
         self.listen_address = self.main.getsockname() if mode == "udpin" else None
+        self._expect: int | None = None
         self._scanner = {self.main.fileno(): codec.FrameScanner(),
                          self.other.fileno(): codec.FrameScanner()}
 
@@ -194,8 +194,11 @@ class Target:
             pass
 
     def ask(self, request: bytes, *, other: bool = False) -> Answer:
-        """Send ``request`` and wait up to the timeout for the probe's answer."""
+        """Send ``request`` and wait up to the timeout for the probe's answer (for a
+        parameter read that decodes, the PARAM_VALUE of the index it asked for: a late
+        answer to an earlier read is not taken for this one's)."""
         self.drain()
+        self._expect = _asked_index(request) if self.probe == "param" else None
         start = time.monotonic()
         (self.send_other if other else self.send)(request)
         deadline = start + self.timeout_s
@@ -232,7 +235,8 @@ class Target:
                 continue
             if self.probe == "param" and it.msgid == _PARAM_VALUE:
                 msg = codec.decode_frame(it.raw)
-                out.append((True, f"PARAM_VALUE {msg.param_id} #{msg.param_index}"))
+                if self._expect is None or msg.param_index == self._expect:
+                    out.append((True, f"PARAM_VALUE {msg.param_id} #{msg.param_index}"))
             elif self.probe == "command" and it.msgid == _COMMAND_ACK:
                 msg = codec.decode_frame(it.raw)
                 if msg.command == _REQUEST_MESSAGE and msg.target_system in (0, AUDITOR_SYSID):
@@ -240,6 +244,13 @@ class Target:
         return out
 
 
-def random_bytes(n: int, rng: Any) -> bytes:
-    """``n`` bytes of ``rng`` (a ``random.Random``), or of the OS when ``rng`` is None."""
-    return os.urandom(n) if rng is None else bytes(rng.getrandbits(8) for _ in range(n))
+def _asked_index(request: bytes) -> int | None:
+    """The ``param_index`` a PARAM_REQUEST_READ frame asks for (None: not one that decodes)."""
+    try:
+        msg = codec.decode_frame(request)
+    except Exception:  # noqa: BLE001 - a malformed request of a hostile case
+        return None
+    if msg.get_type() != "PARAM_REQUEST_READ":
+        return None
+    return int(msg.param_index)
+
