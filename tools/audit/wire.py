@@ -53,7 +53,7 @@ def parse_target(uri: str) -> tuple[str, str, int]:
     if (mode not in ("udp", "udpin") or not sep or not sep2 or not host
             or not port_text.isdigit() or not 0 <= int(port_text) <= 65535):
         raise ConfigError(f"--target must be udp:HOST:PORT or udpin:HOST:PORT, got {uri!r}")
-    if mode == "udp" and int(port_text) == 0:
+    if int(port_text) == 0:
         raise ConfigError(f"--target {uri}: port must be 1..65535, got 0")
     return mode, host.removeprefix("[").removesuffix("]"), int(port_text)
 
