@@ -79,6 +79,8 @@ def test_the_naive_pymavlink_reference_is_found_poisonable(
 def test_a_live_signed_agent_behind_the_gcs_relay_is_immune_to_every_case(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     table = scenario_table(load_scenario("hexagon"))
+    # unset optional vehicle keys (None) are absent in a scenario file
+    table["vehicle"] = {k: v for k, v in table["vehicle"].items() if v is not None}
     table["swarm"].update(agents=2, graph="complete", formation="line")
     table["monitor"]["enabled"] = False
     table.update(clock="realtime", transport="udp", rate_hz=20, duration_s=12.0)
