@@ -40,12 +40,15 @@ def _without_timings(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def test_quick_battery_on_a_local_cluster_gives_the_table_of_jobs(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    from tools.battery import load_battery
+
+    runs = len(load_battery("quick").runs)
     docs, tables, heads = {}, {}, {}
     for name, how in (("jobs", ["--jobs", "2"]), ("cluster", ["--cluster", "local:2"])):
         out = tmp_path / name
         assert main(["sweep", "--battery", "quick", *how, "--out", str(out)]) == 0
         printed = capsys.readouterr().out.splitlines()
-        assert printed[0].startswith("battery quick: 27 runs in ")
+        assert printed[0].startswith(f"battery quick: {runs} runs in ")
         heads[name] = printed[0]
         tables[name] = printed[1:-1]  # without the wall time line and the "wrote" line
         docs[name] = json.loads((out / "sweep.json").read_text())
@@ -53,7 +56,7 @@ def test_quick_battery_on_a_local_cluster_gives_the_table_of_jobs(
     assert tables["cluster"] == tables["jobs"] and len(tables["jobs"]) > 20
     assert format_table(docs["cluster"]["summary"]) == format_table(docs["jobs"]["summary"])
     assert _without_timings(docs["cluster"]["runs"]) == _without_timings(docs["jobs"]["runs"])
-    assert docs["cluster"]["summary"]["error_count"] == 0 and len(docs["cluster"]["runs"]) == 27
+    assert docs["cluster"]["summary"]["error_count"] == 0 and len(docs["cluster"]["runs"]) == runs
 
 
 @pytest.mark.slow
