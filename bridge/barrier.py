@@ -107,18 +107,20 @@ def decode(data: bytes, key: bytes = b"") -> HostMarker | None:
     return HostMarker(host, tick, tuple(marks))
 
 
-def covered(marker: HostMarker, receivers: Iterable[int]) -> dict[int, list[int]]:
+def covered(marker: HostMarker, receivers: Iterable[int]) -> dict[int, frozenset[int]]:
     """Per receiving agent: the senders of ``marker`` it need not wait for (they sent it
     nothing for the tick), to hand to ``AgentLoop.host_mark``."""
-    quiet = [m for m in marker.marks if not m.wide]
+    quiet = frozenset(m.agent for m in marker.marks if not m.wide)
     to: dict[int, set[int]] = {}
-    for m in quiet:
-        for r in m.recipients:
-            to.setdefault(r, set()).add(m.agent)
+    for m in marker.marks:
+        if not m.wide:
+            for r in m.recipients:
+                to.setdefault(r, set()).add(m.agent)
     out = {}
     for r in receivers:
         got = to.get(r)
-        out[r] = [m.agent for m in quiet if m.agent != r and (got is None or m.agent not in got)]
+        mine = quiet - got if got else quiet
+        out[r] = mine - {r} if r in mine else mine
     return out
 
 

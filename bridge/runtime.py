@@ -1052,16 +1052,24 @@ class AgentLoop:
         deterministic barrier), the current neighbours in realtime. An agent has passed it
         when its marker of ``tick`` (or a later one) is in, or when its host said it passed
         the tick without sending this agent anything (:meth:`host_mark`)."""
-        if self.clock.realtime:
-            pool: Iterable[int] = self.core.supervisor.neighbours
-        else:
-            covered = self._covered.get(tick)
-            pool = [i for i in self.others if i not in covered] if covered else self.others
-            if self.gaps:
-                pool = [i for i in pool if not self._in_gap(i, tick)]
         marker = self._marker
-        silent = self._silent
-        return [i for i in pool if i not in silent and marker.get(i, -1) < tick]
+        if self.clock.realtime:
+            silent = self._silent
+            return [i for i in self.core.supervisor.neighbours
+                    if i not in silent and marker.get(i, -1) < tick]
+        # set differences first (C speed): once the hosts' markers are in, what is left to
+        # look at one by one is the few senders that sent this agent frames
+        rest = self._members
+        covered = self._covered.get(tick)
+        if covered:
+            rest = rest - covered
+        if self._silent:
+            rest = rest - self._silent
+        pool = [i for i in rest if marker.get(i, -1) < tick]
+        if self.gaps:
+            pool = [i for i in pool if not self._in_gap(i, tick)]
+        pool.sort()
+        return pool
 
     def _in_gap(self, agent: int, tick: int) -> bool:
         """Whether a planned fault keeps ``agent`` from sending at ``tick`` (lockstep: the

@@ -70,7 +70,7 @@ def test_covered_leaves_out_what_was_sent_to_the_receiver() -> None:
     got = barrier.covered(_marker(), [1, 2, 3, 5])
     # 4 sent to 3 and 5; 5 sent swarm-wide frames (its own marker reached everybody);
     # 6 sent to 5 and 1: those receivers wait for the real markers
-    assert got == {1: [4], 2: [4, 6], 3: [6], 5: []}
+    assert got == {1: {4}, 2: {4, 6}, 3: {6}, 5: set()}
 
 
 def _run(scenario: str, transport: str, per_process: int, out: Path) -> dict:
