@@ -131,7 +131,7 @@ class AgentCore:
     @property
     def monitor_lag(self) -> int:
         """Ticks the monitor runs behind the control (0: same tick; realtime: see
-        ``bridge.runtime.LaggedMonitor``)."""
+        ``bridge.protocol.LaggedMonitor``)."""
         return self.supervisor.monitor_lag
 
     @property

@@ -301,7 +301,7 @@ DECODERS: Mapping[int, _Decoder] = _FULL
 """``msgid -> decode(raw, plen, flags, seq, sysid, compid)``: :func:`decode_payload`
 without the lookup, for every message id of the dialect (built on first use)."""
 VIEW_DECODERS: Mapping[int, _Decoder] = _VIEWS
-""":data:`DECODERS` for readers of fields only (``bridge.runtime.InputAssembler``): the
+""":data:`DECODERS` for readers of fields only (``bridge.protocol.InputAssembler``): the
 messages whose constructor only stores its arguments and that have no char array come out
 as a :class:`MessageView` (a tuple of the same field values, readable by name, with
 ``get_type``, ``id`` and ``msgname``; no header, buffer, CRC or signed flag); the others

@@ -45,7 +45,7 @@ GCS_ONLY_MSGIDS = frozenset({*(msgid for msgid, _, _ in STREAMS),
                              dialect.MAVLINK_MSG_ID_MISSION_COUNT,
                              dialect.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL})
 """Messages an agent sends only for a ground station (telemetry and answers): the other
-agents neither check nor decode them (``bridge.runtime.uses_frame``)."""
+agents neither check nor decode them (``bridge.protocol.uses_frame``)."""
 MAX_PENDING = 512
 """Answers queued for the next broadcast at most (a flood of requests is cut here and
 counted in ``dropped``)."""

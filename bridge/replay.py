@@ -4,7 +4,7 @@ For every agent id of the scenario a fresh :class:`agents.supervisor.Supervisor`
 and a fresh :class:`bridge.link.Link` (with the scenario's signing key) are
 built. The capture is read sequentially in file (= log-time) order; per agent
 and tick the recorded ``/uav/{id}/rx`` frames go through ``Link.receive`` and
-the same :class:`bridge.runtime.InputAssembler` as live, and the agent's own
+the same :class:`bridge.protocol.InputAssembler` as live, and the agent's own
 believed state comes from ``/uav/{id}/state`` (recorded at the tick's log
 time, the value the live supervisor used). A tick is stepped once the log
 time moves past it. A truncated capture replays up to its cut (the last,
@@ -44,15 +44,7 @@ from bridge.codec import STX, report_from_message
 from bridge.framing import VIEW_DECODERS
 from bridge.gcs import GCS_ONLY_MSGIDS
 from bridge.mcap_io import Handler, dispatch_selected
-from bridge.recorder import (
-    CaptureContents,
-    CaptureError,
-    read_capture,
-    state_from_json,
-    topic_agent,
-    topic_family,
-)
-from bridge.runtime import (
+from bridge.protocol import (
     MSGID_TICK,
     SWARM_WIDE_MSGIDS,
     accusation_row,
@@ -60,6 +52,14 @@ from bridge.runtime import (
     decision_row,
     removal_row,
     uses_frame,
+)
+from bridge.recorder import (
+    CaptureContents,
+    CaptureError,
+    read_capture,
+    state_from_json,
+    topic_agent,
+    topic_family,
 )
 
 
@@ -166,7 +166,7 @@ class _AgentReplayer:
 
     Mirrors ``bridge.runtime.AgentLoop.consume_and_step``: every frame recorded
     on ``/uav/{id}/rx`` at tick k that the live agent checked (not a barrier
-    marker, and :func:`bridge.runtime.uses_frame`) goes through
+    marker, and :func:`bridge.protocol.uses_frame`) goes through
     ``Link.receive_views(frame, t_ns)`` and ``InputAssembler.feed(..., k)`` as
     :func:`_replay_group` reads it (the supervisor has stepped tick k-1, so its
     neighbours are those of the live consume of tick k); the rest is counted
@@ -184,7 +184,7 @@ class _AgentReplayer:
     ) -> None:
         from agents.supervisor import Supervisor
         from bridge.link import Link
-        from bridge.runtime import monitor_inputs
+        from bridge.protocol import monitor_inputs
 
         self.agent_id = agent_id
         self.rate_hz = scenario.rate_hz
@@ -555,7 +555,7 @@ def _replay_group(
     moves past the current tick, so the order of events is that of one loop over the
     file in log-time order. Without ``on_frame``, a chunk located through its indexes
     is taken whole (:meth:`_ChunkLoop.run`): the frames an agent does not check (barrier
-    markers, :func:`bridge.runtime.uses_frame`) are told apart with numpy and never
+    markers, :func:`bridge.protocol.uses_frame`) are told apart with numpy and never
     reach Python, the states are parsed together; other chunks go through the
     per-message handlers, which do the same one message at a time.
     """
@@ -777,7 +777,7 @@ class _ChunkLoop:
     ``on_chunk``), with the effect of the per-message handlers of :func:`_replay_group`.
 
     The header bytes of every rx frame are read with numpy; a frame is *used* by its
-    agent unless it is a barrier marker or :func:`bridge.runtime.uses_frame` says no for
+    agent unless it is a barrier marker or :func:`bridge.protocol.uses_frame` says no for
     the agent's current neighbours. Only the used frames and the states are visited in
     Python, in file order; the truth bodies are appended at once (they are only parsed
     at the end). When a step changes an agent's neighbours (a removal), the rest of the

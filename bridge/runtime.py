@@ -58,15 +58,30 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
-from agents.core import AgentCore, MonitorInputs, TickInputs
-from agents.errors import CodecError
-from agents.events import Accusation
-from agents.held import HeldLedger
-from bridge import barrier, codec
-from bridge.clock import Clock, LockstepClock
+from agents.core import AgentCore, TickInputs
+from bridge import codec
+from bridge.clock import Clock
+from bridge.framing import HEADER_LEN, IFLAG_SIGNED, SIGNATURE_LEN
 from bridge.gcs import GCS_ONLY_MSGIDS, GcsServices
 from bridge.link import Link
 from bridge.params import apply_write
+from bridge.protocol import (
+    MAX_BATCH_BYTES,
+    MIN_FRAME,
+    MSGID_STATE,
+    MSGID_TICK,
+    REALTIME_MONITOR_LAG,
+    SWARM_WIDE_MSGIDS,
+    accusation_row,
+    alarm_row,
+    decision_row,
+    frame_sysid,
+    monitor_inputs,
+    outbound_messages,
+    payload_u32,
+    removal_row,
+    uses_frame,
+)
 from bridge.recorder import (
     ATTACK_TOPIC,
     GRAPH_TOPIC,
@@ -78,542 +93,6 @@ from bridge.recorder import (
 from bridge.stages import Chain, Stage
 from bridge.telemetry import agent_system_status
 from bridge.transport.base import Transport
-
-MSGID_TICK = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK
-MSGID_STATE = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
-SWARM_WIDE_MSGIDS = frozenset({codec.dialect.MAVLINK_MSG_ID_MAVGUARD_ACCUSATION,
-                               codec.dialect.MAVLINK_MSG_ID_MAVGUARD_GRAPH,
-                               codec.dialect.MAVLINK_MSG_ID_MAVGUARD_HELD})
-"""Messages every agent decodes from every sender (the rest only from its neighbours)."""
-FANOUT_ALL_MSGIDS = SWARM_WIDE_MSGIDS | {MSGID_TICK}
-"""What a sparse fan-out sends to agents that are not neighbours in a tick with swarm-wide
-messages: those messages and the tick's marker after them (so the receiver knows the
-tick's frames are complete). In a tick without any, non-neighbours get nothing from the
-agent: its host's marker (:mod:`bridge.barrier`) tells them it has passed the tick."""
-_SIGNED = 0x01
-_HEADER_LEN = 10
-_MIN_FRAME = _HEADER_LEN + 2  # header + CRC, empty payload
-_SIGNATURE_LEN = codec.SIGNATURE_LEN
-MAX_BATCH_BYTES = 32 * 1024
-"""Largest transport message the runtime builds from a tick's frames."""
-
-
-# --------------------------------------------------------------------------- frame peeking
-
-
-def frame_sysid(frame: bytes) -> int:
-    """Sender sysid of a MAVLink 2 frame (0 when the bytes are no v2 header)."""
-    return frame[5] if len(frame) >= _HEADER_LEN and frame[0] == codec.STX else 0
-
-
-def frame_msgid(frame: bytes) -> int:
-    """Message id of a MAVLink 2 frame (-1 when the bytes are no v2 header)."""
-    if len(frame) < _HEADER_LEN or frame[0] != codec.STX:
-        return -1
-    return frame[7] | (frame[8] << 8) | (frame[9] << 16)
-
-
-def _payload_u32(frame: bytes) -> int:
-    """First uint32 of the payload (MAVGUARD_TICK.tick, LOCAL_POSITION_NED.time_boot_ms).
-
-    MAVLink 2 strips trailing zero bytes of the payload, so pad before reading.
-    """
-    plen = frame[1]
-    head = frame[_HEADER_LEN : _HEADER_LEN + min(plen, 4)]
-    return int.from_bytes(head.ljust(4, b"\0"), "little")
-
-
-def split_frames(data: bytes) -> list[bytes]:
-    """The MAVLink 2 frames of one transport message (a tick's frames travel together).
-
-    Whatever does not parse as a complete v2 frame comes out as one trailing
-    chunk (the link counts it as malformed).
-    """
-    n = len(data)
-    if n >= _MIN_FRAME and data[0] == codec.STX:
-        total = _MIN_FRAME + data[1] + (codec.SIGNATURE_LEN if data[2] & _SIGNED else 0)
-        if total == n:
-            return [data]
-    out = []
-    off = 0
-    while off < n:
-        if n - off >= _MIN_FRAME and data[off] == codec.STX:
-            total = _MIN_FRAME + data[off + 1] + (codec.SIGNATURE_LEN if data[off + 2] & _SIGNED
-                                                  else 0)
-            if off + total <= n:
-                out.append(data[off:off + total])
-                off += total
-                continue
-        out.append(data[off:])
-        break
-    return out
-
-
-def uses_frame(frame: bytes, members: frozenset[int], neighbours: frozenset[int]) -> bool:
-    """Whether an agent checks and decodes this delivered (non-marker) frame.
-
-    The state/report/alert frames of swarm ``members`` that are not
-    ``neighbours`` carry nothing the step uses; accusations and graph changes
-    (:data:`SWARM_WIDE_MSGIDS`) are used from every sender; what members send only
-    for a ground station (:data:`bridge.gcs.GCS_ONLY_MSGIDS`) from none. Bytes that
-    are no v2 header are used (the link counts them as malformed). The live runtime
-    and replay share this rule.
-    """
-    if len(frame) < _HEADER_LEN or frame[0] != codec.STX:
-        return True
-    sysid = frame[5]
-    if sysid not in members:
-        return True
-    msgid = frame[7] | (frame[8] << 8) | (frame[9] << 16)
-    return (sysid in neighbours and msgid not in GCS_ONLY_MSGIDS) or msgid in SWARM_WIDE_MSGIDS
-
-
-def marker_tick(frame: bytes) -> int | None:
-    """Tick of a MAVGUARD_TICK frame, None for any other frame."""
-    return _payload_u32(frame) if frame_msgid(frame) == MSGID_TICK else None
-
-
-# --------------------------------------------------------------------------- input assembly
-
-
-@dataclass(frozen=True)
-class Collected:
-    """What :meth:`InputAssembler.collect` hands to ``AgentCore.step`` for one tick.
-
-    Attributes
-    ----------
-    tick : int
-    neighbour_states : {sysid: (n,) float64}
-        Newest state of each neighbour consumed by this tick (held if not fresh).
-    fresh : {sysid: bool}
-        True when that state is the neighbour's tick-``tick`` state.
-    neighbour_reports : {sysid: agents.events.Report}
-        Newest monitor report of each neighbour.
-    accusations : tuple of agents.events.Accusation
-        Accusations consumed since the previous collect, sorted (tick, accuser, suspect).
-    missing : tuple of int
-        Neighbours with no fresh state this tick.
-    """
-
-    tick: int
-    neighbour_states: Mapping[int, NDArray[np.float64]]
-    fresh: Mapping[int, bool]
-    neighbour_reports: Mapping[int, Any]
-    accusations: tuple[Any, ...]
-    missing: tuple[int, ...]
-
-
-_new = object.__new__
-_set = object.__setattr__
-
-MAX_PENDING_CORRECTION_TICKS = 64
-"""Ticks of received MAVGUARD_HELD kept ahead of the lagged monitor (a few are real; more
-are junk, and the furthest ones are dropped)."""
-
-
-class InputAssembler:
-    """Pure bookkeeping of what one agent received, tick by tick.
-
-    Feed it decoded messages with the tick they were consumed in (live runtime
-    and replay alike); :meth:`collect` returns the step inputs. Nothing here
-    reads a clock or depends on arrival timing beyond the ``consumed_tick``
-    given, so the same feed gives the same inputs.
-
-    Parameters
-    ----------
-    agent_id : int
-        The receiving agent (its own frames are ignored).
-    neighbours : sequence of int, optional
-        Default neighbours of :meth:`collect` (the caller passes the current
-        ones after a graph change).
-    rate_hz : float
-        Control rate (maps ``time_boot_ms`` back to ticks).
-    axes : int
-        2 or 3.
-    history : int
-        Ticks of stamped states kept per sender (a lagged monitor); 0: newest only.
-    report_of : callable, optional
-        ``(sender, MAVGUARD_MONITOR message) -> agents.events.Report``; default
-        :func:`bridge.codec.report_from_message` (replay passes it memoised).
-    """
-
-    def __init__(self, agent_id: int, neighbours: Iterable[int] = (), *, rate_hz: float,
-                 axes: int, history: int = 0,
-                 report_of: Callable[[int, Any], Any] = codec.report_from_message) -> None:
-        self.agent_id = agent_id
-        self.report_of = report_of
-        """How a MAVGUARD_MONITOR becomes a Report (see ``report_of``; may be replaced)."""
-        self.neighbours = tuple(neighbours)
-        self.rate_hz = rate_hz
-        self.axes = axes
-        self.history = history
-        """Ticks of states kept per sender for :meth:`state_at` (0: newest only)."""
-        self._state: dict[int, tuple[int, NDArray[np.float64]]] = {}
-        self._hist: dict[int, dict[int, NDArray[np.float64]]] = {}
-        self._du: dict[int, dict[int, NDArray[np.float64]]] = {}
-        self._du_done = -1
-        self._late_du: list[int] = []
-        self.late_corrections = 0
-        """MAVGUARD_HELD messages that arrived after their tick had been corrected."""
-        self.bad_content = 0
-        """Accepted frames whose fields were out of range (see :meth:`feed`)."""
-        self._reports: dict[int, Any] = {}
-        self._accusations: list[Any] = []
-        self.statustext: list[tuple[int, int, str]] = []
-        """(consumed tick, sender, text) of received STATUSTEXT alerts."""
-        self.graph_changes: list[tuple[int, int, int]] = []
-        """(consumed tick, sender, removed node) of received MAVGUARD_GRAPH messages."""
-        try:
-            codec.tick_from_ms(0, rate_hz)  # the rate check, once
-            self._rate_ok = True
-        except CodecError:
-            self._rate_ok = False
-        self._takers: dict[str, Callable[[int, Any, int], None]] = {
-            "LOCAL_POSITION_NED": self._take_state,
-            "MAVGUARD_HELD": self._take_held,
-            "MAVGUARD_MONITOR": self._take_monitor,
-            "MAVGUARD_ACCUSATION": self._take_accusation,
-            "MAVGUARD_GRAPH": self._take_graph,
-            "STATUSTEXT": self._take_statustext,
-        }
-        """Message type -> what :meth:`feed` does with it (the others are not used)."""
-
-    def feed(self, sysid: int, msg: Any, consumed_tick: int) -> None:
-        """Take one decoded message from sender ``sysid`` consumed in ``consumed_tick``.
-
-        ``msg`` is a pymavlink message or a :class:`bridge.framing.MessageView` (only
-        its fields and ``get_type()`` are read). A message whose fields are out of range
-        (an outcome or class that does not exist, more residuals than the message holds:
-        a CRC-valid frame from a faulty or hostile sender) is counted in
-        ``bad_content`` and ignored, never raised.
-        """
-        if sysid == self.agent_id or sysid == 0:
-            return
-        take = self._takers.get(msg.get_type())
-        if take is None:
-            return  # a message the step does not use
-        try:
-            take(sysid, msg, consumed_tick)
-        except CodecError:
-            self.bad_content += 1
-
-    def _take_state(self, sysid: int, msg: Any, consumed_tick: int) -> None:
-        if self._rate_ok:  # codec.tick_from_ms without its per-call rate check
-            tick = round(msg.time_boot_ms * self.rate_hz / 1000)
-        else:  # a rate tick_from_ms refuses: it raises (counted in bad_content)
-            tick = codec.tick_from_ms(msg.time_boot_ms, self.rate_hz)
-        state = codec.state_from_message(msg, self.axes)
-        held = self._state.get(sysid)
-        if held is None or tick >= held[0]:  # newest by stamp; a tie: the later frame
-            self._state[sysid] = (tick, state)
-        if self.history:
-            hist = self._hist.setdefault(sysid, {})
-            hist[tick] = state
-            if len(hist) > 2 * self.history:
-                newest = max(hist)
-                for old in [t for t in hist if t < newest - self.history]:
-                    del hist[old]
-
-    def _take_held(self, sysid: int, msg: Any, consumed_tick: int) -> None:
-        if not self.history:  # only a lagged monitor uses them
-            return
-        info_h = codec.held_from_message(msg, self.axes)
-        if info_h.tick <= self._du_done:
-            self.late_corrections += 1
-            self._late_du.append(sysid)
-        else:
-            self._du.setdefault(info_h.tick, {})[sysid] = np.array(info_h.du)
-            if len(self._du) > MAX_PENDING_CORRECTION_TICKS:  # junk far in the future
-                del self._du[max(self._du)]
-
-    def _take_monitor(self, sysid: int, msg: Any, consumed_tick: int) -> None:
-        report = self.report_of(sysid, msg)
-        held_report = self._reports.get(sysid)
-        if held_report is None or report.tick >= held_report.tick:
-            self._reports[sysid] = report
-
-    def _take_accusation(self, sysid: int, msg: Any, consumed_tick: int) -> None:
-        info = codec.accusation_from_message(msg)
-        # the sender is the sysid of the frame (MAVLink has no other identity)
-        self._accusations.append(Accusation(accuser=sysid, suspect=info.suspect,
-                                            tick=info.tick))
-
-    def _take_graph(self, sysid: int, msg: Any, consumed_tick: int) -> None:
-        info_g = codec.graph_from_message(msg)
-        self.graph_changes.append((consumed_tick, sysid, info_g.removed))
-
-    def _take_statustext(self, sysid: int, msg: Any, consumed_tick: int) -> None:
-        self.statustext.append((consumed_tick, sysid, codec.statustext_from_messages([msg])))
-
-    def add(self, received: Iterable[Any], consumed_tick: int = -1) -> None:
-        """Feed ``bridge.link.ReceivedMessage`` items (``.sysid``, ``.msg``)."""
-        for rm in received:
-            self.feed(rm.sysid, rm.msg, consumed_tick)
-
-    def state_tick(self, sysid: int) -> int | None:
-        """Stamp (tick) of the newest state held for ``sysid``."""
-        held = self._state.get(sysid)
-        return None if held is None else held[0]
-
-    def state_at(self, sysid: int, tick: int) -> NDArray[np.float64] | None:
-        """State of ``sysid`` stamped ``tick`` (needs ``history``), or None."""
-        hist = self._hist.get(sysid)
-        return None if hist is None else hist.get(tick)
-
-    def states_at(self, tick: int, neighbours: Iterable[int]
-                  ) -> tuple[dict[int, NDArray[np.float64]], dict[int, bool]]:
-        """The neighbours' states stamped ``tick`` (fresh) or, where that one never came,
-        the newest older one (not fresh); see :class:`agents.core.MonitorInputs`."""
-        states: dict[int, NDArray[np.float64]] = {}
-        fresh: dict[int, bool] = {}
-        for j in sorted(neighbours):
-            hist = self._hist.get(j, {})
-            value = hist.get(tick)
-            fresh[j] = value is not None
-            if value is None:
-                older = [t for t in hist if t < tick]
-                if older:
-                    value = hist[max(older)]
-            if value is not None:
-                states[j] = value
-        return states, fresh
-
-    def corrections(self, tick: int) -> tuple[dict[int, NDArray[np.float64]], tuple[int, ...]]:
-        """``du`` per sender for tick ``tick`` (MAVGUARD_HELD), and the senders whose
-        ``du`` came too late since the last call; later ones for ``tick`` or before count
-        as late."""
-        got = self._du.pop(tick, {})
-        for t in [t for t in self._du if t < tick]:
-            del self._du[t]
-        self._du_done = max(self._du_done, tick)
-        late = tuple(sorted(set(self._late_du)))
-        self._late_du = []
-        return got, late
-
-    def collect(self, tick: int, neighbours: Iterable[int] | None = None) -> Collected:
-        """Step inputs of ``tick`` for the current ``neighbours``; drains the accusations."""
-        if neighbours is None:
-            neighbours = self.neighbours
-        states: dict[int, NDArray[np.float64]] = {}
-        fresh: dict[int, bool] = {}
-        missing: list[int] = []
-        reports: dict[int, Any] = {}
-        held_state, held_reports = self._state.get, self._reports.get
-        for j in sorted(neighbours):
-            held = held_state(j)
-            if held is None:
-                fresh[j] = False
-                missing.append(j)
-            else:
-                states[j] = held[1]
-                is_fresh = fresh[j] = held[0] == tick
-                if not is_fresh:
-                    missing.append(j)
-            report = held_reports(j)
-            if report is not None:
-                reports[j] = report
-        if self._accusations:
-            accusations = tuple(sorted(self._accusations,
-                                       key=lambda a: (a.tick, a.accuser, a.suspect)))
-            self._accusations = []
-        else:
-            accusations = ()
-        # Collected(...) without the frozen dataclass's per-field object.__setattr__
-        got = _new(Collected)
-        _set(got, "__dict__", {"tick": tick, "neighbour_states": states, "fresh": fresh,
-                               "neighbour_reports": reports, "accusations": accusations,
-                               "missing": tuple(missing)})
-        return got
-
-
-# --------------------------------------------------------------------------- monitor lag
-
-REALTIME_MONITOR_LAG = 6
-"""Ticks a realtime agent's monitor runs behind its control (docs/design.md, "Held data").
-A neighbour's tick-m state is monitored if it comes by tick ``m + lag`` (~6.75 periods
-late). Measured on the 2-core VM, realtime state-to-neighbour latency has p99 45-70 ms
-(2-3.5 periods) and the held inputs are that tail, so a shorter lag leaves many holds
-uncorrected. Decisions keep the time of the data they are about; removal reaches the
-control ``lag`` ticks later."""
-HELD_MARGIN = 2
-"""Ticks a ``MAVGUARD_HELD`` may itself come late: an agent corrects a hold of tick t only
-if the late states are in by tick ``t + lag - margin``, so that its ``MAVGUARD_HELD``
-(sent the tick after) reaches every monitor before it processes tick t+1 (at
-``t + 1 + lag``) even ``margin`` ticks late."""
-
-
-def monitor_lag_for(clock: str) -> int:
-    """The monitor lag of a clock by name: :data:`REALTIME_MONITOR_LAG` or 0 (lockstep)."""
-    return REALTIME_MONITOR_LAG if clock == "realtime" else 0
-
-
-HISTORY_BEYOND_LAG = 3
-"""Ticks of stamped states an assembler keeps beyond the monitor lag (a lagged monitor
-asks for tick ``k - lag``, its ledger for the held ticks since)."""
-
-
-def monitor_inputs(agent_id: int, swarm: SwarmConfig, vehicle: VehicleConfig, rate_hz: float,
-                   lag: int) -> tuple[InputAssembler, LaggedMonitor | None]:
-    """The input side of one agent's step for a monitor lag (0: lockstep, no
-    :class:`LaggedMonitor`); the live runtime and replay build theirs here."""
-    assembler = InputAssembler(agent_id, rate_hz=rate_hz, axes=swarm.axes,
-                               history=lag + HISTORY_BEYOND_LAG if lag else 0)
-    return assembler, (LaggedMonitor(agent_id, swarm, vehicle, lag) if lag else None)
-
-
-class LaggedMonitor:
-    """The lagged monitor inputs of one agent, shared by the runtime and replay.
-
-    At tick ``k`` the control steps on the newest data (``InputAssembler.collect``), and
-    the supervisor on the data of tick ``m = k - lag``: the neighbours' states stamped
-    ``m`` (late ones included), the reports and accusations consumed by now, and the
-    ``du`` corrections of tick ``m - 1`` (others' ``MAVGUARD_HELD`` and its own,
-    :class:`agents.held.HeldLedger`). The agent's own ticks controlled on held data are
-    resolved as soon as the late states come in; :meth:`inputs` returns them for the
-    next broadcast.
-    """
-
-    def __init__(self, agent_id: int, swarm: SwarmConfig, vehicle: VehicleConfig,
-                 lag: int, margin: int = HELD_MARGIN) -> None:
-        if lag < 1:
-            raise ValueError(f"monitor lag must be >= 1, got {lag}")
-        self.agent_id = agent_id
-        self.lag = lag
-        self.margin = max(1, min(margin, lag))
-        self._uncorrected: dict[int, tuple[int, ...]] = {}
-        self.ledger = HeldLedger(agent_id, swarm, vehicle)
-        self._believed: dict[int, NDArray[np.float64]] = {}
-        self.missing = 0
-        """Neighbour states that never came within the lag (monitored as missing)."""
-        self.corrected = 0
-        """``du`` corrections applied (own and received)."""
-        self.uncorrected = 0
-        """Own ticks controlled on held data that could not be corrected in time."""
-
-    def inputs(self, tick: int, got: Collected, assembler: InputAssembler,
-               neighbours: Iterable[int]) -> tuple[MonitorInputs | None,
-                                                   list[tuple[int, NDArray[np.float64]]]]:
-        """Monitor inputs of data tick ``tick - lag`` (None before the first) and the own
-        ``(tick, du)`` newly resolved, to broadcast."""
-        m = tick - self.lag
-        # a hold of tick t is corrected if resolved by t + lag - margin (HELD_MARGIN)
-        expired = self.ledger.expire(m + self.margin, assembler.state_at)
-        self.uncorrected += len(expired)
-        self._uncorrected.update(expired)
-        resolved = self.ledger.resolve(assembler.state_at)
-        if m < 0:
-            return None, resolved
-        own = self._believed.pop(m, None)
-        if own is None:  # nothing recorded for that tick (a replay cut): nothing to step
-            return None, resolved
-        states, fresh = assembler.states_at(m, neighbours)
-        self.missing += sum(1 for v in fresh.values() if not v)
-        corrections, late = assembler.corrections(m - 1)
-        du = self.ledger.take(m - 1)
-        if du is not None:
-            corrections[self.agent_id] = du
-        self.corrected += len(corrections)
-        mon = MonitorInputs(tick=m, own_state=own, neighbour_states=states, fresh=fresh,
-                            neighbour_reports=got.neighbour_reports,
-                            accusations=got.accusations, corrections=corrections,
-                            uncorrected=late, held=self._uncorrected.pop(m, ()))
-        for t in [t for t in self._uncorrected if t < m]:
-            del self._uncorrected[t]
-        return mon, resolved
-
-    def controlled(self, tick: int, believed: NDArray[np.float64], got: Collected,
-                   neighbours: Iterable[int], removed: bool) -> None:
-        """Note tick ``tick``'s control (after its supervisor step: ``neighbours`` and
-        ``removed`` as the control law saw them)."""
-        for t in [t for t in self._believed if t <= tick - self.lag]:
-            del self._believed[t]
-        self._believed[tick] = np.array(believed, dtype=float)
-        if not removed:
-            self.ledger.controlled(tick, believed, got.neighbour_states, got.fresh, neighbours)
-
-
-# --------------------------------------------------------------------------- outbound messages
-
-
-def outbound_messages(agent_id: int, tick: int, believed: NDArray[np.floating], axes: int,
-                      rate_hz: int, last: Any | None, removed_count: int = 0,
-                      held: Sequence[tuple[int, NDArray[np.floating]]] = (),
-                      system_status: int = codec.dialect.MAV_STATE_ACTIVE) -> list[Any]:
-    """The messages of tick ``tick`` (protocol step 1), in sending order.
-
-    Parameters
-    ----------
-    believed : (2 * axes,)
-        Own believed state of tick ``tick``.
-    last : agents.events.SupervisorOutput or None
-        Monitor output of tick ``tick - 1`` (None at tick 0 or with the monitor off).
-    removed_count : int
-        Nodes removed from the graph so far (MAVGUARD_GRAPH.count).
-    held : sequence of (tick, du (axes,))
-        Own ticks controlled on held data whose ``du`` became known since the last
-        broadcast (MAVGUARD_HELD, :class:`LaggedMonitor`).
-    system_status : int
-        ``HEARTBEAT.system_status`` (:func:`bridge.telemetry.system_status`).
-    """
-    msgs: list[Any] = [codec.state_message(believed, axes, tick, rate_hz)]
-    for held_tick, du in held:
-        msgs.append(codec.held_message(held_tick, [float(v) for v in du]))
-    if last is not None:
-        rep = last.report
-        residuals = [(r.suspect, r.statistic, r.threshold) for r in rep.residuals]
-        msgs.append(codec.monitor_message(rep.tick, rep.outcome, rep.candidate or 0,
-                                          bool(rep.ready), residuals[: codec.MAX_SUSPECTS]))
-        if last.accusation is not None:
-            a = last.accusation
-            cls = last.decision.cls if last.decision is not None else "unknown"
-            msgs.append(codec.accusation_message(a.tick, a.accuser, a.suspect, cls))
-        if last.graph_change is not None:
-            g = last.graph_change
-            msgs.append(codec.graph_message(g.tick, g.removed_node, removed_count))
-        for text in _alerts(agent_id, last):
-            msgs.extend(codec.statustext_messages(text))
-    if tick % rate_hz == 0:
-        msgs.append(codec.heartbeat_message(system_status))
-    return msgs
-
-
-def _alerts(agent_id: int, out: Any) -> list[str]:
-    texts = []
-    if out.decision is not None:
-        d = out.decision
-        texts.append(f"UAV-{agent_id}: attack isolated at UAV-{d.suspect} ({d.cls})")
-    if out.alarm is not None:
-        texts.append(f"UAV-{agent_id}: attack detected ({out.alarm.kind})")
-    if out.graph_change is not None:
-        texts.append(f"UAV-{agent_id}: removed UAV-{out.graph_change.removed_node}")
-    return texts
-
-
-# --------------------------------------------------------------------------- summary rows
-
-
-def decision_row(observer: int, d: Any, rate_hz: int) -> dict[str, Any]:
-    """Summary row of an ``agents.events.Decision`` (live summary and replay alike)."""
-    return {"observer": observer, "suspect": int(d.suspect), "tick": int(d.tick),
-            "t_s": d.tick / rate_hz, "class": d.cls}
-
-
-def alarm_row(observer: int, a: Any, rate_hz: int) -> dict[str, Any]:
-    """Summary row of an alarm."""
-    return {"observer": observer, "tick": int(a.tick), "t_s": a.tick / rate_hz, "kind": a.kind}
-
-
-def accusation_row(ac: Any, rate_hz: int) -> dict[str, Any]:
-    """Summary row of an ``agents.events.Accusation``."""
-    return {"accuser": int(ac.accuser), "suspect": int(ac.suspect), "tick": int(ac.tick),
-            "t_s": ac.tick / rate_hz}
-
-
-def removal_row(observer: int, g: Any, rate_hz: int) -> dict[str, Any]:
-    """Summary row of a graph change (one removed node)."""
-    return {"observer": observer, "node": int(g.removed_node), "tick": int(g.tick),
-            "t_s": g.tick / rate_hz}
-
 
 # --------------------------------------------------------------------------- the agent loop
 
@@ -877,13 +356,13 @@ class AgentLoop:
             rest = self._rest
             stx = codec.STX
             # frame_msgid, inlined; the marker goes with the swarm-wide frames, never alone
-            wide = [f for f in batch if len(f) >= _HEADER_LEN and f[0] == stx
+            wide = [f for f in batch if len(f) >= HEADER_LEN and f[0] == stx
                     and (f[7] | (f[8] << 8) | (f[9] << 16)) in SWARM_WIDE_MSGIDS] if rest else []
             self.sent_to = tuple(neighbours)
             self.sent_wide = bool(wide)
             if wide:
                 last = batch[-1]
-                if len(last) >= _HEADER_LEN and last[0] == stx and (
+                if len(last) >= HEADER_LEN and last[0] == stx and (
                         last[7] | (last[8] << 8) | (last[9] << 16)) == MSGID_TICK:
                     wide.append(last)
                 self._set_audience(rest, False)
@@ -990,14 +469,14 @@ class AgentLoop:
             last_marker = -1
             while off < n:
                 rest = n - off
-                if rest >= _MIN_FRAME and item[off] == stx:
-                    end = off + _MIN_FRAME + item[off + 1] + (_SIGNATURE_LEN
-                                                              if item[off + 2] & _SIGNED else 0)
+                if rest >= MIN_FRAME and item[off] == stx:
+                    end = off + MIN_FRAME + item[off + 1] + (
+                        SIGNATURE_LEN if item[off + 2] & IFLAG_SIGNED else 0)
                     if end > n:
                         end = n
                     sysid = item[off + 5]
                     msgid = item[off + 7] | (item[off + 8] << 8) | (item[off + 9] << 16)
-                elif rest >= _HEADER_LEN and item[off] == stx:
+                elif rest >= HEADER_LEN and item[off] == stx:
                     end = n
                     sysid = item[off + 5]
                     msgid = item[off + 7] | (item[off + 8] << 8) | (item[off + 9] << 16)
@@ -1017,8 +496,8 @@ class AgentLoop:
                 if queue is None:  # not a swarm member (junk, a stranger): consumed with everyone
                     queue = queues.setdefault(0, deque())
                 if msgid == MSGID_TICK:
-                    # _payload_u32, inlined (MAVLink 2 trims trailing zero payload bytes)
-                    tick = from_bytes(frame[_HEADER_LEN:_HEADER_LEN + min(frame[1], 4)],
+                    # payload_u32, inlined (MAVLink 2 trims trailing zero payload bytes)
+                    tick = from_bytes(frame[HEADER_LEN:HEADER_LEN + min(frame[1], 4)],
                                       "little")
                     taken.append((queue, frame, msgid, tick))
                     last_marker = tick
@@ -1028,7 +507,7 @@ class AgentLoop:
                     continue
                 taken.append((queue, frame, msgid, -1))
                 if realtime and msgid == MSGID_STATE and size >= 14:
-                    stamp = codec.tick_from_ms(_payload_u32(frame), self.plan.rate_hz)
+                    stamp = codec.tick_from_ms(payload_u32(frame), self.plan.rate_hz)
                     start = self.clock.wall_of(stamp * self.plan.period_ns)  # type: ignore[attr-defined]
                     self.latency.add(self._now_wall() - start)
             due = last_marker if last_marker < ahead else ahead
@@ -1036,6 +515,18 @@ class AgentLoop:
                 queue.append((frame, msgid, mt, due))
             taken.clear()
         return count
+
+    def take_queued(self, sender: int) -> list[tuple[bytes, int, int, int]]:
+        """Take what is queued from ``sender`` out of the FIFO (in-process emulation of a
+        late delivery, :mod:`bridge.inprocess`)."""
+        queue = self._queues[sender]
+        out = list(queue)
+        queue.clear()
+        return out
+
+    def put_back(self, sender: int, entries: Sequence[tuple[bytes, int, int, int]]) -> None:
+        """Put entries taken by :meth:`take_queued` back in front of ``sender``'s FIFO."""
+        self._queues[sender].extendleft(reversed(entries))
 
     def drop_received(self) -> int:
         """A ``silence`` fault: what arrived is lost (counted in :attr:`radio_lost`)."""
@@ -1130,7 +621,7 @@ class AgentLoop:
     def _to_gcs(self, frame: bytes, t_ns: int) -> None:
         """A non-member's frame (a ground station, via ``--gcs``) to the GCS services
         (the link checks and counts it as well); junk without a v2 header is not."""
-        if len(frame) >= _MIN_FRAME and frame[0] == codec.STX and self.gcs is not None:
+        if len(frame) >= MIN_FRAME and frame[0] == codec.STX and self.gcs is not None:
             self.gcs.receive_frame(frame, t_ns)
 
     def _apply_gcs_writes(self, tick: int, t_ns: int) -> None:
@@ -1381,114 +872,9 @@ class StopFlag(Protocol):
     def is_set(self) -> bool: ...
 
 
-def run_swarm_inprocess(scenario: Any, transport: str = "memory",
-                        attacks: Callable[[int], AgentAttacks] | None = None,
-                        out_dir: str | Path | None = None,
-                        late: Callable[[int, int, int], bool] | None = None,
-                        monitor_lag: int | None = None,
-                        ) -> dict[int, dict[str, Any]]:
-    """All agents of ``scenario`` in this process, lockstep, round-robin in one thread.
-
-    Same code path as the agent processes (:class:`AgentLoop`), over
-    :class:`bridge.transport.memory.MemoryTransport`. Returns the per-agent
-    summaries by id. ``attacks(agent_id)`` places the attack stages (the
-    tools layer knows how: ``tools.launcher.attack_placement``).
-
-    ``late(receiver, sender, tick)`` True emulates a realtime deadline miss,
-    deterministically: the sender's tick frames reach the receiver one tick
-    late (held back, then queued before the next tick's), so the receiver
-    steps on held data exactly as a realtime agent whose neighbour missed
-    the consume deadline (``tools/bench_misses.py``). ``monitor_lag`` as in
-    :class:`AgentLoop` (default 0 here: lockstep; give
-    :data:`REALTIME_MONITOR_LAG` to run the realtime monitor).
-    """
-    if transport != "memory":
-        raise ValueError("run_swarm_inprocess runs over the memory transport only")
-    from bridge.transport.memory import MemoryHub
-
-    bus = MemoryHub()
-    period_ns = int(round(1e9 / scenario.rate_hz))
-    loops: list[AgentLoop] = []
-    recorders: list[Any] = []
-    log_dir = None if out_dir is None else Path(out_dir)
-    if log_dir is not None:
-        from bridge.recorder import Recorder, capture_metadata
-
-        # one scenario text and version table for every agent's log
-        metadata = capture_metadata(scenario.name, _toml_text(scenario),
-                                    {"monitor_lag": str(monitor_lag or 0)})
-    try:
-        for agent_id in scenario.swarm.ids:
-            rec = None
-            if log_dir is not None:
-                rec = Recorder(log_dir / f"uav-{agent_id}.mcap", metadata=metadata)
-                recorders.append(rec)
-            endpoint = bus.endpoint(agent_id)
-            loops.append(AgentLoop(AgentPlan.from_scenario(scenario, agent_id),
-                                   transport=endpoint,
-                                   clock=LockstepClock(period_ns),
-                                   attacks=attacks(agent_id) if attacks else None,
-                                   recorder=rec, monitor_lag=monitor_lag,
-                                   audience=_memory_audience(endpoint)))
-        held_back: dict[tuple[int, int], list[tuple[bytes, int, int, int]]] = {}
-        by_id = {loop.id: loop for loop in loops}
-        for tick in range(scenario.ticks):
-            for loop in loops:
-                loop.broadcast(tick)
-            # one host: its marker reaches only its own agents (the sparse fan-out of the
-            # agent processes: neighbours get every frame, the others swarm-wide ones)
-            own = barrier.HostMarker(0, tick, barrier.marks_of(loops))
-            for agent, senders in barrier.covered(own, by_id).items():
-                by_id[agent].host_mark(tick, senders)
-            for loop in loops:
-                loop.pump(0.0)
-                if late is not None:
-                    _delay_frames(loop, tick, late, held_back)
-                waiting = loop.waiting_for(tick)
-                if waiting:
-                    loop.give_up_on(waiting, tick)
-                loop.consume_and_step(tick)
-        return {loop.id: loop.summary() for loop in loops}
-    finally:
-        for rec in recorders:
-            rec.close()
-        for loop in loops:
-            loop.transport.close()
-
-
-def _memory_audience(endpoint: Any) -> Callable[[Sequence[int], bool], None]:
-    """The sparse fan-out (``AgentLoop(audience=...)``) over a memory endpoint."""
-
-    def audience(ids: Sequence[int], relay: bool) -> None:
-        endpoint.set_audience(ids)
-
-    return audience
-
-
-def _delay_frames(loop: AgentLoop, tick: int, late: Callable[[int, int, int], bool],
-                  held_back: dict[tuple[int, int], list[tuple[bytes, int, int, int]]]) -> None:
-    """Last tick's late frames go back in front of this tick's; this tick's late ones wait."""
-    for sender in loop.others:
-        queue = loop._queues[sender]
-        earlier = held_back.pop((loop.id, sender), None)
-        if earlier:
-            queue.extendleft(reversed(earlier))
-        if late(loop.id, sender, tick) and queue:
-            held_back[(loop.id, sender)] = list(queue)
-            queue.clear()
-
-
-def _toml_text(scenario: Any) -> str:
-    """The scenario's TOML text for the capture metadata (``tools.scenario.Scenario.toml``:
-    reads back as this very scenario, however it was built)."""
-    text = getattr(scenario, "toml", None)
-    return text() if callable(text) else ""
-
-
 def write_summary(path: str | Path, summary: Mapping[str, Any]) -> None:
     """Write a per-agent summary atomically (the launcher reads it after exit)."""
     path = Path(path)
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(summary, separators=(",", ":")))
     os.replace(tmp, path)
-

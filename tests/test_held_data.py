@@ -12,14 +12,9 @@ from agents.formation import consensus_input, gain_matrix, offset_state, swarm_o
 from agents.held import HeldLedger
 from agents.supervisor import Supervisor
 from bridge import codec
+from bridge.inprocess import run_swarm_inprocess
 from bridge.link import Link
-from bridge.runtime import (
-    REALTIME_MONITOR_LAG,
-    InputAssembler,
-    LaggedMonitor,
-    run_swarm_inprocess,
-    uses_frame,
-)
+from bridge.protocol import REALTIME_MONITOR_LAG, InputAssembler, LaggedMonitor, uses_frame
 from tools.launcher import attack_placement, late_table
 from tools.scenario import load_scenario, overrides
 

@@ -24,15 +24,12 @@ import pytest
 
 from agents.config import SigningConfig
 from bridge import codec
+from bridge.inprocess import run_swarm_inprocess
 from bridge.link import Link
+from bridge.protocol import HELD_MARGIN, REALTIME_MONITOR_LAG
 from bridge.recorder import capture_metadata, merge
 from bridge.replay import replay_capture
-from bridge.runtime import (
-    HELD_MARGIN,
-    REALTIME_MONITOR_LAG,
-    AgentAttacks,
-    run_swarm_inprocess,
-)
+from bridge.runtime import AgentAttacks
 from tools.acceptance import check_removal
 from tools.launcher import attack_placement, build_report, late_table, run_inprocess
 from tools.scenario import Scenario, load_scenario, signing_key

@@ -11,7 +11,8 @@ from agents.config import SigningConfig
 from bridge import codec
 from bridge.clock import LockstepClock
 from bridge.link import Link
-from bridge.runtime import AgentLoop, AgentPlan, frame_sysid, marker_tick, split_frames
+from bridge.protocol import frame_sysid, marker_tick, split_frames
+from bridge.runtime import AgentLoop, AgentPlan
 from tools.scenario import scenario_from_dict
 
 PERIOD = 20_000_000

@@ -26,7 +26,7 @@ from bridge import codec
 from bridge.dialect import mavguard as dialect
 from bridge.framing import DECODERS, VIEW_DECODERS, MessageView, frame_crc, pack_header
 from bridge.link import Link
-from bridge.runtime import InputAssembler
+from bridge.protocol import InputAssembler
 from bridge.signing import MAX_TIMESTAMP, Signer, attach_signature, sign_frame
 
 KEY = bytes(range(32))

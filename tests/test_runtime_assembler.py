@@ -7,7 +7,7 @@ import numpy as np
 from agents.events import Accusation
 from bridge import codec
 from bridge.link import Link
-from bridge.runtime import (
+from bridge.protocol import (
     MSGID_STATE,
     InputAssembler,
     frame_msgid,
@@ -171,8 +171,9 @@ def test_a_nan_broadcast_leaves_the_swarm_flying() -> None:
     states stay finite."""
     import math
 
+    from bridge.inprocess import run_swarm_inprocess
     from bridge.link import reencode
-    from bridge.runtime import AgentAttacks, run_swarm_inprocess
+    from bridge.runtime import AgentAttacks
     from tools.scenario import load_scenario
 
     class NanStage:

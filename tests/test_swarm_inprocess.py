@@ -93,7 +93,7 @@ def test_onboard_logs_hold_schema_valid_records(tmp_path: Path) -> None:
 
 
 def test_late_frames_emulate_realtime_misses_one_tick_late() -> None:
-    from bridge.runtime import run_swarm_inprocess
+    from bridge.inprocess import run_swarm_inprocess
 
     s = dataclasses.replace(load_scenario("hexagon"), duration_s=1.0)
     base = run_swarm_inprocess(s)

@@ -390,9 +390,9 @@ def _replay_parts(scenario: Any, capture: Path, repeat: int) -> None:
     from agents.supervisor import Supervisor
     from bridge.link import Link
     from bridge.mcap_io import CaptureContents, dispatch_selected
+    from bridge.protocol import InputAssembler
     from bridge.recorder import topic_family
     from bridge.replay import replay_capture
-    from bridge.runtime import InputAssembler
 
     clock = time.perf_counter_ns
     spent: dict[str, int] = {}

@@ -3,7 +3,7 @@
 A realtime agent whose neighbour's tick-k frames miss the consume deadline steps
 on held data and gets the late frames one tick later. This benchmark emulates
 exactly that in the in-process lockstep runner
-(``bridge.runtime.run_swarm_inprocess(late=...)``): every (receiver, sender, tick)
+(``bridge.inprocess.run_swarm_inprocess(late=...)``): every (receiver, sender, tick)
 is late with probability ``p``, drawn from a seeded generator, so a figure can be
 reproduced and a change to the held-data handling compared run for run. It
 measures what realtime users see on a loaded machine without depending on the
@@ -30,7 +30,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from agents.formation import swarm_graph  # noqa: E402
-from bridge.runtime import REALTIME_MONITOR_LAG  # noqa: E402
+from bridge.protocol import REALTIME_MONITOR_LAG
 from tools.launcher import run_inprocess  # noqa: E402
 from tools.scenario import load_scenario, overrides  # noqa: E402
 

@@ -224,8 +224,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         from bridge.clock import make_clock
         from bridge.host import run_host
+        from bridge.protocol import monitor_lag_for
         from bridge.recorder import Recorder, capture_metadata
-        from bridge.runtime import AgentLoop, AgentPlan, monitor_lag_for
+        from bridge.runtime import AgentLoop, AgentPlan
 
         place = attack_placement(scenario)
         toml_text = scenario.toml()

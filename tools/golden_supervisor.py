@@ -81,7 +81,8 @@ def scenario_of(name: str) -> Any:
 
 def _run(name: str, late_rate: float | None, keep_inputs: bool) -> dict[str, Any]:
     from agents.supervisor import Supervisor
-    from bridge.runtime import REALTIME_MONITOR_LAG, run_swarm_inprocess
+    from bridge.inprocess import run_swarm_inprocess
+    from bridge.protocol import REALTIME_MONITOR_LAG
     from tools.launcher import attack_placement, late_table
     from tools.scenario import overrides
 

@@ -120,8 +120,9 @@ def run_inprocess(scenario: Scenario, out_dir: str | Path | None = None, *,
     seeded by ``late_seed``), and the monitors run with ``monitor_lag`` (default: the
     realtime lag with late deliveries, else 0).
     """
+    from bridge.inprocess import run_swarm_inprocess
+    from bridge.protocol import REALTIME_MONITOR_LAG
     from bridge.replay import design_all
-    from bridge.runtime import REALTIME_MONITOR_LAG, run_swarm_inprocess
 
     # the agents' designs computed together into the memo their Supervisors read
     design_all(scenario, range(1, scenario.swarm.agents + 1))
@@ -341,7 +342,7 @@ class _GcsRelay:
         self.to_gcs = 0
         self.from_gcs = 0
         self.markers_kept = 0
-        from bridge.runtime import MSGID_TICK, split_frames  # only paid with --gcs
+        from bridge.protocol import MSGID_TICK, split_frames
 
         self._tick_id = MSGID_TICK.to_bytes(3, "little")
         self._split = split_frames
@@ -981,8 +982,8 @@ def read_summaries(out: Path, ids: Sequence[int]) -> dict[int, dict[str, Any]]:
 
 def _merge_metadata(scenario: Scenario) -> dict[str, dict[str, str]]:
     """The merged capture's metadata records (scenario, versions, how the agents ran)."""
+    from bridge.protocol import monitor_lag_for
     from bridge.recorder import capture_metadata
-    from bridge.runtime import monitor_lag_for
 
     run = {"clock": scenario.clock, "transport": scenario.transport,
            "monitor_lag": str(monitor_lag_for(scenario.clock))}

@@ -45,7 +45,7 @@ class MemoryHub:
 
 
 MemoryBus = MemoryHub
-"""Alias used by ``bridge.runtime.run_swarm_inprocess``."""
+"""Alias used by ``bridge.inprocess.run_swarm_inprocess``."""
 
 
 class MemoryTransport(TransportBase):

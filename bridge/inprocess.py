@@ -1,0 +1,120 @@
+"""A whole swarm in one process and thread, lockstep, over the memory transport.
+
+:func:`run_swarm_inprocess` runs the same :class:`bridge.runtime.AgentLoop` as the agent
+processes (sparse fan-out, host marks), round robin; tests, the battery and the golden
+checks use it. ``late`` emulates realtime deadline misses deterministically.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from bridge import barrier
+from bridge.clock import LockstepClock
+from bridge.runtime import AgentAttacks, AgentLoop, AgentPlan
+
+
+def run_swarm_inprocess(scenario: Any, transport: str = "memory",
+                        attacks: Callable[[int], AgentAttacks] | None = None,
+                        out_dir: str | Path | None = None,
+                        late: Callable[[int, int, int], bool] | None = None,
+                        monitor_lag: int | None = None,
+                        ) -> dict[int, dict[str, Any]]:
+    """All agents of ``scenario`` in this process, lockstep, round-robin in one thread.
+
+    Same code path as the agent processes (:class:`AgentLoop`), over
+    :class:`bridge.transport.memory.MemoryTransport`. Returns the per-agent
+    summaries by id. ``attacks(agent_id)`` places the attack stages (the
+    tools layer knows how: ``tools.launcher.attack_placement``).
+
+    ``late(receiver, sender, tick)`` True emulates a realtime deadline miss,
+    deterministically: the sender's tick frames reach the receiver one tick
+    late (held back, then queued before the next tick's), so the receiver
+    steps on held data exactly as a realtime agent whose neighbour missed
+    the consume deadline (``tools/bench_misses.py``). ``monitor_lag`` as in
+    :class:`AgentLoop` (default 0 here: lockstep; give
+    :data:`REALTIME_MONITOR_LAG` to run the realtime monitor).
+    """
+    if transport != "memory":
+        raise ValueError("run_swarm_inprocess runs over the memory transport only")
+    from bridge.transport.memory import MemoryHub
+
+    bus = MemoryHub()
+    period_ns = int(round(1e9 / scenario.rate_hz))
+    loops: list[AgentLoop] = []
+    recorders: list[Any] = []
+    log_dir = None if out_dir is None else Path(out_dir)
+    if log_dir is not None:
+        from bridge.recorder import Recorder, capture_metadata
+
+        # one scenario text and version table for every agent's log
+        metadata = capture_metadata(scenario.name, _toml_text(scenario),
+                                    {"monitor_lag": str(monitor_lag or 0)})
+    try:
+        for agent_id in scenario.swarm.ids:
+            rec = None
+            if log_dir is not None:
+                rec = Recorder(log_dir / f"uav-{agent_id}.mcap", metadata=metadata)
+                recorders.append(rec)
+            endpoint = bus.endpoint(agent_id)
+            loops.append(AgentLoop(AgentPlan.from_scenario(scenario, agent_id),
+                                   transport=endpoint,
+                                   clock=LockstepClock(period_ns),
+                                   attacks=attacks(agent_id) if attacks else None,
+                                   recorder=rec, monitor_lag=monitor_lag,
+                                   audience=_memory_audience(endpoint)))
+        held_back: dict[tuple[int, int], list[Any]] = {}
+        by_id = {loop.id: loop for loop in loops}
+        for tick in range(scenario.ticks):
+            for loop in loops:
+                loop.broadcast(tick)
+            # one host: its marker reaches only its own agents (the sparse fan-out of the
+            # agent processes: neighbours get every frame, the others swarm-wide ones)
+            own = barrier.HostMarker(0, tick, barrier.marks_of(loops))
+            for agent, senders in barrier.covered(own, by_id).items():
+                by_id[agent].host_mark(tick, senders)
+            for loop in loops:
+                loop.pump(0.0)
+                if late is not None:
+                    _delay_frames(loop, tick, late, held_back)
+                waiting = loop.waiting_for(tick)
+                if waiting:
+                    loop.give_up_on(waiting, tick)
+                loop.consume_and_step(tick)
+        return {loop.id: loop.summary() for loop in loops}
+    finally:
+        for rec in recorders:
+            rec.close()
+        for loop in loops:
+            loop.transport.close()
+
+
+def _memory_audience(endpoint: Any) -> Callable[[Sequence[int], bool], None]:
+    """The sparse fan-out (``AgentLoop(audience=...)``) over a memory endpoint."""
+
+    def audience(ids: Sequence[int], relay: bool) -> None:
+        endpoint.set_audience(ids)
+
+    return audience
+
+
+def _delay_frames(loop: AgentLoop, tick: int, late: Callable[[int, int, int], bool],
+                  held_back: dict[tuple[int, int], list[Any]]) -> None:
+    """Last tick's late frames go back in front of this tick's; this tick's late ones wait."""
+    for sender in loop.others:
+        earlier = held_back.pop((loop.id, sender), None)
+        if earlier:
+            loop.put_back(sender, earlier)
+        if late(loop.id, sender, tick):
+            queued = loop.take_queued(sender)
+            if queued:
+                held_back[(loop.id, sender)] = queued
+
+
+def _toml_text(scenario: Any) -> str:
+    """The scenario's TOML text for the capture metadata (``tools.scenario.Scenario.toml``:
+    reads back as this very scenario, however it was built)."""
+    text = getattr(scenario, "toml", None)
+    return text() if callable(text) else ""

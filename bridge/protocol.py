@@ -1,0 +1,567 @@
+"""The per-tick protocol of one agent, pure: what a tick consumes and produces.
+
+No socket, no clock: the live loop (:class:`bridge.runtime.AgentLoop`) and replay
+(:mod:`bridge.replay`) both drive these.
+
+* which frames an agent checks (:func:`uses_frame`), the barrier marker's tick
+  (:func:`marker_tick`), the frames of one transport message (:func:`split_frames`);
+* :class:`InputAssembler`: the newest state per neighbour, reports, accusations, held
+  corrections, collected per tick (:class:`Collected`);
+* :class:`LaggedMonitor`: the realtime monitor :data:`REALTIME_MONITOR_LAG` ticks behind the
+  control, with the exact effect of held data (docs/design.md, "Held data");
+* :func:`outbound_messages`: what an agent broadcasts in a tick;
+* the rows of an agent's summary (decisions, alarms, accusations, removals).
+
+The frame header itself is :mod:`bridge.framing`'s.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.config import SwarmConfig, VehicleConfig
+from agents.core import MonitorInputs
+from agents.errors import CodecError
+from agents.events import Accusation
+from agents.held import HeldLedger
+from bridge import codec
+from bridge.framing import CRC_LEN, HEADER_LEN, IFLAG_SIGNED
+from bridge.gcs import GCS_ONLY_MSGIDS
+
+MSGID_TICK = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK
+MSGID_STATE = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+SWARM_WIDE_MSGIDS = frozenset({codec.dialect.MAVLINK_MSG_ID_MAVGUARD_ACCUSATION,
+                               codec.dialect.MAVLINK_MSG_ID_MAVGUARD_GRAPH,
+                               codec.dialect.MAVLINK_MSG_ID_MAVGUARD_HELD})
+"""Messages every agent decodes from every sender (the rest only from its neighbours)."""
+FANOUT_ALL_MSGIDS = SWARM_WIDE_MSGIDS | {MSGID_TICK}
+"""What a sparse fan-out sends to agents that are not neighbours in a tick with swarm-wide
+messages: those messages and the tick's marker after them (so the receiver knows the
+tick's frames are complete). In a tick without any, non-neighbours get nothing from the
+agent: its host's marker (:mod:`bridge.barrier`) tells them it has passed the tick."""
+MIN_FRAME = HEADER_LEN + CRC_LEN
+"""The shortest MAVLink 2 frame: header and CRC, empty payload."""
+MAX_BATCH_BYTES = 32 * 1024
+"""Largest transport message the runtime builds from a tick's frames."""
+
+
+# --------------------------------------------------------------------------- frame peeking
+
+
+def frame_sysid(frame: bytes) -> int:
+    """Sender sysid of a MAVLink 2 frame (0 when the bytes are no v2 header)."""
+    return frame[5] if len(frame) >= HEADER_LEN and frame[0] == codec.STX else 0
+
+
+def frame_msgid(frame: bytes) -> int:
+    """Message id of a MAVLink 2 frame (-1 when the bytes are no v2 header)."""
+    if len(frame) < HEADER_LEN or frame[0] != codec.STX:
+        return -1
+    return frame[7] | (frame[8] << 8) | (frame[9] << 16)
+
+
+def payload_u32(frame: bytes) -> int:
+    """First uint32 of the payload (MAVGUARD_TICK.tick, LOCAL_POSITION_NED.time_boot_ms).
+
+    MAVLink 2 strips trailing zero bytes of the payload, so pad before reading.
+    """
+    plen = frame[1]
+    head = frame[HEADER_LEN : HEADER_LEN + min(plen, 4)]
+    return int.from_bytes(head.ljust(4, b"\0"), "little")
+
+
+def split_frames(data: bytes) -> list[bytes]:
+    """The MAVLink 2 frames of one transport message (a tick's frames travel together).
+
+    Whatever does not parse as a complete v2 frame comes out as one trailing
+    chunk (the link counts it as malformed).
+    """
+    n = len(data)
+    if n >= MIN_FRAME and data[0] == codec.STX:
+        total = MIN_FRAME + data[1] + (codec.SIGNATURE_LEN if data[2] & IFLAG_SIGNED else 0)
+        if total == n:
+            return [data]
+    out = []
+    off = 0
+    while off < n:
+        if n - off >= MIN_FRAME and data[off] == codec.STX:
+            total = MIN_FRAME + data[off + 1] + (codec.SIGNATURE_LEN if data[off + 2] & IFLAG_SIGNED
+                                                  else 0)
+            if off + total <= n:
+                out.append(data[off:off + total])
+                off += total
+                continue
+        out.append(data[off:])
+        break
+    return out
+
+
+def uses_frame(frame: bytes, members: frozenset[int], neighbours: frozenset[int]) -> bool:
+    """Whether an agent checks and decodes this delivered (non-marker) frame.
+
+    The state/report/alert frames of swarm ``members`` that are not
+    ``neighbours`` carry nothing the step uses; accusations and graph changes
+    (:data:`SWARM_WIDE_MSGIDS`) are used from every sender; what members send only
+    for a ground station (:data:`bridge.gcs.GCS_ONLY_MSGIDS`) from none. Bytes that
+    are no v2 header are used (the link counts them as malformed). The live runtime
+    and replay share this rule.
+    """
+    if len(frame) < HEADER_LEN or frame[0] != codec.STX:
+        return True
+    sysid = frame[5]
+    if sysid not in members:
+        return True
+    msgid = frame[7] | (frame[8] << 8) | (frame[9] << 16)
+    return (sysid in neighbours and msgid not in GCS_ONLY_MSGIDS) or msgid in SWARM_WIDE_MSGIDS
+
+
+def marker_tick(frame: bytes) -> int | None:
+    """Tick of a MAVGUARD_TICK frame, None for any other frame."""
+    return payload_u32(frame) if frame_msgid(frame) == MSGID_TICK else None
+
+
+# --------------------------------------------------------------------------- input assembly
+
+
+@dataclass(frozen=True)
+class Collected:
+    """What :meth:`InputAssembler.collect` hands to ``AgentCore.step`` for one tick.
+
+    Attributes
+    ----------
+    tick : int
+    neighbour_states : {sysid: (n,) float64}
+        Newest state of each neighbour consumed by this tick (held if not fresh).
+    fresh : {sysid: bool}
+        True when that state is the neighbour's tick-``tick`` state.
+    neighbour_reports : {sysid: agents.events.Report}
+        Newest monitor report of each neighbour.
+    accusations : tuple of agents.events.Accusation
+        Accusations consumed since the previous collect, sorted (tick, accuser, suspect).
+    missing : tuple of int
+        Neighbours with no fresh state this tick.
+    """
+
+    tick: int
+    neighbour_states: Mapping[int, NDArray[np.float64]]
+    fresh: Mapping[int, bool]
+    neighbour_reports: Mapping[int, Any]
+    accusations: tuple[Any, ...]
+    missing: tuple[int, ...]
+
+
+_new = object.__new__
+_set = object.__setattr__
+
+MAX_PENDING_CORRECTION_TICKS = 64
+"""Ticks of received MAVGUARD_HELD kept ahead of the lagged monitor (a few are real; more
+are junk, and the furthest ones are dropped)."""
+
+
+class InputAssembler:
+    """Pure bookkeeping of what one agent received, tick by tick.
+
+    Feed it decoded messages with the tick they were consumed in (live runtime
+    and replay alike); :meth:`collect` returns the step inputs. Nothing here
+    reads a clock or depends on arrival timing beyond the ``consumed_tick``
+    given, so the same feed gives the same inputs.
+
+    Parameters
+    ----------
+    agent_id : int
+        The receiving agent (its own frames are ignored).
+    neighbours : sequence of int, optional
+        Default neighbours of :meth:`collect` (the caller passes the current
+        ones after a graph change).
+    rate_hz : float
+        Control rate (maps ``time_boot_ms`` back to ticks).
+    axes : int
+        2 or 3.
+    history : int
+        Ticks of stamped states kept per sender (a lagged monitor); 0: newest only.
+    report_of : callable, optional
+        ``(sender, MAVGUARD_MONITOR message) -> agents.events.Report``; default
+        :func:`bridge.codec.report_from_message` (replay passes it memoised).
+    """
+
+    def __init__(self, agent_id: int, neighbours: Iterable[int] = (), *, rate_hz: float,
+                 axes: int, history: int = 0,
+                 report_of: Callable[[int, Any], Any] = codec.report_from_message) -> None:
+        self.agent_id = agent_id
+        self.report_of = report_of
+        """How a MAVGUARD_MONITOR becomes a Report (see ``report_of``; may be replaced)."""
+        self.neighbours = tuple(neighbours)
+        self.rate_hz = rate_hz
+        self.axes = axes
+        self.history = history
+        """Ticks of states kept per sender for :meth:`state_at` (0: newest only)."""
+        self._state: dict[int, tuple[int, NDArray[np.float64]]] = {}
+        self._hist: dict[int, dict[int, NDArray[np.float64]]] = {}
+        self._du: dict[int, dict[int, NDArray[np.float64]]] = {}
+        self._du_done = -1
+        self._late_du: list[int] = []
+        self.late_corrections = 0
+        """MAVGUARD_HELD messages that arrived after their tick had been corrected."""
+        self.bad_content = 0
+        """Accepted frames whose fields were out of range (see :meth:`feed`)."""
+        self._reports: dict[int, Any] = {}
+        self._accusations: list[Any] = []
+        self.statustext: list[tuple[int, int, str]] = []
+        """(consumed tick, sender, text) of received STATUSTEXT alerts."""
+        self.graph_changes: list[tuple[int, int, int]] = []
+        """(consumed tick, sender, removed node) of received MAVGUARD_GRAPH messages."""
+        try:
+            codec.tick_from_ms(0, rate_hz)  # the rate check, once
+            self._rate_ok = True
+        except CodecError:
+            self._rate_ok = False
+        self._takers: dict[str, Callable[[int, Any, int], None]] = {
+            "LOCAL_POSITION_NED": self._take_state,
+            "MAVGUARD_HELD": self._take_held,
+            "MAVGUARD_MONITOR": self._take_monitor,
+            "MAVGUARD_ACCUSATION": self._take_accusation,
+            "MAVGUARD_GRAPH": self._take_graph,
+            "STATUSTEXT": self._take_statustext,
+        }
+        """Message type -> what :meth:`feed` does with it (the others are not used)."""
+
+    def feed(self, sysid: int, msg: Any, consumed_tick: int) -> None:
+        """Take one decoded message from sender ``sysid`` consumed in ``consumed_tick``.
+
+        ``msg`` is a pymavlink message or a :class:`bridge.framing.MessageView` (only
+        its fields and ``get_type()`` are read). A message whose fields are out of range
+        (an outcome or class that does not exist, more residuals than the message holds:
+        a CRC-valid frame from a faulty or hostile sender) is counted in
+        ``bad_content`` and ignored, never raised.
+        """
+        if sysid == self.agent_id or sysid == 0:
+            return
+        take = self._takers.get(msg.get_type())
+        if take is None:
+            return  # a message the step does not use
+        try:
+            take(sysid, msg, consumed_tick)
+        except CodecError:
+            self.bad_content += 1
+
+    def _take_state(self, sysid: int, msg: Any, consumed_tick: int) -> None:
+        if self._rate_ok:  # codec.tick_from_ms without its per-call rate check
+            tick = round(msg.time_boot_ms * self.rate_hz / 1000)
+        else:  # a rate tick_from_ms refuses: it raises (counted in bad_content)
+            tick = codec.tick_from_ms(msg.time_boot_ms, self.rate_hz)
+        state = codec.state_from_message(msg, self.axes)
+        held = self._state.get(sysid)
+        if held is None or tick >= held[0]:  # newest by stamp; a tie: the later frame
+            self._state[sysid] = (tick, state)
+        if self.history:
+            hist = self._hist.setdefault(sysid, {})
+            hist[tick] = state
+            if len(hist) > 2 * self.history:
+                newest = max(hist)
+                for old in [t for t in hist if t < newest - self.history]:
+                    del hist[old]
+
+    def _take_held(self, sysid: int, msg: Any, consumed_tick: int) -> None:
+        if not self.history:  # only a lagged monitor uses them
+            return
+        info_h = codec.held_from_message(msg, self.axes)
+        if info_h.tick <= self._du_done:
+            self.late_corrections += 1
+            self._late_du.append(sysid)
+        else:
+            self._du.setdefault(info_h.tick, {})[sysid] = np.array(info_h.du)
+            if len(self._du) > MAX_PENDING_CORRECTION_TICKS:  # junk far in the future
+                del self._du[max(self._du)]
+
+    def _take_monitor(self, sysid: int, msg: Any, consumed_tick: int) -> None:
+        report = self.report_of(sysid, msg)
+        held_report = self._reports.get(sysid)
+        if held_report is None or report.tick >= held_report.tick:
+            self._reports[sysid] = report
+
+    def _take_accusation(self, sysid: int, msg: Any, consumed_tick: int) -> None:
+        info = codec.accusation_from_message(msg)
+        # the sender is the sysid of the frame (MAVLink has no other identity)
+        self._accusations.append(Accusation(accuser=sysid, suspect=info.suspect,
+                                            tick=info.tick))
+
+    def _take_graph(self, sysid: int, msg: Any, consumed_tick: int) -> None:
+        info_g = codec.graph_from_message(msg)
+        self.graph_changes.append((consumed_tick, sysid, info_g.removed))
+
+    def _take_statustext(self, sysid: int, msg: Any, consumed_tick: int) -> None:
+        self.statustext.append((consumed_tick, sysid, codec.statustext_from_messages([msg])))
+
+    def add(self, received: Iterable[Any], consumed_tick: int = -1) -> None:
+        """Feed ``bridge.link.ReceivedMessage`` items (``.sysid``, ``.msg``)."""
+        for rm in received:
+            self.feed(rm.sysid, rm.msg, consumed_tick)
+
+    def state_tick(self, sysid: int) -> int | None:
+        """Stamp (tick) of the newest state held for ``sysid``."""
+        held = self._state.get(sysid)
+        return None if held is None else held[0]
+
+    def state_at(self, sysid: int, tick: int) -> NDArray[np.float64] | None:
+        """State of ``sysid`` stamped ``tick`` (needs ``history``), or None."""
+        hist = self._hist.get(sysid)
+        return None if hist is None else hist.get(tick)
+
+    def states_at(self, tick: int, neighbours: Iterable[int]
+                  ) -> tuple[dict[int, NDArray[np.float64]], dict[int, bool]]:
+        """The neighbours' states stamped ``tick`` (fresh) or, where that one never came,
+        the newest older one (not fresh); see :class:`agents.core.MonitorInputs`."""
+        states: dict[int, NDArray[np.float64]] = {}
+        fresh: dict[int, bool] = {}
+        for j in sorted(neighbours):
+            hist = self._hist.get(j, {})
+            value = hist.get(tick)
+            fresh[j] = value is not None
+            if value is None:
+                older = [t for t in hist if t < tick]
+                if older:
+                    value = hist[max(older)]
+            if value is not None:
+                states[j] = value
+        return states, fresh
+
+    def corrections(self, tick: int) -> tuple[dict[int, NDArray[np.float64]], tuple[int, ...]]:
+        """``du`` per sender for tick ``tick`` (MAVGUARD_HELD), and the senders whose
+        ``du`` came too late since the last call; later ones for ``tick`` or before count
+        as late."""
+        got = self._du.pop(tick, {})
+        for t in [t for t in self._du if t < tick]:
+            del self._du[t]
+        self._du_done = max(self._du_done, tick)
+        late = tuple(sorted(set(self._late_du)))
+        self._late_du = []
+        return got, late
+
+    def collect(self, tick: int, neighbours: Iterable[int] | None = None) -> Collected:
+        """Step inputs of ``tick`` for the current ``neighbours``; drains the accusations."""
+        if neighbours is None:
+            neighbours = self.neighbours
+        states: dict[int, NDArray[np.float64]] = {}
+        fresh: dict[int, bool] = {}
+        missing: list[int] = []
+        reports: dict[int, Any] = {}
+        held_state, held_reports = self._state.get, self._reports.get
+        for j in sorted(neighbours):
+            held = held_state(j)
+            if held is None:
+                fresh[j] = False
+                missing.append(j)
+            else:
+                states[j] = held[1]
+                is_fresh = fresh[j] = held[0] == tick
+                if not is_fresh:
+                    missing.append(j)
+            report = held_reports(j)
+            if report is not None:
+                reports[j] = report
+        if self._accusations:
+            accusations = tuple(sorted(self._accusations,
+                                       key=lambda a: (a.tick, a.accuser, a.suspect)))
+            self._accusations = []
+        else:
+            accusations = ()
+        # Collected(...) without the frozen dataclass's per-field object.__setattr__
+        got = _new(Collected)
+        _set(got, "__dict__", {"tick": tick, "neighbour_states": states, "fresh": fresh,
+                               "neighbour_reports": reports, "accusations": accusations,
+                               "missing": tuple(missing)})
+        return got
+
+
+# --------------------------------------------------------------------------- monitor lag
+
+REALTIME_MONITOR_LAG = 6
+"""Ticks a realtime agent's monitor runs behind its control (docs/design.md, "Held data").
+A neighbour's tick-m state is monitored if it comes by tick ``m + lag`` (~6.75 periods
+late). Measured on the 2-core VM, realtime state-to-neighbour latency has p99 45-70 ms
+(2-3.5 periods) and the held inputs are that tail, so a shorter lag leaves many holds
+uncorrected. Decisions keep the time of the data they are about; removal reaches the
+control ``lag`` ticks later."""
+HELD_MARGIN = 2
+"""Ticks a ``MAVGUARD_HELD`` may itself come late: an agent corrects a hold of tick t only
+if the late states are in by tick ``t + lag - margin``, so that its ``MAVGUARD_HELD``
+(sent the tick after) reaches every monitor before it processes tick t+1 (at
+``t + 1 + lag``) even ``margin`` ticks late."""
+
+
+def monitor_lag_for(clock: str) -> int:
+    """The monitor lag of a clock by name: :data:`REALTIME_MONITOR_LAG` or 0 (lockstep)."""
+    return REALTIME_MONITOR_LAG if clock == "realtime" else 0
+
+
+HISTORY_BEYOND_LAG = 3
+"""Ticks of stamped states an assembler keeps beyond the monitor lag (a lagged monitor
+asks for tick ``k - lag``, its ledger for the held ticks since)."""
+
+
+def monitor_inputs(agent_id: int, swarm: SwarmConfig, vehicle: VehicleConfig, rate_hz: float,
+                   lag: int) -> tuple[InputAssembler, LaggedMonitor | None]:
+    """The input side of one agent's step for a monitor lag (0: lockstep, no
+    :class:`LaggedMonitor`); the live runtime and replay build theirs here."""
+    assembler = InputAssembler(agent_id, rate_hz=rate_hz, axes=swarm.axes,
+                               history=lag + HISTORY_BEYOND_LAG if lag else 0)
+    return assembler, (LaggedMonitor(agent_id, swarm, vehicle, lag) if lag else None)
+
+
+class LaggedMonitor:
+    """The lagged monitor inputs of one agent, shared by the runtime and replay.
+
+    At tick ``k`` the control steps on the newest data (``InputAssembler.collect``), and
+    the supervisor on the data of tick ``m = k - lag``: the neighbours' states stamped
+    ``m`` (late ones included), the reports and accusations consumed by now, and the
+    ``du`` corrections of tick ``m - 1`` (others' ``MAVGUARD_HELD`` and its own,
+    :class:`agents.held.HeldLedger`). The agent's own ticks controlled on held data are
+    resolved as soon as the late states come in; :meth:`inputs` returns them for the
+    next broadcast.
+    """
+
+    def __init__(self, agent_id: int, swarm: SwarmConfig, vehicle: VehicleConfig,
+                 lag: int, margin: int = HELD_MARGIN) -> None:
+        if lag < 1:
+            raise ValueError(f"monitor lag must be >= 1, got {lag}")
+        self.agent_id = agent_id
+        self.lag = lag
+        self.margin = max(1, min(margin, lag))
+        self._uncorrected: dict[int, tuple[int, ...]] = {}
+        self.ledger = HeldLedger(agent_id, swarm, vehicle)
+        self._believed: dict[int, NDArray[np.float64]] = {}
+        self.missing = 0
+        """Neighbour states that never came within the lag (monitored as missing)."""
+        self.corrected = 0
+        """``du`` corrections applied (own and received)."""
+        self.uncorrected = 0
+        """Own ticks controlled on held data that could not be corrected in time."""
+
+    def inputs(self, tick: int, got: Collected, assembler: InputAssembler,
+               neighbours: Iterable[int]) -> tuple[MonitorInputs | None,
+                                                   list[tuple[int, NDArray[np.float64]]]]:
+        """Monitor inputs of data tick ``tick - lag`` (None before the first) and the own
+        ``(tick, du)`` newly resolved, to broadcast."""
+        m = tick - self.lag
+        # a hold of tick t is corrected if resolved by t + lag - margin (HELD_MARGIN)
+        expired = self.ledger.expire(m + self.margin, assembler.state_at)
+        self.uncorrected += len(expired)
+        self._uncorrected.update(expired)
+        resolved = self.ledger.resolve(assembler.state_at)
+        if m < 0:
+            return None, resolved
+        own = self._believed.pop(m, None)
+        if own is None:  # nothing recorded for that tick (a replay cut): nothing to step
+            return None, resolved
+        states, fresh = assembler.states_at(m, neighbours)
+        self.missing += sum(1 for v in fresh.values() if not v)
+        corrections, late = assembler.corrections(m - 1)
+        du = self.ledger.take(m - 1)
+        if du is not None:
+            corrections[self.agent_id] = du
+        self.corrected += len(corrections)
+        mon = MonitorInputs(tick=m, own_state=own, neighbour_states=states, fresh=fresh,
+                            neighbour_reports=got.neighbour_reports,
+                            accusations=got.accusations, corrections=corrections,
+                            uncorrected=late, held=self._uncorrected.pop(m, ()))
+        for t in [t for t in self._uncorrected if t < m]:
+            del self._uncorrected[t]
+        return mon, resolved
+
+    def controlled(self, tick: int, believed: NDArray[np.float64], got: Collected,
+                   neighbours: Iterable[int], removed: bool) -> None:
+        """Note tick ``tick``'s control (after its supervisor step: ``neighbours`` and
+        ``removed`` as the control law saw them)."""
+        for t in [t for t in self._believed if t <= tick - self.lag]:
+            del self._believed[t]
+        self._believed[tick] = np.array(believed, dtype=float)
+        if not removed:
+            self.ledger.controlled(tick, believed, got.neighbour_states, got.fresh, neighbours)
+
+
+# --------------------------------------------------------------------------- outbound messages
+
+
+def outbound_messages(agent_id: int, tick: int, believed: NDArray[np.floating], axes: int,
+                      rate_hz: int, last: Any | None, removed_count: int = 0,
+                      held: Sequence[tuple[int, NDArray[np.floating]]] = (),
+                      system_status: int = codec.dialect.MAV_STATE_ACTIVE) -> list[Any]:
+    """The messages of tick ``tick`` (protocol step 1), in sending order.
+
+    Parameters
+    ----------
+    believed : (2 * axes,)
+        Own believed state of tick ``tick``.
+    last : agents.events.SupervisorOutput or None
+        Monitor output of tick ``tick - 1`` (None at tick 0 or with the monitor off).
+    removed_count : int
+        Nodes removed from the graph so far (MAVGUARD_GRAPH.count).
+    held : sequence of (tick, du (axes,))
+        Own ticks controlled on held data whose ``du`` became known since the last
+        broadcast (MAVGUARD_HELD, :class:`LaggedMonitor`).
+    system_status : int
+        ``HEARTBEAT.system_status`` (:func:`bridge.telemetry.system_status`).
+    """
+    msgs: list[Any] = [codec.state_message(believed, axes, tick, rate_hz)]
+    for held_tick, du in held:
+        msgs.append(codec.held_message(held_tick, [float(v) for v in du]))
+    if last is not None:
+        rep = last.report
+        residuals = [(r.suspect, r.statistic, r.threshold) for r in rep.residuals]
+        msgs.append(codec.monitor_message(rep.tick, rep.outcome, rep.candidate or 0,
+                                          bool(rep.ready), residuals[: codec.MAX_SUSPECTS]))
+        if last.accusation is not None:
+            a = last.accusation
+            cls = last.decision.cls if last.decision is not None else "unknown"
+            msgs.append(codec.accusation_message(a.tick, a.accuser, a.suspect, cls))
+        if last.graph_change is not None:
+            g = last.graph_change
+            msgs.append(codec.graph_message(g.tick, g.removed_node, removed_count))
+        for text in _alerts(agent_id, last):
+            msgs.extend(codec.statustext_messages(text))
+    if tick % rate_hz == 0:
+        msgs.append(codec.heartbeat_message(system_status))
+    return msgs
+
+
+def _alerts(agent_id: int, out: Any) -> list[str]:
+    texts = []
+    if out.decision is not None:
+        d = out.decision
+        texts.append(f"UAV-{agent_id}: attack isolated at UAV-{d.suspect} ({d.cls})")
+    if out.alarm is not None:
+        texts.append(f"UAV-{agent_id}: attack detected ({out.alarm.kind})")
+    if out.graph_change is not None:
+        texts.append(f"UAV-{agent_id}: removed UAV-{out.graph_change.removed_node}")
+    return texts
+
+
+# --------------------------------------------------------------------------- summary rows
+
+
+def decision_row(observer: int, d: Any, rate_hz: int) -> dict[str, Any]:
+    """Summary row of an ``agents.events.Decision`` (live summary and replay alike)."""
+    return {"observer": observer, "suspect": int(d.suspect), "tick": int(d.tick),
+            "t_s": d.tick / rate_hz, "class": d.cls}
+
+
+def alarm_row(observer: int, a: Any, rate_hz: int) -> dict[str, Any]:
+    """Summary row of an alarm."""
+    return {"observer": observer, "tick": int(a.tick), "t_s": a.tick / rate_hz, "kind": a.kind}
+
+
+def accusation_row(ac: Any, rate_hz: int) -> dict[str, Any]:
+    """Summary row of an ``agents.events.Accusation``."""
+    return {"accuser": int(ac.accuser), "suspect": int(ac.suspect), "tick": int(ac.tick),
+            "t_s": ac.tick / rate_hz}
+
+
+def removal_row(observer: int, g: Any, rate_hz: int) -> dict[str, Any]:
+    """Summary row of a graph change (one removed node)."""
+    return {"observer": observer, "node": int(g.removed_node), "tick": int(g.tick),
+            "t_s": g.tick / rate_hz}
