@@ -205,6 +205,10 @@ class _Latency:
         return (self.fine_ns * self.fine_bins + (idx - self.fine_bins + 1) * self.coarse_ns) / 1e6
 
 
+MAX_ARRIVALS = 1 << 14
+"""Latencies of pumped, unchecked state frames an agent keeps (a flood cannot grow it)."""
+
+
 class AgentLoop:
     """One agent's per-tick protocol as separate phases (see the module docstring).
 
@@ -292,6 +296,8 @@ class AgentLoop:
         self.cpu: int | None = None
         """The core a lockstep agent process is pinned to (None: not pinned)."""
         self.now_tick = 0
+        self._arrived: dict[bytes, int] = {}
+        """Realtime: state frames pumped but not yet checked -> their latency, ns."""
         self.gaps: dict[int, list[tuple[int, int]]] = {}
         """Lockstep: the ticks ``[start, end)`` in which a planned fault keeps an agent from
         sending (``bridge.faults``; end is huge for a crash), so that the barrier neither
@@ -460,6 +466,9 @@ class AgentLoop:
         stx = codec.STX
         from_bytes = int.from_bytes
         ahead = max(self.ticks_done, self.now_tick) + 1
+        arrived = self._arrived
+        if len(arrived) > MAX_ARRIVALS:  # never consumed (a flood): bounded, not kept
+            arrived.clear()
         taken: list[tuple[deque[tuple[bytes, int, int, int]], bytes, int, int]] = []
         for item in items:
             # split_frames, inlined (hot loop): whole v2 frames, then one trailing chunk;
@@ -507,9 +516,11 @@ class AgentLoop:
                     continue
                 taken.append((queue, frame, msgid, -1))
                 if realtime and msgid == MSGID_STATE and size >= 14:
+                    # counted once the frame passed every check (consume_and_step): hostile
+                    # traffic that the link rejects must not move the statistics
                     stamp = codec.tick_from_ms(payload_u32(frame), self.plan.rate_hz)
                     start = self.clock.wall_of(stamp * self.plan.period_ns)  # type: ignore[attr-defined]
-                    self.latency.add(self._now_wall() - start)
+                    arrived[frame] = self._now_wall() - start
             due = last_marker if last_marker < ahead else ahead
             for queue, frame, msgid, mt in taken:
                 queue.append((frame, msgid, mt, due))
@@ -612,7 +623,12 @@ class AgentLoop:
         if marker or not uses_frame(frame, self._members, neighbours):
             self.counters.unchecked += 1
             return
-        self.assembler.add(self.link.receive(frame, t_ns), tick)
+        received = self.link.receive(frame, t_ns)
+        self.assembler.add(received, tick)
+        if received and self._arrived:
+            lat = self._arrived.pop(frame, None)
+            if lat is not None:
+                self.latency.add(lat)
 
     def _link_counts(self) -> tuple[int, int]:
         counts = self.link.counters
@@ -663,6 +679,7 @@ class AgentLoop:
             for part in inbound.poll(t_ns):
                 deliver(part, tick, t_ns, neighbours)
         else:  # no inbound stage: _deliver inlined, with the msgid parsed by pump
+            arrived = self._arrived
             receive = self.link.receive
             feed = self.assembler.feed
             wide = SWARM_WIDE_MSGIDS
@@ -685,8 +702,14 @@ class AgentLoop:
                     if sysid == 0 and self.gcs is not None:
                         self._to_gcs(frame, t_ns)
                     if (all_used and (stranger or msgid not in gcs_only)) or msgid in wide:
+                        accepted = False
                         for rm in receive(frame, t_ns):
                             feed(rm.sysid, rm.msg, tick)
+                            accepted = True
+                        if arrived and msgid == MSGID_STATE:
+                            lat = arrived.pop(frame, None)
+                            if lat is not None and accepted:
+                                self.latency.add(lat)
                     else:
                         unchecked += 1
             self.counters.unchecked += unchecked

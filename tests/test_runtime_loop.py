@@ -118,3 +118,30 @@ def test_latency_histogram_resolves_long_stalls() -> None:
     assert lat.quantile_ms(0.2) == 0.01  # 10 us bins below 20 ms
     assert lat.quantile_ms(0.5) == 15.01
     assert lat.quantile_ms(0.99) == 151.0  # 1 ms bins above: a 150 ms stall is not "100 ms"
+
+
+def test_latency_counts_only_frames_that_passed_the_checks() -> None:
+    """A hostile copy of a state frame (CRC broken) is counted as rejected and leaves the
+    latency statistics alone; the genuine frame is measured (issue 16)."""
+    from bridge.clock import RealtimeClock
+
+    now = [10 * PERIOD]
+    transport = ScriptedTransport()
+    plan = AgentPlan.from_scenario(_scenario(), 1)
+    loop = AgentLoop(plan, transport=transport,
+                     clock=RealtimeClock(PERIOD, epoch_ns=0, wall=lambda: now[0]))
+    genuine = _tick_message(Link(2), 0, 2.0)
+    state_len = genuine.index(b"\xfd", 1)  # the state frame, before the marker
+    broken = bytearray(genuine[:state_len])
+    broken[12] ^= 0xFF  # a payload byte: the CRC no longer matches
+    transport.inbox = [bytes(broken)]
+    loop.broadcast(0)
+    loop.pump(0.0)
+    loop.consume_and_step(0)
+    assert loop.link.counters.bad_crc == 1
+    assert int(loop.latency.counts.sum()) == 0  # 200 ms "late", but never accepted
+    transport.inbox = [genuine]
+    loop.broadcast(1)
+    loop.pump(0.0)
+    loop.consume_and_step(1)
+    assert int(loop.latency.counts.sum()) == 1
