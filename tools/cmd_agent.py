@@ -175,10 +175,15 @@ def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace)
         if args.zenoh_config:
             import json
 
+            from tools.launcher import ZENOH_PASSWORD_ENV
+
             try:
                 config = json.loads(Path(args.zenoh_config).read_text())
             except (OSError, ValueError) as exc:
                 raise ConfigError(f"--zenoh-config {args.zenoh_config}: {exc}") from None
+            usrpwd = config.get("transport", {}).get("auth", {}).get("usrpwd")
+            if usrpwd is not None and ZENOH_PASSWORD_ENV in os.environ:
+                usrpwd["password"] = os.environ[ZENOH_PASSWORD_ENV]
         return ZenohHost(args.run_id, host, {a: graph.neighbours(a) for a in ids},
                          scenario.swarm.ids,
                          listen=[e for e in fields.get("listen", "").split(",") if e],

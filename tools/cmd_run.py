@@ -56,6 +56,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     several.add_argument("--tls-cert", default=None, help="TLS certificate (PEM)")
     several.add_argument("--tls-key", default=None, help="TLS private key (PEM)")
     several.add_argument("--tls-ca", default=None, help="TLS CA certificate (PEM)")
+    several.add_argument("--user", default=None,
+                         help="Zenoh user/password authentication: the user the hosts present")
+    several.add_argument("--password-file", default=None, metavar="FILE",
+                         help="its password (first line of FILE; handed to the hosts in their "
+                              "environment, never written to the run directory)")
     return p
 
 
@@ -80,9 +85,18 @@ def _join(args: argparse.Namespace, scenario: Any) -> Any:
         check_run_id(args.run_id)
     if not args.wait > 0:
         raise ConfigError(f"--wait must be > 0 s, got {args.wait:g}")
+    auth = None
+    if args.user is not None or args.password_file is not None:
+        from pathlib import Path
+
+        from bridge.transport.zenoh_config import UserPassword, read_password_file
+
+        if args.password_file is None:
+            raise ConfigError("--user needs --password-file")
+        auth = UserPassword(args.user, read_password_file(Path(args.password_file)))
     return Join(only=tuple(parse_ids(args.only)), connect=tuple(args.connect),
                 run_id=args.run_id or scenario.name, wait_s=args.wait,
-                tls=Tls.from_options(args.tls_cert, args.tls_key, args.tls_ca))
+                tls=Tls.from_options(args.tls_cert, args.tls_key, args.tls_ca), auth=auth)
 
 
 def _per_process(text: str) -> int | str:

@@ -305,9 +305,13 @@ def _join_mesh(scenario: Scenario, join: Join, out: Path, stream: IO[str],
     from bridge.transport.zenoh_config import client_config, open_configured
     from tools.rendezvous import Rendezvous, scenario_sha
 
-    conf = client_config(list(join.connect), tls=join.tls, connect_timeout_s=5.0)
-    path = out / "zenoh-client.json"  # TLS paths, never a password
-    path.write_text(json.dumps(conf, indent=1))
+    conf = client_config(list(join.connect), tls=join.tls, auth=join.auth,
+                         connect_timeout_s=5.0)
+    on_disk = json.loads(json.dumps(conf))
+    usrpwd = on_disk.get("transport", {}).get("auth", {}).get("usrpwd", {})
+    usrpwd.pop("password", None)  # the hosts get it in their environment (ZENOH_PASSWORD_ENV)
+    path = out / "zenoh-client.json"  # TLS paths and the user, never a password
+    path.write_text(json.dumps(on_disk, indent=1))
     try:
         session = open_configured(conf)
     except Exception as exc:  # a refused TLS handshake, no router there
@@ -508,6 +512,8 @@ class Join:
     wait_s: float = 60.0
     tls: Any = None
     """A :class:`bridge.transport.zenoh_config.Tls`, or None."""
+    auth: Any = None
+    """A :class:`bridge.transport.zenoh_config.UserPassword` (user and password), or None."""
 
 
 @dataclass
@@ -659,7 +665,8 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
                 cmd.append("--gcs")
             log = open(out / "logs" / host_log_name(ids), "wb")  # noqa: SIM115
             proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                    stderr=log, cwd=_project_root(), env=_child_env())
+                                    stderr=log, cwd=_project_root(),
+                                    env=_child_env(join.auth if join is not None else None))
             child = _Child(ids, proc, log)
             children.append(child)
             os.set_blocking(proc.stdout.fileno(), False)  # type: ignore[union-attr]
@@ -958,8 +965,14 @@ def _project_root() -> str:
     return str(Path(__file__).resolve().parent.parent)
 
 
-def _child_env() -> dict[str, str]:
+ZENOH_PASSWORD_ENV = "MAVGUARD_ZENOH_PASSWORD"
+"""How a launcher hands its hosts the Zenoh password (never on a command line or on disk)."""
+
+
+def _child_env(auth: Any = None) -> dict[str, str]:
     env = dict(os.environ)
+    if auth is not None and auth.password is not None:
+        env[ZENOH_PASSWORD_ENV] = auth.password
     root = _project_root()
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env.setdefault("PYTHONUNBUFFERED", "1")
