@@ -21,7 +21,7 @@ DEFAULT_K_VEL = -2.5
 DEFAULT_ORIGIN = (-35.363261, 149.165230, 584.0)
 """Geodetic point (lat_deg, lon_deg, alt_m AMSL) of the local frame's origin by default:
 ArduPilot SITL's home (CMAC, Canberra), where ground stations and SITL users expect a
-simulated vehicle; the same as ``bridge.scene.DEFAULT_ORIGIN`` (Foxglove)."""
+simulated vehicle; which ``bridge.scene`` (Foxglove) uses too."""
 
 
 @dataclass(frozen=True)

@@ -28,10 +28,12 @@ location messages are sent at most every :data:`SCENE_PERIOD_NS` of message time
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
+
+from agents import config
+from bridge.telemetry import GeoPoint, ned_to_geodetic
 
 __all__ = [
     "DEFAULT_ORIGIN",
@@ -54,11 +56,9 @@ LOG_TOPIC = "/swarm/log"
 SCENE_FRAME = "swarm"
 SCENE_PERIOD_NS = 100_000_000
 """Scene and location messages at most every 0.1 s of message time (10 Hz)."""
-DEFAULT_ORIGIN = (-35.363261, 149.165230, 584.0)
-"""``(lat_deg, lon_deg, alt_m)`` when the scenario gives no ``[swarm] origin``: the
-ArduPilot SITL home (CMAC, Canberra), where ground stations and SITL users expect it."""
-EARTH_RADIUS_M = 6_378_137.0
-"""WGS-84 equatorial radius: the flat-earth projection's scale."""
+DEFAULT_ORIGIN = config.DEFAULT_ORIGIN
+"""``(lat_deg, lon_deg, alt_m)`` when the scenario gives no ``[swarm] origin``
+(:data:`agents.config.DEFAULT_ORIGIN`, the ArduPilot SITL home)."""
 
 # foxglove.Log levels
 LOG_DEBUG, LOG_INFO, LOG_WARNING, LOG_ERROR, LOG_FATAL = 1, 2, 3, 4, 5
@@ -191,13 +191,13 @@ def local_to_geodetic(
     p_ned: Sequence[float], origin: Sequence[float]
 ) -> tuple[float, float, float]:
     """``(lat_deg, lon_deg, alt_m)`` of a local NED position (m) about ``origin``
-    ``(lat_deg, lon_deg, alt_m)``: a flat-earth projection (sphere of
-    :data:`EARTH_RADIUS_M`), exact enough over a swarm's extent (1e-9 deg at 100 m)."""
+    ``(lat_deg, lon_deg, alt_m)``: the ground station's projection
+    (:func:`bridge.telemetry.ned_to_geodetic`, WGS-84 tangent plane), so the Map panel and
+    a ground station put a vehicle at the same point."""
     lat0, lon0, alt0 = (float(v) for v in origin)
     north, east, down = (float(v) for v in p_ned)
-    lat = lat0 + math.degrees(north / EARTH_RADIUS_M)
-    lon = lon0 + math.degrees(east / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
-    return lat, lon, alt0 - down
+    point = ned_to_geodetic(GeoPoint(lat0, lon0, alt0), north, east, down)
+    return point.lat_deg, point.lon_deg, point.alt_m
 
 
 # --------------------------------------------------------------------------- tracker

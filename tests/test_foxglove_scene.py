@@ -3,7 +3,6 @@ well-known message types (every field name and nesting must build and encode).""
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import pytest
@@ -33,14 +32,16 @@ def _tracker() -> SceneTracker:
     return tr
 
 
-def test_geodetic_projection() -> None:
+def test_geodetic_projection_is_the_ground_stations() -> None:
+    from bridge.telemetry import GeoPoint, ned_to_geodetic
+
     lat0, lon0, alt0 = DEFAULT_ORIGIN
-    one_deg = 6_378_137.0 * math.pi / 180
-    lat, lon, alt = local_to_geodetic((one_deg, 0.0, -10.0), DEFAULT_ORIGIN)
-    assert lat == pytest.approx(lat0 + 1.0, abs=1e-12) and lon == lon0 and alt == alt0 + 10
-    lat, lon, _ = local_to_geodetic((0.0, 100.0, 0.0), DEFAULT_ORIGIN)
-    assert lat == lat0
-    assert lon - lon0 == pytest.approx(100 / (one_deg * math.cos(math.radians(lat0))))
+    for ned in ((100.0, 0.0, -10.0), (0.0, 100.0, 0.0), (-250.0, 30.0, 5.0)):
+        lat, lon, alt = local_to_geodetic(ned, DEFAULT_ORIGIN)
+        want = ned_to_geodetic(GeoPoint(lat0, lon0, alt0), *ned)
+        assert (lat, lon, alt) == (want.lat_deg, want.lon_deg, want.alt_m)
+    lat, lon, alt = local_to_geodetic((100.0, 0.0, -10.0), DEFAULT_ORIGIN)
+    assert lat > lat0 and lon == lon0 and alt == alt0 + 10
     assert ned_to_scene((1.0, 2.0, 3.0)) == (2.0, 1.0, -3.0)  # ENU
 
 
