@@ -205,10 +205,18 @@ def state_from_message(msg: Any, axes: int) -> NDArray[np.float64]:
     return np.array(vals, dtype=np.float64)
 
 
-def heartbeat_message(system_status: int = dialect.MAV_STATE_ACTIVE) -> Any:
+FLYING_BASE_MODE = (dialect.MAV_MODE_FLAG_SAFETY_ARMED | dialect.MAV_MODE_FLAG_GUIDED_ENABLED
+                    | dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+"""HEARTBEAT ``base_mode`` of a flying agent: armed, guided by the formation controller (a
+ground station showed base mode 0 as a disarmed vehicle)."""
+
+
+def heartbeat_message(system_status: int = dialect.MAV_STATE_ACTIVE,
+                      base_mode: int = FLYING_BASE_MODE) -> Any:
     """``HEARTBEAT`` of a quadrotor with a generic autopilot (sent once a second)."""
     return dialect.MAVLink_heartbeat_message(
-        dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_GENERIC, 0, 0, system_status, 3
+        dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_GENERIC, base_mode, 0,
+        system_status, 3
     )
 
 
