@@ -12,9 +12,12 @@ only when its frame carried a valid, fresh signature of the swarm key
 (:class:`bridge.signing.Verifier`: a replayed frame's timestamp is stale); any other one
 (unsigned, badly signed, replayed) is counted in ``refused_unsigned``, answered as
 refused (``PARAM_VALUE`` with the current value and a ``STATUSTEXT``; ``COMMAND_ACK``
-``MAV_RESULT_DENIED``) and changes nothing. Reads (parameter list and read, mission
-list, FTP) are answered either way. Without signing, the first write or command is
-preceded by one ``STATUSTEXT`` saying that commands are open.
+``MAV_RESULT_DENIED``) and changes nothing. Parameter reads (list and read) need the
+signature too: an unsigned one is counted in ``refused_unsigned`` and not answered (the
+swarm's tunables are its business; ``mavguard audit`` checks that a hostile request gets
+no answer). The mission list and FTP are answered either way (empty and NAK: they only
+stop a client's retries). Without signing, the first write or command is preceded by one
+``STATUSTEXT`` saying that commands are open.
 
 Addressing: a message whose ``target_system`` is neither 0 nor this agent, or whose
 ``target_component`` is neither 0 nor its component (1), is not for it (``ignored``).
@@ -192,11 +195,21 @@ class GcsServices:
                       dialect.MAV_SEVERITY_NOTICE)
         return True
 
+    def _readable(self, signed: bool) -> bool:
+        """Whether a parameter read may be answered (with signing on: signed only)."""
+        if self.signing_required and not signed:
+            self.counters.refused_unsigned += 1
+            return False
+        return True
+
     # -- parameter microservice
     def _param_list(self, msg: Any, signed: bool, t_ns: int) -> None:
-        self._queue(self.params.all_messages())
+        if self._readable(signed):
+            self._queue(self.params.all_messages())
 
     def _param_read(self, msg: Any, signed: bool, t_ns: int) -> None:
+        if not self._readable(signed):
+            return
         answer, reason = self.params.read(name_of(msg.param_id), int(msg.param_index))
         self._queue(answer)
         if reason is not None:

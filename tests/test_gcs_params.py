@@ -121,8 +121,9 @@ def test_with_signing_only_signed_writes_are_obeyed():
     assert any("unsigned" in t for t in texts(got))
     assert unsigned.services.counters.refused_unsigned == 1
     assert unsigned.services.drain_writes() == []
-    # reads need no signature
-    assert len(_download(unsigned)) == len(unsigned.services.params)
+    # reads need the signature too: an unsigned read gets no answer
+    assert _download(unsigned) == {}
+    assert unsigned.services.counters.refused_unsigned > 1
 
     wrong = Station(plan, key=bytes(32))  # signed, but not with the swarm key
     wrong.ask(wrong.mav.param_set_encode(1, 1, b"MON_QUORUM", 2.0,
