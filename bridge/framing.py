@@ -462,6 +462,18 @@ def scan(buf: bytes | bytearray, final: bool) -> tuple[list[Scanned], int]:
         if i > pos and junk < 0:
             junk = pos
         status, total = _probe(buf, i, n)
+        if status == FrameStatus.VALID and buf[i + 2] & IFLAG_SIGNED:
+            # the CRC does not cover the signature block: a signed frame cut inside it
+            # is completed by the next bytes. When a valid frame starts in that block,
+            # the cut frame is junk and that frame is kept (one hostile datagram must
+            # not take the next sender's frame)
+            sig_at = i + total - SIGNATURE_LEN
+            j, _ = _valid_inside(buf, sig_at - 1, i + total, n)
+            if j != -1:
+                if junk < 0:
+                    junk = i
+                pos = j
+                continue
         if status == FrameStatus.VALID:
             if junk >= 0:
                 items.append(Scanned(FrameStatus.JUNK, bytes(buf[junk:i])))
