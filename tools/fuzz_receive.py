@@ -1,0 +1,834 @@
+"""Fuzz the receive path of a live agent: ``python -m tools.fuzz_receive``.
+
+A swarm runs with :func:`tools.launcher.launch` (a built-in scenario, signing on) while
+this process sends hostile frames into one agent (the *victim*): over UDP to its
+socket, over Zenoh on a neighbour's ``mavguard/{run_id}/uav/{N}/tx`` key (the key the
+victim subscribes to; the attacker is a separate Zenoh session). The same scenario
+first flies clean; the two reports are compared.
+
+Hostile classes (:data:`CLASSES`; one *unit* is one hostile frame, or one datagram for
+``oversized``): ``random`` bytes, ``truncated`` frames, ``bitflip`` (1-4 bits of a
+frame), ``garbage_payload`` (random payload of a dialect message with the right CRC
+extra, unsigned or with a random signature block), ``wrong_length`` (length byte
+changed, or a valid-CRC payload longer than the message), ``mavlink1`` (0xFE frames),
+``wrong_key`` (a neighbour's sysid, signed with another key), ``replay`` (a neighbour's
+frames signed with the swarm key at timestamps of the run's first half second: what a
+recorder of the link replays), ``future`` (a neighbour's frames with timestamp 2^48-1
+and a garbage signature: pymavlink's poisoning), ``oversized`` (datagrams of 281 to
+65 507 bytes made of the other classes and random filler). Units travel
+``--per-datagram`` to a datagram (frames the runtime splits again, as it splits its
+own batched ticks). Spoofing classes never carry a tick marker unless
+``--forge-markers`` (see the report on issue 16: the barrier trusts markers unchecked).
+
+How the harness finds the victim: the launcher runs in this process, so the agents are
+its child processes; their command lines (``/proc/PID/cmdline``: ``--id``,
+``--endpoints``, ``--run-id``) give the victim's UDP address or the Zenoh hub and run
+id. The swarm's progress comes from the launcher's own progress line (a stream that
+says it is a terminal). UDP pacing: the harness watches the victim socket's receive
+queue and drop counter in ``/proc/net/udp`` and keeps the queue under
+:data:`UDP_QUEUE_LIMIT` bytes; Zenoh is paced at ``--zenoh-rate`` units per second.
+
+Accounting (every frame sent in exactly one counter): the victim's onboard log holds
+every piece it delivered to its checks, in order (``/uav/{V}/rx``). The harness
+re-counts that stream with a fresh :class:`bridge.link.Link` under the runtime's rule
+(markers and unused non-neighbour frames ``unchecked``, the rest through
+``Link.receive``) and requires the victim's ``frames`` counters to be exactly that
+recount; hostile pieces are recognised by content and attributed to their class.
+Then per class: pieces sent = delivered + own-sysid (dropped by the runtime before
+its checks, ``own_sysid_ignored``) + lost (UDP: the kernel's drop counter of the
+socket; pieces still queued at the end).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import random
+import socket
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.config import SigningConfig
+from agents.errors import ConfigError
+from bridge import codec
+from bridge.link import Link
+from bridge.runtime import MSGID_TICK, SWARM_WIDE_MSGIDS, split_frames
+from bridge.signing import MAX_TIMESTAMP, ScenarioTimestamp, attach_signature
+from tools.scenario import Scenario, load_scenario, overrides, signing_key
+
+CLASSES = ("random", "truncated", "bitflip", "garbage_payload", "wrong_length", "mavlink1",
+           "wrong_key", "replay", "future", "oversized")
+"""Hostile classes, in the order they are sent (round-robin)."""
+SPOOF_CLASSES = frozenset({"wrong_key", "replay", "future"})
+"""Classes that carry a neighbour's sysid (the others: ``--attacker-sysid``)."""
+UDP_QUEUE_LIMIT = 1 << 20
+"""Bytes (kernel accounting) the victim's socket may hold queued before the harness waits."""
+MAX_UDP_PAYLOAD = 65_507
+COUNTERS = ("accepted", "bad_crc", "bad_signature", "stale_timestamp", "unsigned",
+            "malformed", "own_sysid")
+"""The link's counters (``received`` is their sum)."""
+_TEMPLATES = 64
+
+
+# --------------------------------------------------------------------------- hostile units
+
+
+@dataclass(frozen=True)
+class Target:
+    """Who is attacked and what the attacker knows of the swarm."""
+
+    victim: int
+    neighbour: int
+    """A neighbour of the victim: the sysid the spoofing classes forge."""
+    attacker: int
+    """Header sysid of the non-spoofing classes (not a swarm member)."""
+    key: bytes
+    """The swarm's signing key: used only for ``replay`` (frames genuinely signed earlier)."""
+    link_id: int = 0
+    axes: int = 2
+    rate_hz: int = 50
+    replay_before_ns: int = 500_000_000
+    """``replay`` timestamps are those of scenario times below this."""
+    forge_markers: bool = False
+
+
+class Hostile:
+    """Seeded generator of hostile units, one class at a time (:meth:`unit`)."""
+
+    def __init__(self, target: Target, seed: int = 0) -> None:
+        self.target = target
+        self.rng = random.Random(seed)
+        rng = self.rng
+        other_key = bytes(rng.randrange(256) for _ in range(32))
+        self._ids = sorted(codec.dialect.mavlink_map)
+        own = [self._genuine_like(target.attacker, k, other_key) for k in range(_TEMPLATES)]
+        spoof = [self._genuine_like(target.neighbour, k, other_key) for k in range(_TEMPLATES)]
+        self._own = own
+        self._v1 = [t for t in own if t[8] == t[9] == 0]
+        """Templates whose message id fits MAVLink 1 (below 256)."""
+        self._spoof = spoof
+        stamp = ScenarioTimestamp()
+        replay_link = Link(target.neighbour, signing=SigningConfig(True, target.key,
+                                                                    target.link_id))
+        self._replay = []
+        step = max(1, target.replay_before_ns // (4 * _TEMPLATES))
+        for k in range(4 * _TEMPLATES):
+            t_ns = k * step
+            msg = self._message(target.neighbour, k)
+            self._replay.append(replay_link.encode(msg, t_ns))
+        assert all(int.from_bytes(f[-12:-6], "little") < stamp(target.replay_before_ns)
+                   for f in self._replay)
+        self._makers: dict[str, Callable[[], bytes]] = {
+            "random": self._random, "truncated": self._truncated, "bitflip": self._bitflip,
+            "garbage_payload": self._garbage_payload, "wrong_length": self._wrong_length,
+            "mavlink1": self._mavlink1, "wrong_key": self._wrong_key, "replay": self._replay_one,
+            "future": self._future, "oversized": self._oversized}
+
+    def unit(self, cls: str) -> bytes:
+        """One hostile unit of class ``cls``."""
+        return self._makers[cls]()
+
+    # -- templates: frames shaped like the agents' own, signed with a key not the swarm's
+    def _message(self, sysid: int, k: int) -> Any:
+        axes = self.target.axes
+        kinds = 4 if self.target.forge_markers else 3
+        kind = k % kinds
+        if kind == 0:
+            state = np.array([float(k % 7), 0.1, float(k % 5), -0.1] * (axes // 2))
+            return codec.state_message(state, axes, k, self.target.rate_hz)
+        if kind == 1:
+            return codec.heartbeat_message()
+        if kind == 2:
+            return codec.monitor_message(k, "none", 0, True, [(self.target.victim, 0.5, 1.0)])
+        return codec.tick_message(k * 1_000)
+
+    def _genuine_like(self, sysid: int, k: int, key: bytes) -> bytes:
+        link = Link(sysid, signing=SigningConfig(True, key, self.target.link_id))
+        return link.encode(self._message(sysid, k), 10**9 + k * 20_000_000)
+
+    # -- classes
+    def _random(self) -> bytes:
+        return self.rng.randbytes(self.rng.randint(1, 300))
+
+    def _truncated(self) -> bytes:
+        t = self.rng.choice(self._own)
+        return t[: self.rng.randint(1, len(t) - 1)]
+
+    def _bitflip(self) -> bytes:
+        rng = self.rng
+        buf = bytearray(rng.choice(self._own))
+        for _ in range(rng.randint(1, 4)):
+            bit = rng.randrange(len(buf) * 8)
+            buf[bit >> 3] ^= 1 << (bit & 7)
+        return bytes(buf)
+
+    def _garbage_payload(self) -> bytes:
+        rng = self.rng
+        msgid = rng.choice(self._ids)
+        if msgid == MSGID_TICK and not self.target.forge_markers:
+            msgid = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+        size = codec.dialect.mavlink_map[msgid].unpacker.size
+        payload = rng.randbytes(rng.randint(1, min(size, 255))).rstrip(b"\0") or b"\1"
+        signed = rng.random() < 0.5
+        head = codec.pack_header(len(payload), codec.IFLAG_SIGNED if signed else 0,
+                                 rng.randrange(256), self.target.attacker, 1, msgid)
+        body = head + payload
+        extra = codec.crc_extra(msgid)
+        assert extra is not None
+        frame = body + codec.frame_crc(body, extra).to_bytes(2, "little")
+        if signed:
+            frame += rng.randbytes(codec.SIGNATURE_LEN)
+        return frame
+
+    def _wrong_length(self) -> bytes:
+        rng = self.rng
+        t = rng.choice(self._own)
+        if rng.random() < 0.5:  # length byte changed, bytes as they were
+            return t[:1] + bytes([(t[1] + rng.randint(1, 255)) % 256]) + t[2:]
+        # a valid-CRC frame whose payload is longer than its message's
+        msgid = t[7] | (t[8] << 8) | (t[9] << 16)
+        size = codec.dialect.mavlink_map[msgid].unpacker.size
+        payload = t[codec.HEADER_LEN:codec.HEADER_LEN + t[1]].ljust(size, b"\0")
+        payload = (payload + rng.randbytes(max(1, 255 - size)))[:255]
+        unsigned = codec.pack_header(len(payload), 0, t[4], t[5], t[6], msgid) + payload
+        extra = codec.crc_extra(msgid)
+        assert extra is not None
+        unsigned += codec.frame_crc(unsigned, extra).to_bytes(2, "little")
+        return attach_signature(unsigned, self.target.link_id, int.from_bytes(t[-12:-6], "little"),
+                                t[-6:])
+
+    def _mavlink1(self) -> bytes:
+        rng = self.rng
+        t = rng.choice(self._v1)
+        msgid = t[7]
+        size = codec.dialect.mavlink_map[msgid].unpacker.size
+        payload = t[codec.HEADER_LEN:codec.HEADER_LEN + t[1]].ljust(size, b"\0")
+        body = bytes([0xFE, size, rng.randrange(256), t[5], t[6], msgid]) + payload
+        extra = codec.crc_extra(msgid)
+        assert extra is not None
+        crc = codec.frame_crc(body, extra)
+        return body + crc.to_bytes(2, "little")
+
+    def _wrong_key(self) -> bytes:
+        return self.rng.choice(self._spoof)
+
+    def _replay_one(self) -> bytes:
+        return self.rng.choice(self._replay)
+
+    def _future(self) -> bytes:
+        t = self.rng.choice(self._spoof)
+        return attach_signature(t, self.target.link_id, MAX_TIMESTAMP, self.rng.randbytes(6))
+
+    def _oversized(self) -> bytes:
+        rng = self.rng
+        size = rng.randint(codec.MAX_FRAME_LEN + 1, MAX_UDP_PAYLOAD)
+        parts = []
+        n = 0
+        while n < size:
+            cls = rng.choice(CLASSES[:-1])
+            part = self.unit(cls) if rng.random() < 0.8 else rng.randbytes(rng.randint(1, 2000))
+            parts.append(part)
+            n += len(part)
+        return b"".join(parts)[:size]
+
+
+# --------------------------------------------------------------------------- the attacker
+
+
+@dataclass
+class ClassFigures:
+    """What was sent of one class and what became of it."""
+
+    units: int = 0
+    datagrams: int = 0
+    bytes: int = 0
+    pieces: int = 0
+    """Pieces the runtime splits the datagrams into (:func:`bridge.runtime.split_frames`)."""
+    own_sysid: int = 0
+    """Pieces with the victim's sysid (the runtime drops them before its checks)."""
+    delivered: int = 0
+    counters: Counter[str] = field(default_factory=Counter)
+    """Recount of the delivered pieces: link counters plus ``unchecked``."""
+
+
+def piece_sysid(piece: bytes) -> int:
+    """The sysid the runtime files a piece under (0: no v2 header; see ``AgentLoop.pump``)."""
+    return piece[5] if len(piece) >= codec.HEADER_LEN and piece[0] == codec.STX else 0
+
+
+class Attacker:
+    """Builds datagrams of the hostile classes and remembers every piece sent."""
+
+    def __init__(self, target: Target, classes: Sequence[str], per_datagram: int,
+                 seed: int) -> None:
+        self.target = target
+        self.classes = tuple(classes)
+        self.per_datagram = per_datagram
+        self.gen = Hostile(target, seed)
+        self.figures = {c: ClassFigures() for c in self.classes}
+        self.sent_pieces: dict[int, str | list[str]] = {}
+        """``hash(piece) ->`` the class it was sent in (a list, in sending order, for
+        bytes sent more than once): every hostile piece sent, see :meth:`take`."""
+        self._next = 0
+
+    def datagram(self) -> tuple[str, bytes]:
+        """The next datagram (classes round-robin)."""
+        cls = self.classes[self._next % len(self.classes)]
+        self._next += 1
+        count = 1 if cls == "oversized" else self.per_datagram
+        data = b"".join(self.gen.unit(cls) for _ in range(count))[:MAX_UDP_PAYLOAD]
+        return cls, data
+
+    def sent(self, cls: str, data: bytes) -> None:
+        """Account a datagram that left (units, pieces, own-sysid pieces)."""
+        fig = self.figures[cls]
+        fig.units += 1 if cls == "oversized" else self.per_datagram
+        fig.datagrams += 1
+        fig.bytes += len(data)
+        victim = self.target.victim
+        sent = self.sent_pieces
+        for piece in split_frames(data):
+            fig.pieces += 1
+            if piece_sysid(piece) == victim:
+                fig.own_sysid += 1
+            else:
+                key = hash(piece)
+                was = sent.get(key)
+                if was is None:
+                    sent[key] = cls
+                elif isinstance(was, list):
+                    was.append(cls)
+                else:
+                    sent[key] = [was, cls]
+
+    def take(self, piece: bytes) -> str | None:
+        """The class ``piece`` was sent in (each sending is taken once), None for a piece
+        this attacker did not send (or sent fewer times)."""
+        key = hash(piece)
+        was = self.sent_pieces.get(key)
+        if was is None:
+            return None
+        if isinstance(was, str):
+            del self.sent_pieces[key]
+            return was
+        cls = was.pop(0)
+        if not was:
+            del self.sent_pieces[key]
+        return cls
+
+    @property
+    def units(self) -> int:
+        return sum(f.units for f in self.figures.values())
+
+
+def udp_socket_state(port: int) -> tuple[int, int] | None:
+    """``(rx_queue bytes, drops)`` of the IPv4 UDP socket bound to 127.0.0.1:``port``;
+    None when there is none (read from ``/proc/net/udp``)."""
+    want = f"0100007F:{port:04X}"
+    try:
+        with open("/proc/net/udp") as f:
+            next(f)
+            for line in f:
+                parts = line.split()
+                if parts[1] == want:
+                    rx = int(parts[4].split(":")[1], 16)
+                    return rx, int(parts[-1])
+    except OSError:
+        return None
+    return None
+
+
+@dataclass(frozen=True)
+class AgentProcess:
+    """An agent process started by the launcher in this process."""
+
+    pid: int
+    agent_id: int
+    run_id: str
+    endpoints: str
+
+
+def agent_processes() -> list[AgentProcess]:
+    """The launcher's agent processes among this process's children (their command
+    lines: ``python -m tools.cli agent ... --id N --run-id R --endpoints E``)."""
+    me = os.getpid()
+    out = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                stat = f.read()
+            if int(stat.rsplit(")", 1)[1].split()[1]) != me:
+                continue
+            with open(f"/proc/{entry}/cmdline", "rb") as fb:
+                argv = fb.read().decode(errors="replace").split("\0")
+        except (OSError, ValueError, IndexError):
+            continue
+        if "agent" not in argv or "--id" not in argv:
+            continue
+
+        def opt(name: str, argv: list[str] = argv) -> str:
+            return argv[argv.index(name) + 1] if name in argv else ""
+
+        try:
+            out.append(AgentProcess(int(entry), int(opt("--id")), opt("--run-id"),
+                                    opt("--endpoints")))
+        except ValueError:
+            continue
+    return out
+
+
+class Progress:
+    """A stream for :func:`tools.launcher.launch` that says it is a terminal, so the
+    launcher writes its ``tick K/N`` progress line here; :attr:`tick` is the last K."""
+
+    def __init__(self, echo: Any = None) -> None:
+        self.tick = -1
+        self.text: list[str] = []
+        self._echo = echo
+
+    def isatty(self) -> bool:
+        return True
+
+    def write(self, text: str) -> int:
+        for part in text.replace("\r", "\n").split("\n"):
+            words = part.replace("\x1b[K", "").split()
+            if len(words) >= 3 and words[1] == "tick" and "/" in words[2]:
+                try:
+                    self.tick = int(words[2].split("/")[0])
+                except ValueError:
+                    pass
+            elif part.strip():
+                self.text.append(part)
+        return len(text)
+
+    def flush(self) -> None:
+        pass
+
+
+class Flood(threading.Thread):
+    """The attacker thread: waits for the swarm, floods the victim, watches its socket."""
+
+    def __init__(self, scenario: Scenario, attacker: Attacker, progress: Progress, *,
+                 frames: int, start_tick: int, stop_tick: int, zenoh_rate: float) -> None:
+        super().__init__(name="fuzz-flood", daemon=True)
+        self.scenario = scenario
+        self.attacker = attacker
+        self.progress = progress
+        self.frames = frames
+        self.start_tick = start_tick
+        self.stop_tick = stop_tick
+        self.zenoh_rate = zenoh_rate
+        self.done = threading.Event()
+        self.finished = threading.Event()
+        self.error: str = ""
+        self.victim_pid: int | None = None
+        self.udp_drops = 0
+        self.udp_port: int | None = None
+        self.waits = 0
+        self.max_rss_kb = 0
+
+    def run(self) -> None:
+        try:
+            self._run()
+        except Exception as exc:  # noqa: BLE001 - reported, the launch goes on
+            self.error = f"{type(exc).__name__}: {exc}"
+        finally:
+            self.finished.set()
+
+    def _find_victim(self) -> AgentProcess:
+        victim = self.attacker.target.victim
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not self.done.is_set():
+            for p in agent_processes():
+                if p.agent_id == victim:
+                    return p
+            time.sleep(0.05)
+        raise RuntimeError(f"agent {victim} did not start")
+
+    def _wait_tick(self, tick: int) -> bool:
+        while self.progress.tick < tick:
+            if self.done.is_set():
+                return False
+            time.sleep(0.01)
+        return True
+
+    def _rss(self) -> None:
+        try:
+            with open(f"/proc/{self.victim_pid}/status") as f:
+                for line in f:
+                    if line.startswith("VmRSS:"):
+                        self.max_rss_kb = max(self.max_rss_kb, int(line.split()[1]))
+        except (OSError, ValueError):
+            pass
+
+    def _run(self) -> None:
+        proc = self._find_victim()
+        self.victim_pid = proc.pid
+        if self.scenario.transport == "udp":
+            addrs = [a for a in proc.endpoints.split(",") if a]
+            host, port = addrs[proc.agent_id - 1].rsplit(":", 1)
+            self.udp_port = int(port)
+            send, close = self._udp_sender((host, int(port)))
+        else:
+            send, close = self._zenoh_sender(proc)
+        try:
+            if not self._wait_tick(self.start_tick):
+                return
+            self._flood(send)
+        finally:
+            close()
+        while not self.done.is_set():  # the socket's drop counter until it closes
+            self._watch_udp()
+            self._rss()
+            time.sleep(0.05)
+
+    def _watch_udp(self) -> int:
+        if self.udp_port is None:
+            return 0
+        state = udp_socket_state(self.udp_port)
+        if state is None:
+            return 0
+        self.udp_drops = max(self.udp_drops, state[1])
+        return state[0]
+
+    def _udp_sender(self, addr: tuple[str, int]) -> tuple[Callable[[bytes], None],
+                                                          Callable[[], None]]:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", 0))
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+
+        def send(data: bytes) -> None:
+            sock.sendto(data, addr)
+
+        return send, sock.close
+
+    def _zenoh_sender(self, proc: AgentProcess) -> tuple[Callable[[bytes], None],
+                                                         Callable[[], None]]:
+        import zenoh
+
+        from bridge.transport.zenoh import keyexpr, open_session, zenoh_config
+
+        fields = dict(p.split("=", 1) for p in proc.endpoints.split(";") if "=" in p)
+        connect = [e for e in fields.get("connect", "").split(",") if e]
+        session = open_session(zenoh_config("peer", ["tcp/127.0.0.1:0"], connect))
+        pub = session.declare_publisher(keyexpr(proc.run_id, self.attacker.target.neighbour),
+                                        congestion_control=zenoh.CongestionControl.BLOCK,
+                                        express=False)
+        time.sleep(1.0)  # let gossip connect the attacker to the victim's session
+
+        def close() -> None:
+            pub.undeclare()
+            session.close()
+
+        return pub.put, close
+
+    def _flood(self, send: Callable[[bytes], None]) -> None:
+        attacker = self.attacker
+        udp = self.udp_port is not None
+        started = time.monotonic()
+        burst = 0
+        while attacker.units < self.frames and self.progress.tick < self.stop_tick:
+            if self.done.is_set():
+                return
+            cls, data = attacker.datagram()
+            send(data)
+            attacker.sent(cls, data)
+            burst += 1
+            if burst >= 64:
+                burst = 0
+                self._rss()
+                if udp:
+                    while self._watch_udp() > UDP_QUEUE_LIMIT:
+                        self.waits += 1
+                        if self.done.is_set() or self.progress.tick >= self.stop_tick:
+                            return
+                        time.sleep(0.002)
+                else:
+                    ahead = attacker.units / self.zenoh_rate - (time.monotonic() - started)
+                    if ahead > 0:
+                        time.sleep(ahead)
+
+
+# --------------------------------------------------------------------------- accounting
+
+
+def neighbours_of(scenario: Scenario, agent: int) -> frozenset[int]:
+    return frozenset(b if a == agent else a for a, b in scenario.swarm.edges if agent in (a, b))
+
+
+@dataclass
+class Recount:
+    """The victim's delivered stream counted again (see the module docstring)."""
+
+    pieces: int = 0
+    totals: Counter[str] = field(default_factory=Counter)
+    held_bytes: int = 0
+
+
+def recount(log: Path, scenario: Scenario, victim: int, attacker: Attacker | None) -> Recount:
+    """Count the pieces the victim delivered to its checks (``/uav/{victim}/rx`` of its
+    onboard log) as its runtime does, attributing hostile pieces to their class."""
+    from bridge.mcap_io import read_capture
+
+    link = Link(victim, signing=scenario.signing)
+    members = frozenset(i for i in scenario.swarm.ids if i != victim)
+    neighbours = neighbours_of(scenario, victim)
+    figures = attacker.figures if attacker is not None else {}
+    out = Recount()
+    names = ("received",) + COUNTERS
+    for msg in read_capture(log, topics=[f"/uav/{victim}/rx"]):
+        piece = msg.data
+        out.pieces += 1
+        cls = attacker.take(piece) if attacker is not None else None
+        fig = figures.get(cls) if cls is not None else None
+        if fig is not None:
+            fig.delivered += 1
+        header = len(piece) >= codec.HEADER_LEN and piece[0] == codec.STX
+        msgid = piece[7] | (piece[8] << 8) | (piece[9] << 16) if header else -1
+        sysid = piece[5] if header else 0
+        if msgid == MSGID_TICK or (sysid in members and sysid not in neighbours
+                                   and msgid not in SWARM_WIDE_MSGIDS):
+            delta = Counter({"unchecked": 1})
+        else:
+            before = link.counters.as_dict()
+            link.receive(piece, msg.log_time_ns)
+            after = link.counters.as_dict()
+            delta = Counter({k: after[k] - before[k] for k in names if after[k] != before[k]})
+        out.totals.update(delta)
+        if fig is not None:
+            fig.counters.update(delta)
+    out.held_bytes = link._scanner.pending
+    return out
+
+
+# --------------------------------------------------------------------------- runs
+
+
+def fuzz_scenario(name: str, transport: str, clock: str, duration_s: float) -> Scenario:
+    """The built-in (or file) scenario with signing on, the transport, clock and length."""
+    base = overrides(load_scenario(name), transport=transport, clock=clock)
+    signing = base.signing if base.signing.enabled else SigningConfig(
+        True, signing_key(None, base.seed), base.signing.link_id)
+    return dataclasses.replace(base, signing=signing, duration_s=duration_s,
+                               name=f"{base.name}-fuzz")
+
+
+def _launch(scenario: Scenario, out: Path, progress: Progress) -> Any:
+    from tools.launcher import launch
+
+    return launch(scenario, out, stream=progress)  # type: ignore[arg-type]
+
+
+def _agent_row(summary: Mapping[str, Any]) -> dict[str, Any]:
+    rt = summary.get("runtime", {})
+    row: dict[str, Any] = {"ticks": summary.get("ticks"), "frames": summary.get("frames", {}),
+                           "max_rss_mb": summary.get("max_rss_mb")}
+    for key in ("latency_p50_ms", "latency_p99_ms", "deadline_misses", "missing_inputs",
+                "barrier_timeouts"):
+        row[key] = rt.get(key)
+    return row
+
+
+def _decisions(report: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: report.get(k) for k in ("decisions", "alarms", "removed")}
+
+
+def check_accounting(summary: Mapping[str, Any], rc: Recount) -> list[str]:
+    """Differences between the victim's counters and the recount (empty: they agree)."""
+    frames = summary["frames"]
+    problems = []
+    want = {"checked": rc.totals["received"], "unchecked": rc.totals["unchecked"],
+            **{k: rc.totals[k] for k in COUNTERS}}
+    for key, value in want.items():
+        if frames.get(key) != value:
+            problems.append(f"{key}: agent {frames.get(key)}, recount {value}")
+    parts = sum(frames[k] for k in COUNTERS)
+    if frames["checked"] != parts:
+        problems.append(f"checked {frames['checked']} != sum of link counters {parts}")
+    if frames["received"] != frames["checked"] + frames["unchecked"]:
+        problems.append("received != checked + unchecked")
+    return problems
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Clean run, flood run, accounting and comparison; returns the result table."""
+    scenario = fuzz_scenario(args.scenario, args.transport, args.clock, args.duration_s)
+    victim = args.victim
+    if victim not in scenario.swarm.ids:
+        raise ConfigError(f"--victim {victim} is not an agent of {scenario.name}")
+    nbrs = sorted(neighbours_of(scenario, victim))
+    if not nbrs:
+        raise ConfigError(f"agent {victim} has no neighbour to spoof")
+    if args.attacker_sysid in scenario.swarm.ids or not 1 <= args.attacker_sysid <= 254:
+        raise ConfigError("--attacker-sysid must be 1..254 and not a swarm member")
+    classes = args.classes.split(",") if args.classes else list(CLASSES)
+    bad = [c for c in classes if c not in CLASSES]
+    if bad:
+        raise ConfigError(f"unknown class {bad[0]!r} (one of {', '.join(CLASSES)})")
+    out = Path(args.out).absolute()
+    out.mkdir(parents=True, exist_ok=True)
+    result: dict[str, Any] = {"scenario": scenario.name, "transport": scenario.transport,
+                              "clock": scenario.clock, "victim": victim}
+    clean = None
+    if not args.no_clean:
+        _say(args, "clean run ...")
+        clean = _launch(scenario, out / "clean", Progress())
+        result["clean"] = {"status": clean.status, **_decisions(clean.report),
+                           "victim": _agent_row(_summary(clean.out_dir, victim))}
+    target = Target(victim=victim, neighbour=nbrs[0], attacker=args.attacker_sysid,
+                    key=scenario.signing.key, link_id=scenario.signing.link_id,
+                    axes=scenario.swarm.axes, rate_hz=scenario.rate_hz,
+                    forge_markers=args.forge_markers)
+    attacker = Attacker(target, classes, args.per_datagram, args.seed)
+    progress = Progress()
+    start_tick = max(int(args.start_s * scenario.rate_hz), 1)
+    stop_tick = scenario.ticks - max(int(args.margin_s * scenario.rate_hz), 1)
+    flood = Flood(scenario, attacker, progress, frames=args.frames, start_tick=start_tick,
+                  stop_tick=stop_tick, zenoh_rate=args.zenoh_rate)
+    _say(args, f"flood run: {args.frames} frames into agent {victim} over {scenario.transport} ...")
+    flood.start()
+    try:
+        fuzzed = _launch(scenario, out / "flood", progress)
+    finally:
+        flood.done.set()
+        flood.join(10)
+    summaries = {i: _summary(fuzzed.out_dir, i) for i in scenario.swarm.ids}
+    vs = summaries[victim]
+    rc = recount(fuzzed.out_dir / f"uav-{victim}.mcap", scenario, victim, attacker)
+    pumped = sum(vs.get("frames_from", {}).values()) + vs["frames"].get("own_sysid_ignored", 0)
+    classes_out = {}
+    for cls, fig in attacker.figures.items():
+        lost = fig.pieces - fig.delivered - fig.own_sysid
+        classes_out[cls] = {"units": fig.units, "datagrams": fig.datagrams, "bytes": fig.bytes,
+                            "pieces": fig.pieces, "delivered": fig.delivered,
+                            "own_sysid_ignored": fig.own_sysid, "not_delivered": lost,
+                            "counted": dict(sorted(fig.counters.items()))}
+    hostile_own = sum(f.own_sysid for f in attacker.figures.values())
+    result["flood"] = {
+        "status": fuzzed.status, "problems": fuzzed.problems, **_decisions(fuzzed.report),
+        "attacker_error": flood.error, "frames_sent": attacker.units,
+        "datagrams_sent": sum(f.datagrams for f in attacker.figures.values()),
+        "udp_kernel_drops": flood.udp_drops if flood.udp_port is not None else None,
+        "pacing_waits": flood.waits, "victim_max_rss_kb_seen": flood.max_rss_kb,
+        "classes": classes_out,
+        "victim": _agent_row(vs),
+        "victim_pieces": {"pumped": pumped, "delivered_to_checks": rc.pieces,
+                          "queued_at_end": pumped - vs["frames"].get("own_sysid_ignored", 0)
+                          - rc.pieces,
+                          "own_sysid_ignored": vs["frames"].get("own_sysid_ignored", 0),
+                          "own_sysid_sent": hostile_own,
+                          "scanner_held_bytes_at_end": rc.held_bytes},
+        "recount": dict(sorted(rc.totals.items())),
+        "accounting_problems": check_accounting(vs, rc),
+        "agents_completed": {i: s.get("ticks") == s.get("ticks_planned")
+                             for i, s in summaries.items()},
+    }
+    crashes = [i for i, s in summaries.items() if not s] + [
+        p for p in fuzzed.problems if "exited" in p or "no summary" in p]
+    result["flood"]["crashes"] = crashes
+    if clean is not None:
+        result["decisions_equal"] = _decisions(clean.report) == _decisions(fuzzed.report)
+    return result
+
+
+def _summary(out: Path, agent: int) -> dict[str, Any]:
+    try:
+        return dict(json.loads((out / f"uav-{agent}.json").read_text()))
+    except (OSError, ValueError):
+        return {}
+
+
+def _say(args: argparse.Namespace, text: str) -> None:
+    if not args.quiet:
+        print(f"fuzz_receive: {text}", file=sys.stderr, flush=True)
+
+
+def print_table(result: Mapping[str, Any], stream: Any = sys.stdout) -> None:
+    """The per-class figures and the comparison, as text."""
+    fl = result["flood"]
+    w = stream.write
+    w(f"{result['scenario']} {result['transport']} {result['clock']}, victim {result['victim']}:"
+      f" {fl['frames_sent']} hostile frames in {fl['datagrams_sent']} datagrams\n")
+    w(f"{'class':16} {'units':>8} {'dgrams':>7} {'pieces':>8} {'deliv':>8} {'own':>5} "
+      f"{'lost':>5}  counted\n")
+    for cls, c in fl["classes"].items():
+        counted = " ".join(f"{k}={v}" for k, v in c["counted"].items())
+        w(f"{cls:16} {c['units']:8} {c['datagrams']:7} {c['pieces']:8} {c['delivered']:8} "
+          f"{c['own_sysid_ignored']:5} {c['not_delivered']:5}  {counted}\n")
+    w(f"victim frames: {json.dumps(fl['victim']['frames'])}\n")
+    w(f"victim pieces: {json.dumps(fl['victim_pieces'])}\n")
+    w(f"udp kernel drops: {fl['udp_kernel_drops']}, pacing waits: {fl['pacing_waits']}\n")
+    w(f"accounting: {'exact' if not fl['accounting_problems'] else fl['accounting_problems']}\n")
+    w(f"crashes: {len(fl['crashes'])} {fl['crashes'] or ''}; attacker error: "
+      f"{fl['attacker_error'] or 'none'}; status {fl['status']}\n")
+    for name in ("clean", "flood"):
+        if name in result:
+            r = result[name]
+            v = r["victim"]
+            w(f"{name:5}: decisions {len(r['decisions'] or [])} alarms {len(r['alarms'] or [])} "
+              f"removed {r['removed']} | victim latency p50 {v['latency_p50_ms']} p99 "
+              f"{v['latency_p99_ms']} ms, deadline misses {v['deadline_misses']}, "
+              f"missing inputs {v['missing_inputs']}, accepted {v['frames'].get('accepted')}\n")
+    if "decisions_equal" in result:
+        w(f"decisions equal to the clean run: {result['decisions_equal']}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m tools.fuzz_receive", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--transport", choices=("udp", "zenoh"), default="udp")
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
+    p.add_argument("--scenario", default="hexagon", help="built-in name or file")
+    p.add_argument("--frames", type=int, default=1_000_000, help="hostile units to send")
+    p.add_argument("--duration-s", type=float, default=60.0, help="scenario length")
+    p.add_argument("--victim", type=int, default=1)
+    p.add_argument("--attacker-sysid", type=int, default=66)
+    p.add_argument("--classes", default="", help="comma-separated subset of the classes")
+    p.add_argument("--per-datagram", type=int, default=4, help="units per datagram")
+    p.add_argument("--start-s", type=float, default=1.0, help="flood from this scenario time")
+    p.add_argument("--margin-s", type=float, default=2.0,
+                   help="stop sending this long before the end")
+    p.add_argument("--zenoh-rate", type=float, default=20_000.0, help="units per second")
+    p.add_argument("--forge-markers", action="store_true",
+                   help="spoofing classes also forge the neighbour's tick markers")
+    p.add_argument("--no-clean", action="store_true", help="skip the clean run")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="runs/fuzz")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.frames < 1 or args.per_datagram < 1 or args.duration_s <= 0:
+            raise ConfigError("--frames, --per-datagram and --duration-s must be positive")
+        result = run(args)
+    except ConfigError as exc:
+        print(f"fuzz_receive: {exc}", file=sys.stderr)
+        return 2
+    (Path(args.out) / "fuzz.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
+    if args.json:
+        print(json.dumps(result, indent=2, default=str))
+    else:
+        print_table(result)
+    fl = result["flood"]
+    ok = not fl["crashes"] and not fl["accounting_problems"] and not fl["attacker_error"]
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
