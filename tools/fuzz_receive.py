@@ -26,7 +26,8 @@ its child processes; their command lines (``/proc/PID/cmdline``: ``--id``,
 id. The swarm's progress comes from the launcher's own progress line (a stream that
 says it is a terminal). UDP pacing: the harness watches the victim socket's receive
 queue and drop counter in ``/proc/net/udp`` and keeps the queue under
-:data:`UDP_QUEUE_LIMIT` bytes; Zenoh is paced at ``--zenoh-rate`` units per second.
+:data:`UDP_QUEUE_LIMIT` bytes; ``--rate`` caps the units per second (needed for Zenoh,
+which shows no queue: its default there is :data:`ZENOH_DEFAULT_RATE`).
 
 Accounting (every frame sent in exactly one counter): the victim's onboard log holds
 every piece it delivered to its checks, in order (``/uav/{V}/rx``). The harness
@@ -73,6 +74,8 @@ SPOOF_CLASSES = frozenset({"wrong_key", "replay", "future"})
 """Classes that carry a neighbour's sysid (the others: ``--attacker-sysid``)."""
 UDP_QUEUE_LIMIT = 1 << 20
 """Bytes (kernel accounting) the victim's socket may hold queued before the harness waits."""
+ZENOH_DEFAULT_RATE = 10_000.0
+"""Units per second sent over Zenoh when ``--rate`` is not given."""
 MAX_UDP_PAYLOAD = 65_507
 COUNTERS = ("accepted", "bad_crc", "bad_signature", "stale_timestamp", "unsigned",
             "malformed", "own_sysid")
@@ -421,7 +424,7 @@ class Flood(threading.Thread):
     """The attacker thread: waits for the swarm, floods the victim, watches its socket."""
 
     def __init__(self, scenario: Scenario, attacker: Attacker, progress: Progress, *,
-                 frames: int, start_tick: int, stop_tick: int, zenoh_rate: float) -> None:
+                 frames: int, start_tick: int, stop_tick: int, rate: float) -> None:
         super().__init__(name="fuzz-flood", daemon=True)
         self.scenario = scenario
         self.attacker = attacker
@@ -429,7 +432,8 @@ class Flood(threading.Thread):
         self.frames = frames
         self.start_tick = start_tick
         self.stop_tick = stop_tick
-        self.zenoh_rate = zenoh_rate
+        self.rate = rate
+        """Units per second at most (0: as fast as the victim's UDP queue takes them)."""
         self.done = threading.Event()
         self.finished = threading.Event()
         self.error: str = ""
@@ -438,6 +442,8 @@ class Flood(threading.Thread):
         self.udp_port: int | None = None
         self.waits = 0
         self.max_rss_kb = 0
+        self.ticks: tuple[int, int] = (-1, -1)
+        """Swarm ticks (launcher progress) when the flood began and ended."""
 
     def run(self) -> None:
         try:
@@ -486,7 +492,11 @@ class Flood(threading.Thread):
         try:
             if not self._wait_tick(self.start_tick):
                 return
-            self._flood(send)
+            first = self.progress.tick
+            try:
+                self._flood(send)
+            finally:
+                self.ticks = (first, self.progress.tick)
         finally:
             close()
         while not self.done.is_set():  # the socket's drop counter until it closes
@@ -555,8 +565,8 @@ class Flood(threading.Thread):
                         if self.done.is_set() or self.progress.tick >= self.stop_tick:
                             return
                         time.sleep(0.002)
-                else:
-                    ahead = attacker.units / self.zenoh_rate - (time.monotonic() - started)
+                if self.rate > 0:
+                    ahead = attacker.units / self.rate - (time.monotonic() - started)
                     if ahead > 0:
                         time.sleep(ahead)
 
@@ -636,13 +646,21 @@ def _agent_row(summary: Mapping[str, Any]) -> dict[str, Any]:
     row: dict[str, Any] = {"ticks": summary.get("ticks"), "frames": summary.get("frames", {}),
                            "max_rss_mb": summary.get("max_rss_mb")}
     for key in ("latency_p50_ms", "latency_p99_ms", "deadline_misses", "missing_inputs",
-                "barrier_timeouts"):
+                "barrier_timeouts", "late_ticks"):
         row[key] = rt.get(key)
     return row
 
 
 def _decisions(report: Mapping[str, Any]) -> dict[str, Any]:
     return {k: report.get(k) for k in ("decisions", "alarms", "removed")}
+
+
+def _swarm_row(report: Mapping[str, Any]) -> dict[str, Any]:
+    """The swarm-wide runtime figures of a report (``runtime``) and the formation error."""
+    rt = report.get("runtime", {})
+    keys = ("deadline_misses", "missing_inputs", "late_ticks", "latency_p99_ms_max",
+            "barrier_timeouts", "cpu_ms_per_agent_tick")
+    return {**{k: rt.get(k) for k in keys}, "formation_error_m": report.get("formation_error_m")}
 
 
 def check_accounting(summary: Mapping[str, Any], rc: Recount) -> list[str]:
@@ -686,17 +704,20 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         _say(args, "clean run ...")
         clean = _launch(scenario, out / "clean", Progress())
         result["clean"] = {"status": clean.status, **_decisions(clean.report),
+                           "swarm": _swarm_row(clean.report),
                            "victim": _agent_row(_summary(clean.out_dir, victim))}
     target = Target(victim=victim, neighbour=nbrs[0], attacker=args.attacker_sysid,
                     key=scenario.signing.key, link_id=scenario.signing.link_id,
                     axes=scenario.swarm.axes, rate_hz=scenario.rate_hz,
                     forge_markers=args.forge_markers)
     attacker = Attacker(target, classes, args.per_datagram, args.seed)
+    rate = args.rate if args.rate is not None else (
+        0.0 if scenario.transport == "udp" else ZENOH_DEFAULT_RATE)
     progress = Progress()
     start_tick = max(int(args.start_s * scenario.rate_hz), 1)
     stop_tick = scenario.ticks - max(int(args.margin_s * scenario.rate_hz), 1)
     flood = Flood(scenario, attacker, progress, frames=args.frames, start_tick=start_tick,
-                  stop_tick=stop_tick, zenoh_rate=args.zenoh_rate)
+                  stop_tick=stop_tick, rate=rate)
     _say(args, f"flood run: {args.frames} frames into agent {victim} over {scenario.transport} ...")
     flood.start()
     try:
@@ -718,10 +739,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     hostile_own = sum(f.own_sysid for f in attacker.figures.values())
     result["flood"] = {
         "status": fuzzed.status, "problems": fuzzed.problems, **_decisions(fuzzed.report),
+        "swarm": _swarm_row(fuzzed.report),
         "attacker_error": flood.error, "frames_sent": attacker.units,
         "datagrams_sent": sum(f.datagrams for f in attacker.figures.values()),
         "udp_kernel_drops": flood.udp_drops if flood.udp_port is not None else None,
-        "pacing_waits": flood.waits, "victim_max_rss_kb_seen": flood.max_rss_kb,
+        "pacing_waits": flood.waits, "flood_ticks": list(flood.ticks), "rate": rate,
+        "victim_max_rss_kb_seen": flood.max_rss_kb,
         "classes": classes_out,
         "victim": _agent_row(vs),
         "victim_pieces": {"pumped": pumped, "delivered_to_checks": rc.pieces,
@@ -762,14 +785,15 @@ def print_table(result: Mapping[str, Any], stream: Any = sys.stdout) -> None:
     w(f"{result['scenario']} {result['transport']} {result['clock']}, victim {result['victim']}:"
       f" {fl['frames_sent']} hostile frames in {fl['datagrams_sent']} datagrams\n")
     w(f"{'class':16} {'units':>8} {'dgrams':>7} {'pieces':>8} {'deliv':>8} {'own':>5} "
-      f"{'lost':>5}  counted\n")
+      f"{'lost':>5}  counted (a held-back partial frame is counted with the piece after it)\n")
     for cls, c in fl["classes"].items():
         counted = " ".join(f"{k}={v}" for k, v in c["counted"].items())
         w(f"{cls:16} {c['units']:8} {c['datagrams']:7} {c['pieces']:8} {c['delivered']:8} "
           f"{c['own_sysid_ignored']:5} {c['not_delivered']:5}  {counted}\n")
     w(f"victim frames: {json.dumps(fl['victim']['frames'])}\n")
     w(f"victim pieces: {json.dumps(fl['victim_pieces'])}\n")
-    w(f"udp kernel drops: {fl['udp_kernel_drops']}, pacing waits: {fl['pacing_waits']}\n")
+    w(f"flood during ticks {fl['flood_ticks'][0]}-{fl['flood_ticks'][1]}; udp kernel drops: "
+      f"{fl['udp_kernel_drops']}, pacing waits: {fl['pacing_waits']}\n")
     w(f"accounting: {'exact' if not fl['accounting_problems'] else fl['accounting_problems']}\n")
     w(f"crashes: {len(fl['crashes'])} {fl['crashes'] or ''}; attacker error: "
       f"{fl['attacker_error'] or 'none'}; status {fl['status']}\n")
@@ -780,7 +804,8 @@ def print_table(result: Mapping[str, Any], stream: Any = sys.stdout) -> None:
             w(f"{name:5}: decisions {len(r['decisions'] or [])} alarms {len(r['alarms'] or [])} "
               f"removed {r['removed']} | victim latency p50 {v['latency_p50_ms']} p99 "
               f"{v['latency_p99_ms']} ms, deadline misses {v['deadline_misses']}, "
-              f"missing inputs {v['missing_inputs']}, accepted {v['frames'].get('accepted')}\n")
+              f"missing inputs {v['missing_inputs']}, late ticks {v['late_ticks']}, accepted "
+              f"{v['frames'].get('accepted')} | swarm {json.dumps(r['swarm'])}\n")
     if "decisions_equal" in result:
         w(f"decisions equal to the clean run: {result['decisions_equal']}\n")
 
@@ -800,7 +825,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-s", type=float, default=1.0, help="flood from this scenario time")
     p.add_argument("--margin-s", type=float, default=2.0,
                    help="stop sending this long before the end")
-    p.add_argument("--zenoh-rate", type=float, default=20_000.0, help="units per second")
+    p.add_argument("--rate", type=float, default=None,
+                   help="units per second at most (default: udp as fast as the victim's "
+                        f"socket queue allows, zenoh {ZENOH_DEFAULT_RATE:g})")
     p.add_argument("--forge-markers", action="store_true",
                    help="spoofing classes also forge the neighbour's tick markers")
     p.add_argument("--no-clean", action="store_true", help="skip the clean run")
@@ -816,6 +843,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.frames < 1 or args.per_datagram < 1 or args.duration_s <= 0:
             raise ConfigError("--frames, --per-datagram and --duration-s must be positive")
+        if args.rate is not None and args.rate < 0:
+            raise ConfigError("--rate must be 0 or more")
         result = run(args)
     except ConfigError as exc:
         print(f"fuzz_receive: {exc}", file=sys.stderr)
