@@ -12,13 +12,14 @@ frame), ``garbage_payload`` (random payload of a dialect message with the right 
 extra, unsigned or with a random signature block), ``wrong_length`` (length byte
 changed, or a valid-CRC payload longer than the message), ``mavlink1`` (0xFE frames),
 ``wrong_key`` (a neighbour's sysid, signed with another key), ``replay`` (a neighbour's
-frames signed with the swarm key at timestamps of the run's first half second: what a
-recorder of the link replays), ``future`` (a neighbour's frames with timestamp 2^48-1
-and a garbage signature: pymavlink's poisoning), ``oversized`` (datagrams of 281 to
-65 507 bytes made of the other classes and random filler). Units travel
+frames signed with the swarm key at timestamps of the first half of the time before the
+flood starts: what a recorder of the link replays), ``future`` (a neighbour's frames
+with timestamp 2^48-1 and a garbage signature: pymavlink's poisoning), ``oversized``
+(datagrams of 281 to 65 507 bytes made of the other classes and random filler; one per
+``--oversized-every`` rounds of the other classes). Units travel
 ``--per-datagram`` to a datagram (frames the runtime splits again, as it splits its
 own batched ticks). Spoofing classes never carry a tick marker unless
-``--forge-markers`` (see the report on issue 16: the barrier trusts markers unchecked).
+``--forge-markers`` (the runtime takes a marker's tick for its barrier before any check).
 
 How the harness finds the victim: the launcher runs in this process, so the agents are
 its child processes; their command lines (``/proc/PID/cmdline``: ``--id``,
@@ -101,7 +102,7 @@ class Target:
     axes: int = 2
     rate_hz: int = 50
     replay_before_ns: int = 500_000_000
-    """``replay`` timestamps are those of scenario times below this."""
+    """``replay`` timestamps are those of scenario times below this (at least 10 ms)."""
     forge_markers: bool = False
 
 
@@ -273,9 +274,14 @@ class Attacker:
     """Builds datagrams of the hostile classes and remembers every piece sent."""
 
     def __init__(self, target: Target, classes: Sequence[str], per_datagram: int,
-                 seed: int) -> None:
+                 seed: int, oversized_every: int = 1) -> None:
         self.target = target
         self.classes = tuple(classes)
+        small = [c for c in self.classes if c != "oversized"]
+        self._schedule = tuple(small * oversized_every + ["oversized"]
+                               if "oversized" in self.classes else small) or ("oversized",)
+        """Datagram classes in sending order: the others ``oversized_every`` times round,
+        then one ``oversized`` (the costly one: up to 65 507 bytes)."""
         self.per_datagram = per_datagram
         self.gen = Hostile(target, seed)
         self.figures = {c: ClassFigures() for c in self.classes}
@@ -285,8 +291,8 @@ class Attacker:
         self._next = 0
 
     def datagram(self) -> tuple[str, bytes]:
-        """The next datagram (classes round-robin)."""
-        cls = self.classes[self._next % len(self.classes)]
+        """The next datagram (classes round-robin, see ``_schedule``)."""
+        cls = self._schedule[self._next % len(self._schedule)]
         self._next += 1
         count = 1 if cls == "oversized" else self.per_datagram
         data = b"".join(self.gen.unit(cls) for _ in range(count))[:MAX_UDP_PAYLOAD]
@@ -709,8 +715,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     target = Target(victim=victim, neighbour=nbrs[0], attacker=args.attacker_sysid,
                     key=scenario.signing.key, link_id=scenario.signing.link_id,
                     axes=scenario.swarm.axes, rate_hz=scenario.rate_hz,
+                    replay_before_ns=int(args.start_s * 1e9) // 2,
                     forge_markers=args.forge_markers)
-    attacker = Attacker(target, classes, args.per_datagram, args.seed)
+    attacker = Attacker(target, classes, args.per_datagram, args.seed, args.oversized_every)
     rate = args.rate if args.rate is not None else (
         0.0 if scenario.transport == "udp" else ZENOH_DEFAULT_RATE)
     progress = Progress()
@@ -763,6 +770,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     result["flood"]["crashes"] = crashes
     if clean is not None:
         result["decisions_equal"] = _decisions(clean.report) == _decisions(fuzzed.report)
+        clean_truth = {i: _summary(clean.out_dir, i).get("truth") for i in scenario.swarm.ids}
+        result["trajectories_equal"] = all(clean_truth[i] == summaries[i].get("truth")
+                                           for i in scenario.swarm.ids)
+        result["accepted_equal"] = (result["clean"]["victim"]["frames"].get("accepted")
+                                    == vs["frames"].get("accepted"))
     return result
 
 
@@ -807,7 +819,9 @@ def print_table(result: Mapping[str, Any], stream: Any = sys.stdout) -> None:
               f"missing inputs {v['missing_inputs']}, late ticks {v['late_ticks']}, accepted "
               f"{v['frames'].get('accepted')} | swarm {json.dumps(r['swarm'])}\n")
     if "decisions_equal" in result:
-        w(f"decisions equal to the clean run: {result['decisions_equal']}\n")
+        w(f"equal to the clean run: decisions {result['decisions_equal']}, every agent's "
+          f"trajectory {result['trajectories_equal']}, victim's accepted frames "
+          f"{result['accepted_equal']}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -822,6 +836,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--attacker-sysid", type=int, default=66)
     p.add_argument("--classes", default="", help="comma-separated subset of the classes")
     p.add_argument("--per-datagram", type=int, default=4, help="units per datagram")
+    p.add_argument("--oversized-every", type=int, default=10,
+                   help="one oversized datagram per this many rounds of the other classes")
     p.add_argument("--start-s", type=float, default=1.0, help="flood from this scenario time")
     p.add_argument("--margin-s", type=float, default=2.0,
                    help="stop sending this long before the end")
@@ -841,8 +857,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        if args.frames < 1 or args.per_datagram < 1 or args.duration_s <= 0:
-            raise ConfigError("--frames, --per-datagram and --duration-s must be positive")
+        if min(args.frames, args.per_datagram, args.oversized_every) < 1 or args.duration_s <= 0:
+            raise ConfigError("--frames, --per-datagram, --oversized-every and --duration-s "
+                              "must be positive")
+        if args.start_s < 0.02 or args.margin_s < 0:
+            raise ConfigError("--start-s must be at least 0.02, --margin-s 0 or more")
         if args.rate is not None and args.rate < 0:
             raise ConfigError("--rate must be 0 or more")
         result = run(args)
