@@ -157,6 +157,12 @@ class Link:
         return self._seq
 
     @property
+    def pending(self) -> int:
+        """Bytes held back as the start of a frame not complete yet (counted once the
+        next :meth:`receive` or :meth:`flush` decides what they are)."""
+        return self._scanner.pending
+
+    @property
     def counters(self) -> FrameCounters:
         """Frozen snapshot of the receive counters."""
         return FrameCounters(*self._c)

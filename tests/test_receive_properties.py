@@ -93,6 +93,7 @@ def test_link_counts_each_item_once_whatever_the_chunking(data: st.DataObject,
         rx.receive(chunk, 10**9)
         items += oracle.feed(chunk)
         _check_sum(rx)
+        assert rx.pending == oracle.pending
     rx.flush(10**9)
     items += oracle.flush()
     _check_sum(rx)

@@ -82,6 +82,7 @@ COUNTERS = ("accepted", "bad_crc", "bad_signature", "stale_timestamp", "unsigned
             "malformed", "own_sysid")
 """The link's counters (``received`` is their sum)."""
 _TEMPLATES = 64
+_STATE_ID = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED.to_bytes(3, "little")
 
 
 # --------------------------------------------------------------------------- hostile units
@@ -625,8 +626,36 @@ def recount(log: Path, scenario: Scenario, victim: int, attacker: Attacker | Non
         out.totals.update(delta)
         if fig is not None:
             fig.counters.update(delta)
-    out.held_bytes = link._scanner.pending
+    out.held_bytes = link.pending
     return out
+
+
+def consume_latency(out_dir: Path, scenario: Scenario, victim: int) -> dict[str, Any]:
+    """Send-to-consume latency of the neighbours' genuine state frames at the victim.
+
+    From the onboard logs: a neighbour's ``/uav/{n}/tx`` records each frame with the wall
+    time of its broadcast, the victim's ``/uav/{victim}/rx`` with the wall time of the
+    consume that took it (both ``time.time_ns`` in realtime). Only frames found byte for
+    byte in a neighbour's ``tx`` count, so hostile frames never enter the figures (the
+    runtime's own ``latency_*`` take every state-shaped frame before the checks)."""
+    from bridge.mcap_io import read_capture
+
+    sent: dict[bytes, int] = {}
+    for n in sorted(neighbours_of(scenario, victim)):
+        for msg in read_capture(out_dir / f"uav-{n}.mcap", topics=[f"/uav/{n}/tx"]):
+            if msg.data[7:10] == _STATE_ID:
+                sent[msg.data] = msg.publish_time_ns
+    lat = [msg.publish_time_ns - sent[msg.data]
+           for msg in read_capture(out_dir / f"uav-{victim}.mcap", topics=[f"/uav/{victim}/rx"])
+           if msg.data in sent]
+    if not lat:
+        return {"samples": 0}
+    ms = np.asarray(lat, dtype=np.float64) / 1e6
+    period_ms = 1e3 / scenario.rate_hz
+    p50, p99 = (float(np.percentile(ms, q)) for q in (50, 99))
+    return {"samples": len(lat), "p50_ms": round(p50, 3), "p99_ms": round(p99, 3),
+            "max_ms": round(float(ms.max()), 3), "p99_ticks": round(p99 / period_ms, 2),
+            "frames_sent_by_neighbours": len(sent)}
 
 
 # --------------------------------------------------------------------------- runs
@@ -711,6 +740,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         clean = _launch(scenario, out / "clean", Progress())
         result["clean"] = {"status": clean.status, **_decisions(clean.report),
                            "swarm": _swarm_row(clean.report),
+                           "genuine_latency": _latency(clean.out_dir, scenario, victim),
                            "victim": _agent_row(_summary(clean.out_dir, victim))}
     target = Target(victim=victim, neighbour=nbrs[0], attacker=args.attacker_sysid,
                     key=scenario.signing.key, link_id=scenario.signing.link_id,
@@ -747,6 +777,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     result["flood"] = {
         "status": fuzzed.status, "problems": fuzzed.problems, **_decisions(fuzzed.report),
         "swarm": _swarm_row(fuzzed.report),
+        "genuine_latency": _latency(fuzzed.out_dir, scenario, victim),
         "attacker_error": flood.error, "frames_sent": attacker.units,
         "datagrams_sent": sum(f.datagrams for f in attacker.figures.values()),
         "udp_kernel_drops": flood.udp_drops if flood.udp_port is not None else None,
@@ -776,6 +807,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         result["accepted_equal"] = (result["clean"]["victim"]["frames"].get("accepted")
                                     == vs["frames"].get("accepted"))
     return result
+
+
+def _latency(out: Path, scenario: Scenario, victim: int) -> dict[str, Any] | None:
+    return consume_latency(out, scenario, victim) if scenario.clock == "realtime" else None
 
 
 def _summary(out: Path, agent: int) -> dict[str, Any]:
@@ -817,7 +852,8 @@ def print_table(result: Mapping[str, Any], stream: Any = sys.stdout) -> None:
               f"removed {r['removed']} | victim latency p50 {v['latency_p50_ms']} p99 "
               f"{v['latency_p99_ms']} ms, deadline misses {v['deadline_misses']}, "
               f"missing inputs {v['missing_inputs']}, late ticks {v['late_ticks']}, accepted "
-              f"{v['frames'].get('accepted')} | swarm {json.dumps(r['swarm'])}\n")
+              f"{v['frames'].get('accepted')} | swarm {json.dumps(r['swarm'])} | genuine "
+              f"state frames send-to-consume {json.dumps(r['genuine_latency'])}\n")
     if "decisions_equal" in result:
         w(f"equal to the clean run: decisions {result['decisions_equal']}, every agent's "
           f"trajectory {result['trajectories_equal']}, victim's accepted frames "
