@@ -1,4 +1,4 @@
-"""tools.fuzz_receive against a live swarm (UDP, realtime), at a tiny frame count."""
+"""tools.fuzz_receive against a live swarm (UDP, lockstep), at a tiny frame count."""
 
 from __future__ import annotations
 
@@ -41,9 +41,10 @@ def test_bad_arguments_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]
 @pytest.mark.slow
 def test_udp_flood_is_counted_exactly_and_changes_nothing(tmp_path: Path) -> None:
     per_class = 2_000
-    status = fuzz_receive.main(["--transport", "udp", "--clock", "realtime",
+    # lockstep: the attack-free hexagon then makes no decision whatever the machine's load
+    status = fuzz_receive.main(["--transport", "udp", "--clock", "lockstep",
                                 "--frames", str(per_class * len(CLASSES)),
-                                "--duration-s", "5", "--start-s", "1", "--margin-s", "1",
+                                "--duration-s", "20", "--start-s", "0.2", "--margin-s", "1",
                                 "--no-clean", "--quiet", "--out", str(tmp_path)])
     result = json.loads((tmp_path / "fuzz.json").read_text())
     flood = result["flood"]
