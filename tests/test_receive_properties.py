@@ -13,6 +13,7 @@ from collections import Counter
 from functools import cache
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -22,7 +23,7 @@ from bridge.clock import LockstepClock
 from bridge.framing import FrameScanner, FrameStatus
 from bridge.link import Link
 from bridge.runtime import AgentLoop, AgentPlan, split_frames
-from tools.fuzz_receive import CLASSES, COUNTERS, Hostile, Target, piece_sysid
+from tools.fuzz_receive import CLASSES, COUNTERS, SPOOF_CLASSES, Hostile, Target, piece_sysid
 from tools.scenario import scenario_from_dict
 
 KEY = bytes(range(32))
@@ -37,17 +38,20 @@ def _hostile(seed: int) -> Hostile:
     return Hostile(Target(victim=1, neighbour=2, attacker=66, key=KEY), seed)
 
 
-def _units(data: st.DataObject, most: int = 6) -> list[bytes]:
-    """Hostile units of drawn classes, arbitrary bytes and genuine frames mutated."""
+def _units(data: st.DataObject, most: int = 6, spoof: bool = True) -> list[bytes]:
+    """Hostile units of drawn classes (without the neighbour-sysid ones unless ``spoof``),
+    arbitrary bytes and a small oversized mix."""
     gen = _hostile(data.draw(st.integers(0, 3)))
     gen.rng.seed(data.draw(st.integers(0, 2**32)))
-    kinds = st.sampled_from([c for c in CLASSES if c != "oversized"] + ["bytes", "big"])
+    kinds = st.sampled_from([c for c in CLASSES if c != "oversized"
+                             and (spoof or c not in SPOOF_CLASSES)] + ["bytes", "big"])
     out = []
     for kind in data.draw(st.lists(kinds, min_size=1, max_size=most)):
         if kind == "bytes":
             out.append(data.draw(st.binary(max_size=300)))
         elif kind == "big":  # oversized, kept small enough for a fast test
-            out.append(b"".join(gen.unit(c) for c in CLASSES[:-1]) * 3)
+            out.append(b"".join(gen.unit(c) for c in CLASSES[:-1]
+                                if spoof or c not in SPOOF_CLASSES) * 3)
         else:
             out.append(gen.unit(kind))
     return out
@@ -108,11 +112,11 @@ def test_link_counts_each_item_once_whatever_the_chunking(data: st.DataObject,
         assert c.accepted <= len(accepted)
 
 
-def _trio_loop() -> tuple[AgentLoop, list[bytes]]:
+def _trio_loop(signed: bool = True) -> tuple[AgentLoop, list[bytes]]:
     scenario = scenario_from_dict({"name": "trio", "duration_s": 1.0,
                                    "swarm": {"agents": 3, "graph": "complete",
                                              "formation": "circle"},
-                                   "signing": {"enabled": True, "key": KEY.hex()}})
+                                   "signing": {"enabled": signed, "key": KEY.hex()}})
     inbox: list[bytes] = []
 
     class Inbox:
@@ -133,11 +137,15 @@ def _trio_loop() -> tuple[AgentLoop, list[bytes]]:
 
 @settings(max_examples=60, deadline=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-@given(data=st.data())
-def test_agent_loop_pieces_and_counters_under_hostile_datagrams(data: st.DataObject) -> None:
-    loop, inbox = _trio_loop()
-    clean, clean_inbox = _trio_loop()
-    senders = {2: Link(2, signing=SIGNING), 3: Link(3, signing=SIGNING)}
+@given(data=st.data(), signed=st.booleans())
+def test_agent_loop_pieces_and_counters_under_hostile_datagrams(data: st.DataObject,
+                                                                signed: bool) -> None:
+    """Unsigned, the swarm cannot tell a neighbour's forged frames from its own: then only
+    the classes with a stranger's sysid (66) and arbitrary bytes are sent."""
+    loop, inbox = _trio_loop(signed)
+    clean, clean_inbox = _trio_loop(signed)
+    signing = SIGNING if signed else None
+    senders = {2: Link(2, signing=signing), 3: Link(3, signing=signing)}
     sent: list[bytes] = []
     for tick in range(4):
         # the senders sign at 1 s + tick (later than every replayed frame); from tick 1 the
@@ -146,7 +154,7 @@ def test_agent_loop_pieces_and_counters_under_hostile_datagrams(data: st.DataObj
         t_ns = 10**9 + tick * PERIOD
         genuine = [senders[s].encode(_state(s, tick), t_ns) + senders[s].encode(
             codec.tick_message(tick), t_ns) for s in (2, 3)]
-        hostile = _units(data, most=4) if tick else []
+        hostile = _units(data, most=4, spoof=signed) if tick else []
         if len(hostile) > 1 and data.draw(st.booleans()):  # several units in one datagram
             hostile = [b"".join(hostile)]
         batch = hostile + genuine
@@ -166,7 +174,8 @@ def test_agent_loop_pieces_and_counters_under_hostile_datagrams(data: st.DataObj
     frames = summary["frames"]
     assert frames["received"] == frames["checked"] + frames["unchecked"]
     assert frames["checked"] == sum(frames[k] for k in COUNTERS)
-    assert frames["accepted"] == clean_summary["frames"]["accepted"]
+    if signed:  # nothing hostile is accepted (unsigned, a stranger's CRC-valid frame is)
+        assert frames["accepted"] == clean_summary["frames"]["accepted"]
     # the inlined splitter of pump gives split_frames' pieces, filed by the same sysid
     pieces = [p for d in sent for p in split_frames(d)]
     by_sysid = Counter(piece_sysid(p) for p in pieces)
@@ -191,3 +200,17 @@ def test_a_signed_frame_cut_in_its_signature_does_not_take_the_next_senders_fram
         assert got.raw == genuine
         c = rx.counters
         assert (c.received, c.accepted, c.malformed) == (2, 1, 1)
+
+
+@pytest.mark.xfail(strict=True, reason="bridge/runtime.py AgentLoop.pump takes a tick "
+                   "marker's tick for the barrier before any check (issue 16, open)")
+def test_a_forged_tick_marker_does_not_move_the_barrier() -> None:
+    """Found by ``tools.fuzz_receive --forge-markers``: a neighbour's MAVGUARD_TICK signed
+    with a wrong key drops that neighbour from the barrier for every tick up to the forged
+    one (a lockstep flood then changed decisions). Strict: it fails once that is fixed."""
+    loop, inbox = _trio_loop()
+    forger = Link(2, signing=SigningConfig(enabled=True, key=bytes(32), link_id=0))
+    inbox.append(forger.encode(codec.tick_message(10**6), 10**9))
+    loop.broadcast(0)
+    loop.pump(0.0)
+    assert loop.waiting_for(0) == [2, 3]
