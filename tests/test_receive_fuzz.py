@@ -7,8 +7,10 @@ from pathlib import Path
 
 import pytest
 
+from bridge.runtime import split_frames
 from tools import fuzz_receive
-from tools.fuzz_receive import CLASSES, COUNTERS, Attacker, Target
+from tools.fuzz_frames import CLASSES, Attacker, Target, piece_sysid
+from tools.fuzz_receive import COUNTERS
 
 
 def test_attacker_accounts_every_piece_it_sends() -> None:
@@ -22,10 +24,10 @@ def test_attacker_accounts_every_piece_it_sends() -> None:
     figures = attacker.figures
     assert sum(f.datagrams for f in figures.values()) == 200
     assert all(f.units == 3 * f.datagrams for c, f in figures.items() if c != "oversized")
-    pieces = [p for d in sent for p in fuzz_receive.split_frames(d)]
+    pieces = [p for d in sent for p in split_frames(d)]
     assert sum(f.pieces for f in figures.values()) == len(pieces)
     own = sum(f.own_sysid for f in figures.values())
-    taken = [attacker.take(p) for p in pieces if fuzz_receive.piece_sysid(p) != 1]
+    taken = [attacker.take(p) for p in pieces if piece_sysid(p) != 1]
     assert None not in taken and len(taken) == len(pieces) - own
     assert attacker.sent_pieces == {}  # each sending taken once
     assert attacker.take(pieces[0]) is None

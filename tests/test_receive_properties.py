@@ -4,7 +4,7 @@ Every byte handed to the scanner comes out in exactly one item; ``Link.receive``
 raises and counts each item once (``received == accepted + rejections``); the runtime's
 inlined splitter (``AgentLoop.pump``) gives the pieces of ``bridge.runtime.split_frames``;
 and a hostile datagram between genuine ones takes nothing from the genuine senders.
-The hostile units are those of ``tools.fuzz_receive`` (the live fuzz harness).
+The hostile units are those of the live fuzz harness (``tools.fuzz_frames``).
 """
 
 from __future__ import annotations
@@ -23,7 +23,8 @@ from bridge.clock import LockstepClock
 from bridge.framing import FrameScanner, FrameStatus
 from bridge.link import Link
 from bridge.runtime import AgentLoop, AgentPlan, split_frames
-from tools.fuzz_receive import CLASSES, COUNTERS, SPOOF_CLASSES, Hostile, Target, piece_sysid
+from tools.fuzz_frames import CLASSES, SPOOF_CLASSES, Hostile, Target, piece_sysid
+from tools.fuzz_receive import COUNTERS
 from tools.scenario import scenario_from_dict
 
 KEY = bytes(range(32))
