@@ -23,7 +23,7 @@ unless ``--forge-markers`` (the runtime takes a marker's tick for its barrier be
 check).
 
 How the harness finds the victim: the launcher runs in this process, so the agents are
-its child processes; their command lines (``/proc/PID/cmdline``: ``--id``,
+its child processes; their command lines (``/proc/PID/cmdline``: ``--ids``,
 ``--endpoints``, ``--run-id``) give the victim's UDP address or the Zenoh hub and run
 id. The swarm's progress comes from the launcher's own progress line (a stream that
 says it is a terminal). UDP pacing: the harness watches the victim socket's receive
@@ -97,17 +97,20 @@ def udp_socket_state(port: int) -> tuple[int, int] | None:
 
 @dataclass(frozen=True)
 class AgentProcess:
-    """An agent process started by the launcher in this process."""
+    """An agent (host) process started by the launcher in this process."""
 
     pid: int
-    agent_id: int
+    agent_ids: tuple[int, ...]
+    """The agents it runs (``--ids``; one or several per process)."""
     run_id: str
     endpoints: str
 
 
 def agent_processes() -> list[AgentProcess]:
     """The launcher's agent processes among this process's children (their command
-    lines: ``python -m tools.cli agent ... --id N --run-id R --endpoints E``)."""
+    lines: ``python -m tools.cli agent ... --ids 1-3 --run-id R --endpoints E``)."""
+    from tools.cmd_agent import parse_ids
+
     me = os.getpid()
     out = []
     for entry in os.listdir("/proc"):
@@ -122,17 +125,17 @@ def agent_processes() -> list[AgentProcess]:
                 argv = fb.read().decode(errors="replace").split("\0")
         except (OSError, ValueError, IndexError):
             continue
-        if "agent" not in argv or "--id" not in argv:
+        if "agent" not in argv or not {"--ids", "--id"} & set(argv):
             continue
 
         def opt(name: str, argv: list[str] = argv) -> str:
             return argv[argv.index(name) + 1] if name in argv else ""
 
         try:
-            out.append(AgentProcess(int(entry), int(opt("--id")), opt("--run-id"),
-                                    opt("--endpoints")))
-        except ValueError:
+            ids = tuple(parse_ids(opt("--ids") or opt("--id")))
+        except (ValueError, ConfigError):
             continue
+        out.append(AgentProcess(int(entry), ids, opt("--run-id"), opt("--endpoints")))
     return out
 
 
@@ -182,6 +185,8 @@ class Flood(threading.Thread):
         self.finished = threading.Event()
         self.error: str = ""
         self.victim_pid: int | None = None
+        self.victim_agents: tuple[int, ...] = ()
+        """The agents of the victim's process (the launcher may host several in one)."""
         self.udp_drops = 0
         self.udp_port: int | None = None
         self.waits = 0
@@ -202,7 +207,7 @@ class Flood(threading.Thread):
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and not self.done.is_set():
             for p in agent_processes():
-                if p.agent_id == victim:
+                if victim in p.agent_ids:
                     return p
             time.sleep(0.05)
         raise RuntimeError(f"agent {victim} did not start")
@@ -226,9 +231,10 @@ class Flood(threading.Thread):
     def _run(self) -> None:
         proc = self._find_victim()
         self.victim_pid = proc.pid
+        self.victim_agents = proc.agent_ids
         if self.scenario.transport == "udp":
             addrs = [a for a in proc.endpoints.split(",") if a]
-            host, port = addrs[proc.agent_id - 1].rsplit(":", 1)
+            host, port = addrs[self.attacker.target.victim - 1].rsplit(":", 1)
             self.udp_port = int(port)
             send, close = self._udp_sender((host, int(port)))
         else:
@@ -407,10 +413,11 @@ def fuzz_scenario(name: str, transport: str, clock: str, duration_s: float) -> S
                                name=f"{base.name}-fuzz")
 
 
-def _launch(scenario: Scenario, out: Path, progress: Progress) -> Any:
+def _launch(scenario: Scenario, out: Path, progress: Progress, per_process: str) -> Any:
     from tools.launcher import launch
 
-    return launch(scenario, out, stream=progress)  # type: ignore[arg-type]
+    return launch(scenario, out, stream=progress,  # type: ignore[arg-type]
+                  agents_per_process=per_process)
 
 
 def _agent_row(summary: Mapping[str, Any]) -> dict[str, Any]:
@@ -474,7 +481,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     clean = None
     if not args.no_clean:
         _say(args, "clean run ...")
-        clean = _launch(scenario, out / "clean", Progress())
+        clean = _launch(scenario, out / "clean", Progress(), args.agents_per_process)
         result["clean"] = {"status": clean.status, **_decisions(clean.report),
                            "swarm": _swarm_row(clean.report),
                            "genuine_latency": _latency(clean.out_dir, scenario, victim),
@@ -495,7 +502,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     _say(args, f"flood run: {args.frames} frames into agent {victim} over {scenario.transport} ...")
     flood.start()
     try:
-        fuzzed = _launch(scenario, out / "flood", progress)
+        fuzzed = _launch(scenario, out / "flood", progress, args.agents_per_process)
     finally:
         flood.done.set()
         flood.join(10)
@@ -519,7 +526,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "datagrams_sent": sum(f.datagrams for f in attacker.figures.values()),
         "udp_kernel_drops": flood.udp_drops if flood.udp_port is not None else None,
         "pacing_waits": flood.waits, "flood_ticks": list(flood.ticks), "rate": rate,
-        "victim_max_rss_kb_seen": flood.max_rss_kb,
+        "victim_process": {"agents": list(flood.victim_agents),
+                           "max_rss_kb_seen": flood.max_rss_kb},
         "classes": classes_out,
         "victim": _agent_row(vs),
         "victim_pieces": {"pumped": pumped, "delivered_to_checks": rc.pieces,
@@ -606,6 +614,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=1_000_000, help="hostile units to send")
     p.add_argument("--duration-s", type=float, default=60.0, help="scenario length")
     p.add_argument("--victim", type=int, default=1)
+    p.add_argument("--agents-per-process", default="auto",
+                   help="as mavguard run's (K or auto)")
     p.add_argument("--attacker-sysid", type=int, default=66)
     p.add_argument("--classes", default="", help="comma-separated subset of the classes")
     p.add_argument("--per-datagram", type=int, default=4, help="units per datagram")
