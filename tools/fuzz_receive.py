@@ -64,7 +64,7 @@ from agents.config import SigningConfig
 from agents.errors import ConfigError
 from bridge import codec
 from bridge.link import Link
-from bridge.runtime import MSGID_TICK, SWARM_WIDE_MSGIDS
+from bridge.runtime import marker_tick, uses_frame
 from tools.fuzz_frames import CLASSES, Attacker, Target
 from tools.scenario import Scenario, load_scenario, overrides, signing_key
 
@@ -339,7 +339,8 @@ class Recount:
 
 def recount(log: Path, scenario: Scenario, victim: int, attacker: Attacker | None) -> Recount:
     """Count the pieces the victim delivered to its checks (``/uav/{victim}/rx`` of its
-    onboard log) as its runtime does, attributing hostile pieces to their class."""
+    onboard log) as its runtime does (markers and what :func:`bridge.runtime.uses_frame`
+    leaves out are ``unchecked``), attributing hostile pieces to their class."""
     from bridge.mcap_io import read_capture
 
     link = Link(victim, signing=scenario.signing)
@@ -355,11 +356,7 @@ def recount(log: Path, scenario: Scenario, victim: int, attacker: Attacker | Non
         fig = figures.get(cls) if cls is not None else None
         if fig is not None:
             fig.delivered += 1
-        header = len(piece) >= codec.HEADER_LEN and piece[0] == codec.STX
-        msgid = piece[7] | (piece[8] << 8) | (piece[9] << 16) if header else -1
-        sysid = piece[5] if header else 0
-        if msgid == MSGID_TICK or (sysid in members and sysid not in neighbours
-                                   and msgid not in SWARM_WIDE_MSGIDS):
+        if marker_tick(piece) is not None or not uses_frame(piece, members, neighbours):
             delta = Counter({"unchecked": 1})
         else:
             before = link.counters.as_dict()
