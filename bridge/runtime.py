@@ -45,6 +45,7 @@ a fixed tick.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import resource
@@ -203,6 +204,13 @@ class _Latency:
         if idx < self.fine_bins:
             return (idx + 1) * self.fine_ns / 1e6
         return (self.fine_ns * self.fine_bins + (idx - self.fine_bins + 1) * self.coarse_ns) / 1e6
+
+
+def _signed_by(frame: bytes, key: bytes) -> bool:
+    """Whether ``frame`` carries a signature of ``key`` (the HMAC alone: the link checks
+    its timestamp when the frame is consumed)."""
+    return (len(frame) >= MIN_FRAME + SIGNATURE_LEN and bool(frame[2] & IFLAG_SIGNED)
+            and hashlib.sha256(key + frame[:-6]).digest()[:6] == frame[-6:])
 
 
 MAX_ARRIVALS = 1 << 14
@@ -447,7 +455,8 @@ class AgentLoop:
         messages: see ``Transport.recv``) into the sender FIFOs.
 
         Each FIFO entry is ``(frame, msgid, marker tick, due tick)`` (msgid -1 for bytes
-        that are no v2 header, marker tick -1 for any frame but MAVGUARD_TICK), parsed
+        that are no v2 header, marker tick -1 for any frame but MAVGUARD_TICK, -2 for a marker whose
+        signature is not the swarm key's: recorded and counted, but no barrier), parsed
         once here for :meth:`consume_and_step`. The due tick is the one a transport
         message's frames belong to: the tick of the marker that ends it (an agent's
         message always ends with its marker; at most one tick ahead of this agent, so
@@ -466,6 +475,9 @@ class AgentLoop:
         stx = codec.STX
         from_bytes = int.from_bytes
         ahead = max(self.ticks_done, self.now_tick) + 1
+        # with signing, only a marker signed with the swarm key moves the barrier (its
+        # timestamp is left to the link's check at consume, in stream order)
+        key = self.plan.signing.key if self.plan.signing.enabled else None
         arrived = self._arrived
         if len(arrived) > MAX_ARRIVALS:  # never consumed (a flood): bounded, not kept
             arrived.clear()
@@ -504,7 +516,7 @@ class AgentLoop:
                 queue = queues.get(sysid)
                 if queue is None:  # not a swarm member (junk, a stranger): consumed with everyone
                     queue = queues.setdefault(0, deque())
-                if msgid == MSGID_TICK:
+                if msgid == MSGID_TICK and (key is None or _signed_by(frame, key)):
                     # payload_u32, inlined (MAVLink 2 trims trailing zero payload bytes)
                     tick = from_bytes(frame[HEADER_LEN:HEADER_LEN + min(frame[1], 4)],
                                       "little")
@@ -514,7 +526,7 @@ class AgentLoop:
                         markers[sysid] = tick
                     self._silent.discard(sysid)
                     continue
-                taken.append((queue, frame, msgid, -1))
+                taken.append((queue, frame, msgid, -2 if msgid == MSGID_TICK else -1))
                 if realtime and msgid == MSGID_STATE and size >= 14:
                     # counted once the frame passed every check (consume_and_step): hostile
                     # traffic that the link rejects must not move the statistics
@@ -671,7 +683,7 @@ class AgentLoop:
                 queue = queues[sysid]
                 while queue and queue[0][3] <= tick:
                     frame, _, mt, _ = queue.popleft()
-                    if mt >= 0:
+                    if mt != -1:  # a marker (-2: one whose signature is wrong)
                         deliver(frame, tick, t_ns, neighbours, marker=True)
                         continue
                     for part in inbound.process(frame, t_ns):
@@ -696,7 +708,7 @@ class AgentLoop:
                 while queue and queue[0][3] <= tick:
                     frame, msgid, mt, _ = queue.popleft()
                     delivered.append(frame)
-                    if mt >= 0:
+                    if mt != -1:  # a marker (-2: one whose signature is wrong)
                         unchecked += 1
                         continue
                     if sysid == 0 and self.gcs is not None:

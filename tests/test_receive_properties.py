@@ -2,7 +2,7 @@
 
 Every byte handed to the scanner comes out in exactly one item; ``Link.receive`` never
 raises and counts each item once (``received == accepted + rejections``); the runtime's
-inlined splitter (``AgentLoop.pump``) gives the pieces of ``bridge.runtime.split_frames``;
+inlined splitter (``AgentLoop.pump``) gives the pieces of ``bridge.protocol.split_frames``;
 and a hostile datagram between genuine ones takes nothing from the genuine senders.
 The hostile units are those of the live fuzz harness (``tools.fuzz_frames``).
 """
@@ -13,7 +13,6 @@ from collections import Counter
 from functools import cache
 
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -22,7 +21,8 @@ from bridge import codec
 from bridge.clock import LockstepClock
 from bridge.framing import FrameScanner, FrameStatus
 from bridge.link import Link
-from bridge.runtime import AgentLoop, AgentPlan, split_frames
+from bridge.protocol import split_frames
+from bridge.runtime import AgentLoop, AgentPlan
 from tools.fuzz_frames import CLASSES, SPOOF_CLASSES, Hostile, Target, piece_sysid
 from tools.fuzz_receive import COUNTERS
 from tools.scenario import scenario_from_dict
@@ -203,12 +203,11 @@ def test_a_signed_frame_cut_in_its_signature_does_not_take_the_next_senders_fram
         assert (c.received, c.accepted, c.malformed) == (2, 1, 1)
 
 
-@pytest.mark.xfail(strict=True, reason="bridge/runtime.py AgentLoop.pump takes a tick "
-                   "marker's tick for the barrier before any check (issue 16, open)")
 def test_a_forged_tick_marker_does_not_move_the_barrier() -> None:
     """Found by ``tools.fuzz_receive --forge-markers``: a neighbour's MAVGUARD_TICK signed
-    with a wrong key drops that neighbour from the barrier for every tick up to the forged
-    one (a lockstep flood then changed decisions). Strict: it fails once that is fixed."""
+    with a wrong key dropped that neighbour from the barrier for every tick up to the
+    forged one (a lockstep flood then changed decisions). With signing, only a marker
+    signed with the swarm key counts for the barrier."""
     loop, inbox = _trio_loop()
     forger = Link(2, signing=SigningConfig(enabled=True, key=bytes(32), link_id=0))
     inbox.append(forger.encode(codec.tick_message(10**6), 10**9))

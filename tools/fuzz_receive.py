@@ -64,7 +64,7 @@ from agents.config import SigningConfig
 from agents.errors import ConfigError
 from bridge import codec
 from bridge.link import Link
-from bridge.runtime import marker_tick, uses_frame
+from bridge.protocol import marker_tick, uses_frame
 from tools.fuzz_frames import CLASSES, Attacker, Target
 from tools.scenario import Scenario, load_scenario, overrides, signing_key
 
@@ -339,7 +339,7 @@ class Recount:
 
 def recount(log: Path, scenario: Scenario, victim: int, attacker: Attacker | None) -> Recount:
     """Count the pieces the victim delivered to its checks (``/uav/{victim}/rx`` of its
-    onboard log) as its runtime does (markers and what :func:`bridge.runtime.uses_frame`
+    onboard log) as its runtime does (markers and what :func:`bridge.protocol.uses_frame`
     leaves out are ``unchecked``), attributing hostile pieces to their class."""
     from bridge.mcap_io import read_capture
 
