@@ -115,6 +115,8 @@ def _realtime(n: int, duration: float, transport: str, record: bool, monitor: bo
         "p95_ms": max(p95) if p95 else None,
         "p99_ms": max(p99) if p99 else None,
         "rss_mb": rt.get("max_rss_mb"),
+        "rss_mb_per_agent": rt.get("rss_mb_per_agent"),
+        "processes": rt.get("processes"),
         "startup_s": rep["timing"].get("startup_s"),
         "cpu_ms": rt.get("cpu_ms_per_agent_tick"),
     }
