@@ -189,6 +189,43 @@ def open_router(listen: Sequence[str]) -> zenoh.Session:
     return open_session(zenoh_config("router", listen, ()))
 
 
+class AliveSet:
+    """The agents of a run whose liveliness tokens (``alive/{sysid}``) are up: the
+    callback of a liveliness subscriber (``history=True``) and a bounded wait."""
+
+    def __init__(self) -> None:
+        self._alive: set[int] = set()
+        self._changed = threading.Condition()
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            sysid = int(str(sample.key_expr).rsplit("/", 1)[1])
+        except ValueError:
+            return
+        with self._changed:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(sysid)
+            else:
+                self._alive.discard(sysid)
+            self._changed.notify_all()
+
+    def snapshot(self) -> frozenset[int]:
+        with self._changed:
+            return frozenset(self._alive)
+
+    def wait_for(self, wanted: Iterable[int], timeout_s: float) -> frozenset[int]:
+        """Wait until every sysid in ``wanted`` is alive; returns those still missing."""
+        wanted = set(wanted)
+        deadline = time.monotonic() + timeout_s
+        with self._changed:
+            while not wanted <= self._alive:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._changed.wait(left)
+            return frozenset(wanted - self._alive)
+
+
 class ZenohTransport(TransportBase):
     """One agent's Zenoh session: publishes on ``keyexpr(run_id, sysid)``, hears the rest.
 
@@ -229,8 +266,7 @@ class ZenohTransport(TransportBase):
         self._waiting = False
         self._want = 1
         self._arrived = threading.Condition()
-        self._alive: set[int] = set()
-        self._alive_changed = threading.Condition()
+        self._alive = AliveSet()
         self.neighbours = None if neighbours is None else frozenset(int(k) for k in neighbours)
         self._nbrs = self.neighbours or frozenset()
         # lockstep (wildcard subscription): zenoh's runtimes on one thread (module docstring)
@@ -268,7 +304,7 @@ class ZenohTransport(TransportBase):
             self._tx_pub = self._publisher
             liveliness = self.session.liveliness()
             self._alive_sub = liveliness.declare_subscriber(
-                liveliness_keyexpr(run_id), self._on_alive, history=True
+                liveliness_keyexpr(run_id), self._alive.on_sample, history=True
             )
             self._token = liveliness.declare_token(liveliness_keyexpr(run_id, self.sysid))
         except Exception as exc:
@@ -300,35 +336,14 @@ class ZenohTransport(TransportBase):
         if self._wide_pub is not None:
             self._publisher = self._wide_pub if wide else self._tx_pub
 
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        try:
-            sysid = int(str(sample.key_expr).rsplit("/", 1)[1])
-        except ValueError:
-            return
-        with self._alive_changed:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._alive.add(sysid)
-            else:
-                self._alive.discard(sysid)
-            self._alive_changed.notify_all()
-
     @property
     def alive_peers(self) -> frozenset[int]:
         """Sysids of the other agents of this run whose sessions are up (liveliness)."""
-        with self._alive_changed:
-            return frozenset(self._alive - {self.sysid})
+        return self._alive.snapshot() - {self.sysid}
 
     def wait_for_peers(self, sysids: Iterable[int], timeout_s: float) -> frozenset[int]:
         """Wait until every sysid in ``sysids`` is alive; returns those still missing."""
-        wanted = set(sysids) - {self.sysid}
-        deadline = time.monotonic() + timeout_s
-        with self._alive_changed:
-            while not wanted <= self._alive:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    break
-                self._alive_changed.wait(left)
-            return frozenset(wanted - self._alive)
+        return self._alive.wait_for(set(sysids) - {self.sysid}, timeout_s)
 
     def send(self, data: bytes) -> None:
         if self.closed:

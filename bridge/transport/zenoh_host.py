@@ -24,7 +24,6 @@ process.
 
 from __future__ import annotations
 
-import threading
 import time
 from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
@@ -39,6 +38,7 @@ from bridge.transport.zenoh import (
     FIFO_CAPACITY,
     KEY_ROOT,
     ZENOH_RUNTIME,
+    AliveSet,
     ReceiveTimer,
     check_run_id,
     keyexpr,
@@ -144,8 +144,7 @@ class ZenohHost:
             conf = zenoh_config(mode, listen, connect)
         self.session = open_session(conf, ZENOH_RUNTIME if lockstep else None)
         self.endpoints: dict[int, ZenohEndpoint] = {}
-        self._alive: set[int] = set()
-        self._alive_changed = threading.Condition()
+        self._alive = AliveSet()
         self._markers: list[bytes] = []
         self._closed = False
         self._waker: ReceiveTimer | None = None
@@ -159,7 +158,7 @@ class ZenohHost:
                 host_keyexpr(run_id, self.host), congestion_control=zenoh.CongestionControl.BLOCK,
                 express=False, allowed_destination=zenoh.Locality.REMOTE)
             self._alive_sub = self.session.liveliness().declare_subscriber(
-                liveliness_keyexpr(run_id), self._on_alive, history=True)
+                liveliness_keyexpr(run_id), self._alive.on_sample, history=True)
             nbrs = {int(a): frozenset(int(j) for j in n) for a, n in agents.items()}
             for a in sorted(nbrs):
                 self.endpoints[a] = ZenohEndpoint(self, a, nbrs[a])
@@ -181,30 +180,10 @@ class ZenohHost:
     def _route(self, agents: Sequence[int]) -> tuple[tuple[deque[bytes], ...], tuple[int, ...]]:
         return (tuple(self.endpoints[a].queue for a in agents), tuple(agents))
 
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        try:
-            sysid = int(str(sample.key_expr).rsplit("/", 1)[1])
-        except ValueError:
-            return
-        with self._alive_changed:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._alive.add(sysid)
-            else:
-                self._alive.discard(sysid)
-            self._alive_changed.notify_all()
-
     def wait_for_peers(self, sysids: Iterable[int], timeout_s: float) -> frozenset[int]:
         """Wait until every agent in ``sysids`` is alive (hosted ones included); returns
         those still missing."""
-        wanted = set(sysids)
-        deadline = time.monotonic() + timeout_s
-        with self._alive_changed:
-            while not wanted <= self._alive:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    break
-                self._alive_changed.wait(left)
-            return frozenset(wanted - self._alive)
+        return self._alive.wait_for(sysids, timeout_s)
 
     def send_marker(self, data: bytes) -> None:
         try:
