@@ -13,10 +13,10 @@ command                                     answer
 ``MAV_CMD_SET_MESSAGE_INTERVAL`` (511)      ACCEPTED (a telemetry stream's interval set)
                                             or DENIED (no such stream, bad interval)
 ``MAV_CMD_GET_MESSAGE_INTERVAL`` (510)      ACCEPTED, then MESSAGE_INTERVAL (0: not sent)
-``MAV_CMD_REQUEST_PROTOCOL_VERSION`` (519)  UNSUPPORTED: PROTOCOL_VERSION (id 300) is not
-                                            in pymavlink 2.4.50's common.xml, so not in
-                                            our dialect; AUTOPILOT_VERSION's capabilities
-                                            announce MAVLink 2 instead
+``MAV_CMD_REQUEST_PROTOCOL_VERSION`` (519)  ACCEPTED, then PROTOCOL_VERSION (MAVLink 2.0;
+                                            id 300, in our dialect as the standard
+                                            defines it: pymavlink 2.4.50's common.xml
+                                            lacks it); also for REQUEST_MESSAGE(300)
 anything else                               UNSUPPORTED
 ==========================================  =============================================
 
@@ -49,11 +49,17 @@ DENIED = int(dialect.MAV_RESULT_DENIED)
 UNSUPPORTED = int(dialect.MAV_RESULT_UNSUPPORTED)
 
 MSGID_AUTOPILOT_VERSION = dialect.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+MSGID_PROTOCOL_VERSION = dialect.MAVLINK_MSG_ID_PROTOCOL_VERSION
 FTP_OP_NAK = 129
 FTP_ERR_UNKNOWN_COMMAND = 7
 _FTP_HEADER = struct.Struct("<HBBBBBBI")
 """seq, session, opcode, size, req_opcode, burst_complete, padding, offset."""
 FTP_PAYLOAD_LEN = 251
+
+
+def protocol_version() -> Any:
+    """``PROTOCOL_VERSION``: MAVLink 2.0 only (no spec or library hash to give)."""
+    return dialect.MAVLink_protocol_version_message(200, 200, 200, [0] * 8, [0] * 8)
 
 
 def vehicle_uid(run_id: str, agent_id: int) -> int:
@@ -128,10 +134,14 @@ class CommandService:
             msgid = int(cmd.param1)
             if msgid == MSGID_AUTOPILOT_VERSION:
                 return [self.ack(cmd, ACCEPTED), self.autopilot_version()]
+            if msgid == MSGID_PROTOCOL_VERSION:
+                return [self.ack(cmd, ACCEPTED), protocol_version()]
             msg = self.telemetry.message_now(msgid) if msgid == cmd.param1 else None
             if msg is None:
                 return [self.ack(cmd, DENIED)]
             return [self.ack(cmd, ACCEPTED), msg]
+        if c == dialect.MAV_CMD_REQUEST_PROTOCOL_VERSION:
+            return [self.ack(cmd, ACCEPTED), protocol_version()]
         if c == dialect.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return [self.ack(cmd, ACCEPTED), self.autopilot_version()]
         if c == dialect.MAV_CMD_SET_MESSAGE_INTERVAL:

@@ -19,6 +19,8 @@ OUR_IDS = {
     "MAVGUARD_GRAPH": 43003,
     "MAVGUARD_HELD": 43004,
 }
+STANDARD_IDS = {"PROTOCOL_VERSION": 300}
+"""Standard MAVLink messages our dialect defines because pymavlink's common.xml lacks them."""
 
 
 def _load_gen_tool():
@@ -58,4 +60,10 @@ def test_dialect_includes_all_of_common_unchanged() -> None:
         ours = mavguard.mavlink_map[msgid]
         assert ours.msgname == cls.msgname
         assert ours.crc_extra == cls.crc_extra
-    assert set(mavguard.mavlink_map) == set(common.mavlink_map) | set(OUR_IDS.values())
+    assert set(mavguard.mavlink_map) == (set(common.mavlink_map) | set(OUR_IDS.values())
+                                         | set(STANDARD_IDS.values()))
+
+
+def test_standard_messages_missing_from_common_have_their_standard_crc() -> None:
+    # PROTOCOL_VERSION: in the MAVLink standard, not in pymavlink 2.4.50's common.xml
+    assert mavguard.mavlink_map[STANDARD_IDS["PROTOCOL_VERSION"]].crc_extra == 217

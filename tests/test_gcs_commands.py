@@ -58,14 +58,30 @@ def test_autopilot_capabilities_command_and_a_telemetry_message_by_command_int()
 @pytest.mark.parametrize(("command", "params", "result"), [
     (dialect.MAV_CMD_NAV_TAKEOFF, (), dialect.MAV_RESULT_UNSUPPORTED),
     (dialect.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), dialect.MAV_RESULT_UNSUPPORTED),
-    (dialect.MAV_CMD_REQUEST_PROTOCOL_VERSION, (1.0,), dialect.MAV_RESULT_UNSUPPORTED),
-    (dialect.MAV_CMD_REQUEST_MESSAGE, (300.0,), dialect.MAV_RESULT_DENIED),
+    (dialect.MAV_CMD_REQUEST_MESSAGE, (999.0,), dialect.MAV_RESULT_DENIED),
     (dialect.MAV_CMD_SET_MESSAGE_INTERVAL, (0.0, 1e6), dialect.MAV_RESULT_DENIED),
 ])
 def test_unsupported_and_refused_commands(command, params, result):
     st = Station(plan_of())
     got = st.ask(_long(st, command, *params), ACK)
     assert [(m.command, m.result) for m in got] == [(command, result)]
+
+
+@pytest.mark.parametrize(("command", "params"), [
+    (dialect.MAV_CMD_REQUEST_PROTOCOL_VERSION, (1.0,)),
+    (dialect.MAV_CMD_REQUEST_MESSAGE, (300.0,)),
+])
+def test_protocol_version_is_mavlink_2(command, params):
+    from bridge.dialect import mavguard
+
+    st = Station(plan_of())
+    # PROTOCOL_VERSION is in the MAVLink standard but not in pymavlink 2.4.50's common.xml:
+    # a station that knows it (ours; MAVProxy's ardupilotmega) reads the answer
+    st.mav = mavguard.MAVLink(None, 255, 190)
+    got = st.ask(_long(st, command, *params), ("COMMAND_ACK", "PROTOCOL_VERSION"))
+    assert [m.get_type() for m in got] == ["COMMAND_ACK", "PROTOCOL_VERSION"]
+    assert got[0].result == dialect.MAV_RESULT_ACCEPTED
+    assert (got[1].version, got[1].min_version, got[1].max_version) == (200, 200, 200)
 
 
 def test_message_interval_set_and_get():

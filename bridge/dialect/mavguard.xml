@@ -81,5 +81,13 @@
       <field type="float" name="ay" units="m/s/s">y component of the command difference.</field>
       <field type="float" name="az" units="m/s/s">z component of the command difference (0 with two axes).</field>
     </message>
+    <message id="300" name="PROTOCOL_VERSION">
+      <description>Version and capability of protocol version. Defined here as the MAVLink standard defines it (pymavlink 2.4.50's common.xml mentions it but lacks it), so a ground station's MAV_CMD_REQUEST_PROTOCOL_VERSION / MAV_CMD_REQUEST_MESSAGE(300) can be answered.</description>
+      <field type="uint16_t" name="version">Currently active MAVLink version number * 100: v1.0 is 100, v2.0 is 200, etc.</field>
+      <field type="uint16_t" name="min_version">Minimum MAVLink version supported</field>
+      <field type="uint16_t" name="max_version">Maximum MAVLink version supported (set to the same value as version by default)</field>
+      <field type="uint8_t[8]" name="spec_version_hash">The first 8 bytes (not characters printed in hex!) of the git hash.</field>
+      <field type="uint8_t[8]" name="library_version_hash">The first 8 bytes (not characters printed in hex!) of the git hash.</field>
+    </message>
   </messages>
 </mavlink>
