@@ -743,6 +743,8 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
                     problems.append(f"clock offset to the leading launcher known only to "
                                     f"{offset.rtt_ms / 2:.1f} ms")
             launcher_info["leader"] = rdv.leader  # type: ignore[index]
+            if offset is None and rdv.leader:  # the reference clock of the run
+                launcher_info.update(clock_offset_ms=0.0, clock_rtt_ms=0.0)  # type: ignore[union-attr]
             timing["startup_s"] = time.perf_counter() - started
         if record:  # capture.mcap is merged while the agents fly, on the CPU they leave idle
             live = LiveMerge([out / f"uav-{i}.mcap" for i in mine],
