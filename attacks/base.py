@@ -217,6 +217,7 @@ def _load_kinds() -> None:
         bias,
         delay,
         drop,
+        flood,
         node,
         noise,
         replay,

@@ -66,7 +66,7 @@ from typing import Any
 
 from agents.errors import ConfigError
 
-KINDS: tuple[str, ...] = ("node", "bias", "noise", "replay", "delay", "drop", "spoof")
+KINDS: tuple[str, ...] = ("node", "bias", "noise", "replay", "delay", "drop", "spoof", "flood")
 AXES: tuple[str, ...] = ("x", "y", "z", "all")
 AXIS_FIELDS: Mapping[str, tuple[str, ...]] = MappingProxyType(
     {"x": ("x",), "y": ("y",), "z": ("z",), "all": ("x", "y", "z")}
@@ -83,6 +83,7 @@ _KIND_KEYS: Mapping[str, frozenset[str]] = MappingProxyType(
         "delay": frozenset({"delay_s", "jitter_s", "direction", "seed"}),
         "drop": frozenset({"probability", "direction", "seed"}),
         "spoof": frozenset({"axis", "magnitude", "poison_timestamp", "rate_hz"}),
+        "flood": frozenset({"per_tick"}),
     }
 )
 _NEEDS_MAGNITUDE = frozenset({"node", "bias", "noise"})
@@ -306,7 +307,7 @@ def _validate(table: Mapping[str, Any], *, agents: Sequence[int] | None,
             raise _fail(label, f"key 'stop_s' = {stop_s:g} is outside the run "
                                f"(duration_s = {duration_s:g})")
 
-    keyed = _boolean(label, "keyed", table.get("keyed", kind != "spoof"))
+    keyed = _boolean(label, "keyed", table.get("keyed", kind not in ("spoof", "flood")))
     on_s = off_s = None
     if ("on_s" in table) != ("off_s" in table):
         raise _fail(label, "keys 'on_s' and 'off_s' go together (intermittent: active "
@@ -339,6 +340,15 @@ def _validate(table: Mapping[str, Any], *, agents: Sequence[int] | None,
         rate = table.get("rate_hz")
         params["rate_hz"] = None if rate is None else _number(
             label, "rate_hz", rate, minimum=0.0, strict_min=True)
+    elif kind == "flood":
+        via = "mesh"
+        per_tick = table.get("per_tick")
+        if per_tick is not None:
+            value = _number(label, "per_tick", per_tick, minimum=1.0, maximum=10_000.0)
+            if not value.is_integer():
+                raise _fail(label, f"key 'per_tick' must be a whole number, got {per_tick!r}")
+            per_tick = int(value)
+        params["per_tick"] = per_tick
     elif kind == "replay":
         if start_s <= 0.0:
             raise _fail(label, "key 'start_s' must be > 0: replay records frames before it")

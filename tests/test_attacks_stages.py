@@ -72,7 +72,7 @@ def run(stage: Any, frames: list[tuple[int, bytes]]) -> list[tuple[int, bytes, l
 
 def test_every_kind_has_a_stage() -> None:
     assert set(registered_kinds()) == {"node", "bias", "noise", "replay", "delay", "drop",
-                                       "spoof"}
+                                       "spoof", "flood"}
 
 
 def test_bias_offsets_target_x_inside_window_only() -> None:
