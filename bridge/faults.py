@@ -26,10 +26,11 @@ with faults are deterministic, and the host process of the agent carries it out
 Its neighbours see the faulted agent as silent; the monitors treat the missing data as
 always (docs/design.md), and with ``remove = true`` the swarm may remove it. A removed
 agent stays removed when it comes back. In lockstep the barrier (simulation clockwork, not
-the monitors) knows the plan: it does not wait for the agent while the fault keeps it
-from sending, records it missing where that starts, and waits for it again from the tick
-it sends again, so a run with faults is deterministic and every packing gives the same
-run. Meanwhile the faulted agent's host keeps the swarm's tick (it waits for the others).
+the monitors) follows the plan: the host marker of a hung or silent agent's host says the
+agent passed each tick sending nothing (so nobody waits for its frames, and the host keeps
+the swarm within a tick of it, as the barrier needs), and after a planned crash nobody
+waits for the agent (recorded missing at the crash tick): a run with faults is
+deterministic and every packing gives the same run.
 """
 
 from __future__ import annotations
@@ -117,10 +118,11 @@ def parse_faults(where: str, tables: Sequence[Mapping[str, Any]], agents: Sequen
 
 def sending_gaps(faults: Sequence[FaultSpec], rate_hz: float,
                  ticks: int) -> dict[int, list[tuple[int, int]]]:
-    """Per agent, the ticks ``[start, end)`` in which a planned fault keeps it from sending
-    (``AgentLoop.gaps``: the lockstep barrier neither waits for it nor times out there)."""
+    """Per agent, the ticks ``[start, end)`` after a planned crash (``AgentLoop.gaps``: the
+    lockstep barrier neither waits for it nor times out there). A hung or silent agent
+    needs none: its host's marker says it passed each tick without sending anything."""
     gaps: dict[int, list[tuple[int, int]]] = {}
     for f in faults:
-        end = ticks if f.kind == "crash" else f.end_tick(rate_hz)
-        gaps.setdefault(f.agent, []).append((f.at_tick(rate_hz), end))
+        if f.kind == "crash":  # hangs and silences: the agent's host covers them
+            gaps.setdefault(f.agent, []).append((f.at_tick(rate_hz), ticks))
     return gaps

@@ -191,7 +191,11 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
             loop.broadcast(tick)
         marker_bytes = b""
         if not realtime:
-            own = barrier.HostMarker(host, tick, barrier.marks_of(sending, recipients))
+            # a hung or silent agent (or one that crashed inside this host) passed the tick
+            # sending nothing: its host says so, and keeps the swarm within a tick of it
+            quiet = tuple(barrier.AgentMark(loop.id, False, ())
+                          for loop in loops if not planned.sending(loop.id))
+            own = barrier.HostMarker(host, tick, barrier.marks_of(sending, recipients) + quiet)
             for agent, senders in barrier.covered(own, ids).items():
                 by_id[agent].host_mark(tick, senders)
             marker_bytes = barrier.encode(own, key)
@@ -249,7 +253,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
                     pending.discard(agent)
         for loop in stepping:
             if loop.id in planned.silent:
-                loop.drop_received()
+                loop.drop_received(tick)
             loop.consume_and_step(tick)
         ticks_done = tick + 1
         if progress is not None and progress_every and ticks_done % progress_every == 0:

@@ -551,13 +551,16 @@ class AgentLoop:
         """Put entries taken by :meth:`take_queued` back in front of ``sender``'s FIFO."""
         self._queues[sender].extendleft(reversed(entries))
 
-    def drop_received(self) -> int:
-        """A ``silence`` fault: what arrived is lost (counted in :attr:`radio_lost`)."""
+    def drop_received(self, tick: int) -> int:
+        """A ``silence`` fault: what was sent to this agent for ``tick`` (or earlier) is lost
+        (counted in :attr:`radio_lost`); frames of a later tick, which a sender one tick
+        ahead may already have sent, are not: the loss goes by tick, whatever the timing."""
         self.pump(0.0)
         lost = 0
         for queue in self._queues.values():
-            lost += len(queue)
-            queue.clear()
+            while queue and queue[0][3] <= tick:
+                queue.popleft()
+                lost += 1
         self.radio_lost += lost
         return lost
 
@@ -574,14 +577,14 @@ class AgentLoop:
         # set differences first (C speed): once the hosts' markers are in, what is left to
         # look at one by one is the few senders that sent this agent frames
         rest = self._members
+        if self.gaps:  # after a planned crash: not waited for (recorded missing once)
+            rest = rest - {i for i in self.gaps if self._in_gap(i, tick)}
         covered = self._covered.get(tick)
         if covered:
             rest = rest - covered
         if self._silent:
             rest = rest - self._silent
         pool = [i for i in rest if marker.get(i, -1) < tick]
-        if self.gaps:
-            pool = [i for i in pool if not self._in_gap(i, tick)]
         pool.sort()
         return pool
 
