@@ -119,6 +119,10 @@ class _McapWriter:
         if compression not in _COMPRESSIONS:
             raise CaptureError(f"compression must be zstd, lz4 or none, not {compression!r}")
         self._stream = stream
+        self.write_error = ""
+        """Why the file could not be written on (empty while it can): :meth:`_write`."""
+        self.on_write_error: Any = None
+        """Called once with :attr:`write_error` when a write first fails."""
         self._compression = "" if compression == "none" else compression
         self._compress: Any = None
         if compression == "zstd":
@@ -173,13 +177,26 @@ class _McapWriter:
             self._pool = ThreadPoolExecutor(1, thread_name_prefix="mcap-compress")
 
     def _write(self, data: bytes) -> None:
-        """Hand ``data`` to the stream completely (an unbuffered file may write part)."""
+        """Hand ``data`` to the stream completely (an unbuffered file may write part).
+
+        A write the system refuses (a full disk, ``RLIMIT_FSIZE``: EFBIG) never raises:
+        the file ends where the last whole write ended (it reads back as a log cut
+        there), :attr:`write_error` says why, ``on_write_error`` hears of it once, and
+        what follows is dropped. An agent keeps flying without its log."""
+        if self.write_error:
+            return
         view = memoryview(data)
-        while view:
-            n = self._stream.write(view)
-            if n is None:  # a non-blocking raw stream that could not take it: not a file
-                raise CaptureError("capture stream refused a write")
-            view = view[n:]
+        try:
+            while view:
+                n = self._stream.write(view)
+                if n is None:  # a non-blocking raw stream that could not take it: not a file
+                    raise CaptureError("capture stream refused a write")
+                view = view[n:]
+        except OSError as exc:
+            self.write_error = f"{exc.strerror or exc} after {self._pos} bytes"
+            if self.on_write_error is not None:
+                self.on_write_error(self.write_error)
+            return
         self._pos += len(data)
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
@@ -439,9 +456,12 @@ class _McapWriter:
             self._pool = None
 
     def finish(self) -> None:
-        """Last chunk, DataEnd, the summary section, the footer and the closing magic."""
+        """Last chunk, DataEnd, the summary section, the footer and the closing magic (none
+        of them once a write failed: the file stays a log cut where that happened)."""
         self._finish_chunk()
         self._drain()
+        if self.write_error:
+            return
         self._write(_record_bytes(DataEnd(data_section_crc=0)))
         summary_start = self._pos
         groups: list[tuple[int, list[Any]]] = [

@@ -874,6 +874,16 @@ class Recorder:
         if not self._closed:
             self._stream.flush()
 
+    @property
+    def write_error(self) -> str:
+        """Why the log could not be written on ("" while it can): the recorder then drops
+        what follows, and the log reads back as one cut where the failure began."""
+        return str(self._writer.write_error)
+
+    def on_write_error(self, callback: Any) -> None:
+        """``callback(reason)`` once, when a write of the log first fails."""
+        self._writer.on_write_error = callback
+
     def close(self) -> None:
         """Write the summary and index and close the file. Idempotent."""
         if self._closed:
@@ -884,7 +894,11 @@ class Recorder:
             self._writer.finish()
         finally:
             self._writer.close_pool()
-            self._stream.close()
+            try:
+                self._stream.close()
+            except OSError as exc:  # the last buffered bytes could not be written either
+                if not self._writer.write_error:
+                    self._writer.write_error = f"{exc.strerror or exc} at close"
 
     def __enter__(self) -> Recorder:
         return self

@@ -182,3 +182,42 @@ def test_planned_faults_are_deterministic_whatever_the_packing(tmp_path: Path) -
     for i in survivors:  # the crashed agent's own records aside, the same run
         for key in ("truth", "decisions", "alarms", "removals", "missing"):
             assert alone_agents[i][key] == hosted_agents[i][key], (i, key)
+
+
+@pytest.mark.slow
+def test_a_log_that_cannot_be_written_does_not_stop_the_uav(tmp_path: Path) -> None:
+    """RLIMIT_FSIZE on one agent process (its writes then fail with EFBIG): the agent flies
+    on, says so once in its log, and the report and capture mark what is missing."""
+    import resource
+
+    scenario = tmp_path / "hex-efbig.toml"
+    scenario.write_text(SCENARIO.replace('name = "hex-kill"', 'name = "hex-efbig"')
+                        .replace("duration_s = 14.0", "duration_s = 4.0"))
+    out = tmp_path / "run"
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "run", str(scenario), "--out", str(out), "--quiet",
+         "--agents-per-process", "1"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        pid = None
+        while time.monotonic() < deadline and pid is None:
+            pid = _agent_pid(launcher.pid, KILLED)
+            time.sleep(0.05)
+        assert pid is not None
+        resource.prlimit(pid, resource.RLIMIT_FSIZE, (200_000, 200_000))
+        _, err = launcher.communicate(timeout=60)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+    assert launcher.returncode == 0, err
+    report = json.loads((out / "report.json").read_text())
+    assert report["complete"] and report["runtime"]["ticks"] == report["runtime"]["ticks_planned"]
+    assert report["decisions"] == [] and report["faults"] == []  # nothing else happened
+    agent = json.loads((out / f"uav-{KILLED}.json").read_text())
+    assert agent["ticks"] == agent["ticks_planned"] and "File too large" in agent["log_error"]
+    assert any(f"agent {KILLED}'s onboard log stopped" in p for p in report["problems"])
+    log = (out / "logs" / f"uav-{KILLED}.log").read_text()
+    assert log.count("onboard log stopped") == 1
+    assert (out / f"uav-{KILLED}.mcap").stat().st_size <= 200_000
+    assert f"uav-{KILLED}.mcap" in report["capture"]["truncated"]

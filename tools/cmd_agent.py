@@ -200,6 +200,8 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    if hasattr(signal, "SIGXFSZ"):  # a file size limit fails the log's writes (EFBIG), it
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # does not kill the UAVs
 
     from agents.errors import ConfigError
     from tools.launcher import attack_placement, udp_audience, zenoh_audience
@@ -247,6 +249,11 @@ def run(args: argparse.Namespace) -> int:
                                                "clock": scenario.clock,
                                                "monitor_lag": str(
                                                    monitor_lag_for(scenario.clock))}))
+            if agent_id in recorders:
+                recorders[agent_id].on_write_error(
+                    lambda why, a=agent_id: print(f"agent {a}: onboard log stopped ({why}); "
+                                                  "flying on without it", file=sys.stderr,
+                                                  flush=True))
             loops.append(AgentLoop(
                 plan, transport=transport, clock=make_clock("lockstep", plan.period_ns),
                 attacks=place(agent_id), recorder=recorders.get(agent_id),
@@ -308,6 +315,8 @@ def run(args: argparse.Namespace) -> int:
                 summary["transport"] = scenario.transport
                 summary["clock"] = scenario.clock
                 summary["host"] = host
+                rec = recorders.get(summary["agent"])
+                summary["log_error"] = rec.write_error if rec is not None else ""
                 write_summary(out / f"uav-{summary['agent']}.json", summary)
     _say(f"done {ticks}")
     return 0

@@ -831,6 +831,10 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
         problems.append(f"no summary from agent(s) {', '.join(map(str, missing))}")
         if status == 0:
             status = 1
+    for i, summary in sorted(summaries.items()):
+        if summary.get("log_error"):
+            problems.append(f"agent {i}'s onboard log stopped ({summary['log_error']}): the "
+                            "capture lacks what it recorded after that; the agent flew on")
     # complete: not interrupted, and every agent that did not die ran every tick
     complete = status != 130 and not missing and all(
         s.get("ticks") == scenario.ticks or s.get("crashed_tick") is not None
