@@ -213,6 +213,9 @@ def _signed_by(frame: bytes, key: bytes) -> bool:
             and hashlib.sha256(key + frame[:-6]).digest()[:6] == frame[-6:])
 
 
+MAX_QUEUED = 1 << 16
+"""Frames one sender's FIFO holds between two consumes (a genuine sender puts ~5 a tick
+there): a flood cannot grow an agent's memory without bound."""
 MAX_ARRIVALS = 1 << 14
 """Latencies of pumped, unchecked state frames an agent keeps (a flood cannot grow it)."""
 
@@ -315,6 +318,8 @@ class AgentLoop:
         """The tick a planned ``crash`` stopped the agent at (its host runs on)."""
         """The tick its host is at (ahead of :attr:`ticks_done` while the agent hangs)."""
         self.radio_lost = 0
+        self.queue_dropped = 0
+        """Frames dropped because a sender's FIFO already held :data:`MAX_QUEUED` (a flood)."""
         """Frames that arrived while the agent's radio was off (a ``silence`` fault)."""
         self.hosted = 1
         """Agents in this agent's process (its host, :mod:`bridge.host`); process-wide
@@ -535,7 +540,10 @@ class AgentLoop:
                     arrived[frame] = self._now_wall() - start
             due = last_marker if last_marker < ahead else ahead
             for queue, frame, msgid, mt in taken:
-                queue.append((frame, msgid, mt, due))
+                if len(queue) < MAX_QUEUED:
+                    queue.append((frame, msgid, mt, due))
+                else:  # a flood between two consumes: bounded, counted, not kept
+                    self.queue_dropped += 1
             taken.clear()
         return count
 
@@ -822,8 +830,10 @@ class AgentLoop:
         c = self.link.counters
         link = c.as_dict()
         frames = {"sent": self.counters.sent, **link,
-                  "received": link["received"] + self.counters.unchecked + self.radio_lost,
+                  "received": (link["received"] + self.counters.unchecked + self.radio_lost
+                               + self.queue_dropped),
                   "radio_lost": self.radio_lost,
+                  "queue_dropped": self.queue_dropped,
                   "checked": link["received"], "unchecked": self.counters.unchecked,
                   "rejected": c.rejected, "own_sysid_ignored": self.counters.own_sysid,
                   "bad_content": self.assembler.bad_content}

@@ -145,3 +145,20 @@ def test_latency_counts_only_frames_that_passed_the_checks() -> None:
     loop.pump(0.0)
     loop.consume_and_step(1)
     assert int(loop.latency.counts.sum()) == 1
+
+
+def test_a_flood_between_two_consumes_is_bounded_and_counted() -> None:
+    """More than MAX_QUEUED frames of one sender before a consume: the rest are dropped
+    and counted (frames.detail.queue_dropped), so every frame is still in one counter."""
+    from bridge.runtime import MAX_QUEUED
+
+    loop, transport = _loop()
+    junk = Link(3).encode(codec.heartbeat_message(), 0)
+    transport.inbox = [junk] * (MAX_QUEUED + 10)
+    loop.broadcast(0)
+    loop.pump(0.0)
+    assert len(loop._queues[3]) == MAX_QUEUED and loop.queue_dropped == 10
+    loop.consume_and_step(0)
+    summary = loop.summary()["frames"]
+    assert summary["queue_dropped"] == 10
+    assert summary["received"] == MAX_QUEUED + 10

@@ -1151,7 +1151,7 @@ def _print_summary(report: Mapping[str, Any], out: Path, stream: IO[str]) -> Non
 
 _FRAME_DETAIL = ("received", "checked", "unchecked", "accepted", "bad_crc", "bad_signature",
                  "stale_timestamp", "unsigned", "malformed", "own_sysid", "own_sysid_ignored",
-                 "bad_content", "radio_lost")
+                 "bad_content", "radio_lost", "queue_dropped")
 
 
 def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]], *,

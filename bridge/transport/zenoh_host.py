@@ -50,6 +50,9 @@ from bridge.transport.zenoh import (
     zenoh_config,
 )
 
+MAX_POLL_SAMPLES = 1 << 16
+"""Samples one :meth:`ZenohHost.poll` sorts into the agents' queues at most."""
+
 
 def host_keyexpr(run_id: str, host: int | str = "*") -> str:
     """Key expression of host ``host``'s markers (``*``: every host's)."""
@@ -215,8 +218,12 @@ class ZenohHost:
         sub = self._fifo
         try_recv = sub.try_recv
         ready: set[int] = set()
-        while (sample := try_recv()) is not None:
+        taken = 0
+        # at most MAX_POLL_SAMPLES a call: a flood waits in zenoh's bounded channel instead
+        # of growing this host's queues between two consumes
+        while taken < MAX_POLL_SAMPLES and (sample := try_recv()) is not None:
             self._take(sample, ready)
+            taken += 1
         if not ready and not self._markers and timeout_s > 0 and self._waker is not None:
             deadline = time.monotonic() + timeout_s
             self._waker.arm(deadline)
@@ -227,8 +234,9 @@ class ZenohHost:
                     except Exception:  # the subscriber went away (closed session)
                         break
                     self._take(sample, ready)
-                    while (sample := try_recv()) is not None:
+                    while taken < MAX_POLL_SAMPLES and (sample := try_recv()) is not None:
                         self._take(sample, ready)
+                        taken += 1
                     if time.monotonic() >= deadline:
                         break
             finally:
