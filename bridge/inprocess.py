@@ -27,7 +27,7 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
     Same code path as the agent processes (:class:`AgentLoop`), over
     :class:`bridge.transport.memory.MemoryTransport`. Returns the per-agent
     summaries by id. ``attacks(agent_id)`` places the attack stages (the
-    tools layer knows how: ``tools.launcher.attack_placement``).
+    tools layer knows how: ``tools.placement.attack_placement``).
 
     ``late(receiver, sender, tick)`` True emulates a realtime deadline miss,
     deterministically: the sender's tick frames reach the receiver one tick

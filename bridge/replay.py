@@ -96,7 +96,7 @@ class ReplayScenario(Protocol):
 
 @dataclass(frozen=True)
 class ReplayResult:
-    """What replay collected; ``tools.launcher.build_report`` turns it into report.json.
+    """What replay collected; ``tools.run_report.build_report`` turns it into report.json.
 
     ``summaries[i]`` has the keys of the live ``AgentLoop.summary()`` that the
     report uses: ``decisions``, ``alarms``, ``accusations``, ``removals``

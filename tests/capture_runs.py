@@ -38,7 +38,8 @@ keyed = true
 def swarm_run(base: Path, name: str, toml_text: str | None = None) -> Path:
     """Run a scenario in process with recorders, merge, write report.json (cached per session)."""
     from bridge.recorder import capture_metadata, merge
-    from tools.launcher import build_report, run_inprocess, write_report
+    from tools.launcher import run_inprocess
+    from tools.run_report import build_report, write_report
     from tools.scenario import load_scenario
 
     out = base / f"run-{name}"

@@ -17,7 +17,7 @@ import pytest
 
 from agents.errors import ConfigError
 from bridge import barrier
-from tools.launcher import format_ids, packing
+from tools.mesh import format_ids, packing
 
 ROOT = Path(__file__).resolve().parent.parent
 

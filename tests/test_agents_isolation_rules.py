@@ -86,7 +86,8 @@ CASES: dict[str, tuple[dict[str, Any], tuple[int, int]]] = {
 
 
 def _decisions(case: str) -> tuple[list[dict[str, Any]], int, set[int]]:
-    from tools.launcher import build_report, run_inprocess
+    from tools.launcher import run_inprocess
+    from tools.run_report import build_report
     from tools.scenario import scenario_from_dict
 
     scenario = scenario_from_dict(CASES[case][0])

@@ -18,7 +18,7 @@ from attacks.spec import parse_attack_table
 from bridge.inprocess import run_swarm_inprocess
 from bridge.link import Link
 from bridge.signing import MAX_STREAMS
-from tools.launcher import attack_placement
+from tools.placement import attack_placement
 from tools.scenario import load_scenario, scenario_from_dict, scenario_table
 
 

@@ -22,7 +22,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from agents.errors import ConfigError
 from attacks import build_stage, disturbance_for, parse_attack_table
 from attacks.spec import attack_table, parse_attack_cli
-from tools.launcher import build_report, run_inprocess
+from tools.launcher import run_inprocess
+from tools.run_report import build_report
 from tools.scenario import load_scenario
 
 AGENTS = (1, 2, 3, 4, 5, 6)

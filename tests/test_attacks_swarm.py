@@ -14,7 +14,8 @@ from typing import Any
 import pytest
 
 from attacks.spec import parse_attack_table
-from tools.launcher import build_report, run_inprocess
+from tools.launcher import run_inprocess
+from tools.run_report import build_report
 from tools.scenario import Scenario, load_scenario
 
 DURATION_S = 4.0

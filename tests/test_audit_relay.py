@@ -9,7 +9,7 @@ from bridge import codec
 from bridge.codec import dialect
 from bridge.signing import sign_frame
 from bridge.transport.udp import UdpTransport
-from tools.launcher import _GcsRelay
+from tools.mesh import GcsRelay
 
 KEY = bytes(range(32))
 
@@ -24,7 +24,7 @@ def test_the_gcs_relay_forwards_ground_station_frames_unchanged_and_unsigned() -
         ground.bind(("127.0.0.1", 0))
         ground.settimeout(2.0)
         mesh_side.set_peers([agent.address])
-        relay = _GcsRelay(mesh_side, ground.getsockname())
+        relay = GcsRelay(mesh_side, ground.getsockname())
         try:
             got = []
             for frame in (unsigned, signed):

@@ -147,7 +147,8 @@ _REPRODUCERS = {
 
 @pytest.mark.parametrize("case", list(_REPRODUCERS))
 def test_reproducer_names_no_honest_agent(case: str) -> None:
-    from tools.launcher import build_report, run_inprocess
+    from tools.launcher import run_inprocess
+    from tools.run_report import build_report
     from tools.scenario import scenario_from_dict
 
     scenario = scenario_from_dict(_REPRODUCERS[case])

@@ -23,7 +23,7 @@ KILLED = 4
 
 SCENARIO = """\
 name = "hex-kill"
-duration_s = 14.0
+duration_s = 12.0
 rate_hz = 50
 seed = 1
 clock = "realtime"
@@ -192,7 +192,7 @@ def test_a_log_that_cannot_be_written_does_not_stop_the_uav(tmp_path: Path) -> N
 
     scenario = tmp_path / "hex-efbig.toml"
     scenario.write_text(SCENARIO.replace('name = "hex-kill"', 'name = "hex-efbig"')
-                        .replace("duration_s = 14.0", "duration_s = 4.0"))
+                        .replace("duration_s = 12.0", "duration_s = 4.0"))
     out = tmp_path / "run"
     launcher = subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "run", str(scenario), "--out", str(out), "--quiet",

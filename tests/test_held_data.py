@@ -15,7 +15,8 @@ from bridge import codec
 from bridge.inprocess import run_swarm_inprocess
 from bridge.link import Link
 from bridge.protocol import REALTIME_MONITOR_LAG, InputAssembler, LaggedMonitor, uses_frame
-from tools.launcher import attack_placement, late_table
+from tools.launcher import late_table
+from tools.placement import attack_placement
 from tools.scenario import load_scenario, overrides
 
 RATE = 50

@@ -31,7 +31,9 @@ from bridge.recorder import capture_metadata, merge
 from bridge.replay import replay_capture
 from bridge.runtime import AgentAttacks
 from tools.acceptance import check_removal
-from tools.launcher import attack_placement, build_report, late_table, run_inprocess
+from tools.launcher import late_table, run_inprocess
+from tools.placement import attack_placement
+from tools.run_report import build_report
 from tools.scenario import Scenario, load_scenario, signing_key
 
 LAG = REALTIME_MONITOR_LAG

@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 
 from tools.cli import main
-from tools.launcher import prepare_out_dir, run_warnings
+from tools.launcher import prepare_out_dir
+from tools.run_report import run_warnings
 from tools.scenario import load_scenario, overrides
 
 

@@ -31,7 +31,8 @@ from typing import Any
 import pytest
 
 from tools.acceptance import CHECKS, TARGET, Report, slack_s
-from tools.launcher import build_report, launch, run_inprocess, write_report
+from tools.launcher import launch, run_inprocess
+from tools.run_report import build_report, write_report
 from tools.scenario import Scenario, load_scenario, overrides
 
 

@@ -200,7 +200,7 @@ def test_rate_republishes_frames_over_zenoh(signed_run: Path, tmp_path: Path) ->
     import threading
 
     from bridge.transport.zenoh import open_session, zenoh_config
-    from tools.launcher import free_tcp_port
+    from tools.mesh import free_tcp_port
 
     port = free_tcp_port()
     got: list[tuple[str, bytes]] = []

@@ -53,12 +53,12 @@ def test_mavguard_run_capture_replays_to_the_same_decisions(tmp_path: Path) -> N
     # merged while the agents flew, into the very bytes a merge of their logs gives now
     assert live["capture"]["merged"] == "live", live["capture"]
     from bridge.recorder import merge
-    from tools.launcher import _merge_metadata
+    from tools.run_report import merge_metadata
     from tools.scenario import load_scenario, overrides
 
     logs = [run_dir / f"uav-{i}.mcap" for i in range(1, 7)]
     ran = overrides(load_scenario(str(scenario)), transport="udp")
-    merge(logs, tmp_path / "again.mcap", metadata=_merge_metadata(ran))
+    merge(logs, tmp_path / "again.mcap", metadata=merge_metadata(ran))
     from bridge.scene_capture import add_scene_channels  # the run's capture has the scene
     from tools.foxglove_live import scene_config
 

@@ -28,7 +28,7 @@ from bridge.transport.zenoh_config import (
     open_configured,
     router_config,
 )
-from tools.launcher import free_tcp_port
+from tools.mesh import free_tcp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 DEADLINE_S = 10.0

@@ -81,6 +81,8 @@ def _attack_cases() -> list[dict]:
         {"kind": "drop", "target": 6, "probability": 0.5, "seed": 3},
         {"kind": "spoof", "target": 2, "poison_timestamp": True, "rate_hz": 10.0, "axis": "z"},
         {"kind": "spoof", "target": 2},
+        {"kind": "flood", "target": 4, "start_s": 1.0, "per_tick": 200, "keyed": True},
+        {"kind": "flood", "target": 4},
     ]
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from bridge.transport.zenoh import open_router
-from tools.launcher import free_tcp_port
+from tools.mesh import free_tcp_port
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.slow

@@ -8,7 +8,8 @@ from typing import Any
 
 import pytest
 
-from tools.launcher import build_report, run_inprocess
+from tools.launcher import run_inprocess
+from tools.run_report import build_report
 from tools.scenario import load_scenario
 
 
@@ -111,7 +112,7 @@ def test_late_frames_emulate_realtime_misses_one_tick_late() -> None:
 
 
 def test_end_of_run_summary_lists_who_isolated_whom() -> None:
-    from tools.launcher import _decision_lines
+    from tools.run_report import _decision_lines
 
     s = load_scenario("node-attack")
     lines = _decision_lines(build_report(s, run_inprocess(s), wall_time_s=None))
@@ -126,7 +127,7 @@ def test_end_of_run_summary_lists_who_isolated_whom() -> None:
 
 
 def test_end_of_run_summary_shows_what_the_lagged_monitor_made_of_late_inputs() -> None:
-    from tools.launcher import _realtime_lines
+    from tools.run_report import _realtime_lines
 
     rt = {"deadline_misses": 45, "deadline_miss_rate": 0.0075, "held_sent": 42,
           "beyond_lag": 1,

@@ -120,7 +120,8 @@ def test_two_agent_processes_exchange_frames(tmp_path: Path, transport: str, sig
     assert report["runtime"]["ticks"] == 100
 
 
-@pytest.mark.parametrize(("transport", "signed"), [("udp", True), ("zenoh", False)])
+# realtime over Zenoh, unsigned: the paper cells' comm-bias run (tests/test_paper_scenarios.py)
+@pytest.mark.parametrize(("transport", "signed"), [("udp", True)])
 def test_realtime_hexagon_forms(tmp_path: Path, transport: str, signed: bool) -> None:
     report = _run(_scenario(tmp_path, "hex-rt", signed=signed), tmp_path / "out",
                   "--transport", transport, "--clock", "realtime")
@@ -317,7 +318,7 @@ def test_a_crashed_agent_leaves_the_others_flying_with_a_report(tmp_path: Path) 
 
 
 def test_router_command_runs_and_stops(tmp_path: Path) -> None:
-    from tools.launcher import free_tcp_port
+    from tools.mesh import free_tcp_port
 
     port = free_tcp_port()
     proc = subprocess.run([sys.executable, "-m", "tools.cli", "router", "--listen",

@@ -22,7 +22,7 @@ from tools import sweep as sweep_mod
 from tools import sweep_cluster
 from tools.battery import load_battery
 from tools.cli import main
-from tools.launcher import free_tcp_port
+from tools.mesh import free_tcp_port
 from tools.sweep import format_table
 from tools.sweep_cluster import ClusterSpec, dask_client, parse_cluster, run_on_cluster
 

@@ -40,7 +40,7 @@ def run_lockstep(scenario: Any, *, services: bool, write: bytes | None = None,
     from bridge.recorder import Recorder, capture_metadata, merge
     from bridge.runtime import AgentLoop, AgentPlan
     from bridge.transport.memory import MemoryHub
-    from tools.launcher import attack_placement
+    from tools.placement import attack_placement
 
     metadata = capture_metadata(scenario.name, scenario.toml())
     recorders = ({i: Recorder(out / f"uav-{i}.mcap", metadata=metadata)

@@ -31,7 +31,7 @@ if __package__ in (None, ""):
 
 from agents.formation import swarm_graph  # noqa: E402
 from bridge.protocol import REALTIME_MONITOR_LAG
-from tools.launcher import run_inprocess  # noqa: E402
+from tools.launcher import run_inprocess
 from tools.scenario import load_scenario, overrides  # noqa: E402
 
 

@@ -55,7 +55,8 @@ def condition_battery(name: str, seeds: int, free_s: float) -> Any:
 
 
 def run(spec: RunSpec) -> dict[str, Any]:
-    from tools.launcher import build_report, run_inprocess
+    from tools.launcher import run_inprocess
+    from tools.run_report import build_report
     from tools.scenario import scenario_from_dict
     from tools.sweep import score
 

@@ -39,7 +39,7 @@ from typing import Any
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from tools.launcher import launch  # noqa: E402
+from tools.launcher import launch
 from tools.scenario import load_scenario, overrides  # noqa: E402
 
 RT_SCENARIO = """

@@ -137,7 +137,7 @@ def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace)
     (``io.endpoints``)."""
     from agents.errors import ConfigError
     from agents.formation import swarm_graph
-    from tools.launcher import hostport
+    from tools.mesh import hostport
 
     if scenario.transport == "udp":
         from bridge.host import UdpHostIO
@@ -204,7 +204,8 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # does not kill the UAVs
 
     from agents.errors import ConfigError
-    from tools.launcher import attack_placement, udp_audience, zenoh_audience
+    from tools.mesh import udp_audience, zenoh_audience
+    from tools.placement import attack_placement
     from tools.scenario import load_scenario, overrides
 
     scenario = overrides(load_scenario(args.scenario), transport=args.transport, clock=args.clock)

@@ -311,7 +311,8 @@ def run(args: argparse.Namespace) -> int:
         # monitors' matrices are far below OpenBLAS's threading sizes, and starting its
         # thread pool costs ~70 ms of CPU at the import of numpy, a quarter of a replay
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    from tools.launcher import build_report, precompile_project, write_report
+    from tools.launcher import precompile_project
+    from tools.run_report import build_report, write_report
 
     # with PYTHONDONTWRITEBYTECODE, a module edited since its bytecode was written would
     # be compiled again by every replay (the dialect alone: ~0.4 s); ~1.5 ms when fresh

@@ -65,7 +65,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def _join(args: argparse.Namespace, scenario: Any) -> Any:
-    """The :class:`tools.launcher.Join` of ``--only``/``--connect``, or None."""
+    """The :class:`tools.mesh.Join` of ``--only``/``--connect``, or None."""
     from agents.errors import ConfigError
 
     if args.only is None:
@@ -77,7 +77,7 @@ def _join(args: argparse.Namespace, scenario: Any) -> Any:
     from bridge.transport.zenoh import check_run_id
     from bridge.transport.zenoh_config import Tls, check_endpoint
     from tools.cmd_agent import parse_ids
-    from tools.launcher import Join
+    from tools.mesh import Join
 
     for ep in args.connect:
         check_endpoint(ep, "--connect")

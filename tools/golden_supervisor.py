@@ -83,7 +83,8 @@ def _run(name: str, late_rate: float | None, keep_inputs: bool) -> dict[str, Any
     from agents.supervisor import Supervisor
     from bridge.inprocess import run_swarm_inprocess
     from bridge.protocol import REALTIME_MONITOR_LAG
-    from tools.launcher import attack_placement, late_table
+    from tools.launcher import late_table
+    from tools.placement import attack_placement
     from tools.scenario import overrides
 
     sc = overrides(scenario_of(name), clock="lockstep")

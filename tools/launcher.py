@@ -1,4 +1,4 @@
-"""The swarm launcher behind ``mavguard run``: one OS process per UAV.
+"""The swarm launcher behind ``mavguard run``: the agent host processes of a run.
 
 :func:`launch` picks the mesh endpoints (free UDP ports by binding port 0;
 for Zenoh a router session in this process as the hub that every agent peer
@@ -10,15 +10,16 @@ writes ``DIR/report.json`` (SPEC §4). On Ctrl-C or a crashed agent every child
 it started is stopped by PID (SIGTERM, then SIGKILL after a grace period) and
 what exists is still merged and reported.
 
-It also holds the two pieces the agent process and the in-process runner
-share: :func:`attack_placement` (which stage sits on which chain of which
-agent) and :func:`open_agent_transport`.
+Its parts live by job: :mod:`tools.placement` (which attack stage sits where),
+:mod:`tools.mesh` (endpoints, packing, several launchers, the ground-station relay),
+:mod:`tools.run_report` (summaries, the capture merge, ``report.json``); this module
+starts, watches and stops the processes (the parent side of the ``mavguard agent``
+line protocol, whose child side is :mod:`tools.cmd_agent`).
 """
 
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import selectors
 import signal
@@ -28,86 +29,45 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 from agents.errors import ConfigError
 from bridge.live_merge import LiveMerge
+from tools.mesh import (
+    CLOCK_BOUND_MS,
+    GcsRelay,
+    Join,
+    format_ids,
+    host_log_name,
+    join_mesh,
+    open_mesh,
+    packing,
+)
+from tools.placement import attack_placement
+from tools.run_report import (
+    build_report,
+    merge_capture,
+    merge_metadata,
+    print_summary,
+    read_summaries,
+    relay_counts,
+    run_warnings,
+    scene_config_of,
+    write_report,
+)
 from tools.scenario import Scenario
 
 if TYPE_CHECKING:  # the launcher itself never loads the agent core
-    from bridge.runtime import AgentAttacks
+    pass
 
 STARTUP_TIMEOUT_S = 30.0
 STARTUP_PER_AGENT_S = 2.0
 """Start-up allowance: 30 s plus 2 s per agent (agents import and design on shared cores)."""
 GRACE_S = 3.0
 GCS_SYSID = 255
-
-
-# --------------------------------------------------------------------------- attacks
-
-
-def _stage_seed(scenario_seed: int, index: int, agent_id: int) -> int:
-    return (scenario_seed * 1_000_003 + index * 7919 + agent_id) & 0x7FFFFFFF
-
-
-def attack_placement(scenario: Scenario) -> Callable[[int], AgentAttacks]:
-    """``agent_id -> AgentAttacks``: where each attack of the scenario sits.
-
-    * ``via = "outbound"`` (bias, noise, replay, delay/drop outbound) and
-      ``"mesh"`` (spoof: the injector observes the target's broadcast and
-      adds forged frames to the mesh) — the target's outbound chain;
-    * ``node`` via ``"inbound"`` — the target's inbound chain (compromised receiver);
-    * delay/drop with ``direction = "inbound"`` — the inbound chain of every
-      other agent, filtering the target's frames (one seeded stage per receiver);
-    * ``node`` via ``"emulator"`` — the target's emulator disturbance.
-    """
-    specs = scenario.attacks
-
-    def place(agent_id: int) -> AgentAttacks:
-        from bridge.runtime import AgentAttacks
-
-        if not specs:
-            return AgentAttacks()
-        from attacks.base import build_stage
-        from attacks.node import disturbance_for
-
-        outbound: list[Any] = []
-        inbound: list[Any] = []
-        emulator = []
-        for index, spec in enumerate(specs):
-            def stage(spec: Any = spec, index: int = index) -> Any:
-                return build_stage(spec, signing=scenario.signing, rate_hz=scenario.rate_hz,
-                                   seed=_stage_seed(scenario.seed, index, agent_id))
-
-            mine = spec.target == agent_id
-            if spec.kind == "node" and spec.via == "emulator":
-                if mine:
-                    emulator.append(spec)
-            elif spec.kind == "node":
-                if mine:
-                    inbound.append(stage())
-            elif spec.via == "inbound":
-                if not mine:
-                    inbound.append(stage())
-            elif mine:
-                outbound.append(stage())
-        axes = scenario.swarm.axes
-        disturbance = None
-        if emulator:
-            import numpy as np
-
-            def disturbance(t_ns: int) -> Any:
-                parts = [d for s in emulator if (d := disturbance_for(s, t_ns, axes)) is not None]
-                return np.sum(parts, axis=0) if parts else None
-
-        return AgentAttacks(outbound=outbound, inbound=inbound, disturbance=disturbance,
-                            emulator_specs=tuple(emulator))
-
-    return place
 
 
 def run_inprocess(scenario: Scenario, out_dir: str | Path | None = None, *,
@@ -145,245 +105,6 @@ def late_table(n_agents: int, ticks: int, rate: float, seed: int) -> Any:
 
     rng = np.random.default_rng([seed, int(rate * 1e6)])
     return rng.random((n_agents + 1, n_agents + 1, ticks)) < rate
-
-
-# --------------------------------------------------------------------------- transports
-
-
-def free_udp_ports(count: int, host: str = "127.0.0.1") -> list[int]:
-    """``count`` distinct UDP ports that were free a moment ago (bind port 0)."""
-    socks = []
-    try:
-        for _ in range(count):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind((host, 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
-def free_tcp_port(host: str = "127.0.0.1") -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
-
-
-def open_agent_transport(kind: str, agent_id: int, run_id: str, endpoints: str,
-                         neighbours: Sequence[int] | None = None) -> Any:
-    """The transport of one agent process from the launcher's ``--endpoints`` string.
-
-    udp: ``HOST:PORT,HOST:PORT,...`` — entry ``agent_id - 1`` is this agent's
-    bind address, every other entry a peer. zenoh: ``listen=EP;connect=EP,EP``;
-    with ``neighbours`` (realtime) it subscribes to those agents' frames only, plus
-    everybody's swarm-wide ones.
-    """
-    if kind == "udp":
-        from bridge.transport.udp import UdpTransport
-
-        addrs = [hostport(a) for a in endpoints.split(",") if a]
-        if len(addrs) < agent_id:
-            raise ConfigError(f"--endpoints lists {len(addrs)} addresses, "
-                              f"need one for agent {agent_id}")
-        bind = addrs[agent_id - 1]
-        peers = [a for i, a in enumerate(addrs) if i != agent_id - 1]
-        return UdpTransport(bind=bind, peers=peers)
-    if kind == "zenoh":
-        from bridge.transport.zenoh import ZenohTransport
-
-        fields = dict(part.split("=", 1) for part in endpoints.split(";") if "=" in part)
-        listen = [e for e in fields.get("listen", "").split(",") if e]
-        connect = [e for e in fields.get("connect", "").split(",") if e]
-        return ZenohTransport(run_id, agent_id, listen=listen, connect=connect,
-                              neighbours=neighbours, also=(GCS_SYSID,))
-    raise ConfigError(f"unknown transport {kind!r} (zenoh | udp)")
-
-
-def zenoh_audience(transport: Any) -> Callable[[Sequence[int], bool], None] | None:
-    """For a Zenoh agent with neighbour-only subscriptions: ``(ids, relay) -> None`` that
-    puts the next sends on the ``tx`` key (neighbours, relay) or the ``wide`` key (the
-    rest: swarm-wide frames only). None otherwise."""
-    if getattr(transport, "neighbours", None) is None or not hasattr(transport, "use_wide"):
-        return None
-
-    def audience(ids: Sequence[int], relay: bool) -> None:
-        transport.use_wide(not relay)
-
-    return audience
-
-
-def udp_audience(transport: Any, agent_id: int, endpoints: str,
-                 agents: int) -> Callable[[Sequence[int], bool], None] | None:
-    """For a UDP agent: ``(ids, relay) -> None`` that points the socket at agents ``ids``.
-
-    Entries of ``endpoints`` beyond the swarm (a GCS relay) are added when
-    ``relay`` is true. Peer lists are resolved once per distinct request.
-    None for other transports (Zenoh fans out by subscription).
-    """
-    if not hasattr(transport, "set_peers"):
-        return None
-    addrs = [hostport(a) for a in endpoints.split(",") if a]
-    table = {i: addrs[i - 1] for i in range(1, agents + 1) if i <= len(addrs) and i != agent_id}
-    extra = addrs[agents:]
-    resolved: dict[tuple[tuple[int, ...], bool], tuple[tuple[str, int], ...]] = {}
-
-    def audience(ids: Sequence[int], relay: bool) -> None:
-        key = (tuple(ids), bool(relay))
-        peers = resolved.get(key)
-        if peers is None:
-            transport.set_peers([table[i] for i in ids if i in table] + (extra if relay else []))
-            peers = resolved[key] = transport.peers
-        else:
-            transport.use_peers(peers)
-
-    return audience
-
-
-def hostport(text: str) -> tuple[str, int]:
-    host, _, port = text.rpartition(":")
-    if not host or not port.isdigit():
-        raise ConfigError(f"bad endpoint {text!r} (want HOST:PORT)")
-    return host, int(port)
-
-
-@dataclass
-class _Mesh:
-    """Endpoints of one run and what the launcher holds open for it."""
-
-    kind: str
-    agent_endpoints: dict[int, str]
-    hub: Any = None
-    gcs_endpoint: Any = None
-    host_endpoints: str = ""
-    """udp: every host's barrier socket, in host order (:mod:`bridge.barrier`)."""
-    zenoh_config: Path | None = None
-    """zenoh with --connect: the hosts' session configuration file."""
-    session: Any = None
-    """zenoh with --connect: the launcher's own session (the rendezvous)."""
-
-    def close(self) -> None:
-        for thing in (self.gcs_endpoint, self.hub, self.session):
-            if thing is not None:
-                with contextlib.suppress(Exception):
-                    thing.close()
-
-
-def _open_mesh(kind: str, n: int, run_id: str, gcs: bool, hosts: int = 0) -> _Mesh:
-    if kind == "udp":
-        ports = free_udp_ports(n + (1 if gcs else 0) + hosts)
-        host_ports, ports = ports[len(ports) - hosts:], ports[:len(ports) - hosts]
-        table = ",".join(f"127.0.0.1:{p}" for p in ports)
-        mesh = _Mesh("udp", {i: table for i in range(1, n + 1)},
-                     host_endpoints=",".join(f"127.0.0.1:{p}" for p in host_ports))
-        if gcs:
-            from bridge.transport.udp import UdpTransport
-
-            addrs = [("127.0.0.1", p) for p in ports]
-            mesh.gcs_endpoint = UdpTransport(bind=addrs[-1], peers=addrs[:-1])
-        return mesh
-    if kind == "zenoh":
-        from bridge.transport.zenoh import ZenohTransport, open_router
-
-        hub_port = free_tcp_port()
-        hub_ep = f"tcp/127.0.0.1:{hub_port}"
-        hub = open_router([hub_ep])
-        # each agent peer listens on tcp/127.0.0.1:0 (the transport's default) and
-        # connects to the hub; gossip then meshes the peers directly
-        eps = {i: f"connect={hub_ep}" for i in range(1, n + 1)}
-        mesh = _Mesh("zenoh", eps, hub=hub)
-        if gcs:
-            mesh.gcs_endpoint = ZenohTransport(run_id, GCS_SYSID, listen=[], connect=[hub_ep])
-        return mesh
-    raise ConfigError(f"unknown transport {kind!r} (zenoh | udp)")
-
-
-def _join_mesh(scenario: Scenario, join: Join, out: Path, stream: IO[str],
-               quiet: bool) -> tuple[_Mesh, Any]:
-    """The mesh of a launcher that runs part of a swarm: its hosts are Zenoh clients of
-    the routers at ``join.connect``; its own session meets the other launchers."""
-    from bridge.transport.zenoh_config import client_config, open_configured
-    from tools.rendezvous import Rendezvous, scenario_sha
-
-    conf = client_config(list(join.connect), tls=join.tls, auth=join.auth,
-                         connect_timeout_s=5.0)
-    on_disk = json.loads(json.dumps(conf))
-    usrpwd = on_disk.get("transport", {}).get("auth", {}).get("usrpwd", {})
-    usrpwd.pop("password", None)  # the hosts get it in their environment (ZENOH_PASSWORD_ENV)
-    path = out / "zenoh-client.json"  # TLS paths and the user, never a password
-    path.write_text(json.dumps(on_disk, indent=1))
-    try:
-        session = open_configured(conf)
-    except Exception as exc:  # a refused TLS handshake, no router there
-        raise ConfigError(f"cannot join the mesh at {', '.join(join.connect)}: {exc}") from None
-    mesh = _Mesh("zenoh", {i: "" for i in join.only}, zenoh_config=path, session=session)
-    if not quiet:
-        stream.write(f"{scenario.name}: agents {format_ids(join.only)} of run {join.run_id}, "
-                     f"waiting up to {join.wait_s:g} s for the other launchers\n")
-        stream.flush()
-    return mesh, Rendezvous(session, join.run_id, join.only, scenario_sha(scenario.toml()))
-
-
-# --------------------------------------------------------------------------- GCS relay
-
-
-class _GcsRelay:
-    """Forward every mesh frame to a ground station over UDP and its frames back; the
-    barrier's tick markers (``MAVGUARD_TICK``, the mesh's own clockwork) stay on the mesh."""
-
-    def __init__(self, mesh_endpoint: Any, address: tuple[str, int] | None,
-                 fox: Any = None) -> None:
-        self.mesh = mesh_endpoint
-        self.address = address
-        self.fox = fox
-        """A :class:`tools.foxglove_live.FoxgloveLive` fed every mesh message, or None."""
-        self.sock: socket.socket | None = None
-        if address is not None:
-            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            self.sock.bind(("127.0.0.1" if address[0] in ("127.0.0.1", "localhost")
-                            else "0.0.0.0", 0))
-            self.sock.setblocking(False)
-        self.to_gcs = 0
-        self.from_gcs = 0
-        self.markers_kept = 0
-        from bridge.protocol import MSGID_TICK, split_frames
-
-        self._tick_id = MSGID_TICK.to_bytes(3, "little")
-        self._split = split_frames
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="gcs-relay", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        fox = self.fox
-        while not self._stop.is_set():
-            for message in self.mesh.recv(0.02):  # a tick's frames travel together
-                if fox is not None:
-                    fox.feed_frame(message, time.time_ns())
-                if self.sock is None or self.address is None:
-                    continue
-                frames = self._split(message)
-                kept = [f for f in frames if f[7:10] != self._tick_id or f[:1] != b"\xfd"]
-                self.markers_kept += len(frames) - len(kept)
-                if not kept:
-                    continue
-                frame = kept[0] if len(kept) == len(frames) == 1 else b"".join(kept)
-                with contextlib.suppress(OSError):
-                    self.sock.sendto(frame, self.address)
-                    self.to_gcs += 1
-            while self.sock is not None:
-                try:
-                    data = self.sock.recv(65535)
-                except (BlockingIOError, OSError):
-                    break
-                self.mesh.send(data)
-                self.from_gcs += 1
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=1.0)
-        if self.sock is not None:
-            self.sock.close()
 
 
 STALE_OUTPUTS = ("uav-*.json", "uav-*.mcap", "summary.md", "formation_xy.png", "x_error.png",
@@ -441,79 +162,6 @@ class _Child:
     @property
     def log_name(self) -> str:
         return f"logs/{host_log_name(self.agent_ids)}"
-
-
-def format_ids(ids: Sequence[int]) -> str:
-    """``[1, 2, 3, 7]`` -> ``1-3,7``."""
-    parts = []
-    ids = sorted(ids)
-    start = prev = ids[0]
-    for i in [*ids[1:], None]:
-        if i is not None and i == prev + 1:
-            prev = i
-            continue
-        parts.append(f"{start}" if start == prev else f"{start}-{prev}")
-        if i is not None:
-            start = prev = i
-    return ",".join(parts)
-
-
-def host_log_name(ids: Sequence[int]) -> str:
-    """The log file of a host process: ``uav-N.log`` for one agent, ``host-A-B.log``."""
-    return f"uav-{ids[0]}.log" if len(ids) == 1 else f"host-{format_ids(ids).replace(',', '_')}.log"
-
-
-CLOCK_BOUND_MS = 5.0
-"""With --only: a clock offset to the leading launcher known no better than this is a
-problem of the run (realtime agents of two launchers tick that far apart)."""
-AUTO_MAX_PER_PROCESS = 64
-"""``--agents-per-process auto`` puts at most this many agents in one process."""
-
-
-def packing(n: int | Sequence[int], per_process: int | str = "auto",
-            cores: int | None = None) -> list[tuple[int, ...]]:
-    """The agents of each host process: ids 1..n (or the ids given) in consecutive groups.
-
-    ``per_process`` K gives groups of K (the last may be smaller). ``auto``: one process per
-    core (``os.cpu_count()``), agents spread evenly over them (groups differ by at most
-    one), and at most :data:`AUTO_MAX_PER_PROCESS` per process; with at least as many
-    cores as agents that is one process per agent. Measured on 2 cores (README,
-    Performance): fewer processes than cores leave a core idle, more make the agents
-    wait for each other's wake-ups.
-    """
-    ids = list(range(1, n + 1)) if isinstance(n, int) else sorted(n)
-    n = len(ids)
-    if per_process == "auto":
-        cores = cores or os.cpu_count() or 1
-        processes = min(n, max(cores, -(-n // AUTO_MAX_PER_PROCESS)))
-        base, extra = divmod(n, processes)
-        sizes = [base + (1 if h < extra else 0) for h in range(processes)]
-    else:
-        k = int(per_process)
-        if k < 1:
-            raise ConfigError(f"--agents-per-process must be >= 1 or auto, got {k}")
-        sizes = [min(k, n - start) for start in range(0, n, k)]
-    groups = []
-    first = 0
-    for size in sizes:
-        groups.append(tuple(ids[first:first + size]))
-        first += size
-    return groups
-
-
-@dataclass(frozen=True)
-class Join:
-    """This launcher runs part of a swarm whose other parts other launchers run
-    (``mavguard run --only IDS --connect EP``, :mod:`tools.rendezvous`)."""
-
-    only: tuple[int, ...]
-    connect: tuple[str, ...]
-    run_id: str
-    wait_s: float = 60.0
-    tls: Any = None
-    """A :class:`bridge.transport.zenoh_config.Tls`, or None."""
-    auth: Any = None
-    """A :class:`bridge.transport.zenoh_config.UserPassword` (user and password), or None."""
 
 
 @dataclass
@@ -637,11 +285,11 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
     rdv = None
     launcher_info: dict[str, Any] | None = None
     if join is None:
-        mesh = _open_mesh(scenario.transport, n, run_id, relayed, len(groups))
+        mesh = open_mesh(scenario.transport, n, run_id, relayed, len(groups))
     else:
-        mesh, rdv = _join_mesh(scenario, join, out, stream, quiet)
+        mesh, rdv = join_mesh(scenario, join, out, stream, quiet)
         launcher_info = {"only": list(mine), "run_id": run_id}
-    relay = _GcsRelay(mesh.gcs_endpoint, gcs_addr, fox) if relayed else None
+    relay = GcsRelay(mesh.gcs_endpoint, gcs_addr, fox) if relayed else None
     sel = selectors.DefaultSelector()
     live: LiveMerge | None = None
     try:
@@ -748,8 +396,8 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
             timing["startup_s"] = time.perf_counter() - started
         if record:  # capture.mcap is merged while the agents fly, on the CPU they leave idle
             live = LiveMerge([out / f"uav-{i}.mcap" for i in mine],
-                             out / "capture.mcap", metadata=lambda: _merge_metadata(scenario),
-                             scene=_scene_config(scenario) if scene else None)
+                             out / "capture.mcap", metadata=lambda: merge_metadata(scenario),
+                             scene=scene_config_of(scenario) if scene else None)
         for c in children:
             assert c.proc.stdin is not None
             c.proc.stdin.write(f"go {epoch}\n".encode())
@@ -840,11 +488,11 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
         s.get("ticks") == scenario.ticks or s.get("crashed_tick") is not None
         for s in summaries.values())
     merge_started = time.perf_counter()
-    capture = _merge(out, scenario, problems, live, scene) if record else None
+    capture = merge_capture(out, scenario, problems, live, scene) if record else None
     timing["merge_s"] = time.perf_counter() - merge_started
     report = build_report(scenario, summaries, wall_time_s=wall, run_id=run_id,
                           complete=complete, problems=problems,
-                          capture=capture, gcs=_relay_counts(relay), faults=faults)
+                          capture=capture, gcs=relay_counts(relay), faults=faults)
     report["timing"] = {k: round(v, 3) for k, v in timing.items()}
     if launcher_info is not None:
         report["launcher"] = launcher_info
@@ -853,7 +501,7 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
         problems.append(warning)
     write_report(out / "report.json", report)
     if not quiet:
-        _print_summary(report, out, stream)
+        print_summary(report, out, stream)
     return LaunchResult(status, report, out, problems)
 
 
@@ -987,335 +635,3 @@ def _child_env(auth: Any = None) -> dict[str, str]:
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         env.setdefault(var, "1")
     return env
-
-
-def read_summaries(out: Path, ids: Sequence[int]) -> dict[int, dict[str, Any]]:
-    """The per-agent summaries that exist in ``out`` (``uav-N.json``)."""
-    found = {}
-    for i in ids:
-        path = out / f"uav-{i}.json"
-        with contextlib.suppress(OSError, ValueError):
-            found[i] = json.loads(path.read_text())
-    return found
-
-
-def _merge_metadata(scenario: Scenario) -> dict[str, dict[str, str]]:
-    """The merged capture's metadata records (scenario, versions, how the agents ran)."""
-    from bridge.protocol import monitor_lag_for
-    from bridge.recorder import capture_metadata
-
-    run = {"clock": scenario.clock, "transport": scenario.transport,
-           "monitor_lag": str(monitor_lag_for(scenario.clock))}
-    return capture_metadata(scenario.name, scenario.toml(), run)
-
-
-def _scene_config(scenario: Scenario) -> Any:
-    from tools.foxglove_live import scene_config
-
-    return scene_config(scenario)
-
-
-def _merge(out: Path, scenario: Scenario, problems: list[str],
-           live: LiveMerge | None = None, scene: bool = False) -> dict[str, Any] | None:
-    """capture.mcap from the agents' onboard logs: the rest of the live merge (which then
-    merges afresh if the live copy went wrong), or the whole merge now; with ``scene``
-    the Foxglove scene, log and location channels are added to it."""
-    how = "at the end"
-    scene_info: dict[str, Any] | None = None
-    try:
-        if live is not None:
-            result = live.finish()
-            how = live.how
-            if live.scene_added is not None:
-                added = live.scene_added
-                scene_info = {"scenes": added.scenes, "logs": added.logs,
-                              "locations": added.locations}
-            elif live.scene_error:
-                problems.append(live.scene_error)
-        else:
-            from bridge.recorder import merge, onboard_logs
-
-            logs = onboard_logs(out)
-            if not logs:
-                return None
-
-            result = merge(logs, out / "capture.mcap", metadata=_merge_metadata(scenario))
-            if scene:
-                from bridge.scene_capture import add_scene_channels
-
-                try:
-                    added = add_scene_channels(out / "capture.mcap", _scene_config(scenario))
-                    scene_info = {"scenes": added.scenes, "logs": added.logs,
-                                  "locations": added.locations}
-                except Exception as exc:  # noqa: BLE001 - the merged capture stays as it is
-                    problems.append(f"scene channels not added: {exc!r}")
-    except Exception as exc:  # noqa: BLE001 - a broken log must not lose the report
-        problems.append(f"capture merge failed: {exc}")
-        return None
-    total = result.messages + (sum(scene_info.values()) if scene_info else 0)
-    info: dict[str, Any] = {"path": "capture.mcap", "messages": total,  # scene included
-                            "inputs": result.inputs,
-                            "truncated": [Path(p).name for p in result.truncated],  # logs cut
-                            "merged": how, "scene": scene_info}  # fmt: skip
-    return info
-
-
-def _relay_counts(relay: _GcsRelay | None) -> dict[str, int] | None:
-    if relay is None:
-        return None
-    return {"to_gcs": relay.to_gcs, "from_gcs": relay.from_gcs,
-            "markers_kept": relay.markers_kept}
-
-
-def write_report(path: Path, report: Mapping[str, Any]) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(report, indent=2) + "\n")
-    os.replace(tmp, path)
-
-
-def _num(value: float | None) -> str:
-    return "-" if value is None else f"{value:.4f}"
-
-
-SHOWN_DECISIONS = 6
-"""Decisions listed one per line in the end-of-run summary (the rest are counted)."""
-
-
-def _decision_lines(report: Mapping[str, Any]) -> list[str]:
-    """``UAV-1 isolates UAV-2 at 0.54 s (node)`` per decision, then removals, in time order."""
-    decisions = sorted(report.get("decisions", []), key=lambda d: (d["t_s"], d["observer"]))
-    lines = [f"    UAV-{d['observer']} isolates UAV-{d['suspect']} at {d['t_s']:.2f} s "
-             f"({d.get('class', '?')})" for d in decisions[:SHOWN_DECISIONS]]
-    if len(decisions) > SHOWN_DECISIONS:
-        lines.append(f"    ... {len(decisions) - SHOWN_DECISIONS} more in report.json")
-    for r in report.get("removed", []):
-        t = r.get("t_s")
-        lines.append(f"    UAV-{r['node']} removed from the formation"
-                     + (f" at {t:.2f} s" if isinstance(t, int | float) else ""))
-    return lines
-
-
-def _realtime_lines(report: Mapping[str, Any]) -> list[str]:
-    """Deadline misses and what the lagged monitor made of them (realtime runs)."""
-    rt = report.get("runtime", {})
-    if report.get("clock") != "realtime" or "deadline_misses" not in rt:
-        return []
-    rate = rt.get("deadline_miss_rate")
-    return [f"  realtime: {rt['deadline_misses']} late inputs"
-            + (f" ({rate:.1%})" if isinstance(rate, float) else "")
-            + f", {rt.get('held_sent', 0)} held-data corrections sent, "
-            f"{rt.get('beyond_lag', 0)} beyond the "
-            f"{rt.get('monitor_lag_ticks', 0)}-tick monitor lag"
-            + (f"; state latency p99 {p99:.1f} ms"
-               if isinstance(p99 := rt.get("latency_p99_ms_max"), float) else "")]
-
-
-def run_warnings(scenario: Scenario, report: Mapping[str, Any]) -> list[str]:
-    """What makes a completed run's results doubtful, for ``problems``: a lockstep run
-    whose barrier timed out (an agent stepped without some tick's inputs, so the run is
-    not deterministic, and a missing input can look like an attack)."""
-    rt = report.get("runtime") or {}
-    timeouts = int(rt.get("barrier_timeouts") or 0)
-    if scenario.clock != "lockstep" or not timeouts:
-        return []
-    return [f"{timeouts} lockstep barrier timeouts (lockstep_timeout_s = "
-            f"{scenario.lockstep_timeout_s:g} s) and {rt.get('missing_inputs', 0)} missing "
-            "inputs: the run is not deterministic and its decisions may be false"]
-
-
-def _print_summary(report: Mapping[str, Any], out: Path, stream: IO[str]) -> None:
-    fe = report.get("formation_error_m", {})
-    fr = report.get("frames", {})
-    lines = [
-        f"{report['scenario']}: {len(report['agents'])} agents, {report['transport']}/"
-        f"{report['clock']}, {report['wall_time_s']:.2f} s wall",
-        f"  decisions {len(report['decisions'])}, alarms {len(report['alarms'])}, "
-        f"removed {[r['node'] for r in report['removed']]}, "
-        f"monitor ready at {report['monitor_ready_s']} s"
-        if report.get("monitor_ready_s") is not None else "monitor not ready (off or cut short)",
-        *_decision_lines(report),
-        f"  formation error final {_num(fe.get('final'))} m, max {_num(fe.get('max'))} m",
-        f"  frames sent {fr.get('sent')}, received {fr.get('received')}, "
-        f"rejected {fr.get('rejected')}, malformed {fr.get('malformed')}",
-        *_realtime_lines(report),
-        f"  wrote {out / 'report.json'}" + (f" and {out / 'capture.mcap'}"
-                                            if (out / "capture.mcap").exists() else ""),
-    ]
-    for p in report.get("problems", []):
-        lines.append(f"  problem: {p}")
-    stream.write("\n".join(lines) + "\n")
-    stream.flush()
-
-
-# --------------------------------------------------------------------------- report.json
-
-_FRAME_DETAIL = ("received", "checked", "unchecked", "accepted", "bad_crc", "bad_signature",
-                 "stale_timestamp", "unsigned", "malformed", "own_sysid", "own_sysid_ignored",
-                 "bad_content", "radio_lost", "queue_dropped")
-
-
-def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]], *,
-                 wall_time_s: float | None, run_id: str = "", complete: bool = True,
-                 problems: Sequence[str] = (), capture: Mapping[str, Any] | None = None,
-                 gcs: Mapping[str, int] | None = None,
-                 faults: Sequence[Mapping[str, Any]] = ()) -> dict[str, Any]:
-    """``report.json`` (SPEC §4) from the per-agent summaries (missing agents tolerated:
-    the formation error is then over the agents that have one, ``faults`` says who died)."""
-    import numpy as np
-
-    from agents.formation import formation_error
-
-    rate = scenario.rate_hz
-    decisions = sorted((dict(d) for s in summaries.values() for d in s.get("decisions", [])),
-                       key=lambda d: (d["tick"], d["observer"], d["suspect"]))
-    alarms = sorted((dict(a) for s in summaries.values() for a in s.get("alarms", [])),
-                    key=lambda a: (a["tick"], a["observer"]))
-    first_removal: dict[int, dict[str, Any]] = {}
-    for s in summaries.values():
-        for r in s.get("removals", []):
-            node = int(r["node"])
-            held = first_removal.get(node)
-            if held is None or r["tick"] < held["tick"]:
-                first_removal[node] = {"node": node, "tick": int(r["tick"]),
-                                       "t_s": r["tick"] / rate, "by": []}
-    for s in summaries.values():
-        for r in s.get("removals", []):
-            first_removal[int(r["node"])]["by"].append(int(r["observer"]))
-    removed = [dict(first_removal[n], by=sorted(set(first_removal[n]["by"])))
-               for n in sorted(first_removal)]
-
-    ready_ticks = [s.get("ready_tick") for s in summaries.values()]
-    all_ready = bool(ready_ticks) and all(r is not None for r in ready_ticks)
-    ready_tick = max(int(r) for r in ready_ticks if r is not None) if all_ready else 0
-    monitor_ready_s = ready_tick / rate if all_ready else None
-
-    # formation error per tick over the agents still in the formation
-    offsets = np.asarray(scenario.swarm.offsets, dtype=float)
-    ids = sorted(summaries)
-    errors: list[float] = []
-    if ids:
-        horizon = min(len(summaries[i]["truth"]) for i in ids)
-        have = np.array([summaries[i]["truth"][:horizon] for i in ids])  # (M, T+1, n)
-        truth = np.full((scenario.swarm.agents, *have.shape[1:]), np.nan)  # (N, T+1, n)
-        truth[np.asarray(ids) - 1] = have  # agents without a summary (dead) stay NaN, unused
-        for t in range(horizon):
-            active = [i for i in ids if not (i in first_removal
-                                              and first_removal[i]["tick"] < t)]
-            errors.append(formation_error(truth[:, t, 0::2], offsets, active))
-    fe: dict[str, Any] = {
-        "final": errors[-1] if errors else None,
-        "max": max(errors) if errors else None,
-        "max_after_ready": (max(errors[ready_tick:]) if errors[ready_tick:] else None),
-    }
-
-    frames_total: dict[str, int] = {k: 0 for k in ("sent", *_FRAME_DETAIL, "rejected")}
-    per_agent = {}
-    for i in ids:
-        f = summaries[i].get("frames", {})
-        per_agent[str(i)] = f
-        for k, v in f.items():
-            frames_total[k] = frames_total.get(k, 0) + int(v)
-    frames = {"sent": frames_total["sent"], "received": frames_total["received"],
-              "rejected": frames_total["rejected"], "malformed": frames_total["malformed"],
-              "detail": {k: frames_total[k] for k in frames_total
-                         if k not in ("sent", "received", "rejected", "malformed")},
-              "per_agent": per_agent}
-
-    runtime_keys = ("barrier_timeouts", "deadline_misses", "missing_inputs", "late_ticks",
-                    "marker_resends", "held_sent", "held_uncorrected", "late_corrections",
-                    "monitor_missing")
-    runtime: dict[str, Any] = {k: sum(int(s.get("runtime", {}).get(k) or 0)
-                                      for s in summaries.values()) for k in runtime_keys}
-    # late inputs the lagged monitor could not correct (docs/design.md, "Held data")
-    runtime["beyond_lag"] = (runtime["monitor_missing"] + runtime["held_uncorrected"]
-                             + runtime["late_corrections"])
-    runtime["monitor_lag_ticks"] = max((int(s.get("runtime", {}).get("monitor_lag_ticks") or 0)
-                                        for s in summaries.values()), default=0)
-    lat = [float(s["runtime"]["latency_p99_ms"]) for s in summaries.values()
-           if s.get("runtime", {}).get("latency_p99_ms") is not None]
-    runtime["latency_p99_ms_max"] = max(lat) if lat else None
-    rss = [float(s["max_rss_mb"]) for s in summaries.values() if s.get("max_rss_mb")]
-    runtime["max_rss_mb"] = max(rss) if rss else None
-    hosted = {i: max(1, int(s.get("runtime", {}).get("agents_in_process") or 1))
-              for i, s in summaries.items()}
-    hosts = {(s.get("host"), hosted[i]) if s.get("host") is not None else ("agent", i)
-             for i, s in summaries.items()}
-    runtime["processes"] = len(hosts) if summaries else None
-    runtime["agents_per_process"] = max(hosted.values(), default=None)
-    per_agent_rss = [float(s["max_rss_mb"]) / hosted[i] for i, s in summaries.items()
-                     if s.get("max_rss_mb")]
-    runtime["rss_mb_per_agent"] = max(per_agent_rss) if per_agent_rss else None
-    nice = [s["runtime"]["niceness"] for s in summaries.values()
-            if s.get("runtime", {}).get("niceness") is not None]
-    runtime["niceness"] = max(nice) if nice else None  # the least favoured agent
-    # a host's CPU is shared by its agents (every hosted agent reports the process's)
-    cpu = [s["cpu_run_s"] / max(s.get("ticks", 0), 1) / hosted[i] for i, s in summaries.items()
-           if s.get("cpu_run_s") is not None]
-    runtime["cpu_ms_per_agent_tick"] = 1000 * sum(cpu) / len(cpu) if cpu else None
-    ticks_done = [s.get("ticks", 0) for s in summaries.values()]
-    runtime["ticks"] = min(ticks_done) if ticks_done else 0
-    runtime["ticks_planned"] = scenario.ticks
-    expected = scenario.ticks * max(len(ids), 1)
-    if scenario.clock == "realtime" and expected:
-        runtime["deadline_miss_rate"] = runtime["deadline_misses"] / (
-            expected * max(1, _mean_degree(scenario)))
-
-    report: dict[str, Any] = {
-        "scenario": scenario.name,
-        "agents": list(scenario.swarm.ids),
-        "attacks": [a.as_dict() for a in scenario.attacks],
-        "decisions": decisions,
-        "alarms": alarms,
-        "removed": removed,
-        "monitor_ready_s": monitor_ready_s,
-        "formation_error_m": fe,
-        "frames": frames,
-        "wall_time_s": wall_time_s,
-        "transport": scenario.transport,
-        "clock": scenario.clock,
-        "rate_hz": rate,
-        "duration_s": scenario.duration_s,
-        "seed": scenario.seed,
-        "signing": scenario.signing.enabled,
-        "run_id": run_id,
-        "complete": complete,
-        "runtime": runtime,
-        "final_truth": {str(i): summaries[i].get("final_truth") for i in ids},
-        "problems": list(problems),
-    }
-    report["faults"] = [_fault_row(dict(f), report, summaries, rate) for f in faults]
-    if capture is not None:
-        report["capture"] = dict(capture)
-    if gcs is not None:
-        report["gcs"] = dict(gcs)
-        # what the agents' ground-station services did, summed (bridge.gcs.GcsCounters)
-        served = [s["gcs"] for s in summaries.values() if s.get("gcs")]
-        if served:
-            report["gcs"]["services"] = {k: sum(int(c.get(k, 0)) for c in served)
-                                         for k in served[0]}
-    return report
-
-
-def _fault_row(fault: dict[str, Any], report: Mapping[str, Any],
-               summaries: Mapping[int, Mapping[str, Any]], rate: float) -> dict[str, Any]:
-    """A fault of ``report.json``: what, which agents, when planned (``at_s``) and noticed
-    by the launcher, the newest state of it any survivor got (``last_frame_s``), when a
-    survivor's lockstep barrier first gave up on it (``seen_s``), who named it and when
-    it was removed."""
-    agents = set(fault["agents"])
-    seen = [m["tick"] for s in summaries.values() for m in s.get("missing", [])
-            if m["agent"] in agents]
-    fault["seen_s"] = min(seen) / rate if seen else None
-    last = [t for s in summaries.values() for a in agents
-            if (t := s.get("last_state_tick", {}).get(str(a))) is not None]
-    fault["last_frame_s"] = max(last) / rate if last else None
-    named = [d for d in report["decisions"] if d["suspect"] in agents]
-    fault["named_by"] = sorted({d["observer"] for d in named})
-    fault["named_s"] = min(d["t_s"] for d in named) if named else None
-    removed = [r for r in report["removed"] if r["node"] in agents]
-    fault["removed_s"] = min(r["t_s"] for r in removed) if removed else None
-    return fault
-
-
-def _mean_degree(scenario: Scenario) -> float:
-    return 2 * len(scenario.swarm.edges) / scenario.swarm.agents

@@ -229,6 +229,6 @@ class Rendezvous:
 
 
 def _ids(ids: Sequence[int]) -> str:
-    from tools.launcher import format_ids
+    from tools.mesh import format_ids
 
     return format_ids(list(ids))

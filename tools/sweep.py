@@ -117,7 +117,8 @@ def run_one(run: RunSpec, late: float = 0.0) -> dict[str, Any]:
     """Run and score one battery entry in this process (lockstep, in-process); ``late``:
     emulated realtime deadline misses (:func:`tools.launcher.run_inprocess`, seeded by
     the run's seed)."""
-    from tools.launcher import build_report, run_inprocess
+    from tools.launcher import run_inprocess
+    from tools.run_report import build_report
     from tools.scenario import scenario_from_dict
 
     started = time.perf_counter()

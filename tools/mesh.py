@@ -1,0 +1,335 @@
+"""The mesh of a run: endpoints and transports of the agent hosts, the packing of agents
+into host processes, several launchers' mesh (``--only``), the ground-station relay."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import socket
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, TYPE_CHECKING, Any
+
+from agents.errors import ConfigError
+from tools.scenario import Scenario
+
+if TYPE_CHECKING:  # the launcher itself never loads the agent core
+    pass
+
+GCS_SYSID = 255
+
+
+# --------------------------------------------------------------------------- transports
+
+
+def free_udp_ports(count: int, host: str = "127.0.0.1") -> list[int]:
+    """``count`` distinct UDP ports that were free a moment ago (bind port 0)."""
+    socks = []
+    try:
+        for _ in range(count):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind((host, 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def open_agent_transport(kind: str, agent_id: int, run_id: str, endpoints: str,
+                         neighbours: Sequence[int] | None = None) -> Any:
+    """The transport of one agent process from the launcher's ``--endpoints`` string.
+
+    udp: ``HOST:PORT,HOST:PORT,...`` — entry ``agent_id - 1`` is this agent's
+    bind address, every other entry a peer. zenoh: ``listen=EP;connect=EP,EP``;
+    with ``neighbours`` (realtime) it subscribes to those agents' frames only, plus
+    everybody's swarm-wide ones.
+    """
+    if kind == "udp":
+        from bridge.transport.udp import UdpTransport
+
+        addrs = [hostport(a) for a in endpoints.split(",") if a]
+        if len(addrs) < agent_id:
+            raise ConfigError(f"--endpoints lists {len(addrs)} addresses, "
+                              f"need one for agent {agent_id}")
+        bind = addrs[agent_id - 1]
+        peers = [a for i, a in enumerate(addrs) if i != agent_id - 1]
+        return UdpTransport(bind=bind, peers=peers)
+    if kind == "zenoh":
+        from bridge.transport.zenoh import ZenohTransport
+
+        fields = dict(part.split("=", 1) for part in endpoints.split(";") if "=" in part)
+        listen = [e for e in fields.get("listen", "").split(",") if e]
+        connect = [e for e in fields.get("connect", "").split(",") if e]
+        return ZenohTransport(run_id, agent_id, listen=listen, connect=connect,
+                              neighbours=neighbours, also=(GCS_SYSID,))
+    raise ConfigError(f"unknown transport {kind!r} (zenoh | udp)")
+
+
+def zenoh_audience(transport: Any) -> Callable[[Sequence[int], bool], None] | None:
+    """For a Zenoh agent with neighbour-only subscriptions: ``(ids, relay) -> None`` that
+    puts the next sends on the ``tx`` key (neighbours, relay) or the ``wide`` key (the
+    rest: swarm-wide frames only). None otherwise."""
+    if getattr(transport, "neighbours", None) is None or not hasattr(transport, "use_wide"):
+        return None
+
+    def audience(ids: Sequence[int], relay: bool) -> None:
+        transport.use_wide(not relay)
+
+    return audience
+
+
+def udp_audience(transport: Any, agent_id: int, endpoints: str,
+                 agents: int) -> Callable[[Sequence[int], bool], None] | None:
+    """For a UDP agent: ``(ids, relay) -> None`` that points the socket at agents ``ids``.
+
+    Entries of ``endpoints`` beyond the swarm (a GCS relay) are added when
+    ``relay`` is true. Peer lists are resolved once per distinct request.
+    None for other transports (Zenoh fans out by subscription).
+    """
+    if not hasattr(transport, "set_peers"):
+        return None
+    addrs = [hostport(a) for a in endpoints.split(",") if a]
+    table = {i: addrs[i - 1] for i in range(1, agents + 1) if i <= len(addrs) and i != agent_id}
+    extra = addrs[agents:]
+    resolved: dict[tuple[tuple[int, ...], bool], tuple[tuple[str, int], ...]] = {}
+
+    def audience(ids: Sequence[int], relay: bool) -> None:
+        key = (tuple(ids), bool(relay))
+        peers = resolved.get(key)
+        if peers is None:
+            transport.set_peers([table[i] for i in ids if i in table] + (extra if relay else []))
+            peers = resolved[key] = transport.peers
+        else:
+            transport.use_peers(peers)
+
+    return audience
+
+
+def hostport(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit():
+        raise ConfigError(f"bad endpoint {text!r} (want HOST:PORT)")
+    return host, int(port)
+
+
+@dataclass
+class Mesh:
+    """Endpoints of one run and what the launcher holds open for it."""
+
+    kind: str
+    agent_endpoints: dict[int, str]
+    hub: Any = None
+    gcs_endpoint: Any = None
+    host_endpoints: str = ""
+    """udp: every host's barrier socket, in host order (:mod:`bridge.barrier`)."""
+    zenoh_config: Path | None = None
+    """zenoh with --connect: the hosts' session configuration file."""
+    session: Any = None
+    """zenoh with --connect: the launcher's own session (the rendezvous)."""
+
+    def close(self) -> None:
+        for thing in (self.gcs_endpoint, self.hub, self.session):
+            if thing is not None:
+                with contextlib.suppress(Exception):
+                    thing.close()
+
+
+def open_mesh(kind: str, n: int, run_id: str, gcs: bool, hosts: int = 0) -> Mesh:
+    if kind == "udp":
+        ports = free_udp_ports(n + (1 if gcs else 0) + hosts)
+        host_ports, ports = ports[len(ports) - hosts:], ports[:len(ports) - hosts]
+        table = ",".join(f"127.0.0.1:{p}" for p in ports)
+        mesh = Mesh("udp", {i: table for i in range(1, n + 1)},
+                     host_endpoints=",".join(f"127.0.0.1:{p}" for p in host_ports))
+        if gcs:
+            from bridge.transport.udp import UdpTransport
+
+            addrs = [("127.0.0.1", p) for p in ports]
+            mesh.gcs_endpoint = UdpTransport(bind=addrs[-1], peers=addrs[:-1])
+        return mesh
+    if kind == "zenoh":
+        from bridge.transport.zenoh import ZenohTransport, open_router
+
+        hub_port = free_tcp_port()
+        hub_ep = f"tcp/127.0.0.1:{hub_port}"
+        hub = open_router([hub_ep])
+        # each agent peer listens on tcp/127.0.0.1:0 (the transport's default) and
+        # connects to the hub; gossip then meshes the peers directly
+        eps = {i: f"connect={hub_ep}" for i in range(1, n + 1)}
+        mesh = Mesh("zenoh", eps, hub=hub)
+        if gcs:
+            mesh.gcs_endpoint = ZenohTransport(run_id, GCS_SYSID, listen=[], connect=[hub_ep])
+        return mesh
+    raise ConfigError(f"unknown transport {kind!r} (zenoh | udp)")
+
+
+def join_mesh(scenario: Scenario, join: Join, out: Path, stream: IO[str],
+               quiet: bool) -> tuple[Mesh, Any]:
+    """The mesh of a launcher that runs part of a swarm: its hosts are Zenoh clients of
+    the routers at ``join.connect``; its own session meets the other launchers."""
+    from bridge.transport.zenoh_config import client_config, open_configured
+    from tools.rendezvous import Rendezvous, scenario_sha
+
+    conf = client_config(list(join.connect), tls=join.tls, auth=join.auth,
+                         connect_timeout_s=5.0)
+    on_disk = json.loads(json.dumps(conf))
+    usrpwd = on_disk.get("transport", {}).get("auth", {}).get("usrpwd", {})
+    usrpwd.pop("password", None)  # the hosts get it in their environment (ZENOH_PASSWORD_ENV)
+    path = out / "zenoh-client.json"  # TLS paths and the user, never a password
+    path.write_text(json.dumps(on_disk, indent=1))
+    try:
+        session = open_configured(conf)
+    except Exception as exc:  # a refused TLS handshake, no router there
+        raise ConfigError(f"cannot join the mesh at {', '.join(join.connect)}: {exc}") from None
+    mesh = Mesh("zenoh", {i: "" for i in join.only}, zenoh_config=path, session=session)
+    if not quiet:
+        stream.write(f"{scenario.name}: agents {format_ids(join.only)} of run {join.run_id}, "
+                     f"waiting up to {join.wait_s:g} s for the other launchers\n")
+        stream.flush()
+    return mesh, Rendezvous(session, join.run_id, join.only, scenario_sha(scenario.toml()))
+
+
+# --------------------------------------------------------------------------- GCS relay
+
+
+class GcsRelay:
+    """Forward every mesh frame to a ground station over UDP and its frames back; the
+    barrier's tick markers (``MAVGUARD_TICK``, the mesh's own clockwork) stay on the mesh."""
+
+    def __init__(self, mesh_endpoint: Any, address: tuple[str, int] | None,
+                 fox: Any = None) -> None:
+        self.mesh = mesh_endpoint
+        self.address = address
+        self.fox = fox
+        """A :class:`tools.foxglove_live.FoxgloveLive` fed every mesh message, or None."""
+        self.sock: socket.socket | None = None
+        if address is not None:
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self.sock.bind(("127.0.0.1" if address[0] in ("127.0.0.1", "localhost")
+                            else "0.0.0.0", 0))
+            self.sock.setblocking(False)
+        self.to_gcs = 0
+        self.from_gcs = 0
+        self.markers_kept = 0
+        from bridge.protocol import MSGID_TICK, split_frames
+
+        self._tick_id = MSGID_TICK.to_bytes(3, "little")
+        self._split = split_frames
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="gcs-relay", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        fox = self.fox
+        while not self._stop.is_set():
+            for message in self.mesh.recv(0.02):  # a tick's frames travel together
+                if fox is not None:
+                    fox.feed_frame(message, time.time_ns())
+                if self.sock is None or self.address is None:
+                    continue
+                frames = self._split(message)
+                kept = [f for f in frames if f[7:10] != self._tick_id or f[:1] != b"\xfd"]
+                self.markers_kept += len(frames) - len(kept)
+                if not kept:
+                    continue
+                frame = kept[0] if len(kept) == len(frames) == 1 else b"".join(kept)
+                with contextlib.suppress(OSError):
+                    self.sock.sendto(frame, self.address)
+                    self.to_gcs += 1
+            while self.sock is not None:
+                try:
+                    data = self.sock.recv(65535)
+                except (BlockingIOError, OSError):
+                    break
+                self.mesh.send(data)
+                self.from_gcs += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        if self.sock is not None:
+            self.sock.close()
+
+
+def format_ids(ids: Sequence[int]) -> str:
+    """``[1, 2, 3, 7]`` -> ``1-3,7``."""
+    parts = []
+    ids = sorted(ids)
+    start = prev = ids[0]
+    for i in [*ids[1:], None]:
+        if i is not None and i == prev + 1:
+            prev = i
+            continue
+        parts.append(f"{start}" if start == prev else f"{start}-{prev}")
+        if i is not None:
+            start = prev = i
+    return ",".join(parts)
+
+
+def host_log_name(ids: Sequence[int]) -> str:
+    """The log file of a host process: ``uav-N.log`` for one agent, ``host-A-B.log``."""
+    return f"uav-{ids[0]}.log" if len(ids) == 1 else f"host-{format_ids(ids).replace(',', '_')}.log"
+
+
+CLOCK_BOUND_MS = 5.0
+"""With --only: a clock offset to the leading launcher known no better than this is a
+problem of the run (realtime agents of two launchers tick that far apart)."""
+AUTO_MAX_PER_PROCESS = 64
+"""``--agents-per-process auto`` puts at most this many agents in one process."""
+
+
+def packing(n: int | Sequence[int], per_process: int | str = "auto",
+            cores: int | None = None) -> list[tuple[int, ...]]:
+    """The agents of each host process: ids 1..n (or the ids given) in consecutive groups.
+
+    ``per_process`` K gives groups of K (the last may be smaller). ``auto``: one process per
+    core (``os.cpu_count()``), agents spread evenly over them (groups differ by at most
+    one), and at most :data:`AUTO_MAX_PER_PROCESS` per process; with at least as many
+    cores as agents that is one process per agent. Measured on 2 cores (README,
+    Performance): fewer processes than cores leave a core idle, more make the agents
+    wait for each other's wake-ups.
+    """
+    ids = list(range(1, n + 1)) if isinstance(n, int) else sorted(n)
+    n = len(ids)
+    if per_process == "auto":
+        cores = cores or os.cpu_count() or 1
+        processes = min(n, max(cores, -(-n // AUTO_MAX_PER_PROCESS)))
+        base, extra = divmod(n, processes)
+        sizes = [base + (1 if h < extra else 0) for h in range(processes)]
+    else:
+        k = int(per_process)
+        if k < 1:
+            raise ConfigError(f"--agents-per-process must be >= 1 or auto, got {k}")
+        sizes = [min(k, n - start) for start in range(0, n, k)]
+    groups = []
+    first = 0
+    for size in sizes:
+        groups.append(tuple(ids[first:first + size]))
+        first += size
+    return groups
+
+
+@dataclass(frozen=True)
+class Join:
+    """This launcher runs part of a swarm whose other parts other launchers run
+    (``mavguard run --only IDS --connect EP``, :mod:`tools.rendezvous`)."""
+
+    only: tuple[int, ...]
+    connect: tuple[str, ...]
+    run_id: str
+    wait_s: float = 60.0
+    tls: Any = None
+    """A :class:`bridge.transport.zenoh_config.Tls`, or None."""
+    auth: Any = None
+    """A :class:`bridge.transport.zenoh_config.UserPassword` (user and password), or None."""
