@@ -1,6 +1,6 @@
 """A pymavlink ``mavutil`` ground station on a real run's ``--gcs`` (processes, Zenoh, UDP).
 
-The run is ``node-attack`` in realtime (10 s) with the attack moved to 5-8 s; the
+The run is ``node-attack`` in realtime (7 s) with the attack moved to 4-6 s; the
 station, on ``udpin:127.0.0.1:PORT``, sees every agent on the map, downloads every
 agent's parameters, writes one and reads it back and gets COMMAND_ACK for a supported
 and an unsupported command while the swarm is quiet (every HEARTBEAT ACTIVE), then
@@ -28,7 +28,7 @@ pytestmark = pytest.mark.slow
 
 IDS = range(1, 7)
 ORIGIN = (-35.363261, 149.165230, 584.0)
-ATTACK_S = 5.0
+ATTACK_S = 4.0
 
 
 class _Ground:
@@ -81,7 +81,8 @@ def test_a_mavutil_ground_station_on_a_realtime_run(tmp_path, monkeypatch):
     table = scenario_table(load_scenario("node-attack"))
     table["swarm"]["origin"] = list(ORIGIN)
     table["clock"] = "realtime"
-    table["attack"][0].update(start_s=ATTACK_S, stop_s=ATTACK_S + 3.0)
+    table["attack"][0].update(start_s=ATTACK_S, stop_s=ATTACK_S + 2.0)
+    table["duration_s"] = ATTACK_S + 3.0
     scenario = scenario_from_dict(table)
     # mavutil picks its wire version when it sets a dialect, from MAVLINK20 in the
     # environment: set for this test only (a process-wide setting changes other tests)

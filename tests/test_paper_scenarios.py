@@ -74,15 +74,46 @@ PROCESS_RUNS = [
 ]
 
 
+@pytest.fixture(scope="module")
+def realtime_reports(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[str, str], Any]:
+    """The realtime cells, flown at the same time (10 s of wall clock each, mostly asleep:
+    together they cost the suite one run's time): ``mavguard run`` processes, as a user
+    starts them. (name, transport) -> (exit status, report or stderr)."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parent.parent
+    tmp = tmp_path_factory.mktemp("realtime")
+    procs = {}
+    for name, transport, clock in PROCESS_RUNS:
+        if clock == "realtime":
+            out = tmp / f"{name}-{transport}"
+            procs[(name, transport)] = (out, subprocess.Popen(
+                [sys.executable, "-m", "tools.cli", "run", name, "--transport", transport,
+                 "--clock", "realtime", "--out", str(out), "--quiet", "--no-capture"],
+                cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    got = {}
+    for key, (out, proc) in procs.items():
+        _, err = proc.communicate(timeout=80)
+        got[key] = (proc.returncode, json.loads((out / "report.json").read_text())
+                    if proc.returncode == 0 else err)
+    return got
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize(("name", "transport", "clock"), PROCESS_RUNS,
                          ids=[f"{n}-{t}-{c}" for n, t, c in PROCESS_RUNS])
-def test_agent_processes(name: str, transport: str, clock: str, tmp_path: Path) -> None:
+def test_agent_processes(name: str, transport: str, clock: str, tmp_path: Path,
+                         request: pytest.FixtureRequest) -> None:
     scenario = overrides(load_scenario(name), transport=transport, clock=clock)
-    result = launch(scenario, tmp_path, quiet=True, record=False)
-    assert result.status == 0, result.problems
-    report = json.loads((tmp_path / "report.json").read_text())
+    if clock == "realtime":
+        status, report = request.getfixturevalue("realtime_reports")[(name, transport)]
+        assert status == 0, report
+    else:
+        result = launch(scenario, tmp_path, quiet=True, record=False)
+        assert result.status == 0, result.problems
+        report = json.loads((tmp_path / "report.json").read_text())
     assert report["transport"] == transport and report["clock"] == clock
     rt = report["runtime"]
     misses = rt["deadline_misses"]
