@@ -297,7 +297,7 @@ def test_gcs_relay_forwards_both_ways(tmp_path: Path) -> None:
 def test_a_crashed_agent_leaves_the_others_flying_with_a_report(tmp_path: Path) -> None:
     status, err, kids, out = _interrupt_running_swarm(
         tmp_path, "hex-crash", "zenoh", lambda launcher, kids: os.kill(kids[2], signal.SIGKILL),
-        duration=6.0)
+        duration=4.0)
     assert status == 1, err  # an unplanned death
     assert not [k for k in kids if _alive(k)]
     report = json.loads((out / "report.json").read_text())
@@ -334,7 +334,7 @@ def test_router_command_runs_and_stops(tmp_path: Path) -> None:
 def test_a_crashed_host_takes_exactly_its_own_agents(tmp_path: Path) -> None:
     status, err, kids, out = _interrupt_running_swarm(
         tmp_path, "hex-crash-host", "udp", lambda launcher, kids: os.kill(kids[1], signal.SIGKILL),
-        per_process=3, duration=6.0)
+        per_process=3, duration=4.0)
     assert status == 1, err
     assert not [k for k in kids if _alive(k)]
     report = json.loads((out / "report.json").read_text())
