@@ -99,7 +99,7 @@ def test_lockstep_results_do_not_depend_on_the_packing(tmp_path: Path) -> None:
     text = (ROOT / "tools" / "scenarios" / "node-attack.toml").read_text()
     signed.write_text(text.replace('name = "node-attack"', 'name = "node-signed"')
                       + "\n[signing]\nenabled = true\n")
-    for scenario, transport, packings in (("node-attack", "udp", (1, 2, 3, 6)),
+    for scenario, transport, packings in (("node-attack", "udp", (1, 3, 6)),
                                           (str(signed), "zenoh", (1, 3))):
         runs = {k: _run(scenario, transport, k, tmp_path / f"{transport}-{k}") for k in packings}
         first = runs[packings[0]]

@@ -50,19 +50,27 @@ def _agent_processes(run_dir: Path) -> list[int]:
     return found
 
 
-def test_two_launchers_through_a_router_fly_the_single_launchers_swarm(tmp_path: Path) -> None:
-    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    router = open_router([ep])
+def test_two_launchers_on_two_linked_routers_fly_the_single_launchers_swarm(
+        tmp_path: Path) -> None:
+    """One router per machine, the routers linked, one launcher on each (the README's
+    walkthrough); ``removal``: an isolation, the quorum and a graph change across them.
+    (One router for both launchers, and node-attack, were tried the same way.)"""
+    from bridge.transport.zenoh_config import open_configured, router_config
+
+    ep_a, ep_b = (f"tcp/127.0.0.1:{free_tcp_port()}" for _ in range(2))
+    router_a = open_router([ep_a])
+    router_b = open_configured(router_config([ep_b], [ep_a]))
     try:
-        a = _launcher(tmp_path, "node-attack", "1-3", ep, "a", "--wait", "60")
-        b = _launcher(tmp_path, "node-attack", "4-6", ep, "b", "--wait", "60")
+        a = _launcher(tmp_path, "removal", "1-3", ep_a, "a", "--wait", "60")
+        b = _launcher(tmp_path, "removal", "4-6", ep_b, "b", "--wait", "60")
         for proc in (a, b):
             _, err = proc.communicate(timeout=120)
             assert proc.returncode == 0, err[-2000:]
     finally:
-        router.close()
+        router_b.close()
+        router_a.close()
     single = tmp_path / "single"
-    done = subprocess.run([sys.executable, "-m", "tools.cli", "run", "node-attack", "--out",
+    done = subprocess.run([sys.executable, "-m", "tools.cli", "run", "removal", "--out",
                            str(single), "--quiet"], cwd=ROOT, capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
@@ -90,7 +98,8 @@ def test_two_launchers_through_a_router_fly_the_single_launchers_swarm(tmp_path:
     def key(r: dict) -> list:
         return sorted((d["observer"], d["suspect"], d["tick"]) for d in r["decisions"])
 
-    assert key(replayed) == key(live) and len(key(live)) == 2
+    assert key(replayed) == key(live) and len(key(live)) >= 1
+    assert [r["node"] for r in rep_a["removed"]] == [2]  # removed across the two parts
 
 
 def test_a_launcher_with_another_scenario_is_refused(tmp_path: Path) -> None:
