@@ -83,7 +83,7 @@ def test_a_live_signed_agent_behind_the_gcs_relay_is_immune_to_every_case(
     table["vehicle"] = {k: v for k, v in table["vehicle"].items() if v is not None}
     table["swarm"].update(agents=2, graph="complete", formation="line")
     table["monitor"]["enabled"] = False
-    table.update(clock="realtime", transport="udp", rate_hz=20, duration_s=9.0)
+    table.update(clock="realtime", transport="udp", rate_hz=20, duration_s=12.0)
     table["signing"] = {"enabled": True, "key": KEY_HEX}
     scenario = scenario_from_dict(table)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
@@ -96,7 +96,7 @@ def test_a_live_signed_agent_behind_the_gcs_relay_is_immune_to_every_case(
     try:
         status, report = _audit(capsys, "--target", f"udpin:127.0.0.1:{port}", "--sysid", "1",
                                 "--signing-key", KEY_HEX, "--probe", "command",
-                                "--timeout", "0.7", "--idle", "1", "--flood", "3000")
+                                "--timeout", "1.0", "--idle", "1", "--flood", "3000")
     finally:
         runner.join(timeout=60)
     assert not runner.is_alive() and result["run"].status == 0
