@@ -92,6 +92,17 @@ def realtime_reports(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[str
                 [sys.executable, "-m", "tools.cli", "run", name, "--transport", transport,
                  "--clock", "realtime", "--out", str(out), "--quiet", "--no-capture"],
                 cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    # with them: a signed realtime hexagon over UDP (realtime over Zenoh, unsigned, is the
+    # comm-bias cell)
+    signed = tmp / "hex-rt-signed.toml"
+    signed.write_text((root / "tools" / "scenarios" / "hexagon.toml").read_text()
+                      .replace('name = "hexagon"', 'name = "hex-rt-signed"')
+                      + '\n[signing]\nenabled = true\nkey = "correct horse battery staple"\n')
+    out = tmp / "hex-rt-signed"
+    procs[("hex-rt-signed", "udp")] = (out, subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "run", str(signed), "--transport", "udp",
+         "--clock", "realtime", "--out", str(out), "--quiet", "--no-capture"],
+        cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
     got = {}
     for key, (out, proc) in procs.items():
         _, err = proc.communicate(timeout=80)
@@ -141,6 +152,21 @@ def test_agent_processes(name: str, transport: str, clock: str, tmp_path: Path,
         raise
     if clock == "realtime":
         assert rt["monitor_lag_ticks"] > 0 and rt["held_sent"] <= misses
+
+
+@pytest.mark.slow
+def test_a_signed_realtime_hexagon_forms(realtime_reports: dict[tuple[str, str], Any]) -> None:
+    import os
+
+    status, report = realtime_reports[("hex-rt-signed", "udp")]
+    assert status == 0, report
+    assert report["clock"] == "realtime" and report["signing"] is True
+    assert report["runtime"]["ticks"] == 500
+    assert report["formation_error_m"]["final"] < 0.05
+    assert 9.5 < report["timing"]["run_s"] < 13.0  # paced by the wall clock
+    assert report["frames"]["rejected"] == 0
+    # realtime agents ask for a better scheduling priority; never worse than ours
+    assert report["runtime"]["niceness"] <= os.getpriority(os.PRIO_PROCESS, 0)
 
 
 def test_acceptance_checks_fail_on_wrong_reports() -> None:

@@ -120,19 +120,6 @@ def test_two_agent_processes_exchange_frames(tmp_path: Path, transport: str, sig
     assert report["runtime"]["ticks"] == 100
 
 
-# realtime over Zenoh, unsigned: the paper cells' comm-bias run (tests/test_paper_scenarios.py)
-@pytest.mark.parametrize(("transport", "signed"), [("udp", True)])
-def test_realtime_hexagon_forms(tmp_path: Path, transport: str, signed: bool) -> None:
-    report = _run(_scenario(tmp_path, "hex-rt", signed=signed, duration=8.0), tmp_path / "out",
-                  "--transport", transport, "--clock", "realtime")
-    assert report["clock"] == "realtime" and report["runtime"]["ticks"] == 400
-    assert report["formation_error_m"]["final"] < 0.05
-    assert 7.5 < report["timing"]["run_s"] < 11.0  # paced by the wall clock
-    assert report["frames"]["rejected"] == 0
-    # realtime agents ask for a better scheduling priority; never worse than ours
-    assert report["runtime"]["niceness"] <= os.getpriority(os.PRIO_PROCESS, 0)
-
-
 def _children(pid: int) -> list[int]:
     kids = []
     for entry in os.listdir("/proc"):
