@@ -169,6 +169,38 @@ StageFactory = Callable[..., AttackStage]
 _REGISTRY: dict[str, type[AttackStage]] = {}
 
 
+class InjectorStage(AttackStage):
+    """A stage that injects frames once per ``period_ns`` inside its window (a third party
+    on the mesh: ``spoof``, ``flood``); the frames it sees pass through untouched.
+    Subclasses set ``period_ns`` and implement :meth:`inject`."""
+
+    period_ns: int = 20_000_000
+    _next_ns: int = 0
+
+    def attack(self, frame: bytes, t_ns: int) -> list[bytes]:
+        return [frame]
+
+    def inject(self, t_ns: int) -> list[bytes]:
+        """The frames injected at ``t_ns`` (one period after the last injection)."""
+        raise NotImplementedError
+
+    def next_deadline_ns(self, t_ns: int) -> int | None:
+        edge = super().next_deadline_ns(t_ns)
+        if not self._on:
+            return edge
+        return self._next_ns if edge is None else min(self._next_ns, edge)
+
+    def emit(self, t_ns: int, on: bool) -> list[bytes]:
+        if not on or t_ns < self._next_ns:
+            return []
+        self._next_ns += self.period_ns
+        if self._next_ns <= t_ns:
+            self._next_ns = t_ns + self.period_ns
+        out = self.inject(t_ns)
+        self.counters["injected"] += len(out)
+        return out
+
+
 def register(cls: type[AttackStage]) -> type[AttackStage]:
     """Class decorator: register a stage class under its ``kind``."""
     if not cls.kind or cls.kind in _REGISTRY:

@@ -25,7 +25,7 @@ from typing import Any
 
 from agents.errors import ConfigError
 from attacks import mavframe
-from attacks.base import AttackStage, register
+from attacks.base import InjectorStage, register
 from attacks.spec import AttackSpec
 from bridge.dialect import mavguard as mavlink
 from bridge.signing import ScenarioTimestamp
@@ -46,7 +46,7 @@ def identity(index: int) -> tuple[int, int, int]:
 
 
 @register
-class FloodStage(AttackStage):
+class FloodStage(InjectorStage):
     kind = "flood"
 
     def __init__(self, spec: AttackSpec, **kw: Any) -> None:
@@ -58,9 +58,6 @@ class FloodStage(AttackStage):
         self.period_ns = max(1, round(1e9 / float(self.rate_hz)))
         self._index = 0
         self._next_ns = self._start_ns
-
-    def attack(self, frame: bytes, t_ns: int) -> list[bytes]:
-        return [frame]
 
     def forge(self, index: int, t_ns: int) -> bytes:
         """The flood's frame ``index`` (a HEARTBEAT of a new identity)."""
@@ -80,19 +77,7 @@ class FloodStage(AttackStage):
         """MAVLink signing time (10 µs units since 2015) of scenario time ``t_ns``."""
         return ScenarioTimestamp()(t_ns)
 
-    def next_deadline_ns(self, t_ns: int) -> int | None:
-        edge = super().next_deadline_ns(t_ns)
-        if not self._on:
-            return edge
-        return self._next_ns if edge is None else min(self._next_ns, edge)
-
-    def emit(self, t_ns: int, on: bool) -> list[bytes]:
-        if not on or t_ns < self._next_ns:
-            return []
-        self._next_ns += self.period_ns
-        if self._next_ns <= t_ns:
-            self._next_ns = t_ns + self.period_ns
+    def inject(self, t_ns: int) -> list[bytes]:
         out = [self.forge(self._index + i, t_ns) for i in range(self.per_tick)]
         self._index += self.per_tick
-        self.counters["injected"] += len(out)
         return out

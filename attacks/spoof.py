@@ -26,12 +26,12 @@ from typing import Any
 
 from agents.errors import ConfigError
 from attacks import mavframe
-from attacks.base import AttackStage, register
+from attacks.base import InjectorStage, register
 from attacks.spec import AttackSpec
 
 
 @register
-class SpoofStage(AttackStage):
+class SpoofStage(InjectorStage):
     kind = "spoof"
 
     def __init__(self, spec: AttackSpec, **kw: Any) -> None:
@@ -64,9 +64,6 @@ class SpoofStage(AttackStage):
         if ts is not None and ts > self._genuine_ts:
             self._genuine_ts = ts
 
-    def attack(self, frame: bytes, t_ns: int) -> list[bytes]:
-        return [frame]
-
     def forge(self, t_ns: int) -> bytes | None:
         """One forged frame for ``t_ns`` (None before the target was ever seen)."""
         if self._last is None:
@@ -89,20 +86,6 @@ class SpoofStage(AttackStage):
             return body + bytes((self.signing.link_id if self.signing else 0,)) + ts + garbage
         return body
 
-    def next_deadline_ns(self, t_ns: int) -> int | None:
-        edge = super().next_deadline_ns(t_ns)
-        if not self._on:
-            return edge
-        return self._next_ns if edge is None else min(self._next_ns, edge)
-
-    def emit(self, t_ns: int, on: bool) -> list[bytes]:
-        if not on or t_ns < self._next_ns:
-            return []
-        self._next_ns += self.period_ns
-        if self._next_ns <= t_ns:
-            self._next_ns = t_ns + self.period_ns
+    def inject(self, t_ns: int) -> list[bytes]:
         frame = self.forge(t_ns)
-        if frame is None:
-            return []
-        self.counters["injected"] += 1
-        return [frame]
+        return [] if frame is None else [frame]
