@@ -38,6 +38,7 @@ import hmac
 import struct
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 MAGIC = b"MGHM"
 VERSION = 1
@@ -122,6 +123,12 @@ def covered(marker: HostMarker, receivers: Iterable[int]) -> dict[int, frozenset
         mine = quiet - got if got else quiet
         out[r] = mine - {r} if r in mine else mine
     return out
+
+
+def apply(marker: HostMarker, loops: Mapping[int, Any]) -> None:
+    """Hand ``marker``'s coverage to the receiving ``loops`` (agent id -> ``AgentLoop``)."""
+    for agent, senders in covered(marker, loops).items():
+        loops[agent].host_mark(marker.tick, senders)
 
 
 def marks_of(loops: Sequence[object],

@@ -109,6 +109,11 @@ class _Faults:
         self.silent: dict[int, int] = {}  # agent -> first tick after the silence
         self.crashed: set[int] = set()
 
+    @property
+    def any(self) -> bool:
+        """Whether any fault is planned for these agents at all."""
+        return bool(self.starts)
+
     def begin(self, tick: int, by_id: Mapping[int, AgentLoop]) -> None:
         """Faults that start or end at ``tick``: crashes, hangs (then the catch-up)."""
         for agent, end in list(self.silent.items()):
@@ -157,7 +162,6 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     clock = loops[0].clock
     realtime = clock.realtime
     by_id = {loop.id: loop for loop in loops}
-    ids = list(by_id)
     planned = _Faults([f for f in faults if f.agent in by_id], plan.rate_hz)
     if faults and not realtime:
         gaps = sending_gaps(faults, plan.rate_hz, plan.ticks)
@@ -171,6 +175,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
         loop.cpu_at_start = usage.ru_utime + usage.ru_stime
         loop.switches_at_start = (usage.ru_nvcsw, usage.ru_nivcsw)
         loop.hosted = len(loops)
+    everyone = list(loops)
     rejected = 0
     ticks_done = 0
     for tick in range(plan.ticks):
@@ -179,10 +184,13 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
         if alive is not None and tick % plan.rate_hz == 0 and tick and not alive():
             break
         late = clock.wait_tick(tick)
-        if planned.starts or planned.hung or planned.silent:
+        if planned.any:
             planned.begin(tick, by_id)
-        sending = [loop for loop in loops if planned.sending(loop.id)]
-        stepping = [loop for loop in loops if planned.stepping(loop.id)]
+        if planned.any:
+            sending = [loop for loop in loops if planned.sending(loop.id)]
+            stepping = [loop for loop in loops if planned.stepping(loop.id)]
+        else:
+            sending = stepping = everyone
         for loop in loops:
             loop.now_tick = tick
         for loop in sending:
@@ -194,20 +202,19 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
             # a hung or silent agent (or one that crashed inside this host) passed the tick
             # sending nothing: its host says so, and keeps the swarm within a tick of it
             quiet = tuple(barrier.AgentMark(loop.id, False, ())
-                          for loop in loops if not planned.sending(loop.id))
+                          for loop in loops if loop not in sending)
             own = barrier.HostMarker(host, tick, barrier.marks_of(sending, recipients) + quiet)
-            for agent, senders in barrier.covered(own, ids).items():
-                by_id[agent].host_mark(tick, senders)
+            barrier.apply(own, by_id)
             marker_bytes = barrier.encode(own, key)
             io.send_marker(marker_bytes)
         deadline = clock.deadline_ns(tick)
         started = clock.wall_ns()
-        if deadline is not None:  # as run_agent: a late tick still gets a quarter period
+        if deadline is not None:  # a tick that started late still gives a quarter period
             deadline = max(deadline, started + grace_ns)
         for loop in loops:
             loop.pump(0.0)
         # lockstep: a stopped agent or one whose radio is off still keeps the swarm's tick
-        # (its host waits for the others as ever; they give up on it after the timeout)
+        # (its host waits for the others as ever; its host marker covers it for them)
         waiting = [loop for loop in loops if loop.id not in planned.crashed] if not realtime \
             else sending
         pending = {loop.id for loop in waiting if loop.waiting_for(tick)}
@@ -245,8 +252,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
                     continue
                 if got.host == host:
                     continue
-                for agent, senders in barrier.covered(got, ids).items():
-                    by_id[agent].host_mark(got.tick, senders)
+                barrier.apply(got, by_id)
                 touched.update(pending)
             for agent in touched & pending:
                 if not by_id[agent].waiting_for(tick):

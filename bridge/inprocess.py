@@ -72,9 +72,7 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
                 loop.broadcast(tick)
             # one host: its marker reaches only its own agents (the sparse fan-out of the
             # agent processes: neighbours get every frame, the others swarm-wide ones)
-            own = barrier.HostMarker(0, tick, barrier.marks_of(loops))
-            for agent, senders in barrier.covered(own, by_id).items():
-                by_id[agent].host_mark(tick, senders)
+            barrier.apply(barrier.HostMarker(0, tick, barrier.marks_of(loops)), by_id)
             for loop in loops:
                 loop.pump(0.0)
                 if late is not None:

@@ -278,6 +278,8 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
     timing: dict[str, float] = {}
     faults: list[dict[str, Any]] = []
     planned_crashes = {f.agent for f in scenario.faults if f.kind == "crash"}
+    planned_deaths: dict[int, dict[str, Any]] = {}
+    """Agents whose planned crash the launcher saw as a process death: agent -> what it saw."""
     status = 0
     groups = packing(mine, agents_per_process)
     timing["processes"] = len(groups)
@@ -407,12 +409,12 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
         while not all(c.returncode is not None for c in children):
             pump(0.1)
             for c in check_exits():  # a host died mid-run: the others fly on
-                fault = _unplanned_fault(c, scenario, epoch)
-                if set(c.agent_ids) <= planned_crashes:
-                    fault.update(planned=True)  # a [[fault]] crash: the process killed itself
+                fault = _death_fault(c, scenario, epoch)
+                if set(c.agent_ids) <= planned_crashes:  # a [[fault]] crash: it killed itself
+                    planned_deaths.update(dict.fromkeys(c.agent_ids, fault))
                 else:
                     problems.extend(_AgentFailed([c]).describe())
-                faults.append(fault)
+                    faults.append(fault)
             if show:
                 flying = [c.tick for c in children if c.returncode is None or c.done]
                 done = min(flying) if flying else 0
@@ -455,24 +457,22 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
                 if c.proc.stdout is not None:
                     c.proc.stdout.close()
     wall = time.perf_counter() - started
-    died = {a for f in faults for a in f["agents"]}
+    died = {a for f in faults for a in f["agents"]} | set(planned_deaths)
     for c in children:
         if (c.returncode not in (0, None) and status == 0
                 and not set(c.agent_ids) <= planned_crashes):
             status = 1
             if not died & set(c.agent_ids):
                 problems.append(f"{c.name} exited with status {c.returncode}")
-    # the planned faults, the process deaths among them as the launcher saw them
-    seen = {a: f for f in faults if f["planned"] for a in f["agents"]}
+    # the planned faults, with what the launcher saw of those that were process deaths
     for spec in scenario.faults:
         row = {"kind": spec.kind, "agents": [spec.agent], "planned": True, "at_s": spec.at_s,
                "duration_s": spec.duration_s if spec.kind != "crash" else None,
                "noticed_s": None}
-        if spec.agent in seen:
-            row.update(status=seen[spec.agent].get("status"),
-                       noticed_s=seen[spec.agent].get("noticed_s"))
+        seen = planned_deaths.get(spec.agent)
+        if seen is not None:
+            row.update(status=seen["status"], noticed_s=seen["noticed_s"])
         faults.append(row)
-    faults[:] = [f for f in faults if not (f["planned"] and "duration_s" not in f)]
     summaries = read_summaries(out, mine)
     missing = [i for i in mine if i not in summaries and i not in died]
     if missing:
@@ -573,9 +573,9 @@ class _AgentFailed(Exception):
         return out
 
 
-def _unplanned_fault(child: _Child, scenario: Scenario, epoch_ns: int) -> dict[str, Any]:
+def _death_fault(child: _Child, scenario: Scenario, epoch_ns: int) -> dict[str, Any]:
     """A ``report.json`` fault for a host process that exited mid-run (completed by
-    :func:`build_report` with who saw, named and removed its agents)."""
+    :func:`tools.run_report.build_report` with who saw, named and removed its agents)."""
     code = child.proc.poll()
     fault: dict[str, Any] = {"kind": "crash" if code is not None and code < 0 else "exit",
                              "agents": list(child.agent_ids), "planned": False,
