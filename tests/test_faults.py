@@ -111,22 +111,10 @@ def test_an_unplanned_kill_leaves_the_survivors_flying(tmp_path: Path) -> None:
     assert key(rep) == key(report)
 
 
-FAULTS = """\
-name = "hex-faults"
-duration_s = 8.0
-rate_hz = 50
-seed = 1
-clock = "lockstep"
-transport = "udp"
-
-[swarm]
-agents = 6
-graph = "cycle"
-formation = "hexagon"
-radius_m = 2.0
-initial = "random"
-initial_spread_m = 3.0
-
+FAULTS = (SCENARIO.replace('name = "hex-kill"', 'name = "hex-faults"')
+          .replace("duration_s = 12.0", "duration_s = 8.0")
+          .replace('clock = "realtime"', 'clock = "lockstep"')
+          .replace("[monitor]\nremove = true\n", "") + """
 [[fault]]
 kind = "hang"
 agent = 2
@@ -143,7 +131,7 @@ duration_s = 1.0
 kind = "crash"
 agent = 4
 at_s = 5.0
-"""
+""")
 
 
 def _run_faults(tmp_path: Path, per_process: int) -> tuple[dict, dict[int, dict]]:

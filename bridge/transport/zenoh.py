@@ -159,6 +159,14 @@ def zenoh_config(
     return conf
 
 
+def put(publisher: Any, data: bytes) -> None:
+    """``publisher.put(data)`` with zenoh's errors as :class:`TransportError`."""
+    try:
+        publisher.put(data)
+    except Exception as exc:
+        raise TransportError(f"Zenoh put failed: {exc}") from exc
+
+
 def open_session(conf: zenoh.Config, runtime: str | None = None) -> zenoh.Session:
     """``zenoh.open`` with errors as :class:`TransportError`.
 
@@ -348,10 +356,7 @@ class ZenohTransport(TransportBase):
     def send(self, data: bytes) -> None:
         if self.closed:
             raise TransportError("send on a closed Zenoh transport")
-        try:
-            self._publisher.put(data)
-        except Exception as exc:
-            raise TransportError(f"Zenoh put failed: {exc}") from exc
+        put(self._publisher, data)
         self.frames_sent += 1
 
     def recv(self, timeout_s: float, want: int = 1) -> list[bytes]:

@@ -45,6 +45,7 @@ from bridge.transport.zenoh import (
     keyexpr_wake,
     liveliness_keyexpr,
     open_session,
+    put,
     undeclare,
     wide_keyexpr,
     zenoh_config,
@@ -86,10 +87,7 @@ class ZenohEndpoint(TransportBase):
     def send(self, data: bytes) -> None:
         if self.closed:
             raise TransportError("send on a closed Zenoh endpoint")
-        try:
-            self._publisher.put(data)
-        except Exception as exc:
-            raise TransportError(f"Zenoh put failed: {exc}") from exc
+        put(self._publisher, data)
         self.frames_sent += 1
 
     def recv(self, timeout_s: float, want: int = 1) -> list[bytes]:
@@ -189,10 +187,7 @@ class ZenohHost:
         return self._alive.wait_for(sysids, timeout_s)
 
     def send_marker(self, data: bytes) -> None:
-        try:
-            self._marker_pub.put(data)
-        except Exception as exc:
-            raise TransportError(f"Zenoh put failed: {exc}") from exc
+        put(self._marker_pub, data)
 
     def _take(self, sample: Any, ready: set[int]) -> None:
         payload = sample.payload.to_bytes()
