@@ -47,7 +47,8 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
     recorders: list[Any] = []
     log_dir = None if out_dir is None else Path(out_dir)
     if log_dir is not None:
-        from bridge.recorder import Recorder, capture_metadata
+        from bridge.provenance import capture_metadata
+        from bridge.recorder import Recorder
 
         # one scenario text and version table for every agent's log
         metadata = capture_metadata(scenario.name, _toml_text(scenario),

@@ -1,17 +1,17 @@
 """The swarm capture merged while the agents fly: :class:`LiveMerge`.
 
-:func:`bridge.recorder.merge` at the end of a run reads every onboard log and writes
+:func:`bridge.merge.merge` at the end of a run reads every onboard log and writes
 ``capture.mcap`` while the user waits (~0.07 s for the 6-agent, 10 s scenarios, 5 % of
 a lockstep run's wall time over UDP). :class:`LiveMerge` does that merge while the swarm
 flies, on the CPU the agents leave idle (over Zenoh enough for all of it; UDP agents keep
 two cores nearly busy, and 0.03-0.05 s of it is left for the end), with a thread at the
 lowest CPU priority (``SCHED_IDLE``, else nice 19) that follows the logs as the agents
-append finished chunks (:class:`bridge.mcap_io.GrowingFile`) and copies them into the
+append finished chunks (:class:`bridge.mcap_reader.GrowingFile`) and copies them into the
 capture in log-time order. Once the agents are gone,
 :meth:`LiveMerge.finish` stops that thread between two tick groups and copies the rest
 (the chunks the agents wrote last) in the caller's thread, at the caller's priority.
 
-The capture is the very bytes :func:`~bridge.recorder.merge` writes from the finished
+The capture is the very bytes :func:`~bridge.merge.merge` writes from the finished
 logs. Nothing recorded is lost when the live copy goes wrong (an error, a log not
 written by :class:`~bridge.recorder.Recorder`, a thread that does not stop): ``finish``
 then merges the logs afresh, as at the end of a run.
@@ -59,7 +59,7 @@ def lower_thread_priority() -> str:
 
 
 class LiveMerge:
-    """:func:`bridge.recorder.merge` of onboard logs that are still being written.
+    """:func:`bridge.merge.merge` of onboard logs that are still being written.
 
     Parameters
     ----------
@@ -129,14 +129,14 @@ class LiveMerge:
         try:
             # imports and metadata at the caller's priority (~30 ms of CPU, once); the
             # following and copying at the lowest
-            from bridge.mcap_io import GrowingFile
-            from bridge.recorder import _CopyMerge, present_inputs
+            from bridge.mcap_reader import GrowingFile
+            from bridge.merge import CopyMerge, present_inputs
 
             metadata = self._metadata_records()
             self.priority = lower_thread_priority()
             ended, poll_s = self._ended, self._poll_s
             paths, self._missing = present_inputs(self.inputs)
-            self._copier = _CopyMerge(
+            self._copier = CopyMerge(
                 paths, self.part, metadata,
                 self._compression, self._chunk_size,
                 opener=lambda p: cast(IO[bytes], GrowingFile(p, ended, poll_s)),
@@ -154,10 +154,10 @@ class LiveMerge:
 
     def finish(self, timeout_s: float = STOP_TIMEOUT_S) -> Any:
         """Stop the live copy, copy the rest, close the capture; the
-        :class:`~bridge.recorder.MergeResult` (``out`` is the capture; its ``messages``
+        :class:`~bridge.merge.MergeResult` (``out`` is the capture; its ``messages``
         count the merged messages, without the scene channels).
 
-        Warns (:class:`~bridge.recorder.CaptureTruncatedWarning`) about missing and
+        Warns (:class:`~bridge.mcap_format.CaptureTruncatedWarning`) about missing and
         truncated logs, as ``merge`` does. Call once every writer is gone.
         """
         result = self._finish(timeout_s)
@@ -171,7 +171,7 @@ class LiveMerge:
         return result
 
     def _finish(self, timeout_s: float) -> Any:
-        from bridge.recorder import merge, present_inputs, warn_inputs
+        from bridge.merge import merge, present_inputs, warn_inputs
 
         self._ended.set()
         self._stop.set()

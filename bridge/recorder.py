@@ -1,14 +1,12 @@
-"""MCAP onboard logs and the merge into one swarm capture: topics, channels, records.
+"""MCAP onboard logs: the capture's topics, channel and schema ids, JSON bodies, Recorder.
 
 Each agent process records what it sent and what was delivered to it (its
-*onboard log*) with a :class:`Recorder`; at the end of a run the launcher
-calls :func:`merge` to produce one time-ordered ``capture.mcap`` for the
-swarm. This module owns the topic layer (names, fixed channel and schema ids),
-the JSON record builders, the capture metadata, :class:`Recorder` and
-:func:`merge`. The byte-level MCAP writer and the tolerant reader
-:func:`read_capture` (keeps going up to the cut of a truncated file: crash,
-``kill -9``, disk full) live in :mod:`bridge.mcap_io`, the JSON Schemas in
-:mod:`bridge.schemas`; their public names are re-exported here.
+*onboard log*) with a :class:`Recorder`; at the end of a run the launcher merges the
+logs into one time-ordered ``capture.mcap`` (the merge). This module
+owns the topic layer (names, fixed channel and schema ids), the JSON record builders
+and :class:`Recorder`. The byte-level writer is :mod:`bridge.mcap_writer`, the record
+layout :mod:`bridge.mcap_format`, the reader :mod:`bridge.mcap_reader`, the metadata
+records :mod:`bridge.provenance`, the JSON Schemas :mod:`bridge.schemas`.
 
 Topics (SPEC §4)::
 
@@ -38,44 +36,17 @@ preformatted templates (the per-tick bodies are most of the recording cost).
 
 from __future__ import annotations
 
-import contextlib
-import functools
-import heapq
-import io
-import itertools
 import json as _json
 import math
-import struct
-import warnings
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
 
-from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
 from mcap.records import Channel, Schema
 
-from bridge.mcap_io import (
-    _COMPRESSIONS,
-    _MAGIC,
-    _MSG_RECORD,
-    _OP_CHANNEL,
-    _OP_MESSAGE,
-    _OP_SCHEMA,
-    _RECORD_HEAD,
-    CaptureContents,
-    CapturedMessage,
-    CaptureError,
-    CaptureTruncatedWarning,
-    _chunk_data,
-    _index_plan,
-    _McapWriter,
-    _NotCopyable,
-    read_capture,
-    tolerant_records,
-    warn_truncated,
-)
+from bridge.mcap_format import COMPRESSIONS, MSG_RECORD, CaptureError
+from bridge.mcap_writer import McapWriter
+from bridge.provenance import software_versions
 from bridge.schemas import SCHEMAS
 
 _fast_dumps: Callable[[Any], bytes] | None
@@ -90,15 +61,16 @@ __all__ = [
     "GRAPH_TOPIC",
     "JSON_FAMILIES",
     "RAW_FAMILIES",
+    "known_channel_id",
+    "known_schema_id",
     "schema_id_of",
     "topic_agent",
     "topic_channel_id",
     "topic_family",
     "uav_topic",
-    # channels and schemas
+    # channels
     "MAVLINK_ENCODING",
     "RAW_CHANNEL_METADATA",
-    "SCHEMAS",
     # record builders
     "attack_json",
     "event_json",
@@ -108,25 +80,11 @@ __all__ = [
     "state_bytes",
     "state_from_json",
     "state_json",
-    # metadata
-    "capture_metadata",
-    "software_versions",
     # recorder
     "DEFAULT_CHUNK_SIZE",
     "DEFAULT_CHUNK_SPAN_NS",
     "ONBOARD_COMPRESSION",
     "Recorder",
-    # merge
-    "MergeResult",
-    "merge",
-    "onboard_logs",
-    # reader and errors (bridge.mcap_io)
-    "CaptureContents",
-    "CaptureError",
-    "CaptureTruncatedWarning",
-    "CapturedMessage",
-    "read_capture",
-    "warn_truncated",
 ]
 
 MAVLINK_ENCODING = "mavlink2"
@@ -137,7 +95,7 @@ DEFAULT_CHUNK_SIZE = 64 * 1024
 ONBOARD_COMPRESSION = "none"
 """Chunk compression of the onboard logs (the :class:`Recorder` default). Uncompressed:
 zstd level 1 was ~13 % of an agent's recording CPU (lz4 ~7 %) for a log that lives only
-until :func:`merge` decompresses it again; the merged ``capture.mcap`` is zstd."""
+until the merge decompresses it again; the merged ``capture.mcap`` is zstd."""
 DEFAULT_CHUNK_SPAN_NS = 500_000_000
 """A chunk is also closed at the first tick 0.5 s (log time) after it was opened, so a
 crash (kill -9, power loss) loses at most about half a second of scenario time."""
@@ -146,8 +104,6 @@ RAW_FAMILIES = frozenset({"tx", "rx"})
 JSON_FAMILIES = ("state", "truth", "residual", "decision", "report", "summary", "graph", "attack")
 
 _STATE_FIELDS = ("x", "vx", "y", "vy", "z", "vz")
-_RECORD_PEEK = struct.Struct("<BQH4xQ")
-"""Record head plus, for a message record, its channel id and log time (one unpack)."""
 
 
 # --------------------------------------------------------------------------- topics
@@ -198,7 +154,7 @@ def topic_channel_id(topic: str) -> int:
     """The MCAP channel id of a capture topic, the same in every file of a run.
 
     ``/uav/{id}/{family}`` -> ``16 * id + k`` (k = family index), ``/swarm/graph`` -> 1,
-    ``/attack/truth`` -> 2. Fixed ids let :func:`merge` copy records without renumbering.
+    ``/attack/truth`` -> 2. Fixed ids let the merge copy records without renumbering.
     """
     fixed = _SWARM_IDS.get(topic)
     if fixed is not None:
@@ -209,33 +165,14 @@ def topic_channel_id(topic: str) -> int:
         raise CaptureError(f"agent id of {topic!r} must be 1..254")
     return 16 * agent + _UAV_FAMILIES.index(family)
 
-
-def _take_definition(opcode: int, body: bytes, info: CaptureContents, defs: list[Any]) -> None:
-    """A channel or schema record of a chunk being copied: into ``info`` and ``defs``
-    (its id must be the one the recorder gives that topic or schema); other records
-    are ignored."""
-    if opcode == _OP_CHANNEL:
-        ch = Channel.read(ReadDataStream(io.BytesIO(body)))
-        if _known_channel_id(ch.topic) != ch.id:
-            raise _NotCopyable(f"channel {ch.topic} has id {ch.id}")
-        info.channels[ch.id] = ch
-        defs.append(ch)
-    elif opcode == _OP_SCHEMA:
-        sc = Schema.read(ReadDataStream(io.BytesIO(body)))
-        if _known_schema_id(sc) != sc.id:
-            raise _NotCopyable(f"schema {sc.name} has id {sc.id}")
-        info.schemas[sc.id] = sc
-        defs.append(sc)
-
-
-def _known_channel_id(topic: str) -> int | None:
+def known_channel_id(topic: str) -> int | None:
     try:
         return topic_channel_id(topic)
     except CaptureError:
         return None
 
 
-def _known_schema_id(schema: Schema) -> int | None:
+def known_schema_id(schema: Schema) -> int | None:
     """The fixed id of one of our schemas (same name and text), else None."""
     for family, body in SCHEMAS.items():
         if body["title"] == schema.name and schema.data == _json.dumps(body).encode():
@@ -332,86 +269,11 @@ def attack_json(event: Mapping[str, Any]) -> dict[str, Any]:
     return body
 
 
-# --------------------------------------------------------------------------- metadata
-
-
-def software_versions() -> dict[str, str]:
-    """Installed versions of mavguard and the libraries a capture depends on."""
-    return dict(_versions())
-
-
-_VERSIONED = ("mavguard", "pymavlink", "eclipse-zenoh", "mcap", "numpy", "scipy")
-
-
-@functools.cache
-def _versions() -> dict[str, str]:
-    import platform
-
-    out: dict[str, str] = {"python": platform.python_version()}
-    found = _dist_info_versions(_VERSIONED)
-    missing = [d for d in _VERSIONED if d not in found]
-    if missing:  # not installed as a wheel-style .dist-info (egg, zip, ...): ask importlib
-        from importlib import metadata as _importlib_metadata  # ~25 ms for all six
-
-        for dist in missing:
-            try:
-                found[dist] = _importlib_metadata.version(dist)
-            except _importlib_metadata.PackageNotFoundError:
-                found[dist] = "unknown"
-    out.update((d, found[d]) for d in _VERSIONED)
-    return out
-
-
-def _dist_info_versions(names: Sequence[str]) -> dict[str, str]:
-    """Versions from the ``NAME-VERSION.dist-info`` directory names on ``sys.path`` (the
-    first entry that has a distribution wins, as for importlib), ~1 ms instead of the
-    ~25 ms of ``importlib.metadata.version`` reading and parsing each METADATA file."""
-    import os
-    import re
-    import sys
-
-    def norm(name: str) -> str:
-        return re.sub(r"[-_.]+", "_", name).lower()
-
-    wanted = {norm(n): n for n in names}
-    found: dict[str, str] = {}
-    for entry in sys.path:
-        try:
-            listing = os.listdir(entry or ".")
-        except OSError:
-            continue
-        for fn in listing:
-            if fn.endswith(".dist-info"):
-                name, _, version = fn[: -len(".dist-info")].partition("-")
-                dist = wanted.get(norm(name))
-                if dist is not None and dist not in found and version:
-                    found[dist] = version
-        if len(found) == len(wanted):
-            break
-    return found
-
-
-def capture_metadata(
-    scenario_name: str, scenario_toml: str, run: Mapping[str, str] | None = None
-) -> dict[str, dict[str, str]]:
-    """Standard metadata records: ``scenario`` (name, toml), ``versions``, and ``run``
-    when given (left out otherwise, so that :func:`merge` keeps its inputs' ``run``
-    record, which says how the agents ran: clock, ``monitor_lag``, which replay needs)."""
-    out = {
-        "scenario": {"name": scenario_name, "toml": scenario_toml},
-        "versions": software_versions(),
-    }
-    if run is not None:
-        out["run"] = {str(k): str(v) for k, v in run.items()}
-    return out
-
-
-# --------------------------------------------------------------------------- recorder
 
 
 _ENCODE = _json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
 _isfinite = math.isfinite
-_MSG_PACK = _MSG_RECORD.pack  # message record head: opcode, length, channel, seq, log time,
+_MSG_PACK = MSG_RECORD.pack  # message record head: opcode, length, channel, seq, log time,
 # publish time
 
 # Preformatted bodies of the fixed-shape per-tick messages: byte for byte what
@@ -479,14 +341,14 @@ class Recorder:
     path : path of the file to create (parent directories must exist).
     metadata : name -> {key: value}; written as MCAP metadata records at open,
         in the data section, so they survive a truncated file.
-    compression : ``"none"`` (default: an onboard log, whose chunks :func:`merge` copies
+    compression : ``"none"`` (default: an onboard log, whose chunks the merge copies
         into the compressed capture), ``"zstd"`` (level 1) or ``"lz4"``.
     chunk_size : uncompressed chunk size in bytes (default 64 KiB).
     chunk_span_ns : a chunk is closed at the first new log time this long after it
         was opened (default 0.5 s), whichever comes first.
     background_compression : compress (and CRC) each finished chunk in a worker thread
         while the caller goes on; a chunk then reaches the file when the next one is
-        finished, so only for files that need no crash guarantee (:func:`merge`).
+        finished, so only for files that need no crash guarantee (the merge).
 
     Not thread-safe; one recorder per agent loop. The file is unbuffered and each
     finished chunk (with its message indexes) goes to the OS in one ``write``, so a
@@ -513,14 +375,14 @@ class Recorder:
         self.chunk_span_ns = chunk_span_ns
         self._chunks_seen = 0
         self._chunk_t0 = 0
-        if compression not in _COMPRESSIONS:
+        if compression not in COMPRESSIONS:
             raise CaptureError(f"compression must be zstd, lz4 or none, not {compression!r}")
         try:
             # unbuffered: a finished chunk reaches the OS at once (crash guarantee)
             self._stream: IO[bytes] = open(self.path, "wb", buffering=0)  # noqa: SIM115
         except OSError as exc:
             raise CaptureError(f"cannot create capture {self.path}: {exc}") from exc
-        self._writer = _McapWriter(
+        self._writer = McapWriter(
             self._stream,
             compression=compression,
             chunk_size=chunk_size,
@@ -601,7 +463,7 @@ class Recorder:
             self._chunk_t0 = log_time_ns
         self._last_log_ns = log_time_ns
 
-    # -- messages (hot path: the body of _McapWriter.add_message, in _put and _append)
+    # -- messages (hot path: the body of McapWriter.add_message, in _put and _append)
     def frame(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
         """Record one raw MAVLink 2 frame on a ``/uav/{id}/tx`` or ``/uav/{id}/rx`` topic."""
         slot = self._raw.get(topic)
@@ -815,30 +677,30 @@ class Recorder:
         log_time_ns: int,
         publish_time_ns: int,
     ) -> None:
-        """Copy a message read from another capture (used by :func:`merge`)."""
+        """Copy a message read from another capture (the merge of :mod:`bridge.merge`)."""
         cid = self._copied.get(topic)
         if cid is None:
             sid = 0
             if schema is not None:
                 sid = self._schemas.get(schema.name, 0) or self._writer.register_schema(
-                    schema.name, schema.encoding, schema.data, _known_schema_id(schema)
+                    schema.name, schema.encoding, schema.data, known_schema_id(schema)
                 )
                 self._schemas[schema.name] = sid
             cid = self._writer.register_channel(
-                topic, encoding, sid, ch_metadata, channel_id=_known_channel_id(topic)
+                topic, encoding, sid, ch_metadata, channel_id=known_channel_id(topic)
             )
             self._copied[topic] = cid
         if log_time_ns != self._last_log_ns:
             self._new_tick(log_time_ns)
         self._writer.add_message(cid, log_time_ns, publish_time_ns, data)
 
-    def _add_group(self, log_ns: int, blob: bytes, entries: Sequence[int]) -> None:
+    def add_group(self, log_ns: int, blob: bytes, entries: Sequence[int]) -> None:
         """Copy message records verbatim (fast merge; ids are the fixed topic ids)."""
         if log_ns != self._last_log_ns:
             self._new_tick(log_ns)
         self._writer.add_group(log_ns, blob, entries)
 
-    def _define(self, record: Channel | Schema) -> None:
+    def define(self, record: Channel | Schema) -> None:
         """Register a channel or schema met in a copied file, with its own id."""
         if isinstance(record, Schema):
             if record.name not in self._schemas:
@@ -905,369 +767,3 @@ class Recorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-# --------------------------------------------------------------------------- merge
-
-
-_RawGroup = tuple[int, list[Any], bytes, list[int]]
-"""(log_ns, channel/schema records to define first, message records, [cid, offset, ...])."""
-
-
-def _chunk_groups(
-    record: bytes,
-    info: CaptureContents,
-    wanted: frozenset[str] | None,
-    data: bytes | None = None,
-) -> Iterator[_RawGroup]:
-    """Runs of message records with one log time, as raw bytes, from one chunk (``data``:
-    the chunk's records when already decompressed)."""
-    buf = _chunk_data(record) if data is None else data
-    end = len(buf)
-    head = _RECORD_HEAD.unpack_from
-    peek = _RECORD_PEEK.unpack_from
-    channels = info.channels
-    defs: list[Any] = []
-    start = off = 0
-    current = -1
-    entries: list[int] = []
-    while off < end:
-        rec_start = off
-        if end - off >= _RECORD_PEEK.size:  # opcode, length and (messages) channel, log time
-            opcode, length, channel_id, log_ns = peek(buf, off)
-        else:
-            opcode, length = head(buf, off)
-        body = off + 9
-        off = body + length
-        if off > end:
-            raise McapError("chunk record runs past the end of its chunk")
-        if opcode == _OP_MESSAGE:
-            if channel_id not in channels:
-                raise McapError(f"message on unknown channel {channel_id}")
-            if log_ns != current and entries:
-                info.messages += len(entries) >> 1
-                yield (current, defs, buf[start:rec_start], entries)
-                defs, entries = [], []
-            if not entries:
-                start, current = rec_start, log_ns
-            entries += (channel_id, rec_start - start)
-            continue
-        if entries:  # a definition ends the run of messages
-            info.messages += len(entries) >> 1
-            yield (current, defs, buf[start:rec_start], entries)
-            defs, entries = [], []
-        _take_definition(opcode, buf[body:off], info, defs)
-    if entries or defs:
-        info.messages += len(entries) >> 1
-        yield (current, defs, buf[start:end] if entries else b"", entries)
-
-
-def _indexed_groups(
-    record: bytes, info: CaptureContents, wanted: frozenset[str] | None, indexes: list[bytes] | None
-) -> Iterator[_RawGroup]:
-    """:func:`_chunk_groups` from the chunk's message indexes (numpy, no Python step per
-    message); the record walk when the indexes are missing or do not fit the chunk."""
-    buf = _chunk_data(record)
-    groups = _groups_from_indexes(buf, info, indexes) if indexes else None
-    if groups is None:
-        yield from _chunk_groups(record, info, wanted, buf)
-        return
-    for group in groups:
-        info.messages += len(group[3]) >> 1
-        yield group
-
-
-def _groups_from_indexes(
-    buf: bytes, info: CaptureContents, indexes: list[bytes]
-) -> list[_RawGroup] | None:
-    """The groups of :func:`_chunk_groups`, the records located by
-    :func:`bridge.mcap_io._index_plan`; None when the indexes do not describe every
-    message record of ``buf`` exactly."""
-    import numpy as np
-
-    plan = _index_plan(buf, indexes)
-    if plan is None:
-        return None
-    _per_channel, cids, logs, data_starts, ends, definitions = plan
-    offs = data_starts - _MSG_RECORD.size
-    gap = np.empty(len(offs), bool)  # definition records before this message
-    gap[0] = offs[0] != 0
-    gap[1:] = ends[:-1] != offs[1:]
-    first = gap.copy()
-    first[1:] |= logs[1:] != logs[:-1]
-    first[0] = True
-    starts = np.flatnonzero(first)
-    stops = np.append(starts[1:], len(offs))
-    group_of = np.cumsum(first) - 1
-    flat = np.empty(2 * len(offs), np.int64)
-    flat[0::2] = cids
-    flat[1::2] = offs - offs[starts][group_of]
-    entries = flat.tolist()
-    offs_l, ends_l, logs_l = offs.tolist(), ends.tolist(), logs.tolist()
-    pending = iter(definitions)  # (offset, opcode, body start, end), in file order
-    after = next(pending, None)
-    out: list[_RawGroup] = []
-    for a, b in zip(starts.tolist(), stops.tolist(), strict=True):
-        defs: list[Any] = []
-        while after is not None and after[0] < offs_l[a]:
-            _take_definition(after[1], buf[after[2] : after[3]], info, defs)
-            after = next(pending, None)
-        out.append((logs_l[a], defs, buf[offs_l[a] : ends_l[b - 1]], entries[2 * a : 2 * b]))
-    tail: list[Any] = []
-    while after is not None:
-        _take_definition(after[1], buf[after[2] : after[3]], info, tail)
-        after = next(pending, None)
-    if tail:
-        out.append((logs_l[-1], tail, b"", []))
-    if not np.isin(cids, list(info.channels)).all():
-        raise McapError("message on unknown channel")
-    return out
-
-
-def _raw_groups(
-    idx: int, path: Path, info: CaptureContents,
-    opener: Callable[[Path], IO[bytes]] | None = None,
-) -> Iterator[tuple[int, int, int, list[Any], bytes, list[int]]]:
-    """Numbered raw groups of one input for the heap merge (tolerant of a cut)."""
-    for n, (log_ns, defs, blob, entries) in enumerate(
-        tolerant_records(path, info, None, _chunk_groups, indexed=_indexed_groups, opener=opener)
-    ):
-        yield (log_ns, idx, n, defs, blob, entries)
-
-
-class _CopyMerge:
-    """The merge of inputs written by :class:`Recorder`, copying message records per tick
-    group, as steps: :meth:`copy` (all of it, or until asked to stop), then :meth:`finish`.
-
-    Opening reads each input up to its first group (the metadata records come first).
-    ``opener`` opens the inputs (:class:`bridge.mcap_io.GrowingFile`: still being
-    written); ``background``: compress the output's chunks on a worker thread.
-    """
-
-    def __init__(self, paths: Sequence[Path], out: Path, metadata: Mapping[str, Mapping[str, str]],
-                 compression: str, chunk_size: int, *,
-                 opener: Callable[[Path], IO[bytes]] | None = None,
-                 background: bool = True) -> None:
-        self.out = out
-        self.infos: list[CaptureContents] = []
-        streams = []
-        for idx, p in enumerate(paths):
-            info = CaptureContents(p)
-            it = _raw_groups(idx, p, info, opener)
-            head = next(it, None)  # reads the metadata records at the start of the file
-            self.infos.append(info)
-            if head is not None:
-                streams.append(itertools.chain((head,), it))
-        self._groups = heapq.merge(*streams)
-        self.rec = _merged_recorder(out, _merged_metadata(metadata, self.infos), compression,
-                                    chunk_size, background)
-        self.count = self.out_of_order = 0
-        self.start_ns = self.last = -1
-
-    def copy(self, stop: Callable[[], bool] | None = None) -> bool:
-        """Copy groups in log-time order until the inputs are used up (True) or ``stop()``
-        says so between two groups (False)."""
-        rec = self.rec
-        for log_ns, _idx, _n, defs, blob, entries in self._groups:
-            for d in defs:
-                rec._define(d)
-            if entries:
-                if log_ns < self.last:
-                    self.out_of_order += len(entries) >> 1
-                elif self.start_ns < 0:
-                    self.start_ns = log_ns
-                self.last = max(self.last, log_ns)
-                rec._add_group(log_ns, blob, entries)
-                self.count += len(entries) >> 1
-            if stop is not None and stop():
-                return False
-        return True
-
-    def finish(self) -> MergeResult:
-        """Close the output (summary and index) and say what was merged."""
-        self.rec.close()
-        truncated = tuple(info.path for info in self.infos if not info.complete)
-        return MergeResult(self.out, len(self.infos), self.count, self.rec.channel_count,
-                           max(self.start_ns, 0), max(self.last, 0), truncated,
-                           self.out_of_order)
-
-    def abandon(self) -> None:
-        """Close the output after a failure (what was copied stays readable)."""
-        with contextlib.suppress(Exception):
-            self.rec.close()
-
-
-def _merged_recorder(out: str | Path, metadata: Mapping[str, Mapping[str, str]],
-                     compression: str, chunk_size: int, background: bool = True) -> Recorder:
-    """The merged capture's writer (by default compressing on a worker thread while the
-    inputs are read)."""
-    return Recorder(out, metadata=metadata, compression=compression, chunk_size=chunk_size,
-                    background_compression=background)
-
-
-def _merged_metadata(
-    metadata: Mapping[str, Mapping[str, str]] | None, infos: Sequence[CaptureContents]
-) -> dict[str, dict[str, str]]:
-    out_meta: dict[str, dict[str, str]] = {k: dict(v) for k, v in (metadata or {}).items()}
-    for info in infos:
-        for name, data in info.metadata.items():
-            if name != "agent" and name not in out_meta:
-                out_meta[name] = dict(data)
-    return out_meta
-
-
-@dataclass(frozen=True)
-class MergeResult:
-    """Outcome of :func:`merge`: message counts, log-time range (ns), truncated inputs."""
-
-    out: Path
-    inputs: int
-    messages: int
-    channels: int
-    start_ns: int
-    end_ns: int
-    truncated: tuple[Path, ...]
-    out_of_order: int
-
-
-def merge(
-    inputs: Sequence[str | Path],
-    out: str | Path,
-    *,
-    metadata: Mapping[str, Mapping[str, str]] | None = None,
-    compression: str = "zstd",
-    chunk_size: int = 1 << 20,
-) -> MergeResult:
-    """Merge per-agent onboard logs into ONE capture ordered by log time.
-
-    Inputs are streamed (each is expected in non-decreasing log time, as a
-    :class:`Recorder` writes it); ties keep input order. A truncated input is
-    used up to its cut with a :class:`CaptureTruncatedWarning`. A missing input
-    is warned about and skipped.
-
-    Parameters
-    ----------
-    metadata : records for the output; records of the inputs with other names
-        (except the per-agent ``agent`` record) are carried over from the first
-        input that has them.
-    """
-    paths, missing = present_inputs(inputs)
-    copier = None
-    try:
-        copier = _CopyMerge(paths, Path(out), metadata or {}, compression, chunk_size)
-        copier.copy()
-        result = copier.finish()
-    except _NotCopyable:
-        if copier is not None:
-            copier.abandon()  # a file not written by Recorder: merge message by message
-    except BaseException:
-        if copier is not None:
-            copier.abandon()
-        raise
-    else:
-        warn_inputs(missing, copier.infos)
-        return result
-    infos = []
-    groups: list[Iterator[_Group]] = []
-    for idx, p in enumerate(paths):
-        info = CaptureContents(p)
-        it = _tick_groups(idx, read_capture(p, info))
-        head = next(it, None)  # reads the metadata records at the start of the file
-        infos.append(info)
-        if head is not None:
-            groups.append(itertools.chain((head,), it))
-
-    out_meta = _merged_metadata(metadata, infos)
-    count = 0
-    out_of_order = 0
-    start_ns = 0
-    last = -1
-    with _merged_recorder(out, out_meta, compression, chunk_size) as rec:
-        add = rec.add_raw
-        # groups compare as (log_ns, input index, group number): never on the messages
-        for log_ns, _idx, _n, msgs in heapq.merge(*groups):
-            if log_ns < last:
-                out_of_order += len(msgs)
-            elif count == 0:
-                start_ns = log_ns
-            last = max(last, log_ns)
-            for msg in msgs:
-                ch = msg.channel
-                add(
-                    msg.topic,
-                    ch.message_encoding,
-                    msg.schema,
-                    ch.metadata,
-                    msg.data,
-                    log_ns,
-                    msg.publish_time_ns,
-                )
-            count += len(msgs)
-        end_ns = max(last, 0)
-        channels = rec.channel_count
-    truncated = tuple(info.path for info in infos if not info.complete)
-    warn_inputs(missing, infos)
-    return MergeResult(
-        Path(out), len(infos), count, channels, start_ns, end_ns, truncated, out_of_order
-    )
-
-
-def onboard_logs(run_dir: str | Path) -> list[Path]:
-    """The onboard logs ``uav-N.mcap`` of a run directory, by agent number (any other
-    ``uav-*.mcap`` last, by name)."""
-
-    def number(path: Path) -> tuple[int, str]:
-        tail = path.stem.split("-", 1)[1]
-        return (int(tail), "") if tail.isdigit() else (1 << 30, tail)
-
-    return sorted(Path(run_dir).glob("uav-*.mcap"), key=number)
-
-
-def _starts_as_mcap(path: Path) -> bool:
-    """``path`` exists and begins with the MCAP magic (an agent killed before its log's
-    header was written leaves an empty file)."""
-    try:
-        with path.open("rb") as f:
-            return f.read(len(_MAGIC)) == _MAGIC
-    except OSError:
-        return False
-
-
-def present_inputs(inputs: Iterable[str | Path]) -> tuple[list[Path], list[Path]]:
-    """The onboard logs of ``inputs`` that can be merged, and those that cannot (missing,
-    empty, or not MCAP at all), in order."""
-    paths = [Path(x) for x in inputs]
-    found = {p: _starts_as_mcap(p) for p in paths}
-    return [p for p in paths if found[p]], [p for p in paths if not found[p]]
-
-
-def warn_inputs(missing: Iterable[Path], infos: Iterable[CaptureContents]) -> None:
-    """The merge's warnings (:class:`CaptureTruncatedWarning`): each onboard log missing
-    or skipped, each one read up to a cut."""
-    for p in missing:
-        why = "missing" if not p.exists() else "empty or not an MCAP file: skipped"
-        warnings.warn(f"merge: onboard log {p} is {why}", CaptureTruncatedWarning,
-                      stacklevel=3)
-    for info in infos:
-        if not info.complete:
-            warn_truncated(info)
-
-
-_Group = tuple[int, int, int, list[CapturedMessage]]
-
-
-def _tick_groups(idx: int, messages: Iterator[CapturedMessage]) -> Iterator[_Group]:
-    """Runs of consecutive messages with the same log time, as ``(log_ns, idx, n, msgs)``."""
-    n = 0
-    group: list[CapturedMessage] = []
-    current = -1
-    for msg in messages:
-        if msg.log_time_ns != current:
-            if group:
-                yield (current, idx, n, group)
-                n += 1
-            group = []
-            current = msg.log_time_ns
-        group.append(msg)
-    if group:
-        yield (current, idx, n, group)

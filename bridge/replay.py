@@ -43,7 +43,9 @@ from bridge.codec import HEADER_LEN as _HEADER_LEN
 from bridge.codec import STX, report_from_message
 from bridge.framing import VIEW_DECODERS
 from bridge.gcs import GCS_ONLY_MSGIDS
-from bridge.mcap_io import Handler, dispatch_selected
+from bridge.mcap_dispatch import Handler, dispatch_selected
+from bridge.mcap_format import CaptureError
+from bridge.mcap_reader import CaptureContents, read_capture
 from bridge.protocol import (
     MSGID_TICK,
     SWARM_WIDE_MSGIDS,
@@ -53,14 +55,7 @@ from bridge.protocol import (
     removal_row,
     uses_frame,
 )
-from bridge.recorder import (
-    CaptureContents,
-    CaptureError,
-    read_capture,
-    state_from_json,
-    topic_agent,
-    topic_family,
-)
+from bridge.recorder import state_from_json, topic_agent, topic_family
 
 
 class ReplayScenario(Protocol):
@@ -549,7 +544,7 @@ def _replay_group(
     without the initial state (:func:`replay_capture` puts it first).
 
     Only the channels this needs are sliced out of the chunks
-    (:func:`bridge.mcap_io.dispatch_selected`): ``/uav/{id}/rx``, ``state`` and ``truth``
+    (:func:`bridge.mcap_dispatch.dispatch_selected`): ``/uav/{id}/rx``, ``state`` and ``truth``
     of these agents (and every raw channel with ``on_frame``); the ``tx`` frames are
     only counted. Every message that is used first steps all agents when the log time
     moves past the current tick, so the order of events is that of one loop over the
@@ -773,7 +768,7 @@ _GCS_ONLY = np.array(sorted(GCS_ONLY_MSGIDS), dtype=np.int64)
 
 
 class _ChunkLoop:
-    """One chunk's selected messages at once (:func:`bridge.mcap_io.dispatch_selected`'s
+    """One chunk's selected messages at once (:func:`bridge.mcap_dispatch.dispatch_selected`'s
     ``on_chunk``), with the effect of the per-message handlers of :func:`_replay_group`.
 
     The header bytes of every rx frame are read with numpy; a frame is *used* by its

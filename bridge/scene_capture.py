@@ -134,7 +134,9 @@ def add_scene_channels(capture: str | Path, config: SceneConfig) -> SceneAdded:
     """
     from mcap.records import Schema
 
-    from bridge.recorder import CaptureContents, CaptureError, Recorder, read_capture
+    from bridge.mcap_format import CaptureError
+    from bridge.mcap_reader import CaptureContents, read_capture
+    from bridge.recorder import Recorder
 
     capture = Path(capture)
     part = capture.with_name(capture.name + ".scene")

@@ -37,7 +37,8 @@ keyed = true
 
 def swarm_run(base: Path, name: str, toml_text: str | None = None) -> Path:
     """Run a scenario in process with recorders, merge, write report.json (cached per session)."""
-    from bridge.recorder import capture_metadata, merge
+    from bridge.merge import merge
+    from bridge.provenance import capture_metadata
     from tools.launcher import run_inprocess
     from tools.run_report import build_report, write_report
     from tools.scenario import load_scenario

@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common
 
-from bridge.recorder import Recorder, capture_metadata, state_json, uav_topic
+from bridge.provenance import capture_metadata
+from bridge.recorder import Recorder, state_json, uav_topic
 from tools.cli import main
 
 

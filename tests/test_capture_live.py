@@ -16,14 +16,10 @@ import pytest
 from mcap.writer import Writer
 
 from bridge.live_merge import LiveMerge, lower_thread_priority
-from bridge.mcap_io import GrowingFile
-from bridge.recorder import (
-    MAVLINK_ENCODING,
-    CaptureContents,
-    CaptureTruncatedWarning,
-    merge,
-    read_capture,
-)
+from bridge.mcap_format import CaptureTruncatedWarning
+from bridge.mcap_reader import CaptureContents, GrowingFile, read_capture
+from bridge.merge import merge
+from bridge.recorder import MAVLINK_ENCODING
 
 ROOT = Path(__file__).resolve().parent.parent
 METADATA = {"scenario": {"name": "live", "toml": ""}}

@@ -12,21 +12,18 @@ import pytest
 from mcap.reader import make_reader
 from pymavlink.dialects.v20 import common
 
+from bridge.mcap_format import CaptureError, CaptureTruncatedWarning
+from bridge.mcap_reader import CaptureContents, read_capture
+from bridge.merge import merge
+from bridge.provenance import capture_metadata
 from bridge.recorder import (
     ATTACK_TOPIC,
     GRAPH_TOPIC,
     MAVLINK_ENCODING,
-    SCHEMAS,
-    CaptureContents,
-    CaptureError,
-    CaptureTruncatedWarning,
     Recorder,
     attack_json,
-    capture_metadata,
     event_json,
     graph_json,
-    merge,
-    read_capture,
     residual_bytes,
     residual_json,
     state_bytes,
@@ -37,6 +34,7 @@ from bridge.recorder import (
     topic_family,
     uav_topic,
 )
+from bridge.schemas import SCHEMAS
 
 PERIOD_NS = 20_000_000
 
@@ -437,7 +435,7 @@ def test_software_versions_equal_importlib_metadata() -> None:
     """The versions read from the .dist-info names are what importlib.metadata says."""
     from importlib import metadata
 
-    from bridge.recorder import software_versions
+    from bridge.provenance import software_versions
 
     versions = software_versions()
     for dist in ("mavguard", "pymavlink", "eclipse-zenoh", "mcap", "numpy", "scipy"):
@@ -494,18 +492,18 @@ def test_recorded_state_and_residual_bodies_hold_the_generic_json_content(
 def test_the_merge_locates_every_chunk_of_an_onboard_log_through_its_indexes(
     tmp_path: Path,
 ) -> None:
-    """The merge's fast path (tick groups cut from the records ``_index_plan`` locates) takes
+    """The merge's fast path (tick groups cut from the records ``index_plan`` locates) takes
     every complete chunk a Recorder writes, definitions inside included, and cuts the same
     groups as the record walk; the walk would give the same capture, only slower."""
-    from bridge.mcap_io import _chunk_data, tolerant_records
-    from bridge.recorder import _chunk_groups, _groups_from_indexes
+    from bridge.mcap_reader import chunk_data, tolerant_records
+    from bridge.merge import _chunk_groups, _groups_from_indexes
 
     path = tmp_path / "uav2.mcap"
     _write_onboard_log(path, 2, 600)
     chunks: list[tuple[bytes, list[bytes] | None]] = []
 
     def grab(record, _info, _wanted, indexes):  # type: ignore[no-untyped-def]
-        chunks.append((_chunk_data(record), indexes))
+        chunks.append((chunk_data(record), indexes))
         return iter(())
 
     for _ in tolerant_records(path, CaptureContents(path), None, indexed=grab):

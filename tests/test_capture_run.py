@@ -2,7 +2,7 @@
 
 The run is the in-process lockstep swarm (``tools.launcher.run_inprocess``: the same
 AgentLoop code as the agent processes, over the memory transport) with every agent's
-Recorder, then ``bridge.recorder.merge`` exactly as ``mavguard run`` does. The scenario
+Recorder, then ``bridge.merge.merge`` exactly as ``mavguard run`` does. The scenario
 is signed, has an outbound bias attack (``/attack/truth``) and removes the isolated node
 (``/swarm/graph``), so every topic of SPEC §4 appears.
 """
@@ -19,7 +19,8 @@ from capture_runs import swarm_run
 from mcap.reader import make_reader
 
 from bridge.codec import new_mavlink
-from bridge.recorder import MAVLINK_ENCODING, SCHEMAS, topic_family
+from bridge.recorder import MAVLINK_ENCODING, topic_family
+from bridge.schemas import SCHEMAS
 
 
 @pytest.fixture(scope="module")

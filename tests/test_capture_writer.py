@@ -8,18 +8,19 @@ from pathlib import Path
 import pytest
 from mcap.reader import SeekingReader
 
-from bridge.mcap_io import _MSG_RECORD, _McapWriter
+from bridge.mcap_format import MSG_RECORD
+from bridge.mcap_writer import McapWriter
 
 PERIOD_NS = 20_000_000
 
 
 def _record(cid: int, seq: int, log_ns: int, data: bytes) -> bytes:
-    return _MSG_RECORD.pack(0x05, 22 + len(data), cid, seq, log_ns, log_ns + 1) + data
+    return MSG_RECORD.pack(0x05, 22 + len(data), cid, seq, log_ns, log_ns + 1) + data
 
 
 def _write(path: Path, *, background: bool, compression: str) -> None:
     with path.open("wb", buffering=0) as f:
-        w = _McapWriter(
+        w = McapWriter(
             f, compression=compression, chunk_size=2000, library="test", background=background
         )
         w.add_metadata("run", {"id": "x"})
@@ -72,7 +73,10 @@ def test_merge_of_a_log_cut_between_a_chunk_and_its_indexes_keeps_that_chunk(
     import struct
     import warnings
 
-    from bridge.recorder import CaptureTruncatedWarning, Recorder, merge, read_capture, uav_topic
+    from bridge.mcap_format import CaptureTruncatedWarning
+    from bridge.mcap_reader import read_capture
+    from bridge.merge import merge
+    from bridge.recorder import Recorder, uav_topic
 
     path = tmp_path / "uav-1.mcap"
     with Recorder(path, metadata={"scenario": {"name": "cut", "toml": ""}}) as rec:

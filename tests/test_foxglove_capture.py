@@ -18,7 +18,8 @@ from capture_runs import SIGNED_REMOVAL, swarm_run
 from mcap.reader import make_reader
 
 from bridge.live_merge import LiveMerge
-from bridge.recorder import onboard_logs, read_capture
+from bridge.mcap_reader import read_capture
+from bridge.merge import onboard_logs
 from bridge.replay import read_metadata
 from bridge.scene import LOG_TOPIC, SCENE_TOPIC, local_to_geodetic, location_topic
 from bridge.scene_capture import add_scene_channels
@@ -100,7 +101,7 @@ def test_capture_carries_the_well_known_channels(run_dir: Path, tmp_path: Path) 
 
 
 def test_a_truncated_capture_is_left_as_it_was(run_dir: Path, tmp_path: Path) -> None:
-    from bridge.recorder import CaptureError
+    from bridge.mcap_format import CaptureError
 
     capture = tmp_path / "capture.mcap"
     data = (run_dir / "capture.mcap").read_bytes()

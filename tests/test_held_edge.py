@@ -26,8 +26,9 @@ from agents.config import SigningConfig
 from bridge import codec
 from bridge.inprocess import run_swarm_inprocess
 from bridge.link import Link
+from bridge.merge import merge
 from bridge.protocol import HELD_MARGIN, REALTIME_MONITOR_LAG
-from bridge.recorder import capture_metadata, merge
+from bridge.provenance import capture_metadata
 from bridge.replay import replay_capture
 from bridge.runtime import AgentAttacks
 from tools.acceptance import check_removal

@@ -33,7 +33,8 @@ def _key(items: list[dict], *fields: str) -> list[tuple]:
 
 def _rewrite(src: Path, dst: Path, edit: Callable[[dict], dict]) -> None:
     """Copy every message of capture ``src`` into ``dst`` with ``edit(metadata)``."""
-    from bridge.recorder import CaptureContents, Recorder, read_capture
+    from bridge.mcap_reader import CaptureContents, read_capture
+    from bridge.recorder import Recorder
 
     info = CaptureContents(dst)
     msgs = list(read_capture(src, info))

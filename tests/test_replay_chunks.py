@@ -73,7 +73,8 @@ def test_a_lagged_capture_replays_alike_both_ways(tmp_path: Path) -> None:
     """Late deliveries (the in-process emulation of realtime deadline misses): lagged
     monitors, MAVGUARD_HELD corrections; the chunk loop and the handlers agree, and both
     reproduce the live decisions exactly (the late table is deterministic)."""
-    from bridge.recorder import capture_metadata, merge
+    from bridge.merge import merge
+    from bridge.provenance import capture_metadata
     from tools.launcher import run_inprocess
     from tools.scenario import load_scenario
 

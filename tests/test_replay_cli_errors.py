@@ -254,7 +254,8 @@ def test_jobs_below_one_is_refused(
 def test_capture_of_a_run_cut_short_is_not_reported_complete(
     capture: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from bridge.recorder import CaptureContents, Recorder, read_capture
+    from bridge.mcap_reader import CaptureContents, read_capture
+    from bridge.recorder import Recorder
 
     kept = 10
     period_ns = 10**9 // 50

@@ -1,4 +1,4 @@
-"""bridge.mcap_io.dispatch_selected (replay's reader) against the plain sequential reader,
+"""bridge.mcap_dispatch.dispatch_selected (replay's reader) against the plain sequential reader,
 on a real capture and on copies cut at several points."""
 
 from __future__ import annotations
@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 from capture_runs import SIGNED_REMOVAL, swarm_run
 
-from bridge.mcap_io import CaptureContents, dispatch_selected, read_capture, read_selected
+from bridge.mcap_dispatch import dispatch_selected, read_selected
+from bridge.mcap_reader import CaptureContents, read_capture
 
 WANTED = frozenset({"/uav/1/rx", "/uav/1/state", "/uav/3/rx", "/uav/3/truth"})
 
@@ -63,12 +64,12 @@ def test_dispatch_gives_what_the_sequential_reader_gives(
 
 def _chunks_with_indexes(path: Path) -> list[tuple[bytes, list[bytes] | None]]:
     """(uncompressed chunk, its message index bodies) for every chunk of ``path``."""
-    from bridge.mcap_io import _chunk_data, tolerant_records
+    from bridge.mcap_reader import chunk_data, tolerant_records
 
     found: list[tuple[bytes, list[bytes] | None]] = []
 
     def grab(record, _info, _wanted, indexes):
-        found.append((_chunk_data(record), indexes))
+        found.append((chunk_data(record), indexes))
         return iter(())
 
     for _ in tolerant_records(path, CaptureContents(path), None, indexed=grab):
@@ -82,10 +83,10 @@ def test_the_message_indexes_locate_the_chunks_and_odd_ones_are_refused(capture:
     the chunk exactly give None and the caller walks the records."""
     import struct
 
-    from bridge.mcap_io import _index_plan
+    from bridge.mcap_reader import index_plan
 
     chunks = _chunks_with_indexes(capture)
-    plans = [(buf, idx, _index_plan(buf, idx)) for buf, idx in chunks if idx]
+    plans = [(buf, idx, index_plan(buf, idx)) for buf, idx in chunks if idx]
     assert plans and all(p is not None for _, _, p in plans)
     assert any(p[5] for _, _, p in plans)  # a chunk with channel definitions in it
     for buf, _, (per_channel, cids, logs, starts, stops, definitions) in plans:
@@ -97,11 +98,11 @@ def test_the_message_indexes_locate_the_chunks_and_odd_ones_are_refused(capture:
         assert all(a[1] == b[0] for a, b in zip(spans[:-1], spans[1:], strict=True))
         assert (logs[1:] >= logs[:-1]).all()
     buf, idx, _ = plans[len(plans) // 2]
-    assert _index_plan(buf, idx[1:]) is None  # a channel left out: its messages in the gaps
+    assert index_plan(buf, idx[1:]) is None  # a channel left out: its messages in the gaps
     cid, size = struct.unpack_from("<HI", idx[0])
     log, off = struct.unpack_from("<QQ", idx[0], 6)
     shifted = idx[0][:6] + struct.pack("<QQ", log, off + 1) + idx[0][22:]
-    assert _index_plan(buf, [shifted, *idx[1:]]) is None
+    assert index_plan(buf, [shifted, *idx[1:]]) is None
 
 
 @pytest.mark.parametrize("where", ["select", "handler", "on_chunk"])

@@ -52,7 +52,7 @@ def test_mavguard_run_capture_replays_to_the_same_decisions(tmp_path: Path) -> N
     assert live["decisions"]
     # merged while the agents flew, into the very bytes a merge of their logs gives now
     assert live["capture"]["merged"] == "live", live["capture"]
-    from bridge.recorder import merge
+    from bridge.merge import merge
     from tools.run_report import merge_metadata
     from tools.scenario import load_scenario, overrides
 

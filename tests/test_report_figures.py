@@ -125,7 +125,8 @@ def test_report_refuses_what_is_not_a_run_in_one_line(
 def test_a_run_cut_short_before_the_monitors_were_ready_still_gets_its_report(
     node_run: Path, tmp_path: Path
 ) -> None:
-    from bridge.recorder import Recorder, read_capture, topic_family
+    from bridge.mcap_reader import read_capture
+    from bridge.recorder import Recorder, topic_family
 
     with Recorder(tmp_path / "capture.mcap", metadata={}, compression="zstd") as rec:
         for msg in read_capture(node_run / "capture.mcap"):

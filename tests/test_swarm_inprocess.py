@@ -70,7 +70,9 @@ def test_onboard_logs_hold_schema_valid_records(tmp_path: Path) -> None:
 
     import jsonschema
 
-    from bridge.recorder import SCHEMAS, read_capture, topic_family
+    from bridge.mcap_reader import read_capture
+    from bridge.recorder import topic_family
+    from bridge.schemas import SCHEMAS
 
     s = load_scenario("removal")
     s = dataclasses.replace(s, duration_s=5.0)

@@ -294,7 +294,7 @@ def test_a_crashed_agent_leaves_the_others_flying_with_a_report(tmp_path: Path) 
     assert len(report["frames"]["per_agent"]) == 5  # the killed agent left no summary
     # the capture was merged while the swarm flew and keeps the killed agent's log up
     # to its cut (at most its open chunk is lost)
-    from bridge.recorder import CaptureContents, read_capture
+    from bridge.mcap_reader import CaptureContents, read_capture
 
     killed = next(int(p.split()[1]) for p in report["problems"] if "status -9" in p)
     assert report["capture"]["merged"] == "live", report["capture"]

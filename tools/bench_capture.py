@@ -76,7 +76,8 @@ def _interleaved(fns: dict[str, Callable[[], Any]], repeat: int) -> dict[str, tu
 
 def bench_overhead(scenario: Any, repeat: int, work: Path) -> Path:
     import bridge.recorder as recorder
-    from bridge.recorder import capture_metadata, merge
+    from bridge.merge import merge
+    from bridge.provenance import capture_metadata
     from tools.launcher import run_inprocess
 
     out = work / "run"
@@ -389,7 +390,8 @@ def _replay_parts(scenario: Any, capture: Path, repeat: int) -> None:
     """Where one warm single-process replay spends its time (timed per call, same run)."""
     from agents.supervisor import Supervisor
     from bridge.link import Link
-    from bridge.mcap_io import CaptureContents, dispatch_selected
+    from bridge.mcap_dispatch import dispatch_selected
+    from bridge.mcap_reader import CaptureContents
     from bridge.protocol import InputAssembler
     from bridge.recorder import topic_family
     from bridge.replay import replay_capture
@@ -464,7 +466,8 @@ def bench_recorder(work: Path, n: int) -> None:
 
     from bridge.codec import state_message
     from bridge.link import Link
-    from bridge.recorder import Recorder, read_capture
+    from bridge.mcap_reader import read_capture
+    from bridge.recorder import Recorder
 
     link = Link(1)
     frame = link.encode(state_message(np.zeros(4), 2, 7, 50), 0)

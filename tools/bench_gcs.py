@@ -37,7 +37,9 @@ def run_lockstep(scenario: Any, *, services: bool, write: bytes | None = None,
     """
     from bridge.clock import LockstepClock
     from bridge.gcs import GcsServices
-    from bridge.recorder import Recorder, capture_metadata, merge
+    from bridge.merge import merge
+    from bridge.provenance import capture_metadata
+    from bridge.recorder import Recorder
     from bridge.runtime import AgentLoop, AgentPlan
     from bridge.transport.memory import MemoryHub
     from tools.placement import attack_placement

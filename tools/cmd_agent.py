@@ -233,7 +233,8 @@ def run(args: argparse.Namespace) -> int:
         from bridge.clock import make_clock
         from bridge.host import run_host
         from bridge.protocol import monitor_lag_for
-        from bridge.recorder import Recorder, capture_metadata
+        from bridge.provenance import capture_metadata
+        from bridge.recorder import Recorder
         from bridge.runtime import AgentLoop, AgentPlan
 
         place = attack_placement(scenario)

@@ -24,7 +24,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from agents.errors import ConfigError
-    from bridge.recorder import CaptureContents, CaptureError, read_capture
+    from bridge.mcap_format import CaptureError
+    from bridge.mcap_reader import CaptureContents, read_capture
 
     info = CaptureContents(args.capture)
     counts: dict[str, int] = {}

@@ -64,7 +64,8 @@ def _run_id(log: Path) -> str | None:
 
 def run(args: argparse.Namespace) -> int:
     from agents.errors import ConfigError
-    from bridge.recorder import CaptureError, CaptureTruncatedWarning, merge, onboard_logs
+    from bridge.mcap_format import CaptureError, CaptureTruncatedWarning
+    from bridge.merge import merge, onboard_logs
 
     dirs = [Path(d) for d in args.dirs]
     for run_dir in dirs:

@@ -320,7 +320,7 @@ def run(args: argparse.Namespace) -> int:
     import tomllib
 
     from agents.errors import ConfigError, TransportError
-    from bridge.recorder import CaptureError
+    from bridge.mcap_format import CaptureError
     from bridge.replay import read_metadata, replay_capture
     from tools.scenario import scenario_from_dict
 

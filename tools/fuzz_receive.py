@@ -341,7 +341,7 @@ def recount(log: Path, scenario: Scenario, victim: int, attacker: Attacker | Non
     """Count the pieces the victim delivered to its checks (``/uav/{victim}/rx`` of its
     onboard log) as its runtime does (markers and what :func:`bridge.protocol.uses_frame`
     leaves out are ``unchecked``), attributing hostile pieces to their class."""
-    from bridge.mcap_io import read_capture
+    from bridge.mcap_reader import read_capture
 
     link = Link(victim, signing=scenario.signing)
     members = frozenset(i for i in scenario.swarm.ids if i != victim)
@@ -378,7 +378,7 @@ def consume_latency(out_dir: Path, scenario: Scenario, victim: int) -> dict[str,
     consume that took it (both ``time.time_ns`` in realtime). Only frames found byte for
     byte in a neighbour's ``tx`` count, so hostile frames never enter the figures (the
     runtime's own ``latency_*`` take every state-shaped frame before the checks)."""
-    from bridge.mcap_io import read_capture
+    from bridge.mcap_reader import read_capture
 
     sent: dict[bytes, int] = {}
     for n in sorted(neighbours_of(scenario, victim)):

@@ -33,13 +33,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.errors import ConfigError
-from bridge.recorder import (
-    CaptureContents,
-    CaptureError,
-    read_capture,
-    topic_agent,
-    topic_family,
-)
+from bridge.mcap_format import CaptureError
+from bridge.mcap_reader import CaptureContents, read_capture
+from bridge.recorder import topic_agent, topic_family
 
 RESIDUAL_FLOOR = 1e-6
 """Lower clip of residual statistics on the log axis (zero would vanish)."""

@@ -30,7 +30,7 @@ def read_summaries(out: Path, ids: Sequence[int]) -> dict[int, dict[str, Any]]:
 def merge_metadata(scenario: Scenario) -> dict[str, dict[str, str]]:
     """The merged capture's metadata records (scenario, versions, how the agents ran)."""
     from bridge.protocol import monitor_lag_for
-    from bridge.recorder import capture_metadata
+    from bridge.provenance import capture_metadata
 
     run = {"clock": scenario.clock, "transport": scenario.transport,
            "monitor_lag": str(monitor_lag_for(scenario.clock))}
@@ -61,7 +61,7 @@ def merge_capture(out: Path, scenario: Scenario, problems: list[str],
             elif live.scene_error:
                 problems.append(live.scene_error)
         else:
-            from bridge.recorder import merge, onboard_logs
+            from bridge.merge import merge, onboard_logs
 
             logs = onboard_logs(out)
             if not logs:
