@@ -263,7 +263,7 @@ def test_state_bodies_parse_exactly_as_json_does() -> None:
     import numpy as np
 
     from bridge.recorder import state_bytes, state_from_json
-    from bridge.replay import _state_of
+    from bridge.replay_agent import state_of
 
     rng = np.random.default_rng(11)
     for n in (4, 6):
@@ -276,33 +276,33 @@ def test_state_bodies_parse_exactly_as_json_does() -> None:
                     values = np.round(values)  # integral floats: "2.0", "-0.0"
                 data = state_bytes(4, 7 + k, 140_000_000, values)
                 body = json.loads(data)
-                assert _state_of(data) == (body["tick"], state_from_json(body))
-                assert _state_of(data)[1] == list(values)
+                assert state_of(data) == (body["tick"], state_from_json(body))
+                assert state_of(data)[1] == list(values)
     foreign = b'{"tick": 3, "agent": 1, "t_s": 0.06, "x": 1, "vx": 2.5, "y": -1e-3, "vy": 0}'
-    assert _state_of(foreign) == (3, [1.0, 2.5, -0.001, 0.0])
+    assert state_of(foreign) == (3, [1.0, 2.5, -0.001, 0.0])
 
 
 def test_truth_bodies_parsed_together_equal_one_by_one() -> None:
-    """The end-of-replay parse of all truth bodies at once equals :func:`_state_of` on each;
+    """The end-of-replay parse of all truth bodies at once equals :func:`state_of` on each;
     a body in another layout (or holding a newline) sends the whole list one by one."""
     import numpy as np
 
     from bridge.recorder import state_bytes
-    from bridge.replay import _state_of, _states_of
+    from bridge.replay_agent import state_of, states_of
 
     rng = np.random.default_rng(5)
     for n in (4, 6):
         bodies = [state_bytes(2, k, 20_000_000 * k, rng.normal(size=n) * 10.0 ** (k % 9 - 4))
                   for k in range(40)]
         bodies[3] = state_bytes(2, 3, 60_000_000, np.zeros(n))
-        want = [_state_of(b)[1] for b in bodies]
-        assert _states_of(bodies) == want
+        want = [state_of(b)[1] for b in bodies]
+        assert states_of(bodies) == want
         foreign = b'{"tick": 3, "agent": 2, "t_s": 0.06, "x": 1, "vx": 2.5, "y": -1e-3, "vy": 0}'
         spaced = bodies[5].replace(b",", b",\n", 1)  # valid JSON across two lines
         for odd in (foreign, spaced):
             mixed = [*bodies[:7], odd, *bodies[7:]]
-            assert _states_of(mixed) == [_state_of(b)[1] for b in mixed]
-    assert _states_of([]) == []
+            assert states_of(mixed) == [state_of(b)[1] for b in mixed]
+    assert states_of([]) == []
 
 
 def test_replay_designs_are_prefetched_and_failures_left_to_the_supervisors(
@@ -314,7 +314,7 @@ def test_replay_designs_are_prefetched_and_failures_left_to_the_supervisors(
     from agents.filters import MAX_TABLE_BYTES
     from agents.formation import swarm_graph
     from agents.supervisor import Supervisor
-    from bridge.replay import design_all
+    from bridge.replay_agent import design_all
     from tools.scenario import load_scenario
 
     scenario = load_scenario("node-attack")

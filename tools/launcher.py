@@ -82,7 +82,7 @@ def run_inprocess(scenario: Scenario, out_dir: str | Path | None = None, *,
     """
     from bridge.inprocess import run_swarm_inprocess
     from bridge.protocol import REALTIME_MONITOR_LAG
-    from bridge.replay import design_all
+    from bridge.replay_agent import design_all
 
     # the agents' designs computed together into the memo their Supervisors read
     design_all(scenario, range(1, scenario.swarm.agents + 1))

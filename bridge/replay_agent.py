@@ -1,0 +1,383 @@
+"""One agent's replay: a fresh Link, InputAssembler and Supervisor on its recorded inputs.
+
+:class:`AgentReplayer` mirrors the live agent loop's consume-and-step for one agent
+(the frames it checked, the believed state of each tick) and keeps what the report
+needs; :func:`design_all` computes the monitor designs of a job's agents together
+before they are built. A recorded state or truth body is parsed by :func:`state_of`
+(:func:`states_with_ticks` for many at once); :class:`TickMemo` shares a frame's
+decoded view and monitor report, within a tick, among the agents of one job.
+:class:`ReplayScenario` is what replay needs of a scenario, :class:`ReplayResult`
+what it gives back. The capture is read by :mod:`bridge.replay_job`.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
+from bridge.codec import HEADER_LEN as _HEADER_LEN
+from bridge.codec import STX, report_from_message
+from bridge.framing import VIEW_DECODERS
+from bridge.protocol import accusation_row, alarm_row, decision_row, removal_row
+from bridge.recorder import state_from_json
+
+__all__ = [
+    "AgentReplayer",
+    "ReplayResult",
+    "ReplayScenario",
+    "TickMemo",
+    "design_all",
+    "state_of",
+    "states_of",
+    "states_with_ticks",
+]
+
+
+class ReplayScenario(Protocol):
+    """What replay needs of a scenario (``tools.scenario.Scenario`` satisfies it)."""
+
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def duration_s(self) -> float: ...
+
+    @property
+    def rate_hz(self) -> int: ...
+
+    @property
+    def seed(self) -> int: ...
+
+    @property
+    def swarm(self) -> SwarmConfig: ...
+
+    @property
+    def vehicle(self) -> VehicleConfig: ...
+
+    @property
+    def monitor(self) -> MonitorConfig: ...
+
+    @property
+    def signing(self) -> SigningConfig: ...
+
+    @property
+    def attacks(self) -> Sequence[Any]: ...
+
+
+@dataclass(frozen=True)
+class ReplayResult:
+    """What replay collected; ``tools.run_report.build_report`` turns it into report.json.
+
+    ``summaries[i]`` has the keys of the live ``AgentLoop.summary()`` that the
+    report uses: ``decisions``, ``alarms``, ``accusations``, ``removals``
+    (dicts with ``tick`` and ``t_s``), ``ready_tick``, ``frames`` (the replay
+    Link's counters; ``sent`` = frames recorded on ``/uav/{id}/tx``), ``ticks``,
+    ``truth`` (list of (n,) ground-truth states: initial state, then one per
+    tick, from ``/uav/{id}/truth``) and ``final_truth``.
+    """
+
+    scenario: str
+    rate_hz: int
+    summaries: Mapping[int, Mapping[str, Any]]
+    ticks: int
+    complete: bool
+    error: str
+    messages: int
+    frames_republished: int = 0
+
+    @property
+    def decisions(self) -> list[Mapping[str, Any]]:
+        """All decisions, sorted by (tick, observer, suspect)."""
+        out = [d for s in self.summaries.values() for d in s["decisions"]]
+        return sorted(out, key=lambda d: (d["tick"], d["observer"], d["suspect"]))
+
+    @property
+    def alarms(self) -> list[Mapping[str, Any]]:
+        """All alarms, sorted by (tick, observer)."""
+        out = [a for s in self.summaries.values() for a in s["alarms"]]
+        return sorted(out, key=lambda a: (a["tick"], a["observer"]))
+
+
+
+class AgentReplayer:
+    """One agent's monitor re-run: fresh Link + InputAssembler + Supervisor.
+
+    Mirrors ``bridge.runtime.AgentLoop.consume_and_step``: every frame recorded
+    on ``/uav/{id}/rx`` at tick k that the live agent checked (not a barrier
+    marker, and :func:`bridge.protocol.uses_frame`) goes through
+    ``Link.receive_views(frame, t_ns)`` and ``InputAssembler.feed(..., k)`` as
+    :func:`bridge.replay_job.replay_job` reads it (the supervisor has stepped tick k-1, so its
+    neighbours are those of the live consume of tick k); the rest is counted
+    ``unchecked`` (the rx channel's count minus ``checked``). Once the log time
+    moves past k: ``collect(k,
+    supervisor.neighbours)`` and ``Supervisor.step`` with the recorded believed
+    state of tick k.
+    """
+
+    def __init__(
+        self,
+        agent_id: int,
+        scenario: ReplayScenario,
+        monitor_lag: int = 0,
+    ) -> None:
+        from agents.supervisor import Supervisor
+        from bridge.link import Link
+        from bridge.protocol import monitor_inputs
+
+        self.agent_id = agent_id
+        self.rate_hz = scenario.rate_hz
+        self.link = Link(agent_id, signing=scenario.signing)
+        self.supervisor = Supervisor(
+            agent_id,
+            scenario.swarm,
+            scenario.vehicle,
+            scenario.monitor,
+            scenario.rate_hz,
+            monitor_lag,
+        )
+        self.assembler, self.lagged = monitor_inputs(
+            agent_id, scenario.swarm, scenario.vehicle, scenario.rate_hz, monitor_lag
+        )
+        self.receive: Callable[[bytes, int], list[Any]] = self.link.receive_views
+        self.feed = self.assembler.feed
+        self.neighbours = frozenset(self.supervisor.neighbours)
+        self._heard: tuple[int, ...] | None = None
+        self.state: list[float] | None = None
+        self.state_tick = -1
+        self.sent = 0
+        self.unchecked = 0
+        self.checked = 0
+        """rx frames that went through ``Link.receive`` (the others are ``unchecked``)"""
+        self.members = frozenset(i for i in scenario.swarm.ids if i != agent_id)
+        self.member_ids = np.array(sorted(self.members), dtype=np.int64)
+        self.ready_tick: int | None = None
+        self.decisions: list[dict[str, Any]] = []
+        self.alarms: list[dict[str, Any]] = []
+        self.accusations: list[dict[str, Any]] = []
+        self.removals: list[dict[str, Any]] = []
+        self.truth_bodies: list[bytes] = []
+        """The ``/uav/{id}/truth`` bodies, parsed together by :meth:`summary`."""
+        self.ticks = 0
+        self._scenario = scenario
+        self.gcs: Any | None = None
+        """Ground-station services, made at the first non-member frame on rx: the same
+        frames at the same ticks give the same parameter writes as live."""
+
+    def to_gcs(self, frame: bytes, t_ns: int) -> None:
+        """A recorded frame of a non-member (a ground station) to the GCS services, as
+        ``AgentLoop._to_gcs``."""
+        if len(frame) < _HEADER_LEN + 2 or frame[0] != STX:
+            return
+        if self.gcs is None:
+            from types import SimpleNamespace
+
+            from bridge.gcs import GcsServices
+
+            sc = self._scenario
+            plan = SimpleNamespace(agent_id=self.agent_id, swarm=sc.swarm, vehicle=sc.vehicle,
+                                   monitor=sc.monitor, signing=sc.signing, rate_hz=sc.rate_hz)
+            self.gcs = GcsServices.for_agent(plan, "replay")
+        self.gcs.receive_frame(frame, t_ns)
+
+    def step(self) -> None:
+        """Step the supervisor on the tick whose believed state was recorded."""
+        if self.state is None:
+            return  # cut inside this tick, or an agent that stopped: nothing to step
+        tick, own = self.state_tick, np.asarray(self.state, dtype=float)
+        self.state = None
+        sup = self.supervisor
+        if self.gcs is not None:  # AgentLoop._apply_gcs_writes
+            from bridge.params import apply_write
+
+            for write in self.gcs.drain_writes():
+                apply_write(sup, write)
+        got = self.assembler.collect(tick, sup.neighbours)
+        self.ticks = tick + 1
+        out: Any
+        if self.lagged is None:
+            out = sup.step(
+                tick, own, got.neighbour_states, got.fresh, got.neighbour_reports, got.accusations
+            )
+        else:  # as AgentLoop.consume_and_step with a monitor lag (realtime captures)
+            from agents.core import step_monitor
+
+            mon, _ = self.lagged.inputs(tick, got, self.assembler, sup.monitored)
+            out = step_monitor(sup, mon) if mon is not None else None
+            self.lagged.controlled(tick, own, got, sup.neighbours, sup.is_removed)
+        heard = sup.heard  # the next tick's checks use these, as live (AgentLoop._heard_set)
+        if heard is not self._heard:
+            self._heard = heard
+            self.neighbours = frozenset(heard)
+        if out is None:
+            return
+        tick = out.tick  # a lagged step is about an older tick
+        rate = self.rate_hz
+        if out.ready and self.ready_tick is None:
+            self.ready_tick = tick
+        if out.decision is not None:
+            self.decisions.append(decision_row(self.agent_id, out.decision, rate))
+        if out.alarm is not None:
+            self.alarms.append(alarm_row(self.agent_id, out.alarm, rate))
+        if out.accusation is not None:
+            self.accusations.append(accusation_row(out.accusation, rate))
+        if out.graph_change is not None:
+            self.removals.append(removal_row(self.agent_id, out.graph_change, rate))
+
+    def summary(self) -> dict[str, Any]:
+        truth = states_of(self.truth_bodies)
+        c = self.link.counters
+        link = c.as_dict()
+        frames = {
+            "sent": self.sent,
+            **link,
+            "received": link["received"] + self.unchecked,
+            "checked": link["received"],
+            "unchecked": self.unchecked,
+            "rejected": c.rejected,
+            "bad_content": self.assembler.bad_content,
+        }
+        return {
+            "agent": self.agent_id,
+            "ticks": self.ticks,
+            "rate_hz": self.rate_hz,
+            "frames": frames,
+            "decisions": self.decisions,
+            "alarms": self.alarms,
+            "accusations": self.accusations,
+            "removals": self.removals,
+            "removed": sorted(int(i) for i in self.supervisor.removed),
+            "ready_tick": self.ready_tick,
+            "truth": truth,
+            "final_truth": truth[-1] if truth else None,
+        }
+
+
+
+def design_all(scenario: ReplayScenario, ids: Sequence[int]) -> None:
+    """The monitor designs of agents ``ids`` on the scenario's graph, computed together
+    (:func:`agents.monitor.design_banks`: the Riccati sequences batched, the same designs
+    to the last bit) into the per-process memo the agents' Supervisors then read."""
+    if not scenario.monitor.enabled:
+        return
+    from agents.formation import swarm_graph
+    from agents.monitor import design_banks
+
+    swarm = scenario.swarm
+    try:
+        design_banks(ids, swarm_graph(swarm), swarm, scenario.vehicle, scenario.monitor,
+                     scenario.rate_hz)
+    except Exception:  # noqa: BLE001 - a prefetch: what failed, the Supervisors redo and raise
+        return
+
+
+
+_NUMBER = rb"(-?(?:0|[1-9][0-9]*)(?:\.[0-9]+)?(?:[eE][-+]?[0-9]+)?)"
+_STATE_BODY = re.compile(
+    rb'\{"agent":-?[0-9]+,"tick":(-?[0-9]+),"t_s":' + _NUMBER.replace(b"(", b"(?:", 1)
+    + rb',"x":' + _NUMBER + rb',"vx":' + _NUMBER + rb',"y":' + _NUMBER + rb',"vy":' + _NUMBER
+    + rb'(?:,"z":' + _NUMBER + rb',"vz":' + _NUMBER + rb")?\}\Z"
+)  # fmt: skip
+"""A state/truth body exactly as the recorder writes it (``Recorder.state``)."""
+
+
+def state_of(data: bytes) -> tuple[int, list[float]]:
+    """``(tick, [x, vx, y, vy(, z, vz)])`` of a state/truth message body.
+
+    The recorder's own layout is matched by a regular expression (twice as fast as
+    ``json.loads``; ``float`` of a JSON number is what ``json`` gives); anything else
+    (another writer's layout, extra fields) goes through ``json.loads``.
+    """
+    m = _STATE_BODY.match(data)
+    if m is not None:
+        g = m.groups()
+        z = g[5]
+        values = [float(g[1]), float(g[2]), float(g[3]), float(g[4])]
+        if z is not None:
+            values += (float(z), float(g[6]))
+        return int(g[0]), values
+    body = json.loads(data)
+    return int(body["tick"]), state_from_json(body)
+
+
+_STATE_LINES = re.compile(rb"(?m)^" + _STATE_BODY.pattern.removesuffix(rb"\Z") + rb"$")
+""":data:`_STATE_BODY` on every line of bodies joined by newlines."""
+
+
+def states_of(bodies: Sequence[bytes]) -> list[list[float]]:
+    """``[state_of(b)[1] for b in bodies]`` (through :func:`states_with_ticks`)."""
+    return [values for _, values in states_with_ticks(bodies)]
+
+
+
+def states_with_ticks(bodies: Sequence[bytes]) -> list[tuple[int, list[float]]]:
+    """``[state_of(b) for b in bodies]``: bodies all in the recorder's layout are matched in
+    one pass over them joined (half the time of one match each); else one by one."""
+    joined = b"\n".join(bodies)
+    if bodies and joined.count(b"\n") == len(bodies) - 1:
+        found = _STATE_LINES.findall(joined)
+        if len(found) == len(bodies):  # every line, hence every body, matched whole
+            return [
+                (int(g[0]), [float(g[1]), float(g[2]), float(g[3]), float(g[4])]
+                 + ([float(g[5]), float(g[6])] if g[5] else []))
+                for g in found
+            ]
+    return [state_of(b) for b in bodies]
+
+
+class TickMemo:
+    """Decoded frames and monitor reports shared by the agents of one replay job within a
+    tick: in a lockstep capture a sender's frame reaches several receivers byte for byte
+    the same, and its view (:data:`bridge.framing.VIEW_DECODERS`) and report are pure
+    functions of those bytes. Cleared whenever the log time moves on.
+
+    ``decoders`` is the table for ``Link.receive_views``; ``report_of`` the one for
+    ``InputAssembler.report_of``. Nothing raised is memoised (it is raised again).
+    """
+
+    def __init__(self) -> None:
+        self.frames: dict[bytes, Any] = {}
+        self.reports: dict[int, tuple[Any, int, Any]] = {}
+        self.decoders: Mapping[int, Callable[..., Any]] = _MemoDecoders(self._memo)
+
+    def _memo(self, msgid: int) -> Callable[..., Any]:
+        decode = VIEW_DECODERS[msgid]  # KeyError for an id not in the dialect
+        frames = self.frames
+
+        def memo(raw: bytes, plen: int, flags: int, seq: int, sysid: int, compid: int) -> Any:
+            msg = frames.get(raw)
+            if msg is None:  # (every argument is a byte of raw)
+                msg = frames[raw] = decode(raw, plen, flags, seq, sysid, compid)
+            return msg
+
+        return memo
+
+    def report_of(self, sender: int, msg: Any) -> Any:
+        hit = self.reports.get(id(msg))
+        if hit is not None and hit[0] is msg and hit[1] == sender:
+            return hit[2]
+        report = report_from_message(sender, msg)
+        self.reports[id(msg)] = (msg, sender, report)
+        return report
+
+    def clear(self) -> None:
+        self.frames.clear()
+        self.reports.clear()
+
+
+class _MemoDecoders(dict[int, Callable[..., Any]]):
+    """``msgid -> memoised view decoder``, made when first asked for."""
+
+    def __init__(self, make: Callable[[int], Callable[..., Any]]) -> None:
+        super().__init__()
+        self._make = make
+
+    def __missing__(self, msgid: int) -> Callable[..., Any]:
+        fn = self[msgid] = self._make(msgid)
+        return fn
+
