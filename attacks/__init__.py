@@ -5,8 +5,9 @@
 the node attack's acceleration for the emulator.
 """
 
-from attacks.base import AttackStage, build_stage, is_frame_attack, registered_kinds
+from attacks.base import AttackStage
 from attacks.node import disturbance_for
+from attacks.registry import build_stage, is_frame_attack, registered_kinds
 from attacks.spec import KINDS, AttackSpec, parse_attack_cli, parse_attack_table
 
 __all__ = ["KINDS", "AttackSpec", "AttackStage", "build_stage", "disturbance_for",

@@ -1,4 +1,8 @@
-"""Attack stage base class, the registry of kinds and :func:`build_stage`.
+"""The attack stage base classes: :class:`AttackStage`, :class:`FieldAttack` and
+:class:`InjectorStage`.
+
+The kinds (``attacks/bias.py`` ...) subclass them; :mod:`attacks.registry` lists the
+kinds and builds a stage for a spec (:func:`attacks.registry.build_stage`).
 
 Every attack is a pure stage of the bridge chain (``bridge.stages.Stage``):
 ``process(frame, t_ns) -> frames``, ``poll(t_ns) -> frames`` and
@@ -18,11 +22,9 @@ Attack-truth events (drained by the runtime onto ``/attack/truth``)::
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any, ClassVar
 
 from agents.config import SigningConfig
-from agents.errors import ConfigError
 from attacks import mavframe
 from attacks.spec import AttackSpec, schedule_active, schedule_next_change
 
@@ -165,10 +167,6 @@ class FieldAttack(AttackStage):
         raise NotImplementedError
 
 
-StageFactory = Callable[..., AttackStage]
-_REGISTRY: dict[str, type[AttackStage]] = {}
-
-
 class InjectorStage(AttackStage):
     """A stage that injects frames once per ``period_ns`` inside its window (a third party
     on the mesh: ``spoof``, ``flood``); the frames it sees pass through untouched.
@@ -200,58 +198,3 @@ class InjectorStage(AttackStage):
         self.counters["injected"] += len(out)
         return out
 
-
-def register(cls: type[AttackStage]) -> type[AttackStage]:
-    """Class decorator: register a stage class under its ``kind``."""
-    if not cls.kind or cls.kind in _REGISTRY:
-        raise ValueError(f"stage kind {cls.kind!r} empty or registered twice")
-    _REGISTRY[cls.kind] = cls
-    return cls
-
-
-def registered_kinds() -> tuple[str, ...]:
-    """Kinds that have a frame stage (``node`` means ``node`` via "inbound")."""
-    _load_kinds()
-    return tuple(sorted(_REGISTRY))
-
-
-def is_frame_attack(spec: AttackSpec) -> bool:
-    """False for the node attack via the emulator (see :func:`attacks.node.disturbance_for`)."""
-    return not (spec.kind == "node" and spec.via == "emulator")
-
-
-def build_stage(spec: AttackSpec, *, signing: SigningConfig | None = None,
-                rate_hz: float = 50.0, seed: int = 0) -> AttackStage:
-    """The stage for ``spec`` (a ``bridge.stages.Stage``).
-
-    ``seed`` is used when the spec names no ``seed`` of its own (the runtime
-    passes one derived from the scenario seed and the attack's index).
-
-    Raises
-    ------
-    ConfigError
-        For ``node`` via "emulator", which is not a frame stage.
-    """
-    if not is_frame_attack(spec):
-        raise ConfigError("attack 'node': via = \"emulator\" is not a frame stage "
-                          "(use attacks.node.disturbance_for)")
-    _load_kinds()
-    try:
-        cls = _REGISTRY[spec.kind]
-    except KeyError:
-        raise ConfigError(f"attack: no stage for kind {spec.kind!r}") from None
-    return cls(spec, signing=signing, rate_hz=rate_hz, seed=seed)
-
-
-def _load_kinds() -> None:
-    # Import the kind modules (each registers itself) on first use.
-    from attacks import (  # noqa: F401
-        bias,
-        delay,
-        drop,
-        flood,
-        node,
-        noise,
-        replay,
-        spoof,
-    )

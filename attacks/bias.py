@@ -11,11 +11,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from attacks.base import FieldAttack, register
+from attacks.base import FieldAttack
 from attacks.spec import AttackSpec
 
 
-@register
 class BiasStage(FieldAttack):
     kind = "bias"
 

@@ -13,11 +13,10 @@ import heapq
 import random
 from typing import Any
 
-from attacks.base import AttackStage, register
+from attacks.base import AttackStage
 from attacks.spec import AttackSpec
 
 
-@register
 class DelayStage(AttackStage):
     kind = "delay"
 

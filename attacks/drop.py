@@ -11,11 +11,10 @@ from __future__ import annotations
 import random
 from typing import Any
 
-from attacks.base import AttackStage, register
+from attacks.base import AttackStage
 from attacks.spec import AttackSpec
 
 
-@register
 class DropStage(AttackStage):
     kind = "drop"
 

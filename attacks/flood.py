@@ -25,7 +25,7 @@ from typing import Any
 
 from agents.errors import ConfigError
 from attacks import mavframe
-from attacks.base import InjectorStage, register
+from attacks.base import InjectorStage
 from attacks.spec import AttackSpec
 from bridge.dialect import mavguard as mavlink
 from bridge.signing import ScenarioTimestamp
@@ -45,7 +45,6 @@ def identity(index: int) -> tuple[int, int, int]:
     return 1 + index % 255, 2 + (index // 255) % 254, (index // 64770) % 256
 
 
-@register
 class FloodStage(InjectorStage):
     kind = "flood"
 

@@ -19,11 +19,10 @@ from numpy.typing import NDArray
 
 from agents.errors import ConfigError
 from attacks import mavframe
-from attacks.base import FieldAttack, register
+from attacks.base import FieldAttack
 from attacks.spec import AXIS_INDEX, AttackSpec
 
 
-@register
 class NodeInboundStage(FieldAttack):
     kind = "node"
 

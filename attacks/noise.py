@@ -10,11 +10,10 @@ from __future__ import annotations
 import random
 from typing import Any
 
-from attacks.base import FieldAttack, register
+from attacks.base import FieldAttack
 from attacks.spec import AttackSpec
 
 
-@register
 class NoiseStage(FieldAttack):
     kind = "noise"
 

@@ -30,8 +30,9 @@ from typing import Any, TextIO
 
 from agents.config import SigningConfig
 from agents.errors import ConfigError
-from attacks.base import AttackStage, build_stage
+from attacks.base import AttackStage
 from attacks.endpoints import Endpoint, open_endpoint, open_zenoh_session
+from attacks.registry import build_stage
 from attacks.spec import AttackSpec, parse_attack_cli
 from bridge.stages import Chain
 

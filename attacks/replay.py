@@ -24,13 +24,12 @@ from collections import deque
 from typing import Any
 
 from attacks import mavframe
-from attacks.base import AttackStage, register
+from attacks.base import AttackStage
 from attacks.spec import AttackSpec
 
 MAX_RECORDED = 100_000
 
 
-@register
 class ReplayStage(AttackStage):
     kind = "replay"
 

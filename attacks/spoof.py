@@ -26,11 +26,10 @@ from typing import Any
 
 from agents.errors import ConfigError
 from attacks import mavframe
-from attacks.base import InjectorStage, register
+from attacks.base import InjectorStage
 from attacks.spec import AttackSpec
 
 
-@register
 class SpoofStage(InjectorStage):
     kind = "spoof"
 

@@ -12,8 +12,8 @@ import dataclasses
 import pytest
 
 from agents.errors import ConfigError
-from attacks.base import build_stage
 from attacks.flood import identity
+from attacks.registry import build_stage
 from attacks.spec import parse_attack_table
 from bridge.inprocess import run_swarm_inprocess
 from bridge.link import Link

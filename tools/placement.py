@@ -34,8 +34,8 @@ def attack_placement(scenario: Scenario) -> Callable[[int], AgentAttacks]:
 
         if not specs:
             return AgentAttacks()
-        from attacks.base import build_stage
         from attacks.node import disturbance_for
+        from attacks.registry import build_stage
 
         outbound: list[Any] = []
         inbound: list[Any] = []

@@ -664,8 +664,8 @@ def _agent_checks(label: str, spec: AttackSpec, swarm: SwarmConfig, signing: Sig
     """What the agents do with ``spec`` at start-up, done once here, so that a spec they
     would refuse fails at load time (before any process starts), not in an agent's log:
     the node attack's disturbance (emulator form), else the frame stage."""
-    from attacks.base import build_stage, is_frame_attack
     from attacks.node import disturbance_for
+    from attacks.registry import build_stage, is_frame_attack
 
     try:
         if is_frame_attack(spec):
