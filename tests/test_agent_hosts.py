@@ -17,7 +17,8 @@ import pytest
 
 from agents.errors import ConfigError
 from bridge import barrier
-from tools.mesh import format_ids, packing
+from tools.agent_ids import format_ids
+from tools.mesh import packing
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -36,7 +37,7 @@ def test_packing_spreads_agents_over_the_cores() -> None:
 
 
 def test_format_ids_round_trips_through_the_agent_command() -> None:
-    from tools.cmd_agent import parse_ids
+    from tools.agent_ids import parse_ids
 
     for ids in ([1], [1, 2, 3], [1, 2, 3, 7], [2, 4, 5, 6, 9]):
         assert parse_ids(format_ids(ids)) == ids

@@ -16,9 +16,10 @@ from typing import Any
 import pytest
 
 from agents.errors import ConfigError
-from tools.battery import expand, load_battery
+from tools.battery import RunSpec, expand, load_battery
 from tools.cli import main
-from tools.sweep import RunSpec, score, summarise
+from tools.sweep import summarise
+from tools.sweep_run import score
 
 
 @pytest.fixture(scope="module")

@@ -18,8 +18,7 @@ from typing import Any
 
 import pytest
 
-from tools import sweep as sweep_mod
-from tools import sweep_cluster
+from tools import sweep_cluster, sweep_run
 from tools.battery import load_battery
 from tools.cli import main
 from tools.mesh import free_tcp_port
@@ -65,7 +64,7 @@ def test_a_worker_lost_mid_battery_costs_only_its_runs() -> None:
     shows exactly that worker's runs released by the worker clean-up and then computed
     by a surviving worker; every run ends with the result of an in-process run."""
     runs = sorted(load_battery("quick").runs, key=lambda r: (r.design_key, r.index))[:8]
-    expected = _without_timings([sweep_mod.run_one(r) for r in runs])
+    expected = _without_timings([sweep_run.run_one(r) for r in runs])
     killed: dict[str, Any] = {}
     with dask_client(ClusterSpec(None, 2)) as client:
         pids = client.run(os.getpid)

@@ -18,7 +18,7 @@ attack family (ramp bias 0.05 m/s, intermittent node 0.5 m/s^2 0.2 s on / 0.8 s 
 every agent a target in turn) the runs isolated, detected, with honest agents named, and
 the detection latency (first decision naming the target minus the start). Every run is
 lockstep in this process (``tools.launcher.run_inprocess``), scored by
-:func:`tools.sweep.score`. Functional figures only (counts, latencies in scenario time).
+:func:`tools.sweep_run.score`. Functional figures only (counts, latencies in scenario time).
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ def run(spec: RunSpec) -> dict[str, Any]:
     from tools.launcher import run_inprocess
     from tools.run_report import build_report
     from tools.scenario import scenario_from_dict
-    from tools.sweep import score
+    from tools.sweep_run import score
 
     scenario = scenario_from_dict(spec.scenario)
     report = build_report(scenario, run_inprocess(scenario), wall_time_s=None)

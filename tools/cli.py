@@ -77,11 +77,12 @@ class _VersionAction(argparse.Action):
 
     def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
                  values: Any, option_string: str | None = None) -> None:
-        print(f"{parser.prog} {_version()}")  # on stdout, as argparse's own version action
+        print(f"{parser.prog} {mavguard_version()}")  # on stdout, as argparse's own version action
         parser.exit()
 
 
-def _version() -> str:
+def mavguard_version() -> str:
+    """The installed mavguard version (``0+checkout`` when run from a checkout)."""
     try:
         from importlib.metadata import version
 

@@ -68,31 +68,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-def parse_ids(text: str) -> list[int]:
-    """``1-3,7`` -> ``[1, 2, 3, 7]`` (sorted, each once); ConfigError on anything else."""
-    from agents.errors import ConfigError
-
-    ids: set[int] = set()
-    for part in text.split(","):
-        part = part.strip()
-        lo, dash, hi = part.partition("-")
-        try:
-            first, last = (int(lo), int(hi)) if dash else (int(part), int(part))
-        except ValueError:
-            raise ConfigError(f"bad agent ids {text!r} (want e.g. 1-3,7)") from None
-        if first < 1 or last < first:
-            raise ConfigError(f"bad agent ids {text!r} (want e.g. 1-3,7)")
-        ids.update(range(first, last + 1))
-    return sorted(ids)
-
-
 def _gcs_services(plan: Any, run_id: str) -> Any:
     """The agent's ground-station services (``--gcs``), AUTOPILOT_VERSION carrying the
     installed mavguard version."""
     from bridge.gcs import GcsServices
-    from tools.cli import _version
+    from tools.cli import mavguard_version
 
-    return GcsServices.for_agent(plan, run_id, _version())
+    return GcsServices.for_agent(plan, run_id, mavguard_version())
 
 
 def _say(line: str) -> None:
@@ -204,6 +186,7 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # does not kill the UAVs
 
     from agents.errors import ConfigError
+    from tools.agent_ids import parse_ids
     from tools.mesh import udp_audience, zenoh_audience
     from tools.placement import attack_placement
     from tools.scenario import load_scenario, overrides

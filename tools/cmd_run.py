@@ -76,7 +76,7 @@ def _join(args: argparse.Namespace, scenario: Any) -> Any:
         raise ConfigError("--only needs --connect EP (a Zenoh router of the run)")
     from bridge.transport.zenoh import check_run_id
     from bridge.transport.zenoh_config import Tls, check_endpoint
-    from tools.cmd_agent import parse_ids
+    from tools.agent_ids import parse_ids
     from tools.mesh import Join
 
     for ep in args.connect:

@@ -109,7 +109,7 @@ class AgentProcess:
 def agent_processes() -> list[AgentProcess]:
     """The launcher's agent processes among this process's children (their command
     lines: ``python -m tools.cli agent ... --ids 1-3 --run-id R --endpoints E``)."""
-    from tools.cmd_agent import parse_ids
+    from tools.agent_ids import parse_ids
 
     me = os.getpid()
     out = []

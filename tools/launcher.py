@@ -36,11 +36,11 @@ from typing import IO, TYPE_CHECKING, Any
 
 from agents.errors import ConfigError
 from bridge.live_merge import LiveMerge
+from tools.agent_ids import format_ids
 from tools.mesh import (
     CLOCK_BOUND_MS,
     GcsRelay,
     Join,
-    format_ids,
     host_log_name,
     join_mesh,
     open_mesh,

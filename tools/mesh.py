@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 from agents.errors import ConfigError
+from tools.agent_ids import format_ids
 from tools.scenario import Scenario
 
 if TYPE_CHECKING:  # the launcher itself never loads the agent core
@@ -260,21 +261,6 @@ class GcsRelay:
         self._thread.join(timeout=1.0)
         if self.sock is not None:
             self.sock.close()
-
-
-def format_ids(ids: Sequence[int]) -> str:
-    """``[1, 2, 3, 7]`` -> ``1-3,7``."""
-    parts = []
-    ids = sorted(ids)
-    start = prev = ids[0]
-    for i in [*ids[1:], None]:
-        if i is not None and i == prev + 1:
-            prev = i
-            continue
-        parts.append(f"{start}" if start == prev else f"{start}-{prev}")
-        if i is not None:
-            start = prev = i
-    return ",".join(parts)
 
 
 def host_log_name(ids: Sequence[int]) -> str:

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from agents.errors import ConfigError
+from tools.agent_ids import format_ids
 
 ANNOUNCE_S = 0.2
 """How often a launcher repeats what it runs until the start."""
@@ -146,11 +147,12 @@ class Rendezvous:
                 for info in others.values():
                     if info.get("sha") != self.sha:
                         raise ConfigError(
-                            f"the launcher of agents {_ids(info['ids'])} runs another scenario "
-                            f"under run id {self.run_id!r} (its text differs from this one's)")
+                            f"the launcher of agents {format_ids(info['ids'])} runs another "
+                            f"scenario under run id {self.run_id!r} (its text differs from this "
+                            "one's)")
                     both = set(info["ids"]) & set(self.ids)
                     if both:
-                        raise ConfigError(f"agents {_ids(sorted(both))} are run by another "
+                        raise ConfigError(f"agents {format_ids(sorted(both))} are run by another "
                                           f"launcher of run {self.run_id!r} too")
                 covered = set(self.ids).union(*(set(v["ids"]) for v in others.values()))
                 if covered >= wanted:
@@ -159,7 +161,7 @@ class Rendezvous:
                 if left <= 0:
                     raise ConfigError(
                         f"run {self.run_id!r}: no launcher for agents "
-                        f"{_ids(sorted(wanted - covered))} after {timeout_s:g} s (--wait)")
+                        f"{format_ids(sorted(wanted - covered))} after {timeout_s:g} s (--wait)")
                 self._cond.wait(min(left, ANNOUNCE_S))
 
     def serve_clock(self) -> None:
@@ -226,9 +228,3 @@ class Rendezvous:
                     entity.undeclare()
                 except Exception:
                     pass
-
-
-def _ids(ids: Sequence[int]) -> str:
-    from tools.mesh import format_ids
-
-    return format_ids(list(ids))

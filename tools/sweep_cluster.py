@@ -2,7 +2,7 @@
 
 :func:`dask_client` opens a client of an existing scheduler (``tcp://HOST:8786``) or of
 a local cluster it starts (``local:N``: N worker processes on 127.0.0.1, one thread
-each, no dashboard); :func:`run_on_cluster` submits the runs (:func:`tools.sweep.run_or_error`,
+each, no dashboard); :func:`run_on_cluster` submits the runs (:func:`tools.sweep_run.run_or_error`,
 in the design order :func:`tools.sweep.run_battery` gives) and collects the results as
 they come, calling the same progress function as the local workers.
 
@@ -29,7 +29,7 @@ from typing import Any
 
 from agents.errors import ConfigError
 from tools.battery import RunSpec
-from tools.sweep import error_result, run_or_error
+from tools.sweep_run import error_result, run_or_error
 
 CLUSTER_HINT = "pip install 'mavguard[cluster]'"
 """How to get the Dask dependencies of ``--cluster``."""
