@@ -28,12 +28,13 @@ from attacks import mavframe
 from attacks.base import InjectorStage
 from attacks.spec import AttackSpec
 from bridge.dialect import mavguard as mavlink
+from bridge.framing import IFLAG_SIGNED, frame_crc, pack_header
 from bridge.signing import ScenarioTimestamp
 
 DEFAULT_PER_TICK = 500
 _HEARTBEAT = mavlink.MAVLink_heartbeat_message
 _HB_ID = mavlink.MAVLINK_MSG_ID_HEARTBEAT
-_HB_EXTRA = bytes((_HEARTBEAT.crc_extra,))
+_HB_EXTRA = int(_HEARTBEAT.crc_extra)
 _HB_PAYLOAD = struct.Struct("<IBBBBB").pack(
     0, mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, 0, mavlink.MAV_STATE_ACTIVE, 3
 ).rstrip(b"\0")
@@ -62,10 +63,9 @@ class FloodStage(InjectorStage):
         """The flood's frame ``index`` (a HEARTBEAT of a new identity)."""
         sysid, compid, link = identity(index)
         signed = self.key is not None
-        body = bytes((mavframe.MAGIC_V2, len(_HB_PAYLOAD), mavframe.IFLAG_SIGNED if signed else 0,
-                      0, index & 0xFF, sysid, compid, _HB_ID & 0xFF, (_HB_ID >> 8) & 0xFF,
-                      _HB_ID >> 16)) + _HB_PAYLOAD
-        frame = body + _CRC.pack(mavframe.crc16(body[1:], _HB_EXTRA))
+        body = pack_header(len(_HB_PAYLOAD), IFLAG_SIGNED if signed else 0, index & 0xFF,
+                           sysid, compid, _HB_ID) + _HB_PAYLOAD
+        frame = body + _CRC.pack(frame_crc(body, _HB_EXTRA))
         if self.key is None:
             return frame
         # a new stream each frame: any timestamp inside the receivers' window is fresh

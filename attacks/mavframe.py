@@ -20,16 +20,22 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 from bridge.dialect import mavguard as mavlink  # includes common.xml
+from bridge.framing import (
+    CRC_LEN,
+    HEADER_LEN,
+    IFLAG_SIGNED,
+    SIGNATURE_LEN,
+    STX,
+    frame_crc,
+    pack_header,
+)
+from bridge.protocol import frame_msgid
 from bridge.signing import MAX_TIMESTAMP as MAX_SIGNING_TIMESTAMP
-from bridge.signing import compute_signature
+from bridge.signing import compute_signature, signature_fields
 
-MAGIC_V2 = 0xFD
 MAGIC_V1 = 0xFE
-HEADER_LEN = 10
+"""The first byte of a MAVLink 1 frame (the MAVLink 2 layout is :mod:`bridge.framing`'s)."""
 HEADER_LEN_V1 = 6
-CRC_LEN = 2
-SIGNATURE_LEN = 13
-IFLAG_SIGNED = 0x01
 LPN_ID = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 LPN = mavlink.MAVLink_local_position_ned_message
 LPN_STRUCT: struct.Struct = LPN.unpacker
@@ -38,18 +44,7 @@ LPN_CRC_EXTRA = LPN.crc_extra
 FIELD_INDEX = {"time_boot_ms": 0, "x": 1, "y": 2, "z": 3, "vx": 4, "vy": 5, "vz": 6}
 _TS = struct.Struct("<Q")
 _CRC = struct.Struct("<H")
-_LPN_EXTRA = bytes((LPN_CRC_EXTRA,))
 _LPN_ID_BYTES = bytes((LPN_ID & 0xFF, (LPN_ID >> 8) & 0xFF, LPN_ID >> 16))
-_MCRF4XX = getattr(mavlink, "mcrf4xx", None)
-
-
-def crc16(data: bytes, extra: bytes) -> int:
-    """MAVLink CRC (CRC-16/MCRF4XX) of ``data`` followed by the CRC_EXTRA byte ``extra``."""
-    if _MCRF4XX is not None:
-        return int(_MCRF4XX(data + extra, 0xFFFF))
-    crc = mavlink.x25crc(data)  # pragma: no cover - fastcrc ships with pymavlink
-    crc.accumulate(extra)
-    return int(crc.crc)
 
 
 def frame_length(data: bytes, offset: int = 0) -> int:
@@ -58,7 +53,7 @@ def frame_length(data: bytes, offset: int = 0) -> int:
     if n < HEADER_LEN_V1:
         return 0
     magic = data[offset]
-    if magic == MAGIC_V2:
+    if magic == STX:
         if n < HEADER_LEN:
             return 0
         length = HEADER_LEN + data[offset + 1] + CRC_LEN
@@ -72,7 +67,7 @@ def frame_length(data: bytes, offset: int = 0) -> int:
 
 def sysid(frame: bytes) -> int:
     """Sender sysid of a v1 or v2 frame (-1 for anything else)."""
-    if len(frame) >= HEADER_LEN and frame[0] == MAGIC_V2:
+    if len(frame) >= HEADER_LEN and frame[0] == STX:
         return frame[5]
     if len(frame) >= HEADER_LEN_V1 and frame[0] == MAGIC_V1:
         return frame[3]
@@ -94,15 +89,13 @@ def split_frames(data: bytes) -> Iterator[bytes]:
 
 def msgid(frame: bytes) -> int:
     """Message id of a v1 or v2 frame (-1 for anything else)."""
-    if len(frame) >= HEADER_LEN and frame[0] == MAGIC_V2:
-        return frame[7] | (frame[8] << 8) | (frame[9] << 16)
     if len(frame) >= HEADER_LEN_V1 and frame[0] == MAGIC_V1:
         return frame[5]
-    return -1
+    return frame_msgid(frame)  # -1 unless a v2 header
 
 
 def is_signed(frame: bytes) -> bool:
-    return len(frame) >= HEADER_LEN and frame[0] == MAGIC_V2 and bool(frame[2] & IFLAG_SIGNED)
+    return len(frame) >= HEADER_LEN and frame[0] == STX and bool(frame[2] & IFLAG_SIGNED)
 
 
 def signature_block(frame: bytes) -> bytes:
@@ -114,7 +107,7 @@ def signing_timestamp(frame: bytes) -> int | None:
     """Signing timestamp (10 us units since 2015) of a signed frame, else None."""
     if not is_signed(frame):
         return None
-    return _TS.unpack(frame[-12:-6] + b"\0\0")[0]
+    return signature_fields(frame)[1]
 
 
 def lpn_fields(frame: bytes) -> list[float] | None:
@@ -128,8 +121,8 @@ def lpn_fields(frame: bytes) -> list[float] | None:
         return None
     magic = frame[0]
     plen = frame[1]
-    if magic == MAGIC_V2:
-        if n < HEADER_LEN or frame[7] != LPN_ID or frame[8] or frame[9]:
+    if magic == STX:
+        if frame_msgid(frame) != LPN_ID:
             return None
         head = HEADER_LEN
         sig = SIGNATURE_LEN if frame[2] & IFLAG_SIGNED else 0
@@ -140,7 +133,7 @@ def lpn_fields(frame: bytes) -> list[float] | None:
     end = head + plen
     if n != end + CRC_LEN + sig:
         return None
-    if crc16(frame[1:end], _LPN_EXTRA) != frame[end] | (frame[end + 1] << 8):
+    if frame_crc(frame[:end], LPN_CRC_EXTRA) != frame[end] | (frame[end + 1] << 8):
         return None
     if plen >= LPN_SIZE:
         return list(LPN_STRUCT.unpack_from(frame, head))
@@ -154,7 +147,7 @@ def encode_lpn_v1(header: bytes, fields: list[float] | tuple[float, ...]) -> byt
     head[1] = len(payload)
     head[5] = LPN_ID
     body = bytes(head) + payload
-    return body + _CRC.pack(crc16(body[1:], _LPN_EXTRA))
+    return body + _CRC.pack(frame_crc(body, LPN_CRC_EXTRA))
 
 
 @dataclass(frozen=True)
@@ -181,14 +174,14 @@ def encode_lpn(header: bytes, fields: list[float] | tuple[float, ...], *, signed
     payload = LPN_STRUCT.pack(int(fields[0]) & 0xFFFFFFFF, *fields[1:7]).rstrip(b"\0") or b"\0"
     flags = header[2]
     flags = (flags | IFLAG_SIGNED) if signed else (flags & ~IFLAG_SIGNED & 0xFF)
-    body = bytes((MAGIC_V2, len(payload), flags)) + header[3:7] + _LPN_ID_BYTES + payload
-    return body + _CRC.pack(crc16(body[1:], _LPN_EXTRA))
+    body = bytes((STX, len(payload), flags)) + header[3:7] + _LPN_ID_BYTES + payload
+    return body + _CRC.pack(frame_crc(body, LPN_CRC_EXTRA))
 
 
 def build_header(*, seq: int, sysid: int, compid: int, signed: bool) -> bytes:
     """A v2 header for LOCAL_POSITION_NED (the length byte is set by :func:`encode_lpn`)."""
-    return bytes((MAGIC_V2, 0, IFLAG_SIGNED if signed else 0, 0, seq & 0xFF, sysid & 0xFF,
-                  compid & 0xFF, LPN_ID & 0xFF, (LPN_ID >> 8) & 0xFF, 0))
+    return pack_header(0, IFLAG_SIGNED if signed else 0, seq & 0xFF, sysid & 0xFF, compid & 0xFF,
+                       LPN_ID)
 
 
 def replace_lpn(frame: bytes, fields: list[float] | tuple[float, ...], *,
@@ -218,7 +211,7 @@ def replace_lpn(frame: bytes, fields: list[float] | tuple[float, ...], *,
         return out
     if key is not None:
         if timestamp is None:  # take the genuine frame's place in its stream
-            link = SigningKey(key.key, frame[-SIGNATURE_LEN])
+            link = SigningKey(key.key, signature_fields(frame)[0])
             return sign(out, link, signing_timestamp(frame) or 0)
         return sign(out, key, timestamp)
     return out + (old_signature if old_signature is not None else signature_block(frame))

@@ -28,6 +28,7 @@ from agents.errors import ConfigError
 from attacks import mavframe
 from attacks.base import InjectorStage
 from attacks.spec import AttackSpec
+from bridge.framing import STX
 
 
 class SpoofStage(InjectorStage):
@@ -58,7 +59,7 @@ class SpoofStage(InjectorStage):
         if fields is None:
             return
         self._last = fields
-        self._compid = frame[6] if frame[0] == mavframe.MAGIC_V2 else frame[4]
+        self._compid = frame[6] if frame[0] == STX else frame[4]
         ts = mavframe.signing_timestamp(frame)
         if ts is not None and ts > self._genuine_ts:
             self._genuine_ts = ts

@@ -22,7 +22,7 @@ from bridge.gcs import GCS_ONLY_MSGIDS
 from bridge.mcap_dispatch import Handler, dispatch_selected
 from bridge.mcap_format import CaptureError
 from bridge.mcap_reader import CaptureContents
-from bridge.protocol import MSGID_TICK, SWARM_WIDE_MSGIDS, uses_frame
+from bridge.protocol import MSGID_TICK, SWARM_WIDE_MSGIDS, frame_msgid, uses_frame
 from bridge.recorder import topic_agent, topic_family
 from bridge.replay_agent import (
     AgentReplayer,
@@ -38,8 +38,6 @@ __all__ = ["capture_monitor_lag", "replay_job"]
 
 _RX, _TX, _STATE, _TRUTH = range(4)
 _KINDS = {"rx": _RX, "tx": _TX, "state": _STATE, "truth": _TRUTH}
-_TICK_ID = MSGID_TICK.to_bytes(3, "little")
-"""Bytes 7-9 (the message id) of a MAVGUARD_TICK frame."""
 
 
 def capture_monitor_lag(info: CaptureContents) -> int:
@@ -131,12 +129,11 @@ def replay_job(
 
         def consume(log_ns: int, data: bytes) -> None:
             # AgentLoop._deliver: barrier markers are recorded but never checked, and
-            # only the frames the step uses are (uses_frame); frame_msgid inlined (a
-            # slice of 3 bytes only when the frame has a full header). The frames not
-            # checked are counted at the end (the channel's count minus the checked).
+            # only the frames the step uses are (uses_frame). The frames not checked
+            # are counted at the end (the channel's count minus the checked).
             if log_ns > now.log_ns:
                 advance(log_ns)
-            if (data[7:10] == _TICK_ID and data[0] == STX) or not uses_frame(
+            if frame_msgid(data) == MSGID_TICK or not uses_frame(
                 data, members, agent.neighbours
             ):
                 return

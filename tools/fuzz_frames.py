@@ -20,8 +20,8 @@ import numpy as np
 from agents.config import SigningConfig
 from bridge import codec
 from bridge.link import Link
-from bridge.protocol import MSGID_TICK, split_frames
-from bridge.signing import MAX_TIMESTAMP, ScenarioTimestamp, attach_signature
+from bridge.protocol import MSGID_TICK, frame_msgid, frame_sysid, split_frames
+from bridge.signing import MAX_TIMESTAMP, ScenarioTimestamp, attach_signature, signature_fields
 
 CLASSES = ("random", "truncated", "bitflip", "garbage_payload", "wrong_length", "mavlink1",
            "wrong_key", "replay", "future", "oversized")
@@ -75,8 +75,7 @@ class Hostile:
             t_ns = k * step
             msg = self._message(target.neighbour, k)
             self._replay.append(replay_link.encode(msg, t_ns))
-        assert all(int.from_bytes(f[-12:-6], "little") < stamp(target.replay_before_ns)
-                   for f in self._replay)
+        assert all(signature_fields(f)[1] < stamp(target.replay_before_ns) for f in self._replay)
         self._makers: dict[str, Callable[[], bytes]] = {
             "random": self._random, "truncated": self._truncated, "bitflip": self._bitflip,
             "garbage_payload": self._garbage_payload, "wrong_length": self._wrong_length,
@@ -145,7 +144,7 @@ class Hostile:
         if rng.random() < 0.5:  # length byte changed, bytes as they were
             return t[:1] + bytes([(t[1] + rng.randint(1, 255)) % 256]) + t[2:]
         # a valid-CRC frame whose payload is longer than its message's
-        msgid = t[7] | (t[8] << 8) | (t[9] << 16)
+        msgid = frame_msgid(t)
         size = codec.dialect.mavlink_map[msgid].unpacker.size
         payload = t[codec.HEADER_LEN:codec.HEADER_LEN + t[1]].ljust(size, b"\0")
         payload = (payload + rng.randbytes(max(1, 255 - size)))[:255]
@@ -153,8 +152,7 @@ class Hostile:
         extra = codec.crc_extra(msgid)
         assert extra is not None
         unsigned += codec.frame_crc(unsigned, extra).to_bytes(2, "little")
-        return attach_signature(unsigned, self.target.link_id, int.from_bytes(t[-12:-6], "little"),
-                                t[-6:])
+        return attach_signature(unsigned, self.target.link_id, signature_fields(t)[1], t[-6:])
 
     def _mavlink1(self) -> bytes:
         rng = self.rng
@@ -209,7 +207,7 @@ class ClassFigures:
 
 def piece_sysid(piece: bytes) -> int:
     """The sysid the runtime files a piece under (0: no v2 header; see ``AgentLoop.pump``)."""
-    return piece[5] if len(piece) >= codec.HEADER_LEN and piece[0] == codec.STX else 0
+    return frame_sysid(piece)
 
 
 class Attacker:

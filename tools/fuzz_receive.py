@@ -75,7 +75,7 @@ ZENOH_DEFAULT_RATE = 10_000.0
 COUNTERS = ("accepted", "bad_crc", "bad_signature", "stale_timestamp", "unsigned",
             "malformed", "own_sysid")
 """The link's counters (``received`` is their sum)."""
-_STATE_ID = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED.to_bytes(3, "little")
+_STATE_ID = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 
 
 def udp_socket_state(port: int) -> tuple[int, int] | None:
@@ -379,11 +379,12 @@ def consume_latency(out_dir: Path, scenario: Scenario, victim: int) -> dict[str,
     byte in a neighbour's ``tx`` count, so hostile frames never enter the figures (the
     runtime's own ``latency_*`` take every state-shaped frame before the checks)."""
     from bridge.mcap_reader import read_capture
+    from bridge.protocol import frame_msgid
 
     sent: dict[bytes, int] = {}
     for n in sorted(neighbours_of(scenario, victim)):
         for msg in read_capture(out_dir / f"uav-{n}.mcap", topics=[f"/uav/{n}/tx"]):
-            if msg.data[7:10] == _STATE_ID:
+            if frame_msgid(msg.data) == _STATE_ID:
                 sent[msg.data] = msg.publish_time_ns
     lat = [msg.publish_time_ns - sent[msg.data]
            for msg in read_capture(out_dir / f"uav-{victim}.mcap", topics=[f"/uav/{victim}/rx"])

@@ -223,9 +223,10 @@ class GcsRelay:
         self.to_gcs = 0
         self.from_gcs = 0
         self.markers_kept = 0
-        from bridge.protocol import MSGID_TICK, split_frames
+        from bridge.protocol import MSGID_TICK, frame_msgid, split_frames
 
-        self._tick_id = MSGID_TICK.to_bytes(3, "little")
+        self._tick_id = MSGID_TICK
+        self._msgid = frame_msgid
         self._split = split_frames
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="gcs-relay", daemon=True)
@@ -240,7 +241,8 @@ class GcsRelay:
                 if self.sock is None or self.address is None:
                     continue
                 frames = self._split(message)
-                kept = [f for f in frames if f[7:10] != self._tick_id or f[:1] != b"\xfd"]
+                msgid, tick_id = self._msgid, self._tick_id
+                kept = [f for f in frames if msgid(f) != tick_id]
                 self.markers_kept += len(frames) - len(kept)
                 if not kept:
                     continue

@@ -24,6 +24,7 @@ from enum import Enum
 from bridge import codec
 from bridge.codec import dialect
 from bridge.framing import pack_header
+from bridge.protocol import frame_msgid
 from bridge.signing import compute_signature
 from tools.audit.wire import AUDITOR_COMPID, AUDITOR_SYSID, Answer, Forge, Target
 
@@ -279,7 +280,7 @@ def zero_truncated(audit: Audit) -> tuple[Outcome, str]:
     """The request with its payload cut after the last non-zero byte (MAVLink 2 senders
     must, receivers must zero-fill): it must be obeyed."""
     raw = audit.forge.unsigned()
-    full = dialect.mavlink_map[raw[7] | raw[8] << 8 | raw[9] << 16].unpacker.size
+    full = dialect.mavlink_map[frame_msgid(raw)].unpacker.size
     link = audit.fresh_link()
     answer = audit.target.ask(audit.forge.sign(raw, link))
     evidence = f"payload {raw[1]} of {full} bytes: {_said(answer)}"
@@ -320,8 +321,8 @@ def bad_lengths(audit: Audit) -> tuple[Outcome, str]:
     cut = audit.target.ask(whole[: len(whole) - 1])
     raw = audit.forge.unsigned()
     payload = raw[codec.HEADER_LEN: codec.HEADER_LEN + raw[1]]
-    over = _frame(raw[7] | raw[8] << 8 | raw[9] << 16, payload.ljust(255, b"\xa5"), seq=1)
-    under = _frame(raw[7] | raw[8] << 8 | raw[9] << 16, b"", seq=2)
+    over = _frame(frame_msgid(raw), payload.ljust(255, b"\xa5"), seq=1)
+    under = _frame(frame_msgid(raw), b"", seq=2)
     big = audit.target.ask(audit.forge.sign(over, link))
     empty = audit.target.ask(audit.forge.sign(under, link))
     outcome, evidence = _judge(audit, [(f"cut to 1..{len(whole) - 1} bytes", cut)],
@@ -337,7 +338,7 @@ def _frame(msgid: int, payload: bytes, *, seq: int) -> bytes:
 
 
 def _crc(body: bytes) -> bytes:
-    extra = codec.crc_extra(body[7] | body[8] << 8 | body[9] << 16)
+    extra = codec.crc_extra(frame_msgid(body))
     assert extra is not None
     return codec.frame_crc(body, extra).to_bytes(2, "little")
 
