@@ -21,7 +21,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
             "connectivity and 2-vertex-connectivity of the graph, existence of a UIO for "
             "every (observer, suspect) pair, chi-square thresholds and monitor warm-up; "
             "warnings for a removal quorum above a node's degree (it can never be removed) "
-            "and for attacks that start before the monitors are ready. "
+            "and for attacks that start before the monitors are ready; then the design "
+            "cross-checked with python-control (ZOH, the whole loop's poles, observability "
+            "and detectability of each filter, the Riccati steady state: agents.analysis). "
             "Exit 0 when feasible, 1 when infeasible, 2 for a bad scenario file."
         ),
     )
@@ -36,6 +38,34 @@ def _emulator_line(em: dict[str, Any]) -> str:
     return (f"  emulator (the monitors keep their model): wind [{wind}] m/s^2, gusts std "
             f"{em['gust_std']:g} m/s^2 tau {em['gust_tau_s']:g} s, max_accel {limit}, "
             f"true alpha {em['true_alpha']:g} beta {em['true_beta']:g}")
+
+
+def _cross_check_lines(cc: dict[str, Any]) -> list[str]:
+    d = cc["discretisation"]
+    lines = [f"  python-control {cc['control']} cross-checks: ZOH |Ad - c2d| {d['ad_error']:.2g}, "
+             f"|Bd - c2d| {d['bd_error']:.2g}"]
+    st = cc["stability"]
+    if st is not None:
+        lines.append(f"    whole-loop poles: margin {st['margin']:.6g} 1/s, spectral radius "
+                     f"{st['spectral_radius']:.6g} (Fax-Murray's differ by "
+                     f"{st['margin_error']:.2g}, {st['radius_error']:.2g})")
+    fl = cc["filters"]
+    if fl:
+        obs = [f for f in fl if "observable" in f]
+        if obs:
+            lines.append(
+                f"    filters: {sum(f['observable'] for f in obs)} of {len(obs)} observable, "
+                f"{sum(f['detectable'] for f in obs)} detectable (control.obsv), "
+                f"{'all agree' if all(f['agrees'] for f in obs) else 'NOT all agree'} with "
+                "the UIO test")
+        solved = [f for f in fl if f["dare"]]
+        if solved:
+            worst = max(f["dare_rel_error"] for f in solved)
+            above = all(f["design_above_dare"] for f in solved)
+            lines.append(f"    Riccati: the design's S within {worst:.2%} of control.dare's "
+                         f"steady state, {'at or above it' if above else 'NOT above it'} "
+                         f"({len(solved)} of {len(fl)} distinct filters)")
+    return lines
 
 
 def _text(name: str, s: dict[str, Any]) -> str:
@@ -69,6 +99,8 @@ def _text(name: str, s: dict[str, Any]) -> str:
             else:
                 parts.append(f"UAV-{sus['suspect']}: UIO exists")
         lines.append(f"  UAV-{obs['observer']}: " + ("; ".join(parts) or "no neighbours"))
+    if "cross_checks" in s:
+        lines.extend(_cross_check_lines(s["cross_checks"]))
     for w in s["warnings"]:
         lines.append(f"  warning: {w}")
     for r in s["reasons"]:
@@ -77,6 +109,7 @@ def _text(name: str, s: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from agents.analysis import cross_checks
     from agents.check import design_summary
     from agents.emulator import emulator_summary
     from agents.errors import ConfigError
@@ -95,6 +128,9 @@ def run(args: argparse.Namespace) -> int:
                 summary["warnings"].append(
                     f"the emulator's true_alpha/true_beta: {true_loop.message} (the "
                     f"monitors' model is stable; the flight is not)")
+        checks = cross_checks(sc.swarm, sc.vehicle, sc.monitor, sc.rate_hz)
+        summary["cross_checks"] = checks
+        summary["warnings"].extend(checks["warnings"])
     except ConfigError as exc:
         print(f"mavguard: error: {exc}", file=sys.stderr)
         return 2
