@@ -33,7 +33,7 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
     deterministically: the sender's tick frames reach the receiver one tick
     late (held back, then queued before the next tick's), so the receiver
     steps on held data exactly as a realtime agent whose neighbour missed
-    the consume deadline (``tools/bench_misses.py``). ``monitor_lag`` as in
+    the consume deadline (``tools/bench/misses.py``). ``monitor_lag`` as in
     :class:`AgentLoop` (default 0 here: lockstep; give
     :data:`REALTIME_MONITOR_LAG` to run the realtime monitor).
     """

@@ -2,7 +2,7 @@
 
 Lockstep results do not depend on the packing: states, decisions, removals, formation
 error and every agent's frame counters are identical for 1, 2, 3 and 6 agents per
-process, over UDP and over Zenoh, signed and not (``tools/bench_packing.py`` runs the
+process, over UDP and over Zenoh, signed and not (``tools/bench/packing.py`` runs the
 whole matrix; the suite runs a part of it).
 """
 

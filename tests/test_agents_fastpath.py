@@ -5,7 +5,7 @@ shortcuts in the Python around the arithmetic, never in the arithmetic itself. T
 tests pin that: the bank's fresh-data path against its general path, the one-pass
 ``classify`` against the list form it replaced, the unrolled kinematic test against its
 loop, and the supervisor's record constructors against the dataclasses'.
-(``python -m tools.golden_supervisor`` checks whole scenarios step by step.)
+(``python -m tools.bench.golden_supervisor`` checks whole scenarios step by step.)
 """
 
 from __future__ import annotations

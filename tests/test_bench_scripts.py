@@ -23,7 +23,7 @@ def _run(*args: str, timeout: float = 120) -> str:
 
 
 def test_bench_misses_runs_one_cell() -> None:
-    out = _run("tools/bench_misses.py", "--seeds", "1", "--rates", "0.01",
+    out = _run("-m", "tools.bench.misses", "--seeds", "1", "--rates", "0.01",
                "--scenarios", "node-attack")
     row = [line.split() for line in out.splitlines() if line.strip().startswith("node-attack")]
     assert len(row) == 1 and row[0][1] == "0.010"
@@ -32,14 +32,14 @@ def test_bench_misses_runs_one_cell() -> None:
 
 @pytest.mark.slow
 def test_bench_paper_runs_one_cell() -> None:
-    out = _run("tools/bench_paper.py", "--scenarios", "hexagon", "--transports", "udp",
+    out = _run("-m", "tools.bench.paper", "--scenarios", "hexagon", "--transports", "udp",
                "--clocks", "lockstep")
     assert "hexagon       udp lockstep   pass" in out
     assert "0 of the cells failed" in out
 
 
 def test_bench_machine_lockstep_runs_small_barriers() -> None:
-    out = _run("tools/bench_machine.py", "--lockstep", "--sizes", "3", "--work-us", "0,50",
+    out = _run("-m", "tools.bench.machine", "--lockstep", "--sizes", "3", "--work-us", "0,50",
                "--fanout", "all,ring", "--ticks", "200", timeout=60)
     rows = [line.split() for line in out.splitlines() if line.split()[:1] == ["3"]]
     assert [(r[1], r[2]) for r in rows] == [("all", "0"), ("all", "50"),

@@ -14,7 +14,7 @@ from bridge.link import Link
 from bridge.replay import replay_capture
 from bridge.schemas import SCHEMAS
 from bridge.signing import ScenarioTimestamp
-from tools.bench_gcs import GCS_SYSID, run_lockstep
+from tools.bench.gcs import GCS_SYSID, run_lockstep
 from tools.scenario import load_scenario, scenario_from_dict, scenario_table
 
 WRITE_TICK = 100  # 2 s, before the attack (4 s)
@@ -30,7 +30,7 @@ def _scenario(duration_s: float = 5.0, signed: bool = False) -> Any:
 
 def _run(scenario: Any, *, services: bool, write: bytes | None = None,
          out: Path | None = None) -> dict[str, Any]:
-    """:func:`tools.bench_gcs.run_lockstep`, the station's ``write`` (a PARAM_SET frame)
+    """:func:`tools.bench.gcs.run_lockstep`, the station's ``write`` (a PARAM_SET frame)
     sent at tick :data:`WRITE_TICK`."""
     return run_lockstep(scenario, services=services, write=write, write_tick=WRITE_TICK,
                         out=out)
@@ -130,7 +130,7 @@ def test_bench_gcs_runs_one_small_cell():
     import subprocess
     import sys
 
-    proc = subprocess.run([sys.executable, "-m", "tools.bench_gcs", "--scenario", "hexagon",
+    proc = subprocess.run([sys.executable, "-m", "tools.bench.gcs", "--scenario", "hexagon",
                            "--duration", "0.5", "--repeats", "1"],
                           cwd=Path(__file__).resolve().parent.parent, capture_output=True,
                           text=True, timeout=120)

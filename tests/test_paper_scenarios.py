@@ -18,7 +18,7 @@ missed data (states later than the monitor lag, or holds that could not be corre
 in time: a badly stalled machine) and then fails its latency or detection checks is
 reported as xfail with the counts; even then nobody but the target may be named and
 every tick must run. The checks are the issue's
-(``tools/acceptance.py``; ``tools/bench_paper.py`` runs the whole scenario x transport x
+(``tools/acceptance.py``; ``tools/bench/paper.py`` runs the whole scenario x transport x
 clock matrix through them).
 """
 

@@ -1,4 +1,4 @@
-"""tools/bench_replay.py still runs (one round on a small capture, end to end included).
+"""tools/bench/replay.py still runs (one round on a small capture, end to end included).
 
 It prints figures; this only checks that it runs on today's code and that its table
 lists every measurement for the tree it was given."""
@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def test_bench_replay_runs_one_round(tmp_path_factory: pytest.TempPathFactory) -> None:
     capture = swarm_run(tmp_path_factory.getbasetemp(), "all-topics", SIGNED_REMOVAL)
     proc = subprocess.run(
-        [sys.executable, "-m", "tools.bench_replay", str(capture / "capture.mcap"),
+        [sys.executable, "-m", "tools.bench.replay", str(capture / "capture.mcap"),
          "--rounds", "1"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     rows = [line.split()[0:2] for line in proc.stdout.splitlines() if " wall " in line]

@@ -1,4 +1,4 @@
-"""tools/bench_zenoh.py still runs end to end (one small round; figures, not a speed test)."""
+"""tools/bench/zenoh.py still runs end to end (one small round; figures, not a speed test)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parent.parent
 @pytest.mark.slow
 def test_bench_zenoh_runs_a_small_round() -> None:
     proc = subprocess.run(
-        [sys.executable, "tools/bench_zenoh.py", "--rounds", "1", "--ticks", "120",
+        [sys.executable, "-m", "tools.bench.zenoh", "--rounds", "1", "--ticks", "120",
          "--agents", "3", "--variants", f"transport:{ROOT},fifo+rt1"],
         cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr

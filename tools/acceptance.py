@@ -1,7 +1,7 @@
 """Acceptance checks of the paper's five built-in scenarios (issue 6), on a ``report.json``.
 
 Used by the test suite (``tests/test_paper_scenarios.py``) and by the full matrix
-benchmark (``tools/bench_paper.py``: five scenarios x two transports x two clocks).
+benchmark (``tools/bench/paper.py``: five scenarios x two transports x two clocks).
 Each check raises ``AssertionError`` with the reason; ``slack_s`` (one tick in
 realtime) widens every time bound.
 

@@ -40,7 +40,7 @@ agent's publishers are declared with ``allowed_destination = Locality.REMOTE``
 (and the sparse subscribers with ``allowed_origin = Locality.REMOTE``) so an
 agent never gets its own frames back.
 
-Receive path (measured with ``tools/bench_zenoh.py``): with the wildcard
+Receive path (measured with ``tools/bench/zenoh.py``): with the wildcard
 subscription (lockstep) samples go into a zenoh ``FifoChannel`` that ``recv``
 drains from the calling thread (``try_recv``), blocking in the channel's
 ``recv()`` when there is nothing yet. Zenoh's threads then never run Python

@@ -10,7 +10,7 @@
    of frames in flight so no socket buffer overflows. Target: >= 20,000
    frames/s. The same between two Zenoh keys (peer sessions on loopback).
 
-Usage: ``python -m tools.bench_attacks [--frames N] [--proxy-frames N]``
+Usage: ``python -m tools.bench.attacks [--frames N] [--proxy-frames N]``
 """
 
 from __future__ import annotations
@@ -111,7 +111,7 @@ def bench_stages(n: int) -> None:
 
 
 def bench_proxy(n: int, window: int) -> None:
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     server = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     server.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
     server.bind(("127.0.0.1", 0))
@@ -165,7 +165,7 @@ def bench_proxy_zenoh(n: int, window: int) -> None:
 
     from attacks.endpoints import zenoh_config_json
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"

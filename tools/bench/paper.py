@@ -10,7 +10,7 @@ inputs (realtime), wall time. The test suite runs a subset of this matrix
 
 Usage::
 
-    python tools/bench_paper.py [--scenarios hexagon,node-attack,...]
+    python -m tools.bench.paper [--scenarios hexagon,node-attack,...]
         [--transports zenoh,udp] [--clocks lockstep,realtime]
 """
 
@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from tools.acceptance import CHECKS, TARGET, slack_s  # noqa: E402
 from tools.launcher import launch

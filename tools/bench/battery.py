@@ -1,6 +1,6 @@
 """Run the full detection battery (tools/battery/full.toml) and print the table.
 
-Usage: ``python tools/bench_battery.py [--battery full] [--jobs N] [--out DIR]``.
+Usage: ``python -m tools.bench.battery [--battery full] [--jobs N] [--out DIR]``.
 Same as ``mavguard sweep --battery full``; prints the wall time and the run count
 (docs/detection.md quotes the output). Roughly 10-15 minutes on 2 cores.
 """

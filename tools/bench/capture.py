@@ -33,7 +33,7 @@ measures; CPU seconds are printed next to wall seconds because on the shared
      InputAssembler, Supervisor.step, the rest.
 4. Raw Recorder write / reader speed.
 
-Usage: ``python -m tools.bench_capture [--scenario node-attack] [--repeat 5] [--processes]
+Usage: ``python -m tools.bench.capture [--scenario node-attack] [--repeat 5] [--processes]
 [--only-processes] [--proc-repeat 16] [--transports udp,zenoh] [--capture CAPTURE]
 [--no-replay]`` (``--capture``: section 3 on that capture, nothing
 recorded; ``--no-replay``: without section 3)

@@ -33,9 +33,9 @@ steady-state speed (scenario seconds per second of the run phase).
 
 Usage::
 
-    python tools/bench_zenoh.py [--variants transport:.,cb,direct,fifo,udp]
+    python -m tools.bench.zenoh [--variants transport:.,cb,direct,fifo,udp]
         [--rounds 3] [--ticks 1500] [--agents 6] [--size 200]
-    python tools/bench_zenoh.py --swarm ../old,. [--rounds 4]
+    python -m tools.bench.zenoh --swarm ../old,. [--rounds 4]
         [--scenario hexagon] [--transport zenoh]
 """
 
@@ -56,7 +56,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 WARMUP = 50
 
 
@@ -306,7 +306,8 @@ def _round(variant: str, args: argparse.Namespace) -> dict[str, float]:
     for opt in _options(variant)[1]:
         if opt in RUNTIMES:
             env["ZENOH_RUNTIME"] = RUNTIMES[opt]
-    procs = [subprocess.Popen([sys.executable, __file__, "--worker", "--variant", variant,
+    procs = [subprocess.Popen([sys.executable, "-m", "tools.bench.zenoh", "--worker",
+                               "--variant", variant,
                                "--sysid", str(i), "--agents", str(args.agents), "--ticks",
                                str(args.ticks), "--size", str(args.size), "--hub", hub,
                                "--run", run], stdout=subprocess.PIPE, env=env)

@@ -1,6 +1,6 @@
 """Benchmark of the monitor bank: design time and per-tick step cost.
 
-Usage: ``python -m tools.bench_monitor [--sizes 6 20 50] [--ticks 2000] [--threads 1]
+Usage: ``python -m tools.bench.monitor [--sizes 6 20 50] [--ticks 2000] [--threads 1]
 [--design-only]``
 
 For each N and graph (cycle, circulant:1,2) it prints the bank design time at UAV-1

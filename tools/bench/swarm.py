@@ -19,8 +19,8 @@ Figures (issue 3, "Performance"):
 
 Usage::
 
-    python tools/bench_swarm.py [--sizes 6,12,24,50] [--rt-duration 5] [--quick]
-    python tools/bench_swarm.py --rt-rates 10,50,200 [--rt-duration 5]
+    python -m tools.bench.swarm [--sizes 6,12,24,50] [--rt-duration 5] [--quick]
+    python -m tools.bench.swarm --rt-rates 10,50,200 [--rt-duration 5]
 
 Every run is a real launch (one OS process per agent); the machine's load
 (other processes) shows in the figures, so run it on a quiet machine.
@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from tools.launcher import launch
 from tools.scenario import load_scenario, overrides  # noqa: E402

@@ -8,7 +8,7 @@ receivers checked and decoded. The issue asks for less than 10 % of an agent-tic
 
 Usage::
 
-    python -m tools.bench_gcs [--scenario node-attack] [--duration 10] [--repeats 5]
+    python -m tools.bench.gcs [--scenario node-attack] [--duration 10] [--repeats 5]
                               [--signing]
 
 Run it on a quiet machine: the CPU figures are the machine's as much as the code's.

@@ -1,6 +1,6 @@
 """Detection under the emulator's realism (SPEC §6): false alarms and the new attack shapes.
 
-Usage: ``python tools/bench_realism.py [--seeds 3] [--free-s 60] [--condition NAME ...]``.
+Usage: ``python -m tools.bench.realism [--seeds 3] [--free-s 60] [--condition NAME ...]``.
 
 Each condition is the battery ``tools/battery/realism.toml`` (hexagon and an 8-agent
 ``circulant:1,2`` swarm at process noise 0.05 m/s^2 / sensor noise 0.01 m) with its

@@ -24,7 +24,7 @@ realtime ``report.json``).
 
 Usage::
 
-    python tools/bench_machine.py [--sizes 6,12,24,50] [--work-us 0,300,1000]
+    python -m tools.bench.machine [--sizes 6,12,24,50] [--work-us 0,300,1000]
                                   [--duration 4] [--rate 50]
 
 Children lower their niceness to -10 when allowed, as realtime agents do. Run
@@ -45,7 +45,7 @@ switches per process-tick. Compare ``W`` with the
 step cost of one agent in one process (``bench_swarm``'s in-process figure,
 about 0.14 ms)::
 
-    python tools/bench_machine.py --lockstep [--sizes 6] [--work-us 0,140,250]
+    python -m tools.bench.machine --lockstep [--sizes 6] [--work-us 0,140,250]
                                   [--fanout all,ring] [--ticks 2000]
 """
 

@@ -3,7 +3,7 @@
 Records every supervisor step (inputs and the exact ``repr`` of its output, floats in
 round-trip form) of in-process lockstep runs of the paper scenarios (node-attack,
 comm-bias, comm-noise, removal, hexagon) and of the realtime-lag emulation (2 % late
-deliveries, monitor lag 6, as ``tools/bench_misses.py``), and compares later code
+deliveries, monitor lag 6, as ``tools/bench/misses.py``), and compares later code
 against that record:
 
 * ``record FILE``: run the scenarios, store inputs and outputs (pickle);
@@ -16,7 +16,7 @@ outcomes, candidates, readiness, decisions, alarms, accusations, graph changes o
 step, and in ``live`` the events), and print the largest relative change of a statistic:
 for a change that moves the last bits of the arithmetic on purpose.
 
-Usage: ``python -m tools.golden_supervisor record|check|live FILE [--quick] [--decisions]``
+Usage: ``python -m tools.bench.golden_supervisor record|check|live FILE [--quick] [--decisions]``
 """
 
 from __future__ import annotations

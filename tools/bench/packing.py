@@ -8,7 +8,7 @@ are identical to the first packing's (issue 15, "Must show").
 
 Usage::
 
-    python -m tools.bench_packing [--scenarios hexagon,node-attack] [--transports udp,zenoh]
+    python -m tools.bench.packing [--scenarios hexagon,node-attack] [--transports udp,zenoh]
                                   [--packings 1,2,3,6] [--signing both|on|off] [--repeats 1]
 
 Run it on a quiet machine: the figures are the machine's as much as the code's.

@@ -13,7 +13,7 @@ the attack-free windows.
 
 Usage::
 
-    python tools/bench_misses.py [--rates 0,0.005,0.01,0.02,0.05] [--seeds 3]
+    python -m tools.bench.misses [--rates 0,0.005,0.01,0.02,0.05] [--seeds 3]
         [--scenarios node-attack,comm-bias,comm-noise,hexagon]
 """
 
@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from agents.formation import swarm_graph  # noqa: E402
 from bridge.protocol import REALTIME_MONITOR_LAG

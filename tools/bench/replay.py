@@ -16,7 +16,7 @@ wall and CPU seconds (this process; ``+w`` the forked worker's CPU from rusage);
 wall and CPU (children rusage) including interpreter start-up and imports. Printed:
 min / median / max over the rounds, and the speed-up over real time of the median wall.
 
-Usage: ``python -m tools.bench_replay CAPTURE... [--tree DIR]... [--rounds 5]``
+Usage: ``python -m tools.bench.replay CAPTURE... [--tree DIR]... [--rounds 5]``
 """
 
 from __future__ import annotations
@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--no-e2e", action="store_true", help="skip the end-to-end runs")
     args = parser.parse_args(argv)
-    trees = [t.resolve() for t in (args.tree or [Path(__file__).resolve().parents[1]])]
+    trees = [t.resolve() for t in (args.tree or [Path(__file__).resolve().parents[2]])]
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}; "
           f"min / median / max of {args.rounds} interleaved rounds")
     with tempfile.TemporaryDirectory(prefix="bench-replay-") as tmp:

@@ -13,7 +13,7 @@ Prints, side by side in one run on this machine:
   agent does (two extra thread hand-offs). Our subscription is a wildcard
   (``uav/*/tx``), which costs Zenoh itself throughput: the extra raw row shows it.
 
-Usage: ``python tools/bench_bridge.py [--quick]``. Not a test: it only prints.
+Usage: ``python -m tools.bench.bridge [--quick]``. Not a test: it only prints.
 """
 
 from __future__ import annotations
