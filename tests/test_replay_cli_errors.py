@@ -88,7 +88,7 @@ def test_publish_port_out_of_range_is_a_config_error(
     uri = f"udp:127.0.0.1:{port}"
     assert _replay(capture, tmp_path, "--rate", "50", "--publish", uri) == 2
     line = _one_error(capsys.readouterr().err)
-    assert "..65535" in line and port in line  # attacks.endpoints.resolve_udp, shared
+    assert "..65535" in line and port in line  # bridge.udp_uri.resolve_udp, shared
     assert not (tmp_path / "report.json").exists()
 
 

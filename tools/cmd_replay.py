@@ -141,7 +141,7 @@ class _Publisher:
         self._sock: socket.socket | None = None
         scheme, _, rest = uri.partition(":")
         if scheme == "udp":
-            from attacks.endpoints import resolve_udp
+            from bridge.udp_uri import resolve_udp
 
             family, self._addr = resolve_udp(uri, "--publish")
             self._sock = socket.socket(family, socket.SOCK_DGRAM)

@@ -254,7 +254,7 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
     packing(mine, agents_per_process)  # a bad value fails before any file
     gcs_addr = None
     if gcs:
-        from attacks.endpoints import resolve_udp
+        from bridge.udp_uri import resolve_udp
 
         gcs_addr = resolve_udp(gcs, "--gcs", socket.AF_INET)[1]  # the relay's socket is IPv4
     fox = None

@@ -139,8 +139,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--accept-unsigned", action="store_true",
                         help="obey unsigned frames (allow_unsigned_callback)")
     args = parser.parse_args(argv)
-    from attacks.endpoints import parse_udp
     from attacks.proxy import signing_from_hex
+    from bridge.udp_uri import parse_udp
 
     try:
         if not args.listen.startswith("udp:"):
