@@ -3,10 +3,10 @@
 ::
 
     [[fault]]
-    kind = "crash"     # crash | hang | silence
+    kind = "crash"     # crash | hang | silence | restart
     agent = 4
     at_s = 3.0
-    duration_s = 1.0   # hang, silence
+    duration_s = 1.0   # hang, silence, restart
 
 Every fault happens at a tick (``at_tick = round(at_s * rate_hz)``), so lockstep runs
 with faults are deterministic, and the host process of the agent carries it out
@@ -22,15 +22,38 @@ with faults are deterministic, and the host process of the agent carries it out
 * ``silence``: for ``duration_s`` the agent's radio is off: it sends nothing and what
   arrives for it is lost (counted ``frames.detail.radio_lost``); its software runs on,
   controlling on the neighbour states it last had.
+* ``restart``: a crash at ``at_tick``, then at the rejoin tick ``end_tick`` a fresh agent
+  with the same sysid takes part again. Alone in its process, the process kills itself
+  as for a crash and the launcher starts a fresh process (``mavguard agent --rejoin``);
+  next to other agents in a host, the host replaces the agent's loop with a fresh one
+  (killing the host would kill its other agents, which no fault asks for). Either way
+  the fresh agent remembers nothing: a new core (its vehicle starts again from its
+  initial state of the scenario, its filters cold), a new link (sequence numbers from
+  0), its onboard log in ``uav-N.rejoined-TICK.mcap`` (the first life's log is kept;
+  its summary ``uav-N.json`` is the fresh one's, ``start_tick`` = the rejoin tick), and
+  it consumes nothing that was sent before it came back (counted ``radio_lost``).
+  Signing timestamps do not go back: they come from scenario time (``bridge.signing.
+  ScenarioTimestamp``, 10 us units, strictly increasing per frame), the fresh agent's
+  first frame is stamped at the rejoin tick, and everything the first life sent was
+  stamped before the crash tick (a tick is >= 100 units at up to 1 kHz, an agent sends
+  a handful of frames per tick), so the neighbours' stream timestamps accept it.
 
 Its neighbours see the faulted agent as silent; the monitors treat the missing data as
-always (docs/design.md), and with ``remove = true`` the swarm may remove it. A removed
-agent stays removed when it comes back. In lockstep the barrier (simulation clockwork, not
-the monitors) follows the plan: the host marker of a hung or silent agent's host says the
-agent passed each tick sending nothing (so nobody waits for its frames, and the host keeps
-the swarm within a tick of it, as the barrier needs), and after a planned crash nobody
-waits for the agent (recorded missing at the crash tick): a run with faults is
-deterministic and every packing gives the same run.
+always (docs/design.md: a neighbour state that is not fresh is not tested, the filters
+that need it restart from the prior at the next fresh tick and warm up again), and with
+``remove = true`` the swarm may remove it. A removed agent stays removed when it comes
+back (its frames are not used by the others; a restarted one does not know it was
+removed, and its own monitor finds its former neighbours silent). In lockstep the
+barrier (simulation clockwork, not the monitors) follows the plan: the host marker of a
+hung or silent agent's host says the agent passed each tick sending nothing (so nobody
+waits for its frames, and the host keeps the swarm within a tick of it, as the barrier
+needs), and after a planned crash nobody waits for the agent (recorded missing at the
+crash tick). A restart's rejoin is a barrier point too: everyone waits at the tick
+before the rejoin tick until the fresh agent says it passed that tick (its host marker,
+sent once its endpoint is open; a fresh process may take seconds to start, so that wait
+has :data:`REJOIN_TIMEOUT_S`), and then nobody sends a frame of the rejoin tick before
+the fresh agent can receive it. A run with faults is deterministic and every packing
+gives the same run.
 """
 
 from __future__ import annotations
@@ -41,7 +64,12 @@ from typing import Any
 
 from agents.errors import ConfigError
 
-KINDS = ("crash", "hang", "silence")
+KINDS = ("crash", "hang", "silence", "restart")
+LASTING = ("hang", "silence", "restart")
+"""The kinds that need ``duration_s``."""
+REJOIN_TIMEOUT_S = 120.0
+"""Lockstep: how long the swarm waits at a restart's rejoin barrier for the fresh agent
+(a fresh process imports and designs its monitors first: seconds on a loaded machine)."""
 _KEYS = frozenset({"kind", "agent", "at_s", "duration_s"})
 
 
@@ -58,7 +86,8 @@ class FaultSpec:
         return int(round(self.at_s * rate_hz))
 
     def end_tick(self, rate_hz: float) -> int:
-        """First tick after the fault (hang, silence); the crash tick for a crash."""
+        """First tick after the fault (hang, silence; a restart's rejoin tick); the crash
+        tick for a crash."""
         return self.at_tick(rate_hz) + int(round(self.duration_s * rate_hz))
 
     def as_dict(self) -> dict[str, Any]:
@@ -69,7 +98,7 @@ class FaultSpec:
 
 
 def parse_fault(table: Mapping[str, Any], *, agents: Sequence[int], duration_s: float,
-                label: str) -> FaultSpec:
+                rate_hz: float, label: str) -> FaultSpec:
     """A :class:`FaultSpec` from a ``[[fault]]`` table; ConfigError naming the bad key."""
     unknown = sorted(set(table) - _KEYS)
     if unknown:
@@ -91,17 +120,23 @@ def parse_fault(table: Mapping[str, Any], *, agents: Sequence[int], duration_s: 
     if kind == "crash":
         if "duration_s" in table:
             raise ConfigError(f"{label}: a crash has no 'duration_s'")
-    elif (not isinstance(length, int | float) or isinstance(length, bool) or length <= 0
-          or at_s + length > duration_s):
-        raise ConfigError(f"{label}: key 'duration_s' must be > 0 and end inside the run "
+    elif "duration_s" not in table:
+        raise ConfigError(f"{label}: a {kind} needs 'duration_s' (how long it lasts, s)")
+    elif (not isinstance(length, int | float) or isinstance(length, bool)
+          or round(length * rate_hz) < 1 or at_s + length > duration_s):
+        raise ConfigError(f"{label}: key 'duration_s' must be at least one tick "
+                          f"({1 / rate_hz:g} s) and end inside the run "
                           f"(at_s + duration_s <= {duration_s:g} s), got {length!r}")
+    elif kind == "restart" and round((at_s + length) * rate_hz) >= round(duration_s * rate_hz):
+        raise ConfigError(f"{label}: a restart must rejoin before the run ends "
+                          f"(at_s + duration_s < {duration_s:g} s), got {at_s + length:g} s")
     return FaultSpec(str(kind), int(agent), float(at_s), float(length))
 
 
 def parse_faults(where: str, tables: Sequence[Mapping[str, Any]], agents: Sequence[int],
                  duration_s: float, rate_hz: float) -> tuple[FaultSpec, ...]:
     """Every ``[[fault]]`` table; faults of one agent must not overlap in ticks."""
-    faults = tuple(parse_fault(t, agents=agents, duration_s=duration_s,
+    faults = tuple(parse_fault(t, agents=agents, duration_s=duration_s, rate_hz=rate_hz,
                                label=f"{where}: [[fault]] #{i}")
                    for i, t in enumerate(tables, start=1))
     by_agent: dict[int, list[FaultSpec]] = {}
@@ -119,10 +154,20 @@ def parse_faults(where: str, tables: Sequence[Mapping[str, Any]], agents: Sequen
 def sending_gaps(faults: Sequence[FaultSpec], rate_hz: float,
                  ticks: int) -> dict[int, list[tuple[int, int]]]:
     """Per agent, the ticks ``[start, end)`` after a planned crash (``AgentLoop.gaps``: the
-    lockstep barrier neither waits for it nor times out there). A hung or silent agent
-    needs none: its host's marker says it passed each tick without sending anything."""
+    lockstep barrier neither waits for it nor times out there): to the end of the run, or
+    for a restart to the tick before its rejoin tick (there everyone waits for the fresh
+    agent, :func:`rejoin_barriers`). A hung or silent agent needs none: its host's marker
+    says it passed each tick without sending anything."""
     gaps: dict[int, list[tuple[int, int]]] = {}
-    for f in faults:
-        if f.kind == "crash":  # hangs and silences: the agent's host covers them
+    for f in faults:  # hangs and silences: the agent's host covers them
+        if f.kind == "crash":
             gaps.setdefault(f.agent, []).append((f.at_tick(rate_hz), ticks))
+        elif f.kind == "restart" and f.at_tick(rate_hz) < f.end_tick(rate_hz) - 1:
+            gaps.setdefault(f.agent, []).append((f.at_tick(rate_hz), f.end_tick(rate_hz) - 1))
     return gaps
+
+
+def rejoin_barriers(faults: Sequence[FaultSpec], rate_hz: float) -> frozenset[int]:
+    """The ticks at which the lockstep swarm waits for a restarted agent to be back (the
+    tick before each rejoin tick; :data:`REJOIN_TIMEOUT_S`)."""
+    return frozenset(f.end_tick(rate_hz) - 1 for f in faults if f.kind == "restart")

@@ -32,7 +32,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Protocol
 
 from bridge import barrier
-from bridge.faults import FaultSpec, sending_gaps
+from bridge.faults import REJOIN_TIMEOUT_S, FaultSpec, rejoin_barriers, sending_gaps
 from bridge.runtime import AgentLoop, StopFlag
 
 SLICE_S = 0.05
@@ -102,8 +102,11 @@ class _Faults:
 
     def __init__(self, faults: Sequence[FaultSpec], rate_hz: float) -> None:
         self.starts: dict[int, list[FaultSpec]] = {}
+        self.rejoins: dict[int, list[int]] = {}  # rejoin tick -> agents restarted then
         for f in faults:
             self.starts.setdefault(f.at_tick(rate_hz), []).append(f)
+            if f.kind == "restart":
+                self.rejoins.setdefault(f.end_tick(rate_hz), []).append(f.agent)
         self.rate_hz = rate_hz
         self.hung: dict[int, int] = {}  # agent -> first tick after the hang
         self.silent: dict[int, int] = {}  # agent -> first tick after the silence
@@ -114,8 +117,15 @@ class _Faults:
         """Whether any fault is planned for these agents at all."""
         return bool(self.starts)
 
-    def begin(self, tick: int, by_id: Mapping[int, AgentLoop]) -> None:
-        """Faults that start or end at ``tick``: crashes, hangs (then the catch-up)."""
+    def begin(self, tick: int, by_id: dict[int, AgentLoop],
+              restart: Callable[[AgentLoop, int], AgentLoop] | None = None) -> None:
+        """Faults that start or end at ``tick``: crashes, hangs (then the catch-up),
+        restarts (a hosted agent's fresh loop from ``restart(old, rejoin tick)`` takes its
+        place in ``by_id`` a tick before it takes part, to pump what the others send it
+        for its first tick, as a fresh process does once it said it is back)."""
+        if restart is not None:
+            for agent in self.rejoins.get(tick, ()):
+                self.crashed.discard(agent)
         for agent, end in list(self.silent.items()):
             if tick >= end:
                 del self.silent[agent]
@@ -126,7 +136,7 @@ class _Faults:
                 for missed in range(loop.ticks_done, tick):
                     loop.consume_and_step(missed)
         for f in self.starts.get(tick, ()):
-            if f.kind == "crash":
+            if f.kind in ("crash", "restart"):
                 if len(by_id) == 1:  # a process of its own dies as a process does
                     os.kill(os.getpid(), signal.SIGKILL)
                 self.crashed.add(f.agent)
@@ -135,6 +145,10 @@ class _Faults:
                 self.hung[f.agent] = f.end_tick(self.rate_hz)
             else:
                 self.silent[f.agent] = f.end_tick(self.rate_hz)
+        if restart is not None:
+            for agent in self.rejoins.get(tick + 1, ()):
+                if agent in self.crashed:
+                    by_id[agent] = restart(by_id[agent], tick + 1)
 
     def sending(self, agent: int) -> bool:
         return agent not in self.crashed and agent not in self.hung and agent not in self.silent
@@ -146,6 +160,7 @@ class _Faults:
 def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
              key: bytes = b"", recipients: Mapping[int, tuple[int, ...]] | None = None,
              faults: Sequence[FaultSpec] = (),
+             restart: Callable[[AgentLoop, int], AgentLoop] | None = None, start: int = 0,
              stop: StopFlag | None = None,
              progress: Callable[[int], None] | None = None, progress_every: int = 0,
              alive: Callable[[], bool] | None = None) -> int:
@@ -154,7 +169,10 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     ``host`` is this host's index (in its markers), ``key`` the swarm's signing key (host
     markers carry an HMAC when it is set), ``recipients`` what each agent's frames reach
     when the transport decides it (Zenoh subscriptions) rather than the agent, ``faults``
-    the planned faults of the hosted agents (:mod:`bridge.faults`).
+    the planned faults of the hosted agents (:mod:`bridge.faults`), ``restart(old, tick)``
+    the fresh loop of a hosted agent restarted at ``tick`` (it takes the old one's place in
+    ``loops``), ``start`` the first tick (a restarted agent's process: ``loops`` were
+    built to start there; in lockstep the host first says they passed ``start - 1``).
     """
     if not loops:
         return 0
@@ -163,10 +181,30 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     realtime = clock.realtime
     by_id = {loop.id: loop for loop in loops}
     planned = _Faults([f for f in faults if f.agent in by_id], plan.rate_hz)
+    barriers: frozenset[int] = frozenset()
     if faults and not realtime:
         gaps = sending_gaps(faults, plan.rate_hz, plan.ticks)
+        barriers = rejoin_barriers(faults, plan.rate_hz)
         for loop in loops:
             loop.gaps = {a: g for a, g in gaps.items() if a != loop.id}
+    loops = list(loops)
+    replace = None
+    if planned.rejoins and restart is not None:
+        make = restart
+
+        def replace(old: AgentLoop, tick: int) -> AgentLoop:
+            fresh = make(old, tick)
+            fresh.gaps, fresh.hosted = old.gaps, old.hosted
+            fresh.cpu_at_start, fresh.switches_at_start = old.cpu_at_start, old.switches_at_start
+            loops[loops.index(old)] = fresh
+            return fresh
+    rejoin_ns = int(REJOIN_TIMEOUT_S * 1e9)
+    announce = b""
+    if start and not realtime:  # a fresh process: the swarm waits for it at start - 1
+        own = barrier.HostMarker(host, start - 1, tuple(barrier.AgentMark(loop.id, False, ())
+                                                        for loop in loops))
+        announce = barrier.encode(own, key)
+        io.send_marker(announce)
     timeout_ns = int(plan.lockstep_timeout_s * 1e9)
     resend_ns = min(timeout_ns // 4, 250_000_000)
     grace_ns = plan.period_ns // 4
@@ -178,14 +216,14 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     everyone = list(loops)
     rejected = 0
     ticks_done = 0
-    for tick in range(plan.ticks):
+    for tick in range(start, plan.ticks):
         if stop is not None and stop.is_set():
             break
         if alive is not None and tick % plan.rate_hz == 0 and tick and not alive():
             break
         late = clock.wait_tick(tick)
         if planned.any:
-            planned.begin(tick, by_id)
+            planned.begin(tick, by_id, replace)
         if planned.any:
             sending = [loop for loop in loops if planned.sending(loop.id)]
             stepping = [loop for loop in loops if planned.stepping(loop.id)]
@@ -219,6 +257,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
             else sending
         pending = {loop.id for loop in waiting if loop.waiting_for(tick)}
         resent = False
+        limit_ns = rejoin_ns if tick in barriers else timeout_ns
         while pending:
             now = clock.wall_ns()
             if deadline is not None:
@@ -226,7 +265,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
                     break
                 wait_s = min(SLICE_S, (deadline - now) / 1e9)
             else:
-                if now - started >= timeout_ns:
+                if now - started >= limit_ns:
                     for agent in sorted(pending):
                         loop = by_id[agent]
                         loop.give_up_on(loop.waiting_for(tick), tick)
@@ -237,10 +276,12 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
                         by_id[agent].send_marker(tick)
                         by_id[agent].counters.marker_resends += 1
                     io.send_marker(marker_bytes)
+                    if announce and tick == start:
+                        io.send_marker(announce)
                     resent = True
                 if stop is not None and stop.is_set():
                     break
-                wait_s = min(SLICE_S, (timeout_ns - (now - started)) / 1e9)
+                wait_s = min(SLICE_S, (limit_ns - (now - started)) / 1e9)
             ready, markers = io.poll(wait_s)
             touched = set(ready)
             for agent in ready:
@@ -260,6 +301,8 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
         for loop in stepping:
             if loop.id in planned.silent:
                 loop.drop_received(tick)
+            elif tick and tick == loop.start_tick:  # a fresh agent: nothing sent before it
+                loop.drop_received(tick - 1)
             loop.consume_and_step(tick)
         ticks_done = tick + 1
         if progress is not None and progress_every and ticks_done % progress_every == 0:

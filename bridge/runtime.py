@@ -230,7 +230,8 @@ class AgentLoop:
     def __init__(self, plan: AgentPlan, *, transport: Transport, clock: Clock,
                  attacks: AgentAttacks | None = None, recorder: Any | None = None,
                  audience: Callable[[Sequence[int], bool], None] | None = None,
-                 monitor_lag: int | None = None, gcs: GcsServices | None = None) -> None:
+                 monitor_lag: int | None = None, gcs: GcsServices | None = None,
+                 start_tick: int = 0) -> None:
         self.plan = plan
         self.gcs = gcs
         """Ground-station services (``--gcs``): their telemetry and answers go out with
@@ -296,8 +297,13 @@ class AgentLoop:
         self.removals: list[dict[str, Any]] = []
         self.missing: list[dict[str, Any]] = []
         self.truth: list[list[float]] = [self._vec(self.core.truth)]
+        """The emulator's state at each tick from :attr:`start_tick` on."""
+        self.start_tick = start_tick
+        """The first tick this agent steps: 0, or a ``restart`` fault's rejoin tick (a fresh
+        agent, :mod:`bridge.faults`: its core starts there from the initial state)."""
+        self.core.tick = start_tick
         self.ready_tick: int | None = None
-        self.ticks_done = 0
+        self.ticks_done = start_tick
         self.cpu_at_start: float | None = None
         """Process CPU seconds when the first tick started (set by :func:`bridge.host.run_host`)."""
         self.switches_at_start: tuple[int, int] | None = None
@@ -306,7 +312,7 @@ class AgentLoop:
         """Scheduling niceness the agent ran at (set by the agent process in realtime)."""
         self.cpu: int | None = None
         """The core a lockstep agent process is pinned to (None: not pinned)."""
-        self.now_tick = 0
+        self.now_tick = start_tick
         self._arrived: dict[bytes, int] = {}
         """Realtime: state frames pumped but not yet checked -> their latency, ns."""
         self.gaps: dict[int, list[tuple[int, int]]] = {}
@@ -850,6 +856,7 @@ class AgentLoop:
             "scenario": self.plan.scenario_name,
             "ticks": ticks,
             "ticks_planned": self.plan.ticks,
+            "start_tick": self.start_tick,
             "rate_hz": self.plan.rate_hz,
             "frames": frames,
             "frames_from": {str(k): v for k, v in sorted(self.frames_from.items())},

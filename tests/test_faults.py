@@ -114,7 +114,13 @@ def test_an_unplanned_kill_leaves_the_survivors_flying(tmp_path: Path) -> None:
 FAULTS = (SCENARIO.replace('name = "hex-kill"', 'name = "hex-faults"')
           .replace("duration_s = 12.0", "duration_s = 8.0")
           .replace('clock = "realtime"', 'clock = "lockstep"')
-          .replace("[monitor]\nremove = true\n", "") + """
+          .replace("[monitor]\nremove = true\n", "[signing]\nenabled = true\n") + """
+[[fault]]
+kind = "restart"
+agent = 6
+at_s = 0.8
+duration_s = 0.1
+
 [[fault]]
 kind = "hang"
 agent = 2
@@ -151,21 +157,36 @@ def _run_faults(tmp_path: Path, per_process: int) -> tuple[dict, dict[int, dict]
 
 @pytest.mark.slow
 def test_planned_faults_are_deterministic_whatever_the_packing(tmp_path: Path) -> None:
-    """A hang, a radio silence and a crash from the scenario's [[fault]] tables, lockstep:
-    no barrier timeout (the barrier knows the plan), the same run for every packing; the
-    crash kills a process of its own (its records die with it) and stops a hosted one."""
+    """A restart, a hang, a radio silence and a crash from the scenario's [[fault]] tables,
+    lockstep, signed: no barrier timeout (the barrier knows the plan), the same run for
+    every packing; the crash kills a process of its own (its records die with it) and
+    stops a hosted one; the restart is a fresh process (alone) or a fresh loop (hosted)
+    that rejoins at its tick and is used again by its neighbours (its signing timestamps
+    did not go back)."""
     alone, alone_agents = _run_faults(tmp_path, 1)
     hosted, hosted_agents = _run_faults(tmp_path, 3)
     for report in (alone, hosted):
         assert report["complete"] and report["problems"] == []
         assert report["runtime"]["barrier_timeouts"] == 0
         kinds = {(f["kind"], tuple(f["agents"])): f for f in report["faults"]}
-        assert set(kinds) == {("hang", (2,)), ("silence", (5,)), ("crash", (4,))}
+        assert set(kinds) == {("restart", (6,)), ("hang", (2,)), ("silence", (5,)),
+                              ("crash", (4,))}
         assert all(f["planned"] for f in report["faults"])
         # the neighbours of the hung agent name it from missing data
         assert kinds[("hang", (2,))]["named_by"] == [1, 3]
+        # the restarted agent is back before it was named: used again to the end
+        restart = kinds[("restart", (6,))]
+        assert restart["rejoined_s"] == 0.9 and restart["removed_s"] is None
+        assert report["frames"]["detail"]["stale_timestamp"] == 0
+        assert report["frames"]["detail"]["bad_signature"] == 0
+    assert alone["faults"][0]["status"] == -signal.SIGKILL  # its first process died
+    assert (tmp_path / "k1" / "uav-6.rejoined-45.mcap").exists()
     assert 4 not in alone_agents and hosted_agents[4]["crashed_tick"] == 250
     assert hosted_agents[5]["frames"]["radio_lost"] > 0
+    ticks = alone["runtime"]["ticks_planned"]
+    for agents in (alone_agents, hosted_agents):
+        assert agents[6]["start_tick"] == 45 and len(agents[6]["truth"]) == ticks - 45 + 1
+        assert agents[1]["last_state_tick"]["6"] == ticks - 1
     survivors = [1, 2, 3, 5, 6]
     for i in survivors:  # the crashed agent's own records aside, the same run
         for key in ("truth", "decisions", "alarms", "removals", "missing"):

@@ -10,6 +10,11 @@ agent's first tick together and can show progress):
   and ``done K`` at the end, after its onboard log is closed and its summary
   ``DIR/uav-N.json`` written.
 
+``--rejoin TICK`` (a ``restart`` fault, :mod:`bridge.faults`): the process is the fresh
+agent that the launcher starts after the first one died; it starts at ``TICK`` (realtime:
+at the first tick it can still make once it has ``go``, if that is later) and writes its
+onboard log to ``uav-N.rejoined-TICK.mcap``.
+
 SIGTERM / SIGINT: the current tick finishes, the onboard MCAP log is
 finished, the summary written, exit 0 (130 when interrupted before the run).
 End of stdin (the launcher went away) ends the run at the next check.
@@ -63,6 +68,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--no-record", action="store_true", help="do not write the onboard log")
     p.add_argument("--gcs", action="store_true",
                    help="serve a ground station (telemetry, parameters, commands; bridge.gcs)")
+    p.add_argument("--rejoin", type=int, default=None, metavar="TICK",
+                   help="(a restart fault) the fresh agent of a restarted process, "
+                        "starting at this tick; one agent only")
     p.add_argument("--no-handshake", action="store_true",
                    help="start at once instead of waiting for `go` on stdin")
     return p
@@ -238,31 +246,50 @@ def run(args: argparse.Namespace) -> int:
 
         place = attack_placement(scenario)
         toml_text = scenario.toml()
-        for agent_id in ids:
+
+        def build(agent_id: int, start_tick: int = 0) -> Any:
+            """Agent ``agent_id``'s loop (and its recorder), fresh from ``start_tick``."""
             plan = AgentPlan.from_scenario(scenario, agent_id)
             transport = io.endpoints[agent_id]
             if not args.no_record:
-                recorders[agent_id] = Recorder(
-                    out / f"uav-{agent_id}.mcap",
+                log = (f"uav-{agent_id}.mcap" if not start_tick
+                       else f"uav-{agent_id}.rejoined-{start_tick}.mcap")
+                recorders[agent_id] = rec = Recorder(
+                    out / log,
                     metadata=capture_metadata(scenario.name, toml_text,
                                               {"run_id": args.run_id, "agent": str(agent_id),
                                                "transport": scenario.transport,
                                                "clock": scenario.clock,
                                                "monitor_lag": str(
                                                    monitor_lag_for(scenario.clock))}))
-            if agent_id in recorders:
-                recorders[agent_id].on_write_error(
+                rec.on_write_error(
                     lambda why, a=agent_id: print(f"agent {a}: onboard log stopped ({why}); "
                                                   "flying on without it", file=sys.stderr,
                                                   flush=True))
-            loops.append(AgentLoop(
+            return AgentLoop(
                 plan, transport=transport, clock=make_clock("lockstep", plan.period_ns),
                 attacks=place(agent_id), recorder=recorders.get(agent_id),
                 audience=(udp_audience(transport, agent_id, args.endpoints,
                                        scenario.swarm.agents)
                           or zenoh_audience(transport)),
                 monitor_lag=monitor_lag_for(scenario.clock),
-                gcs=_gcs_services(plan, args.run_id) if args.gcs else None))
+                gcs=_gcs_services(plan, args.run_id) if args.gcs else None,
+                start_tick=start_tick)
+
+        def restart(old: Any, tick: int) -> Any:
+            """A hosted agent's ``restart`` fault: its log finished, a fresh loop."""
+            rec = recorders.pop(old.id, None)
+            if rec is not None:
+                rec.close()
+            fresh = build(old.id, tick)
+            fresh.clock, fresh.niceness, fresh.cpu = old.clock, old.niceness, old.cpu
+            loops[loops.index(old)] = fresh
+            return fresh
+
+        rejoin = args.rejoin
+        if rejoin is not None and (len(ids) != 1 or not 0 < rejoin < scenario.ticks):
+            raise ConfigError(f"--rejoin needs one agent and a tick of 1..{scenario.ticks - 1}")
+        loops.extend(build(agent_id, rejoin or 0) for agent_id in ids)
         t_peers = time.perf_counter()
         wait_for_peers = getattr(io, "wait_for_peers", None)
         if wait_for_peers is not None:  # zenoh: the mesh is up before we say ready
@@ -283,7 +310,16 @@ def run(args: argparse.Namespace) -> int:
             epoch = _wait_go(stop)
         if epoch is None:
             return 130 if stop.is_set() else 1
-        clock = make_clock(scenario.clock, loops[0].plan.period_ns, epoch)
+        period_ns = loops[0].plan.period_ns
+        if rejoin is not None and scenario.clock == "realtime":
+            # a realtime rejoin starts at the first tick still ahead (the start took longer)
+            rejoin = max(rejoin, (time.time_ns() - epoch) // period_ns + 1)
+            if rejoin >= scenario.ticks:
+                print(f"{name}: started too late to rejoin", file=sys.stderr, flush=True)
+                return 1
+            (fresh,) = loops
+            fresh.start_tick = fresh.ticks_done = fresh.now_tick = fresh.core.tick = rejoin
+        clock = make_clock(scenario.clock, period_ns, epoch)
         niceness = cpu = None
         if scenario.clock == "realtime":
             niceness = _raise_priority()
@@ -297,7 +333,8 @@ def run(args: argparse.Namespace) -> int:
         started = time.perf_counter()
         ticks = run_host(loops, io, host=host,
                          key=scenario.signing.key if scenario.signing.enabled else b"",
-                         recipients=recipients, faults=scenario.faults, stop=stop,
+                         recipients=recipients, faults=scenario.faults,
+                         restart=restart, start=rejoin or 0, stop=stop,
                          progress=lambda k: _say(f"tick {k}"),
                          progress_every=scenario.rate_hz,
                          alive=None if args.no_handshake else _stdin_open)

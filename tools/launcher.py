@@ -6,9 +6,12 @@ connects to), gives the run a unique ``run_id`` (parallel runs never share a
 key space or a port), starts ``python -m tools.cli agent ...`` per agent,
 starts them together (``ready`` / ``go EPOCH`` handshake), shows progress on
 a terminal, waits, merges the onboard logs into ``DIR/capture.mcap`` and
-writes ``DIR/report.json`` (SPEC §4). On Ctrl-C or a crashed agent every child
-it started is stopped by PID (SIGTERM, then SIGKILL after a grace period) and
-what exists is still merged and reported.
+writes ``DIR/report.json`` (SPEC §4). A host process that dies mid-run does not end
+it (the others fly on; a planned ``restart`` fault of an agent alone in its process is
+a process death too, after which the launcher starts its fresh process, ``mavguard
+agent --rejoin TICK``, and hands it the run's epoch). On Ctrl-C every child it started
+is stopped by PID (SIGTERM, then SIGKILL after a grace period) and what exists is still
+merged and reported.
 
 Its parts live by job: :mod:`tools.placement` (which attack stage sits where),
 :mod:`tools.mesh` (endpoints, packing, several launchers, the ground-station relay),
@@ -152,6 +155,11 @@ class _Child:
     tick: int = 0
     done: bool = False
     returncode: int | None = None
+    started: bool = False
+    """It was sent ``go``."""
+    rejoin: int | None = None
+    """The tick a restarted agent's fresh process starts at (a ``restart`` fault)."""
+    host: int = 0
 
     @property
     def name(self) -> str:
@@ -278,8 +286,15 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
     timing: dict[str, float] = {}
     faults: list[dict[str, Any]] = []
     planned_crashes = {f.agent for f in scenario.faults if f.kind == "crash"}
+    restarts: dict[int, list[int]] = {}
+    """Agent -> the rejoin ticks of its restart faults, in order."""
+    for f in sorted(scenario.faults, key=lambda f: f.at_s):
+        if f.kind == "restart":
+            restarts.setdefault(f.agent, []).append(f.end_tick(scenario.rate_hz))
     planned_deaths: dict[int, dict[str, Any]] = {}
     """Agents whose planned crash the launcher saw as a process death: agent -> what it saw."""
+    planned_exits: list[_Child] = []
+    """The processes that died of a planned crash or restart (not a problem of the run)."""
     status = 0
     groups = packing(mine, agents_per_process)
     timing["processes"] = len(groups)
@@ -300,7 +315,7 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
             launcher_info["launchers"] = [format_ids(ids) for ids in sorted(launchers)]  # type: ignore[index]
             if rdv.leader:
                 rdv.serve_clock()
-        for host, ids in enumerate(groups):
+        def start_child(host: int, ids: tuple[int, ...], rejoin: int | None = None) -> _Child:
             cmd = [sys.executable, "-m", "tools.cli", "agent", "--scenario", str(scenario_file),
                    "--ids", format_ids(ids), "--host", str(ids[0] - 1), "--slot", str(host),
                    "--out", str(out),
@@ -313,14 +328,28 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
                 cmd.append("--no-record")
             if gcs_addr is not None:
                 cmd.append("--gcs")
-            log = open(out / "logs" / host_log_name(ids), "wb")  # noqa: SIM115
+            name = host_log_name(ids)
+            if rejoin is not None:
+                cmd += ["--rejoin", str(rejoin)]
+                name = name.replace(".log", f".rejoined-{rejoin}.log")
+            log = open(out / "logs" / name, "wb")  # noqa: SIM115
             proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                     stderr=log, cwd=_project_root(),
                                     env=_child_env(join.auth if join is not None else None))
-            child = _Child(ids, proc, log)
+            child = _Child(ids, proc, log, rejoin=rejoin, host=host)
             children.append(child)
             os.set_blocking(proc.stdout.fileno(), False)  # type: ignore[union-attr]
             sel.register(proc.stdout, selectors.EVENT_READ, child)  # type: ignore[arg-type]
+            return child
+
+        def go(child: _Child) -> None:
+            assert child.proc.stdin is not None
+            child.proc.stdin.write(f"go {epoch}\n".encode())
+            child.proc.stdin.flush()
+            child.started = True
+
+        for host, ids in enumerate(groups):
+            start_child(host, ids)
 
         def read_child(child: _Child) -> bool:
             """Take what the child printed; False at end of its output."""
@@ -396,25 +425,34 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
             if offset is None and rdv.leader:  # the reference clock of the run
                 launcher_info.update(clock_offset_ms=0.0, clock_rtt_ms=0.0)  # type: ignore[union-attr]
             timing["startup_s"] = time.perf_counter() - started
-        if record:  # capture.mcap is merged while the agents fly, on the CPU they leave idle
+        if record and not restarts:  # capture.mcap is merged while the agents fly, on the
+            # CPU they leave idle (a restarted agent's fresh log is not known yet: at the end)
             live = LiveMerge([out / f"uav-{i}.mcap" for i in mine],
                              out / "capture.mcap", metadata=lambda: merge_metadata(scenario),
                              scene=scene_config_of(scenario) if scene else None)
         for c in children:
-            assert c.proc.stdin is not None
-            c.proc.stdin.write(f"go {epoch}\n".encode())
-            c.proc.stdin.flush()
+            go(c)
         total = scenario.ticks
         last_shown = -1
         while not all(c.returncode is not None for c in children):
             pump(0.1)
             for c in check_exits():  # a host died mid-run: the others fly on
                 fault = _death_fault(c, scenario, epoch)
-                if set(c.agent_ids) <= planned_crashes:  # a [[fault]] crash: it killed itself
-                    planned_deaths.update(dict.fromkeys(c.agent_ids, fault))
+                ids = c.agent_ids
+                # a restart fault of an agent alone in its process: it killed itself
+                rejoin = next((t for t in restarts.get(ids[0], ()) if t > (c.rejoin or 0)),
+                              None) if len(ids) == 1 and c.returncode == -signal.SIGKILL else None
+                if set(ids) <= planned_crashes or rejoin is not None:  # a planned death
+                    planned_deaths.update(dict.fromkeys(ids, fault))
+                    planned_exits.append(c)
+                    if rejoin is not None:  # its fresh process
+                        start_child(c.host, ids, rejoin)
                 else:
                     problems.extend(_AgentFailed([c]).describe())
                     faults.append(fault)
+            for c in children:
+                if c.ready and not c.started and c.returncode is None:
+                    go(c)
             if show:
                 flying = [c.tick for c in children if c.returncode is None or c.done]
                 done = min(flying) if flying else 0
@@ -459,8 +497,7 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
     wall = time.perf_counter() - started
     died = {a for f in faults for a in f["agents"]} | set(planned_deaths)
     for c in children:
-        if (c.returncode not in (0, None) and status == 0
-                and not set(c.agent_ids) <= planned_crashes):
+        if c.returncode not in (0, None) and status == 0 and c not in planned_exits:
             status = 1
             if not died & set(c.agent_ids):
                 problems.append(f"{c.name} exited with status {c.returncode}")

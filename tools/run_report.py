@@ -222,13 +222,18 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
     ids = sorted(summaries)
     errors: list[float] = []
     if ids:
-        horizon = min(len(summaries[i]["truth"]) for i in ids)
-        have = np.array([summaries[i]["truth"][:horizon] for i in ids])  # (M, T+1, n)
-        truth = np.full((scenario.swarm.agents, *have.shape[1:]), np.nan)  # (N, T+1, n)
-        truth[np.asarray(ids) - 1] = have  # agents without a summary (dead) stay NaN, unused
+        # a restarted agent's summary is its fresh life's, from its start tick on: NaN
+        # (not in the formation) before it
+        starts = {i: int(summaries[i].get("start_tick") or 0) for i in ids}
+        horizon = min(starts[i] + len(summaries[i]["truth"]) for i in ids)
+        width = len(summaries[ids[0]]["truth"][0])
+        truth = np.full((scenario.swarm.agents, horizon, width), np.nan)  # (N, T+1, n)
+        for i in ids:  # agents without a summary (dead) stay NaN, unused
+            rows = summaries[i]["truth"][:horizon - starts[i]]
+            truth[i - 1, starts[i]:starts[i] + len(rows)] = rows
         for t in range(horizon):
-            active = [i for i in ids if not (i in first_removal
-                                              and first_removal[i]["tick"] < t)]
+            active = [i for i in ids if starts[i] <= t and not (
+                i in first_removal and first_removal[i]["tick"] < t)]
             errors.append(formation_error(truth[:, t, 0::2], offsets, active))
     fe: dict[str, Any] = {
         "final": errors[-1] if errors else None,
@@ -329,7 +334,7 @@ def _fault_row(fault: dict[str, Any], report: Mapping[str, Any],
     """A fault of ``report.json``: what, which agents, when planned (``at_s``) and noticed
     by the launcher, the newest state of it any survivor got (``last_frame_s``), when a
     survivor's lockstep barrier first gave up on it (``seen_s``), who named it and when
-    it was removed."""
+    it was removed; for a restart when the fresh agent rejoined (``rejoined_s``)."""
     agents = set(fault["agents"])
     seen = [m["tick"] for s in summaries.values() for m in s.get("missing", [])
             if m["agent"] in agents]
@@ -342,6 +347,10 @@ def _fault_row(fault: dict[str, Any], report: Mapping[str, Any],
     fault["named_s"] = min(d["t_s"] for d in named) if named else None
     removed = [r for r in report["removed"] if r["node"] in agents]
     fault["removed_s"] = min(r["t_s"] for r in removed) if removed else None
+    if fault["kind"] == "restart":  # when the fresh agent took part again
+        starts = [int(s["start_tick"]) for a in agents
+                  if (s := summaries.get(a)) is not None and s.get("start_tick")]
+        fault["rejoined_s"] = max(starts) / rate if starts else None
     return fault
 
 
