@@ -230,3 +230,82 @@ def test_a_log_that_cannot_be_written_does_not_stop_the_uav(tmp_path: Path) -> N
     assert log.count("onboard log stopped") == 1
     assert (out / f"uav-{KILLED}.mcap").stat().st_size <= 200_000
     assert f"uav-{KILLED}.mcap" in report["capture"]["truncated"]
+
+
+REALTIME_FAULTS = """\
+name = "oct-faults"
+duration_s = 8.0
+rate_hz = 50
+seed = 2
+clock = "realtime"
+transport = "udp"
+
+[swarm]
+agents = 8
+graph = "circulant:1,2"
+formation = "circle"
+radius_m = 3.0
+initial = "random"
+initial_spread_m = 2.0
+
+[monitor]
+remove = true
+quorum = 2
+
+[[fault]]
+kind = "restart"
+agent = 1
+at_s = 1.0
+duration_s = 1.0
+
+[[fault]]
+kind = "crash"
+agent = 3
+at_s = 2.5
+
+[[fault]]
+kind = "hang"
+agent = 5
+at_s = 4.0
+duration_s = 1.0
+
+[[fault]]
+kind = "silence"
+agent = 7
+at_s = 5.5
+duration_s = 1.0
+"""
+
+
+@pytest.mark.slow
+def test_every_fault_kind_from_a_table_in_a_realtime_run(tmp_path: Path) -> None:
+    """Realtime over UDP, one process per UAV: a restart, a crash, a hang and a radio
+    silence, one after the other, each named by its neighbours and removed (a removed
+    agent stays removed when it comes back); the four survivors run every tick and end
+    in formation; exit 0 (every fault was planned)."""
+    scenario = tmp_path / "oct-faults.toml"
+    scenario.write_text(REALTIME_FAULTS)
+    out = tmp_path / "run"
+    done = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "run", str(scenario), "--out", str(out), "--quiet",
+         "--agents-per-process", "1"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    report = json.loads((out / "report.json").read_text())
+    assert report["complete"], report["problems"]
+    assert report["runtime"]["ticks"] == report["runtime"]["ticks_planned"]
+    faults = {f["kind"]: f for f in report["faults"]}
+    assert sorted(faults) == ["crash", "hang", "restart", "silence"]
+    neighbours = {1: {2, 7, 8}, 3: {2, 4, 5}, 5: {4, 6}, 7: {6, 8}}  # those left each time
+    for fault in faults.values():
+        (agent,) = fault["agents"]
+        assert fault["planned"] and neighbours[agent] <= set(fault["named_by"]), fault
+        assert fault["named_s"] is not None and fault["named_s"] - fault["at_s"] <= 0.5, fault
+        assert fault["removed_s"] is not None and fault["removed_s"] >= fault["named_s"], fault
+    assert faults["restart"]["status"] == faults["crash"]["status"] == -signal.SIGKILL
+    assert faults["restart"]["rejoined_s"] is not None  # a fresh process, still removed
+    assert sorted(r["node"] for r in report["removed"]) == [1, 3, 5, 7]
+    assert report["formation_error_m"]["final"] <= 0.05, report["formation_error_m"]
+    survivors = [2, 4, 6, 8]
+    for i in survivors:
+        agent = json.loads((out / f"uav-{i}.json").read_text())
+        assert agent["ticks"] == agent["ticks_planned"] and agent["removed"] == [1, 3, 5, 7]

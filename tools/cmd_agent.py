@@ -208,6 +208,10 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    if args.rejoin is not None and args.clock == "realtime":
+        # a fresh process starts while the swarm flies (its agents at REALTIME_NICE): it
+        # imports and builds at their priority, or the start can take longer than the run
+        _raise_priority()
     if hasattr(signal, "SIGXFSZ"):  # a file size limit fails the log's writes (EFBIG), it
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # does not kill the UAVs
 
@@ -314,9 +318,12 @@ def run(args: argparse.Namespace) -> int:
         if rejoin is not None and scenario.clock == "realtime":
             # a realtime rejoin starts at the first tick still ahead (the start took longer)
             rejoin = max(rejoin, (time.time_ns() - epoch) // period_ns + 1)
-            if rejoin >= scenario.ticks:
-                print(f"{name}: started too late to rejoin", file=sys.stderr, flush=True)
-                return 1
+            if rejoin >= scenario.ticks:  # a planned fault still: no summary, no failure
+                print(f"{name}: started too late to rejoin before the run ended",
+                      file=sys.stderr, flush=True)
+                loops.clear()
+                _say("done 0")
+                return 0
             (fresh,) = loops
             fresh.start_tick = fresh.ticks_done = fresh.now_tick = fresh.core.tick = rejoin
         clock = make_clock(scenario.clock, period_ns, epoch)

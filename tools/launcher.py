@@ -511,6 +511,10 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
             row.update(status=seen["status"], noticed_s=seen["noticed_s"])
         faults.append(row)
     summaries = read_summaries(out, mine)
+    for agent in restarts:
+        if agent in planned_deaths and agent not in summaries and status != 130:
+            problems.append(f"agent {agent} did not rejoin after its restart (its fresh "
+                            f"process was not ready before the run ended)")
     missing = [i for i in mine if i not in summaries and i not in died]
     if missing:
         problems.append(f"no summary from agent(s) {', '.join(map(str, missing))}")

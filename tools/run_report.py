@@ -222,19 +222,21 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
     ids = sorted(summaries)
     errors: list[float] = []
     if ids:
-        # a restarted agent's summary is its fresh life's, from its start tick on: NaN
-        # (not in the formation) before it
+        # an agent is in the formation while it has a truth record: a crashed hosted
+        # agent's ends at its crash, a restarted agent's summary is its fresh life's, from
+        # its start tick on; agents without a summary (dead) have none
         starts = {i: int(summaries[i].get("start_tick") or 0) for i in ids}
-        horizon = min(starts[i] + len(summaries[i]["truth"]) for i in ids)
+        ends = {i: starts[i] + len(summaries[i]["truth"]) for i in ids}
+        horizon = max(ends.values())
         width = len(summaries[ids[0]]["truth"][0])
         truth = np.full((scenario.swarm.agents, horizon, width), np.nan)  # (N, T+1, n)
-        for i in ids:  # agents without a summary (dead) stay NaN, unused
-            rows = summaries[i]["truth"][:horizon - starts[i]]
-            truth[i - 1, starts[i]:starts[i] + len(rows)] = rows
+        for i in ids:
+            truth[i - 1, starts[i]:ends[i]] = summaries[i]["truth"]
         for t in range(horizon):
-            active = [i for i in ids if starts[i] <= t and not (
+            active = [i for i in ids if starts[i] <= t < ends[i] and not (
                 i in first_removal and first_removal[i]["tick"] < t)]
-            errors.append(formation_error(truth[:, t, 0::2], offsets, active))
+            if active:  # else nobody is left: the error stops where the last one left
+                errors.append(formation_error(truth[:, t, 0::2], offsets, active))
     fe: dict[str, Any] = {
         "final": errors[-1] if errors else None,
         "max": max(errors) if errors else None,
@@ -285,7 +287,9 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
     cpu = [s["cpu_run_s"] / max(s.get("ticks", 0), 1) / hosted[i] for i, s in summaries.items()
            if s.get("cpu_run_s") is not None]
     runtime["cpu_ms_per_agent_tick"] = 1000 * sum(cpu) / len(cpu) if cpu else None
-    ticks_done = [s.get("ticks", 0) for s in summaries.values()]
+    # the ticks every agent that did not crash (next to others in a host) finished
+    ticks_done = [s.get("ticks", 0) for s in summaries.values()
+                  if s.get("crashed_tick") is None] or [0]
     runtime["ticks"] = min(ticks_done) if ticks_done else 0
     runtime["ticks_planned"] = scenario.ticks
     expected = scenario.ticks * max(len(ids), 1)
