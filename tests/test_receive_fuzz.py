@@ -47,7 +47,8 @@ def test_udp_flood_is_counted_exactly_and_changes_nothing(tmp_path: Path) -> Non
     status = fuzz_receive.main(["--transport", "udp", "--clock", "lockstep",
                                 "--frames", str(per_class * len(CLASSES)),
                                 "--duration-s", "20", "--start-s", "0.2", "--margin-s", "1",
-                                "--no-clean", "--quiet", "--out", str(tmp_path)])
+                                "--no-clean", "--quiet", "--out", str(tmp_path),
+                                "--stranger-limit", "off"])  # every datagram to the checks
     result = json.loads((tmp_path / "fuzz.json").read_text())
     flood = result["flood"]
     assert status == 0, flood
@@ -55,6 +56,8 @@ def test_udp_flood_is_counted_exactly_and_changes_nothing(tmp_path: Path) -> Non
     assert flood["accounting_problems"] == []
     assert flood["frames_sent"] >= per_class * len(CLASSES)
     assert flood["udp_kernel_drops"] == 0
+    assert flood["victim"]["frames"]["stranger_datagrams"] == flood["datagrams_sent"]
+    assert flood["victim"]["frames"]["stranger_datagrams_dropped"] == 0
     for cls, row in flood["classes"].items():
         assert row["units"] >= per_class or cls == "oversized", (cls, row)
         assert row["not_delivered"] == 0, (cls, row)

@@ -34,6 +34,30 @@ from pathlib import Path
 from typing import Any
 
 PEER_TIMEOUT_S = 30.0
+STRANGER_DATAGRAMS_PER_TICK = 64
+"""UDP: datagrams per tick an agent takes from addresses that are not the run's endpoints
+(``UdpTransport.limit_strangers``; a ground station talking to an agent directly sends a
+few a second); the rest are dropped unsplit, counted in the summary's
+``frames.stranger_datagrams_dropped`` (those taken: ``frames.stranger_datagrams``).
+``MAVGUARD_STRANGERS_PER_TICK=N`` sets another limit, ``=off`` none (the fuzz harness,
+``tools.fuzz_receive --stranger-limit``, to put every hostile datagram through the checks)."""
+STRANGERS_ENV = "MAVGUARD_STRANGERS_PER_TICK"
+
+
+def stranger_limit() -> int | None:
+    """The strangers' datagrams per tick (:data:`STRANGER_DATAGRAMS_PER_TICK`, or the
+    environment's), None for no limit; ConfigError for a value that is neither."""
+    from agents.errors import ConfigError
+
+    text = os.environ.get(STRANGERS_ENV, "").strip()
+    if not text:
+        return STRANGER_DATAGRAMS_PER_TICK
+    if text == "off":
+        return None
+    if not text.isdigit():
+        raise ConfigError(f"{STRANGERS_ENV} must be a number of datagrams or 'off', "
+                          f"got {text!r}")
+    return int(text)
 START = time.perf_counter()
 
 
@@ -171,6 +195,10 @@ def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace)
             for t in transports.values():
                 t.close()
             raise
+        limit = stranger_limit()
+        for t in transports.values():  # a flood from elsewhere: bounded, cheap (udp.py);
+            # no limit: every stranger's datagram taken, and still counted
+            t.limit_strangers(addrs, 1 << 62 if limit is None else limit, 1 / scenario.rate_hz)
         io = UdpHostIO(channel, transports)
         io.endpoints = transports  # type: ignore[attr-defined]
         return io
@@ -356,12 +384,18 @@ def run(args: argparse.Namespace) -> int:
         if summaries:
             from bridge.runtime import write_summary
 
-            for summary in summaries:
+            for loop, summary in zip(loops, summaries, strict=True):
                 summary["transport"] = scenario.transport
                 summary["clock"] = scenario.clock
                 summary["host"] = host
                 rec = recorders.get(summary["agent"])
                 summary["log_error"] = rec.write_error if rec is not None else ""
+                # datagrams (udp) from strangers: taken (their frames are in the other
+                # counters) and dropped unsplit over the limit (in none)
+                summary["frames"]["stranger_datagrams"] = getattr(loop.transport,
+                                                                  "strangers_taken", 0)
+                summary["frames"]["stranger_datagrams_dropped"] = getattr(
+                    loop.transport, "strangers_dropped", 0)
                 write_summary(out / f"uav-{summary['agent']}.json", summary)
     _say(f"done {ticks}")
     return 0

@@ -39,12 +39,17 @@ re-counts that stream with a fresh :class:`bridge.link.Link` under the runtime's
 recount; hostile pieces are recognised by content and attributed to their class.
 Then per class: pieces sent = delivered + own-sysid (dropped by the runtime before
 its checks, ``own_sysid_ignored``) + lost (UDP: the kernel's drop counter of the
-socket; pieces still queued at the end).
+socket; pieces still queued at the end; datagrams the victim dropped over its
+strangers' limit). UDP, per datagram: sent = taken from a stranger
+(``frames.stranger_datagrams``) + dropped over the strangers' limit (unsplit,
+``frames.stranger_datagrams_dropped``: ``bridge.transport.udp``, 64 a tick unless
+``--stranger-limit``) + the kernel's drops.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -53,7 +58,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -534,7 +539,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                           "own_sysid_sent": hostile_own,
                           "scanner_held_bytes_at_end": rc.held_bytes},
         "recount": dict(sorted(rc.totals.items())),
-        "accounting_problems": check_accounting(vs, rc),
+        "accounting_problems": check_accounting(vs, rc) + check_datagrams(vs, flood, attacker),
         "agents_completed": {i: s.get("ticks") == s.get("ticks_planned")
                              for i, s in summaries.items()},
     }
@@ -549,6 +554,22 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         result["accepted_equal"] = (result["clean"]["victim"]["frames"].get("accepted")
                                     == vs["frames"].get("accepted"))
     return result
+
+
+def check_datagrams(summary: Mapping[str, Any], flood: Flood, attacker: Attacker) -> list[str]:
+    """UDP: every hostile datagram sent is one the victim took from a stranger, dropped
+    over its strangers' limit (unsplit: in no frame counter) or the kernel dropped (the
+    attacker is the only stranger of the run); empty when they agree."""
+    if flood.udp_port is None:
+        return []
+    frames = summary.get("frames", {})
+    sent = sum(f.datagrams for f in attacker.figures.values())
+    taken = int(frames.get("stranger_datagrams", 0))
+    dropped = int(frames.get("stranger_datagrams_dropped", 0))
+    if sent != taken + dropped + flood.udp_drops:
+        return [f"datagrams sent {sent} != taken {taken} + dropped over the strangers' limit "
+                f"{dropped} + kernel drops {flood.udp_drops}"]
+    return []
 
 
 def _latency(out: Path, scenario: Scenario, victim: int) -> dict[str, Any] | None:
@@ -626,12 +647,37 @@ def build_parser() -> argparse.ArgumentParser:
                         f"socket queue allows, zenoh {ZENOH_DEFAULT_RATE:g})")
     p.add_argument("--forge-markers", action="store_true",
                    help="spoofing classes also forge the neighbour's tick markers")
+    p.add_argument("--stranger-limit", default=None, metavar="N|off",
+                   help="UDP: hostile datagrams per tick the victim takes from a stranger's "
+                        "address (default: the agents' own limit, 64; 'off': every one "
+                        "goes through the checks)")
     p.add_argument("--no-clean", action="store_true", help="skip the clean run")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/fuzz")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--quiet", action="store_true")
     return p
+
+
+@contextlib.contextmanager
+def _stranger_limit(value: str | None) -> Iterator[None]:
+    """The victim's strangers' limit for the runs (the agents read it from their
+    environment, :func:`tools.cmd_agent.stranger_limit`); the environment as it was after."""
+    if value is None:
+        yield
+        return
+    from tools.cmd_agent import STRANGERS_ENV, stranger_limit
+
+    before = os.environ.get(STRANGERS_ENV)
+    os.environ[STRANGERS_ENV] = value
+    try:
+        stranger_limit()  # a bad value fails here, before any run
+        yield
+    finally:
+        if before is None:
+            del os.environ[STRANGERS_ENV]
+        else:
+            os.environ[STRANGERS_ENV] = before
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -644,7 +690,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ConfigError("--start-s must be at least 0.02, --margin-s 0 or more")
         if args.rate is not None and args.rate < 0:
             raise ConfigError("--rate must be 0 or more")
-        result = run(args)
+        with _stranger_limit(args.stranger_limit):
+            result = run(args)
     except ConfigError as exc:
         print(f"fuzz_receive: {exc}", file=sys.stderr)
         return 2

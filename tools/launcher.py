@@ -260,6 +260,9 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
         if gcs or foxglove is not None:
             raise ConfigError("--gcs and --foxglove are not available with --only")
     packing(mine, agents_per_process)  # a bad value fails before any file
+    from tools.cmd_agent import stranger_limit
+
+    stranger_limit()  # the agents' environment too
     gcs_addr = None
     if gcs:
         from attacks.endpoints import resolve_udp

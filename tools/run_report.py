@@ -179,7 +179,8 @@ def print_summary(report: Mapping[str, Any], out: Path, stream: IO[str]) -> None
 
 _FRAME_DETAIL = ("received", "checked", "unchecked", "accepted", "bad_crc", "bad_signature",
                  "stale_timestamp", "unsigned", "malformed", "own_sysid", "own_sysid_ignored",
-                 "bad_content", "radio_lost", "queue_dropped")
+                 "bad_content", "radio_lost", "queue_dropped", "stranger_datagrams",
+                 "stranger_datagrams_dropped")
 
 
 def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]], *,

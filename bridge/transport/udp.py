@@ -6,6 +6,16 @@ with the enlarged receive buffer and lockstep pacing, does not lose them; a
 lost datagram would show as a missing frame, never as an error. Binding port 0
 lets the OS pick a free port (``.address`` tells which), so parallel runs
 never collide.
+
+Strangers (:meth:`UdpTransport.limit_strangers`): a datagram from an address that is not
+one of the run's endpoints (a flood from another socket) costs the genuine frames queued
+behind it in the same socket the work done on it before the checks reject it. With a
+limit, at most ``per_window`` strangers' datagrams per window (an agent's tick) are
+returned; the rest are read into one reusable buffer and dropped unsplit, counted in
+:attr:`UdpTransport.strangers_dropped` (datagrams) and ``strangers_dropped_bytes``: a
+flood then costs a receive call per datagram, and the endpoints' datagrams are never
+dropped. Only where a datagram comes from decides, never what it says: an endpoint's
+datagrams still pass every check.
 """
 
 from __future__ import annotations
@@ -14,6 +24,7 @@ import contextlib
 import select
 import socket
 import struct
+import time
 from collections.abc import Sequence
 
 from agents.errors import TransportError
@@ -24,6 +35,9 @@ RECV_BUFFER_BYTES = 4 * 1024 * 1024
 MAX_DATAGRAM = 65535
 SEND_BLOCK_LIMIT_S = 1.0
 """How long ``send`` waits for socket buffer space before dropping a datagram."""
+MAX_READS_PER_CALL = 4096
+"""With a strangers' limit, datagrams one ``recv`` reads at most (the rest stay queued for
+the next call): a flood at any rate cannot keep the receive loop from returning."""
 _DONTWAIT = socket.MSG_DONTWAIT
 _TIMEVAL = struct.Struct("@ll")
 
@@ -58,6 +72,17 @@ class UdpTransport(TransportBase):
         self._peers: tuple[Address, ...] = ()
         self._rcvtimeo_us = -1
         self.send_errors = 0
+        self._known: frozenset[Address] | None = None
+        self._budget = 0
+        self._window_ns = 0
+        self._window_end = 0
+        self._left = 0
+        self._buf = bytearray(MAX_DATAGRAM)
+        self.strangers_taken = 0
+        """Datagrams from strangers returned within the limit (:meth:`limit_strangers`)."""
+        self.strangers_dropped = 0
+        """Datagrams from strangers dropped over the limit."""
+        self.strangers_dropped_bytes = 0
         self.set_peers(peers)
 
     @property
@@ -82,6 +107,15 @@ class UdpTransport(TransportBase):
             if addr != own:
                 seen[addr] = None
         self._peers = tuple(seen)
+
+    def limit_strangers(self, known: Sequence[Address], per_window: int,
+                        window_s: float) -> None:
+        """Return at most ``per_window`` datagrams per ``window_s`` from addresses not in
+        ``known`` (the run's endpoints); drop and count the rest (module docstring)."""
+        self._known = frozenset((socket.gethostbyname(h), int(p)) for h, p in known)
+        self._budget = self._left = max(0, int(per_window))
+        self._window_ns = max(1, int(window_s * 1e9))
+        self._window_end = 0
 
     def use_peers(self, peers: tuple[Address, ...]) -> None:
         """Switch to a peer tuple earlier returned by :attr:`peers` (no resolution)."""
@@ -119,6 +153,8 @@ class UdpTransport(TransportBase):
         is ignored: the wait ends at the first datagram)."""
         if self.closed:
             raise TransportError("recv on a closed UDP transport")
+        if self._known is not None:
+            return self._recv_limited(timeout_s)
         if timeout_s > 0:
             # one blocking recv bounded by SO_RCVTIMEO: it returns at once when a datagram
             # is queued (no select, and no failing non-blocking recv before it)
@@ -154,6 +190,48 @@ class UdpTransport(TransportBase):
                 break
             except OSError:  # e.g. ECONNREFUSED reported for an earlier send
                 errors += 1
+        return out
+
+    def _recv_limited(self, timeout_s: float) -> list[bytes]:
+        """:meth:`recv` with the strangers' limit: each datagram read into one buffer,
+        copied out only when it is kept."""
+        now = time.monotonic_ns()
+        if now >= self._window_end:
+            self._window_end = now + self._window_ns
+            self._left = self._budget
+        out: list[bytes] = []
+        recv_into = self._sock.recvfrom_into
+        buf = self._buf
+        view = memoryview(buf)
+        known = self._known
+        assert known is not None
+        flags = 0
+        if timeout_s > 0:
+            self._set_rcvtimeo(timeout_s)
+        else:
+            flags = _DONTWAIT
+        errors = reads = 0
+        while errors < 16 and reads < MAX_READS_PER_CALL:
+            reads += 1
+            try:
+                n, addr = recv_into(buf, MAX_DATAGRAM, flags)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. ECONNREFUSED reported for an earlier send
+                errors += 1
+                flags = _DONTWAIT
+                continue
+            flags = _DONTWAIT  # the first one waited: the rest is what is queued
+            if addr in known:
+                out.append(bytes(view[:n]))
+            elif self._left > 0:
+                self._left -= 1
+                self.strangers_taken += 1
+                out.append(bytes(view[:n]))
+            else:
+                self.strangers_dropped += 1
+                self.strangers_dropped_bytes += n
+        self.frames_received += len(out)
         return out
 
     def close(self) -> None:

@@ -1,0 +1,113 @@
+"""A hostile flood from a stranger's socket (issue 16, "bounded under flood"): over its
+per-tick limit it is read and dropped unsplit (``UdpTransport.limit_strangers``), so it
+reaches neither the runtime's splitting nor the link's checks, the endpoints' datagrams
+are never dropped, and every piece sent is in exactly one counter. Real sockets, real
+signed MAVLink 2 frames, the fuzz harness's hostile classes, a real ``AgentLoop``."""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+
+from agents.config import SigningConfig
+from bridge import codec
+from bridge.clock import LockstepClock
+from bridge.link import Link
+from bridge.protocol import frame_sysid, split_frames
+from bridge.runtime import AgentLoop, AgentPlan
+from bridge.transport.udp import UdpTransport
+from tools.fuzz_frames import Attacker, Target
+from tools.scenario import scenario_from_dict
+
+PERIOD = 20_000_000
+KEY = bytes(range(32))
+CLASSES = ("random", "truncated", "bitflip", "garbage_payload", "wrong_length", "mavlink1",
+           "wrong_key", "future")
+"""The fuzz classes but ``replay`` (frames genuinely signed, accepted as a new stream when
+they come before the genuine ones: not a question for this test) and ``oversized``
+(kept small: no kernel drop in the 4 MB receive buffer)."""
+
+
+def _drain(transport: UdpTransport, until: float = 2.0) -> list[bytes]:
+    got: list[bytes] = []
+    end = time.monotonic() + until
+    while time.monotonic() < end:
+        batch = transport.recv(0.05)
+        if not batch and got:
+            break
+        got += batch
+    return got
+
+
+def test_a_strangers_flood_is_dropped_over_its_limit_and_the_endpoints_never() -> None:
+    with UdpTransport() as victim, UdpTransport() as peer, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
+        stranger.bind(("127.0.0.1", 0))
+        victim.limit_strangers([peer.address], per_window=8, window_s=60.0)
+        peer.set_peers([victim.address])
+        for i in range(300):
+            stranger.sendto(b"junk %d" % i, victim.address)
+            if i % 6 == 0:
+                peer.send(b"genuine %d" % i)
+        got = _drain(victim)
+    genuine = [g for g in got if g.startswith(b"genuine")]
+    assert genuine == [b"genuine %d" % i for i in range(0, 300, 6)]  # all, in order
+    assert [g for g in got if g.startswith(b"junk")] == [b"junk %d" % i for i in range(8)]
+    assert victim.strangers_dropped == 300 - 8
+    assert victim.strangers_dropped_bytes == sum(len(b"junk %d" % i) for i in range(8, 300))
+
+
+def test_every_piece_of_a_flood_is_in_exactly_one_counter() -> None:
+    """An agent (signing on) takes one tick of a neighbour's genuine frames and a flood
+    of 400 hostile datagrams from a stranger: the genuine state is accepted, only the
+    limit's worth of hostile datagrams is split and checked (and rejected), the rest is
+    counted dropped, and pieces pumped + datagrams dropped add up to what was sent."""
+    scenario = scenario_from_dict({"name": "trio", "duration_s": 1.0,
+                                   "swarm": {"agents": 3, "graph": "complete",
+                                             "formation": "circle"},
+                                   "signing": {"enabled": True, "key": KEY.hex()}})
+    limit = 16
+    with UdpTransport() as transport, UdpTransport() as peer, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
+        stranger.bind(("127.0.0.1", 0))
+        transport.limit_strangers([peer.address], per_window=limit, window_s=60.0)
+        peer.set_peers([transport.address])
+        loop = AgentLoop(AgentPlan.from_scenario(scenario, 1), transport=transport,
+                         clock=LockstepClock(PERIOD))
+        link = Link(2, signing=SigningConfig(enabled=True, key=KEY))
+        genuine = [link.encode(m, 0) for m in (
+            codec.state_message(np.array([1.0, 0.0, 2.0, 0.0]), 2, 0, 50),
+            codec.monitor_message(0, "none", 0, True, [(1, 0.5, 9.0)]), codec.tick_message(0))]
+        attacker = Attacker(Target(victim=1, neighbour=2, attacker=200, key=b"\x01" * 32),
+                            CLASSES, per_datagram=4, seed=7)
+        hostile = []
+        for i in range(400):
+            _, data = attacker.datagram()
+            stranger.sendto(data, transport.address)
+            hostile.append(data)
+            if i == 200:  # the genuine tick in the middle of the flood
+                peer.send(b"".join(genuine))
+        pumped = 0
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end and (not pumped or loop.pump(0.05)):
+            pumped += loop.pump(0.05)
+        loop.consume_and_step(0)
+    summary = loop.summary()
+    frames = summary["frames"]
+    kept = [piece for d in hostile[:limit] for piece in split_frames(d)]
+    assert transport.strangers_dropped == 400 - limit
+    # what reached the runtime: the genuine frames and the kept datagrams' pieces, once
+    assert sum(summary["frames_from"].values()) + frames["own_sysid_ignored"] \
+        == len(genuine) + len(kept)
+    # the link's counters are those of the same pieces through a fresh link (the harness's
+    # recount), the marker unchecked; nothing hostile accepted
+    recount = Link(1, signing=SigningConfig(enabled=True, key=KEY))
+    for piece in genuine[:-1] + [p for p in kept if frame_sysid(p) != 1]:
+        recount.receive(piece, 0)
+    assert frames["checked"] == recount.counters.received and frames["unchecked"] == 1
+    assert frames["received"] == frames["checked"] + frames["unchecked"]
+    assert frames["accepted"] == recount.counters.accepted == 2  # the state and the report
+    assert frames["queue_dropped"] == frames["radio_lost"] == 0
+    assert loop.assembler.state_tick(2) == 0  # the neighbour's state of the tick is in
