@@ -172,7 +172,10 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     the planned faults of the hosted agents (:mod:`bridge.faults`), ``restart(old, tick)``
     the fresh loop of a hosted agent restarted at ``tick`` (it takes the old one's place in
     ``loops``), ``start`` the first tick (a restarted agent's process: ``loops`` were
-    built to start there; in lockstep the host first says they passed ``start - 1``).
+    built to start there; in lockstep the host first passes ``start - 1`` with the swarm,
+    sending nothing and consuming nothing, so that no agent sends a frame of ``start``
+    before this process can take it, and its agents send none before every other agent
+    is at ``start``).
     """
     if not loops:
         return 0
@@ -199,12 +202,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
             loops[loops.index(old)] = fresh
             return fresh
     rejoin_ns = int(REJOIN_TIMEOUT_S * 1e9)
-    announce = b""
-    if start and not realtime:  # a fresh process: the swarm waits for it at start - 1
-        own = barrier.HostMarker(host, start - 1, tuple(barrier.AgentMark(loop.id, False, ())
-                                                        for loop in loops))
-        announce = barrier.encode(own, key)
-        io.send_marker(announce)
+    first = start - 1 if start and not realtime else start  # the rejoin barrier first
     timeout_ns = int(plan.lockstep_timeout_s * 1e9)
     resend_ns = min(timeout_ns // 4, 250_000_000)
     grace_ns = plan.period_ns // 4
@@ -216,7 +214,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     everyone = list(loops)
     rejected = 0
     ticks_done = 0
-    for tick in range(start, plan.ticks):
+    for tick in range(first, plan.ticks):
         if stop is not None and stop.is_set():
             break
         if alive is not None and tick % plan.rate_hz == 0 and tick and not alive():
@@ -224,7 +222,9 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
         late = clock.wait_tick(tick)
         if planned.any:
             planned.begin(tick, by_id, replace)
-        if planned.any:
+        if tick < start:  # a fresh process at the rejoin barrier: quiet, nothing consumed
+            sending, stepping = [], []
+        elif planned.any:
             sending = [loop for loop in loops if planned.sending(loop.id)]
             stepping = [loop for loop in loops if planned.stepping(loop.id)]
         else:
@@ -276,8 +276,6 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
                         by_id[agent].send_marker(tick)
                         by_id[agent].counters.marker_resends += 1
                     io.send_marker(marker_bytes)
-                    if announce and tick == start:
-                        io.send_marker(announce)
                     resent = True
                 if stop is not None and stop.is_set():
                     break

@@ -303,7 +303,9 @@ class AgentLoop:
         agent, :mod:`bridge.faults`: its core starts there from the initial state)."""
         self.core.tick = start_tick
         self.ready_tick: int | None = None
-        self.ticks_done = start_tick
+        self.ticks_done = max(0, start_tick - 1)
+        """The next tick to consume (a fresh agent passes the tick before its first with
+        the others, consuming nothing: the lockstep rejoin barrier, ``bridge.faults``)."""
         self.cpu_at_start: float | None = None
         """Process CPU seconds when the first tick started (set by :func:`bridge.host.run_host`)."""
         self.switches_at_start: tuple[int, int] | None = None

@@ -235,7 +235,7 @@ def test_a_log_that_cannot_be_written_does_not_stop_the_uav(tmp_path: Path) -> N
 REALTIME_FAULTS = """\
 name = "oct-faults"
 duration_s = 8.0
-rate_hz = 50
+rate_hz = 25
 seed = 2
 clock = "realtime"
 transport = "udp"

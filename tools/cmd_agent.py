@@ -263,7 +263,10 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     # the mesh forms (Zenoh gossip) while this process imports the core and designs monitors
     t_open = time.perf_counter()
-    io = _host_io(scenario, ids, host, args)
+    # a restart's fresh process (a standby): its endpoint opens after go, once the
+    # launcher saw the first process die (its socket is free then)
+    standby = args.rejoin is not None
+    io: Any = None if standby else _host_io(scenario, ids, host, args)
     t_core = time.perf_counter()
     recorders: dict[int, Any] = {}
     loops: list[Any] = []
@@ -321,6 +324,20 @@ def run(args: argparse.Namespace) -> int:
         rejoin = args.rejoin
         if rejoin is not None and (len(ids) != 1 or not 0 < rejoin < scenario.ticks):
             raise ConfigError(f"--rejoin needs one agent and a tick of 1..{scenario.ticks - 1}")
+        epoch: int | None = None
+        if standby:  # imported: wait for go, then open the endpoint and build
+            print(f"{name}: standby {time.perf_counter() - START:.2f} s after start",
+                  file=sys.stderr, flush=True)
+            if args.no_handshake:
+                epoch = time.time_ns()
+            else:
+                _say("ready")
+                epoch = _wait_go(stop)
+            if epoch is None:
+                return 130 if stop.is_set() else 1
+            t_open = time.perf_counter()
+            io = _host_io(scenario, ids, host, args)
+            t_core = time.perf_counter()
         loops.extend(build(agent_id, rejoin or 0) for agent_id in ids)
         t_peers = time.perf_counter()
         wait_for_peers = getattr(io, "wait_for_peers", None)
@@ -335,8 +352,10 @@ def run(args: argparse.Namespace) -> int:
               f"{t_peers - t_core:.2f}, peers {now - t_peers:.2f})", file=sys.stderr, flush=True)
         gc.collect()
         gc.freeze()  # the cores' design matrices never become garbage: keep GC passes short
-        if args.no_handshake:
-            epoch: int | None = time.time_ns()
+        if standby:
+            pass  # it had go
+        elif args.no_handshake:
+            epoch = time.time_ns()
         else:
             _say("ready")
             epoch = _wait_go(stop)
@@ -353,7 +372,8 @@ def run(args: argparse.Namespace) -> int:
                 _say("done 0")
                 return 0
             (fresh,) = loops
-            fresh.start_tick = fresh.ticks_done = fresh.now_tick = fresh.core.tick = rejoin
+            fresh.start_tick = fresh.now_tick = fresh.core.tick = rejoin
+            fresh.ticks_done = rejoin - 1
         clock = make_clock(scenario.clock, period_ns, epoch)
         niceness = cpu = None
         if scenario.clock == "realtime":
@@ -380,7 +400,8 @@ def run(args: argparse.Namespace) -> int:
             rec.close()
         for loop in loops:
             loop.transport.close()
-        io.close()
+        if io is not None:
+            io.close()
         if summaries:
             from bridge.runtime import write_summary
 

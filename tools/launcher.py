@@ -9,7 +9,8 @@ a terminal, waits, merges the onboard logs into ``DIR/capture.mcap`` and
 writes ``DIR/report.json`` (SPEC §4). A host process that dies mid-run does not end
 it (the others fly on; a planned ``restart`` fault of an agent alone in its process is
 a process death too, after which the launcher starts its fresh process, ``mavguard
-agent --rejoin TICK``, and hands it the run's epoch). On Ctrl-C every child it started
+agent --rejoin TICK``, started with the others as a standby that imports and waits, and
+hands it the run's epoch once the first one is dead). On Ctrl-C every child it started
 is stopped by PID (SIGTERM, then SIGKILL after a grace period) and what exists is still
 merged and reported.
 
@@ -159,6 +160,9 @@ class _Child:
     """It was sent ``go``."""
     rejoin: int | None = None
     """The tick a restarted agent's fresh process starts at (a ``restart`` fault)."""
+    wanted: bool = True
+    """False for a restarted agent's fresh process until its first one died (a standby:
+    it has imported and waits for ``go``; stopped at the end if never wanted)."""
     host: int = 0
 
     @property
@@ -351,8 +355,19 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
             child.proc.stdin.flush()
             child.started = True
 
+        standbys: dict[tuple[int, int], _Child] = {}
+        """(agent, rejoin tick) -> the fresh process of that restart, waiting for ``go``."""
+
+        def standby(host: int, ids: tuple[int, ...], rejoin: int) -> None:
+            child = start_child(host, ids, rejoin)
+            child.wanted = False
+            standbys[ids[0], rejoin] = child
+
         for host, ids in enumerate(groups):
             start_child(host, ids)
+        for host, ids in enumerate(groups):  # a restart of an agent alone in its process
+            if len(ids) == 1 and ids[0] in restarts:
+                standby(host, ids, restarts[ids[0]][0])
 
         def read_child(child: _Child) -> bool:
             """Take what the child printed; False at end of its output."""
@@ -434,10 +449,11 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
                              out / "capture.mcap", metadata=lambda: merge_metadata(scenario),
                              scene=scene_config_of(scenario) if scene else None)
         for c in children:
-            go(c)
+            if c.wanted:
+                go(c)
         total = scenario.ticks
         last_shown = -1
-        while not all(c.returncode is not None for c in children):
+        while not all(c.returncode is not None or not c.wanted for c in children):
             pump(0.1)
             for c in check_exits():  # a host died mid-run: the others fly on
                 fault = _death_fault(c, scenario, epoch)
@@ -448,16 +464,23 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
                 if set(ids) <= planned_crashes or rejoin is not None:  # a planned death
                     planned_deaths.update(dict.fromkeys(ids, fault))
                     planned_exits.append(c)
-                    if rejoin is not None:  # its fresh process
-                        start_child(c.host, ids, rejoin)
+                    if rejoin is not None:  # its fresh process flies (go below)
+                        fresh = standbys.pop((ids[0], rejoin), None)
+                        if fresh is None:
+                            fresh = start_child(c.host, ids, rejoin)
+                        fresh.wanted = True
+                        later = [t for t in restarts[ids[0]] if t > rejoin]
+                        if later:  # the next restart's fresh process
+                            standby(c.host, ids, later[0])
                 else:
                     problems.extend(_AgentFailed([c]).describe())
                     faults.append(fault)
             for c in children:
-                if c.ready and not c.started and c.returncode is None:
+                if c.ready and c.wanted and not c.started and c.returncode is None:
                     go(c)
             if show:
-                flying = [c.tick for c in children if c.returncode is None or c.done]
+                flying = [c.tick for c in children
+                          if c.wanted and (c.returncode is None or c.done)]
                 done = min(flying) if flying else 0
                 if done != last_shown:
                     last_shown = done
@@ -500,7 +523,8 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
     wall = time.perf_counter() - started
     died = {a for f in faults for a in f["agents"]} | set(planned_deaths)
     for c in children:
-        if c.returncode not in (0, None) and status == 0 and c not in planned_exits:
+        if (c.returncode not in (0, None) and status == 0 and c.wanted
+                and c not in planned_exits):
             status = 1
             if not died & set(c.agent_ids):
                 problems.append(f"{c.name} exited with status {c.returncode}")
