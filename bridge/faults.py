@@ -24,8 +24,10 @@ with faults are deterministic, and the host process of the agent carries it out
   controlling on the neighbour states it last had.
 * ``restart``: a crash at ``at_tick``, then at the rejoin tick ``end_tick`` a fresh agent
   with the same sysid takes part again. Alone in its process, the process kills itself
-  as for a crash and the launcher starts a fresh process (``mavguard agent --rejoin``);
-  next to other agents in a host, the host replaces the agent's loop with a fresh one
+  as for a crash and the fresh process takes over (``mavguard agent --rejoin``: the
+  launcher starts it with the others as a standby that imports and waits, and lets it
+  open its endpoint once the first one is dead); next to other agents in a host, the
+  host replaces the agent's loop with a fresh one a tick before the rejoin tick
   (killing the host would kill its other agents, which no fault asks for). Either way
   the fresh agent remembers nothing: a new core (its vehicle starts again from its
   initial state of the scenario, its filters cold), a new link (sequence numbers from
@@ -48,12 +50,13 @@ barrier (simulation clockwork, not the monitors) follows the plan: the host mark
 hung or silent agent's host says the agent passed each tick sending nothing (so nobody
 waits for its frames, and the host keeps the swarm within a tick of it, as the barrier
 needs), and after a planned crash nobody waits for the agent (recorded missing at the
-crash tick). A restart's rejoin is a barrier point too: everyone waits at the tick
-before the rejoin tick until the fresh agent says it passed that tick (its host marker,
-sent once its endpoint is open; a fresh process may take seconds to start, so that wait
-has :data:`REJOIN_TIMEOUT_S`), and then nobody sends a frame of the rejoin tick before
-the fresh agent can receive it. A run with faults is deterministic and every packing
-gives the same run.
+crash tick). A restart's rejoin is a barrier point too: a fresh process passes the tick
+before the rejoin tick with the swarm, sending and consuming nothing (its host marker
+says so once its endpoint is open; everyone waits for it there, up to
+:data:`REJOIN_TIMEOUT_S`, as a process start may take seconds), so nobody sends a frame
+of the rejoin tick before the fresh agent can take it, and it sends none before
+everyone is at the rejoin tick. A run with faults is deterministic and every packing
+gives the same run (``tests/test_faults.py``; over Zenoh too, by hand).
 """
 
 from __future__ import annotations
