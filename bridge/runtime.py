@@ -62,7 +62,7 @@ from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConf
 from agents.core import AgentCore, TickInputs
 from bridge import codec
 from bridge.clock import Clock
-from bridge.framing import HEADER_LEN, IFLAG_SIGNED, SIGNATURE_LEN
+from bridge.framing import HEADER_LEN, IFLAG_SIGNED, SIGNATURE_LEN, VIEW_DECODERS
 from bridge.gcs import GCS_ONLY_MSGIDS, GcsServices
 from bridge.link import Link
 from bridge.params import apply_write
@@ -646,7 +646,7 @@ class AgentLoop:
         if marker or not uses_frame(frame, self._members, neighbours):
             self.counters.unchecked += 1
             return
-        received = self.link.receive(frame, t_ns)
+        received = self.link.receive_views(frame, t_ns)
         self.assembler.add(received, tick)
         if received and self._arrived:
             lat = self._arrived.pop(frame, None)
@@ -703,7 +703,7 @@ class AgentLoop:
                 deliver(part, tick, t_ns, neighbours)
         else:  # no inbound stage: _deliver inlined, with the msgid parsed by pump
             arrived = self._arrived
-            receive = self.link.receive
+            receive = self.link.receive_with(VIEW_DECODERS)
             feed = self.assembler.feed
             wide = SWARM_WIDE_MSGIDS
             gcs_only = GCS_ONLY_MSGIDS
