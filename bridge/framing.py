@@ -6,6 +6,9 @@ Everything here is pure (no socket, no clock). Two layers:
   checked, signature not checked), :func:`parse_frames` (split any byte string
   into frames and junk, for tools), :func:`whole_frame` (is this chunk exactly one
   valid frame: the receive fast path).
+* **Frame peeks** (no CRC check): :func:`frame_sysid`, :func:`frame_msgid`,
+  :func:`payload_u32`, and the frames of one transport message, :func:`split_frames`
+  and :func:`split_tagged` (each with its sysid and msgid: the runtime's receive loop).
 * **Framing scanner** :class:`FrameScanner`: incremental, accepts arbitrary
   chunking and concatenation, resynchronises after garbage. The sans-IO
   :class:`bridge.link.Link` is built on it.
@@ -45,6 +48,7 @@ __all__ = [
     "HEADER_LEN",
     "IFLAG_SIGNED",
     "MAX_FRAME_LEN",
+    "MIN_FRAME",
     "MAX_PAYLOAD_LEN",
     "SIGNATURE_LEN",
     "STX",
@@ -57,9 +61,14 @@ __all__ = [
     "decode_frame",
     "decode_payload",
     "frame_crc",
+    "frame_msgid",
+    "frame_sysid",
     "pack_header",
     "parse_frames",
+    "payload_u32",
     "scan",
+    "split_frames",
+    "split_tagged",
     "whole_frame",
 ]
 
@@ -70,6 +79,8 @@ SIGNATURE_LEN = 13
 IFLAG_SIGNED = 0x01
 MAX_PAYLOAD_LEN = 255
 MAX_FRAME_LEN = HEADER_LEN + MAX_PAYLOAD_LEN + CRC_LEN + SIGNATURE_LEN
+MIN_FRAME = HEADER_LEN + CRC_LEN
+"""The shortest MAVLink 2 frame: header and CRC, empty payload."""
 
 _HEADER = struct.Struct("<BBBBBBBHB")
 _crc16 = dialect.mcrf4xx  # fastcrc's CRC-16/MCRF4XX (the MAVLink X.25 CRC), or None
@@ -590,3 +601,64 @@ def decode_frame(raw: bytes | bytearray) -> Any:
 def pack_header(plen: int, flags: int, seq: int, sysid: int, compid: int, msgid: int) -> bytes:
     """The 10-byte MAVLink 2 header."""
     return _HEADER.pack(STX, plen, flags, 0, seq, sysid, compid, msgid & 0xFFFF, msgid >> 16)
+
+
+# --------------------------------------------------------------------------- frame peeks
+
+
+def frame_sysid(frame: bytes) -> int:
+    """Sender sysid of a MAVLink 2 frame (0 when the bytes are no v2 header)."""
+    return frame[5] if len(frame) >= HEADER_LEN and frame[0] == STX else 0
+
+
+def frame_msgid(frame: bytes) -> int:
+    """Message id of a MAVLink 2 frame (-1 when the bytes are no v2 header)."""
+    if len(frame) < HEADER_LEN or frame[0] != STX:
+        return -1
+    return frame[7] | (frame[8] << 8) | (frame[9] << 16)
+
+
+def payload_u32(frame: bytes) -> int:
+    """First uint32 of the payload (MAVGUARD_TICK.tick, LOCAL_POSITION_NED.time_boot_ms).
+
+    MAVLink 2 strips trailing zero bytes of the payload, so pad before reading.
+    """
+    head = frame[HEADER_LEN : HEADER_LEN + min(frame[1], 4)]
+    return int.from_bytes(head.ljust(4, b"\0"), "little")
+
+
+def split_tagged(data: bytes) -> list[tuple[bytes, int, int]]:
+    """The MAVLink 2 frames of one transport message, each ``(frame, sysid, msgid)``.
+
+    A tick's frames travel together in one datagram or sample. Whatever does not parse as
+    a complete v2 frame comes out as one trailing chunk (the link counts it as
+    malformed), tagged with the sysid and msgid of its header when it has one, else
+    ``(chunk, 0, -1)``. The header is read, not checked: the link checks it later.
+    """
+    n = len(data)
+    if n >= MIN_FRAME and data[0] == STX and n == MIN_FRAME + data[1] + (
+            SIGNATURE_LEN if data[2] & IFLAG_SIGNED else 0):  # the usual case: one frame
+        return [(data, data[5], data[7] | (data[8] << 8) | (data[9] << 16))]
+    out = []
+    off = 0
+    while off < n:
+        rest = n - off
+        if rest >= HEADER_LEN and data[off] == STX:
+            end = n
+            if rest >= MIN_FRAME:
+                end = off + MIN_FRAME + data[off + 1] + (
+                    SIGNATURE_LEN if data[off + 2] & IFLAG_SIGNED else 0)
+                if end > n:
+                    end = n
+            out.append((data[off:end], data[off + 5],
+                        data[off + 7] | (data[off + 8] << 8) | (data[off + 9] << 16)))
+        else:
+            end = n
+            out.append((data[off:], 0, -1))
+        off = end
+    return out
+
+
+def split_frames(data: bytes) -> list[bytes]:
+    """The frames of one transport message (:func:`split_tagged` without the tags)."""
+    return [frame for frame, _, _ in split_tagged(data)]

@@ -4,7 +4,7 @@ No socket, no clock: the live loop (:class:`bridge.runtime.AgentLoop`) and repla
 (:mod:`bridge.replay`) both drive these.
 
 * which frames an agent checks (:func:`uses_frame`), the barrier marker's tick
-  (:func:`marker_tick`), the frames of one transport message (:func:`split_frames`);
+  (:func:`marker_tick`);
 * :class:`InputAssembler`: the newest state per neighbour, reports, accusations, held
   corrections, collected per tick (:class:`Collected`);
 * :class:`LaggedMonitor`: the realtime monitor :data:`REALTIME_MONITOR_LAG` ticks behind the
@@ -30,7 +30,7 @@ from agents.errors import CodecError
 from agents.events import Accusation
 from agents.held import HeldLedger
 from bridge import codec
-from bridge.framing import CRC_LEN, HEADER_LEN, IFLAG_SIGNED
+from bridge.framing import frame_msgid, payload_u32
 from bridge.gcs import GCS_ONLY_MSGIDS
 
 MSGID_TICK = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK
@@ -44,61 +44,11 @@ FANOUT_ALL_MSGIDS = SWARM_WIDE_MSGIDS | {MSGID_TICK}
 messages: those messages and the tick's marker after them (so the receiver knows the
 tick's frames are complete). In a tick without any, non-neighbours get nothing from the
 agent: its host's marker (:mod:`bridge.barrier`) tells them it has passed the tick."""
-MIN_FRAME = HEADER_LEN + CRC_LEN
-"""The shortest MAVLink 2 frame: header and CRC, empty payload."""
 MAX_BATCH_BYTES = 32 * 1024
 """Largest transport message the runtime builds from a tick's frames."""
 
 
 # --------------------------------------------------------------------------- frame peeking
-
-
-def frame_sysid(frame: bytes) -> int:
-    """Sender sysid of a MAVLink 2 frame (0 when the bytes are no v2 header)."""
-    return frame[5] if len(frame) >= HEADER_LEN and frame[0] == codec.STX else 0
-
-
-def frame_msgid(frame: bytes) -> int:
-    """Message id of a MAVLink 2 frame (-1 when the bytes are no v2 header)."""
-    if len(frame) < HEADER_LEN or frame[0] != codec.STX:
-        return -1
-    return frame[7] | (frame[8] << 8) | (frame[9] << 16)
-
-
-def payload_u32(frame: bytes) -> int:
-    """First uint32 of the payload (MAVGUARD_TICK.tick, LOCAL_POSITION_NED.time_boot_ms).
-
-    MAVLink 2 strips trailing zero bytes of the payload, so pad before reading.
-    """
-    plen = frame[1]
-    head = frame[HEADER_LEN : HEADER_LEN + min(plen, 4)]
-    return int.from_bytes(head.ljust(4, b"\0"), "little")
-
-
-def split_frames(data: bytes) -> list[bytes]:
-    """The MAVLink 2 frames of one transport message (a tick's frames travel together).
-
-    Whatever does not parse as a complete v2 frame comes out as one trailing
-    chunk (the link counts it as malformed).
-    """
-    n = len(data)
-    if n >= MIN_FRAME and data[0] == codec.STX:
-        total = MIN_FRAME + data[1] + (codec.SIGNATURE_LEN if data[2] & IFLAG_SIGNED else 0)
-        if total == n:
-            return [data]
-    out = []
-    off = 0
-    while off < n:
-        if n - off >= MIN_FRAME and data[off] == codec.STX:
-            total = MIN_FRAME + data[off + 1] + (codec.SIGNATURE_LEN if data[off + 2] & IFLAG_SIGNED
-                                                  else 0)
-            if off + total <= n:
-                out.append(data[off:off + total])
-                off += total
-                continue
-        out.append(data[off:])
-        break
-    return out
 
 
 def uses_frame(frame: bytes, members: frozenset[int], neighbours: frozenset[int]) -> bool:
@@ -111,12 +61,12 @@ def uses_frame(frame: bytes, members: frozenset[int], neighbours: frozenset[int]
     are no v2 header are used (the link counts them as malformed). The live runtime
     and replay share this rule.
     """
-    if len(frame) < HEADER_LEN or frame[0] != codec.STX:
+    msgid = frame_msgid(frame)
+    if msgid < 0:
         return True
     sysid = frame[5]
     if sysid not in members:
         return True
-    msgid = frame[7] | (frame[8] << 8) | (frame[9] << 16)
     return (sysid in neighbours and msgid not in GCS_ONLY_MSGIDS) or msgid in SWARM_WIDE_MSGIDS
 
 

@@ -45,7 +45,6 @@ a fixed tick.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import resource
@@ -62,13 +61,19 @@ from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConf
 from agents.core import AgentCore, TickInputs
 from bridge import codec
 from bridge.clock import Clock
-from bridge.framing import HEADER_LEN, IFLAG_SIGNED, SIGNATURE_LEN, VIEW_DECODERS
+from bridge.framing import (
+    MIN_FRAME,
+    VIEW_DECODERS,
+    frame_msgid,
+    frame_sysid,
+    payload_u32,
+    split_tagged,
+)
 from bridge.gcs import GCS_ONLY_MSGIDS, GcsServices
 from bridge.link import Link
 from bridge.params import apply_write
 from bridge.protocol import (
     MAX_BATCH_BYTES,
-    MIN_FRAME,
     MSGID_STATE,
     MSGID_TICK,
     REALTIME_MONITOR_LAG,
@@ -76,10 +81,8 @@ from bridge.protocol import (
     accusation_row,
     alarm_row,
     decision_row,
-    frame_sysid,
     monitor_inputs,
     outbound_messages,
-    payload_u32,
     removal_row,
     uses_frame,
 )
@@ -91,6 +94,7 @@ from bridge.recorder import (
     graph_json,
     uav_topic,
 )
+from bridge.signing import signed_by
 from bridge.stages import Chain, Stage
 from bridge.telemetry import agent_system_status
 from bridge.transport.base import Transport
@@ -204,13 +208,6 @@ class _Latency:
         if idx < self.fine_bins:
             return (idx + 1) * self.fine_ns / 1e6
         return (self.fine_ns * self.fine_bins + (idx - self.fine_bins + 1) * self.coarse_ns) / 1e6
-
-
-def _signed_by(frame: bytes, key: bytes) -> bool:
-    """Whether ``frame`` carries a signature of ``key`` (the HMAC alone: the link checks
-    its timestamp when the frame is consumed)."""
-    return (len(frame) >= MIN_FRAME + SIGNATURE_LEN and bool(frame[2] & IFLAG_SIGNED)
-            and hashlib.sha256(key + frame[:-6]).digest()[:6] == frame[-6:])
 
 
 MAX_QUEUED = 1 << 16
@@ -373,16 +370,13 @@ class AgentLoop:
                 self._rest_key = neighbours
                 self._rest = tuple(i for i in self.others if i not in neighbours)
             rest = self._rest
-            stx = codec.STX
-            # frame_msgid, inlined; the marker goes with the swarm-wide frames, never alone
-            wide = [f for f in batch if len(f) >= HEADER_LEN and f[0] == stx
-                    and (f[7] | (f[8] << 8) | (f[9] << 16)) in SWARM_WIDE_MSGIDS] if rest else []
+            # the marker goes with the swarm-wide frames, never alone
+            wide = [f for f in batch if frame_msgid(f) in SWARM_WIDE_MSGIDS] if rest else []
             self.sent_to = tuple(neighbours)
             self.sent_wide = bool(wide)
             if wide:
                 last = batch[-1]
-                if len(last) >= HEADER_LEN and last[0] == stx and (
-                        last[7] | (last[8] << 8) | (last[9] << 16)) == MSGID_TICK:
+                if frame_msgid(last) == MSGID_TICK:
                     wide.append(last)
                 self._set_audience(rest, False)
                 self._send_joined(wide)
@@ -477,8 +471,6 @@ class AgentLoop:
         frames_from = self.frames_from
         queues = self._queues
         markers = self._marker
-        stx = codec.STX
-        from_bytes = int.from_bytes
         ahead = max(self.ticks_done, self.now_tick) + 1
         # with signing, only a marker signed with the swarm key moves the barrier (its
         # timestamp is left to the link's check at consume, in stream order)
@@ -488,30 +480,8 @@ class AgentLoop:
             arrived.clear()
         taken: list[tuple[deque[tuple[bytes, int, int, int]], bytes, int, int]] = []
         for item in items:
-            # split_frames, inlined (hot loop): whole v2 frames, then one trailing chunk;
-            # frame_sysid / frame_msgid of each, read from the message in place
-            n = len(item)
-            off = 0
             last_marker = -1
-            while off < n:
-                rest = n - off
-                if rest >= MIN_FRAME and item[off] == stx:
-                    end = off + MIN_FRAME + item[off + 1] + (
-                        SIGNATURE_LEN if item[off + 2] & IFLAG_SIGNED else 0)
-                    if end > n:
-                        end = n
-                    sysid = item[off + 5]
-                    msgid = item[off + 7] | (item[off + 8] << 8) | (item[off + 9] << 16)
-                elif rest >= HEADER_LEN and item[off] == stx:
-                    end = n
-                    sysid = item[off + 5]
-                    msgid = item[off + 7] | (item[off + 8] << 8) | (item[off + 9] << 16)
-                else:
-                    end = n
-                    sysid, msgid = 0, -1
-                frame = item if rest == n and end == n else item[off:end]
-                size = end - off
-                off = end
+            for frame, sysid, msgid in split_tagged(item):
                 count += 1
                 last_marker = -1
                 if sysid == own:
@@ -521,10 +491,8 @@ class AgentLoop:
                 queue = queues.get(sysid)
                 if queue is None:  # not a swarm member (junk, a stranger): consumed with everyone
                     queue = queues.setdefault(0, deque())
-                if msgid == MSGID_TICK and (key is None or _signed_by(frame, key)):
-                    # payload_u32, inlined (MAVLink 2 trims trailing zero payload bytes)
-                    tick = from_bytes(frame[HEADER_LEN:HEADER_LEN + min(frame[1], 4)],
-                                      "little")
+                if msgid == MSGID_TICK and (key is None or signed_by(frame, key)):
+                    tick = payload_u32(frame)
                     taken.append((queue, frame, msgid, tick))
                     last_marker = tick
                     if tick > markers.get(sysid, -1):
@@ -532,7 +500,7 @@ class AgentLoop:
                     self._silent.discard(sysid)
                     continue
                 taken.append((queue, frame, msgid, -2 if msgid == MSGID_TICK else -1))
-                if realtime and msgid == MSGID_STATE and size >= 14:
+                if realtime and msgid == MSGID_STATE and len(frame) >= 14:
                     # counted once the frame passed every check (consume_and_step): hostile
                     # traffic that the link rejects must not move the statistics
                     stamp = codec.tick_from_ms(payload_u32(frame), self.plan.rate_hz)
@@ -660,7 +628,7 @@ class AgentLoop:
     def _to_gcs(self, frame: bytes, t_ns: int) -> None:
         """A non-member's frame (a ground station, via ``--gcs``) to the GCS services
         (the link checks and counts it as well); junk without a v2 header is not."""
-        if len(frame) >= MIN_FRAME and frame[0] == codec.STX and self.gcs is not None:
+        if frame_msgid(frame) >= 0 and len(frame) >= MIN_FRAME and self.gcs is not None:
             self.gcs.receive_frame(frame, t_ns)
 
     def _apply_gcs_writes(self, tick: int, t_ns: int) -> None:

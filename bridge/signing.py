@@ -92,6 +92,14 @@ def compute_signature(key: bytes, signed_part: bytes | bytearray) -> bytes:
     return hashlib.sha256(key + signed_part).digest()[:6]
 
 
+def signed_by(raw: bytes, key: bytes) -> bool:
+    """Whether frame ``raw`` carries a signature made with ``key`` (the HMAC alone: its
+    timestamp is the verifier's to check, in stream order)."""
+    return (len(raw) >= codec.HEADER_LEN + codec.CRC_LEN + codec.SIGNATURE_LEN
+            and bool(raw[2] & codec.IFLAG_SIGNED)
+            and compute_signature(key, raw[:-6]) == raw[-6:])
+
+
 def signature_fields(raw: bytes) -> tuple[int, int]:
     """``(link_id, timestamp)`` of a signed frame."""
     return raw[-13], int.from_bytes(raw[-12:-6], "little")

@@ -82,7 +82,7 @@ def test_a_write_takes_effect_and_the_run_stays_deterministic():
 
 
 def _split(batches: list[bytes]) -> list[bytes]:
-    from bridge.protocol import split_frames
+    from bridge.framing import split_frames
 
     return [f for b in batches for f in split_frames(b)]
 

@@ -10,8 +10,9 @@ from hypothesis import strategies as st
 from agents.config import SigningConfig
 from bridge import codec
 from bridge.clock import LockstepClock
+from bridge.framing import frame_sysid, split_frames
 from bridge.link import Link
-from bridge.protocol import frame_sysid, marker_tick, split_frames
+from bridge.protocol import marker_tick
 from bridge.runtime import AgentLoop, AgentPlan
 from tools.scenario import scenario_from_dict
 

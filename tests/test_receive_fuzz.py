@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from bridge.protocol import split_frames
+from bridge.framing import split_frames
 from tools import fuzz_receive
 from tools.fuzz_frames import CLASSES, Attacker, Target, piece_sysid
 from tools.fuzz_receive import COUNTERS

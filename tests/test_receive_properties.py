@@ -2,7 +2,7 @@
 
 Every byte handed to the scanner comes out in exactly one item; ``Link.receive`` never
 raises and counts each item once (``received == accepted + rejections``); the runtime's
-inlined splitter (``AgentLoop.pump``) gives the pieces of ``bridge.protocol.split_frames``;
+inlined splitter (``AgentLoop.pump``) gives the pieces of ``bridge.framing.split_frames``;
 and a hostile datagram between genuine ones takes nothing from the genuine senders.
 The hostile units are those of the live fuzz harness (``tools.fuzz_frames``).
 """
@@ -19,9 +19,8 @@ from hypothesis import strategies as st
 from agents.config import SigningConfig
 from bridge import codec
 from bridge.clock import LockstepClock
-from bridge.framing import FrameScanner, FrameStatus
+from bridge.framing import FrameScanner, FrameStatus, split_frames
 from bridge.link import Link
-from bridge.protocol import split_frames
 from bridge.runtime import AgentLoop, AgentPlan
 from tools.fuzz_frames import CLASSES, SPOOF_CLASSES, Hostile, Target, piece_sysid
 from tools.fuzz_receive import COUNTERS

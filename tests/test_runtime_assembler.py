@@ -3,18 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from agents.events import Accusation
 from bridge import codec
+from bridge.framing import frame_msgid, frame_sysid, split_frames, split_tagged
 from bridge.link import Link
-from bridge.protocol import (
-    MSGID_STATE,
-    InputAssembler,
-    frame_msgid,
-    frame_sysid,
-    marker_tick,
-    split_frames,
-)
+from bridge.protocol import MSGID_STATE, InputAssembler, marker_tick
 
 RATE = 50
 
@@ -127,6 +123,23 @@ def test_split_frames_of_one_transport_message() -> None:
     assert split_frames(blob) == [frames[0], frames[1][:7]]
     assert split_frames(b"junk" + frames[0]) == [b"junk" + frames[0]]
     assert split_frames(b"") == []
+
+
+@settings(max_examples=200, deadline=None)
+@given(cuts=st.lists(st.integers(0, 80), max_size=6), junk=st.binary(max_size=24),
+       head=st.booleans())
+def test_split_tagged_tags_are_the_peeks_of_each_piece(cuts: list[int], junk: bytes,
+                                                      head: bool) -> None:
+    frames = _frames(4, 9, [1.0, 2.0, 3.0, 4.0], report=True, accuse=2)
+    blob = b"".join(frames)
+    for cut in cuts:  # truncations and junk anywhere
+        blob = blob[: len(blob) - cut] + junk if cut % 2 else junk + blob
+    data = (b"\xfd" + blob) if head else blob
+    tagged = split_tagged(data)
+    assert [f for f, _, _ in tagged] == split_frames(data)
+    assert b"".join(f for f, _, _ in tagged) == data
+    for frame, sysid, msgid in tagged:
+        assert (sysid, msgid) == (frame_sysid(frame), frame_msgid(frame))
 
 
 def test_out_of_range_fields_are_counted_not_raised() -> None:

@@ -294,6 +294,13 @@ def run(args: argparse.Namespace) -> int:
             loop.niceness, loop.cpu = niceness, cpu
         recipients = ({a: tuple(sorted(io.endpoints[a].neighbours)) for a in ids}
                       if scenario.transport == "zenoh" else None)
+        profile_dir = os.environ.get("MAVGUARD_PROFILE")
+        profiler = None
+        if profile_dir:  # a developer's view of where a host's run phase goes
+            import cProfile
+
+            profiler = cProfile.Profile()
+            profiler.enable()
         started = time.perf_counter()
         ticks = run_host(loops, io, host=host,
                          key=scenario.signing.key if scenario.signing.enabled else b"",
@@ -302,6 +309,9 @@ def run(args: argparse.Namespace) -> int:
                          progress_every=scenario.rate_hz,
                          alive=None if args.no_handshake else _stdin_open)
         wall_s = time.perf_counter() - started
+        if profiler is not None:
+            profiler.disable()
+            profiler.dump_stats(os.path.join(profile_dir or ".", f"host-{host}.prof"))
     finally:
         summaries = [loop.summary(wall_time_s=wall_s) for loop in loops]
         for rec in recorders.values():

@@ -2,7 +2,7 @@
 
 :class:`Hostile` makes one *unit* of a class of :data:`CLASSES` at a time (seeded);
 :class:`Attacker` groups units into datagrams and keeps the ledger of every piece sent
-(split as the runtime splits: :func:`bridge.protocol.split_frames`), so a receiver's
+(split as the runtime splits: :func:`bridge.framing.split_frames`), so a receiver's
 recorded stream can be matched piece by piece (:meth:`Attacker.take`). The classes are
 described in :mod:`tools.fuzz_receive`.
 """
@@ -19,8 +19,9 @@ import numpy as np
 
 from agents.config import SigningConfig
 from bridge import codec
+from bridge.framing import split_frames
 from bridge.link import Link
-from bridge.protocol import MSGID_TICK, split_frames
+from bridge.protocol import MSGID_TICK
 from bridge.signing import MAX_TIMESTAMP, ScenarioTimestamp, attach_signature
 
 CLASSES = ("random", "truncated", "bitflip", "garbage_payload", "wrong_length", "mavlink1",
@@ -199,7 +200,7 @@ class ClassFigures:
     datagrams: int = 0
     bytes: int = 0
     pieces: int = 0
-    """Pieces the runtime splits the datagrams into (:func:`bridge.protocol.split_frames`)."""
+    """Pieces the runtime splits the datagrams into (:func:`bridge.framing.split_frames`)."""
     own_sysid: int = 0
     """Pieces with the victim's sysid (the runtime drops them before its checks)."""
     delivered: int = 0

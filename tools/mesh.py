@@ -222,7 +222,8 @@ class GcsRelay:
         self.to_gcs = 0
         self.from_gcs = 0
         self.markers_kept = 0
-        from bridge.protocol import MSGID_TICK, split_frames
+        from bridge.framing import split_frames
+        from bridge.protocol import MSGID_TICK
 
         self._tick_id = MSGID_TICK.to_bytes(3, "little")
         self._split = split_frames
