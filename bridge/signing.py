@@ -46,6 +46,7 @@ from types import MappingProxyType
 
 from agents.errors import CodecError, ConfigError
 from bridge import codec
+from bridge.framing import frame_msgid
 
 KEY_LEN = 32
 TIMESTAMP_UNIT_NS = 10_000
@@ -146,7 +147,7 @@ def _frame_shape(raw: bytes) -> tuple[int, int]:
     expected += codec.SIGNATURE_LEN if raw[2] & codec.IFLAG_SIGNED else 0
     if len(raw) != expected:
         raise CodecError(f"frame length {len(raw)} does not match its header ({expected})")
-    return raw[7] | (raw[8] << 8) | (raw[9] << 16), plen
+    return frame_msgid(raw), plen
 
 
 class Signer:
