@@ -29,6 +29,10 @@ hosts' own sockets or keys and is never recorded nor delivered to an agent)::
     [16-byte HMAC-SHA256 of all of the above, when the swarm signs]
 
 A marker that does not parse, or whose HMAC does not verify, is counted and dropped.
+
+:class:`Barrier` is one agent's side of it (pure, no socket, no clock): the per-sender FIFOs
+of pumped frames, the newest marker per sender, the hosts' coverage, the senders given up
+on and the planned gaps; ``bridge.runtime.AgentLoop`` fills it and consumes from it.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import struct
+from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -143,3 +148,107 @@ def marks_of(loops: Sequence[object],
                    else loop.sent_to)  # type: ignore[attr-defined]
         out.append(AgentMark(agent, bool(loop.sent_wide), tuple(sent_to)))  # type: ignore[attr-defined]
     return tuple(out)
+
+
+Entry = tuple[bytes, int, int, int]
+"""A pumped frame in its sender's FIFO: ``(frame, msgid, marker tick, due tick)`` (marker
+tick -1 for any frame but MAVGUARD_TICK, -2 for a marker whose signature is not the swarm
+key's; due tick: the tick the frame's transport message belongs to, -1 for the next)."""
+
+
+class Barrier:
+    """One agent's side of the tick barrier.
+
+    An agent has passed tick ``k`` for this agent when its marker of ``k`` (or a later one)
+    is in (:attr:`markers`), or when its host said it passed ``k`` without sending this
+    agent anything (:meth:`host_mark`). Lockstep waits for every live member; realtime
+    only for the current neighbours (:meth:`waiting_among`).
+    """
+
+    def __init__(self, members: Iterable[int]) -> None:
+        self.members = frozenset(members)
+        self.queues: dict[int, deque[Entry]] = {i: deque() for i in sorted(self.members)}
+        """Per sender (0: every non-member): its frames waiting to be consumed."""
+        self.markers: dict[int, int] = {}
+        """Per sender: the newest MAVGUARD_TICK it sent this agent."""
+        self.covered: dict[int, set[int]] = {}
+        """Per tick not yet consumed: senders whose host said they passed the tick without
+        sending this agent anything."""
+        self.silent: set[int] = set()
+        """Senders given up on (:meth:`give_up`), until they speak again."""
+        self.gaps: dict[int, list[tuple[int, int]]] = {}
+        """Lockstep: the ticks ``[start, end)`` in which a planned fault keeps an agent from
+        sending (``bridge.faults``; end is huge for a crash): not waited for, never timed out."""
+        self.gap_starts: list[tuple[int, int]] = []
+        """``(agent, tick)`` of each planned gap the barrier reached, once, in order (the
+        agent records them missing)."""
+        self._noted: set[tuple[int, int]] = set()
+
+    def waiting_for(self, tick: int) -> list[int]:
+        """Lockstep: the live members that have not passed ``tick``, in id order."""
+        # set differences first (C speed): once the hosts' markers are in, what is left to
+        # look at one by one is the few senders that sent this agent frames
+        rest = self.members
+        if self.gaps:
+            rest = rest - {i for i in self.gaps if self._in_gap(i, tick)}
+        covered = self.covered.get(tick)
+        if covered:
+            rest = rest - covered
+        if self.silent:
+            rest = rest - self.silent
+        marker = self.markers
+        pool = [i for i in rest if marker.get(i, -1) < tick]
+        pool.sort()
+        return pool
+
+    def waiting_among(self, tick: int, agents: Iterable[int]) -> list[int]:
+        """Realtime: those of ``agents`` (the neighbours) that have not passed ``tick``."""
+        silent, marker = self.silent, self.markers
+        return [i for i in agents if i not in silent and marker.get(i, -1) < tick]
+
+    def _in_gap(self, agent: int, tick: int) -> bool:
+        for start, end in self.gaps.get(agent, ()):
+            if start <= tick < end:
+                if tick == start and (agent, start) not in self._noted:
+                    self._noted.add((agent, start))
+                    self.gap_starts.append((agent, start))
+                return True
+        return False
+
+    def host_mark(self, tick: int, senders: Iterable[int]) -> None:
+        """A host marker: ``senders`` passed ``tick`` and sent this agent nothing for it."""
+        covered = self.covered.setdefault(tick, set())
+        covered.update(senders)
+        if self.silent:
+            self.silent.difference_update(covered)
+
+    def give_up(self, agents: Iterable[int]) -> None:
+        """Leave ``agents`` out of the barrier until they speak again (a timeout)."""
+        self.silent.update(agents)
+
+    def release(self, tick: int) -> None:
+        """Forget the coverage of ``tick`` and earlier (consumed)."""
+        covered = self.covered
+        if covered:
+            for t in [t for t in covered if t <= tick]:
+                del covered[t]
+
+    def take(self, sender: int) -> list[Entry]:
+        """Take everything queued from ``sender`` out of its FIFO."""
+        queue = self.queues[sender]
+        out = list(queue)
+        queue.clear()
+        return out
+
+    def put_back(self, sender: int, entries: Sequence[Entry]) -> None:
+        """Put entries taken by :meth:`take` back in front of ``sender``'s FIFO."""
+        self.queues[sender].extendleft(reversed(entries))
+
+    def drop_through(self, tick: int) -> int:
+        """Drop every queued frame due at ``tick`` or earlier; returns how many."""
+        lost = 0
+        for queue in self.queues.values():
+            while queue and queue[0][3] <= tick:
+                queue.popleft()
+                lost += 1
+        return lost

@@ -118,7 +118,7 @@ def parse_faults(where: str, tables: Sequence[Mapping[str, Any]], agents: Sequen
 
 def sending_gaps(faults: Sequence[FaultSpec], rate_hz: float,
                  ticks: int) -> dict[int, list[tuple[int, int]]]:
-    """Per agent, the ticks ``[start, end)`` after a planned crash (``AgentLoop.gaps``: the
+    """Per agent, the ticks ``[start, end)`` after a planned crash (``Barrier.gaps``: the
     lockstep barrier neither waits for it nor times out there). A hung or silent agent
     needs none: its host's marker says it passed each tick without sending anything."""
     gaps: dict[int, list[tuple[int, int]]] = {}

@@ -166,7 +166,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     if faults and not realtime:
         gaps = sending_gaps(faults, plan.rate_hz, plan.ticks)
         for loop in loops:
-            loop.gaps = {a: g for a, g in gaps.items() if a != loop.id}
+            loop.barrier.gaps = {a: g for a, g in gaps.items() if a != loop.id}
     timeout_ns = int(plan.lockstep_timeout_s * 1e9)
     resend_ns = min(timeout_ns // 4, 250_000_000)
     grace_ns = plan.period_ns // 4

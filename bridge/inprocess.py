@@ -104,9 +104,9 @@ def _delay_frames(loop: AgentLoop, tick: int, late: Callable[[int, int, int], bo
     for sender in loop.others:
         earlier = held_back.pop((loop.id, sender), None)
         if earlier:
-            loop.put_back(sender, earlier)
+            loop.barrier.put_back(sender, earlier)
         if late(loop.id, sender, tick):
-            queued = loop.take_queued(sender)
+            queued = loop.barrier.take(sender)
             if queued:
                 held_back[(loop.id, sender)] = queued
 

@@ -60,6 +60,7 @@ from numpy.typing import NDArray
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
 from agents.core import AgentCore, TickInputs
 from bridge import codec
+from bridge.barrier import Barrier
 from bridge.clock import Clock
 from bridge.framing import (
     MIN_FRAME,
@@ -268,16 +269,8 @@ class AgentLoop:
         """Own resolved ``du`` waiting for the next broadcast."""
         self.others = tuple(i for i in plan.swarm.ids if i != plan.agent_id)
         self._members = frozenset(self.others)
-        self._queues: dict[int, deque[tuple[bytes, int, int, int]]] = {
-            i: deque() for i in self.others}
-        """Per sender: ``(frame, msgid, marker tick, due tick)`` waiting to be consumed
-        (:meth:`pump`)."""
-        self._marker: dict[int, int] = {}
-        """Per sender: the newest MAVGUARD_TICK it sent this agent."""
-        self._covered: dict[int, set[int]] = {}
-        """Per tick not yet consumed: senders whose host said they passed the tick without
-        sending this agent anything (:meth:`host_mark`)."""
-        self._silent: set[int] = set()
+        self.barrier = Barrier(self.others)
+        """The tick barrier's state for this agent: what :meth:`pump` brought in, per sender."""
         self.sent_to: tuple[int, ...] = ()
         """The agents the last broadcast sent every frame to (its neighbours then)."""
         self.sent_wide = False
@@ -306,11 +299,6 @@ class AgentLoop:
         self.now_tick = 0
         self._arrived: dict[bytes, int] = {}
         """Realtime: state frames pumped but not yet checked -> their latency, ns."""
-        self.gaps: dict[int, list[tuple[int, int]]] = {}
-        """Lockstep: the ticks ``[start, end)`` in which a planned fault keeps an agent from
-        sending (``bridge.faults``; end is huge for a crash), so that the barrier neither
-        waits for it nor times out, and every packing gives the same run."""
-        self._gap_noted: set[tuple[int, int]] = set()
         self.crashed_tick: int | None = None
         """The tick a planned ``crash`` stopped the agent at (its host runs on)."""
         """The tick its host is at (ahead of :attr:`ticks_done` while the agent hangs)."""
@@ -469,8 +457,9 @@ class AgentLoop:
         count = 0
         own = self.id
         frames_from = self.frames_from
-        queues = self._queues
-        markers = self._marker
+        barrier = self.barrier
+        queues = barrier.queues
+        markers = barrier.markers
         ahead = max(self.ticks_done, self.now_tick) + 1
         # with signing, only a marker signed with the swarm key moves the barrier (its
         # timestamp is left to the link's check at consume, in stream order)
@@ -497,7 +486,7 @@ class AgentLoop:
                     last_marker = tick
                     if tick > markers.get(sysid, -1):
                         markers[sysid] = tick
-                    self._silent.discard(sysid)
+                    barrier.silent.discard(sysid)
                     continue
                 taken.append((queue, frame, msgid, -2 if msgid == MSGID_TICK else -1))
                 if realtime and msgid == MSGID_STATE and len(frame) >= 14:
@@ -515,82 +504,42 @@ class AgentLoop:
             taken.clear()
         return count
 
-    def take_queued(self, sender: int) -> list[tuple[bytes, int, int, int]]:
-        """Take what is queued from ``sender`` out of the FIFO (in-process emulation of a
-        late delivery, :mod:`bridge.inprocess`)."""
-        queue = self._queues[sender]
-        out = list(queue)
-        queue.clear()
-        return out
-
-    def put_back(self, sender: int, entries: Sequence[tuple[bytes, int, int, int]]) -> None:
-        """Put entries taken by :meth:`take_queued` back in front of ``sender``'s FIFO."""
-        self._queues[sender].extendleft(reversed(entries))
-
     def drop_received(self, tick: int) -> int:
         """A ``silence`` fault: what was sent to this agent for ``tick`` (or earlier) is lost
         (counted in :attr:`radio_lost`); frames of a later tick, which a sender one tick
         ahead may already have sent, are not: the loss goes by tick, whatever the timing."""
         self.pump(0.0)
-        lost = 0
-        for queue in self._queues.values():
-            while queue and queue[0][3] <= tick:
-                queue.popleft()
-                lost += 1
+        lost = self.barrier.drop_through(tick)
         self.radio_lost += lost
         return lost
 
     def waiting_for(self, tick: int) -> list[int]:
         """Agents that have not shown they passed ``tick``: every live agent in lockstep (a
-        deterministic barrier), the current neighbours in realtime. An agent has passed it
-        when its marker of ``tick`` (or a later one) is in, or when its host said it passed
-        the tick without sending this agent anything (:meth:`host_mark`)."""
-        marker = self._marker
+        deterministic barrier), the current neighbours in realtime (:class:`Barrier`). A
+        planned gap the barrier reaches is recorded missing, once."""
+        barrier = self.barrier
         if self.clock.realtime:
-            silent = self._silent
-            return [i for i in self.core.supervisor.neighbours
-                    if i not in silent and marker.get(i, -1) < tick]
-        # set differences first (C speed): once the hosts' markers are in, what is left to
-        # look at one by one is the few senders that sent this agent frames
-        rest = self._members
-        if self.gaps:  # after a planned crash: not waited for (recorded missing once)
-            rest = rest - {i for i in self.gaps if self._in_gap(i, tick)}
-        covered = self._covered.get(tick)
-        if covered:
-            rest = rest - covered
-        if self._silent:
-            rest = rest - self._silent
-        pool = [i for i in rest if marker.get(i, -1) < tick]
-        pool.sort()
+            return barrier.waiting_among(tick, self.core.supervisor.neighbours)
+        pool = barrier.waiting_for(tick)
+        if barrier.gap_starts:
+            for agent, start in barrier.gap_starts:
+                self.missing.append({"agent": agent, "tick": start,
+                                     "t_s": self.clock.tick_ns(start) / 1e9, "planned": True})
+            barrier.gap_starts.clear()
         return pool
-
-    def _in_gap(self, agent: int, tick: int) -> bool:
-        """Whether a planned fault keeps ``agent`` from sending at ``tick`` (lockstep: the
-        barrier does not wait for it, and records it missing where the gap starts)."""
-        for start, end in self.gaps.get(agent, ()):
-            if start <= tick < end:
-                if tick == start and (agent, start) not in self._gap_noted:
-                    self._gap_noted.add((agent, start))
-                    self.missing.append({"agent": agent, "tick": tick,
-                                         "t_s": self.clock.tick_ns(tick) / 1e9,
-                                         "planned": True})
-                return True
-        return False
 
     def host_mark(self, tick: int, senders: Iterable[int]) -> None:
         """A host's barrier marker: ``senders`` passed ``tick`` and sent this agent nothing
         for it (:mod:`bridge.barrier`). Ignored for ticks already consumed."""
         if tick >= self.ticks_done:
-            covered = self._covered.setdefault(tick, set())
-            covered.update(senders)
-            if self._silent:
-                self._silent.difference_update(covered)
+            self.barrier.host_mark(tick, senders)
 
     def give_up_on(self, agents: Iterable[int], tick: int) -> None:
         """Lockstep timeout: record ``agents`` as missing and leave them out of the barrier."""
+        agents = list(agents)
+        self.barrier.give_up(agents)
         t_ns = self.clock.tick_ns(tick)
         for i in agents:
-            self._silent.add(i)
             self.counters.barrier_timeouts += 1
             self.missing.append({"agent": i, "tick": tick, "t_s": t_ns / 1e9})
             if self.recorder is not None:
@@ -655,7 +604,7 @@ class AgentLoop:
         core = self.core
         neighbours = self._heard_set()
         delivered = self._delivered
-        queues = self._queues
+        queues = self.barrier.queues
         if inbound.stages:
             deliver = self._deliver
             for sysid in sorted(queues):
@@ -707,10 +656,7 @@ class AgentLoop:
         if self.recorder is not None and delivered:
             self.recorder.frames(self._rx, delivered, t_ns, wall)
         delivered.clear()
-        covered = self._covered
-        if covered:
-            for t in [t for t in covered if t <= tick]:
-                del covered[t]
+        self.barrier.release(tick)
         if inbound.stages:
             self._attack_truth(inbound, tick, t_ns)
         if self.gcs is not None:

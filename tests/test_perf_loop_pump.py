@@ -73,9 +73,9 @@ def test_pump_queues_what_the_reference_helpers_see(messages: list[bytes], cut: 
     loop, transport = _loop()
     if messages and cut:  # a message cut short
         messages[-1] = messages[-1][:-cut] if cut < len(messages[-1]) else messages[-1]
-    for q in loop._queues.values():
+    for q in loop.barrier.queues.values():
         q.clear()
-    loop._marker.clear()
+    loop.barrier.markers.clear()
     loop.frames_from.clear()
     own_before = loop.counters.own_sysid
     expected: dict[int, list[tuple[bytes, int, int, int]]] = {}
@@ -107,7 +107,7 @@ def test_pump_queues_what_the_reference_helpers_see(messages: list[bytes], cut: 
             expected.setdefault(key, []).append((*entry, due))
     transport.inbox = list(messages)
     assert loop.pump(0.0) == count
-    got = {k: list(q) for k, q in loop._queues.items() if q}
+    got = {k: list(q) for k, q in loop.barrier.queues.items() if q}
     assert got == expected
-    assert loop._marker == markers
+    assert loop.barrier.markers == markers
     assert loop.counters.own_sysid - own_before == own

@@ -157,7 +157,7 @@ def test_a_flood_between_two_consumes_is_bounded_and_counted() -> None:
     transport.inbox = [junk] * (MAX_QUEUED + 10)
     loop.broadcast(0)
     loop.pump(0.0)
-    assert len(loop._queues[3]) == MAX_QUEUED and loop.queue_dropped == 10
+    assert len(loop.barrier.queues[3]) == MAX_QUEUED and loop.queue_dropped == 10
     loop.consume_and_step(0)
     summary = loop.summary()["frames"]
     assert summary["queue_dropped"] == 10
