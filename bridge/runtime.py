@@ -46,12 +46,9 @@ a fixed tick.
 from __future__ import annotations
 
 import json
-import os
-import resource
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -97,6 +94,7 @@ from bridge.recorder import (
 )
 from bridge.signing import signed_by
 from bridge.stages import Chain, Stage
+from bridge.summary import agent_summary
 from bridge.telemetry import agent_system_status
 from bridge.transport.base import Transport
 
@@ -740,79 +738,9 @@ class AgentLoop:
 
     # -- results
     def summary(self, wall_time_s: float | None = None) -> dict[str, Any]:
-        """Per-agent results (JSON-able) for the launcher's report."""
-        c = self.link.counters
-        link = c.as_dict()
-        frames = {"sent": self.counters.sent, **link,
-                  "received": (link["received"] + self.counters.unchecked + self.radio_lost
-                               + self.queue_dropped),
-                  "radio_lost": self.radio_lost,
-                  "queue_dropped": self.queue_dropped,
-                  "checked": link["received"], "unchecked": self.counters.unchecked,
-                  "rejected": c.rejected, "own_sysid_ignored": self.counters.own_sysid,
-                  "bad_content": self.assembler.bad_content}
-        ticks = self.ticks_done
-        t_end_ns = ticks * self.plan.period_ns
-        if self.recorder is not None and not getattr(self.recorder, "closed", False):
-            self.recorder.json(uav_topic(self.id, "summary"),
-                               {"agent": self.id, "tick": ticks, "t_s": t_end_ns / 1e9,
-                                "frames": {k: int(v) for k, v in frames.items()}}, t_end_ns)
-        sup = self.core.supervisor
-        usage = resource.getrusage(resource.RUSAGE_SELF)
-        return {
-            "agent": self.id,
-            "scenario": self.plan.scenario_name,
-            "ticks": ticks,
-            "ticks_planned": self.plan.ticks,
-            "rate_hz": self.plan.rate_hz,
-            "frames": frames,
-            "frames_from": {str(k): v for k, v in sorted(self.frames_from.items())},
-            "runtime": {
-                "barrier_timeouts": self.counters.barrier_timeouts,
-                "deadline_misses": self.counters.deadline_misses,
-                "missing_inputs": self.counters.missing_inputs,
-                "marker_resends": self.counters.marker_resends,
-                "late_ticks": self.counters.late_ticks,
-                "monitor_lag_ticks": self.monitor_lag,
-                "monitor_missing": self.lagged.missing if self.lagged else None,
-                "held_sent": self.counters.held_sent,
-                "held_corrections": self.lagged.corrected if self.lagged else None,
-                "held_uncorrected": self.lagged.uncorrected if self.lagged else None,
-                "late_corrections": self.assembler.late_corrections,
-                "latency_p50_ms": self.latency.quantile_ms(0.50),
-                "latency_p95_ms": self.latency.quantile_ms(0.95),
-                "latency_p99_ms": self.latency.quantile_ms(0.99),
-                "latency_samples": int(self.latency.counts.sum()),
-                "niceness": self.niceness,
-                "cpu": self.cpu,
-                "agents_in_process": self.hosted,
-                "host_markers_rejected": self.counters.host_markers_rejected,
-            },
-            "decisions": self.decisions,
-            "alarms": self.alarms,
-            "accusations": self.accusations,
-            "removals": self.removals,
-            "missing": self.missing,
-            "gcs": self.gcs.counters.as_dict() if self.gcs is not None else None,
-            "removed": sorted(int(i) for i in sup.removed),
-            # the newest state tick received from each sender (a dead neighbour's last frame)
-            "last_state_tick": {str(j): t for j in self.others
-                                if (t := self.assembler.state_tick(j)) is not None},
-            "ready_tick": self.ready_tick,
-            "crashed_tick": self.crashed_tick,
-            "truth": self.truth,
-            "final_truth": self.truth[-1],
-            "final_believed": self._vec(self.core.believed),
-            "wall_time_s": wall_time_s,
-            "max_rss_mb": usage.ru_maxrss / 1024.0,
-            "cpu_s": usage.ru_utime + usage.ru_stime,
-            "cpu_run_s": (usage.ru_utime + usage.ru_stime - self.cpu_at_start
-                          if self.cpu_at_start is not None else None),
-            # times the process slept (waiting for frames) / was preempted during the run
-            "switches_run": ([usage.ru_nvcsw - self.switches_at_start[0],
-                              usage.ru_nivcsw - self.switches_at_start[1]]
-                             if self.switches_at_start is not None else None),
-        }
+        """Per-agent results (JSON-able) for the launcher's report
+        (:func:`bridge.summary.agent_summary`)."""
+        return agent_summary(self, wall_time_s)
 
 
 def _jsonable(obj: Any) -> Any:
@@ -832,11 +760,3 @@ def _jsonable(obj: Any) -> Any:
 
 class StopFlag(Protocol):
     def is_set(self) -> bool: ...
-
-
-def write_summary(path: str | Path, summary: Mapping[str, Any]) -> None:
-    """Write a per-agent summary atomically (the launcher reads it after exit)."""
-    path = Path(path)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(summary, separators=(",", ":")))
-    os.replace(tmp, path)

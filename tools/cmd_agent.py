@@ -320,7 +320,7 @@ def run(args: argparse.Namespace) -> int:
             loop.transport.close()
         io.close()
         if summaries:
-            from bridge.runtime import write_summary
+            from bridge.summary import write_summary
 
             for summary in summaries:
                 summary["transport"] = scenario.transport
