@@ -169,6 +169,9 @@ class Barrier:
         self.members = frozenset(members)
         self.queues: dict[int, deque[Entry]] = {i: deque() for i in sorted(self.members)}
         """Per sender (0: every non-member): its frames waiting to be consumed."""
+        self.filled: set[int] = set()
+        """The keys of :attr:`queues` that may hold frames (a superset of the non-empty
+        ones): a tick looks at these, not at every member's FIFO (a swarm of hundreds)."""
         self.markers: dict[int, int] = {}
         """Per sender: the newest MAVGUARD_TICK it sent this agent."""
         self.covered: dict[int, set[int]] = {}
@@ -238,11 +241,14 @@ class Barrier:
         queue = self.queues[sender]
         out = list(queue)
         queue.clear()
+        self.filled.discard(sender)
         return out
 
     def put_back(self, sender: int, entries: Sequence[Entry]) -> None:
         """Put entries taken by :meth:`take` back in front of ``sender``'s FIFO."""
         self.queues[sender].extendleft(reversed(entries))
+        if entries:
+            self.filled.add(sender)
 
     def drop_through(self, tick: int) -> int:
         """Drop every queued frame due at ``tick`` or earlier; returns how many."""

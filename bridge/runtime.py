@@ -457,6 +457,7 @@ class AgentLoop:
         frames_from = self.frames_from
         barrier = self.barrier
         queues = barrier.queues
+        filled = barrier.filled
         markers = barrier.markers
         ahead = max(self.ticks_done, self.now_tick) + 1
         # with signing, only a marker signed with the swarm key moves the barrier (its
@@ -478,6 +479,9 @@ class AgentLoop:
                 queue = queues.get(sysid)
                 if queue is None:  # not a swarm member (junk, a stranger): consumed with everyone
                     queue = queues.setdefault(0, deque())
+                    filled.add(0)
+                else:
+                    filled.add(sysid)
                 if msgid == MSGID_TICK and (key is None or signed_by(frame, key)):
                     tick = payload_u32(frame)
                     taken.append((queue, frame, msgid, tick))
@@ -603,9 +607,10 @@ class AgentLoop:
         neighbours = self._heard_set()
         delivered = self._delivered
         queues = self.barrier.queues
+        filled = self.barrier.filled
         if inbound.stages:
             deliver = self._deliver
-            for sysid in sorted(queues):
+            for sysid in sorted(filled):
                 queue = queues[sysid]
                 while queue and queue[0][3] <= tick:
                     frame, _, mt, _ = queue.popleft()
@@ -623,10 +628,8 @@ class AgentLoop:
             wide = SWARM_WIDE_MSGIDS
             gcs_only = GCS_ONLY_MSGIDS
             unchecked = 0
-            for sysid in sorted(queues):
+            for sysid in sorted(filled):
                 queue = queues[sysid]
-                if not queue:
-                    continue
                 # uses_frame: every frame of a non-member (sysid 0 holds them all); of a
                 # member, a neighbour's (but its ground-station ones) and the swarm-wide ones
                 stranger = sysid == 0
@@ -654,6 +657,8 @@ class AgentLoop:
         if self.recorder is not None and delivered:
             self.recorder.frames(self._rx, delivered, t_ns, wall)
         delivered.clear()
+        for sysid in [i for i in filled if not queues[i]]:
+            filled.discard(sysid)
         self.barrier.release(tick)
         if inbound.stages:
             self._attack_truth(inbound, tick, t_ns)
