@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,6 +46,7 @@ from bridge.framing import (
     frame_crc,
     pack_header,
     parse_frames,
+    payload_packer,
     scan,
 )
 
@@ -74,6 +75,7 @@ __all__ = [
     "AccusationInfo",
     "GraphInfo",
     "MonitorReport",
+    "Packed",
     "accusation_from_message",
     "accusation_message",
     "graph_from_message",
@@ -81,10 +83,12 @@ __all__ = [
     "heartbeat_message",
     "monitor_from_message",
     "monitor_message",
+    "monitor_packed",
     "new_mavlink",
     "report_from_message",
     "state_from_message",
     "state_message",
+    "state_packed",
     "statustext_from_messages",
     "statustext_messages",
     "tick_from_message",
@@ -158,18 +162,17 @@ def _f32(value: float, name: str) -> float:
     return v
 
 
-def state_message(state: NDArray[np.floating], axes: int, tick: int, rate_hz: float) -> Any:
-    """``LOCAL_POSITION_NED`` carrying one agent state.
+class Packed(NamedTuple):
+    """A message whose payload is packed already (what its generated ``pack`` packs):
+    :meth:`bridge.link.Link.encode` frames it like the message, without the object."""
 
-    Parameters
-    ----------
-    state : (2 * axes,)
-        ``[p_x, v_x, p_y, v_y(, p_z, v_z)]``; sent as float32.
-    axes : 2 or 3
-        With 2 axes ``z`` and ``vz`` are sent as 0.
-    tick, rate_hz
-        ``time_boot_ms = ms_from_tick(tick, rate_hz)``.
-    """
+    msgid: int
+    crc_extra: int
+    payload: bytes
+
+
+def _state_fields(state: NDArray[np.floating], axes: int, tick: int,
+                  rate_hz: float) -> tuple[Any, ...]:
     if axes not in (2, 3):
         raise CodecError(f"axes must be 2 or 3, got {axes!r}")
     s = np.asarray(state, dtype=np.float64)
@@ -183,7 +186,32 @@ def state_message(state: NDArray[np.floating], axes: int, tick: int, rate_hz: fl
     ms = ms_from_tick(tick, rate_hz)
     if not 0 <= ms <= 0xFFFFFFFF:
         raise CodecError(f"tick {tick} does not fit time_boot_ms (uint32)")
-    return dialect.MAVLink_local_position_ned_message(ms, vals[0], vals[2], z, vals[1], vals[3], vz)
+    return ms, vals[0], vals[2], z, vals[1], vals[3], vz
+
+
+def state_message(state: NDArray[np.floating], axes: int, tick: int, rate_hz: float) -> Any:
+    """``LOCAL_POSITION_NED`` carrying one agent state.
+
+    Parameters
+    ----------
+    state : (2 * axes,)
+        ``[p_x, v_x, p_y, v_y(, p_z, v_z)]``; sent as float32.
+    axes : 2 or 3
+        With 2 axes ``z`` and ``vz`` are sent as 0.
+    tick, rate_hz
+        ``time_boot_ms = ms_from_tick(tick, rate_hz)``.
+    """
+    return dialect.MAVLink_local_position_ned_message(*_state_fields(state, axes, tick, rate_hz))
+
+
+_STATE_CLS = dialect.MAVLink_local_position_ned_message
+_PACK_STATE = payload_packer(_STATE_CLS)
+
+
+def state_packed(state: NDArray[np.floating], axes: int, tick: int, rate_hz: float) -> Packed:
+    """:func:`state_message`, packed (the same frame, fewer steps: sent every tick)."""
+    return Packed(_STATE_CLS.id, _STATE_CLS.crc_extra,
+                  _PACK_STATE(*_state_fields(state, axes, tick, rate_hz)))
 
 
 def state_from_message(msg: Any, axes: int) -> NDArray[np.float64]:
@@ -285,6 +313,20 @@ class MonitorReport:
     residuals: tuple[tuple[int, float, float], ...]
 
 
+def _monitor_fields(tick: int, outcome: str, candidate: int, ready: bool,
+                    residuals: Sequence[tuple[int, float, float]]) -> tuple[Any, ...]:
+    if outcome not in OUTCOMES:
+        raise CodecError(f"outcome must be one of {OUTCOMES}, got {outcome!r}")
+    if len(residuals) > MAX_SUSPECTS:
+        raise CodecError(f"at most {MAX_SUSPECTS} residuals per MAVGUARD_MONITOR")
+    pad = MAX_SUSPECTS - len(residuals)
+    suspects = [_u8(s, "suspect") for s, _, _ in residuals] + [0] * pad
+    stats = [_f32(x, "statistic") for _, x, _ in residuals] + [0.0] * pad
+    thresholds = [_f32(x, "threshold") for _, _, x in residuals] + [0.0] * pad
+    return (_u32(tick, "tick"), OUTCOMES.index(outcome), _u8(candidate, "candidate"),
+            1 if ready else 0, len(residuals), suspects, stats, thresholds)
+
+
 def monitor_message(
     tick: int,
     outcome: str,
@@ -300,24 +342,19 @@ def monitor_message(
         At most 16 ``(suspect sysid, statistic, threshold)``; statistics beyond
         the float32 range are sent as inf.
     """
-    if outcome not in OUTCOMES:
-        raise CodecError(f"outcome must be one of {OUTCOMES}, got {outcome!r}")
-    if len(residuals) > MAX_SUSPECTS:
-        raise CodecError(f"at most {MAX_SUSPECTS} residuals per MAVGUARD_MONITOR")
-    pad = MAX_SUSPECTS - len(residuals)
-    suspects = [_u8(s, "suspect") for s, _, _ in residuals] + [0] * pad
-    stats = [_f32(x, "statistic") for _, x, _ in residuals] + [0.0] * pad
-    thresholds = [_f32(x, "threshold") for _, _, x in residuals] + [0.0] * pad
     return dialect.MAVLink_mavguard_monitor_message(
-        _u32(tick, "tick"),
-        OUTCOMES.index(outcome),
-        _u8(candidate, "candidate"),
-        1 if ready else 0,
-        len(residuals),
-        suspects,
-        stats,
-        thresholds,
-    )
+        *_monitor_fields(tick, outcome, candidate, ready, residuals))
+
+
+_MONITOR_CLS = dialect.MAVLink_mavguard_monitor_message
+_PACK_MONITOR = payload_packer(_MONITOR_CLS)
+
+
+def monitor_packed(tick: int, outcome: str, candidate: int, ready: bool,
+                   residuals: Sequence[tuple[int, float, float]] = ()) -> Packed:
+    """:func:`monitor_message`, packed (the same frame, fewer steps: sent every tick)."""
+    return Packed(_MONITOR_CLS.id, _MONITOR_CLS.crc_extra,
+                  _PACK_MONITOR(*_monitor_fields(tick, outcome, candidate, ready, residuals)))
 
 
 def _monitor_count(msg: Any) -> int:

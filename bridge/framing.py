@@ -64,6 +64,7 @@ __all__ = [
     "frame_msgid",
     "frame_sysid",
     "pack_header",
+    "payload_packer",
     "parse_frames",
     "payload_u32",
     "scan",
@@ -662,3 +663,34 @@ def split_tagged(data: bytes) -> list[tuple[bytes, int, int]]:
 def split_frames(data: bytes) -> list[bytes]:
     """The frames of one transport message (:func:`split_tagged` without the tags)."""
     return [frame for frame, _, _ in split_tagged(data)]
+
+
+# --------------------------------------------------------------------------- payload packing
+
+
+def payload_packer(cls: Any) -> Callable[..., bytes]:
+    """``pack(*fields)``: the payload ``cls(*fields).pack`` packs, without the message.
+
+    ``fields`` in the constructor's order (``cls.fieldnames``), arrays as sequences of their
+    full length; the bytes are what the generated ``pack`` hands to ``_pack`` (wire order,
+    ``cls.unpacker``), before MAVLink 2 trims trailing zeros. For the messages an agent
+    sends every tick (:func:`bridge.codec.state_packed`, :func:`bridge.codec.monitor_packed`).
+    """
+    pack = cls.unpacker.pack
+    orders = list(cls.orders)
+    lengths = list(cls.array_lengths)  # wire order
+    if orders == list(range(len(orders))) and not any(lengths):
+        return pack
+    wire_of = sorted(range(len(orders)), key=orders.__getitem__)  # wire slot -> field
+    arrays = [lengths[orders[f]] > 0 for f in wire_of]
+
+    def packer(*fields: Any) -> bytes:
+        flat: list[Any] = []
+        for f, is_array in zip(wire_of, arrays, strict=True):
+            if is_array:
+                flat.extend(fields[f])
+            else:
+                flat.append(fields[f])
+        return pack(*flat)
+
+    return packer

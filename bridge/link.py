@@ -177,7 +177,9 @@ class Link:
         same bytes as pymavlink's ``MAVLink_message._pack`` in fewer steps (that one
         trims trailing zeros in a Python loop and builds a header object and a CRC
         object per frame). The message object is not updated with the frame
-        (``_msgbuf``, ``_header``, ``_crc`` stay as constructed).
+        (``_msgbuf``, ``_header``, ``_crc`` stay as constructed). A
+        :class:`bridge.codec.Packed` (payload packed already) gives the same frame as
+        its message.
 
         Raises
         ------
@@ -188,6 +190,12 @@ class Link:
         mav.seq = self._seq
         if self.signer is not None:
             mav.signing.timestamp = self.signer.next_timestamp(t_ns)
+        if type(msg) is codec.Packed:  # packed already (codec.state_packed ...): frame it
+            self._msgid = msg.msgid
+            framed = self._frame(mav, msg.crc_extra, msg.payload)
+            self._seq = (self._seq + 1) & 0xFF
+            self.sent += 1
+            return framed
         try:
             self._msgid = msg._header.msgId
             msg._pack = self._frame  # the instance attribute shadows MAVLink_message._pack

@@ -457,14 +457,14 @@ def outbound_messages(agent_id: int, tick: int, believed: NDArray[np.floating], 
     system_status : int
         ``HEARTBEAT.system_status`` (:func:`bridge.telemetry.system_status`).
     """
-    msgs: list[Any] = [codec.state_message(believed, axes, tick, rate_hz)]
+    msgs: list[Any] = [codec.state_packed(believed, axes, tick, rate_hz)]
     for held_tick, du in held:
         msgs.append(codec.held_message(held_tick, [float(v) for v in du]))
     if last is not None:
         rep = last.report
         residuals = [(r.suspect, r.statistic, r.threshold) for r in rep.residuals]
-        msgs.append(codec.monitor_message(rep.tick, rep.outcome, rep.candidate or 0,
-                                          bool(rep.ready), residuals[: codec.MAX_SUSPECTS]))
+        msgs.append(codec.monitor_packed(rep.tick, rep.outcome, rep.candidate or 0,
+                                         bool(rep.ready), residuals[: codec.MAX_SUSPECTS]))
         if last.accusation is not None:
             a = last.accusation
             cls = last.decision.cls if last.decision is not None else "unknown"

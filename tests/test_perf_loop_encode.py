@@ -105,6 +105,44 @@ def test_state_message_fields_match_the_per_value_reference(axes: int, data, tic
     assert repr(got) == repr(want)  # repr: NaN equals NaN, -0.0 differs from 0.0
 
 
+stat = st.one_of(st.floats(width=32, allow_nan=True, allow_infinity=True), wide)
+
+
+@settings(max_examples=200, deadline=None)
+@given(axes=st.sampled_from([2, 3]), data=st.data(), tick=st.integers(0, 10**6),
+       outcome=st.sampled_from(codec.OUTCOMES), candidate=st.integers(0, 255),
+       ready=st.booleans(), signed=st.booleans(),
+       residuals=st.lists(st.tuples(st.integers(0, 255), stat, stat), max_size=16))
+def test_packed_messages_give_their_messages_frames(axes: int, data, tick: int, outcome: str,
+                                                    candidate: int, ready: bool, signed: bool,
+                                                    residuals: list) -> None:
+    """What the loop sends every tick, packed without a message object (codec.Packed), is
+    the very frame of the message: state and monitor, unsigned and signed."""
+    state = np.array(data.draw(st.lists(wide, min_size=2 * axes, max_size=2 * axes)))
+    signing = SigningConfig(enabled=True, key=KEY, link_id=3) if signed else None
+    packed, plain = Link(7, signing=signing), Link(7, signing=signing)
+    t_ns = tick * 20_000_000
+    pairs = [(codec.state_packed(state, axes, tick, 50),
+              codec.state_message(state, axes, tick, 50)),
+             (codec.monitor_packed(tick, outcome, candidate, ready, residuals),
+              codec.monitor_message(tick, outcome, candidate, ready, residuals))]
+    for mine, theirs in pairs:
+        assert packed.encode(mine, t_ns) == plain.encode(theirs, t_ns)
+    assert packed.seq == plain.seq == 2
+
+
+def test_packed_messages_refuse_what_their_messages_refuse() -> None:
+    for call in (lambda f: f(np.zeros(3), 2, 0, 50), lambda f: f(np.zeros(4), 2, -1, 50)):
+        for fn in (codec.state_packed, codec.state_message):
+            with pytest.raises(CodecError):
+                call(fn)
+    for fn in (codec.monitor_packed, codec.monitor_message):
+        with pytest.raises(CodecError):
+            fn(1, "bogus", 0, True)
+        with pytest.raises(CodecError):
+            fn(1, "none", 0, True, [(256, 0.0, 0.0)])
+
+
 def test_marker_frames_are_fresh_tick_messages_encoded() -> None:
     from bridge.clock import LockstepClock
     from bridge.runtime import AgentLoop, AgentPlan
