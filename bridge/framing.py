@@ -57,6 +57,7 @@ __all__ = [
     "FrameStatus",
     "MessageView",
     "Scanned",
+    "crc16",
     "crc_extra",
     "decode_frame",
     "decode_payload",
@@ -103,8 +104,9 @@ if _crc16 is not None:
     def _crc_of(data: bytes | bytearray | memoryview, extra: int) -> int:
         return int(_crc_fn(bytes([extra]), _crc_fn(bytes(data), _CRC_INIT)))
 
-    _crc_bytes: Callable[[bytes], int] = _crc_fn
-    """CRC of ``data`` from the MAVLink initial value (fastcrc starts there; an int)."""
+    crc16: Callable[[bytes], int] = _crc_fn
+    """CRC-16/MCRF4XX of ``data`` from the MAVLink initial value (fastcrc starts there;
+    an int): the frame CRC before its crc_extra byte, for builders of frames."""
 
 else:  # pragma: no cover - fastcrc is a pymavlink dependency
 
@@ -113,7 +115,7 @@ else:  # pragma: no cover - fastcrc is a pymavlink dependency
         c.accumulate(bytes([extra]))
         return int(c.crc)
 
-    def _crc_bytes(data: bytes) -> int:
+    def crc16(data: bytes) -> int:
         return int(dialect.x25crc(data).crc)
 
 
@@ -366,7 +368,7 @@ def whole_frame(data: bytes) -> int:
     if extra is None:
         return -1
     end = HEADER_LEN + plen
-    if _crc_bytes(data[1:end] + extra) != data[end] | (data[end + 1] << 8):
+    if crc16(data[1:end] + extra) != data[end] | (data[end + 1] << 8):
         return -1
     return msgid
 
@@ -423,7 +425,7 @@ def _probe(buf: bytes | bytearray, i: int, n: int) -> tuple[int, int]:
         return FrameStatus.UNKNOWN, total
     end = i + HEADER_LEN + plen
     crc = buf[end] | (buf[end + 1] << 8)
-    if _crc_bytes(bytes(buf[i + 1 : end]) + extra) != crc:
+    if crc16(bytes(buf[i + 1 : end]) + extra) != crc:
         return FrameStatus.BAD_CRC, total
     return FrameStatus.VALID, total
 

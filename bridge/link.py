@@ -40,7 +40,7 @@ from bridge.framing import (
     DECODERS,
     VIEW_DECODERS,
     MessageView,
-    _crc_bytes,
+    crc16,
     pack_header,
     whole_frame,
 )
@@ -220,7 +220,7 @@ class Link:
         sign = signing.sign_outgoing
         buf = pack_header(len(body), _IFLAG_SIGNED if sign else 0, mav.seq, mav.srcSystem,
                           mav.srcComponent, self._msgid) + body
-        buf += _CRC.pack(_crc_bytes(buf[1:] + _BYTE[crc_extra]))
+        buf += _CRC.pack(crc16(buf[1:] + _BYTE[crc_extra]))
         if sign:
             buf += _SIGN_HEAD.pack(signing.link_id, signing.timestamp)[:7]
             buf += compute_signature(signing.secret_key, buf)

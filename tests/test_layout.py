@@ -10,10 +10,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("agents", "attacks", "bridge", "tools")
 
-PRIVATE_IMPORTS_OWNED_ELSEWHERE = {("bridge.link", "bridge.framing", "_crc_bytes")}
-"""Private names still imported across modules in files another engineer is rewriting
-(reported to the lead); each must still be there, so the list cannot go stale."""
-
 
 def _modules() -> dict[str, Path]:
     out = {}
@@ -104,4 +100,4 @@ def test_no_private_name_imported_across_modules() -> None:
              for name, path in modules.items()
              for mod, imported in _imports(path, modules)
              if imported is not None and imported.startswith("_") and mod != name}
-    assert found == PRIVATE_IMPORTS_OWNED_ELSEWHERE
+    assert found == set()
