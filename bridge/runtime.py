@@ -166,6 +166,33 @@ class _EmulatorTruth:
         return out
 
 
+class TruthTrack:
+    """The truth an agent's emulator went through, one row per tick, in one preallocated
+    float64 array: no Python object per tick for the garbage collector to walk in a long
+    run (a host of 50 agents flying for minutes would hold hundreds of thousands)."""
+
+    def __init__(self, first: Any, ticks: int) -> None:
+        row = np.asarray(first, dtype=np.float64)
+        self._rows = np.empty((max(ticks, 0) + 1, row.size))
+        self._rows[0] = row
+        self._n = 1
+
+    def append(self, row: Any) -> None:
+        if self._n == len(self._rows):  # more ticks than planned: grow
+            self._rows = np.concatenate([self._rows, np.empty_like(self._rows)])
+        self._rows[self._n] = row
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def last(self) -> list[float]:
+        return [float(v) for v in self._rows[self._n - 1].tolist()]
+
+    def tolist(self) -> list[list[float]]:
+        return self._rows[: self._n].tolist()
+
+
 @dataclass
 class _Counters:
     sent: int = 0
@@ -283,7 +310,8 @@ class AgentLoop:
         self.accusations: list[dict[str, Any]] = []
         self.removals: list[dict[str, Any]] = []
         self.missing: list[dict[str, Any]] = []
-        self.truth: list[list[float]] = [self._vec(self.core.truth)]
+        self.truth = TruthTrack(self.core.truth, plan.ticks)
+        """The emulator's state at tick 0 and after every step (one row per tick)."""
         self.ready_tick: int | None = None
         self.ticks_done = 0
         self.cpu_at_start: float | None = None
@@ -689,7 +717,7 @@ class AgentLoop:
             sup = core.supervisor
             self.lagged.controlled(tick, believed, got, sup.neighbours, sup.is_removed)
         self._record_step(tick, t_ns, wall, believed, out)
-        self.truth.append(self._vec(out.truth))
+        self.truth.append(out.truth)
         self.ticks_done = tick + 1
         return out
 
