@@ -24,10 +24,12 @@ depend on the packing.
 
 from __future__ import annotations
 
+import gc
 import os
 import resource
 import select
 import signal
+import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Protocol
 
@@ -143,6 +145,31 @@ class _Faults:
         return agent not in self.crashed and agent not in self.hung
 
 
+class GcPauses:
+    """The garbage collector's passes in a host's run: how many, the longest, the total
+    (a pass stops every hosted agent: the first suspect of a latency outlier)."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.max_ns = 0
+        self.total_ns = 0
+        self._start = 0
+
+    def __call__(self, phase: str, info: Mapping[str, Any]) -> None:
+        if phase == "start":
+            self._start = time.perf_counter_ns()
+            return
+        took = time.perf_counter_ns() - self._start
+        self.count += 1
+        self.total_ns += took
+        if took > self.max_ns:
+            self.max_ns = took
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"gc_passes": self.count, "gc_pause_max_ms": self.max_ns / 1e6,
+                "gc_pause_total_ms": self.total_ns / 1e6}
+
+
 def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
              key: bytes = b"", recipients: Mapping[int, tuple[int, ...]] | None = None,
              faults: Sequence[FaultSpec] = (),
@@ -178,6 +205,12 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     everyone = list(loops)
     rejected = 0
     ticks_done = 0
+    pauses = GcPauses()
+    for loop in loops:
+        loop.gc_pauses = pauses
+    # one watcher per host run (a run that raised may have left its own behind)
+    gc.callbacks[:] = [c for c in gc.callbacks if not isinstance(c, GcPauses)]
+    gc.callbacks.append(pauses)
     for tick in range(plan.ticks):
         if stop is not None and stop.is_set():
             break
@@ -264,6 +297,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
         ticks_done = tick + 1
         if progress is not None and progress_every and ticks_done % progress_every == 0:
             progress(ticks_done)
+    gc.callbacks.remove(pauses)
     for loop in loops:
         loop.counters.host_markers_rejected = rejected
     return ticks_done

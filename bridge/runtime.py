@@ -332,6 +332,8 @@ class AgentLoop:
         self.queue_dropped = 0
         """Frames dropped because a sender's FIFO already held :data:`MAX_QUEUED` (a flood)."""
         """Frames that arrived while the agent's radio was off (a ``silence`` fault)."""
+        self.gc_pauses: Any = None
+        """The garbage collector's passes during the host's run (``bridge.host.GcPauses``)."""
         self.hosted = 1
         """Agents in this agent's process (its host, :mod:`bridge.host`); process-wide
         figures of the summary (CPU, memory) are the host's."""

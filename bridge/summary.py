@@ -69,6 +69,7 @@ def agent_summary(loop: Any, wall_time_s: float | None = None) -> dict[str, Any]
             "cpu": loop.cpu,
             "agents_in_process": loop.hosted,
             "host_markers_rejected": loop.counters.host_markers_rejected,
+            **(loop.gc_pauses.as_dict() if loop.gc_pauses is not None else {}),
         },
         "decisions": loop.decisions,
         "alarms": loop.alarms,

@@ -262,6 +262,9 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
     lat = [float(s["runtime"]["latency_p99_ms"]) for s in summaries.values()
            if s.get("runtime", {}).get("latency_p99_ms") is not None]
     runtime["latency_p99_ms_max"] = max(lat) if lat else None
+    pauses = [float(s["runtime"]["gc_pause_max_ms"]) for s in summaries.values()
+              if s.get("runtime", {}).get("gc_pause_max_ms") is not None]
+    runtime["gc_pause_max_ms"] = max(pauses) if pauses else None
     rss = [float(s["max_rss_mb"]) for s in summaries.values() if s.get("max_rss_mb")]
     runtime["max_rss_mb"] = max(rss) if rss else None
     hosted = {i: max(1, int(s.get("runtime", {}).get("agents_in_process") or 1))
