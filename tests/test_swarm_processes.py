@@ -278,7 +278,9 @@ def test_gcs_relay_forwards_both_ways(tmp_path: Path) -> None:
         for j in neighbours:
             assert s["frames_from"][str(j)] >= summaries[j]["ticks"]
         for j in set(range(1, 7)) - neighbours - {i}:
-            assert s["frames_from"].get(str(j), 0) <= summaries[j]["runtime"]["held_sent"]
+            # each MAVGUARD_HELD, and the tick's marker after the tick's last one (a loaded
+            # machine has late data, hence held corrections)
+            assert s["frames_from"].get(str(j), 0) <= 2 * summaries[j]["runtime"]["held_sent"]
 
 
 def test_a_crashed_agent_leaves_the_others_flying_with_a_report(tmp_path: Path) -> None:
