@@ -12,9 +12,15 @@ capture in log-time order. Once the agents are gone,
 (the chunks the agents wrote last) in the caller's thread, at the caller's priority.
 
 The capture is the very bytes :func:`~bridge.merge.merge` writes from the finished
-logs. Nothing recorded is lost when the live copy goes wrong (an error, a log not
-written by :class:`~bridge.recorder.Recorder`, a thread that does not stop): ``finish``
-then merges the logs afresh, as at the end of a run.
+logs. With the Foxglove scene (``scene``), the live thread also hands the groups it
+copies to a :class:`bridge.scene_capture.SceneWriter`, which decodes the few topics the
+scene reads and writes the scene, log and location channels between them: the capture
+is then written once, with the messages :func:`~bridge.scene_capture.add_scene_channels`
+would give the merge afterwards, and nothing reads it again at the end. Nothing
+recorded is lost when the live copy goes wrong (an error, a log not written by
+:class:`~bridge.recorder.Recorder`, a thread that does not stop): ``finish`` then merges
+the logs afresh, as at the end of a run, and adds the scene to that merge with
+:func:`~bridge.scene_capture.add_scene_channels`.
 
 This module imports nothing heavy at import time: the launcher holds one from the
 start of a run, and the recorder's imports happen on the low-priority thread.
@@ -71,10 +77,12 @@ class LiveMerge:
         ``out`` by :meth:`finish`.
     metadata : the capture's metadata records, or a function that returns them (called
         on the live thread).
-    scene : a :class:`bridge.scene.SceneConfig`: once merged, the capture also gets the
-        Foxglove scene, log and location channels (:func:`bridge.scene_capture.
-        add_scene_channels`; a failure there is kept in ``scene_error`` and leaves the
-        merged capture as it was). None (default): the capture is the merge alone.
+    scene : a :class:`bridge.scene.SceneConfig`: the capture also gets the Foxglove
+        scene, log and location channels, written by the live copy as it goes (a
+        :class:`bridge.scene_capture.SceneWriter`), or, when the logs are merged afresh,
+        by :func:`bridge.scene_capture.add_scene_channels` afterwards (a failure there is
+        kept in ``scene_error`` and leaves the merged capture as it was). None
+        (default): the capture is the merge alone.
 
     Construct once the writers have opened their logs; call :meth:`finish` once every
     writer is gone (exited or killed), from the thread that constructed it. The live
@@ -105,6 +113,7 @@ class LiveMerge:
         self._ended = threading.Event()  # the writers are gone: a short read is a cut
         self._stop = threading.Event()  # finish() takes over
         self._copier: Any = None
+        self._scene_writer: Any = None
         self._missing: list[Path] = []
         self._error: BaseException | None = None
         self.copied_all = False
@@ -132,6 +141,10 @@ class LiveMerge:
             from bridge.mcap_reader import GrowingFile
             from bridge.merge import CopyMerge, present_inputs
 
+            if self.scene is not None:
+                from bridge.scene_capture import SceneWriter
+
+                self._scene_writer = SceneWriter(self.scene)
             metadata = self._metadata_records()
             self.priority = lower_thread_priority()
             ended, poll_s = self._ended, self._poll_s
@@ -141,6 +154,7 @@ class LiveMerge:
                 self._compression, self._chunk_size,
                 opener=lambda p: cast(IO[bytes], GrowingFile(p, ended, poll_s)),
                 background=False,  # compression on this thread, at its priority
+                scene=self._scene_writer,  # the scene too
             )
             self.copied_all = self._copier.copy(self._stop.is_set)
         except BaseException as exc:  # noqa: BLE001 - finish() merges afresh
@@ -161,7 +175,9 @@ class LiveMerge:
         truncated logs, as ``merge`` does. Call once every writer is gone.
         """
         result = self._finish(timeout_s)
-        if self.scene is not None:
+        if self.scene is not None and self.how == "live":  # written with the capture
+            self.scene_added = self._scene_writer.added(result.out)
+        elif self.scene is not None:
             from bridge.scene_capture import add_scene_channels
 
             try:

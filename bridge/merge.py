@@ -3,8 +3,10 @@
 :func:`merge` (the end of a run) and :class:`CopyMerge` (its steps, for the live merge
 of :mod:`bridge.live_merge`) copy the message records of logs written by
 :class:`bridge.recorder.Recorder` per tick group, without decoding them (the fixed
-channel and schema ids of :mod:`bridge.recorder` make renumbering unneeded); an input
-written by another writer is merged message by message. :func:`onboard_logs`,
+channel and schema ids of :mod:`bridge.recorder` make renumbering unneeded; with the
+Foxglove scene, :class:`CopyMerge` hands the groups to a
+:class:`bridge.scene_capture.SceneWriter`, which decodes the few topics the scene
+reads); an input written by another writer is merged message by message. :func:`onboard_logs`,
 :func:`present_inputs` and :func:`warn_inputs` find and vet the inputs.
 """
 
@@ -18,7 +20,7 @@ import warnings
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
@@ -45,6 +47,9 @@ from bridge.mcap_reader import (
     warn_truncated,
 )
 from bridge.recorder import Recorder, known_channel_id, known_schema_id
+
+if TYPE_CHECKING:
+    from bridge.scene_capture import SceneWriter
 
 __all__ = ["CopyMerge", "MergeResult", "merge", "onboard_logs", "present_inputs", "warn_inputs"]
 
@@ -200,12 +205,16 @@ class CopyMerge:
     Opening reads each input up to its first group (the metadata records come first).
     ``opener`` opens the inputs (:class:`bridge.mcap_reader.GrowingFile`: still being
     written); ``background``: compress the output's chunks on a worker thread.
+    ``scene``: a :class:`bridge.scene_capture.SceneWriter` that writes the Foxglove scene
+    channels into the output as the groups are copied (the output is then what
+    :func:`bridge.scene_capture.add_scene_channels` makes of the merge alone); the
+    result still counts the merged messages and channels only.
     """
 
     def __init__(self, paths: Sequence[Path], out: Path, metadata: Mapping[str, Mapping[str, str]],
                  compression: str, chunk_size: int, *,
                  opener: Callable[[Path], IO[bytes]] | None = None,
-                 background: bool = True) -> None:
+                 background: bool = True, scene: SceneWriter | None = None) -> None:
         self.out = out
         self.infos: list[CaptureContents] = []
         streams = []
@@ -219,33 +228,45 @@ class CopyMerge:
         self._groups = heapq.merge(*streams)
         self.rec = _merged_recorder(out, _merged_metadata(metadata, self.infos), compression,
                                     chunk_size, background)
+        self.scene = scene
         self.count = self.out_of_order = 0
         self.start_ns = self.last = -1
 
     def copy(self, stop: Callable[[], bool] | None = None) -> bool:
         """Copy groups in log-time order until the inputs are used up (True) or ``stop()``
         says so between two groups (False)."""
-        rec = self.rec
+        rec, scene = self.rec, self.scene
         for log_ns, _idx, _n, defs, blob, entries in self._groups:
             for d in defs:
                 rec.define(d)
+                if scene is not None:
+                    scene.define(d)
             if entries:
                 if log_ns < self.last:
                     self.out_of_order += len(entries) >> 1
                 elif self.start_ns < 0:
                     self.start_ns = log_ns
                 self.last = max(self.last, log_ns)
-                rec.add_group(log_ns, blob, entries)
+                if scene is None:
+                    rec.add_group(log_ns, blob, entries)
+                else:
+                    scene.add_group(rec, log_ns, blob, entries)
                 self.count += len(entries) >> 1
             if stop is not None and stop():
                 return False
         return True
 
     def finish(self) -> MergeResult:
-        """Close the output (summary and index) and say what was merged."""
+        """Close the output (summary and index) and say what was merged (call once
+        :meth:`copy` has used the inputs up)."""
+        scene_channels = 0
+        if self.scene is not None:
+            self.scene.close(self.rec)
+            scene_channels = self.scene.channels
         self.rec.close()
         truncated = tuple(info.path for info in self.infos if not info.complete)
-        return MergeResult(self.out, len(self.infos), self.count, self.rec.channel_count,
+        return MergeResult(self.out, len(self.infos), self.count,
+                           self.rec.channel_count - scene_channels,
                            max(self.start_ns, 0), max(self.last, 0), truncated,
                            self.out_of_order)
 

@@ -9,6 +9,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import time
 import tomllib
 import warnings
 from pathlib import Path
@@ -19,7 +20,7 @@ from mcap.reader import make_reader
 
 from bridge.live_merge import LiveMerge
 from bridge.mcap_reader import read_capture
-from bridge.merge import onboard_logs
+from bridge.merge import merge, onboard_logs
 from bridge.replay import read_metadata
 from bridge.scene import LOG_TOPIC, SCENE_TOPIC, local_to_geodetic, location_topic
 from bridge.scene_capture import add_scene_channels
@@ -112,19 +113,114 @@ def test_a_truncated_capture_is_left_as_it_was(run_dir: Path, tmp_path: Path) ->
     assert sorted(p.name for p in tmp_path.iterdir()) == ["capture.mcap"]
 
 
-def test_live_merge_adds_the_scene(run_dir: Path, tmp_path: Path) -> None:
+def _messages(capture: Path) -> list[tuple[str, int, int, bytes, str]]:
+    """(topic, log time, publish time, data, schema name) of every message, in file order."""
+    return [(m.topic, m.log_time_ns, m.publish_time_ns, m.data,
+             m.schema.name if m.schema is not None else "") for m in read_capture(capture)]
+
+
+def _post_pass(logs: list[Path], out: Path, scenario) -> list:  # type: ignore[no-untyped-def]
+    """The messages of ``merge`` of ``logs`` with ``add_scene_channels`` applied."""
+    merge(logs, out, metadata={})
+    add_scene_channels(out, scene_config(scenario))
+    return _messages(out)
+
+
+class _Opens:
+    """The files opened while on (an audit hook: one per test process, off otherwise)."""
+
+    hooked = False
+    seen: list[str] | None = None
+
+    def __enter__(self) -> list[str]:
+        if not _Opens.hooked:
+            sys.addaudithook(_Opens._hook)
+            _Opens.hooked = True
+        _Opens.seen = []
+        return _Opens.seen
+
+    def __exit__(self, *exc: object) -> None:
+        _Opens.seen = None
+
+    @staticmethod
+    def _hook(event: str, args: tuple) -> None:  # type: ignore[type-arg]
+        seen = _Opens.seen
+        if seen is not None and event == "open" and isinstance(args[0], str | os.PathLike):
+            seen.append(Path(args[0]).name)
+
+
+def test_live_merge_writes_the_scene_once_with_the_post_passs_messages(
+    run_dir: Path, tmp_path: Path,
+) -> None:
+    """The live copy writes the scene as it merges: message for message (topic, times,
+    data, schema) what the post-pass makes of the merge, in log-time order, and
+    ``finish`` opens no capture file (the post-pass read it and wrote it again)."""
     logs = onboard_logs(run_dir)
     scenario = _scenario(run_dir / "capture.mcap")
     live = LiveMerge(logs, tmp_path / "capture.mcap", metadata={},
                      scene=scene_config(scenario))
-    with warnings.catch_warnings():
+    deadline = time.monotonic() + 20
+    while not live.copied_all and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert live.copied_all, "the live thread did not copy the finished logs in 20 s"
+    with warnings.catch_warnings(), _Opens() as opened:
         warnings.simplefilter("error")
         result = live.finish()
-    assert live.scene_error == "" and live.scene_added.scenes > 0
-    names, _, total = _read(result.out)
+    assert live.how == "live" and live.scene_error == ""
+    assert [name for name in opened if "capture" in name] == []
+    got = _messages(result.out)
+    assert got == _post_pass(logs, tmp_path / "post.mcap", scenario)
+    added = live.scene_added
+    assert added.logs >= 10 and added.scenes > 0 and added.copied == result.messages
+    assert len(got) == result.messages + added.scenes + added.logs + added.locations
+    assert [m[1] for m in got] == sorted(m[1] for m in got)
+    names, _, _ = _read(result.out)
     assert names[SCENE_TOPIC] == "foxglove.SceneUpdate"
-    assert total == result.messages + live.scene_added.scenes + live.scene_added.logs + \
-        live.scene_added.locations
+    assert result.channels == merge(logs, tmp_path / "alone.mcap").channels  # merged ones
+
+
+def test_a_capture_merged_afresh_gets_the_scene_from_the_post_pass(
+    run_dir: Path, tmp_path: Path,
+) -> None:
+    """A log that turns up after the live copy started: the logs are merged at the end,
+    and the scene is added to that merge by the post-pass, the same messages."""
+    logs = onboard_logs(run_dir)
+    scenario = _scenario(run_dir / "capture.mcap")
+    late = tmp_path / logs[-1].name
+    inputs = [*logs[:-1], late]
+    live = LiveMerge(inputs, tmp_path / "capture.mcap", metadata={},
+                     scene=scene_config(scenario))
+    deadline = time.monotonic() + 20
+    while not live.copied_all and time.monotonic() < deadline:
+        time.sleep(0.01)
+    shutil.copy(logs[-1], late)
+    result = live.finish()
+    assert live.how == f"merged at the end ({late.name} appeared after the start)", live.how
+    assert live.scene_error == "" and live.scene_added.logs >= 10
+    assert _messages(result.out) == _post_pass(inputs, tmp_path / "post.mcap", scenario)
+
+
+def test_a_body_the_scene_cannot_read_leaves_the_merge_without_the_scene(
+    run_dir: Path, tmp_path: Path,
+) -> None:
+    """A truth body without its position: the copy fails, the logs are merged
+    afresh, the post-pass fails the same way; ``scene_error`` says so and the capture
+    is the merge alone."""
+    from bridge.recorder import Recorder
+
+    logs = onboard_logs(run_dir)
+    odd = tmp_path / "uav-7.mcap"
+    with Recorder(odd, metadata={"agent": {"id": "7"}}) as rec:
+        rec.json("/uav/7/truth", {"agent": 7, "tick": 0, "t_s": 0.0}, 0)
+    live = LiveMerge([*logs, odd], tmp_path / "capture.mcap", metadata={},
+                     scene=scene_config(_scenario(run_dir / "capture.mcap")))
+    result = live.finish()
+    # (the live thread or finish, whichever came to it first, failed on it)
+    assert live.how.startswith("merged at the end (the ") and "KeyError('x')" in live.how
+    assert live.scene_added is None
+    assert live.scene_error.startswith("scene channels not added: KeyError")
+    merge([*logs, odd], tmp_path / "alone.mcap", metadata={})
+    assert result.out.read_bytes() == (tmp_path / "alone.mcap").read_bytes()
 
 
 def _free_port() -> int:

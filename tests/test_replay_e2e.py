@@ -50,7 +50,9 @@ def test_mavguard_run_capture_replays_to_the_same_decisions(tmp_path: Path) -> N
     assert done.returncode == 0, done.stderr[-2000:]
     live = json.loads((run_dir / "report.json").read_text())
     assert live["decisions"]
-    # merged while the agents flew, into the very bytes a merge of their logs gives now
+    # merged while the agents flew (the scene with it), into the messages a merge of their
+    # logs and the scene post-pass give now (the same messages in the same order; the copy
+    # keeps the logs' own channel records and sequence numbers, so not the same bytes)
     assert live["capture"]["merged"] == "live", live["capture"]
     from bridge.merge import merge
     from tools.run_report import merge_metadata
@@ -59,11 +61,15 @@ def test_mavguard_run_capture_replays_to_the_same_decisions(tmp_path: Path) -> N
     logs = [run_dir / f"uav-{i}.mcap" for i in range(1, 7)]
     ran = overrides(load_scenario(str(scenario)), transport="udp")
     merge(logs, tmp_path / "again.mcap", metadata=merge_metadata(ran))
+    from bridge.mcap_reader import read_capture
     from bridge.scene_capture import add_scene_channels  # the run's capture has the scene
     from tools.foxglove_live import scene_config
 
     add_scene_channels(tmp_path / "again.mcap", scene_config(ran))
-    assert (run_dir / "capture.mcap").read_bytes() == (tmp_path / "again.mcap").read_bytes()
+    assert [(m.topic, m.log_time_ns, m.publish_time_ns, m.data)
+            for m in read_capture(run_dir / "capture.mcap")] == \
+        [(m.topic, m.log_time_ns, m.publish_time_ns, m.data)
+         for m in read_capture(tmp_path / "again.mcap")]
 
     info = _mavguard("capture-info", str(run_dir / "capture.mcap"), timeout=30)
     assert info.returncode == 0 and "status    complete" in info.stdout
