@@ -6,6 +6,9 @@ Everything here is pure (no socket, no clock). Two layers:
   checked, signature not checked), :func:`parse_frames` (split any byte string
   into frames and junk, for tools), :func:`whole_frame` (is this chunk exactly one
   valid frame: the receive fast path).
+* **Frame peeks** (no CRC check): :func:`frame_sysid`, :func:`frame_msgid`,
+  :func:`payload_u32`, and the frames of one transport message, :func:`split_frames`
+  and :func:`split_tagged` (each with its sysid and msgid: the runtime's receive loop).
 * **Framing scanner** :class:`FrameScanner`: incremental, accepts arbitrary
   chunking and concatenation, resynchronises after garbage. The sans-IO
   :class:`bridge.link.Link` is built on it.
@@ -45,6 +48,7 @@ __all__ = [
     "HEADER_LEN",
     "IFLAG_SIGNED",
     "MAX_FRAME_LEN",
+    "MIN_FRAME",
     "MAX_PAYLOAD_LEN",
     "SIGNATURE_LEN",
     "STX",
@@ -53,13 +57,20 @@ __all__ = [
     "FrameStatus",
     "MessageView",
     "Scanned",
+    "crc16",
     "crc_extra",
     "decode_frame",
     "decode_payload",
     "frame_crc",
+    "frame_msgid",
+    "frame_sysid",
     "pack_header",
+    "payload_packer",
     "parse_frames",
+    "payload_u32",
     "scan",
+    "split_frames",
+    "split_tagged",
     "whole_frame",
 ]
 
@@ -70,6 +81,8 @@ SIGNATURE_LEN = 13
 IFLAG_SIGNED = 0x01
 MAX_PAYLOAD_LEN = 255
 MAX_FRAME_LEN = HEADER_LEN + MAX_PAYLOAD_LEN + CRC_LEN + SIGNATURE_LEN
+MIN_FRAME = HEADER_LEN + CRC_LEN
+"""The shortest MAVLink 2 frame: header and CRC, empty payload."""
 
 _HEADER = struct.Struct("<BBBBBBBHB")
 _crc16 = dialect.mcrf4xx  # fastcrc's CRC-16/MCRF4XX (the MAVLink X.25 CRC), or None
@@ -91,8 +104,9 @@ if _crc16 is not None:
     def _crc_of(data: bytes | bytearray | memoryview, extra: int) -> int:
         return int(_crc_fn(bytes([extra]), _crc_fn(bytes(data), _CRC_INIT)))
 
-    _crc_bytes: Callable[[bytes], int] = _crc_fn
-    """CRC of ``data`` from the MAVLink initial value (fastcrc starts there; an int)."""
+    crc16: Callable[[bytes], int] = _crc_fn
+    """CRC-16/MCRF4XX of ``data`` from the MAVLink initial value (fastcrc starts there;
+    an int): the frame CRC before its crc_extra byte, for builders of frames."""
 
 else:  # pragma: no cover - fastcrc is a pymavlink dependency
 
@@ -101,7 +115,7 @@ else:  # pragma: no cover - fastcrc is a pymavlink dependency
         c.accumulate(bytes([extra]))
         return int(c.crc)
 
-    def _crc_bytes(data: bytes) -> int:
+    def crc16(data: bytes) -> int:
         return int(dialect.x25crc(data).crc)
 
 
@@ -354,7 +368,7 @@ def whole_frame(data: bytes) -> int:
     if extra is None:
         return -1
     end = HEADER_LEN + plen
-    if _crc_bytes(data[1:end] + extra) != data[end] | (data[end + 1] << 8):
+    if crc16(data[1:end] + extra) != data[end] | (data[end + 1] << 8):
         return -1
     return msgid
 
@@ -411,7 +425,7 @@ def _probe(buf: bytes | bytearray, i: int, n: int) -> tuple[int, int]:
         return FrameStatus.UNKNOWN, total
     end = i + HEADER_LEN + plen
     crc = buf[end] | (buf[end + 1] << 8)
-    if _crc_bytes(bytes(buf[i + 1 : end]) + extra) != crc:
+    if crc16(bytes(buf[i + 1 : end]) + extra) != crc:
         return FrameStatus.BAD_CRC, total
     return FrameStatus.VALID, total
 
@@ -590,3 +604,95 @@ def decode_frame(raw: bytes | bytearray) -> Any:
 def pack_header(plen: int, flags: int, seq: int, sysid: int, compid: int, msgid: int) -> bytes:
     """The 10-byte MAVLink 2 header."""
     return _HEADER.pack(STX, plen, flags, 0, seq, sysid, compid, msgid & 0xFFFF, msgid >> 16)
+
+
+# --------------------------------------------------------------------------- frame peeks
+
+
+def frame_sysid(frame: bytes) -> int:
+    """Sender sysid of a MAVLink 2 frame (0 when the bytes are no v2 header)."""
+    return frame[5] if len(frame) >= HEADER_LEN and frame[0] == STX else 0
+
+
+def frame_msgid(frame: bytes) -> int:
+    """Message id of a MAVLink 2 frame (-1 when the bytes are no v2 header)."""
+    if len(frame) < HEADER_LEN or frame[0] != STX:
+        return -1
+    return frame[7] | (frame[8] << 8) | (frame[9] << 16)
+
+
+def payload_u32(frame: bytes) -> int:
+    """First uint32 of the payload (MAVGUARD_TICK.tick, LOCAL_POSITION_NED.time_boot_ms).
+
+    MAVLink 2 strips trailing zero bytes of the payload, so pad before reading.
+    """
+    head = frame[HEADER_LEN : HEADER_LEN + min(frame[1], 4)]
+    return int.from_bytes(head.ljust(4, b"\0"), "little")
+
+
+def split_tagged(data: bytes) -> list[tuple[bytes, int, int]]:
+    """The MAVLink 2 frames of one transport message, each ``(frame, sysid, msgid)``.
+
+    A tick's frames travel together in one datagram or sample. Whatever does not parse as
+    a complete v2 frame comes out as one trailing chunk (the link counts it as
+    malformed), tagged with the sysid and msgid of its header when it has one, else
+    ``(chunk, 0, -1)``. The header is read, not checked: the link checks it later.
+    """
+    n = len(data)
+    if n >= MIN_FRAME and data[0] == STX and n == MIN_FRAME + data[1] + (
+            SIGNATURE_LEN if data[2] & IFLAG_SIGNED else 0):  # the usual case: one frame
+        return [(data, data[5], data[7] | (data[8] << 8) | (data[9] << 16))]
+    out = []
+    off = 0
+    while off < n:
+        rest = n - off
+        if rest >= HEADER_LEN and data[off] == STX:
+            end = n
+            if rest >= MIN_FRAME:
+                end = off + MIN_FRAME + data[off + 1] + (
+                    SIGNATURE_LEN if data[off + 2] & IFLAG_SIGNED else 0)
+                if end > n:
+                    end = n
+            out.append((data[off:end], data[off + 5],
+                        data[off + 7] | (data[off + 8] << 8) | (data[off + 9] << 16)))
+        else:
+            end = n
+            out.append((data[off:], 0, -1))
+        off = end
+    return out
+
+
+def split_frames(data: bytes) -> list[bytes]:
+    """The frames of one transport message (:func:`split_tagged` without the tags)."""
+    return [frame for frame, _, _ in split_tagged(data)]
+
+
+# --------------------------------------------------------------------------- payload packing
+
+
+def payload_packer(cls: Any) -> Callable[..., bytes]:
+    """``pack(*fields)``: the payload ``cls(*fields).pack`` packs, without the message.
+
+    ``fields`` in the constructor's order (``cls.fieldnames``), arrays as sequences of their
+    full length; the bytes are what the generated ``pack`` hands to ``_pack`` (wire order,
+    ``cls.unpacker``), before MAVLink 2 trims trailing zeros. For the messages an agent
+    sends every tick (:func:`bridge.codec.state_packed`, :func:`bridge.codec.monitor_packed`).
+    """
+    pack = cls.unpacker.pack
+    orders = list(cls.orders)
+    lengths = list(cls.array_lengths)  # wire order
+    if orders == list(range(len(orders))) and not any(lengths):
+        return pack
+    wire_of = sorted(range(len(orders)), key=orders.__getitem__)  # wire slot -> field
+    arrays = [lengths[orders[f]] > 0 for f in wire_of]
+
+    def packer(*fields: Any) -> bytes:
+        flat: list[Any] = []
+        for f, is_array in zip(wire_of, arrays, strict=True):
+            if is_array:
+                flat.extend(fields[f])
+            else:
+                flat.append(fields[f])
+        return pack(*flat)
+
+    return packer

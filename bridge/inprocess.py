@@ -47,7 +47,8 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
     recorders: list[Any] = []
     log_dir = None if out_dir is None else Path(out_dir)
     if log_dir is not None:
-        from bridge.recorder import Recorder, capture_metadata
+        from bridge.provenance import capture_metadata
+        from bridge.recorder import Recorder
 
         # one scenario text and version table for every agent's log
         metadata = capture_metadata(scenario.name, _toml_text(scenario),
@@ -104,9 +105,9 @@ def _delay_frames(loop: AgentLoop, tick: int, late: Callable[[int, int, int], bo
     for sender in loop.others:
         earlier = held_back.pop((loop.id, sender), None)
         if earlier:
-            loop.put_back(sender, earlier)
+            loop.barrier.put_back(sender, earlier)
         if late(loop.id, sender, tick):
-            queued = loop.take_queued(sender)
+            queued = loop.barrier.take(sender)
             if queued:
                 held_back[(loop.id, sender)] = queued
 

@@ -1,20 +1,26 @@
 """The swarm capture merged while the agents fly: :class:`LiveMerge`.
 
-:func:`bridge.recorder.merge` at the end of a run reads every onboard log and writes
+:func:`bridge.merge.merge` at the end of a run reads every onboard log and writes
 ``capture.mcap`` while the user waits (~0.07 s for the 6-agent, 10 s scenarios, 5 % of
 a lockstep run's wall time over UDP). :class:`LiveMerge` does that merge while the swarm
 flies, on the CPU the agents leave idle (over Zenoh enough for all of it; UDP agents keep
 two cores nearly busy, and 0.03-0.05 s of it is left for the end), with a thread at the
 lowest CPU priority (``SCHED_IDLE``, else nice 19) that follows the logs as the agents
-append finished chunks (:class:`bridge.mcap_io.GrowingFile`) and copies them into the
+append finished chunks (:class:`bridge.mcap_reader.GrowingFile`) and copies them into the
 capture in log-time order. Once the agents are gone,
 :meth:`LiveMerge.finish` stops that thread between two tick groups and copies the rest
 (the chunks the agents wrote last) in the caller's thread, at the caller's priority.
 
-The capture is the very bytes :func:`~bridge.recorder.merge` writes from the finished
-logs. Nothing recorded is lost when the live copy goes wrong (an error, a log not
-written by :class:`~bridge.recorder.Recorder`, a thread that does not stop): ``finish``
-then merges the logs afresh, as at the end of a run.
+The capture is the very bytes :func:`~bridge.merge.merge` writes from the finished
+logs. With the Foxglove scene (``scene``), the live thread also hands the groups it
+copies to a :class:`bridge.scene_capture.SceneWriter`, which decodes the few topics the
+scene reads and writes the scene, log and location channels between them: the capture
+is then written once, with the messages :func:`~bridge.scene_capture.add_scene_channels`
+would give the merge afterwards, and nothing reads it again at the end. Nothing
+recorded is lost when the live copy goes wrong (an error, a log not written by
+:class:`~bridge.recorder.Recorder`, a thread that does not stop): ``finish`` then merges
+the logs afresh, as at the end of a run, and adds the scene to that merge with
+:func:`~bridge.scene_capture.add_scene_channels`.
 
 This module imports nothing heavy at import time: the launcher holds one from the
 start of a run, and the recorder's imports happen on the low-priority thread.
@@ -59,7 +65,7 @@ def lower_thread_priority() -> str:
 
 
 class LiveMerge:
-    """:func:`bridge.recorder.merge` of onboard logs that are still being written.
+    """:func:`bridge.merge.merge` of onboard logs that are still being written.
 
     Parameters
     ----------
@@ -71,10 +77,12 @@ class LiveMerge:
         ``out`` by :meth:`finish`.
     metadata : the capture's metadata records, or a function that returns them (called
         on the live thread).
-    scene : a :class:`bridge.scene.SceneConfig`: once merged, the capture also gets the
-        Foxglove scene, log and location channels (:func:`bridge.scene_capture.
-        add_scene_channels`; a failure there is kept in ``scene_error`` and leaves the
-        merged capture as it was). None (default): the capture is the merge alone.
+    scene : a :class:`bridge.scene.SceneConfig`: the capture also gets the Foxglove
+        scene, log and location channels, written by the live copy as it goes (a
+        :class:`bridge.scene_capture.SceneWriter`), or, when the logs are merged afresh,
+        by :func:`bridge.scene_capture.add_scene_channels` afterwards (a failure there is
+        kept in ``scene_error`` and leaves the merged capture as it was). None
+        (default): the capture is the merge alone.
 
     Construct once the writers have opened their logs; call :meth:`finish` once every
     writer is gone (exited or killed), from the thread that constructed it. The live
@@ -105,6 +113,7 @@ class LiveMerge:
         self._ended = threading.Event()  # the writers are gone: a short read is a cut
         self._stop = threading.Event()  # finish() takes over
         self._copier: Any = None
+        self._scene_writer: Any = None
         self._missing: list[Path] = []
         self._error: BaseException | None = None
         self.copied_all = False
@@ -129,18 +138,23 @@ class LiveMerge:
         try:
             # imports and metadata at the caller's priority (~30 ms of CPU, once); the
             # following and copying at the lowest
-            from bridge.mcap_io import GrowingFile
-            from bridge.recorder import _CopyMerge, present_inputs
+            from bridge.mcap_reader import GrowingFile
+            from bridge.merge import CopyMerge, present_inputs
 
+            if self.scene is not None:
+                from bridge.scene_capture import SceneWriter
+
+                self._scene_writer = SceneWriter(self.scene)
             metadata = self._metadata_records()
             self.priority = lower_thread_priority()
             ended, poll_s = self._ended, self._poll_s
             paths, self._missing = present_inputs(self.inputs)
-            self._copier = _CopyMerge(
+            self._copier = CopyMerge(
                 paths, self.part, metadata,
                 self._compression, self._chunk_size,
                 opener=lambda p: cast(IO[bytes], GrowingFile(p, ended, poll_s)),
                 background=False,  # compression on this thread, at its priority
+                scene=self._scene_writer,  # the scene too
             )
             self.copied_all = self._copier.copy(self._stop.is_set)
         except BaseException as exc:  # noqa: BLE001 - finish() merges afresh
@@ -154,14 +168,16 @@ class LiveMerge:
 
     def finish(self, timeout_s: float = STOP_TIMEOUT_S) -> Any:
         """Stop the live copy, copy the rest, close the capture; the
-        :class:`~bridge.recorder.MergeResult` (``out`` is the capture; its ``messages``
+        :class:`~bridge.merge.MergeResult` (``out`` is the capture; its ``messages``
         count the merged messages, without the scene channels).
 
-        Warns (:class:`~bridge.recorder.CaptureTruncatedWarning`) about missing and
+        Warns (:class:`~bridge.mcap_format.CaptureTruncatedWarning`) about missing and
         truncated logs, as ``merge`` does. Call once every writer is gone.
         """
         result = self._finish(timeout_s)
-        if self.scene is not None:
+        if self.scene is not None and self.how == "live":  # written with the capture
+            self.scene_added = self._scene_writer.added(result.out)
+        elif self.scene is not None:
             from bridge.scene_capture import add_scene_channels
 
             try:
@@ -171,7 +187,7 @@ class LiveMerge:
         return result
 
     def _finish(self, timeout_s: float) -> Any:
-        from bridge.recorder import merge, present_inputs, warn_inputs
+        from bridge.merge import merge, present_inputs, warn_inputs
 
         self._ended.set()
         self._stop.set()

@@ -45,14 +45,10 @@ a fixed tick.
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
-import resource
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -61,14 +57,21 @@ from numpy.typing import NDArray
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
 from agents.core import AgentCore, TickInputs
 from bridge import codec
+from bridge.barrier import Barrier
 from bridge.clock import Clock
-from bridge.framing import HEADER_LEN, IFLAG_SIGNED, SIGNATURE_LEN
+from bridge.framing import (
+    MIN_FRAME,
+    VIEW_DECODERS,
+    frame_msgid,
+    frame_sysid,
+    payload_u32,
+    split_tagged,
+)
 from bridge.gcs import GCS_ONLY_MSGIDS, GcsServices
 from bridge.link import Link
 from bridge.params import apply_write
 from bridge.protocol import (
     MAX_BATCH_BYTES,
-    MIN_FRAME,
     MSGID_STATE,
     MSGID_TICK,
     REALTIME_MONITOR_LAG,
@@ -76,10 +79,8 @@ from bridge.protocol import (
     accusation_row,
     alarm_row,
     decision_row,
-    frame_sysid,
     monitor_inputs,
     outbound_messages,
-    payload_u32,
     removal_row,
     uses_frame,
 )
@@ -91,7 +92,9 @@ from bridge.recorder import (
     graph_json,
     uav_topic,
 )
+from bridge.signing import signed_by
 from bridge.stages import Chain, Stage
+from bridge.summary import agent_summary
 from bridge.telemetry import agent_system_status
 from bridge.transport.base import Transport
 
@@ -163,6 +166,33 @@ class _EmulatorTruth:
         return out
 
 
+class TruthTrack:
+    """The truth an agent's emulator went through, one row per tick, in one preallocated
+    float64 array: no Python object per tick for the garbage collector to walk in a long
+    run (a host of 50 agents flying for minutes would hold hundreds of thousands)."""
+
+    def __init__(self, first: Any, ticks: int) -> None:
+        row = np.asarray(first, dtype=np.float64)
+        self._rows = np.empty((max(ticks, 0) + 1, row.size))
+        self._rows[0] = row
+        self._n = 1
+
+    def append(self, row: Any) -> None:
+        if self._n == len(self._rows):  # more ticks than planned: grow
+            self._rows = np.concatenate([self._rows, np.empty_like(self._rows)])
+        self._rows[self._n] = row
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def last(self) -> list[float]:
+        return [float(v) for v in self._rows[self._n - 1].tolist()]
+
+    def tolist(self) -> list[list[float]]:
+        return self._rows[: self._n].tolist()
+
+
 @dataclass
 class _Counters:
     sent: int = 0
@@ -204,13 +234,6 @@ class _Latency:
         if idx < self.fine_bins:
             return (idx + 1) * self.fine_ns / 1e6
         return (self.fine_ns * self.fine_bins + (idx - self.fine_bins + 1) * self.coarse_ns) / 1e6
-
-
-def _signed_by(frame: bytes, key: bytes) -> bool:
-    """Whether ``frame`` carries a signature of ``key`` (the HMAC alone: the link checks
-    its timestamp when the frame is consumed)."""
-    return (len(frame) >= MIN_FRAME + SIGNATURE_LEN and bool(frame[2] & IFLAG_SIGNED)
-            and hashlib.sha256(key + frame[:-6]).digest()[:6] == frame[-6:])
 
 
 MAX_QUEUED = 1 << 16
@@ -272,16 +295,8 @@ class AgentLoop:
         """Own resolved ``du`` waiting for the next broadcast."""
         self.others = tuple(i for i in plan.swarm.ids if i != plan.agent_id)
         self._members = frozenset(self.others)
-        self._queues: dict[int, deque[tuple[bytes, int, int, int]]] = {
-            i: deque() for i in self.others}
-        """Per sender: ``(frame, msgid, marker tick, due tick)`` waiting to be consumed
-        (:meth:`pump`)."""
-        self._marker: dict[int, int] = {}
-        """Per sender: the newest MAVGUARD_TICK it sent this agent."""
-        self._covered: dict[int, set[int]] = {}
-        """Per tick not yet consumed: senders whose host said they passed the tick without
-        sending this agent anything (:meth:`host_mark`)."""
-        self._silent: set[int] = set()
+        self.barrier = Barrier(self.others)
+        """The tick barrier's state for this agent: what :meth:`pump` brought in, per sender."""
         self.sent_to: tuple[int, ...] = ()
         """The agents the last broadcast sent every frame to (its neighbours then)."""
         self.sent_wide = False
@@ -296,8 +311,8 @@ class AgentLoop:
         self.accusations: list[dict[str, Any]] = []
         self.removals: list[dict[str, Any]] = []
         self.missing: list[dict[str, Any]] = []
-        self.truth: list[list[float]] = [self._vec(self.core.truth)]
-        """The emulator's state at each tick from :attr:`start_tick` on."""
+        self.truth = TruthTrack(self.core.truth, plan.ticks)
+        """The emulator's state at :attr:`start_tick` and after every step (one row per tick)."""
         self.start_tick = start_tick
         """The first tick this agent steps: 0, or a ``restart`` fault's rejoin tick (a fresh
         agent, :mod:`bridge.faults`: its core starts there from the initial state)."""
@@ -317,11 +332,6 @@ class AgentLoop:
         self.now_tick = start_tick
         self._arrived: dict[bytes, int] = {}
         """Realtime: state frames pumped but not yet checked -> their latency, ns."""
-        self.gaps: dict[int, list[tuple[int, int]]] = {}
-        """Lockstep: the ticks ``[start, end)`` in which a planned fault keeps an agent from
-        sending (``bridge.faults``; end is huge for a crash), so that the barrier neither
-        waits for it nor times out, and every packing gives the same run."""
-        self._gap_noted: set[tuple[int, int]] = set()
         self.crashed_tick: int | None = None
         """The tick a planned ``crash`` stopped the agent at (its host runs on)."""
         """The tick its host is at (ahead of :attr:`ticks_done` while the agent hangs)."""
@@ -329,6 +339,8 @@ class AgentLoop:
         self.queue_dropped = 0
         """Frames dropped because a sender's FIFO already held :data:`MAX_QUEUED` (a flood)."""
         """Frames that arrived while the agent's radio was off (a ``silence`` fault)."""
+        self.gc_pauses: Any = None
+        """The garbage collector's passes during the host's run (``bridge.host.GcPauses``)."""
         self.hosted = 1
         """Agents in this agent's process (its host, :mod:`bridge.host`); process-wide
         figures of the summary (CPU, memory) are the host's."""
@@ -381,16 +393,13 @@ class AgentLoop:
                 self._rest_key = neighbours
                 self._rest = tuple(i for i in self.others if i not in neighbours)
             rest = self._rest
-            stx = codec.STX
-            # frame_msgid, inlined; the marker goes with the swarm-wide frames, never alone
-            wide = [f for f in batch if len(f) >= HEADER_LEN and f[0] == stx
-                    and (f[7] | (f[8] << 8) | (f[9] << 16)) in SWARM_WIDE_MSGIDS] if rest else []
+            # the marker goes with the swarm-wide frames, never alone
+            wide = [f for f in batch if frame_msgid(f) in SWARM_WIDE_MSGIDS] if rest else []
             self.sent_to = tuple(neighbours)
             self.sent_wide = bool(wide)
             if wide:
                 last = batch[-1]
-                if len(last) >= HEADER_LEN and last[0] == stx and (
-                        last[7] | (last[8] << 8) | (last[9] << 16)) == MSGID_TICK:
+                if frame_msgid(last) == MSGID_TICK:
                     wide.append(last)
                 self._set_audience(rest, False)
                 self._send_joined(wide)
@@ -483,10 +492,10 @@ class AgentLoop:
         count = 0
         own = self.id
         frames_from = self.frames_from
-        queues = self._queues
-        markers = self._marker
-        stx = codec.STX
-        from_bytes = int.from_bytes
+        barrier = self.barrier
+        queues = barrier.queues
+        filled = barrier.filled
+        markers = barrier.markers
         ahead = max(self.ticks_done, self.now_tick) + 1
         # with signing, only a marker signed with the swarm key moves the barrier (its
         # timestamp is left to the link's check at consume, in stream order)
@@ -496,30 +505,8 @@ class AgentLoop:
             arrived.clear()
         taken: list[tuple[deque[tuple[bytes, int, int, int]], bytes, int, int]] = []
         for item in items:
-            # split_frames, inlined (hot loop): whole v2 frames, then one trailing chunk;
-            # frame_sysid / frame_msgid of each, read from the message in place
-            n = len(item)
-            off = 0
             last_marker = -1
-            while off < n:
-                rest = n - off
-                if rest >= MIN_FRAME and item[off] == stx:
-                    end = off + MIN_FRAME + item[off + 1] + (
-                        SIGNATURE_LEN if item[off + 2] & IFLAG_SIGNED else 0)
-                    if end > n:
-                        end = n
-                    sysid = item[off + 5]
-                    msgid = item[off + 7] | (item[off + 8] << 8) | (item[off + 9] << 16)
-                elif rest >= HEADER_LEN and item[off] == stx:
-                    end = n
-                    sysid = item[off + 5]
-                    msgid = item[off + 7] | (item[off + 8] << 8) | (item[off + 9] << 16)
-                else:
-                    end = n
-                    sysid, msgid = 0, -1
-                frame = item if rest == n and end == n else item[off:end]
-                size = end - off
-                off = end
+            for frame, sysid, msgid in split_tagged(item):
                 count += 1
                 last_marker = -1
                 if sysid == own:
@@ -529,18 +516,19 @@ class AgentLoop:
                 queue = queues.get(sysid)
                 if queue is None:  # not a swarm member (junk, a stranger): consumed with everyone
                     queue = queues.setdefault(0, deque())
-                if msgid == MSGID_TICK and (key is None or _signed_by(frame, key)):
-                    # payload_u32, inlined (MAVLink 2 trims trailing zero payload bytes)
-                    tick = from_bytes(frame[HEADER_LEN:HEADER_LEN + min(frame[1], 4)],
-                                      "little")
+                    filled.add(0)
+                else:
+                    filled.add(sysid)
+                if msgid == MSGID_TICK and (key is None or signed_by(frame, key)):
+                    tick = payload_u32(frame)
                     taken.append((queue, frame, msgid, tick))
                     last_marker = tick
                     if tick > markers.get(sysid, -1):
                         markers[sysid] = tick
-                    self._silent.discard(sysid)
+                    barrier.silent.discard(sysid)
                     continue
                 taken.append((queue, frame, msgid, -2 if msgid == MSGID_TICK else -1))
-                if realtime and msgid == MSGID_STATE and size >= 14:
+                if realtime and msgid == MSGID_STATE and len(frame) >= 14:
                     # counted once the frame passed every check (consume_and_step): hostile
                     # traffic that the link rejects must not move the statistics
                     stamp = codec.tick_from_ms(payload_u32(frame), self.plan.rate_hz)
@@ -555,82 +543,42 @@ class AgentLoop:
             taken.clear()
         return count
 
-    def take_queued(self, sender: int) -> list[tuple[bytes, int, int, int]]:
-        """Take what is queued from ``sender`` out of the FIFO (in-process emulation of a
-        late delivery, :mod:`bridge.inprocess`)."""
-        queue = self._queues[sender]
-        out = list(queue)
-        queue.clear()
-        return out
-
-    def put_back(self, sender: int, entries: Sequence[tuple[bytes, int, int, int]]) -> None:
-        """Put entries taken by :meth:`take_queued` back in front of ``sender``'s FIFO."""
-        self._queues[sender].extendleft(reversed(entries))
-
     def drop_received(self, tick: int) -> int:
         """A ``silence`` fault: what was sent to this agent for ``tick`` (or earlier) is lost
         (counted in :attr:`radio_lost`); frames of a later tick, which a sender one tick
         ahead may already have sent, are not: the loss goes by tick, whatever the timing."""
         self.pump(0.0)
-        lost = 0
-        for queue in self._queues.values():
-            while queue and queue[0][3] <= tick:
-                queue.popleft()
-                lost += 1
+        lost = self.barrier.drop_through(tick)
         self.radio_lost += lost
         return lost
 
     def waiting_for(self, tick: int) -> list[int]:
         """Agents that have not shown they passed ``tick``: every live agent in lockstep (a
-        deterministic barrier), the current neighbours in realtime. An agent has passed it
-        when its marker of ``tick`` (or a later one) is in, or when its host said it passed
-        the tick without sending this agent anything (:meth:`host_mark`)."""
-        marker = self._marker
+        deterministic barrier), the current neighbours in realtime (:class:`Barrier`). A
+        planned gap the barrier reaches is recorded missing, once."""
+        barrier = self.barrier
         if self.clock.realtime:
-            silent = self._silent
-            return [i for i in self.core.supervisor.neighbours
-                    if i not in silent and marker.get(i, -1) < tick]
-        # set differences first (C speed): once the hosts' markers are in, what is left to
-        # look at one by one is the few senders that sent this agent frames
-        rest = self._members
-        if self.gaps:  # after a planned crash: not waited for (recorded missing once)
-            rest = rest - {i for i in self.gaps if self._in_gap(i, tick)}
-        covered = self._covered.get(tick)
-        if covered:
-            rest = rest - covered
-        if self._silent:
-            rest = rest - self._silent
-        pool = [i for i in rest if marker.get(i, -1) < tick]
-        pool.sort()
+            return barrier.waiting_among(tick, self.core.supervisor.neighbours)
+        pool = barrier.waiting_for(tick)
+        if barrier.gap_starts:
+            for agent, start in barrier.gap_starts:
+                self.missing.append({"agent": agent, "tick": start,
+                                     "t_s": self.clock.tick_ns(start) / 1e9, "planned": True})
+            barrier.gap_starts.clear()
         return pool
-
-    def _in_gap(self, agent: int, tick: int) -> bool:
-        """Whether a planned fault keeps ``agent`` from sending at ``tick`` (lockstep: the
-        barrier does not wait for it, and records it missing where the gap starts)."""
-        for start, end in self.gaps.get(agent, ()):
-            if start <= tick < end:
-                if tick == start and (agent, start) not in self._gap_noted:
-                    self._gap_noted.add((agent, start))
-                    self.missing.append({"agent": agent, "tick": tick,
-                                         "t_s": self.clock.tick_ns(tick) / 1e9,
-                                         "planned": True})
-                return True
-        return False
 
     def host_mark(self, tick: int, senders: Iterable[int]) -> None:
         """A host's barrier marker: ``senders`` passed ``tick`` and sent this agent nothing
         for it (:mod:`bridge.barrier`). Ignored for ticks already consumed."""
         if tick >= self.ticks_done:
-            covered = self._covered.setdefault(tick, set())
-            covered.update(senders)
-            if self._silent:
-                self._silent.difference_update(covered)
+            self.barrier.host_mark(tick, senders)
 
     def give_up_on(self, agents: Iterable[int], tick: int) -> None:
         """Lockstep timeout: record ``agents`` as missing and leave them out of the barrier."""
+        agents = list(agents)
+        self.barrier.give_up(agents)
         t_ns = self.clock.tick_ns(tick)
         for i in agents:
-            self._silent.add(i)
             self.counters.barrier_timeouts += 1
             self.missing.append({"agent": i, "tick": tick, "t_s": t_ns / 1e9})
             if self.recorder is not None:
@@ -654,7 +602,7 @@ class AgentLoop:
         if marker or not uses_frame(frame, self._members, neighbours):
             self.counters.unchecked += 1
             return
-        received = self.link.receive(frame, t_ns)
+        received = self.link.receive_views(frame, t_ns)
         self.assembler.add(received, tick)
         if received and self._arrived:
             lat = self._arrived.pop(frame, None)
@@ -668,7 +616,7 @@ class AgentLoop:
     def _to_gcs(self, frame: bytes, t_ns: int) -> None:
         """A non-member's frame (a ground station, via ``--gcs``) to the GCS services
         (the link checks and counts it as well); junk without a v2 header is not."""
-        if len(frame) >= MIN_FRAME and frame[0] == codec.STX and self.gcs is not None:
+        if frame_msgid(frame) >= 0 and len(frame) >= MIN_FRAME and self.gcs is not None:
             self.gcs.receive_frame(frame, t_ns)
 
     def _apply_gcs_writes(self, tick: int, t_ns: int) -> None:
@@ -695,10 +643,11 @@ class AgentLoop:
         core = self.core
         neighbours = self._heard_set()
         delivered = self._delivered
-        queues = self._queues
+        queues = self.barrier.queues
+        filled = self.barrier.filled
         if inbound.stages:
             deliver = self._deliver
-            for sysid in sorted(queues):
+            for sysid in sorted(filled):
                 queue = queues[sysid]
                 while queue and queue[0][3] <= tick:
                     frame, _, mt, _ = queue.popleft()
@@ -711,15 +660,13 @@ class AgentLoop:
                 deliver(part, tick, t_ns, neighbours)
         else:  # no inbound stage: _deliver inlined, with the msgid parsed by pump
             arrived = self._arrived
-            receive = self.link.receive
+            receive = self.link.receive_with(VIEW_DECODERS)
             feed = self.assembler.feed
             wide = SWARM_WIDE_MSGIDS
             gcs_only = GCS_ONLY_MSGIDS
             unchecked = 0
-            for sysid in sorted(queues):
+            for sysid in sorted(filled):
                 queue = queues[sysid]
-                if not queue:
-                    continue
                 # uses_frame: every frame of a non-member (sysid 0 holds them all); of a
                 # member, a neighbour's (but its ground-station ones) and the swarm-wide ones
                 stranger = sysid == 0
@@ -747,10 +694,9 @@ class AgentLoop:
         if self.recorder is not None and delivered:
             self.recorder.frames(self._rx, delivered, t_ns, wall)
         delivered.clear()
-        covered = self._covered
-        if covered:
-            for t in [t for t in covered if t <= tick]:
-                del covered[t]
+        for sysid in [i for i in filled if not queues[i]]:
+            filled.discard(sysid)
+        self.barrier.release(tick)
         if inbound.stages:
             self._attack_truth(inbound, tick, t_ns)
         if self.gcs is not None:
@@ -780,7 +726,7 @@ class AgentLoop:
             sup = core.supervisor
             self.lagged.controlled(tick, believed, got, sup.neighbours, sup.is_removed)
         self._record_step(tick, t_ns, wall, believed, out)
-        self.truth.append(self._vec(out.truth))
+        self.truth.append(out.truth)
         self.ticks_done = tick + 1
         return out
 
@@ -834,80 +780,9 @@ class AgentLoop:
 
     # -- results
     def summary(self, wall_time_s: float | None = None) -> dict[str, Any]:
-        """Per-agent results (JSON-able) for the launcher's report."""
-        c = self.link.counters
-        link = c.as_dict()
-        frames = {"sent": self.counters.sent, **link,
-                  "received": (link["received"] + self.counters.unchecked + self.radio_lost
-                               + self.queue_dropped),
-                  "radio_lost": self.radio_lost,
-                  "queue_dropped": self.queue_dropped,
-                  "checked": link["received"], "unchecked": self.counters.unchecked,
-                  "rejected": c.rejected, "own_sysid_ignored": self.counters.own_sysid,
-                  "bad_content": self.assembler.bad_content}
-        ticks = self.ticks_done
-        t_end_ns = ticks * self.plan.period_ns
-        if self.recorder is not None and not getattr(self.recorder, "closed", False):
-            self.recorder.json(uav_topic(self.id, "summary"),
-                               {"agent": self.id, "tick": ticks, "t_s": t_end_ns / 1e9,
-                                "frames": {k: int(v) for k, v in frames.items()}}, t_end_ns)
-        sup = self.core.supervisor
-        usage = resource.getrusage(resource.RUSAGE_SELF)
-        return {
-            "agent": self.id,
-            "scenario": self.plan.scenario_name,
-            "ticks": ticks,
-            "ticks_planned": self.plan.ticks,
-            "start_tick": self.start_tick,
-            "rate_hz": self.plan.rate_hz,
-            "frames": frames,
-            "frames_from": {str(k): v for k, v in sorted(self.frames_from.items())},
-            "runtime": {
-                "barrier_timeouts": self.counters.barrier_timeouts,
-                "deadline_misses": self.counters.deadline_misses,
-                "missing_inputs": self.counters.missing_inputs,
-                "marker_resends": self.counters.marker_resends,
-                "late_ticks": self.counters.late_ticks,
-                "monitor_lag_ticks": self.monitor_lag,
-                "monitor_missing": self.lagged.missing if self.lagged else None,
-                "held_sent": self.counters.held_sent,
-                "held_corrections": self.lagged.corrected if self.lagged else None,
-                "held_uncorrected": self.lagged.uncorrected if self.lagged else None,
-                "late_corrections": self.assembler.late_corrections,
-                "latency_p50_ms": self.latency.quantile_ms(0.50),
-                "latency_p95_ms": self.latency.quantile_ms(0.95),
-                "latency_p99_ms": self.latency.quantile_ms(0.99),
-                "latency_samples": int(self.latency.counts.sum()),
-                "niceness": self.niceness,
-                "cpu": self.cpu,
-                "agents_in_process": self.hosted,
-                "host_markers_rejected": self.counters.host_markers_rejected,
-            },
-            "decisions": self.decisions,
-            "alarms": self.alarms,
-            "accusations": self.accusations,
-            "removals": self.removals,
-            "missing": self.missing,
-            "gcs": self.gcs.counters.as_dict() if self.gcs is not None else None,
-            "removed": sorted(int(i) for i in sup.removed),
-            # the newest state tick received from each sender (a dead neighbour's last frame)
-            "last_state_tick": {str(j): t for j in self.others
-                                if (t := self.assembler.state_tick(j)) is not None},
-            "ready_tick": self.ready_tick,
-            "crashed_tick": self.crashed_tick,
-            "truth": self.truth,
-            "final_truth": self.truth[-1],
-            "final_believed": self._vec(self.core.believed),
-            "wall_time_s": wall_time_s,
-            "max_rss_mb": usage.ru_maxrss / 1024.0,
-            "cpu_s": usage.ru_utime + usage.ru_stime,
-            "cpu_run_s": (usage.ru_utime + usage.ru_stime - self.cpu_at_start
-                          if self.cpu_at_start is not None else None),
-            # times the process slept (waiting for frames) / was preempted during the run
-            "switches_run": ([usage.ru_nvcsw - self.switches_at_start[0],
-                              usage.ru_nivcsw - self.switches_at_start[1]]
-                             if self.switches_at_start is not None else None),
-        }
+        """Per-agent results (JSON-able) for the launcher's report
+        (:func:`bridge.summary.agent_summary`)."""
+        return agent_summary(self, wall_time_s)
 
 
 def _jsonable(obj: Any) -> Any:
@@ -927,11 +802,3 @@ def _jsonable(obj: Any) -> Any:
 
 class StopFlag(Protocol):
     def is_set(self) -> bool: ...
-
-
-def write_summary(path: str | Path, summary: Mapping[str, Any]) -> None:
-    """Write a per-agent summary atomically (the launcher reads it after exit)."""
-    path = Path(path)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(summary, separators=(",", ":")))
-    os.replace(tmp, path)

@@ -278,7 +278,9 @@ def test_gcs_relay_forwards_both_ways(tmp_path: Path) -> None:
         for j in neighbours:
             assert s["frames_from"][str(j)] >= summaries[j]["ticks"]
         for j in set(range(1, 7)) - neighbours - {i}:
-            assert s["frames_from"].get(str(j), 0) <= summaries[j]["runtime"]["held_sent"]
+            # each MAVGUARD_HELD, and the tick's marker after the tick's last one (a loaded
+            # machine has late data, hence held corrections)
+            assert s["frames_from"].get(str(j), 0) <= 2 * summaries[j]["runtime"]["held_sent"]
 
 
 def test_a_crashed_agent_leaves_the_others_flying_with_a_report(tmp_path: Path) -> None:
@@ -294,7 +296,7 @@ def test_a_crashed_agent_leaves_the_others_flying_with_a_report(tmp_path: Path) 
     assert len(report["frames"]["per_agent"]) == 5  # the killed agent left no summary
     # the capture was merged while the swarm flew and keeps the killed agent's log up
     # to its cut (at most its open chunk is lost)
-    from bridge.recorder import CaptureContents, read_capture
+    from bridge.mcap_reader import CaptureContents, read_capture
 
     killed = next(int(p.split()[1]) for p in report["problems"] if "status -9" in p)
     assert report["capture"]["merged"] == "live", report["capture"]

@@ -34,30 +34,6 @@ from pathlib import Path
 from typing import Any
 
 PEER_TIMEOUT_S = 30.0
-STRANGER_DATAGRAMS_PER_TICK = 64
-"""UDP: datagrams per tick an agent takes from addresses that are not the run's endpoints
-(``UdpTransport.limit_strangers``; a ground station talking to an agent directly sends a
-few a second); the rest are dropped unsplit, counted in the summary's
-``frames.stranger_datagrams_dropped`` (those taken: ``frames.stranger_datagrams``).
-``MAVGUARD_STRANGERS_PER_TICK=N`` sets another limit, ``=off`` none (the fuzz harness,
-``tools.fuzz_receive --stranger-limit``, to put every hostile datagram through the checks)."""
-STRANGERS_ENV = "MAVGUARD_STRANGERS_PER_TICK"
-
-
-def stranger_limit() -> int | None:
-    """The strangers' datagrams per tick (:data:`STRANGER_DATAGRAMS_PER_TICK`, or the
-    environment's), None for no limit; ConfigError for a value that is neither."""
-    from agents.errors import ConfigError
-
-    text = os.environ.get(STRANGERS_ENV, "").strip()
-    if not text:
-        return STRANGER_DATAGRAMS_PER_TICK
-    if text == "off":
-        return None
-    if not text.isdigit():
-        raise ConfigError(f"{STRANGERS_ENV} must be a number of datagrams or 'off', "
-                          f"got {text!r}")
-    return int(text)
 START = time.perf_counter()
 
 
@@ -100,31 +76,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-def parse_ids(text: str) -> list[int]:
-    """``1-3,7`` -> ``[1, 2, 3, 7]`` (sorted, each once); ConfigError on anything else."""
-    from agents.errors import ConfigError
-
-    ids: set[int] = set()
-    for part in text.split(","):
-        part = part.strip()
-        lo, dash, hi = part.partition("-")
-        try:
-            first, last = (int(lo), int(hi)) if dash else (int(part), int(part))
-        except ValueError:
-            raise ConfigError(f"bad agent ids {text!r} (want e.g. 1-3,7)") from None
-        if first < 1 or last < first:
-            raise ConfigError(f"bad agent ids {text!r} (want e.g. 1-3,7)")
-        ids.update(range(first, last + 1))
-    return sorted(ids)
-
-
 def _gcs_services(plan: Any, run_id: str) -> Any:
     """The agent's ground-station services (``--gcs``), AUTOPILOT_VERSION carrying the
     installed mavguard version."""
     from bridge.gcs import GcsServices
-    from tools.cli import _version
+    from tools.cli import mavguard_version
 
-    return GcsServices.for_agent(plan, run_id, _version())
+    return GcsServices.for_agent(plan, run_id, mavguard_version())
 
 
 def _say(line: str) -> None:
@@ -195,6 +153,8 @@ def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace)
             for t in transports.values():
                 t.close()
             raise
+        from bridge.transport.udp import stranger_limit
+
         limit = stranger_limit()
         for t in transports.values():  # a flood from elsewhere: bounded, cheap (udp.py);
             # no limit: every stranger's datagram taken, and still counted
@@ -244,6 +204,7 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # does not kill the UAVs
 
     from agents.errors import ConfigError
+    from tools.agent_ids import parse_ids
     from tools.mesh import udp_audience, zenoh_audience
     from tools.placement import attack_placement
     from tools.scenario import load_scenario, overrides
@@ -276,7 +237,8 @@ def run(args: argparse.Namespace) -> int:
         from bridge.clock import make_clock
         from bridge.host import run_host
         from bridge.protocol import monitor_lag_for
-        from bridge.recorder import Recorder, capture_metadata
+        from bridge.provenance import capture_metadata
+        from bridge.recorder import Recorder
         from bridge.runtime import AgentLoop, AgentPlan
 
         place = attack_placement(scenario)
@@ -385,6 +347,13 @@ def run(args: argparse.Namespace) -> int:
             loop.niceness, loop.cpu = niceness, cpu
         recipients = ({a: tuple(sorted(io.endpoints[a].neighbours)) for a in ids}
                       if scenario.transport == "zenoh" else None)
+        profile_dir = os.environ.get("MAVGUARD_PROFILE")
+        profiler = None
+        if profile_dir:  # a developer's view of where a host's run phase goes
+            import cProfile
+
+            profiler = cProfile.Profile()
+            profiler.enable()
         started = time.perf_counter()
         ticks = run_host(loops, io, host=host,
                          key=scenario.signing.key if scenario.signing.enabled else b"",
@@ -394,6 +363,9 @@ def run(args: argparse.Namespace) -> int:
                          progress_every=scenario.rate_hz,
                          alive=None if args.no_handshake else _stdin_open)
         wall_s = time.perf_counter() - started
+        if profiler is not None:
+            profiler.disable()
+            profiler.dump_stats(os.path.join(profile_dir or ".", f"host-{host}.prof"))
     finally:
         summaries = [loop.summary(wall_time_s=wall_s) for loop in loops]
         for rec in recorders.values():
@@ -403,7 +375,7 @@ def run(args: argparse.Namespace) -> int:
         if io is not None:
             io.close()
         if summaries:
-            from bridge.runtime import write_summary
+            from bridge.summary import write_summary
 
             for loop, summary in zip(loops, summaries, strict=True):
                 summary["transport"] = scenario.transport

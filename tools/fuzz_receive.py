@@ -114,7 +114,7 @@ class AgentProcess:
 def agent_processes() -> list[AgentProcess]:
     """The launcher's agent processes among this process's children (their command
     lines: ``python -m tools.cli agent ... --ids 1-3 --run-id R --endpoints E``)."""
-    from tools.cmd_agent import parse_ids
+    from tools.agent_ids import parse_ids
 
     me = os.getpid()
     out = []
@@ -346,7 +346,7 @@ def recount(log: Path, scenario: Scenario, victim: int, attacker: Attacker | Non
     """Count the pieces the victim delivered to its checks (``/uav/{victim}/rx`` of its
     onboard log) as its runtime does (markers and what :func:`bridge.protocol.uses_frame`
     leaves out are ``unchecked``), attributing hostile pieces to their class."""
-    from bridge.mcap_io import read_capture
+    from bridge.mcap_reader import read_capture
 
     link = Link(victim, signing=scenario.signing)
     members = frozenset(i for i in scenario.swarm.ids if i != victim)
@@ -383,7 +383,7 @@ def consume_latency(out_dir: Path, scenario: Scenario, victim: int) -> dict[str,
     consume that took it (both ``time.time_ns`` in realtime). Only frames found byte for
     byte in a neighbour's ``tx`` count, so hostile frames never enter the figures (the
     runtime's own ``latency_*`` take every state-shaped frame before the checks)."""
-    from bridge.mcap_io import read_capture
+    from bridge.mcap_reader import read_capture
 
     sent: dict[bytes, int] = {}
     for n in sorted(neighbours_of(scenario, victim)):
@@ -662,11 +662,11 @@ def build_parser() -> argparse.ArgumentParser:
 @contextlib.contextmanager
 def _stranger_limit(value: str | None) -> Iterator[None]:
     """The victim's strangers' limit for the runs (the agents read it from their
-    environment, :func:`tools.cmd_agent.stranger_limit`); the environment as it was after."""
+    environment, :func:`bridge.transport.udp.stranger_limit`); the environment as it was after."""
     if value is None:
         yield
         return
-    from tools.cmd_agent import STRANGERS_ENV, stranger_limit
+    from bridge.transport.udp import STRANGERS_ENV, stranger_limit
 
     before = os.environ.get(STRANGERS_ENV)
     os.environ[STRANGERS_ENV] = value

@@ -40,11 +40,11 @@ from typing import IO, TYPE_CHECKING, Any
 
 from agents.errors import ConfigError
 from bridge.live_merge import LiveMerge
+from tools.agent_ids import format_ids
 from tools.mesh import (
     CLOCK_BOUND_MS,
     GcsRelay,
     Join,
-    format_ids,
     host_log_name,
     join_mesh,
     open_mesh,
@@ -86,7 +86,7 @@ def run_inprocess(scenario: Scenario, out_dir: str | Path | None = None, *,
     """
     from bridge.inprocess import run_swarm_inprocess
     from bridge.protocol import REALTIME_MONITOR_LAG
-    from bridge.replay import design_all
+    from bridge.replay_agent import design_all
 
     # the agents' designs computed together into the memo their Supervisors read
     design_all(scenario, range(1, scenario.swarm.agents + 1))
@@ -264,7 +264,7 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
         if gcs or foxglove is not None:
             raise ConfigError("--gcs and --foxglove are not available with --only")
     packing(mine, agents_per_process)  # a bad value fails before any file
-    from tools.cmd_agent import stranger_limit
+    from bridge.transport.udp import stranger_limit
 
     stranger_limit()  # the agents' environment too
     gcs_addr = None

@@ -30,7 +30,7 @@ def read_summaries(out: Path, ids: Sequence[int]) -> dict[int, dict[str, Any]]:
 def merge_metadata(scenario: Scenario) -> dict[str, dict[str, str]]:
     """The merged capture's metadata records (scenario, versions, how the agents ran)."""
     from bridge.protocol import monitor_lag_for
-    from bridge.recorder import capture_metadata
+    from bridge.provenance import capture_metadata
 
     run = {"clock": scenario.clock, "transport": scenario.transport,
            "monitor_lag": str(monitor_lag_for(scenario.clock))}
@@ -61,7 +61,7 @@ def merge_capture(out: Path, scenario: Scenario, problems: list[str],
             elif live.scene_error:
                 problems.append(live.scene_error)
         else:
-            from bridge.recorder import merge, onboard_logs
+            from bridge.merge import merge, onboard_logs
 
             logs = onboard_logs(out)
             if not logs:
@@ -270,6 +270,9 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
     lat = [float(s["runtime"]["latency_p99_ms"]) for s in summaries.values()
            if s.get("runtime", {}).get("latency_p99_ms") is not None]
     runtime["latency_p99_ms_max"] = max(lat) if lat else None
+    pauses = [float(s["runtime"]["gc_pause_max_ms"]) for s in summaries.values()
+              if s.get("runtime", {}).get("gc_pause_max_ms") is not None]
+    runtime["gc_pause_max_ms"] = max(pauses) if pauses else None
     rss = [float(s["max_rss_mb"]) for s in summaries.values() if s.get("max_rss_mb")]
     runtime["max_rss_mb"] = max(rss) if rss else None
     hosted = {i: max(1, int(s.get("runtime", {}).get("agents_in_process") or 1))

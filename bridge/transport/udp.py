@@ -21,6 +21,7 @@ datagrams still pass every check.
 from __future__ import annotations
 
 import contextlib
+import os
 import select
 import socket
 import struct
@@ -40,6 +41,32 @@ MAX_READS_PER_CALL = 4096
 the next call): a flood at any rate cannot keep the receive loop from returning."""
 _DONTWAIT = socket.MSG_DONTWAIT
 _TIMEVAL = struct.Struct("@ll")
+
+
+STRANGER_DATAGRAMS_PER_TICK = 64
+"""The strangers' limit ``mavguard agent`` sets on each agent's socket: datagrams per
+tick (a ground station talking to an agent directly sends a few a second); the rest are
+dropped unsplit, counted in the agent summary's ``frames.stranger_datagrams_dropped``
+(those taken: ``frames.stranger_datagrams``). ``MAVGUARD_STRANGERS_PER_TICK=N`` sets
+another limit, ``=off`` none (the fuzz harness, ``tools.fuzz_receive --stranger-limit``,
+to put every hostile datagram through the checks)."""
+STRANGERS_ENV = "MAVGUARD_STRANGERS_PER_TICK"
+
+
+def stranger_limit() -> int | None:
+    """The strangers' datagrams per tick (:data:`STRANGER_DATAGRAMS_PER_TICK`, or the
+    environment's), None for no limit; ConfigError for a value that is neither."""
+    from agents.errors import ConfigError
+
+    text = os.environ.get(STRANGERS_ENV, "").strip()
+    if not text:
+        return STRANGER_DATAGRAMS_PER_TICK
+    if text == "off":
+        return None
+    if not text.isdigit():
+        raise ConfigError(f"{STRANGERS_ENV} must be a number of datagrams or 'off', "
+                          f"got {text!r}")
+    return int(text)
 
 
 class UdpTransport(TransportBase):
