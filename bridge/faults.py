@@ -53,10 +53,12 @@ needs), and after a planned crash nobody waits for the agent (recorded missing a
 crash tick). A restart's rejoin is a barrier point too: a fresh process passes the tick
 before the rejoin tick with the swarm, sending and consuming nothing (its host marker
 says so once its endpoint is open; everyone waits for it there, up to
-:data:`REJOIN_TIMEOUT_S`, as a process start may take seconds), so nobody sends a frame
-of the rejoin tick before the fresh agent can take it, and it sends none before
-everyone is at the rejoin tick. A run with faults is deterministic and every packing
-gives the same run (``tests/test_faults.py``; over Zenoh too, by hand).
+:data:`REJOIN_TIMEOUT_S`, as a process start may take seconds, and sends its own markers
+of that tick again when that host marker comes: the first ones may have gone out before
+the fresh process could take them), so nobody sends a frame of the rejoin tick before
+the fresh agent can take it, and it sends none before everyone is at the rejoin tick.
+A run with faults is deterministic and every packing gives the same run
+(``tests/test_faults.py``; over Zenoh too, by hand).
 """
 
 from __future__ import annotations
@@ -170,7 +172,11 @@ def sending_gaps(faults: Sequence[FaultSpec], rate_hz: float,
     return gaps
 
 
-def rejoin_barriers(faults: Sequence[FaultSpec], rate_hz: float) -> frozenset[int]:
+def rejoin_barriers(faults: Sequence[FaultSpec], rate_hz: float) -> dict[int, frozenset[int]]:
     """The ticks at which the lockstep swarm waits for a restarted agent to be back (the
-    tick before each rejoin tick; :data:`REJOIN_TIMEOUT_S`)."""
-    return frozenset(f.end_tick(rate_hz) - 1 for f in faults if f.kind == "restart")
+    tick before each rejoin tick; :data:`REJOIN_TIMEOUT_S`) -> the agents it waits for."""
+    out: dict[int, set[int]] = {}
+    for f in faults:
+        if f.kind == "restart":
+            out.setdefault(f.end_tick(rate_hz) - 1, set()).add(f.agent)
+    return {tick: frozenset(agents) for tick, agents in out.items()}

@@ -211,7 +211,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     realtime = clock.realtime
     by_id = {loop.id: loop for loop in loops}
     planned = _Faults([f for f in faults if f.agent in by_id], plan.rate_hz)
-    barriers: frozenset[int] = frozenset()
+    barriers: dict[int, frozenset[int]] = {}
     if faults and not realtime:
         gaps = sending_gaps(faults, plan.rate_hz, plan.ticks)
         barriers = rejoin_barriers(faults, plan.rate_hz)
@@ -327,6 +327,13 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
                     continue
                 barrier.apply(got, by_id)
                 touched.update(pending)
+                if tick in barriers and got.tick == tick and any(
+                        m.agent in barriers[tick] for m in got.marks):
+                    # a fresh process is back: what this host sent for the tick may have
+                    # gone out before it could take it (once per such marker)
+                    for loop in sending:
+                        loop.send_marker(tick)
+                    io.send_marker(marker_bytes)
             for agent in touched & pending:
                 if not by_id[agent].waiting_for(tick):
                     pending.discard(agent)

@@ -14,8 +14,8 @@ import numpy as np
 from agents.config import SigningConfig
 from bridge import codec
 from bridge.clock import LockstepClock
+from bridge.framing import frame_sysid, split_frames
 from bridge.link import Link
-from bridge.protocol import frame_sysid, split_frames
 from bridge.runtime import AgentLoop, AgentPlan
 from bridge.transport.udp import UdpTransport
 from tools.fuzz_frames import Attacker, Target

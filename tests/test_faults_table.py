@@ -61,7 +61,7 @@ def test_a_restart_is_a_lockstep_barrier_point(tmp_path: Path) -> None:
     assert (restart.at_tick(50), restart.end_tick(50)) == (50, 75)
     assert restart.as_dict() == {"kind": "restart", "agent": 4, "at_s": 1.0, "duration_s": 0.5}
     assert sending_gaps(scenario.faults, 50, scenario.ticks) == {4: [(50, 74)], 2: [(150, 200)]}
-    assert rejoin_barriers(scenario.faults, 50) == {74}
+    assert rejoin_barriers(scenario.faults, 50) == {74: {4}}
     # the scenario's own text (what the agents read) keeps the table
     assert load_scenario(str(path)).faults == scenario.faults
     path.write_text(scenario.toml())
