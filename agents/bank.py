@@ -330,3 +330,43 @@ class Bank:
         first = int(idx[0])
         self._uniform = first if 0 <= first < self._t_len and bool((idx == first).all()) else -1
         return stats
+
+    def node_estimates(self, suspect: int) -> dict[int, FloatArray]:
+        """The estimate of the filter decoupled from ``suspect`` after the last step: node
+        (this observer's id) -> its (2, axes) rows (p, v), a copy, every node of the design's
+        graph but ``suspect`` (whose rows hold no estimate: the filter takes its data)."""
+        d = self.design
+        xf = self.x_hat[int(d.order[d.suspects.index(suspect)])]
+        return {j: xf[2 * p : 2 * p + 2].copy() for j, p in d.frame_index.items()
+                if j != suspect}
+
+    def start_from(self, estimates: Mapping[int, Mapping[int, FloatArray]],
+                   warm: set[int]) -> None:
+        """Start from estimates handed over by the bank of the graph before a change
+        (:meth:`agents.supervisor.Supervisor._handover`); call before the first step.
+
+        The filter decoupled from suspect k takes ``estimates[k]`` (node -> (2, axes), every
+        node of its graph but k) as its estimate. With k in ``warm`` it runs on from the end
+        of its gain sequence (the steady state, or the held gain of a bounded sequence): it
+        is warm at once and the bank ready from its first step. The others (re)initialise
+        at their first step as after held data: measured nodes from their data, the
+        handed-over estimate elsewhere. Without estimates nothing changes (the start-up)."""
+        d = self.design
+        if not any(k in estimates for k in d.suspects):
+            return
+        x = self.x_hat  # a view
+        for pos, k in enumerate(d.suspects):
+            f = int(d.order[pos])
+            est = estimates.get(k)
+            if est is None:
+                x[f] = np.nan  # _initialise: formation offsets around the measured mean
+                continue
+            for j, p in d.frame_index.items():
+                if j != k:
+                    x[f, 2 * p : 2 * p + 2] = est[j]
+            self._idx[f] = self._t_len - 1 if k in warm else -1
+        if any(k in warm and k in estimates for k in d.suspects):
+            self.ticks = d.warmup_ticks  # ready: the warm filters are past their warm-up
+        self._started = bool(self._idx.min() >= 0) if self.nf else True
+        self._steady = bool(self._idx.min() >= self._t_len - 1) if self.nf else False
+        self._uniform = -1

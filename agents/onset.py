@@ -87,6 +87,10 @@ class OnsetTracker:
     """The observer's own onset and those its neighbours report."""
 
     rate_hz: float
+    since: int = -(10**9)
+    """First tick this tracker describes (the tick of the graph change its bank models): a
+    report of an earlier tick describes an anomaly of the graph before the change, which
+    the change ended (the new bank models the data from then on), and is ignored."""
     own: Onset = field(init=False)
     reported: dict[int, Onset] = field(init=False, default_factory=dict)
     _last_tick: dict[int, int] = field(init=False, default_factory=dict)
@@ -104,9 +108,10 @@ class OnsetTracker:
         self.own.update(tick, outcome)
 
     def observe_report(self, sender: int, tick: int, outcome: str, candidate: int = 0) -> None:
-        """A neighbour's report of its tick ``tick``; a repeated or older report is ignored."""
+        """A neighbour's report of its tick ``tick``; a repeated or older report, or one of a
+        tick before :attr:`since`, is ignored."""
         last = self._last_tick
-        if tick <= last.get(sender, -1):
+        if tick <= last.get(sender, -1) or tick < self.since:
             return
         last[sender] = tick
         onset = self.reported.get(sender)

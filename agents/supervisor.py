@@ -140,6 +140,11 @@ class Supervisor:
         self._flag_seen: dict[int, int] = {}
         self._flag_window = FLAG_HOLD_TICKS + max(1, monitor.persistence_ticks)
         self._accused: set[int] = set()
+        self._above: dict[int, int] = {}
+        """Suspect -> the last tick its filter was cold, untested or at or above its
+        threshold (:meth:`_note_unsure`)."""
+        self._last_stats: list[float] = []
+        """The statistics of the last step, suspect order."""
         self.bank: Bank | None = None
         self.ready = False
         self._build_bank()
@@ -168,16 +173,20 @@ class Supervisor:
         lag, still the old one's), or the current neighbours without a bank."""
         return self._suspects if self.bank is not None else self.neighbours
 
-    def _build_bank(self, graph: Graph | None = None) -> None:
+    def _build_bank(self, graph: Graph | None = None, tick: int = -(10**9)) -> None:
         """The bank (and the graph-derived rule tables) for ``graph`` (default: the current
-        one; with a monitor lag an older graph stays modelled for a few ticks)."""
+        one; with a monitor lag an older graph stays modelled for a few ticks), modelling
+        the data from ``tick`` on. A bank that replaces one (a graph change) starts from
+        its estimates (:meth:`_handover`)."""
         graph = self.graph if graph is None else graph
+        previous = self.bank
         self.ready = False
+        self._last_raw = ("none", 0)
         # a wave crosses the graph and its echoes die out within about twice the diameter
         self._distance = _distances(graph)
         self._relay_guard = 2 * max(self._distance.values(), default=0) + FLAG_HOLD_TICKS
         self.isolator.reset()
-        self.onsets = OnsetTracker(self.rate_hz)
+        self.onsets = OnsetTracker(self.rate_hz, since=tick)
         # per neighbour k: the observer's other neighbours that are not adjacent to k (two
         # hops from k, through the observer)
         me = self.agent_id
@@ -197,13 +206,64 @@ class Supervisor:
                 # after a removal every observer designs its own bank: a bounded one
                 table_bytes=REDESIGN_TABLE_BYTES if self.removed else MAX_TABLE_BYTES,
             )
-            self.bank = Bank(design)
+            bank = Bank(design)
+            if previous is not None:
+                estimates, warm = self._handover(previous, graph, tick)
+                bank.start_from(estimates, warm)
+            self.bank = bank
             self._suspects: tuple[int, ...] = design.suspects
             self._thresholds = design.thresholds
             self._thr_list: list[float] = design.thresholds.tolist()
         else:
             self.bank = None
             self._suspects, self._thresholds, self._thr_list = (), np.zeros(0), []
+        self._above.clear()
+        self._last_stats = [math.nan] * len(self._suspects)
+
+    def _handover(
+        self, old: Bank, graph: Graph, tick: int
+    ) -> tuple[dict[int, dict[int, FloatArray]], set[int]]:
+        """What the bank of a new graph starts from (docs/detection.md, "Graph changes"):
+        per suspect k in ``graph``, the estimate its filter takes over from ``old`` (every
+        node of ``graph`` but k) and whether it starts warm.
+
+        A filter of ``old`` is *consistent* when it was warm, tested and below its threshold
+        on every tick of the anomaly memory before the change: its innovations gave no sign
+        that the model failed (a filter restarted meanwhile may have absorbed an attack into
+        its estimate). If the only node the change removed,
+        r, was a suspect here and its filter is consistent, that filter's estimate is exact
+        whatever r did (it takes r's broadcast as an input, and the neighbours of r used
+        the same broadcast), so every new filter takes it over and starts warm. Otherwise
+        nothing is handed over and the new bank starts up as at t = 0: every other filter
+        models r's dynamics, so an attack on r that is still below its thresholds may have
+        moved its estimate, and a warm filter (a small gain) would carry that error into
+        the new model and name an honest agent (measured: the paper's removal cell, two
+        hops from the removed node)."""
+        suspects = graph.neighbours(self.agent_id)
+        quiet = self.onsets.quiet_ticks
+        old_suspects = old.design.suspects
+        warm = old.warm.tolist()
+        consistent = {
+            k
+            for k, w, x, t in zip(old_suspects, warm, self._last_stats, self._thr_list,
+                                  strict=True)
+            if w and x < t and tick - self._above.get(k, -(10**9)) > quiet
+        }
+        removed = set(old.design.graph.nodes) - set(graph.nodes)
+        source = removed.pop() if len(removed) == 1 else 0
+        if source in consistent:
+            exact = old.node_estimates(source)
+            return {k: exact for k in suspects}, set(suspects)
+        return {}, set()
+
+    def _note_unsure(self, tick: int, stats: list[float], bank: Bank) -> None:
+        """Note the suspects whose filter gives no sign of a valid model this tick (cold,
+        not tested, or at or above its threshold): :meth:`_handover` hands their estimates
+        over warm only after the anomaly memory."""
+        warm = bank.warm.tolist()
+        for k, x, t, w in zip(self._suspects, stats, self._thr_list, warm, strict=True):
+            if not (w and x < t):
+                self._above[k] = tick
 
     def _apply_removals(self, tick: int) -> tuple[GraphChange | None, RemovalRefused | None]:
         refused: RemovalRefused | None = None
@@ -226,7 +286,7 @@ class Supervisor:
                 self._rebuilds.append((tick + self.monitor_lag, self.graph))
             else:
                 self._rebuilds.clear()
-                self._build_bank()
+                self._build_bank(tick=tick)
             return GraphChange(tick, node, self.graph.edges), refused
 
     def _restarted_recently(self, tick: int) -> bool:
@@ -347,7 +407,7 @@ class Supervisor:
         if self._rebuilds and tick >= self._rebuilds[0][0]:
             while self._rebuilds and tick >= self._rebuilds[0][0]:
                 _, graph = self._rebuilds.pop(0)
-            self._build_bank(graph)
+            self._build_bank(graph, tick)
         me = self.agent_id
         bank = self.bank
         if bank is None:
@@ -444,6 +504,9 @@ class Supervisor:
         thresholds = self._thresholds
         thr_list = self._thr_list
         st = stats.tolist()
+        self._last_stats = st
+        if not bank.all_warm or not all(x < t for x, t in zip(st, thr_list, strict=True)):
+            self._note_unsure(tick, st, bank)
         residuals = tuple(map(_residual, suspects, st, thr_list))
         decision: Decision | None = None
         alarm: Alarm | None = None

@@ -285,13 +285,15 @@ def test_removal_keeps_formation_and_accuses_nobody_else() -> None:
     for core in run.cores.values():
         assert core.supervisor.removed == frozenset({ATTACKED})
         assert is_connected(core.supervisor.graph)
-    # after the redesign: warm-up again, then no decision or alarm from the five
+    # after the redesign: the removed node's neighbours (1, 3) take over the exact estimate
+    # of their filter decoupled from it and are ready at once, the others warm up again;
+    # then no decision or alarm from the five
     after = [d for d in run.decisions() if d[2] > removal_tick]
     assert after == []
     assert [a for a in run.alarms() if a[1] > removal_tick and a[0] != ATTACKED] == []
     for i in (1, 3, 4, 5, 6):
         outs = run.outputs(i)
-        assert not outs[removal_tick].ready
+        assert outs[removal_tick].ready == (i in (1, 3))
         assert outs[removal_tick + RATE].ready
     offsets = swarm_offsets(SwarmConfig())
     pos = np.array([run.history[-1][i].truth[0::2] for i in sorted(run.cores)])

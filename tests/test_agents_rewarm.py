@@ -1,0 +1,178 @@
+"""No blind window after a removal (issue 17 B): the new bank starts from the exact estimate
+of the filter decoupled from the removed node, and anomalies of the old graph do not leak
+into the new graph's onset rules. In-process lockstep runs (real frames, memory transport)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from agents.onset import OnsetTracker
+
+BIAS_2 = {"kind": "bias", "target": 2, "start_s": 3.0, "axis": "x", "magnitude": 0.5}
+"""The first attacker: UAV-2 is removed at 3.06 s (quorum 2, 8/circulant:1,2)."""
+REMOVAL_S = 3.06
+
+
+def scenario(attacks: list[dict[str, Any]], agents: int = 8, graph: str = "circulant:1,2",
+             duration_s: float = 5.0) -> dict[str, Any]:
+    """The issue's setting: quorum 2, process noise 0.01 m/s^2, sensor noise 0.005 m."""
+    return {
+        "name": "rewarm", "duration_s": duration_s, "rate_hz": 50, "seed": 1,
+        "clock": "lockstep", "transport": "zenoh",
+        "swarm": {"agents": agents, "graph": graph, "formation": "circle", "radius_m": 2.0,
+                  "initial": "random", "initial_spread_m": 3.0, "axes": 2},
+        "vehicle": {"alpha": 0.0, "beta": 0.0, "k_pos": -2.0, "k_vel": -2.5,
+                    "process_noise": 0.01, "sensor_noise_m": 0.005},
+        "monitor": {"enabled": True, "remove": True, "quorum": 2},
+        "attack": attacks,
+    }
+
+
+def run(table: dict[str, Any]) -> dict[str, Any]:
+    from tools.launcher import run_inprocess
+    from tools.run_report import build_report
+    from tools.scenario import scenario_from_dict
+
+    sc = scenario_from_dict(table)
+    return build_report(sc, run_inprocess(sc), wall_time_s=None)
+
+
+def named(report: dict[str, Any], suspect: int) -> dict[int, float]:
+    """Observer -> first time it named ``suspect``."""
+    out: dict[int, float] = {}
+    for d in report["decisions"]:
+        if d["suspect"] == suspect:
+            out.setdefault(d["observer"], d["t_s"])
+    return out
+
+
+def test_onset_tracker_ignores_reports_from_before_the_graph_change() -> None:
+    tracker = OnsetTracker(rate_hz=50, since=153)
+    tracker.observe_report(4, 152, "isolated", 2)  # the old graph's anomaly
+    tracker.observe_report(4, 201, "isolated", 6)
+    assert tracker.named_by_neighbours(6) == 0  # 4 first named 6, not 2
+    old = OnsetTracker(rate_hz=50)
+    old.observe_report(4, 152, "isolated", 2)
+    old.observe_report(4, 201, "isolated", 6)
+    assert old.named_by_neighbours(6) == 2
+
+
+@pytest.mark.parametrize(("kind", "start_s"), [("node", 4.0), ("node", REMOVAL_S),
+                                                ("bias", 3.08)])
+def test_attack_after_a_removal_is_isolated_at_the_usual_latency(kind: str,
+                                                                  start_s: float) -> None:
+    second: dict[str, Any] = {"kind": kind, "target": 6, "start_s": start_s, "axis": "x",
+                              "magnitude": 1.0 if kind == "node" else 0.5}
+    if kind == "node":
+        second["via"] = "emulator"
+    report = run(scenario([BIAS_2, second]))
+    assert [r["node"] for r in report["removed"]] == [2, 6]
+    assert set(named(report, 2)) == {1, 3, 4, 8}
+    by = named(report, 6)
+    # the neighbours of both (4, 8) start warm: named within the families' 2 ticks
+    assert min(by.values()) - start_s <= 0.04 + 1e-9
+    assert {4, 8} <= set(by)
+    assert all(d["suspect"] in (2, 6) for d in report["decisions"])
+
+
+def test_only_the_removed_nodes_neighbours_start_warm() -> None:
+    """At the removal tick the removed node's neighbours are ready (the estimate of their
+    filter decoupled from it is exact); the others start up again (their filters model the
+    removed node's dynamics, so their estimates may carry its attack)."""
+    from agents.supervisor import Supervisor
+    from tools.launcher import run_inprocess
+    from tools.scenario import scenario_from_dict
+
+    sc = scenario_from_dict(scenario([BIAS_2], duration_s=3.2))
+    ready_at: dict[int, bool] = {}
+    tick = round(REMOVAL_S * sc.rate_hz)
+    original = Supervisor.step
+
+    def step(self: Supervisor, t: int, *args: Any, **kwargs: Any) -> Any:
+        out = original(self, t, *args, **kwargs)
+        if t == tick:
+            ready_at[self.agent_id] = out.ready
+            assert out.graph_change is not None
+        return out
+
+    try:
+        Supervisor.step = step  # type: ignore[method-assign]
+        run_inprocess(sc)
+    finally:
+        Supervisor.step = original  # type: ignore[method-assign]
+    assert {a for a, r in ready_at.items() if r} == {1, 3, 4, 8}
+    assert 2 not in ready_at or not ready_at[2]
+
+
+def test_warm_start_takes_the_exact_estimate() -> None:
+    """Bank.start_from: the handed-over rows land in every filter, warm ones at the end of
+    their sequence (ready at once), cold ones restart."""
+    from agents.bank import Bank
+    from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
+    from agents.graph import circulant
+    from agents.monitor import design_bank
+
+    swarm = SwarmConfig(agents=8, graph_name="circulant:1,2")
+    g = circulant(8, (1, 2)).without(2)
+    design = design_bank(4, g, swarm, VehicleConfig(), MonitorConfig(), 50.0)
+    bank = Bank(design)
+    est = {j: np.full((2, 2), float(j)) for j in g.nodes}
+    warm = set(design.suspects[:1])
+    bank.start_from({k: est for k in design.suspects}, warm)
+    assert bank.warm.tolist() == [k in warm for k in design.suspects]
+    for pos, k in enumerate(design.suspects):
+        xf = bank.x_hat[int(design.order[pos])]
+        for j, p in design.frame_index.items():
+            if j != k:
+                assert np.array_equal(xf[2 * p : 2 * p + 2], est[j])
+    got = bank.node_estimates(design.suspects[0])
+    assert set(got) == set(g.nodes) - {design.suspects[0]}
+    assert all(np.array_equal(got[j], est[j]) for j in got)
+
+
+ATTACKS = {"bias": {"kind": "bias", "magnitude": 0.5, "axis": "x"},
+           "node": {"kind": "node", "magnitude": 1.0, "via": "emulator", "axis": "x"}}
+LATENCY_S = {"bias": 0.02, "node": 0.04}
+"""Each family's usual latency (docs/detection.md: 1 tick bias, 2 ticks node)."""
+
+
+def two_attackers(agents: int, first: str, gap_s: float) -> tuple[dict[str, Any], int, int]:
+    """A bias and a node attacker, the second ``gap_s`` after the first (3 s), on
+    ``agents``/circulant:1,2: targets UAV-2 and the agent opposite it (not adjacent)."""
+    second = "node" if first == "bias" else "bias"
+    b, c = 2, 2 + agents // 2
+    attacks = [dict(ATTACKS[first], target=b, start_s=3.0),
+               dict(ATTACKS[second], target=c, start_s=3.0 + gap_s)]
+    return scenario(attacks, agents=agents, duration_s=5.5 + gap_s), b, c
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("agents", [8, 10])
+@pytest.mark.parametrize("first", ["bias", "node"])
+@pytest.mark.parametrize("gap_s", [0.5, 1.0, 1.5, 3.0])
+def test_two_staggered_attackers_each_isolated_and_removed(agents: int, first: str,
+                                                           gap_s: float) -> None:
+    table, b, c = two_attackers(agents, first, gap_s)
+    report = run(table)
+    second = "node" if first == "bias" else "bias"
+    for target, kind, start in ((b, first, 3.0), (c, second, 3.0 + gap_s)):
+        by = named(report, target)
+        assert len(by) == 4, (target, by)  # every neighbour (degree 4)
+        assert max(by.values()) - start <= LATENCY_S[kind] + 1e-9, (target, by)
+    assert sorted(r["node"] for r in report["removed"]) == sorted((b, c))
+    assert all(d["suspect"] in (b, c) for d in report["decisions"])
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="two attackers starting on the same tick: the "
+                   "neighbours of both see every residual above ('outside') and the first "
+                   "removal restarts them from the start-up prior, which absorbs the still "
+                   "running node attack (not isolated; on 8 agents an honest agent named)")
+def test_two_simultaneous_attackers() -> None:
+    table, b, c = two_attackers(8, "bias", 0.0)
+    report = run(table)
+    assert sorted(r["node"] for r in report["removed"]) == [b, c]
+    assert all(d["suspect"] in (b, c) for d in report["decisions"])
