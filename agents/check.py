@@ -12,6 +12,7 @@ are ready (they may not be isolated).
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from typing import Any, Protocol
 
@@ -21,7 +22,7 @@ from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.errors import DesignError
 from agents.filters import existence_report
 from agents.formation import swarm_graph, swarm_offsets
-from agents.graph import is_connected, is_two_connected
+from agents.graph import Graph, is_connected, is_two_connected
 from agents.monitor import design_bank
 from agents.noise import noise_model
 from agents.stability import components, fax_murray
@@ -84,6 +85,40 @@ def attack_warnings(attacks: Sequence[AttackWindow], ready_s: float) -> list[str
     return out
 
 
+ATTACKER_SETS_MAX = 2000
+"""Most removal sets :func:`removable_attackers` tries (then it says "at least")."""
+ATTACKER_UIO_MAX_NODES = 16
+"""Up to this size it also checks the UIO existence after each removal set."""
+
+
+def removable_attackers(graph: Graph, vehicle: VehicleConfig, rate_hz: float,
+                        offsets: np.ndarray, limit: int = 3) -> tuple[int, bool]:
+    """The largest k <= ``limit`` such that removing *any* k nodes (k attackers, isolated
+    and removed) leaves a 2-connected graph (up to :data:`ATTACKER_UIO_MAX_NODES` nodes
+    also: with a UIO for every remaining observer and suspect). Returns ``(k, exact)``;
+    ``exact`` False when :data:`ATTACKER_SETS_MAX` sets were tried first (then "at least k").
+    """
+    tried = 0
+    best = 0
+    for k in range(1, limit + 1):
+        for removed in itertools.combinations(graph.nodes, k):
+            tried += 1
+            if tried > ATTACKER_SETS_MAX:
+                return best, False
+            g = graph
+            for node in removed:
+                g = g.without(node)
+            if not is_two_connected(g):
+                return best, True
+            if graph.size <= ATTACKER_UIO_MAX_NODES:
+                for i in g.nodes:
+                    rep = existence_report(i, g, vehicle, rate_hz, offsets)
+                    if any(v is not None for v in rep.values()):
+                        return best, True
+        best = k
+    return best, True
+
+
 def design_summary(
     swarm: SwarmConfig, vehicle: VehicleConfig, monitor: MonitorConfig, rate_hz: float,
     attacks: Sequence[AttackWindow] = (),
@@ -111,6 +146,8 @@ def design_summary(
         few = quorum_warning(graph.nodes, [graph.degree(k) for k in graph.nodes], monitor.quorum)
         if few is not None:
             warnings.append(few)
+    attackers, exact = (removable_attackers(graph, vehicle, rate_hz, offsets) if two
+                        else (0, True))
     stab = fax_murray(graph, vehicle, rate_hz)
     if not stab.stable:  # a graph that is not connected: the message says so
         reasons.append(stab.message)
@@ -158,6 +195,8 @@ def design_summary(
             "edges": [list(e) for e in graph.edges],
             "connected": connected,
             "two_connected": two,
+            "attackers": attackers,
+            "attackers_exact": exact,
             "components": [list(p) for p in components(graph)],
         },
         "stability": {

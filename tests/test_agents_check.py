@@ -81,3 +81,16 @@ def test_cli_misspelled_key_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture
     assert main(["check", f]) == 2
     err = capsys.readouterr().err
     assert "agnets" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_removable_attackers_counts_removals_that_keep_two_connectivity() -> None:
+    import numpy as np
+
+    from agents.check import removable_attackers
+    from agents.config import VehicleConfig
+    from agents.graph import circulant, cycle
+
+    v = VehicleConfig()
+    assert removable_attackers(cycle(6), v, 50.0, np.zeros((6, 2))) == (0, True)
+    # vertex connectivity 4: any 2 removed leave it 2-connected, some 3 do not
+    assert removable_attackers(circulant(8, (1, 2)), v, 50.0, np.zeros((8, 2))) == (2, True)

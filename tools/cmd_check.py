@@ -47,6 +47,11 @@ def _text(name: str, s: dict[str, Any]) -> str:
         f"connected={'yes' if g['connected'] else 'NO'}, "
         f"2-connected={'yes' if g['two_connected'] else 'NO'}"
     )
+    lines.append(
+        f"  attackers: any {'' if g['attackers_exact'] else '>= '}{g['attackers']} "
+        "isolated and removed keep the graph 2-connected"
+        + (" with every UIO" if len(g["nodes"]) <= 16 else "")
+    )
     nz = s["noise"]
     lines.append(
         f"  noise: float32 bound {nz['magnitude_bound']:g}, quantisation std "
