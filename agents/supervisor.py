@@ -140,9 +140,8 @@ class Supervisor:
         self._flag_seen: dict[int, int] = {}
         self._flag_window = FLAG_HOLD_TICKS + max(1, monitor.persistence_ticks)
         self._accused: set[int] = set()
-        self._above: dict[int, int] = {}
-        """Suspect -> the last tick its filter was cold, untested or at or above its
-        threshold (:meth:`_note_unsure`)."""
+        self._cold: dict[int, int] = {}
+        """Suspect -> the last tick its filter was cold or untested (:meth:`_note_unsure`)."""
         self._last_stats: list[float] = []
         """The statistics of the last step, suspect order."""
         self.bank: Bank | None = None
@@ -217,7 +216,7 @@ class Supervisor:
         else:
             self.bank = None
             self._suspects, self._thresholds, self._thr_list = (), np.zeros(0), []
-        self._above.clear()
+        self._cold.clear()
         self._last_stats = [math.nan] * len(self._suspects)
 
     def _handover(
@@ -227,43 +226,39 @@ class Supervisor:
         per suspect k in ``graph``, the estimate its filter takes over from ``old`` (every
         node of ``graph`` but k) and whether it starts warm.
 
-        A filter of ``old`` is *consistent* when it was warm, tested and below its threshold
-        on every tick of the anomaly memory before the change: its innovations gave no sign
-        that the model failed (a filter restarted meanwhile may have absorbed an attack into
-        its estimate). If the only node the change removed,
-        r, was a suspect here and its filter is consistent, that filter's estimate is exact
-        whatever r did (it takes r's broadcast as an input, and the neighbours of r used
-        the same broadcast), so every new filter takes it over and starts warm. Otherwise
-        nothing is handed over and the new bank starts up as at t = 0: every other filter
-        models r's dynamics, so an attack on r that is still below its thresholds may have
-        moved its estimate, and a warm filter (a small gain) would carry that error into
-        the new model and name an honest agent (measured: the paper's removal cell, two
-        hops from the removed node)."""
-        suspects = graph.neighbours(self.agent_id)
-        quiet = self.onsets.quiet_ticks
-        old_suspects = old.design.suspects
-        warm = old.warm.tolist()
-        consistent = {
-            k
-            for k, w, x, t in zip(old_suspects, warm, self._last_stats, self._thr_list,
-                                  strict=True)
-            if w and x < t and tick - self._above.get(k, -(10**9)) > quiet
-        }
+        If the only node the change removed, r, was a suspect here, the estimate of the
+        filter decoupled from r is exact whatever r did (it takes r's broadcast as an input,
+        and the neighbours of r used the same broadcast): every new filter takes it over and
+        starts warm, provided that filter ran warm and tested on every tick of the anomaly
+        memory before the change (a filter restarted meanwhile may have absorbed an attack
+        into its estimate). Its statistic may be above threshold: another attacker, still
+        active, then shows in the warm new bank at once (a new bank started up from the
+        prior absorbs a running attack into its unmeasured states).
+
+        Otherwise nothing is handed over and the new bank starts up as at t = 0: every other
+        filter models r's dynamics, so an attack on r that is still below its thresholds
+        may have moved its estimate, and a warm filter (a small gain) would carry that
+        error into the new model and name an honest agent (measured: the paper's removal
+        cell, two hops from the removed node)."""
         removed = set(old.design.graph.nodes) - set(graph.nodes)
-        source = removed.pop() if len(removed) == 1 else 0
-        if source in consistent:
-            exact = old.node_estimates(source)
-            return {k: exact for k in suspects}, set(suspects)
-        return {}, set()
+        r = removed.pop() if len(removed) == 1 else 0
+        if r not in old.design.suspects:
+            return {}, set()
+        pos = old.design.suspects.index(r)
+        x = self._last_stats[pos]
+        fresh_warm = bool(old.warm[pos]) and math.isfinite(x)
+        if not fresh_warm or tick - self._cold.get(r, -(10**9)) <= self.onsets.quiet_ticks:
+            return {}, set()
+        suspects = graph.neighbours(self.agent_id)
+        exact = old.node_estimates(r)
+        return {k: exact for k in suspects}, set(suspects)
 
     def _note_unsure(self, tick: int, stats: list[float], bank: Bank) -> None:
-        """Note the suspects whose filter gives no sign of a valid model this tick (cold,
-        not tested, or at or above its threshold): :meth:`_handover` hands their estimates
-        over warm only after the anomaly memory."""
+        """Note the suspects whose filter is cold or untested this tick (:attr:`_cold`)."""
         warm = bank.warm.tolist()
-        for k, x, t, w in zip(self._suspects, stats, self._thr_list, warm, strict=True):
-            if not (w and x < t):
-                self._above[k] = tick
+        for k, x, w in zip(self._suspects, stats, warm, strict=True):
+            if not (w and math.isfinite(x)):
+                self._cold[k] = tick
 
     def _apply_removals(self, tick: int) -> tuple[GraphChange | None, RemovalRefused | None]:
         refused: RemovalRefused | None = None
@@ -505,7 +500,7 @@ class Supervisor:
         thr_list = self._thr_list
         st = stats.tolist()
         self._last_stats = st
-        if not bank.all_warm or not all(x < t for x, t in zip(st, thr_list, strict=True)):
+        if not bank.all_warm or stale or held:
             self._note_unsure(tick, st, bank)
         residuals = tuple(map(_residual, suspects, st, thr_list))
         decision: Decision | None = None

@@ -81,7 +81,8 @@ def test_attack_after_a_removal_is_isolated_at_the_usual_latency(kind: str,
 def test_only_the_removed_nodes_neighbours_start_warm() -> None:
     """At the removal tick the removed node's neighbours are ready (the estimate of their
     filter decoupled from it is exact); the others start up again (their filters model the
-    removed node's dynamics, so their estimates may carry its attack)."""
+    removed node's dynamics, so their estimates may carry its attack). The paper's removal
+    cell is the case where handing the others' estimates over named an honest agent."""
     from agents.supervisor import Supervisor
     from tools.launcher import run_inprocess
     from tools.scenario import scenario_from_dict
@@ -167,12 +168,26 @@ def test_two_staggered_attackers_each_isolated_and_removed(agents: int, first: s
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="two attackers starting on the same tick: the "
-                   "neighbours of both see every residual above ('outside') and the first "
-                   "removal restarts them from the start-up prior, which absorbs the still "
-                   "running node attack (not isolated; on 8 agents an honest agent named)")
-def test_two_simultaneous_attackers() -> None:
-    table, b, c = two_attackers(8, "bias", 0.0)
+@pytest.mark.parametrize("first", ["bias", "node"])
+def test_two_simultaneous_attackers_with_common_neighbours(first: str) -> None:
+    """Both from 3 s on 8/circulant:1,2 (UAV-2 and UAV-6 share the neighbours 4 and 8):
+    the neighbours of both see every residual above until the first removal; then 4 and 8
+    start warm from their filter decoupled from the removed one and name the other."""
+    table, b, c = two_attackers(8, first, 0.0)
     report = run(table)
     assert sorted(r["node"] for r in report["removed"]) == [b, c]
     assert all(d["suspect"] in (b, c) for d in report["decisions"])
+    second = c if first == "bias" else b
+    assert {4, 8} <= set(named(report, second))
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="two attackers starting on the same tick with no "
+                   "common neighbour (10/circulant:1,2, UAV-2 and UAV-7): the second's "
+                   "neighbours see every residual above until the first removal, then start "
+                   "up from the prior (their filters all modelled the removed node), which "
+                   "absorbs the still running node attack into unmeasured states")
+def test_two_simultaneous_attackers_without_common_neighbours() -> None:
+    table, b, c = two_attackers(10, "bias", 0.0)
+    report = run(table)
+    assert sorted(r["node"] for r in report["removed"]) == [b, c]
