@@ -50,6 +50,13 @@ class Onset:
     detected: int | None = None
     """First tick of the period at which the agent's own residuals showed the anomaly (a
     disturbance flag, i.e. held data, is not a detection)."""
+    fresh: bool = False
+    """No tested outcome since the agent's monitor (re)started (``"warming"`` last, or set
+    by the owner when the monitor starts): a period that starts now is :attr:`censored`."""
+    censored: bool = False
+    """The period started on the agent's first tested tick: the anomaly may have been there
+    before (an attack active before the monitors were ready, or across a graph change), so
+    its start says nothing about the order in which agents saw it."""
 
     def update(
         self,
@@ -63,10 +70,12 @@ class Onset:
         outcome isolates ``candidate``, an agent other than the one that reports it;
         ``flag``: the outcome is a disturbance flag (held data), not a detection."""
         if outcome in _QUIET:
-            self.quiet(tick)
+            self.quiet(tick, outcome == "warming")
             return
         if self.start is None:
             self.start = tick
+            self.censored = self.fresh
+        self.fresh = False
         if names_other and self.named is None:
             self.named = tick
             self.first_named = candidate
@@ -74,12 +83,14 @@ class Onset:
             self.detected = tick
         self.last_anomaly = tick
 
-    def quiet(self, tick: int) -> None:
-        """A quiet outcome (``"none"``, ``"warming"``) at ``tick``: the period ends once it
-        has been quiet for ``quiet_ticks``."""
+    def quiet(self, tick: int, warming: bool = False) -> None:
+        """A quiet outcome (``"none"``, or ``"warming"`` with ``warming``) at ``tick``: the
+        period ends once it has been quiet for ``quiet_ticks``."""
+        self.fresh = warming
         if self.last_anomaly is not None and tick - self.last_anomaly >= self.quiet_ticks:
             self.start = self.last_anomaly = self.named = self.detected = None
             self.first_named = 0
+            self.censored = False
 
 
 @dataclass
@@ -118,7 +129,7 @@ class OnsetTracker:
         if onset is None:
             onset = self.reported[sender] = Onset(self._quiet)
         if outcome in _QUIET:  # the common case
-            onset.quiet(tick)
+            onset.quiet(tick, outcome == "warming")
             return
         names_other = outcome == "isolated" and candidate not in (0, sender)
         # flags: "isolated" naming the sender itself (it controlled on held data) and
@@ -135,8 +146,8 @@ class OnsetTracker:
         neighbours see it move, but its residuals are all above threshold: it names nobody.)"""
         theirs = self.reported.get(suspect)
         own = self.own.start
-        if theirs is None or theirs.start is None or own is None:
-            return False
+        if theirs is None or theirs.start is None or own is None or self.own.censored:
+            return False  # censored: the observer's own start is not known
         return theirs.start < own and theirs.named is not None and theirs.named < own
 
     def detected_before_me(self, others: Iterable[int]) -> bool:
@@ -150,8 +161,8 @@ class OnsetTracker:
         the control gain. So such an agent cannot detect the anomaly first, and if it did,
         the anomaly reaches the observer from elsewhere and k only relays it."""
         own = self.own.detected
-        if own is None:
-            return False
+        if own is None or self.own.censored:
+            return False  # censored: the observer's own onset is not known
         for j in others:
             theirs = self.reported.get(j)
             if theirs is not None and theirs.detected is not None and theirs.detected <= own:

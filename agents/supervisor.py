@@ -186,6 +186,9 @@ class Supervisor:
         self._relay_guard = 2 * max(self._distance.values(), default=0) + FLAG_HOLD_TICKS
         self.isolator.reset()
         self.onsets = OnsetTracker(self.rate_hz, since=tick)
+        self.onsets.own.fresh = True  # the monitor (re)starts: its first onset is censored
+        self._bank_tick = max(tick, 0)
+        """The first tick the bank models (0 at the start)."""
         # per neighbour k: the observer's other neighbours that are not adjacent to k (two
         # hops from k, through the observer)
         me = self.agent_id
@@ -362,6 +365,10 @@ class Supervisor:
         if not tested:
             return outcome, None, None, None
         start = tick if self.isolator.current != (outcome, k) else self.isolator.start_tick
+        if onsets.own.censored:
+            # the anomaly was there on the bank's first tested tick: its onset (a bias's
+            # kinematic inconsistency) may lie anywhere since the bank started
+            start = min(start, self._bank_tick)
         last = self._kin_alarm.get(k)
         window = CLASS_WINDOW_TICKS + self.isolator.persistence
         cls = "comm" if last is not None and last >= start - window else "node"

@@ -60,6 +60,23 @@ def test_onset_tracker_ignores_reports_from_before_the_graph_change() -> None:
     assert old.named_by_neighbours(6) == 2
 
 
+def test_an_anomaly_on_the_first_tested_tick_is_censored() -> None:
+    tracker = OnsetTracker(rate_hz=50)
+    tracker.observe_report(2, 23, "warming")
+    tracker.observe_report(2, 24, "outside")  # two hops from the suspect, first tested tick
+    tracker.own.fresh = True  # as the Supervisor does when its bank starts
+    tracker.own.update(24, "isolated")  # the observer's first tested tick as well
+    assert tracker.own.censored and tracker.reported[2].censored
+    assert not tracker.detected_before_me([2])  # no order between censored onsets
+    later = OnsetTracker(rate_hz=50)
+    later.observe_report(2, 23, "none")
+    later.observe_report(2, 24, "outside")
+    later.own.fresh = True
+    later.own.quiet(23)  # a tested tick before: the onset is seen
+    later.own.update(24, "isolated")
+    assert not later.own.censored and later.detected_before_me([2])
+
+
 @pytest.mark.parametrize(("kind", "start_s"), [("node", 4.0), ("node", REMOVAL_S),
                                                 ("bias", 3.08)])
 def test_attack_after_a_removal_is_isolated_at_the_usual_latency(kind: str,
@@ -191,3 +208,80 @@ def test_two_simultaneous_attackers_without_common_neighbours() -> None:
     table, b, c = two_attackers(10, "bias", 0.0)
     report = run(table)
     assert sorted(r["node"] for r in report["removed"]) == [b, c]
+
+
+def test_a_bias_from_the_first_broadcast_is_kinematically_invisible() -> None:
+    """Why a bias active from t = 0 is classed ``node``: the class test
+    (:class:`agents.kinematics.KinematicCheck`) sees a bias only at its onset. A constant
+    position offset b satisfies the kinematic model (``n^T (Ad1 - I) [b, 0] = 0`` at
+    alpha = 0), so broadcasts biased from the first one give the same statistics as the
+    unbiased ones; and since the neighbours control on the biased broadcast, every agent's
+    data equal those of a node attack of constant acceleration ``-k_pos b`` from a shifted
+    start: the two are not told apart by any monitor."""
+    from agents.config import SwarmConfig, VehicleConfig
+    from agents.kinematics import KinematicCheck
+    from agents.model import axis_discrete
+    from agents.noise import noise_model
+
+    vehicle = VehicleConfig()
+    ad1, bd1 = axis_discrete(vehicle, 50.0)
+    rng = np.random.default_rng(3)
+    states = [rng.normal(size=4)]
+    for _ in range(20):  # x[t+1] = Ad1 x[t] + Bd1 a[t], per axis, any accelerations
+        x = states[-1].reshape(2, 2).T  # (2, axes): rows p, v
+        nxt = ad1 @ x + bd1 @ rng.normal(size=(1, 2))
+        states.append(nxt.T.reshape(-1))
+    bias = np.array([0.5, 0.0, 0.0, 0.0])  # x position only, as the bias attack
+    plain = KinematicCheck(ad1, bd1, noise_model(SwarmConfig(), vehicle), 2, 1e-9)
+    biased = KinematicCheck(ad1, bd1, noise_model(SwarmConfig(), vehicle), 2, 1e-9)
+    a = [plain.step(1, s, True) for s in states][1:]
+    b = [biased.step(1, s + bias, True) for s in states][1:]
+    assert np.allclose(a, b, rtol=1e-6, atol=1e-6 * plain.threshold)
+    # the same bias switched on mid-way is seen at its onset
+    onset = KinematicCheck(ad1, bd1, noise_model(SwarmConfig(), vehicle), 2, 1e-9)
+    got = [onset.step(1, s + (bias if t >= 10 else 0.0), True) for t, s in enumerate(states)]
+    assert got[10] >= onset.threshold
+
+
+def hexagon(attack: dict[str, Any]) -> dict[str, Any]:
+    """The paper's hexagon at the default noise, quorum 1."""
+    table = scenario([attack], agents=6, graph="cycle", duration_s=2.0)
+    table["swarm"]["formation"] = "hexagon"
+    table["vehicle"].update(process_noise=0.0, sensor_noise_m=0.0)
+    table["monitor"]["quorum"] = 1
+    return table
+
+
+@pytest.mark.parametrize(("kind", "start_s"), [("bias", 0.02), ("bias", 0.2), ("node", 0.1)])
+def test_an_attack_that_starts_while_the_monitors_warm_up(kind: str, start_s: float) -> None:
+    """Every agent's monitor gets ready on the same tick with the anomaly already there, so
+    its onset orders nothing (the period is censored: the two onset-order rules do not
+    apply) and a bias's kinematic onset lies before the episode (the class window reaches
+    back to the bank's start). Before: never named (all neighbours refused by the two-hop
+    onset rule, ``outside`` alarms only)."""
+    attack: dict[str, Any] = {"kind": kind, "target": 4, "start_s": start_s, "axis": "x",
+                              "magnitude": 0.5 if kind == "bias" else 1.0}
+    if kind == "node":
+        attack["via"] = "emulator"
+    report = run(hexagon(attack))
+    ready = report["monitor_ready_s"]
+    assert ready <= 0.5
+    by = named(report, 4)
+    assert set(by) == {3, 5}
+    assert max(by.values()) <= ready + 0.02 + 1e-9  # the first decision tick after ready
+    assert {d["class"] for d in report["decisions"]} == {"comm" if kind == "bias" else "node"}
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="a bias from the first broadcast has no onset for the "
+                   "class test and is observationally a node attack (the test above); and "
+                   "the filters, initialised from data that already hold it, absorb it into "
+                   "the estimates of the nodes they do not measure: named at 1.38 s "
+                   "(hexagon, default noise), exactly as a node attack of 1 m/s^2 from t = 0")
+def test_an_attack_from_t0_is_isolated_within_1_s_and_classed_comm() -> None:
+    report = run(hexagon({"kind": "bias", "target": 4, "start_s": 0.0, "axis": "x",
+                          "magnitude": 0.5}))
+    assert report["monitor_ready_s"] <= 0.5
+    by = named(report, 4)
+    assert by and min(by.values()) <= 1.0
+    assert {d["class"] for d in report["decisions"] if d["suspect"] == 4} == {"comm"}
