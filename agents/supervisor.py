@@ -140,6 +140,10 @@ class Supervisor:
         self._flag_seen: dict[int, int] = {}
         self._flag_window = FLAG_HOLD_TICKS + max(1, monitor.persistence_ticks)
         self._accused: set[int] = set()
+        self._cold: dict[int, int] = {}
+        """Suspect -> the last tick its filter was cold or untested (:meth:`_note_unsure`)."""
+        self._last_stats: list[float] = []
+        """The statistics of the last step, suspect order."""
         self.bank: Bank | None = None
         self.ready = False
         self._build_bank()
@@ -168,16 +172,23 @@ class Supervisor:
         lag, still the old one's), or the current neighbours without a bank."""
         return self._suspects if self.bank is not None else self.neighbours
 
-    def _build_bank(self, graph: Graph | None = None) -> None:
+    def _build_bank(self, graph: Graph | None = None, tick: int = -(10**9)) -> None:
         """The bank (and the graph-derived rule tables) for ``graph`` (default: the current
-        one; with a monitor lag an older graph stays modelled for a few ticks)."""
+        one; with a monitor lag an older graph stays modelled for a few ticks), modelling
+        the data from ``tick`` on. A bank that replaces one (a graph change) starts from
+        its estimates (:meth:`_handover`)."""
         graph = self.graph if graph is None else graph
+        previous = self.bank
         self.ready = False
+        self._last_raw = ("none", 0)
         # a wave crosses the graph and its echoes die out within about twice the diameter
         self._distance = _distances(graph)
         self._relay_guard = 2 * max(self._distance.values(), default=0) + FLAG_HOLD_TICKS
         self.isolator.reset()
-        self.onsets = OnsetTracker(self.rate_hz)
+        self.onsets = OnsetTracker(self.rate_hz, since=tick)
+        self.onsets.own.fresh = True  # the monitor (re)starts: its first onset is censored
+        self._bank_tick = max(tick, 0)
+        """The first tick the bank models (0 at the start)."""
         # per neighbour k: the observer's other neighbours that are not adjacent to k (two
         # hops from k, through the observer)
         me = self.agent_id
@@ -197,13 +208,60 @@ class Supervisor:
                 # after a removal every observer designs its own bank: a bounded one
                 table_bytes=REDESIGN_TABLE_BYTES if self.removed else MAX_TABLE_BYTES,
             )
-            self.bank = Bank(design)
+            bank = Bank(design)
+            if previous is not None:
+                estimates, warm = self._handover(previous, graph, tick)
+                bank.start_from(estimates, warm)
+            self.bank = bank
             self._suspects: tuple[int, ...] = design.suspects
             self._thresholds = design.thresholds
             self._thr_list: list[float] = design.thresholds.tolist()
         else:
             self.bank = None
             self._suspects, self._thresholds, self._thr_list = (), np.zeros(0), []
+        self._cold.clear()
+        self._last_stats = [math.nan] * len(self._suspects)
+
+    def _handover(
+        self, old: Bank, graph: Graph, tick: int
+    ) -> tuple[dict[int, dict[int, FloatArray]], set[int]]:
+        """What the bank of a new graph starts from (docs/detection.md, "Graph changes"):
+        per suspect k in ``graph``, the estimate its filter takes over from ``old`` (every
+        node of ``graph`` but k) and whether it starts warm.
+
+        If the only node the change removed, r, was a suspect here, the estimate of the
+        filter decoupled from r is exact whatever r did (it takes r's broadcast as an input,
+        and the neighbours of r used the same broadcast): every new filter takes it over and
+        starts warm, provided that filter ran warm and tested on every tick of the anomaly
+        memory before the change (a filter restarted meanwhile may have absorbed an attack
+        into its estimate). Its statistic may be above threshold: another attacker, still
+        active, then shows in the warm new bank at once (a new bank started up from the
+        prior absorbs a running attack into its unmeasured states).
+
+        Otherwise nothing is handed over and the new bank starts up as at t = 0: every other
+        filter models r's dynamics, so an attack on r that is still below its thresholds
+        may have moved its estimate, and a warm filter (a small gain) would carry that
+        error into the new model and name an honest agent (measured: the paper's removal
+        cell, two hops from the removed node)."""
+        removed = set(old.design.graph.nodes) - set(graph.nodes)
+        r = removed.pop() if len(removed) == 1 else 0
+        if r not in old.design.suspects:
+            return {}, set()
+        pos = old.design.suspects.index(r)
+        x = self._last_stats[pos]
+        fresh_warm = bool(old.warm[pos]) and math.isfinite(x)
+        if not fresh_warm or tick - self._cold.get(r, -(10**9)) <= self.onsets.quiet_ticks:
+            return {}, set()
+        suspects = graph.neighbours(self.agent_id)
+        exact = old.node_estimates(r)
+        return {k: exact for k in suspects}, set(suspects)
+
+    def _note_unsure(self, tick: int, stats: list[float], bank: Bank) -> None:
+        """Note the suspects whose filter is cold or untested this tick (:attr:`_cold`)."""
+        warm = bank.warm.tolist()
+        for k, x, w in zip(self._suspects, stats, warm, strict=True):
+            if not (w and math.isfinite(x)):
+                self._cold[k] = tick
 
     def _apply_removals(self, tick: int) -> tuple[GraphChange | None, RemovalRefused | None]:
         refused: RemovalRefused | None = None
@@ -226,7 +284,7 @@ class Supervisor:
                 self._rebuilds.append((tick + self.monitor_lag, self.graph))
             else:
                 self._rebuilds.clear()
-                self._build_bank()
+                self._build_bank(tick=tick)
             return GraphChange(tick, node, self.graph.edges), refused
 
     def _restarted_recently(self, tick: int) -> bool:
@@ -307,6 +365,10 @@ class Supervisor:
         if not tested:
             return outcome, None, None, None
         start = tick if self.isolator.current != (outcome, k) else self.isolator.start_tick
+        if onsets.own.censored:
+            # the anomaly was there on the bank's first tested tick: its onset (a bias's
+            # kinematic inconsistency) may lie anywhere since the bank started
+            start = min(start, self._bank_tick)
         last = self._kin_alarm.get(k)
         window = CLASS_WINDOW_TICKS + self.isolator.persistence
         cls = "comm" if last is not None and last >= start - window else "node"
@@ -347,7 +409,7 @@ class Supervisor:
         if self._rebuilds and tick >= self._rebuilds[0][0]:
             while self._rebuilds and tick >= self._rebuilds[0][0]:
                 _, graph = self._rebuilds.pop(0)
-            self._build_bank(graph)
+            self._build_bank(graph, tick)
         me = self.agent_id
         bank = self.bank
         if bank is None:
@@ -444,6 +506,9 @@ class Supervisor:
         thresholds = self._thresholds
         thr_list = self._thr_list
         st = stats.tolist()
+        self._last_stats = st
+        if not bank.all_warm or stale or held:
+            self._note_unsure(tick, st, bank)
         residuals = tuple(map(_residual, suspects, st, thr_list))
         decision: Decision | None = None
         alarm: Alarm | None = None
