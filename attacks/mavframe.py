@@ -27,9 +27,9 @@ from bridge.framing import (
     SIGNATURE_LEN,
     STX,
     frame_crc,
+    frame_msgid,
     pack_header,
 )
-from bridge.protocol import frame_msgid
 from bridge.signing import MAX_TIMESTAMP as MAX_SIGNING_TIMESTAMP
 from bridge.signing import compute_signature, signature_fields
 

@@ -18,11 +18,12 @@ from numpy.typing import NDArray
 
 from bridge.codec import HEADER_LEN as _HEADER_LEN
 from bridge.codec import STX
+from bridge.framing import frame_msgid
 from bridge.gcs import GCS_ONLY_MSGIDS
 from bridge.mcap_dispatch import Handler, dispatch_selected
 from bridge.mcap_format import CaptureError
 from bridge.mcap_reader import CaptureContents
-from bridge.protocol import MSGID_TICK, SWARM_WIDE_MSGIDS, frame_msgid, uses_frame
+from bridge.protocol import MSGID_TICK, SWARM_WIDE_MSGIDS, uses_frame
 from bridge.recorder import topic_agent, topic_family
 from bridge.replay_agent import (
     AgentReplayer,

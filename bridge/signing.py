@@ -46,6 +46,7 @@ from types import MappingProxyType
 
 from agents.errors import CodecError, ConfigError
 from bridge import codec
+from bridge.framing import frame_msgid
 
 KEY_LEN = 32
 TIMESTAMP_UNIT_NS = 10_000
@@ -90,6 +91,14 @@ def check_key(key: bytes) -> bytes:
 def compute_signature(key: bytes, signed_part: bytes | bytearray) -> bytes:
     """The 6 signature bytes of a frame; ``signed_part`` is the frame minus its last 6 bytes."""
     return hashlib.sha256(key + signed_part).digest()[:6]
+
+
+def signed_by(raw: bytes, key: bytes) -> bool:
+    """Whether frame ``raw`` carries a signature made with ``key`` (the HMAC alone: its
+    timestamp is the verifier's to check, in stream order)."""
+    return (len(raw) >= codec.HEADER_LEN + codec.CRC_LEN + codec.SIGNATURE_LEN
+            and bool(raw[2] & codec.IFLAG_SIGNED)
+            and compute_signature(key, raw[:-6]) == raw[-6:])
 
 
 def signature_fields(raw: bytes) -> tuple[int, int]:
@@ -138,7 +147,7 @@ def _frame_shape(raw: bytes) -> tuple[int, int]:
     expected += codec.SIGNATURE_LEN if raw[2] & codec.IFLAG_SIGNED else 0
     if len(raw) != expected:
         raise CodecError(f"frame length {len(raw)} does not match its header ({expected})")
-    return raw[7] | (raw[8] << 8) | (raw[9] << 16), plen
+    return frame_msgid(raw), plen
 
 
 class Signer:

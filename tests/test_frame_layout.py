@@ -4,8 +4,8 @@ the STX byte ``0xFD``, a ``*_LEN`` header constant bound to a number, the messag
 bytes 7-9 (``b[7] | b[8] << 8 | b[9] << 16``, ``b[7:10]``), a CRC function of its own,
 and reads of the signature block (``b[-13]``, ``b[-12:-6]``; their owner is
 ``bridge/signing.py``, :func:`bridge.signing.signature_fields`). Everyone else asks
-``bridge.framing`` (constants, ``frame_crc``, ``pack_header``), ``bridge.protocol``
-(``frame_msgid``, ``frame_sysid``) or ``bridge.signing``."""
+``bridge.framing`` (constants, ``frame_crc``, ``pack_header``, ``frame_msgid``,
+``frame_sysid``, ``split_frames``) or ``bridge.signing``."""
 
 from __future__ import annotations
 
@@ -27,13 +27,8 @@ CRC = re.compile(r"\b(x25crc|mcrf4xx)\b")
 LEN_NAME = re.compile(r"(HEADER|SIGNATURE|CRC)_LEN$")
 
 KNOWN = Counter({
-    # the lead's files (being optimised): the peeks themselves and inlined copies
-    ("bridge/protocol.py", "msgid"): 2,  # frame_msgid itself, uses_frame
-    ("bridge/runtime.py", "msgid"): 4,  # AgentLoop's inlined peeks
     ("bridge/link.py", "signature"): 3,  # link id and timestamp of a signed frame (reencode)
-    # waiting for a framing peek: signing cannot import bridge.protocol (protocol -> gcs
-    # -> signing), replay's chunk loop reads the ids of a whole chunk with numpy
-    ("bridge/signing.py", "msgid"): 1,
+    # replay's chunk loop reads the ids of a whole chunk at once with numpy
     ("bridge/replay_job.py", "msgid"): 1,
 })
 """Copies left, each counted: one fixed lowers its count here, one more fails the test."""

@@ -10,6 +10,11 @@ agent's first tick together and can show progress):
   and ``done K`` at the end, after its onboard log is closed and its summary
   ``DIR/uav-N.json`` written.
 
+``--rejoin TICK`` (a ``restart`` fault, :mod:`bridge.faults`): the process is the fresh
+agent that the launcher starts after the first one died; it starts at ``TICK`` (realtime:
+at the first tick it can still make once it has ``go``, if that is later) and writes its
+onboard log to ``uav-N.rejoined-TICK.mcap``.
+
 SIGTERM / SIGINT: the current tick finishes, the onboard MCAP log is
 finished, the summary written, exit 0 (130 when interrupted before the run).
 End of stdin (the launcher went away) ends the run at the next check.
@@ -63,6 +68,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--no-record", action="store_true", help="do not write the onboard log")
     p.add_argument("--gcs", action="store_true",
                    help="serve a ground station (telemetry, parameters, commands; bridge.gcs)")
+    p.add_argument("--rejoin", type=int, default=None, metavar="TICK",
+                   help="(a restart fault) the fresh agent of a restarted process, "
+                        "starting at this tick; one agent only")
     p.add_argument("--no-handshake", action="store_true",
                    help="start at once instead of waiting for `go` on stdin")
     return p
@@ -145,6 +153,12 @@ def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace)
             for t in transports.values():
                 t.close()
             raise
+        from bridge.transport.udp import stranger_limit
+
+        limit = stranger_limit()
+        for t in transports.values():  # a flood from elsewhere: bounded, cheap (udp.py);
+            # no limit: every stranger's datagram taken, and still counted
+            t.limit_strangers(addrs, 1 << 62 if limit is None else limit, 1 / scenario.rate_hz)
         io = UdpHostIO(channel, transports)
         io.endpoints = transports  # type: ignore[attr-defined]
         return io
@@ -182,6 +196,10 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    if args.rejoin is not None and args.clock == "realtime":
+        # a fresh process starts while the swarm flies (its agents at REALTIME_NICE): it
+        # imports and builds at their priority, or the start can take longer than the run
+        _raise_priority()
     if hasattr(signal, "SIGXFSZ"):  # a file size limit fails the log's writes (EFBIG), it
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # does not kill the UAVs
 
@@ -206,7 +224,10 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     # the mesh forms (Zenoh gossip) while this process imports the core and designs monitors
     t_open = time.perf_counter()
-    io = _host_io(scenario, ids, host, args)
+    # a restart's fresh process (a standby): its endpoint opens after go, once the
+    # launcher saw the first process die (its socket is free then)
+    standby = args.rejoin is not None
+    io: Any = None if standby else _host_io(scenario, ids, host, args)
     t_core = time.perf_counter()
     recorders: dict[int, Any] = {}
     loops: list[Any] = []
@@ -222,31 +243,64 @@ def run(args: argparse.Namespace) -> int:
 
         place = attack_placement(scenario)
         toml_text = scenario.toml()
-        for agent_id in ids:
+
+        def build(agent_id: int, start_tick: int = 0) -> Any:
+            """Agent ``agent_id``'s loop (and its recorder), fresh from ``start_tick``."""
             plan = AgentPlan.from_scenario(scenario, agent_id)
             transport = io.endpoints[agent_id]
             if not args.no_record:
-                recorders[agent_id] = Recorder(
-                    out / f"uav-{agent_id}.mcap",
+                log = (f"uav-{agent_id}.mcap" if not start_tick
+                       else f"uav-{agent_id}.rejoined-{start_tick}.mcap")
+                recorders[agent_id] = rec = Recorder(
+                    out / log,
                     metadata=capture_metadata(scenario.name, toml_text,
                                               {"run_id": args.run_id, "agent": str(agent_id),
                                                "transport": scenario.transport,
                                                "clock": scenario.clock,
                                                "monitor_lag": str(
                                                    monitor_lag_for(scenario.clock))}))
-            if agent_id in recorders:
-                recorders[agent_id].on_write_error(
+                rec.on_write_error(
                     lambda why, a=agent_id: print(f"agent {a}: onboard log stopped ({why}); "
                                                   "flying on without it", file=sys.stderr,
                                                   flush=True))
-            loops.append(AgentLoop(
+            return AgentLoop(
                 plan, transport=transport, clock=make_clock("lockstep", plan.period_ns),
                 attacks=place(agent_id), recorder=recorders.get(agent_id),
                 audience=(udp_audience(transport, agent_id, args.endpoints,
                                        scenario.swarm.agents)
                           or zenoh_audience(transport)),
                 monitor_lag=monitor_lag_for(scenario.clock),
-                gcs=_gcs_services(plan, args.run_id) if args.gcs else None))
+                gcs=_gcs_services(plan, args.run_id) if args.gcs else None,
+                start_tick=start_tick)
+
+        def restart(old: Any, tick: int) -> Any:
+            """A hosted agent's ``restart`` fault: its log finished, a fresh loop."""
+            rec = recorders.pop(old.id, None)
+            if rec is not None:
+                rec.close()
+            fresh = build(old.id, tick)
+            fresh.clock, fresh.niceness, fresh.cpu = old.clock, old.niceness, old.cpu
+            loops[loops.index(old)] = fresh
+            return fresh
+
+        rejoin = args.rejoin
+        if rejoin is not None and (len(ids) != 1 or not 0 < rejoin < scenario.ticks):
+            raise ConfigError(f"--rejoin needs one agent and a tick of 1..{scenario.ticks - 1}")
+        epoch: int | None = None
+        if standby:  # imported: wait for go, then open the endpoint and build
+            print(f"{name}: standby {time.perf_counter() - START:.2f} s after start",
+                  file=sys.stderr, flush=True)
+            if args.no_handshake:
+                epoch = time.time_ns()
+            else:
+                _say("ready")
+                epoch = _wait_go(stop)
+            if epoch is None:
+                return 130 if stop.is_set() else 1
+            t_open = time.perf_counter()
+            io = _host_io(scenario, ids, host, args)
+            t_core = time.perf_counter()
+        loops.extend(build(agent_id, rejoin or 0) for agent_id in ids)
         t_peers = time.perf_counter()
         wait_for_peers = getattr(io, "wait_for_peers", None)
         if wait_for_peers is not None:  # zenoh: the mesh is up before we say ready
@@ -260,14 +314,29 @@ def run(args: argparse.Namespace) -> int:
               f"{t_peers - t_core:.2f}, peers {now - t_peers:.2f})", file=sys.stderr, flush=True)
         gc.collect()
         gc.freeze()  # the cores' design matrices never become garbage: keep GC passes short
-        if args.no_handshake:
-            epoch: int | None = time.time_ns()
+        if standby:
+            pass  # it had go
+        elif args.no_handshake:
+            epoch = time.time_ns()
         else:
             _say("ready")
             epoch = _wait_go(stop)
         if epoch is None:
             return 130 if stop.is_set() else 1
-        clock = make_clock(scenario.clock, loops[0].plan.period_ns, epoch)
+        period_ns = loops[0].plan.period_ns
+        if rejoin is not None and scenario.clock == "realtime":
+            # a realtime rejoin starts at the first tick still ahead (the start took longer)
+            rejoin = max(rejoin, (time.time_ns() - epoch) // period_ns + 1)
+            if rejoin >= scenario.ticks:  # a planned fault still: no summary, no failure
+                print(f"{name}: started too late to rejoin before the run ended",
+                      file=sys.stderr, flush=True)
+                loops.clear()
+                _say("done 0")
+                return 0
+            (fresh,) = loops
+            fresh.start_tick = fresh.now_tick = fresh.core.tick = rejoin
+            fresh.ticks_done = rejoin - 1
+        clock = make_clock(scenario.clock, period_ns, epoch)
         niceness = cpu = None
         if scenario.clock == "realtime":
             niceness = _raise_priority()
@@ -278,30 +347,48 @@ def run(args: argparse.Namespace) -> int:
             loop.niceness, loop.cpu = niceness, cpu
         recipients = ({a: tuple(sorted(io.endpoints[a].neighbours)) for a in ids}
                       if scenario.transport == "zenoh" else None)
+        profile_dir = os.environ.get("MAVGUARD_PROFILE")
+        profiler = None
+        if profile_dir:  # a developer's view of where a host's run phase goes
+            import cProfile
+
+            profiler = cProfile.Profile()
+            profiler.enable()
         started = time.perf_counter()
         ticks = run_host(loops, io, host=host,
                          key=scenario.signing.key if scenario.signing.enabled else b"",
-                         recipients=recipients, faults=scenario.faults, stop=stop,
+                         recipients=recipients, faults=scenario.faults,
+                         restart=restart, start=rejoin or 0, stop=stop,
                          progress=lambda k: _say(f"tick {k}"),
                          progress_every=scenario.rate_hz,
                          alive=None if args.no_handshake else _stdin_open)
         wall_s = time.perf_counter() - started
+        if profiler is not None:
+            profiler.disable()
+            profiler.dump_stats(os.path.join(profile_dir or ".", f"host-{host}.prof"))
     finally:
         summaries = [loop.summary(wall_time_s=wall_s) for loop in loops]
         for rec in recorders.values():
             rec.close()
         for loop in loops:
             loop.transport.close()
-        io.close()
+        if io is not None:
+            io.close()
         if summaries:
-            from bridge.runtime import write_summary
+            from bridge.summary import write_summary
 
-            for summary in summaries:
+            for loop, summary in zip(loops, summaries, strict=True):
                 summary["transport"] = scenario.transport
                 summary["clock"] = scenario.clock
                 summary["host"] = host
                 rec = recorders.get(summary["agent"])
                 summary["log_error"] = rec.write_error if rec is not None else ""
+                # datagrams (udp) from strangers: taken (their frames are in the other
+                # counters) and dropped unsplit over the limit (in none)
+                summary["frames"]["stranger_datagrams"] = getattr(loop.transport,
+                                                                  "strangers_taken", 0)
+                summary["frames"]["stranger_datagrams_dropped"] = getattr(
+                    loop.transport, "strangers_dropped", 0)
                 write_summary(out / f"uav-{summary['agent']}.json", summary)
     _say(f"done {ticks}")
     return 0

@@ -223,7 +223,8 @@ class GcsRelay:
         self.to_gcs = 0
         self.from_gcs = 0
         self.markers_kept = 0
-        from bridge.protocol import MSGID_TICK, frame_msgid, split_frames
+        from bridge.framing import frame_msgid, split_frames
+        from bridge.protocol import MSGID_TICK
 
         self._tick_id = MSGID_TICK
         self._msgid = frame_msgid

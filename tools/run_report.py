@@ -179,7 +179,8 @@ def print_summary(report: Mapping[str, Any], out: Path, stream: IO[str]) -> None
 
 _FRAME_DETAIL = ("received", "checked", "unchecked", "accepted", "bad_crc", "bad_signature",
                  "stale_timestamp", "unsigned", "malformed", "own_sysid", "own_sysid_ignored",
-                 "bad_content", "radio_lost", "queue_dropped")
+                 "bad_content", "radio_lost", "queue_dropped", "stranger_datagrams",
+                 "stranger_datagrams_dropped")
 
 
 def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]], *,
@@ -222,14 +223,21 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
     ids = sorted(summaries)
     errors: list[float] = []
     if ids:
-        horizon = min(len(summaries[i]["truth"]) for i in ids)
-        have = np.array([summaries[i]["truth"][:horizon] for i in ids])  # (M, T+1, n)
-        truth = np.full((scenario.swarm.agents, *have.shape[1:]), np.nan)  # (N, T+1, n)
-        truth[np.asarray(ids) - 1] = have  # agents without a summary (dead) stay NaN, unused
+        # an agent is in the formation while it has a truth record: a crashed hosted
+        # agent's ends at its crash, a restarted agent's summary is its fresh life's, from
+        # its start tick on; agents without a summary (dead) have none
+        starts = {i: int(summaries[i].get("start_tick") or 0) for i in ids}
+        ends = {i: starts[i] + len(summaries[i]["truth"]) for i in ids}
+        horizon = max(ends.values())
+        width = len(summaries[ids[0]]["truth"][0])
+        truth = np.full((scenario.swarm.agents, horizon, width), np.nan)  # (N, T+1, n)
+        for i in ids:
+            truth[i - 1, starts[i]:ends[i]] = summaries[i]["truth"]
         for t in range(horizon):
-            active = [i for i in ids if not (i in first_removal
-                                              and first_removal[i]["tick"] < t)]
-            errors.append(formation_error(truth[:, t, 0::2], offsets, active))
+            active = [i for i in ids if starts[i] <= t < ends[i] and not (
+                i in first_removal and first_removal[i]["tick"] < t)]
+            if active:  # else nobody is left: the error stops where the last one left
+                errors.append(formation_error(truth[:, t, 0::2], offsets, active))
     fe: dict[str, Any] = {
         "final": errors[-1] if errors else None,
         "max": max(errors) if errors else None,
@@ -262,6 +270,9 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
     lat = [float(s["runtime"]["latency_p99_ms"]) for s in summaries.values()
            if s.get("runtime", {}).get("latency_p99_ms") is not None]
     runtime["latency_p99_ms_max"] = max(lat) if lat else None
+    pauses = [float(s["runtime"]["gc_pause_max_ms"]) for s in summaries.values()
+              if s.get("runtime", {}).get("gc_pause_max_ms") is not None]
+    runtime["gc_pause_max_ms"] = max(pauses) if pauses else None
     rss = [float(s["max_rss_mb"]) for s in summaries.values() if s.get("max_rss_mb")]
     runtime["max_rss_mb"] = max(rss) if rss else None
     hosted = {i: max(1, int(s.get("runtime", {}).get("agents_in_process") or 1))
@@ -280,7 +291,9 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
     cpu = [s["cpu_run_s"] / max(s.get("ticks", 0), 1) / hosted[i] for i, s in summaries.items()
            if s.get("cpu_run_s") is not None]
     runtime["cpu_ms_per_agent_tick"] = 1000 * sum(cpu) / len(cpu) if cpu else None
-    ticks_done = [s.get("ticks", 0) for s in summaries.values()]
+    # the ticks every agent that did not crash (next to others in a host) finished
+    ticks_done = [s.get("ticks", 0) for s in summaries.values()
+                  if s.get("crashed_tick") is None] or [0]
     runtime["ticks"] = min(ticks_done) if ticks_done else 0
     runtime["ticks_planned"] = scenario.ticks
     expected = scenario.ticks * max(len(ids), 1)
@@ -329,7 +342,7 @@ def _fault_row(fault: dict[str, Any], report: Mapping[str, Any],
     """A fault of ``report.json``: what, which agents, when planned (``at_s``) and noticed
     by the launcher, the newest state of it any survivor got (``last_frame_s``), when a
     survivor's lockstep barrier first gave up on it (``seen_s``), who named it and when
-    it was removed."""
+    it was removed; for a restart when the fresh agent rejoined (``rejoined_s``)."""
     agents = set(fault["agents"])
     seen = [m["tick"] for s in summaries.values() for m in s.get("missing", [])
             if m["agent"] in agents]
@@ -342,6 +355,10 @@ def _fault_row(fault: dict[str, Any], report: Mapping[str, Any],
     fault["named_s"] = min(d["t_s"] for d in named) if named else None
     removed = [r for r in report["removed"] if r["node"] in agents]
     fault["removed_s"] = min(r["t_s"] for r in removed) if removed else None
+    if fault["kind"] == "restart":  # when the fresh agent took part again
+        starts = [int(s["start_tick"]) for a in agents
+                  if (s := summaries.get(a)) is not None and s.get("start_tick")]
+        fault["rejoined_s"] = max(starts) / rate if starts else None
     return fault
 
 

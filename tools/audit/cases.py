@@ -23,8 +23,7 @@ from enum import Enum
 
 from bridge import codec
 from bridge.codec import dialect
-from bridge.framing import pack_header
-from bridge.protocol import frame_msgid
+from bridge.framing import frame_msgid, pack_header
 from bridge.signing import compute_signature
 from tools.audit.wire import AUDITOR_COMPID, AUDITOR_SYSID, Answer, Forge, Target
 
