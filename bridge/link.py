@@ -51,6 +51,8 @@ from bridge.signing import (
     Verifier,
     attach_signature,
     compute_signature,
+    sign_frame,
+    signature_fields,
 )
 
 log = logging.getLogger(__name__)
@@ -390,16 +392,11 @@ def reencode(
     was_signed = bool(frame[2] & codec.IFLAG_SIGNED)
     if signer is not None:
         if keep_timestamp and was_signed:
-            link_id = frame[-13]
-            ts = int.from_bytes(frame[-12:-6], "little")
-            out = attach_signature(unsigned, link_id, ts, bytes(6))
-            out = out[:-6] + compute_signature(signer.key, out[:-6])
+            out = sign_frame(unsigned, signer.key, *signature_fields(frame))
         else:
             out = signer.sign(unsigned, t_ns)
-    elif was_signed:
-        out = attach_signature(
-            unsigned, frame[-13], int.from_bytes(frame[-12:-6], "little"), frame[-6:]
-        )
+    elif was_signed:  # the original block, now wrong: the attacker cannot sign
+        out = attach_signature(unsigned, *signature_fields(frame), frame[-6:])
     else:
         out = unsigned
     if not fix_crc:

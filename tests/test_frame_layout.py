@@ -27,7 +27,6 @@ CRC = re.compile(r"\b(x25crc|mcrf4xx)\b")
 LEN_NAME = re.compile(r"(HEADER|SIGNATURE|CRC)_LEN$")
 
 KNOWN = Counter({
-    ("bridge/link.py", "signature"): 3,  # link id and timestamp of a signed frame (reencode)
     # replay's chunk loop reads the ids of a whole chunk at once with numpy
     ("bridge/replay_job.py", "msgid"): 1,
 })
