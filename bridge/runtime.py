@@ -94,7 +94,7 @@ from bridge.recorder import (
 )
 from bridge.signing import signed_by
 from bridge.stages import Chain, Stage
-from bridge.summary import agent_summary
+from bridge.summary import TruthTrack, agent_summary
 from bridge.telemetry import agent_system_status
 from bridge.transport.base import Transport
 
@@ -164,33 +164,6 @@ class _EmulatorTruth:
     def drain_events(self) -> list[dict[str, Any]]:
         out, self._events = self._events, []
         return out
-
-
-class TruthTrack:
-    """The truth an agent's emulator went through, one row per tick, in one preallocated
-    float64 array: no Python object per tick for the garbage collector to walk in a long
-    run (a host of 50 agents flying for minutes would hold hundreds of thousands)."""
-
-    def __init__(self, first: Any, ticks: int) -> None:
-        row = np.asarray(first, dtype=np.float64)
-        self._rows = np.empty((max(ticks, 0) + 1, row.size))
-        self._rows[0] = row
-        self._n = 1
-
-    def append(self, row: Any) -> None:
-        if self._n == len(self._rows):  # more ticks than planned: grow
-            self._rows = np.concatenate([self._rows, np.empty_like(self._rows)])
-        self._rows[self._n] = row
-        self._n += 1
-
-    def __len__(self) -> int:
-        return self._n
-
-    def last(self) -> list[float]:
-        return [float(v) for v in self._rows[self._n - 1].tolist()]
-
-    def tolist(self) -> list[list[float]]:
-        return self._rows[: self._n].tolist()
 
 
 @dataclass

@@ -3,8 +3,9 @@
 :func:`agent_summary` reads a finished (or stopped) :class:`bridge.runtime.AgentLoop`:
 frame counters (every frame in exactly one counter), runtime figures (barrier timeouts,
 deadline misses, latency quantiles, CPU and memory of its process), the monitor's
-decisions, alarms, accusations and removals, and its truth. :func:`write_summary` writes
-one atomically for the launcher to read after the agent's process exits.
+decisions, alarms, accusations and removals, and its truth (:class:`TruthTrack`).
+:func:`write_summary` writes one atomically for the launcher to read after the agent's
+process exits.
 """
 
 from __future__ import annotations
@@ -19,6 +20,33 @@ from typing import Any
 import numpy as np
 
 from bridge.recorder import uav_topic
+
+
+class TruthTrack:
+    """The truth an agent's emulator went through, one row per tick, in one preallocated
+    float64 array: no Python object per tick for the garbage collector to walk in a long
+    run (a host of 50 agents flying for minutes would hold hundreds of thousands)."""
+
+    def __init__(self, first: Any, ticks: int) -> None:
+        row = np.asarray(first, dtype=np.float64)
+        self._rows = np.empty((max(ticks, 0) + 1, row.size))
+        self._rows[0] = row
+        self._n = 1
+
+    def append(self, row: Any) -> None:
+        if self._n == len(self._rows):  # more ticks than planned: grow
+            self._rows = np.concatenate([self._rows, np.empty_like(self._rows)])
+        self._rows[self._n] = row
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def last(self) -> list[float]:
+        return [float(v) for v in self._rows[self._n - 1].tolist()]
+
+    def tolist(self) -> list[list[float]]:
+        return self._rows[: self._n].tolist()
 
 
 def agent_summary(loop: Any, wall_time_s: float | None = None) -> dict[str, Any]:
