@@ -119,6 +119,7 @@ def _realtime(n: int, duration: float, transport: str, record: bool, monitor: bo
         "processes": rt.get("processes"),
         "startup_s": rep["timing"].get("startup_s"),
         "cpu_ms": rt.get("cpu_ms_per_agent_tick"),
+        "gc_ms": rt.get("gc_pause_max_ms"),
     }
 
 
@@ -143,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="udp fans out sparsely (neighbours get all, others markers), zenoh to all")
     ap.add_argument("--repeats", type=int, default=3, help="lockstep repeats (median)")
     ap.add_argument("--quick", action="store_true", help="one lockstep repeat, sizes 6,12")
+    ap.add_argument("--realtime-only", action="store_true", help="skip the lockstep runs")
     ap.add_argument("--lockstep-only", action="store_true", help="skip the realtime sweep")
     ap.add_argument("--transports", default="zenoh,udp", help="lockstep transports to run")
     ap.add_argument("--capture", choices=("both", "on", "off"), default="both",
@@ -159,52 +161,62 @@ def main(argv: list[str] | None = None) -> int:
           f"PYTHONDONTWRITEBYTECODE={os.environ.get('PYTHONDONTWRITEBYTECODE', '')!r}")
     with tempfile.TemporaryDirectory(prefix="mavguard-bench-") as tmp_name:
         tmp = Path(tmp_name)
-        print("\nlockstep, hexagon (6 agents, 10 s at 50 Hz), median of", args.repeats)
-        print(f"{'transport':>9} {'capture':>7} {'wall s':>7} {'start-up':>8} {'run s':>6} "
-              f"{'merge s':>7} {'speed':>7} {'RSS MB':>7} {'CPU ms/agent-tick':>18} "
-              f"{'(min-max)':>11} {'sleeps/agent-tick':>17}")
-        records = {"both": (True, False), "on": (True,), "off": (False,)}[args.capture]
-        for transport in args.transports.split(","):
-            for record in records:
-                r = _lockstep(transport, record, args.repeats, tmp)
-                lo_hi = r["cpu_ms_range"]
-                span = f"{lo_hi[0]:.2f}-{lo_hi[1]:.2f}" if lo_hi else "-"
-                print(f"{r['transport']:>9} {str(r['capture']):>7} {r['wall_s']:7.2f} "
-                      f"{r['startup_s']:8.2f} {r['run_s']:6.2f} {r['merge_s']:7.2f} "
-                      f"{r['speed_x']:6.1f}x {r['rss_mb']:7.1f} {_fmt(r['cpu_ms'], 18)} "
-                      f"{span:>11} {_fmt(r['sleeps'], 17)}")
+        if not args.realtime_only:
+            _lockstep_table(args, tmp)
         if args.lockstep_only:
             return 0
-        print(f"\nrealtime, 50 Hz, {args.rt_duration:g} s, {args.rt_transport}, circle + cycle "
-              "graph, monitor on, capture on")
-        print("misses: neighbour states not in by the deadline (3/4 into the tick); held: "
-              "steps on a held value; latency: arrival minus the sender's tick start "
-              "(p50 median over agents, p95/p99 worst agent)")
-        print(f"{'agents':>6} {'misses':>8} {'held':>7} {'late':>6} {'p50 ms':>7} {'p95 ms':>7} "
-              f"{'p99 ms':>7} {'RSS MB':>7} {'start-up':>8} {'CPU ms/agent-tick':>18}")
-        best = 0
-        cpu_ms = 0.0
-        for n in (int(s) for s in args.sizes.split(",")):
-            r = _realtime(n, args.rt_duration, args.rt_transport, True, True, tmp)
-            miss = r["miss_rate"]
-            print(f"{n:6d} {100 * (miss or 0):7.2f}% {100 * r['held_rate']:6.2f}% "
-                  f"{r['late_ticks']:6d} {_fmt(r['p50_ms'])} {_fmt(r['p95_ms'])} "
-                  f"{_fmt(r['p99_ms'])} {_fmt(r['rss_mb'])} "
-                  f"{_fmt(r['startup_s'], 8)} {_fmt(r['cpu_ms'], 18)}"
-                  + ("" if r["status"] == 0 else "  (failed)"))
-            if r["cpu_ms"]:
-                cpu_ms = r["cpu_ms"]
-            if r["status"] == 0 and miss is not None and miss < 0.01:
-                best = n
-            elif miss is not None and miss > 0.2:
-                break
-        print(f"\nlargest realtime swarm with < 1 % deadline misses: {best or 'none'} agents")
-        if cpu_ms:
-            cores = os.cpu_count() or 1
-            print(f"CPU budget from the last size run: {cpu_ms:.2f} ms per agent-tick -> "
-                  f"{cores} cores hold about {int(cores * 1000 / (50 * cpu_ms))} agents at 50 Hz "
-                  "(CPU per tick grows when other jobs compete for the cores)")
+        _realtime_table(args, tmp)
     return 0
+
+
+def _lockstep_table(args: argparse.Namespace, tmp: Path) -> None:
+    print("\nlockstep, hexagon (6 agents, 10 s at 50 Hz), median of", args.repeats)
+    print(f"{'transport':>9} {'capture':>7} {'wall s':>7} {'start-up':>8} {'run s':>6} "
+          f"{'merge s':>7} {'speed':>7} {'RSS MB':>7} {'CPU ms/agent-tick':>18} "
+          f"{'(min-max)':>11} {'sleeps/agent-tick':>17}")
+    records = {"both": (True, False), "on": (True,), "off": (False,)}[args.capture]
+    for transport in args.transports.split(","):
+        for record in records:
+            r = _lockstep(transport, record, args.repeats, tmp)
+            lo_hi = r["cpu_ms_range"]
+            span = f"{lo_hi[0]:.2f}-{lo_hi[1]:.2f}" if lo_hi else "-"
+            print(f"{r['transport']:>9} {str(r['capture']):>7} {r['wall_s']:7.2f} "
+                  f"{r['startup_s']:8.2f} {r['run_s']:6.2f} {r['merge_s']:7.2f} "
+                  f"{r['speed_x']:6.1f}x {r['rss_mb']:7.1f} {_fmt(r['cpu_ms'], 18)} "
+                  f"{span:>11} {_fmt(r['sleeps'], 17)}")
+
+
+def _realtime_table(args: argparse.Namespace, tmp: Path) -> None:
+    print(f"\nrealtime, 50 Hz, {args.rt_duration:g} s, {args.rt_transport}, circle + cycle "
+          "graph, monitor on, capture on")
+    print("misses: neighbour states not in by the deadline (3/4 into the tick); held: "
+          "steps on a held value; latency: arrival minus the sender's tick start "
+          "(p50 median over agents, p95/p99 worst agent)")
+    print(f"{'agents':>6} {'misses':>8} {'held':>7} {'late':>6} {'p50 ms':>7} {'p95 ms':>7} "
+          f"{'p99 ms':>7} {'RSS MB':>7} {'start-up':>8} {'CPU ms/agent-tick':>18} "
+          f"{'GC pause ms':>11}")
+    best = 0
+    cpu_ms = 0.0
+    for n in (int(s) for s in args.sizes.split(",")):
+        r = _realtime(n, args.rt_duration, args.rt_transport, True, True, tmp)
+        miss = r["miss_rate"]
+        print(f"{n:6d} {100 * (miss or 0):7.3f}% {100 * r['held_rate']:6.2f}% "
+              f"{r['late_ticks']:6d} {_fmt(r['p50_ms'])} {_fmt(r['p95_ms'])} "
+              f"{_fmt(r['p99_ms'])} {_fmt(r['rss_mb'])} "
+              f"{_fmt(r['startup_s'], 8)} {_fmt(r['cpu_ms'], 18)} {_fmt(r['gc_ms'], 11)}"
+              + ("" if r["status"] == 0 else "  (failed)"))
+        if r["cpu_ms"]:
+            cpu_ms = r["cpu_ms"]
+        if r["status"] == 0 and miss is not None and miss < 0.001:
+            best = n
+        elif miss is not None and miss > 0.2:
+            break
+    print(f"\nlargest realtime swarm with < 0.1 % deadline misses: {best or 'none'} agents")
+    if cpu_ms:
+        cores = os.cpu_count() or 1
+        print(f"CPU budget from the last size run: {cpu_ms:.2f} ms per agent-tick -> "
+              f"{cores} cores hold about {int(cores * 1000 / (50 * cpu_ms))} agents at 50 Hz "
+              "(CPU per tick grows when other jobs compete for the cores)")
 
 
 def _rates(rates: list[int], args: argparse.Namespace) -> int:
