@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.monitor import BankDesign
+from agents.sequential import MixtureCusum
 
 FloatArray = NDArray[np.float64]
 
@@ -104,6 +105,18 @@ class Bank:
         self._w = np.ascontiguousarray(np.broadcast_to(d.w[:, None, :], self._x.shape))
         a, b = self._xbufs
         flat = (self._full, nf * d.axes)
+        self._seq: MixtureCusum | None = None
+        """The sequential test (None: off), frame filter order."""
+        self._seq_scale = 0.0
+        """Maps its level ``h`` onto the chi-square threshold (the reported statistic)."""
+        if nf and np.isfinite(fd.seq_threshold):
+            self._seq = MixtureCusum(nf, fd.dof, fd.seq_shift, fd.seq_window)
+            self._seq_scale = float(fd.thresholds[0]) / fd.seq_threshold
+        self.last_chi2 = np.full(nf, np.nan)
+        """(F,) the one-shot statistics of the last step, suspect order."""
+        self.last_sequential = np.zeros(nf)
+        """(F,) the sequential statistics ``Lambda`` of the last step, suspect order (0: no
+        history); the test raises at ``design.filters.seq_threshold``."""
         self._fast = (self._x_in, self._v_in, self._x_meas, self._v_meas, self._e, self._se,
                       self._ge, self._ge_t, self._phi, self._w, a, b, a.reshape(flat),
                       b.reshape(flat), self._order if self._permuted else None)
@@ -257,6 +270,16 @@ class Bank:
             _matmul(sinv, e, se)
             se *= e
             stats = _add_reduce(se, (1, 2))
+            if self._seq is not None:
+                if self._steady:
+                    wt, valid = fd.whiten_ss, None
+                elif u >= 0:
+                    wt = fd.whiten_table[u]
+                    valid = None if u >= self._warm_from else np.zeros(self.nf, dtype=bool)
+                else:
+                    wt = fd.whiten_table[use, self._arf]
+                    valid = self._idx >= self._warm_from
+                stats = self._sequential(stats, wt, e, valid)
             if x is a:
                 nxt, x2, nxt2 = b, a2, b2
             elif x is b:
@@ -283,6 +306,24 @@ class Bank:
         self.last_ready = self.ticks >= d.warmup_ticks
         self.ticks += 1
         return stats if order is None else stats[order]
+
+    def _sequential(
+        self, chi2: FloatArray, whiten: FloatArray, e: FloatArray,
+        valid: NDArray[np.bool_] | None,
+    ) -> FloatArray:
+        """Feed the whitened innovations (filters ``valid``: warm and tested) to the
+        sequential test; returns, per filter, the larger of the one-shot statistic and the
+        sequential one scaled to the same threshold (``thr Lambda / h``): the statistic is
+        above its threshold when either test is. The one-shot value is returned exactly
+        when it is the larger (NaN stays NaN)."""
+        seq = self._seq
+        assert seq is not None
+        z = np.matmul(whiten, e).reshape(self.nf, -1)  # (F, 2m axes)
+        lam = seq.update(z, valid)
+        order = self._order if self._permuted else None
+        self.last_chi2 = chi2 if order is None else chi2[order]
+        self.last_sequential = lam if order is None else lam[order]
+        return np.maximum(chi2, lam * self._seq_scale)
 
     def _correct(self, corrections: Mapping[int, FloatArray]) -> None:
         bd1 = self.design.filters.bd1  # (2, 1)
@@ -318,6 +359,9 @@ class Bank:
         e[skip] = 0.0
         stats[:] = (np.matmul(sinv, e) * e).sum(axis=(1, 2))
         stats[skip] = np.nan
+        if self._seq is not None:
+            valid = ~skip & (idx >= self._warm_from)
+            stats = self._sequential(stats, fd.whiten_table[use, self._arf], e, valid)
         full = self._full
         nxt = (fd.phi @ self._x.reshape(full, -1)).reshape(self._x.shape)
         nxt += d.w[:, None, :]

@@ -132,6 +132,17 @@ class MonitorConfig:
     missing_timeout_s: float = 0.2
     """A neighbour whose state has been missing (held, not fresh) this long is isolated as a
     communication attack (DoS, jamming, frames rejected by the signature check)."""
+    sequential: bool = True
+    """Run the sequential test (:mod:`agents.sequential`) beside the one-shot chi-square: a
+    filter is above threshold when either test is."""
+    false_alarms_per_hour: float = 0.01
+    """Bound on the expected false crossings of the sequential test per hour of flight, over
+    all the swarm's filters together (its threshold ``h = ln(F rate_hz 3600 / this)``)."""
+    sequential_shift: float = 1.0
+    """Mean shift of the whitened innovation (Mahalanobis norm, in innovation std) the
+    sequential test's normal mixture is centred on."""
+    sequential_window_s: float = 1.0
+    """Longest run of innovations the sequential test sums, s."""
 
 
 @dataclass(frozen=True)

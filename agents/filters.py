@@ -36,6 +36,7 @@ with the start-up prior elsewhere) at the next tick where its data are all fresh
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
@@ -50,6 +51,7 @@ from agents.errors import DesignError
 from agents.graph import Graph
 from agents.model import AxisModel, axis_model
 from agents.noise import NoiseModel
+from agents.sequential import sequential_threshold, window_ticks
 from agents.uio import check_existence
 
 FloatArray = NDArray[np.float64]
@@ -88,6 +90,9 @@ class _FilterHead:
     axes: int
     dof: int
     thresholds: FloatArray
+    seq_threshold: float
+    seq_window: int
+    seq_shift: float
     meas_rows: IntArray
     input_rows: IntArray
     noise: NoiseModel
@@ -109,21 +114,28 @@ class FilterDesign(_FilterHead):
     measured : tuple[tuple[int, ...], ...]  per filter: observer then its other neighbours.
     dof : int  chi-square degrees of freedom of every test (2 m axes).
     thresholds : (F,)
+    seq_threshold : float  level ``h`` of the sequential test (:mod:`agents.sequential`;
+        ``inf``: off), for the whole swarm's filters of this graph at the stated rate.
+    seq_window : int  its longest summed run, ticks. seq_shift : float  its mixture's shift.
     meas_rows : (F, 2m) rows of the measured nodes in the per-axis global state.
     input_rows : (F, 2) rows of the suspect.
     noise : NoiseModel
     phi : (2N, 2N) per-axis closed loop ``I (x) Ad1 + (D^-1 L) (x) Bd1 K1``; bd1 : (2, 1).
     gain_table : (T, F, 2N, 2m) time-varying predictor gains (zero rows at the suspect).
     sinv_table : (T, F, 2m, 2m) inverse innovation covariances (physical units).
-    gain_ss, sinv_ss : steady state.
+    whiten_table : (T, F, 2m, 2m) ``W`` with ``W' W = S^-1`` (``W = L^-1``, ``S = L L'``):
+        ``W e`` is the whitened innovation.
+    gain_ss, sinv_ss, whiten_ss : steady state.
     warmup_ticks : int  ticks from the start (incl. the initialisation tick) to ready.
     converged : bool  the sequence reached ``COV_TOL`` within ``MAX_SEQUENCE_S``.
     """
 
     gain_table: FloatArray
     sinv_table: FloatArray
+    whiten_table: FloatArray
     gain_ss: FloatArray
     sinv_ss: FloatArray
+    whiten_ss: FloatArray
     warmup_ticks: int
     converged: bool
     sequence_ticks: int
@@ -233,6 +245,11 @@ def prepare(key: FilterKey, names: Mapping[int, int]) -> FilterProblem:
     pfa = monitor.false_alarm_probability
     threshold = _chi2_threshold(dof, pfa) if nf else 0.0
     thresholds = np.full(nf, threshold)
+    seq_threshold = math.inf
+    if monitor.sequential:
+        # every filter of the swarm on this graph: one per (observer, neighbour) pair
+        seq_threshold = sequential_threshold(2 * len(graph.edges), rate_hz,
+                                             monitor.false_alarms_per_hour)
     full = 2 * n_nodes
     nr = full - 2
     q_unit = noise.quant_var
@@ -282,7 +299,9 @@ def prepare(key: FilterKey, names: Mapping[int, int]) -> FilterProblem:
         structure = (model.ad1, model.bd1[:, 0], model.k1[0], ln_rr)
     return FilterProblem(
         observer=observer, graph=graph, suspects=suspects, measured=measured, axes=axes,
-        dof=dof, thresholds=thresholds, meas_rows=meas_rows, input_rows=input_rows,
+        dof=dof, thresholds=thresholds, seq_threshold=seq_threshold,
+        seq_window=window_ticks(monitor.sequential_window_s, rate_hz),
+        seq_shift=monitor.sequential_shift, meas_rows=meas_rows, input_rows=input_rows,
         noise=noise, phi=model.phi, bd1=model.bd1, reduced_rows=tuple(reduced_rows), a=a,
         c=c, q=q, r=r, mx=mx, p1=p1, max_ticks=max_ticks, structure=structure,
     )
@@ -327,6 +346,11 @@ def _finish(pb: FilterProblem, gains: FloatArray, covs: FloatArray, sinvs: Float
         for lo, hi, at in _runs(pb.reduced_rows[f]):
             gain_table[:, f, lo:hi, :] = gains[:, f, at : at + hi - lo]
     sinv_table = sinvs / pb.noise.quant_var
+    if t_len:
+        # S = L L' (covariances in units of the rounding variance): W = L^-1 / sqrt(q)
+        whiten_table = np.linalg.inv(np.linalg.cholesky(covs)) / math.sqrt(pb.noise.quant_var)
+    else:
+        whiten_table = np.zeros_like(sinv_table)
     warm = 0
     if t_len:
         # ready from the first tick after which every innovation std is within
@@ -352,6 +376,8 @@ def _finish(pb: FilterProblem, gains: FloatArray, covs: FloatArray, sinvs: Float
         sinv_table=sinv_table,
         gain_ss=gain_table[-1] if t_len else np.zeros((0, full, 2 * n_meas)),
         sinv_ss=sinv_table[-1] if t_len else np.zeros((0, 2 * n_meas, 2 * n_meas)),
+        whiten_table=whiten_table,
+        whiten_ss=whiten_table[-1] if t_len else np.zeros((0, 2 * n_meas, 2 * n_meas)),
         warmup_ticks=1 + warm,
         converged=converged,
         sequence_ticks=t_len,

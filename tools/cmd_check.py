@@ -38,6 +38,25 @@ def _emulator_line(em: dict[str, Any]) -> str:
             f"true alpha {em['true_alpha']:g} beta {em['true_beta']:g}")
 
 
+def sequential_summary(sc: Any) -> dict[str, Any] | None:
+    """The sequential test's settings and derived threshold (agents/sequential.py), or None
+    when it is off."""
+    from agents.formation import swarm_graph
+    from agents.sequential import sequential_threshold, window_ticks
+
+    mon = sc.monitor
+    if not (mon.enabled and mon.sequential):
+        return None
+    filters = 2 * len(swarm_graph(sc.swarm).edges)
+    return {
+        "filters": filters,
+        "shift": mon.sequential_shift,
+        "window_ticks": window_ticks(mon.sequential_window_s, sc.rate_hz),
+        "false_alarms_per_hour": mon.false_alarms_per_hour,
+        "threshold": sequential_threshold(filters, sc.rate_hz, mon.false_alarms_per_hour),
+    }
+
+
 def _text(name: str, s: dict[str, Any]) -> str:
     st, g, mon = s["stability"], s["graph"], s["monitor"]
     lines = [f"scenario {name}: {'feasible' if s['feasible'] else 'INFEASIBLE'}"]
@@ -57,6 +76,13 @@ def _text(name: str, s: dict[str, Any]) -> str:
         f"persistence {mon['persistence_ticks']} ticks, quorum {mon['quorum']}, "
         f"ready after {mon['warmup_ticks']} ticks ({mon['ready_s']:.2f} s)"
     )
+    seq = s.get("sequential")
+    if seq is not None:
+        lines.append(
+            f"  sequential test: mixture CUSUM, shift {seq['shift']:g}, window "
+            f"{seq['window_ticks']} ticks, {seq['filters']} filters, threshold h = "
+            f"{seq['threshold']:.2f} (<= {seq['false_alarms_per_hour']:g} false crossings "
+            f"per hour over the swarm: h = ln(filters x rate_hz x 3600 / that))")
     if not s["emulator"]["model_only"]:
         lines.append(_emulator_line(s["emulator"]))
     for obs in mon["observers"]:
@@ -89,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
         summary = design_summary(sc.swarm, sc.vehicle, sc.monitor, sc.rate_hz,
                                  attacks=sc.attacks)
         summary["emulator"] = emulator_summary(sc.vehicle)
+        summary["sequential"] = sequential_summary(sc)
         if sc.vehicle.emulated != sc.vehicle:
             true_loop = fax_murray(swarm_graph(sc.swarm), sc.vehicle.emulated, sc.rate_hz)
             if not true_loop.stable:

@@ -1,0 +1,106 @@
+"""Sequential detection on the whitened innovations: a window-limited mixture CUSUM.
+
+The one-shot chi-square test (:mod:`agents.filters`) looks at one tick; a small mean shift
+of the innovation (a bias of a few sensor-noise std, a slow ramp, a weak node attack) stays
+below its threshold for ever. This test accumulates evidence over time (docs/detection.md,
+"Sequential test").
+
+Per filter, ``z_t = W_t e_t`` is the innovation whitened by its covariance
+(``W_t' W_t = S_t^-1``, so ``z_t' z_t`` is the one-shot statistic): under the model the
+``z_t`` are independent ``N(0, I_d)``, ``d = dof``. Against a mean shift ``mu`` from some
+tick ``tau`` on, with ``mu ~ N(0, c I_d)`` (normal mixture over the unknown direction and
+size, ``c = shift^2 / d``: a shift of Mahalanobis norm ``shift`` on average), the
+likelihood ratio of the ``N = n - tau + 1`` last innovations is, with ``V = sum z_t``::
+
+    Lambda(tau, n) = c / (2 (1 + N c)) |V|^2 - d/2 ln(1 + N c)
+
+``exp(Lambda(tau, .))`` is a nonnegative martingale of mean 1 under the model, so by
+Ville's inequality a given start ``tau`` ever reaches ``h`` with probability at most
+``e^-h``; the test raises when ``max over tau`` in the last ``window`` ticks of
+``Lambda`` reaches ``h``. Over ``n`` ticks at most ``n`` starts can cross, so the expected
+number of false crossings of one filter per tick is at most ``e^-h`` (equivalently its
+average run length to a false alarm is at least ``e^h`` ticks, Lorden 1971). With ``F``
+filters in the swarm at ``rate_hz``, a stated rate of ``gamma`` false crossings per hour
+over the whole swarm gives::
+
+    h = ln(F * rate_hz * 3600 / gamma)
+
+A filter that restarts (or is not tested, or not warm yet) starts its sum afresh.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+
+def sequential_threshold(n_filters: int, rate_hz: float, false_alarms_per_hour: float) -> float:
+    """``h = ln(F rate_hz 3600 / gamma)``: the level of :class:`MixtureCusum` at which the
+    swarm's ``F`` filters raise at most ``gamma`` false crossings per hour (union bound)."""
+    if false_alarms_per_hour <= 0.0:
+        raise ValueError(f"false_alarms_per_hour must be > 0, got {false_alarms_per_hour}")
+    return math.log(max(1, n_filters) * rate_hz * 3600.0 / false_alarms_per_hour)
+
+
+def window_ticks(window_s: float, rate_hz: float) -> int:
+    """The longest run of innovations one statistic sums, in ticks (>= 1)."""
+    return max(1, round(window_s * rate_hz))
+
+
+class MixtureCusum:
+    """The window-limited normal-mixture CUSUM of ``F`` filters with ``d`` dof each.
+
+    Parameters
+    ----------
+    filters : int  F.
+    dof : int  d: length of each whitened innovation.
+    shift : float  the mean shift (Mahalanobis norm) the mixture is centred on.
+    window : int  longest run summed, ticks.
+    """
+
+    def __init__(self, filters: int, dof: int, shift: float, window: int) -> None:
+        self.filters = filters
+        self.dof = dof
+        self.window = max(1, int(window))
+        c = shift**2 / max(1, dof)
+        n = np.arange(1, self.window + 1, dtype=float)
+        self._a = (c / (2.0 * (1.0 + n * c)))[:, None]  # (W, 1)
+        self._b = (0.5 * dof * np.log1p(n * c))[:, None]
+        self._n = n[:, None]
+        self._ring = np.zeros((self.window, filters, dof))
+        self._pos = 0
+        self.count = np.zeros(filters, dtype=np.intp)
+        """Innovations summed per filter since its last reset (at most ``window``)."""
+        self.last = np.zeros(filters)
+        """The statistic of the last :meth:`update` (0 for a filter without history)."""
+
+    def reset(self) -> None:
+        self.count[:] = 0
+        self.last[:] = 0.0
+
+    def update(self, z: FloatArray, valid: BoolArray | None = None) -> FloatArray:
+        """Add this tick's whitened innovations ``z`` (F, d); filters not ``valid`` restart
+        (their history is dropped, their statistic is 0). Returns the statistic (F,):
+        ``max over N <= count`` of ``Lambda``."""
+        w = self.window
+        self._pos = pos = (self._pos + 1) % w
+        self._ring[pos] = z
+        count = self.count
+        count += 1
+        np.minimum(count, w, out=count)
+        if valid is not None and not valid.all():
+            count[~valid] = 0
+        # newest first: the sum of the N newest innovations for N = 1..window
+        order = (pos - np.arange(w)) % w
+        sums = np.cumsum(self._ring[order], axis=0)  # (W, F, d)
+        lam = self._a * np.einsum("wfd,wfd->wf", sums, sums) - self._b
+        lam[self._n > count[None, :]] = -np.inf
+        out = lam.max(axis=0)
+        np.maximum(out, 0.0, out=out)
+        self.last = out
+        return out

@@ -1,0 +1,136 @@
+"""The sequential test (agents/sequential.py) and its place in the bank (agents/bank.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from agents.bank import Bank
+from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
+from agents.formation import swarm_graph
+from agents.monitor import design_bank
+from agents.sequential import MixtureCusum, sequential_threshold, window_ticks
+
+RATE = 50.0
+
+
+def test_threshold_is_the_union_bound_of_the_stated_rate() -> None:
+    h = sequential_threshold(12, RATE, 0.01)
+    assert h == pytest.approx(math.log(12 * RATE * 3600 / 0.01))
+    # twice the filters or a tenfold lower rate: ln 2, ln 10 higher
+    assert sequential_threshold(24, RATE, 0.01) - h == pytest.approx(math.log(2))
+    assert sequential_threshold(12, RATE, 0.001) - h == pytest.approx(math.log(10))
+    assert window_ticks(1.0, RATE) == 50 and window_ticks(0.0, RATE) == 1
+    with pytest.raises(ValueError):
+        sequential_threshold(12, RATE, 0.0)
+
+
+def _upcrossings(lam: np.ndarray, h: float) -> int:
+    above = lam >= h
+    return int(above[0]) + int(np.count_nonzero(above[1:] & ~above[:-1]))
+
+
+def test_false_crossings_stay_below_the_ville_bound() -> None:
+    """Under the model (white unit innovations) a start crosses h with probability
+    <= e^-h, so the false crossings per tick are <= e^-h; at a low h there are enough of
+    them to count (a wrong mixture penalty would give several times more)."""
+    rng = np.random.default_rng(3)
+    n, filters, dof, h = 20_000, 4, 8, 4.0
+    cus = MixtureCusum(filters, dof, shift=1.0, window=50)
+    lam = np.array([cus.update(rng.standard_normal((filters, dof))) for _ in range(n)])
+    crossings = sum(_upcrossings(lam[:, f], h) for f in range(filters))
+    assert 0 < crossings <= n * filters * math.exp(-h)
+
+
+def test_a_mean_shift_is_found_near_the_lorden_delay() -> None:
+    """A shift of Mahalanobis norm 1 from tick 200: found after about h / (1/2) ticks
+    (Lorden's asymptotic delay), not before the shift."""
+    rng = np.random.default_rng(5)
+    dof, h = 8, 12.0
+    cus = MixtureCusum(1, dof, shift=1.0, window=50)
+    mu = np.zeros(dof)
+    mu[2] = 1.0
+    first = None
+    for t in range(400):
+        z = rng.standard_normal((1, dof)) + (mu if t >= 200 else 0.0)
+        if cus.update(z)[0] >= h and first is None:
+            first = t
+    assert first is not None and 200 <= first <= 200 + 3 * h / 0.5
+
+
+def test_an_invalid_filter_restarts_its_sum() -> None:
+    cus = MixtureCusum(2, 4, shift=1.0, window=10)
+    for _ in range(10):
+        cus.update(np.full((2, 4), 3.0))
+    assert (cus.last > 10).all()
+    out = cus.update(np.full((2, 4), 3.0), np.array([True, False]))
+    assert out[1] == 0.0 and cus.count.tolist() == [10, 0] and out[0] > 10
+    cus.update(np.full((2, 4), 3.0))
+    assert cus.count.tolist() == [10, 1]
+
+
+def _bank(monitor: MonitorConfig) -> Bank:
+    swarm = SwarmConfig()
+    vehicle = VehicleConfig(process_noise=0.05, sensor_noise_m=0.01)
+    return Bank(design_bank(1, swarm_graph(swarm), swarm, vehicle, monitor, RATE))
+
+
+def test_the_whitening_table_factors_the_inverse_covariance() -> None:
+    fd = _bank(MonitorConfig()).design.filters
+    wtw = np.swapaxes(fd.whiten_table, -1, -2) @ fd.whiten_table
+    assert np.allclose(wtw, fd.sinv_table, rtol=1e-8, atol=0.0)
+    # the hexagon's 12 filters at 0.01 false crossings per hour
+    assert fd.seq_threshold == pytest.approx(math.log(12 * RATE * 3600 / 0.01))
+    assert fd.seq_window == 50
+
+
+def test_the_bank_reports_the_larger_of_both_tests() -> None:
+    rng = np.random.default_rng(1)
+    on, off = _bank(MonitorConfig()), _bank(MonitorConfig(sequential=False))
+    assert off._seq is None and math.isinf(off.design.filters.seq_threshold)
+    offsets = on.design.offsets
+    d = on.design
+    h = d.filters.seq_threshold
+    thr = float(d.thresholds[0])
+    raised = False
+    for t in range(150):
+        own = np.zeros(4)
+        own[[0, 2]] = offsets[0] + rng.normal(0, 0.01, 2)
+        nbr = {}
+        for k in d.suspects:
+            s = np.zeros(4)
+            s[[0, 2]] = offsets[k - 1] + rng.normal(0, 0.01, 2)
+            if k == 2 and t >= 80:
+                s[0] += 0.05  # a bias of 5 sensor std on one neighbour's broadcast
+            nbr[k] = s
+        fresh = dict.fromkeys(d.suspects, True)
+        a = on.step(own, nbr, fresh)
+        b = off.step(own, nbr, fresh)
+        # the one-shot statistics are the same numbers with or without the sequential test
+        assert np.array_equal(on.last_chi2, b, equal_nan=True)
+        expect = np.maximum(b, on.last_sequential * (thr / h))
+        assert np.array_equal(a, expect, equal_nan=True)
+        raised |= bool((on.last_sequential >= h).any())
+    assert raised
+
+
+def test_reinitialise_restarts_the_sequential_sums() -> None:
+    bank = _bank(MonitorConfig())
+    d = bank.design
+    state = {k: np.r_[d.offsets[k - 1][0], 0.0, d.offsets[k - 1][1], 0.0] for k in d.suspects}
+    own = np.r_[d.offsets[0][0], 0.0, d.offsets[0][1], 0.0]
+    for _ in range(60):
+        bank.step(own, state, dict.fromkeys(d.suspects, True))
+    assert bank._seq is not None and (bank._seq.count > 0).all()
+    bank.reinitialise()
+    bank.step(own, state, dict.fromkeys(d.suspects, True))
+    assert (bank._seq.count == 0).all() and (bank.last_sequential == 0).all()
+
+
+def test_monitor_config_defaults_are_stated() -> None:
+    m = MonitorConfig()
+    assert m.sequential and m.false_alarms_per_hour == 0.01
+    assert dataclasses.replace(m, sequential=False) != m
