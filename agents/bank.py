@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.monitor import BankDesign
-from agents.sequential import MixtureCusum
+from agents.sequential import UNDECIDED_FRACTION, MixtureCusum, ScaleCusum
 
 FloatArray = NDArray[np.float64]
 
@@ -106,17 +106,23 @@ class Bank:
         a, b = self._xbufs
         flat = (self._full, nf * d.axes)
         self._seq: MixtureCusum | None = None
-        """The sequential test (None: off), frame filter order."""
+        """The sequential test (None: off), frame filter order: a mean shift ..."""
+        self._seq_var: ScaleCusum | None = None
+        """... and a variance increase."""
         self._seq_scale = 0.0
         """Maps its level ``h`` onto the chi-square threshold (the reported statistic)."""
         if nf and np.isfinite(fd.seq_threshold):
             self._seq = MixtureCusum(nf, fd.dof, fd.seq_shift, fd.seq_window)
+            self._seq_var = ScaleCusum(nf, fd.dof, fd.seq_ratio)
             self._seq_scale = float(fd.thresholds[0]) / fd.seq_threshold
         self.last_chi2 = np.full(nf, np.nan)
         """(F,) the one-shot statistics of the last step, suspect order."""
+        self._undecided: NDArray[np.bool_] | None = None
+        """(F,) suspect order: filters whose sequential statistic is undecided (None: none)."""
         self.last_sequential = np.zeros(nf)
-        """(F,) the sequential statistics ``Lambda`` of the last step, suspect order (0: no
-        history); the test raises at ``design.filters.seq_threshold``."""
+        """(F,) the sequential statistic of the last step, suspect order: the larger of the
+        mixture's ``Lambda`` and the variance CUSUMs' (0: no history); the test raises at
+        ``design.filters.seq_threshold``."""
         self._fast = (self._x_in, self._v_in, self._x_meas, self._v_meas, self._e, self._se,
                       self._ge, self._ge_t, self._phi, self._w, a, b, a.reshape(flat),
                       b.reshape(flat), self._order if self._permuted else None)
@@ -146,6 +152,20 @@ class Bank:
         if self._uniform >= 0:
             return self._uniform >= self._warm_from
         return bool(self._idx.min() >= self._warm_from) if self.nf else True
+
+    @property
+    def evidence(self) -> NDArray[np.bool_]:
+        """(F,) filters whose statistic of the last step is evidence either way: warm, and
+        not undecided (a sequential statistic between ``UNDECIDED_FRACTION h`` and ``h``,
+        :data:`agents.sequential.UNDECIDED_FRACTION`). A filter that is not evidence and
+        below its threshold gives no information (:func:`agents.isolation.classify`)."""
+        warm = self.warm
+        return warm if self._undecided is None else warm & ~self._undecided
+
+    @property
+    def all_evidence(self) -> bool:
+        """``evidence.all()`` (without numpy calls in the common case)."""
+        return self._undecided is None and self.all_warm
 
     @property
     def ready(self) -> bool:
@@ -316,13 +336,19 @@ class Bank:
         sequential one scaled to the same threshold (``thr Lambda / h``): the statistic is
         above its threshold when either test is. The one-shot value is returned exactly
         when it is the larger (NaN stays NaN)."""
-        seq = self._seq
-        assert seq is not None
+        seq, seq_var = self._seq, self._seq_var
+        assert seq is not None and seq_var is not None
         z = np.matmul(whiten, e).reshape(self.nf, -1)  # (F, 2m axes)
-        lam = seq.update(z, valid)
+        lam = np.maximum(seq.update(z, valid), seq_var.update(z, valid))
         order = self._order if self._permuted else None
         self.last_chi2 = chi2 if order is None else chi2[order]
         self.last_sequential = lam if order is None else lam[order]
+        h = self.design.filters.seq_threshold
+        if lam.max() >= UNDECIDED_FRACTION * h:
+            grey = (self.last_sequential >= UNDECIDED_FRACTION * h) & (self.last_sequential < h)
+            self._undecided = grey if grey.any() else None
+        else:
+            self._undecided = None
         return np.maximum(chi2, lam * self._seq_scale)
 
     def _correct(self, corrections: Mapping[int, FloatArray]) -> None:

@@ -136,13 +136,17 @@ class MonitorConfig:
     """Run the sequential test (:mod:`agents.sequential`) beside the one-shot chi-square: a
     filter is above threshold when either test is."""
     false_alarms_per_hour: float = 0.01
-    """Bound on the expected false crossings of the sequential test per hour of flight, over
-    all the swarm's filters together (its threshold ``h = ln(F rate_hz 3600 / this)``)."""
+    """Bound on the expected false crossings of the sequential tests per hour of flight, over
+    all the swarm's F filters of d dof together (their threshold
+    ``h = ln(F (1 + d) rate_hz 3600 / this)``, :mod:`agents.sequential`)."""
     sequential_shift: float = 1.0
     """Mean shift of the whitened innovation (Mahalanobis norm, in innovation std) the
     sequential test's normal mixture is centred on."""
     sequential_window_s: float = 1.0
     """Longest run of innovations the sequential test sums, s."""
+    sequential_variance_ratio: float = 3.0
+    """Variance ratio of a whitened innovation component the sequential variance test
+    (zero-mean attacks: noise) is centred on."""
 
 
 @dataclass(frozen=True)

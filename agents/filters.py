@@ -93,6 +93,7 @@ class _FilterHead:
     seq_threshold: float
     seq_window: int
     seq_shift: float
+    seq_ratio: float
     meas_rows: IntArray
     input_rows: IntArray
     noise: NoiseModel
@@ -117,6 +118,7 @@ class FilterDesign(_FilterHead):
     seq_threshold : float  level ``h`` of the sequential test (:mod:`agents.sequential`;
         ``inf``: off), for the whole swarm's filters of this graph at the stated rate.
     seq_window : int  its longest summed run, ticks. seq_shift : float  its mixture's shift.
+    seq_ratio : float  the variance ratio of its variance CUSUMs.
     meas_rows : (F, 2m) rows of the measured nodes in the per-axis global state.
     input_rows : (F, 2) rows of the suspect.
     noise : NoiseModel
@@ -248,7 +250,8 @@ def prepare(key: FilterKey, names: Mapping[int, int]) -> FilterProblem:
     seq_threshold = math.inf
     if monitor.sequential:
         # every filter of the swarm on this graph: one per (observer, neighbour) pair
-        seq_threshold = sequential_threshold(2 * len(graph.edges), rate_hz,
+        # ... each with the mixture and one variance CUSUM per component: 1 + dof statistics
+        seq_threshold = sequential_threshold(2 * len(graph.edges) * (1 + dof), rate_hz,
                                              monitor.false_alarms_per_hour)
     full = 2 * n_nodes
     nr = full - 2
@@ -301,7 +304,8 @@ def prepare(key: FilterKey, names: Mapping[int, int]) -> FilterProblem:
         observer=observer, graph=graph, suspects=suspects, measured=measured, axes=axes,
         dof=dof, thresholds=thresholds, seq_threshold=seq_threshold,
         seq_window=window_ticks(monitor.sequential_window_s, rate_hz),
-        seq_shift=monitor.sequential_shift, meas_rows=meas_rows, input_rows=input_rows,
+        seq_shift=monitor.sequential_shift, seq_ratio=monitor.sequential_variance_ratio,
+        meas_rows=meas_rows, input_rows=input_rows,
         noise=noise, phi=model.phi, bd1=model.bd1, reduced_rows=tuple(reduced_rows), a=a,
         c=c, q=q, r=r, mx=mx, p1=p1, max_ticks=max_ticks, structure=structure,
     )

@@ -176,7 +176,7 @@ def _filter_key(observer: int, graph: Graph, swarm: SwarmConfig, vehicle: Vehicl
     frame = observer_frame(observer, graph, swarm.agents)
     # (an observer outside the graph keeps its id: a bank without filters)
     key = (frame.get(observer, observer), _frame_graph(graph, frame), swarm.axes,
-           noise_model(swarm, vehicle), vehicle, monitor, rate_hz, table_bytes)
+           noise_model(swarm, vehicle, rate_hz), vehicle, monitor, rate_hz, table_bytes)
     return key, frame
 
 

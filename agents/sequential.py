@@ -25,7 +25,18 @@ over the whole swarm gives::
 
     h = ln(F * rate_hz * 3600 / gamma)
 
-A filter that restarts (or is not tested, or not warm yet) starts its sum afresh.
+A zero-mean attack (noise on a broadcast) leaves the mean alone and raises the variance
+of the components it enters. Beside the mixture, per filter and whitened component ``j``
+a Page CUSUM of the exact log-likelihood ratio of ``N(0, rho)`` against ``N(0, 1)``::
+
+    g_j <- max(0, g_j - ln(rho) / 2 + (1 - 1 / rho) z_j^2 / 2)
+
+(:class:`ScaleCusum`; ``rho`` the stated variance ratio) crosses ``h`` from a given start
+with probability at most ``e^-h`` too (Wald's likelihood-ratio martingale). With both tests
+every filter runs ``1 + d`` statistics, so the swarm has ``F (1 + d)`` and
+``h = ln(F (1 + d) rate_hz 3600 / gamma)`` keeps the whole swarm at ``gamma``.
+
+A filter that restarts (or is not tested, or not warm yet) starts its sums afresh.
 """
 
 from __future__ import annotations
@@ -39,6 +50,14 @@ FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 
+UNDECIDED_FRACTION = 0.5
+"""A filter whose sequential statistic is between this fraction of ``h`` and ``h`` is
+undecided: not above, and no evidence of decoupling either (two filters that both see an
+anomaly accumulate it at different speeds; the slower one is not "below" while it
+catches up). Under the model a start reaches ``h / 2`` with probability ``<= e^(-h/2)``
+(~1e-4 at the swarms' h ~ 20): a decoupled filter is rarely undecided."""
+
+
 def sequential_threshold(n_filters: int, rate_hz: float, false_alarms_per_hour: float) -> float:
     """``h = ln(F rate_hz 3600 / gamma)``: the level of :class:`MixtureCusum` at which the
     swarm's ``F`` filters raise at most ``gamma`` false crossings per hour (union bound)."""
@@ -50,6 +69,34 @@ def sequential_threshold(n_filters: int, rate_hz: float, false_alarms_per_hour: 
 def window_ticks(window_s: float, rate_hz: float) -> int:
     """The longest run of innovations one statistic sums, in ticks (>= 1)."""
     return max(1, round(window_s * rate_hz))
+
+
+class ScaleCusum:
+    """Page CUSUMs of a variance increase (ratio ``rho``), one per whitened component of
+    each of ``F`` filters; the statistic of a filter is the largest of its ``d``."""
+
+    def __init__(self, filters: int, dof: int, ratio: float) -> None:
+        if ratio <= 1.0:
+            raise ValueError(f"variance ratio must be > 1, got {ratio}")
+        self._drift = -0.5 * math.log(ratio)
+        self._gain = 0.5 * (1.0 - 1.0 / ratio)
+        self._g = np.zeros((filters, dof))
+        self.last = np.zeros(filters)
+
+    def reset(self) -> None:
+        self._g[:] = 0.0
+        self.last[:] = 0.0
+
+    def update(self, z: FloatArray, valid: BoolArray | None = None) -> FloatArray:
+        """Add ``z`` (F, d); filters not ``valid`` restart. Returns the statistic (F,)."""
+        g = self._g
+        g += self._gain * z * z + self._drift
+        np.maximum(g, 0.0, out=g)
+        if valid is not None and not valid.all():
+            g[~valid] = 0.0
+        out = g.max(axis=1)
+        self.last = out
+        return out
 
 
 class MixtureCusum:

@@ -469,11 +469,13 @@ class Supervisor:
             outcome = "warming"
         else:
             # a filter restarted less than the warm-up ago may be blind to a disturbance it
-            # ascribes to its (large-prior) unmeasured states: it gives no isolation evidence
+            # ascribes to its (large-prior) unmeasured states: it gives no isolation evidence;
+            # nor does one whose sequential statistic is still accumulating (Bank.evidence)
             for x, t in zip(st, thr_list, strict=True):  # classify's first test, on the lists
                 if not x < t:  # NaN compares False
                     got = classify(
-                        suspects, stats, thresholds, None if bank.all_warm else bank.warm
+                        suspects, stats, thresholds,
+                        None if bank.all_evidence else bank.evidence
                     )
                     break
             else:

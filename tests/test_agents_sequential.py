@@ -12,7 +12,7 @@ from agents.bank import Bank
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.formation import swarm_graph
 from agents.monitor import design_bank
-from agents.sequential import MixtureCusum, sequential_threshold, window_ticks
+from agents.sequential import MixtureCusum, ScaleCusum, sequential_threshold, window_ticks
 
 RATE = 50.0
 
@@ -61,6 +61,33 @@ def test_a_mean_shift_is_found_near_the_lorden_delay() -> None:
     assert first is not None and 200 <= first <= 200 + 3 * h / 0.5
 
 
+def test_the_variance_cusum_keeps_its_bound_and_finds_noise() -> None:
+    """Page's CUSUM of an exact likelihood ratio: false crossings per tick and component
+    <= e^-h under the model; a component whose variance grows fourfold (a noise attack)
+    crosses h = 20 after about h / 0.78 ticks."""
+    rng = np.random.default_rng(7)
+    n, filters, dof, h = 20_000, 2, 8, 4.0
+    cus = ScaleCusum(filters, dof, ratio=3.0)
+    g = []
+    for _ in range(n):
+        cus.update(rng.standard_normal((filters, dof)))
+        g.append(cus._g.copy())
+    gs = np.array(g).reshape(n, -1)
+    crossings = sum(_upcrossings(gs[:, j], h) for j in range(gs.shape[1]))
+    assert 0 < crossings <= n * filters * dof * math.exp(-h)
+    cus = ScaleCusum(1, dof, ratio=3.0)
+    first = None
+    for t in range(300):
+        z = rng.standard_normal((1, dof))
+        if t >= 100:
+            z[0, 5] *= 2.0
+        if cus.update(z)[0] >= 20.0 and first is None:
+            first = t
+    assert first is not None and 100 <= first <= 100 + 3 * 20.0 / 0.78
+    with pytest.raises(ValueError):
+        ScaleCusum(1, 2, ratio=1.0)
+
+
 def test_an_invalid_filter_restarts_its_sum() -> None:
     cus = MixtureCusum(2, 4, shift=1.0, window=10)
     for _ in range(10):
@@ -82,8 +109,8 @@ def test_the_whitening_table_factors_the_inverse_covariance() -> None:
     fd = _bank(MonitorConfig()).design.filters
     wtw = np.swapaxes(fd.whiten_table, -1, -2) @ fd.whiten_table
     assert np.allclose(wtw, fd.sinv_table, rtol=1e-8, atol=0.0)
-    # the hexagon's 12 filters at 0.01 false crossings per hour
-    assert fd.seq_threshold == pytest.approx(math.log(12 * RATE * 3600 / 0.01))
+    # the hexagon's 12 filters, 1 + 8 statistics each, at 0.01 false crossings per hour
+    assert fd.seq_threshold == pytest.approx(math.log(12 * 9 * RATE * 3600 / 0.01))
     assert fd.seq_window == 50
 
 
@@ -128,9 +155,29 @@ def test_reinitialise_restarts_the_sequential_sums() -> None:
     bank.reinitialise()
     bank.step(own, state, dict.fromkeys(d.suspects, True))
     assert (bank._seq.count == 0).all() and (bank.last_sequential == 0).all()
+    assert bank._seq_var is not None and (bank._seq_var.last == 0).all()
 
 
 def test_monitor_config_defaults_are_stated() -> None:
     m = MonitorConfig()
     assert m.sequential and m.false_alarms_per_hour == 0.01
     assert dataclasses.replace(m, sequential=False) != m
+
+
+def test_declared_gusts_enter_the_noise_model_as_their_dominating_white_level() -> None:
+    """The gusts' spectral density at zero frequency bounds it at every frequency."""
+    from agents.config import EnvironmentConfig
+    from agents.noise import gust_accel_var, noise_model
+
+    env = EnvironmentConfig(gust_std=0.1, gust_tau_s=2.0)
+    vehicle = VehicleConfig(process_noise=0.05, environment=env)
+    a = math.exp(-1.0 / (RATE * 2.0))
+    assert gust_accel_var(vehicle, RATE) == pytest.approx(0.01 * (1 + a) / (1 - a))
+    w = np.linspace(0.0, np.pi, 200)
+    density = 0.01 * (1 - a * a) / np.abs(1 - a * np.exp(-1j * w)) ** 2
+    assert density.max() <= gust_accel_var(vehicle, RATE) * (1 + 1e-12)
+    swarm = SwarmConfig()
+    assert noise_model(swarm, vehicle).accel_var == pytest.approx(0.05**2)  # no rate: none
+    assert noise_model(swarm, vehicle, RATE).accel_var == pytest.approx(
+        0.05**2 + gust_accel_var(vehicle, RATE))
+    assert gust_accel_var(VehicleConfig(), RATE) == 0.0
