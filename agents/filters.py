@@ -51,7 +51,7 @@ from agents.errors import DesignError
 from agents.graph import Graph
 from agents.model import AxisModel, axis_model
 from agents.noise import NoiseModel
-from agents.sequential import sequential_threshold, window_ticks
+from agents.sequential import sequential_threshold, swarm_statistics, window_ticks
 from agents.uio import check_existence
 
 FloatArray = NDArray[np.float64]
@@ -250,9 +250,9 @@ def prepare(key: FilterKey, names: Mapping[int, int]) -> FilterProblem:
     seq_threshold = math.inf
     if monitor.sequential:
         # every filter of the swarm on this graph: one per (observer, neighbour) pair
-        # ... each with the mixture and one variance CUSUM per component: 1 + dof statistics
-        seq_threshold = sequential_threshold(2 * len(graph.edges) * (1 + dof), rate_hz,
-                                             monitor.false_alarms_per_hour)
+        # ... each with the mixture and one variance CUSUM per component
+        stats = swarm_statistics((graph.degree(j) for j in graph.nodes), axes)
+        seq_threshold = sequential_threshold(stats, rate_hz, monitor.false_alarms_per_hour)
     full = 2 * n_nodes
     nr = full - 2
     q_unit = noise.quant_var

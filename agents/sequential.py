@@ -33,8 +33,10 @@ a Page CUSUM of the exact log-likelihood ratio of ``N(0, rho)`` against ``N(0, 1
 
 (:class:`ScaleCusum`; ``rho`` the stated variance ratio) crosses ``h`` from a given start
 with probability at most ``e^-h`` too (Wald's likelihood-ratio martingale). With both tests
-every filter runs ``1 + d`` statistics, so the swarm has ``F (1 + d)`` and
-``h = ln(F (1 + d) rate_hz 3600 / gamma)`` keeps the whole swarm at ``gamma``.
+every filter runs ``1 + d`` statistics (observer i's ``deg(i)`` filters have
+``d = 2 deg(i) axes``), so the swarm has ``n = sum_i deg(i) (1 + 2 deg(i) axes)`` and
+``h = ln(n rate_hz 3600 / gamma)`` keeps the whole swarm at ``gamma``
+(:func:`swarm_statistics`).
 
 A filter that restarts (or is not tested, or not warm yet) starts its sums afresh.
 """
@@ -42,6 +44,7 @@ A filter that restarts (or is not tested, or not warm yet) starts its sums afres
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -58,9 +61,16 @@ catches up). Under the model a start reaches ``h / 2`` with probability ``<= e^(
 (~1e-4 at the swarms' h ~ 20): a decoupled filter is rarely undecided."""
 
 
+def swarm_statistics(degrees: Iterable[int], axes: int) -> int:
+    """The sequential statistics of a swarm whose observers have these degrees: per filter
+    the mixture and one variance CUSUM per component, ``sum_i deg(i) (1 + 2 deg(i) axes)``."""
+    return sum(d * (1 + 2 * d * axes) for d in degrees)
+
+
 def sequential_threshold(n_filters: int, rate_hz: float, false_alarms_per_hour: float) -> float:
-    """``h = ln(F rate_hz 3600 / gamma)``: the level of :class:`MixtureCusum` at which the
-    swarm's ``F`` filters raise at most ``gamma`` false crossings per hour (union bound)."""
+    """``h = ln(n rate_hz 3600 / gamma)``: the level at which ``n`` sequential statistics
+    (:func:`swarm_statistics`) raise at most ``gamma`` false crossings per hour together
+    (union bound)."""
     if false_alarms_per_hour <= 0.0:
         raise ValueError(f"false_alarms_per_hour must be > 0, got {false_alarms_per_hour}")
     return math.log(max(1, n_filters) * rate_hz * 3600.0 / false_alarms_per_hour)

@@ -181,3 +181,19 @@ def test_declared_gusts_enter_the_noise_model_as_their_dominating_white_level() 
     assert noise_model(swarm, vehicle, RATE).accel_var == pytest.approx(
         0.05**2 + gust_accel_var(vehicle, RATE))
     assert gust_accel_var(VehicleConfig(), RATE) == 0.0
+
+
+def test_check_states_the_swarm_wide_threshold() -> None:
+    """``mavguard check`` prints the threshold of the whole swarm's statistics; on a graph
+    with mixed degrees each observer's filters count with their own dof."""
+    from agents.sequential import swarm_statistics
+    from tools.cmd_check import sequential_summary
+    from tools.scenario import load_scenario
+
+    assert swarm_statistics([2, 3], 2) == 2 * (1 + 8) + 3 * (1 + 12)
+    sc = load_scenario("hexagon")
+    seq = sequential_summary(sc)
+    assert seq is not None and seq["filters"] == 12 and seq["statistics"] == 108
+    assert seq["threshold"] == pytest.approx(math.log(108 * sc.rate_hz * 3600 / 0.01))
+    off = dataclasses.replace(sc, monitor=dataclasses.replace(sc.monitor, sequential=False))
+    assert sequential_summary(off) is None

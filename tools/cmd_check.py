@@ -42,18 +42,21 @@ def sequential_summary(sc: Any) -> dict[str, Any] | None:
     """The sequential test's settings and derived threshold (agents/sequential.py), or None
     when it is off."""
     from agents.formation import swarm_graph
-    from agents.sequential import sequential_threshold, window_ticks
+    from agents.sequential import sequential_threshold, swarm_statistics, window_ticks
 
     mon = sc.monitor
     if not (mon.enabled and mon.sequential):
         return None
-    filters = 2 * len(swarm_graph(sc.swarm).edges)
+    graph = swarm_graph(sc.swarm)
+    filters = 2 * len(graph.edges)
+    stats = swarm_statistics((graph.degree(j) for j in graph.nodes), sc.swarm.axes)
     return {
         "filters": filters,
+        "statistics": stats,
         "shift": mon.sequential_shift,
         "window_ticks": window_ticks(mon.sequential_window_s, sc.rate_hz),
         "false_alarms_per_hour": mon.false_alarms_per_hour,
-        "threshold": sequential_threshold(filters, sc.rate_hz, mon.false_alarms_per_hour),
+        "threshold": sequential_threshold(stats, sc.rate_hz, mon.false_alarms_per_hour),
     }
 
 
@@ -79,10 +82,11 @@ def _text(name: str, s: dict[str, Any]) -> str:
     seq = s.get("sequential")
     if seq is not None:
         lines.append(
-            f"  sequential test: mixture CUSUM, shift {seq['shift']:g}, window "
-            f"{seq['window_ticks']} ticks, {seq['filters']} filters, threshold h = "
-            f"{seq['threshold']:.2f} (<= {seq['false_alarms_per_hour']:g} false crossings "
-            f"per hour over the swarm: h = ln(filters x rate_hz x 3600 / that))")
+            f"  sequential tests: mixture CUSUM (shift {seq['shift']:g}, window "
+            f"{seq['window_ticks']} ticks) and variance CUSUMs, {seq['statistics']} "
+            f"statistics on {seq['filters']} filters, threshold h = {seq['threshold']:.2f} "
+            f"(<= {seq['false_alarms_per_hour']:g} false crossings per hour over the swarm: "
+            f"h = ln(statistics x rate_hz x 3600 / that))")
     if not s["emulator"]["model_only"]:
         lines.append(_emulator_line(s["emulator"]))
     for obs in mon["observers"]:
