@@ -39,7 +39,7 @@ class Bank:
         fd = d.filters
         nf = len(d.suspects)
         self.nf = nf
-        self._full = 2 * d.graph.size
+        self._full = fd.phi.shape[0]  # 2N node rows (+ the common-mode state)
         self._x = np.zeros((self._full, nf, d.axes))
         """(2N, F, axes) estimates, frame order (rows and filters), stacked so that one matrix
         product ``Phi X`` (2N, 2N) x (2N, F axes) predicts every filter at once."""
@@ -197,6 +197,7 @@ class Bank:
             for p, j in enumerate(d.frame_nodes):
                 xf[2 * p] = d.offsets[j - 1] + dev[0]
                 xf[2 * p + 1] = dev[1]
+            xf[2 * len(d.frame_nodes):] = 0.0  # the common-mode state, if any
         rows = d.filters.meas_rows[f]
         xf[rows] = self._y[rows]
 

@@ -144,6 +144,11 @@ class MonitorConfig:
     sequential test's normal mixture is centred on."""
     sequential_window_s: float = 1.0
     """Longest run of innovations the sequential test sums, s."""
+    common_mode: bool | None = None
+    """Estimate a common-mode acceleration (the same on every vehicle: a steady wind) as a
+    random-walk state of every filter, so that the residuals do not carry it
+    (:mod:`agents.filters`). None: on when the scenario declares an ``[environment]`` (wind
+    or gusts), else off."""
     sequential_variance_ratio: float = 3.0
     """Variance ratio of a whitened innovation component the sequential variance test
     (zero-mean attacks: noise) is centred on."""

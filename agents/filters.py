@@ -35,6 +35,7 @@ with the start-up prior elsewhere) at the next tick where its data are all fresh
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Mapping
@@ -74,6 +75,11 @@ covariance keeps decreasing, ``agents.riccati.COV_TOL``) and costs sensitivity o
 slow formation mode (N = 100: its innovation variance held 1.45x above the 20 s value,
 other directions within 1 %). Small swarms never reach the bound (the paper's hexagon
 after a removal: 357 ticks of 900 B)."""
+COMMON_MODE_STEP_STD = 1.0
+"""Std of the per-tick step of the common-mode acceleration state, m/s^2 (a random walk
+with steps this large is, at the filters' scale, an unknown input re-estimated every tick:
+the residuals are decoupled from any common-mode acceleration sequence up to a few m/s^2).
+Its prior std at start-up is the same."""
 GERSHGORIN_MARGIN = 1e-9
 """Relative margin of the warm-up's eigenvalue bound (rounding is ~1e-15)."""
 
@@ -94,6 +100,7 @@ class _FilterHead:
     seq_window: int
     seq_shift: float
     seq_ratio: float
+    extra_states: int
     meas_rows: IntArray
     input_rows: IntArray
     noise: NoiseModel
@@ -119,6 +126,8 @@ class FilterDesign(_FilterHead):
         ``inf``: off), for the whole swarm's filters of this graph at the stated rate.
     seq_window : int  its longest summed run, ticks. seq_shift : float  its mixture's shift.
     seq_ratio : float  the variance ratio of its variance CUSUMs.
+    extra_states : int  states after the 2N node rows (1: the common-mode acceleration,
+        :func:`common_mode_on`; 0: none); ``phi`` and the gain tables have 2N + this rows.
     meas_rows : (F, 2m) rows of the measured nodes in the per-axis global state.
     input_rows : (F, 2) rows of the suspect.
     noise : NoiseModel
@@ -227,6 +236,51 @@ class FilterProblem(_FilterHead):
         return (self.a.shape, self.c.shape, self.max_ticks, gather, diagonal)
 
 
+def common_mode_on(monitor: MonitorConfig, vehicle: VehicleConfig) -> bool:
+    """:attr:`agents.config.MonitorConfig.common_mode`, None resolved: on when the
+    scenario declares wind or gusts."""
+    if monitor.common_mode is not None:
+        return monitor.common_mode
+    env = vehicle.environment
+    return any(v != 0.0 for v in env.wind_accel) or env.gust_std > 0.0
+
+
+def _with_common_mode(
+    pb: FilterProblem, model_bd1: FloatArray, q_unit: float,
+) -> FilterProblem:
+    """``pb`` with one more state per filter: a common-mode acceleration ``d`` on every
+    node (``x_j[t+1] += Bd1 d``, the suspect's rows included: they are its input), a random
+    walk with steps of std :data:`COMMON_MODE_STEP_STD`, not measured."""
+    nf, nr, _ = pb.a.shape
+    nm = pb.c.shape[1]
+    var = COMMON_MODE_STEP_STD**2 / q_unit
+    col = np.tile(model_bd1[:, 0], nr // 2)
+    a = np.zeros((nf, nr + 1, nr + 1))
+    a[:, :nr, :nr] = pb.a
+    a[:, :nr, nr] = col
+    a[:, nr, nr] = 1.0
+    c = np.zeros((nf, nm, nr + 1))
+    c[:, :, :nr] = pb.c
+    q = np.zeros((nf, nr + 1, nr + 1))
+    q[:, :nr, :nr] = pb.q
+    q[:, nr, nr] = var
+    mx = np.zeros((nf, nr + 1, nm))
+    mx[:, :nr] = pb.mx
+    # start-up: d ~ N(0, var) independent of the node errors, then one prediction
+    p1 = np.zeros((nf, nr + 1, nr + 1))
+    p1[:, :nr, :nr] = pb.p1 + var * col[:, None] * col[None, :]
+    p1[:, :nr, nr] = p1[:, nr, :nr] = var * col
+    p1[:, nr, nr] = 2.0 * var
+    full = pb.phi.shape[0]
+    phi = np.zeros((full + 1, full + 1))
+    phi[:full, :full] = pb.phi
+    phi[:full, full] = np.tile(model_bd1[:, 0], full // 2)
+    phi[full, full] = 1.0
+    rows = tuple(np.append(r, full) for r in pb.reduced_rows)
+    return dataclasses.replace(pb, a=a, c=c, q=q, mx=mx, p1=p1, phi=phi, reduced_rows=rows,
+                               extra_states=1, structure=None)
+
+
 def prepare(key: FilterKey, names: Mapping[int, int]) -> FilterProblem:
     """Everything of the frame problem's design but the Riccati sequence; raises
     :class:`DesignError` naming the observer and suspect by ``names`` (frame id -> id)."""
@@ -300,20 +354,23 @@ def prepare(key: FilterKey, names: Mapping[int, int]) -> FilterProblem:
             [np.delete(np.delete(ln, graph.index(k), 0), graph.index(k), 1) for k in suspects]
         )
         structure = (model.ad1, model.bd1[:, 0], model.k1[0], ln_rr)
-    return FilterProblem(
+    pb = FilterProblem(
         observer=observer, graph=graph, suspects=suspects, measured=measured, axes=axes,
         dof=dof, thresholds=thresholds, seq_threshold=seq_threshold,
         seq_window=window_ticks(monitor.sequential_window_s, rate_hz),
         seq_shift=monitor.sequential_shift, seq_ratio=monitor.sequential_variance_ratio,
-        meas_rows=meas_rows, input_rows=input_rows,
+        extra_states=0, meas_rows=meas_rows, input_rows=input_rows,
         noise=noise, phi=model.phi, bd1=model.bd1, reduced_rows=tuple(reduced_rows), a=a,
         c=c, q=q, r=r, mx=mx, p1=p1, max_ticks=max_ticks, structure=structure,
     )
+    if nf and common_mode_on(monitor, vehicle):
+        pb = _with_common_mode(pb, model.bd1, q_unit)
+    return pb
 
 
 def solve(pb: FilterProblem) -> FilterDesign:
     """The design of one problem: its Riccati sequence, then :func:`_finish`."""
-    if pb.structure is not None:
+    if pb.suspects:
         gains, covs, sinvs, converged = riccati.sequence(
             pb.a, pb.c, pb.q, pb.r, pb.mx, pb.p1, pb.max_ticks, pb.structure)
     else:
@@ -341,7 +398,7 @@ def _finish(pb: FilterProblem, gains: FloatArray, covs: FloatArray, sinvs: Float
             converged: bool) -> FilterDesign:
     """The filters from their Riccati sequence: gain and S^-1 tables, warm-up."""
     nf = len(pb.suspects)
-    full = 2 * pb.graph.size
+    full = 2 * pb.graph.size + pb.extra_states
     n_meas = len(pb.suspects)
     t_len = gains.shape[0]
     gain_table = np.zeros((t_len, nf, full, 2 * n_meas))

@@ -190,6 +190,9 @@ def _bank_design(observer: int, graph: Graph, swarm: SwarmConfig, vehicle: Vehic
     w = axis_model(graph, vehicle, rate_hz, offsets).w  # rows in graph order
     src = np.array([2 * graph.index(j) + c for j in frame_nodes for c in (0, 1)],
                    dtype=np.intp)
+    w = w[src]
+    if filters.extra_states:  # the common-mode state has no known input
+        w = np.vstack([w, np.zeros((filters.extra_states, w.shape[1]))])
     suspects = graph.neighbours(observer)
     frame_suspects = {back[p]: f for f, p in enumerate(filters.suspects)}
     order = np.array([frame_suspects[k] for k in suspects], dtype=np.intp)
@@ -197,7 +200,7 @@ def _bank_design(observer: int, graph: Graph, swarm: SwarmConfig, vehicle: Vehic
     return BankDesign(
         observer=observer, graph=graph, suspects=suspects, measured=measured,
         thresholds=filters.thresholds[order], filters=filters, order=order,
-        frame_nodes=frame_nodes, w=w[src], offsets=offsets,
+        frame_nodes=frame_nodes, w=w, offsets=offsets,
     )
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -197,3 +198,47 @@ def test_check_states_the_swarm_wide_threshold() -> None:
     assert seq["threshold"] == pytest.approx(math.log(108 * sc.rate_hz * 3600 / 0.01))
     off = dataclasses.replace(sc, monitor=dataclasses.replace(sc.monitor, sequential=False))
     assert sequential_summary(off) is None
+
+
+def test_common_mode_is_on_for_a_declared_environment() -> None:
+    from agents.config import EnvironmentConfig
+    from agents.filters import common_mode_on
+
+    calm, windy = VehicleConfig(), VehicleConfig(environment=EnvironmentConfig((0.3, 0, 0)))
+    gusty = VehicleConfig(environment=EnvironmentConfig(gust_std=0.1))
+    assert not common_mode_on(MonitorConfig(), calm)
+    assert common_mode_on(MonitorConfig(), windy) and common_mode_on(MonitorConfig(), gusty)
+    assert common_mode_on(MonitorConfig(common_mode=True), calm)
+    assert not common_mode_on(MonitorConfig(common_mode=False), windy)
+    swarm = SwarmConfig()
+    graph = swarm_graph(swarm)
+    plain = design_bank(1, graph, swarm, windy, MonitorConfig(common_mode=False), RATE)
+    aug = design_bank(1, graph, swarm, windy, MonitorConfig(), RATE)
+    assert plain.filters.phi.shape == (12, 12) and aug.filters.phi.shape == (13, 13)
+    assert aug.filters.gain_table.shape[2] == 13 and aug.w.shape == (13, 2)
+    assert (aug.w[12] == 0).all() and aug.filters.extra_states == 1
+
+
+def _wind_run(common_mode: bool) -> dict[str, Any]:
+    from agents.config import EnvironmentConfig
+    from tools.launcher import run_inprocess
+    from tools.run_report import build_report
+    from tools.scenario import load_scenario
+
+    sc = load_scenario("hexagon")
+    env = EnvironmentConfig(wind_accel=(0.3, 0.1, 0.0))
+    sc = dataclasses.replace(
+        sc, duration_s=4.0, attacks=(),
+        vehicle=dataclasses.replace(sc.vehicle, process_noise=0.05, sensor_noise_m=0.01,
+                                    environment=env),
+        monitor=dataclasses.replace(sc.monitor, common_mode=common_mode))
+    return build_report(sc, run_inprocess(sc), wall_time_s=None)
+
+
+@pytest.mark.slow
+def test_a_steady_wind_raises_alarms_only_without_the_common_mode_state() -> None:
+    """Hexagon at the noisy level in a steady wind of (0.3, 0.1) m/s^2, 4 s, no attack:
+    without the common-mode state every residual carries the wind; with it, none."""
+    assert _wind_run(False)["alarms"]
+    on = _wind_run(True)
+    assert not on["alarms"] and not on["decisions"]
