@@ -1,6 +1,7 @@
 """Detection under the emulator's realism (SPEC §6): false alarms and the new attack shapes.
 
-Usage: ``python tools/bench_realism.py [--seeds 3] [--free-s 60] [--condition NAME ...]``.
+Usage: ``python tools/bench_realism.py [--seeds 3] [--free-s 60] [--condition NAME ...]
+[--free-only]``.
 
 Each condition is the battery ``tools/battery/realism.toml`` (hexagon and an 8-agent
 ``circulant:1,2`` swarm at process noise 0.05 m/s^2 / sensor noise 0.01 m) with its
@@ -118,10 +119,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--free-s", type=float, default=60.0, help="length of a free run, s")
     parser.add_argument("--condition", action="append", choices=sorted(CONDITIONS),
                         help="conditions to run (default: all)")
+    parser.add_argument("--free-only", action="store_true",
+                        help="only the attack-free runs, one line per run as it ends")
     args = parser.parse_args(argv)
     for name in args.condition or list(CONDITIONS):
         battery = condition_battery(name, args.seeds, args.free_s)
-        results = [run(spec) for spec in battery.runs]
+        specs = [s for s in battery.runs if s.kind == "free" or not args.free_only]
+        results = []
+        for spec in specs:
+            results.append(run(spec))
+            if args.free_only:
+                r = results[-1]
+                print(f"  {name} {r['swarm']} seed {spec.seed}: {r['exposure_s'] / 3600:.4f} h, "
+                      f"{r['false_alarms']} false alarms, named {r['free_named'] or '-'}",
+                      flush=True)
         print("\n".join(report(name, results)), flush=True)
     return 0
 
