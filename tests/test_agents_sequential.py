@@ -242,3 +242,25 @@ def test_a_steady_wind_raises_alarms_only_without_the_common_mode_state() -> Non
     assert _wind_run(False)["alarms"]
     on = _wind_run(True)
     assert not on["alarms"] and not on["decisions"]
+
+
+def test_scenario_files_set_the_new_monitor_keys(tmp_path: Any) -> None:
+    import tomllib
+
+    from agents.errors import ConfigError
+    from tools.scenario import dump_toml, load_scenario, scenario_from_dict, scenario_table
+
+    path = tmp_path / "s.toml"
+    path.write_text('name = "s"\n[monitor]\nsequential = false\ncommon_mode = true\n'
+                    'false_alarms_per_hour = 0.1\nsequential_window_s = 0.5\n')
+    mon = load_scenario(str(path)).monitor
+    assert (mon.sequential, mon.common_mode, mon.false_alarms_per_hour,
+            mon.sequential_window_s) == (False, True, 0.1, 0.5)
+    sc = load_scenario("hexagon")
+    assert sc.monitor.common_mode is None
+    for mon in (sc.monitor, dataclasses.replace(sc.monitor, common_mode=False)):
+        table = scenario_table(dataclasses.replace(sc, monitor=mon))
+        assert scenario_from_dict(tomllib.loads(dump_toml(table))).monitor == mon
+    path.write_text('name = "s"\n[monitor]\nsequential_variance_ratio = 1.0\n')
+    with pytest.raises(ConfigError, match="sequential_variance_ratio"):
+        load_scenario(str(path))

@@ -183,7 +183,9 @@ def test_every_monitor_key_reaches_the_config(tmp_path) -> None:
 
     values = {"enabled": False, "remove": False, "quorum": 2,
               "false_alarm_probability": 1e-6, "persistence_ticks": 3,
-              "missing_timeout_s": 0.5}
+              "missing_timeout_s": 0.5, "sequential": False, "false_alarms_per_hour": 0.1,
+              "sequential_shift": 2.0, "sequential_window_s": 0.5, "common_mode": True,
+              "sequential_variance_ratio": 4.0}
     assert set(values) == {f.name for f in dataclasses.fields(MonitorConfig)}
     body = "\n".join(f"{k} = {str(v).lower() if isinstance(v, bool) else v}"
                      for k, v in values.items())

@@ -298,7 +298,9 @@ def scenario_table(scenario: Scenario) -> dict[str, Any]:
         # None: an emulator key left to the model's value (TOML has no null)
         "vehicle": {k: v for k, v in dataclasses.asdict(scenario.vehicle).items()
                     if k != "environment" and v is not None},
-        "monitor": dataclasses.asdict(scenario.monitor),
+        # None: common_mode left to its default (on with a declared environment)
+        "monitor": {k: v for k, v in dataclasses.asdict(scenario.monitor).items()
+                    if v is not None},
         "signing": {"enabled": scenario.signing.enabled, "key": scenario.signing.key.hex(),
                     "link_id": scenario.signing.link_id},
     }
@@ -608,6 +610,18 @@ def _monitor(t: _Table) -> MonitorConfig:
         persistence_ticks=t.integer("persistence_ticks", base.persistence_ticks, minimum=1),
         missing_timeout_s=t.number("missing_timeout_s", base.missing_timeout_s, minimum=0.0,
                                    strict=True),
+        sequential=t.boolean("sequential", base.sequential),
+        false_alarms_per_hour=t.number("false_alarms_per_hour", base.false_alarms_per_hour,
+                                       minimum=0.0, strict=True),
+        sequential_shift=t.number("sequential_shift", base.sequential_shift, minimum=0.0,
+                                  strict=True),
+        sequential_window_s=t.number("sequential_window_s", base.sequential_window_s,
+                                     minimum=0.0, strict=True),
+        sequential_variance_ratio=t.number("sequential_variance_ratio",
+                                           base.sequential_variance_ratio, minimum=1.0,
+                                           strict=True),
+        # None (the default: on with a declared environment) has no TOML form
+        common_mode=t.boolean("common_mode", False) if t.has("common_mode") else None,
     )
 
 
