@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.monitor import BankDesign
-from agents.sequential import UNDECIDED_FRACTION, MixtureCusum, ScaleCusum
+from agents.sequential import CAP_MARGIN, UNDECIDED_FRACTION, MixtureCusum, ScaleCusum
 
 FloatArray = NDArray[np.float64]
 
@@ -113,7 +113,8 @@ class Bank:
         """Maps its level ``h`` onto the chi-square threshold (the reported statistic)."""
         if nf and np.isfinite(fd.seq_threshold):
             self._seq = MixtureCusum(nf, fd.dof, fd.seq_shift, fd.seq_window)
-            self._seq_var = ScaleCusum(nf, fd.dof, fd.seq_ratio)
+            self._seq_var = ScaleCusum(nf, fd.dof, fd.seq_ratio,
+                                       cap=fd.seq_threshold * (1.0 + CAP_MARGIN))
             self._seq_scale = float(fd.thresholds[0]) / fd.seq_threshold
         self.last_chi2 = np.full(nf, np.nan)
         """(F,) the one-shot statistics of the last step, suspect order."""

@@ -32,7 +32,11 @@ a Page CUSUM of the exact log-likelihood ratio of ``N(0, rho)`` against ``N(0, 1
     g_j <- max(0, g_j - ln(rho) / 2 + (1 - 1 / rho) z_j^2 / 2)
 
 (:class:`ScaleCusum`; ``rho`` the stated variance ratio) crosses ``h`` from a given start
-with probability at most ``e^-h`` too (Wald's likelihood-ratio martingale). With both tests
+with probability at most ``e^-h`` too (Wald's likelihood-ratio martingale). It is capped
+just above ``h`` (the first crossing, hence the bound, is unchanged): uncapped, a large
+transient (the saturated convergence from a random start, a removal) would leave it far
+above ``h`` for a long time (it falls by ``ln(rho)/2 - (1 - 1/rho)/2`` = 0.22 per tick
+under the model), where the mixture forgets after its window. With both tests
 every filter runs ``1 + d`` statistics (observer i's ``deg(i)`` filters have
 ``d = 2 deg(i) axes``), so the swarm has ``n = sum_i deg(i) (1 + 2 deg(i) axes)`` and
 ``h = ln(n rate_hz 3600 / gamma)`` keeps the whole swarm at ``gamma``
@@ -67,6 +71,10 @@ def swarm_statistics(degrees: Iterable[int], axes: int) -> int:
     return sum(d * (1 + 2 * d * axes) for d in degrees)
 
 
+CAP_MARGIN = 1e-9
+"""The variance CUSUMs are capped at ``h (1 + CAP_MARGIN)``: above ``h`` after rounding."""
+
+
 def sequential_threshold(n_filters: int, rate_hz: float, false_alarms_per_hour: float) -> float:
     """``h = ln(n rate_hz 3600 / gamma)``: the level at which ``n`` sequential statistics
     (:func:`swarm_statistics`) raise at most ``gamma`` false crossings per hour together
@@ -85,9 +93,10 @@ class ScaleCusum:
     """Page CUSUMs of a variance increase (ratio ``rho``), one per whitened component of
     each of ``F`` filters; the statistic of a filter is the largest of its ``d``."""
 
-    def __init__(self, filters: int, dof: int, ratio: float) -> None:
+    def __init__(self, filters: int, dof: int, ratio: float, cap: float = math.inf) -> None:
         if ratio <= 1.0:
             raise ValueError(f"variance ratio must be > 1, got {ratio}")
+        self._cap = cap
         self._drift = -0.5 * math.log(ratio)
         self._gain = 0.5 * (1.0 - 1.0 / ratio)
         self._g = np.zeros((filters, dof))
@@ -101,7 +110,7 @@ class ScaleCusum:
         """Add ``z`` (F, d); filters not ``valid`` restart. Returns the statistic (F,)."""
         g = self._g
         g += self._gain * z * z + self._drift
-        np.maximum(g, 0.0, out=g)
+        np.clip(g, 0.0, self._cap, out=g)
         if valid is not None and not valid.all():
             g[~valid] = 0.0
         out = g.max(axis=1)

@@ -264,3 +264,15 @@ def test_scenario_files_set_the_new_monitor_keys(tmp_path: Any) -> None:
     path.write_text('name = "s"\n[monitor]\nsequential_variance_ratio = 1.0\n')
     with pytest.raises(ConfigError, match="sequential_variance_ratio"):
         load_scenario(str(path))
+
+
+def test_the_variance_cusum_is_capped_and_recovers_within_a_second() -> None:
+    """After a large transient it is back below h/2 within ~1 s (uncapped: minutes)."""
+    rng = np.random.default_rng(9)
+    h = 20.0
+    cus = ScaleCusum(1, 8, ratio=3.0, cap=h * (1 + 1e-9))
+    for _ in range(100):
+        cus.update(rng.standard_normal((1, 8)) * 10.0)
+    assert h <= cus.last[0] <= h * (1 + 1e-9)
+    ticks = next(t for t in range(200) if cus.update(rng.standard_normal((1, 8)))[0] < h / 2)
+    assert ticks < 75
