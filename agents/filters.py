@@ -35,7 +35,9 @@ with the start-up prior elsewhere) at the next tick where its data are all fresh
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
@@ -50,6 +52,7 @@ from agents.errors import DesignError
 from agents.graph import Graph
 from agents.model import AxisModel, axis_model
 from agents.noise import NoiseModel
+from agents.sequential import sequential_threshold, swarm_statistics, window_ticks
 from agents.uio import check_existence
 
 FloatArray = NDArray[np.float64]
@@ -72,6 +75,11 @@ covariance keeps decreasing, ``agents.riccati.COV_TOL``) and costs sensitivity o
 slow formation mode (N = 100: its innovation variance held 1.45x above the 20 s value,
 other directions within 1 %). Small swarms never reach the bound (the paper's hexagon
 after a removal: 357 ticks of 900 B)."""
+COMMON_MODE_STEP_STD = 1.0
+"""Std of the per-tick step of the common-mode acceleration state, m/s^2 (a random walk
+with steps this large is, at the filters' scale, an unknown input re-estimated every tick:
+the residuals are decoupled from any common-mode acceleration sequence up to a few m/s^2).
+Its prior std at start-up is the same."""
 GERSHGORIN_MARGIN = 1e-9
 """Relative margin of the warm-up's eigenvalue bound (rounding is ~1e-15)."""
 
@@ -88,6 +96,11 @@ class _FilterHead:
     axes: int
     dof: int
     thresholds: FloatArray
+    seq_threshold: float
+    seq_window: int
+    seq_shift: float
+    seq_ratio: float
+    extra_states: int
     meas_rows: IntArray
     input_rows: IntArray
     noise: NoiseModel
@@ -109,21 +122,31 @@ class FilterDesign(_FilterHead):
     measured : tuple[tuple[int, ...], ...]  per filter: observer then its other neighbours.
     dof : int  chi-square degrees of freedom of every test (2 m axes).
     thresholds : (F,)
+    seq_threshold : float  level ``h`` of the sequential test (:mod:`agents.sequential`;
+        ``inf``: off), for the whole swarm's filters of this graph at the stated rate.
+    seq_window : int  its longest summed run, ticks. seq_shift : float  its mixture's shift.
+    seq_ratio : float  the variance ratio of its variance CUSUMs.
+    extra_states : int  states after the 2N node rows (1: the common-mode acceleration,
+        :func:`common_mode_on`; 0: none); ``phi`` and the gain tables have 2N + this rows.
     meas_rows : (F, 2m) rows of the measured nodes in the per-axis global state.
     input_rows : (F, 2) rows of the suspect.
     noise : NoiseModel
     phi : (2N, 2N) per-axis closed loop ``I (x) Ad1 + (D^-1 L) (x) Bd1 K1``; bd1 : (2, 1).
     gain_table : (T, F, 2N, 2m) time-varying predictor gains (zero rows at the suspect).
     sinv_table : (T, F, 2m, 2m) inverse innovation covariances (physical units).
-    gain_ss, sinv_ss : steady state.
+    whiten_table : (T, F, 2m, 2m) ``W`` with ``W' W = S^-1`` (``W = L^-1``, ``S = L L'``):
+        ``W e`` is the whitened innovation.
+    gain_ss, sinv_ss, whiten_ss : steady state.
     warmup_ticks : int  ticks from the start (incl. the initialisation tick) to ready.
     converged : bool  the sequence reached ``COV_TOL`` within ``MAX_SEQUENCE_S``.
     """
 
     gain_table: FloatArray
     sinv_table: FloatArray
+    whiten_table: FloatArray
     gain_ss: FloatArray
     sinv_ss: FloatArray
+    whiten_ss: FloatArray
     warmup_ticks: int
     converged: bool
     sequence_ticks: int
@@ -213,6 +236,51 @@ class FilterProblem(_FilterHead):
         return (self.a.shape, self.c.shape, self.max_ticks, gather, diagonal)
 
 
+def common_mode_on(monitor: MonitorConfig, vehicle: VehicleConfig) -> bool:
+    """:attr:`agents.config.MonitorConfig.common_mode`, None resolved: on when the
+    scenario declares wind or gusts."""
+    if monitor.common_mode is not None:
+        return monitor.common_mode
+    env = vehicle.environment
+    return any(v != 0.0 for v in env.wind_accel) or env.gust_std > 0.0
+
+
+def _with_common_mode(
+    pb: FilterProblem, model_bd1: FloatArray, q_unit: float,
+) -> FilterProblem:
+    """``pb`` with one more state per filter: a common-mode acceleration ``d`` on every
+    node (``x_j[t+1] += Bd1 d``, the suspect's rows included: they are its input), a random
+    walk with steps of std :data:`COMMON_MODE_STEP_STD`, not measured."""
+    nf, nr, _ = pb.a.shape
+    nm = pb.c.shape[1]
+    var = COMMON_MODE_STEP_STD**2 / q_unit
+    col = np.tile(model_bd1[:, 0], nr // 2)
+    a = np.zeros((nf, nr + 1, nr + 1))
+    a[:, :nr, :nr] = pb.a
+    a[:, :nr, nr] = col
+    a[:, nr, nr] = 1.0
+    c = np.zeros((nf, nm, nr + 1))
+    c[:, :, :nr] = pb.c
+    q = np.zeros((nf, nr + 1, nr + 1))
+    q[:, :nr, :nr] = pb.q
+    q[:, nr, nr] = var
+    mx = np.zeros((nf, nr + 1, nm))
+    mx[:, :nr] = pb.mx
+    # start-up: d ~ N(0, var) independent of the node errors, then one prediction
+    p1 = np.zeros((nf, nr + 1, nr + 1))
+    p1[:, :nr, :nr] = pb.p1 + var * col[:, None] * col[None, :]
+    p1[:, :nr, nr] = p1[:, nr, :nr] = var * col
+    p1[:, nr, nr] = 2.0 * var
+    full = pb.phi.shape[0]
+    phi = np.zeros((full + 1, full + 1))
+    phi[:full, :full] = pb.phi
+    phi[:full, full] = np.tile(model_bd1[:, 0], full // 2)
+    phi[full, full] = 1.0
+    rows = tuple(np.append(r, full) for r in pb.reduced_rows)
+    return dataclasses.replace(pb, a=a, c=c, q=q, mx=mx, p1=p1, phi=phi, reduced_rows=rows,
+                               extra_states=1, structure=None)
+
+
 def prepare(key: FilterKey, names: Mapping[int, int]) -> FilterProblem:
     """Everything of the frame problem's design but the Riccati sequence; raises
     :class:`DesignError` naming the observer and suspect by ``names`` (frame id -> id)."""
@@ -233,6 +301,12 @@ def prepare(key: FilterKey, names: Mapping[int, int]) -> FilterProblem:
     pfa = monitor.false_alarm_probability
     threshold = _chi2_threshold(dof, pfa) if nf else 0.0
     thresholds = np.full(nf, threshold)
+    seq_threshold = math.inf
+    if monitor.sequential:
+        # every filter of the swarm on this graph: one per (observer, neighbour) pair
+        # ... each with the mixture and one variance CUSUM per component
+        stats = swarm_statistics((graph.degree(j) for j in graph.nodes), axes)
+        seq_threshold = sequential_threshold(stats, rate_hz, monitor.false_alarms_per_hour)
     full = 2 * n_nodes
     nr = full - 2
     q_unit = noise.quant_var
@@ -280,17 +354,23 @@ def prepare(key: FilterKey, names: Mapping[int, int]) -> FilterProblem:
             [np.delete(np.delete(ln, graph.index(k), 0), graph.index(k), 1) for k in suspects]
         )
         structure = (model.ad1, model.bd1[:, 0], model.k1[0], ln_rr)
-    return FilterProblem(
+    pb = FilterProblem(
         observer=observer, graph=graph, suspects=suspects, measured=measured, axes=axes,
-        dof=dof, thresholds=thresholds, meas_rows=meas_rows, input_rows=input_rows,
+        dof=dof, thresholds=thresholds, seq_threshold=seq_threshold,
+        seq_window=window_ticks(monitor.sequential_window_s, rate_hz),
+        seq_shift=monitor.sequential_shift, seq_ratio=monitor.sequential_variance_ratio,
+        extra_states=0, meas_rows=meas_rows, input_rows=input_rows,
         noise=noise, phi=model.phi, bd1=model.bd1, reduced_rows=tuple(reduced_rows), a=a,
         c=c, q=q, r=r, mx=mx, p1=p1, max_ticks=max_ticks, structure=structure,
     )
+    if nf and common_mode_on(monitor, vehicle):
+        pb = _with_common_mode(pb, model.bd1, q_unit)
+    return pb
 
 
 def solve(pb: FilterProblem) -> FilterDesign:
     """The design of one problem: its Riccati sequence, then :func:`_finish`."""
-    if pb.structure is not None:
+    if pb.suspects:
         gains, covs, sinvs, converged = riccati.sequence(
             pb.a, pb.c, pb.q, pb.r, pb.mx, pb.p1, pb.max_ticks, pb.structure)
     else:
@@ -318,7 +398,7 @@ def _finish(pb: FilterProblem, gains: FloatArray, covs: FloatArray, sinvs: Float
             converged: bool) -> FilterDesign:
     """The filters from their Riccati sequence: gain and S^-1 tables, warm-up."""
     nf = len(pb.suspects)
-    full = 2 * pb.graph.size
+    full = 2 * pb.graph.size + pb.extra_states
     n_meas = len(pb.suspects)
     t_len = gains.shape[0]
     gain_table = np.zeros((t_len, nf, full, 2 * n_meas))
@@ -327,6 +407,11 @@ def _finish(pb: FilterProblem, gains: FloatArray, covs: FloatArray, sinvs: Float
         for lo, hi, at in _runs(pb.reduced_rows[f]):
             gain_table[:, f, lo:hi, :] = gains[:, f, at : at + hi - lo]
     sinv_table = sinvs / pb.noise.quant_var
+    if t_len:
+        # S = L L' (covariances in units of the rounding variance): W = L^-1 / sqrt(q)
+        whiten_table = np.linalg.inv(np.linalg.cholesky(covs)) / math.sqrt(pb.noise.quant_var)
+    else:
+        whiten_table = np.zeros_like(sinv_table)
     warm = 0
     if t_len:
         # ready from the first tick after which every innovation std is within
@@ -352,6 +437,8 @@ def _finish(pb: FilterProblem, gains: FloatArray, covs: FloatArray, sinvs: Float
         sinv_table=sinv_table,
         gain_ss=gain_table[-1] if t_len else np.zeros((0, full, 2 * n_meas)),
         sinv_ss=sinv_table[-1] if t_len else np.zeros((0, 2 * n_meas, 2 * n_meas)),
+        whiten_table=whiten_table,
+        whiten_ss=whiten_table[-1] if t_len else np.zeros((0, 2 * n_meas, 2 * n_meas)),
         warmup_ticks=1 + warm,
         converged=converged,
         sequence_ticks=t_len,

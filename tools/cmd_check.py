@@ -68,6 +68,28 @@ def _cross_check_lines(cc: dict[str, Any]) -> list[str]:
     return lines
 
 
+def sequential_summary(sc: Any) -> dict[str, Any] | None:
+    """The sequential test's settings and derived threshold (agents/sequential.py), or None
+    when it is off."""
+    from agents.formation import swarm_graph
+    from agents.sequential import sequential_threshold, swarm_statistics, window_ticks
+
+    mon = sc.monitor
+    if not (mon.enabled and mon.sequential):
+        return None
+    graph = swarm_graph(sc.swarm)
+    filters = 2 * len(graph.edges)
+    stats = swarm_statistics((graph.degree(j) for j in graph.nodes), sc.swarm.axes)
+    return {
+        "filters": filters,
+        "statistics": stats,
+        "shift": mon.sequential_shift,
+        "window_ticks": window_ticks(mon.sequential_window_s, sc.rate_hz),
+        "false_alarms_per_hour": mon.false_alarms_per_hour,
+        "threshold": sequential_threshold(stats, sc.rate_hz, mon.false_alarms_per_hour),
+    }
+
+
 def _text(name: str, s: dict[str, Any]) -> str:
     st, g, mon = s["stability"], s["graph"], s["monitor"]
     lines = [f"scenario {name}: {'feasible' if s['feasible'] else 'INFEASIBLE'}"]
@@ -92,6 +114,14 @@ def _text(name: str, s: dict[str, Any]) -> str:
         f"persistence {mon['persistence_ticks']} ticks, quorum {mon['quorum']}, "
         f"ready after {mon['warmup_ticks']} ticks ({mon['ready_s']:.2f} s)"
     )
+    seq = s.get("sequential")
+    if seq is not None:
+        lines.append(
+            f"  sequential tests: mixture CUSUM (shift {seq['shift']:g}, window "
+            f"{seq['window_ticks']} ticks) and variance CUSUMs, {seq['statistics']} "
+            f"statistics on {seq['filters']} filters, threshold h = {seq['threshold']:.2f} "
+            f"(<= {seq['false_alarms_per_hour']:g} false crossings per hour over the swarm: "
+            f"h = ln(statistics x rate_hz x 3600 / that))")
     if not s["emulator"]["model_only"]:
         lines.append(_emulator_line(s["emulator"]))
     for obs in mon["observers"]:
@@ -127,6 +157,7 @@ def run(args: argparse.Namespace) -> int:
         summary = design_summary(sc.swarm, sc.vehicle, sc.monitor, sc.rate_hz,
                                  attacks=sc.attacks)
         summary["emulator"] = emulator_summary(sc.vehicle)
+        summary["sequential"] = sequential_summary(sc)
         if sc.vehicle.emulated != sc.vehicle:
             true_loop = fax_murray(swarm_graph(sc.swarm), sc.vehicle.emulated, sc.rate_hz)
             if not true_loop.stable:

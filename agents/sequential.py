@@ -1,0 +1,172 @@
+"""Sequential detection on the whitened innovations: a window-limited mixture CUSUM.
+
+The one-shot chi-square test (:mod:`agents.filters`) looks at one tick; a small mean shift
+of the innovation (a bias of a few sensor-noise std, a slow ramp, a weak node attack) stays
+below its threshold for ever. This test accumulates evidence over time (docs/detection.md,
+"Sequential test").
+
+Per filter, ``z_t = W_t e_t`` is the innovation whitened by its covariance
+(``W_t' W_t = S_t^-1``, so ``z_t' z_t`` is the one-shot statistic): under the model the
+``z_t`` are independent ``N(0, I_d)``, ``d = dof``. Against a mean shift ``mu`` from some
+tick ``tau`` on, with ``mu ~ N(0, c I_d)`` (normal mixture over the unknown direction and
+size, ``c = shift^2 / d``: a shift of Mahalanobis norm ``shift`` on average), the
+likelihood ratio of the ``N = n - tau + 1`` last innovations is, with ``V = sum z_t``::
+
+    Lambda(tau, n) = c / (2 (1 + N c)) |V|^2 - d/2 ln(1 + N c)
+
+``exp(Lambda(tau, .))`` is a nonnegative martingale of mean 1 under the model, so by
+Ville's inequality a given start ``tau`` ever reaches ``h`` with probability at most
+``e^-h``; the test raises when ``max over tau`` in the last ``window`` ticks of
+``Lambda`` reaches ``h``. Over ``n`` ticks at most ``n`` starts can cross, so the expected
+number of false crossings of one filter per tick is at most ``e^-h`` (equivalently its
+average run length to a false alarm is at least ``e^h`` ticks, Lorden 1971). With ``F``
+filters in the swarm at ``rate_hz``, a stated rate of ``gamma`` false crossings per hour
+over the whole swarm gives::
+
+    h = ln(F * rate_hz * 3600 / gamma)
+
+A zero-mean attack (noise on a broadcast) leaves the mean alone and raises the variance
+of the components it enters. Beside the mixture, per filter and whitened component ``j``
+a Page CUSUM of the exact log-likelihood ratio of ``N(0, rho)`` against ``N(0, 1)``::
+
+    g_j <- max(0, g_j - ln(rho) / 2 + (1 - 1 / rho) z_j^2 / 2)
+
+(:class:`ScaleCusum`; ``rho`` the stated variance ratio) crosses ``h`` from a given start
+with probability at most ``e^-h`` too (Wald's likelihood-ratio martingale). It is capped
+just above ``h`` (the first crossing, hence the bound, is unchanged): uncapped, a large
+transient (the saturated convergence from a random start, a removal) would leave it far
+above ``h`` for a long time (it falls by ``ln(rho)/2 - (1 - 1/rho)/2`` = 0.22 per tick
+under the model), where the mixture forgets after its window. With both tests
+every filter runs ``1 + d`` statistics (observer i's ``deg(i)`` filters have
+``d = 2 deg(i) axes``), so the swarm has ``n = sum_i deg(i) (1 + 2 deg(i) axes)`` and
+``h = ln(n rate_hz 3600 / gamma)`` keeps the whole swarm at ``gamma``
+(:func:`swarm_statistics`).
+
+A filter that restarts (or is not tested, or not warm yet) starts its sums afresh.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+
+UNDECIDED_FRACTION = 0.5
+"""A filter whose sequential statistic is between this fraction of ``h`` and ``h`` is
+undecided: not above, and no evidence of decoupling either (two filters that both see an
+anomaly accumulate it at different speeds; the slower one is not "below" while it
+catches up). Under the model a start reaches ``h / 2`` with probability ``<= e^(-h/2)``
+(~1e-4 at the swarms' h ~ 20): a decoupled filter is rarely undecided."""
+
+
+def swarm_statistics(degrees: Iterable[int], axes: int) -> int:
+    """The sequential statistics of a swarm whose observers have these degrees: per filter
+    the mixture and one variance CUSUM per component, ``sum_i deg(i) (1 + 2 deg(i) axes)``."""
+    return sum(d * (1 + 2 * d * axes) for d in degrees)
+
+
+CAP_MARGIN = 1e-9
+"""The variance CUSUMs are capped at ``h (1 + CAP_MARGIN)``: above ``h`` after rounding."""
+
+
+def sequential_threshold(n_filters: int, rate_hz: float, false_alarms_per_hour: float) -> float:
+    """``h = ln(n rate_hz 3600 / gamma)``: the level at which ``n`` sequential statistics
+    (:func:`swarm_statistics`) raise at most ``gamma`` false crossings per hour together
+    (union bound)."""
+    if false_alarms_per_hour <= 0.0:
+        raise ValueError(f"false_alarms_per_hour must be > 0, got {false_alarms_per_hour}")
+    return math.log(max(1, n_filters) * rate_hz * 3600.0 / false_alarms_per_hour)
+
+
+def window_ticks(window_s: float, rate_hz: float) -> int:
+    """The longest run of innovations one statistic sums, in ticks (>= 1)."""
+    return max(1, round(window_s * rate_hz))
+
+
+class ScaleCusum:
+    """Page CUSUMs of a variance increase (ratio ``rho``), one per whitened component of
+    each of ``F`` filters; the statistic of a filter is the largest of its ``d``."""
+
+    def __init__(self, filters: int, dof: int, ratio: float, cap: float = math.inf) -> None:
+        if ratio <= 1.0:
+            raise ValueError(f"variance ratio must be > 1, got {ratio}")
+        self._cap = cap
+        self._drift = -0.5 * math.log(ratio)
+        self._gain = 0.5 * (1.0 - 1.0 / ratio)
+        self._g = np.zeros((filters, dof))
+        self.last = np.zeros(filters)
+
+    def reset(self) -> None:
+        self._g[:] = 0.0
+        self.last[:] = 0.0
+
+    def update(self, z: FloatArray, valid: BoolArray | None = None) -> FloatArray:
+        """Add ``z`` (F, d); filters not ``valid`` restart. Returns the statistic (F,)."""
+        g = self._g
+        g += self._gain * z * z + self._drift
+        np.clip(g, 0.0, self._cap, out=g)
+        if valid is not None and not valid.all():
+            g[~valid] = 0.0
+        out = g.max(axis=1)
+        self.last = out
+        return out
+
+
+class MixtureCusum:
+    """The window-limited normal-mixture CUSUM of ``F`` filters with ``d`` dof each.
+
+    Parameters
+    ----------
+    filters : int  F.
+    dof : int  d: length of each whitened innovation.
+    shift : float  the mean shift (Mahalanobis norm) the mixture is centred on.
+    window : int  longest run summed, ticks.
+    """
+
+    def __init__(self, filters: int, dof: int, shift: float, window: int) -> None:
+        self.filters = filters
+        self.dof = dof
+        self.window = max(1, int(window))
+        c = shift**2 / max(1, dof)
+        n = np.arange(1, self.window + 1, dtype=float)
+        self._a = (c / (2.0 * (1.0 + n * c)))[:, None]  # (W, 1)
+        self._b = (0.5 * dof * np.log1p(n * c))[:, None]
+        self._n = n[:, None]
+        self._ring = np.zeros((self.window, filters, dof))
+        self._pos = 0
+        self.count = np.zeros(filters, dtype=np.intp)
+        """Innovations summed per filter since its last reset (at most ``window``)."""
+        self.last = np.zeros(filters)
+        """The statistic of the last :meth:`update` (0 for a filter without history)."""
+
+    def reset(self) -> None:
+        self.count[:] = 0
+        self.last[:] = 0.0
+
+    def update(self, z: FloatArray, valid: BoolArray | None = None) -> FloatArray:
+        """Add this tick's whitened innovations ``z`` (F, d); filters not ``valid`` restart
+        (their history is dropped, their statistic is 0). Returns the statistic (F,):
+        ``max over N <= count`` of ``Lambda``."""
+        w = self.window
+        self._pos = pos = (self._pos + 1) % w
+        self._ring[pos] = z
+        count = self.count
+        count += 1
+        np.minimum(count, w, out=count)
+        if valid is not None and not valid.all():
+            count[~valid] = 0
+        # newest first: the sum of the N newest innovations for N = 1..window
+        order = (pos - np.arange(w)) % w
+        sums = np.cumsum(self._ring[order], axis=0)  # (W, F, d)
+        lam = self._a * np.einsum("wfd,wfd->wf", sums, sums) - self._b
+        lam[self._n > count[None, :]] = -np.inf
+        out = lam.max(axis=0)
+        np.maximum(out, 0.0, out=out)
+        self.last = out
+        return out
