@@ -56,6 +56,9 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
+_add, _subtract, _multiply = np.add, np.subtract, np.multiply
+_maximum, _minimum, _max_reduce, _einsum = np.maximum, np.minimum, np.maximum.reduce, np.einsum
+
 
 UNDECIDED_FRACTION = 0.5
 """A filter whose sequential statistic is between this fraction of ``h`` and ``h`` is
@@ -100,6 +103,7 @@ class ScaleCusum:
         self._drift = -0.5 * math.log(ratio)
         self._gain = 0.5 * (1.0 - 1.0 / ratio)
         self._g = np.zeros((filters, dof))
+        self._step = np.zeros((filters, dof))
         self.last = np.zeros(filters)
 
     def reset(self) -> None:
@@ -108,12 +112,16 @@ class ScaleCusum:
 
     def update(self, z: FloatArray, valid: BoolArray | None = None) -> FloatArray:
         """Add ``z`` (F, d); filters not ``valid`` restart. Returns the statistic (F,)."""
-        g = self._g
-        g += self._gain * z * z + self._drift
-        np.clip(g, 0.0, self._cap, out=g)
+        g, step = self._g, self._step
+        _multiply(z, z, out=step)  # in place, ufuncs only: a few microseconds a tick
+        _multiply(step, self._gain, out=step)
+        _add(step, self._drift, out=step)
+        _add(g, step, out=g)
+        _maximum(g, 0.0, out=g)
+        _minimum(g, self._cap, out=g)
         if valid is not None and not valid.all():
             g[~valid] = 0.0
-        out = g.max(axis=1)
+        out: FloatArray = _max_reduce(g, axis=1)
         self.last = out
         return out
 
@@ -127,18 +135,27 @@ class MixtureCusum:
     dof : int  d: length of each whitened innovation.
     shift : float  the mean shift (Mahalanobis norm) the mixture is centred on.
     window : int  longest run summed, ticks.
+
+    The sums of the ``N`` newest innovations, ``N = 1..window``, are kept running: one
+    ring slot per start tick holds the sum from that tick to now (every slot takes the new
+    innovation, the oldest slot starts afresh with it), so a tick costs a few whole-array
+    operations whatever the window; the slot that started ``N`` ticks ago carries the
+    coefficients of ``N`` (tables by ring position).
     """
 
     def __init__(self, filters: int, dof: int, shift: float, window: int) -> None:
         self.filters = filters
         self.dof = dof
-        self.window = max(1, int(window))
+        self.window = w = max(1, int(window))
         c = shift**2 / max(1, dof)
-        n = np.arange(1, self.window + 1, dtype=float)
-        self._a = (c / (2.0 * (1.0 + n * c)))[:, None]  # (W, 1)
-        self._b = (0.5 * dof * np.log1p(n * c))[:, None]
-        self._n = n[:, None]
-        self._ring = np.zeros((self.window, filters, dof))
+        n = np.arange(1, w + 1, dtype=float)
+        a = c / (2.0 * (1.0 + n * c))
+        b = 0.5 * dof * np.log1p(n * c)
+        ages = (np.arange(w)[:, None] - np.arange(w)[None, :]) % w  # [pos, slot]: N - 1
+        self._a = a[ages][:, :, None]  # (W positions, W slots, 1)
+        self._b = b[ages][:, :, None]
+        self._n = ages + 1  # [pos, slot]: N
+        self._sums = np.zeros((w, filters, dof))
         self._pos = 0
         self.count = np.zeros(filters, dtype=np.intp)
         """Innovations summed per filter since its last reset (at most ``window``)."""
@@ -155,18 +172,20 @@ class MixtureCusum:
         ``max over N <= count`` of ``Lambda``."""
         w = self.window
         self._pos = pos = (self._pos + 1) % w
-        self._ring[pos] = z
+        sums = self._sums
+        _add(sums, z, out=sums)  # every running start takes this tick's innovation
+        sums[pos] = z  # and the oldest start gives way to a new one
         count = self.count
         count += 1
-        np.minimum(count, w, out=count)
+        _minimum(count, w, out=count)
         if valid is not None and not valid.all():
             count[~valid] = 0
-        # newest first: the sum of the N newest innovations for N = 1..window
-        order = (pos - np.arange(w)) % w
-        sums = np.cumsum(self._ring[order], axis=0)  # (W, F, d)
-        lam = self._a * np.einsum("wfd,wfd->wf", sums, sums) - self._b
-        lam[self._n > count[None, :]] = -np.inf
-        out = lam.max(axis=0)
-        np.maximum(out, 0.0, out=out)
+        lam = _einsum("wfd,wfd->wf", sums, sums)
+        _multiply(lam, self._a[pos], out=lam)
+        _subtract(lam, self._b[pos], out=lam)
+        if count.min() < w:  # a filter (re)started within the window: only its own sums
+            lam[self._n[pos][:, None] > count[None, :]] = -np.inf
+        out: FloatArray = _max_reduce(lam, axis=0)
+        _maximum(out, 0.0, out=out)
         self.last = out
         return out
