@@ -59,8 +59,31 @@ def _agent_pid(launcher: int, agent: int) -> int | None:
     return None
 
 
+@pytest.fixture(scope="module")
+def realtime_faults_run(tmp_path_factory: pytest.TempPathFactory):
+    """The realtime run of every fault kind (:data:`REALTIME_FAULTS`), started in the
+    background by the first test that asks for it (the unplanned kill, so the two realtime
+    swarms fly at the same time: suite time) and awaited by the test that checks it."""
+    tmp = tmp_path_factory.mktemp("realtime-faults")
+    scenario = tmp / "oct-faults.toml"
+    scenario.write_text(REALTIME_FAULTS)
+    out = tmp / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "run", str(scenario), "--out", str(out), "--quiet",
+         "--agents-per-process", "1"], cwd=ROOT, stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE, text=True)
+    try:
+        yield proc, out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 @pytest.mark.slow
-def test_an_unplanned_kill_leaves_the_survivors_flying(tmp_path: Path) -> None:
+def test_an_unplanned_kill_leaves_the_survivors_flying(tmp_path: Path,
+                                                       realtime_faults_run: tuple) -> None:
+    del realtime_faults_run  # flying beside this one (the fixture)
     scenario = tmp_path / "hex-kill.toml"
     scenario.write_text(SCENARIO)
     out = tmp_path / "run"
@@ -278,18 +301,14 @@ duration_s = 1.0
 
 
 @pytest.mark.slow
-def test_every_fault_kind_from_a_table_in_a_realtime_run(tmp_path: Path) -> None:
+def test_every_fault_kind_from_a_table_in_a_realtime_run(realtime_faults_run: tuple) -> None:
     """Realtime over UDP, one process per UAV: a restart, a crash, a hang and a radio
     silence, one after the other, each named by its neighbours and removed (a removed
     agent stays removed when it comes back); the four survivors run every tick and end
     in formation; exit 0 (every fault was planned)."""
-    scenario = tmp_path / "oct-faults.toml"
-    scenario.write_text(REALTIME_FAULTS)
-    out = tmp_path / "run"
-    done = subprocess.run(
-        [sys.executable, "-m", "tools.cli", "run", str(scenario), "--out", str(out), "--quiet",
-         "--agents-per-process", "1"], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr[-2000:]
+    proc, out = realtime_faults_run
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-2000:]
     report = json.loads((out / "report.json").read_text())
     assert report["complete"], report["problems"]
     assert report["runtime"]["ticks"] == report["runtime"]["ticks_planned"]
