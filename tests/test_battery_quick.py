@@ -23,13 +23,11 @@ from tools.sweep_run import score
 
 
 @pytest.fixture(scope="module")
-def quick(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    out = tmp_path_factory.mktemp("sweep")
-    status = main(["sweep", "--battery", "quick", "--jobs", "2", "--out", str(out)])
-    doc = json.loads((out / "sweep.json").read_text())
+def quick(quick_sweep: dict[str, Any]) -> dict[str, Any]:
+    doc = quick_sweep["doc"]
     assert doc["summary"]["error_count"] == 0, doc["summary"]["errors"][:1]
-    assert status == 0
-    assert (out / "detection_probability.png").stat().st_size > 1000
+    assert quick_sweep["status"] == 0
+    assert (quick_sweep["out"] / "detection_probability.png").stat().st_size > 1000
     return doc
 
 

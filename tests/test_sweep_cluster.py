@@ -37,20 +37,22 @@ def _without_timings(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 @pytest.mark.slow
 def test_quick_battery_on_a_local_cluster_gives_the_table_of_jobs(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], quick_sweep: dict[str, Any]
 ) -> None:
     from tools.battery import load_battery
 
     runs = len(load_battery("quick").runs)
     docs, tables, heads = {}, {}, {}
-    for name, how in (("jobs", ["--jobs", "2"]), ("cluster", ["--cluster", "local:2"])):
-        out = tmp_path / name
-        assert main(["sweep", "--battery", "quick", *how, "--out", str(out)]) == 0
-        printed = capsys.readouterr().out.splitlines()
+    out = tmp_path / "cluster"
+    assert main(["sweep", "--battery", "quick", "--cluster", "local:2", "--out", str(out)]) == 0
+    for name, printed, doc in (
+            ("jobs", quick_sweep["printed"], quick_sweep["doc"]),  # --jobs 2, shared
+            ("cluster", capsys.readouterr().out.splitlines(),
+             json.loads((out / "sweep.json").read_text()))):
         assert printed[0].startswith(f"battery quick: {runs} runs in ")
         heads[name] = printed[0]
         tables[name] = printed[1:-1]  # without the wall time line and the "wrote" line
-        docs[name] = json.loads((out / "sweep.json").read_text())
+        docs[name] = doc
     assert heads["cluster"].endswith(" s on a local Dask cluster of 2 worker processes")
     assert tables["cluster"] == tables["jobs"] and len(tables["jobs"]) > 20
     assert format_table(docs["cluster"]["summary"]) == format_table(docs["jobs"]["summary"])
