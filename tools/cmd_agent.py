@@ -111,6 +111,15 @@ def _wait_go(stop: threading.Event, timeout_s: float = 900.0) -> int | None:
     return None
 
 
+def _go(args: argparse.Namespace, stop: threading.Event) -> int | None:
+    """The run's epoch: "ready" to the launcher, then its "go" (None: stopped or no go);
+    now, without the handshake."""
+    if args.no_handshake:
+        return time.time_ns()
+    _say("ready")
+    return _wait_go(stop)
+
+
 def _stdin_open() -> bool:
     """False once the launcher closed our stdin (it exited or was killed)."""
     try:
@@ -290,11 +299,7 @@ def run(args: argparse.Namespace) -> int:
         if standby:  # imported: wait for go, then open the endpoint and build
             print(f"{name}: standby {time.perf_counter() - START:.2f} s after start",
                   file=sys.stderr, flush=True)
-            if args.no_handshake:
-                epoch = time.time_ns()
-            else:
-                _say("ready")
-                epoch = _wait_go(stop)
+            epoch = _go(args, stop)
             if epoch is None:
                 return 130 if stop.is_set() else 1
             t_open = time.perf_counter()
@@ -314,13 +319,8 @@ def run(args: argparse.Namespace) -> int:
               f"{t_peers - t_core:.2f}, peers {now - t_peers:.2f})", file=sys.stderr, flush=True)
         gc.collect()
         gc.freeze()  # the cores' design matrices never become garbage: keep GC passes short
-        if standby:
-            pass  # it had go
-        elif args.no_handshake:
-            epoch = time.time_ns()
-        else:
-            _say("ready")
-            epoch = _wait_go(stop)
+        if not standby:  # (a standby had its go before it opened the endpoint)
+            epoch = _go(args, stop)
         if epoch is None:
             return 130 if stop.is_set() else 1
         period_ns = loops[0].plan.period_ns
