@@ -138,3 +138,8 @@ def test_end_of_run_summary_shows_what_the_lagged_monitor_made_of_late_inputs() 
         "  realtime: 45 late inputs (0.8%), 42 held-data corrections sent, 1 beyond the "
         "6-tick monitor lag; state latency p99 12.5 ms"]
     assert _realtime_lines({"clock": "lockstep", "runtime": rt}) == []
+    behind = {**rt, "late_ticks": 1200, "ticks_planned": 500}
+    lines = _realtime_lines({"clock": "realtime", "runtime": behind, "agents": [1, 2, 3]})
+    assert len(lines) == 2 and lines[1].startswith("  realtime: 80% of the agent-ticks started")
+    fine = {**behind, "late_ticks": 700}  # under half of 1500 agent-ticks
+    assert len(_realtime_lines({"clock": "realtime", "runtime": fine, "agents": [1, 2, 3]})) == 1

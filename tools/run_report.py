@@ -123,19 +123,33 @@ def _decision_lines(report: Mapping[str, Any]) -> list[str]:
     return lines
 
 
+LATE_WARNING = 0.5
+"""Share of late agent-ticks (``runtime.late_ticks``) from which a realtime run's summary
+says the machine did not keep up: a run that holds has a few late ticks (its start, a
+stall: 2-24 % at 100 agents on this 2-core VM), one that has fallen behind for good nearly
+all (69-99 %)."""
+
+
 def _realtime_lines(report: Mapping[str, Any]) -> list[str]:
     """Deadline misses and what the lagged monitor made of them (realtime runs)."""
     rt = report.get("runtime", {})
     if report.get("clock") != "realtime" or "deadline_misses" not in rt:
         return []
     rate = rt.get("deadline_miss_rate")
-    return [f"  realtime: {rt['deadline_misses']} late inputs"
-            + (f" ({rate:.1%})" if isinstance(rate, float) else "")
-            + f", {rt.get('held_sent', 0)} held-data corrections sent, "
-            f"{rt.get('beyond_lag', 0)} beyond the "
-            f"{rt.get('monitor_lag_ticks', 0)}-tick monitor lag"
-            + (f"; state latency p99 {p99:.1f} ms"
-               if isinstance(p99 := rt.get("latency_p99_ms_max"), float) else "")]
+    lines = [f"  realtime: {rt['deadline_misses']} late inputs"
+             + (f" ({rate:.1%})" if isinstance(rate, float) else "")
+             + f", {rt.get('held_sent', 0)} held-data corrections sent, "
+             f"{rt.get('beyond_lag', 0)} beyond the "
+             f"{rt.get('monitor_lag_ticks', 0)}-tick monitor lag"
+             + (f"; state latency p99 {p99:.1f} ms"
+                if isinstance(p99 := rt.get("latency_p99_ms_max"), float) else "")]
+    agent_ticks = int(rt.get("ticks_planned") or 0) * len(report.get("agents", ()))
+    late = int(rt.get("late_ticks") or 0)
+    if agent_ticks and late >= LATE_WARNING * agent_ticks:
+        lines.append(f"  realtime: {late / agent_ticks:.0%} of the agent-ticks started more "
+                     "than half a period late: this machine did not hold the swarm in real "
+                     "time (fewer agents, a lower rate_hz, or --clock lockstep)")
+    return lines
 
 
 def run_warnings(scenario: Scenario, report: Mapping[str, Any]) -> list[str]:
