@@ -2,7 +2,7 @@
 
 Every byte handed to the scanner comes out in exactly one item; ``Link.receive`` never
 raises and counts each item once (``received == accepted + rejections``); the runtime's
-inlined splitter (``AgentLoop.pump``) gives the pieces of ``bridge.framing.split_frames``;
+receive loop (``AgentLoop.pump``) files the pieces of ``bridge.framing.split_frames`` by sender;
 and a hostile datagram between genuine ones takes nothing from the genuine senders.
 The hostile units are those of the live fuzz harness (``tools.fuzz_frames``).
 """
@@ -176,7 +176,7 @@ def test_agent_loop_pieces_and_counters_under_hostile_datagrams(data: st.DataObj
     assert frames["checked"] == sum(frames[k] for k in COUNTERS)
     if signed:  # nothing hostile is accepted (unsigned, a stranger's CRC-valid frame is)
         assert frames["accepted"] == clean_summary["frames"]["accepted"]
-    # the inlined splitter of pump gives split_frames' pieces, filed by the same sysid
+    # pump files split_frames' pieces by their sysid
     pieces = [p for d in sent for p in split_frames(d)]
     by_sysid = Counter(piece_sysid(p) for p in pieces)
     assert frames["own_sysid_ignored"] == by_sysid.pop(1, 0)

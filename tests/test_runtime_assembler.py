@@ -125,6 +125,23 @@ def test_split_frames_of_one_transport_message() -> None:
     assert split_frames(b"") == []
 
 
+def _reference_split(data: bytes) -> list[bytes]:
+    """The splitting rule written out plainly (not framing's code): whole v2 frames by
+    their header's length, then whatever is left as one chunk."""
+    out, off = [], 0
+    while off < len(data):
+        rest = data[off:]
+        if len(rest) >= 12 and rest[0] == 0xFD:
+            total = 12 + rest[1] + (13 if rest[2] & 1 else 0)
+            if total <= len(rest):
+                out.append(rest[:total])
+                off += total
+                continue
+        out.append(rest)
+        break
+    return out
+
+
 @settings(max_examples=200, deadline=None)
 @given(cuts=st.lists(st.integers(0, 80), max_size=6), junk=st.binary(max_size=24),
        head=st.booleans())
@@ -136,7 +153,7 @@ def test_split_tagged_tags_are_the_peeks_of_each_piece(cuts: list[int], junk: by
         blob = blob[: len(blob) - cut] + junk if cut % 2 else junk + blob
     data = (b"\xfd" + blob) if head else blob
     tagged = split_tagged(data)
-    assert [f for f, _, _ in tagged] == split_frames(data)
+    assert [f for f, _, _ in tagged] == _reference_split(data)
     assert b"".join(f for f, _, _ in tagged) == data
     for frame, sysid, msgid in tagged:
         assert (sysid, msgid) == (frame_sysid(frame), frame_msgid(frame))
