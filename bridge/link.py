@@ -194,19 +194,18 @@ class Link:
             mav.signing.timestamp = self.signer.next_timestamp(t_ns)
         if type(msg) is codec.Packed:  # packed already (codec.state_packed ...): frame it
             self._msgid = msg.msgid
-            framed = self._frame(mav, msg.crc_extra, msg.payload)
-            self._seq = (self._seq + 1) & 0xFF
-            self.sent += 1
-            return framed
-        try:
-            self._msgid = msg._header.msgId
-            msg._pack = self._frame  # the instance attribute shadows MAVLink_message._pack
+            raw = self._frame(mav, msg.crc_extra, msg.payload)
+        else:
             try:
-                raw: bytes = msg.pack(mav)
-            finally:
-                del msg._pack
-        except (struct.error, TypeError, ValueError, OverflowError, AttributeError) as exc:
-            raise CodecError(f"cannot encode {getattr(msg, 'msgname', msg)!r}: {exc}") from exc
+                self._msgid = msg._header.msgId
+                msg._pack = self._frame  # the instance attribute shadows MAVLink_message._pack
+                try:
+                    raw = msg.pack(mav)
+                finally:
+                    del msg._pack
+            except (struct.error, TypeError, ValueError, OverflowError, AttributeError) as exc:
+                raise CodecError(
+                    f"cannot encode {getattr(msg, 'msgname', msg)!r}: {exc}") from exc
         self._seq = (self._seq + 1) & 0xFF
         self.sent += 1
         return raw
