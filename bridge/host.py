@@ -245,108 +245,108 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     pauses = GcPauses()
     for loop in loops:
         loop.gc_pauses = pauses
-    # one watcher per host run (a run that raised may have left its own behind)
-    gc.callbacks[:] = [c for c in gc.callbacks if not isinstance(c, GcPauses)]
     gc.callbacks.append(pauses)
-    for tick in range(first, plan.ticks):
-        if stop is not None and stop.is_set():
-            break
-        if alive is not None and tick % plan.rate_hz == 0 and tick and not alive():
-            break
-        late = clock.wait_tick(tick)
-        if planned.any:
-            planned.begin(tick, by_id, replace)
-        if tick < start:  # a fresh process at the rejoin barrier: quiet, nothing consumed
-            sending, stepping = [], []
-        elif planned.any:
-            sending = [loop for loop in loops if planned.sending(loop.id)]
-            stepping = [loop for loop in loops if planned.stepping(loop.id)]
-        else:
-            sending = stepping = everyone
-        for loop in loops:
-            loop.now_tick = tick
-        for loop in sending:
-            if late > plan.period_ns // 2:
-                loop.counters.late_ticks += 1
-            loop.broadcast(tick)
-        marker_bytes = b""
-        if not realtime:
-            # a hung or silent agent (or one that crashed inside this host) passed the tick
-            # sending nothing: its host says so, and keeps the swarm within a tick of it
-            quiet = tuple(barrier.AgentMark(loop.id, False, ())
-                          for loop in loops if loop not in sending)
-            own = barrier.HostMarker(host, tick, barrier.marks_of(sending, recipients) + quiet)
-            barrier.apply(own, by_id)
-            marker_bytes = barrier.encode(own, key)
-            io.send_marker(marker_bytes)
-        deadline = clock.deadline_ns(tick)
-        started = clock.wall_ns()
-        if deadline is not None:  # a tick that started late still gives a quarter period
-            deadline = max(deadline, started + grace_ns)
-        for loop in loops:
-            loop.pump(0.0)
-        # lockstep: a stopped agent or one whose radio is off still keeps the swarm's tick
-        # (its host waits for the others as ever; its host marker covers it for them)
-        waiting = [loop for loop in loops if loop.id not in planned.crashed] if not realtime \
-            else sending
-        pending = {loop.id for loop in waiting if loop.waiting_for(tick)}
-        resent = False
-        limit_ns = rejoin_ns if tick in barriers else timeout_ns
-        while pending:
-            now = clock.wall_ns()
-            if deadline is not None:
-                if now >= deadline:
-                    break
-                wait_s = min(SLICE_S, (deadline - now) / 1e9)
+    try:
+        for tick in range(first, plan.ticks):
+            if stop is not None and stop.is_set():
+                break
+            if alive is not None and tick % plan.rate_hz == 0 and tick and not alive():
+                break
+            late = clock.wait_tick(tick)
+            if planned.any:
+                planned.begin(tick, by_id, replace)
+            if tick < start:  # a fresh process at the rejoin barrier: quiet, nothing consumed
+                sending, stepping = [], []
+            elif planned.any:
+                sending = [loop for loop in loops if planned.sending(loop.id)]
+                stepping = [loop for loop in loops if planned.stepping(loop.id)]
             else:
-                if now - started >= limit_ns:
-                    for agent in sorted(pending):
-                        loop = by_id[agent]
-                        loop.give_up_on(loop.waiting_for(tick), tick)
-                    break
-                if not resent and now - started >= resend_ns:
-                    # a marker lost at start-up must not cost the timeout
-                    for agent in sorted(pending):
-                        by_id[agent].send_marker(tick)
-                        by_id[agent].counters.marker_resends += 1
-                    io.send_marker(marker_bytes)
-                    resent = True
-                if stop is not None and stop.is_set():
-                    break
-                wait_s = min(SLICE_S, (limit_ns - (now - started)) / 1e9)
-            ready, markers = io.poll(wait_s)
-            touched = set(ready)
-            for agent in ready:
-                by_id[agent].pump(0.0)
-            for data in markers:
-                got = barrier.decode(data, key)
-                if got is None:
-                    rejected += 1
-                    continue
-                if got.host == host:
-                    continue
-                barrier.apply(got, by_id)
-                touched.update(pending)
-                if tick in barriers and got.tick == tick and any(
-                        m.agent in barriers[tick] for m in got.marks):
-                    # a fresh process is back: what this host sent for the tick may have
-                    # gone out before it could take it (once per such marker)
-                    for loop in sending:
-                        loop.send_marker(tick)
-                    io.send_marker(marker_bytes)
-            for agent in touched & pending:
-                if not by_id[agent].waiting_for(tick):
-                    pending.discard(agent)
-        for loop in stepping:
-            if loop.id in planned.silent:
-                loop.drop_received(tick)
-            elif tick and tick == loop.start_tick:  # a fresh agent: nothing sent before it
-                loop.drop_received(tick - 1)
-            loop.consume_and_step(tick)
-        ticks_done = tick + 1
-        if progress is not None and progress_every and ticks_done % progress_every == 0:
-            progress(ticks_done)
-    gc.callbacks.remove(pauses)
+                sending = stepping = everyone
+            for loop in loops:
+                loop.now_tick = tick
+            for loop in sending:
+                if late > plan.period_ns // 2:
+                    loop.counters.late_ticks += 1
+                loop.broadcast(tick)
+            marker_bytes = b""
+            if not realtime:
+                # a hung or silent agent (or one that crashed inside this host) passed the tick
+                # sending nothing: its host says so, and keeps the swarm within a tick of it
+                quiet = tuple(barrier.AgentMark(loop.id, False, ())
+                              for loop in loops if loop not in sending)
+                own = barrier.HostMarker(host, tick, barrier.marks_of(sending, recipients) + quiet)
+                barrier.apply(own, by_id)
+                marker_bytes = barrier.encode(own, key)
+                io.send_marker(marker_bytes)
+            deadline = clock.deadline_ns(tick)
+            started = clock.wall_ns()
+            if deadline is not None:  # a tick that started late still gives a quarter period
+                deadline = max(deadline, started + grace_ns)
+            for loop in loops:
+                loop.pump(0.0)
+            # lockstep: a stopped agent or one whose radio is off still keeps the swarm's tick
+            # (its host waits for the others as ever; its host marker covers it for them)
+            waiting = [loop for loop in loops if loop.id not in planned.crashed] if not realtime \
+                else sending
+            pending = {loop.id for loop in waiting if loop.waiting_for(tick)}
+            resent = False
+            limit_ns = rejoin_ns if tick in barriers else timeout_ns
+            while pending:
+                now = clock.wall_ns()
+                if deadline is not None:
+                    if now >= deadline:
+                        break
+                    wait_s = min(SLICE_S, (deadline - now) / 1e9)
+                else:
+                    if now - started >= limit_ns:
+                        for agent in sorted(pending):
+                            loop = by_id[agent]
+                            loop.give_up_on(loop.waiting_for(tick), tick)
+                        break
+                    if not resent and now - started >= resend_ns:
+                        # a marker lost at start-up must not cost the timeout
+                        for agent in sorted(pending):
+                            by_id[agent].send_marker(tick)
+                            by_id[agent].counters.marker_resends += 1
+                        io.send_marker(marker_bytes)
+                        resent = True
+                    if stop is not None and stop.is_set():
+                        break
+                    wait_s = min(SLICE_S, (limit_ns - (now - started)) / 1e9)
+                ready, markers = io.poll(wait_s)
+                touched = set(ready)
+                for agent in ready:
+                    by_id[agent].pump(0.0)
+                for data in markers:
+                    got = barrier.decode(data, key)
+                    if got is None:
+                        rejected += 1
+                        continue
+                    if got.host == host:
+                        continue
+                    barrier.apply(got, by_id)
+                    touched.update(pending)
+                    if tick in barriers and got.tick == tick and any(
+                            m.agent in barriers[tick] for m in got.marks):
+                        # a fresh process is back: what this host sent for the tick may have
+                        # gone out before it could take it (once per such marker)
+                        for loop in sending:
+                            loop.send_marker(tick)
+                        io.send_marker(marker_bytes)
+                for agent in touched & pending:
+                    if not by_id[agent].waiting_for(tick):
+                        pending.discard(agent)
+            for loop in stepping:
+                if loop.id in planned.silent:
+                    loop.drop_received(tick)
+                elif tick and tick == loop.start_tick:  # a fresh agent: nothing sent before it
+                    loop.drop_received(tick - 1)
+                loop.consume_and_step(tick)
+            ticks_done = tick + 1
+            if progress is not None and progress_every and ticks_done % progress_every == 0:
+                progress(ticks_done)
+    finally:
+        gc.callbacks.remove(pauses)
     for loop in loops:
         loop.counters.host_markers_rejected = rejected
     return ticks_done
