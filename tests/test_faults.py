@@ -42,6 +42,13 @@ remove = true
 """
 
 
+def _launch(scenario: Path, out: Path) -> subprocess.Popen[bytes]:
+    """``mavguard run SCENARIO`` as a child, one process per UAV (so one can be killed)."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "run", str(scenario), "--out", str(out), "--quiet",
+         "--agents-per-process", "1"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
 def _agent_pid(launcher: int, agent: int) -> int | None:
     """The PID of the launcher's child that runs ``agent`` alone (``--ids N``)."""
     for entry in os.listdir("/proc"):
@@ -68,10 +75,7 @@ def realtime_faults_run(tmp_path_factory: pytest.TempPathFactory):
     scenario = tmp / "oct-faults.toml"
     scenario.write_text(REALTIME_FAULTS)
     out = tmp / "run"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "run", str(scenario), "--out", str(out), "--quiet",
-         "--agents-per-process", "1"], cwd=ROOT, stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE, text=True)
+    proc = _launch(scenario, out)
     try:
         yield proc, out
     finally:
@@ -87,9 +91,7 @@ def test_an_unplanned_kill_leaves_the_survivors_flying(tmp_path: Path,
     scenario = tmp_path / "hex-kill.toml"
     scenario.write_text(SCENARIO)
     out = tmp_path / "run"
-    launcher = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "run", str(scenario), "--out", str(out), "--quiet",
-         "--agents-per-process", "1"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    launcher = _launch(scenario, out)
     try:
         deadline = time.monotonic() + 60
         pid = None
@@ -226,9 +228,7 @@ def test_a_log_that_cannot_be_written_does_not_stop_the_uav(tmp_path: Path) -> N
     scenario.write_text(SCENARIO.replace('name = "hex-kill"', 'name = "hex-efbig"')
                         .replace("duration_s = 12.0", "duration_s = 4.0"))
     out = tmp_path / "run"
-    launcher = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "run", str(scenario), "--out", str(out), "--quiet",
-         "--agents-per-process", "1"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    launcher = _launch(scenario, out)
     try:
         deadline = time.monotonic() + 60
         pid = None
@@ -308,7 +308,7 @@ def test_every_fault_kind_from_a_table_in_a_realtime_run(realtime_faults_run: tu
     in formation; exit 0 (every fault was planned)."""
     proc, out = realtime_faults_run
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 0, err[-2000:]
+    assert proc.returncode == 0, err[-2000:].decode(errors="replace")
     report = json.loads((out / "report.json").read_text())
     assert report["complete"], report["problems"]
     assert report["runtime"]["ticks"] == report["runtime"]["ticks_planned"]
