@@ -328,10 +328,6 @@ class AgentLoop:
         self._heard: frozenset[int] = frozenset()
 
     # -- helpers
-    @staticmethod
-    def _vec(a: Any) -> list[float]:
-        return [float(v) for v in np.asarray(a).tolist()]
-
     def _now_wall(self) -> int:
         return self.clock.wall_ns()
 

@@ -39,9 +39,6 @@ class TruthTrack:
         self._rows[self._n] = row
         self._n += 1
 
-    def __len__(self) -> int:
-        return self._n
-
     def last(self) -> list[float]:
         return [float(v) for v in self._rows[self._n - 1].tolist()]
 
