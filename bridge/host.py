@@ -184,6 +184,127 @@ class GcPauses:
                 "gc_pause_total_ms": self.total_ns / 1e6}
 
 
+class _TickWaits:
+    """How a host waits for a tick's inputs and steps its agents (:func:`run_host`, 3-4)."""
+
+    def __init__(self, io: HostIO, by_id: dict[int, AgentLoop], planned: _Faults,
+                 clock: Any, host: int, key: bytes, barriers: Mapping[int, frozenset[int]],
+                 *, rejoin_ns: int, timeout_ns: int, resend_ns: int) -> None:
+        self.io, self.by_id, self.planned, self.clock = io, by_id, planned, clock
+        self.host, self.key, self.barriers = host, key, barriers
+        self.rejoin_ns, self.timeout_ns, self.resend_ns = rejoin_ns, timeout_ns, resend_ns
+        self.rejected = 0
+        """Host markers whose HMAC (or form) was wrong."""
+
+    def step(self, loop: AgentLoop, tick: int) -> None:
+        """Consume tick ``tick`` and step one agent (a silent one loses what was sent it)."""
+        if loop.id in self.planned.silent:
+            loop.drop_received(tick)
+        elif tick and tick == loop.start_tick:  # a fresh agent: nothing sent before it
+            loop.drop_received(tick - 1)
+        loop.consume_and_step(tick)
+
+    def take(self, ready: Sequence[int], markers: list[bytes], pending: set[int], tick: int,
+             sending: Sequence[AgentLoop], marker_bytes: bytes) -> None:
+        """Pump the agents with something to read, apply the other hosts' markers, and drop
+        from ``pending`` the agents that no longer wait for anything."""
+        by_id = self.by_id
+        touched = set(ready)
+        for agent in ready:
+            by_id[agent].pump(0.0)
+        rejoining = self.barriers.get(tick)
+        for data in markers:
+            got = barrier.decode(data, self.key)
+            if got is None:
+                self.rejected += 1
+                continue
+            if got.host == self.host:
+                continue
+            barrier.apply(got, by_id)
+            touched.update(pending)
+            if rejoining and got.tick == tick and any(m.agent in rejoining for m in got.marks):
+                # a fresh process is back: what this host sent for the tick may have gone out
+                # before it could take it (once per such marker)
+                for loop in sending:
+                    loop.send_marker(tick)
+                self.io.send_marker(marker_bytes)
+        for agent in touched & pending:
+            if not by_id[agent].waiting_for(tick):
+                pending.discard(agent)
+
+    def lockstep(self, tick: int, loops: Sequence[AgentLoop], sending: Sequence[AgentLoop],
+                 started: int, marker_bytes: bytes, stop: StopFlag | None) -> None:
+        """Wait until no live agent of this host waits for anything of ``tick`` (or give
+        up on the senders after the lockstep timeout, as one agent per process does)."""
+        by_id, clock = self.by_id, self.clock
+        # a stopped agent or one whose radio is off still keeps the swarm's tick (its host
+        # waits for the others as ever; its host marker covers it for them)
+        pending = {loop.id for loop in loops
+                   if loop.id not in self.planned.crashed and loop.waiting_for(tick)}
+        resent = False
+        limit_ns = self.rejoin_ns if tick in self.barriers else self.timeout_ns
+        while pending:
+            now = clock.wall_ns()
+            if now - started >= limit_ns:
+                for agent in sorted(pending):
+                    loop = by_id[agent]
+                    loop.give_up_on(loop.waiting_for(tick), tick)
+                return
+            if not resent and now - started >= self.resend_ns:
+                # a marker lost at start-up must not cost the timeout
+                for agent in sorted(pending):
+                    by_id[agent].send_marker(tick)
+                    by_id[agent].counters.marker_resends += 1
+                self.io.send_marker(marker_bytes)
+                resent = True
+            if stop is not None and stop.is_set():
+                return
+            ready, markers = self.io.poll(min(SLICE_S, (limit_ns - (now - started)) / 1e9))
+            self.take(ready, markers, pending, tick, sending, marker_bytes)
+
+    def consume_realtime(self, tick: int, sending: Sequence[AgentLoop],
+                         stepping: Sequence[AgentLoop], deadline: int) -> None:
+        """Step every agent as soon as its neighbours' frames of ``tick`` are in, the others
+        at ``deadline`` with what they have.
+
+        An agent whose inputs are complete does not wait for the slowest input of its host:
+        the host steps it while the frames of the others are still on their way (and looks
+        for them between two steps), so its CPU goes into the wait instead of after it."""
+        silent = self.planned.silent
+        pending = {loop.id for loop in sending if loop.waiting_for(tick)}
+        # a silent agent (radio off) steps last: what is sent to it for the tick is lost
+        todo = [loop for loop in stepping if loop.id not in silent]
+        self._consume_when_in(tick, todo, pending, sending, deadline)
+        for loop in stepping:
+            if loop.id in silent:
+                self.step(loop, tick)
+
+    def _consume_when_in(self, tick: int, todo: list[AgentLoop], pending: set[int],
+                         sending: Sequence[AgentLoop], deadline: int) -> None:
+        io, clock = self.io, self.clock
+        while todo:
+            if any(loop.id not in pending for loop in todo):
+                later = []
+                for loop in todo:
+                    if loop.id in pending:
+                        later.append(loop)
+                        continue
+                    self.step(loop, tick)
+                    if pending:  # what came in meanwhile
+                        ready, markers = io.poll(0.0)
+                        if ready or markers:
+                            self.take(ready, markers, pending, tick, sending, b"")
+                todo = later
+                continue
+            now = clock.wall_ns()
+            if now >= deadline:
+                for loop in todo:
+                    self.step(loop, tick)
+                return
+            ready, markers = io.poll(min(SLICE_S, (deadline - now) / 1e9))
+            self.take(ready, markers, pending, tick, sending, b"")
+
+
 def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
              key: bytes = b"", recipients: Mapping[int, tuple[int, ...]] | None = None,
              faults: Sequence[FaultSpec] = (),
@@ -240,7 +361,8 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
         loop.switches_at_start = (usage.ru_nvcsw, usage.ru_nivcsw)
         loop.hosted = len(loops)
     everyone = list(loops)
-    rejected = 0
+    waits = _TickWaits(io, by_id, planned, clock, host, key, barriers,
+                       rejoin_ns=rejoin_ns, timeout_ns=timeout_ns, resend_ns=resend_ns)
     ticks_done = 0
     pauses = GcPauses()
     for loop in loops:
@@ -284,69 +406,18 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
                 deadline = max(deadline, started + grace_ns)
             for loop in loops:
                 loop.pump(0.0)
-            # lockstep: a stopped agent or one whose radio is off still keeps the swarm's tick
-            # (its host waits for the others as ever; its host marker covers it for them)
-            waiting = [loop for loop in loops if loop.id not in planned.crashed] if not realtime \
-                else sending
-            pending = {loop.id for loop in waiting if loop.waiting_for(tick)}
-            resent = False
-            limit_ns = rejoin_ns if tick in barriers else timeout_ns
-            while pending:
-                now = clock.wall_ns()
-                if deadline is not None:
-                    if now >= deadline:
-                        break
-                    wait_s = min(SLICE_S, (deadline - now) / 1e9)
-                else:
-                    if now - started >= limit_ns:
-                        for agent in sorted(pending):
-                            loop = by_id[agent]
-                            loop.give_up_on(loop.waiting_for(tick), tick)
-                        break
-                    if not resent and now - started >= resend_ns:
-                        # a marker lost at start-up must not cost the timeout
-                        for agent in sorted(pending):
-                            by_id[agent].send_marker(tick)
-                            by_id[agent].counters.marker_resends += 1
-                        io.send_marker(marker_bytes)
-                        resent = True
-                    if stop is not None and stop.is_set():
-                        break
-                    wait_s = min(SLICE_S, (limit_ns - (now - started)) / 1e9)
-                ready, markers = io.poll(wait_s)
-                touched = set(ready)
-                for agent in ready:
-                    by_id[agent].pump(0.0)
-                for data in markers:
-                    got = barrier.decode(data, key)
-                    if got is None:
-                        rejected += 1
-                        continue
-                    if got.host == host:
-                        continue
-                    barrier.apply(got, by_id)
-                    touched.update(pending)
-                    if tick in barriers and got.tick == tick and any(
-                            m.agent in barriers[tick] for m in got.marks):
-                        # a fresh process is back: what this host sent for the tick may have
-                        # gone out before it could take it (once per such marker)
-                        for loop in sending:
-                            loop.send_marker(tick)
-                        io.send_marker(marker_bytes)
-                for agent in touched & pending:
-                    if not by_id[agent].waiting_for(tick):
-                        pending.discard(agent)
-            for loop in stepping:
-                if loop.id in planned.silent:
-                    loop.drop_received(tick)
-                elif tick and tick == loop.start_tick:  # a fresh agent: nothing sent before it
-                    loop.drop_received(tick - 1)
-                loop.consume_and_step(tick)
+            if realtime:
+                assert deadline is not None
+                waits.consume_realtime(tick, sending, stepping, deadline)
+            else:
+                waits.lockstep(tick, loops, sending, started, marker_bytes, stop)
+                for loop in stepping:
+                    waits.step(loop, tick)
             ticks_done = tick + 1
             if progress is not None and progress_every and ticks_done % progress_every == 0:
                 progress(ticks_done)
     finally:
         gc.callbacks.remove(pauses)
     for loop in loops:
-        loop.counters.host_markers_rejected = rejected
+        loop.counters.host_markers_rejected = waits.rejected
     return ticks_done
