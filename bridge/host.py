@@ -12,10 +12,11 @@ Per tick ``k`` (:func:`run_host`):
 1. every agent broadcasts (in id order);
 2. lockstep: the host marks its own agents' progress in the others' barriers and sends
    its host marker to the other hosts;
-3. it waits, on every agent endpoint and the host channel at once (:class:`HostIO`), until
-   no agent waits for anything (lockstep: every live agent of the swarm; realtime: the
-   agents' neighbours, or the consume deadline);
-4. every agent consumes tick ``k`` and steps.
+3. it waits, on every agent endpoint and the host channel at once (:class:`HostIO`);
+4. lockstep: once no agent waits for anything (every live agent of the swarm), every agent
+   consumes tick ``k`` and steps; realtime: each agent consumes and steps as soon as its
+   neighbours' frames of ``k`` are in, the others at the consume deadline with what they
+   have (:class:`_TickWaits`).
 
 Lockstep timeouts and marker re-sends are those of one agent per process (each agent gives
 up on the senders it still waits for after ``lockstep_timeout_s``), so results do not
