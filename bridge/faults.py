@@ -63,7 +63,9 @@ A run with faults is deterministic and every packing gives the same run
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import os
+import signal
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -180,3 +182,65 @@ def rejoin_barriers(faults: Sequence[FaultSpec], rate_hz: float) -> dict[int, fr
         if f.kind == "restart":
             out.setdefault(f.end_tick(rate_hz) - 1, set()).add(f.agent)
     return {tick: frozenset(agents) for tick, agents in out.items()}
+
+
+class HostFaults:
+    """The planned faults of a host's agents by tick, as the host carries them out
+    (:func:`bridge.host.run_host`, :func:`bridge.inprocess.run_swarm_inprocess`); the
+    loops are :class:`bridge.runtime.AgentLoop`."""
+
+    def __init__(self, faults: Sequence[FaultSpec], rate_hz: float) -> None:
+        self.starts: dict[int, list[FaultSpec]] = {}
+        self.rejoins: dict[int, list[int]] = {}  # rejoin tick -> agents restarted then
+        for f in faults:
+            self.starts.setdefault(f.at_tick(rate_hz), []).append(f)
+            if f.kind == "restart":
+                self.rejoins.setdefault(f.end_tick(rate_hz), []).append(f.agent)
+        self.rate_hz = rate_hz
+        self.hung: dict[int, int] = {}  # agent -> first tick after the hang
+        self.silent: dict[int, int] = {}  # agent -> first tick after the silence
+        self.crashed: set[int] = set()
+
+    @property
+    def any(self) -> bool:
+        """Whether any fault is planned for these agents at all."""
+        return bool(self.starts)
+
+    def begin(self, tick: int, by_id: dict[int, Any],
+              restart: Callable[[Any, int], Any] | None = None) -> None:
+        """Faults that start or end at ``tick``: crashes, hangs (then the catch-up),
+        restarts (a hosted agent's fresh loop from ``restart(old, rejoin tick)`` takes its
+        place in ``by_id`` a tick before it takes part, to pump what the others send it
+        for its first tick, as a fresh process does once it said it is back)."""
+        if restart is not None:
+            for agent in self.rejoins.get(tick, ()):
+                self.crashed.discard(agent)
+        for agent, end in list(self.silent.items()):
+            if tick >= end:
+                del self.silent[agent]
+        for agent, end in list(self.hung.items()):
+            if tick >= end:  # the stopped agent runs the ticks it missed, one by one
+                del self.hung[agent]
+                loop = by_id[agent]
+                for missed in range(loop.ticks_done, tick):
+                    loop.consume_and_step(missed)
+        for f in self.starts.get(tick, ()):
+            if f.kind in ("crash", "restart"):
+                if len(by_id) == 1:  # a process of its own dies as a process does
+                    os.kill(os.getpid(), signal.SIGKILL)
+                self.crashed.add(f.agent)
+                by_id[f.agent].crashed_tick = tick
+            elif f.kind == "hang":
+                self.hung[f.agent] = f.end_tick(self.rate_hz)
+            else:
+                self.silent[f.agent] = f.end_tick(self.rate_hz)
+        if restart is not None:
+            for agent in self.rejoins.get(tick + 1, ()):
+                if agent in self.crashed:
+                    by_id[agent] = restart(by_id[agent], tick + 1)
+
+    def sending(self, agent: int) -> bool:
+        return agent not in self.crashed and agent not in self.hung and agent not in self.silent
+
+    def stepping(self, agent: int) -> bool:
+        return agent not in self.crashed and agent not in self.hung

@@ -26,16 +26,20 @@ depend on the packing.
 from __future__ import annotations
 
 import gc
-import os
 import resource
 import select
-import signal
 import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Protocol
 
 from bridge import barrier
-from bridge.faults import REJOIN_TIMEOUT_S, FaultSpec, rejoin_barriers, sending_gaps
+from bridge.faults import (
+    REJOIN_TIMEOUT_S,
+    FaultSpec,
+    HostFaults,
+    rejoin_barriers,
+    sending_gaps,
+)
 from bridge.runtime import AgentLoop, StopFlag
 
 SLICE_S = 0.05
@@ -100,66 +104,6 @@ class UdpHostIO:
         self.channel.close()
 
 
-class _Faults:
-    """The planned faults of the hosted agents (:mod:`bridge.faults`) by tick."""
-
-    def __init__(self, faults: Sequence[FaultSpec], rate_hz: float) -> None:
-        self.starts: dict[int, list[FaultSpec]] = {}
-        self.rejoins: dict[int, list[int]] = {}  # rejoin tick -> agents restarted then
-        for f in faults:
-            self.starts.setdefault(f.at_tick(rate_hz), []).append(f)
-            if f.kind == "restart":
-                self.rejoins.setdefault(f.end_tick(rate_hz), []).append(f.agent)
-        self.rate_hz = rate_hz
-        self.hung: dict[int, int] = {}  # agent -> first tick after the hang
-        self.silent: dict[int, int] = {}  # agent -> first tick after the silence
-        self.crashed: set[int] = set()
-
-    @property
-    def any(self) -> bool:
-        """Whether any fault is planned for these agents at all."""
-        return bool(self.starts)
-
-    def begin(self, tick: int, by_id: dict[int, AgentLoop],
-              restart: Callable[[AgentLoop, int], AgentLoop] | None = None) -> None:
-        """Faults that start or end at ``tick``: crashes, hangs (then the catch-up),
-        restarts (a hosted agent's fresh loop from ``restart(old, rejoin tick)`` takes its
-        place in ``by_id`` a tick before it takes part, to pump what the others send it
-        for its first tick, as a fresh process does once it said it is back)."""
-        if restart is not None:
-            for agent in self.rejoins.get(tick, ()):
-                self.crashed.discard(agent)
-        for agent, end in list(self.silent.items()):
-            if tick >= end:
-                del self.silent[agent]
-        for agent, end in list(self.hung.items()):
-            if tick >= end:  # the stopped agent runs the ticks it missed, one by one
-                del self.hung[agent]
-                loop = by_id[agent]
-                for missed in range(loop.ticks_done, tick):
-                    loop.consume_and_step(missed)
-        for f in self.starts.get(tick, ()):
-            if f.kind in ("crash", "restart"):
-                if len(by_id) == 1:  # a process of its own dies as a process does
-                    os.kill(os.getpid(), signal.SIGKILL)
-                self.crashed.add(f.agent)
-                by_id[f.agent].crashed_tick = tick
-            elif f.kind == "hang":
-                self.hung[f.agent] = f.end_tick(self.rate_hz)
-            else:
-                self.silent[f.agent] = f.end_tick(self.rate_hz)
-        if restart is not None:
-            for agent in self.rejoins.get(tick + 1, ()):
-                if agent in self.crashed:
-                    by_id[agent] = restart(by_id[agent], tick + 1)
-
-    def sending(self, agent: int) -> bool:
-        return agent not in self.crashed and agent not in self.hung and agent not in self.silent
-
-    def stepping(self, agent: int) -> bool:
-        return agent not in self.crashed and agent not in self.hung
-
-
 class GcPauses:
     """The garbage collector's passes in a host's run: how many, the longest, the total
     (a pass stops every hosted agent: the first suspect of a latency outlier)."""
@@ -188,7 +132,7 @@ class GcPauses:
 class _TickWaits:
     """How a host waits for a tick's inputs and steps its agents (:func:`run_host`, 3-4)."""
 
-    def __init__(self, io: HostIO, by_id: dict[int, AgentLoop], planned: _Faults,
+    def __init__(self, io: HostIO, by_id: dict[int, AgentLoop], planned: HostFaults,
                  clock: Any, host: int, key: bytes, barriers: Mapping[int, frozenset[int]],
                  *, rejoin_ns: int, timeout_ns: int, resend_ns: int) -> None:
         self.io, self.by_id, self.planned, self.clock = io, by_id, planned, clock
@@ -332,7 +276,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     clock = loops[0].clock
     realtime = clock.realtime
     by_id = {loop.id: loop for loop in loops}
-    planned = _Faults([f for f in faults if f.agent in by_id], plan.rate_hz)
+    planned = HostFaults([f for f in faults if f.agent in by_id], plan.rate_hz)
     barriers: dict[int, frozenset[int]] = {}
     if faults and not realtime:
         gaps = sending_gaps(faults, plan.rate_hz, plan.ticks)

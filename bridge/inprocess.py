@@ -2,7 +2,9 @@
 
 :func:`run_swarm_inprocess` runs the same :class:`bridge.runtime.AgentLoop` as the agent
 processes (sparse fan-out, host marks), round robin; tests, the battery and the golden
-checks use it. ``late`` emulates realtime deadline misses deterministically.
+checks use it. ``late`` emulates realtime deadline misses deterministically. The
+scenario's ``[[fault]]`` tables are carried out as a host of all the agents does
+(:class:`bridge.faults.HostFaults`): the same flight as ``mavguard run`` in lockstep.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from typing import Any
 
 from bridge import barrier
 from bridge.clock import LockstepClock
+from bridge.faults import HostFaults, sending_gaps
 from bridge.runtime import AgentAttacks, AgentLoop, AgentPlan
 
 
@@ -54,33 +57,72 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
         metadata = capture_metadata(scenario.name, _toml_text(scenario),
                                     {"monitor_lag": str(monitor_lag or 0)})
     try:
-        for agent_id in scenario.swarm.ids:
+        by_recorder: dict[int, Any] = {}
+
+        def build(agent_id: int, endpoint: Any, start_tick: int = 0) -> AgentLoop:
             rec = None
             if log_dir is not None:
-                rec = Recorder(log_dir / f"uav-{agent_id}.mcap", metadata=metadata)
+                name = (f"uav-{agent_id}.mcap" if not start_tick
+                        else f"uav-{agent_id}.rejoined-{start_tick}.mcap")
+                rec = by_recorder[agent_id] = Recorder(log_dir / name, metadata=metadata)
                 recorders.append(rec)
-            endpoint = bus.endpoint(agent_id)
-            loops.append(AgentLoop(AgentPlan.from_scenario(scenario, agent_id),
-                                   transport=endpoint,
-                                   clock=LockstepClock(period_ns),
-                                   attacks=attacks(agent_id) if attacks else None,
-                                   recorder=rec, monitor_lag=monitor_lag,
-                                   audience=_memory_audience(endpoint)))
+            return AgentLoop(AgentPlan.from_scenario(scenario, agent_id), transport=endpoint,
+                             clock=LockstepClock(period_ns),
+                             attacks=attacks(agent_id) if attacks else None,
+                             recorder=rec, monitor_lag=monitor_lag,
+                             audience=_memory_audience(endpoint), start_tick=start_tick)
+
+        for agent_id in scenario.swarm.ids:
+            loops.append(build(agent_id, bus.endpoint(agent_id)))
         held_back: dict[tuple[int, int], list[Any]] = {}
         by_id = {loop.id: loop for loop in loops}
-        for tick in range(scenario.ticks):
+        faults = tuple(getattr(scenario, "faults", ()))
+        planned = HostFaults(faults, scenario.rate_hz)
+        if faults:
+            gaps = sending_gaps(faults, scenario.rate_hz, scenario.ticks)
             for loop in loops:
+                loop.barrier.gaps = {a: g for a, g in gaps.items() if a != loop.id}
+
+        def restart(old: AgentLoop, tick: int) -> AgentLoop:
+            """A ``restart`` fault: the agent's first log finished, a fresh loop from
+            ``tick`` on the same endpoint (as in a host of several agents)."""
+            rec = by_recorder.pop(old.id, None)
+            if rec is not None:
+                rec.close()
+            fresh = build(old.id, old.transport, tick)
+            fresh.barrier.gaps = old.barrier.gaps
+            loops[loops.index(old)] = fresh
+            return fresh
+
+        for tick in range(scenario.ticks):
+            if planned.any:
+                planned.begin(tick, by_id, restart)
+                sending = [loop for loop in loops if planned.sending(loop.id)]
+                stepping = [loop for loop in loops if planned.stepping(loop.id)]
+            else:
+                sending = stepping = loops
+            for loop in sending:
                 loop.broadcast(tick)
             # one host: its marker reaches only its own agents (the sparse fan-out of the
-            # agent processes: neighbours get every frame, the others swarm-wide ones)
-            barrier.apply(barrier.HostMarker(0, tick, barrier.marks_of(loops)), by_id)
-            for loop in loops:
+            # agent processes: neighbours get every frame, the others swarm-wide ones); it
+            # covers the agents that sent nothing (hung, silent, crashed), as a host's does
+            quiet = tuple(barrier.AgentMark(loop.id, False, ())
+                          for loop in loops if loop not in sending)
+            barrier.apply(barrier.HostMarker(0, tick, barrier.marks_of(sending) + quiet),
+                          by_id)
+            for loop in loops:  # a hung agent's backlog too (it catches up on it)
+                loop.now_tick = tick
                 loop.pump(0.0)
+            for loop in stepping:
                 if late is not None:
                     _delay_frames(loop, tick, late, held_back)
                 waiting = loop.waiting_for(tick)
                 if waiting:
                     loop.give_up_on(waiting, tick)
+                if loop.id in planned.silent:
+                    loop.drop_received(tick)
+                elif tick and tick == loop.start_tick:  # a fresh agent: nothing sent before
+                    loop.drop_received(tick - 1)
                 loop.consume_and_step(tick)
         return {loop.id: loop.summary() for loop in loops}
     finally:
