@@ -5,11 +5,35 @@ All frozen dataclasses; ticks are integer control ticks (``t_s = tick / rate_hz`
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
 
-OUTCOMES = ("warming", "none", "isolated", "outside", "ambiguous")
+
+class Outcome(enum.StrEnum):
+    """The threshold-logic outcome of one agent's monitor for one tick (paper §III.B.1).
+
+    The entries of the dialect's ``MAVGUARD_OUTCOME`` enum, by name (``bridge.codec`` maps
+    each to its wire value; ``tests/test_bridge_codec.py`` keeps the two equal). A
+    :class:`enum.StrEnum`: a member is the word itself (``Outcome.NONE == "none"``, in JSON
+    and in text), compared and hashed as a ``str``.
+    """
+
+    WARMING = "warming"
+    """The monitor is warming up (after start, a graph change or a filter restart): no
+    decision."""
+    NONE = "none"
+    """Every residual below its threshold."""
+    ISOLATED = "isolated"
+    """Exactly one suspect (the candidate) below its threshold, every other above."""
+    OUTSIDE = "outside"
+    """Every residual above its threshold: the anomaly is outside the neighbourhood or at
+    the observer itself."""
+    AMBIGUOUS = "ambiguous"
+    """Any other pattern."""
+
+
 DECISION_CLASSES = ("node", "comm")
-ALARM_KINDS = ("outside", "ambiguous")
+ALARM_KINDS = (Outcome.OUTSIDE, Outcome.AMBIGUOUS)
 
 
 @dataclass(frozen=True)
@@ -25,13 +49,13 @@ class Residual:
 class Report:
     """What an agent puts on the wire each tick about its own previous-tick monitor.
 
-    ``outcome`` is the raw threshold-logic outcome (one of :data:`OUTCOMES`), ``candidate``
-    the raw isolation suspect or 0.
+    ``outcome`` is the raw threshold-logic outcome, ``candidate`` the raw isolation suspect
+    or 0.
     """
 
     sender: int
     tick: int
-    outcome: str
+    outcome: Outcome
     candidate: int
     ready: bool = False
     residuals: tuple[Residual, ...] = ()
@@ -49,11 +73,11 @@ class Decision:
 
 @dataclass(frozen=True)
 class Alarm:
-    """A detection without an isolated suspect; ``kind`` in ``{"outside", "ambiguous"}``."""
+    """A detection without an isolated suspect; ``kind`` one of :data:`ALARM_KINDS`."""
 
     observer: int
     tick: int
-    kind: str
+    kind: Outcome
 
 
 @dataclass(frozen=True)
@@ -94,7 +118,7 @@ class SupervisorOutput:
     tick: int
     ready: bool
     residuals: tuple[Residual, ...]
-    outcome: str
+    outcome: Outcome
     candidate: int
     report: Report
     decision: Decision | None = None
@@ -117,7 +141,7 @@ def new_residual(suspect: int, statistic: float, threshold: float) -> Residual:
     return o
 
 
-def new_report(sender: int, tick: int, outcome: str, candidate: int, ready: bool,
+def new_report(sender: int, tick: int, outcome: Outcome, candidate: int, ready: bool,
                residuals: tuple[Residual, ...]) -> Report:
     """``Report(...)`` built like :func:`new_residual` (no validation: the caller's
     fields come from a checked source)."""

@@ -21,7 +21,11 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.events import Alarm, Decision, Report
+from agents.events import Alarm, Decision, Outcome, Report
+
+WARMING, NONE, ISOLATED, OUTSIDE, AMBIGUOUS = (
+    Outcome.WARMING, Outcome.NONE, Outcome.ISOLATED, Outcome.OUTSIDE, Outcome.AMBIGUOUS
+)
 
 
 def classify(
@@ -29,7 +33,7 @@ def classify(
     stats: NDArray[np.float64],
     thresholds: NDArray[np.float64],
     warm: NDArray[np.bool_] | None = None,
-) -> tuple[str, int] | None:
+) -> tuple[Outcome, int] | None:
     """Raw paper logic.
 
     ``stats`` is NaN for a filter not tested this tick. A statistic above its threshold is
@@ -66,14 +70,14 @@ def classify(
             if not s >= t:  # NaN: not tested
                 unknown = True
     if all_low:
-        return ("none", 0)
+        return (NONE, 0)
     if unknown:
         return None
     if n_below == 0:
-        return ("outside", 0)
+        return (OUTSIDE, 0)
     if len(suspects) >= 2 and n_below == 1:
-        return ("isolated", int(suspects[first_below]))
-    return ("ambiguous", 0)
+        return (ISOLATED, int(suspects[first_below]))
+    return (AMBIGUOUS, 0)
 
 
 def corroborated(candidate: int, reports: Mapping[int, Report]) -> bool:
@@ -85,7 +89,10 @@ def corroborated(candidate: int, reports: Mapping[int, Report]) -> bool:
     that merely relays an effect from further away reports ``isolated`` (the real culprit),
     ``none`` (the effect is below its thresholds) or a disturbance flag."""
     rep = reports.get(candidate)
-    return rep is not None and rep.outcome in ("outside", "ambiguous") and rep.candidate == 0
+    return rep is not None and rep.outcome in _DETECTED and rep.candidate == 0
+
+
+_DETECTED = (OUTSIDE, AMBIGUOUS)
 
 
 class Isolator:
@@ -97,29 +104,30 @@ class Isolator:
         self.reset()
 
     def reset(self) -> None:
-        self.current: tuple[str, int] = ("warming", 0)
+        self.current: tuple[Outcome, int] = (WARMING, 0)
         self.length = 0
         self.start_tick = -1
         self.recorded = False
 
     def update(
-        self, tick: int, outcome: str, candidate: int, cls: str = "node", confirmed: bool = True
+        self, tick: int, outcome: Outcome, candidate: int, cls: str = "node",
+        confirmed: bool = True,
     ) -> Decision | Alarm | None:
         """Feed the effective outcome of a tested tick; returns the episode's record once.
 
         ``confirmed=False`` (an isolation still waiting for corroboration) counts towards the
         persistence of the episode but records nothing yet."""
-        key = (outcome, candidate if outcome == "isolated" else 0)
+        key = (outcome, candidate if outcome == ISOLATED else 0)
         if key == self.current:
             self.length += 1
         else:
             self.current, self.length, self.start_tick, self.recorded = key, 1, tick, False
         if self.recorded or self.length < self.persistence or not confirmed:
             return None
-        if outcome == "isolated":
+        if outcome == ISOLATED:
             self.recorded = True
             return Decision(self.observer, candidate, tick, cls)
-        if outcome in ("outside", "ambiguous"):
+        if outcome in _DETECTED:
             self.recorded = True
             return Alarm(self.observer, tick, outcome)
         return None

@@ -29,10 +29,13 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
+from agents.events import Outcome
+
 ANOMALY_MEMORY_S = 1.0
 """How long an anomaly period outlives its last non-"none" outcome (seconds)."""
 
-_QUIET = ("none", "warming")
+WARMING, ISOLATED, AMBIGUOUS = Outcome.WARMING, Outcome.ISOLATED, Outcome.AMBIGUOUS
+_QUIET = (Outcome.NONE, WARMING)
 
 
 @dataclass
@@ -61,7 +64,7 @@ class Onset:
     def update(
         self,
         tick: int,
-        outcome: str,
+        outcome: Outcome,
         names_other: bool = False,
         flag: bool = False,
         candidate: int = 0,
@@ -70,7 +73,7 @@ class Onset:
         outcome isolates ``candidate``, an agent other than the one that reports it;
         ``flag``: the outcome is a disturbance flag (held data), not a detection."""
         if outcome in _QUIET:
-            self.quiet(tick, outcome == "warming")
+            self.quiet(tick, outcome == WARMING)
             return
         if self.start is None:
             self.start = tick
@@ -114,11 +117,13 @@ class OnsetTracker:
     def quiet_ticks(self) -> int:
         return self._quiet
 
-    def observe_own(self, tick: int, outcome: str) -> None:
+    def observe_own(self, tick: int, outcome: Outcome) -> None:
         """The observer's raw outcome of ``tick`` (before any rule changed it)."""
         self.own.update(tick, outcome)
 
-    def observe_report(self, sender: int, tick: int, outcome: str, candidate: int = 0) -> None:
+    def observe_report(
+        self, sender: int, tick: int, outcome: Outcome, candidate: int = 0
+    ) -> None:
         """A neighbour's report of its tick ``tick``; a repeated or older report, or one of a
         tick before :attr:`since`, is ignored."""
         last = self._last_tick
@@ -129,13 +134,13 @@ class OnsetTracker:
         if onset is None:
             onset = self.reported[sender] = Onset(self._quiet)
         if outcome in _QUIET:  # the common case
-            onset.quiet(tick, outcome == "warming")
+            onset.quiet(tick, outcome == WARMING)
             return
-        names_other = outcome == "isolated" and candidate not in (0, sender)
+        names_other = outcome == ISOLATED and candidate not in (0, sender)
         # flags: "isolated" naming the sender itself (it controlled on held data) and
         # "ambiguous" with a source (a relayed flag); a raw "ambiguous" has no candidate
-        flag = (outcome == "isolated" and candidate == sender) or (
-            outcome == "ambiguous" and candidate != 0
+        flag = (outcome == ISOLATED and candidate == sender) or (
+            outcome == AMBIGUOUS and candidate != 0
         )
         onset.update(tick, outcome, names_other, flag, candidate)
 

@@ -20,6 +20,7 @@ from agents.events import (
     Alarm,
     Decision,
     GraphChange,
+    Outcome,
     RemovalRefused,
     Report,
     SupervisorOutput,
@@ -60,7 +61,11 @@ episode's start still marks it as a communication attack (the onset of a bias)."
 
 _new = object.__new__
 _set = object.__setattr__
-_NONE = ("none", 0)
+WARMING, NONE, ISOLATED, OUTSIDE, AMBIGUOUS = (
+    Outcome.WARMING, Outcome.NONE, Outcome.ISOLATED, Outcome.OUTSIDE, Outcome.AMBIGUOUS
+)
+"""The outcomes, bound as module names for the per-tick code."""
+_NONE = (NONE, 0)
 
 
 _require_stable = functools.lru_cache(maxsize=16)(require_stable)
@@ -134,7 +139,7 @@ class Supervisor:
         self._source_until = -(10**9)
         self._pending = 0
         self._last_disturbance = -(10**9)
-        self._last_raw: tuple[str, int] = ("none", 0)
+        self._last_raw: tuple[Outcome, int] = _NONE
         self._relay = (0, -(10**9))
         self._last_relay: dict[int, int] = {}
         self._flag_seen: dict[int, int] = {}
@@ -180,7 +185,7 @@ class Supervisor:
         graph = self.graph if graph is None else graph
         previous = self.bank
         self.ready = False
-        self._last_raw = ("none", 0)
+        self._last_raw = _NONE
         # a wave crosses the graph and its echoes die out within about twice the diameter
         self._distance = _distances(graph)
         self._relay_guard = 2 * max(self._distance.values(), default=0) + FLAG_HOLD_TICKS
@@ -296,7 +301,7 @@ class Supervisor:
         return tick - self._last_disturbance <= RESTART_MEMORY_S * self.rate_hz
 
     def _record(
-        self, tick: int, outcome: str, candidate: int, cls: str, confirmed: bool = True
+        self, tick: int, outcome: Outcome, candidate: int, cls: str, confirmed: bool = True
     ) -> tuple[Decision | None, Alarm | None, Accusation | None]:
         """Persistence / episode bookkeeping; the accusation for a new confirmed suspect."""
         record = self.isolator.update(tick, outcome, candidate, cls, confirmed)
@@ -315,15 +320,19 @@ class Supervisor:
         return None, None, None
 
     def _judge(
-        self, tick: int, raw: tuple[str, int], tested: bool, neighbour_reports: Mapping[int, Report]
-    ) -> tuple[str, Decision | None, Alarm | None, Accusation | None]:
+        self,
+        tick: int,
+        raw: tuple[Outcome, int],
+        tested: bool,
+        neighbour_reports: Mapping[int, Report],
+    ) -> tuple[Outcome, Decision | None, Alarm | None, Accusation | None]:
         """The effective outcome of a ready tick with the raw outcome ``raw`` (``tested``:
         from this tick's residuals, else held from an earlier tick), after the
         suspect-consistency rules, and the records of the persistence rule."""
         onsets = self.onsets
         outcome = raw[0]
         onsets.own.update(tick, outcome)  # = onsets.observe_own
-        if outcome != "isolated":
+        if outcome != ISOLATED:
             self._pending = 0
             if not tested:
                 return outcome, None, None, None
@@ -347,7 +356,7 @@ class Supervisor:
         ):
             # k names another culprit or controlled on held data: the disturbance
             # comes from beyond k
-            outcome = "outside"
+            outcome = OUTSIDE
             self._pending = 0
         elif (
             self._restarted_recently(tick) or k_rep is None or k_rep.tick < tick - 1
@@ -357,7 +366,7 @@ class Supervisor:
             # may predate the anomaly k saw), not only after restarts
             self._pending += 1
             if self._pending > CORROBORATION_WAIT_TICKS:
-                outcome = "outside"
+                outcome = OUTSIDE
             else:
                 confirmed = False
         else:
@@ -413,7 +422,7 @@ class Supervisor:
         me = self.agent_id
         bank = self.bank
         if bank is None:
-            rep = Report(me, tick, "none" if self.is_removed else "warming", 0, False, ())
+            rep = Report(me, tick, NONE if self.is_removed else WARMING, 0, False, ())
             return SupervisorOutput(
                 tick,
                 False,
@@ -469,10 +478,10 @@ class Supervisor:
             onsets.observe_report(k, nrep.tick, nrep.outcome, cand)
             if cand == 0:
                 continue
-            if nrep.outcome == "isolated" and cand == k:
+            if nrep.outcome == ISOLATED and cand == k:
                 waves.add(k)
                 carriers.append(k)
-            elif nrep.outcome == "ambiguous" and cand != me:
+            elif nrep.outcome == AMBIGUOUS and cand != me:
                 waves.add(cand)
                 carriers.append(k)
         if self._reinit_next:
@@ -518,20 +527,20 @@ class Supervisor:
             # state leaves the model. Its report names itself (the neighbours' consistency
             # rule then does not isolate it); an isolation of the missing neighbour (class
             # "comm": DoS, jamming, rejected frames) once it has been missing_timeout_s.
-            raw = ("isolated", me)
+            raw = (ISOLATED, me)
             self._reinit_next = True
             self._last_disturbance = tick
             self._source_until = tick + FLAG_HOLD_TICKS - 1
-            outcome = self.isolator.current[0] if self.ready else "warming"
+            outcome = self.isolator.current[0] if self.ready else WARMING
             long = [k for k in suspects
                     if (k in stale or k in held) and missing_run[k] >= self._missing_ticks]
             if self.ready and long:
-                outcome = "isolated" if len(long) == 1 else "ambiguous"
+                outcome = ISOLATED if len(long) == 1 else AMBIGUOUS
                 cand = long[0] if len(long) == 1 else 0
                 decision, alarm, accusation = self._record(tick, outcome, cand, "comm")
         elif not self.ready:
-            raw = ("warming", 0)
-            outcome = "warming"
+            raw = (WARMING, 0)
+            outcome = WARMING
         else:
             # a filter restarted less than the warm-up ago may be blind to a disturbance it
             # ascribes to its (large-prior) unmeasured states: it gives no isolation evidence;
@@ -544,10 +553,10 @@ class Supervisor:
                     )
                     break
             else:
-                got = ("none", 0)
+                got = _NONE
             raw = got if got is not None else self._last_raw  # no information: hold
             outcome = raw[0]
-            if outcome == "none":  # the common case, short: what _judge does with "none"
+            if outcome == NONE:  # the common case, short: what _judge does with "none"
                 onsets.own.quiet(tick)
                 self._pending = 0
                 if got is not None:  # Isolator.update, which never records "none"
@@ -560,14 +569,14 @@ class Supervisor:
                 outcome, decision, alarm, accusation = self._judge(
                     tick, raw, got is not None, neighbour_reports
                 )
-        if raw[0] != "warming" and not (raw[1] == me):
+        if raw[0] != WARMING and not (raw[1] == me):
             self._last_raw = raw
         if tick <= self._source_until:
-            raw = ("isolated", me)  # source flag: I controlled on held data
+            raw = (ISOLATED, me)  # source flag: I controlled on held data
         elif tick <= self._relay[1]:
-            raw = ("ambiguous", self._relay[0])  # relayed flag of that source
+            raw = (AMBIGUOUS, self._relay[0])  # relayed flag of that source
         report_candidate = raw[1]
-        if raw == ("outside", 0):
+        if raw == (OUTSIDE, 0):
             # relay evidence: a neighbour first isolated another agent, so the anomaly I see
             # everywhere does not start at me; my report names that agent, and my neighbours
             # do not isolate me (a report with a candidate names another culprit)

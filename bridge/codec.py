@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.errors import CodecError
-from agents.events import Report, new_report, new_residual
+from agents.events import Outcome, Report, new_report, new_residual
 from bridge.dialect import mavguard as dialect
 from bridge.framing import (
     CRC_LEN,
@@ -65,6 +65,7 @@ __all__ = [
     "MAX_RATE_HZ",
     "MAX_SUSPECTS",
     "OUTCOMES",
+    "OUTCOME_WIRE",
     "SIGNATURE_LEN",
     "STATUSTEXT_LEN",
     "STX",
@@ -116,8 +117,13 @@ STATUSTEXT_LEN = 50
 MAX_RATE_HZ = 1000.0
 """Highest rate at which ``time_boot_ms`` (1 ms resolution) still identifies the tick."""
 
-OUTCOMES: tuple[str, ...] = ("warming", "none", "isolated", "outside", "ambiguous")
-"""Monitor outcomes; the index is the MAVGUARD_OUTCOME enum value."""
+OUTCOME_WIRE: dict[str, int] = {
+    o: getattr(dialect, f"MAVGUARD_OUTCOME_{o.name}") for o in Outcome
+}
+"""The ``MAVGUARD_OUTCOME`` value of each :class:`agents.events.Outcome` (its entry of the
+same name)."""
+OUTCOMES: tuple[Outcome, ...] = tuple(sorted(Outcome, key=OUTCOME_WIRE.__getitem__))
+"""The outcomes by ``MAVGUARD_OUTCOME`` value (the index)."""
 ATTACK_CLASSES: tuple[str, ...] = ("unknown", "node", "comm")
 """Attack classes; the index is the MAVGUARD_ATTACK_CLASS enum value."""
 
@@ -307,7 +313,7 @@ class MonitorReport:
     """
 
     tick: int
-    outcome: str
+    outcome: Outcome
     candidate: int
     ready: bool
     residuals: tuple[tuple[int, float, float], ...]
@@ -315,7 +321,8 @@ class MonitorReport:
 
 def _monitor_fields(tick: int, outcome: str, candidate: int, ready: bool,
                     residuals: Sequence[tuple[int, float, float]]) -> tuple[Any, ...]:
-    if outcome not in OUTCOMES:
+    wire = OUTCOME_WIRE.get(outcome)
+    if wire is None:
         raise CodecError(f"outcome must be one of {OUTCOMES}, got {outcome!r}")
     if len(residuals) > MAX_SUSPECTS:
         raise CodecError(f"at most {MAX_SUSPECTS} residuals per MAVGUARD_MONITOR")
@@ -323,7 +330,7 @@ def _monitor_fields(tick: int, outcome: str, candidate: int, ready: bool,
     suspects = [_u8(s, "suspect") for s, _, _ in residuals] + [0] * pad
     stats = [_f32(x, "statistic") for _, x, _ in residuals] + [0.0] * pad
     thresholds = [_f32(x, "threshold") for _, _, x in residuals] + [0.0] * pad
-    return (_u32(tick, "tick"), OUTCOMES.index(outcome), _u8(candidate, "candidate"),
+    return (_u32(tick, "tick"), wire, _u8(candidate, "candidate"),
             1 if ready else 0, len(residuals), suspects, stats, thresholds)
 
 
@@ -334,7 +341,7 @@ def monitor_message(
     ready: bool,
     residuals: Sequence[tuple[int, float, float]] = (),
 ) -> Any:
-    """``MAVGUARD_MONITOR`` from an outcome name (see :data:`OUTCOMES`) and residuals.
+    """``MAVGUARD_MONITOR`` from an outcome (:class:`agents.events.Outcome`) and residuals.
 
     Parameters
     ----------

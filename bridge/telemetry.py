@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.events import Outcome
 from bridge.codec import dialect, ms_from_tick
 
 WGS84_A = 6_378_137.0
@@ -168,9 +169,9 @@ def system_status(*, isolating: bool, named: bool, removed: bool) -> int:
 def agent_system_status(supervisor: Any, last_output: Any | None) -> int:
     """:func:`system_status` of an ``agents.supervisor.Supervisor`` and its last
     ``SupervisorOutput`` (None: none yet): isolating when that output's outcome is
-    ``"isolated"``, named when its removal book holds an accusation against it."""
+    ``isolated``, named when its removal book holds an accusation against it."""
     me = supervisor.agent_id
-    isolating = last_output is not None and last_output.outcome == "isolated"
+    isolating = last_output is not None and last_output.outcome == Outcome.ISOLATED
     named = bool(supervisor.book.accusations.get(me))
     return system_status(isolating=isolating, named=named, removed=supervisor.is_removed)
 

@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agents.errors import CodecError
+from agents.events import Outcome
 from bridge import codec
 from bridge.link import Link
 
@@ -78,6 +79,24 @@ def test_heartbeat_is_a_generic_quadrotor() -> None:
     assert msg.type == codec.dialect.MAV_TYPE_QUADROTOR
     assert msg.autopilot == codec.dialect.MAV_AUTOPILOT_GENERIC
     assert msg.mavlink_version == 3
+
+
+def test_outcome_enum_is_the_dialects() -> None:
+    """agents.events.Outcome has exactly the MAVGUARD_OUTCOME entries, and the codec sends
+    each as its entry's value (read from the generated dialect, not from the codec)."""
+    entries = {
+        e.name.removeprefix("MAVGUARD_OUTCOME_"): value
+        for value, e in codec.dialect.enums["MAVGUARD_OUTCOME"].items()
+        if not e.name.endswith("_ENUM_END")
+    }
+    assert {o.name: codec.OUTCOME_WIRE[o] for o in Outcome} == entries
+    assert [codec.OUTCOMES[v] for v in sorted(entries.values())] == [
+        Outcome[name] for name, _ in sorted(entries.items(), key=lambda e: e[1])
+    ]
+    for o in Outcome:
+        msg = _roundtrip(codec.monitor_message(1, o, 0, True))
+        assert msg.outcome == entries[o.name]
+        assert codec.monitor_from_message(msg).outcome is o
 
 
 @settings(max_examples=100, deadline=None)

@@ -79,6 +79,15 @@ def scenario_of(name: str) -> Any:
     return scenario_from_dict(data)
 
 
+_MEMBER = re.compile(r"<Outcome\.[A-Z]+: ('[a-z]+')>")
+
+
+def _render(obj: Any) -> str:
+    """``repr(obj)`` in the record's form: an :class:`agents.events.Outcome` as its word
+    (``'none'``, the form of the records made before the enum; a member equals its word)."""
+    return _MEMBER.sub(r"\1", repr(obj))
+
+
 def _run(name: str, late_rate: float | None, keep_inputs: bool) -> dict[str, Any]:
     from agents.supervisor import Supervisor
     from bridge.inprocess import run_swarm_inprocess
@@ -94,7 +103,7 @@ def _run(name: str, late_rate: float | None, keep_inputs: bool) -> dict[str, Any
     def wrapped(self: Supervisor, *args: Any, **kwargs: Any) -> Any:
         inputs = copy.deepcopy((args, kwargs)) if keep_inputs else None
         out = original(self, *args, **kwargs)
-        steps.append((self.agent_id, inputs, repr(out)))
+        steps.append((self.agent_id, inputs, _render(out)))
         return out
 
     kwargs: dict[str, Any] = {}
@@ -111,7 +120,7 @@ def _run(name: str, late_rate: float | None, keep_inputs: bool) -> dict[str, Any
     finally:
         Supervisor.step = original  # type: ignore[method-assign]
     events = sorted(
-        repr((a, d)) for a, s in summaries.items() for key in ("decisions", "alarms")
+        _render((a, d)) for a, s in summaries.items() for key in ("decisions", "alarms")
         for d in s.get(key, [])
     )
     return {"name": name, "late": late_rate, "steps": steps, "events": events}
@@ -188,7 +197,7 @@ def check(path: str, decisions: bool = False) -> int:
             t0 = time.perf_counter()
             res = sups[agent].step(*args, **kwargs)
             spent += time.perf_counter() - t0
-            got.append(repr(res))
+            got.append(_render(res))
             want.append(out)
         total += len(got)
         same = _compare(f"{run['name']} late={run['late']}", want, got, masked)
