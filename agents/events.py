@@ -50,7 +50,15 @@ class Report:
     """What an agent puts on the wire each tick about its own previous-tick monitor.
 
     ``outcome`` is the raw threshold-logic outcome, ``candidate`` the raw isolation suspect
-    or 0.
+    or 0 (with ``OUTSIDE``: the agent a neighbour of the sender first isolated, if any).
+
+    A disturbance flag instead of a verdict, at most one of: ``held_source``, the sender
+    controlled on held data (its own dynamics left the model); ``relay_of``, the source of
+    such a flag the sender relays (0: none). A flag restarts the filters that see it, so a
+    flagged report's verdict is ``WARMING`` with candidate 0. (On the wire,
+    ``MAVGUARD_MONITOR`` has no field for a flag: ``bridge.codec`` sends ``held_source`` as
+    ``ISOLATED`` naming the sender and ``relay_of`` as ``AMBIGUOUS`` naming the source, and
+    reads them back.)
     """
 
     sender: int
@@ -59,6 +67,8 @@ class Report:
     candidate: int
     ready: bool = False
     residuals: tuple[Residual, ...] = ()
+    held_source: bool = False
+    relay_of: int = 0
 
 
 @dataclass(frozen=True)
@@ -142,10 +152,12 @@ def new_residual(suspect: int, statistic: float, threshold: float) -> Residual:
 
 
 def new_report(sender: int, tick: int, outcome: Outcome, candidate: int, ready: bool,
-               residuals: tuple[Residual, ...]) -> Report:
+               residuals: tuple[Residual, ...], held_source: bool = False,
+               relay_of: int = 0) -> Report:
     """``Report(...)`` built like :func:`new_residual` (no validation: the caller's
     fields come from a checked source)."""
     o = _new(Report)
     _set(o, "__dict__", {"sender": sender, "tick": tick, "outcome": outcome,
-                         "candidate": candidate, "ready": ready, "residuals": residuals})
+                         "candidate": candidate, "ready": ready, "residuals": residuals,
+                         "held_source": held_source, "relay_of": relay_of})
     return o

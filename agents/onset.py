@@ -34,7 +34,7 @@ from agents.events import Outcome
 ANOMALY_MEMORY_S = 1.0
 """How long an anomaly period outlives its last non-"none" outcome (seconds)."""
 
-WARMING, ISOLATED, AMBIGUOUS = Outcome.WARMING, Outcome.ISOLATED, Outcome.AMBIGUOUS
+WARMING, ISOLATED = Outcome.WARMING, Outcome.ISOLATED
 _QUIET = (Outcome.NONE, WARMING)
 
 
@@ -66,24 +66,27 @@ class Onset:
         tick: int,
         outcome: Outcome,
         names_other: bool = False,
-        flag: bool = False,
         candidate: int = 0,
     ) -> None:
         """Feed the outcome of ``tick`` (ticks must not go backwards); ``names_other``: the
-        outcome isolates ``candidate``, an agent other than the one that reports it;
-        ``flag``: the outcome is a disturbance flag (held data), not a detection."""
+        outcome isolates ``candidate``, an agent other than the one that reports it."""
         if outcome in _QUIET:
             self.quiet(tick, outcome == WARMING)
             return
+        self.disturbed(tick)
+        if names_other and self.named is None:
+            self.named = tick
+            self.first_named = candidate
+        if self.detected is None:
+            self.detected = tick
+
+    def disturbed(self, tick: int) -> None:
+        """An anomaly at ``tick`` that is not a detection: a disturbance flag (held data,
+        :class:`agents.events.Report`), which names nobody."""
         if self.start is None:
             self.start = tick
             self.censored = self.fresh
         self.fresh = False
-        if names_other and self.named is None:
-            self.named = tick
-            self.first_named = candidate
-        if not flag and self.detected is None:
-            self.detected = tick
         self.last_anomaly = tick
 
     def quiet(self, tick: int, warming: bool = False) -> None:
@@ -122,10 +125,11 @@ class OnsetTracker:
         self.own.update(tick, outcome)
 
     def observe_report(
-        self, sender: int, tick: int, outcome: Outcome, candidate: int = 0
+        self, sender: int, tick: int, outcome: Outcome, candidate: int = 0, flag: bool = False
     ) -> None:
-        """A neighbour's report of its tick ``tick``; a repeated or older report, or one of a
-        tick before :attr:`since`, is ignored."""
+        """A neighbour's report of its tick ``tick`` (``flag``: a disturbance flag instead of
+        a verdict); a repeated or older report, or one of a tick before :attr:`since`, is
+        ignored."""
         last = self._last_tick
         if tick <= last.get(sender, -1) or tick < self.since:
             return
@@ -133,16 +137,14 @@ class OnsetTracker:
         onset = self.reported.get(sender)
         if onset is None:
             onset = self.reported[sender] = Onset(self._quiet)
+        if flag:
+            onset.disturbed(tick)
+            return
         if outcome in _QUIET:  # the common case
             onset.quiet(tick, outcome == WARMING)
             return
-        names_other = outcome == ISOLATED and candidate not in (0, sender)
-        # flags: "isolated" naming the sender itself (it controlled on held data) and
-        # "ambiguous" with a source (a relayed flag); a raw "ambiguous" has no candidate
-        flag = (outcome == ISOLATED and candidate == sender) or (
-            outcome == AMBIGUOUS and candidate != 0
-        )
-        onset.update(tick, outcome, names_other, flag, candidate)
+        onset.update(tick, outcome, outcome == ISOLATED and candidate not in (0, sender),
+                     candidate)
 
     def relays(self, suspect: int) -> bool:
         """True when ``suspect`` saw its current anomaly strictly before the observer did and,

@@ -41,8 +41,8 @@ from agents.stability import require_stable
 FloatArray = NDArray[np.float64]
 
 FLAG_HOLD_TICKS = 3
-"""Ticks an agent keeps its "disturbed" flag (report candidate = own id) after it controlled
-on held data (or passed a flag on)."""
+"""Ticks an agent keeps a disturbance flag in its report (``Report.held_source`` after it
+controlled on held data, ``Report.relay_of`` after it passed a flag on)."""
 RESTART_MEMORY_S = 5.0
 """How long after a filter restart isolations need the suspect's corroborating report."""
 LATE_CORRECTION_GUARD_S = 1.0
@@ -66,6 +66,7 @@ WARMING, NONE, ISOLATED, OUTSIDE, AMBIGUOUS = (
 )
 """The outcomes, bound as module names for the per-tick code."""
 _NONE = (NONE, 0)
+_NO_VERDICT = (WARMING, 0)
 
 
 _require_stable = functools.lru_cache(maxsize=16)(require_stable)
@@ -346,10 +347,12 @@ class Supervisor:
         # did and named another; detected_before_me: an agent two hops from k saw
         # it no later than this observer, adjacent to k; named_away_from: a
         # neighbour first named an agent not on a shortest path towards k. A report
-        # candidate of k: k names another culprit (or relays one, see below)
+        # candidate of k: k names another culprit (or relays one, see below); a flag in
+        # k's report: k controlled on held data or relays such a flag
         if (
             recently_flagged
-            or (k_rep is not None and k_rep.candidate != 0)
+            or (k_rep is not None
+                and (k_rep.candidate != 0 or k_rep.held_source or k_rep.relay_of != 0))
             or onsets.relays(k)
             or onsets.detected_before_me(self._two_hop.get(k, ()))
             or onsets.named_away_from(k, self._distance)
@@ -435,13 +438,14 @@ class Supervisor:
             )
         onsets = self.onsets
         suspects = self._suspects
-        # Disturbance flags in the reports. Source flag ("isolated", sender): the sender
-        # controlled on held data, so its own dynamics left the model. Relay ("ambiguous",
-        # source): passed on so that agents further away restart too, on the tick the
-        # physical effect reaches them. On either, every filter not decoupled from the
-        # neighbour that delivered it restarts and isolating that neighbour is suspended for
-        # a while. Flags are held FLAG_HOLD_TICKS (one late report does not lose them); a
-        # wave of one source is relayed once per relay guard (its echoes die out).
+        # Disturbance flags in the reports. Source flag (Report.held_source): the sender
+        # controlled on held data, so its own dynamics left the model. Relay
+        # (Report.relay_of, the source): passed on so that agents further away restart
+        # too, on the tick the physical effect reaches them. On either, every filter not
+        # decoupled from the neighbour that delivered it restarts and isolating that
+        # neighbour is suspended for a while. Flags are held FLAG_HOLD_TICKS (one late
+        # report does not lose them); a wave of one source is relayed once per relay
+        # guard (its echoes die out).
         # Per neighbour, in one pass: its report, the kinematic consistency of its
         # broadcast (class "comm" vs "node") and missing data.
         waves: set[int] = set()  # sources of disturbance waves seen this tick
@@ -474,16 +478,20 @@ class Supervisor:
             nrep = neighbour_reports.get(k)
             if nrep is None:
                 continue
-            cand = nrep.candidate
-            onsets.observe_report(k, nrep.tick, nrep.outcome, cand)
-            if cand == 0:
-                continue
-            if nrep.outcome == ISOLATED and cand == k:
+            outcome = nrep.outcome
+            if outcome == NONE:  # the common case: no candidate, no flag
+                onsets.observe_report(k, nrep.tick, outcome)
+            elif nrep.held_source:
+                onsets.observe_report(k, nrep.tick, outcome, 0, True)
                 waves.add(k)
                 carriers.append(k)
-            elif nrep.outcome == AMBIGUOUS and cand != me:
-                waves.add(cand)
-                carriers.append(k)
+            elif nrep.relay_of:
+                onsets.observe_report(k, nrep.tick, outcome, 0, True)
+                if nrep.relay_of != me:  # not my own wave, echoed back
+                    waves.add(nrep.relay_of)
+                    carriers.append(k)
+            else:
+                onsets.observe_report(k, nrep.tick, outcome, nrep.candidate)
         if self._reinit_next:
             bank.reinitialise()
             self._reinit_next = False
@@ -524,10 +532,11 @@ class Supervisor:
         accusation: Accusation | None = None
         if stale or held:
             # Missing data: this agent controlled on a held value this tick, so its own next
-            # state leaves the model. Its report names itself (the neighbours' consistency
-            # rule then does not isolate it); an isolation of the missing neighbour (class
-            # "comm": DoS, jamming, rejected frames) once it has been missing_timeout_s.
-            raw = (ISOLATED, me)
+            # state leaves the model. Its report carries the source flag (the neighbours'
+            # consistency rule then does not isolate it), no verdict; an isolation of the
+            # missing neighbour (class "comm": DoS, jamming, rejected frames) once it has
+            # been missing_timeout_s.
+            raw = _NO_VERDICT
             self._reinit_next = True
             self._last_disturbance = tick
             self._source_until = tick + FLAG_HOLD_TICKS - 1
@@ -569,23 +578,30 @@ class Supervisor:
                 outcome, decision, alarm, accusation = self._judge(
                     tick, raw, got is not None, neighbour_reports
                 )
-        if raw[0] != WARMING and not (raw[1] == me):
+        if raw[0] != WARMING:
             self._last_raw = raw
-        if tick <= self._source_until:
-            raw = (ISOLATED, me)  # source flag: I controlled on held data
-        elif tick <= self._relay[1]:
-            raw = (AMBIGUOUS, self._relay[0])  # relayed flag of that source
-        report_candidate = raw[1]
-        if raw == (OUTSIDE, 0):
-            # relay evidence: a neighbour first isolated another agent, so the anomaly I see
-            # everywhere does not start at me; my report names that agent, and my neighbours
-            # do not isolate me (a report with a candidate names another culprit)
-            report_candidate = onsets.named_by_neighbours(me)
+        held_source = False
+        relay_of = 0
+        if tick <= self._source_until:  # source flag: I controlled on held data
+            held_source = True
+            report_outcome, report_candidate = _NO_VERDICT
+        elif tick <= self._relay[1]:  # relayed flag of that source
+            relay_of = self._relay[0]
+            report_outcome, report_candidate = _NO_VERDICT
+        else:
+            report_outcome, report_candidate = raw
+            if report_outcome == OUTSIDE and report_candidate == 0:
+                # relay evidence: a neighbour first isolated another agent, so the anomaly
+                # I see everywhere does not start at me; my report names that agent, and
+                # my neighbours do not isolate me (a report with a candidate names another
+                # culprit)
+                report_candidate = onsets.named_by_neighbours(me)
         ready = self.ready
         report = _new(Report)  # built as _residual builds a Residual
         _set(report, "__dict__", {
-            "sender": me, "tick": tick, "outcome": raw[0], "candidate": report_candidate,
-            "ready": ready, "residuals": residuals,
+            "sender": me, "tick": tick, "outcome": report_outcome,
+            "candidate": report_candidate, "ready": ready, "residuals": residuals,
+            "held_source": held_source, "relay_of": relay_of,
         })  # fmt: skip
         out = _new(SupervisorOutput)
         _set(out, "__dict__", {

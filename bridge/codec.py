@@ -87,6 +87,7 @@ __all__ = [
     "monitor_packed",
     "new_mavlink",
     "report_from_message",
+    "report_wire",
     "state_from_message",
     "state_message",
     "state_packed",
@@ -309,7 +310,9 @@ class MonitorReport:
     """Decoded ``MAVGUARD_MONITOR``: one agent's monitor output for one tick.
 
     ``residuals`` holds ``(suspect, statistic, threshold)`` per suspect, the
-    floats as the float32 values that were on the wire.
+    floats as the float32 values that were on the wire. ``outcome``, ``candidate``,
+    ``held_source`` and ``relay_of`` as in :class:`agents.events.Report` (a disturbance
+    flag read back from its wire form, :func:`report_wire`).
     """
 
     tick: int
@@ -317,6 +320,8 @@ class MonitorReport:
     candidate: int
     ready: bool
     residuals: tuple[tuple[int, float, float], ...]
+    held_source: bool = False
+    relay_of: int = 0
 
 
 def _monitor_fields(tick: int, outcome: str, candidate: int, ready: bool,
@@ -375,13 +380,42 @@ def _monitor_count(msg: Any) -> int:
     return n
 
 
-def monitor_from_message(msg: Any) -> MonitorReport:
-    """Decode a ``MAVGUARD_MONITOR``; raises :class:`CodecError` on out-of-range fields."""
+_WARMING, _ISOLATED, _AMBIGUOUS = Outcome.WARMING, Outcome.ISOLATED, Outcome.AMBIGUOUS
+
+
+def report_wire(report: Report) -> tuple[Outcome, int]:
+    """The ``(outcome, candidate)`` fields ``report`` goes on the wire with: its verdict, or
+    its disturbance flag (``MAVGUARD_MONITOR`` has no field for one): ``held_source`` as
+    ``ISOLATED`` naming the sender, ``relay_of`` as ``AMBIGUOUS`` naming the source. The
+    receiver reads them back (:func:`report_from_message`): a verdict never has these
+    forms (an agent isolates a neighbour, never itself; an ambiguous verdict names
+    nobody)."""
+    if report.held_source:
+        return _ISOLATED, report.sender
+    if report.relay_of:
+        return _AMBIGUOUS, report.relay_of
+    return report.outcome, report.candidate
+
+
+def _is_flag(sender: int, outcome: Outcome, candidate: int) -> bool:
+    """Whether the wire fields ``(outcome, candidate)`` from ``sender`` are the form of a
+    disturbance flag (:func:`report_wire`)."""
+    return candidate != 0 and (outcome is _AMBIGUOUS or (outcome is _ISOLATED
+                                                         and candidate == sender))
+
+
+def monitor_from_message(msg: Any, sender: int | None = None) -> MonitorReport:
+    """Decode a ``MAVGUARD_MONITOR`` of ``sender`` (default: the frame's system id); raises
+    :class:`CodecError` on out-of-range fields."""
     n = _monitor_count(msg)
     residuals = tuple(zip(map(int, msg.suspects[:n]), map(float, msg.statistics[:n]),
                           map(float, msg.thresholds[:n]), strict=True))
-    return MonitorReport(int(msg.tick), OUTCOMES[msg.outcome], int(msg.candidate),
-                         bool(msg.ready), residuals)
+    outcome, candidate = OUTCOMES[msg.outcome], int(msg.candidate)
+    if _is_flag(msg.get_srcSystem() if sender is None else sender, outcome, candidate):
+        held = outcome is _ISOLATED
+        return MonitorReport(int(msg.tick), _WARMING, 0, bool(msg.ready), residuals,
+                             held, 0 if held else candidate)
+    return MonitorReport(int(msg.tick), outcome, candidate, bool(msg.ready), residuals)
 
 
 def report_from_message(sender: int, msg: Any) -> Report:
@@ -389,14 +423,19 @@ def report_from_message(sender: int, msg: Any) -> Report:
 
     The same object (fields, types, residual order) as building it from
     :func:`monitor_from_message` (``Report(sender, info.tick, info.outcome,
-    info.candidate, info.ready, tuple(Residual(*r) for r in info.residuals))``), in
-    one step for the receive path; raises :class:`CodecError` where that one does.
+    info.candidate, info.ready, tuple(Residual(*r) for r in info.residuals),
+    info.held_source, info.relay_of)``), in one step for the receive path; raises
+    :class:`CodecError` where that one does.
     """
     n = _monitor_count(msg)
     residuals = tuple(map(new_residual, map(int, msg.suspects[:n]),
                           map(float, msg.statistics[:n]), map(float, msg.thresholds[:n])))
-    return new_report(sender, int(msg.tick), OUTCOMES[msg.outcome], int(msg.candidate),
-                      bool(msg.ready), residuals)
+    outcome, candidate = OUTCOMES[msg.outcome], int(msg.candidate)
+    if candidate and _is_flag(sender, outcome, candidate):
+        held = outcome is _ISOLATED
+        return new_report(sender, int(msg.tick), _WARMING, 0, bool(msg.ready), residuals,
+                          held, 0 if held else candidate)
+    return new_report(sender, int(msg.tick), outcome, candidate, bool(msg.ready), residuals)
 
 
 @dataclass(frozen=True)

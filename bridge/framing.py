@@ -542,30 +542,30 @@ class FrameScanner:
     Keeps at most one incomplete frame (< 280 bytes) between calls.
     """
 
-    __slots__ = ("held",)
+    __slots__ = ("partial",)
 
     def __init__(self) -> None:
-        self.held = b""
-        """The start of a frame not complete yet, held back for the next :meth:`feed`
-        (read it, do not set it)."""
+        self.partial = b""
+        """The start of a frame not complete yet, kept for the next :meth:`feed` (read
+        it, do not set it)."""
 
     @property
     def pending(self) -> int:
-        """Bytes held back as the start of a frame not complete yet."""
-        return len(self.held)
+        """Bytes kept as the start of a frame not complete yet."""
+        return len(self.partial)
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[Scanned]:
-        """Scan ``data`` appended to what was held back; returns the items found."""
-        buf = self.held + bytes(data) if self.held else data
+        """Scan ``data`` appended to the partial frame kept; returns the items found."""
+        buf = self.partial + bytes(data) if self.partial else data
         if not isinstance(buf, bytes | bytearray):
             buf = bytes(buf)
         items, used = scan(buf, final=False)
-        self.held = bytes(buf[used:])
+        self.partial = bytes(buf[used:])
         return items
 
     def flush(self) -> list[Scanned]:
-        """End of stream: whatever is held back becomes JUNK (or frames)."""
-        buf, self.held = self.held, b""
+        """End of stream: whatever partial frame is kept becomes JUNK (or frames)."""
+        buf, self.partial = self.partial, b""
         return scan(buf, final=True)[0] if buf else []
 
 

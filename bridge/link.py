@@ -160,7 +160,7 @@ class Link:
 
     @property
     def pending(self) -> int:
-        """Bytes held back as the start of a frame not complete yet (counted once the
+        """Bytes kept as the start of a frame not complete yet (counted once the
         next :meth:`receive` or :meth:`flush` decides what they are)."""
         return self._scanner.pending
 
@@ -263,7 +263,7 @@ class Link:
     def _receive(self, data: bytes, t_ns: int,
                  decoders: Mapping[int, Any]) -> list[ReceivedMessage]:
         try:
-            msgid = whole_frame(data) if type(data) is bytes and not self._scanner.held else -1
+            msgid = whole_frame(data) if type(data) is bytes and not self._scanner.partial else -1
             if msgid >= 0:
                 items = []
             else:
@@ -279,7 +279,7 @@ class Link:
         return self._handle(items, t_ns, decoders)
 
     def flush(self, t_ns: int) -> list[ReceivedMessage]:
-        """End of stream: an incomplete frame held back is counted as malformed."""
+        """End of stream: an incomplete frame kept is counted as malformed."""
         return self._handle(self._scanner.flush(), t_ns)
 
     def _handle(self, items: list[codec.Scanned], t_ns: int,

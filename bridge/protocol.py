@@ -205,8 +205,8 @@ class InputAssembler:
         else:  # a rate tick_from_ms refuses: it raises (counted in bad_content)
             tick = codec.tick_from_ms(msg.time_boot_ms, self.rate_hz)
         state = codec.state_from_message(msg, self.axes)
-        held = self._state.get(sysid)
-        if held is None or tick >= held[0]:  # newest by stamp; a tie: the later frame
+        stored = self._state.get(sysid)
+        if stored is None or tick >= stored[0]:  # newest by stamp; a tie: the later frame
             self._state[sysid] = (tick, state)
         if self.history:
             hist = self._hist.setdefault(sysid, {})
@@ -230,8 +230,8 @@ class InputAssembler:
 
     def _take_monitor(self, sysid: int, msg: Any, consumed_tick: int) -> None:
         report = self.report_of(sysid, msg)
-        held_report = self._reports.get(sysid)
-        if held_report is None or report.tick >= held_report.tick:
+        stored = self._reports.get(sysid)
+        if stored is None or report.tick >= stored.tick:
             self._reports[sysid] = report
 
     def _take_accusation(self, sysid: int, msg: Any, consumed_tick: int) -> None:
@@ -253,9 +253,9 @@ class InputAssembler:
             self.feed(rm.sysid, rm.msg, consumed_tick)
 
     def state_tick(self, sysid: int) -> int | None:
-        """Stamp (tick) of the newest state held for ``sysid``."""
-        held = self._state.get(sysid)
-        return None if held is None else held[0]
+        """Stamp (tick) of the newest state stored for ``sysid``."""
+        newest = self._state.get(sysid)
+        return None if newest is None else newest[0]
 
     def state_at(self, sysid: int, tick: int) -> NDArray[np.float64] | None:
         """State of ``sysid`` stamped ``tick`` (needs ``history``), or None."""
@@ -300,18 +300,18 @@ class InputAssembler:
         fresh: dict[int, bool] = {}
         missing: list[int] = []
         reports: dict[int, Any] = {}
-        held_state, held_reports = self._state.get, self._reports.get
+        newest_state, newest_report = self._state.get, self._reports.get
         for j in sorted(neighbours):
-            held = held_state(j)
-            if held is None:
+            newest = newest_state(j)
+            if newest is None:
                 fresh[j] = False
                 missing.append(j)
             else:
-                states[j] = held[1]
-                is_fresh = fresh[j] = held[0] == tick
+                states[j] = newest[1]
+                is_fresh = fresh[j] = newest[0] == tick
                 if not is_fresh:
                     missing.append(j)
-            report = held_reports(j)
+            report = newest_report(j)
             if report is not None:
                 reports[j] = report
         if self._accusations:
@@ -463,7 +463,8 @@ def outbound_messages(agent_id: int, tick: int, believed: NDArray[np.floating], 
     if last is not None:
         rep = last.report
         residuals = [(r.suspect, r.statistic, r.threshold) for r in rep.residuals]
-        msgs.append(codec.monitor_packed(rep.tick, rep.outcome, rep.candidate or 0,
+        outcome, candidate = codec.report_wire(rep)
+        msgs.append(codec.monitor_packed(rep.tick, outcome, candidate or 0,
                                          bool(rep.ready), residuals[: codec.MAX_SUSPECTS]))
         if last.accusation is not None:
             a = last.accusation

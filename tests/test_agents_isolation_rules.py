@@ -133,11 +133,11 @@ def test_two_hop_agent_one_tick_later_does_not_block_at_the_same_tick_does() -> 
 
 
 def test_held_data_flags_are_not_detections() -> None:
-    # a neighbour that controlled on held data (flag: "isolated" naming itself) or relays
-    # such a flag ("ambiguous" with a source) has detected nothing
+    # a neighbour that controlled on held data or relays such a flag (Report.held_source,
+    # Report.relay_of) has detected nothing
     tracker = OnsetTracker(rate_hz=50)
-    tracker.observe_report(6, 40, "isolated", candidate=6)
-    tracker.observe_report(7, 40, "ambiguous", candidate=3)
+    tracker.observe_report(6, 40, "warming", flag=True)
+    tracker.observe_report(7, 40, "warming", flag=True)
     tracker.observe_own(50, "isolated")
     assert not tracker.detected_before_me((6, 7))
     tracker.observe_report(6, 45, "outside")  # a detection later in the same period counts
@@ -171,7 +171,7 @@ def test_first_naming_away_from_the_suspect_blocks() -> None:
     toward.observe_report(6, 56, "isolated", candidate=7)  # later namings do not count
     assert not toward.named_away_from(4, DISTANCES_7)
     flag = OnsetTracker(rate_hz=50)
-    flag.observe_report(6, 55, "isolated", candidate=6)  # held-data flag: names nobody
+    flag.observe_report(6, 55, "warming", flag=True)  # held-data flag: names nobody
     assert not flag.named_away_from(4, DISTANCES_7)
 
 
@@ -184,6 +184,6 @@ def test_relay_evidence_names_what_a_neighbour_first_named() -> None:
     tracker.observe_report(1, 51, "isolated", candidate=2)
     assert tracker.named_by_neighbours(4) == 2  # the earliest naming
     flag = OnsetTracker(rate_hz=50)
-    flag.observe_report(1, 51, "isolated", candidate=1)  # held-data flag: names nobody
+    flag.observe_report(1, 51, "warming", flag=True)  # held-data flag: names nobody
     assert flag.named_by_neighbours(4) == 0
 

@@ -70,6 +70,6 @@ def test_compromised_receiver_that_names_nobody_is_not_a_relay() -> None:
 
 def test_held_data_flag_is_not_naming_another() -> None:
     tracker = OnsetTracker(rate_hz=50)
-    tracker.observe_report(2, 10, "isolated", candidate=2)  # "I controlled on held data"
+    tracker.observe_report(2, 10, "warming", flag=True)  # "I controlled on held data"
     tracker.observe_own(11, "isolated")
     assert not tracker.relays(2)

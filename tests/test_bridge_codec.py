@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agents.errors import CodecError
-from agents.events import Outcome
+from agents.events import Outcome, Report, Residual
 from bridge import codec
 from bridge.link import Link
 
@@ -110,7 +110,50 @@ def test_outcome_enum_is_the_dialects() -> None:
 def test_monitor_roundtrip(tick, outcome, candidate, ready, residuals) -> None:
     msg = _roundtrip(codec.monitor_message(tick, outcome, candidate, ready, residuals))
     report = codec.monitor_from_message(msg)
-    assert report == codec.MonitorReport(tick, outcome, candidate, ready, tuple(residuals))
+    # the wire forms of the disturbance flags (sender 7: _roundtrip's link)
+    held = outcome == "isolated" and candidate == 7
+    relay = candidate if outcome == "ambiguous" else 0
+    if held or relay:
+        want = codec.MonitorReport(tick, Outcome.WARMING, 0, ready, tuple(residuals), held,
+                                   relay)
+    else:
+        want = codec.MonitorReport(tick, outcome, candidate, ready, tuple(residuals))
+    assert report == want
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    sender=SYSID,
+    outcome=st.sampled_from(codec.OUTCOMES),
+    candidate=st.integers(0, 255),
+    flag=st.sampled_from(["none", "held", "relay"]),
+    relay_of=SYSID,
+)
+def test_report_flags_roundtrip(sender, outcome, candidate, flag, relay_of) -> None:
+    """A Report's disturbance flag goes on the wire as the verdict form report_wire says
+    and comes back as the same Report: held_source as ISOLATED naming the sender, relay_of
+    as AMBIGUOUS naming the source; a verdict (not of those forms) as itself."""
+    if flag == "none":
+        if (outcome == "isolated" and candidate == sender) or (
+                outcome == "ambiguous" and candidate != 0):
+            candidate = 0  # no verdict has a flag's form
+        report = Report(sender, 5, outcome, candidate, True, (Residual(3, 0.5, 2.0),))
+    else:
+        report = Report(sender, 5, Outcome.WARMING, 0, True, (Residual(3, 0.5, 2.0),),
+                        held_source=flag == "held", relay_of=relay_of if flag == "relay" else 0)
+    wire = codec.report_wire(report)
+    if flag == "held":
+        assert wire == ("isolated", sender)
+    elif flag == "relay":
+        assert wire == ("ambiguous", relay_of)
+    else:
+        assert wire == (outcome, candidate)
+    tx, rx = Link(sender), Link(250 if sender != 250 else 251)
+    got = rx.receive(tx.encode(codec.monitor_message(5, *wire, True, [(3, 0.5, 2.0)]), 0), 0)
+    assert codec.report_from_message(sender, got[0].msg) == report
+    info = codec.monitor_from_message(got[0].msg)
+    assert (info.outcome, info.candidate, info.held_source, info.relay_of) == (
+        report.outcome, report.candidate, report.held_source, report.relay_of)
 
 
 def test_monitor_saturates_beyond_float32_and_rejects_bad_values() -> None:

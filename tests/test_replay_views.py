@@ -148,13 +148,14 @@ def test_report_from_message_is_the_report_of_monitor_from_message() -> None:
         raw = tx.encode(msg, 0)
         for decoded in (rx.receive(raw, 0)[0].msg, rx.receive_views(raw, 0)[0].msg):
             try:
-                info = codec.monitor_from_message(decoded)
+                info = codec.monitor_from_message(decoded, 2)
             except CodecError:
                 with pytest.raises(CodecError):
                     codec.report_from_message(2, decoded)
                 continue
             want = Report(2, info.tick, info.outcome, info.candidate, info.ready,
-                          tuple(Residual(*r) for r in info.residuals))
+                          tuple(Residual(*r) for r in info.residuals), info.held_source,
+                          info.relay_of)
             got = codec.report_from_message(2, decoded)
             assert repr(got) == repr(want) and type(got) is Report
             assert [type(v) for v in vars(got).values()] == [type(v) for v in vars(want).values()]

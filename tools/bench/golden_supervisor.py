@@ -83,9 +83,39 @@ _MEMBER = re.compile(r"<Outcome\.[A-Z]+: ('[a-z]+')>")
 
 
 def _render(obj: Any) -> str:
-    """``repr(obj)`` in the record's form: an :class:`agents.events.Outcome` as its word
-    (``'none'``, the form of the records made before the enum; a member equals its word)."""
-    return _MEMBER.sub(r"\1", repr(obj))
+    """``repr(obj)`` in the record's form, that of the code before the outcomes were an
+    enum and the reports' disturbance flags fields: an :class:`agents.events.Outcome` as
+    its word (a member equals its word); a Report's ``outcome`` and ``candidate`` as it goes
+    on the wire (:func:`bridge.codec.report_wire`: a flag in the form of a verdict), without
+    the flag fields; a SupervisorOutput's ``candidate``, under a flag in its report, the
+    wire candidate (the flag's sender or source)."""
+    return _MEMBER.sub(r"\1", _legacy(obj))
+
+
+def _legacy(obj: Any) -> str:
+    import dataclasses
+
+    from agents.events import Report, SupervisorOutput
+    from bridge.codec import report_wire
+
+    if isinstance(obj, Report):
+        outcome, candidate = report_wire(obj)
+        fields = {"sender": obj.sender, "tick": obj.tick, "outcome": outcome,
+                  "candidate": candidate, "ready": obj.ready, "residuals": obj.residuals}
+        return "Report(" + ", ".join(f"{k}={v!r}" for k, v in fields.items()) + ")"
+    if isinstance(obj, SupervisorOutput):
+        rep = obj.report
+        parts = []
+        for f in dataclasses.fields(obj):
+            if f.name == "report":
+                text = _legacy(rep)
+            elif f.name == "candidate" and (rep.held_source or rep.relay_of):
+                text = repr(report_wire(rep)[1])
+            else:
+                text = repr(getattr(obj, f.name))
+            parts.append(f"{f.name}={text}")
+        return "SupervisorOutput(" + ", ".join(parts) + ")"
+    return repr(obj)
 
 
 def _run(name: str, late_rate: float | None, keep_inputs: bool) -> dict[str, Any]:
@@ -177,6 +207,30 @@ def _compare(label: str, want: list[str], got: list[str],
     return False
 
 
+def _upgrade(args: Any, kwargs: Any) -> tuple[Any, Any]:
+    """Recorded step inputs with the neighbours' reports in today's form: a record made
+    before the reports had flag fields holds them in their wire form (see :func:`_render`)."""
+    from agents.events import Outcome, Report
+
+    def new(r: Report) -> Report:
+        if "held_source" in vars(r):
+            return r
+        outcome, cand = Outcome(r.outcome), r.candidate
+        held = outcome is Outcome.ISOLATED and cand == r.sender and cand != 0
+        relay = cand if outcome is Outcome.AMBIGUOUS else 0
+        if held or relay:
+            return Report(r.sender, r.tick, Outcome.WARMING, 0, r.ready, r.residuals,
+                          held, relay)
+        return Report(r.sender, r.tick, outcome, cand, r.ready, r.residuals)
+
+    args, kwargs = list(args), dict(kwargs)
+    if len(args) > 4:
+        args[4] = {k: new(r) for k, r in args[4].items()}
+    if "neighbour_reports" in kwargs:
+        kwargs["neighbour_reports"] = {k: new(r) for k, r in kwargs["neighbour_reports"].items()}
+    return tuple(args), kwargs
+
+
 def check(path: str, decisions: bool = False) -> int:
     from agents.supervisor import Supervisor
 
@@ -194,6 +248,7 @@ def check(path: str, decisions: bool = False) -> int:
         got = []
         want = []
         for agent, (args, kwargs), out in run["steps"]:
+            args, kwargs = _upgrade(args, kwargs)
             t0 = time.perf_counter()
             res = sups[agent].step(*args, **kwargs)
             spent += time.perf_counter() - t0
