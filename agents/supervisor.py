@@ -23,6 +23,7 @@ from agents.events import (
     Outcome,
     RemovalRefused,
     Report,
+    Residual,
     SupervisorOutput,
     new_residual,
 )
@@ -67,6 +68,12 @@ WARMING, NONE, ISOLATED, OUTSIDE, AMBIGUOUS = (
 """The outcomes, bound as module names for the per-tick code."""
 _NONE = (NONE, 0)
 _NO_VERDICT = (WARMING, 0)
+_NO_CHANGE = (None, None)
+_QUIET_TICK = (_NONE, NONE, None, None, None)
+_WARMING_TICK = (_NO_VERDICT, WARMING, None, None, None)
+"""What the phases of :meth:`Supervisor.step` return in the common cases (no tuple built
+per tick): no graph change; (raw, outcome, decision, alarm, accusation) of a quiet tick
+and of a warming one."""
 
 
 _require_stable = functools.lru_cache(maxsize=16)(require_stable)
@@ -411,52 +418,109 @@ class Supervisor:
         neighbour persistently that late is isolated as ``comm`` after
         ``missing_timeout_s``, as any delay is in lockstep). Without a monitor lag
         (lockstep) both come from ``fresh`` alone.
+
+        The phases, in order: graph changes (:meth:`_graph_changes`), per-neighbour intake
+        (:meth:`_intake`), filter restarts (:meth:`_restart_filters`), the bank's step
+        (:meth:`_step_bank`), threshold logic and isolation (:meth:`_threshold_logic`),
+        the report (:meth:`_report`).
         """
+        change, refused = self._graph_changes(tick, accusations)
+        bank = self.bank
+        if bank is None:
+            return self._output_without_bank(tick, change, refused)
+        # the per-neighbour intake fills these (the bank's inputs, the missing data, the
+        # disturbance waves); the phases after it read them
+        values = [own_state]  # what the bank steps on (agents.bank.Bank.step_values)
+        not_fresh: list[int] = []  # the suspects the bank does not test
+        stale: list[int] = []  # the suspects with missing data
+        waves: set[int] = set()  # sources of disturbance waves seen this tick
+        carriers: list[int] = []  # the neighbours that delivered them (suspect order)
+        self._intake(tick, bank, neighbour_states, fresh, neighbour_reports, held,
+                     values, not_fresh, stale, waves, carriers)
+        self._restart_filters(tick, bank, uncorrected, waves, carriers)
+        stats = self._step_bank(tick, bank, values, not_fresh, corrections, stale or held)
+        raw, outcome, decision, alarm, accusation = self._threshold_logic(
+            tick, bank, stats, stale, held, neighbour_reports
+        )
+        residuals = tuple(map(_residual, self._suspects, self._last_stats, self._thr_list))
+        report = self._report(tick, raw, residuals)
+        out = _new(SupervisorOutput)
+        _set(out, "__dict__", {
+            "tick": tick, "ready": self.ready, "residuals": residuals, "outcome": outcome,
+            "candidate": raw[1], "report": report, "decision": decision, "alarm": alarm,
+            "accusation": accusation, "graph_change": change, "removal_refused": refused,
+        })  # fmt: skip
+        return out
+
+    def _graph_changes(
+        self, tick: int, accusations: Sequence[Accusation]
+    ) -> tuple[GraphChange | None, RemovalRefused | None]:
+        """Phase 1 of :meth:`step`: the new accusations, the removals due (with a monitor
+        lag, the bank switches due)."""
         if accusations:
             for acc in accusations:
                 self.book.add(acc)
-        change, refused = (None, None)
+        change, refused = _NO_CHANGE
         if self.monitor_config.remove and self.book.accusations:  # else nothing can be due
             change, refused = self._apply_removals(tick)
         if self._rebuilds and tick >= self._rebuilds[0][0]:
             while self._rebuilds and tick >= self._rebuilds[0][0]:
                 _, graph = self._rebuilds.pop(0)
             self._build_bank(graph, tick)
+        if change is None and refused is None:
+            return _NO_CHANGE
+        return change, refused
+
+    def _output_without_bank(
+        self, tick: int, change: GraphChange | None, refused: RemovalRefused | None
+    ) -> SupervisorOutput:
+        """The output of a tick without a bank (monitor off, removed, no neighbours)."""
+        rep = Report(self.agent_id, tick, NONE if self.is_removed else WARMING, 0, False, ())
+        return SupervisorOutput(
+            tick,
+            False,
+            (),
+            rep.outcome,
+            0,
+            rep,
+            graph_change=change,
+            removal_refused=refused,
+        )
+
+    def _intake(
+        self,
+        tick: int,
+        bank: Bank,
+        neighbour_states: Mapping[int, FloatArray],
+        fresh: Mapping[int, bool],
+        neighbour_reports: Mapping[int, Report],
+        held: Sequence[int],
+        values: list[FloatArray],
+        not_fresh: list[int],
+        stale: list[int],
+        waves: set[int],
+        carriers: list[int],
+    ) -> None:
+        """Phase 2 of :meth:`step`, per neighbour in one pass: the kinematic consistency of
+        its broadcast (class "comm" vs "node"), its state or missing data (into ``values``,
+        ``not_fresh``, ``stale``), and its report (the onsets, disturbance flags into
+        ``waves`` and ``carriers``).
+
+        Disturbance flags in the reports. Source flag (Report.held_source): the sender
+        controlled on held data, so its own dynamics left the model. Relay
+        (Report.relay_of, the source): passed on so that agents further away restart too,
+        on the tick the physical effect reaches them. On either, every filter not
+        decoupled from the neighbour that delivered it restarts and isolating that
+        neighbour is suspended for a while (:meth:`_restart_filters`). Flags are held
+        FLAG_HOLD_TICKS (one late report does not lose them); a wave of one source is
+        relayed once per relay guard (its echoes die out)."""
         me = self.agent_id
-        bank = self.bank
-        if bank is None:
-            rep = Report(me, tick, NONE if self.is_removed else WARMING, 0, False, ())
-            return SupervisorOutput(
-                tick,
-                False,
-                (),
-                rep.outcome,
-                0,
-                rep,
-                graph_change=change,
-                removal_refused=refused,
-            )
+        own_state = values[0]
         onsets = self.onsets
-        suspects = self._suspects
-        # Disturbance flags in the reports. Source flag (Report.held_source): the sender
-        # controlled on held data, so its own dynamics left the model. Relay
-        # (Report.relay_of, the source): passed on so that agents further away restart
-        # too, on the tick the physical effect reaches them. On either, every filter not
-        # decoupled from the neighbour that delivered it restarts and isolating that
-        # neighbour is suspended for a while. Flags are held FLAG_HOLD_TICKS (one late
-        # report does not lose them); a wave of one source is relayed once per relay
-        # guard (its echoes die out).
-        # Per neighbour, in one pass: its report, the kinematic consistency of its
-        # broadcast (class "comm" vs "node") and missing data.
-        waves: set[int] = set()  # sources of disturbance waves seen this tick
-        carriers: list[int] = []  # the neighbours that delivered them (suspect order)
         kinematics = self.kinematics
         kin_threshold = kinematics.threshold
         missing_run = self._missing_run
-        stale: list[int] = []
-        values = [own_state]  # what the bank steps on (agents.bank.Bank.step_values)
-        not_fresh: list[int] = []
-        for k in suspects:
+        for k in self._suspects:
             state = neighbour_states.get(k)
             is_fresh = fresh.get(k, True)
             kin = kinematics.step(k, state, is_fresh)
@@ -492,6 +556,18 @@ class Supervisor:
                     carriers.append(k)
             else:
                 onsets.observe_report(k, nrep.tick, outcome, nrep.candidate)
+
+    def _restart_filters(
+        self,
+        tick: int,
+        bank: Bank,
+        uncorrected: Sequence[int],
+        waves: set[int],
+        carriers: list[int],
+    ) -> None:
+        """Phase 3 of :meth:`step`: the filter restarts of this tick (after this agent's
+        own held data last tick, a late correction, a disturbance flag) and the relay of
+        a new wave."""
         if self._reinit_next:
             bank.reinitialise()
             self._reinit_next = False
@@ -507,7 +583,7 @@ class Supervisor:
                 self._late_restart[k] = tick
             if late:
                 self._last_disturbance = tick
-                keep = tuple(k for k in late if k in suspects)
+                keep = tuple(k for k in late if k in self._suspects)
                 bank.reinitialise(keep=keep if len(late) == 1 else ())
         if carriers:
             self._last_disturbance = tick
@@ -518,68 +594,92 @@ class Supervisor:
                 if tick - self._last_relay.get(src, -(10**9)) > self._relay_guard:
                     self._last_relay[src] = tick
                     self._relay = (src, tick + FLAG_HOLD_TICKS - 1)
+
+    def _step_bank(
+        self,
+        tick: int,
+        bank: Bank,
+        values: list[FloatArray],
+        not_fresh: list[int],
+        corrections: Mapping[int, FloatArray] | None,
+        unsure: Sequence[int],
+    ) -> FloatArray:
+        """Phase 4 of :meth:`step`: the bank's step; its statistics (also as the list
+        :attr:`_last_stats`), readiness, and the suspects whose filters are cold or
+        untested (with ``unsure``, missing or held data, or a bank not all warm)."""
         stats = bank.step_values(values, not_fresh, corrections)
         self.ready = bank.last_ready
-        thresholds = self._thresholds
-        thr_list = self._thr_list
         st = stats.tolist()
         self._last_stats = st
-        if not bank.all_warm or stale or held:
+        if not bank.all_warm or unsure:
             self._note_unsure(tick, st, bank)
-        residuals = tuple(map(_residual, suspects, st, thr_list))
-        decision: Decision | None = None
-        alarm: Alarm | None = None
-        accusation: Accusation | None = None
+        return stats
+
+    def _threshold_logic(
+        self,
+        tick: int,
+        bank: Bank,
+        stats: FloatArray,
+        stale: list[int],
+        held: Sequence[int],
+        neighbour_reports: Mapping[int, Report],
+    ) -> tuple[
+        tuple[Outcome, int], Outcome, Decision | None, Alarm | None, Accusation | None
+    ]:
+        """Phase 5 of :meth:`step`: the raw outcome (the paper's threshold logic, or on
+        missing data none), the effective outcome after the suspect-consistency rules and
+        the records of the persistence rule (isolation, alarm, accusation)."""
         if stale or held:
             # Missing data: this agent controlled on a held value this tick, so its own next
             # state leaves the model. Its report carries the source flag (the neighbours'
             # consistency rule then does not isolate it), no verdict; an isolation of the
             # missing neighbour (class "comm": DoS, jamming, rejected frames) once it has
             # been missing_timeout_s.
-            raw = _NO_VERDICT
             self._reinit_next = True
             self._last_disturbance = tick
             self._source_until = tick + FLAG_HOLD_TICKS - 1
             outcome = self.isolator.current[0] if self.ready else WARMING
-            long = [k for k in suspects
+            missing_run = self._missing_run
+            long = [k for k in self._suspects
                     if (k in stale or k in held) and missing_run[k] >= self._missing_ticks]
             if self.ready and long:
                 outcome = ISOLATED if len(long) == 1 else AMBIGUOUS
                 cand = long[0] if len(long) == 1 else 0
-                decision, alarm, accusation = self._record(tick, outcome, cand, "comm")
-        elif not self.ready:
-            raw = (WARMING, 0)
-            outcome = WARMING
-        else:
-            # a filter restarted less than the warm-up ago may be blind to a disturbance it
-            # ascribes to its (large-prior) unmeasured states: it gives no isolation evidence;
-            # nor does one whose sequential statistic is still accumulating (Bank.evidence)
-            for x, t in zip(st, thr_list, strict=True):  # classify's first test, on the lists
-                if not x < t:  # NaN compares False
-                    got = classify(
-                        suspects, stats, thresholds,
-                        None if bank.all_evidence else bank.evidence
-                    )
-                    break
-            else:
-                got = _NONE
-            raw = got if got is not None else self._last_raw  # no information: hold
-            outcome = raw[0]
-            if outcome == NONE:  # the common case, short: what _judge does with "none"
-                onsets.own.quiet(tick)
-                self._pending = 0
-                if got is not None:  # Isolator.update, which never records "none"
-                    iso = self.isolator
-                    if iso.current == _NONE:
-                        iso.length += 1
-                    else:
-                        iso.update(tick, outcome, raw[1])
-            else:
-                outcome, decision, alarm, accusation = self._judge(
-                    tick, raw, got is not None, neighbour_reports
+                return (_NO_VERDICT, outcome, *self._record(tick, outcome, cand, "comm"))
+            return (_NO_VERDICT, outcome, None, None, None)
+        if not self.ready:
+            return _WARMING_TICK
+        # a filter restarted less than the warm-up ago may be blind to a disturbance it
+        # ascribes to its (large-prior) unmeasured states: it gives no isolation evidence;
+        # nor does one whose sequential statistic is still accumulating (Bank.evidence)
+        for x, t in zip(self._last_stats, self._thr_list, strict=True):
+            if not x < t:  # classify's first test, on the lists (NaN compares False)
+                got = classify(
+                    self._suspects, stats, self._thresholds,
+                    None if bank.all_evidence else bank.evidence
                 )
-        if raw[0] != WARMING:
-            self._last_raw = raw
+                break
+        else:
+            got = _NONE
+        raw = got if got is not None else self._last_raw  # no information: hold
+        self._last_raw = raw
+        if raw[0] == NONE:  # the common case, short: what _judge does with "none"
+            self.onsets.own.quiet(tick)
+            self._pending = 0
+            if got is not None:  # Isolator.update, which never records "none"
+                iso = self.isolator
+                if iso.current == _NONE:
+                    iso.length += 1
+                else:
+                    iso.update(tick, NONE, raw[1])
+            return _QUIET_TICK if raw is _NONE else (raw, NONE, None, None, None)
+        return (raw, *self._judge(tick, raw, got is not None, neighbour_reports))
+
+    def _report(
+        self, tick: int, raw: tuple[Outcome, int], residuals: tuple[Residual, ...]
+    ) -> Report:
+        """Phase 6 of :meth:`step`: the report of this tick (raw outcome ``raw``), or a
+        disturbance flag in its place."""
         held_source = False
         relay_of = 0
         if tick <= self._source_until:  # source flag: I controlled on held data
@@ -595,18 +695,11 @@ class Supervisor:
                 # I see everywhere does not start at me; my report names that agent, and
                 # my neighbours do not isolate me (a report with a candidate names another
                 # culprit)
-                report_candidate = onsets.named_by_neighbours(me)
-        ready = self.ready
+                report_candidate = self.onsets.named_by_neighbours(self.agent_id)
         report = _new(Report)  # built as _residual builds a Residual
         _set(report, "__dict__", {
-            "sender": me, "tick": tick, "outcome": report_outcome,
-            "candidate": report_candidate, "ready": ready, "residuals": residuals,
+            "sender": self.agent_id, "tick": tick, "outcome": report_outcome,
+            "candidate": report_candidate, "ready": self.ready, "residuals": residuals,
             "held_source": held_source, "relay_of": relay_of,
         })  # fmt: skip
-        out = _new(SupervisorOutput)
-        _set(out, "__dict__", {
-            "tick": tick, "ready": ready, "residuals": residuals, "outcome": outcome,
-            "candidate": raw[1], "report": report, "decision": decision, "alarm": alarm,
-            "accusation": accusation, "graph_change": change, "removal_refused": refused,
-        })  # fmt: skip
-        return out
+        return report
