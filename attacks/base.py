@@ -27,6 +27,7 @@ from typing import Any, ClassVar
 from agents.config import SigningConfig
 from attacks import mavframe
 from attacks.spec import AttackSpec, schedule_active, schedule_next_change
+from bridge.framing import frame_length, split_frames, sysid_v1v2
 
 
 class AttackStage:
@@ -101,16 +102,16 @@ class AttackStage:
 
     def is_target(self, frame: bytes) -> bool:
         """Frames whose sender (sysid) is the target; any frame when target is None."""
-        sender = mavframe.sysid(frame)
+        sender = sysid_v1v2(frame)
         return sender >= 0 and (self.spec.target is None or sender == self.spec.target)
 
     def process(self, frame: bytes, t_ns: int) -> list[bytes]:
         """Frames to forward in place of ``frame`` (which may hold several MAVLink frames)."""
         on = self._update(t_ns)
-        if mavframe.frame_length(frame) == len(frame):
+        if frame_length(frame) == len(frame):
             return self._one(frame, t_ns, on)
         out: list[bytes] = []
-        for part in mavframe.split_frames(frame):
+        for part in split_frames(frame, v1=True):
             out.extend(self._one(part, t_ns, on))
         return out
 

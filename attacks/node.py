@@ -18,16 +18,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.errors import ConfigError
-from attacks import mavframe
 from attacks.base import FieldAttack
 from attacks.spec import AXIS_INDEX, AttackSpec
+from bridge.framing import sysid_v1v2
 
 
 class NodeInboundStage(FieldAttack):
     kind = "node"
 
     def is_target(self, frame: bytes) -> bool:
-        sender = mavframe.sysid(frame)
+        sender = sysid_v1v2(frame)
         return sender >= 0 and (self.spec.target is None or sender != self.spec.target)
 
     def alter(self, fields: list[float], t_ns: int) -> list[float]:

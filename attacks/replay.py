@@ -26,6 +26,7 @@ from typing import Any
 from attacks import mavframe
 from attacks.base import AttackStage
 from attacks.spec import AttackSpec
+from bridge.signing import signature_block
 
 MAX_RECORDED = 100_000
 
@@ -55,7 +56,7 @@ class ReplayStage(AttackStage):
             return
         fields = mavframe.lpn_fields(frame)
         if fields is not None:
-            self._recorded.append((t_ns, fields, mavframe.signature_block(frame)))
+            self._recorded.append((t_ns, fields, signature_block(frame)))
 
     def _pick(self, t_ns: int) -> tuple[list[float], bytes] | None:
         rec = self._recorded

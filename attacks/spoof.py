@@ -28,7 +28,8 @@ from agents.errors import ConfigError
 from attacks import mavframe
 from attacks.base import InjectorStage
 from attacks.spec import AttackSpec
-from bridge.framing import STX
+from bridge.framing import compid_v1v2, sysid_v1v2
+from bridge.signing import MAX_TIMESTAMP, signature_trailer, signing_timestamp
 
 
 class SpoofStage(InjectorStage):
@@ -53,14 +54,14 @@ class SpoofStage(InjectorStage):
         self._next_ns = self._start_ns
 
     def observe(self, frame: bytes, t_ns: int, on: bool) -> None:
-        if mavframe.sysid(frame) != self.spec.target:
+        if sysid_v1v2(frame) != self.spec.target:
             return
         fields = mavframe.lpn_fields(frame)
         if fields is None:
             return
         self._last = fields
-        self._compid = frame[6] if frame[0] == STX else frame[4]
-        ts = mavframe.signing_timestamp(frame)
+        self._compid = compid_v1v2(frame)
+        ts = signing_timestamp(frame)
         if ts is not None and ts > self._genuine_ts:
             self._genuine_ts = ts
 
@@ -81,9 +82,9 @@ class SpoofStage(InjectorStage):
             self._own_ts = max(self._own_ts + 1, self._genuine_ts + 1)
             return mavframe.sign(body, self.key, self._own_ts)
         if self.poison:
-            ts = mavframe.MAX_SIGNING_TIMESTAMP.to_bytes(6, "little")
             garbage = bytes(self._rng.getrandbits(8) for _ in range(6))
-            return body + bytes((self.signing.link_id if self.signing else 0,)) + ts + garbage
+            link = self.signing.link_id if self.signing else 0
+            return body + signature_trailer(link, MAX_TIMESTAMP, garbage)
         return body
 
     def inject(self, t_ns: int) -> list[bytes]:

@@ -7,8 +7,13 @@ Everything here is pure (no socket, no clock). Two layers:
   into frames and junk, for tools), :func:`whole_frame` (is this chunk exactly one
   valid frame: the receive fast path).
 * **Frame peeks** (no CRC check): :func:`frame_sysid`, :func:`frame_msgid`,
-  :func:`payload_u32`, and the frames of one transport message, :func:`split_frames`
-  and :func:`split_tagged` (each with its sysid and msgid: the runtime's receive loop).
+  :func:`frame_signed`, :func:`payload_u32`, and the frames of one transport message,
+  :func:`split_frames` and :func:`split_tagged` (each with its sysid and msgid: the
+  runtime's receive loop); of many frames at once, :func:`header_arrays` (replay).
+* **MAVLink 1 too**, for an attacker on the wire of foreign tools
+  (:mod:`attacks.mavframe`): :func:`frame_length`, :func:`sysid_v1v2`,
+  :func:`compid_v1v2`, :func:`msgid_v1v2`, :func:`checked_payload`, :func:`reheader`,
+  :func:`with_crc`, ``split_frames(v1=True)``.
 * **Framing scanner** :class:`FrameScanner`: incremental, accepts arbitrary
   chunking and concatenation, resynchronises after garbage. The sans-IO
   :class:`bridge.link.Link` is built on it.
@@ -39,6 +44,9 @@ from enum import IntEnum
 from operator import itemgetter
 from typing import Any, NamedTuple
 
+import numpy as np
+from numpy.typing import NDArray
+
 from agents.errors import CodecError
 from bridge.dialect import mavguard as dialect
 
@@ -46,12 +54,14 @@ __all__ = [
     "CRC_LEN",
     "DECODERS",
     "HEADER_LEN",
+    "HEADER_LEN_V1",
     "IFLAG_SIGNED",
     "MAX_FRAME_LEN",
     "MIN_FRAME",
     "MAX_PAYLOAD_LEN",
     "SIGNATURE_LEN",
     "STX",
+    "STX_V1",
     "VIEW_DECODERS",
     "FrameScanner",
     "FrameStatus",
@@ -61,9 +71,18 @@ __all__ = [
     "crc_extra",
     "decode_frame",
     "decode_payload",
+    "checked_payload",
+    "compid_v1v2",
     "frame_crc",
+    "frame_length",
     "frame_msgid",
+    "frame_signed",
     "frame_sysid",
+    "header_arrays",
+    "msgid_v1v2",
+    "reheader",
+    "sysid_v1v2",
+    "with_crc",
     "pack_header",
     "payload_packer",
     "parse_frames",
@@ -83,6 +102,12 @@ MAX_PAYLOAD_LEN = 255
 MAX_FRAME_LEN = HEADER_LEN + MAX_PAYLOAD_LEN + CRC_LEN + SIGNATURE_LEN
 MIN_FRAME = HEADER_LEN + CRC_LEN
 """The shortest MAVLink 2 frame: header and CRC, empty payload."""
+STX_V1 = 0xFE
+"""The first byte of a MAVLink 1 frame: ``0xFE len seq sysid compid msgid payload[len]
+crc[2]``, no flags and no signature, the CRC as MAVLink 2's. mavguard sends MAVLink 2 only
+and its link rejects MAVLink 1; foreign tools send it, and an attacker on the wire edits
+both (:mod:`attacks.mavframe`)."""
+HEADER_LEN_V1 = 6
 
 _HEADER = struct.Struct("<BBBBBBBHB")
 _crc16 = dialect.mcrf4xx  # fastcrc's CRC-16/MCRF4XX (the MAVLink X.25 CRC), or None
@@ -621,6 +646,110 @@ def frame_msgid(frame: bytes) -> int:
     return frame[7] | (frame[8] << 8) | (frame[9] << 16)
 
 
+def frame_signed(frame: bytes) -> bool:
+    """Whether the bytes are a MAVLink 2 header announcing a signature block."""
+    return len(frame) >= HEADER_LEN and frame[0] == STX and bool(frame[2] & IFLAG_SIGNED)
+
+
+def frame_length(data: bytes, offset: int = 0) -> int:
+    """Declared length of the MAVLink 2 or 1 frame at ``offset`` (0 when the bytes there are
+    no complete header of either)."""
+    n = len(data) - offset
+    if n < HEADER_LEN_V1:
+        return 0
+    magic = data[offset]
+    if magic == STX:
+        if n < HEADER_LEN:
+            return 0
+        length = HEADER_LEN + data[offset + 1] + CRC_LEN
+        if data[offset + 2] & IFLAG_SIGNED:
+            length += SIGNATURE_LEN
+        return length
+    if magic == STX_V1:
+        return HEADER_LEN_V1 + data[offset + 1] + CRC_LEN
+    return 0
+
+
+def sysid_v1v2(frame: bytes) -> int:
+    """Sender sysid of a MAVLink 2 or 1 frame (-1 when the bytes are no header of either)."""
+    if len(frame) >= HEADER_LEN and frame[0] == STX:
+        return frame[5]
+    if len(frame) >= HEADER_LEN_V1 and frame[0] == STX_V1:
+        return frame[3]
+    return -1
+
+
+def compid_v1v2(frame: bytes) -> int:
+    """Sender component id of a MAVLink 2 or 1 frame (-1 when the bytes are no header of
+    either)."""
+    if len(frame) >= HEADER_LEN and frame[0] == STX:
+        return frame[6]
+    if len(frame) >= HEADER_LEN_V1 and frame[0] == STX_V1:
+        return frame[4]
+    return -1
+
+
+def msgid_v1v2(frame: bytes) -> int:
+    """Message id of a MAVLink 2 or 1 frame (-1 when the bytes are no header of either)."""
+    if len(frame) >= HEADER_LEN_V1 and frame[0] == STX_V1:
+        return frame[5]
+    return frame_msgid(frame)
+
+
+def checked_payload(frame: bytes, extra: int) -> tuple[int, int] | None:
+    """``(start, end)`` of the payload of ``frame``, exactly one MAVLink 2 or 1 frame whose
+    CRC is right with ``extra`` (its message's CRC extra byte); None otherwise."""
+    n = len(frame)
+    if n < HEADER_LEN_V1 + CRC_LEN:
+        return None
+    magic = frame[0]
+    if magic == STX and n >= HEADER_LEN:
+        head = HEADER_LEN
+        sig = SIGNATURE_LEN if frame[2] & IFLAG_SIGNED else 0
+    elif magic == STX_V1:
+        head, sig = HEADER_LEN_V1, 0
+    else:
+        return None
+    end = head + frame[1]
+    if n != end + CRC_LEN + sig:
+        return None
+    if frame_crc(frame[:end], extra) != frame[end] | (frame[end + 1] << 8):
+        return None
+    return head, end
+
+
+def reheader(header: bytes, plen: int, msgid: int, *, signed: bool) -> bytes:
+    """The header of ``header`` (a MAVLink 2 or 1 frame's; sequence, sender, component and
+    the other flags kept) for a payload of ``plen`` bytes of ``msgid``, announcing a
+    signature block or not (MAVLink 2; MAVLink 1 has none)."""
+    if header[0] == STX_V1:
+        return bytes((STX_V1, plen)) + header[2:5] + bytes((msgid,))
+    flags = header[2]
+    flags = (flags | IFLAG_SIGNED) if signed else (flags & ~IFLAG_SIGNED & 0xFF)
+    return (bytes((STX, plen, flags)) + header[3:7]
+            + bytes((msgid & 0xFF, (msgid >> 8) & 0xFF, msgid >> 16)))
+
+
+def with_crc(body: bytes, extra: int) -> bytes:
+    """``body`` (header and payload of a MAVLink 2 or 1 frame) with its CRC appended."""
+    return body + frame_crc(body, extra).to_bytes(2, "little")
+
+
+def header_arrays(buf: bytes, starts: NDArray[np.int64], stops: NDArray[np.int64],
+                  ) -> tuple[NDArray[np.bool_], NDArray[np.int64], NDArray[np.int64]]:
+    """The headers of many frames at once (replay's chunk loop): for the frames
+    ``buf[starts[i]:stops[i]]``, whether each has a MAVLink 2 header, and its sysid and
+    msgid (read at offset 0 for a frame shorter than a header; meaningless where the
+    first array is False)."""
+    u8 = np.frombuffer(buf, np.uint8)
+    full = stops - starts >= HEADER_LEN
+    head = np.where(full, starts, 0)
+    sysid = u8[head + 5].astype(np.int64)
+    msgid = (u8[head + 7].astype(np.int64) | (u8[head + 8].astype(np.int64) << 8)
+             | (u8[head + 9].astype(np.int64) << 16))
+    return full & (u8[head] == STX), sysid, msgid
+
+
 def payload_u32(frame: bytes) -> int:
     """First uint32 of the payload (MAVGUARD_TICK.tick, LOCAL_POSITION_NED.time_boot_ms).
 
@@ -662,9 +791,24 @@ def split_tagged(data: bytes) -> list[tuple[bytes, int, int]]:
     return out
 
 
-def split_frames(data: bytes) -> list[bytes]:
-    """The frames of one transport message (:func:`split_tagged` without the tags)."""
-    return [frame for frame, _, _ in split_tagged(data)]
+def split_frames(data: bytes, *, v1: bool = False) -> list[bytes]:
+    """The frames of one transport message (:func:`split_tagged` without the tags).
+
+    With ``v1`` MAVLink 1 frames are frames too (an attacker on the wire of foreign
+    tools); whatever does not parse comes out as one trailing chunk, as without it."""
+    if not v1:
+        return [frame for frame, _, _ in split_tagged(data)]
+    out = []
+    offset = 0
+    end = len(data)
+    while offset < end:
+        length = frame_length(data, offset)
+        if length == 0 or offset + length > end:
+            out.append(data[offset:])
+            break
+        out.append(data[offset:offset + length])
+        offset += length
+    return out
 
 
 # --------------------------------------------------------------------------- payload packing

@@ -17,8 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridge.codec import HEADER_LEN as _HEADER_LEN
-from bridge.codec import STX
-from bridge.framing import frame_msgid
+from bridge.framing import frame_msgid, header_arrays
 from bridge.gcs import GCS_ONLY_MSGIDS
 from bridge.mcap_dispatch import Handler, dispatch_selected
 from bridge.mcap_format import CaptureError
@@ -297,13 +296,7 @@ class _ChunkLoop:
         # the messages that step the agents first: a log time later than all before
         runmax = np.maximum.accumulate(logs)
         moves = logs > np.concatenate(([now.log_ns], runmax[:-1]))
-        u8 = np.frombuffer(buf, np.uint8)
-        full = stops - starts >= _HEADER_LEN
-        head = np.where(full, starts, 0)
-        sysid = u8[head + 5].astype(np.int64)
-        msgid = (u8[head + 7].astype(np.int64) | (u8[head + 8].astype(np.int64) << 8)
-                 | (u8[head + 9].astype(np.int64) << 16))
-        v2 = full & (u8[head] == STX)
+        v2, sysid, msgid = header_arrays(buf, starts, stops)
         marker = v2 & (msgid == MSGID_TICK)
         always = ~v2 | np.isin(msgid, _WIDE)  # used whatever the neighbours
         for_gcs = v2 & np.isin(msgid, _GCS_ONLY)  # a member's: used by no agent

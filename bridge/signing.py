@@ -46,7 +46,7 @@ from types import MappingProxyType
 
 from agents.errors import CodecError, ConfigError
 from bridge import codec
-from bridge.framing import frame_msgid
+from bridge.framing import frame_msgid, frame_signed
 
 KEY_LEN = 32
 TIMESTAMP_UNIT_NS = 10_000
@@ -106,6 +106,36 @@ def signature_fields(raw: bytes) -> tuple[int, int]:
     return raw[-13], int.from_bytes(raw[-12:-6], "little")
 
 
+def signature_block(raw: bytes) -> bytes:
+    """The 13-byte signature block of a signed frame (b"" when unsigned)."""
+    return raw[-codec.SIGNATURE_LEN:] if frame_signed(raw) else b""
+
+
+def signing_timestamp(raw: bytes) -> int | None:
+    """The signing timestamp of a signed frame, None when unsigned."""
+    return signature_fields(raw)[1] if frame_signed(raw) else None
+
+
+def _block_head(link_id: int, timestamp: int) -> bytes:
+    """The signature block before its 6 signature bytes: link id, 48-bit timestamp."""
+    return bytes((link_id,)) + timestamp.to_bytes(6, "little")
+
+
+def signature_trailer(link_id: int, timestamp: int, signature: bytes) -> bytes:
+    """A 13-byte signature block as it follows the CRC (no check that ``signature`` is
+    right: also how a forged block is made)."""
+    return _block_head(link_id, timestamp) + signature
+
+
+def finish_signed(body: bytes, key: bytes, link_id: int, timestamp: int) -> bytes:
+    """``body`` with its signature block, signed with ``key``: ``body`` is a frame that
+    announces a signature (signed flag set, its CRC over that header) and lacks the block,
+    as a holder of the key builds one. ``link_id`` and ``timestamp`` are cut to their
+    field widths (8 and 48 bits); no other check."""
+    signed_part = body + _block_head(link_id & 0xFF, timestamp & MAX_TIMESTAMP)
+    return signed_part + compute_signature(key, signed_part)
+
+
 def attach_signature(raw: bytes, link_id: int, timestamp: int, signature: bytes) -> bytes:
     """Frame ``raw`` (signed or not) with the signed flag set, its CRC fixed and this block.
 
@@ -127,8 +157,7 @@ def attach_signature(raw: bytes, link_id: int, timestamp: int, signature: bytes)
     body[2] |= codec.IFLAG_SIGNED
     crc = codec.frame_crc(body, extra)
     body += crc.to_bytes(2, "little")
-    body.append(link_id)
-    body += timestamp.to_bytes(6, "little")
+    body += _block_head(link_id, timestamp)
     body += signature
     return bytes(body)
 

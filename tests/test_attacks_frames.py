@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
 from attacks import mavframe
-from bridge.signing import Signer, Verdict, Verifier
+from bridge.framing import frame_signed, split_frames
+from bridge.signing import Signer, Verdict, Verifier, signing_timestamp
 
 KEY = hashlib.sha256(b"frames").digest()
 floats32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
@@ -45,17 +46,17 @@ def test_replace_lpn_is_a_valid_frame_with_the_new_fields(sysid: int, seq: int, 
     values, msg = decoded(out)  # CRC right, payload trimmed correctly
     assert values == tuple(float(np.float32(v)) if i else v for i, v in enumerate(new))
     assert (msg.get_srcSystem(), msg.get_seq()) == (sysid, seq)
-    assert mavframe.is_signed(out) == signed
+    assert frame_signed(out) == signed
     if signed:
         verdict = Verifier(KEY).verify(out, 10**9)
         # Compare the payload bytes, not the floats: 0.0 == -0.0 but their bytes differ.
         same = struct.pack("<I6f", *new) == struct.pack("<I6f", *(mavframe.lpn_fields(frame) or []))
         assert verdict == (Verdict.OK if keyed or same else Verdict.BAD_SIGNATURE)
-        assert mavframe.signing_timestamp(out) == mavframe.signing_timestamp(frame)
+        assert signing_timestamp(out) == signing_timestamp(frame)
 
 
 @given(st.lists(st.tuples(st.integers(1, 255), fields_st, st.booleans()), min_size=1,
                 max_size=5))
 def test_split_frames_recovers_concatenated_frames(parts: list) -> None:
     frames = [genuine(s, 0, f, signed) for s, f, signed in parts]
-    assert list(mavframe.split_frames(b"".join(frames))) == frames
+    assert split_frames(b"".join(frames), v1=True) == frames

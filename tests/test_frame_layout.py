@@ -26,10 +26,7 @@ TRAILER = re.compile(r"\[\s*-13\s*\]|\[\s*-12\s*:\s*-6\s*\]")
 CRC = re.compile(r"\b(x25crc|mcrf4xx)\b")
 LEN_NAME = re.compile(r"(HEADER|SIGNATURE|CRC)_LEN$")
 
-KNOWN = Counter({
-    # replay's chunk loop reads the ids of a whole chunk at once with numpy
-    ("bridge/replay_job.py", "msgid"): 1,
-})
+KNOWN: Counter[tuple[str, str]] = Counter()
 """Copies left, each counted: one fixed lowers its count here, one more fails the test."""
 
 
