@@ -1,6 +1,7 @@
 """The MAVLink 2 frame layout is written down once: ``bridge/framing.py`` (and the
 generated dialect). This test reads the sources of the four packages for stray copies:
-the STX byte ``0xFD``, a ``*_LEN`` header constant bound to a number, the message-id
+the STX byte ``0xFD`` (MAVLink 1's ``0xFE``), a ``*_LEN`` header constant bound to a
+number, the message-id
 bytes 7-9 (``b[7] | b[8] << 8 | b[9] << 16``, ``b[7:10]``), a CRC function of its own,
 and reads of the signature block (``b[-13]``, ``b[-12:-6]``; their owner is
 ``bridge/signing.py``, :func:`bridge.signing.signature_fields`). Everyone else asks
@@ -24,9 +25,12 @@ SIGNATURE_OWNER = "bridge/signing.py"
 MSGID = re.compile(r"\[\s*(?:[\w.]+\s*\+\s*)?8\s*\][^\n]{0,30}?<<\s*8\b|\[\s*7\s*:\s*10\s*\]")
 TRAILER = re.compile(r"\[\s*-13\s*\]|\[\s*-12\s*:\s*-6\s*\]")
 CRC = re.compile(r"\b(x25crc|mcrf4xx)\b")
-LEN_NAME = re.compile(r"(HEADER|SIGNATURE|CRC)_LEN$")
+LEN_NAME = re.compile(r"(HEADER|SIGNATURE|CRC)_LEN(_V1)?$")
 
-KNOWN: Counter[tuple[str, str]] = Counter()
+KNOWN = Counter({
+    # the fuzzer builds a MAVLink 1 frame from a MAVLink 2 one by hand
+    ("tools/fuzz_frames.py", "stx"): 1,
+})
 """Copies left, each counted: one fixed lowers its count here, one more fails the test."""
 
 
@@ -49,9 +53,10 @@ def stray_copies(path: str, src: str) -> list[tuple[int, str]]:
     found = []
     lines, tokens = _code_only(src)
     for tok in tokens:
-        if tok.type == tokenize.NUMBER and tok.string.lower() == "0xfd":
+        if tok.type == tokenize.NUMBER and tok.string.lower() in ("0xfd", "0xfe"):
             found.append((tok.start[0], "stx"))
-        if tok.type == tokenize.STRING and tok.string[:1] in "bB" and "\\xfd" in tok.string.lower():
+        if tok.type == tokenize.STRING and tok.string[:1] in "bB" and (
+                "\\xfd" in tok.string.lower() or "\\xfe" in tok.string.lower()):
             found.append((tok.start[0], "stx"))
     for n, line in enumerate(lines, 1):
         if MSGID.search(line):
@@ -76,10 +81,11 @@ def test_the_scan_finds_each_kind_of_copy() -> None:
         "m = f[7] | (f[8] << 8) | (f[9] << 16)\nn = u8[h + 7] | (u8[h + 8].astype(int) << 8)\n"
         'ok = f[7:10] == t and f[:1] == b"\\xfd"\nc = mavlink.x25crc(f)\nlink = f[-13]\n'
         '"""0xFD f[7] | f[8] << 8 in a docstring"""  # and f[7:10] in a comment\n'
+        "V1 = 0xFE\nHEADER_LEN_V1 = 6\n"
     )
     assert sorted(stray_copies("x.py", src)) == [
         (1, "stx"), (2, "length"), (3, "length"), (4, "msgid"), (5, "msgid"), (6, "msgid"),
-        (6, "stx"), (7, "crc"), (8, "signature"),
+        (6, "stx"), (7, "crc"), (8, "signature"), (10, "stx"), (11, "length"),
     ]
     assert stray_copies(SIGNATURE_OWNER, "link = f[-13]\n") == []
 
