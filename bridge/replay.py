@@ -19,7 +19,7 @@ checks and counters), and a frame's view and monitor report are shared, within a
 tick, by the agents of one job that receive it (:class:`bridge.replay_agent.TickMemo`).
 
 Nothing here opens a socket or reads a clock: ``on_frame`` (republishing) and
-``progress`` are callbacks supplied by the caller (``tools/cmd_replay.py``).
+``progress`` are callbacks supplied by the caller (``tools/commands/replay.py``).
 """
 
 from __future__ import annotations

@@ -52,7 +52,7 @@ def test_check_prints_the_cross_checks(capsys: pytest.CaptureFixture[str]) -> No
 
 
 def test_an_agent_imports_neither_python_control_nor_jsonschema() -> None:
-    code = ("import sys, bridge.runtime, agents.supervisor, tools.cmd_agent, tools.cli; "
+    code = ("import sys, bridge.runtime, agents.supervisor, tools.commands.agent, tools.cli; "
             "print(sorted(m for m in sys.modules if m.split('.')[0] in "
             "('control', 'jsonschema')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

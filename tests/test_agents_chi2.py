@@ -49,7 +49,7 @@ def test_expm_matches_scipy() -> None:
 
 
 def test_agent_runtime_does_not_import_scipy() -> None:
-    code = ("import sys, bridge.runtime, agents.supervisor, tools.cmd_agent; "
+    code = ("import sys, bridge.runtime, agents.supervisor, tools.commands.agent; "
             "print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, check=True).stdout.strip()

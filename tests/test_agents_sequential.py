@@ -188,7 +188,7 @@ def test_check_states_the_swarm_wide_threshold() -> None:
     """``mavguard check`` prints the threshold of the whole swarm's statistics; on a graph
     with mixed degrees each observer's filters count with their own dof."""
     from agents.sequential import swarm_statistics
-    from tools.cmd_check import sequential_summary
+    from tools.commands.check import sequential_summary
     from tools.scenario import load_scenario
 
     assert swarm_statistics([2, 3], 2) == 2 * (1 + 8) + 3 * (1 + 12)

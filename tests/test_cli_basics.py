@@ -118,7 +118,7 @@ def test_version_is_looked_up_only_when_asked(capsys: pytest.CaptureFixture[str]
 def test_a_broken_pipe_is_success_only_when_it_is_standard_outputs_reader_that_left() -> None:
     probe = (
         "import os, sys\n"
-        "import tools.cli as cli, tools.cmd_scenarios as cmd\n"
+        "import tools.cli as cli, tools.commands.scenarios as cmd\n"
         "def lost(args):\n"
         "    raise BrokenPipeError(32, 'Broken pipe (a worker)')\n"
         "def chatty(args):\n"

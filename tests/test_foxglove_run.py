@@ -44,7 +44,7 @@ magnitude = 0.5
 def _has_option() -> bool:
     import argparse
 
-    from tools.cmd_run import add_parser
+    from tools.commands.run import add_parser
 
     parser = add_parser(argparse.ArgumentParser().add_subparsers())
     return any("--foxglove" in a.option_strings for a in parser._actions)

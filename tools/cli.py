@@ -1,10 +1,10 @@
 """The ``mavguard`` command line: one entry point, one module per subcommand.
 
-Each subcommand lives in ``tools/cmd_<name>.py`` and exposes
+Each subcommand lives in ``tools/commands/<name>.py`` and exposes
 ``add_parser(subparsers) -> argparse.ArgumentParser`` and ``run(args) -> int``.
 A command is listed only when its module exists (``importlib.util.find_spec``;
 absent, never faked). Only the chosen subcommand's module is imported (all of
-them for ``--help``), and every ``cmd_*`` module keeps its heavy imports inside
+them for ``--help``), and every ``tools.commands`` module keeps its heavy imports inside
 ``run``, so ``mavguard --help`` and agent start-up stay fast.
 
 Errors: a :class:`agents.errors.ConfigError` prints one line on stderr and
@@ -22,18 +22,18 @@ from typing import Any
 
 # (command, module) in the order ``--help`` lists them.
 COMMANDS: tuple[tuple[str, str], ...] = (
-    ("run", "tools.cmd_run"),
-    ("scenarios", "tools.cmd_scenarios"),
-    ("check", "tools.cmd_check"),
-    ("replay", "tools.cmd_replay"),
-    ("report", "tools.cmd_report"),
-    ("capture-info", "tools.cmd_capture_info"),
-    ("merge", "tools.cmd_merge"),
-    ("proxy", "tools.cmd_proxy"),
-    ("router", "tools.cmd_router"),
-    ("sweep", "tools.cmd_sweep"),
-    ("agent", "tools.cmd_agent"),
-    ("audit", "tools.cmd_audit"),
+    ("run", "tools.commands.run"),
+    ("scenarios", "tools.commands.scenarios"),
+    ("check", "tools.commands.check"),
+    ("replay", "tools.commands.replay"),
+    ("report", "tools.commands.report"),
+    ("capture-info", "tools.commands.capture_info"),
+    ("merge", "tools.commands.merge"),
+    ("proxy", "tools.commands.proxy"),
+    ("router", "tools.commands.router"),
+    ("sweep", "tools.commands.sweep"),
+    ("agent", "tools.commands.agent"),
+    ("audit", "tools.commands.audit"),
 )
 
 

@@ -18,7 +18,7 @@ Its parts live by job: :mod:`tools.placement` (which attack stage sits where),
 :mod:`tools.mesh` (endpoints, packing, several launchers, the ground-station relay),
 :mod:`tools.run_report` (summaries, the capture merge, ``report.json``); this module
 starts, watches and stops the processes (the parent side of the ``mavguard agent``
-line protocol, whose child side is :mod:`tools.cmd_agent`).
+line protocol, whose child side is :mod:`tools.commands.agent`).
 """
 
 from __future__ import annotations
