@@ -5,11 +5,35 @@ All frozen dataclasses; ticks are integer control ticks (``t_s = tick / rate_hz`
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
 
-OUTCOMES = ("warming", "none", "isolated", "outside", "ambiguous")
+
+class Outcome(enum.StrEnum):
+    """The threshold-logic outcome of one agent's monitor for one tick (paper §III.B.1).
+
+    The entries of the dialect's ``MAVGUARD_OUTCOME`` enum, by name (``bridge.codec`` maps
+    each to its wire value; ``tests/test_bridge_codec.py`` keeps the two equal). A
+    :class:`enum.StrEnum`: a member is the word itself (``Outcome.NONE == "none"``, in JSON
+    and in text), compared and hashed as a ``str``.
+    """
+
+    WARMING = "warming"
+    """The monitor is warming up (after start, a graph change or a filter restart): no
+    decision."""
+    NONE = "none"
+    """Every residual below its threshold."""
+    ISOLATED = "isolated"
+    """Exactly one suspect (the candidate) below its threshold, every other above."""
+    OUTSIDE = "outside"
+    """Every residual above its threshold: the anomaly is outside the neighbourhood or at
+    the observer itself."""
+    AMBIGUOUS = "ambiguous"
+    """Any other pattern."""
+
+
 DECISION_CLASSES = ("node", "comm")
-ALARM_KINDS = ("outside", "ambiguous")
+ALARM_KINDS = (Outcome.OUTSIDE, Outcome.AMBIGUOUS)
 
 
 @dataclass(frozen=True)
@@ -25,16 +49,26 @@ class Residual:
 class Report:
     """What an agent puts on the wire each tick about its own previous-tick monitor.
 
-    ``outcome`` is the raw threshold-logic outcome (one of :data:`OUTCOMES`), ``candidate``
-    the raw isolation suspect or 0.
+    ``outcome`` is the raw threshold-logic outcome, ``candidate`` the raw isolation suspect
+    or 0 (with ``OUTSIDE``: the agent a neighbour of the sender first isolated, if any).
+
+    A disturbance flag instead of a verdict, at most one of: ``held_source``, the sender
+    controlled on held data (its own dynamics left the model); ``relay_of``, the source of
+    such a flag the sender relays (0: none). A flag restarts the filters that see it, so a
+    flagged report's verdict is ``WARMING`` with candidate 0. (On the wire,
+    ``MAVGUARD_MONITOR`` has no field for a flag: ``bridge.codec`` sends ``held_source`` as
+    ``ISOLATED`` naming the sender and ``relay_of`` as ``AMBIGUOUS`` naming the source, and
+    reads them back.)
     """
 
     sender: int
     tick: int
-    outcome: str
+    outcome: Outcome
     candidate: int
     ready: bool = False
     residuals: tuple[Residual, ...] = ()
+    held_source: bool = False
+    relay_of: int = 0
 
 
 @dataclass(frozen=True)
@@ -49,11 +83,11 @@ class Decision:
 
 @dataclass(frozen=True)
 class Alarm:
-    """A detection without an isolated suspect; ``kind`` in ``{"outside", "ambiguous"}``."""
+    """A detection without an isolated suspect; ``kind`` one of :data:`ALARM_KINDS`."""
 
     observer: int
     tick: int
-    kind: str
+    kind: Outcome
 
 
 @dataclass(frozen=True)
@@ -94,7 +128,7 @@ class SupervisorOutput:
     tick: int
     ready: bool
     residuals: tuple[Residual, ...]
-    outcome: str
+    outcome: Outcome
     candidate: int
     report: Report
     decision: Decision | None = None
@@ -117,11 +151,13 @@ def new_residual(suspect: int, statistic: float, threshold: float) -> Residual:
     return o
 
 
-def new_report(sender: int, tick: int, outcome: str, candidate: int, ready: bool,
-               residuals: tuple[Residual, ...]) -> Report:
+def new_report(sender: int, tick: int, outcome: Outcome, candidate: int, ready: bool,
+               residuals: tuple[Residual, ...], held_source: bool = False,
+               relay_of: int = 0) -> Report:
     """``Report(...)`` built like :func:`new_residual` (no validation: the caller's
     fields come from a checked source)."""
     o = _new(Report)
     _set(o, "__dict__", {"sender": sender, "tick": tick, "outcome": outcome,
-                         "candidate": candidate, "ready": ready, "residuals": residuals})
+                         "candidate": candidate, "ready": ready, "residuals": residuals,
+                         "held_source": held_source, "relay_of": relay_of})
     return o

@@ -29,10 +29,13 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
+from agents.events import Outcome
+
 ANOMALY_MEMORY_S = 1.0
 """How long an anomaly period outlives its last non-"none" outcome (seconds)."""
 
-_QUIET = ("none", "warming")
+WARMING, ISOLATED = Outcome.WARMING, Outcome.ISOLATED
+_QUIET = (Outcome.NONE, WARMING)
 
 
 @dataclass
@@ -61,26 +64,29 @@ class Onset:
     def update(
         self,
         tick: int,
-        outcome: str,
+        outcome: Outcome,
         names_other: bool = False,
-        flag: bool = False,
         candidate: int = 0,
     ) -> None:
         """Feed the outcome of ``tick`` (ticks must not go backwards); ``names_other``: the
-        outcome isolates ``candidate``, an agent other than the one that reports it;
-        ``flag``: the outcome is a disturbance flag (held data), not a detection."""
+        outcome isolates ``candidate``, an agent other than the one that reports it."""
         if outcome in _QUIET:
-            self.quiet(tick, outcome == "warming")
+            self.quiet(tick, outcome == WARMING)
             return
+        self.disturbed(tick)
+        if names_other and self.named is None:
+            self.named = tick
+            self.first_named = candidate
+        if self.detected is None:
+            self.detected = tick
+
+    def disturbed(self, tick: int) -> None:
+        """An anomaly at ``tick`` that is not a detection: a disturbance flag (held data,
+        :class:`agents.events.Report`), which names nobody."""
         if self.start is None:
             self.start = tick
             self.censored = self.fresh
         self.fresh = False
-        if names_other and self.named is None:
-            self.named = tick
-            self.first_named = candidate
-        if not flag and self.detected is None:
-            self.detected = tick
         self.last_anomaly = tick
 
     def quiet(self, tick: int, warming: bool = False) -> None:
@@ -114,13 +120,16 @@ class OnsetTracker:
     def quiet_ticks(self) -> int:
         return self._quiet
 
-    def observe_own(self, tick: int, outcome: str) -> None:
+    def observe_own(self, tick: int, outcome: Outcome) -> None:
         """The observer's raw outcome of ``tick`` (before any rule changed it)."""
         self.own.update(tick, outcome)
 
-    def observe_report(self, sender: int, tick: int, outcome: str, candidate: int = 0) -> None:
-        """A neighbour's report of its tick ``tick``; a repeated or older report, or one of a
-        tick before :attr:`since`, is ignored."""
+    def observe_report(
+        self, sender: int, tick: int, outcome: Outcome, candidate: int = 0, flag: bool = False
+    ) -> None:
+        """A neighbour's report of its tick ``tick`` (``flag``: a disturbance flag instead of
+        a verdict); a repeated or older report, or one of a tick before :attr:`since`, is
+        ignored."""
         last = self._last_tick
         if tick <= last.get(sender, -1) or tick < self.since:
             return
@@ -128,16 +137,14 @@ class OnsetTracker:
         onset = self.reported.get(sender)
         if onset is None:
             onset = self.reported[sender] = Onset(self._quiet)
-        if outcome in _QUIET:  # the common case
-            onset.quiet(tick, outcome == "warming")
+        if flag:
+            onset.disturbed(tick)
             return
-        names_other = outcome == "isolated" and candidate not in (0, sender)
-        # flags: "isolated" naming the sender itself (it controlled on held data) and
-        # "ambiguous" with a source (a relayed flag); a raw "ambiguous" has no candidate
-        flag = (outcome == "isolated" and candidate == sender) or (
-            outcome == "ambiguous" and candidate != 0
-        )
-        onset.update(tick, outcome, names_other, flag, candidate)
+        if outcome in _QUIET:  # the common case
+            onset.quiet(tick, outcome == WARMING)
+            return
+        onset.update(tick, outcome, outcome == ISOLATED and candidate not in (0, sender),
+                     candidate)
 
     def relays(self, suspect: int) -> bool:
         """True when ``suspect`` saw its current anomaly strictly before the observer did and,

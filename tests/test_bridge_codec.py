@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agents.errors import CodecError
+from agents.events import Outcome, Report, Residual
 from bridge import codec
 from bridge.link import Link
 
@@ -80,6 +81,24 @@ def test_heartbeat_is_a_generic_quadrotor() -> None:
     assert msg.mavlink_version == 3
 
 
+def test_outcome_enum_is_the_dialects() -> None:
+    """agents.events.Outcome has exactly the MAVGUARD_OUTCOME entries, and the codec sends
+    each as its entry's value (read from the generated dialect, not from the codec)."""
+    entries = {
+        e.name.removeprefix("MAVGUARD_OUTCOME_"): value
+        for value, e in codec.dialect.enums["MAVGUARD_OUTCOME"].items()
+        if not e.name.endswith("_ENUM_END")
+    }
+    assert {o.name: codec.OUTCOME_WIRE[o] for o in Outcome} == entries
+    assert [codec.OUTCOMES[v] for v in sorted(entries.values())] == [
+        Outcome[name] for name, _ in sorted(entries.items(), key=lambda e: e[1])
+    ]
+    for o in Outcome:
+        msg = _roundtrip(codec.monitor_message(1, o, 0, True))
+        assert msg.outcome == entries[o.name]
+        assert codec.monitor_from_message(msg).outcome is o
+
+
 @settings(max_examples=100, deadline=None)
 @given(
     tick=st.integers(0, 2**32 - 1),
@@ -91,7 +110,50 @@ def test_heartbeat_is_a_generic_quadrotor() -> None:
 def test_monitor_roundtrip(tick, outcome, candidate, ready, residuals) -> None:
     msg = _roundtrip(codec.monitor_message(tick, outcome, candidate, ready, residuals))
     report = codec.monitor_from_message(msg)
-    assert report == codec.MonitorReport(tick, outcome, candidate, ready, tuple(residuals))
+    # the wire forms of the disturbance flags (sender 7: _roundtrip's link)
+    held = outcome == "isolated" and candidate == 7
+    relay = candidate if outcome == "ambiguous" else 0
+    if held or relay:
+        want = codec.MonitorReport(tick, Outcome.WARMING, 0, ready, tuple(residuals), held,
+                                   relay)
+    else:
+        want = codec.MonitorReport(tick, outcome, candidate, ready, tuple(residuals))
+    assert report == want
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    sender=SYSID,
+    outcome=st.sampled_from(codec.OUTCOMES),
+    candidate=st.integers(0, 255),
+    flag=st.sampled_from(["none", "held", "relay"]),
+    relay_of=SYSID,
+)
+def test_report_flags_roundtrip(sender, outcome, candidate, flag, relay_of) -> None:
+    """A Report's disturbance flag goes on the wire as the verdict form report_wire says
+    and comes back as the same Report: held_source as ISOLATED naming the sender, relay_of
+    as AMBIGUOUS naming the source; a verdict (not of those forms) as itself."""
+    if flag == "none":
+        if (outcome == "isolated" and candidate == sender) or (
+                outcome == "ambiguous" and candidate != 0):
+            candidate = 0  # no verdict has a flag's form
+        report = Report(sender, 5, outcome, candidate, True, (Residual(3, 0.5, 2.0),))
+    else:
+        report = Report(sender, 5, Outcome.WARMING, 0, True, (Residual(3, 0.5, 2.0),),
+                        held_source=flag == "held", relay_of=relay_of if flag == "relay" else 0)
+    wire = codec.report_wire(report)
+    if flag == "held":
+        assert wire == ("isolated", sender)
+    elif flag == "relay":
+        assert wire == ("ambiguous", relay_of)
+    else:
+        assert wire == (outcome, candidate)
+    tx, rx = Link(sender), Link(250 if sender != 250 else 251)
+    got = rx.receive(tx.encode(codec.monitor_message(5, *wire, True, [(3, 0.5, 2.0)]), 0), 0)
+    assert codec.report_from_message(sender, got[0].msg) == report
+    info = codec.monitor_from_message(got[0].msg)
+    assert (info.outcome, info.candidate, info.held_source, info.relay_of) == (
+        report.outcome, report.candidate, report.held_source, report.relay_of)
 
 
 def test_monitor_saturates_beyond_float32_and_rejects_bad_values() -> None:
