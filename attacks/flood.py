@@ -28,7 +28,7 @@ from attacks import mavframe
 from attacks.base import InjectorStage
 from attacks.spec import AttackSpec
 from bridge.dialect import mavguard as mavlink
-from bridge.framing import IFLAG_SIGNED, frame_crc, pack_header
+from bridge.framing import IFLAG_SIGNED, pack_header, with_crc
 from bridge.signing import ScenarioTimestamp
 
 DEFAULT_PER_TICK = 500
@@ -38,7 +38,6 @@ _HB_EXTRA = int(_HEARTBEAT.crc_extra)
 _HB_PAYLOAD = struct.Struct("<IBBBBB").pack(
     0, mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, 0, mavlink.MAV_STATE_ACTIVE, 3
 ).rstrip(b"\0")
-_CRC = struct.Struct("<H")
 
 
 def identity(index: int) -> tuple[int, int, int]:
@@ -65,7 +64,7 @@ class FloodStage(InjectorStage):
         signed = self.key is not None
         body = pack_header(len(_HB_PAYLOAD), IFLAG_SIGNED if signed else 0, index & 0xFF,
                            sysid, compid, _HB_ID) + _HB_PAYLOAD
-        frame = body + _CRC.pack(frame_crc(body, _HB_EXTRA))
+        frame = with_crc(body, _HB_EXTRA)
         if self.key is None:
             return frame
         # a new stream each frame: any timestamp inside the receivers' window is fresh

@@ -631,6 +631,11 @@ def pack_header(plen: int, flags: int, seq: int, sysid: int, compid: int, msgid:
     return _HEADER.pack(STX, plen, flags, 0, seq, sysid, compid, msgid & 0xFFFF, msgid >> 16)
 
 
+def pack_header_v1(plen: int, seq: int, sysid: int, compid: int, msgid: int) -> bytes:
+    """The 6-byte MAVLink 1 header (``msgid`` < 256)."""
+    return bytes((STX_V1, plen, seq, sysid, compid, msgid))
+
+
 # --------------------------------------------------------------------------- frame peeks
 
 

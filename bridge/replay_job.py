@@ -16,8 +16,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from bridge.codec import HEADER_LEN as _HEADER_LEN
-from bridge.framing import frame_msgid, header_arrays
+from bridge.framing import frame_msgid, frame_sysid, header_arrays
 from bridge.gcs import GCS_ONLY_MSGIDS
 from bridge.mcap_dispatch import Handler, dispatch_selected
 from bridge.mcap_format import CaptureError
@@ -139,7 +138,7 @@ def replay_job(
                 return
             agent.checked += 1
             tick = now.tick
-            if len(data) >= _HEADER_LEN and data[5] not in members:  # a ground station's
+            if frame_sysid(data) not in members:  # a ground station's
                 agent.to_gcs(data, log_ns)
             for rm in receive(data, log_ns):
                 feed(rm.sysid, rm.msg, tick)
@@ -331,7 +330,7 @@ class _ChunkLoop:
                     tick = now.tick
                     feed = agent.feed
                     frame = buf[start:stop]
-                    if stop - start >= _HEADER_LEN and frame[5] not in agent.members:
+                    if frame_sysid(frame) not in agent.members:
                         agent.to_gcs(frame, log_ns)  # a ground station's frame
                     for rm in agent.receive(frame, log_ns):
                         feed(rm.sysid, rm.msg, tick)

@@ -27,10 +27,7 @@ TRAILER = re.compile(r"\[\s*-13\s*\]|\[\s*-12\s*:\s*-6\s*\]")
 CRC = re.compile(r"\b(x25crc|mcrf4xx)\b")
 LEN_NAME = re.compile(r"(HEADER|SIGNATURE|CRC)_LEN(_V1)?$")
 
-KNOWN = Counter({
-    # the fuzzer builds a MAVLink 1 frame from a MAVLink 2 one by hand
-    ("tools/fuzz_frames.py", "stx"): 1,
-})
+KNOWN: Counter[tuple[str, str]] = Counter()
 """Copies left, each counted: one fixed lowers its count here, one more fails the test."""
 
 

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from agents.config import SigningConfig
-from bridge import codec
+from bridge import codec, framing
 from bridge.framing import frame_msgid, frame_sysid, split_frames
 from bridge.link import Link
 from bridge.protocol import MSGID_TICK
@@ -161,11 +161,10 @@ class Hostile:
         msgid = t[7]
         size = codec.dialect.mavlink_map[msgid].unpacker.size
         payload = t[codec.HEADER_LEN:codec.HEADER_LEN + t[1]].ljust(size, b"\0")
-        body = bytes([0xFE, size, rng.randrange(256), t[5], t[6], msgid]) + payload
+        body = framing.pack_header_v1(size, rng.randrange(256), t[5], t[6], msgid) + payload
         extra = codec.crc_extra(msgid)
         assert extra is not None
-        crc = codec.frame_crc(body, extra)
-        return body + crc.to_bytes(2, "little")
+        return framing.with_crc(body, extra)
 
     def _wrong_key(self) -> bytes:
         return self.rng.choice(self._spoof)
