@@ -46,9 +46,9 @@ from bridge.framing import (
     frame_crc,
     pack_header,
     parse_frames,
-    payload_packer,
     scan,
 )
+from bridge.payload import payload_packer
 
 __all__ = [
     # dialect

@@ -14,6 +14,9 @@ Everything here is pure (no socket, no clock). Two layers:
   (:mod:`attacks.mavframe`): :func:`frame_length`, :func:`sysid_v1v2`,
   :func:`compid_v1v2`, :func:`msgid_v1v2`, :func:`checked_payload`, :func:`reheader`,
   :func:`with_crc`, ``split_frames(v1=True)``.
+* **Decoders** :data:`DECODERS`, :data:`VIEW_DECODERS` (a frame's payload to its message
+  or :class:`bridge.payload.MessageView`; the payload side itself, views and packers,
+  is :mod:`bridge.payload`).
 * **Framing scanner** :class:`FrameScanner`: incremental, accepts arbitrary
   chunking and concatenation, resynchronises after garbage. The sans-IO
   :class:`bridge.link.Link` is built on it.
@@ -49,6 +52,7 @@ from numpy.typing import NDArray
 
 from agents.errors import CodecError
 from bridge.dialect import mavguard as dialect
+from bridge.payload import plain_template, view_class
 
 __all__ = [
     "CRC_LEN",
@@ -65,7 +69,6 @@ __all__ = [
     "VIEW_DECODERS",
     "FrameScanner",
     "FrameStatus",
-    "MessageView",
     "Scanned",
     "crc16",
     "crc_extra",
@@ -84,7 +87,6 @@ __all__ = [
     "sysid_v1v2",
     "with_crc",
     "pack_header",
-    "payload_packer",
     "parse_frames",
     "payload_u32",
     "scan",
@@ -231,9 +233,9 @@ def _make_decoder(cls: Any) -> tuple[_Decoder, _Decoder]:
         return m
 
     names = tuple(cls.fieldnames)
-    template = _plain_template(cls, names, take(unpack(bytes(size))))
+    template = plain_template(cls, names, take(unpack(bytes(size))))
     new = object.__new__
-    view = _view_class(cls, names) if template is not None and not has_bytes else None
+    view = view_class(cls, names) if template is not None and not has_bytes else None
     if view is not None:
         new_view = tuple.__new__
         if take is tuple:
@@ -260,61 +262,6 @@ def _make_decoder(cls: Any) -> tuple[_Decoder, _Decoder]:
 
         return decode, decode_view
     return decode, decode
-
-
-class MessageView(tuple[Any, ...]):
-    """Base of the field views of :data:`VIEW_DECODERS`: a tuple of the message's fields
-    (constructor order) read by name like the pymavlink message's attributes."""
-
-    __slots__ = ()
-    id: int = -1
-    msgname: str = ""
-    _type: str = ""
-
-    def get_type(self) -> str:
-        return self._type
-
-    def get_msgId(self) -> int:  # noqa: N802 - pymavlink's name
-        return self.id
-
-
-def _view_class(cls: Any, names: tuple[str, ...]) -> type[MessageView] | None:
-    """The :class:`MessageView` subclass of message class ``cls`` (fields ``names``); None
-    when a field name is one of the view's own attributes (the full message is built)."""
-    if any(n in _VIEW_OWN for n in names):  # (tuple's count and index may be shadowed)
-        return None
-    body: dict[str, Any] = {n: property(itemgetter(i)) for i, n in enumerate(names)}
-    body.update(__slots__=(), id=int(cls.id), msgname=cls.msgname, _type=cls.msgname,
-                _fieldnames=list(cls.fieldnames))
-    return type(f"{cls.__name__}_view", (MessageView,), body)
-
-
-_VIEW_OWN = frozenset({"id", "msgname", "_type", "_fieldnames", "get_type", "get_msgId"})
-
-
-def _plain_template(cls: Any, names: tuple[str, ...],
-                    zero_args: Sequence[Any]) -> dict[str, Any] | None:
-    """The instance ``__dict__`` of ``cls`` without its fields, when its constructor only
-    stores each argument under its field name (in ``names`` order) next to fixed
-    attributes; None otherwise (char-array messages decode their text: those run the
-    constructor). Checked by building one instance from distinct sentinels."""
-    try:
-        sentinels = [object() for _ in names]
-        probe = cls(*sentinels).__dict__
-        proto = cls(*zero_args).__dict__
-    except Exception:
-        return None
-    if list(probe) != list(proto) or any(probe.get(n, None) is not v
-                                         for n, v in zip(names, sentinels, strict=True)):
-        return None
-    fixed = [k for k in proto if k not in names]
-    if any(k not in _REPLACED and probe[k] != proto[k] for k in fixed):
-        return None
-    return dict(proto)
-
-
-_REPLACED = frozenset({"_header", "_msgbuf", "_payload", "_crc"})
-"""Instance attributes every decode sets anew."""
 
 
 class _Decoders(dict[int, "_Decoder"]):
@@ -817,31 +764,3 @@ def split_frames(data: bytes, *, v1: bool = False) -> list[bytes]:
 
 
 # --------------------------------------------------------------------------- payload packing
-
-
-def payload_packer(cls: Any) -> Callable[..., bytes]:
-    """``pack(*fields)``: the payload ``cls(*fields).pack`` packs, without the message.
-
-    ``fields`` in the constructor's order (``cls.fieldnames``), arrays as sequences of their
-    full length; the bytes are what the generated ``pack`` hands to ``_pack`` (wire order,
-    ``cls.unpacker``), before MAVLink 2 trims trailing zeros. For the messages an agent
-    sends every tick (:func:`bridge.codec.state_packed`, :func:`bridge.codec.monitor_packed`).
-    """
-    pack = cls.unpacker.pack
-    orders = list(cls.orders)
-    lengths = list(cls.array_lengths)  # wire order
-    if orders == list(range(len(orders))) and not any(lengths):
-        return pack
-    wire_of = sorted(range(len(orders)), key=orders.__getitem__)  # wire slot -> field
-    arrays = [lengths[orders[f]] > 0 for f in wire_of]
-
-    def packer(*fields: Any) -> bytes:
-        flat: list[Any] = []
-        for f, is_array in zip(wire_of, arrays, strict=True):
-            if is_array:
-                flat.extend(fields[f])
-            else:
-                flat.append(fields[f])
-        return pack(*flat)
-
-    return packer

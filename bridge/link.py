@@ -39,11 +39,11 @@ from bridge import codec
 from bridge.framing import (
     DECODERS,
     VIEW_DECODERS,
-    MessageView,
     crc16,
     pack_header,
     whole_frame,
 )
+from bridge.payload import MessageView
 from bridge.signing import (
     Signer,
     TimestampSource,
@@ -246,7 +246,7 @@ class Link:
 
         The same checks, counters, signing verdicts and stream timestamps as
         :meth:`receive` (one code path, only the decoder table differs); the ``msg`` of
-        each item is a :class:`bridge.framing.MessageView` (fields only) where its class
+        each item is a :class:`bridge.payload.MessageView` (fields only) where its class
         allows, else the full message. For readers of fields (replay's
         ``InputAssembler``), which get the same values either way. ``decoders`` may be
         a table of the same decoders memoised (replay shares one per tick between the

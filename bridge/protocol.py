@@ -183,7 +183,7 @@ class InputAssembler:
     def feed(self, sysid: int, msg: Any, consumed_tick: int) -> None:
         """Take one decoded message from sender ``sysid`` consumed in ``consumed_tick``.
 
-        ``msg`` is a pymavlink message or a :class:`bridge.framing.MessageView` (only
+        ``msg`` is a pymavlink message or a :class:`bridge.payload.MessageView` (only
         its fields and ``get_type()`` are read). A message whose fields are out of range
         (an outcome or class that does not exist, more residuals than the message holds:
         a CRC-valid frame from a faulty or hostile sender) is counted in

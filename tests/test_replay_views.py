@@ -24,8 +24,9 @@ from agents.errors import CodecError
 from agents.events import Report, Residual
 from bridge import codec
 from bridge.dialect import mavguard as dialect
-from bridge.framing import DECODERS, VIEW_DECODERS, MessageView, frame_crc, pack_header
+from bridge.framing import DECODERS, VIEW_DECODERS, frame_crc, pack_header
 from bridge.link import Link
+from bridge.payload import MessageView
 from bridge.protocol import InputAssembler
 from bridge.signing import MAX_TIMESTAMP, Signer, attach_signature, sign_frame
 
