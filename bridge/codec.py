@@ -75,7 +75,7 @@ __all__ = [
     # messages
     "AccusationInfo",
     "GraphInfo",
-    "MonitorReport",
+    "MonitorFields",
     "Packed",
     "accusation_from_message",
     "accusation_message",
@@ -306,7 +306,7 @@ def tick_from_message(msg: Any) -> int:
 
 
 @dataclass(frozen=True)
-class MonitorReport:
+class MonitorFields:
     """Decoded ``MAVGUARD_MONITOR``: one agent's monitor output for one tick.
 
     ``residuals`` holds ``(suspect, statistic, threshold)`` per suspect, the
@@ -404,7 +404,7 @@ def _is_flag(sender: int, outcome: Outcome, candidate: int) -> bool:
                                                          and candidate == sender))
 
 
-def monitor_from_message(msg: Any, sender: int | None = None) -> MonitorReport:
+def monitor_from_message(msg: Any, sender: int | None = None) -> MonitorFields:
     """Decode a ``MAVGUARD_MONITOR`` of ``sender`` (default: the frame's system id); raises
     :class:`CodecError` on out-of-range fields."""
     n = _monitor_count(msg)
@@ -413,9 +413,9 @@ def monitor_from_message(msg: Any, sender: int | None = None) -> MonitorReport:
     outcome, candidate = OUTCOMES[msg.outcome], int(msg.candidate)
     if _is_flag(msg.get_srcSystem() if sender is None else sender, outcome, candidate):
         held = outcome is _ISOLATED
-        return MonitorReport(int(msg.tick), _WARMING, 0, bool(msg.ready), residuals,
+        return MonitorFields(int(msg.tick), _WARMING, 0, bool(msg.ready), residuals,
                              held, 0 if held else candidate)
-    return MonitorReport(int(msg.tick), outcome, candidate, bool(msg.ready), residuals)
+    return MonitorFields(int(msg.tick), outcome, candidate, bool(msg.ready), residuals)
 
 
 def report_from_message(sender: int, msg: Any) -> Report:

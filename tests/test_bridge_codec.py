@@ -114,10 +114,10 @@ def test_monitor_roundtrip(tick, outcome, candidate, ready, residuals) -> None:
     held = outcome == "isolated" and candidate == 7
     relay = candidate if outcome == "ambiguous" else 0
     if held or relay:
-        want = codec.MonitorReport(tick, Outcome.WARMING, 0, ready, tuple(residuals), held,
+        want = codec.MonitorFields(tick, Outcome.WARMING, 0, ready, tuple(residuals), held,
                                    relay)
     else:
-        want = codec.MonitorReport(tick, outcome, candidate, ready, tuple(residuals))
+        want = codec.MonitorFields(tick, outcome, candidate, ready, tuple(residuals))
     assert report == want
 
 
