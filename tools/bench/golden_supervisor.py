@@ -30,7 +30,7 @@ import sys
 import time
 from typing import Any
 
-CASES: tuple[tuple[str, float | None], ...] = (
+CASES: tuple[tuple[str, float | None] | tuple[str, float, int], ...] = (
     ("node-attack", None),
     ("comm-bias", None),
     ("comm-noise", None),
@@ -42,9 +42,13 @@ CASES: tuple[tuple[str, float | None], ...] = (
     ("node-attack/8-circulant-noisy", None),
     ("comm-bias/10-chords-3d", 0.02),
     ("node-attack/24-circulant", None),
+    ("comm-bias", 0.02, 0),
 )
-"""(scenario, late-delivery rate or None for plain lockstep). ``name/variant``: a built-in
-scenario changed as :data:`VARIANTS` says (other graphs and degrees, noise, 3 axes)."""
+"""(scenario, late-delivery rate or None for plain lockstep[, monitor lag]). ``name/variant``:
+a built-in scenario changed as :data:`VARIANTS` says (other graphs and degrees, noise, 3
+axes). Late deliveries run with the realtime monitor lag unless a lag is given: without
+one (0), a late state comes after the monitor's tick, so the agents flag held data and
+relay the flags (the reports' ``held_source`` and ``relay_of``)."""
 VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
     "8-circulant-noisy": {
         "swarm": {"agents": 8, "graph": "circulant:1,2", "formation": "circle"},
@@ -118,7 +122,8 @@ def _legacy(obj: Any) -> str:
     return repr(obj)
 
 
-def _run(name: str, late_rate: float | None, keep_inputs: bool) -> dict[str, Any]:
+def _run(name: str, late_rate: float | None, keep_inputs: bool,
+         lag: int | None = None) -> dict[str, Any]:
     from agents.supervisor import Supervisor
     from bridge.inprocess import run_swarm_inprocess
     from bridge.protocol import REALTIME_MONITOR_LAG
@@ -143,7 +148,7 @@ def _run(name: str, late_rate: float | None, keep_inputs: bool) -> dict[str, Any
         def late(receiver: int, sender: int, tick: int) -> bool:
             return bool(table[receiver, sender, tick])
 
-        kwargs = {"late": late, "monitor_lag": REALTIME_MONITOR_LAG}
+        kwargs = {"late": late, "monitor_lag": REALTIME_MONITOR_LAG if lag is None else lag}
     Supervisor.step = wrapped  # type: ignore[method-assign]
     try:
         summaries = run_swarm_inprocess(sc, attacks=attack_placement(sc), **kwargs)
@@ -153,19 +158,25 @@ def _run(name: str, late_rate: float | None, keep_inputs: bool) -> dict[str, Any
         _render((a, d)) for a, s in summaries.items() for key in ("decisions", "alarms")
         for d in s.get(key, [])
     )
-    return {"name": name, "late": late_rate, "steps": steps, "events": events}
+    return {"name": name, "late": late_rate, "lag": lag, "steps": steps, "events": events}
 
 
-def _cases(quick: bool) -> tuple[tuple[str, float | None], ...]:
-    return CASES[:2] + CASES[5:6] if quick else CASES
+def _cases(quick: bool) -> list[tuple[str, float | None, int | None]]:
+    cases = CASES[:2] + CASES[5:6] if quick else CASES
+    return [(c[0], c[1], c[2] if len(c) > 2 else None) for c in cases]
+
+
+def _label(run: dict[str, Any]) -> str:
+    lag = run.get("lag")
+    return f"{run['name']} late={run['late']}" + ("" if lag is None else f" lag={lag}")
 
 
 def record(path: str, quick: bool) -> int:
     runs = []
-    for name, rate in _cases(quick):
+    for name, rate, lag in _cases(quick):
         t0 = time.perf_counter()
-        runs.append(_run(name, rate, keep_inputs=True))
-        print(f"recorded {name} late={rate}: {len(runs[-1]['steps'])} steps "
+        runs.append(_run(name, rate, keep_inputs=True, lag=lag))
+        print(f"recorded {_label(runs[-1])}: {len(runs[-1]['steps'])} steps "
               f"{time.perf_counter() - t0:.1f} s")
     with open(path, "wb") as fh:
         pickle.dump(runs, fh, protocol=pickle.HIGHEST_PROTOCOL)
@@ -255,10 +266,9 @@ def check(path: str, decisions: bool = False) -> int:
             got.append(_render(res))
             want.append(out)
         total += len(got)
-        same = _compare(f"{run['name']} late={run['late']}", want, got, masked)
+        same = _compare(_label(run), want, got, masked)
         ok &= same
-        print(f"{'same' if same else 'DIFFERENT'}: {run['name']} late={run['late']} "
-              f"({len(got)} steps)")
+        print(f"{'same' if same else 'DIFFERENT'}: {_label(run)} ({len(got)} steps)")
     print(f"{'OK' if ok else 'FAILED'}: {total} steps, {1e6 * spent / max(total, 1):.1f} us "
           "per step (fed from the record)")
     if masked is not None:
@@ -272,12 +282,12 @@ def live(path: str, decisions: bool = False) -> int:
     masked = _Masked() if decisions else None
     ok = True
     for run in runs:
-        now = _run(run["name"], run["late"], keep_inputs=False)
-        same = _compare(f"{run['name']} late={run['late']}", [s[2] for s in run["steps"]],
+        now = _run(run["name"], run["late"], keep_inputs=False, lag=run.get("lag"))
+        same = _compare(_label(run), [s[2] for s in run["steps"]],
                         [s[2] for s in now["steps"]], masked)
         same &= now["events"] == run["events"]
         ok &= same
-        print(f"{'same' if same else 'DIFFERENT'}: {run['name']} late={run['late']}")
+        print(f"{'same' if same else 'DIFFERENT'}: {_label(run)}")
     print("OK" if ok else "FAILED")
     if masked is not None:
         print(f"decisions compared, statistics masked: largest relative change {masked.worst:.3g}")
