@@ -214,7 +214,9 @@ class _TickWaits:
 
         An agent whose inputs are complete does not wait for the slowest input of its host:
         the host steps it while the frames of the others are still on their way (and looks
-        for them between two steps), so its CPU goes into the wait instead of after it."""
+        for them between two steps), so its CPU goes into the wait instead of after it.
+        Between two steps it reads whatever came in, so a frame's arrival is taken when it
+        arrives, not after the host's last step of the tick."""
         silent = self.planned.silent
         pending = {loop.id for loop in sending if loop.waiting_for(tick)}
         # a silent agent (radio off) steps last: what is sent to it for the tick is lost
@@ -235,10 +237,12 @@ class _TickWaits:
                         later.append(loop)
                         continue
                     self.step(loop, tick)
-                    if pending:  # what came in meanwhile
-                        ready, markers = io.poll(0.0)
-                        if ready or markers:
-                            self.take(ready, markers, pending, tick, sending, b"")
+                    # what came in meanwhile: the inputs still missing, and the next tick's
+                    # frames of a host a little ahead (read now, their latency is theirs,
+                    # not the time this host spends stepping)
+                    ready, markers = io.poll(0.0)
+                    if ready or markers:
+                        self.take(ready, markers, pending, tick, sending, b"")
                 todo = later
                 continue
             now = clock.wall_ns()
