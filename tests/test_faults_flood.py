@@ -1,8 +1,9 @@
-"""A hostile flood from a stranger's socket (issue 16, "bounded under flood"): over its
-per-tick limit it is read and dropped unsplit (``UdpTransport.limit_strangers``), so it
-reaches neither the runtime's splitting nor the link's checks, the endpoints' datagrams
-are never dropped, and every piece sent is in exactly one counter. Real sockets, real
-signed MAVLink 2 frames, the fuzz harness's hostile classes, a real ``AgentLoop``."""
+"""A hostile flood from a stranger's socket (issue 16, "bounded under flood"): the kernel
+steers it to the strangers' socket (``UdpTransport.limit_strangers``), over its per-tick
+limit it is never read (the kernel drops it, unsplit), so it reaches neither the
+runtime's splitting nor the link's checks, the endpoints' datagrams are never dropped,
+and every piece sent is in exactly one counter. Real sockets, real signed MAVLink 2
+frames, the fuzz harness's hostile classes, a real ``AgentLoop``."""
 
 from __future__ import annotations
 
@@ -55,8 +56,56 @@ def test_a_strangers_flood_is_dropped_over_its_limit_and_the_endpoints_never() -
     genuine = [g for g in got if g.startswith(b"genuine")]
     assert genuine == [b"genuine %d" % i for i in range(0, 300, 6)]  # all, in order
     assert [g for g in got if g.startswith(b"junk")] == [b"junk %d" % i for i in range(8)]
-    assert victim.strangers_dropped == 300 - 8
-    assert victim.strangers_dropped_bytes == sum(len(b"junk %d" % i) for i in range(8, 300))
+    assert victim.strangers_taken == 8
+    assert victim.strangers_dropped == 300 - 8  # kernel drops + what was queued at close
+    assert victim.kernel_drops == 0
+
+
+def test_a_strangers_datagram_never_reaches_the_agents_socket() -> None:
+    """Limit 0: the kernel puts a stranger's datagrams on the strangers' socket, which is
+    never read, and an endpoint's on the agent's socket: the agent's socket's queue
+    (``/proc/net/udp``, one line per socket of the port) only ever holds the endpoint's."""
+    from tools.fuzz_receive import udp_socket_states
+
+    with UdpTransport() as victim, UdpTransport() as peer, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
+        stranger.bind(("127.0.0.1", 0))
+        victim.limit_strangers([peer.address], per_window=0, window_s=60.0)
+        peer.set_peers([victim.address])
+        for i in range(50):
+            stranger.sendto(b"junk %d" % i, victim.address)
+        peer.send(b"genuine")
+        time.sleep(0.05)
+        lines = udp_socket_states(victim.address[1])
+        assert len(lines) == 2  # the agent's socket and the strangers' one
+        # nothing read yet: the strangers' socket holds (or dropped) all 50, the agent's
+        # socket the one genuine datagram (7 bytes of payload, its kernel size more)
+        queued = sorted(rx for rx, _ in lines.values())
+        assert 0 < queued[0] < queued[1]
+        assert sum(drops for _, drops in lines.values()) == victim.strangers_dropped
+        got = _drain(victim)
+        dropped_open = victim.strangers_dropped
+    assert got == [b"genuine"]
+    assert victim.strangers_taken == 0
+    assert 0 < dropped_open <= 50 and victim.strangers_dropped == 50
+
+
+def test_the_endpoints_can_change_and_no_limit_takes_everything() -> None:
+    """A second ``limit_strangers`` replaces the kernel's program (a new endpoint is no
+    stranger any more); ``per_window=None`` reads everything on one socket, counted."""
+    with UdpTransport() as victim, UdpTransport() as peer, UdpTransport() as other:
+        victim.limit_strangers([peer.address], per_window=0, window_s=60.0)
+        other.set_peers([victim.address])
+        other.send(b"before")
+        time.sleep(0.02)
+        assert _drain(victim, 0.2) == []
+        victim.limit_strangers([peer.address, other.address], per_window=0, window_s=60.0)
+        other.send(b"after")
+        assert _drain(victim) == [b"after"]
+        victim.limit_strangers([peer.address], per_window=None, window_s=60.0)
+        other.send(b"unlimited")
+        assert _drain(victim) == [b"unlimited"]
+    assert victim.strangers_taken == 1 and victim.strangers_dropped == 1
 
 
 def test_every_piece_of_a_flood_is_in_exactly_one_counter() -> None:
@@ -97,7 +146,7 @@ def test_every_piece_of_a_flood_is_in_exactly_one_counter() -> None:
     summary = loop.summary()
     frames = summary["frames"]
     kept = [piece for d in hostile[:limit] for piece in split_frames(d)]
-    assert transport.strangers_dropped == 400 - limit
+    assert transport.strangers_dropped == 400 - limit and transport.kernel_drops == 0
     # what reached the runtime: the genuine frames and the kept datagrams' pieces, once
     assert sum(summary["frames_from"].values()) + frames["own_sysid_ignored"] \
         == len(genuine) + len(kept)

@@ -165,9 +165,9 @@ def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace)
         from bridge.transport.udp import stranger_limit
 
         limit = stranger_limit()
-        for t in transports.values():  # a flood from elsewhere: bounded, cheap (udp.py);
-            # no limit: every stranger's datagram taken, and still counted
-            t.limit_strangers(addrs, 1 << 62 if limit is None else limit, 1 / scenario.rate_hz)
+        for t in transports.values():  # a flood from elsewhere: sorted out by the kernel
+            # (udp.py); no limit: every stranger's datagram taken, and still counted
+            t.limit_strangers(addrs, limit, 1 / scenario.rate_hz)
         io = UdpHostIO(channel, transports)
         io.endpoints = transports  # type: ignore[attr-defined]
         return io
@@ -389,6 +389,8 @@ def run(args: argparse.Namespace) -> int:
                                                                   "strangers_taken", 0)
                 summary["frames"]["stranger_datagrams_dropped"] = getattr(
                     loop.transport, "strangers_dropped", 0)
+                summary["frames"]["udp_kernel_drops"] = getattr(loop.transport,
+                                                                "kernel_drops", 0)
                 write_summary(out / f"uav-{summary['agent']}.json", summary)
     _say(f"done {ticks}")
     return 0

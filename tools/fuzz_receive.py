@@ -83,21 +83,22 @@ COUNTERS = ("accepted", "bad_crc", "bad_signature", "stale_timestamp", "unsigned
 _STATE_ID = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 
 
-def udp_socket_state(port: int) -> tuple[int, int] | None:
-    """``(rx_queue bytes, drops)`` of the IPv4 UDP socket bound to 127.0.0.1:``port``;
-    None when there is none (read from ``/proc/net/udp``)."""
+def udp_socket_states(port: int) -> dict[int, tuple[int, int]]:
+    """Inode -> ``(rx_queue bytes, drops)`` of every IPv4 UDP socket bound to
+    127.0.0.1:``port`` (an agent's socket and, with a strangers' limit, its strangers'
+    socket: ``bridge.transport.udp``); empty when there is none (``/proc/net/udp``)."""
     want = f"0100007F:{port:04X}"
+    out = {}
     try:
         with open("/proc/net/udp") as f:
             next(f)
             for line in f:
                 parts = line.split()
                 if parts[1] == want:
-                    rx = int(parts[4].split(":")[1], 16)
-                    return rx, int(parts[-1])
+                    out[int(parts[9])] = (int(parts[4].split(":")[1], 16), int(parts[-1]))
     except OSError:
-        return None
-    return None
+        return {}
+    return out
 
 
 @dataclass(frozen=True)
@@ -176,7 +177,8 @@ class Flood(threading.Thread):
     """The attacker thread: waits for the swarm, floods the victim, watches its socket."""
 
     def __init__(self, scenario: Scenario, attacker: Attacker, progress: Progress, *,
-                 frames: int, start_tick: int, stop_tick: int, rate: float) -> None:
+                 frames: int, start_tick: int, stop_tick: int, rate: float,
+                 sink: bool = False) -> None:
         super().__init__(name="fuzz-flood", daemon=True)
         self.scenario = scenario
         self.attacker = attacker
@@ -186,6 +188,9 @@ class Flood(threading.Thread):
         self.stop_tick = stop_tick
         self.rate = rate
         """Units per second at most (0: as fast as the victim's UDP queue takes them)."""
+        self.sink = sink
+        """The control: the same datagrams at the same rate into a socket (UDP) or a key
+        (Zenoh) of this process that nobody reads, not into the victim."""
         self.done = threading.Event()
         self.finished = threading.Event()
         self.error: str = ""
@@ -193,6 +198,8 @@ class Flood(threading.Thread):
         self.victim_agents: tuple[int, ...] = ()
         """The agents of the victim's process (the launcher may host several in one)."""
         self.udp_drops = 0
+        """Kernel drops seen on the victim's port, summed over its sockets."""
+        self._drops_by_socket: dict[int, int] = {}
         self.udp_port: int | None = None
         self.waits = 0
         self.max_rss_kb = 0
@@ -240,8 +247,18 @@ class Flood(threading.Thread):
         if self.scenario.transport == "udp":
             addrs = [a for a in proc.endpoints.split(",") if a]
             host, port = addrs[self.attacker.target.victim - 1].rsplit(":", 1)
+            sink = None
+            if self.sink:
+                sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                sink.bind(("127.0.0.1", 0))
+                host, port = sink.getsockname()
             self.udp_port = int(port)
-            send, close = self._udp_sender((host, int(port)))
+            send, udp_close = self._udp_sender((host, int(port)))
+
+            def close() -> None:
+                udp_close()
+                if sink is not None:
+                    sink.close()
         else:
             send, close = self._zenoh_sender(proc)
         try:
@@ -262,11 +279,12 @@ class Flood(threading.Thread):
     def _watch_udp(self) -> int:
         if self.udp_port is None:
             return 0
-        state = udp_socket_state(self.udp_port)
-        if state is None:
-            return 0
-        self.udp_drops = max(self.udp_drops, state[1])
-        return state[0]
+        states = udp_socket_states(self.udp_port)
+        seen = self._drops_by_socket
+        for inode, (_, drops) in states.items():
+            seen[inode] = max(seen.get(inode, 0), drops)
+        self.udp_drops = sum(seen.values())
+        return sum(rx for rx, _ in states.values())
 
     def _udp_sender(self, addr: tuple[str, int]) -> tuple[Callable[[bytes], None],
                                                           Callable[[], None]]:
@@ -288,14 +306,22 @@ class Flood(threading.Thread):
         fields = dict(p.split("=", 1) for p in proc.endpoints.split(";") if "=" in p)
         connect = [e for e in fields.get("connect", "").split(",") if e]
         session = open_session(zenoh_config("peer", ["tcp/127.0.0.1:0"], connect))
-        pub = session.declare_publisher(keyexpr(proc.run_id, self.attacker.target.neighbour),
-                                        congestion_control=zenoh.CongestionControl.BLOCK,
+        key = keyexpr(proc.run_id, self.attacker.target.neighbour)
+        sink_session = sink_sub = None
+        if self.sink:  # a session of this process subscribes and drops every sample
+            key = keyexpr(f"{proc.run_id}-sink", self.attacker.target.neighbour)
+            sink_session = open_session(zenoh_config("peer", ["tcp/127.0.0.1:0"], connect))
+            sink_sub = sink_session.declare_subscriber(key, lambda sample: None)
+        pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
                                         express=False)
         time.sleep(1.0)  # let gossip connect the attacker to the victim's session
 
         def close() -> None:
             pub.undeclare()
             session.close()
+            if sink_session is not None:
+                sink_sub.undeclare()  # type: ignore[union-attr]
+                sink_session.close()
 
         return pub.put, close
 
@@ -497,9 +523,27 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     attacker = Attacker(target, classes, args.per_datagram, args.seed, args.oversized_every)
     rate = args.rate if args.rate is not None else (
         0.0 if scenario.transport == "udp" else ZENOH_DEFAULT_RATE)
-    progress = Progress()
     start_tick = max(int(args.start_s * scenario.rate_hz), 1)
     stop_tick = scenario.ticks - max(int(args.margin_s * scenario.rate_hz), 1)
+    if args.control:
+        _say(args, "control run: the same flood into a sink nobody reads ...")
+        progress = Progress()
+        sink = Flood(scenario, Attacker(target, classes, args.per_datagram, args.seed,
+                                        args.oversized_every), progress, frames=args.frames,
+                     start_tick=start_tick, stop_tick=stop_tick, rate=rate, sink=True)
+        sink.start()
+        try:
+            control = _launch(scenario, out / "control", progress, args.agents_per_process)
+        finally:
+            sink.done.set()
+            sink.join(10)
+        result["control"] = {"status": control.status, **_decisions(control.report),
+                             "swarm": _swarm_row(control.report),
+                             "genuine_latency": _latency(control.out_dir, scenario, victim),
+                             "victim": _agent_row(_summary(control.out_dir, victim)),
+                             "frames_sent": sink.attacker.units, "attacker_error": sink.error,
+                             "flood_ticks": list(sink.ticks)}
+    progress = Progress()
     flood = Flood(scenario, attacker, progress, frames=args.frames, start_tick=start_tick,
                   stop_tick=stop_tick, rate=rate)
     _say(args, f"flood run: {args.frames} frames into agent {victim} over {scenario.transport} ...")
@@ -559,17 +603,20 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def check_datagrams(summary: Mapping[str, Any], flood: Flood, attacker: Attacker) -> list[str]:
     """UDP: every hostile datagram sent is one the victim took from a stranger, dropped
-    over its strangers' limit (unsplit: in no frame counter) or the kernel dropped (the
-    attacker is the only stranger of the run); empty when they agree."""
-    if flood.udp_port is None:
+    over its strangers' limit (unsplit, in no frame counter: the kernel's drops on the
+    strangers' socket and what it held at close) or the kernel dropped on the agent's own
+    socket (``frames.udp_kernel_drops``; the attacker is the only stranger of the run);
+    empty when they agree."""
+    if flood.udp_port is None or flood.sink:
         return []
     frames = summary.get("frames", {})
     sent = sum(f.datagrams for f in attacker.figures.values())
     taken = int(frames.get("stranger_datagrams", 0))
     dropped = int(frames.get("stranger_datagrams_dropped", 0))
-    if sent != taken + dropped + flood.udp_drops:
+    kernel = int(frames.get("udp_kernel_drops", 0))
+    if sent != taken + dropped + kernel:
         return [f"datagrams sent {sent} != taken {taken} + dropped over the strangers' limit "
-                f"{dropped} + kernel drops {flood.udp_drops}"]
+                f"{dropped} + kernel drops on the agent's socket {kernel}"]
     return []
 
 
@@ -603,12 +650,12 @@ def print_table(result: Mapping[str, Any], stream: Any = sys.stdout) -> None:
           f"{c['own_sysid_ignored']:5} {c['not_delivered']:5}  {counted}\n")
     w(f"victim frames: {json.dumps(fl['victim']['frames'])}\n")
     w(f"victim pieces: {json.dumps(fl['victim_pieces'])}\n")
-    w(f"flood during ticks {fl['flood_ticks'][0]}-{fl['flood_ticks'][1]}; udp kernel drops: "
-      f"{fl['udp_kernel_drops']}, pacing waits: {fl['pacing_waits']}\n")
+    w(f"flood during ticks {fl['flood_ticks'][0]}-{fl['flood_ticks'][1]}; udp kernel drops "
+      f"(the port's sockets): {fl['udp_kernel_drops']}, pacing waits: {fl['pacing_waits']}\n")
     w(f"accounting: {'exact' if not fl['accounting_problems'] else fl['accounting_problems']}\n")
     w(f"crashes: {len(fl['crashes'])} {fl['crashes'] or ''}; attacker error: "
       f"{fl['attacker_error'] or 'none'}; status {fl['status']}\n")
-    for name in ("clean", "flood"):
+    for name in ("clean", "control", "flood"):
         if name in result:
             r = result[name]
             v = r["victim"]
@@ -653,6 +700,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "address (default: the agents' own limit, 64; 'off': every one "
                         "goes through the checks)")
     p.add_argument("--no-clean", action="store_true", help="skip the clean run")
+    p.add_argument("--control", action="store_true",
+                   help="also a control run: the same flood at the same rate into a socket "
+                        "(UDP) or key (Zenoh) of this process that nobody reads, so the "
+                        "attacker's own CPU use is in both it and the flood run")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/fuzz")
     p.add_argument("--json", action="store_true", help="print the result as JSON")

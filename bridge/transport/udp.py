@@ -8,19 +8,32 @@ lets the OS pick a free port (``.address`` tells which), so parallel runs
 never collide.
 
 Strangers (:meth:`UdpTransport.limit_strangers`): a datagram from an address that is not
-one of the run's endpoints (a flood from another socket) costs the genuine frames queued
-behind it in the same socket the work done on it before the checks reject it. With a
-limit, at most ``per_window`` strangers' datagrams per window (an agent's tick) are
-returned; the rest are read into one reusable buffer and dropped unsplit, counted in
-:attr:`UdpTransport.strangers_dropped` (datagrams) and ``strangers_dropped_bytes``: a
-flood then costs a receive call per datagram, and the endpoints' datagrams are never
-dropped. Only where a datagram comes from decides, never what it says: an endpoint's
-datagrams still pass every check.
+one of the run's endpoints (a flood from another socket) is sorted out by the kernel,
+before any Python code reads it. The agent's socket and a second one, the *strangers'
+socket*, form a ``SO_REUSEPORT`` group on the same address, and a classic BPF program
+(``SO_ATTACH_REUSEPORT_CBPF``, :func:`steering_program`) picks the socket of each datagram
+from its source address and port: an endpoint's goes to the agent's socket, anything else
+to the strangers' socket. That socket has a small receive buffer (:data:`STRANGERS_RCVBUF`):
+``recv`` takes at most ``per_window`` datagrams a window (an agent's tick) from it, the
+kernel drops what does not fit and counts it in the socket's drop counter (``SO_MEMINFO``).
+:attr:`UdpTransport.strangers_dropped` is those kernel drops plus the datagrams still
+queued there at close; :attr:`UdpTransport.kernel_drops` the agent socket's own (a full
+buffer). A flood then costs the agent no receive call at all, whatever its rate, and the
+endpoints' datagrams are never dropped for it. Only where a datagram comes from decides,
+never what it says: an endpoint's datagrams still pass every check. Without a limit
+(``per_window=None``: the fuzz harness's ``--stranger-limit off``) there is one socket and
+every datagram is read, strangers' counted in :attr:`UdpTransport.strangers_taken`.
+
+The agent's socket is bound without ``SO_REUSEPORT`` (a port already in use fails as
+before); the option is set on it when the strangers' socket joins. Another socket of the
+same user that sets ``SO_REUSEPORT`` could then bind the port too; the program never picks
+it, so it gets nothing.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import select
 import socket
@@ -37,8 +50,25 @@ MAX_DATAGRAM = 65535
 SEND_BLOCK_LIMIT_S = 1.0
 """How long ``send`` waits for socket buffer space before dropping a datagram."""
 MAX_READS_PER_CALL = 4096
-"""With a strangers' limit, datagrams one ``recv`` reads at most (the rest stay queued for
-the next call): a flood at any rate cannot keep the receive loop from returning."""
+"""Without a strangers' limit (every datagram read), datagrams one ``recv`` reads at most
+(the rest stay queued for the next call): a flood at any rate cannot keep the receive loop
+from returning."""
+STRANGERS_RCVBUF_PER_DATAGRAM = 2048
+"""Receive buffer bytes asked for the strangers' socket per datagram of the limit (the
+kernel doubles the request; a datagram of up to 1.5 KB takes about 2 KB of it): about two ticks'
+worth of a ground station's datagrams wait there, a flood's rest is dropped by the kernel."""
+SO_ATTACH_REUSEPORT_CBPF = 51
+SO_DETACH_REUSEPORT_BPF = 68
+SO_MEMINFO = 55
+_SK_MEMINFO_DROPS = 8
+_SKF_NET_OFF = -0x100000
+"""Classic BPF: loads at this offset plus k read the IP header (``SKF_NET_OFF``)."""
+_BPF_INSN = struct.Struct("=HBBI")
+_LD_W_ABS, _LD_H_ABS, _LD_B_ABS, _LD_MEM = 0x20, 0x28, 0x30, 0x60
+_ST, _AND_K, _JEQ_K, _RET_K = 0x02, 0x54, 0x15, 0x06
+ENDPOINT_SOCKET = 0
+STRANGERS_SOCKET = 1
+"""Indexes in the ``SO_REUSEPORT`` group that :func:`steering_program` returns."""
 _DONTWAIT = socket.MSG_DONTWAIT
 _TIMEVAL = struct.Struct("@ll")
 
@@ -67,6 +97,44 @@ def stranger_limit() -> int | None:
         raise ConfigError(f"{STRANGERS_ENV} must be a number of datagrams or 'off', "
                           f"got {text!r}")
     return int(text)
+
+
+def steering_program(known: Sequence[Address]) -> list[bytes]:
+    """Classic BPF instructions (``struct sock_filter``) that return
+    :data:`ENDPOINT_SOCKET` for an IPv4 datagram from one of ``known`` (numeric addresses)
+    and :data:`STRANGERS_SOCKET` for any other (IP options included: no source port read).
+
+    The source address is read at ``SKF_NET_OFF + 12``, the source port at
+    ``SKF_NET_OFF + 20`` (an IP header of 20 bytes, checked first), so the program does
+    not depend on where the packet data starts (the UDP header for a socket filter, the
+    payload for a ``SO_REUSEPORT`` program)."""
+    ins = _BPF_INSN.pack
+    net = _SKF_NET_OFF & 0xFFFFFFFF
+    prog = [ins(_LD_B_ABS, 0, 0, net), ins(_AND_K, 0, 0, 0x0F),
+            ins(_JEQ_K, 1, 0, 5), ins(_RET_K, 0, 0, STRANGERS_SOCKET),
+            ins(_LD_W_ABS, 0, 0, net + 12), ins(_ST, 0, 0, 0),
+            ins(_LD_H_ABS, 0, 0, net + 20), ins(_ST, 0, 0, 1)]
+    for host, port in dict.fromkeys(known):
+        ip = struct.unpack("!I", socket.inet_aton(host))[0]
+        prog += [ins(_LD_MEM, 0, 0, 0), ins(_JEQ_K, 0, 3, ip), ins(_LD_MEM, 0, 0, 1),
+                 ins(_JEQ_K, 0, 1, int(port)), ins(_RET_K, 0, 0, ENDPOINT_SOCKET)]
+    prog.append(ins(_RET_K, 0, 0, STRANGERS_SOCKET))
+    return prog
+
+
+def attach_program(sock: socket.socket, option: int, program: Sequence[bytes]) -> None:
+    """``setsockopt(SOL_SOCKET, option, struct sock_fprog)`` for classic BPF
+    ``program`` (the kernel copies it: the buffer need not outlive the call)."""
+    code = ctypes.create_string_buffer(b"".join(program))
+    fprog = struct.pack("@HP", len(program), ctypes.addressof(code))
+    sock.setsockopt(socket.SOL_SOCKET, option, fprog)
+
+
+def socket_drops(sock: socket.socket) -> int:
+    """The kernel's drop counter of ``sock`` (``sk_drops``: a full receive buffer, a
+    filter's verdict), from ``SO_MEMINFO``."""
+    raw = sock.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, 4 * 9)
+    return int(struct.unpack(f"@{len(raw) // 4}I", raw)[_SK_MEMINFO_DROPS])
 
 
 class UdpTransport(TransportBase):
@@ -100,16 +168,16 @@ class UdpTransport(TransportBase):
         self._rcvtimeo_us = -1
         self.send_errors = 0
         self._known: frozenset[Address] | None = None
+        self._strangers: socket.socket | None = None
         self._budget = 0
         self._window_ns = 0
         self._window_end = 0
         self._left = 0
         self._buf = bytearray(MAX_DATAGRAM)
         self.strangers_taken = 0
-        """Datagrams from strangers returned within the limit (:meth:`limit_strangers`)."""
-        self.strangers_dropped = 0
-        """Datagrams from strangers dropped over the limit."""
-        self.strangers_dropped_bytes = 0
+        """Datagrams from strangers returned (within the limit, :meth:`limit_strangers`)."""
+        self._strangers_closed_drops = 0
+        self._kernel_drops_at_close = 0
         self.set_peers(peers)
 
     @property
@@ -135,14 +203,79 @@ class UdpTransport(TransportBase):
                 seen[addr] = None
         self._peers = tuple(seen)
 
-    def limit_strangers(self, known: Sequence[Address], per_window: int,
+    def limit_strangers(self, known: Sequence[Address], per_window: int | None,
                         window_s: float) -> None:
         """Return at most ``per_window`` datagrams per ``window_s`` from addresses not in
-        ``known`` (the run's endpoints); drop and count the rest (module docstring)."""
+        ``known`` (the run's endpoints), the kernel dropping and counting the rest; None:
+        every datagram read, strangers' counted (module docstring). Called again (other
+        endpoints, another limit), it replaces the kernel's program."""
+        if self.closed:
+            raise TransportError("limit_strangers on a closed UDP transport")
         self._known = frozenset((socket.gethostbyname(h), int(p)) for h, p in known)
-        self._budget = self._left = max(0, int(per_window))
         self._window_ns = max(1, int(window_s * 1e9))
         self._window_end = 0
+        if per_window is None:
+            self._close_strangers()
+            self._budget = self._left = 1 << 62
+            return
+        self._budget = self._left = max(0, int(per_window))
+        try:
+            if self._strangers is None:
+                self._strangers = self._open_strangers(self._budget)
+            attach_program(self._sock, SO_ATTACH_REUSEPORT_CBPF,
+                           steering_program(sorted(self._known)))
+        except OSError as exc:
+            self._close_strangers()
+            raise TransportError(f"cannot steer strangers' datagrams of udp "
+                                 f"{self._address[0]}:{self._address[1]}: {exc}") from exc
+
+    def _open_strangers(self, budget: int) -> socket.socket:
+        """The strangers' socket, in a ``SO_REUSEPORT`` group with the agent's."""
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF,
+                            max(1, budget) * STRANGERS_RCVBUF_PER_DATAGRAM)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            sock.bind(self._address)
+        except OSError:
+            sock.close()
+            raise
+        return sock
+
+    def _close_strangers(self) -> None:
+        """Count what the strangers' socket still holds as dropped, and close it."""
+        sock = self._strangers
+        if sock is None:
+            return
+        self._strangers = None
+        with contextlib.suppress(OSError):
+            self._sock.setsockopt(socket.SOL_SOCKET, SO_DETACH_REUSEPORT_BPF, 0)
+        left = 0
+        with contextlib.suppress(OSError):
+            while True:  # bounded: the buffer is small and nothing reaches it any more
+                sock.recv_into(self._buf, MAX_DATAGRAM, _DONTWAIT)
+                left += 1
+        self._strangers_closed_drops += left + socket_drops(sock)
+        sock.close()
+
+    @property
+    def strangers_dropped(self) -> int:
+        """Datagrams from strangers dropped over the limit: the kernel's drops on the
+        strangers' socket, and what it still held when it closed."""
+        sock = self._strangers
+        live = 0
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                live = socket_drops(sock)
+        return self._strangers_closed_drops + live
+
+    @property
+    def kernel_drops(self) -> int:
+        """Datagrams the kernel dropped on this transport's own socket (a full buffer)."""
+        if self.closed:
+            return self._kernel_drops_at_close
+        return socket_drops(self._sock)
 
     def use_peers(self, peers: tuple[Address, ...]) -> None:
         """Switch to a peer tuple earlier returned by :attr:`peers` (no resolution)."""
@@ -180,8 +313,18 @@ class UdpTransport(TransportBase):
         is ignored: the wait ends at the first datagram)."""
         if self.closed:
             raise TransportError("recv on a closed UDP transport")
+        if self._strangers is not None:
+            out = self._take_strangers()
+            out += self._recv_plain(timeout_s if not out else 0.0)
+            self.frames_received += len(out)
+            return out
         if self._known is not None:
-            return self._recv_limited(timeout_s)
+            return self._recv_counted(timeout_s)
+        out = self._recv_plain(timeout_s)
+        self.frames_received += len(out)
+        return out
+
+    def _recv_plain(self, timeout_s: float) -> list[bytes]:
         if timeout_s > 0:
             # one blocking recv bounded by SO_RCVTIMEO: it returns at once when a datagram
             # is queued (no select, and no failing non-blocking recv before it)
@@ -196,7 +339,28 @@ class UdpTransport(TransportBase):
                 out += self._drain()
         else:
             out = self._drain()
-        self.frames_received += len(out)
+        return out
+
+    def _take_strangers(self) -> list[bytes]:
+        """Up to the window's remaining limit from the strangers' socket; one failing
+        read at most per window when it is empty (a stranger's datagram then waits for
+        the next window)."""
+        now = time.monotonic_ns()
+        if now >= self._window_end:
+            self._window_end = now + self._window_ns
+            self._left = self._budget
+        out: list[bytes] = []
+        if self._left <= 0:
+            return out
+        recv = self._strangers.recv  # type: ignore[union-attr]
+        while self._left > 0:
+            try:
+                out.append(recv(MAX_DATAGRAM, _DONTWAIT))
+            except OSError:  # empty (or an error reported for an earlier send)
+                self._left = 0
+                break
+            self._left -= 1
+        self.strangers_taken += len(out)
         return out
 
     def _set_rcvtimeo(self, timeout_s: float) -> None:
@@ -219,17 +383,11 @@ class UdpTransport(TransportBase):
                 errors += 1
         return out
 
-    def _recv_limited(self, timeout_s: float) -> list[bytes]:
-        """:meth:`recv` with the strangers' limit: each datagram read into one buffer,
-        copied out only when it is kept."""
-        now = time.monotonic_ns()
-        if now >= self._window_end:
-            self._window_end = now + self._window_ns
-            self._left = self._budget
+    def _recv_counted(self, timeout_s: float) -> list[bytes]:
+        """:meth:`recv` without a strangers' limit but with the endpoints known: every
+        datagram returned, strangers' counted in :attr:`strangers_taken`."""
         out: list[bytes] = []
-        recv_into = self._sock.recvfrom_into
-        buf = self._buf
-        view = memoryview(buf)
+        recv_from = self._sock.recvfrom
         known = self._known
         assert known is not None
         flags = 0
@@ -241,7 +399,7 @@ class UdpTransport(TransportBase):
         while errors < 16 and reads < MAX_READS_PER_CALL:
             reads += 1
             try:
-                n, addr = recv_into(buf, MAX_DATAGRAM, flags)
+                data, addr = recv_from(MAX_DATAGRAM, flags)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:  # e.g. ECONNREFUSED reported for an earlier send
@@ -249,19 +407,16 @@ class UdpTransport(TransportBase):
                 flags = _DONTWAIT
                 continue
             flags = _DONTWAIT  # the first one waited: the rest is what is queued
-            if addr in known:
-                out.append(bytes(view[:n]))
-            elif self._left > 0:
-                self._left -= 1
+            if addr not in known:
                 self.strangers_taken += 1
-                out.append(bytes(view[:n]))
-            else:
-                self.strangers_dropped += 1
-                self.strangers_dropped_bytes += n
+            out.append(data)
         self.frames_received += len(out)
         return out
 
     def close(self) -> None:
         if not self.closed:
+            self._close_strangers()
+            with contextlib.suppress(OSError):
+                self._kernel_drops_at_close = socket_drops(self._sock)
             super().close()
             self._sock.close()
