@@ -131,6 +131,19 @@ def test_udp_recv_waits_at_most_the_timeout_and_errors_when_closed() -> None:
         UdpTransport(bind=u.address)
 
 
+def test_a_port_with_a_strangers_socket_is_still_taken() -> None:
+    """The strangers' socket joins the agent's port with SO_REUSEPORT; a plain bind of
+    that port (another run that picked it) still fails, and a closed transport leaves the
+    port free."""
+    u = UdpTransport()
+    u.limit_strangers([], per_window=4, window_s=1.0)
+    with pytest.raises(TransportError, match="cannot bind"):
+        UdpTransport(bind=u.address)
+    u.close()
+    with UdpTransport(bind=u.address) as again:
+        assert again.address == u.address
+
+
 # ------------------------------------------------------------------- zenoh
 
 

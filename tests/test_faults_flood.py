@@ -160,3 +160,48 @@ def test_every_piece_of_a_flood_is_in_exactly_one_counter() -> None:
     assert frames["accepted"] == recount.counters.accepted == 2  # the state and the report
     assert frames["queue_dropped"] == frames["radio_lost"] == 0
     assert loop.assembler.state_tick(2) == 0  # the neighbour's state of the tick is in
+
+
+def test_a_zenoh_flood_is_bounded_per_key_and_counted() -> None:
+    """An agent host's budget (``ZenohHost.limit_samples``): a flood on a member's key
+    and on a stranger's key, from another real Zenoh session; each key brings at most its
+    budget to the hosted agent, the rest is dropped uncopied and counted, and every
+    sample published is in exactly one of the two."""
+    import zenoh
+
+    from bridge.transport.zenoh import keyexpr, open_session, zenoh_config
+    from bridge.transport.zenoh_host import ZenohHost
+    from tools.mesh import free_tcp_port
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    host = ZenohHost("zflood", 0, {1: [2]}, [1, 2], listen=[ep], lockstep=False)
+    session = open_session(zenoh_config("peer", ["tcp/127.0.0.1:0"], [ep]))
+    try:
+        block = zenoh.CongestionControl.BLOCK
+        member = session.declare_publisher(keyexpr("zflood", 2), congestion_control=block)
+        stranger = session.declare_publisher(keyexpr("zflood", 66), congestion_control=block)
+        queue = host.endpoints[1].queue
+        end = time.monotonic() + 10.0
+        while not queue and time.monotonic() < end:  # until the routes are up
+            member.put(b"warm-up")
+            host.poll(0.1)
+        time.sleep(0.2)
+        host.poll(0.1)
+        queue.clear()
+        host.limit_samples(8, 60.0, strangers=4)
+        for i in range(100):
+            member.put(b"flood %d" % i)
+            if i < 50:
+                stranger.put(b"stranger %d" % i)
+        dropped = host.endpoints[1]
+        end = time.monotonic() + 10.0
+        while len(queue) + dropped.samples_dropped < 150 and time.monotonic() < end:
+            host.poll(0.1)
+        got = list(queue)
+    finally:
+        session.close()
+        host.close()
+    assert [g for g in got if g.startswith(b"flood")] == [b"flood %d" % i for i in range(8)]
+    assert [g for g in got if g.startswith(b"stranger")] == [b"stranger %d" % i
+                                                            for i in range(4)]
+    assert dropped.samples_dropped == 150 - 12

@@ -189,11 +189,18 @@ def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace)
             usrpwd = config.get("transport", {}).get("auth", {}).get("usrpwd")
             if usrpwd is not None and ZENOH_PASSWORD_ENV in os.environ:
                 usrpwd["password"] = os.environ[ZENOH_PASSWORD_ENV]
-        return ZenohHost(args.run_id, host, {a: graph.neighbours(a) for a in ids},
-                         scenario.swarm.ids,
-                         listen=[e for e in fields.get("listen", "").split(",") if e],
-                         connect=[e for e in fields.get("connect", "").split(",") if e],
-                         lockstep=scenario.clock == "lockstep", config=config)
+        zh = ZenohHost(args.run_id, host, {a: graph.neighbours(a) for a in ids},
+                       scenario.swarm.ids,
+                       listen=[e for e in fields.get("listen", "").split(",") if e],
+                       connect=[e for e in fields.get("connect", "").split(",") if e],
+                       lockstep=scenario.clock == "lockstep", config=config)
+        from bridge.transport.udp import stranger_limit
+        from bridge.transport.zenoh_host import SAMPLES_PER_KEY_PER_TICK
+
+        # a flood: bounded per key (zenoh_host.py); MAVGUARD_STRANGERS_PER_TICK=off: none
+        zh.limit_samples(None if stranger_limit() is None else SAMPLES_PER_KEY_PER_TICK,
+                         1 / scenario.rate_hz)
+        return zh
     raise ConfigError(f"unknown transport {scenario.transport!r} (zenoh | udp)")
 
 
@@ -391,6 +398,8 @@ def run(args: argparse.Namespace) -> int:
                     loop.transport, "strangers_dropped", 0)
                 summary["frames"]["udp_kernel_drops"] = getattr(loop.transport,
                                                                 "kernel_drops", 0)
+                summary["frames"]["zenoh_samples_dropped"] = getattr(loop.transport,
+                                                                     "samples_dropped", 0)
                 write_summary(out / f"uav-{summary['agent']}.json", summary)
     _say(f"done {ticks}")
     return 0

@@ -20,6 +20,19 @@ restricted), so two agents of one host exchange their frames through Zenoh like 
 others; an agent's own frames are not queued for it. Liveliness: one token per hosted
 agent (``alive/{id}``), so :meth:`ZenohHost.wait_for_peers` works as with one agent per
 process.
+
+A flood (:meth:`ZenohHost.limit_samples`): a sample's sender is known only from its key
+(zenoh authenticates no publisher of a key), so the bound is per key expression and
+window (an agent's tick): a swarm member's ``tx``, ``wide`` and host-marker keys may bring
+at most ``per_key`` samples a window (an agent sends one to three a tick), the keys of
+no member (a ground-station relay, strangers) ``strangers`` between them. A sample over
+its key's budget is dropped before its payload is even copied out of zenoh, counted in
+``samples_dropped`` of every hosted agent it would have gone to (host markers: in the
+host's :attr:`ZenohHost.markers_dropped`). Below the budget nothing changes; above it a
+flood on a member's key costs this host a dictionary update per sample, and the genuine
+member's samples on that key compete with the flood's for the budget (lost ones show as
+missing data). Only zenoh access control (who may publish on which key) would sort the
+two.
 """
 
 from __future__ import annotations
@@ -53,6 +66,10 @@ from bridge.transport.zenoh import (
 
 MAX_POLL_SAMPLES = 1 << 16
 """Samples one :meth:`ZenohHost.poll` sorts into the agents' queues at most."""
+SAMPLES_PER_KEY_PER_TICK = 64
+"""The budget ``mavguard agent`` sets (:meth:`ZenohHost.limit_samples`): samples per key
+expression and tick, for each member's key and for the other keys together."""
+_STRANGERS = "*"
 
 
 def host_keyexpr(run_id: str, host: int | str = "*") -> str:
@@ -71,6 +88,9 @@ class ZenohEndpoint(TransportBase):
         self.sysid = sysid
         self.neighbours = neighbours
         self.queue: deque[bytes] = deque()
+        self.samples_dropped = 0
+        """Samples for this agent dropped over their key's budget
+        (:meth:`ZenohHost.limit_samples`)."""
         block = zenoh.CongestionControl.BLOCK
         session = host.session
         self._tx_pub = session.declare_publisher(keyexpr(host.run_id, sysid),
@@ -148,6 +168,13 @@ class ZenohHost:
         self._alive = AliveSet()
         self._markers: list[bytes] = []
         self._closed = False
+        self._per_key = 0
+        self._strangers = 0
+        self._window_ns = 0
+        self._window_end = 0
+        self._counts: dict[str, int] | None = None
+        self.markers_dropped = 0
+        """Host-marker samples dropped over their key's budget."""
         self._waker: ReceiveTimer | None = None
         try:
             self._fifo = self.session.declare_subscriber(
@@ -181,6 +208,42 @@ class ZenohHost:
     def _route(self, agents: Sequence[int]) -> tuple[tuple[deque[bytes], ...], tuple[int, ...]]:
         return (tuple(self.endpoints[a].queue for a in agents), tuple(agents))
 
+    def limit_samples(self, per_key: int | None, window_s: float,
+                      strangers: int | None = None) -> None:
+        """At most ``per_key`` samples per ``window_s`` on each member's key expression,
+        ``strangers`` (default ``per_key``) on the other keys together; the rest dropped
+        and counted (module docstring). None: no limit."""
+        if per_key is None:
+            self._counts = None
+            return
+        self._per_key = max(0, int(per_key))
+        self._strangers = self._per_key if strangers is None else max(0, int(strangers))
+        self._window_ns = max(1, int(window_s * 1e9))
+        self._window_end = 0
+        self._counts = {}
+
+    def _next_window(self) -> None:
+        now = time.monotonic_ns()
+        if now >= self._window_end:
+            self._window_end = now + self._window_ns
+            self._counts.clear()  # type: ignore[union-attr]
+
+    def _over_budget(self, key: str, route: Any, stranger: bool) -> bool:
+        """Count ``key``'s sample in this window; True (and counted dropped) when over."""
+        counts = self._counts
+        assert counts is not None
+        slot = _STRANGERS if stranger else key
+        n = counts.get(slot, 0) + 1
+        counts[slot] = n
+        if n <= (self._strangers if stranger else self._per_key):
+            return False
+        if route is None:  # a host marker
+            self.markers_dropped += 1
+        else:
+            for a in route[1]:
+                self.endpoints[a].samples_dropped += 1
+        return True
+
     def wait_for_peers(self, sysids: Iterable[int], timeout_s: float) -> frozenset[int]:
         """Wait until every agent in ``sysids`` is alive (hosted ones included); returns
         those still missing."""
@@ -190,19 +253,28 @@ class ZenohHost:
         put(self._marker_pub, data)
 
     def _take(self, sample: Any, ready: set[int]) -> None:
-        payload = sample.payload.to_bytes()
-        if not payload:  # a timer wake
-            return
         key = str(sample.key_expr)
         route = self._routes.get(key)
+        stranger = False
         if route is None:
             if key.startswith(self._host_prefix):
-                self._markers.append(payload)
+                if self._counts is not None and self._over_budget(key, None, False):
+                    return
+                if payload := sample.payload.to_bytes():
+                    self._markers.append(payload)
                 return
             if not (key.startswith(self._tx_prefix) and key.endswith("/tx")):
                 return  # a key of the run this host has no use for
             route = self._everyone  # a sender that is no agent of the swarm
+            stranger = True
         queues, agents = route
+        if not queues:  # the timer's wake key, or a key nobody here listens to
+            return
+        if self._counts is not None and self._over_budget(key, route, stranger):
+            return
+        payload = sample.payload.to_bytes()
+        if not payload:
+            return
         for q in queues:
             q.append(payload)
         ready.update(agents)
@@ -214,6 +286,8 @@ class ZenohHost:
         try_recv = sub.try_recv
         ready: set[int] = set()
         taken = 0
+        if self._counts is not None:
+            self._next_window()
         # at most MAX_POLL_SAMPLES a call: a flood waits in zenoh's bounded channel instead
         # of growing this host's queues between two consumes
         while taken < MAX_POLL_SAMPLES and (sample := try_recv()) is not None:
@@ -228,6 +302,8 @@ class ZenohHost:
                         sample = sub.recv()
                     except Exception:  # the subscriber went away (closed session)
                         break
+                    if self._counts is not None:
+                        self._next_window()
                     self._take(sample, ready)
                     while taken < MAX_POLL_SAMPLES and (sample := try_recv()) is not None:
                         self._take(sample, ready)
