@@ -195,7 +195,8 @@ def test_a_zenoh_flood_is_bounded_per_key_and_counted() -> None:
                 stranger.put(b"stranger %d" % i)
         dropped = host.endpoints[1]
         end = time.monotonic() + 10.0
-        while len(queue) + dropped.samples_dropped < 150 and time.monotonic() < end:
+        while len(queue) + dropped.samples_dropped + dropped.strangers_dropped < 150 \
+                and time.monotonic() < end:
             host.poll(0.1)
         got = list(queue)
     finally:
@@ -204,4 +205,5 @@ def test_a_zenoh_flood_is_bounded_per_key_and_counted() -> None:
     assert [g for g in got if g.startswith(b"flood")] == [b"flood %d" % i for i in range(8)]
     assert [g for g in got if g.startswith(b"stranger")] == [b"stranger %d" % i
                                                             for i in range(4)]
-    assert dropped.samples_dropped == 150 - 12
+    assert dropped.samples_dropped == 100 - 8
+    assert dropped.strangers_taken == 4 and dropped.strangers_dropped == 50 - 4

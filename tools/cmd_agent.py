@@ -195,11 +195,14 @@ def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace)
                        connect=[e for e in fields.get("connect", "").split(",") if e],
                        lockstep=scenario.clock == "lockstep", config=config)
         from bridge.transport.udp import stranger_limit
-        from bridge.transport.zenoh_host import SAMPLES_PER_KEY_PER_TICK
+        from bridge.transport.zenoh_host import (
+            SAMPLES_PER_KEY_PER_TICK,
+            STRANGER_SAMPLES_PER_TICK,
+        )
 
         # a flood: bounded per key (zenoh_host.py); MAVGUARD_STRANGERS_PER_TICK=off: none
         zh.limit_samples(None if stranger_limit() is None else SAMPLES_PER_KEY_PER_TICK,
-                         1 / scenario.rate_hz)
+                         1 / scenario.rate_hz, STRANGER_SAMPLES_PER_TICK)
         return zh
     raise ConfigError(f"unknown transport {scenario.transport!r} (zenoh | udp)")
 
@@ -390,8 +393,8 @@ def run(args: argparse.Namespace) -> int:
                 summary["host"] = host
                 rec = recorders.get(summary["agent"])
                 summary["log_error"] = rec.write_error if rec is not None else ""
-                # datagrams (udp) from strangers: taken (their frames are in the other
-                # counters) and dropped unsplit over the limit (in none)
+                # datagrams (udp) or samples (zenoh hosts) from strangers: taken (their
+                # frames are in the other counters) and dropped unsplit over the limit
                 summary["frames"]["stranger_datagrams"] = getattr(loop.transport,
                                                                   "strangers_taken", 0)
                 summary["frames"]["stranger_datagrams_dropped"] = getattr(

@@ -189,6 +189,9 @@ class Flood(threading.Thread):
         self.rate = rate
         """Units per second at most (0: as fast as the victim's UDP queue takes them)."""
         self.sink = sink
+        self.stranger_key = False
+        """Zenoh: publish on the attacker's own sysid's key (no member's) instead of the
+        spoofed neighbour's."""
         """The control: the same datagrams at the same rate into a socket (UDP) or a key
         (Zenoh) of this process that nobody reads, not into the victim."""
         self.done = threading.Event()
@@ -306,10 +309,11 @@ class Flood(threading.Thread):
         fields = dict(p.split("=", 1) for p in proc.endpoints.split(";") if "=" in p)
         connect = [e for e in fields.get("connect", "").split(",") if e]
         session = open_session(zenoh_config("peer", ["tcp/127.0.0.1:0"], connect))
-        key = keyexpr(proc.run_id, self.attacker.target.neighbour)
+        target = self.attacker.target
+        key = keyexpr(proc.run_id, target.attacker if self.stranger_key else target.neighbour)
         sink_session = sink_sub = None
         if self.sink:  # a session of this process subscribes and drops every sample
-            key = keyexpr(f"{proc.run_id}-sink", self.attacker.target.neighbour)
+            key = keyexpr(f"{proc.run_id}-sink", target.neighbour)
             sink_session = open_session(zenoh_config("peer", ["tcp/127.0.0.1:0"], connect))
             sink_sub = sink_session.declare_subscriber(key, lambda sample: None)
         pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
@@ -546,6 +550,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     progress = Progress()
     flood = Flood(scenario, attacker, progress, frames=args.frames, start_tick=start_tick,
                   stop_tick=stop_tick, rate=rate)
+    flood.stranger_key = args.zenoh_key == "stranger"
     _say(args, f"flood run: {args.frames} frames into agent {victim} over {scenario.transport} ...")
     flood.start()
     try:
@@ -607,8 +612,8 @@ def check_datagrams(summary: Mapping[str, Any], flood: Flood, attacker: Attacker
     strangers' socket and what it held at close) or the kernel dropped on the agent's own
     socket (``frames.udp_kernel_drops``; the attacker is the only stranger of the run);
     empty when they agree."""
-    if flood.udp_port is None or flood.sink:
-        return []
+    if flood.sink or (flood.udp_port is None and not flood.stranger_key):
+        return []  # zenoh on a member's key: the genuine samples share it
     frames = summary.get("frames", {})
     sent = sum(f.datagrams for f in attacker.figures.values())
     taken = int(frames.get("stranger_datagrams", 0))
@@ -699,6 +704,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="UDP: hostile datagrams per tick the victim takes from a stranger's "
                         "address (default: the agents' own limit, 64; 'off': every one "
                         "goes through the checks)")
+    p.add_argument("--zenoh-key", choices=("neighbour", "stranger"), default="neighbour",
+                   help="zenoh: flood on the spoofed neighbour's tx key or on the attacker "
+                        "sysid's own (no member's: the strangers' budget)")
     p.add_argument("--no-clean", action="store_true", help="skip the clean run")
     p.add_argument("--control", action="store_true",
                    help="also a control run: the same flood at the same rate into a socket "

@@ -73,13 +73,15 @@ _DONTWAIT = socket.MSG_DONTWAIT
 _TIMEVAL = struct.Struct("@ll")
 
 
-STRANGER_DATAGRAMS_PER_TICK = 64
+STRANGER_DATAGRAMS_PER_TICK = 4
 """The strangers' limit ``mavguard agent`` sets on each agent's socket: datagrams per
-tick (a ground station talking to an agent directly sends a few a second); the rest are
-dropped unsplit, counted in the agent summary's ``frames.stranger_datagrams_dropped``
-(those taken: ``frames.stranger_datagrams``). ``MAVGUARD_STRANGERS_PER_TICK=N`` sets
-another limit, ``=off`` none (the fuzz harness, ``tools.fuzz_receive --stranger-limit``,
-to put every hostile datagram through the checks)."""
+tick (a ground station talking to an agent directly sends a few a second; the agents
+never answer a stranger's address, the relay is an endpoint); the kernel drops the rest,
+counted in the agent summary's ``frames.stranger_datagrams_dropped`` (those taken:
+``frames.stranger_datagrams``; each of those goes through every check, so the limit is
+what a flood can cost a tick). ``MAVGUARD_STRANGERS_PER_TICK=N`` sets another limit,
+``=off`` none (the fuzz harness, ``tools.fuzz_receive --stranger-limit``, to put every
+hostile datagram through the checks)."""
 STRANGERS_ENV = "MAVGUARD_STRANGERS_PER_TICK"
 
 

@@ -27,12 +27,13 @@ window (an agent's tick): a swarm member's ``tx``, ``wide`` and host-marker keys
 at most ``per_key`` samples a window (an agent sends one to three a tick), the keys of
 no member (a ground-station relay, strangers) ``strangers`` between them. A sample over
 its key's budget is dropped before its payload is even copied out of zenoh, counted in
-``samples_dropped`` of every hosted agent it would have gone to (host markers: in the
-host's :attr:`ZenohHost.markers_dropped`). Below the budget nothing changes; above it a
-flood on a member's key costs this host a dictionary update per sample, and the genuine
-member's samples on that key compete with the flood's for the budget (lost ones show as
-missing data). Only zenoh access control (who may publish on which key) would sort the
-two.
+``samples_dropped`` (members' keys) or ``strangers_dropped`` of every hosted agent it
+would have gone to (host markers: in the host's :attr:`ZenohHost.markers_dropped`);
+``strangers_taken`` counts the strangers' samples taken. Below the budget nothing
+changes; above it a flood on a member's key costs this host a dictionary update per
+sample, and the genuine member's samples on that key compete with the flood's for the
+budget (lost ones show as missing data). Only zenoh access control (who may publish on
+which key) would sort the two.
 """
 
 from __future__ import annotations
@@ -67,8 +68,11 @@ from bridge.transport.zenoh import (
 MAX_POLL_SAMPLES = 1 << 16
 """Samples one :meth:`ZenohHost.poll` sorts into the agents' queues at most."""
 SAMPLES_PER_KEY_PER_TICK = 64
-"""The budget ``mavguard agent`` sets (:meth:`ZenohHost.limit_samples`): samples per key
-expression and tick, for each member's key and for the other keys together."""
+"""The budget ``mavguard agent`` sets (:meth:`ZenohHost.limit_samples`): samples per
+member's key expression and tick (an agent sends one to three)."""
+STRANGER_SAMPLES_PER_TICK = 4
+"""Samples per tick on the keys of no member together (a ground-station relay sends a
+few a second), as :data:`bridge.transport.udp.STRANGER_DATAGRAMS_PER_TICK`."""
 _STRANGERS = "*"
 
 
@@ -89,8 +93,12 @@ class ZenohEndpoint(TransportBase):
         self.neighbours = neighbours
         self.queue: deque[bytes] = deque()
         self.samples_dropped = 0
-        """Samples for this agent dropped over their key's budget
+        """Samples on members' keys for this agent dropped over their key's budget
         (:meth:`ZenohHost.limit_samples`)."""
+        self.strangers_taken = 0
+        """Samples on keys of no member taken for this agent (within their budget)."""
+        self.strangers_dropped = 0
+        """Samples on keys of no member dropped over their budget."""
         block = zenoh.CongestionControl.BLOCK
         session = host.session
         self._tx_pub = session.declare_publisher(keyexpr(host.run_id, sysid),
@@ -239,6 +247,9 @@ class ZenohHost:
             return False
         if route is None:  # a host marker
             self.markers_dropped += 1
+        elif stranger:
+            for a in route[1]:
+                self.endpoints[a].strangers_dropped += 1
         else:
             for a in route[1]:
                 self.endpoints[a].samples_dropped += 1
@@ -275,6 +286,9 @@ class ZenohHost:
         payload = sample.payload.to_bytes()
         if not payload:
             return
+        if stranger:
+            for a in agents:
+                self.endpoints[a].strangers_taken += 1
         for q in queues:
             q.append(payload)
         ready.update(agents)
