@@ -27,9 +27,14 @@ its child processes; their command lines (``/proc/PID/cmdline``: ``--ids``,
 ``--endpoints``, ``--run-id``) give the victim's UDP address or the Zenoh hub and run
 id. The swarm's progress comes from the launcher's own progress line (a stream that
 says it is a terminal). UDP pacing: the harness watches the victim socket's receive
-queue and drop counter in ``/proc/net/udp`` and keeps the queue under
-:data:`UDP_QUEUE_LIMIT` bytes; ``--rate`` caps the units per second (needed for Zenoh,
-which shows no queue: its default there is :data:`ZENOH_DEFAULT_RATE`).
+queues (the agent's socket and its strangers' socket) in ``/proc/net/udp`` and keeps
+them under :data:`UDP_QUEUE_LIMIT` bytes together; ``--rate`` caps the units per second
+(needed for Zenoh, which shows no queue: its default there is :data:`ZENOH_DEFAULT_RATE`).
+``--zenoh-key stranger`` floods on the attacker sysid's own key (no member's) instead of
+the spoofed neighbour's. ``--control`` adds a run where the same flood at the same rate
+goes into a socket (UDP) or key (Zenoh, a subscriber of this process that drops every
+sample) nobody in the swarm reads: the attacker's own CPU use is then in both that run
+and the flood run, and their latencies compare the victim's cost alone.
 
 Accounting (every frame sent in exactly one counter): the victim's onboard log holds
 every piece it delivered to its checks, in order (``/uav/{V}/rx``). The harness
@@ -38,12 +43,15 @@ re-counts that stream with a fresh :class:`bridge.link.Link` under the runtime's
 ``Link.receive``) and requires the victim's ``frames`` counters to be exactly that
 recount; hostile pieces are recognised by content and attributed to their class.
 Then per class: pieces sent = delivered + own-sysid (dropped by the runtime before
-its checks, ``own_sysid_ignored``) + lost (UDP: the kernel's drop counter of the
-socket; pieces still queued at the end; datagrams the victim dropped over its
-strangers' limit). UDP, per datagram: sent = taken from a stranger
-(``frames.stranger_datagrams``) + dropped over the strangers' limit (unsplit,
-``frames.stranger_datagrams_dropped``: ``bridge.transport.udp``, 64 a tick unless
-``--stranger-limit``) + the kernel's drops.
+its checks, ``own_sysid_ignored``) + lost (UDP: the kernel's drops; pieces still
+queued at the end; datagrams or samples the victim dropped over a limit). UDP, per
+datagram, and Zenoh with ``--zenoh-key stranger``, per sample: sent = taken from a
+stranger (``frames.stranger_datagrams``) + dropped over the strangers' limit (unsplit,
+``frames.stranger_datagrams_dropped``: ``bridge.transport.udp``, the kernel drops them,
+and ``bridge.transport.zenoh_host``, 4 a tick unless ``--stranger-limit``) + the kernel's
+drops on the agent's own socket (``frames.udp_kernel_drops``). Zenoh on a member's key:
+over the key's budget samples are dropped uncopied (``frames.zenoh_samples_dropped``);
+the genuine member's samples share the key, so only the pieces are checked.
 """
 
 from __future__ import annotations
