@@ -165,14 +165,18 @@ def test_every_piece_of_a_flood_is_in_exactly_one_counter() -> None:
 def test_a_zenoh_flood_is_bounded_per_key_and_counted() -> None:
     """An agent host's budget (``ZenohHost.limit_samples``): a flood on a member's key
     and on a stranger's key, from another real Zenoh session; each key brings at most its
-    budget to the hosted agent, the rest is dropped uncopied and counted, and every
-    sample published is in exactly one of the two."""
+    budget to the hosted agent, the rest is dropped and counted, except the member's
+    genuine messages (each ends with its signed tick marker) of a newer tick; a replayed
+    one is dropped; every sample published is in exactly one of the two."""
     import zenoh
 
     from bridge.transport.zenoh import keyexpr, open_session, zenoh_config
     from bridge.transport.zenoh_host import ZenohHost
     from tools.mesh import free_tcp_port
 
+    link = Link(2, signing=SigningConfig(enabled=True, key=KEY))
+    genuine = [link.encode(codec.state_message(np.array([1.0, 0.0, 2.0, 0.0]), 2, t, 50), 0)
+               + link.encode(codec.tick_message(t), 0) for t in range(10)]
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     host = ZenohHost("zflood", 0, {1: [2]}, [1, 2], listen=[ep], lockstep=False)
     session = open_session(zenoh_config("peer", ["tcp/127.0.0.1:0"], [ep]))
@@ -188,22 +192,27 @@ def test_a_zenoh_flood_is_bounded_per_key_and_counted() -> None:
         time.sleep(0.2)
         host.poll(0.1)
         queue.clear()
-        host.limit_samples(8, 60.0, strangers=4)
+        host.limit_samples(8, 60.0, strangers=4, key=KEY)
         for i in range(100):
+            if i % 10 == 0:
+                member.put(genuine[i // 10])
             member.put(b"flood %d" % i)
             if i < 50:
                 stranger.put(b"stranger %d" % i)
-        dropped = host.endpoints[1]
+        member.put(genuine[3])  # a replay: not newer than what came over the budget
+        ep1 = host.endpoints[1]
         end = time.monotonic() + 10.0
-        while len(queue) + dropped.samples_dropped + dropped.strangers_dropped < 150 \
+        while len(queue) + ep1.samples_dropped + ep1.strangers_dropped < 161 \
                 and time.monotonic() < end:
             host.poll(0.1)
         got = list(queue)
     finally:
         session.close()
         host.close()
-    assert [g for g in got if g.startswith(b"flood")] == [b"flood %d" % i for i in range(8)]
+    assert [g for g in got if g.startswith(b"flood")] == [b"flood %d" % i for i in range(7)]
+    assert [g for g in got if g in genuine] == genuine  # each once, in order
     assert [g for g in got if g.startswith(b"stranger")] == [b"stranger %d" % i
                                                             for i in range(4)]
-    assert dropped.samples_dropped == 100 - 8
-    assert dropped.strangers_taken == 4 and dropped.strangers_dropped == 50 - 4
+    assert len(got) == 7 + 10 + 4
+    assert ep1.samples_dropped == 111 - 17
+    assert ep1.strangers_taken == 4 and ep1.strangers_dropped == 50 - 4

@@ -202,7 +202,8 @@ def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace)
 
         # a flood: bounded per key (zenoh_host.py); MAVGUARD_STRANGERS_PER_TICK=off: none
         zh.limit_samples(None if stranger_limit() is None else SAMPLES_PER_KEY_PER_TICK,
-                         1 / scenario.rate_hz, STRANGER_SAMPLES_PER_TICK)
+                         1 / scenario.rate_hz, STRANGER_SAMPLES_PER_TICK,
+                         scenario.signing.key if scenario.signing.enabled else None)
         return zh
     raise ConfigError(f"unknown transport {scenario.transport!r} (zenoh | udp)")
 

@@ -22,18 +22,23 @@ agent (``alive/{id}``), so :meth:`ZenohHost.wait_for_peers` works as with one ag
 process.
 
 A flood (:meth:`ZenohHost.limit_samples`): a sample's sender is known only from its key
-(zenoh authenticates no publisher of a key), so the bound is per key expression and
-window (an agent's tick): a swarm member's ``tx``, ``wide`` and host-marker keys may bring
-at most ``per_key`` samples a window (an agent sends one to three a tick), the keys of
-no member (a ground-station relay, strangers) ``strangers`` between them. A sample over
-its key's budget is dropped before its payload is even copied out of zenoh, counted in
-``samples_dropped`` (members' keys) or ``strangers_dropped`` of every hosted agent it
-would have gone to (host markers: in the host's :attr:`ZenohHost.markers_dropped`);
-``strangers_taken`` counts the strangers' samples taken. Below the budget nothing
-changes; above it a flood on a member's key costs this host a dictionary update per
-sample, and the genuine member's samples on that key compete with the flood's for the
-budget (lost ones show as missing data). Only zenoh access control (who may publish on
-which key) would sort the two.
+(zenoh authenticates no publisher of a key: a sample's ``source_info`` and ``timestamp``
+are empty unless the publisher sets them, to anything it likes), so the bound is per key
+expression and window (an agent's tick): a swarm member's ``tx``, ``wide`` and
+host-marker keys may bring at most ``per_key`` samples a window (an agent sends one to
+three a tick, each on its own key), the keys of no member (a ground-station relay,
+strangers) ``strangers`` between them. A sample over its key's budget is dropped,
+counted in ``samples_dropped`` (members' keys) or ``strangers_dropped`` of every hosted
+agent it would have gone to (host markers: in the host's
+:attr:`ZenohHost.markers_dropped`); ``strangers_taken`` counts the strangers' samples
+taken. With the swarm key (``key``) one sample over a member's budget is still taken:
+one that ends with that member's tick marker (every message an agent sends does),
+signed with the swarm key, of a tick newer than any taken so over the budget on that key
+(:func:`ends_with_marker`): the member's genuine samples then get through a flood that
+uses the budget up, and a replayed one at most once. Anything else over the budget costs
+this host a dictionary update (and, when its last bytes look like a marker, one
+HMAC). Without the key the genuine member's samples compete with the flood's for the
+budget (lost ones show as missing data).
 """
 
 from __future__ import annotations
@@ -46,6 +51,10 @@ from typing import Any
 import zenoh
 
 from agents.errors import TransportError
+from bridge.codec import CRC_LEN, HEADER_LEN, SIGNATURE_LEN
+from bridge.framing import STX, payload_u32
+from bridge.protocol import MSGID_TICK
+from bridge.signing import signed_by
 from bridge.transport.base import TransportBase
 from bridge.transport.zenoh import (
     DEFAULT_PEER_LISTEN,
@@ -65,15 +74,32 @@ from bridge.transport.zenoh import (
     zenoh_config,
 )
 
+MARKER_OVERHEAD = HEADER_LEN + CRC_LEN + SIGNATURE_LEN
+_TICK_ID = MSGID_TICK.to_bytes(3, "little")
 MAX_POLL_SAMPLES = 1 << 16
 """Samples one :meth:`ZenohHost.poll` sorts into the agents' queues at most."""
-SAMPLES_PER_KEY_PER_TICK = 64
+SAMPLES_PER_KEY_PER_TICK = 8
 """The budget ``mavguard agent`` sets (:meth:`ZenohHost.limit_samples`): samples per
-member's key expression and tick (an agent sends one to three)."""
+member's key expression and tick (an agent sends one a tick on each key, more only for a
+tick of over :data:`bridge.protocol.MAX_BATCH_BYTES`)."""
 STRANGER_SAMPLES_PER_TICK = 4
 """Samples per tick on the keys of no member together (a ground-station relay sends a
 few a second), as :data:`bridge.transport.udp.STRANGER_DATAGRAMS_PER_TICK`."""
 _STRANGERS = "*"
+
+
+def ends_with_marker(payload: bytes, sysid: int, key: bytes) -> int | None:
+    """The tick of the MAVGUARD_TICK frame that ends ``payload`` when it is ``sysid``'s
+    and signed with ``key`` (the HMAC alone), None otherwise. Only the last 26-29 bytes
+    are looked at (a signed marker: 25 bytes and a 1-4 byte payload)."""
+    n = len(payload)
+    for plen in range(1, 5):
+        start = n - MARKER_OVERHEAD - plen
+        if (start >= 0 and payload[start] == STX and payload[start + 1] == plen
+                and payload[start + 5] == sysid and payload[start + 7:start + 10] == _TICK_ID):
+            frame = payload[start:]
+            return payload_u32(frame) if signed_by(frame, key) else None
+    return None
 
 
 def host_keyexpr(run_id: str, host: int | str = "*") -> str:
@@ -181,6 +207,9 @@ class ZenohHost:
         self._window_ns = 0
         self._window_end = 0
         self._counts: dict[str, int] | None = None
+        self._key: bytes | None = None
+        self._newest: dict[str, int] = {}  # key expression -> newest marker tick over budget
+        self._sysid_of: dict[str, int] = {}
         self.markers_dropped = 0
         """Host-marker samples dropped over their key's budget."""
         self._waker: ReceiveTimer | None = None
@@ -208,6 +237,7 @@ class ZenohHost:
             wide = [a for a in nbrs if j not in nbrs[a] and a != j]
             self._routes[keyexpr(run_id, j)] = self._route(tx)
             self._routes[wide_keyexpr(run_id, j)] = self._route(wide)
+            self._sysid_of[keyexpr(run_id, j)] = self._sysid_of[wide_keyexpr(run_id, j)] = j
         self._routes[keyexpr_wake(run_id)] = ((), ())
         self._everyone = self._route(list(nbrs))
         self._tx_prefix = f"{KEY_ROOT}/{self.run_id}/uav/"
@@ -217,10 +247,13 @@ class ZenohHost:
         return (tuple(self.endpoints[a].queue for a in agents), tuple(agents))
 
     def limit_samples(self, per_key: int | None, window_s: float,
-                      strangers: int | None = None) -> None:
+                      strangers: int | None = None, key: bytes | None = None) -> None:
         """At most ``per_key`` samples per ``window_s`` on each member's key expression,
         ``strangers`` (default ``per_key``) on the other keys together; the rest dropped
-        and counted (module docstring). None: no limit."""
+        and counted but, with the swarm's signing ``key``, a member's newest signed tick
+        (module docstring). None: no limit."""
+        self._key = key
+        self._newest = {}
         if per_key is None:
             self._counts = None
             return
@@ -236,15 +269,23 @@ class ZenohHost:
             self._window_end = now + self._window_ns
             self._counts.clear()  # type: ignore[union-attr]
 
-    def _over_budget(self, key: str, route: Any, stranger: bool) -> bool:
-        """Count ``key``'s sample in this window; True (and counted dropped) when over."""
+    def _admit(self, sample: Any, key: str, route: Any, stranger: bool) -> bytes | None:
+        """``sample``'s payload, counted in ``key``'s budget of this window; None (and
+        counted dropped) when it is over and no member's newest signed tick."""
         counts = self._counts
-        assert counts is not None
+        if counts is None:
+            return sample.payload.to_bytes()
         slot = _STRANGERS if stranger else key
         n = counts.get(slot, 0) + 1
         counts[slot] = n
         if n <= (self._strangers if stranger else self._per_key):
-            return False
+            return sample.payload.to_bytes()
+        if self._key is not None and route is not None and not stranger:
+            payload = sample.payload.to_bytes()
+            tick = ends_with_marker(payload, self._sysid_of[key], self._key)
+            if tick is not None and tick > self._newest.get(key, -1):
+                self._newest[key] = tick
+                return payload
         if route is None:  # a host marker
             self.markers_dropped += 1
         elif stranger:
@@ -253,7 +294,7 @@ class ZenohHost:
         else:
             for a in route[1]:
                 self.endpoints[a].samples_dropped += 1
-        return True
+        return None
 
     def wait_for_peers(self, sysids: Iterable[int], timeout_s: float) -> frozenset[int]:
         """Wait until every agent in ``sysids`` is alive (hosted ones included); returns
@@ -269,9 +310,7 @@ class ZenohHost:
         stranger = False
         if route is None:
             if key.startswith(self._host_prefix):
-                if self._counts is not None and self._over_budget(key, None, False):
-                    return
-                if payload := sample.payload.to_bytes():
+                if payload := self._admit(sample, key, None, False):
                     self._markers.append(payload)
                 return
             if not (key.startswith(self._tx_prefix) and key.endswith("/tx")):
@@ -281,9 +320,7 @@ class ZenohHost:
         queues, agents = route
         if not queues:  # the timer's wake key, or a key nobody here listens to
             return
-        if self._counts is not None and self._over_budget(key, route, stranger):
-            return
-        payload = sample.payload.to_bytes()
+        payload = self._admit(sample, key, route, stranger)
         if not payload:
             return
         if stranger:
