@@ -195,15 +195,15 @@ def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace)
                        connect=[e for e in fields.get("connect", "").split(",") if e],
                        lockstep=scenario.clock == "lockstep", config=config)
         from bridge.transport.udp import stranger_limit
-        from bridge.transport.zenoh_host import (
-            SAMPLES_PER_KEY_PER_TICK,
-            STRANGER_SAMPLES_PER_TICK,
-        )
+        from bridge.transport.zenoh_host import agent_budget
 
         # a flood: bounded per key (zenoh_host.py); MAVGUARD_STRANGERS_PER_TICK=off: none
-        zh.limit_samples(None if stranger_limit() is None else SAMPLES_PER_KEY_PER_TICK,
-                         1 / scenario.rate_hz, STRANGER_SAMPLES_PER_TICK,
-                         scenario.signing.key if scenario.signing.enabled else None)
+        signed = scenario.signing.enabled
+        if stranger_limit() is not None:
+            per_key, strangers = agent_budget(lockstep=scenario.clock == "lockstep",
+                                              signed=signed)
+            zh.limit_samples(per_key, 1 / scenario.rate_hz, strangers,
+                             scenario.signing.key if signed else None)
         return zh
     raise ConfigError(f"unknown transport {scenario.transport!r} (zenoh | udp)")
 

@@ -710,8 +710,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="spoofing classes also forge the neighbour's tick markers")
     p.add_argument("--stranger-limit", default=None, metavar="N|off",
                    help="UDP: hostile datagrams per tick the victim takes from a stranger's "
-                        "address (default: the agents' own limit, 64; 'off': every one "
-                        "goes through the checks)")
+                        "address (default: the agents' own limit, 4; 'off': every one "
+                        "goes through the checks, and no Zenoh budget either)")
     p.add_argument("--zenoh-key", choices=("neighbour", "stranger"), default="neighbour",
                    help="zenoh: flood on the spoofed neighbour's tx key or on the attacker "
                         "sysid's own (no member's: the strangers' budget)")

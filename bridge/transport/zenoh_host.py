@@ -79,13 +79,28 @@ _TICK_ID = MSGID_TICK.to_bytes(3, "little")
 MAX_POLL_SAMPLES = 1 << 16
 """Samples one :meth:`ZenohHost.poll` sorts into the agents' queues at most."""
 SAMPLES_PER_KEY_PER_TICK = 8
-"""The budget ``mavguard agent`` sets (:meth:`ZenohHost.limit_samples`): samples per
-member's key expression and tick (an agent sends one a tick on each key, more only for a
-tick of over :data:`bridge.protocol.MAX_BATCH_BYTES`)."""
+"""The budget ``mavguard agent`` sets on a realtime signed swarm's hosts
+(:meth:`ZenohHost.limit_samples`, :func:`agent_budget`): samples per member's key
+expression and tick (an agent sends one a tick on each key, more only for a tick of over
+:data:`bridge.protocol.MAX_BATCH_BYTES`; over it its signed markers still pass)."""
+UNSIGNED_SAMPLES_PER_KEY_PER_TICK = 64
+"""The same without signing (no marker to tell a member's messages by): room for a
+host that stalled over a second and drains the ticks it missed."""
 STRANGER_SAMPLES_PER_TICK = 4
 """Samples per tick on the keys of no member together (a ground-station relay sends a
 few a second), as :data:`bridge.transport.udp.STRANGER_DATAGRAMS_PER_TICK`."""
 _STRANGERS = "*"
+
+
+def agent_budget(*, lockstep: bool, signed: bool) -> tuple[int | None, int]:
+    """``(per_key, strangers)`` of :meth:`ZenohHost.limit_samples` for an agent host:
+    lockstep has no member budget (its ticks are not wall time: a window would hold any
+    number of them), realtime :data:`SAMPLES_PER_KEY_PER_TICK` (signed) or
+    :data:`UNSIGNED_SAMPLES_PER_KEY_PER_TICK`; strangers :data:`STRANGER_SAMPLES_PER_TICK`."""
+    if lockstep:
+        return None, STRANGER_SAMPLES_PER_TICK
+    return (SAMPLES_PER_KEY_PER_TICK if signed else UNSIGNED_SAMPLES_PER_KEY_PER_TICK,
+            STRANGER_SAMPLES_PER_TICK)
 
 
 def ends_with_marker(payload: bytes, sysid: int, key: bytes) -> int | None:
@@ -249,16 +264,16 @@ class ZenohHost:
     def limit_samples(self, per_key: int | None, window_s: float,
                       strangers: int | None = None, key: bytes | None = None) -> None:
         """At most ``per_key`` samples per ``window_s`` on each member's key expression,
-        ``strangers`` (default ``per_key``) on the other keys together; the rest dropped
-        and counted but, with the swarm's signing ``key``, a member's newest signed tick
-        (module docstring). None: no limit."""
+        ``strangers`` on the other keys together; the rest dropped and counted but, with
+        the swarm's signing ``key``, a member's newest signed tick (module docstring).
+        None: no limit (both None: none at all)."""
         self._key = key
         self._newest = {}
-        if per_key is None:
+        if per_key is None and strangers is None:
             self._counts = None
             return
-        self._per_key = max(0, int(per_key))
-        self._strangers = self._per_key if strangers is None else max(0, int(strangers))
+        self._per_key = 1 << 62 if per_key is None else max(0, int(per_key))
+        self._strangers = 1 << 62 if strangers is None else max(0, int(strangers))
         self._window_ns = max(1, int(window_s * 1e9))
         self._window_end = 0
         self._counts = {}
