@@ -58,7 +58,6 @@ STRANGERS_RCVBUF_PER_DATAGRAM = 2048
 kernel doubles the request; a datagram of up to 1.5 KB takes about 2 KB of it): about two ticks'
 worth of a ground station's datagrams wait there, a flood's rest is dropped by the kernel."""
 SO_ATTACH_REUSEPORT_CBPF = 51
-SO_DETACH_REUSEPORT_BPF = 68
 SO_MEMINFO = 55
 _SK_MEMINFO_DROPS = 8
 _SKF_NET_OFF = -0x100000
@@ -251,14 +250,22 @@ class UdpTransport(TransportBase):
         if sock is None:
             return
         self._strangers = None
-        with contextlib.suppress(OSError):
-            self._sock.setsockopt(socket.SOL_SOCKET, SO_DETACH_REUSEPORT_BPF, 0)
-        left = 0
-        with contextlib.suppress(OSError):
-            while True:  # bounded: the buffer is small and nothing reaches it any more
+        with contextlib.suppress(OSError):  # from now on everything to the agent's socket
+            attach_program(self._sock, SO_ATTACH_REUSEPORT_CBPF,
+                           [_BPF_INSN.pack(_RET_K, 0, 0, ENDPOINT_SOCKET)])
+        left = errors = 0
+        while errors < 16:  # bounded: the buffer is small and nothing reaches it any more
+            try:
                 sock.recv_into(self._buf, MAX_DATAGRAM, _DONTWAIT)
-                left += 1
-        self._strangers_closed_drops += left + socket_drops(sock)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # an ICMP error the kernel filed on this socket of the group
+                errors += 1
+                continue
+            left += 1
+        with contextlib.suppress(OSError):
+            left += socket_drops(sock)
+        self._strangers_closed_drops += left
         sock.close()
 
     @property
