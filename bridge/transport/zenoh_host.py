@@ -51,8 +51,7 @@ from typing import Any
 import zenoh
 
 from agents.errors import TransportError
-from bridge.codec import CRC_LEN, HEADER_LEN, SIGNATURE_LEN
-from bridge.framing import STX, payload_u32
+from bridge.framing import CRC_LEN, HEADER_LEN, SIGNATURE_LEN, frame_msgid, frame_sysid, payload_u32
 from bridge.protocol import MSGID_TICK
 from bridge.signing import signed_by
 from bridge.transport.base import TransportBase
@@ -75,7 +74,6 @@ from bridge.transport.zenoh import (
 )
 
 MARKER_OVERHEAD = HEADER_LEN + CRC_LEN + SIGNATURE_LEN
-_TICK_ID = MSGID_TICK.to_bytes(3, "little")
 MAX_POLL_SAMPLES = 1 << 16
 """Samples one :meth:`ZenohHost.poll` sorts into the agents' queues at most."""
 SAMPLES_PER_KEY_PER_TICK = 8
@@ -110,10 +108,12 @@ def ends_with_marker(payload: bytes, sysid: int, key: bytes) -> int | None:
     n = len(payload)
     for plen in range(1, 5):
         start = n - MARKER_OVERHEAD - plen
-        if (start >= 0 and payload[start] == STX and payload[start + 1] == plen
-                and payload[start + 5] == sysid and payload[start + 7:start + 10] == _TICK_ID):
-            frame = payload[start:]
-            return payload_u32(frame) if signed_by(frame, key) else None
+        if start < 0:
+            break
+        frame = payload[start:]  # a wrong start cannot carry the key's signature
+        if (frame_msgid(frame) == MSGID_TICK and frame_sysid(frame) == sysid
+                and signed_by(frame, key)):
+            return payload_u32(frame)
     return None
 
 
