@@ -20,6 +20,25 @@ restricted), so two agents of one host exchange their frames through Zenoh like 
 others; an agent's own frames are not queued for it. Liveliness: one token per hosted
 agent (``alive/{id}``), so :meth:`ZenohHost.wait_for_peers` works as with one agent per
 process.
+
+A flood (:meth:`ZenohHost.limit_samples`): a sample's sender is known only from its key
+(zenoh authenticates no publisher of a key: a sample's ``source_info`` and ``timestamp``
+are empty unless the publisher sets them, to anything it likes), so the bound is per key
+expression and window (an agent's tick): a swarm member's ``tx``, ``wide`` and
+host-marker keys may bring at most ``per_key`` samples a window (an agent sends one to
+three a tick, each on its own key), the keys of no member (a ground-station relay,
+strangers) ``strangers`` between them. A sample over its key's budget is dropped,
+counted in ``samples_dropped`` (members' keys) or ``strangers_dropped`` of every hosted
+agent it would have gone to (host markers: in the host's
+:attr:`ZenohHost.markers_dropped`); ``strangers_taken`` counts the strangers' samples
+taken. With the swarm key (``key``) one sample over a member's budget is still taken:
+one that ends with that member's tick marker (every message an agent sends does),
+signed with the swarm key, of a tick newer than any taken so over the budget on that key
+(:func:`ends_with_marker`): the member's genuine samples then get through a flood that
+uses the budget up, and a replayed one at most once. Anything else over the budget costs
+this host a dictionary update (and, when its last bytes look like a marker, one
+HMAC). Without the key the genuine member's samples compete with the flood's for the
+budget (lost ones show as missing data).
 """
 
 from __future__ import annotations
@@ -32,6 +51,9 @@ from typing import Any
 import zenoh
 
 from agents.errors import TransportError
+from bridge.framing import CRC_LEN, HEADER_LEN, SIGNATURE_LEN, frame_msgid, frame_sysid, payload_u32
+from bridge.protocol import MSGID_TICK
+from bridge.signing import signed_by
 from bridge.transport.base import TransportBase
 from bridge.transport.zenoh import (
     DEFAULT_PEER_LISTEN,
@@ -51,8 +73,48 @@ from bridge.transport.zenoh import (
     zenoh_config,
 )
 
+MARKER_OVERHEAD = HEADER_LEN + CRC_LEN + SIGNATURE_LEN
 MAX_POLL_SAMPLES = 1 << 16
 """Samples one :meth:`ZenohHost.poll` sorts into the agents' queues at most."""
+SAMPLES_PER_KEY_PER_TICK = 8
+"""The budget ``mavguard agent`` sets on a realtime signed swarm's hosts
+(:meth:`ZenohHost.limit_samples`, :func:`agent_budget`): samples per member's key
+expression and tick (an agent sends one a tick on each key, more only for a tick of over
+:data:`bridge.protocol.MAX_BATCH_BYTES`; over it its signed markers still pass)."""
+UNSIGNED_SAMPLES_PER_KEY_PER_TICK = 64
+"""The same without signing (no marker to tell a member's messages by): room for a
+host that stalled over a second and drains the ticks it missed."""
+STRANGER_SAMPLES_PER_TICK = 4
+"""Samples per tick on the keys of no member together (a ground-station relay sends a
+few a second), as :data:`bridge.transport.udp.STRANGER_DATAGRAMS_PER_TICK`."""
+_STRANGERS = "*"
+
+
+def agent_budget(*, lockstep: bool, signed: bool) -> tuple[int | None, int]:
+    """``(per_key, strangers)`` of :meth:`ZenohHost.limit_samples` for an agent host:
+    lockstep has no member budget (its ticks are not wall time: a window would hold any
+    number of them), realtime :data:`SAMPLES_PER_KEY_PER_TICK` (signed) or
+    :data:`UNSIGNED_SAMPLES_PER_KEY_PER_TICK`; strangers :data:`STRANGER_SAMPLES_PER_TICK`."""
+    if lockstep:
+        return None, STRANGER_SAMPLES_PER_TICK
+    return (SAMPLES_PER_KEY_PER_TICK if signed else UNSIGNED_SAMPLES_PER_KEY_PER_TICK,
+            STRANGER_SAMPLES_PER_TICK)
+
+
+def ends_with_marker(payload: bytes, sysid: int, key: bytes) -> int | None:
+    """The tick of the MAVGUARD_TICK frame that ends ``payload`` when it is ``sysid``'s
+    and signed with ``key`` (the HMAC alone), None otherwise. Only the last 26-29 bytes
+    are looked at (a signed marker: 25 bytes and a 1-4 byte payload)."""
+    n = len(payload)
+    for plen in range(1, 5):
+        start = n - MARKER_OVERHEAD - plen
+        if start < 0:
+            break
+        frame = payload[start:]  # a wrong start cannot carry the key's signature
+        if (frame_msgid(frame) == MSGID_TICK and frame_sysid(frame) == sysid
+                and signed_by(frame, key)):
+            return payload_u32(frame)
+    return None
 
 
 def host_keyexpr(run_id: str, host: int | str = "*") -> str:
@@ -71,6 +133,13 @@ class ZenohEndpoint(TransportBase):
         self.sysid = sysid
         self.neighbours = neighbours
         self.queue: deque[bytes] = deque()
+        self.samples_dropped = 0
+        """Samples on members' keys for this agent dropped over their key's budget
+        (:meth:`ZenohHost.limit_samples`)."""
+        self.strangers_taken = 0
+        """Samples on keys of no member taken for this agent (within their budget)."""
+        self.strangers_dropped = 0
+        """Samples on keys of no member dropped over their budget."""
         block = zenoh.CongestionControl.BLOCK
         session = host.session
         self._tx_pub = session.declare_publisher(keyexpr(host.run_id, sysid),
@@ -148,6 +217,16 @@ class ZenohHost:
         self._alive = AliveSet()
         self._markers: list[bytes] = []
         self._closed = False
+        self._per_key = 0
+        self._strangers = 0
+        self._window_ns = 0
+        self._window_end = 0
+        self._counts: dict[str, int] | None = None
+        self._key: bytes | None = None
+        self._newest: dict[str, int] = {}  # key expression -> newest marker tick over budget
+        self._sysid_of: dict[str, int] = {}
+        self.markers_dropped = 0
+        """Host-marker samples dropped over their key's budget."""
         self._waker: ReceiveTimer | None = None
         try:
             self._fifo = self.session.declare_subscriber(
@@ -173,6 +252,7 @@ class ZenohHost:
             wide = [a for a in nbrs if j not in nbrs[a] and a != j]
             self._routes[keyexpr(run_id, j)] = self._route(tx)
             self._routes[wide_keyexpr(run_id, j)] = self._route(wide)
+            self._sysid_of[keyexpr(run_id, j)] = self._sysid_of[wide_keyexpr(run_id, j)] = j
         self._routes[keyexpr_wake(run_id)] = ((), ())
         self._everyone = self._route(list(nbrs))
         self._tx_prefix = f"{KEY_ROOT}/{self.run_id}/uav/"
@@ -180,6 +260,56 @@ class ZenohHost:
 
     def _route(self, agents: Sequence[int]) -> tuple[tuple[deque[bytes], ...], tuple[int, ...]]:
         return (tuple(self.endpoints[a].queue for a in agents), tuple(agents))
+
+    def limit_samples(self, per_key: int | None, window_s: float,
+                      strangers: int | None = None, key: bytes | None = None) -> None:
+        """At most ``per_key`` samples per ``window_s`` on each member's key expression,
+        ``strangers`` on the other keys together; the rest dropped and counted but, with
+        the swarm's signing ``key``, a member's newest signed tick (module docstring).
+        None: no limit (both None: none at all)."""
+        self._key = key
+        self._newest = {}
+        if per_key is None and strangers is None:
+            self._counts = None
+            return
+        self._per_key = 1 << 62 if per_key is None else max(0, int(per_key))
+        self._strangers = 1 << 62 if strangers is None else max(0, int(strangers))
+        self._window_ns = max(1, int(window_s * 1e9))
+        self._window_end = 0
+        self._counts = {}
+
+    def _next_window(self) -> None:
+        now = time.monotonic_ns()
+        if now >= self._window_end:
+            self._window_end = now + self._window_ns
+            self._counts.clear()  # type: ignore[union-attr]
+
+    def _admit(self, sample: Any, key: str, route: Any, stranger: bool) -> bytes | None:
+        """``sample``'s payload, counted in ``key``'s budget of this window; None (and
+        counted dropped) when it is over and no member's newest signed tick."""
+        counts = self._counts
+        if counts is None:
+            return sample.payload.to_bytes()
+        slot = _STRANGERS if stranger else key
+        n = counts.get(slot, 0) + 1
+        counts[slot] = n
+        if n <= (self._strangers if stranger else self._per_key):
+            return sample.payload.to_bytes()
+        if self._key is not None and route is not None and not stranger:
+            payload = sample.payload.to_bytes()
+            tick = ends_with_marker(payload, self._sysid_of[key], self._key)
+            if tick is not None and tick > self._newest.get(key, -1):
+                self._newest[key] = tick
+                return payload
+        if route is None:  # a host marker
+            self.markers_dropped += 1
+        elif stranger:
+            for a in route[1]:
+                self.endpoints[a].strangers_dropped += 1
+        else:
+            for a in route[1]:
+                self.endpoints[a].samples_dropped += 1
+        return None
 
     def wait_for_peers(self, sysids: Iterable[int], timeout_s: float) -> frozenset[int]:
         """Wait until every agent in ``sysids`` is alive (hosted ones included); returns
@@ -190,19 +320,27 @@ class ZenohHost:
         put(self._marker_pub, data)
 
     def _take(self, sample: Any, ready: set[int]) -> None:
-        payload = sample.payload.to_bytes()
-        if not payload:  # a timer wake
-            return
         key = str(sample.key_expr)
         route = self._routes.get(key)
+        stranger = False
         if route is None:
             if key.startswith(self._host_prefix):
-                self._markers.append(payload)
+                if payload := self._admit(sample, key, None, False):
+                    self._markers.append(payload)
                 return
             if not (key.startswith(self._tx_prefix) and key.endswith("/tx")):
                 return  # a key of the run this host has no use for
             route = self._everyone  # a sender that is no agent of the swarm
+            stranger = True
         queues, agents = route
+        if not queues:  # the timer's wake key, or a key nobody here listens to
+            return
+        payload = self._admit(sample, key, route, stranger)
+        if not payload:
+            return
+        if stranger:
+            for a in agents:
+                self.endpoints[a].strangers_taken += 1
         for q in queues:
             q.append(payload)
         ready.update(agents)
@@ -214,6 +352,8 @@ class ZenohHost:
         try_recv = sub.try_recv
         ready: set[int] = set()
         taken = 0
+        if self._counts is not None:
+            self._next_window()
         # at most MAX_POLL_SAMPLES a call: a flood waits in zenoh's bounded channel instead
         # of growing this host's queues between two consumes
         while taken < MAX_POLL_SAMPLES and (sample := try_recv()) is not None:
@@ -228,6 +368,8 @@ class ZenohHost:
                         sample = sub.recv()
                     except Exception:  # the subscriber went away (closed session)
                         break
+                    if self._counts is not None:
+                        self._next_window()
                     self._take(sample, ready)
                     while taken < MAX_POLL_SAMPLES and (sample := try_recv()) is not None:
                         self._take(sample, ready)

@@ -165,9 +165,9 @@ def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace)
         from bridge.transport.udp import stranger_limit
 
         limit = stranger_limit()
-        for t in transports.values():  # a flood from elsewhere: bounded, cheap (udp.py);
-            # no limit: every stranger's datagram taken, and still counted
-            t.limit_strangers(addrs, 1 << 62 if limit is None else limit, 1 / scenario.rate_hz)
+        for t in transports.values():  # a flood from elsewhere: sorted out by the kernel
+            # (udp.py); no limit: every stranger's datagram taken, and still counted
+            t.limit_strangers(addrs, limit, 1 / scenario.rate_hz)
         io = UdpHostIO(channel, transports)
         io.endpoints = transports  # type: ignore[attr-defined]
         return io
@@ -189,11 +189,22 @@ def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace)
             usrpwd = config.get("transport", {}).get("auth", {}).get("usrpwd")
             if usrpwd is not None and ZENOH_PASSWORD_ENV in os.environ:
                 usrpwd["password"] = os.environ[ZENOH_PASSWORD_ENV]
-        return ZenohHost(args.run_id, host, {a: graph.neighbours(a) for a in ids},
-                         scenario.swarm.ids,
-                         listen=[e for e in fields.get("listen", "").split(",") if e],
-                         connect=[e for e in fields.get("connect", "").split(",") if e],
-                         lockstep=scenario.clock == "lockstep", config=config)
+        zh = ZenohHost(args.run_id, host, {a: graph.neighbours(a) for a in ids},
+                       scenario.swarm.ids,
+                       listen=[e for e in fields.get("listen", "").split(",") if e],
+                       connect=[e for e in fields.get("connect", "").split(",") if e],
+                       lockstep=scenario.clock == "lockstep", config=config)
+        from bridge.transport.udp import stranger_limit
+        from bridge.transport.zenoh_host import agent_budget
+
+        # a flood: bounded per key (zenoh_host.py); MAVGUARD_STRANGERS_PER_TICK=off: none
+        signed = scenario.signing.enabled
+        if stranger_limit() is not None:
+            per_key, strangers = agent_budget(lockstep=scenario.clock == "lockstep",
+                                              signed=signed)
+            zh.limit_samples(per_key, 1 / scenario.rate_hz, strangers,
+                             scenario.signing.key if signed else None)
+        return zh
     raise ConfigError(f"unknown transport {scenario.transport!r} (zenoh | udp)")
 
 
@@ -383,12 +394,16 @@ def run(args: argparse.Namespace) -> int:
                 summary["host"] = host
                 rec = recorders.get(summary["agent"])
                 summary["log_error"] = rec.write_error if rec is not None else ""
-                # datagrams (udp) from strangers: taken (their frames are in the other
-                # counters) and dropped unsplit over the limit (in none)
+                # datagrams (udp) or samples (zenoh hosts) from strangers: taken (their
+                # frames are in the other counters) and dropped unsplit over the limit
                 summary["frames"]["stranger_datagrams"] = getattr(loop.transport,
                                                                   "strangers_taken", 0)
                 summary["frames"]["stranger_datagrams_dropped"] = getattr(
                     loop.transport, "strangers_dropped", 0)
+                summary["frames"]["udp_kernel_drops"] = getattr(loop.transport,
+                                                                "kernel_drops", 0)
+                summary["frames"]["zenoh_samples_dropped"] = getattr(loop.transport,
+                                                                     "samples_dropped", 0)
                 write_summary(out / f"uav-{summary['agent']}.json", summary)
     _say(f"done {ticks}")
     return 0
