@@ -84,6 +84,10 @@ expression and tick (an agent sends one a tick on each key, more only for a tick
 UNSIGNED_SAMPLES_PER_KEY_PER_TICK = 64
 """The same without signing (no marker to tell a member's messages by): room for a
 host that stalled over a second and drains the ticks it missed."""
+RELAY_SAMPLES_PER_TICK = UNSIGNED_SAMPLES_PER_KEY_PER_TICK
+"""Samples per tick on a ground-station relay's key (``relays``: an endpoint of the run,
+not a member; a ground station's requests come in bursts, one per vehicle, and carry no
+swarm tick marker)."""
 STRANGER_SAMPLES_PER_TICK = 4
 """Samples per tick on the keys of no member together (a ground-station relay sends a
 few a second), as :data:`bridge.transport.udp.STRANGER_DATAGRAMS_PER_TICK`."""
@@ -196,12 +200,17 @@ class ZenohHost:
     lockstep
         Zenoh's runtimes on one thread (:data:`bridge.transport.zenoh.ZENOH_RUNTIME`), as
         a lockstep agent process.
+    relays
+        Sysids of the run's endpoints that are no members (the ``--gcs`` relay): their
+        samples go to every hosted agent, within :data:`RELAY_SAMPLES_PER_TICK` of a
+        budget (:meth:`limit_samples`), not the strangers'.
     """
 
     def __init__(self, run_id: str, host: int, agents: Mapping[int, Iterable[int]],
                  members: Sequence[int], *, listen: Sequence[str] = (),
                  connect: Sequence[str] = (), mode: str = "peer",
-                 lockstep: bool = True, config: Mapping[str, Any] | None = None) -> None:
+                 lockstep: bool = True, config: Mapping[str, Any] | None = None,
+                 relays: Sequence[int] = ()) -> None:
         self.run_id = check_run_id(run_id)
         self.host = int(host)
         if config is not None:  # a deployment's (bridge.transport.zenoh_config): TLS, client
@@ -255,6 +264,10 @@ class ZenohHost:
             self._sysid_of[keyexpr(run_id, j)] = self._sysid_of[wide_keyexpr(run_id, j)] = j
         self._routes[keyexpr_wake(run_id)] = ((), ())
         self._everyone = self._route(list(nbrs))
+        self._relay_keys = frozenset(keyexpr(run_id, r) for r in relays)
+        for r in relays:
+            self._routes[keyexpr(run_id, r)] = self._everyone
+            self._sysid_of[keyexpr(run_id, r)] = int(r)
         self._tx_prefix = f"{KEY_ROOT}/{self.run_id}/uav/"
         self._host_prefix = f"{KEY_ROOT}/{self.run_id}/host/"
 
@@ -293,9 +306,16 @@ class ZenohHost:
         slot = _STRANGERS if stranger else key
         n = counts.get(slot, 0) + 1
         counts[slot] = n
-        if n <= (self._strangers if stranger else self._per_key):
+        if stranger:
+            limit = self._strangers
+        elif key in self._relay_keys:
+            limit = max(self._per_key, RELAY_SAMPLES_PER_TICK)
+        else:
+            limit = self._per_key
+        if n <= limit:
             return sample.payload.to_bytes()
-        if self._key is not None and route is not None and not stranger:
+        if (self._key is not None and route is not None and not stranger
+                and key not in self._relay_keys):
             payload = sample.payload.to_bytes()
             tick = ends_with_marker(payload, self._sysid_of[key], self._key)
             if tick is not None and tick > self._newest.get(key, -1):

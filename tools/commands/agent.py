@@ -136,7 +136,7 @@ def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace)
     (``io.endpoints``)."""
     from agents.errors import ConfigError
     from agents.formation import swarm_graph
-    from tools.mesh import hostport
+    from tools.mesh import GCS_SYSID, hostport
 
     if scenario.transport == "udp":
         from bridge.host import UdpHostIO
@@ -193,7 +193,8 @@ def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace)
                        scenario.swarm.ids,
                        listen=[e for e in fields.get("listen", "").split(",") if e],
                        connect=[e for e in fields.get("connect", "").split(",") if e],
-                       lockstep=scenario.clock == "lockstep", config=config)
+                       lockstep=scenario.clock == "lockstep", config=config,
+                       relays=(GCS_SYSID,) if args.gcs else ())
         from bridge.transport.udp import stranger_limit
         from bridge.transport.zenoh_host import agent_budget
 
