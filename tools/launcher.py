@@ -40,6 +40,7 @@ from typing import IO, TYPE_CHECKING, Any
 
 from agents.errors import ConfigError
 from bridge.live_merge import LiveMerge
+from tools import child_protocol
 from tools.agent_ids import format_ids
 from tools.mesh import (
     CLOCK_BOUND_MS,
@@ -351,7 +352,7 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
 
         def go(child: _Child) -> None:
             assert child.proc.stdin is not None
-            child.proc.stdin.write(f"go {epoch}\n".encode())
+            child.proc.stdin.write(child_protocol.go_line(epoch))
             child.proc.stdin.flush()
             child.started = True
 
@@ -384,16 +385,15 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
             child.buf += chunk
             *lines, child.buf = child.buf.split(b"\n")
             for line in lines:
-                words = line.decode(errors="replace").split()
-                if not words:
+                got = child_protocol.parse(line)
+                if got is None:
                     continue
-                if words[0] == "ready":
+                if got.kind == child_protocol.READY:
                     child.ready = True
-                elif words[0] == "tick" and len(words) == 2:
-                    child.tick = int(words[1])
-                elif words[0] == "done":
-                    child.done = True
-                    child.tick = int(words[1]) if len(words) == 2 else child.tick
+                    continue
+                child.done = child.done or got.kind == child_protocol.DONE
+                if got.tick is not None:
+                    child.tick = got.tick
             return True
 
         def pump(timeout: float) -> None:

@@ -1,14 +1,10 @@
 """``mavguard agent``: an agent host, one or several UAVs in one process (internal; started
 by ``mavguard run``, :mod:`bridge.host`).
 
-Start-up handshake on stdin/stdout (line based, so the launcher starts every
-agent's first tick together and can show progress):
-
-* the agent prints ``ready`` once its transport is open and its core built;
-* the launcher answers ``go EPOCH_NS`` (wall time of tick 0, ``time.time_ns``);
-* during the run the agent prints ``tick K`` once a second of scenario time
-  and ``done K`` at the end, after its onboard log is closed and its summary
-  ``DIR/uav-N.json`` written.
+Start-up handshake and progress on stdin/stdout (line based, so the launcher starts every
+agent's first tick together and can show progress): :mod:`tools.child_protocol`
+(``ready``, ``go EPOCH_NS``, ``tick K``, ``done K``; ``done`` once the onboard logs are
+closed and the summaries ``DIR/uav-N.json`` written).
 
 ``--rejoin TICK`` (a ``restart`` fault, :mod:`bridge.faults`): the process is the fresh
 agent that the launcher starts after the first one died; it starts at ``TICK`` (realtime:
@@ -25,13 +21,14 @@ from __future__ import annotations
 import argparse
 import gc
 import os
-import select
 import signal
 import sys
 import threading
 import time
 from pathlib import Path
 from typing import Any
+
+from tools import child_protocol
 
 PEER_TIMEOUT_S = 30.0
 START = time.perf_counter()
@@ -85,50 +82,13 @@ def _gcs_services(plan: Any, run_id: str) -> Any:
     return GcsServices.for_agent(plan, run_id, mavguard_version())
 
 
-def _say(line: str) -> None:
-    sys.stdout.write(line + "\n")
-    sys.stdout.flush()
-
-
-def _wait_go(stop: threading.Event, timeout_s: float = 900.0) -> int | None:
-    """Read ``go EPOCH`` from stdin; None on EOF (launcher gone), stop or timeout."""
-    end = time.monotonic() + timeout_s
-    buf = b""
-    fd = sys.stdin.fileno()
-    while not stop.is_set() and time.monotonic() < end:
-        ready, _, _ = select.select([fd], [], [], 0.1)
-        if not ready:
-            continue
-        chunk = os.read(fd, 256)
-        if not chunk:
-            return None
-        buf += chunk
-        if b"\n" in buf:
-            words = buf.split(b"\n", 1)[0].split()
-            if len(words) == 2 and words[0] == b"go":
-                return int(words[1])
-            return None
-    return None
-
-
 def _go(args: argparse.Namespace, stop: threading.Event) -> int | None:
     """The run's epoch: "ready" to the launcher, then its "go" (None: stopped or no go);
     now, without the handshake."""
     if args.no_handshake:
         return time.time_ns()
-    _say("ready")
-    return _wait_go(stop)
-
-
-def _stdin_open() -> bool:
-    """False once the launcher closed our stdin (it exited or was killed)."""
-    try:
-        ready, _, _ = select.select([sys.stdin.fileno()], [], [], 0)
-        if ready:
-            return bool(os.read(sys.stdin.fileno(), 256))
-    except (OSError, ValueError):
-        return False
-    return True
+    child_protocol.say_ready()
+    return child_protocol.wait_go(stop)
 
 
 def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace) -> Any:
@@ -343,7 +303,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"{name}: started too late to rejoin before the run ended",
                       file=sys.stderr, flush=True)
                 loops.clear()
-                _say("done 0")
+                child_protocol.say_done(0)
                 return 0
             (fresh,) = loops
             fresh.start_tick = fresh.now_tick = fresh.core.tick = rejoin
@@ -371,9 +331,9 @@ def run(args: argparse.Namespace) -> int:
                          key=scenario.signing.key if scenario.signing.enabled else b"",
                          recipients=recipients, faults=scenario.faults,
                          restart=restart, start=rejoin or 0, stop=stop,
-                         progress=lambda k: _say(f"tick {k}"),
+                         progress=child_protocol.say_tick,
                          progress_every=scenario.rate_hz,
-                         alive=None if args.no_handshake else _stdin_open)
+                         alive=None if args.no_handshake else child_protocol.stdin_open)
         wall_s = time.perf_counter() - started
         if profiler is not None:
             profiler.disable()
@@ -406,7 +366,7 @@ def run(args: argparse.Namespace) -> int:
                 summary["frames"]["zenoh_samples_dropped"] = getattr(loop.transport,
                                                                      "samples_dropped", 0)
                 write_summary(out / f"uav-{summary['agent']}.json", summary)
-    _say(f"done {ticks}")
+    child_protocol.say_done(ticks)
     return 0
 
 
