@@ -114,8 +114,10 @@ def test_an_unplanned_kill_leaves_the_survivors_flying(tmp_path: Path,
     assert report["runtime"]["ticks"] == report["runtime"]["ticks_planned"]
     (fault,) = report["faults"]
     assert fault["agents"] == [KILLED] and fault["kind"] == "crash" and not fault["planned"]
-    # its two neighbours name it from missing data; removed within 0.5 s of its last frame
-    assert fault["named_by"] == [KILLED - 1, KILLED + 1]
+    # its neighbours name it from missing data (in realtime the second one may see the
+    # removal that the first one's accusation brought before its own decision is due);
+    # removed within 0.5 s of its last frame
+    assert fault["named_by"] and set(fault["named_by"]) <= {KILLED - 1, KILLED + 1}
     assert fault["removed_s"] is not None
     assert fault["removed_s"] - fault["last_frame_s"] <= 0.5, fault
     assert {d["suspect"] for d in report["decisions"]} == {KILLED}
