@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -94,17 +95,32 @@ def _same(a: dict, b: dict) -> None:
     assert a["truth"] == b["truth"] and a["missing"] == b["missing"]
 
 
+# node-attack's attack (0.5-4 s, isolated at 0.54 s by both neighbours) flown whole, without
+# the paper's 6 s of recovery after it: the packings are compared on every tick it flies
+SHORT = 5.0
+
+
 @pytest.mark.slow
 def test_lockstep_results_do_not_depend_on_the_packing(tmp_path: Path) -> None:
-    signed = tmp_path / "node-signed.toml"
     text = (ROOT / "tools" / "scenarios" / "node-attack.toml").read_text()
-    signed.write_text(text.replace('name = "node-attack"', 'name = "node-signed"')
+    assert "duration_s = 10.0" in text
+    short = text.replace("duration_s = 10.0", f"duration_s = {SHORT}")
+    plain, signed = tmp_path / "node-short.toml", tmp_path / "node-signed.toml"
+    plain.write_text(short.replace('name = "node-attack"', 'name = "node-short"'))
+    signed.write_text(short.replace('name = "node-attack"', 'name = "node-signed"')
                       + "\n[signing]\nenabled = true\n")
-    for scenario, transport, packings in (("node-attack", "udp", (1, 3, 6)),
-                                          (str(signed), "zenoh", (1, 3))):
-        runs = {k: _run(scenario, transport, k, tmp_path / f"{transport}-{k}") for k in packings}
+    cells = [(str(plain), "udp", (1, 3, 6)), (str(signed), "zenoh", (1, 3))]
+    # two runs at a time (lockstep: deterministic whatever else the machine runs)
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        futures = {(transport, k): pool.submit(_run, scenario, transport, k,
+                                               tmp_path / f"{transport}-{k}")
+                   for scenario, transport, packings in cells for k in packings}
+        done = {key: f.result() for key, f in futures.items()}
+    for _, transport, packings in cells:
+        runs = {k: done[(transport, k)] for k in packings}
         first = runs[packings[0]]
         assert len(first["report"]["decisions"]) == 2  # UAV-2 isolated by both neighbours
+        assert first["report"]["runtime"]["ticks"] == round(SHORT * 50)
         for k in packings:
             rt = runs[k]["report"]["runtime"]
             assert rt["processes"] == -(-6 // k) and rt["agents_per_process"] == k
