@@ -18,7 +18,7 @@ from typing import Any
 
 import pytest
 
-from tools import sweep_cluster, sweep_run
+from tools import sweep_cluster
 from tools.battery import load_battery
 from tools.cli import main
 from tools.mesh import free_tcp_port
@@ -61,12 +61,15 @@ def test_quick_battery_on_a_local_cluster_gives_the_table_of_jobs(
 
 
 @pytest.mark.slow
-def test_a_worker_lost_mid_battery_costs_only_its_runs() -> None:
+def test_a_worker_lost_mid_battery_costs_only_its_runs(quick_sweep: dict[str, Any]) -> None:
     """SIGKILL to a busy worker process after the first result: the scheduler's story
     shows exactly that worker's runs released by the worker clean-up and then computed
-    by a surviving worker; every run ends with the result of an in-process run."""
+    by a surviving worker; every run ends with the result of an in-process run (the
+    session's ``--jobs 2`` battery: :func:`tools.sweep_run.run_one` in a worker of a
+    local process pool, the same runs)."""
     runs = sorted(load_battery("quick").runs, key=lambda r: (r.design_key, r.index))[:8]
-    expected = _without_timings([sweep_run.run_one(r) for r in runs])
+    done = {r["index"]: r for r in quick_sweep["doc"]["runs"]}
+    expected = _without_timings([done[r.index] for r in runs])
     killed: dict[str, Any] = {}
     with dask_client(ClusterSpec(None, 2)) as client:
         pids = client.run(os.getpid)
@@ -89,7 +92,7 @@ def test_a_worker_lost_mid_battery_costs_only_its_runs() -> None:
     with pytest.raises(ProcessLookupError):
         os.kill(killed["pid"], 0)
     assert not [r for r in results if "error" in r]
-    assert _without_timings(results) == expected
+    assert json.loads(json.dumps(_without_timings(results))) == expected  # as sweep.json has it
     lost = {e[1] for e in story if e[0] == "scheduler" and e[2] == "processing"
             and e[3] == "released" and str(e[5]).startswith("handle-worker-cleanup")}
     assert lost and lost <= killed["keys"], (lost, killed)  # the other worker's: untouched
