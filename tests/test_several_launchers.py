@@ -57,23 +57,33 @@ def test_two_launchers_on_two_linked_routers_fly_the_single_launchers_swarm(
     (One router for both launchers, and node-attack, were tried the same way.)"""
     from bridge.transport.zenoh_config import open_configured, router_config
 
+    # removal flown to 2 s after the removal (4.08 s), not 6 s: the same isolation, quorum
+    # and graph change across the launchers
+    text = (ROOT / "tools" / "scenarios" / "removal.toml").read_text()
+    assert "duration_s = 10.0" in text
+    removal = tmp_path / "removal.toml"
+    removal.write_text(text.replace("duration_s = 10.0", "duration_s = 6.0"))
     ep_a, ep_b = (f"tcp/127.0.0.1:{free_tcp_port()}" for _ in range(2))
     router_a = open_router([ep_a])
     router_b = open_configured(router_config([ep_b], [ep_a]))
-    try:
-        a = _launcher(tmp_path, "removal", "1-3", ep_a, "a", "--wait", "60")
-        b = _launcher(tmp_path, "removal", "4-6", ep_b, "b", "--wait", "60")
-        for proc in (a, b):
+    single = tmp_path / "single"
+    procs: list[subprocess.Popen[str]] = []
+    try:  # the single launcher's run flies at the same time (lockstep: deterministic)
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "tools.cli", "run", str(removal), "--out", str(single),
+             "--quiet"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+        procs.append(_launcher(tmp_path, str(removal), "1-3", ep_a, "a", "--wait", "60"))
+        procs.append(_launcher(tmp_path, str(removal), "4-6", ep_b, "b", "--wait", "60"))
+        for proc in procs:
             _, err = proc.communicate(timeout=120)
             assert proc.returncode == 0, err[-2000:]
     finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
         router_b.close()
         router_a.close()
-    single = tmp_path / "single"
-    done = subprocess.run([sys.executable, "-m", "tools.cli", "run", "removal", "--out",
-                           str(single), "--quiet"], cwd=ROOT, capture_output=True, text=True,
-                          timeout=120)
-    assert done.returncode == 0, done.stderr[-2000:]
     parts = {**_agents(tmp_path / "a", range(1, 4)), **_agents(tmp_path / "b", range(4, 7))}
     whole = _agents(single, range(1, 7))
     for i in range(1, 7):
