@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -71,14 +72,19 @@ def _check_frames(report: dict, signed: bool) -> None:
 
 @pytest.fixture(scope="module")
 def lockstep_runs(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """Three lockstep hexagons, flown at the same time (lockstep: deterministic whatever
+    else the machine runs, and these tests say so)."""
     tmp = tmp_path_factory.mktemp("lockstep")
-    runs = {}
-    for key, transport, signed in (("zenoh", "zenoh", False), ("zenoh-signed", "zenoh", True),
-                                   ("udp-signed", "udp", True)):
-        out = tmp / key
-        runs[key] = (_run(_scenario(tmp, "hex", signed=signed), out, "--transport", transport),
-                     out)
-    return runs
+    cells = (("zenoh", "zenoh", False), ("zenoh-signed", "zenoh", True),
+             ("udp-signed", "udp", True))
+    scenarios = {}
+    for key, _, signed in cells:  # one scenario "hex" each, signed or not
+        (tmp / f"{key}-scenario").mkdir()
+        scenarios[key] = _scenario(tmp / f"{key}-scenario", "hex", signed=signed)
+    with ThreadPoolExecutor(max_workers=len(cells)) as pool:
+        futures = {key: pool.submit(_run, scenarios[key], tmp / key, "--transport", transport)
+                   for key, transport, _ in cells}
+        return {key: (f.result(), tmp / key) for key, f in futures.items()}
 
 
 def test_lockstep_hexagon_forms_on_both_transports(lockstep_runs: dict) -> None:
@@ -145,14 +151,15 @@ def _alive(pid: int) -> bool:
 def _interrupt_running_swarm(tmp_path: Path, name: str, transport: str,
                              hit: Callable[[subprocess.Popen[bytes], list[int]], None],
                              per_process: int = 1, duration: float = 60.0
-                             ) -> tuple[int, str, list[int], Path]:
+                             ) -> tuple[int, str, list[int], list[int], Path]:
     """Launch a realtime hexagon (``per_process`` agents per process), wait until its 6
     agents are flying, ``hit`` it.
 
     The run is planned for 60 s so that the hit lands mid-flight even on a loaded machine
     (a 10 s run could finish before a late hit and exit 0).
 
-    Returns the launcher's exit status, its stderr, the agent PIDs and the out dir.
+    Returns the launcher's exit status, its stderr, the agent PIDs, those of them still
+    alive once the launcher exited, and the out dir.
     """
     out = tmp_path / "out"
     launcher = subprocess.Popen(
@@ -179,15 +186,48 @@ def _interrupt_running_swarm(tmp_path: Path, name: str, transport: str,
         if launcher.poll() is None:
             launcher.kill()
             launcher.wait()
-    return launcher.returncode, err.decode(errors="replace"), kids, out
+    left = [k for k in kids if _alive(k)]
+    return launcher.returncode, err.decode(errors="replace"), kids, left, out
 
 
-def test_ctrl_c_stops_every_child_and_still_reports(tmp_path: Path) -> None:
-    status, err, kids, out = _interrupt_running_swarm(  # two host processes of 3 agents
-        tmp_path, "hex-int", "udp", lambda launcher, kids: launcher.send_signal(signal.SIGINT),
-        per_process=3)
+def _second_ctrl_c(launcher: subprocess.Popen[bytes], kids: list[int]) -> None:
+    """Ctrl-C, and a hurried second one while the launcher winds up."""
+    launcher.send_signal(signal.SIGINT)
+    assert launcher.stderr is not None
+    ready, _, _ = select.select([launcher.stderr], [], [], 20)
+    assert ready, "no acknowledgement of the interrupt"
+    assert launcher.stderr.readline().startswith(b"mavguard: interrupted: stopping")
+    launcher.send_signal(signal.SIGINT)  # while it winds up
+
+
+# name: (transport, hit, agents per process, planned duration)
+HITS: dict[str, tuple[str, Callable[[subprocess.Popen[bytes], list[int]], None], int, float]] = {
+    "hex-int": ("udp", lambda launcher, kids: launcher.send_signal(signal.SIGINT), 3, 60.0),
+    "hex-int2": ("zenoh", _second_ctrl_c, 1, 60.0),
+    "hex-crash": ("zenoh", lambda launcher, kids: os.kill(kids[2], signal.SIGKILL), 1, 4.0),
+    "hex-crash-host": ("udp", lambda launcher, kids: os.kill(kids[1], signal.SIGKILL), 3, 4.0),
+}
+
+
+@pytest.fixture(scope="module")
+def hit_runs(tmp_path_factory: pytest.TempPathFactory):
+    """The four realtime hexagons that are interrupted or lose a process (:data:`HITS`),
+    flown at the same time (each mostly asleep between its ticks, and none is about its
+    timing: suite time), started by the first test that asks. name -> the future of
+    :func:`_interrupt_running_swarm`."""
+    with ThreadPoolExecutor(max_workers=len(HITS)) as pool:
+        futures: dict[str, Future] = {}
+        for name, (transport, hit, per_process, duration) in HITS.items():
+            tmp = tmp_path_factory.mktemp(name)
+            futures[name] = pool.submit(_interrupt_running_swarm, tmp, name, transport, hit,
+                                        per_process=per_process, duration=duration)
+        yield futures
+
+
+def test_ctrl_c_stops_every_child_and_still_reports(hit_runs: dict[str, Future]) -> None:
+    status, err, kids, left, out = hit_runs["hex-int"].result()  # two hosts of 3 agents
     assert status == 130, err
-    assert not [k for k in kids if _alive(k)]
+    assert kids and not left
     report = json.loads((out / "report.json").read_text())
     assert report["complete"] is False
     assert any("interrupted" in p for p in report["problems"])
@@ -195,21 +235,14 @@ def test_ctrl_c_stops_every_child_and_still_reports(tmp_path: Path) -> None:
     assert (out / "capture.mcap").exists() and report["capture"]["merged"] == "live"
 
 
-def test_a_second_ctrl_c_while_winding_up_does_not_lose_the_capture(tmp_path: Path) -> None:
+def test_a_second_ctrl_c_while_winding_up_does_not_lose_the_capture(
+        hit_runs: dict[str, Future]) -> None:
     """The hurried second Ctrl-C lands while the launcher stops the agents and finishes the
     capture: acknowledged, and the capture and report are still written whole."""
-    def twice(launcher: subprocess.Popen[bytes], kids: list[int]) -> None:
-        launcher.send_signal(signal.SIGINT)
-        assert launcher.stderr is not None
-        ready, _, _ = select.select([launcher.stderr], [], [], 20)
-        assert ready, "no acknowledgement of the interrupt"
-        assert launcher.stderr.readline().startswith(b"mavguard: interrupted: stopping")
-        launcher.send_signal(signal.SIGINT)  # while it winds up
-
-    status, err, kids, out = _interrupt_running_swarm(tmp_path, "hex-int2", "zenoh", twice)
+    status, err, kids, left, out = hit_runs["hex-int2"].result()
     assert status == 130, err
     assert "still finishing the capture and report.json; interrupt once more" in err
-    assert not [k for k in kids if _alive(k)]
+    assert kids and not left
     report = json.loads((out / "report.json").read_text())
     assert any("interrupted" in p for p in report["problems"])
     assert report["capture"]["merged"] == "live" and report["capture"]["truncated"] == []
@@ -283,12 +316,11 @@ def test_gcs_relay_forwards_both_ways(tmp_path: Path) -> None:
             assert s["frames_from"].get(str(j), 0) <= 2 * summaries[j]["runtime"]["held_sent"]
 
 
-def test_a_crashed_agent_leaves_the_others_flying_with_a_report(tmp_path: Path) -> None:
-    status, err, kids, out = _interrupt_running_swarm(
-        tmp_path, "hex-crash", "zenoh", lambda launcher, kids: os.kill(kids[2], signal.SIGKILL),
-        duration=4.0)
+def test_a_crashed_agent_leaves_the_others_flying_with_a_report(
+        hit_runs: dict[str, Future]) -> None:
+    status, err, kids, left, out = hit_runs["hex-crash"].result()
     assert status == 1, err  # an unplanned death
-    assert not [k for k in kids if _alive(k)]
+    assert kids and not left
     report = json.loads((out / "report.json").read_text())
     assert report["complete"] is True  # the five others ran every tick
     assert report["runtime"]["ticks"] == report["runtime"]["ticks_planned"]
@@ -320,12 +352,10 @@ def test_router_command_runs_and_stops(tmp_path: Path) -> None:
     assert bad.returncode == 2 and "--listen must look like" in bad.stderr
 
 
-def test_a_crashed_host_takes_exactly_its_own_agents(tmp_path: Path) -> None:
-    status, err, kids, out = _interrupt_running_swarm(
-        tmp_path, "hex-crash-host", "udp", lambda launcher, kids: os.kill(kids[1], signal.SIGKILL),
-        per_process=3, duration=4.0)
+def test_a_crashed_host_takes_exactly_its_own_agents(hit_runs: dict[str, Future]) -> None:
+    status, err, kids, left, out = hit_runs["hex-crash-host"].result()
     assert status == 1, err
-    assert not [k for k in kids if _alive(k)]
+    assert kids and not left
     report = json.loads((out / "report.json").read_text())
     assert any("host of agents 4-6 exited with status -9" in p
                for p in report["problems"]), report["problems"]
