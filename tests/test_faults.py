@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -165,10 +166,8 @@ at_s = 5.0
 """)
 
 
-def _run_faults(tmp_path: Path, per_process: int) -> tuple[dict, dict[int, dict]]:
-    scenario = tmp_path / "hex-faults.toml"
-    scenario.write_text(FAULTS)
-    out = tmp_path / f"k{per_process}"
+def _run_faults(scenario: Path, per_process: int) -> tuple[dict, dict[int, dict]]:
+    out = scenario.parent / f"k{per_process}"
     done = subprocess.run(
         [sys.executable, "-m", "tools.cli", "run", str(scenario), "--out", str(out), "--quiet",
          "--agents-per-process", str(per_process)],
@@ -188,8 +187,11 @@ def test_planned_faults_are_deterministic_whatever_the_packing(tmp_path: Path) -
     stops a hosted one; the restart is a fresh process (alone) or a fresh loop (hosted)
     that rejoins at its tick and is used again by its neighbours (its signing timestamps
     did not go back)."""
-    alone, alone_agents = _run_faults(tmp_path, 1)
-    hosted, hosted_agents = _run_faults(tmp_path, 3)
+    scenario = tmp_path / "hex-faults.toml"
+    scenario.write_text(FAULTS)
+    with ThreadPoolExecutor(max_workers=2) as pool:  # both at once (lockstep: deterministic)
+        runs = [pool.submit(_run_faults, scenario, k) for k in (1, 3)]
+        (alone, alone_agents), (hosted, hosted_agents) = (r.result() for r in runs)
     for report in (alone, hosted):
         assert report["complete"] and report["problems"] == []
         assert report["runtime"]["barrier_timeouts"] == 0
