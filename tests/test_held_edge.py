@@ -176,24 +176,33 @@ def _second_attack_scenario() -> Scenario:
     return dataclasses.replace(sc, attacks=(*sc.attacks, bias))
 
 
-def test_lockstep_isolates_a_second_attack_after_a_removal() -> None:
+@pytest.fixture(scope="module")
+def second_attack_lockstep() -> Summaries:
+    """The lockstep run of :func:`_second_attack_scenario`, for the two tests below."""
+    sc = _second_attack_scenario()
+    return run_swarm_inprocess(sc, attacks=attack_placement(sc))
+
+
+def test_lockstep_isolates_a_second_attack_after_a_removal(
+        second_attack_lockstep: Summaries) -> None:
     """The reference for the lagged case below: in lockstep the monitors are back to 'none'
     after UAV-2's removal and UAV-5's neighbours name it (its removal is refused: the path
     3-4-5-6-1 would fall apart)."""
     sc = _second_attack_scenario()
-    s = run_swarm_inprocess(sc, attacks=attack_placement(sc))
+    s = second_attack_lockstep
     named = _decisions(s)
     assert {(o, k) for o, k, _, _ in named} == {(1, 2), (3, 2), (4, 5), (6, 5)}
     assert all(t <= 7.1 * sc.rate_hz for o, k, t, _ in named if k == 5)
 
 
-def test_a_second_attack_after_a_removal_is_isolated_with_the_lag() -> None:
+def test_a_second_attack_after_a_removal_is_isolated_with_the_lag(
+        second_attack_lockstep: Summaries) -> None:
     """With the lag the bank keeps the old graph's model until the control laws switch
     (``lag`` ticks after the removal's data tick): a second attack after a removal is
     named exactly as in lockstep. (Before 18e0f70 the bank switched at the data tick, the
     remaining monitors said 'outside' for the rest of the run and UAV-5 was never named.)"""
     sc = _second_attack_scenario()
-    lockstep = run_swarm_inprocess(sc, attacks=attack_placement(sc))
+    lockstep = second_attack_lockstep
     lagged = run_swarm_inprocess(sc, attacks=attack_placement(sc), monitor_lag=LAG)
     assert _decisions(lagged) == _decisions(lockstep)
 
@@ -547,15 +556,31 @@ LATE_REPORT_CASES = [("node-attack", 3.0, 33), ("comm-bias", 5.0, 207), ("remova
 control ticks right after the one that processed the first isolation's data tick."""
 
 
+@pytest.fixture(scope="module")
+def late_onset_runs() -> Callable[[str, float, int], Summaries]:
+    """The lagged run of a :data:`LATE_REPORT_CASES` case with its 2-tick late UAV-1 ->
+    UAV-6 delivery, run once for the two tests that check it."""
+    done: dict[tuple[str, float, int], Summaries] = {}
+
+    def get(name: str, duration_s: float, start: int) -> Summaries:
+        if (name, duration_s, start) not in done:
+            sc = _short(name, duration_s)
+            done[(name, duration_s, start)] = run_swarm_inprocess(
+                sc, attacks=attack_placement(sc), monitor_lag=LAG,
+                late=_hits({(6, 1): range(start, start + 2)}))
+        return done[(name, duration_s, start)]
+
+    return get
+
+
 @pytest.mark.parametrize(("name", "duration_s", "start"), LATE_REPORT_CASES,
                          ids=[c[0] for c in LATE_REPORT_CASES])
 def test_a_short_late_delivery_at_the_onset_stays_within_the_lag(
-        name: str, duration_s: float, start: int) -> None:
+        name: str, duration_s: float, start: int,
+        late_onset_runs: Callable[[str, float, int], Summaries]) -> None:
     """The premise of the xfail below: UAV-1's frames to UAV-6 two ticks late at the
     attack onset are all within the lag (every hold corrected, nothing missing)."""
-    sc = _short(name, duration_s)
-    s = run_swarm_inprocess(sc, attacks=attack_placement(sc), monitor_lag=LAG,
-                            late=_hits({(6, 1): range(start, start + 2)}))
+    s = late_onset_runs(name, duration_s, start)
     assert _counter(s, "missing_inputs")[6] == 2
     assert _counter(s, "held_sent")[6] == 2
     assert all(c == 0 for c in _counter(s, "held_uncorrected").values())
@@ -566,11 +591,11 @@ def test_a_short_late_delivery_at_the_onset_stays_within_the_lag(
 @pytest.mark.parametrize(("name", "duration_s", "start"), LATE_REPORT_CASES,
                          ids=[c[0] for c in LATE_REPORT_CASES])
 def test_a_late_report_at_the_onset_names_nobody_honest(
-        name: str, duration_s: float, start: int) -> None:
+        name: str, duration_s: float, start: int,
+        late_onset_runs: Callable[[str, float, int], Summaries]) -> None:
     sc = _short(name, duration_s)
     clean = run_swarm_inprocess(sc, attacks=attack_placement(sc), monitor_lag=LAG)
-    s = run_swarm_inprocess(sc, attacks=attack_placement(sc), monitor_lag=LAG,
-                            late=_hits({(6, 1): range(start, start + 2)}))
+    s = late_onset_runs(name, duration_s, start)
     assert {k for _, k, _, _ in _decisions(clean)} == {2}
     assert {k for _, k, _, _ in _decisions(s)} == {2}
     assert {r["node"] for x in s.values() for r in x["removals"]} <= {2}
