@@ -52,9 +52,15 @@ def rejecting_agents(report: dict[str, Any], per_agent_count: int, counter: str)
     return checking
 
 
+@pytest.fixture(scope="module")
+def keyless_bias() -> tuple[Scenario, dict[str, Any], dict[int, dict[str, Any]]]:
+    """The keyless bias run, shared by the two tests that check it."""
+    return signed_run(kind="bias", axis="x", magnitude=0.5, keyed=False)
+
+
 @pytest.mark.slow
-def test_keyless_bias_frames_all_rejected() -> None:
-    scenario, report, _ = signed_run(kind="bias", axis="x", magnitude=0.5, keyed=False)
+def test_keyless_bias_frames_all_rejected(keyless_bias: tuple) -> None:
+    scenario, report, _ = keyless_bias
     frames = report["frames"]
     altered = window_ticks(scenario)  # every LOCAL_POSITION_NED of UAV-2 in the window
     checking = rejecting_agents(report, altered, "bad_signature")
@@ -63,9 +69,9 @@ def test_keyless_bias_frames_all_rejected() -> None:
 
 
 @pytest.mark.slow
-def test_keyless_bias_names_no_honest_node() -> None:
+def test_keyless_bias_names_no_honest_node(keyless_bias: tuple) -> None:
     # UAV-2's states go missing at its neighbours (rejected); no honest node may be named.
-    _, report, _ = signed_run(kind="bias", axis="x", magnitude=0.5, keyed=False)
+    _, report, _ = keyless_bias
     assert all(d["suspect"] == 2 for d in report["decisions"])
 
 
