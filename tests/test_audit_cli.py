@@ -8,6 +8,7 @@ import socket
 import subprocess
 import sys
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +18,7 @@ from tools.cli import main
 from tools.launcher import launch
 from tools.scenario import load_scenario, scenario_from_dict, scenario_table
 
+ROOT = Path(__file__).resolve().parent.parent
 KEY_HEX = bytes(range(32)).hex()
 CASE_NAMES = ("unsigned request", "timestamp poisoning", "replay", "cross-link replay",
               "idle signer", "identity flood", "CRC-valid garbage", "zero-truncated payload",
@@ -48,36 +50,10 @@ def test_bad_arguments_are_one_line_and_exit_2(argv: list[str], says: str,
 
 
 @pytest.mark.slow
-def test_the_naive_pymavlink_reference_is_found_poisonable(
-        capsys: pytest.CaptureFixture[str]) -> None:
-    ref = subprocess.Popen([sys.executable, "-m", "tools.reference_endpoint", "--listen",
-                            "udp:127.0.0.1:0", "--signing-key", KEY_HEX, "--duration", "60"],
-                           stdout=subprocess.PIPE, text=True)
-    try:
-        assert ref.stdout is not None
-        line = ref.stdout.readline()
-        assert line.startswith("listening on udp:127.0.0.1:"), line
-        port = int(line.rsplit(":", 1)[1])
-        status, report = _audit(capsys, "--target", f"udp:127.0.0.1:{port}", "--signing-key",
-                                KEY_HEX, "--timeout", "0.5", "--idle", "0.5", "--flood", "2000")
-    finally:
-        ref.terminate()
-        ref.wait(timeout=10)
-        if ref.stdout is not None:
-            ref.stdout.close()
-    results = _results(report)
-    assert tuple(results) == CASE_NAMES
-    assert status == 1 and not report["immune"]
-    assert results["timestamp poisoning"] == "vulnerable"
-    # what pymavlink does get right is reported so, not as a flaw
-    assert results["unsigned request"] == "immune"
-    assert results["replay"] == "immune"
-    assert results["zero-truncated payload"] == "immune"
-
-
-@pytest.mark.slow
 def test_a_live_signed_agent_behind_the_gcs_relay_is_immune_to_every_case(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        naive_audit: subprocess.Popen[str]) -> None:
+    del naive_audit  # auditing the naive reference beside this one (the fixture)
     table = scenario_table(load_scenario("hexagon"))
     # unset optional vehicle keys (None) are absent in a scenario file
     table["vehicle"] = {k: v for k, v in table["vehicle"].items() if v is not None}
@@ -106,6 +82,51 @@ def test_a_live_signed_agent_behind_the_gcs_relay_is_immune_to_every_case(
     gcs = json.loads((tmp_path / "out" / "uav-1.json").read_text())["gcs"]
     # the hostile requests reached the agent and were refused there, not lost on the way
     assert gcs["refused_unsigned"] >= 5 and gcs["writes"] == 0
+
+
+@pytest.fixture(scope="module")
+def naive_audit() -> Iterator[subprocess.Popen[str]]:
+    """The naive pymavlink reference endpoint and ``mavguard audit --json`` against it, both
+    as children, started by the first test that asks (the live agent's, so that the two
+    audits, each mostly waiting for answers, run at the same time: suite time) and awaited
+    by the test that checks it."""
+    ref = subprocess.Popen([sys.executable, "-m", "tools.reference_endpoint", "--listen",
+                            "udp:127.0.0.1:0", "--signing-key", KEY_HEX, "--duration", "60"],
+                           cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    audit = None
+    try:
+        assert ref.stdout is not None
+        line = ref.stdout.readline()
+        assert line.startswith("listening on udp:127.0.0.1:"), line
+        port = int(line.rsplit(":", 1)[1])
+        audit = subprocess.Popen(
+            [sys.executable, "-m", "tools.cli", "audit", "--target", f"udp:127.0.0.1:{port}",
+             "--signing-key", KEY_HEX, "--timeout", "0.5", "--idle", "0.5", "--flood", "2000",
+             "--json"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        yield audit
+    finally:
+        if audit is not None and audit.poll() is None:
+            audit.kill()
+            audit.wait()
+        ref.terminate()
+        ref.wait(timeout=10)
+        if ref.stdout is not None:
+            ref.stdout.close()
+
+
+@pytest.mark.slow
+def test_the_naive_pymavlink_reference_is_found_poisonable(
+        naive_audit: subprocess.Popen[str]) -> None:
+    out, err = naive_audit.communicate(timeout=120)
+    status, report = naive_audit.returncode, json.loads(out)
+    results = _results(report)
+    assert tuple(results) == CASE_NAMES, err
+    assert status == 1 and not report["immune"]
+    assert results["timestamp poisoning"] == "vulnerable"
+    # what pymavlink does get right is reported so, not as a flaw
+    assert results["unsigned request"] == "immune"
+    assert results["replay"] == "immune"
+    assert results["zero-truncated payload"] == "immune"
 
 
 @pytest.mark.parametrize("flaw, case", [
