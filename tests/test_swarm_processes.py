@@ -211,18 +211,16 @@ HITS: dict[str, tuple[str, Callable[[subprocess.Popen[bytes], list[int]], None],
 
 @pytest.fixture(scope="module")
 def hit_runs(tmp_path_factory: pytest.TempPathFactory):
-    """The four realtime hexagons that are interrupted or lose a process (:data:`HITS`)
-    and the ground-station relay's (``hex-gcs``), flown at the same time (each mostly
-    asleep between its ticks, and none is about its timing: suite time), started by the
-    first test that asks. name -> the future of :func:`_interrupt_running_swarm`
-    (:func:`_gcs_relay_run` for ``hex-gcs``)."""
-    with ThreadPoolExecutor(max_workers=len(HITS) + 1) as pool:
+    """The four realtime hexagons that are interrupted or lose a process (:data:`HITS`),
+    flown at the same time (each mostly asleep between its ticks, and none is about its
+    timing: suite time), started by the first test that asks. name -> the future of
+    :func:`_interrupt_running_swarm`."""
+    with ThreadPoolExecutor(max_workers=len(HITS)) as pool:
         futures: dict[str, Future] = {}
         for name, (transport, hit, per_process, duration) in HITS.items():
             tmp = tmp_path_factory.mktemp(name)
             futures[name] = pool.submit(_interrupt_running_swarm, tmp, name, transport, hit,
                                         per_process=per_process, duration=duration)
-        futures["hex-gcs"] = pool.submit(_gcs_relay_run, tmp_path_factory.mktemp("hex-gcs"))
         yield futures
 
 
@@ -257,10 +255,7 @@ def test_a_second_ctrl_c_while_winding_up_does_not_lose_the_capture(
     assert summary.statistics.message_count == report["capture"]["messages"]
 
 
-def _gcs_relay_run(tmp_path: Path) -> tuple[int, bytes, set[int], set[int], Path]:
-    """A 3 s realtime hexagon over Zenoh with ``--gcs`` to a socket of ours, which answers
-    its first five frames with a HEARTBEAT. Returns the launcher's exit status and stderr,
-    the sysids and message ids the station got, and the out dir."""
+def test_gcs_relay_forwards_both_ways(tmp_path: Path) -> None:
     from bridge import codec
     from bridge.link import Link
 
@@ -298,14 +293,7 @@ def _gcs_relay_run(tmp_path: Path) -> tuple[int, bytes, set[int], set[int], Path
             proc.kill()
             proc.wait()
         gcs.close()
-    return proc.returncode, err, seen, msgids, out
-
-
-def test_gcs_relay_forwards_both_ways(hit_runs: dict[str, Future]) -> None:
-    from bridge import codec
-
-    status, err, seen, msgids, out = hit_runs["hex-gcs"].result()
-    assert status == 0, err
+    assert proc.returncode == 0, err
     assert seen == {1, 2, 3, 4, 5, 6}
     report = json.loads((out / "report.json").read_text())
     assert report["gcs"]["to_gcs"] > 0 and report["gcs"]["from_gcs"] == 5
