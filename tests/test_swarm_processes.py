@@ -15,7 +15,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from pathlib import Path
 
 import pytest
@@ -255,9 +255,13 @@ def test_a_second_ctrl_c_while_winding_up_does_not_lose_the_capture(
     assert summary.statistics.message_count == report["capture"]["messages"]
 
 
-def test_gcs_relay_forwards_both_ways(tmp_path: Path) -> None:
+def test_gcs_relay_forwards_both_ways(tmp_path: Path, hit_runs: dict[str, Future]) -> None:
     from bridge import codec
     from bridge.link import Link
+
+    # flown alone: its checks of who hears whom presume no swarm-wide frames, which a
+    # machine loaded by the other swarms (missing data, decisions) would bring
+    wait(hit_runs.values())
 
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs.bind(("127.0.0.1", 0))
