@@ -72,19 +72,14 @@ def _check_frames(report: dict, signed: bool) -> None:
 
 @pytest.fixture(scope="module")
 def lockstep_runs(tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """Three lockstep hexagons, flown at the same time (lockstep: deterministic whatever
-    else the machine runs, and these tests say so)."""
     tmp = tmp_path_factory.mktemp("lockstep")
-    cells = (("zenoh", "zenoh", False), ("zenoh-signed", "zenoh", True),
-             ("udp-signed", "udp", True))
-    scenarios = {}
-    for key, _, signed in cells:  # one scenario "hex" each, signed or not
-        (tmp / f"{key}-scenario").mkdir()
-        scenarios[key] = _scenario(tmp / f"{key}-scenario", "hex", signed=signed)
-    with ThreadPoolExecutor(max_workers=len(cells)) as pool:
-        futures = {key: pool.submit(_run, scenarios[key], tmp / key, "--transport", transport)
-                   for key, transport, _ in cells}
-        return {key: (f.result(), tmp / key) for key, f in futures.items()}
+    runs = {}
+    for key, transport, signed in (("zenoh", "zenoh", False), ("zenoh-signed", "zenoh", True),
+                                   ("udp-signed", "udp", True)):
+        out = tmp / key
+        runs[key] = (_run(_scenario(tmp, "hex", signed=signed), out, "--transport", transport),
+                     out)
+    return runs
 
 
 def test_lockstep_hexagon_forms_on_both_transports(lockstep_runs: dict) -> None:
