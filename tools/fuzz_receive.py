@@ -461,6 +461,17 @@ def _launch(scenario: Scenario, out: Path, progress: Progress, per_process: str)
                   agents_per_process=per_process)
 
 
+def _launch_beside(flood: Flood, scenario: Scenario, out: Path, progress: Progress,
+                   per_process: str) -> Any:
+    """:func:`_launch` with ``flood`` sending from its own thread for the run."""
+    flood.start()
+    try:
+        return _launch(scenario, out, progress, per_process)
+    finally:
+        flood.done.set()
+        flood.join(10)
+
+
 def _agent_row(summary: Mapping[str, Any]) -> dict[str, Any]:
     rt = summary.get("runtime", {})
     row: dict[str, Any] = {"ticks": summary.get("ticks"), "frames": summary.get("frames", {}),
@@ -543,12 +554,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         sink = Flood(scenario, Attacker(target, classes, args.per_datagram, args.seed,
                                         args.oversized_every), progress, frames=args.frames,
                      start_tick=start_tick, stop_tick=stop_tick, rate=rate, sink=True)
-        sink.start()
-        try:
-            control = _launch(scenario, out / "control", progress, args.agents_per_process)
-        finally:
-            sink.done.set()
-            sink.join(10)
+        control = _launch_beside(sink, scenario, out / "control", progress,
+                                 args.agents_per_process)
         result["control"] = {"status": control.status, **_decisions(control.report),
                              "swarm": _swarm_row(control.report),
                              "genuine_latency": _latency(control.out_dir, scenario, victim),
@@ -560,12 +567,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                   stop_tick=stop_tick, rate=rate)
     flood.stranger_key = args.zenoh_key == "stranger"
     _say(args, f"flood run: {args.frames} frames into agent {victim} over {scenario.transport} ...")
-    flood.start()
-    try:
-        fuzzed = _launch(scenario, out / "flood", progress, args.agents_per_process)
-    finally:
-        flood.done.set()
-        flood.join(10)
+    fuzzed = _launch_beside(flood, scenario, out / "flood", progress, args.agents_per_process)
     summaries = {i: _summary(fuzzed.out_dir, i) for i in scenario.swarm.ids}
     vs = summaries[victim]
     rc = recount(fuzzed.out_dir / f"uav-{victim}.mcap", scenario, victim, attacker)
