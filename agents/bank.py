@@ -403,6 +403,31 @@ class Bank:
         self._uniform = first if 0 <= first < self._t_len and bool((idx == first).all()) else -1
         return stats
 
+    def continue_from(self, old: Bank) -> None:
+        """Take over the running state of ``old``, a bank of the same observer, graph and
+        frame designed for another vehicle model (:mod:`agents.airframe`); call before the
+        first step. Every filter keeps its estimate and its position in the gain sequence
+        (clamped to this design's length), so the bank is as warm and as ready as ``old``;
+        the sequential statistics start afresh (their sums were of the old model's
+        innovations)."""
+        d = self.design
+        if (old.design.graph != d.graph or old.design.frame_nodes != d.frame_nodes
+                or old.design.suspects != d.suspects or old._x.shape != self._x.shape):
+            raise ValueError("continue_from: the banks model different problems")
+        self._x = old._x.copy()
+        self._idx = np.minimum(old._idx, self._t_len)
+        self.ticks = old.ticks
+        self.last_ready = old.last_ready
+        self._last_values = old._last_values
+        self._y = old._y.copy()
+        self._stats = old._stats.copy()
+        started = bool(self._idx.min() >= 0) if self.nf else True
+        self._started = started
+        self._steady = bool(self._idx.min() >= self._t_len - 1) if self.nf else False
+        first = int(self._idx[0]) if self.nf else -1
+        self._uniform = (first if started and 0 <= first < self._t_len
+                         and bool((self._idx == first).all()) else -1)
+
     def node_estimates(self, suspect: int) -> dict[int, FloatArray]:
         """The estimate of the filter decoupled from ``suspect`` after the last step: node
         (this observer's id) -> its (2, axes) rows (p, v), a copy, every node of the design's

@@ -13,6 +13,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.airframe import AirframeEstimate
 from agents.bank import Bank
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.events import (
@@ -159,7 +160,18 @@ class Supervisor:
         """The statistics of the last step, suspect order."""
         self.bank: Bank | None = None
         self.ready = False
+        self.airframe: AirframeEstimate | None = None
+        """The online estimate of the airframe (agents.airframe); None without a bank."""
         self._build_bank()
+        if self.bank is not None:
+            self.airframe = AirframeEstimate(agent_id, swarm, vehicle, monitor, rate_hz,
+                                             self.bank.design.warmup_ticks)
+
+    @property
+    def model_vehicle(self) -> VehicleConfig:
+        """The vehicle model the bank is designed for: the scenario's, or the airframe
+        estimate once it replaced it (agents.airframe)."""
+        return self.vehicle if self.airframe is None else self.airframe.model
 
     @property
     def neighbours(self) -> tuple[int, ...]:
@@ -215,7 +227,7 @@ class Supervisor:
                 self.agent_id,
                 graph,
                 self.swarm,
-                self.vehicle,
+                self.model_vehicle,
                 self.monitor_config,
                 self.rate_hz,
                 # after a removal every observer designs its own bank: a bounded one
@@ -438,6 +450,9 @@ class Supervisor:
         self._intake(tick, bank, neighbour_states, fresh, neighbour_reports, held,
                      values, not_fresh, stale, waves, carriers)
         self._restart_filters(tick, bank, uncorrected, waves, carriers)
+        if self.airframe is not None:  # the airframe estimate may redesign the bank
+            bank = self._track_airframe(tick, own_state, neighbour_states, fresh,
+                                        corrections, held, bank)
         stats = self._step_bank(tick, bank, values, not_fresh, corrections, stale or held)
         raw, outcome, decision, alarm, accusation = self._threshold_logic(
             tick, bank, stats, stale, held, neighbour_reports
@@ -703,3 +718,39 @@ class Supervisor:
             "held_source": held_source, "relay_of": relay_of,
         })  # fmt: skip
         return report
+
+    def _track_airframe(
+        self, tick: int, own_state: FloatArray, neighbour_states: Mapping[int, FloatArray],
+        fresh: Mapping[int, bool], corrections: Mapping[int, FloatArray] | None,
+        held: Sequence[int], bank: Bank,
+    ) -> Bank:
+        """Feed this tick to the airframe estimate (agents.airframe) and, at a check that
+        replaces the model, switch to a bank designed for it that takes over the running
+        one (:meth:`agents.bank.Bank.continue_from`) and restarts its filters, as after
+        held data (the unmeasured nodes' estimates carry the old model's error); returns
+        the bank to step."""
+        airframe = self.airframe
+        assert airframe is not None
+        nbrs = self.neighbours
+        exact = (not self.removed and not self._rebuilds and bool(nbrs)
+                 and all(j in neighbour_states and fresh.get(j, True) and j not in held
+                         for j in nbrs))
+        command = airframe.command(own_state, neighbour_states, nbrs) if exact else None
+        own_du = corrections.get(self.agent_id) if corrections else None
+        if self.removed:
+            airframe.stop()
+        airframe.observe(own_state, command, own_du)
+        if not airframe.due(tick) or self.removed:
+            return bank
+        model = airframe.check(tick)
+        if model is None:
+            return bank
+        design = design_bank(self.agent_id, bank.design.graph, self.swarm, model,
+                             self.monitor_config, self.rate_hz)
+        new = Bank(design)
+        new.continue_from(bank)
+        new.reinitialise()  # the old model's estimates carry its error: restart them
+        self.bank = new
+        self._thresholds = design.thresholds
+        self._thr_list = design.thresholds.tolist()
+        return new

@@ -1,7 +1,7 @@
 """Detection under the emulator's realism (SPEC §6): false alarms and the new attack shapes.
 
 Usage: ``python -m tools.bench.realism [--seeds 3] [--free-s 60] [--condition NAME ...]
-[--free-only]``.
+[--free-only] [--family LABEL ...]``.
 
 Each condition is the battery ``tools/battery/realism.toml`` (hexagon and an 8-agent
 ``circulant:1,2`` swarm at process noise 0.05 m/s^2 / sensor noise 0.01 m) with its
@@ -16,9 +16,9 @@ Each condition is the battery ``tools/battery/realism.toml`` (hexagon and an 8-a
 Per condition and swarm it prints the attack-free exposure after warm-up, the false
 alarms (decisions and alarms), the honest agents named in the attack-free runs, and per
 attack family (ramp bias 0.05 m/s, intermittent node 0.5 m/s^2 0.2 s on / 0.8 s off,
-every agent a target in turn) the runs isolated, detected, with honest agents named, and
-the detection latency (first decision naming the target minus the start). Every run is
-lockstep in this process (``tools.launcher.run_inprocess``), scored by
+constant bias 0.02 m; every agent a target in turn) the runs isolated, detected, with
+honest agents named, and the detection latency (first decision naming the target minus
+the start). Every run is lockstep in this process (``tools.launcher.run_inprocess``), scored by
 :func:`tools.sweep_run.score`. Functional figures only (counts, latencies in scenario time).
 """
 
@@ -44,14 +44,26 @@ CONDITIONS: dict[str, dict[str, Any]] = {
 }
 
 
-def condition_battery(name: str, seeds: int, free_s: float) -> Any:
-    """``realism.toml`` with the condition's environment / vehicle and the run counts."""
+BIAS_FAMILY: dict[str, Any] = {
+    "label": "bias", "kind": "bias", "values": [0.02], "targets": "all",
+    "start_s": 2.0, "duration_s": 8.0,
+}
+"""A constant bias of 0.02 m (2 sigma of the sensor noise) on x, the smallest of
+``tools/battery/sensitivity.toml``, over the same window as the battery's families."""
+
+
+def condition_battery(name: str, seeds: int, free_s: float,
+                      families: list[str] | None = None) -> Any:
+    """``realism.toml`` with the condition's environment / vehicle and the run counts, plus
+    :data:`BIAS_FAMILY`; ``families``: only the attack families of these labels."""
     data = tomllib.loads((BATTERY_DIR / "realism.toml").read_text())
     data.pop("environment", None)
     data.pop("vehicle", None)
     data.update(CONDITIONS[name])
     data["name"] = f"realism-{name}"
     data["free"] = dict(data["free"], seeds=seeds, duration_s=free_s)
+    attacks = [*data.get("attack", []), BIAS_FAMILY]
+    data["attack"] = [a for a in attacks if families is None or a["label"] in families]
     return expand(data)
 
 
@@ -121,9 +133,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="conditions to run (default: all)")
     parser.add_argument("--free-only", action="store_true",
                         help="only the attack-free runs, one line per run as it ends")
+    parser.add_argument("--family", action="append",
+                        choices=["bias", "bias/ramp", "node/intermittent"],
+                        help="attack families to run (default: all)")
     args = parser.parse_args(argv)
     for name in args.condition or list(CONDITIONS):
-        battery = condition_battery(name, args.seeds, args.free_s)
+        battery = condition_battery(name, args.seeds, args.free_s, args.family)
         specs = [s for s in battery.runs if s.kind == "free" or not args.free_only]
         results = []
         for spec in specs:

@@ -1,0 +1,253 @@
+"""Online estimate of the airframe's ``alpha``, ``beta`` from an agent's own trajectory.
+
+The monitors model every vehicle with the scenario's ``alpha``, ``beta`` (SPEC §2). A real
+airframe differs (model error, ``[vehicle] true_alpha`` / ``true_beta`` in the emulator);
+the swarm's vehicles share the airframe, and each agent knows its OWN vehicle exactly: its
+believed state every tick and the command it applied. Per axis, the velocity row of the
+exact ZOH step is linear in the features ``f = [p, v, u]`` of the tick::
+
+    v[t+1] = c(alpha, beta) . f[t] + (noise)
+
+so around the scenario's model ``theta0 = (alpha0, beta0)`` the residual
+``r = v[t+1] - c(theta0) . f[t]`` is ``(D f[t]) . (theta - theta0)`` to first order, with
+``D = dc / dtheta`` (2, 3) (central differences of the ZOH at ``theta0``), plus, when the
+filters carry a common-mode acceleration (wind, :func:`agents.filters.common_mode_on`), a
+constant per axis ``Bd1[1] w_axis`` that the estimate takes as a nuisance parameter. The
+running sums of ``g g'`` over ``g = [p, v, u, 1, r]`` per axis are the whole state (a
+(axes, 5, 5) array: O(1) per tick); the least-squares estimate, its covariance and the
+tests come out of them at a check.
+
+The residual's variance is the monitors' own noise model: ``Bd1[1]^2 accel_var`` (process
+noise and the declared gusts' white bound) plus the rounding of the two velocities and the
+position term (:mod:`agents.noise`). At a check (from ``W``, the first bank's warm-up, at a
+fixed relative growth of the data, :data:`CHECK_RATIO`) the model in use is replaced by
+the estimate when both hold, at the monitor's per-test false-alarm probability ``p``:
+
+* **significant**: ``G = (theta_hat - theta_m)' P^-1 (theta_hat - theta_m)`` above the
+  chi-square(2) quantile at ``p`` (``P`` the estimate's covariance; ``theta_m`` the model
+  in use): the estimate differs from it by more than its own uncertainty;
+* **consistent**: the fit's residual sum of squares over the variance below the
+  chi-square(n - k) quantile at ``p`` (Wilson-Hilferty): the fitted ``alpha``, ``beta``
+  explain the trajectory at the declared noise. A disturbance that is not of this form
+  (saturation, a node attack on this vehicle, unmodelled wind) fails it, and the model
+  stays.
+
+Samples are taken only on ticks whose command this agent can recompute exactly from the
+step's inputs (every neighbour of the control's graph fresh and not held, no pending bank
+switch, the agent not removed); the command is the consensus law on those inputs, summed
+in neighbour order, plus this agent's own held-data correction (realtime). So the estimate
+is a function of the supervisor's inputs alone: live, lockstep and replay compute the same
+numbers. No neighbour data enters but through the command, which this agent applied:
+an attacker on the mesh cannot steer the estimate (docs/detection.md, "Model error").
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.chi2 import inverse_survival
+from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
+from agents.filters import common_mode_on
+from agents.formation import gain_matrix, offset_state, swarm_offsets
+from agents.model import axis_discrete
+from agents.noise import noise_model
+
+FloatArray = NDArray[np.float64]
+
+FEATURES = 3
+"""``[p, v, u]`` per axis."""
+_ONE, _RES = FEATURES, FEATURES + 1
+"""Columns of the constant and of the residual in the per-axis moments."""
+DIFF_STEP = 1e-6
+"""Step of the central differences of the ZOH coefficients in ``alpha``, ``beta``."""
+RANK_TOL = 1e-12
+"""Relative eigenvalue floor of the normal matrix: below it the estimate is not made."""
+CHECK_RATIO = 1.05
+"""The checks' schedule: the next check at ``max(t + 1, ceil(t * CHECK_RATIO))`` (every tick
+while the estimate is young, then at a fixed relative growth of the data)."""
+EXACT_CHI2_DOF = 30
+"""Up to this many dof the fit's bound is the exact quantile, above Wilson-Hilferty."""
+
+
+def velocity_row(vehicle: VehicleConfig, rate_hz: float) -> FloatArray:
+    """``c`` (3,): ``v[t+1] = c . [p, v, u]`` of the exact ZOH step of ``vehicle``."""
+    ad1, bd1 = axis_discrete(vehicle, rate_hz)
+    return np.array([ad1[1, 0], ad1[1, 1], bd1[1, 0]])
+
+
+def _with_theta(vehicle: VehicleConfig, theta: FloatArray) -> VehicleConfig:
+    """``vehicle`` with ``(alpha, beta) = theta``."""
+    return replace(vehicle, alpha=float(theta[0]), beta=float(theta[1]))
+
+
+@functools.lru_cache(maxsize=256)
+def chi2_upper(dof: int, p: float) -> float:
+    """The chi-square(dof) quantile with tail ``p``: exact up to :data:`EXACT_CHI2_DOF`
+    dof, Wilson-Hilferty above (within a few per cent there, far below what separates a
+    consistent fit from an inconsistent one); memoised per process."""
+    if dof <= EXACT_CHI2_DOF:
+        return inverse_survival(dof, p)
+    z = math.sqrt(inverse_survival(1, 2.0 * p))  # the standard normal's upper quantile
+    a = 2.0 / (9.0 * dof)
+    return dof * (1.0 - a + z * math.sqrt(a)) ** 3
+
+
+class AirframeEstimate:
+    """One agent's running estimate of its airframe's ``(alpha, beta)`` (module text).
+
+    Parameters
+    ----------
+    agent_id : int
+    swarm, vehicle, monitor : the scenario's records (``vehicle``: the model).
+    rate_hz : float
+    first_check : int  the first check tick (the first bank's warm-up); later checks on
+        the schedule of :data:`CHECK_RATIO`.
+    """
+
+    def __init__(self, agent_id: int, swarm: SwarmConfig, vehicle: VehicleConfig,
+                 monitor: MonitorConfig, rate_hz: float, first_check: int) -> None:
+        self.agent_id = agent_id
+        self.axes = swarm.axes
+        self.rate_hz = rate_hz
+        self.vehicle = vehicle
+        self.theta0 = np.array([vehicle.alpha, vehicle.beta])
+        self.model = vehicle
+        """The vehicle record the monitors use now (the scenario's until a redesign)."""
+        self.theta = self.theta0.copy()
+        """``(alpha, beta)`` of :attr:`model`."""
+        self._c0 = velocity_row(vehicle, rate_hz)
+        diff = np.empty((2, FEATURES))
+        for i in range(2):
+            step = np.zeros(2)
+            step[i] = DIFF_STEP
+            up, down = (_with_theta(vehicle, self.theta0 + s) for s in (step, -step))
+            diff[i] = (velocity_row(up, rate_hz) - velocity_row(down, rate_hz)) / (2 * DIFF_STEP)
+        self._diff = diff
+        noise = noise_model(swarm, vehicle, rate_hz)
+        ad1, bd1 = axis_discrete(vehicle, rate_hz)
+        self.residual_var = float(bd1[1, 0] ** 2 * noise.accel_var
+                                  + (1.0 + ad1[1, 1] ** 2) * noise.vel_var
+                                  + ad1[1, 0] ** 2 * noise.pos_var)
+        """Variance of one residual ``r`` under the model (per axis and tick)."""
+        self.intercept = common_mode_on(monitor, vehicle)
+        """The fit carries a constant acceleration per axis (the filters' common mode)."""
+        self.p = monitor.false_alarm_probability
+        self.significance = inverse_survival(2, self.p)
+        self._moments = np.zeros((self.axes, FEATURES + 2, FEATURES + 2))
+        self.samples = 0
+        """Ticks (pairs t, t+1) in the sums; each gives ``axes`` residuals."""
+        self.next_check = max(1, first_check)
+        self.redesigns: list[tuple[int, float, float]] = []
+        """(tick, alpha, beta) of every change of :attr:`model`."""
+        self.last_check: dict[str, float] | None = None
+        """What the last check computed (``alpha``, ``beta``, their std, ``G``, the fit's
+        chi-square and its bound): for the docs and the tests."""
+        self._gain = gain_matrix(vehicle, swarm.axes)
+        offsets = swarm_offsets(swarm)
+        self._h = {j: offset_state(offsets[j - 1]) for j in swarm.ids}
+        self._pending: tuple[FloatArray, FloatArray] | None = None
+        """(own state, command) of the previous tick, waiting for this tick's state."""
+
+    def command(self, own_state: FloatArray,
+                neighbour_states: Mapping[int, FloatArray],
+                neighbours: Sequence[int]) -> FloatArray:
+        """The consensus command (axes,) on ``neighbours``' states, in their order."""
+        me = self._h[self.agent_id]
+        acc = np.zeros_like(own_state)
+        own = own_state - me
+        for j in neighbours:
+            acc += own - (neighbour_states[j] - self._h[j])
+        return np.asarray(self._gain @ acc / len(neighbours), dtype=np.float64)
+
+    def observe(self, own_state: FloatArray, command: FloatArray | None,
+                own_correction: FloatArray | None = None) -> None:
+        """This tick's own believed state (n,) and the command applied this tick (None:
+        not known exactly, no sample starts here); ``own_correction``: this agent's
+        ``du`` of the previous tick (realtime held data), added to that tick's command.
+        Completes the previous tick's sample."""
+        pending = self._pending
+        if pending is not None:
+            x, u = pending
+            if own_correction is not None:
+                u = u + np.asarray(own_correction, dtype=float)
+            g = np.empty((self.axes, FEATURES + 2))
+            g[:, 0] = x[0::2]
+            g[:, 1] = x[1::2]
+            g[:, 2] = u
+            g[:, _ONE] = 1.0
+            g[:, _RES] = own_state[1::2] - g[:, :FEATURES] @ self._c0
+            self._moments += g[:, :, None] * g[:, None, :]
+            self.samples += 1
+        self._pending = None if command is None else (own_state, command)
+
+    def stop(self) -> None:
+        """No sample completes from the pending tick (the agent's control changed)."""
+        self._pending = None
+
+    def due(self, tick: int) -> bool:
+        return tick >= self.next_check
+
+    def check(self, tick: int) -> VehicleConfig | None:
+        """The check of ``tick`` (call when :meth:`due`): the new model when the estimate is
+        significant and consistent (module text), else None. Schedules the next check."""
+        while self.next_check <= tick:
+            self.next_check = max(self.next_check + 1,
+                                  math.ceil(self.next_check * CHECK_RATIO))
+        fit = self._fit()
+        if fit is None:
+            return None
+        theta, cov_ab, chi2_fit, dof = fit
+        delta = theta - self.theta
+        g_stat = float(delta @ np.linalg.solve(cov_ab, delta))
+        bound = chi2_upper(dof, self.p)
+        self.last_check = {
+            "tick": tick, "alpha": float(theta[0]), "beta": float(theta[1]),
+            "alpha_std": math.sqrt(cov_ab[0, 0]), "beta_std": math.sqrt(cov_ab[1, 1]),
+            "G": g_stat, "fit_chi2": chi2_fit, "fit_bound": bound, "dof": dof,
+        }
+        if not (g_stat > self.significance and chi2_fit <= bound):
+            return None
+        self.theta = theta
+        self.model = _with_theta(self.vehicle, theta)
+        self.redesigns.append((tick, float(theta[0]), float(theta[1])))
+        return self.model
+
+    def _fit(self) -> tuple[FloatArray, FloatArray, float, int] | None:
+        """``(theta_hat, its covariance (2, 2), the fit's RSS / var, its dof)``; None when
+        the data do not determine the estimate."""
+        m = self._moments
+        axes = self.axes
+        k = 2 + (axes if self.intercept else 0)
+        n_res = axes * self.samples
+        if n_res <= k:
+            return None
+        diff = self._diff
+        normal = np.zeros((k, k))
+        rhs = np.zeros(k)
+        rss0 = 0.0
+        for a in range(axes):
+            f = m[a, :FEATURES, :FEATURES]
+            normal[:2, :2] += diff @ f @ diff.T
+            rhs[:2] += diff @ m[a, :FEATURES, _RES]
+            rss0 += m[a, _RES, _RES]
+            if self.intercept:
+                col = 2 + a
+                cross = diff @ m[a, :FEATURES, _ONE]
+                normal[:2, col] = cross
+                normal[col, :2] = cross
+                normal[col, col] = m[a, _ONE, _ONE]
+                rhs[col] = m[a, _ONE, _RES]
+        eig = np.linalg.eigvalsh(normal)
+        if not eig[0] > RANK_TOL * eig[-1]:
+            return None
+        inv = np.linalg.inv(normal)
+        step = inv @ rhs
+        rss = max(0.0, rss0 - float(rhs @ step))
+        var = self.residual_var
+        return self.theta0 + step[:2], inv[:2, :2] * var, rss / var, n_res - k
