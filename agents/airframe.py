@@ -19,18 +19,31 @@ tests come out of them at a check.
 
 The residual's variance is the monitors' own noise model: ``Bd1[1]^2 accel_var`` (process
 noise and the declared gusts' white bound) plus the rounding of the two velocities and the
-position term (:mod:`agents.noise`). At a check (from ``W``, the first bank's warm-up, at a
-fixed relative growth of the data, :data:`CHECK_RATIO`) the model in use is replaced by
-the estimate when both hold, at the monitor's per-test false-alarm probability ``p``:
+position term (:mod:`agents.noise`). Checks run from ``W`` (the first bank's warm-up) at a
+fixed relative growth of the data (:data:`CHECK_RATIO`), at the monitor's per-test
+false-alarm probability ``p``. With ``theta_hat`` the estimate, ``P`` its covariance and
+``theta_m`` the model in use, the model changes when all of these hold:
 
-* **significant**: ``G = (theta_hat - theta_m)' P^-1 (theta_hat - theta_m)`` above the
-  chi-square(2) quantile at ``p`` (``P`` the estimate's covariance; ``theta_m`` the model
-  in use): the estimate differs from it by more than its own uncertainty;
-* **consistent**: the fit's residual sum of squares over the variance below the
+* **significant** (the first change only): ``G = (theta_hat - theta0)' P^-1 (theta_hat -
+  theta0)`` is above the chi-square(2) quantile at ``p``: the estimate differs from the
+  scenario's model by more than its own uncertainty (at most ``p`` per check when the
+  vehicle flies the model: the monitors then stay bit-identical), and a model error is
+  established;
+* **closer**: for ``alpha`` or ``beta``, ``z^2 = (theta_hat_c - theta_m,c)^2 / P_cc`` is
+  above :data:`REFINE_Z2` = 2, where the estimate's expected squared error (``P_cc``) is
+  below the model's (estimated by ``(z^2 - 1) P_cc``);
+* **consistent**: the fit's residual sum of squares over the variance is below the
   chi-square(n - k) quantile at ``p`` (Wilson-Hilferty): the fitted ``alpha``, ``beta``
-  explain the trajectory at the declared noise. A disturbance that is not of this form
-  (saturation, a node attack on this vehicle, unmodelled wind) fails it, and the model
-  stays.
+  explain the trajectory at the declared noise. A disturbance not of this form
+  (saturation, a node attack on this vehicle, unmodelled wind) fails it: the model stays.
+
+The new model takes the "closer" parameters and keeps the other at the model's value, the
+taken one then at its estimate given that value (the conditional mean): early in a flight
+one of them is well determined and the other is not (large positions, small velocities, or
+the reverse), and adopting the poor one would replace a small model error by a larger one.
+After the first change the model is looked at again each time the samples have grown by
+:data:`REFINE_GROWTH` since the last look (without ``G``), so it tracks the estimate to
+within about its shrinking std, at a logarithmic number of redesigns.
 
 Samples are taken only on ticks whose command this agent can recompute exactly from the
 step's inputs (every neighbour of the control's graph fresh and not held, no pending bank
@@ -71,6 +84,15 @@ RANK_TOL = 1e-12
 CHECK_RATIO = 1.05
 """The checks' schedule: the next check at ``max(t + 1, ceil(t * CHECK_RATIO))`` (every tick
 while the estimate is young, then at a fixed relative growth of the data)."""
+REFINE_Z2 = 2.0
+"""A parameter's estimate replaces the model's value when its departure has ``z^2`` above
+2: there the estimate's expected squared error (``s^2``) is below the model's (estimated
+by ``(z^2 - 1) s^2``)."""
+REFINE_GROWTH = 1.5
+"""After the first change, the model is looked at again each time the samples have grown
+by this factor since the last look (a redesign restarts the filters: a logarithmic number
+of them, the gaps growing with the flight, so a running attack keeps the latency between
+them)."""
 EXACT_CHI2_DOF = 30
 """Up to this many dof the fit's bound is the exact quantile, above Wilson-Hilferty."""
 
@@ -139,10 +161,15 @@ class AirframeEstimate:
         """The fit carries a constant acceleration per axis (the filters' common mode)."""
         self.p = monitor.false_alarm_probability
         self.significance = inverse_survival(2, self.p)
+        """The chi-square(1) quantile at ``p / 2``: a parameter departs from the scenario's
+        model significantly when its ``z^2`` is above it (both together: at most ``p`` per
+        check under the model)."""
         self._moments = np.zeros((self.axes, FEATURES + 2, FEATURES + 2))
         self.samples = 0
         """Ticks (pairs t, t+1) in the sums; each gives ``axes`` residuals."""
         self.next_check = max(1, first_check)
+        self._refine_at = 0
+        """Samples at which the next refinement is looked at (after the first change)."""
         self.redesigns: list[tuple[int, float, float]] = []
         """(tick, alpha, beta) of every change of :attr:`model`."""
         self.last_check: dict[str, float] | None = None
@@ -199,23 +226,39 @@ class AirframeEstimate:
         while self.next_check <= tick:
             self.next_check = max(self.next_check + 1,
                                   math.ceil(self.next_check * CHECK_RATIO))
+        refining = bool(self.redesigns)
+        if refining:
+            if self.samples < self._refine_at:
+                return None
+            self._refine_at = math.ceil(REFINE_GROWTH * self.samples)
         fit = self._fit()
         if fit is None:
             return None
         theta, cov_ab, chi2_fit, dof = fit
         delta = theta - self.theta
         g_stat = float(delta @ np.linalg.solve(cov_ab, delta))
+        z2 = delta * delta / np.diag(cov_ab)
         bound = chi2_upper(dof, self.p)
         self.last_check = {
             "tick": tick, "alpha": float(theta[0]), "beta": float(theta[1]),
             "alpha_std": math.sqrt(cov_ab[0, 0]), "beta_std": math.sqrt(cov_ab[1, 1]),
             "G": g_stat, "fit_chi2": chi2_fit, "fit_bound": bound, "dof": dof,
         }
-        if not (g_stat > self.significance and chi2_fit <= bound):
+        free = z2 > REFINE_Z2
+        if not (free.any() and chi2_fit <= bound
+                and (refining or g_stat > self.significance)):
             return None
-        self.theta = theta
-        self.model = _with_theta(self.vehicle, theta)
-        self.redesigns.append((tick, float(theta[0]), float(theta[1])))
+        # the free parameters: their estimate given the others at the model's values
+        fixed = ~free
+        new = theta.copy()
+        if fixed.any():
+            f, c = int(np.flatnonzero(free)[0]), int(np.flatnonzero(fixed)[0])
+            new[f] = theta[f] + cov_ab[f, c] / cov_ab[c, c] * (self.theta[c] - theta[c])
+            new[c] = self.theta[c]
+        self.theta = new
+        self.model = _with_theta(self.vehicle, self.theta)
+        self.redesigns.append((tick, float(self.theta[0]), float(self.theta[1])))
+        self._refine_at = math.ceil(REFINE_GROWTH * self.samples)
         return self.model
 
     def _fit(self) -> tuple[FloatArray, FloatArray, float, int] | None:
