@@ -67,9 +67,11 @@ from numpy.typing import NDArray
 from agents.chi2 import inverse_survival
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.filters import common_mode_on
-from agents.formation import gain_matrix, offset_state, swarm_offsets
+from agents.formation import gain_matrix, offset_state, swarm_graph, swarm_offsets
+from agents.graph import Graph
 from agents.model import axis_discrete
 from agents.noise import noise_model
+from agents.stability import fax_murray
 
 FloatArray = NDArray[np.float64]
 
@@ -130,11 +132,15 @@ class AirframeEstimate:
     rate_hz : float
     first_check : int  the first check tick (the first bank's warm-up); later checks on
         the schedule of :data:`CHECK_RATIO`.
+    graph : the swarm's graph (default: the scenario's).
     """
 
     def __init__(self, agent_id: int, swarm: SwarmConfig, vehicle: VehicleConfig,
-                 monitor: MonitorConfig, rate_hz: float, first_check: int) -> None:
+                 monitor: MonitorConfig, rate_hz: float, first_check: int,
+                 graph: Graph | None = None) -> None:
         self.agent_id = agent_id
+        self.graph = swarm_graph(swarm) if graph is None else graph
+        """The graph the samples are taken on (the swarm's: none after a removal)."""
         self.axes = swarm.axes
         self.rate_hz = rate_hz
         self.vehicle = vehicle
@@ -170,6 +176,8 @@ class AirframeEstimate:
         self.next_check = max(1, first_check)
         self._refine_at = 0
         """Samples at which the next refinement is looked at (after the first change)."""
+        self.discarded: int | None = None
+        """The tick at which the estimate stopped (the fit inconsistent), or None."""
         self.redesigns: list[tuple[int, float, float]] = []
         """(tick, alpha, beta) of every change of :attr:`model`."""
         self.last_check: dict[str, float] | None = None
@@ -198,6 +206,8 @@ class AirframeEstimate:
         not known exactly, no sample starts here); ``own_correction``: this agent's
         ``du`` of the previous tick (realtime held data), added to that tick's command.
         Completes the previous tick's sample."""
+        if self.discarded is not None:
+            return
         pending = self._pending
         if pending is not None:
             x, u = pending
@@ -218,7 +228,7 @@ class AirframeEstimate:
         self._pending = None
 
     def due(self, tick: int) -> bool:
-        return tick >= self.next_check
+        return self.discarded is None and tick >= self.next_check
 
     def check(self, tick: int) -> VehicleConfig | None:
         """The check of ``tick`` (call when :meth:`due`): the new model when the estimate is
@@ -226,7 +236,7 @@ class AirframeEstimate:
         while self.next_check <= tick:
             self.next_check = max(self.next_check + 1,
                                   math.ceil(self.next_check * CHECK_RATIO))
-        refining = bool(self.redesigns)
+        refining = self.model is not self.vehicle
         if refining:
             if self.samples < self._refine_at:
                 return None
@@ -244,9 +254,10 @@ class AirframeEstimate:
             "alpha_std": math.sqrt(cov_ab[0, 0]), "beta_std": math.sqrt(cov_ab[1, 1]),
             "G": g_stat, "fit_chi2": chi2_fit, "fit_bound": bound, "dof": dof,
         }
+        if chi2_fit > bound:
+            return self._discard(tick)
         free = z2 > REFINE_Z2
-        if not (free.any() and chi2_fit <= bound
-                and (refining or g_stat > self.significance)):
+        if not (free.any() and (refining or g_stat > self.significance)):
             return None
         # the free parameters: their estimate given the others at the model's values
         fixed = ~free
@@ -255,10 +266,27 @@ class AirframeEstimate:
             f, c = int(np.flatnonzero(free)[0]), int(np.flatnonzero(fixed)[0])
             new[f] = theta[f] + cov_ab[f, c] / cov_ab[c, c] * (self.theta[c] - theta[c])
             new[c] = self.theta[c]
+        if not fax_murray(self.graph, _with_theta(self.vehicle, new), self.rate_hz).stable:
+            return None  # the scenario's gains stabilise the swarm that flies: not this model
         self.theta = new
         self.model = _with_theta(self.vehicle, self.theta)
         self.redesigns.append((tick, float(self.theta[0]), float(self.theta[1])))
         self._refine_at = math.ceil(REFINE_GROWTH * self.samples)
+        return self.model
+
+    def _discard(self, tick: int) -> VehicleConfig | None:
+        """The fit does not explain the data (a disturbance not of the model's form: the
+        command saturated, this vehicle is attacked): the estimate stops for good (a fresh
+        start on a few samples would fit a short stretch of that disturbance), and a model
+        taken from it is dropped for the scenario's (returned, so that the monitors
+        redesign; None when the model is already the scenario's)."""
+        self.discarded = tick
+        self._pending = None
+        if self.model is self.vehicle:
+            return None
+        self.theta = self.theta0.copy()
+        self.model = self.vehicle
+        self.redesigns.append((tick, float(self.theta[0]), float(self.theta[1])))
         return self.model
 
     def _fit(self) -> tuple[FloatArray, FloatArray, float, int] | None:

@@ -73,14 +73,13 @@ def test_the_model_stays_when_the_vehicle_flies_it() -> None:
         assert est.last_check is not None and est.last_check["G"] < est.significance
 
 
-def test_a_fit_that_does_not_explain_the_data_changes_nothing() -> None:
-    """Saturation: the applied command is not the recorded one; the fit is inconsistent
-    with the declared noise, so the model stays (however significant the estimate)."""
+def test_a_fit_that_does_not_explain_the_data_is_dropped() -> None:
+    """Saturation: the applied command is not the recorded one. The fit is inconsistent
+    with the declared noise: the estimate stops, and the model is the scenario's."""
     est = _estimate()
-    true = dataclasses.replace(NOISY, alpha=-0.05, beta=-0.1)
-    assert all(r is None for r in _fly(est, true, 400, seed=2, saturate=1.0))
-    last = est.last_check
-    assert last is not None and last["fit_chi2"] > last["fit_bound"]
+    _fly(est, NOISY, 400, seed=2, saturate=1.0)
+    assert est.discarded is not None and est.model is NOISY
+    assert not est.due(10**6)
 
 
 def test_the_fit_bound_is_the_chi_square_quantile() -> None:
