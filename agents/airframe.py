@@ -35,7 +35,11 @@ false-alarm probability ``p``. With ``theta_hat`` the estimate, ``P`` its covari
 * **consistent**: the fit's residual sum of squares over the variance is below the
   chi-square(n - k) quantile at ``p`` (Wilson-Hilferty): the fitted ``alpha``, ``beta``
   explain the trajectory at the declared noise. A disturbance not of this form
-  (saturation, a node attack on this vehicle, unmodelled wind) fails it: the model stays.
+  (saturation, a node attack on this vehicle, unmodelled wind) fails it: the estimate
+  then stops for good and the model returns to the scenario's (a fresh start would fit
+  a short stretch of that disturbance);
+* **stable**: the scenario's gains stabilise the swarm under the new model (Fax-Murray,
+  :func:`agents.stability.fax_murray`), as they do the swarm that flies.
 
 The new model takes the "closer" parameters and keeps the other at the model's value, the
 taken one then at its estimate given that value (the conditional mean): early in a flight

@@ -4,6 +4,8 @@ that use it (docs/detection.md, "Model error: the airframe estimate")."""
 from __future__ import annotations
 
 import dataclasses
+import json
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -13,6 +15,7 @@ from agents.airframe import AirframeEstimate, chi2_upper
 from agents.chi2 import inverse_survival
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.model import agent_discrete
+from tools.cli import main
 from tools.launcher import run_inprocess
 from tools.run_report import build_report
 from tools.scenario import scenario_from_dict
@@ -103,17 +106,28 @@ def _scenario(attack: dict[str, Any] | None, duration_s: float, seed: int = 7936
     return scenario_from_dict(data)
 
 
-def test_an_8_circulant_model_error_flight_raises_no_alarm_and_isolates_a_bias() -> None:
+def test_an_8_circulant_model_error_flight_raises_no_alarm_and_isolates_a_bias(
+        tmp_path: Path) -> None:
     """On main before the airframe estimate this flight raised ``outside`` alarms from
-    0.4 s and named honest agents (docs/detection.md); now: none, and a bias of 0.02 m
-    (2 sigma) from 1.5 s is isolated by UAV-3's neighbours only."""
+    0.4 s (docs/detection.md); now: none, and a bias of 0.02 m (2 sigma) from 1.5 s is
+    named, UAV-3 only; the replay of the capture reaches the same decisions."""
     free = _scenario(None, 4.0)
     report = build_report(free, run_inprocess(free), wall_time_s=None)
     assert report["decisions"] == [] and report["alarms"] == []
     attacked = _scenario({"kind": "bias", "target": 3, "start_s": 1.5, "magnitude": 0.02}, 3.5)
-    report = build_report(attacked, run_inprocess(attacked), wall_time_s=None)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    report = build_report(attacked, run_inprocess(attacked, run_dir), wall_time_s=None)
     named = {d["suspect"] for d in report["decisions"]}
     assert named == {3}
     first = min(d["t_s"] for d in report["decisions"])
     assert 1.5 <= first <= 2.5
     assert all(a["t_s"] >= 1.5 for a in report["alarms"])
+    assert main(["merge", str(run_dir)]) == 0
+    out = tmp_path / "replay"
+    assert main(["replay", str(run_dir / "capture.mcap"), "--out", str(out),
+                 "--progress", "off"]) == 0
+    replayed = json.loads((out / "report.json").read_text())
+    assert [(d["observer"], d["suspect"], d["tick"]) for d in replayed["decisions"]] == [
+        (d["observer"], d["suspect"], d["tick"]) for d in report["decisions"]]
+    assert replayed["alarms"] == report["alarms"]
