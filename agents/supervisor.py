@@ -731,16 +731,17 @@ class Supervisor:
         the bank to step."""
         airframe = self.airframe
         assert airframe is not None
+        if self.removed or airframe.discarded is not None:
+            airframe.stop()  # the control law changed, or the estimate stopped
+            return bank
         nbrs = self.neighbours
-        exact = (not self.removed and not self._rebuilds and bool(nbrs)
+        exact = (not self._rebuilds and bool(nbrs)
                  and all(j in neighbour_states and fresh.get(j, True) and j not in held
                          for j in nbrs))
         command = airframe.command(own_state, neighbour_states, nbrs) if exact else None
         own_du = corrections.get(self.agent_id) if corrections else None
-        if self.removed:
-            airframe.stop()
         airframe.observe(own_state, command, own_du)
-        if not airframe.due(tick) or self.removed:
+        if not airframe.due(tick):
             return bank
         model = airframe.check(tick)
         if model is None:
