@@ -101,6 +101,10 @@ of them, the gaps growing with the flight, so a running attack keeps the latency
 them)."""
 EXACT_CHI2_DOF = 30
 """Up to this many dof the fit's bound is the exact quantile, above Wilson-Hilferty."""
+BLOCK = 256
+"""Samples kept raw (own states, the neighbours' states, the correction) before they are
+folded into the sums in one vectorised pass (and at every check): a tick costs a few
+copies, not the command and the sums' dozen small numpy calls."""
 
 
 def velocity_row(vehicle: VehicleConfig, rate_hz: float) -> FloatArray:
@@ -190,8 +194,25 @@ class AirframeEstimate:
         self._gain = gain_matrix(vehicle, swarm.axes)
         offsets = swarm_offsets(swarm)
         self._h = {j: offset_state(offsets[j - 1]) for j in swarm.ids}
-        self._pending: tuple[FloatArray, FloatArray] | None = None
-        """(own state, command) of the previous tick, waiting for this tick's state."""
+        self._pending: tuple[FloatArray, FloatArray | None,
+                             Sequence[FloatArray] | None] | None = None
+        """(own state, the command or None, the neighbours' states or None) of the previous
+        tick, waiting for this tick's state."""
+        n = 2 * self.axes
+        degree = (len(self.graph.neighbours(agent_id)) if agent_id in self.graph.nodes
+                  else 0)
+        self._raw_x = np.empty((BLOCK, n))
+        """Raw samples not folded yet (:data:`BLOCK`): the own state of each sample's first
+        tick, its neighbours' states (control order), the correction, the next own state."""
+        self._raw_nb = np.zeros((BLOCK, degree, n))
+        self._raw_u = np.zeros((BLOCK, self.axes))
+        self._raw_given = np.zeros(BLOCK, dtype=bool)
+        """Samples whose command was given (:meth:`observe`), not the consensus law's."""
+        self._raw_du = np.zeros((BLOCK, self.axes))
+        self._raw_nx = np.empty((BLOCK, n))
+        self._raw = 0
+        self._raw_ids: tuple[int, ...] = ()
+        """The neighbours of the raw samples (the control's, fixed until a removal)."""
 
     def command(self, own_state: FloatArray,
                 neighbour_states: Mapping[int, FloatArray],
@@ -206,30 +227,89 @@ class AirframeEstimate:
 
     def observe(self, own_state: FloatArray, command: FloatArray | None,
                 own_correction: FloatArray | None = None) -> None:
-        """This tick's own believed state (n,) and the command applied this tick (None:
-        not known exactly, no sample starts here); ``own_correction``: this agent's
+        """This tick's own believed state (n,) and the command (axes,) applied this tick
+        (None: not known exactly, no sample starts here); ``own_correction``: this agent's
         ``du`` of the previous tick (realtime held data), added to that tick's command.
         Completes the previous tick's sample."""
+        self._observe(own_state, command, None, own_correction)
+
+    def observe_consensus(self, own_state: FloatArray, neighbours: Sequence[int],
+                          values: Sequence[FloatArray] | None,
+                          own_correction: FloatArray | None = None) -> None:
+        """:meth:`observe` with the command this tick's consensus law gives on the states
+        ``values`` of ``neighbours`` (the control's, in its order; None: not known
+        exactly), computed with the others when the samples are folded (:meth:`command`
+        for one tick): a tick costs a few copies."""
+        if values is None:
+            self._observe(own_state, None, None, own_correction)
+            return
+        ids = tuple(neighbours)
+        if ids != self._raw_ids:
+            self._fold()  # (the raw block holds one neighbour set)
+            self._raw_ids = ids
+            if len(ids) != self._raw_nb.shape[1]:
+                self._raw_nb = np.zeros((BLOCK, len(ids), self._raw_nb.shape[2]))
+        self._observe(own_state, None, values, own_correction)
+
+    def _observe(self, own_state: FloatArray, command: FloatArray | None,
+                 values: Sequence[FloatArray] | None,
+                 own_correction: FloatArray | None) -> None:
         if self.discarded is not None:
             return
         pending = self._pending
         if pending is not None:
-            x, u = pending
+            k = self._raw
+            x, u, nbr = pending
+            self._raw_x[k] = x
+            if nbr is None:
+                self._raw_u[k] = u
+                self._raw_given[k] = True
+            else:
+                row = self._raw_nb[k]
+                for i, val in enumerate(nbr):
+                    row[i] = val
             if own_correction is not None:
-                u = u + np.asarray(own_correction, dtype=float)
-            g = np.empty((self.axes, FEATURES + 2))
-            g[:, 0] = x[0::2]
-            g[:, 1] = x[1::2]
-            g[:, 2] = u
-            g[:, _ONE] = 1.0
-            g[:, _RES] = own_state[1::2] - g[:, :FEATURES] @ self._c0
-            self._moments += g[:, :, None] * g[:, None, :]
-            self.samples += 1
-        self._pending = None if command is None else (own_state, command)
+                self._raw_du[k] = own_correction
+            self._raw_nx[k] = own_state
+            self._raw = k + 1
+            if k + 1 == BLOCK:
+                self._fold()
+        self._pending = (None if command is None and values is None
+                         else (own_state, command, values))
+
+    def _fold(self) -> None:
+        """Add the raw samples to the sums: per sample and axis ``g = [p, v, u, 1, r]``."""
+        k = self._raw
+        if not k:
+            return
+        x, nx = self._raw_x[:k], self._raw_nx[:k]
+        given = self._raw_given[:k]
+        u = self._raw_u[:k].copy()
+        ids = self._raw_ids
+        if ids and not given.all():
+            me = self._h[self.agent_id]
+            offs = np.array([self._h[j] for j in ids])  # (deg, n)
+            # the consensus command: the sum over the neighbours of (own - h_me) - (x_j - h_j)
+            acc = ((x - me)[:, None, :] - (self._raw_nb[:k] - offs[None])).sum(axis=1)
+            consensus = acc @ self._gain.T / len(ids)
+            u[~given] = consensus[~given]
+        u += self._raw_du[:k]
+        g = np.empty((k, self.axes, FEATURES + 2))
+        g[:, :, 0] = x[:, 0::2]
+        g[:, :, 1] = x[:, 1::2]
+        g[:, :, 2] = u
+        g[:, :, _ONE] = 1.0
+        g[:, :, _RES] = nx[:, 1::2] - g[:, :, :FEATURES] @ self._c0
+        self._moments += np.einsum("kai,kaj->aij", g, g)
+        self.samples += k
+        self._raw_du[:k] = 0.0
+        self._raw_given[:k] = False
+        self._raw = 0
 
     def stop(self) -> None:
         """No sample completes from the pending tick (the agent's control changed)."""
         self._pending = None
+        self._fold()
 
     def due(self, tick: int) -> bool:
         return self.discarded is None and tick >= self.next_check
@@ -237,6 +317,7 @@ class AirframeEstimate:
     def check(self, tick: int) -> VehicleConfig | None:
         """The check of ``tick`` (call when :meth:`due`): the new model when the estimate is
         significant and consistent (module text), else None. Schedules the next check."""
+        self._fold()
         while self.next_check <= tick:
             self.next_check = max(self.next_check + 1,
                                   math.ceil(self.next_check * CHECK_RATIO))

@@ -738,9 +738,10 @@ class Supervisor:
         exact = (not self._rebuilds and bool(nbrs)
                  and all(j in neighbour_states and fresh.get(j, True) and j not in held
                          for j in nbrs))
-        command = airframe.command(own_state, neighbour_states, nbrs) if exact else None
         own_du = corrections.get(self.agent_id) if corrections else None
-        airframe.observe(own_state, command, own_du)
+        airframe.observe_consensus(own_state, nbrs,
+                                   [neighbour_states[j] for j in nbrs] if exact else None,
+                                   own_du)
         if not airframe.due(tick):
             return bank
         model = airframe.check(tick)
