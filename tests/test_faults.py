@@ -188,7 +188,7 @@ def test_planned_faults_are_deterministic_whatever_the_packing(tmp_path: Path) -
     every packing; the crash kills a process of its own (its records die with it) and
     stops a hosted one; the restart is a fresh process (alone) or a fresh loop (hosted)
     that rejoins at its tick and is used again by its neighbours (its signing timestamps
-    did not go back)."""
+    did not go back). The in-process runner flies the same table to the same results."""
     scenario = tmp_path / "hex-faults.toml"
     scenario.write_text(FAULTS)
     with ThreadPoolExecutor(max_workers=2) as pool:  # both at once (lockstep: deterministic)
@@ -216,10 +216,20 @@ def test_planned_faults_are_deterministic_whatever_the_packing(tmp_path: Path) -
     for agents in (alone_agents, hosted_agents):
         assert agents[6]["start_tick"] == 45 and len(agents[6]["truth"]) == ticks - 45 + 1
         assert agents[1]["last_state_tick"]["6"] == ticks - 1
+    # the in-process runner carries the table out as a host of all six does
+    from tools.launcher import run_inprocess
+    from tools.scenario import load_scenario
+
+    logs = tmp_path / "inproc"
+    logs.mkdir()
+    inproc = run_inprocess(load_scenario(str(scenario)), logs)
+    assert inproc[4]["crashed_tick"] == 250 and inproc[6]["start_tick"] == 45
+    assert (logs / "uav-6.rejoined-45.mcap").exists() and inproc[5]["frames"]["radio_lost"] > 0
     survivors = [1, 2, 3, 5, 6]
     for i in survivors:  # the crashed agent's own records aside, the same run
         for key in ("truth", "decisions", "alarms", "removals", "missing"):
             assert alone_agents[i][key] == hosted_agents[i][key], (i, key)
+            assert inproc[i][key] == hosted_agents[i][key], ("in process", i, key)
 
 
 @pytest.mark.slow
