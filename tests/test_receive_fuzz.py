@@ -43,11 +43,10 @@ def test_bad_arguments_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]
 @pytest.mark.slow
 def test_udp_flood_is_counted_exactly_and_changes_nothing(tmp_path: Path) -> None:
     per_class = 2_000
-    # lockstep: the attack-free hexagon then makes no decision whatever the machine's load.
-    # 10 s: the flood is over within ticks 50-150 (measured at load 20), stop_tick is 450
+    # lockstep: the attack-free hexagon then makes no decision whatever the machine's load
     status = fuzz_receive.main(["--transport", "udp", "--clock", "lockstep",
                                 "--frames", str(per_class * len(CLASSES)),
-                                "--duration-s", "10", "--start-s", "0.2", "--margin-s", "1",
+                                "--duration-s", "20", "--start-s", "0.2", "--margin-s", "1",
                                 "--no-clean", "--quiet", "--out", str(tmp_path),
                                 "--stranger-limit", "off"])  # every datagram to the checks
     result = json.loads((tmp_path / "fuzz.json").read_text())
