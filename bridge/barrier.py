@@ -150,6 +150,19 @@ def marks_of(loops: Sequence[object],
     return tuple(out)
 
 
+def host_marker(host: int, tick: int, loops: Sequence[object], sending: Sequence[object],
+                recipients: Mapping[int, tuple[int, ...]] | None = None) -> HostMarker:
+    """Host ``host``'s marker of ``tick``: :func:`marks_of` its ``sending`` loops, and a
+    line that sent nothing for each other one of its ``loops`` (hung, silent or crashed:
+    the host keeps the swarm within a tick of it)."""
+    marks = marks_of(sending, recipients)
+    if sending is not loops and len(sending) != len(loops):
+        sent = {id(loop) for loop in sending}
+        marks += tuple(AgentMark(loop.id, False, ())  # type: ignore[attr-defined]
+                       for loop in loops if id(loop) not in sent)
+    return HostMarker(host, tick, marks)
+
+
 Entry = tuple[bytes, int, int, int]
 """A pumped frame in its sender's FIFO: ``(frame, msgid, marker tick, due tick)`` (marker
 tick -1 for any frame but MAVGUARD_TICK, -2 for a marker whose signature is not the swarm

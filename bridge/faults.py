@@ -189,7 +189,11 @@ class HostFaults:
     (:func:`bridge.host.run_host`, :func:`bridge.inprocess.run_swarm_inprocess`); the
     loops are :class:`bridge.runtime.AgentLoop`."""
 
-    def __init__(self, faults: Sequence[FaultSpec], rate_hz: float) -> None:
+    def __init__(self, faults: Sequence[FaultSpec], rate_hz: float, *,
+                 own_process: bool = False) -> None:
+        self.own_process = own_process
+        """The agent has a process of its own: its crash kills the process (SIGKILL), as a
+        real one; else (a host of several, the in-process runner) only its loop stops."""
         self.starts: dict[int, list[FaultSpec]] = {}
         self.rejoins: dict[int, list[int]] = {}  # rejoin tick -> agents restarted then
         for f in faults:
@@ -226,7 +230,7 @@ class HostFaults:
                     loop.consume_and_step(missed)
         for f in self.starts.get(tick, ()):
             if f.kind in ("crash", "restart"):
-                if len(by_id) == 1:  # a process of its own dies as a process does
+                if self.own_process:  # a process of its own dies as a process does
                     os.kill(os.getpid(), signal.SIGKILL)
                 self.crashed.add(f.agent)
                 by_id[f.agent].crashed_tick = tick
@@ -237,10 +241,37 @@ class HostFaults:
         if restart is not None:
             for agent in self.rejoins.get(tick + 1, ()):
                 if agent in self.crashed:
-                    by_id[agent] = restart(by_id[agent], tick + 1)
+                    old = by_id[agent]
+                    fresh = restart(old, tick + 1)
+                    fresh.barrier.gaps = old.barrier.gaps
+                    by_id[agent] = fresh
+
+    def plan_gaps(self, loops: Sequence[Any], faults: Sequence[FaultSpec], ticks: int) -> None:
+        """Tell each loop's barrier the swarm's planned sending gaps (lockstep: it neither
+        waits for a faulted agent nor times out on it), :func:`sending_gaps`."""
+        gaps = sending_gaps(faults, self.rate_hz, ticks)
+        for loop in loops:
+            loop.barrier.gaps = {a: g for a, g in gaps.items() if a != loop.id}
 
     def sending(self, agent: int) -> bool:
         return agent not in self.crashed and agent not in self.hung and agent not in self.silent
 
     def stepping(self, agent: int) -> bool:
         return agent not in self.crashed and agent not in self.hung
+
+    def split(self, loops: list[Any]) -> tuple[list[Any], list[Any]]:
+        """``(sending, stepping)`` of ``loops`` this tick (``loops`` itself, twice, when no
+        fault is planned)."""
+        if not self.any:
+            return loops, loops
+        return ([loop for loop in loops if self.sending(loop.id)],
+                [loop for loop in loops if self.stepping(loop.id)])
+
+    def step(self, loop: Any, tick: int) -> None:
+        """Consume tick ``tick`` and step one agent: a silent one loses what was sent to it,
+        a fresh one (a restart's) what was sent before it came back."""
+        if loop.id in self.silent:
+            loop.drop_received(tick)
+        elif tick and tick == loop.start_tick:
+            loop.drop_received(tick - 1)
+        loop.consume_and_step(tick)

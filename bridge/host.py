@@ -38,7 +38,6 @@ from bridge.faults import (
     FaultSpec,
     HostFaults,
     rejoin_barriers,
-    sending_gaps,
 )
 from bridge.runtime import AgentLoop, StopFlag
 
@@ -141,14 +140,6 @@ class _TickWaits:
         self.rejected = 0
         """Host markers whose HMAC (or form) was wrong."""
 
-    def step(self, loop: AgentLoop, tick: int) -> None:
-        """Consume tick ``tick`` and step one agent (a silent one loses what was sent it)."""
-        if loop.id in self.planned.silent:
-            loop.drop_received(tick)
-        elif tick and tick == loop.start_tick:  # a fresh agent: nothing sent before it
-            loop.drop_received(tick - 1)
-        loop.consume_and_step(tick)
-
     def take(self, ready: Sequence[int], markers: list[bytes], pending: set[int], tick: int,
              sending: Sequence[AgentLoop], marker_bytes: bytes) -> None:
         """Pump the agents with something to read, apply the other hosts' markers, and drop
@@ -224,7 +215,7 @@ class _TickWaits:
         self._consume_when_in(tick, todo, pending, sending, deadline)
         for loop in stepping:
             if loop.id in silent:
-                self.step(loop, tick)
+                self.planned.step(loop, tick)
 
     def _consume_when_in(self, tick: int, todo: list[AgentLoop], pending: set[int],
                          sending: Sequence[AgentLoop], deadline: int) -> None:
@@ -236,7 +227,7 @@ class _TickWaits:
                     if loop.id in pending:
                         later.append(loop)
                         continue
-                    self.step(loop, tick)
+                    self.planned.step(loop, tick)
                     # what came in meanwhile: the inputs still missing, and the next tick's
                     # frames of a host a little ahead (read now, their latency is theirs,
                     # not the time this host spends stepping)
@@ -248,7 +239,7 @@ class _TickWaits:
             now = clock.wall_ns()
             if now >= deadline:
                 for loop in todo:
-                    self.step(loop, tick)
+                    self.planned.step(loop, tick)
                 return
             ready, markers = io.poll(min(SLICE_S, (deadline - now) / 1e9))
             self.take(ready, markers, pending, tick, sending, b"")
@@ -280,13 +271,12 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     clock = loops[0].clock
     realtime = clock.realtime
     by_id = {loop.id: loop for loop in loops}
-    planned = HostFaults([f for f in faults if f.agent in by_id], plan.rate_hz)
+    planned = HostFaults([f for f in faults if f.agent in by_id], plan.rate_hz,
+                         own_process=len(by_id) == 1)
     barriers: dict[int, frozenset[int]] = {}
     if faults and not realtime:
-        gaps = sending_gaps(faults, plan.rate_hz, plan.ticks)
         barriers = rejoin_barriers(faults, plan.rate_hz)
-        for loop in loops:
-            loop.barrier.gaps = {a: g for a, g in gaps.items() if a != loop.id}
+        planned.plan_gaps(loops, faults, plan.ticks)
     loops = list(loops)
     replace = None
     if planned.rejoins and restart is not None:
@@ -294,7 +284,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
 
         def replace(old: AgentLoop, tick: int) -> AgentLoop:
             fresh = make(old, tick)
-            fresh.barrier.gaps, fresh.hosted = old.barrier.gaps, old.hosted
+            fresh.hosted = old.hosted
             fresh.gc_pauses = old.gc_pauses
             fresh.cpu_at_start, fresh.switches_at_start = old.cpu_at_start, old.switches_at_start
             loops[loops.index(old)] = fresh
@@ -309,7 +299,6 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
         loop.cpu_at_start = usage.ru_utime + usage.ru_stime
         loop.switches_at_start = (usage.ru_nvcsw, usage.ru_nivcsw)
         loop.hosted = len(loops)
-    everyone = list(loops)
     waits = _TickWaits(io, by_id, planned, clock, host, key, barriers,
                        rejoin_ns=rejoin_ns, timeout_ns=timeout_ns, resend_ns=resend_ns)
     ticks_done = 0
@@ -326,13 +315,12 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
             late = clock.wait_tick(tick)
             if planned.any:
                 planned.begin(tick, by_id, replace)
+            sending: list[AgentLoop]
+            stepping: list[AgentLoop]
             if tick < start:  # a fresh process at the rejoin barrier: quiet, nothing consumed
                 sending, stepping = [], []
-            elif planned.any:
-                sending = [loop for loop in loops if planned.sending(loop.id)]
-                stepping = [loop for loop in loops if planned.stepping(loop.id)]
             else:
-                sending = stepping = everyone
+                sending, stepping = planned.split(loops)
             for loop in loops:
                 loop.now_tick = tick
             for loop in sending:
@@ -341,11 +329,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
                 loop.broadcast(tick)
             marker_bytes = b""
             if not realtime:
-                # a hung or silent agent (or one that crashed inside this host) passed the tick
-                # sending nothing: its host says so, and keeps the swarm within a tick of it
-                quiet = tuple(barrier.AgentMark(loop.id, False, ())
-                              for loop in loops if loop not in sending)
-                own = barrier.HostMarker(host, tick, barrier.marks_of(sending, recipients) + quiet)
+                own = barrier.host_marker(host, tick, loops, sending, recipients)
                 barrier.apply(own, by_id)
                 marker_bytes = barrier.encode(own, key)
                 io.send_marker(marker_bytes)
@@ -361,7 +345,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
             else:
                 waits.lockstep(tick, loops, sending, started, marker_bytes, stop)
                 for loop in stepping:
-                    waits.step(loop, tick)
+                    planned.step(loop, tick)
             ticks_done = tick + 1
             if progress is not None and progress_every and ticks_done % progress_every == 0:
                 progress(ticks_done)

@@ -15,7 +15,7 @@ from typing import Any
 
 from bridge import barrier
 from bridge.clock import LockstepClock
-from bridge.faults import HostFaults, sending_gaps
+from bridge.faults import HostFaults
 from bridge.runtime import AgentAttacks, AgentLoop, AgentPlan
 
 
@@ -77,11 +77,9 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
         held_back: dict[tuple[int, int], list[Any]] = {}
         by_id = {loop.id: loop for loop in loops}
         faults = tuple(getattr(scenario, "faults", ()))
-        planned = HostFaults(faults, scenario.rate_hz)
+        planned = HostFaults(faults, scenario.rate_hz)  # never a process of its own to kill
         if faults:
-            gaps = sending_gaps(faults, scenario.rate_hz, scenario.ticks)
-            for loop in loops:
-                loop.barrier.gaps = {a: g for a, g in gaps.items() if a != loop.id}
+            planned.plan_gaps(loops, faults, scenario.ticks)
 
         def restart(old: AgentLoop, tick: int) -> AgentLoop:
             """A ``restart`` fault: the agent's first log finished, a fresh loop from
@@ -90,26 +88,19 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
             if rec is not None:
                 rec.close()
             fresh = build(old.id, old.transport, tick)
-            fresh.barrier.gaps = old.barrier.gaps
             loops[loops.index(old)] = fresh
             return fresh
 
         for tick in range(scenario.ticks):
             if planned.any:
                 planned.begin(tick, by_id, restart)
-                sending = [loop for loop in loops if planned.sending(loop.id)]
-                stepping = [loop for loop in loops if planned.stepping(loop.id)]
-            else:
-                sending = stepping = loops
+            sending, stepping = planned.split(loops)
             for loop in sending:
                 loop.broadcast(tick)
             # one host: its marker reaches only its own agents (the sparse fan-out of the
             # agent processes: neighbours get every frame, the others swarm-wide ones); it
             # covers the agents that sent nothing (hung, silent, crashed), as a host's does
-            quiet = tuple(barrier.AgentMark(loop.id, False, ())
-                          for loop in loops if loop not in sending)
-            barrier.apply(barrier.HostMarker(0, tick, barrier.marks_of(sending) + quiet),
-                          by_id)
+            barrier.apply(barrier.host_marker(0, tick, loops, sending), by_id)
             for loop in loops:  # a hung agent's backlog too (it catches up on it)
                 loop.now_tick = tick
                 loop.pump(0.0)
@@ -119,11 +110,7 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
                 waiting = loop.waiting_for(tick)
                 if waiting:
                     loop.give_up_on(waiting, tick)
-                if loop.id in planned.silent:
-                    loop.drop_received(tick)
-                elif tick and tick == loop.start_tick:  # a fresh agent: nothing sent before
-                    loop.drop_received(tick - 1)
-                loop.consume_and_step(tick)
+                planned.step(loop, tick)
         return {loop.id: loop.summary() for loop in loops}
     finally:
         for rec in recorders:
