@@ -62,7 +62,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import replace
 
 import numpy as np
@@ -214,17 +214,6 @@ class AirframeEstimate:
         self._raw_ids: tuple[int, ...] = ()
         """The neighbours of the raw samples (the control's, fixed until a removal)."""
 
-    def command(self, own_state: FloatArray,
-                neighbour_states: Mapping[int, FloatArray],
-                neighbours: Sequence[int]) -> FloatArray:
-        """The consensus command (axes,) on ``neighbours``' states, in their order."""
-        me = self._h[self.agent_id]
-        acc = np.zeros_like(own_state)
-        own = own_state - me
-        for j in neighbours:
-            acc += own - (neighbour_states[j] - self._h[j])
-        return np.asarray(self._gain @ acc / len(neighbours), dtype=np.float64)
-
     def observe(self, own_state: FloatArray, command: FloatArray | None,
                 own_correction: FloatArray | None = None) -> None:
         """This tick's own believed state (n,) and the command (axes,) applied this tick
@@ -238,8 +227,8 @@ class AirframeEstimate:
                           own_correction: FloatArray | None = None) -> None:
         """:meth:`observe` with the command this tick's consensus law gives on the states
         ``values`` of ``neighbours`` (the control's, in its order; None: not known
-        exactly), computed with the others when the samples are folded (:meth:`command`
-        for one tick): a tick costs a few copies."""
+        exactly), computed with the others when the samples are folded (:meth:`_fold`): a
+        tick costs a few copies."""
         if values is None:
             self._observe(own_state, None, None, own_correction)
             return

@@ -221,29 +221,28 @@ class _TickWaits:
                          sending: Sequence[AgentLoop], deadline: int) -> None:
         io, clock = self.io, self.clock
         while todo:
-            if any(loop.id not in pending for loop in todo):
-                later = []
-                for loop in todo:
-                    if loop.id in pending:
-                        later.append(loop)
-                        continue
-                    self.planned.step(loop, tick)
-                    # what came in meanwhile: the inputs still missing, and the next tick's
-                    # frames of a host a little ahead (read now, their latency is theirs,
-                    # not the time this host spends stepping)
-                    ready, markers = io.poll(0.0)
-                    if ready or markers:
-                        self.take(ready, markers, pending, tick, sending, b"")
+            later = []
+            for loop in todo:
+                if loop.id in pending:
+                    later.append(loop)
+                    continue
+                self.planned.step(loop, tick)
+                # what came in meanwhile: the inputs still missing, and the next tick's
+                # frames of a host a little ahead (read now, their latency is theirs, not
+                # the time this host spends stepping)
+                ready, markers = io.poll(0.0)
+                if ready or markers:
+                    self.take(ready, markers, pending, tick, sending, b"")
+            if len(later) < len(todo):  # some stepped: the others may be in by now
                 todo = later
                 continue
             now = clock.wall_ns()
-            if now >= deadline:
+            if now >= deadline:  # the rest step with what they have
                 for loop in todo:
                     self.planned.step(loop, tick)
                 return
             ready, markers = io.poll(min(SLICE_S, (deadline - now) / 1e9))
             self.take(ready, markers, pending, tick, sending, b"")
-
 
 def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
              key: bytes = b"", recipients: Mapping[int, tuple[int, ...]] | None = None,
