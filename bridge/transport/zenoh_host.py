@@ -265,9 +265,12 @@ class ZenohHost:
         self._routes[keyexpr_wake(run_id)] = ((), ())
         self._everyone = self._route(list(nbrs))
         self._relay_keys = frozenset(keyexpr(run_id, r) for r in relays)
-        for r in relays:
-            self._routes[keyexpr(run_id, r)] = self._everyone
-            self._sysid_of[keyexpr(run_id, r)] = int(r)
+        """Keys of the run's relays: routed to everyone, their own budget, no marker (a
+        ground station's frames carry none)."""
+        for key in self._relay_keys:
+            self._routes[key] = self._everyone
+        self._limit: dict[str, int] = {}
+        """Each routed key's budget this run (:meth:`limit_samples`)."""
         self._tx_prefix = f"{KEY_ROOT}/{self.run_id}/uav/"
         self._host_prefix = f"{KEY_ROOT}/{self.run_id}/host/"
 
@@ -286,6 +289,8 @@ class ZenohHost:
             self._counts = None
             return
         self._per_key = 1 << 62 if per_key is None else max(0, int(per_key))
+        relay = max(self._per_key, RELAY_SAMPLES_PER_TICK)
+        self._limit = {key: relay for key in self._relay_keys}
         self._strangers = 1 << 62 if strangers is None else max(0, int(strangers))
         self._window_ns = max(1, int(window_s * 1e9))
         self._window_end = 0
@@ -306,18 +311,13 @@ class ZenohHost:
         slot = _STRANGERS if stranger else key
         n = counts.get(slot, 0) + 1
         counts[slot] = n
-        if stranger:
-            limit = self._strangers
-        elif key in self._relay_keys:
-            limit = max(self._per_key, RELAY_SAMPLES_PER_TICK)
-        else:
-            limit = self._per_key
+        limit = self._strangers if stranger else self._limit.get(key, self._per_key)
         if n <= limit:
             return sample.payload.to_bytes()
-        if (self._key is not None and route is not None and not stranger
-                and key not in self._relay_keys):
+        sysid = self._sysid_of.get(key)  # a member's key: its signed marker may still pass
+        if self._key is not None and route is not None and sysid is not None:
             payload = sample.payload.to_bytes()
-            tick = ends_with_marker(payload, self._sysid_of[key], self._key)
+            tick = ends_with_marker(payload, sysid, self._key)
             if tick is not None and tick > self._newest.get(key, -1):
                 self._newest[key] = tick
                 return payload
