@@ -337,6 +337,7 @@ def run(args: argparse.Namespace) -> int:
         wall_s = time.perf_counter() - started
         if profiler is not None:
             profiler.disable()
+            os.makedirs(profile_dir or ".", exist_ok=True)
             profiler.dump_stats(os.path.join(profile_dir or ".", f"host-{host}.prof"))
     finally:
         summaries = [loop.summary(wall_time_s=wall_s) for loop in loops]
