@@ -27,7 +27,7 @@ from agents.errors import ConfigError
 from attacks import mavframe
 from attacks.base import InjectorStage
 from attacks.spec import AttackSpec
-from bridge.dialect import mavguard as mavlink
+from bridge.dialect import core as mavlink
 from bridge.framing import IFLAG_SIGNED, pack_header, with_crc
 from bridge.signing import ScenarioTimestamp
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
-from bridge.dialect import mavguard as mavlink  # includes common.xml
+from bridge.dialect import core as mavlink  # the state message and our own
 from bridge.framing import (
     IFLAG_SIGNED,
     STX_V1,

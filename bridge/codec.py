@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from agents.errors import CodecError
 from agents.events import Outcome, Report, new_report, new_residual
-from bridge.dialect import mavguard as dialect
+from bridge.dialect import core as dialect
 from bridge.framing import (
     CRC_LEN,
     HEADER_LEN,
@@ -253,6 +253,32 @@ def heartbeat_message(system_status: int = dialect.MAV_STATE_ACTIVE,
         dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_GENERIC, base_mode, 0,
         system_status, 3
     )
+
+
+def system_status(*, isolating: bool, named: bool, removed: bool) -> int:
+    """``HEARTBEAT.system_status`` of an agent.
+
+    * ``MAV_STATE_EMERGENCY``: the swarm removed this agent (it holds its position alone,
+      out of the formation; its frames are ignored);
+    * ``MAV_STATE_CRITICAL``: its monitor currently isolates a neighbour, or it holds an
+      accusation naming itself (it knows the swarm suspects it);
+    * ``MAV_STATE_ACTIVE``: otherwise (flying in formation, monitor warming included).
+    """
+    if removed:
+        return int(dialect.MAV_STATE_EMERGENCY)
+    if isolating or named:
+        return int(dialect.MAV_STATE_CRITICAL)
+    return int(dialect.MAV_STATE_ACTIVE)
+
+
+def agent_system_status(supervisor: Any, last_output: Any | None) -> int:
+    """:func:`system_status` of an ``agents.supervisor.Supervisor`` and its last
+    ``SupervisorOutput`` (None: none yet): isolating when that output's outcome is
+    ``isolated``, named when its removal book holds an accusation against it."""
+    me = supervisor.agent_id
+    isolating = last_output is not None and last_output.outcome == Outcome.ISOLATED
+    named = bool(supervisor.book.accusations.get(me))
+    return system_status(isolating=isolating, named=named, removed=supervisor.is_removed)
 
 
 def statustext_messages(

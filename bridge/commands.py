@@ -34,7 +34,7 @@ import struct
 from dataclasses import dataclass
 from typing import Any
 
-from bridge.codec import dialect
+from bridge.dialect import mavguard as dialect
 from bridge.telemetry import Telemetry
 
 CAPABILITIES = (dialect.MAV_PROTOCOL_CAPABILITY_MAVLINK2

@@ -51,7 +51,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.errors import CodecError
-from bridge.dialect import mavguard as dialect
+from bridge.dialect import core as dialect
+from bridge.dialect.table import CRC_EXTRA
 from bridge.payload import plain_template, view_class
 
 __all__ = [
@@ -121,8 +122,19 @@ _CRC_INIT = 0xFFFF
 
 def crc_extra(msgid: int) -> int | None:
     """CRC extra byte of ``msgid`` in our dialect, None for an unknown id."""
-    cls = dialect.mavlink_map.get(msgid)
-    return None if cls is None else int(cls.crc_extra)
+    return CRC_EXTRA.get(msgid)
+
+
+def message_class(msgid: int) -> Any:
+    """The dialect's class of ``msgid``: from ``bridge.dialect.core`` (what a host sends
+    and takes on its swarm path), else from the whole dialect, imported on first use (a
+    ground station's messages, a stranger's). KeyError for an id not in the dialect."""
+    cls: Any = dialect.mavlink_map.get(msgid)
+    if cls is None:
+        from bridge.dialect import mavguard  # 4.4 MB more than core: only when needed
+
+        cls = mavguard.mavlink_map[msgid]
+    return cls
 
 
 if _crc16 is not None:
@@ -275,7 +287,7 @@ class _Decoders(dict[int, "_Decoder"]):
         self._views = views
 
     def __missing__(self, msgid: int) -> _Decoder:
-        full, view = _make_decoder(dialect.mavlink_map[msgid])
+        full, view = _make_decoder(message_class(msgid))
         dict.__setitem__(_FULL, msgid, full)
         dict.__setitem__(_VIEWS, msgid, view)
         return view if self._views else full
@@ -292,9 +304,7 @@ messages whose constructor only stores its arguments and that have no char array
 as a :class:`MessageView` (a tuple of the same field values, readable by name, with
 ``get_type``, ``id`` and ``msgname``; no header, buffer, CRC or signed flag); the others
 as :data:`DECODERS` builds them. ~4x cheaper to build than the full message object."""
-_CRC_EXTRA: dict[int, int] = {
-    msgid: int(cls.crc_extra) for msgid, cls in dialect.mavlink_map.items()
-}
+_CRC_EXTRA: dict[int, int] = CRC_EXTRA
 _CRC_EXTRA_BYTE: dict[int, bytes] = {msgid: bytes([x]) for msgid, x in _CRC_EXTRA.items()}
 
 

@@ -34,21 +34,12 @@ from numpy.typing import NDArray
 
 from agents.errors import CodecError
 from bridge import codec
-from bridge.codec import dialect
 from bridge.commands import DENIED, Command, CommandService, vehicle_uid
+from bridge.dialect import mavguard as dialect
 from bridge.params import ParamTable, ParamWrite, agent_params, name_of
 from bridge.signing import Verdict, Verifier
-from bridge.telemetry import STREAMS, GeoPoint, Telemetry
+from bridge.telemetry import GeoPoint, Telemetry
 
-GCS_ONLY_MSGIDS = frozenset({*(msgid for msgid, _, _ in STREAMS),
-                             dialect.MAVLINK_MSG_ID_PARAM_VALUE,
-                             dialect.MAVLINK_MSG_ID_COMMAND_ACK,
-                             dialect.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
-                             dialect.MAVLINK_MSG_ID_MESSAGE_INTERVAL,
-                             dialect.MAVLINK_MSG_ID_MISSION_COUNT,
-                             dialect.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL})
-"""Messages an agent sends only for a ground station (telemetry and answers): the other
-agents neither check nor decode them (``bridge.protocol.uses_frame``)."""
 MAX_PENDING = 512
 """Answers queued for the next broadcast at most (a flood of requests is cut here and
 counted in ``dropped``)."""

@@ -34,7 +34,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
-from bridge.codec import dialect
+from bridge.dialect import mavguard as dialect
 
 PARAM_NAME_LEN = 16
 REAL32 = int(dialect.MAV_PARAM_TYPE_REAL32)

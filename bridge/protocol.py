@@ -30,8 +30,8 @@ from agents.errors import CodecError
 from agents.events import Accusation
 from agents.held import HeldLedger
 from bridge import codec
+from bridge.dialect.table import MSGID
 from bridge.framing import frame_msgid, payload_u32
-from bridge.gcs import GCS_ONLY_MSGIDS
 
 MSGID_TICK = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK
 MSGID_STATE = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
@@ -44,6 +44,16 @@ FANOUT_ALL_MSGIDS = SWARM_WIDE_MSGIDS | {MSGID_TICK}
 messages: those messages and the tick's marker after them (so the receiver knows the
 tick's frames are complete). In a tick without any, non-neighbours get nothing from the
 agent: its host's marker (:mod:`bridge.barrier`) tells them it has passed the tick."""
+GCS_ONLY_MESSAGES = ("GLOBAL_POSITION_INT", "ATTITUDE", "GPS_RAW_INT", "SYS_STATUS",
+                     "HOME_POSITION", "GPS_GLOBAL_ORIGIN", "PARAM_VALUE", "COMMAND_ACK",
+                     "AUTOPILOT_VERSION", "MESSAGE_INTERVAL", "MISSION_COUNT",
+                     "FILE_TRANSFER_PROTOCOL")
+"""Messages an agent sends only for a ground station (:mod:`bridge.gcs`: the telemetry
+streams, :data:`bridge.telemetry.STREAMS`, and the answers): the other agents neither
+check nor decode them (:func:`uses_frame`). By name, so that an agent without a ground
+station does not import the whole dialect (``bridge.dialect.table``)."""
+GCS_ONLY_MSGIDS = frozenset(MSGID[name] for name in GCS_ONLY_MESSAGES)
+""":data:`GCS_ONLY_MESSAGES` by id."""
 MAX_BATCH_BYTES = 32 * 1024
 """Largest transport message the runtime builds from a tick's frames."""
 
@@ -57,7 +67,7 @@ def uses_frame(frame: bytes, members: frozenset[int], neighbours: frozenset[int]
     The state/report/alert frames of swarm ``members`` that are not
     ``neighbours`` carry nothing the step uses; accusations and graph changes
     (:data:`SWARM_WIDE_MSGIDS`) are used from every sender; what members send only
-    for a ground station (:data:`bridge.gcs.GCS_ONLY_MSGIDS`) from none. Bytes that
+    for a ground station (:data:`GCS_ONLY_MSGIDS`) from none. Bytes that
     are no v2 header are used (the link counts them as malformed). The live runtime
     and replay share this rule.
     """
@@ -455,7 +465,7 @@ def outbound_messages(agent_id: int, tick: int, believed: NDArray[np.floating], 
         Own ticks controlled on held data whose ``du`` became known since the last
         broadcast (MAVGUARD_HELD, :class:`LaggedMonitor`).
     system_status : int
-        ``HEARTBEAT.system_status`` (:func:`bridge.telemetry.system_status`).
+        ``HEARTBEAT.system_status`` (:func:`bridge.codec.system_status`).
     """
     msgs: list[Any] = [codec.state_packed(believed, axes, tick, rate_hz)]
     for held_tick, du in held:

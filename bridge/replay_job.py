@@ -17,11 +17,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridge.framing import frame_msgid, frame_sysid, header_arrays
-from bridge.gcs import GCS_ONLY_MSGIDS
 from bridge.mcap_dispatch import Handler, dispatch_selected
 from bridge.mcap_format import CaptureError
 from bridge.mcap_reader import CaptureContents
-from bridge.protocol import MSGID_TICK, SWARM_WIDE_MSGIDS, uses_frame
+from bridge.protocol import GCS_ONLY_MSGIDS, MSGID_TICK, SWARM_WIDE_MSGIDS, uses_frame
 from bridge.recorder import topic_agent, topic_family
 from bridge.replay_agent import (
     AgentReplayer,

@@ -49,7 +49,7 @@ import json
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -67,10 +67,9 @@ from bridge.framing import (
     payload_u32,
     split_tagged,
 )
-from bridge.gcs import GCS_ONLY_MSGIDS, GcsServices
 from bridge.link import Link
-from bridge.params import apply_write
 from bridge.protocol import (
+    GCS_ONLY_MSGIDS,
     MAX_BATCH_BYTES,
     MSGID_STATE,
     MSGID_TICK,
@@ -95,8 +94,10 @@ from bridge.recorder import (
 from bridge.signing import signed_by
 from bridge.stages import Chain, Stage
 from bridge.summary import TruthTrack, agent_summary
-from bridge.telemetry import agent_system_status
 from bridge.transport.base import Transport
+
+if TYPE_CHECKING:  # the ground-station services import the whole dialect: only with --gcs
+    from bridge.gcs import GcsServices
 
 # --------------------------------------------------------------------------- the agent loop
 
@@ -397,7 +398,7 @@ class AgentLoop:
         held, self._held_out = self._held_out, []
         self.counters.held_sent += len(held)
         sup = self.core.supervisor
-        status = (agent_system_status(sup, self._last_out) if tick % self.plan.rate_hz == 0
+        status = (codec.agent_system_status(sup, self._last_out) if tick % self.plan.rate_hz == 0
                   else codec.dialect.MAV_STATE_ACTIVE)  # only the heartbeat carries it
         msgs = outbound_messages(self.id, tick, self.core.believed, self.plan.swarm.axes,
                                  self.plan.rate_hz, self._last_out, len(sup.removed), held,
@@ -590,6 +591,8 @@ class AgentLoop:
 
     def _apply_gcs_writes(self, tick: int, t_ns: int) -> None:
         """Apply the parameter writes accepted in this consume and record each one."""
+        from bridge.params import apply_write  # with --gcs only (the whole dialect)
+
         assert self.gcs is not None
         for write in self.gcs.drain_writes():
             apply_write(self.core.supervisor, write)

@@ -52,8 +52,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.events import Outcome
-from bridge.codec import dialect, ms_from_tick
+from bridge.codec import ms_from_tick
+from bridge.dialect import mavguard as dialect
 
 WGS84_A = 6_378_137.0
 """WGS-84 semi-major axis, m."""
@@ -148,32 +148,6 @@ def _wrap(angle: float) -> float:
 
 
 # --------------------------------------------------------------------------- status
-
-
-def system_status(*, isolating: bool, named: bool, removed: bool) -> int:
-    """``HEARTBEAT.system_status`` of an agent.
-
-    * ``MAV_STATE_EMERGENCY``: the swarm removed this agent (it holds its position alone,
-      out of the formation; its frames are ignored);
-    * ``MAV_STATE_CRITICAL``: its monitor currently isolates a neighbour, or it holds an
-      accusation naming itself (it knows the swarm suspects it);
-    * ``MAV_STATE_ACTIVE``: otherwise (flying in formation, monitor warming included).
-    """
-    if removed:
-        return int(dialect.MAV_STATE_EMERGENCY)
-    if isolating or named:
-        return int(dialect.MAV_STATE_CRITICAL)
-    return int(dialect.MAV_STATE_ACTIVE)
-
-
-def agent_system_status(supervisor: Any, last_output: Any | None) -> int:
-    """:func:`system_status` of an ``agents.supervisor.Supervisor`` and its last
-    ``SupervisorOutput`` (None: none yet): isolating when that output's outcome is
-    ``isolated``, named when its removal book holds an accusation against it."""
-    me = supervisor.agent_id
-    isolating = last_output is not None and last_output.outcome == Outcome.ISOLATED
-    named = bool(supervisor.book.accusations.get(me))
-    return system_status(isolating=isolating, named=named, removed=supervisor.is_removed)
 
 
 # --------------------------------------------------------------------------- telemetry

@@ -6,7 +6,7 @@ from __future__ import annotations
 import socket
 
 from bridge import codec
-from bridge.codec import dialect
+from bridge.dialect import mavguard as dialect
 from bridge.signing import sign_frame
 from bridge.transport.udp import UdpTransport
 from tools.mesh import GcsRelay

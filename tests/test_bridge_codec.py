@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from agents.errors import CodecError
 from agents.events import Outcome, Report, Residual
 from bridge import codec
+from bridge.dialect import mavguard
 from bridge.link import Link
 
 F32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
@@ -298,8 +299,8 @@ def test_arbitrary_chunking_of_a_frame_stream(kinds: list[int], cuts: list[int])
 def test_our_decoder_agrees_with_pymavlink_on_every_message_of_the_dialect() -> None:
     """Random payload bytes for every message id, decoded by us and by pymavlink."""
     rng = np.random.default_rng(42)
-    theirs = codec.MAVLink(None, 9, 1)
-    for msgid, cls in sorted(codec.dialect.mavlink_map.items()):
+    theirs = mavguard.MAVLink(None, 9, 1)
+    for msgid, cls in sorted(mavguard.mavlink_map.items()):
         for trial in range(3):
             size = cls.unpacker.size
             payload = bytes(rng.integers(0, 256, size, dtype=np.uint8).tolist())

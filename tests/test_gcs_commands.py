@@ -7,8 +7,8 @@ import struct
 
 import pytest
 
-from bridge.codec import dialect
 from bridge.commands import CAPABILITIES, vehicle_uid
+from bridge.dialect import mavguard as dialect
 from tests.gcs_station import GCS_COMPID, GCS_SYSID, Station, plan_of, texts
 
 ACK = ("COMMAND_ACK",)

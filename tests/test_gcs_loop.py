@@ -62,7 +62,7 @@ def test_services_without_a_station_change_no_outcome():
     assert {"GLOBAL_POSITION_INT", "ATTITUDE", "SYS_STATUS"} <= kinds
     plain_kinds = {Link(254).receive(f, 0)[0].msg.get_type() for f in _split(plain["heard"])}
     assert "GLOBAL_POSITION_INT" not in plain_kinds
-    # no agent decodes another's ground-station telemetry (bridge.gcs.GCS_ONLY_MSGIDS)
+    # no agent decodes another's ground-station telemetry (bridge.protocol.GCS_ONLY_MSGIDS)
     for i, s in served["summaries"].items():
         assert s["frames"]["checked"] == plain["summaries"][i]["frames"]["checked"]
 

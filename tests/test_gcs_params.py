@@ -8,7 +8,7 @@ import pytest
 
 from agents.core import AgentCore
 from agents.events import Accusation
-from bridge.codec import dialect
+from bridge.dialect import mavguard as dialect
 from bridge.params import PARAM_NAME_LEN, ParamWrite, apply_write
 from tests.gcs_station import GCS_SYSID, Station, plan_of, texts
 

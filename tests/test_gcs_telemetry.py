@@ -8,16 +8,15 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from bridge.codec import dialect
+from bridge.codec import agent_system_status, system_status
+from bridge.dialect import mavguard as dialect
 from bridge.link import Link
 from bridge.telemetry import (
     GRAVITY,
     GeoPoint,
     Telemetry,
-    agent_system_status,
     attitude_from_motion,
     ned_to_geodetic,
-    system_status,
 )
 from tests.gcs_station import PERIOD_NS, A, Station, exact_point, plan_of
 

@@ -24,7 +24,7 @@ from agents.errors import CodecError
 from agents.events import Report, Residual
 from bridge import codec
 from bridge.dialect import mavguard as dialect
-from bridge.framing import DECODERS, VIEW_DECODERS, frame_crc, pack_header
+from bridge.framing import DECODERS, VIEW_DECODERS, frame_crc, message_class, pack_header
 from bridge.link import Link
 from bridge.payload import MessageView
 from bridge.protocol import InputAssembler
@@ -64,7 +64,7 @@ def test_views_carry_the_fields_of_the_full_messages() -> None:
             full, view = DECODERS[msgid](*args), VIEW_DECODERS[msgid](*args)
             assert view.get_type() == full.get_type() == cls.msgname
             if not isinstance(view, MessageView):  # the classes a view cannot stand for
-                assert type(view) is cls
+                assert type(view) is message_class(msgid)  # core's for a host's messages
                 continue
             views += 1
             assert view.get_msgId() == msgid and len(view) == len(cls.fieldnames)

@@ -19,6 +19,7 @@ import numpy as np
 
 from agents.config import SigningConfig
 from bridge import codec, framing
+from bridge.dialect import mavguard as dialect
 from bridge.framing import frame_msgid, frame_sysid, split_frames
 from bridge.link import Link
 from bridge.protocol import MSGID_TICK
@@ -60,7 +61,7 @@ class Hostile:
         self.rng = random.Random(seed)
         rng = self.rng
         other_key = bytes(rng.randrange(256) for _ in range(32))
-        self._ids = sorted(codec.dialect.mavlink_map)
+        self._ids = sorted(dialect.mavlink_map)
         own = [self._genuine_like(target.attacker, k, other_key) for k in range(_TEMPLATES)]
         spoof = [self._genuine_like(target.neighbour, k, other_key) for k in range(_TEMPLATES)]
         self._own = own
@@ -126,7 +127,7 @@ class Hostile:
         msgid = rng.choice(self._ids)
         if msgid == MSGID_TICK and not self.target.forge_markers:
             msgid = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
-        size = codec.dialect.mavlink_map[msgid].unpacker.size
+        size = dialect.mavlink_map[msgid].unpacker.size
         payload = rng.randbytes(rng.randint(1, min(size, 255))).rstrip(b"\0") or b"\1"
         signed = rng.random() < 0.5
         head = codec.pack_header(len(payload), codec.IFLAG_SIGNED if signed else 0,
@@ -146,7 +147,7 @@ class Hostile:
             return t[:1] + bytes([(t[1] + rng.randint(1, 255)) % 256]) + t[2:]
         # a valid-CRC frame whose payload is longer than its message's
         msgid = frame_msgid(t)
-        size = codec.dialect.mavlink_map[msgid].unpacker.size
+        size = dialect.mavlink_map[msgid].unpacker.size
         payload = t[codec.HEADER_LEN:codec.HEADER_LEN + t[1]].ljust(size, b"\0")
         payload = (payload + rng.randbytes(max(1, 255 - size)))[:255]
         unsigned = codec.pack_header(len(payload), 0, t[4], t[5], t[6], msgid) + payload
@@ -159,7 +160,7 @@ class Hostile:
         rng = self.rng
         t = rng.choice(self._v1)
         msgid = t[7]
-        size = codec.dialect.mavlink_map[msgid].unpacker.size
+        size = dialect.mavlink_map[msgid].unpacker.size
         payload = t[codec.HEADER_LEN:codec.HEADER_LEN + t[1]].ljust(size, b"\0")
         body = framing.pack_header_v1(size, rng.randrange(256), t[5], t[6], msgid) + payload
         extra = codec.crc_extra(msgid)

@@ -1,23 +1,34 @@
-"""Regenerate ``bridge/dialect/mavguard.py`` from ``bridge/dialect/mavguard.xml``.
+"""Regenerate the dialect modules of ``bridge/dialect`` from ``bridge/dialect/mavguard.xml``.
 
 Runs pymavlink's own ``mavgen`` (language Python3, wire protocol 2.0, XML
 validation on) on our XML, with the ``common.xml`` it includes (and its own
-includes) taken from the installed pymavlink, so the committed module always
-matches the pymavlink version pinned in ``pyproject.toml``.
+includes) taken from the installed pymavlink, so the committed modules always
+match the pymavlink version pinned in ``pyproject.toml``. Three modules:
+
+* ``mavguard.py``: the whole dialect (common.xml and our messages), for ground-station
+  services, tools and tests;
+* ``core.py``: the messages a host builds and takes on its swarm path (minimal.xml, the
+  :data:`CORE_COMMON` messages of common.xml and every message of our XML), the same
+  definitions, so the same frames. Importing it costs a host 1.6 MB of memory where
+  the whole dialect costs 6.0 MB (measured);
+* ``table.py``: the id and the CRC extra byte of every message of the whole dialect, so
+  a host checks any frame's CRC, and names any message, without the whole dialect.
 
 Usage::
 
-    python tools/gen_dialect.py            # rewrite bridge/dialect/mavguard.py
-    python tools/gen_dialect.py OUT.py     # write somewhere else (the test does)
+    python tools/gen_dialect.py            # rewrite the modules in bridge/dialect
+    python tools/gen_dialect.py DIR        # write them into DIR (the test does)
 """
 
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import io
 import shutil
 import sys
 import tempfile
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pymavlink
@@ -25,13 +36,76 @@ from pymavlink.generator import mavgen, mavparse
 
 ROOT = Path(__file__).resolve().parent.parent
 DIALECT_XML = ROOT / "bridge" / "dialect" / "mavguard.xml"
-DIALECT_PY = ROOT / "bridge" / "dialect" / "mavguard.py"
+DIALECT_DIR = ROOT / "bridge" / "dialect"
 INCLUDED_XML = ("common.xml", "standard.xml", "minimal.xml")
 """XML files the dialect pulls in (common.xml and its includes), from pymavlink."""
+CORE_COMMON = ("LOCAL_POSITION_NED", "STATUSTEXT")
+"""The messages of common.xml in ``core.py``: the state broadcast and the alerts. A host
+also sends and takes minimal.xml's HEARTBEAT; everything else of common.xml it sends or
+takes only for a ground station."""
+MODULES = ("mavguard.py", "core.py", "table.py")
+"""What :func:`generate` writes."""
 
 
-def generate(out_path: Path, xml_path: Path = DIALECT_XML) -> None:
-    """Run mavgen on ``xml_path`` and write the python module to ``out_path``.
+def _mavgen(xml: Path, out: Path) -> None:
+    opts = mavgen.Opts(str(out), wire_protocol=mavparse.PROTOCOL_2_0, language="Python3",
+                       validate=True)
+    log = io.StringIO()
+    with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+        ok = mavgen.mavgen(opts, [str(xml)])
+    if not ok:
+        raise RuntimeError(f"mavgen failed:\n{log.getvalue()}")
+
+
+def core_xml(ours: Path, common: Path, out: Path) -> None:
+    """Write the XML of ``core.py``: minimal.xml included, the :data:`CORE_COMMON`
+    messages of ``common`` with the enums their fields name, and all of ``ours`` (but its
+    include)."""
+    common_root = ET.parse(common).getroot()
+    our_root = ET.parse(ours).getroot()
+    messages = {m.get("name"): m for m in common_root.iter("message")}
+    missing = [name for name in CORE_COMMON if name not in messages]
+    if missing:
+        raise RuntimeError(f"common.xml lacks {missing}: update CORE_COMMON")
+    picked = [messages[name] for name in CORE_COMMON]
+    named = {f.get("enum") for m in picked for f in m.iter("field")} - {None}
+    root = ET.Element("mavlink")
+    ET.SubElement(root, "include").text = "minimal.xml"
+    for tag in ("version", "dialect"):
+        node = our_root.find(tag)
+        if node is not None:
+            root.append(node)
+    enums = ET.SubElement(root, "enums")
+    enums.extend(e for e in common_root.iter("enum") if e.get("name") in named)
+    enums.extend(our_root.iter("enum"))
+    msgs = ET.SubElement(root, "messages")
+    msgs.extend(picked)
+    msgs.extend(our_root.iter("message"))
+    ET.ElementTree(root).write(out, encoding="unicode")
+
+
+def table_module(dialect_py: Path) -> str:
+    """The source of ``table.py``: the id and CRC extra byte of every message of
+    ``dialect_py``."""
+    spec = importlib.util.spec_from_file_location("_mavguard_generated", dialect_py)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    classes = sorted(module.mavlink_map.items())
+    extras = "".join(f"    {msgid}: {int(cls.crc_extra)},\n" for msgid, cls in classes)
+    ids = "".join(f'    "{cls.msgname}": {msgid},\n' for msgid, cls in classes)
+    return ('"""Every message of ``bridge.dialect.mavguard``: its id by name, its CRC extra byte\n'
+            "by id.\n\n"
+            "Generated by ``python tools/gen_dialect.py``: do not edit.\n"
+            '"""\n\n'
+            f"MSGID: dict[str, int] = {{\n{ids}}}\n"
+            '"""Message id by message name."""\n'
+            f"CRC_EXTRA: dict[int, int] = {{\n{extras}}}\n"
+            '"""CRC extra byte by message id."""\n')
+
+
+def generate(out_dir: Path, xml_path: Path = DIALECT_XML) -> None:
+    """Run mavgen on ``xml_path`` and write :data:`MODULES` into ``out_dir``.
 
     Raises
     ------
@@ -44,26 +118,20 @@ def generate(out_path: Path, xml_path: Path = DIALECT_XML) -> None:
         for name in INCLUDED_XML:
             shutil.copyfile(source_dir / name, work / name)
         shutil.copyfile(xml_path, work / "mavguard.xml")
-        opts = mavgen.Opts(
-            str(work / "mavguard.py"),
-            wire_protocol=mavparse.PROTOCOL_2_0,
-            language="Python3",
-            validate=True,
-        )
-        log = io.StringIO()
-        with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
-            ok = mavgen.mavgen(opts, [str(work / "mavguard.xml")])
-        if not ok:
-            raise RuntimeError(f"mavgen failed:\n{log.getvalue()}")
-        out_path.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(work / "mavguard.py", out_path)
+        _mavgen(work / "mavguard.xml", work / "mavguard.py")
+        core_xml(xml_path, source_dir / "common.xml", work / "core.xml")
+        _mavgen(work / "core.xml", work / "core.py")
+        (work / "table.py").write_text(table_module(work / "mavguard.py"))
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for name in MODULES:
+            shutil.copyfile(work / name, out_dir / name)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
-    out = Path(args[0]) if args else DIALECT_PY
+    out = Path(args[0]) if args else DIALECT_DIR
     generate(out)
-    print(f"wrote {out}")
+    print(f"wrote {', '.join(str(out / name) for name in MODULES)}")
     return 0
 
 

@@ -32,7 +32,7 @@ from typing import Any
 
 from agents.errors import ConfigError
 from bridge import codec
-from bridge.codec import dialect
+from bridge.dialect import mavguard as dialect
 from bridge.signing import timestamp_from_unix_ns
 
 PARAMS = (("REF_ALPHA", 1.0), ("REF_BETA", 2.0), ("REF_GAMMA", 3.0), ("REF_DELTA", 4.0))

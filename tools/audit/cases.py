@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 from bridge import codec
-from bridge.codec import dialect
+from bridge.dialect import mavguard as dialect
 from bridge.framing import frame_msgid, pack_header
 from bridge.signing import compute_signature
 from tools.audit.wire import AUDITOR_COMPID, AUDITOR_SYSID, Answer, Forge, Target

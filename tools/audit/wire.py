@@ -26,7 +26,7 @@ from typing import Any
 
 from agents.errors import ConfigError
 from bridge import codec
-from bridge.codec import dialect
+from bridge.dialect import mavguard as dialect
 from bridge.signing import (
     MAX_TIMESTAMP,
     attach_signature,
