@@ -95,7 +95,7 @@ __all__ = [
     "statustext_messages",
     "tick_from_message",
     "tick_message",
-    "tick_message_field",
+    "tick_packed",
     # framing (bridge.framing)
     "FrameScanner",
     "FrameStatus",
@@ -320,9 +320,13 @@ def tick_message(tick: int) -> Any:
     return dialect.MAVLink_mavguard_tick_message(_u32(tick, "tick"))
 
 
-def tick_message_field(tick: int) -> int:
-    """``MAVGUARD_TICK.tick`` of tick ``tick`` (checked as :func:`tick_message` does)."""
-    return _u32(tick, "tick")
+_TICK_CLS = dialect.MAVLink_mavguard_tick_message
+_PACK_TICK = payload_packer(_TICK_CLS)
+
+
+def tick_packed(tick: int) -> Packed:
+    """:func:`tick_message`, packed (the same frame: every agent ends every tick with one)."""
+    return Packed(_TICK_CLS.id, _TICK_CLS.crc_extra, _PACK_TICK(_u32(tick, "tick")))
 
 
 def tick_from_message(msg: Any) -> int:

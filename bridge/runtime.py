@@ -247,7 +247,6 @@ class AgentLoop:
         every peer (Zenoh: fan-out by subscription)."""
         self._audience_now: tuple[tuple[int, ...], bool] | None = None
         self._rest_key: tuple[int, ...] | None = None
-        self._tick_msg: Any | None = None
         self._rest: tuple[int, ...] = ()
         self.id = plan.agent_id
         self.transport = transport
@@ -418,12 +417,7 @@ class AgentLoop:
 
     def _marker_frame(self, tick: int) -> bytes:
         t_ns = self.clock.tick_ns(tick)
-        msg = self._tick_msg  # one MAVGUARD_TICK object, re-filled (encode leaves it as is)
-        if msg is None:
-            msg = self._tick_msg = codec.tick_message(tick)
-        else:
-            msg.tick = codec.tick_message_field(tick)
-        frame = self.link.encode(msg, t_ns)
+        frame = self.link.encode(codec.tick_packed(tick), t_ns)
         if self.recorder is not None:
             self.recorder.frame(self._tx, frame, t_ns, self._now_wall())
         return frame

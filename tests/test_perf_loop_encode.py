@@ -125,10 +125,11 @@ def test_packed_messages_give_their_messages_frames(axes: int, data, tick: int, 
     pairs = [(codec.state_packed(state, axes, tick, 50),
               codec.state_message(state, axes, tick, 50)),
              (codec.monitor_packed(tick, outcome, candidate, ready, residuals),
-              codec.monitor_message(tick, outcome, candidate, ready, residuals))]
+              codec.monitor_message(tick, outcome, candidate, ready, residuals)),
+             (codec.tick_packed(tick), codec.tick_message(tick))]
     for mine, theirs in pairs:
         assert packed.encode(mine, t_ns) == plain.encode(theirs, t_ns)
-    assert packed.seq == plain.seq == 2
+    assert packed.seq == plain.seq == 3
 
 
 def test_packed_messages_refuse_what_their_messages_refuse() -> None:
@@ -136,6 +137,10 @@ def test_packed_messages_refuse_what_their_messages_refuse() -> None:
         for fn in (codec.state_packed, codec.state_message):
             with pytest.raises(CodecError):
                 call(fn)
+    for tick_fn in (codec.tick_packed, codec.tick_message):
+        for bad in (-1, 2**32):
+            with pytest.raises(CodecError):
+                tick_fn(bad)
     for fn in (codec.monitor_packed, codec.monitor_message):
         with pytest.raises(CodecError):
             fn(1, "bogus", 0, True)
