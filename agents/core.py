@@ -8,6 +8,14 @@ the consensus input from its own believed state and the neighbour states it was 
 
 A removed agent (itself the removed node) leaves the formation and holds the position it
 believed at the removal tick: ``u = K_i (x_b - [p_hold, 0])`` with no neighbour term.
+
+Saturation (``[vehicle] max_accel``) is part of the monitors' exact model: the emulator
+applies ``sat(u)``, and the agent knows ``du = sat(u) - u`` (:class:`Command`). It
+broadcasts it the next tick (``MAVGUARD_SATURATION``, only when nonzero) and hands its
+own to its supervisor with the ones received (``TickInputs.saturation``,
+``MonitorInputs.saturation``), which checks the others' against what saturation can do
+(:class:`agents.held.SaturationCheck`) and adds ``Bd1 du`` to its prediction of each
+node, as for held data (docs/detection.md, "Saturation").
 Deterministic for a seed: sensor noise from ``default_rng([seed, agent_id, 1])``, process
 noise from ``default_rng([seed, agent_id, 2])``, gusts from ``default_rng([seed, agent_id, 3])``.
 """
@@ -21,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
-from agents.emulator import Emulator
+from agents.emulator import Emulator, saturate
 from agents.errors import ConfigError
 from agents.events import Accusation, Report, SupervisorOutput
 from agents.formation import consensus_input, gain_matrix, offset_state, swarm_offsets
@@ -44,6 +52,8 @@ class TickInputs:
     neighbour_reports : id -> that agent's :class:`Report` of its previous tick.
     accusations : every accusation received this tick (from any agent).
     disturbance : (axes,) node-attack acceleration ``b_f f`` for this tick, or None.
+    saturation : id -> (axes,) ``du`` of the other agents' commands of tick ``tick - 1``
+        that saturated (``MAVGUARD_SATURATION``; the core adds its own).
     """
 
     tick: int
@@ -52,6 +62,7 @@ class TickInputs:
     neighbour_reports: Mapping[int, Report] = field(default_factory=dict)
     accusations: Sequence[Accusation] = ()
     disturbance: FloatArray | None = None
+    saturation: Mapping[int, FloatArray] = field(default_factory=dict)
     monitor: MonitorInputs | None = None
     """With a monitor lag (realtime): the supervisor steps on these (older) data instead
     of the fields above; None there: no monitor step this tick."""
@@ -70,6 +81,8 @@ class MonitorInputs:
     uncorrected : agents whose ``du`` arrived after its tick had been processed.
     held : the neighbours whose states this agent's control held in tick ``tick`` and
         that came too late to correct it (it flags itself, as on missing data).
+    saturation : id -> (axes,) ``du`` of the other agents' commands of tick ``tick - 1``
+        that saturated (the core adds its own).
     """
 
     tick: int
@@ -81,6 +94,7 @@ class MonitorInputs:
     corrections: Mapping[int, FloatArray] = field(default_factory=dict)
     uncorrected: tuple[int, ...] = ()
     held: tuple[int, ...] = ()
+    saturation: Mapping[int, FloatArray] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -92,6 +106,75 @@ class TickOutputs:
     u: FloatArray
     truth: FloatArray
     believed: FloatArray
+
+
+OWN_SATURATION_TICKS = 64
+"""Ticks an agent keeps its own saturation ``du`` for its (lagged) monitor."""
+
+
+class Command:
+    """One agent's control law as its vehicle applies it, and the saturation it leaves.
+
+    The consensus input on the current graph (a neighbour missing this tick: its last
+    value seen), or station keeping once removed (module text). With ``max_accel`` each
+    call notes ``du = sat(u) - u`` rounded to float32 (what ``MAVGUARD_SATURATION``
+    carries, so the agent's own monitor and everybody else's model the same value) when
+    it is nonzero. Live (:class:`AgentCore`) and replay (``bridge.replay_agent``) drive
+    it with the same inputs.
+    """
+
+    def __init__(self, agent_id: int, swarm: SwarmConfig, vehicle: VehicleConfig) -> None:
+        self.agent_id = agent_id
+        self._gain = gain_matrix(vehicle, swarm.axes)
+        offsets = swarm_offsets(swarm)
+        self._h = {j: offset_state(offsets[j - 1]) for j in swarm.ids}
+        self.max_accel = vehicle.max_accel
+        self._last_seen: dict[int, FloatArray] = {}
+        self._hold: FloatArray | None = None
+        self._du: dict[int, FloatArray] = {}
+
+    def __call__(self, tick: int, believed: FloatArray,
+                 neighbour_states: Mapping[int, FloatArray], supervisor: Supervisor
+                 ) -> FloatArray:
+        """The command (axes,) of tick ``tick`` from the own ``believed`` state and the
+        neighbour states of this tick (``supervisor`` gives the graph and removal)."""
+        if supervisor.is_removed:
+            if self._hold is None:
+                self._hold = np.zeros_like(believed)
+                self._hold[0::2] = believed[0::2]
+            u = self._gain @ (believed - self._hold)
+        else:
+            states: dict[int, FloatArray] = {}
+            for j in supervisor.neighbours:
+                val = neighbour_states.get(j)
+                if val is not None:
+                    self._last_seen[j] = np.asarray(val, dtype=float)
+                if j in self._last_seen:
+                    states[j] = self._last_seen[j]
+            u = consensus_input(self._gain, believed, self._h[self.agent_id], states, self._h)
+        if self.max_accel is not None:
+            du = (saturate(u, self.max_accel) - u).astype(np.float32).astype(np.float64)
+            if np.any(du != 0.0):
+                self._du[tick] = du
+                for t in [t for t in self._du if t < tick - OWN_SATURATION_TICKS]:
+                    del self._du[t]
+        return u
+
+    def saturation_of(self, tick: int) -> FloatArray | None:
+        """Own ``du`` (axes,) of tick ``tick``, None when it did not saturate."""
+        return self._du.get(tick)
+
+    def with_own(self, tick: int, received: Mapping[int, FloatArray]
+                 ) -> Mapping[int, FloatArray]:
+        """``received`` plus the own ``du`` of tick ``tick`` (if any): a monitor step's
+        saturation input; forgets the own ones up to ``tick``."""
+        own = self._du.pop(tick, None)
+        if self._du and min(self._du) < tick:
+            for t in [t for t in self._du if t < tick]:
+                del self._du[t]
+        if own is None:
+            return received
+        return {**received, self.agent_id: own}
 
 
 class AgentCore:
@@ -111,9 +194,7 @@ class AgentCore:
         self.axes = swarm.axes
         self.tick = 0
         self.supervisor = Supervisor(agent_id, swarm, vehicle, monitor, rate_hz, monitor_lag)
-        self._gain = gain_matrix(vehicle, swarm.axes)
-        offsets = swarm_offsets(swarm)
-        self._h = {j: offset_state(offsets[j - 1]) for j in swarm.ids}
+        self.command = Command(agent_id, swarm, vehicle)
         self._sensor_std = float(vehicle.sensor_noise_m)
         self._sensor_rng = np.random.default_rng([seed, agent_id, SENSOR_STREAM])
         self.emulator = Emulator(
@@ -124,8 +205,6 @@ class AgentCore:
             np.random.default_rng([seed, agent_id, PROCESS_STREAM]),
             gust_rng=np.random.default_rng([seed, agent_id, GUST_STREAM]),
         )
-        self._last_seen: dict[int, FloatArray] = {}
-        self._hold: FloatArray | None = None
         self.believed = self._sense(self.emulator.state)
 
     @property
@@ -145,21 +224,14 @@ class AgentCore:
         return sensed.astype(np.float32).astype(np.float64)
 
     def control(self, neighbour_states: Mapping[int, FloatArray]) -> FloatArray:
-        """Consensus input (axes,) on the current graph, or station keeping once removed."""
-        me = self.agent_id
-        if self.supervisor.is_removed:
-            if self._hold is None:
-                self._hold = np.zeros_like(self.believed)
-                self._hold[0::2] = self.believed[0::2]
-            return self._gain @ (self.believed - self._hold)
-        states: dict[int, FloatArray] = {}
-        for j in self.supervisor.neighbours:
-            val = neighbour_states.get(j)
-            if val is not None:
-                self._last_seen[j] = np.asarray(val, dtype=float)
-            if j in self._last_seen:
-                states[j] = self._last_seen[j]
-        return consensus_input(self._gain, self.believed, self._h[me], states, self._h)
+        """Consensus input (axes,) on the current graph, or station keeping once removed
+        (:class:`Command`; notes its saturation ``du``)."""
+        return self.command(self.tick, self.believed, neighbour_states, self.supervisor)
+
+    def saturation_of(self, tick: int) -> FloatArray | None:
+        """Own saturation ``du`` (axes,) of tick ``tick`` (to broadcast the next tick),
+        None when that command did not saturate."""
+        return self.command.saturation_of(tick)
 
     def step(self, inputs: TickInputs) -> TickOutputs:
         if inputs.tick != self.tick:
@@ -168,6 +240,7 @@ class AgentCore:
             )
         out: SupervisorOutput | None
         if not self.monitor_lag:
+            saturation = self.command.with_own(self.tick - 1, inputs.saturation)
             out = self.supervisor.step(
                 self.tick,
                 self.believed,
@@ -175,9 +248,12 @@ class AgentCore:
                 inputs.fresh,
                 inputs.neighbour_reports,
                 inputs.accusations,
+                saturation=saturation or None,
             )
         elif inputs.monitor is not None:
-            out = step_monitor(self.supervisor, inputs.monitor)
+            mon = inputs.monitor
+            out = step_monitor(self.supervisor, mon,
+                               self.command.with_own(mon.tick - 1, mon.saturation))
         else:
             out = None
         u = self.control(inputs.neighbour_states)
@@ -187,8 +263,12 @@ class AgentCore:
         return TickOutputs(out, u, truth, self.believed.copy())
 
 
-def step_monitor(supervisor: Supervisor, mon: MonitorInputs) -> SupervisorOutput:
-    """One lagged supervisor step (live agents and replay)."""
+def step_monitor(supervisor: Supervisor, mon: MonitorInputs,
+                 saturation: Mapping[int, FloatArray] | None = None) -> SupervisorOutput:
+    """One lagged supervisor step (live agents and replay); ``saturation``: the step's
+    saturation input with the own ``du`` (:meth:`Command.with_own`; default
+    ``mon.saturation``)."""
+    saturation = mon.saturation if saturation is None else saturation
     return supervisor.step(
         mon.tick,
         mon.own_state,
@@ -199,4 +279,5 @@ def step_monitor(supervisor: Supervisor, mon: MonitorInputs) -> SupervisorOutput
         mon.corrections,
         mon.uncorrected,
         mon.held,
+        saturation or None,
     )

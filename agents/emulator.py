@@ -88,10 +88,7 @@ class Emulator:
 
     def saturate(self, u: FloatArray) -> FloatArray:
         """``u`` with its norm limited to ``max_accel`` (unchanged without a limit)."""
-        if self.max_accel is None:
-            return u
-        norm = float(np.linalg.norm(u))
-        return u * (self.max_accel / norm) if norm > self.max_accel else u
+        return saturate(u, self.max_accel)
 
     def step(self, u: FloatArray, disturbance: FloatArray | None = None) -> FloatArray:
         """Advance one tick with acceleration ``u`` (axes,) and optional disturbance (axes,).
@@ -121,6 +118,16 @@ class Emulator:
             out[2 * axis:2 * axis + 2] = model.gust_to_state * self.gust[axis] + sample[axis, :2]
         self.gust = model.decay * self.gust + sample[:, 2]
         return out
+
+
+def saturate(u: FloatArray, max_accel: float | None) -> FloatArray:
+    """``u`` (axes,) with its norm limited to ``max_accel`` (direction kept; ``u`` itself
+    without a limit or below it). The one rule: the emulator applies it, and the agent's
+    broadcast ``du = saturate(u) - u`` (``agents.core.Command``) is computed with it."""
+    if max_accel is None:
+        return u
+    norm = float(np.linalg.norm(u))
+    return u * (max_accel / norm) if norm > max_accel else u
 
 
 class GustModel:

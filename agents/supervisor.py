@@ -31,6 +31,7 @@ from agents.events import (
 from agents.filters import MAX_TABLE_BYTES, REDESIGN_TABLE_BYTES
 from agents.formation import swarm_graph
 from agents.graph import Graph
+from agents.held import SaturationCheck
 from agents.isolation import Isolator, classify, corroborated
 from agents.kinematics import KinematicCheck
 from agents.model import axis_discrete
@@ -142,6 +143,9 @@ class Supervisor:
             ad1, bd1, noise_model(swarm, vehicle), swarm.axes, monitor.false_alarm_probability
         )
         self._kin_alarm: dict[int, int] = {}
+        self.saturation = SaturationCheck(agent_id, swarm, vehicle, rate_hz,
+                                          monitor.false_alarm_probability)
+        """What this monitor admits of the others' saturation ``du`` (agents.held)."""
         self._missing_run: dict[int, int] = {}
         self._missing_ticks = max(1, round(monitor.missing_timeout_s * rate_hz))
         self._reinit_next = False
@@ -416,6 +420,7 @@ class Supervisor:
         corrections: Mapping[int, FloatArray] | None = None,
         uncorrected: Sequence[int] = (),
         held: Sequence[int] = (),
+        saturation: Mapping[int, FloatArray] | None = None,
     ) -> SupervisorOutput:
         """One tick. ``neighbour_reports[k]`` is k's report of its previous tick.
 
@@ -429,7 +434,10 @@ class Supervisor:
         report as on missing data, and they count towards the missing-data rule (a
         neighbour persistently that late is isolated as ``comm`` after
         ``missing_timeout_s``, as any delay is in lockstep). Without a monitor lag
-        (lockstep) both come from ``fresh`` alone.
+        (lockstep) both come from ``fresh`` alone. ``saturation``: agent -> ``du`` of its
+        command of the previous tick that exceeded ``max_accel`` (this agent's own
+        included); the ones :class:`agents.held.SaturationCheck` admits are added to the
+        corrections.
 
         The phases, in order: graph changes (:meth:`_graph_changes`), per-neighbour intake
         (:meth:`_intake`), filter restarts (:meth:`_restart_filters`), the bank's step
@@ -449,6 +457,9 @@ class Supervisor:
         carriers: list[int] = []  # the neighbours that delivered them (suspect order)
         self._intake(tick, bank, neighbour_states, fresh, neighbour_reports, held,
                      values, not_fresh, stale, waves, carriers)
+        if saturation or self.saturation.active:
+            corrections = self.saturation.corrections(tick, saturation, neighbour_states,
+                                                      fresh, corrections)
         self._restart_filters(tick, bank, uncorrected, waves, carriers)
         if self.airframe is not None:  # the airframe estimate may redesign the bank
             bank = self._track_airframe(tick, own_state, neighbour_states, fresh,

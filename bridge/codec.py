@@ -519,6 +519,33 @@ def held_from_message(msg: Any, axes: int) -> HeldInfo:
     return HeldInfo(int(msg.tick), du[:axes])
 
 
+@dataclass(frozen=True)
+class SaturationInfo:
+    """Decoded ``MAVGUARD_SATURATION``: ``du`` (axes,) is the command the sender's vehicle
+    applied in tick ``tick`` (limited to ``max_accel``) minus the one it computed (m/s^2)."""
+
+    tick: int
+    du: tuple[float, ...]
+
+
+def saturation_message(tick: int, du: Sequence[float]) -> Any:
+    """``MAVGUARD_SATURATION`` for tick ``tick``; ``du`` has 2 or 3 entries (float32)."""
+    vals = [_f32(v, "du") for v in du]
+    if len(vals) not in (2, 3):
+        raise CodecError(f"du must have 2 or 3 entries, got {len(vals)}")
+    az = vals[2] if len(vals) == 3 else 0.0
+    return dialect.MAVLink_mavguard_saturation_message(_u32(tick, "tick"), vals[0], vals[1], az)
+
+
+def saturation_from_message(msg: Any, axes: int) -> SaturationInfo:
+    """Decode a ``MAVGUARD_SATURATION`` into ``axes`` components."""
+    _expect(msg, "MAVGUARD_SATURATION")
+    du = (float(msg.ax), float(msg.ay), float(msg.az))
+    if not all(map(math.isfinite, du)):
+        raise CodecError(f"MAVGUARD_SATURATION with a non-finite field: {du}")
+    return SaturationInfo(int(msg.tick), du[:axes])
+
+
 def _expect(msg: Any, name: str) -> None:
     if msg.get_type() != name:
         raise CodecError(f"expected {name}, got {msg.get_type()}")

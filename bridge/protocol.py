@@ -6,7 +6,7 @@ No socket, no clock: the live loop (:class:`bridge.runtime.AgentLoop`) and repla
 * which frames an agent checks (:func:`uses_frame`), the barrier marker's tick
   (:func:`marker_tick`);
 * :class:`InputAssembler`: the newest state per neighbour, reports, accusations, held
-  corrections, collected per tick (:class:`Collected`);
+  and saturation corrections, collected per tick (:class:`Collected`);
 * :class:`LaggedMonitor`: the realtime monitor :data:`REALTIME_MONITOR_LAG` ticks behind the
   control, with the exact effect of held data (docs/design.md, "Held data");
 * :func:`outbound_messages`: what an agent broadcasts in a tick;
@@ -37,7 +37,8 @@ MSGID_TICK = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK
 MSGID_STATE = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 SWARM_WIDE_MSGIDS = frozenset({codec.dialect.MAVLINK_MSG_ID_MAVGUARD_ACCUSATION,
                                codec.dialect.MAVLINK_MSG_ID_MAVGUARD_GRAPH,
-                               codec.dialect.MAVLINK_MSG_ID_MAVGUARD_HELD})
+                               codec.dialect.MAVLINK_MSG_ID_MAVGUARD_HELD,
+                               codec.dialect.MAVLINK_MSG_ID_MAVGUARD_SATURATION})
 """Messages every agent decodes from every sender (the rest only from its neighbours)."""
 FANOUT_ALL_MSGIDS = SWARM_WIDE_MSGIDS | {MSGID_TICK}
 """What a sparse fan-out sends to agents that are not neighbours in a tick with swarm-wide
@@ -156,7 +157,10 @@ class InputAssembler:
         self._du_done = -1
         self._late_du: list[int] = []
         self.late_corrections = 0
-        """MAVGUARD_HELD messages that arrived after their tick had been corrected."""
+        """MAVGUARD_HELD and MAVGUARD_SATURATION messages that arrived after their tick had
+        been corrected."""
+        self._sat: dict[int, dict[int, NDArray[np.float64]]] = {}
+        self._sat_done = -1
         self.bad_content = 0
         """Accepted frames whose fields were out of range (see :meth:`feed`)."""
         self._reports: dict[int, Any] = {}
@@ -173,6 +177,7 @@ class InputAssembler:
         self._takers: dict[str, Callable[[int, Any, int], None]] = {
             "LOCAL_POSITION_NED": self._take_state,
             "MAVGUARD_HELD": self._take_held,
+            "MAVGUARD_SATURATION": self._take_saturation,
             "MAVGUARD_MONITOR": self._take_monitor,
             "MAVGUARD_ACCUSATION": self._take_accusation,
             "MAVGUARD_GRAPH": self._take_graph,
@@ -227,6 +232,17 @@ class InputAssembler:
             self._du.setdefault(info_h.tick, {})[sysid] = np.array(info_h.du)
             if len(self._du) > MAX_PENDING_CORRECTION_TICKS:  # junk far in the future
                 del self._du[max(self._du)]
+
+    def _take_saturation(self, sysid: int, msg: Any, consumed_tick: int) -> None:
+        info_s = codec.saturation_from_message(msg, self.axes)
+        if info_s.tick <= self._sat_done:
+            self.late_corrections += 1
+            if self.history:  # a lagged monitor restarts on it (Supervisor uncorrected)
+                self._late_du.append(sysid)
+        else:
+            self._sat.setdefault(info_s.tick, {})[sysid] = np.array(info_s.du)
+            if len(self._sat) > MAX_PENDING_CORRECTION_TICKS:  # junk far in the future
+                del self._sat[max(self._sat)]
 
     def _take_monitor(self, sysid: int, msg: Any, consumed_tick: int) -> None:
         report = self.report_of(sysid, msg)
@@ -291,6 +307,19 @@ class InputAssembler:
         late = tuple(sorted(set(self._late_du)))
         self._late_du = []
         return got, late
+
+    def saturation(self, tick: int) -> dict[int, NDArray[np.float64]]:
+        """``du`` per sender for tick ``tick`` (MAVGUARD_SATURATION; lockstep and lagged
+        monitors alike: the step of tick ``tick + 1`` asks); later ones for ``tick`` or
+        before count as late (:meth:`corrections`)."""
+        if not self._sat:  # the common case: nothing saturated
+            self._sat_done = max(self._sat_done, tick)
+            return {}
+        got = self._sat.pop(tick, {})
+        for t in [t for t in self._sat if t < tick]:
+            del self._sat[t]
+        self._sat_done = max(self._sat_done, tick)
+        return got
 
     def collect(self, tick: int, neighbours: Iterable[int] | None = None) -> Collected:
         """Step inputs of ``tick`` for the current ``neighbours``; drains the accusations."""
@@ -410,6 +439,7 @@ class LaggedMonitor:
             return None, resolved
         states, fresh = assembler.states_at(m, neighbours)
         self.missing += sum(1 for v in fresh.values() if not v)
+        saturation = assembler.saturation(m - 1)
         corrections, late = assembler.corrections(m - 1)
         du = self.ledger.take(m - 1)
         if du is not None:
@@ -418,7 +448,8 @@ class LaggedMonitor:
         mon = MonitorInputs(tick=m, own_state=own, neighbour_states=states, fresh=fresh,
                             neighbour_reports=got.neighbour_reports,
                             accusations=got.accusations, corrections=corrections,
-                            uncorrected=late, held=self._uncorrected.pop(m, ()))
+                            uncorrected=late, held=self._uncorrected.pop(m, ()),
+                            saturation=saturation)
         for t in [t for t in self._uncorrected if t < m]:
             del self._uncorrected[t]
         return mon, resolved
@@ -440,7 +471,8 @@ class LaggedMonitor:
 def outbound_messages(agent_id: int, tick: int, believed: NDArray[np.floating], axes: int,
                       rate_hz: int, last: Any | None, removed_count: int = 0,
                       held: Sequence[tuple[int, NDArray[np.floating]]] = (),
-                      system_status: int = codec.dialect.MAV_STATE_ACTIVE) -> list[Any]:
+                      system_status: int = codec.dialect.MAV_STATE_ACTIVE,
+                      saturation: tuple[int, NDArray[np.floating]] | None = None) -> list[Any]:
     """The messages of tick ``tick`` (protocol step 1), in sending order.
 
     Parameters
@@ -456,10 +488,16 @@ def outbound_messages(agent_id: int, tick: int, believed: NDArray[np.floating], 
         broadcast (MAVGUARD_HELD, :class:`LaggedMonitor`).
     system_status : int
         ``HEARTBEAT.system_status`` (:func:`bridge.telemetry.system_status`).
+    saturation : (tick, du (axes,)) or None
+        Own command of the previous tick limited by ``max_accel``: applied minus computed
+        (MAVGUARD_SATURATION, :meth:`agents.core.AgentCore.saturation_of`); None when it
+        did not saturate (no frame: the frames of a run without saturation are unchanged).
     """
     msgs: list[Any] = [codec.state_packed(believed, axes, tick, rate_hz)]
     for held_tick, du in held:
         msgs.append(codec.held_message(held_tick, [float(v) for v in du]))
+    if saturation is not None:
+        msgs.append(codec.saturation_message(saturation[0], [float(v) for v in saturation[1]]))
     if last is not None:
         rep = last.report
         residuals = [(r.suspect, r.statistic, r.threshold) for r in rep.residuals]

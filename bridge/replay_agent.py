@@ -126,6 +126,7 @@ class AgentReplayer:
         scenario: ReplayScenario,
         monitor_lag: int = 0,
     ) -> None:
+        from agents.core import Command
         from agents.supervisor import Supervisor
         from bridge.link import Link
         from bridge.protocol import monitor_inputs
@@ -144,6 +145,8 @@ class AgentReplayer:
         self.assembler, self.lagged = monitor_inputs(
             agent_id, scenario.swarm, scenario.vehicle, scenario.rate_hz, monitor_lag
         )
+        self.command = Command(agent_id, scenario.swarm, scenario.vehicle)
+        """The control law, for the own saturation ``du`` (as ``AgentCore``)."""
         self.receive: Callable[[bytes, int], list[Any]] = self.link.receive_views
         self.feed = self.assembler.feed
         self.neighbours = frozenset(self.supervisor.neighbours)
@@ -200,16 +203,22 @@ class AgentReplayer:
         got = self.assembler.collect(tick, sup.neighbours)
         self.ticks = tick + 1
         out: Any
+        command = self.command
         if self.lagged is None:
+            saturation = command.with_own(tick - 1, self.assembler.saturation(tick - 1))
             out = sup.step(
-                tick, own, got.neighbour_states, got.fresh, got.neighbour_reports, got.accusations
+                tick, own, got.neighbour_states, got.fresh, got.neighbour_reports, got.accusations,
+                saturation=saturation or None,
             )
         else:  # as AgentLoop.consume_and_step with a monitor lag (realtime captures)
             from agents.core import step_monitor
 
             mon, _ = self.lagged.inputs(tick, got, self.assembler, sup.monitored)
-            out = step_monitor(sup, mon) if mon is not None else None
+            out = (step_monitor(sup, mon, command.with_own(mon.tick - 1, mon.saturation))
+                   if mon is not None else None)
             self.lagged.controlled(tick, own, got, sup.neighbours, sup.is_removed)
+        if command.max_accel is not None:  # the own du, as the live control computed it
+            command(tick, own, got.neighbour_states, sup)
         heard = sup.heard  # the next tick's checks use these, as live (AgentLoop._heard_set)
         if heard is not self._heard:
             self._heard = heard

@@ -399,9 +399,10 @@ class AgentLoop:
         sup = self.core.supervisor
         status = (agent_system_status(sup, self._last_out) if tick % self.plan.rate_hz == 0
                   else codec.dialect.MAV_STATE_ACTIVE)  # only the heartbeat carries it
+        du = self.core.saturation_of(tick - 1)
         msgs = outbound_messages(self.id, tick, self.core.believed, self.plan.swarm.axes,
                                  self.plan.rate_hz, self._last_out, len(sup.removed), held,
-                                 status)
+                                 status, None if du is None else (tick - 1, du))
         if self.gcs is not None:
             msgs += self.gcs.outbound(tick, t_ns, self.core.believed)
         for msg in msgs:
@@ -688,7 +689,9 @@ class AgentLoop:
         inputs = TickInputs(tick=tick, neighbour_states=got.neighbour_states, fresh=got.fresh,
                             neighbour_reports=got.neighbour_reports,
                             accusations=got.accusations, disturbance=disturbance,
-                            monitor=monitor)
+                            monitor=monitor,
+                            saturation=(self.assembler.saturation(tick - 1)
+                                        if self.lagged is None else {}))
         believed = self.core.believed
         out = core.step(inputs)
         if self.lagged is not None:

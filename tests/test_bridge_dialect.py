@@ -18,6 +18,7 @@ OUR_IDS = {
     "MAVGUARD_ACCUSATION": 43002,
     "MAVGUARD_GRAPH": 43003,
     "MAVGUARD_HELD": 43004,
+    "MAVGUARD_SATURATION": 43005,
 }
 STANDARD_IDS = {"PROTOCOL_VERSION": 300}
 """Standard MAVLink messages our dialect defines because pymavlink's common.xml lacks them."""

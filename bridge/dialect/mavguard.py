@@ -6349,6 +6349,7 @@ MAVLINK_MSG_ID_MAVGUARD_MONITOR = 43001
 MAVLINK_MSG_ID_MAVGUARD_ACCUSATION = 43002
 MAVLINK_MSG_ID_MAVGUARD_GRAPH = 43003
 MAVLINK_MSG_ID_MAVGUARD_HELD = 43004
+MAVLINK_MSG_ID_MAVGUARD_SATURATION = 43005
 MAVLINK_MSG_ID_PROTOCOL_VERSION = 300
 MAVLINK_MSG_ID_SYS_STATUS = 1
 MAVLINK_MSG_ID_SYSTEM_TIME = 2
@@ -6772,6 +6773,51 @@ class MAVLink_mavguard_held_message(MAVLink_message):
 # Define name on the class for backwards compatibility (it is now msgname).
 # Done with setattr to hide the class variable from mypy.
 setattr(MAVLink_mavguard_held_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_mavguard_saturation_message(MAVLink_message):
+    """
+    The sender's acceleration command of one tick exceeded its limit
+    (max_accel): the command its vehicle applied (limited, direction
+    kept) minus the one it computed. Observers add its effect to their
+    model of the sender, so saturation is part of their exact model.
+    Sent only in ticks whose command saturated.
+    """
+
+    id = MAVLINK_MSG_ID_MAVGUARD_SATURATION
+    msgname = "MAVGUARD_SATURATION"
+    fieldnames = ["tick", "ax", "ay", "az"]
+    ordered_fieldnames = ["tick", "ax", "ay", "az"]
+    fieldtypes = ["uint32_t", "float", "float", "float"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {"ax": "m/s/s", "ay": "m/s/s", "az": "m/s/s"}
+    native_format = bytearray(b"<Ifff")
+    orders = [0, 1, 2, 3]
+    lengths = [1, 1, 1, 1]
+    array_lengths = [0, 0, 0, 0]
+    crc_extra = 146
+    unpacker = struct.Struct("<Ifff")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, tick: int, ax: float, ay: float, az: float):
+        MAVLink_message.__init__(self, MAVLink_mavguard_saturation_message.id, MAVLink_mavguard_saturation_message.msgname)
+        self._fieldnames = MAVLink_mavguard_saturation_message.fieldnames
+        self._instance_field = MAVLink_mavguard_saturation_message.instance_field
+        self._instance_offset = MAVLink_mavguard_saturation_message.instance_offset
+        self.tick = tick
+        self.ax = ax
+        self.ay = ay
+        self.az = az
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.tick, self.ax, self.ay, self.az), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_mavguard_saturation_message, "name", mavlink_msg_deprecated_name_property())
 
 
 class MAVLink_protocol_version_message(MAVLink_message):
@@ -16898,6 +16944,7 @@ mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_MAVGUARD_ACCUSATION: MAVLink_mavguard_accusation_message,
     MAVLINK_MSG_ID_MAVGUARD_GRAPH: MAVLink_mavguard_graph_message,
     MAVLINK_MSG_ID_MAVGUARD_HELD: MAVLink_mavguard_held_message,
+    MAVLINK_MSG_ID_MAVGUARD_SATURATION: MAVLink_mavguard_saturation_message,
     MAVLINK_MSG_ID_PROTOCOL_VERSION: MAVLink_protocol_version_message,
     MAVLINK_MSG_ID_SYS_STATUS: MAVLink_sys_status_message,
     MAVLINK_MSG_ID_SYSTEM_TIME: MAVLink_system_time_message,
@@ -17636,6 +17683,38 @@ class MAVLink(object):
 
         """
         self.send(self.mavguard_held_encode(tick, ax, ay, az), force_mavlink1=force_mavlink1)
+
+    def mavguard_saturation_encode(self, tick: int, ax: float, ay: float, az: float) -> MAVLink_mavguard_saturation_message:
+        """
+        The sender's acceleration command of one tick exceeded its limit
+        (max_accel): the command its vehicle applied (limited,
+        direction kept) minus the one it computed. Observers add its
+        effect to their model of the sender, so saturation is part of
+        their exact model. Sent only in ticks whose command saturated.
+
+        tick                      : Control tick whose command saturated. (type:uint32_t)
+        ax                        : x component of the applied minus the computed command. [m/s/s] (type:float)
+        ay                        : y component of the applied minus the computed command. [m/s/s] (type:float)
+        az                        : z component of the applied minus the computed command (0 with two axes). [m/s/s] (type:float)
+
+        """
+        return MAVLink_mavguard_saturation_message(tick, ax, ay, az)
+
+    def mavguard_saturation_send(self, tick: int, ax: float, ay: float, az: float, force_mavlink1: bool = False) -> None:
+        """
+        The sender's acceleration command of one tick exceeded its limit
+        (max_accel): the command its vehicle applied (limited,
+        direction kept) minus the one it computed. Observers add its
+        effect to their model of the sender, so saturation is part of
+        their exact model. Sent only in ticks whose command saturated.
+
+        tick                      : Control tick whose command saturated. (type:uint32_t)
+        ax                        : x component of the applied minus the computed command. [m/s/s] (type:float)
+        ay                        : y component of the applied minus the computed command. [m/s/s] (type:float)
+        az                        : z component of the applied minus the computed command (0 with two axes). [m/s/s] (type:float)
+
+        """
+        self.send(self.mavguard_saturation_encode(tick, ax, ay, az), force_mavlink1=force_mavlink1)
 
     def protocol_version_encode(self, version: int, min_version: int, max_version: int, spec_version_hash: Sequence[int], library_version_hash: Sequence[int]) -> MAVLink_protocol_version_message:
         """

@@ -81,6 +81,13 @@
       <field type="float" name="ay" units="m/s/s">y component of the command difference.</field>
       <field type="float" name="az" units="m/s/s">z component of the command difference (0 with two axes).</field>
     </message>
+    <message id="43005" name="MAVGUARD_SATURATION">
+      <description>The sender's acceleration command of one tick exceeded its limit (max_accel): the command its vehicle applied (limited, direction kept) minus the one it computed. Observers add its effect to their model of the sender, so saturation is part of their exact model. Sent only in ticks whose command saturated.</description>
+      <field type="uint32_t" name="tick">Control tick whose command saturated.</field>
+      <field type="float" name="ax" units="m/s/s">x component of the applied minus the computed command.</field>
+      <field type="float" name="ay" units="m/s/s">y component of the applied minus the computed command.</field>
+      <field type="float" name="az" units="m/s/s">z component of the applied minus the computed command (0 with two axes).</field>
+    </message>
     <message id="300" name="PROTOCOL_VERSION">
       <description>Version and capability of protocol version. Defined here as the MAVLink standard defines it (pymavlink 2.4.50's common.xml mentions it but lacks it), so a ground station's MAV_CMD_REQUEST_PROTOCOL_VERSION / MAV_CMD_REQUEST_MESSAGE(300) can be answered.</description>
       <field type="uint16_t" name="version">Currently active MAVLink version number * 100: v1.0 is 100, v2.0 is 200, etc.</field>
