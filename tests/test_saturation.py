@@ -218,10 +218,11 @@ def test_replay_of_a_saturated_flight_reaches_the_live_decisions(
     assert [(d["observer"], d["suspect"], d["tick"]) for d in replayed["decisions"]] == [
         (d["observer"], d["suspect"], d["tick"]) for d in report["decisions"]]
     assert replayed["alarms"] == json.loads(json.dumps(report["alarms"]))
-    assert _saturation_frames(run_dir / "capture.mcap") > 0
+    assert saturation_frames(run_dir / "capture.mcap") > 0
 
 
-def _saturation_frames(capture: Path) -> int:
+def saturation_frames(capture: Path) -> int:
+    """``MAVGUARD_SATURATION`` frames recorded on the ``tx`` topics of ``capture``."""
     from mcap.reader import make_reader
 
     msgid = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_SATURATION
