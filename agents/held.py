@@ -35,6 +35,7 @@ from agents.config import SwarmConfig, VehicleConfig
 from agents.formation import consensus_input, gain_matrix, offset_state, swarm_offsets
 from agents.model import axis_discrete
 from agents.noise import noise_model
+from agents.onset import OnsetTracker
 
 FloatArray = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -154,11 +155,14 @@ class SaturationCheck:
     ``v[t+1] = Ad1[1] x[t] + Bd1[1] a_obs`` give the acceleration j really flew, ``a_obs``;
     ``du`` is admitted iff ``|a_obs - a| <= sqrt(q) sigma + |wind|``, ``q`` the chi-square
     (axes) quantile at ``false_alarm_probability``, ``sigma^2`` the per-axis variance of
-    ``a_obs - a`` under the model (the declared process noise and gusts, the float32
-    rounding of both velocities, the sensor noise through ``Ad1[1, 0]``), ``|wind|`` the
+    ``a_obs - a`` under the model (the declared process noise, the gusts' marginal
+    variance ``gust_std^2``, the float32 rounding of both velocities, the sensor noise
+    through ``Ad1[1, 0]``), ``|wind|`` the
     declared steady wind (the model's acceleration has none). Otherwise (j is not a
     neighbour, or a state missing) ``du`` is admitted if finite and saturation is declared
-    at all. Without ``max_accel`` every ``du`` is rejected (no honest agent sends one).
+    at all, and an isolation of a neighbour of that sender needs that neighbour's
+    corroboration for a while (:meth:`unverified_near`). Without ``max_accel`` every
+    ``du`` is rejected (no honest agent sends one).
 
     What a liar gains: to hide a disturbance ``d`` on its own vehicle it must claim
     ``u_model + du = sat(u) + d``; passing the check needs that to be ``a``, i.e. ``d``
@@ -180,8 +184,10 @@ class SaturationCheck:
         ad1, bd1 = axis_discrete(vehicle, rate_hz)
         self._vrow = ad1[1].copy()  # (2,)  velocity row of Ad1
         self._bv = float(bd1[1, 0])
-        noise = noise_model(swarm, vehicle, rate_hz)
-        var = (noise.accel_var
+        noise = noise_model(swarm, vehicle)
+        # one tick's acceleration: the process noise and the gust's marginal variance (the
+        # white bound of agents.noise is for window sums; one tick sees gust_std itself)
+        var = (noise.accel_var + vehicle.environment.gust_std**2
                + noise.vel_var * (1.0 + ad1[1, 1] ** 2) / self._bv**2
                + ad1[1, 0] ** 2 * noise.pos_var / self._bv**2)
         wind = float(np.linalg.norm(vehicle.environment.wind_accel[: swarm.axes]))
@@ -190,6 +196,9 @@ class SaturationCheck:
         """Largest admitted ``|a_obs - a|`` (m/s^2)."""
         self._last: dict[int, FloatArray] = {}
         self.accepted = 0
+        self._unchecked: dict[int, int] = {}
+        """Sender -> the last monitor tick that admitted a ``du`` of it without a check
+        (:meth:`unverified_near`)."""
         self.rejected = 0
         self.rejections: list[tuple[int, int, str]] = []
         """(tick of the ``du``, sender, reason) of the first :data:`MAX_REJECTIONS_KEPT`."""
@@ -231,6 +240,8 @@ class SaturationCheck:
             if reason is None:
                 self.accepted += 1
                 out[j] = du
+                if j not in self._last or j not in neighbour_states:
+                    self._unchecked[j] = tick
             else:
                 self.rejected += 1
                 if len(self.rejections) < MAX_REJECTIONS_KEPT:
@@ -238,6 +249,21 @@ class SaturationCheck:
                     log.warning("UAV-%d: saturation du of UAV-%d for tick %d rejected: %s",
                                 self.agent_id, j, tick - 1, reason)
         return out
+
+    def unverified_near(self, nodes: Iterable[int], tick: int, onsets: OnsetTracker) -> bool:
+        """Whether one of ``nodes`` (the neighbours of a suspect k) had a ``du`` admitted
+        without a check since ``onsets.quiet_ticks`` before the current anomaly began (or
+        before ``tick``). A forged ``du`` of a node two hops away moves this monitor's model
+        of it, and the error shows at k, the neighbour between them, as an isolation of k
+        (measured: UAV-2 forging 5 m/s^2 made UAV-4 and UAV-6 name the honest UAV-3 and
+        UAV-1 on the hexagon) and lingers after the forgery stops; k's neighbours check
+        the ``du`` and see nothing. The isolation then needs k's corroboration (k's own
+        report shows the anomaly, as after a filter restart; else an ``outside`` alarm)."""
+        if not self._unchecked:
+            return False
+        start = onsets.own.start
+        since = (tick if start is None else start) - onsets.quiet_ticks
+        return any(self._unchecked.get(j, -(10**9)) >= since for j in nodes)
 
     def remember(self, neighbour_states: Mapping[int, FloatArray],
                  fresh: Mapping[int, bool]) -> None:

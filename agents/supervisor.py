@@ -386,6 +386,9 @@ class Supervisor:
             self._pending = 0
         elif (
             self._restarted_recently(tick) or k_rep is None or k_rep.tick < tick - 1
+            # a node next to k sent a saturation du this monitor could not check, shortly
+            # before the anomaly or during it (agents.held.SaturationCheck.unverified_near)
+            or self.saturation.unverified_near(self.graph.neighbours(k), tick, onsets)
         ) and not corroborated(k, neighbour_reports):
             # k's own report does not show the anomaly (yet: it travels one hop); also when
             # k's newest report is older than the previous tick (realtime: a late report

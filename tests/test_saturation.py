@@ -197,6 +197,33 @@ def test_a_forged_du_does_not_hide_a_node_attack(monkeypatch: pytest.MonkeyPatch
     assert 2 not in {d["suspect"] for d in fooled["decisions"]}
 
 
+def test_a_forged_du_does_not_make_two_hop_monitors_name_an_honest_agent(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """UAV-2 (key holder) broadcasts a saturation ``du`` of 5 m/s^2 it never flew, from
+    1 s to 1.2 s. Its neighbours reject it; UAV-4 and UAV-6, two hops away, cannot check
+    it and model it, so UAV-2's state in their model drifts and their filters see the
+    effect at their neighbours 3 and 1 (it lingers after the forgery stops). An isolation
+    of a node next to a sender of an unchecked ``du`` since shortly before the anomaly
+    needs that node's corroboration (SaturationCheck.unverified_near), which the honest
+    UAV-3 and UAV-1 do not give: nobody is named. Without
+    that rule UAV-4 and UAV-6 name the honest UAV-3 and UAV-1."""
+    honest = Command.saturation_of
+
+    def lying(self: Command, tick: int) -> np.ndarray | None:
+        if self.agent_id == 2 and 50 <= tick < 60:
+            return np.array([5.0, 0.0])
+        return honest(self, tick)
+
+    monkeypatch.setattr(Command, "saturation_of", lying)
+    scenario = _scenario(3.0)
+    report = _fly(scenario)
+    assert report["decisions"] == []
+    assert report["alarms"] and all(a["t_s"] >= 1.0 for a in report["alarms"])
+    monkeypatch.setattr(SaturationCheck, "unverified_near", lambda self, *a: False)
+    framed = _fly(scenario)
+    assert {(d["observer"], d["suspect"]) for d in framed["decisions"]} == {(4, 3), (6, 1)}
+
+
 @pytest.mark.parametrize("late", [0.0, 0.02])
 def test_replay_of_a_saturated_flight_reaches_the_live_decisions(
         tmp_path: Path, late: float) -> None:
