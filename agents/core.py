@@ -16,6 +16,7 @@ own to its supervisor with the ones received (``TickInputs.saturation``,
 ``MonitorInputs.saturation``), which checks the others' against what saturation can do
 (:class:`agents.held.SaturationCheck`) and adds ``Bd1 du`` to its prediction of each
 node, as for held data (docs/detection.md, "Saturation").
+
 Deterministic for a seed: sensor noise from ``default_rng([seed, agent_id, 1])``, process
 noise from ``default_rng([seed, agent_id, 2])``, gusts from ``default_rng([seed, agent_id, 3])``.
 """
