@@ -221,6 +221,7 @@ MSGID: dict[str, int] = {
     "MAVGUARD_ACCUSATION": 43002,
     "MAVGUARD_GRAPH": 43003,
     "MAVGUARD_HELD": 43004,
+    "MAVGUARD_SATURATION": 43005,
 }
 """Message id by message name."""
 CRC_EXTRA: dict[int, int] = {
@@ -440,5 +441,6 @@ CRC_EXTRA: dict[int, int] = {
     43002: 39,
     43003: 204,
     43004: 255,
+    43005: 146,
 }
 """CRC extra byte by message id."""
