@@ -84,6 +84,9 @@ class MonitorInputs:
         that came too late to correct it (it flags itself, as on missing data).
     saturation : id -> (axes,) ``du`` of the other agents' commands of tick ``tick - 1``
         that saturated (the core adds its own).
+    behind : the neighbours whose newest barrier marker declared their host too late for
+        this lag (``MAVGUARD_TICK.late_ms``): their missing data is the machine's, not an
+        attack on their radio (it does not count towards the missing-data rule).
     """
 
     tick: int
@@ -96,6 +99,7 @@ class MonitorInputs:
     uncorrected: tuple[int, ...] = ()
     held: tuple[int, ...] = ()
     saturation: Mapping[int, FloatArray] = field(default_factory=dict)
+    behind: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -281,4 +285,5 @@ def step_monitor(supervisor: Supervisor, mon: MonitorInputs,
         mon.uncorrected,
         mon.held,
         saturation or None,
+        mon.behind,
     )

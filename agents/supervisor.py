@@ -148,6 +148,8 @@ class Supervisor:
         """What this monitor admits of the others' saturation ``du`` (agents.held)."""
         self._missing_run: dict[int, int] = {}
         self._missing_ticks = max(1, round(monitor.missing_timeout_s * rate_hz))
+        self.excused = 0
+        """Missing-data ticks of neighbours not counted: they declared their host behind."""
         self._reinit_next = False
         self._source_until = -(10**9)
         self._pending = 0
@@ -424,6 +426,7 @@ class Supervisor:
         uncorrected: Sequence[int] = (),
         held: Sequence[int] = (),
         saturation: Mapping[int, FloatArray] | None = None,
+        behind: Sequence[int] = (),
     ) -> SupervisorOutput:
         """One tick. ``neighbour_reports[k]`` is k's report of its previous tick.
 
@@ -440,7 +443,10 @@ class Supervisor:
         (lockstep) both come from ``fresh`` alone. ``saturation``: agent -> ``du`` of its
         command of the previous tick that exceeded ``max_accel`` (this agent's own
         included); the ones :class:`agents.held.SaturationCheck` admits are added to the
-        corrections.
+        corrections. ``behind`` (realtime): the neighbours that declared their own host
+        too late for the lag (``MAVGUARD_TICK.late_ms``); their missing or held states do
+        not count towards the missing-data rule (:attr:`excused`): a machine that cannot
+        keep up does not make its agents look jammed.
 
         The phases, in order: graph changes (:meth:`_graph_changes`), per-neighbour intake
         (:meth:`_intake`), filter restarts (:meth:`_restart_filters`), the bank's step
@@ -460,6 +466,8 @@ class Supervisor:
         carriers: list[int] = []  # the neighbours that delivered them (suspect order)
         self._intake(tick, bank, neighbour_states, fresh, neighbour_reports, held,
                      values, not_fresh, stale, waves, carriers)
+        if behind:
+            self._excuse(behind)
         if saturation or self.saturation.active:
             corrections = self.saturation.corrections(tick, saturation, neighbour_states,
                                                       fresh, corrections)
@@ -585,6 +593,15 @@ class Supervisor:
                     carriers.append(k)
             else:
                 onsets.observe_report(k, nrep.tick, outcome, nrep.candidate)
+
+    def _excuse(self, behind: Sequence[int]) -> None:
+        """After :meth:`_intake`: the missing-data run of a neighbour in ``behind`` whose
+        state this tick was missing or held does not grow (it restarts)."""
+        missing_run = self._missing_run
+        for k in behind:
+            if missing_run.get(k, 0):
+                missing_run[k] = 0
+                self.excused += 1
 
     def _restart_filters(
         self,

@@ -79,9 +79,11 @@ __all__ = [
     "Packed",
     "accusation_from_message",
     "accusation_message",
+    "agent_system_status",
     "graph_from_message",
     "graph_message",
     "heartbeat_message",
+    "late_field",
     "monitor_from_message",
     "monitor_message",
     "monitor_packed",
@@ -93,6 +95,7 @@ __all__ = [
     "state_packed",
     "statustext_from_messages",
     "statustext_messages",
+    "system_status",
     "tick_from_message",
     "tick_message",
     "tick_packed",
@@ -315,18 +318,25 @@ def statustext_from_messages(msgs: Sequence[Any]) -> str:
     return b"".join(raws).decode("utf-8", errors="replace")
 
 
-def tick_message(tick: int) -> Any:
-    """``MAVGUARD_TICK``: the lockstep barrier marker of tick ``tick``."""
-    return dialect.MAVLink_mavguard_tick_message(_u32(tick, "tick"))
+def tick_message(tick: int, late_ms: int = 0) -> Any:
+    """``MAVGUARD_TICK``: the barrier marker of tick ``tick``; ``late_ms``: how late the
+    sender's host started the tick (realtime), saturated at 65535 (:func:`late_field`)."""
+    return dialect.MAVLink_mavguard_tick_message(_u32(tick, "tick"), late_field(late_ms))
+
+
+def late_field(late_ms: int) -> int:
+    """``MAVGUARD_TICK.late_ms`` of a lateness in ms: saturated at 65535, 0 if negative."""
+    return min(max(int(late_ms), 0), 0xFFFF)
 
 
 _TICK_CLS = dialect.MAVLink_mavguard_tick_message
 _PACK_TICK = payload_packer(_TICK_CLS)
 
 
-def tick_packed(tick: int) -> Packed:
+def tick_packed(tick: int, late_ms: int = 0) -> Packed:
     """:func:`tick_message`, packed (the same frame: every agent ends every tick with one)."""
-    return Packed(_TICK_CLS.id, _TICK_CLS.crc_extra, _PACK_TICK(_u32(tick, "tick")))
+    return Packed(_TICK_CLS.id, _TICK_CLS.crc_extra,
+                  _PACK_TICK(_u32(tick, "tick"), late_field(late_ms)))
 
 
 def tick_from_message(msg: Any) -> int:

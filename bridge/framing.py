@@ -721,6 +721,14 @@ def payload_u32(frame: bytes) -> int:
     return int.from_bytes(head.ljust(4, b"\0"), "little")
 
 
+def payload_u16(frame: bytes, offset: int) -> int:
+    """The uint16 at ``offset`` of the payload (MAVGUARD_TICK.late_ms at 4), 0 where MAVLink
+    2 stripped it as trailing zeros."""
+    start = HEADER_LEN + offset
+    head = frame[start : HEADER_LEN + min(frame[1], offset + 2)]
+    return int.from_bytes(head.ljust(2, b"\0"), "little")
+
+
 def split_tagged(data: bytes) -> list[tuple[bytes, int, int]]:
     """The MAVLink 2 frames of one transport message, each ``(frame, sysid, msgid)``.
 

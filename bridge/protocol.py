@@ -175,6 +175,8 @@ class InputAssembler:
         """Accepted frames whose fields were out of range (see :meth:`feed`)."""
         self._reports: dict[int, Any] = {}
         self._accusations: list[Any] = []
+        self._late_ms: dict[int, int] = {}
+        """Sender -> the lateness its newest barrier marker declared (MAVGUARD_TICK.late_ms)."""
         self.statustext: list[tuple[int, int, str]] = []
         """(consumed tick, sender, text) of received STATUSTEXT alerts."""
         self.graph_changes: list[tuple[int, int, int]] = []
@@ -287,6 +289,20 @@ class InputAssembler:
         """State of ``sysid`` stamped ``tick`` (needs ``history``), or None."""
         hist = self._hist.get(sysid)
         return None if hist is None else hist.get(tick)
+
+    def declare_late(self, sysid: int, late_ms: int) -> None:
+        """Sender ``sysid``'s barrier marker consumed now says its host started the tick
+        ``late_ms`` late (a realtime host behind the clock)."""
+        self._late_ms[sysid] = late_ms
+
+    def behind(self, neighbours: Iterable[int], ticks: int) -> tuple[int, ...]:
+        """The ``neighbours`` whose newest marker declared their host at least ``ticks``
+        periods late."""
+        if not self._late_ms:
+            return ()
+        limit = ticks * 1000.0 / self.rate_hz
+        late = self._late_ms
+        return tuple(j for j in sorted(neighbours) if late.get(j, 0) >= limit)
 
     def states_at(self, tick: int, neighbours: Iterable[int]
                   ) -> tuple[dict[int, NDArray[np.float64]], dict[int, bool]]:
@@ -455,11 +471,14 @@ class LaggedMonitor:
         if du is not None:
             corrections[self.agent_id] = du
         self.corrected += len(corrections)
+        # a neighbour whose host is behind by more than the corrections' margin: its late
+        # states are the machine's, not a jammed radio (MAVGUARD_TICK.late_ms)
+        behind = assembler.behind(neighbours, self.lag - self.margin)
         mon = MonitorInputs(tick=m, own_state=own, neighbour_states=states, fresh=fresh,
                             neighbour_reports=got.neighbour_reports,
                             accusations=got.accusations, corrections=corrections,
                             uncorrected=late, held=self._uncorrected.pop(m, ()),
-                            saturation=saturation)
+                            saturation=saturation, behind=behind)
         for t in [t for t in self._uncorrected if t < m]:
             del self._uncorrected[t]
         return mon, resolved

@@ -131,9 +131,10 @@ def replay_job(
             # are counted at the end (the channel's count minus the checked).
             if log_ns > now.log_ns:
                 advance(log_ns)
-            if frame_msgid(data) == MSGID_TICK or not uses_frame(
-                data, members, agent.neighbours
-            ):
+            if frame_msgid(data) == MSGID_TICK:
+                agent.marker(data)
+                return
+            if not uses_frame(data, members, agent.neighbours):
                 return
             agent.checked += 1
             tick = now.tick
@@ -296,6 +297,14 @@ class _ChunkLoop:
         moves = logs > np.concatenate(([now.log_ns], runmax[:-1]))
         v2, sysid, msgid = header_arrays(buf, starts, stops)
         marker = v2 & (msgid == MSGID_TICK)
+        # a marker that declares its host late (a payload longer than the tick), to the
+        # agents whose lagged monitor takes it (AgentLoop.consume_and_step)
+        late_marker = np.zeros(len(codes), bool)
+        if any(agent.lagged is not None for agent in agents):
+            mk = np.flatnonzero(marker)
+            late_marker[mk] = [buf[i + 1] > 4 for i in starts[mk].tolist()]
+            late_marker &= np.isin(codes, [_RX * n + a for a, agent in enumerate(agents)
+                                           if agent.lagged is not None])
         always = ~v2 | np.isin(msgid, _WIDE)  # used whatever the neighbours
         for_gcs = v2 & np.isin(msgid, _GCS_ONLY)  # a member's: used by no agent
         rx_of = [(codes == _RX * n + a) & ~marker for a in range(n)]
@@ -312,18 +321,21 @@ class _ChunkLoop:
             for a, agent in enumerate(agents):
                 near = np.isin(sysid, np.fromiter(heard[a], np.int64, len(heard[a]))) & ~for_gcs
                 used |= rx_of[a] & (always | ~np.isin(sysid, agent.member_ids) | near)
-            at = np.flatnonzero((used | moves | is_state)[begin:]) + begin
+            at = np.flatnonzero((used | moves | is_state | late_marker)[begin:]) + begin
             begin = -1
-            for k, log_ns, code, start, stop, si, checked in zip(
+            for k, log_ns, code, start, stop, si, checked, late in zip(
                 at.tolist(), logs[at].tolist(), codes[at].tolist(), starts[at].tolist(),
-                stops[at].tolist(), state_index[at].tolist(), used[at].tolist(), strict=True
+                stops[at].tolist(), state_index[at].tolist(), used[at].tolist(),
+                late_marker[at].tolist(), strict=True
             ):
                 if log_ns > now.log_ns:
                     now.advance(log_ns)
                     if any(a.neighbours != h for a, h in zip(agents, heard, strict=True)):
                         begin = k  # a removal: the rest is sorted with the new neighbours
                         break
-                if checked:  # an rx frame its agent checks
+                if late:  # a marker declaring its host late
+                    agents[code].marker(buf[start:stop])
+                elif checked:  # an rx frame its agent checks
                     agent = agents[code]
                     agent.checked += 1
                     tick = now.tick

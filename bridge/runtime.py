@@ -64,6 +64,7 @@ from bridge.framing import (
     VIEW_DECODERS,
     frame_msgid,
     frame_sysid,
+    payload_u16,
     payload_u32,
     split_tagged,
 )
@@ -418,7 +419,10 @@ class AgentLoop:
 
     def _marker_frame(self, tick: int) -> bytes:
         t_ns = self.clock.tick_ns(tick)
-        frame = self.link.encode(codec.tick_packed(tick), t_ns)
+        late_ms = 0
+        if self.clock.realtime:  # how late this host is sending its tick (0 in lockstep)
+            late_ms = (self.clock.wall_ns() - self.clock.wall_of(t_ns)) // 1_000_000  # type: ignore[attr-defined]
+        frame = self.link.encode(codec.tick_packed(tick, late_ms), t_ns)
         if self.recorder is not None:
             self.recorder.frame(self._tx, frame, t_ns, self._now_wall())
         return frame
@@ -553,7 +557,7 @@ class AgentLoop:
 
     # -- phase 3+4: consume and step
     def _deliver(self, frame: bytes, tick: int, t_ns: int, neighbours: frozenset[int],
-                 marker: bool = False) -> None:
+                 marker: int | None = None) -> None:
         """Record a delivered frame and check/decode it if this agent uses its content.
 
         Barrier markers and the state/report/alert frames of swarm members that
@@ -562,9 +566,14 @@ class AgentLoop:
         are used from every sender (removal needs them swarm-wide).
         """
         self._delivered.append(frame)  # recorded in one batch at the end of the consume
-        if self.gcs is not None and not marker and frame_sysid(frame) not in self._members:
+        if marker is not None:  # its tick (-2: a signature that is not the swarm key's)
+            self.counters.unchecked += 1
+            if marker >= 0 and self.lagged is not None and frame[1] > 4:  # a late host
+                self.assembler.declare_late(frame_sysid(frame), payload_u16(frame, 4))
+            return
+        if self.gcs is not None and frame_sysid(frame) not in self._members:
             self._to_gcs(frame, t_ns)
-        if marker or not uses_frame(frame, self._members, neighbours):
+        if not uses_frame(frame, self._members, neighbours):
             self.counters.unchecked += 1
             return
         received = self.link.receive_views(frame, t_ns)
@@ -619,7 +628,7 @@ class AgentLoop:
                 while queue and queue[0][3] <= tick:
                     frame, _, mt, _ = queue.popleft()
                     if mt != -1:  # a marker (-2: one whose signature is wrong)
-                        deliver(frame, tick, t_ns, neighbours, marker=True)
+                        deliver(frame, tick, t_ns, neighbours, marker=mt)
                         continue
                     for part in inbound.process(frame, t_ns):
                         deliver(part, tick, t_ns, neighbours)
@@ -628,6 +637,8 @@ class AgentLoop:
         else:  # no inbound stage: _deliver inlined, with the msgid parsed by pump
             arrived = self._arrived
             receive = self.link.receive_with(VIEW_DECODERS)
+            assembler = self.assembler
+            lagged = self.lagged is not None
             feed = self.assembler.feed
             wide = SWARM_WIDE_MSGIDS
             gcs_only = GCS_ONLY_MSGIDS
@@ -643,6 +654,8 @@ class AgentLoop:
                     delivered.append(frame)
                     if mt != -1:  # a marker (-2: one whose signature is wrong)
                         unchecked += 1
+                        if mt >= 0 and lagged and frame[1] > 4:  # it declares a late host
+                            assembler.declare_late(sysid, payload_u16(frame, 4))
                         continue
                     if sysid == 0 and self.gcs is not None:
                         self._to_gcs(frame, t_ns)

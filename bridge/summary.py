@@ -83,6 +83,7 @@ def agent_summary(loop: Any, wall_time_s: float | None = None) -> dict[str, Any]
             "late_ticks": loop.counters.late_ticks,
             "monitor_lag_ticks": loop.monitor_lag,
             "monitor_missing": loop.lagged.missing if loop.lagged else None,
+            "missing_excused": sup.excused if loop.lagged else None,
             "held_sent": loop.counters.held_sent,
             "held_corrections": loop.lagged.corrected if loop.lagged else None,
             "held_uncorrected": loop.lagged.uncorrected if loop.lagged else None,

@@ -149,6 +149,10 @@ def _realtime_lines(report: Mapping[str, Any]) -> list[str]:
         lines.append(f"  realtime: {late / agent_ticks:.0%} of the agent-ticks started more "
                      "than half a period late: this machine did not hold the swarm in real "
                      "time (fewer agents, a lower rate_hz, or --clock lockstep)")
+    excused = int(rt.get("missing_excused") or 0)
+    if excused:
+        lines.append(f"  realtime: {excused} missing-data ticks not held against their agents: "
+                     "their hosts declared themselves behind (MAVGUARD_TICK.late_ms)")
     return lines
 
 
@@ -273,7 +277,7 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
 
     runtime_keys = ("barrier_timeouts", "deadline_misses", "missing_inputs", "late_ticks",
                     "marker_resends", "held_sent", "held_uncorrected", "late_corrections",
-                    "monitor_missing")
+                    "monitor_missing", "missing_excused")
     runtime: dict[str, Any] = {k: sum(int(s.get("runtime", {}).get(k) or 0)
                                       for s in summaries.values()) for k in runtime_keys}
     # late inputs the lagged monitor could not correct (docs/design.md, "Held data")

@@ -1021,30 +1021,31 @@ class MAVLink_mavguard_tick_message(MAVLink_message):
 
     id = MAVLINK_MSG_ID_MAVGUARD_TICK
     msgname = "MAVGUARD_TICK"
-    fieldnames = ["tick"]
-    ordered_fieldnames = ["tick"]
-    fieldtypes = ["uint32_t"]
+    fieldnames = ["tick", "late_ms"]
+    ordered_fieldnames = ["tick", "late_ms"]
+    fieldtypes = ["uint32_t", "uint16_t"]
     fielddisplays_by_name: Dict[str, str] = {}
     fieldenums_by_name: Dict[str, str] = {}
-    fieldunits_by_name: Dict[str, str] = {}
-    native_format = bytearray(b"<I")
-    orders = [0]
-    lengths = [1]
-    array_lengths = [0]
+    fieldunits_by_name: Dict[str, str] = {"late_ms": "ms"}
+    native_format = bytearray(b"<IH")
+    orders = [0, 1]
+    lengths = [1, 1]
+    array_lengths = [0, 0]
     crc_extra = 213
-    unpacker = struct.Struct("<I")
+    unpacker = struct.Struct("<IH")
     instance_field = None
     instance_offset = -1
 
-    def __init__(self, tick: int):
+    def __init__(self, tick: int, late_ms: int = 0):
         MAVLink_message.__init__(self, MAVLink_mavguard_tick_message.id, MAVLink_mavguard_tick_message.msgname)
         self._fieldnames = MAVLink_mavguard_tick_message.fieldnames
         self._instance_field = MAVLink_mavguard_tick_message.instance_field
         self._instance_offset = MAVLink_mavguard_tick_message.instance_offset
         self.tick = tick
+        self.late_ms = late_ms
 
     def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
-        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.tick), force_mavlink1=force_mavlink1)
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.tick, self.late_ms), force_mavlink1=force_mavlink1)
 
 
 # Define name on the class for backwards compatibility (it is now msgname).
@@ -1837,25 +1838,27 @@ class MAVLink(object):
         """
         self.send(self.statustext_encode(severity, text, id, chunk_seq), force_mavlink1=force_mavlink1)
 
-    def mavguard_tick_encode(self, tick: int) -> MAVLink_mavguard_tick_message:
+    def mavguard_tick_encode(self, tick: int, late_ms: int = 0) -> MAVLink_mavguard_tick_message:
         """
         Lockstep barrier marker: everything the sender sends for this tick is
         out. Never passes through attack stages.
 
         tick                      : Control tick k of the sender (t = k / rate_hz). (type:uint32_t)
+        late_ms                   : How late the sender's host started this tick (realtime; 0 on time, and always in lockstep; saturates at 65535). A receiver does not take the sender's late states for an attack on its radio: its host is behind. [ms] (type:uint16_t)
 
         """
-        return MAVLink_mavguard_tick_message(tick)
+        return MAVLink_mavguard_tick_message(tick, late_ms)
 
-    def mavguard_tick_send(self, tick: int, force_mavlink1: bool = False) -> None:
+    def mavguard_tick_send(self, tick: int, late_ms: int = 0, force_mavlink1: bool = False) -> None:
         """
         Lockstep barrier marker: everything the sender sends for this tick is
         out. Never passes through attack stages.
 
         tick                      : Control tick k of the sender (t = k / rate_hz). (type:uint32_t)
+        late_ms                   : How late the sender's host started this tick (realtime; 0 on time, and always in lockstep; saturates at 65535). A receiver does not take the sender's late states for an attack on its radio: its host is behind. [ms] (type:uint16_t)
 
         """
-        self.send(self.mavguard_tick_encode(tick), force_mavlink1=force_mavlink1)
+        self.send(self.mavguard_tick_encode(tick, late_ms), force_mavlink1=force_mavlink1)
 
     def mavguard_monitor_encode(self, tick: int, outcome: int, candidate: int, ready: int, count: int, suspects: Sequence[int], statistics: Sequence[float], thresholds: Sequence[float]) -> MAVLink_mavguard_monitor_message:
         """

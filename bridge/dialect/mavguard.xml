@@ -49,6 +49,8 @@
     <message id="43000" name="MAVGUARD_TICK">
       <description>Lockstep barrier marker: everything the sender sends for this tick is out. Never passes through attack stages.</description>
       <field type="uint32_t" name="tick">Control tick k of the sender (t = k / rate_hz).</field>
+      <extensions/>
+      <field type="uint16_t" name="late_ms" units="ms">How late the sender's host started this tick (realtime; 0 on time, and always in lockstep; saturates at 65535). A receiver does not take the sender's late states for an attack on its radio: its host is behind.</field>
     </message>
     <message id="43001" name="MAVGUARD_MONITOR">
       <description>Report of the sender's monitor for one tick: threshold-logic outcome and the residual statistic per suspect (neighbour).</description>

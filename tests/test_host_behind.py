@@ -1,0 +1,121 @@
+"""A realtime host that falls behind declares it in its barrier markers
+(``MAVGUARD_TICK.late_ms``), and its agents' late states do not make their neighbours name
+them for missing data (a machine that cannot keep up is not a jammed radio)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from agents.core import step_monitor
+from agents.formation import offset_state, swarm_offsets
+from agents.supervisor import Supervisor
+from bridge import codec
+from bridge.framing import frame_msgid, payload_u16, payload_u32
+from bridge.link import Link
+from bridge.protocol import REALTIME_MONITOR_LAG, LaggedMonitor, monitor_inputs
+from tools.scenario import load_scenario, overrides
+
+RATE = 50
+BEHIND_FROM = 60
+"""The tick from which UAV-2's host is behind."""
+BEHIND_TICKS = 25
+"""How far behind: its states come 25 ticks (0.5 s) late, beyond the monitor lag."""
+
+
+def test_the_marker_declares_the_lateness_and_is_unchanged_on_time() -> None:
+    tick = 0x01000077  # every byte of the tick field on the wire
+    on_time = Link(3).encode(codec.tick_packed(tick), 0)
+    assert on_time == Link(3).encode(codec.tick_message(tick), 0)
+    assert on_time[1] == 4  # late_ms = 0 is stripped as trailing zeros: the old frame
+    for late in (1, 255, 256, 500, 65535, 10**6):
+        frame = Link(3).encode(codec.tick_packed(tick, late), 0)
+        assert payload_u32(frame) == tick and payload_u16(frame, 4) == min(late, 65535)
+        (rm,) = Link(1).receive(frame, 0)
+        assert rm.msg.late_ms == min(late, 65535)
+
+
+def _delay(stamp: int) -> int:
+    """Ticks UAV-2's host sends its tick ``stamp`` late: from BEHIND_FROM on it falls
+    behind by a tick every tick (it runs at half speed) until BEHIND_TICKS, then keeps
+    pace that far behind."""
+    return min(BEHIND_TICKS, max(0, stamp - BEHIND_FROM))
+
+
+def _fly(declare: bool) -> tuple[Supervisor, list[Any]]:
+    """UAV-1 of the hexagon at rest, monitored with the realtime lag on real frames; UAV-2's
+    host falls behind (:func:`_delay`), its markers saying so (``declare``) or not."""
+    sc = overrides(load_scenario("hexagon"), clock="lockstep")
+    sup = Supervisor(1, sc.swarm, sc.vehicle, sc.monitor, RATE, REALTIME_MONITOR_LAG)
+    asm, lagged = monitor_inputs(1, sc.swarm, sc.vehicle, RATE, REALTIME_MONITOR_LAG)
+    assert isinstance(lagged, LaggedMonitor)
+    offsets = swarm_offsets(sc.swarm)
+    rest = {j: offset_state(offsets[j - 1]) for j in sc.swarm.ids}
+    rx, tx = Link(1), {2: Link(2), 6: Link(6)}
+    sent = {2: 0, 6: 0}  # the next stamp each sender sends
+    decisions = []
+    for tick in range(200):
+        for j in (2, 6):
+            while sent[j] <= tick and sent[j] + (_delay(sent[j]) if j == 2 else 0) <= tick:
+                stamp = sent[j]
+                sent[j] += 1
+                late_ms = 20 * _delay(stamp) if j == 2 and declare else 0
+                for frame in (tx[j].encode(codec.state_packed(rest[j], 2, stamp, RATE), 0),
+                              tx[j].encode(codec.tick_packed(stamp, late_ms), 0)):
+                    if frame_msgid(frame) == codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK:
+                        if frame[1] > 4:  # as AgentLoop.consume_and_step takes a marker
+                            asm.declare_late(j, payload_u16(frame, 4))
+                        continue
+                    asm.add(rx.receive(frame, 0), tick)
+        got = asm.collect(tick, sup.neighbours)
+        mon, _ = lagged.inputs(tick, got, asm, sup.monitored)
+        if mon is not None:
+            out = step_monitor(sup, mon)
+            if out.decision is not None:
+                decisions.append(out.decision)
+        lagged.controlled(tick, rest[1], got, sup.neighbours, sup.is_removed)
+    assert sent[2] < 200 - BEHIND_TICKS + 2  # UAV-2 was that far behind at the end
+    return sup, decisions
+
+
+def test_a_host_behind_the_clock_does_not_get_its_agents_named() -> None:
+    sup, decisions = _fly(declare=True)
+    assert decisions == []
+    assert sup.excused > 100  # every tick of UAV-2's missing data, beyond the lag
+
+
+def test_without_the_declaration_the_late_agent_is_named_as_jammed() -> None:
+    """The control: the same late states, markers without ``late_ms`` (an old sender, or
+    a delay on the radio, which the sender's own host cannot see): named ``comm``."""
+    sup, decisions = _fly(declare=False)
+    assert [(d.suspect, d.cls) for d in decisions][:1] == [(2, "comm")]
+    assert sup.excused == 0
+
+
+def test_a_realtime_agent_declares_how_late_it_sends_its_tick() -> None:
+    """``AgentLoop``'s marker carries the lateness of its host's send (an injected wall
+    clock: 1.234 s after tick 3 was due); a lockstep agent's never does."""
+    from bridge.clock import LockstepClock, RealtimeClock
+    from bridge.runtime import AgentLoop, AgentPlan
+    from tools.scenario import scenario_from_dict
+
+    class Sink:
+        def send(self, data: bytes) -> None:
+            pass
+
+        def recv(self, timeout_s: float, want: int = 1) -> list[bytes]:
+            return []
+
+        def close(self) -> None:
+            pass
+
+    scenario = scenario_from_dict({"name": "duo", "duration_s": 1.0,
+                                   "swarm": {"agents": 2, "graph": "complete",
+                                             "formation": "line"}})
+    plan = AgentPlan.from_scenario(scenario, 1)
+    wall = 1_000_000_000_000
+    clock = RealtimeClock(20_000_000, epoch_ns=wall - 3 * 20_000_000 - 1_234_000_000,
+                          wall=lambda: wall)
+    frame = AgentLoop(plan, transport=Sink(), clock=clock)._marker_frame(3)
+    assert payload_u32(frame) == 3 and payload_u16(frame, 4) == 1234
+    lockstep = AgentLoop(plan, transport=Sink(), clock=LockstepClock(20_000_000))
+    assert lockstep._marker_frame(3)[1] == 1  # tick 3 alone: no lateness on the wire
