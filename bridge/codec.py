@@ -87,6 +87,7 @@ __all__ = [
     "monitor_from_message",
     "monitor_message",
     "monitor_packed",
+    "new_encoder",
     "new_mavlink",
     "report_from_message",
     "report_wire",
@@ -158,10 +159,27 @@ def tick_from_ms(ms: int, rate_hz: float) -> int:
 
 
 def new_mavlink(sysid: int, compid: int = 1) -> Any:
-    """One pymavlink ``MAVLink`` object (our dialect, no file) for one sender."""
+    """One pymavlink ``MAVLink`` object of the whole dialect (no file) for one sender: it
+    parses every message (``parse_buffer``), as tools and ground-station code need; it
+    imports ``bridge.dialect.mavguard``. An agent's :class:`bridge.link.Link` packs with
+    :func:`new_encoder` instead."""
+    _check_ids(sysid, compid)
+    from bridge.dialect import mavguard
+
+    return mavguard.MAVLink(None, sysid, compid)
+
+
+def new_encoder(sysid: int, compid: int = 1) -> Any:
+    """The ``MAVLink`` object a sender packs with: its sequence, ids and signing state
+    (any message's own ``pack`` takes it). From the core dialect, so a host does not
+    import the whole one; it parses only the core messages."""
+    _check_ids(sysid, compid)
+    return MAVLink(None, sysid, compid)
+
+
+def _check_ids(sysid: int, compid: int) -> None:
     if not (1 <= sysid <= 255 and 0 <= compid <= 255):
         raise CodecError(f"sysid must be 1..255 and compid 0..255, got {sysid}, {compid}")
-    return MAVLink(None, sysid, compid)
 
 
 def _f32(value: float, name: str) -> float:

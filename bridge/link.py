@@ -138,7 +138,7 @@ class Link:
     ) -> None:
         self.sysid = sysid
         self.compid = compid
-        self._mav = codec.new_mavlink(sysid, compid)
+        self._mav = codec.new_encoder(sysid, compid)
         self._seq = 0
         self._scanner = codec.FrameScanner()
         self._c = [0] * 8
@@ -382,7 +382,7 @@ def reencode(
         replaced = modify(msg)
         if replaced is not None:
             msg = replaced
-    mav = codec.new_mavlink(frame[5], frame[6])
+    mav = codec.new_encoder(frame[5], frame[6])
     mav.seq = frame[4]
     try:
         unsigned = bytes(msg.pack(mav))
