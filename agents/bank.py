@@ -44,6 +44,11 @@ class Bank:
         """(2N, F, axes) estimates, frame order (rows and filters), stacked so that one matrix
         product ``Phi X`` (2N, 2N) x (2N, F axes) predicts every filter at once."""
         self._idx = np.full(nf, -1, dtype=np.intp)  # -1: needs (re)initialisation
+        self._prev: FloatArray | None = None
+        """The estimates the last step started from (its predictions for that tick, inputs
+        set): :meth:`previous_estimates`."""
+        self._seeded = False
+        """:meth:`start_from` gave estimates: the first initialisation keeps them."""
         self._order = d.order
         self._permuted = not np.array_equal(d.order, np.arange(nf))
         """The filters' (frame) order is not the suspects' order."""
@@ -189,7 +194,7 @@ class Bank:
         estimate, or (first time) formation offsets around the measured mean."""
         d = self.design
         xf = self.x_hat[f]
-        if self.ticks == 0 or not np.isfinite(xf).all():
+        if (self.ticks == 0 and not self._seeded) or not np.isfinite(xf).all():
             meas_nodes = self._filter_measured[f] + (self._filter_suspect[f],)
             dev = np.mean(
                 [self._y[self._node_row[j] : self._node_row[j] + 2] for j in meas_nodes], axis=0
@@ -286,6 +291,7 @@ class Bank:
             # (positional out= and axis: the same calls, less argument parsing)
             x_in, v_in, x_meas, v_meas, e, se, ge, ge_t, phi, w, a, b, a2, b2, order = self._fast
             x = self._x
+            self._prev = x  # intact until the next step (it writes the other buffer)
             xf = x.reshape(-1)  # a view: _x is always contiguous
             xf[x_in] = v[v_in]  # each filter's input: its suspect
             _subtract(v[v_meas], xf[x_meas], e)
@@ -391,6 +397,7 @@ class Bank:
             valid = ~skip & (idx >= self._warm_from)
             stats = self._sequential(stats, fd.whiten_table[use, self._arf], e, valid)
         full = self._full
+        self._prev = self._x
         nxt = (fd.phi @ self._x.reshape(full, -1)).reshape(self._x.shape)
         nxt += d.w[:, None, :]
         nxt += (gain @ e).transpose(1, 0, 2)
@@ -403,9 +410,11 @@ class Bank:
         self._uniform = first if 0 <= first < self._t_len and bool((idx == first).all()) else -1
         return stats
 
-    def continue_from(self, old: Bank) -> None:
+    def continue_from(self, old: Bank, at_end: bool = False) -> None:
         """Take over the running state of ``old``, a bank of the same observer, graph and
-        frame designed for another vehicle model (:mod:`agents.airframe`); call before the
+        frame designed for another vehicle model (:mod:`agents.airframe`) or from another
+        start-up prior (:mod:`agents.rewarm`, ``at_end``: a filter at the end of ``old``'s
+        sequence goes to the end of this one, both being the steady state); call before the
         first step. Every filter keeps its estimate and its position in the gain sequence
         (clamped to this design's length), so the bank is as warm and as ready as ``old``;
         the sequential statistics start afresh (their sums were of the old model's
@@ -416,6 +425,8 @@ class Bank:
             raise ValueError("continue_from: the banks model different problems")
         self._x = old._x.copy()
         self._idx = np.minimum(old._idx, self._t_len)
+        if at_end:
+            self._idx[old._idx >= old._t_len - 1] = self._t_len - 1
         self.ticks = old.ticks
         self.last_ready = old.last_ready
         self._last_values = old._last_values
@@ -462,8 +473,46 @@ class Bank:
                 if j != k:
                     x[f, 2 * p : 2 * p + 2] = est[j]
             self._idx[f] = self._t_len - 1 if k in warm else -1
+            self._seeded = True
         if any(k in warm and k in estimates for k in d.suspects):
             self.ticks = d.warmup_ticks  # ready: the warm filters are past their warm-up
         self._started = bool(self._idx.min() >= 0) if self.nf else True
         self._steady = bool(self._idx.min() >= self._t_len - 1) if self.nf else False
         self._uniform = -1
+
+    def previous_estimates(self) -> FloatArray | None:
+        """(2N, F, axes) a copy of the estimates the last step started from (the predictions
+        for its tick, each filter's input rows set to that tick's data), frame order; call
+        it between steps. None before the first step."""
+        return None if self._prev is None else self._prev.copy()
+
+    def positions(self) -> NDArray[np.intp]:
+        """(F,) frame order: each filter's position in the gain sequence at the last step
+        (the gain it used; at the end of the sequence possibly the tick before), call it
+        between steps."""
+        return np.clip(self._idx - 1, 0, max(self._t_len - 1, 0))
+
+    def replay(self, start: FloatArray, ticks: list[list[FloatArray]],
+               corrections: list[Mapping[int, FloatArray] | None]) -> FloatArray:
+        """(2N, F, axes) the estimates ``start`` (:meth:`previous_estimates` of a tick)
+        predicted through the model without measurement updates, over the ``values`` and
+        ``corrections`` of that tick and the following ones (as :meth:`step_values` took
+        them; the first tick's corrections are in ``start``): each tick, the corrections,
+        each filter's input rows from the data, then ``x <- Phi x + w``."""
+        d = self.design
+        fd = d.filters
+        x = start.copy()
+        y = np.zeros_like(self._y)
+        bd1, node_row = fd.bd1, self._node_row
+        for values, corr in zip(ticks, corrections, strict=True):
+            for j, du in (corr or {}).items():
+                row = node_row.get(j)
+                if row is not None:
+                    x[row : row + 2] += (bd1 * np.asarray(du, dtype=float))[:, None, :]
+            v = np.concatenate(values, dtype=np.float64)
+            y[self._obs_and_nbr_rows] = (
+                v.reshape(-1, d.axes, 2).transpose(0, 2, 1).reshape(-1, d.axes))
+            xt = x.transpose(1, 0, 2)
+            xt[self._ar, fd.input_rows] = y[fd.input_rows]
+            x = (fd.phi @ x.reshape(self._full, -1)).reshape(x.shape) + d.w[:, None, :]
+        return x

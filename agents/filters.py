@@ -38,7 +38,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -281,9 +281,15 @@ def _with_common_mode(
                                extra_states=1, structure=None)
 
 
-def prepare(key: FilterKey, names: Mapping[int, int]) -> FilterProblem:
+def prepare(key: FilterKey, names: Mapping[int, int],
+            prior: Sequence[FloatArray] | None = None) -> FilterProblem:
     """Everything of the frame problem's design but the Riccati sequence; raises
-    :class:`DesignError` naming the observer and suspect by ``names`` (frame id -> id)."""
+    :class:`DesignError` naming the observer and suspect by ``names`` (frame id -> id).
+
+    ``prior`` (per filter, frame order: (nr, nr) over its reduced node rows, physical units)
+    replaces the start-up prior of the nodes the filter does not measure (a design from a
+    given prior, :mod:`agents.rewarm`); the measured nodes start from their measurement as
+    always, independent of the rest."""
     observer, graph, axes, noise, vehicle, monitor, rate_hz, table_bytes = key
     offsets = np.zeros((max(graph.nodes), axes))  # they enter only w, which is the bank's
     model = axis_model(graph, vehicle, rate_hz, offsets)
@@ -322,7 +328,7 @@ def prepare(key: FilterKey, names: Mapping[int, int]) -> FilterProblem:
     p1 = np.zeros((nf, nr, nr))
     reduced_rows = []
     rv = np.tile(rv_node, nr // 2)
-    prior = np.tile(np.array([noise.prior_pos_var, noise.prior_vel_var]) / q_unit, nr // 2)
+    prior_diag = np.tile(np.array([noise.prior_pos_var, noise.prior_vel_var]) / q_unit, nr // 2)
     for f, k in enumerate(suspects):
         krows = node_rows(graph, (k,))
         rrows = np.delete(np.arange(full), krows)  # (np.setdiff1d would import numpy.ma)
@@ -341,7 +347,12 @@ def prepare(key: FilterKey, names: Mapping[int, int]) -> FilterProblem:
         mx[f] = (g * rv) @ cf.T
         # start-up: measured nodes from their first measurement (error -v_m), the others
         # with the large prior; then one prediction with the exact cross term.
-        p0 = np.diag(prior)
+        if prior is None:
+            p0 = np.diag(prior_diag)
+        else:  # the given prior, the measured rows re-initialised from their data
+            p0 = np.array(prior[f], dtype=float) / q_unit
+            p0[pos_in_r, :] = 0.0
+            p0[:, pos_in_r] = 0.0
         p0[np.ix_(pos_in_r, pos_in_r)] = r[f]
         x_cross = -(cf.T @ cf) @ (rv[:, None] * g.T)  # E[e0 nu0^T]
         p1[f] = a[f] @ p0 @ a[f].T + q[f] + a[f] @ x_cross + x_cross.T @ a[f].T
@@ -379,6 +390,51 @@ def solve(pb: FilterProblem) -> FilterDesign:
         covs = sinvs = np.zeros((0, 0, nm, nm))
         converged = True
     return _finish(pb, gains, covs, sinvs, converged)
+
+
+LYAPUNOV_DOUBLINGS = 64
+"""Most doublings of :func:`held_gain_error` (2^64 ticks: far past any filter pole)."""
+
+
+def held_gain_error(pb: FilterProblem, gains: FloatArray) -> FloatArray:
+    """(F, nr, nr) the prediction error covariance, physical units, that the filters of
+    ``pb`` settle to with the gains ``gains`` (F, nr, 2m) held: the fixed point of
+    ``P = (A - K C) P (A - K C)^T + Q + K R K^T - M K^T - K M^T``, summed by doubling
+    (``P <- P + F^n P F^nT``, ``F^2n = F^n F^n``) until ``F^n`` vanishes. With the held gain
+    of a sequence that stopped at ``agents.riccati.COV_TOL``, a warm filter's error is at
+    most this plus the slow tail (the Lyapunov map is monotone)."""
+    acl = pb.a - gains @ pb.c
+    kt = np.swapaxes(gains, 1, 2)
+    w = pb.q + gains @ pb.r @ kt - pb.mx @ kt - gains @ np.swapaxes(pb.mx, 1, 2)
+    p = 0.5 * (w + np.swapaxes(w, 1, 2))
+    power = acl
+    for _ in range(LYAPUNOV_DOUBLINGS):
+        p = p + power @ p @ np.swapaxes(power, 1, 2)
+        power = power @ power
+        if not np.abs(power).max() > 1e-15:  # (NaN stops too)
+            break
+    return 0.5 * (p + np.swapaxes(p, 1, 2)) * pb.noise.quant_var
+
+
+def sequence_error(pb: FilterProblem, ticks: IntArray) -> FloatArray:
+    """(F, nr, nr) the prediction error covariance, physical units, of each filter of
+    ``pb`` at position ``ticks[f]`` of its gain sequence (``P_0 = p1``): the recursion of
+    :func:`agents.riccati.batch` written plainly (its numbers up to rounding), run to the
+    largest position."""
+    a, c, q, r, mx = pb.a, pb.c, pb.q, pb.r, pb.mx
+    ct, mt = np.swapaxes(c, 1, 2), np.swapaxes(mx, 1, 2)
+    p = pb.p1.copy()
+    out = np.empty_like(p)
+    for t in range(int(ticks.max(initial=0)) + 1):
+        for f in np.flatnonzero(ticks == t):
+            out[f] = p[f]
+        pct = p @ ct
+        k = (a @ pct + mx) @ np.linalg.inv(c @ pct + r)
+        kt = np.swapaxes(k, 1, 2)
+        acl = a - k @ c
+        p = acl @ p @ np.swapaxes(acl, 1, 2) + q + k @ (r @ kt - mt) - mx @ kt
+        p = 0.5 * (p + np.swapaxes(p, 1, 2))
+    return out * pb.noise.quant_var
 
 
 def _runs(rows: IntArray) -> list[tuple[int, int, int]]:

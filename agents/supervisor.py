@@ -28,16 +28,17 @@ from agents.events import (
     SupervisorOutput,
     new_residual,
 )
-from agents.filters import MAX_TABLE_BYTES, REDESIGN_TABLE_BYTES
+from agents.filters import MAX_TABLE_BYTES, REDESIGN_TABLE_BYTES, FilterProblem
 from agents.formation import swarm_graph
 from agents.graph import Graph
 from agents.isolation import Isolator, classify, corroborated
 from agents.kinematics import KinematicCheck
 from agents.model import axis_discrete
-from agents.monitor import design_bank
+from agents.monitor import BankDesign, design_bank
 from agents.noise import noise_model
 from agents.onset import OnsetTracker
 from agents.removal import RemovalBook, removal_disconnects
+from agents.rewarm import AnomalyWatch, handover_prior, standard_bank
 from agents.stability import require_stable
 
 FloatArray = NDArray[np.float64]
@@ -159,6 +160,10 @@ class Supervisor:
         self._last_stats: list[float] = []
         """The statistics of the last step, suspect order."""
         self.bank: Bank | None = None
+        self._standard: BankDesign | None = None
+        """The standard design of a bank started from a handed-over prior (agents.rewarm)..."""
+        self._problem: FilterProblem | None = None
+        """... and the problem it was designed from."""
         self.ready = False
         self.airframe: AirframeEstimate | None = None
         """The online estimate of the airframe (agents.airframe); None without a bank."""
@@ -234,9 +239,13 @@ class Supervisor:
                 table_bytes=REDESIGN_TABLE_BYTES if self.removed else MAX_TABLE_BYTES,
             )
             bank = Bank(design)
+            started = self._problem
+            self._standard = self._problem = None
             if previous is not None:
                 estimates, warm = self._handover(previous, graph, tick)
                 bank.start_from(estimates, warm)
+                if not estimates:
+                    bank = self._prior_start(previous, bank, graph, tick, started)
             self.bank = bank
             self._suspects: tuple[int, ...] = design.suspects
             self._thresholds = design.thresholds
@@ -246,6 +255,24 @@ class Supervisor:
             self._suspects, self._thresholds, self._thr_list = (), np.zeros(0), []
         self._cold.clear()
         self._last_stats = [math.nan] * len(self._suspects)
+        self._watch = AnomalyWatch(self.onsets.quiet_ticks)
+
+    def _prior_start(self, old: Bank, bank: Bank, graph: Graph, tick: int,
+                     problem: FilterProblem | None) -> Bank:
+        """The new bank started from ``old``'s estimates at the start of the current anomaly
+        with their error covariance (agents.rewarm), else ``bank`` (the start-up prior)."""
+        start = self._watch.start
+        removed = set(old.design.graph.nodes) - set(graph.nodes)
+        hops = _distances(old.design.graph).get((self.agent_id, min(removed, default=0)))
+        if start is None or len(removed) != 1 or hops is None:
+            return bank
+        out = handover_prior(old, start, bank.design, removed.pop(), tick, hops,
+                             self.model_vehicle, self.monitor_config, self.rate_hz,
+                             REDESIGN_TABLE_BYTES, problem)
+        if out is None:
+            return bank
+        self._standard, self._problem = bank.design, out[1]
+        return out[0]
 
     def _handover(
         self, old: Bank, graph: Graph, tick: int
@@ -449,7 +476,7 @@ class Supervisor:
         carriers: list[int] = []  # the neighbours that delivered them (suspect order)
         self._intake(tick, bank, neighbour_states, fresh, neighbour_reports, held,
                      values, not_fresh, stale, waves, carriers)
-        self._restart_filters(tick, bank, uncorrected, waves, carriers)
+        bank = self._restart_filters(tick, bank, uncorrected, waves, carriers, not_fresh)
         if self.airframe is not None:  # the airframe estimate may redesign the bank
             bank = self._track_airframe(tick, own_state, neighbour_states, fresh,
                                         corrections, held, bank)
@@ -579,10 +606,16 @@ class Supervisor:
         uncorrected: Sequence[int],
         waves: set[int],
         carriers: list[int],
-    ) -> None:
+        not_fresh: list[int],
+    ) -> Bank:
         """Phase 3 of :meth:`step`: the filter restarts of this tick (after this agent's
-        own held data last tick, a late correction, a disturbance flag) and the relay of
-        a new wave."""
+        own held data last tick, a late correction, a disturbance flag; a bank started from
+        a handed-over prior first goes back to its standard design, as before missing data)
+        and the relay of a new wave; returns the bank to step."""
+        if self._standard is not None and (self._reinit_next or uncorrected or carriers
+                                           or not_fresh):
+            bank = self.bank = standard_bank(bank, self._standard)
+            self._standard = self._problem = None
         if self._reinit_next:
             bank.reinitialise()
             self._reinit_next = False
@@ -609,6 +642,7 @@ class Supervisor:
                 if tick - self._last_relay.get(src, -(10**9)) > self._relay_guard:
                     self._last_relay[src] = tick
                     self._relay = (src, tick + FLAG_HOLD_TICKS - 1)
+        return bank
 
     def _step_bank(
         self,
@@ -628,6 +662,8 @@ class Supervisor:
         self._last_stats = st
         if not bank.all_warm or unsure:
             self._note_unsure(tick, st, bank)
+        self._watch.observe(tick, bank, values, corrections, st, self._thr_list,
+                            bool(unsure or not_fresh))
         return stats
 
     def _threshold_logic(

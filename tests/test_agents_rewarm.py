@@ -1,6 +1,8 @@
 """No blind window after a removal (issue 17 B): the new bank starts from the exact estimate
-of the filter decoupled from the removed node, and anomalies of the old graph do not leak
-into the new graph's onset rules. In-process lockstep runs (real frames, memory transport)."""
+of the filter decoupled from the removed node (its neighbours) or from the estimates at the
+anomaly's start with their error covariance (the others, agents.rewarm), and anomalies of
+the old graph do not leak into the new graph's onset rules. In-process lockstep runs (real
+frames, memory transport)."""
 
 from __future__ import annotations
 
@@ -199,15 +201,83 @@ def test_two_simultaneous_attackers_with_common_neighbours(first: str) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="two attackers starting on the same tick with no "
-                   "common neighbour (10/circulant:1,2, UAV-2 and UAV-7): the second's "
-                   "neighbours see every residual above until the first removal, then start "
-                   "up from the prior (their filters all modelled the removed node), which "
-                   "absorbs the still running node attack into unmeasured states")
-def test_two_simultaneous_attackers_without_common_neighbours() -> None:
-    table, b, c = two_attackers(10, "bias", 0.0)
+@pytest.mark.parametrize("first", ["bias", "node"])
+def test_two_simultaneous_attackers_without_common_neighbours(first: str) -> None:
+    """Both from 3 s on 10/circulant:1,2 (UAV-2 and UAV-7 share no neighbour): the second's
+    neighbours see every residual above until the first removal, then start from their
+    filters' estimates at the anomaly's start with the covariance of their error
+    (agents.rewarm: large only near the removed node), so the running attack shows at once
+    (before: they started up from the prior, which absorbed a running node attack into the
+    unmeasured states, and it was never named)."""
+    table, b, c = two_attackers(10, first, 0.0)
     report = run(table)
-    assert sorted(r["node"] for r in report["removed"]) == [b, c]
+    removed = {r["node"]: r["t_s"] for r in report["removed"]}
+    assert sorted(removed) == [b, c]
+    assert all(d["suspect"] in (b, c) for d in report["decisions"])
+    later = max(removed, key=removed.__getitem__)
+    by = named(report, later)
+    assert len(by) == 4, by  # every neighbour
+    # named on the first decision tick after the new banks' warm-up (measured 0.06 s)
+    assert max(by.values()) - min(removed.values()) <= 0.1 + 1e-9, (by, removed)
+
+
+def test_the_handed_over_prior_covers_the_estimate_error() -> None:
+    """The start of a non-neighbour of the removed node (agents.rewarm.handover_prior):
+    every estimate it hands over lies within 3 std of the prior it designs its filters
+    from, and that prior is small away from the removed node (the unmeasured neighbour of
+    the second attacker: below 0.2 m, against the start-up prior's 10 m)."""
+    from agents import filters as filt
+    from agents import rewarm, supervisor
+    from agents.supervisor import Supervisor
+    from tools.launcher import run_inprocess
+    from tools.scenario import scenario_from_dict
+
+    table, _, _ = two_attackers(10, "bias", 0.0)
+    table["duration_s"] = 3.1
+    sc = scenario_from_dict(table)
+    states: dict[tuple[int, int], np.ndarray] = {}
+    got: list[tuple[Any, int, Any, list[np.ndarray]]] = []
+    step, handover, prepare = Supervisor.step, rewarm.handover_prior, filt.prepare
+    priors: list[list[np.ndarray]] = []
+
+    def record(self: Supervisor, t: int, own: np.ndarray, *args: Any, **kwargs: Any) -> Any:
+        states[(self.agent_id, t)] = np.array(own, dtype=float)
+        return step(self, t, own, *args, **kwargs)
+
+    def keep(key: Any, names: Any, prior: Any = None) -> Any:
+        if prior is not None:
+            priors.append(prior)
+        return prepare(key, names, prior)
+
+    def start(old: Any, begin: Any, design: Any, removed: int, tick: int, *args: Any) -> Any:
+        out = handover(old, begin, design, removed, tick, *args)
+        if out is not None:
+            got.append((design, tick, out[0].x_hat.copy(), priors[-1]))
+        return out
+
+    try:
+        Supervisor.step = record  # type: ignore[method-assign]
+        supervisor.handover_prior = start  # type: ignore[assignment]
+        filt.prepare = keep  # type: ignore[assignment]
+        run_inprocess(sc)
+    finally:
+        Supervisor.step = step  # type: ignore[method-assign]
+        supervisor.handover_prior = handover  # type: ignore[assignment]
+        filt.prepare = prepare  # type: ignore[assignment]
+    assert {d.observer for d, *_ in got} == {5, 6, 7, 8, 9}  # UAV-2's non-neighbours
+    for design, tick, x, prior in got:
+        for pos, k in enumerate(design.suspects):
+            f = int(design.order[pos])
+            kept = [j for j in design.frame_nodes if j != k]
+            sd = np.sqrt(np.diag(prior[f]))
+            for i, j in enumerate(kept):
+                if j in design.measured[pos]:
+                    continue  # from its data at the first step
+                p = design.frame_index[j]
+                err = np.abs(x[f, 2 * p : 2 * p + 2] - states[(j, tick)].reshape(-1, 2).T)
+                assert (err.max(axis=1) <= 3.0 * sd[2 * i : 2 * i + 2]).all(), (j, err, sd)
+                if design.observer == 6 and j == 9:
+                    assert sd[2 * i] < 0.2
 
 
 def test_a_bias_from_the_first_broadcast_is_kinematically_invisible() -> None:
@@ -272,16 +342,28 @@ def test_an_attack_that_starts_while_the_monitors_warm_up(kind: str, start_s: fl
     assert {d["class"] for d in report["decisions"]} == {"comm" if kind == "bias" else "node"}
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="a bias from the first broadcast has no onset for the "
-                   "class test and is observationally a node attack (the test above); and "
-                   "the filters, initialised from data that already hold it, absorb it into "
-                   "the estimates of the nodes they do not measure: named at 1.38 s "
-                   "(hexagon, default noise), exactly as a node attack of 1 m/s^2 from t = 0")
-def test_an_attack_from_t0_is_isolated_within_1_s_and_classed_comm() -> None:
-    report = run(hexagon({"kind": "bias", "target": 4, "start_s": 0.0, "axis": "x",
-                          "magnitude": 0.5}))
+T0_BIAS = {"kind": "bias", "target": 4, "start_s": 0.0, "axis": "x", "magnitude": 0.5}
+
+
+def test_an_attack_from_t0_is_isolated_within_1_s() -> None:
+    """Bias 0.5 m on UAV-4 from the first broadcast (hexagon, default noise): the filters,
+    initialised from data that already hold it, absorb it into the estimates of the nodes
+    they do not measure (it acts as a constant acceleration ``-k_pos b`` on UAV-4, which a
+    shifted estimate of UAV-4's other neighbour explains until its own dynamics contradict
+    it); the filters modelling UAV-4 then grow steadily and cross on the sequential test at
+    0.96 s, both neighbours name it at 0.98 s (monitor ready at 0.48 s)."""
+    report = run(hexagon(dict(T0_BIAS)))
     assert report["monitor_ready_s"] <= 0.5
     by = named(report, 4)
-    assert by and min(by.values()) <= 1.0
-    assert {d["class"] for d in report["decisions"] if d["suspect"] == 4} == {"comm"}
+    assert set(by) == {3, 5} and max(by.values()) <= 1.0, by
+    assert all(d["suspect"] == 4 for d in report["decisions"])
+
+
+@pytest.mark.xfail(strict=True, reason="a bias from the first broadcast has no onset for the "
+                   "class test and is observationally a node attack of constant "
+                   "acceleration -k_pos b (test_a_bias_from_the_first_broadcast_is_"
+                   "kinematically_invisible): no monitor can class it, so it is classed node")
+def test_an_attack_from_t0_is_classed_comm() -> None:
+    report = run(hexagon(dict(T0_BIAS)))
+    decisions = [d for d in report["decisions"] if d["suspect"] == 4]
+    assert decisions and {d["class"] for d in decisions} == {"comm"}

@@ -1,0 +1,176 @@
+"""The start-up of a new graph's bank from a prior derived from the model (docs/detection.md,
+"Graph changes" and "Several attackers").
+
+After the removal of r, an observer that cannot take over an exact estimate (it is not a
+neighbour of r, so every filter of its old bank modelled r's dynamics) used to start its new
+bank up from the start-up prior, as at t = 0. That prior is large on every node the observer
+does not measure, so a filter absorbs into those estimates an attack that is still running
+on a node it measures (a second attacker), which then stays hidden for a second or more.
+
+Here such an observer starts from the estimates its old filters had just before the current
+anomaly began (:class:`AnomalyWatch`: the predictions of the first tick with a statistic
+above its threshold after a quiet tick, so before any anomalous innovation entered them),
+predicted to the removal tick through the old model without measurement updates
+(:meth:`agents.bank.Bank.replay`). The new filter decoupled from k takes the estimate of the
+old filter decoupled from k, with the covariance of that estimate's error:
+
+* the old filter's steady error with its held gain (:func:`agents.filters.held_gain_error`),
+* predicted through the old model ``W`` ticks: ``P <- A P A^T + Q + E_r S_r E_r^T``, where
+  ``E_r S_r E_r^T`` lets r's state take a step as large as the start-up prior on every tick
+  (r may have done anything: an attacker's input is unknown), ``W`` = the ticks from the
+  anomaly's start to the removal plus r's hop distance (the first effects of r's attack
+  reach the observer's data that many ticks after they started);
+
+the rows of the nodes it measures start from their data, as always. The result is large
+only within ``W`` hops of r (the model couples neighbours only, one hop per tick, attenuated
+by the control gain at every hop) and as small as a warm filter's elsewhere, so a running
+attack on a node the observer measures shows at once. The filters run their own gain
+sequence from that prior (:func:`agents.filters.prepare` with ``prior``); before any restart
+(held data, a disturbance flag, missing data) the bank goes back to the standard design,
+whose start-up prior the restarts assume (:func:`standard_bank`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents import filters as filt
+from agents.bank import Bank
+from agents.config import MonitorConfig, VehicleConfig
+from agents.monitor import BankDesign
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass
+class AnomalyStart:
+    """The old bank's estimates at the start of the current anomaly.
+
+    Attributes
+    ----------
+    tick : int  the first tick with a statistic above its threshold (after a quiet one).
+    estimates : (2N, F, axes) the predictions for that tick (frame order).
+    positions : (F,) frame order: each filter's position in its gain sequence then.
+    values : list  the bank's ``values`` of that tick and every later one, in order.
+    corrections : list  the held-data corrections of the same ticks (the first one is in
+        ``estimates`` already).
+    """
+
+    tick: int
+    estimates: FloatArray
+    positions: NDArray[np.intp]
+    values: list[list[FloatArray]]
+    corrections: list[Mapping[int, FloatArray] | None]
+
+
+class AnomalyWatch:
+    """Keeps :attr:`start` for the bank it observes: set on the first tick of an anomaly
+    (a statistic above its threshold after a warm, tested, quiet tick), dropped on a tick
+    with untested or cold filters and ``limit`` ticks after it was set."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self.start: AnomalyStart | None = None
+        self._quiet = False
+
+    def observe(self, tick: int, bank: Bank, values: list[FloatArray],
+                corrections: Mapping[int, FloatArray] | None, stats: list[float],
+                thresholds: list[float], unsure: bool) -> None:
+        """After the bank's step of ``tick`` (``values``, ``corrections`` as it took them)."""
+        if unsure or not bank.all_warm:
+            self.start, self._quiet = None, False
+            return
+        quiet = all(x < t for x, t in zip(stats, thresholds, strict=True))
+        start = self.start
+        if start is not None:
+            if tick - start.tick >= self.limit:
+                self.start = None
+            else:
+                start.values.append(values)
+                start.corrections.append(corrections)
+        elif self._quiet and not quiet:
+            est = bank.previous_estimates()
+            if est is not None:
+                self.start = AnomalyStart(tick, est, bank.positions(), [values], [None])
+        self._quiet = quiet
+
+
+def _key(design: BankDesign, vehicle: VehicleConfig, monitor: MonitorConfig,
+         rate_hz: float, table_bytes: int) -> tuple[filt.FilterKey, dict[int, int]]:
+    """The frame problem of ``design`` and its names (frame id -> id)."""
+    fd = design.filters
+    key = (fd.observer, fd.graph, fd.axes, fd.noise, vehicle, monitor, rate_hz, table_bytes)
+    return key, {p: j for p, j in zip(fd.graph.nodes, design.frame_nodes, strict=True)}
+
+
+def handover_prior(
+    old: Bank, start: AnomalyStart, design: BankDesign, removed: int, tick: int, hops: int,
+    vehicle: VehicleConfig, monitor: MonitorConfig, rate_hz: float, table_bytes: int,
+    problem: filt.FilterProblem | None = None,
+) -> tuple[Bank, filt.FilterProblem] | None:
+    """The bank of ``design`` (the new graph's standard design) started from ``start`` of
+    ``old`` after the removal of ``removed`` at ``tick`` (module docstring), ``hops`` from
+    it, and its filter problem; ``problem``: ``old``'s, if not its design's standard one
+    (``old`` started here). None when ``start`` does not reach the removal, a suspect was
+    not ``old``'s, or the old filters' positions lie past the new sequence's length (the
+    bound of its cost)."""
+    od = old.design
+    if len(start.values) != tick - start.tick or any(k not in od.suspects
+                                                     for k in design.suspects):
+        return None
+    nkey, nnames = _key(design, vehicle, monitor, rate_hz, table_bytes)
+    npb = filt.prepare(nkey, nnames)
+    if start.positions.max(initial=0) > npb.max_ticks:
+        return None  # recomputing the old error would cost more than the new sequence
+    okey, onames = _key(od, vehicle, monitor, rate_hz, table_bytes)
+    opb = filt.prepare(okey, onames) if problem is None else problem
+    nfo = len(od.suspects)
+    p = filt.sequence_error(opb, start.positions)
+    noise = od.filters.noise
+    q = opb.q * noise.quant_var
+    rrows = od.rows((removed,))
+    for f in range(nfo):
+        if rrows[0] not in opb.reduced_rows[f]:
+            continue  # the filter decoupled from r (its input): not handed over
+        at = np.searchsorted(opb.reduced_rows[f], rrows)
+        pf = p[f]
+        for _ in range(tick - start.tick + hops):
+            # r's state as unknown as at start-up on every tick, then one prediction
+            pf[at, :] = 0.0
+            pf[:, at] = 0.0
+            pf[at, at] = (noise.prior_pos_var, noise.prior_vel_var)
+            pf = opb.a[f] @ pf @ opb.a[f].T + q[f]
+        p[f] = pf
+    x = old.replay(start.estimates, start.values, start.corrections)
+    priors: list[FloatArray] = [np.zeros(0)] * len(design.suspects)
+    estimates: dict[int, dict[int, FloatArray]] = {}
+    for pos, k in enumerate(design.suspects):
+        fo = int(od.order[od.suspects.index(k)])
+        kept = [j for j in design.frame_nodes if j != k]
+        old_rows = od.rows(kept)
+        at = np.searchsorted(opb.reduced_rows[fo], old_rows)
+        priors[int(design.order[pos])] = p[fo][np.ix_(at, at)]
+        estimates[k] = {j: x[old_rows[2 * i : 2 * i + 2], fo] for i, j in enumerate(kept)}
+    # the new filters' own steady error as a floor: the sequence then approaches its steady
+    # state from above, as from the start-up prior, and its held gain stays conservative
+    nrows = 2 * (len(design.frame_nodes) - 1)
+    floor = filt.held_gain_error(npb, np.array(
+        [design.filters.gain_ss[f][npb.reduced_rows[f]] for f in range(len(priors))]))
+    priors = [pr + floor[f, :nrows, :nrows] for f, pr in enumerate(priors)]
+    pb = filt.prepare(nkey, nnames, prior=priors)
+    bank = Bank(dataclasses.replace(design, filters=filt.solve(pb)))
+    bank.start_from(estimates, set())
+    return bank, pb
+
+
+def standard_bank(bank: Bank, design: BankDesign) -> Bank:
+    """``bank`` (started by :func:`handover_prior`) continued on the standard ``design``:
+    before a restart, whose start-up prior is the standard one."""
+    out = Bank(design)
+    out.continue_from(bank, at_end=True)
+    return out
