@@ -42,6 +42,7 @@ from numpy.typing import NDArray
 from agents import filters as filt
 from agents.bank import Bank
 from agents.config import MonitorConfig, VehicleConfig
+from agents.graph import Graph
 from agents.monitor import BankDesign
 
 FloatArray = NDArray[np.float64]
@@ -174,3 +175,33 @@ def standard_bank(bank: Bank, design: BankDesign) -> Bank:
     out = Bank(design)
     out.continue_from(bank, at_end=True)
     return out
+
+
+def _hops(graph: Graph, src: int, dst: int) -> int | None:
+    """Hop count from ``src`` to ``dst`` in ``graph`` (None: not connected)."""
+    seen, frontier, hops = {src}, [src], 0
+    while frontier:
+        if dst in frontier:
+            return hops
+        frontier = [v for u in frontier for v in graph.neighbours(u) if v not in seen]
+        seen.update(frontier)
+        hops += 1
+    return None
+
+
+def prior_start(
+    observer: int, old: Bank, design: BankDesign, tick: int, start: AnomalyStart,
+    problem: filt.FilterProblem | None, vehicle: VehicleConfig, monitor: MonitorConfig,
+    rate_hz: float,
+) -> tuple[Bank, filt.FilterProblem] | None:
+    """:func:`handover_prior` at ``observer`` after a graph change that removed one node
+    (a redesign: :data:`agents.filters.REDESIGN_TABLE_BYTES`); None otherwise."""
+    removed = set(old.design.graph.nodes) - set(design.graph.nodes)
+    if len(removed) != 1:
+        return None
+    r = removed.pop()
+    hops = _hops(old.design.graph, observer, r)
+    if hops is None:
+        return None
+    return handover_prior(old, start, design, r, tick, hops, vehicle, monitor, rate_hz,
+                          filt.REDESIGN_TABLE_BYTES, problem)

@@ -38,7 +38,7 @@ from agents.monitor import BankDesign, design_bank
 from agents.noise import noise_model
 from agents.onset import OnsetTracker
 from agents.removal import RemovalBook, removal_disconnects
-from agents.rewarm import AnomalyWatch, handover_prior, standard_bank
+from agents.rewarm import AnomalyWatch, prior_start, standard_bank
 from agents.stability import require_stable
 
 FloatArray = NDArray[np.float64]
@@ -164,6 +164,8 @@ class Supervisor:
         """The standard design of a bank started from a handed-over prior (agents.rewarm)..."""
         self._problem: FilterProblem | None = None
         """... and the problem it was designed from."""
+        self._watch = AnomalyWatch(1)
+        """The start of the current anomaly (agents.rewarm), one per bank."""
         self.ready = False
         self.airframe: AirframeEstimate | None = None
         """The online estimate of the airframe (agents.airframe); None without a bank."""
@@ -244,8 +246,12 @@ class Supervisor:
             if previous is not None:
                 estimates, warm = self._handover(previous, graph, tick)
                 bank.start_from(estimates, warm)
-                if not estimates:
-                    bank = self._prior_start(previous, bank, graph, tick, started)
+                start = None if estimates else self._watch.start
+                out = None if start is None else prior_start(
+                    self.agent_id, previous, bank.design, tick, start, started,
+                    self.model_vehicle, self.monitor_config, self.rate_hz)
+                if out is not None:  # agents.rewarm: from the estimates at the anomaly's start
+                    bank, self._standard, self._problem = out[0], bank.design, out[1]
             self.bank = bank
             self._suspects: tuple[int, ...] = design.suspects
             self._thresholds = design.thresholds
@@ -256,23 +262,6 @@ class Supervisor:
         self._cold.clear()
         self._last_stats = [math.nan] * len(self._suspects)
         self._watch = AnomalyWatch(self.onsets.quiet_ticks)
-
-    def _prior_start(self, old: Bank, bank: Bank, graph: Graph, tick: int,
-                     problem: FilterProblem | None) -> Bank:
-        """The new bank started from ``old``'s estimates at the start of the current anomaly
-        with their error covariance (agents.rewarm), else ``bank`` (the start-up prior)."""
-        start = self._watch.start
-        removed = set(old.design.graph.nodes) - set(graph.nodes)
-        hops = _distances(old.design.graph).get((self.agent_id, min(removed, default=0)))
-        if start is None or len(removed) != 1 or hops is None:
-            return bank
-        out = handover_prior(old, start, bank.design, removed.pop(), tick, hops,
-                             self.model_vehicle, self.monitor_config, self.rate_hz,
-                             REDESIGN_TABLE_BYTES, problem)
-        if out is None:
-            return bank
-        self._standard, self._problem = bank.design, out[1]
-        return out[0]
 
     def _handover(
         self, old: Bank, graph: Graph, tick: int

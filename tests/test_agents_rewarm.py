@@ -227,7 +227,7 @@ def test_the_handed_over_prior_covers_the_estimate_error() -> None:
     from, and that prior is small away from the removed node (the unmeasured neighbour of
     the second attacker: below 0.2 m, against the start-up prior's 10 m)."""
     from agents import filters as filt
-    from agents import rewarm, supervisor
+    from agents import rewarm
     from agents.supervisor import Supervisor
     from tools.launcher import run_inprocess
     from tools.scenario import scenario_from_dict
@@ -257,12 +257,12 @@ def test_the_handed_over_prior_covers_the_estimate_error() -> None:
 
     try:
         Supervisor.step = record  # type: ignore[method-assign]
-        supervisor.handover_prior = start  # type: ignore[assignment]
+        rewarm.handover_prior = start  # type: ignore[assignment]
         filt.prepare = keep  # type: ignore[assignment]
         run_inprocess(sc)
     finally:
         Supervisor.step = step  # type: ignore[method-assign]
-        supervisor.handover_prior = handover  # type: ignore[assignment]
+        rewarm.handover_prior = handover  # type: ignore[assignment]
         filt.prepare = prepare  # type: ignore[assignment]
     assert {d.observer for d, *_ in got} == {5, 6, 7, 8, 9}  # UAV-2's non-neighbours
     for design, tick, x, prior in got:
