@@ -10,24 +10,27 @@ on a node it measures (a second attacker), which then stays hidden for a second 
 Here such an observer starts from the estimates its old filters had just before the current
 anomaly began (:class:`AnomalyWatch`: the predictions of the first tick with a statistic
 above its threshold after a quiet tick, so before any anomalous innovation entered them),
-predicted to the removal tick through the old model without measurement updates
-(:meth:`agents.bank.Bank.replay`). The new filter decoupled from k takes the estimate of the
-old filter decoupled from k, with the covariance of that estimate's error:
+predicted to the removal tick through the old model without measurement updates, with the
+known inputs and held-data corrections of those ticks (:meth:`agents.bank.Bank.replay`). The
+new filter decoupled from k takes the estimate of the old filter decoupled from k, with the
+covariance of that estimate's error:
 
-* the old filter's steady error with its held gain (:func:`agents.filters.held_gain_error`),
-* predicted through the old model ``W`` ticks: ``P <- A P A^T + Q + E_r S_r E_r^T``, where
-  ``E_r S_r E_r^T`` lets r's state take a step as large as the start-up prior on every tick
-  (r may have done anything: an attacker's input is unknown), ``W`` = the ticks from the
-  anomaly's start to the removal plus r's hop distance (the first effects of r's attack
-  reach the observer's data that many ticks after they started);
+* the old filter's error covariance at its position in its gain sequence
+  (:func:`agents.filters.sequence_error`),
+* predicted through the old model ``W`` ticks, ``P <- A P A^T + Q``, with r's block reset to
+  the start-up prior on every tick (r may have sent anything: its state as unknown as a
+  node never measured), ``W`` = the ticks from the anomaly's start to the removal plus r's
+  hop distance (r's attack reaches the observer's data that many ticks after it started),
+* plus the new filters' own steady error (:func:`agents.filters.held_gain_error`), so the
+  sequence approaches its steady state from above and its held gain stays conservative;
 
 the rows of the nodes it measures start from their data, as always. The result is large
-only within ``W`` hops of r (the model couples neighbours only, one hop per tick, attenuated
-by the control gain at every hop) and as small as a warm filter's elsewhere, so a running
-attack on a node the observer measures shows at once. The filters run their own gain
-sequence from that prior (:func:`agents.filters.prepare` with ``prior``); before any restart
-(held data, a disturbance flag, missing data) the bank goes back to the standard design,
-whose start-up prior the restarts assume (:func:`standard_bank`).
+only near r (the model couples neighbours only, one hop per tick, attenuated by the control
+gain at every hop) and as small as a warm filter's elsewhere, so a running attack on a node
+the observer measures shows at once. The filters run their own gain sequence from that
+prior (:func:`agents.filters.prepare` with ``prior``); before any restart (held data, a
+disturbance flag, missing data) the bank goes back to the standard design, whose start-up
+prior the restarts assume (:func:`standard_bank`).
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
+from operator import ge
 
 import numpy as np
 from numpy.typing import NDArray
@@ -86,7 +90,7 @@ class AnomalyWatch:
         if unsure or not bank.all_warm:
             self.start, self._quiet = None, False
             return
-        quiet = all(x < t for x, t in zip(stats, thresholds, strict=True))
+        quiet = not any(map(ge, stats, thresholds))  # (NaN: untested, unsure above)
         start = self.start
         if start is not None:
             if tick - start.tick >= self.limit:
