@@ -51,6 +51,14 @@ from agents.monitor import BankDesign
 
 FloatArray = NDArray[np.float64]
 
+HANDOVER_MAX_STATES = filt.BATCH_MAX_STATES
+"""Largest reduced filter (node states) that starts from a handed-over prior. Its old
+filters' recursion (:func:`agents.filters.sequence_error`) runs plainly, without the
+structured products of the designs; past this size it costs several redesigns per
+observer (N = 100: ~6 s of CPU per observer against the redesign's 2.4 s, for every
+observer not adjacent to the removed node), so larger swarms start up from the prior as
+before."""
+
 
 @dataclass
 class AnomalyStart:
@@ -122,11 +130,12 @@ def handover_prior(
     ``old`` after the removal of ``removed`` at ``tick`` (module docstring), ``hops`` from
     it, and its filter problem; ``problem``: ``old``'s, if not its design's standard one
     (``old`` started here). None when ``start`` does not reach the removal, a suspect was
-    not ``old``'s, or the old filters' positions lie past the new sequence's length (the
-    bound of its cost)."""
+    not ``old``'s, the filters are larger than :data:`HANDOVER_MAX_STATES`, or the old
+    filters' positions lie past the new sequence's length (the bounds of its cost)."""
     od = old.design
-    if len(start.values) != tick - start.tick or any(k not in od.suspects
-                                                     for k in design.suspects):
+    if (len(start.values) != tick - start.tick or any(k not in od.suspects
+                                                      for k in design.suspects)
+            or 2 * (len(od.frame_nodes) - 1) > HANDOVER_MAX_STATES):
         return None
     nkey, nnames = _key(design, vehicle, monitor, rate_hz, table_bytes)
     npb = filt.prepare(nkey, nnames)
