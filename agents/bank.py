@@ -174,6 +174,11 @@ class Bank:
         return self._undecided is None and self.all_warm
 
     @property
+    def seeded(self) -> bool:
+        """:meth:`start_from` gave the filters estimates."""
+        return self._seeded
+
+    @property
     def ready(self) -> bool:
         """The last processed tick was past the warm-up."""
         return self.last_ready

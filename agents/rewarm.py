@@ -218,3 +218,38 @@ def prior_start(
         return None
     return handover_prior(old, start, design, r, tick, hops, vehicle, monitor, rate_hz,
                           filt.REDESIGN_TABLE_BYTES, problem)
+
+
+class Rewarm:
+    """A Supervisor's part of this module: the watch of its running bank, and for a bank
+    started from a handed-over prior its standard design and its filter problem."""
+
+    def __init__(self) -> None:
+        self.watch = AnomalyWatch(1)
+        self.standard: BankDesign | None = None
+        self.problem: filt.FilterProblem | None = None
+
+    def new_bank(self, observer: int, old: Bank | None, bank: Bank, tick: int, limit: int,
+                 vehicle: VehicleConfig, monitor: MonitorConfig, rate_hz: float) -> Bank:
+        """The bank to run for the graph ``bank`` models from ``tick`` on, replacing ``old``:
+        ``bank`` itself if it was handed estimates or there is no start, else the bank of
+        :func:`prior_start`; the watch restarts (``limit``: its ticks)."""
+        start, problem = self.watch.start, self.problem
+        self.watch, self.standard, self.problem = AnomalyWatch(limit), None, None
+        if old is None or bank.seeded or start is None:
+            return bank
+        out = prior_start(observer, old, bank.design, tick, start, problem, vehicle, monitor,
+                          rate_hz)
+        if out is None:
+            return bank
+        self.standard, self.problem = bank.design, out[1]
+        return out[0]
+
+    def before_restart(self, bank: Bank, restart: bool) -> Bank:
+        """``bank``, or with ``restart`` (a filter restarts or misses data this tick) and a
+        bank started from a handed-over prior, that bank on its standard design."""
+        if not restart or self.standard is None:
+            return bank
+        out = standard_bank(bank, self.standard)
+        self.standard = self.problem = None
+        return out

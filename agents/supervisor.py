@@ -28,17 +28,18 @@ from agents.events import (
     SupervisorOutput,
     new_residual,
 )
-from agents.filters import MAX_TABLE_BYTES, REDESIGN_TABLE_BYTES, FilterProblem
+from agents.filters import MAX_TABLE_BYTES, REDESIGN_TABLE_BYTES
 from agents.formation import swarm_graph
 from agents.graph import Graph
+from agents.held import SaturationCheck
 from agents.isolation import Isolator, classify, corroborated
 from agents.kinematics import KinematicCheck
 from agents.model import axis_discrete
-from agents.monitor import BankDesign, design_bank
+from agents.monitor import design_bank
 from agents.noise import noise_model
 from agents.onset import OnsetTracker
 from agents.removal import RemovalBook, removal_disconnects
-from agents.rewarm import AnomalyWatch, prior_start, standard_bank
+from agents.rewarm import Rewarm
 from agents.stability import require_stable
 
 FloatArray = NDArray[np.float64]
@@ -143,8 +144,13 @@ class Supervisor:
             ad1, bd1, noise_model(swarm, vehicle), swarm.axes, monitor.false_alarm_probability
         )
         self._kin_alarm: dict[int, int] = {}
+        self.saturation = SaturationCheck(agent_id, swarm, vehicle, rate_hz,
+                                          monitor.false_alarm_probability)
+        """What this monitor admits of the others' saturation ``du`` (agents.held)."""
         self._missing_run: dict[int, int] = {}
         self._missing_ticks = max(1, round(monitor.missing_timeout_s * rate_hz))
+        self.excused = 0
+        """Missing-data ticks of neighbours not counted: they declared their host behind."""
         self._reinit_next = False
         self._source_until = -(10**9)
         self._pending = 0
@@ -160,12 +166,7 @@ class Supervisor:
         self._last_stats: list[float] = []
         """The statistics of the last step, suspect order."""
         self.bank: Bank | None = None
-        self._standard: BankDesign | None = None
-        """The standard design of a bank started from a handed-over prior (agents.rewarm)..."""
-        self._problem: FilterProblem | None = None
-        """... and the problem it was designed from."""
-        self._watch = AnomalyWatch(1)
-        """The start of the current anomaly (agents.rewarm), one per bank."""
+        self._rewarm = Rewarm()  # the start after a graph change (agents.rewarm)
         self.ready = False
         self.airframe: AirframeEstimate | None = None
         """The online estimate of the airframe (agents.airframe); None without a bank."""
@@ -241,18 +242,12 @@ class Supervisor:
                 table_bytes=REDESIGN_TABLE_BYTES if self.removed else MAX_TABLE_BYTES,
             )
             bank = Bank(design)
-            started = self._problem
-            self._standard = self._problem = None
             if previous is not None:
                 estimates, warm = self._handover(previous, graph, tick)
                 bank.start_from(estimates, warm)
-                start = None if estimates else self._watch.start
-                out = None if start is None else prior_start(
-                    self.agent_id, previous, bank.design, tick, start, started,
-                    self.model_vehicle, self.monitor_config, self.rate_hz)
-                if out is not None:  # agents.rewarm: from the estimates at the anomaly's start
-                    bank, self._standard, self._problem = out[0], bank.design, out[1]
-            self.bank = bank
+            self.bank = bank = self._rewarm.new_bank(
+                self.agent_id, previous, bank, tick, self.onsets.quiet_ticks,
+                self.model_vehicle, self.monitor_config, self.rate_hz)
             self._suspects: tuple[int, ...] = design.suspects
             self._thresholds = design.thresholds
             self._thr_list: list[float] = design.thresholds.tolist()
@@ -261,7 +256,6 @@ class Supervisor:
             self._suspects, self._thresholds, self._thr_list = (), np.zeros(0), []
         self._cold.clear()
         self._last_stats = [math.nan] * len(self._suspects)
-        self._watch = AnomalyWatch(self.onsets.quiet_ticks)
 
     def _handover(
         self, old: Bank, graph: Graph, tick: int
@@ -398,6 +392,9 @@ class Supervisor:
             self._pending = 0
         elif (
             self._restarted_recently(tick) or k_rep is None or k_rep.tick < tick - 1
+            # a node next to k sent a saturation du this monitor could not check, shortly
+            # before the anomaly or during it (agents.held.SaturationCheck.unverified_near)
+            or self.saturation.unverified_near(self.graph.neighbours(k), tick, onsets)
         ) and not corroborated(k, neighbour_reports):
             # k's own report does not show the anomaly (yet: it travels one hop); also when
             # k's newest report is older than the previous tick (realtime: a late report
@@ -432,6 +429,8 @@ class Supervisor:
         corrections: Mapping[int, FloatArray] | None = None,
         uncorrected: Sequence[int] = (),
         held: Sequence[int] = (),
+        saturation: Mapping[int, FloatArray] | None = None,
+        behind: Sequence[int] = (),
     ) -> SupervisorOutput:
         """One tick. ``neighbour_reports[k]`` is k's report of its previous tick.
 
@@ -445,7 +444,13 @@ class Supervisor:
         report as on missing data, and they count towards the missing-data rule (a
         neighbour persistently that late is isolated as ``comm`` after
         ``missing_timeout_s``, as any delay is in lockstep). Without a monitor lag
-        (lockstep) both come from ``fresh`` alone.
+        (lockstep) both come from ``fresh`` alone. ``saturation``: agent -> ``du`` of its
+        command of the previous tick that exceeded ``max_accel`` (this agent's own
+        included); the ones :class:`agents.held.SaturationCheck` admits are added to the
+        corrections. ``behind`` (realtime): the neighbours that declared their own host
+        too late for the lag (``MAVGUARD_TICK.late_ms``); their missing or held states do
+        not count towards the missing-data rule (:attr:`excused`): a machine that cannot
+        keep up does not make its agents look jammed.
 
         The phases, in order: graph changes (:meth:`_graph_changes`), per-neighbour intake
         (:meth:`_intake`), filter restarts (:meth:`_restart_filters`), the bank's step
@@ -465,6 +470,11 @@ class Supervisor:
         carriers: list[int] = []  # the neighbours that delivered them (suspect order)
         self._intake(tick, bank, neighbour_states, fresh, neighbour_reports, held,
                      values, not_fresh, stale, waves, carriers)
+        if behind:
+            self._excuse(behind)
+        if saturation or self.saturation.active:
+            corrections = self.saturation.corrections(tick, saturation, neighbour_states,
+                                                      fresh, corrections)
         bank = self._restart_filters(tick, bank, uncorrected, waves, carriers, not_fresh)
         if self.airframe is not None:  # the airframe estimate may redesign the bank
             bank = self._track_airframe(tick, own_state, neighbour_states, fresh,
@@ -588,6 +598,15 @@ class Supervisor:
             else:
                 onsets.observe_report(k, nrep.tick, outcome, nrep.candidate)
 
+    def _excuse(self, behind: Sequence[int]) -> None:
+        """After :meth:`_intake`: the missing-data run of a neighbour in ``behind`` whose
+        state this tick was missing or held does not grow (it restarts)."""
+        missing_run = self._missing_run
+        for k in behind:
+            if missing_run.get(k, 0):
+                missing_run[k] = 0
+                self.excused += 1
+
     def _restart_filters(
         self,
         tick: int,
@@ -597,14 +616,11 @@ class Supervisor:
         carriers: list[int],
         not_fresh: list[int],
     ) -> Bank:
-        """Phase 3 of :meth:`step`: the filter restarts of this tick (after this agent's
-        own held data last tick, a late correction, a disturbance flag; a bank started from
-        a handed-over prior first goes back to its standard design, as before missing data)
-        and the relay of a new wave; returns the bank to step."""
-        if self._standard is not None and (self._reinit_next or uncorrected or carriers
-                                           or not_fresh):
-            bank = self.bank = standard_bank(bank, self._standard)
-            self._standard = self._problem = None
+        """Phase 3 of :meth:`step`: the filter restarts of this tick (after own held data,
+        a late correction, a disturbance flag; first, and before missing data,
+        :meth:`agents.rewarm.Rewarm.before_restart`) and a new wave's relay; the bank."""
+        bank = self.bank = self._rewarm.before_restart(
+            bank, bool(self._reinit_next or uncorrected or carriers or not_fresh))
         if self._reinit_next:
             bank.reinitialise()
             self._reinit_next = False
@@ -651,8 +667,8 @@ class Supervisor:
         self._last_stats = st
         if not bank.all_warm or unsure:
             self._note_unsure(tick, st, bank)
-        self._watch.observe(tick, bank, values, corrections, st, self._thr_list,
-                            bool(unsure or not_fresh))
+        self._rewarm.watch.observe(tick, bank, values, corrections, st, self._thr_list,
+                                   bool(unsure or not_fresh))
         return stats
 
     def _threshold_logic(

@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from agents.errors import CodecError
 from agents.events import Outcome, Report, new_report, new_residual
-from bridge.dialect import mavguard as dialect
+from bridge.dialect import core as dialect
 from bridge.framing import (
     CRC_LEN,
     HEADER_LEN,
@@ -79,9 +79,11 @@ __all__ = [
     "Packed",
     "accusation_from_message",
     "accusation_message",
+    "agent_system_status",
     "graph_from_message",
     "graph_message",
     "heartbeat_message",
+    "late_field",
     "monitor_from_message",
     "monitor_message",
     "monitor_packed",
@@ -93,9 +95,10 @@ __all__ = [
     "state_packed",
     "statustext_from_messages",
     "statustext_messages",
+    "system_status",
     "tick_from_message",
     "tick_message",
-    "tick_message_field",
+    "tick_packed",
     # framing (bridge.framing)
     "FrameScanner",
     "FrameStatus",
@@ -255,6 +258,32 @@ def heartbeat_message(system_status: int = dialect.MAV_STATE_ACTIVE,
     )
 
 
+def system_status(*, isolating: bool, named: bool, removed: bool) -> int:
+    """``HEARTBEAT.system_status`` of an agent.
+
+    * ``MAV_STATE_EMERGENCY``: the swarm removed this agent (it holds its position alone,
+      out of the formation; its frames are ignored);
+    * ``MAV_STATE_CRITICAL``: its monitor currently isolates a neighbour, or it holds an
+      accusation naming itself (it knows the swarm suspects it);
+    * ``MAV_STATE_ACTIVE``: otherwise (flying in formation, monitor warming included).
+    """
+    if removed:
+        return int(dialect.MAV_STATE_EMERGENCY)
+    if isolating or named:
+        return int(dialect.MAV_STATE_CRITICAL)
+    return int(dialect.MAV_STATE_ACTIVE)
+
+
+def agent_system_status(supervisor: Any, last_output: Any | None) -> int:
+    """:func:`system_status` of an ``agents.supervisor.Supervisor`` and its last
+    ``SupervisorOutput`` (None: none yet): isolating when that output's outcome is
+    ``isolated``, named when its removal book holds an accusation against it."""
+    me = supervisor.agent_id
+    isolating = last_output is not None and last_output.outcome == Outcome.ISOLATED
+    named = bool(supervisor.book.accusations.get(me))
+    return system_status(isolating=isolating, named=named, removed=supervisor.is_removed)
+
+
 def statustext_messages(
     text: str, severity: int = dialect.MAV_SEVERITY_WARNING, text_id: int = 0
 ) -> list[Any]:
@@ -289,14 +318,25 @@ def statustext_from_messages(msgs: Sequence[Any]) -> str:
     return b"".join(raws).decode("utf-8", errors="replace")
 
 
-def tick_message(tick: int) -> Any:
-    """``MAVGUARD_TICK``: the lockstep barrier marker of tick ``tick``."""
-    return dialect.MAVLink_mavguard_tick_message(_u32(tick, "tick"))
+def tick_message(tick: int, late_ms: int = 0) -> Any:
+    """``MAVGUARD_TICK``: the barrier marker of tick ``tick``; ``late_ms``: how late the
+    sender's host started the tick (realtime), saturated at 65535 (:func:`late_field`)."""
+    return dialect.MAVLink_mavguard_tick_message(_u32(tick, "tick"), late_field(late_ms))
 
 
-def tick_message_field(tick: int) -> int:
-    """``MAVGUARD_TICK.tick`` of tick ``tick`` (checked as :func:`tick_message` does)."""
-    return _u32(tick, "tick")
+def late_field(late_ms: int) -> int:
+    """``MAVGUARD_TICK.late_ms`` of a lateness in ms: saturated at 65535, 0 if negative."""
+    return min(max(int(late_ms), 0), 0xFFFF)
+
+
+_TICK_CLS = dialect.MAVLink_mavguard_tick_message
+_PACK_TICK = payload_packer(_TICK_CLS)
+
+
+def tick_packed(tick: int, late_ms: int = 0) -> Packed:
+    """:func:`tick_message`, packed (the same frame: every agent ends every tick with one)."""
+    return Packed(_TICK_CLS.id, _TICK_CLS.crc_extra,
+                  _PACK_TICK(_u32(tick, "tick"), late_field(late_ms)))
 
 
 def tick_from_message(msg: Any) -> int:
@@ -517,6 +557,33 @@ def held_from_message(msg: Any, axes: int) -> HeldInfo:
     if not all(map(math.isfinite, du)):
         raise CodecError(f"MAVGUARD_HELD with a non-finite field: {du}")
     return HeldInfo(int(msg.tick), du[:axes])
+
+
+@dataclass(frozen=True)
+class SaturationInfo:
+    """Decoded ``MAVGUARD_SATURATION``: ``du`` (axes,) is the command the sender's vehicle
+    applied in tick ``tick`` (limited to ``max_accel``) minus the one it computed (m/s^2)."""
+
+    tick: int
+    du: tuple[float, ...]
+
+
+def saturation_message(tick: int, du: Sequence[float]) -> Any:
+    """``MAVGUARD_SATURATION`` for tick ``tick``; ``du`` has 2 or 3 entries (float32)."""
+    vals = [_f32(v, "du") for v in du]
+    if len(vals) not in (2, 3):
+        raise CodecError(f"du must have 2 or 3 entries, got {len(vals)}")
+    az = vals[2] if len(vals) == 3 else 0.0
+    return dialect.MAVLink_mavguard_saturation_message(_u32(tick, "tick"), vals[0], vals[1], az)
+
+
+def saturation_from_message(msg: Any, axes: int) -> SaturationInfo:
+    """Decode a ``MAVGUARD_SATURATION`` into ``axes`` components."""
+    _expect(msg, "MAVGUARD_SATURATION")
+    du = (float(msg.ax), float(msg.ay), float(msg.az))
+    if not all(map(math.isfinite, du)):
+        raise CodecError(f"MAVGUARD_SATURATION with a non-finite field: {du}")
+    return SaturationInfo(int(msg.tick), du[:axes])
 
 
 def _expect(msg: Any, name: str) -> None:

@@ -23,9 +23,10 @@ import numpy as np
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
 from bridge.codec import HEADER_LEN as _HEADER_LEN
 from bridge.codec import STX, report_from_message
-from bridge.framing import VIEW_DECODERS
+from bridge.framing import VIEW_DECODERS, payload_u16
 from bridge.protocol import accusation_row, alarm_row, decision_row, removal_row
 from bridge.recorder import state_from_json
+from bridge.signing import signed_by
 
 __all__ = [
     "AgentReplayer",
@@ -126,6 +127,7 @@ class AgentReplayer:
         scenario: ReplayScenario,
         monitor_lag: int = 0,
     ) -> None:
+        from agents.core import Command
         from agents.supervisor import Supervisor
         from bridge.link import Link
         from bridge.protocol import monitor_inputs
@@ -144,6 +146,8 @@ class AgentReplayer:
         self.assembler, self.lagged = monitor_inputs(
             agent_id, scenario.swarm, scenario.vehicle, scenario.rate_hz, monitor_lag
         )
+        self.command = Command(agent_id, scenario.swarm, scenario.vehicle)
+        """The control law, for the own saturation ``du`` (as ``AgentCore``)."""
         self.receive: Callable[[bytes, int], list[Any]] = self.link.receive_views
         self.feed = self.assembler.feed
         self.neighbours = frozenset(self.supervisor.neighbours)
@@ -185,6 +189,17 @@ class AgentReplayer:
             self.gcs = GcsServices.for_agent(plan, "replay")
         self.gcs.receive_frame(frame, t_ns)
 
+    def marker(self, frame: bytes) -> None:
+        """A recorded barrier marker, as ``AgentLoop`` takes it: with a lagged monitor,
+        one with the swarm key's signature (or any, unsigned) that declares its host late
+        (``MAVGUARD_TICK.late_ms``) goes to the assembler."""
+        if self.lagged is None or len(frame) <= _HEADER_LEN or frame[1] <= 4:
+            return
+        signing = self._scenario.signing
+        if signing.enabled and not signed_by(frame, signing.key):
+            return
+        self.assembler.declare_late(frame[5], payload_u16(frame, 4))
+
     def step(self) -> None:
         """Step the supervisor on the tick whose believed state was recorded."""
         if self.state is None:
@@ -200,16 +215,22 @@ class AgentReplayer:
         got = self.assembler.collect(tick, sup.neighbours)
         self.ticks = tick + 1
         out: Any
+        command = self.command
         if self.lagged is None:
+            saturation = command.with_own(tick - 1, self.assembler.saturation(tick - 1))
             out = sup.step(
-                tick, own, got.neighbour_states, got.fresh, got.neighbour_reports, got.accusations
+                tick, own, got.neighbour_states, got.fresh, got.neighbour_reports, got.accusations,
+                saturation=saturation or None,
             )
         else:  # as AgentLoop.consume_and_step with a monitor lag (realtime captures)
             from agents.core import step_monitor
 
             mon, _ = self.lagged.inputs(tick, got, self.assembler, sup.monitored)
-            out = step_monitor(sup, mon) if mon is not None else None
+            out = (step_monitor(sup, mon, command.with_own(mon.tick - 1, mon.saturation))
+                   if mon is not None else None)
             self.lagged.controlled(tick, own, got, sup.neighbours, sup.is_removed)
+        if command.max_accel is not None:  # the own du, as the live control computed it
+            command(tick, own, got.neighbour_states, sup)
         heard = sup.heard  # the next tick's checks use these, as live (AgentLoop._heard_set)
         if heard is not self._heard:
             self._heard = heard

@@ -49,7 +49,7 @@ import json
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -64,13 +64,13 @@ from bridge.framing import (
     VIEW_DECODERS,
     frame_msgid,
     frame_sysid,
+    payload_u16,
     payload_u32,
     split_tagged,
 )
-from bridge.gcs import GCS_ONLY_MSGIDS, GcsServices
 from bridge.link import Link
-from bridge.params import apply_write
 from bridge.protocol import (
+    GCS_ONLY_MSGIDS,
     MAX_BATCH_BYTES,
     MSGID_STATE,
     MSGID_TICK,
@@ -95,8 +95,10 @@ from bridge.recorder import (
 from bridge.signing import signed_by
 from bridge.stages import Chain, Stage
 from bridge.summary import TruthTrack, agent_summary
-from bridge.telemetry import agent_system_status
 from bridge.transport.base import Transport
+
+if TYPE_CHECKING:  # the ground-station services import the whole dialect: only with --gcs
+    from bridge.gcs import GcsServices
 
 # --------------------------------------------------------------------------- the agent loop
 
@@ -246,7 +248,6 @@ class AgentLoop:
         every peer (Zenoh: fan-out by subscription)."""
         self._audience_now: tuple[tuple[int, ...], bool] | None = None
         self._rest_key: tuple[int, ...] | None = None
-        self._tick_msg: Any | None = None
         self._rest: tuple[int, ...] = ()
         self.id = plan.agent_id
         self.transport = transport
@@ -397,11 +398,12 @@ class AgentLoop:
         held, self._held_out = self._held_out, []
         self.counters.held_sent += len(held)
         sup = self.core.supervisor
-        status = (agent_system_status(sup, self._last_out) if tick % self.plan.rate_hz == 0
+        status = (codec.agent_system_status(sup, self._last_out) if tick % self.plan.rate_hz == 0
                   else codec.dialect.MAV_STATE_ACTIVE)  # only the heartbeat carries it
+        du = self.core.saturation_of(tick - 1)
         msgs = outbound_messages(self.id, tick, self.core.believed, self.plan.swarm.axes,
                                  self.plan.rate_hz, self._last_out, len(sup.removed), held,
-                                 status)
+                                 status, None if du is None else (tick - 1, du))
         if self.gcs is not None:
             msgs += self.gcs.outbound(tick, t_ns, self.core.believed)
         for msg in msgs:
@@ -417,12 +419,10 @@ class AgentLoop:
 
     def _marker_frame(self, tick: int) -> bytes:
         t_ns = self.clock.tick_ns(tick)
-        msg = self._tick_msg  # one MAVGUARD_TICK object, re-filled (encode leaves it as is)
-        if msg is None:
-            msg = self._tick_msg = codec.tick_message(tick)
-        else:
-            msg.tick = codec.tick_message_field(tick)
-        frame = self.link.encode(msg, t_ns)
+        late_ms = 0
+        if self.clock.realtime:  # how late this host is sending its tick (0 in lockstep)
+            late_ms = (self.clock.wall_ns() - self.clock.wall_of(t_ns)) // 1_000_000  # type: ignore[attr-defined]
+        frame = self.link.encode(codec.tick_packed(tick, late_ms), t_ns)
         if self.recorder is not None:
             self.recorder.frame(self._tx, frame, t_ns, self._now_wall())
         return frame
@@ -557,7 +557,7 @@ class AgentLoop:
 
     # -- phase 3+4: consume and step
     def _deliver(self, frame: bytes, tick: int, t_ns: int, neighbours: frozenset[int],
-                 marker: bool = False) -> None:
+                 marker: int | None = None) -> None:
         """Record a delivered frame and check/decode it if this agent uses its content.
 
         Barrier markers and the state/report/alert frames of swarm members that
@@ -566,9 +566,14 @@ class AgentLoop:
         are used from every sender (removal needs them swarm-wide).
         """
         self._delivered.append(frame)  # recorded in one batch at the end of the consume
-        if self.gcs is not None and not marker and frame_sysid(frame) not in self._members:
+        if marker is not None:  # its tick (-2: a signature that is not the swarm key's)
+            self.counters.unchecked += 1
+            if marker >= 0 and self.lagged is not None and frame[1] > 4:  # a late host
+                self.assembler.declare_late(frame_sysid(frame), payload_u16(frame, 4))
+            return
+        if self.gcs is not None and frame_sysid(frame) not in self._members:
             self._to_gcs(frame, t_ns)
-        if marker or not uses_frame(frame, self._members, neighbours):
+        if not uses_frame(frame, self._members, neighbours):
             self.counters.unchecked += 1
             return
         received = self.link.receive_views(frame, t_ns)
@@ -590,6 +595,8 @@ class AgentLoop:
 
     def _apply_gcs_writes(self, tick: int, t_ns: int) -> None:
         """Apply the parameter writes accepted in this consume and record each one."""
+        from bridge.params import apply_write  # with --gcs only (the whole dialect)
+
         assert self.gcs is not None
         for write in self.gcs.drain_writes():
             apply_write(self.core.supervisor, write)
@@ -621,7 +628,7 @@ class AgentLoop:
                 while queue and queue[0][3] <= tick:
                     frame, _, mt, _ = queue.popleft()
                     if mt != -1:  # a marker (-2: one whose signature is wrong)
-                        deliver(frame, tick, t_ns, neighbours, marker=True)
+                        deliver(frame, tick, t_ns, neighbours, marker=mt)
                         continue
                     for part in inbound.process(frame, t_ns):
                         deliver(part, tick, t_ns, neighbours)
@@ -630,6 +637,8 @@ class AgentLoop:
         else:  # no inbound stage: _deliver inlined, with the msgid parsed by pump
             arrived = self._arrived
             receive = self.link.receive_with(VIEW_DECODERS)
+            assembler = self.assembler
+            lagged = self.lagged is not None
             feed = self.assembler.feed
             wide = SWARM_WIDE_MSGIDS
             gcs_only = GCS_ONLY_MSGIDS
@@ -645,6 +654,8 @@ class AgentLoop:
                     delivered.append(frame)
                     if mt != -1:  # a marker (-2: one whose signature is wrong)
                         unchecked += 1
+                        if mt >= 0 and lagged and frame[1] > 4:  # it declares a late host
+                            assembler.declare_late(sysid, payload_u16(frame, 4))
                         continue
                     if sysid == 0 and self.gcs is not None:
                         self._to_gcs(frame, t_ns)
@@ -688,7 +699,9 @@ class AgentLoop:
         inputs = TickInputs(tick=tick, neighbour_states=got.neighbour_states, fresh=got.fresh,
                             neighbour_reports=got.neighbour_reports,
                             accusations=got.accusations, disturbance=disturbance,
-                            monitor=monitor)
+                            monitor=monitor,
+                            saturation=(self.assembler.saturation(tick - 1)
+                                        if self.lagged is None else {}))
         believed = self.core.believed
         out = core.step(inputs)
         if self.lagged is not None:

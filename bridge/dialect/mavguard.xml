@@ -49,6 +49,8 @@
     <message id="43000" name="MAVGUARD_TICK">
       <description>Lockstep barrier marker: everything the sender sends for this tick is out. Never passes through attack stages.</description>
       <field type="uint32_t" name="tick">Control tick k of the sender (t = k / rate_hz).</field>
+      <extensions/>
+      <field type="uint16_t" name="late_ms" units="ms">How late the sender's host started this tick (realtime; 0 on time, and always in lockstep; saturates at 65535). A receiver does not take the sender's late states for an attack on its radio: its host is behind.</field>
     </message>
     <message id="43001" name="MAVGUARD_MONITOR">
       <description>Report of the sender's monitor for one tick: threshold-logic outcome and the residual statistic per suspect (neighbour).</description>
@@ -80,6 +82,13 @@
       <field type="float" name="ax" units="m/s/s">x component of the command difference.</field>
       <field type="float" name="ay" units="m/s/s">y component of the command difference.</field>
       <field type="float" name="az" units="m/s/s">z component of the command difference (0 with two axes).</field>
+    </message>
+    <message id="43005" name="MAVGUARD_SATURATION">
+      <description>The sender's acceleration command of one tick exceeded its limit (max_accel): the command its vehicle applied (limited, direction kept) minus the one it computed. Observers add its effect to their model of the sender, so saturation is part of their exact model. Sent only in ticks whose command saturated.</description>
+      <field type="uint32_t" name="tick">Control tick whose command saturated.</field>
+      <field type="float" name="ax" units="m/s/s">x component of the applied minus the computed command.</field>
+      <field type="float" name="ay" units="m/s/s">y component of the applied minus the computed command.</field>
+      <field type="float" name="az" units="m/s/s">z component of the applied minus the computed command (0 with two axes).</field>
     </message>
     <message id="300" name="PROTOCOL_VERSION">
       <description>Version and capability of protocol version. Defined here as the MAVLink standard defines it (pymavlink 2.4.50's common.xml mentions it but lacks it), so a ground station's MAV_CMD_REQUEST_PROTOCOL_VERSION / MAV_CMD_REQUEST_MESSAGE(300) can be answered.</description>
