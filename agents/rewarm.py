@@ -84,11 +84,14 @@ class AnomalyStart:
 class AnomalyWatch:
     """Keeps :attr:`start` for the bank it observes: set on the first tick of an anomaly
     (a statistic above its threshold after a warm, tested, quiet tick), dropped on a tick
-    with untested or cold filters and ``limit`` ticks after it was set."""
+    with untested or cold filters and ``limit`` ticks after it was set; and
+    :attr:`quiet_seen`: the bank has had a warm, tested, quiet tick (a bank started warm
+    during an attack on a node it models has not: its handed-over estimates may carry it)."""
 
     def __init__(self, limit: int) -> None:
         self.limit = limit
         self.start: AnomalyStart | None = None
+        self.quiet_seen = False
         self._quiet = False
 
     def observe(self, tick: int, bank: Bank, values: list[FloatArray],
@@ -111,6 +114,7 @@ class AnomalyWatch:
             if est is not None:
                 self.start = AnomalyStart(tick, est, bank.positions(), [values], [None])
         self._quiet = quiet
+        self.quiet_seen |= quiet
 
 
 def _key(design: BankDesign, vehicle: VehicleConfig, monitor: MonitorConfig,

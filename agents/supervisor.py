@@ -284,7 +284,7 @@ class Supervisor:
             return {}, set()
         pos = old.design.suspects.index(r)
         x = self._last_stats[pos]
-        fresh_warm = bool(old.warm[pos]) and math.isfinite(x)
+        fresh_warm = bool(old.warm[pos]) and math.isfinite(x) and self._rewarm.watch.quiet_seen
         if not fresh_warm or tick - self._cold.get(r, -(10**9)) <= self.onsets.quiet_ticks:
             return {}, set()
         suspects = graph.neighbours(self.agent_id)
