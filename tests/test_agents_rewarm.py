@@ -221,6 +221,20 @@ def test_two_simultaneous_attackers_without_common_neighbours(first: str) -> Non
     assert max(by.values()) - min(removed.values()) <= 0.1 + 1e-9, (by, removed)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("first", ["bias", "node"])
+def test_two_simultaneous_attackers_with_one_common_neighbour(first: str) -> None:
+    """Both from 3 s on 9/circulant:1,2 (UAV-2 and UAV-6 share UAV-4): UAV-4 starts warm
+    at the first removal from its filter decoupled from it, which modelled the other
+    attacker, so at the second removal its bank (never quiet since) is not handed over
+    exactly again (before: it was, and UAV-4 named an honest neighbour)."""
+    attacks = [dict(ATTACKS[first], target=2, start_s=3.0),
+               dict(ATTACKS["node" if first == "bias" else "bias"], target=6, start_s=3.0)]
+    report = run(scenario(attacks, agents=9, duration_s=5.0))
+    assert sorted(r["node"] for r in report["removed"]) == [2, 6]
+    assert all(d["suspect"] in (2, 6) for d in report["decisions"])
+
+
 def test_the_handed_over_prior_covers_the_estimate_error() -> None:
     """The start of a non-neighbour of the removed node (agents.rewarm.handover_prior):
     every estimate it hands over lies within 3 std of the prior it designs its filters
