@@ -39,6 +39,7 @@ from agents.monitor import design_bank
 from agents.noise import noise_model
 from agents.onset import OnsetTracker
 from agents.removal import RemovalBook, removal_disconnects
+from agents.rewarm import Rewarm
 from agents.stability import require_stable
 
 FloatArray = NDArray[np.float64]
@@ -165,6 +166,7 @@ class Supervisor:
         self._last_stats: list[float] = []
         """The statistics of the last step, suspect order."""
         self.bank: Bank | None = None
+        self._rewarm = Rewarm()  # the start after a graph change (agents.rewarm)
         self.ready = False
         self.airframe: AirframeEstimate | None = None
         """The online estimate of the airframe (agents.airframe); None without a bank."""
@@ -243,7 +245,9 @@ class Supervisor:
             if previous is not None:
                 estimates, warm = self._handover(previous, graph, tick)
                 bank.start_from(estimates, warm)
-            self.bank = bank
+            self.bank = bank = self._rewarm.new_bank(
+                self.agent_id, previous, bank, tick, self.onsets.quiet_ticks,
+                self.model_vehicle, self.monitor_config, self.rate_hz)
             self._suspects: tuple[int, ...] = design.suspects
             self._thresholds = design.thresholds
             self._thr_list: list[float] = design.thresholds.tolist()
@@ -280,7 +284,7 @@ class Supervisor:
             return {}, set()
         pos = old.design.suspects.index(r)
         x = self._last_stats[pos]
-        fresh_warm = bool(old.warm[pos]) and math.isfinite(x)
+        fresh_warm = bool(old.warm[pos]) and math.isfinite(x) and self._rewarm.watch.quiet_seen
         if not fresh_warm or tick - self._cold.get(r, -(10**9)) <= self.onsets.quiet_ticks:
             return {}, set()
         suspects = graph.neighbours(self.agent_id)
@@ -471,7 +475,7 @@ class Supervisor:
         if saturation or self.saturation.active:
             corrections = self.saturation.corrections(tick, saturation, neighbour_states,
                                                       fresh, corrections)
-        self._restart_filters(tick, bank, uncorrected, waves, carriers)
+        bank = self._restart_filters(tick, bank, uncorrected, waves, carriers, not_fresh)
         if self.airframe is not None:  # the airframe estimate may redesign the bank
             bank = self._track_airframe(tick, own_state, neighbour_states, fresh,
                                         corrections, held, bank)
@@ -610,10 +614,13 @@ class Supervisor:
         uncorrected: Sequence[int],
         waves: set[int],
         carriers: list[int],
-    ) -> None:
-        """Phase 3 of :meth:`step`: the filter restarts of this tick (after this agent's
-        own held data last tick, a late correction, a disturbance flag) and the relay of
-        a new wave."""
+        not_fresh: list[int],
+    ) -> Bank:
+        """Phase 3 of :meth:`step`: the filter restarts of this tick (after own held data,
+        a late correction, a disturbance flag; first, and before missing data,
+        :meth:`agents.rewarm.Rewarm.before_restart`) and a new wave's relay; the bank."""
+        bank = self.bank = self._rewarm.before_restart(
+            bank, bool(self._reinit_next or uncorrected or carriers or not_fresh))
         if self._reinit_next:
             bank.reinitialise()
             self._reinit_next = False
@@ -640,6 +647,7 @@ class Supervisor:
                 if tick - self._last_relay.get(src, -(10**9)) > self._relay_guard:
                     self._last_relay[src] = tick
                     self._relay = (src, tick + FLAG_HOLD_TICKS - 1)
+        return bank
 
     def _step_bank(
         self,
@@ -659,6 +667,8 @@ class Supervisor:
         self._last_stats = st
         if not bank.all_warm or unsure:
             self._note_unsure(tick, st, bank)
+        self._rewarm.watch.observe(tick, bank, values, corrections, st, self._thr_list,
+                                   bool(unsure or not_fresh))
         return stats
 
     def _threshold_logic(
