@@ -561,20 +561,31 @@ class HeldInfo:
 
 def held_message(tick: int, du: Sequence[float]) -> Any:
     """``MAVGUARD_HELD`` for tick ``tick``; ``du`` has 2 or 3 entries (sent as float32)."""
-    vals = [_f32(v, "du") for v in du]
-    if len(vals) not in (2, 3):
-        raise CodecError(f"du must have 2 or 3 entries, got {len(vals)}")
-    az = vals[2] if len(vals) == 3 else 0.0
-    return dialect.MAVLink_mavguard_held_message(_u32(tick, "tick"), vals[0], vals[1], az)
+    return dialect.MAVLink_mavguard_held_message(*_du_fields(tick, du))
 
 
 def held_from_message(msg: Any, axes: int) -> HeldInfo:
     """Decode a ``MAVGUARD_HELD`` into ``axes`` components."""
-    _expect(msg, "MAVGUARD_HELD")
+    return HeldInfo(*_du_of(msg, "MAVGUARD_HELD", axes))
+
+
+def _du_fields(tick: int, du: Sequence[float]) -> tuple[int, float, float, float]:
+    """``(tick, ax, ay, az)`` of a command difference message (MAVGUARD_HELD,
+    MAVGUARD_SATURATION): ``du`` of 2 or 3 entries, as float32."""
+    vals = [_f32(v, "du") for v in du]
+    if len(vals) not in (2, 3):
+        raise CodecError(f"du must have 2 or 3 entries, got {len(vals)}")
+    return _u32(tick, "tick"), vals[0], vals[1], vals[2] if len(vals) == 3 else 0.0
+
+
+def _du_of(msg: Any, kind: str, axes: int) -> tuple[int, tuple[float, ...]]:
+    """``(tick, du[:axes])`` of a command difference message ``kind``; raises
+    :class:`CodecError` for another message or a non-finite field."""
+    _expect(msg, kind)
     du = (float(msg.ax), float(msg.ay), float(msg.az))
     if not all(map(math.isfinite, du)):
-        raise CodecError(f"MAVGUARD_HELD with a non-finite field: {du}")
-    return HeldInfo(int(msg.tick), du[:axes])
+        raise CodecError(f"{kind} with a non-finite field: {du}")
+    return int(msg.tick), du[:axes]
 
 
 @dataclass(frozen=True)
@@ -588,20 +599,12 @@ class SaturationInfo:
 
 def saturation_message(tick: int, du: Sequence[float]) -> Any:
     """``MAVGUARD_SATURATION`` for tick ``tick``; ``du`` has 2 or 3 entries (float32)."""
-    vals = [_f32(v, "du") for v in du]
-    if len(vals) not in (2, 3):
-        raise CodecError(f"du must have 2 or 3 entries, got {len(vals)}")
-    az = vals[2] if len(vals) == 3 else 0.0
-    return dialect.MAVLink_mavguard_saturation_message(_u32(tick, "tick"), vals[0], vals[1], az)
+    return dialect.MAVLink_mavguard_saturation_message(*_du_fields(tick, du))
 
 
 def saturation_from_message(msg: Any, axes: int) -> SaturationInfo:
     """Decode a ``MAVGUARD_SATURATION`` into ``axes`` components."""
-    _expect(msg, "MAVGUARD_SATURATION")
-    du = (float(msg.ax), float(msg.ay), float(msg.az))
-    if not all(map(math.isfinite, du)):
-        raise CodecError(f"MAVGUARD_SATURATION with a non-finite field: {du}")
-    return SaturationInfo(int(msg.tick), du[:axes])
+    return SaturationInfo(*_du_of(msg, "MAVGUARD_SATURATION", axes))
 
 
 def _expect(msg: Any, name: str) -> None:

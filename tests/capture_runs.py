@@ -61,3 +61,21 @@ def swarm_run(base: Path, name: str, toml_text: str | None = None) -> Path:
     )
     write_report(out / "report.json", build_report(scenario, summaries, wall_time_s=None))
     return out
+
+
+def assert_replay_reaches(run_dir: Path, report: dict, out: Path) -> dict:
+    """Merge ``run_dir``'s capture, replay it into ``out`` and check the replay reaches the
+    run's decisions (observer, suspect, tick) and alarms; the replay's report."""
+    import json
+
+    from tools.cli import main
+
+    assert main(["merge", str(run_dir)]) == 0
+    assert main(["replay", str(run_dir / "capture.mcap"), "--out", str(out),
+                 "--progress", "off"]) == 0
+    replayed: dict = json.loads((out / "report.json").read_text())
+    assert [(d["observer"], d["suspect"], d["tick"]) for d in replayed["decisions"]] == [
+        (d["observer"], d["suspect"], d["tick"]) for d in report["decisions"]]
+    assert replayed["alarms"] == json.loads(json.dumps(report["alarms"]))
+    return replayed
+

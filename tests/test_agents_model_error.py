@@ -4,7 +4,6 @@ that use it (docs/detection.md, "Model error: the airframe estimate")."""
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +14,7 @@ from agents.airframe import AirframeEstimate, chi2_upper
 from agents.chi2 import inverse_survival
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.model import agent_discrete
-from tools.cli import main
+from tests.capture_runs import assert_replay_reaches
 from tools.launcher import run_inprocess
 from tools.run_report import build_report
 from tools.scenario import scenario_from_dict
@@ -123,11 +122,4 @@ def test_an_8_circulant_model_error_flight_raises_no_alarm_and_isolates_a_bias(
     first = min(d["t_s"] for d in report["decisions"])
     assert 1.5 <= first <= 2.5
     assert all(a["t_s"] >= 1.5 for a in report["alarms"])
-    assert main(["merge", str(run_dir)]) == 0
-    out = tmp_path / "replay"
-    assert main(["replay", str(run_dir / "capture.mcap"), "--out", str(out),
-                 "--progress", "off"]) == 0
-    replayed = json.loads((out / "report.json").read_text())
-    assert [(d["observer"], d["suspect"], d["tick"]) for d in replayed["decisions"]] == [
-        (d["observer"], d["suspect"], d["tick"]) for d in report["decisions"]]
-    assert replayed["alarms"] == report["alarms"]
+    assert_replay_reaches(run_dir, report, tmp_path / "replay")

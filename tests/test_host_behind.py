@@ -13,6 +13,7 @@ from bridge import codec
 from bridge.framing import frame_msgid, payload_u16, payload_u32
 from bridge.link import Link
 from bridge.protocol import REALTIME_MONITOR_LAG, LaggedMonitor, monitor_inputs
+from tests.loop_sink import Sink, duo_plan
 from tools.scenario import load_scenario, overrides
 
 RATE = 50
@@ -95,23 +96,9 @@ def test_a_realtime_agent_declares_how_late_it_sends_its_tick() -> None:
     """``AgentLoop``'s marker carries the lateness of its host's send (an injected wall
     clock: 1.234 s after tick 3 was due); a lockstep agent's never does."""
     from bridge.clock import LockstepClock, RealtimeClock
-    from bridge.runtime import AgentLoop, AgentPlan
-    from tools.scenario import scenario_from_dict
+    from bridge.runtime import AgentLoop
 
-    class Sink:
-        def send(self, data: bytes) -> None:
-            pass
-
-        def recv(self, timeout_s: float, want: int = 1) -> list[bytes]:
-            return []
-
-        def close(self) -> None:
-            pass
-
-    scenario = scenario_from_dict({"name": "duo", "duration_s": 1.0,
-                                   "swarm": {"agents": 2, "graph": "complete",
-                                             "formation": "line"}})
-    plan = AgentPlan.from_scenario(scenario, 1)
+    plan = duo_plan()
     wall = 1_000_000_000_000
     clock = RealtimeClock(20_000_000, epoch_ns=wall - 3 * 20_000_000 - 1_234_000_000,
                           wall=lambda: wall)

@@ -12,6 +12,7 @@ from agents.errors import CodecError
 from bridge import codec
 from bridge.link import Link
 from bridge.signing import ScenarioTimestamp
+from tests.loop_sink import Sink, duo_plan
 
 KEY = bytes(range(32))
 f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
@@ -150,28 +151,9 @@ def test_packed_messages_refuse_what_their_messages_refuse() -> None:
 
 def test_marker_frames_are_fresh_tick_messages_encoded() -> None:
     from bridge.clock import LockstepClock
-    from bridge.runtime import AgentLoop, AgentPlan
-    from tools.scenario import scenario_from_dict
+    from bridge.runtime import AgentLoop
 
-    class Sink:
-        def __init__(self) -> None:
-            self.sent: list[bytes] = []
-
-        def send(self, data: bytes) -> None:
-            self.sent.append(data)
-
-        def recv(self, timeout_s: float, want: int = 1) -> list[bytes]:
-            return []
-
-        def close(self) -> None:
-            pass
-
-    scenario = scenario_from_dict({"name": "duo", "duration_s": 1.0,
-                                   "swarm": {"agents": 2, "graph": "complete",
-                                             "formation": "line"}})
-    sink = Sink()
-    loop = AgentLoop(AgentPlan.from_scenario(scenario, 1), transport=sink,
-                     clock=LockstepClock(20_000_000))
+    loop = AgentLoop(duo_plan(), transport=Sink(), clock=LockstepClock(20_000_000))
     ref = Link(1)
     for tick in (0, 1, 255, 256, 70_000, 3):
         loop.link._seq = ref._seq

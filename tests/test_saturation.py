@@ -4,7 +4,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +17,7 @@ from agents.model import axis_discrete
 from bridge import codec
 from bridge.link import Link
 from bridge.protocol import InputAssembler, outbound_messages
-from tools.cli import main
+from tests.capture_runs import assert_replay_reaches
 from tools.launcher import run_inprocess
 from tools.run_report import build_report
 from tools.scenario import Scenario, scenario_from_dict
@@ -237,14 +236,7 @@ def test_replay_of_a_saturated_flight_reaches_the_live_decisions(
     report = _fly(scenario, run_dir, late=late, late_seed=2)
     assert {d["suspect"] for d in report["decisions"]} == {3}
     assert all(e["t_s"] >= 1.0 for e in report["decisions"] + report["alarms"])
-    assert main(["merge", str(run_dir)]) == 0
-    out = tmp_path / "replay"
-    assert main(["replay", str(run_dir / "capture.mcap"), "--out", str(out),
-                 "--progress", "off"]) == 0
-    replayed = json.loads((out / "report.json").read_text())
-    assert [(d["observer"], d["suspect"], d["tick"]) for d in replayed["decisions"]] == [
-        (d["observer"], d["suspect"], d["tick"]) for d in report["decisions"]]
-    assert replayed["alarms"] == json.loads(json.dumps(report["alarms"]))
+    assert_replay_reaches(run_dir, report, tmp_path / "replay")
     assert saturation_frames(run_dir / "capture.mcap") > 0
 
 
