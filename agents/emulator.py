@@ -145,6 +145,8 @@ class GustModel:
         self.gust_to_state = gust_to_state
         self.decay = decay
         self.covariance = covariance
+        self.stationary_var = covariance[2, 2] / (1.0 - decay**2)
+        """The gust's stationary variance (``gust_std^2``)."""
         values, vectors = np.linalg.eigh(covariance)
         self.noise_root: FloatArray = vectors * np.sqrt(np.clip(values, 0.0, None))
 

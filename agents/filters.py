@@ -48,6 +48,7 @@ from numpy.typing import NDArray
 from agents import riccati
 from agents.chi2 import inverse_survival
 from agents.config import MonitorConfig, VehicleConfig
+from agents.emulator import GustModel, gust_model
 from agents.errors import DesignError
 from agents.graph import Graph
 from agents.model import AxisModel, axis_model
@@ -281,6 +282,65 @@ def _with_common_mode(
                                extra_states=1, structure=None)
 
 
+def gusts_on(vehicle: VehicleConfig) -> bool:
+    """The scenario declares gusts (``[environment] gust_std``): the filters then model
+    them exactly, one Gauss-Markov state per node (:func:`_with_gusts`)."""
+    return vehicle.environment.gust_std > 0.0
+
+
+def _with_gusts(pb: FilterProblem, gm: GustModel, q_unit: float) -> FilterProblem:
+    """``pb`` with one more state per node: its gust, the first-order Gauss-Markov
+    acceleration the emulator flies (:func:`agents.emulator.gust_model`, the exact
+    discretisation of each axis's ``[p, v, g]`` block: ``[p, v] += gust_to_state g``,
+    ``g <- decay g``, the tick's noise ``covariance`` over all three), not measured.
+
+    In place of the white bound of the gusts' spectrum (:func:`agents.noise.gust_accel_var`,
+    28 times the process noise's std at 0.1 m/s^2, 2 s, 50 Hz), which hid a node attack
+    in the gusts: modelled, a gust changes by 0.014 m/s^2 a tick at that level, and a step
+    of the acceleration stands out of it as in calm air. The filter's suspect is its input
+    (no gust state); the full model (``phi``) has one per node, after the others."""
+    nf, nr, _ = pb.a.shape
+    full = pb.phi.shape[0]
+    n_nodes = pb.graph.size
+    node_rows = [rows[rows < 2 * n_nodes] for rows in pb.reduced_rows]
+    nn = len(node_rows[0])  # node rows of each filter (2 per node, the suspect's out)
+    ng = nn // 2
+    cov = gm.covariance / q_unit
+    to_state = gm.gust_to_state
+    a = np.zeros((nf, nr + ng, nr + ng))
+    a[:, :nr, :nr] = pb.a
+    q = np.zeros_like(a)
+    q[:, :nr, :nr] = pb.q
+    p1 = np.zeros_like(a)
+    p1[:, :nr, :nr] = pb.p1
+    var = gm.stationary_var / q_unit
+    for i in range(ng):
+        pv, g = slice(2 * i, 2 * i + 2), nr + i
+        a[:, pv, g] = to_state
+        a[:, g, g] = gm.decay
+        q[:, pv, pv] += cov[:2, :2]
+        q[:, pv, g] = q[:, g, pv] = cov[:2, 2]
+        q[:, g, g] = cov[2, 2]
+        # start-up: the gust from its stationary law, independent of the node errors,
+        # then one prediction
+        p1[:, pv, pv] += var * np.outer(to_state, to_state) + cov[:2, :2]
+        p1[:, pv, g] = p1[:, g, pv] = var * gm.decay * to_state + cov[:2, 2]
+        p1[:, g, g] = var * gm.decay**2 + cov[2, 2]
+    c = np.zeros((nf, pb.c.shape[1], nr + ng))
+    c[:, :, :nr] = pb.c
+    mx = np.zeros((nf, nr + ng, pb.mx.shape[2]))
+    mx[:, :nr] = pb.mx
+    phi = np.zeros((full + n_nodes, full + n_nodes))
+    phi[:full, :full] = pb.phi
+    for p in range(n_nodes):
+        phi[2 * p:2 * p + 2, full + p] = to_state
+        phi[full + p, full + p] = gm.decay
+    rows = tuple(np.append(r, full + nr_[0::2] // 2)
+                 for r, nr_ in zip(pb.reduced_rows, node_rows, strict=True))
+    return dataclasses.replace(pb, a=a, c=c, q=q, mx=mx, p1=p1, phi=phi, reduced_rows=rows,
+                               extra_states=pb.extra_states + n_nodes, structure=None)
+
+
 def prepare(key: FilterKey, names: Mapping[int, int],
             prior: Sequence[FloatArray] | None = None) -> FilterProblem:
     """Everything of the frame problem's design but the Riccati sequence; raises
@@ -376,6 +436,8 @@ def prepare(key: FilterKey, names: Mapping[int, int],
     )
     if nf and common_mode_on(monitor, vehicle):
         pb = _with_common_mode(pb, model.bd1, q_unit)
+    if nf and gusts_on(vehicle):
+        pb = _with_gusts(pb, gust_model(vehicle, vehicle.environment, rate_hz), q_unit)
     return pb
 
 

@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 from agents import filters as filt
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.errors import DesignError
-from agents.filters import FilterDesign, FilterKey, FilterProblem
+from agents.filters import FilterDesign, FilterKey, FilterProblem, gusts_on
 from agents.formation import swarm_offsets
 from agents.graph import Graph
 from agents.model import axis_model
@@ -175,8 +175,10 @@ def _filter_key(observer: int, graph: Graph, swarm: SwarmConfig, vehicle: Vehicl
     """The frame problem of ``observer``'s bank, and its frame (id -> frame id)."""
     frame = observer_frame(observer, graph, swarm.agents)
     # (an observer outside the graph keeps its id: a bank without filters)
+    # declared gusts: modelled exactly (filters.gusts_on), not as a white bound in accel_var
+    noise = noise_model(swarm, vehicle, None if gusts_on(vehicle) else rate_hz)
     key = (frame.get(observer, observer), _frame_graph(graph, frame), swarm.axes,
-           noise_model(swarm, vehicle, rate_hz), vehicle, monitor, rate_hz, table_bytes)
+           noise, vehicle, monitor, rate_hz, table_bytes)
     return key, frame
 
 

@@ -1,0 +1,54 @@
+"""Declared gusts are filter states (one Gauss-Markov acceleration per node, the emulator's
+exact law), not a white bound on the process noise: a node attack stands out of them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agents.config import EnvironmentConfig, MonitorConfig, SwarmConfig, VehicleConfig
+from agents.emulator import gust_model
+from agents.formation import swarm_graph
+from agents.monitor import design_bank
+from tools.bench.realism import condition_battery, run
+
+RATE = 50
+
+
+def test_the_filters_carry_one_gust_per_node_with_the_emulators_law() -> None:
+    env = EnvironmentConfig(gust_std=0.1, gust_tau_s=2.0)
+    vehicle = VehicleConfig(process_noise=0.05, environment=env)
+    swarm = SwarmConfig()
+    n = swarm.agents
+    design = design_bank(1, swarm_graph(swarm), swarm, vehicle, MonitorConfig(), RATE)
+    fd = design.filters
+    gm = gust_model(vehicle, env, RATE)
+    # 2N node rows, the common-mode state (on with gusts), then one gust per node
+    assert fd.extra_states == 1 + n and fd.phi.shape == (3 * n + 1, 3 * n + 1)
+    for p in range(n):
+        g = 2 * n + 1 + p
+        assert fd.phi[g, g] == gm.decay
+        assert np.array_equal(fd.phi[2 * p:2 * p + 2, g], gm.gust_to_state)
+        # a node's rows take its own gust only
+        assert np.flatnonzero(fd.phi[2 * p:2 * p + 2, 2 * n + 1:].any(axis=0)).tolist() == [p]
+    assert gm.stationary_var == pytest.approx(0.1**2)
+    # the white bound is not in the process noise any more: the gusts are modelled
+    assert fd.noise.accel_var == pytest.approx(0.05**2)
+    assert design.w.shape[0] == 3 * n + 1 and not design.w[2 * n:].any()
+
+
+@pytest.mark.slow
+def test_an_intermittent_node_attack_is_isolated_in_gusts_without_false_alarms() -> None:
+    """The realism bench's gust condition (noise 0.05 m/s^2 / 0.01 m, gusts 0.1 m/s^2,
+    tau 2 s): an attack-free 20 s flight of each swarm raises nothing, and the intermittent
+    node attack of 0.5 m/s^2 (0.2 s on, 0.8 s off) on the hexagon's first target is
+    isolated within 1.5 s. With the white bound it was not even detected (0/6, 0/8)."""
+    battery = condition_battery("gusts", 1, 20.0, ["node/intermittent"])
+    free = [s for s in battery.runs if s.kind == "free"]
+    attacked = next(s for s in battery.runs if s.kind != "free")
+    for spec in free:
+        out = run(spec)
+        assert out["false_alarms"] == 0 and not out["free_named"], out
+    out = run(attacked)
+    assert out["isolated"] and not out["honest_named"], out
+    assert out["isolation_latency_s"] <= 1.5, out
