@@ -46,7 +46,7 @@ def test_udp_flood_is_counted_exactly_and_changes_nothing(tmp_path: Path) -> Non
     # lockstep: the attack-free hexagon then makes no decision whatever the machine's load
     status = fuzz_receive.main(["--transport", "udp", "--clock", "lockstep",
                                 "--frames", str(per_class * len(CLASSES)),
-                                "--duration-s", "20", "--start-s", "0.2", "--margin-s", "1",
+                                "--duration-s", "30", "--start-s", "0.2", "--margin-s", "1",
                                 "--no-clean", "--quiet", "--out", str(tmp_path),
                                 "--stranger-limit", "off"])  # every datagram to the checks
     result = json.loads((tmp_path / "fuzz.json").read_text())
