@@ -124,6 +124,42 @@ MAX_PENDING_CORRECTION_TICKS = 64
 are junk, and the furthest ones are dropped)."""
 
 
+class PendingDu:
+    """Received command differences (``MAVGUARD_HELD`` or ``MAVGUARD_SATURATION``) by tick
+    and sender, until the monitor step that takes them: one for a tick already taken is
+    late; at most :data:`MAX_PENDING_CORRECTION_TICKS` ticks ahead, the furthest dropped."""
+
+    def __init__(self) -> None:
+        self._by_tick: dict[int, dict[int, NDArray[np.float64]]] = {}
+        self.done = -1
+        """The newest tick taken."""
+
+    def __len__(self) -> int:
+        return len(self._by_tick)
+
+    def put(self, tick: int, sysid: int, du: Sequence[float]) -> bool:
+        """Keep ``du`` of ``sysid`` for ``tick``; False (not kept) when that tick is taken."""
+        if tick <= self.done:
+            return False
+        by_tick = self._by_tick
+        by_tick.setdefault(tick, {})[sysid] = np.array(du)
+        if len(by_tick) > MAX_PENDING_CORRECTION_TICKS:  # junk far in the future
+            del by_tick[max(by_tick)]
+        return True
+
+    def take(self, tick: int) -> dict[int, NDArray[np.float64]]:
+        """``du`` per sender for ``tick``; the older ones are dropped, later ones for
+        ``tick`` or before are late."""
+        self.done = max(self.done, tick)
+        by_tick = self._by_tick
+        if not by_tick:  # the common case
+            return {}
+        got = by_tick.pop(tick, {})
+        for t in [t for t in by_tick if t < tick]:
+            del by_tick[t]
+        return got
+
+
 class InputAssembler:
     """Pure bookkeeping of what one agent received, tick by tick.
 
@@ -163,14 +199,12 @@ class InputAssembler:
         """Ticks of states kept per sender for :meth:`state_at` (0: newest only)."""
         self._state: dict[int, tuple[int, NDArray[np.float64]]] = {}
         self._hist: dict[int, dict[int, NDArray[np.float64]]] = {}
-        self._du: dict[int, dict[int, NDArray[np.float64]]] = {}
-        self._du_done = -1
+        self._held = PendingDu()
         self._late_du: list[int] = []
         self.late_corrections = 0
         """MAVGUARD_HELD and MAVGUARD_SATURATION messages that arrived after their tick had
         been corrected."""
-        self._sat: dict[int, dict[int, NDArray[np.float64]]] = {}
-        self._sat_done = -1
+        self._saturated = PendingDu()
         self.bad_content = 0
         """Accepted frames whose fields were out of range (see :meth:`feed`)."""
         self._reports: dict[int, Any] = {}
@@ -237,24 +271,16 @@ class InputAssembler:
         if not self.history:  # only a lagged monitor uses them
             return
         info_h = codec.held_from_message(msg, self.axes)
-        if info_h.tick <= self._du_done:
+        if not self._held.put(info_h.tick, sysid, info_h.du):
             self.late_corrections += 1
             self._late_du.append(sysid)
-        else:
-            self._du.setdefault(info_h.tick, {})[sysid] = np.array(info_h.du)
-            if len(self._du) > MAX_PENDING_CORRECTION_TICKS:  # junk far in the future
-                del self._du[max(self._du)]
 
     def _take_saturation(self, sysid: int, msg: Any, consumed_tick: int) -> None:
         info_s = codec.saturation_from_message(msg, self.axes)
-        if info_s.tick <= self._sat_done:
+        if not self._saturated.put(info_s.tick, sysid, info_s.du):
             self.late_corrections += 1
             if self.history:  # a lagged monitor restarts on it (Supervisor uncorrected)
                 self._late_du.append(sysid)
-        else:
-            self._sat.setdefault(info_s.tick, {})[sysid] = np.array(info_s.du)
-            if len(self._sat) > MAX_PENDING_CORRECTION_TICKS:  # junk far in the future
-                del self._sat[max(self._sat)]
 
     def _take_monitor(self, sysid: int, msg: Any, consumed_tick: int) -> None:
         report = self.report_of(sysid, msg)
@@ -326,10 +352,7 @@ class InputAssembler:
         """``du`` per sender for tick ``tick`` (MAVGUARD_HELD), and the senders whose
         ``du`` came too late since the last call; later ones for ``tick`` or before count
         as late."""
-        got = self._du.pop(tick, {})
-        for t in [t for t in self._du if t < tick]:
-            del self._du[t]
-        self._du_done = max(self._du_done, tick)
+        got = self._held.take(tick)
         late = tuple(sorted(set(self._late_du)))
         self._late_du = []
         return got, late
@@ -338,14 +361,7 @@ class InputAssembler:
         """``du`` per sender for tick ``tick`` (MAVGUARD_SATURATION; lockstep and lagged
         monitors alike: the step of tick ``tick + 1`` asks); later ones for ``tick`` or
         before count as late (:meth:`corrections`)."""
-        if not self._sat:  # the common case: nothing saturated
-            self._sat_done = max(self._sat_done, tick)
-            return {}
-        got = self._sat.pop(tick, {})
-        for t in [t for t in self._sat if t < tick]:
-            del self._sat[t]
-        self._sat_done = max(self._sat_done, tick)
-        return got
+        return self._saturated.take(tick)
 
     def collect(self, tick: int, neighbours: Iterable[int] | None = None) -> Collected:
         """Step inputs of ``tick`` for the current ``neighbours``; drains the accusations."""

@@ -155,6 +155,6 @@ def test_held_messages_are_ignored_without_a_lag_and_bounded_with_one() -> None:
     for tick in range(1000, 1200):  # a flood of future ticks (junk)
         lagged.add(rx.receive(tx.encode(codec.held_message(tick, [0.5, 0.25]), 0), 0), 0)
     lagged.add(rx.receive(tx.encode(codec.held_message(7, [0.5, 0.25]), 0), 0), 0)
-    assert len(lagged._du) <= 64
+    assert len(lagged._held) <= 64
     corr, _ = lagged.corrections(7)
     assert set(corr) == {4}
