@@ -468,10 +468,8 @@ class Supervisor:
         stale: list[int] = []  # the suspects with missing data
         waves: set[int] = set()  # sources of disturbance waves seen this tick
         carriers: list[int] = []  # the neighbours that delivered them (suspect order)
-        self._intake(tick, bank, neighbour_states, fresh, neighbour_reports, held,
+        self._intake(tick, bank, neighbour_states, fresh, neighbour_reports, held, behind,
                      values, not_fresh, stale, waves, carriers)
-        if behind:
-            self._excuse(behind)
         if saturation or self.saturation.active:
             corrections = self.saturation.corrections(tick, saturation, neighbour_states,
                                                       fresh, corrections)
@@ -536,6 +534,7 @@ class Supervisor:
         fresh: Mapping[int, bool],
         neighbour_reports: Mapping[int, Report],
         held: Sequence[int],
+        behind: Sequence[int],
         values: list[FloatArray],
         not_fresh: list[int],
         stale: list[int],
@@ -571,15 +570,21 @@ class Supervisor:
                 values.append(state)
                 # a state in time for the monitor but too late for the control's
                 # correction (realtime) counts towards the missing-data rule
-                missing_run[k] = missing_run.get(k, 0) + 1 if held and k in held else 0
+                missing = bool(held) and k in held
             else:
                 not_fresh.append(k)  # the bank does not test it
                 values.append(state if state is not None else bank.recall(k, own_state))
-                if not is_fresh or k not in neighbour_states:  # missing data
+                # an entry None marked fresh: the bank holds it, no missing data
+                missing = not is_fresh or k not in neighbour_states
+                if missing:
                     stale.append(k)
-                    missing_run[k] = missing_run.get(k, 0) + 1
-                else:  # an entry None marked fresh: the bank holds it, no missing data
-                    missing_run[k] = 0
+            if not missing:
+                missing_run[k] = 0
+            elif behind and k in behind:  # its host is behind the clock: not its radio
+                missing_run[k] = 0
+                self.excused += 1
+            else:
+                missing_run[k] = missing_run.get(k, 0) + 1
             nrep = neighbour_reports.get(k)
             if nrep is None:
                 continue
@@ -597,15 +602,6 @@ class Supervisor:
                     carriers.append(k)
             else:
                 onsets.observe_report(k, nrep.tick, outcome, nrep.candidate)
-
-    def _excuse(self, behind: Sequence[int]) -> None:
-        """After :meth:`_intake`: the missing-data run of a neighbour in ``behind`` whose
-        state this tick was missing or held does not grow (it restarts)."""
-        missing_run = self._missing_run
-        for k in behind:
-            if missing_run.get(k, 0):
-                missing_run[k] = 0
-                self.excused += 1
 
     def _restart_filters(
         self,
