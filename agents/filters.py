@@ -252,34 +252,45 @@ def _with_common_mode(
     """``pb`` with one more state per filter: a common-mode acceleration ``d`` on every
     node (``x_j[t+1] += Bd1 d``, the suspect's rows included: they are its input), a random
     walk with steps of std :data:`COMMON_MODE_STEP_STD`, not measured."""
-    nf, nr, _ = pb.a.shape
-    nm = pb.c.shape[1]
+    nr = pb.a.shape[1]
     var = COMMON_MODE_STEP_STD**2 / q_unit
     col = np.tile(model_bd1[:, 0], nr // 2)
-    a = np.zeros((nf, nr + 1, nr + 1))
-    a[:, :nr, :nr] = pb.a
+    m = _padded(pb, 1, 1)
+    a, q, p1, phi = m["a"], m["q"], m["p1"], m["phi"]
     a[:, :nr, nr] = col
     a[:, nr, nr] = 1.0
-    c = np.zeros((nf, nm, nr + 1))
-    c[:, :, :nr] = pb.c
-    q = np.zeros((nf, nr + 1, nr + 1))
-    q[:, :nr, :nr] = pb.q
     q[:, nr, nr] = var
-    mx = np.zeros((nf, nr + 1, nm))
-    mx[:, :nr] = pb.mx
     # start-up: d ~ N(0, var) independent of the node errors, then one prediction
-    p1 = np.zeros((nf, nr + 1, nr + 1))
-    p1[:, :nr, :nr] = pb.p1 + var * col[:, None] * col[None, :]
+    p1[:, :nr, :nr] += var * col[:, None] * col[None, :]
     p1[:, :nr, nr] = p1[:, nr, :nr] = var * col
     p1[:, nr, nr] = 2.0 * var
     full = pb.phi.shape[0]
-    phi = np.zeros((full + 1, full + 1))
-    phi[:full, :full] = pb.phi
     phi[:full, full] = np.tile(model_bd1[:, 0], full // 2)
     phi[full, full] = 1.0
     rows = tuple(np.append(r, full) for r in pb.reduced_rows)
-    return dataclasses.replace(pb, a=a, c=c, q=q, mx=mx, p1=p1, phi=phi, reduced_rows=rows,
-                               extra_states=1, structure=None)
+    return dataclasses.replace(pb, a=a, c=m["c"], q=q, mx=m["mx"], p1=p1, phi=phi,
+                               reduced_rows=rows, extra_states=1, structure=None)
+
+
+def _padded(pb: FilterProblem, extra: int, extra_full: int) -> dict[str, FloatArray]:
+    """``pb``'s ``a, c, q, mx, p1`` with ``extra`` states after each filter's rows and its
+    ``phi`` with ``extra_full`` after the full model's, all zero, the old blocks in place:
+    what an augmentation (:func:`_with_common_mode`, :func:`_with_gusts`) fills in."""
+    nf, nr, _ = pb.a.shape
+    nm = pb.c.shape[1]
+    n = nr + extra
+    out: dict[str, FloatArray] = {}
+    for name in ("a", "q", "p1"):
+        out[name] = np.zeros((nf, n, n))
+        out[name][:, :nr, :nr] = getattr(pb, name)
+    out["c"] = np.zeros((nf, nm, n))
+    out["c"][:, :, :nr] = pb.c
+    out["mx"] = np.zeros((nf, n, nm))
+    out["mx"][:, :nr] = pb.mx
+    full = pb.phi.shape[0]
+    out["phi"] = np.zeros((full + extra_full, full + extra_full))
+    out["phi"][:full, :full] = pb.phi
+    return out
 
 
 def gusts_on(vehicle: VehicleConfig) -> bool:
@@ -299,21 +310,16 @@ def _with_gusts(pb: FilterProblem, gm: GustModel, q_unit: float) -> FilterProble
     in the gusts: modelled, a gust changes by 0.014 m/s^2 a tick at that level, and a step
     of the acceleration stands out of it as in calm air. The filter's suspect is its input
     (no gust state); the full model (``phi``) has one per node, after the others."""
-    nf, nr, _ = pb.a.shape
+    nr = pb.a.shape[1]
     full = pb.phi.shape[0]
     n_nodes = pb.graph.size
     node_rows = [rows[rows < 2 * n_nodes] for rows in pb.reduced_rows]
-    nn = len(node_rows[0])  # node rows of each filter (2 per node, the suspect's out)
-    ng = nn // 2
+    ng = len(node_rows[0]) // 2  # nodes of each filter (the suspect's are its input)
     cov = gm.covariance / q_unit
     to_state = gm.gust_to_state
-    a = np.zeros((nf, nr + ng, nr + ng))
-    a[:, :nr, :nr] = pb.a
-    q = np.zeros_like(a)
-    q[:, :nr, :nr] = pb.q
-    p1 = np.zeros_like(a)
-    p1[:, :nr, :nr] = pb.p1
     var = gm.stationary_var / q_unit
+    m = _padded(pb, ng, n_nodes)
+    a, q, p1, phi = m["a"], m["q"], m["p1"], m["phi"]
     for i in range(ng):
         pv, g = slice(2 * i, 2 * i + 2), nr + i
         a[:, pv, g] = to_state
@@ -326,19 +332,14 @@ def _with_gusts(pb: FilterProblem, gm: GustModel, q_unit: float) -> FilterProble
         p1[:, pv, pv] += var * np.outer(to_state, to_state) + cov[:2, :2]
         p1[:, pv, g] = p1[:, g, pv] = var * gm.decay * to_state + cov[:2, 2]
         p1[:, g, g] = var * gm.decay**2 + cov[2, 2]
-    c = np.zeros((nf, pb.c.shape[1], nr + ng))
-    c[:, :, :nr] = pb.c
-    mx = np.zeros((nf, nr + ng, pb.mx.shape[2]))
-    mx[:, :nr] = pb.mx
-    phi = np.zeros((full + n_nodes, full + n_nodes))
-    phi[:full, :full] = pb.phi
     for p in range(n_nodes):
         phi[2 * p:2 * p + 2, full + p] = to_state
         phi[full + p, full + p] = gm.decay
     rows = tuple(np.append(r, full + nr_[0::2] // 2)
                  for r, nr_ in zip(pb.reduced_rows, node_rows, strict=True))
-    return dataclasses.replace(pb, a=a, c=c, q=q, mx=mx, p1=p1, phi=phi, reduced_rows=rows,
-                               extra_states=pb.extra_states + n_nodes, structure=None)
+    return dataclasses.replace(pb, a=a, c=m["c"], q=q, mx=m["mx"], p1=p1, phi=phi,
+                               reduced_rows=rows, extra_states=pb.extra_states + n_nodes,
+                               structure=None)
 
 
 def prepare(key: FilterKey, names: Mapping[int, int],
