@@ -31,7 +31,7 @@ from agents.events import Accusation
 from agents.held import HeldLedger
 from bridge import codec
 from bridge.dialect.table import MSGID
-from bridge.framing import frame_msgid, payload_u32
+from bridge.framing import frame_msgid, payload_u16, payload_u32
 
 MSGID_TICK = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK
 MSGID_STATE = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
@@ -316,10 +316,15 @@ class InputAssembler:
         hist = self._hist.get(sysid)
         return None if hist is None else hist.get(tick)
 
-    def declare_late(self, sysid: int, late_ms: int) -> None:
-        """Sender ``sysid``'s barrier marker consumed now says its host started the tick
-        ``late_ms`` late (a realtime host behind the clock)."""
-        self._late_ms[sysid] = late_ms
+    def take_marker(self, sysid: int, frame: bytes) -> None:
+        """Sender ``sysid``'s barrier marker consumed now (one the swarm key signed, with
+        signing): the lateness it declares for its host (``MAVGUARD_TICK.late_ms``; a
+        marker without it is on time, and ends an earlier declaration)."""
+        late_ms = payload_u16(frame, 4)
+        if late_ms:
+            self._late_ms[sysid] = late_ms
+        else:
+            self._late_ms.pop(sysid, None)
 
     def behind(self, neighbours: Iterable[int], ticks: int) -> tuple[int, ...]:
         """The ``neighbours`` whose newest marker declared their host at least ``ticks``

@@ -23,7 +23,7 @@ import numpy as np
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
 from bridge.codec import HEADER_LEN as _HEADER_LEN
 from bridge.codec import STX, report_from_message
-from bridge.framing import VIEW_DECODERS, payload_u16
+from bridge.framing import VIEW_DECODERS
 from bridge.protocol import accusation_row, alarm_row, decision_row, removal_row
 from bridge.recorder import state_from_json
 from bridge.signing import signed_by
@@ -191,14 +191,14 @@ class AgentReplayer:
 
     def marker(self, frame: bytes) -> None:
         """A recorded barrier marker, as ``AgentLoop`` takes it: with a lagged monitor,
-        one with the swarm key's signature (or any, unsigned) that declares its host late
-        (``MAVGUARD_TICK.late_ms``) goes to the assembler."""
-        if self.lagged is None or len(frame) <= _HEADER_LEN or frame[1] <= 4:
+        one with the swarm key's signature (or any, unsigned) goes to the assembler
+        (``InputAssembler.take_marker``: how late its sender's host is)."""
+        if self.lagged is None or len(frame) <= _HEADER_LEN:
             return
         signing = self._scenario.signing
         if signing.enabled and not signed_by(frame, signing.key):
             return
-        self.assembler.declare_late(frame[5], payload_u16(frame, 4))
+        self.assembler.take_marker(frame[5], frame)
 
     def step(self) -> None:
         """Step the supervisor on the tick whose believed state was recorded."""

@@ -252,6 +252,8 @@ class _ChunkLoop:
         """channel id -> its per-message handler (for a chunk with odd log times)"""
         self.agents: list[AgentReplayer] = []
         self._lut = np.full(0, -1, np.int64)
+        self._late: set[tuple[int, int]] = set()
+        """(code, sender) of the rx markers whose newest one declared its host late."""
 
     def add(self, channel_id: int, kind: int, agent: AgentReplayer, handler: Handler) -> None:
         self.handlers[channel_id] = handler
@@ -297,14 +299,26 @@ class _ChunkLoop:
         moves = logs > np.concatenate(([now.log_ns], runmax[:-1]))
         v2, sysid, msgid = header_arrays(buf, starts, stops)
         marker = v2 & (msgid == MSGID_TICK)
-        # a marker that declares its host late (a payload longer than the tick), to the
-        # agents whose lagged monitor takes it (AgentLoop.consume_and_step)
+        # the markers an agent's lagged monitor takes (AgentLoop.consume_and_step): one that
+        # declares its host late (a payload longer than the tick), and the next one from
+        # that sender (its host on time again); the others change nothing
         late_marker = np.zeros(len(codes), bool)
-        if any(agent.lagged is not None for agent in agents):
+        lagged_rx = {_RX * n + a for a, agent in enumerate(agents) if agent.lagged is not None}
+        if lagged_rx:
+            late = self._late
             mk = np.flatnonzero(marker)
-            late_marker[mk] = [buf[i + 1] > 4 for i in starts[mk].tolist()]
-            late_marker &= np.isin(codes, [_RX * n + a for a, agent in enumerate(agents)
-                                           if agent.lagged is not None])
+            for i, code, sender, start in zip(mk.tolist(), codes[mk].tolist(),
+                                               sysid[mk].tolist(), starts[mk].tolist(),
+                                               strict=True):
+                if code not in lagged_rx:
+                    continue
+                key = (code, sender)
+                if buf[start + 1] > 4:
+                    late_marker[i] = True
+                    late.add(key)
+                elif key in late:
+                    late_marker[i] = True
+                    late.discard(key)
         always = ~v2 | np.isin(msgid, _WIDE)  # used whatever the neighbours
         for_gcs = v2 & np.isin(msgid, _GCS_ONLY)  # a member's: used by no agent
         rx_of = [(codes == _RX * n + a) & ~marker for a in range(n)]

@@ -64,7 +64,6 @@ from bridge.framing import (
     VIEW_DECODERS,
     frame_msgid,
     frame_sysid,
-    payload_u16,
     payload_u32,
     split_tagged,
 )
@@ -568,8 +567,8 @@ class AgentLoop:
         self._delivered.append(frame)  # recorded in one batch at the end of the consume
         if marker is not None:  # its tick (-2: a signature that is not the swarm key's)
             self.counters.unchecked += 1
-            if marker >= 0 and self.lagged is not None and frame[1] > 4:  # a late host
-                self.assembler.declare_late(frame_sysid(frame), payload_u16(frame, 4))
+            if marker >= 0 and self.lagged is not None:  # how late its host is
+                self.assembler.take_marker(frame_sysid(frame), frame)
             return
         if self.gcs is not None and frame_sysid(frame) not in self._members:
             self._to_gcs(frame, t_ns)
@@ -654,8 +653,8 @@ class AgentLoop:
                     delivered.append(frame)
                     if mt != -1:  # a marker (-2: one whose signature is wrong)
                         unchecked += 1
-                        if mt >= 0 and lagged and frame[1] > 4:  # it declares a late host
-                            assembler.declare_late(sysid, payload_u16(frame, 4))
+                        if mt >= 0 and lagged:  # how late its host is
+                            assembler.take_marker(sysid, frame)
                         continue
                     if sysid == 0 and self.gcs is not None:
                         self._to_gcs(frame, t_ns)

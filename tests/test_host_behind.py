@@ -4,6 +4,7 @@ them for missing data (a machine that cannot keep up is not a jammed radio)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from agents.core import step_monitor
@@ -42,9 +43,17 @@ def _delay(stamp: int) -> int:
     return min(BEHIND_TICKS, max(0, stamp - BEHIND_FROM))
 
 
-def _fly(declare: bool) -> tuple[Supervisor, list[Any]]:
+def _catch_up(stamp: int) -> int:
+    """:func:`_delay`, then UAV-2's host on time again from tick 100 (the ticks it owes
+    sent at once)."""
+    return _delay(stamp) if stamp < 100 else 0
+
+
+def _fly(declare: bool, delay: Callable[[int], int] = _delay, silent_from: int = 10**9,
+         ticks: int = 200) -> tuple[Supervisor, list[Any]]:
     """UAV-1 of the hexagon at rest, monitored with the realtime lag on real frames; UAV-2's
-    host falls behind (:func:`_delay`), its markers saying so (``declare``) or not."""
+    host is late by ``delay(stamp)`` ticks, its markers saying so (``declare``) or not, and
+    sends nothing from stamp ``silent_from`` on."""
     sc = overrides(load_scenario("hexagon"), clock="lockstep")
     sup = Supervisor(1, sc.swarm, sc.vehicle, sc.monitor, RATE, REALTIME_MONITOR_LAG)
     asm, lagged = monitor_inputs(1, sc.swarm, sc.vehicle, RATE, REALTIME_MONITOR_LAG)
@@ -54,17 +63,18 @@ def _fly(declare: bool) -> tuple[Supervisor, list[Any]]:
     rx, tx = Link(1), {2: Link(2), 6: Link(6)}
     sent = {2: 0, 6: 0}  # the next stamp each sender sends
     decisions = []
-    for tick in range(200):
+    for tick in range(ticks):
         for j in (2, 6):
-            while sent[j] <= tick and sent[j] + (_delay(sent[j]) if j == 2 else 0) <= tick:
+            while sent[j] <= tick and sent[j] + (delay(sent[j]) if j == 2 else 0) <= tick:
                 stamp = sent[j]
                 sent[j] += 1
-                late_ms = 20 * _delay(stamp) if j == 2 and declare else 0
+                if j == 2 and stamp >= silent_from:
+                    continue
+                late_ms = 20 * delay(stamp) if j == 2 and declare else 0
                 for frame in (tx[j].encode(codec.state_packed(rest[j], 2, stamp, RATE), 0),
                               tx[j].encode(codec.tick_packed(stamp, late_ms), 0)):
                     if frame_msgid(frame) == codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK:
-                        if frame[1] > 4:  # as AgentLoop.consume_and_step takes a marker
-                            asm.declare_late(j, payload_u16(frame, 4))
+                        asm.take_marker(j, frame)  # as AgentLoop.consume_and_step does
                         continue
                     asm.add(rx.receive(frame, 0), tick)
         got = asm.collect(tick, sup.neighbours)
@@ -74,7 +84,6 @@ def _fly(declare: bool) -> tuple[Supervisor, list[Any]]:
             if out.decision is not None:
                 decisions.append(out.decision)
         lagged.controlled(tick, rest[1], got, sup.neighbours, sup.is_removed)
-    assert sent[2] < 200 - BEHIND_TICKS + 2  # UAV-2 was that far behind at the end
     return sup, decisions
 
 
@@ -82,6 +91,16 @@ def test_a_host_behind_the_clock_does_not_get_its_agents_named() -> None:
     sup, decisions = _fly(declare=True)
     assert decisions == []
     assert sup.excused > 100  # every tick of UAV-2's missing data, beyond the lag
+
+
+def test_a_host_on_time_again_is_not_excused_any_more() -> None:
+    """UAV-2's host falls behind 0.5 s, is on time again (its markers carry no
+    ``late_ms``: the declaration ends), then UAV-2 falls silent (jammed): named ``comm``
+    as any jammed agent."""
+    sup, decisions = _fly(declare=True, delay=_catch_up, silent_from=160, ticks=220)
+    assert sup.excused > 50  # while it was behind
+    assert [(d.suspect, d.cls) for d in decisions] [:1] == [(2, "comm")]
+    assert decisions[0].tick >= 160
 
 
 def test_without_the_declaration_the_late_agent_is_named_as_jammed() -> None:
