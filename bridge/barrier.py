@@ -30,6 +30,12 @@ hosts' own sockets or keys and is never recorded nor delivered to an agent)::
 
 A marker that does not parse, or whose HMAC does not verify, is counted and dropped.
 
+A marker with no agent line (count 0) is a **busy marker** (:func:`busy_marker`): host
+``host`` is alive and still stepping its agents towards ``tick`` (a step that takes long:
+the redesign of large banks after a removal). It covers nobody; a host waiting for that
+host's agents restarts its lockstep timeout on it (``bridge.host``), so a slow step is not
+taken for a silent one. An ordinary marker always has a line for each hosted agent.
+
 :class:`Barrier` is one agent's side of it (pure, no socket, no clock): the per-sender FIFOs
 of pumped frames, the newest marker per sender, the hosts' coverage, the senders given up
 on and the planned gaps; ``bridge.runtime.AgentLoop`` fills it and consumes from it.
@@ -111,6 +117,16 @@ def decode(data: bytes, key: bytes = b"") -> HostMarker | None:
     if off != len(data):
         return None
     return HostMarker(host, tick, tuple(marks))
+
+
+def busy_marker(host: int, tick: int) -> HostMarker:
+    """Host ``host`` is alive and still stepping towards ``tick`` (no agent line)."""
+    return HostMarker(host, tick, ())
+
+
+def is_busy(marker: HostMarker) -> bool:
+    """Whether ``marker`` is a :func:`busy_marker`."""
+    return not marker.marks
 
 
 def covered(marker: HostMarker, receivers: Iterable[int]) -> dict[int, frozenset[int]]:

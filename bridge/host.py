@@ -20,14 +20,20 @@ Per tick ``k`` (:func:`run_host`):
 
 Lockstep timeouts and marker re-sends are those of one agent per process (each agent gives
 up on the senders it still waits for after ``lockstep_timeout_s``), so results do not
-depend on the packing.
+depend on the packing. A host whose step of a tick takes long (the redesign of large banks
+after a removal) is not silent: while it steps, a thread sends a busy marker every
+:data:`BUSY_EVERY_S` (:class:`Keepalive`, :func:`bridge.barrier.busy_marker`), and a host
+waiting for it restarts its timeout on each one, for at most :data:`BUSY_LIMIT_S` a tick.
+So lockstep results do not depend on the machine's speed either.
 """
 
 from __future__ import annotations
 
 import gc
+import logging
 import resource
 import select
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Protocol
@@ -43,6 +49,15 @@ from bridge.runtime import AgentLoop, StopFlag
 
 SLICE_S = 0.05
 """Longest single wait: stop flags and the launcher are checked at least this often."""
+BUSY_EVERY_S = 0.25
+"""A lockstep host stepping its agents for longer than this sends a busy marker, and again
+every such interval while it steps (an eighth of the 2 s default timeout)."""
+BUSY_LIMIT_S = 600.0
+"""The longest a lockstep host waits for a tick on busy markers alone: past it, the
+senders still waited for are given up on as after a timeout (a host stuck in a step whose
+keepalive thread still runs must not hold the swarm for ever)."""
+
+log = logging.getLogger(__name__)
 
 
 class HostIO(Protocol):
@@ -103,6 +118,61 @@ class UdpHostIO:
         self.channel.close()
 
 
+class Keepalive:
+    """A lockstep host's busy markers: sent by a thread while the host steps its agents.
+
+    The host calls :meth:`stepping` before it steps the agents of a tick and :meth:`done`
+    after; a step that lasts over ``every_s`` gets a busy marker every ``every_s`` until it
+    ends. Every host marker of the host goes out through :meth:`send_marker`, under one lock
+    with the thread's (the host channel is shared).
+    """
+
+    def __init__(self, io: HostIO, host: int, key: bytes,
+                 every_s: float = BUSY_EVERY_S) -> None:
+        self._io, self._host, self._key, self._every = io, host, key, every_s
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._tick = -1
+        self._since = 0.0
+        self.sent = 0
+        """Busy markers sent."""
+        self._thread = threading.Thread(target=self._run, name=f"mavguard-busy-{host}",
+                                        daemon=True)
+        self._thread.start()
+
+    def send_marker(self, data: bytes) -> None:
+        """``io.send_marker(data)`` under the lock the thread sends with."""
+        with self._lock:
+            self._io.send_marker(data)
+
+    def stepping(self, tick: int) -> None:
+        """The host starts stepping its agents through ``tick``."""
+        self._since = time.monotonic()
+        self._tick = tick
+
+    def done(self) -> None:
+        """The host stepped its agents."""
+        self._tick = -1
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2 * self._every)
+
+    def _run(self) -> None:
+        every = self._every
+        while not self._stop.wait(every):
+            tick = self._tick
+            if tick < 0 or time.monotonic() - self._since < every:
+                continue
+            data = barrier.encode(barrier.busy_marker(self._host, tick), self._key)
+            try:
+                self.send_marker(data)
+            except Exception:  # a closed channel at the end of the run: nothing to keep alive
+                log.debug("busy marker of host %d not sent", self._host, exc_info=True)
+                return
+            self.sent += 1
+
+
 class GcPauses:
     """The garbage collector's passes in a host's run: how many, the longest, the total
     (a pass stops every hosted agent: the first suspect of a latency outlier)."""
@@ -133,19 +203,24 @@ class _TickWaits:
 
     def __init__(self, io: HostIO, by_id: dict[int, AgentLoop], planned: HostFaults,
                  clock: Any, host: int, key: bytes, barriers: Mapping[int, frozenset[int]],
-                 *, rejoin_ns: int, timeout_ns: int, resend_ns: int) -> None:
+                 *, rejoin_ns: int, timeout_ns: int, resend_ns: int,
+                 send_marker: Callable[[bytes], None] | None = None) -> None:
         self.io, self.by_id, self.planned, self.clock = io, by_id, planned, clock
         self.host, self.key, self.barriers = host, key, barriers
         self.rejoin_ns, self.timeout_ns, self.resend_ns = rejoin_ns, timeout_ns, resend_ns
+        self.send_marker = io.send_marker if send_marker is None else send_marker
         self.rejected = 0
         """Host markers whose HMAC (or form) was wrong."""
 
     def take(self, ready: Sequence[int], markers: list[bytes], pending: set[int], tick: int,
-             sending: Sequence[AgentLoop], marker_bytes: bytes) -> None:
+             sending: Sequence[AgentLoop], marker_bytes: bytes) -> bool:
         """Pump the agents with something to read, apply the other hosts' markers, and drop
-        from ``pending`` the agents that no longer wait for anything."""
+        from ``pending`` the agents that no longer wait for anything. True when another
+        host said it is busy stepping towards ``tick`` (a busy marker of ``tick - 1`` or
+        later)."""
         by_id = self.by_id
         touched = set(ready)
+        busy = False
         for agent in ready:
             by_id[agent].pump(0.0)
         rejoining = self.barriers.get(tick)
@@ -156,6 +231,9 @@ class _TickWaits:
                 continue
             if got.host == self.host:
                 continue
+            if barrier.is_busy(got):
+                busy = busy or got.tick >= tick - 1
+                continue
             barrier.apply(got, by_id)
             touched.update(pending)
             if rejoining and got.tick == tick and any(m.agent in rejoining for m in got.marks):
@@ -163,15 +241,20 @@ class _TickWaits:
                 # before it could take it (once per such marker)
                 for loop in sending:
                     loop.send_marker(tick)
-                self.io.send_marker(marker_bytes)
+                self.send_marker(marker_bytes)
         for agent in touched & pending:
             if not by_id[agent].waiting_for(tick):
                 pending.discard(agent)
+        return busy
 
     def lockstep(self, tick: int, loops: Sequence[AgentLoop], sending: Sequence[AgentLoop],
                  started: int, marker_bytes: bytes, stop: StopFlag | None) -> None:
         """Wait until no live agent of this host waits for anything of ``tick`` (or give
-        up on the senders after the lockstep timeout, as one agent per process does)."""
+        up on the senders after the lockstep timeout, as one agent per process does).
+
+        The timeout counts from ``started`` or from the last busy marker of another host,
+        whichever is later (a host still stepping is not silent), but never past
+        :data:`BUSY_LIMIT_S` after ``started``."""
         by_id, clock = self.by_id, self.clock
         # a stopped agent or one whose radio is off still keeps the swarm's tick (its host
         # waits for the others as ever; its host marker covers it for them)
@@ -179,24 +262,32 @@ class _TickWaits:
                    if loop.id not in self.planned.crashed and loop.waiting_for(tick)}
         resent = False
         limit_ns = self.rejoin_ns if tick in self.barriers else self.timeout_ns
+        busy_limit_ns = max(limit_ns, int(BUSY_LIMIT_S * 1e9))
+        heard = started  # the later of the start of the wait and the last busy marker
         while pending:
             now = clock.wall_ns()
-            if now - started >= limit_ns:
+            if now - heard >= limit_ns or now - started >= busy_limit_ns:
                 for agent in sorted(pending):
                     loop = by_id[agent]
                     loop.give_up_on(loop.waiting_for(tick), tick)
-                return
+                break
             if not resent and now - started >= self.resend_ns:
                 # a marker lost at start-up must not cost the timeout
                 for agent in sorted(pending):
                     by_id[agent].send_marker(tick)
                     by_id[agent].counters.marker_resends += 1
-                self.io.send_marker(marker_bytes)
+                self.send_marker(marker_bytes)
                 resent = True
             if stop is not None and stop.is_set():
                 return
-            ready, markers = self.io.poll(min(SLICE_S, (limit_ns - (now - started)) / 1e9))
-            self.take(ready, markers, pending, tick, sending, marker_bytes)
+            wait_ns = min(limit_ns - (now - heard), busy_limit_ns - (now - started))
+            ready, markers = self.io.poll(min(SLICE_S, wait_ns / 1e9))
+            if self.take(ready, markers, pending, tick, sending, marker_bytes):
+                heard = clock.wall_ns()
+        if heard != started and clock.wall_ns() - started >= limit_ns:
+            # this tick's wait outlasted the timeout on busy markers alone
+            for loop in loops:
+                loop.counters.busy_waits += 1
 
     def consume_realtime(self, tick: int, sending: Sequence[AgentLoop],
                          stepping: Sequence[AgentLoop], deadline: int) -> None:
@@ -250,7 +341,8 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
              restart: Callable[[AgentLoop, int], AgentLoop] | None = None, start: int = 0,
              stop: StopFlag | None = None,
              progress: Callable[[int], None] | None = None, progress_every: int = 0,
-             alive: Callable[[], bool] | None = None) -> int:
+             alive: Callable[[], bool] | None = None,
+             busy_every_s: float | None = BUSY_EVERY_S) -> int:
     """Run the hosted ``loops`` for their plan's ticks (or until ``stop``); returns ticks done.
 
     ``host`` is this host's index (in its markers), ``key`` the swarm's signing key (host
@@ -262,7 +354,9 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     built to start there; in lockstep the host first passes ``start - 1`` with the swarm,
     sending nothing and consuming nothing, so that no agent sends a frame of ``start``
     before this process can take it, and its agents send none before every other agent
-    is at ``start``).
+    is at ``start``). ``busy_every_s``: in lockstep, the interval of the busy markers sent
+    while the host steps (:class:`Keepalive`; at most an eighth of the lockstep timeout);
+    None sends none.
     """
     if not loops:
         return 0
@@ -298,8 +392,12 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
         loop.cpu_at_start = usage.ru_utime + usage.ru_stime
         loop.switches_at_start = (usage.ru_nvcsw, usage.ru_nivcsw)
         loop.hosted = len(loops)
+    keepalive = None
+    if not realtime and busy_every_s is not None:
+        keepalive = Keepalive(io, host, key, min(busy_every_s, timeout_ns / 8e9))
     waits = _TickWaits(io, by_id, planned, clock, host, key, barriers,
-                       rejoin_ns=rejoin_ns, timeout_ns=timeout_ns, resend_ns=resend_ns)
+                       rejoin_ns=rejoin_ns, timeout_ns=timeout_ns, resend_ns=resend_ns,
+                       send_marker=None if keepalive is None else keepalive.send_marker)
     ticks_done = 0
     pauses = GcPauses()
     for loop in loops:
@@ -331,7 +429,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
                 own = barrier.host_marker(host, tick, loops, sending, recipients)
                 barrier.apply(own, by_id)
                 marker_bytes = barrier.encode(own, key)
-                io.send_marker(marker_bytes)
+                waits.send_marker(marker_bytes)
             deadline = clock.deadline_ns(tick)
             started = clock.wall_ns()
             if deadline is not None:  # a tick that started late still gives a quarter period
@@ -343,13 +441,20 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
                 waits.consume_realtime(tick, sending, stepping, deadline)
             else:
                 waits.lockstep(tick, loops, sending, started, marker_bytes, stop)
+                if keepalive is not None:
+                    keepalive.stepping(tick)
                 for loop in stepping:
                     planned.step(loop, tick)
+                if keepalive is not None:
+                    keepalive.done()
             ticks_done = tick + 1
             if progress is not None and progress_every and ticks_done % progress_every == 0:
                 progress(ticks_done)
     finally:
         gc.callbacks.remove(pauses)
+        if keepalive is not None:
+            keepalive.close()
     for loop in loops:
         loop.counters.host_markers_rejected = waits.rejected
+        loop.counters.busy_markers_sent = 0 if keepalive is None else keepalive.sent
     return ticks_done

@@ -176,6 +176,10 @@ class _Counters:
     deadline_misses: int = 0
     missing_inputs: int = 0
     marker_resends: int = 0
+    busy_waits: int = 0
+    """Lockstep ticks whose wait outlasted the timeout on another host's busy markers."""
+    busy_markers_sent: int = 0
+    """Busy markers this agent's host sent (``bridge.host.Keepalive``)."""
     late_ticks: int = 0
     held_sent: int = 0
     host_markers_rejected: int = 0
