@@ -1,6 +1,7 @@
 """The swarm launcher behind ``mavguard run``: the agent host processes of a run.
 
-:func:`launch` picks the mesh endpoints (free UDP ports by binding port 0;
+:func:`launch` picks the mesh endpoints (UDP: sockets it binds to port 0 and hands to
+the host processes, ``pass_fds``, so no port is free between its choice and its use;
 for Zenoh a router session in this process as the hub that every agent peer
 connects to), gives the run a unique ``run_id`` (parallel runs never share a
 key space or a port), starts ``python -m tools.cli agent ...`` per agent,
@@ -336,13 +337,15 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
                 cmd.append("--no-record")
             if gcs_addr is not None:
                 cmd.append("--gcs")
+            inherit, fds = mesh.handover(ids, host)
+            cmd += inherit
             name = host_log_name(ids)
             if rejoin is not None:
                 cmd += ["--rejoin", str(rejoin)]
                 name = name.replace(".log", f".rejoined-{rejoin}.log")
             log = open(out / "logs" / name, "wb")  # noqa: SIM115
             proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                    stderr=log, cwd=_project_root(),
+                                    stderr=log, cwd=_project_root(), pass_fds=fds,
                                     env=_child_env(join.auth if join is not None else None))
             child = _Child(ids, proc, log, rejoin=rejoin, host=host)
             children.append(child)
@@ -369,6 +372,9 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
         for host, ids in enumerate(groups):  # a restart of an agent alone in its process
             if len(ids) == 1 and ids[0] in restarts:
                 standby(host, ids, restarts[ids[0]][0])
+            else:  # handed over for good: the host's death closes them
+                mesh.release(ids, host)
+        # (a restarted agent's sockets stay held here too, for its later fresh processes)
 
         def read_child(child: _Child) -> bool:
             """Take what the child printed; False at end of its output."""

@@ -10,7 +10,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
@@ -27,18 +27,51 @@ GCS_SYSID = 255
 # --------------------------------------------------------------------------- transports
 
 
-def free_udp_ports(count: int, host: str = "127.0.0.1") -> list[int]:
-    """``count`` distinct UDP ports that were free a moment ago (bind port 0)."""
-    socks = []
+def bind_udp_ports(count: int, host: str = "127.0.0.1") -> list[socket.socket]:
+    """``count`` UDP sockets bound to distinct free ports of ``host`` (port 0), held open:
+    a port is never free between its choice and its use (:meth:`Mesh.handover`)."""
+    from bridge.transport.udp import bound_socket
+
+    socks: list[socket.socket] = []
     try:
         for _ in range(count):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind((host, 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
+            socks.append(bound_socket((host, 0)))
+    except Exception:
         for s in socks:
             s.close()
+        raise
+    return socks
+
+
+def parse_fds(text: str, flag: str) -> dict[int, int]:
+    """``ID=FD,ID=FD`` (``--agent-fds``) as ``{id: fd}``; ConfigError naming ``flag``."""
+    out: dict[int, int] = {}
+    for part in (p for p in text.split(",") if p):
+        key, sep, fd = part.partition("=")
+        if not sep or not key.isdigit() or not fd.isdigit():
+            raise ConfigError(f"{flag}: bad entry {part!r} (want ID=FD)")
+        out[int(key)] = int(fd)
+    return out
+
+
+def udp_endpoint(address: tuple[str, int], fd: int | None,
+                 peers: Sequence[tuple[str, int]]) -> Any:
+    """A host's :class:`~bridge.transport.udp.UdpTransport` at ``address``: the socket the
+    launcher bound and handed over as ``fd`` (``pass_fds``), or, without one (endpoints
+    given by hand), a socket bound to ``address`` now. ConfigError when the inherited
+    socket is not bound to ``address``."""
+    from bridge.transport.udp import UdpTransport
+
+    if fd is None:
+        return UdpTransport(bind=address, peers=peers)
+    transport = UdpTransport.inherit(fd, peers=peers)
+    host, port = address
+    if transport.address != (socket.gethostbyname(host), int(port)):
+        got = transport.address
+        transport.close()
+        raise ConfigError(f"the socket handed over as fd {fd} is bound to "
+                          f"{got[0]}:{got[1]}, not {host}:{port}")
+    return transport
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
@@ -138,8 +171,42 @@ class Mesh:
     """zenoh with --connect: the hosts' session configuration file."""
     session: Any = None
     """zenoh with --connect: the launcher's own session (the rendezvous)."""
+    agent_sockets: dict[int, socket.socket] = field(default_factory=dict)
+    """udp: agent id -> its bound socket, held until handed over (:meth:`handover`)."""
+    host_sockets: dict[int, socket.socket] = field(default_factory=dict)
+    """udp: host slot -> its bound barrier socket, likewise."""
+
+    def handover(self, ids: Sequence[int], slot: int) -> tuple[list[str], tuple[int, ...]]:
+        """The ``mavguard agent`` arguments and the ``pass_fds`` that give the host of
+        agents ``ids`` at ``slot`` its bound sockets (none held: no arguments, the host
+        binds its endpoints itself)."""
+        agents = {a: self.agent_sockets[a].fileno() for a in ids if a in self.agent_sockets}
+        args: list[str] = []
+        if agents:
+            args += ["--agent-fds", ",".join(f"{a}={fd}" for a, fd in agents.items())]
+        fds = list(agents.values())
+        channel = self.host_sockets.get(slot)
+        if channel is not None:
+            args += ["--host-fd", str(channel.fileno())]
+            fds.append(channel.fileno())
+        return args, tuple(fds)
+
+    def release(self, ids: Sequence[int], slot: int) -> None:
+        """Close the launcher's copies of the sockets of ``ids`` and ``slot`` (handed
+        over: the host's are now the only ones, a host's death closes them)."""
+        for a in ids:
+            sock = self.agent_sockets.pop(a, None)
+            if sock is not None:
+                sock.close()
+        sock = self.host_sockets.pop(slot, None)
+        if sock is not None:
+            sock.close()
 
     def close(self) -> None:
+        for sock in [*self.agent_sockets.values(), *self.host_sockets.values()]:
+            sock.close()
+        self.agent_sockets.clear()
+        self.host_sockets.clear()
         for thing in (self.gcs_endpoint, self.hub, self.session):
             if thing is not None:
                 with contextlib.suppress(Exception):
@@ -148,16 +215,21 @@ class Mesh:
 
 def open_mesh(kind: str, n: int, run_id: str, gcs: bool, hosts: int = 0) -> Mesh:
     if kind == "udp":
-        ports = free_udp_ports(n + (1 if gcs else 0) + hosts)
-        host_ports, ports = ports[len(ports) - hosts:], ports[:len(ports) - hosts]
-        table = ",".join(f"127.0.0.1:{p}" for p in ports)
+        # bound here and held until each host has its own (Mesh.handover): no port is
+        # free between its choice and its use, whatever runs beside this one
+        socks = bind_udp_ports(n + (1 if gcs else 0) + hosts)
+        host_socks, socks = socks[len(socks) - hosts:], socks[:len(socks) - hosts]
+        addrs = [s.getsockname()[:2] for s in socks]
+        table = ",".join(f"{h}:{p}" for h, p in addrs)
         mesh = Mesh("udp", {i: table for i in range(1, n + 1)},
-                     host_endpoints=",".join(f"127.0.0.1:{p}" for p in host_ports))
+                     host_endpoints=",".join(f"{h}:{p}" for h, p in
+                                             (s.getsockname()[:2] for s in host_socks)),
+                     agent_sockets={i: socks[i - 1] for i in range(1, n + 1)},
+                     host_sockets=dict(enumerate(host_socks)))
         if gcs:
             from bridge.transport.udp import UdpTransport
 
-            addrs = [("127.0.0.1", p) for p in ports]
-            mesh.gcs_endpoint = UdpTransport(bind=addrs[-1], peers=addrs[:-1])
+            mesh.gcs_endpoint = UdpTransport(peers=addrs[:-1], sock=socks[-1])
         return mesh
     if kind == "zenoh":
         from bridge.transport.zenoh import ZenohTransport, open_router

@@ -24,8 +24,11 @@ never what it says: an endpoint's datagrams still pass every check. Without a li
 (``per_window=None``: the fuzz harness's ``--stranger-limit off``) there is one socket and
 every datagram is read, strangers' counted in :attr:`UdpTransport.strangers_taken`.
 
-The agent's socket is bound without ``SO_REUSEPORT`` (a port already in use fails as
-before); the option is set on it when the strangers' socket joins. Another socket of the
+The agent's socket is bound without ``SO_REUSEPORT`` (:func:`bound_socket`: a port already
+in use fails as before); the option is set on it when the strangers' socket joins. The
+launcher binds its agents' sockets itself (port 0) and hands them over to the host processes
+(:meth:`UdpTransport.inherit`), so no other process can take a port between its choice and
+the host's start. Another socket of the
 same user that sets ``SO_REUSEPORT`` could then bind the port too; the program never picks
 it, so it gets nothing.
 """
@@ -138,6 +141,20 @@ def socket_drops(sock: socket.socket) -> int:
     return int(struct.unpack(f"@{len(raw) // 4}I", raw)[_SK_MEMINFO_DROPS])
 
 
+def bound_socket(bind: Address = ("127.0.0.1", 0)) -> socket.socket:
+    """An IPv4 UDP socket bound to ``bind`` (port 0: a free port the kernel picks), without
+    ``SO_REUSEPORT``: a port already in use fails (TransportError), and port 0 never lands
+    in another socket's ``SO_REUSEPORT`` group (the kernel's free-port search skips only
+    ports it could not share). :meth:`UdpTransport.limit_strangers` sets the option later."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind(bind)
+    except OSError as exc:
+        sock.close()
+        raise TransportError(f"cannot bind udp {bind[0]}:{bind[1]}: {exc}") from exc
+    return sock
+
+
 class UdpTransport(TransportBase):
     """One UDP socket bound to ``bind`` broadcasting to ``peers``.
 
@@ -147,21 +164,26 @@ class UdpTransport(TransportBase):
         Local address; port 0 picks a free port.
     peers
         Addresses every frame is sent to (this socket's own address is skipped).
+    sock
+        A bound IPv4 UDP socket to use instead of binding ``bind`` (the transport owns it
+        from now on): :func:`bound_socket`, or :meth:`inherit` of one a launcher handed
+        over.
     """
 
-    def __init__(self, bind: Address = ("127.0.0.1", 0), peers: Sequence[Address] = ()) -> None:
+    def __init__(self, bind: Address = ("127.0.0.1", 0), peers: Sequence[Address] = (), *,
+                 sock: socket.socket | None = None) -> None:
         super().__init__()
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        if sock is None:
+            sock = bound_socket(bind)
         try:
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECV_BUFFER_BYTES)
-            sock.bind(bind)
             # blocking: recv waits in recv itself (SO_RCVTIMEO) instead of select + recv;
             # every other call passes MSG_DONTWAIT
             sock.setblocking(True)
         except OSError as exc:
             sock.close()
-            raise TransportError(f"cannot bind udp {bind[0]}:{bind[1]}: {exc}") from exc
+            raise TransportError(f"cannot use udp socket {sock.fileno()}: {exc}") from exc
         self._sock = sock
         host, port = sock.getsockname()[:2]
         self._address: Address = (host, port)
@@ -179,7 +201,40 @@ class UdpTransport(TransportBase):
         """Datagrams from strangers returned (within the limit, :meth:`limit_strangers`)."""
         self._strangers_closed_drops = 0
         self._kernel_drops_at_close = 0
+        self._kernel_drops_before = 0
+        """The socket's kernel drops before this transport took it (an inherited one)."""
+        with contextlib.suppress(OSError):
+            self._kernel_drops_before = socket_drops(sock)
         self.set_peers(peers)
+
+    @classmethod
+    def inherit(cls, fd: int, peers: Sequence[Address] = ()) -> UdpTransport:
+        """The transport of a bound IPv4 UDP socket that this process inherited as file
+        descriptor ``fd`` (:func:`bound_socket` in the launcher, passed to the host with
+        ``pass_fds``); TransportError when ``fd`` is not one."""
+        try:
+            sock = socket.socket(fileno=fd)
+        except OSError as exc:
+            raise TransportError(f"no inherited udp socket at fd {fd}: {exc}") from exc
+        if sock.family != socket.AF_INET or sock.type != socket.SOCK_DGRAM:
+            sock.detach()  # not ours to close
+            raise TransportError(f"fd {fd} is not an IPv4 UDP socket")
+        if sock.getsockname()[1] == 0:
+            sock.close()
+            raise TransportError(f"the inherited udp socket at fd {fd} is not bound")
+        sock.set_inheritable(False)  # this process's own from now on (pass_fds set it)
+        return cls(peers=peers, sock=sock)
+
+    def discard_queued(self) -> int:
+        """Drop every datagram queued on the agent's socket (an inherited socket that other
+        processes held: what reached it before this process took it); returns how many.
+        They count as neither received nor dropped, as if the socket were bound now."""
+        if self.closed:
+            raise TransportError("discard_queued on a closed UDP transport")
+        left = len(self._drain())
+        with contextlib.suppress(OSError):
+            self._kernel_drops_before = socket_drops(self._sock)
+        return left
 
     @property
     def address(self) -> Address:
@@ -284,7 +339,7 @@ class UdpTransport(TransportBase):
         """Datagrams the kernel dropped on this transport's own socket (a full buffer)."""
         if self.closed:
             return self._kernel_drops_at_close
-        return socket_drops(self._sock)
+        return socket_drops(self._sock) - self._kernel_drops_before
 
     def use_peers(self, peers: tuple[Address, ...]) -> None:
         """Switch to a peer tuple earlier returned by :attr:`peers` (no resolution)."""
@@ -426,6 +481,6 @@ class UdpTransport(TransportBase):
         if not self.closed:
             self._close_strangers()
             with contextlib.suppress(OSError):
-                self._kernel_drops_at_close = socket_drops(self._sock)
+                self._kernel_drops_at_close = socket_drops(self._sock) - self._kernel_drops_before
             super().close()
             self._sock.close()

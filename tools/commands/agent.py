@@ -59,6 +59,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         "(plus extra peers after them); zenoh: listen=EP;connect=EP,...")
     p.add_argument("--host-endpoints", default="",
                    help="udp: HOST:PORT of every host's barrier socket, in host order")
+    p.add_argument("--agent-fds", default="", metavar="ID=FD,...",
+                   help="udp: the hosted agents' sockets, bound by the launcher and "
+                        "inherited (default: bind the --endpoints addresses)")
+    p.add_argument("--host-fd", type=int, default=None, metavar="FD",
+                   help="udp: this host's barrier socket, bound by the launcher and inherited")
     p.add_argument("--zenoh-config", default=None, metavar="FILE",
                    help="zenoh: the session's configuration (JSON, "
                         "bridge.transport.zenoh_config) instead of --endpoints")
@@ -96,11 +101,10 @@ def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace)
     (``io.endpoints``)."""
     from agents.errors import ConfigError
     from agents.formation import swarm_graph
-    from tools.mesh import GCS_SYSID, hostport
+    from tools.mesh import GCS_SYSID, hostport, parse_fds, udp_endpoint
 
     if scenario.transport == "udp":
         from bridge.host import UdpHostIO
-        from bridge.transport.udp import UdpTransport
 
         addrs = [hostport(a) for a in args.endpoints.split(",") if a]
         if len(addrs) < max(ids):
@@ -111,17 +115,21 @@ def _host_io(scenario: Any, ids: list[int], host: int, args: argparse.Namespace)
         if slot >= len(hosts):
             raise ConfigError(f"--host-endpoints lists {len(hosts)} addresses, "
                               f"need one for host {slot}")
-        transports = {}
+        fds = parse_fds(args.agent_fds, "--agent-fds")  # the launcher's bound sockets
+        transports: dict[int, Any] = {}
         try:
             for a in ids:
-                transports[a] = UdpTransport(bind=addrs[a - 1],
-                                             peers=[x for i, x in enumerate(addrs) if i != a - 1])
-            channel = UdpTransport(bind=hosts[slot],
-                                   peers=[x for i, x in enumerate(hosts) if i != slot])
+                transports[a] = udp_endpoint(addrs[a - 1], fds.get(a),
+                                             [x for i, x in enumerate(addrs) if i != a - 1])
+            channel = udp_endpoint(hosts[slot], args.host_fd,
+                                   [x for i, x in enumerate(hosts) if i != slot])
         except Exception:
             for t in transports.values():
                 t.close()
             raise
+        if args.rejoin is not None:  # inherited before the first process died: what
+            for t in [*transports.values(), channel]:  # reached them is not this one's
+                t.discard_queued()
         from bridge.transport.udp import stranger_limit
 
         limit = stranger_limit()
@@ -206,7 +214,8 @@ def run(args: argparse.Namespace) -> int:
     # the mesh forms (Zenoh gossip) while this process imports the core and designs monitors
     t_open = time.perf_counter()
     # a restart's fresh process (a standby): its endpoint opens after go, once the
-    # launcher saw the first process die (its socket is free then)
+    # launcher saw the first process die (its socket is free then; an inherited one is
+    # taken then, what the first process left in it discarded)
     standby = args.rejoin is not None
     io: Any = None if standby else _host_io(scenario, ids, host, args)
     t_core = time.perf_counter()
