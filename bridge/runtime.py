@@ -176,6 +176,11 @@ class _Counters:
     deadline_misses: int = 0
     missing_inputs: int = 0
     marker_resends: int = 0
+    markers_resent: int = 0
+    """Marker frames sent again (:meth:`AgentLoop.send_marker`), not in ``sent``."""
+    markers_repeated: int = 0
+    """Markers received for the tick their sender had already marked (a re-announcement),
+    not queued, recorded or counted as received."""
     busy_waits: int = 0
     """Lockstep ticks whose wait outlasted the timeout on another host's busy markers."""
     busy_markers_sent: int = 0
@@ -282,6 +287,8 @@ class AgentLoop:
         self.counters = _Counters()
         self.frames_from: dict[int, int] = {}
         """Frames pulled from the transport per sender sysid (before any check)."""
+        self._marked: tuple[int, bytes] = (-1, b"")
+        """The tick this agent last marked and its marker frame (:meth:`send_marker`)."""
         self.latency = _Latency()
         self.decisions: list[dict[str, Any]] = []
         self.alarms: list[dict[str, Any]] = []
@@ -376,7 +383,6 @@ class AgentLoop:
                     wide.append(last)
                 self._set_audience(rest, False)
                 self._send_joined(wide)
-        self.counters.sent += len(batch)
 
     def _send_joined(self, frames: list[bytes]) -> None:
         if sum(map(len, frames)) <= MAX_BATCH_BYTES:  # the usual case: one message
@@ -419,6 +425,7 @@ class AgentLoop:
         self._attack_truth(self.outbound, tick, t_ns)
         batch.append(self._marker_frame(tick))
         self._send_batch(batch)
+        self.counters.sent += len(batch)
 
     def _marker_frame(self, tick: int) -> bytes:
         t_ns = self.clock.tick_ns(tick)
@@ -428,11 +435,24 @@ class AgentLoop:
         frame = self.link.encode(codec.tick_packed(tick, late_ms), t_ns)
         if self.recorder is not None:
             self.recorder.frame(self._tx, frame, t_ns, self._now_wall())
+        self._marked = (tick, frame)
         return frame
 
     def send_marker(self, tick: int) -> None:
-        """Send MAVGUARD_TICK(tick) alone, outside the chain (re-announcing a tick)."""
+        """Send MAVGUARD_TICK(tick) alone, outside the chain (re-announcing a tick).
+
+        A tick this agent has marked goes out as the same frame again: counted in
+        ``markers_resent``, not in ``sent``, and not recorded (its receivers count it in
+        ``markers_repeated``, :meth:`pump`), so how often a host re-announces (wall time)
+        changes neither the frame counters nor the capture. Any other tick gets a new
+        marker, as :meth:`broadcast` sends it."""
+        marked, frame = self._marked
+        if marked == tick:
+            self._send_batch([frame])
+            self.counters.markers_resent += 1
+            return
         self._send_batch([self._marker_frame(tick)])
+        self.counters.sent += 1
 
     def _attack_truth(self, chain: Any, tick: int, t_ns: int) -> None:
         events = chain.drain_events()
@@ -455,7 +475,9 @@ class AgentLoop:
         message's frames belong to: the tick of the marker that ends it (an agent's
         message always ends with its marker; at most one tick ahead of this agent, so
         a forged far-future marker cannot hold frames back), or -1 for a message
-        without one (a ground station, junk): the next consume takes it.
+        without one (a ground station, junk): the next consume takes it. A marker of the
+        tick its sender last marked (a re-announcement, :meth:`send_marker`) is counted in
+        ``markers_repeated`` and dropped here: it is not recorded, consumed or received.
         """
         items = self.transport.recv(timeout_s, want)
         if not items:
@@ -484,6 +506,14 @@ class AgentLoop:
                 if sysid == own:
                     self.counters.own_sysid += 1
                     continue
+                marker = -1
+                if msgid == MSGID_TICK:
+                    marker = payload_u32(frame) if key is None or signed_by(frame, key) else -2
+                    if marker >= 0 and marker == markers.get(sysid):
+                        # the tick it marked, again (send_marker): nothing new, counted apart
+                        self.counters.markers_repeated += 1
+                        last_marker = marker
+                        continue
                 frames_from[sysid] = frames_from.get(sysid, 0) + 1
                 queue = queues.get(sysid)
                 if queue is None:  # not a swarm member (junk, a stranger): consumed with everyone
@@ -491,15 +521,14 @@ class AgentLoop:
                     filled.add(0)
                 else:
                     filled.add(sysid)
-                if msgid == MSGID_TICK and (key is None or signed_by(frame, key)):
-                    tick = payload_u32(frame)
-                    taken.append((queue, frame, msgid, tick))
-                    last_marker = tick
-                    if tick > markers.get(sysid, -1):
-                        markers[sysid] = tick
+                if marker >= 0:
+                    taken.append((queue, frame, msgid, marker))
+                    last_marker = marker
+                    if marker > markers.get(sysid, -1):
+                        markers[sysid] = marker
                     barrier.silent.discard(sysid)
                     continue
-                taken.append((queue, frame, msgid, -2 if msgid == MSGID_TICK else -1))
+                taken.append((queue, frame, msgid, marker))
                 if realtime and msgid == MSGID_STATE and len(frame) >= 14:
                     # counted once the frame passed every check (consume_and_step): hostile
                     # traffic that the link rejects must not move the statistics

@@ -57,7 +57,10 @@ def agent_summary(loop: Any, wall_time_s: float | None = None) -> dict[str, Any]
               "queue_dropped": loop.queue_dropped,
               "checked": link["received"], "unchecked": loop.counters.unchecked,
               "rejected": c.rejected, "own_sysid_ignored": loop.counters.own_sysid,
-              "bad_content": loop.assembler.bad_content}
+              "bad_content": loop.assembler.bad_content,
+              # re-announced tick markers (AgentLoop.send_marker), in neither sent nor received
+              "markers_resent": loop.counters.markers_resent,
+              "markers_repeated": loop.counters.markers_repeated}
     ticks = loop.ticks_done
     t_end_ns = ticks * loop.plan.period_ns
     if loop.recorder is not None and not getattr(loop.recorder, "closed", False):

@@ -87,7 +87,7 @@ def _fly_two_hosts(scenario: Any, busy_every_s: float | None) -> dict[int, dict[
             t.close()
 
 
-_RESEND_KEYS = ("sent", "received", "unchecked")
+_RESEND_KEYS = ("markers_resent", "markers_repeated")
 
 
 def _timeouts(summaries: dict[int, dict[str, Any]]) -> int:
@@ -104,15 +104,16 @@ def test_a_host_slow_past_the_timeout_is_waited_for_and_changes_nothing() -> Non
     # the first host waited past the timeout on the second host's busy markers
     assert all(busy[a]["runtime"]["busy_waits"] == 1 for a in (1, 2, 3))
     assert busy[4]["runtime"]["busy_markers_sent"] >= 3
+    # ... and re-announced its agents' markers meanwhile: received by the others apart
+    assert all(busy[a]["frames"]["markers_resent"] >= 1 for a in (1, 2, 3))
+    assert sum(s["frames"]["markers_repeated"] for s in busy.values()) > 0
     for a, ref in reference.items():
         got = busy[a]
         assert got["final_truth"] == ref["final_truth"], a
         assert got["decisions"] == ref["decisions"], a
         assert got["removed"] == ref["removed"], a
-        # frames: as in process, but for the markers re-sent while waiting (counted as
-        # frames sent, and by their receivers as received and unchecked)
-        resent = got["runtime"]["marker_resends"]
-        assert got["frames"]["sent"] - resent == ref["frames"]["sent"], a
+        # frames: as in process; the markers re-sent while waiting are counted apart
+        assert got["frames"]["markers_resent"] == got["runtime"]["marker_resends"], a
         assert ({k: v for k, v in got["frames"].items() if k not in _RESEND_KEYS}
                 == {k: v for k, v in ref["frames"].items() if k not in _RESEND_KEYS}), a
     # the same flight without busy markers: the slow host is taken for a silent one
