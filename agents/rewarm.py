@@ -9,11 +9,12 @@ on a node it measures (a second attacker), which then stays hidden for a second 
 
 Here such an observer starts from the estimates its old filters had just before the current
 anomaly began (:class:`AnomalyWatch`: the predictions of the first tick with a statistic
-above its threshold after a quiet tick, so before any anomalous innovation entered them),
-predicted to the removal tick through the old model without measurement updates, with the
-known inputs and held-data corrections of those ticks (:meth:`agents.bank.Bank.replay`). The
-new filter decoupled from k takes the estimate of the old filter decoupled from k, with the
-covariance of that estimate's error:
+above its threshold after a quiet tick, so before any anomalous innovation entered them;
+an observer quiet up to the removal: its predictions for the removal tick itself,
+:meth:`AnomalyWatch.start_at`), predicted to the removal tick through the old model without
+measurement updates, with the known inputs and held-data corrections of those ticks
+(:meth:`agents.bank.Bank.replay`). The new filter decoupled from k takes the estimate of
+the old filter decoupled from k, with the covariance of that estimate's error:
 
 * the old filter's error covariance at its position in its gain sequence
   (:func:`agents.filters.sequence_error`),
@@ -24,7 +25,12 @@ covariance of that estimate's error:
 * plus the new filters' own steady error (:func:`agents.filters.held_gain_error`), so the
   sequence approaches its steady state from above and its held gain stays conservative;
 
-the rows of the nodes it measures start from their data, as always. The result is large
+the rows of the nodes it measures start from their data, as always. An observer quiet up to
+the removal (two hops or more from r, r's attack below its thresholds) started up from the
+start-up prior before, and its filters absorbed into the estimates of the nodes it does not
+measure an attack that had just started next to it: it reported "none" (or "warming") while
+the attack moved its neighbours, and a neighbour of r, warm at once, saw only its reactions
+and named it (docs/detection.md, "Several attackers"). The result is large
 only near r (the model couples neighbours only, one hop per tick, attenuated by the control
 gain at every hop) and as small as a warm filter's elsewhere, so a running attack on a node
 the observer measures shows at once. The filters run their own gain sequence from that
@@ -93,11 +99,13 @@ class AnomalyWatch:
         self.start: AnomalyStart | None = None
         self.quiet_seen = False
         self._quiet = False
+        self._tick = -(10**9)
 
     def observe(self, tick: int, bank: Bank, values: list[FloatArray],
                 corrections: Mapping[int, FloatArray] | None, stats: list[float],
                 thresholds: list[float], unsure: bool) -> None:
         """After the bank's step of ``tick`` (``values``, ``corrections`` as it took them)."""
+        self._tick = tick
         if unsure or not bank.all_warm:
             self.start, self._quiet = None, False
             return
@@ -115,6 +123,17 @@ class AnomalyWatch:
                 self.start = AnomalyStart(tick, est, bank.positions(), [values], [None])
         self._quiet = quiet
         self.quiet_seen |= quiet
+
+    def start_at(self, tick: int, bank: Bank) -> AnomalyStart | None:
+        """The start to hand over from at ``tick``, after the bank's step of ``tick - 1``:
+        :attr:`start`, or without an anomaly, if that step was warm, tested and quiet, the
+        bank's predictions for ``tick`` itself (made from data without an anomaly, as those
+        of an anomaly's first tick are; each filter's position the one of that step, at
+        most one early: its error is then the larger); None otherwise."""
+        if self.start is not None or not self._quiet or self._tick != tick - 1:
+            return self.start
+        return AnomalyStart(tick, bank.x_hat.transpose(1, 0, 2).copy(), bank.positions(),
+                            [], [])
 
 
 def _key(design: BankDesign, vehicle: VehicleConfig, monitor: MonitorConfig,
@@ -236,9 +255,11 @@ class Rewarm:
     def new_bank(self, observer: int, old: Bank | None, bank: Bank, tick: int, limit: int,
                  vehicle: VehicleConfig, monitor: MonitorConfig, rate_hz: float) -> Bank:
         """The bank to run for the graph ``bank`` models from ``tick`` on, replacing ``old``:
-        ``bank`` itself if it was handed estimates or there is no start, else the bank of
-        :func:`prior_start`; the watch restarts (``limit``: its ticks)."""
-        start, problem = self.watch.start, self.problem
+        ``bank`` itself if it was handed estimates or there is no start
+        (:meth:`AnomalyWatch.start_at`), else the bank of :func:`prior_start`; the watch
+        restarts (``limit``: its ticks)."""
+        problem = self.problem
+        start = None if old is None else self.watch.start_at(tick, old)
         self.watch, self.standard, self.problem = AnomalyWatch(limit), None, None
         if old is None or bank.seeded or start is None:
             return bank
