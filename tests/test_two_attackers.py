@@ -74,3 +74,14 @@ def test_the_quiet_start_is_the_banks_prediction_for_the_removal_tick() -> None:
     unsure = AnomalyWatch(50)
     unsure.observe(9, bank, values, None, stats, thr, True)
     assert unsure.start_at(10, bank) is None
+
+
+@pytest.mark.parametrize("argv", [["--families", "bias-noise"], ["--agents", "8,x"],
+                                  ["--jobs", "0"], ["--agents", "6"]])
+def test_the_check_refuses_bad_input_in_one_line(argv: list[str],
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    from tools.bench.two_attackers import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("two_attackers: ")

@@ -14,11 +14,16 @@ Usage::
 
     python -m tools.bench.two_attackers [--agents 8,9,10,12] [--seeds 1,2,3]
         [--gaps 0,0.1,0.3] [--families bias-node,node-bias,noise-node] [--jobs N]
+        [--json PATH]
+
+``--json``: every run's figures (to compare two versions run by run).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import statistics
 import sys
 from collections.abc import Sequence
@@ -120,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gaps", default="0,0.1,0.3")
     ap.add_argument("--families", default=",".join(FAMILIES))
     ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--json", default=None, help="write every run's figures here")
     args = ap.parse_args(argv)
     try:
         agents = [int(a) for a in args.agents.split(",")]
@@ -140,6 +146,11 @@ def main(argv: list[str] | None = None) -> int:
     else:
         with ProcessPoolExecutor(args.jobs) as pool:
             results = list(pool.map(run_case, cases))
+    if args.json:
+        Path(args.json).write_text(json.dumps([
+            dict(r, case=dataclasses.asdict(r["case"]),
+                 honest=[[o, k, t] for (o, k), t in r["honest"].items()])
+            for r in results], indent=1))
     print(f"{len(cases)} runs; latency (s) = median over the seeds of the first / last "
           "neighbour's decision after the attack's start")
     print(f"{'agents':>6} {'family':>10} {'gap':>4} {'both removed':>12} {'honest':>6} "
