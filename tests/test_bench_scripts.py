@@ -47,3 +47,13 @@ def test_bench_machine_lockstep_runs_small_barriers() -> None:
     for r in rows:
         ticks_per_s, speed = float(r[3]), float(r[4])
         assert ticks_per_s > 0 and abs(speed - ticks_per_s / 50) < 0.1
+
+
+def test_bench_monitor_removal_redesigns_every_remaining_observer() -> None:
+    out = _run("-m", "tools.bench.monitor", "--removal", "--sizes", "6", "8",
+               "--graphs", "circulant:1,2", timeout=60)
+    rows = [line.split() for line in out.splitlines() if line.split()[:1] in (["6"], ["8"])]
+    assert [(r[0], r[2], r[3]) for r in rows] == [("6", "3", "5"), ("8", "4", "7")]
+    for r in rows:
+        total, median, worst = float(r[4]), float(r[5]), float(r[6])
+        assert 0 < median <= worst <= total

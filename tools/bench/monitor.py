@@ -1,7 +1,7 @@
 """Benchmark of the monitor bank: design time and per-tick step cost.
 
 Usage: ``python -m tools.bench.monitor [--sizes 6 20 50] [--ticks 2000] [--threads 1]
-[--design-only]``
+[--design-only] [--removal]``
 
 For each N and graph (cycle, circulant:1,2) it prints the bank design time at UAV-1
 (median of a few designs), the bank step cost during the time-varying phase (gain table)
@@ -12,6 +12,12 @@ Targets (issue 2): N=6 design < 50 ms, step < 50 us; N=50 design < 5 s, step < 1
 First it prints the design time per agent on the paper hexagon (every agent's start-up
 cost: all 6 designs with the memo cleared, best of ``--repeat`` passes); ``--design-only``
 stops there.
+``--removal``: instead, for each N and graph, the redesign that a removal costs (UAV-N/2
+removed): every remaining observer designs its own bank on the new graph at the same tick
+(``agents.filters.REDESIGN_TABLE_BYTES``; a removal breaks the symmetry that shares the
+start-up designs), one by one as the agents' supervisors do; printed: the CPU seconds of
+all of them (what the swarm's hosts spend in that tick, together), the median and the
+largest per observer, and the sequence length.
 BLAS threads are pinned (``--threads``, default 1) before numpy is imported: the agents
 run one process each, several per core.
 """
@@ -59,6 +65,39 @@ def _time_supervisor(args: tuple[Any, ...], inputs: list[tuple[Any, ...]], lo: i
     return 1e6 * best
 
 
+def _removal(sizes: list[int], graphs: list[str]) -> int:
+    """``--removal``: the swarm's redesign after one removal (module docstring)."""
+    import numpy as np
+
+    from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
+    from agents.filters import REDESIGN_TABLE_BYTES
+    from agents.formation import swarm_graph
+    from agents.monitor import design_bank
+
+    rate, vehicle, monitor = 50.0, VehicleConfig(), MonitorConfig()
+    print(f"{'N':>3} {'graph':<14} {'removed':>7} {'observers':>9} {'all cpu s':>9} "
+          f"{'median s':>8} {'max s':>7} {'seq ticks':>9}")
+    for n in sizes:
+        for spec in graphs:
+            swarm = SwarmConfig(agents=n, graph_name=spec,
+                                formation_name="hexagon" if n == 6 else "circle")
+            removed = max(1, n // 2)
+            graph = swarm_graph(swarm).without(removed)
+            design_bank.cache_clear()
+            times, ticks = [], 0
+            for agent in graph.nodes:
+                t0 = time.process_time()
+                design = design_bank(agent, graph, swarm, vehicle, monitor, rate,
+                                     table_bytes=REDESIGN_TABLE_BYTES)
+                times.append(time.process_time() - t0)
+                ticks = max(ticks, design.sequence_ticks)
+            design_bank.cache_clear()
+            print(f"{n:>3} {spec:<14} {removed:>7} {len(times):>9} {sum(times):>9.2f} "
+                  f"{float(np.median(times)):>8.3f} {max(times):>7.3f} {ticks:>9}")
+            sys.stdout.flush()
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[6, 20, 50])
@@ -69,9 +108,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=3, help="passes per figure (best)")
     ap.add_argument("--design-only", action="store_true",
                     help="only the paper hexagon's design time per agent")
+    ap.add_argument("--removal", action="store_true",
+                    help="the redesign of every observer after one removal")
     args = ap.parse_args(argv)
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(args.threads)
+    if args.removal:
+        return _removal(args.sizes, args.graphs)
 
     import numpy as np
 
