@@ -222,6 +222,9 @@ class FilterProblem(_FilterHead):
     p1: FloatArray  # (F, nr, nr)
     max_ticks: int
     structure: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None
+    whitened_stop: bool = False
+    """The sequence's stopping test in S's own metric (``agents.riccati.batch``,
+    ``whitened``): set by :func:`_with_gusts`."""
 
     @property
     def batch_key(self) -> tuple[Any, ...]:
@@ -234,7 +237,8 @@ class FilterProblem(_FilterHead):
             bool(np.any((x == 0.0) & np.signbit(x))) for x in (r, mx))
         r_diag = np.einsum("fii->fi", r)[:, :, None]
         diagonal = gather and bool(np.array_equal(r, r_diag * np.eye(r.shape[1])))
-        return (self.a.shape, self.c.shape, self.max_ticks, gather, diagonal)
+        return (self.a.shape, self.c.shape, self.max_ticks, gather, diagonal,
+                self.whitened_stop)
 
 
 def common_mode_on(monitor: MonitorConfig, vehicle: VehicleConfig) -> bool:
@@ -339,7 +343,7 @@ def _with_gusts(pb: FilterProblem, gm: GustModel, q_unit: float) -> FilterProble
                  for r, nr_ in zip(pb.reduced_rows, node_rows, strict=True))
     return dataclasses.replace(pb, a=a, c=m["c"], q=q, mx=m["mx"], p1=p1, phi=phi,
                                reduced_rows=rows, extra_states=pb.extra_states + n_nodes,
-                               structure=None)
+                               structure=None, whitened_stop=True)
 
 
 def prepare(key: FilterKey, names: Mapping[int, int],
@@ -446,7 +450,8 @@ def solve(pb: FilterProblem) -> FilterDesign:
     """The design of one problem: its Riccati sequence, then :func:`_finish`."""
     if pb.suspects:
         gains, covs, sinvs, converged = riccati.sequence(
-            pb.a, pb.c, pb.q, pb.r, pb.mx, pb.p1, pb.max_ticks, pb.structure)
+            pb.a, pb.c, pb.q, pb.r, pb.mx, pb.p1, pb.max_ticks, pb.structure,
+            pb.whitened_stop)
     else:
         nm = pb.c.shape[1]
         gains = np.zeros((0, 0, pb.a.shape[1], nm))
@@ -585,7 +590,7 @@ def solve_batch(
                 np.concatenate([pb.a for pb in pbs]), np.concatenate([pb.c for pb in pbs]),
                 np.concatenate([pb.q for pb in pbs]), np.concatenate([pb.r for pb in pbs]),
                 np.concatenate([pb.mx for pb in pbs]), np.concatenate([pb.p1 for pb in pbs]),
-                pbs[0].max_ticks, structure, groups=len(pbs))
+                pbs[0].max_ticks, structure, groups=len(pbs), whitened=pbs[0].whitened_stop)
     except (np.linalg.LinAlgError, FloatingPointError):
         return [(key, solve(pb)) for key, pb in batch]
     out = []

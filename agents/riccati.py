@@ -45,14 +45,15 @@ def sequence(
     p1: FloatArray,
     max_ticks: int,
     structure: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None = None,
+    whitened: bool = False,
 ) -> tuple[FloatArray, FloatArray, FloatArray, bool]:
     """Batched (over F) correlated-noise predictor Riccati in Joseph form from ``p1``.
 
     Returns gains (T, F, nr, 2m), S (T, F, 2m, 2m), S^-1 (T, F, 2m, 2m), converged
-    (one design: :func:`batch` with one group).
+    (one design: :func:`batch` with one group; ``whitened``: its stopping test).
     """
     gains, covs, sinvs, lengths, converged = batch(
-        a, c, q, r, m, p1, max_ticks, structure)
+        a, c, q, r, m, p1, max_ticks, structure, whitened=whitened)
     t_len = lengths[0]
     return gains[:t_len], covs[:t_len], sinvs[:t_len], converged[0]
 
@@ -67,6 +68,7 @@ def batch(
     max_ticks: int,
     structure: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None = None,
     groups: int = 1,
+    whitened: bool = False,
 ) -> tuple[FloatArray, FloatArray, FloatArray, list[int], list[bool]]:
     """The Riccati sequences of ``groups`` designs at once: F = groups x F_g filters, design
     g owning filters ``[g F_g, (g + 1) F_g)``, each design with its own stopping test.
@@ -77,6 +79,13 @@ def batch(
     sequence. Every operation below works filter by filter (elementwise, or one BLAS / LAPACK
     call per filter's matrices inside numpy's batched loops, exact reductions for the
     test), so a design's numbers do not depend on the others in the batch.
+
+    ``whitened`` (one test for the whole batch): the stopping test measures the change of S
+    in S's own metric, ``||S_t-1^-1 (S_t - S_t-1)||_inf < COV_TOL`` (a bound on the
+    relative change of the innovation variance in every direction), in place of the
+    change of its entries relative to its largest entry, which a direction of S far larger
+    than the others (the common-mode state's velocities in a design with gust states)
+    passes while the others still settle.
 
     Per tick::
 
@@ -215,11 +224,16 @@ def batch(
             # (per design: the maxima over its filters, exact whatever the grouping)
             n = t + 1 - checked
             if n > 0:
-                step = np.absolute(subtract(covs[checked : t + 1], covs[checked - 1 : t],
-                                            diff[:n]), diff[:n])
-                size = np.absolute(covs[checked : t + 1], mag[:n])
-                passed = (_max_reduce(step.reshape(n, groups, -1), axis=2)
-                          < COV_TOL * _max_reduce(size.reshape(n, groups, -1), axis=2))
+                step = subtract(covs[checked : t + 1], covs[checked - 1 : t], diff[:n])
+                if whitened:
+                    rel = np.absolute(matmul(sinvs[checked - 1 : t], step, mag[:n]), mag[:n])
+                    norm = _max_reduce(np.add.reduce(rel, axis=3), axis=2)  # (n, F): inf-norm
+                    passed = _max_reduce(norm.reshape(n, groups, -1), axis=2) < COV_TOL
+                else:
+                    np.absolute(step, step)
+                    size = np.absolute(covs[checked : t + 1], mag[:n])
+                    passed = (_max_reduce(step.reshape(n, groups, -1), axis=2)
+                              < COV_TOL * _max_reduce(size.reshape(n, groups, -1), axis=2))
                 if passed.any():
                     for g in list(running):
                         if passed[:, g].any():

@@ -20,7 +20,7 @@ import pytest
 
 from agents import filters, riccati
 from agents import monitor as mon
-from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
+from agents.config import EnvironmentConfig, MonitorConfig, SwarmConfig, VehicleConfig
 from agents.errors import DesignError
 from agents.formation import swarm_graph
 
@@ -29,9 +29,10 @@ RATE = 50.0
 
 def _plain_sequence(
     a: np.ndarray, c: np.ndarray, q: np.ndarray, r: np.ndarray, m: np.ndarray,
-    p1: np.ndarray, max_ticks: int, structure: Any = None,
+    p1: np.ndarray, max_ticks: int, structure: Any = None, whitened: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-    """The Riccati sequence as first written (one expression per line, lists of ticks)."""
+    """The Riccati sequence as first written (one expression per line, lists of ticks);
+    ``whitened``: the stopping test in S's own metric (designs with gust states)."""
     nf, nr, _ = a.shape
     ct = np.swapaxes(c, 1, 2)
     mt = np.swapaxes(m, 1, 2)
@@ -56,7 +57,7 @@ def _plain_sequence(
     p = p1
     gains, covs, sinvs = [], [], []
     converged = False
-    s_prev = None
+    s_prev = sinv_prev = None
     for _ in range(max_ticks):
         pct = p @ ct
         s = c @ pct + r
@@ -73,10 +74,16 @@ def _plain_sequence(
         gains.append(k)
         covs.append(s)
         sinvs.append(sinv)
-        if s_prev is not None and np.abs(s - s_prev).max() < riccati.COV_TOL * np.abs(s).max():
+        if whitened:
+            stop = s_prev is not None and bool(
+                np.abs(sinv_prev @ (s - s_prev)).sum(axis=2).max() < riccati.COV_TOL)
+        else:
+            stop = s_prev is not None and np.abs(s - s_prev).max() < riccati.COV_TOL * np.abs(
+                s).max()
+        if stop:
             converged = True
             break
-        s_prev = s
+        s_prev, sinv_prev = s, sinv
     return np.array(gains), np.array(covs), np.array(sinvs), converged
 
 
@@ -120,6 +127,10 @@ CASES = [
      VehicleConfig(), 2),
     ("22-cycle-structured", SwarmConfig(agents=22, graph_name="cycle", formation_name="circle"),
      VehicleConfig(process_noise=0.05), 1),
+    ("8-circulant-gusts-whitened-stop",
+     SwarmConfig(agents=8, graph_name="circulant:1,2", formation_name="circle"),
+     VehicleConfig(process_noise=0.05, sensor_noise_m=0.01,
+                   environment=EnvironmentConfig(gust_std=0.1, gust_tau_s=2.0)), 1),
 ]
 
 
@@ -181,7 +192,7 @@ def test_products_without_gathers_when_they_would_not_be_exact(
     that is not a selection, an R that is not diagonal: the plain products where a shortcut
     would not be exact, still the same bits as the plain form."""
     args, _, _ = _captured(monkeypatch, SwarmConfig(), VehicleConfig())
-    a, c, q, r, m, p1, _, structure = args
+    a, c, q, r, m, p1, _, structure = args[:8]
     r_neg = np.where(r == 0.0, -0.0, r)
     c_scaled = c * 1.5
     r_full = r + 0.1  # not diagonal: gathers, but R K^T and sym(S) as products
@@ -197,7 +208,7 @@ def test_products_without_gathers_when_they_would_not_be_exact(
 def test_singular_innovation_covariance_raises(monkeypatch: pytest.MonkeyPatch) -> None:
     """S = 0 (no prior, no measurement noise): np.linalg.inv raises, as the plain form does."""
     args, _, _ = _captured(monkeypatch, SwarmConfig(), VehicleConfig())
-    a, c, q, r, m, p1, _, structure = args
+    a, c, q, r, m, p1, _, structure = args[:8]
     zero = (a, c, q, np.zeros_like(r), np.zeros_like(m), np.zeros_like(p1), 5, structure)
     with pytest.raises(np.linalg.LinAlgError, match="Singular matrix"):
         _plain_sequence(*zero)
@@ -285,8 +296,8 @@ def test_batch_stops_each_design_at_its_own_tick(monkeypatch: pytest.MonkeyPatch
     hits the limit reports each design unconverged."""
     args, _, _ = _captured(monkeypatch, SwarmConfig(), VehicleConfig(), 1)
     args4, _, _ = _captured(monkeypatch, SwarmConfig(), VehicleConfig(), 4)
-    a, c, q, r, m, p1, max_ticks, _ = args
-    a4, c4, q4, r4, m4, p14, _, _ = args4
+    a, c, q, r, m, p1, max_ticks, _ = args[:8]
+    a4, c4, q4, r4, m4, p14, _, _ = args4[:8]
     for limit in (max_ticks, 50):
         both = riccati.batch(*(np.concatenate(x) for x in ((a, a4), (c, c4), (q, q4),
                                                                  (r, r4), (m, m4), (p1, p14))),
@@ -320,11 +331,11 @@ def test_batched_designs_leave_out_missing_uios_and_redo_failed_batches(
         real = riccati.batch
         calls: list[int] = []
 
-        def batch_fails(*a: Any, groups: int = 1) -> Any:
+        def batch_fails(*a: Any, groups: int = 1, **k: Any) -> Any:
             calls.append(groups)
             if groups > 1:
                 raise FloatingPointError("overflow")
-            return real(*a, groups=groups)
+            return real(*a, groups=groups, **k)
 
         monkeypatch.setattr(riccati, "batch", batch_fails)
         got = mon.design_banks((5, 6), *args)

@@ -6,11 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from agents import riccati
 from agents.config import EnvironmentConfig, MonitorConfig, SwarmConfig, VehicleConfig
 from agents.emulator import gust_model
 from agents.formation import swarm_graph
 from agents.monitor import design_bank
+from tools.battery import RunSpec
 from tools.bench.realism import condition_battery, run
+from tools.scenario import scenario_from_dict
 
 RATE = 50
 
@@ -52,3 +55,40 @@ def test_an_intermittent_node_attack_is_isolated_in_gusts_without_false_alarms()
     out = run(attacked)
     assert out["isolated"] and not out["honest_named"], out
     assert out["isolation_latency_s"] <= 1.5, out
+
+
+def _bias_runs(swarm: str) -> list[RunSpec]:
+    """The realism bench's constant bias of 0.02 m (2 sigma of the sensor noise) in gusts
+    0.1 m/s^2, tau 2 s, at the noisy level: one run per target of ``swarm``."""
+    battery = condition_battery("gusts", 1, 10.0, ["bias"])
+    return [s for s in battery.runs if s.kind != "free" and s.swarm_label == swarm]
+
+
+def test_a_gust_designs_gain_sequence_runs_until_s_settles_in_its_own_metric() -> None:
+    """The stopping test of the Riccati sequence measures the change of S relative to S in
+    every direction (``agents.riccati.batch``, ``whitened``). Relative to S's largest entry
+    (the common-mode state's velocities: (0.02 m/s)^2, ~400 times the differential
+    velocities the gust states make informative) it stopped the 8/circulant:1,2 design at
+    tick 51 with S still changing by 4e-4 a tick in another direction; the gain held from
+    there let the biased node's gust state take up its bias (docs/detection.md)."""
+    spec = _bias_runs("8/circulant:1,2")[0]
+    sc = scenario_from_dict(spec.scenario)
+    fd = design_bank(1, swarm_graph(sc.swarm), sc.swarm, sc.vehicle, sc.monitor,
+                     sc.rate_hz).filters
+    assert fd.converged
+    s = np.linalg.inv(fd.sinv_table[-2:])
+    change = np.abs(fd.sinv_table[-2] @ (s[1] - s[0])).sum(axis=2).max()
+    assert change < riccati.COV_TOL, change
+    assert fd.warmup_ticks / sc.rate_hz <= 0.5  # the monitors are still ready within 0.5 s
+
+
+@pytest.mark.slow
+def test_a_bias_of_two_sensor_sigmas_is_isolated_in_gusts() -> None:
+    """8/circulant:1,2, gusts 0.1 m/s^2 (tau 2 s), noise 0.05 m/s^2 / 0.01 m: the constant
+    bias of 0.02 m on UAV-1 from 2 s, not detected at all before the fix (the gust state of
+    UAV-1 took up the bias in every filter that measures it), is isolated by every
+    neighbour within 1 s, nobody else named."""
+    spec = next(s for s in _bias_runs("8/circulant:1,2") if s.target == 1)
+    out = run(spec)
+    assert out["isolated"] and not out["honest_named"] and out["false_alarms"] == 0, out
+    assert out["isolation_latency_s"] <= 1.0, out
