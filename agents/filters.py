@@ -313,7 +313,14 @@ def _with_gusts(pb: FilterProblem, gm: GustModel, q_unit: float) -> FilterProble
     28 times the process noise's std at 0.1 m/s^2, 2 s, 50 Hz), which hid a node attack
     in the gusts: modelled, a gust changes by 0.014 m/s^2 a tick at that level, and a step
     of the acceleration stands out of it as in calm air. The filter's suspect is its input
-    (no gust state); the full model (``phi``) has one per node, after the others."""
+    (no gust state); the full model (``phi``) has one per node, after the others.
+
+    The sequence stops in S's own metric (:attr:`FilterProblem.whitened_stop`): beside
+    the common-mode state's velocities, (0.02 m/s)^2, the differential velocities the
+    gust states leave are ~400 times smaller, and the test relative to S's largest entry
+    held the gain of tick 51 (8/circulant:1,2), before the gusts had settled: a bias of
+    0.02 m then went into the biased node's estimate and gust state (docs/detection.md,
+    "The weak bias in gusts")."""
     nr = pb.a.shape[1]
     full = pb.phi.shape[0]
     n_nodes = pb.graph.size

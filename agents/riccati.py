@@ -27,7 +27,9 @@ tick; from then on gain and S are held. That is conservative: with the gain held
 covariance keeps decreasing from P_T (the fixed-gain Lyapunov map is monotone and
 P_T+1 <= P_T), so the true innovation covariance stays below the S_T used in the test. The
 slow tail belongs to weakly excited, weakly observed modes (filter pole = the slow grounded
-formation mode, |z| ~ 0.998 on the paper's hexagon) and costs only a little sensitivity."""
+formation mode, |z| ~ 0.998 on the paper's hexagon) and costs only a little sensitivity.
+"Changes" is measured relative to S's largest entry, or (``batch(whitened=True)``, the
+designs with gust states) relative to S itself in every direction."""
 STRUCTURED_MIN_STATES = 40
 """Reduced filters with more states apply A through its Kronecker structure in the design."""
 CHECK_EVERY = 8
