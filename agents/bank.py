@@ -163,7 +163,8 @@ class Bank:
     def evidence(self) -> NDArray[np.bool_]:
         """(F,) filters whose statistic of the last step is evidence either way: warm, and
         not undecided (a sequential statistic between ``UNDECIDED_FRACTION h`` and ``h``,
-        :data:`agents.sequential.UNDECIDED_FRACTION`). A filter that is not evidence and
+        :data:`agents.sequential.UNDECIDED_FRACTION`, or a one-shot one between
+        ``design.filters.undecided_chi2`` and its threshold). A filter that is not evidence and
         below its threshold gives no information (:func:`agents.isolation.classify`)."""
         warm = self.warm
         return warm if self._undecided is None else warm & ~self._undecided
@@ -357,8 +358,10 @@ class Bank:
         self.last_chi2 = chi2 if order is None else chi2[order]
         self.last_sequential = lam if order is None else lam[order]
         h = self.design.filters.seq_threshold
-        if lam.max() >= UNDECIDED_FRACTION * h:
+        c2_grey = self.last_chi2 >= self.design.filters.undecided_chi2
+        if lam.max() >= UNDECIDED_FRACTION * h or c2_grey.any():
             grey = (self.last_sequential >= UNDECIDED_FRACTION * h) & (self.last_sequential < h)
+            grey |= c2_grey & (self.last_chi2 < self.design.thresholds)
             self._undecided = grey if grey.any() else None
         else:
             self._undecided = None

@@ -53,7 +53,12 @@ from agents.errors import DesignError
 from agents.graph import Graph
 from agents.model import AxisModel, axis_model
 from agents.noise import NoiseModel
-from agents.sequential import sequential_threshold, swarm_statistics, window_ticks
+from agents.sequential import (
+    UNDECIDED_FRACTION,
+    sequential_threshold,
+    swarm_statistics,
+    window_ticks,
+)
 from agents.uio import check_existence
 
 FloatArray = NDArray[np.float64]
@@ -97,6 +102,7 @@ class _FilterHead:
     axes: int
     dof: int
     thresholds: FloatArray
+    undecided_chi2: float
     seq_threshold: float
     seq_window: int
     seq_shift: float
@@ -123,6 +129,9 @@ class FilterDesign(_FilterHead):
     measured : tuple[tuple[int, ...], ...]  per filter: observer then its other neighbours.
     dof : int  chi-square degrees of freedom of every test (2 m axes).
     thresholds : (F,)
+    undecided_chi2 : float  a one-shot statistic at or above this (and below its threshold)
+        is undecided: the chi-square quantile at ``p ** UNDECIDED_FRACTION``
+        (:data:`agents.sequential.UNDECIDED_FRACTION`; ``inf``: sequential test off).
     seq_threshold : float  level ``h`` of the sequential test (:mod:`agents.sequential`;
         ``inf``: off), for the whole swarm's filters of this graph at the stated rate.
     seq_window : int  its longest summed run, ticks. seq_shift : float  its mixture's shift.
@@ -379,8 +388,9 @@ def prepare(key: FilterKey, names: Mapping[int, int],
     pfa = monitor.false_alarm_probability
     threshold = _chi2_threshold(dof, pfa) if nf else 0.0
     thresholds = np.full(nf, threshold)
-    seq_threshold = math.inf
+    seq_threshold = undecided_chi2 = math.inf
     if monitor.sequential:
+        undecided_chi2 = _chi2_threshold(dof, pfa**UNDECIDED_FRACTION) if nf else math.inf
         # every filter of the swarm on this graph: one per (observer, neighbour) pair
         # ... each with the mixture and one variance CUSUM per component
         stats = swarm_statistics((graph.degree(j) for j in graph.nodes), axes)
@@ -439,7 +449,8 @@ def prepare(key: FilterKey, names: Mapping[int, int],
         structure = (model.ad1, model.bd1[:, 0], model.k1[0], ln_rr)
     pb = FilterProblem(
         observer=observer, graph=graph, suspects=suspects, measured=measured, axes=axes,
-        dof=dof, thresholds=thresholds, seq_threshold=seq_threshold,
+        dof=dof, thresholds=thresholds, undecided_chi2=undecided_chi2,
+        seq_threshold=seq_threshold,
         seq_window=window_ticks(monitor.sequential_window_s, rate_hz),
         seq_shift=monitor.sequential_shift, seq_ratio=monitor.sequential_variance_ratio,
         extra_states=0, meas_rows=meas_rows, input_rows=input_rows,

@@ -65,7 +65,12 @@ UNDECIDED_FRACTION = 0.5
 undecided: not above, and no evidence of decoupling either (two filters that both see an
 anomaly accumulate it at different speeds; the slower one is not "below" while it
 catches up). Under the model a start reaches ``h / 2`` with probability ``<= e^(-h/2)``
-(~1e-4 at the swarms' h ~ 20): a decoupled filter is rarely undecided."""
+(~1e-4 at the swarms' h ~ 20): a decoupled filter is rarely undecided. The one-shot test's
+band is the same: a chi-square statistic between its quantile at ``p ** UNDECIDED_FRACTION``
+and its threshold (at ``p``; ``agents.filters.FilterDesign.undecided_chi2``) is undecided
+too (p = 1e-9, 8 dof: 34.6 to 58.3), so that of two filters seeing one onset, the one
+that is a tick slower is not taken for decoupled (docs/detection.md, "The weak bias in
+gusts")."""
 
 
 def swarm_statistics(degrees: Iterable[int], axes: int) -> int:

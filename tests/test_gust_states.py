@@ -92,3 +92,20 @@ def test_a_bias_of_two_sensor_sigmas_is_isolated_in_gusts() -> None:
     out = run(spec)
     assert out["isolated"] and not out["honest_named"] and out["false_alarms"] == 0, out
     assert out["isolation_latency_s"] <= 1.0, out
+
+
+@pytest.mark.slow
+def test_an_attacked_node_does_not_name_a_neighbour_from_one_filter_a_tick_ahead() -> None:
+    """Hexagon, gusts, the intermittent node attack on UAV-5 (the bench's seed): on the
+    first tick of the first pulse UAV-5's filter decoupled from UAV-6 crosses its one-shot
+    threshold (60.9 against 58.3) while the one decoupled from UAV-4 is just below it
+    (38.1, p = 7e-6) with its variance CUSUM just below h/2. Taken for decoupled, that
+    filter made UAV-5 name UAV-4, and UAV-6 then discarded UAV-5 for the whole attack. A
+    one-shot statistic above its quantile at p ** UNDECIDED_FRACTION is undecided, as a
+    sequential one above h/2 is: every neighbour isolates UAV-5."""
+    battery = condition_battery("gusts", 1, 10.0, ["node/intermittent"])
+    spec = next(s for s in battery.runs
+                if s.kind != "free" and s.swarm_label == "6/cycle" and s.target == 5)
+    out = run(spec)
+    assert out["isolated"] and not out["honest_named"] and out["false_alarms"] == 0, out
+    assert out["isolation_latency_s"] <= 1.5, out
