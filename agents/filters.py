@@ -53,7 +53,12 @@ from agents.errors import DesignError
 from agents.graph import Graph
 from agents.model import AxisModel, axis_model
 from agents.noise import NoiseModel
-from agents.sequential import sequential_threshold, swarm_statistics, window_ticks
+from agents.sequential import (
+    UNDECIDED_FRACTION,
+    sequential_threshold,
+    swarm_statistics,
+    window_ticks,
+)
 from agents.uio import check_existence
 
 FloatArray = NDArray[np.float64]
@@ -97,6 +102,7 @@ class _FilterHead:
     axes: int
     dof: int
     thresholds: FloatArray
+    undecided_chi2: float
     seq_threshold: float
     seq_window: int
     seq_shift: float
@@ -123,6 +129,9 @@ class FilterDesign(_FilterHead):
     measured : tuple[tuple[int, ...], ...]  per filter: observer then its other neighbours.
     dof : int  chi-square degrees of freedom of every test (2 m axes).
     thresholds : (F,)
+    undecided_chi2 : float  a one-shot statistic at or above this (and below its threshold)
+        is undecided: the chi-square quantile at ``p ** UNDECIDED_FRACTION``
+        (:data:`agents.sequential.UNDECIDED_FRACTION`; ``inf``: sequential test off).
     seq_threshold : float  level ``h`` of the sequential test (:mod:`agents.sequential`;
         ``inf``: off), for the whole swarm's filters of this graph at the stated rate.
     seq_window : int  its longest summed run, ticks. seq_shift : float  its mixture's shift.
@@ -222,6 +231,9 @@ class FilterProblem(_FilterHead):
     p1: FloatArray  # (F, nr, nr)
     max_ticks: int
     structure: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None
+    whitened_stop: bool = False
+    """The sequence's stopping test in S's own metric (``agents.riccati.batch``,
+    ``whitened``): set by :func:`_with_gusts`."""
 
     @property
     def batch_key(self) -> tuple[Any, ...]:
@@ -234,7 +246,8 @@ class FilterProblem(_FilterHead):
             bool(np.any((x == 0.0) & np.signbit(x))) for x in (r, mx))
         r_diag = np.einsum("fii->fi", r)[:, :, None]
         diagonal = gather and bool(np.array_equal(r, r_diag * np.eye(r.shape[1])))
-        return (self.a.shape, self.c.shape, self.max_ticks, gather, diagonal)
+        return (self.a.shape, self.c.shape, self.max_ticks, gather, diagonal,
+                self.whitened_stop)
 
 
 def common_mode_on(monitor: MonitorConfig, vehicle: VehicleConfig) -> bool:
@@ -309,7 +322,14 @@ def _with_gusts(pb: FilterProblem, gm: GustModel, q_unit: float) -> FilterProble
     28 times the process noise's std at 0.1 m/s^2, 2 s, 50 Hz), which hid a node attack
     in the gusts: modelled, a gust changes by 0.014 m/s^2 a tick at that level, and a step
     of the acceleration stands out of it as in calm air. The filter's suspect is its input
-    (no gust state); the full model (``phi``) has one per node, after the others."""
+    (no gust state); the full model (``phi``) has one per node, after the others.
+
+    The sequence stops in S's own metric (:attr:`FilterProblem.whitened_stop`): beside
+    the common-mode state's velocities, (0.02 m/s)^2, the differential velocities the
+    gust states leave are ~400 times smaller, and the test relative to S's largest entry
+    held the gain of tick 51 (8/circulant:1,2), before the gusts had settled: a bias of
+    0.02 m then went into the biased node's estimate and gust state (docs/detection.md,
+    "The weak bias in gusts")."""
     nr = pb.a.shape[1]
     full = pb.phi.shape[0]
     n_nodes = pb.graph.size
@@ -339,7 +359,7 @@ def _with_gusts(pb: FilterProblem, gm: GustModel, q_unit: float) -> FilterProble
                  for r, nr_ in zip(pb.reduced_rows, node_rows, strict=True))
     return dataclasses.replace(pb, a=a, c=m["c"], q=q, mx=m["mx"], p1=p1, phi=phi,
                                reduced_rows=rows, extra_states=pb.extra_states + n_nodes,
-                               structure=None)
+                               structure=None, whitened_stop=True)
 
 
 def prepare(key: FilterKey, names: Mapping[int, int],
@@ -368,8 +388,9 @@ def prepare(key: FilterKey, names: Mapping[int, int],
     pfa = monitor.false_alarm_probability
     threshold = _chi2_threshold(dof, pfa) if nf else 0.0
     thresholds = np.full(nf, threshold)
-    seq_threshold = math.inf
+    seq_threshold = undecided_chi2 = math.inf
     if monitor.sequential:
+        undecided_chi2 = _chi2_threshold(dof, pfa**UNDECIDED_FRACTION) if nf else math.inf
         # every filter of the swarm on this graph: one per (observer, neighbour) pair
         # ... each with the mixture and one variance CUSUM per component
         stats = swarm_statistics((graph.degree(j) for j in graph.nodes), axes)
@@ -428,7 +449,8 @@ def prepare(key: FilterKey, names: Mapping[int, int],
         structure = (model.ad1, model.bd1[:, 0], model.k1[0], ln_rr)
     pb = FilterProblem(
         observer=observer, graph=graph, suspects=suspects, measured=measured, axes=axes,
-        dof=dof, thresholds=thresholds, seq_threshold=seq_threshold,
+        dof=dof, thresholds=thresholds, undecided_chi2=undecided_chi2,
+        seq_threshold=seq_threshold,
         seq_window=window_ticks(monitor.sequential_window_s, rate_hz),
         seq_shift=monitor.sequential_shift, seq_ratio=monitor.sequential_variance_ratio,
         extra_states=0, meas_rows=meas_rows, input_rows=input_rows,
@@ -446,7 +468,8 @@ def solve(pb: FilterProblem) -> FilterDesign:
     """The design of one problem: its Riccati sequence, then :func:`_finish`."""
     if pb.suspects:
         gains, covs, sinvs, converged = riccati.sequence(
-            pb.a, pb.c, pb.q, pb.r, pb.mx, pb.p1, pb.max_ticks, pb.structure)
+            pb.a, pb.c, pb.q, pb.r, pb.mx, pb.p1, pb.max_ticks, pb.structure,
+            pb.whitened_stop)
     else:
         nm = pb.c.shape[1]
         gains = np.zeros((0, 0, pb.a.shape[1], nm))
@@ -585,7 +608,7 @@ def solve_batch(
                 np.concatenate([pb.a for pb in pbs]), np.concatenate([pb.c for pb in pbs]),
                 np.concatenate([pb.q for pb in pbs]), np.concatenate([pb.r for pb in pbs]),
                 np.concatenate([pb.mx for pb in pbs]), np.concatenate([pb.p1 for pb in pbs]),
-                pbs[0].max_ticks, structure, groups=len(pbs))
+                pbs[0].max_ticks, structure, groups=len(pbs), whitened=pbs[0].whitened_stop)
     except (np.linalg.LinAlgError, FloatingPointError):
         return [(key, solve(pb)) for key, pb in batch]
     out = []
