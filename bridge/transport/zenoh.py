@@ -368,11 +368,14 @@ class ZenohTransport(TransportBase):
             return self._recv_fifo(timeout_s, want)
         q = self._queue
         if not q and timeout_s > 0:
+            deadline = time.monotonic() + timeout_s
             with self._arrived:
-                self._want = max(1, want)
+                self._want = need = max(1, want)
                 self._waiting = True  # set before looking at q: no lost wake-up
-                if len(q) < self._want:
-                    self._arrived.wait(timeout_s)
+                # a wake-up meant for an earlier call (a sample's callback that saw that
+                # call's smaller want and took the lock late) must not end this wait
+                while len(q) < need and (left := deadline - time.monotonic()) > 0:
+                    self._arrived.wait(left)
                 self._waiting = False
         popleft = q.popleft
         out = [popleft() for _ in range(len(q))]
