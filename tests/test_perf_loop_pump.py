@@ -80,7 +80,8 @@ def test_pump_queues_what_the_reference_helpers_see(messages: list[bytes], cut: 
     own_before = loop.counters.own_sysid
     expected: dict[int, list[tuple[bytes, int, int, int]]] = {}
     markers: dict[int, int] = {}
-    count = own = 0
+    count = own = repeated = 0
+    repeated_before = loop.counters.markers_repeated
     for data in messages:
         entries = []
         frames = split_frames(data)
@@ -98,6 +99,9 @@ def test_pump_queues_what_the_reference_helpers_see(messages: list[bytes], cut: 
                 continue
             key = sysid if sysid in loop._members else 0
             mt = marker_tick(frame)
+            if mt is not None and markers.get(sysid) == mt:
+                repeated += 1  # the tick its sender already marked, again: dropped
+                continue
             msgid = -1 if len(frame) < 10 or frame[0] != codec.STX else (
                 frame[7] | frame[8] << 8 | frame[9] << 16)
             entries.append((key, (frame, msgid, -1 if mt is None else mt)))
@@ -111,3 +115,4 @@ def test_pump_queues_what_the_reference_helpers_see(messages: list[bytes], cut: 
     assert got == expected
     assert loop.barrier.markers == markers
     assert loop.counters.own_sysid - own_before == own
+    assert loop.counters.markers_repeated - repeated_before == repeated
