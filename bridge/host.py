@@ -45,6 +45,7 @@ from bridge.faults import (
     HostFaults,
     rejoin_barriers,
 )
+from bridge.protocol import HELD_MARGIN, REALTIME_MONITOR_LAG
 from bridge.runtime import AgentLoop, StopFlag
 
 SLICE_S = 0.05
@@ -171,6 +172,67 @@ class Keepalive:
                 log.debug("busy marker of host %d not sent", self._host, exc_info=True)
                 return
             self.sent += 1
+
+
+class BehindDeclarations:
+    """A realtime host's declarations while it steps a tick for long: sent by a thread.
+
+    A host stalled in one tick's step (the redesign of its agents' banks after a removal:
+    0.3-1.3 s for a host of six in a 12-agent swarm on a loaded machine) sends nothing,
+    so its last markers said it was on time; its neighbours on other hosts count its
+    agents' missing states and name them ``comm`` after ``missing_timeout_s``. While the
+    host steps ``tick`` and is at least ``limit_ns`` late on it, this thread sends, for
+    each agent that broadcast the tick, a new MAVGUARD_TICK(tick) with the lateness
+    (:meth:`bridge.runtime.AgentLoop.declare_behind`) every ``every_s``, so the
+    receivers take it as behind (``MAVGUARD_TICK.late_ms``, ``InputAssembler.behind``).
+    The host calls :meth:`stepping` before the agents consume and step the tick and
+    :meth:`done` after (which waits for a declaration under way and records them).
+    """
+
+    def __init__(self, clock: Any, limit_ns: int, every_s: float) -> None:
+        self._clock, self._limit, self._every = clock, limit_ns, every_s
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._tick = -1
+        self._loops: Sequence[AgentLoop] = ()
+        self._thread = threading.Thread(target=self._run, name="mavguard-behind",
+                                        daemon=True)
+        self._thread.start()
+
+    def stepping(self, tick: int, loops: Sequence[AgentLoop]) -> None:
+        """The host starts consuming and stepping ``tick``; ``loops`` broadcast it."""
+        with self._lock:
+            self._loops = loops
+            self._tick = tick
+
+    def done(self) -> None:
+        """The host stepped the tick: no declaration from now on; the sent ones recorded."""
+        with self._lock:
+            tick, loops = self._tick, self._loops
+            self._tick, self._loops = -1, ()
+        for loop in loops:
+            loop.record_declared(tick)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2 * self._every + 1.0)
+
+    def _run(self) -> None:
+        clock = self._clock
+        while not self._stop.wait(self._every):
+            with self._lock:
+                tick = self._tick
+                if tick < 0:
+                    continue
+                late = clock.wall_ns() - clock.wall_of(clock.tick_ns(tick))
+                if late < self._limit:
+                    continue
+                try:
+                    for loop in self._loops:
+                        loop.declare_behind(tick)
+                except Exception:  # a closed transport at the end of the run
+                    log.debug("behind declaration of tick %d not sent", tick, exc_info=True)
+                    return
 
 
 class GcPauses:
@@ -395,6 +457,13 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     keepalive = None
     if not realtime and busy_every_s is not None:
         keepalive = Keepalive(io, host, key, min(busy_every_s, timeout_ns / 8e9))
+    behind = None
+    if realtime and busy_every_s is not None:
+        # declared once late by what the receivers take as behind (the monitor lag less
+        # its margin), then every period
+        behind = BehindDeclarations(
+            clock, (REALTIME_MONITOR_LAG - HELD_MARGIN) * plan.period_ns,
+            plan.period_ns / 1e9)
     waits = _TickWaits(io, by_id, planned, clock, host, key, barriers,
                        rejoin_ns=rejoin_ns, timeout_ns=timeout_ns, resend_ns=resend_ns,
                        send_marker=None if keepalive is None else keepalive.send_marker)
@@ -438,7 +507,11 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
                 loop.pump(0.0)
             if realtime:
                 assert deadline is not None
+                if behind is not None:
+                    behind.stepping(tick, sending)
                 waits.consume_realtime(tick, sending, stepping, deadline)
+                if behind is not None:
+                    behind.done()
             else:
                 waits.lockstep(tick, loops, sending, started, marker_bytes, stop)
                 if keepalive is not None:
@@ -454,6 +527,8 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
         gc.callbacks.remove(pauses)
         if keepalive is not None:
             keepalive.close()
+        if behind is not None:
+            behind.close()
     for loop in loops:
         loop.counters.host_markers_rejected = waits.rejected
         loop.counters.busy_markers_sent = 0 if keepalive is None else keepalive.sent

@@ -263,9 +263,17 @@ class InputAssembler:
             hist = self._hist.setdefault(sysid, {})
             hist[tick] = state
             if len(hist) > 2 * self.history:
+                # kept: the last ``history`` ticks before the sender's newest stamp or, for
+                # a sender ahead of this agent (its host behind the clock, catching up),
+                # before this agent's own tick: the ticks its lagged monitor still asks for
                 newest = max(hist)
+                if 0 <= consumed_tick < newest:
+                    newest = consumed_tick
                 for old in [t for t in hist if t < newest - self.history]:
                     del hist[old]
+                if len(hist) > MAX_HISTORY:  # bounded whatever the stamps (forged ones)
+                    for old in sorted(hist)[:len(hist) - MAX_HISTORY]:
+                        del hist[old]
 
     def _take_held(self, sysid: int, msg: Any, consumed_tick: int) -> None:
         if not self.history:  # only a lagged monitor uses them
@@ -428,6 +436,11 @@ def monitor_lag_for(clock: str) -> int:
 HISTORY_BEYOND_LAG = 3
 """Ticks of stamped states an assembler keeps beyond the monitor lag (a lagged monitor
 asks for tick ``k - lag``, its ledger for the held ticks since)."""
+
+
+MAX_HISTORY = 512
+"""Most stamped states an assembler keeps per sender (ahead of its own tick: a host
+10 s behind at 50 Hz)."""
 
 
 def monitor_inputs(agent_id: int, swarm: SwarmConfig, vehicle: VehicleConfig, rate_hz: float,

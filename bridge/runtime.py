@@ -185,6 +185,9 @@ class _Counters:
     """Lockstep ticks whose wait outlasted the timeout on another host's busy markers."""
     busy_markers_sent: int = 0
     """Busy markers this agent's host sent (``bridge.host.Keepalive``)."""
+    behind_markers_sent: int = 0
+    """Realtime: markers of a tick re-declaring how late this agent's host is while it
+    steps that tick for long (``bridge.host.BehindDeclarations``); also in ``sent``."""
     late_ticks: int = 0
     held_sent: int = 0
     host_markers_rejected: int = 0
@@ -333,6 +336,8 @@ class AgentLoop:
         self._state_topic = uav_topic(self.id, "state")
         self._residual_topic = uav_topic(self.id, "residual")
         self._truth_topic = uav_topic(self.id, "truth")
+        self._declared: list[tuple[bytes, int]] = []
+        """Markers :meth:`declare_behind` sent in the current step, with their wall times."""
         self._delivered: list[bytes] = []
         """Frames delivered in the current consume, in order (recorded on /uav/{id}/rx)."""
         self._heard_key: tuple[int, ...] | None = None
@@ -429,14 +434,43 @@ class AgentLoop:
 
     def _marker_frame(self, tick: int) -> bytes:
         t_ns = self.clock.tick_ns(tick)
-        late_ms = 0
-        if self.clock.realtime:  # how late this host is sending its tick (0 in lockstep)
-            late_ms = (self.clock.wall_ns() - self.clock.wall_of(t_ns)) // 1_000_000  # type: ignore[attr-defined]
-        frame = self.link.encode(codec.tick_packed(tick, late_ms), t_ns)
+        # how late this host is sending its tick (0 in lockstep)
+        frame = self.link.encode(codec.tick_packed(tick, self._late_ms(tick)), t_ns)
         if self.recorder is not None:
             self.recorder.frame(self._tx, frame, t_ns, self._now_wall())
         self._marked = (tick, frame)
         return frame
+
+    def declare_behind(self, tick: int) -> None:
+        """Realtime, from the host's declaration thread while it steps ``tick``: a new
+        MAVGUARD_TICK(tick) with how late the host is now (``late_ms``), sent alone.
+
+        A host stalled in a long step (the redesign of its banks after a removal) sends
+        nothing else meanwhile; without this its neighbours would take its agents' missing
+        states for a jammed radio. The frame is recorded by :meth:`record_declared` once
+        the step is over (the recorder is the main thread's); the main thread encodes
+        nothing while the host steps in realtime, so the link is not shared."""
+        frame = self.link.encode(codec.tick_packed(tick, self._late_ms(tick)),
+                                 self.clock.tick_ns(tick))
+        self._declared.append((frame, self._now_wall()))
+        self._send_batch([frame])
+        self.counters.sent += 1
+        self.counters.behind_markers_sent += 1
+
+    def record_declared(self, tick: int) -> None:
+        """Record the markers :meth:`declare_behind` sent while the host stepped ``tick``."""
+        declared, self._declared = self._declared, []
+        if self.recorder is not None:
+            t_ns = self.clock.tick_ns(tick)
+            for frame, wall in declared:
+                self.recorder.frame(self._tx, frame, t_ns, wall)
+
+    def _late_ms(self, tick: int) -> int:
+        """How late this host is sending ``tick`` now, ms (0 in lockstep)."""
+        if not self.clock.realtime:
+            return 0
+        t_ns = self.clock.tick_ns(tick)
+        return (self.clock.wall_ns() - self.clock.wall_of(t_ns)) // 1_000_000  # type: ignore[attr-defined]
 
     def send_marker(self, tick: int) -> None:
         """Send MAVGUARD_TICK(tick) alone, outside the chain (re-announcing a tick).
@@ -509,7 +543,9 @@ class AgentLoop:
                 marker = -1
                 if msgid == MSGID_TICK:
                     marker = payload_u32(frame) if key is None or signed_by(frame, key) else -2
-                    if marker >= 0 and marker == markers.get(sysid):
+                    # (realtime sends no re-announcements: a second marker of a tick
+                    # re-declares its host's lateness, AgentLoop.declare_behind)
+                    if marker >= 0 and marker == markers.get(sysid) and not realtime:
                         # the tick it marked, again (send_marker): nothing new, counted apart
                         self.counters.markers_repeated += 1
                         last_marker = marker

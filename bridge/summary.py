@@ -85,6 +85,7 @@ def agent_summary(loop: Any, wall_time_s: float | None = None) -> dict[str, Any]
             "marker_resends": loop.counters.marker_resends,
             "busy_waits": loop.counters.busy_waits,
             "busy_markers_sent": loop.counters.busy_markers_sent,
+            "behind_markers_sent": loop.counters.behind_markers_sent,
             "late_ticks": loop.counters.late_ticks,
             "monitor_lag_ticks": loop.monitor_lag,
             "monitor_missing": loop.lagged.missing if loop.lagged else None,
