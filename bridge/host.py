@@ -180,11 +180,13 @@ class BehindDeclarations:
     A host stalled in one tick's step (the redesign of its agents' banks after a removal:
     0.3-1.3 s for a host of six in a 12-agent swarm on a loaded machine) sends nothing,
     so its last markers said it was on time; its neighbours on other hosts count its
-    agents' missing states and name them ``comm`` after ``missing_timeout_s``. While the
-    host steps ``tick`` and is at least ``limit_ns`` late on it, this thread sends, for
-    each agent that broadcast the tick, a new MAVGUARD_TICK(tick) with the lateness
-    (:meth:`bridge.runtime.AgentLoop.declare_behind`) every ``every_s``, so the
-    receivers take it as behind (``MAVGUARD_TICK.late_ms``, ``InputAssembler.behind``).
+    agents' missing states and name them ``comm`` after ``missing_timeout_s``. Once the
+    host has been stepping ``tick`` for ``limit_ns``, this thread sends, for each agent
+    that broadcast the tick, a new MAVGUARD_TICK(tick) with the lateness
+    (:meth:`bridge.runtime.AgentLoop.declare_behind`) every ``every_s`` until the step
+    ends, so the receivers take it as behind (``MAVGUARD_TICK.late_ms``,
+    ``InputAssembler.behind``). A host behind whose steps are short sends none: the
+    markers of its ticks say how late it is.
     The host calls :meth:`stepping` before the agents consume and step the tick and
     :meth:`done` after (which waits for a declaration under way and records them).
     """
@@ -194,6 +196,7 @@ class BehindDeclarations:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._tick = -1
+        self._since = 0
         self._loops: Sequence[AgentLoop] = ()
         self._thread = threading.Thread(target=self._run, name="mavguard-behind",
                                         daemon=True)
@@ -204,6 +207,7 @@ class BehindDeclarations:
         with self._lock:
             self._loops = loops
             self._tick = tick
+            self._since = self._clock.wall_ns()
 
     def done(self) -> None:
         """The host stepped the tick: no declaration from now on; the sent ones recorded."""
@@ -222,10 +226,7 @@ class BehindDeclarations:
         while not self._stop.wait(self._every):
             with self._lock:
                 tick = self._tick
-                if tick < 0:
-                    continue
-                late = clock.wall_ns() - clock.wall_of(clock.tick_ns(tick))
-                if late < self._limit:
+                if tick < 0 or clock.wall_ns() - self._since < self._limit:
                     continue
                 try:
                     for loop in self._loops:
@@ -459,8 +460,8 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
         keepalive = Keepalive(io, host, key, min(busy_every_s, timeout_ns / 8e9))
     behind = None
     if realtime and busy_every_s is not None:
-        # declared once late by what the receivers take as behind (the monitor lag less
-        # its margin), then every period
+        # declared once a step lasts what the receivers take as behind (the monitor lag
+        # less its margin), then every period
         behind = BehindDeclarations(
             clock, (REALTIME_MONITOR_LAG - HELD_MARGIN) * plan.period_ns,
             plan.period_ns / 1e9)
