@@ -22,6 +22,8 @@ import threading
 import time
 from typing import Any
 
+import pytest
+
 from agents.core import step_monitor
 from agents.formation import offset_state, swarm_offsets
 from agents.supervisor import Supervisor
@@ -206,3 +208,50 @@ def test_a_realtime_receiver_takes_a_re_declared_marker() -> None:
         loop.pump(0.0)  # two datagrams, the same tick
         assert len(loop.barrier.queues[2]) == kept
         assert loop.counters.markers_repeated == 2 - kept
+
+
+# --------------------------------------------------------------- lockstep, for the decisions
+
+_RING_24 = """
+name = "ring-24-bias"
+duration_s = 3.4
+rate_hz = 50
+seed = 1
+clock = "lockstep"
+transport = "udp"
+[swarm]
+agents = 24
+graph = "circulant:1,2"
+formation = "circle"
+radius_m = 4.97
+initial = "formation"
+[monitor]
+remove = true
+quorum = 2
+[[attack]]
+kind = "bias"
+target = 2
+start_s = 3.0
+axis = "x"
+magnitude = 0.5
+keyed = true
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "KNOWN (agents/supervisor.py Supervisor._handover, agents/rewarm.py): after UAV-2's "
+    "removal in a 24-agent circulant:1,2 ring, UAV-24's bank, started warm from the "
+    "estimate of its filter decoupled from UAV-2, names honest UAV-1 'node' at 3.14 s "
+    "(36 agents: UAV-36 names UAV-1, UAV-4 names UAV-3; and a node attack on UAV-5 1 s "
+    "after the removal is never isolated at 24 and 36); a cold start names nobody and "
+    "isolates UAV-5 at 4.10 s; 12 agents are clean. Lockstep, in process: not realtime"))
+def test_a_24_agent_removal_names_no_honest_agent_in_lockstep(tmp_path: Any) -> None:
+    from tools.launcher import run_inprocess
+
+    path = tmp_path / "ring-24-bias.toml"
+    path.write_text(_RING_24)
+    res = run_inprocess(load_scenario(str(path)))
+    named = {(d["observer"], d["suspect"]) for s in res.values() for d in s["decisions"]}
+    assert {o for o, _ in named if _ == 2} == {1, 3, 4, 24}  # the attacker, by all four
+    assert {(o, k) for o, k in named if k != 2} == set()
