@@ -17,6 +17,11 @@ cannot be the attacked node:
 * :meth:`OnsetTracker.named_by_neighbours` (used by k itself for its report) -- one
   of k's own neighbours first named another agent, so k's report names that agent.
 
+The second and third rule assume a single source: a neighbour's onset seen first
+elsewhere shows a source other than k. :meth:`OnsetTracker.pinpointed` says when the
+namings of k themselves admit no source but k; then that onset shows a second source and
+the two rules do not refuse the isolation.
+
 An agent's *anomaly period* starts at the first tick whose outcome is not
 ``"none"`` (``"warming"`` does not count) and ends once its outcomes have been
 ``"none"`` for ``quiet_ticks`` consecutive ticks, so a residual that flickers
@@ -120,9 +125,10 @@ class OnsetTracker:
     def quiet_ticks(self) -> int:
         return self._quiet
 
-    def observe_own(self, tick: int, outcome: Outcome) -> None:
-        """The observer's raw outcome of ``tick`` (before any rule changed it)."""
-        self.own.update(tick, outcome)
+    def observe_own(self, tick: int, outcome: Outcome, candidate: int = 0) -> None:
+        """The observer's raw outcome of ``tick`` (before any rule changed it) and, with
+        ``"isolated"``, the agent it isolates."""
+        self.own.update(tick, outcome, outcome == ISOLATED and candidate != 0, candidate)
 
     def observe_report(
         self, sender: int, tick: int, outcome: Outcome, candidate: int = 0, flag: bool = False
@@ -194,6 +200,35 @@ class OnsetTracker:
             if dj is not None and dc is not None and dc >= dj:
                 return True
         return False
+
+    def pinpointed(self, suspect: int, me: int,
+                   distance: Mapping[tuple[int, int], int]) -> bool:
+        """True when the observer ``me`` and at least one of its neighbours first isolated
+        ``suspect`` in their current anomaly periods and these namers have no common source
+        of anomaly but ``suspect``: no node s other than ``suspect`` is farther from every
+        namer than ``suspect`` is (``distance[(j, s)] > distance[(suspect, s)]``, hop
+        counts).
+
+        The first agent an agent isolates is the neighbour through which the anomaly
+        entered its neighbourhood first: the source, or one hop closer to it (the premise
+        of :meth:`named_away_from`), so the source is ``suspect`` or lies beyond it from
+        every namer. With a single source s other than ``suspect`` (an honest relay), s is
+        such a node, and this is False. When it is True the namings show an anomaly that
+        starts at ``suspect``, and an onset seen first elsewhere (:meth:`detected_before_me`,
+        :meth:`named_away_from`) shows a second source, not a relay."""
+        if self.own.first_named != suspect:
+            return False
+        namers = [j for j, theirs in self.reported.items()
+                  if j != suspect and theirs.first_named == suspect]
+        if not namers:
+            return False
+        namers.append(me)
+        for (a, s), dk in distance.items():
+            if a != suspect or s == suspect:
+                continue
+            if all(distance.get((j, s), -1) > dk for j in namers):
+                return False  # s, beyond suspect from every namer, could be the source
+        return True
 
     def named_by_neighbours(self, me: int) -> int:
         """The agent a neighbour of ``me`` first isolated in its current anomaly period, if

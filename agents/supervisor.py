@@ -361,7 +361,7 @@ class Supervisor:
         suspect-consistency rules, and the records of the persistence rule."""
         onsets = self.onsets
         outcome = raw[0]
-        onsets.own.update(tick, outcome)  # = onsets.observe_own
+        onsets.own.update(tick, outcome, outcome == ISOLATED, raw[1])  # = observe_own
         if outcome != ISOLATED:
             self._pending = 0
             if not tested:
@@ -375,16 +375,18 @@ class Supervisor:
         # agents.onset: relays(k): k saw its current anomaly before this observer
         # did and named another; detected_before_me: an agent two hops from k saw
         # it no later than this observer, adjacent to k; named_away_from: a
-        # neighbour first named an agent not on a shortest path towards k. A report
-        # candidate of k: k names another culprit (or relays one, see below); a flag in
-        # k's report: k controlled on held data or relays such a flag
+        # neighbour first named an agent not on a shortest path towards k (these two
+        # assume one source: not when the namings of k pinpoint k, a second source).
+        # A report candidate of k: k names another culprit (or relays one, see below);
+        # a flag in k's report: k controlled on held data or relays such a flag
         if (
             recently_flagged
             or (k_rep is not None
                 and (k_rep.candidate != 0 or k_rep.held_source or k_rep.relay_of != 0))
             or onsets.relays(k)
-            or onsets.detected_before_me(self._two_hop.get(k, ()))
-            or onsets.named_away_from(k, self._distance)
+            or ((onsets.detected_before_me(self._two_hop.get(k, ()))
+                 or onsets.named_away_from(k, self._distance))
+                and not onsets.pinpointed(k, self.agent_id, self._distance))
         ):
             # k names another culprit or controlled on held data: the disturbance
             # comes from beyond k

@@ -73,3 +73,59 @@ def test_held_data_flag_is_not_naming_another() -> None:
     tracker.observe_report(2, 10, "warming", flag=True)  # "I controlled on held data"
     tracker.observe_own(11, "isolated")
     assert not tracker.relays(2)
+
+
+def _hops(n: int) -> dict[tuple[int, int], int]:
+    """Hop counts on n/circulant:1,2 (nodes 1..n)."""
+    from agents.graph import circulant
+
+    graph = circulant(n, (1, 2))
+    out: dict[tuple[int, int], int] = {}
+    for src in graph.nodes:
+        dist, frontier = {src: 0}, [src]
+        while frontier:
+            frontier = [v for u in frontier for v in graph.neighbours(u)
+                        if v not in dist and not dist.update({v: dist[u] + 1})]
+        out.update({(src, dst): d for dst, d in dist.items()})
+    return out
+
+
+def test_namings_from_two_sides_pinpoint_a_second_source() -> None:
+    # 8/circulant:1,2, noise on UAV-2 and node attack on UAV-6 from the same tick: at
+    # UAV-5 (neighbours 3, 4, 6, 7) UAV-3, two hops from 6, detected on the same tick and
+    # first named 2 (rules 4 and 5 refuse 6), UAV-7 first named 6 as UAV-5 does. Only 6
+    # has 6 on a shortest path from both 5 and 7 to it: the anomaly starts at 6.
+    hops = _hops(8)
+    tracker = OnsetTracker(rate_hz=50)
+    tracker.observe_own(151, "isolated", 6)
+    tracker.observe_report(3, 151, "isolated", candidate=2)
+    tracker.observe_report(4, 151, "outside")
+    assert tracker.detected_before_me((3,)) and tracker.named_away_from(6, hops)
+    assert not tracker.pinpointed(6, 5, hops)  # 5's naming alone: a source at 8 fits
+    tracker.observe_report(7, 151, "isolated", candidate=6)
+    assert tracker.pinpointed(6, 5, hops)
+    tracker.observe_report(7, 152, "isolated", candidate=6)
+    assert tracker.pinpointed(6, 5, hops)
+
+
+def test_a_relay_named_from_one_side_is_not_pinpointed() -> None:
+    # one source, UAV-8 of 8/circulant:1,2, relay UAV-6: its neighbours 4 and 5 farther
+    # from 8 may both name it first (8 is beyond 6 from both), so nothing is pinpointed;
+    # a first naming of another agent does not count, nor does the suspect's own report
+    hops = _hops(8)
+    tracker = OnsetTracker(rate_hz=50)
+    tracker.observe_own(60, "isolated", 6)
+    tracker.observe_report(4, 60, "isolated", candidate=6)
+    tracker.observe_report(3, 60, "isolated", candidate=2)
+    assert not tracker.pinpointed(6, 5, hops)
+    alone = OnsetTracker(rate_hz=50)
+    alone.observe_own(60, "isolated", 6)
+    alone.observe_report(6, 60, "isolated", candidate=8)
+    alone.observe_report(7, 60, "isolated", candidate=8)  # first named another agent
+    alone.observe_report(7, 61, "isolated", candidate=6)
+    assert not alone.pinpointed(6, 5, hops)
+    late = OnsetTracker(rate_hz=50)  # the observer itself first named another agent
+    late.observe_own(60, "isolated", 4)
+    late.observe_own(61, "isolated", 6)
+    late.observe_report(7, 60, "isolated", candidate=6)
+    assert not late.pinpointed(6, 5, hops)

@@ -41,6 +41,21 @@ def test_a_relay_quiet_at_the_removal_does_not_absorb_a_running_node_attack() ->
     assert got["attackers"][1]["last"] is not None
 
 
+def test_two_sources_from_one_tick_are_both_named() -> None:
+    """8/circulant:1,2, noise 0.05 m on UAV-2 and node attack on UAV-6 from the same tick
+    (151), seed 2. UAV-5 isolates UAV-6 from tick 151, but its neighbour UAV-3, two hops
+    from UAV-6, detected UAV-2's anomaly on the same tick and first named UAV-2: the
+    two-hop onset and first-naming rules refused it (likewise at every other isolating
+    neighbour) and neither attacker was named. UAV-7 also first named UAV-6, and no
+    source but UAV-6 lies beyond UAV-6 from both 5 and 7 (OnsetTracker.pinpointed): now
+    both are named and removed, and nobody honest."""
+    got = run_case(Case(8, "noise-node", 0.0, 2))
+    assert got["honest"] == {}, got["honest"]
+    assert sorted(got["removed"]) == [2, 6]
+    for attacker in got["attackers"]:
+        assert attacker["first"] is not None and attacker["first"] <= 0.04 + 1e-9, attacker
+
+
 def test_the_quiet_start_is_the_banks_prediction_for_the_removal_tick() -> None:
     """AnomalyWatch.start_at: after a warm, tested, quiet step of tick - 1 the start is the
     bank's predictions for tick (no data to replay); after an anomalous or untested step,
