@@ -233,7 +233,7 @@ class FilterProblem(_FilterHead):
     structure: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None
     whitened_stop: bool = False
     """The sequence's stopping test in S's own metric (``agents.riccati.batch``,
-    ``whitened``): set by :func:`_with_gusts`."""
+    ``whitened``): set by :func:`_with_common_mode` (and :func:`_with_gusts`)."""
 
     @property
     def batch_key(self) -> tuple[Any, ...]:
@@ -282,7 +282,8 @@ def _with_common_mode(
     phi[full, full] = 1.0
     rows = tuple(np.append(r, full) for r in pb.reduced_rows)
     return dataclasses.replace(pb, a=a, c=m["c"], q=q, mx=m["mx"], p1=p1, phi=phi,
-                               reduced_rows=rows, extra_states=1, structure=None)
+                               reduced_rows=rows, extra_states=1, structure=None,
+                               whitened_stop=True)
 
 
 def _padded(pb: FilterProblem, extra: int, extra_full: int) -> dict[str, FloatArray]:

@@ -29,7 +29,8 @@ P_T+1 <= P_T), so the true innovation covariance stays below the S_T used in the
 slow tail belongs to weakly excited, weakly observed modes (filter pole = the slow grounded
 formation mode, |z| ~ 0.998 on the paper's hexagon) and costs only a little sensitivity.
 "Changes" is measured relative to S's largest entry, or (``batch(whitened=True)``, the
-designs with gust states) relative to S itself in every direction."""
+designs with the common-mode state, so all with gust states) relative to S itself in every
+direction."""
 STRUCTURED_MIN_STATES = 40
 """Reduced filters with more states apply A through its Kronecker structure in the design."""
 CHECK_EVERY = 8
@@ -86,8 +87,8 @@ def batch(
     in S's own metric, ``||S_t-1^-1 (S_t - S_t-1)||_inf < COV_TOL`` (a bound on the
     relative change of the innovation variance in every direction), in place of the
     change of its entries relative to its largest entry, which a direction of S far larger
-    than the others (the common-mode state's velocities in a design with gust states)
-    passes while the others still settle.
+    than the others (the common-mode state's velocities) passes while the others still
+    settle.
 
     Per tick::
 

@@ -131,6 +131,10 @@ CASES = [
      SwarmConfig(agents=8, graph_name="circulant:1,2", formation_name="circle"),
      VehicleConfig(process_noise=0.05, sensor_noise_m=0.01,
                    environment=EnvironmentConfig(gust_std=0.1, gust_tau_s=2.0)), 1),
+    ("8-circulant-wind-whitened-stop",
+     SwarmConfig(agents=8, graph_name="circulant:1,2", formation_name="circle"),
+     VehicleConfig(process_noise=0.05, sensor_noise_m=0.01,
+                   environment=EnvironmentConfig(wind_accel=(0.3, 0.1, 0.0))), 1),
 ]
 
 
@@ -154,6 +158,33 @@ def test_sequence_and_warmup_match_the_plain_forms(
     assert design.sequence_ticks == plain[0].shape[0]
     assert design.warmup_ticks == 1 + _plain_warmup(plain[1])
     assert _same(design.filters.sinv_table, plain[2] / design.noise.quant_var)
+
+
+@pytest.mark.parametrize(("swarm", "observer"), [
+    (SwarmConfig(), 1),
+    (SwarmConfig(agents=8, graph_name="circulant:1,2", formation_name="circle"), 1),
+], ids=["hexagon", "8-circulant"])
+def test_a_wind_designs_sequence_runs_until_s_settles_in_its_own_metric(
+    swarm: SwarmConfig, observer: int,
+) -> None:
+    """Steady wind at the noisy level (the common-mode state on, no gust states): relative
+    to S's largest entry (the common-mode velocities, ~(0.02 m/s)^2) the sequence stopped
+    at tick 51 with S still changing by ~24 COV_TOL a tick relative to itself in another
+    direction, and that early gain was held for the whole flight. It now stops where S has
+    settled in every direction, the warm-up still within 0.5 s (docs/detection.md)."""
+    vehicle = VehicleConfig(process_noise=0.05, sensor_noise_m=0.01,
+                            environment=EnvironmentConfig(wind_accel=(0.3, 0.1, 0.0)))
+    mon.design_bank.cache_clear()
+    try:
+        fd = mon.design_bank(observer, swarm_graph(swarm), swarm, vehicle, MonitorConfig(),
+                             RATE).filters
+    finally:
+        mon.design_bank.cache_clear()
+    assert fd.extra_states == 1 and fd.converged
+    s = np.linalg.inv(fd.sinv_table[-2:])
+    change = np.abs(fd.sinv_table[-2] @ (s[1] - s[0])).sum(axis=2).max()
+    assert change < riccati.COV_TOL, change
+    assert fd.warmup_ticks / RATE <= 0.5
 
 
 @pytest.mark.parametrize("max_ticks", [1, 2, 3, 9, 17, 40])
