@@ -8,14 +8,11 @@ from collections.abc import Callable
 from typing import Any
 
 from agents.core import step_monitor
-from agents.formation import offset_state, swarm_offsets
 from agents.supervisor import Supervisor
 from bridge import codec
 from bridge.framing import frame_msgid, payload_u16, payload_u32
 from bridge.link import Link
-from bridge.protocol import REALTIME_MONITOR_LAG, LaggedMonitor, monitor_inputs
-from tests.loop_sink import Sink, duo_plan
-from tools.scenario import load_scenario, overrides
+from tests.loop_sink import Sink, duo_plan, hexagon_uav1_at_rest
 
 RATE = 50
 BEHIND_FROM = 60
@@ -54,13 +51,7 @@ def _fly(declare: bool, delay: Callable[[int], int] = _delay, silent_from: int =
     """UAV-1 of the hexagon at rest, monitored with the realtime lag on real frames; UAV-2's
     host is late by ``delay(stamp)`` ticks, its markers saying so (``declare``) or not, and
     sends nothing from stamp ``silent_from`` on."""
-    sc = overrides(load_scenario("hexagon"), clock="lockstep")
-    sup = Supervisor(1, sc.swarm, sc.vehicle, sc.monitor, RATE, REALTIME_MONITOR_LAG)
-    asm, lagged = monitor_inputs(1, sc.swarm, sc.vehicle, RATE, REALTIME_MONITOR_LAG)
-    assert isinstance(lagged, LaggedMonitor)
-    offsets = swarm_offsets(sc.swarm)
-    rest = {j: offset_state(offsets[j - 1]) for j in sc.swarm.ids}
-    rx, tx = Link(1), {2: Link(2), 6: Link(6)}
+    sup, asm, lagged, rest, rx, tx = hexagon_uav1_at_rest(RATE)
     sent = {2: 0, 6: 0}  # the next stamp each sender sends
     decisions = []
     for tick in range(ticks):

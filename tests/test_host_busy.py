@@ -23,6 +23,7 @@ from bridge.host import Keepalive, UdpHostIO, run_host
 from bridge.inprocess import run_swarm_inprocess
 from bridge.runtime import AgentLoop, AgentPlan
 from bridge.transport.udp import UdpTransport
+from tests.loop_sink import slow_loop
 from tools.mesh import udp_audience
 from tools.scenario import load_scenario
 
@@ -34,16 +35,6 @@ SLOW_S = 1.5  # > 3 timeouts
 def _scenario() -> Any:
     sc = load_scenario("node-attack")
     return dataclasses.replace(sc, duration_s=2.0, lockstep_timeout_s=TIMEOUT_S)
-
-
-class _SlowLoop(AgentLoop):
-    """An agent whose step of one tick lasts ``SLOW_S`` (it sleeps: the GIL is free, as
-    in numpy's long products)."""
-
-    def consume_and_step(self, tick: int) -> Any:
-        if tick == SLOW_TICK:
-            time.sleep(SLOW_S)
-        return super().consume_and_step(tick)
 
 
 def _fly_two_hosts(scenario: Any, busy_every_s: float | None) -> dict[int, dict[str, Any]]:
@@ -59,7 +50,7 @@ def _fly_two_hosts(scenario: Any, busy_every_s: float | None) -> dict[int, dict[
     period_ns = int(round(1e9 / scenario.rate_hz))
     loops = {}
     for a in ids:
-        cls = _SlowLoop if a == hosts[1][0] else AgentLoop
+        cls = slow_loop(SLOW_TICK, SLOW_S) if a == hosts[1][0] else AgentLoop
         loops[a] = cls(AgentPlan.from_scenario(scenario, a), transport=transports[a],
                        clock=LockstepClock(period_ns),
                        audience=udp_audience(transports[a], a, endpoints, len(ids)))

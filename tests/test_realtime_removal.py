@@ -26,7 +26,6 @@ import pytest
 
 from agents.core import step_monitor
 from agents.formation import offset_state, swarm_offsets
-from agents.supervisor import Supervisor
 from bridge import codec
 from bridge.clock import RealtimeClock
 from bridge.framing import payload_u16, payload_u32, split_tagged
@@ -36,11 +35,11 @@ from bridge.protocol import (
     HELD_MARGIN,
     MAX_HISTORY,
     REALTIME_MONITOR_LAG,
-    LaggedMonitor,
     monitor_inputs,
 )
 from bridge.runtime import AgentLoop, AgentPlan
 from bridge.transport.udp import UdpTransport
+from tests.loop_sink import hexagon_uav1_at_rest, slow_loop
 from tools.mesh import udp_audience
 from tools.scenario import load_scenario, overrides
 
@@ -57,13 +56,7 @@ def _fly_behind(ahead: int, ticks: int = 200, behind_from: int = 60) -> list[Any
     received UAV-2's frames up to stamp k + ``ahead`` (UAV-2's host is on time: its
     markers declare nothing) and UAV-6's up to stamp k (UAV-6 is on UAV-1's host).
     Returns UAV-1's decisions."""
-    sc = overrides(load_scenario("hexagon"), clock="lockstep")
-    sup = Supervisor(1, sc.swarm, sc.vehicle, sc.monitor, RATE, REALTIME_MONITOR_LAG)
-    asm, lagged = monitor_inputs(1, sc.swarm, sc.vehicle, RATE, REALTIME_MONITOR_LAG)
-    assert isinstance(lagged, LaggedMonitor)
-    offsets = swarm_offsets(sc.swarm)
-    rest = {j: offset_state(offsets[j - 1]) for j in sc.swarm.ids}
-    rx, tx = Link(1), {2: Link(2), 6: Link(6)}
+    sup, asm, lagged, rest, rx, tx = hexagon_uav1_at_rest(RATE)
     sent = {2: 0, 6: 0}
     decisions = []
     for tick in range(ticks):
@@ -114,16 +107,6 @@ STALL_TICK = 30
 STALL_S = 0.8
 
 
-class _StallingLoop(AgentLoop):
-    """An agent whose step of one tick lasts ``STALL_S`` (it sleeps: the GIL is free, as
-    in numpy's long products)."""
-
-    def consume_and_step(self, tick: int) -> Any:
-        if tick == STALL_TICK:
-            time.sleep(STALL_S)
-        return super().consume_and_step(tick)
-
-
 def _markers_of_a_stalled_host(declare: bool) -> tuple[list[tuple[int, int]], AgentLoop]:
     """A realtime host of UAV-4 and UAV-5 (hexagon, over real UDP sockets) whose UAV-4 stalls
     a tick's step; the (tick, late_ms) of the markers UAV-3's socket got from UAV-4."""
@@ -138,7 +121,7 @@ def _markers_of_a_stalled_host(declare: bool) -> tuple[list[tuple[int, int]], Ag
     period_ns = int(round(1e9 / sc.rate_hz))
     epoch = time.time_ns() + 100_000_000
     hosted = (4, 5)
-    loops = {a: (_StallingLoop if a == 4 else AgentLoop)(
+    loops = {a: (slow_loop(STALL_TICK, STALL_S) if a == 4 else AgentLoop)(
         AgentPlan.from_scenario(sc, a), transport=transports[a],
         clock=RealtimeClock(period_ns, epoch),
         audience=udp_audience(transports[a], a, endpoints, len(ids))) for a in hosted}
