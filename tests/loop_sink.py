@@ -67,3 +67,16 @@ def hexagon_uav1_at_rest(rate_hz: int = 50
     offsets = swarm_offsets(sc.swarm)
     rest = {j: offset_state(offsets[j - 1]) for j in sc.swarm.ids}
     return sup, asm, lagged, rest, Link(1), {2: Link(2), 6: Link(6)}
+
+
+def step_uav1(sup: Any, asm: Any, lagged: Any, rest: dict[int, Any], tick: int) -> Any:
+    """One tick of :func:`hexagon_uav1_at_rest`'s UAV-1 (its own state at rest): collect,
+    step the lagged monitor, note the control; returns the monitor step's decision (or
+    None)."""
+    from agents.core import step_monitor
+
+    got = asm.collect(tick, sup.neighbours)
+    mon, _ = lagged.inputs(tick, got, asm, sup.monitored)
+    decision = None if mon is None else step_monitor(sup, mon).decision
+    lagged.controlled(tick, rest[1], got, sup.neighbours, sup.is_removed)
+    return decision

@@ -7,12 +7,11 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from agents.core import step_monitor
 from agents.supervisor import Supervisor
 from bridge import codec
 from bridge.framing import frame_msgid, payload_u16, payload_u32
 from bridge.link import Link
-from tests.loop_sink import Sink, duo_plan, hexagon_uav1_at_rest
+from tests.loop_sink import Sink, duo_plan, hexagon_uav1_at_rest, step_uav1
 
 RATE = 50
 BEHIND_FROM = 60
@@ -68,13 +67,9 @@ def _fly(declare: bool, delay: Callable[[int], int] = _delay, silent_from: int =
                         asm.take_marker(j, frame)  # as AgentLoop.consume_and_step does
                         continue
                     asm.add(rx.receive(frame, 0), tick)
-        got = asm.collect(tick, sup.neighbours)
-        mon, _ = lagged.inputs(tick, got, asm, sup.monitored)
-        if mon is not None:
-            out = step_monitor(sup, mon)
-            if out.decision is not None:
-                decisions.append(out.decision)
-        lagged.controlled(tick, rest[1], got, sup.neighbours, sup.is_removed)
+        decision = step_uav1(sup, asm, lagged, rest, tick)
+        if decision is not None:
+            decisions.append(decision)
     return sup, decisions
 
 

@@ -24,7 +24,6 @@ from typing import Any
 
 import pytest
 
-from agents.core import step_monitor
 from agents.formation import offset_state, swarm_offsets
 from bridge import codec
 from bridge.clock import RealtimeClock
@@ -39,7 +38,7 @@ from bridge.protocol import (
 )
 from bridge.runtime import AgentLoop, AgentPlan
 from bridge.transport.udp import UdpTransport
-from tests.loop_sink import hexagon_uav1_at_rest, slow_loop
+from tests.loop_sink import hexagon_uav1_at_rest, slow_loop, step_uav1
 from tools.mesh import udp_audience
 from tools.scenario import load_scenario, overrides
 
@@ -68,13 +67,9 @@ def _fly_behind(ahead: int, ticks: int = 200, behind_from: int = 60) -> list[Any
                 asm.add(rx.receive(tx[j].encode(codec.state_packed(rest[j], 2, stamp, RATE),
                                                 0), 0), tick)
                 asm.take_marker(j, tx[j].encode(codec.tick_packed(stamp), 0))
-        got = asm.collect(tick, sup.neighbours)
-        mon, _ = lagged.inputs(tick, got, asm, sup.monitored)
-        if mon is not None:
-            out = step_monitor(sup, mon)
-            if out.decision is not None:
-                decisions.append(out.decision)
-        lagged.controlled(tick, rest[1], got, sup.neighbours, sup.is_removed)
+        decision = step_uav1(sup, asm, lagged, rest, tick)
+        if decision is not None:
+            decisions.append(decision)
     return decisions
 
 
