@@ -21,10 +21,11 @@ Per tick ``k`` (:func:`run_host`):
 Lockstep timeouts and marker re-sends are those of one agent per process (each agent gives
 up on the senders it still waits for after ``lockstep_timeout_s``), so results do not
 depend on the packing. A host whose step of a tick takes long (the redesign of large banks
-after a removal) is not silent: while it steps, a thread sends a busy marker every
-:data:`BUSY_EVERY_S` (:class:`Keepalive`, :func:`bridge.barrier.busy_marker`), and a host
-waiting for it restarts its timeout on each one, for at most :data:`BUSY_LIMIT_S` a tick.
-So lockstep results do not depend on the machine's speed either.
+after a removal) is not silent (:class:`SlowSteps`): in lockstep it sends a busy marker
+every :data:`BUSY_EVERY_S` (:func:`bridge.barrier.busy_marker`), and a host waiting for it
+restarts its timeout on each one, for at most :data:`BUSY_LIMIT_S` a tick, so lockstep
+results do not depend on the machine's speed either; in realtime its agents re-declare how
+late they are every period.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ import select
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
+from functools import partial
 from typing import Any, Protocol
 
 from bridge import barrier
@@ -119,121 +121,58 @@ class UdpHostIO:
         self.channel.close()
 
 
-class Keepalive:
-    """A lockstep host's busy markers: sent by a thread while the host steps its agents.
+class SlowSteps:
+    """What a host says while it steps a tick for long: ``act(tick)`` from a thread, every
+    ``every_s`` once the step has lasted ``after_s``, until it ends.
 
-    The host calls :meth:`stepping` before it steps the agents of a tick and :meth:`done`
-    after; a step that lasts over ``every_s`` gets a busy marker every ``every_s`` until it
-    ends. Every host marker of the host goes out through :meth:`send_marker`, under one lock
-    with the thread's (the host channel is shared).
+    A host stalled in one tick's step (the redesign of its agents' banks after a removal)
+    sends nothing else meanwhile. In lockstep ``act`` sends a busy marker
+    (:func:`bridge.barrier.busy_marker`: the hosts waiting for this one restart their
+    timeout); in realtime each agent that broadcast the tick re-declares its lateness
+    (:meth:`bridge.runtime.AgentLoop.declare_behind`: its neighbours take it as behind,
+    not jammed). The host calls :meth:`stepping` before it steps the tick and :meth:`done`
+    after; ``act`` runs under a lock that :meth:`done` takes, so nothing of it is under way
+    once the step is over (the host's own sends and records come only then).
     """
 
-    def __init__(self, io: HostIO, host: int, key: bytes,
-                 every_s: float = BUSY_EVERY_S) -> None:
-        self._io, self._host, self._key, self._every = io, host, key, every_s
+    def __init__(self, after_s: float, every_s: float, name: str) -> None:
+        self._after, self._every = after_s, every_s
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._tick = -1
         self._since = 0.0
-        self.sent = 0
-        """Busy markers sent."""
-        self._thread = threading.Thread(target=self._run, name=f"mavguard-busy-{host}",
-                                        daemon=True)
+        self._act: Callable[[int], None] | None = None
+        self.acts = 0
+        """Times ``act`` ran."""
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
-    def send_marker(self, data: bytes) -> None:
-        """``io.send_marker(data)`` under the lock the thread sends with."""
+    def stepping(self, tick: int, act: Callable[[int], None]) -> None:
+        """The host starts stepping ``tick``; ``act(tick)`` says so if the step lasts."""
         with self._lock:
-            self._io.send_marker(data)
-
-    def stepping(self, tick: int) -> None:
-        """The host starts stepping its agents through ``tick``."""
-        self._since = time.monotonic()
-        self._tick = tick
+            self._act, self._since, self._tick = act, time.monotonic(), tick
 
     def done(self) -> None:
-        """The host stepped its agents."""
-        self._tick = -1
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2 * self._every)
-
-    def _run(self) -> None:
-        every = self._every
-        while not self._stop.wait(every):
-            tick = self._tick
-            if tick < 0 or time.monotonic() - self._since < every:
-                continue
-            data = barrier.encode(barrier.busy_marker(self._host, tick), self._key)
-            try:
-                self.send_marker(data)
-            except Exception:  # a closed channel at the end of the run: nothing to keep alive
-                log.debug("busy marker of host %d not sent", self._host, exc_info=True)
-                return
-            self.sent += 1
-
-
-class BehindDeclarations:
-    """A realtime host's declarations while it steps a tick for long: sent by a thread.
-
-    A host stalled in one tick's step (the redesign of its agents' banks after a removal:
-    0.3-1.3 s for a host of six in a 12-agent swarm on a loaded machine) sends nothing,
-    so its last markers said it was on time; its neighbours on other hosts count its
-    agents' missing states and name them ``comm`` after ``missing_timeout_s``. Once the
-    host has been stepping ``tick`` for ``limit_ns``, this thread sends, for each agent
-    that broadcast the tick, a new MAVGUARD_TICK(tick) with the lateness
-    (:meth:`bridge.runtime.AgentLoop.declare_behind`) every ``every_s`` until the step
-    ends, so the receivers take it as behind (``MAVGUARD_TICK.late_ms``,
-    ``InputAssembler.behind``). A host behind whose steps are short sends none: the
-    markers of its ticks say how late it is.
-    The host calls :meth:`stepping` before the agents consume and step the tick and
-    :meth:`done` after (which waits for a declaration under way and records them).
-    """
-
-    def __init__(self, clock: Any, limit_ns: int, every_s: float) -> None:
-        self._clock, self._limit, self._every = clock, limit_ns, every_s
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._tick = -1
-        self._since = 0
-        self._loops: Sequence[AgentLoop] = ()
-        self._thread = threading.Thread(target=self._run, name="mavguard-behind",
-                                        daemon=True)
-        self._thread.start()
-
-    def stepping(self, tick: int, loops: Sequence[AgentLoop]) -> None:
-        """The host starts consuming and stepping ``tick``; ``loops`` broadcast it."""
+        """The host stepped the tick (waits for an ``act`` under way)."""
         with self._lock:
-            self._loops = loops
-            self._tick = tick
-            self._since = self._clock.wall_ns()
-
-    def done(self) -> None:
-        """The host stepped the tick: no declaration from now on; the sent ones recorded."""
-        with self._lock:
-            tick, loops = self._tick, self._loops
-            self._tick, self._loops = -1, ()
-        for loop in loops:
-            loop.record_declared(tick)
+            self._tick, self._act = -1, None
 
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2 * self._every + 1.0)
 
     def _run(self) -> None:
-        clock = self._clock
         while not self._stop.wait(self._every):
             with self._lock:
-                tick = self._tick
-                if tick < 0 or clock.wall_ns() - self._since < self._limit:
+                tick, act = self._tick, self._act
+                if tick < 0 or act is None or time.monotonic() - self._since < self._after:
                     continue
                 try:
-                    for loop in self._loops:
-                        loop.declare_behind(tick)
-                except Exception:  # a closed transport at the end of the run
-                    log.debug("behind declaration of tick %d not sent", tick, exc_info=True)
+                    act(tick)
+                except Exception:  # a closed channel at the end of the run: nothing to say
+                    log.debug("slow step of tick %d not declared", tick, exc_info=True)
                     return
+                self.acts += 1
 
 
 class GcPauses:
@@ -266,12 +205,10 @@ class _TickWaits:
 
     def __init__(self, io: HostIO, by_id: dict[int, AgentLoop], planned: HostFaults,
                  clock: Any, host: int, key: bytes, barriers: Mapping[int, frozenset[int]],
-                 *, rejoin_ns: int, timeout_ns: int, resend_ns: int,
-                 send_marker: Callable[[bytes], None] | None = None) -> None:
+                 *, rejoin_ns: int, timeout_ns: int, resend_ns: int) -> None:
         self.io, self.by_id, self.planned, self.clock = io, by_id, planned, clock
         self.host, self.key, self.barriers = host, key, barriers
         self.rejoin_ns, self.timeout_ns, self.resend_ns = rejoin_ns, timeout_ns, resend_ns
-        self.send_marker = io.send_marker if send_marker is None else send_marker
         self.rejected = 0
         """Host markers whose HMAC (or form) was wrong."""
 
@@ -304,7 +241,7 @@ class _TickWaits:
                 # before it could take it (once per such marker)
                 for loop in sending:
                     loop.send_marker(tick)
-                self.send_marker(marker_bytes)
+                self.io.send_marker(marker_bytes)
         for agent in touched & pending:
             if not by_id[agent].waiting_for(tick):
                 pending.discard(agent)
@@ -339,7 +276,7 @@ class _TickWaits:
                 for agent in sorted(pending):
                     by_id[agent].send_marker(tick)
                     by_id[agent].counters.marker_resends += 1
-                self.send_marker(marker_bytes)
+                self.io.send_marker(marker_bytes)
                 resent = True
             if stop is not None and stop.is_set():
                 return
@@ -405,7 +342,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
              stop: StopFlag | None = None,
              progress: Callable[[int], None] | None = None, progress_every: int = 0,
              alive: Callable[[], bool] | None = None,
-             busy_every_s: float | None = BUSY_EVERY_S) -> int:
+             say_slow: bool = True) -> int:
     """Run the hosted ``loops`` for their plan's ticks (or until ``stop``); returns ticks done.
 
     ``host`` is this host's index (in its markers), ``key`` the swarm's signing key (host
@@ -417,9 +354,8 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     built to start there; in lockstep the host first passes ``start - 1`` with the swarm,
     sending nothing and consuming nothing, so that no agent sends a frame of ``start``
     before this process can take it, and its agents send none before every other agent
-    is at ``start``). ``busy_every_s``: in lockstep, the interval of the busy markers sent
-    while the host steps (:class:`Keepalive`; at most an eighth of the lockstep timeout);
-    None sends none.
+    is at ``start``). ``say_slow``: while a step lasts long, say so (:class:`SlowSteps`:
+    busy markers in lockstep, re-declared lateness in realtime).
     """
     if not loops:
         return 0
@@ -455,19 +391,22 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
         loop.cpu_at_start = usage.ru_utime + usage.ru_stime
         loop.switches_at_start = (usage.ru_nvcsw, usage.ru_nivcsw)
         loop.hosted = len(loops)
-    keepalive = None
-    if not realtime and busy_every_s is not None:
-        keepalive = Keepalive(io, host, key, min(busy_every_s, timeout_ns / 8e9))
-    behind = None
-    if realtime and busy_every_s is not None:
+    slow = None
+    if say_slow and realtime:
         # declared once a step lasts what the receivers take as behind (the monitor lag
         # less its margin), then every period
-        behind = BehindDeclarations(
-            clock, (REALTIME_MONITOR_LAG - HELD_MARGIN) * plan.period_ns,
-            plan.period_ns / 1e9)
+        period_s = plan.period_ns / 1e9
+        slow = SlowSteps((REALTIME_MONITOR_LAG - HELD_MARGIN) * period_s, period_s,
+                         "mavguard-behind")
+    elif say_slow:
+        every_s = min(BUSY_EVERY_S, timeout_ns / 8e9)
+        slow = SlowSteps(every_s, every_s, f"mavguard-busy-{host}")
+
+    def busy(tick: int) -> None:
+        io.send_marker(barrier.encode(barrier.busy_marker(host, tick), key))
+
     waits = _TickWaits(io, by_id, planned, clock, host, key, barriers,
-                       rejoin_ns=rejoin_ns, timeout_ns=timeout_ns, resend_ns=resend_ns,
-                       send_marker=None if keepalive is None else keepalive.send_marker)
+                       rejoin_ns=rejoin_ns, timeout_ns=timeout_ns, resend_ns=resend_ns)
     ticks_done = 0
     pauses = GcPauses()
     for loop in loops:
@@ -499,7 +438,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
                 own = barrier.host_marker(host, tick, loops, sending, recipients)
                 barrier.apply(own, by_id)
                 marker_bytes = barrier.encode(own, key)
-                waits.send_marker(marker_bytes)
+                io.send_marker(marker_bytes)
             deadline = clock.deadline_ns(tick)
             started = clock.wall_ns()
             if deadline is not None:  # a tick that started late still gives a quarter period
@@ -508,29 +447,36 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
                 loop.pump(0.0)
             if realtime:
                 assert deadline is not None
-                if behind is not None:
-                    behind.stepping(tick, sending)
+                if slow is not None:
+                    slow.stepping(tick, partial(_declare_behind, sending))
                 waits.consume_realtime(tick, sending, stepping, deadline)
-                if behind is not None:
-                    behind.done()
+                if slow is not None:
+                    slow.done()
+                    for loop in sending:
+                        loop.record_declared(tick)
             else:
                 waits.lockstep(tick, loops, sending, started, marker_bytes, stop)
-                if keepalive is not None:
-                    keepalive.stepping(tick)
+                if slow is not None:
+                    slow.stepping(tick, busy)
                 for loop in stepping:
                     planned.step(loop, tick)
-                if keepalive is not None:
-                    keepalive.done()
+                if slow is not None:
+                    slow.done()
             ticks_done = tick + 1
             if progress is not None and progress_every and ticks_done % progress_every == 0:
                 progress(ticks_done)
     finally:
         gc.callbacks.remove(pauses)
-        if keepalive is not None:
-            keepalive.close()
-        if behind is not None:
-            behind.close()
+        if slow is not None:
+            slow.close()
     for loop in loops:
         loop.counters.host_markers_rejected = waits.rejected
-        loop.counters.busy_markers_sent = 0 if keepalive is None else keepalive.sent
+        if not realtime:
+            loop.counters.busy_markers_sent = 0 if slow is None else slow.acts
     return ticks_done
+
+
+def _declare_behind(loops: Sequence[AgentLoop], tick: int) -> None:
+    """Realtime: every agent of ``loops`` re-declares how late its host is on ``tick``."""
+    for loop in loops:
+        loop.declare_behind(tick)

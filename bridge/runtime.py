@@ -184,10 +184,10 @@ class _Counters:
     busy_waits: int = 0
     """Lockstep ticks whose wait outlasted the timeout on another host's busy markers."""
     busy_markers_sent: int = 0
-    """Busy markers this agent's host sent (``bridge.host.Keepalive``)."""
+    """Busy markers this agent's host sent (lockstep, ``bridge.host.SlowSteps``)."""
     behind_markers_sent: int = 0
     """Realtime: markers of a tick re-declaring how late this agent's host is while it
-    steps that tick for long (``bridge.host.BehindDeclarations``); also in ``sent``."""
+    steps that tick for long (``bridge.host.SlowSteps``); also in ``sent``."""
     late_ticks: int = 0
     held_sent: int = 0
     host_markers_rejected: int = 0
@@ -433,13 +433,19 @@ class AgentLoop:
         self.counters.sent += len(batch)
 
     def _marker_frame(self, tick: int) -> bytes:
-        t_ns = self.clock.tick_ns(tick)
-        # how late this host is sending its tick (0 in lockstep)
-        frame = self.link.encode(codec.tick_packed(tick, self._late_ms(tick)), t_ns)
+        frame = self._encode_marker(tick)
         if self.recorder is not None:
-            self.recorder.frame(self._tx, frame, t_ns, self._now_wall())
+            self.recorder.frame(self._tx, frame, self.clock.tick_ns(tick), self._now_wall())
         self._marked = (tick, frame)
         return frame
+
+    def _encode_marker(self, tick: int) -> bytes:
+        """MAVGUARD_TICK(tick) with how late this host is sending it now (0 in lockstep)."""
+        t_ns = self.clock.tick_ns(tick)
+        late_ms = 0
+        if self.clock.realtime:
+            late_ms = (self.clock.wall_ns() - self.clock.wall_of(t_ns)) // 1_000_000  # type: ignore[attr-defined]
+        return self.link.encode(codec.tick_packed(tick, late_ms), t_ns)
 
     def declare_behind(self, tick: int) -> None:
         """Realtime, from the host's declaration thread while it steps ``tick``: a new
@@ -450,8 +456,7 @@ class AgentLoop:
         states for a jammed radio. The frame is recorded by :meth:`record_declared` once
         the step is over (the recorder is the main thread's); the main thread encodes
         nothing while the host steps in realtime, so the link is not shared."""
-        frame = self.link.encode(codec.tick_packed(tick, self._late_ms(tick)),
-                                 self.clock.tick_ns(tick))
+        frame = self._encode_marker(tick)
         self._declared.append((frame, self._now_wall()))
         self._send_batch([frame])
         self.counters.sent += 1
@@ -464,13 +469,6 @@ class AgentLoop:
             t_ns = self.clock.tick_ns(tick)
             for frame, wall in declared:
                 self.recorder.frame(self._tx, frame, t_ns, wall)
-
-    def _late_ms(self, tick: int) -> int:
-        """How late this host is sending ``tick`` now, ms (0 in lockstep)."""
-        if not self.clock.realtime:
-            return 0
-        t_ns = self.clock.tick_ns(tick)
-        return (self.clock.wall_ns() - self.clock.wall_of(t_ns)) // 1_000_000  # type: ignore[attr-defined]
 
     def send_marker(self, tick: int) -> None:
         """Send MAVGUARD_TICK(tick) alone, outside the chain (re-announcing a tick).

@@ -19,7 +19,7 @@ import pytest
 
 from bridge import barrier
 from bridge.clock import LockstepClock
-from bridge.host import Keepalive, UdpHostIO, run_host
+from bridge.host import SlowSteps, UdpHostIO, run_host
 from bridge.inprocess import run_swarm_inprocess
 from bridge.runtime import AgentLoop, AgentPlan
 from bridge.transport.udp import UdpTransport
@@ -37,7 +37,7 @@ def _scenario() -> Any:
     return dataclasses.replace(sc, duration_s=2.0, lockstep_timeout_s=TIMEOUT_S)
 
 
-def _fly_two_hosts(scenario: Any, busy_every_s: float | None) -> dict[int, dict[str, Any]]:
+def _fly_two_hosts(scenario: Any, say_slow: bool) -> dict[int, dict[str, Any]]:
     ids = list(scenario.swarm.ids)
     hosts = (ids[:3], ids[3:])
     transports = {a: UdpTransport() for a in ids}
@@ -59,8 +59,7 @@ def _fly_two_hosts(scenario: Any, busy_every_s: float | None) -> dict[int, dict[
     def host(index: int) -> None:
         io = UdpHostIO(channels[index], {a: transports[a] for a in hosts[index]})
         try:
-            run_host([loops[a] for a in hosts[index]], io, host=index,
-                     busy_every_s=busy_every_s)
+            run_host([loops[a] for a in hosts[index]], io, host=index, say_slow=say_slow)
         except BaseException as exc:  # surfaced by the test
             errors.append(exc)
 
@@ -89,7 +88,7 @@ def _timeouts(summaries: dict[int, dict[str, Any]]) -> int:
 def test_a_host_slow_past_the_timeout_is_waited_for_and_changes_nothing() -> None:
     scenario = _scenario()
     reference = run_swarm_inprocess(scenario)
-    busy = _fly_two_hosts(scenario, busy_every_s=TIMEOUT_S / 8)
+    busy = _fly_two_hosts(scenario, say_slow=True)
     assert _timeouts(busy) == 0
     assert sum(s["runtime"]["missing_inputs"] for s in busy.values()) == 0
     # the first host waited past the timeout on the second host's busy markers
@@ -108,7 +107,7 @@ def test_a_host_slow_past_the_timeout_is_waited_for_and_changes_nothing() -> Non
         assert ({k: v for k, v in got["frames"].items() if k not in _RESEND_KEYS}
                 == {k: v for k, v in ref["frames"].items() if k not in _RESEND_KEYS}), a
     # the same flight without busy markers: the slow host is taken for a silent one
-    silent = _fly_two_hosts(scenario, busy_every_s=None)
+    silent = _fly_two_hosts(scenario, say_slow=False)
     assert _timeouts(silent) > 0
 
 
@@ -116,23 +115,30 @@ def test_busy_markers_go_out_only_while_the_host_steps_long() -> None:
     sink, chan = UdpTransport(), UdpTransport()
     chan.set_peers([sink.address])
     io = UdpHostIO(chan, {})
-    keep = Keepalive(io, host=3, key=b"k" * 32, every_s=0.02)
+    slow = SlowSteps(after_s=0.06, every_s=0.02, name="test-busy")
+
+    def busy(tick: int) -> None:
+        io.send_marker(barrier.encode(barrier.busy_marker(3, tick), b"k" * 32))
+
     try:
         time.sleep(0.1)  # not stepping: nothing sent
-        assert keep.sent == 0
-        keep.stepping(7)
-        time.sleep(0.15)
-        keep.done()
-        time.sleep(0.05)
-        sent = keep.sent
+        assert slow.acts == 0
+        slow.stepping(6, busy)
+        slow.done()  # a short step: nothing said
         time.sleep(0.1)
-        assert keep.sent == sent >= 3
+        assert slow.acts == 0
+        slow.stepping(7, busy)
+        time.sleep(0.2)
+        slow.done()
+        sent = slow.acts
+        time.sleep(0.1)
+        assert slow.acts == sent >= 3
         got = [barrier.decode(d, b"k" * 32) for d in sink.recv(0.2, want=sent)]
         assert got and all(m is not None and barrier.is_busy(m) and m.host == 3
                            and m.tick == 7 for m in got)
         # an ordinary marker always names its agents: never taken for a busy one
         assert not barrier.is_busy(barrier.HostMarker(3, 7, (barrier.AgentMark(1, False, ()),)))
     finally:
-        keep.close()
+        slow.close()
         io.close()
         sink.close()

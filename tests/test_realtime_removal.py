@@ -8,7 +8,7 @@ After a removal every remaining observer redesigns its bank in the same tick; in
 
 * the stalled host sent nothing meanwhile, so its last markers said it was on time and its
   neighbours on the other host named its agents ``comm`` for missing data: it now
-  declares itself behind while it steps (``bridge.host.BehindDeclarations``);
+  declares itself behind while it steps (``bridge.host.SlowSteps``);
 * the host behind, catching up, kept only the 9 ticks before each neighbour's newest
   stamp, so the states of a neighbour on time (30 ticks ahead) that its lagged monitor
   still had to process were gone, and it named that neighbour ``comm`` for missing data:
@@ -126,7 +126,7 @@ def _markers_of_a_stalled_host(declare: bool) -> tuple[list[tuple[int, int]], Ag
     def host() -> None:
         io = UdpHostIO(channel, {a: transports[a] for a in hosted})
         try:
-            run_host([loops[a] for a in hosted], io, busy_every_s=0.25 if declare else None)
+            run_host([loops[a] for a in hosted], io, say_slow=declare)
         except BaseException as exc:  # surfaced by the test
             errors.append(exc)
 
