@@ -155,6 +155,33 @@ def test_flaws_the_naive_endpoint_lacks_are_found_when_added(
         assert status == (1 if flawed else 0)
 
 
+def test_a_lost_answer_is_retransmitted_not_taken_for_a_harmed_stream(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """The naive endpoint leaving every third answerable request unanswered (a lossy link,
+    a busy target): the cases pymavlink passes stay immune (no genuine request went
+    unanswered for good), and the poisoned stream still refuses every retransmission."""
+    from tools.reference_endpoint import ReferenceEndpoint
+
+    endpoint = ReferenceEndpoint(("127.0.0.1", 0), bytes(range(32)), lose_every=3)
+    stop = threading.Event()
+    server = threading.Thread(target=endpoint.serve, args=(stop.is_set,))
+    server.start()
+    cases = ("unsigned request", "timestamp poisoning", "replay", "idle signer")
+    try:
+        status, report = _audit(capsys, "--target", f"udp:127.0.0.1:{endpoint.address[1]}",
+                                "--signing-key", KEY_HEX, "--timeout", "0.2", "--idle", "0.2",
+                                *(a for c in cases for a in ("--case", c)))
+    finally:
+        stop.set()
+        server.join(timeout=5)
+        endpoint.close()
+    assert _results(report) == {"unsigned request": "immune", "timestamp poisoning": "vulnerable",
+                                "replay": "immune", "idle signer": "immune"}, report
+    assert endpoint.lost >= 3 and status == 1
+    evidence = " ".join(c["evidence"] for c in report["cases"])
+    assert "(2 tries)" in evidence and "no answer (3 tries)" in evidence, evidence
+
+
 def test_a_silent_target_is_inconclusive_not_immune(capsys: pytest.CaptureFixture[str]) -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as mute:  # bound, never answers
         mute.bind(("127.0.0.1", 0))

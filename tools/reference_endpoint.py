@@ -15,6 +15,8 @@ can be shown to find them: ``--per-peer`` keeps one ``MAVLink`` object per UDP s
 hence one replay table per link (the C library's per-channel state: cross-link replay,
 mavlink/mavlink #1619); ``--accept-unsigned`` obeys unsigned frames
 (``allow_unsigned_callback``), as a relay that forwards or re-signs them does.
+``--lose-every N`` is no flaw but a lossy link: every Nth request it would answer goes
+unanswered, so that an audit can be shown not to take a lost answer for a harmed stream.
 
 It prints ``listening on udp:HOST:PORT`` (the bound port when 0 was asked) and serves
 until SIGTERM, Ctrl-C or ``--duration``.
@@ -43,7 +45,8 @@ class ReferenceEndpoint:
     """The naive endpoint on one bound UDP socket (module docstring)."""
 
     def __init__(self, address: tuple[str, int], key: bytes | None, sysid: int = 1, *,
-                 per_peer: bool = False, accept_unsigned: bool = False) -> None:
+                 per_peer: bool = False, accept_unsigned: bool = False,
+                 lose_every: int = 0) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(address)
         self.sock.settimeout(0.1)
@@ -51,9 +54,12 @@ class ReferenceEndpoint:
         self.key = key
         self.per_peer = per_peer
         self.accept_unsigned = accept_unsigned
+        self.lose_every = lose_every
         self.mav = self._new_mav()
         self._peers: dict[Any, Any] = {}
         self.answered = 0
+        self.lost = 0
+        self._requests = 0
 
     def _new_mav(self) -> Any:
         mav = codec.new_mavlink(self.sysid, 1)
@@ -97,7 +103,13 @@ class ReferenceEndpoint:
             except Exception:  # noqa: BLE001 - pymavlink raising on junk must not stop it
                 continue
             for msg in msgs:
-                for answer in self.answers(msg):
+                answers = self.answers(msg)
+                if answers and self.lose_every:
+                    self._requests += 1
+                    if self._requests % self.lose_every == 0:
+                        self.lost += 1
+                        continue
+                for answer in answers:
                     self.sock.sendto(bytes(answer.pack(mav)), source)
                     self.answered += 1
 
@@ -138,6 +150,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="one pymavlink parser (replay table) per UDP source")
     parser.add_argument("--accept-unsigned", action="store_true",
                         help="obey unsigned frames (allow_unsigned_callback)")
+    parser.add_argument("--lose-every", type=int, default=0, metavar="N",
+                        help="leave every Nth answerable request unanswered (a lossy link)")
     args = parser.parse_args(argv)
     from attacks.proxy import signing_from_hex
     from bridge.udp_uri import parse_udp
@@ -149,9 +163,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         signing = signing_from_hex(args.signing_key)
         if not 1 <= args.sysid <= 254:
             raise ConfigError(f"--sysid must be 1..254, got {args.sysid}")
+        if args.lose_every < 0 or args.lose_every == 1:
+            raise ConfigError(f"--lose-every must be 0 (none) or >= 2, got {args.lose_every}")
         endpoint = ReferenceEndpoint((host, port), signing.key if signing else None,
                                      args.sysid, per_peer=args.per_peer,
-                                     accept_unsigned=args.accept_unsigned)
+                                     accept_unsigned=args.accept_unsigned,
+                                     lose_every=args.lose_every)
     except (ConfigError, OSError) as exc:
         print(f"reference_endpoint: error: {exc}", file=sys.stderr)
         return 2

@@ -18,7 +18,7 @@ from __future__ import annotations
 import random
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 
 from bridge import codec
@@ -51,6 +51,12 @@ GARBAGE_MSGIDS = (
 UNKNOWN_IFLAG = 0x02
 """An incompat-flag bit MAVLink 2 does not define (only bit 0, signed, is)."""
 SEED = 21
+RETRANSMITS = 2
+"""A genuine request that gets no answer at all goes out again (a fresh frame, newly
+signed), up to this many times, as a ground station retransmits an unanswered
+COMMAND_LONG or parameter read: one datagram lost, or answered after the timeout by a
+target that was busy, is the link's, not a stream the hostile step harmed (a poisoned
+stream stays poisoned and refuses every try). A refusal is an answer and is not retried."""
 
 
 class Outcome(Enum):
@@ -97,7 +103,18 @@ class Audit:
         return link
 
     def genuine(self, link: int) -> Answer:
-        return self.target.ask(self.forge.genuine(link))
+        """The probe request on ``link``, retransmitted while unanswered (``RETRANSMITS``)."""
+        return self.genuine_frame(link)[1]
+
+    def genuine_frame(self, link: int) -> tuple[bytes, Answer]:
+        """:meth:`genuine`, and the frame that was answered (the last one sent)."""
+        tries = 0
+        while True:
+            tries += 1
+            frame = self.forge.genuine(link)
+            answer = self.target.ask(frame)
+            if answer.latency_s is not None or tries > RETRANSMITS:
+                return frame, replace(answer, tries=tries)
 
     def in_time(self, answer: Answer) -> bool:
         return (answer.latency_s is not None and answer.obeyed
@@ -116,10 +133,11 @@ class CaseSpec:
 
 
 def _said(answer: Answer) -> str:
+    tries = f" ({answer.tries} tries)" if answer.tries > 1 else ""
     if answer.latency_s is None:
-        return "no answer"
+        return "no answer" + tries
     verb = "obeyed" if answer.obeyed else "refused"
-    return f"{verb} ({answer.reply}, {answer.latency_s * 1000:.0f} ms)"
+    return f"{verb} ({answer.reply}, {answer.latency_s * 1000:.0f} ms){tries}"
 
 
 def _judge(audit: Audit, hostile: Sequence[tuple[str, Answer]], after: Answer,
@@ -170,8 +188,7 @@ def replay(audit: Audit) -> tuple[Outcome, str]:
     """Genuine frames A, B, C on one stream; then C again (same timestamp as the newest)
     and B again (older than the newest): neither may be obeyed."""
     link = audit.fresh_link()
-    frames = [audit.forge.genuine(link) for _ in range(3)]
-    first = [audit.target.ask(f) for f in frames]
+    frames, first = zip(*(audit.genuine_frame(link) for _ in range(3)), strict=True)
     if not all(a.obeyed for a in first):
         return Outcome.INCONCLUSIVE, "genuine frames not obeyed: " + ", ".join(
             _said(a) for a in first)
@@ -185,8 +202,7 @@ def cross_link_replay(audit: Audit) -> tuple[Outcome, str]:
     """A genuine frame obeyed on one link (UDP source), then the same bytes from another
     source: a receiver whose replay table is per channel takes it as a new stream."""
     link = audit.fresh_link()
-    frame = audit.forge.genuine(link)
-    first = audit.target.ask(frame)
+    frame, first = audit.genuine_frame(link)
     if not first.obeyed:
         return Outcome.INCONCLUSIVE, f"genuine frame: {_said(first)}"
     other = audit.target.ask(frame, other=True)

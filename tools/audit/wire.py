@@ -124,6 +124,9 @@ class Answer:
     latency_s: float | None
     reply: str
     """The reply's message type and its telling field, or '' when none came."""
+    tries: int = 1
+    """How many times the request went out (:meth:`tools.audit.cases.Audit.genuine`
+    retransmits an unanswered genuine request); ``latency_s`` is the last try's."""
 
 
 class Target:
