@@ -275,7 +275,6 @@ class _TickWaits:
                 # a marker lost at start-up must not cost the timeout
                 for agent in sorted(pending):
                     by_id[agent].send_marker(tick)
-                    by_id[agent].counters.marker_resends += 1
                 self.io.send_marker(marker_bytes)
                 resent = True
             if stop is not None and stop.is_set():

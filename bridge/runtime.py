@@ -176,8 +176,8 @@ class _Counters:
     deadline_misses: int = 0
     missing_inputs: int = 0
     marker_resends: int = 0
-    markers_resent: int = 0
-    """Marker frames sent again (:meth:`AgentLoop.send_marker`), not in ``sent``."""
+    """This agent's tick markers re-announced (:meth:`AgentLoop.send_marker`): a wall-time
+    effect, as ``markers_repeated``."""
     markers_repeated: int = 0
     """Markers received for the tick their sender had already marked (a re-announcement),
     not queued, recorded or counted as received."""
@@ -473,15 +473,15 @@ class AgentLoop:
     def send_marker(self, tick: int) -> None:
         """Send MAVGUARD_TICK(tick) alone, outside the chain (re-announcing a tick).
 
-        A tick this agent has marked goes out as the same frame again: counted in
-        ``markers_resent``, not in ``sent``, and not recorded (its receivers count it in
-        ``markers_repeated``, :meth:`pump`), so how often a host re-announces (wall time)
-        changes neither the frame counters nor the capture. Any other tick gets a new
-        marker, as :meth:`broadcast` sends it."""
+        A tick this agent has marked goes out as the same frame again: not counted in
+        ``sent`` and not recorded (its receivers count it in ``markers_repeated``,
+        :meth:`pump`), so how often a host re-announces (wall time, counted by the host in
+        ``marker_resends``) changes neither the frame counters nor the capture. Any other
+        tick gets a new marker, as :meth:`broadcast` sends it."""
+        self.counters.marker_resends += 1
         marked, frame = self._marked
         if marked == tick:
             self._send_batch([frame])
-            self.counters.markers_resent += 1
             return
         self._send_batch([self._marker_frame(tick)])
         self.counters.sent += 1

@@ -57,10 +57,7 @@ def agent_summary(loop: Any, wall_time_s: float | None = None) -> dict[str, Any]
               "queue_dropped": loop.queue_dropped,
               "checked": link["received"], "unchecked": loop.counters.unchecked,
               "rejected": c.rejected, "own_sysid_ignored": loop.counters.own_sysid,
-              "bad_content": loop.assembler.bad_content,
-              # re-announced tick markers (AgentLoop.send_marker), in neither sent nor received
-              "markers_resent": loop.counters.markers_resent,
-              "markers_repeated": loop.counters.markers_repeated}
+              "bad_content": loop.assembler.bad_content}
     ticks = loop.ticks_done
     t_end_ns = ticks * loop.plan.period_ns
     if loop.recorder is not None and not getattr(loop.recorder, "closed", False):
@@ -82,7 +79,10 @@ def agent_summary(loop: Any, wall_time_s: float | None = None) -> dict[str, Any]
             "barrier_timeouts": loop.counters.barrier_timeouts,
             "deadline_misses": loop.counters.deadline_misses,
             "missing_inputs": loop.counters.missing_inputs,
+            # re-announced tick markers (AgentLoop.send_marker), in neither frames.sent nor
+            # frames.received: wall-time effects, so the frame counters stay lockstep's
             "marker_resends": loop.counters.marker_resends,
+            "markers_repeated": loop.counters.markers_repeated,
             "busy_waits": loop.counters.busy_waits,
             "busy_markers_sent": loop.counters.busy_markers_sent,
             "behind_markers_sent": loop.counters.behind_markers_sent,

@@ -77,9 +77,6 @@ def _fly_two_hosts(scenario: Any, say_slow: bool) -> dict[int, dict[str, Any]]:
             t.close()
 
 
-_RESEND_KEYS = ("markers_resent", "markers_repeated")
-
-
 def _timeouts(summaries: dict[int, dict[str, Any]]) -> int:
     return sum(s["runtime"]["barrier_timeouts"] for s in summaries.values())
 
@@ -95,17 +92,15 @@ def test_a_host_slow_past_the_timeout_is_waited_for_and_changes_nothing() -> Non
     assert all(busy[a]["runtime"]["busy_waits"] == 1 for a in (1, 2, 3))
     assert busy[4]["runtime"]["busy_markers_sent"] >= 3
     # ... and re-announced its agents' markers meanwhile: received by the others apart
-    assert all(busy[a]["frames"]["markers_resent"] >= 1 for a in (1, 2, 3))
-    assert sum(s["frames"]["markers_repeated"] for s in busy.values()) > 0
+    assert all(busy[a]["runtime"]["marker_resends"] >= 1 for a in (1, 2, 3))
+    assert sum(s["runtime"]["markers_repeated"] for s in busy.values()) > 0
     for a, ref in reference.items():
         got = busy[a]
         assert got["final_truth"] == ref["final_truth"], a
         assert got["decisions"] == ref["decisions"], a
         assert got["removed"] == ref["removed"], a
-        # frames: as in process; the markers re-sent while waiting are counted apart
-        assert got["frames"]["markers_resent"] == got["runtime"]["marker_resends"], a
-        assert ({k: v for k, v in got["frames"].items() if k not in _RESEND_KEYS}
-                == {k: v for k, v in ref["frames"].items() if k not in _RESEND_KEYS}), a
+        # frames: as in process (the markers re-sent while waiting are runtime counters)
+        assert got["frames"] == ref["frames"], a
     # the same flight without busy markers: the slow host is taken for a silent one
     silent = _fly_two_hosts(scenario, say_slow=False)
     assert _timeouts(silent) > 0

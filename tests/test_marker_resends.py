@@ -1,6 +1,6 @@
 """A re-announced tick marker (``AgentLoop.send_marker``: a lockstep host re-sends its
 agents' markers after waiting ``resend_ns``) is counted apart on both sides
-(``frames.markers_resent`` / ``markers_repeated``), so how often a host re-announces (wall
+(``runtime.marker_resends`` / ``markers_repeated``), so how often a host re-announces (wall
 time) changes neither the frame counters nor the capture. Three real agent loops over real
 UDP sockets, real MCAP onboard logs."""
 
@@ -72,19 +72,18 @@ def _fly(out: Path, resends: dict[tuple[int, int], int]) -> dict[int, Any]:
 def test_re_announced_markers_change_no_frame_counter_and_no_capture(tmp_path: Path) -> None:
     plain = _fly(tmp_path / "plain", {})
     again = _fly(tmp_path / "again", RESENDS)
-    apart = ("markers_resent", "markers_repeated")
+    apart = ("marker_resends", "markers_repeated")
     for i in (1, 2, 3):
         resent = sum(n for (a, _), n in RESENDS.items() if a == i)
         repeated = sum(n for (a, _), n in RESENDS.items() if a != i)  # complete graph
         frames, before = again[i]["frames"], plain[i]["frames"]
-        assert (frames["sent"], frames["received"]) == (before["sent"], before["received"]), i
+        # every frame counter as without the re-announcements: counted apart, in runtime
+        assert frames == before, i
         # the same frames, byte for byte, on the onboard log's tx and rx (a re-announcement
         # is the marker's frame again: no sequence number or signing timestamp spent)
         assert again[i]["logged"] == plain[i]["logged"], i
-        assert [frames.get(k) for k in apart] == [resent, repeated]
-        assert [before.get(k) for k in apart] == [0, 0]
-        assert {k: v for k, v in frames.items() if k not in apart} == {
-            k: v for k, v in before.items() if k not in apart}
+        assert [again[i]["runtime"][k] for k in apart] == [resent, repeated]
+        assert [plain[i]["runtime"][k] for k in apart] == [0, 0]
         assert again[i]["frames_from"] == plain[i]["frames_from"]
         assert frames["sent"] > 0
         assert frames["received"] == frames["checked"] + frames["unchecked"]

@@ -69,14 +69,13 @@ def test_two_launchers_on_two_linked_routers_fly_the_single_launchers_swarm(
     single = tmp_path / "single"
     procs: list[subprocess.Popen[str]] = []
     try:
-        # the single launcher's run first, alone: flown beside the two launchers on two
-        # cores, one of its hosts waited over the 250 ms after which a host re-sends its
-        # barrier marker (one more frame sent and received: a wall-time effect; in 2 of 4
-        # full suite runs on the 2-core VM), though states and decisions agreed
-        done = subprocess.run(
+        # the single launcher's run beside the two launchers: a host that waits over the
+        # 250 ms after which it re-sends its barrier markers changes runtime counters only
+        # (marker_resends, markers_repeated), never the frame counters compared below
+        procs.append(subprocess.Popen(
             [sys.executable, "-m", "tools.cli", "run", str(removal), "--out", str(single),
-             "--quiet"], cwd=ROOT, capture_output=True, text=True, timeout=120)
-        assert done.returncode == 0, done.stderr[-2000:]
+             "--quiet"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+            text=True))
         procs.append(_launcher(tmp_path, str(removal), "1-3", ep_a, "a", "--wait", "60"))
         procs.append(_launcher(tmp_path, str(removal), "4-6", ep_b, "b", "--wait", "60"))
         for proc in procs:

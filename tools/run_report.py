@@ -276,8 +276,9 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
               "per_agent": per_agent}
 
     runtime_keys = ("barrier_timeouts", "deadline_misses", "missing_inputs", "late_ticks",
-                    "marker_resends", "busy_waits", "held_sent", "held_uncorrected",
-                    "late_corrections", "monitor_missing", "missing_excused")
+                    "marker_resends", "markers_repeated", "busy_waits", "held_sent",
+                    "held_uncorrected", "late_corrections", "monitor_missing",
+                    "missing_excused")
     runtime: dict[str, Any] = {k: sum(int(s.get("runtime", {}).get(k) or 0)
                                       for s in summaries.values()) for k in runtime_keys}
     # late inputs the lagged monitor could not correct (docs/design.md, "Held data")
