@@ -80,6 +80,30 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
+HUB_TRIES = 5
+"""Ports tried for the launcher's Zenoh hub. A port found free is bound a moment later by
+the router, and another process may take it meanwhile (the router cannot be handed a
+bound socket, nor report the port it got for port 0): then the next free port is tried."""
+
+
+def open_hub(host: str = "127.0.0.1") -> tuple[Any, str]:
+    """The launcher's Zenoh hub (a router session) on a free TCP port of ``host``, and its
+    endpoint ``tcp/HOST:PORT``; :class:`agents.errors.TransportError` after
+    :data:`HUB_TRIES` ports were taken first."""
+    from agents.errors import TransportError
+    from bridge.transport.zenoh import open_router
+
+    tries = 0
+    while True:
+        tries += 1
+        endpoint = f"tcp/{host}:{free_tcp_port(host)}"
+        try:
+            return open_router([endpoint]), endpoint
+        except TransportError as exc:
+            if "in use" not in str(exc) or tries >= HUB_TRIES:
+                raise
+
+
 def open_agent_transport(kind: str, agent_id: int, run_id: str, endpoints: str,
                          neighbours: Sequence[int] | None = None) -> Any:
     """The transport of one agent process from the launcher's ``--endpoints`` string.
@@ -232,11 +256,9 @@ def open_mesh(kind: str, n: int, run_id: str, gcs: bool, hosts: int = 0) -> Mesh
             mesh.gcs_endpoint = UdpTransport(peers=addrs[:-1], sock=socks[-1])
         return mesh
     if kind == "zenoh":
-        from bridge.transport.zenoh import ZenohTransport, open_router
+        from bridge.transport.zenoh import ZenohTransport
 
-        hub_port = free_tcp_port()
-        hub_ep = f"tcp/127.0.0.1:{hub_port}"
-        hub = open_router([hub_ep])
+        hub, hub_ep = open_hub()
         # each agent peer listens on tcp/127.0.0.1:0 (the transport's default) and
         # connects to the hub; gossip then meshes the peers directly
         eps = {i: f"connect={hub_ep}" for i in range(1, n + 1)}
