@@ -507,14 +507,16 @@ def sequence_error(pb: FilterProblem, ticks: IntArray) -> FloatArray:
     """(F, nr, nr) the prediction error covariance, physical units, of each filter of
     ``pb`` at position ``ticks[f]`` of its gain sequence (``P_0 = p1``): the recursion of
     :func:`agents.riccati.batch` written plainly (its numbers up to rounding), run to the
-    largest position."""
-    a, c, q, r, mx = pb.a, pb.c, pb.q, pb.r, pb.mx
+    largest position, for the filters with ``ticks[f] >= 0`` only (the others: zeros)."""
+    sel = np.flatnonzero(ticks >= 0)
+    a, c, q, r, mx = pb.a[sel], pb.c[sel], pb.q[sel], pb.r[sel], pb.mx[sel]
     ct, mt = np.swapaxes(c, 1, 2), np.swapaxes(mx, 1, 2)
-    p = pb.p1.copy()
-    out = np.empty_like(p)
+    p = pb.p1[sel].copy()
+    out = np.zeros_like(pb.p1)
+    at = ticks[sel]
     for t in range(int(ticks.max(initial=0)) + 1):
-        for f in np.flatnonzero(ticks == t):
-            out[f] = p[f]
+        for i in np.flatnonzero(at == t):
+            out[sel[i]] = p[i]
         pct = p @ ct
         k = (a @ pct + mx) @ np.linalg.inv(c @ pct + r)
         kt = np.swapaxes(k, 1, 2)

@@ -37,6 +37,22 @@ the observer measures shows at once. The filters run their own gain sequence fro
 prior (:func:`agents.filters.prepare` with ``prior``); before any restart (held data, a
 disturbance flag, missing data) the bank goes back to the standard design, whose start-up
 prior the restarts assume (:func:`standard_bank`).
+
+A neighbour of r takes over, in every new filter, the estimate of its old filter decoupled
+from r, which is exact whatever r did (:meth:`agents.supervisor.Supervisor._handover`), but
+only as exact as that filter's gain sequence had made it: early in the sequence its
+estimates of the nodes the observer does not measure are off by millimetres, errors that
+the old graph's consensus nearly cancels and the new one (a neighbour of r lost r too)
+does not. Started at the end of their sequence (a steady error taken as small), the new
+filters modelling the node those errors drive crossed their thresholds while the one
+decoupled from it stayed quiet, and named it (24 agents, circulant:1,2: an honest
+neighbour of r's neighbour, 0.08 s after r's removal). So, when that old filter was tested
+and quiet on its last tick (an estimate its covariance covers; one above its threshold
+sees another attacker, and the new filters start warm at the end of their sequence as
+before, so that attacker shows at once), the new filters take as their prior its error
+covariance at its position (:func:`seeded_prior`): restricted to their nodes, plus their
+own steady error as above, and run their sequence from it; nothing to reset or to predict
+(it never used r's state, and its estimate is the one for the removal tick itself).
 """
 
 from __future__ import annotations
@@ -64,6 +80,12 @@ structured products of the designs; past this size it costs several redesigns pe
 observer (N = 100: ~6 s of CPU per observer against the redesign's 2.4 s, for every
 observer not adjacent to the removed node), so larger swarms start up from the prior as
 before."""
+SEEDED_MAX_STATES = 2 * (64 - 1)
+"""Largest reduced filter (node states) that a neighbour of the removed node starts from
+the error covariance of its filter decoupled from it (:func:`seeded_prior`), N <= 64. That
+costs, at the removed node's neighbours only, the plain recursion of that one filter to its
+position (bounded by the new sequence's length) and a second design of the new bank; past
+this size the new filters start warm at the end of their sequence as before."""
 
 
 @dataclass
@@ -100,12 +122,15 @@ class AnomalyWatch:
         self.quiet_seen = False
         self._quiet = False
         self._tick = -(10**9)
+        self._stats: list[float] = []
+        self._thresholds: list[float] = []
 
     def observe(self, tick: int, bank: Bank, values: list[FloatArray],
                 corrections: Mapping[int, FloatArray] | None, stats: list[float],
                 thresholds: list[float], unsure: bool) -> None:
         """After the bank's step of ``tick`` (``values``, ``corrections`` as it took them)."""
         self._tick = tick
+        self._stats, self._thresholds = stats, thresholds
         if unsure or not bank.all_warm:
             self.start, self._quiet = None, False
             return
@@ -123,6 +148,11 @@ class AnomalyWatch:
                 self.start = AnomalyStart(tick, est, bank.positions(), [values], [None])
         self._quiet = quiet
         self.quiet_seen |= quiet
+
+    def tested_quiet(self, tick: int, suspect: int) -> bool:
+        """The filter of the suspect at position ``suspect`` (suspect order) was tested and
+        below its threshold in the bank's step of ``tick - 1``."""
+        return self._tick == tick - 1 and self._stats[suspect] < self._thresholds[suspect]
 
     def start_at(self, tick: int, bank: Bank) -> AnomalyStart | None:
         """The start to hand over from at ``tick``, after the bank's step of ``tick - 1``:
@@ -193,6 +223,54 @@ def handover_prior(
         at = np.searchsorted(opb.reduced_rows[fo], old_rows)
         priors[int(design.order[pos])] = p[fo][np.ix_(at, at)]
         estimates[k] = {j: x[old_rows[2 * i : 2 * i + 2], fo] for i, j in enumerate(kept)}
+    return _from_prior(design, npb, nkey, nnames, priors, estimates)
+
+
+def seeded_prior(
+    old: Bank, design: BankDesign, removed: int, vehicle: VehicleConfig,
+    monitor: MonitorConfig, rate_hz: float, table_bytes: int,
+    problem: filt.FilterProblem | None = None,
+) -> tuple[Bank, filt.FilterProblem] | None:
+    """The bank of ``design`` (the new graph's standard design) at a neighbour of
+    ``removed``, every filter started from the estimate of ``old``'s filter decoupled from
+    it after its last step (the predictions for the removal tick) with that filter's error
+    covariance there (module docstring), and its filter problem; ``problem``: ``old``'s,
+    if not its design's standard one. None when the filters are larger than
+    :data:`SEEDED_MAX_STATES` or the old filter's position lies past the new sequence's
+    length (the bounds of its cost)."""
+    od = old.design
+    if 2 * (len(od.frame_nodes) - 1) > SEEDED_MAX_STATES:
+        return None
+    nkey, nnames = _key(design, vehicle, monitor, rate_hz, table_bytes)
+    npb = filt.prepare(nkey, nnames)
+    pos = od.suspects.index(removed)
+    fo = int(od.order[pos])
+    # the prediction for the removal tick: the covariance of the gain it uses next (at the
+    # end of the sequence the held gain's P_T, an upper bound of a warm filter's error)
+    ticks = np.full(len(od.suspects), -1, dtype=np.intp)
+    ticks[fo] = min(int(old.seq_index[pos]), od.filters.sequence_ticks - 1)
+    if ticks[fo] < 0 or ticks[fo] > npb.max_ticks:
+        return None  # recomputing the old error would cost more than the new sequence
+    okey, onames = _key(od, vehicle, monitor, rate_hz, table_bytes)
+    opb = filt.prepare(okey, onames) if problem is None else problem
+    p = filt.sequence_error(opb, ticks)[fo]
+    exact = old.node_estimates(removed)
+    priors: list[FloatArray] = [np.zeros(0)] * len(design.suspects)
+    estimates: dict[int, dict[int, FloatArray]] = {}
+    for k_pos, k in enumerate(design.suspects):
+        kept = [j for j in design.frame_nodes if j != k]
+        at = np.searchsorted(opb.reduced_rows[fo], od.rows(kept))
+        priors[int(design.order[k_pos])] = p[np.ix_(at, at)]
+        estimates[k] = {j: exact[j] for j in kept}
+    return _from_prior(design, npb, nkey, nnames, priors, estimates)
+
+
+def _from_prior(design: BankDesign, npb: filt.FilterProblem, nkey: filt.FilterKey,
+                nnames: dict[int, int], priors: list[FloatArray],
+                estimates: dict[int, dict[int, FloatArray]]) -> tuple[Bank, filt.FilterProblem]:
+    """The bank of ``design`` (problem ``npb``) started from ``estimates`` with ``priors``
+    (frame order, over each filter's reduced node rows) plus the filters' own steady error,
+    and its filter problem."""
     # the new filters' own steady error as a floor: the sequence then approaches its steady
     # state from above, as from the start-up prior, and its held gain stays conservative
     nrows = 2 * (len(design.frame_nodes) - 1)
@@ -243,6 +321,25 @@ def prior_start(
                           filt.REDESIGN_TABLE_BYTES, problem)
 
 
+def _seeded_start(
+    old: Bank, design: BankDesign, tick: int, watch: AnomalyWatch,
+    problem: filt.FilterProblem | None, vehicle: VehicleConfig, monitor: MonitorConfig,
+    rate_hz: float,
+) -> tuple[Bank, filt.FilterProblem] | None:
+    """:func:`seeded_prior` at a neighbour of the node a graph change removed at ``tick``
+    whose filter decoupled from it was tested and quiet in ``old``'s last step
+    (``watch``: ``old``'s); None otherwise."""
+    removed = set(old.design.graph.nodes) - set(design.graph.nodes)
+    if len(removed) != 1:
+        return None
+    r = removed.pop()
+    if r not in old.design.suspects or not watch.tested_quiet(
+            tick, old.design.suspects.index(r)):
+        return None
+    return seeded_prior(old, design, r, vehicle, monitor, rate_hz, filt.REDESIGN_TABLE_BYTES,
+                        problem)
+
+
 class Rewarm:
     """A Supervisor's part of this module: the watch of its running bank, and for a bank
     started from a handed-over prior its standard design and its filter problem."""
@@ -255,16 +352,22 @@ class Rewarm:
     def new_bank(self, observer: int, old: Bank | None, bank: Bank, tick: int, limit: int,
                  vehicle: VehicleConfig, monitor: MonitorConfig, rate_hz: float) -> Bank:
         """The bank to run for the graph ``bank`` models from ``tick`` on, replacing ``old``:
-        ``bank`` itself if it was handed estimates or there is no start
-        (:meth:`AnomalyWatch.start_at`), else the bank of :func:`prior_start`; the watch
-        restarts (``limit``: its ticks)."""
-        problem = self.problem
-        start = None if old is None else self.watch.start_at(tick, old)
+        if it was handed the estimate of ``old``'s filter decoupled from the removed node,
+        tested and quiet on its last tick, the bank of :func:`seeded_prior`; if it was not
+        handed estimates, the bank of :func:`prior_start` from the watch's start
+        (:meth:`AnomalyWatch.start_at`); else (or when these give none) ``bank`` itself.
+        The watch restarts (``limit``: its ticks)."""
+        problem, watch = self.problem, self.watch
         self.watch, self.standard, self.problem = AnomalyWatch(limit), None, None
-        if old is None or bank.seeded or start is None:
+        if old is None:
             return bank
-        out = prior_start(observer, old, bank.design, tick, start, problem, vehicle, monitor,
-                          rate_hz)
+        if bank.seeded:
+            out = _seeded_start(old, bank.design, tick, watch, problem, vehicle, monitor,
+                                rate_hz)
+        else:
+            start = watch.start_at(tick, old)
+            out = None if start is None else prior_start(
+                observer, old, bank.design, tick, start, problem, vehicle, monitor, rate_hz)
         if out is None:
             return bank
         self.standard, self.problem = bank.design, out[1]

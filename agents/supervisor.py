@@ -269,9 +269,12 @@ class Supervisor:
         and the neighbours of r used the same broadcast): every new filter takes it over and
         starts warm, provided that filter ran warm and tested on every tick of the anomaly
         memory before the change (a filter restarted meanwhile may have absorbed an attack
-        into its estimate). Its statistic may be above threshold: another attacker, still
-        active, then shows in the warm new bank at once (a new bank started up from the
-        prior absorbs a running attack into its unmeasured states).
+        into its estimate). If that filter was quiet on its last tick, the new filters
+        then take its error covariance as their prior and run their gain sequence from it
+        (:func:`agents.rewarm.seeded_prior`: an estimate early in its sequence is exact
+        only up to that error). Its statistic may be above threshold: another attacker,
+        still active, then shows in the warm new bank at once (a new bank started up from
+        the prior absorbs a running attack into its unmeasured states).
 
         Otherwise nothing is handed over and the new bank starts up as at t = 0: every other
         filter models r's dynamics, so an attack on r that is still below its thresholds

@@ -97,25 +97,33 @@ def test_attack_after_a_removal_is_isolated_at_the_usual_latency(kind: str,
     assert all(d["suspect"] in (2, 6) for d in report["decisions"])
 
 
-def test_only_the_removed_nodes_neighbours_start_warm() -> None:
-    """At the removal tick the removed node's neighbours are ready (the estimate of their
-    filter decoupled from it is exact); the others start up again (their filters model the
-    removed node's dynamics, so their estimates may carry its attack). The paper's removal
-    cell is the case where handing the others' estimates over named an honest agent."""
+def test_the_removed_nodes_neighbours_are_ready_first() -> None:
+    """The removed node's neighbours hand over the estimate of their filter decoupled from
+    it (exact whatever it did) with that filter's error covariance (agents.rewarm.
+    seeded_prior): ready after one tick that starts their measured nodes from their data
+    and the warm-up of the sequence from that prior; the others start from their
+    predictions at the anomaly's start or the removal (their filters model the removed
+    node's dynamics, so their estimates may carry its attack) with a larger prior, and are
+    ready later. The paper's removal cell is the case where handing the others' estimates
+    over exactly named an honest agent."""
     from agents.supervisor import Supervisor
     from tools.launcher import run_inprocess
     from tools.scenario import scenario_from_dict
 
     sc = scenario_from_dict(scenario([BIAS_2], duration_s=3.2))
-    ready_at: dict[int, bool] = {}
+    ready_at: dict[int, int] = {}
+    warmup: dict[int, int] = {}
     tick = round(REMOVAL_S * sc.rate_hz)
     original = Supervisor.step
 
     def step(self: Supervisor, t: int, *args: Any, **kwargs: Any) -> Any:
         out = original(self, t, *args, **kwargs)
         if t == tick:
-            ready_at[self.agent_id] = out.ready
             assert out.graph_change is not None
+            if self.bank is not None:
+                warmup[self.agent_id] = self.bank.design.warmup_ticks
+        if t >= tick and out.ready:
+            ready_at.setdefault(self.agent_id, t)
         return out
 
     try:
@@ -123,8 +131,12 @@ def test_only_the_removed_nodes_neighbours_start_warm() -> None:
         run_inprocess(sc)
     finally:
         Supervisor.step = original  # type: ignore[method-assign]
-    assert {a for a, r in ready_at.items() if r} == {1, 3, 4, 8}
-    assert 2 not in ready_at or not ready_at[2]
+    first = {1, 3, 4, 8}
+    assert {a: ready_at[a] for a in first} == {a: tick + warmup[a] for a in first}
+    assert max(warmup[a] for a in first) <= 2
+    assert min(t for a, t in ready_at.items() if a not in first) > max(ready_at[a]
+                                                                      for a in first)
+    assert 2 not in ready_at
 
 
 def test_warm_start_takes_the_exact_estimate() -> None:
@@ -292,6 +304,84 @@ def test_the_handed_over_prior_covers_the_estimate_error() -> None:
                 assert (err.max(axis=1) <= 3.0 * sd[2 * i : 2 * i + 2]).all(), (j, err, sd)
                 if design.observer == 6 and j == 9:
                     assert sd[2 * i] < 0.2
+
+
+RING = {"agents": 16, "graph": "circulant:1,2", "formation": "circle", "radius_m": 4.97,
+        "initial": "formation", "axes": 2}
+"""The ring of the 24-agent hand-over defect (tests/test_realtime_removal.py), at 16 agents:
+no noise, so the handed-over errors are those of the filters' gain sequence alone."""
+
+
+@pytest.mark.slow
+def test_the_seeded_prior_covers_the_estimate_error() -> None:
+    """The start of a neighbour of the removed node (agents.rewarm.seeded_prior): every
+    estimate it hands over lies within 3 std of the prior it designs its filters from,
+    and some lie far outside the new filters' own steady error (the prior of a warm start
+    at the end of the sequence, which named an honest agent at this size)."""
+    from agents import filters as filt
+    from agents import rewarm
+    from agents.supervisor import Supervisor
+    from tools.launcher import run_inprocess
+    from tools.scenario import scenario_from_dict
+
+    table = scenario([BIAS_2], duration_s=3.1)
+    table["swarm"] = RING
+    table["vehicle"] = {}
+    sc = scenario_from_dict(table)
+    states: dict[tuple[int, int], np.ndarray] = {}
+    got: list[tuple[Any, Any, list[np.ndarray], np.ndarray]] = []
+    step, seeded, prepare = Supervisor.step, rewarm.seeded_prior, filt.prepare
+    held = filt.held_gain_error
+    priors: list[list[np.ndarray]] = []
+    floors: list[np.ndarray] = []
+
+    def record(self: Supervisor, t: int, own: np.ndarray, *args: Any, **kwargs: Any) -> Any:
+        states[(self.agent_id, t)] = np.array(own, dtype=float)
+        return step(self, t, own, *args, **kwargs)
+
+    def keep(key: Any, names: Any, prior: Any = None) -> Any:
+        if prior is not None:
+            priors.append(prior)
+        return prepare(key, names, prior)
+
+    def floor(pb: Any, gains: Any) -> Any:
+        floors.append(held(pb, gains))
+        return floors[-1]
+
+    def start(old: Any, design: Any, *args: Any) -> Any:
+        out = seeded(old, design, *args)
+        if out is not None:
+            got.append((design, out[0].x_hat.copy(), priors[-1], floors[-1]))
+        return out
+
+    try:
+        Supervisor.step = record  # type: ignore[method-assign]
+        rewarm.seeded_prior = start  # type: ignore[assignment]
+        filt.prepare = keep  # type: ignore[assignment]
+        filt.held_gain_error = floor  # type: ignore[assignment]
+        run_inprocess(sc)
+    finally:
+        Supervisor.step = step  # type: ignore[method-assign]
+        rewarm.seeded_prior = seeded  # type: ignore[assignment]
+        filt.prepare = prepare  # type: ignore[assignment]
+        filt.held_gain_error = held  # type: ignore[assignment]
+    assert {d.observer for d, *_ in got} == {1, 3, 4, 16}  # UAV-2's neighbours
+    tick = round(REMOVAL_S * sc.rate_hz)
+    outside_floor = 0
+    for design, x, prior, fl in got:
+        for pos, k in enumerate(design.suspects):
+            f = int(design.order[pos])
+            kept = [j for j in design.frame_nodes if j != k]
+            sd = np.sqrt(np.diag(prior[f]))
+            sd_floor = np.sqrt(np.diag(fl[f]))
+            for i, j in enumerate(kept):
+                if j in design.measured[pos]:
+                    continue  # from its data at the first step
+                p = design.frame_index[j]
+                err = np.abs(x[f, 2 * p : 2 * p + 2] - states[(j, tick)].reshape(-1, 2).T)
+                assert (err.max(axis=1) <= 3.0 * sd[2 * i : 2 * i + 2]).all(), (j, err, sd)
+                outside_floor += int((err.max(axis=1) > 3.0 * sd_floor[2 * i : 2 * i + 2]).any())
+    assert outside_floor > 0
 
 
 def test_a_bias_from_the_first_broadcast_is_kinematically_invisible() -> None:

@@ -217,14 +217,12 @@ keyed = true
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "KNOWN (agents/supervisor.py Supervisor._handover, agents/rewarm.py): after UAV-2's "
-    "removal in a 24-agent circulant:1,2 ring, UAV-24's bank, started warm from the "
-    "estimate of its filter decoupled from UAV-2, names honest UAV-1 'node' at 3.14 s "
-    "(36 agents: UAV-36 names UAV-1, UAV-4 names UAV-3; and a node attack on UAV-5 1 s "
-    "after the removal is never isolated at 24 and 36); a cold start names nobody and "
-    "isolates UAV-5 at 4.10 s; 12 agents are clean. Lockstep, in process: not realtime"))
 def test_a_24_agent_removal_names_no_honest_agent_in_lockstep(tmp_path: Any) -> None:
+    """UAV-2's neighbours start their new banks from the estimate of their filter decoupled
+    from it with that filter's error covariance (agents.rewarm.seeded_prior). Started at
+    the end of their gain sequence instead (main before), UAV-24 named the honest UAV-1
+    at 3.14 s: the estimates of the nodes it does not measure were off by millimetres (the
+    old filter early in its sequence), which the new graph's consensus no longer cancels."""
     from tools.launcher import run_inprocess
 
     path = tmp_path / "ring-24-bias.toml"
