@@ -457,7 +457,7 @@ class Bank:
                 if j != suspect}
 
     def start_from(self, estimates: Mapping[int, Mapping[int, FloatArray]],
-                   warm: set[int]) -> None:
+                   warm: set[int], sequence_start: bool = False) -> None:
         """Start from estimates handed over by the bank of the graph before a change
         (:meth:`agents.supervisor.Supervisor._handover`); call before the first step.
 
@@ -466,7 +466,10 @@ class Bank:
         of its gain sequence (the steady state, or the held gain of a bounded sequence): it
         is warm at once and the bank ready from its first step. The others (re)initialise
         at their first step as after held data: measured nodes from their data, the
-        handed-over estimate elsewhere. Without estimates nothing changes (the start-up)."""
+        handed-over estimate elsewhere. Without estimates nothing changes (the start-up).
+        With ``sequence_start`` the ones in ``warm`` run from the start of their gain
+        sequence instead (a design from the error covariance of the handed-over estimate:
+        :func:`agents.rewarm.seeded_prior`), warm and the bank ready after its warm-up."""
         d = self.design
         if not any(k in estimates for k in d.suspects):
             return
@@ -480,10 +483,12 @@ class Bank:
             for j, p in d.frame_index.items():
                 if j != k:
                     x[f, 2 * p : 2 * p + 2] = est[j]
-            self._idx[f] = self._t_len - 1 if k in warm else -1
+            self._idx[f] = (0 if sequence_start else self._t_len - 1) if k in warm else -1
             self._seeded = True
         if any(k in warm and k in estimates for k in d.suspects):
-            self.ticks = d.warmup_ticks  # ready: the warm filters are past their warm-up
+            # ready: the warm filters are past their warm-up (from the sequence's start:
+            # ready with them, as if one tick had initialised them)
+            self.ticks = 1 if sequence_start else d.warmup_ticks
         self._started = bool(self._idx.min() >= 0) if self.nf else True
         self._steady = bool(self._idx.min() >= self._t_len - 1) if self.nf else False
         self._uniform = -1

@@ -364,14 +364,16 @@ def _with_gusts(pb: FilterProblem, gm: GustModel, q_unit: float) -> FilterProble
 
 
 def prepare(key: FilterKey, names: Mapping[int, int],
-            prior: Sequence[FloatArray] | None = None) -> FilterProblem:
+            prior: Sequence[FloatArray] | None = None, whole: bool = False) -> FilterProblem:
     """Everything of the frame problem's design but the Riccati sequence; raises
     :class:`DesignError` naming the observer and suspect by ``names`` (frame id -> id).
 
     ``prior`` (per filter, frame order: (nr, nr) over its reduced node rows, physical units)
     replaces the start-up prior of the nodes the filter does not measure (a design from a
     given prior, :mod:`agents.rewarm`); the measured nodes start from their measurement as
-    always, independent of the rest."""
+    always, independent of the rest. With ``whole``, ``prior`` is the error covariance of
+    the first prediction itself, on every reduced node row (an estimate handed over whole,
+    measured nodes included: :func:`agents.rewarm.seeded_prior`)."""
     observer, graph, axes, noise, vehicle, monitor, rate_hz, table_bytes = key
     offsets = np.zeros((max(graph.nodes), axes))  # they enter only w, which is the bank's
     model = axis_model(graph, vehicle, rate_hz, offsets)
@@ -428,6 +430,9 @@ def prepare(key: FilterKey, names: Mapping[int, int],
         q[f] = (g * rv) @ g.T + np.kron(np.eye(nr // 2), bdbt)
         r[f] = (cf * rv) @ cf.T
         mx[f] = (g * rv) @ cf.T
+        if prior is not None and whole:
+            p1[f] = np.array(prior[f], dtype=float) / q_unit
+            continue
         # start-up: measured nodes from their first measurement (error -v_m), the others
         # with the large prior; then one prediction with the exact cross term.
         if prior is None:

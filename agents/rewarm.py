@@ -262,24 +262,26 @@ def seeded_prior(
         at = np.searchsorted(opb.reduced_rows[fo], od.rows(kept))
         priors[int(design.order[k_pos])] = p[np.ix_(at, at)]
         estimates[k] = {j: exact[j] for j in kept}
-    return _from_prior(design, npb, nkey, nnames, priors, estimates)
+    return _from_prior(design, npb, nkey, nnames, priors, estimates, whole=True)
 
 
 def _from_prior(design: BankDesign, npb: filt.FilterProblem, nkey: filt.FilterKey,
                 nnames: dict[int, int], priors: list[FloatArray],
-                estimates: dict[int, dict[int, FloatArray]]) -> tuple[Bank, filt.FilterProblem]:
+                estimates: dict[int, dict[int, FloatArray]],
+                whole: bool = False) -> tuple[Bank, filt.FilterProblem]:
     """The bank of ``design`` (problem ``npb``) started from ``estimates`` with ``priors``
     (frame order, over each filter's reduced node rows) plus the filters' own steady error,
-    and its filter problem."""
+    and its filter problem. ``whole``: the estimates and priors hold the measured nodes too
+    (the filters run from the first tick, no re-initialisation from the data)."""
     # the new filters' own steady error as a floor: the sequence then approaches its steady
     # state from above, as from the start-up prior, and its held gain stays conservative
     nrows = 2 * (len(design.frame_nodes) - 1)
     floor = filt.held_gain_error(npb, np.array(
         [design.filters.gain_ss[f][npb.reduced_rows[f]] for f in range(len(priors))]))
     priors = [pr + floor[f, :nrows, :nrows] for f, pr in enumerate(priors)]
-    pb = filt.prepare(nkey, nnames, prior=priors)
+    pb = filt.prepare(nkey, nnames, prior=priors, whole=whole)
     bank = Bank(dataclasses.replace(design, filters=filt.solve(pb)))
-    bank.start_from(estimates, set())
+    bank.start_from(estimates, set(estimates) if whole else set(), sequence_start=whole)
     return bank, pb
 
 

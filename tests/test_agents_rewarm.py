@@ -100,12 +100,12 @@ def test_attack_after_a_removal_is_isolated_at_the_usual_latency(kind: str,
 def test_the_removed_nodes_neighbours_are_ready_first() -> None:
     """The removed node's neighbours hand over the estimate of their filter decoupled from
     it (exact whatever it did) with that filter's error covariance (agents.rewarm.
-    seeded_prior): ready after one tick that starts their measured nodes from their data
-    and the warm-up of the sequence from that prior; the others start from their
-    predictions at the anomaly's start or the removal (their filters model the removed
-    node's dynamics, so their estimates may carry its attack) with a larger prior, and are
-    ready later. The paper's removal cell is the case where handing the others' estimates
-    over exactly named an honest agent."""
+    seeded_prior): ready after the warm-up of the sequence from that prior, the removal
+    tick included (before: at once, at the end of the standard sequence); the others start
+    from their predictions at the anomaly's start or the removal (their filters model the
+    removed node's dynamics, so their estimates may carry its attack) with a larger prior,
+    and are ready later. The paper's removal cell is the case where handing the others'
+    estimates over exactly named an honest agent."""
     from agents.supervisor import Supervisor
     from tools.launcher import run_inprocess
     from tools.scenario import scenario_from_dict
@@ -132,7 +132,7 @@ def test_the_removed_nodes_neighbours_are_ready_first() -> None:
     finally:
         Supervisor.step = original  # type: ignore[method-assign]
     first = {1, 3, 4, 8}
-    assert {a: ready_at[a] for a in first} == {a: tick + warmup[a] for a in first}
+    assert {a: ready_at[a] for a in first} == {a: tick + warmup[a] - 1 for a in first}
     assert max(warmup[a] for a in first) <= 2
     assert min(t for a, t in ready_at.items() if a not in first) > max(ready_at[a]
                                                                       for a in first)
@@ -270,10 +270,10 @@ def test_the_handed_over_prior_covers_the_estimate_error() -> None:
         states[(self.agent_id, t)] = np.array(own, dtype=float)
         return step(self, t, own, *args, **kwargs)
 
-    def keep(key: Any, names: Any, prior: Any = None) -> Any:
+    def keep(key: Any, names: Any, prior: Any = None, whole: bool = False) -> Any:
         if prior is not None:
             priors.append(prior)
-        return prepare(key, names, prior)
+        return prepare(key, names, prior, whole)
 
     def start(old: Any, begin: Any, design: Any, removed: int, tick: int, *args: Any) -> Any:
         out = handover(old, begin, design, removed, tick, *args)
@@ -339,10 +339,10 @@ def test_the_seeded_prior_covers_the_estimate_error() -> None:
         states[(self.agent_id, t)] = np.array(own, dtype=float)
         return step(self, t, own, *args, **kwargs)
 
-    def keep(key: Any, names: Any, prior: Any = None) -> Any:
+    def keep(key: Any, names: Any, prior: Any = None, whole: bool = False) -> Any:
         if prior is not None:
             priors.append(prior)
-        return prepare(key, names, prior)
+        return prepare(key, names, prior, whole)
 
     def floor(pb: Any, gains: Any) -> Any:
         floors.append(held(pb, gains))
@@ -376,7 +376,7 @@ def test_the_seeded_prior_covers_the_estimate_error() -> None:
             sd_floor = np.sqrt(np.diag(fl[f]))
             for i, j in enumerate(kept):
                 if j in design.measured[pos]:
-                    continue  # from its data at the first step
+                    continue  # at the rounding of its broadcast (the model's R, not P)
                 p = design.frame_index[j]
                 err = np.abs(x[f, 2 * p : 2 * p + 2] - states[(j, tick)].reshape(-1, 2).T)
                 assert (err.max(axis=1) <= 3.0 * sd[2 * i : 2 * i + 2]).all(), (j, err, sd)
