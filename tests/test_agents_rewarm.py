@@ -165,6 +165,32 @@ def test_warm_start_takes_the_exact_estimate() -> None:
     assert all(np.array_equal(got[j], est[j]) for j in got)
 
 
+def test_the_error_of_one_filter_is_its_slice_of_the_banks() -> None:
+    """agents.filters.sequence_error for the filter decoupled from the removed node only
+    (agents.rewarm.seeded_prior: the others' positions -1) is that filter's slice of the
+    whole bank's recursion, to the bit; the others are not computed."""
+    from agents import filters as filt
+    from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
+    from agents.graph import circulant
+    from agents.monitor import design_bank
+
+    g = circulant(8, (1, 2))
+    design = design_bank(4, g, SwarmConfig(agents=8, graph_name="circulant:1,2"),
+                         VehicleConfig(), MonitorConfig(), 50.0)
+    fd = design.filters
+    key = (fd.observer, fd.graph, fd.axes, fd.noise, VehicleConfig(), MonitorConfig(), 50.0,
+           filt.MAX_TABLE_BYTES)
+    pb = filt.prepare(key, {p: j for p, j in enumerate(design.frame_nodes)})
+    every = np.array([30, 7, 52, 0][: len(design.suspects)], dtype=np.intp)
+    whole = filt.sequence_error(pb, every)
+    for f in range(len(every)):
+        one = np.full(len(every), -1, dtype=np.intp)
+        one[f] = every[f]
+        got = filt.sequence_error(pb, one)
+        assert np.array_equal(got[f], whole[f])
+        assert not np.delete(got, f, axis=0).any()
+
+
 ATTACKS = {"bias": {"kind": "bias", "magnitude": 0.5, "axis": "x"},
            "node": {"kind": "node", "magnitude": 1.0, "via": "emulator", "axis": "x"}}
 LATENCY_S = {"bias": 0.02, "node": 0.04}
