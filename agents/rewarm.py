@@ -51,8 +51,10 @@ and quiet on its last tick (an estimate its covariance covers; one above its thr
 sees another attacker, and the new filters start warm at the end of their sequence as
 before, so that attacker shows at once), the new filters take as their prior its error
 covariance at its position (:func:`seeded_prior`): restricted to their nodes, plus their
-own steady error as above, and run their sequence from it; nothing to reset or to predict
-(it never used r's state, and its estimate is the one for the removal tick itself).
+own steady error as above, estimate and prior whole (the measured nodes included, no
+tick spent re-initialising them), and run their sequence from it, from the removal tick
+on; nothing to reset or to predict (it never used r's state, and its estimate is the one
+for the removal tick itself).
 """
 
 from __future__ import annotations
@@ -83,9 +85,10 @@ before."""
 SEEDED_MAX_STATES = 2 * (64 - 1)
 """Largest reduced filter (node states) that a neighbour of the removed node starts from
 the error covariance of its filter decoupled from it (:func:`seeded_prior`), N <= 64. That
-costs, at the removed node's neighbours only, the plain recursion of that one filter to its
-position (bounded by the new sequence's length) and a second design of the new bank; past
-this size the new filters start warm at the end of their sequence as before."""
+costs, at the removed node's neighbours only, the plain recursion of that one filter (not
+the F of :func:`handover_prior`) to its position (bounded by the new sequence's length),
+the new filters' steady error and a second design of the new bank; past this size the new
+filters start warm at the end of their sequence as before."""
 
 
 @dataclass
