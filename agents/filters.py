@@ -364,14 +364,16 @@ def _with_gusts(pb: FilterProblem, gm: GustModel, q_unit: float) -> FilterProble
 
 
 def prepare(key: FilterKey, names: Mapping[int, int],
-            prior: Sequence[FloatArray] | None = None) -> FilterProblem:
+            prior: Sequence[FloatArray] | None = None, whole: bool = False) -> FilterProblem:
     """Everything of the frame problem's design but the Riccati sequence; raises
     :class:`DesignError` naming the observer and suspect by ``names`` (frame id -> id).
 
     ``prior`` (per filter, frame order: (nr, nr) over its reduced node rows, physical units)
     replaces the start-up prior of the nodes the filter does not measure (a design from a
     given prior, :mod:`agents.rewarm`); the measured nodes start from their measurement as
-    always, independent of the rest."""
+    always, independent of the rest. With ``whole``, ``prior`` is the error covariance of
+    the first prediction itself, on every reduced node row (an estimate handed over whole,
+    measured nodes included: :func:`agents.rewarm.seeded_prior`)."""
     observer, graph, axes, noise, vehicle, monitor, rate_hz, table_bytes = key
     offsets = np.zeros((max(graph.nodes), axes))  # they enter only w, which is the bank's
     model = axis_model(graph, vehicle, rate_hz, offsets)
@@ -428,6 +430,9 @@ def prepare(key: FilterKey, names: Mapping[int, int],
         q[f] = (g * rv) @ g.T + np.kron(np.eye(nr // 2), bdbt)
         r[f] = (cf * rv) @ cf.T
         mx[f] = (g * rv) @ cf.T
+        if prior is not None and whole:
+            p1[f] = np.array(prior[f], dtype=float) / q_unit
+            continue
         # start-up: measured nodes from their first measurement (error -v_m), the others
         # with the large prior; then one prediction with the exact cross term.
         if prior is None:
@@ -507,14 +512,16 @@ def sequence_error(pb: FilterProblem, ticks: IntArray) -> FloatArray:
     """(F, nr, nr) the prediction error covariance, physical units, of each filter of
     ``pb`` at position ``ticks[f]`` of its gain sequence (``P_0 = p1``): the recursion of
     :func:`agents.riccati.batch` written plainly (its numbers up to rounding), run to the
-    largest position."""
-    a, c, q, r, mx = pb.a, pb.c, pb.q, pb.r, pb.mx
+    largest position, for the filters with ``ticks[f] >= 0`` only (the others: zeros)."""
+    sel = np.flatnonzero(ticks >= 0)
+    a, c, q, r, mx = pb.a[sel], pb.c[sel], pb.q[sel], pb.r[sel], pb.mx[sel]
     ct, mt = np.swapaxes(c, 1, 2), np.swapaxes(mx, 1, 2)
-    p = pb.p1.copy()
-    out = np.empty_like(p)
+    p = pb.p1[sel].copy()
+    out = np.zeros_like(pb.p1)
+    at = ticks[sel]
     for t in range(int(ticks.max(initial=0)) + 1):
-        for f in np.flatnonzero(ticks == t):
-            out[f] = p[f]
+        for i in np.flatnonzero(at == t):
+            out[sel[i]] = p[i]
         pct = p @ ct
         k = (a @ pct + mx) @ np.linalg.inv(c @ pct + r)
         kt = np.swapaxes(k, 1, 2)
