@@ -93,6 +93,20 @@ def test_memory_hub_broadcasts_in_order_without_own_frames() -> None:
     assert eps[1].recv(0.0) == [b"x"]
 
 
+def test_memory_audience_reaches_its_members_only() -> None:
+    """``set_audience``: the named endpoints get the message (not the sender, not an id
+    without an endpoint, not the others); None: every other endpoint again."""
+    hub = MemoryHub()
+    eps = {s: hub.endpoint(s) for s in (1, 2, 3, 4)}
+    eps[1].set_audience([1, 3, 4, 9])
+    eps[1].send(b"a")
+    eps[4].close()
+    eps[1].send(b"b")
+    eps[1].set_audience(None)
+    eps[1].send(b"c")
+    assert [eps[s].recv(0.0) for s in (1, 2, 3)] == [[], [b"c"], [b"a", b"b", b"c"]]
+
+
 # --------------------------------------------------------------------- udp
 
 

@@ -34,9 +34,16 @@ class MemoryHub:
     def _broadcast(self, sender: int, data: bytes,
                    to: frozenset[int] | None = None) -> None:
         with self._lock:
-            for sysid, ep in self._endpoints.items():
-                if sysid != sender and (to is None or sysid in to):
-                    ep._queue.append(data)
+            endpoints = self._endpoints
+            if to is None:
+                for sysid, ep in endpoints.items():
+                    if sysid != sender:
+                        ep._queue.append(data)
+            else:  # an audience (the sparse fan-out): its members only, not all N
+                for sysid in to:
+                    member = endpoints.get(sysid)
+                    if member is not None and sysid != sender:
+                        member._queue.append(data)
             self._lock.notify_all()
 
     def _remove(self, sysid: int) -> None:
