@@ -9,11 +9,14 @@ the gain sequence, with the fresh-data fast path and the general path (missing d
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Mapping
 
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.blocked import BlockedProduct, blocked_product
+from agents.filters import FilterDesign
 from agents.monitor import BankDesign
 from agents.sequential import CAP_MARGIN, UNDECIDED_FRACTION, MixtureCusum, ScaleCusum
 
@@ -22,6 +25,25 @@ FloatArray = NDArray[np.float64]
 _matmul = np.matmul
 _subtract = np.subtract
 _add_reduce = np.add.reduce
+_finite = BlockedProduct.finite
+
+_BLOCKED: dict[int, tuple[weakref.ref[FilterDesign], BlockedProduct | None]] = {}
+"""The blocked ``Phi X`` of each live filter design by ``id`` (:mod:`agents.blocked`), worked
+out once for every bank that shares the design (the observers of one automorphism orbit);
+an entry goes with its design."""
+
+
+def _blocked(fd: FilterDesign, k: int) -> BlockedProduct | None:
+    """:func:`agents.blocked.blocked_product` of ``fd.phi`` for ``k`` columns, memoised."""
+    key = id(fd)
+    got = _BLOCKED.get(key)
+    if got is None or got[0]() is not fd:
+
+        def forget(_: object) -> None:
+            _BLOCKED.pop(key, None)
+
+        got = _BLOCKED[key] = (weakref.ref(fd, forget), blocked_product(fd.phi, k))
+    return got[1]
 
 
 class Bank:
@@ -103,7 +125,19 @@ class Bank:
         self._se = np.empty(self._v_meas.shape)
         self._ge = np.empty((nf, self._full, d.axes))
         self._ge_t = self._ge.transpose(1, 0, 2)  # (2N, F, axes) view
-        self._xbufs = (np.empty_like(self._x), np.empty_like(self._x))
+        # Phi X over Phi's nonzero blocks at large N (agents.blocked: the same bits); it
+        # writes whole blocks, so the estimate buffers are the first rows of padded ones
+        blk = _blocked(fd, nf * d.axes) if nf else None
+        padded_rows = self._full if blk is None else blk.padded_rows
+        pads = (np.zeros((padded_rows, nf * d.axes)), np.zeros((padded_rows, nf * d.axes)))
+        self._xbufs = (pads[0][:self._full].reshape(self._x.shape),
+                       pads[1][:self._full].reshape(self._x.shape))
+        self._blocked_fast: tuple[BlockedProduct, FloatArray, FloatArray, FloatArray] | None = (
+            None if blk is None else
+            (blk, pads[0].reshape(-1, blk.block_rows, nf * d.axes),
+             pads[1].reshape(-1, blk.block_rows, nf * d.axes), blk.gather_buffer(nf * d.axes)))
+        """The blocked ``Phi X`` (None: the dense product), its output as (B, r, F axes) views
+        of the two padded estimate buffers and its gather buffer."""
         self._warm_from = d.warmup_ticks - 1
         self._phi = fd.phi
         # w for every filter: the same elementwise sum as broadcasting (2N, F, axes) + w
@@ -320,8 +354,13 @@ class Bank:
                 nxt, x2, nxt2 = a, b2, a2
             else:  # after a general step
                 nxt, x2, nxt2 = a, x.reshape(a2.shape), a2
-            # Phi X for every filter in one product: (2N, 2N) x (2N, F axes)
-            _matmul(phi, x2, nxt2)
+            # Phi X for every filter in one product: (2N, 2N) x (2N, F axes), over Phi's
+            # nonzero blocks where that pays (the same bits; a non-finite X: dense)
+            bf = self._blocked_fast
+            if bf is not None and _finite(x2):
+                bf[0].into(x2, bf[1] if nxt is a else bf[2], bf[3])
+            else:
+                _matmul(phi, x2, nxt2)
             nxt += w
             _matmul(gain, e, ge)
             nxt += ge_t

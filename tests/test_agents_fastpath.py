@@ -21,6 +21,7 @@ import pytest
 
 from agents import supervisor as sup_mod
 from agents.bank import Bank
+from agents.blocked import blocked_product
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.events import Residual
 from agents.formation import swarm_graph
@@ -34,11 +35,13 @@ from agents.supervisor import Supervisor
 RATE = 50.0
 
 
-def _trajectory(swarm: SwarmConfig, ticks: int, seed: int = 1) -> np.ndarray:
+def _trajectory(swarm: SwarmConfig, ticks: int, seed: int = 1,
+                table_bytes: int | None = None) -> np.ndarray:
     """(ticks, N, n) attack-free closed loop, float32-rounded like broadcasts."""
     vehicle = VehicleConfig()
     graph = swarm_graph(swarm)
-    design = design_bank(1, graph, swarm, vehicle, MonitorConfig(), RATE)
+    more = {} if table_bytes is None else {"table_bytes": table_bytes}
+    design = design_bank(1, graph, swarm, vehicle, MonitorConfig(), RATE, **more)
     model = axis_model(graph, vehicle, RATE, design.offsets)
     x0 = initial_states(swarm, seed)  # (N, n)
     axes = swarm.axes
@@ -204,3 +207,57 @@ def test_one_stacked_prediction_equals_one_product_per_filter(agents: int) -> No
     stacked = np.ascontiguousarray(x.transpose(1, 0, 2))
     got = (phi @ stacked.reshape(2 * agents, -1)).reshape(stacked.shape).transpose(1, 0, 2)
     assert np.ascontiguousarray(got).tobytes() == per_filter.tobytes()
+
+
+@pytest.mark.parametrize(("agents", "graph", "extra"), [
+    (50, "circulant:1,2", 0), (100, "circulant:1,2", 1), (100, "cycle", 0), (30, "complete", 0)])
+def test_blocked_prediction_equals_the_dense_product(agents: int, graph: str,
+                                                     extra: int) -> None:
+    """:mod:`agents.blocked`: ``Phi X`` over Phi's nonzero blocks gives the dense product's
+    bits (the large swarms' prediction), with a common-mode state (``extra``) as well; a
+    complete graph (no sparsity to use) keeps the dense product."""
+    swarm = SwarmConfig(agents=agents, graph_name=graph, formation_name="circle")
+    phi = axis_model(swarm_graph(swarm), VehicleConfig(), RATE, np.zeros((agents, 2))).phi
+    if extra:
+        phi = np.pad(phi, ((0, extra), (0, extra)))
+        phi[:-1, -1] = np.tile([0.0002, 0.02], agents)
+        phi[-1, -1] = 1.0
+    k = 8
+    product = blocked_product(phi, k)
+    if graph == "complete":
+        assert product is None
+        return
+    assert product is not None and product.padded_rows >= phi.shape[0]
+    out = np.empty((product.blocks.shape[0], product.block_rows, k))
+    gathered = product.gather_buffer(k)
+    rng = np.random.default_rng(agents)
+    for scale in (1e-3, 20.0, 1e6):
+        x = rng.normal(scale=scale, size=(phi.shape[0], k))
+        product.into(x, out, gathered)
+        assert out.reshape(-1, k)[:phi.shape[0]].tobytes() == (phi @ x).tobytes()
+    x[3, 2] = np.nan
+    assert not product.finite(x)  # the bank then takes the dense product (NaN everywhere)
+
+
+def test_bank_with_blocked_prediction_equals_the_dense_one() -> None:
+    """A bank at N = 50 steps with the blocked ``Phi X`` (fast path) and gives the bits of
+    one with the dense product, through a NaN neighbour state too (which the dense
+    product spreads to every row: the blocked bank falls back to it)."""
+    swarm = SwarmConfig(agents=50, graph_name="circulant:1,2", formation_name="circle",
+                        radius_m=10.0)
+    design = design_bank(1, swarm_graph(swarm), swarm, VehicleConfig(), MonitorConfig(), RATE,
+                         table_bytes=64 * 1024)
+    blocked, dense = Bank(design), Bank(design)
+    assert blocked._blocked_fast is not None
+    dense._blocked_fast = None
+    traj = _trajectory(swarm, design.sequence_ticks + 40, table_bytes=64 * 1024)
+    nbrs = design.suspects
+    for t in range(traj.shape[0]):
+        states = {j: traj[t, j - 1] for j in nbrs}
+        if t == 30:
+            states[nbrs[1]] = np.full_like(states[nbrs[1]], np.nan)
+        fresh = {j: True for j in nbrs}
+        a = blocked.step(traj[t, 0], states, fresh)
+        b = dense.step(traj[t, 0], states, fresh)
+        assert a.tobytes() == b.tobytes(), t
+        assert blocked.x_hat.tobytes() == dense.x_hat.tobytes(), t
