@@ -123,8 +123,10 @@ class Bank:
         self._x_meas = (fd.meas_rows[:, :, None] * nf + fcol) * d.axes + ax1
         self._e = np.empty(self._v_meas.shape)
         self._se = np.empty(self._v_meas.shape)
-        self._ge = np.empty((nf, self._full, d.axes))
-        self._ge_t = self._ge.transpose(1, 0, 2)  # (2N, F, axes) view
+        # K e of every filter, written by the matmul straight in the estimates' layout
+        # (2N, F, axes) through an (F, 2N, axes) view: the same products, a contiguous sum
+        self._ge_t = np.empty((self._full, nf, d.axes))
+        self._ge = self._ge_t.transpose(1, 0, 2)  # (F, 2N, axes) view
         # Phi X over Phi's nonzero blocks at large N (agents.blocked: the same bits); it
         # writes whole blocks, so the estimate buffers are the first rows of padded ones
         blk = _blocked(fd, nf * d.axes) if nf else None
