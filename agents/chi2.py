@@ -20,6 +20,7 @@ within a few ulps.
 
 from __future__ import annotations
 
+import functools
 import math
 
 _LOG_TINY = -745.0
@@ -64,6 +65,7 @@ def survival(x: float, dof: int) -> float:
     return math.exp(log_survival(x, dof))
 
 
+@functools.lru_cache(maxsize=256)  # every agent asks for the same few (~1 ms each)
 def inverse_survival(dof: int, p: float) -> float:
     """The ``x`` with ``P(X > x) = p`` for ``X ~ chi2(dof)`` (scipy's ``chdtri(dof, p)``).
 

@@ -6,6 +6,7 @@ Positions are ``(N, axes)`` arrays; agent states follow the per-axis layout
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -65,8 +66,11 @@ def swarm_offsets(swarm: SwarmConfig) -> FloatArray:
     raise ConfigError(f"formation {name!r} is not one of hexagon, circle, line or offsets")
 
 
+@functools.lru_cache(maxsize=32)
 def swarm_graph(swarm: SwarmConfig) -> Graph:
-    """The communication graph of a swarm (explicit ``edges`` win over ``graph_name``)."""
+    """The communication graph of a swarm (explicit ``edges`` win over ``graph_name``);
+    memoised (a :class:`Graph` is immutable): each agent of a host asks for it several times
+    at start-up, ~1.5 ms each at N = 100."""
     if swarm.edges:
         return parse_graph(swarm.edges, swarm.agents)
     return parse_graph(swarm.graph_name, swarm.agents)

@@ -13,6 +13,7 @@ I_N (x) Ad1 + (D^-1 L) (x) (Bd1 K1)`` of size (2N, 2N) is the same for every axi
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -74,9 +75,16 @@ def zoh(a: FloatArray, b: FloatArray, dt: float) -> tuple[FloatArray, FloatArray
 
 
 def axis_discrete(vehicle: VehicleConfig, rate_hz: float) -> tuple[FloatArray, FloatArray]:
-    """Per-axis ZOH ``Ad1`` (2, 2), ``Bd1`` (2, 1) at the control rate."""
+    """Per-axis ZOH ``Ad1`` (2, 2), ``Bd1`` (2, 1) at the control rate (copies of a memo:
+    an agent's start-up asks for them ~9 times)."""
     if rate_hz <= 0:
         raise ConfigError(f"rate_hz must be positive, got {rate_hz}")
+    ad1, bd1 = _axis_discrete(vehicle, rate_hz)
+    return ad1.copy(), bd1.copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _axis_discrete(vehicle: VehicleConfig, rate_hz: float) -> tuple[FloatArray, FloatArray]:
     return zoh(*axis_continuous(vehicle), 1.0 / rate_hz)
 
 
