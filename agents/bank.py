@@ -25,6 +25,7 @@ FloatArray = NDArray[np.float64]
 _matmul = np.matmul
 _subtract = np.subtract
 _add_reduce = np.add.reduce
+_fmax_reduce = np.fmax.reduce
 _finite = BlockedProduct.finite
 
 _BLOCKED: dict[int, tuple[weakref.ref[FilterDesign], BlockedProduct | None]] = {}
@@ -399,8 +400,10 @@ class Bank:
         self.last_chi2 = chi2 if order is None else chi2[order]
         self.last_sequential = lam if order is None else lam[order]
         h = self.design.filters.seq_threshold
-        c2_grey = self.last_chi2 >= self.design.filters.undecided_chi2
-        if lam.max() >= UNDECIDED_FRACTION * h or c2_grey.any():
+        undecided_chi2 = self.design.filters.undecided_chi2
+        # (fmax skips NaN: "some statistic at or above", c2_grey.any(), in one reduction)
+        if lam.max() >= UNDECIDED_FRACTION * h or _fmax_reduce(chi2) >= undecided_chi2:
+            c2_grey = self.last_chi2 >= undecided_chi2
             grey = (self.last_sequential >= UNDECIDED_FRACTION * h) & (self.last_sequential < h)
             grey |= c2_grey & (self.last_chi2 < self.design.thresholds)
             self._undecided = grey if grey.any() else None

@@ -164,11 +164,14 @@ class MixtureCusum:
         self._pos = 0
         self.count = np.zeros(filters, dtype=np.intp)
         """Innovations summed per filter since its last reset (at most ``window``)."""
+        self._full = False
+        """Every ``count`` is ``window`` (then a tick with every filter valid leaves them)."""
         self.last = np.zeros(filters)
         """The statistic of the last :meth:`update` (0 for a filter without history)."""
 
     def reset(self) -> None:
         self.count[:] = 0
+        self._full = False
         self.last[:] = 0.0
 
     def update(self, z: FloatArray, valid: BoolArray | None = None) -> FloatArray:
@@ -181,14 +184,16 @@ class MixtureCusum:
         _add(sums, z, out=sums)  # every running start takes this tick's innovation
         sums[pos] = z  # and the oldest start gives way to a new one
         count = self.count
-        count += 1
-        _minimum(count, w, out=count)
-        if valid is not None and not valid.all():
-            count[~valid] = 0
+        if not self._full or valid is not None:  # (else every count stays at the window)
+            count += 1
+            _minimum(count, w, out=count)
+            if valid is not None and not valid.all():
+                count[~valid] = 0
+            self._full = bool(count.min() >= w)
         lam = _einsum("wfd,wfd->wf", sums, sums)
         _multiply(lam, self._a[pos], out=lam)
         _subtract(lam, self._b[pos], out=lam)
-        if count.min() < w:  # a filter (re)started within the window: only its own sums
+        if not self._full:  # a filter (re)started within the window: only its own sums
             lam[self._n[pos][:, None] > count[None, :]] = -np.inf
         out: FloatArray = _max_reduce(lam, axis=0)
         _maximum(out, 0.0, out=out)
