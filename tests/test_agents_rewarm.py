@@ -278,58 +278,84 @@ def test_the_handed_over_prior_covers_the_estimate_error() -> None:
     every estimate it hands over lies within 3 std of the prior it designs its filters
     from, and that prior is small away from the removed node (the unmeasured neighbour of
     the second attacker: below 0.2 m, against the start-up prior's 10 m)."""
-    from agents import filters as filt
     from agents import rewarm
+
+    table, _, _ = two_attackers(10, "bias", 0.0)
+    table["duration_s"] = 3.1
+    got: list[tuple[Any, int, Any, list[np.ndarray]]] = []
+    priors: list[list[np.ndarray]] = []
+
+    def start(handover: Any) -> Any:
+        def wrapped(old: Any, begin: Any, design: Any, removed: int, tick: int,
+                    *args: Any) -> Any:
+            out = handover(old, begin, design, removed, tick, *args)
+            if out is not None:
+                got.append((design, tick, out[0].x_hat.copy(), priors[-1]))
+            return out
+        return wrapped
+
+    states = _spied_run(table, priors, {(rewarm, "handover_prior"): start})
+    assert {d.observer for d, *_ in got} == {5, 6, 7, 8, 9}  # UAV-2's non-neighbours
+    for design, tick, x, prior in got:
+        for j, err, sd in _handed_over_errors(design, x, prior, states, tick):
+            assert (err <= 3.0 * sd).all(), (j, err, sd)
+            if design.observer == 6 and j == 9:
+                assert sd[0] < 0.2
+
+
+def _spied_run(table: dict[str, Any], priors: list[list[np.ndarray]],
+               wraps: dict[tuple[Any, str], Any]) -> dict[tuple[int, int], np.ndarray]:
+    """``table`` flown in process with every agent's own state recorded per tick (the
+    returned ``(agent, tick) -> state``), every prior handed to ``filters.prepare``
+    appended to ``priors``, and each ``(owner, name)`` of ``wraps`` replaced by its
+    function of the original while it flies."""
+    from agents import filters as filt
     from agents.supervisor import Supervisor
     from tools.launcher import run_inprocess
     from tools.scenario import scenario_from_dict
 
-    table, _, _ = two_attackers(10, "bias", 0.0)
-    table["duration_s"] = 3.1
-    sc = scenario_from_dict(table)
     states: dict[tuple[int, int], np.ndarray] = {}
-    got: list[tuple[Any, int, Any, list[np.ndarray]]] = []
-    step, handover, prepare = Supervisor.step, rewarm.handover_prior, filt.prepare
-    priors: list[list[np.ndarray]] = []
 
-    def record(self: Supervisor, t: int, own: np.ndarray, *args: Any, **kwargs: Any) -> Any:
-        states[(self.agent_id, t)] = np.array(own, dtype=float)
-        return step(self, t, own, *args, **kwargs)
+    def record(step: Any) -> Any:
+        def wrapped(self: Supervisor, t: int, own: np.ndarray, *args: Any, **kw: Any) -> Any:
+            states[(self.agent_id, t)] = np.array(own, dtype=float)
+            return step(self, t, own, *args, **kw)
+        return wrapped
 
-    def keep(key: Any, names: Any, prior: Any = None, whole: bool = False) -> Any:
-        if prior is not None:
-            priors.append(prior)
-        return prepare(key, names, prior, whole)
+    def keep(prepare: Any) -> Any:
+        def wrapped(key: Any, names: Any, prior: Any = None, whole: bool = False) -> Any:
+            if prior is not None:
+                priors.append(prior)
+            return prepare(key, names, prior, whole)
+        return wrapped
 
-    def start(old: Any, begin: Any, design: Any, removed: int, tick: int, *args: Any) -> Any:
-        out = handover(old, begin, design, removed, tick, *args)
-        if out is not None:
-            got.append((design, tick, out[0].x_hat.copy(), priors[-1]))
-        return out
-
+    wraps = {(Supervisor, "step"): record, (filt, "prepare"): keep, **wraps}
+    originals = {key: getattr(*key) for key in wraps}
     try:
-        Supervisor.step = record  # type: ignore[method-assign]
-        rewarm.handover_prior = start  # type: ignore[assignment]
-        filt.prepare = keep  # type: ignore[assignment]
-        run_inprocess(sc)
+        for (owner, name), wrap in wraps.items():
+            setattr(owner, name, wrap(originals[(owner, name)]))
+        run_inprocess(scenario_from_dict(table))
     finally:
-        Supervisor.step = step  # type: ignore[method-assign]
-        rewarm.handover_prior = handover  # type: ignore[assignment]
-        filt.prepare = prepare  # type: ignore[assignment]
-    assert {d.observer for d, *_ in got} == {5, 6, 7, 8, 9}  # UAV-2's non-neighbours
-    for design, tick, x, prior in got:
-        for pos, k in enumerate(design.suspects):
-            f = int(design.order[pos])
-            kept = [j for j in design.frame_nodes if j != k]
-            sd = np.sqrt(np.diag(prior[f]))
-            for i, j in enumerate(kept):
-                if j in design.measured[pos]:
-                    continue  # from its data at the first step
-                p = design.frame_index[j]
-                err = np.abs(x[f, 2 * p : 2 * p + 2] - states[(j, tick)].reshape(-1, 2).T)
-                assert (err.max(axis=1) <= 3.0 * sd[2 * i : 2 * i + 2]).all(), (j, err, sd)
-                if design.observer == 6 and j == 9:
-                    assert sd[2 * i] < 0.2
+        for (owner, name), original in originals.items():
+            setattr(owner, name, original)
+    return states
+
+
+def _handed_over_errors(design: Any, x: np.ndarray, prior: list[np.ndarray],
+                        states: dict[tuple[int, int], np.ndarray], tick: int) -> Any:
+    """Per filter of ``design`` and unmeasured node ``j`` of it: ``(j, err, sd)``, the
+    largest error of the position and velocity estimates ``x`` hands over at ``tick``, per
+    axis, and their std under ``prior`` (each (2,))."""
+    for pos, k in enumerate(design.suspects):
+        f = int(design.order[pos])
+        kept = [j for j in design.frame_nodes if j != k]
+        sd = np.sqrt(np.diag(prior[f]))
+        for i, j in enumerate(kept):
+            if j in design.measured[pos]:
+                continue  # from its data (or at the rounding of its broadcast)
+            p = design.frame_index[j]
+            err = np.abs(x[f, 2 * p : 2 * p + 2] - states[(j, tick)].reshape(-1, 2).T)
+            yield j, err.max(axis=1), sd[2 * i : 2 * i + 2]
 
 
 RING = {"agents": 16, "graph": "circulant:1,2", "formation": "circle", "radius_m": 4.97,
@@ -346,67 +372,39 @@ def test_the_seeded_prior_covers_the_estimate_error() -> None:
     at the end of the sequence, which named an honest agent at this size)."""
     from agents import filters as filt
     from agents import rewarm
-    from agents.supervisor import Supervisor
-    from tools.launcher import run_inprocess
-    from tools.scenario import scenario_from_dict
 
     table = scenario([BIAS_2], duration_s=3.1)
     table["swarm"] = RING
     table["vehicle"] = {}
-    sc = scenario_from_dict(table)
-    states: dict[tuple[int, int], np.ndarray] = {}
     got: list[tuple[Any, Any, list[np.ndarray], np.ndarray]] = []
-    step, seeded, prepare = Supervisor.step, rewarm.seeded_prior, filt.prepare
-    held = filt.held_gain_error
     priors: list[list[np.ndarray]] = []
     floors: list[np.ndarray] = []
 
-    def record(self: Supervisor, t: int, own: np.ndarray, *args: Any, **kwargs: Any) -> Any:
-        states[(self.agent_id, t)] = np.array(own, dtype=float)
-        return step(self, t, own, *args, **kwargs)
+    def floor(held: Any) -> Any:
+        def wrapped(pb: Any, gains: Any) -> Any:
+            floors.append(held(pb, gains))
+            return floors[-1]
+        return wrapped
 
-    def keep(key: Any, names: Any, prior: Any = None, whole: bool = False) -> Any:
-        if prior is not None:
-            priors.append(prior)
-        return prepare(key, names, prior, whole)
+    def start(seeded: Any) -> Any:
+        def wrapped(old: Any, design: Any, *args: Any) -> Any:
+            out = seeded(old, design, *args)
+            if out is not None:
+                got.append((design, out[0].x_hat.copy(), priors[-1], floors[-1]))
+            return out
+        return wrapped
 
-    def floor(pb: Any, gains: Any) -> Any:
-        floors.append(held(pb, gains))
-        return floors[-1]
-
-    def start(old: Any, design: Any, *args: Any) -> Any:
-        out = seeded(old, design, *args)
-        if out is not None:
-            got.append((design, out[0].x_hat.copy(), priors[-1], floors[-1]))
-        return out
-
-    try:
-        Supervisor.step = record  # type: ignore[method-assign]
-        rewarm.seeded_prior = start  # type: ignore[assignment]
-        filt.prepare = keep  # type: ignore[assignment]
-        filt.held_gain_error = floor  # type: ignore[assignment]
-        run_inprocess(sc)
-    finally:
-        Supervisor.step = step  # type: ignore[method-assign]
-        rewarm.seeded_prior = seeded  # type: ignore[assignment]
-        filt.prepare = prepare  # type: ignore[assignment]
-        filt.held_gain_error = held  # type: ignore[assignment]
+    states = _spied_run(table, priors, {(rewarm, "seeded_prior"): start,
+                                        (filt, "held_gain_error"): floor})
     assert {d.observer for d, *_ in got} == {1, 3, 4, 16}  # UAV-2's neighbours
-    tick = round(REMOVAL_S * sc.rate_hz)
+    tick = round(REMOVAL_S * 50)
     outside_floor = 0
     for design, x, prior, fl in got:
-        for pos, k in enumerate(design.suspects):
-            f = int(design.order[pos])
-            kept = [j for j in design.frame_nodes if j != k]
-            sd = np.sqrt(np.diag(prior[f]))
-            sd_floor = np.sqrt(np.diag(fl[f]))
-            for i, j in enumerate(kept):
-                if j in design.measured[pos]:
-                    continue  # at the rounding of its broadcast (the model's R, not P)
-                p = design.frame_index[j]
-                err = np.abs(x[f, 2 * p : 2 * p + 2] - states[(j, tick)].reshape(-1, 2).T)
-                assert (err.max(axis=1) <= 3.0 * sd[2 * i : 2 * i + 2]).all(), (j, err, sd)
-                outside_floor += int((err.max(axis=1) > 3.0 * sd_floor[2 * i : 2 * i + 2]).any())
+        for (j, err, sd), (_, _, sd_floor) in zip(
+                _handed_over_errors(design, x, prior, states, tick),
+                _handed_over_errors(design, x, fl, states, tick), strict=True):
+            assert (err <= 3.0 * sd).all(), (j, err, sd)
+            outside_floor += int((err > 3.0 * sd_floor).any())
     assert outside_floor > 0
 
 
