@@ -296,6 +296,12 @@ def standard_bank(bank: Bank, design: BankDesign) -> Bank:
     return out
 
 
+def _removed_node(old: Bank, design: BankDesign) -> int | None:
+    """The one node ``old``'s graph has and ``design``'s has not (None: not one removal)."""
+    removed = set(old.design.graph.nodes) - set(design.graph.nodes)
+    return removed.pop() if len(removed) == 1 else None
+
+
 def _hops(graph: Graph, src: int, dst: int) -> int | None:
     """Hop count from ``src`` to ``dst`` in ``graph`` (None: not connected)."""
     seen, frontier, hops = {src}, [src], 0
@@ -315,10 +321,9 @@ def prior_start(
 ) -> tuple[Bank, filt.FilterProblem] | None:
     """:func:`handover_prior` at ``observer`` after a graph change that removed one node
     (a redesign: :data:`agents.filters.REDESIGN_TABLE_BYTES`); None otherwise."""
-    removed = set(old.design.graph.nodes) - set(design.graph.nodes)
-    if len(removed) != 1:
+    r = _removed_node(old, design)
+    if r is None:
         return None
-    r = removed.pop()
     hops = _hops(old.design.graph, observer, r)
     if hops is None:
         return None
@@ -334,11 +339,8 @@ def _seeded_start(
     """:func:`seeded_prior` at a neighbour of the node a graph change removed at ``tick``
     whose filter decoupled from it was tested and quiet in ``old``'s last step
     (``watch``: ``old``'s); None otherwise."""
-    removed = set(old.design.graph.nodes) - set(design.graph.nodes)
-    if len(removed) != 1:
-        return None
-    r = removed.pop()
-    if r not in old.design.suspects or not watch.tested_quiet(
+    r = _removed_node(old, design)
+    if r is None or r not in old.design.suspects or not watch.tested_quiet(
             tick, old.design.suspects.index(r)):
         return None
     return seeded_prior(old, design, r, vehicle, monitor, rate_hz, filt.REDESIGN_TABLE_BYTES,

@@ -464,6 +464,8 @@ class AgentLoop:
 
     def record_declared(self, tick: int) -> None:
         """Record the markers :meth:`declare_behind` sent while the host stepped ``tick``."""
+        if not self._declared:  # (the usual tick: its step was short)
+            return
         declared, self._declared = self._declared, []
         if self.recorder is not None:
             t_ns = self.clock.tick_ns(tick)
@@ -475,7 +477,7 @@ class AgentLoop:
 
         A tick this agent has marked goes out as the same frame again: not counted in
         ``sent`` and not recorded (its receivers count it in ``markers_repeated``,
-        :meth:`pump`), so how often a host re-announces (wall time, counted by the host in
+        :meth:`pump`), so how often a host re-announces (wall time, counted here in
         ``marker_resends``) changes neither the frame counters nor the capture. Any other
         tick gets a new marker, as :meth:`broadcast` sends it."""
         self.counters.marker_resends += 1

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
-from agents.errors import ConfigError
+from agents.errors import ConfigError, TransportError
 from tools.agent_ids import format_ids
 from tools.scenario import Scenario
 
@@ -90,7 +90,6 @@ def open_hub(host: str = "127.0.0.1") -> tuple[Any, str]:
     """The launcher's Zenoh hub (a router session) on a free TCP port of ``host``, and its
     endpoint ``tcp/HOST:PORT``; :class:`agents.errors.TransportError` after
     :data:`HUB_TRIES` ports were taken first."""
-    from agents.errors import TransportError
     from bridge.transport.zenoh import open_router
 
     tries = 0
