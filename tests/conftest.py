@@ -13,14 +13,17 @@ import pytest
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """The suite runs on every core (pyproject: pytest-xdist, ``--dist loadgroup``): the
-    tests that spawn processes (``slow``) form one group, run one after another on one
-    worker, so that their realtime flights never share the machine with each other's and
-    their module fixtures run once; every other module is a group of its own (its fixtures
-    once), spread over the workers. ``-n0`` runs everything in this process."""
+    ``slow`` tests that spawn processes or fly on the wall clock form one group, run one
+    after another on one worker, so that their realtime flights never share the machine
+    with each other's and their module fixtures run once; every other module is a group of
+    its own (its fixtures once), spread over the workers, and so are the long runs in this
+    process (``slow`` and ``inprocess``: lockstep, no wall clock). ``-n0`` runs everything
+    in this process."""
     if not config.pluginmanager.hasplugin("xdist"):
         return
     for item in items:
-        group = "processes" if item.get_closest_marker("slow") else item.nodeid.split("::")[0]
+        apart = item.get_closest_marker("slow") and not item.get_closest_marker("inprocess")
+        group = "processes" if apart else item.nodeid.split("::")[0]
         item.add_marker(pytest.mark.xdist_group(group))
 
 

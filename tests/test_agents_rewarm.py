@@ -208,6 +208,7 @@ def two_attackers(agents: int, first: str, gap_s: float) -> tuple[dict[str, Any]
 
 
 @pytest.mark.slow
+@pytest.mark.inprocess
 @pytest.mark.parametrize("agents", [8, 10])
 @pytest.mark.parametrize("first", ["bias", "node"])
 @pytest.mark.parametrize("gap_s", [0.5, 1.0, 1.5, 3.0])
@@ -225,6 +226,7 @@ def test_two_staggered_attackers_each_isolated_and_removed(agents: int, first: s
 
 
 @pytest.mark.slow
+@pytest.mark.inprocess
 @pytest.mark.parametrize("first", ["bias", "node"])
 def test_two_simultaneous_attackers_with_common_neighbours(first: str) -> None:
     """Both from 3 s on 8/circulant:1,2 (UAV-2 and UAV-6 share the neighbours 4 and 8):
@@ -239,6 +241,7 @@ def test_two_simultaneous_attackers_with_common_neighbours(first: str) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.inprocess
 @pytest.mark.parametrize("first", ["bias", "node"])
 def test_two_simultaneous_attackers_without_common_neighbours(first: str) -> None:
     """Both from 3 s on 10/circulant:1,2 (UAV-2 and UAV-7 share no neighbour): the second's
@@ -260,6 +263,7 @@ def test_two_simultaneous_attackers_without_common_neighbours(first: str) -> Non
 
 
 @pytest.mark.slow
+@pytest.mark.inprocess
 @pytest.mark.parametrize("first", ["bias", "node"])
 def test_two_simultaneous_attackers_with_one_common_neighbour(first: str) -> None:
     """Both from 3 s on 9/circulant:1,2 (UAV-2 and UAV-6 share UAV-4): UAV-4 starts warm
@@ -365,6 +369,7 @@ no noise, so the handed-over errors are those of the filters' gain sequence alon
 
 
 @pytest.mark.slow
+@pytest.mark.inprocess
 def test_the_seeded_prior_covers_the_estimate_error() -> None:
     """The start of a neighbour of the removed node (agents.rewarm.seeded_prior): every
     estimate it hands over lies within 3 std of the prior it designs its filters from,

@@ -236,6 +236,7 @@ def _wind_run(common_mode: bool) -> dict[str, Any]:
 
 
 @pytest.mark.slow
+@pytest.mark.inprocess
 def test_a_steady_wind_raises_alarms_only_without_the_common_mode_state() -> None:
     """Hexagon at the noisy level in a steady wind of (0.3, 0.1) m/s^2, 4 s, no attack:
     without the common-mode state every residual carries the wind; with it, none."""

@@ -55,6 +55,7 @@ def _with_flood(name: str, keyed: bool) -> object:
 
 
 @pytest.mark.slow
+@pytest.mark.inprocess
 def test_an_identity_flood_changes_no_decision() -> None:
     flooded = _with_flood("node-attack", keyed=True)
     clean = dataclasses.replace(flooded, attacks=flooded.attacks[:-1])

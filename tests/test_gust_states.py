@@ -41,6 +41,7 @@ def test_the_filters_carry_one_gust_per_node_with_the_emulators_law() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.inprocess
 def test_an_intermittent_node_attack_is_isolated_in_gusts_without_false_alarms() -> None:
     """The realism bench's gust condition (noise 0.05 m/s^2 / 0.01 m, gusts 0.1 m/s^2,
     tau 2 s): an attack-free 20 s flight of each swarm raises nothing, and the intermittent
@@ -83,6 +84,7 @@ def test_a_gust_designs_gain_sequence_runs_until_s_settles_in_its_own_metric() -
 
 
 @pytest.mark.slow
+@pytest.mark.inprocess
 def test_a_bias_of_two_sensor_sigmas_is_isolated_in_gusts() -> None:
     """8/circulant:1,2, gusts 0.1 m/s^2 (tau 2 s), noise 0.05 m/s^2 / 0.01 m: the constant
     bias of 0.02 m on UAV-1 from 2 s, not detected at all before the fix (the gust state of
@@ -95,6 +97,7 @@ def test_a_bias_of_two_sensor_sigmas_is_isolated_in_gusts() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.inprocess
 def test_an_attacked_node_does_not_name_a_neighbour_from_one_filter_a_tick_ahead() -> None:
     """Hexagon, gusts, the intermittent node attack on UAV-5 (the bench's seed): on the
     first tick of the first pulse UAV-5's filter decoupled from UAV-6 crosses its one-shot

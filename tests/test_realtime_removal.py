@@ -217,6 +217,7 @@ keyed = true
 
 
 @pytest.mark.slow
+@pytest.mark.inprocess
 def test_a_24_agent_removal_names_no_honest_agent_in_lockstep(tmp_path: Any) -> None:
     """UAV-2's neighbours start their new banks from the estimate of their filter decoupled
     from it with that filter's error covariance (agents.rewarm.seeded_prior). Started at

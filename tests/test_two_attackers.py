@@ -29,6 +29,7 @@ def test_a_relay_quiet_at_the_removal_is_not_named() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.inprocess
 def test_a_relay_quiet_at_the_removal_does_not_absorb_a_running_node_attack() -> None:
     """10/circulant:1,2, noise 0.05 m on UAV-2 from 3 s (removed at tick 155), node attack
     on UAV-7 from 3.1 s (tick 155). UAV-9 (quiet until the removal) used to start up from
