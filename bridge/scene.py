@@ -304,6 +304,10 @@ class SceneTracker:
                                        "message": text, "name": name, "file": "", "line": 0})
 
     # -- periodic
+    def due(self, t_ns: int) -> bool:
+        """Whether :meth:`tick` at ``t_ns`` would emit, given some position."""
+        return t_ns >= self._next_ns
+
     def tick(self, t_ns: int) -> list[tuple[str, int, dict[str, Any]]]:
         """The scene and locations at ``t_ns`` when :data:`SCENE_PERIOD_NS` has passed
         since the last ones (and some position is known), else nothing."""

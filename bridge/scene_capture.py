@@ -85,6 +85,9 @@ class _CaptureFeed:
         self.tracker = SceneTracker(config)
         self._truth: set[int] = set()
         self._kinds: dict[str, tuple[str, int]] = {}
+        self._latest: dict[int, tuple[bytes, int, int]] = {}
+        """Agent -> its latest position body (``buf[start:end]``), decoded only when a
+        scene is due (:meth:`tick`): a body a later one replaces is never read."""
 
     def kind(self, topic: str) -> tuple[str, int]:
         """(family, agent) of a topic the scene reads, ("", 0) for the others."""
@@ -124,14 +127,15 @@ class _CaptureFeed:
             for sysid, severity, text in _statustexts(buf[start:end]):
                 out += tr.on_statustext(t_ns, sysid, severity, text)
             return out
-        if family == "state" and agent in self._truth:
-            return []
-        body = json.loads(buf[start:end])
         if family == "truth" or family == "state":
             if family == "truth":
                 self._truth.add(agent)
-            tr.on_position(agent, (body["x"], body["y"], body.get("z", 0.0)))
-        elif family == "decision":
+            elif agent in self._truth:
+                return []
+            self._latest[agent] = (buf, start, end)
+            return []
+        body = json.loads(buf[start:end])
+        if family == "decision":
             event = body.get("event")
             if event == "decision":
                 return tr.on_decision(t_ns, agent, int(body["suspect"]),
@@ -144,6 +148,18 @@ class _CaptureFeed:
             return tr.on_attack(t_ns, str(body.get("kind", "?")), int(body.get("target", 0)),
                                 bool(body.get("active", 1)))
         return []
+
+
+    def tick(self, t_ns: int) -> Emitted:
+        """The tracker's periodic messages at ``t_ns`` (:meth:`SceneTracker.tick`), the
+        latest positions decoded first when they are due."""
+        tr = self.tracker
+        if self._latest and tr.due(t_ns):
+            for agent, (buf, start, end) in self._latest.items():
+                body = json.loads(buf[start:end])
+                tr.on_position(agent, (body["x"], body["y"], body.get("z", 0.0)))
+            self._latest.clear()
+        return tr.tick(t_ns)
 
 
 def _shifted(entries: Sequence[int], base: int) -> list[int]:
@@ -202,7 +218,7 @@ class SceneWriter:
         it, if that was another."""
         if log_ns != self._last:
             if self._last >= 0:
-                self._write(rec, self._feed.tracker.tick(self._last))
+                self._write(rec, self._feed.tick(self._last))
             self._last = log_ns
 
     def add_message(self, rec: Recorder, topic: str, encoding: str, schema: Schema | None,
@@ -238,9 +254,12 @@ class SceneWriter:
         n = len(entries)
         done = 0  # entries[:done], blob[:base] are written
         base = 0
-        for i in range(0, n, 2):
-            kind = reads.get(entries[i])
-            if kind is None:
+        # the records the scene reads, found in one pass; a sent frame's record (tx) only
+        # when the group holds the STATUSTEXT msgid bytes somewhere (a cheap look first)
+        texts = blob.find(_STATUSTEXT_ID) >= 0
+        for i in [2 * k for k, cid in enumerate(entries[0::2]) if cid in reads]:
+            kind = reads[entries[i]]
+            if not texts and kind[0] == "tx":
                 continue
             off = entries[i + 1]
             end = off + head.size + head.unpack_from(blob, off)[1]
@@ -258,7 +277,7 @@ class SceneWriter:
     def close(self, rec: Recorder) -> None:
         """The periodic messages of the last log time (call once, after the last message)."""
         if self._last >= 0:
-            self._write(rec, self._feed.tracker.tick(self._last))
+            self._write(rec, self._feed.tick(self._last))
             self._last = -2
 
     def added(self, path: Path) -> SceneAdded:
