@@ -28,6 +28,9 @@ location messages are sent at most every :data:`SCENE_PERIOD_NS` of message time
 
 from __future__ import annotations
 
+import functools
+import json
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -182,6 +185,81 @@ def _entity(t_ns: int, entity_id: str, **primitives: list[Any]) -> dict[str, Any
     return body
 
 
+def _num(x: float) -> str:
+    """``x`` as :func:`json.dumps` writes a float (``repr``; NaN and infinities as the
+    encoder's defaults)."""
+    if x != x:
+        return "NaN"
+    if x in (_INF, -_INF):
+        return "Infinity" if x > 0 else "-Infinity"
+    return float.__repr__(x)
+
+
+_INF = float("inf")
+
+
+def _compact(body: Any) -> str:
+    return json.dumps(body, separators=(",", ":"))
+
+
+_ORIENTATION_JSON = _compact({"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0})
+
+
+def _vec3_json(p: Sequence[float]) -> str:
+    """``{"x": p[0], "y": p[1], "z": p[2]}`` as compact JSON."""
+    x, y, z = float(p[0]), float(p[1]), float(p[2])
+    if math.isfinite(x) and math.isfinite(y) and math.isfinite(z):
+        return f'{{"x":{x!r},"y":{y!r},"z":{z!r}}}'  # a finite float's repr is json's text
+    return f'{{"x":{_num(x)},"y":{_num(y)},"z":{_num(z)}}}'
+
+
+def _pose_json(p: Sequence[float]) -> str:
+    return '{"position":' + _vec3_json(p) + ',"orientation":' + _ORIENTATION_JSON + "}"
+
+
+@functools.lru_cache(maxsize=64)
+def _sphere_tail(size: float, colour: Colour) -> str:
+    return _compact({"size": {"x": size, "y": size, "z": size}, "color": _colour(colour)})[1:]
+
+
+@functools.lru_cache(maxsize=1024)
+def _text_tail(size: float, colour: Colour, text: str) -> str:
+    return _compact({"billboard": True, "font_size": size, "scale_invariant": True,
+                     "color": _colour(colour), "text": text})[1:]
+
+
+def _sphere_json(p: Sequence[float], size: float, colour: Colour) -> str:
+    """:func:`_sphere` as compact JSON (the same text)."""
+    return '{"pose":' + _pose_json(p) + "," + _sphere_tail(size, colour)
+
+
+def _text_json(p: Sequence[float], text: str, colour: Colour, size: float = 14.0) -> str:
+    """:func:`_text` as compact JSON (the same text)."""
+    return '{"pose":' + _pose_json(p) + "," + _text_tail(size, colour, text)
+
+
+@functools.lru_cache(maxsize=4096)
+def _entity_head(entity_id: str) -> str:
+    return (f',"frame_id":{_compact(SCENE_FRAME)},"id":{_compact(entity_id)},'
+            '"lifetime":{"sec":0,"nsec":0},"frame_locked":false')
+
+
+def _entity_json(stamp: str, entity_id: str, **primitives: str) -> str:
+    """:func:`_entity` as compact JSON (``stamp``: its timestamp's), each primitive list
+    given as its JSON text."""
+    get = primitives.get
+    return ('{"timestamp":' + stamp + _entity_head(entity_id) + "".join(
+        [f',"{key}":{get(key, "[]")}' for key in _PRIMITIVES]) + "}")
+
+
+_PRIMITIVES = ("metadata", "arrows", "cubes", "spheres", "cylinders", "lines", "triangles",
+               "texts", "models")
+"""The list fields of an entity, in :func:`_entity`'s order."""
+
+_LOCATION_TAIL = (f'"position_covariance":{_compact([0.0] * 9)},'
+                  f'"position_covariance_type":{COVARIANCE_UNKNOWN},"color":')
+
+
 def ned_to_scene(p_ned: Sequence[float]) -> tuple[float, float, float]:
     """Scene (east, north, up) of a local NED position ``(x north, y east, z down)``."""
     return (float(p_ned[1]), float(p_ned[0]), 0.0 - float(p_ned[2]))
@@ -308,13 +386,17 @@ class SceneTracker:
         """Whether :meth:`tick` at ``t_ns`` would emit, given some position."""
         return t_ns >= self._next_ns
 
-    def tick(self, t_ns: int) -> list[tuple[str, int, dict[str, Any]]]:
+    def tick(self, t_ns: int, encoded: bool = False) -> list[tuple[str, int, Any]]:
         """The scene and locations at ``t_ns`` when :data:`SCENE_PERIOD_NS` has passed
-        since the last ones (and some position is known), else nothing."""
+        since the last ones (and some position is known), else nothing; ``encoded``:
+        their bodies as compact JSON bytes (``json.dumps(body, separators=(",", ":"))``
+        of the same bodies, byte for byte, built without the dicts)."""
         if t_ns < self._next_ns or not self.positions:
             return []
         self._next_ns = int(t_ns) + SCENE_PERIOD_NS
-        out = [(SCENE_TOPIC, int(t_ns), self.scene_update(t_ns))]
+        if encoded:
+            return self._tick_encoded(int(t_ns))
+        out: list[tuple[str, int, Any]] = [(SCENE_TOPIC, int(t_ns), self.scene_update(t_ns))]
         origin = self.config.origin
         for agent in sorted(self.positions):
             lat, lon, alt = local_to_geodetic(self.positions[agent], origin)
@@ -324,6 +406,19 @@ class SceneTracker:
                 "longitude": lon, "altitude": alt, "position_covariance": [0.0] * 9,
                 "position_covariance_type": COVARIANCE_UNKNOWN, "color": _colour(colour),
             }))
+        return out
+
+    def _tick_encoded(self, t_ns: int) -> list[tuple[str, int, Any]]:
+        out: list[tuple[str, int, Any]] = [
+            (SCENE_TOPIC, t_ns, self.scene_update_json(t_ns).encode())]
+        origin = self.config.origin
+        stamp = _compact(_time(t_ns))
+        for agent in sorted(self.positions):
+            lat, lon, alt = local_to_geodetic(self.positions[agent], origin)
+            body = (f'{{"timestamp":{stamp},"frame_id":"uav-{agent}","latitude":{_num(lat)},'
+                    f'"longitude":{_num(lon)},"altitude":{_num(alt)},{_LOCATION_TAIL}'
+                    f'{_compact(_colour(self._colour(agent)))}}}')
+            out.append((location_topic(agent), t_ns, body.encode()))
         return out
 
     def _colour(self, agent: int) -> Colour:
@@ -378,6 +473,39 @@ class SceneTracker:
             _sphere(ned_to_scene(p), TARGET_SIZE_M, TARGET_COLOUR)
             for _, p in sorted(self.targets().items())]))
         return {"deletions": [], "entities": entities}
+
+    def scene_update_json(self, t_ns: int) -> str:
+        """:meth:`scene_update` as compact JSON, the same text, built without the dicts
+        (a 100-agent scene is ~100 kB: its dicts and their encoding cost ~10 ms)."""
+        stamp = _compact(_time(t_ns))
+        entities = []
+        for agent in sorted(self.positions):
+            p = ned_to_scene(self.positions[agent])
+            label = f"UAV-{agent}" + (" removed" if agent in self.removed else
+                                      " suspect" if self.suspects.get(agent) else "")
+            texts = _text_json((p[0], p[1], p[2] + 0.5), label, LABEL_COLOUR)
+            attacks = self._attacks_on(agent) if self.attacks else None
+            if attacks:
+                texts += "," + _text_json((p[0], p[1], p[2] + 0.9),
+                                          "attack: " + ", ".join(attacks), ATTACK_COLOUR, 16.0)
+            entities.append(_entity_json(
+                stamp, f"uav-{agent}",
+                spheres="[" + _sphere_json(p, VEHICLE_SIZE_M, self._colour(agent)) + "]",
+                texts="[" + texts + "]", metadata=f'[{{"key":"sysid","value":"{agent}"}}]'))
+        points = []
+        for a, b in self.config.edges:
+            if a in self.positions and b in self.positions and not {a, b} & self.removed:
+                points += [_vec3_json(ned_to_scene(self.positions[a])),
+                           _vec3_json(ned_to_scene(self.positions[b]))]
+        line = (f'{{"type":{LINE_LIST},"pose":{_pose_json((0.0, 0.0, 0.0))},'
+                f'"thickness":{_num(LINK_THICKNESS_PX)},"scale_invariant":true,'
+                f'"points":[{",".join(points)}],"color":{_compact(_colour(LINK_COLOUR))},'
+                '"colors":[],"indices":[]}')
+        entities.append(_entity_json(stamp, "links", lines="[" + line + "]"))
+        targets = ",".join(_sphere_json(ned_to_scene(p), TARGET_SIZE_M, TARGET_COLOUR)
+                           for _, p in sorted(self.targets().items()))
+        entities.append(_entity_json(stamp, "targets", spheres="[" + targets + "]"))
+        return '{"deletions":[],"entities":[' + ",".join(entities) + "]}"
 
 
 # --------------------------------------------------------------------------- frame feed

@@ -39,8 +39,9 @@ MSGID_STATUSTEXT = 253
 _STATUSTEXT_ID = MSGID_STATUSTEXT.to_bytes(3, "little")
 """The msgid bytes of a STATUSTEXT frame's header."""
 
-Emitted = list[tuple[str, int, dict[str, Any]]]
-"""The tracker's messages: ``(topic, log_time_ns, body)``."""
+Emitted = list[tuple[str, int, Any]]
+"""The tracker's messages: ``(topic, log_time_ns, body)`` (a body a dict, or its compact JSON
+bytes)."""
 
 
 @dataclass(frozen=True)
@@ -159,7 +160,7 @@ class _CaptureFeed:
                 body = json.loads(buf[start:end])
                 tr.on_position(agent, (body["x"], body["y"], body.get("z", 0.0)))
             self._latest.clear()
-        return tr.tick(t_ns)
+        return tr.tick(t_ns, encoded=True)
 
 
 def _shifted(entries: Sequence[int], base: int) -> list[int]:
@@ -208,8 +209,10 @@ class SceneWriter:
     def _write(self, rec: Recorder, out: Emitted) -> None:
         counts = self.counts
         for topic, t_ns, body in out:
-            rec.add_raw(topic, "json", self._schemas[scene_schema_of(topic)], {},
-                        json.dumps(body, separators=(",", ":")).encode(), t_ns, t_ns)
+            data = (body if isinstance(body, bytes)  # (the periodic ones come encoded)
+                    else json.dumps(body, separators=(",", ":")).encode())
+            rec.add_raw(topic, "json", self._schemas[scene_schema_of(topic)], {}, data,
+                        t_ns, t_ns)
             counts[topic if topic in counts else "location"] += 1
             self._topics.add(topic)
 

@@ -119,3 +119,41 @@ def test_bodies_are_the_well_known_types() -> None:
         message = _sdk(kinds.get(topic, "LocationFix"), body)
         assert len(message.encode()) > 0
     assert {t for t, _, _ in out} >= {SCENE_TOPIC, LOG_TOPIC, location_topic(1)}
+
+
+@pytest.mark.parametrize("name", ["hexagon", "removal", "swarm-100"])
+def test_the_encoded_scene_is_json_dumps_of_the_scene_byte_for_byte(name: str) -> None:
+    """``tick(encoded=True)`` (what the capture's scene is written with) builds the JSON
+    text without the dicts: the same bytes as ``json.dumps`` of ``tick``'s bodies, for
+    positions of 2 and 3 axes, NaN, infinities, -0.0 and denormals, suspects, removals and
+    attacks on one agent and on every sender starting and stopping."""
+    import json
+    import random
+
+    from tools.run_report import scene_config_of
+    from tools.scenario import load_scenario
+
+    sc = load_scenario(name)
+    tracker = SceneTracker(scene_config_of(sc))
+    rnd = random.Random(1)
+    odd = [float("nan"), float("inf"), -float("inf"), 1e300, -0.0, 1e-320, 123456789.123]
+    events = {5: lambda: tracker.on_attack(0, "bias", 2, True),
+              7: lambda: tracker.on_attack(0, "replay", 0, True),
+              9: lambda: tracker.on_decision(0, 1, 2, "comm"),
+              11: lambda: tracker.on_removed(0, 1, 2),
+              13: lambda: tracker.on_attack(0, "bias", 2, False)}
+    for k in range(20):
+        for i in sc.swarm.ids:
+            p = [rnd.uniform(-50.0, 50.0) for _ in range(3)]
+            if rnd.random() < 0.05:
+                p[rnd.randrange(3)] = rnd.choice(odd)
+            tracker.on_position(i, p[: rnd.choice((2, 3))])
+        if k in events:
+            events[k]()
+        t_ns = (k + 1) * 100_000_000
+        plain = tracker.tick(t_ns)
+        tracker._next_ns = -1  # the same tick again, encoded
+        encoded = tracker.tick(t_ns, encoded=True)
+        assert encoded == [(topic, t, json.dumps(body, separators=(",", ":")).encode())
+                           for topic, t, body in plain]
+        assert len(encoded) == 1 + len(sc.swarm.ids)
