@@ -198,21 +198,23 @@ class AirframeEstimate:
                              Sequence[FloatArray] | None] | None = None
         """(own state, the command or None, the neighbours' states or None) of the previous
         tick, waiting for this tick's state."""
-        n = 2 * self.axes
-        degree = (len(self.graph.neighbours(agent_id)) if agent_id in self.graph.nodes
-                  else 0)
-        self._raw_x = np.empty((BLOCK, n))
-        """Raw samples not folded yet (:data:`BLOCK`): the own state of each sample's first
-        tick, its neighbours' states (control order), the correction, the next own state."""
-        self._raw_nb = np.zeros((BLOCK, degree, n))
+        self._xs: list[FloatArray] = []
+        """Raw samples not folded yet (at most :data:`BLOCK`, folded in one vectorised pass
+        and at every check), by reference: the own state of each sample's first tick ..."""
+        self._nbs: list[Sequence[FloatArray] | None] = []
+        """... its neighbours' states (control order; None: its command was given) ..."""
+        self._nxs: list[FloatArray] = []
+        """... and the next own state."""
         self._raw_u = np.zeros((BLOCK, self.axes))
         self._raw_given = np.zeros(BLOCK, dtype=bool)
         """Samples whose command was given (:meth:`observe`), not the consensus law's."""
+        self._any_given = False
         self._raw_du = np.zeros((BLOCK, self.axes))
-        self._raw_nx = np.empty((BLOCK, n))
         self._raw = 0
         self._raw_ids: tuple[int, ...] = ()
         """The neighbours of the raw samples (the control's, fixed until a removal)."""
+        self._offs = np.zeros((0, 2 * self.axes))
+        """(deg, n) the formation offsets of :attr:`_raw_ids`."""
 
     def observe(self, own_state: FloatArray, command: FloatArray | None,
                 own_correction: FloatArray | None = None) -> None:
@@ -228,7 +230,8 @@ class AirframeEstimate:
         """:meth:`observe` with the command this tick's consensus law gives on the states
         ``values`` of ``neighbours`` (the control's, in its order; None: not known
         exactly), computed with the others when the samples are folded (:meth:`_fold`): a
-        tick costs a few copies."""
+        tick costs a few list appends. The arrays are kept (by reference) until then: the
+        caller must not change them afterwards (as :meth:`agents.bank.Bank.step_values`)."""
         if values is None:
             self._observe(own_state, None, None, own_correction)
             return
@@ -236,8 +239,8 @@ class AirframeEstimate:
         if ids != self._raw_ids:
             self._fold()  # (the raw block holds one neighbour set)
             self._raw_ids = ids
-            if len(ids) != self._raw_nb.shape[1]:
-                self._raw_nb = np.zeros((BLOCK, len(ids), self._raw_nb.shape[2]))
+            self._offs = np.array([self._h[j] for j in ids], dtype=np.float64).reshape(
+                len(ids), 2 * self.axes)
         self._observe(own_state, None, values, own_correction)
 
     def _observe(self, own_state: FloatArray, command: FloatArray | None,
@@ -249,17 +252,15 @@ class AirframeEstimate:
         if pending is not None:
             k = self._raw
             x, u, nbr = pending
-            self._raw_x[k] = x
+            self._xs.append(x)
+            self._nbs.append(nbr)
             if nbr is None:
                 self._raw_u[k] = u
                 self._raw_given[k] = True
-            else:
-                row = self._raw_nb[k]
-                for i, val in enumerate(nbr):
-                    row[i] = val
+                self._any_given = True
             if own_correction is not None:
                 self._raw_du[k] = own_correction
-            self._raw_nx[k] = own_state
+            self._nxs.append(own_state)
             self._raw = k + 1
             if k + 1 == BLOCK:
                 self._fold()
@@ -271,17 +272,27 @@ class AirframeEstimate:
         k = self._raw
         if not k:
             return
-        x, nx = self._raw_x[:k], self._raw_nx[:k]
-        given = self._raw_given[:k]
-        u = self._raw_u[:k].copy()
+        x = np.array(self._xs, dtype=np.float64)  # (k, n)
+        nx = np.array(self._nxs, dtype=np.float64)
         ids = self._raw_ids
-        if ids and not given.all():
+        given = self._raw_given[:k] if self._any_given else None
+        if ids and (given is None or not given.all()):
+            nbs = self._nbs
+            if given is not None:  # a given command's sample has no neighbours' states
+                zero = [np.zeros(x.shape[1])] * len(ids)
+                nbs = [zero if nb is None else nb for nb in nbs]
+            nb = np.array(nbs, dtype=np.float64).reshape(k, len(ids), -1)  # (k, deg, n)
             me = self._h[self.agent_id]
-            offs = np.array([self._h[j] for j in ids])  # (deg, n)
             # the consensus command: the sum over the neighbours of (own - h_me) - (x_j - h_j)
-            acc = ((x - me)[:, None, :] - (self._raw_nb[:k] - offs[None])).sum(axis=1)
+            acc = ((x - me)[:, None, :] - (nb - self._offs[None])).sum(axis=1)
             consensus = acc @ self._gain.T / len(ids)
-            u[~given] = consensus[~given]
+            if given is None:  # every command the consensus law's (the usual case)
+                u = consensus
+            else:
+                u = self._raw_u[:k].copy()
+                u[~given] = consensus[~given]
+        else:
+            u = self._raw_u[:k].copy()
         u += self._raw_du[:k]
         g = np.empty((k, self.axes, FEATURES + 2))
         g[:, :, 0] = x[:, 0::2]
@@ -293,6 +304,8 @@ class AirframeEstimate:
         self.samples += k
         self._raw_du[:k] = 0.0
         self._raw_given[:k] = False
+        self._any_given = False
+        self._xs, self._nbs, self._nxs = [], [], []
         self._raw = 0
 
     def stop(self) -> None:

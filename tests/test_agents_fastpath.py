@@ -261,3 +261,70 @@ def test_bank_with_blocked_prediction_equals_the_dense_one() -> None:
         b = dense.step(traj[t, 0], states, fresh)
         assert a.tobytes() == b.tobytes(), t
         assert blocked.x_hat.tobytes() == dense.x_hat.tobytes(), t
+
+
+def _moments_block_form(est: Any, samples: list[tuple[Any, ...]]) -> np.ndarray:
+    """The airframe sums of ``samples`` [(x, u given or None, neighbours' states, du, next
+    x)] in the block arithmetic of ``AirframeEstimate._fold`` with the raw samples written
+    into preallocated rows (the form it replaced)."""
+    from agents.airframe import _ONE, _RES, FEATURES
+
+    k, n, axes = len(samples), 2 * est.axes, est.axes
+    ids = est._raw_ids
+    x, nx = np.empty((k, n)), np.empty((k, n))
+    nb, u, du = np.zeros((k, len(ids), n)), np.zeros((k, axes)), np.zeros((k, axes))
+    given = np.zeros(k, dtype=bool)
+    for i, (xi, ui, nbi, dui, nxi) in enumerate(samples):
+        x[i], nx[i] = xi, nxi
+        if ui is not None:
+            u[i], given[i] = ui, True
+        else:
+            for j, val in enumerate(nbi):
+                nb[i, j] = val
+        if dui is not None:
+            du[i] = dui
+    if ids and not given.all():
+        me = est._h[est.agent_id]
+        offs = np.array([est._h[j] for j in ids])
+        acc = ((x - me)[:, None, :] - (nb - offs[None])).sum(axis=1)
+        consensus = acc @ est._gain.T / len(ids)
+        u[~given] = consensus[~given]
+    u += du
+    g = np.empty((k, axes, FEATURES + 2))
+    g[:, :, 0] = x[:, 0::2]
+    g[:, :, 1] = x[:, 1::2]
+    g[:, :, 2] = u
+    g[:, :, _ONE] = 1.0
+    g[:, :, _RES] = nx[:, 1::2] - g[:, :, :FEATURES] @ est._c0
+    out: np.ndarray = np.einsum("kai,kaj->aij", g, g)
+    return out
+
+
+@pytest.mark.parametrize("with_given", [False, True])
+def test_airframe_fold_of_kept_samples_equals_the_row_form(with_given: bool) -> None:
+    """The airframe estimate keeps its raw samples by reference and stacks them at the
+    fold: the same sums, to the last bit, as writing each into preallocated rows."""
+    from agents.airframe import AirframeEstimate
+
+    swarm = SwarmConfig(agents=6)
+    est = AirframeEstimate(1, swarm, VehicleConfig(), MonitorConfig(), RATE, first_check=5)
+    nbrs = swarm_graph(swarm).neighbours(1)
+    rng = np.random.default_rng(4)
+    samples: list[tuple[Any, ...]] = []
+    prev: tuple[Any, ...] | None = None
+    for t in range(40):
+        x = rng.normal(size=4).astype(np.float32).astype(np.float64)
+        du = rng.normal(size=2) if t % 7 == 3 else None
+        if prev is not None:
+            samples.append((*prev, du, x))
+        if with_given and t % 5 == 0:
+            u = rng.normal(size=2)
+            est.observe(x, u, du)
+            prev = (x, u, None)
+        else:
+            vals = [rng.normal(size=4) for _ in nbrs]
+            est.observe_consensus(x, nbrs, vals, du)
+            prev = (x, None, vals)
+    est._fold()
+    assert est.samples == len(samples)
+    assert np.array_equal(est._moments, _moments_block_form(est, samples))
