@@ -79,6 +79,8 @@ from agents.stability import fax_murray
 
 FloatArray = NDArray[np.float64]
 
+_add_reduce = np.add.reduce
+
 FEATURES = 3
 """``[p, v, u]`` per axis."""
 _ONE, _RES = FEATURES, FEATURES + 1
@@ -295,8 +297,7 @@ class AirframeEstimate:
             u = self._raw_u[:k].copy()
         u += self._raw_du[:k]
         g = np.empty((k, self.axes, FEATURES + 2))
-        g[:, :, 0] = x[:, 0::2]
-        g[:, :, 1] = x[:, 1::2]
+        g[:, :, :2] = x.reshape(k, self.axes, 2)  # [p, v] of each axis
         g[:, :, 2] = u
         g[:, :, _ONE] = 1.0
         g[:, :, _RES] = nx[:, 1::2] - g[:, :, :FEATURES] @ self._c0
@@ -388,19 +389,19 @@ class AirframeEstimate:
         diff = self._diff
         normal = np.zeros((k, k))
         rhs = np.zeros(k)
-        rss0 = 0.0
-        for a in range(axes):
-            f = m[a, :FEATURES, :FEATURES]
-            normal[:2, :2] += diff @ f @ diff.T
-            rhs[:2] += diff @ m[a, :FEATURES, _RES]
-            rss0 += m[a, _RES, _RES]
-            if self.intercept:
-                col = 2 + a
-                cross = diff @ m[a, :FEATURES, _ONE]
-                normal[:2, col] = cross
-                normal[col, :2] = cross
-                normal[col, col] = m[a, _ONE, _ONE]
-                rhs[col] = m[a, _ONE, _RES]
+        # every axis at once: the per-axis products (one gemm / gemv per axis, as alone),
+        # summed over the axes in order from 0.0 (as the per-axis += from zeros)
+        normal[:2, :2] = _add_reduce(diff @ m[:, :FEATURES, :FEATURES] @ diff.T, 0,
+                                     initial=0.0)
+        rhs[:2] = _add_reduce((diff @ m[:, :FEATURES, _RES:_RES + 1])[:, :, 0], 0,
+                              initial=0.0)
+        rss0 = _add_reduce(m[:, _RES, _RES], 0, initial=0.0)
+        if self.intercept:  # the constant of each axis: its own column
+            cross = (diff @ m[:, :FEATURES, _ONE:_ONE + 1])[:, :, 0]  # (axes, 2)
+            normal[:2, 2:] = cross.T
+            normal[2:, :2] = cross
+            normal[2:, 2:] = np.diag(m[:, _ONE, _ONE])
+            rhs[2:] = m[:, _ONE, _RES]
         eig = np.linalg.eigvalsh(normal)
         if not eig[0] > RANK_TOL * eig[-1]:
             return None

@@ -328,3 +328,59 @@ def test_airframe_fold_of_kept_samples_equals_the_row_form(with_given: bool) -> 
     est._fold()
     assert est.samples == len(samples)
     assert np.array_equal(est._moments, _moments_block_form(est, samples))
+
+
+def _normal_loop_form(est: Any) -> tuple[np.ndarray, np.ndarray, float]:
+    """The airframe fit's normal matrix, right-hand side and residual sum, axis by axis
+    (the loop ``AirframeEstimate._fit`` replaced)."""
+    from agents.airframe import _ONE, _RES, FEATURES
+
+    m, diff = est._moments, est._diff
+    k = 2 + (est.axes if est.intercept else 0)
+    normal, rhs, rss0 = np.zeros((k, k)), np.zeros(k), 0.0
+    for a in range(est.axes):
+        normal[:2, :2] += diff @ m[a, :FEATURES, :FEATURES] @ diff.T
+        rhs[:2] += diff @ m[a, :FEATURES, _RES]
+        rss0 += m[a, _RES, _RES]
+        if est.intercept:
+            col = 2 + a
+            cross = diff @ m[a, :FEATURES, _ONE]
+            normal[:2, col] = cross
+            normal[col, :2] = cross
+            normal[col, col] = m[a, _ONE, _ONE]
+            rhs[col] = m[a, _ONE, _RES]
+    return normal, rhs, rss0
+
+
+@pytest.mark.parametrize(("axes", "intercept"), [(2, False), (2, True), (3, False), (3, True)])
+def test_airframe_fit_over_all_axes_equals_the_loop(axes: int, intercept: bool,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """``AirframeEstimate._fit`` builds its normal equations for every axis at once: the
+    same bits as the per-axis loop (so the same estimate, covariance and fit statistic)."""
+    from agents.airframe import AirframeEstimate
+
+    est = AirframeEstimate(1, SwarmConfig(agents=6, axes=axes), VehicleConfig(),
+                           MonitorConfig(), RATE, first_check=5)
+    est.intercept = intercept
+    rng = np.random.default_rng(axes + 2 * intercept)
+    captured: list[np.ndarray] = []
+    real_eigvalsh = np.linalg.eigvalsh
+
+    def spy(a: np.ndarray) -> Any:  # the normal matrix _fit builds
+        captured.append(a.copy())
+        return real_eigvalsh(a)
+
+    for trial in range(50):
+        g = rng.normal(size=(20 + trial, axes, 5)) * rng.uniform(0.01, 100.0, size=5)
+        est._moments = np.einsum("kai,kaj->aij", g, g)
+        est.samples = 20 + trial
+        normal, rhs, rss0 = _normal_loop_form(est)
+        with monkeypatch.context() as mp:
+            mp.setattr(np.linalg, "eigvalsh", spy)
+            fit = est._fit()
+        assert np.array_equal(captured[-1], normal)
+        assert fit is not None
+        inv = np.linalg.inv(normal)
+        step = inv @ rhs
+        assert np.array_equal(fit[0], est.theta0 + step[:2])
+        assert fit[2] == max(0.0, rss0 - float(rhs @ step)) / est.residual_var
