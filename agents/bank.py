@@ -26,6 +26,8 @@ _matmul = np.matmul
 _subtract = np.subtract
 _add_reduce = np.add.reduce
 _fmax_reduce = np.fmax.reduce
+_max_reduce = np.maximum.reduce
+_maximum = np.maximum
 _finite = BlockedProduct.finite
 
 _BLOCKED: dict[int, tuple[weakref.ref[FilterDesign], BlockedProduct | None]] = {}
@@ -158,6 +160,11 @@ class Bank:
             self._seq_var = ScaleCusum(nf, fd.dof, fd.seq_ratio,
                                        cap=fd.seq_threshold * (1.0 + CAP_MARGIN))
             self._seq_scale = float(fd.thresholds[0]) / fd.seq_threshold
+        self._half_h = UNDECIDED_FRACTION * fd.seq_threshold
+        """The undecided band's lower end (:meth:`_sequential`)."""
+        z_out = np.empty(self._v_meas.shape)
+        self._z = (z_out, z_out.reshape(nf, -1))
+        """The whitened innovations' buffer (F, 2m, axes) and its (F, 2m axes) view."""
         self.last_chi2 = np.full(nf, np.nan)
         """(F,) the one-shot statistics of the last step, suspect order."""
         self._undecided: NDArray[np.bool_] | None = None
@@ -394,22 +401,23 @@ class Bank:
         when it is the larger (NaN stays NaN)."""
         seq, seq_var = self._seq, self._seq_var
         assert seq is not None and seq_var is not None
-        z = np.matmul(whiten, e).reshape(self.nf, -1)  # (F, 2m axes)
-        lam = np.maximum(seq.update(z, valid), seq_var.update(z, valid))
+        z_out, z = self._z
+        _matmul(whiten, e, z_out)  # into the buffer; z: its (F, 2m axes) view
+        lam = _maximum(seq.update(z, valid), seq_var.update(z, valid))
         order = self._order if self._permuted else None
         self.last_chi2 = chi2 if order is None else chi2[order]
         self.last_sequential = lam if order is None else lam[order]
         h = self.design.filters.seq_threshold
         undecided_chi2 = self.design.filters.undecided_chi2
         # (fmax skips NaN: "some statistic at or above", c2_grey.any(), in one reduction)
-        if lam.max() >= UNDECIDED_FRACTION * h or _fmax_reduce(chi2) >= undecided_chi2:
+        if _max_reduce(lam) >= self._half_h or _fmax_reduce(chi2) >= undecided_chi2:
             c2_grey = self.last_chi2 >= undecided_chi2
             grey = (self.last_sequential >= UNDECIDED_FRACTION * h) & (self.last_sequential < h)
             grey |= c2_grey & (self.last_chi2 < self.design.thresholds)
             self._undecided = grey if grey.any() else None
         else:
             self._undecided = None
-        return np.maximum(chi2, lam * self._seq_scale)
+        return _maximum(chi2, lam * self._seq_scale)
 
     def _correct(self, corrections: Mapping[int, FloatArray]) -> None:
         bd1 = self.design.filters.bd1  # (2, 1)

@@ -160,6 +160,8 @@ class MixtureCusum:
         self._a = a[ages][:, :, None]  # (W positions, W slots, 1)
         self._b = b[ages][:, :, None]
         self._n = ages + 1  # [pos, slot]: N
+        self._by_pos = [(self._a[p], self._b[p], self._n[p][:, None]) for p in range(w)]
+        """Per ring position, views of its rows of the tables (a, b, N as a column)."""
         self._sums = np.zeros((w, filters, dof))
         self._pos = 0
         self.count = np.zeros(filters, dtype=np.intp)
@@ -191,10 +193,11 @@ class MixtureCusum:
                 count[~valid] = 0
             self._full = bool(count.min() >= w)
         lam = _einsum("wfd,wfd->wf", sums, sums)
-        _multiply(lam, self._a[pos], out=lam)
-        _subtract(lam, self._b[pos], out=lam)
+        a, b, n = self._by_pos[pos]
+        _multiply(lam, a, out=lam)
+        _subtract(lam, b, out=lam)
         if not self._full:  # a filter (re)started within the window: only its own sums
-            lam[self._n[pos][:, None] > count[None, :]] = -np.inf
+            lam[n > count] = -np.inf
         out: FloatArray = _max_reduce(lam, axis=0)
         _maximum(out, 0.0, out=out)
         self.last = out
