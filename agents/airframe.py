@@ -103,6 +103,14 @@ of them, the gaps growing with the flight, so a running attack keeps the latency
 them)."""
 EXACT_CHI2_DOF = 30
 """Up to this many dof the fit's bound is the exact quantile, above Wilson-Hilferty."""
+QUICK_MARGIN = 1e-3
+"""A check decides "no change" without the exact fit (:meth:`AirframeEstimate._quick_none`)
+only when every statistic of its 2-parameter fit, worked out in plain floats, is farther
+than this fraction from its threshold, ..."""
+QUICK_CONDITION = 1e-6
+"""... the normal matrix's eigenvalues are within this ratio (so the plain and the LAPACK
+forms agree to ~1e-9 relative), and the fit removes less than ``1 - QUICK_MARGIN`` of the
+residual sum (no cancellation). Otherwise the check runs exactly (LAPACK), as always."""
 BLOCK = 256
 """Samples kept raw (own states, the neighbours' states, the correction) before they are
 folded into the sums in one vectorised pass (and at every check): a tick costs a few
@@ -167,6 +175,7 @@ class AirframeEstimate:
             up, down = (_with_theta(vehicle, self.theta0 + s) for s in (step, -step))
             diff[i] = (velocity_row(up, rate_hz) - velocity_row(down, rate_hz)) / (2 * DIFF_STEP)
         self._diff = diff
+        self._diff_rows = tuple(tuple(float(v) for v in row) for row in diff)
         noise = noise_model(swarm, vehicle, rate_hz)
         ad1, bd1 = axis_discrete(vehicle, rate_hz)
         self.residual_var = float(bd1[1, 0] ** 2 * noise.accel_var
@@ -190,9 +199,10 @@ class AirframeEstimate:
         """The tick at which the estimate stopped (the fit inconsistent), or None."""
         self.redesigns: list[tuple[int, float, float]] = []
         """(tick, alpha, beta) of every change of :attr:`model`."""
-        self.last_check: dict[str, float] | None = None
-        """What the last check computed (``alpha``, ``beta``, their std, ``G``, the fit's
-        chi-square and its bound): for the docs and the tests."""
+        self._last_check: dict[str, float] | None = None
+        self._last_quick: tuple[int, FloatArray, int, FloatArray] | None = None
+        """(tick, sums, samples, model) of the last check when it was decided without the
+        exact fit (:attr:`last_check` works that one out when asked)."""
         self._gain = gain_matrix(vehicle, swarm.axes)
         offsets = swarm_offsets(swarm)
         self._h = {j: offset_state(offsets[j - 1]) for j in swarm.ids}
@@ -314,6 +324,19 @@ class AirframeEstimate:
         self._pending = None
         self._fold()
 
+    @property
+    def last_check(self) -> dict[str, float] | None:
+        """What the last check that made a fit computed (``alpha``, ``beta``, their std,
+        ``G``, the fit's chi-square and its bound), exactly: for the docs and the tests."""
+        quick = self._last_quick
+        if quick is not None:
+            tick, moments, samples, theta = quick
+            fit = self._fit(moments, samples)
+            assert fit is not None  # (_quick_none saw a well-conditioned fit)
+            self._last_check = self._record(tick, theta, fit)[0]
+            self._last_quick = None
+        return self._last_check
+
     def due(self, tick: int) -> bool:
         return self.discarded is None and tick >= self.next_check
 
@@ -329,19 +352,16 @@ class AirframeEstimate:
             if self.samples < self._refine_at:
                 return None
             self._refine_at = math.ceil(REFINE_GROWTH * self.samples)
-        fit = self._fit()
+        if not self.intercept and self._quick_none(refining):
+            self._last_quick = (tick, self._moments.copy(), self.samples, self.theta)
+            return None
+        fit = self._fit(self._moments, self.samples)
         if fit is None:
             return None
         theta, cov_ab, chi2_fit, dof = fit
-        delta = theta - self.theta
-        g_stat = float(delta @ np.linalg.solve(cov_ab, delta))
-        z2 = delta * delta / np.diag(cov_ab)
-        bound = chi2_upper(dof, self.p)
-        self.last_check = {
-            "tick": tick, "alpha": float(theta[0]), "beta": float(theta[1]),
-            "alpha_std": math.sqrt(cov_ab[0, 0]), "beta_std": math.sqrt(cov_ab[1, 1]),
-            "G": g_stat, "fit_chi2": chi2_fit, "fit_bound": bound, "dof": dof,
-        }
+        self._last_check, z2 = self._record(tick, self.theta, fit)
+        self._last_quick = None
+        g_stat, bound = self._last_check["G"], self._last_check["fit_bound"]
         if chi2_fit > bound:
             return self._discard(tick)
         free = z2 > REFINE_Z2
@@ -362,6 +382,68 @@ class AirframeEstimate:
         self._refine_at = math.ceil(REFINE_GROWTH * self.samples)
         return self.model
 
+    def _record(self, tick: int, model: FloatArray,
+                fit: tuple[FloatArray, FloatArray, float, int]
+                ) -> tuple[dict[str, float], FloatArray]:
+        """The check's record (:attr:`last_check`) of ``fit`` against the model's ``(alpha,
+        beta)`` ``model``, and each parameter's ``z^2``."""
+        theta, cov_ab, chi2_fit, dof = fit
+        delta = theta - model
+        g_stat = float(delta @ np.linalg.solve(cov_ab, delta))
+        z2 = delta * delta / np.diag(cov_ab)
+        return {
+            "tick": tick, "alpha": float(theta[0]), "beta": float(theta[1]),
+            "alpha_std": math.sqrt(cov_ab[0, 0]), "beta_std": math.sqrt(cov_ab[1, 1]),
+            "G": g_stat, "fit_chi2": chi2_fit, "fit_bound": chi2_upper(dof, self.p),
+            "dof": dof,
+        }, z2
+
+    def _quick_none(self, refining: bool) -> bool:
+        """True when the check (without the constant of :attr:`intercept`: the 2-parameter
+        fit) certainly changes nothing: its fit, worked out in plain floats (a 2 x 2
+        system), is well conditioned and consistent, and its ``G`` (not ``refining``) or
+        every ``z^2`` is below its threshold, each by :data:`QUICK_MARGIN`. Rounding then
+        cannot move the exact fit (LAPACK, :meth:`_fit`) across a threshold: its decision is
+        the same "no change". False: the exact check decides."""
+        n_res = self.axes * self.samples
+        if n_res <= 2:
+            return False
+        (d00, d01, d02), (d10, d11, d12) = self._diff_rows
+        n00 = n01 = n11 = r0 = r1 = rss0 = 0.0
+        for f in self._moments.tolist():  # per axis: D F D', D f_r, f_rr
+            f0, f1, f2 = f[0], f[1], f[2]
+            a0 = d00 * f0[0] + d01 * f1[0] + d02 * f2[0]
+            a1 = d00 * f0[1] + d01 * f1[1] + d02 * f2[1]
+            a2 = d00 * f0[2] + d01 * f1[2] + d02 * f2[2]
+            n00 += a0 * d00 + a1 * d01 + a2 * d02
+            n01 += a0 * d10 + a1 * d11 + a2 * d12
+            n11 += ((d10 * f0[0] + d11 * f1[0] + d12 * f2[0]) * d10
+                    + (d10 * f0[1] + d11 * f1[1] + d12 * f2[1]) * d11
+                    + (d10 * f0[2] + d11 * f1[2] + d12 * f2[2]) * d12)
+            r0 += d00 * f0[_RES] + d01 * f1[_RES] + d02 * f2[_RES]
+            r1 += d10 * f0[_RES] + d11 * f1[_RES] + d12 * f2[_RES]
+            rss0 += f[_RES][_RES]
+        largest = 0.5 * (n00 + n11) + math.hypot(0.5 * (n00 - n11), n01)
+        det = n00 * n11 - n01 * n01  # = smallest * largest
+        if not (largest > 0.0 and det > QUICK_CONDITION * largest * largest):
+            return False
+        s0, s1 = (n11 * r0 - n01 * r1) / det, (n00 * r1 - n01 * r0) / det
+        rss = rss0 - (r0 * s0 + r1 * s1)
+        if not rss > QUICK_MARGIN * rss0:
+            return False
+        var = self.residual_var
+        if not rss / var < (1.0 - QUICK_MARGIN) * chi2_upper(n_res - 2, self.p):
+            return False  # the fit may be inconsistent: the estimate may stop
+        theta0, model = self.theta0.tolist(), self.theta.tolist()
+        e0, e1 = theta0[0] + s0 - model[0], theta0[1] + s1 - model[1]
+        below = 1.0 - QUICK_MARGIN
+        # z^2 = delta_c^2 / cov_cc, cov = var N^-1; G = delta' cov^-1 delta = delta' N delta / var
+        if (e0 * e0 * det < below * REFINE_Z2 * var * n11
+                and e1 * e1 * det < below * REFINE_Z2 * var * n00):
+            return True  # no parameter is free
+        g_stat = (n00 * e0 * e0 + 2.0 * n01 * e0 * e1 + n11 * e1 * e1) / var
+        return not refining and g_stat < below * self.significance
+
     def _discard(self, tick: int) -> VehicleConfig | None:
         """The fit does not explain the data (a disturbance not of the model's form: the
         command saturated, this vehicle is attacked): the estimate stops for good (a fresh
@@ -377,13 +459,13 @@ class AirframeEstimate:
         self.redesigns.append((tick, float(self.theta[0]), float(self.theta[1])))
         return self.model
 
-    def _fit(self) -> tuple[FloatArray, FloatArray, float, int] | None:
-        """``(theta_hat, its covariance (2, 2), the fit's RSS / var, its dof)``; None when
-        the data do not determine the estimate."""
-        m = self._moments
+    def _fit(self, m: FloatArray, samples: int
+             ) -> tuple[FloatArray, FloatArray, float, int] | None:
+        """``(theta_hat, its covariance (2, 2), the fit's RSS / var, its dof)`` of the sums
+        ``m`` of ``samples`` samples; None when the data do not determine the estimate."""
         axes = self.axes
         k = 2 + (axes if self.intercept else 0)
-        n_res = axes * self.samples
+        n_res = axes * samples
         if n_res <= k:
             return None
         diff = self._diff

@@ -377,7 +377,7 @@ def test_airframe_fit_over_all_axes_equals_the_loop(axes: int, intercept: bool,
         normal, rhs, rss0 = _normal_loop_form(est)
         with monkeypatch.context() as mp:
             mp.setattr(np.linalg, "eigvalsh", spy)
-            fit = est._fit()
+            fit = est._fit(est._moments, est.samples)
         assert np.array_equal(captured[-1], normal)
         assert fit is not None
         inv = np.linalg.inv(normal)

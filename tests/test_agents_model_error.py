@@ -84,6 +84,67 @@ def test_a_fit_that_does_not_explain_the_data_is_dropped() -> None:
     assert not est.due(10**6)
 
 
+@pytest.mark.parametrize(("true", "saturate"), [
+    (NOISY, None),
+    (dataclasses.replace(NOISY, alpha=-0.05, beta=-0.1), None),
+    (dataclasses.replace(NOISY, alpha=-0.02, beta=-0.03), None),
+    (NOISY, 1.0),
+])
+def test_checks_decided_without_the_exact_fit_are_the_exact_ones(
+        true: VehicleConfig, saturate: float | None, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A check that the plain-float 2 x 2 fit shows to change nothing (far from every
+    threshold) skips the LAPACK fit: every check's result, the model, the redesigns, the
+    stop and the record of each check (worked out when read) are those of the exact
+    checks."""
+    quick, exact = _estimate(), _estimate()
+    monkeypatch.setattr(exact, "_quick_none", lambda refining: False)
+    used = 0
+    spied = quick._quick_none
+
+    def spy(refining: bool) -> bool:
+        nonlocal used
+        got = spied(refining)
+        used += got
+        return got
+
+    monkeypatch.setattr(quick, "_quick_none", spy)
+    checks = _fly_checked(quick, exact, true, 900, seed=3, saturate=saturate)
+    if saturate is None:  # (saturated: the first check stops the estimate)
+        assert checks > 20 and used > 0
+    if true is NOISY and saturate is None:
+        assert used > checks // 2  # under the model most checks are decided quickly
+    assert quick.redesigns == exact.redesigns and quick.discarded == exact.discarded
+    assert quick.model == exact.model
+
+
+def _fly_checked(quick: AirframeEstimate, exact: AirframeEstimate, true: VehicleConfig,
+                 ticks: int, seed: int, saturate: float | None) -> int:
+    """:func:`_fly` feeding two estimates the same flight; asserts after every due check
+    that both returned and recorded the same. Returns the number of checks."""
+    rng = np.random.default_rng(seed)
+    ad, bd = agent_discrete(true, 2, RATE)
+    x = np.array([2.0, 0.0, -1.5, 0.0])
+    checks = 0
+    for t in range(ticks):
+        believed = x.copy()
+        believed[0::2] += 0.01 * rng.standard_normal(2)
+        believed = believed.astype(np.float32).astype(np.float64)
+        target = np.array([np.cos(t / 40.0), np.sin(t / 55.0)])
+        u = -2.0 * (believed[0::2] - target) - 2.5 * believed[1::2]
+        applied = u
+        if saturate is not None and np.linalg.norm(u) > saturate:
+            applied = u * saturate / np.linalg.norm(u)
+        quick.observe(believed, u)
+        exact.observe(believed, u)
+        assert quick.due(t) == exact.due(t)
+        if exact.due(t):
+            checks += 1
+            assert quick.check(t) == exact.check(t)
+            assert quick.last_check == exact.last_check
+        x = ad @ x + bd @ (applied + 0.05 * rng.standard_normal(2))
+    return checks
+
+
 def test_the_fit_bound_is_the_chi_square_quantile() -> None:
     assert chi2_upper(20, 1e-9) == inverse_survival(20, 1e-9)
     # Wilson-Hilferty above the exact range: within a few per cent of the exact value
