@@ -80,6 +80,7 @@ from agents.stability import fax_murray
 FloatArray = NDArray[np.float64]
 
 _add_reduce = np.add.reduce
+_subtract = np.subtract
 
 FEATURES = 3
 """``[p, v, u]`` per axis."""
@@ -225,8 +226,13 @@ class AirframeEstimate:
         self._raw = 0
         self._raw_ids: tuple[int, ...] = ()
         """The neighbours of the raw samples (the control's, fixed until a removal)."""
-        self._offs = np.zeros((0, 2 * self.axes))
-        """(deg, n) the formation offsets of :attr:`_raw_ids`."""
+        self._offs = np.zeros((1, 0, 2 * self.axes))
+        """(1, deg, n) the formation offsets of :attr:`_raw_ids`."""
+        self._gain_t = self._gain.T
+        self._any_du = False
+        self._g = np.empty((BLOCK, self.axes, FEATURES + 2))
+        """The fold's ``g`` rows; its constant column stays 1.0."""
+        self._g[:, :, _ONE] = 1.0
 
     def observe(self, own_state: FloatArray, command: FloatArray | None,
                 own_correction: FloatArray | None = None) -> None:
@@ -252,7 +258,7 @@ class AirframeEstimate:
             self._fold()  # (the raw block holds one neighbour set)
             self._raw_ids = ids
             self._offs = np.array([self._h[j] for j in ids], dtype=np.float64).reshape(
-                len(ids), 2 * self.axes)
+                1, len(ids), 2 * self.axes)
         self._observe(own_state, None, values, own_correction)
 
     def _observe(self, own_state: FloatArray, command: FloatArray | None,
@@ -272,6 +278,7 @@ class AirframeEstimate:
                 self._any_given = True
             if own_correction is not None:
                 self._raw_du[k] = own_correction
+                self._any_du = True
             self._nxs.append(own_state)
             self._raw = k + 1
             if k + 1 == BLOCK:
@@ -296,8 +303,8 @@ class AirframeEstimate:
             nb = np.array(nbs, dtype=np.float64).reshape(k, len(ids), -1)  # (k, deg, n)
             me = self._h[self.agent_id]
             # the consensus command: the sum over the neighbours of (own - h_me) - (x_j - h_j)
-            acc = ((x - me)[:, None, :] - (nb - self._offs[None])).sum(axis=1)
-            consensus = acc @ self._gain.T / len(ids)
+            acc = ((x - me)[:, None, :] - (nb - self._offs)).sum(axis=1)
+            consensus = acc @ self._gain_t / len(ids)
             if given is None:  # every command the consensus law's (the usual case)
                 u = consensus
             else:
@@ -306,16 +313,18 @@ class AirframeEstimate:
         else:
             u = self._raw_u[:k].copy()
         u += self._raw_du[:k]
-        g = np.empty((k, self.axes, FEATURES + 2))
+        g = self._g[:k]  # (contiguous, its constant column already 1.0)
         g[:, :, :2] = x.reshape(k, self.axes, 2)  # [p, v] of each axis
         g[:, :, 2] = u
-        g[:, :, _ONE] = 1.0
-        g[:, :, _RES] = nx[:, 1::2] - g[:, :, :FEATURES] @ self._c0
+        _subtract(nx[:, 1::2], g[:, :, :FEATURES] @ self._c0, out=g[:, :, _RES])
         self._moments += np.einsum("kai,kaj->aij", g, g)
         self.samples += k
-        self._raw_du[:k] = 0.0
-        self._raw_given[:k] = False
-        self._any_given = False
+        if self._any_du:
+            self._raw_du[:k] = 0.0
+            self._any_du = False
+        if self._any_given:
+            self._raw_given[:k] = False
+            self._any_given = False
         self._xs, self._nbs, self._nxs = [], [], []
         self._raw = 0
 
