@@ -112,6 +112,12 @@ QUICK_CONDITION = 1e-6
 """... the normal matrix's eigenvalues are within this ratio (so the plain and the LAPACK
 forms agree to ~1e-9 relative), and the fit removes less than ``1 - QUICK_MARGIN`` of the
 residual sum (no cancellation). Otherwise the check runs exactly (LAPACK), as always."""
+QUICK_SINGULAR = 1e-14
+"""Below this eigenvalue ratio (in plain floats, to within a few 1e-16) the exact rank test
+(:data:`RANK_TOL`, 100 times larger) certainly fails: the check makes no fit (a formation
+that starts on station and holds still)."""
+_EXACT, _NO_FIT, _NO_CHANGE = "exact", "no fit", "no change"
+"""What :meth:`AirframeEstimate._quick_none` found a check to be."""
 BLOCK = 256
 """Samples kept raw (own states, the neighbours' states, the correction) before they are
 folded into the sums in one vectorised pass (and at every check): a tick costs a few
@@ -361,8 +367,11 @@ class AirframeEstimate:
             if self.samples < self._refine_at:
                 return None
             self._refine_at = math.ceil(REFINE_GROWTH * self.samples)
-        if not self.intercept and self._quick_none(refining):
+        quick = _EXACT if self.intercept else self._quick_none(refining)
+        if quick == _NO_CHANGE:
             self._last_quick = (tick, self._moments.copy(), self.samples, self.theta)
+            return None
+        if quick == _NO_FIT:
             return None
         fit = self._fit(self._moments, self.samples)
         if fit is None:
@@ -407,16 +416,18 @@ class AirframeEstimate:
             "dof": dof,
         }, z2
 
-    def _quick_none(self, refining: bool) -> bool:
-        """True when the check (without the constant of :attr:`intercept`: the 2-parameter
-        fit) certainly changes nothing: its fit, worked out in plain floats (a 2 x 2
-        system), is well conditioned and consistent, and its ``G`` (not ``refining``) or
-        every ``z^2`` is below its threshold, each by :data:`QUICK_MARGIN`. Rounding then
-        cannot move the exact fit (LAPACK, :meth:`_fit`) across a threshold: its decision is
-        the same "no change". False: the exact check decides."""
+    def _quick_none(self, refining: bool) -> str:
+        """How the check (without the constant of :attr:`intercept`: the 2-parameter fit)
+        ends for certain, from its fit worked out in plain floats (a 2 x 2 system):
+        :data:`_NO_FIT` when the data certainly do not determine it (:data:`QUICK_SINGULAR`);
+        :data:`_NO_CHANGE` when it is well conditioned and consistent, and its ``G`` (not
+        ``refining``) or every ``z^2`` is below its threshold, each by
+        :data:`QUICK_MARGIN`. Rounding then cannot move the exact fit (LAPACK,
+        :meth:`_fit`) across a threshold: its decision is the same. Else :data:`_EXACT`:
+        the exact check decides."""
         n_res = self.axes * self.samples
         if n_res <= 2:
-            return False
+            return _EXACT
         (d00, d01, d02), (d10, d11, d12) = self._diff_rows
         n00 = n01 = n11 = r0 = r1 = rss0 = 0.0
         for f in self._moments.tolist():  # per axis: D F D', D f_r, f_rr
@@ -434,24 +445,26 @@ class AirframeEstimate:
             rss0 += f[_RES][_RES]
         largest = 0.5 * (n00 + n11) + math.hypot(0.5 * (n00 - n11), n01)
         det = n00 * n11 - n01 * n01  # = smallest * largest
+        if largest > 0.0 and det < QUICK_SINGULAR * largest * largest:
+            return _NO_FIT
         if not (largest > 0.0 and det > QUICK_CONDITION * largest * largest):
-            return False
+            return _EXACT
         s0, s1 = (n11 * r0 - n01 * r1) / det, (n00 * r1 - n01 * r0) / det
         rss = rss0 - (r0 * s0 + r1 * s1)
         if not rss > QUICK_MARGIN * rss0:
-            return False
+            return _EXACT
         var = self.residual_var
         if not rss / var < (1.0 - QUICK_MARGIN) * chi2_upper(n_res - 2, self.p):
-            return False  # the fit may be inconsistent: the estimate may stop
+            return _EXACT  # the fit may be inconsistent: the estimate may stop
         theta0, model = self.theta0.tolist(), self.theta.tolist()
         e0, e1 = theta0[0] + s0 - model[0], theta0[1] + s1 - model[1]
         below = 1.0 - QUICK_MARGIN
         # z^2 = delta_c^2 / cov_cc, cov = var N^-1; G = delta' cov^-1 delta = delta' N delta / var
         if (e0 * e0 * det < below * REFINE_Z2 * var * n11
                 and e1 * e1 * det < below * REFINE_Z2 * var * n00):
-            return True  # no parameter is free
+            return _NO_CHANGE  # no parameter is free
         g_stat = (n00 * e0 * e0 + 2.0 * n01 * e0 * e1 + n11 * e1 * e1) / var
-        return not refining and g_stat < below * self.significance
+        return _NO_CHANGE if not refining and g_stat < below * self.significance else _EXACT
 
     def _discard(self, tick: int) -> VehicleConfig | None:
         """The fit does not explain the data (a disturbance not of the model's form: the

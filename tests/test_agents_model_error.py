@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agents.airframe import AirframeEstimate, chi2_upper
+from agents.airframe import _EXACT, _NO_FIT, AirframeEstimate, chi2_upper
 from agents.chi2 import inverse_survival
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.model import agent_discrete
@@ -97,14 +97,14 @@ def test_checks_decided_without_the_exact_fit_are_the_exact_ones(
     stop and the record of each check (worked out when read) are those of the exact
     checks."""
     quick, exact = _estimate(), _estimate()
-    monkeypatch.setattr(exact, "_quick_none", lambda refining: False)
+    monkeypatch.setattr(exact, "_quick_none", lambda refining: _EXACT)
     used = 0
     spied = quick._quick_none
 
-    def spy(refining: bool) -> bool:
+    def spy(refining: bool) -> str:
         nonlocal used
         got = spied(refining)
-        used += got
+        used += got != _EXACT
         return got
 
     monkeypatch.setattr(quick, "_quick_none", spy)
@@ -115,6 +115,25 @@ def test_checks_decided_without_the_exact_fit_are_the_exact_ones(
         assert used > checks // 2  # under the model most checks are decided quickly
     assert quick.redesigns == exact.redesigns and quick.discarded == exact.discarded
     assert quick.model == exact.model
+
+
+def test_a_still_vehicle_gives_no_fit_quickly_as_exactly() -> None:
+    """On station and holding still (a formation that starts in place) the data do not
+    determine the fit: the quick check says so without LAPACK, as the exact rank test."""
+    quick, exact = _estimate(), _estimate()
+    rng = np.random.default_rng(2)
+    station = np.array([3.0, 0.0, -2.0, 0.0])
+    for t in range(200):
+        believed = station + np.array([0.0, 1e-7, 0.0, -1e-7]) * rng.standard_normal(4)
+        u = 1e-6 * rng.standard_normal(2)
+        quick.observe(believed, u)
+        exact.observe(believed, u)
+        if exact.due(t):
+            if t > 20:
+                assert quick._quick_none(False) == _NO_FIT
+            assert exact._fit(exact._moments, exact.samples) is None
+            assert quick.check(t) is None and exact.check(t) is None
+            assert quick.last_check is None and exact.last_check is None
 
 
 def _fly_checked(quick: AirframeEstimate, exact: AirframeEstimate, true: VehicleConfig,
