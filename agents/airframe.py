@@ -79,6 +79,9 @@ from agents.stability import fax_murray
 
 FloatArray = NDArray[np.float64]
 
+_add_reduce = np.add.reduce
+_subtract = np.subtract
+
 FEATURES = 3
 """``[p, v, u]`` per axis."""
 _ONE, _RES = FEATURES, FEATURES + 1
@@ -101,6 +104,20 @@ of them, the gaps growing with the flight, so a running attack keeps the latency
 them)."""
 EXACT_CHI2_DOF = 30
 """Up to this many dof the fit's bound is the exact quantile, above Wilson-Hilferty."""
+QUICK_MARGIN = 1e-3
+"""A check decides "no change" without the exact fit (:meth:`AirframeEstimate._quick_none`)
+only when every statistic of its 2-parameter fit, worked out in plain floats, is farther
+than this fraction from its threshold, ..."""
+QUICK_CONDITION = 1e-6
+"""... the normal matrix's eigenvalues are within this ratio (so the plain and the LAPACK
+forms agree to ~1e-9 relative), and the fit removes less than ``1 - QUICK_MARGIN`` of the
+residual sum (no cancellation). Otherwise the check runs exactly (LAPACK), as always."""
+QUICK_SINGULAR = 1e-14
+"""Below this eigenvalue ratio (in plain floats, to within a few 1e-16) the exact rank test
+(:data:`RANK_TOL`, 100 times larger) certainly fails: the check makes no fit (a formation
+that starts on station and holds still)."""
+_EXACT, _NO_FIT, _NO_CHANGE = "exact", "no fit", "no change"
+"""What :meth:`AirframeEstimate._quick_none` found a check to be."""
 BLOCK = 256
 """Samples kept raw (own states, the neighbours' states, the correction) before they are
 folded into the sums in one vectorised pass (and at every check): a tick costs a few
@@ -165,6 +182,7 @@ class AirframeEstimate:
             up, down = (_with_theta(vehicle, self.theta0 + s) for s in (step, -step))
             diff[i] = (velocity_row(up, rate_hz) - velocity_row(down, rate_hz)) / (2 * DIFF_STEP)
         self._diff = diff
+        self._diff_rows = tuple(tuple(float(v) for v in row) for row in diff)
         noise = noise_model(swarm, vehicle, rate_hz)
         ad1, bd1 = axis_discrete(vehicle, rate_hz)
         self.residual_var = float(bd1[1, 0] ** 2 * noise.accel_var
@@ -188,9 +206,10 @@ class AirframeEstimate:
         """The tick at which the estimate stopped (the fit inconsistent), or None."""
         self.redesigns: list[tuple[int, float, float]] = []
         """(tick, alpha, beta) of every change of :attr:`model`."""
-        self.last_check: dict[str, float] | None = None
-        """What the last check computed (``alpha``, ``beta``, their std, ``G``, the fit's
-        chi-square and its bound): for the docs and the tests."""
+        self._last_check: dict[str, float] | None = None
+        self._last_quick: tuple[int, FloatArray, int, FloatArray] | None = None
+        """(tick, sums, samples, model) of the last check when it was decided without the
+        exact fit (:attr:`last_check` works that one out when asked)."""
         self._gain = gain_matrix(vehicle, swarm.axes)
         offsets = swarm_offsets(swarm)
         self._h = {j: offset_state(offsets[j - 1]) for j in swarm.ids}
@@ -198,21 +217,28 @@ class AirframeEstimate:
                              Sequence[FloatArray] | None] | None = None
         """(own state, the command or None, the neighbours' states or None) of the previous
         tick, waiting for this tick's state."""
-        n = 2 * self.axes
-        degree = (len(self.graph.neighbours(agent_id)) if agent_id in self.graph.nodes
-                  else 0)
-        self._raw_x = np.empty((BLOCK, n))
-        """Raw samples not folded yet (:data:`BLOCK`): the own state of each sample's first
-        tick, its neighbours' states (control order), the correction, the next own state."""
-        self._raw_nb = np.zeros((BLOCK, degree, n))
+        self._xs: list[FloatArray] = []
+        """Raw samples not folded yet (at most :data:`BLOCK`, folded in one vectorised pass
+        and at every check), by reference: the own state of each sample's first tick ..."""
+        self._nbs: list[Sequence[FloatArray] | None] = []
+        """... its neighbours' states (control order; None: its command was given) ..."""
+        self._nxs: list[FloatArray] = []
+        """... and the next own state."""
         self._raw_u = np.zeros((BLOCK, self.axes))
         self._raw_given = np.zeros(BLOCK, dtype=bool)
         """Samples whose command was given (:meth:`observe`), not the consensus law's."""
+        self._any_given = False
         self._raw_du = np.zeros((BLOCK, self.axes))
-        self._raw_nx = np.empty((BLOCK, n))
         self._raw = 0
         self._raw_ids: tuple[int, ...] = ()
         """The neighbours of the raw samples (the control's, fixed until a removal)."""
+        self._offs = np.zeros((1, 0, 2 * self.axes))
+        """(1, deg, n) the formation offsets of :attr:`_raw_ids`."""
+        self._gain_t = self._gain.T
+        self._any_du = False
+        self._g = np.empty((BLOCK, self.axes, FEATURES + 2))
+        """The fold's ``g`` rows; its constant column stays 1.0."""
+        self._g[:, :, _ONE] = 1.0
 
     def observe(self, own_state: FloatArray, command: FloatArray | None,
                 own_correction: FloatArray | None = None) -> None:
@@ -228,7 +254,8 @@ class AirframeEstimate:
         """:meth:`observe` with the command this tick's consensus law gives on the states
         ``values`` of ``neighbours`` (the control's, in its order; None: not known
         exactly), computed with the others when the samples are folded (:meth:`_fold`): a
-        tick costs a few copies."""
+        tick costs a few list appends. The arrays are kept (by reference) until then: the
+        caller must not change them afterwards (as :meth:`agents.bank.Bank.step_values`)."""
         if values is None:
             self._observe(own_state, None, None, own_correction)
             return
@@ -236,8 +263,8 @@ class AirframeEstimate:
         if ids != self._raw_ids:
             self._fold()  # (the raw block holds one neighbour set)
             self._raw_ids = ids
-            if len(ids) != self._raw_nb.shape[1]:
-                self._raw_nb = np.zeros((BLOCK, len(ids), self._raw_nb.shape[2]))
+            self._offs = np.array([self._h[j] for j in ids], dtype=np.float64).reshape(
+                1, len(ids), 2 * self.axes)
         self._observe(own_state, None, values, own_correction)
 
     def _observe(self, own_state: FloatArray, command: FloatArray | None,
@@ -249,17 +276,16 @@ class AirframeEstimate:
         if pending is not None:
             k = self._raw
             x, u, nbr = pending
-            self._raw_x[k] = x
+            self._xs.append(x)
+            self._nbs.append(nbr)
             if nbr is None:
                 self._raw_u[k] = u
                 self._raw_given[k] = True
-            else:
-                row = self._raw_nb[k]
-                for i, val in enumerate(nbr):
-                    row[i] = val
+                self._any_given = True
             if own_correction is not None:
                 self._raw_du[k] = own_correction
-            self._raw_nx[k] = own_state
+                self._any_du = True
+            self._nxs.append(own_state)
             self._raw = k + 1
             if k + 1 == BLOCK:
                 self._fold()
@@ -271,34 +297,60 @@ class AirframeEstimate:
         k = self._raw
         if not k:
             return
-        x, nx = self._raw_x[:k], self._raw_nx[:k]
-        given = self._raw_given[:k]
-        u = self._raw_u[:k].copy()
+        x = np.array(self._xs, dtype=np.float64)  # (k, n)
+        nx = np.array(self._nxs, dtype=np.float64)
         ids = self._raw_ids
-        if ids and not given.all():
+        given = self._raw_given[:k] if self._any_given else None
+        if ids and (given is None or not given.all()):
+            nbs = self._nbs
+            if given is not None:  # a given command's sample has no neighbours' states
+                zero = [np.zeros(x.shape[1])] * len(ids)
+                nbs = [zero if nb is None else nb for nb in nbs]
+            nb = np.array(nbs, dtype=np.float64).reshape(k, len(ids), -1)  # (k, deg, n)
             me = self._h[self.agent_id]
-            offs = np.array([self._h[j] for j in ids])  # (deg, n)
             # the consensus command: the sum over the neighbours of (own - h_me) - (x_j - h_j)
-            acc = ((x - me)[:, None, :] - (self._raw_nb[:k] - offs[None])).sum(axis=1)
-            consensus = acc @ self._gain.T / len(ids)
-            u[~given] = consensus[~given]
+            acc = ((x - me)[:, None, :] - (nb - self._offs)).sum(axis=1)
+            consensus = acc @ self._gain_t / len(ids)
+            if given is None:  # every command the consensus law's (the usual case)
+                u = consensus
+            else:
+                u = self._raw_u[:k].copy()
+                u[~given] = consensus[~given]
+        else:
+            u = self._raw_u[:k].copy()
         u += self._raw_du[:k]
-        g = np.empty((k, self.axes, FEATURES + 2))
-        g[:, :, 0] = x[:, 0::2]
-        g[:, :, 1] = x[:, 1::2]
+        g = self._g[:k]  # (contiguous, its constant column already 1.0)
+        g[:, :, :2] = x.reshape(k, self.axes, 2)  # [p, v] of each axis
         g[:, :, 2] = u
-        g[:, :, _ONE] = 1.0
-        g[:, :, _RES] = nx[:, 1::2] - g[:, :, :FEATURES] @ self._c0
+        _subtract(nx[:, 1::2], g[:, :, :FEATURES] @ self._c0, out=g[:, :, _RES])
         self._moments += np.einsum("kai,kaj->aij", g, g)
         self.samples += k
-        self._raw_du[:k] = 0.0
-        self._raw_given[:k] = False
+        if self._any_du:
+            self._raw_du[:k] = 0.0
+            self._any_du = False
+        if self._any_given:
+            self._raw_given[:k] = False
+            self._any_given = False
+        self._xs, self._nbs, self._nxs = [], [], []
         self._raw = 0
 
     def stop(self) -> None:
         """No sample completes from the pending tick (the agent's control changed)."""
         self._pending = None
         self._fold()
+
+    @property
+    def last_check(self) -> dict[str, float] | None:
+        """What the last check that made a fit computed (``alpha``, ``beta``, their std,
+        ``G``, the fit's chi-square and its bound), exactly: for the docs and the tests."""
+        quick = self._last_quick
+        if quick is not None:
+            tick, moments, samples, theta = quick
+            fit = self._fit(moments, samples)
+            assert fit is not None  # (_quick_none saw a well-conditioned fit)
+            self._last_check = self._record(tick, theta, fit)[0]
+            self._last_quick = None
+        return self._last_check
 
     def due(self, tick: int) -> bool:
         return self.discarded is None and tick >= self.next_check
@@ -315,19 +367,19 @@ class AirframeEstimate:
             if self.samples < self._refine_at:
                 return None
             self._refine_at = math.ceil(REFINE_GROWTH * self.samples)
-        fit = self._fit()
+        quick = _EXACT if self.intercept else self._quick_none(refining)
+        if quick == _NO_CHANGE:
+            self._last_quick = (tick, self._moments.copy(), self.samples, self.theta)
+            return None
+        if quick == _NO_FIT:
+            return None
+        fit = self._fit(self._moments, self.samples)
         if fit is None:
             return None
         theta, cov_ab, chi2_fit, dof = fit
-        delta = theta - self.theta
-        g_stat = float(delta @ np.linalg.solve(cov_ab, delta))
-        z2 = delta * delta / np.diag(cov_ab)
-        bound = chi2_upper(dof, self.p)
-        self.last_check = {
-            "tick": tick, "alpha": float(theta[0]), "beta": float(theta[1]),
-            "alpha_std": math.sqrt(cov_ab[0, 0]), "beta_std": math.sqrt(cov_ab[1, 1]),
-            "G": g_stat, "fit_chi2": chi2_fit, "fit_bound": bound, "dof": dof,
-        }
+        self._last_check, z2 = self._record(tick, self.theta, fit)
+        self._last_quick = None
+        g_stat, bound = self._last_check["G"], self._last_check["fit_bound"]
         if chi2_fit > bound:
             return self._discard(tick)
         free = z2 > REFINE_Z2
@@ -348,6 +400,72 @@ class AirframeEstimate:
         self._refine_at = math.ceil(REFINE_GROWTH * self.samples)
         return self.model
 
+    def _record(self, tick: int, model: FloatArray,
+                fit: tuple[FloatArray, FloatArray, float, int]
+                ) -> tuple[dict[str, float], FloatArray]:
+        """The check's record (:attr:`last_check`) of ``fit`` against the model's ``(alpha,
+        beta)`` ``model``, and each parameter's ``z^2``."""
+        theta, cov_ab, chi2_fit, dof = fit
+        delta = theta - model
+        g_stat = float(delta @ np.linalg.solve(cov_ab, delta))
+        z2 = delta * delta / np.diag(cov_ab)
+        return {
+            "tick": tick, "alpha": float(theta[0]), "beta": float(theta[1]),
+            "alpha_std": math.sqrt(cov_ab[0, 0]), "beta_std": math.sqrt(cov_ab[1, 1]),
+            "G": g_stat, "fit_chi2": chi2_fit, "fit_bound": chi2_upper(dof, self.p),
+            "dof": dof,
+        }, z2
+
+    def _quick_none(self, refining: bool) -> str:
+        """How the check (without the constant of :attr:`intercept`: the 2-parameter fit)
+        ends for certain, from its fit worked out in plain floats (a 2 x 2 system):
+        :data:`_NO_FIT` when the data certainly do not determine it (:data:`QUICK_SINGULAR`);
+        :data:`_NO_CHANGE` when it is well conditioned and consistent, and its ``G`` (not
+        ``refining``) or every ``z^2`` is below its threshold, each by
+        :data:`QUICK_MARGIN`. Rounding then cannot move the exact fit (LAPACK,
+        :meth:`_fit`) across a threshold: its decision is the same. Else :data:`_EXACT`:
+        the exact check decides."""
+        n_res = self.axes * self.samples
+        if n_res <= 2:
+            return _EXACT
+        (d00, d01, d02), (d10, d11, d12) = self._diff_rows
+        n00 = n01 = n11 = r0 = r1 = rss0 = 0.0
+        for f in self._moments.tolist():  # per axis: D F D', D f_r, f_rr
+            f0, f1, f2 = f[0], f[1], f[2]
+            a0 = d00 * f0[0] + d01 * f1[0] + d02 * f2[0]
+            a1 = d00 * f0[1] + d01 * f1[1] + d02 * f2[1]
+            a2 = d00 * f0[2] + d01 * f1[2] + d02 * f2[2]
+            n00 += a0 * d00 + a1 * d01 + a2 * d02
+            n01 += a0 * d10 + a1 * d11 + a2 * d12
+            n11 += ((d10 * f0[0] + d11 * f1[0] + d12 * f2[0]) * d10
+                    + (d10 * f0[1] + d11 * f1[1] + d12 * f2[1]) * d11
+                    + (d10 * f0[2] + d11 * f1[2] + d12 * f2[2]) * d12)
+            r0 += d00 * f0[_RES] + d01 * f1[_RES] + d02 * f2[_RES]
+            r1 += d10 * f0[_RES] + d11 * f1[_RES] + d12 * f2[_RES]
+            rss0 += f[_RES][_RES]
+        largest = 0.5 * (n00 + n11) + math.hypot(0.5 * (n00 - n11), n01)
+        det = n00 * n11 - n01 * n01  # = smallest * largest
+        if largest > 0.0 and det < QUICK_SINGULAR * largest * largest:
+            return _NO_FIT
+        if not (largest > 0.0 and det > QUICK_CONDITION * largest * largest):
+            return _EXACT
+        s0, s1 = (n11 * r0 - n01 * r1) / det, (n00 * r1 - n01 * r0) / det
+        rss = rss0 - (r0 * s0 + r1 * s1)
+        if not rss > QUICK_MARGIN * rss0:
+            return _EXACT
+        var = self.residual_var
+        if not rss / var < (1.0 - QUICK_MARGIN) * chi2_upper(n_res - 2, self.p):
+            return _EXACT  # the fit may be inconsistent: the estimate may stop
+        theta0, model = self.theta0.tolist(), self.theta.tolist()
+        e0, e1 = theta0[0] + s0 - model[0], theta0[1] + s1 - model[1]
+        below = 1.0 - QUICK_MARGIN
+        # z^2 = delta_c^2 / cov_cc, cov = var N^-1; G = delta' cov^-1 delta = delta' N delta / var
+        if (e0 * e0 * det < below * REFINE_Z2 * var * n11
+                and e1 * e1 * det < below * REFINE_Z2 * var * n00):
+            return _NO_CHANGE  # no parameter is free
+        g_stat = (n00 * e0 * e0 + 2.0 * n01 * e0 * e1 + n11 * e1 * e1) / var
+        return _NO_CHANGE if not refining and g_stat < below * self.significance else _EXACT
+
     def _discard(self, tick: int) -> VehicleConfig | None:
         """The fit does not explain the data (a disturbance not of the model's form: the
         command saturated, this vehicle is attacked): the estimate stops for good (a fresh
@@ -363,31 +481,31 @@ class AirframeEstimate:
         self.redesigns.append((tick, float(self.theta[0]), float(self.theta[1])))
         return self.model
 
-    def _fit(self) -> tuple[FloatArray, FloatArray, float, int] | None:
-        """``(theta_hat, its covariance (2, 2), the fit's RSS / var, its dof)``; None when
-        the data do not determine the estimate."""
-        m = self._moments
+    def _fit(self, m: FloatArray, samples: int
+             ) -> tuple[FloatArray, FloatArray, float, int] | None:
+        """``(theta_hat, its covariance (2, 2), the fit's RSS / var, its dof)`` of the sums
+        ``m`` of ``samples`` samples; None when the data do not determine the estimate."""
         axes = self.axes
         k = 2 + (axes if self.intercept else 0)
-        n_res = axes * self.samples
+        n_res = axes * samples
         if n_res <= k:
             return None
         diff = self._diff
         normal = np.zeros((k, k))
         rhs = np.zeros(k)
-        rss0 = 0.0
-        for a in range(axes):
-            f = m[a, :FEATURES, :FEATURES]
-            normal[:2, :2] += diff @ f @ diff.T
-            rhs[:2] += diff @ m[a, :FEATURES, _RES]
-            rss0 += m[a, _RES, _RES]
-            if self.intercept:
-                col = 2 + a
-                cross = diff @ m[a, :FEATURES, _ONE]
-                normal[:2, col] = cross
-                normal[col, :2] = cross
-                normal[col, col] = m[a, _ONE, _ONE]
-                rhs[col] = m[a, _ONE, _RES]
+        # every axis at once: the per-axis products (one gemm / gemv per axis, as alone),
+        # summed over the axes in order from 0.0 (as the per-axis += from zeros)
+        normal[:2, :2] = _add_reduce(diff @ m[:, :FEATURES, :FEATURES] @ diff.T, 0,
+                                     initial=0.0)
+        rhs[:2] = _add_reduce((diff @ m[:, :FEATURES, _RES:_RES + 1])[:, :, 0], 0,
+                              initial=0.0)
+        rss0 = _add_reduce(m[:, _RES, _RES], 0, initial=0.0)
+        if self.intercept:  # the constant of each axis: its own column
+            cross = (diff @ m[:, :FEATURES, _ONE:_ONE + 1])[:, :, 0]  # (axes, 2)
+            normal[:2, 2:] = cross.T
+            normal[2:, :2] = cross
+            normal[2:, 2:] = np.diag(m[:, _ONE, _ONE])
+            rhs[2:] = m[:, _ONE, _RES]
         eig = np.linalg.eigvalsh(normal)
         if not eig[0] > RANK_TOL * eig[-1]:
             return None

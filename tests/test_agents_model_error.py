@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agents.airframe import AirframeEstimate, chi2_upper
+from agents.airframe import _EXACT, _NO_FIT, AirframeEstimate, chi2_upper
 from agents.chi2 import inverse_survival
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.model import agent_discrete
@@ -82,6 +82,86 @@ def test_a_fit_that_does_not_explain_the_data_is_dropped() -> None:
     _fly(est, NOISY, 400, seed=2, saturate=1.0)
     assert est.discarded is not None and est.model is NOISY
     assert not est.due(10**6)
+
+
+@pytest.mark.parametrize(("true", "saturate"), [
+    (NOISY, None),
+    (dataclasses.replace(NOISY, alpha=-0.05, beta=-0.1), None),
+    (dataclasses.replace(NOISY, alpha=-0.02, beta=-0.03), None),
+    (NOISY, 1.0),
+])
+def test_checks_decided_without_the_exact_fit_are_the_exact_ones(
+        true: VehicleConfig, saturate: float | None, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A check that the plain-float 2 x 2 fit shows to change nothing (far from every
+    threshold) skips the LAPACK fit: every check's result, the model, the redesigns, the
+    stop and the record of each check (worked out when read) are those of the exact
+    checks."""
+    quick, exact = _estimate(), _estimate()
+    monkeypatch.setattr(exact, "_quick_none", lambda refining: _EXACT)
+    used = 0
+    spied = quick._quick_none
+
+    def spy(refining: bool) -> str:
+        nonlocal used
+        got = spied(refining)
+        used += got != _EXACT
+        return got
+
+    monkeypatch.setattr(quick, "_quick_none", spy)
+    checks = _fly_checked(quick, exact, true, 900, seed=3, saturate=saturate)
+    if saturate is None:  # (saturated: the first check stops the estimate)
+        assert checks > 20 and used > 0
+    if true is NOISY and saturate is None:
+        assert used > checks // 2  # under the model most checks are decided quickly
+    assert quick.redesigns == exact.redesigns and quick.discarded == exact.discarded
+    assert quick.model == exact.model
+
+
+def test_a_still_vehicle_gives_no_fit_quickly_as_exactly() -> None:
+    """On station and holding still (a formation that starts in place) the data do not
+    determine the fit: the quick check says so without LAPACK, as the exact rank test."""
+    quick, exact = _estimate(), _estimate()
+    rng = np.random.default_rng(2)
+    station = np.array([3.0, 0.0, -2.0, 0.0])
+    for t in range(200):
+        believed = station + np.array([0.0, 1e-7, 0.0, -1e-7]) * rng.standard_normal(4)
+        u = 1e-6 * rng.standard_normal(2)
+        quick.observe(believed, u)
+        exact.observe(believed, u)
+        if exact.due(t):
+            if t > 20:
+                assert quick._quick_none(False) == _NO_FIT
+            assert exact._fit(exact._moments, exact.samples) is None
+            assert quick.check(t) is None and exact.check(t) is None
+            assert quick.last_check is None and exact.last_check is None
+
+
+def _fly_checked(quick: AirframeEstimate, exact: AirframeEstimate, true: VehicleConfig,
+                 ticks: int, seed: int, saturate: float | None) -> int:
+    """:func:`_fly` feeding two estimates the same flight; asserts after every due check
+    that both returned and recorded the same. Returns the number of checks."""
+    rng = np.random.default_rng(seed)
+    ad, bd = agent_discrete(true, 2, RATE)
+    x = np.array([2.0, 0.0, -1.5, 0.0])
+    checks = 0
+    for t in range(ticks):
+        believed = x.copy()
+        believed[0::2] += 0.01 * rng.standard_normal(2)
+        believed = believed.astype(np.float32).astype(np.float64)
+        target = np.array([np.cos(t / 40.0), np.sin(t / 55.0)])
+        u = -2.0 * (believed[0::2] - target) - 2.5 * believed[1::2]
+        applied = u
+        if saturate is not None and np.linalg.norm(u) > saturate:
+            applied = u * saturate / np.linalg.norm(u)
+        quick.observe(believed, u)
+        exact.observe(believed, u)
+        assert quick.due(t) == exact.due(t)
+        if exact.due(t):
+            checks += 1
+            assert quick.check(t) == exact.check(t)
+            assert quick.last_check == exact.last_check
+        x = ad @ x + bd @ (applied + 0.05 * rng.standard_normal(2))
+    return checks
 
 
 def test_the_fit_bound_is_the_chi_square_quantile() -> None:
