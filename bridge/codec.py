@@ -46,6 +46,7 @@ from bridge.framing import (
     frame_crc,
     pack_header,
     parse_frames,
+    payload_reader,
     scan,
 )
 from bridge.payload import payload_packer
@@ -89,8 +90,10 @@ __all__ = [
     "monitor_packed",
     "new_encoder",
     "new_mavlink",
+    "report_from_frame",
     "report_from_message",
     "report_wire",
+    "state_from_frame",
     "state_from_message",
     "state_message",
     "state_packed",
@@ -259,6 +262,28 @@ def state_from_message(msg: Any, axes: int) -> NDArray[np.float64]:
     if not all(map(math.isfinite, vals)):
         raise CodecError(f"LOCAL_POSITION_NED with a non-finite field: {vals}")
     return np.array(vals, dtype=np.float64)
+
+
+_READ_STATE, _STATE_AT = payload_reader(_STATE_CLS)
+_STATE_ITEMS = tuple(_STATE_AT[name] for name in ("x", "vx", "y", "vy", "z", "vz"))
+_MS_AT = _STATE_AT["time_boot_ms"]
+
+
+def state_from_frame(frame: bytes, axes: int) -> tuple[int, NDArray[np.float64]]:
+    """``(time_boot_ms, state)`` of one whole, checked ``LOCAL_POSITION_NED`` frame: what
+    :func:`state_from_message` gives of its message (the same floats and checks), read
+    straight from the payload (the receive path, :meth:`bridge.link.Link.accept_whole`)."""
+    t = _READ_STATE(frame)
+    if axes == 2:
+        x, vx, y, vy = _STATE_ITEMS[:4]
+        vals = [t[x], t[vx], t[y], t[vy]]
+    elif axes == 3:
+        vals = [t[i] for i in _STATE_ITEMS]
+    else:
+        raise CodecError(f"axes must be 2 or 3, got {axes!r}")
+    if not all(map(math.isfinite, vals)):
+        raise CodecError(f"LOCAL_POSITION_NED with a non-finite field: {vals}")
+    return t[_MS_AT], np.array(vals, dtype=np.float64)
 
 
 FLYING_BASE_MODE = (dialect.MAV_MODE_FLAG_SAFETY_ARMED | dialect.MAV_MODE_FLAG_GUIDED_ENABLED
@@ -494,6 +519,33 @@ def report_from_message(sender: int, msg: Any) -> Report:
         return new_report(sender, int(msg.tick), _WARMING, 0, bool(msg.ready), residuals,
                           held, 0 if held else candidate)
     return new_report(sender, int(msg.tick), outcome, candidate, bool(msg.ready), residuals)
+
+
+_READ_MONITOR, _MONITOR_AT = payload_reader(_MONITOR_CLS)
+(_M_TICK, _M_OUTCOME, _M_CANDIDATE, _M_READY, _M_COUNT, _M_SUSPECTS, _M_STATISTICS,
+ _M_THRESHOLDS) = (_MONITOR_AT[name] for name in _MONITOR_CLS.fieldnames)
+_M_ARRAY = min(_MONITOR_CLS.array_lengths[o] for o in (_MONITOR_CLS.orders[5],
+                                                       _MONITOR_CLS.orders[6],
+                                                       _MONITOR_CLS.orders[7]))
+
+
+def report_from_frame(sender: int, frame: bytes) -> Report:
+    """:func:`report_from_message` of one whole, checked ``MAVGUARD_MONITOR`` frame, read
+    straight from the payload: the same Report (fields, types, residual order) and the
+    same :class:`CodecError` on out-of-range fields."""
+    t = _READ_MONITOR(frame)
+    n = t[_M_COUNT]
+    if t[_M_OUTCOME] >= len(OUTCOMES) or n > MAX_SUSPECTS or n > _M_ARRAY:
+        raise CodecError(f"MAVGUARD_MONITOR out of range: outcome={t[_M_OUTCOME]} count={n}")
+    residuals = tuple(map(new_residual, t[_M_SUSPECTS:_M_SUSPECTS + n],
+                          t[_M_STATISTICS:_M_STATISTICS + n],
+                          t[_M_THRESHOLDS:_M_THRESHOLDS + n]))
+    outcome, candidate = OUTCOMES[t[_M_OUTCOME]], t[_M_CANDIDATE]
+    if candidate and _is_flag(sender, outcome, candidate):
+        held = outcome is _ISOLATED
+        return new_report(sender, t[_M_TICK], _WARMING, 0, bool(t[_M_READY]), residuals,
+                          held, 0 if held else candidate)
+    return new_report(sender, t[_M_TICK], outcome, candidate, bool(t[_M_READY]), residuals)
 
 
 @dataclass(frozen=True)

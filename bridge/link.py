@@ -299,6 +299,43 @@ class Link:
             log.debug("rejected %s (%d bytes)", status.name, len(it.raw))
         return out
 
+    def accept_whole(self, data: bytes, msgid: int, t_ns: int) -> bool | None:
+        """:meth:`receive`'s checks and counters for ``data`` that is one whole frame of
+        ``msgid``, without decoding it: True accepted, False rejected (counted).
+
+        For the messages whose decode cannot fail (a fixed payload layout: the receive
+        path of :func:`bridge.codec.state_from_frame`, ``report_from_frame``), so an
+        accepted frame counts as :meth:`receive` counts it. None, nothing counted, when
+        ``data`` is not exactly one CRC-valid frame of ``msgid`` (or the scanner holds
+        the start of a frame): then :meth:`receive` it, the scanner decides.
+        """
+        if type(data) is not bytes or self._scanner.partial or whole_frame(data) != msgid:
+            return None
+        if self._checked(data, t_ns) is None:
+            return False
+        self._c[_ACCEPTED] += 1
+        return True
+
+    def _checked(self, raw: bytes, t_ns: int) -> bool | None:
+        """Own-sysid and signing checks of one CRC-valid frame, counted in ``received``
+        and, when refused, in its counter: None refused, else whether it was signed
+        (verified)."""
+        c = self._c
+        c[_RECEIVED] += 1
+        sysid = raw[5]
+        if sysid == self.sysid:
+            c[_OWN] += 1
+            return None
+        verifier = self.verifier
+        if verifier is not None:
+            verdict = verifier.verify(raw, t_ns)
+            if verdict:
+                c[_VERDICT_COUNTER[verdict]] += 1
+                log.debug("rejected %s from sysid %d", verdict.name, sysid)
+                return None
+            return True
+        return False
+
     def _accept(self, raw: bytes, msgid: int, t_ns: int,
                 decoders: Mapping[int, Any] = DECODERS) -> list[ReceivedMessage]:
         """Own-sysid, signing and decode checks of one CRC-valid frame; counts it once.
@@ -306,21 +343,11 @@ class Link:
         Never raises (an exception of the verifier is not expected; one of the
         decoder is a frame with nonsense fields: ``malformed``).
         """
-        c = self._c
-        c[_RECEIVED] += 1
-        sysid = raw[5]
-        if sysid == self.sysid:
-            c[_OWN] += 1
+        signed = self._checked(raw, t_ns)
+        if signed is None:
             return []
-        signed = False
-        verifier = self.verifier
-        if verifier is not None:
-            verdict = verifier.verify(raw, t_ns)
-            if verdict:
-                c[_VERDICT_COUNTER[verdict]] += 1
-                log.debug("rejected %s from sysid %d", verdict.name, sysid)
-                return []
-            signed = True
+        c = self._c
+        sysid = raw[5]
         compid = raw[6]
         try:
             msg = decoders[msgid](raw, raw[1], raw[2], raw[4], sysid, compid)

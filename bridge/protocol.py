@@ -35,6 +35,7 @@ from bridge.framing import frame_msgid, payload_u16, payload_u32
 
 MSGID_TICK = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK
 MSGID_STATE = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+MSGID_MONITOR = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_MONITOR
 SWARM_WIDE_MSGIDS = frozenset({codec.dialect.MAVLINK_MSG_ID_MAVGUARD_ACCUSATION,
                                codec.dialect.MAVLINK_MSG_ID_MAVGUARD_GRAPH,
                                codec.dialect.MAVLINK_MSG_ID_MAVGUARD_HELD,
@@ -230,6 +231,8 @@ class InputAssembler:
             "STATUSTEXT": self._take_statustext,
         }
         """Message type -> what :meth:`feed` does with it (the others are not used)."""
+        self._frame_takers: dict[int, Callable[[int, bytes, int], None]] = {
+            MSGID_STATE: self._state_frame, MSGID_MONITOR: self._monitor_frame}
 
     def feed(self, sysid: int, msg: Any, consumed_tick: int) -> None:
         """Take one decoded message from sender ``sysid`` consumed in ``consumed_tick``.
@@ -250,12 +253,46 @@ class InputAssembler:
         except CodecError:
             self.bad_content += 1
 
+    def frame_takers(self) -> Mapping[int, Callable[[int, bytes, int], None]]:
+        """``msgid -> take(sysid, frame, consumed_tick)``: :meth:`feed` of one whole frame
+        the link accepted (:meth:`bridge.link.Link.accept_whole`), read straight from its
+        payload, for the messages an agent takes every tick (state; monitor report with
+        the default ``report_of``). The same effect as feeding the frame's message."""
+        if self.report_of is codec.report_from_message:
+            return self._frame_takers
+        return {MSGID_STATE: self._state_frame}
+
+    def _state_frame(self, sysid: int, frame: bytes, consumed_tick: int) -> None:
+        if sysid == self.agent_id or sysid == 0:
+            return
+        try:
+            ms, state = codec.state_from_frame(frame, self.axes)
+            self._put_state(sysid, ms, state, consumed_tick)
+        except CodecError:
+            self.bad_content += 1
+
+    def _monitor_frame(self, sysid: int, frame: bytes, consumed_tick: int) -> None:
+        if sysid == self.agent_id or sysid == 0:
+            return
+        try:
+            report = codec.report_from_frame(sysid, frame)
+        except CodecError:
+            self.bad_content += 1
+            return
+        stored = self._reports.get(sysid)
+        if stored is None or report.tick >= stored.tick:
+            self._reports[sysid] = report
+
     def _take_state(self, sysid: int, msg: Any, consumed_tick: int) -> None:
+        self._put_state(sysid, msg.time_boot_ms, codec.state_from_message(msg, self.axes),
+                        consumed_tick)
+
+    def _put_state(self, sysid: int, ms: int, state: NDArray[np.float64],
+                   consumed_tick: int) -> None:
         if self._rate_ok:  # codec.tick_from_ms without its per-call rate check
-            tick = round(msg.time_boot_ms * self.rate_hz / 1000)
+            tick = round(ms * self.rate_hz / 1000)
         else:  # a rate tick_from_ms refuses: it raises (counted in bad_content)
-            tick = codec.tick_from_ms(msg.time_boot_ms, self.rate_hz)
-        state = codec.state_from_message(msg, self.axes)
+            tick = codec.tick_from_ms(ms, self.rate_hz)
         stored = self._state.get(sysid)
         if stored is None or tick >= stored[0]:  # newest by stamp; a tie: the later frame
             self._state[sysid] = (tick, state)

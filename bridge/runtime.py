@@ -705,6 +705,8 @@ class AgentLoop:
         else:  # no inbound stage: _deliver inlined, with the msgid parsed by pump
             arrived = self._arrived
             receive = self.link.receive_with(VIEW_DECODERS)
+            accept = self.link.accept_whole
+            direct = self.assembler.frame_takers()
             assembler = self.assembler
             lagged = self.lagged is not None
             feed = self.assembler.feed
@@ -728,10 +730,18 @@ class AgentLoop:
                     if sysid == 0 and self.gcs is not None:
                         self._to_gcs(frame, t_ns)
                     if (all_used and (stranger or msgid not in gcs_only)) or msgid in wide:
-                        accepted = False
-                        for rm in receive(frame, t_ns):
-                            feed(rm.sysid, rm.msg, tick)
-                            accepted = True
+                        take = direct.get(msgid)
+                        # a state or report alone in its chunk: checked by the link and
+                        # read from the payload; anything else through the link's receive
+                        accepted = None
+                        if take is not None:
+                            accepted = accept(frame, msgid, t_ns)
+                            if accepted:
+                                take(frame[5], frame, tick)
+                        if accepted is None:
+                            for rm in receive(frame, t_ns):
+                                feed(rm.sysid, rm.msg, tick)
+                                accepted = True
                         if arrived and msgid == MSGID_STATE:
                             lat = arrived.pop(frame, None)
                             if lat is not None and accepted:
