@@ -103,6 +103,9 @@ __all__ = [
     "tick_from_message",
     "tick_message",
     "tick_packed",
+    "tick_payload",
+    "TICK_ID",
+    "TICK_CRC_EXTRA",
     # framing (bridge.framing)
     "FrameScanner",
     "FrameStatus",
@@ -378,8 +381,17 @@ _PACK_TICK = payload_packer(_TICK_CLS)
 
 def tick_packed(tick: int, late_ms: int = 0) -> Packed:
     """:func:`tick_message`, packed (the same frame: every agent ends every tick with one)."""
-    return Packed(_TICK_CLS.id, _TICK_CLS.crc_extra,
-                  _PACK_TICK(_u32(tick, "tick"), late_field(late_ms)))
+    return Packed(_TICK_CLS.id, _TICK_CLS.crc_extra, tick_payload(tick, late_ms))
+
+
+def tick_payload(tick: int, late_ms: int = 0) -> bytes:
+    """The payload of :func:`tick_packed` (``Link.encode_payload`` of :data:`TICK_ID`,
+    :data:`TICK_CRC_EXTRA`)."""
+    return _PACK_TICK(_u32(tick, "tick"), late_field(late_ms))
+
+
+TICK_ID: int = _TICK_CLS.id
+TICK_CRC_EXTRA: int = _TICK_CLS.crc_extra
 
 
 def tick_from_message(msg: Any) -> int:
@@ -445,9 +457,42 @@ _MONITOR_CLS = dialect.MAVLink_mavguard_monitor_message
 _PACK_MONITOR = payload_packer(_MONITOR_CLS)
 
 
+_MONITOR_WIRE = _MONITOR_CLS.unpacker.pack if (
+    _MONITOR_CLS.unpacker.format == "<I16f16fBBBB16B" and MAX_SUSPECTS == 16) else None
+"""The payload struct in wire order: tick, statistics, thresholds, outcome, candidate,
+ready, count, suspects (:func:`monitor_packed` fills it directly)."""
+_NO_FLOATS = (0.0,) * MAX_SUSPECTS
+_NO_SUSPECTS = (0,) * MAX_SUSPECTS
+
+
 def monitor_packed(tick: int, outcome: str, candidate: int, ready: bool,
                    residuals: Sequence[tuple[int, float, float]] = ()) -> Packed:
-    """:func:`monitor_message`, packed (the same frame, fewer steps: sent every tick)."""
+    """:func:`monitor_message`, packed (the same frame, fewer steps: sent every tick).
+
+    Fields already in their wire ranges (the usual report: suspects and candidate
+    uint8, statistics and thresholds within float32, NaN included) go straight into the
+    payload struct; anything else takes :func:`monitor_message`'s checks, which saturate
+    or raise as documented there."""
+    wire = OUTCOME_WIRE.get(outcome)
+    n = len(residuals)
+    if wire is not None and n <= MAX_SUSPECTS and _MONITOR_WIRE is not None:
+        try:
+            suspects = [int(s) for s, _, _ in residuals]
+            stats = [float(x) for _, x, _ in residuals]
+            thresholds = [float(x) for _, _, x in residuals]
+            tick_u32, candidate_u8 = int(tick), int(candidate)
+            plain = (0 <= tick_u32 <= 0xFFFFFFFF and 0 <= candidate_u8 <= 0xFF
+                     and (not n or (min(suspects) >= 0 and max(suspects) <= 0xFF
+                                    and max(stats) <= _FLT_MAX and min(stats) >= -_FLT_MAX
+                                    and max(thresholds) <= _FLT_MAX
+                                    and min(thresholds) >= -_FLT_MAX)))
+        except Exception:  # the checks below raise what they raise
+            plain = False
+        if plain:  # (a NaN never hides a value out of range from max or min)
+            pad = MAX_SUSPECTS - n
+            return Packed(_MONITOR_CLS.id, _MONITOR_CLS.crc_extra, _MONITOR_WIRE(
+                tick_u32, *stats, *_NO_FLOATS[:pad], *thresholds, *_NO_FLOATS[:pad], wire,
+                candidate_u8, 1 if ready else 0, n, *suspects, *_NO_SUSPECTS[:pad]))
     return Packed(_MONITOR_CLS.id, _MONITOR_CLS.crc_extra,
                   _PACK_MONITOR(*_monitor_fields(tick, outcome, candidate, ready, residuals)))
 

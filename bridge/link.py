@@ -108,6 +108,8 @@ _new_tuple = tuple.__new__
 _CRC = struct.Struct("<H")
 _SIGN_HEAD = struct.Struct("<BQ")
 _IFLAG_SIGNED = codec.IFLAG_SIGNED
+_HEADER = struct.Struct("<BBBBBBBHB")  # bridge.framing.pack_header's
+_STX = codec.STX
 _BYTE = [bytes((i,)) for i in range(256)]
 
 
@@ -188,27 +190,47 @@ class Link:
         CodecError
             If a field does not fit its wire type.
         """
+        if type(msg) is codec.Packed:  # packed already (codec.state_packed ...): frame it
+            return self.encode_payload(msg.msgid, msg.crc_extra, msg.payload, t_ns)
         mav = self._mav
         mav.seq = self._seq
         if self.signer is not None:
             mav.signing.timestamp = self.signer.next_timestamp(t_ns)
-        if type(msg) is codec.Packed:  # packed already (codec.state_packed ...): frame it
-            self._msgid = msg.msgid
-            raw = self._frame(mav, msg.crc_extra, msg.payload)
-        else:
+        try:
+            self._msgid = msg._header.msgId
+            msg._pack = self._frame  # the instance attribute shadows MAVLink_message._pack
             try:
-                self._msgid = msg._header.msgId
-                msg._pack = self._frame  # the instance attribute shadows MAVLink_message._pack
-                try:
-                    raw = msg.pack(mav)
-                finally:
-                    del msg._pack
-            except (struct.error, TypeError, ValueError, OverflowError, AttributeError) as exc:
-                raise CodecError(
-                    f"cannot encode {getattr(msg, 'msgname', msg)!r}: {exc}") from exc
+                raw = msg.pack(mav)
+            finally:
+                del msg._pack
+        except (struct.error, TypeError, ValueError, OverflowError, AttributeError) as exc:
+            raise CodecError(f"cannot encode {getattr(msg, 'msgname', msg)!r}: {exc}") from exc
         self._seq = (self._seq + 1) & 0xFF
         self.sent += 1
         return raw
+
+    def encode_payload(self, msgid: int, crc_extra: int, payload: bytes, t_ns: int) -> bytes:
+        """:meth:`encode` of a message packed already (``payload``, before MAVLink 2 trims
+        its trailing zeros; :class:`bridge.codec.Packed`): the same frame, seq and
+        signing timestamp, built from the link's own state in one step (no pymavlink
+        object is touched: :meth:`encode` sets the one it packs with each time)."""
+        seq = self._seq
+        body = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2: trailing zeros stripped
+        signer = self.signer
+        if signer is None:
+            buf = _HEADER.pack(_STX, len(body), 0, 0, seq, self.sysid, self.compid,
+                               msgid & 0xFFFF, msgid >> 16) + body
+            buf += _CRC.pack(crc16(buf[1:] + _BYTE[crc_extra]))
+        else:
+            timestamp = signer.next_timestamp(t_ns)
+            buf = _HEADER.pack(_STX, len(body), _IFLAG_SIGNED, 0, seq, self.sysid,
+                               self.compid, msgid & 0xFFFF, msgid >> 16) + body
+            buf += _CRC.pack(crc16(buf[1:] + _BYTE[crc_extra]))
+            buf += _SIGN_HEAD.pack(signer.link_id, timestamp)[:7]
+            buf += compute_signature(signer.key, buf)
+        self._seq = (seq + 1) & 0xFF
+        self.sent += 1
+        return buf
 
     def _frame(self, mav: Any, crc_extra: int, payload: bytes,
                force_mavlink1: bool = False) -> bytes:

@@ -420,14 +420,21 @@ class AgentLoop:
                                  status, None if du is None else (tick - 1, du))
         if self.gcs is not None:
             msgs += self.gcs.outbound(tick, t_ns, self.core.believed)
-        for msg in msgs:
-            frame = self.link.encode(msg, t_ns)
-            sent.append(frame)
-            batch.extend(self.outbound.process(frame, t_ns))
+        encode = self.link.encode
+        outbound = self.outbound
+        if outbound.stages:
+            for msg in msgs:
+                frame = encode(msg, t_ns)
+                sent.append(frame)
+                batch.extend(outbound.process(frame, t_ns))
+        else:  # no outbound stage: the frames go out as encoded (the chain's identity)
+            sent = [encode(msg, t_ns) for msg in msgs]
+            batch = sent.copy()
         if rec is not None:
             rec.frames(self._tx, sent, t_ns, wall)
-        batch.extend(self.outbound.poll(t_ns))
-        self._attack_truth(self.outbound, tick, t_ns)
+        if outbound.stages:  # (an empty chain releases nothing and has no events)
+            batch.extend(outbound.poll(t_ns))
+            self._attack_truth(outbound, tick, t_ns)
         batch.append(self._marker_frame(tick))
         self._send_batch(batch)
         self.counters.sent += len(batch)
@@ -445,7 +452,8 @@ class AgentLoop:
         late_ms = 0
         if self.clock.realtime:
             late_ms = (self.clock.wall_ns() - self.clock.wall_of(t_ns)) // 1_000_000  # type: ignore[attr-defined]
-        return self.link.encode(codec.tick_packed(tick, late_ms), t_ns)
+        return self.link.encode_payload(codec.TICK_ID, codec.TICK_CRC_EXTRA,
+                                        codec.tick_payload(tick, late_ms), t_ns)
 
     def declare_behind(self, tick: int) -> None:
         """Realtime, from the host's declaration thread while it steps ``tick``: a new
