@@ -509,9 +509,10 @@ class Recorder:
         limit = self._chunk_size
         for data in items:
             index += (log_time_ns, at)
-            parts += _MSG_PACK(0x05, 22 + len(data), cid, seq, log_time_ns, publish_time_ns)
+            size = len(data)
+            parts += _MSG_PACK(0x05, 22 + size, cid, seq, log_time_ns, publish_time_ns)
             parts += data
-            at += 31 + len(data)
+            at += 31 + size
             seq += 1
             if at >= limit:
                 slot[1] = seq
@@ -590,7 +591,25 @@ class Recorder:
                 data = (_STATE_TEMPLATES_TS[n] % (agent_id, tick, t_s, *values)).encode()
         else:  # wrong length, or a non-finite (or huge) entry: raises as it should
             data = _ENCODE(state_json(agent_id, tick, t_ns, values)).encode()
-        self._put_json(topic, data, log_time_ns, publish_time_ns)
+        # _put_json and _put, inlined (two calls per agent and tick)
+        slot = self._json.get(topic)
+        if slot is None:
+            slot = self._json_slot(topic)
+        if log_time_ns != self._last_log_ns:
+            self._new_tick(log_time_ns)
+        w = self._writer
+        seq = slot[1]
+        slot[1] = seq + 1
+        at = w.size
+        slot[2] += (log_time_ns, at)
+        size = len(data)
+        parts = self._parts
+        parts += _MSG_PACK(0x05, 22 + size, slot[0], seq, log_time_ns,
+                           log_time_ns if publish_time_ns is None else publish_time_ns)
+        parts += data
+        w.size = at = at + 31 + size
+        if at >= self._chunk_size:
+            w.finish_chunk()
 
     def residuals(
         self,
@@ -619,8 +638,6 @@ class Recorder:
             stat = float(stat)
             thr = float(thr)
             ratio = stat / thr if thr > 0 else 0.0
-            if t_s is None:
-                t_s = self._t_s.get(t_ns) or self._t_s_of(t_ns)
             if _isfinite(ratio) and _fast_dumps is not None:
                 bodies.append(
                     _fast_dumps(
@@ -636,6 +653,8 @@ class Recorder:
                     )
                 )
             elif _isfinite(ratio):
+                if t_s is None:
+                    t_s = self._t_s.get(t_ns) or self._t_s_of(t_ns)
                 # a suspect's threshold is the same tick after tick (> 0: -0.0 == 0.0)
                 thr_s = reprs.get(thr) if thr > 0 else repr(thr)
                 if thr_s is None:
