@@ -60,7 +60,9 @@ from bridge import codec
 from bridge.barrier import Barrier
 from bridge.clock import Clock
 from bridge.framing import (
+    HEADER_LEN,
     MIN_FRAME,
+    STX,
     VIEW_DECODERS,
     frame_msgid,
     frame_sysid,
@@ -379,7 +381,9 @@ class AgentLoop:
                 self._rest = tuple(i for i in self.others if i not in neighbours)
             rest = self._rest
             # the marker goes with the swarm-wide frames, never alone
-            wide = [f for f in batch if frame_msgid(f) in SWARM_WIDE_MSGIDS] if rest else []
+            # frame_msgid(f) in SWARM_WIDE_MSGIDS, inlined (every frame of every tick)
+            wide = [f for f in batch if len(f) >= HEADER_LEN and f[0] == STX
+                    and (f[7] | (f[8] << 8) | (f[9] << 16)) in SWARM_WIDE_MSGIDS] if rest else []
             self.sent_to = tuple(neighbours)
             self.sent_wide = bool(wide)
             if wide:

@@ -20,7 +20,11 @@ class MemoryHub:
     """Connects :class:`MemoryTransport` endpoints; ``endpoint(sysid)`` makes one."""
 
     def __init__(self) -> None:
-        self._lock = threading.Condition()
+        self._mutex = threading.RLock()
+        self._lock = threading.Condition(self._mutex)
+        """Held (as ``_mutex``, the same lock) to touch any endpoint's queue."""
+        self._waiting = 0
+        """Receivers blocked in ``recv`` now: a send wakes them only when there are any."""
         self._endpoints: dict[int, MemoryTransport] = {}
 
     def endpoint(self, sysid: int) -> MemoryTransport:
@@ -33,7 +37,7 @@ class MemoryHub:
 
     def _broadcast(self, sender: int, data: bytes,
                    to: frozenset[int] | None = None) -> None:
-        with self._lock:
+        with self._mutex:
             endpoints = self._endpoints
             if to is None:
                 for sysid, ep in endpoints.items():
@@ -44,7 +48,8 @@ class MemoryHub:
                     member = endpoints.get(sysid)
                     if member is not None and sysid != sender:
                         member._queue.append(data)
-            self._lock.notify_all()
+            if self._waiting:
+                self._lock.notify_all()
 
     def _remove(self, sysid: int) -> None:
         with self._lock:
@@ -79,14 +84,20 @@ class MemoryTransport(TransportBase):
     def recv(self, timeout_s: float, want: int = 1) -> list[bytes]:
         if self.closed:
             raise TransportError("recv on a closed memory transport")
-        lock = self.hub._lock
-        deadline = time.monotonic() + max(0.0, timeout_s)
-        with lock:
-            while not self._queue:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    break
-                lock.wait(left)
+        hub = self.hub
+        with hub._mutex:
+            if not self._queue and timeout_s > 0:
+                lock = hub._lock
+                deadline = time.monotonic() + timeout_s
+                while not self._queue:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
+                    hub._waiting += 1
+                    try:
+                        lock.wait(left)
+                    finally:
+                        hub._waiting -= 1
             out = list(self._queue)
             self._queue.clear()
         self.frames_received += len(out)
