@@ -161,6 +161,16 @@ class PendingDu:
         return got
 
 
+MAX_SHARED_REPORTS = 1024
+"""Reports :data:`_SHARED_REPORTS` holds at most (then it starts again, empty)."""
+_SHARED_REPORTS: dict[bytes, Any] = {}
+"""Accepted MAVGUARD_MONITOR frame -> its Report (:func:`bridge.codec.report_from_frame`),
+shared by the assemblers of one process: each neighbour of a sender gets the same frame,
+decoded once for the agents a process hosts (in-process swarms, hosts of several agents).
+A Report is frozen and a pure function of the frame's bytes; a frame that fails to decode
+is not kept (each receiver counts it)."""
+
+
 class InputAssembler:
     """Pure bookkeeping of what one agent received, tick by tick.
 
@@ -274,11 +284,18 @@ class InputAssembler:
     def _monitor_frame(self, sysid: int, frame: bytes, consumed_tick: int) -> None:
         if sysid == self.agent_id or sysid == 0:
             return
-        try:
-            report = codec.report_from_frame(sysid, frame)
-        except CodecError:
-            self.bad_content += 1
-            return
+        shared = sysid == frame[5]  # (the sender of the frame: the memo's key is the frame)
+        report = _SHARED_REPORTS.get(frame) if shared else None
+        if report is None:
+            try:
+                report = codec.report_from_frame(sysid, frame)
+            except CodecError:
+                self.bad_content += 1
+                return
+            if shared:
+                if len(_SHARED_REPORTS) >= MAX_SHARED_REPORTS:
+                    _SHARED_REPORTS.clear()
+                _SHARED_REPORTS[frame] = report
         stored = self._reports.get(sysid)
         if stored is None or report.tick >= stored.tick:
             self._reports[sysid] = report

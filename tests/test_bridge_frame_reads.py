@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 
 from agents.config import SigningConfig
 from agents.errors import CodecError
-from bridge import codec
+from bridge import codec, protocol
+from bridge.framing import HEADER_LEN
 from bridge.link import Link
 from bridge.protocol import MSGID_MONITOR, MSGID_STATE, InputAssembler
 
@@ -122,3 +123,23 @@ def test_frame_takers_feed_as_messages() -> None:
                 by_msg.feed(sender, _message_of(frame), k)
     assert repr(by_frame.collect(2)) == repr(by_msg.collect(2))
     assert by_frame.bad_content == by_msg.bad_content == 6  # senders 3, 4; 9 is the agent itself
+
+
+def test_reports_are_decoded_once_per_process() -> None:
+    """The receivers of one report frame get one Report (the memo), equal to decoding it;
+    frames that fail are counted by each receiver and never kept."""
+    protocol._SHARED_REPORTS.clear()
+    link = Link(3)
+    frame = link.encode(codec.monitor_packed(7, "warming", 0, True, [(1, 0.25, 2.0)]), 0)
+    bad = bytearray(link.encode(codec.monitor_packed(8, "warming", 0, True), 0))
+    assemblers = [InputAssembler(i, (3,), rate_hz=50, axes=2) for i in (1, 2)]
+    for a in assemblers:
+        a.frame_takers()[MSGID_MONITOR](3, frame, 7)
+    got = [a.collect(7).neighbour_reports[3] for a in assemblers]
+    assert got[0] is got[1]
+    assert repr(got[0]) == repr(codec.report_from_message(3, _message_of(frame)))
+    bad[HEADER_LEN + 4 + 64 + 64] = 200  # outcome out of range (the CRC is not the point)
+    for a in assemblers:
+        a.frame_takers()[MSGID_MONITOR](3, bytes(bad), 8)
+    assert [a.bad_content for a in assemblers] == [1, 1]
+    assert bytes(bad) not in protocol._SHARED_REPORTS and frame in protocol._SHARED_REPORTS
