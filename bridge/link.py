@@ -38,6 +38,7 @@ from agents.errors import CodecError
 from bridge import codec
 from bridge.framing import (
     DECODERS,
+    HEADER_STRUCT,
     VIEW_DECODERS,
     crc16,
     pack_header,
@@ -108,7 +109,7 @@ _new_tuple = tuple.__new__
 _CRC = struct.Struct("<H")
 _SIGN_HEAD = struct.Struct("<BQ")
 _IFLAG_SIGNED = codec.IFLAG_SIGNED
-_HEADER = struct.Struct("<BBBBBBBHB")  # bridge.framing.pack_header's
+_HEADER = HEADER_STRUCT
 _STX = codec.STX
 _BYTE = [bytes((i,)) for i in range(256)]
 

@@ -60,12 +60,11 @@ from bridge import codec
 from bridge.barrier import Barrier
 from bridge.clock import Clock
 from bridge.framing import (
-    HEADER_LEN,
     MIN_FRAME,
-    STX,
     VIEW_DECODERS,
     frame_msgid,
     frame_sysid,
+    frames_with,
     payload_u32,
     split_tagged,
 )
@@ -381,9 +380,7 @@ class AgentLoop:
                 self._rest = tuple(i for i in self.others if i not in neighbours)
             rest = self._rest
             # the marker goes with the swarm-wide frames, never alone
-            # frame_msgid(f) in SWARM_WIDE_MSGIDS, inlined (every frame of every tick)
-            wide = [f for f in batch if len(f) >= HEADER_LEN and f[0] == STX
-                    and (f[7] | (f[8] << 8) | (f[9] << 16)) in SWARM_WIDE_MSGIDS] if rest else []
+            wide = frames_with(batch, SWARM_WIDE_MSGIDS) if rest else []
             self.sent_to = tuple(neighbours)
             self.sent_wide = bool(wide)
             if wide:
