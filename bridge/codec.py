@@ -46,7 +46,7 @@ from bridge.framing import (
     frame_crc,
     pack_header,
     parse_frames,
-    payload_reader,
+    payload_items,
     scan,
 )
 from bridge.payload import payload_packer
@@ -267,9 +267,10 @@ def state_from_message(msg: Any, axes: int) -> NDArray[np.float64]:
     return np.array(vals, dtype=np.float64)
 
 
-_READ_STATE, _STATE_AT = payload_reader(_STATE_CLS)
+_STATE_AT = payload_items(_STATE_CLS)
 _STATE_ITEMS = tuple(_STATE_AT[name] for name in ("x", "vx", "y", "vy", "z", "vz"))
 _MS_AT = _STATE_AT["time_boot_ms"]
+_UNPACK_STATE = _STATE_CLS.unpacker.unpack
 _UNPACK_STATE_FROM = _STATE_CLS.unpacker.unpack_from
 _STATE_SIZE = _STATE_CLS.unpacker.size
 
@@ -278,8 +279,9 @@ def state_from_frame(frame: bytes, axes: int) -> tuple[int, NDArray[np.float64]]
     """``(time_boot_ms, state)`` of one whole, checked ``LOCAL_POSITION_NED`` frame: what
     :func:`state_from_message` gives of its message (the same floats and checks), read
     straight from the payload (the receive path, :meth:`bridge.link.Link.accept_whole`)."""
-    t = (_UNPACK_STATE_FROM(frame, HEADER_LEN) if frame[1] >= _STATE_SIZE
-         else _READ_STATE(frame))  # (the struct's size on the wire: read in place)
+    plen = frame[1]  # (the payload zero-padded as the decoders pad it: payload_items)
+    t = (_UNPACK_STATE_FROM(frame, HEADER_LEN) if plen >= _STATE_SIZE
+         else _UNPACK_STATE(frame[HEADER_LEN:HEADER_LEN + plen].ljust(_STATE_SIZE, b"\0")))
     if axes == 2:
         x, vx, y, vy = _STATE_ITEMS[:4]
         vals = [t[x], t[vx], t[y], t[vy]]
@@ -569,7 +571,8 @@ def report_from_message(sender: int, msg: Any) -> Report:
     return new_report(sender, int(msg.tick), outcome, candidate, bool(msg.ready), residuals)
 
 
-_READ_MONITOR, _MONITOR_AT = payload_reader(_MONITOR_CLS)
+_MONITOR_AT = payload_items(_MONITOR_CLS)
+_UNPACK_MONITOR = _MONITOR_CLS.unpacker.unpack
 (_M_TICK, _M_OUTCOME, _M_CANDIDATE, _M_READY, _M_COUNT, _M_SUSPECTS, _M_STATISTICS,
  _M_THRESHOLDS) = (_MONITOR_AT[name] for name in _MONITOR_CLS.fieldnames)
 _UNPACK_MONITOR_FROM = _MONITOR_CLS.unpacker.unpack_from
@@ -583,8 +586,9 @@ def report_from_frame(sender: int, frame: bytes) -> Report:
     """:func:`report_from_message` of one whole, checked ``MAVGUARD_MONITOR`` frame, read
     straight from the payload: the same Report (fields, types, residual order) and the
     same :class:`CodecError` on out-of-range fields."""
-    t = (_UNPACK_MONITOR_FROM(frame, HEADER_LEN) if frame[1] >= _MONITOR_SIZE
-         else _READ_MONITOR(frame))
+    plen = frame[1]
+    t = (_UNPACK_MONITOR_FROM(frame, HEADER_LEN) if plen >= _MONITOR_SIZE
+         else _UNPACK_MONITOR(frame[HEADER_LEN:HEADER_LEN + plen].ljust(_MONITOR_SIZE, b"\0")))
     n = t[_M_COUNT]
     if t[_M_OUTCOME] >= len(OUTCOMES) or n > MAX_SUSPECTS or n > _M_ARRAY:
         raise CodecError(f"MAVGUARD_MONITOR out of range: outcome={t[_M_OUTCOME]} count={n}")

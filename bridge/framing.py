@@ -92,7 +92,7 @@ __all__ = [
     "pack_header",
     "parse_frames",
     "payload_u32",
-    "payload_reader",
+    "payload_items",
     "scan",
     "split_frames",
     "split_tagged",
@@ -331,26 +331,15 @@ def decode_payload(
     return DECODERS[msgid](raw, plen, flags, seq, sysid, compid)
 
 
-def payload_reader(cls: Any) -> tuple[Callable[[bytes], tuple[Any, ...]], dict[str, int]]:
-    """``read(frame)``: the struct items of a whole frame's ``cls`` payload in wire order,
-    as the decoders unpack them (zero-padded to the struct size where MAVLink 2 stripped
-    trailing zeros, extra bytes ignored); and each field's first item in that tuple (an
-    array field's items follow it). For the receive path of the messages an agent takes
-    every tick (:func:`bridge.codec.state_from_frame`), without a message or a view."""
-    unpack = cls.unpacker.unpack
-    unpack_from = cls.unpacker.unpack_from
-    size = cls.unpacker.size
+def payload_items(cls: Any) -> dict[str, int]:
+    """Each field of ``cls``'s payload: the index of its first item in the tuple its
+    struct unpacks (wire order; an array field's items follow it). With the payload
+    zero-padded to the struct size where MAVLink 2 stripped trailing zeros (extra bytes
+    ignored), as the decoders unpack it, this reads a field without a message or a view
+    (the receive path of :func:`bridge.codec.state_from_frame`)."""
     lengths = list(cls.lengths)  # wire order
     starts = [sum(lengths[:o]) for o in range(len(lengths))]
-    first = {name: starts[o] for name, o in zip(cls.fieldnames, cls.orders, strict=True)}
-
-    def read(frame: bytes) -> tuple[Any, ...]:
-        plen = frame[1]
-        if plen >= size:
-            return unpack_from(frame, HEADER_LEN)
-        return unpack(frame[HEADER_LEN:HEADER_LEN + plen].ljust(size, b"\0"))
-
-    return read, first
+    return {name: starts[o] for name, o in zip(cls.fieldnames, cls.orders, strict=True)}
 
 
 def whole_frame(data: bytes) -> int:

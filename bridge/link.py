@@ -334,9 +334,17 @@ class Link:
         """
         if type(data) is not bytes or self._scanner.partial or whole_frame(data) != msgid:
             return None
-        if self._checked(data, t_ns) is None:
+        if self.verifier is not None:  # (signed: the checks of _checked, in its order)
+            if self._checked(data, t_ns) is None:
+                return False
+            self._c[_ACCEPTED] += 1
+            return True
+        c = self._c  # _checked without signing, inlined (every state and report)
+        c[_RECEIVED] += 1
+        if data[5] == self.sysid:
+            c[_OWN] += 1
             return False
-        self._c[_ACCEPTED] += 1
+        c[_ACCEPTED] += 1
         return True
 
     def _checked(self, raw: bytes, t_ns: int) -> bool | None:
