@@ -46,6 +46,7 @@ from bridge.framing import (
     frame_crc,
     pack_header,
     parse_frames,
+    payload_items,
     scan,
 )
 from bridge.payload import payload_packer
@@ -89,8 +90,10 @@ __all__ = [
     "monitor_packed",
     "new_encoder",
     "new_mavlink",
+    "report_from_frame",
     "report_from_message",
     "report_wire",
+    "state_from_frame",
     "state_from_message",
     "state_message",
     "state_packed",
@@ -100,6 +103,9 @@ __all__ = [
     "tick_from_message",
     "tick_message",
     "tick_packed",
+    "tick_payload",
+    "TICK_ID",
+    "TICK_CRC_EXTRA",
     # framing (bridge.framing)
     "FrameScanner",
     "FrameStatus",
@@ -261,6 +267,33 @@ def state_from_message(msg: Any, axes: int) -> NDArray[np.float64]:
     return np.array(vals, dtype=np.float64)
 
 
+_STATE_AT = payload_items(_STATE_CLS)
+_STATE_ITEMS = tuple(_STATE_AT[name] for name in ("x", "vx", "y", "vy", "z", "vz"))
+_MS_AT = _STATE_AT["time_boot_ms"]
+_UNPACK_STATE = _STATE_CLS.unpacker.unpack
+_UNPACK_STATE_FROM = _STATE_CLS.unpacker.unpack_from
+_STATE_SIZE = _STATE_CLS.unpacker.size
+
+
+def state_from_frame(frame: bytes, axes: int) -> tuple[int, NDArray[np.float64]]:
+    """``(time_boot_ms, state)`` of one whole, checked ``LOCAL_POSITION_NED`` frame: what
+    :func:`state_from_message` gives of its message (the same floats and checks), read
+    straight from the payload (the receive path, :meth:`bridge.link.Link.accept_whole`)."""
+    plen = frame[1]  # (the payload zero-padded as the decoders pad it: payload_items)
+    t = (_UNPACK_STATE_FROM(frame, HEADER_LEN) if plen >= _STATE_SIZE
+         else _UNPACK_STATE(frame[HEADER_LEN:HEADER_LEN + plen].ljust(_STATE_SIZE, b"\0")))
+    if axes == 2:
+        x, vx, y, vy = _STATE_ITEMS[:4]
+        vals = [t[x], t[vx], t[y], t[vy]]
+    elif axes == 3:
+        vals = [t[i] for i in _STATE_ITEMS]
+    else:
+        raise CodecError(f"axes must be 2 or 3, got {axes!r}")
+    if not all(map(math.isfinite, vals)):
+        raise CodecError(f"LOCAL_POSITION_NED with a non-finite field: {vals}")
+    return t[_MS_AT], np.array(vals, dtype=np.float64)
+
+
 FLYING_BASE_MODE = (dialect.MAV_MODE_FLAG_SAFETY_ARMED | dialect.MAV_MODE_FLAG_GUIDED_ENABLED
                     | dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
 """HEARTBEAT ``base_mode`` of a flying agent: armed, guided by the formation controller (a
@@ -353,8 +386,17 @@ _PACK_TICK = payload_packer(_TICK_CLS)
 
 def tick_packed(tick: int, late_ms: int = 0) -> Packed:
     """:func:`tick_message`, packed (the same frame: every agent ends every tick with one)."""
-    return Packed(_TICK_CLS.id, _TICK_CLS.crc_extra,
-                  _PACK_TICK(_u32(tick, "tick"), late_field(late_ms)))
+    return Packed(_TICK_CLS.id, _TICK_CLS.crc_extra, tick_payload(tick, late_ms))
+
+
+def tick_payload(tick: int, late_ms: int = 0) -> bytes:
+    """The payload of :func:`tick_packed` (``Link.encode_payload`` of :data:`TICK_ID`,
+    :data:`TICK_CRC_EXTRA`)."""
+    return _PACK_TICK(_u32(tick, "tick"), late_field(late_ms))
+
+
+TICK_ID: int = _TICK_CLS.id
+TICK_CRC_EXTRA: int = _TICK_CLS.crc_extra
 
 
 def tick_from_message(msg: Any) -> int:
@@ -420,9 +462,42 @@ _MONITOR_CLS = dialect.MAVLink_mavguard_monitor_message
 _PACK_MONITOR = payload_packer(_MONITOR_CLS)
 
 
+_MONITOR_WIRE = _MONITOR_CLS.unpacker.pack if (
+    _MONITOR_CLS.unpacker.format == "<I16f16fBBBB16B" and MAX_SUSPECTS == 16) else None
+"""The payload struct in wire order: tick, statistics, thresholds, outcome, candidate,
+ready, count, suspects (:func:`monitor_packed` fills it directly)."""
+_NO_FLOATS = (0.0,) * MAX_SUSPECTS
+_NO_SUSPECTS = (0,) * MAX_SUSPECTS
+
+
 def monitor_packed(tick: int, outcome: str, candidate: int, ready: bool,
                    residuals: Sequence[tuple[int, float, float]] = ()) -> Packed:
-    """:func:`monitor_message`, packed (the same frame, fewer steps: sent every tick)."""
+    """:func:`monitor_message`, packed (the same frame, fewer steps: sent every tick).
+
+    Fields already in their wire ranges (the usual report: suspects and candidate
+    uint8, statistics and thresholds within float32, NaN included) go straight into the
+    payload struct; anything else takes :func:`monitor_message`'s checks, which saturate
+    or raise as documented there."""
+    wire = OUTCOME_WIRE.get(outcome)
+    n = len(residuals)
+    if wire is not None and n <= MAX_SUSPECTS and _MONITOR_WIRE is not None:
+        try:
+            suspects = [int(s) for s, _, _ in residuals]
+            stats = [float(x) for _, x, _ in residuals]
+            thresholds = [float(x) for _, _, x in residuals]
+            tick_u32, candidate_u8 = int(tick), int(candidate)
+            plain = (0 <= tick_u32 <= 0xFFFFFFFF and 0 <= candidate_u8 <= 0xFF
+                     and (not n or (min(suspects) >= 0 and max(suspects) <= 0xFF
+                                    and max(stats) <= _FLT_MAX and min(stats) >= -_FLT_MAX
+                                    and max(thresholds) <= _FLT_MAX
+                                    and min(thresholds) >= -_FLT_MAX)))
+        except Exception:  # the checks below raise what they raise
+            plain = False
+        if plain:  # (a NaN never hides a value out of range from max or min)
+            pad = MAX_SUSPECTS - n
+            return Packed(_MONITOR_CLS.id, _MONITOR_CLS.crc_extra, _MONITOR_WIRE(
+                tick_u32, *stats, *_NO_FLOATS[:pad], *thresholds, *_NO_FLOATS[:pad], wire,
+                candidate_u8, 1 if ready else 0, n, *suspects, *_NO_SUSPECTS[:pad]))
     return Packed(_MONITOR_CLS.id, _MONITOR_CLS.crc_extra,
                   _PACK_MONITOR(*_monitor_fields(tick, outcome, candidate, ready, residuals)))
 
@@ -494,6 +569,38 @@ def report_from_message(sender: int, msg: Any) -> Report:
         return new_report(sender, int(msg.tick), _WARMING, 0, bool(msg.ready), residuals,
                           held, 0 if held else candidate)
     return new_report(sender, int(msg.tick), outcome, candidate, bool(msg.ready), residuals)
+
+
+_MONITOR_AT = payload_items(_MONITOR_CLS)
+_UNPACK_MONITOR = _MONITOR_CLS.unpacker.unpack
+(_M_TICK, _M_OUTCOME, _M_CANDIDATE, _M_READY, _M_COUNT, _M_SUSPECTS, _M_STATISTICS,
+ _M_THRESHOLDS) = (_MONITOR_AT[name] for name in _MONITOR_CLS.fieldnames)
+_UNPACK_MONITOR_FROM = _MONITOR_CLS.unpacker.unpack_from
+_MONITOR_SIZE = _MONITOR_CLS.unpacker.size
+_M_ARRAY = min(_MONITOR_CLS.array_lengths[o] for o in (_MONITOR_CLS.orders[5],
+                                                       _MONITOR_CLS.orders[6],
+                                                       _MONITOR_CLS.orders[7]))
+
+
+def report_from_frame(sender: int, frame: bytes) -> Report:
+    """:func:`report_from_message` of one whole, checked ``MAVGUARD_MONITOR`` frame, read
+    straight from the payload: the same Report (fields, types, residual order) and the
+    same :class:`CodecError` on out-of-range fields."""
+    plen = frame[1]
+    t = (_UNPACK_MONITOR_FROM(frame, HEADER_LEN) if plen >= _MONITOR_SIZE
+         else _UNPACK_MONITOR(frame[HEADER_LEN:HEADER_LEN + plen].ljust(_MONITOR_SIZE, b"\0")))
+    n = t[_M_COUNT]
+    if t[_M_OUTCOME] >= len(OUTCOMES) or n > MAX_SUSPECTS or n > _M_ARRAY:
+        raise CodecError(f"MAVGUARD_MONITOR out of range: outcome={t[_M_OUTCOME]} count={n}")
+    residuals = tuple(map(new_residual, t[_M_SUSPECTS:_M_SUSPECTS + n],
+                          t[_M_STATISTICS:_M_STATISTICS + n],
+                          t[_M_THRESHOLDS:_M_THRESHOLDS + n]))
+    outcome, candidate = OUTCOMES[t[_M_OUTCOME]], t[_M_CANDIDATE]
+    if candidate and _is_flag(sender, outcome, candidate):
+        held = outcome is _ISOLATED
+        return new_report(sender, t[_M_TICK], _WARMING, 0, bool(t[_M_READY]), residuals,
+                          held, 0 if held else candidate)
+    return new_report(sender, t[_M_TICK], outcome, candidate, bool(t[_M_READY]), residuals)
 
 
 @dataclass(frozen=True)

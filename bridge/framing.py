@@ -60,6 +60,7 @@ __all__ = [
     "DECODERS",
     "HEADER_LEN",
     "HEADER_LEN_V1",
+    "HEADER_STRUCT",
     "IFLAG_SIGNED",
     "MAX_FRAME_LEN",
     "MIN_FRAME",
@@ -81,6 +82,7 @@ __all__ = [
     "frame_length",
     "frame_msgid",
     "frame_signed",
+    "frames_with",
     "frame_sysid",
     "header_arrays",
     "msgid_v1v2",
@@ -90,6 +92,7 @@ __all__ = [
     "pack_header",
     "parse_frames",
     "payload_u32",
+    "payload_items",
     "scan",
     "split_frames",
     "split_tagged",
@@ -113,6 +116,9 @@ both (:mod:`attacks.mavframe`)."""
 HEADER_LEN_V1 = 6
 
 _HEADER = struct.Struct("<BBBBBBBHB")
+HEADER_STRUCT = _HEADER
+"""The 10-byte header (:func:`pack_header`'s): STX, payload length, incompat and compat
+flags, seq, sysid, compid, msgid low 16 bits, msgid high byte (frame builders' hot path)."""
 _crc16 = dialect.mcrf4xx  # fastcrc's CRC-16/MCRF4XX (the MAVLink X.25 CRC), or None
 _CRC_INIT = 0xFFFF
 
@@ -323,6 +329,17 @@ def decode_payload(
     (:class:`bridge.link.Link`) catch it.
     """
     return DECODERS[msgid](raw, plen, flags, seq, sysid, compid)
+
+
+def payload_items(cls: Any) -> dict[str, int]:
+    """Each field of ``cls``'s payload: the index of its first item in the tuple its
+    struct unpacks (wire order; an array field's items follow it). With the payload
+    zero-padded to the struct size where MAVLink 2 stripped trailing zeros (extra bytes
+    ignored), as the decoders unpack it, this reads a field without a message or a view
+    (the receive path of :func:`bridge.codec.state_from_frame`)."""
+    lengths = list(cls.lengths)  # wire order
+    starts = [sum(lengths[:o]) for o in range(len(lengths))]
+    return {name: starts[o] for name, o in zip(cls.fieldnames, cls.orders, strict=True)}
 
 
 def whole_frame(data: bytes) -> int:
@@ -606,6 +623,12 @@ def frame_msgid(frame: bytes) -> int:
     if len(frame) < HEADER_LEN or frame[0] != STX:
         return -1
     return frame[7] | (frame[8] << 8) | (frame[9] << 16)
+
+
+def frames_with(frames: Sequence[bytes], msgids: frozenset[int]) -> list[bytes]:
+    """The frames among ``frames`` (in order) whose :func:`frame_msgid` is in ``msgids``."""
+    return [f for f in frames if len(f) >= HEADER_LEN and f[0] == STX
+            and (f[7] | (f[8] << 8) | (f[9] << 16)) in msgids]
 
 
 def frame_signed(frame: bytes) -> bool:

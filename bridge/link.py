@@ -38,6 +38,7 @@ from agents.errors import CodecError
 from bridge import codec
 from bridge.framing import (
     DECODERS,
+    HEADER_STRUCT,
     VIEW_DECODERS,
     crc16,
     pack_header,
@@ -108,6 +109,8 @@ _new_tuple = tuple.__new__
 _CRC = struct.Struct("<H")
 _SIGN_HEAD = struct.Struct("<BQ")
 _IFLAG_SIGNED = codec.IFLAG_SIGNED
+_HEADER = HEADER_STRUCT
+_STX = codec.STX
 _BYTE = [bytes((i,)) for i in range(256)]
 
 
@@ -188,27 +191,47 @@ class Link:
         CodecError
             If a field does not fit its wire type.
         """
+        if type(msg) is codec.Packed:  # packed already (codec.state_packed ...): frame it
+            return self.encode_payload(msg.msgid, msg.crc_extra, msg.payload, t_ns)
         mav = self._mav
         mav.seq = self._seq
         if self.signer is not None:
             mav.signing.timestamp = self.signer.next_timestamp(t_ns)
-        if type(msg) is codec.Packed:  # packed already (codec.state_packed ...): frame it
-            self._msgid = msg.msgid
-            raw = self._frame(mav, msg.crc_extra, msg.payload)
-        else:
+        try:
+            self._msgid = msg._header.msgId
+            msg._pack = self._frame  # the instance attribute shadows MAVLink_message._pack
             try:
-                self._msgid = msg._header.msgId
-                msg._pack = self._frame  # the instance attribute shadows MAVLink_message._pack
-                try:
-                    raw = msg.pack(mav)
-                finally:
-                    del msg._pack
-            except (struct.error, TypeError, ValueError, OverflowError, AttributeError) as exc:
-                raise CodecError(
-                    f"cannot encode {getattr(msg, 'msgname', msg)!r}: {exc}") from exc
+                raw = msg.pack(mav)
+            finally:
+                del msg._pack
+        except (struct.error, TypeError, ValueError, OverflowError, AttributeError) as exc:
+            raise CodecError(f"cannot encode {getattr(msg, 'msgname', msg)!r}: {exc}") from exc
         self._seq = (self._seq + 1) & 0xFF
         self.sent += 1
         return raw
+
+    def encode_payload(self, msgid: int, crc_extra: int, payload: bytes, t_ns: int) -> bytes:
+        """:meth:`encode` of a message packed already (``payload``, before MAVLink 2 trims
+        its trailing zeros; :class:`bridge.codec.Packed`): the same frame, seq and
+        signing timestamp, built from the link's own state in one step (no pymavlink
+        object is touched: :meth:`encode` sets the one it packs with each time)."""
+        seq = self._seq
+        body = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2: trailing zeros stripped
+        signer = self.signer
+        if signer is None:
+            buf = _HEADER.pack(_STX, len(body), 0, 0, seq, self.sysid, self.compid,
+                               msgid & 0xFFFF, msgid >> 16) + body
+            buf += _CRC.pack(crc16(buf[1:] + _BYTE[crc_extra]))
+        else:
+            timestamp = signer.next_timestamp(t_ns)
+            buf = _HEADER.pack(_STX, len(body), _IFLAG_SIGNED, 0, seq, self.sysid,
+                               self.compid, msgid & 0xFFFF, msgid >> 16) + body
+            buf += _CRC.pack(crc16(buf[1:] + _BYTE[crc_extra]))
+            buf += _SIGN_HEAD.pack(signer.link_id, timestamp)[:7]
+            buf += compute_signature(signer.key, buf)
+        self._seq = (seq + 1) & 0xFF
+        self.sent += 1
+        return buf
 
     def _frame(self, mav: Any, crc_extra: int, payload: bytes,
                force_mavlink1: bool = False) -> bytes:
@@ -299,6 +322,51 @@ class Link:
             log.debug("rejected %s (%d bytes)", status.name, len(it.raw))
         return out
 
+    def accept_whole(self, data: bytes, msgid: int, t_ns: int) -> bool | None:
+        """:meth:`receive`'s checks and counters for ``data`` that is one whole frame of
+        ``msgid``, without decoding it: True accepted, False rejected (counted).
+
+        For the messages whose decode cannot fail (a fixed payload layout: the receive
+        path of :func:`bridge.codec.state_from_frame`, ``report_from_frame``), so an
+        accepted frame counts as :meth:`receive` counts it. None, nothing counted, when
+        ``data`` is not exactly one CRC-valid frame of ``msgid`` (or the scanner holds
+        the start of a frame): then :meth:`receive` it, the scanner decides.
+        """
+        if type(data) is not bytes or self._scanner.partial or whole_frame(data) != msgid:
+            return None
+        if self.verifier is not None:  # (signed: the checks of _checked, in its order)
+            if self._checked(data, t_ns) is None:
+                return False
+            self._c[_ACCEPTED] += 1
+            return True
+        c = self._c  # _checked without signing, inlined (every state and report)
+        c[_RECEIVED] += 1
+        if data[5] == self.sysid:
+            c[_OWN] += 1
+            return False
+        c[_ACCEPTED] += 1
+        return True
+
+    def _checked(self, raw: bytes, t_ns: int) -> bool | None:
+        """Own-sysid and signing checks of one CRC-valid frame, counted in ``received``
+        and, when refused, in its counter: None refused, else whether it was signed
+        (verified)."""
+        c = self._c
+        c[_RECEIVED] += 1
+        sysid = raw[5]
+        if sysid == self.sysid:
+            c[_OWN] += 1
+            return None
+        verifier = self.verifier
+        if verifier is not None:
+            verdict = verifier.verify(raw, t_ns)
+            if verdict:
+                c[_VERDICT_COUNTER[verdict]] += 1
+                log.debug("rejected %s from sysid %d", verdict.name, sysid)
+                return None
+            return True
+        return False
+
     def _accept(self, raw: bytes, msgid: int, t_ns: int,
                 decoders: Mapping[int, Any] = DECODERS) -> list[ReceivedMessage]:
         """Own-sysid, signing and decode checks of one CRC-valid frame; counts it once.
@@ -306,21 +374,11 @@ class Link:
         Never raises (an exception of the verifier is not expected; one of the
         decoder is a frame with nonsense fields: ``malformed``).
         """
-        c = self._c
-        c[_RECEIVED] += 1
-        sysid = raw[5]
-        if sysid == self.sysid:
-            c[_OWN] += 1
+        signed = self._checked(raw, t_ns)
+        if signed is None:
             return []
-        signed = False
-        verifier = self.verifier
-        if verifier is not None:
-            verdict = verifier.verify(raw, t_ns)
-            if verdict:
-                c[_VERDICT_COUNTER[verdict]] += 1
-                log.debug("rejected %s from sysid %d", verdict.name, sysid)
-                return []
-            signed = True
+        c = self._c
+        sysid = raw[5]
         compid = raw[6]
         try:
             msg = decoders[msgid](raw, raw[1], raw[2], raw[4], sysid, compid)

@@ -64,6 +64,7 @@ from bridge.framing import (
     VIEW_DECODERS,
     frame_msgid,
     frame_sysid,
+    frames_with,
     payload_u32,
     split_tagged,
 )
@@ -379,7 +380,7 @@ class AgentLoop:
                 self._rest = tuple(i for i in self.others if i not in neighbours)
             rest = self._rest
             # the marker goes with the swarm-wide frames, never alone
-            wide = [f for f in batch if frame_msgid(f) in SWARM_WIDE_MSGIDS] if rest else []
+            wide = frames_with(batch, SWARM_WIDE_MSGIDS) if rest else []
             self.sent_to = tuple(neighbours)
             self.sent_wide = bool(wide)
             if wide:
@@ -420,14 +421,21 @@ class AgentLoop:
                                  status, None if du is None else (tick - 1, du))
         if self.gcs is not None:
             msgs += self.gcs.outbound(tick, t_ns, self.core.believed)
-        for msg in msgs:
-            frame = self.link.encode(msg, t_ns)
-            sent.append(frame)
-            batch.extend(self.outbound.process(frame, t_ns))
+        encode = self.link.encode
+        outbound = self.outbound
+        if outbound.stages:
+            for msg in msgs:
+                frame = encode(msg, t_ns)
+                sent.append(frame)
+                batch.extend(outbound.process(frame, t_ns))
+        else:  # no outbound stage: the frames go out as encoded (the chain's identity)
+            sent = [encode(msg, t_ns) for msg in msgs]
+            batch = sent.copy()
         if rec is not None:
             rec.frames(self._tx, sent, t_ns, wall)
-        batch.extend(self.outbound.poll(t_ns))
-        self._attack_truth(self.outbound, tick, t_ns)
+        if outbound.stages:  # (an empty chain releases nothing and has no events)
+            batch.extend(outbound.poll(t_ns))
+            self._attack_truth(outbound, tick, t_ns)
         batch.append(self._marker_frame(tick))
         self._send_batch(batch)
         self.counters.sent += len(batch)
@@ -445,7 +453,8 @@ class AgentLoop:
         late_ms = 0
         if self.clock.realtime:
             late_ms = (self.clock.wall_ns() - self.clock.wall_of(t_ns)) // 1_000_000  # type: ignore[attr-defined]
-        return self.link.encode(codec.tick_packed(tick, late_ms), t_ns)
+        return self.link.encode_payload(codec.TICK_ID, codec.TICK_CRC_EXTRA,
+                                        codec.tick_payload(tick, late_ms), t_ns)
 
     def declare_behind(self, tick: int) -> None:
         """Realtime, from the host's declaration thread while it steps ``tick``: a new
@@ -705,6 +714,8 @@ class AgentLoop:
         else:  # no inbound stage: _deliver inlined, with the msgid parsed by pump
             arrived = self._arrived
             receive = self.link.receive_with(VIEW_DECODERS)
+            accept = self.link.accept_whole
+            direct = self.assembler.frame_takers()
             assembler = self.assembler
             lagged = self.lagged is not None
             feed = self.assembler.feed
@@ -728,10 +739,18 @@ class AgentLoop:
                     if sysid == 0 and self.gcs is not None:
                         self._to_gcs(frame, t_ns)
                     if (all_used and (stranger or msgid not in gcs_only)) or msgid in wide:
-                        accepted = False
-                        for rm in receive(frame, t_ns):
-                            feed(rm.sysid, rm.msg, tick)
-                            accepted = True
+                        take = direct.get(msgid)
+                        # a state or report alone in its chunk: checked by the link and
+                        # read from the payload; anything else through the link's receive
+                        accepted = None
+                        if take is not None:
+                            accepted = accept(frame, msgid, t_ns)
+                            if accepted:
+                                take(frame[5], frame, tick)
+                        if accepted is None:
+                            for rm in receive(frame, t_ns):
+                                feed(rm.sysid, rm.msg, tick)
+                                accepted = True
                         if arrived and msgid == MSGID_STATE:
                             lat = arrived.pop(frame, None)
                             if lat is not None and accepted:
