@@ -458,7 +458,15 @@ class Bank:
             stats = self._sequential(stats, fd.whiten_table[use, self._arf], e, valid)
         full = self._full
         self._prev = self._x
-        nxt = (fd.phi @ self._x.reshape(full, -1)).reshape(self._x.shape)
+        x2 = self._x.reshape(full, -1)
+        bf = self._blocked_fast
+        if bf is not None and _finite(x2):  # Phi X over the nonzero blocks: the same bits
+            a, b = self._xbufs  # into the buffer the previous estimate is not in
+            into_b = np.shares_memory(self._x, a)
+            nxt = b if into_b else a
+            bf[0].into(x2, bf[2] if into_b else bf[1], bf[3])
+        else:
+            nxt = (fd.phi @ x2).reshape(self._x.shape)
         nxt += d.w[:, None, :]
         nxt += (gain @ e).transpose(1, 0, 2)
         self._x = nxt

@@ -240,9 +240,10 @@ def test_blocked_prediction_equals_the_dense_product(agents: int, graph: str,
 
 
 def test_bank_with_blocked_prediction_equals_the_dense_one() -> None:
-    """A bank at N = 50 steps with the blocked ``Phi X`` (fast path) and gives the bits of
-    one with the dense product, through a NaN neighbour state too (which the dense
-    product spreads to every row: the blocked bank falls back to it)."""
+    """A bank at N = 50 steps with the blocked ``Phi X`` (fast and general path) and gives
+    the bits of one with the dense product, through a NaN neighbour state too (which the
+    dense product spreads to every row: the blocked bank falls back to it), held and
+    missing neighbours (the general path, as in a late realtime host) and restarts."""
     swarm = SwarmConfig(agents=50, graph_name="circulant:1,2", formation_name="circle",
                         radius_m=10.0)
     design = design_bank(1, swarm_graph(swarm), swarm, VehicleConfig(), MonitorConfig(), RATE,
@@ -257,10 +258,18 @@ def test_bank_with_blocked_prediction_equals_the_dense_one() -> None:
         if t == 30:
             states[nbrs[1]] = np.full_like(states[nbrs[1]], np.nan)
         fresh = {j: True for j in nbrs}
+        if t % 7 == 3:
+            fresh[nbrs[0]] = False  # held
+        if t % 11 == 5:
+            del states[nbrs[2]]  # missing
+        if t in (60, 90):
+            for bank in (blocked, dense):
+                bank.reinitialise(keep=(nbrs[0],) if t == 60 else ())
         a = blocked.step(traj[t, 0], states, fresh)
         b = dense.step(traj[t, 0], states, fresh)
         assert a.tobytes() == b.tobytes(), t
         assert blocked.x_hat.tobytes() == dense.x_hat.tobytes(), t
+        assert blocked.previous_estimates().tobytes() == dense.previous_estimates().tobytes(), t
 
 
 def _moments_block_form(est: Any, samples: list[tuple[Any, ...]]) -> np.ndarray:
