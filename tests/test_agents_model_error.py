@@ -4,6 +4,7 @@ that use it (docs/detection.md, "Model error: the airframe estimate")."""
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -24,14 +25,13 @@ SWARM = SwarmConfig(agents=6)
 NOISY = VehicleConfig(process_noise=0.05, sensor_noise_m=0.01)
 
 
-def _fly(estimate: AirframeEstimate, true: VehicleConfig, ticks: int, seed: int,
-         saturate: float | None = None) -> list[VehicleConfig | None]:
-    """One vehicle on a PD law towards a moving point, its believed state (sensor noise,
-    float32) and command fed to ``estimate``; the result of every due check."""
+def _flight(true: VehicleConfig, ticks: int, seed: int,
+            saturate: float | None = None) -> Iterator[tuple[int, Any, Any]]:
+    """One vehicle on a PD law towards a moving point: ``(tick, believed state (sensor
+    noise, float32), command)`` per tick; the vehicle moves on when the next is asked for."""
     rng = np.random.default_rng(seed)
     ad, bd = agent_discrete(true, 2, RATE)
     x = np.array([2.0, 0.0, -1.5, 0.0])
-    out = []
     for t in range(ticks):
         believed = x.copy()
         believed[0::2] += 0.01 * rng.standard_normal(2)
@@ -41,10 +41,18 @@ def _fly(estimate: AirframeEstimate, true: VehicleConfig, ticks: int, seed: int,
         applied = u
         if saturate is not None and np.linalg.norm(u) > saturate:
             applied = u * saturate / np.linalg.norm(u)
+        yield t, believed, u
+        x = ad @ x + bd @ (applied + 0.05 * rng.standard_normal(2))
+
+
+def _fly(estimate: AirframeEstimate, true: VehicleConfig, ticks: int, seed: int,
+         saturate: float | None = None) -> list[VehicleConfig | None]:
+    """:func:`_flight` fed to ``estimate``; the result of every due check."""
+    out = []
+    for t, believed, u in _flight(true, ticks, seed, saturate):
         estimate.observe(believed, u)
         if estimate.due(t):
             out.append(estimate.check(t))
-        x = ad @ x + bd @ (applied + 0.05 * rng.standard_normal(2))
     return out
 
 
@@ -138,21 +146,10 @@ def test_a_still_vehicle_gives_no_fit_quickly_as_exactly() -> None:
 
 def _fly_checked(quick: AirframeEstimate, exact: AirframeEstimate, true: VehicleConfig,
                  ticks: int, seed: int, saturate: float | None) -> int:
-    """:func:`_fly` feeding two estimates the same flight; asserts after every due check
-    that both returned and recorded the same. Returns the number of checks."""
-    rng = np.random.default_rng(seed)
-    ad, bd = agent_discrete(true, 2, RATE)
-    x = np.array([2.0, 0.0, -1.5, 0.0])
+    """:func:`_flight` fed to two estimates; asserts after every due check that both
+    returned and recorded the same. Returns the number of checks."""
     checks = 0
-    for t in range(ticks):
-        believed = x.copy()
-        believed[0::2] += 0.01 * rng.standard_normal(2)
-        believed = believed.astype(np.float32).astype(np.float64)
-        target = np.array([np.cos(t / 40.0), np.sin(t / 55.0)])
-        u = -2.0 * (believed[0::2] - target) - 2.5 * believed[1::2]
-        applied = u
-        if saturate is not None and np.linalg.norm(u) > saturate:
-            applied = u * saturate / np.linalg.norm(u)
+    for t, believed, u in _flight(true, ticks, seed, saturate):
         quick.observe(believed, u)
         exact.observe(believed, u)
         assert quick.due(t) == exact.due(t)
@@ -160,7 +157,6 @@ def _fly_checked(quick: AirframeEstimate, exact: AirframeEstimate, true: Vehicle
             checks += 1
             assert quick.check(t) == exact.check(t)
             assert quick.last_check == exact.last_check
-        x = ad @ x + bd @ (applied + 0.05 * rng.standard_normal(2))
     return checks
 
 
