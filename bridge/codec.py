@@ -19,6 +19,7 @@ Time conventions (docs/design.md): tick ``k`` is sent as
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -256,10 +257,17 @@ def state_from_message(msg: Any, axes: int) -> NDArray[np.float64]:
     """
     if msg.get_type() != "LOCAL_POSITION_NED":
         raise CodecError(f"expected LOCAL_POSITION_NED, got {msg.get_type()}")
+    return _state_of(axes, msg.x, msg.vx, msg.y, msg.vy, msg.z, msg.vz)
+
+
+def _state_of(axes: int, x: float, vx: float, y: float, vy: float, z: float,
+              vz: float) -> NDArray[np.float64]:
+    """The state ``(2 * axes,)`` of a ``LOCAL_POSITION_NED``'s fields (a message's or a
+    payload's), with :func:`state_from_message`'s checks."""
     if axes == 2:
-        vals = [msg.x, msg.vx, msg.y, msg.vy]
+        vals = [x, vx, y, vy]
     elif axes == 3:
-        vals = [msg.x, msg.vx, msg.y, msg.vy, msg.z, msg.vz]
+        vals = [x, vx, y, vy, z, vz]
     else:
         raise CodecError(f"axes must be 2 or 3, got {axes!r}")
     if not all(map(math.isfinite, vals)):
@@ -268,7 +276,8 @@ def state_from_message(msg: Any, axes: int) -> NDArray[np.float64]:
 
 
 _STATE_AT = payload_items(_STATE_CLS)
-_STATE_ITEMS = tuple(_STATE_AT[name] for name in ("x", "vx", "y", "vy", "z", "vz"))
+_STATE_FIELDS = operator.itemgetter(*(_STATE_AT[name] for name in ("x", "vx", "y", "vy", "z",
+                                                                     "vz")))
 _MS_AT = _STATE_AT["time_boot_ms"]
 _UNPACK_STATE = _STATE_CLS.unpacker.unpack
 _UNPACK_STATE_FROM = _STATE_CLS.unpacker.unpack_from
@@ -282,16 +291,7 @@ def state_from_frame(frame: bytes, axes: int) -> tuple[int, NDArray[np.float64]]
     plen = frame[1]  # (the payload zero-padded as the decoders pad it: payload_items)
     t = (_UNPACK_STATE_FROM(frame, HEADER_LEN) if plen >= _STATE_SIZE
          else _UNPACK_STATE(frame[HEADER_LEN:HEADER_LEN + plen].ljust(_STATE_SIZE, b"\0")))
-    if axes == 2:
-        x, vx, y, vy = _STATE_ITEMS[:4]
-        vals = [t[x], t[vx], t[y], t[vy]]
-    elif axes == 3:
-        vals = [t[i] for i in _STATE_ITEMS]
-    else:
-        raise CodecError(f"axes must be 2 or 3, got {axes!r}")
-    if not all(map(math.isfinite, vals)):
-        raise CodecError(f"LOCAL_POSITION_NED with a non-finite field: {vals}")
-    return t[_MS_AT], np.array(vals, dtype=np.float64)
+    return t[_MS_AT], _state_of(axes, *_STATE_FIELDS(t))
 
 
 FLYING_BASE_MODE = (dialect.MAV_MODE_FLAG_SAFETY_ARMED | dialect.MAV_MODE_FLAG_GUIDED_ENABLED
@@ -563,12 +563,20 @@ def report_from_message(sender: int, msg: Any) -> Report:
     n = _monitor_count(msg)
     residuals = tuple(map(new_residual, map(int, msg.suspects[:n]),
                           map(float, msg.statistics[:n]), map(float, msg.thresholds[:n])))
-    outcome, candidate = OUTCOMES[msg.outcome], int(msg.candidate)
+    return _report(sender, int(msg.tick), OUTCOMES[msg.outcome], int(msg.candidate),
+                   bool(msg.ready), residuals)
+
+
+def _report(sender: int, tick: int, outcome: Outcome, candidate: int, ready: bool,
+            residuals: tuple[Any, ...]) -> Report:
+    """The Report of a decoded ``MAVGUARD_MONITOR`` (a message's or a payload's): a
+    disturbance flag in its candidate (:func:`_is_flag`) becomes the report's
+    ``held_source`` / ``relay_of``."""
     if candidate and _is_flag(sender, outcome, candidate):
         held = outcome is _ISOLATED
-        return new_report(sender, int(msg.tick), _WARMING, 0, bool(msg.ready), residuals,
-                          held, 0 if held else candidate)
-    return new_report(sender, int(msg.tick), outcome, candidate, bool(msg.ready), residuals)
+        return new_report(sender, tick, _WARMING, 0, ready, residuals, held,
+                          0 if held else candidate)
+    return new_report(sender, tick, outcome, candidate, ready, residuals)
 
 
 _MONITOR_AT = payload_items(_MONITOR_CLS)
@@ -595,12 +603,8 @@ def report_from_frame(sender: int, frame: bytes) -> Report:
     residuals = tuple(map(new_residual, t[_M_SUSPECTS:_M_SUSPECTS + n],
                           t[_M_STATISTICS:_M_STATISTICS + n],
                           t[_M_THRESHOLDS:_M_THRESHOLDS + n]))
-    outcome, candidate = OUTCOMES[t[_M_OUTCOME]], t[_M_CANDIDATE]
-    if candidate and _is_flag(sender, outcome, candidate):
-        held = outcome is _ISOLATED
-        return new_report(sender, t[_M_TICK], _WARMING, 0, bool(t[_M_READY]), residuals,
-                          held, 0 if held else candidate)
-    return new_report(sender, t[_M_TICK], outcome, candidate, bool(t[_M_READY]), residuals)
+    return _report(sender, t[_M_TICK], OUTCOMES[t[_M_OUTCOME]], t[_M_CANDIDATE],
+                   bool(t[_M_READY]), residuals)
 
 
 @dataclass(frozen=True)
