@@ -296,9 +296,7 @@ class InputAssembler:
                 if len(_SHARED_REPORTS) >= MAX_SHARED_REPORTS:
                     _SHARED_REPORTS.clear()
                 _SHARED_REPORTS[frame] = report
-        stored = self._reports.get(sysid)
-        if stored is None or report.tick >= stored.tick:
-            self._reports[sysid] = report
+        self._put_report(sysid, report)
 
     def _take_state(self, sysid: int, msg: Any, consumed_tick: int) -> None:
         self._put_state(sysid, msg.time_boot_ms, codec.state_from_message(msg, self.axes),
@@ -345,7 +343,10 @@ class InputAssembler:
                 self._late_du.append(sysid)
 
     def _take_monitor(self, sysid: int, msg: Any, consumed_tick: int) -> None:
-        report = self.report_of(sysid, msg)
+        self._put_report(sysid, self.report_of(sysid, msg))
+
+    def _put_report(self, sysid: int, report: Any) -> None:
+        """Keep ``report`` as ``sysid``'s unless a newer one is kept already."""
         stored = self._reports.get(sysid)
         if stored is None or report.tick >= stored.tick:
             self._reports[sysid] = report
