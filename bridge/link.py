@@ -41,7 +41,6 @@ from bridge.framing import (
     HEADER_STRUCT,
     VIEW_DECODERS,
     crc16,
-    pack_header,
     whole_frame,
 )
 from bridge.payload import MessageView
@@ -112,6 +111,21 @@ _IFLAG_SIGNED = codec.IFLAG_SIGNED
 _HEADER = HEADER_STRUCT
 _STX = codec.STX
 _BYTE = [bytes((i,)) for i in range(256)]
+
+
+def _framed(payload: bytes, crc_extra: int, seq: int, sysid: int, compid: int, msgid: int,
+            signature: tuple[int, int, bytes] | None) -> bytes:
+    """The MAVLink 2 frame of ``payload`` (its trailing zeros stripped), signed when
+    ``signature`` = ``(link_id, timestamp, key)`` is given."""
+    body = payload.rstrip(b"\0") or payload[:1]
+    buf = _HEADER.pack(_STX, len(body), 0 if signature is None else _IFLAG_SIGNED, 0, seq,
+                       sysid, compid, msgid & 0xFFFF, msgid >> 16) + body
+    buf += _CRC.pack(crc16(buf[1:] + _BYTE[crc_extra]))
+    if signature is not None:
+        link_id, timestamp, key = signature
+        buf += _SIGN_HEAD.pack(link_id, timestamp)[:7]
+        buf += compute_signature(key, buf)
+    return buf
 
 
 class Link:
@@ -216,19 +230,10 @@ class Link:
         signing timestamp, built from the link's own state in one step (no pymavlink
         object is touched: :meth:`encode` sets the one it packs with each time)."""
         seq = self._seq
-        body = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2: trailing zeros stripped
         signer = self.signer
-        if signer is None:
-            buf = _HEADER.pack(_STX, len(body), 0, 0, seq, self.sysid, self.compid,
-                               msgid & 0xFFFF, msgid >> 16) + body
-            buf += _CRC.pack(crc16(buf[1:] + _BYTE[crc_extra]))
-        else:
-            timestamp = signer.next_timestamp(t_ns)
-            buf = _HEADER.pack(_STX, len(body), _IFLAG_SIGNED, 0, seq, self.sysid,
-                               self.compid, msgid & 0xFFFF, msgid >> 16) + body
-            buf += _CRC.pack(crc16(buf[1:] + _BYTE[crc_extra]))
-            buf += _SIGN_HEAD.pack(signer.link_id, timestamp)[:7]
-            buf += compute_signature(signer.key, buf)
+        buf = _framed(payload, crc_extra, seq, self.sysid, self.compid, msgid,
+                      None if signer is None
+                      else (signer.link_id, signer.next_timestamp(t_ns), signer.key))
         self._seq = (seq + 1) & 0xFF
         self.sent += 1
         return buf
@@ -239,15 +244,12 @@ class Link:
         the MAVLink 2 frame of ``payload`` for ``mav``'s seq, ids and signing state."""
         if force_mavlink1:
             raise ValueError("Link encodes MAVLink 2 frames only")
-        body = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2: trailing zeros stripped
         signing = mav.signing
         sign = signing.sign_outgoing
-        buf = pack_header(len(body), _IFLAG_SIGNED if sign else 0, mav.seq, mav.srcSystem,
-                          mav.srcComponent, self._msgid) + body
-        buf += _CRC.pack(crc16(buf[1:] + _BYTE[crc_extra]))
+        buf = _framed(payload, crc_extra, mav.seq, mav.srcSystem, mav.srcComponent,
+                      self._msgid,
+                      (signing.link_id, signing.timestamp, signing.secret_key) if sign else None)
         if sign:
-            buf += _SIGN_HEAD.pack(signing.link_id, signing.timestamp)[:7]
-            buf += compute_signature(signing.secret_key, buf)
             signing.timestamp += 1
         return buf
 
