@@ -591,25 +591,7 @@ class Recorder:
                 data = (_STATE_TEMPLATES_TS[n] % (agent_id, tick, t_s, *values)).encode()
         else:  # wrong length, or a non-finite (or huge) entry: raises as it should
             data = _ENCODE(state_json(agent_id, tick, t_ns, values)).encode()
-        # _put_json and _put, inlined (two calls per agent and tick)
-        slot = self._json.get(topic)
-        if slot is None:
-            slot = self._json_slot(topic)
-        if log_time_ns != self._last_log_ns:
-            self._new_tick(log_time_ns)
-        w = self._writer
-        seq = slot[1]
-        slot[1] = seq + 1
-        at = w.size
-        slot[2] += (log_time_ns, at)
-        size = len(data)
-        parts = self._parts
-        parts += _MSG_PACK(0x05, 22 + size, slot[0], seq, log_time_ns,
-                           log_time_ns if publish_time_ns is None else publish_time_ns)
-        parts += data
-        w.size = at = at + 31 + size
-        if at >= self._chunk_size:
-            w.finish_chunk()
+        self._put_json(topic, data, log_time_ns, publish_time_ns)
 
     def residuals(
         self,
