@@ -105,7 +105,7 @@ them)."""
 EXACT_CHI2_DOF = 30
 """Up to this many dof the fit's bound is the exact quantile, above Wilson-Hilferty."""
 QUICK_MARGIN = 1e-3
-"""A check decides "no change" without the exact fit (:meth:`AirframeEstimate._quick_none`)
+"""A check decides "no change" without the exact fit (:meth:`AirframeEstimate._quick_verdict`)
 only when every statistic of its 2-parameter fit, worked out in plain floats, is farther
 than this fraction from its threshold, ..."""
 QUICK_CONDITION = 1e-6
@@ -117,7 +117,7 @@ QUICK_SINGULAR = 1e-14
 (:data:`RANK_TOL`, 100 times larger) certainly fails: the check makes no fit (a formation
 that starts on station and holds still)."""
 _EXACT, _NO_FIT, _NO_CHANGE = "exact", "no fit", "no change"
-"""What :meth:`AirframeEstimate._quick_none` found a check to be."""
+"""What :meth:`AirframeEstimate._quick_verdict` found a check to be."""
 BLOCK = 256
 """Samples kept raw (own states, the neighbours' states, the correction) before they are
 folded into the sums in one vectorised pass (and at every check): a tick costs a few
@@ -347,7 +347,7 @@ class AirframeEstimate:
         if quick is not None:
             tick, moments, samples, theta = quick
             fit = self._fit(moments, samples)
-            assert fit is not None  # (_quick_none saw a well-conditioned fit)
+            assert fit is not None  # (_quick_verdict saw a well-conditioned fit)
             self._last_check = self._record(tick, theta, fit)[0]
             self._last_quick = None
         return self._last_check
@@ -367,7 +367,7 @@ class AirframeEstimate:
             if self.samples < self._refine_at:
                 return None
             self._refine_at = math.ceil(REFINE_GROWTH * self.samples)
-        quick = _EXACT if self.intercept else self._quick_none(refining)
+        quick = _EXACT if self.intercept else self._quick_verdict(refining)
         if quick == _NO_CHANGE:
             self._last_quick = (tick, self._moments.copy(), self.samples, self.theta)
             return None
@@ -416,7 +416,7 @@ class AirframeEstimate:
             "dof": dof,
         }, z2
 
-    def _quick_none(self, refining: bool) -> str:
+    def _quick_verdict(self, refining: bool) -> str:
         """How the check (without the constant of :attr:`intercept`: the 2-parameter fit)
         ends for certain, from its fit worked out in plain floats (a 2 x 2 system):
         :data:`_NO_FIT` when the data certainly do not determine it (:data:`QUICK_SINGULAR`);

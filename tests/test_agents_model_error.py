@@ -105,9 +105,9 @@ def test_checks_decided_without_the_exact_fit_are_the_exact_ones(
     stop and the record of each check (worked out when read) are those of the exact
     checks."""
     quick, exact = _estimate(), _estimate()
-    monkeypatch.setattr(exact, "_quick_none", lambda refining: _EXACT)
+    monkeypatch.setattr(exact, "_quick_verdict", lambda refining: _EXACT)
     used = 0
-    spied = quick._quick_none
+    spied = quick._quick_verdict
 
     def spy(refining: bool) -> str:
         nonlocal used
@@ -115,7 +115,7 @@ def test_checks_decided_without_the_exact_fit_are_the_exact_ones(
         used += got != _EXACT
         return got
 
-    monkeypatch.setattr(quick, "_quick_none", spy)
+    monkeypatch.setattr(quick, "_quick_verdict", spy)
     checks = _fly_checked(quick, exact, true, 900, seed=3, saturate=saturate)
     if saturate is None:  # (saturated: the first check stops the estimate)
         assert checks > 20 and used > 0
@@ -138,7 +138,7 @@ def test_a_still_vehicle_gives_no_fit_quickly_as_exactly() -> None:
         exact.observe(believed, u)
         if exact.due(t):
             if t > 20:
-                assert quick._quick_none(False) == _NO_FIT
+                assert quick._quick_verdict(False) == _NO_FIT
             assert exact._fit(exact._moments, exact.samples) is None
             assert quick.check(t) is None and exact.check(t) is None
             assert quick.last_check is None and exact.last_check is None
