@@ -15,14 +15,16 @@ shared between identical neighbourhoods".
 from __future__ import annotations
 
 import functools
+import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, partial
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from agents import design_cache
 from agents import filters as filt
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.errors import DesignError
@@ -261,11 +263,14 @@ class _DesignMemo:
         rate_hz: float,
         *,
         table_bytes: int = filt.MAX_TABLE_BYTES,
+        keep: bool = True,
     ) -> BankDesign:
         """Design the bank of ``observer`` on ``graph``; raises :class:`DesignError` (naming
         the suspect and the failed condition) when a UIO does not exist. ``table_bytes``
         bounds the gain table, so the sequence's length, so the design's cost
-        (:data:`agents.filters.REDESIGN_TABLE_BYTES` after a removal)."""
+        (:data:`agents.filters.REDESIGN_TABLE_BYTES` after a removal). ``keep=False``: a
+        design for one flight only (a vehicle model the airframe estimated): not written
+        to the disk cache (:mod:`agents.design_cache`)."""
         key = (observer, graph, swarm, vehicle, monitor, rate_hz, table_bytes)
         design = self.get(key)
         if design is not None:
@@ -273,13 +278,16 @@ class _DesignMemo:
         fkey, frame = _filter_key(*key)
         filters = self.filters(fkey)
         if filters is None:
-            filters = filt.solve(filt.prepare(fkey, {p: j for j, p in frame.items()}))
+            def solve() -> FilterDesign:
+                return filt.solve(filt.prepare(fkey, {p: j for j, p in frame.items()}))
+
+            filters = design_cache.solved(fkey, solve) if keep else solve()
             self.put_filters(fkey, filters)
         return self.bank(key, frame, filters)
 
 
 design_bank = _DesignMemo()
-"""``design_bank(observer, graph, swarm, vehicle, monitor, rate_hz, *, table_bytes)
+"""``design_bank(observer, graph, swarm, vehicle, monitor, rate_hz, *, table_bytes, keep)
 -> BankDesign``: the bank of ``observer`` on ``graph``, memoised; raises
 :class:`DesignError` (naming the suspect and the failed condition) when a UIO does not
 exist."""
@@ -322,18 +330,27 @@ def design_banks(
         if fkey in waiting:
             waiting[fkey].append((key, frame))
             continue
+        cached = design_cache.load(fkey)
+        if cached is not None:
+            design_bank.put_filters(fkey, cached)
+            waiting[fkey] = [(key, frame)]
+            continue
         try:
             pb = filt.prepare(fkey, {p: j for j, p in frame.items()})
         except DesignError:
             continue
         waiting[fkey] = [(key, frame)]
         if pb.structure is None or pb.a.shape[1] > filt.BATCH_MAX_STATES:
-            design_bank.put_filters(fkey, filt.solve(pb))
+            design_bank.put_filters(fkey, design_cache.solved(fkey, partial(filt.solve, pb)))
         else:
             batches.setdefault(pb.batch_key, []).append((fkey, pb))
     for batch in batches.values():
-        for fkey, filters in filt.solve_batch(batch):
+        started = time.perf_counter()
+        solved = filt.solve_batch(batch)
+        took = time.perf_counter() - started  # the batch's whole cost is what a load saves
+        for fkey, filters in solved:
             design_bank.put_filters(fkey, filters)
+            design_cache.store(fkey, filters, took)
     for fkey, keys in waiting.items():
         filters = design_bank.filters(fkey)
         assert filters is not None  # put above

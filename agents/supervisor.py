@@ -240,6 +240,8 @@ class Supervisor:
                 self.rate_hz,
                 # after a removal every observer designs its own bank: a bounded one
                 table_bytes=REDESIGN_TABLE_BYTES if self.removed else MAX_TABLE_BYTES,
+                # a model the airframe estimated is this flight's own: not kept on disk
+                keep=self.model_vehicle == self.vehicle,
             )
             bank = Bank(design)
             if previous is not None:
@@ -790,7 +792,7 @@ class Supervisor:
         if model is None:
             return bank
         design = design_bank(self.agent_id, bank.design.graph, self.swarm, model,
-                             self.monitor_config, self.rate_hz)
+                             self.monitor_config, self.rate_hz, keep=False)
         new = Bank(design)
         new.continue_from(bank)
         new.reinitialise()  # the old model's estimates carry its error: restart them

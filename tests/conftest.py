@@ -5,10 +5,27 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import os
+import shutil
+import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
 import pytest
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """The suite's agents keep their designs (agents/design_cache.py) in a directory of its
+    own, shared by the xdist workers and removed at the end, never in the user's cache
+    (unless ``MAVGUARD_DESIGN_CACHE`` is set)."""
+    if "MAVGUARD_DESIGN_CACHE" in os.environ:
+        return
+    run = os.environ.get("PYTEST_XDIST_TESTRUNUID") or f"{os.getpid()}-{time.time_ns()}"
+    path = Path(tempfile.gettempdir()) / f"mavguard-test-designs-{run}"
+    os.environ["MAVGUARD_DESIGN_CACHE"] = str(path)
+    if not hasattr(config, "workerinput"):  # the controller (or -n0) cleans up
+        config.add_cleanup(lambda: shutil.rmtree(path, ignore_errors=True))
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

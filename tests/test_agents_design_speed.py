@@ -27,6 +27,13 @@ from agents.formation import swarm_graph
 RATE = 50.0
 
 
+@pytest.fixture(autouse=True)
+def _no_design_cache(monkeypatch: pytest.MonkeyPatch) -> None:
+    """These tests count and compare the designs' solves: none may come from the disk
+    (agents/design_cache.py)."""
+    monkeypatch.setenv("MAVGUARD_DESIGN_CACHE", "off")
+
+
 def _plain_sequence(
     a: np.ndarray, c: np.ndarray, q: np.ndarray, r: np.ndarray, m: np.ndarray,
     p1: np.ndarray, max_ticks: int, structure: Any = None, whitened: bool = False,
