@@ -34,6 +34,7 @@ COMMANDS: tuple[tuple[str, str], ...] = (
     ("sweep", "tools.commands.sweep"),
     ("agent", "tools.commands.agent"),
     ("audit", "tools.commands.audit"),
+    ("cache", "tools.commands.cache"),
 )
 
 
