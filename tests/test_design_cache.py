@@ -243,3 +243,20 @@ def test_a_design_for_one_flight_is_not_kept(cache: Path) -> None:
     assert not cache.exists() or not list(cache.iterdir())
     design_bank(1, graph, swarm, vehicle, monitor, rate)
     assert len(list(cache.iterdir())) == 1
+
+
+def test_the_cache_command_lists_and_clears(cache: Path, monkeypatch: pytest.MonkeyPatch,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    from tools.cli import main
+
+    key = _key()
+    design_cache.store(key, _solve(key), 1.0)
+    assert main(["cache"]) == 0
+    out = capsys.readouterr().out
+    assert f"{cache}: 1 design(s)" in out and f"{design_cache.digest(key)}.npz" in out
+    assert main(["cache", "--clear"]) == 0
+    assert "removed 1 design(s)" in capsys.readouterr().out
+    assert design_cache.entries() == [] and design_cache.load(key) is None
+    monkeypatch.setenv(design_cache.ENV, "off")
+    assert main(["cache"]) == 0
+    assert "off" in capsys.readouterr().out
