@@ -21,7 +21,8 @@ Where: ``$MAVGUARD_DESIGN_CACHE`` (a directory; ``off`` turns the cache off), el
 under a temporary name and renamed (a reader never sees half a file); a host that finds no
 file takes the key's lock (``fcntl.flock`` on ``<digest>.lock``) and looks again before it
 solves, so the hosts of one run design a problem once and the others load it (the lock file goes
-when its holder is done). A file that
+when its holder is done; a holder that keeps it over :data:`LOCK_WAIT_S`, a stopped
+process, is not waited for). A file that
 does not load (truncated, a zip CRC error, a key that does not match) is removed and the
 design solved again; a directory that cannot be written is logged once and left alone.
 The directory holds at most :data:`MAX_BYTES`: after a write, the least recently used
@@ -59,6 +60,11 @@ MIN_SOLVE_S = 0.25
 """Designs that took less to solve are not stored (a hexagon's takes ~0.03 s)."""
 MAX_BYTES = 4 * 2**30
 """The directory's size limit (a 100-agent ``circulant:1,2`` design is ~56 MB)."""
+
+LOCK_WAIT_S = 60.0
+"""The longest a process waits for another that solves the same design (a holder that
+takes longer is taken as stopped, and this one solves it too)."""
+LOCK_POLL_S = 0.01
 
 _KEY_FIELDS = ("observer", "graph", "axes", "noise")
 """The fields of a design that are its key's (not stored: taken from the key)."""
@@ -282,7 +288,18 @@ def _locked(root: Path, name: str) -> Iterator[None]:
         yield
         return
     with handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
+        waited = time.monotonic() + LOCK_WAIT_S
+        while True:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > waited:  # its holder is stopped: solve without it
+                    log.warning("design cache: %s.lock held for over %.0f s; solving anyway",
+                                name, LOCK_WAIT_S)
+                    yield
+                    return
+                time.sleep(LOCK_POLL_S)
         try:
             yield
         finally:

@@ -260,3 +260,31 @@ def test_the_cache_command_lists_and_clears(cache: Path, monkeypatch: pytest.Mon
     monkeypatch.setenv(design_cache.ENV, "off")
     assert main(["cache"]) == 0
     assert "off" in capsys.readouterr().out
+
+
+def test_a_stopped_holder_of_the_lock_is_not_waited_for(
+        cache: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A process holding a key's lock for longer than LOCK_WAIT_S (stopped, say): another
+    asking for the key solves it itself instead of waiting on."""
+    monkeypatch.setattr(design_cache, "LOCK_WAIT_S", 0.2)
+    key = _key()
+    design = _solve(key)
+    held, release = threading.Event(), threading.Event()
+
+    def holder() -> None:
+        with design_cache._locked(cache, design_cache.digest(key)):
+            held.set()
+            release.wait(10)
+
+    t = threading.Thread(target=holder)
+    t.start()
+    try:
+        assert held.wait(10)
+        calls: list[int] = []
+        started = time.monotonic()
+        got = design_cache.solved(key, lambda: calls.append(1) or design)  # type: ignore[func-returns-value]
+        assert calls == [1] and 0.2 <= time.monotonic() - started < 5
+        _same(design, got)
+    finally:
+        release.set()
+        t.join(10)
