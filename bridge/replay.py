@@ -13,10 +13,11 @@ possibly partial tick is dropped when its state message is missing).
 Speed (the same results either way, ``tests/test_replay_chunks.py``): a chunk
 located through its message indexes is taken whole (``bridge.replay_job``): the rx
 frames an agent does not check are told apart with numpy and never reach Python,
-the chunk's states are parsed together; the frames go through
-``Link.receive_views`` (field views instead of full pymavlink messages, same
-checks and counters), and a frame's view and monitor report are shared, within a
-tick, by the agents of one job that receive it (:class:`bridge.replay_agent.TickMemo`).
+the chunk's states are parsed together; the frames go in as a live agent takes them
+(:meth:`bridge.replay_agent.AgentReplayer.take`: a state or monitor report read from its
+payload after the link's checks, a report decoded once for every agent that receives it;
+anything else through ``Link.receive_views``, field views instead of full pymavlink
+messages, the same checks and counters).
 
 Nothing here opens a socket or reads a clock: ``on_frame`` (republishing) and
 ``progress`` are callbacks supplied by the caller (``tools/commands/replay.py``).

@@ -4,8 +4,8 @@
 (the frames it checked, the believed state of each tick) and keeps what the report
 needs; :func:`design_all` computes the monitor designs of a job's agents together
 before they are built. A recorded state or truth body is parsed by :func:`state_of`
-(:func:`states_with_ticks` for many at once); :class:`TickMemo` shares a frame's
-decoded view and monitor report, within a tick, among the agents of one job.
+(:func:`states_with_ticks` for many at once). A monitor report that several agents of
+a job receive is decoded once (the assembler's process-wide memo, as in a host).
 :class:`ReplayScenario` is what replay needs of a scenario, :class:`ReplayResult`
 what it gives back. The capture is read by :mod:`bridge.replay_job`.
 """
@@ -22,8 +22,8 @@ import numpy as np
 
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
 from bridge.codec import HEADER_LEN as _HEADER_LEN
-from bridge.codec import STX, report_from_message
-from bridge.framing import VIEW_DECODERS
+from bridge.codec import STX
+from bridge.framing import VIEW_DECODERS, frame_msgid
 from bridge.protocol import accusation_row, alarm_row, decision_row, removal_row
 from bridge.recorder import state_from_json
 from bridge.signing import signed_by
@@ -32,7 +32,6 @@ __all__ = [
     "AgentReplayer",
     "ReplayResult",
     "ReplayScenario",
-    "TickMemo",
     "design_all",
     "state_of",
     "states_of",
@@ -148,8 +147,10 @@ class AgentReplayer:
         )
         self.command = Command(agent_id, scenario.swarm, scenario.vehicle)
         """The control law, for the own saturation ``du`` (as ``AgentCore``)."""
-        self.receive: Callable[[bytes, int], list[Any]] = self.link.receive_views
+        self.receive: Callable[[bytes, int], list[Any]] = self.link.receive_with(VIEW_DECODERS)
         self.feed = self.assembler.feed
+        self._takers = self.assembler.frame_takers()
+        self._accept = self.link.accept_whole
         self.neighbours = frozenset(self.supervisor.neighbours)
         self._heard: tuple[int, ...] | None = None
         self.state: list[float] | None = None
@@ -188,6 +189,25 @@ class AgentReplayer:
                                    monitor=sc.monitor, signing=sc.signing, rate_hz=sc.rate_hz)
             self.gcs = GcsServices.for_agent(plan, "replay")
         self.gcs.receive_frame(frame, t_ns)
+
+    def take(self, frame: bytes, t_ns: int, tick: int) -> None:
+        """An rx frame this agent checks, as ``AgentLoop.consume_and_step`` takes it: a
+        state or monitor report read from its payload once the link's checks accept it
+        (``Link.accept_whole``, ``InputAssembler.frame_takers``: a report decoded once per
+        process for every agent that receives it), anything else through the link's
+        receive (as views) into the assembler."""
+        self.checked += 1
+        msgid = frame_msgid(frame)
+        take = self._takers.get(msgid)
+        if take is not None:
+            accepted = self._accept(frame, msgid, t_ns)
+            if accepted:
+                take(frame[5], frame, tick)
+            if accepted is not None:
+                return
+        feed = self.feed
+        for rm in self.receive(frame, t_ns):
+            feed(rm.sysid, rm.msg, tick)
 
     def marker(self, frame: bytes) -> None:
         """A recorded barrier marker, as ``AgentLoop`` takes it: with a lagged monitor,
@@ -350,55 +370,4 @@ def states_with_ticks(bodies: Sequence[bytes]) -> list[tuple[int, list[float]]]:
             ]
     return [state_of(b) for b in bodies]
 
-
-class TickMemo:
-    """Decoded frames and monitor reports shared by the agents of one replay job within a
-    tick: in a lockstep capture a sender's frame reaches several receivers byte for byte
-    the same, and its view (:data:`bridge.framing.VIEW_DECODERS`) and report are pure
-    functions of those bytes. Cleared whenever the log time moves on.
-
-    ``decoders`` is the table for ``Link.receive_views``; ``report_of`` the one for
-    ``InputAssembler.report_of``. Nothing raised is memoised (it is raised again).
-    """
-
-    def __init__(self) -> None:
-        self.frames: dict[bytes, Any] = {}
-        self.reports: dict[int, tuple[Any, int, Any]] = {}
-        self.decoders: Mapping[int, Callable[..., Any]] = _MemoDecoders(self._memo)
-
-    def _memo(self, msgid: int) -> Callable[..., Any]:
-        decode = VIEW_DECODERS[msgid]  # KeyError for an id not in the dialect
-        frames = self.frames
-
-        def memo(raw: bytes, plen: int, flags: int, seq: int, sysid: int, compid: int) -> Any:
-            msg = frames.get(raw)
-            if msg is None:  # (every argument is a byte of raw)
-                msg = frames[raw] = decode(raw, plen, flags, seq, sysid, compid)
-            return msg
-
-        return memo
-
-    def report_of(self, sender: int, msg: Any) -> Any:
-        hit = self.reports.get(id(msg))
-        if hit is not None and hit[0] is msg and hit[1] == sender:
-            return hit[2]
-        report = report_from_message(sender, msg)
-        self.reports[id(msg)] = (msg, sender, report)
-        return report
-
-    def clear(self) -> None:
-        self.frames.clear()
-        self.reports.clear()
-
-
-class _MemoDecoders(dict[int, Callable[..., Any]]):
-    """``msgid -> memoised view decoder``, made when first asked for."""
-
-    def __init__(self, make: Callable[[int], Callable[..., Any]]) -> None:
-        super().__init__()
-        self._make = make
-
-    def __missing__(self, msgid: int) -> Callable[..., Any]:
-        fn = self[msgid] = self._make(msgid)
-        return fn
 

@@ -26,7 +26,6 @@ from bridge.replay_agent import (
     AgentReplayer,
     ReplayResult,
     ReplayScenario,
-    TickMemo,
     design_all,
     state_of,
     states_with_ticks,
@@ -80,20 +79,13 @@ def replay_job(
         lag = capture_monitor_lag(info) if monitor_lag is None else monitor_lag
         design_all(scenario, ids)
         agents.update({i: AgentReplayer(i, scenario, lag) for i in ids})
-        for each in agents.values():
-            each.assembler.report_of = memo.report_of
-            each.receive = each.link.receive_with(decoders)
 
     tx_channels: dict[int, AgentReplayer] = {}
     rx_channels: dict[int, AgentReplayer] = {}
     now = _Now()
 
-    memo = TickMemo()
-    decoders = memo.decoders
-
     def advance(log_ns: int) -> None:
         """The log time moved past the current tick: step every agent on it."""
-        memo.clear()
         if now.log_ns >= 0:
             for each in agents.values():
                 each.step()
@@ -114,7 +106,7 @@ def replay_job(
         return on_raw
 
     def rx_handler(agent: AgentReplayer, topic: str) -> Handler:
-        receive, feed, members = agent.receive, agent.feed, agent.members
+        take, members = agent.take, agent.members
         publish = on_frame
 
         if publish is not None:
@@ -136,12 +128,9 @@ def replay_job(
                 return
             if not uses_frame(data, members, agent.neighbours):
                 return
-            agent.checked += 1
-            tick = now.tick
             if frame_sysid(data) not in members:  # a ground station's
                 agent.to_gcs(data, log_ns)
-            for rm in receive(data, log_ns):
-                feed(rm.sysid, rm.msg, tick)
+            take(data, log_ns, now.tick)
 
         return consume if publish is None else on_rx_published
 
@@ -351,14 +340,10 @@ class _ChunkLoop:
                     agents[code].marker(buf[start:stop])
                 elif checked:  # an rx frame its agent checks
                     agent = agents[code]
-                    agent.checked += 1
-                    tick = now.tick
-                    feed = agent.feed
                     frame = buf[start:stop]
                     if frame_sysid(frame) not in agent.members:
                         agent.to_gcs(frame, log_ns)  # a ground station's frame
-                    for rm in agent.receive(frame, log_ns):
-                        feed(rm.sysid, rm.msg, tick)
+                    agent.take(frame, log_ns, now.tick)
                 elif _STATE * n <= code < _TRUTH * n:
                     agent = agents[code - _STATE * n]
                     agent.state_tick, agent.state = parsed[si]
