@@ -271,6 +271,7 @@ class AgentLoop:
         self.disturbance = attacks.disturbance
         self._emulator_truth = _EmulatorTruth(attacks.emulator_specs)
         self.link = Link(plan.agent_id, signing=plan.signing)
+        self._receive = self.link.receive_with(VIEW_DECODERS)  # (one binding, every tick)
         if gcs is not None:  # SYS_STATUS: the link's received and rejected frames
             gcs.telemetry.link_counts = self._link_counts
         self.core = AgentCore(plan.agent_id, plan.swarm, plan.vehicle, plan.monitor,
@@ -713,7 +714,7 @@ class AgentLoop:
                 deliver(part, tick, t_ns, neighbours)
         else:  # no inbound stage: _deliver inlined, with the msgid parsed by pump
             arrived = self._arrived
-            receive = self.link.receive_with(VIEW_DECODERS)
+            receive = self._receive
             accept = self.link.accept_whole
             direct = self.assembler.frame_takers()
             assembler = self.assembler

@@ -33,6 +33,7 @@ from bridge import codec
 from bridge.link import Link
 from bridge.transport.udp import UdpTransport
 from bridge.transport.zenoh import ZenohTransport, zenoh_config
+from tools.mesh import free_tcp_port
 
 KEY = bytes(range(32))
 
@@ -189,14 +190,8 @@ def udp_transport_rtt(n: int) -> float:
         return _transport_rtt(a, b, n)
 
 
-def _free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _raw_zenoh_pair() -> tuple[zenoh.Session, zenoh.Session]:
-    ep = f"tcp/127.0.0.1:{_free_tcp_port()}"
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     a = zenoh.open(zenoh_config("peer", [ep], []))
     b = zenoh.open(zenoh_config("peer", ["tcp/127.0.0.1:0"], [ep]))
     return a, b
@@ -266,7 +261,7 @@ def raw_zenoh_rtt(n: int) -> float:
 
 
 def _zenoh_transports(run: str) -> tuple[ZenohTransport, ZenohTransport]:
-    ep = f"tcp/127.0.0.1:{_free_tcp_port()}"
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     a = ZenohTransport(run, 1, listen=[ep])
     b = ZenohTransport(run, 2, connect=[ep])
     a.wait_for_peers([2], 5.0)
