@@ -87,6 +87,8 @@ class Bank:
         self._y = np.zeros((self._full, d.axes))
         self._stats = np.full(nf, np.nan)
         self._node_row = {j: 2 * p for j, p in d.frame_index.items()}
+        self._frame_offset_rows = np.array([j - 1 for j in d.frame_nodes], dtype=np.intp)
+        """The offsets' row of each frame node (the first initialisation)."""
         self._nodes_needed = [set(m) | {k} for m, k in zip(self._filter_measured,
                                                            self._filter_suspect, strict=True)]
         self._t_len = fd.gain_table.shape[0]
@@ -250,10 +252,11 @@ class Bank:
                 [self._y[self._node_row[j] : self._node_row[j] + 2] for j in meas_nodes], axis=0
             )
             dev[0] -= np.mean([d.offsets[j - 1] for j in meas_nodes], axis=0)
-            for p, j in enumerate(d.frame_nodes):
-                xf[2 * p] = d.offsets[j - 1] + dev[0]
-                xf[2 * p + 1] = dev[1]
-            xf[2 * len(d.frame_nodes):] = 0.0  # the common-mode state, if any
+            nodes = len(d.frame_nodes)
+            # every node's position row: its offset + dev[0]; velocity row: dev[1]
+            xf[0:2 * nodes:2] = d.offsets[self._frame_offset_rows] + dev[0]
+            xf[1:2 * nodes:2] = dev[1]
+            xf[2 * nodes:] = 0.0  # the common-mode state, if any
         rows = d.filters.meas_rows[f]
         xf[rows] = self._y[rows]
 
