@@ -87,6 +87,7 @@ class Bank:
         self._y = np.zeros((self._full, d.axes))
         self._stats = np.full(nf, np.nan)
         self._node_row = {j: 2 * p for j, p in d.frame_index.items()}
+        self._pair = np.arange(2, dtype=np.intp)
         self._frame_offset_rows = np.array([j - 1 for j in d.frame_nodes], dtype=np.intp)
         """The offsets' row of each frame node (the first initialisation)."""
         self._nodes_needed = [set(m) | {k} for m, k in zip(self._filter_measured,
@@ -426,10 +427,20 @@ class Bank:
         bd1 = self.design.filters.bd1  # (2, 1)
         x = self.x_hat  # a view
         node_row = self._node_row
-        for j, du in corrections.items():
+        if len(corrections) == 1:
+            ((j, du),) = corrections.items()
             row = node_row.get(j)
             if row is not None:  # a removed node is no longer in the model
                 x[:, row : row + 2, :] += bd1 * np.asarray(du, dtype=float)  # (2, axes)
+            return
+        # several (a late host's neighbours all held): every node's rows in one addition
+        # (the same product and one addition per entry: each node is corrected once)
+        known = [(node_row[j], du) for j, du in corrections.items() if j in node_row]
+        if not known:
+            return
+        rows = np.array([r for r, _ in known], dtype=np.intp)[:, None] + self._pair
+        dus = np.array([du for _, du in known], dtype=float)  # (C, axes)
+        x[:, rows, :] += bd1 * dus[:, None, :]  # (C, 2, axes) at rows (C, 2)
 
     def _step_general(self, stale: list[int]) -> FloatArray:
         """Time-varying phase, missing data and (re)initialisation."""

@@ -680,6 +680,26 @@ def held_from_message(msg: Any, axes: int) -> HeldInfo:
     return HeldInfo(*_du_of(msg, "MAVGUARD_HELD", axes))
 
 
+_HELD_CLS = dialect.MAVLink_mavguard_held_message
+_UNPACK_HELD = _HELD_CLS.unpacker.unpack
+_UNPACK_HELD_FROM = _HELD_CLS.unpacker.unpack_from
+_HELD_SIZE = _HELD_CLS.unpacker.size
+assert _HELD_CLS.ordered_fieldnames == ["tick", "ax", "ay", "az"]  # the payload's order
+
+
+def held_from_frame(frame: bytes) -> HeldInfo:
+    """:func:`held_from_message` of one whole, checked ``MAVGUARD_HELD`` frame, read
+    straight from the payload, all three components (the caller takes its ``axes``): the
+    same floats and the same :class:`CodecError` on a non-finite one."""
+    plen = frame[1]  # (the payload zero-padded as the decoders pad it)
+    t = (_UNPACK_HELD_FROM(frame, HEADER_LEN) if plen >= _HELD_SIZE
+         else _UNPACK_HELD(frame[HEADER_LEN:HEADER_LEN + plen].ljust(_HELD_SIZE, b"\0")))
+    du = (float(t[1]), float(t[2]), float(t[3]))
+    if not all(map(math.isfinite, du)):
+        raise CodecError(f"MAVGUARD_HELD with a non-finite field: {du}")
+    return HeldInfo(int(t[0]), du)
+
+
 def _du_fields(tick: int, du: Sequence[float]) -> tuple[int, float, float, float]:
     """``(tick, ax, ay, az)`` of a command difference message (MAVGUARD_HELD,
     MAVGUARD_SATURATION): ``du`` of 2 or 3 entries, as float32."""

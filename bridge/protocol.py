@@ -36,6 +36,7 @@ from bridge.framing import frame_msgid, payload_u16, payload_u32
 MSGID_TICK = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK
 MSGID_STATE = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 MSGID_MONITOR = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_MONITOR
+MSGID_HELD = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_HELD
 SWARM_WIDE_MSGIDS = frozenset({codec.dialect.MAVLINK_MSG_ID_MAVGUARD_ACCUSATION,
                                codec.dialect.MAVLINK_MSG_ID_MAVGUARD_GRAPH,
                                codec.dialect.MAVLINK_MSG_ID_MAVGUARD_HELD,
@@ -169,6 +170,11 @@ shared by the assemblers of one process: each neighbour of a sender gets the sam
 decoded once for the agents a process hosts (in-process swarms, hosts of several agents).
 A Report is frozen and a pure function of the frame's bytes; a frame that fails to decode
 is not kept (each receiver counts it)."""
+_SHARED_HELD: dict[bytes, Any] = {}
+"""``MAVGUARD_HELD`` frame -> its decode (:func:`bridge.codec.held_from_frame`), shared as
+:data:`_SHARED_REPORTS` is: a held correction goes to every agent of the swarm, so each
+host receives it once per hosted agent, byte for byte the same (at most
+:data:`MAX_SHARED_REPORTS` kept, then it starts again, empty)."""
 
 
 class InputAssembler:
@@ -242,7 +248,8 @@ class InputAssembler:
         }
         """Message type -> what :meth:`feed` does with it (the others are not used)."""
         self._frame_takers: dict[int, Callable[[int, bytes, int], None]] = {
-            MSGID_STATE: self._state_frame, MSGID_MONITOR: self._monitor_frame}
+            MSGID_STATE: self._state_frame, MSGID_MONITOR: self._monitor_frame,
+            MSGID_HELD: self._held_frame}
 
     def feed(self, sysid: int, msg: Any, consumed_tick: int) -> None:
         """Take one decoded message from sender ``sysid`` consumed in ``consumed_tick``.
@@ -267,10 +274,11 @@ class InputAssembler:
         """``msgid -> take(sysid, frame, consumed_tick)``: :meth:`feed` of one whole frame
         the link accepted (:meth:`bridge.link.Link.accept_whole`), read straight from its
         payload, for the messages an agent takes every tick (state; monitor report with
-        the default ``report_of``). The same effect as feeding the frame's message."""
+        the default ``report_of``) and the held-data corrections every agent takes from
+        every sender. The same effect as feeding the frame's message."""
         if self.report_of is codec.report_from_message:
             return self._frame_takers
-        return {MSGID_STATE: self._state_frame}
+        return {MSGID_STATE: self._state_frame, MSGID_HELD: self._held_frame}
 
     def _state_frame(self, sysid: int, frame: bytes, consumed_tick: int) -> None:
         if sysid == self.agent_id or sysid == 0:
@@ -297,6 +305,23 @@ class InputAssembler:
                     _SHARED_REPORTS.clear()
                 _SHARED_REPORTS[frame] = report
         self._put_report(sysid, report)
+
+    def _held_frame(self, sysid: int, frame: bytes, consumed_tick: int) -> None:
+        if sysid == self.agent_id or sysid == 0 or not self.history:
+            return  # (only a lagged monitor uses them: nothing decoded, as _take_held)
+        shared = sysid == frame[5]
+        info = _SHARED_HELD.get(frame) if shared else None
+        if info is None:
+            try:
+                info = codec.held_from_frame(frame)
+            except CodecError:
+                self.bad_content += 1
+                return
+            if shared:
+                if len(_SHARED_HELD) >= MAX_SHARED_REPORTS:
+                    _SHARED_HELD.clear()
+                _SHARED_HELD[frame] = info
+        self._put_held(sysid, info.tick, info.du[:self.axes])
 
     def _take_state(self, sysid: int, msg: Any, consumed_tick: int) -> None:
         self._put_state(sysid, msg.time_boot_ms, codec.state_from_message(msg, self.axes),
@@ -331,7 +356,10 @@ class InputAssembler:
         if not self.history:  # only a lagged monitor uses them
             return
         info_h = codec.held_from_message(msg, self.axes)
-        if not self._held.put(info_h.tick, sysid, info_h.du):
+        self._put_held(sysid, info_h.tick, info_h.du)
+
+    def _put_held(self, sysid: int, tick: int, du: tuple[float, ...]) -> None:
+        if not self._held.put(tick, sysid, du):
             self.late_corrections += 1
             self._late_du.append(sysid)
 

@@ -393,3 +393,32 @@ def test_airframe_fit_over_all_axes_equals_the_loop(axes: int, intercept: bool,
         step = inv @ rhs
         assert np.array_equal(fit[0], est.theta0 + step[:2])
         assert fit[2] == max(0.0, rss0 - float(rhs @ step)) / est.residual_var
+
+
+def test_several_corrections_at_once_are_the_one_by_one_additions() -> None:
+    """Held-data corrections of several nodes in one tick (a late host's neighbours all
+    held) go in as one addition: the same bits as correcting node by node; a node not in
+    the model (removed) is skipped."""
+    from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
+    from agents.formation import swarm_graph
+    from agents.monitor import design_bank
+
+    swarm = SwarmConfig()
+    design = design_bank(1, swarm_graph(swarm), swarm, VehicleConfig(), MonitorConfig(), 50.0)
+    rng = np.random.default_rng(5)
+    corrections = {j: rng.normal(0.0, 0.3, 2) for j in (2, 4, 5, 6)} | {99: np.ones(2)}
+    bank = Bank(design)
+    bank._x[:] = rng.normal(0.0, 1.0, bank._x.shape)
+    want = bank.x_hat.copy()  # node by node, as the single-correction path does
+    bd1 = design.filters.bd1
+    for j, du in corrections.items():
+        row = bank._node_row.get(j)
+        if row is not None:
+            want[:, row:row + 2, :] += bd1 * np.asarray(du, dtype=float)
+    bank._correct(corrections)
+    assert bank.x_hat.tobytes() == want.tobytes()
+    one = Bank(design)
+    one._x[:] = 0.0
+    one._correct({4: corrections[4]})
+    assert np.array_equal(one.x_hat[:, one._node_row[4]:one._node_row[4] + 2],
+                          np.broadcast_to(bd1 * corrections[4], (one.nf, 2, 2)))

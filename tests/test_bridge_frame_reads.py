@@ -143,3 +143,53 @@ def test_reports_are_decoded_once_per_process() -> None:
         a.frame_takers()[MSGID_MONITOR](3, bytes(bad), 8)
     assert [a.bad_content for a in assemblers] == [1, 1]
     assert bytes(bad) not in protocol._SHARED_REPORTS and frame in protocol._SHARED_REPORTS
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.lists(FLOATS, min_size=3, max_size=3),
+       st.sampled_from([2, 3]))
+def test_held_from_frame_is_held_from_message(tick, du, axes) -> None:
+    """A held correction read from its payload: the same tick and floats (all three read,
+    the receiver takes its axes), the same error on a non-finite one; zeros stripped."""
+    frame = Link(3).encode(codec.dialect.MAVLink_mavguard_held_message(tick, *du), 0)
+    msg = _message_of(frame)
+    try:
+        want = codec.held_from_message(msg, axes)
+    except CodecError:
+        with pytest.raises(CodecError, match="non-finite"):
+            codec.held_from_frame(frame)
+        return
+    got = codec.held_from_frame(frame)
+    assert got.tick == want.tick and got.du[:axes] == want.du
+    assert [math.copysign(1.0, v) for v in got.du[:axes]] == [
+        math.copysign(1.0, v) for v in want.du]
+
+
+def test_held_corrections_taken_from_frames_as_from_messages() -> None:
+    """A lagged monitor's assembler fed held frames directly holds and counts what it holds
+    fed their messages (in time, late, malformed, its own); one decode per process."""
+    protocol._SHARED_HELD.clear()
+    by_frame = InputAssembler(9, (3, 4), rate_hz=50, axes=2, history=8)
+    by_msg = InputAssembler(9, (3, 4), rate_hz=50, axes=2, history=8)
+    plain = InputAssembler(9, (3, 4), rate_hz=50, axes=2)  # no lag: held frames unused
+    takers = by_frame.frame_takers()
+    msgid = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_HELD
+    for sender in (3, 4, 9):
+        link = Link(sender)
+        for k in range(4):
+            frames = [link.encode(codec.held_message(k, (0.25 * k, -0.5)), 0),
+                      link.encode(codec.held_message(0, (1.0, 2.0)), 0),  # late, after k = 0
+                      link.encode(codec.dialect.MAVLink_mavguard_held_message(
+                          k, math.inf, 0, 0), 0)]
+            for frame in frames:
+                takers[msgid](sender, frame, k)
+                by_msg.feed(sender, _message_of(frame), k)
+                plain.frame_takers()[msgid](sender, frame, k)
+            for a in (by_frame, by_msg):
+                a._held.take(k)
+    assert (by_frame.late_corrections, by_frame.bad_content, list(by_frame._late_du)) == (
+        by_msg.late_corrections, by_msg.bad_content, list(by_msg._late_du))
+    assert by_frame.bad_content == 8 and by_frame.late_corrections > 0
+    assert plain.bad_content == 0 and plain.late_corrections == 0
+    shared = protocol._SHARED_HELD
+    assert shared and all(v.du == codec.held_from_frame(f).du for f, v in shared.items())
