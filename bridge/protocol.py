@@ -177,6 +177,11 @@ host receives it once per hosted agent, byte for byte the same (at most
 :data:`MAX_SHARED_REPORTS` kept, then it starts again, empty)."""
 
 
+def _held_of(sysid: int, frame: bytes) -> Any:
+    """:func:`bridge.codec.held_from_frame` as :meth:`InputAssembler._shared` calls it."""
+    return codec.held_from_frame(frame)
+
+
 class InputAssembler:
     """Pure bookkeeping of what one agent received, tick by tick.
 
@@ -292,36 +297,35 @@ class InputAssembler:
     def _monitor_frame(self, sysid: int, frame: bytes, consumed_tick: int) -> None:
         if sysid == self.agent_id or sysid == 0:
             return
-        shared = sysid == frame[5]  # (the sender of the frame: the memo's key is the frame)
-        report = _SHARED_REPORTS.get(frame) if shared else None
-        if report is None:
-            try:
-                report = codec.report_from_frame(sysid, frame)
-            except CodecError:
-                self.bad_content += 1
-                return
-            if shared:
-                if len(_SHARED_REPORTS) >= MAX_SHARED_REPORTS:
-                    _SHARED_REPORTS.clear()
-                _SHARED_REPORTS[frame] = report
-        self._put_report(sysid, report)
+        report = self._shared(_SHARED_REPORTS, codec.report_from_frame, sysid, frame)
+        if report is not None:
+            self._put_report(sysid, report)
 
     def _held_frame(self, sysid: int, frame: bytes, consumed_tick: int) -> None:
         if sysid == self.agent_id or sysid == 0 or not self.history:
             return  # (only a lagged monitor uses them: nothing decoded, as _take_held)
-        shared = sysid == frame[5]
-        info = _SHARED_HELD.get(frame) if shared else None
-        if info is None:
+        info = self._shared(_SHARED_HELD, _held_of, sysid, frame)
+        if info is not None:
+            self._put_held(sysid, info.tick, info.du[:self.axes])
+
+    def _shared(self, memo: dict[bytes, Any], decode: Callable[[int, bytes], Any],
+                sysid: int, frame: bytes) -> Any:
+        """``decode(sysid, frame)``, kept in the process-wide ``memo`` when the frame is
+        its sender's (its bytes the key); None, counted in ``bad_content``, when it fails
+        (never kept: each receiver counts it)."""
+        shared = sysid == frame[5]  # (the sender of the frame: the memo's key is the frame)
+        got = memo.get(frame) if shared else None
+        if got is None:
             try:
-                info = codec.held_from_frame(frame)
+                got = decode(sysid, frame)
             except CodecError:
                 self.bad_content += 1
-                return
+                return None
             if shared:
-                if len(_SHARED_HELD) >= MAX_SHARED_REPORTS:
-                    _SHARED_HELD.clear()
-                _SHARED_HELD[frame] = info
-        self._put_held(sysid, info.tick, info.du[:self.axes])
+                if len(memo) >= MAX_SHARED_REPORTS:
+                    memo.clear()
+                memo[frame] = got
+        return got
 
     def _take_state(self, sysid: int, msg: Any, consumed_tick: int) -> None:
         self._put_state(sysid, msg.time_boot_ms, codec.state_from_message(msg, self.axes),
