@@ -110,6 +110,28 @@ def test_memory_audience_reaches_its_members_only() -> None:
 # --------------------------------------------------------------------- udp
 
 
+def test_zenoh_recv_want_waits_for_the_rest_when_one_is_queued() -> None:
+    """The first of a burst already queued when recv(want=3) is called (on a loaded
+    machine it arrives first): the call still waits for the other two."""
+    ep = f"tcp/127.0.0.1:{_free_tcp_port()}"
+    with ZenohTransport("want1", 1, listen=[ep]) as a, ZenohTransport("want1", 2,
+                                                                      connect=[ep]) as b:
+        assert b.wait_for_peers([1], DEADLINE_S) == frozenset()
+        t0 = time.monotonic()
+        while not b.recv(0.2) and time.monotonic() - t0 < DEADLINE_S:  # the route is up
+            a.send(b"x")
+        while b.recv(1.0):
+            pass
+        a.send(b"\x00")
+        time.sleep(0.3)  # in b's channel, not taken yet (RTT ~0.2 ms)
+        sender = threading.Thread(target=lambda: [time.sleep(0.05) or a.send(bytes([i]))
+                                                  for i in (1, 2)])
+        sender.start()
+        got = b.recv(DEADLINE_S, want=3)
+        sender.join()
+        assert got == [b"\x00", b"\x01", b"\x02"]
+
+
 @pytest.mark.parametrize("signing", [None, SIGNING], ids=["unsigned", "signed"])
 def test_two_udp_sockets_exchange_frames(signing) -> None:
     with UdpTransport() as a, UdpTransport() as b:

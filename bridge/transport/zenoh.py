@@ -367,10 +367,13 @@ class ZenohTransport(TransportBase):
         if self._fifo is not None:
             return self._recv_fifo(timeout_s, want)
         q = self._queue
-        if not q and timeout_s > 0:
+        need = max(1, want)
+        # (fewer than want queued, say the first of a burst arrived before this call:
+        # wait for the rest too, not only while the queue is empty)
+        if len(q) < need and timeout_s > 0:
             deadline = time.monotonic() + timeout_s
             with self._arrived:
-                self._want = need = max(1, want)
+                self._want = need
                 self._waiting = True  # set before looking at q: no lost wake-up
                 # a wake-up meant for an earlier call (a sample's callback that saw that
                 # call's smaller want and took the lock late) must not end this wait
@@ -390,7 +393,7 @@ class ZenohTransport(TransportBase):
         while (sample := try_recv()) is not None:
             if payload := sample.payload.to_bytes():  # empty: a timer wake, no frame
                 append(payload)
-        if not out and timeout_s > 0:
+        if len(out) < want and timeout_s > 0:  # (the first of a burst may be in already)
             waker = self._waker
             assert waker is not None
             deadline = time.monotonic() + timeout_s
