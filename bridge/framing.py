@@ -60,7 +60,6 @@ __all__ = [
     "DECODERS",
     "HEADER_LEN",
     "HEADER_LEN_V1",
-    "HEADER_STRUCT",
     "IFLAG_SIGNED",
     "MAX_FRAME_LEN",
     "MIN_FRAME",
@@ -116,9 +115,6 @@ both (:mod:`attacks.mavframe`)."""
 HEADER_LEN_V1 = 6
 
 _HEADER = struct.Struct("<BBBBBBBHB")
-HEADER_STRUCT = _HEADER
-"""The 10-byte header (:func:`pack_header`'s): STX, payload length, incompat and compat
-flags, seq, sysid, compid, msgid low 16 bits, msgid high byte (frame builders' hot path)."""
 _crc16 = dialect.mcrf4xx  # fastcrc's CRC-16/MCRF4XX (the MAVLink X.25 CRC), or None
 _CRC_INIT = 0xFFFF
 
@@ -627,8 +623,7 @@ def frame_msgid(frame: bytes) -> int:
 
 def frames_with(frames: Sequence[bytes], msgids: frozenset[int]) -> list[bytes]:
     """The frames among ``frames`` (in order) whose :func:`frame_msgid` is in ``msgids``."""
-    return [f for f in frames if len(f) >= HEADER_LEN and f[0] == STX
-            and (f[7] | (f[8] << 8) | (f[9] << 16)) in msgids]
+    return [f for f in frames if frame_msgid(f) in msgids]
 
 
 def frame_signed(frame: bytes) -> bool:

@@ -38,9 +38,9 @@ from agents.errors import CodecError
 from bridge import codec
 from bridge.framing import (
     DECODERS,
-    HEADER_STRUCT,
     VIEW_DECODERS,
     crc16,
+    pack_header,
     whole_frame,
 )
 from bridge.payload import MessageView
@@ -108,8 +108,6 @@ _new_tuple = tuple.__new__
 _CRC = struct.Struct("<H")
 _SIGN_HEAD = struct.Struct("<BQ")
 _IFLAG_SIGNED = codec.IFLAG_SIGNED
-_HEADER = HEADER_STRUCT
-_STX = codec.STX
 _BYTE = [bytes((i,)) for i in range(256)]
 
 
@@ -118,8 +116,8 @@ def _framed(payload: bytes, crc_extra: int, seq: int, sysid: int, compid: int, m
     """The MAVLink 2 frame of ``payload`` (its trailing zeros stripped), signed when
     ``signature`` = ``(link_id, timestamp, key)`` is given."""
     body = payload.rstrip(b"\0") or payload[:1]
-    buf = _HEADER.pack(_STX, len(body), 0 if signature is None else _IFLAG_SIGNED, 0, seq,
-                       sysid, compid, msgid & 0xFFFF, msgid >> 16) + body
+    buf = pack_header(len(body), 0 if signature is None else _IFLAG_SIGNED, seq, sysid,
+                      compid, msgid) + body
     buf += _CRC.pack(crc16(buf[1:] + _BYTE[crc_extra]))
     if signature is not None:
         link_id, timestamp, key = signature
@@ -336,17 +334,9 @@ class Link:
         """
         if type(data) is not bytes or self._scanner.partial or whole_frame(data) != msgid:
             return None
-        if self.verifier is not None:  # (signed: the checks of _checked, in its order)
-            if self._checked(data, t_ns) is None:
-                return False
-            self._c[_ACCEPTED] += 1
-            return True
-        c = self._c  # _checked without signing, inlined (every state and report)
-        c[_RECEIVED] += 1
-        if data[5] == self.sysid:
-            c[_OWN] += 1
+        if self._checked(data, t_ns) is None:
             return False
-        c[_ACCEPTED] += 1
+        self._c[_ACCEPTED] += 1
         return True
 
     def _checked(self, raw: bytes, t_ns: int) -> bool | None:
