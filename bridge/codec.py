@@ -48,6 +48,7 @@ from bridge.framing import (
     pack_header,
     parse_frames,
     payload_items,
+    payload_reader,
     scan,
 )
 from bridge.payload import payload_packer
@@ -279,18 +280,14 @@ _STATE_AT = payload_items(_STATE_CLS)
 _STATE_FIELDS = operator.itemgetter(*(_STATE_AT[name] for name in ("x", "vx", "y", "vy", "z",
                                                                      "vz")))
 _MS_AT = _STATE_AT["time_boot_ms"]
-_UNPACK_STATE = _STATE_CLS.unpacker.unpack
-_UNPACK_STATE_FROM = _STATE_CLS.unpacker.unpack_from
-_STATE_SIZE = _STATE_CLS.unpacker.size
+_STATE_PAYLOAD = payload_reader(_STATE_CLS)
 
 
 def state_from_frame(frame: bytes, axes: int) -> tuple[int, NDArray[np.float64]]:
     """``(time_boot_ms, state)`` of one whole, checked ``LOCAL_POSITION_NED`` frame: what
     :func:`state_from_message` gives of its message (the same floats and checks), read
     straight from the payload (the receive path, :meth:`bridge.link.Link.accept_whole`)."""
-    plen = frame[1]  # (the payload zero-padded as the decoders pad it: payload_items)
-    t = (_UNPACK_STATE_FROM(frame, HEADER_LEN) if plen >= _STATE_SIZE
-         else _UNPACK_STATE(frame[HEADER_LEN:HEADER_LEN + plen].ljust(_STATE_SIZE, b"\0")))
+    t = _STATE_PAYLOAD(frame)
     return t[_MS_AT], _state_of(axes, *_STATE_FIELDS(t))
 
 
@@ -580,11 +577,9 @@ def _report(sender: int, tick: int, outcome: Outcome, candidate: int, ready: boo
 
 
 _MONITOR_AT = payload_items(_MONITOR_CLS)
-_UNPACK_MONITOR = _MONITOR_CLS.unpacker.unpack
 (_M_TICK, _M_OUTCOME, _M_CANDIDATE, _M_READY, _M_COUNT, _M_SUSPECTS, _M_STATISTICS,
  _M_THRESHOLDS) = (_MONITOR_AT[name] for name in _MONITOR_CLS.fieldnames)
-_UNPACK_MONITOR_FROM = _MONITOR_CLS.unpacker.unpack_from
-_MONITOR_SIZE = _MONITOR_CLS.unpacker.size
+_MONITOR_PAYLOAD = payload_reader(_MONITOR_CLS)
 _M_ARRAY = min(_MONITOR_CLS.array_lengths[o] for o in (_MONITOR_CLS.orders[5],
                                                        _MONITOR_CLS.orders[6],
                                                        _MONITOR_CLS.orders[7]))
@@ -594,9 +589,7 @@ def report_from_frame(sender: int, frame: bytes) -> Report:
     """:func:`report_from_message` of one whole, checked ``MAVGUARD_MONITOR`` frame, read
     straight from the payload: the same Report (fields, types, residual order) and the
     same :class:`CodecError` on out-of-range fields."""
-    plen = frame[1]
-    t = (_UNPACK_MONITOR_FROM(frame, HEADER_LEN) if plen >= _MONITOR_SIZE
-         else _UNPACK_MONITOR(frame[HEADER_LEN:HEADER_LEN + plen].ljust(_MONITOR_SIZE, b"\0")))
+    t = _MONITOR_PAYLOAD(frame)
     n = t[_M_COUNT]
     if t[_M_OUTCOME] >= len(OUTCOMES) or n > MAX_SUSPECTS or n > _M_ARRAY:
         raise CodecError(f"MAVGUARD_MONITOR out of range: outcome={t[_M_OUTCOME]} count={n}")
@@ -681,23 +674,17 @@ def held_from_message(msg: Any, axes: int) -> HeldInfo:
 
 
 _HELD_CLS = dialect.MAVLink_mavguard_held_message
-_UNPACK_HELD = _HELD_CLS.unpacker.unpack
-_UNPACK_HELD_FROM = _HELD_CLS.unpacker.unpack_from
-_HELD_SIZE = _HELD_CLS.unpacker.size
-assert _HELD_CLS.ordered_fieldnames == ["tick", "ax", "ay", "az"]  # the payload's order
+_HELD_PAYLOAD = payload_reader(_HELD_CLS)
+_HELD_FIELDS = operator.itemgetter(*(payload_items(_HELD_CLS)[name]
+                                     for name in ("tick", "ax", "ay", "az")))
 
 
 def held_from_frame(frame: bytes) -> HeldInfo:
     """:func:`held_from_message` of one whole, checked ``MAVGUARD_HELD`` frame, read
     straight from the payload, all three components (the caller takes its ``axes``): the
     same floats and the same :class:`CodecError` on a non-finite one."""
-    plen = frame[1]  # (the payload zero-padded as the decoders pad it)
-    t = (_UNPACK_HELD_FROM(frame, HEADER_LEN) if plen >= _HELD_SIZE
-         else _UNPACK_HELD(frame[HEADER_LEN:HEADER_LEN + plen].ljust(_HELD_SIZE, b"\0")))
-    du = (float(t[1]), float(t[2]), float(t[3]))
-    if not all(map(math.isfinite, du)):
-        raise CodecError(f"MAVGUARD_HELD with a non-finite field: {du}")
-    return HeldInfo(int(t[0]), du)
+    tick, ax, ay, az = _HELD_FIELDS(_HELD_PAYLOAD(frame))
+    return HeldInfo(*_du_checked("MAVGUARD_HELD", tick, ax, ay, az, 3))
 
 
 def _du_fields(tick: int, du: Sequence[float]) -> tuple[int, float, float, float]:
@@ -713,10 +700,17 @@ def _du_of(msg: Any, kind: str, axes: int) -> tuple[int, tuple[float, ...]]:
     """``(tick, du[:axes])`` of a command difference message ``kind``; raises
     :class:`CodecError` for another message or a non-finite field."""
     _expect(msg, kind)
-    du = (float(msg.ax), float(msg.ay), float(msg.az))
+    return _du_checked(kind, msg.tick, msg.ax, msg.ay, msg.az, axes)
+
+
+def _du_checked(kind: str, tick: Any, ax: Any, ay: Any, az: Any,
+                axes: int) -> tuple[int, tuple[float, ...]]:
+    """``(tick, du[:axes])`` of a command difference message's fields (a message's or a
+    payload's); raises :class:`CodecError` for a non-finite one."""
+    du = (float(ax), float(ay), float(az))
     if not all(map(math.isfinite, du)):
         raise CodecError(f"{kind} with a non-finite field: {du}")
-    return int(msg.tick), du[:axes]
+    return int(tick), du[:axes]
 
 
 @dataclass(frozen=True)

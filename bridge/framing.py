@@ -92,6 +92,7 @@ __all__ = [
     "parse_frames",
     "payload_u32",
     "payload_items",
+    "payload_reader",
     "scan",
     "split_frames",
     "split_tagged",
@@ -336,6 +337,22 @@ def payload_items(cls: Any) -> dict[str, int]:
     lengths = list(cls.lengths)  # wire order
     starts = [sum(lengths[:o]) for o in range(len(lengths))]
     return {name: starts[o] for name, o in zip(cls.fieldnames, cls.orders, strict=True)}
+
+
+def payload_reader(cls: Any) -> Callable[[bytes], tuple[Any, ...]]:
+    """``fields(frame)``: the items ``cls``'s payload struct unpacks from one whole frame
+    of it (wire order, :func:`payload_items` indexes them), the trailing zeros MAVLink 2
+    stripped restored as the decoders restore them."""
+    unpacker = cls.unpacker
+    unpack, unpack_from, size = unpacker.unpack, unpacker.unpack_from, unpacker.size
+
+    def fields(frame: bytes) -> tuple[Any, ...]:
+        plen = frame[1]
+        if plen >= size:
+            return unpack_from(frame, HEADER_LEN)
+        return unpack(frame[HEADER_LEN:HEADER_LEN + plen].ljust(size, b"\0"))
+
+    return fields
 
 
 def whole_frame(data: bytes) -> int:
