@@ -427,14 +427,9 @@ class Bank:
         bd1 = self.design.filters.bd1  # (2, 1)
         x = self.x_hat  # a view
         node_row = self._node_row
-        if len(corrections) == 1:
-            ((j, du),) = corrections.items()
-            row = node_row.get(j)
-            if row is not None:  # a removed node is no longer in the model
-                x[:, row : row + 2, :] += bd1 * np.asarray(du, dtype=float)  # (2, axes)
-            return
-        # several (a late host's neighbours all held): every node's rows in one addition
-        # (the same product and one addition per entry: each node is corrected once)
+        # every corrected node's rows in one addition (a late host's neighbours all hold at
+        # once): the same product and one addition per entry, each node corrected once; a
+        # removed node is no longer in the model
         known = [(node_row[j], du) for j, du in corrections.items() if j in node_row]
         if not known:
             return
