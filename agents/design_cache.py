@@ -32,6 +32,7 @@ files go first (a load touches its file).
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import logging
@@ -74,7 +75,6 @@ _SS = {"gain_ss": "gain_table", "sinv_ss": "sinv_table", "whiten_ss": "whiten_ta
 _PART = ".part-"
 """The prefix of a file being written."""
 
-_code_digest: str | None = None
 _warned: set[str] = set()
 
 
@@ -87,16 +87,14 @@ def cache_dir() -> Path | None:
     return Path(base) / "mavguard" / "designs"
 
 
+@functools.cache
 def _code() -> str:
     """Digest of every :mod:`agents` module's source, once per process."""
-    global _code_digest
-    if _code_digest is None:
-        h = hashlib.sha256()
-        for path in sorted(Path(__file__).resolve().parent.glob("*.py")):
-            h.update(path.name.encode())
-            h.update(path.read_bytes())
-        _code_digest = h.hexdigest()
-    return _code_digest
+    h = hashlib.sha256()
+    for path in sorted(Path(__file__).resolve().parent.glob("*.py")):
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
 
 
 def digest(key: FilterKey) -> str:
@@ -215,27 +213,17 @@ def store(key: FilterKey, design: FilterDesign, solve_s: float) -> None:
 
 
 def _evict(root: Path, keep: Path) -> None:
-    """Remove the least recently used files while the directory holds over MAX_BYTES, and
+    """Remove the least recently used designs while the directory holds over MAX_BYTES, and
     the parts a process that died while writing left (an hour old)."""
     now = time.time()
-    entries = []
-    try:
-        names = list(root.iterdir())
-    except OSError:
-        return
-    for p in names:
-        try:
-            st = p.stat()
-        except OSError:
-            continue
-        if p.name.startswith(_PART):
-            if now - st.st_mtime > 3600:
-                with contextlib.suppress(OSError):
+    with contextlib.suppress(OSError):
+        for p in root.glob(f"{_PART}*"):
+            with contextlib.suppress(OSError):
+                if now - p.stat().st_mtime > 3600:
                     p.unlink()
-        elif p.suffix == ".npz":
-            entries.append((st.st_mtime, st.st_size, p))
-    total = sum(size for _, size, _ in entries)
-    for _, size, p in sorted(entries, key=lambda e: e[0]):
+    designs = _designs(root)
+    total = sum(size for _, size, _ in designs)
+    for p, size, _ in sorted(designs, key=lambda e: e[2]):
         if total <= MAX_BYTES:
             break
         if p != keep:
@@ -244,19 +232,24 @@ def _evict(root: Path, keep: Path) -> None:
                 total -= size
 
 
+def _designs(root: Path) -> list[tuple[Path, int, float]]:
+    """The stored designs of ``root``: (path, bytes, last use as a Unix time)."""
+    out = []
+    with contextlib.suppress(OSError):
+        for p in root.glob("*.npz"):
+            if not p.name.startswith(_PART):
+                with contextlib.suppress(OSError):
+                    st = p.stat()
+                    out.append((p, st.st_size, st.st_mtime))
+    return out
+
+
 def entries() -> list[tuple[Path, int, float]]:
     """The stored designs: (path, bytes, last use as a Unix time), most recent first."""
     root = cache_dir()
-    if root is None or not root.is_dir():
+    if root is None:
         return []
-    out = []
-    for p in root.glob("*.npz"):
-        if p.name.startswith(_PART):
-            continue
-        with contextlib.suppress(OSError):
-            st = p.stat()
-            out.append((p, st.st_size, st.st_mtime))
-    return sorted(out, key=lambda e: -e[2])
+    return sorted(_designs(root), key=lambda e: -e[2])
 
 
 def clear() -> int:
