@@ -199,3 +199,119 @@ def test_an_8_circulant_model_error_flight_raises_no_alarm_and_isolates_a_bias(
     assert 1.5 <= first <= 2.5
     assert all(a["t_s"] >= 1.5 for a in report["alarms"])
     assert_replay_reaches(run_dir, report, tmp_path / "replay")
+
+
+# --------------------------------------------------------------------------- reruns
+
+
+def _bank_flight(ticks: int, seed: int = 3) -> tuple[Any, list[list[np.ndarray]]]:
+    """Observer 1 of the noisy hexagon flying the scenario's model: the model-error
+    design (alpha -0.05, beta -0.1) and the bank's ``values`` of every tick, with sensor
+    noise (float32-rounded like broadcasts)."""
+    from agents.formation import swarm_graph
+    from agents.model import axis_model, initial_states
+    from agents.monitor import design_bank
+
+    graph = swarm_graph(SWARM)
+    other = design_bank(1, graph, SWARM, dataclasses.replace(NOISY, alpha=-0.05, beta=-0.1),
+                        MonitorConfig(), RATE, keep=False)
+    model = axis_model(graph, NOISY, RATE, other.offsets)
+    rng = np.random.default_rng(seed)
+    n, axes = SWARM.agents, SWARM.axes
+    x0 = initial_states(SWARM, seed)
+    xa = np.stack([x0[:, 2 * a : 2 * a + 2].reshape(-1) for a in range(axes)], axis=1)
+    order = (1, *other.suspects)
+    flight = []
+    for _ in range(ticks):
+        states = xa.reshape(n, 2, axes).transpose(0, 2, 1).reshape(n, 2 * axes).copy()
+        states[:, 0::2] += 0.01 * rng.standard_normal((n, axes))
+        states = states.astype(np.float32).astype(np.float64)
+        flight.append([states[j - 1] for j in order])
+        xa = model.phi @ xa + model.w
+    return other, flight
+
+
+def _same_bank(a: Any, b: Any) -> None:
+    assert a.ticks == b.ticks and a.last_ready == b.last_ready
+    assert np.array_equal(a.x_hat, b.x_hat)
+    assert np.array_equal(a.seq_index, b.seq_index)
+    assert np.array_equal(a.last_sequential, b.last_sequential)
+
+
+def test_a_rerun_over_the_whole_flight_is_the_bank_of_the_new_model_from_the_start() -> None:
+    """Bit for bit, restarts and missing data included: the rerun bank steps on as a bank
+    designed for the new model at tick 0 would."""
+    from agents.bank import Bank
+    from agents.monitor import design_bank
+
+    other, flight = _bank_flight(60)
+    from agents.formation import swarm_graph
+    design = design_bank(1, swarm_graph(SWARM), SWARM, NOISY, MonitorConfig(), RATE)
+    old, ref = Bank(design), Bank(other)
+    old.keep_history(5, 20)
+    k = other.suspects[0]
+    for t, values in enumerate(flight[:-1]):
+        for bank in (old, ref):
+            if t == 30:
+                bank.reinitialise(keep=(k,))
+            bank.step_values(values, [k] if t in (40, 41) else [])
+    new = Bank(other)
+    assert new.rerun(old)
+    _same_bank(new, ref)
+    assert np.array_equal(new.step_values(flight[-1], []), ref.step_values(flight[-1], []))
+
+
+def test_a_rerun_restarts_at_its_oldest_checkpoint() -> None:
+    """History shorter than the flight: the filters restart at the oldest checkpoint kept
+    (tick 25 of checkpoints every 5 ticks, 3 kept, 40 ticks flown) from the old bank's
+    estimates there, as a model change there would have restarted them, and run on."""
+    import copy
+
+    from agents.bank import Bank
+    from agents.formation import swarm_graph
+    from agents.monitor import design_bank
+
+    other, flight = _bank_flight(40)
+    design = design_bank(1, swarm_graph(SWARM), SWARM, NOISY, MonitorConfig(), RATE)
+    old = Bank(design)
+    old.keep_history(5, 3)
+    ref = None
+    for t, values in enumerate(flight):
+        if t == 25:
+            ref = Bank(other)
+            ref.continue_from(copy.deepcopy(old))
+            ref.reinitialise()
+        old.step_values(values, [])
+        if ref is not None:
+            ref.step_values(values, [])
+    new = Bank(other)
+    assert new.rerun(old)
+    _same_bank(new, ref)
+    assert Bank(other).rerun(Bank(design)) is False  # no history: nothing to rerun
+
+
+def test_a_bias_under_model_error_is_isolated_by_every_neighbour(tmp_path: Path) -> None:
+    """The realism bench's bias of 0.02 m (2 sigma) on UAV-6 of the noisy cycle with model
+    error (tools/bench/realism.py, seed 29): while the model changed, restarting the filters
+    at the change absorbed the running bias into the estimates of the nodes they do not
+    measure, and no neighbour named UAV-6 in 8 s. Rerun from before the attack, both
+    neighbours name it within 0.6 s; the replay of the capture reaches the same decisions."""
+    data: dict[str, Any] = {
+        "name": "model-error-cycle", "duration_s": 3.0, "rate_hz": 50, "seed": 29,
+        "clock": "lockstep",
+        "swarm": {"agents": 6, "graph": "cycle", "formation": "hexagon", "radius_m": 2.0,
+                  "initial_spread_m": 3.0},
+        "vehicle": {"process_noise": 0.05, "sensor_noise_m": 0.01,
+                    "true_alpha": -0.05, "true_beta": -0.1},
+        "monitor": {"remove": False},
+        "attack": [{"kind": "bias", "target": 6, "start_s": 2.0, "magnitude": 0.02}],
+    }
+    scenario = scenario_from_dict(data)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    report = build_report(scenario, run_inprocess(scenario, run_dir), wall_time_s=None)
+    by = {d["observer"]: d["t_s"] for d in report["decisions"]}
+    assert {d["suspect"] for d in report["decisions"]} == {6}
+    assert set(by) == {1, 5} and max(by.values()) <= 2.6, by
+    assert all(a["t_s"] >= 2.0 for a in report["alarms"])
+    assert_replay_reaches(run_dir, report, tmp_path / "replay")
