@@ -10,9 +10,7 @@ the gain sequence, with the fresh-data fast path and the general path (missing d
 from __future__ import annotations
 
 import weakref
-from collections import deque
 from collections.abc import Mapping
-from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -49,18 +47,6 @@ def _blocked(fd: FilterDesign, k: int) -> BlockedProduct | None:
 
         got = _BLOCKED[key] = (weakref.ref(fd, forget), blocked_product(fd.phi, k))
     return got[1]
-
-
-@dataclass
-class _Checkpoint:
-    """A bank's state before the step of ``ticks`` (what a rerun starts from) and what
-    happened to it since: ``("step", values, stale, corrections)`` per step (the values
-    concatenated, as the step does), ``("restart", keep)`` per :meth:`Bank.reinitialise`."""
-
-    ticks: int
-    x: FloatArray
-    last_values: list[FloatArray] | None
-    events: list[tuple] = field(default_factory=list)
 
 
 class Bank:
@@ -190,9 +176,6 @@ class Bank:
         """(F,) the sequential statistic of the last step, suspect order: the larger of the
         mixture's ``Lambda`` and the variance CUSUMs' (0: no history); the test raises at
         ``design.filters.seq_threshold``."""
-        self._history: deque[_Checkpoint] | None = None
-        """The last checkpoints (:meth:`keep_history`; None: none kept)."""
-        self._history_every = 0
         self._fast = (self._x_in, self._v_in, self._x_meas, self._v_meas, self._e, self._se,
                       self._ge, self._ge_t, self._phi, self._w, a, b, a.reshape(flat),
                       b.reshape(flat), self._order if self._permuted else None)
@@ -252,8 +235,6 @@ class Bank:
         """Re-initialise every filter except those decoupled from a suspect in ``keep`` at the
         next :meth:`step` (a neighbour's own dynamics left the model: the filter decoupled
         from it is unaffected, the others restart from the start-up prior)."""
-        if self._history:
-            self._history[-1].events.append(("restart", keep))
         for f, k in enumerate(self._filter_suspect):
             if k not in keep:
                 self._idx[f] = -1
@@ -330,16 +311,11 @@ class Bank:
         (for :meth:`recall`): the caller must not change it afterwards."""
         d = self.design
         fd = d.filters
-        # (nodes * n,): [p_x, v_x, p_y, v_y(, ...)] of the observer, then each suspect
-        v = np.concatenate(values, dtype=np.float64)
-        history = self._history
-        if history is not None:
-            if self.ticks % self._history_every == 0 or not history:
-                history.append(_Checkpoint(self.ticks, self._x.copy(), self._last_values))
-            history[-1].events.append(("step", v, tuple(stale), corrections))
         if corrections:
             self._correct(corrections)
         self._last_values = values
+        # (nodes * n,): [p_x, v_x, p_y, v_y(, ...)] of the observer, then each suspect
+        v = np.concatenate(values, dtype=np.float64)
         if not self.nf:
             self.last_ready = self.ticks >= d.warmup_ticks
             self.ticks += 1
@@ -539,58 +515,6 @@ class Bank:
         first = int(self._idx[0]) if self.nf else -1
         self._uniform = (first if started and 0 <= first < self._t_len
                          and bool((self._idx == first).all()) else -1)
-
-    def keep_history(self, every: int, checkpoints: int) -> None:
-        """Keep, from the next step on, a checkpoint of the estimates every ``every`` ticks
-        and the steps and restarts since, the last ``checkpoints`` of them, for
-        :meth:`rerun`: that many copies of the estimates and references to the steps'
-        inputs (which the caller leaves unchanged, as :meth:`step_values` asks)."""
-        self._history = deque(maxlen=max(1, checkpoints))
-        self._history_every = max(1, every)
-
-    def drop_history(self) -> None:
-        """Stop keeping a history (:meth:`keep_history`) and free it."""
-        self._history = None
-
-    def rerun(self, old: Bank) -> bool:
-        """Take over ``old``'s history (:meth:`keep_history`): this bank, of the same observer,
-        graph and frame but designed for another vehicle model (:mod:`agents.airframe`),
-        restarts every filter at ``old``'s oldest checkpoint (the estimates of the nodes it
-        does not measure carry the old model's error, as at :meth:`reinitialise`) and steps
-        through what ``old`` stepped since, its restarts included; call before the first
-        step, in place of :meth:`continue_from` + :meth:`reinitialise`. The bank is then,
-        to the last bit, where one with this model would be had it restarted at that
-        checkpoint (at the bank's first tick: had it been designed for this model from the
-        start): warm once the warm-up fits in the history, and an anomaly that began after
-        that warm-up in its statistics as they would have seen it. It keeps a history as
-        ``old`` did. False (nothing changed) without a history."""
-        history = old._history
-        if not history:
-            return False
-        d = self.design
-        if (old.design.graph != d.graph or old.design.frame_nodes != d.frame_nodes
-                or old.design.suspects != d.suspects or old._x.shape != self._x.shape):
-            raise ValueError("rerun: the banks model different problems")
-        checkpoints = list(history)
-        first = checkpoints[0]
-        self._x = first.x.copy()
-        self.ticks = first.ticks
-        self._last_values = first.last_values
-        self._idx.fill(-1)
-        self._steady, self._uniform, self._started = False, -1, False
-        self._history = deque(maxlen=history.maxlen)
-        self._history_every = old._history_every
-        if first.ticks > 0:  # a restart there (at 0: the first initialisation)
-            self.reinitialise()
-        for cp in checkpoints:
-            for event in cp.events:
-                if event[0] == "step":  # the values as one array: a row per node
-                    v = event[1]
-                    self.step_values(list(v.reshape(len(d.suspects) + 1, -1)),
-                                     list(event[2]), event[3])
-                else:
-                    self.reinitialise(keep=event[1])
-        return True
 
     def node_estimates(self, suspect: int) -> dict[int, FloatArray]:
         """The estimate of the filter decoupled from ``suspect`` after the last step: node

@@ -54,17 +54,6 @@ LATE_CORRECTION_GUARD_S = 1.0
 (``Supervisor.step(uncorrected=...)``) at most once per sender in this time: twice the
 filters' warm-up on the paper's hexagon, so stale frames sent on purpose every tick leave
 the monitors warm half of the time."""
-RERUN_HISTORY_S = 10.0
-"""How far back a change of the vehicle model (agents.airframe) reruns the bank on the new
-model (:meth:`agents.bank.Bank.rerun`, from a checkpoint this far back or the bank's start):
-restarted at the change itself, the filters absorbed into the estimates of the nodes they do
-not measure an attack already running (a bias of 2 sigma under model error was then named by
-one neighbour of its target, not by every one). Its cost, at a change only: the bank's steps
-of that time again (an observer of the hexagon: 500 steps, 20-40 ms on the 2-core VM); its
-memory: that time's step inputs (~0.2 MB for an observer of the hexagon)."""
-RERUN_CHECKPOINT_S = 0.5
-"""The checkpoints of that history: one copy of the estimates per this time (at least the
-warm-up): a rerun starts between RERUN_HISTORY_S and that much less back."""
 CORROBORATION_WAIT_TICKS = 2
 """Ticks an isolation of k may wait for k's own report to corroborate it (the report
 travels one hop per tick; for an outbound attack k sees its neighbours react one tick
@@ -185,7 +174,6 @@ class Supervisor:
         if self.bank is not None:
             self.airframe = AirframeEstimate(agent_id, swarm, vehicle, monitor, rate_hz,
                                              self.bank.design.warmup_ticks)
-            self._keep_history(self.bank)
 
     @property
     def model_vehicle(self) -> VehicleConfig:
@@ -775,12 +763,6 @@ class Supervisor:
         })  # fmt: skip
         return report
 
-    def _keep_history(self, bank: Bank) -> None:
-        """What a model change reruns the bank over (:meth:`agents.bank.Bank.rerun`): the
-        last :data:`RERUN_HISTORY_S`, in checkpoints every :data:`RERUN_CHECKPOINT_S`."""
-        every = max(bank.design.warmup_ticks, round(RERUN_CHECKPOINT_S * self.rate_hz))
-        bank.keep_history(every, math.ceil(RERUN_HISTORY_S * self.rate_hz / every) + 1)
-
     def _track_airframe(
         self, tick: int, own_state: FloatArray, neighbour_states: Mapping[int, FloatArray],
         fresh: Mapping[int, bool], corrections: Mapping[int, FloatArray] | None,
@@ -795,7 +777,6 @@ class Supervisor:
         assert airframe is not None
         if self.removed or airframe.discarded is not None:
             airframe.stop()  # the control law changed, or the estimate stopped
-            bank.drop_history()
             return bank
         nbrs = self.neighbours
         exact = (not self._rebuilds and bool(nbrs)
@@ -813,12 +794,8 @@ class Supervisor:
         design = design_bank(self.agent_id, bank.design.graph, self.swarm, model,
                              self.monitor_config, self.rate_hz, keep=False)
         new = Bank(design)
-        # the old model's estimates carry its error: restart the filters, at a checkpoint
-        # up to RERUN_HISTORY_S back, and step the new model through the ticks since
-        if not new.rerun(bank):
-            new.continue_from(bank)
-            new.reinitialise()
-        self._rewarm.watch.start = None  # (the old model's estimates)
+        new.continue_from(bank)
+        new.reinitialise()  # the old model's estimates carry its error: restart them
         self.bank = new
         self._thresholds = design.thresholds
         self._thr_list = design.thresholds.tolist()
