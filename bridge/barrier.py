@@ -203,6 +203,9 @@ class Barrier:
         ones): a tick looks at these, not at every member's FIFO (a swarm of hundreds)."""
         self.markers: dict[int, int] = {}
         """Per sender: the newest MAVGUARD_TICK it sent this agent."""
+        self.declared_ms: dict[int, int] = {}
+        """Realtime, per sender: how late its host said it was in that marker
+        (``MAVGUARD_TICK.late_ms``, 0 when on time): :meth:`expected_late_ms`."""
         self.covered: dict[int, set[int]] = {}
         """Per tick not yet consumed: senders whose host said they passed the tick without
         sending this agent anything."""
@@ -232,6 +235,15 @@ class Barrier:
         pool = [i for i in rest if marker.get(i, -1) < tick]
         pool.sort()
         return pool
+
+    def late_pending(self, tick: int, agents: Iterable[int], alive: int) -> bool:
+        """Realtime: one of ``agents`` has not passed ``tick``, its host declared itself late
+        in its newest marker (``MAVGUARD_TICK.late_ms``), and that marker is at most
+        ``alive`` ticks old (a sender that stopped, or one further behind than that, is not
+        waited for)."""
+        silent, marker, declared = self.silent, self.markers, self.declared_ms
+        return any(declared.get(i, 0) and tick - alive <= marker.get(i, -1) < tick
+                   for i in agents if i not in silent)
 
     def waiting_among(self, tick: int, agents: Iterable[int]) -> list[int]:
         """Realtime: those of ``agents`` (the neighbours) that have not passed ``tick``."""

@@ -385,6 +385,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     timeout_ns = int(plan.lockstep_timeout_s * 1e9)
     resend_ns = min(timeout_ns // 4, 250_000_000)
     grace_ns = plan.period_ns // 4
+    wait_ticks = REALTIME_MONITOR_LAG - HELD_MARGIN  # a late sender waited for, at most
     usage = resource.getrusage(resource.RUSAGE_SELF)
     for loop in loops:
         loop.cpu_at_start = usage.ru_utime + usage.ru_stime
@@ -446,6 +447,8 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
                 loop.pump(0.0)
             if realtime:
                 assert deadline is not None
+                deadline = _late_senders_deadline(started, plan.period_ns, tick, sending,
+                                                  deadline, wait_ticks)
                 if slow is not None:
                     slow.stepping(tick, partial(_declare_behind, sending))
                 waits.consume_realtime(tick, sending, stepping, deadline)
@@ -473,6 +476,24 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
         if not realtime:
             loop.counters.busy_markers_sent = 0 if slow is None else slow.acts
     return ticks_done
+
+
+def _late_senders_deadline(started: int, period_ns: int, tick: int,
+                           sending: Sequence[AgentLoop], deadline: int, wait_ticks: int) -> int:
+    """Realtime: the consume deadline of ``tick``, later when a neighbour the host's agents
+    still wait for declared its host late (``MAVGUARD_TICK.late_ms``) and is at most
+    ``wait_ticks`` behind: the host waits for its frames up to ``wait_ticks`` periods from
+    ``started`` (docs/design.md, "A late host").
+
+    Stepping without them, an agent controls on held data, and the held-data corrections
+    (swarm-wide), the late corrections and the data beyond the monitor lag that follow cost
+    its host more per tick than the step it saved: the host fell behind too and stayed
+    behind (measured: 100 agents on two hosts). Waiting, hosts that are late run with each
+    other at the speed the machine allows and catch up together. Senders not heard from in
+    ``wait_ticks`` ticks (stopped, jammed, far behind) are not waited for."""
+    if any(loop.late_pending(tick, wait_ticks) for loop in sending):
+        return max(deadline, started + wait_ticks * period_ns)
+    return deadline
 
 
 def _declare_behind(loops: Sequence[AgentLoop], tick: int) -> None:

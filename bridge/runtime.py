@@ -65,6 +65,7 @@ from bridge.framing import (
     frame_msgid,
     frame_sysid,
     frames_with,
+    payload_u16,
     payload_u32,
     split_tagged,
 )
@@ -570,8 +571,11 @@ class AgentLoop:
                 if marker >= 0:
                     taken.append((queue, frame, msgid, marker))
                     last_marker = marker
-                    if marker > markers.get(sysid, -1):
+                    newest = markers.get(sysid, -1)
+                    if marker > newest:
                         markers[sysid] = marker
+                    if realtime and marker >= newest:  # (a re-declaration: the same tick)
+                        barrier.declared_ms[sysid] = payload_u16(frame, 4)
                     barrier.silent.discard(sysid)
                     continue
                 taken.append((queue, frame, msgid, marker))
@@ -613,6 +617,11 @@ class AgentLoop:
                                      "t_s": self.clock.tick_ns(start) / 1e9, "planned": True})
             barrier.gap_starts.clear()
         return pool
+
+    def late_pending(self, tick: int, alive: int) -> bool:
+        """Realtime: a neighbour this agent still waits for on ``tick`` declared its host late
+        (:meth:`bridge.barrier.Barrier.late_pending`)."""
+        return self.barrier.late_pending(tick, self.core.supervisor.neighbours, alive)
 
     def host_mark(self, tick: int, senders: Iterable[int]) -> None:
         """A host's barrier marker: ``senders`` passed ``tick`` and sent this agent nothing

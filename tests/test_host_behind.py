@@ -111,3 +111,49 @@ def test_a_realtime_agent_declares_how_late_it_sends_its_tick() -> None:
     assert payload_u32(frame) == 3 and payload_u16(frame, 4) == 1234
     lockstep = AgentLoop(plan, transport=Sink(), clock=LockstepClock(20_000_000))
     assert lockstep._marker_frame(3)[1] == 1  # tick 3 alone: no lateness on the wire
+
+
+class _Inbox(Sink):
+    """A transport that hands out the datagrams put in :attr:`inbox`."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.inbox: list[bytes] = []
+
+    def recv(self, timeout_s: float, want: int = 1) -> list[bytes]:
+        got, self.inbox = self.inbox, []
+        return got
+
+
+def test_a_host_waits_for_a_neighbour_whose_host_declared_itself_late() -> None:
+    """What each agent's pump takes from the markers (``MAVGUARD_TICK.late_ms``) and when its
+    host's consume waits longer for it (``bridge.host._late_senders_deadline``): a
+    neighbour that has not passed the tick, whose newest marker declared its host late and
+    is at most the wait's ticks old. On time (no ``late_ms``), not heard from for longer
+    (stopped, jammed), or already in: the deadline as before."""
+    from bridge.clock import RealtimeClock
+    from bridge.host import _late_senders_deadline
+    from bridge.runtime import AgentLoop
+
+    period = 20_000_000
+    clock = RealtimeClock(period, epoch_ns=0, wall=lambda: 0)
+    inbox = _Inbox()
+    loop = AgentLoop(duo_plan(1), transport=inbox, clock=clock)
+    uav2 = Link(2)
+
+    def marker(tick: int, late_ms: int) -> None:
+        inbox.inbox.append(uav2.encode(codec.tick_packed(tick, late_ms), tick * period))
+        loop.pump(0.0)
+
+    def deadline(tick: int) -> int:
+        return _late_senders_deadline(1_000, period, tick, [loop], 7, 4)
+
+    marker(4, 30)
+    assert loop.barrier.declared_ms[2] == 30
+    assert loop.late_pending(5, 4) and deadline(5) == 1_000 + 4 * period
+    assert not loop.late_pending(9, 4) and deadline(9) == 7  # not heard from since tick 4
+    marker(5, 45)  # passed tick 5: nothing to wait for there
+    assert not loop.late_pending(5, 4) and deadline(5) == 7
+    assert loop.barrier.declared_ms[2] == 45 and deadline(6) == 1_000 + 4 * period
+    marker(5, 0)  # tick 5 re-declared: on time now (realtime keeps such markers)
+    assert loop.barrier.declared_ms[2] == 0 and deadline(6) == 7
