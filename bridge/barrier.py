@@ -205,7 +205,7 @@ class Barrier:
         """Per sender: the newest MAVGUARD_TICK it sent this agent."""
         self.declared_ms: dict[int, int] = {}
         """Realtime, per sender: how late its host said it was in that marker
-        (``MAVGUARD_TICK.late_ms``, 0 when on time): :meth:`expected_late_ms`."""
+        (``MAVGUARD_TICK.late_ms``, 0 when on time): :meth:`late_pending`."""
         self.covered: dict[int, set[int]] = {}
         """Per tick not yet consumed: senders whose host said they passed the tick without
         sending this agent anything."""

@@ -55,6 +55,12 @@ SLICE_S = 0.05
 BUSY_EVERY_S = 0.25
 """A lockstep host stepping its agents for longer than this sends a busy marker, and again
 every such interval while it steps (an eighth of the 2 s default timeout)."""
+LATE_IDLE_BURST_S = 1.0
+"""Realtime: the longest a host sits idle in a row of ticks for late neighbours
+(:class:`LateIdle`)."""
+LATE_IDLE_SHARE = 0.5
+"""Realtime: the share of each period a host may sit idle for late neighbours, on average,
+once :data:`LATE_IDLE_BURST_S` is spent (:class:`LateIdle`)."""
 BUSY_LIMIT_S = 600.0
 """The longest a lockstep host waits for a tick on busy markers alone: past it, the
 senders still waited for are given up on as after a timeout (a host stuck in a step whose
@@ -211,6 +217,14 @@ class _TickWaits:
         self.rejoin_ns, self.timeout_ns, self.resend_ns = rejoin_ns, timeout_ns, resend_ns
         self.rejected = 0
         """Host markers whose HMAC (or form) was wrong."""
+        self.idle_from: int | None = None
+        """Realtime: the tick's own deadline when the host waits longer for a late neighbour
+        (:func:`_late_senders_deadline`), else None."""
+        self.idle_allow_ns = 0
+        """Realtime, with :attr:`idle_from`: how long the host may still sit idle past it."""
+        self.idle_late_ns = 0
+        """Realtime: the time the host sat idle past its ticks' own deadlines, waiting for
+        late neighbours (``runtime.late_wait_ms``), in all."""
 
     def take(self, ready: Sequence[int], markers: list[bytes], pending: set[int], tick: int,
              sending: Sequence[AgentLoop], marker_bytes: bytes) -> bool:
@@ -327,11 +341,19 @@ class _TickWaits:
                 todo = later
                 continue
             now = clock.wall_ns()
-            if now >= deadline:  # the rest step with what they have
+            timeout = deadline - now
+            idle_from = self.idle_from
+            if idle_from is not None:  # idle past the tick's own deadline: out of the budget
+                timeout = min(timeout, max(0, idle_from - now) + self.idle_allow_ns)
+            if timeout <= 0:  # the rest step with what they have
                 for loop in todo:
                     self.planned.step(loop, tick)
                 return
-            ready, markers = io.poll(min(SLICE_S, (deadline - now) / 1e9))
+            ready, markers = io.poll(min(SLICE_S, timeout / 1e9))
+            if idle_from is not None:
+                idle = max(0, clock.wall_ns() - max(now, idle_from))
+                self.idle_allow_ns -= idle
+                self.idle_late_ns += idle
             self.take(ready, markers, pending, tick, sending, b"")
 
 def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
@@ -386,6 +408,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     resend_ns = min(timeout_ns // 4, 250_000_000)
     grace_ns = plan.period_ns // 4
     wait_ticks = REALTIME_MONITOR_LAG - HELD_MARGIN  # a late sender waited for, at most
+    late_idle = LateIdle(plan.period_ns)
     usage = resource.getrusage(resource.RUSAGE_SELF)
     for loop in loops:
         loop.cpu_at_start = usage.ru_utime + usage.ru_stime
@@ -447,11 +470,14 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
                 loop.pump(0.0)
             if realtime:
                 assert deadline is not None
+                own_deadline = deadline
                 deadline = _late_senders_deadline(started, plan.period_ns, tick, sending,
                                                   deadline, wait_ticks)
+                late_idle.begin(waits, own_deadline, deadline)
                 if slow is not None:
                     slow.stepping(tick, partial(_declare_behind, sending))
                 waits.consume_realtime(tick, sending, stepping, deadline)
+                late_idle.end(waits)
                 if slow is not None:
                     slow.done()
                     for loop in sending:
@@ -473,9 +499,45 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
             slow.close()
     for loop in loops:
         loop.counters.host_markers_rejected = waits.rejected
+        loop.counters.late_wait_ms = waits.idle_late_ns // 1_000_000
         if not realtime:
             loop.counters.busy_markers_sent = 0 if slow is None else slow.acts
     return ticks_done
+
+
+class LateIdle:
+    """Realtime: the budget of idle time a host may spend waiting for neighbours whose host
+    declared itself late (:func:`_late_senders_deadline`): :data:`LATE_IDLE_BURST_S` at
+    most, refilled by :data:`LATE_IDLE_SHARE` of a period per tick, spent by the time the
+    host sits idle past a tick's own deadline. Honest late hosts sat idle so for 114-699 ms
+    of a 5.4-8.4 s run at 80 agents, 209-1193 ms of 7-8.3 s at 100 (two hosts, UDP; the
+    budget did not run out: 0 missing inputs, as without it); a sender that declares itself
+    late and keeps its markers a tick behind (a key holder, or a ``delay`` on a late host's
+    frames) slows its neighbours' hosts by that share of a period per tick at most, not to
+    a quarter of real time. Only idle time counts: the steps of the agents not waiting,
+    done meanwhile, would be done anyway (counted, they drained the budget, and a late
+    neighbour slipped past the wait for the rest of the run: 80 agents, 761-909 missing
+    inputs against 0)."""
+
+    def __init__(self, period_ns: int) -> None:
+        self.cap_ns = int(LATE_IDLE_BURST_S * 1e9)
+        self.refill_ns = int(LATE_IDLE_SHARE * period_ns)
+        self.credit_ns = self.cap_ns
+
+    def begin(self, waits: _TickWaits, own: int, deadline: int) -> None:
+        """A tick's consume, whose own deadline ``own`` the wait for late senders put off to
+        ``deadline``: it may sit idle past ``own`` for what the budget holds."""
+        self.credit_ns = min(self.cap_ns, self.credit_ns + self.refill_ns)
+        if deadline > own:
+            waits.idle_from, waits.idle_allow_ns = own, max(0, self.credit_ns)
+        else:
+            waits.idle_from = None
+
+    def end(self, waits: _TickWaits) -> None:
+        """The consume is over: what it sat idle comes off the budget."""
+        if waits.idle_from is not None:
+            self.credit_ns = min(self.credit_ns, waits.idle_allow_ns)
+            waits.idle_from = None
 
 
 def _late_senders_deadline(started: int, period_ns: int, tick: int,

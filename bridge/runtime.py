@@ -193,6 +193,9 @@ class _Counters:
     late_ticks: int = 0
     held_sent: int = 0
     host_markers_rejected: int = 0
+    late_wait_ms: int = 0
+    """Realtime: the time this agent's host sat past its ticks' own deadlines for neighbours
+    whose host declared itself late (``bridge.host._late_senders_deadline``): idle, in all."""
 
 
 @dataclass

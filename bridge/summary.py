@@ -102,6 +102,7 @@ def agent_summary(loop: Any, wall_time_s: float | None = None) -> dict[str, Any]
             "cpu": loop.cpu,
             "agents_in_process": loop.hosted,
             "host_markers_rejected": loop.counters.host_markers_rejected,
+            "late_wait_ms": loop.counters.late_wait_ms,
             **(loop.gc_pauses.as_dict() if loop.gc_pauses is not None else {}),
         },
         "decisions": loop.decisions,

@@ -4,6 +4,7 @@ them for missing data (a machine that cannot keep up is not a jammed radio)."""
 
 from __future__ import annotations
 
+import types
 from collections.abc import Callable
 from typing import Any
 
@@ -157,3 +158,77 @@ def test_a_host_waits_for_a_neighbour_whose_host_declared_itself_late() -> None:
     assert loop.barrier.declared_ms[2] == 45 and deadline(6) == 1_000 + 4 * period
     marker(5, 0)  # tick 5 re-declared: on time now (realtime keeps such markers)
     assert loop.barrier.declared_ms[2] == 0 and deadline(6) == 7
+
+
+def test_a_host_counts_the_time_it_sat_idle_for_a_late_neighbour() -> None:
+    """``runtime.late_wait_ms``: the time a host's consume sat idle past the tick's own
+    deadline because it waited longer for a late neighbour (``_TickWaits.idle_from``); its
+    agents' steps in that time are not idle, and without a longer wait nothing is counted."""
+    from bridge.host import SLICE_S, _TickWaits
+
+    ms = 1_000_000
+    now = [0]
+
+    class Clock:
+        def wall_ns(self) -> int:
+            return now[0]
+
+    class Io:
+        def poll(self, timeout_s: float) -> tuple[list[int], list[bytes]]:
+            now[0] += int(timeout_s * 1e9)  # nothing comes
+            return [], []
+
+    class Planned:
+        silent: set[int] = set()
+
+        def step(self, loop: Any, tick: int) -> None:
+            now[0] += 10 * ms  # a step: 10 ms of CPU
+
+    def consume(idle_from: int | None, agents: list[int],
+                allow: int = 10**9) -> tuple[int, int]:
+        now[0] = 0
+        waits = _TickWaits(Io(), {}, Planned(), Clock(), 0, b"", {},  # type: ignore[arg-type]
+                           rejoin_ns=0, timeout_ns=0, resend_ns=0)
+        waits.idle_from, waits.idle_allow_ns = idle_from, allow
+        todo = [types.SimpleNamespace(id=a) for a in agents]
+        waits._consume_when_in(3, todo, {2}, [], 80 * ms)  # type: ignore[arg-type]
+        assert waits.idle_allow_ns == allow - waits.idle_late_ns
+        return waits.idle_late_ns, now[0] - 10 * ms  # when the waiting agent stepped
+
+    assert 80 * ms > SLICE_S * 1e9  # more than one poll
+    # from its own deadline (5 ms) to the later one; UAV-1 stepped first, 0-10 ms: not idle
+    assert consume(5 * ms, [2]) == (75 * ms, 80 * ms)
+    assert consume(5 * ms, [1, 2]) == (70 * ms, 80 * ms)
+    assert consume(None, [2]) == (0, 80 * ms)  # its own deadline: not counted
+    # out of a budget (LateIdle): 30 ms idle left, the wait ends at 5 + 30 ms; none left,
+    # at its own deadline
+    assert consume(5 * ms, [2], allow=30 * ms) == (30 * ms, 35 * ms)
+    assert consume(5 * ms, [1, 2], allow=30 * ms) == (30 * ms, 10 * ms + 30 * ms)
+    assert consume(5 * ms, [2], allow=0) == (0, 5 * ms)
+
+
+def test_a_late_neighbour_one_tick_behind_drains_the_idle_budget_not_the_swarm() -> None:
+    """A sender that declares its host late and keeps its markers a tick behind (a key
+    holder, or a delay on a late host's frames) is waited for out of a budget
+    (``bridge.host.LateIdle``): a burst of ``LATE_IDLE_BURST_S``, then ``LATE_IDLE_SHARE``
+    of a period per tick; on time again, the budget fills back up."""
+    from bridge.host import LATE_IDLE_BURST_S, LATE_IDLE_SHARE, LateIdle
+
+    period = 20_000_000
+    budget = LateIdle(period)
+    waits = types.SimpleNamespace(idle_from=None, idle_allow_ns=0)
+    idle, ticks = [], 500
+    for _ in range(ticks):  # each tick waited to its longest and nothing came: all idle
+        budget.begin(waits, 5, 5 + 4 * period)  # type: ignore[arg-type]
+        idle.append(waits.idle_allow_ns)
+        waits.idle_allow_ns = 0
+        budget.end(waits)  # type: ignore[arg-type]
+    burst, share = int(LATE_IDLE_BURST_S * 1e9), int(LATE_IDLE_SHARE * period)
+    assert idle[0] == burst and all(i == share for i in idle[1:])
+    assert sum(idle) == burst + (ticks - 1) * share
+    for _ in range(int(burst / share) + 1):  # on time (no longer wait): refilled
+        budget.begin(waits, 5, 5)  # type: ignore[arg-type]
+        assert waits.idle_from is None
+        budget.end(waits)  # type: ignore[arg-type]
+    budget.begin(waits, 5, 5 + period)  # type: ignore[arg-type]
+    assert waits.idle_allow_ns == burst

@@ -292,6 +292,9 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
     pauses = [float(s["runtime"]["gc_pause_max_ms"]) for s in summaries.values()
               if s.get("runtime", {}).get("gc_pause_max_ms") is not None]
     runtime["gc_pause_max_ms"] = max(pauses) if pauses else None
+    # idle waits for late neighbours (bridge.host): a host's figure, on each of its agents
+    runtime["late_wait_ms_max"] = max((int(s.get("runtime", {}).get("late_wait_ms") or 0)
+                                       for s in summaries.values()), default=0)
     rss = [float(s["max_rss_mb"]) for s in summaries.values() if s.get("max_rss_mb")]
     runtime["max_rss_mb"] = max(rss) if rss else None
     hosted = {i: max(1, int(s.get("runtime", {}).get("agents_in_process") or 1))
