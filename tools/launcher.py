@@ -419,6 +419,9 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
                         dead.append(c)
             return dead
 
+        # the scene's set-up (its imports, ~30 ms) while the children start, not between
+        # their ready and their go
+        scene_cfg = scene_config_of(scenario) if record and not restarts and scene else None
         if show:
             stream.write(f"{scenario.name}: starting {n} agents in {len(groups)} processes "
                          f"({scenario.transport}, {scenario.clock}) ...")
@@ -453,7 +456,7 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
             # CPU they leave idle (a restarted agent's fresh log is not known yet: at the end)
             live = LiveMerge([out / f"uav-{i}.mcap" for i in mine],
                              out / "capture.mcap", metadata=lambda: merge_metadata(scenario),
-                             scene=scene_config_of(scenario) if scene else None)
+                             scene=scene_cfg)
         for c in children:
             if c.wanted:
                 go(c)
