@@ -133,8 +133,9 @@ class Bank:
         # (2N, F, axes) through an (F, 2N, axes) view: the same products, a contiguous sum
         self._ge_t = np.empty((self._full, nf, d.axes))
         self._ge = self._ge_t.transpose(1, 0, 2)  # (F, 2N, axes) view
-        # Phi X over Phi's nonzero blocks at large N (agents.blocked: the same bits); it
-        # writes whole blocks, so the estimate buffers are the first rows of padded ones
+        # Phi X over Phi's nonzero blocks at large N (agents.blocked: the dense product's
+        # bits up to N = 100 on this VM, the blocks' own past it); it writes whole blocks,
+        # so the estimate buffers are the first rows of padded ones
         blk = _blocked(fd, nf * d.axes) if nf else None
         padded_rows = self._full if blk is None else blk.padded_rows
         pads = (np.zeros((padded_rows, nf * d.axes)), np.zeros((padded_rows, nf * d.axes)))
@@ -369,7 +370,7 @@ class Bank:
             else:  # after a general step
                 nxt, x2, nxt2 = a, x.reshape(a2.shape), a2
             # Phi X for every filter in one product: (2N, 2N) x (2N, F axes), over Phi's
-            # nonzero blocks where that pays (the same bits; a non-finite X: dense)
+            # nonzero blocks where that pays (agents.blocked; a non-finite X: dense)
             bf = self._blocked_fast
             if bf is not None and _finite(x2):
                 bf[0].into(x2, bf[1] if nxt is a else bf[2], bf[3])
@@ -469,7 +470,7 @@ class Bank:
         self._prev = self._x
         x2 = self._x.reshape(full, -1)
         bf = self._blocked_fast
-        if bf is not None and _finite(x2):  # Phi X over the nonzero blocks: the same bits
+        if bf is not None and _finite(x2):  # Phi X over the nonzero blocks, as the fast path
             a, b = self._xbufs  # into the buffer the previous estimate is not in
             into_b = np.shares_memory(self._x, a)
             nxt = b if into_b else a

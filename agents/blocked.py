@@ -9,19 +9,27 @@ block the columns where it has a nonzero (ascending, padded to a common count ``
 zero coefficients) and computes every block as one small dense product, all blocks in one
 stacked ``matmul``: (B, r, c) x (B, c, k), ``X``'s rows gathered by one ``take``.
 
-The same bits as the dense product: BLAS forms each entry of a product as one chain of
-fused multiply-adds over the inner index in ascending order, so the terms with a zero
-coefficient leave the chain as it was (``fma(0, x, s) = s`` for finite ``x``; ``s`` never
-becomes ``-0`` from ``+0``) and only the nonzero terms, in the same order, count.
-:func:`blocked_product` checks this on random data against the dense product of the BLAS
-at hand and returns None (use the dense product) where it does not hold, or where the
-blocks would not save work. A non-finite ``X`` (0 x inf is NaN: the dense product spreads
-it to every row) is the caller's to send to the dense product (:meth:`BlockedProduct.finite`).
-``tests/test_agents_fastpath.py`` pins it.
+The same bits as the dense product, up to a size: BLAS forms each entry of a product as
+one chain of fused multiply-adds over the inner index in ascending order, so the terms
+with a zero coefficient leave the chain as it was (``fma(0, x, s) = s`` for finite ``x``;
+``s`` never becomes ``-0`` from ``+0``) and only the nonzero terms, in the same order,
+count. Past some inner length a BLAS sums the inner index in panels and adds the panels'
+sums (this VM's OpenBLAS: ``Phi`` of 300 rows and more, N >= 150 agents), and the dense
+product's last bits then differ from one chain's. :func:`blocked_product` checks on random
+data whether the blocks give the dense product's bits on the BLAS at hand
+(:attr:`BlockedProduct.dense_bits`) and uses them either way where they save work: where
+they differ, the blocks' one-chain sums are the bank's prediction (the same on its fast
+and general paths, on every host of a run and in a replay on the same machine), at
+less cost (N = 200, cycle: the whole agent-tick in process 609-731 -> 279-304 us); the
+golden cases (N <= 24) and every swarm up to N = 100 keep the dense bits, checked. None
+(the dense product) only where the blocks would not save work. A non-finite ``X`` (0 x inf
+is NaN: the dense product spreads it to every row) is the caller's to send to the dense
+product (:meth:`BlockedProduct.finite`). ``tests/test_agents_fastpath.py`` pins it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -60,6 +68,9 @@ class BlockedProduct:
     block_rows: int
     cols: IntArray
     blocks: FloatArray
+    dense_bits: bool = True
+    """The dense product's bits on this BLAS (checked on random data; else the blocks' own
+    one-chain sums, see the module docstring)."""
 
     @property
     def padded_rows(self) -> int:
@@ -86,8 +97,9 @@ class BlockedProduct:
 
 def blocked_product(phi: FloatArray, k: int) -> BlockedProduct | None:
     """The blocked form of ``phi`` (n, n) for right-hand sides of ``k`` columns, or None
-    where the dense product is to be used (the blocks would not save
-    :data:`MIN_SAVING` of its work, or this BLAS does not give the same bits)."""
+    where the dense product is to be used (the blocks would not save :data:`MIN_SAVING`
+    of its work); :attr:`BlockedProduct.dense_bits` says whether it gives the dense
+    product's bits on this BLAS."""
     n = phi.shape[0]
     if phi.ndim != 2 or phi.shape[1] != n or n == 0 or k <= 0:
         raise ValueError(f"phi must be square and nonempty, k > 0; got {phi.shape}, k={k}")
@@ -120,7 +132,7 @@ def blocked_product(phi: FloatArray, k: int) -> BlockedProduct | None:
     product = BlockedProduct(n, r, cols, blocks)
     for arr in (cols, blocks):
         arr.setflags(write=False)
-    return product if _same_bits(phi, product, k) else None
+    return dataclasses.replace(product, dense_bits=_same_bits(phi, product, k))
 
 
 def _same_bits(phi: FloatArray, product: BlockedProduct, k: int) -> bool:

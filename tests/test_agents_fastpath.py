@@ -272,6 +272,51 @@ def test_bank_with_blocked_prediction_equals_the_dense_one() -> None:
         assert blocked.previous_estimates().tobytes() == dense.previous_estimates().tobytes(), t
 
 
+def test_a_large_swarm_keeps_the_blocks_where_the_dense_product_sums_in_panels() -> None:
+    """N = 200 (Phi of 400 rows): a BLAS may sum so long an inner index in panels, and the
+    dense product's last bits then differ from the blocks' one-chain sums. The bank keeps
+    the blocks there (2-3x cheaper) on its fast and general paths alike, bit for bit, and
+    stays within rounding of a bank on the dense product, held and missing data and a
+    restart included."""
+    swarm = SwarmConfig(agents=200, graph_name="cycle", formation_name="circle",
+                        radius_m=60.0)
+    design = design_bank(1, swarm_graph(swarm), swarm, VehicleConfig(), MonitorConfig(), RATE,
+                         table_bytes=64 * 1024)
+    fast, general, dense = Bank(design), _GeneralBank(design), Bank(design)
+    assert fast._blocked_fast is not None
+    dense._blocked_fast = None
+    product = fast._blocked_fast[0]
+    phi = design.filters.phi
+    rng = np.random.default_rng(7)
+    x = rng.normal(scale=20.0, size=(phi.shape[0], 4))
+    out = np.empty((product.blocks.shape[0], product.block_rows, 4))
+    product.into(x, out, product.gather_buffer(4))
+    got, ref = out.reshape(-1, 4)[:phi.shape[0]], phi @ x
+    if product.dense_bits:
+        assert got.tobytes() == ref.tobytes()
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+    traj = _trajectory(swarm, design.sequence_ticks + 40, table_bytes=64 * 1024)
+    nbrs = design.suspects
+    for t in range(traj.shape[0]):
+        states = {j: traj[t, j - 1] for j in nbrs}
+        fresh = {j: True for j in nbrs}
+        if t % 7 == 3:
+            fresh[nbrs[0]] = False  # held
+        if t % 11 == 5:
+            del states[nbrs[1]]  # missing
+        if t == 20:
+            for bank in (fast, general, dense):
+                bank.reinitialise(keep=(nbrs[0],))
+        a = fast.step(traj[t, 0], states, fresh)
+        b = general.step(traj[t, 0], states, fresh)
+        c = dense.step(traj[t, 0], states, fresh)
+        assert a.tobytes() == b.tobytes(), t
+        assert fast.x_hat.tobytes() == general.x_hat.tobytes(), t
+        np.testing.assert_allclose(a, c, rtol=1e-6, atol=1e-9, err_msg=str(t))
+        np.testing.assert_allclose(fast.x_hat, dense.x_hat, rtol=1e-9, atol=1e-9,
+                                   err_msg=str(t))
+
+
 def _moments_block_form(est: Any, samples: list[tuple[Any, ...]]) -> np.ndarray:
     """The airframe sums of ``samples`` [(x, u given or None, neighbours' states, du, next
     x)] in the block arithmetic of ``AirframeEstimate._fold`` with the raw samples written
