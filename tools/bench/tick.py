@@ -6,7 +6,12 @@ neighbours per agent at every N), flown in lockstep by
 :func:`tools.launcher.run_inprocess` over the memory transport; the monitors' designs are
 computed before the timer, so a figure is the step alone (receive, checks, assembly,
 supervisor, bank, control, emulator, encode, and the onboard logs with ``--capture``).
-Sizes are interleaved over ``--rounds`` rounds; each line gives min / median / max.
+Each size flies ``--duration`` and twice that: ``steady`` is the difference of the two
+flights' CPU over the difference of their agent-ticks (the ticks past the first
+``--duration``, without the run's fixed costs: building the agents, opening and closing
+the logs, the summaries), ``all-in`` the shorter flight's CPU over its agent-ticks. Sizes
+are interleaved over ``--rounds`` rounds, after one untimed flight (the process's lazy
+imports and first calls); each figure is min / median / max.
 
 Usage::
 
@@ -46,8 +51,9 @@ initial = "formation"
 """
 
 
-def one(n: int, graph: str, duration: float, lag: int, capture: bool, tmp: Path) -> float:
-    """CPU seconds per agent-tick of one in-process flight of ``n`` agents."""
+def one(n: int, graph: str, duration: float, lag: int, capture: bool,
+        tmp: Path) -> tuple[float, int]:
+    """CPU seconds and agent-ticks of one in-process flight of ``n`` agents."""
     path = tmp / f"tick-{n}.toml"
     path.write_text(SCENARIO.format(n=n, duration=duration, graph=graph,
                                     radius=max(2.0, n / 3)))
@@ -59,7 +65,7 @@ def one(n: int, graph: str, duration: float, lag: int, capture: bool, tmp: Path)
         out.mkdir(exist_ok=True)
     started = time.process_time()
     run_inprocess(scenario, out, monitor_lag=lag)
-    return (time.process_time() - started) / (n * scenario.ticks)
+    return time.process_time() - started, n * scenario.ticks
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -75,16 +81,27 @@ def main(argv: list[str] | None = None) -> int:
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}; "
           f"{args.graph}, {args.duration:g} s flights, lag {args.lag}, "
           f"capture {'on' if args.capture else 'off'}, {args.rounds} interleaved rounds")
-    figures: dict[int, list[float]] = {n: [] for n in sizes}
+    steady: dict[int, list[float]] = {n: [] for n in sizes}
+    all_in: dict[int, list[float]] = {n: [] for n in sizes}
     with tempfile.TemporaryDirectory(prefix="mavguard-tick-") as tmp:
+        # untimed: the process's first flight pays its lazy imports and first calls
+        one(min(sizes), args.graph, 1.0, args.lag, args.capture, Path(tmp))
         for _ in range(args.rounds):
             for n in sizes:
-                figures[n].append(one(n, args.graph, args.duration, args.lag, args.capture,
-                                      Path(tmp)))
-    print("  agents   CPU us per agent-tick (min / median / max)")
+                c1, t1 = one(n, args.graph, args.duration, args.lag, args.capture, Path(tmp))
+                c2, t2 = one(n, args.graph, 2 * args.duration, args.lag, args.capture,
+                             Path(tmp))
+                steady[n].append((c2 - c1) / (t2 - t1))
+                all_in[n].append(c1 / t1)
+    print("  agents   CPU us per agent-tick, min / median / max")
+    print("           steady                  all-in")
+
+    def fmt(values: list[float]) -> str:
+        us = [1e6 * v for v in values]
+        return f"{min(us):5.0f} / {statistics.median(us):5.0f} / {max(us):5.0f}"
+
     for n in sizes:
-        us = [1e6 * f for f in figures[n]]
-        print(f"  {n:6d}   {min(us):6.0f} / {statistics.median(us):6.0f} / {max(us):6.0f}")
+        print(f"  {n:6d}   {fmt(steady[n])}   {fmt(all_in[n])}")
     print(f"load average at the end {os.getloadavg()[0]:.2f}")
     return 0
 
