@@ -29,8 +29,9 @@ def test_packing_spreads_agents_over_the_cores() -> None:
     assert packing(7, "auto", cores=2) == [(1, 2, 3, 4), (5, 6, 7)]
     assert packing(1, "auto", cores=2) == [(1,)]
     assert packing(3, "auto", cores=8) == [(1,), (2,), (3,)]
-    sizes = [len(g) for g in packing(200, "auto", cores=2)]
-    assert sizes == [50, 50, 50, 50]  # at most 64 per process
+    assert [len(g) for g in packing(200, "auto", cores=2)] == [100, 100]
+    sizes = [len(g) for g in packing(300, "auto", cores=2)]
+    assert sizes == [100, 100, 100]  # at most 128 per process
     assert packing(6, 4) == [(1, 2, 3, 4), (5, 6)]
     assert packing(6, 1) == [(i,) for i in range(1, 7)]
     with pytest.raises(ConfigError):

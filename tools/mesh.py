@@ -367,8 +367,12 @@ def host_log_name(ids: Sequence[int]) -> str:
 CLOCK_BOUND_MS = 5.0
 """With --only: a clock offset to the leading launcher known no better than this is a
 problem of the run (realtime agents of two launchers tick that far apart)."""
-AUTO_MAX_PER_PROCESS = 64
-"""``--agents-per-process auto`` puts at most this many agents in one process."""
+AUTO_MAX_PER_PROCESS = 128
+"""``--agents-per-process auto`` puts at most this many agents in one process (one UDP
+socket each: it bounds a host's descriptors). Measured on 2 cores (session 18, 200
+agents, cycle, a 5 s flight, 3 alternated lockstep rounds): the run phase of two hosts of
+100 took 9.5-12.9 s against 10.8-13.9 s for four of 50 (the cap was 64); in realtime, both
+behind the clock, 9.7 / 11.0 s against 10.1 / 12.4 s (2 rounds)."""
 
 
 def packing(n: int | Sequence[int], per_process: int | str = "auto",
