@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import operator
+import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -49,6 +50,7 @@ from bridge.framing import (
     parse_frames,
     payload_items,
     payload_reader,
+    payload_u16,
     scan,
 )
 from bridge.payload import payload_packer
@@ -379,6 +381,14 @@ def late_field(late_ms: int) -> int:
 
 _TICK_CLS = dialect.MAVLink_mavguard_tick_message
 _PACK_TICK = payload_packer(_TICK_CLS)
+_TICK_LATE_AT = struct.calcsize(_TICK_CLS.unpacker.format[:1 + payload_items(_TICK_CLS)["late_ms"]])
+"""Byte offset of ``late_ms`` in the MAVGUARD_TICK payload (after the uint32 tick)."""
+
+
+def tick_late_ms(frame: bytes) -> int:
+    """``late_ms`` of one whole MAVGUARD_TICK frame, read from its payload (0 where MAVLink
+    2 stripped it: an on-time marker)."""
+    return payload_u16(frame, _TICK_LATE_AT)
 
 
 def tick_packed(tick: int, late_ms: int = 0) -> Packed:

@@ -757,8 +757,8 @@ def payload_u32(frame: bytes) -> int:
 
 
 def payload_u16(frame: bytes, offset: int) -> int:
-    """The uint16 at ``offset`` of the payload (MAVGUARD_TICK.late_ms at 4), 0 where MAVLink
-    2 stripped it as trailing zeros."""
+    """The uint16 at ``offset`` of the payload (MAVGUARD_TICK.late_ms:
+    :func:`bridge.codec.tick_late_ms`), 0 where MAVLink 2 stripped it as trailing zeros."""
     start = HEADER_LEN + offset
     head = frame[start : HEADER_LEN + min(frame[1], offset + 2)]
     return int.from_bytes(head.ljust(2, b"\0"), "little")

@@ -31,7 +31,7 @@ from agents.events import Accusation
 from agents.held import HeldLedger
 from bridge import codec
 from bridge.dialect.table import MSGID
-from bridge.framing import frame_msgid, payload_u16, payload_u32
+from bridge.framing import frame_msgid, payload_u32
 
 MSGID_TICK = codec.dialect.MAVLINK_MSG_ID_MAVGUARD_TICK
 MSGID_STATE = codec.dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
@@ -415,7 +415,7 @@ class InputAssembler:
         """Sender ``sysid``'s barrier marker consumed now (one the swarm key signed, with
         signing): the lateness it declares for its host (``MAVGUARD_TICK.late_ms``; a
         marker without it is on time, and ends an earlier declaration)."""
-        late_ms = payload_u16(frame, 4)
+        late_ms = codec.tick_late_ms(frame)
         if late_ms:
             self._late_ms[sysid] = late_ms
         else:

@@ -65,7 +65,6 @@ from bridge.framing import (
     frame_msgid,
     frame_sysid,
     frames_with,
-    payload_u16,
     payload_u32,
     split_tagged,
 )
@@ -578,7 +577,7 @@ class AgentLoop:
                     if marker > newest:
                         markers[sysid] = marker
                     if realtime and marker >= newest:  # (a re-declaration: the same tick)
-                        barrier.declared_ms[sysid] = payload_u16(frame, 4)
+                        barrier.declared_ms[sysid] = codec.tick_late_ms(frame)
                     barrier.silent.discard(sysid)
                     continue
                 taken.append((queue, frame, msgid, marker))
