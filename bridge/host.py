@@ -217,14 +217,6 @@ class _TickWaits:
         self.rejoin_ns, self.timeout_ns, self.resend_ns = rejoin_ns, timeout_ns, resend_ns
         self.rejected = 0
         """Host markers whose HMAC (or form) was wrong."""
-        self.idle_from: int | None = None
-        """Realtime: the tick's own deadline when the host waits longer for a late neighbour
-        (:func:`_late_senders_deadline`), else None."""
-        self.idle_allow_ns = 0
-        """Realtime, with :attr:`idle_from`: how long the host may still sit idle past it."""
-        self.idle_late_ns = 0
-        """Realtime: the time the host sat idle past its ticks' own deadlines, waiting for
-        late neighbours (``runtime.late_wait_ms``), in all."""
 
     def take(self, ready: Sequence[int], markers: list[bytes], pending: set[int], tick: int,
              sending: Sequence[AgentLoop], marker_bytes: bytes) -> bool:
@@ -303,7 +295,8 @@ class _TickWaits:
                 loop.counters.busy_waits += 1
 
     def consume_realtime(self, tick: int, sending: Sequence[AgentLoop],
-                         stepping: Sequence[AgentLoop], deadline: int) -> None:
+                         stepping: Sequence[AgentLoop], deadline: int,
+                         idle: LateIdle) -> None:
         """Step every agent as soon as its neighbours' frames of ``tick`` are in, the others
         at ``deadline`` with what they have.
 
@@ -311,18 +304,19 @@ class _TickWaits:
         the host steps it while the frames of the others are still on their way (and looks
         for them between two steps), so its CPU goes into the wait instead of after it.
         Between two steps it reads whatever came in, so a frame's arrival is taken when it
-        arrives, not after the host's last step of the tick."""
+        arrives, not after the host's last step of the tick. The time it sits idle past the
+        tick's own deadline comes out of ``idle`` (:meth:`LateIdle.begin`)."""
         silent = self.planned.silent
         pending = {loop.id for loop in sending if loop.waiting_for(tick)}
         # a silent agent (radio off) steps last: what is sent to it for the tick is lost
         todo = [loop for loop in stepping if loop.id not in silent]
-        self._consume_when_in(tick, todo, pending, sending, deadline)
+        self._consume_when_in(tick, todo, pending, sending, deadline, idle)
         for loop in stepping:
             if loop.id in silent:
                 self.planned.step(loop, tick)
 
     def _consume_when_in(self, tick: int, todo: list[AgentLoop], pending: set[int],
-                         sending: Sequence[AgentLoop], deadline: int) -> None:
+                         sending: Sequence[AgentLoop], deadline: int, idle: LateIdle) -> None:
         io, clock = self.io, self.clock
         while todo:
             later = []
@@ -341,19 +335,13 @@ class _TickWaits:
                 todo = later
                 continue
             now = clock.wall_ns()
-            timeout = deadline - now
-            idle_from = self.idle_from
-            if idle_from is not None:  # idle past the tick's own deadline: out of the budget
-                timeout = min(timeout, max(0, idle_from - now) + self.idle_allow_ns)
+            timeout = idle.bound(now, deadline - now)
             if timeout <= 0:  # the rest step with what they have
                 for loop in todo:
                     self.planned.step(loop, tick)
                 return
             ready, markers = io.poll(min(SLICE_S, timeout / 1e9))
-            if idle_from is not None:
-                idle = max(0, clock.wall_ns() - max(now, idle_from))
-                self.idle_allow_ns -= idle
-                self.idle_late_ns += idle
+            idle.spend(now, clock.wall_ns())
             self.take(ready, markers, pending, tick, sending, b"")
 
 def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
@@ -473,11 +461,11 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
                 own_deadline = deadline
                 deadline = _late_senders_deadline(started, plan.period_ns, tick, sending,
                                                   deadline, wait_ticks)
-                late_idle.begin(waits, own_deadline, deadline)
+                late_idle.begin(own_deadline, deadline)
                 if slow is not None:
                     slow.stepping(tick, partial(_declare_behind, sending))
-                waits.consume_realtime(tick, sending, stepping, deadline)
-                late_idle.end(waits)
+                waits.consume_realtime(tick, sending, stepping, deadline, late_idle)
+                late_idle.end()
                 if slow is not None:
                     slow.done()
                     for loop in sending:
@@ -499,7 +487,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
             slow.close()
     for loop in loops:
         loop.counters.host_markers_rejected = waits.rejected
-        loop.counters.late_wait_ms = waits.idle_late_ns // 1_000_000
+        loop.counters.late_wait_ms = late_idle.spent_ns // 1_000_000
         if not realtime:
             loop.counters.busy_markers_sent = 0 if slow is None else slow.acts
     return ticks_done
@@ -523,21 +511,43 @@ class LateIdle:
         self.cap_ns = int(LATE_IDLE_BURST_S * 1e9)
         self.refill_ns = int(LATE_IDLE_SHARE * period_ns)
         self.credit_ns = self.cap_ns
+        self.from_ns: int | None = None
+        """During a consume waiting longer for a late neighbour: the tick's own deadline,
+        from which idle time counts (else None)."""
+        self.allow_ns = 0
+        """With :attr:`from_ns`: how long the host may still sit idle past it."""
+        self.spent_ns = 0
+        """The time the host sat idle past its ticks' own deadlines, in all
+        (``runtime.late_wait_ms``)."""
 
-    def begin(self, waits: _TickWaits, own: int, deadline: int) -> None:
+    def begin(self, own: int, deadline: int) -> None:
         """A tick's consume, whose own deadline ``own`` the wait for late senders put off to
         ``deadline``: it may sit idle past ``own`` for what the budget holds."""
         self.credit_ns = min(self.cap_ns, self.credit_ns + self.refill_ns)
         if deadline > own:
-            waits.idle_from, waits.idle_allow_ns = own, max(0, self.credit_ns)
+            self.from_ns, self.allow_ns = own, max(0, self.credit_ns)
         else:
-            waits.idle_from = None
+            self.from_ns = None
 
-    def end(self, waits: _TickWaits) -> None:
+    def bound(self, now: int, timeout: int) -> int:
+        """``timeout`` (ns from ``now``) cut to what the budget lets the host sit idle."""
+        if self.from_ns is None:
+            return timeout
+        return min(timeout, max(0, self.from_ns - now) + self.allow_ns)
+
+    def spend(self, before: int, after: int) -> None:
+        """The host sat idle from ``before`` to ``after``: the part past the own deadline
+        comes off what it may still sit idle."""
+        if self.from_ns is not None:
+            idle = max(0, after - max(before, self.from_ns))
+            self.allow_ns -= idle
+            self.spent_ns += idle
+
+    def end(self) -> None:
         """The consume is over: what it sat idle comes off the budget."""
-        if waits.idle_from is not None:
-            self.credit_ns = min(self.credit_ns, waits.idle_allow_ns)
-            waits.idle_from = None
+        if self.from_ns is not None:
+            self.credit_ns = min(self.credit_ns, self.allow_ns)
+            self.from_ns = None
 
 
 def _late_senders_deadline(started: int, period_ns: int, tick: int,

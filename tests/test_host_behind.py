@@ -162,9 +162,9 @@ def test_a_host_waits_for_a_neighbour_whose_host_declared_itself_late() -> None:
 
 def test_a_host_counts_the_time_it_sat_idle_for_a_late_neighbour() -> None:
     """``runtime.late_wait_ms``: the time a host's consume sat idle past the tick's own
-    deadline because it waited longer for a late neighbour (``_TickWaits.idle_from``); its
+    deadline because it waited longer for a late neighbour (``LateIdle.from_ns``); its
     agents' steps in that time are not idle, and without a longer wait nothing is counted."""
-    from bridge.host import SLICE_S, _TickWaits
+    from bridge.host import SLICE_S, LateIdle, _TickWaits
 
     ms = 1_000_000
     now = [0]
@@ -189,11 +189,12 @@ def test_a_host_counts_the_time_it_sat_idle_for_a_late_neighbour() -> None:
         now[0] = 0
         waits = _TickWaits(Io(), {}, Planned(), Clock(), 0, b"", {},  # type: ignore[arg-type]
                            rejoin_ns=0, timeout_ns=0, resend_ns=0)
-        waits.idle_from, waits.idle_allow_ns = idle_from, allow
+        idle = LateIdle(20 * ms)
+        idle.from_ns, idle.allow_ns = idle_from, allow
         todo = [types.SimpleNamespace(id=a) for a in agents]
-        waits._consume_when_in(3, todo, {2}, [], 80 * ms)  # type: ignore[arg-type]
-        assert waits.idle_allow_ns == allow - waits.idle_late_ns
-        return waits.idle_late_ns, now[0] - 10 * ms  # when the waiting agent stepped
+        waits._consume_when_in(3, todo, {2}, [], 80 * ms, idle)  # type: ignore[arg-type]
+        assert idle.allow_ns == allow - idle.spent_ns
+        return idle.spent_ns, now[0] - 10 * ms  # when the waiting agent stepped
 
     assert 80 * ms > SLICE_S * 1e9  # more than one poll
     # from its own deadline (5 ms) to the later one; UAV-1 stepped first, 0-10 ms: not idle
@@ -216,19 +217,18 @@ def test_a_late_neighbour_one_tick_behind_drains_the_idle_budget_not_the_swarm()
 
     period = 20_000_000
     budget = LateIdle(period)
-    waits = types.SimpleNamespace(idle_from=None, idle_allow_ns=0)
     idle, ticks = [], 500
     for _ in range(ticks):  # each tick waited to its longest and nothing came: all idle
-        budget.begin(waits, 5, 5 + 4 * period)  # type: ignore[arg-type]
-        idle.append(waits.idle_allow_ns)
-        waits.idle_allow_ns = 0
-        budget.end(waits)  # type: ignore[arg-type]
+        budget.begin(5, 5 + 4 * period)
+        idle.append(budget.allow_ns)
+        budget.spend(5, 5 + budget.allow_ns)
+        budget.end()
     burst, share = int(LATE_IDLE_BURST_S * 1e9), int(LATE_IDLE_SHARE * period)
     assert idle[0] == burst and all(i == share for i in idle[1:])
-    assert sum(idle) == burst + (ticks - 1) * share
+    assert sum(idle) == burst + (ticks - 1) * share == budget.spent_ns
     for _ in range(int(burst / share) + 1):  # on time (no longer wait): refilled
-        budget.begin(waits, 5, 5)  # type: ignore[arg-type]
-        assert waits.idle_from is None
-        budget.end(waits)  # type: ignore[arg-type]
-    budget.begin(waits, 5, 5 + period)  # type: ignore[arg-type]
-    assert waits.idle_allow_ns == burst
+        budget.begin(5, 5)
+        assert budget.from_ns is None and budget.bound(5, 7) == 7
+        budget.end()
+    budget.begin(5, 5 + period)
+    assert budget.allow_ns == burst
