@@ -419,9 +419,11 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
                         dead.append(c)
             return dead
 
-        # the scene's set-up (its imports, ~30 ms) while the children start, not between
-        # their ready and their go
-        scene_cfg = scene_config_of(scenario) if record and not restarts and scene else None
+        # capture.mcap merged while the agents fly (a restarted agent's fresh log is not
+        # known yet: at the end); the scene's set-up (its imports, ~30 ms) while the
+        # children start, not between their ready and their go
+        live_merge = record and not restarts
+        scene_cfg = scene_config_of(scenario) if live_merge and scene else None
         if show:
             stream.write(f"{scenario.name}: starting {n} agents in {len(groups)} processes "
                          f"({scenario.transport}, {scenario.clock}) ...")
@@ -452,8 +454,7 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
             if offset is None and rdv.leader:  # the reference clock of the run
                 launcher_info.update(clock_offset_ms=0.0, clock_rtt_ms=0.0)  # type: ignore[union-attr]
             timing["startup_s"] = time.perf_counter() - started
-        if record and not restarts:  # capture.mcap is merged while the agents fly, on the
-            # CPU they leave idle (a restarted agent's fresh log is not known yet: at the end)
+        if live_merge:  # on the CPU the agents leave idle
             live = LiveMerge([out / f"uav-{i}.mcap" for i in mine],
                              out / "capture.mcap", metadata=lambda: merge_metadata(scenario),
                              scene=scene_cfg)

@@ -364,10 +364,10 @@ class ZenohTransport(TransportBase):
         ``want`` of them (this thread wakes once per arrival burst, not per sample)."""
         if self.closed:
             raise TransportError("recv on a closed Zenoh transport")
-        if self._fifo is not None:
-            return self._recv_fifo(timeout_s, want)
-        q = self._queue
         need = max(1, want)
+        if self._fifo is not None:
+            return self._recv_fifo(timeout_s, need)
+        q = self._queue
         # (fewer than want queued, say the first of a burst arrived before this call:
         # wait for the rest too, not only while the queue is empty)
         if len(q) < need and timeout_s > 0:
