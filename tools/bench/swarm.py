@@ -42,21 +42,30 @@ if __package__ in (None, ""):
 from tools.launcher import launch
 from tools.scenario import load_scenario, overrides  # noqa: E402
 
-RT_SCENARIO = """
-name = "rt-{n}"
+_CIRCLE_SWARM = """
+name = "{name}-{n}"
 duration_s = {duration}
 rate_hz = {rate}
 seed = 1
-clock = "realtime"
+clock = "{clock}"
 [swarm]
 agents = {n}
-graph = "cycle"
+graph = "{graph}"
 formation = "circle"
 radius_m = {radius}
 initial = "formation"
 [monitor]
 enabled = {monitor}
 """
+
+
+def circle_swarm(n: int, duration: float, *, clock: str = "realtime", graph: str = "cycle",
+                 monitor: bool = True, rate: int = 50, name: str = "rt") -> str:
+    """The scenario text of the benchmarks' swarms: ``n`` agents on station in a circle
+    (neighbours ~1 m apart) on ``graph``, seed 1."""
+    return _CIRCLE_SWARM.format(name=name, n=n, duration=duration, rate=rate, clock=clock,
+                                graph=graph, radius=max(2.0, n / 3),
+                                monitor="true" if monitor else "false")
 
 
 def _lockstep(transport: str, record: bool, repeats: int, tmp: Path) -> dict[str, Any]:
@@ -96,8 +105,7 @@ def _lockstep(transport: str, record: bool, repeats: int, tmp: Path) -> dict[str
 def _realtime(n: int, duration: float, transport: str, record: bool, monitor: bool,
               tmp: Path, rate: int = 50) -> dict[str, Any]:
     path = tmp / f"rt-{n}-{rate}.toml"
-    path.write_text(RT_SCENARIO.format(n=n, duration=duration, radius=max(2.0, n / 3),
-                                       monitor="true" if monitor else "false", rate=rate))
+    path.write_text(circle_swarm(n, duration, monitor=monitor, rate=rate))
     scenario = overrides(load_scenario(path), transport=transport)
     res = launch(scenario, tmp / f"rt-{n}-{rate}-{transport}", quiet=True, record=record)
     rep = res.report

@@ -33,30 +33,16 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from bridge.replay_agent import design_all  # noqa: E402
+from tools.bench.swarm import circle_swarm  # noqa: E402
 from tools.launcher import run_inprocess  # noqa: E402
 from tools.scenario import load_scenario  # noqa: E402
-
-SCENARIO = """\
-name = "tick-{n}"
-duration_s = {duration}
-rate_hz = 50
-seed = 1
-clock = "lockstep"
-[swarm]
-agents = {n}
-graph = "{graph}"
-formation = "circle"
-radius_m = {radius}
-initial = "formation"
-"""
 
 
 def one(n: int, graph: str, duration: float, lag: int, capture: bool,
         tmp: Path) -> tuple[float, int]:
     """CPU seconds and agent-ticks of one in-process flight of ``n`` agents."""
     path = tmp / f"tick-{n}.toml"
-    path.write_text(SCENARIO.format(n=n, duration=duration, graph=graph,
-                                    radius=max(2.0, n / 3)))
+    path.write_text(circle_swarm(n, duration, clock="lockstep", graph=graph, name="tick"))
     scenario = load_scenario(path)
     design_all(scenario, range(1, n + 1))  # into the memo: not timed
     out = None
