@@ -13,11 +13,12 @@ The same bits as the dense product, up to a size: BLAS forms each entry of a pro
 one chain of fused multiply-adds over the inner index in ascending order, so the terms
 with a zero coefficient leave the chain as it was (``fma(0, x, s) = s`` for finite ``x``;
 ``s`` never becomes ``-0`` from ``+0``) and only the nonzero terms, in the same order,
-count. Past some inner length a BLAS sums the inner index in panels and adds the panels'
-sums (this VM's OpenBLAS: ``Phi`` of 300 rows and more, N >= 150 agents), and the dense
-product's last bits then differ from one chain's. :func:`blocked_product` checks on random
-data whether the blocks give the dense product's bits on the BLAS at hand
-(:attr:`BlockedProduct.dense_bits`) and uses them either way where they save work: where
+count. Past some inner length a BLAS no longer sums one chain (in panels, presumably),
+and the dense product's last bits then differ from the blocks' (this VM's OpenBLAS:
+``Phi`` of 300 and 400 rows, N = 150 and 200 agents; not of 200 rows).
+:func:`blocked_product` checks on random data whether the blocks give the dense product's
+bits on the BLAS at hand (:attr:`BlockedProduct.dense_bits`) and uses them either way
+where they save work: where
 they differ, the blocks' one-chain sums are the bank's prediction (the same on its fast
 and general paths, on every host of a run and in a replay on the same machine), at
 less cost (N = 200, cycle: the whole agent-tick in process 609-731 -> 279-304 us); the

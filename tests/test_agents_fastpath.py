@@ -273,11 +273,11 @@ def test_bank_with_blocked_prediction_equals_the_dense_one() -> None:
 
 
 def test_a_large_swarm_keeps_the_blocks_where_the_dense_product_sums_in_panels() -> None:
-    """N = 200 (Phi of 400 rows): a BLAS may sum so long an inner index in panels, and the
-    dense product's last bits then differ from the blocks' one-chain sums. The bank keeps
-    the blocks there (2-3x cheaper) on its fast and general paths alike, bit for bit, and
-    stays within rounding of a bank on the dense product, held and missing data and a
-    restart included."""
+    """N = 200 (Phi of 400 rows): a BLAS may not sum so long an inner index in one chain,
+    and the dense product's last bits then differ from the blocks'. The bank keeps the
+    blocks there (the whole tick 2.2-2.4x cheaper) on its fast and general paths alike, bit
+    for bit, and stays within rounding of a bank on the dense product, held and missing
+    data and a restart included."""
     swarm = SwarmConfig(agents=200, graph_name="cycle", formation_name="circle",
                         radius_m=60.0)
     design = design_bank(1, swarm_graph(swarm), swarm, VehicleConfig(), MonitorConfig(), RATE,
