@@ -346,6 +346,8 @@ class Bank:
             # (positional out= and axis: the same calls, less argument parsing)
             x_in, v_in, x_meas, v_meas, e, se, ge, ge_t, phi, w, a, b, a2, b2, order = self._fast
             x = self._x
+            if not x.flags.c_contiguous:  # a row of a host's stack (agents.bank_batch)
+                x = self._x = x.copy()  # stepped alone: on its own copy
             self._prev = x  # intact until the next step (it writes the other buffer)
             xf = x.reshape(-1)  # a view: _x is always contiguous
             xf[x_in] = v[v_in]  # each filter's input: its suspect
