@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.bank_batch import Steps, drive
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.emulator import Emulator, saturate
 from agents.errors import ConfigError
@@ -239,6 +240,11 @@ class AgentCore:
         return self.command.saturation_of(tick)
 
     def step(self, inputs: TickInputs) -> TickOutputs:
+        """One tick (:meth:`steps`, the bank stepped here)."""
+        return drive(self.steps(inputs))
+
+    def steps(self, inputs: TickInputs) -> Steps[TickOutputs]:
+        """One tick, yielding its bank's step (:meth:`agents.supervisor.Supervisor.steps`)."""
         if inputs.tick != self.tick:
             raise ConfigError(
                 f"agent {self.agent_id}: expected tick {self.tick}, got {inputs.tick}"
@@ -246,7 +252,7 @@ class AgentCore:
         out: SupervisorOutput | None
         if not self.monitor_lag:
             saturation = self.command.with_own(self.tick - 1, inputs.saturation)
-            out = self.supervisor.step(
+            out = yield from self.supervisor.steps(
                 self.tick,
                 self.believed,
                 inputs.neighbour_states,
@@ -257,8 +263,8 @@ class AgentCore:
             )
         elif inputs.monitor is not None:
             mon = inputs.monitor
-            out = step_monitor(self.supervisor, mon,
-                               self.command.with_own(mon.tick - 1, mon.saturation))
+            out = yield from monitor_steps(self.supervisor, mon,
+                                           self.command.with_own(mon.tick - 1, mon.saturation))
         else:
             out = None
         u = self.control(inputs.neighbour_states)
@@ -273,8 +279,15 @@ def step_monitor(supervisor: Supervisor, mon: MonitorInputs,
     """One lagged supervisor step (live agents and replay); ``saturation``: the step's
     saturation input with the own ``du`` (:meth:`Command.with_own`; default
     ``mon.saturation``)."""
+    return drive(monitor_steps(supervisor, mon, saturation))
+
+
+def monitor_steps(supervisor: Supervisor, mon: MonitorInputs,
+                  saturation: Mapping[int, FloatArray] | None = None
+                  ) -> Steps[SupervisorOutput]:
+    """:func:`step_monitor`, yielding its bank's step."""
     saturation = mon.saturation if saturation is None else saturation
-    return supervisor.step(
+    return (yield from supervisor.steps(
         mon.tick,
         mon.own_state,
         mon.neighbour_states,
@@ -286,4 +299,4 @@ def step_monitor(supervisor: Supervisor, mon: MonitorInputs,
         mon.held,
         saturation or None,
         mon.behind,
-    )
+    ))

@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Generator, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from agents.airframe import AirframeEstimate
 from agents.bank import Bank
+from agents.bank_batch import BankStep, drive
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.events import (
     Accusation,
@@ -439,7 +440,29 @@ class Supervisor:
         saturation: Mapping[int, FloatArray] | None = None,
         behind: Sequence[int] = (),
     ) -> SupervisorOutput:
-        """One tick. ``neighbour_reports[k]`` is k's report of its previous tick.
+        """One tick (:meth:`steps`, its bank stepped here)."""
+        return drive(self.steps(tick, own_state, neighbour_states, fresh, neighbour_reports,
+                                accusations, corrections, uncorrected, held, saturation,
+                                behind))
+
+    def steps(
+        self,
+        tick: int,
+        own_state: FloatArray,
+        neighbour_states: Mapping[int, FloatArray],
+        fresh: Mapping[int, bool],
+        neighbour_reports: Mapping[int, Report],
+        accusations: Sequence[Accusation],
+        corrections: Mapping[int, FloatArray] | None = None,
+        uncorrected: Sequence[int] = (),
+        held: Sequence[int] = (),
+        saturation: Mapping[int, FloatArray] | None = None,
+        behind: Sequence[int] = (),
+    ) -> Generator[BankStep, FloatArray, SupervisorOutput]:
+        """One tick, as a generator: it yields its bank's step (a :class:`BankStep`) and takes
+        its statistics back (:func:`agents.bank_batch.drive`; a host steps its agents' banks
+        together, :func:`agents.bank_batch.drive_all`), and returns the tick's output.
+        ``neighbour_reports[k]`` is k's report of its previous tick.
 
         ``corrections`` (realtime, :meth:`agents.bank.Bank.step`): agent -> ``du`` of its
         control on held data in the previous tick. ``uncorrected``: agents whose ``du``
@@ -461,7 +484,7 @@ class Supervisor:
 
         The phases, in order: graph changes (:meth:`_graph_changes`), per-neighbour intake
         (:meth:`_intake`), filter restarts (:meth:`_restart_filters`), the bank's step
-        (:meth:`_step_bank`), threshold logic and isolation (:meth:`_threshold_logic`),
+        (:meth:`_bank_stepped`), threshold logic and isolation (:meth:`_threshold_logic`),
         the report (:meth:`_report`).
         """
         change, refused = self._graph_changes(tick, accusations)
@@ -484,7 +507,8 @@ class Supervisor:
         if self.airframe is not None:  # the airframe estimate may redesign the bank
             bank = self._track_airframe(tick, own_state, neighbour_states, fresh,
                                         corrections, held, bank)
-        stats = self._step_bank(tick, bank, values, not_fresh, corrections, stale or held)
+        stats = yield BankStep(bank, values, not_fresh, corrections)
+        self._bank_stepped(tick, bank, stats, values, not_fresh, corrections, stale or held)
         raw, outcome, decision, alarm, accusation = self._threshold_logic(
             tick, bank, stats, stale, held, neighbour_reports
         )
@@ -652,19 +676,19 @@ class Supervisor:
                     self._relay = (src, tick + FLAG_HOLD_TICKS - 1)
         return bank
 
-    def _step_bank(
+    def _bank_stepped(
         self,
         tick: int,
         bank: Bank,
+        stats: FloatArray,
         values: list[FloatArray],
         not_fresh: list[int],
         corrections: Mapping[int, FloatArray] | None,
         unsure: Sequence[int],
-    ) -> FloatArray:
-        """Phase 4 of :meth:`step`: the bank's step; its statistics (also as the list
+    ) -> None:
+        """Phase 4 of :meth:`steps`, after the bank's step: its statistics (also as the list
         :attr:`_last_stats`), readiness, and the suspects whose filters are cold or
         untested (with ``unsure``, missing or held data, or a bank not all warm)."""
-        stats = bank.step_values(values, not_fresh, corrections)
         self.ready = bank.last_ready
         st = stats.tolist()
         self._last_stats = st
@@ -672,7 +696,6 @@ class Supervisor:
             self._note_unsure(tick, st, bank)
         self._rewarm.watch.observe(tick, bank, values, corrections, st, self._thr_list,
                                    bool(unsure or not_fresh))
-        return stats
 
     def _threshold_logic(
         self,

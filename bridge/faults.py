@@ -69,6 +69,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from agents.bank_batch import Steps, drive, drive_all
 from agents.errors import ConfigError
 
 KINDS = ("crash", "hang", "silence", "restart")
@@ -270,8 +271,18 @@ class HostFaults:
     def step(self, loop: Any, tick: int) -> None:
         """Consume tick ``tick`` and step one agent: a silent one loses what was sent to it,
         a fresh one (a restart's) what was sent before it came back."""
+        drive(self.steps(loop, tick))
+
+    def steps(self, loop: Any, tick: int) -> Steps[Any]:
+        """:meth:`step`, yielding the agent's bank step (:func:`agents.bank_batch.drive_all`:
+        a host steps its agents' banks together)."""
         if loop.id in self.silent:
             loop.drop_received(tick)
         elif tick and tick == loop.start_tick:
             loop.drop_received(tick - 1)
-        loop.consume_and_step(tick)
+        return (yield from loop.consume_and_steps(tick))
+
+    def step_all(self, loops: Sequence[Any], tick: int,
+                 after: Callable[[int], None] | None = None) -> None:
+        """:meth:`step` of every one of ``loops``, their banks stepped together."""
+        drive_all([self.steps(loop, tick) for loop in loops], after)

@@ -318,31 +318,30 @@ class _TickWaits:
     def _consume_when_in(self, tick: int, todo: list[AgentLoop], pending: set[int],
                          sending: Sequence[AgentLoop], deadline: int, idle: LateIdle) -> None:
         io, clock = self.io, self.clock
+
+        def look(_: int) -> None:
+            # what came in meanwhile: the inputs still missing, and the next tick's frames
+            # of a host a little ahead (read as each agent's step ends: their latency is
+            # theirs, not the time this host spends stepping)
+            ready, markers = io.poll(0.0)
+            if ready or markers:
+                self.take(ready, markers, pending, tick, sending, b"")
+
         while todo:
-            later = []
-            for loop in todo:
-                if loop.id in pending:
-                    later.append(loop)
-                    continue
-                self.planned.step(loop, tick)
-                # what came in meanwhile: the inputs still missing, and the next tick's
-                # frames of a host a little ahead (read now, their latency is theirs, not
-                # the time this host spends stepping)
-                ready, markers = io.poll(0.0)
-                if ready or markers:
-                    self.take(ready, markers, pending, tick, sending, b"")
-            if len(later) < len(todo):  # some stepped: the others may be in by now
-                todo = later
+            now_in = [loop for loop in todo if loop.id not in pending]
+            if now_in:  # stepped together (their banks as one), the others may be in after
+                todo = [loop for loop in todo if loop.id in pending]
+                self.planned.step_all(now_in, tick, look)
                 continue
             now = clock.wall_ns()
             timeout = idle.bound(now, deadline - now)
             if timeout <= 0:  # the rest step with what they have
-                for loop in todo:
-                    self.planned.step(loop, tick)
+                self.planned.step_all(todo, tick)
                 return
             ready, markers = io.poll(min(SLICE_S, timeout / 1e9))
             idle.spend(now, clock.wall_ns())
             self.take(ready, markers, pending, tick, sending, b"")
+
 
 def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
              key: bytes = b"", recipients: Mapping[int, tuple[int, ...]] | None = None,
@@ -474,8 +473,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
                 waits.lockstep(tick, loops, sending, started, marker_bytes, stop)
                 if slow is not None:
                     slow.stepping(tick, busy)
-                for loop in stepping:
-                    planned.step(loop, tick)
+                planned.step_all(stepping, tick)  # their banks stepped together
                 if slow is not None:
                     slow.done()
             ticks_done = tick + 1

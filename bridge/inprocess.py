@@ -110,7 +110,7 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
                 waiting = loop.waiting_for(tick)
                 if waiting:
                     loop.give_up_on(waiting, tick)
-                planned.step(loop, tick)
+            planned.step_all(stepping, tick)  # their banks stepped together
         return {loop.id: loop.summary() for loop in loops}
     finally:
         for rec in recorders:

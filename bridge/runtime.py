@@ -54,6 +54,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.bank_batch import Steps, drive
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
 from agents.core import AgentCore, TickInputs
 from bridge import codec
@@ -702,6 +703,11 @@ class AgentLoop:
 
     def consume_and_step(self, tick: int) -> Any:
         """Consume tick ``tick``'s frames, step the core; returns its TickOutputs."""
+        return drive(self.consume_and_steps(tick))
+
+    def consume_and_steps(self, tick: int) -> Steps[Any]:
+        """:meth:`consume_and_step`, yielding its bank's step
+        (:meth:`agents.core.AgentCore.steps`: a host steps its agents' banks together)."""
         t_ns = self.clock.tick_ns(tick)
         wall = self._now_wall()
         inbound = self.inbound
@@ -802,7 +808,7 @@ class AgentLoop:
                             saturation=(self.assembler.saturation(tick - 1)
                                         if self.lagged is None else {}))
         believed = self.core.believed
-        out = core.step(inputs)
+        out = yield from core.steps(inputs)
         if self.lagged is not None:
             sup = core.supervisor
             self.lagged.controlled(tick, believed, got, sup.neighbours, sup.is_removed)

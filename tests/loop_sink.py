@@ -41,10 +41,10 @@ def slow_loop(tick: int, seconds: float) -> Any:
     from bridge.runtime import AgentLoop
 
     class SlowLoop(AgentLoop):
-        def consume_and_step(self, at: int) -> Any:
+        def consume_and_steps(self, at: int) -> Any:  # (consume_and_step drives it)
             if at == tick:
                 time.sleep(seconds)
-            return super().consume_and_step(at)
+            return (yield from super().consume_and_steps(at))
 
     return SlowLoop
 

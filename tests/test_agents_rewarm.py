@@ -114,10 +114,10 @@ def test_the_removed_nodes_neighbours_are_ready_first() -> None:
     ready_at: dict[int, int] = {}
     warmup: dict[int, int] = {}
     tick = round(REMOVAL_S * sc.rate_hz)
-    original = Supervisor.step
+    original = Supervisor.steps  # (Supervisor.step drives it: every step goes through it)
 
     def step(self: Supervisor, t: int, *args: Any, **kwargs: Any) -> Any:
-        out = original(self, t, *args, **kwargs)
+        out = yield from original(self, t, *args, **kwargs)
         if t == tick:
             assert out.graph_change is not None
             if self.bank is not None:
@@ -127,10 +127,10 @@ def test_the_removed_nodes_neighbours_are_ready_first() -> None:
         return out
 
     try:
-        Supervisor.step = step  # type: ignore[method-assign]
+        Supervisor.steps = step  # type: ignore[method-assign]
         run_inprocess(sc)
     finally:
-        Supervisor.step = original  # type: ignore[method-assign]
+        Supervisor.steps = original  # type: ignore[method-assign]
     first = {1, 3, 4, 8}
     assert {a: ready_at[a] for a in first} == {a: tick + warmup[a] - 1 for a in first}
     assert max(warmup[a] for a in first) <= 2
@@ -333,7 +333,8 @@ def _spied_run(table: dict[str, Any], priors: list[list[np.ndarray]],
             return prepare(key, names, prior, whole)
         return wrapped
 
-    wraps = {(Supervisor, "step"): record, (filt, "prepare"): keep, **wraps}
+    # (Supervisor.steps: Supervisor.step drives it, a host's step_all too)
+    wraps = {(Supervisor, "steps"): record, (filt, "prepare"): keep, **wraps}
     originals = {key: getattr(*key) for key in wraps}
     try:
         for (owner, name), wrap in wraps.items():

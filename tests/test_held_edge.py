@@ -210,25 +210,25 @@ def test_a_second_attack_after_a_removal_is_isolated_with_the_lag(
 def _steps(sc: Scenario, monkeypatch: pytest.MonkeyPatch, lag: int, late: Late | None = None
            ) -> tuple[Summaries, dict[tuple[int, int], tuple[Any, ...]]]:
     """A run, and every supervisor step by (agent, data tick): (outcome, report outcome,
-    report candidate, residual statistics) (a spy on Supervisor.step: the summaries keep
+    report candidate, residual statistics) (a spy on Supervisor.steps: the summaries keep
     only decisions and alarms)."""
     from agents.supervisor import Supervisor
 
     seen: dict[tuple[int, int], tuple[Any, ...]] = {}
-    step = Supervisor.step
+    steps = Supervisor.steps  # (Supervisor.step drives it: every step goes through it)
 
     def spy(self: Supervisor, tick: int, *args: Any, **kwargs: Any) -> Any:
-        out = step(self, tick, *args, **kwargs)
+        out = yield from steps(self, tick, *args, **kwargs)
         stats = tuple(-1.0 if math.isnan(r.statistic) else r.statistic for r in out.residuals)
         seen[(self.agent_id, tick)] = (out.outcome, out.report.outcome, out.report.candidate,
                                        stats)
         return out
 
-    monkeypatch.setattr(Supervisor, "step", spy)
+    monkeypatch.setattr(Supervisor, "steps", spy)
     try:
         s = run_swarm_inprocess(sc, attacks=attack_placement(sc), monitor_lag=lag, late=late)
     finally:
-        monkeypatch.setattr(Supervisor, "step", step)
+        monkeypatch.setattr(Supervisor, "steps", steps)
     return s, seen
 
 

@@ -184,6 +184,12 @@ def test_a_host_counts_the_time_it_sat_idle_for_a_late_neighbour() -> None:
         def step(self, loop: Any, tick: int) -> None:
             now[0] += 10 * ms  # a step: 10 ms of CPU
 
+        def step_all(self, loops: list[Any], tick: int, after: Any = None) -> None:
+            for i, loop in enumerate(loops):  # (HostFaults.step_all: the banks as one)
+                self.step(loop, tick)
+                if after is not None:
+                    after(i)
+
     def consume(idle_from: int | None, agents: list[int],
                 allow: int = 10**9) -> tuple[int, int]:
         now[0] = 0
