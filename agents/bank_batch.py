@@ -347,7 +347,7 @@ def _step_group(banks: list[Bank],
     b0 = banks[0]
     d0 = b0.design
     fd = d0.filters
-    k, nf, axes, full = len(banks), b0.nf, d0.axes, b0._full
+    k, nf, axes = len(banks), b0.nf, d0.axes
     grp = _group(banks)
     steady = b0._steady
     if steady:

@@ -45,16 +45,17 @@ def _equal(a: Any, b: Any) -> bool:
     return bool(a == b)
 
 
+def _ring(agents: int, graph: str, radius_m: float) -> SwarmConfig:
+    return SwarmConfig(agents=agents, graph_name=graph, formation_name="circle",
+                       radius_m=radius_m)
+
+
 CASES = [
-    ("cycle-8", SwarmConfig(agents=8, graph_name="cycle", formation_name="circle", radius_m=3.0),
-     MonitorConfig(), None),
-    ("circulant-10", SwarmConfig(agents=10, graph_name="circulant:1,2", formation_name="circle", radius_m=3.5),
-     MonitorConfig(), None),
-    ("cycle-8 one-shot", SwarmConfig(agents=8, graph_name="cycle", formation_name="circle", radius_m=3.0),
-     MonitorConfig(sequential=False), None),
+    ("cycle-8", _ring(8, "cycle", 3.0), MonitorConfig(), None),
+    ("circulant-10", _ring(10, "circulant:1,2", 3.5), MonitorConfig(), None),
+    ("cycle-8 one-shot", _ring(8, "cycle", 3.0), MonitorConfig(sequential=False), None),
     # Phi X over Phi's blocks (agents.blocked: N >= 48 on a cycle), in the time-varying phase
-    ("cycle-48 blocked", SwarmConfig(agents=48, graph_name="cycle", formation_name="circle", radius_m=16.0),
-     MonitorConfig(), 160),
+    ("cycle-48 blocked", _ring(48, "cycle", 16.0), MonitorConfig(), 160),
 ]
 
 
@@ -141,6 +142,5 @@ def test_a_group_that_does_not_stack_exactly_goes_one_by_one(
 def test_the_exactness_check_holds_here() -> None:
     """On this machine's numpy and BLAS the stacked products are the one-by-one bits (if
     this fails, nothing is stacked here: correct, but the batching is lost)."""
-    swarm = SwarmConfig(agents=24, graph_name="circulant:1,2", formation_name="circle", radius_m=8.0)
-    banks, _ = _banks(swarm, MonitorConfig())
+    banks, _ = _banks(_ring(24, "circulant:1,2", 8.0), MonitorConfig())
     assert bank_batch._stacks_exactly(banks[0], 12)
