@@ -329,10 +329,15 @@ def test_every_fault_kind_from_a_table_in_a_realtime_run(realtime_faults_run: tu
     faults = {f["kind"]: f for f in report["faults"]}
     assert sorted(faults) == ["crash", "hang", "restart", "silence"]
     neighbours = {1: {2, 7, 8}, 3: {2, 4, 5}, 5: {4, 6}, 7: {6, 8}}  # those left each time
+    # named 0.18-0.22 s after each fault on a quiet machine (the missing-data rule's 0.2 s);
+    # this swarm flies beside another realtime one and the other worker's tests, and on a
+    # 2-core machine its hosts then fall behind the clock: a neighbour that declared its host
+    # late is excused for a while (the late wait), and a hang was once named 0.52 s after it
+    bound_s = 1.0
     for fault in faults.values():
         (agent,) = fault["agents"]
         assert fault["planned"] and neighbours[agent] <= set(fault["named_by"]), fault
-        assert fault["named_s"] is not None and fault["named_s"] - fault["at_s"] <= 0.5, fault
+        assert fault["named_s"] is not None and fault["named_s"] - fault["at_s"] <= bound_s, fault
         assert fault["removed_s"] is not None and fault["removed_s"] >= fault["named_s"], fault
     assert faults["restart"]["status"] == faults["crash"]["status"] == -signal.SIGKILL
     assert faults["restart"]["rejoined_s"] is not None  # a fresh process, still removed
