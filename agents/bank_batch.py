@@ -37,7 +37,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Generator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any, Concatenate, ParamSpec, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -90,6 +90,25 @@ def drive(steps: Steps[T]) -> T:
             request = steps.send(request.run())
     except StopIteration as done:
         return done.value
+
+
+S = TypeVar("S")
+P = ParamSpec("P")
+
+
+def driven(steps: Callable[Concatenate[S, P], Steps[T]]) -> Callable[Concatenate[S, P], T]:
+    """The method that runs the generator method ``steps`` with :func:`drive` (its bank
+    stepped on its own): ``step = driven(steps)`` in a class body. It calls the instance's
+    own ``steps`` by name, so whatever replaces that (a subclass, a test's spy) serves
+    both."""
+    name = steps.__name__
+
+    def run(self: S, /, *args: P.args, **kwargs: P.kwargs) -> T:
+        return drive(getattr(self, name)(*args, **kwargs))
+
+    run.__name__ = run.__qualname__ = "step"
+    run.__doc__ = f"One step: :meth:`{name}` with its bank stepped on its own."
+    return run
 
 
 def drive_all(steps: Sequence[Steps[Any]],

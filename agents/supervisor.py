@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 
 from agents.airframe import AirframeEstimate
 from agents.bank import Bank
-from agents.bank_batch import BankStep, drive
+from agents.bank_batch import BankStep, driven
 from agents.config import MonitorConfig, SwarmConfig, VehicleConfig
 from agents.events import (
     Accusation,
@@ -426,25 +426,6 @@ class Supervisor:
         cls = "comm" if last is not None and last >= start - window else "node"
         return (outcome, *self._record(tick, outcome, raw[1], cls, confirmed))
 
-    def step(
-        self,
-        tick: int,
-        own_state: FloatArray,
-        neighbour_states: Mapping[int, FloatArray],
-        fresh: Mapping[int, bool],
-        neighbour_reports: Mapping[int, Report],
-        accusations: Sequence[Accusation],
-        corrections: Mapping[int, FloatArray] | None = None,
-        uncorrected: Sequence[int] = (),
-        held: Sequence[int] = (),
-        saturation: Mapping[int, FloatArray] | None = None,
-        behind: Sequence[int] = (),
-    ) -> SupervisorOutput:
-        """One tick (:meth:`steps`, its bank stepped here)."""
-        return drive(self.steps(tick, own_state, neighbour_states, fresh, neighbour_reports,
-                                accusations, corrections, uncorrected, held, saturation,
-                                behind))
-
     def steps(
         self,
         tick: int,
@@ -521,6 +502,9 @@ class Supervisor:
             "accusation": accusation, "graph_change": change, "removal_refused": refused,
         })  # fmt: skip
         return out
+
+    step = driven(steps)
+    """One tick: :meth:`steps` with its bank stepped here (live agents one by one, replay)."""
 
     def _graph_changes(
         self, tick: int, accusations: Sequence[Accusation]

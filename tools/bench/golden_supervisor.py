@@ -132,13 +132,17 @@ def _run(name: str, late_rate: float | None, keep_inputs: bool,
     from tools.scenario import overrides
 
     sc = overrides(scenario_of(name), clock="lockstep")
-    steps: list[tuple[int, Any, str]] = []
-    original = Supervisor.step
+    steps: list[Any] = []
+    # Supervisor.steps: every step goes through it (Supervisor.step drives it, a host's
+    # step_all drives several); each keeps the place it started in, the agents' order
+    original = Supervisor.steps
 
     def wrapped(self: Supervisor, *args: Any, **kwargs: Any) -> Any:
         inputs = copy.deepcopy((args, kwargs)) if keep_inputs else None
-        out = original(self, *args, **kwargs)
-        steps.append((self.agent_id, inputs, _render(out)))
+        slot = len(steps)
+        steps.append(None)
+        out = yield from original(self, *args, **kwargs)
+        steps[slot] = (self.agent_id, inputs, _render(out))
         return out
 
     kwargs: dict[str, Any] = {}
@@ -149,11 +153,11 @@ def _run(name: str, late_rate: float | None, keep_inputs: bool,
             return bool(table[receiver, sender, tick])
 
         kwargs = {"late": late, "monitor_lag": REALTIME_MONITOR_LAG if lag is None else lag}
-    Supervisor.step = wrapped  # type: ignore[method-assign]
+    Supervisor.steps = wrapped  # type: ignore[method-assign]
     try:
         summaries = run_swarm_inprocess(sc, attacks=attack_placement(sc), **kwargs)
     finally:
-        Supervisor.step = original  # type: ignore[method-assign]
+        Supervisor.steps = original  # type: ignore[method-assign]
     events = sorted(
         _render((a, d)) for a, s in summaries.items() for key in ("decisions", "alarms")
         for d in s.get(key, [])
