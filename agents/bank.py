@@ -383,19 +383,27 @@ class Bank:
             nxt += ge_t
             self._x = nxt
             if not self._steady:
-                idx = self._idx
                 if u >= 0:
-                    u += 1
-                    idx.fill(u)
-                    self._uniform = u
-                    self._steady = u >= self._t_len - 1
+                    self._advance_uniform()
                 else:
+                    idx = self._idx
                     idx += 1
                     np.minimum(idx, self._t_len, out=idx)
                     self._steady = bool(idx.min() >= self._t_len - 1)
-        self.last_ready = self.ticks >= d.warmup_ticks
-        self.ticks += 1
+        self._count_tick()
         return stats if order is None else stats[order]
+
+    def _advance_uniform(self) -> None:
+        """Every filter one index further in the gain sequence, all at the same index."""
+        u = self._uniform + 1
+        self._idx.fill(u)
+        self._uniform = u
+        self._steady = u >= self._t_len - 1
+
+    def _count_tick(self) -> None:
+        """A step is over: readiness (the design's warm-up) and the tick count."""
+        self.last_ready = self.ticks >= self.design.warmup_ticks
+        self.ticks += 1
 
     def _sequential(
         self, chi2: FloatArray, whiten: FloatArray, e: FloatArray,
@@ -411,20 +419,27 @@ class Bank:
         z_out, z = self._z
         _matmul(whiten, e, z_out)  # into the buffer; z: its (F, 2m axes) view
         lam = _maximum(seq.update(z, valid), seq_var.update(z, valid))
+        # (fmax skips NaN: "some statistic at or above", c2_grey.any(), in one reduction)
+        self._keep_tests(chi2, lam, _max_reduce(lam) >= self._half_h
+                         or _fmax_reduce(chi2) >= self.design.filters.undecided_chi2)
+        return _maximum(chi2, lam * self._seq_scale)
+
+    def _keep_tests(self, chi2: FloatArray, lam: FloatArray, near: bool) -> None:
+        """Keep a step's one-shot and sequential statistics (frame filter order in, suspect
+        order kept) and the filters undecided between them; ``near``: some sequential
+        statistic reached the undecided band or some one-shot one its lower end (else
+        none is undecided)."""
         order = self._order if self._permuted else None
         self.last_chi2 = chi2 if order is None else chi2[order]
         self.last_sequential = lam if order is None else lam[order]
-        h = self.design.filters.seq_threshold
-        undecided_chi2 = self.design.filters.undecided_chi2
-        # (fmax skips NaN: "some statistic at or above", c2_grey.any(), in one reduction)
-        if _max_reduce(lam) >= self._half_h or _fmax_reduce(chi2) >= undecided_chi2:
-            c2_grey = self.last_chi2 >= undecided_chi2
+        if near:
+            h = self.design.filters.seq_threshold
+            c2_grey = self.last_chi2 >= self.design.filters.undecided_chi2
             grey = (self.last_sequential >= UNDECIDED_FRACTION * h) & (self.last_sequential < h)
             grey |= c2_grey & (self.last_chi2 < self.design.thresholds)
             self._undecided = grey if grey.any() else None
         else:
             self._undecided = None
-        return _maximum(chi2, lam * self._seq_scale)
 
     def _correct(self, corrections: Mapping[int, FloatArray]) -> None:
         bd1 = self.design.filters.bd1  # (2, 1)

@@ -11,9 +11,9 @@ and makes each call once for all of them.
 
 The group's state lives in its stacks between ticks (:class:`_Group`): the estimates state
 first, (2N, K, F, axes), so that ``Phi X`` of every filter of every bank is one product
-on the stack as it is. At N = 100 the state is what costs, not the calls: 100 banks of 2
-filters carry 80 000 numbers per elementwise pass, and a layout that transposes them
-twice a tick spends more on the copies than it saves on the calls.
+on the stack as it is. Session 15's stacks were bank first, and their ``Phi X`` needed two
+transposes and a wide gather a tick: in process at N = 100 a stacked step cost 37.5-43.9
+µs per bank that way, 22.6-22.9 this way, against 64.8-86.6 one by one (docs/design.md).
 
 The agents' steps reach their bank step as generators (:data:`Steps`): a host drives all
 the agents it steps in a tick to their bank steps (:func:`drive_all`), steps the banks,
@@ -36,15 +36,14 @@ the results are those of the banks stepped one by one in any case.
 from __future__ import annotations
 
 from collections.abc import Callable, Generator, Mapping, Sequence
-from dataclasses import dataclass
-from typing import Any, Concatenate, ParamSpec, TypeVar
+from typing import Any, Concatenate, NamedTuple, ParamSpec, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
 from agents.bank import Bank
 from agents.blocked import BlockedProduct
-from agents.sequential import UNDECIDED_FRACTION
+from agents.sequential import ScaleCusum
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -53,17 +52,16 @@ MIN_GROUP = 2
 """Fewer banks than this in a group: one by one (nothing to share)."""
 
 _matmul, _subtract, _add_reduce = np.matmul, np.subtract, np.add.reduce
-_maximum, _minimum, _max_reduce, _fmax_reduce = (np.maximum, np.minimum, np.maximum.reduce,
-                                                 np.fmax.reduce)
+_maximum, _max_reduce, _fmax_reduce = np.maximum, np.maximum.reduce, np.fmax.reduce
 _einsum, _multiply, _add = np.einsum, np.multiply, np.add
 
 _MIXTURE_SUMS = "kwfd,kwfd->wkf"
 """The mixture's squared sums of K banks' (K, window, F, d) sums, window first."""
 
 
-@dataclass(frozen=True)
-class BankStep:
-    """One bank's step of a tick, as :meth:`Bank.step_values` takes it."""
+class BankStep(NamedTuple):
+    """One bank's step of a tick, as :meth:`Bank.step_values` takes it (one per agent-tick:
+    a tuple, the cheapest object to build)."""
 
     bank: Bank
     values: list[FloatArray]
@@ -106,7 +104,7 @@ def driven(steps: Callable[Concatenate[S, P], Steps[T]]) -> Callable[Concatenate
     def run(self: S, /, *args: P.args, **kwargs: P.kwargs) -> T:
         return drive(getattr(self, name)(*args, **kwargs))
 
-    run.__name__ = run.__qualname__ = "step"
+    run.__name__ = run.__qualname__ = name.removesuffix("s")
     run.__doc__ = f"One step: :meth:`{name}` with its bank stepped on its own."
     return run
 
@@ -406,33 +404,19 @@ def _step_group(banks: list[Bank],
     _matmul(gain, e, ge)  # K e: (K, F, 2N, axes)
     nxt += ge.transpose(2, 0, 1, 3)
     _, nxt_rows = grp.hold("x", nxt, axis=1)
-    h = fd.seq_threshold
     out = []
-    for j, b in enumerate(banks):
+    for j, b in enumerate(banks):  # what Bank.step_values' fast path leaves, bank by bank
         b._last_values = values[j]
         b._prev = b._x
         b._x = nxt_rows[j]
-        order = b._order if b._permuted else None
         if seq is not None:
-            c2, lj = chi2[j], lam[j]
-            b.last_chi2 = c2 if order is None else c2[order]
-            b.last_sequential = lj if order is None else lj[order]
-            if lam_max[j] >= b._half_h or chi2_max[j] >= fd.undecided_chi2:
-                c2_grey = b.last_chi2 >= fd.undecided_chi2
-                grey = (b.last_sequential >= UNDECIDED_FRACTION * h) & (b.last_sequential < h)
-                grey |= c2_grey & (b.last_chi2 < b.design.thresholds)
-                b._undecided = grey if grey.any() else None
-            else:
-                b._undecided = None
+            b._keep_tests(chi2[j], lam[j], lam_max[j] >= b._half_h
+                          or chi2_max[j] >= fd.undecided_chi2)
         if not steady:
-            uj = b._uniform + 1
-            b._idx.fill(uj)
-            b._uniform = uj
-            b._steady = uj >= b._t_len - 1
-        b.last_ready = b.ticks >= b.design.warmup_ticks
-        b.ticks += 1
+            b._advance_uniform()
+        b._count_tick()
         sj = stats[j]
-        out.append(sj if order is None else sj[order])
+        out.append(sj if not b._permuted else sj[b._order])
     return out
 
 
@@ -464,20 +448,17 @@ def _mixture(grp: _Group, banks: list[Bank], z: FloatArray) -> FloatArray:
 
 
 def _scale(grp: _Group, banks: list[Bank], z: FloatArray) -> FloatArray:
-    """:meth:`agents.sequential.ScaleCusum.update` of every bank (all valid), stacked."""
+    """:meth:`agents.sequential.ScaleCusum.update` of every bank (all valid), stacked:
+    (K, F) statistics; each bank's CUSUMs its (F, d) row of the stack."""
     cus = [b._seq_var for b in banks]
     c0 = cus[0]
     assert c0 is not None
     g, rows = grp.stacked("g", [c._g for c in cus])  # type: ignore[union-attr]
     for c, row in zip(cus, rows, strict=True):
         c._g = row  # type: ignore[union-attr]
-    step = _multiply(z, z)
-    _multiply(step, c0._gain, out=step)
-    _add(step, c0._drift, out=step)
-    _add(g, step, out=g)
-    _maximum(g, 0.0, out=g)
-    _minimum(g, c0._cap, out=g)
-    out = _max_reduce(g, axis=2)
+    k, nf, d = g.shape
+    out = ScaleCusum.stacked(g.reshape(k * nf, d), c0).update(z.reshape(k * nf, d))
+    out = out.reshape(k, nf)
     for j, c in enumerate(cus):
         assert c is not None
         c.last = out[j]

@@ -111,6 +111,16 @@ class ScaleCusum:
         self._step = np.zeros((filters, dof))
         self.last = np.zeros(filters)
 
+    @classmethod
+    def stacked(cls, g: FloatArray, like: ScaleCusum) -> ScaleCusum:
+        """The CUSUMs whose sums are ``g`` (F', d): several banks' rows, stacked, with the
+        variance ratio and cap of ``like``; its :meth:`update` updates ``g`` in place
+        (:mod:`agents.bank_batch`)."""
+        new = cls.__new__(cls)
+        new._cap, new._drift, new._gain = like._cap, like._drift, like._gain
+        new._g, new._step, new.last = g, np.empty_like(g), np.zeros(len(g))
+        return new
+
     def reset(self) -> None:
         self._g[:] = 0.0
         self.last[:] = 0.0
