@@ -27,10 +27,13 @@ one-by-one calls of the numpy and BLAS at hand, once per design and group size, 
 group that fails it is stepped one by one. ``tests/test_bank_batch.py`` pins every output
 and every piece of state a step leaves against the banks stepped one by one.
 
-A request the stacked path does not cover (held or missing data, corrections, a filter
-not started or at its own sequence position, the sequential sums not yet full or
-filters not yet warm, a non-finite estimate) is stepped by :meth:`Bank.step_values`, so
-the results are those of the banks stepped one by one in any case.
+The stacked path covers the warm-up too: the gain sequence at one index for the whole
+group, the sequential sums while they fill (each bank's counts its row of a stack, the
+sums masked by them as one by one) and the filters not yet tested (every one restarts).
+A request it does not cover (held or missing data, corrections, a filter not started or
+at its own sequence position, a non-finite estimate) is stepped by
+:meth:`Bank.step_values`, so the results are those of the banks stepped one by one in any
+case.
 """
 
 from __future__ import annotations
@@ -173,13 +176,9 @@ def _group_key(req: BankStep) -> tuple[object, ...] | None:
     if not b._steady and u < 0:
         return None
     seq = b._seq
-    if seq is not None:
-        # the sums full (no count to keep) and every filter warm (no validity mask)
-        if not seq._full or (not b._steady and u < b._warm_from):
-            return None
-        pos = seq._pos
-    else:
-        pos = -1
+    # (the sums' counts and the filters' warmth need not match: each bank keeps its counts,
+    # and ``u`` with the design tells whether the group's filters are warm)
+    pos = -1 if seq is None else seq._pos
     fd = b.design.filters
     return (id(fd), b._steady, u, pos, b._blocked_fast is not None, len(req.values))
 
@@ -390,8 +389,9 @@ def _step_group(banks: list[Bank],
     seq = b0._seq
     if seq is not None:
         wt = fd.whiten_ss if steady else fd.whiten_table[u]
+        warm = steady or u >= b0._warm_from  # else no filter is tested yet (all restart)
         z = _matmul(wt, e).reshape(k, nf, -1)  # (K, F, d)
-        lam = _maximum(_mixture(grp, banks, z), _scale(grp, banks, z))
+        lam = _maximum(_mixture(grp, banks, z, warm), _scale(grp, banks, z, warm))
         lam_max = _max_reduce(lam, axis=1).tolist()
         chi2_max = _fmax_reduce(chi2, axis=1).tolist()
         stats = _maximum(chi2, lam * b0._seq_scale)
@@ -420,9 +420,10 @@ def _step_group(banks: list[Bank],
     return out
 
 
-def _mixture(grp: _Group, banks: list[Bank], z: FloatArray) -> FloatArray:
-    """:meth:`agents.sequential.MixtureCusum.update` of every bank (full sums, all valid),
-    stacked: (K, F) statistics; each bank's sums its (window, F, d) row of the stack."""
+def _mixture(grp: _Group, banks: list[Bank], z: FloatArray, warm: bool) -> FloatArray:
+    """:meth:`agents.sequential.MixtureCusum.update` of every bank (``warm``: every filter
+    valid, else none), stacked: (K, F) statistics; each bank's sums its (window, F, d) row
+    of the stack, and while some bank's sums fill (or restart) its counts its (F,) row."""
     seqs = [b._seq for b in banks]
     s0 = seqs[0]
     assert s0 is not None
@@ -433,11 +434,26 @@ def _mixture(grp: _Group, banks: list[Bank], z: FloatArray) -> FloatArray:
         s._sums = row  # type: ignore[union-attr]
     _add(sums, z[:, None], out=sums)  # every running start takes this tick's innovation
     sums[:, pos] = z  # and the oldest start gives way to a new one
+    counts = None
+    if not warm or not all(s._full for s in seqs):  # type: ignore[union-attr]
+        # the counts as one by one (a full bank's stay at the window)
+        counts, crows = grp.stacked("count", [s.count for s in seqs])  # type: ignore[union-attr]
+        counts += 1
+        np.minimum(counts, w, out=counts)
+        if not warm:
+            counts.fill(0)
+        full = (counts.min(axis=1) >= w).tolist()
+        for s, row, f in zip(seqs, crows, full, strict=True):
+            s.count, s._full = row, f  # type: ignore[union-attr]
+        if all(full):
+            counts = None
     # (window, K, F): the window first, so that the largest over it is a fast reduction
     lam = _einsum(_MIXTURE_SUMS, sums, sums)
-    a, b, _ = s0._by_pos[pos]
+    a, b, n = s0._by_pos[pos]
     _multiply(lam, a[:, :, None], out=lam)
     _subtract(lam, b[:, :, None], out=lam)
+    if counts is not None:  # a filter (re)started within the window: only its own sums
+        lam[n[:, :, None] > counts[None]] = -np.inf
     out = _max_reduce(lam, axis=0)
     _maximum(out, 0.0, out=out)
     for j, s in enumerate(seqs):
@@ -447,9 +463,10 @@ def _mixture(grp: _Group, banks: list[Bank], z: FloatArray) -> FloatArray:
     return out
 
 
-def _scale(grp: _Group, banks: list[Bank], z: FloatArray) -> FloatArray:
-    """:meth:`agents.sequential.ScaleCusum.update` of every bank (all valid), stacked:
-    (K, F) statistics; each bank's CUSUMs its (F, d) row of the stack."""
+def _scale(grp: _Group, banks: list[Bank], z: FloatArray, warm: bool) -> FloatArray:
+    """:meth:`agents.sequential.ScaleCusum.update` of every bank (``warm``: every filter
+    valid, else none), stacked: (K, F) statistics; each bank's CUSUMs its (F, d) row of
+    the stack."""
     cus = [b._seq_var for b in banks]
     c0 = cus[0]
     assert c0 is not None
@@ -457,7 +474,8 @@ def _scale(grp: _Group, banks: list[Bank], z: FloatArray) -> FloatArray:
     for c, row in zip(cus, rows, strict=True):
         c._g = row  # type: ignore[union-attr]
     k, nf, d = g.shape
-    out = ScaleCusum.stacked(g.reshape(k * nf, d), c0).update(z.reshape(k * nf, d))
+    out = ScaleCusum.stacked(g.reshape(k * nf, d), c0).update(
+        z.reshape(k * nf, d), None if warm else np.zeros(k * nf, dtype=bool))
     out = out.reshape(k, nf)
     for j, c in enumerate(cus):
         assert c is not None

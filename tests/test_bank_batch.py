@@ -108,11 +108,9 @@ def test_stacked_steps_equal_one_by_one(label: str, swarm: SwarmConfig,
                 assert _equal(_state(a), _state(b)), (label, t, a.design.observer)
     finally:
         bank_batch._step_group = real  # type: ignore[assignment]
-    # every tick from the warm-up and the sequential sums' filling (the window) on to the
-    # perturbations
-    fd = alone[0].design.filters
-    start = alone[0].design.warmup_ticks + (fd.seq_window if monitor.sequential else 0) + 1
-    assert grouped >= (ticks - 40 - start) * len(alone), (grouped, start)
+    # every tick from the first after the start (the warm-up and the sequential sums'
+    # filling included) on to the perturbations
+    assert grouped >= (ticks - 40 - 1) * len(alone), grouped
 
 
 def test_a_group_that_does_not_stack_exactly_goes_one_by_one(
