@@ -437,7 +437,7 @@ def _mixture(grp: _Group, banks: list[Bank], z: FloatArray, warm: bool) -> Float
     counts = None
     if not warm or not all(s._full for s in seqs):  # type: ignore[union-attr]
         # the counts as one by one (a full bank's stay at the window)
-        counts, crows = grp.stacked("count", [s.count for s in seqs])  # type: ignore[union-attr]
+        counts, crows = grp.stacked("count", [s.count for s in seqs])  # type: ignore[union-attr, misc]
         counts += 1
         np.minimum(counts, w, out=counts)
         if not warm:
