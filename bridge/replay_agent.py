@@ -20,6 +20,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from agents.bank_batch import Steps, driven
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
 from bridge.codec import HEADER_LEN as _HEADER_LEN
 from bridge.codec import STX
@@ -220,8 +221,10 @@ class AgentReplayer:
             return
         self.assembler.take_marker(frame[5], frame)
 
-    def step(self) -> None:
-        """Step the supervisor on the tick whose believed state was recorded."""
+    def steps(self) -> Steps[None]:
+        """Step the supervisor on the tick whose believed state was recorded, yielding its
+        bank's step (a job steps its agents' banks of a tick together,
+        :func:`agents.bank_batch.drive_all`, as a host does)."""
         if self.state is None:
             return  # cut inside this tick, or an agent that stopped: nothing to step
         tick, own = self.state_tick, np.asarray(self.state, dtype=float)
@@ -238,16 +241,18 @@ class AgentReplayer:
         command = self.command
         if self.lagged is None:
             saturation = command.with_own(tick - 1, self.assembler.saturation(tick - 1))
-            out = sup.step(
+            out = yield from sup.steps(
                 tick, own, got.neighbour_states, got.fresh, got.neighbour_reports, got.accusations,
                 saturation=saturation or None,
             )
         else:  # as AgentLoop.consume_and_step with a monitor lag (realtime captures)
-            from agents.core import step_monitor
+            from agents.core import monitor_steps
 
             mon, _ = self.lagged.inputs(tick, got, self.assembler, sup.monitored)
-            out = (step_monitor(sup, mon, command.with_own(mon.tick - 1, mon.saturation))
-                   if mon is not None else None)
+            out = None
+            if mon is not None:
+                out = yield from monitor_steps(
+                    sup, mon, command.with_own(mon.tick - 1, mon.saturation))
             self.lagged.controlled(tick, own, got, sup.neighbours, sup.is_removed)
         if command.max_accel is not None:  # the own du, as the live control computed it
             command(tick, own, got.neighbour_states, sup)
@@ -269,6 +274,8 @@ class AgentReplayer:
             self.accusations.append(accusation_row(out.accusation, rate))
         if out.graph_change is not None:
             self.removals.append(removal_row(self.agent_id, out.graph_change, rate))
+
+    step = driven(steps)
 
     def summary(self) -> dict[str, Any]:
         truth = states_of(self.truth_bodies)

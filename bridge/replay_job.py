@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.bank_batch import drive_all
 from bridge.framing import frame_msgid, frame_sysid, header_arrays
 from bridge.mcap_dispatch import Handler, dispatch_selected
 from bridge.mcap_format import CaptureError
@@ -86,9 +87,8 @@ def replay_job(
 
     def advance(log_ns: int) -> None:
         """The log time moved past the current tick: step every agent on it."""
-        if now.log_ns >= 0:
-            for each in agents.values():
-                each.step()
+        if now.log_ns >= 0:  # (their banks stepped together)
+            drive_all([each.steps() for each in agents.values()])
         now.log_ns = log_ns
         now.tick = int(round(log_ns / period_ns))
         if progress is not None:
@@ -184,8 +184,7 @@ def replay_job(
     if not agents:
         build()  # a capture without channels
     # a cut inside the last tick leaves agents without their state: they are not stepped
-    for each in agents.values():
-        each.step()
+    drive_all([each.steps() for each in agents.values()])
     for tx_cid, sender in tx_channels.items():
         sender.sent += info.counts.get(tx_cid, 0)
     for rx_cid, receiver in rx_channels.items():

@@ -197,6 +197,33 @@ def test_parallel_replay_equals_serial_replay(node_run: Path) -> None:
     assert parallel.decisions == serial.decisions and parallel.ticks == serial.ticks == 500
 
 
+def test_replay_steps_a_ticks_banks_together_to_the_same_results(
+        node_run: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A job steps the banks of its agents' steps of a tick as one (agents.bank_batch), and
+    gives what stepping them one by one gives."""
+    from agents import bank_batch
+    from bridge.replay import replay_capture
+    from tools.scenario import load_scenario
+
+    scenario = load_scenario("node-attack")
+    real = bank_batch._step_group
+    sizes: list[int] = []
+
+    def counting(banks: list[Any], values: list[Any]) -> Any:
+        got = real(banks, values)
+        sizes.append(0 if got is None else len(banks))
+        return got
+
+    monkeypatch.setattr(bank_batch, "_step_group", counting)
+    stacked = replay_capture(node_run / "capture.mcap", scenario, jobs=1)
+    # the hexagon's six banks share one design: most ticks step them all as one
+    assert sum(sizes) >= 6 * 400, sum(sizes)
+    monkeypatch.setattr(bank_batch, "_step_group", lambda banks, values: None)
+    alone = replay_capture(node_run / "capture.mcap", scenario, jobs=1)
+    assert stacked.summaries == alone.summaries
+    assert stacked.decisions == alone.decisions and stacked.ticks == alone.ticks == 500
+
+
 def test_rate_republishes_frames_over_zenoh(signed_run: Path, tmp_path: Path) -> None:
     import threading
 
