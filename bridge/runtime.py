@@ -200,31 +200,47 @@ class _Counters:
 
 @dataclass
 class _Latency:
-    """State-to-neighbour latency histogram: 10 us bins up to 20 ms, then 1 ms bins up to
-    2 s (a loaded machine sees stalls of 100 ms and more); the last bin is ">= 2 s"."""
+    """State-to-neighbour latency histogram: 10 us bins up to 20 ms, 1 ms bins up to 2.02 s
+    (a loaded machine sees stalls of 100 ms and more), then 100 ms bins up to 60.02 s (a
+    swarm far behind the clock: a realtime 100-agent flight's redesigns after a removal
+    put its hosts 2 s and more behind); the last bin holds the rest."""
 
     fine_ns: int = 10_000
     fine_bins: int = 2_000
     coarse_ns: int = 1_000_000
-    counts: NDArray[np.int64] = field(default_factory=lambda: np.zeros(4_001, dtype=np.int64))
+    coarse_bins: int = 2_000
+    wide_ns: int = 100_000_000
+    wide_bins: int = 580
+    counts: NDArray[np.int64] = field(default_factory=lambda: np.zeros(4_581, dtype=np.int64))
 
     def add(self, latency_ns: int) -> None:
         lat = max(latency_ns, 0)
-        if lat < self.fine_ns * self.fine_bins:
+        fine_end = self.fine_ns * self.fine_bins
+        if lat < fine_end:
             idx = lat // self.fine_ns
         else:
-            idx = self.fine_bins + (lat - self.fine_ns * self.fine_bins) // self.coarse_ns
+            coarse_end = fine_end + self.coarse_ns * self.coarse_bins
+            if lat < coarse_end:
+                idx = self.fine_bins + (lat - fine_end) // self.coarse_ns
+            else:
+                idx = self.fine_bins + self.coarse_bins + (lat - coarse_end) // self.wide_ns
         self.counts[min(idx, self.counts.size - 1)] += 1
 
     def quantile_ms(self, q: float) -> float | None:
-        """Upper edge of the bin holding the q-quantile, in ms."""
+        """Upper edge of the bin holding the q-quantile, in ms (the last bin's lower edge:
+        the quantile is at least that)."""
         total = int(self.counts.sum())
         if total == 0:
             return None
         idx = int(np.searchsorted(np.cumsum(self.counts), q * total))
+        fine_end = self.fine_ns * self.fine_bins
+        coarse_end = fine_end + self.coarse_ns * self.coarse_bins
         if idx < self.fine_bins:
             return (idx + 1) * self.fine_ns / 1e6
-        return (self.fine_ns * self.fine_bins + (idx - self.fine_bins + 1) * self.coarse_ns) / 1e6
+        if idx < self.fine_bins + self.coarse_bins:
+            return (fine_end + (idx - self.fine_bins + 1) * self.coarse_ns) / 1e6
+        wide = min(idx - self.fine_bins - self.coarse_bins, self.wide_bins - 1) + 1
+        return (coarse_end + wide * self.wide_ns) / 1e6
 
 
 MAX_QUEUED = 1 << 16

@@ -118,6 +118,14 @@ def test_latency_histogram_resolves_long_stalls() -> None:
     assert lat.quantile_ms(0.2) == 0.01  # 10 us bins below 20 ms
     assert lat.quantile_ms(0.5) == 15.01
     assert lat.quantile_ms(0.99) == 151.0  # 1 ms bins above: a 150 ms stall is not "100 ms"
+    behind = _Latency()  # a swarm seconds behind the clock: 100 ms bins, not "2 s"
+    for ns in (5_000, 2_500_000_000, 5_000_000_000):
+        behind.add(ns)
+    assert behind.quantile_ms(0.5) == 2_520.0
+    assert behind.quantile_ms(0.99) == 5_020.0
+    beyond = _Latency()  # the last bin: at least its lower edge
+    beyond.add(600_000_000_000)
+    assert beyond.quantile_ms(0.99) == 60_020.0
 
 
 def test_latency_counts_only_frames_that_passed_the_checks() -> None:
