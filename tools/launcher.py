@@ -403,6 +403,9 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
             return True
 
         def pump(timeout: float) -> None:
+            if not sel.get_map():  # every child's output has ended: only their exits to see
+                time.sleep(min(timeout, EXIT_POLL_S))  # (a select on nothing sleeps it all)
+                return
             for key, _ in sel.select(timeout):
                 read_child(key.data)
 
@@ -671,6 +674,12 @@ def _kill_children(children: Sequence[_Child]) -> None:
         if c.proc.poll() is None:
             with contextlib.suppress(ProcessLookupError):
                 c.proc.kill()
+
+
+EXIT_POLL_S = 0.002
+"""How often the launcher looks for its children's exits once all their output has ended
+(a child closes its output an instant before it exits: waiting out the 0.1 s progress poll
+cost a `hexagon` run up to 0.12 s)."""
 
 
 def _stop_children(children: Sequence[_Child]) -> None:
