@@ -55,6 +55,7 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.intp]
 
 _add, _subtract, _multiply = np.add, np.subtract, np.multiply
 _maximum, _minimum, _max_reduce, _einsum = np.maximum, np.minimum, np.maximum.reduce, np.einsum
@@ -197,18 +198,32 @@ class MixtureCusum:
         sums[pos] = z  # and the oldest start gives way to a new one
         count = self.count
         if not self._full or valid is not None:  # (else every count stays at the window)
-            count += 1
-            _minimum(count, w, out=count)
-            if valid is not None and not valid.all():
-                count[~valid] = 0
+            count_innovation(count, w, valid)
             self._full = bool(count.min() >= w)
         lam = _einsum("wfd,wfd->wf", sums, sums)
         a, b, n = self._by_pos[pos]
         _multiply(lam, a, out=lam)
         _subtract(lam, b, out=lam)
-        if not self._full:  # a filter (re)started within the window: only its own sums
-            lam[n > count] = -np.inf
+        if not self._full:
+            mask_unsummed(lam, n, count)
         out: FloatArray = _max_reduce(lam, axis=0)
         _maximum(out, 0.0, out=out)
         self.last = out
         return out
+
+
+def count_innovation(count: IntArray, window: int, valid: BoolArray | None) -> None:
+    """:class:`MixtureCusum`'s counts after one more innovation, in place: each one more,
+    at most ``window``; filters not ``valid`` restart at 0. ``count`` (F,) or several
+    banks' (K, F) stacked (:mod:`agents.bank_batch`), ``valid`` of its shape."""
+    count += 1
+    _minimum(count, window, out=count)
+    if valid is not None and not valid.all():
+        count[~valid] = 0
+
+
+def mask_unsummed(lam: FloatArray, n: IntArray, count: IntArray) -> None:
+    """``-inf`` in the statistics ``lam`` (window, *count's shape) of the sums longer than
+    their filter's count (a filter (re)started within the window: only its own sums);
+    ``n`` (window, 1): each ring slot's sum length at this position."""
+    lam[n.reshape(n.shape[:1] + (1,) * count.ndim) > count] = -np.inf
