@@ -38,6 +38,7 @@ case.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable, Generator, Mapping, Sequence
 from typing import Any, Concatenate, NamedTuple, ParamSpec, TypeVar
 
@@ -46,10 +47,11 @@ from numpy.typing import NDArray
 
 from agents.bank import Bank
 from agents.blocked import BlockedProduct
-from agents.sequential import ScaleCusum
+from agents.sequential import ScaleCusum, count_innovation, mask_unsummed
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
+AnyArray = NDArray[Any]
 
 MIN_GROUP = 2
 """Fewer banks than this in a group: one by one (nothing to share)."""
@@ -140,8 +142,9 @@ def drive_all(steps: Sequence[Steps[Any]],
     return out
 
 
-_EXACT: dict[tuple[int, int], bool] = {}
-"""(id of the filter design, group size) -> the stacked products give the one-by-one bits."""
+_EXACT: dict[int, tuple[weakref.ref[Any], dict[int, bool]]] = {}
+"""id of a filter design -> (the design, weakly; group size -> the stacked products give
+the one-by-one bits). A later design at a dead one's address is checked afresh."""
 
 
 def step_banks(requests: Sequence[BankStep]) -> list[FloatArray]:
@@ -187,10 +190,13 @@ def _exact(bank: Bank, k: int) -> bool:
     """The stacked products of ``k`` banks of ``bank``'s design give the one-by-one bits
     (random data; once per design and size)."""
     fd = bank.design.filters
-    key = (id(fd), k)
-    got = _EXACT.get(key)
+    entry = _EXACT.get(id(fd))
+    if entry is None or entry[0]() is not fd:
+        entry = _EXACT[id(fd)] = (weakref.ref(fd), {})
+    sizes = entry[1]
+    got = sizes.get(k)
     if got is None:
-        got = _EXACT[key] = _stacks_exactly(bank, k)
+        got = sizes[k] = _stacks_exactly(bank, k)
     return got
 
 
@@ -315,10 +321,10 @@ class _Group:
         self.out = (_phi_out(b0, k), _phi_out(b0, k))
         self.gathered = _gathered(b0, k)
         self.ge = np.empty((k, nf, full, axes))
-        self._held: dict[str, tuple[FloatArray, list[FloatArray]]] = {}
+        self._held: dict[str, tuple[AnyArray, list[AnyArray]]] = {}
 
-    def stacked(self, name: str, rows: list[FloatArray],
-                axis: int = 0) -> tuple[FloatArray, list[FloatArray]]:
+    def stacked(self, name: str, rows: list[AnyArray],
+                axis: int = 0) -> tuple[AnyArray, list[AnyArray]]:
         """The stack ``name`` and its rows, when ``rows`` (each bank's array) are still its
         rows; else ``rows`` stacked anew along ``axis`` (a copy, whose rows the banks must
         take)."""
@@ -327,8 +333,8 @@ class _Group:
             return got
         return self.hold(name, np.stack(rows, axis=axis), axis)
 
-    def hold(self, name: str, arr: FloatArray,
-             axis: int = 0) -> tuple[FloatArray, list[FloatArray]]:
+    def hold(self, name: str, arr: AnyArray,
+             axis: int = 0) -> tuple[AnyArray, list[AnyArray]]:
         """Keep ``arr`` as the stack ``name``; returns it and its rows along ``axis`` (the
         banks' arrays)."""
         rows = list(arr) if axis == 0 else [arr[:, j] for j in range(arr.shape[1])]
@@ -437,11 +443,8 @@ def _mixture(grp: _Group, banks: list[Bank], z: FloatArray, warm: bool) -> Float
     counts = None
     if not warm or not all(s._full for s in seqs):  # type: ignore[union-attr]
         # the counts as one by one (a full bank's stay at the window)
-        counts, crows = grp.stacked("count", [s.count for s in seqs])  # type: ignore[union-attr, misc]
-        counts += 1
-        np.minimum(counts, w, out=counts)
-        if not warm:
-            counts.fill(0)
+        counts, crows = grp.stacked("count", [s.count for s in seqs])  # type: ignore[union-attr]
+        count_innovation(counts, w, None if warm else np.zeros(counts.shape, dtype=bool))
         full = (counts.min(axis=1) >= w).tolist()
         for s, row, f in zip(seqs, crows, full, strict=True):
             s.count, s._full = row, f  # type: ignore[union-attr]
@@ -452,8 +455,8 @@ def _mixture(grp: _Group, banks: list[Bank], z: FloatArray, warm: bool) -> Float
     a, b, n = s0._by_pos[pos]
     _multiply(lam, a[:, :, None], out=lam)
     _subtract(lam, b[:, :, None], out=lam)
-    if counts is not None:  # a filter (re)started within the window: only its own sums
-        lam[n[:, :, None] > counts[None]] = -np.inf
+    if counts is not None:
+        mask_unsummed(lam, n, counts)
     out = _max_reduce(lam, axis=0)
     _maximum(out, 0.0, out=out)
     for j, s in enumerate(seqs):

@@ -3,6 +3,7 @@ the same banks stepped one by one."""
 
 from __future__ import annotations
 
+import weakref
 from typing import Any
 
 import numpy as np
@@ -142,3 +143,24 @@ def test_the_exactness_check_holds_here() -> None:
     this fails, nothing is stacked here: correct, but the batching is lost)."""
     banks, _ = _banks(_ring(24, "circulant:1,2", 8.0), MonitorConfig())
     assert bank_batch._stacks_exactly(banks[0], 12)
+
+
+def test_the_exactness_check_of_a_dead_design_is_not_taken_for_a_new_one(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The check is kept per design object: a new design at the address of a dead one (whose
+    check said no) is checked afresh."""
+    banks, _ = _banks(_ring(8, "cycle", 3.0), MonitorConfig())
+    fd = banks[0].design.filters
+
+    class Gone:
+        pass
+
+    dead = Gone()
+    ref = weakref.ref(dead)
+    del dead
+    monkeypatch.setattr(bank_batch, "_EXACT", {id(fd): (ref, {len(banks): False})})
+    calls: list[int] = []
+    monkeypatch.setattr(bank_batch, "_stacks_exactly",
+                        lambda bank, k: calls.append(k) is None)
+    assert bank_batch._exact(banks[0], len(banks)) and calls == [len(banks)]
+    assert bank_batch._exact(banks[0], len(banks)) and calls == [len(banks)]  # kept
