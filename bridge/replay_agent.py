@@ -20,7 +20,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from agents.bank_batch import Steps, driven
+from agents.bank_batch import Steps
 from agents.config import MonitorConfig, SigningConfig, SwarmConfig, VehicleConfig
 from bridge.codec import HEADER_LEN as _HEADER_LEN
 from bridge.codec import STX
@@ -274,8 +274,6 @@ class AgentReplayer:
             self.accusations.append(accusation_row(out.accusation, rate))
         if out.graph_change is not None:
             self.removals.append(removal_row(self.agent_id, out.graph_change, rate))
-
-    step = driven(steps)
 
     def summary(self) -> dict[str, Any]:
         truth = states_of(self.truth_bodies)

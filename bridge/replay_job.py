@@ -85,10 +85,14 @@ def replay_job(
     rx_channels: dict[int, AgentReplayer] = {}
     now = _Now()
 
+    def step_all() -> None:
+        """Step every agent on the current tick, their banks together."""
+        drive_all([each.steps() for each in agents.values()])
+
     def advance(log_ns: int) -> None:
         """The log time moved past the current tick: step every agent on it."""
-        if now.log_ns >= 0:  # (their banks stepped together)
-            drive_all([each.steps() for each in agents.values()])
+        if now.log_ns >= 0:
+            step_all()
         now.log_ns = log_ns
         now.tick = int(round(log_ns / period_ns))
         if progress is not None:
@@ -184,7 +188,7 @@ def replay_job(
     if not agents:
         build()  # a capture without channels
     # a cut inside the last tick leaves agents without their state: they are not stepped
-    drive_all([each.steps() for each in agents.values()])
+    step_all()
     for tx_cid, sender in tx_channels.items():
         sender.sent += info.counts.get(tx_cid, 0)
     for rx_cid, receiver in rx_channels.items():
