@@ -198,6 +198,15 @@ class _Counters:
     whose host declared itself late (``bridge.host._late_senders_deadline``): idle, in all."""
 
 
+_LAT_FINE_NS, _LAT_FINE_BINS = 10_000, 2_000
+_LAT_COARSE_NS, _LAT_COARSE_BINS = 1_000_000, 2_000
+_LAT_WIDE_NS, _LAT_WIDE_BINS = 100_000_000, 580
+_LAT_FINE_END = _LAT_FINE_NS * _LAT_FINE_BINS  # 20 ms
+_LAT_COARSE_END = _LAT_FINE_END + _LAT_COARSE_NS * _LAT_COARSE_BINS  # 2.02 s
+_LAT_WIDE_FROM = _LAT_FINE_BINS + _LAT_COARSE_BINS  # the first 100 ms bin
+_LAT_BINS = _LAT_WIDE_FROM + _LAT_WIDE_BINS + 1  # the last: 60.02 s and more
+
+
 @dataclass
 class _Latency:
     """State-to-neighbour latency histogram: 10 us bins up to 20 ms, 1 ms bins up to 2.02 s
@@ -205,26 +214,18 @@ class _Latency:
     swarm far behind the clock: a realtime 100-agent flight's redesigns after a removal
     put its hosts 2 s and more behind); the last bin holds the rest."""
 
-    fine_ns: int = 10_000
-    fine_bins: int = 2_000
-    coarse_ns: int = 1_000_000
-    coarse_bins: int = 2_000
-    wide_ns: int = 100_000_000
-    wide_bins: int = 580
-    counts: NDArray[np.int64] = field(default_factory=lambda: np.zeros(4_581, dtype=np.int64))
+    counts: NDArray[np.int64] = field(
+        default_factory=lambda: np.zeros(_LAT_BINS, dtype=np.int64))
 
     def add(self, latency_ns: int) -> None:
         lat = max(latency_ns, 0)
-        fine_end = self.fine_ns * self.fine_bins
-        if lat < fine_end:
-            idx = lat // self.fine_ns
+        if lat < _LAT_FINE_END:
+            idx = lat // _LAT_FINE_NS
+        elif lat < _LAT_COARSE_END:
+            idx = _LAT_FINE_BINS + (lat - _LAT_FINE_END) // _LAT_COARSE_NS
         else:
-            coarse_end = fine_end + self.coarse_ns * self.coarse_bins
-            if lat < coarse_end:
-                idx = self.fine_bins + (lat - fine_end) // self.coarse_ns
-            else:
-                idx = self.fine_bins + self.coarse_bins + (lat - coarse_end) // self.wide_ns
-        self.counts[min(idx, self.counts.size - 1)] += 1
+            idx = min(_LAT_WIDE_FROM + (lat - _LAT_COARSE_END) // _LAT_WIDE_NS, _LAT_BINS - 1)
+        self.counts[idx] += 1
 
     def quantile_ms(self, q: float) -> float | None:
         """Upper edge of the bin holding the q-quantile, in ms (the last bin's lower edge:
@@ -233,14 +234,12 @@ class _Latency:
         if total == 0:
             return None
         idx = int(np.searchsorted(np.cumsum(self.counts), q * total))
-        fine_end = self.fine_ns * self.fine_bins
-        coarse_end = fine_end + self.coarse_ns * self.coarse_bins
-        if idx < self.fine_bins:
-            return (idx + 1) * self.fine_ns / 1e6
-        if idx < self.fine_bins + self.coarse_bins:
-            return (fine_end + (idx - self.fine_bins + 1) * self.coarse_ns) / 1e6
-        wide = min(idx - self.fine_bins - self.coarse_bins, self.wide_bins - 1) + 1
-        return (coarse_end + wide * self.wide_ns) / 1e6
+        if idx < _LAT_FINE_BINS:
+            return (idx + 1) * _LAT_FINE_NS / 1e6
+        if idx < _LAT_WIDE_FROM:
+            return (_LAT_FINE_END + (idx - _LAT_FINE_BINS + 1) * _LAT_COARSE_NS) / 1e6
+        wide = min(idx - _LAT_WIDE_FROM + 1, _LAT_WIDE_BINS)
+        return (_LAT_COARSE_END + wide * _LAT_WIDE_NS) / 1e6
 
 
 MAX_QUEUED = 1 << 16
