@@ -30,9 +30,8 @@ product (:meth:`BlockedProduct.finite`). ``tests/test_agents_fastpath.py`` pins 
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -133,7 +132,7 @@ def blocked_product(phi: FloatArray, k: int) -> BlockedProduct | None:
     product = BlockedProduct(n, r, cols, blocks)
     for arr in (cols, blocks):
         arr.setflags(write=False)
-    return dataclasses.replace(product, dense_bits=_same_bits(phi, product, k))
+    return replace(product, dense_bits=_same_bits(phi, product, k))
 
 
 def _same_bits(phi: FloatArray, product: BlockedProduct, k: int) -> bool:
