@@ -337,6 +337,9 @@ class AgentLoop:
         """Scheduling niceness the agent ran at (set by the agent process in realtime)."""
         self.cpu: int | None = None
         """The core a lockstep agent process is pinned to (None: not pinned)."""
+        self.forked = False
+        """Its host process was forked from the launcher (:mod:`tools.prefork`), not started
+        as a fresh interpreter."""
         self.now_tick = start_tick
         self._arrived: dict[bytes, int] = {}
         """Realtime: state frames pumped but not yet checked -> their latency, ns."""

@@ -100,6 +100,7 @@ def agent_summary(loop: Any, wall_time_s: float | None = None) -> dict[str, Any]
             "latency_samples": int(loop.latency.counts.sum()),
             "niceness": loop.niceness,
             "cpu": loop.cpu,
+            "forked": loop.forked,
             "agents_in_process": loop.hosted,
             "host_markers_rejected": loop.counters.host_markers_rejected,
             "late_wait_ms": loop.counters.late_wait_ms,

@@ -57,7 +57,8 @@ def _agent_pid(launcher: int, agent: int) -> int | None:
             continue
         try:
             stat = Path(f"/proc/{entry}/stat").read_text()
-            cmd = Path(f"/proc/{entry}/cmdline").read_bytes().split(b"\0")
+            # a forked host (tools.prefork) shows its arguments as one string
+            cmd = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").split()
         except OSError:
             continue
         if int(stat.rsplit(")", 1)[1].split()[1]) != launcher:

@@ -42,7 +42,7 @@ def _agent_processes(run_dir: Path) -> list[int]:
         if not entry.name.isdigit():
             continue
         try:
-            cmd = (entry / "cmdline").read_bytes().split(b"\0")
+            cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").split()
         except OSError:
             continue
         if b"agent" in cmd and str(run_dir).encode() in cmd:

@@ -41,11 +41,13 @@ def _scenario(tmp: Path, name: str, *, signed: bool = False, duration: float = 1
     return path
 
 
-def _run(scenario: Path, out: Path, *extra: str, timeout: float = 90.0) -> dict:
+def _run(scenario: Path, out: Path, *extra: str, timeout: float = 90.0,
+         env: dict[str, str] | None = None) -> dict:
     proc = subprocess.run(
         [sys.executable, "-m", "tools.cli", "run", str(scenario), "--out", str(out), "--quiet",
          *extra],
-        cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+        cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+        env=None if env is None else {**os.environ, **env})
     assert proc.returncode == 0, proc.stderr
     return json.loads((out / "report.json").read_text())
 
@@ -74,11 +76,15 @@ def _check_frames(report: dict, signed: bool) -> None:
 def lockstep_runs(tmp_path_factory: pytest.TempPathFactory) -> dict:
     tmp = tmp_path_factory.mktemp("lockstep")
     runs = {}
+    # "exec": every host a fresh interpreter (MAVGUARD_FORK=0), the others forked from the
+    # launcher (tools.prefork): the same flight
     for key, transport, signed in (("zenoh", "zenoh", False), ("zenoh-signed", "zenoh", True),
-                                   ("udp-signed", "udp", True)):
+                                   ("udp-signed", "udp", True),
+                                   ("zenoh-signed-exec", "zenoh", True)):
         out = tmp / key
-        runs[key] = (_run(_scenario(tmp, "hex", signed=signed), out, "--transport", transport),
-                     out)
+        env = {"MAVGUARD_FORK": "0"} if key.endswith("exec") else None
+        runs[key] = (_run(_scenario(tmp, "hex", signed=signed), out, "--transport", transport,
+                          env=env), out)
     return runs
 
 
@@ -90,7 +96,9 @@ def test_lockstep_hexagon_forms_on_both_transports(lockstep_runs: dict) -> None:
         assert fe["max"] > 1.0 and fe["final"] < 0.05, key
         assert report["decisions"] == [] and report["alarms"] == [] and report["removed"] == []
         assert report["runtime"]["barrier_timeouts"] == 0
-        _check_frames(report, signed=key.endswith("signed"))
+        _check_frames(report, signed="signed" in key)
+        forked = 0 if key.endswith("exec") else report["runtime"]["processes"]
+        assert report["runtime"]["forked_processes"] == forked, key
         assert (lockstep_runs[key][1] / "capture.mcap").stat().st_size > 0
         # each host process pinned itself to one core, round robin over the hosts
         cores = sorted(os.sched_getaffinity(0))
@@ -175,6 +183,7 @@ def _interrupt_running_swarm(tmp_path: Path, name: str, transport: str,
                 break
             time.sleep(0.1)
         assert len(kids) == processes
+        _CMDLINES[name] = [_cmdline(k) for k in kids]
         hit(launcher, kids)
         _, err = launcher.communicate(timeout=30)
     finally:
@@ -183,6 +192,15 @@ def _interrupt_running_swarm(tmp_path: Path, name: str, transport: str,
             launcher.wait()
     left = [k for k in kids if _alive(k)]
     return launcher.returncode, err.decode(errors="replace"), kids, left, out
+
+
+_CMDLINES: dict[str, list[list[bytes]]] = {}
+"""Run name -> its hosts' command lines, read while they flew."""
+
+
+def _cmdline(pid: int) -> list[bytes]:
+    """A process's command line, split at spaces too (a forked host's is one string)."""
+    return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").split()
 
 
 def _second_ctrl_c(launcher: subprocess.Popen[bytes], kids: list[int]) -> None:
@@ -228,6 +246,20 @@ def test_ctrl_c_stops_every_child_and_still_reports(hit_runs: dict[str, Future])
     assert any("interrupted" in p for p in report["problems"])
     assert 0 < report["runtime"]["ticks"] < report["runtime"]["ticks_planned"]
     assert (out / "capture.mcap").exists() and report["capture"]["merged"] == "live"
+
+
+def test_forked_hosts_are_the_launchers_children_with_their_own_command_line(
+        hit_runs: dict[str, Future]) -> None:
+    """``mavguard run`` forks its hosts (tools.prefork): each a child of the launcher (the
+    hit runs found them by their parent PID) that shows its ``mavguard agent`` command line,
+    and the report counts them."""
+    _, _, kids, _, out = hit_runs["hex-int"].result()
+    assert len(kids) == 2
+    lines = _CMDLINES["hex-int"]
+    assert all(line[1:4] == [b"-m", b"tools.cli", b"agent"] for line in lines), lines
+    assert sorted(line[line.index(b"--ids") + 1] for line in lines) == [b"1-3", b"4-6"]
+    runtime = json.loads((out / "report.json").read_text())["runtime"]
+    assert runtime["processes"] == runtime["forked_processes"] == 2
 
 
 def test_a_second_ctrl_c_while_winding_up_does_not_lose_the_capture(

@@ -41,7 +41,7 @@ from typing import IO, TYPE_CHECKING, Any
 
 from agents.errors import ConfigError
 from bridge.live_merge import LiveMerge
-from tools import child_protocol
+from tools import child_protocol, prefork
 from tools.agent_ids import format_ids
 from tools.mesh import (
     CLOCK_BOUND_MS,
@@ -151,7 +151,7 @@ def prepare_out_dir(out: Path, scenario: Scenario, record: bool) -> Path:
 @dataclass
 class _Child:
     agent_ids: tuple[int, ...]
-    proc: subprocess.Popen[bytes]
+    proc: subprocess.Popen[bytes] | prefork.Forked
     log: IO[bytes]
     buf: bytes = b""
     ready: bool = False
@@ -222,9 +222,11 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
            gcs: str | None = None, quiet: bool = False, record: bool = True,
            stream: IO[str] | None = None,
            agents_per_process: int | str = "auto", foxglove: str | None = None,
-           scene: bool = True, join: Join | None = None) -> LaunchResult:
+           scene: bool = True, join: Join | None = None, fork: bool = False) -> LaunchResult:
     """Run ``scenario`` in agent host processes (:func:`packing` of
     ``agents_per_process``: 1 is one process per agent); see the module docstring.
+    ``fork``: fork the hosts from this process when it may (:mod:`tools.prefork`: one
+    OS thread), else start each as a fresh ``python -m tools.cli agent``.
 
     Once the run ends (completed, failed or interrupted), a Ctrl-C or SIGTERM does not
     stop the winding up (agents stopped, capture finished, report written): the first
@@ -241,7 +243,7 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
     try:
         return _launch(scenario, out_dir, gcs=gcs, quiet=quiet, record=record, stream=stream,
                        end=end, agents_per_process=agents_per_process,
-                       foxglove=foxglove, scene=scene, join=join)  # fmt: skip
+                       foxglove=foxglove, scene=scene, join=join, fork=fork)  # fmt: skip
     except KeyboardInterrupt:
         if end.active:  # abandoned while winding up: leave no agent behind
             _kill_children(end.children)
@@ -253,7 +255,7 @@ def launch(scenario: Scenario, out_dir: str | Path | None = None, *,
 def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, quiet: bool,
             record: bool, stream: IO[str], end: _EndPhase,
             agents_per_process: int | str = "auto", foxglove: str | None = None,
-            scene: bool = True, join: Join | None = None) -> LaunchResult:
+            scene: bool = True, join: Join | None = None, fork: bool = False) -> LaunchResult:
     mine = tuple(scenario.swarm.ids) if join is None else join.only
     if join is not None:
         if scenario.transport != "zenoh":
@@ -310,11 +312,20 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
     relayed = gcs_addr is not None or fox is not None
     rdv = None
     launcher_info: dict[str, Any] | None = None
-    if join is None:
-        mesh = open_mesh(scenario.transport, n, run_id, relayed, len(groups))
-    else:
-        mesh, rdv = join_mesh(scenario, join, out, stream, quiet)
-        launcher_info = {"only": list(mine), "run_id": run_id}
+    # the hosts forked before any transport opens (tools.prefork), standbys of restarts too
+    waiting = (prefork.spares(len(groups) + sum(
+        1 for ids in groups if len(ids) == 1 and ids[0] in restarts)) if fork and join is None
+        else [])
+    try:
+        if join is None:
+            mesh = open_mesh(scenario.transport, n, run_id, relayed, len(groups))
+        else:
+            mesh, rdv = join_mesh(scenario, join, out, stream, quiet)
+            launcher_info = {"only": list(mine), "run_id": run_id}
+    except BaseException:
+        for spare in waiting:
+            spare.discard()
+        raise
     relay = GcsRelay(mesh.gcs_endpoint, gcs_addr, fox) if relayed else None
     sel = selectors.DefaultSelector()
     live: LiveMerge | None = None
@@ -344,9 +355,9 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
                 cmd += ["--rejoin", str(rejoin)]
                 name = name.replace(".log", f".rejoined-{rejoin}.log")
             log = open(out / "logs" / name, "wb")  # noqa: SIM115
-            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                    stderr=log, cwd=_project_root(), pass_fds=fds,
-                                    env=_child_env(join.auth if join is not None else None))
+            proc = prefork.start(waiting.pop(0) if waiting else None, cmd,
+                                 env=_child_env(join.auth if join is not None else None),
+                                 cwd=_project_root(), stderr=log, pass_fds=fds)
             child = _Child(ids, proc, log, rejoin=rejoin, host=host)
             children.append(child)
             os.set_blocking(proc.stdout.fileno(), False)  # type: ignore[union-attr]
@@ -512,6 +523,8 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
         status = 1
         problems.extend(exc.describe())
     finally:
+        for spare in waiting:  # forks not needed (a host that failed to start)
+            spare.discard()
         end.begin(None if status != 130 else
                   f"stopping the agents, finishing {out}/capture.mcap and report.json" if record
                   else f"stopping the agents, writing {out}/report.json")  # fmt: skip

@@ -299,10 +299,14 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
     runtime["max_rss_mb"] = max(rss) if rss else None
     hosted = {i: max(1, int(s.get("runtime", {}).get("agents_in_process") or 1))
               for i, s in summaries.items()}
-    hosts = {(s.get("host"), hosted[i]) if s.get("host") is not None else ("agent", i)
-             for i, s in summaries.items()}
+    host_of = {i: (s.get("host"), hosted[i]) if s.get("host") is not None else ("agent", i)
+               for i, s in summaries.items()}
+    hosts = set(host_of.values())
     runtime["processes"] = len(hosts) if summaries else None
     runtime["agents_per_process"] = max(hosted.values(), default=None)
+    # hosts forked from the launcher (tools.prefork), the others started as fresh interpreters
+    runtime["forked_processes"] = len({host_of[i] for i, s in summaries.items()
+                                       if s.get("runtime", {}).get("forked")})
     per_agent_rss = [float(s["max_rss_mb"]) / hosted[i] for i, s in summaries.items()
                      if s.get("max_rss_mb")]
     runtime["rss_mb_per_agent"] = max(per_agent_rss) if per_agent_rss else None

@@ -323,9 +323,11 @@ def run(args: argparse.Namespace) -> int:
             niceness = _raise_priority()
         elif not os.environ.get("MAVGUARD_NO_PIN"):  # lockstep
             cpu = _pin_to_core(host if args.slot is None else args.slot)
+        from tools.prefork import forked
+
         for loop in loops:
             loop.clock = clock
-            loop.niceness, loop.cpu = niceness, cpu
+            loop.niceness, loop.cpu, loop.forked = niceness, cpu, forked()
         recipients = ({a: tuple(sorted(io.endpoints[a].neighbours)) for a in ids}
                       if scenario.transport == "zenoh" else None)
         profile_dir = os.environ.get("MAVGUARD_PROFILE")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 from typing import Any
 
@@ -112,6 +113,10 @@ def _per_process(text: str) -> int | str:
 
 
 def run(args: argparse.Namespace) -> int:
+    # One BLAS thread, as in the hosts (tools.launcher._child_env), set before numpy loads:
+    # the launcher stays one OS thread, so it may fork its hosts (tools.prefork).
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
     from tools.scenario import load_scenario, overrides
 
     scenario = overrides(load_scenario(args.scenario), transport=args.transport,
@@ -134,5 +139,5 @@ def run(args: argparse.Namespace) -> int:
     result = launch(scenario, args.out, gcs=args.gcs, quiet=args.quiet,
                     record=not args.no_capture, agents_per_process=args.agents_per_process,
                     foxglove=args.foxglove, scene=not args.no_scene,
-                    join=_join(args, scenario))
+                    join=_join(args, scenario), fork=True)
     return result.status
