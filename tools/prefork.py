@@ -45,6 +45,7 @@ HOST_MODULES = ("tools.commands.agent", "bridge.host", "bridge.transport.udp",
 """What a host imports that a launcher has not (imported before the forks: shared pages)."""
 _forked = False
 """True in a host this module forked (:func:`forked`)."""
+_started: float | None = None
 _HIGH_FD = 1000
 """The fork moves its own descriptors above this, clear of the numbers it is handed."""
 _MAX_MESSAGE = 1 << 20
@@ -62,6 +63,11 @@ def os_threads() -> int:
 def forked() -> bool:
     """This process is a host forked from its launcher (else started as a fresh one)."""
     return _forked
+
+
+def started_at() -> float | None:
+    """``time.perf_counter()`` when this fork got its command line (None: not a fork)."""
+    return _started
 
 
 def can_fork() -> bool:
@@ -233,6 +239,8 @@ def _child(channel: socket.socket, stdin_r: int, stdout_w: int) -> int:
             break
         msg += more
     chan.close()
+    global _started
+    _started = time.perf_counter()
     head = json.loads(msg)
     _retitle([sys.executable, "-m", "tools.cli", *head["args"]])
     # clear of the numbers wanted below (the received ones are the lowest free: 3, 4, ...)

@@ -277,8 +277,13 @@ def run(args: argparse.Namespace) -> int:
         if rejoin is not None and (len(ids) != 1 or not 0 < rejoin < scenario.ticks):
             raise ConfigError(f"--rejoin needs one agent and a tick of 1..{scenario.ticks - 1}")
         epoch: int | None = None
+        from tools.prefork import started_at
+
+        # a forked host starts when its command line came (it imported nothing); else at import
+        begin = started_at() or START
+        first = "set-up" if started_at() else "imports"
         if standby:  # imported: wait for go, then open the endpoint and build
-            print(f"{name}: standby {time.perf_counter() - START:.2f} s after start",
+            print(f"{name}: standby {time.perf_counter() - begin:.2f} s after start",
                   file=sys.stderr, flush=True)
             epoch = _go(args, stop)
             if epoch is None:
@@ -295,8 +300,8 @@ def run(args: argparse.Namespace) -> int:
                 print(f"{name}: peers {sorted(missing)} not seen after "
                       f"{PEER_TIMEOUT_S:g} s", file=sys.stderr, flush=True)
         now = time.perf_counter()
-        print(f"{name}: ready {now - START:.2f} s after start (imports "
-              f"{t_open - START:.2f}, transport {t_core - t_open:.2f}, core "
+        print(f"{name}: ready {now - begin:.2f} s after start ({first} "
+              f"{t_open - begin:.2f}, transport {t_core - t_open:.2f}, core "
               f"{t_peers - t_core:.2f}, peers {now - t_peers:.2f})", file=sys.stderr, flush=True)
         gc.collect()
         gc.freeze()  # the cores' design matrices never become garbage: keep GC passes short
