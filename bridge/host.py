@@ -40,7 +40,7 @@ from collections.abc import Callable, Mapping, Sequence
 from functools import partial
 from typing import Any, Protocol
 
-from bridge import barrier
+from bridge import barrier, gcpolicy
 from bridge.faults import (
     REJOIN_TIMEOUT_S,
     FaultSpec,
@@ -422,6 +422,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
     for loop in loops:
         loop.gc_pauses = pauses
     gc.callbacks.append(pauses)
+    thresholds = gcpolicy.begin()
     try:
         for tick in range(first, plan.ticks):
             if stop is not None and stop.is_set():
@@ -480,6 +481,7 @@ def run_host(loops: Sequence[AgentLoop], io: HostIO, *, host: int = 0,
             if progress is not None and progress_every and ticks_done % progress_every == 0:
                 progress(ticks_done)
     finally:
+        gcpolicy.end(thresholds)
         gc.callbacks.remove(pauses)
         if slow is not None:
             slow.close()

@@ -13,7 +13,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from bridge import barrier
+from bridge import barrier, gcpolicy
 from bridge.clock import LockstepClock
 from bridge.faults import HostFaults
 from bridge.runtime import AgentAttacks, AgentLoop, AgentPlan
@@ -56,6 +56,7 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
         # one scenario text and version table for every agent's log
         metadata = capture_metadata(scenario.name, _toml_text(scenario),
                                     {"monitor_lag": str(monitor_lag or 0)})
+    thresholds = gcpolicy.begin()
     try:
         by_recorder: dict[int, Any] = {}
 
@@ -113,6 +114,7 @@ def run_swarm_inprocess(scenario: Any, transport: str = "memory",
             planned.step_all(stepping, tick)  # their banks stepped together
         return {loop.id: loop.summary() for loop in loops}
     finally:
+        gcpolicy.end(thresholds)
         for rec in recorders:
             rec.close()
         for loop in loops:

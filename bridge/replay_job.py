@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.bank_batch import drive_all
+from bridge import gcpolicy
 from bridge.framing import frame_msgid, frame_sysid, header_arrays
 from bridge.mcap_dispatch import Handler, dispatch_selected
 from bridge.mcap_format import CaptureError
@@ -184,11 +185,12 @@ def replay_job(
             return raw_handler(channel.topic)
         return None
 
-    dispatch_selected(capture, info, select, None if on_frame is not None else loop.run)
-    if not agents:
-        build()  # a capture without channels
-    # a cut inside the last tick leaves agents without their state: they are not stepped
-    step_all()
+    with gcpolicy.stepping():
+        dispatch_selected(capture, info, select, None if on_frame is not None else loop.run)
+        if not agents:
+            build()  # a capture without channels
+        # a cut inside the last tick leaves agents without their state: they are not stepped
+        step_all()
     for tx_cid, sender in tx_channels.items():
         sender.sent += info.counts.get(tx_cid, 0)
     for rx_cid, receiver in rx_channels.items():
