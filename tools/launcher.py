@@ -267,7 +267,7 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
                               + (f", got {bad[0]}" if bad else ""))
         if gcs or foxglove is not None:
             raise ConfigError("--gcs and --foxglove are not available with --only")
-    packing(mine, agents_per_process)  # a bad value fails before any file
+    groups = packing(mine, agents_per_process)  # a bad value fails before any file
     from bridge.transport.udp import stranger_limit
 
     stranger_limit()  # the agents' environment too
@@ -276,57 +276,56 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
         from bridge.udp_uri import resolve_udp
 
         gcs_addr = resolve_udp(gcs, "--gcs", socket.AF_INET)[1]  # the relay's socket is IPv4
-    fox = None
-    if foxglove is not None:  # the server is up (or its port refused) before any agent
-        from tools.foxglove_live import FoxgloveLive, parse_hostport
-
-        fox = FoxgloveLive(*parse_hostport(foxglove or None), scenario)
-        if not quiet:
-            stream.write(f"{scenario.name}: Foxglove at {fox.url}\n")
-            stream.flush()
-    # absolute: the agents run in the project's directory, not in the caller's
-    out = (Path(out_dir) if out_dir is not None else default_out_dir(scenario)).absolute()
-    scenario_file = prepare_out_dir(out, scenario, record)
-    precompile_project()
-    run_id = f"{scenario.name}-{uuid.uuid4().hex[:12]}" if join is None else join.run_id
-    n = scenario.swarm.agents
-    show = (not quiet) and stream.isatty()
-    started = time.perf_counter()
-    children: list[_Child] = end.children
-    problems: list[str] = []
-    timing: dict[str, float] = {}
-    faults: list[dict[str, Any]] = []
-    planned_crashes = {f.agent for f in scenario.faults if f.kind == "crash"}
     restarts: dict[int, list[int]] = {}
     """Agent -> the rejoin ticks of its restart faults, in order."""
     for f in sorted(scenario.faults, key=lambda f: f.at_s):
         if f.kind == "restart":
             restarts.setdefault(f.agent, []).append(f.end_tick(scenario.rate_hz))
-    planned_deaths: dict[int, dict[str, Any]] = {}
-    """Agents whose planned crash the launcher saw as a process death: agent -> what it saw."""
-    planned_exits: list[_Child] = []
-    """The processes that died of a planned crash or restart (not a problem of the run)."""
-    status = 0
-    groups = packing(mine, agents_per_process)
-    timing["processes"] = len(groups)
-    relayed = gcs_addr is not None or fox is not None
-    rdv = None
-    launcher_info: dict[str, Any] | None = None
-    # the hosts forked before any transport opens (tools.prefork), standbys of restarts too
-    waiting = (prefork.spares(len(groups) + sum(
-        1 for ids in groups if len(ids) == 1 and ids[0] in restarts)) if fork and join is None
-        else [])
-    try:
+    # the hosts forked before any thread (Foxglove) or transport opens (tools.prefork), the
+    # standbys of restarts too
+    waiting = prefork.spares(len(groups) + sum(
+        1 for ids in groups if len(ids) == 1 and ids[0] in restarts)) if fork else []
+    try:  # (the spares, if it fails before their hosts start: discarded)
+        fox = None
+        if foxglove is not None:  # the server is up (or its port refused) before any agent
+            from tools.foxglove_live import FoxgloveLive, parse_hostport
+
+            fox = FoxgloveLive(*parse_hostport(foxglove or None), scenario)
+            if not quiet:
+                stream.write(f"{scenario.name}: Foxglove at {fox.url}\n")
+                stream.flush()
+        # absolute: the agents run in the project's directory, not in the caller's
+        out = (Path(out_dir) if out_dir is not None else default_out_dir(scenario)).absolute()
+        scenario_file = prepare_out_dir(out, scenario, record)
+        precompile_project()
+        run_id = f"{scenario.name}-{uuid.uuid4().hex[:12]}" if join is None else join.run_id
+        n = scenario.swarm.agents
+        show = (not quiet) and stream.isatty()
+        started = time.perf_counter()
+        children: list[_Child] = end.children
+        problems: list[str] = []
+        timing: dict[str, float] = {}
+        faults: list[dict[str, Any]] = []
+        planned_crashes = {f.agent for f in scenario.faults if f.kind == "crash"}
+        planned_deaths: dict[int, dict[str, Any]] = {}
+        """Agents whose planned crash the launcher saw as a process death: agent -> what it saw."""
+        planned_exits: list[_Child] = []
+        """The processes that died of a planned crash or restart (not a problem of the run)."""
+        status = 0
+        timing["processes"] = len(groups)
+        relayed = gcs_addr is not None or fox is not None
+        rdv = None
+        launcher_info: dict[str, Any] | None = None
         if join is None:
             mesh = open_mesh(scenario.transport, n, run_id, relayed, len(groups))
         else:
             mesh, rdv = join_mesh(scenario, join, out, stream, quiet)
             launcher_info = {"only": list(mine), "run_id": run_id}
+        relay = GcsRelay(mesh.gcs_endpoint, gcs_addr, fox) if relayed else None
     except BaseException:
         for spare in waiting:
             spare.discard()
         raise
-    relay = GcsRelay(mesh.gcs_endpoint, gcs_addr, fox) if relayed else None
     sel = selectors.DefaultSelector()
     live: LiveMerge | None = None
     try:
