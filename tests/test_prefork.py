@@ -100,3 +100,35 @@ def test_no_fork_when_turned_off_or_with_a_second_thread() -> None:
                           "after": prefork.can_fork()}))
     """)
     assert got == {"first": True, "off": [False, 0], "threaded": [False, 0], "after": True}
+
+
+def test_the_spares_of_a_run_that_fails_before_its_hosts_start_are_reaped(
+        tmp_path: Path) -> None:
+    """A launch forks its spares before it writes the output directory: when that fails (a
+    config error) they are gone before ``launch`` returns, neither running nor zombies."""
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    got = _python(f"""
+        import json, os
+        from pathlib import Path
+        from agents.errors import ConfigError
+        from tools.launcher import launch
+        from tools.scenario import load_scenario
+        try:
+            launch(load_scenario("hexagon"), {str(blocker / "out")!r}, quiet=True, fork=True)
+            error = None
+        except ConfigError as exc:
+            error = str(exc)
+        kids = []
+        for entry in Path("/proc").iterdir():
+            if entry.name.isdigit():
+                try:
+                    stat = (entry / "stat").read_text()
+                except OSError:
+                    continue
+                if int(stat.rsplit(")", 1)[1].split()[1]) == os.getpid():
+                    kids.append(int(entry.name))
+        print(json.dumps({{"error": error, "children": kids}}))
+    """)
+    assert got["error"] and "cannot write the output directory" in got["error"]
+    assert got["children"] == []
