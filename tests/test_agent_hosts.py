@@ -25,10 +25,13 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_packing_spreads_agents_over_the_cores() -> None:
-    assert packing(6, "auto", cores=2) == [(1, 2, 3), (4, 5, 6)]
+    # at least AUTO_MIN_PER_PROCESS (6) agents a host: a hexagon is one
+    assert packing(6, "auto", cores=2) == [(1, 2, 3, 4, 5, 6)]
     assert packing(7, "auto", cores=2) == [(1, 2, 3, 4), (5, 6, 7)]
     assert packing(1, "auto", cores=2) == [(1,)]
-    assert packing(3, "auto", cores=8) == [(1,), (2,), (3,)]
+    assert packing(3, "auto", cores=8) == [(1, 2, 3)]
+    assert [len(g) for g in packing(13, "auto", cores=8)] == [5, 4, 4]
+    assert [len(g) for g in packing(100, "auto", cores=2)] == [50, 50]
     assert [len(g) for g in packing(200, "auto", cores=2)] == [100, 100]
     sizes = [len(g) for g in packing(300, "auto", cores=2)]
     assert sizes == [100, 100, 100]  # at most 128 per process

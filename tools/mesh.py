@@ -367,6 +367,17 @@ def host_log_name(ids: Sequence[int]) -> str:
 CLOCK_BOUND_MS = 5.0
 """With --only: a clock offset to the leading launcher known no better than this is a
 problem of the run (realtime agents of two launchers tick that far apart)."""
+AUTO_MIN_PER_PROCESS = 6
+"""``--agents-per-process auto`` starts a second process only for more agents than this
+(a third for more than twice this, ... up to one per core). A host has a fixed cost per
+tick (its barrier with the other hosts, their wake-ups, a Zenoh session's traffic between
+processes) that few agents do not amortise. Measured on 2 cores (session 21, lockstep
+`hexagon`, 6 alternated rounds): one host of 6 against two of 3 took 0.90-1.18 s (median
+0.99) against 1.01-1.30 s (1.20) over Zenoh, 0.96-1.25 s (0.97) against 0.93-1.10 s
+(1.08) over UDP, at 0.17-0.25 against 0.30-0.44 ms CPU per agent-tick (Zenoh), 0.18-0.24
+against 0.27-0.35 (UDP); realtime node-attack over Zenoh, p99 latency 2.4-2.8 ms against
+3.3-3.9 ms (2 rounds). With 8 agents (cycle of `circulant:1,2`, 2 rounds) two hosts were
+faster over UDP (0.97-1.10 s against 1.29-1.36 s) and even over Zenoh."""
 AUTO_MAX_PER_PROCESS = 128
 """``--agents-per-process auto`` puts at most this many agents in one process (one UDP
 socket each: it bounds a host's descriptors). Measured on 2 cores (session 18, 200
@@ -380,17 +391,20 @@ def packing(n: int | Sequence[int], per_process: int | str = "auto",
     """The agents of each host process: ids 1..n (or the ids given) in consecutive groups.
 
     ``per_process`` K gives groups of K (the last may be smaller). ``auto``: one process per
-    core (``os.cpu_count()``), agents spread evenly over them (groups differ by at most
-    one), and at most :data:`AUTO_MAX_PER_PROCESS` per process; with at least as many
-    cores as agents that is one process per agent. Measured on 2 cores (README,
-    Performance): fewer processes than cores leave a core idle, more make the agents
-    wait for each other's wake-ups.
+    core (``os.cpu_count()``), but a second one only for more than
+    :data:`AUTO_MIN_PER_PROCESS` agents, a third for more than twice that, ... (a swarm of
+    at most that many is one host), agents spread evenly over them (groups
+    differ by at most one), and at most :data:`AUTO_MAX_PER_PROCESS` per process.
+    Measured on 2 cores (README, Performance): fewer processes than cores leave a core
+    idle, more make the agents wait for each other's wake-ups, and a host of a few agents
+    costs more than it gives.
     """
     ids = list(range(1, n + 1)) if isinstance(n, int) else sorted(n)
     n = len(ids)
     if per_process == "auto":
         cores = cores or os.cpu_count() or 1
-        processes = min(n, max(cores, -(-n // AUTO_MAX_PER_PROCESS)))
+        wanted = min(cores, -(-n // AUTO_MIN_PER_PROCESS))
+        processes = max(1, min(n, max(wanted, -(-n // AUTO_MAX_PER_PROCESS))))
         base, extra = divmod(n, processes)
         sizes = [base + (1 if h < extra else 0) for h in range(processes)]
     else:

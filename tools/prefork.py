@@ -4,21 +4,22 @@ A ``mavguard run`` host started as ``python -m tools.cli agent ...`` spends ~0.2
 its ~0.3 s to ``ready`` importing numpy, pymavlink and mavguard, and every host of a run
 imports the same modules again. The launcher has already imported nearly all of them (the
 scenario, the report), so :func:`spare` forks it instead, before it starts any thread or
-opens any transport (the launcher imports what the hosts still need first, 25 ms); the fork
-then waits on a socket for its command line. :meth:`Spare.start` sends it (arguments, environment, working directory, and
-the log and the sockets the host inherits, as file descriptors over the socket); the fork
-puts them in place and runs ``mavguard agent`` with them, as the ``python -m tools.cli``
-process would, then exits with its status. It is a real OS process, a child of the
-launcher as a ``subprocess.Popen`` one is, in the launcher's process group (a Ctrl-C in the
-terminal reaches it too); :class:`Forked` is the part of ``Popen`` the launcher uses.
+opens any transport (the launcher imports what the hosts still need first, 25 ms); the
+fork then waits on a socket for its command line. :meth:`Spare.start` sends it (arguments,
+environment, working directory, and the log and the sockets the host inherits, as file
+descriptors over the socket); the fork puts them in place and runs ``mavguard agent`` with
+them, as the ``python -m tools.cli`` process would, then exits with its status. It is a
+real OS process, a child of the launcher as a ``subprocess.Popen`` one is, in the
+launcher's process group (a Ctrl-C in the terminal reaches it too); :class:`Forked` is the
+part of ``Popen`` the launcher uses.
 
 Only a process with one OS thread forks (:func:`can_fork`): a fork copies no other thread,
 so the copy of a lock that another thread held (zenoh's runtime, a Foxglove server, a BLAS
 pool) would stay held in the child. ``mavguard run`` keeps the launcher single-threaded up
-to the forks (one BLAS thread, as its hosts have, ``tools.commands.run``), which come before
-its Foxglove server, ground-station relay and rendezvous start; anything else (a launcher in
-another program, ``MAVGUARD_FORK=0``, a later start of a restarted agent) starts its hosts
-as before, with ``subprocess.Popen``. What a host computes does not
+to the forks (one BLAS thread, as its hosts have, ``tools.commands.run``), which come
+before its Foxglove server, ground-station relay and rendezvous start; anything else (a
+launcher in another program, ``MAVGUARD_FORK=0``, a later start of a restarted agent)
+starts its hosts as before, with ``subprocess.Popen``. What a host computes does not
 depend on how it was started: the same code runs on the same inputs (a forked host also
 inherits the launcher's design memo, whose designs are exact).
 """
