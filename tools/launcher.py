@@ -282,7 +282,12 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
         if f.kind == "restart":
             restarts.setdefault(f.agent, []).append(f.end_tick(scenario.rate_hz))
     # the hosts forked before any thread (Foxglove) or transport opens (tools.prefork), the
-    # standbys of restarts too
+    # standbys of restarts too; the monitors' designs first, so that every fork inherits
+    # them (one solve or cache load a run instead of one a host)
+    if fork and prefork.can_fork():
+        from bridge.replay_agent import design_all
+
+        design_all(scenario, mine)
     waiting = prefork.spares(len(groups) + sum(
         1 for ids in groups if len(ids) == 1 and ids[0] in restarts)) if fork else []
     try:  # (the spares, if it fails before their hosts start: discarded)
