@@ -340,6 +340,8 @@ class AgentLoop:
         self.forked = False
         """Its host process was forked from the launcher (:mod:`tools.prefork`), not started
         as a fresh interpreter."""
+        self.pss_mb: float | None = None
+        """Its host's proportional set size at the end of the run (Linux; None elsewhere)."""
         self.now_tick = start_tick
         self._arrived: dict[bytes, int] = {}
         """Realtime: state frames pumped but not yet checked -> their latency, ns."""

@@ -123,6 +123,7 @@ def agent_summary(loop: Any, wall_time_s: float | None = None) -> dict[str, Any]
         "final_believed": _vec(loop.core.believed),
         "wall_time_s": wall_time_s,
         "max_rss_mb": usage.ru_maxrss / 1024.0,
+        "pss_mb": loop.pss_mb,
         "cpu_s": usage.ru_utime + usage.ru_stime,
         "cpu_run_s": (usage.ru_utime + usage.ru_stime - loop.cpu_at_start
                       if loop.cpu_at_start is not None else None),
@@ -143,3 +144,18 @@ def write_summary(path: str | Path, summary: Mapping[str, Any]) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(summary, separators=(",", ":")))
     os.replace(tmp, path)
+
+
+def pss_mb() -> float | None:
+    """This process's proportional set size now, MB (``/proc/self/smaps_rollup``; None where
+    there is none): its pages shared with other processes (a forked host's with its
+    launcher and the other forks) counted in proportion, where ``ru_maxrss`` counts them
+    whole in every process."""
+    try:
+        with open("/proc/self/smaps_rollup", "rb") as rollup:
+            for line in rollup:
+                if line.startswith(b"Pss:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        return None
+    return None

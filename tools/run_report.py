@@ -310,6 +310,11 @@ def build_report(scenario: Scenario, summaries: Mapping[int, Mapping[str, Any]],
     per_agent_rss = [float(s["max_rss_mb"]) / hosted[i] for i, s in summaries.items()
                      if s.get("max_rss_mb")]
     runtime["rss_mb_per_agent"] = max(per_agent_rss) if per_agent_rss else None
+    # the same in proportional set size (pages shared between processes counted in shares:
+    # forked hosts share their launcher's), at the end of each host's run
+    per_agent_pss = [float(s["pss_mb"]) / hosted[i] for i, s in summaries.items()
+                     if s.get("pss_mb")]
+    runtime["pss_mb_per_agent"] = max(per_agent_pss) if per_agent_pss else None
     nice = [s["runtime"]["niceness"] for s in summaries.values()
             if s.get("runtime", {}).get("niceness") is not None]
     runtime["niceness"] = max(nice) if nice else None  # the least favoured agent

@@ -356,6 +356,11 @@ def run(args: argparse.Namespace) -> int:
             os.makedirs(profile_dir or ".", exist_ok=True)
             profiler.dump_stats(os.path.join(profile_dir or ".", f"host-{host}.prof"))
     finally:
+        from bridge.summary import pss_mb
+
+        pss = pss_mb()  # once for the host (the other hosts still up: their shares as flown)
+        for loop in loops:
+            loop.pss_mb = pss
         summaries = [loop.summary(wall_time_s=wall_s) for loop in loops]
         for rec in recorders.values():
             rec.close()
