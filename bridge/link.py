@@ -253,18 +253,20 @@ class Link:
 
     # -------------------------------------------------------------- receive
 
-    def receive(self, data: bytes, t_ns: int) -> list[ReceivedMessage]:
-        """Messages accepted from ``data`` (any chunk of the incoming byte stream).
+    def receive(self, data: bytes, t_ns: int, unit: bool = False) -> list[ReceivedMessage]:
+        """Messages accepted from ``data`` (any chunk of the incoming byte stream; ``unit``:
+        a whole unit of a datagram, as :meth:`receive_views` says).
 
         Never raises; rejected frames and junk are counted (:attr:`counters`).
         A chunk that is exactly one valid frame (how the runtime and replay
         deliver frames) skips the scanner: :func:`bridge.framing.whole_frame`
         says so, with the scanner's verdict for it.
         """
-        return self._receive(data, t_ns, DECODERS)
+        return self._receive(data, t_ns, DECODERS, unit)
 
     def receive_views(self, data: bytes, t_ns: int,
-                      decoders: Mapping[int, Any] = VIEW_DECODERS) -> list[ReceivedMessage]:
+                      decoders: Mapping[int, Any] = VIEW_DECODERS,
+                      unit: bool = False) -> list[ReceivedMessage]:
         """:meth:`receive` whose messages are :data:`bridge.framing.VIEW_DECODERS` views.
 
         The same checks, counters, signing verdicts and stream timestamps as
@@ -274,23 +276,32 @@ class Link:
         ``InputAssembler``), which get the same values either way. ``decoders`` may be
         a table of the same decoders memoised (replay shares one per tick between the
         agents it replays); the message objects are then shared and must not be changed.
+
+        ``unit``: ``data`` is a whole unit of its own, one frame or run of junk of a datagram
+        (what an agent takes from UDP or a Zenoh sample, split at its frames): a frame it
+        leaves incomplete is junk, counted ``malformed`` now, not the start of the next
+        unit's frame (a stranger's truncated frame would otherwise take the next sender's
+        first bytes and lose its frame).
         """
-        return self._receive(data, t_ns, decoders)
+        return self._receive(data, t_ns, decoders, unit)
 
-    def receive_with(self, decoders: Mapping[int, Any]
+    def receive_with(self, decoders: Mapping[int, Any], unit: bool = False
                      ) -> Callable[[bytes, int], list[ReceivedMessage]]:
-        """``receive_views`` with the decoder table ``decoders`` bound: a callable
-        ``(data, t_ns)`` without the extra Python call per frame (replay's hot loop)."""
-        return partial(self._receive, decoders=decoders)
+        """``receive_views`` with the decoder table ``decoders`` (and ``unit``) bound: a
+        callable ``(data, t_ns)`` without the extra Python call per frame (replay's hot
+        loop)."""
+        return partial(self._receive, decoders=decoders, unit=unit)
 
-    def _receive(self, data: bytes, t_ns: int,
-                 decoders: Mapping[int, Any]) -> list[ReceivedMessage]:
+    def _receive(self, data: bytes, t_ns: int, decoders: Mapping[int, Any],
+                 unit: bool = False) -> list[ReceivedMessage]:
         try:
             msgid = whole_frame(data) if type(data) is bytes and not self._scanner.partial else -1
             if msgid >= 0:
                 items = []
             else:
                 items = self._scanner.feed(data)
+                if unit and self._scanner.partial:
+                    items += self._scanner.flush()
         except Exception:  # defensive: the scanner is not expected to raise
             log.exception("frame scanner failed; %d bytes dropped", len(data))
             self._scanner = codec.FrameScanner()

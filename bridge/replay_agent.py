@@ -148,7 +148,9 @@ class AgentReplayer:
         )
         self.command = Command(agent_id, scenario.swarm, scenario.vehicle)
         """The control law, for the own saturation ``du`` (as ``AgentCore``)."""
-        self.receive: Callable[[bytes, int], list[Any]] = self.link.receive_with(VIEW_DECODERS)
+        # each recorded frame or junk run a unit of its own, as the agent took it
+        receive = self.link.receive_with(VIEW_DECODERS, unit=True)
+        self.receive: Callable[[bytes, int], list[Any]] = receive
         self.feed = self.assembler.feed
         self._takers = self.assembler.frame_takers()
         self._accept = self.link.accept_whole

@@ -290,7 +290,8 @@ class AgentLoop:
         self.disturbance = attacks.disturbance
         self._emulator_truth = _EmulatorTruth(attacks.emulator_specs)
         self.link = Link(plan.agent_id, signing=plan.signing)
-        self._receive = self.link.receive_with(VIEW_DECODERS)  # (one binding, every tick)
+        # (one binding, every tick; each frame or junk run of a datagram a unit of its own)
+        self._receive = self.link.receive_with(VIEW_DECODERS, unit=True)
         if gcs is not None:  # SYS_STATUS: the link's received and rejected frames
             gcs.telemetry.link_counts = self._link_counts
         self.core = AgentCore(plan.agent_id, plan.swarm, plan.vehicle, plan.monitor,
@@ -686,7 +687,7 @@ class AgentLoop:
         if not uses_frame(frame, self._members, neighbours):
             self.counters.unchecked += 1
             return
-        received = self.link.receive_views(frame, t_ns)
+        received = self.link.receive_views(frame, t_ns, unit=True)
         self.assembler.add(received, tick)
         if received and self._arrived:
             lat = self._arrived.pop(frame, None)

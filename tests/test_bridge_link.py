@@ -229,3 +229,33 @@ def test_reencode_replacement_message_and_errors() -> None:
     assert codec.tick_from_message(r.msg) == 99 and r.sysid == 2
     with pytest.raises(CodecError):
         reencode(frame[:-1], _add_bias)
+
+
+def test_a_truncated_unit_does_not_take_the_next_units_frame() -> None:
+    """A stranger's signed frame cut after its first CRC byte, alone in its datagram, then a
+    neighbour's datagram. As one byte stream the next datagram's STX completes the CRC (a
+    stranger's payload whose CRC ends in 0xFD: hypothesis found such a case for
+    tests/test_receive_properties.py), the genuine frame's first bytes become the cut
+    frame's signature, and the genuine frame is lost while the stranger's is accepted. As
+    units (``unit=True``, how agents and replay take a datagram's pieces) the cut frame is
+    counted malformed at once and the genuine one is accepted."""
+    other = SigningConfig(enabled=True, key=bytes(32), link_id=0)
+    for k in range(5000):  # a stranger's state whose CRC's second byte is 0xFD (STX)
+        signed = Link(66, signing=other).encode(_state(k), TICK_NS)
+        end = 10 + signed[1]  # header and payload: the CRC's two bytes follow
+        if signed[end + 1] == codec.STX:
+            break
+    else:
+        pytest.fail("no such payload found")
+    cut = signed[:end + 1]
+    genuine = Link(2).encode(_state(2), TICK_NS)
+    stream, units = Link(1), Link(1)
+    assert stream.receive_views(cut, TICK_NS) == []
+    assert [(r.sysid, _x(r)) for r in stream.receive_views(genuine, TICK_NS)] == [(66, k)]
+    assert units.receive_views(cut, TICK_NS, unit=True) == []
+    assert units.counters.malformed == 1 and units.counters.received == 1
+    assert [(r.sysid, _x(r)) for r in units.receive_views(genuine, TICK_NS, unit=True)] == [
+        (2, 2.0)]
+    assert units.counters.accepted == 1
+    _check_sum(units.counters)
+    _check_sum(stream.counters)

@@ -403,7 +403,7 @@ def recount(log: Path, scenario: Scenario, victim: int, attacker: Attacker | Non
             delta = Counter({"unchecked": 1})
         else:
             before = link.counters.as_dict()
-            link.receive(piece, msg.log_time_ns)
+            link.receive(piece, msg.log_time_ns, unit=True)  # as the agent took it
             after = link.counters.as_dict()
             delta = Counter({k: after[k] - before[k] for k in names if after[k] != before[k]})
         out.totals.update(delta)
