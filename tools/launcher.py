@@ -284,6 +284,7 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
     # the hosts forked before any thread (Foxglove) or transport opens (tools.prefork), the
     # standbys of restarts too; the monitors' designs first, so that every fork inherits
     # them (one solve or cache load a run instead of one a host)
+    started = time.perf_counter()  # start-up: from here (the designs, the forks) to go
     if fork and prefork.can_fork():
         from bridge.replay_agent import design_all
 
@@ -306,7 +307,6 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
         run_id = f"{scenario.name}-{uuid.uuid4().hex[:12]}" if join is None else join.run_id
         n = scenario.swarm.agents
         show = (not quiet) and stream.isatty()
-        started = time.perf_counter()
         children: list[_Child] = end.children
         problems: list[str] = []
         timing: dict[str, float] = {}
