@@ -658,7 +658,7 @@ def print_table(result: Mapping[str, Any], stream: Any = sys.stdout) -> None:
     w(f"{result['scenario']} {result['transport']} {result['clock']}, victim {result['victim']}:"
       f" {fl['frames_sent']} hostile frames in {fl['datagrams_sent']} datagrams\n")
     w(f"{'class':16} {'units':>8} {'dgrams':>7} {'pieces':>8} {'deliv':>8} {'own':>5} "
-      f"{'lost':>5}  counted (a frame cut short in its piece: malformed, in its own class)\n")
+      f"{'lost':>5}  counted (a frame cut short is counted with its own piece)\n")
     for cls, c in fl["classes"].items():
         counted = " ".join(f"{k}={v}" for k, v in c["counted"].items())
         w(f"{cls:16} {c['units']:8} {c['datagrams']:7} {c['pieces']:8} {c['delivered']:8} "
