@@ -38,8 +38,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--agents-per-process", metavar="K|auto", default="auto",
                    type=_per_process,
                    help="agents per host process: K, or auto (default: one process per "
-                        "core, agents spread evenly, at most 128 per process); 1 = one "
-                        "process per UAV. Results do not depend on it")
+                        "core but a second only for more than 6 agents, agents spread "
+                        "evenly, at most 128 per process); 1 = one process per UAV. "
+                        "Results do not depend on it")
     p.add_argument("--quiet", action="store_true", help="no progress and no summary")
     several = p.add_argument_group(
         "one swarm, several launchers (README 'Several machines')")
