@@ -43,8 +43,11 @@ from typing import IO
 FORK_ENV = "MAVGUARD_FORK"
 """``0`` starts every host with ``subprocess.Popen`` (a fresh interpreter), as before."""
 HOST_MODULES = ("tools.commands.agent", "bridge.host", "bridge.transport.udp",
-                "bridge.transport.zenoh_host", "bridge.recorder", "agents.supervisor")
-"""What a host imports that a launcher has not (imported before the forks: shared pages)."""
+                "bridge.transport.zenoh_host", "bridge.recorder", "agents.supervisor",
+                "numpy.random", "secrets")
+"""What a host imports that a launcher has not (imported before the forks: shared pages;
+a fork imported ``numpy.random``, ``secrets`` and ``setproctitle`` itself, 14-16 ms,
+before this list had them)."""
 _forked = False
 """True in a host this module forked (:func:`forked`)."""
 _started: float | None = None
@@ -174,6 +177,8 @@ def import_host_modules() -> None:
 
     for name in HOST_MODULES:
         importlib.import_module(name)
+    with contextlib.suppress(ImportError):  # (_retitle does without it)
+        import setproctitle  # noqa: F401
 
 
 def spare() -> Spare:
