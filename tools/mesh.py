@@ -371,13 +371,21 @@ AUTO_MIN_PER_PROCESS = 6
 """``--agents-per-process auto`` starts a second process only for more agents than this
 (a third for more than twice this, ... up to one per core). A host has a fixed cost per
 tick (its barrier with the other hosts, their wake-ups, a Zenoh session's traffic between
-processes) that few agents do not amortise. Measured on 2 cores (session 21, lockstep
-`hexagon`, 6 alternated rounds): one host of 6 against two of 3 took 0.90-1.18 s (median
-0.99) against 1.01-1.30 s (1.20) over Zenoh, 0.96-1.25 s (0.97) against 0.93-1.10 s
-(1.08) over UDP, at 0.17-0.25 against 0.30-0.44 ms CPU per agent-tick (Zenoh), 0.18-0.24
-against 0.27-0.35 (UDP); realtime node-attack over Zenoh, p99 latency 2.4-2.8 ms against
-3.3-3.9 ms (2 rounds). With 8 agents (cycle of `circulant:1,2`, 2 rounds) two hosts were
-faster over UDP (0.97-1.10 s against 1.29-1.36 s) and even over Zenoh."""
+processes) that few agents do not amortise. Measured on 2 cores (session 21, lockstep,
+forked hosts, one host of 6 against two of 3, alternated):
+
+* CPU per agent-tick, always lower with one host: 0.17-0.26 against 0.30-0.45 ms over
+  Zenoh, 0.17-0.27 against 0.25-0.35 ms over UDP (hexagon 10 rounds, node-attack 4).
+* Wall: about the same. The hexagon over Zenoh took 0.90-1.18 s (median 0.99) against
+  1.01-1.30 s (1.20) in 6 rounds, 0.91-1.21 (1.05) against 0.93-1.37 (1.03) in 4 more;
+  over UDP 0.97 / 1.08 s and 1.03 / 1.04 s (medians). The run phase over UDP alone is
+  faster with two hosts (node-attack 0.57 against 0.73 s, median of 4): two cores.
+* Realtime: node-attack over Zenoh p99 latency 2.4-2.8 against 3.3-3.9 ms; the removal
+  cell over UDP 0 deadline misses against 19-23 (the whole swarm waits for the one host's
+  redesign, p99 58 against 12-30 ms).
+
+With 8 agents (``circulant:1,2``, 2 rounds) two hosts were faster over UDP (0.97-1.10 s
+against 1.29-1.36 s) and as fast over Zenoh."""
 AUTO_MAX_PER_PROCESS = 128
 """``--agents-per-process auto`` puts at most this many agents in one process (one UDP
 socket each: it bounds a host's descriptors). Measured on 2 cores (session 18, 200
