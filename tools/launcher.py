@@ -285,12 +285,13 @@ def _launch(scenario: Scenario, out_dir: str | Path | None, *, gcs: str | None, 
     # standbys of restarts too; the monitors' designs first, so that every fork inherits
     # them (one solve or cache load a run instead of one a host)
     started = time.perf_counter()  # start-up: from here (the designs, the forks) to go
+    waiting: list[prefork.Spare] = []
     if fork and prefork.can_fork():
         from bridge.replay_agent import design_all
 
         design_all(scenario, mine)
-    waiting = prefork.spares(len(groups) + sum(
-        1 for ids in groups if len(ids) == 1 and ids[0] in restarts)) if fork else []
+        waiting = prefork.spares(len(groups) + sum(
+            1 for ids in groups if len(ids) == 1 and ids[0] in restarts))
     try:  # (the spares, if it fails before their hosts start: discarded)
         fox = None
         if foxglove is not None:  # the server is up (or its port refused) before any agent
@@ -734,8 +735,5 @@ def _child_env(auth: Any = None) -> dict[str, str]:
     root = _project_root()
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env.setdefault("PYTHONUNBUFFERED", "1")
-    # One BLAS thread per agent: N agents on a few cores must not each spin a
-    # thread pool (under load an eigenvalue call took 0.34 s instead of 3 ms).
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        env.setdefault(var, "1")
+    prefork.one_blas_thread(env)
     return env

@@ -412,7 +412,7 @@ def packing(n: int | Sequence[int], per_process: int | str = "auto",
     if per_process == "auto":
         cores = cores or os.cpu_count() or 1
         wanted = min(cores, -(-n // AUTO_MIN_PER_PROCESS))
-        processes = max(1, min(n, max(wanted, -(-n // AUTO_MAX_PER_PROCESS))))
+        processes = min(n, max(wanted, -(-n // AUTO_MAX_PER_PROCESS)))
         base, extra = divmod(n, processes)
         sizes = [base + (1 if h < extra else 0) for h in range(processes)]
     else:

@@ -37,7 +37,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping, MutableMapping, Sequence
 from typing import IO
 
 FORK_ENV = "MAVGUARD_FORK"
@@ -48,13 +48,24 @@ HOST_MODULES = ("tools.commands.agent", "bridge.host", "bridge.transport.udp",
 """What a host imports that a launcher has not (imported before the forks: shared pages;
 a fork imported ``numpy.random``, ``secrets`` and ``setproctitle`` itself, 14-16 ms,
 before this list had them)."""
-_forked = False
-"""True in a host this module forked (:func:`forked`)."""
 _started: float | None = None
+"""``time.perf_counter()`` when this process, a fork, got its command line."""
 _HIGH_FD = 1000
 """The fork moves its own descriptors above this, clear of the numbers it is handed."""
 _MAX_MESSAGE = 1 << 20
 _WAIT_POLL_S = 0.002
+
+
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+"""One BLAS thread per host (N agents on a few cores must not each spin a thread pool:
+under load an eigenvalue call took 0.34 s instead of 3 ms), and in a launcher that forks
+them (no pool thread before the forks)."""
+
+
+def one_blas_thread(env: MutableMapping[str, str]) -> None:
+    """:data:`BLAS_THREAD_VARS` at 1 in ``env`` where not set (before numpy loads)."""
+    for var in BLAS_THREAD_VARS:
+        env.setdefault(var, "1")
 
 
 def os_threads() -> int:
@@ -67,7 +78,7 @@ def os_threads() -> int:
 
 def forked() -> bool:
     """This process is a host forked from its launcher (else started as a fresh one)."""
-    return _forked
+    return _started is not None
 
 
 def started_at() -> float | None:
@@ -187,10 +198,8 @@ def spare() -> Spare:
         with contextlib.suppress(Exception):
             stream.flush()
     parent, child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
-    stdin_r, stdin_w = os.pipe()
+    stdin_r, stdin_w = os.pipe()  # (not inheritable: a later Popen child gets none of them)
     stdout_r, stdout_w = os.pipe()
-    for fd in (stdin_w, stdout_r):
-        os.set_inheritable(fd, False)
     pid = os.fork()
     if pid == 0:  # pragma: no cover (the fork: covered by tests through its exit status)
         code = 1
@@ -219,8 +228,6 @@ def spare() -> Spare:
 
 def _child(channel: socket.socket, stdin_r: int, stdout_w: int) -> int:
     """The fork: wait for the command line, take the descriptors, run ``mavguard``."""
-    global _forked
-    _forked = True
     # the launcher's handlers are not a host's (the agent command sets its own)
     signal.signal(signal.SIGINT, signal.default_int_handler)
     for sig in (signal.SIGTERM, signal.SIGCHLD, signal.SIGPIPE):

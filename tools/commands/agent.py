@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from tools import child_protocol
+from tools import child_protocol, prefork
 
 PEER_TIMEOUT_S = 30.0
 START = time.perf_counter()
@@ -277,11 +277,9 @@ def run(args: argparse.Namespace) -> int:
         if rejoin is not None and (len(ids) != 1 or not 0 < rejoin < scenario.ticks):
             raise ConfigError(f"--rejoin needs one agent and a tick of 1..{scenario.ticks - 1}")
         epoch: int | None = None
-        from tools.prefork import started_at
-
         # a forked host starts when its command line came (it imported nothing); else at import
-        begin = started_at() or START
-        first = "set-up" if started_at() else "imports"
+        came = prefork.started_at()
+        begin, first = (START, "imports") if came is None else (came, "set-up")
         if standby:  # imported: wait for go, then open the endpoint and build
             print(f"{name}: standby {time.perf_counter() - begin:.2f} s after start",
                   file=sys.stderr, flush=True)
@@ -328,11 +326,9 @@ def run(args: argparse.Namespace) -> int:
             niceness = _raise_priority()
         elif not os.environ.get("MAVGUARD_NO_PIN"):  # lockstep
             cpu = _pin_to_core(host if args.slot is None else args.slot)
-        from tools.prefork import forked
-
         for loop in loops:
             loop.clock = clock
-            loop.niceness, loop.cpu, loop.forked = niceness, cpu, forked()
+            loop.niceness, loop.cpu, loop.forked = niceness, cpu, came is not None
         recipients = ({a: tuple(sorted(io.endpoints[a].neighbours)) for a in ids}
                       if scenario.transport == "zenoh" else None)
         profile_dir = os.environ.get("MAVGUARD_PROFILE")

@@ -114,10 +114,10 @@ def _per_process(text: str) -> int | str:
 
 
 def run(args: argparse.Namespace) -> int:
-    # One BLAS thread, as in the hosts (tools.launcher._child_env), set before numpy loads:
-    # the launcher stays one OS thread, so it may fork its hosts (tools.prefork).
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
+    from tools.prefork import one_blas_thread
+
+    # before numpy loads: the launcher stays one OS thread, so it may fork its hosts
+    one_blas_thread(os.environ)
     from tools.scenario import load_scenario, overrides
 
     scenario = overrides(load_scenario(args.scenario), transport=args.transport,
